@@ -1,0 +1,80 @@
+"""Command line: `python -m ssmc_addon <command> ...` (bpy module) or, inside Blender's binary,
+`blender -b --python-exit-code 2 -P tools/blender_cli.py -- <command> ...`.
+
+Exit status: 0 success, 2 bad input (one line naming the file or argument), 1 internal error.
+Each sub-command lives in its own module `ssmc_addon.cli.cmd_<name>` exposing
+`add_arguments(parser)` and `run(args) -> int`; modules are imported lazily so that `--help`
+and core-only commands never import bpy.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import traceback
+
+from ..errors import SSMCInputError
+
+# name -> (module, one-line help). Keep in sync with docs/cli.md.
+COMMANDS = {
+    "eval": ("cmd_eval", "evaluate a material's Hapke-Shepard terms at geometries (JSON out)"),
+    "library": ("cmd_library", "list, show, validate and add SSMC library entries"),
+    "import-terrain": ("cmd_terrain", "build a terrain .blend from a DEM and an optional SSMC class map"),
+    "render": ("cmd_render", "render a scene file to multi-band radiance OpenEXR + metadata"),
+    "fit": ("cmd_fit", "fit Hapke-Shepard parameters to measurements -> library entry"),
+    "bench": ("cmd_bench", "run benchmarks (numbers and charts into benchmarks/results/)"),
+    "demo": ("cmd_demo", "render the bundled default scene (what ./ssmc demo runs)"),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse exits 2 on bad arguments already; keep its message to one line plus usage."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="python -m ssmc_addon",
+                     description="SSMC terrain: Hapke-Shepard materials, terrain and band rendering.")
+    from .. import __version__
+    parser.add_argument("--version", action="version", version=f"ssmc_addon {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (modname, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        mod = _load(modname)
+        if mod is not None:
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
+        else:
+            p.set_defaults(_run=None)
+    return parser
+
+
+def _load(modname: str):
+    try:
+        return importlib.import_module(f"{__name__}.{modname}")
+    except ModuleNotFoundError as exc:
+        if exc.name == f"{__name__}.{modname}":
+            return None  # command not built yet
+        raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    parser = build_parser()
+    args = parser.parse_args(argv)  # exits 2 with a message on a wrong argument
+    if args._run is None:
+        print(f"ssmc_addon: command '{args.command}' is not available in this build", file=sys.stderr)
+        return 2
+    try:
+        rc = args._run(args)
+        return 0 if rc is None else int(rc)
+    except SSMCInputError as exc:
+        print(f"ssmc_addon {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"ssmc_addon {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception:  # internal error: full traceback, exit 1
+        traceback.print_exc()
+        return 1

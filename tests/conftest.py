@@ -1,0 +1,56 @@
+"""Test harness. Markers come from the directory: tests/core -> core (no bpy), tests/blender ->
+blender, tests/render -> render (and blender). Blender tests get Blender reset to empty factory
+settings before and after each test, with node groups and orphan data purged."""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+SHARED = (ROOT.parent / "shared")  # ../shared beside the checkout (gonio data, reference)
+
+_MARK_BY_DIR = {"core": ("core",), "blender": ("blender",), "render": ("render", "blender")}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        parts = Path(str(item.fspath)).relative_to(ROOT / "tests").parts
+        for mark in _MARK_BY_DIR.get(parts[0] if len(parts) > 1 else "", ()):
+            item.add_marker(getattr(pytest.mark, mark))
+
+
+def reset_blender():
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    for ng in list(bpy.data.node_groups):
+        bpy.data.node_groups.remove(ng)
+    bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+
+
+@pytest.fixture(autouse=True)
+def _blender_state(request):
+    """Reset Blender around every blender/render test; core tests never touch bpy."""
+    if request.node.get_closest_marker("blender") is None:
+        yield
+        return
+    reset_blender()
+    yield
+    reset_blender()
+
+
+@pytest.fixture
+def shared_dir() -> Path:
+    if not SHARED.is_dir():
+        pytest.fail(f"shared data directory not found at {SHARED}")
+    return SHARED
+
+
+@pytest.fixture
+def series() -> str:
+    return os.environ.get("SSMC_SERIES", "current")
