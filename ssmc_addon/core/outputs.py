@@ -1,0 +1,271 @@
+"""Render outputs (bpy-free): multi-channel float32 OpenEXR, render.json, sRGB preview PNG, DN.
+
+Files (names from the scene's [output] table), written by `write_outputs`:
+- `radiance.exr`: one scanline part, ZIP-compressed, channels
+    `radiance.<band>`   FLOAT  at-sensor spectral radiance, W m^-2 sr^-1 um^-1
+    `geometry.incidence_deg`, `geometry.emission_deg`, `geometry.phase_deg`, `geometry.azimuth_deg`
+                        FLOAT  i, e, g and the relative azimuth psi per pixel (deg; NaN off-terrain)
+    `normal.X/Y/Z`      FLOAT  world-space unit surface normal (+X east, +Y north, +Z up)
+    `geometry.elevation_m` FLOAT  surface height above the scene origin (m)
+    `id.ssmc_code`      FLOAT  SSMC material code (material index pass; NaN off-terrain)
+    `dn.<band>`         UINT   digital numbers, paper Eq. 4.1-2 (only when [sensor.dn] enabled)
+  Header: `ssmc_metadata` (the render.json document as JSON), `ssmc_scene_hash`, `ssmc_bands`
+  (comma-separated names), `ssmc_radiance_unit`, `ssmc_version`.
+- `render.json`: the same metadata document (bands, channels with units, geometry, versions...).
+- `preview.png`: 8-bit sRGB, see `preview_srgb` for the exposure.
+
+Atomicity: everything is rendered first; then each file is written to a temporary name in the
+output directory (core.atomic) and renamed. An old render.json is removed before the new files are
+renamed in, and the new render.json is renamed LAST: a directory holding a render.json holds a
+complete, matching set; an interrupted render leaves no file under a final name that was not
+there before, and never a render.json beside a half-set.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+RADIANCE_UNIT = "W m^-2 sr^-1 um^-1"
+FORMAT = "ssmc-render/1"
+
+GEOMETRY_CHANNELS = {
+    "geometry.incidence_deg": ("incidence angle i", "deg"),
+    "geometry.emission_deg": ("emission angle e", "deg"),
+    "geometry.phase_deg": ("phase angle g", "deg"),
+    "geometry.azimuth_deg": ("relative azimuth psi (0 = backscatter)", "deg"),
+    "normal.X": ("surface normal, east component", "1"),
+    "normal.Y": ("surface normal, north component", "1"),
+    "normal.Z": ("surface normal, up component", "1"),
+    "geometry.elevation_m": ("surface elevation", "m"),
+    "id.ssmc_code": ("SSMC material code", "code"),
+}
+
+
+# --- per-pixel geometry ------------------------------------------------------------------------
+
+def geometry_layers(normal, position, to_sun, *, to_view=None, camera_location=None, valid=None):
+    """Per-pixel i, e, g, psi (deg) from world normals (..., 3), positions (..., 3), the unit vector
+    to the sun and either the constant unit vector to the viewer (orthographic) or the camera
+    location (perspective). Off-terrain pixels (valid False) are NaN. cos g = s.v (paper Eq. 1);
+    angles via atan2(|a x b|, a.b) (notes §5: accurate near 0)."""
+    n = np.asarray(normal, dtype=np.float64)
+    nrm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = n / np.where(nrm > 0, nrm, 1.0)
+    s = np.broadcast_to(np.asarray(to_sun, dtype=np.float64), n.shape)
+    if to_view is not None:
+        v = np.broadcast_to(np.asarray(to_view, dtype=np.float64), n.shape)
+    else:
+        d = np.asarray(camera_location, dtype=np.float64) - np.asarray(position, dtype=np.float64)
+        v = d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def ang(a, b):
+        return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
+
+    i = ang(n, s)
+    e = ang(n, v)
+    g = ang(s, v)
+    # psi: angle between the projections of s and v on the tangent plane; 0 where undefined
+    sp = s - np.sum(s * n, axis=-1, keepdims=True) * n
+    vp = v - np.sum(v * n, axis=-1, keepdims=True) * n
+    ok = (np.linalg.norm(sp, axis=-1) > 1e-9) & (np.linalg.norm(vp, axis=-1) > 1e-9)
+    psi = np.where(ok, ang(sp, vp), 0.0)
+    out = {"geometry.incidence_deg": i, "geometry.emission_deg": e, "geometry.phase_deg": g,
+           "geometry.azimuth_deg": psi}
+    if valid is not None:
+        for k in out:
+            out[k] = np.where(valid, out[k], np.nan)
+    return out
+
+
+def at_sensor(radiance, transmittance=None, path_radiance=None):
+    """At-sensor radiance L = T L_ground + L_path (per band, last axis), W m^-2 sr^-1 um^-1."""
+    L = np.asarray(radiance, dtype=np.float64)
+    if transmittance is not None:
+        L = L * np.asarray(transmittance, dtype=np.float64)
+    if path_radiance is not None:
+        L = L + np.asarray(path_radiance, dtype=np.float64)
+    return L
+
+
+# --- digital numbers (paper Eq. 4.1-2) ----------------------------------------------------------
+
+def digital_numbers(radiance, *, i_min, i_sat, gamma, bits):
+    """DN = (2^bits - 1) [(I - I_min)/(I_sat - I_min)]^gamma, 0 below I_min, full scale above I_sat
+    (paper Eq. 4.1-2 with 255 generalised to the bit depth). Radiance-like I in any consistent unit;
+    i_sat may be per band (last axis). Returns uint32."""
+    I = np.nan_to_num(np.asarray(radiance, dtype=np.float64), nan=0.0)
+    i_sat = np.asarray(i_sat, dtype=np.float64)
+    x = np.clip((I - i_min) / (i_sat - i_min), 0.0, 1.0) ** gamma
+    full = float(2 ** int(bits) - 1)
+    return np.floor(x * full + 0.5).astype(np.uint32)
+
+
+# --- sRGB preview ------------------------------------------------------------------------------
+
+VISIBLE_UM = (0.38, 0.78)
+
+
+def preview_srgb(radiance, centers_um, white_radiance, *, exposure_ev=1.0):
+    """8-bit sRGB (ny, nx, 3) from band radiance (ny, nx, nb) and a "white" radiance per band.
+
+    With >= 3 bands whose centres lie in 0.38-0.78 um: the spectrum between band centres is linearly
+    interpolated (held constant beyond the outer centres, up to 0.38 and 0.78 um), integrated against
+    the CIE 1931 2-degree colour-matching functions (colour-science) to XYZ, scaled so that the white
+    radiance (a perfectly white Lambertian surface facing the sun, J/pi per band) has Y = 1, times
+    2^exposure_ev, chromatically adapted (CAT02) from the white's chromaticity to D65, converted to
+    linear sRGB, clipped to [0, 1] and encoded with the sRGB transfer function.
+    Otherwise (e.g. a thermal band): grey from the first band, scaled so its 99th percentile is 1.
+    Returns (uint8 image, description string)."""
+    L = np.nan_to_num(np.asarray(radiance, dtype=np.float64), nan=0.0)
+    c = np.asarray(centers_um, dtype=np.float64)
+    vis = np.where((c >= VISIBLE_UM[0]) & (c <= VISIBLE_UM[1]))[0]
+    import colour
+    if vis.size >= 3:
+        order = vis[np.argsort(c[vis])]
+        cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"]
+        wl_nm = np.arange(380.0, 781.0, 1.0)
+        xyz_bar = cmfs.copy().align(colour.SpectralShape(380, 780, 1)).values  # (401, 3)
+        M = np.zeros((order.size, 3))
+        for k in range(order.size):
+            e = np.zeros(order.size)
+            e[k] = 1.0
+            basis = np.interp(wl_nm / 1000.0, c[order], e)
+            M[k] = basis @ xyz_bar * 1.0  # 1 nm steps
+        white = np.asarray(white_radiance, dtype=np.float64)[order] @ M
+        if not white[1] > 0:
+            raise SSMCInputError("preview: the white reference has no visible irradiance", field="illumination")
+        XYZ = (L[..., order] @ M) / white[1] * 2.0 ** exposure_ev
+        xy_w = colour.XYZ_to_xy(white / white[1])
+        rgb = colour.XYZ_to_RGB(XYZ, colour.RGB_COLOURSPACES["sRGB"], illuminant=xy_w,
+                                chromatic_adaptation_transform="CAT02", apply_cctf_encoding=False)
+        how = (f"CIE 1931 2-deg XYZ from bands {', '.join(str(x) for x in c[order])} um (linear "
+               f"interpolation), Y = 1 for a white Lambertian facing the sun x 2^{exposure_ev} EV, "
+               f"CAT02 to D65, sRGB")
+    else:
+        band = L[..., 0]
+        p99 = float(np.percentile(band, 99)) if band.size else 0.0
+        scale = 1.0 / p99 if p99 > 0 else 0.0
+        rgb = np.repeat((band * scale)[..., None], 3, axis=-1)
+        how = f"grey: band 0 ({c[0]} um) / its 99th percentile ({p99:.6g} {RADIANCE_UNIT}), sRGB"
+    rgb = np.clip(np.nan_to_num(rgb, nan=0.0), 0.0, 1.0)
+    enc = colour.cctf_encoding(rgb, function="sRGB")
+    return np.floor(np.clip(enc, 0, 1) * 255.0 + 0.5).astype(np.uint8), how
+
+
+def png_bytes(rgb8) -> bytes:
+    """Encode an (ny, nx, 3) uint8 image as PNG (stdlib zlib; no pillow needed in Blender)."""
+    a = np.ascontiguousarray(rgb8, dtype=np.uint8)
+    ny, nx = a.shape[:2]
+    raw = b"".join(b"\x00" + a[y].tobytes() for y in range(ny))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", nx, ny, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+# --- EXR + JSON --------------------------------------------------------------------------------
+
+def exr_channels(radiance, band_names, layers, dn=None) -> dict:
+    """The EXR channel dict (name -> 2-D array) in the documented layout."""
+    ch = {}
+    for k, name in enumerate(band_names):
+        ch[f"radiance.{name}"] = np.ascontiguousarray(radiance[..., k], dtype=np.float32)
+    for name in GEOMETRY_CHANNELS:
+        if name in layers:
+            ch[name] = np.ascontiguousarray(layers[name], dtype=np.float32)
+    if dn is not None:
+        for k, name in enumerate(band_names):
+            ch[f"dn.{name}"] = np.ascontiguousarray(dn[..., k], dtype=np.uint32)
+    return ch
+
+
+def write_exr(path, channels: dict, metadata: dict) -> None:
+    import OpenEXR
+    header = {
+        "compression": OpenEXR.ZIP_COMPRESSION,
+        "type": OpenEXR.scanlineimage,
+        "ssmc_metadata": json.dumps(metadata, sort_keys=True, allow_nan=False),
+        "ssmc_scene_hash": metadata["scene"]["hash"],
+        "ssmc_bands": ",".join(b["name"] for b in metadata["bands"]),
+        "ssmc_radiance_unit": RADIANCE_UNIT,
+        "ssmc_version": metadata["versions"]["ssmc_addon"],
+    }
+    OpenEXR.File(header, channels).write(str(path))
+
+
+def read_exr(path):
+    """(channels {name: array}, header dict, metadata dict) of an SSMC render EXR."""
+    import OpenEXR
+    f = OpenEXR.File(str(path))
+    header = dict(f.header())
+    chans = {k: np.asarray(v.pixels) for k, v in f.channels().items()}
+    meta = json.loads(header["ssmc_metadata"]) if "ssmc_metadata" in header else None
+    return chans, header, meta
+
+
+def channel_table(band_names, dn: bool, bands_meta) -> list[dict]:
+    out = []
+    for b in bands_meta:
+        out.append({"name": f"radiance.{b['name']}", "quantity": "at-sensor spectral radiance",
+                    "unit": RADIANCE_UNIT, "type": "FLOAT", "band": b["name"]})
+    for name, (q, unit) in GEOMETRY_CHANNELS.items():
+        out.append({"name": name, "quantity": q, "unit": unit, "type": "FLOAT"})
+    if dn:
+        for b in bands_meta:
+            out.append({"name": f"dn.{b['name']}", "quantity": "digital number (paper Eq. 4.1-2)",
+                        "unit": "DN", "type": "UINT", "band": b["name"]})
+    return out
+
+
+def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadata, preview_rgb8,
+                  dn=None, progress=None) -> dict:
+    """Write EXR, preview and render.json into `out_dir` atomically (see module docstring).
+    `files` = {"exr": name, "json": name, "preview": name}. Returns {kind: Path}."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {k: out_dir / v for k, v in files.items()}
+    meta = dict(metadata)
+    meta["files"] = {k: v for k, v in files.items()}
+    meta["channels"] = channel_table(band_names, dn is not None, meta["bands"])
+    # temp files first (nothing under a final name yet)
+    import tempfile
+    tmp_dir = out_dir
+    staged = {}
+    try:
+        for kind in ("exr", "preview", "json"):
+            fd, tmp = tempfile.mkstemp(prefix=f".{paths[kind].name}.", suffix=".tmp", dir=tmp_dir)
+            os.close(fd)
+            staged[kind] = Path(tmp)
+        write_exr(staged["exr"], exr_channels(radiance, band_names, layers, dn), meta)
+        staged["preview"].write_bytes(png_bytes(preview_rgb8))
+        staged["json"].write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False) + "\n",
+                                  encoding="utf-8")
+        for p in staged.values():
+            with open(p, "rb+") as fh:
+                os.fsync(fh.fileno())
+        if paths["json"].exists():
+            paths["json"].unlink()        # the old set no longer looks complete
+        for kind in ("exr", "preview", "json"):   # render.json last
+            os.chmod(staged[kind], 0o644)
+            os.replace(staged[kind], paths[kind])
+    finally:
+        for p in staged.values():
+            if p.exists():
+                p.unlink()
+    return paths
+
+
+def nan_safe(x):
+    """JSON-safe float (NaN/Inf -> None)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
