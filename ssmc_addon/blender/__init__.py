@@ -2,17 +2,22 @@
 
 Registration: every module in `MODULES` exposes `CLASSES` (a tuple of bpy classes, registered in
 order and unregistered in reverse) and optionally `register_extra()` / `unregister_extra()` (menus,
-properties). Failures are raised, never swallowed; `register()` then `unregister()` twice in a row
-leaves nothing behind.
+properties, handlers). Failures are raised, never swallowed: if anything fails half-way, what was
+registered so far is unregistered again and the original exception propagates, so a broken install
+is loud and leaves nothing behind. `register()` then `unregister()` twice in a row leaves nothing
+behind either (tests/blender/test_foundation_register.py).
 """
 from __future__ import annotations
 
 import importlib
 
-# Blender-layer modules that register something, in order.
-MODULES: list[str] = []
+# Blender-layer modules that register something, in order. Each feature adds its own one-line entry.
+MODULES: list[str] = [
+    "ops_about",
+]
 
-_registered: list = []
+# What is registered now, in registration order: ("class", cls) or ("extra", module).
+_registered: list[tuple[str, object]] = []
 
 
 def _modules():
@@ -21,22 +26,40 @@ def _modules():
 
 def register():
     import bpy
-    if _registered:
+    if _registered:  # registered already (e.g. a script reload): start clean
         unregister()
-    for mod in _modules():
-        for cls in getattr(mod, "CLASSES", ()):
-            bpy.utils.register_class(cls)
-            _registered.append(cls)
-        extra = getattr(mod, "register_extra", None)
-        if extra is not None:
-            extra()
+    try:
+        for mod in _modules():
+            for cls in getattr(mod, "CLASSES", ()):
+                bpy.utils.register_class(cls)
+                _registered.append(("class", cls))
+            extra = getattr(mod, "register_extra", None)
+            if extra is not None:
+                extra()
+                _registered.append(("extra", mod))
+    except BaseException:
+        _unregister_all(raise_errors=False)  # undo the part that succeeded, then fail loudly
+        raise
 
 
 def unregister():
+    _unregister_all(raise_errors=True)
+
+
+def _unregister_all(raise_errors: bool):
     import bpy
-    for mod in reversed(_modules()):
-        extra = getattr(mod, "unregister_extra", None)
-        if extra is not None:
-            extra()
+    first_error = None
     while _registered:
-        bpy.utils.unregister_class(_registered.pop())
+        kind, obj = _registered.pop()
+        try:
+            if kind == "class":
+                bpy.utils.unregister_class(obj)
+            else:
+                fn = getattr(obj, "unregister_extra", None)
+                if fn is not None:
+                    fn()
+        except Exception as exc:  # keep unregistering the rest; re-raised below
+            if first_error is None:
+                first_error = exc
+    if first_error is not None and raise_errors:
+        raise first_error

@@ -39,8 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (modname, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_)
         mod = _load(modname)
+        p = sub.add_parser(name, help=help_ if mod is not None else f"{help_} [not in this build]",
+                           description=help_)
         if mod is not None:
             mod.add_arguments(p)
             p.set_defaults(_run=mod.run)

@@ -1,0 +1,93 @@
+"""The install test (issue #2): build the linux-x64 zip for the running Blender series with
+`./ssmc build`'s code, install it into a throwaway BLENDER_USER_RESOURCES with
+`bpy.ops.extensions.package_install_files(..., enable_on_install=True)` in a subprocess, check that
+its operators are registered and run, that the bundled wheels import on their own (not from this
+venv) against Blender's numpy, then disable and uninstall cleanly (no files left, wheels removed)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.slow
+
+INSTALL = textwrap.dedent(r'''
+    import json, os, sys, bpy
+    zip_path, report_path = sys.argv[1], sys.argv[2]
+    rep = {}
+    repos = [r.module for r in bpy.context.preferences.extensions.repos]
+    rep["install"] = list(bpy.ops.extensions.package_install_files(
+        filepath=zip_path, repo="user_default", enable_on_install=True))
+    rep["enabled"] = "bl_ext.user_default.ssmc_terrain" in bpy.context.preferences.addons
+    rep["operator"] = hasattr(bpy.types, "SSMC_OT_about")
+    rep["about"] = list(bpy.ops.ssmc.about())
+    rep["about_json"] = json.loads(bpy.context.window_manager["ssmc_about"])
+    rep["site"] = [p for p in sys.path if os.path.join("extensions", ".local") in p]
+    rep["site_listing"] = sorted(os.listdir(rep["site"][0])) if rep["site"] else []
+    json.dump(rep, open(report_path, "w"))
+    # The bundled wheels on their own: a fresh Python that sees only them plus Blender's numpy.
+    numpy_dir = os.path.dirname(os.path.dirname(__import__("numpy").__file__))
+    only = os.path.join(os.path.dirname(report_path), "numpy_only")
+    os.makedirs(only, exist_ok=True)
+    for name in os.listdir(numpy_dir):
+        if name == "numpy" or name.startswith("numpy.libs") or name.startswith("numpy-"):
+            os.symlink(os.path.join(numpy_dir, name), os.path.join(only, name))
+    check = ("import sys; sys.path[:] = [p for p in sys.path if 'site-packages' not in p] + sys.argv[1:]\n"
+             "import json, os, numpy, scipy.special, colour, OpenEXR, tifffile, matplotlib\n"
+             "matplotlib.use('Agg'); import matplotlib.pyplot as plt\n"
+             "fig = plt.figure(); plt.plot([0, 1]); fig.savefig(os.devnull, format='png')\n"
+             "print(json.dumps({m.__name__: m.__file__ for m in (numpy, scipy, colour, OpenEXR, tifffile, matplotlib)}))")
+    res = __import__("subprocess").run([sys.executable, "-I", "-B", "-c", check, rep["site"][0], only],
+                                       capture_output=True, text=True)
+    rep["wheels_rc"], rep["wheels_out"], rep["wheels_err"] = res.returncode, res.stdout, res.stderr[-3000:]
+    rep["disable"] = list(bpy.ops.preferences.addon_disable(module="bl_ext.user_default.ssmc_terrain"))
+    rep["operator_after_disable"] = hasattr(bpy.types, "SSMC_OT_about")
+    rep["uninstall"] = list(bpy.ops.extensions.package_uninstall(
+        repo_index=repos.index("user_default"), pkg_id="ssmc_terrain"))
+    rep["site_listing_after"] = sorted(os.path.relpath(os.path.join(d, f), rep["site"][0]) for d, _, fs in os.walk(rep["site"][0]) for f in fs) if rep["site"] and os.path.isdir(rep["site"][0]) else []
+    json.dump(rep, open(report_path, "w"))
+''')
+
+
+def test_build_install_enable_disable_uninstall(tmp_path):
+    series = "current" if sys.version_info[:2] >= (3, 13) else "lts"
+    dist = tmp_path / "dist"
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "build_extension.py"), "--series", series,
+                          "--platform", "linux-x64", "--validate", "--out", str(dist)],
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout + res.stderr
+    zips = sorted(dist.glob("ssmc_terrain-*-linux_x64.zip"))
+    assert len(zips) == 1, zips
+
+    user = tmp_path / "user"
+    user.mkdir()
+    script = tmp_path / "install.py"
+    script.write_text(INSTALL)
+    report = tmp_path / "report.json"
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(user), PYTHONNOUSERSITE="1")
+    res = subprocess.run([sys.executable, str(script), str(zips[0]), str(report)], capture_output=True,
+                         text=True, env=env, timeout=600, cwd=tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    rep = json.loads(report.read_text())
+    assert rep["install"] == ["FINISHED"] and rep["enabled"] and rep["operator"]
+    assert rep["about"] == ["FINISHED"], rep
+    assert all(rep["about_json"]["dependencies"][d] for d in ("scipy", "colour-science", "OpenEXR",
+                                                               "tifffile", "matplotlib"))
+    listing = {n.lower() for n in rep["site_listing"]}
+    assert {"scipy", "colour", "matplotlib", "tifffile"} <= listing, listing
+    assert "numpy" not in listing  # never bundled: Blender's own numpy is used
+    assert rep["wheels_rc"] == 0, rep["wheels_err"]
+    files = json.loads(rep["wheels_out"])
+    site = rep["site"][0]
+    for mod in ("scipy", "colour", "OpenEXR", "tifffile", "matplotlib"):
+        assert files[mod].startswith(site), (mod, files[mod])
+    assert rep["disable"] == ["FINISHED"] and not rep["operator_after_disable"]
+    assert rep["uninstall"] == ["FINISHED"]
+    assert not (user / "extensions" / "user_default" / "ssmc_terrain").exists()
+    assert rep["site_listing_after"] == [], rep["site_listing_after"]
