@@ -1,0 +1,577 @@
+"""Band rendering with Cycles: ceil(bands/3) passes, pixels read back as numpy, progress reported.
+
+Two entry points:
+- `render_bands(scene, job, progress=...)` renders the bands of a `BandJob` in whatever Blender
+  scene is prepared (terrain with `SSMC_<code>` materials, a sun, a camera): pass k puts bands
+  3k..3k+2 into the R, G, B channels of every SSMC material (`blender.materials.build_material`,
+  whose band inputs are cheap to change) and renders; the geometry/identity passes (Normal,
+  Position, Material Index) come from the first pass. Returns a `BandRender` of numpy arrays.
+- `render_scene_file(scene_cfg, out_dir)` is the command line's `render`: validates and loads
+  everything first (DEM, class map, library entries, band parameters: bad input raises before any
+  datablock or file exists), builds terrain, materials, sun, camera and settings, renders, applies
+  the atmosphere (L = T L_ground + L_path), computes DN (Eq. 4.1-2) and the preview, and publishes
+  the outputs atomically (core.outputs).
+Readback: each pass renders to a multilayer float EXR in a private temporary directory (works the
+same on bpy 4.5 and 5.x; only the pass names in the file differ: "IndexMA" vs "Material Index")
+read with the OpenEXR package; the directory is removed afterwards.
+Progress: terminal lines "pass k/n bands ... elapsed, remaining" and `wm.progress_*` when a window
+manager is there; a `progress(fraction, message)` callable may be passed as well.
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+RADIANCE_UNIT = "W m^-2 sr^-1 um^-1"
+
+
+@dataclass
+class BandJob:
+    """What to render: bands (core.spectral.BandSet), per-band direct J and sky irradiance
+    (W m^-2 um^-1), the unit vector to the sun, library entries by code, shader settings."""
+    bands: object
+    direct: np.ndarray
+    sky: np.ndarray
+    to_sun: np.ndarray
+    entries: dict
+    settings: dict
+    temperature_k: float | None = None
+    params: dict = field(default_factory=dict)   # code -> HapkeParams over all bands (validated)
+
+
+@dataclass
+class BandRender:
+    """Render result: `radiance` (ny, nx, nb) float64 ground-leaving radiance (W m^-2 sr^-1 um^-1),
+    `alpha` (ny, nx) coverage, `normal`/`position` (ny, nx, 3) world space, `code` (ny, nx) float
+    (NaN off-terrain), per-pass timing."""
+    radiance: np.ndarray
+    alpha: np.ndarray
+    normal: np.ndarray
+    position: np.ndarray
+    code: np.ndarray
+    pass_seconds: list
+    passes: list
+
+
+# --- progress --------------------------------------------------------------------------------
+
+class Progress:
+    """Terminal + Blender progress for n steps."""
+
+    def __init__(self, n: int, callback=None, stream=None, label="ssmc render"):
+        self.n = max(int(n), 1)
+        self.t0 = time.perf_counter()
+        self.callback = callback
+        self.stream = stream if stream is not None else sys.stderr
+        self.label = label
+        self.wm = None
+        try:
+            import bpy
+            wm = bpy.context.window_manager
+            if wm is not None and bpy.context.window is not None:
+                wm.progress_begin(0, self.n)
+                self.wm = wm
+        except Exception:  # no window manager (background bpy module): terminal only
+            self.wm = None
+
+    def step(self, k: int, message: str):
+        """Report that step k (0-based) is starting."""
+        el = time.perf_counter() - self.t0
+        rem = "?" if k == 0 else f"{el / k * (self.n - k):.1f} s"
+        print(f"{self.label}: {message} (elapsed {el:.1f} s, remaining {rem})", file=self.stream, flush=True)
+        if self.wm is not None:
+            self.wm.progress_update(k)
+        if self.callback is not None:
+            self.callback(k / self.n, message)
+
+    def end(self, message: str = "done"):
+        el = time.perf_counter() - self.t0
+        print(f"{self.label}: {message} in {el:.1f} s", file=self.stream, flush=True)
+        if self.wm is not None:
+            self.wm.progress_end()
+            self.wm = None
+        if self.callback is not None:
+            self.callback(1.0, message)
+
+
+# --- band passes -----------------------------------------------------------------------------
+
+def pass_groups(nb: int) -> list[list[int]]:
+    """Band indices per pass: [[0,1,2],[3,4,5],...]; ceil(nb/3) passes."""
+    return [list(range(k, min(k + 3, nb))) for k in range(0, nb, 3)]
+
+
+def _bandset3(bands, idx):
+    """A 3-band BandSet for one pass (the last band repeated under a suffixed name to fill RGB)."""
+    from ..core.spectral import Band, BandSet
+    sel = [bands[i] for i in idx]
+    while len(sel) < 3:
+        b = sel[-1]
+        sel.append(Band(f"{b.name}~pad{len(sel)}", b.center_um, b.fwhm_um, srf=b.srf))
+    return BandSet(sel)
+
+
+def _pad3(a, idx):
+    v = [float(a[i]) for i in idx]
+    while len(v) < 3:
+        v.append(v[-1])
+    return v
+
+
+def pass_inputs(job: BandJob, idx):
+    """(bands3 BandSet, dict of per-channel band inputs) for the pass holding band indices `idx`."""
+    b3 = _bandset3(job.bands, idx)
+    inputs = {"direct_w_m2_um": _pad3(job.direct, idx), "sky_w_m2_um": _pad3(job.sky, idx),
+              "wavelength_um": [float(b.center_um) for b in b3], "temperature_k": job.temperature_k,
+              "bands": b3}
+    return b3, inputs
+
+
+def ssmc_materials(scene):
+    """{code: Material} for every SSMC material used by a mesh object in `scene`."""
+    out = {}
+    for ob in scene.objects:
+        if ob.type != "MESH":
+            continue
+        for slot in ob.material_slots:
+            m = slot.material
+            if m is not None and "ssmc_code" in m:
+                out[int(m["ssmc_code"])] = m
+    return out
+
+
+def update_materials_for_pass(scene, job: BandJob, idx):
+    """Put the bands `idx` into every SSMC material and the sun lamp.
+
+    Materials: `blender.materials.build_material` for each SSMC material with its entry's
+    parameters resampled to the pass's 3 bands. It is called on every pass (it is idempotent and
+    reuses the trees): its term pruning depends on the band values, so a term pruned for one band
+    triple may be needed for the next, which `update_bands` alone could not add.
+    Sun lamp: colour J/max(J), strength max(J) (materials.sun_lamp_color_strength), so the lamp
+    delivers each channel's J in W m^-2 um^-1."""
+    import dataclasses
+
+    import bpy
+    from . import materials
+    from .scene_setup import SUN_NAME
+    b3, inputs = pass_inputs(job, idx)
+    bands3 = materials.Bands3(j=tuple(inputs["direct_w_m2_um"]), e_sky=tuple(inputs["sky_w_m2_um"]),
+                              wavelength_um=tuple(inputs["wavelength_um"]),
+                              temperature_k=inputs["temperature_k"], names=tuple(b3.names))
+    reports = []
+    for code, mat in ssmc_materials(scene).items():
+        entry = job.entries.get(code)
+        if entry is None:
+            raise SSMCInputError(f"material {mat.name} has SSMC code {code}, which is not in the library",
+                                 entry=code, field="code")
+        params3 = entry.params(b3)
+        if job.temperature_k is not None:
+            params3 = dataclasses.replace(params3, temperature_k=job.temperature_k)
+        reports.append(materials.build_material(mat, params3, bands3, job.to_sun, job.settings))
+    color, strength = materials.sun_lamp_color_strength(bands3)
+    sun = bpy.data.objects.get(SUN_NAME)
+    if sun is None or sun.type != "LIGHT":
+        raise RuntimeError(f"no '{SUN_NAME}' lamp in the scene (blender.scene_setup.setup_sun)")
+    sun.data.color = color
+    sun.data.energy = strength
+    return reports
+
+
+def _read_pass_exr(path):
+    """{'combined': (ny,nx,4), 'normal': (ny,nx,3), 'position': (ny,nx,3), 'index': (ny,nx)} from a
+    Cycles multilayer EXR (pass names as written by bpy 4.5 or 5.x)."""
+    import OpenEXR
+    f = OpenEXR.File(str(path))
+    chans = {}
+    for part in f.parts:
+        for name, ch in part.channels.items():
+            chans[name] = np.asarray(ch.pixels)
+    out = {}
+
+    def find(*suffixes):
+        for s in suffixes:
+            for k, v in chans.items():
+                if k.endswith(s):
+                    return v
+        return None
+    comb = find(".Combined")
+    if comb is None:
+        rgba = [find(f".Combined.{c}") for c in "RGBA"]
+        comb = np.stack(rgba, axis=-1) if all(x is not None for x in rgba) else None
+    if comb is None:
+        raise RuntimeError(f"{path}: no Combined pass in {sorted(chans)}")
+    out["combined"] = comb.astype(np.float64)
+    for key, pas in (("normal", "Normal"), ("position", "Position")):
+        xyz = [find(f".{pas}.{c}") for c in "XYZ"]
+        if all(x is not None for x in xyz):
+            out[key] = np.stack(xyz, axis=-1).astype(np.float64)
+    idx = find(".IndexMA.X", ".Material Index.X", ".IndexMA", ".Material Index")
+    if idx is not None:
+        out["index"] = idx.astype(np.float64)
+    return out
+
+
+def render_still_to(scene, path):
+    """Render the scene once and write the multilayer EXR `path` (all enabled passes)."""
+    import bpy
+    from . import compat
+    compat.set_format_multilayer_exr(scene.render.image_settings, color_depth="32", codec="ZIP")
+    scene.render.filepath = str(path)
+    scene.render.use_file_extension = False
+    with _quiet():
+        bpy.ops.render.render(write_still=True, scene=scene.name)
+    if not os.path.exists(path):
+        raise RuntimeError(f"Cycles did not write {path}")
+
+
+class _quiet:
+    """Silence Cycles' per-tile stdout chatter (C-level fd 1) during a render."""
+
+    def __enter__(self):
+        if os.environ.get("SSMC_VERBOSE"):
+            self.fd = None
+            return self
+        try:
+            sys.stdout.flush()
+            self.fd = os.dup(1)
+            self.null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(self.null, 1)
+        except OSError:
+            self.fd = None
+        return self
+
+    def __exit__(self, *exc):
+        if self.fd is not None:
+            os.dup2(self.fd, 1)
+            os.close(self.fd)
+            os.close(self.null)
+        return False
+
+
+def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream=None) -> BandRender:
+    """Render every band of `job` in ceil(nb/3) Cycles passes (see module docstring).
+    `update_pass(scene, job, idx)` sets the materials for a pass (default: update_materials_for_pass)."""
+    nb = len(job.bands)
+    groups = pass_groups(nb)
+    update = update_pass or update_materials_for_pass
+    prog = Progress(len(groups), progress, stream)
+    resx, resy = scene.render.resolution_x, scene.render.resolution_y
+    radiance = np.zeros((resy, resx, nb))
+    first = None
+    secs = []
+    passes = []
+    try:
+        with tempfile.TemporaryDirectory(prefix="ssmc_render_") as tmp:
+            for k, idx in enumerate(groups):
+                names = [job.bands[i].name for i in idx]
+                prog.step(k, f"pass {k + 1}/{len(groups)} bands {', '.join(names)}")
+                t = time.perf_counter()
+                reports = update(scene, job, idx)
+                path = os.path.join(tmp, f"pass_{k:03d}.exr")
+                render_still_to(scene, path)
+                px = _read_pass_exr(path)
+                os.unlink(path)
+                for c, i in enumerate(idx):
+                    radiance[..., i] = px["combined"][..., c]
+                if first is None:
+                    first = px
+                secs.append(time.perf_counter() - t)
+                rec = {"pass": k + 1, "bands": names, "seconds": round(secs[-1], 3)}
+                if reports:
+                    rec["materials"] = [r.summary() for r in reports]
+                passes.append(rec)
+    except BaseException:
+        prog.end("failed")
+        raise
+    prog.end(f"{nb} bands in {len(groups)} passes")
+    alpha = first["combined"][..., 3]
+    valid = alpha > 0.5
+    code = first.get("index")
+    code = np.where(valid, np.rint(code), np.nan) if code is not None else np.full(alpha.shape, np.nan)
+    normal = first.get("normal", np.full(alpha.shape + (3,), np.nan))
+    position = first.get("position", np.full(alpha.shape + (3,), np.nan))
+    return BandRender(radiance=radiance, alpha=alpha, normal=normal, position=position, code=code,
+                      pass_seconds=secs, passes=passes)
+
+
+# --- the `render` command ----------------------------------------------------------------------
+
+@dataclass
+class Prepared:
+    """Everything loaded and validated before Blender is touched."""
+    scene: object
+    bands: object
+    illumination: object
+    library: object
+    entries: dict
+    params: dict
+    dem: object
+    classmap: object
+    codes: list
+    to_sun: np.ndarray
+    to_view: np.ndarray
+    gsd_m: float | None
+
+
+def _flat_dem(size_m: float):
+    from ..core.dem import DEM
+    h = size_m / 2.0
+    x = np.array([[-h, h]])
+    y = np.array([[h], [-h]])
+    return DEM(elevation_m=np.zeros((2, 2)), x_m=x, y_m=y, crs="LOCAL", origin=(0.0, 0.0),
+               pixel_size_m=(size_m, size_m),
+               georef={"local_crs": "LOCAL", "note": "flat calibration plane"}, source=None)
+
+
+def _dem_bounds(dem):
+    x, y = dem.xy()
+    z = dem.elevation_m
+    ok = np.isfinite(z)
+    lo = np.array([x[ok].min(), y[ok].min(), float(np.nanmin(z))])
+    hi = np.array([x[ok].max(), y[ok].max(), float(np.nanmax(z))])
+    return lo, hi
+
+
+def default_gsd(cam_cfg, bounds) -> float:
+    """Orthographic GSD that fits the terrain box in the image (same rule as scene_setup)."""
+    from .scene_setup import _look_rotation, view_vector
+    lo, hi = bounds
+    v = view_vector(cam_cfg["view_zenith_deg"], cam_cfg["view_azimuth_deg"])
+    rot = _look_rotation(v)
+    xc, yc = np.array(rot.col[0][:3]), np.array(rot.col[1][:3])
+    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+    resx, resy = cam_cfg["resolution"]
+    return max(float(np.ptp(corners @ xc)) / resx, float(np.ptp(corners @ yc)) / resy)
+
+
+def prepare(scene_cfg) -> Prepared:
+    """Load and validate every input of a scene (no Blender data is created here)."""
+    from ..core import dem as dem_mod
+    from ..core.illumination import scene_illumination
+    from ..core.library import load_library
+    from ..core.sensor import to_bandset
+    from .scene_setup import sun_vector, view_vector
+    sc = scene_cfg
+    file = sc.path
+    bands = to_bandset(sc["sensor"]["resolved_bands"])
+    illum = scene_illumination(sc, bands)
+    try:
+        lib = load_library(sc["library"]["paths"] or None, allow_shadow=sc["library"]["allow_shadow"])
+    except SSMCInputError:
+        raise
+    t = sc["terrain"]
+    if sc.flat:
+        dem = _flat_dem(t["flat_size_m"])
+        classmap = None
+        codes = [int(t["default_code"])]
+    else:
+        try:
+            dem = dem_mod.read_dem(t["dem"])
+        except SSMCInputError as exc:
+            raise SSMCInputError(exc.message, file=file, entry="[terrain] dem " + str(t["dem"]),
+                                 field="dem") from exc
+        if t["classmap"] is not None:
+            try:
+                classmap = dem_mod.read_classmap(t["classmap"], dem, known_codes=set(lib.codes()))
+            except SSMCInputError as exc:
+                raise SSMCInputError(exc.message, file=file, entry=f"[terrain] classmap {t['classmap']}",
+                                     field=exc.field or "classmap") from exc
+            codes = sorted(classmap.counts())
+        else:
+            classmap = None
+            codes = [int(t["default_code"])]
+    entries, params = {}, {}
+    for code in codes:
+        try:
+            e = lib.get(code)
+        except SSMCInputError as exc:
+            raise SSMCInputError(exc.message, file=file, entry="[terrain]",
+                                 field="default_code" if classmap is None else "classmap") from exc
+        try:
+            params[code] = e.params(bands)
+        except SSMCInputError as exc:
+            raise SSMCInputError(f"library entry {code} ({e.name}) cannot be resampled to the sensor "
+                                 f"bands: {exc.message}", file=file, entry="[sensor]", field="bands") from exc
+        entries[code] = e
+    s = sc["sun"]
+    to_sun = sun_vector(s["resolved_azimuth_deg"], s["resolved_elevation_deg"])
+    cam = sc["camera"]
+    to_view = view_vector(cam["view_zenith_deg"], cam["view_azimuth_deg"])
+    gsd = cam["gsd_m"]
+    if gsd is None and cam["projection"] == "orthographic":
+        gsd = default_gsd(cam, _dem_bounds(dem))
+    return Prepared(scene=sc, bands=bands, illumination=illum, library=lib, entries=entries, params=params,
+                    dem=dem, classmap=classmap, codes=codes, to_sun=to_sun, to_view=to_view, gsd_m=gsd)
+
+
+def build(prep: Prepared, bscene, *, progress=None):
+    """Build terrain, sun, camera, world and render settings in `bscene`. Returns (terrain, cam info)."""
+    from . import scene_setup, terrain
+    sc = prep.scene
+    t = sc["terrain"]
+    target = t["target_gsd_m"]
+    if target is None and not sc.flat:
+        target = prep.gsd_m
+        px = min(abs(float(prep.dem.pixel_size_m[0])), abs(float(prep.dem.pixel_size_m[1])))
+        if target is not None and target <= px:
+            target = None          # the DEM is already coarser than a pixel
+    classmap = prep.classmap
+    if classmap is None:
+        classmap = np.full(prep.dem.shape, prep.codes[0], dtype=np.int32)
+    ob = terrain.build_terrain(prep.dem, classmap, name="SSMC Terrain", target_gsd_m=target,
+                               known_codes=set(prep.library.codes()))
+    from . import materials
+    for code in prep.codes:
+        materials.ensure_ssmc_material(code, prep.entries[code])
+    scene_setup.setup_world(bscene)
+    scene_setup.setup_sun(bscene, prep.to_sun, sc["sun"]["angle_deg"])
+    scene_setup.setup_render(bscene, sc["render"], sc["camera"]["resolution"])
+    cam_cfg = dict(sc["camera"])
+    if cam_cfg["gsd_m"] is None and prep.gsd_m is not None:
+        cam_cfg["gsd_m"] = prep.gsd_m
+    _cam, info = scene_setup.setup_camera(bscene, cam_cfg, scene_setup.terrain_bounds([ob]),
+                                          sc["camera"]["resolution"])
+    info["terrain_gsd_m"] = target
+    return ob, info
+
+
+def versions() -> dict:
+    import bpy
+    from .. import __version__
+    v = {"ssmc_addon": __version__, "blender": bpy.app.version_string, "numpy": np.__version__,
+         "python": sys.version.split()[0]}
+    try:
+        import OpenEXR
+        v["openexr"] = OpenEXR.__version__
+    except Exception:
+        pass
+    try:
+        import colour
+        v["colour_science"] = colour.__version__
+    except Exception:
+        pass
+    return v
+
+
+def library_provenance(prep: Prepared) -> dict:
+    out = {}
+    for code, e in prep.entries.items():
+        out[str(code)] = {"name": e.name, "class": e.klass, "layer": e.layer,
+                          "source_file": None if e.source_file is None else str(e.source_file)}
+    return out
+
+
+def metadata(prep: Prepared, cam_info: dict, rendered: BandRender, *, atmosphere, dn_cfg, preview_how) -> dict:
+    import datetime as dt
+    sc = prep.scene
+    s = sc["sun"]
+    il = prep.illumination
+    bands = []
+    for k, b in enumerate(prep.bands):
+        bands.append({"name": b.name, "center_um": float(b.center_um), "fwhm_um": float(b.fwhm_um),
+                      "response": "tabulated" if b.is_tabulated else "gaussian",
+                      "channel": f"radiance.{b.name}", "unit": RADIANCE_UNIT,
+                      "direct_w_m2_um": float(il.direct[k]), "sky_w_m2_um": float(il.sky[k]),
+                      "transmittance": float(atmosphere["transmittance"][k]),
+                      "path_radiance_w_m2_sr_um": float(atmosphere["path_radiance"][k])})
+    return {
+        "format": "ssmc-render/1",
+        "created_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "scene": {"name": sc["name"], "description": sc["description"], "file": str(sc.path),
+                  "hash": sc.hash, "resolved": _jsonable(sc.to_dict())},
+        "bands": bands,
+        "units": {"radiance": RADIANCE_UNIT, "irradiance": "W m^-2 um^-1", "angles": "deg",
+                  "wavelength": "um", "elevation": "m"},
+        "quantity": "at-sensor spectral radiance L = T (J r + sky term) + L_path, band-averaged",
+        "geometry": {"sun_azimuth_deg": s["resolved_azimuth_deg"], "sun_elevation_deg": s["resolved_elevation_deg"],
+                     "sun_zenith_deg": 90.0 - s["resolved_elevation_deg"], "sun_from": s["resolved_by"],
+                     "to_sun_world": [float(x) for x in prep.to_sun], "frame": "+X east, +Y north, +Z up, m",
+                     "azimuth_convention": "clockwise from north", **cam_info},
+        "illumination": il.to_dict(),
+        "atmosphere": {"transmittance": atmosphere["transmittance"], "path_radiance_w_m2_sr_um":
+                       atmosphere["path_radiance"], "model": "L_sensor = T L_ground + L_path"},
+        "render": {"engine": "CYCLES", "device": "CPU", "samples": sc["render"]["samples"],
+                   "seed": sc["render"]["seed"], "max_bounces": sc["render"]["max_bounces"],
+                   "shader_method": sc["render"]["shader_method"], "h_function": sc["render"]["h_function"],
+                   "prune_tolerance": sc["render"]["prune_tolerance"], "threads": sc["render"]["threads"],
+                   "passes": rendered.passes},
+        "library": library_provenance(prep),
+        "dn": dn_cfg,
+        "preview": {"method": preview_how, "exposure_ev": sc["output"]["preview_exposure_ev"]},
+        "versions": versions(),
+    }
+
+
+def _jsonable(d):
+    if isinstance(d, dict):
+        return {k: _jsonable(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_jsonable(v) for v in d]
+    if isinstance(d, float) and not math.isfinite(d):
+        return None
+    return d
+
+
+def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None) -> dict:
+    """The `render` command: scene -> EXR + render.json + preview in `out_dir`. Returns the paths."""
+    import bpy
+    from ..core import outputs
+    stream = stream if stream is not None else sys.stderr
+    t0 = time.perf_counter()
+    prep = prepare(scene_cfg)           # all input errors are raised here: nothing built or written
+    sc = prep.scene
+    print(f"ssmc render: scene {sc['name']!r} hash {sc.hash[:12]}, {len(prep.bands)} bands, "
+          f"codes {prep.codes}", file=stream, flush=True)
+    bscene = bpy.context.scene
+    _ob, cam_info = build(prep, bscene)
+    print(f"ssmc render: built terrain and scene in {time.perf_counter() - t0:.1f} s", file=stream, flush=True)
+    r = sc["render"]
+    job = BandJob(bands=prep.bands, direct=prep.illumination.direct, sky=prep.illumination.sky,
+                  to_sun=prep.to_sun, entries=prep.entries, params=prep.params,
+                  settings={"method": r["shader_method"], "h_function": r["h_function"],
+                            "prune_tol": r["prune_tolerance"],
+                            "sky": bool(np.any(np.asarray(prep.illumination.sky) > 0))},
+                  temperature_k=sc["sensor"]["temperature_k"])
+    rendered = render_bands(bscene, job, progress=progress, stream=stream)
+    nb = len(prep.bands)
+    atm = sc["atmosphere"]
+    T = atm["transmittance"] if atm["transmittance"] is not None else [1.0] * nb
+    Lp = atm["path_radiance_w_m2_sr_um"] if atm["path_radiance_w_m2_sr_um"] is not None else [0.0] * nb
+    radiance = outputs.at_sensor(rendered.radiance, T, Lp)
+    valid = rendered.alpha > 0.5
+    if cam_info["projection"] == "orthographic":
+        layers = outputs.geometry_layers(rendered.normal, rendered.position, prep.to_sun,
+                                         to_view=prep.to_view, valid=valid)
+    else:
+        layers = outputs.geometry_layers(rendered.normal, rendered.position, prep.to_sun,
+                                         camera_location=cam_info["location_m"], valid=valid)
+    nrm = np.linalg.norm(rendered.normal, axis=-1, keepdims=True)
+    n_unit = np.where(valid[..., None], rendered.normal / np.where(nrm > 0, nrm, 1.0), np.nan)
+    layers.update({"normal.X": n_unit[..., 0], "normal.Y": n_unit[..., 1], "normal.Z": n_unit[..., 2],
+                   "geometry.elevation_m": np.where(valid, rendered.position[..., 2], np.nan),
+                   "id.ssmc_code": rendered.code})
+    dn_cfg = dict(sc["sensor"]["dn"])
+    dn = None
+    if dn_cfg["enabled"]:
+        dn = outputs.digital_numbers(radiance, i_min=dn_cfg["i_min_w_m2_sr_um"], i_sat=dn_cfg["i_sat_w_m2_sr_um"],
+                                     gamma=dn_cfg["gamma"], bits=dn_cfg["bits"])
+        dn_cfg["equation"] = "paper Eq. 4.1-2: DN = (2^bits-1) ((I-I_min)/(I_sat-I_min))^gamma, clipped"
+    white = np.asarray(prep.illumination.direct) / math.pi
+    rgb8, how = outputs.preview_srgb(radiance, prep.bands.centers_um, white,
+                                     exposure_ev=sc["output"]["preview_exposure_ev"])
+    meta = metadata(prep, cam_info, rendered, atmosphere={"transmittance": [float(x) for x in T],
+                    "path_radiance": [float(x) for x in Lp]}, dn_cfg=dn_cfg, preview_how=how)
+    files = {"exr": sc["output"]["exr"], "json": sc["output"]["json"], "preview": sc["output"]["preview"]}
+    paths = outputs.write_outputs(out_dir, files, radiance=radiance, band_names=prep.bands.names,
+                                  layers=layers, metadata=meta, preview_rgb8=rgb8, dn=dn)
+    print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
+          f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
+    return paths

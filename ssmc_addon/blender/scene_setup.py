@@ -1,0 +1,220 @@
+"""Sun, camera, world and Cycles settings for an SSMC band render (thin over core.scene).
+
+Conventions (docs/architecture.md, docs/render.md): +X east, +Y north, +Z up, metres; azimuths
+clockwise from north. `sun_vector(az, el)` is the unit vector from the ground TO the sun;
+`view_vector(zenith, az)` the unit vector from the ground TO the sensor.
+
+- Sun: one Sun lamp "SSMC Sun", angle from the scene (default 0: collimated, so the direct term is
+  noise-free), strength 1 W m^-2, white. The band irradiance J is applied by the SSMC materials
+  (`blender.materials`), so one lamp serves every pass.
+- Camera "SSMC Camera": orthographic looking along -view_vector with ortho_scale = gsd x the larger
+  image side (every pixel is gsd metres on a plane perpendicular to the view), or perspective at
+  altitude_m above the terrain centre with the horizontal fov_deg. Image up = north at nadir, the
+  far side (projection of +Z) for oblique views.
+- World "SSMC World": black (strength 0). Sky light is not a world light: the SSMC material adds
+  its diffuse-sky term itself (shader engineer's mapping, docs/shaders.md), so no world light is
+  reflected with the sun-BRDF colour.
+- Cycles: CPU, fixed threads, `samples`, fixed `seed`, adaptive sampling and denoising off, Box
+  pixel filter of width 1 px (a pixel is the plain mean over its footprint), `max_bounces`,
+  transparent film (alpha marks terrain), Standard view transform, passes Normal, Position,
+  Material Index (IndexMA = SSMC code) and Depth.
+Everything is created or reused by name: setting up twice leaves no `.001` copies.
+"""
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+from mathutils import Matrix, Vector
+
+SUN_NAME = "SSMC Sun"
+CAMERA_NAME = "SSMC Camera"
+WORLD_NAME = "SSMC World"
+
+
+def sun_vector(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """Unit vector ground -> sun (azimuth clockwise from north, elevation above the horizon)."""
+    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
+    return np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
+
+
+def view_vector(zenith_deg: float, azimuth_deg: float) -> np.ndarray:
+    """Unit vector ground -> sensor (view zenith, sensor azimuth clockwise from north)."""
+    z, az = math.radians(zenith_deg), math.radians(azimuth_deg)
+    return np.array([math.sin(z) * math.sin(az), math.sin(z) * math.cos(az), math.cos(z)])
+
+
+def _look_rotation(back: np.ndarray) -> Matrix:
+    """Rotation whose local +Z is `back` (the camera looks along -Z); local +Y image up."""
+    zc = Vector(back).normalized()
+    up = Vector((0.0, 1.0, 0.0)) if abs(zc.z) > 1.0 - 1e-9 else Vector((0.0, 0.0, 1.0))
+    yc = (up - up.dot(zc) * zc).normalized()
+    xc = yc.cross(zc)
+    return Matrix((xc, yc, zc)).transposed()
+
+
+def _get_object(name, data, scene):
+    ob = bpy.data.objects.get(name)
+    if ob is not None and ob.data is not data:
+        old = ob.data
+        ob.data = data
+        if old is not None and old.users == 0:
+            _remove_data(old)
+    if ob is None:
+        ob = bpy.data.objects.new(name, data)
+    if ob.name not in scene.collection.objects:
+        scene.collection.objects.link(ob)
+    return ob
+
+
+def _remove_data(d):
+    if isinstance(d, bpy.types.Light):
+        bpy.data.lights.remove(d)
+    elif isinstance(d, bpy.types.Camera):
+        bpy.data.cameras.remove(d)
+
+
+def setup_sun(scene, to_sun, angle_deg: float = 0.0):
+    """Create/reuse the SSMC sun lamp pointing its light along -to_sun. Returns the object."""
+    light = bpy.data.lights.get(SUN_NAME)
+    if light is None or light.type != "SUN":
+        if light is not None:
+            light.name = SUN_NAME + " (old)"
+        light = bpy.data.lights.new(SUN_NAME, "SUN")
+    light.energy = 1.0                       # W m^-2 on a plane facing it (notes §1)
+    light.color = (1.0, 1.0, 1.0)
+    light.angle = math.radians(angle_deg)
+    if hasattr(light, "use_shadow"):
+        light.use_shadow = True
+    ob = _get_object(SUN_NAME, light, scene)
+    ob.matrix_world = _look_rotation(np.asarray(to_sun)).to_4x4()
+    return ob
+
+
+def terrain_bounds(objects) -> tuple[np.ndarray, np.ndarray]:
+    """World-space (min, max) corners over the objects' bounding boxes."""
+    pts = []
+    for ob in objects:
+        mw = ob.matrix_world
+        pts.extend((mw @ Vector(c))[:] for c in ob.bound_box)
+    a = np.asarray(pts, dtype=float)
+    return a.min(axis=0), a.max(axis=0)
+
+
+def setup_camera(scene, cam_cfg: dict, bounds, resolution):
+    """Create/reuse the SSMC camera from the [camera] table. Returns (object, info dict)."""
+    lo, hi = (np.asarray(b, dtype=float) for b in bounds)
+    center = 0.5 * (lo + hi)
+    v = view_vector(cam_cfg["view_zenith_deg"], cam_cfg["view_azimuth_deg"])
+    rot = _look_rotation(v)
+    xc, yc = np.array(rot.col[0][:3]), np.array(rot.col[1][:3])
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    rel = corners - center
+    ext_u = float(np.ptp(rel @ xc))
+    ext_v = float(np.ptp(rel @ yc))
+    radius = float(np.linalg.norm(hi - lo)) / 2.0 + 1.0
+    resx, resy = resolution
+    cam = bpy.data.cameras.get(CAMERA_NAME)
+    if cam is None:
+        cam = bpy.data.cameras.new(CAMERA_NAME)
+    info = {"projection": cam_cfg["projection"], "view_zenith_deg": cam_cfg["view_zenith_deg"],
+            "view_azimuth_deg": cam_cfg["view_azimuth_deg"], "to_view_world": [float(x) for x in v],
+            "resolution_px": [resx, resy]}
+    if cam_cfg["projection"] == "orthographic":
+        gsd = cam_cfg["gsd_m"]
+        if gsd is None:
+            gsd = max(ext_u / resx, ext_v / resy)
+        cam.type = "ORTHO"
+        cam.ortho_scale = gsd * max(resx, resy)
+        dist = 2.0 * radius + 10.0
+        info["gsd_m"] = float(gsd)
+        info["gsd_note"] = "pixel size on a plane perpendicular to the view direction"
+    else:
+        cam.type = "PERSP"
+        cam.sensor_fit = "HORIZONTAL"
+        cam.lens_unit = "FOV"
+        fov = math.radians(cam_cfg["fov_deg"])
+        cam.angle = fov
+        alt = cam_cfg["altitude_m"]
+        if alt is None:
+            half = 0.5 * max(ext_u, ext_v * resx / resy)
+            dist = half / math.tan(fov / 2.0) * 1.05 + radius
+        else:
+            dist = alt / max(math.cos(math.radians(cam_cfg["view_zenith_deg"])), 1e-6)
+        info["fov_deg"] = cam_cfg["fov_deg"]
+        info["range_m"] = float(dist)
+        info["gsd_m"] = float(2.0 * dist * math.tan(fov / 2.0) / resx)
+        info["gsd_note"] = "at the terrain centre, perpendicular to the view direction"
+    cam.clip_start = max(0.01, dist - 2.0 * radius - 1.0) if cam.type == "ORTHO" else 0.1
+    cam.clip_end = dist + 2.0 * radius + 10.0
+    ob = _get_object(CAMERA_NAME, cam, scene)
+    loc = center + v * dist
+    ob.matrix_world = Matrix.Translation(Vector(loc)) @ rot.to_4x4()
+    scene.camera = ob
+    info["location_m"] = [float(x) for x in loc]
+    info["target_m"] = [float(x) for x in center]
+    return ob, info
+
+
+def setup_world(scene):
+    """Black world (no world light; see module docstring)."""
+    from . import compat
+    world = bpy.data.worlds.get(WORLD_NAME) or bpy.data.worlds.new(WORLD_NAME)
+    tree = compat.set_material_use_nodes(world)
+    bg = next((n for n in tree.nodes if n.type == "BACKGROUND"), None)
+    if bg is None:
+        bg = tree.nodes.new("ShaderNodeBackground")
+    bg.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    bg.inputs["Strength"].default_value = 0.0
+    out = next((n for n in tree.nodes if n.type == "OUTPUT_WORLD"), None)
+    if out is None:
+        out = tree.nodes.new("ShaderNodeOutputWorld")
+    if not out.inputs["Surface"].is_linked:
+        tree.links.new(bg.outputs["Background"], out.inputs["Surface"])
+    scene.world = world
+    return world
+
+
+def setup_render(scene, render_cfg: dict, resolution):
+    """Cycles settings for a deterministic band render (see module docstring)."""
+    scene.render.engine = "CYCLES"
+    cy = scene.cycles
+    cy.device = "CPU"
+    cy.samples = int(render_cfg["samples"])
+    cy.seed = int(render_cfg["seed"])
+    cy.use_animated_seed = False
+    cy.use_adaptive_sampling = False
+    cy.use_denoising = False
+    cy.pixel_filter_type = "BOX"
+    cy.filter_width = 1.0
+    nb = int(render_cfg["max_bounces"])
+    cy.max_bounces = nb
+    cy.diffuse_bounces = nb
+    cy.glossy_bounces = nb
+    cy.transmission_bounces = nb
+    cy.transparent_max_bounces = max(nb, 1)
+    cy.caustics_reflective = False
+    cy.caustics_refractive = False
+    if hasattr(cy, "sample_clamp_direct"):
+        cy.sample_clamp_direct = 0.0
+        cy.sample_clamp_indirect = 0.0
+    cy.shading_system = render_cfg["shader_method"] == "osl"
+    scene.render.threads_mode = "FIXED"
+    scene.render.threads = int(render_cfg["threads"])
+    scene.render.resolution_x, scene.render.resolution_y = (int(x) for x in resolution)
+    scene.render.resolution_percentage = 100
+    scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
+    scene.render.film_transparent = True
+    scene.render.use_compositing = False
+    scene.render.use_sequencer = False
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    vl = scene.view_layers[0]
+    vl.use_pass_combined = True
+    vl.use_pass_normal = True
+    vl.use_pass_position = True
+    vl.use_pass_material_index = True
+    vl.use_pass_z = True
