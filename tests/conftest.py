@@ -26,7 +26,12 @@ def pytest_collection_modifyitems(config, items):
 
 
 def reset_blender():
+    """Empty factory settings, no node groups, no orphan data, and the add-on's own classes
+    unregistered if a test left them registered (so one failing test cannot leak into the next)."""
     import bpy
+    layer = sys.modules.get("ssmc_addon.blender")
+    if layer is not None and getattr(layer, "_registered", None):
+        layer.unregister()
     bpy.ops.wm.read_factory_settings(use_empty=True)
     for ng in list(bpy.data.node_groups):
         bpy.data.node_groups.remove(ng)

@@ -104,6 +104,10 @@ def new_group_socket(tree, name: str, in_out: str, socket_type: str, *, descript
     return item
 
 
+#: The name docs/architecture.md uses for `new_group_socket`.
+interface_new_socket = new_group_socket
+
+
 def group_sockets(tree, in_out: str) -> list:
     """The interface sockets of a node group with the given direction ('INPUT' / 'OUTPUT'), in order."""
     return [it for it in tree.interface.items_tree
