@@ -520,13 +520,14 @@ def _jsonable(d):
     return d
 
 
-def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None) -> dict:
-    """The `render` command: scene -> EXR + render.json + preview in `out_dir`. Returns the paths."""
+def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None) -> dict:
+    """The `render` command: scene -> EXR + render.json + preview in `out_dir`, built in the current
+    Blender scene. Returns the paths. `prepared`: the result of `prepare(scene_cfg)` if done already."""
     import bpy
     from ..core import outputs
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
-    prep = prepare(scene_cfg)           # all input errors are raised here: nothing built or written
+    prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
     sc = prep.scene
     print(f"ssmc render: scene {sc['name']!r} hash {sc.hash[:12]}, {len(prep.bands)} bands, "
           f"codes {prep.codes}", file=stream, flush=True)

@@ -1,0 +1,30 @@
+"""`demo [--out DIR]`: render the bundled real-DEM scene (scenes/jacksboro.toml: matplotlib's
+Jacksboro fault DEM, SSMC class map, multispectral preset) to DIR (default out/demo): radiance.exr,
+render.json and preview.png. What `./ssmc demo` runs; sized to finish within 2 minutes on 2 cores."""
+from __future__ import annotations
+
+from ..core.paths import ROOT_DIR, SCENES_DIR
+from ..errors import SSMCInputError
+
+DEMO_SCENE = SCENES_DIR / "jacksboro.toml"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--out", default=str(ROOT_DIR / "out" / "demo"), help="output directory (default out/demo)")
+    parser.add_argument("--scene", default=str(DEMO_SCENE), help="scene file (default scenes/jacksboro.toml)")
+    parser.add_argument("--samples", type=int, default=None, help="override [render] samples")
+
+
+def run(args) -> int:
+    import time
+    from pathlib import Path
+    from .cmd_render import render_file
+    if not Path(args.scene).is_file():
+        raise SSMCInputError("demo scene not found", file=args.scene, field="--scene")
+    t = time.perf_counter()
+    ov = {"render": {"samples": args.samples}} if args.samples is not None else None
+    paths = render_file(args.scene, args.out, ov)
+    print(f"demo: done in {time.perf_counter() - t:.1f} s -> {Path(paths['exr']).parent}")
+    for kind, p in paths.items():
+        print(f"  {kind:8s} {p}")
+    return 0

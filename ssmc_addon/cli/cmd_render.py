@@ -1,0 +1,63 @@
+"""`render SCENE --out DIR`: render a scene file to multi-band radiance OpenEXR + render.json + preview.
+
+Runs under the bpy module (`python -m ssmc_addon render ...`) or inside Blender's binary
+(`blender -b --python-exit-code 2 -P tools/blender_cli.py -- render ...`). The scene is validated
+and every input loaded (DEM, class map, library entries resampled to the bands) before Blender data
+is created or a file written: bad input exits 2 with one line naming the file, section and key, and
+DIR is left untouched. Outputs are published atomically (core.outputs): render.json appears last.
+Blender starts from empty factory settings (the command line renders only what the scene describes).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import SSMCInputError
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("scene", help="scene file (TOML, see scenes/example.toml)")
+    parser.add_argument("--out", required=True, help="output directory (created; existing outputs replaced)")
+    parser.add_argument("--samples", type=int, default=None, help="override [render] samples")
+    parser.add_argument("--seed", type=int, default=None, help="override [render] seed")
+    parser.add_argument("--resolution", type=int, nargs=2, metavar=("W", "H"), default=None,
+                        help="override [camera] resolution (pixels)")
+
+
+def overrides_from_args(args) -> dict:
+    ov: dict = {}
+    if args.samples is not None:
+        ov.setdefault("render", {})["samples"] = args.samples
+    if args.seed is not None:
+        ov.setdefault("render", {})["seed"] = args.seed
+    if getattr(args, "resolution", None) is not None:
+        ov.setdefault("camera", {})["resolution"] = list(args.resolution)
+    return ov
+
+
+def check_out_dir(out) -> Path:
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SSMCInputError("exists and is not a directory", file=out, field="--out")
+    parent = out.resolve().parent
+    while not parent.exists():
+        parent = parent.parent
+    import os
+    if not os.access(parent, os.W_OK):
+        raise SSMCInputError(f"directory {parent} is not writable", file=out, field="--out")
+    return out
+
+
+def render_file(scene_path, out, overrides=None) -> dict:
+    from ..core.scene import load_scene
+    sc = load_scene(scene_path, overrides=overrides)
+    out = check_out_dir(out)
+    import bpy
+    from ..blender.render import prepare, render_scene_file
+    prep = prepare(sc)                         # every input error before Blender data exists
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return render_scene_file(sc, out, prepared=prep)
+
+
+def run(args) -> int:
+    render_file(args.scene, args.out, overrides_from_args(args))
+    return 0

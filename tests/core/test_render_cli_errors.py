@@ -1,0 +1,51 @@
+"""`render` with bad scene files: exit 2, one line naming the file, section and key; nothing written.
+
+Runs the real command line in a subprocess (`python -m ssmc_addon render`); the scene is validated
+before bpy is imported, so these run in the core tier."""
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from ssmc_addon.core.paths import ROOT_DIR
+
+GOOD = """
+    [terrain]
+    default_code = 4
+    [sun]
+    azimuth_deg = 135.0
+    elevation_deg = 50.0
+    [camera]
+    resolution = [8, 8]
+"""
+
+CASES = {
+    "missing_dem": ("[terrain]\ndem = 'no_such_dem.tif'\ndefault_code = 4\n", "[terrain]", "'dem'"),
+    "unknown_preset": (GOOD + "[sensor]\npreset = 'hyperspectral'\n", "[sensor]", "'preset'"),
+    "negative_samples": (GOOD + "[render]\nsamples = -1\n", "[render]", "'samples'"),
+    "band_out_of_range": (GOOD + "[sensor]\nbands = [{name = 'far', center_um = 42.0, fwhm_um = 1.0}]\n",
+                          "[sensor]", "'bands[0].center_um'"),
+    "sun_below_horizon": ("[terrain]\ndefault_code = 4\n[sun]\nazimuth_deg = 90.0\nelevation_deg = -3.0\n",
+                          "[sun]", "'elevation_deg'"),
+    "night_time": ("[terrain]\ndefault_code = 4\n[sun]\nlatitude_deg = 33.2\nlongitude_deg = -98.2\n"
+                   "time_utc = '2025-01-15T06:00:00Z'\n", "[sun]", "'time_utc'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_render_bad_scene_exits_2_and_writes_nothing(tmp_path, case):
+    text, section, key = CASES[case]
+    scene = tmp_path / "bad.toml"
+    scene.write_text(textwrap.dedent(text))
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONNOUSERSITE="1")
+    p = subprocess.run([sys.executable, "-m", "ssmc_addon", "render", str(scene), "--out", str(out)],
+                       cwd=ROOT_DIR, capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 2, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, p.stderr
+    assert str(scene) in lines[0] and section in lines[0] and key in lines[0], lines[0]
+    assert not out.exists()
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["bad.toml"]
