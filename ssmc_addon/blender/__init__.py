@@ -14,6 +14,7 @@ import importlib
 # Blender-layer modules that register something, in order. Each feature adds its own one-line entry.
 MODULES: list[str] = [
     "ops_about",
+    "ops_terrain",
 ]
 
 # What is registered now, in registration order: ("class", cls) or ("extra", module).

@@ -302,7 +302,7 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
 
         obj = bpy.data.objects.new(name, mesh)
         georef = dict(dem2.georef)
-        georef.update({"decimation_factor": k, "vertices": int(len(mesh.vertices)),
+        georef.update({"decimation_factor": list(k), "vertices": int(len(mesh.vertices)),
                        "faces": int(nf), "codes_present": [int(c) for c in present],
                        "face_code_rule": "majority of the 4 corner samples (NW, NE, SW, SE)",
                        "axes": "x east, y north, z up, metres"})
@@ -329,6 +329,6 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     times["total"] = time.perf_counter() - t_start
     if stats is not None:
         stats.update(times)
-        stats.update({"vertices": int(len(mesh.vertices)), "faces": int(nf), "decimation": k,
+        stats.update({"vertices": int(len(mesh.vertices)), "faces": int(nf), "decimation": list(k),
                       "shape": [ny, nx]})
     return obj

@@ -841,26 +841,18 @@ def _atomic_write(path, data: bytes):
 # class maps
 # --------------------------------------------------------------------------------------------
 def _library_codes():
-    """Known SSMC codes from the bundled library, or None when the library is not available."""
+    """Known SSMC codes of the bundled (+ SSMC_LIBRARY_PATH) library, or None when it is not usable.
+
+    None (no check) when core.library is missing or holds no entry yet; a library that fails to
+    load raises its own SSMCInputError (a broken library must not be silently ignored).
+    """
     try:
         from . import library
     except ImportError:
         return None
-    try:
-        lib = library.load_library()
-    except Exception:
-        return None
-    for attr in ("codes",):
-        v = getattr(lib, attr, None)
-        if v is not None:
-            return set(int(c) for c in (v() if callable(v) else v))
-    entries = getattr(lib, "entries", None)
-    if isinstance(entries, dict):
-        return set(int(c) for c in entries)
-    try:
-        return set(int(e.code) for e in lib)
-    except Exception:
-        return None
+    lib = library.load_library()
+    codes = set(int(c) for c in lib.codes())
+    return codes or None
 
 
 def check_codes(codes: np.ndarray, valid: np.ndarray | None, known_codes, *, file=None):
@@ -990,43 +982,45 @@ def _resample_nearest(codes, valid, g, dem, path):
 # decimation and per-face codes
 # --------------------------------------------------------------------------------------------
 def decimate(dem: DEM, target_gsd_m, classmap: ClassMap | None = None):
-    """Coarsen to a ground sample distance >= target_gsd_m by an integer factor k (block mean).
+    """Coarsen to a ground sample distance as close to target_gsd_m as possible, never coarser.
 
-    k = floor(target / max(pixel size)) (k = 1: unchanged). Elevation: mean of the valid samples of
-    each k x k block (NaN if none); trailing rows/columns that do not fill a block are dropped.
-    Local coordinates: block means of the cell centres. Codes: the most frequent code of each
-    block (ties -> the smallest code). Returns (dem, classmap, k).
+    Integer factors per axis: kx = floor(target / dx), ky = floor(target / dy) (1 = unchanged;
+    each at most half the grid so at least 2 x 2 samples remain). Elevation: mean of the valid
+    samples of each ky x kx block (NaN if none); trailing rows/columns that do not fill a block are
+    dropped. Local coordinates: block means of the cell centres. Codes: the most frequent valid code
+    of each block (ties -> the smallest code). Returns (dem, classmap, (ky, kx)); a factor of
+    (1, 1) returns the inputs themselves.
     """
     if target_gsd_m is None:
-        return dem, classmap, 1
+        return dem, classmap, (1, 1)
     t = _positive(target_gsd_m, file=dem.source, field="target_gsd_m")
-    k = int(math.floor(t / max(dem.pixel_size_m) + 1e-9))
     ny, nx = dem.shape
-    k = max(1, min(k, ny // 2, nx // 2))
-    if k == 1:
-        return dem, classmap, 1
-    my, mx = ny // k, nx // k
+    kx = max(1, min(int(math.floor(t / dem.pixel_size_m[0] + 1e-9)), nx // 2))
+    ky = max(1, min(int(math.floor(t / dem.pixel_size_m[1] + 1e-9)), ny // 2))
+    if kx == 1 and ky == 1:
+        return dem, classmap, (1, 1)
+    my, mx = ny // ky, nx // kx
 
     def blocks(a):
-        return a[:my * k, :mx * k].reshape(my, k, mx, k)
+        return a[:my * ky, :mx * kx].reshape(my, ky, mx, kx)
 
     z = dem.elevation_m
-    with np.errstate(invalid="ignore"):
-        fin = np.isfinite(z)
-        s = blocks(np.where(fin, z, 0.0)).sum(axis=(1, 3))
-        c = blocks(fin).sum(axis=(1, 3))
-        zz = np.where(c > 0, s / np.maximum(c, 1), np.nan)
+    fin = np.isfinite(z)
+    s = blocks(np.where(fin, z, 0.0)).sum(axis=(1, 3))
+    c = blocks(fin).sum(axis=(1, 3))
+    zz = np.where(c > 0, s / np.maximum(c, 1), np.nan)
     X, Y = dem.x_m, dem.y_m
-    if X.shape[0] == 1:
-        xm = X[:, :mx * k].reshape(1, mx, k).mean(axis=2)
-        ym = Y[:my * k, :].reshape(my, k, 1).mean(axis=1)
+    if X.shape[0] == 1 and Y.shape[1] == 1:
+        xm = X[:, :mx * kx].reshape(1, mx, kx).mean(axis=2)
+        ym = Y[:my * ky, :].reshape(my, ky, 1).mean(axis=1)
     else:
-        xm = blocks(X).mean(axis=(1, 3))
-        ym = blocks(Y).mean(axis=(1, 3))
+        Xf, Yf = dem.xy()
+        xm = blocks(Xf).mean(axis=(1, 3))
+        ym = blocks(Yf).mean(axis=(1, 3))
     georef = dict(dem.georef)
-    georef["decimation_factor"] = k
+    georef["decimation_factor"] = [ky, kx]
     georef["decimated_shape"] = [my, mx]
-    ps = (dem.pixel_size_m[0] * k, dem.pixel_size_m[1] * k)
+    ps = (dem.pixel_size_m[0] * kx, dem.pixel_size_m[1] * ky)
     georef["pixel_size_m"] = list(ps)
     out = DEM(elevation_m=zz, x_m=xm, y_m=ym, crs=dem.crs, origin=dem.origin, pixel_size_m=ps,
               georef=georef, filled=None, source=dem.source)
@@ -1043,8 +1037,8 @@ def decimate(dem: DEM, target_gsd_m, classmap: ClassMap | None = None):
             best[better] = code
             best_n[better] = n[better]
         cm = ClassMap(codes=best, valid=best_n > 0, source=classmap.source, resampled=True,
-                      info=dict(classmap.info, decimation=f"block mode {k}x{k}"))
-    return out, cm, k
+                      info=dict(classmap.info, decimation=f"block mode {ky}x{kx}"))
+    return out, cm, (ky, kx)
 
 
 def face_codes(codes: np.ndarray) -> np.ndarray:

@@ -138,9 +138,9 @@ def test_decimation_to_target_gsd(tmp_path):
     st = {}
     obj = T.build_terrain(_dem_from(z, cell=1.0, tmp_path=tmp_path), known_codes=None,
                           target_gsd_m=4.0, stats=st)
-    assert st["decimation"] == 4 and len(obj.data.polygons) == 9 * 14
+    assert st["decimation"] == [4, 4] and len(obj.data.polygons) == 9 * 14
     assert list(obj["ssmc_pixel_size"]) == [4.0, 4.0]
-    assert json.loads(obj["ssmc_georef"])["decimation_factor"] == 4
+    assert json.loads(obj["ssmc_georef"])["decimation_factor"] == [4, 4]
     for key in ("decimate", "topology", "build", "normals", "materials", "total"):
         assert st[key] >= 0
 

@@ -107,16 +107,24 @@ def test_decimate_block_mean_and_mode(tmp_path):
     codes[:2, :2] = [[5, 5], [5, 1]]          # block (0, 0): three 5s and one 1 -> 5
     cm = D.ClassMap(codes=codes, valid=np.ones((8, 10), bool))
     d2, cm2, k = D.decimate(dem, 25.0, cm)
-    assert k == 2 and d2.shape == (4, 5) and d2.pixel_size_m == (20.0, 20.0)
+    assert k == (2, 2) and d2.shape == (4, 5) and d2.pixel_size_m == (20.0, 20.0)
     z = dem.elevation_m
     assert d2.elevation_m[0, 0] == pytest.approx(z[:2, :2].mean())
     X, Y = dem.xy()
     X2, Y2 = d2.xy()
     assert X2[0, 0] == pytest.approx(X[0, :2].mean()) and Y2[0, 0] == pytest.approx(Y[:2, 0].mean())
     assert cm2.codes[0, 0] == 5 and (cm2.codes.ravel()[1:] == 1).all()
-    assert D.decimate(dem, 5.0, cm)[2] == 1          # finer than the data: unchanged
+    assert D.decimate(dem, 5.0, cm)[2] == (1, 1)         # finer than the data: unchanged
     with pytest.raises(SSMCInputError, match="target_gsd_m"):
         D.decimate(dem, -1.0)
+
+
+def test_decimate_anisotropic_pixels(tmp_path):
+    z = np.arange(12 * 20, dtype=np.float32).reshape(12, 20)
+    p = tmp_path / "an.tif"
+    D.write_geotiff(p, z, x_ul=0.0, y_ul=0.0, sx=1.0, sy=3.0)
+    d2, _, k = D.decimate(D.read_dem(p), 6.5)
+    assert k == (2, 6) and d2.shape == (6, 3) and d2.pixel_size_m == (6.0, 6.0)
 
 
 def test_decimate_keeps_nodata_as_nan(tmp_path):

@@ -1,0 +1,121 @@
+"""`import-terrain DEM [--classmap FILE] --out FILE.blend`: build a terrain .blend from a DEM.
+
+The DEM (GeoTIFF, ESRI .asc, matplotlib-layout .npz, 16-bit PNG with --pixel-size and --z-scale)
+and the optional SSMC class map go through `core.dem` and `blender.terrain.build_terrain` (the same
+code as File > Import > SSMC Terrain) into an empty scene, which is saved atomically: the .blend is
+written to a temporary name in the target directory and renamed only when complete, so an error or
+an interrupt never leaves a file that looks finished. An existing output is refused unless
+--overwrite. Progress goes to stderr; a JSON summary (sizes, stage times, georeference) to stdout
+with --json. Exit 0 on success, 2 on bad input (message names the file and field).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from ..errors import SSMCInputError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dem", help="elevation raster: .tif/.tiff (GeoTIFF), .asc, .npz, .png")
+    p.add_argument("--classmap", default=None, help="raster of SSMC codes on the DEM grid")
+    p.add_argument("--out", required=True, help="output .blend file")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    p.add_argument("--name", default=None, help="object name (default: the DEM file's stem)")
+    p.add_argument("--nodata", choices=("hole", "fill", "error"), default="hole",
+                   help="nodata samples: holes in the mesh (default), filled from the nearest "
+                        "valid sample, or an error")
+    p.add_argument("--target-gsd", type=float, default=None, metavar="M",
+                   help="decimate to this ground sample distance, metres (default: full resolution)")
+    p.add_argument("--z-scale", type=float, default=1.0,
+                   help="elevation = z_offset + z_scale * sample (metres per DN for PNG; 0.3048 for feet)")
+    p.add_argument("--z-offset", type=float, default=0.0, metavar="M", help="added to elevations, metres")
+    p.add_argument("--pixel-size", type=float, default=None, metavar="M",
+                   help="sample spacing of a PNG heightmap, metres (required for PNG)")
+    p.add_argument("--flat", action="store_true", help="flat shading (default: smooth)")
+    p.add_argument("--no-code-check", action="store_true",
+                   help="accept class-map codes that are not in the SSMC library")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def _progress(frac: float, msg: str) -> None:
+    print(f"import-terrain: {100 * frac:5.1f}%  {msg}", file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def run(args) -> int:
+    out = Path(args.out)
+    if out.suffix.lower() != ".blend":
+        raise SSMCInputError("output must end in .blend", file=out, field="--out")
+    if out.exists() and not args.overwrite:
+        raise SSMCInputError("output exists (use --overwrite to replace it)", file=out, field="--out")
+    if not out.parent.is_dir():
+        raise SSMCInputError("output directory does not exist", file=out.parent, field="--out")
+    if args.target_gsd is not None and not args.target_gsd > 0:
+        raise SSMCInputError(f"must be > 0 metres, got {args.target_gsd}", field="--target-gsd")
+
+    from ..core import dem as D
+    t0 = time.perf_counter()
+    opts = dict(nodata=args.nodata, z_scale=args.z_scale, z_offset_m=args.z_offset)
+    if args.pixel_size is not None:
+        opts["pixel_size_m"] = args.pixel_size
+    _progress(0.0, f"reading {args.dem}")
+    dem = D.read_dem(args.dem, **opts)
+    t_read = time.perf_counter() - t0
+    known = None if args.no_code_check else "library"
+    cm = None
+    if args.classmap:
+        _progress(0.05, f"reading class map {args.classmap}")
+        cm = D.read_classmap(args.classmap, dem, known_codes=known)
+
+    import bpy
+
+    from ..blender.terrain import build_terrain
+    from ..core.atomic import atomic_path
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.context.scene.unit_settings.system = "METRIC"
+    bpy.context.scene.unit_settings.scale_length = 1.0
+    stats = {}
+    obj = build_terrain(dem, cm, name=args.name or Path(args.dem).stem,
+                        target_gsd_m=args.target_gsd,
+                        progress=lambda f, m: _progress(0.1 + 0.8 * f, m), known_codes=known,
+                        smooth=not args.flat, stats=stats)
+    stats["read"] = t_read
+    _progress(0.92, f"saving {out}")
+    t = time.perf_counter()
+    with atomic_path(out) as tmp:
+        tmp.unlink()           # let Blender create it (no .blend1 backup of the placeholder)
+        with _stdout_to_stderr():   # Blender prints "Info: Saved ..." on stdout (keep --json clean)
+            bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, compress=True)
+        for backup in tmp.parent.glob(tmp.name + "1"):
+            backup.unlink()
+    stats["save"] = time.perf_counter() - t
+    stats["total"] = time.perf_counter() - t0
+    _progress(1.0, f"wrote {out}: {stats['vertices']} vertices, {stats['faces']} faces, "
+                   f"{len(obj.data.materials)} SSMC code(s), {stats['total']:.2f} s")
+    if args.json:
+        summary = {"out": str(out), "object": obj.name, "stats": stats,
+                   "codes": [int(m["ssmc_code"]) for m in obj.data.materials],
+                   "crs": obj["ssmc_crs"], "local_crs": obj["ssmc_local_crs"],
+                   "origin": list(obj["ssmc_origin"]), "pixel_size_m": list(obj["ssmc_pixel_size"]),
+                   "georef": json.loads(obj["ssmc_georef"])}
+        print(json.dumps(summary, indent=2, default=str))
+    return 0
