@@ -40,3 +40,27 @@ def test_layout_and_manifest():
     assert m["blender_version_min"] == "4.2.0" and "files" in m["permissions"]
     from ssmc_addon import __version__
     assert m["version"] == __version__
+
+
+# bpy API that is deprecated or missing on one supported series: in the Blender layer only
+# blender/compat.py may touch it (a static check: a DeprecationWarning made an error inside bpy's C
+# code turns into a misleading SystemError, so pytest.ini does not do that).
+_DEPRECATED = {
+    ".use_nodes": "compat.set_material_use_nodes / compat.ensure_compositor_tree",
+    ".compositing_node_group": "compat.ensure_compositor_tree",
+    "BLENDER_EEVEE_NEXT": "compat.eevee_engine_id",
+    ".file_slots": "compat.file_output_add_input", ".layer_slots": "compat.file_output_add_input",
+    ".base_path": "compat.file_output_set_path",
+}
+
+
+def test_version_specific_bpy_api_only_in_compat():
+    bad = []
+    for path in sorted((ROOT / "ssmc_addon" / "blender").rglob("*.py")):
+        if path.name == "compat.py":
+            continue
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            code = line.split("#", 1)[0]
+            bad += [f"{path.relative_to(ROOT)}:{n}: {key} -> use {fix}"
+                    for key, fix in _DEPRECATED.items() if key in code]
+    assert not bad, "version-specific bpy API outside blender/compat.py:\n" + "\n".join(bad)
