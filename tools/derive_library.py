@@ -89,8 +89,9 @@ def _common(h, xi, b0=None, xi_reason=R_XI_BACK, b0_reason=R_NOPEAK_B0, src=PAPE
     return d
 
 
-def _spec(s, n, n_reason, norm="paper"):
-    return {"s": nominal(s, R_SPEC.format(w=np.degrees(np.arctan(1.0 / s))), PAPER),
+def _spec(s, n, n_reason, norm="paper", s_reason=None, s_source=PAPER):
+    s_reason = (s_reason or R_SPEC).format(w=np.degrees(np.arctan(1.0 / s)))
+    return {"s": nominal(s, s_reason, s_source),
             "n": nominal(n, n_reason), "specular_norm": norm}
 
 
@@ -176,8 +177,12 @@ ENTRIES = [
          params={**_common(0.05, -0.2, b0=0.5,
                            b0_reason="a smooth crust has fewer shadows to hide than loose soil: half "
                                      "the full amplitude"),
-                 **_spec(4.0, 1.55, "clay minerals and quartz of a playa crust have n = 1.54-1.57; "
-                                    "Shepard et al. 1993 used Fresnel reflection of such a crust")}),
+                 **_spec(4.0, 1.55, "clay minerals and quartz of a playa crust have n = 1.54-1.57; the "
+                                    "Shepard term is Fresnel reflection from the crust's facets",
+                         s_reason="Shepard et al. (1993) observed specular scattering from a playa; their "
+                                  "fitted smoothness is not available here, so s gives a lobe of "
+                                  "tan(theta) ~ 1/s ~ {w:.0f} deg of facet tilt, not measured",
+                         s_source="Shepard, Arvidson and Guinness 1993, JGR 98(E10) (qualitative)")}),
     # ---- non-realistic test materials (paper Section 1: "non-realistic" materials)
     dict(code=901, name="Test: near-Lambertian", klass="synthetic",
          description=("Isotropic, no opposition effect, w = 0.99: its reflectance factor "

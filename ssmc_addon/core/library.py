@@ -92,7 +92,8 @@ def read_entry_file(path) -> tuple[dict | None, list[SSMCInputError]]:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        return fail(f"not UTF-8 text (byte {exc.start}): binary or wrongly encoded file", "(file)")
+        return fail(f"not UTF-8 text (byte {exc.start}): binary or wrongly encoded file", "(file)",
+                    schema.guess_code(raw.decode("utf-8", errors="replace")))
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -111,8 +112,10 @@ def read_entry_file(path) -> tuple[dict | None, list[SSMCInputError]]:
         try:
             Entry(data, path).params()
         except SSMCInputError as exc:
+            f = {"theta_bar": "params.theta_bar_deg", "temperature": "thermal.temperature_k",
+                 "temperature_k": "thermal.temperature_k"}.get(exc.field, f"params.{exc.field}")
             return None, [SSMCInputError(f"rejected by core.params: {exc.message}", file=path,
-                                         entry=data["code"], field=f"params.{exc.field}" if exc.field else None)]
+                                         entry=data["code"], field=f if exc.field else "params")]
         except ImportError:  # pragma: no cover - core.params is part of the package
             pass
     return data, errs

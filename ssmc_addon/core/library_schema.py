@@ -280,8 +280,10 @@ def _check_metadata(ck: Checker, field, md):
 def guess_code(doc_or_text):
     """Best-effort SSMC code of a (possibly broken) entry, for error messages."""
     if isinstance(doc_or_text, dict):
+        if "code" not in doc_or_text:
+            return None
         c = doc_or_text.get("code")
-        return c if isinstance(c, int) and not isinstance(c, bool) else None
+        return c if isinstance(c, int) and not isinstance(c, bool) else repr(c)
     m = re.search(r"(?m)^\s*code\s*=\s*([0-9]+)\s*(#.*)?$", doc_or_text or "")
     return int(m.group(1)) if m else None
 
