@@ -1,0 +1,177 @@
+"""`fit MEASUREMENTS --code N --name NAME [--out PATH] [--json]`: fit Hapke-Shepard parameters to
+measured reflectance and write a library entry, a JSON report and a PNG figure (docs/fitting.md).
+
+Writes (each atomically; nothing is written when the input, the settings or the entry are bad):
+- the library entry: PATH (a .toml file or a library directory), default
+  `./<code>_<name>.toml`; an existing code is never overwritten without --overwrite;
+- the report `<entry stem>.fit.json` and the figure `<entry stem>.fit.png` beside it (or
+  --report / --figure).
+`--dry-run` fits and reports without writing the entry. `--json` prints the report on stdout.
+Exit 0 when the fit is written, 2 for bad input, 3 when the fit failed (nothing written to the
+library), 1 for an internal error.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..errors import SSMCInputError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("measurements", metavar="MEASUREMENTS", help="measurement CSV (docs/fitting.md)")
+    p.add_argument("--code", type=int, required=True, help="SSMC code of the new entry (1..32767)")
+    p.add_argument("--name", required=True, help="name of the new entry")
+    p.add_argument("--class", dest="klass", default="soil",
+                   help="material class of the entry (default soil; see docs/library.md)")
+    p.add_argument("--description", default=None, help="description of the entry")
+    p.add_argument("--out", default=None, metavar="PATH",
+                   help="entry file (.toml) or library directory (default: ./<code>_<name>.toml)")
+    p.add_argument("--report", default=None, metavar="FILE", help="JSON report (default beside the entry)")
+    p.add_argument("--figure", default=None, metavar="FILE", help="PNG figure (default beside the entry)")
+    p.add_argument("--json", action="store_true", help="print the JSON report on stdout")
+    p.add_argument("--dry-run", action="store_true", help="fit and report, do not write the entry")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing entry with this code")
+    p.add_argument("--strict", action="store_true",
+                   help="refuse to write an entry with parameters the data cannot constrain")
+    p.add_argument("--quantity", default=None,
+                   help="quantity of the values if the file does not say (reff|radiance_factor|brdf|r|radiance)")
+    g = p.add_argument_group("fit settings")
+    g.add_argument("--h-function", default="exact", choices=("hapke1981", "hapke2002", "exact"),
+                   help="H-function (default exact)")
+    g.add_argument("--phase", default="hg1", choices=("hg1", "dhg"),
+                   help="phase function: hg1 (paper, xi) or dhg (b, c) (default hg1)")
+    g.add_argument("--b0", default="shared", choices=("paper", "shared", "per_band"),
+                   help="opposition amplitude: paper = exp(-w/2), shared = one fitted b0, per_band")
+    g.add_argument("--theta-bar", action="store_true", help="fit Hapke 1984 roughness theta-bar")
+    g.add_argument("--specular", action="store_true", help="fit the Shepard specular term (n, s)")
+    g.add_argument("--azimuth-offset", action="store_true",
+                   help="fit an offset (deg) added to every azimuth (instrument/sample alignment)")
+    g.add_argument("--loss", default="linear", choices=("linear", "soft_l1", "huber", "cauchy", "arctan"),
+                   help="least-squares loss (robust losses reduce the weight of outliers)")
+    g.add_argument("--f-scale", type=float, default=None,
+                   help="robust-loss scale in weighted-residual units (default 3 x 1.4826 MAD)")
+    g.add_argument("--starts", type=int, default=8, help="number of Latin-hypercube starts (default 8)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the starts (default 0)")
+    g.add_argument("--no-sigma", action="store_true", help="ignore sigma columns (unweighted fit)")
+    g.add_argument("--outliers", default="flag", choices=("flag", "drop"),
+                   help="flag outliers in the report, or drop them and refit (default flag)")
+    g.add_argument("--outlier-threshold", type=float, default=5.0,
+                   help="robust z-score beyond which a value is an outlier (default 5)")
+    g.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE",
+                   help="hold a parameter fixed, e.g. --fix h=0.06 (repeatable)")
+    g.add_argument("--bound", action="append", default=[], metavar="NAME=LO,HI",
+                   help="narrow a parameter's bounds, e.g. --bound xi=-0.5,0.5 (repeatable)")
+
+
+def settings_from_args(args):
+    from ..core.fitting import FitSettings
+    fixed = []
+    for item in args.fix:
+        name, _, val = item.partition("=")
+        try:
+            fixed.append((name.strip(), float(val)))
+        except ValueError:
+            raise SSMCInputError(f"--fix needs NAME=VALUE, got {item!r}", field="--fix") from None
+    bounds = []
+    for item in args.bound:
+        name, _, val = item.partition("=")
+        try:
+            lo, hi = (float(x) for x in val.split(","))
+        except ValueError:
+            raise SSMCInputError(f"--bound needs NAME=LO,HI, got {item!r}", field="--bound") from None
+        bounds.append((name.strip(), lo, hi))
+    return FitSettings(h_function=args.h_function, phase=args.phase, b0=args.b0,
+                       fit_theta_bar=args.theta_bar, specular=args.specular,
+                       azimuth_offset=args.azimuth_offset, loss=args.loss, f_scale=args.f_scale,
+                       n_starts=args.starts, seed=args.seed, use_sigma=not args.no_sigma,
+                       outliers=args.outliers, outlier_threshold=args.outlier_threshold,
+                       fixed=tuple(fixed), bounds=tuple(bounds)).validate()
+
+
+def check_code_free(code: int, *, overwrite: bool, target: Path | None = None):
+    """An SSMC code already in the loaded library (bundled or SSMC_LIBRARY_PATH) is an error: a
+    fitted entry must not silently shadow it (an entry in the target file/dir itself may be
+    replaced with overwrite)."""
+    from ..core.library import load_library
+    try:
+        lib = load_library()
+    except SSMCInputError:
+        return  # a broken user library is reported by `library validate`, not here
+    if code in lib:
+        e = lib.get(code)
+        same = target is not None and e.source_file is not None and (
+            Path(e.source_file).resolve() == target.resolve()
+            or (target.is_dir() and Path(e.source_file).resolve().parent == target.resolve()))
+        if not (same and overwrite):
+            raise SSMCInputError(f"code {code} is already used by '{e.name}' ({e.source_file}); "
+                                 "choose another code" + ("" if same else ""),
+                                 file=e.source_file, entry=code, field="--code")
+
+
+def run(args) -> int:
+    from ..core import fit_report
+    from ..core.fitting import fit
+    from ..core.library import entry_filename, render_entry
+    from ..core.measurements import read_measurements
+
+    settings = settings_from_args(args)
+    if not (1 <= args.code <= 32767):
+        raise SSMCInputError(f"code {args.code} is outside 1..32767", field="--code")
+    meas = read_measurements(args.measurements, quantity=args.quantity)
+    out = Path(args.out) if args.out else None
+    if not args.dry_run:
+        check_code_free(args.code, overwrite=args.overwrite, target=out)
+        target = (out if out is not None and out.suffix == ".toml" else
+                  (out or Path.cwd()) / entry_filename({"code": args.code, "name": args.name}))
+        if target.exists() and not args.overwrite:  # say so before spending time on the fit
+            raise SSMCInputError("file exists; refusing to overwrite (use --overwrite)", file=target,
+                                 entry=args.code, field="--out")
+
+    def progress(frac, text):
+        print(f"fit: {frac:4.0%} {text}", file=sys.stderr, flush=True)
+
+    print(f"fit: {meas.source}: {meas.n_geometries} geometries x {meas.n_bands} bands "
+          f"({meas.quantity}), {settings.n_starts} starts, H {settings.h_function}", file=sys.stderr)
+    result = fit(meas, settings, progress=progress)
+
+    entry = None
+    if result.ok:
+        entry = fit_report.library_entry(result, code=args.code, name=args.name, klass=args.klass,
+                                         description=args.description,
+                                         allow_flagged=not args.strict)
+        data, _ = render_entry(entry)  # validated before anything is written
+        if out is None:
+            out = Path.cwd() / entry_filename(data)
+    base = (out if out is not None and out.suffix == ".toml" else
+            (out or Path.cwd()) / entry_filename({"code": args.code, "name": args.name}))
+    stem = base.with_suffix("")
+    report_path = Path(args.report) if args.report else stem.with_name(stem.name + ".fit.json")
+    figure_path = Path(args.figure) if args.figure else stem.with_name(stem.name + ".fit.png")
+
+    written = None
+    if entry is not None and not args.dry_run:
+        from ..core.library import write_entry
+        written = write_entry(entry, out, overwrite=args.overwrite)
+    fit_report.write_json(result, report_path)
+    fit_report.write_figure(result, figure_path)
+
+    if args.json:
+        rep = fit_report.report_dict(result)
+        rep["outputs"] = {"entry": None if written is None else str(written),
+                          "report": str(report_path), "figure": str(figure_path)}
+        json.dump(rep, sys.stdout, indent=2, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(fit_report.summary_text(result))
+        print(f"report: {report_path}\nfigure: {figure_path}")
+        if written is not None:
+            print(f"entry:  {written} (code {args.code})")
+        elif args.dry_run:
+            print("entry:  not written (--dry-run)")
+    if not result.ok:
+        print("fit: the fit failed; no library entry was written", file=sys.stderr)
+        return 3
+    return 0

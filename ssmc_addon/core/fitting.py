@@ -1,0 +1,935 @@
+"""Inverse Hapke-Shepard model: fit intrinsic parameters to measured reflectance (bpy-free).
+
+The paper's inverse model (Baer et al. 2000, Section 2): from measured radiance and known input
+energy compute the intrinsic parameters of an SSMC entry. The forward model is the physics core
+(`core.hapke.evaluate`, paper Eq. 2 with the notes' conventions), evaluated as reflectance factor
+REFF = pi r / mu0 (unitless); measurements in any quantity are converted to REFF first
+(`core.measurements`).
+
+Parameters: w per band; the shape parameters shared by all bands: b0 (per band, shared, or the
+paper's exp(-w/2)), h, the phase function (xi of the paper's single-lobe p(g), or the double
+Henyey-Greenstein (b, c)), optionally theta-bar (Hapke 1984 roughness), n and s (Shepard specular)
+and a nuisance azimuth offset of the instrument. Solved with `scipy.optimize.least_squares`
+(trust-region reflective, bounds) from several Latin-hypercube starts, best kept; optional robust
+loss; 1-sigma uncertainties and correlations from the Jacobian at the optimum; plain-words
+diagnostics following notes section 6. See docs/fitting.md.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..errors import SSMCInputError
+from .measurements import Measurements
+
+H_FUNCTIONS = ("hapke1981", "hapke2002", "exact")
+LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
+PHASES = ("hg1", "dhg")
+B0_MODES = ("paper", "shared", "per_band")
+
+# Allowed range of each parameter in a fit: physical bounds of the core (notes section 5: w <= 1 -
+# eps since d gamma/dw is infinite at 1; |xi| < 1; h > 0) narrowed to what published fits use.
+DEFAULT_BOUNDS = {
+    "w": (0.0, 0.999), "b0": (0.0, 3.0), "h": (1e-3, 2.0), "xi": (-0.95, 0.95),
+    "b": (0.0, 0.95), "c": (-1.0, 1.0), "theta_bar_deg": (0.0, 45.0), "n": (1.0, 3.0),
+    "s": (0.0, 50.0), "psi_offset_deg": (-60.0, 60.0),
+}
+# where the multistart draws its starts (inside the bounds; typical of natural surfaces)
+START_RANGES = {
+    "b0": (0.1, 1.5), "h": (0.01, 0.5), "xi": (-0.6, 0.6), "b": (0.05, 0.7), "c": (-0.8, 0.8),
+    "theta_bar_deg": (2.0, 30.0), "n": (1.3, 2.0), "s": (0.5, 10.0), "psi_offset_deg": (-20.0, 20.0),
+}
+UNITS = {"w": "1", "b0": "1", "h": "1", "xi": "1", "b": "1", "c": "1", "theta_bar_deg": "deg",
+         "n": "1", "s": "1", "psi_offset_deg": "deg"}
+CORRELATION_WARN = 0.95
+POORLY_CONSTRAINED_FRACTION = 0.25   # 1-sigma larger than this fraction of the allowed range
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """How to fit. Defaults: exact H, the paper's single-lobe phase function, one b0 for all bands."""
+    h_function: str = "exact"
+    phase: str = "hg1"
+    b0: str = "shared"                   # "paper" = exp(-w/2) per band (not fitted)
+    fit_theta_bar: bool = False
+    specular: bool = False               # fit n and s of the Shepard term
+    azimuth_offset: bool = False         # fit a shared offset (deg) added to every azimuth
+    loss: str = "linear"                 # scipy least_squares loss
+    f_scale: float | None = None         # robust-loss scale (weighted-residual units); None = MAD
+    n_starts: int = 8
+    seed: int = 0
+    use_sigma: bool = True               # weight by 1/sigma where the file gives sigma
+    outliers: str = "flag"               # "flag" | "drop" (refit without rows flagged as outliers)
+    outlier_threshold: float = 5.0       # robust z-score (MAD-based) beyond which a value is an outlier
+    fixed: tuple = ()                    # ((name, value), ...): parameters held at a value
+    bounds: tuple = ()                   # ((name, lo, hi), ...): overrides of DEFAULT_BOUNDS
+    max_nfev: int = 400
+
+    def validate(self) -> "FitSettings":
+        def bad(field_, msg):
+            raise SSMCInputError(msg, entry="fit settings", field=field_)
+        if self.h_function not in H_FUNCTIONS:
+            bad("h_function", f"'{self.h_function}' is not one of {', '.join(H_FUNCTIONS)}")
+        if self.phase not in PHASES:
+            bad("phase", f"'{self.phase}' is not one of {', '.join(PHASES)}")
+        if self.b0 not in B0_MODES:
+            bad("b0", f"'{self.b0}' is not one of {', '.join(B0_MODES)}")
+        if self.loss not in LOSSES:
+            bad("loss", f"'{self.loss}' is not one of {', '.join(LOSSES)}")
+        if self.outliers not in ("flag", "drop"):
+            bad("outliers", f"'{self.outliers}' is not 'flag' or 'drop'")
+        if not (isinstance(self.n_starts, int) and 1 <= self.n_starts <= 256):
+            bad("n_starts", f"{self.n_starts!r} must be an integer in [1, 256]")
+        if self.f_scale is not None and not (self.f_scale > 0 and math.isfinite(self.f_scale)):
+            bad("f_scale", f"{self.f_scale!r} must be positive")
+        if not (self.outlier_threshold > 0):
+            bad("outlier_threshold", "must be positive")
+        if not (isinstance(self.max_nfev, int) and self.max_nfev >= 10):
+            bad("max_nfev", "must be an integer >= 10")
+        names = set(DEFAULT_BOUNDS)
+        for name, value in self.fixed:
+            if name not in names or name == "w":
+                bad("fixed", f"cannot fix '{name}' (one of {', '.join(sorted(names - {'w'}))})")
+            lo, hi = DEFAULT_BOUNDS[name]
+            if not (lo <= value <= hi):
+                bad("fixed", f"{name} = {value} is outside [{lo}, {hi}]")
+        for name, lo, hi in self.bounds:
+            if name not in names:
+                bad("bounds", f"unknown parameter '{name}'")
+            plo, phi = DEFAULT_BOUNDS[name]
+            if not (plo <= lo < hi <= phi):
+                bad("bounds", f"{name}: [{lo}, {hi}] must be an interval inside [{plo}, {phi}]")
+        return self
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["fixed"] = {k: v for k, v in self.fixed}
+        d["bounds"] = {k: [lo, hi] for k, lo, hi in self.bounds}
+        return d
+
+
+@dataclass
+class Diagnostic:
+    code: str               # machine-readable kind (see docs/fitting.md)
+    severity: str           # "info" | "warning" | "error"
+    message: str            # plain words
+    parameters: tuple = ()
+
+    def to_dict(self):
+        return {"code": self.code, "severity": self.severity, "message": self.message,
+                "parameters": list(self.parameters)}
+
+
+@dataclass
+class FitResult:
+    """A fit: parameters (value, 1-sigma), correlation, residuals, RMSE, diagnostics."""
+    ok: bool
+    names: list                      # free-parameter names, e.g. "w[450nm]", "h"
+    values: np.ndarray               # (p,)
+    sigma: np.ndarray                # (p,) 1-sigma; inf = not constrained, nan = at a bound
+    correlation: np.ndarray          # (p, p)
+    bounds: list                     # [(lo, hi)] per free parameter
+    fixed: dict                      # name -> value of parameters not fitted
+    bands: tuple
+    wavelength_um: np.ndarray
+    measured: np.ndarray             # (m, nb) REFF, NaN where missing
+    modelled: np.ndarray             # (m, nb) REFF at the optimum
+    sigma_data: np.ndarray           # (m, nb) weights' sigma used (REFF), 1 where unweighted
+    used: np.ndarray                 # (m, nb) bool: values in the fit (not missing, not dropped)
+    i_deg: np.ndarray
+    e_deg: np.ndarray
+    psi_deg: np.ndarray
+    lines: np.ndarray
+    rmse: float                      # REFF units, over used values
+    rmse_per_band: np.ndarray
+    chi2_reduced: float
+    lambertian: dict                 # albedo per band, rmse, bic of the Lambertian fit
+    bic: float
+    starts: list                     # per start: cost, values, status
+    diagnostics: list
+    outlier_lines: list
+    settings: FitSettings
+    source: str | None
+    sha256: str | None
+    quantity_in_file: str
+    elapsed_s: float
+    geometry: dict
+    n_values: int
+    flags: tuple = ()
+    extra: dict = field(default_factory=dict)
+
+    # ---- convenience
+    def param(self, name: str) -> float:
+        if name in self.names:
+            return float(self.values[self.names.index(name)])
+        if name in self.fixed:
+            return float(self.fixed[name])
+        raise KeyError(name)
+
+    def uncertainty(self, name: str) -> float:
+        return float(self.sigma[self.names.index(name)]) if name in self.names else 0.0
+
+    def flagged(self, code: str | None = None, parameter: str | None = None) -> list:
+        return [d for d in self.diagnostics
+                if (code is None or d.code == code)
+                and (parameter is None or parameter in d.parameters)]
+
+    def identifiable(self, name: str) -> bool:
+        """True unless a diagnostic says the data or geometry cannot constrain `name`."""
+        kinds = ("unconstrained", "poorly_constrained", "at_bound", "geometry")
+        return not any(d.code.split(":")[0] in kinds for d in self.flagged(parameter=name))
+
+    def w(self) -> np.ndarray:
+        return np.array([self.param(f"w[{b}]") for b in self.bands])
+
+    def hapke_dict(self) -> dict:
+        """Parameters as a plain dict (w, b0 per band or scalar or None, h, phase...)."""
+        return _params_dict(self.names, self.values, self.fixed, self.bands, self.settings)
+
+
+# --------------------------------------------------------------------------------------------
+# parameter layout
+
+def _layout(bands, settings: FitSettings):
+    """Free parameters (name, kind, band index or None) and fixed values."""
+    fixed = dict(settings.fixed)
+    if not settings.fit_theta_bar:
+        fixed.setdefault("theta_bar_deg", 0.0)
+    if not settings.azimuth_offset:
+        fixed.setdefault("psi_offset_deg", 0.0)
+    free = [(f"w[{b}]", "w", k) for k, b in enumerate(bands)]
+    if settings.b0 == "per_band" and "b0" not in fixed:
+        free += [(f"b0[{b}]", "b0", k) for k, b in enumerate(bands)]
+    shared = []
+    if settings.b0 == "shared":
+        shared.append("b0")
+    shared.append("h")
+    shared += ["xi"] if settings.phase == "hg1" else ["b", "c"]
+    shared.append("theta_bar_deg")
+    if settings.specular:
+        shared += ["n", "s"]
+    shared.append("psi_offset_deg")
+    free += [(n, n, None) for n in shared if n not in fixed]
+    return free, fixed
+
+
+def _bounds_for(kind, settings):
+    over = {n: (lo, hi) for n, lo, hi in settings.bounds}
+    return over.get(kind, DEFAULT_BOUNDS[kind])
+
+
+def _params_dict(names, values, fixed, bands, settings) -> dict:
+    nb = len(bands)
+    v = dict(zip(names, (float(x) for x in values)))
+    get = lambda n: v[n] if n in v else fixed.get(n)
+    d = {"w": [v[f"w[{b}]"] for b in bands]}
+    if settings.b0 == "paper" and "b0" not in fixed:
+        d["b0"] = None
+    elif settings.b0 == "per_band" and "b0" not in fixed:
+        d["b0"] = [v[f"b0[{b}]"] for b in bands]
+    else:
+        d["b0"] = get("b0")
+    d["h"] = get("h")
+    d["phase"] = settings.phase
+    if settings.phase == "hg1":
+        d["xi"] = get("xi")
+    else:
+        d["b"], d["c"] = get("b"), get("c")
+    d["theta_bar_deg"] = get("theta_bar_deg") or 0.0
+    if settings.specular or "n" in fixed or "s" in fixed:
+        d["n"], d["s"] = get("n"), get("s")
+    else:
+        d["n"], d["s"] = None, None
+    d["psi_offset_deg"] = get("psi_offset_deg") or 0.0
+    assert len(d["w"]) == nb
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# forward model on the physics core
+
+class _Model:
+    """REFF(i, e, psi; params) for all geometries x bands, on `core.hapke.evaluate`."""
+
+    def __init__(self, i_deg, e_deg, psi_deg, settings: FitSettings):
+        from . import geometry as _geometry, hapke as _hapke, params as _params
+        self._geometry, self._hapke, self._params = _geometry, _hapke, _params
+        self.i, self.e, self.psi = (np.asarray(x, float) for x in (i_deg, e_deg, psi_deg))
+        self.settings = settings
+        self._geom_cache = {}
+        self.n_calls = 0
+
+    def geom(self, psi_offset_deg=0.0):
+        key = round(float(psi_offset_deg), 12)
+        g = self._geom_cache.get(key)
+        if g is None:
+            if len(self._geom_cache) > 8:
+                self._geom_cache.clear()
+            g = self._geometry.geometry_from_angles(self.i, self.e, (self.psi + key) % 360.0)
+            self._geom_cache[key] = g
+        return g
+
+    def hapke_params(self, d: dict):
+        kw = dict(w=np.asarray(d["w"], float), h=float(d["h"]), phase=d["phase"],
+                  theta_bar_deg=float(d["theta_bar_deg"]))
+        b0 = d["b0"]
+        kw["b0"] = None if b0 is None else np.broadcast_to(np.asarray(b0, float), kw["w"].shape).copy()
+        if d["phase"] == "hg1":
+            kw["xi"] = float(d["xi"])
+        else:
+            kw["b"], kw["c"] = float(d["b"]), float(d["c"])
+        if d.get("n") is not None:
+            kw["n"], kw["s"] = float(d["n"]), float(d["s"])
+        return self._params.HapkeParams(**kw)
+
+    def reff(self, d: dict) -> np.ndarray:
+        """(m, nb) reflectance factor."""
+        self.n_calls += 1
+        terms = self._hapke.evaluate(self.hapke_params(d), self.geom(d.get("psi_offset_deg", 0.0)),
+                                     h_function=self.settings.h_function, quantity="reff")
+        return np.asarray(terms.total, float)
+
+
+# --------------------------------------------------------------------------------------------
+# the fit
+
+def fit(meas: Measurements, settings: FitSettings | None = None, *, progress=None) -> FitResult:
+    """Fit `meas` (any quantity; fitted as REFF). `progress(fraction, text)` is called per start.
+
+    Raises SSMCInputError for inputs that cannot be fitted (fewer values than parameters, fewer
+    distinct geometries than shape parameters, bad settings); returns a result whose diagnostics
+    say what is weak or wrong otherwise (never a silent number).
+    """
+    settings = (settings or FitSettings()).validate()
+    t0 = time.perf_counter()
+    y, sig = meas.reff()
+    used = meas.mask.copy()
+    if sig is None or not settings.use_sigma:
+        sig_w = np.ones_like(y)
+        weighted = False
+    else:
+        sig_w = np.where(used, sig, 1.0)
+        weighted = True
+    _check_degenerate(meas, settings, used)
+    model = _Model(meas.i_deg, meas.e_deg, meas.psi_deg, settings)
+
+    res = _fit_once(meas, y, sig_w, used, model, settings, weighted, progress, 0.0, 1.0)
+    outlier_lines: list = []
+    inv_s = np.where(used, 1.0 / sig_w, 0.0)
+    out_mask = _outliers(res["resid_w"], used, settings.outlier_threshold, np.where(used, y, 0.0), inv_s)
+    if settings.outliers == "drop" and out_mask.any():
+        rows_out = out_mask.any(axis=1)
+        outlier_lines = [int(x) for x in meas.lines[rows_out]]
+        used2 = used & ~out_mask
+        _check_degenerate(meas, settings, used2)
+        if progress:
+            progress(0.9, "refitting without outliers")
+        res = _fit_once(meas, y, sig_w, used2, model, settings, weighted, None, 0.9, 1.0,
+                        x_init=res["x"])
+        used = used2
+    result = _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask,
+                     outlier_lines, t0)
+    if progress:
+        progress(1.0, "done")
+    return result
+
+
+def _check_degenerate(meas: Measurements, settings: FitSettings, used):
+    free, _ = _layout(meas.bands, settings)
+    n_par = len(free)
+    n_val = int(used.sum())
+    src = meas.source
+    if n_val <= n_par:
+        raise SSMCInputError(f"{n_val} measured values for {n_par} free parameters: a fit needs "
+                             "more values than parameters (fix some parameters or add data)",
+                             file=src, field="value")
+    n_shape = sum(1 for _, kind, bk in free if bk is None)
+    g = meas.phase_deg()
+    usedrow = used.any(axis=1)
+    from .measurements import _n_distinct
+    n_geo = _n_distinct(meas.i_deg[usedrow], meas.e_deg[usedrow], g[usedrow])
+    if n_geo < n_shape + 1:
+        raise SSMCInputError(f"only {n_geo} distinct geometr{'y' if n_geo == 1 else 'ies'} (i, e, g) "
+                             f"for {n_shape} shared shape parameters: the shape of the BRDF cannot be "
+                             "fitted (repeated geometry?). Measure more geometries or fix parameters",
+                             file=src, field="geometry")
+    for k, b in enumerate(meas.bands):
+        if not used[:, k].any():
+            raise SSMCInputError(f"band '{b}' has no usable value", file=src, field=b)
+
+
+def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress, p0, p1, x_init=None):
+    from scipy.optimize import least_squares
+    from scipy.stats import qmc
+
+    bands = meas.bands
+    nb = len(bands)
+    free, fixed = _layout(bands, settings)
+    names = [n for n, _, _ in free]
+    lo = np.array([_bounds_for(kind, settings)[0] for _, kind, _ in free])
+    hi = np.array([_bounds_for(kind, settings)[1] for _, kind, _ in free])
+    band_of = np.array([-1 if bk is None else bk for _, _, bk in free])
+    shared_idx = np.flatnonzero(band_of < 0)
+    w_idx = np.array([k for k, (_, kind, _) in enumerate(free) if kind == "w"])
+    b0b_idx = np.array([k for k, (_, kind, _) in enumerate(free) if kind == "b0" and band_of[k] >= 0], int)
+    yw = np.where(used, y, 0.0)
+    inv_s = np.where(used, 1.0 / sig_w, 0.0)
+
+    def to_dict(x):
+        return _params_dict(names, x, fixed, bands, settings)
+
+    def resid_full(x):
+        return (model.reff(to_dict(x)) - yw) * inv_s          # (m, nb), 0 where unused
+
+    def fun(x):
+        return resid_full(x)[used]
+
+    def jac(x):
+        # forward differences grouped by structure (w_k and b0_k only touch band k): 1 + (#shared)
+        # + (1 if per-band b0) model calls instead of 1 + p.
+        f0 = resid_full(x)
+        J = np.zeros((f0.size, x.size))
+        groups = [w_idx] + ([b0b_idx] if b0b_idx.size else []) + [np.array([k]) for k in shared_idx]
+        for grp in groups:
+            step = 1e-6 * np.maximum(1.0, np.abs(x[grp]))
+            up = x[grp] + step > hi[grp]
+            step = np.where(up, -step, step)
+            xp = x.copy()
+            xp[grp] = x[grp] + step
+            d = (resid_full(xp) - f0)
+            if grp.size == 1 and band_of[grp[0]] < 0:
+                J[:, grp[0]] = (d / step[0]).reshape(-1)
+            else:
+                for k, s in zip(grp, step):
+                    col = np.zeros_like(d)
+                    bk = band_of[k]
+                    col[:, bk] = d[:, bk] / s
+                    J[:, k] = col.reshape(-1)
+        return J[used.reshape(-1)]
+
+    # starts: Latin hypercube over the shared parameters, w by a grid search per band
+    n_starts = settings.n_starts if x_init is None else 1
+    starts = []
+    if x_init is not None:
+        starts.append(np.clip(x_init, lo, hi))
+    else:
+        ns = len(shared_idx)
+        if ns:
+            sampler = qmc.LatinHypercube(d=ns, seed=settings.seed)
+            u = sampler.random(n_starts)
+        else:
+            u = np.zeros((n_starts, 0))
+        for s in range(n_starts):
+            x = np.empty(len(free))
+            for j, k in enumerate(shared_idx):
+                kind = free[k][1]
+                slo, shi = START_RANGES[kind]
+                slo, shi = max(slo, lo[k]), min(shi, hi[k])
+                x[k] = slo + (shi - slo) * u[s, j]
+            for k in b0b_idx:
+                x[k] = 0.8
+            x[w_idx] = _grid_w(model, x, names, fixed, bands, settings, yw, inv_s, used, w_idx)
+            starts.append(np.clip(x, lo, hi))
+
+    fscale = settings.f_scale
+    out = []
+    best = None
+    for s, x0 in enumerate(starts):
+        if progress:
+            progress(p0 + (p1 - p0) * s / max(1, len(starts)) * 0.9,
+                     f"start {s + 1} of {len(starts)}")
+        try:
+            r = least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
+                              loss="linear", max_nfev=settings.max_nfev)
+            if settings.loss != "linear":
+                if fscale is None:
+                    rr = r.fun
+                    # 3 robust sigmas of the linear fit's residuals: the loss stays quadratic for
+                    # ordinary scatter and turns linear (soft_l1, huber) only for gross outliers
+                    fscale = max(3.0 * 1.4826 * float(np.median(np.abs(rr - np.median(rr)))), 1e-12)
+                r = least_squares(fun, r.x, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
+                                  loss=settings.loss, f_scale=fscale, max_nfev=settings.max_nfev)
+            entry = {"start": s, "x0": x0, "x": r.x, "cost": float(r.cost), "status": int(r.status),
+                     "nfev": int(r.nfev), "message": str(r.message),
+                     "ok": bool(r.status > 0 and np.isfinite(r.cost))}
+        except (FloatingPointError, ValueError) as exc:
+            entry = {"start": s, "x0": x0, "x": x0, "cost": float("inf"), "status": -99,
+                     "nfev": 0, "message": f"{type(exc).__name__}: {exc}", "ok": False}
+        out.append(entry)
+        if entry["ok"] and (best is None or entry["cost"] < best["cost"]):
+            best = entry
+    if best is None:
+        best = min(out, key=lambda e: e["cost"]) if out else None
+    x = best["x"]
+    rfull = resid_full(x)
+    return {"x": x, "names": names, "lo": lo, "hi": hi, "free": free, "fixed": fixed,
+            "starts": out, "best": best, "jac": jac, "fun": fun, "resid_w": rfull,
+            "f_scale": fscale, "to_dict": to_dict, "band_of": band_of}
+
+
+def _grid_w(model, x, names, fixed, bands, settings, yw, inv_s, used, w_idx):
+    """Initial w per band: evaluate the model on a w grid (the grid as the band axis) with the
+    start's shape parameters and pick, per band, the w with the least weighted squared misfit."""
+    grid = np.concatenate([np.linspace(0.02, 0.9, 23), [0.93, 0.96, 0.98, 0.99]])
+    nb = len(bands)
+    xg = x.copy()
+    d = _params_dict(names, np.where(np.isin(np.arange(x.size), w_idx), 0.5, xg), fixed, bands, settings)
+    d = dict(d)
+    d["w"] = grid
+    if isinstance(d["b0"], list):
+        d["b0"] = float(np.mean(d["b0"]))
+    f = model.reff(d)                                         # (m, ngrid)
+    sse = np.empty((grid.size, nb))
+    for k in range(nb):
+        r = (f - yw[:, [k]]) * inv_s[:, [k]]
+        sse[:, k] = np.sum(np.where(used[:, [k]], r, 0.0) ** 2, axis=0)
+    return grid[np.argmin(sse, axis=0)]
+
+
+def _outliers(resid_w, used, threshold, y=None, inv_s=None):
+    """Values whose weighted residual exceeds `threshold` robust sigmas (1.4826 MAD) and is larger
+    than 1e-6 of the typical weighted value (so that rounding noise of an exact fit is no outlier)."""
+    r = resid_w[used]
+    if r.size < 5:
+        return np.zeros_like(used)
+    mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    floor = 0.0
+    if y is not None and inv_s is not None:
+        floor = 1e-6 * float(np.median(np.abs(y[used] * inv_s[used])))
+    scale = max(mad, floor)
+    if not scale > 0:
+        return np.zeros_like(used)
+    z = np.where(used, np.abs(resid_w) / scale, 0.0)
+    return used & (z > threshold)
+
+
+def _loss_weights(z2, loss):
+    """IRLS weights rho'(z^2) of scipy's losses (z = residual / f_scale)."""
+    if loss == "linear":
+        return np.ones_like(z2)
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + z2)
+    if loss == "huber":
+        return np.where(z2 <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z2, 1e-300)))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z2)
+    if loss == "arctan":
+        return 1.0 / (1.0 + z2 ** 2)
+    raise ValueError(loss)
+
+
+def _central_jac(fun, x, lo, hi):
+    """Dense central-difference Jacobian (one-sided at a bound) for the covariance."""
+    f0 = fun(x)
+    J = np.empty((f0.size, x.size))
+    for k in range(x.size):
+        h = 1e-5 * max(1.0, abs(x[k]))
+        a, b = max(lo[k], x[k] - h), min(hi[k], x[k] + h)
+        xa, xb = x.copy(), x.copy()
+        xa[k], xb[k] = a, b
+        J[:, k] = (fun(xb) - fun(xa)) / (b - a)
+    return J
+
+
+def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outlier_lines, t0):
+    x, names, lo, hi = res["x"], res["names"], res["lo"], res["hi"]
+    free, fixed = res["free"], res["fixed"]
+    p = x.size
+    best = res["best"]
+    ok = bool(best["ok"])
+    resid = res["resid_w"]
+    r = resid[used]
+    N = int(used.sum())
+    dof = max(N - p, 1)
+
+    # Robust-loss weights at the optimum
+    if settings.loss != "linear" and res["f_scale"]:
+        wts = _loss_weights((r / res["f_scale"]) ** 2, settings.loss)
+    else:
+        wts = np.ones_like(r)
+    chi2 = float(np.sum(wts * r ** 2))
+    chi2_red = chi2 / dof
+
+    # Uncertainties: cov = s^2 (J^T W J)^-1 on the parameters not at a bound (SVD pseudo-inverse)
+    span = hi - lo
+    at_bound = (np.abs(x - lo) <= 1e-6 * span) | (np.abs(x - hi) <= 1e-6 * span)
+    free_idx = np.flatnonzero(~at_bound)
+    sigma = np.full(p, np.nan)
+    corr = np.full((p, p), np.nan)
+    np.fill_diagonal(corr, 1.0)
+    s2 = max(1.0, chi2_red) if weighted else chi2_red
+    null_params: set = set()
+    if free_idx.size and ok:
+        J = _central_jac(res["fun"], x, lo, hi)[:, free_idx] * np.sqrt(wts)[:, None]
+        U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+        tol = sv.max() * max(J.shape) * np.finfo(float).eps * 1e3 if sv.size else 0.0
+        good = sv > tol
+        inv = np.where(good, 1.0 / np.where(good, sv, 1.0) ** 2, 0.0)
+        cov = (Vt.T * inv) @ Vt * s2
+        var = np.diag(cov).copy()
+        for j in np.flatnonzero(~good):
+            load = np.abs(Vt[j]) > 1e-3
+            var[load] = np.inf
+            null_params.update(free_idx[load].tolist())
+        sd = np.sqrt(var)
+        sigma[free_idx] = sd
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = cov / np.outer(np.sqrt(np.diag(cov)), np.sqrt(np.diag(cov)))
+        c[~np.isfinite(c)] = np.nan
+        for a, ia in enumerate(free_idx):
+            for b, ib in enumerate(free_idx):
+                corr[ia, ib] = c[a, b] if not (np.isinf(var[a]) or np.isinf(var[b])) else np.nan
+            corr[ia, ia] = 1.0
+
+    d = res["to_dict"](x)
+    modelled = model.reff(d)
+    y_used = np.where(used, y, np.nan)
+    diff = np.where(used, modelled - y, np.nan)
+    rmse = float(np.sqrt(np.nanmean(diff ** 2)))
+    with np.errstate(invalid="ignore"):
+        rmse_b = np.sqrt(np.nanmean(diff ** 2, axis=0))
+    # Lambertian comparison: REFF = A per band (weighted mean), RMSE and BIC on the same values;
+    # when outliers are only flagged (kept in the fit), both are also compared without them
+    A, rmse_l, chi2_l = _lambert(y, sig_w, used)
+    wl = np.where(used, 1.0 / sig_w ** 2, 0.0)
+    chi2_h = float(np.nansum(diff ** 2 * wl))
+    bic_h = _bic(chi2_h, N, p, weighted)
+    bic_l = _bic(chi2_l, N, len(meas.bands), weighted)
+    lamb = {"albedo_reff": A.tolist(), "rmse": rmse_l, "bic": bic_l,
+            "rmse_ratio_hapke_over_lambert": rmse / rmse_l if rmse_l > 0 else float("nan")}
+    inl = used & ~out_mask
+    if out_mask.any() and inl.sum() > p:
+        Ai, rmse_li, chi2_li = _lambert(y, sig_w, inl)
+        di = np.where(inl, modelled - y, 0.0)
+        lamb.update({
+            "inliers_rmse": rmse_li, "inliers_bic": _bic(chi2_li, int(inl.sum()), len(meas.bands), weighted),
+            "hapke_inliers_rmse": float(np.sqrt(np.sum(di ** 2) / inl.sum())),
+            "hapke_inliers_bic": _bic(float(np.sum(di ** 2 * wl)), int(inl.sum()), p, weighted)})
+
+    result = FitResult(
+        ok=ok, names=names, values=x.copy(), sigma=sigma, correlation=corr,
+        bounds=list(zip(lo.tolist(), hi.tolist())), fixed=dict(fixed), bands=meas.bands,
+        wavelength_um=meas.wavelength_um, measured=y_used, modelled=modelled,
+        sigma_data=sig_w, used=used, i_deg=meas.i_deg, e_deg=meas.e_deg, psi_deg=meas.psi_deg,
+        lines=meas.lines, rmse=rmse, rmse_per_band=rmse_b, chi2_reduced=chi2_red,
+        lambertian=lamb, bic=bic_h,
+        starts=[{"start": e["start"], "cost": e["cost"], "status": e["status"], "nfev": e["nfev"],
+                 "ok": e["ok"], "message": e["message"],
+                 "values": dict(zip(names, (float(v) for v in e["x"])))} for e in res["starts"]],
+        diagnostics=[], outlier_lines=outlier_lines, settings=settings, source=meas.source,
+        sha256=meas.sha256, quantity_in_file=meas.quantity, elapsed_s=0.0,
+        geometry=meas.describe_geometry(), n_values=N, flags=meas.flags,
+        extra={"f_scale": res["f_scale"], "weighted": weighted, "s2": s2,
+               "model_calls": model.n_calls, "outlier_mask": out_mask},
+    )
+    result.diagnostics = diagnose(meas, result, at_bound=at_bound, null_params=null_params,
+                                  out_mask=out_mask)
+    result.ok = ok and not any(d_.severity == "error" for d_ in result.diagnostics)
+    result.elapsed_s = time.perf_counter() - t0
+    return result
+
+
+def _lambert(y, sig_w, mask):
+    """Weighted least-squares REFF = A per band over `mask` -> (A, RMSE, chi2)."""
+    wl = np.where(mask, 1.0 / sig_w ** 2, 0.0)
+    A = np.sum(wl * np.where(mask, y, 0.0), axis=0) / np.sum(wl, axis=0)
+    d = np.where(mask, A[None, :] - y, 0.0)
+    return A, float(np.sqrt(np.sum(d ** 2) / mask.sum())), float(np.sum(d ** 2 * wl))
+
+
+def _bic(chi2, n, k, weighted):
+    """Bayesian information criterion: chi2 + k ln n with sigma, else n ln(RSS/n) + k ln n."""
+    if weighted:
+        return float(chi2 + k * math.log(n))
+    return float(n * math.log(max(chi2, 1e-300) / n) + k * math.log(n))
+
+
+def lambertian_fit(meas: Measurements) -> dict:
+    """REFF = A per band by (weighted) least squares; the baseline every Hapke fit must beat."""
+    y, sig = meas.reff()
+    sig_w = np.ones_like(y) if sig is None else np.where(meas.mask, sig, 1.0)
+    A, rmse, _ = _lambert(y, sig_w, meas.mask)
+    return {"albedo_reff": A, "rmse": rmse}
+
+
+# --------------------------------------------------------------------------------------------
+# diagnostics in plain words (notes section 6)
+
+def _fmt(v):
+    return f"{v:.4g}"
+
+
+def _kind(name: str) -> str:
+    return name.split("[", 1)[0]
+
+
+def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_mask) -> list:
+    """Plain-words diagnostics: convergence, bounds, what the geometry set cannot constrain,
+    correlations, non-unique optima, outliers, features of the data (repeat scatter, asymmetry),
+    misfit and the Lambertian baseline."""
+    D: list[Diagnostic] = []
+    names, x, sd = res.names, res.values, res.sigma
+    starts_ok = [s for s in res.starts if s["ok"]]
+
+    # -- convergence
+    if not starts_ok:
+        D.append(Diagnostic("failed", "error",
+                            f"the optimiser did not converge from any of {len(res.starts)} starts "
+                            f"({res.starts[0]['message'] if res.starts else 'no start'}); the "
+                            "parameters are not a fit and must not be used"))
+    # -- bounds
+    for k in np.flatnonzero(at_bound):
+        lo, hi = res.bounds[k]
+        side = "lower" if abs(x[k] - lo) <= abs(x[k] - hi) else "upper"
+        D.append(Diagnostic("at_bound", "warning",
+                            f"{names[k]} = {_fmt(x[k])} sits at its {side} bound "
+                            f"({_fmt(lo if side == 'lower' else hi)}): the data push it outside the "
+                            "allowed range, its uncertainty is one-sided and not reported; treat the "
+                            "value as a limit, not a measurement", (names[k],)))
+    # -- numerically unconstrained / poorly constrained
+    for k in sorted(null_params):
+        D.append(Diagnostic("unconstrained", "warning",
+                            f"{names[k]} is not constrained by these data: the misfit does not change "
+                            "along a direction that involves it (its uncertainty is infinite)",
+                            (names[k],)))
+    for k, n in enumerate(names):
+        if k in null_params or at_bound[k] or not np.isfinite(sd[k]):
+            continue
+        lo, hi = res.bounds[k]
+        if sd[k] > POORLY_CONSTRAINED_FRACTION * (hi - lo):
+            D.append(Diagnostic("poorly_constrained", "warning",
+                                f"{n} = {_fmt(x[k])} +- {_fmt(sd[k])} (1 sigma): the uncertainty is more "
+                                f"than {POORLY_CONSTRAINED_FRACTION:.0%} of its allowed range "
+                                f"[{_fmt(lo)}, {_fmt(hi)}], so the data hardly constrain it", (n,)))
+    # -- what the geometry set cannot constrain (notes section 6)
+    geo = res.geometry
+    g = meas.phase_deg()
+    opp = [n for n in names if _kind(n) in ("b0", "h")]
+    n_lt5 = geo["n_phase_below_5deg"]
+    if opp and n_lt5 == 0:
+        D.append(Diagnostic("geometry:no_opposition", "warning",
+                            f"no phase angle below 5 deg (smallest {geo['phase_range_deg'][0]:.1f} deg): the "
+                            "opposition peak is not sampled, so b0 and h trade off and are not "
+                            "determined separately (notes section 6); consider b0 = paper or fixing h",
+                            tuple(opp)))
+    elif opp and n_lt5 == 1:
+        D.append(Diagnostic("geometry:single_opposition", "warning",
+                            "only one phase angle below 5 deg: the height of the opposition peak is "
+                            "sampled at one point, its width h only through the wings; b0 and h "
+                            "trade off (notes section 6)", tuple(opp)))
+    phase_names = [n for n in names if n in ("xi", "b", "c")]
+    n_fwd = geo["n_geometries_phase_above_100deg"]
+    if phase_names and n_fwd < 3:
+        D.append(Diagnostic("geometry:no_forward", "warning",
+                            f"only {n_fwd} geometr{'y' if n_fwd == 1 else 'ies'} at phase angle >= 100 deg "
+                            f"(largest {geo['phase_range_deg'][1]:.1f} deg): forward scattering is not "
+                            "sampled, so the phase-function parameters "
+                            f"({', '.join(phase_names)}) are weakly constrained (notes section 6)",
+                            tuple(phase_names)))
+    if "b" in names and "c" in names and (g < 30).sum() < 3:
+        D.append(Diagnostic("geometry:no_backward", "warning",
+                            "fewer than 3 geometries with phase angle < 30 deg: the backward lobe of "
+                            "the double Henyey-Greenstein function is not sampled", ("b", "c")))
+    inc = geo["incidence_deg"]
+    if len(inc) == 1:
+        affected = [n for n in names if n == "theta_bar_deg"]
+        weak = sorted(set(phase_names if n_fwd < 3 else []) | set(opp if n_lt5 <= 1 else []))
+        D.append(Diagnostic("geometry:fixed_incidence", "warning",
+                            f"all measurements at one incidence (i = {inc[0]:g} deg): the dependence on "
+                            "the sun angle (H(mu0) of multiple scattering, roughness shadowing) is not "
+                            "sampled and phase angles are limited to g <= i + e_max = "
+                            f"{inc[0] + geo['emission_range_deg'][1]:g} deg; "
+                            + ("theta-bar trades off against w; " if affected else "")
+                            + (f"weakly constrained: {', '.join(weak)}; " if weak else "")
+                            + "predictions at other incidence angles are an extrapolation",
+                            tuple(affected + weak)))
+    if "theta_bar_deg" in names:
+        kk = names.index("theta_bar_deg")
+        cw = [res.correlation[kk, j] for j in range(len(names))
+              if _kind(names[j]) == "w" and np.isfinite(res.correlation[kk, j])]
+        if cw and max(abs(c) for c in cw) > 0.8:
+            D.append(Diagnostic("correlation:theta_bar_w", "info",
+                                f"theta-bar is correlated with the albedo w (|r| up to {max(abs(c) for c in cw):.2f}); "
+                                "the notes (section 6) say even visually smooth samples fit theta-bar "
+                                "of 5-16 deg, anti-correlated with albedo", ("theta_bar_deg",)))
+    if "n" in names or "s" in names:
+        mu0, mu = np.cos(np.radians(meas.i_deg)), np.cos(np.radians(meas.e_deg))
+        tilt = np.degrees(np.arccos(np.clip((mu0 + mu) / (2 * np.cos(np.radians(g) / 2)), -1, 1)))
+        if (tilt < 10).sum() < 2:
+            D.append(Diagnostic("geometry:no_specular", "warning",
+                                "fewer than 2 geometries near the mirror direction (facet tilt < 10 deg, "
+                                "notes section 4): the Shepard specular lobe (n, s) is not sampled",
+                                tuple(n for n in names if n in ("n", "s"))))
+    # -- correlations (pairs among the per-band parameters are summarised in one line)
+    p = len(names)
+    same = []
+    for a in range(p):
+        for b in range(a + 1, p):
+            c = res.correlation[a, b]
+            if not (np.isfinite(c) and abs(c) > CORRELATION_WARN):
+                continue
+            if _kind(names[a]) == _kind(names[b]) and names[a].endswith("]"):
+                same.append((names[a], names[b], c))
+                continue
+            D.append(Diagnostic("strong_correlation", "warning",
+                                f"{names[a]} and {names[b]} are {abs(c):.1%} "
+                                f"{'anti-' if c < 0 else ''}correlated: the data fix a combination of "
+                                "the two, not each one; quote them together", (names[a], names[b])))
+    if same:
+        involved = sorted({n for a, b, _ in same for n in (a, b)}, key=names.index)
+        D.append(Diagnostic("strong_correlation", "warning",
+                            f"{len(same)} pairs of per-band parameters are more than {CORRELATION_WARN:.0%} "
+                            f"correlated (up to {max(abs(c) for *_, c in same):.1%}; {', '.join(involved)}): "
+                            "they move together through a shared shape parameter; the band-to-band "
+                            "shape is better known than each value", tuple(involved)))
+    # -- multistart: failed or non-unique optimum
+    if len(starts_ok) >= 2:
+        best = min(s["cost"] for s in starts_ok)
+        near = [s for s in starts_ok if s["cost"] <= best * (1 + 1e-3) + 1e-12]
+        bestv = min(starts_ok, key=lambda s: s["cost"])["values"]
+        differ = set()
+        for s in near:
+            for k, n in enumerate(names):
+                lo, hi = res.bounds[k]
+                thr = max(2 * (sd[k] if np.isfinite(sd[k]) else 0.0), 1e-3 * (hi - lo))
+                if abs(s["values"][n] - bestv[n]) > thr:
+                    differ.add(n)
+        if differ:
+            D.append(Diagnostic("non_unique", "warning",
+                                f"{len(near)} of {len(res.starts)} starts reach the same misfit (within 0.1%) "
+                                f"with different {', '.join(sorted(differ, key=names.index))}: the optimum "
+                                "is not unique", tuple(sorted(differ, key=names.index))))
+        worse = [s for s in starts_ok if s["cost"] > best * 1.01 + 1e-12]
+        if worse:
+            D.append(Diagnostic("local_minima", "info",
+                                f"{len(worse)} of {len(res.starts)} starts ended in a worse local minimum "
+                                f"(misfit up to {max(s['cost'] for s in worse) / max(best, 1e-300):.3g}x the "
+                                f"best); the best was reached by {len(near)} start(s)"))
+    failed = [s for s in res.starts if not s["ok"]]
+    if failed and starts_ok:
+        D.append(Diagnostic("start_failed", "info",
+                            f"{len(failed)} of {len(res.starts)} starts did not converge"))
+    # -- outliers
+    if out_mask is not None and out_mask.any():
+        rows = np.flatnonzero(out_mask.any(axis=1))
+        nb = out_mask.shape[1]
+        desc = [f"line {int(meas.lines[r_])} (i={meas.i_deg[r_]:g}, e={meas.e_deg[r_]:g}, "
+                f"psi={meas.psi_deg[r_]:g}) in {int(out_mask[r_].sum())} of {nb} bands" for r_ in rows[:8]]
+        action = ("dropped and refitted" if res.settings.outliers == "drop"
+                  else "kept; use outliers='drop' (--outliers drop) or a robust loss")
+        D.append(Diagnostic("outliers", "warning",
+                            f"{len(rows)} geometr{'y' if len(rows) == 1 else 'ies'} with residuals beyond "
+                            f"{res.settings.outlier_threshold:g} robust sigmas (1.4826 MAD): "
+                            + "; ".join(desc) + f" ({action})"))
+    # -- the data's own consistency: repeat scatter, azimuth asymmetry (values read, outliers out)
+    y = meas.reff()[0]
+    if out_mask is not None and out_mask.any():
+        y = np.where(out_mask.any(axis=1)[:, None], np.nan, y)
+    D += _repeat_scatter(meas, y)
+    D += _asymmetry(meas, y, names)
+    # -- misfit against stated sigma; Lambertian baseline
+    if res.extra.get("weighted") and res.chi2_reduced > 3.0:
+        D.append(Diagnostic("misfit", "warning",
+                            f"reduced chi-square {res.chi2_reduced:.3g}: residuals exceed the stated sigma, "
+                            "so the model misses structure or sigma is underestimated; uncertainties are "
+                            f"inflated by sqrt(chi2) = {math.sqrt(res.chi2_reduced):.3g}"))
+    lam = res.lambertian
+    if "inliers_rmse" in lam:
+        h_rmse, h_bic, l_rmse, l_bic = (lam["hapke_inliers_rmse"], lam["hapke_inliers_bic"],
+                                        lam["inliers_rmse"], lam["inliers_bic"])
+        which = " (without the flagged outliers)"
+    else:
+        h_rmse, h_bic, l_rmse, l_bic, which = res.rmse, res.bic, lam["rmse"], lam["bic"], ""
+    if not (h_rmse < l_rmse and h_bic < l_bic):
+        D.append(Diagnostic("no_better_than_lambert", "warning",
+                            f"the Hapke fit{which} (RMSE {h_rmse:.4g}, BIC {h_bic:.4g}) is not better than a "
+                            f"Lambertian REFF = A per band (RMSE {l_rmse:.4g}, BIC {l_bic:.4g}): "
+                            "the data do not support the extra parameters"))
+    else:
+        D.append(Diagnostic("vs_lambert", "info",
+                            f"RMSE{which} {h_rmse:.4g} against {l_rmse:.4g} for a Lambertian fit "
+                            f"({h_rmse / l_rmse:.2f}x); BIC {h_bic:.4g} vs {l_bic:.4g}"))
+    for f in meas.flags:
+        D.append(Diagnostic("data:input", "info", f))
+    return D
+
+
+def _rel_spread(vals):
+    """max over bands of (max - min) / mean across rows; NaN-safe, 0 when fewer than 2 rows."""
+    ok = np.isfinite(vals)
+    if (ok.sum(axis=0) < 2).all():
+        return 0.0
+    cols = ok.sum(axis=0) >= 2
+    v = vals[:, cols]
+    with np.errstate(invalid="ignore"):
+        rel = (np.nanmax(v, 0) - np.nanmin(v, 0)) / np.nanmean(v, 0)
+    return float(np.nanmax(rel)) if np.isfinite(rel).any() else 0.0
+
+
+def _repeat_scatter(meas: Measurements, y) -> list:
+    """Rows of one physical geometry (i, e, g equal; e.g. nadir at several commanded azimuths)
+    should agree to the noise; compare their spread with that of truly identical rows."""
+    groups = meas.repeat_groups()
+    if not groups:
+        return []
+    exact, geo = [], []
+    for gr in groups:
+        key = np.round(np.stack([meas.i_deg[gr], meas.e_deg[gr], meas.psi_deg[gr]], 1), 3)
+        _, inv = np.unique(key, axis=0, return_inverse=True)
+        inv = np.asarray(inv).reshape(-1)
+        if inv.max() == 0:
+            exact.append(_rel_spread(y[gr]))
+            continue
+        geo.append(_rel_spread(y[gr]))
+        for u in np.unique(inv):
+            sub = gr[inv == u]
+            if sub.size >= 2:
+                exact.append(_rel_spread(y[sub]))
+    if geo and max(geo) > 0.005:
+        rep = f" (identical repeat rows agree to {max(exact):.1%})" if exact else ""
+        return [Diagnostic("data:repeat_scatter", "warning" if max(geo) > 0.05 else "info",
+                           "views of the same geometry (e.g. nadir at different commanded azimuths) "
+                           f"differ by up to {max(geo):.1%}{rep}: this is scatter the model cannot "
+                           "follow (footprint heterogeneity or instrument effects) and sets a floor "
+                           "under the RMSE")]
+    allv = exact + geo
+    return [Diagnostic("data:repeat_scatter", "info",
+                       f"repeated measurements agree to {max(allv):.1%} (a noise estimate)")]
+
+
+def _asymmetry(meas: Measurements, y, names) -> list:
+    """Mirror azimuths (psi and 360 - psi) share i, e and g, so the model (smooth, or rough with
+    psi folded) predicts equal values there; report how far the data are from that."""
+    if not (meas.e_deg > 0).any():
+        return []
+    asym = []
+    for k in range(meas.n_geometries):
+        if meas.e_deg[k] <= 0 or meas.psi_deg[k] in (0.0, 180.0) or not np.isfinite(y[k]).any():
+            continue
+        mirror = np.flatnonzero((np.abs(meas.i_deg - meas.i_deg[k]) < 1e-6)
+                                & (np.abs(meas.e_deg - meas.e_deg[k]) < 1e-6)
+                                & (np.abs((meas.psi_deg + meas.psi_deg[k]) % 360.0) < 1e-6))
+        for m_ in mirror:
+            if m_ > k and np.isfinite(y[m_]).any():
+                both = np.isfinite(y[k]) & np.isfinite(y[m_])
+                if both.any():
+                    asym.append(float(np.mean(np.abs(y[k, both] - y[m_, both])
+                                              / (0.5 * (y[k, both] + y[m_, both])))))
+    if not asym or max(asym) <= 0.03:
+        return []
+    peaks = []
+    for ev in np.unique(meas.e_deg[meas.e_deg > 0]):
+        rows = np.flatnonzero((meas.e_deg == ev) & np.isfinite(y).any(axis=1))
+        if rows.size:
+            kmax = rows[np.argmax([np.nanmean(y[r_]) for r_ in rows])]
+            peaks.append(f"e={ev:g}: psi={meas.psi_deg[kmax]:g}")
+    off = ("; an azimuth offset is fitted" if "psi_offset_deg" in names else
+           "; consider fitting an azimuth offset (azimuth_offset=True, --azimuth-offset)")
+    return [Diagnostic("data:azimuth_asymmetry", "warning",
+                       f"values at mirror azimuths (psi and 360 - psi, same i, e, g) differ by up to "
+                       f"{max(asym):.1%} (mean {np.mean(asym):.1%}): the data are not symmetric about "
+                       "the principal plane, so the effective source azimuth or the sample's level "
+                       f"differ from nominal; brightest views at {', '.join(peaks)}" + off)]
