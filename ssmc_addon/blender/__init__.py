@@ -15,6 +15,7 @@ import importlib
 MODULES: list[str] = [
     "ops_about",
     "ops_terrain",
+    "ops_render",
 ]
 
 # What is registered now, in registration order: ("class", cls) or ("extra", module).

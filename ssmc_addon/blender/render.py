@@ -45,6 +45,7 @@ class BandJob:
     settings: dict
     temperature_k: float | None = None
     params: dict = field(default_factory=dict)   # code -> HapkeParams over all bands (validated)
+    sun_name: str = "SSMC Sun"                   # the Sun lamp object that carries J per pass
 
 
 @dataclass
@@ -161,7 +162,6 @@ def update_materials_for_pass(scene, job: BandJob, idx):
 
     import bpy
     from . import materials
-    from .scene_setup import SUN_NAME
     b3, inputs = pass_inputs(job, idx)
     bands3 = materials.Bands3(j=tuple(inputs["direct_w_m2_um"]), e_sky=tuple(inputs["sky_w_m2_um"]),
                               wavelength_um=tuple(inputs["wavelength_um"]),
@@ -177,9 +177,9 @@ def update_materials_for_pass(scene, job: BandJob, idx):
             params3 = dataclasses.replace(params3, temperature_k=job.temperature_k)
         reports.append(materials.build_material(mat, params3, bands3, job.to_sun, job.settings))
     color, strength = materials.sun_lamp_color_strength(bands3)
-    sun = bpy.data.objects.get(SUN_NAME)
+    sun = bpy.data.objects.get(job.sun_name)
     if sun is None or sun.type != "LIGHT":
-        raise RuntimeError(f"no '{SUN_NAME}' lamp in the scene (blender.scene_setup.setup_sun)")
+        raise RuntimeError(f"no '{job.sun_name}' lamp in the scene (blender.scene_setup.setup_sun)")
     sun.data.color = color
     sun.data.energy = strength
     return reports
@@ -223,11 +223,24 @@ def render_still_to(scene, path):
     """Render the scene once and write the multilayer EXR `path` (all enabled passes)."""
     import bpy
     from . import compat
-    compat.set_format_multilayer_exr(scene.render.image_settings, color_depth="32", codec="ZIP")
-    scene.render.filepath = str(path)
-    scene.render.use_file_extension = False
-    with _quiet():
-        bpy.ops.render.render(write_still=True, scene=scene.name)
+    rs = scene.render
+    fmt = rs.image_settings
+    saved_fmt = [(a, getattr(fmt, a)) for a in ("media_type", "file_format", "color_mode", "color_depth",
+                                                 "exr_codec") if hasattr(fmt, a)]
+    saved = (rs.filepath, rs.use_file_extension)
+    compat.set_format_multilayer_exr(fmt, color_depth="32", codec="ZIP")
+    rs.filepath = str(path)
+    rs.use_file_extension = False
+    try:
+        with _quiet():
+            bpy.ops.render.render(write_still=True, scene=scene.name)
+    finally:   # the artist's output settings come back (the operator renders in their scene)
+        rs.filepath, rs.use_file_extension = saved
+        for a, v in saved_fmt:
+            try:
+                setattr(fmt, a, v)
+            except (TypeError, ValueError, AttributeError):
+                pass
     if not os.path.exists(path):
         raise RuntimeError(f"Cycles did not write {path}")
 
@@ -461,51 +474,58 @@ def versions() -> dict:
     return v
 
 
-def library_provenance(prep: Prepared) -> dict:
+def library_provenance(entries: dict) -> dict:
     out = {}
-    for code, e in prep.entries.items():
+    for code, e in entries.items():
         out[str(code)] = {"name": e.name, "class": e.klass, "layer": e.layer,
                           "source_file": None if e.source_file is None else str(e.source_file)}
     return out
 
 
-def metadata(prep: Prepared, cam_info: dict, rendered: BandRender, *, atmosphere, dn_cfg, preview_how) -> dict:
+def scene_block(sc) -> dict:
+    """The metadata's "scene" block for a validated core.scene.Scene."""
+    return {"name": sc["name"], "description": sc["description"], "file": str(sc.path),
+            "hash": sc.hash, "resolved": _jsonable(sc.to_dict())}
+
+
+def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict, rendered: BandRender, *,
+             atmosphere, dn_cfg, preview_how) -> dict:
+    """The render.json / EXR-header document. `cfg` is a resolved scene dict (core.scene layout),
+    `block` the "scene" block (name, file, hash, ...)."""
     import datetime as dt
-    sc = prep.scene
-    s = sc["sun"]
-    il = prep.illumination
-    bands = []
-    for k, b in enumerate(prep.bands):
-        bands.append({"name": b.name, "center_um": float(b.center_um), "fwhm_um": float(b.fwhm_um),
-                      "response": "tabulated" if b.is_tabulated else "gaussian",
-                      "channel": f"radiance.{b.name}", "unit": RADIANCE_UNIT,
-                      "direct_w_m2_um": float(il.direct[k]), "sky_w_m2_um": float(il.sky[k]),
-                      "transmittance": float(atmosphere["transmittance"][k]),
-                      "path_radiance_w_m2_sr_um": float(atmosphere["path_radiance"][k])})
+    s = cfg["sun"]
+    out = []
+    for k, b in enumerate(bands):
+        out.append({"name": b.name, "center_um": float(b.center_um), "fwhm_um": float(b.fwhm_um),
+                    "response": "tabulated" if b.is_tabulated else "gaussian",
+                    "channel": f"radiance.{b.name}", "unit": RADIANCE_UNIT,
+                    "direct_w_m2_um": float(il.direct[k]), "sky_w_m2_um": float(il.sky[k]),
+                    "transmittance": float(atmosphere["transmittance"][k]),
+                    "path_radiance_w_m2_sr_um": float(atmosphere["path_radiance"][k])})
+    r = cfg["render"]
     return {
         "format": "ssmc-render/1",
         "created_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "scene": {"name": sc["name"], "description": sc["description"], "file": str(sc.path),
-                  "hash": sc.hash, "resolved": _jsonable(sc.to_dict())},
-        "bands": bands,
+        "scene": block,
+        "bands": out,
         "units": {"radiance": RADIANCE_UNIT, "irradiance": "W m^-2 um^-1", "angles": "deg",
                   "wavelength": "um", "elevation": "m"},
-        "quantity": "at-sensor spectral radiance L = T (J r + sky term) + L_path, band-averaged",
+        "quantity": "at-sensor spectral radiance L = T L_ground + L_path, band-averaged; L_ground = "
+                    "J r (paper Eq. 2, direct sun) + the materials' sky and thermal terms",
         "geometry": {"sun_azimuth_deg": s["resolved_azimuth_deg"], "sun_elevation_deg": s["resolved_elevation_deg"],
                      "sun_zenith_deg": 90.0 - s["resolved_elevation_deg"], "sun_from": s["resolved_by"],
-                     "to_sun_world": [float(x) for x in prep.to_sun], "frame": "+X east, +Y north, +Z up, m",
+                     "to_sun_world": [float(x) for x in to_sun], "frame": "+X east, +Y north, +Z up, m",
                      "azimuth_convention": "clockwise from north", **cam_info},
         "illumination": il.to_dict(),
         "atmosphere": {"transmittance": atmosphere["transmittance"], "path_radiance_w_m2_sr_um":
                        atmosphere["path_radiance"], "model": "L_sensor = T L_ground + L_path"},
-        "render": {"engine": "CYCLES", "device": "CPU", "samples": sc["render"]["samples"],
-                   "seed": sc["render"]["seed"], "max_bounces": sc["render"]["max_bounces"],
-                   "shader_method": sc["render"]["shader_method"], "h_function": sc["render"]["h_function"],
-                   "prune_tolerance": sc["render"]["prune_tolerance"], "threads": sc["render"]["threads"],
-                   "passes": rendered.passes},
-        "library": library_provenance(prep),
+        "render": {"engine": "CYCLES", "device": "CPU", "samples": r["samples"], "seed": r["seed"],
+                   "max_bounces": r["max_bounces"], "shader_method": r["shader_method"],
+                   "h_function": r["h_function"], "prune_tolerance": r["prune_tolerance"],
+                   "threads": r["threads"], "passes": rendered.passes},
+        "library": library_provenance(entries),
         "dn": dn_cfg,
-        "preview": {"method": preview_how, "exposure_ev": sc["output"]["preview_exposure_ev"]},
+        "preview": {"method": preview_how, "exposure_ev": cfg["output"]["preview_exposure_ev"]},
         "versions": versions(),
     }
 
@@ -520,11 +540,56 @@ def _jsonable(d):
     return d
 
 
+def job_for(cfg: dict, bands, il, entries, to_sun, params=None) -> BandJob:
+    r = cfg["render"]
+    return BandJob(bands=bands, direct=il.direct, sky=il.sky, to_sun=np.asarray(to_sun), entries=entries,
+                   params=params or {},
+                   settings={"method": r["shader_method"], "h_function": r["h_function"],
+                             "prune_tol": r["prune_tolerance"], "sky": bool(np.any(np.asarray(il.sky) > 0))},
+                   temperature_k=cfg["sensor"]["temperature_k"])
+
+
+def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, entries, to_sun, to_view,
+           cam_info: dict) -> dict:
+    """Atmosphere, geometry layers, DN, preview, metadata; publish the files. Returns the paths."""
+    from ..core import outputs
+    nb = len(bands)
+    atm = cfg["atmosphere"]
+    T = atm["transmittance"] if atm["transmittance"] is not None else [1.0] * nb
+    Lp = atm["path_radiance_w_m2_sr_um"] if atm["path_radiance_w_m2_sr_um"] is not None else [0.0] * nb
+    radiance = outputs.at_sensor(rendered.radiance, T, Lp)
+    valid = rendered.alpha > 0.5
+    if cam_info["projection"] == "orthographic":
+        layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun, to_view=to_view, valid=valid)
+    else:
+        layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun,
+                                         camera_location=cam_info["location_m"], valid=valid)
+    nrm = np.linalg.norm(rendered.normal, axis=-1, keepdims=True)
+    n_unit = np.where(valid[..., None], rendered.normal / np.where(nrm > 0, nrm, 1.0), np.nan)
+    layers.update({"normal.X": n_unit[..., 0], "normal.Y": n_unit[..., 1], "normal.Z": n_unit[..., 2],
+                   "geometry.elevation_m": np.where(valid, rendered.position[..., 2], np.nan),
+                   "id.ssmc_code": rendered.code})
+    dn_cfg = dict(cfg["sensor"]["dn"])
+    dn = None
+    if dn_cfg["enabled"]:
+        dn = outputs.digital_numbers(radiance, i_min=dn_cfg["i_min_w_m2_sr_um"], i_sat=dn_cfg["i_sat_w_m2_sr_um"],
+                                     gamma=dn_cfg["gamma"], bits=dn_cfg["bits"])
+        dn_cfg["equation"] = "paper Eq. 4.1-2: DN = (2^bits-1) ((I-I_min)/(I_sat-I_min))^gamma, clipped"
+    white = np.asarray(il.direct) / math.pi
+    rgb8, how = outputs.preview_srgb(radiance, bands.centers_um, white,
+                                     exposure_ev=cfg["output"]["preview_exposure_ev"])
+    meta = metadata(cfg, block, bands, il, entries, to_sun, cam_info, rendered,
+                    atmosphere={"transmittance": [float(x) for x in T], "path_radiance": [float(x) for x in Lp]},
+                    dn_cfg=dn_cfg, preview_how=how)
+    files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"], "preview": cfg["output"]["preview"]}
+    return outputs.write_outputs(out_dir, files, radiance=radiance, band_names=bands.names, layers=layers,
+                                 metadata=meta, preview_rgb8=rgb8, dn=dn)
+
+
 def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None) -> dict:
     """The `render` command: scene -> EXR + render.json + preview in `out_dir`, built in the current
     Blender scene. Returns the paths. `prepared`: the result of `prepare(scene_cfg)` if done already."""
     import bpy
-    from ..core import outputs
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
@@ -534,45 +599,10 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     bscene = bpy.context.scene
     _ob, cam_info = build(prep, bscene)
     print(f"ssmc render: built terrain and scene in {time.perf_counter() - t0:.1f} s", file=stream, flush=True)
-    r = sc["render"]
-    job = BandJob(bands=prep.bands, direct=prep.illumination.direct, sky=prep.illumination.sky,
-                  to_sun=prep.to_sun, entries=prep.entries, params=prep.params,
-                  settings={"method": r["shader_method"], "h_function": r["h_function"],
-                            "prune_tol": r["prune_tolerance"],
-                            "sky": bool(np.any(np.asarray(prep.illumination.sky) > 0))},
-                  temperature_k=sc["sensor"]["temperature_k"])
+    job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     rendered = render_bands(bscene, job, progress=progress, stream=stream)
-    nb = len(prep.bands)
-    atm = sc["atmosphere"]
-    T = atm["transmittance"] if atm["transmittance"] is not None else [1.0] * nb
-    Lp = atm["path_radiance_w_m2_sr_um"] if atm["path_radiance_w_m2_sr_um"] is not None else [0.0] * nb
-    radiance = outputs.at_sensor(rendered.radiance, T, Lp)
-    valid = rendered.alpha > 0.5
-    if cam_info["projection"] == "orthographic":
-        layers = outputs.geometry_layers(rendered.normal, rendered.position, prep.to_sun,
-                                         to_view=prep.to_view, valid=valid)
-    else:
-        layers = outputs.geometry_layers(rendered.normal, rendered.position, prep.to_sun,
-                                         camera_location=cam_info["location_m"], valid=valid)
-    nrm = np.linalg.norm(rendered.normal, axis=-1, keepdims=True)
-    n_unit = np.where(valid[..., None], rendered.normal / np.where(nrm > 0, nrm, 1.0), np.nan)
-    layers.update({"normal.X": n_unit[..., 0], "normal.Y": n_unit[..., 1], "normal.Z": n_unit[..., 2],
-                   "geometry.elevation_m": np.where(valid, rendered.position[..., 2], np.nan),
-                   "id.ssmc_code": rendered.code})
-    dn_cfg = dict(sc["sensor"]["dn"])
-    dn = None
-    if dn_cfg["enabled"]:
-        dn = outputs.digital_numbers(radiance, i_min=dn_cfg["i_min_w_m2_sr_um"], i_sat=dn_cfg["i_sat_w_m2_sr_um"],
-                                     gamma=dn_cfg["gamma"], bits=dn_cfg["bits"])
-        dn_cfg["equation"] = "paper Eq. 4.1-2: DN = (2^bits-1) ((I-I_min)/(I_sat-I_min))^gamma, clipped"
-    white = np.asarray(prep.illumination.direct) / math.pi
-    rgb8, how = outputs.preview_srgb(radiance, prep.bands.centers_um, white,
-                                     exposure_ev=sc["output"]["preview_exposure_ev"])
-    meta = metadata(prep, cam_info, rendered, atmosphere={"transmittance": [float(x) for x in T],
-                    "path_radiance": [float(x) for x in Lp]}, dn_cfg=dn_cfg, preview_how=how)
-    files = {"exr": sc["output"]["exr"], "json": sc["output"]["json"], "preview": sc["output"]["preview"]}
-    paths = outputs.write_outputs(out_dir, files, radiance=radiance, band_names=prep.bands.names,
-                                  layers=layers, metadata=meta, preview_rgb8=rgb8, dn=dn)
+    paths = finish(out_dir, rendered, sc.data, scene_block(sc), prep.bands, prep.illumination, prep.entries,
+                   prep.to_sun, prep.to_view, cam_info)
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
           f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
     return paths

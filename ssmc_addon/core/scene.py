@@ -137,8 +137,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                              choices=("svm", "osl")),
         "h_function": Key((str,), "exact", "", "H-function: 'exact', 'hapke2002', 'hapke1981'",
                           choices=("exact", "hapke2002", "hapke1981")),
-        "prune_tolerance": Key(_NUM, 1e-3, "relative", "drop shader terms whose bound is below this "
-                               "fraction of the total (0 = keep all)", lo=0.0, hi=1.0),
+        "prune_tolerance": Key(_NUM, 1e-3, "relative", "leave a shader term out when its largest possible "
+                               "radiance is <= this x J/pi in every band (J/pi: a white Lambertian facing the "
+                               "sun; 0 = keep all; blender.materials)", lo=0.0, hi=1.0),
     },
     "output": {
         "exr": Key((str,), "radiance.exr", "file name", "multi-channel float32 OpenEXR"),

@@ -124,3 +124,15 @@ def test_render_sensor_srf_table(tmp_path):
     p.write_text("wavelength_um,a\n0.5,1\n0.4,1\n0.6,0\n")
     with pytest.raises(SSMCInputError, match="increase"):
         read_srf_table(p)
+
+
+def test_render_example_scene_documents_every_key():
+    from ssmc_addon.core.paths import SCENES_DIR
+    text = (SCENES_DIR / "example.toml").read_text()
+    for section, keys in sc.SCHEMA.items():
+        if section:
+            assert f"[{section}]" in text, section
+        for k in keys:
+            assert f"{k} =" in text, f"scenes/example.toml does not document {section}.{k}"
+    for name in ("example.toml", "jacksboro.toml", "calibration_flat.toml"):
+        sc.load_scene(SCENES_DIR / name)       # every shipped scene validates

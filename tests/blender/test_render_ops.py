@@ -1,0 +1,54 @@
+"""ops_render: the SSMC sidebar panel, Set Up Sun & Camera, Render SSMC Bands (error reports)."""
+import math
+
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+import ssmc_addon  # noqa: E402
+
+
+@pytest.fixture
+def registered():
+    ssmc_addon.register()
+    yield
+    ssmc_addon.unregister()
+
+
+def _ssmc_plane(code=4):
+    bpy.ops.mesh.primitive_plane_add(size=50)
+    ob = bpy.context.active_object
+    mat = bpy.data.materials.new(f"SSMC_{code}")
+    mat["ssmc_code"] = code
+    mat.pass_index = code
+    ob.data.materials.append(mat)
+    return ob
+
+
+def test_render_ops_registered(registered):
+    assert hasattr(bpy.types.Scene, "ssmc_render")
+    assert hasattr(bpy.types, "VIEW3D_PT_ssmc_render")
+    assert bpy.types.VIEW3D_PT_ssmc_render.bl_category == "SSMC"
+    st = bpy.context.scene.ssmc_render
+    assert st.preset == "multispectral" and tuple(st.resolution) == (256, 256)
+
+
+def test_render_ops_setup_sun_camera(registered):
+    _ssmc_plane()
+    st = bpy.context.scene.ssmc_render
+    st.sun_azimuth_deg, st.sun_elevation_deg = 90.0, 30.0
+    st.resolution = (20, 10)
+    assert bpy.ops.ssmc.setup_sun_camera() == {"FINISHED"}
+    sun = bpy.data.objects["SSMC Sun"]
+    z = sun.matrix_world.col[2]
+    assert math.degrees(math.asin(z[2])) == pytest.approx(30.0, abs=1e-4)      # elevation
+    assert math.degrees(math.atan2(z[0], z[1])) == pytest.approx(90.0, abs=1e-4)  # azimuth: east
+    assert bpy.context.scene.camera.name == "SSMC Camera"
+    assert bpy.ops.ssmc.setup_sun_camera() == {"FINISHED"}                   # idempotent
+    assert not [o.name for o in bpy.data.objects if ".00" in o.name]
+
+
+def test_render_ops_render_reports_missing_materials(registered):
+    bpy.ops.mesh.primitive_plane_add()
+    with pytest.raises(RuntimeError, match="no object with an SSMC material"):
+        bpy.ops.ssmc.render_bands()   # operator ERROR reports surface as RuntimeError in background mode
