@@ -41,16 +41,18 @@ def material_name(code: int) -> str:
     return f"SSMC_{int(code)}"
 
 
-def _library_entry(code):
+def _load_library_or_none():
     try:
         from ..core import library
-        return library.load_library().get(int(code))
-    except Exception:
+        return library.load_library()
+    except ImportError:
         return None
 
 
-def get_or_create_code_material(code: int, created: list):
-    """Material `SSMC_<code>`: existing one, else the shader layer's, else an empty tagged one."""
+def get_or_create_code_material(code: int, created: list, lib=None):
+    """Material `SSMC_<code>`: existing one, else the shader layer's
+    `materials.ensure_ssmc_material(code, entry)` (entry from `lib` when it has the code), else an
+    empty material tagged with `["ssmc_code"]` and `pass_index`. New materials go into `created`."""
     import bpy
     name = material_name(code)
     mat = bpy.data.materials.get(name)
@@ -61,8 +63,9 @@ def get_or_create_code_material(code: int, created: list):
     except ImportError:
         ensure_ssmc_material = None
     if ensure_ssmc_material is not None:
+        entry = lib.get(int(code)) if (lib is not None and int(code) in lib) else None
         before = set(bpy.data.materials)
-        mat = ensure_ssmc_material(int(code), _library_entry(code))
+        mat = ensure_ssmc_material(int(code), entry)
         created.extend(m for m in bpy.data.materials if m not in before)
     else:
         mat = bpy.data.materials.new(name)
@@ -174,6 +177,7 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     t_start = time.perf_counter()
     times = {}
     src = dem.source
+    lib = None
 
     # ---- validate everything before any datablock is made ---------------------------------
     if not isinstance(dem, DEM):
@@ -201,8 +205,8 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
             raise SSMCInputError("class map has nodata where the DEM has elevation",
                                  file=classmap.source, field="codes")
         if isinstance(known_codes, str) and known_codes == "library":
-            from ..core.dem import _library_codes
-            known_codes = _library_codes()
+            lib = _load_library_or_none()
+            known_codes = (set(lib.codes()) or None) if lib is not None else None
         if known_codes is not None:
             check_codes(classmap.codes, dem.valid, set(int(c) for c in known_codes),
                         file=classmap.source)
@@ -290,8 +294,10 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
         if fcodes is not None:
             attr = mesh.attributes.new("ssmc_code", "INT", "FACE")
             attr.data.foreach_set("value", fcodes.astype(np.int32))
+            if lib is None and len(present):
+                lib = _load_library_or_none()
             for code in present:
-                mesh.materials.append(get_or_create_code_material(int(code), created_mats))
+                mesh.materials.append(get_or_create_code_material(int(code), created_mats, lib))
             mi = mesh.attributes.get("material_index") or \
                 mesh.attributes.new("material_index", "INT", "FACE")
             mi.data.foreach_set("value", slot)

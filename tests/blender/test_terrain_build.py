@@ -173,11 +173,11 @@ def test_bad_input_leaves_nothing_behind(tmp_path, monkeypatch, case):
         real = T.get_or_create_code_material
         n = {"k": 0}
 
-        def flaky(code, created):
+        def flaky(code, created, lib=None):
             n["k"] += 1
             if n["k"] == 2:
                 raise SSMCInputError("simulated failure on the second material", field="codes")
-            return real(code, created)
+            return real(code, created, lib)
         monkeypatch.setattr(T, "get_or_create_code_material", flaky)
     before = _counts()
     with pytest.raises(SSMCInputError) as e:
