@@ -190,8 +190,8 @@ ENTRIES = [
                       "over i, e in 0-60 deg, the closest a Hapke surface comes to Lambert."),
          w=nominal(0.99, "high albedo makes multiple scattering dominate, which flattens the angular "
                          "pattern (REFF ratio 1.12 over i, e <= 60 deg with exact H)"),
-         params={"h": nominal(0.1, "irrelevant with b0 = 0; any h > 0"), "phase": "hg1",
-                 "xi": nominal(0.0, "isotropic single scattering"),
+         params={"h": nominal(0.1, "irrelevant with b0 = 0; any h > 0 will do"), "phase": "hg1",
+                 "xi": nominal(0.0, "isotropic single scattering, as for Lambert"),
                  "b0": nominal(0.0, "no opposition effect (a Lambertian surface has none)"),
                  "theta_bar_deg": nominal(0.0, "smooth: roughness would add shadowing")}),
     dict(code=902, name="Test: strong backscatterer", klass="synthetic",
@@ -199,36 +199,36 @@ ENTRIES = [
          w=nominal(0.6, "moderate albedo keeps single scattering (where xi and b0 act) important"),
          params={"h": nominal(0.02, "narrow hot spot, half width g ~ 2h ~ 2.3 deg"), "phase": "hg1",
                  "xi": nominal(-0.7, "strong backscattering (xi < 0, notes section 1), well inside |xi| < 1"),
-                 "b0": nominal(1.0, "full opposition amplitude"),
+                 "b0": nominal(1.0, "full opposition amplitude, the largest the paper's B(g) form uses"),
                  "theta_bar_deg": nominal(0.0, "no roughness, so the backscatter is the particles' alone")}),
     dict(code=903, name="Test: mirror-like glint", klass="synthetic",
          description=("A dark surface with a very narrow specular lobe (normalised facet distribution): "
                       "a test of the Shepard specular term, like sun glint on calm water."),
-         w=nominal(0.02, "dark, so the specular lobe dominates"),
-         params={"h": nominal(0.1, "irrelevant at w = 0.02"), "phase": "hg1",
-                 "xi": nominal(0.0, "irrelevant at w = 0.02"), "b0": nominal(0.0, "no opposition effect"),
-                 "theta_bar_deg": nominal(0.0, "smooth"),
+         w=nominal(0.02, "dark, so the specular lobe dominates the signal"),
+         params={"h": nominal(0.1, "near irrelevant: b0 = 0 switches the opposition effect off"), "phase": "hg1",
+                 "xi": nominal(0.0, "isotropic; the diffuse part is tiny at w = 0.02"), "b0": nominal(0.0, "no opposition effect, so the glint is tested alone"),
+                 "theta_bar_deg": nominal(0.0, "smooth at the macroscopic scale: no roughness shadowing"),
                  "s": nominal(40.0, "facet tilts tan(theta) ~ 1/40 (1.4 deg): mirror-like"),
-                 "n": nominal(1.33, "water"), "specular_norm": "normalised"}),
+                 "n": nominal(1.33, "water in the visible, so the lobe behaves like sun glint on calm water"), "specular_norm": "normalised"}),
     dict(code=904, name="Test: black body", klass="synthetic",
          description=("w = 0: no reflection; by Kirchhoff the emissivity gamma H(mu) = 1 (notes section 2), "
                       "so thermal radiance = B_lambda(T). For thermal tests."),
          w=nominal(0.0, "w = 0 gives gamma = 1, H = 1: emissivity exactly 1 in every direction"),
          params={"h": nominal(0.1, "irrelevant at w = 0; any h > 0"), "phase": "hg1",
-                 "xi": nominal(0.0, "irrelevant at w = 0"), "b0": nominal(0.0, "irrelevant at w = 0"),
-                 "theta_bar_deg": nominal(0.0, "smooth")},
+                 "xi": nominal(0.0, "irrelevant: with w = 0 nothing is scattered"), "b0": nominal(0.0, "irrelevant: with w = 0 nothing is scattered"),
+                 "theta_bar_deg": nominal(0.0, "smooth: roughness would only change the shadowing")},
          temperature=nominal(300.0, "room/ambient temperature, a common thermal test point")),
 ]
 
 
 # ---------------------------------------------------------------------------- earthlib access
 def earthlib_files():
-    try:
-        import earthlib
-    except ImportError:
+    import importlib.util
+    spec = importlib.util.find_spec("earthlib")   # locate the data without importing the package
+    if spec is None or not spec.submodule_search_locations:
         raise SystemExit("derive_library: needs the 'earthlib' package (pip install earthlib==1.1.0; it is "
                          "in requirements/*.txt as a development dependency)")
-    d = Path(earthlib.__file__).parent / "data"
+    d = Path(list(spec.submodule_search_locations)[0]) / "data"
     from importlib.metadata import version
     return d / "spectra.sli", d / "spectra.csv", version("earthlib")
 

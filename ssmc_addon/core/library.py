@@ -528,12 +528,14 @@ def r_h(w, mu0):
     return 1.0 - gamma * _H(mu0, w)
 
 
-def invert_w(rh, mu0=MU0_LAB_DEFAULT, *, tol: float = 1e-13):
+def invert_w(rh, mu0=MU0_LAB_DEFAULT, *, tol: float = 2.0 ** -54):
     """Exact 1-D inversion of ``r_h(mu0) = 1 - gamma H(mu0)`` for w (unitless, notes section 2).
 
-    Vectorised bisection on w in [0, 1] (r_h is strictly increasing in w, from 0 at w = 0 to 1 at
-    w = 1), to an interval below ``tol`` (1e-13: about 44 halvings). ``rh`` outside [0, 1] raises
-    ``SSMCInputError``. Broadcasts against ``mu0`` (a number or "hemispherical").
+    Vectorised bisection on gamma = sqrt(1 - w) in [0, 1] (r_h is strictly decreasing in gamma,
+    from 1 at gamma = 0 to 0 at gamma = 1). Bisecting in gamma rather than w keeps the problem well
+    conditioned near w = 1, where dr_h/dw is infinite: 54 halvings fix gamma to 6e-17, hence
+    r_h(w) reproduces ``rh`` to ~1e-15 and w is exact to ~1e-16 everywhere. ``rh`` outside [0, 1]
+    raises ``SSMCInputError``. Broadcasts against ``mu0`` (a number or "hemispherical").
     """
     rh = np.asarray(rh, dtype=float)
     if np.any(~np.isfinite(rh)):
@@ -544,14 +546,15 @@ def invert_w(rh, mu0=MU0_LAB_DEFAULT, *, tol: float = 1e-13):
                              field="reflectance")
     if not isinstance(mu0, str):
         rh, mu0 = np.broadcast_arrays(rh, np.asarray(mu0, dtype=float))
-    lo = np.zeros(rh.shape)
-    hi = np.ones(rh.shape)
+    lo = np.zeros(rh.shape)   # gamma = 0: w = 1, r_h = 1
+    hi = np.ones(rh.shape)    # gamma = 1: w = 0, r_h = 0
     n_iter = int(np.ceil(np.log2(1.0 / tol)))
     for _ in range(n_iter):
         mid = 0.5 * (lo + hi)
-        above = r_h(mid, mu0) > rh
-        hi = np.where(above, mid, hi)
-        lo = np.where(above, lo, mid)
-    w = 0.5 * (lo + hi)
+        too_bright = r_h(1.0 - mid * mid, mu0) > rh   # r_h too high -> gamma must grow
+        lo = np.where(too_bright, mid, lo)
+        hi = np.where(too_bright, hi, mid)
+    g = 0.5 * (lo + hi)
+    w = 1.0 - g * g
     w = np.where(rh == 0.0, 0.0, np.where(rh == 1.0, 1.0, w))
     return w if w.ndim else float(w)
