@@ -359,6 +359,10 @@ def _check_degenerate(meas: Measurements, settings: FitSettings, used):
     for k, b in enumerate(meas.bands):
         if not used[:, k].any():
             raise SSMCInputError(f"band '{b}' has no usable value", file=src, field=b)
+    y = meas.values[used]
+    if not (y > 0).any():
+        raise SSMCInputError("every value is zero: a black sample has w = 0 and no BRDF shape to "
+                             "fit (write such an entry by hand)", file=src, field="value")
 
 
 def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress, p0, p1, x_init=None):
@@ -454,10 +458,12 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
                                   loss=settings.loss, f_scale=fscale, max_nfev=settings.max_nfev)
             entry = {"start": s, "x0": x0, "x": r.x, "cost": float(r.cost), "status": int(r.status),
                      "nfev": int(r.nfev), "message": str(r.message),
-                     "ok": bool(r.status > 0 and np.isfinite(r.cost))}
+                     "ok": bool(r.status > 0 and np.isfinite(r.cost)),
+                     "active": np.asarray(r.active_mask) != 0}
         except (FloatingPointError, ValueError) as exc:
             entry = {"start": s, "x0": x0, "x": x0, "cost": float("inf"), "status": -99,
-                     "nfev": 0, "message": f"{type(exc).__name__}: {exc}", "ok": False}
+                     "nfev": 0, "message": f"{type(exc).__name__}: {exc}", "ok": False,
+                     "active": np.zeros(x0.size, bool)}
         out.append(entry)
         if entry["ok"] and (best is None or entry["cost"] < best["cost"]):
             best = entry
@@ -555,7 +561,10 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
 
     # Uncertainties: cov = s^2 (J^T W J)^-1 on the parameters not at a bound (SVD pseudo-inverse)
     span = hi - lo
-    at_bound = (np.abs(x - lo) <= 1e-6 * span) | (np.abs(x - hi) <= 1e-6 * span)
+    # at a bound: scipy's active constraints, or within 1e-4 of the range from a bound (TRF keeps
+    # its iterates strictly inside, so a parameter pushed to a bound approaches it asymptotically)
+    at_bound = ((np.abs(x - lo) <= 1e-4 * span) | (np.abs(x - hi) <= 1e-4 * span)
+                | np.asarray(best.get("active", np.zeros(p, bool)), bool))
     free_idx = np.flatnonzero(~at_bound)
     sigma = np.full(p, np.nan)
     corr = np.full((p, p), np.nan)
