@@ -176,7 +176,7 @@ class Entry:
         w = self.raw_params["w"]
         return list(w["bands"]) if _kind(w) == "bands" else None
 
-    def spectral_values(self, key: str, bands=None) -> np.ndarray | None:
+    def spectral_values(self, key: str, bands=None, average: str = "w") -> np.ndarray | None:
         """``w`` or ``b0`` as an array over ``bands`` (a `spectral.BandSet`), or over the entry's own
         samples when ``bands`` is None (spectral: its wavelengths; named bands: their order;
         constant: one value). None if the parameter is absent (b0 -> paper default)."""
@@ -205,17 +205,23 @@ class Entry:
                     entry=self.code, field=f"params.{key}.bands")
             return np.array([v["bands"][b.name] for b in bands], dtype=float)
         from .spectral import resample
+        if average not in ("w", "albedo"):
+            raise SSMCInputError(f"average must be 'w' or 'albedo', got {average!r}", field="average")
         try:
+            if key == "w" and average == "albedo":
+                # energy-consistent: average r_h(lambda) at the reference mu0, then invert per band
+                rh = resample(v["wavelength_um"], r_h(np.array(v["value"]), MU0_LAB_DEFAULT), bands)
+                return np.asarray(invert_w(np.clip(rh, 0.0, 1.0), MU0_LAB_DEFAULT))
             out = resample(v["wavelength_um"], v["value"], bands)
         except SSMCInputError as exc:
             raise SSMCInputError(f"cannot resample {key}: {exc.message}", file=self.source_file,
                                  entry=self.code, field=f"params.{key}") from None
         return np.clip(out, 0.0, 1.0) if key == "w" else out
 
-    def params_dict(self, bands=None) -> dict:
+    def params_dict(self, bands=None, average: str = "w") -> dict:
         """The HapkeParams fields as a plain dict (w, b0 arrays over the bands)."""
         p = self.raw_params
-        d = {"w": self.spectral_values("w", bands), "b0": self.spectral_values("b0", bands),
+        d = {"w": self.spectral_values("w", bands, average), "b0": self.spectral_values("b0", bands),
              "h": p["h"], "phase": p["phase"], "theta_bar_deg": p.get("theta_bar_deg", 0.0)}
         if p["phase"] == "hg1":
             d["xi"] = p["xi"]
@@ -231,12 +237,15 @@ class Entry:
         d["temperature_k"] = self.thermal.get("temperature_k")
         return d
 
-    def params(self, bands=None):
+    def params(self, bands=None, average: str = "w"):
         """`core.params.HapkeParams` for this entry; w (and b0) resampled to ``bands`` (a
         `spectral.BandSet`) by response-weighted averaging (core.spectral), or the entry's own
-        samples when ``bands`` is None."""
+        samples when ``bands`` is None. ``average="w"`` (default) averages w(lambda) itself;
+        ``average="albedo"`` averages r_h(lambda) at MU0_LAB_DEFAULT and inverts it per band
+        (energy-consistent; differs by up to 0.037 in w at the vegetation red edge, see
+        benchmarks/results/bench_library.json)."""
         from .params import HapkeParams
-        d = self.params_dict(bands)
+        d = self.params_dict(bands, average)
         if d["b0"] is None:
             del d["b0"]
         if d.get("s") is None:

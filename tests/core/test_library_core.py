@@ -289,3 +289,19 @@ def test_cli_add_toml_and_refusals(tmp_path, capsys):
     assert "--to" in capsys.readouterr().err
     assert main(["library", "show", "7100", "--path", str(user), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["entry"]["name"] == "Added"
+
+
+def test_albedo_averaging_option():
+    """average='albedo' averages r_h(lambda) and inverts: for a band where w is constant the two
+    agree exactly; across the red edge they differ (w is not linear in r_h)."""
+    from ssmc_addon.core.library import MU0_LAB_DEFAULT, r_h
+    from ssmc_addon.core.spectral import resample
+    e = load_library().get(11)
+    bands = BandSet.gaussian([0.72, 1.025], [0.04, 0.002], names=["edge", "flat"])
+    a = e.params(bands, average="albedo").w
+    wl, w = e.wavelengths_um, np.array(e.raw_params["w"]["value"])
+    expect_edge = resample(wl, r_h(w, MU0_LAB_DEFAULT), bands[:1])[0]
+    assert r_h(a[0], MU0_LAB_DEFAULT) == pytest.approx(expect_edge, abs=1e-12)
+    assert abs(a[0] - e.params(bands).w[0]) > 1e-3
+    with pytest.raises(SSMCInputError):
+        e.params(bands, average="median")
