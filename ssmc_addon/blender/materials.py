@@ -1,0 +1,259 @@
+"""Cycles materials from SSMC codes: the Hapke-Shepard model (paper Eq. 2) as SVM nodes or OSL.
+
+API (render and terrain engineers code against this; also docs/shaders.md)
+----------------------------------------------------------------------------
+``ensure_ssmc_material(code, entry=None) -> bpy.types.Material``
+    Get or create the material ``SSMC_<code>``; sets ``mat["ssmc_code"] = code`` and
+    ``mat.pass_index = code`` (so the material-index pass is the SSMC code map) and, when an
+    entry is given, its provenance (``ssmc_name``, ``ssmc_source``) as custom properties.
+``build_material(material, params, bands3, to_sun_world, settings=None) -> BuildReport``
+    Fill the material's node tree (idempotently: building twice gives an identical tree, no
+    ``.001`` copies). ``params`` is a ``core.params.HapkeParams`` with 3 bands (R, G, B = one band
+    each) or a library Entry (``entry.params(...)`` needs bands; pass HapkeParams). ``bands3`` is
+    a :class:`Bands3` (or a mapping with its field names): per-channel direct-sun irradiance
+    ``j`` (W m^-2 um^-1), diffuse sky irradiance ``e_sky`` (W m^-2 um^-1), ``wavelength_um`` and
+    ``temperature_k`` (K, thermal term; None = the entry's). ``to_sun_world`` is the unit vector
+    towards the sun in world space. ``settings`` is a :class:`ShaderSettings`, a mapping, or the
+    scene's ``scene.ssmc`` property group (method "svm" | "osl", h_function, prune_tol, sky).
+``update_bands(material, params, bands3, to_sun_world=None)``
+    Cheap per-pass update for the next 3 bands: sets group-input (or OSL-script) default values
+    only, never rebuilds a tree. The set of terms must be the same as at build time (it raises
+    otherwise; call build_material again).
+``sun_lamp_color_strength(bands3) -> ((r, g, b), strength)``
+    The Sun lamp must deliver J per channel: colour J / max(J), strength max(J) (W m^-2 um^-1).
+
+Physics mapping (notes §1): a Diffuse BSDF lit by a Sun lamp of irradiance J renders J C mu0/pi,
+so C = pi BRDF(sun, view) = pi r / mu0 (reflectance factor) gives I = J r exactly for direct sun,
+with Cycles' shadows. The specular term is direct-sun too and is folded into C. Thermal and sky
+radiance go to an Emission closure of strength 1 (radiance = colour; tested). World must be black:
+sky light is the material's sky term (see docs/shaders.md for what is exact and what approximate).
+Output radiance unit: W m^-2 sr^-1 um^-1 when J is in W m^-2 um^-1.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+import bpy
+
+from ..core import shadertables
+from ..core.shaderparams import (H_FUNCTIONS, METHODS, TERMS, Bands3, BuildReport, PrunedTerm,  # noqa: F401
+                                 ShaderSettings, flags_and_pruning, input_values, program_for,
+                                 sun_lamp_color_strength, terms_of)
+from ..errors import SSMCInputError
+from . import compat, nodebuild
+
+HTABLE_IMAGE = "SSMC H-exact ratio table"
+SMITH_IMAGE = "SSMC Smith masking table"
+NODE_GROUP, NODE_DIFFUSE, NODE_EMISSION, NODE_ADD, NODE_OUT, NODE_OSL, NODE_AO = (
+    "SSMC Hapke", "SSMC Diffuse", "SSMC Emission", "SSMC Add", "SSMC Output", "SSMC OSL", "SSMC AO")
+
+
+def _ensure_table_image(name, table2d, what):
+    """A float image holding table2d[x, y] (x along the width), values in R = G = B. Idempotent:
+    the same name is reused (resized only when the size differs) and its pixels rewritten."""
+    nx, ny = table2d.shape
+    img = bpy.data.images.get(name)
+    if img is not None and (tuple(img.size) != (nx, ny) or not img.is_float):
+        bpy.data.images.remove(img)
+        img = None
+    if img is None:
+        img = bpy.data.images.new(name, nx, ny, alpha=False, float_buffer=True)
+    img.colorspace_settings.name = "Non-Color"
+    px = np.ones((ny, nx, 4), dtype=np.float32)        # rows = y index, columns = x index
+    px[..., 0] = px[..., 1] = px[..., 2] = np.asarray(table2d, dtype=np.float64).T
+    img.pixels.foreach_set(px.ravel())
+    img.update()
+    img["ssmc_table"] = what
+    return img
+
+
+def ensure_htable_image():
+    """Ratio table H_exact/H_2002: x = sqrt(mu) axis, y = gamma axis (core.shadertables)."""
+    return _ensure_table_image(HTABLE_IMAGE, shadertables.h_ratio_table(),
+                               "H_exact/H_2002 on (sqrt(mu), gamma) grid nodes k/(N-1); core.hfunc exact")
+
+
+def ensure_smith_image():
+    """Smith masking integral F(b) on u = b/(1+b) (core.hapke), a N x 1 image."""
+    return _ensure_table_image(SMITH_IMAGE, shadertables.smith_f_table()[:, None],
+                               "Smith F(b) on u = b/(1+b) grid nodes k/(N-1); core.hapke._smith_F")
+
+
+# ---- public API -----------------------------------------------------------------------------
+def material_name(code) -> str:
+    return f"SSMC_{int(code)}"
+
+
+def ensure_ssmc_material(code, entry=None):
+    """Get or create the material `SSMC_<code>` (never a `.001` copy); tag it with the code."""
+    try:
+        code = int(code)
+    except (TypeError, ValueError):
+        raise SSMCInputError(f"SSMC code {code!r} is not an integer", entry=code, field="code") from None
+    if code < 0:
+        raise SSMCInputError(f"SSMC code {code} must be >= 0 (it is the material pass index)", entry=code,
+                             field="code")
+    name = material_name(code)
+    mat = bpy.data.materials.get(name)
+    if mat is None:
+        mat = bpy.data.materials.new(name)
+    compat.set_material_use_nodes(mat)
+    mat["ssmc_code"] = code
+    mat.pass_index = code
+    if entry is not None:
+        for key, attr in (("ssmc_name", "name"), ("ssmc_source", "source"), ("ssmc_file", "file")):
+            v = getattr(entry, attr, None)
+            if v is not None:
+                mat[key] = str(v)
+    return mat
+
+
+def _group_name(material, settings) -> str:
+    return f"{material.name} Hapke-Shepard"
+
+
+def build_material(material, params, bands3, to_sun_world, settings=None) -> BuildReport:
+    """Fill `material`'s node tree with the Hapke-Shepard shader (see module doc). Idempotent."""
+    settings = ShaderSettings.from_any(settings)
+    bands3 = Bands3.from_any(bands3)
+    if hasattr(params, "params") and not hasattr(params, "w"):
+        raise SSMCInputError("build_material needs HapkeParams for 3 bands (call entry.params(bands))",
+                             entry=getattr(params, "code", None), field="params")
+    vals = input_values(params, bands3, to_sun_world, settings)   # validates before touching bpy data
+    flags, pruned = flags_and_pruning(params, bands3, vals["sun"], settings, vals)
+    program = program_for(flags)
+    report = BuildReport(material.name, settings.method, settings.h_function, flags=flags, pruned=pruned,
+                         terms=terms_of(flags))
+    img = {"htable": ensure_htable_image() if program.uses("htable") else None,
+           "smithf": ensure_smith_image() if program.uses("smithf") else None}
+    tree = compat.set_material_use_nodes(material)
+    if settings.method == "svm":
+        group = nodebuild.build_svm_group(_group_name(material, settings), program, img)
+        report.group = group.name
+        report.node_count = len(group.nodes)
+        src = nodebuild.ensure_node(tree, NODE_GROUP, "ShaderNodeGroup", location=(-400, 0))
+        src.node_tree = group
+        keep = [NODE_GROUP]
+        if tree.nodes.get(NODE_OSL) is not None:
+            tree.nodes.remove(tree.nodes[NODE_OSL])
+    else:
+        from . import osl
+        src, extra = osl.build_osl_node(tree, material, program, img, NODE_OSL, NODE_AO)
+        report.group = src.script.name if src.script else None
+        report.node_count = 1 + len(extra)
+        keep = [NODE_OSL] + extra
+        if tree.nodes.get(NODE_GROUP) is not None:
+            tree.nodes.remove(tree.nodes[NODE_GROUP])
+    _wire_closures(tree, src, program, settings, keep)
+    _set_inputs(src, program, vals)
+    material["ssmc_flags"] = repr(sorted((k, v) for k, v in flags.items()))
+    material["ssmc_settings"] = repr(sorted(dataclasses.asdict(settings).items()))
+    material["ssmc_method"] = settings.method
+    material["ssmc_h_function"] = settings.h_function
+    material["ssmc_pruned_terms"] = ",".join(p.term for p in pruned if p.by_tolerance)
+    material["ssmc_pruned"] = "; ".join(f"{p.term}<={p.bound_rel:.3g}J/pi" for p in pruned)
+    return report
+
+
+def _wire_closures(tree, src, program, settings, keep):
+    """Group/script -> Diffuse BSDF (colour = reff) + Emission (colour = emit, strength 1)."""
+    outs = {o.name: o for o in program.outputs}
+    reff_out, emit_out = {"total": ("reff", "emit"), "diffuse": ("reff_diffuse", None),
+                          "specular": ("reff_specular", None), "thermal": (None, "thermal"),
+                          "sky": (None, "sky")}[settings.term]
+    need_emit = emit_out is not None and (program.flags.get("THERMAL") or program.flags.get("SKY"))
+    need_diff = reff_out is not None
+    target = "CYCLES"
+    names = list(keep)
+    for l in list(tree.links):
+        tree.links.remove(l)
+    out = nodebuild.ensure_node(tree, NODE_OUT, "ShaderNodeOutputMaterial", location=(400, 0))
+    out.target = "ALL"
+    out.is_active_output = True
+    names.append(NODE_OUT)
+    shaders = []
+    if need_diff:
+        d = nodebuild.ensure_node(tree, NODE_DIFFUSE, "ShaderNodeBsdfDiffuse", location=(0, 100))
+        d.inputs["Roughness"].default_value = 0.0      # Lambert (Oren-Nayar off)
+        tree.links.new(src.outputs[reff_out], d.inputs["Color"])
+        names.append(NODE_DIFFUSE)
+        shaders.append(d.outputs[0])
+    if need_emit:
+        e = nodebuild.ensure_node(tree, NODE_EMISSION, "ShaderNodeEmission", location=(0, -100))
+        e.inputs["Strength"].default_value = 1.0
+        tree.links.new(src.outputs[emit_out], e.inputs["Color"])
+        names.append(NODE_EMISSION)
+        shaders.append(e.outputs[0])
+    if len(shaders) == 2:
+        add = nodebuild.ensure_node(tree, NODE_ADD, "ShaderNodeAddShader", location=(200, 0))
+        tree.links.new(shaders[0], add.inputs[0])
+        tree.links.new(shaders[1], add.inputs[1])
+        names.append(NODE_ADD)
+        tree.links.new(add.outputs[0], out.inputs["Surface"])
+    elif shaders:
+        tree.links.new(shaders[0], out.inputs["Surface"])
+    nodebuild.remove_nodes_except(tree, names)
+    if program.uses("ao") and tree.nodes.get(NODE_AO) is not None:
+        from . import osl
+        osl.link_ao(tree, src, NODE_AO)
+
+
+def _source_node(material):
+    tree = material.node_tree
+    node = tree.nodes.get(NODE_GROUP) or tree.nodes.get(NODE_OSL)
+    if node is None:
+        raise SSMCInputError("material has no SSMC shader; call build_material first", entry=material.name,
+                             field="node_tree")
+    return node
+
+
+def _set_inputs(node, program, vals):
+    by_name = {s.name: s for s in node.inputs}
+    for decl in program.inputs:
+        if decl.name in vals and decl.name in by_name:
+            v = vals[decl.name]
+            nodebuild.set_socket_value(by_name[decl.name], v if np.ndim(v) == 0 else tuple(np.asarray(v, float)))
+
+
+def update_bands(material, params, bands3, to_sun_world=None) -> None:
+    """Set the next 3 bands' values on the material's shader node (no tree rebuild).
+
+    Raises SSMCInputError when these bands need a term the material was built without (e.g. a
+    thermal band after reflective ones): call build_material again for such a pass."""
+    bands3 = Bands3.from_any(bands3)
+    node = _source_node(material)
+    flags = dict(_parse_flags(material.get("ssmc_flags", "")))
+    settings = ShaderSettings.from_any(dict(_parse_flags(material.get("ssmc_settings", ""))))
+    vals = input_values(params, bands3, to_sun_world, settings)
+    exact_flags, _ = flags_and_pruning(params, bands3, vals.get("sun"),
+                                       dataclasses.replace(settings, prune_tol=0.0), vals)
+    tol_pruned = set(material.get("ssmc_pruned_terms", "").split(",")) - {""}
+    names = {"THERMAL": "thermal", "SKY": "sky", "SPECULAR": "specular", "OPPOSITION": "opposition",
+             "ROUGH": "roughness"}
+    recheck = []
+    for key, term in names.items():
+        if exact_flags.get(key) and not flags.get(key):
+            if term not in tol_pruned:
+                raise SSMCInputError(f"these bands need the {term} term, which the material was built "
+                                     "without; call build_material again", entry=material.name, field=term)
+            recheck.append(key)
+    if recheck:
+        # a term left out for these bands' predecessors must still be under the tolerance now
+        from ..core.shaderparams import term_bounds
+        j = np.asarray(bands3.j, float)
+        scale = np.where(j > 0, j / np.pi, 1.0)
+        on = {k: True for k in recheck}
+        for term, bound, _how in term_bounds(params, bands3, vals, on, settings):
+            if float(np.max(np.asarray(bound) / scale)) > settings.prune_tol:
+                raise SSMCInputError(f"the {term} term, left out at build time, exceeds the prune tolerance "
+                                     "for these bands; call build_material again", entry=material.name,
+                                     field=term)
+    _set_inputs(node, program_for(flags), vals)
+
+
+def _parse_flags(text: str):
+    """Parse the repr(sorted(flags.items())) stored on the material (literals only, never eval)."""
+    import ast
+    return ast.literal_eval(text) if text else []

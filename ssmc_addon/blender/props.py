@@ -1,0 +1,71 @@
+"""Scene settings of the SSMC extension: ``scene.ssmc`` (a PropertyGroup), read by every feature.
+
+Fields (units in the tooltips):
+- ``shader_method``: "svm" (Cycles nodes; CPU and GPU) or "osl" (OSL script; CPU only).
+- ``h_function``: "exact" (baked table, default), "hapke2002", "hapke1981" (paper).
+- ``prune_tolerance``: terms whose largest radiance in the scene is at most this fraction of
+  J/pi (a white Lambertian surface facing the sun) in every band are left out (0 = keep all).
+- ``sky_term`` / ``ao_samples``: uniform-sky term E_sky q(mu) x AO (approximate, docs/shaders.md).
+- ``library_paths``: extra SSMC library files or folders, separated by ";" (the bundled library
+  is always searched first); ``library_path_list(scene)`` splits them.
+``shader_settings(scene)`` turns them into ``materials.ShaderSettings``.
+"""
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+
+class SSMCSceneSettings(bpy.types.PropertyGroup):
+    shader_method: EnumProperty(
+        name="Shader",
+        description="How the Hapke-Shepard model is evaluated in Cycles",
+        items=[("svm", "Nodes (SVM)", "Cycles shader nodes: CPU and GPU"),
+               ("osl", "OSL", "Open Shading Language script: CPU only, compiled once per material")],
+        default="svm")
+    h_function: EnumProperty(
+        name="H-function",
+        description="Chandrasekhar H-function used for multiple scattering",
+        items=[("exact", "Exact (table)", "Chandrasekhar's integral, baked table (error < 2e-5)"),
+               ("hapke2002", "Hapke 2002", "Hapke (2002) approximation, max error 1%"),
+               ("hapke1981", "Hapke 1981 (paper)", "The paper's (1+2x)/(1+2 gamma x), max error 4%")],
+        default="exact")
+    prune_tolerance: FloatProperty(
+        name="Prune tolerance",
+        description=("Leave out a term when its largest radiance in this scene is below this fraction "
+                     "of J/pi (radiance of a white Lambertian surface facing the sun); 0 keeps every term"),
+        default=1e-3, min=0.0, soft_max=0.05, precision=4)
+    sky_term: BoolProperty(
+        name="Sky light",
+        description="Add the uniform-sky term E_sky q(mu) x ambient occlusion (an approximation)",
+        default=False)
+    ao_samples: IntProperty(
+        name="AO samples", description="Ambient-occlusion samples for the sky term",
+        default=16, min=1, max=1024)
+    library_paths: StringProperty(
+        name="Library paths",
+        description="Extra SSMC library files or folders, separated by ';' (searched after the bundled one)",
+        default="")
+
+
+def library_path_list(scene) -> list[str]:
+    """The scene's extra library paths (absolute, Blender-relative '//' resolved)."""
+    raw = getattr(getattr(scene, "ssmc", None), "library_paths", "") or ""
+    return [bpy.path.abspath(p.strip()) for p in raw.split(";") if p.strip()]
+
+
+def shader_settings(scene):
+    from .materials import ShaderSettings
+    return ShaderSettings.from_any(scene.ssmc)
+
+
+CLASSES = (SSMCSceneSettings,)
+
+
+def register_extra():
+    bpy.types.Scene.ssmc = PointerProperty(type=SSMCSceneSettings, name="SSMC")
+
+
+def unregister_extra():
+    if hasattr(bpy.types.Scene, "ssmc"):
+        del bpy.types.Scene.ssmc

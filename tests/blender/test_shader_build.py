@@ -1,0 +1,111 @@
+"""Building SSMC materials: idempotent (identical tree, no .001 copies), named and tagged per the
+contract, bad input rejected before anything is made, cheap band updates."""
+import bpy
+import numpy as np
+import pytest
+
+from ssmc_addon.blender import materials, nodebuild
+from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.errors import SSMCInputError
+
+P_FULL = dict(w=[0.7, 0.4, 0.1], h=0.2, xi=0.1, theta_bar=15, n=[1.33, 1.5, 2.0], s=5, temperature=300)
+BANDS = {"j": (1.0, 2.0, 0.5), "wavelength_um": (10.0, 11.0, 12.0)}
+
+
+def params(**kw):
+    d = dict(P_FULL)
+    d.update(kw)
+    return HapkeParams.from_dict(d, nbands=3)
+
+
+def _all_names():
+    return [x.name for coll in (bpy.data.materials, bpy.data.node_groups, bpy.data.images, bpy.data.texts)
+            for x in coll]
+
+
+@pytest.mark.parametrize("method", ["svm", "osl"])
+@pytest.mark.parametrize("h_function", ["hapke1981", "exact"])
+def test_build_twice_gives_identical_tree_and_no_copies(method, h_function):
+    mat = materials.ensure_ssmc_material(12)
+    s = {"method": method, "h_function": h_function}
+    materials.build_material(mat, params(), BANDS, (0.3, 0.1, 0.9), s)
+    sig1 = nodebuild.tree_signature(mat.node_tree)
+    groups1 = [nodebuild.tree_signature(g) for g in bpy.data.node_groups]
+    names1 = sorted(_all_names())
+    materials.build_material(mat, params(), BANDS, (0.3, 0.1, 0.9), s)
+    assert nodebuild.tree_signature(mat.node_tree) == sig1
+    assert [nodebuild.tree_signature(g) for g in bpy.data.node_groups] == groups1
+    assert sorted(_all_names()) == names1
+    assert not any(".00" in n for n in _all_names())
+
+
+def test_switching_method_and_terms_rebuilds_in_place():
+    mat = materials.ensure_ssmc_material(5)
+    for method, hf in (("svm", "exact"), ("osl", "hapke2002"), ("svm", "hapke1981"), ("svm", "exact")):
+        materials.build_material(mat, params(), BANDS, (0, 0, 1), {"method": method, "h_function": hf})
+    names = _all_names()
+    assert not any(".00" in n for n in names)
+    assert len(bpy.data.node_groups) == 1 and mat.node_tree.nodes.get("SSMC Hapke") is not None
+    assert mat.node_tree.nodes.get("SSMC OSL") is None
+
+
+def test_material_contract_name_code_pass_index():
+    mat = materials.ensure_ssmc_material(42)
+    assert mat.name == "SSMC_42" and mat["ssmc_code"] == 42 and mat.pass_index == 42
+    assert materials.ensure_ssmc_material("42") is mat
+    with pytest.raises(SSMCInputError, match="code"):
+        materials.ensure_ssmc_material("granite")
+    with pytest.raises(SSMCInputError, match="code"):
+        materials.ensure_ssmc_material(-1)
+
+
+def test_one_group_per_material():
+    for code in (1, 2, 3):
+        materials.build_material(materials.ensure_ssmc_material(code), params(), BANDS, (0, 0, 1))
+    assert sorted(g.name for g in bpy.data.node_groups) == [f"SSMC_{c} Hapke-Shepard" for c in (1, 2, 3)]
+
+
+@pytest.mark.parametrize("bad, field", [
+    ({"settings": {"method": "cuda"}}, "shader_method"),
+    ({"settings": {"h_function": "exactish"}}, "h_function"),
+    ({"settings": {"prune_tol": -1.0}}, "prune_tolerance"),
+    ({"bands": {"j": (1.0, 2.0)}}, "j"),
+    ({"bands": {"wavelength_um": (1, 2, 3)}}, "j"),
+    ({"sun": (0.0, 0.0, 0.0)}, "to_sun_world"),
+    ({"params": "two bands"}, "w"),
+])
+def test_bad_input_is_rejected_before_anything_is_made(bad, field):
+    mat = materials.ensure_ssmc_material(9)
+    before = nodebuild.tree_signature(mat.node_tree)
+    p = params()
+    if bad.get("params") == "two bands":
+        p = HapkeParams.from_dict(dict(w=[0.5, 0.6], h=0.1))
+    with pytest.raises(SSMCInputError) as ei:
+        materials.build_material(mat, p, bad.get("bands", BANDS), bad.get("sun", (0, 0, 1)),
+                                 bad.get("settings"))
+    assert ei.value.field == field
+    assert nodebuild.tree_signature(mat.node_tree) == before
+    assert len(bpy.data.node_groups) == 0
+
+
+def test_update_bands_changes_only_values():
+    mat = materials.ensure_ssmc_material(8)
+    materials.build_material(mat, params(), BANDS, (0, 0, 1))
+    group = bpy.data.node_groups["SSMC_8 Hapke-Shepard"]
+    sig_group = nodebuild.tree_signature(group)
+    links = len(mat.node_tree.links)
+    p2 = params(w=[0.2, 0.3, 0.4])
+    materials.update_bands(mat, p2, dict(BANDS, wavelength_um=(8.0, 9.0, 10.0)))
+    node = mat.node_tree.nodes["SSMC Hapke"]
+    np.testing.assert_allclose(tuple(node.inputs["w"].default_value), (0.2, 0.3, 0.4), rtol=1e-6)
+    assert nodebuild.tree_signature(group) == sig_group and len(mat.node_tree.links) == links
+    # a material built without thermal emission cannot silently render a thermal band
+    mat2 = materials.ensure_ssmc_material(10)
+    materials.build_material(mat2, params(temperature=None), BANDS, (0, 0, 1))
+    with pytest.raises(SSMCInputError, match="thermal"):
+        materials.update_bands(mat2, params(), BANDS)
+
+
+def test_sun_lamp_colour_strength():
+    col, strength = materials.sun_lamp_color_strength({"j": (1.0, 2.0, 0.5)})
+    assert strength == 2.0 and col == (0.5, 1.0, 0.25)
