@@ -16,6 +16,7 @@ MODULES: list[str] = [
     "ops_about",
     "ops_terrain",
     "ops_render",
+    "ops_fit",
 ]
 
 # What is registered now, in registration order: ("class", cls) or ("extra", module).
