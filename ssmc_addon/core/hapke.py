@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import SSMCInputError
 from .geometry import Geometry, _from_cos_and_vectors
-from .hfunc import H, H_METHODS
+from .hfunc import H, H_bands, H_METHODS
 from .params import HapkeParams
 
 __all__ = [
@@ -111,9 +111,7 @@ def opposition(g, b0, h):
 
 def _h_bands(x, w, method):
     """H(x, w_b) for every band: x (...,), w (nb,) -> (..., nb)."""
-    if method == "exact":
-        return np.stack([H(x, float(wb), "exact") for wb in np.ravel(w)], axis=-1)
-    return H(np.asarray(x)[..., None], w, method)
+    return H_bands(x, w, method)
 
 
 def _check_h(h_function):
@@ -310,9 +308,13 @@ def _smith_F_table():
 
 
 def _smith_F(b):
+    """F(b) by linear interpolation on the uniform u = b/(1+b) grid (error < 1e-7)."""
     uu, FF = _smith_F_table()
     b = np.asarray(b, dtype=np.float64)
-    return np.interp(b / (1.0 + b), uu, FF)
+    pos = (b / (1.0 + b)) * (uu.size - 1)
+    k = np.minimum(pos.astype(np.intp), uu.size - 2)
+    t = pos - k
+    return FF[k] + t * (FF[k + 1] - FF[k])
 
 
 def smith_lambda(mu, s):
@@ -346,12 +348,15 @@ def specular_brdf(params: HapkeParams, geom: Geometry):
     mu0 = np.asarray(geom.mu0, dtype=np.float64)
     mu = np.asarray(geom.mu, dtype=np.float64)
     cj = np.cos(0.5 * np.asarray(geom.g, dtype=np.float64))     # notes §4: facet incidence j = g/2
-    R = fresnel(cj[..., None], params.n)
+    if np.all(params.n == params.n[0]):
+        R = fresnel(cj, params.n[0])[..., None]                    # same n in every band: once
+    else:
+        R = fresnel(cj[..., None], params.n)
     P = slope_probability(facet_tilt_cos(geom), s, params.specular_norm)
     if params.specular_masking == "paper":
         # Paper Eq. 2 second term / (J mu0), 1/mu bounded by the documented floor.
         q = 4.0 * np.maximum(mu, SPECULAR_MU_FLOOR) * np.maximum(mu0, SPECULAR_MU_FLOOR)
-        return R * (P / q)[..., None]
+        return np.broadcast_to(R * (P / q)[..., None], shape).copy()
     if s == 0.0:
         return np.zeros(shape)
     si, se = geom.sin_i, geom.sin_e
@@ -360,7 +365,7 @@ def specular_brdf(params: HapkeParams, geom: Geometry):
     Q = mu * mu0 + (mu * Fi * si + mu0 * Fe * se) / s
     inv = np.where(Q > 0.0, 1.0 / np.where(Q > 0.0, 4.0 * Q, 1.0), 0.0)
     # Paper Eq. 2 second term x Smith G2, divided by mu0: f = R P G2 / (4 mu mu0) = R P / (4 Q).
-    return R * (P * inv)[..., None]
+    return np.broadcast_to(R * (P * inv)[..., None], shape).copy()
 
 
 def specular_r(params: HapkeParams, geom: Geometry):

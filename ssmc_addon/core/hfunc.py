@@ -25,7 +25,7 @@ import functools
 
 import numpy as np
 
-__all__ = ["H", "H_METHODS", "H_exact_quadrature", "EXACT_MAX_ABS_ERROR", "gamma_of_w"]
+__all__ = ["H", "H_bands", "H_METHODS", "H_exact_quadrature", "EXACT_MAX_ABS_ERROR", "gamma_of_w"]
 
 H_METHODS = ("hapke1981", "hapke2002", "exact")
 
@@ -188,6 +188,27 @@ def _hexact(x, w):
                  + wv[2] * tab[row, iv + 2] + wv[3] * tab[row, iv + 3])
         out = out + wg[a] * inner
     return np.where(x <= 0.0, 1.0, out)  # H(0) = 1 exactly (Lagrange weights sum to 1 only to rounding)
+
+
+def H_bands(x, w, method: str = "exact"):
+    """H for every band: x (...,) direction cosines, w (nb,) albedos -> (..., nb).
+
+    Faster than `H(x[..., None], w)` for the exact method: the interpolation weights in x are
+    computed once and applied to one cached column per band.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    w = np.atleast_1d(np.asarray(w, dtype=np.float64))
+    if method != "exact":
+        return H(x[..., None], w, method)
+    v = np.sqrt(np.sqrt(np.clip(x, 0.0, 1.0)))
+    iv, (w0, w1, w2, w3) = _lagrange4(v, _NV)
+    out = np.empty(x.shape + (w.shape[0],))
+    zero = x <= 0.0
+    for b, wb in enumerate(w):
+        col = _exact_column(float(gamma_of_w(wb)))
+        hb = w0 * col[iv] + w1 * col[iv + 1] + w2 * col[iv + 2] + w3 * col[iv + 3]
+        out[..., b] = np.where(zero, 1.0, hb)
+    return out
 
 
 def H(x, w, method: str = "exact"):

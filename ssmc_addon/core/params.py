@@ -260,7 +260,7 @@ def _band_array(v, name: str, nb: int | None) -> np.ndarray:
 
 def _check(a: np.ndarray, name: str, lo=None, hi=None, lo_open=False, hi_open=False):
     name = _pub(name)
-    for k, v in enumerate(np.asarray(a).ravel()):
+    for k, v in enumerate(np.asarray(a, dtype=np.float64).ravel().tolist()):
         where = f"{name}[{k}]" if np.size(a) > 1 else name
         if not math.isfinite(v):
             raise SSMCInputError(f"{where} = {v!r} is not a finite number", field=name)

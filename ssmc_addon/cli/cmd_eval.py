@@ -1,0 +1,213 @@
+"""`python -m ssmc_addon eval`: a material's Hapke-Shepard terms at geometries, as JSON on stdout.
+
+    python -m ssmc_addon eval --params '{"w": [0.6, 0.3], "h": 0.06, "xi": -0.3, "s": 5}' \
+        --geometry 30,0,0 --geometry 60,45,180 --quantity reff
+    python -m ssmc_addon eval --code 12 --wavelength 0.55,0.86 --geometry-file geoms.csv
+
+Material: ``--params JSON`` (the HapkeParams.from_dict form; ``@FILE`` reads it from a file) or
+``--code N`` (a library entry; with ``--wavelength`` its w/b0 are resampled to Gaussian bands of
+``--fwhm`` at those centres, otherwise its own samples are the bands). Geometries in degrees:
+repeated ``--geometry I,E,PSI`` and/or ``--geometry-file CSV`` (header with columns i, e, psi).
+Output: for each geometry i, e, psi, g (deg) and every term plus the total per band, with the
+quantity's unit. Exit 2 on bad input, naming the argument / file, row and column.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+
+def add_arguments(parser):
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--params", metavar="JSON",
+                     help="parameters as JSON (w scalar or per band, b0, h, xi | b+c, theta_bar (deg), n, s, "
+                          "specular_norm, specular_masking, temperature (K)); @FILE reads a JSON file")
+    src.add_argument("--code", type=int, metavar="N", help="SSMC library entry code")
+    parser.add_argument("--geometry", action="append", default=[], metavar="I,E,PSI",
+                        help="incidence, emission, relative azimuth in degrees (psi 0 = backscatter); repeatable")
+    parser.add_argument("--geometry-file", metavar="CSV", help="CSV with header columns i, e, psi (degrees)")
+    parser.add_argument("--h-function", default="exact", choices=("hapke1981", "hapke2002", "exact"),
+                        help="H-function (default exact Chandrasekhar)")
+    parser.add_argument("--quantity", default="r", choices=("r", "brdf", "reff", "radiance"),
+                        help="r (sr^-1), brdf (sr^-1), reff (reflectance factor) or radiance "
+                             "(W m^-2 sr^-1 um^-1, needs --irradiance)")
+    parser.add_argument("--irradiance", metavar="J[,J...]",
+                        help="collimated irradiance per band (W m^-2 um^-1; one value = every band)")
+    parser.add_argument("--temperature", type=float, metavar="K",
+                        help="surface temperature for thermal emission (radiance only; default: the material's)")
+    parser.add_argument("--wavelength", metavar="UM[,UM...]",
+                        help="band centre wavelengths (um): thermal emission, and --code band resampling")
+    parser.add_argument("--fwhm", type=float, default=0.01, metavar="UM",
+                        help="band width (FWHM, um) for --code with --wavelength (default 0.01)")
+    parser.add_argument("--indent", type=int, default=2, help="JSON indentation (0 = one line)")
+
+
+def _floats(text: str, field: str, count: int | None = None) -> list[float]:
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip() != ""]
+    except ValueError:
+        raise SSMCInputError(f"expected comma-separated numbers, got {text!r}", field=field) from None
+    if not vals or any(not math.isfinite(v) for v in vals):
+        raise SSMCInputError(f"expected finite numbers, got {text!r}", field=field)
+    if count is not None and len(vals) != count:
+        raise SSMCInputError(f"expected {count} numbers, got {len(vals)} in {text!r}", field=field)
+    return vals
+
+
+def _check_angles(i, e, psi, *, file=None, entry=None, field="--geometry"):
+    for name, v, lo, hi in (("i", i, 0.0, 90.0), ("e", e, 0.0, 90.0)):
+        if not (lo <= v <= hi):
+            raise SSMCInputError(f"{name} = {v} deg is outside [0, 90]", file=file, entry=entry,
+                                 field=name if file else field)
+    if not math.isfinite(psi):
+        raise SSMCInputError(f"psi = {psi} is not finite", file=file, entry=entry, field="psi" if file else field)
+
+
+def _read_geometry_file(path: str):
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except OSError as exc:
+        raise SSMCInputError(f"cannot read geometry file: {exc.strerror}", file=path) from None
+    rows = list(csv.reader(line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")))
+    if not rows:
+        raise SSMCInputError("geometry file is empty (expected a header with columns i, e, psi)", file=path)
+    header = [h.strip().lower() for h in rows[0]]
+    cols = {}
+    for name in ("i", "e", "psi"):
+        if name not in header:
+            raise SSMCInputError(f"missing column {name!r} in header {rows[0]!r}", file=path, entry="header",
+                                 field=name)
+        cols[name] = header.index(name)
+    out = []
+    for k, row in enumerate(rows[1:], start=2):
+        vals = {}
+        for name, c in cols.items():
+            try:
+                vals[name] = float(row[c])
+            except (IndexError, ValueError):
+                raise SSMCInputError(f"expected a number, got {row[c] if c < len(row) else '(missing)'!r}",
+                                     file=path, entry=f"row {k}", field=name) from None
+        _check_angles(vals["i"], vals["e"], vals["psi"], file=path, entry=f"row {k}")
+        out.append((vals["i"], vals["e"], vals["psi"]))
+    if not out:
+        raise SSMCInputError("geometry file has a header but no rows", file=path)
+    return out
+
+
+def _material(args):
+    from ..core.params import HapkeParams
+    if args.params is not None:
+        text = args.params
+        src = {"params": "--params"}
+        fname = None
+        if text.startswith("@"):
+            fname = text[1:]
+            try:
+                text = Path(fname).read_text(encoding="utf-8")
+            except OSError as exc:
+                raise SSMCInputError(f"cannot read parameter file: {exc.strerror}", file=fname) from None
+            src = {"params_file": fname}
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise SSMCInputError(f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}",
+                                 file=fname, field=None if fname else "--params") from None
+        return HapkeParams.from_dict(d, file=fname), src
+    try:
+        from ..core import library
+    except ModuleNotFoundError:
+        raise SSMCInputError("--code needs the SSMC library (ssmc_addon.core.library), which is not "
+                             "available in this build; use --params", field="--code") from None
+    lib = library.load_library()
+    entry = lib.get(args.code)
+    bands = None
+    if args.wavelength is not None:
+        from ..core.spectral import BandSet
+        wl = _floats(args.wavelength, "--wavelength")
+        if not (args.fwhm > 0 and math.isfinite(args.fwhm)):
+            raise SSMCInputError(f"--fwhm must be > 0 um, got {args.fwhm}", field="--fwhm")
+        bands = BandSet.gaussian(wl, args.fwhm)
+    p = entry.params(bands)
+    src = {"code": args.code, "file": str(getattr(entry, "source_file", "")),
+           "name": getattr(entry, "name", None)}
+    if bands is not None:
+        src["bands"] = {"center_um": list(map(float, bands.centers_um)), "fwhm_um": args.fwhm}
+    return p, src
+
+
+def run(args) -> int:
+    from ..core import hapke
+    from ..core.geometry import geometry_from_angles
+
+    params, source = _material(args)
+    nb = params.nbands
+    geoms = []
+    for text in args.geometry:
+        i, e, psi = _floats(text, "--geometry", 3)
+        _check_angles(i, e, psi)
+        geoms.append((i, e, psi))
+    if args.geometry_file:
+        geoms.extend(_read_geometry_file(args.geometry_file))
+    if not geoms:
+        raise SSMCInputError("no geometry given: use --geometry I,E,PSI or --geometry-file CSV", field="--geometry")
+    irr = None
+    if args.irradiance is not None:
+        irr = np.array(_floats(args.irradiance, "--irradiance"))
+        if irr.size not in (1, nb):
+            raise SSMCInputError(f"{irr.size} irradiance values for {nb} bands", field="--irradiance")
+        if np.any(irr < 0):
+            raise SSMCInputError("irradiance must be >= 0 (W m^-2 um^-1)", field="--irradiance")
+    if args.quantity == "radiance" and irr is None:
+        raise SSMCInputError("--quantity radiance needs --irradiance J (per band, W m^-2 um^-1)", field="--irradiance")
+    if args.quantity != "radiance" and irr is not None:
+        raise SSMCInputError("--irradiance only applies to --quantity radiance", field="--irradiance")
+    wl = None
+    temp = args.temperature
+    if temp is not None and not (math.isfinite(temp) and temp > 0):
+        raise SSMCInputError(f"--temperature must be > 0 K, got {temp}", field="--temperature")
+    if temp is not None and args.quantity != "radiance":
+        raise SSMCInputError("thermal emission is a radiance: --temperature needs --quantity radiance",
+                             field="--temperature")
+    thermal_t = temp if temp is not None else params.temperature_k
+    if args.quantity == "radiance" and thermal_t is not None:
+        if args.wavelength is None:
+            raise SSMCInputError("thermal emission needs --wavelength (one band centre per band, um)",
+                                 field="--wavelength")
+        wl = np.array(_floats(args.wavelength, "--wavelength"))
+        if wl.size != nb:
+            raise SSMCInputError(f"{wl.size} wavelengths for {nb} bands", field="--wavelength")
+        if np.any(wl <= 0):
+            raise SSMCInputError("wavelengths must be > 0 um", field="--wavelength")
+
+    a = np.array(geoms, dtype=np.float64)
+    g = geometry_from_angles(a[:, 0], a[:, 1], a[:, 2])
+    terms = hapke.evaluate(params, g, h_function=args.h_function, quantity=args.quantity,
+                           irradiance=irr, temperature_k=temp, wavelength_um=wl)
+    out = {
+        "quantity": terms.quantity, "unit": terms.unit, "h_function": terms.h_function,
+        "terms_included": list(terms.included), "nbands": nb, "material": source,
+        "params": params.to_dict(),
+        "geometries": [],
+    }
+    if irr is not None:
+        out["irradiance_W_m2_um"] = np.broadcast_to(irr, (nb,)).tolist()
+    if "thermal" in terms.included:
+        out["temperature_k"] = float(thermal_t)
+        out["wavelength_um"] = wl.tolist()
+    for k, (i, e, psi) in enumerate(geoms):
+        out["geometries"].append({
+            "i_deg": i, "e_deg": e, "psi_deg": psi, "g_deg": math.degrees(float(g.g[k])),
+            "diffuse": terms.diffuse[k].tolist(), "specular": terms.specular[k].tolist(),
+            "thermal": terms.thermal[k].tolist(), "total": terms.total[k].tolist(),
+        })
+    json.dump(out, sys.stdout, indent=args.indent or None)
+    sys.stdout.write("\n")
+    return 0
