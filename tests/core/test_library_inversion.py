@@ -14,14 +14,16 @@ from ssmc_addon.errors import SSMCInputError
 
 @pytest.mark.parametrize("mu0", [0.02, 0.2, 0.5, MU0_LAB_DEFAULT, 1.0, "hemispherical"])
 def test_round_trip_w_to_rh_to_w_1e9(mu0):
-    """w -> r_h -> w to 1e-9 over w in [0, 0.999] (issue #4). r_h is strictly increasing in w, and
-    bisection to 1e-13 leaves only the rounding of r_h (~1e-16) amplified by dw/dr_h (<= ~4), so the
-    error bound is ~1e-13; 1e-9 is the stated requirement."""
+    """w -> r_h -> w to 1e-9 over w in [0, 0.999] (issue #4). r_h is strictly decreasing in gamma;
+    54 halvings fix gamma to 6e-17, so w = 1 - gamma^2 is exact to ~1e-16 plus the rounding of
+    r_h (~1e-16) amplified by dw/dr_h (<= ~4): ~1e-15 (measured <= 3.5e-15). 1e-9 is the
+    requirement; 1e-12 is asserted as well to catch a regression in conditioning."""
     w = np.linspace(0.0, 0.999, 4001)
     r = r_h(w, mu0)
     assert np.all(np.diff(r) > 0)
     back = invert_w(r, mu0)
     assert np.max(np.abs(back - w)) < 1e-9
+    assert np.max(np.abs(back - w)) < 1e-12
 
 
 def test_reference_values_from_the_notes_table():
