@@ -188,8 +188,12 @@ def _rough_core(theta_bar, cs, ss, cl, sl, psi):
     eta_l = chi * (cl + sl * tan_tb * e2l / (2.0 - e1l))
     sin2 = 0.5 * (1.0 - np.cos(psi))                             # sin^2(psi/2)
     d = 2.0 - e1l - (psi / math.pi) * e1s                        # notes §3: D (case x_s <= x_l)
-    m_s = chi * (cs + ss * tan_tb * (np.cos(psi) * e2l + sin2 * e2s) / d)
-    m_l = chi * (cl + sl * tan_tb * (e2l - sin2 * e2s) / d)
+    # D = 0 only at i = e = 90 deg, psi = 180 deg, where both numerators vanish too: the limit
+    # along i = e is 0, used there.
+    dpos = d > 0.0
+    inv_d = np.where(dpos, 1.0 / np.where(dpos, d, 1.0), 0.0)
+    m_s = chi * (cs + ss * tan_tb * (np.cos(psi) * e2l + sin2 * e2s) * inv_d)
+    m_l = chi * (cl + sl * tan_tb * (e2l - sin2 * e2s) * inv_d)
     psi_c = np.minimum(psi, math.pi * (1.0 - 1e-12))
     f = np.where(psi >= math.pi, 0.0, np.exp(-2.0 * np.tan(0.5 * psi_c)))  # f(psi); f(180) = 0
     den = 1.0 - f + f * chi * cs / eta_s
