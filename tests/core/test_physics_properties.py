@@ -1,0 +1,176 @@
+"""Property tests (hypothesis) over the whole domain, and each row of the notes' §5 stability table."""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from ssmc_addon.core import hapke
+from ssmc_addon.core.geometry import geometry_from_angles, phase_angle, angles_to_vectors
+from ssmc_addon.core.hfunc import H, H_METHODS
+from ssmc_addon.core.params import HapkeParams
+
+pytestmark = pytest.mark.core
+SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+unit = st.floats(0.0, 1.0)
+angle = st.floats(0.0, 90.0)
+azimuth = st.floats(-360.0, 360.0)
+
+
+@st.composite
+def materials(draw):
+    nb = draw(st.integers(1, 3))
+    w = draw(st.lists(unit, min_size=nb, max_size=nb))
+    kw = dict(w=w, h=draw(st.one_of(st.just(0.0), st.floats(1e-12, 2.0))))
+    if draw(st.booleans()):
+        kw["b0"] = draw(st.floats(0.0, 5.0))
+    if draw(st.booleans()):
+        kw["xi"] = draw(st.floats(-0.999999, 0.999999))
+    else:
+        kw.update(phase="dhg", b=draw(st.floats(0.0, 0.999999)), c=draw(st.floats(-1.0, 1.0)))
+    kw["theta_bar_deg"] = draw(st.one_of(st.just(0.0), st.floats(1e-9, 60.0)))
+    if draw(st.booleans()):
+        kw["s"] = draw(st.one_of(st.just(0.0), st.floats(0.0, 1e4)))
+        kw["n"] = draw(st.floats(1.0, 5.0))
+        kw["specular_norm"] = draw(st.sampled_from(["paper", "normalised"]))
+        kw["specular_masking"] = draw(st.sampled_from(["smith", "paper"]))
+    return HapkeParams(**kw)
+
+
+def geoms(draw, n=8):
+    a = np.array([[draw(angle), draw(angle), draw(azimuth)] for _ in range(n)])
+    # also the edges exactly
+    a = np.vstack([a, [[0, 0, 0], [90, 90, 180], [90, 90, 0], [0, 90, 37], [90, 0, 180], [45, 45, 0], [89.9999, 89.9999, 180]]])
+    return a
+
+
+@settings(max_examples=150, **SETTINGS)
+@given(p=materials(), h_function=st.sampled_from(H_METHODS), data=st.data())
+def test_finite_nonnegative_and_reciprocal_everywhere(p, h_function, data):
+    a = geoms(data.draw)
+    g = geometry_from_angles(a[:, 0], a[:, 1], a[:, 2])
+    gs = geometry_from_angles(a[:, 1], a[:, 0], a[:, 2])
+    with np.errstate(divide="raise", over="raise", invalid="raise"):
+        for q in ("r", "brdf", "reff", "radiance"):
+            t = hapke.evaluate(p, g, h_function=h_function, quantity=q, irradiance=1000.0)
+            for arr in (t.diffuse, t.specular, t.thermal, t.total):
+                assert arr.shape == (len(a), p.nbands)
+                assert np.all(np.isfinite(arr)) and np.all(arr >= 0)
+        f = hapke.evaluate(p, g, h_function=h_function, quantity="brdf").total
+        fs = hapke.evaluate(p, gs, h_function=h_function, quantity="brdf").total
+    # BRDF reciprocity (i <-> e), smooth and rough, every term: to 1e-12 relative
+    np.testing.assert_allclose(f, fs, rtol=1e-12, atol=1e-300)
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(w=unit, mu0=st.floats(0.0, 1.0))
+def test_energy_identity_property(w, mu0):
+    # r_h(mu0) from numerical integration = 1 - gamma H(mu0): exact H, isotropic, no opposition/specular
+    p = HapkeParams(w=w, h=0.1, b0=0.0, xi=0.0)
+    rh = hapke.directional_hemispherical_r(p, mu0)
+    assert abs(rh[0] - (1 - math.sqrt(1 - w) * H(mu0, w))) < 1e-6
+
+
+@settings(max_examples=60, **SETTINGS)
+@given(p=materials(), i=st.floats(0, 80), e=st.floats(0, 80), psi=azimuth)
+def test_theta_bar_to_zero_tends_to_smooth(p, i, e, psi):
+    g = geometry_from_angles(i, e, psi)
+    smooth = hapke.diffuse_r(p.replace(theta_bar_deg=0.0), g)
+    rough = hapke.diffuse_r(p.replace(theta_bar_deg=1e-4), g)
+    assert np.all(np.abs(rough - smooth) <= 1e-4 * np.abs(smooth) + 1e-15)
+
+
+@settings(max_examples=80, **SETTINGS)
+@given(x=st.floats(0, 90), psi=st.floats(0, 180), tb=st.floats(0.01, 60))
+def test_roughness_branches_agree_at_i_equals_e(x, psi, tb):
+    g = geometry_from_angles(x, x, psi)
+    a = hapke.roughness_shadowing(g, math.radians(tb), order="i<=e")
+    b = hapke.roughness_shadowing(g, math.radians(tb), order="i>e")
+    np.testing.assert_allclose([a.mu0e, a.mue, a.S], [b.mu0e, b.mue, b.S], rtol=0, atol=1e-8)
+
+
+@settings(max_examples=60, **SETTINGS)
+@given(x=unit, w=unit, method=st.sampled_from(H_METHODS))
+def test_H_is_finite_and_at_least_one(x, w, method):
+    v = H(x, w, method)
+    assert np.isfinite(v) and v >= 1.0 - 1e-12
+
+
+# ------------------------------------------------------------------------------------------
+# notes §5: every row of the stability table gives a defined, finite, documented value
+# ------------------------------------------------------------------------------------------
+
+def test_row_g0_with_h0():
+    p = HapkeParams(w=0.5, h=0.0, b0=1.0)
+    assert hapke.opposition(0.0, 1.0, 0.0) == 0.0                              # B = 0 when h = 0
+    r = hapke.diffuse_r(p, geometry_from_angles(30.0, 30.0, 0.0))
+    assert np.isfinite(r).all()
+    np.testing.assert_allclose(r, hapke.diffuse_r(p.replace(b0=0.0), geometry_from_angles(30.0, 30.0, 0.0)))
+
+
+def test_row_g_to_180():
+    g = np.array([math.pi - 1e-9, math.pi])
+    B = hapke.opposition(g, np.array([1.0]), 0.05)
+    assert np.all(np.isfinite(B)) and np.all(B >= 0) and np.all(B < 1e-7)     # never negative
+    t = hapke.evaluate(HapkeParams(w=0.9, h=0.05, s=2.0), geometry_from_angles(90.0, 90.0, 180.0))
+    assert np.isfinite(t.total).all()
+
+
+def test_row_phase_angle_near_zero_is_precise():
+    # g from atan2(|a x b|, a.b); at i = e: sin(g/2) = sin i sin(psi/2) exactly
+    for psi in (1e-6, 1e-3, 0.1):
+        g = geometry_from_angles(40.0, 40.0, psi).g
+        exact = 2 * math.asin(math.sin(math.radians(40)) * math.sin(math.radians(psi) / 2))
+        assert abs(g / exact - 1) < 1e-9
+    s, v = angles_to_vectors(40.0, 40.0, 1e-6)
+    assert phase_angle(s, v) > 0
+
+
+def test_row_fresnel_at_j0():
+    assert abs(hapke.fresnel(1.0, 1.5) - 0.04) < 1e-15
+    r = hapke.specular_r(HapkeParams(w=0.5, h=0.1, s=5.0), geometry_from_angles(0.0, 0.0, 0.0))
+    assert np.isfinite(r).all() and r[0] > 0
+
+
+@pytest.mark.parametrize("masking", ["smith", "paper"])
+def test_row_mu_to_zero_specular_bounded(masking):
+    p = HapkeParams(w=0.5, h=0.1, s=5.0, specular_masking=masking)
+    es = np.array([89.0, 89.9, 89.99, 89.9999, 90.0])
+    r = hapke.specular_r(p, geometry_from_angles(es, es, 180.0))[:, 0]
+    assert np.all(np.isfinite(r)) and r.max() <= 1.0 / (4 * hapke.SPECULAR_MU_FLOOR)
+
+
+def test_row_x0_in_2002_H():
+    assert H(0.0, 0.7, "hapke2002") == 1.0 and np.isfinite(H(1e-300, 1.0, "hapke2002"))
+
+
+def test_row_w_to_1():
+    p = HapkeParams(w=1.0, h=0.05, theta_bar_deg=20.0, s=1.0)
+    t = hapke.evaluate(p, geometry_from_angles(np.array([0.0, 60.0, 89.0]), np.array([0.0, 30.0, 89.0]), 0.0))
+    assert np.isfinite(t.total).all()
+    assert abs(hapke.directional_emissivity(p, 0.5)[0]) == 0.0                   # gamma = 0: no emission
+
+
+@pytest.mark.parametrize("xi", [-0.999999, 0.999999])
+def test_row_xi_to_pm1(xi):
+    p = HapkeParams(w=0.5, h=0.1, xi=xi)
+    r = hapke.diffuse_r(p, geometry_from_angles(np.array([30.0, 60.0]), np.array([30.0, 60.0]), np.array([0.0, 180.0])))
+    assert np.isfinite(r).all()
+    with pytest.raises(Exception):
+        HapkeParams(w=0.5, h=0.1, xi=1.0)                                      # |xi| < 1 enforced
+
+
+def test_row_s0_theta_to_90():
+    for norm in ("paper", "normalised"):
+        P = hapke.slope_probability(np.array([0.0, 1e-300, 0.5, 1.0]), 0.0, norm)
+        assert np.isfinite(P).all()
+        P = hapke.slope_probability(np.array([0.0, 1e-300, 0.5, 1.0]), 1e6, norm)
+        assert np.isfinite(P).all() and P[0] == 0.0
+
+
+def test_row_theta_bar_to_0():
+    g = geometry_from_angles(30.0, 50.0, 60.0)
+    base = HapkeParams(w=0.6, h=0.1)
+    vals = [hapke.diffuse_r(base.replace(theta_bar_deg=t), g)[0] for t in (1e-12, 1e-8, 1e-4)]
+    assert all(np.isfinite(vals)) and all(abs(v / hapke.diffuse_r(base, g)[0] - 1) < 1e-4 for v in vals)
