@@ -26,6 +26,10 @@ INSTALL = textwrap.dedent(r'''
         filepath=zip_path, repo="user_default", enable_on_install=True))
     rep["enabled"] = "bl_ext.user_default.ssmc_terrain" in bpy.context.preferences.addons
     rep["operator"] = hasattr(bpy.types, "SSMC_OT_about")
+    layer = sys.modules["bl_ext.user_default.ssmc_terrain.ssmc_addon.blender"]  # the installed copy
+    classes = [c for m in layer._modules() for c in getattr(m, "CLASSES", ())]
+    rep["classes"] = [c.__name__ for c in classes]
+    rep["missing_classes"] = [c.__name__ for c in classes if not c.is_registered]
     rep["about"] = list(bpy.ops.ssmc.about())
     rep["about_json"] = json.loads(bpy.context.window_manager["ssmc_about"])
     rep["site"] = [p for p in sys.path if os.path.join("extensions", ".local") in p]
@@ -48,6 +52,7 @@ INSTALL = textwrap.dedent(r'''
     rep["wheels_rc"], rep["wheels_out"], rep["wheels_err"] = res.returncode, res.stdout, res.stderr[-3000:]
     rep["disable"] = list(bpy.ops.preferences.addon_disable(module="bl_ext.user_default.ssmc_terrain"))
     rep["operator_after_disable"] = hasattr(bpy.types, "SSMC_OT_about")
+    rep["left_classes"] = [c.__name__ for c in classes if c.is_registered]
     rep["uninstall"] = list(bpy.ops.extensions.package_uninstall(
         repo_index=repos.index("user_default"), pkg_id="ssmc_terrain"))
     rep["site_listing_after"] = sorted(os.path.relpath(os.path.join(d, f), rep["site"][0]) for d, _, fs in os.walk(rep["site"][0]) for f in fs) if rep["site"] and os.path.isdir(rep["site"][0]) else []
@@ -76,6 +81,10 @@ def test_build_install_enable_disable_uninstall(tmp_path):
     assert res.returncode == 0, res.stdout + res.stderr
     rep = json.loads(report.read_text())
     assert rep["install"] == ["FINISHED"] and rep["enabled"] and rep["operator"]
+    # every class of every MODULES entry is registered, as many as the checkout's own MODULES declare
+    from ssmc_addon import blender as layer
+    assert rep["classes"] == [c.__name__ for m in layer._modules() for c in getattr(m, "CLASSES", ())]
+    assert rep["missing_classes"] == [], rep["missing_classes"]
     assert rep["about"] == ["FINISHED"], rep
     assert all(rep["about_json"]["dependencies"][d] for d in ("scipy", "colour-science", "OpenEXR",
                                                                "tifffile", "matplotlib"))
@@ -88,6 +97,7 @@ def test_build_install_enable_disable_uninstall(tmp_path):
     for mod in ("scipy", "colour", "OpenEXR", "tifffile", "matplotlib"):
         assert files[mod].startswith(site), (mod, files[mod])
     assert rep["disable"] == ["FINISHED"] and not rep["operator_after_disable"]
+    assert rep["left_classes"] == [], rep["left_classes"]
     assert rep["uninstall"] == ["FINISHED"]
     assert not (user / "extensions" / "user_default" / "ssmc_terrain").exists()
     assert rep["site_listing_after"] == [], rep["site_listing_after"]
