@@ -61,10 +61,19 @@ def test_bad_mu0_is_an_input_error(mu0):
 @settings(max_examples=100, deadline=None)
 @given(st.floats(0.0, 1.0), st.floats(0.01, 1.0))
 def test_inversion_property(rh, mu0):
-    """Any reflectance in [0, 1] inverts to a finite w in [0, 1] that reproduces it."""
+    """Any reflectance in [0, 1] inverts to a finite w in [0, 1] that reproduces it.
+
+    Tolerance: w is a float64, so near w = 1 gamma = sqrt(1 - w) moves in steps of
+    dgamma = ulp/(2 gamma) (ulp = 1.1e-16 at 1), or sqrt(ulp) = 1.05e-8 for the last float below 1;
+    r_h(w) therefore moves in steps of H(mu0) dgamma <= 2.91 dgamma. Where one step exceeds 1e-9
+    (r_h > 1 - 5e-7) the bound is 1.5 such steps (the float resolution, not the inversion)."""
     w = invert_w(rh, mu0)
     assert 0.0 <= w <= 1.0 and math.isfinite(w)
-    assert r_h(w, mu0) == pytest.approx(rh, abs=1e-9)
+    ulp = 1.1102230246251565e-16
+    gamma = math.sqrt(max(1.0 - w, 0.0))
+    dgamma = math.sqrt(ulp) if gamma < 2 * math.sqrt(ulp) else ulp / (2 * gamma)
+    tol = max(1e-9, 1.5 * 2.91 * dgamma)
+    assert r_h(w, mu0) == pytest.approx(rh, abs=tol)
 
 
 @settings(max_examples=50, deadline=None)
