@@ -58,7 +58,7 @@ def _h2002(x, w):
     g = np.sqrt(1.0 - w)
     r0 = (1.0 - g) / (1.0 + g)
     x, w, r0 = np.broadcast_arrays(x, w, r0)
-    pos = x > 0.0
+    pos = x > 1e-300  # below, x ln(1/x) < 1e-297: H = 1 to double precision (and 1/x would overflow)
     xs = np.where(pos, x, 1.0)
     lg = np.log1p(1.0 / xs)  # ln((1 + x)/x)
     den = 1.0 - w * xs * (r0 + 0.5 * (1.0 - 2.0 * r0 * xs) * lg)
