@@ -396,11 +396,16 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
         if "theta_bar_deg" not in params:
             pout.setdefault("theta_bar_deg", 0.0)
         # w given per named bands and b0 per named bands must name the same bands
+        # a tabulated b0 must be tabulated like w (same wavelengths, or the same band names)
         w, b0 = pout.get("w"), pout.get("b0")
-        if isinstance(w, dict) and isinstance(b0, dict) and ("bands" in w) != ("bands" in b0):
-            ck.err("params.b0", "b0 and w must both be spectral tables or both named bands")
-        elif isinstance(w, dict) and isinstance(b0, dict) and "bands" in w and set(w["bands"]) != set(b0["bands"]):
-            ck.err("params.b0.bands", "b0 and w name different bands")
+        if isinstance(b0, dict) and "w" in pout:
+            if not isinstance(w, dict) or ("bands" in w) != ("bands" in b0):
+                ck.err("params.b0", "a tabulated b0 needs w tabulated the same way (both spectral "
+                                    "tables or both named bands)")
+            elif "bands" in w and list(w["bands"]) != list(b0["bands"]):
+                ck.err("params.b0.bands", "b0 and w must name the same bands in the same order")
+            elif "wavelength_um" in w and w["wavelength_um"] != b0["wavelength_um"]:
+                ck.err("params.b0.wavelength_um", "b0 and w must use the same wavelengths")
     out["params"] = {k: pout[k] for k in PARAM_KEYS if k in pout}
 
     thermal = doc.get("thermal")

@@ -305,3 +305,22 @@ def test_albedo_averaging_option():
     assert abs(a[0] - e.params(bands).w[0]) > 1e-3
     with pytest.raises(SSMCInputError):
         e.params(bands, average="median")
+
+
+@pytest.mark.parametrize("b0, field", [
+    ({"wavelength_um": [0.4, 2.4], "value": [0.5, 0.6]}, "params.b0.wavelength_um"),
+    ({"bands": {"red": 0.5}}, "params.b0"),
+])
+def test_tabulated_b0_must_match_w(b0, field):
+    d = fixture_doc()
+    d["params"]["b0"] = b0
+    d["provenance"]["b0"] = {"source": "test", "method": "test", "nominal": False}
+    _, errs = schema.check_entry(d, "x.toml")
+    assert [e.field for e in errs] == [field]
+    ok = fixture_doc()
+    ok["params"]["b0"] = {"wavelength_um": ok["params"]["w"]["wavelength_um"],
+                          "value": [0.5] * len(ok["params"]["w"]["value"])}
+    ok["provenance"]["b0"] = {"source": "test", "method": "test", "nominal": False}
+    data, errs = schema.check_entry(ok, "x.toml")
+    assert not errs
+    assert Entry(data).params().b0.shape == Entry(data).params().w.shape
