@@ -52,3 +52,32 @@ def test_render_ops_render_reports_missing_materials(registered):
     bpy.ops.mesh.primitive_plane_add()
     with pytest.raises(RuntimeError, match="no object with an SSMC material"):
         bpy.ops.ssmc.render_bands()   # operator ERROR reports surface as RuntimeError in background mode
+
+
+def test_render_ops_render_bands_writes_outputs(registered, tmp_path):
+    """The operator on a flat SSMC_4 plane: files written, lamp restored, radiance on the plane."""
+    import numpy as np
+    from ssmc_addon.blender import materials
+    from ssmc_addon.core import outputs
+    from ssmc_addon.core.library import load_library
+    ob = _ssmc_plane(4)
+    materials.ensure_ssmc_material(4, load_library().get(4))
+    st = bpy.context.scene.ssmc_render
+    st.preset = "rgb"
+    st.resolution = (8, 6)
+    st.samples = 1
+    st.directory = str(tmp_path / "ops") + "/"
+    assert bpy.ops.ssmc.setup_sun_camera() == {"FINISHED"}
+    sun = bpy.data.objects["SSMC Sun"].data
+    before = (tuple(sun.color), sun.energy)
+    assert bpy.ops.ssmc.render_bands() == {"FINISHED"}
+    assert (tuple(sun.color), sun.energy) == before          # lamp restored
+    ch, header, meta = outputs.read_exr(tmp_path / "ops" / "radiance.exr")
+    assert (tmp_path / "ops" / "render.json").is_file() and (tmp_path / "ops" / "preview.png").is_file()
+    assert meta["bands"][0]["name"] == "blue" and len(meta["bands"]) == 3
+    assert meta["geometry"]["sun_elevation_deg"] == pytest.approx(st.sun_elevation_deg, abs=1e-4)
+    for b in meta["bands"]:
+        img = ch[f"radiance.{b['name']}"]
+        # square plane in an 8 x 6 image: the outer columns are off-terrain (0), the middle is lit
+        assert np.all(np.isfinite(img)) and img[1:-1, 2:-2].min() > 0 and img[:, 0].max() == 0
+    assert ob.name in meta["scene"]["resolved"]["terrain"]["objects"][0]
