@@ -67,6 +67,7 @@ class FitSettings:
     fixed: tuple = ()                    # ((name, value), ...): parameters held at a value
     bounds: tuple = ()                   # ((name, lo, hi), ...): overrides of DEFAULT_BOUNDS
     max_nfev: int = 400
+    jacobian: str = "grouped"            # "grouped" finite differences, or scipy's dense "2-point"
 
     def validate(self) -> "FitSettings":
         def bad(field_, msg):
@@ -87,6 +88,8 @@ class FitSettings:
             bad("f_scale", f"{self.f_scale!r} must be positive")
         if not (self.outlier_threshold > 0):
             bad("outlier_threshold", "must be positive")
+        if self.jacobian not in ("grouped", "2-point"):
+            bad("jacobian", f"'{self.jacobian}' is not 'grouped' or '2-point'")
         if not (isinstance(self.max_nfev, int) and self.max_nfev >= 10):
             bad("max_nfev", "must be an integer >= 10")
         names = set(DEFAULT_BOUNDS)
@@ -367,7 +370,6 @@ def _check_degenerate(meas: Measurements, settings: FitSettings, used):
 
 def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress, p0, p1, x_init=None):
     from scipy.optimize import least_squares
-    from scipy.stats import qmc
 
     bands = meas.bands
     nb = len(bands)
@@ -421,11 +423,7 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
         starts.append(np.clip(x_init, lo, hi))
     else:
         ns = len(shared_idx)
-        if ns:
-            sampler = qmc.LatinHypercube(d=ns, seed=settings.seed)
-            u = sampler.random(n_starts)
-        else:
-            u = np.zeros((n_starts, 0))
+        u = latin_hypercube(n_starts, ns, settings.seed)
         for s in range(n_starts):
             x = np.empty(len(free))
             for j, k in enumerate(shared_idx):
@@ -438,6 +436,7 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
             x[w_idx] = _grid_w(model, x, names, fixed, bands, settings, yw, inv_s, used, w_idx)
             starts.append(np.clip(x, lo, hi))
 
+    jac_used = jac if settings.jacobian == "grouped" else "2-point"
     fscale = settings.f_scale
     out = []
     best = None
@@ -446,7 +445,7 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
             progress(p0 + (p1 - p0) * s / max(1, len(starts)) * 0.9,
                      f"start {s + 1} of {len(starts)}")
         try:
-            r = least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
+            r = least_squares(fun, x0, jac=jac_used, bounds=(lo, hi), method="trf", x_scale="jac",
                               loss="linear", max_nfev=settings.max_nfev)
             if settings.loss != "linear":
                 if fscale is None:
@@ -454,7 +453,7 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
                     # 3 robust sigmas of the linear fit's residuals: the loss stays quadratic for
                     # ordinary scatter and turns linear (soft_l1, huber) only for gross outliers
                     fscale = max(3.0 * 1.4826 * float(np.median(np.abs(rr - np.median(rr)))), 1e-12)
-                r = least_squares(fun, r.x, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
+                r = least_squares(fun, r.x, jac=jac_used, bounds=(lo, hi), method="trf", x_scale="jac",
                                   loss=settings.loss, f_scale=fscale, max_nfev=settings.max_nfev)
             entry = {"start": s, "x0": x0, "x": r.x, "cost": float(r.cost), "status": int(r.status),
                      "nfev": int(r.nfev), "message": str(r.message),
@@ -474,6 +473,16 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
     return {"x": x, "names": names, "lo": lo, "hi": hi, "free": free, "fixed": fixed,
             "starts": out, "best": best, "jac": jac, "fun": fun, "resid_w": rfull,
             "f_scale": fscale, "to_dict": to_dict, "band_of": band_of}
+
+
+def latin_hypercube(n: int, d: int, seed: int) -> np.ndarray:
+    """n points in [0, 1)^d, one in each of n equal strata per dimension (McKay et al. 1979),
+    reproducible from `seed` (numpy only: importing scipy.stats costs seconds)."""
+    rng = np.random.default_rng(seed)
+    u = np.empty((n, d))
+    for j in range(d):
+        u[:, j] = (rng.permutation(n) + rng.random(n)) / n
+    return u
 
 
 def _grid_w(model, x, names, fixed, bands, settings, yw, inv_s, used, w_idx):
