@@ -123,7 +123,7 @@ import sys, os
 sys.path.insert(0, sys.argv[1])
 from ssmc_addon.core.atomic import atomic_write_bytes
 path = sys.argv[2]
-big = b"N" * (64 << 20)        # 64 MiB: the write takes long enough to be killed in the middle
+big = b"N" * (16 << 20)        # 16 MiB: the write takes long enough to be killed in the middle
 print("ready", flush=True)
 while True:
     atomic_write_bytes(path, big)
@@ -144,7 +144,7 @@ def test_kill_mid_write_leaves_previous_intact(tmp_path):
         child.send_signal(signal.SIGKILL)
         child.wait()
         data = p.read_bytes()
-        assert data == old or (len(data) == 64 << 20 and data.count(b"N") == len(data))
+        assert data == old or (len(data) == 16 << 20 and data.count(b"N") == len(data))
         visible = [q for q in tmp_path.iterdir() if not q.name.startswith(".")]
         assert visible == [p]
         for q in tmp_path.iterdir():  # stray temps may exist after SIGKILL: never the target
