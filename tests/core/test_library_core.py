@@ -301,7 +301,9 @@ def test_albedo_averaging_option():
     a = e.params(bands, average="albedo").w
     wl, w = e.wavelengths_um, np.array(e.raw_params["w"]["value"])
     expect_edge = resample(wl, r_h(w, MU0_LAB_DEFAULT), bands[:1])[0]
-    assert r_h(a[0], MU0_LAB_DEFAULT) == pytest.approx(expect_edge, abs=1e-12)
+    # 1e-9: core.hfunc evaluates a single w by its own column and arrays by the 2-D table; the two
+    # agree to ~1e-10 (well inside its stated 2e-7), so a scalar re-evaluation differs at that level
+    assert r_h(a[0], MU0_LAB_DEFAULT) == pytest.approx(expect_edge, abs=1e-9)
     assert abs(a[0] - e.params(bands).w[0]) > 1e-3
     with pytest.raises(SSMCInputError):
         e.params(bands, average="median")
