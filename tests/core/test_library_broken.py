@@ -101,3 +101,12 @@ def test_load_library_raises_first_error_with_count(tmp_path):
     with pytest.raises(SSMCInputError) as ei:
         load_library([BROKEN], include_bundled=False, env=False)
     assert "more problem(s)" in str(ei.value)
+
+
+def test_validate_json_output(capsys):
+    import json
+    assert main(["library", "validate", "--json", str(BROKEN / "05_n_below_one.toml")]) == 2
+    out = json.loads(capsys.readouterr().out)
+    assert out["ok"] is False and out["errors"][0]["field"] == "params.n" and out["errors"][0]["entry"] == 7005
+    assert main(["library", "validate", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["entries"] >= 16
