@@ -475,11 +475,26 @@ def versions() -> dict:
 
 
 def library_provenance(entries: dict) -> dict:
+    """Per used entry: name, class, layer, file and the file's SHA-256 (the entry's version)."""
+    import hashlib
     out = {}
     for code, e in entries.items():
+        sha = None
+        if e.source_file is not None and os.path.isfile(e.source_file):
+            with open(e.source_file, "rb") as fh:
+                sha = hashlib.sha256(fh.read()).hexdigest()
         out[str(code)] = {"name": e.name, "class": e.klass, "layer": e.layer,
-                          "source_file": None if e.source_file is None else str(e.source_file)}
+                          "source_file": None if e.source_file is None else str(e.source_file), "sha256": sha}
     return out
+
+
+def library_version(provenance: dict) -> str:
+    """One SHA-256 over the used entries' (code, file SHA-256): changes when any used entry changes."""
+    import hashlib
+    h = hashlib.sha256()
+    for code in sorted(provenance, key=int):
+        h.update(f"{code}:{provenance[code]['sha256']};".encode())
+    return h.hexdigest()
 
 
 def scene_block(sc) -> dict:
@@ -503,6 +518,7 @@ def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict,
                     "transmittance": float(atmosphere["transmittance"][k]),
                     "path_radiance_w_m2_sr_um": float(atmosphere["path_radiance"][k])})
     r = cfg["render"]
+    lib = library_provenance(entries)
     return {
         "format": "ssmc-render/1",
         "created_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -523,10 +539,10 @@ def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict,
                    "max_bounces": r["max_bounces"], "shader_method": r["shader_method"],
                    "h_function": r["h_function"], "prune_tolerance": r["prune_tolerance"],
                    "threads": r["threads"], "passes": rendered.passes},
-        "library": library_provenance(entries),
+        "library": lib,
         "dn": dn_cfg,
         "preview": {"method": preview_how, "exposure_ev": cfg["output"]["preview_exposure_ev"]},
-        "versions": versions(),
+        "versions": {**versions(), "library_entries_sha256": library_version(lib)},
     }
 
 

@@ -200,6 +200,9 @@ def setup_render(scene, render_cfg: dict, resolution):
         cy.sample_clamp_direct = 0.0
         cy.sample_clamp_indirect = 0.0
     cy.shading_system = render_cfg["shader_method"] == "osl"
+    if cy.shading_system:
+        from . import compat
+        compat.ensure_oslquery_importable()     # Cycles' OSL script compile helper imports it
     scene.render.threads_mode = "FIXED"
     scene.render.threads = int(render_cfg["threads"])
     scene.render.resolution_x, scene.render.resolution_y = (int(x) for x in resolution)

@@ -43,9 +43,11 @@ def _oracle(sc):
     return bands, np.asarray(terms.total).reshape(-1), (i, e, psi, math.degrees(float(geom.g)))
 
 
-def test_render_calibration_flat_plane_matches_core(tmp_path):
-    sc = load_scene(SCENE)
-    paths = render_file(SCENE, tmp_path / "out")
+@pytest.mark.parametrize("method,h", [("svm", "exact"), ("osl", "exact"), ("svm", "hapke2002")])
+def test_render_calibration_flat_plane_matches_core(tmp_path, method, h):
+    ov = {"render": {"shader_method": method, "h_function": h}}
+    sc = load_scene(SCENE, overrides=ov)
+    paths = render_file(SCENE, tmp_path / "out", ov)
     chans, header, meta = outputs.read_exr(paths["exr"])
     bands, expect, (i, e, psi, g) = _oracle(sc)
     worst = 0.0
@@ -55,7 +57,7 @@ def test_render_calibration_flat_plane_matches_core(tmp_path):
         rel = np.abs(img / expect[k] - 1.0)
         worst = max(worst, float(rel.max()))
         assert rel.max() < 2e-3, f"band {b.name}: {img.mean()} vs core {expect[k]} ({rel.max():.2e})"
-    print(f"calibration: max relative error over {len(bands)} bands = {worst:.2e}")
+    print(f"calibration {method}/{h}: max relative error over {len(bands)} bands = {worst:.2e}")
     np.testing.assert_allclose(chans["geometry.incidence_deg"], i, atol=1e-3)
     np.testing.assert_allclose(chans["geometry.emission_deg"], e, atol=1e-3)
     np.testing.assert_allclose(chans["geometry.azimuth_deg"], psi, atol=1e-2)
@@ -70,6 +72,8 @@ def test_render_calibration_flat_plane_matches_core(tmp_path):
     assert all(b["unit"] == "W m^-2 sr^-1 um^-1" for b in js["bands"])
     assert header["ssmc_scene_hash"] == js["scene"]["hash"] == sc.hash
     assert len(js["render"]["passes"]) == math.ceil(len(bands) / 3)
+    assert js["render"]["shader_method"] == method and js["render"]["h_function"] == h
+    assert len(js["versions"]["library_entries_sha256"]) == 64 and js["versions"]["blender"]
     assert paths["preview"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
