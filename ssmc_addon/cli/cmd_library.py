@@ -135,37 +135,19 @@ def _show(args) -> int:
 
 
 def _validate(args) -> int:
-    from ..core.library import load_library, validate_files
-    problems: list[SSMCInputError] = []
-    n = 0
+    from ..core.library import LIBRARY_DIR, collect_library, library_layers
     if args.paths:
-        entries, errs = validate_files(args.paths)
-        problems += errs
-        n = len(entries)
-        if not errs:
-            # the given files layered over the bundled library: shadowing is a problem too
-            try:
-                load_library(args.paths, allow_shadow=args.allow_shadow, env=False)
-            except SSMCInputError as exc:
-                problems.append(exc)
-        where = ", ".join(args.paths)
+        # the given files/directories are one layer (a code twice among them is a duplicate),
+        # checked over the bundled library (shadowing a bundled code is a problem too)
+        given = [Path(p) for p in args.paths]
+        bundled = LIBRARY_DIR.resolve()
+        inside = any(p.resolve() == bundled or bundled in p.resolve().parents for p in given)
+        layers = [("user", given)] + ([] if inside else [("bundled", [LIBRARY_DIR])])
     else:
-        from ..core.library import library_layers
         layers = library_layers(args.path)
-        for name, p in layers:
-            if name == "bundled" or p.exists():
-                entries, errs = validate_files([p], layer=name)
-                problems += errs
-                n += len(entries)
-            else:
-                problems.append(SSMCInputError("library directory does not exist", file=p, entry="?",
-                                               field="(path)"))
-        if not problems:
-            try:
-                n = len(load_library(args.path, allow_shadow=args.allow_shadow))
-            except SSMCInputError as exc:
-                problems.append(exc)
-        where = ", ".join(str(p) for _, p in layers)
+    lib, problems = collect_library(layers, allow_shadow=args.allow_shadow)
+    n = len(lib) if not args.paths else sum(1 for e in lib if e.layer == "user")
+    where = ", ".join(args.paths) if args.paths else ", ".join(str(p) for _, ps in layers for p in ps)
     if args.json:
         _print_json({"ok": not problems, "entries": n, "paths": where,
                      "errors": [{"file": e.file, "entry": e.entry, "field": e.field, "message": e.message,
@@ -245,18 +227,16 @@ def _add(args) -> int:
     if not target.is_dir():
         raise SSMCInputError("target library directory does not exist (create it first)", file=target,
                              entry=code, field="--to")
-    # the layered library (with the target) must accept the new code
+    # a code held elsewhere in the layered library would be shadowed by (or shadow) the new entry;
+    # a code already in the target directory is write_entry's to refuse (without --overwrite)
     lib = _lib(args)
     if code in lib:
         other = lib.get(code)
-        same_place = other.source_file is not None and Path(other.source_file).parent.resolve() == target.resolve()
-        if other.layer == "bundled" and not args.allow_shadow:
-            raise SSMCInputError(f"code {code} is the bundled entry '{other.name}' ({other.source_file}); "
+        elsewhere = other.source_file is None or Path(other.source_file).parent.resolve() != target.resolve()
+        if elsewhere and not args.allow_shadow:
+            raise SSMCInputError(f"code {code} is the {other.layer} entry '{other.name}' ({other.source_file}); "
                                  f"choose another code or pass --allow-shadow", file=src, entry=code,
                                  field="code")
-        if same_place and not args.overwrite:
-            raise SSMCInputError(f"code {code} already exists ('{other.name}', {other.source_file}); "
-                                 f"pass --overwrite to replace it", file=src, entry=code, field="code")
     if args.dry_run:
         sys.stdout.write(text)
         return 0

@@ -17,7 +17,8 @@ Public API (docs/architecture.md):
   in code order, ``len``, ``in``, ``.by_name(name)``.
 - ``Entry.code, .name, .klass, .description, .provenance, .source_file, .layer, .data`` and
   ``Entry.params(bands=None) -> HapkeParams`` (w and b0 resampled to a `spectral.BandSet`).
-- ``validate_files(paths) -> (entries, errors)`` for ``library validate`` (every error, not the first).
+- ``validate_files(paths) -> (entries, errors)`` and ``collect_library(layers) -> (Library, errors)``
+  for ``library validate`` (every error, not the first).
 - ``write_entry(entry_or_dict, path, overwrite=False) -> Path`` (validated, atomic).
 - ``r_h(w, mu0)`` and ``invert_w(r_h, mu0)`` (exact H; notes section 2).
 """
@@ -337,17 +338,18 @@ def _env_paths() -> list[Path]:
     return [Path(s).expanduser() for s in raw.split(os.pathsep) if s.strip()]
 
 
-def library_layers(paths=None, *, include_bundled=True, env=True) -> list[tuple[str, Path]]:
-    """The library locations, highest precedence first: (layer name, path)."""
-    out: list[tuple[str, Path]] = []
+def library_layers(paths=None, *, include_bundled=True, env=True) -> list[tuple[str, list[Path]]]:
+    """The library layers, highest precedence first: (layer name, [paths]). Each ``paths``
+    argument and each ``SSMC_LIBRARY_PATH`` directory is a layer of its own."""
+    out: list[tuple[str, list[Path]]] = []
     if paths is not None:
         if isinstance(paths, (str, os.PathLike)):
             paths = [paths]
-        out += [("user", Path(p).expanduser()) for p in paths]
+        out += [("user", [Path(p).expanduser()]) for p in paths]
     if env:
-        out += [("env", p) for p in _env_paths()]
+        out += [("env", [p]) for p in _env_paths()]
     if include_bundled:
-        out.append(("bundled", LIBRARY_DIR))
+        out.append(("bundled", [LIBRARY_DIR]))
     return out
 
 
@@ -378,22 +380,16 @@ def validate_files(paths: Iterable, layer: str = "user") -> tuple[list[Entry], l
     return unique, errors
 
 
-def load_library(paths=None, allow_shadow: bool = False, *, include_bundled: bool = True,
-                 env: bool = True) -> Library:
-    """Load the layered library (see the module docstring). Raises the first `SSMCInputError`
-    (with a count of the others; `library validate` lists them all)."""
-    layers = library_layers(paths, include_bundled=include_bundled, env=env)
+def collect_library(layers: list[tuple[str, list[Path]]], allow_shadow: bool = False
+                    ) -> tuple[Library, list[SSMCInputError]]:
+    """Merge ``layers`` (highest precedence first, as `library_layers` gives them) into a Library,
+    returning it with every problem found (`library validate` reports them all)."""
     merged: dict[int, Entry] = {}
     shadowed: list[tuple[int, str, str]] = []
     errors: list[SSMCInputError] = []
-    layer_list = []
-    # lowest layer first, so higher layers shadow lower ones
-    for name, p in reversed(layers):
-        if name == "bundled" and not p.exists():
-            continue
-        entries, errs = validate_files([p], layer=name)
+    for name, paths in reversed(layers):  # lowest layer first, so higher layers shadow lower ones
+        entries, errs = validate_files(paths, layer=name)
         errors += errs
-        layer_list.append((name, [p]))
         for e in entries:
             if e.code in merged:
                 lower = merged[e.code]
@@ -406,6 +402,15 @@ def load_library(paths=None, allow_shadow: bool = False, *, include_bundled: boo
                     continue
                 shadowed.append((e.code, str(lower.source_file), str(e.source_file)))
             merged[e.code] = e
+    return Library(merged.values(), layers, shadowed), errors
+
+
+def load_library(paths=None, allow_shadow: bool = False, *, include_bundled: bool = True,
+                 env: bool = True) -> Library:
+    """Load the layered library (see the module docstring). Raises the first `SSMCInputError`
+    (with a count of the others; `library validate` lists them all)."""
+    lib, errors = collect_library(library_layers(paths, include_bundled=include_bundled, env=env),
+                                  allow_shadow)
     if errors:
         first = errors[0]
         if len(errors) > 1:
@@ -413,7 +418,7 @@ def load_library(paths=None, allow_shadow: bool = False, *, include_bundled: boo
                                  f"'python -m ssmc_addon library validate' to list them)",
                                  file=first.file, entry=first.entry, field=first.field)
         raise first
-    return Library(merged.values(), list(reversed(layer_list)), shadowed)
+    return lib
 
 
 # ----------------------------------------------------------------------------- writing
@@ -501,8 +506,6 @@ def write_entry(entry_or_dict, path, overwrite: bool = False) -> Path:
         if target.exists() and not overwrite:
             raise SSMCInputError("file exists; refusing to overwrite (use overwrite=True / --overwrite)",
                                  file=target, entry=code, field="(path)")
-    if target.exists() and not overwrite:  # pragma: no cover - covered above
-        raise SSMCInputError("file exists", file=target, entry=code, field="(path)")
     atomic_write_text(target, text)
     return target
 
