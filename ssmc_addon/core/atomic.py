@@ -107,6 +107,13 @@ def _unlink_quiet(p: Path) -> None:
         pass
 
 
+def _publish(tmp: Path, path: Path, perm: int) -> None:
+    """The last step of every file write: permissions, atomic rename, durable directory entry."""
+    os.chmod(tmp, perm)
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
 def atomic_write_bytes(path, data: bytes, *, mode: int | None = None) -> Path:
     """Write ``data`` to ``path`` atomically (temp file in the same directory, fsync, os.replace)."""
     path = _prepare(path)
@@ -117,12 +124,10 @@ def atomic_write_bytes(path, data: bytes, *, mode: int | None = None) -> Path:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        os.chmod(tmp, perm)
-        os.replace(tmp, path)
+        _publish(tmp, path, perm)
     except BaseException:
         _unlink_quiet(tmp)
         raise
-    _fsync_dir(path.parent)
     return path
 
 
@@ -158,12 +163,10 @@ def atomic_path(path, *, mode: int | None = None) -> Iterator[Path]:
             raise FileNotFoundError(f"{path}: the writer did not create the temporary file {tmp.name}")
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        os.chmod(tmp, perm)
-        os.replace(tmp, path)
+        _publish(tmp, path, perm)
     except BaseException:
         _unlink_quiet(tmp)
         raise
-    _fsync_dir(path.parent)
 
 
 def _fsync_tree(root: Path) -> None:

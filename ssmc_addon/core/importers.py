@@ -473,6 +473,5 @@ def entry_from_spectrum(spec: Spectrum, *, code: int, name: str, klass: str, tem
     if template is not None and template.thermal:
         doc["thermal"] = dict(template.thermal)
     doc["provenance"] = prov
-    doc["metadata"] = {"importer": "ssmc_addon.core.importers", "mu0": mu0v if not isinstance(mu0v, str) else mu0v,
-                       "r_h": res["r_h"]}
+    doc["metadata"] = {"importer": "ssmc_addon.core.importers", "mu0": mu0v, "r_h": res["r_h"]}
     return doc

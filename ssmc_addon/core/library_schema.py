@@ -373,26 +373,17 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
                         ck.err(f"params.{k}", f"parameter '{k}' does not belong to phase '{phase}'")
         if "s" in params and "n" not in params:
             ck.err("params.n", "the specular term (s) needs the refractive index n")
-        if "specular_norm" in params:
-            sn = params["specular_norm"]
+        for key, allowed in (("specular_norm", SPECULAR_NORMS), ("specular_masking", SPECULAR_MASKINGS)):
+            if key not in params:
+                continue
             if "s" not in params:
-                ck.err("params.specular_norm", "specular_norm given without a specular term (s)")
-            elif sn not in SPECULAR_NORMS:
-                ck.err("params.specular_norm", f"unknown specular_norm {sn!r} (allowed: "
-                                               f"{', '.join(SPECULAR_NORMS)})")
+                ck.err(f"params.{key}", f"{key} given without a specular term (s)")
+            elif params[key] not in allowed:
+                ck.err(f"params.{key}", f"unknown {key} {params[key]!r} (allowed: {', '.join(allowed)})")
             else:
-                pout["specular_norm"] = sn
-        elif "s" in params:
-            pout["specular_norm"] = "paper"
-        if "specular_masking" in params:
-            sm = params["specular_masking"]
-            if "s" not in params:
-                ck.err("params.specular_masking", "specular_masking given without a specular term (s)")
-            elif sm not in SPECULAR_MASKINGS:
-                ck.err("params.specular_masking", f"unknown specular_masking {sm!r} (allowed: "
-                                                  f"{', '.join(SPECULAR_MASKINGS)})")
-            else:
-                pout["specular_masking"] = sm
+                pout[key] = params[key]
+        if "s" in params:
+            pout.setdefault("specular_norm", "paper")
         if "theta_bar_deg" not in params:
             pout.setdefault("theta_bar_deg", 0.0)
         # w given per named bands and b0 per named bands must name the same bands

@@ -294,10 +294,10 @@ def band_average(wl_um, values, band: Band, weight=None, *, max_outside: float =
     wl, v = _check_table(wl_um, values)
     if wl.size == 1:
         return v[..., 0].copy()
-    rwl, resp = band.response_grid()
+    rwl, _ = band.response_grid()
     lo, hi = band.support_um()
     grid = np.union1d(rwl, wl[(wl > lo) & (wl < hi)])
-    r = band.response(grid) if band.srf is None else np.interp(grid, rwl, resp, left=0.0, right=0.0)
+    r = band.response(grid)
     total = _trapz(r, grid)
     if total <= 0:
         raise SSMCInputError("band response integrates to zero", entry=band.name, field="response")
