@@ -117,8 +117,6 @@ def read_entry_file(path) -> tuple[dict | None, list[SSMCInputError]]:
                  "temperature_k": "thermal.temperature_k"}.get(exc.field, f"params.{exc.field}")
             return None, [SSMCInputError(f"rejected by core.params: {exc.message}", file=path,
                                          entry=data["code"], field=f if exc.field else "params")]
-        except ImportError:  # pragma: no cover - core.params is part of the package
-            pass
     return data, errs
 
 
