@@ -123,8 +123,9 @@ class SSMC_OT_import_terrain(bpy.types.Operator, ImportHelper):
             wm.progress_end()
             if context.workspace is not None:
                 context.workspace.status_text_set(None)
-        for o in context.view_layer.objects:
-            o.select_set(False)
+        for o in list(context.view_layer.objects):
+            if o is not None:      # (a base of a just-removed temporary object may linger)
+                o.select_set(False)
         obj.select_set(True)
         context.view_layer.objects.active = obj
         codes = obj.data.materials

@@ -31,10 +31,10 @@ import time
 
 import numpy as np
 
-from ..core.dem import DEM, ClassMap, check_codes, decimate, face_codes
+from ..core.dem import DEM, ClassMap, check_codes, code_counts, decimate, face_codes
 from ..errors import SSMCInputError
 
-__all__ = ["build_terrain", "grid_topology", "material_name", "get_or_create_code_material"]
+__all__ = ["build_terrain", "GridTopology", "grid_topology", "material_name", "get_or_create_code_material"]
 
 
 def material_name(code: int) -> str:
@@ -75,83 +75,150 @@ def get_or_create_code_material(code: int, created: list, lib=None):
     return mat
 
 
-def grid_topology(valid: np.ndarray):
-    """Vectorised quad-grid topology over the valid samples of a (ny, nx) grid.
+class GridTopology:
+    """Vectorised quad-grid topology over the valid samples of a (ny, nx) grid, made on demand.
 
-    Returns (vert_ids (ny, nx) int32 with -1 for dropped samples, face_mask (ny-1, nx-1) bool,
-    edge_verts (ne, 2) int32, corner_vert (nf*4,) int32, corner_edge (nf*4,) int32).
+    Each array is built only when asked for (and can be dropped right after it is written into
+    the mesh), so the peak memory is the mesh plus one array, not the mesh plus all of them.
     Face (r, c) has corners SW (r+1, c), SE (r+1, c+1), NE (r, c+1), NW (r, c): counter-clockwise
-    seen from +Z when rows run north -> south. Corner k's edge runs from corner k to corner k+1.
+    seen from +Z when rows run north -> south, so normals point up. Corner k's edge runs from
+    corner k to corner k+1. Edges: first the horizontal ones H(r, c) = (r, c)-(r, c+1), row-major,
+    then the vertical ones V(r, c) = (r, c)-(r+1, c); only edges of kept faces.
     """
-    ny, nx = valid.shape
-    full = bool(valid.all())
-    if full:
-        face = None
-        used = None
-        vid = np.arange(ny * nx, dtype=np.int32).reshape(ny, nx)
-    else:
-        face = valid[:-1, :-1] & valid[:-1, 1:] & valid[1:, :-1] & valid[1:, 1:]
-        used = np.zeros((ny, nx), bool)
-        used[:-1, :-1] |= face
-        used[:-1, 1:] |= face
-        used[1:, :-1] |= face
-        used[1:, 1:] |= face
-        vid = np.cumsum(used.ravel(), dtype=np.int64).astype(np.int32).reshape(ny, nx) - 1
-        vid[~used] = -1
-    # edges: horizontal H(r, c) = (r, c)-(r, c+1); vertical V(r, c) = (r, c)-(r+1, c)
-    if full:
-        h_used = None
-        v_used = None
-        nh = ny * (nx - 1)
-        nv = (ny - 1) * nx
-        hid = np.arange(nh, dtype=np.int32).reshape(ny, nx - 1)
-        vid_e = (nh + np.arange(nv, dtype=np.int32)).reshape(ny - 1, nx)
-        edge_verts = np.empty((nh + nv, 2), np.int32)
-        edge_verts[:nh, 0] = vid[:, :-1].ravel()
-        edge_verts[:nh, 1] = vid[:, 1:].ravel()
-        edge_verts[nh:, 0] = vid[:-1, :].ravel()
-        edge_verts[nh:, 1] = vid[1:, :].ravel()
-    else:
-        h_used = np.zeros((ny, nx - 1), bool)
-        h_used[:-1] |= face
-        h_used[1:] |= face
-        v_used = np.zeros((ny - 1, nx), bool)
-        v_used[:, :-1] |= face
-        v_used[:, 1:] |= face
-        nh = int(h_used.sum())
-        hid = (np.cumsum(h_used.ravel(), dtype=np.int64) - 1).astype(np.int32).reshape(ny, nx - 1)
-        vid_e = (nh + np.cumsum(v_used.ravel(), dtype=np.int64) - 1).astype(np.int32) \
-            .reshape(ny - 1, nx)
-        nv = int(v_used.sum())
-        edge_verts = np.empty((nh + nv, 2), np.int32)
-        edge_verts[:nh, 0] = vid[:, :-1][h_used]
-        edge_verts[:nh, 1] = vid[:, 1:][h_used]
-        edge_verts[nh:, 0] = vid[:-1, :][v_used]
-        edge_verts[nh:, 1] = vid[1:, :][v_used]
-    nf = (ny - 1) * (nx - 1) if full else int(face.sum())
-    cv = np.empty((nf, 4), np.int32)
-    ce = np.empty((nf, 4), np.int32)
-    if full:
-        cv[:, 0] = vid[1:, :-1].ravel()
-        cv[:, 1] = vid[1:, 1:].ravel()
-        cv[:, 2] = vid[:-1, 1:].ravel()
-        cv[:, 3] = vid[:-1, :-1].ravel()
-        ce[:, 0] = hid[1:, :].ravel()
-        ce[:, 1] = vid_e[:, 1:].ravel()
-        ce[:, 2] = hid[:-1, :].ravel()
-        ce[:, 3] = vid_e[:, :-1].ravel()
-    else:
-        cv[:, 0] = vid[1:, :-1][face]
-        cv[:, 1] = vid[1:, 1:][face]
-        cv[:, 2] = vid[:-1, 1:][face]
-        cv[:, 3] = vid[:-1, :-1][face]
-        ce[:, 0] = hid[1:, :][face]
-        ce[:, 1] = vid_e[:, 1:][face]
-        ce[:, 2] = hid[:-1, :][face]
-        ce[:, 3] = vid_e[:, :-1][face]
-    if face is None:
-        face = np.ones((ny - 1, nx - 1), bool)
-    return vid, face, edge_verts, cv.ravel(), ce.ravel()
+
+    def __init__(self, valid: np.ndarray):
+        self.shape = ny, nx = valid.shape
+        self.full = bool(valid.all())
+        if self.full:
+            self.face = None
+            self.n_vertices = ny * nx
+            self.n_faces = (ny - 1) * (nx - 1)
+            self.n_h = ny * (nx - 1)
+            self.n_edges = self.n_h + (ny - 1) * nx
+        else:
+            face = valid[:-1, :-1] & valid[:-1, 1:] & valid[1:, :-1] & valid[1:, 1:]
+            used = np.zeros((ny, nx), bool)
+            for sl in ((slice(None, -1), slice(None, -1)), (slice(None, -1), slice(1, None)),
+                       (slice(1, None), slice(None, -1)), (slice(1, None), slice(1, None))):
+                used[sl] |= face
+            self.face, self.used = face, used
+            self.h_used = np.zeros((ny, nx - 1), bool)
+            self.h_used[:-1] |= face
+            self.h_used[1:] |= face
+            self.v_used = np.zeros((ny - 1, nx), bool)
+            self.v_used[:, :-1] |= face
+            self.v_used[:, 1:] |= face
+            self.n_vertices = int(used.sum())
+            self.n_faces = int(face.sum())
+            self.n_h = int(self.h_used.sum())
+            self.n_edges = self.n_h + int(self.v_used.sum())
+
+    @property
+    def face_mask(self) -> np.ndarray:
+        ny, nx = self.shape
+        return np.ones((ny - 1, nx - 1), bool) if self.full else self.face
+
+    # id maps (only with holes; the full grid uses closed forms)
+    def _ids(self, mask, offset=0):
+        ids = np.cumsum(mask.ravel(), dtype=np.int64).astype(np.int32).reshape(mask.shape)
+        ids += offset - 1
+        return ids
+
+    def vertex_ids(self) -> np.ndarray:
+        """(ny, nx) int32 vertex index of each sample, -1 where dropped."""
+        ny, nx = self.shape
+        if self.full:
+            return np.arange(ny * nx, dtype=np.int32).reshape(ny, nx)
+        ids = self._ids(self.used)
+        ids[~self.used] = -1
+        return ids
+
+    def positions(self, X, Y, z) -> np.ndarray:
+        """(n_vertices * 3,) float32 x, y, z of the kept samples (row-major)."""
+        pos = np.empty((self.n_vertices, 3), np.float32)
+        if self.full:
+            pv = pos.reshape(self.shape + (3,))
+            pv[..., 0] = X
+            pv[..., 1] = Y
+            pv[..., 2] = z
+        else:
+            pos[:, 0] = np.broadcast_to(X, self.shape)[self.used]
+            pos[:, 1] = np.broadcast_to(Y, self.shape)[self.used]
+            pos[:, 2] = z[self.used]
+        return pos.reshape(-1)
+
+    def edge_verts(self) -> np.ndarray:
+        ny, nx = self.shape
+        ev = np.empty((self.n_edges, 2), np.int32)
+        if self.full:
+            h = ev[:self.n_h].reshape(ny, nx - 1, 2)
+            base = (np.arange(ny, dtype=np.int32) * nx)[:, None] + np.arange(nx - 1, dtype=np.int32)
+            h[..., 0] = base
+            h[..., 1] = base + 1
+            v = ev[self.n_h:].reshape(ny - 1, nx, 2)
+            base = (np.arange(ny - 1, dtype=np.int32) * nx)[:, None] + np.arange(nx, dtype=np.int32)
+            v[..., 0] = base
+            v[..., 1] = base + nx
+        else:
+            vid = self.vertex_ids()
+            ev[:self.n_h, 0] = vid[:, :-1][self.h_used]
+            ev[:self.n_h, 1] = vid[:, 1:][self.h_used]
+            ev[self.n_h:, 0] = vid[:-1, :][self.v_used]
+            ev[self.n_h:, 1] = vid[1:, :][self.v_used]
+        return ev.reshape(-1)
+
+    def corner_vert(self) -> np.ndarray:
+        ny, nx = self.shape
+        cv = np.empty((self.n_faces, 4), np.int32)
+        if self.full:
+            c4 = cv.reshape(ny - 1, nx - 1, 4)
+            nw = (np.arange(ny - 1, dtype=np.int32) * nx)[:, None] + np.arange(nx - 1, dtype=np.int32)
+            c4[..., 0] = nw + nx          # SW
+            c4[..., 1] = nw + (nx + 1)    # SE
+            c4[..., 2] = nw + 1           # NE
+            c4[..., 3] = nw               # NW
+        else:
+            vid, f = self.vertex_ids(), self.face
+            cv[:, 0] = vid[1:, :-1][f]
+            cv[:, 1] = vid[1:, 1:][f]
+            cv[:, 2] = vid[:-1, 1:][f]
+            cv[:, 3] = vid[:-1, :-1][f]
+        return cv.reshape(-1)
+
+    def corner_edge(self) -> np.ndarray:
+        ny, nx = self.shape
+        ce = np.empty((self.n_faces, 4), np.int32)
+        if self.full:
+            c4 = ce.reshape(ny - 1, nx - 1, 4)
+            hn = (np.arange(ny - 1, dtype=np.int32) * (nx - 1))[:, None] \
+                + np.arange(nx - 1, dtype=np.int32)                     # H(r, c)
+            vw = (self.n_h + np.arange(ny - 1, dtype=np.int32) * nx)[:, None] \
+                + np.arange(nx - 1, dtype=np.int32)                     # V(r, c)
+            c4[..., 0] = hn + (nx - 1)    # SW -> SE: H(r+1, c)
+            c4[..., 1] = vw + 1           # SE -> NE: V(r, c+1)
+            c4[..., 2] = hn               # NE -> NW: H(r, c)
+            c4[..., 3] = vw               # NW -> SW: V(r, c)
+        else:
+            f = self.face
+            hid = self._ids(self.h_used)
+            ce[:, 0] = hid[1:, :][f]
+            ce[:, 2] = hid[:-1, :][f]
+            del hid
+            vid_e = self._ids(self.v_used, self.n_h)
+            ce[:, 1] = vid_e[:, 1:][f]
+            ce[:, 3] = vid_e[:, :-1][f]
+        return ce.reshape(-1)
+
+    def loop_start(self) -> np.ndarray:
+        return np.arange(0, 4 * self.n_faces, 4, dtype=np.int32)
+
+
+def grid_topology(valid: np.ndarray):
+    """All of `GridTopology(valid)` at once: (vertex_ids, face_mask, edge_verts (ne, 2),
+    corner_vert (nf*4,), corner_edge (nf*4,)). For tests and small grids."""
+    t = GridTopology(valid)
+    return (t.vertex_ids(), t.face_mask, t.edge_verts().reshape(-1, 2), t.corner_vert(),
+            t.corner_edge())
 
 
 def _progress(progress, frac, msg):
@@ -159,9 +226,166 @@ def _progress(progress, frac, msg):
         progress(float(frac), msg)
 
 
+METHODS = ("nodes", "arrays")
+_TMP_PREFIX = ".SSMC_tmp_terrain"
+
+
+def _gn_mesh(geometry_tree_setup, source_mesh=None, *, preserve=False):
+    """Evaluate a throwaway Geometry Nodes modifier and return a real mesh copy of the result.
+
+    `geometry_tree_setup(tree)` fills a new GeometryNodeTree with one geometry input and output.
+    The temporary tree, object and (if `source_mesh` is None) empty input mesh are removed again
+    whatever happens; the returned mesh shares its arrays with nothing (implicit sharing ends when
+    the evaluated object is freed).
+    """
+    import bpy
+
+    from . import compat
+    tree = bpy.data.node_groups.new(_TMP_PREFIX, "GeometryNodeTree")
+    own_input = source_mesh is None
+    src = bpy.data.meshes.new(_TMP_PREFIX) if own_input else source_mesh
+    ob = None
+    try:
+        compat.new_group_socket(tree, "Geometry", "INPUT", "NodeSocketGeometry")
+        compat.new_group_socket(tree, "Geometry", "OUTPUT", "NodeSocketGeometry")
+        geometry_tree_setup(tree)
+        ob = bpy.data.objects.new(_TMP_PREFIX, src)
+        bpy.context.scene.collection.objects.link(ob)
+        mod = ob.modifiers.new("SSMC", "NODES")
+        mod.node_group = tree
+        dg = bpy.context.evaluated_depsgraph_get()
+        return bpy.data.meshes.new_from_object(ob.evaluated_get(dg), preserve_all_data_layers=preserve,
+                                               depsgraph=dg)
+    finally:
+        if ob is not None:
+            bpy.data.objects.remove(ob)
+        if own_input:
+            bpy.data.meshes.remove(src)
+        bpy.data.node_groups.remove(tree)
+
+
+def _grid_nodes(ny, nx):
+    """A (ny x nx)-vertex quad grid made by Blender's Grid node (C++, multithreaded).
+
+    Its order (Blender's `create_grid_mesh`): vertex (i, j) -> index i * ny + j with i along +X
+    (our column c) and j along +Y (our row ny-1-r); face (i, j) -> i * (ny-1) + j, corners
+    (i, j), (i+1, j), (i+1, j+1), (i, j+1): counter-clockwise from above (normals +Z).
+    """
+    def setup(tree):
+        g = tree.nodes.new("GeometryNodeMeshGrid")
+        g.inputs["Size X"].default_value = float(nx - 1)
+        g.inputs["Size Y"].default_value = float(ny - 1)
+        g.inputs["Vertices X"].default_value = int(nx)
+        g.inputs["Vertices Y"].default_value = int(ny)
+        out = tree.nodes.new("NodeGroupOutput")
+        tree.links.new(g.outputs["Mesh"], out.inputs[0])
+    return _gn_mesh(setup)
+
+
+def _delete_faces_nodes(mesh, attr_name):
+    """Copy of `mesh` without the faces whose BOOLEAN face attribute `attr_name` is True, nor the
+    edges and vertices that only those faces used (Delete Geometry, Face, All); other attributes
+    are carried over in order."""
+    def setup(tree):
+        gi = tree.nodes.new("NodeGroupInput")
+        go = tree.nodes.new("NodeGroupOutput")
+        de = tree.nodes.new("GeometryNodeDeleteGeometry")
+        de.domain = "FACE"
+        de.mode = "ALL"
+        na = tree.nodes.new("GeometryNodeInputNamedAttribute")
+        na.data_type = "BOOLEAN"
+        na.inputs["Name"].default_value = attr_name
+        tree.links.new(gi.outputs[0], de.inputs["Geometry"])
+        tree.links.new(na.outputs["Attribute"], de.inputs["Selection"])
+        tree.links.new(de.outputs[0], go.inputs[0])
+    return _gn_mesh(setup, mesh, preserve=True)
+
+
+def _to_grid_order(a):
+    """(ny, nx) row-major (rows north -> south) -> Grid-node order (column-major, south -> north)."""
+    return np.ascontiguousarray(a[::-1, :].T)
+
+
+def _mesh_nodes(name, dem2, valid, face_valid, fcodes2d, slot2d):
+    """Mesh via the Grid node (+ Delete Geometry for holes): positions, ssmc_code, material_index."""
+    z = dem2.elevation_m
+    ny, nx = z.shape
+    mesh = _grid_nodes(ny, nx)
+    try:
+        mesh.name = name
+        pos = np.empty((nx, ny, 3), np.float32)
+        X, Y = dem2.x_m, dem2.y_m
+        if X.shape == (1, nx) and Y.shape == (ny, 1):
+            pos[..., 0] = X[0][:, None]
+            pos[..., 1] = Y[::-1, 0][None, :]
+        else:
+            pos[..., 0] = np.broadcast_to(X, (ny, nx))[::-1].T
+            pos[..., 1] = np.broadcast_to(Y, (ny, nx))[::-1].T
+        holes = not bool(valid.all())
+        pos[..., 2] = (np.where(valid, z, 0.0) if holes else z)[::-1].T
+        mesh.attributes["position"].data.foreach_set("vector", pos.reshape(-1))
+        del pos
+        code_attr = mesh.attributes.new("ssmc_code", "INT", "FACE")
+        if fcodes2d is not None:
+            code_attr.data.foreach_set("value", _to_grid_order(fcodes2d.astype(np.int32)).reshape(-1))
+        slots = None
+        if slot2d is not None:
+            slots = _to_grid_order(slot2d)
+            if holes:
+                slots = slots[_to_grid_order(face_valid)]   # Delete Geometry keeps the order
+            slots = slots.reshape(-1)
+        if holes:
+            drop = mesh.attributes.new(_TMP_PREFIX, "BOOLEAN", "FACE")
+            drop.data.foreach_set("value", _to_grid_order(~face_valid).reshape(-1))
+            kept = _delete_faces_nodes(mesh, _TMP_PREFIX)
+            import bpy
+            bpy.data.meshes.remove(mesh)
+            mesh = kept
+            mesh.name = name
+            mesh.attributes.remove(mesh.attributes[_TMP_PREFIX])
+            for a in [a.name for a in mesh.attributes if a.name.startswith(".select")]:
+                mesh.attributes.remove(mesh.attributes[a])
+        return mesh, slots
+    except BaseException:
+        import bpy
+        if mesh is not None and mesh.users == 0:
+            bpy.data.meshes.remove(mesh)
+        raise
+
+
+def _mesh_arrays(name, dem2, valid, face_valid, fcodes2d, slot2d):
+    """Mesh written entirely from numpy (GridTopology) with foreach_set; row-major order."""
+    import bpy
+    topo = GridTopology(valid)
+    mesh = bpy.data.meshes.new(name)
+    try:
+        mesh.vertices.add(topo.n_vertices)
+        mesh.edges.add(topo.n_edges)
+        mesh.loops.add(4 * topo.n_faces)
+        mesh.polygons.add(topo.n_faces)
+        mesh.attributes["position"].data.foreach_set(
+            "vector", topo.positions(dem2.x_m, dem2.y_m, dem2.elevation_m))
+        mesh.attributes[".edge_verts"].data.foreach_set("value", topo.edge_verts())
+        mesh.attributes[".corner_vert"].data.foreach_set("value", topo.corner_vert())
+        mesh.attributes[".corner_edge"].data.foreach_set("value", topo.corner_edge())
+        mesh.polygons.foreach_set("loop_start", topo.loop_start())
+        full = topo.full
+        code_attr = mesh.attributes.new("ssmc_code", "INT", "FACE")
+        if fcodes2d is not None:
+            code_attr.data.foreach_set("value", (fcodes2d.ravel() if full else fcodes2d[face_valid])
+                                       .astype(np.int32))
+        slots = None
+        if slot2d is not None:
+            slots = np.ascontiguousarray(slot2d.ravel() if full else slot2d[face_valid])
+        return mesh, slots
+    except BaseException:
+        bpy.data.meshes.remove(mesh)
+        raise
+
+
 def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gsd_m=None,
                   progress=None, *, known_codes="library", smooth: bool = True, collection=None,
-                  stats: dict | None = None):
+                  method: str = "nodes", stats: dict | None = None):
     """Build a terrain mesh object from `dem` and link it to the current scene (see module doc).
 
     classmap: a `core.dem.ClassMap` (from `read_classmap`) or an int array of the DEM's shape.
@@ -170,6 +394,10 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     known_codes: set of valid SSMC codes, "library" (bundled library if available) or None.
     smooth: smooth shading (vertex normals interpolated) or flat (one normal per face).
     collection: where to link the object (default: the scene's active collection).
+    method: "nodes" (default: topology from Blender's Grid node, holes cut with Delete Geometry,
+      positions and attributes written with foreach_set; vertices and faces in column-major
+      order) or "arrays" (everything written from numpy, row-major order; slower because
+      `polygons.foreach_set("loop_start")` is a per-element RNA call). Same geometry either way.
     stats: if a dict, filled with per-stage times in seconds and mesh sizes.
     Returns the new bpy Object; raises SSMCInputError on bad input with nothing left behind.
     """
@@ -184,11 +412,15 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
         raise SSMCInputError(f"expected a core.dem.DEM, got {type(dem).__name__}", field="dem")
     if not isinstance(name, str) or not name.strip():
         raise SSMCInputError("object name must be a non-empty string", field="name")
+    if method not in METHODS:
+        raise SSMCInputError(f"unknown method {method!r} (expected one of {METHODS})",
+                             field="method")
     z = dem.elevation_m
     if z.ndim != 2 or z.shape[0] < 2 or z.shape[1] < 2:
         raise SSMCInputError(f"DEM grid of shape {z.shape} is too small", file=src,
                              field="elevation")
-    if not np.isfinite(z).any():
+    valid0 = np.isfinite(z)
+    if not valid0.any():
         raise SSMCInputError("every sample is nodata: nothing to build", file=src,
                              field="elevation")
     if classmap is not None and not isinstance(classmap, ClassMap):
@@ -201,17 +433,21 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
         if classmap.codes.shape != z.shape:
             raise SSMCInputError(f"class map has shape {classmap.codes.shape} but the DEM has "
                                  f"{z.shape}", file=classmap.source, field="shape")
-        if (dem.valid & ~classmap.valid).any():
+        if (valid0 & ~classmap.valid).any():
             raise SSMCInputError("class map has nodata where the DEM has elevation",
                                  file=classmap.source, field="codes")
         if isinstance(known_codes, str) and known_codes == "library":
             lib = _load_library_or_none()
             known_codes = (set(lib.codes()) or None) if lib is not None else None
-        if known_codes is not None:
-            check_codes(classmap.codes, dem.valid, set(int(c) for c in known_codes),
+        checked = classmap.info.get("checked_codes")
+        if known_codes is not None and not (checked is not None
+                                            and set(known_codes) >= set(checked)):
+            # (read_classmap checked the same codes already when `checked` covers them)
+            check_codes(classmap.codes, valid0, set(int(c) for c in known_codes),
                         file=classmap.source)
     if collection is None:
         collection = bpy.context.collection or bpy.context.scene.collection
+    del valid0
 
     # ---- decimate ---------------------------------------------------------------------------
     _progress(progress, 0.02, "decimating" if target_gsd_m else "preparing grid")
@@ -219,91 +455,72 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     dem2, cm2, k = decimate(dem, target_gsd_m, classmap)
     times["decimate"] = time.perf_counter() - t
     z = dem2.elevation_m
-    valid = np.isfinite(z)
     ny, nx = z.shape
 
-    # ---- topology and positions (numpy) ------------------------------------------------------
-    _progress(progress, 0.10, f"topology of {ny} x {nx} samples")
+    # ---- which faces exist -------------------------------------------------------------------
+    _progress(progress, 0.08, f"topology of {ny} x {nx} samples")
     t = time.perf_counter()
-    vid, face, edge_verts, corner_vert, corner_edge = grid_topology(valid)
-    nf = corner_vert.size // 4
+    valid = np.isfinite(z)
+    if valid.all():
+        face_valid = None
+        nf = (ny - 1) * (nx - 1)
+    else:
+        face_valid = valid[:-1, :-1] & valid[:-1, 1:] & valid[1:, :-1] & valid[1:, 1:]
+        nf = int(face_valid.sum())
     if nf == 0:
         raise SSMCInputError("no 2 x 2 block of valid samples: the mesh would have no face",
                              file=src, field="elevation")
-    X, Y = dem2.xy()
-    if valid.all():
-        pos = np.empty((ny * nx, 3), np.float32)
-        pos[:, 0] = X.ravel()
-        pos[:, 1] = Y.ravel()
-        pos[:, 2] = z.ravel()
-    else:
-        keep = vid >= 0
-        pos = np.empty((int(keep.sum()), 3), np.float32)
-        pos[:, 0] = X[keep]
-        pos[:, 1] = Y[keep]
-        pos[:, 2] = z[keep]
     times["topology"] = time.perf_counter() - t
 
     # ---- per-face codes ----------------------------------------------------------------------
     t = time.perf_counter()
     if cm2 is not None:
         fc = face_codes(cm2.codes)
-        fcodes = fc.ravel() if face.all() else fc[face]
-        present = np.unique(fcodes)
-        slot = np.searchsorted(present, fcodes).astype(np.int32)
+        counts = code_counts(fc, face_valid)
+        present = np.array(sorted(counts), np.int32)
+        lut = np.zeros(int(present[-1]) + 1, np.int32)
+        lut[present] = np.arange(present.size, dtype=np.int32)
+        slot = lut[fc]
     else:
-        fcodes = None
+        fc = slot = None
         present = np.zeros(0, np.int32)
-        slot = None
     times["codes"] = time.perf_counter() - t
 
     # ---- Blender datablocks (removed again on any failure) -----------------------------------
     created_mats: list = []
     mesh = obj = None
     try:
-        _progress(progress, 0.30, f"writing mesh: {pos.shape[0]} vertices, {nf} faces")
+        _progress(progress, 0.15, f"writing mesh ({method}): {nf} faces")
         t = time.perf_counter()
-        mesh = bpy.data.meshes.new(name)
-        mesh.vertices.add(pos.shape[0])
-        mesh.edges.add(edge_verts.shape[0])
-        mesh.loops.add(corner_vert.size)
-        mesh.polygons.add(nf)
-        mesh.attributes["position"].data.foreach_set("vector", pos.ravel())
-        del pos
-        mesh.attributes[".edge_verts"].data.foreach_set("value", edge_verts.ravel())
-        del edge_verts
-        mesh.attributes[".corner_vert"].data.foreach_set("value", corner_vert)
-        del corner_vert
-        mesh.attributes[".corner_edge"].data.foreach_set("value", corner_edge)
-        del corner_edge
-        mesh.polygons.foreach_set("loop_start", np.arange(0, 4 * nf, 4, dtype=np.int32))
+        fv = face_valid if face_valid is not None else np.ones((ny - 1, nx - 1), bool)
+        build = _mesh_nodes if method == "nodes" else _mesh_arrays
+        mesh, slots = build(name, dem2, valid, fv, fc, slot)
+        del fv, fc, slot
         times["build"] = time.perf_counter() - t
 
-        _progress(progress, 0.70, "normals")
+        _progress(progress, 0.75, "normals")
         t = time.perf_counter()
         mesh.update()
         if smooth:
             mesh.shade_smooth()
         else:
             mesh.shade_flat()
-        _ = mesh.polygon_normals[0].vector if nf else None   # force the (cached) normal computation
+        _ = mesh.polygon_normals[0].vector   # force the (cached) normal computation
         times["normals"] = time.perf_counter() - t
 
-        _progress(progress, 0.80, f"materials for {len(present)} SSMC codes")
+        _progress(progress, 0.85, f"materials for {len(present)} SSMC codes")
         t = time.perf_counter()
-        if fcodes is not None:
-            attr = mesh.attributes.new("ssmc_code", "INT", "FACE")
-            attr.data.foreach_set("value", fcodes.astype(np.int32))
-            if lib is None and len(present):
+        mesh.materials.clear()      # the Grid node's mesh comes with one empty slot
+        if len(present):
+            if lib is None:
                 lib = _load_library_or_none()
             for code in present:
                 mesh.materials.append(get_or_create_code_material(int(code), created_mats, lib))
+            # after the slots exist (changing slots rewrites material_index)
             mi = mesh.attributes.get("material_index") or \
                 mesh.attributes.new("material_index", "INT", "FACE")
-            mi.data.foreach_set("value", slot)
-        else:
-            attr = mesh.attributes.new("ssmc_code", "INT", "FACE")
-            attr.data.foreach_set("value", np.zeros(nf, np.int32))
+            mi.data.foreach_set("value", slots)
+        del slots
         times["materials"] = time.perf_counter() - t
 
         obj = bpy.data.objects.new(name, mesh)
@@ -311,7 +528,7 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
         georef.update({"decimation_factor": list(k), "vertices": int(len(mesh.vertices)),
                        "faces": int(nf), "codes_present": [int(c) for c in present],
                        "face_code_rule": "majority of the 4 corner samples (NW, NE, SW, SE)",
-                       "axes": "x east, y north, z up, metres"})
+                       "axes": "x east, y north, z up, metres", "mesh_method": method})
         if cm2 is not None:
             georef["classmap"] = cm2.info
         obj["ssmc_crs"] = str(dem2.crs)
@@ -319,7 +536,12 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
         obj["ssmc_origin"] = [float(v) for v in dem2.origin]
         obj["ssmc_pixel_size"] = [float(v) for v in dem2.pixel_size_m]
         obj["ssmc_georef"] = json.dumps(georef, sort_keys=True, default=str)
+        t = time.perf_counter()
         collection.objects.link(obj)
+        # resync the view layer's bases (the removed temporary objects otherwise linger as None
+        # in view_layer.objects until the next depsgraph update)
+        bpy.context.view_layer.update()
+        times["link"] = time.perf_counter() - t
         _progress(progress, 1.0, "done")
     except BaseException:
         if obj is not None:
@@ -331,10 +553,11 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
                 bpy.data.materials.remove(m)
             except ReferenceError:
                 pass
+        bpy.context.view_layer.update()
         raise
     times["total"] = time.perf_counter() - t_start
     if stats is not None:
         stats.update(times)
         stats.update({"vertices": int(len(mesh.vertices)), "faces": int(nf), "decimation": list(k),
-                      "shape": [ny, nx]})
+                      "shape": [ny, nx], "method": method})
     return obj

@@ -49,6 +49,7 @@ import hashlib
 import json
 import math
 import struct
+import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,7 +61,8 @@ from .atomic import atomic_path, atomic_write_bytes
 
 __all__ = [
     "DEM", "ClassMap", "read_dem", "read_classmap", "decimate", "face_codes", "check_codes",
-    "tm_forward", "projection_error", "read_png", "write_png", "write_asc", "write_geotiff",
+    "code_counts",
+    "tm_forward", "tm_grid", "projection_error", "read_png", "write_png", "write_asc", "write_geotiff",
     "DEM_SUFFIXES", "NODATA_MODES", "WGS84_A", "WGS84_F",
 ]
 
@@ -137,8 +139,7 @@ class ClassMap:
 
     def counts(self) -> dict:
         """{code: pixel count} over valid pixels."""
-        vals, cnt = np.unique(self.codes[self.valid], return_counts=True)
-        return {int(v): int(c) for v, c in zip(vals, cnt)}
+        return code_counts(self.codes, None if self.valid.all() else self.valid)
 
 
 # --------------------------------------------------------------------------------------------
@@ -206,6 +207,89 @@ def projection_error(lon_deg, lat_deg, lon0_deg, lat0_deg):
     conv = np.degrees(np.arctan(np.tan(np.radians(np.asarray(lon_deg) - lon0_deg))
                                 * np.sin(np.radians(lat_deg))))
     return float(np.max(np.abs(k - 1.0))), float(np.max(np.abs(conv)))
+
+
+PROJECTION_INTERP_TOL_M = 2e-3   # m: largest allowed interpolation error (float32 resolves 2 mm at 32 km)
+
+
+def tm_grid(lon, lat, lon0, lat0, *, tol_m=PROJECTION_INTERP_TOL_M, exact_below=1 << 18):
+    """Transverse Mercator of a regular lon/lat grid (1-D `lon` (nx,), `lat` (ny,), degrees).
+
+    Returns (x_m, y_m, info): (ny, nx) local metres and a dict of measured errors.
+    Small grids (< `exact_below` samples) are projected exactly sample by sample. Larger ones are
+    projected exactly on every s-th row and column (plus the last) and bilinearly interpolated in
+    between (the projection is smooth: the error is ~ h^2/8 times its second derivative, e.g. the
+    curvature of the parallels tan(lat)/R); s starts at 16 and is halved until the error measured
+    against the exact projection at the centres of the interpolation cells (where bilinear error
+    peaks) is below `tol_m` (2 mm: float32 positions resolve about 2 mm at 32 km anyway).
+    info: projection_max_scale_error (max |k - 1| on the exact nodes, which include the tile's
+    edges where it peaks), projection_max_convergence_deg, projection_method,
+    projection_interpolation_max_error_m.
+    """
+    lon = np.asarray(lon, np.float64)
+    lat = np.asarray(lat, np.float64)
+    ny, nx = lat.size, lon.size
+    info = {}
+
+    def stats_from(LONc, LATc, k):
+        conv = np.degrees(np.arctan(np.tan(np.radians(LONc - lon0)) * np.sin(np.radians(LATc))))
+        info["projection_max_scale_error"] = float(np.max(np.abs(k - 1.0)))
+        info["projection_max_convergence_deg"] = float(np.max(np.abs(conv)))
+
+    if ny * nx < exact_below:
+        LON, LAT = np.meshgrid(lon, lat)
+        x, y, k = tm_forward(LON, LAT, lon0, lat0)
+        stats_from(LON, LAT, k)
+        info["projection_method"] = "exact at every sample"
+        info["projection_interpolation_max_error_m"] = 0.0
+        return x, y, info
+    s = 16
+    while True:
+        ri = np.unique(np.r_[np.arange(0, ny, s), ny - 1])
+        ci = np.unique(np.r_[np.arange(0, nx, s), nx - 1])
+        LONc, LATc = np.meshgrid(lon[ci], lat[ri])
+        xc, yc, k = tm_forward(LONc, LATc, lon0, lat0)
+        # error check at the centres of the interpolation cells
+        rm = (ri[:-1] + ri[1:]) / 2.0
+        cm = (ci[:-1] + ci[1:]) / 2.0
+        lon_m = np.interp(cm, np.arange(nx), lon)
+        lat_m = np.interp(rm, np.arange(ny), lat)
+        LONm, LATm = np.meshgrid(lon_m, lat_m)
+        xm, ym, _ = tm_forward(LONm, LATm, lon0, lat0)
+        xi = 0.25 * (xc[:-1, :-1] + xc[1:, :-1] + xc[:-1, 1:] + xc[1:, 1:])
+        yi = 0.25 * (yc[:-1, :-1] + yc[1:, :-1] + yc[:-1, 1:] + yc[1:, 1:])
+        err = float(max(np.max(np.abs(xi - xm)), np.max(np.abs(yi - ym))))
+        if err <= tol_m or s <= 2:
+            break
+        s //= 2
+    stats_from(LONc, LATc, k)
+    info["projection_method"] = (f"exact on every {s}th row and column, bilinear in between")
+    info["projection_interpolation_max_error_m"] = err
+    return _bilinear_up(xc, ri, ci, ny, nx), _bilinear_up(yc, ri, ci, ny, nx), info
+
+
+def _bilinear_up(a, ri, ci, ny, nx):
+    """Bilinear interpolation of node values a (len(ri), len(ci)) onto the full (ny, nx) grid.
+
+    Nodes are rows/columns 0, s, 2s, ..., m s and the last one (ri, ci from `tm_grid`).
+    """
+    j = np.clip(np.searchsorted(ci, np.arange(nx), side="right") - 1, 0, ci.size - 2)
+    t = (np.arange(nx) - ci[j]) / (ci[j + 1] - ci[j])
+    b = a[:, j] * (1.0 - t) + a[:, j + 1] * t              # (len(ri), nx): along the columns
+    out = np.empty((ny, nx), np.float64)
+    s = int(ri[1] - ri[0]) if ri.size > 1 else 1
+    m = (ny - 1) // s                                      # node intervals of full length s
+    full = out[:m * s].reshape(m, s, nx)
+    tr = (np.arange(s) / s)[None, :, None]
+    np.multiply(tr, (b[1:m + 1] - b[:m])[:, None, :], out=full)
+    full += b[:m][:, None, :]
+    r0 = m * s
+    if r0 < ny - 1:                                        # a shorter last interval
+        tl = ((np.arange(r0, ny) - r0) / (ny - 1 - r0))[:, None]
+        out[r0:] = b[m] + tl * (b[m + 1] - b[m])
+    else:
+        out[ny - 1] = b[m]
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,17 +372,19 @@ def _apply_nodata(z, mode, *, file):
 
 
 def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodata, z_scale, z_offset,
-            georef_extra, pixel_is_point=False):
+            georef_extra, pixel_is_point=False, stats=None):
     """Common tail: elevation floats, nodata, local coordinates, georef dict.
 
     (x0, y0) is the source-CRS coordinate of the CENTRE of sample (row 0, col 0); sx, sy > 0 are the
     sample spacings in source units; rows run north -> south.
     """
     _check_grid(z_raw, file=file)
+    t_conv = time.perf_counter()
     z = _to_float_elevation(z_raw, nodata_value, file=file)
     if z_scale != 1.0 or z_offset != 0.0:
         z = z * z_scale + z_offset
     z, filled = _apply_nodata(z, nodata, file=file)
+    t_proj = time.perf_counter()
     ny, nx = z.shape
     cx = x0 + sx * (nx - 1) / 2.0      # tile centre (source units)
     cy = y0 - sy * (ny - 1) / 2.0
@@ -306,7 +392,7 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
               "shape": [ny, nx], "rows": "north_to_south",
               "pixel_size_src": [sx, sy], "first_centre_src": [x0, y0],
               "nodata_value": nodata_value, "nodata_mode": nodata,
-              "nodata_count": int(np.count_nonzero(~np.isfinite(z))) if filled is None
+              "nodata_count": int(z.size - np.count_nonzero(np.isfinite(z))) if filled is None
               else int(filled.sum()),
               "z_scale": z_scale, "z_offset_m": z_offset}
     georef.update(georef_extra)
@@ -317,20 +403,16 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
                                  field="georeference")
         lon = x0 + sx * np.arange(nx, dtype=np.float64)
         lat = y0 - sy * np.arange(ny, dtype=np.float64)
-        LON, LAT = np.meshgrid(lon, lat)
-        x_m, y_m, k = tm_forward(LON, LAT, cx, cy)
-        conv = np.degrees(np.arctan(np.tan(np.radians(LON - cx)) * np.sin(np.radians(LAT))))
+        x_m, y_m, info = tm_grid(lon, lat, cx, cy)
         georef["projection"] = ("transverse Mercator, WGS84 ellipsoid, k0=1, centred on the tile "
                                 "(Krueger series, Karney 2011)")
         georef["local_crs"] = (f"+proj=tmerc +lat_0={cy:.10f} +lon_0={cx:.10f} +k_0=1 +x_0=0 +y_0=0 "
                                "+ellps=WGS84 +units=m +no_defs")
-        georef["projection_max_scale_error"] = float(np.max(np.abs(k - 1.0)))
-        georef["projection_max_convergence_deg"] = float(np.max(np.abs(conv)))
+        georef.update(info)
         # nominal metres per sample at the tile centre
         xc, yc, _ = tm_forward(np.array([cx - sx / 2, cx + sx / 2, cx, cx]),
                                np.array([cy, cy, cy - sy / 2, cy + sy / 2]), cx, cy)
         pixel_size_m = (float(xc[1] - xc[0]), float(yc[3] - yc[2]))
-        del LON, LAT
     else:
         unit = georef.get("linear_unit_m", 1.0)
         x_m = ((x0 - cx) + sx * np.arange(nx, dtype=np.float64))[None, :] * unit
@@ -340,8 +422,10 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
     georef["pixel_size_m"] = list(pixel_size_m)
     georef["origin_src"] = [cx, cy]
     georef["pixel_is_point"] = bool(pixel_is_point)
-    valid = np.isfinite(z)
-    georef["elevation_range_m"] = [float(np.min(z[valid])), float(np.max(z[valid]))]
+    georef["elevation_range_m"] = [float(np.nanmin(z)), float(np.nanmax(z))]
+    if stats is not None:
+        stats["nodata"] = t_proj - t_conv
+        stats["project"] = time.perf_counter() - t_proj
     return DEM(elevation_m=z, x_m=x_m, y_m=y_m, crs=crs, origin=(cx, cy),
                pixel_size_m=pixel_size_m, georef=georef, filled=filled, source=str(file))
 
@@ -350,7 +434,7 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
 # readers
 # --------------------------------------------------------------------------------------------
 def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=0.0,
-             pixel_size_m=None, crs=None, band=0) -> DEM:
+             pixel_size_m=None, crs=None, band=0, stats=None) -> DEM:
     """Read an elevation raster into a `DEM` (metres; see the module docstring).
 
     nodata: "hole" | "fill" | "error". nodata_value: override the file's nodata marker.
@@ -358,7 +442,11 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
     pixel_size_m: sample spacing for PNG heightmaps (required there; not allowed elsewhere).
     crs: override / declare the CRS ("EPSG:4326" makes an .asc grid geographic).
     band: which sample of a multi-band GeoTIFF.
+    stats: if a dict, filled with stage times in seconds: "read" (file parsing and decoding,
+    hashing), "nodata" (conversion to float metres and nodata handling), "project" (local
+    coordinates: the projection for geographic grids).
     """
+    t_read = time.perf_counter()
     path = Path(path)
     if not path.is_file():
         raise SSMCInputError("no such file", file=path, field="dem")
@@ -380,7 +468,8 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
     if suffix != ".png" and pixel_size_m is not None:
         raise SSMCInputError("pixel_size_m applies to PNG heightmaps only (this file carries its "
                              "own georeference)", file=path, field="pixel_size_m")
-    common = dict(nodata=nodata, z_scale=z_scale, z_offset=z_offset_m)
+    sub = {}
+    common = dict(nodata=nodata, z_scale=z_scale, z_offset=z_offset_m, stats=sub)
     georef_extra = {"sha256": _sha256(path), "format": suffix.lstrip(".")}
     if suffix in (".tif", ".tiff"):
         raw, g = _read_geotiff(path, band=band)
@@ -411,6 +500,10 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
             georef_extra["warning"] = "z_scale = 1 m per DN (the PNG carries no vertical scale)"
         dem = _finish(raw, file=path, nodata_value=nodata_value, georef_extra=georef_extra,
                       crs=crs or "LOCAL", geographic=False, x0=0.0, y0=0.0, sx=ps, sy=ps, **common)
+    if stats is not None:
+        total = time.perf_counter() - t_read
+        stats["read"] = total - sub.get("nodata", 0.0) - sub.get("project", 0.0)
+        stats.update(sub)
     return dem
 
 
@@ -855,10 +948,24 @@ def _library_codes():
     return codes or None
 
 
+def code_counts(codes: np.ndarray, mask: np.ndarray | None = None) -> dict:
+    """{code: count} of the integer array `codes` where `mask` (or everywhere): bincount, O(n)."""
+    c = codes if mask is None else codes[mask]
+    if c.size == 0:
+        return {}
+    lo, hi = int(c.min()), int(c.max())
+    if lo >= 0 and hi < (1 << 22):
+        n = np.bincount(c.ravel(), minlength=hi + 1)
+        nz = np.nonzero(n)[0]
+        return {int(v): int(n[v]) for v in nz}
+    vals, cnt = np.unique(c, return_counts=True)
+    return {int(v): int(k) for v, k in zip(vals, cnt)}
+
+
 def check_codes(codes: np.ndarray, valid: np.ndarray | None, known_codes, *, file=None):
     """Raise SSMCInputError listing each unknown code with its pixel count."""
-    vals, cnt = np.unique(codes if valid is None else codes[valid], return_counts=True)
-    unknown = [(int(v), int(c)) for v, c in zip(vals, cnt) if int(v) not in known_codes]
+    counts = code_counts(codes, None if valid is None or valid.all() else valid)
+    unknown = [(v, c) for v, c in counts.items() if v not in known_codes]
     if unknown:
         listing = ", ".join(f"{v} ({c} px)" for v, c in unknown)
         raise SSMCInputError(f"{len(unknown)} unknown SSMC code(s): {listing}; known codes: "
@@ -923,10 +1030,13 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None) -
     valid = np.ones(arr.shape, bool) if arr.dtype.kind != "f" else np.isfinite(arr)
     if nd is not None:
         valid &= arr != nd
-    codes = np.where(valid, arr, 0).astype(np.int64)
-    if (codes[valid] < 0).any() or (codes[valid] > np.iinfo(np.int32).max).any():
+    all_valid = bool(valid.all())
+    src = arr if all_valid else np.where(valid, arr, 0)
+    lo, hi = (src.min(), src.max())
+    if lo < 0 or hi > np.iinfo(np.int32).max:
         raise SSMCInputError("codes must be non-negative 32-bit integers", file=path, field="codes")
-    codes = codes.astype(np.int32)
+    codes = src.astype(np.int32)
+    del src
     resampled = False
     info = {"source_file": str(path), "sha256": _sha256(path)}
     if arr.shape != dem.shape:
@@ -955,6 +1065,7 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None) -
         info["code_check"] = "library" if known_codes is not None else "none (library unavailable)"
     if known_codes is not None:
         check_codes(codes, demvalid, set(int(c) for c in known_codes), file=path)
+        info["checked_codes"] = sorted(int(c) for c in known_codes)
     return ClassMap(codes=codes, valid=valid, source=str(path), resampled=resampled, info=info)
 
 
@@ -1045,15 +1156,24 @@ def face_codes(codes: np.ndarray) -> np.ndarray:
     """Per-face codes of a grid mesh whose vertices are the samples: face (r, c) has corners
     (r, c), (r, c+1), (r+1, c), (r+1, c+1); its code is the most frequent of the four corner
     samples' codes, ties going to the first in the order NW, NE, SW, SE. Returns (ny-1, nx-1).
+    Faces whose four corners agree (most of them) take the fast path.
     """
-    corners = (codes[:-1, :-1], codes[:-1, 1:], codes[1:, :-1], codes[1:, 1:])
-    best = corners[0].copy()
-    best_n = np.zeros(best.shape, np.int8)
+    nw, ne, sw, se = codes[:-1, :-1], codes[:-1, 1:], codes[1:, :-1], codes[1:, 1:]
+    best = nw.copy()
+    mixed = (nw != ne)
+    mixed |= (nw != sw)
+    mixed |= (nw != se)
+    if not mixed.any():
+        return best
+    corners = (nw[mixed], ne[mixed], sw[mixed], se[mixed])
+    b = corners[0].copy()
+    b_n = np.zeros(b.shape, np.int8)
     for cand in corners:
         n = sum((cand == o).astype(np.int8) for o in corners)
-        better = n > best_n
-        best[better] = cand[better]
-        best_n = np.maximum(best_n, n)
+        better = n > b_n
+        b[better] = cand[better]
+        b_n = np.maximum(b_n, n)
+    best[mixed] = b
     return best
 
 

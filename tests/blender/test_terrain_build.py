@@ -32,6 +32,20 @@ def _positions(obj):
     return pos.reshape(-1, 3)
 
 
+def _grid(values, shape, method):
+    """Per-vertex (shape) or per-face (shape - 1) values of a FULL grid back to row-major
+    (rows north -> south): "arrays" is row-major already; "nodes" (Grid node) is column-major
+    from the south (index = c * ny + (ny - 1 - r))."""
+    ny, nx = shape
+    v = np.asarray(values)
+    if method == "arrays":
+        return v.reshape((ny, nx) + v.shape[1:])
+    return np.swapaxes(v.reshape((nx, ny) + v.shape[1:]), 0, 1)[::-1]
+
+
+METHODS = pytest.mark.parametrize("method", ["nodes", "arrays"])
+
+
 def _face_normals(obj):
     me = obj.data
     n = np.empty(len(me.polygons) * 3, np.float32)
@@ -39,11 +53,12 @@ def _face_normals(obj):
     return n.reshape(-1, 3)
 
 
-def test_slope_down_to_the_east_tilts_normals_east(tmp_path):
+@METHODS
+def test_slope_down_to_the_east_tilts_normals_east(tmp_path, method):
     # z falls by 0.5 m per metre eastwards: normal = (0.5, 0, 1) / |.|
     ny, nx = 6, 7
     z = 100.0 - 0.5 * np.arange(nx)[None, :] * np.ones((ny, 1))
-    obj = T.build_terrain(_dem_from(z, tmp_path=tmp_path), known_codes=None)
+    obj = T.build_terrain(_dem_from(z, tmp_path=tmp_path), known_codes=None, method=method)
     n = _face_normals(obj)
     expect = np.array([0.5, 0.0, 1.0]) / math.sqrt(1.25)
     np.testing.assert_allclose(n, np.broadcast_to(expect, n.shape), atol=1e-6)
@@ -53,27 +68,30 @@ def test_slope_down_to_the_east_tilts_normals_east(tmp_path):
     np.testing.assert_allclose(vn.reshape(-1, 3), np.broadcast_to(expect, (ny * nx, 3)), atol=1e-6)
 
 
-def test_slope_up_to_the_north_tilts_normals_south(tmp_path):
+@METHODS
+def test_slope_up_to_the_north_tilts_normals_south(tmp_path, method):
     ny, nx = 5, 4
     z = 2.0 * (ny - 1 - np.arange(ny))[:, None] * np.ones((1, nx))   # row 0 (north) highest
-    obj = T.build_terrain(_dem_from(z, cell=2.0, tmp_path=tmp_path), known_codes=None)
+    obj = T.build_terrain(_dem_from(z, cell=2.0, tmp_path=tmp_path), known_codes=None,
+                          method=method)
     n = _face_normals(obj)
     # dz/dy = +1 (2 m per 2 m cell northwards) -> normal (0, -1, 1)/sqrt 2
     np.testing.assert_allclose(n, np.broadcast_to([0, -1 / math.sqrt(2), 1 / math.sqrt(2)], n.shape),
                                atol=1e-6)
 
 
-def test_positions_metres_and_georeference(tmp_path):
+@METHODS
+def test_positions_metres_and_georeference(tmp_path, method):
     z = np.arange(12.0).reshape(3, 4)
     dem = _dem_from(z, cell=10.0, tmp_path=tmp_path)
-    obj = T.build_terrain(dem, known_codes=None, name="Tile")
+    obj = T.build_terrain(dem, known_codes=None, name="Tile", method=method)
     assert obj.name == "Tile" and obj.name in bpy.context.scene.objects
-    pos = _positions(obj)
+    pos = _grid(_positions(obj), (3, 4), method)
     X, Y = dem.xy()
-    np.testing.assert_allclose(pos[:, 0], X.ravel())
-    np.testing.assert_allclose(pos[:, 1], Y.ravel())
-    np.testing.assert_allclose(pos[:, 2], z.ravel())
-    assert pos[0, 0] == -15.0 and pos[0, 1] == 10.0       # NW sample: west, north
+    np.testing.assert_allclose(pos[..., 0], X)
+    np.testing.assert_allclose(pos[..., 1], Y)
+    np.testing.assert_allclose(pos[..., 2], z)
+    assert pos[0, 0, 0] == -15.0 and pos[0, 0, 1] == 10.0       # NW sample: west, north
     assert obj["ssmc_crs"] == "EPSG:32616"
     assert list(obj["ssmc_origin"]) == [20.0, 15.0]
     assert list(obj["ssmc_pixel_size"]) == [10.0, 10.0]
@@ -88,7 +106,7 @@ def test_jacksboro_corners_in_blender():
     p = os.path.join(matplotlib.get_data_path(), "sample_data", "jacksboro_fault_dem.npz")
     dem = D.read_dem(p)
     obj = T.build_terrain(dem, known_codes=None)
-    pos = _positions(obj).reshape(344, 403, 3)
+    pos = _grid(_positions(obj), (344, 403), "nodes")
     X, Y = dem.xy()
     for r, c in ((0, 0), (0, -1), (-1, 0), (-1, -1)):
         # float32 positions: |x| < 16 km -> resolution ~1 mm
@@ -97,16 +115,51 @@ def test_jacksboro_corners_in_blender():
     assert "+proj=tmerc" in obj["ssmc_local_crs"]
 
 
-def test_holes_from_nodata(tmp_path):
+@METHODS
+def test_holes_from_nodata(tmp_path, method):
     z = np.ones((5, 5))
     z[2, 2] = np.nan
-    obj = T.build_terrain(_dem_from(z, tmp_path=tmp_path), known_codes=None)
+    obj = T.build_terrain(_dem_from(z, tmp_path=tmp_path), known_codes=None, method=method)
     assert len(obj.data.vertices) == 24 and len(obj.data.polygons) == 16 - 4
+    assert len(obj.data.edges) == 40 - 4
     assert not obj.data.validate(verbose=False)
     assert np.isfinite(_positions(obj)).all()
 
 
-def test_codes_materials_and_face_attribute(tmp_path):
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_both_methods_build_the_same_terrain_with_holes(tmp_path, seed):
+    """nodes (Grid node + Delete Geometry) and arrays (numpy topology) give the same set of
+    faces (as corner coordinates), codes and edges on a DEM with random nodata."""
+    rng = np.random.default_rng(seed)
+    ny, nx = 9, 11
+    z = rng.normal(size=(ny, nx))
+    z[rng.random((ny, nx)) < 0.15] = np.nan
+    codes = rng.integers(1, 4, size=(ny, nx)).astype(np.int32)
+    dem = _dem_from(z, tmp_path=tmp_path)
+    out = {}
+    for method in ("nodes", "arrays"):
+        obj = T.build_terrain(dem, codes, known_codes=None, method=method, name=method)
+        me = obj.data
+        pos = _positions(obj)
+        cv = np.empty(len(me.loops), np.int32)
+        me.attributes[".corner_vert"].data.foreach_get("value", cv)
+        fc = np.empty(len(me.polygons), np.int32)
+        me.attributes["ssmc_code"].data.foreach_get("value", fc)
+        mi = np.empty(len(me.polygons), np.int32)
+        me.polygons.foreach_get("material_index", mi)
+        mats = np.array([m["ssmc_code"] for m in me.materials])
+        assert (mats[mi] == fc).all()
+        faces = {}
+        for f, code in zip(cv.reshape(-1, 4), fc):
+            key = tuple(sorted(tuple(np.round(pos[i, :2], 3)) for i in f))
+            faces[key] = code
+        out[method] = (faces, len(me.vertices), len(me.edges))
+        assert not me.validate(verbose=False)
+    assert out["nodes"] == out["arrays"]
+
+
+@METHODS
+def test_codes_materials_and_face_attribute(tmp_path, method):
     z = np.zeros((4, 5))
     codes = np.array([[3, 3, 7, 7, 7],
                       [3, 3, 7, 7, 7],
@@ -114,7 +167,7 @@ def test_codes_materials_and_face_attribute(tmp_path):
                       [3, 3, 3, 7, 7]], np.int32)
     dem = _dem_from(z, tmp_path=tmp_path)
     existing = bpy.data.materials.new("SSMC_7")
-    obj = T.build_terrain(dem, codes, known_codes={3, 7})
+    obj = T.build_terrain(dem, codes, known_codes={3, 7}, method=method)
     me = obj.data
     assert [m.name for m in me.materials] == ["SSMC_3", "SSMC_7"]
     assert me.materials[1] == existing                      # reused, no .001 copy
@@ -122,7 +175,7 @@ def test_codes_materials_and_face_attribute(tmp_path):
     assert me.materials[0]["ssmc_code"] == 3 and me.materials[0].pass_index == 3
     fc = np.empty(len(me.polygons), np.int32)
     me.attributes["ssmc_code"].data.foreach_get("value", fc)
-    np.testing.assert_array_equal(fc, D.face_codes(codes).ravel())
+    np.testing.assert_array_equal(_grid(fc, (3, 4), method), D.face_codes(codes))
     mi = np.empty(len(me.polygons), np.int32)
     me.polygons.foreach_get("material_index", mi)
     np.testing.assert_array_equal(np.array([3, 7])[mi], fc)
@@ -185,3 +238,51 @@ def test_bad_input_leaves_nothing_behind(tmp_path, monkeypatch, case):
     assert _counts() == before, case
     if case == "unknown_code":
         assert "99 (1 px)" in str(e.value)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10 ** 6), ny=st.integers(2, 9), nx=st.integers(2, 9),
+       p_hole=st.sampled_from([0.0, 0.1, 0.4]))
+def test_topology_invariants(seed, ny, nx, p_hole):
+    """Closed-form (full grid) and masked (holes) topologies: every corner's edge joins that corner
+    to the next, edges are unique and exactly the sides of the kept faces, and Blender accepts it."""
+    valid = np.random.default_rng(seed).random((ny, nx)) >= p_hole
+    topo = T.GridTopology(valid)
+    if topo.n_faces == 0:
+        return
+    ev = topo.edge_verts().reshape(-1, 2)
+    cv = topo.corner_vert().reshape(-1, 4)
+    ce = topo.corner_edge().reshape(-1, 4)
+    assert ev.shape[0] == topo.n_edges and cv.shape[0] == topo.n_faces
+    for k in range(4):
+        a, b = cv[:, k], cv[:, (k + 1) % 4]
+        e = ev[ce[:, k]]
+        assert (np.sort(e, axis=1) == np.sort(np.stack([a, b], 1), axis=1)).all()
+    sides = {tuple(sorted((int(f[k]), int(f[(k + 1) % 4])))) for f in cv for k in range(4)}
+    assert sides == {tuple(sorted(map(int, e))) for e in ev} and len(sides) == len(ev)
+    vid = topo.vertex_ids()
+    assert (vid >= 0).sum() == topo.n_vertices == len(np.unique(cv))
+    me = bpy.data.meshes.new("topo")
+    try:
+        me.vertices.add(topo.n_vertices)
+        me.edges.add(topo.n_edges)
+        me.loops.add(4 * topo.n_faces)
+        me.polygons.add(topo.n_faces)
+        z = np.zeros((ny, nx))
+        X = np.arange(nx, dtype=float)[None, :]
+        Y = -np.arange(ny, dtype=float)[:, None]
+        me.attributes["position"].data.foreach_set("vector", topo.positions(X, Y, z))
+        me.attributes[".edge_verts"].data.foreach_set("value", ev.ravel())
+        me.attributes[".corner_vert"].data.foreach_set("value", cv.ravel())
+        me.attributes[".corner_edge"].data.foreach_set("value", ce.ravel())
+        me.polygons.foreach_set("loop_start", topo.loop_start())
+        me.update()
+        assert not me.validate(verbose=False)
+        n = np.empty(topo.n_faces * 3, np.float32)
+        me.polygon_normals.foreach_get("vector", n)
+        assert (n.reshape(-1, 3)[:, 2] > 0.999).all()          # counter-clockwise: up
+    finally:
+        bpy.data.meshes.remove(me)

@@ -119,3 +119,22 @@ def test_tm_finite_and_consistent_with_geodesic(lat0, dlon, dlat):
     # grid distance / geodesic distance within [1, k_max]
     assert math.hypot(x[0], y[0]) <= s * k[0] * (1 + 1e-9) + 1e-3
     assert math.hypot(x[0], y[0]) >= s * (1 - 1e-6) - 1e-3
+
+
+@pytest.mark.parametrize("lat0,step", [(36.6, 1 / 3600), (60.0, 1 / 1200), (-10.0, 1 / 1200)])
+def test_tm_grid_interpolation_error_is_measured_and_bounded(lat0, step):
+    """Large grids are projected exactly on every s-th node and interpolated: the reported error
+    (at the interpolation-cell centres) is the true maximum error and below the tolerance."""
+    n = 300
+    lon = 10.0 + step * np.arange(n + 7)
+    lat = lat0 - step * np.arange(n)
+    x, y, info = D.tm_grid(lon, lat, lon.mean(), lat.mean(), exact_below=1000)
+    assert info["projection_method"].startswith("exact on every")
+    LON, LAT = np.meshgrid(lon, lat)
+    xe, ye, _ = D.tm_forward(LON, LAT, lon.mean(), lat.mean())
+    err = max(np.abs(x - xe).max(), np.abs(y - ye).max())
+    assert err <= D.PROJECTION_INTERP_TOL_M
+    assert err <= info["projection_interpolation_max_error_m"] * 1.05 + 1e-9
+    xs, ys, info_s = D.tm_grid(lon, lat, lon.mean(), lat.mean())      # small: exact
+    assert info_s["projection_interpolation_max_error_m"] == 0.0
+    np.testing.assert_array_equal(xs, xe)
