@@ -46,6 +46,7 @@ class BandJob:
     temperature_k: float | None = None
     params: dict = field(default_factory=dict)   # code -> HapkeParams over all bands (validated)
     sun_name: str = "SSMC Sun"                   # the Sun lamp object that carries J per pass
+    built: dict = field(default_factory=dict)    # code -> terms of the tree built in this job
 
 
 @dataclass
@@ -152,10 +153,11 @@ def ssmc_materials(scene):
 def update_materials_for_pass(scene, job: BandJob, idx):
     """Put the bands `idx` into every SSMC material and the sun lamp.
 
-    Materials: `blender.materials.build_material` for each SSMC material with its entry's
-    parameters resampled to the pass's 3 bands. It is called on every pass (it is idempotent and
-    reuses the trees): its term pruning depends on the band values, so a term pruned for one band
-    triple may be needed for the next, which `update_bands` alone could not add.
+    Materials: each SSMC material gets its entry's parameters resampled to the pass's 3 bands.
+    The first pass builds the tree (`build_material`); later passes only change input values
+    (`update_bands`, cheap) unless these bands need a term the tree was built without or a pruned
+    term now exceeds the tolerance (update_bands raises SSMCInputError): then the tree is rebuilt
+    with `build_material` (idempotent) for that pass.
     Sun lamp: colour J/max(J), strength max(J) (materials.sun_lamp_color_strength), so the lamp
     delivers each channel's J in W m^-2 um^-1."""
     import dataclasses
@@ -175,7 +177,19 @@ def update_materials_for_pass(scene, job: BandJob, idx):
         params3 = entry.params(b3)
         if job.temperature_k is not None:
             params3 = dataclasses.replace(params3, temperature_k=job.temperature_k)
-        reports.append(materials.build_material(mat, params3, bands3, job.to_sun, job.settings))
+        built = job.built.get(code)
+        if built is not None:
+            try:
+                materials.update_bands(mat, params3, bands3, job.to_sun)
+                reports.append(f"{mat.name}: updated inputs ({built})")
+                continue
+            except SSMCInputError as exc:
+                note = f" (rebuilt: {exc.message})"
+        else:
+            note = ""
+        rep = materials.build_material(mat, params3, bands3, job.to_sun, job.settings)
+        job.built[code] = "+".join(rep.terms)
+        reports.append(rep.summary() + note)
     color, strength = materials.sun_lamp_color_strength(bands3)
     sun = bpy.data.objects.get(job.sun_name)
     if sun is None or sun.type != "LIGHT":
@@ -299,7 +313,7 @@ def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream
                 secs.append(time.perf_counter() - t)
                 rec = {"pass": k + 1, "bands": names, "seconds": round(secs[-1], 3)}
                 if reports:
-                    rec["materials"] = [r.summary() for r in reports]
+                    rec["materials"] = [str(r) for r in reports]
                 passes.append(rec)
     except BaseException:
         prog.end("failed")
