@@ -110,8 +110,22 @@ def ensure_ssmc_material(code, entry=None):
     return mat
 
 
-def _group_name(material, settings) -> str:
-    return f"{material.name} Hapke-Shepard"
+def group_name(flags: dict) -> str:
+    """One SVM group per distinct term configuration: every number (w, h, xi, J-dependent values)
+    is a group-node input set per material, so materials with the same terms share the group.
+    E.g. 'SSMC HS exact hg1 +opp +rough +spec(paper,smith)'."""
+    parts = ["SSMC HS", flags["H"], flags["PHASE"]]
+    if flags.get("OPPOSITION"):
+        parts.append("+opp")
+    if flags.get("ROUGH"):
+        parts.append("+rough")
+    if flags.get("SPECULAR"):
+        parts.append(f"+spec({flags['SPEC_NORM']},{flags['MASKING']})")
+    if flags.get("THERMAL"):
+        parts.append("+thermal")
+    if flags.get("SKY"):
+        parts.append(f"+sky(ao{flags.get('AO_SAMPLES', 16)})")
+    return " ".join(parts)
 
 
 def build_material(material, params, bands3, to_sun_world, settings=None) -> BuildReport:
@@ -130,11 +144,15 @@ def build_material(material, params, bands3, to_sun_world, settings=None) -> Bui
            "smithf": ensure_smith_image() if program.uses("smithf") else None}
     tree = compat.set_material_use_nodes(material)
     if settings.method == "svm":
-        group = nodebuild.build_svm_group(_group_name(material, settings), program, img)
+        group = nodebuild.build_svm_group(group_name(flags), program, img, force=settings.force_rebuild)
         report.group = group.name
         report.node_count = len(group.nodes)
         src = nodebuild.ensure_node(tree, NODE_GROUP, "ShaderNodeGroup", location=(-400, 0))
-        src.node_tree = group
+        old = src.node_tree
+        if old is not group:
+            src.node_tree = group
+            if old is not None and old.users == 0 and old.name.startswith("SSMC HS "):
+                bpy.data.node_groups.remove(old)       # no stale configuration groups left behind
         keep = [NODE_GROUP]
         if tree.nodes.get(NODE_OSL) is not None:
             tree.nodes.remove(tree.nodes[NODE_OSL])

@@ -14,6 +14,7 @@ outputs are Color sockets (band -> RGB channels).
 """
 from __future__ import annotations
 
+import hashlib
 import math
 
 import bpy
@@ -338,9 +339,29 @@ def program_interface(program: Program):
     return ins, outs
 
 
-def build_svm_group(name: str, program: Program, images=None):
-    """Build (or rebuild in place) the shader node group `name` from `program`. Idempotent."""
+def program_digest(program: Program, images=None) -> str:
+    """Identity of what a group is built from: program text, flags and the table images."""
+    h = hashlib.sha1()
+    h.update(program.source.encode())
+    h.update(repr(sorted(program.flags.items())).encode())
+    for k, img in sorted((images or {}).items()):
+        h.update(f"{k}={getattr(img, 'name', None)}:{tuple(getattr(img, 'size', ()))}".encode())
+    return h.hexdigest()[:16]
+
+
+def _is_current(tree, digest) -> bool:
+    if tree.get("ssmc_digest") != digest or tree.get("ssmc_nodes") != len(tree.nodes):
+        return False
+    return all(n.image is not None for n in tree.nodes if n.bl_idname == "ShaderNodeTexImage")
+
+
+def build_svm_group(name: str, program: Program, images=None, *, force: bool = False):
+    """Build (or rebuild in place) the shader node group `name` from `program`. Idempotent; a group
+    already built from the same program, flags and tables is left as it is (unless `force`)."""
     tree = ensure_node_group(name)
+    digest = program_digest(program, images)
+    if not force and _is_current(tree, digest):
+        return tree
     ins, outs = program_interface(program)
     ensure_interface(tree, ins, outs)
     clear_links(tree)
@@ -351,6 +372,8 @@ def build_svm_group(name: str, program: Program, images=None):
         tree.links.new(a, b)
     tree["ssmc_program"] = program.name
     tree["ssmc_flags"] = repr(sorted(program.flags.items()))
+    tree["ssmc_digest"] = digest
+    tree["ssmc_nodes"] = len(tree.nodes)
     return tree
 
 

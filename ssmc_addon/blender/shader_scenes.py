@@ -139,6 +139,9 @@ def build_facet_scene(normals, *, to_sun, materials, cell_px=4, pitch=2, sun_str
     c.transparent_max_bounces = 0
     c.filter_width = 0.01
     c.seed = 0
+    # Cycles culls light samples whose contribution is under light_sampling_threshold (0.01 by
+    # default) by Russian roulette: dim terms (a specular tail, radiance < 0.01) turn into noise.
+    c.light_sampling_threshold = 0.0
     if hasattr(c, "use_light_tree"):
         c.use_light_tree = False
     scene.view_settings.view_transform = "Standard"
@@ -146,6 +149,20 @@ def build_facet_scene(normals, *, to_sun, materials, cell_px=4, pitch=2, sun_str
     scene.view_settings.exposure = 0.0
     scene.view_settings.gamma = 1.0
     return scene
+
+
+def clear_facet_scene(name="SSMC facets") -> None:
+    """Remove what build_facet_scene made (objects, mesh, camera, lamp, world); keeps materials
+    and node groups so they can be reused with update_bands for the next sun direction."""
+    for suffix, coll in (("", bpy.data.objects), (" camera", bpy.data.objects), (" sun", bpy.data.objects)):
+        ob = coll.get(name + suffix)
+        if ob is not None:
+            bpy.data.objects.remove(ob)
+    for coll, nm in ((bpy.data.meshes, name), (bpy.data.cameras, name + " camera"),
+                     (bpy.data.lights, name + " sun"), (bpy.data.worlds, name + " world")):
+        d = coll.get(nm)
+        if d is not None:
+            coll.remove(d)
 
 
 def render_pixels(scene=None) -> np.ndarray:

@@ -31,14 +31,15 @@ class ShaderSettings:
     """How materials are built. ``prune_tol``: a term is left out when its largest possible
     radiance in this scene is at most ``prune_tol * J / pi`` in every band (J/pi = radiance of a
     white Lambertian surface facing the sun); 0 keeps every term that is not exactly zero.
-    ``term`` wires a single term to the closures (tests, diagnostics); "total" = Eq. 2."""
+    ``term`` wires a single term to the closures (tests, diagnostics); "total" = Eq. 2.
+    ``force_rebuild`` rebuilds a shared node group even when it is already current."""
     method: str = "svm"
     h_function: str = "exact"
     prune_tol: float = 0.0
     sky: bool = False
     term: str = "total"
     ao_samples: int = 16
-    specular_max_e_deg: float = 89.0
+    force_rebuild: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:

@@ -59,10 +59,19 @@ def test_material_contract_name_code_pass_index():
         materials.ensure_ssmc_material(-1)
 
 
-def test_one_group_per_material():
-    for code in (1, 2, 3):
-        materials.build_material(materials.ensure_ssmc_material(code), params(), BANDS, (0, 0, 1))
-    assert sorted(g.name for g in bpy.data.node_groups) == [f"SSMC_{c} Hapke-Shepard" for c in (1, 2, 3)]
+def test_one_group_per_distinct_configuration_of_the_materials_used():
+    # three materials, two term configurations -> two groups; numbers live on the group nodes
+    for code, p in ((1, params()), (2, params(w=[0.1, 0.2, 0.3], xi=-0.4)), (3, params(theta_bar=0))):
+        materials.build_material(materials.ensure_ssmc_material(code), p, BANDS, (0, 0, 1))
+    names = sorted(g.name for g in bpy.data.node_groups)
+    assert len(names) == 2, names
+    g1 = bpy.data.materials["SSMC_1"].node_tree.nodes["SSMC Hapke"]
+    g2 = bpy.data.materials["SSMC_2"].node_tree.nodes["SSMC Hapke"]
+    assert g1.node_tree is g2.node_tree
+    assert tuple(g2.inputs["w"].default_value) != tuple(g1.inputs["w"].default_value)
+    # switching material 3 to the shared configuration removes its now-unused group
+    materials.build_material(materials.ensure_ssmc_material(3), params(), BANDS, (0, 0, 1))
+    assert len(bpy.data.node_groups) == 1
 
 
 @pytest.mark.parametrize("bad, field", [
@@ -91,7 +100,7 @@ def test_bad_input_is_rejected_before_anything_is_made(bad, field):
 def test_update_bands_changes_only_values():
     mat = materials.ensure_ssmc_material(8)
     materials.build_material(mat, params(), BANDS, (0, 0, 1))
-    group = bpy.data.node_groups["SSMC_8 Hapke-Shepard"]
+    group = mat.node_tree.nodes["SSMC Hapke"].node_tree
     sig_group = nodebuild.tree_signature(group)
     links = len(mat.node_tree.links)
     p2 = params(w=[0.2, 0.3, 0.4])
