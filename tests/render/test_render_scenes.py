@@ -71,3 +71,27 @@ def test_render_geometry_layers_on_tilted_plane(tmp_path):
     np.testing.assert_allclose(ch["geometry.incidence_deg"][region], i_expect, atol=0.01)
     np.testing.assert_allclose(ch["geometry.emission_deg"][region], math.degrees(math.acos(n[2])), atol=0.01)
     assert np.all(np.isfinite(x_m[region]))
+
+
+def test_render_thermal_preset_black_body(tmp_path):
+    """Thermal preset on the library's black body (w = 0, so gamma = 1, H = 1 and emissivity 1) at
+    300 K: the TIR10 channel is the Planck radiance at the band centre (the shader's thermal input),
+    core.hapke.evaluate's thermal term; float32 + shader maths bound the difference far below 0.2%.
+    Solar irradiance there is 0 (beyond ASTM G173), so the value is pure emission."""
+    from ssmc_addon.core.geometry import geometry_from_angles
+    from ssmc_addon.core.hapke import evaluate
+    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.sensor import preset_specs, to_bandset
+    scene = tmp_path / "thermal.toml"
+    scene.write_text("[terrain]\ndefault_code = 904\n[sun]\nazimuth_deg = 135.0\nelevation_deg = 50.0\n"
+                     "[sensor]\npreset = 'thermal'\ntemperature_k = 300.0\n"
+                     "[camera]\nresolution = [8, 8]\ngsd_m = 2.0\n[render]\nsamples = 1\n")
+    paths = render_file(scene, tmp_path / "o")
+    ch, _h, meta = outputs.read_exr(paths["exr"])
+    assert meta["bands"][0]["direct_w_m2_um"] == 0.0
+    bands = to_bandset(preset_specs("thermal"))
+    params = load_library().get(904).params(bands)
+    t = evaluate(params, geometry_from_angles(np.array(40.0), np.array(0.0), np.array(0.0)), quantity="radiance",
+                 irradiance=np.zeros(1), temperature_k=300.0, wavelength_um=bands.centers_um)
+    expect = float(np.asarray(t.total).reshape(-1)[0])
+    np.testing.assert_allclose(ch["radiance.TIR10"], expect, rtol=2e-3)
