@@ -186,13 +186,14 @@ def _rough_core(theta_bar, cs, ss, cl, sl, psi):
     e1l, e2l = e12(cl, sl)
     eta_s = chi * (cs + ss * tan_tb * e2s / (2.0 - e1s))        # notes §3: eta(x)
     eta_l = chi * (cl + sl * tan_tb * e2l / (2.0 - e1l))
-    sin2 = 0.5 * (1.0 - np.cos(psi))                             # sin^2(psi/2)
+    cpsi = np.cos(psi)
+    sin2 = 0.5 * (1.0 - cpsi)                                    # sin^2(psi/2)
     d = 2.0 - e1l - (psi / math.pi) * e1s                        # notes §3: D (case x_s <= x_l)
     # D = 0 only at i = e = 90 deg, psi = 180 deg, where both numerators vanish too: the limit
     # along i = e is 0, used there.
     dpos = d > 0.0
     inv_d = np.where(dpos, 1.0 / np.where(dpos, d, 1.0), 0.0)
-    m_s = chi * (cs + ss * tan_tb * (np.cos(psi) * e2l + sin2 * e2s) * inv_d)
+    m_s = chi * (cs + ss * tan_tb * (cpsi * e2l + sin2 * e2s) * inv_d)
     m_l = chi * (cl + sl * tan_tb * (e2l - sin2 * e2s) * inv_d)
     psi_c = np.minimum(psi, math.pi * (1.0 - 1e-12))
     f = np.where(psi >= math.pi, 0.0, np.exp(-2.0 * np.tan(0.5 * psi_c)))  # f(psi); f(180) = 0
@@ -220,10 +221,12 @@ def roughness_shadowing(geom: Geometry, theta_bar: float, *, order: str | None =
         i_le_e = mu0 >= mu
     else:
         i_le_e = np.full(mu0.shape, order == "i<=e")
-    cs = np.where(i_le_e, mu0, mu)
-    ss = np.where(i_le_e, si, se)
-    cl = np.where(i_le_e, mu, mu0)
-    sl = np.where(i_le_e, se, si)
+    if order is None:   # the smaller angle has the larger cosine and the smaller sine
+        cs, cl = np.maximum(mu0, mu), np.minimum(mu0, mu)
+        ss, sl = np.minimum(si, se), np.maximum(si, se)
+    else:
+        cs, ss = np.where(i_le_e, mu0, mu), np.where(i_le_e, si, se)
+        cl, sl = np.where(i_le_e, mu, mu0), np.where(i_le_e, se, si)
     m_s, m_l, eta_s, eta_l, chi, den = _rough_core(theta_bar, cs, ss, cl, sl, psi)
     mu0e = np.where(i_le_e, m_s, m_l)
     mue = np.where(i_le_e, m_l, m_s)
@@ -361,7 +364,7 @@ def specular_brdf(params: HapkeParams, geom: Geometry):
         # Paper Eq. 2 second term / (J mu0), 1/mu bounded by the documented floor.
         q = 4.0 * np.maximum(mu, SPECULAR_MU_FLOOR) * np.maximum(mu0, SPECULAR_MU_FLOOR)
         return np.broadcast_to(R * (P / q)[..., None], shape).copy()
-    if s == 0.0:
+    if s < 1e-100:   # s = 0 (and subnormal s, where 1/s overflows): every facet masked
         return np.zeros(shape)
     si, se = geom.sin_i, geom.sin_e
     Fi = _smith_F(s * mu0 / np.maximum(si, 1e-300))

@@ -12,12 +12,14 @@ Methods (notes §2, paper Eq. 2):
   ``ln H(mu) = -(mu/pi) Int_0^{pi/2} ln(1 - w t cot t) / (cos^2 t + mu^2 sin^2 t) dt``,
   evaluated once on a 97 x 129 grid in (q = gamma^(1/2), v = mu^(1/4)) by composite
   Gauss-Legendre quadrature (`H_exact_quadrature`, 1e-11 against scipy's adaptive quad) and
-  then interpolated bicubically (4-point Lagrange in each variable). The tabulation variables
-  make H smooth: gamma = sqrt(1-w) removes the infinite dH/dw at w = 1, mu^(1/4) the mu ln(mu)
-  term at mu = 0. Interpolation error against the direct quadrature over the whole domain
-  (tests/core/test_physics_hfunc.py, 22 000 random points biased to the edges): 4.4e-8, stated
-  bound ``EXACT_MAX_ABS_ERROR`` = 1e-7 absolute (H >= 1, so also relative). The table (~0.4 s)
-  is built on first use and cached for the process; one column per distinct scalar w is cached.
+  interpolated with 4-point Lagrange polynomials in each variable. The tabulation variables make
+  H smooth: gamma = sqrt(1-w) removes the infinite dH/dw at w = 1, mu^(1/4) the mu ln(mu) term
+  at mu = 0. For a scalar w (and per band in `H_bands`, the path `core.hapke` uses) the table is
+  first interpolated onto a fine 16385-node v column for that w (cached, ~1 ms) and then
+  interpolated linearly: 12 M evaluations/s. Error against the direct quadrature over the whole
+  domain (tests/core/test_physics_hfunc.py, 10 000 random points biased to the edges): 4.4e-8
+  (array w, bicubic) and 2.3e-8 (scalar w); stated bound ``EXACT_MAX_ABS_ERROR`` = 1e-7
+  absolute (H >= 1, so also relative). The table (~0.4 s) is built on first use and cached.
 """
 from __future__ import annotations
 
@@ -157,27 +159,57 @@ def _lagrange4(u, n):
     return i0, (w0, w1, w2, w3)
 
 
-@functools.lru_cache(maxsize=256)
+_NFINE = 16385  # fine v grid of the per-w columns (linear interpolation at run time)
+
+
+@functools.lru_cache(maxsize=64)
 def _exact_column(gamma: float):
-    """H(v) on the v grid for one gamma (interpolated across the gamma axis of the table)."""
+    """H on a fine uniform v = mu^(1/4) grid (_NFINE nodes) for one gamma: bicubic interpolation
+    of the table (<= 5e-8), then linear interpolation at run time (<= 2e-8 on this grid)."""
     tab = _exact_table()
     i0, ws = _lagrange4(np.sqrt(np.asarray(gamma)), _NG)
-    col = sum(wk * tab[int(i0) + k] for k, wk in enumerate(ws))
+    coarse = sum(wk * tab[int(i0) + k] for k, wk in enumerate(ws))      # (_NV,)
+    iv, wv = _lagrange4(np.linspace(0.0, 1.0, _NFINE), _NV)
+    col = wv[0] * coarse[iv] + wv[1] * coarse[iv + 1] + wv[2] * coarse[iv + 2] + wv[3] * coarse[iv + 3]
+    col[0] = 1.0
     col.setflags(write=False)
     return col
+
+
+def _linear_index(x):
+    """Index and fraction on the fine v grid for cosines x (clipped into [0, 1])."""
+    pos = np.sqrt(np.sqrt(np.clip(x, 0.0, 1.0))) * (_NFINE - 1)
+    k = np.minimum(pos.astype(np.intp), _NFINE - 2)
+    return k, pos - k
 
 
 def _hexact(x, w):
     x = np.asarray(x, dtype=np.float64)
     w = np.asarray(w, dtype=np.float64)
-    v = np.sqrt(np.sqrt(np.clip(x, 0.0, 1.0)))  # table variable mu^(1/4)
-    iv, wv = _lagrange4(v, _NV)
     if w.size == 1:
         col = _exact_column(float(gamma_of_w(w.reshape(()))))
-        out = wv[0] * col[iv] + wv[1] * col[iv + 1] + wv[2] * col[iv + 2] + wv[3] * col[iv + 3]
-        out = np.where(x <= 0.0, 1.0, out)
+        k, t = _linear_index(x)
+        c0 = col[k]
+        out = c0 + t * (col[k + 1] - c0)
         shape = np.broadcast_shapes(x.shape, w.shape)
         return out if out.shape == shape else np.broadcast_to(out, shape).copy()
+    if w.size <= 64:
+        # few distinct albedos (per-band w): the cached fine columns, as for scalar w (same values
+        # as H_bands, bit for bit)
+        uw, inv = np.unique(w, return_inverse=True)
+        shape = np.broadcast_shapes(x.shape, w.shape)
+        xb = np.broadcast_to(x, shape)
+        ib = np.broadcast_to(inv.reshape(w.shape), shape)
+        k, t = _linear_index(xb)
+        out = np.empty(shape)
+        for j, wj in enumerate(uw.tolist()):
+            col = _exact_column(float(gamma_of_w(wj)))
+            m = ib == j
+            c0 = col[k[m]]
+            out[m] = c0 + t[m] * (col[k[m] + 1] - c0)
+        return out
+    v = np.sqrt(np.sqrt(np.clip(x, 0.0, 1.0)))  # table variable mu^(1/4)
+    iv, wv = _lagrange4(v, _NV)
     tab = _exact_table()
     ig, wg = _lagrange4(np.sqrt(gamma_of_w(w)), _NG)
     iv, ig = np.broadcast_arrays(iv, ig)
@@ -200,14 +232,12 @@ def H_bands(x, w, method: str = "exact"):
     w = np.atleast_1d(np.asarray(w, dtype=np.float64))
     if method != "exact":
         return H(x[..., None], w, method)
-    v = np.sqrt(np.sqrt(np.clip(x, 0.0, 1.0)))
-    iv, (w0, w1, w2, w3) = _lagrange4(v, _NV)
+    k, t = _linear_index(x)
     out = np.empty(x.shape + (w.shape[0],))
-    zero = x <= 0.0
     for b, wb in enumerate(w):
         col = _exact_column(float(gamma_of_w(wb)))
-        hb = w0 * col[iv] + w1 * col[iv + 1] + w2 * col[iv + 2] + w3 * col[iv + 3]
-        out[..., b] = np.where(zero, 1.0, hb)
+        c0 = col[k]
+        out[..., b] = c0 + t * (col[k + 1] - c0)
     return out
 
 

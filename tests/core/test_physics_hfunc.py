@@ -39,7 +39,7 @@ def _lnH_scipy(mu, w):
         omt = t * t / 3 + t ** 4 / 45 + 2 * t ** 6 / 945 if t < 1e-3 else 1 - t / np.tan(t)
         return np.log((1 - w) * (1 - omt) + omt) / (np.cos(t) ** 2 + mu * mu * np.sin(t) ** 2)
     pts = sorted({1e-8, 1e-6, 1e-4, 1e-2, np.pi / 2 - mu if mu < 1 else 1.0})
-    v, _ = quad(f, 0, np.pi / 2, points=pts, limit=500, epsabs=1e-14, epsrel=1e-13)
+    v, _ = quad(f, 0, np.pi / 2, points=pts, limit=500, epsabs=1e-13, epsrel=1e-12)
     return np.exp(-mu / np.pi * v)
 
 
