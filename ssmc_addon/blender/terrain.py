@@ -265,18 +265,21 @@ def _gn_mesh(geometry_tree_setup, source_mesh=None, *, preserve=False):
 
 
 def _grid_nodes(ny, nx):
-    """A (ny x nx)-vertex quad grid made by Blender's Grid node (C++, multithreaded).
+    """A (ny x nx)-vertex quad grid made by Blender's Grid node (C++, multithreaded), in OUR order.
 
-    Its order (Blender's `create_grid_mesh`): vertex (i, j) -> index i * ny + j with i along +X
-    (our column c) and j along +Y (our row ny-1-r); face (i, j) -> i * (ny-1) + j, corners
-    (i, j), (i+1, j), (i+1, j+1), (i, j+1): counter-clockwise from above (normals +Z).
+    The Grid node (`create_grid_mesh`) numbers vertex (i, j) as i * verts_y + j and face (i, j)
+    as i * (verts_y - 1) + j with corners (i, j), (i+1, j), (i+1, j+1), (i, j+1). Feeding it
+    verts_x = ny (i = our row r, north -> south) and verts_y = nx (j = our column c) gives
+    row-major vertices and faces, with corners NW, SW, SE, NE: counter-clockwise seen from +Z in
+    our frame (x east = c, y north = -r), so the normals point up. Its own positions are
+    overwritten by the caller.
     """
     def setup(tree):
         g = tree.nodes.new("GeometryNodeMeshGrid")
-        g.inputs["Size X"].default_value = float(nx - 1)
-        g.inputs["Size Y"].default_value = float(ny - 1)
-        g.inputs["Vertices X"].default_value = int(nx)
-        g.inputs["Vertices Y"].default_value = int(ny)
+        g.inputs["Size X"].default_value = float(ny - 1)
+        g.inputs["Size Y"].default_value = float(nx - 1)
+        g.inputs["Vertices X"].default_value = int(ny)
+        g.inputs["Vertices Y"].default_value = int(nx)
         out = tree.nodes.new("NodeGroupOutput")
         tree.links.new(g.outputs["Mesh"], out.inputs[0])
     return _gn_mesh(setup)
@@ -285,7 +288,7 @@ def _grid_nodes(ny, nx):
 def _delete_faces_nodes(mesh, attr_name):
     """Copy of `mesh` without the faces whose BOOLEAN face attribute `attr_name` is True, nor the
     edges and vertices that only those faces used (Delete Geometry, Face, All); other attributes
-    are carried over in order."""
+    are carried over, in order."""
     def setup(tree):
         gi = tree.nodes.new("NodeGroupInput")
         go = tree.nodes.new("NodeGroupOutput")
@@ -301,44 +304,35 @@ def _delete_faces_nodes(mesh, attr_name):
     return _gn_mesh(setup, mesh, preserve=True)
 
 
-def _to_grid_order(a):
-    """(ny, nx) row-major (rows north -> south) -> Grid-node order (column-major, south -> north)."""
-    return np.ascontiguousarray(a[::-1, :].T)
-
-
 def _mesh_nodes(name, dem2, valid, face_valid, fcodes2d, slot2d):
-    """Mesh via the Grid node (+ Delete Geometry for holes): positions, ssmc_code, material_index."""
+    """Mesh via the Grid node (+ Delete Geometry for holes): positions, ssmc_code; row-major."""
+    import bpy
     z = dem2.elevation_m
     ny, nx = z.shape
+    holes = not bool(valid.all())
     mesh = _grid_nodes(ny, nx)
     try:
         mesh.name = name
-        pos = np.empty((nx, ny, 3), np.float32)
-        X, Y = dem2.x_m, dem2.y_m
-        if X.shape == (1, nx) and Y.shape == (ny, 1):
-            pos[..., 0] = X[0][:, None]
-            pos[..., 1] = Y[::-1, 0][None, :]
+        pos = np.empty((ny, nx, 3), np.float32)
+        pos[..., 0] = dem2.x_m
+        pos[..., 1] = dem2.y_m
+        if holes:
+            np.copyto(pos[..., 2], z, where=valid)
+            pos[..., 2][~valid] = 0.0          # removed below with their faces
         else:
-            pos[..., 0] = np.broadcast_to(X, (ny, nx))[::-1].T
-            pos[..., 1] = np.broadcast_to(Y, (ny, nx))[::-1].T
-        holes = not bool(valid.all())
-        pos[..., 2] = (np.where(valid, z, 0.0) if holes else z)[::-1].T
+            pos[..., 2] = z
         mesh.attributes["position"].data.foreach_set("vector", pos.reshape(-1))
         del pos
         code_attr = mesh.attributes.new("ssmc_code", "INT", "FACE")
         if fcodes2d is not None:
-            code_attr.data.foreach_set("value", _to_grid_order(fcodes2d.astype(np.int32)).reshape(-1))
+            code_attr.data.foreach_set("value", np.ascontiguousarray(fcodes2d, np.int32).reshape(-1))
         slots = None
         if slot2d is not None:
-            slots = _to_grid_order(slot2d)
-            if holes:
-                slots = slots[_to_grid_order(face_valid)]   # Delete Geometry keeps the order
-            slots = slots.reshape(-1)
+            slots = np.ascontiguousarray(slot2d[face_valid] if holes else slot2d.reshape(-1))
         if holes:
             drop = mesh.attributes.new(_TMP_PREFIX, "BOOLEAN", "FACE")
-            drop.data.foreach_set("value", _to_grid_order(~face_valid).reshape(-1))
+            drop.data.foreach_set("value", (~face_valid).reshape(-1))
             kept = _delete_faces_nodes(mesh, _TMP_PREFIX)
-            import bpy
             bpy.data.meshes.remove(mesh)
             mesh = kept
             mesh.name = name
@@ -347,7 +341,6 @@ def _mesh_nodes(name, dem2, valid, face_valid, fcodes2d, slot2d):
                 mesh.attributes.remove(mesh.attributes[a])
         return mesh, slots
     except BaseException:
-        import bpy
         if mesh is not None and mesh.users == 0:
             bpy.data.meshes.remove(mesh)
         raise
@@ -395,9 +388,9 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     smooth: smooth shading (vertex normals interpolated) or flat (one normal per face).
     collection: where to link the object (default: the scene's active collection).
     method: "nodes" (default: topology from Blender's Grid node, holes cut with Delete Geometry,
-      positions and attributes written with foreach_set; vertices and faces in column-major
-      order) or "arrays" (everything written from numpy, row-major order; slower because
-      `polygons.foreach_set("loop_start")` is a per-element RNA call). Same geometry either way.
+      positions and attributes written with foreach_set) or "arrays" (everything written from
+      numpy; slower because `polygons.foreach_set("loop_start")` is a per-element RNA call).
+      Same mesh either way: vertices and faces in row-major order of the kept samples / faces.
     stats: if a dict, filled with per-stage times in seconds and mesh sizes.
     Returns the new bpy Object; raises SSMCInputError on bad input with nothing left behind.
     """

@@ -33,14 +33,10 @@ def _positions(obj):
 
 
 def _grid(values, shape, method):
-    """Per-vertex (shape) or per-face (shape - 1) values of a FULL grid back to row-major
-    (rows north -> south): "arrays" is row-major already; "nodes" (Grid node) is column-major
-    from the south (index = c * ny + (ny - 1 - r))."""
-    ny, nx = shape
+    """Per-vertex (shape) or per-face (shape - 1) values of a FULL grid as a row-major grid
+    (rows north -> south): both methods number vertices and faces row-major."""
     v = np.asarray(values)
-    if method == "arrays":
-        return v.reshape((ny, nx) + v.shape[1:])
-    return np.swapaxes(v.reshape((nx, ny) + v.shape[1:]), 0, 1)[::-1]
+    return v.reshape(tuple(shape) + v.shape[1:])
 
 
 METHODS = pytest.mark.parametrize("method", ["nodes", "arrays"])
@@ -154,8 +150,11 @@ def test_both_methods_build_the_same_terrain_with_holes(tmp_path, seed):
             key = tuple(sorted(tuple(np.round(pos[i, :2], 3)) for i in f))
             faces[key] = code
         out[method] = (faces, len(me.vertices), len(me.edges))
+        out[method + "_order"] = (np.round(pos, 4).tolist(), fc.tolist())   # corners may rotate
         assert not me.validate(verbose=False)
     assert out["nodes"] == out["arrays"]
+    # and the same numbering: row-major over the kept samples
+    assert out["nodes_order"] == out["arrays_order"]
 
 
 @METHODS

@@ -41,6 +41,6 @@ def test_synthetic_scene_normals_on_the_tilted_plane():
                         smooth=False)
     n = np.empty(len(obj.data.polygons) * 3, np.float32)
     obj.data.polygon_normals.foreach_get("vector", n)
-    n = np.swapaxes(n.reshape(96 - 1, 64 - 1, 3), 0, 1)[::-1]     # Grid-node order -> row-major
+    n = n.reshape(64 - 1, 96 - 1, 3)
     expect = np.array([0.25, 0.0, 1.0]) / np.sqrt(1.0625)    # faces east, 14.04 deg
     np.testing.assert_allclose(n[:, :18], np.broadcast_to(expect, n[:, :18].shape), atol=1e-3)
