@@ -103,7 +103,7 @@ def digital_numbers(radiance, *, i_min, i_sat, gamma, bits):
     i_sat may be per band (last axis). Returns uint32."""
     I = np.nan_to_num(np.asarray(radiance, dtype=np.float64), nan=0.0)
     i_sat = np.asarray(i_sat, dtype=np.float64)
-    x = np.clip((I - i_min) / (i_sat - i_min), 0.0, 1.0) ** gamma
+    x = ((np.clip(I, i_min, i_sat) - i_min) / (i_sat - i_min)) ** gamma   # clip first: no overflow
     full = float(2 ** int(bits) - 1)
     return np.floor(x * full + 0.5).astype(np.uint32)
 
