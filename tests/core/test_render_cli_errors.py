@@ -31,7 +31,20 @@ CASES = {
                           "[sun]", "'elevation_deg'"),
     "night_time": ("[terrain]\ndefault_code = 4\n[sun]\nlatitude_deg = 33.2\nlongitude_deg = -98.2\n"
                    "time_utc = '2025-01-15T06:00:00Z'\n", "[sun]", "'time_utc'"),
+    "unknown_ssmc_code": ("[terrain]\ndefault_code = 77777\n", "[terrain]", "'default_code'"),
+    "unknown_key": (GOOD + "[render]\nzoom = 2\n", "[render]", "'zoom'"),
 }
+
+
+def test_render_out_is_a_file_exits_2(tmp_path):
+    scene = tmp_path / "ok.toml"
+    scene.write_text(textwrap.dedent(GOOD))
+    out = tmp_path / "out"
+    out.write_text("not a directory")
+    p = subprocess.run([sys.executable, "-m", "ssmc_addon", "render", str(scene), "--out", str(out)],
+                       cwd=ROOT_DIR, capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, PYTHONNOUSERSITE="1"))
+    assert p.returncode == 2 and "--out" in p.stderr and out.read_text() == "not a directory"
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
