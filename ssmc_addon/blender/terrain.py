@@ -42,11 +42,8 @@ def material_name(code: int) -> str:
 
 
 def _load_library_or_none():
-    try:
-        from ..core import library
-        return library.load_library()
-    except ImportError:
-        return None
+    from ..core.dem import cached_library
+    return cached_library()
 
 
 def get_or_create_code_material(code: int, created: list, lib=None):

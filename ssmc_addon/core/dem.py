@@ -342,10 +342,12 @@ def _to_float_elevation(raw, nodata_value, *, file):
         else:
             z[raw == nodata_value] = np.nan
     if raw.dtype.kind == "f":
-        if np.isinf(z).any():
-            n = int(np.isinf(z).sum())
-            raise SSMCInputError(f"{n} samples are +-Inf (not a valid elevation or nodata marker)",
-                                 file=file, field="elevation")
+        fin = np.isfinite(z)
+        if not fin.all():
+            n = int(np.isinf(z[~fin]).sum())
+            if n:
+                raise SSMCInputError(f"{n} samples are +-Inf (not a valid elevation or nodata "
+                                     "marker)", file=file, field="elevation")
     return z
 
 
@@ -353,13 +355,15 @@ def _apply_nodata(z, mode, *, file):
     if mode not in NODATA_MODES:
         raise SSMCInputError(f"unknown nodata mode {mode!r} (expected one of {NODATA_MODES})",
                              file=file, field="nodata")
-    bad = ~np.isfinite(z)
-    nbad = int(bad.sum())
-    if nbad == bad.size:
+    fin = np.isfinite(z)
+    nbad = int(z.size - np.count_nonzero(fin))
+    if nbad == z.size:
         raise SSMCInputError("every sample is nodata (or NaN): nothing to build", file=file,
                              field="elevation")
     if nbad == 0:
         return z, None
+    bad = ~fin
+    del fin
     if mode == "error":
         raise SSMCInputError(f"{nbad} of {bad.size} samples are nodata (nodata='error'); use "
                              "nodata='hole' or 'fill'", file=file, field="elevation")
@@ -392,8 +396,7 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
               "shape": [ny, nx], "rows": "north_to_south",
               "pixel_size_src": [sx, sy], "first_centre_src": [x0, y0],
               "nodata_value": nodata_value, "nodata_mode": nodata,
-              "nodata_count": int(z.size - np.count_nonzero(np.isfinite(z))) if filled is None
-              else int(filled.sum()),
+              "nodata_count": None,
               "z_scale": z_scale, "z_offset_m": z_offset}
     georef.update(georef_extra)
     if geographic:
@@ -422,7 +425,15 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
     georef["pixel_size_m"] = list(pixel_size_m)
     georef["origin_src"] = [cx, cy]
     georef["pixel_is_point"] = bool(pixel_is_point)
-    georef["elevation_range_m"] = [float(np.nanmin(z)), float(np.nanmax(z))]
+    fin = np.isfinite(z)
+    n_valid = int(np.count_nonzero(fin))
+    georef["nodata_count"] = int(z.size - n_valid) if filled is None else int(filled.sum())
+    if n_valid == z.size:
+        georef["elevation_range_m"] = [float(z.min()), float(z.max())]
+    else:
+        georef["elevation_range_m"] = [float(np.min(z, where=fin, initial=np.inf)),
+                                       float(np.max(z, where=fin, initial=-np.inf))]
+    del fin
     if stats is not None:
         stats["nodata"] = t_proj - t_conv
         stats["project"] = time.perf_counter() - t_proj
@@ -933,17 +944,42 @@ def _atomic_write(path, data: bytes):
 # --------------------------------------------------------------------------------------------
 # class maps
 # --------------------------------------------------------------------------------------------
-def _library_codes():
-    """Known SSMC codes of the bundled (+ SSMC_LIBRARY_PATH) library, or None when it is not usable.
+_LIBRARY_CACHE: dict = {}
 
-    None (no check) when core.library is missing or holds no entry yet; a library that fails to
-    load raises its own SSMCInputError (a broken library must not be silently ignored).
-    """
+
+def cached_library():
+    """`core.library.load_library()` (bundled + SSMC_LIBRARY_PATH), cached on the files' paths,
+    sizes and modification times (a changed, added or removed entry file reloads it); None when
+    core.library is not available. A library that fails to load raises its own SSMCInputError."""
     try:
         from . import library
     except ImportError:
         return None
-    lib = library.load_library()
+    key = []
+    for _name, paths in library.library_layers():
+        for root in paths:
+            root = Path(root)
+            files = sorted(root.rglob("*.toml")) if root.is_dir() else [root]
+            for f in files:
+                try:
+                    st = f.stat()
+                    key.append((str(f), st.st_size, st.st_mtime_ns))
+                except OSError:
+                    key.append((str(f), None, None))
+    key = tuple(key)
+    lib = _LIBRARY_CACHE.get(key)
+    if lib is None:
+        lib = library.load_library()
+        _LIBRARY_CACHE.clear()
+        _LIBRARY_CACHE[key] = lib
+    return lib
+
+
+def _library_codes():
+    """Known SSMC codes of the library, or None when it is unavailable or holds no entry yet."""
+    lib = cached_library()
+    if lib is None:
+        return None
     codes = set(int(c) for c in lib.codes())
     return codes or None
 
