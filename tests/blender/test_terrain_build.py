@@ -22,7 +22,8 @@ def _dem_from(z, cell=1.0, tmp_path=None, name="d.tif"):
 
 
 def _counts():
-    return (len(bpy.data.meshes), len(bpy.data.objects), len(bpy.data.materials))
+    return (len(bpy.data.meshes), len(bpy.data.objects), len(bpy.data.materials),
+            len(bpy.data.node_groups))
 
 
 def _positions(obj):
@@ -109,6 +110,17 @@ def test_jacksboro_corners_in_blender():
         assert abs(pos[r, c, 0] - X[r, c]) < 2e-3 and abs(pos[r, c, 1] - Y[r, c]) < 2e-3
         assert pos[r, c, 2] == dem.elevation_m[r, c]
     assert "+proj=tmerc" in obj["ssmc_local_crs"]
+
+
+def test_no_temporary_datablocks_left(tmp_path):
+    z = np.ones((6, 6))
+    z[1, 1] = np.nan
+    obj = T.build_terrain(_dem_from(z, tmp_path=tmp_path), np.ones((6, 6), np.int32),
+                          known_codes=None)
+    assert list(bpy.data.objects) == [obj] and list(bpy.data.meshes) == [obj.data]
+    assert len(bpy.data.node_groups) == 0
+    assert list(bpy.context.view_layer.objects) == [obj]
+    assert not [a.name for a in obj.data.attributes if a.name.startswith((".SSMC", ".select"))]
 
 
 @METHODS
@@ -206,7 +218,7 @@ def test_progress_is_reported(tmp_path):
 
 
 @pytest.mark.parametrize("case", ["unknown_code", "wrong_shape", "all_nan", "bad_name",
-                                  "fails_mid_build"])
+                                  "fails_mid_build", "fails_in_geometry_nodes", "no_full_block"])
 def test_bad_input_leaves_nothing_behind(tmp_path, monkeypatch, case):
     z = np.zeros((4, 4))
     dem = _dem_from(z, tmp_path=tmp_path)
@@ -220,6 +232,17 @@ def test_bad_input_leaves_nothing_behind(tmp_path, monkeypatch, case):
         dem.elevation_m[:] = np.nan
     elif case == "bad_name":
         kw["name"] = ""
+    elif case == "no_full_block":
+        dem.elevation_m[::2, ::2] = np.nan          # valid samples, but no valid 2 x 2 block
+        dem.elevation_m[1::2, 1::2] = np.nan
+    elif case == "fails_in_geometry_nodes":
+        dem.elevation_m[0, 0] = np.nan               # holes: the Delete Geometry pass runs
+
+        def broken(tree):
+            raise RuntimeError("simulated failure while building the node tree")
+        real_gn = T._gn_mesh
+        monkeypatch.setattr(T, "_gn_mesh", lambda setup, src=None, preserve=False:
+                            real_gn(broken if src is not None else setup, src, preserve=preserve))
     elif case == "fails_mid_build":
         codes[2:, :] = 2
         real = T.get_or_create_code_material
@@ -232,9 +255,11 @@ def test_bad_input_leaves_nothing_behind(tmp_path, monkeypatch, case):
             return real(code, created, lib)
         monkeypatch.setattr(T, "get_or_create_code_material", flaky)
     before = _counts()
-    with pytest.raises(SSMCInputError) as e:
+    with pytest.raises((SSMCInputError, RuntimeError)) as e:
         T.build_terrain(dem, codes, **kw)
+    assert e.type is SSMCInputError or case == "fails_in_geometry_nodes"
     assert _counts() == before, case
+    assert None not in list(bpy.context.view_layer.objects)
     if case == "unknown_code":
         assert "99 (1 px)" in str(e.value)
 
