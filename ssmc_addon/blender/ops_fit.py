@@ -199,6 +199,9 @@ class SSMC_OT_import_measurements(bpy.types.Operator, ImportHelper):
         except SSMCInputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        except OSError as exc:
+            self.report({"ERROR"}, f"{out_dir}: cannot write the fit report/figure: {exc}")
+            return {"CANCELLED"}
         finally:
             wm.progress_end()
             if context.workspace is not None:

@@ -122,6 +122,13 @@ def run(args) -> int:
         raise SSMCInputError(f"code {args.code} is outside 1..32767", field="--code")
     meas = read_measurements(args.measurements, quantity=args.quantity)
     out = Path(args.out) if args.out else None
+    for label, pth in (("--out", out), ("--report", args.report), ("--figure", args.figure)):
+        if pth is None:
+            continue
+        pth = Path(pth)
+        folder = pth if (label == "--out" and pth.suffix != ".toml") else pth.parent
+        if not folder.is_dir():
+            raise SSMCInputError(f"folder {folder} does not exist", file=pth, field=label)
     if not args.dry_run:
         check_code_free(args.code, overwrite=args.overwrite, target=out)
         target = (out if out is not None and out.suffix == ".toml" else

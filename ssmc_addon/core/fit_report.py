@@ -56,11 +56,14 @@ def report_dict(result: FitResult) -> dict:
             "flags": [d.code for d in r.flagged(parameter=n)],
         })
     g = phase_angle_deg(r.i_deg, r.e_deg, r.psi_deg)
+    off = r.param("psi_offset_deg") if "psi_offset_deg" in r.names else 0.0
+    g_eff = phase_angle_deg(r.i_deg, r.e_deg, (r.psi_deg + off) % 360.0)
     resid = []
     for k in range(len(r.i_deg)):
         resid.append({
             "line": int(r.lines[k]), "i_deg": float(r.i_deg[k]), "e_deg": float(r.e_deg[k]),
             "psi_deg": float(r.psi_deg[k]), "phase_deg": float(g[k]),
+            "phase_deg_with_offset": float(g_eff[k]),
             "measured_reff": _list(r.measured[k]), "modelled_reff": _list(r.modelled[k]),
             "residual_reff": _list(r.modelled[k] - r.measured[k]), "used": [bool(u) for u in r.used[k]],
             "outlier": int(r.lines[k]) in r.outlier_lines or bool(
@@ -135,7 +138,9 @@ def figure_png_bytes(result: FitResult, *, dpi: int = 110) -> bytes:
     from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backend
 
     r = result
-    g = phase_angle_deg(r.i_deg, r.e_deg, r.psi_deg)
+    off = r.param("psi_offset_deg") if "psi_offset_deg" in r.names else 0.0
+    g = phase_angle_deg(r.i_deg, r.e_deg, (r.psi_deg + off) % 360.0)   # effective geometry
+    glabel = "phase angle g (deg)" + (f", azimuths + fitted offset {off:.1f}" if off else "")
     nb = len(r.bands)
     cmap = matplotlib.colormaps["viridis"]
     colours = [cmap(k / max(1, nb - 1)) for k in range(nb)]
@@ -154,7 +159,7 @@ def figure_png_bytes(result: FitResult, *, dpi: int = 110) -> bytes:
         nu = ~u & np.isfinite(r.measured[:, k])
         if nu.any():
             ax.scatter(g[nu], r.measured[nu, k], s=40, facecolors="none", edgecolors="red")
-    ax.set_xlabel("phase angle g (deg)")
+    ax.set_xlabel(glabel)
     ax.set_ylabel("reflectance factor REFF")
     ax.set_title("measured (dots) and modelled (crosses) by phase angle")
     ax.legend(fontsize=7, ncol=2)
@@ -171,7 +176,7 @@ def figure_png_bytes(result: FitResult, *, dpi: int = 110) -> bytes:
             ax.scatter(g[out_rows], (r.modelled - r.measured)[out_rows, k], s=50,
                        facecolors="none", edgecolors="red")
     ax.axhline(0.0, color="k", lw=0.6)
-    ax.set_xlabel("phase angle g (deg)")
+    ax.set_xlabel(glabel)
     ax.set_ylabel("model - measured (REFF)")
     ax.set_title(f"residuals (RMSE {r.rmse:.4g}; Lambertian {r.lambertian['rmse']:.4g}); red = outlier/unused")
 

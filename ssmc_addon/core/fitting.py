@@ -68,6 +68,8 @@ class FitSettings:
     bounds: tuple = ()                   # ((name, lo, hi), ...): overrides of DEFAULT_BOUNDS
     max_nfev: int = 400
     jacobian: str = "grouped"            # "grouped" finite differences, or scipy's dense "2-point"
+    tr_solver: str = "auto"              # least_squares trust-region solver: "exact" (SVD of J),
+                                         # "lsmr" (iterative), "auto" = lsmr above 2000 residuals
 
     def validate(self) -> "FitSettings":
         def bad(field_, msg):
@@ -88,6 +90,8 @@ class FitSettings:
             bad("f_scale", f"{self.f_scale!r} must be positive")
         if not (self.outlier_threshold > 0):
             bad("outlier_threshold", "must be positive")
+        if self.tr_solver not in ("auto", "exact", "lsmr"):
+            bad("tr_solver", f"'{self.tr_solver}' is not auto, exact or lsmr")
         if self.jacobian not in ("grouped", "2-point"):
             bad("jacobian", f"'{self.jacobian}' is not 'grouped' or '2-point'")
         if not (isinstance(self.max_nfev, int) and self.max_nfev >= 10):
@@ -437,6 +441,8 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
             starts.append(np.clip(x, lo, hi))
 
     jac_used = jac if settings.jacobian == "grouped" else "2-point"
+    n_res = int(used.sum())
+    tr_solver = settings.tr_solver if settings.tr_solver != "auto" else ("lsmr" if n_res > 2000 else "exact")
     fscale = settings.f_scale
     out = []
     best = None
@@ -446,7 +452,7 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
                      f"start {s + 1} of {len(starts)}")
         try:
             r = least_squares(fun, x0, jac=jac_used, bounds=(lo, hi), method="trf", x_scale="jac",
-                              loss="linear", max_nfev=settings.max_nfev)
+                              loss="linear", max_nfev=settings.max_nfev, tr_solver=tr_solver)
             if settings.loss != "linear":
                 if fscale is None:
                     rr = r.fun
@@ -454,7 +460,8 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
                     # ordinary scatter and turns linear (soft_l1, huber) only for gross outliers
                     fscale = max(3.0 * 1.4826 * float(np.median(np.abs(rr - np.median(rr)))), 1e-12)
                 r = least_squares(fun, r.x, jac=jac_used, bounds=(lo, hi), method="trf", x_scale="jac",
-                                  loss=settings.loss, f_scale=fscale, max_nfev=settings.max_nfev)
+                                  loss=settings.loss, f_scale=fscale, max_nfev=settings.max_nfev,
+                                  tr_solver=tr_solver)
             entry = {"start": s, "x0": x0, "x": r.x, "cost": float(r.cost), "status": int(r.status),
                      "nfev": int(r.nfev), "message": str(r.message),
                      "ok": bool(r.status > 0 and np.isfinite(r.cost)),
@@ -781,6 +788,18 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                                 "fewer than 2 geometries near the mirror direction (facet tilt < 10 deg, "
                                 "notes section 4): the Shepard specular lobe (n, s) is not sampled",
                                 tuple(n for n in names if n in ("n", "s"))))
+    if "psi_offset_deg" in names:
+        off = float(x[names.index("psi_offset_deg")])
+        from .measurements import phase_angle_deg
+        g_off = phase_angle_deg(meas.i_deg, meas.e_deg, (meas.psi_deg + off) % 360.0)
+        k0 = int(np.argmin(g_off))
+        if g_off[k0] < 0.05:
+            D.append(Diagnostic("psi_offset_cusp", "info",
+                                f"the fitted azimuth offset {off:.2f} deg puts line {int(meas.lines[k0])} "
+                                f"(commanded psi = {meas.psi_deg[k0]:g}) on the hot spot (g = 0), where the "
+                                "opposition peak has a cusp: the optimum sits on a kink of the misfit and "
+                                "the offset's 1-sigma (from the local Jacobian) is only indicative",
+                                ("psi_offset_deg",)))
     # -- correlations (pairs among the per-band parameters are summarised in one line)
     p = len(names)
     same = []

@@ -27,6 +27,8 @@ def synth(params, i, e, psi, h_function="exact"):
     (dict(w=[0.25, 0.6, 0.92], b0=0.8, h=0.07, xi=-0.25), dict()),
     (dict(w=[0.4, 0.75], b0=1.2, h=0.2, xi=0.3, theta_bar_deg=18.0), dict(fit_theta_bar=True)),
     (dict(w=[0.5, 0.8], h=0.05, xi=-0.1), dict(b0="paper", h_function="hapke2002")),
+    (dict(w=[0.3, 0.6], b0=0.8, h=0.07, xi=-0.2, n=1.6, s=4.0), dict(specular=True)),
+    (dict(w=[0.3, 0.6], b0=0.8, h=0.07, phase="dhg", b=0.4, c=0.3), dict(phase="dhg")),
 ])
 def test_noise_free_recovery_to_1e3(truth, settings):
     i, e, psi = rich_geometry()
@@ -38,7 +40,7 @@ def test_noise_free_recovery_to_1e3(truth, settings):
     assert res.ok
     for k, w in enumerate(truth["w"]):
         assert res.param(f"w[band{k + 1}]") == pytest.approx(w, abs=1e-3)
-    for name in ("b0", "h", "xi", "theta_bar_deg"):
+    for name in ("b0", "h", "xi", "b", "c", "theta_bar_deg", "n", "s"):
         if name in truth and name in res.names:
             # theta-bar in degrees: 1e-3 relative to its value
             tol = 1e-3 * (truth[name] if name == "theta_bar_deg" else 1.0)
@@ -101,3 +103,18 @@ def test_non_identifiable_parameters_are_flagged():
     for n in ("b0", "h", "xi"):
         assert not res.identifiable(n), n
     assert res.identifiable("w[band1]") or res.flagged("strong_correlation")
+
+
+def test_large_problem_uses_lsmr_and_recovers():
+    """300 geometries x 8 bands = 2400 residuals: the trust-region solver switches to LSMR
+    (tr_solver='auto'); the noise-free truth still comes back to 1e-3."""
+    rng = np.random.default_rng(3)
+    i, e, psi = rng.uniform(0, 75, 300), rng.uniform(0, 80, 300), rng.uniform(0, 180, 300)
+    i[:20], e[:20], psi[:20] = 40.0, rng.uniform(36, 44, 20), rng.uniform(0, 8, 20)   # near g = 0
+    truth = dict(w=np.linspace(0.2, 0.9, 8), b0=[0.7] * 8, h=0.09, xi=0.2)
+    y = synth(HapkeParams(**truth), i, e, psi, "hapke2002")
+    res = fitting.fit(from_arrays(i, e, psi, y), fitting.FitSettings(h_function="hapke2002", n_starts=2))
+    assert res.n_values > 2000 and res.ok
+    np.testing.assert_allclose(res.w(), truth["w"], atol=1e-3)
+    for n, t in (("b0", 0.7), ("h", 0.09), ("xi", 0.2)):
+        assert res.param(n) == pytest.approx(t, abs=1e-3), n
