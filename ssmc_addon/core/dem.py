@@ -11,6 +11,8 @@ Formats read by `read_dem(path, **opts)` (chosen by file extension):
   Its rows run north -> south and its `ymin` holds the latitude of the FIRST (northern) row's edge,
   so `ymin > ymax` in that file; we take the first row to lie at the `ymin` key and check that
   `|ymax - ymin| / dy == ny` (and the same for x) so a file with another meaning is refused.
+  (matplotlib's own gallery example custom_shaded_3d_surface maps row 0 to `ymin` the same way,
+  and shows the file with imshow's default origin, row 0 on top = north.)
 - 16-bit (or 8-bit) greyscale PNG heightmaps (`.png`), decoded by the small stdlib-zlib reader in
   this module (no pillow needed); elevation = `z_offset_m + z_scale * DN` with the user-given
   `z_scale` (metres per DN) and `pixel_size_m`.
