@@ -167,6 +167,10 @@ def build_material(material, params, bands3, to_sun_world, settings=None) -> Bui
     _wire_closures(tree, src, program, settings, keep)
     _set_inputs(src, program, vals)
     material["ssmc_flags"] = repr(sorted((k, v) for k, v in flags.items()))
+    # thermal/sky emission is surface radiance, not a light source: no next-event sampling of the
+    # terrain as a mesh light (it would light other facets at bounce 0 and cost light-tree time)
+    if hasattr(material, "cycles") and hasattr(material.cycles, "emission_sampling"):
+        material.cycles.emission_sampling = "NONE"
     material["ssmc_settings"] = repr(sorted(dataclasses.asdict(settings).items()))
     material["ssmc_method"] = settings.method
     material["ssmc_h_function"] = settings.h_function
