@@ -32,7 +32,7 @@ __all__ = [
     "Roughness", "roughness_shadowing", "fresnel", "facet_tilt_cos", "slope_probability",
     "smith_lambda", "specular_r", "specular_brdf", "planck_radiance", "band_planck_radiance",
     "thermal_radiance", "directional_emissivity", "hemispherical_directional_r",
-    "directional_hemispherical_r", "evaluate", "to_quantity", "SPECULAR_MU_FLOOR",
+    "directional_hemispherical_r", "evaluate", "to_quantity", "SPECULAR_MU_FLOOR", "EVAL_CHUNK",
 ]
 
 QUANTITIES = ("r", "brdf", "reff", "radiance")
@@ -473,7 +473,7 @@ def _hemi_rule(n_mu: int, n_psi: int):
     return mu_var, wmu, psi, wpsi
 
 
-def _hemi_integral(params, mu_fixed, h_function, n_mu, n_psi, fixed_is_view, terms):
+def _hemi_integral(params, mu_fixed, h_function, n_mu, n_psi, fixed_is_view, terms, progress=None):
     _check_h(h_function)
     mu_fixed = np.clip(np.asarray(mu_fixed, dtype=np.float64), 0.0, 1.0)
     shape = mu_fixed.shape
@@ -500,11 +500,13 @@ def _hemi_integral(params, mu_fixed, h_function, n_mu, n_psi, fixed_is_view, ter
             f = f + specular_brdf(params, geom)
         # Int f cos(theta_var) d omega_var = Int_0^1 Int_0^2pi f mu_var dpsi dmu_var.
         out[a:a + chunk] = np.sum(f * (mvar * W)[..., None], axis=(1, 2))
+        if progress is not None:
+            progress(min(1.0, (a + chunk) / flat.size))
     return out.reshape(shape + (params.nbands,))
 
 
 def hemispherical_directional_r(params: HapkeParams, mu, h_function: str = "exact", *,
-                                n_mu: int = 64, n_psi: int = 64, terms=("diffuse", "specular")):
+                                n_mu: int = 64, n_psi: int = 64, terms=("diffuse", "specular"), progress=None):
     """Hemispherical-directional reflectance r_hd(mu) (dimensionless), (..., nb) (paper §4.2).
 
     r_hd(e) = Int r(i, e, psi) d omega_i over the sky hemisphere (Hapke's r_hd, Eq. 10.19 of
@@ -513,18 +515,19 @@ def hemispherical_directional_r(params: HapkeParams, mu, h_function: str = "exac
     tabulate it on mu and interpolate). Gauss-Legendre in mu_0 = u^2 (n_mu) x psi (n_psi):
     1e-7 for smooth surfaces without opposition; a narrow opposition peak (small h) or a sharp
     specular lobe (large s) is resolved less well: raise n_mu / n_psi for those.
+    `progress(fraction)` is called after each block of mu values (16 mu per block at 64 x 64).
     """
-    return _hemi_integral(params, mu, h_function, n_mu, n_psi, True, terms)
+    return _hemi_integral(params, mu, h_function, n_mu, n_psi, True, terms, progress)
 
 
 def directional_hemispherical_r(params: HapkeParams, mu0, h_function: str = "exact", *,
-                                n_mu: int = 64, n_psi: int = 64, terms=("diffuse", "specular")):
+                                n_mu: int = 64, n_psi: int = 64, terms=("diffuse", "specular"), progress=None):
     """Directional-hemispherical reflectance (albedo) r_h(mu0) = (1/mu0) Int r mu d omega_e, (..., nb).
 
     Equals 1 - gamma H(mu0) with exact H, isotropic scattering, no opposition or specular
     (notes §2); by reciprocity r_h(x) = r_hd(x).
     """
-    return _hemi_integral(params, mu0, h_function, n_mu, n_psi, False, terms)
+    return _hemi_integral(params, mu0, h_function, n_mu, n_psi, False, terms, progress)
 
 
 # ============================================================================================
@@ -560,6 +563,27 @@ def _irradiance(j, nb):
     return j
 
 
+#: evaluate() computes the BRDFs in chunks of this many geometries (bounds temporary memory to
+#: ~0.5 GB for 3 bands; a 4096 x 4096 terrain is 32 chunks).
+EVAL_CHUNK = 1 << 19
+
+
+def _brdfs_chunked(params, geom, h_function):
+    shape = np.shape(geom.mu0)
+    n = int(np.prod(shape))
+    if n <= EVAL_CHUNK:
+        return diffuse_brdf(params, geom, h_function), specular_brdf(params, geom)
+    flat = Geometry(*(np.broadcast_to(np.asarray(getattr(geom, f.name), dtype=np.float64), shape).reshape(-1)
+                      for f in dataclasses.fields(geom)))
+    fd = np.empty((n, params.nbands))
+    fs = np.empty((n, params.nbands))
+    for a in range(0, n, EVAL_CHUNK):
+        part = flat[a:a + EVAL_CHUNK]
+        fd[a:a + EVAL_CHUNK] = diffuse_brdf(params, part, h_function)
+        fs[a:a + EVAL_CHUNK] = specular_brdf(params, part)
+    return fd.reshape(shape + (params.nbands,)), fs.reshape(shape + (params.nbands,))
+
+
 def evaluate(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", quantity: str = "r",
              irradiance=None, temperature_k=None, wavelength_um=None, planck=None) -> Terms:
     """Evaluate paper Eq. 2 term by term at `geom` for every band -> Terms, each (..., nb).
@@ -577,8 +601,7 @@ def evaluate(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", 
         raise SSMCInputError("thermal emission is a radiance: use quantity 'radiance' with a temperature",
                              field="temperature")
     nb = params.nbands
-    fd = diffuse_brdf(params, geom, h_function)
-    fs = specular_brdf(params, geom)
+    fd, fs = _brdfs_chunked(params, geom, h_function)
     included = ["diffuse"] + (["specular"] if params.s is not None else [])
     mu0 = np.asarray(geom.mu0, dtype=np.float64)[..., None]
     if quantity == "brdf":

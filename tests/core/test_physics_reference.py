@@ -57,3 +57,24 @@ def test_energy_identity_exact_h():
     np.testing.assert_allclose(rh, expect, atol=1e-6)
     # reciprocity: the sky (hemispherical-directional) factor equals the albedo at the same cosine
     np.testing.assert_allclose(hapke.hemispherical_directional_r(p, mu0), rh, atol=1e-12)
+
+
+def test_chunked_evaluate_equals_whole(monkeypatch):
+    # evaluate() chunks large geometry arrays to bound memory; results must be identical.
+    rng = np.random.default_rng(9)
+    shape = (37, 29)
+    g = geometry_from_angles(rng.uniform(0, 90, shape), rng.uniform(0, 90, shape), rng.uniform(0, 180, shape))
+    p = HapkeParams(w=[0.3, 0.7, 0.95], h=0.05, xi=-0.2, theta_bar_deg=15.0, s=4.0)
+    whole = hapke.evaluate(p, g, quantity="reff")
+    monkeypatch.setattr(hapke, "EVAL_CHUNK", 100)
+    parts = hapke.evaluate(p, g, quantity="reff")
+    assert parts.total.shape == shape + (3,)
+    for f in ("diffuse", "specular", "total"):
+        assert np.array_equal(getattr(parts, f), getattr(whole, f))
+
+
+def test_hemispherical_progress_callback():
+    seen = []
+    p = HapkeParams(w=0.5, h=0.1)
+    hapke.hemispherical_directional_r(p, np.linspace(0, 1, 40), progress=seen.append)
+    assert seen and seen[-1] == 1.0 and all(b >= a for a, b in zip(seen, seen[1:]))
