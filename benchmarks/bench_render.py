@@ -2,7 +2,10 @@
 
     python benchmarks/bench_render.py [--scene scenes/jacksboro.toml] [--samples 1 4]   (or: ./ssmc bench render)
 
-Renders the scene in this process (bpy 5.3 venv) once per --samples value, side by side in one run,
+First times the real thing, a cold `python -m ssmc_addon demo` in a fresh subprocess (what `./ssmc
+demo` runs: interpreter start, bpy import, everything). Then renders the scene in this process
+(bpy 5.3 venv) once per --samples value, side by side in one run (the first in-process run also
+pays one-time costs: colour-science import, lookup-table images),
 timing each stage: prepare (scene, DEM, class map, library, bands), build (terrain decimated to the
 camera GSD, materials, sun, camera), each Cycles pass (material update + render + EXR readback) and
 finish (geometry layers, preview, EXR + JSON writes). Writes benchmarks/results/bench_render.{json,png}
@@ -58,6 +61,13 @@ def main(argv=None):
     ap.add_argument("--scene", default=str(ROOT / "scenes" / "jacksboro.toml"))
     ap.add_argument("--samples", type=int, nargs="+", default=[1, 4])
     a = ap.parse_args(argv)
+    import subprocess
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "ssmc_addon", "demo", "--out", d, "--scene", a.scene], cwd=ROOT,
+                       check=True, capture_output=True, env=dict(os.environ, PYTHONNOUSERSITE="1"))
+        cold = time.perf_counter() - t0
+    print(f"cold demo subprocess (python -m ssmc_addon demo): {cold:.1f} s (budget 120 s)", flush=True)
     import bpy
     runs = []
     for s in a.samples:
@@ -66,7 +76,7 @@ def main(argv=None):
         print(f"samples {s:3d}: total {r['stages_s']['total']:.1f} s  " +
               "  ".join(f"{k} {v:.1f}" for k, v in r["stages_s"].items() if k != "total") +
               f"  passes {[round(x, 1) for x in r['pass_s']]}  ({r['vertices']} vertices)", flush=True)
-    res = {"benchmark": "render", "scene": os.path.relpath(a.scene, ROOT), "runs": runs,
+    res = {"benchmark": "render", "scene": os.path.relpath(a.scene, ROOT), "cold_demo_s": cold, "runs": runs,
            "blender": bpy.app.version_string, "machine": platform.machine(), "cpus": os.cpu_count(),
            "note": "shared 2-core machine (other engineers' jobs running): upper bounds",
            "command": "python benchmarks/bench_render.py " + " ".join(sys.argv[1:] if argv is None else argv)}
@@ -85,6 +95,7 @@ def main(argv=None):
         left = [x + y for x, y in zip(left, vals)]
     ax.axvline(120, color="k", ls="--", lw=1, label="2 min budget")
     ax.set_xlabel("seconds")
+    ax.barh(["cold demo\n(subprocess)"], [cold], color="grey", label="cold ./ssmc demo")
     ax.set_title(f"demo render by stage ({runs[0]['bands']} bands, {runs[0]['resolution']} px)")
     ax.legend(fontsize=8)
     fig.text(0.01, 0.01, res["command"], fontsize=6)
