@@ -318,7 +318,7 @@ def _geometry(src, header, lower, rows):
             if not math.isfinite(vp):
                 raise SSMCInputError("azimuth must be finite", file=src, entry=f"line {lineno}",
                                      field=header[cp])
-            vp = vp % 360.0
+            vp = _wrap360(vp)
             if cg is not None:  # both given: they must agree (paper Eq. 1)
                 vg = _num(cells[cg], src=src, lineno=lineno, col=header[cg])
                 g_calc = float(phase_angle_deg(vi, ve, vp))
@@ -331,6 +331,13 @@ def _geometry(src, header, lower, rows):
             vp = _psi_from_phase(vi, ve, vg, src=src, lineno=lineno, col=header[cg])
         i[k], e[k], psi[k] = vi, ve, vp
     return i, e, psi
+
+
+def _wrap360(a):
+    """Azimuth(s) into [0, 360): x % 360 can round to 360.0 for tiny negative x."""
+    w = np.mod(a, 360.0)
+    w = np.where(w >= 360.0, 0.0, w)
+    return float(w) if np.ndim(w) == 0 else w
 
 
 def _psi_from_phase(i_deg, e_deg, g_deg, *, src, lineno, col) -> float:
@@ -623,7 +630,7 @@ def from_arrays(i_deg, e_deg, psi_deg, values, *, bands=None, wavelength_um=None
     i = np.atleast_1d(np.asarray(i_deg, float)); e = np.atleast_1d(np.asarray(e_deg, float))
     psi = np.atleast_1d(np.asarray(psi_deg, float))
     i, e, psi = np.broadcast_arrays(i, e, psi)
-    i, e, psi = i.copy(), e.copy(), psi.copy() % 360.0
+    i, e, psi = i.copy(), e.copy(), _wrap360(psi.copy())
     vals = np.asarray(values, float)
     if vals.ndim == 1:
         vals = vals[:, None]
