@@ -1,7 +1,7 @@
 """Real goniometer data (../shared/data/gonio, README there): both dry sediments fit, beat a
 Lambertian fit of the same values, and the report says what the fixed i = 40 deg geometry cannot
 constrain and what is odd about the data (nadir scatter, azimuth asymmetry, a gross outlier)."""
-import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,10 +15,14 @@ SAMPLES = ("BC03-01_run1_dry_i40_extract.csv", "sp2_run1_dry_i40_extract.csv")
 SETTINGS = fitting.FitSettings(fit_theta_bar=True, azimuth_offset=True, outliers="drop", n_starts=4)
 
 
+GONIO = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "gonio"  # as tests/conftest.py
+
+
 @pytest.fixture(scope="module", params=SAMPLES)
 def fitted(request):
-    from tests.conftest import SHARED
-    meas = read_measurements(SHARED / "data" / "gonio" / request.param)
+    if not GONIO.is_dir():
+        pytest.fail(f"goniometer data not found at {GONIO}")
+    meas = read_measurements(GONIO / request.param)
     return request.param, meas, fitting.fit(meas, SETTINGS)
 
 
