@@ -188,11 +188,20 @@ def render_pixels(scene=None) -> np.ndarray:
     return px.reshape(h, w, 4)
 
 
-def facet_centres(pixels, k, *, cell_px=4, pitch=2) -> np.ndarray:
-    """(K, 3) RGB of the central 2x2 pixels of each facet (rows bottom-up = facet 0 first)."""
+def facet_centres(pixels, k, *, cell_px=4, pitch=2, off_diagonal=False) -> np.ndarray:
+    """(K, 3) RGB of each facet's central 2x2 pixels (rows bottom-up = facet 0 first).
+
+    off_diagonal: use the two central pixels that do not lie on the quad's triangulation diagonal
+    instead (rays traced from a point exactly on the shared edge, e.g. ambient occlusion, can hit
+    the neighbouring triangle: a Cycles self-intersection artefact on such edges)."""
     out = np.empty((k, 3))
     c = cell_px // 2
     for j in range(k):
         row = j * pitch * cell_px + (pitch * cell_px) // 2
-        out[j] = pixels[row - 1:row + 1, c - 1:c + 1, :3].reshape(-1, 3).mean(axis=0)
+        r0 = row - cell_px // 2                        # first row of the facet
+        if off_diagonal:
+            a, b = r0 + c - 1, r0 + c                  # local rows c-1 and c
+            out[j] = 0.5 * (pixels[a, c, :3] + pixels[b, c - 1, :3])
+        else:
+            out[j] = pixels[row - 1:row + 1, c - 1:c + 1, :3].reshape(-1, 3).mean(axis=0)
     return out

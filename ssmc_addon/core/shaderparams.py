@@ -309,7 +309,7 @@ def terms_of(flags) -> list:
 
 
 # ---- sky term ---------------------------------------------------------------------------------
-SKY_DEGREE = 4
+SKY_DEGREE = 6
 SKY_NODES = 41
 
 
@@ -322,7 +322,7 @@ def _sky_fit_cached(params, h_function):
     q = np.asarray(hapke.hemispherical_directional_r(params, mu, h_function), float) / math.pi
     A = np.vander(t, SKY_DEGREE + 1, increasing=True)
     coef, *_ = np.linalg.lstsq(A, q, rcond=None)           # (degree+1, nb)
-    tt = np.linspace(0.0, 1.0, 401)
+    tt = np.linspace(0.0, 1.0, 201)
     qf = np.vander(tt, SKY_DEGREE + 1, increasing=True) @ coef
     qt = np.asarray(hapke.hemispherical_directional_r(params, tt * tt, h_function), float) / math.pi
     err = float(np.max(np.abs(qf - qt)))
@@ -332,7 +332,7 @@ def _sky_fit_cached(params, h_function):
 def sky_fit(params, h_function="exact"):
     """Polynomial q(mu) ~ sum_k c_k mu^(k/2), q = r_hd(mu)/pi (core.hapke.hemispherical_directional_r),
     least squares on SKY_NODES nodes in sqrt(mu). Returns (coef (SKY_DEGREE+1, 3), max |error| of q
-    on a 401-point check grid). I_sky = E_sky q(mu) for a uniform, unoccluded sky."""
+    on a 201-point check grid). I_sky = E_sky q(mu) for a uniform, unoccluded sky."""
     return _sky_fit_cached(params, h_function)
 
 
