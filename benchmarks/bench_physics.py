@@ -6,7 +6,8 @@ Each configuration evaluates the full model (diffuse + opposition + Shepard spec
 masking, quantity "r") of one 3-band material at n random geometries (i, e in [0, 89] deg,
 psi in [0, 180] deg), `repeats` rounds side by side in one process (round-robin over the configurations, so
 they share the machine load); median and best are reported as geometry-band evaluations per second. Also timed: the one-off exact-H table build, and H alone
-(exact vs the approximations) on 3 x 10^6 cosines. Writes benchmarks/results/bench_physics.{json,png}
+(exact vs the approximations) on 3 x 10^6 cosines, and the peak traced memory of one evaluate
+with and without chunking. Writes benchmarks/results/bench_physics.{json,png}
 with the command that made them.
 """
 from __future__ import annotations
@@ -84,6 +85,26 @@ def main() -> int:
         med = _median(ts)
         results["H_only"][method] = {"times_s": ts, "median_s": med, "evals_per_s": x.size / med}
         print(f"H alone, {method:10s}: {x.size / med / 1e6:6.1f} M evaluations/s", flush=True)
+
+    # Peak traced memory of one evaluate (exact, rough) with the default chunking and without
+    # (EVAL_CHUNK >= n), side by side: numpy allocations are traced by tracemalloc.
+    import tracemalloc
+    mem = {}
+    p = params["exact, rough (theta_bar 20)"]
+    for label, chunk in (("chunked (EVAL_CHUNK = %d)" % hapke.EVAL_CHUNK, hapke.EVAL_CHUNK), ("one block", n + 1)):
+        saved = hapke.EVAL_CHUNK
+        hapke.EVAL_CHUNK = chunk
+        try:
+            tracemalloc.start()
+            out = hapke.evaluate(p, g, h_function="exact")
+            mem[label] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+            del out
+        finally:
+            hapke.EVAL_CHUNK = saved
+        print(f"peak traced memory, evaluate exact rough, {label}: {mem[label] / 2**20:.0f} MiB", flush=True)
+    results["peak_memory_bytes"] = mem
+    results["output_bytes"] = 4 * n * 3 * 8
 
     ex = results["evaluate"]
     ratio = {f"exact / hapke1981 time, {kind}": ex[f"exact, {kind}"]["median_s"] / ex[f"hapke1981, {kind}"]["median_s"]

@@ -563,8 +563,9 @@ def _irradiance(j, nb):
     return j
 
 
-#: evaluate() computes the BRDFs in chunks of this many geometries (bounds temporary memory to
-#: ~0.5 GB for 3 bands; a 4096 x 4096 terrain is 32 chunks).
+#: evaluate() computes the BRDFs in chunks of this many geometries, so the temporaries do not grow
+#: with the terrain size (benchmarks/bench_physics.py measures the peak: 171 MiB chunked against
+#: 238 MiB in one block for 10^6 geometries x 3 bands, outputs included).
 EVAL_CHUNK = 1 << 19
 
 

@@ -78,3 +78,30 @@ def test_hemispherical_progress_callback():
     p = HapkeParams(w=0.5, h=0.1)
     hapke.hemispherical_directional_r(p, np.linspace(0, 1, 40), progress=seen.append)
     assert seen and seen[-1] == 1.0 and all(b >= a for a, b in zip(seen, seen[1:]))
+
+
+def test_phase_functions_normalised_and_dhg_limits():
+    from scipy.integrate import quad
+    for kw in (dict(xi=0.0), dict(xi=0.6), dict(xi=-0.8), dict(phase="dhg", b=0.4, c=0.3), dict(phase="dhg", b=0.9, c=-0.7)):
+        p = HapkeParams(w=0.5, h=0.1, **kw)
+        # (1/4pi) Int p d omega = (1/2) Int_{-1}^{1} p(cos g) d cos g = 1
+        val = 0.5 * quad(lambda c: float(hapke.phase_function(c, p)[0]), -1, 1, limit=200)[0]
+        assert abs(val - 1) < 1e-8, kw
+    cg = np.linspace(-1, 1, 101)
+    # notes §1: the double HG with b = |xi| and c = -1 (xi > 0) or +1 (xi < 0) is the paper's p(g)
+    for xi, c in ((0.3, -1.0), (-0.3, 1.0)):
+        a = hapke.phase_function(cg, HapkeParams(w=0.5, h=0.1, xi=xi))
+        b = hapke.phase_function(cg, HapkeParams(w=0.5, h=0.1, phase="dhg", b=abs(xi), c=c))
+        np.testing.assert_allclose(a, b, rtol=1e-14)
+    # xi > 0 is forward scattering: p(180 deg) > p(0)
+    p = HapkeParams(w=0.5, h=0.1, xi=0.3)
+    assert hapke.phase_function(-1.0, p)[0] > hapke.phase_function(1.0, p)[0]
+
+
+def test_opposition_definition():
+    b0 = np.array([0.8, 1.0])
+    np.testing.assert_allclose(hapke.opposition(0.0, b0, 0.05), b0)                  # B(0) = b0
+    g = np.radians(20.0)
+    np.testing.assert_allclose(hapke.opposition(g, b0, 0.05), b0 / (1 + np.tan(g / 2) / 0.05), rtol=1e-15)
+    p = HapkeParams(w=[0.2, 0.9], h=0.05)
+    np.testing.assert_allclose(p.b0_effective, np.exp(-p.w / 2))                     # paper default
