@@ -177,7 +177,8 @@ class FitResult:
         raise KeyError(name)
 
     def uncertainty(self, name: str) -> float:
-        return float(self.sigma[self.names.index(name)]) if name in self.names else 0.0
+        """1-sigma of a fitted parameter; NaN for a parameter held fixed (not fitted)."""
+        return float(self.sigma[self.names.index(name)]) if name in self.names else float("nan")
 
     def flagged(self, code: str | None = None, parameter: str | None = None) -> list:
         return [d for d in self.diagnostics
