@@ -1,7 +1,8 @@
 """Terrain import: time per stage and peak memory, 512^2 ... 4096^2 samples (DEM + class map).
 
     python benchmarks/bench_terrain.py [--sizes 512 1024 2048 4096] [--series current|lts|both]
-                                       [--geographic] [--compare-max 2048] [--repeats 1]
+                                       [--geographic] [--nodata-fraction F] [--compare-max 2048]
+                                       [--repeats 1] [--out benchmarks/results/bench_terrain.json]
     (or: ./ssmc bench terrain --args "--sizes 512 1024")
 
 For each size a float32 GeoTIFF DEM (smooth synthetic relief, 30 m UTM pixels, or 1 arc-second
@@ -20,9 +21,10 @@ C allocations that tracemalloc cannot see), through the product's code path:
   normals   mesh.update + shading + first normal evaluation
   materials SSMC_<code> materials and the material_index face attribute
   link      link to the scene, view-layer resync
-Methods: "nodes" (the default of build_terrain: Grid node + foreach_set of positions and face
-attributes) at every size; with --compare-max N (default 2048), sizes <= N also run "arrays"
-(build_terrain(method="arrays"): all topology from numpy) and "legacy" (the classic
+Methods: "nodes" (build_terrain(method="nodes"): Grid node + foreach_set of positions and face
+attributes; what method="auto" picks without nodata) at every size; with --compare-max N
+(default 2048), sizes <= N also run "arrays" (build_terrain(method="arrays"): all topology from
+numpy; what "auto" picks with nodata) and "legacy" (the classic
 `vertices.foreach_set("co")`, `loops.foreach_set("vertex_index")`, `mesh.update(calc_edges=True)`,
 no codes), each in its own fresh subprocess, for side-by-side ratios of "build + normals".
 Results: benchmarks/results/bench_terrain.json and bench_terrain.png, with this command line.
@@ -95,7 +97,7 @@ print(json.dumps(out))
 '''
 
 
-def make_data(d: Path, n: int, geographic: bool):
+def make_data(d: Path, n: int, geographic: bool, nodata_frac: float = 0.0):
     import numpy as np
     sys.path.insert(0, str(ROOT))
     from ssmc_addon.core import dem as D
@@ -107,10 +109,17 @@ def make_data(d: Path, n: int, geographic: bool):
         a, b, ph = rng.normal(size=3)
         z += (300.0 / k) * np.sin(2 * np.pi * k * (a * x + b * y) + ph).astype(np.float32)
     dem = d / f"dem_{n}.tif"
+    nd = None
+    if nodata_frac > 0:           # a nodata border (as around real tiles) -> the hole path
+        w = int(round(n * (1 - np.sqrt(1 - nodata_frac)) / 2))
+        z[:w, :] = z[-w:, :] = z[:, :w] = z[:, -w:] = -9999.0
+        nd = -9999
     if geographic:
-        D.write_geotiff(dem, z, x_ul=-84.5, y_ul=36.9, sx=1 / 3600, sy=1 / 3600, geographic=True)
+        D.write_geotiff(dem, z, x_ul=-84.5, y_ul=36.9, sx=1 / 3600, sy=1 / 3600, geographic=True,
+                        nodata=nd)
     else:
-        D.write_geotiff(dem, z, x_ul=500000.0, y_ul=4100000.0, sx=30.0, sy=30.0, epsg=32616)
+        D.write_geotiff(dem, z, x_ul=500000.0, y_ul=4100000.0, sx=30.0, sy=30.0, epsg=32616,
+                        nodata=nd)
     codes = load_library().codes()[:4]
     q = np.quantile(z, [0.25, 0.5, 0.75])
     cm = np.asarray(codes, np.uint8)[np.searchsorted(q, z)]
@@ -136,6 +145,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[512, 1024, 2048, 4096])
     ap.add_argument("--series", choices=("current", "lts", "both"), default="current")
     ap.add_argument("--geographic", action="store_true", help="1 arc-second lon/lat DEMs")
+    ap.add_argument("--nodata-fraction", type=float, default=0.0,
+                    help="make this fraction of each DEM a nodata border (holes path)")
     ap.add_argument("--compare-max", type=int, default=2048,
                     help="also time the arrays and legacy methods up to this size (0: never)")
     ap.add_argument("--repeats", type=int, default=1, help="imports per size (best kept)")
@@ -146,7 +157,7 @@ def main(argv=None) -> int:
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in a.sizes:
-            dem, cm = make_data(Path(tmp), n, a.geographic)
+            dem, cm = make_data(Path(tmp), n, a.geographic, a.nodata_fraction)
             for s in series:
                 py = VENVS[s]
                 modes = ["nodes"] + (["arrays", "legacy"] if n <= a.compare_max else [])
@@ -184,7 +195,7 @@ def main(argv=None) -> int:
             "note": "2 CPU cores shared with six other engineers' processes during the run; "
                     "each import in a fresh subprocess; peak = VmHWM (includes Blender's C "
                     "allocations and the ~0.3 GB of an imported bpy)",
-            "geographic": a.geographic, "targets": {"4096_total_s": 5.0, "4096_peak_gb": 2.5}}
+            "geographic": a.geographic, "nodata_fraction": a.nodata_fraction, "targets": {"4096_total_s": 5.0, "4096_peak_gb": 2.5}}
     outp = Path(a.out)
     outp.parent.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(ROOT))

@@ -223,7 +223,7 @@ def _progress(progress, frac, msg):
         progress(float(frac), msg)
 
 
-METHODS = ("nodes", "arrays")
+METHODS = ("auto", "nodes", "arrays")
 _TMP_PREFIX = ".SSMC_tmp_terrain"
 
 
@@ -367,6 +367,8 @@ def _mesh_arrays(name, dem2, valid, face_valid, fcodes2d, slot2d):
         slots = None
         if slot2d is not None:
             slots = np.ascontiguousarray(slot2d.ravel() if full else slot2d[face_valid])
+        for a in [a.name for a in mesh.attributes if a.name.startswith(".select")]:
+            mesh.attributes.remove(mesh.attributes[a])     # edit-mode selection: not terrain data
         return mesh, slots
     except BaseException:
         bpy.data.meshes.remove(mesh)
@@ -375,7 +377,7 @@ def _mesh_arrays(name, dem2, valid, face_valid, fcodes2d, slot2d):
 
 def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gsd_m=None,
                   progress=None, *, known_codes="library", smooth: bool = True, collection=None,
-                  method: str = "nodes", stats: dict | None = None):
+                  method: str = "auto", stats: dict | None = None):
     """Build a terrain mesh object from `dem` and link it to the current scene (see module doc).
 
     classmap: a `core.dem.ClassMap` (from `read_classmap`) or an int array of the DEM's shape.
@@ -384,10 +386,12 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     known_codes: set of valid SSMC codes, "library" (bundled library if available) or None.
     smooth: smooth shading (vertex normals interpolated) or flat (one normal per face).
     collection: where to link the object (default: the scene's active collection).
-    method: "nodes" (default: topology from Blender's Grid node, holes cut with Delete Geometry,
-      positions and attributes written with foreach_set) or "arrays" (everything written from
-      numpy; slower because `polygons.foreach_set("loop_start")` is a per-element RNA call).
-      Same mesh either way: vertices and faces in row-major order of the kept samples / faces.
+    method: "nodes" (topology from Blender's Grid node, holes cut with Delete Geometry,
+      positions and attributes written with foreach_set), "arrays" (everything written from
+      numpy; `polygons.foreach_set("loop_start")` is a per-element RNA call) or "auto"
+      (default: "nodes" for a grid without nodata, "arrays" with holes, where the extra
+      Delete Geometry copy makes "nodes" slower and doubles the memory; benchmarks/bench_terrain.py
+      measures both). Same mesh either way: vertices and faces in row-major order.
     stats: if a dict, filled with per-stage times in seconds and mesh sizes.
     Returns the new bpy Object; raises SSMCInputError on bad input with nothing left behind.
     """
@@ -480,9 +484,11 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     created_mats: list = []
     mesh = obj = None
     try:
-        _progress(progress, 0.15, f"writing mesh ({method}): {nf} faces")
+        _progress(progress, 0.15, f"writing mesh: {nf} faces")
         t = time.perf_counter()
         fv = face_valid if face_valid is not None else np.ones((ny - 1, nx - 1), bool)
+        if method == "auto":
+            method = "nodes" if face_valid is None else "arrays"
         build = _mesh_nodes if method == "nodes" else _mesh_arrays
         mesh, slots = build(name, dem2, valid, fv, fc, slot)
         del fv, fc, slot

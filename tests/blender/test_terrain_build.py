@@ -112,11 +112,12 @@ def test_jacksboro_corners_in_blender():
     assert "+proj=tmerc" in obj["ssmc_local_crs"]
 
 
-def test_no_temporary_datablocks_left(tmp_path):
+@pytest.mark.parametrize("method", ["auto", "nodes", "arrays"])
+def test_no_temporary_datablocks_left(tmp_path, method):
     z = np.ones((6, 6))
     z[1, 1] = np.nan
     obj = T.build_terrain(_dem_from(z, tmp_path=tmp_path), np.ones((6, 6), np.int32),
-                          known_codes=None)
+                          known_codes=None, method=method)
     assert list(bpy.data.objects) == [obj] and list(bpy.data.meshes) == [obj.data]
     assert len(bpy.data.node_groups) == 0
     assert list(bpy.context.view_layer.objects) == [obj]
@@ -237,6 +238,7 @@ def test_bad_input_leaves_nothing_behind(tmp_path, monkeypatch, case):
         dem.elevation_m[1::2, 1::2] = np.nan
     elif case == "fails_in_geometry_nodes":
         dem.elevation_m[0, 0] = np.nan               # holes: the Delete Geometry pass runs
+        kw["method"] = "nodes"
 
         def broken(tree):
             raise RuntimeError("simulated failure while building the node tree")
