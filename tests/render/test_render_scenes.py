@@ -95,3 +95,24 @@ def test_render_thermal_preset_black_body(tmp_path):
                  irradiance=np.zeros(1), temperature_k=300.0, wavelength_um=bands.centers_um)
     expect = float(np.asarray(t.total).reshape(-1)[0])
     np.testing.assert_allclose(ch["radiance.TIR10"], expect, rtol=2e-3)
+
+
+def test_render_demo_scene_small(tmp_path):
+    """The demo's real-DEM scene at 32 x 34 px: every layer finite on terrain, codes from the class
+    map legend, elevation layer within the DEM's range, sun from core.solar recorded."""
+    import json
+    legend = json.loads((SCENES_DIR / "jacksboro" / "classes.json").read_text())
+    codes = {c["code"] for c in legend["classes"]}
+    paths = render_file(SCENES_DIR / "jacksboro.toml", tmp_path / "d",
+                        {"camera": {"resolution": [32, 34]}, "render": {"samples": 1}})
+    ch, _h, meta = outputs.read_exr(paths["exr"])
+    on = np.isfinite(ch["id.ssmc_code"])
+    assert on.mean() > 0.8     # 1-px border: the decimated mesh ends half a ~1 km cell inside the tile
+    assert set(np.unique(ch["id.ssmc_code"][on]).astype(int)) <= codes
+    z = ch["geometry.elevation_m"][on]
+    assert 200.0 < z.min() and z.max() < 1200.0          # the Jacksboro tile spans ~ 250-900 m
+    for b in meta["bands"]:
+        L = ch[f"radiance.{b['name']}"]
+        assert np.all(np.isfinite(L)) and np.all(L[on] >= 0.0) and L[on].mean() > 0.0
+    assert meta["geometry"]["sun_from"].startswith("core.solar")
+    assert len(meta["bands"]) == 10 and len(meta["render"]["passes"]) == 4
