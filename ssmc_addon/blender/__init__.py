@@ -13,10 +13,12 @@ import importlib
 
 # Blender-layer modules that register something, in order. Each feature adds its own one-line entry.
 MODULES: list[str] = [
+    "props",  # scene.ssmc (shader settings, library paths): first, others read it
     "ops_about",
     "ops_terrain",
     "ops_render",
     "ops_fit",
+    "ops_materials",
 ]
 
 # What is registered now, in registration order: ("class", cls) or ("extra", module).

@@ -1,0 +1,294 @@
+"""Artist-facing material tools: "Assign SSMC Material" and the SSMC material panels.
+
+- ``ssmc.assign_material`` (3D View > Sidebar > SSMC, or F3 "Assign SSMC Material"): a searchable
+  list of the library's entries ("code: name (class)"); assigns ``SSMC_<code>`` to the active mesh
+  object (Object Mode: every face) or to the selected faces (Edit Mode), keeps the terrain's
+  ``ssmc_code`` face attribute in step when the mesh has one, and builds the shader for a preview
+  with three display bands (0.65 / 0.55 / 0.45 um, J = 1 W m^-2 um^-1, the scene's sun direction).
+  Undoable (REGISTER, UNDO); errors are reported, nothing is half-assigned.
+- ``ssmc.rebuild_materials``: rebuild every SSMC material of the scene's objects with the scene's
+  shader settings (progress in the status bar).
+- ``ssmc.reload_library``: re-read the library files (after editing them).
+- Panels: the scene's shader settings (``scene.ssmc``), and the active material's SSMC entry:
+  code, name, class, parameters with units, provenance (source, method, nominal or measured) and
+  what the last build left out.
+"""
+from __future__ import annotations
+
+import bpy
+import mathutils
+from bpy.props import EnumProperty
+
+from ..errors import SSMCInputError
+
+_ITEMS_CACHE: dict = {"key": None, "items": [], "library": None}
+PREVIEW_BANDS = (("R", 0.65), ("G", 0.55), ("B", 0.45))   # band centres (um) for the viewport preview
+
+_PARAM_UNITS = {"w": "1", "b0": "1", "h": "1", "xi": "1", "b": "1", "c": "1", "theta_bar_deg": "deg",
+                "n": "1", "s": "1", "specular_norm": "", "specular_masking": "", "phase": ""}
+
+
+def _library(scene, reload=False):
+    from ..core.library import load_library
+    from .props import library_path_list
+    paths = tuple(library_path_list(scene))
+    if reload or _ITEMS_CACHE["key"] != paths or _ITEMS_CACHE["library"] is None:
+        lib = load_library(list(paths) or None)
+        items = [(str(e.code), f"{e.code}: {e.name}", f"{e.klass} - {e.description}"[:200])
+                 for e in sorted(lib, key=lambda e: e.code)]
+        _ITEMS_CACHE.update(key=paths, library=lib, items=items or [("-1", "(library is empty)", "")])
+    return _ITEMS_CACHE["library"]
+
+
+def _entry_items(self, context):
+    try:
+        _library(context.scene)
+    except SSMCInputError as exc:          # shown as the only item; the operator reports it too
+        _ITEMS_CACHE["items"] = [("-1", f"(library error: {exc})"[:120], str(exc))]
+    return _ITEMS_CACHE["items"]
+
+
+def preview_bandset():
+    from ..core.spectral import Band, BandSet
+    return BandSet([Band(n, c, 0.05) for n, c in PREVIEW_BANDS], name="SSMC preview RGB")
+
+
+def scene_sun_direction(scene):
+    """Unit vector towards the scene's first Sun lamp (its -Z axis reversed), else the zenith."""
+    for ob in scene.objects:
+        if ob.type == "LIGHT" and ob.data.type == "SUN":
+            d = ob.matrix_world.to_3x3() @ mathutils.Vector((0.0, 0.0, 1.0))   # lamp shines along -Z
+            return tuple(d.normalized())
+    return (0.0, 0.0, 1.0)
+
+
+def build_preview(material, entry, scene):
+    from . import materials
+    from .props import shader_settings
+    params = entry.params(preview_bandset())
+    return materials.build_material(material, params, {"j": (1.0, 1.0, 1.0),
+                                                       "wavelength_um": tuple(c for _, c in PREVIEW_BANDS)},
+                                    scene_sun_direction(scene), shader_settings(scene))
+
+
+def _slot_index(obj, mat) -> int:
+    for i, slot in enumerate(obj.material_slots):
+        if slot.material is mat:
+            return i
+    obj.data.materials.append(mat)
+    return len(obj.data.materials) - 1
+
+
+class SSMC_OT_assign_material(bpy.types.Operator):
+    """Assign an SSMC library material (Hapke-Shepard shader) to the active object or selected faces"""
+    bl_idname = "ssmc.assign_material"
+    bl_label = "Assign SSMC Material"
+    bl_options = {"REGISTER", "UNDO"}
+    bl_property = "entry"
+
+    entry: EnumProperty(name="Material", description="SSMC library entry (code: name)", items=_entry_items)
+
+    @classmethod
+    def poll(cls, context):
+        ob = context.active_object
+        return ob is not None and ob.type == "MESH"
+
+    def invoke(self, context, event):
+        context.window_manager.invoke_search_popup(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from . import materials
+        ob = context.active_object
+        if ob is None or ob.type != "MESH":
+            self.report({"ERROR"}, "Assign SSMC Material: the active object must be a mesh")
+            return {"CANCELLED"}
+        try:
+            lib = _library(context.scene)             # a broken library file is reported first
+            code = int(self.entry)
+            if code < 0:
+                raise SSMCInputError("no library entry chosen (the library is empty)", field="entry")
+            entry = lib.get(code)
+            # build first: a bad entry or setting fails here, before the mesh is touched
+            existed = bpy.data.materials.get(materials.material_name(code)) is not None
+            mat = materials.ensure_ssmc_material(code, entry)
+            try:
+                report = build_preview(mat, entry, context.scene)
+            except Exception:
+                if not existed:
+                    bpy.data.materials.remove(mat)
+                raise
+        except SSMCInputError as exc:
+            self.report({"ERROR"}, f"Assign SSMC Material: {exc}")
+            return {"CANCELLED"}
+        n = self._assign(ob, mat, code)
+        self.report({"INFO"}, f"{mat.name} ({entry.name}) on {n} face(s) of '{ob.name}'; {report.summary()}")
+        return {"FINISHED"}
+
+    @staticmethod
+    def _assign(ob, mat, code) -> int:
+        import bmesh
+        me = ob.data
+        idx = _slot_index(ob, mat)
+        if ob.mode == "EDIT":
+            bm = bmesh.from_edit_mesh(me)
+            layer = bm.faces.layers.int.get("ssmc_code")
+            faces = [f for f in bm.faces if f.select]
+            for f in faces:
+                f.material_index = idx
+                if layer is not None:
+                    f[layer] = code
+            bmesh.update_edit_mesh(me)
+            return len(faces)
+        n = len(me.polygons)
+        me.polygons.foreach_set("material_index", [idx] * n)
+        attr = me.attributes.get("ssmc_code")
+        if attr is not None and attr.domain == "FACE" and attr.data_type == "INT":
+            attr.data.foreach_set("value", [code] * n)
+        me.update()
+        return n
+
+
+class SSMC_OT_rebuild_materials(bpy.types.Operator):
+    """Rebuild the SSMC materials used in this scene with its shader settings (method, H, pruning)"""
+    bl_idname = "ssmc.rebuild_materials"
+    bl_label = "Rebuild SSMC Materials"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        mats = sorted({s.material for ob in context.scene.objects for s in getattr(ob, "material_slots", ())
+                       if s.material is not None and "ssmc_code" in s.material}, key=lambda m: m.name)
+        if not mats:
+            self.report({"WARNING"}, "No SSMC materials (SSMC_<code>) on the scene's objects")
+            return {"CANCELLED"}
+        wm = context.window_manager
+        wm.progress_begin(0, len(mats))
+        done = []
+        try:
+            lib = _library(context.scene)
+            for k, m in enumerate(mats):
+                rep = build_preview(m, lib.get(int(m["ssmc_code"])), context.scene)
+                done.append(rep.summary())
+                wm.progress_update(k + 1)
+                print(f"SSMC: rebuilt {k + 1}/{len(mats)}: {rep.summary()}")
+        except SSMCInputError as exc:
+            self.report({"ERROR"}, f"Rebuild SSMC Materials: {exc} (rebuilt {len(done)} of {len(mats)})")
+            return {"CANCELLED"}
+        finally:
+            wm.progress_end()
+        self.report({"INFO"}, f"Rebuilt {len(done)} SSMC material(s)")
+        return {"FINISHED"}
+
+
+class SSMC_OT_reload_library(bpy.types.Operator):
+    """Re-read the SSMC library files (bundled and the scene's library paths)"""
+    bl_idname = "ssmc.reload_library"
+    bl_label = "Reload SSMC Library"
+
+    def execute(self, context):
+        try:
+            lib = _library(context.scene, reload=True)
+        except SSMCInputError as exc:
+            self.report({"ERROR"}, f"SSMC library: {exc}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"SSMC library: {len(lib)} entries")
+        return {"FINISHED"}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, dict):
+        if "value" in v:
+            vals = v["value"]
+            return f"spectral, {len(vals)} samples {min(vals):.3g}-{max(vals):.3g}"
+        if "bands" in v:
+            return ", ".join(f"{k}={x:.3g}" for k, x in v["bands"].items())
+        return str(v)
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def draw_entry(layout, context, mat):
+    if mat is None or "ssmc_code" not in mat:
+        layout.label(text="Active material is not an SSMC material", icon="INFO")
+        return
+    code = int(mat["ssmc_code"])
+    box = layout.box()
+    box.label(text=f"SSMC code {code}  (pass index {mat.pass_index})", icon="MATERIAL")
+    try:
+        entry = _library(context.scene).get(code)
+    except SSMCInputError as exc:
+        box.label(text=f"not in the library: {exc}"[:90], icon="ERROR")
+        return
+    box.label(text=f"{entry.name}  [{entry.klass}]")
+    col = box.column(align=True)
+    col.label(text="Parameters (Hapke-Shepard, paper Eq. 2):")
+    for k, v in entry.raw_params.items():
+        unit = _PARAM_UNITS.get(k, "")
+        col.label(text=f"  {k} = {_fmt(v)}{' ' + unit if unit and unit != '1' else ''}")
+    if entry.thermal:
+        col.label(text=f"  thermal: {entry.thermal}")
+    col = box.column(align=True)
+    col.label(text="Provenance:")
+    for k, p in entry.provenance.items():
+        tag = "nominal" if p.get("nominal") else "measured/derived"
+        col.label(text=f"  {k}: {tag}", icon="CHECKMARK" if not p.get("nominal") else "DOT")
+        src = str(p.get("source", ""))
+        if src:
+            col.label(text=f"    {src[:90]}")
+    if mat.get("ssmc_method"):
+        b = layout.box()
+        b.label(text=f"Built: {str(mat['ssmc_method']).upper()}, H = {mat.get('ssmc_h_function', '?')}")
+        if mat.get("ssmc_pruned"):
+            b.label(text=f"Left out: {mat['ssmc_pruned']}"[:100])
+
+
+def draw_settings(layout, scene):
+    st = scene.ssmc
+    col = layout.column()
+    col.prop(st, "shader_method")
+    col.prop(st, "h_function")
+    col.prop(st, "prune_tolerance")
+    row = col.row()
+    row.prop(st, "sky_term")
+    sub = row.row()
+    sub.enabled = st.sky_term
+    sub.prop(st, "ao_samples")
+    col.prop(st, "library_paths")
+
+
+class VIEW3D_PT_ssmc_materials(bpy.types.Panel):
+    bl_label = "SSMC Materials"
+    bl_idname = "VIEW3D_PT_ssmc_materials"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "SSMC"
+
+    def draw(self, context):
+        lay = self.layout
+        draw_settings(lay, context.scene)
+        row = lay.row(align=True)
+        row.operator(SSMC_OT_assign_material.bl_idname, icon="MATERIAL")
+        row.operator(SSMC_OT_reload_library.bl_idname, text="", icon="FILE_REFRESH")
+        lay.operator(SSMC_OT_rebuild_materials.bl_idname, icon="NODETREE")
+        ob = context.active_object
+        draw_entry(lay, context, ob.active_material if ob is not None else None)
+
+
+class MATERIAL_PT_ssmc(bpy.types.Panel):
+    bl_label = "SSMC Entry"
+    bl_idname = "MATERIAL_PT_ssmc"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "material"
+
+    @classmethod
+    def poll(cls, context):
+        return getattr(context, "material", None) is not None
+
+    def draw(self, context):
+        draw_entry(self.layout, context, context.material)
+
+
+CLASSES = (SSMC_OT_assign_material, SSMC_OT_rebuild_materials, SSMC_OT_reload_library,
+           VIEW3D_PT_ssmc_materials, MATERIAL_PT_ssmc)
