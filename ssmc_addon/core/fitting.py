@@ -327,7 +327,9 @@ def fit(meas: Measurements, settings: FitSettings | None = None, *, progress=Non
     res = _fit_once(meas, y, sig_w, used, model, settings, weighted, progress, 0.0, 1.0)
     outlier_lines: list = []
     inv_s = np.where(used, 1.0 / sig_w, 0.0)
-    out_mask = _outliers(res["resid_w"], used, settings.outlier_threshold, np.where(used, y, 0.0), inv_s)
+    zinfo: dict = {}
+    out_mask = _outliers(res["resid_w"], used, settings.outlier_threshold, np.where(used, y, 0.0), inv_s,
+                         info=zinfo)
     if settings.outliers == "drop" and out_mask.any():
         rows_out = out_mask.any(axis=1)
         outlier_lines = [int(x) for x in meas.lines[rows_out]]
@@ -339,7 +341,7 @@ def fit(meas: Measurements, settings: FitSettings | None = None, *, progress=Non
                         x_init=res["x"])
         used = used2
     result = _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask,
-                     outlier_lines, t0)
+                     outlier_lines, t0, zinfo)
     if progress:
         progress(1.0, "done")
     return result
@@ -512,9 +514,10 @@ def _grid_w(model, x, names, fixed, bands, settings, yw, inv_s, used, w_idx):
     return grid[np.argmin(sse, axis=0)]
 
 
-def _outliers(resid_w, used, threshold, y=None, inv_s=None):
+def _outliers(resid_w, used, threshold, y=None, inv_s=None, info=None):
     """Values whose weighted residual exceeds `threshold` robust sigmas (1.4826 MAD) and is larger
-    than 1e-6 of the typical weighted value (so that rounding noise of an exact fit is no outlier)."""
+    than 1e-6 of the typical weighted value (so that rounding noise of an exact fit is no outlier).
+    `info` (a dict) receives the largest robust z and its (row, band)."""
     r = resid_w[used]
     if r.size < 5:
         return np.zeros_like(used)
@@ -526,6 +529,9 @@ def _outliers(resid_w, used, threshold, y=None, inv_s=None):
     if not scale > 0:
         return np.zeros_like(used)
     z = np.where(used, np.abs(resid_w) / scale, 0.0)
+    if info is not None:
+        k = np.unravel_index(int(np.argmax(z)), z.shape)
+        info.update(max_robust_z=float(z[k]), max_robust_z_at=(int(k[0]), int(k[1])))
     return used & (z > threshold)
 
 
@@ -557,7 +563,8 @@ def _central_jac(fun, x, lo, hi):
     return J
 
 
-def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outlier_lines, t0):
+def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outlier_lines, t0,
+            zinfo=None):
     x, names, lo, hi = res["x"], res["names"], res["lo"], res["hi"]
     free, fixed = res["free"], res["fixed"]
     p = x.size
@@ -649,7 +656,7 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
         sha256=meas.sha256, quantity_in_file=meas.quantity, elapsed_s=0.0,
         geometry=meas.describe_geometry(), n_values=N, flags=meas.flags,
         extra={"f_scale": res["f_scale"], "weighted": weighted, "s2": s2,
-               "model_calls": model.n_calls, "outlier_mask": out_mask},
+               "model_calls": model.n_calls, "outlier_mask": out_mask, **(zinfo or {})},
     )
     result.diagnostics = diagnose(meas, result, at_bound=at_bound, null_params=null_params,
                                   out_mask=out_mask)
@@ -862,6 +869,12 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                             f"{len(rows)} geometr{'y' if len(rows) == 1 else 'ies'} with residuals beyond "
                             f"{res.settings.outlier_threshold:g} robust sigmas (1.4826 MAD): "
                             + "; ".join(desc) + f" ({action})"))
+    elif "max_robust_z" in res.extra and res.extra["max_robust_z"] > 0:
+        kr, kb = res.extra["max_robust_z_at"]
+        D.append(Diagnostic("outliers_none", "info",
+                            f"no value beyond {res.settings.outlier_threshold:g} robust sigmas (largest "
+                            f"|z| = {res.extra['max_robust_z']:.2g} at line {int(meas.lines[kr])}, band "
+                            f"{meas.bands[kb]})"))
     # -- the data's own consistency: repeat scatter, azimuth asymmetry (values read, outliers out)
     y = meas.reff()[0]
     if out_mask is not None and out_mask.any():

@@ -70,6 +70,9 @@ def test_known_features_of_the_data_are_reported(fitted):
         assert res.outlier_lines == [19]
         assert "line 19" in codes["outliers"].message and "8 of 8" in codes["outliers"].message
         assert not res.used[list(meas.lines).index(19)].any()
+    else:
+        # BC03-01 has no gross outlier at 5 robust sigmas: said, with the largest z
+        assert not res.outlier_lines and res.flagged("outliers_none")
 
 
 def test_outlier_kept_when_only_flagged(shared_dir):
