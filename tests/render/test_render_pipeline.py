@@ -92,3 +92,27 @@ def test_render_pipeline_setup_is_idempotent():
     names = [o.name for o in bpy.data.objects] + [c.name for c in bpy.data.cameras] + \
             [w.name for w in bpy.data.worlds] + [lt.name for lt in bpy.data.lights]
     assert not [n for n in names if ".00" in n], names
+
+
+def test_render_pipeline_progress_lines():
+    import io
+    scene = bpy.context.scene
+    _diffuse_plane()
+    to_sun = scene_setup.sun_vector(180.0, 60.0)
+    scene_setup.setup_world(scene)
+    scene_setup.setup_sun(scene, to_sun)
+    scene_setup.setup_render(scene, {"samples": 1, "seed": 0, "max_bounces": 0, "threads": 1,
+                                     "shader_method": "svm"}, (4, 4))
+    scene_setup.setup_camera(scene, {"projection": "orthographic", "view_zenith_deg": 0.0, "view_azimuth_deg": 0.0,
+                                     "gsd_m": 1.0, "altitude_m": None, "fov_deg": 30.0},
+                             scene_setup.terrain_bounds([bpy.data.objects[0]]), (4, 4))
+    bands = BandSet.gaussian([0.45, 0.55, 0.65, 0.85], [0.05] * 4)
+    job = render.BandJob(bands=bands, direct=np.full(4, 100.0), sky=np.zeros(4), to_sun=to_sun, entries={},
+                         settings={})
+    seen = []
+    out = io.StringIO()
+    render.render_bands(scene, job, update_pass=_test_update, stream=out, progress=lambda f, m: seen.append(f))
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("ssmc render: pass 1/2 bands ") and "elapsed" in lines[0] and "remaining" in lines[0]
+    assert lines[1].startswith("ssmc render: pass 2/2 bands ")
+    assert seen == [0.0, 0.5, 1.0]
