@@ -174,7 +174,7 @@ def _rough_core(theta_bar, cs, ss, cl, sl, psi):
     """
     tb = float(theta_bar)
     tan_tb = math.tan(tb)
-    cot_tb = 1.0 / tan_tb
+    cot_tb = min(1.0 / tan_tb, 1e100)   # theta_bar -> 0: E1, E2 -> 0 already far before this
     chi = 1.0 / math.sqrt(1.0 + math.pi * tan_tb * tan_tb)      # notes §3: chi(theta_bar)
 
     def e12(c, s):
@@ -333,7 +333,7 @@ def smith_lambda(mu, s):
     """
     mu = np.clip(np.asarray(mu, dtype=np.float64), 0.0, 1.0)
     sin = np.sqrt(np.maximum(1.0 - mu * mu, 0.0))
-    b = s * mu / np.maximum(sin, 1e-300)
+    b = s * np.minimum(mu / np.maximum(sin, 1e-300), 1e150)
     return np.where(b > 0.0, _smith_F(b) / np.maximum(b, 1e-300), 1e300)
 
 
@@ -367,8 +367,9 @@ def specular_brdf(params: HapkeParams, geom: Geometry):
     if s < 1e-100:   # s = 0 (and subnormal s, where 1/s overflows): every facet masked
         return np.zeros(shape)
     si, se = geom.sin_i, geom.sin_e
-    Fi = _smith_F(s * mu0 / np.maximum(si, 1e-300))
-    Fe = _smith_F(s * mu / np.maximum(se, 1e-300))
+    # b = s cot(theta): cot clipped at 1e150 (F(b) = 0 for b >= 40 anyway), no overflow at mu = 1
+    Fi = _smith_F(s * np.minimum(mu0 / np.maximum(si, 1e-300), 1e150))
+    Fe = _smith_F(s * np.minimum(mu / np.maximum(se, 1e-300), 1e150))
     Q = mu * mu0 + (mu * Fi * si + mu0 * Fe * se) / s
     inv = np.where(Q > 0.0, 1.0 / np.where(Q > 0.0, 4.0 * Q, 1.0), 0.0)
     # Paper Eq. 2 second term x Smith G2, divided by mu0: f = R P G2 / (4 mu mu0) = R P / (4 Q).

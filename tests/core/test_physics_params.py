@@ -37,6 +37,7 @@ def test_scalar_w_with_nbands_and_defaults():
     ({"w": 0.5, "h": 0.1, "theta_bar": 75}, "theta_bar", "<= 60.0"),
     ({"w": 0.5, "h": 0.1, "n": 0.9}, "n", ">= 1.0"),
     ({"w": 0.5, "h": 0.1, "s": float("nan")}, "s", "finite"),
+    ({"w": 0.5, "h": 0.1, "s": 1e5}, "s", "<= 10000.0"),
     ({"w": 0.5, "h": 0.1, "temperature": 0}, "temperature", "> 0.0"),
     ({"w": 0.5, "h": 0.1, "b": 0.3}, "c", "both b and c"),
     ({"w": 0.5, "h": 0.1, "xi": 0.1, "b": 0.3, "c": 0.1}, "xi", "not both"),
