@@ -149,6 +149,8 @@ def main(argv=None) -> int:
                     help="make this fraction of each DEM a nodata border (holes path)")
     ap.add_argument("--compare-max", type=int, default=2048,
                     help="also time the arrays and legacy methods up to this size (0: never)")
+    ap.add_argument("--modes", nargs="+", choices=("nodes", "arrays", "legacy"), default=None,
+                    help="run exactly these methods at every size (overrides --compare-max)")
     ap.add_argument("--repeats", type=int, default=1, help="imports per size (best kept)")
     ap.add_argument("--out", default=str(OUT / "bench_terrain.json"))
     a = ap.parse_args(argv)
@@ -160,7 +162,7 @@ def main(argv=None) -> int:
             dem, cm = make_data(Path(tmp), n, a.geographic, a.nodata_fraction)
             for s in series:
                 py = VENVS[s]
-                modes = ["nodes"] + (["arrays", "legacy"] if n <= a.compare_max else [])
+                modes = a.modes or (["nodes"] + (["arrays", "legacy"] if n <= a.compare_max else []))
                 for mode in modes:
                     best = None
                     for _ in range(a.repeats):
@@ -205,7 +207,8 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    prod = [r for r in results if r["mode"] == "nodes"]
+    main_mode = "nodes" if any(r["mode"] == "nodes" for r in results) else results[0]["mode"]
+    prod = [r for r in results if r["mode"] == main_mode]
     labels = [f"{r['size']}^2\n{r['series']}" for r in prod]
     bottom = [0.0] * len(prod)
     for k in STAGES:
@@ -215,7 +218,7 @@ def main(argv=None) -> int:
     ax.axhline(5.0, color="k", ls="--", lw=0.8)
     ax.set_xticks(range(len(prod)), labels, fontsize=7)
     ax.set_ylabel("time (s)")
-    ax.set_title("terrain import time by stage")
+    ax.set_title(f"terrain import time by stage ({main_mode})")
     ax.legend(fontsize=6)
     for s in series:
         rs = [r for r in prod if r["series"] == s]

@@ -62,7 +62,8 @@ from ..errors import SSMCInputError
 from .atomic import atomic_path, atomic_write_bytes
 
 __all__ = [
-    "DEM", "ClassMap", "read_dem", "read_classmap", "decimate", "face_codes", "check_codes",
+    "DEM", "ClassMap", "read_dem", "read_classmap", "decimate", "crop_to_valid", "face_codes",
+    "check_codes",
     "code_counts",
     "tm_forward", "tm_grid", "projection_error", "read_png", "write_png", "write_asc", "write_geotiff",
     "DEM_SUFFIXES", "NODATA_MODES", "WGS84_A", "WGS84_F",
@@ -1188,6 +1189,38 @@ def decimate(dem: DEM, target_gsd_m, classmap: ClassMap | None = None):
         cm = ClassMap(codes=best, valid=best_n > 0, source=classmap.source, resampled=True,
                       info=dict(classmap.info, decimation=f"block mode {ky}x{kx}"))
     return out, cm, (ky, kx)
+
+
+def crop_to_valid(dem: DEM, classmap: ClassMap | None = None):
+    """Crop to the bounding box of the valid samples (nodata borders cost nothing to mesh).
+
+    Returns (dem, classmap, (r0, r1, c0, c1)) with the kept rows r0:r1 and columns c0:c1; the
+    inputs themselves when nothing can be cropped. Local coordinates stay those of the full tile
+    (same origin), so the georeference is unchanged; `georef["cropped_to_valid"]` records it.
+    """
+    valid = np.isfinite(dem.elevation_m)
+    rows = np.flatnonzero(valid.any(axis=1))
+    cols = np.flatnonzero(valid.any(axis=0))
+    ny, nx = valid.shape
+    if rows.size == 0:
+        return dem, classmap, (0, ny, 0, nx)
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    if (r0, r1, c0, c1) == (0, ny, 0, nx) or r1 - r0 < 2 or c1 - c0 < 2:
+        return dem, classmap, (0, ny, 0, nx)
+    X, Y = dem.x_m, dem.y_m
+    xm = X[:, c0:c1] if X.shape[0] == 1 else X[r0:r1, c0:c1]
+    ym = Y[r0:r1, :] if Y.shape[1] == 1 else Y[r0:r1, c0:c1]
+    georef = dict(dem.georef)
+    georef["cropped_to_valid"] = [r0, r1, c0, c1]
+    out = DEM(elevation_m=dem.elevation_m[r0:r1, c0:c1], x_m=xm, y_m=ym, crs=dem.crs,
+              origin=dem.origin, pixel_size_m=dem.pixel_size_m, georef=georef,
+              filled=None if dem.filled is None else dem.filled[r0:r1, c0:c1], source=dem.source)
+    cm = None
+    if classmap is not None:
+        cm = ClassMap(codes=classmap.codes[r0:r1, c0:c1], valid=classmap.valid[r0:r1, c0:c1],
+                      source=classmap.source, resampled=classmap.resampled,
+                      info=dict(classmap.info, cropped_to_valid=[r0, r1, c0, c1]))
+    return out, cm, (r0, r1, c0, c1)
 
 
 def face_codes(codes: np.ndarray) -> np.ndarray:

@@ -312,3 +312,18 @@ def test_topology_invariants(seed, ny, nx, p_hole):
         assert (n.reshape(-1, 3)[:, 2] > 0.999).all()          # counter-clockwise: up
     finally:
         bpy.data.meshes.remove(me)
+
+
+def test_nodata_border_is_cropped_and_meshed_as_a_full_grid(tmp_path):
+    z = np.full((10, 12), np.nan)
+    z[2:8, 3:10] = np.arange(42.0).reshape(6, 7)
+    dem = _dem_from(z, tmp_path=tmp_path)
+    st = {}
+    obj = T.build_terrain(dem, known_codes=None, stats=st)
+    assert st["method"] == "nodes" and st["faces"] == 5 * 6 and st["vertices"] == 42
+    assert json.loads(obj["ssmc_georef"])["cropped_to_valid"] == [2, 8, 3, 10]
+    pos = _positions(obj).reshape(6, 7, 3)
+    X, Y = dem.xy()
+    np.testing.assert_allclose(pos[..., 0], X[2:8, 3:10])       # same local frame as the tile
+    np.testing.assert_allclose(pos[..., 1], Y[2:8, 3:10])
+    assert list(obj["ssmc_origin"]) == list(dem.origin)

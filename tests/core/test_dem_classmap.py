@@ -153,3 +153,14 @@ def test_face_codes_property(seed, ny, nx, ncodes):
     nf = (corners == f).sum(axis=0)
     for k in range(4):
         assert (((corners == corners[k]).sum(axis=0)) <= nf).all()
+
+
+def test_crop_to_valid(tmp_path):
+    dem = _dem(tmp_path, hole=(slice(0, 2), slice(None)))      # two nodata rows on top
+    cm = D.ClassMap(codes=np.arange(80, dtype=np.int32).reshape(8, 10), valid=np.ones((8, 10), bool))
+    d2, cm2, box = D.crop_to_valid(dem, cm)
+    assert box == (2, 8, 0, 10) and d2.shape == (6, 10) and np.isfinite(d2.elevation_m).all()
+    np.testing.assert_array_equal(cm2.codes, cm.codes[2:])
+    np.testing.assert_array_equal(d2.xy()[1], dem.xy()[1][2:])
+    full = _dem(tmp_path)
+    assert D.crop_to_valid(full)[0] is full
