@@ -1,4 +1,6 @@
 """H-function tests against the notes' §2 tables (exact table to 1e-6, approximation error bounds)."""
+import functools
+
 import numpy as np
 import pytest
 from scipy.integrate import quad
@@ -64,14 +66,24 @@ def test_table_interpolation_error_bound_whole_domain():
         assert np.abs(H(x, ww) - H_exact_quadrature(x, ww)).max() < EXACT_MAX_ABS_ERROR
 
 
+# Dense mu grid for the maximum error (the error is smooth in mu: 2e-4 spacing finds its maximum
+# to ~1e-8 relative), and the exact reference on it computed once for both methods.
+_MU_DENSE = np.concatenate([np.linspace(0, 1, 5001), np.geomspace(1e-8, 1e-2, 500)])
+
+
+@functools.lru_cache(maxsize=None)
+def _exact_dense(w):
+    return H_exact_quadrature(_MU_DENSE, w)
+
+
 @pytest.mark.parametrize("method", ["hapke1981", "hapke2002"])
 def test_approximations_within_and_not_better_than_stated(method):
     # Measured max relative error must equal the notes' printed value to within one unit of its
     # last printed digit (the notes round; 0.96496 % is printed as 0.97): so it is within the
     # stated bound and not better than it (a wrong formula, or an accidentally-exact one, fails).
-    mu = np.concatenate([np.linspace(0, 1, 20001), np.geomspace(1e-8, 1e-2, 2000)])
+    mu = _MU_DENSE
     for w, stated in STATED[method].items():
-        rel = np.max(np.abs(H(mu, w, method) / H_exact_quadrature(mu, w) - 1)) * 100
+        rel = np.max(np.abs(H(mu, w, method) / _exact_dense(w) - 1)) * 100
         decimals = len(stated.split(".")[1])
         assert abs(rel - float(stated)) <= 10 ** -decimals + 1e-12, (method, w, rel, stated)
 
