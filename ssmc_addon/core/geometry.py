@@ -92,7 +92,8 @@ def geometry_from_angles(i_deg, e_deg, psi_deg) -> Geometry:
     to_sun, to_view = angles_to_vectors(i_deg, e_deg, psi_deg)
     mu0 = np.clip(to_sun[..., 2], 0.0, 1.0)
     mu = np.clip(to_view[..., 2], 0.0, 1.0)
-    psi = np.abs(np.angle(np.exp(1j * np.deg2rad(np.asarray(psi_deg, dtype=np.float64)))))
+    psi_r = np.deg2rad(np.asarray(psi_deg, dtype=np.float64))
+    psi = np.abs(np.remainder(psi_r + np.pi, 2.0 * np.pi) - np.pi)   # folded into [0, pi]
     psi = np.broadcast_to(psi, mu0.shape)
     undefined = (np.sqrt(1 - mu0 ** 2) < _TINY) | (np.sqrt(1 - mu ** 2) < _TINY)
     psi = np.where(undefined, 0.0, psi)
