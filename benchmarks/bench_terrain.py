@@ -1,7 +1,8 @@
 """Terrain import: time per stage and peak memory, 512^2 ... 4096^2 samples (DEM + class map).
 
     python benchmarks/bench_terrain.py [--sizes 512 1024 2048 4096] [--series current|lts|both]
-                                       [--geographic] [--nodata-fraction F] [--compare-max 2048]
+                                       [--geographic] [--nodata-fraction F] [--nodata-layout L]
+                                       [--modes M ...] [--compare-max 2048]
                                        [--repeats 1] [--out benchmarks/results/bench_terrain.json]
     (or: ./ssmc bench terrain --args "--sizes 512 1024")
 
@@ -97,7 +98,7 @@ print(json.dumps(out))
 '''
 
 
-def make_data(d: Path, n: int, geographic: bool, nodata_frac: float = 0.0):
+def make_data(d: Path, n: int, geographic: bool, nodata_frac: float = 0.0, layout="border"):
     import numpy as np
     sys.path.insert(0, str(ROOT))
     from ssmc_addon.core import dem as D
@@ -110,9 +111,17 @@ def make_data(d: Path, n: int, geographic: bool, nodata_frac: float = 0.0):
         z += (300.0 / k) * np.sin(2 * np.pi * k * (a * x + b * y) + ph).astype(np.float32)
     dem = d / f"dem_{n}.tif"
     nd = None
-    if nodata_frac > 0:           # a nodata border (as around real tiles) -> the hole path
+    if nodata_frac > 0 and layout == "border":   # as around real tiles: cropped away
         w = int(round(n * (1 - np.sqrt(1 - nodata_frac)) / 2))
         z[:w, :] = z[-w:, :] = z[:, :w] = z[:, -w:] = -9999.0
+        nd = -9999
+    elif nodata_frac > 0:         # "lakes": 40 round voids inside the tile -> real holes
+        r = n * np.sqrt(nodata_frac / (40 * np.pi))
+        for cy, cx in rng.uniform(0.1 * n, 0.9 * n, size=(40, 2)):
+            y0, y1 = int(max(cy - r, 0)), int(min(cy + r + 1, n))
+            x0, x1 = int(max(cx - r, 0)), int(min(cx + r + 1, n))
+            yy, xx = np.mgrid[y0:y1, x0:x1]
+            z[y0:y1, x0:x1][(yy - cy) ** 2 + (xx - cx) ** 2 <= r * r] = -9999.0
         nd = -9999
     if geographic:
         D.write_geotiff(dem, z, x_ul=-84.5, y_ul=36.9, sx=1 / 3600, sy=1 / 3600, geographic=True,
@@ -147,6 +156,8 @@ def main(argv=None) -> int:
     ap.add_argument("--geographic", action="store_true", help="1 arc-second lon/lat DEMs")
     ap.add_argument("--nodata-fraction", type=float, default=0.0,
                     help="make this fraction of each DEM a nodata border (holes path)")
+    ap.add_argument("--nodata-layout", choices=("border", "lakes"), default="border",
+                    help="border (cropped away before meshing) or interior round voids (holes)")
     ap.add_argument("--compare-max", type=int, default=2048,
                     help="also time the arrays and legacy methods up to this size (0: never)")
     ap.add_argument("--modes", nargs="+", choices=("nodes", "arrays", "legacy"), default=None,
@@ -159,7 +170,7 @@ def main(argv=None) -> int:
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in a.sizes:
-            dem, cm = make_data(Path(tmp), n, a.geographic, a.nodata_fraction)
+            dem, cm = make_data(Path(tmp), n, a.geographic, a.nodata_fraction, a.nodata_layout)
             for s in series:
                 py = VENVS[s]
                 modes = a.modes or (["nodes"] + (["arrays", "legacy"] if n <= a.compare_max else []))
@@ -197,7 +208,8 @@ def main(argv=None) -> int:
             "note": "2 CPU cores shared with six other engineers' processes during the run; "
                     "each import in a fresh subprocess; peak = VmHWM (includes Blender's C "
                     "allocations and the ~0.3 GB of an imported bpy)",
-            "geographic": a.geographic, "nodata_fraction": a.nodata_fraction, "targets": {"4096_total_s": 5.0, "4096_peak_gb": 2.5}}
+            "geographic": a.geographic, "nodata_fraction": a.nodata_fraction,
+            "nodata_layout": a.nodata_layout, "targets": {"4096_total_s": 5.0, "4096_peak_gb": 2.5}}
     outp = Path(a.out)
     outp.parent.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(ROOT))
