@@ -6,7 +6,8 @@
 
 Material: ``--params JSON`` (the HapkeParams.from_dict form; ``@FILE`` reads it from a file) or
 ``--code N`` (a library entry; with ``--wavelength`` its w/b0 are resampled to Gaussian bands of
-``--fwhm`` at those centres, otherwise its own samples are the bands). Geometries in degrees:
+``--fwhm`` at those centres, otherwise its own samples are the bands, and their wavelengths are
+the band wavelengths of the thermal term). Geometries in degrees:
 repeated ``--geometry I,E,PSI`` and/or ``--geometry-file CSV`` (header with columns i, e, psi).
 Output: for each geometry i, e, psi, g (deg) and every term plus the total per band, with the
 quantity's unit. Exit 2 on bad input, naming the argument / file, row and column.
@@ -140,6 +141,10 @@ def _material(args):
            "name": getattr(entry, "name", None)}
     if bands is not None:
         src["bands"] = {"center_um": list(map(float, bands.centers_um)), "fwhm_um": args.fwhm}
+    else:
+        wl = getattr(entry, "wavelengths_um", None)
+        if wl is not None and len(wl) == p.nbands:
+            src["wavelength_um"] = [float(x) for x in wl]   # the entry's own samples are the bands
     return p, src
 
 
@@ -178,6 +183,8 @@ def run(args) -> int:
                              field="--temperature")
     thermal_t = temp if temp is not None else params.temperature_k
     if args.quantity == "radiance" and thermal_t is not None:
+        if args.wavelength is None and "wavelength_um" in source:
+            args.wavelength = ",".join(repr(x) for x in source["wavelength_um"])
         if args.wavelength is None:
             raise SSMCInputError("thermal emission needs --wavelength (one band centre per band, um)",
                                  field="--wavelength")

@@ -96,3 +96,13 @@ def test_module_entry_point():
     res = subprocess.run([sys.executable, "-m", "ssmc_addon", "eval", "--params", PARAMS, "--geometry", "30,0,0",
                           "--indent", "0"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0 and json.loads(res.stdout)["nbands"] == 2
+
+
+def test_code_thermal_uses_entry_wavelengths(capsys):
+    # without --wavelength the entry's own samples are the bands: the thermal term uses them
+    rc, out, _ = run(capsys, "--code", "12", "--geometry", "0,0,0", "--quantity", "radiance",
+                     "--irradiance", "0", "--temperature", "300")
+    assert rc == 0
+    d = json.loads(out)
+    assert d["wavelength_um"] == d["material"]["wavelength_um"] and len(d["wavelength_um"]) == d["nbands"]
+    assert all(t > 0 for t in d["geometries"][0]["thermal"])
