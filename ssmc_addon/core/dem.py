@@ -224,7 +224,8 @@ def tm_grid(lon, lat, lon0, lat0, *, tol_m=PROJECTION_INTERP_TOL_M, exact_below=
     between (the projection is smooth: the error is ~ h^2/8 times its second derivative, e.g. the
     curvature of the parallels tan(lat)/R); s starts at 16 and is halved until the error measured
     against the exact projection at the centres of the interpolation cells (where bilinear error
-    peaks) is below `tol_m` (2 mm: float32 positions resolve about 2 mm at 32 km anyway).
+    peaks) is below `tol_m` (2 mm). The interpolated coordinates are stored as float32 (what the
+    mesh holds anyway; within one ulp, 2 mm at 16 km: `projection_float32_rounding_m`).
     info: projection_max_scale_error (max |k - 1| on the exact nodes, which include the tile's
     edges where it peaks), projection_max_convergence_deg, projection_method,
     projection_interpolation_max_error_m.
@@ -266,30 +267,38 @@ def tm_grid(lon, lat, lon0, lat0, *, tol_m=PROJECTION_INTERP_TOL_M, exact_below=
             break
         s //= 2
     stats_from(LONc, LATc, k)
-    info["projection_method"] = (f"exact on every {s}th row and column, bilinear in between")
+    info["projection_method"] = (f"exact on every {s}th row and column, bilinear in between, "
+                                 "stored as float32")
     info["projection_interpolation_max_error_m"] = err
-    return _bilinear_up(xc, ri, ci, ny, nx), _bilinear_up(yc, ri, ci, ny, nx), info
+    # float32 storage (the mesh positions are float32 anyway): one ulp at the largest |x|, |y|
+    big = float(max(np.abs(xc).max(), np.abs(yc).max()))
+    info["projection_float32_rounding_m"] = big * 2.0 ** -23
+    return (_bilinear_up(xc, ri, ci, ny, nx, np.float32), _bilinear_up(yc, ri, ci, ny, nx, np.float32),
+            info)
 
 
-def _bilinear_up(a, ri, ci, ny, nx):
+def _bilinear_up(a, ri, ci, ny, nx, dtype=np.float64):
     """Bilinear interpolation of node values a (len(ri), len(ci)) onto the full (ny, nx) grid.
 
-    Nodes are rows/columns 0, s, 2s, ..., m s and the last one (ri, ci from `tm_grid`).
+    Nodes are rows/columns 0, s, 2s, ..., m s and the last one (ri, ci from `tm_grid`). The node
+    differences are formed in float64 and only then rounded to `dtype`, so a float32 result is
+    within one ulp of the float64 interpolation.
     """
     j = np.clip(np.searchsorted(ci, np.arange(nx), side="right") - 1, 0, ci.size - 2)
     t = (np.arange(nx) - ci[j]) / (ci[j + 1] - ci[j])
-    b = a[:, j] * (1.0 - t) + a[:, j + 1] * t              # (len(ri), nx): along the columns
-    out = np.empty((ny, nx), np.float64)
+    b64 = a[:, j] * (1.0 - t) + a[:, j + 1] * t           # (len(ri), nx): along the columns
+    b = b64.astype(dtype)
+    out = np.empty((ny, nx), dtype)
     s = int(ri[1] - ri[0]) if ri.size > 1 else 1
     m = (ny - 1) // s                                      # node intervals of full length s
     full = out[:m * s].reshape(m, s, nx)
-    tr = (np.arange(s) / s)[None, :, None]
-    np.multiply(tr, (b[1:m + 1] - b[:m])[:, None, :], out=full)
+    tr = (np.arange(s) / s).astype(dtype)[None, :, None]
+    np.multiply(tr, (b64[1:m + 1] - b64[:m]).astype(dtype)[:, None, :], out=full)
     full += b[:m][:, None, :]
     r0 = m * s
     if r0 < ny - 1:                                        # a shorter last interval
         tl = ((np.arange(r0, ny) - r0) / (ny - 1 - r0))[:, None]
-        out[r0:] = b[m] + tl * (b[m + 1] - b[m])
+        out[r0:] = b64[m] + tl * (b64[m + 1] - b64[m])
     else:
         out[ny - 1] = b[m]
     return out

@@ -132,9 +132,11 @@ def test_tm_grid_interpolation_error_is_measured_and_bounded(lat0, step):
     assert info["projection_method"].startswith("exact on every")
     LON, LAT = np.meshgrid(lon, lat)
     xe, ye, _ = D.tm_forward(LON, LAT, lon.mean(), lat.mean())
+    assert x.dtype == np.float32
     err = max(np.abs(x - xe).max(), np.abs(y - ye).max())
-    assert err <= D.PROJECTION_INTERP_TOL_M
-    assert err <= info["projection_interpolation_max_error_m"] * 1.05 + 1e-9
+    rounding = info["projection_float32_rounding_m"]
+    assert err <= D.PROJECTION_INTERP_TOL_M + rounding
+    assert err <= info["projection_interpolation_max_error_m"] * 1.05 + rounding + 1e-9
     xs, ys, info_s = D.tm_grid(lon, lat, lon.mean(), lat.mean())      # small: exact
     assert info_s["projection_interpolation_max_error_m"] == 0.0
     np.testing.assert_array_equal(xs, xe)
