@@ -14,7 +14,7 @@ the band axis is the last axis of every result (docs/architecture.md). Bounds (e
 | b, c | double Henyey-Greenstein, per band | 0 <= b < 1, -1 <= c <= 1 | |
 | theta_bar_deg | Hapke 1984 mean slope angle (deg) | 0 <= tb <= 60 | 0 (paper) |
 | n | real refractive index, per band | 1 <= n <= 10 | 1.5 |
-| s | Shepard smoothness | 0 <= s <= 1e4, or None (no specular term) | None |
+| s | Shepard smoothness | 0 <= s <= 1e12, or None (no specular term) | None |
 | specular_norm | "paper" (P = exp(-s tan theta)) or "normalised" | | "paper" |
 | specular_masking | "smith" (bounded, default) or "paper" (1/mu, floored) | | "smith" |
 | temperature_k | surface temperature (K) | T > 0, or None (no thermal term) | None |
@@ -36,7 +36,7 @@ SPECULAR_NORMS = ("paper", "normalised")
 SPECULAR_MASKINGS = ("smith", "paper")
 THETA_BAR_MAX_DEG = 60.0  # Hapke 1984 is stated (and tested here) for mean slopes up to 60 deg
 N_MAX = 10.0
-S_MAX = 1e4  # Shepard smoothness: exp(-1e4 tan theta) is a mirror lobe 0.006 deg wide
+S_MAX = 1e12  # Shepard smoothness: exp(-1e12 tan theta) is a mirror lobe ~6e-11 deg wide, still finite
 
 # Keys accepted by from_dict (the `--params` JSON form of issue #3) -> field names.
 _ALIASES = {

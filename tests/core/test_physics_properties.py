@@ -31,7 +31,7 @@ def materials(draw):
         kw.update(phase="dhg", b=draw(st.floats(0.0, 0.999999)), c=draw(st.floats(-1.0, 1.0)))
     kw["theta_bar_deg"] = draw(st.one_of(st.just(0.0), st.floats(1e-9, 60.0)))
     if draw(st.booleans()):
-        kw["s"] = draw(st.one_of(st.just(0.0), st.floats(0.0, 1e4)))
+        kw["s"] = draw(st.one_of(st.just(0.0), st.one_of(st.floats(0.0, 1e4), st.floats(1e4, 1e12))))
         kw["n"] = draw(st.floats(1.0, 5.0))
         kw["specular_norm"] = draw(st.sampled_from(["paper", "normalised"]))
         kw["specular_masking"] = draw(st.sampled_from(["smith", "paper"]))
@@ -184,7 +184,7 @@ def test_extreme_edges_grid_no_floating_point_errors():
     psis = [0.0, 1e-9, 90.0, 179.9999999, 180.0, -180.0, 360.0]
     I, E, S = np.meshgrid(a, a, psis, indexing="ij")
     g = geometry_from_angles(I.ravel(), E.ravel(), S.ravel())
-    combos = itertools.product([None, 0.0, 1e-300, 1.0, 1e4], [0.0, 1e-300, 60.0], [0.0, 1e-300, 1e300],
+    combos = itertools.product([None, 0.0, 1e-300, 1.0, 1e4, 1e6, 1e12], [0.0, 1e-300, 60.0], [0.0, 1e-300, 1e300],
                                [("smith", "paper"), ("paper", "normalised")])
     with np.errstate(all="raise", under="ignore"):
         for k, (s, tb, h, (masking, norm)) in enumerate(combos):
