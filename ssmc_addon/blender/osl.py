@@ -217,6 +217,7 @@ def build_osl_node(tree, material, program, images, name, ao_name):
     src = osl_source(program)
     digest = hashlib.sha1(src.encode()).hexdigest()[:10]
     txt = ensure_text(f"{material.name} {digest}.osl", src)
+    compat.ensure_oslquery_importable()    # before node.script is set: that triggers Cycles' compile
     node = nodebuild.ensure_node(tree, name, "ShaderNodeScript", location=(-400, 0))
     node.mode = "INTERNAL"
     if node.script != txt or node.get("ssmc_digest") != digest or not node.bytecode:

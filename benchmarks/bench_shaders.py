@@ -1,0 +1,278 @@
+"""Benchmark of the SSMC shaders (issue #5): render time side by side, and the sky-term error.
+
+Part 1 -- Cycles render time, one process, same terrain and samples for every configuration:
+a 256 x 256-vertex synthetic heightfield (ridges + noise, 130k triangles), orthographic camera,
+sun at 40 deg zenith, black world, CPU, fixed threads. Configurations: Principled BSDF (baseline),
+plain Diffuse BSDF, the SSMC material as SVM nodes and as OSL with each H-function, with and
+without pruning, and SVM with the sky term (AO). Every configuration is rendered once to warm up
+(kernel/OSL compile), then ROUNDS times in alternating order; the median is reported, as a ratio
+to the Principled baseline measured in the same rounds.
+
+Part 2 -- sky-term approximation error against the core (numpy, no Blender): for a facet tilted by
+beta under a uniform sky (black below the horizon), the exact radiance
+L Int_{sky, N.w > 0} f(w, v) (N.w) dw against the shader's L r_hd(mu) x AO with
+AO = (1 + cos beta)/2 (the cosine-weighted visible fraction Cycles' AO node returns for a flat
+horizon).
+
+Usage: ./ssmc bench shaders   (or .venv/bin/python benchmarks/bench_shaders.py [--quick])
+Writes benchmarks/results/bench_shaders.json and bench_shaders.png (+ the command line).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+RESULTS = ROOT / "benchmarks" / "results"
+
+FULL = dict(w=[0.55, 0.35, 0.25], h=0.06, xi=-0.25, theta_bar=20, n=1.5, s=5.0, temperature=300.0)
+BANDS = {"j": (1500.0, 1800.0, 1600.0), "e_sky": (60.0, 90.0, 120.0), "wavelength_um": (0.65, 0.55, 0.45)}
+SUN_ZENITH = 40.0
+
+
+def log(msg):
+    print(msg, flush=True)
+
+
+# ---------------------------------------------------------------- part 1: render time
+def terrain_mesh(n=256, size=256.0):
+    import bpy
+    rng = np.random.default_rng(0)
+    x = np.linspace(-size / 2, size / 2, n)
+    X, Y = np.meshgrid(x, x)
+    Z = 25 * np.sin(X / 30.0) * np.cos(Y / 45.0) + 10 * np.sin((X + Y) / 12.0) + rng.normal(0, 0.8, X.shape)
+    verts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1).astype(np.float32)
+    i = np.arange(n - 1)
+    I, J = np.meshgrid(i, i, indexing="ij")
+    a = (I * n + J).ravel()
+    quads = np.stack([a, a + 1, a + n + 1, a + n], axis=1)
+    me = bpy.data.meshes.new("bench terrain")
+    me.vertices.add(len(verts))
+    me.vertices.foreach_set("co", verts.ravel())
+    me.loops.add(quads.size)
+    me.loops.foreach_set("vertex_index", quads.ravel().astype(np.int32))
+    me.polygons.add(len(quads))
+    me.polygons.foreach_set("loop_start", np.arange(0, quads.size, 4, dtype=np.int32))
+    me.polygons.foreach_set("loop_total", np.full(len(quads), 4, dtype=np.int32))
+    me.update()
+    me.validate()
+    return me
+
+
+def setup_scene(res, samples):
+    import bpy
+    from ssmc_addon.blender import compat
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    ob = bpy.data.objects.new("bench terrain", terrain_mesh())
+    scene.collection.objects.link(ob)
+    cam = bpy.data.objects.new("cam", bpy.data.cameras.new("cam"))
+    cam.data.type = "ORTHO"
+    cam.data.ortho_scale = 250.0
+    cam.location = (0, 0, 300)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    sun = bpy.data.objects.new("sun", bpy.data.lights.new("sun", "SUN"))
+    sun.rotation_euler = (math.radians(SUN_ZENITH), 0, 0)
+    sun.data.angle = 0.0
+    scene.collection.objects.link(sun)
+    world = bpy.data.worlds.new("black")
+    wt = compat.set_material_use_nodes(world)
+    wt.nodes["Background"].inputs["Strength"].default_value = 0.0
+    scene.world = world
+    r = scene.render
+    r.engine = "CYCLES"
+    r.resolution_x = r.resolution_y = res
+    r.threads_mode = "FIXED"
+    r.threads = int(os.environ.get("SSMC_BENCH_THREADS", "2"))
+    c = scene.cycles
+    c.device = "CPU"
+    c.samples = samples
+    c.use_adaptive_sampling = False
+    c.use_denoising = False
+    c.max_bounces = 2
+    c.light_sampling_threshold = 0.0
+    return scene, ob, sun
+
+
+def to_sun_of(sun):
+    import mathutils
+    return tuple((sun.matrix_world.to_3x3() @ mathutils.Vector((0, 0, 1))).normalized())
+
+
+def make_materials(sun):
+    import bpy
+    from ssmc_addon.blender import compat, materials
+    from ssmc_addon.core.params import HapkeParams
+    p = HapkeParams.from_dict(FULL, nbands=3)
+    to_sun = to_sun_of(sun)
+    out, reports = {}, {}
+
+    m = bpy.data.materials.new("principled")
+    compat.set_material_use_nodes(m)
+    out["Principled BSDF (baseline)"] = ("svm", m)
+    m = bpy.data.materials.new("diffuse")
+    t = compat.set_material_use_nodes(m)
+    for n in list(t.nodes):
+        t.nodes.remove(n)
+    d = t.nodes.new("ShaderNodeBsdfDiffuse")
+    o = t.nodes.new("ShaderNodeOutputMaterial")
+    t.links.new(d.outputs[0], o.inputs["Surface"])
+    out["Diffuse BSDF"] = ("svm", m)
+    for method in ("svm", "osl"):
+        for hf in ("hapke1981", "hapke2002", "exact"):
+            for tol in (0.0, 0.02):
+                label = f"SSMC {method.upper()} {hf}" + (" pruned(0.02)" if tol else " full")
+                m = bpy.data.materials.new(label)
+                rep = materials.build_material(m, p, BANDS, to_sun,
+                                               {"method": method, "h_function": hf, "prune_tol": tol})
+                out[label] = (method, m)
+                reports[label] = {"terms": rep.terms, "node_count": rep.node_count,
+                                  "left_out": [(x.term, x.bound_rel) for x in rep.pruned]}
+    m = bpy.data.materials.new("sky")
+    rep = materials.build_material(m, p, BANDS, to_sun, {"h_function": "exact", "sky": True, "ao_samples": 4})
+    out["SSMC SVM exact full + sky(AO 4)"] = ("svm", m)
+    reports["SSMC SVM exact full + sky(AO 4)"] = {"terms": rep.terms, "node_count": rep.node_count,
+                                                  "left_out": [(x.term, x.bound_rel) for x in rep.pruned]}
+    return out, reports
+
+
+def time_render(scene, ob, method, mat):
+    import bpy
+    ob.data.materials.clear()
+    ob.data.materials.append(mat)
+    scene.cycles.shading_system = method == "osl"
+    t = time.perf_counter()
+    bpy.ops.render.render(write_still=False)
+    return time.perf_counter() - t
+
+
+def bench_render(res, samples, rounds):
+    scene, ob, sun = setup_scene(res, samples)
+    mats, reports = make_materials(sun)
+    labels = list(mats)
+    times = {k: [] for k in labels}
+    log(f"warm-up: {len(labels)} configurations")
+    for k in labels:
+        time_render(scene, ob, *mats[k])
+    for r in range(rounds):
+        order = labels if r % 2 == 0 else labels[::-1]
+        for k in order:
+            times[k].append(time_render(scene, ob, *mats[k]))
+        log(f"round {r + 1}/{rounds} done")
+    base = statistics.median(times["Principled BSDF (baseline)"])
+    rows = []
+    for k in labels:
+        med = statistics.median(times[k])
+        rows.append({"config": k, "median_s": med, "times_s": times[k], "ratio_to_principled": med / base,
+                     **reports.get(k, {})})
+        log(f"{k:40s} {med:7.3f} s   x{med / base:5.3f} of Principled")
+    return rows
+
+
+# ---------------------------------------------------------------- part 2: sky error
+def sky_error(n_mu=48, n_phi=96):
+    from ssmc_addon.core import geometry, hapke
+    from ssmc_addon.core.params import HapkeParams
+    mats = {"full": FULL, "smooth": dict(w=[0.3, 0.6, 0.9], h=0.1, xi=-0.2),
+            "bright rough": dict(w=[0.95, 0.9, 0.85], h=0.05, xi=0.2, theta_bar=30)}
+    y, wy = np.polynomial.legendre.leggauss(n_mu)
+    u = 0.5 * (y + 1)
+    mu_l, wmu = u * u, 0.5 * wy * 2 * u                 # local incidence cosines on the facet hemisphere
+    phi = (np.arange(n_phi) + 0.5) * 2 * np.pi / n_phi
+    wphi = 2 * np.pi / n_phi
+    rows = []
+    for name, d in mats.items():
+        p = HapkeParams.from_dict(d, nbands=3)
+        for beta in (0.0, 15.0, 30.0, 45.0, 60.0):
+            b = math.radians(beta)
+            N = np.array([math.sin(b), 0.0, math.cos(b)])
+            t1 = np.array([math.cos(b), 0.0, -math.sin(b)])
+            t2 = np.array([0.0, 1.0, 0.0])
+            for view_e in (0.0, 30.0, 60.0):
+                ve = math.radians(view_e)
+                V = np.array([math.sin(ve) * 0.6, math.sin(ve) * 0.8, math.cos(ve)])   # world view dir
+                M, P = np.meshgrid(mu_l, phi, indexing="ij")
+                S = np.sqrt(1 - M * M)
+                W = (M[..., None] * N + (S * np.cos(P))[..., None] * t1 + (S * np.sin(P))[..., None] * t2)
+                sky = W[..., 2] > 0                         # above the horizon; ground is black
+                geom = geometry.geometry_from_vectors(np.broadcast_to(N, W.shape), W, np.broadcast_to(V, W.shape))
+                f = hapke.diffuse_brdf(p, geom, "exact") + hapke.specular_brdf(p, geom)
+                wts = (wmu[:, None] * wphi * M * sky)[..., None]
+                exact = np.sum(f * wts, axis=(0, 1))       # per unit sky radiance L
+                mu = float(N @ V)
+                rhd = hapke.hemispherical_directional_r(p, mu, "exact")
+                approx = rhd * (1 + math.cos(b)) / 2
+                rel = approx / exact - 1
+                rows.append({"material": name, "slope_deg": beta, "view_zenith_deg": view_e, "mu": mu,
+                             "exact_per_L": exact.tolist(), "approx_per_L": np.asarray(approx).tolist(),
+                             "rel_error": np.asarray(rel).tolist()})
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smaller image, 1 round (smoke run)")
+    ap.add_argument("--res", type=int, default=128)
+    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.res, args.rounds = 48, 1
+    cmd = "benchmarks/bench_shaders.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    log("part 2: sky-term approximation error (numpy)")
+    sky = sky_error()
+    worst = max(abs(x) for r in sky for x in r["rel_error"])
+    log(f"sky: worst relative error of E_sky q(mu) x AO vs the exact visible-sky integral: {worst:.3f}")
+    for r in sky:
+        if r["view_zenith_deg"] == 30.0:
+            log(f"  {r['material']:12s} slope {r['slope_deg']:4.0f} deg: rel err "
+                + " ".join(f"{x:+.3f}" for x in r["rel_error"]))
+    log(f"part 1: render time, {args.res}x{args.res} px, {args.samples} spp, {args.rounds} rounds")
+    rows = bench_render(args.res, args.samples, args.rounds)
+    import bpy
+    out = {"benchmark": "bench_shaders", "command": cmd, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+           "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+                       "threads": int(os.environ.get("SSMC_BENCH_THREADS", "2")),
+                       "blender": bpy.app.version_string, "python": sys.version.split()[0]},
+           "scene": {"terrain": "256x256 vertices synthetic", "resolution": args.res, "samples": args.samples,
+                     "rounds": args.rounds, "sun_zenith_deg": SUN_ZENITH, "material": FULL, "bands": BANDS},
+           "render": rows, "sky_error": sky, "sky_worst_rel_error": worst}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    from ssmc_addon.core.atomic import atomic_write_text
+    atomic_write_text(RESULTS / "bench_shaders.json", json.dumps(out, indent=1))
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(9, 5))
+        labels = [r["config"] for r in rows]
+        ratios = [r["ratio_to_principled"] for r in rows]
+        ax.barh(labels, ratios, color=["0.5" if "SSMC" not in l else ("C1" if "OSL" in l else "C0") for l in labels])
+        ax.axvline(1.0, color="k", lw=0.8)
+        ax.axvline(0.9, color="k", lw=0.8, ls=":")
+        ax.set_xlabel("render time / Principled BSDF (same run)")
+        ax.set_title(f"SSMC shaders, {args.res}px {args.samples}spp, {bpy.app.version_string}\n{cmd}", fontsize=8)
+        ax.invert_yaxis()
+        fig.tight_layout()
+        tmp = RESULTS / ".bench_shaders.png.tmp"
+        fig.savefig(tmp, format="png", dpi=110)
+        os.replace(tmp, RESULTS / "bench_shaders.png")
+    except ImportError:
+        log("matplotlib not available: no chart")
+    log(f"wrote {RESULTS / 'bench_shaders.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
