@@ -327,3 +327,34 @@ def test_nodata_border_is_cropped_and_meshed_as_a_full_grid(tmp_path):
     np.testing.assert_allclose(pos[..., 0], X[2:8, 3:10])       # same local frame as the tile
     np.testing.assert_allclose(pos[..., 1], Y[2:8, 3:10])
     assert list(obj["ssmc_origin"]) == list(dem.origin)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10 ** 6), ny=st.integers(2, 12), nx=st.integers(2, 12),
+       relief=st.sampled_from([0.0, 1.0, 1e3]), p_nan=st.sampled_from([0.0, 0.05, 0.3]))
+def test_build_property_finite_unit_normals(tmp_path_factory, seed, ny, nx, relief, p_nan):
+    """Any DEM with at least one valid 2 x 2 block builds a mesh with finite positions and unit,
+    upward (z > 0) face normals; nothing else."""
+    rng = np.random.default_rng(seed)
+    z = rng.normal(size=(ny, nx)) * relief
+    z[rng.random((ny, nx)) < p_nan] = np.nan
+    d = tmp_path_factory.mktemp("prop")
+    dem = _dem_from(z, cell=1.0, tmp_path=d)
+    fv = np.isfinite(z[:-1, :-1]) & np.isfinite(z[1:, :-1]) & np.isfinite(z[:-1, 1:]) \
+        & np.isfinite(z[1:, 1:])
+    if not fv.any():
+        with pytest.raises(SSMCInputError):
+            T.build_terrain(dem, known_codes=None)
+        return
+    obj = T.build_terrain(dem, known_codes=None)
+    try:
+        pos = _positions(obj)
+        n = _face_normals(obj)
+        assert np.isfinite(pos).all() and np.isfinite(n).all()
+        assert len(obj.data.polygons) == int(fv.sum())
+        np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+        assert (n[:, 2] > 0).all()          # a height field never faces down
+    finally:
+        me = obj.data
+        bpy.data.objects.remove(obj)
+        bpy.data.meshes.remove(me)
