@@ -1255,9 +1255,3 @@ def face_codes(codes: np.ndarray) -> np.ndarray:
         b_n = np.maximum(b_n, n)
     best[mixed] = b
     return best
-
-
-def georef_json(dem: DEM, **extra) -> str:
-    d = dict(dem.georef)
-    d.update(extra)
-    return json.dumps(d, sort_keys=True, default=str)
