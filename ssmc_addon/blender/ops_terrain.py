@@ -133,6 +133,8 @@ class SSMC_OT_import_terrain(bpy.types.Operator, ImportHelper):
         if dem.geographic:
             extra = (f"; lon/lat -> local transverse Mercator (max scale error "
                      f"{dem.georef['projection_max_scale_error']:.1e})")
+        if dem.georef.get("warning"):
+            self.report({"WARNING"}, f"{dem.source}: {dem.georef['warning']}")
         self.report({"INFO"},
                     f"SSMC terrain '{obj.name}': {stats['vertices']} vertices, {stats['faces']} faces"
                     f" (decimation {stats['decimation'][0]} x {stats['decimation'][1]}), {len(codes)} SSMC code(s), "

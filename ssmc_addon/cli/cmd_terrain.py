@@ -79,6 +79,8 @@ def run(args) -> int:
     _progress(0.0, f"reading {args.dem}")
     dem = D.read_dem(args.dem, **opts)
     t_read = time.perf_counter() - t0
+    if dem.georef.get("warning"):
+        print(f"import-terrain: warning: {args.dem}: {dem.georef['warning']}", file=sys.stderr)
     known = None if args.no_code_check else "library"
     cm = None
     if args.classmap:

@@ -76,6 +76,14 @@ def test_operator_png_heightmap_and_decimation(tmp_path, registered):
     assert obj["ssmc_crs"] == "LOCAL"
 
 
+def test_cli_warns_about_assumed_georeference(tmp_path):
+    asc = tmp_path / "noprj.asc"
+    D.write_asc(asc, np.ones((3, 3)), xllcorner=0.0, yllcorner=0.0, cellsize=1.0)
+    r = _cli(asc, "--out", tmp_path / "w.blend")
+    assert r.returncode == 0, r.stderr
+    assert "warning" in r.stderr and "no .prj sidecar: coordinates taken as projected metres" in r.stderr
+
+
 def test_menu_entry_registered(registered):
     funcs = bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
     assert any(getattr(f, "__module__", "") == "ssmc_addon.blender.ops_terrain" for f in funcs)
