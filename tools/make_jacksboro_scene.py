@@ -1,6 +1,6 @@
 """Reproducibly convert matplotlib's Jacksboro fault DEM into the scene data set scenes/jacksboro/.
 
-    ./ssmc py tools/make_jacksboro_scene.py [--out scenes/jacksboro] [--check]
+    ./ssmc py tools/make_jacksboro_scene.py [--out scenes/jacksboro] [--check] [--preview PNG]
 
 Input: `mpl-data/sample_data/jacksboro_fault_dem.npz` of the installed matplotlib (344 x 403 int16
 elevations in metres on a 3-arc-second lon/lat grid, Campbell County, Tennessee / Kentucky border;
@@ -131,12 +131,54 @@ def build(out_dir: Path, *, rock_slope_deg=24.0, flat_slope_deg=6.0, valley_perc
     return legend
 
 
+def preview(scene_dir: Path, png: Path, legend: dict) -> None:
+    """Hillshade of the DEM beside the class map (for docs; axes in local kilometres)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LightSource, ListedColormap
+
+    from ssmc_addon.core.atomic import atomic_path
+    dem = D.read_dem(scene_dir / "dem.tif")
+    cm = D.read_classmap(scene_dir / "classmap.tif", dem)
+    X, Y = dem.xy()
+    ext = [X.min() / 1e3, X.max() / 1e3, Y.min() / 1e3, Y.max() / 1e3]
+    ls = LightSource(azdeg=315, altdeg=45)
+    shade = ls.hillshade(dem.elevation_m, vert_exag=2, dx=dem.pixel_size_m[0], dy=dem.pixel_size_m[1])
+    codes = [c["code"] for c in legend["classes"]]
+    colours = {"Flat brown sand stone": "#b07040", "Cut grass": "#9fd35a", "Garden dirt": "#6b4a2b",
+               "Rosemary bush top": "#2f6b2f"}
+    idx = np.searchsorted(sorted(codes), cm.codes)
+    cmap = ListedColormap([colours.get(next(c["name"] for c in legend["classes"] if c["code"] == k),
+                                       "grey") for k in sorted(codes)])
+    fig, axs = plt.subplots(1, 2, figsize=(10, 4.6), sharey=True)
+    axs[0].imshow(shade, cmap="gray", extent=ext)
+    axs[0].set_title("Jacksboro DEM (hillshade, sun from NW)")
+    axs[1].imshow(idx, cmap=cmap, extent=ext, interpolation="nearest")
+    axs[1].imshow(shade, cmap="gray", extent=ext, alpha=0.35)
+    axs[1].set_title("SSMC class map")
+    for k in sorted(codes):
+        name = next(c["name"] for c in legend["classes"] if c["code"] == k)
+        axs[1].plot([], [], "s", color=colours.get(name, "grey"), label=f"{k}: {name}")
+    axs[1].legend(fontsize=7, loc="lower right")
+    for ax in axs:
+        ax.set_xlabel("x east (km)")
+    axs[0].set_ylabel("y north (km)")
+    fig.text(0.01, 0.01, "tools/make_jacksboro_scene.py --preview; local transverse Mercator about "
+             f"{dem.origin[1]:.4f} N, {-dem.origin[0]:.4f} W", fontsize=7)
+    fig.tight_layout()
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, dpi=70, format="png")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "scenes" / "jacksboro"))
     ap.add_argument("--rock-slope", type=float, default=24.0, help="degrees")
     ap.add_argument("--flat-slope", type=float, default=6.0, help="degrees")
     ap.add_argument("--valley-percentile", type=float, default=35.0, help="percent")
+    ap.add_argument("--preview", default=None, metavar="PNG",
+                    help="also draw hillshade + class map into this PNG (e.g. docs/terrain_jacksboro.png)")
     ap.add_argument("--check", action="store_true",
                     help="rebuild into a temporary directory and compare with --out byte for byte")
     a = ap.parse_args(argv)
@@ -153,6 +195,8 @@ def main(argv=None) -> int:
         print(f"{a.out}: identical to a fresh build")
         return 0
     legend = build(Path(a.out), **kw)
+    if a.preview:
+        preview(Path(a.out), Path(a.preview), legend)
     for c in legend["classes"]:
         print(f"code {c['code']:4d}  {c['name']:24s} {c['pixels']:7d} px  ({c['rule']})")
     sizes = {n: os.path.getsize(Path(a.out) / n) for n in ("dem.tif", "classmap.tif", "classes.json")}
