@@ -792,8 +792,8 @@ _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 def read_png(path):
     """Decode a greyscale PNG (8 or 16 bit, non-interlaced) -> (array uint8/uint16 (ny, nx), bit depth).
 
-    Implements the PNG filters (RFC 2083 section 6): None/Sub/Up vectorised; Average and Paeth
-    row by row (slower: about a million samples a second).
+    Implements the PNG filters (RFC 2083 section 6): None/Sub/Up vectorised row by row; an image
+    with Average or Paeth rows is undone one anti-diagonal of pixels at a time (vectorised too).
     """
     path = Path(path)
     data = path.read_bytes()
@@ -843,27 +843,55 @@ def read_png(path):
     ftype = rows[:, 0]
     if (ftype > 4).any():
         raise SSMCInputError("PNG uses an unknown row filter (corrupt file)", file=path, field="dem")
-    out = np.empty((h, stride), dtype=np.uint8)
-    prev = np.zeros(stride, dtype=np.uint8)
-    for r in range(h):
-        line = rows[r, 1:]
-        f = ftype[r]
-        if f == 0:
-            cur = line
-        elif f == 1:   # Sub: cumulative sum per byte position modulo bpp
-            cur = np.cumsum(line.reshape(-1, bpp), axis=0, dtype=np.uint64).astype(np.uint8).ravel() \
-                if bpp > 1 else np.cumsum(line, dtype=np.uint64).astype(np.uint8)
-        elif f == 2:   # Up
-            cur = line + prev
-        else:
-            cur = _unfilter_slow(line, prev, bpp, f)
-        out[r] = cur
-        prev = out[r]
+    if np.isin(ftype, (3, 4)).any() and h > 8 and w > 8:
+        out = _unfilter_wavefront(rows[:, 1:], ftype, h, w, bpp)
+    else:
+        out = np.empty((h, stride), dtype=np.uint8)
+        prev = np.zeros(stride, dtype=np.uint8)
+        for r in range(h):
+            line = rows[r, 1:]
+            f = ftype[r]
+            if f == 0:
+                cur = line
+            elif f == 1:   # Sub: cumulative sum per byte position modulo bpp
+                cur = np.cumsum(line.reshape(-1, bpp), axis=0, dtype=np.uint64).astype(np.uint8) \
+                    .ravel()
+            elif f == 2:   # Up
+                cur = line + prev
+            else:
+                cur = _unfilter_slow(line, prev, bpp, f)
+            out[r] = cur
+            prev = out[r]
     if depth == 16:
         arr = out.view(">u2").reshape(h, w).astype(np.uint16)
     else:
         arr = out.reshape(h, w)
     return arr, depth
+
+
+def _unfilter_wavefront(data, ftype, h, w, bpp):
+    """Undo every PNG row filter at once, one anti-diagonal of pixels at a time.
+
+    Pixel (r, c) depends on (r, c-1), (r-1, c) and (r-1, c-1) only (RFC 2083 6.2-6.6), all on
+    earlier anti-diagonals r + c, so each diagonal is one vectorised step: h + w - 1 numpy steps
+    instead of h * w * bpp Python steps for the Average and Paeth filters.
+    """
+    x = data.reshape(h, w, bpp).astype(np.int16)
+    out = np.zeros((h + 1, w + 1, bpp), np.int16)           # zero row/column of padding
+    ft = ftype.astype(np.int16)
+    for d in range(h + w - 1):
+        r = np.arange(max(0, d - w + 1), min(h - 1, d) + 1)
+        c = d - r
+        a = out[r + 1, c]           # left
+        b = out[r, c + 1]           # up
+        cc = out[r, c]              # up-left
+        f = ft[r][:, None]
+        p = a + b - cc
+        pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - cc)
+        paeth = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, cc))
+        pred = np.select([f == 1, f == 2, f == 3, f == 4], [a, b, (a + b) >> 1, paeth], 0)
+        out[r + 1, c + 1] = (x[r, c] + pred) & 0xFF
+    return out[1:, 1:].astype(np.uint8).reshape(h, w * bpp)
 
 
 def _unfilter_slow(line, prev, bpp, f):

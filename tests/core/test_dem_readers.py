@@ -172,9 +172,10 @@ def _png_with_filters(arr, filters):
 
 
 @pytest.mark.parametrize("dtype", ["uint16", "uint8"])
-def test_png_all_filters_roundtrip(tmp_path, dtype):
+@pytest.mark.parametrize("shape", [(11, 9), (5, 6), (40, 23)])   # wavefront and row-by-row paths
+def test_png_all_filters_roundtrip(tmp_path, dtype, shape):
     rng = np.random.default_rng(3)
-    a = rng.integers(0, np.iinfo(dtype).max, size=(11, 9)).astype(dtype)
+    a = rng.integers(0, np.iinfo(dtype).max, size=shape).astype(dtype)
     p = tmp_path / "h.png"
     p.write_bytes(_png_with_filters(a, [0, 1, 2, 3, 4]))
     got, depth = D.read_png(p)
