@@ -238,6 +238,11 @@ def input_values(params, bands3, to_sun_world, settings=None) -> dict:
         vals["spec_norm_k"] = s * s / (2.0 * math.pi)                       # notes §4
     t = _temperature(params, bands3)
     vals["planck"] = np.zeros(3) if t is None else planck_band_radiance(bands3.wavelength_um, t)
+    if settings.h_function == "exact":
+        from .shadertables import h_ratio_poly
+        coef = h_ratio_poly(w)
+        for k in range(coef.shape[0]):
+            vals[f"hq_c{k}"] = coef[k]
     if settings.sky and np.any(np.asarray(bands3.e_sky) > 0):
         coef, _err = sky_fit(params, settings.h_function)
         for k in range(SKY_DEGREE + 1):

@@ -5,6 +5,8 @@
   H_2002(mu, w) x bilinear(Q) -- the ratio is smooth (H_2002 carries the mu ln mu behaviour and
   sqrt(mu), gamma remove the infinite slopes at mu = 0 and w = 1), so a 64 x 64 table interpolates
   to < 2e-5 relative (tests/core/test_shader_tables.py measures it against core.hfunc).
+- ``h_ratio_poly(w)`` (used by the shaders): the same ratio as a degree-8 polynomial in sqrt(mu)
+  fitted per band -- 8 vector multiply-adds instead of 6 texture lookups, error < 5e-6.
 - ``smith_f_table()``: F(b) of the Smith masking (core.hapke._smith_F) on u = b/(1+b) = k/(N-1),
   N = ``SMITH_SIZE``, linear interpolation.
 Both are sampled by Cycles image textures ('Linear', 'EXTEND', texel centres at (k+0.5)/N) or by
@@ -80,3 +82,40 @@ def exact_h_shader(mu, w):
     gam = np.sqrt(np.clip(1.0 - w, 0.0, 1.0))
     q = htable_numpy(np.sqrt(np.clip(mu, 0, 1)), gam[..., None])[..., 0]
     return H(mu, w, "hapke2002") * q
+
+
+# ---- exact H as H_2002 x polynomial (what the shaders use) ---------------------------------------
+HPOLY_DEGREE = 8
+HPOLY_NODES = 801
+#: stated bound on |H_shader / H_exact - 1| (measured 1.7e-6 in float32 over w in [0, 1])
+HPOLY_BOUND = 5e-6
+
+
+@functools.lru_cache(maxsize=4096)
+def _hpoly_one(w: float) -> tuple:
+    from numpy.polynomial import Chebyshev
+    from .hfunc import H
+    a = np.linspace(0.0, 1.0, HPOLY_NODES)
+    q = H(a * a, w, "exact") / H(a * a, w, "hapke2002")
+    ch = Chebyshev.fit(a, q, HPOLY_DEGREE, domain=[0.0, 1.0])
+    pc = ch.convert(kind=np.polynomial.Polynomial, domain=[-1.0, 1.0], window=[-1.0, 1.0]).coef
+    return tuple(float(c) for c in np.pad(pc, (0, HPOLY_DEGREE + 1 - len(pc))))
+
+
+def h_ratio_poly(w) -> np.ndarray:
+    """Coefficients (HPOLY_DEGREE + 1, nb) of Q(t) = sum c_k t^k ~ H_exact(t^2, w)/H_2002(t^2, w),
+    t = sqrt(mu), per band (least squares in the Chebyshev basis on 801 nodes, then power form).
+    Cached per distinct w (a band update refits in ~1 ms per new w)."""
+    w = np.atleast_1d(np.asarray(w, dtype=np.float64))
+    return np.stack([np.array(_hpoly_one(round(float(x), 15))) for x in w], axis=-1)
+
+
+def exact_h_poly(mu, w):
+    """The shader's exact H (numpy twin, float64): H_2002 x Q(sqrt(mu)) for a scalar w."""
+    from .hfunc import H
+    c = h_ratio_poly([float(w)])[:, 0]
+    t = np.sqrt(np.clip(np.asarray(mu, dtype=np.float64), 0.0, 1.0))
+    q = np.zeros_like(t)
+    for ck in c[::-1]:
+        q = q * t + ck
+    return H(mu, float(w), "hapke2002") * q

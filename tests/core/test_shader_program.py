@@ -3,8 +3,8 @@ maths, equals the physics core term by term -- without Blender. The render tests
 Cycles reproduces this program; together: render == core.
 
 Tolerance: the program is evaluated in float64 here, so the only differences from the core are
-(a) the exact-H table: H_2002 x bilinear ratio table, whose interpolation error is measured in
-test_shader_tables.py (< 2e-5 relative per H, so < 5e-5 on H(mu0)H(mu) and on r);
+(a) exact H: H_2002 x a degree-8 polynomial in sqrt(mu) per band, whose error is measured in
+test_shader_tables.py (< 5e-6 relative per H, so < 1e-5 on H(mu0)H(mu) and on r);
 (b) the Smith masking table (linear on 1024 nodes of u = b/(1+b); the core itself interpolates
 linearly on 4096 nodes): < 2e-4 relative on the specular term (measured below);
 (c) the clamps mu, mu0 >= 1e-6 (none of the geometries here is that close to the horizon).

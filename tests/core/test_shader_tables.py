@@ -35,3 +35,21 @@ def test_smith_table_matches_core_masking():
     got = shadertables.smithf_numpy(b / (1 + b))
     want = hapke._smith_F(b)
     assert np.max(np.abs(got - want)) < 2e-4 * (2 / np.pi)
+
+
+def test_exact_h_polynomial_used_by_the_shaders_is_under_its_bound():
+    """The shaders' exact H = H_2002 x degree-8 polynomial in sqrt(mu) per band; bound 5e-6."""
+    mu = np.concatenate([np.linspace(0, 1, 4001), np.random.default_rng(1).random(4000) ** 4])
+    worst = 0.0
+    for w in np.concatenate([np.linspace(0, 0.99, 34), [0.995, 0.999, 1.0]]):
+        got = shadertables.exact_h_poly(mu, w)
+        worst = max(worst, float(np.max(np.abs(got / hfunc.H(mu, w, "exact") - 1))))
+    assert worst < shadertables.HPOLY_BOUND
+    # float32 Horner (as Cycles evaluates it) stays within the bound too
+    c = shadertables.h_ratio_poly([1.0])[:, 0].astype(np.float32)
+    t = np.sqrt(mu).astype(np.float32)
+    q = np.zeros_like(t)
+    for ck in c[::-1]:
+        q = q * t + ck
+    ref = hfunc.H(mu, 1.0, "exact") / hfunc.H(mu, 1.0, "hapke2002")
+    assert np.max(np.abs(q / ref - 1)) < shadertables.HPOLY_BOUND

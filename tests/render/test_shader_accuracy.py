@@ -12,7 +12,7 @@ Tolerance (relative 5e-4 + absolute 1e-6 J/pi), derived, not tuned:
   facet's centre pixels has the same value (the only light path is camera -> facet -> sun).
 - float32 shading: ~300 operations at 6e-8 rounding each, and float32 vertex positions (normals
   good to ~1e-7 rad; at e = 85 deg d ln r / de ~ tan e ~ 11): < 1e-5 relative (observed 7e-6).
-- Exact H: bilinear ratio table, < 2e-5 relative per H (test_shader_tables.py) -> < 4e-5 on r.
+- Exact H: H_2002 x fitted polynomial, < 5e-6 relative per H (test_shader_tables.py) -> < 1e-5 on r.
 - Smith masking table (linear, 1024 nodes) < 2e-4 relative on the specular term.
 Sum < 3e-4 -> asserted 5e-4, which is inside the issue's 0.2 %. The absolute part, 1e-5 J/pi, is
 Cycles' closure weight cut-off: a BSDF whose colour (here the reflectance factor) is below 1e-5 is

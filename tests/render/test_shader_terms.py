@@ -47,7 +47,7 @@ def test_emission_closure_strength_one_renders_its_colour_as_radiance():
 @pytest.mark.parametrize("method", ["svm", "osl"])
 def test_thermal_term_renders_core_radiance(method):
     """10-12 um at 320 K with no sun: the render is gamma H(mu) B_lambda(T) (core.hapke.thermal_radiance).
-    Tolerance 5e-5 relative: float32 + exact-H table (2e-5); no Monte-Carlo noise (emission only:
+    Tolerance 5e-5 relative: float32 + exact-H polynomial (5e-6); no Monte-Carlo noise (emission only:
     the term is wired alone, so light that tilted facets exchange with their neighbours, which
     Cycles adds to the diffuse closure, does not enter)."""
     p = HapkeParams.from_dict(dict(w=[0.3, 0.6, 0.9], h=0.1, xi=-0.2, theta_bar=20, temperature=320.0), nbands=3)
