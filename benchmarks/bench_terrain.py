@@ -140,6 +140,72 @@ def make_data(d: Path, n: int, geographic: bool, nodata_frac: float = 0.0, layou
     return dem, cmp_
 
 
+def png_decode_bench(n: int, out_json: Path, cmd: str) -> int:
+    """Side by side in one process: the PNG reader's two unfilter paths ("rows", "wavefront") on
+    a pillow-written 16-bit heightmap (pillow's adaptive filter mix) and on the same image with
+    every row Paeth-filtered (what some encoders write)."""
+    import struct
+    import zlib
+
+    import numpy as np
+    from PIL import Image
+    sys.path.insert(0, str(ROOT))
+    from ssmc_addon.core import dem as D
+    from ssmc_addon.core.atomic import atomic_path, atomic_write_json
+    y, x = np.mgrid[0:n, 0:n]
+    a = (30000 + 10000 * np.sin(x / 50.0) * np.cos(y / 70.0)
+         + np.random.default_rng(0).normal(0, 30, (n, n))).astype(np.uint16)
+    res = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        pil = Path(tmp) / "pillow.png"
+        Image.fromarray(a).save(pil)
+        # all-Paeth encoding (RFC 2083 6.6), vectorised from the known image
+        b = a.astype(">u2").view(np.uint8).reshape(n, 2 * n).astype(np.int16)
+        A = np.zeros_like(b)
+        A[:, 2:] = b[:, :-2]
+        B = np.zeros_like(b)
+        B[1:] = b[:-1]
+        C = np.zeros_like(b)
+        C[1:, 2:] = b[:-1, :-2]
+        p = A + B - C
+        pa, pb, pc = abs(p - A), abs(p - B), abs(p - C)
+        pred = np.where((pa <= pb) & (pa <= pc), A, np.where(pb <= pc, B, C))
+        raw = np.concatenate([np.full((n, 1), 4, np.uint8), ((b - pred) & 255).astype(np.uint8)],
+                             axis=1).tobytes()
+
+        def chunk(t, bb):
+            return struct.pack(">I", len(bb)) + t + bb + struct.pack(">I", zlib.crc32(t + bb))
+        pae = Path(tmp) / "paeth.png"
+        pae.write_bytes(b"\x89PNG\r\n\x1a\n"
+                        + chunk(b"IHDR", struct.pack(">IIBBBBB", n, n, 16, 0, 0, 0, 0))
+                        + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+        for label, path in (("pillow filters", pil), ("all Paeth", pae)):
+            for how in ("rows", "wavefront"):
+                t = time.perf_counter()
+                got, _ = D.read_png(path, unfilter=how)
+                res[f"{label} / {how}"] = time.perf_counter() - t
+                assert (got == a).all()
+            r = res[f"{label} / rows"] / res[f"{label} / wavefront"]
+            print(f"PNG {n}^2 16-bit, {label}: rows {res[label + ' / rows']:.2f} s, wavefront "
+                  f"{res[label + ' / wavefront']:.2f} s (rows / wavefront = {r:.2f})")
+    atomic_write_json(out_json, {"meta": {"command": cmd, "size": n, "date_utc": time.strftime(
+        "%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average_at_end": os.getloadavg(),
+        "note": "2 shared CPU cores, other engineers' jobs running"}, "results_s": res})
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 3))
+    ax.bar(list(res), list(res.values()))
+    ax.set_ylabel("decode time (s)")
+    ax.set_title(f"16-bit PNG heightmap {n}^2")
+    ax.tick_params(axis="x", labelsize=7)
+    fig.text(0.01, 0.01, cmd, fontsize=6)
+    fig.tight_layout()
+    with atomic_path(out_json.with_suffix(".png")) as tmpp:
+        fig.savefig(tmpp, dpi=100, format="png")
+    return 0
+
+
 def run_child(py, mode, dem, cm):
     r = subprocess.run([str(py), "-c", CHILD, str(ROOT), mode, str(dem), str(cm)],
                        capture_output=True, text=True, timeout=900,
@@ -164,8 +230,12 @@ def main(argv=None) -> int:
                     help="run exactly these methods at every size (overrides --compare-max)")
     ap.add_argument("--repeats", type=int, default=1, help="imports per size (best kept)")
     ap.add_argument("--out", default=str(OUT / "bench_terrain.json"))
+    ap.add_argument("--png", type=int, default=None, metavar="N",
+                    help="instead: PNG decode, wavefront vs row-by-row, on one N x N heightmap")
     a = ap.parse_args(argv)
     cmd = "python benchmarks/bench_terrain.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if a.png:
+        return png_decode_bench(a.png, Path(a.out), cmd)
     series = ["current", "lts"] if a.series == "both" else [a.series]
     results = []
     with tempfile.TemporaryDirectory() as tmp:

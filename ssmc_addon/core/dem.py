@@ -789,11 +789,14 @@ def _read_npz(path):
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 
 
-def read_png(path):
+def read_png(path, *, unfilter="auto"):
     """Decode a greyscale PNG (8 or 16 bit, non-interlaced) -> (array uint8/uint16 (ny, nx), bit depth).
 
-    Implements the PNG filters (RFC 2083 section 6): None/Sub/Up vectorised row by row; an image
-    with Average or Paeth rows is undone one anti-diagonal of pixels at a time (vectorised too).
+    Implements the PNG filters (RFC 2083 section 6). unfilter="rows": row by row (None/Sub/Up
+    vectorised, Average/Paeth a Python loop over the row's bytes); "wavefront": all rows at once,
+    one anti-diagonal of pixels per vectorised step; "auto" (default) takes the wavefront when
+    more than half of the rows are Average/Paeth (measured: 2.4x faster for an all-Paeth 1024^2
+    16-bit image, equal for pillow's typical mix; benchmarks/bench_terrain.py --png).
     """
     path = Path(path)
     data = path.read_bytes()
@@ -843,7 +846,10 @@ def read_png(path):
     ftype = rows[:, 0]
     if (ftype > 4).any():
         raise SSMCInputError("PNG uses an unknown row filter (corrupt file)", file=path, field="dem")
-    if np.isin(ftype, (3, 4)).any() and h > 8 and w > 8:
+    if unfilter not in ("auto", "rows", "wavefront"):
+        raise ValueError(f"unfilter must be 'auto', 'rows' or 'wavefront', not {unfilter!r}")
+    slow_share = float(np.isin(ftype, (3, 4)).mean())
+    if unfilter == "wavefront" or (unfilter == "auto" and slow_share > 0.5 and h > 8 and w > 8):
         out = _unfilter_wavefront(rows[:, 1:], ftype, h, w, bpp)
     else:
         out = np.empty((h, stride), dtype=np.uint8)

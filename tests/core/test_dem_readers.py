@@ -180,6 +180,8 @@ def test_png_all_filters_roundtrip(tmp_path, dtype, shape):
     p.write_bytes(_png_with_filters(a, [0, 1, 2, 3, 4]))
     got, depth = D.read_png(p)
     np.testing.assert_array_equal(got, a)
+    for how in ("rows", "wavefront"):
+        np.testing.assert_array_equal(D.read_png(p, unfilter=how)[0], a)
     d = D.read_dem(p, z_scale=0.01, z_offset_m=-100.0, pixel_size_m=2.0)
     np.testing.assert_allclose(d.elevation_m, a * 0.01 - 100.0)
     assert d.pixel_size_m == (2.0, 2.0)
