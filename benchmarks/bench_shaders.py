@@ -3,8 +3,9 @@
 Part 1 -- Cycles render time, one process, same terrain and samples for every configuration:
 a 256 x 256-vertex synthetic heightfield (ridges + noise, 130k triangles), orthographic camera,
 sun at 40 deg zenith, black world, CPU, fixed threads. Configurations: Principled BSDF (baseline),
-plain Diffuse BSDF, the SSMC material as SVM nodes and as OSL with each H-function, with and
-without pruning, and SVM with the sky term (AO). Every configuration is rendered once to warm up
+plain Diffuse BSDF, the SSMC material (opposition, roughness, specular, thermal) as SVM nodes and
+as OSL with each H-function, with and without pruning, the same material without roughness and
+specular (a smooth entry: diffuse + opposition), and SVM with the sky term (AO). Every configuration is rendered once to warm up
 (kernel/OSL compile), then ROUNDS times in alternating order; the median is reported, as a ratio
 to the Principled baseline measured in the same rounds.
 
@@ -139,6 +140,14 @@ def make_materials(sun):
                 out[label] = (method, m)
                 reports[label] = {"terms": rep.terms, "node_count": rep.node_count,
                                   "left_out": [(x.term, x.bound_rel) for x in rep.pruned]}
+    smooth = HapkeParams.from_dict({k: v for k, v in FULL.items() if k not in ("theta_bar", "s", "n")}, nbands=3)
+    for hf in ("hapke1981", "exact"):
+        label = f"SSMC SVM {hf} smooth (diffuse+opp)"
+        m = bpy.data.materials.new(label)
+        rep = materials.build_material(m, smooth, BANDS, to_sun, {"h_function": hf, "prune_tol": 1e-3})
+        out[label] = ("svm", m)
+        reports[label] = {"terms": rep.terms, "node_count": rep.node_count,
+                          "left_out": [(x.term, x.bound_rel) for x in rep.pruned]}
     m = bpy.data.materials.new("sky")
     rep = materials.build_material(m, p, BANDS, to_sun, {"h_function": "exact", "sky": True, "ao_samples": 4})
     out["SSMC SVM exact full + sky(AO 4)"] = ("svm", m)

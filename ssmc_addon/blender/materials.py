@@ -28,6 +28,12 @@ with Cycles' shadows. The specular term is direct-sun too and is folded into C. 
 radiance go to an Emission closure of strength 1 (radiance = colour; tested). World must be black:
 sky light is the material's sky term (see docs/shaders.md for what is exact and what approximate).
 Output radiance unit: W m^-2 sr^-1 um^-1 when J is in W m^-2 um^-1.
+
+Scene requirements (the render pipeline sets them): black world; Sun lamp per
+``sun_lamp_color_strength``; ``scene.cycles.light_sampling_threshold = 0`` (the default 0.01 turns
+radiance below ~0.01 into Russian-roulette noise); ``osl.enable_osl(scene)`` for method "osl".
+Node groups: one per distinct term configuration (``group_name(flags)``), shared by every material
+with the same terms -- all numbers are inputs on each material's group node.
 """
 from __future__ import annotations
 

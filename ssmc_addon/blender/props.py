@@ -2,7 +2,7 @@
 
 Fields (units in the tooltips):
 - ``shader_method``: "svm" (Cycles nodes; CPU and GPU) or "osl" (OSL script; CPU only).
-- ``h_function``: "exact" (baked table, default), "hapke2002", "hapke1981" (paper).
+- ``h_function``: "exact" (H_2002 x fitted correction, default), "hapke2002", "hapke1981" (paper).
 - ``prune_tolerance``: terms whose largest radiance in the scene is at most this fraction of
   J/pi (a white Lambertian surface facing the sun) in every band are left out (0 = keep all).
 - ``sky_term`` / ``ao_samples``: uniform-sky term E_sky q(mu) x AO (approximate, docs/shaders.md).
@@ -26,7 +26,7 @@ class SSMCSceneSettings(bpy.types.PropertyGroup):
     h_function: EnumProperty(
         name="H-function",
         description="Chandrasekhar H-function used for multiple scattering",
-        items=[("exact", "Exact (table)", "Chandrasekhar's integral, baked table (error < 2e-5)"),
+        items=[("exact", "Exact", "Chandrasekhar's integral: H_2002 x fitted correction (error < 5e-6)"),
                ("hapke2002", "Hapke 2002", "Hapke (2002) approximation, max error 1%"),
                ("hapke1981", "Hapke 1981 (paper)", "The paper's (1+2x)/(1+2 gamma x), max error 4%")],
         default="exact")
