@@ -119,19 +119,22 @@ def ensure_ssmc_material(code, entry=None):
 def group_name(flags: dict) -> str:
     """One SVM group per distinct term configuration: every number (w, h, xi, J-dependent values)
     is a group-node input set per material, so materials with the same terms share the group.
-    E.g. 'SSMC HS exact hg1 +opp +rough +spec(paper,smith)'."""
+    Compact (Blender 4.5 names are at most 63 bytes), e.g. 'SSMC HS exact hg1 +opp +rough
+    +spec(p,s) +thermal +sky16': spec(slope law paper|normalised, masking smith|paper)."""
     parts = ["SSMC HS", flags["H"], flags["PHASE"]]
     if flags.get("OPPOSITION"):
         parts.append("+opp")
     if flags.get("ROUGH"):
         parts.append("+rough")
     if flags.get("SPECULAR"):
-        parts.append(f"+spec({flags['SPEC_NORM']},{flags['MASKING']})")
+        parts.append(f"+spec({flags['SPEC_NORM'][0]},{flags['MASKING'][0]})")
     if flags.get("THERMAL"):
         parts.append("+thermal")
     if flags.get("SKY"):
-        parts.append(f"+sky(ao{flags.get('AO_SAMPLES', 16)})")
-    return " ".join(parts)
+        parts.append(f"+sky{flags.get('AO_SAMPLES', 16)}")
+    name = " ".join(parts)
+    assert len(name.encode()) <= 63, name
+    return name
 
 
 def build_material(material, params, bands3, to_sun_world, settings=None) -> BuildReport:
