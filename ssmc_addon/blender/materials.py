@@ -71,6 +71,10 @@ def _ensure_table_image(name, table2d, what):
     px[..., 0] = px[..., 1] = px[..., 2] = np.asarray(table2d, dtype=np.float64).T
     img.pixels.foreach_set(px.ravel())
     img.update()
+    # a generated image's pixels are not saved with the .blend: pack them (float EXR, lossless)
+    # so a reopened file renders the same (tests/blender/test_shader_build.py round-trips it)
+    img.file_format = "OPEN_EXR"
+    img.pack()
     img["ssmc_table"] = what
     return img
 

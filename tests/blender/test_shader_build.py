@@ -118,3 +118,29 @@ def test_update_bands_changes_only_values():
 def test_sun_lamp_colour_strength():
     col, strength = materials.sun_lamp_color_strength({"j": (1.0, 2.0, 0.5)})
     assert strength == 2.0 and col == (0.5, 1.0, 0.25)
+
+
+def test_smith_table_survives_save_and_reload(tmp_path):
+    """The Smith-masking table is an image: its pixels must be packed into the .blend, or a
+    reopened file would render the specular term with F = 0 (silently wrong)."""
+    mat = materials.ensure_ssmc_material(4)
+    mat.use_fake_user = True          # unassigned materials are not saved otherwise
+    materials.build_material(mat, params(), BANDS, (0.3, 0.1, 0.9))      # Smith masking (default)
+    img = bpy.data.images[materials.SMITH_IMAGE]
+    before = np.empty(len(img.pixels), np.float32)
+    img.pixels.foreach_get(before)
+    assert before.max() > 0.6
+    path = str(tmp_path / "saved.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    img = bpy.data.images[materials.SMITH_IMAGE]
+    after = np.empty(len(img.pixels), np.float32)
+    img.pixels.foreach_get(after)
+    np.testing.assert_array_equal(after, before)
+    # rebuilding the reopened material changes nothing and makes no copies
+    mat = bpy.data.materials["SSMC_4"]
+    sig = nodebuild.tree_signature(mat.node_tree.nodes["SSMC Hapke"].node_tree)
+    materials.build_material(mat, params(), BANDS, (0.3, 0.1, 0.9))
+    assert nodebuild.tree_signature(mat.node_tree.nodes["SSMC Hapke"].node_tree) == sig
+    assert not any(".00" in x.name for x in list(bpy.data.images) + list(bpy.data.node_groups))
