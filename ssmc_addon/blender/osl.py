@@ -188,6 +188,36 @@ def osl_source(program: Program, shader_name: str = "ssmc_hapke_shepard") -> str
     return "\n".join(lines)
 
 
+#: reference configurations written to nodes/osl/ (inspectable OSL; a test keeps them current)
+REFERENCE_FLAGS = {
+    "ssmc_hapke_shepard_full.osl": dict(H="exact", PHASE="hg1", SPEC_NORM="paper", MASKING="smith",
+                                        OPPOSITION=True, ROUGH=True, SPECULAR=True, THERMAL=True, SKY=True,
+                                        AO_SAMPLES=16),
+    "ssmc_hapke_paper_smooth.osl": dict(H="hapke1981", PHASE="hg1", SPEC_NORM="paper", MASKING="paper",
+                                        OPPOSITION=True, ROUGH=False, SPECULAR=False, THERMAL=False,
+                                        SKY=False, AO_SAMPLES=16),
+}
+
+
+def reference_sources() -> dict:
+    """{file name: OSL source} for REFERENCE_FLAGS (what nodes/osl/ holds)."""
+    from ..core.shaderparams import program_for
+    return {name: osl_source(program_for(flags)) for name, flags in REFERENCE_FLAGS.items()}
+
+
+def write_reference_sources(directory=None) -> list:
+    """(Re)write nodes/osl/*.osl atomically; returns the paths written."""
+    from ..core import paths
+    from ..core.atomic import atomic_write_text
+    d = paths.NODES_DIR / "osl" if directory is None else directory
+    d.mkdir(parents=True, exist_ok=True)
+    out = []
+    for name, src in reference_sources().items():
+        atomic_write_text(d / name, src)
+        out.append(d / name)
+    return out
+
+
 def _compile(node):
     compat.ensure_oslquery_importable()
     from cycles import osl as cycles_osl      # Cycles' own compile helper (imports oslquery)
