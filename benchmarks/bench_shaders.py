@@ -229,38 +229,85 @@ def sky_error(n_mu=48, n_phi=96):
     return rows
 
 
+# ---------------------------------------------------------------- part 3: per-pass update cost
+def bench_update(repeats=20):
+    """build_material (first pass) against update_bands (each later pass: new w, J, B(T)),
+    same material and process; medians over `repeats`."""
+    import bpy
+    from ssmc_addon.blender import materials
+    from ssmc_addon.core.params import HapkeParams
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    rows = []
+    for method in ("svm", "osl"):
+        p = HapkeParams.from_dict(FULL, nbands=3)
+        builds, updates = [], []
+        for k in range(repeats):
+            for m in list(bpy.data.materials):
+                bpy.data.materials.remove(m)
+            for g in list(bpy.data.node_groups):
+                bpy.data.node_groups.remove(g)
+            mat = bpy.data.materials.new("upd")
+            t = time.perf_counter()
+            materials.build_material(mat, p, BANDS, (0, 0, 1), {"method": method, "h_function": "exact"})
+            builds.append(time.perf_counter() - t)
+            p2 = p.replace(w=np.clip(np.asarray(p.w) * (0.9 + 0.01 * k), 0, 1))
+            t = time.perf_counter()
+            materials.update_bands(mat, p2, dict(BANDS, j=(1400.0 + k, 1700.0, 1500.0)), (0, 0, 1))
+            updates.append(time.perf_counter() - t)
+        b, u = statistics.median(builds), statistics.median(updates)
+        rows.append({"method": method, "build_median_s": b, "update_median_s": u, "build_over_update": b / u})
+        log(f"{method}: build_material {b * 1e3:.1f} ms, update_bands {u * 1e3:.1f} ms  (x{b / u:.1f})")
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller image, 1 round (smoke run)")
     ap.add_argument("--res", type=int, default=128)
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--parts", default="sky,render,update",
+                    help="comma list of sky, render, update; parts not run keep their previous results")
     args = ap.parse_args(argv)
     if args.quick:
         args.res, args.rounds = 48, 1
     cmd = "benchmarks/bench_shaders.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    log("part 2: sky-term approximation error (numpy)")
-    sky = sky_error()
-    worst = max(abs(x) for r in sky for x in r["rel_error"])
-    log(f"sky: worst relative error of E_sky q(mu) x AO vs the exact visible-sky integral: {worst:.3f}")
-    for r in sky:
-        if r["view_zenith_deg"] == 30.0:
-            log(f"  {r['material']:12s} slope {r['slope_deg']:4.0f} deg: rel err "
-                + " ".join(f"{x:+.3f}" for x in r["rel_error"]))
-    log(f"part 1: render time, {args.res}x{args.res} px, {args.samples} spp, {args.rounds} rounds")
-    rows = bench_render(args.res, args.samples, args.rounds)
+    parts = set(args.parts.split(","))
+    prev = {}
+    if (RESULTS / "bench_shaders.json").is_file():
+        prev = json.loads((RESULTS / "bench_shaders.json").read_text())
+    out = dict(prev)
+    if "sky" in parts:
+        log("part 2: sky-term approximation error (numpy)")
+        sky = sky_error()
+        worst = max(abs(x) for r in sky for x in r["rel_error"])
+        log(f"sky: worst relative error of E_sky q(mu) x AO vs the exact visible-sky integral: {worst:.3f}")
+        for r in sky:
+            if r["view_zenith_deg"] == 30.0:
+                log(f"  {r['material']:12s} slope {r['slope_deg']:4.0f} deg: rel err "
+                    + " ".join(f"{x:+.3f}" for x in r["rel_error"]))
+        out.update(sky_error=sky, sky_worst_rel_error=worst, sky_command=cmd)
     import bpy
-    out = {"benchmark": "bench_shaders", "command": cmd, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-           "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
-                       "threads": int(os.environ.get("SSMC_BENCH_THREADS", "2")),
-                       "blender": bpy.app.version_string, "python": sys.version.split()[0]},
-           "scene": {"terrain": "256x256 vertices synthetic", "resolution": args.res, "samples": args.samples,
-                     "rounds": args.rounds, "sun_zenith_deg": SUN_ZENITH, "material": FULL, "bands": BANDS},
-           "render": rows, "sky_error": sky, "sky_worst_rel_error": worst}
+    out.update({"benchmark": "bench_shaders",
+                "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+                            "threads": int(os.environ.get("SSMC_BENCH_THREADS", "2")),
+                            "blender": bpy.app.version_string, "python": sys.version.split()[0]}})
+    if "render" in parts:
+        log(f"part 1: render time, {args.res}x{args.res} px, {args.samples} spp, {args.rounds} rounds")
+        rows = bench_render(args.res, args.samples, args.rounds)
+        out.update(command=cmd, date_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), render=rows,
+                   scene={"terrain": "256x256 vertices synthetic", "resolution": args.res, "samples": args.samples,
+                          "rounds": args.rounds, "sun_zenith_deg": SUN_ZENITH, "material": FULL, "bands": BANDS})
+    if "update" in parts:
+        log("part 3: per-pass update cost")
+        out.update(update=bench_update(), update_command=cmd)
+    rows = out.get("render", [])
     RESULTS.mkdir(parents=True, exist_ok=True)
     from ssmc_addon.core.atomic import atomic_write_text
     atomic_write_text(RESULTS / "bench_shaders.json", json.dumps(out, indent=1))
     try:
+        if not rows:
+            raise ImportError
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
@@ -271,7 +318,7 @@ def main(argv=None):
         ax.axvline(1.0, color="k", lw=0.8)
         ax.axvline(0.9, color="k", lw=0.8, ls=":")
         ax.set_xlabel("render time / Principled BSDF (same run)")
-        ax.set_title(f"SSMC shaders, {args.res}px {args.samples}spp, {bpy.app.version_string}\n{cmd}", fontsize=8)
+        ax.set_title(f"SSMC shaders, {bpy.app.version_string}\n{out.get('command', cmd)}", fontsize=8)
         ax.invert_yaxis()
         fig.tight_layout()
         tmp = RESULTS / ".bench_shaders.png.tmp"
