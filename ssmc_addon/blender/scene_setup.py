@@ -14,7 +14,8 @@ clockwise from north. `sun_vector(az, el)` is the unit vector from the ground TO
 - World "SSMC World": black (strength 0). Sky light is not a world light: the SSMC material adds
   its diffuse-sky term itself (shader engineer's mapping, docs/shaders.md), so no world light is
   reflected with the sun-BRDF colour.
-- Cycles: CPU, fixed threads, `samples`, fixed `seed`, adaptive sampling and denoising off, Box
+- Cycles: CPU, fixed threads, `samples`, fixed `seed`, adaptive sampling, denoising and the light
+  sampling threshold off, Box
   pixel filter of width 1 px (a pixel is the plain mean over its footprint), `max_bounces`,
   transparent film (alpha marks terrain), Standard view transform, passes Normal, Position,
   Material Index (IndexMA = SSMC code) and Depth.
@@ -196,6 +197,9 @@ def setup_render(scene, render_cfg: dict, resolution):
     cy.transparent_max_bounces = max(nb, 1)
     cy.caustics_reflective = False
     cy.caustics_refractive = False
+    # Cycles drops light samples contributing under light_sampling_threshold (default 0.01) and
+    # replaces them by noise: radiance is physical here, so keep every sample (docs/shaders.md).
+    cy.light_sampling_threshold = 0.0
     if hasattr(cy, "sample_clamp_direct"):
         cy.sample_clamp_direct = 0.0
         cy.sample_clamp_indirect = 0.0

@@ -94,6 +94,15 @@ def test_render_pipeline_setup_is_idempotent():
     assert not [n for n in names if ".00" in n], names
 
 
+def test_render_pipeline_keeps_every_light_sample():
+    """Cycles' light_sampling_threshold (0.01 by default) turns radiance under about 1 % of the
+    brightest light into noise; a physical band render must keep every sample."""
+    scene = bpy.context.scene
+    scene_setup.setup_render(scene, {"samples": 1, "seed": 0, "max_bounces": 0, "threads": 1,
+                                     "shader_method": "svm"}, (4, 4))
+    assert scene.cycles.light_sampling_threshold == 0.0
+
+
 def test_render_pipeline_progress_lines():
     import io
     scene = bpy.context.scene
