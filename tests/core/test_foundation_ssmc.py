@@ -39,3 +39,13 @@ def test_unknown_command_and_help():
         assert f"./ssmc {cmd}" in res.stdout
     res = _ssmc("test", "--series", "nope")
     assert res.returncode == 2 and "unknown series 'nope'" in res.stderr
+
+
+def test_cli_runs_in_the_callers_directory(tmp_path):
+    """`./ssmc cli` resolves relative paths against where the user called it, not the repo root
+    (runs in the current-series venv, which ./ssmc test has already bootstrapped)."""
+    (tmp_path / "m.csv").write_text("not,a,measurement\n")
+    res = subprocess.run([str(ROOT / "ssmc"), "cli", "fit", "m.csv", "--code", "5001", "--name", "x"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2, res.stderr
+    assert "m.csv" in res.stderr and "No such file" not in res.stderr
