@@ -166,10 +166,11 @@ def time_render(scene, ob, method, mat):
     return time.perf_counter() - t
 
 
-def bench_render(res, samples, rounds):
+def bench_render(res, samples, rounds, only=None):
     scene, ob, sun = setup_scene(res, samples)
     mats, reports = make_materials(sun)
-    labels = list(mats)
+    labels = [k for k in mats if k == "Principled BSDF (baseline)" or not only
+              or any(s in k for s in only)]
     times = {k: [] for k in labels}
     log(f"warm-up: {len(labels)} configurations")
     for k in labels:
@@ -266,6 +267,11 @@ def main(argv=None):
     ap.add_argument("--res", type=int, default=128)
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--only", default="",
+                    help="comma list of substrings: time only configurations whose label contains one "
+                         "(the Principled baseline is always timed; for quick comparisons, not saved "
+                         "unless --save)")
+    ap.add_argument("--save", action="store_true", help="with --only: still write the results")
     ap.add_argument("--parts", default="sky,render,update",
                     help="comma list of sky, render, update; parts not run keep their previous results")
     args = ap.parse_args(argv)
@@ -294,7 +300,11 @@ def main(argv=None):
                             "blender": bpy.app.version_string, "python": sys.version.split()[0]}})
     if "render" in parts:
         log(f"part 1: render time, {args.res}x{args.res} px, {args.samples} spp, {args.rounds} rounds")
-        rows = bench_render(args.res, args.samples, args.rounds)
+        only = [x for x in args.only.split(",") if x]
+        rows = bench_render(args.res, args.samples, args.rounds, only)
+        if only and not args.save:
+            log("--only: results not written")
+            return 0
         out.update(command=cmd, date_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), render=rows,
                    scene={"terrain": "256x256 vertices synthetic", "resolution": args.res, "samples": args.samples,
                           "rounds": args.rounds, "sun_zenith_deg": SUN_ZENITH, "material": FULL, "bands": BANDS})

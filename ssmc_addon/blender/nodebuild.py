@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections import Counter
 
 import bpy
 
@@ -135,6 +136,10 @@ class _SVMEmitter:
         self.src: dict[int, object] = {}   # DAG id -> socket or ('const', value)
         self.depth: dict[int, int] = {}
         self.rows: dict[int, int] = {}
+        self.fused, self.absorbed = _fma_fusions(program)
+        self.clamps = _unit_clamps(program, self.absorbed)
+        self.absorbed |= {self.clamps[k][2] for k in self.clamps}
+        self.clamps = {k: v[:2] for k, v in self.clamps.items()}
 
     # a node at layout column `col`
     def node(self, name, idname, col, **props):
@@ -201,12 +206,44 @@ class _SVMEmitter:
                 self.emit_htable(n, nm, d)
             elif n.op == "smithf":
                 self.emit_smithf(n, nm, d)
+            elif n.id in self.clamps:
+                x, lo = self.clamps[n.id]         # clamp(x, lo, 1), 0 <= lo: MAXIMUM + Clamp option
+                m = self.node(nm, "ShaderNodeMath", d, operation="MAXIMUM", use_clamp=True)
+                self.feed(m.inputs[0], x)
+                m.inputs[1].default_value = lo
+                self.src[n.id] = m.outputs[0]
+            elif n.id in self.absorbed:
+                continue                            # a product emitted inside its MULTIPLY_ADD
+            elif n.id in self.fused:
+                a, b, c = self.fused[n.id]
+                idname = "ShaderNodeMath" if n.type == FLOAT else "ShaderNodeVectorMath"
+                m = self.node(nm, idname, d, operation="MULTIPLY_ADD")
+                for i, x in enumerate((a, b, c)):
+                    self.feed(m.inputs[i], x)
+                self.src[n.id] = m.outputs[0]
             elif n.type == FLOAT:
                 m = self.node(nm, "ShaderNodeMath", d, operation=_MATH[n.op][0], use_clamp=False)
                 for i, a in enumerate(n.args):
                     self.feed(m.inputs[i], a)
                 _log_base(m, n.op)
                 self.src[n.id] = m.outputs[0]
+            elif n.op == "mul" and self._scale_args(n) is not None:
+                v, f = self._scale_args(n)          # vec x float: SCALE (no float->vector convert)
+                vm = self.node(nm, "ShaderNodeVectorMath", d, operation="SCALE")
+                self.feed(vm.inputs[0], v)
+                self.feed(vm.inputs["Scale"], f)
+                self.src[n.id] = vm.outputs["Vector"]
+            elif n.op in ("exp", "sqrt"):
+                # one Vector Math POWER for 3 bands: exp(x) = e^x, sqrt(x) = x^0.5 (safe_powf: a
+                # negative base with a non-integer exponent gives 0, as Math SQRT does)
+                vm = self.node(nm, "ShaderNodeVectorMath", d, operation="POWER")
+                if n.op == "exp":
+                    set_socket_value(vm.inputs[0], (math.e,) * 3)
+                    self.feed(vm.inputs[1], n.args[0])
+                else:
+                    self.feed(vm.inputs[0], n.args[0])
+                    set_socket_value(vm.inputs[1], (0.5,) * 3)
+                self.src[n.id] = vm.outputs["Vector"]
             elif _MATH[n.op][1] is not None:
                 vm = self.node(nm, "ShaderNodeVectorMath", d, operation=_MATH[n.op][1])
                 for i, a in enumerate(n.args):
@@ -225,6 +262,16 @@ class _SVMEmitter:
                 s = v.outputs[0]
             self.links.append((s, gout.inputs[o.name]))
         return self.names, self.links
+
+    def _scale_args(self, n):
+        """(vec arg, float arg) of a vec x float product whose float factor is not a constant."""
+        a, b = n.args
+        ta, tb = self.p.nodes[a].type, self.p.nodes[b].type
+        if ta == VEC and tb == FLOAT and not isinstance(self.src[b], tuple):
+            return a, b
+        if tb == VEC and ta == FLOAT and not isinstance(self.src[a], tuple):
+            return b, a
+        return None
 
     def separate(self, k):
         name = f"sep{k:04d}"
@@ -313,17 +360,69 @@ class _SVMEmitter:
         ua = self.node(f"{nm}_u", "ShaderNodeMath", d, operation="MULTIPLY_ADD", use_clamp=False)
         self.feed(ua.inputs[0], n.args[0])
         ua.inputs[1].default_value, ua.inputs[2].default_value = (size - 1) / size, 0.5 / size
-        uv = self.node(f"{nm}_uv", "ShaderNodeCombineXYZ", d + 1)
-        self.links.append((ua.outputs[0], uv.inputs[0]))
-        uv.inputs[1].default_value = 0.5
         tex = self.node(f"{nm}_tex", "ShaderNodeTexImage", d + 2, interpolation="Linear",
                         extension="EXTEND", projection="FLAT")
         tex.image = img
-        self.links.append((uv.outputs[0], tex.inputs["Vector"]))
+        # the float coordinate goes straight in (-> (u, u, u)): with one row and EXTEND any v reads
+        # that row, so no Combine XYZ (3 SVM nodes) is needed
+        self.links.append((ua.outputs[0], tex.inputs["Vector"]))
         sep = self.node(f"{nm}_sep", "ShaderNodeSeparateXYZ", d + 3)
         self.links.append((tex.outputs["Color"], sep.inputs[0]))
         self.src[n.id] = sep.outputs[0]
         self.depth[n.id] = d + 3
+
+
+def _fma_fusions(program: Program):
+    """add(mul(a, b), c) -> one MULTIPLY_ADD node (Math or Vector Math) where the product has no
+    other use and the same type as the sum: one SVM node instead of two, same float arithmetic.
+    Returns ({add id: (a, b, c)}, {absorbed mul ids})."""
+    used = program.used()
+    uses = Counter()
+    for n in used:
+        if n.op not in ("const", "input", "geom", "ao"):
+            uses.update(a for a in n.args if isinstance(a, int))
+    outs = {o.node for o in program.outputs}
+    fused, absorbed = {}, set()
+    for n in used:
+        if n.op != "add":
+            continue
+        for k, other in ((n.args[0], n.args[1]), (n.args[1], n.args[0])):
+            m = program.nodes[k]
+            if (m.op == "mul" and uses[k] == 1 and k not in outs and k not in absorbed
+                    and m.type == n.type):
+                fused[n.id] = (m.args[0], m.args[1], other)
+                absorbed.add(k)
+                break
+    return fused, absorbed
+
+
+def _unit_clamps(program: Program, absorbed):
+    """min(max(x, lo), 1) with a constant 0 <= lo <= 1 on floats, the max used only there: one Math
+    MAXIMUM with use_clamp (Cycles clamps the result to [0, 1]), same value.
+    Returns {min id: (x, lo, max id)}."""
+    used = program.used()
+    uses = Counter()
+    for n in used:
+        if n.op not in ("const", "input", "geom", "ao"):
+            uses.update(a for a in n.args if isinstance(a, int))
+    outs = {o.node for o in program.outputs}
+    cval = lambda k: program.nodes[k].args[0] if program.nodes[k].op == "const" else None  # noqa: E731
+    out = {}
+    for n in used:
+        if n.op != "min" or n.type != FLOAT or n.id in absorbed:
+            continue
+        for k, one in ((n.args[0], n.args[1]), (n.args[1], n.args[0])):
+            m = program.nodes[k]
+            if cval(one) != 1.0 or m.op != "max" or uses[k] != 1 or k in outs or k in absorbed:
+                continue
+            for x, lo in ((m.args[0], m.args[1]), (m.args[1], m.args[0])):
+                c = cval(lo)
+                if c is not None and 0.0 <= c <= 1.0 and cval(x) is None:
+                    out[n.id] = (x, c, k)
+                    break
+            if n.id in out:
+                break
+    return out
 
 
 def _log_base(node, op):
