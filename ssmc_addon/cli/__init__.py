@@ -73,6 +73,11 @@ def main(argv: list[str] | None = None) -> int:
     except SSMCInputError as exc:
         print(f"ssmc_addon {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `... | head`: the reader left; end quietly like a SIGPIPE'd tool
+        import os
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
     except KeyboardInterrupt:
         print(f"ssmc_addon {args.command}: interrupted", file=sys.stderr)
         return 130

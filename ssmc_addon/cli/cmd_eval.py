@@ -39,11 +39,11 @@ def add_arguments(parser):
     parser.add_argument("--quantity", default="r", choices=("r", "brdf", "reff", "radiance"),
                         help="r (sr^-1), brdf (sr^-1), reff (reflectance factor) or radiance "
                              "(W m^-2 sr^-1 um^-1, needs --irradiance)")
-    parser.add_argument("--irradiance", metavar="J[,J...]",
+    parser.add_argument("--irradiance", metavar="J[,J...]", action="append",
                         help="collimated irradiance per band (W m^-2 um^-1; one value = every band)")
     parser.add_argument("--temperature", type=float, metavar="K",
                         help="surface temperature for thermal emission (radiance only; default: the material's)")
-    parser.add_argument("--wavelength", metavar="UM[,UM...]",
+    parser.add_argument("--wavelength", metavar="UM[,UM...]", action="append",
                         help="band centre wavelengths (um): thermal emission, and --code band resampling")
     parser.add_argument("--fwhm", type=float, default=0.01, metavar="UM",
                         help="band width (FWHM, um) for --code with --wavelength (default 0.01)")
@@ -151,6 +151,11 @@ def _material(args):
 def run(args) -> int:
     from ..core import hapke
     from ..core.geometry import geometry_from_angles
+
+    # per-band lists: "--wavelength 0.55,0.86" and "--wavelength 0.55 --wavelength 0.86" are the same
+    for name in ("wavelength", "irradiance"):
+        if getattr(args, name) is not None:
+            setattr(args, name, ",".join(getattr(args, name)))
 
     params, source = _material(args)
     nb = params.nbands

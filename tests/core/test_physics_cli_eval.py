@@ -106,3 +106,14 @@ def test_code_thermal_uses_entry_wavelengths(capsys):
     d = json.loads(out)
     assert d["wavelength_um"] == d["material"]["wavelength_um"] and len(d["wavelength_um"]) == d["nbands"]
     assert all(t > 0 for t in d["geometries"][0]["thermal"])
+
+
+def test_repeated_band_options_accumulate(capsys):
+    """`--wavelength A --wavelength B` means two bands, like `--wavelength A,B` (never the last only)."""
+    outs = []
+    for argv in (["--wavelength", "0.55", "--wavelength", "0.85"], ["--wavelength", "0.55,0.85"]):
+        rc, out, _ = run(capsys, "--code", "4", "--geometry", "30,0,0", "--quantity", "reff", *argv)
+        assert rc == 0
+        outs.append(json.loads(out))
+    assert outs[0]["nbands"] == 2 and outs[0]["material"]["bands"]["center_um"] == [0.55, 0.85]
+    assert outs[0]["geometries"] == outs[1]["geometries"]
