@@ -15,6 +15,10 @@ L Int_{sky, N.w > 0} f(w, v) (N.w) dw against the shader's L r_hd(mu) x AO with
 AO = (1 + cos beta)/2 (the cosine-weighted visible fraction Cycles' AO node returns for a flat
 horizon).
 
+Part 4 (``--compare REV``) -- the SVM groups built by the program and emitter at git revision REV
+against the current ones, same process, scene and group-node values (a speed change measured
+side by side); ``--parts compare --compare REV`` runs only that part.
+
 Usage: ./ssmc bench shaders   (or .venv/bin/python benchmarks/bench_shaders.py [--quick])
 Writes benchmarks/results/bench_shaders.json and bench_shaders.png (+ the command line).
 """
@@ -190,6 +194,73 @@ def bench_render(res, samples, rounds, only=None):
     return rows
 
 
+# ---------------------------------------------------------------- part 4: against an older group
+def _module_at(rev, relpath, modname):
+    """The module `relpath` as it was at git revision `rev` (read with `git show`, never written)."""
+    import importlib.util
+    import subprocess
+    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{relpath}"], check=True,
+                         capture_output=True, text=True).stdout
+    spec = importlib.util.spec_from_loader(modname, loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = modname.rpartition(".")[0]
+    exec(compile(src, f"{rev}:{relpath}", "exec"), mod.__dict__)   # our own code at that commit
+    return mod
+
+
+def bench_compare(rev, res, samples, rounds):
+    """SVM groups built from the program and emitter at `rev` against the current ones, same
+    process, scene, materials and group-node values; ratios to Principled in the same rounds."""
+    import subprocess
+    import bpy
+    from ssmc_addon.blender import compat, materials
+    from ssmc_addon.core import shaderexpr, shaderparams
+    from ssmc_addon.core.params import HapkeParams
+    old_nb = _module_at(rev, "ssmc_addon/blender/nodebuild.py", "ssmc_addon.blender._nodebuild_old")
+    old_src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:nodes/groups/hapke_shepard.ssmc"],
+                             check=True, capture_output=True, text=True).stdout
+    scene, ob, sun = setup_scene(res, samples)
+    to_sun = to_sun_of(sun)
+    p = HapkeParams.from_dict(FULL, nbands=3)
+    m = bpy.data.materials.new("principled")
+    compat.set_material_use_nodes(m)
+    mats, nodes = {"Principled BSDF (baseline)": m}, {}
+    for hf in ("hapke1981", "hapke2002", "exact"):
+        for tol in (0.0, 0.02):
+            st = {"method": "svm", "h_function": hf, "prune_tol": tol}
+            label = f"SVM {hf}" + (" pruned(0.02)" if tol else " full")
+            mo = bpy.data.materials.new("old " + label)
+            rep = materials.build_material(mo, p, BANDS, to_sun, st)
+            prog = shaderexpr.compile_program(old_src, rep.flags, name="hapke_shepard")
+            img = {"htable": None, "smithf": materials.ensure_smith_image() if prog.uses("smithf") else None}
+            g = old_nb.build_svm_group(f"old {rev[:7]} {label}", prog, img)
+            node = mo.node_tree.nodes[materials.NODE_GROUP]
+            node.node_tree = g
+            materials._set_inputs(node, prog, shaderparams.input_values(p, BANDS, to_sun, st))
+            mats[f"{label} @{rev[:7]}"] = mo
+            nodes[f"{label} @{rev[:7]}"] = len(g.nodes)
+            mn = bpy.data.materials.new("new " + label)
+            nodes[f"{label} now"] = materials.build_material(mn, p, BANDS, to_sun, st).node_count
+            mats[f"{label} now"] = mn
+    labels = list(mats)
+    times = {k: [] for k in labels}
+    log(f"compare with {rev}: warm-up, {len(labels)} configurations")
+    for k in labels:
+        time_render(scene, ob, "svm", mats[k])
+    for r in range(rounds):
+        for k in (labels if r % 2 == 0 else labels[::-1]):
+            times[k].append(time_render(scene, ob, "svm", mats[k]))
+        log(f"round {r + 1}/{rounds} done")
+    base = statistics.median(times["Principled BSDF (baseline)"])
+    rows = []
+    for k in labels:
+        med = statistics.median(times[k])
+        rows.append({"config": k, "median_s": med, "times_s": times[k], "ratio_to_principled": med / base,
+                     "node_count": nodes.get(k)})
+        log(f"{k:40s} {med:7.3f} s   x{med / base:5.3f} of Principled   nodes {nodes.get(k)}")
+    return rows
+
+
 # ---------------------------------------------------------------- part 2: sky error
 def sky_error(n_mu=48, n_phi=96):
     from ssmc_addon.core import geometry, hapke
@@ -272,6 +343,9 @@ def main(argv=None):
                          "(the Principled baseline is always timed; for quick comparisons, not saved "
                          "unless --save)")
     ap.add_argument("--save", action="store_true", help="with --only: still write the results")
+    ap.add_argument("--compare", default="", metavar="REV",
+                    help="part 4: time the SVM groups of git revision REV against the current ones in "
+                         "the same process (saved under 'compare')")
     ap.add_argument("--parts", default="sky,render,update",
                     help="comma list of sky, render, update; parts not run keep their previous results")
     args = ap.parse_args(argv)
@@ -308,6 +382,10 @@ def main(argv=None):
         out.update(command=cmd, date_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), render=rows,
                    scene={"terrain": "256x256 vertices synthetic", "resolution": args.res, "samples": args.samples,
                           "rounds": args.rounds, "sun_zenith_deg": SUN_ZENITH, "material": FULL, "bands": BANDS})
+    if args.compare:
+        log(f"part 4: SVM groups at {args.compare} vs now, {args.res}x{args.res} px, {args.samples} spp")
+        out.update(compare=bench_compare(args.compare, args.res, args.samples, args.rounds),
+                   compare_rev=args.compare, compare_command=cmd)
     if "update" in parts:
         log("part 3: per-pass update cost")
         out.update(update=bench_update(), update_command=cmd)
