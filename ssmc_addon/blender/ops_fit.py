@@ -25,6 +25,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 from bpy_extras.io_utils import ImportHelper
 
 from ..errors import SSMCInputError
+from .progress import operator_progress
 
 IMAGE_NAME = "SSMC Fit"
 SCENE_KEY = "ssmc_fit"
@@ -180,32 +181,21 @@ class SSMC_OT_import_measurements(bpy.types.Operator, ImportHelper):
         col.prop(self, "output_dir")
 
     def execute(self, context):
-        wm = context.window_manager
         t0 = time.perf_counter()
         name = self.entry_name or Path(self.filepath).stem
         out_dir = bpy.path.abspath(self.output_dir) if self.output_dir else str(Path(bpy.app.tempdir or "/tmp") / "ssmc_fit")
-        wm.progress_begin(0, 1000)
-
-        def progress(frac, msg):
-            wm.progress_update(int(1000 * max(0.0, min(1.0, frac))))
-            if context.workspace is not None:
-                context.workspace.status_text_set(f"SSMC fit: {msg}")
-
         try:
             settings = _settings(self)
-            result, entry, report, figure = run_fit(
-                bpy.path.abspath(self.filepath), settings, code=self.code, name=name,
-                klass=self.klass, out_dir=out_dir, progress=progress)
+            with operator_progress(context, "SSMC fit") as progress:
+                result, entry, report, figure = run_fit(
+                    bpy.path.abspath(self.filepath), settings, code=self.code, name=name,
+                    klass=self.klass, out_dir=out_dir, progress=progress)
         except SSMCInputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         except OSError as exc:
             self.report({"ERROR"}, f"{out_dir}: cannot write the fit report/figure: {exc}")
             return {"CANCELLED"}
-        finally:
-            wm.progress_end()
-            if context.workspace is not None:
-                context.workspace.status_text_set(None)
         img = load_figure(figure)
         where = show_image(context, img)
         context.scene[SCENE_KEY] = json.dumps({

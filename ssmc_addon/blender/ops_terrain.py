@@ -15,6 +15,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
 from ..errors import SSMCInputError
+from .progress import operator_progress
 
 
 def import_terrain(context, filepath, *, classmap_path="", nodata="hole", target_gsd_m=0.0,
@@ -102,27 +103,16 @@ class SSMC_OT_import_terrain(bpy.types.Operator, ImportHelper):
         col.prop(self, "check_codes")
 
     def execute(self, context):
-        wm = context.window_manager
-        wm.progress_begin(0, 1000)
-
-        def progress(frac, msg):
-            wm.progress_update(int(1000 * max(0.0, min(1.0, frac))))
-            if context.workspace is not None:
-                context.workspace.status_text_set(f"SSMC terrain: {msg}")
-
         try:
-            obj, stats, dem = import_terrain(
-                context, self.filepath, classmap_path=self.classmap_path, nodata=self.nodata,
-                target_gsd_m=self.target_gsd_m, z_scale=self.z_scale, z_offset_m=self.z_offset_m,
-                pixel_size_m=self.pixel_size_m, smooth=self.smooth, check_codes=self.check_codes,
-                progress=progress)
+            with operator_progress(context, "SSMC terrain") as progress:
+                obj, stats, dem = import_terrain(
+                    context, self.filepath, classmap_path=self.classmap_path, nodata=self.nodata,
+                    target_gsd_m=self.target_gsd_m, z_scale=self.z_scale, z_offset_m=self.z_offset_m,
+                    pixel_size_m=self.pixel_size_m, smooth=self.smooth, check_codes=self.check_codes,
+                    progress=progress)
         except SSMCInputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        finally:
-            wm.progress_end()
-            if context.workspace is not None:
-                context.workspace.status_text_set(None)
         for o in list(context.view_layer.objects):
             if o is not None:      # (a base of a just-removed temporary object may linger)
                 o.select_set(False)
