@@ -144,6 +144,20 @@ def make_materials(sun):
                 out[label] = (method, m)
                 reports[label] = {"terms": rep.terms, "node_count": rep.node_count,
                                   "left_out": [(x.term, x.bound_rel) for x in rep.pruned]}
+    # the sensor-view table (method "lut", core/shaderlut.py): the camera is orthographic, so every
+    # pixel shares one view direction (the camera's +Z, towards the sensor)
+    from ssmc_addon.blender import lut
+    to_view = lut.view_direction_of(bpy.context.scene.camera)
+    for hf in ("hapke1981", "hapke2002", "exact"):
+        for tol in (0.0, 0.02):
+            label = f"SSMC LUT {hf}" + (" pruned(0.02)" if tol else " full")
+            m = bpy.data.materials.new(label)
+            rep = materials.build_material(m, p, BANDS, to_sun, {"method": "lut", "h_function": hf, "prune_tol": tol},
+                                           to_view_world=to_view)
+            out[label] = ("svm", m)
+            reports[label] = {"terms": rep.terms, "node_count": rep.node_count, "method": rep.method,
+                              "table_size": rep.table_size, "table_error_rel": rep.table_error,
+                              "left_out": [(x.term, x.bound_rel) for x in rep.pruned]}
     smooth = HapkeParams.from_dict({k: v for k, v in FULL.items() if k not in ("theta_bar", "s", "n")}, nbands=3)
     for hf in ("hapke1981", "exact"):
         label = f"SSMC SVM {hf} smooth (diffuse+opp)"

@@ -141,8 +141,13 @@ def group_name(flags: dict) -> str:
     return name
 
 
-def build_material(material, params, bands3, to_sun_world, settings=None) -> BuildReport:
-    """Fill `material`'s node tree with the Hapke-Shepard shader (see module doc). Idempotent."""
+def build_material(material, params, bands3, to_sun_world, settings=None, to_view_world=None) -> BuildReport:
+    """Fill `material`'s node tree with the Hapke-Shepard shader (see module doc). Idempotent.
+
+    ``to_view_world``: unit vector towards the sensor when every pixel shares it (orthographic
+    camera; ``lut.view_direction_of(camera)``). Method "lut" needs it, and falls back to the
+    analytic SVM group (saying why in ``report.notes``) without it, with the sky term, or when
+    the table cannot meet ``settings.lut_tol``."""
     settings = ShaderSettings.from_any(settings)
     bands3 = Bands3.from_any(bands3)
     if hasattr(params, "params") and not hasattr(params, "w"):
@@ -151,21 +156,38 @@ def build_material(material, params, bands3, to_sun_world, settings=None) -> Bui
     vals = input_values(params, bands3, to_sun_world, settings)   # validates before touching bpy data
     flags, pruned = flags_and_pruning(params, bands3, vals["sun"], settings, vals)
     program = program_for(flags)
-    report = BuildReport(material.name, settings.method, settings.h_function, flags=flags, pruned=pruned,
+    bake, why_not = None, None
+    if settings.method == "lut":
+        bake, why_not = _lut_bake(params, bands3, vals, flags, settings, to_view_world)
+    method = "svm" if settings.method == "lut" and bake is None else settings.method
+    report = BuildReport(material.name, method, settings.h_function, flags=flags, pruned=pruned,
                          terms=terms_of(flags))
+    if why_not:
+        report.notes.append(f"table method not used ({why_not}): analytic SVM group")
     img = {"htable": ensure_htable_image() if program.uses("htable") else None,
-           "smithf": ensure_smith_image() if program.uses("smithf") else None}
+           "smithf": ensure_smith_image() if program.uses("smithf") and method == "svm" else None}
+    if method == "osl" and program.uses("smithf"):
+        img["smithf"] = ensure_smith_image()
     tree = compat.set_material_use_nodes(material)
-    if settings.method == "svm":
-        group = nodebuild.build_svm_group(group_name(flags), program, img, force=settings.force_rebuild)
+    if method in ("svm", "lut"):
+        if method == "lut":
+            from . import lut
+            group, report.node_count = lut.build_group(material, bake)
+            report.table_size = (int(bake.rgba.shape[1]), int(bake.rgba.shape[0]))
+            report.table_error = bake.max_error_rel
+        else:
+            group = nodebuild.build_svm_group(group_name(flags), program, img, force=settings.force_rebuild)
+            report.node_count = len(group.nodes)
         report.group = group.name
-        report.node_count = len(group.nodes)
         src = nodebuild.ensure_node(tree, NODE_GROUP, "ShaderNodeGroup", location=(-400, 0))
         old = src.node_tree
         if old is not group:
             src.node_tree = group
-            if old is not None and old.users == 0 and old.name.startswith("SSMC HS "):
+            if old is not None and old.users == 0 and old.name.startswith(("SSMC HS ", "SSMC LUT ")):
                 bpy.data.node_groups.remove(old)       # no stale configuration groups left behind
+        if method != "lut":
+            from . import lut
+            lut.remove_group(material)
         keep = [NODE_GROUP]
         if tree.nodes.get(NODE_OSL) is not None:
             tree.nodes.remove(tree.nodes[NODE_OSL])
@@ -177,19 +199,62 @@ def build_material(material, params, bands3, to_sun_world, settings=None) -> Bui
         keep = [NODE_OSL] + extra
         if tree.nodes.get(NODE_GROUP) is not None:
             tree.nodes.remove(tree.nodes[NODE_GROUP])
-    _wire_closures(tree, src, program, settings, keep)
-    _set_inputs(src, program, vals)
+    if method == "lut":
+        _wire_closures(tree, src, _LutOutputs(flags, settings.term), dataclasses.replace(settings, term="total"), keep)
+    else:
+        _wire_closures(tree, src, program, settings, keep)
+        _set_inputs(src, program, vals)
     material["ssmc_flags"] = repr(sorted((k, v) for k, v in flags.items()))
     # thermal/sky emission is surface radiance, not a light source: no next-event sampling of the
     # terrain as a mesh light (it would light other facets at bounce 0 and cost light-tree time)
     if hasattr(material, "cycles") and hasattr(material.cycles, "emission_sampling"):
         material.cycles.emission_sampling = "NONE"
     material["ssmc_settings"] = repr(sorted(dataclasses.asdict(settings).items()))
-    material["ssmc_method"] = settings.method
+    material["ssmc_method"] = method
     material["ssmc_h_function"] = settings.h_function
+    material["ssmc_sun"] = [float(x) for x in vals["sun"]]
+    if to_view_world is not None:
+        material["ssmc_view"] = [float(x) for x in np.asarray(to_view_world, float).reshape(3)]
     material["ssmc_pruned_terms"] = ",".join(p.term for p in pruned if p.by_tolerance)
     material["ssmc_pruned"] = "; ".join(f"{p.term}<={p.bound_rel:.3g}J/pi" for p in pruned)
+    if report.table_size:
+        material["ssmc_table"] = f"{report.table_size[0]}x{report.table_size[1]} error<={report.table_error:.2g}"
+    elif "ssmc_table" in material:
+        del material["ssmc_table"]
     return report
+
+
+class _LutOutputs:
+    """What `_wire_closures` needs to know of a LUT group: outputs reff and emit (the term
+    selection is already in the table), whether emit is wired, no AO."""
+    class _Out:
+        def __init__(self, name):
+            self.name = name
+
+    def __init__(self, flags, term):
+        from ..core import shaderlut
+        _d, _s, want_t = shaderlut.wanted(flags, term)
+        self.outputs = [self._Out("reff"), self._Out("emit")]
+        self.flags = {"THERMAL": want_t, "SKY": False}
+        self.wire_reff = term in ("total", "diffuse", "specular")
+
+    def uses(self, name):
+        return False
+
+
+def _lut_bake(params, bands3, vals, flags, settings, to_view_world):
+    """(bake, None) or (None, why the table method does not apply)."""
+    from ..core import shaderlut
+    if to_view_world is None:
+        return None, "no single view direction: it needs an orthographic camera"
+    if flags.get("SKY"):
+        return None, "the sky term (ambient occlusion) is not tabulated"
+    b = shaderlut.bake_to_tolerance(params, bands3, vals["sun"], to_view_world, flags=flags, term=settings.term,
+                                    h_function=settings.h_function, vals=vals, tol=settings.lut_tol)
+    if b.max_error_rel > settings.lut_tol:
+        return None, (f"interpolation error {b.max_error_rel:.2g} > tolerance {settings.lut_tol:g} "
+                      f"at {b.rgba.shape[1]}x{b.rgba.shape[0]} texels")
+    return b, None
 
 
 def _wire_closures(tree, src, program, settings, keep):
@@ -199,7 +264,7 @@ def _wire_closures(tree, src, program, settings, keep):
                           "specular": ("reff_specular", None), "thermal": (None, "thermal"),
                           "sky": (None, "sky")}[settings.term]
     need_emit = emit_out is not None and (program.flags.get("THERMAL") or program.flags.get("SKY"))
-    need_diff = reff_out is not None
+    need_diff = reff_out is not None and getattr(program, "wire_reff", True)
     target = "CYCLES"
     names = list(keep)
     for l in list(tree.links):
@@ -252,7 +317,7 @@ def _set_inputs(node, program, vals):
             nodebuild.set_socket_value(by_name[decl.name], v if np.ndim(v) == 0 else tuple(np.asarray(v, float)))
 
 
-def update_bands(material, params, bands3, to_sun_world=None) -> None:
+def update_bands(material, params, bands3, to_sun_world=None, to_view_world=None) -> None:
     """Set the next 3 bands' values on the material's shader node (no tree rebuild).
 
     Raises SSMCInputError when these bands need a term the material was built without (e.g. a
@@ -285,7 +350,32 @@ def update_bands(material, params, bands3, to_sun_world=None) -> None:
                 raise SSMCInputError(f"the {term} term, left out at build time, exceeds the prune tolerance "
                                      "for these bands; call build_material again", entry=material.name,
                                      field=term)
+    if material.get("ssmc_method") == "lut":
+        _update_lut(material, params, bands3, vals, flags, settings, to_sun_world, to_view_world)
+        return
     _set_inputs(node, program_for(flags), vals)
+
+
+def _update_lut(material, params, bands3, vals, flags, settings, to_sun_world, to_view_world):
+    """Rebake the material's table for the next bands / sun (same terms; same group and images)."""
+    from ..core import shaderlut
+    from . import lut
+    sun = vals["sun"] if to_sun_world is not None else np.asarray(material["ssmc_sun"], float)
+    view = to_view_world if to_view_world is not None else material.get("ssmc_view")
+    if view is None:
+        raise SSMCInputError("table material has no view direction; call build_material again",
+                             entry=material.name, field="to_view_world")
+    b = shaderlut.bake_to_tolerance(params, bands3, sun, np.asarray(view, float), flags=flags,
+                                    term=settings.term, h_function=settings.h_function, vals=vals,
+                                    tol=settings.lut_tol)
+    if b.max_error_rel > settings.lut_tol:
+        raise SSMCInputError(f"the table cannot meet its tolerance for these bands (error {b.max_error_rel:.2g}); "
+                             "call build_material again (it falls back to the analytic group)",
+                             entry=material.name, field="lut_tolerance")
+    lut.build_group(material, b)
+    material["ssmc_sun"] = [float(x) for x in sun]
+    material["ssmc_view"] = [float(x) for x in np.asarray(view, float).reshape(3)]
+    material["ssmc_table"] = f"{b.rgba.shape[1]}x{b.rgba.shape[0]} error<={b.max_error_rel:.2g}"
 
 
 def _parse_flags(text: str):

@@ -20,7 +20,7 @@ from . import paths
 from .shaderexpr import Program, load_program
 
 PROGRAM_FILE = paths.NODES_DIR / "groups" / "hapke_shepard.ssmc"
-METHODS = ("svm", "osl")
+METHODS = ("svm", "osl", "lut")
 H_FUNCTIONS = ("hapke1981", "hapke2002", "exact")
 TERMS = ("total", "diffuse", "specular", "thermal", "sky")
 
@@ -32,7 +32,9 @@ class ShaderSettings:
     radiance in this scene is at most ``prune_tol * J / pi`` in every band (J/pi = radiance of a
     white Lambertian surface facing the sun); 0 keeps every term that is not exactly zero.
     ``term`` wires a single term to the closures (tests, diagnostics); "total" = Eq. 2.
-    ``force_rebuild`` rebuilds a shared node group even when it is already current."""
+    ``force_rebuild`` rebuilds a shared node group even when it is already current.
+    ``lut_tol``: method "lut" (sensor-view table, core/shaderlut.py) is used only when the table's
+    measured interpolation error is at most this (relative); otherwise the analytic SVM group."""
     method: str = "svm"
     h_function: str = "exact"
     prune_tol: float = 0.0
@@ -40,6 +42,7 @@ class ShaderSettings:
     term: str = "total"
     ao_samples: int = 16
     force_rebuild: bool = False
+    lut_tol: float = 1e-3
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -48,6 +51,8 @@ class ShaderSettings:
             raise SSMCInputError(f"H function {self.h_function!r} is not one of {H_FUNCTIONS}", field="h_function")
         if not (self.prune_tol >= 0.0 and math.isfinite(self.prune_tol)):
             raise SSMCInputError(f"prune tolerance {self.prune_tol!r} must be finite and >= 0", field="prune_tolerance")
+        if not (self.lut_tol > 0.0 and math.isfinite(self.lut_tol)):
+            raise SSMCInputError(f"table tolerance {self.lut_tol!r} must be finite and > 0", field="lut_tolerance")
         if self.term not in TERMS:
             raise SSMCInputError(f"term {self.term!r} is not one of {TERMS}", field="term")
 
@@ -63,11 +68,14 @@ class ShaderSettings:
                 d["prune_tol"] = d.pop("prune_tolerance")
             if "shader_method" in d:
                 d["method"] = d.pop("shader_method")
+            if "lut_tolerance" in d:
+                d["lut_tol"] = d.pop("lut_tolerance")
             return cls(**d)
         # scene.ssmc PropertyGroup (blender/props.py)
         return cls(method=str(s.shader_method).lower(), h_function=str(s.h_function),
                    prune_tol=float(s.prune_tolerance), sky=bool(getattr(s, "sky_term", False)),
-                   ao_samples=int(getattr(s, "ao_samples", 16)))
+                   ao_samples=int(getattr(s, "ao_samples", 16)),
+                   lut_tol=float(getattr(s, "lut_tolerance", 1e-3)))
 
 
 @dataclass(frozen=True)
@@ -137,6 +145,8 @@ class BuildReport:
     node_count: int = 0
     flags: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
+    table_size: tuple | None = None       # method "lut": (width, height) texels of the table
+    table_error: float | None = None      # method "lut": measured interpolation error (relative)
 
     @property
     def error_bound(self) -> tuple:
@@ -149,6 +159,11 @@ class BuildReport:
     def summary(self) -> str:
         s = (f"{self.material}: {self.method.upper()} H={self.h_function} terms={'+'.join(self.terms)} "
              f"nodes={self.node_count}")
+        if self.table_size:
+            s += (f"; table {self.table_size[0]}x{self.table_size[1]}, interpolation error <= "
+                  f"{self.table_error:.2g} (relative, i, e <= 88 deg)")
+        for n in self.notes:
+            s += f"; {n}"
         if self.pruned:
             s += "; left out " + ", ".join(f"{p.term} (<= {p.bound_rel:.2g} J/pi: {p.reason})" for p in self.pruned)
         return s
