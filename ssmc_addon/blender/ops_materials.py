@@ -63,12 +63,13 @@ def scene_sun_direction(scene):
 
 
 def build_preview(material, entry, scene):
-    from . import materials
+    from . import lut, materials
     from .props import shader_settings
     params = entry.params(preview_bandset())
     return materials.build_material(material, params, {"j": (1.0, 1.0, 1.0),
                                                        "wavelength_um": tuple(c for _, c in PREVIEW_BANDS)},
-                                    scene_sun_direction(scene), shader_settings(scene))
+                                    scene_sun_direction(scene), shader_settings(scene),
+                                    to_view_world=lut.view_direction_of(scene.camera))
 
 
 def _slot_index(obj, mat) -> int:

@@ -1,7 +1,8 @@
 """Scene settings of the SSMC extension: ``scene.ssmc`` (a PropertyGroup), read by every feature.
 
 Fields (units in the tooltips):
-- ``shader_method``: "svm" (Cycles nodes; CPU and GPU) or "osl" (OSL script; CPU only).
+- ``shader_method``: "svm" (Cycles nodes; CPU and GPU), "osl" (OSL script; CPU only) or "lut"
+  (nodes + a table baked per pass for an orthographic sensor; docs/shaders.md).
 - ``h_function``: "exact" (H_2002 x fitted correction, default), "hapke2002", "hapke1981" (paper).
 - ``prune_tolerance``: terms whose largest radiance in the scene is at most this fraction of
   J/pi (a white Lambertian surface facing the sun) in every band are left out (0 = keep all).
@@ -21,7 +22,10 @@ class SSMCSceneSettings(bpy.types.PropertyGroup):
         name="Shader",
         description="How the Hapke-Shepard model is evaluated in Cycles",
         items=[("svm", "Nodes (SVM)", "Cycles shader nodes: CPU and GPU"),
-               ("osl", "OSL", "Open Shading Language script: CPU only, compiled once per material")],
+               ("osl", "OSL", "Open Shading Language script: CPU only, compiled once per material"),
+               ("lut", "Table (sensor view)", "Nodes reading the model baked per pass for the sun and an "
+                "orthographic camera (fastest; falls back to Nodes for perspective cameras, the sky term, "
+                "or when the table misses its tolerance)")],
         default="svm")
     h_function: EnumProperty(
         name="H-function",

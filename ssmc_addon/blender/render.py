@@ -163,8 +163,9 @@ def update_materials_for_pass(scene, job: BandJob, idx):
     import dataclasses
 
     import bpy
-    from . import materials
+    from . import lut, materials
     b3, inputs = pass_inputs(job, idx)
+    to_view = lut.view_direction_of(scene.camera)     # method "lut": orthographic sensors only
     bands3 = materials.Bands3(j=tuple(inputs["direct_w_m2_um"]), e_sky=tuple(inputs["sky_w_m2_um"]),
                               wavelength_um=tuple(inputs["wavelength_um"]),
                               temperature_k=inputs["temperature_k"], names=tuple(b3.names))
@@ -180,14 +181,14 @@ def update_materials_for_pass(scene, job: BandJob, idx):
         built = job.built.get(code)
         if built is not None:
             try:
-                materials.update_bands(mat, params3, bands3, job.to_sun)
+                materials.update_bands(mat, params3, bands3, job.to_sun, to_view)
                 reports.append(f"{mat.name}: updated inputs ({built})")
                 continue
             except SSMCInputError as exc:
                 note = f" (rebuilt: {exc.message})"
         else:
             note = ""
-        rep = materials.build_material(mat, params3, bands3, job.to_sun, job.settings)
+        rep = materials.build_material(mat, params3, bands3, job.to_sun, job.settings, to_view_world=to_view)
         job.built[code] = "+".join(rep.terms)
         reports.append(rep.summary() + note)
     color, strength = materials.sun_lamp_color_strength(bands3)

@@ -133,8 +133,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "max_bounces": Key((int,), 0, "", "Cycles light bounces between terrain facets (0 = single "
                            "scattering at the terrain scale, the paper's Eq. 2)", lo=0, hi=64),
         "threads": Key((int,), 2, "", "CPU threads", lo=1, hi=1024),
-        "shader_method": Key((str,), "svm", "", "'svm' (node groups) or 'osl' (script nodes)",
-                             choices=("svm", "osl")),
+        "shader_method": Key((str,), "svm", "", "'svm' (node groups), 'osl' (script nodes) or 'lut' "
+                             "(node group reading a table of the model baked per pass for the sun and an "
+                             "orthographic sensor; falls back to 'svm' where it does not apply)",
+                             choices=("svm", "osl", "lut")),
         "h_function": Key((str,), "exact", "", "H-function: 'exact', 'hapke2002', 'hapke1981'",
                           choices=("exact", "hapke2002", "hapke1981")),
         "prune_tolerance": Key(_NUM, 1e-3, "relative", "leave a shader term out when its largest possible "

@@ -43,7 +43,7 @@ def _oracle(sc):
     return bands, np.asarray(terms.total).reshape(-1), (i, e, psi, math.degrees(float(geom.g)))
 
 
-@pytest.mark.parametrize("method,h", [("svm", "exact"), ("osl", "exact"), ("svm", "hapke2002")])
+@pytest.mark.parametrize("method,h", [("svm", "exact"), ("osl", "exact"), ("svm", "hapke2002"), ("lut", "exact")])
 def test_render_calibration_flat_plane_matches_core(tmp_path, method, h):
     ov = {"render": {"shader_method": method, "h_function": h}}
     sc = load_scene(SCENE, overrides=ov)
