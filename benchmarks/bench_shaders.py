@@ -5,7 +5,9 @@ a 256 x 256-vertex synthetic heightfield (ridges + noise, 130k triangles), ortho
 sun at 40 deg zenith, black world, CPU, fixed threads. Configurations: Principled BSDF (baseline),
 plain Diffuse BSDF, the SSMC material (opposition, roughness, specular, thermal) as SVM nodes and
 as OSL with each H-function, with and without pruning, the same material without roughness and
-specular (a smooth entry: diffuse + opposition), and SVM with the sky term (AO). Every configuration is rendered once to warm up
+specular (a smooth entry: diffuse + opposition), SVM with the sky term (AO), and method "lut"
+(the same material baked per pass into a sensor-view table for the orthographic camera, each H,
+with and without pruning). Every configuration is rendered once to warm up
 (kernel/OSL compile), then ROUNDS times in alternating order; the median is reported, as a ratio
 to the Principled baseline measured in the same rounds.
 
