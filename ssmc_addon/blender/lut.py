@@ -6,7 +6,8 @@ One group per material, ``SSMC LUT <material>``, holding the material's table im
     Geometry.Normal -> Mapping (rotation R, scale 1/2, location 1/2) -> Image Texture ('Sphere'
     projection, Linear, Extend; RGBA = pi f_d (N.A), pi K (N.A))
     d = max(N.A, 1e-30); reff = (rgb + R_fresnel x (alpha x exp(-s |N x A| / d))) / d
-    [thermal: a 1-D image of gamma H(mu) B_lambda(T) read at mu = N.V -> emit]
+    [thermal: a 1-D image of gamma H(mu) B_lambda(T) read at mu = N.V; sky: a 1-D image of
+    E_sky q(mu) times ambient occlusion; their sum -> emit]
 
 Every number (rotation, half vector A, s, Fresnel R per band) is a node value written at bake
 time; ``update_bands`` rebakes the images in place for the next three bands or sun.
@@ -71,7 +72,7 @@ def _euler(R):
     return tuple(Matrix([list(map(float, r)) for r in R]).to_euler("XYZ"))
 
 
-def build_group(material, bake: shaderlut.LutBake, *, pack=True):
+def build_group(material, bake: shaderlut.LutBake, *, pack=True, ao_samples=16):
     """(Re)build the material's LUT group from `bake`; returns (group, node count). Idempotent:
     same bake -> identical tree, images updated in place, never a `.001` copy."""
     tree = nodebuild.ensure_node_group(group_name(material))
@@ -135,22 +136,43 @@ def build_group(material, bake: shaderlut.LutBake, *, pack=True):
     link(col, dv.inputs[0])
     link(dmax.outputs[0], dv.inputs[1])
     link(dv.outputs["Vector"], out.inputs["reff"])
-    if bake.emit is not None:
-        # thermal depends on mu = N.V only: 1-D table read at u = mu (one row: any v reads it)
+    emits = []
+    mu = None
+    if bake.emit is not None or bake.sky is not None:
         mu = node("mu", "ShaderNodeVectorMath", -400, 400, operation="DOT_PRODUCT")
         link(geo.outputs["Normal"], mu.inputs[0])
         mu.inputs[1].default_value = tuple(float(x) for x in bake.view)
-        te = node("thermal_table", "ShaderNodeTexImage", -200, 400, interpolation="Linear",
+    for what, table, doc, y in (("thermal", bake.emit, "gamma H(mu) B_lambda(T)", 400),
+                                ("sky", bake.sky, "E_sky q(mu), q = r_hd/pi (x ambient occlusion)", 600)):
+        if table is None:
+            old = bpy.data.images.get(image_name(material, what))
+            if old is not None and old.users == 0:
+                bpy.data.images.remove(old)
+            continue
+        # depends on mu = N.V only: a 1-D table read at u = mu (one row: any v reads it)
+        te = node(f"{what}_table", "ShaderNodeTexImage", -200, y, interpolation="Linear",
                   extension="EXTEND", projection="FLAT")
-        te.image = ensure_image(image_name(material, "thermal"), bake.emit,
-                                "thermal table: gamma H(mu) B_lambda(T) on mu = (k + 0.5)/N, "
-                                "W m^-2 sr^-1 um^-1; core.shaderlut", pack=pack)
+        te.image = ensure_image(image_name(material, what), table,
+                                f"{what} table: {doc} on mu = (k + 0.5)/N, W m^-2 sr^-1 um^-1; core.shaderlut",
+                                pack=pack)
         link(mu.outputs["Value"], te.inputs["Vector"])
-        link(te.outputs["Color"], out.inputs["emit"])
-    else:
-        old = bpy.data.images.get(image_name(material, "thermal"))
-        if old is not None and old.users == 0:
-            bpy.data.images.remove(old)
+        col_e = te.outputs["Color"]
+        if what == "sky":
+            ao = node("Ambient Occlusion", "ShaderNodeAmbientOcclusion", -200, y + 200,
+                      samples=int(ao_samples), inside=False, only_local=False)
+            nodebuild.set_socket_value(ao.inputs["Distance"], 1000.0)
+            sc = node("sky_x_ao", "ShaderNodeVectorMath", 0, y, operation="SCALE")
+            link(col_e, sc.inputs[0])
+            link(ao.outputs["AO"], sc.inputs["Scale"])
+            col_e = sc.outputs["Vector"]
+        emits.append(col_e)
+    if len(emits) == 2:
+        ad = node("emit", "ShaderNodeVectorMath", 200, 500, operation="ADD")
+        link(emits[0], ad.inputs[0])
+        link(emits[1], ad.inputs[1])
+        emits = [ad.outputs["Vector"]]
+    if emits:
+        link(emits[0], out.inputs["emit"])
     nodebuild.remove_nodes_except(tree, names)
     tree["ssmc_lut_height"] = int(bake.height)
     tree["ssmc_lut_error_rel"] = float(bake.max_error_rel)
@@ -162,7 +184,7 @@ def remove_group(material) -> None:
     g = bpy.data.node_groups.get(group_name(material))
     if g is not None and g.users == 0:
         bpy.data.node_groups.remove(g)
-    for what in ("reff", "thermal"):
+    for what in ("reff", "thermal", "sky"):
         img = bpy.data.images.get(image_name(material, what))
         if img is not None and img.users == 0:
             bpy.data.images.remove(img)

@@ -146,8 +146,8 @@ def build_material(material, params, bands3, to_sun_world, settings=None, to_vie
 
     ``to_view_world``: unit vector towards the sensor when every pixel shares it (orthographic
     camera; ``lut.view_direction_of(camera)``). Method "lut" needs it, and falls back to the
-    analytic SVM group (saying why in ``report.notes``) without it, with the sky term, or when
-    the table cannot meet ``settings.lut_tol``."""
+    analytic SVM group (saying why in ``report.notes``) without it or when the table cannot
+    meet ``settings.lut_tol``."""
     settings = ShaderSettings.from_any(settings)
     bands3 = Bands3.from_any(bands3)
     if hasattr(params, "params") and not hasattr(params, "w"):
@@ -172,7 +172,7 @@ def build_material(material, params, bands3, to_sun_world, settings=None, to_vie
     if method in ("svm", "lut"):
         if method == "lut":
             from . import lut
-            group, report.node_count = lut.build_group(material, bake)
+            group, report.node_count = lut.build_group(material, bake, ao_samples=settings.ao_samples)
             report.table_size = (int(bake.rgba.shape[1]), int(bake.rgba.shape[0]))
             report.table_error = bake.max_error_rel
         else:
@@ -235,7 +235,7 @@ class _LutOutputs:
         from ..core import shaderlut
         _d, _s, want_t = shaderlut.wanted(flags, term)
         self.outputs = [self._Out("reff"), self._Out("emit")]
-        self.flags = {"THERMAL": want_t, "SKY": False}
+        self.flags = {"THERMAL": want_t, "SKY": shaderlut.wanted_sky(flags, term)}
         self.wire_reff = term in ("total", "diffuse", "specular")
 
     def uses(self, name):
@@ -247,8 +247,6 @@ def _lut_bake(params, bands3, vals, flags, settings, to_view_world):
     from ..core import shaderlut
     if to_view_world is None:
         return None, "no single view direction: it needs an orthographic camera"
-    if flags.get("SKY"):
-        return None, "the sky term (ambient occlusion) is not tabulated"
     b = shaderlut.bake_to_tolerance(params, bands3, vals["sun"], to_view_world, flags=flags, term=settings.term,
                                     h_function=settings.h_function, vals=vals, tol=settings.lut_tol)
     if b.max_error_rel > settings.lut_tol:
@@ -372,7 +370,7 @@ def _update_lut(material, params, bands3, vals, flags, settings, to_sun_world, t
         raise SSMCInputError(f"the table cannot meet its tolerance for these bands (error {b.max_error_rel:.2g}); "
                              "call build_material again (it falls back to the analytic group)",
                              entry=material.name, field="lut_tolerance")
-    lut.build_group(material, b)
+    lut.build_group(material, b, ao_samples=settings.ao_samples)
     material["ssmc_sun"] = [float(x) for x in sun]
     material["ssmc_view"] = [float(x) for x in np.asarray(view, float).reshape(3)]
     material["ssmc_table"] = f"{b.rgba.shape[1]}x{b.rgba.shape[0]} error<={b.max_error_rel:.2g}"

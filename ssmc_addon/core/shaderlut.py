@@ -170,6 +170,21 @@ def wanted(flags, term):
             term in ("total", "thermal") and bool(flags.get("THERMAL")))
 
 
+def wanted_sky(flags, term) -> bool:
+    return term in ("total", "sky") and bool(flags.get("SKY"))
+
+
+def _sky(params, h_function, vals, mu):
+    """E_sky q(mu) (W m^-2 sr^-1 um^-1) with q = r_hd(mu)/pi as the analytic group computes it: the
+    degree-6 polynomial in sqrt(mu) fitted to core.hapke.hemispherical_directional_r
+    (shaderparams.sky_fit, error ~1e-4 absolute); the shader multiplies by ambient occlusion."""
+    from .shaderparams import sky_fit
+    coef, _ = sky_fit(params, h_function)
+    t = np.sqrt(np.clip(np.asarray(mu, dtype=np.float64), 0.0, 1.0))[..., None]
+    q = sum(coef[k] * t ** k for k in range(coef.shape[0]))
+    return np.asarray(vals["e_sky"], float) * q
+
+
 def core_values(params, normals, to_sun, to_view, *, flags, term, h_function, vals) -> LutValues:
     """The core's quantities the table shader outputs, at unit `normals` (..., 3)."""
     from . import hapke
@@ -232,6 +247,7 @@ class LutBake:
     s: float
     specular: bool
     view: np.ndarray
+    sky: np.ndarray | None = None      # (1, THERMAL_SIZE, 3): E_sky q(mu), x AO in the shader
 
     @property
     def max_error_rel(self) -> float:
@@ -268,6 +284,9 @@ def bake(params, bands3, to_sun, to_view, *, flags, term, h_function, vals, heig
     emit_t = None
     if part.emit is not None:   # thermal: gamma H(mu) B(T) on a 1-D mu grid (seen wherever N.V > 0)
         emit_t = _thermal(params, flags, h_function, vals, (np.arange(THERMAL_SIZE) + 0.5) / THERMAL_SIZE)[None]
+    sky_t = None
+    if wanted_sky(flags, term):
+        sky_t = _sky(params, h_function, vals, (np.arange(THERMAL_SIZE) + 0.5) / THERMAL_SIZE)[None]
     nc = lut_normals(height, R, corners=True)[:, c0:c1 + 1]
     ref = core_values(params, nc, L, V, **kw)
     uv = lut_uv(nc, R)
@@ -290,7 +309,16 @@ def bake(params, bands3, to_sun, to_view, *, flags, term, h_function, vals, heig
         uv = np.stack([mu_f, np.full_like(mu_f, 0.5)], axis=-1)
         rel = np.abs(bilinear(emit_t, uv) - want) / np.maximum(np.abs(want), 1e-300)
         err = np.maximum(err, np.max(rel, axis=0))
-    return LutBake(height, R, rgba.astype(np.float32), emit, err, at.fresnel, A, s, want_s, V)
+    sky = None
+    if sky_t is not None:
+        sky = sky_t.astype(np.float32)
+        mu_f = np.linspace(MU_MIN, 1.0, 20001)
+        want = _sky(params, h_function, vals, mu_f)
+        got = bilinear(sky_t, np.stack([mu_f, np.full_like(mu_f, 0.5)], axis=-1))
+        floor = 1e-6 * np.maximum(np.max(np.abs(want), axis=0), 1e-300)
+        rel = np.abs(got - want) / np.maximum(np.abs(want), floor)
+        err = np.maximum(err, np.max(rel, axis=0))
+    return LutBake(height, R, rgba.astype(np.float32), emit, err, at.fresnel, A, s, want_s, V, sky)
 
 
 def bake_to_tolerance(params, bands3, to_sun, to_view, *, flags, term, h_function, vals, tol,

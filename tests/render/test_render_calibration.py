@@ -73,6 +73,9 @@ def test_render_calibration_flat_plane_matches_core(tmp_path, method, h):
     assert header["ssmc_scene_hash"] == js["scene"]["hash"] == sc.hash
     assert len(js["render"]["passes"]) == math.ceil(len(bands) / 3)
     assert js["render"]["shader_method"] == method and js["render"]["h_function"] == h
+    if method == "lut":     # the table was built (no fallback), and later passes rebaked it in place
+        first = js["render"]["passes"][0]["materials"][0]
+        assert ": LUT " in first and "table " in first, first
     assert len(js["versions"]["library_entries_sha256"]) == 64 and js["versions"]["blender"]
     assert paths["preview"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -147,7 +147,7 @@ def test_lut_falls_back_to_the_analytic_group_and_says_why():
     assert r.method == "svm" and "orthographic" in r.notes[0]
     r = materials.build_material(m, p, {"j": (1.0, 1.0, 1.0), "e_sky": (0.1, 0.1, 0.1)}, (0, 0, 1),
                                  {"method": "lut", "sky": True}, to_view_world=VIEW)
-    assert r.method == "svm" and "sky" in r.notes[0]
+    assert r.method == "lut" and "sky" in r.terms        # the sky term is tabulated too (x AO)
     r = materials.build_material(m, p, {"j": (1.0, 1.0, 1.0)}, (0, 0, 1), {"method": "lut", "lut_tol": 1e-9},
                                  to_view_world=VIEW)
     assert r.method == "svm" and "tolerance" in r.notes[0]

@@ -19,19 +19,22 @@ from ssmc_addon.core import hapke, shaderparams
 from ssmc_addon.core.params import HapkeParams
 
 
-@pytest.mark.parametrize("method", ["svm", "osl"])
+@pytest.mark.parametrize("method", ["svm", "osl", "lut"])
 def test_unoccluded_sky_term_equals_core_hemispherical_integral(method):
     p = HapkeParams.from_dict(dict(w=[0.6, 0.3, 0.9], h=0.06, xi=-0.2, theta_bar=20, n=1.5, s=4), nbands=3)
     e_sky = np.array([80.0, 120.0, 150.0])
     bands = {"j": (0.0, 0.0, 0.0), "e_sky": tuple(e_sky)}
     coef, fit_err = shaderparams.sky_fit(p, "exact")
-    got, mus = [], []
+    got, mus, table_err = [], [], 0.0
     for tilt in (0.0, 30.0, 60.0, 80.0):
         ss.clear_facet_scene()
         n = np.array([math.sin(math.radians(tilt)), 0.0, math.cos(math.radians(tilt))])
         mat = bpy.data.materials.get("sky") or bpy.data.materials.new("sky")
-        materials.build_material(mat, p, bands, (0, 0, 1), {"method": method, "sky": True, "term": "sky",
-                                                            "ao_samples": 4})
+        rep = materials.build_material(mat, p, bands, (0, 0, 1), {"method": method, "sky": True, "term": "sky",
+                                                                  "ao_samples": 4},
+                                       to_view_world=(0, 0, 1) if method == "lut" else None)
+        assert rep.method == method
+        table_err = max(table_err, rep.table_error or 0.0)     # lut: the 1-D sky table's lookup error
         scene = ss.build_facet_scene(np.array([n]), to_sun=(0, 0, 1), materials=mat, sun_strength=0.0)
         if method == "osl":
             osl.enable_osl(scene)
@@ -39,5 +42,5 @@ def test_unoccluded_sky_term_equals_core_hemispherical_integral(method):
         mus.append(n[2])
     got = np.array(got)
     want = e_sky * hapke.hemispherical_directional_r(p, np.array(mus), "exact") / math.pi
-    assert np.all(np.abs(got - want) <= fit_err * e_sky + 1e-5 * want), (got, want, fit_err)
+    assert np.all(np.abs(got - want) <= fit_err * e_sky + (1e-5 + table_err) * want), (got, want, fit_err)
     assert fit_err < 5e-4
