@@ -173,6 +173,14 @@ def make_materials(sun):
     out["SSMC SVM exact full + sky(AO 4)"] = ("svm", m)
     reports["SSMC SVM exact full + sky(AO 4)"] = {"terms": rep.terms, "node_count": rep.node_count,
                                                   "left_out": [(x.term, x.bound_rel) for x in rep.pruned]}
+    m = bpy.data.materials.new("sky lut")
+    rep = materials.build_material(m, p, BANDS, to_sun, {"method": "lut", "h_function": "exact", "sky": True,
+                                                         "ao_samples": 4}, to_view_world=to_view)
+    out["SSMC LUT exact full + sky(AO 4)"] = ("svm", m)
+    reports["SSMC LUT exact full + sky(AO 4)"] = {"terms": rep.terms, "node_count": rep.node_count,
+                                                  "method": rep.method, "table_size": rep.table_size,
+                                                  "table_error_rel": rep.table_error,
+                                                  "left_out": [(x.term, x.bound_rel) for x in rep.pruned]}
     return out, reports
 
 
