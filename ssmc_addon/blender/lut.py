@@ -21,7 +21,7 @@ import numpy as np
 import bpy
 
 from ..core import shaderlut
-from . import compat, nodebuild
+from . import nodebuild
 
 GROUP_PREFIX = "SSMC LUT "
 
@@ -44,27 +44,8 @@ def image_name(material, what) -> str:
 
 
 def ensure_image(name, table, what, *, pack=True):
-    """Float RGBA image holding table[j (v, bottom row first), i (u), channel] (3 or 4 channels;
-    alpha 1 when 3). Reused under the same name (recreated only when the size changes); pixels
-    rewritten; packed so that a saved .blend renders the same (float EXR, lossless)."""
-    h, w, c = table.shape
-    img = bpy.data.images.get(name)
-    if img is not None and (tuple(img.size) != (w, h) or not img.is_float):
-        bpy.data.images.remove(img)
-        img = None
-    if img is None:
-        img = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True)
-    img.colorspace_settings.name = "Non-Color"
-    img.alpha_mode = "CHANNEL_PACKED"       # alpha is data (pi K (N.A)), never (un)premultiplied
-    px = np.ones((h, w, 4), dtype=np.float32)
-    px[..., :c] = table
-    img.pixels.foreach_set(px.ravel())
-    img.update()
-    if pack:
-        img.file_format = "OPEN_EXR"
-        img.pack()
-    img["ssmc_table"] = what
-    return img
+    """The table image (nodebuild.ensure_float_image: float, Non-Color, channel-packed alpha)."""
+    return nodebuild.ensure_float_image(name, table, what, pack=pack)
 
 
 def _euler(R):
@@ -201,4 +182,4 @@ def view_direction_of(camera_object):
     return tuple(v / n) if n > 0 and math.isfinite(n) else None
 
 
-__all__ = ["build_group", "remove_group", "group_name", "image_name", "view_direction_of", "compat"]
+__all__ = ["build_group", "remove_group", "group_name", "image_name", "view_direction_of"]

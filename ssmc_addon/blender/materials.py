@@ -57,26 +57,11 @@ NODE_GROUP, NODE_DIFFUSE, NODE_EMISSION, NODE_ADD, NODE_OUT, NODE_OSL, NODE_AO =
 
 
 def _ensure_table_image(name, table2d, what):
-    """A float image holding table2d[x, y] (x along the width), values in R = G = B. Idempotent:
-    the same name is reused (resized only when the size differs) and its pixels rewritten."""
-    nx, ny = table2d.shape
-    img = bpy.data.images.get(name)
-    if img is not None and (tuple(img.size) != (nx, ny) or not img.is_float):
-        bpy.data.images.remove(img)
-        img = None
-    if img is None:
-        img = bpy.data.images.new(name, nx, ny, alpha=False, float_buffer=True)
-    img.colorspace_settings.name = "Non-Color"
-    px = np.ones((ny, nx, 4), dtype=np.float32)        # rows = y index, columns = x index
-    px[..., 0] = px[..., 1] = px[..., 2] = np.asarray(table2d, dtype=np.float64).T
-    img.pixels.foreach_set(px.ravel())
-    img.update()
-    # a generated image's pixels are not saved with the .blend: pack them (float EXR, lossless)
-    # so a reopened file renders the same (tests/blender/test_shader_build.py round-trips it)
-    img.file_format = "OPEN_EXR"
-    img.pack()
-    img["ssmc_table"] = what
-    return img
+    """A float image holding table2d[x, y] (x along the width), values in R = G = B
+    (nodebuild.ensure_float_image: idempotent, packed so a reopened .blend renders the same;
+    tests/blender/test_shader_build.py round-trips it)."""
+    t = np.asarray(table2d, dtype=np.float64).T              # rows = y index, columns = x index
+    return nodebuild.ensure_float_image(name, np.repeat(t[..., None], 3, axis=-1), what)
 
 
 def ensure_htable_image():

@@ -109,6 +109,34 @@ def ensure_interface(tree, inputs, outputs) -> bool:
     return rebuilt
 
 
+def ensure_float_image(name, table, what, *, pack=True):
+    """Float RGBA image holding table[j (v, bottom row first), i (u), channel] (3 or 4 channels;
+    alpha 1 when 3), for lookup tables read by Image Texture nodes. Idempotent: reused under the
+    same name (recreated only when the size changes), pixels rewritten; Non-Color, alpha
+    channel-packed (data, never (un)premultiplied); packed (float EXR, lossless) so that a saved
+    .blend renders the same."""
+    import numpy as np
+    table = np.asarray(table, dtype=np.float32)
+    h, w, c = table.shape
+    img = bpy.data.images.get(name)
+    if img is not None and (tuple(img.size) != (w, h) or not img.is_float):
+        bpy.data.images.remove(img)
+        img = None
+    if img is None:
+        img = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True)
+    img.colorspace_settings.name = "Non-Color"
+    img.alpha_mode = "CHANNEL_PACKED"
+    px = np.ones((h, w, 4), dtype=np.float32)
+    px[..., :c] = table
+    img.pixels.foreach_set(px.ravel())
+    img.update()
+    if pack:
+        img.file_format = "OPEN_EXR"
+        img.pack()
+    img["ssmc_table"] = what
+    return img
+
+
 def set_socket_value(sock, value) -> None:
     """Set an input socket's default value from a float or a 3-sequence (vector/colour sockets)."""
     dv = sock.default_value
