@@ -240,6 +240,8 @@ def draw_entry(layout, context, mat):
     if mat.get("ssmc_method"):
         b = layout.box()
         b.label(text=f"Built: {str(mat['ssmc_method']).upper()}, H = {mat.get('ssmc_h_function', '?')}")
+        if mat.get("ssmc_table"):
+            b.label(text=f"Table: {mat['ssmc_table']} (relative, i, e <= 88 deg)")
         if mat.get("ssmc_pruned"):
             b.label(text=f"Left out: {mat['ssmc_pruned']}"[:100])
 
@@ -248,6 +250,8 @@ def draw_settings(layout, scene):
     st = scene.ssmc
     col = layout.column()
     col.prop(st, "shader_method")
+    if st.shader_method == "lut":
+        col.prop(st, "lut_tolerance")
     col.prop(st, "h_function")
     col.prop(st, "prune_tolerance")
     row = col.row()

@@ -181,7 +181,8 @@ def render_current_scene(context, report=None) -> dict:
     ss = getattr(scene, "ssmc", None)
     if ss is not None:
         raw["render"].update({"shader_method": str(ss.shader_method).lower(), "h_function": str(ss.h_function),
-                              "prune_tolerance": float(ss.prune_tolerance)})
+                              "prune_tolerance": float(ss.prune_tolerance),
+                              "lut_tolerance": float(getattr(ss, "lut_tolerance", 1e-3))})
     raw["render"]["threads"] = max(1, scene.render.threads)
     cfg = validate_scene(raw, file=bpy.data.filepath or None)
     bands = to_bandset(cfg["sensor"]["resolved_bands"])

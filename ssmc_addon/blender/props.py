@@ -39,6 +39,11 @@ class SSMCSceneSettings(bpy.types.PropertyGroup):
         description=("Leave out a term when its largest radiance in this scene is below this fraction "
                      "of J/pi (radiance of a white Lambertian surface facing the sun); 0 keeps every term"),
         default=1e-3, min=0.0, soft_max=0.05, precision=4)
+    lut_tolerance: FloatProperty(
+        name="Table tolerance",
+        description=("Table shader: largest relative interpolation error of the baked table against the "
+                     "physics core (measured at every build); above it the material uses the node group"),
+        default=1e-3, min=1e-6, soft_max=0.01, precision=5)
     sky_term: BoolProperty(
         name="Sky light",
         description="Add the uniform-sky term E_sky q(mu) x ambient occlusion (an approximation)",

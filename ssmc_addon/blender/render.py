@@ -576,7 +576,8 @@ def job_for(cfg: dict, bands, il, entries, to_sun, params=None) -> BandJob:
     return BandJob(bands=bands, direct=il.direct, sky=il.sky, to_sun=np.asarray(to_sun), entries=entries,
                    params=params or {},
                    settings={"method": r["shader_method"], "h_function": r["h_function"],
-                             "prune_tol": r["prune_tolerance"], "sky": bool(np.any(np.asarray(il.sky) > 0))},
+                             "prune_tol": r["prune_tolerance"], "lut_tol": r["lut_tolerance"],
+                             "sky": bool(np.any(np.asarray(il.sky) > 0))},
                    temperature_k=cfg["sensor"]["temperature_k"])
 
 

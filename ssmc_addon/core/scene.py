@@ -142,6 +142,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "prune_tolerance": Key(_NUM, 1e-3, "relative", "leave a shader term out when its largest possible "
                                "radiance is <= this x J/pi in every band (J/pi: a white Lambertian facing the "
                                "sun; 0 = keep all; blender.materials)", lo=0.0, hi=1.0),
+        "lut_tolerance": Key(_NUM, 1e-3, "relative", "shader_method 'lut': largest interpolation error of "
+                             "the baked table against the core (measured per build); above it the material "
+                             "uses the 'svm' node group", lo=1e-6, hi=1.0),
     },
     "output": {
         "exr": Key((str,), "radiance.exr", "file name", "multi-channel float32 OpenEXR"),
