@@ -184,6 +184,8 @@ def build_material(material, params, bands3, to_sun_world, settings=None, to_vie
         keep = [NODE_OSL] + extra
         if tree.nodes.get(NODE_GROUP) is not None:
             tree.nodes.remove(tree.nodes[NODE_GROUP])
+        from . import lut
+        lut.remove_group(material)                 # a table built before for this material
     if method == "lut":
         _wire_closures(tree, src, _LutOutputs(flags, settings.term), dataclasses.replace(settings, term="total"), keep)
     else:

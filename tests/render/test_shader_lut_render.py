@@ -138,6 +138,10 @@ def test_lut_build_is_idempotent_and_leaves_no_copies():
     r3 = materials.build_material(m, p, bands, (0.3, 0.0, 0.95), {"method": "svm"})
     assert r3.method == "svm" and bpy.data.node_groups.get(lut.group_name(m)) is None
     assert bpy.data.images.get(lut.image_name(m, "reff")) is None
+    materials.build_material(m, p, bands, (0.3, 0.0, 0.95), {"method": "lut"}, to_view_world=VIEW)
+    materials.build_material(m, p, bands, (0.3, 0.0, 0.95), {"method": "osl"})
+    assert bpy.data.node_groups.get(lut.group_name(m)) is None
+    assert not any(i.name.startswith(lut.GROUP_PREFIX) for i in bpy.data.images)
 
 
 def test_lut_falls_back_to_the_analytic_group_and_says_why():
