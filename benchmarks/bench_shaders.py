@@ -17,6 +17,12 @@ L Int_{sky, N.w > 0} f(w, v) (N.w) dw against the shader's L r_hd(mu) x AO with
 AO = (1 + cos beta)/2 (the cosine-weighted visible fraction Cycles' AO node returns for a flat
 horizon).
 
+Part 5 (``--parts floor``) -- the table method's cost floor: Principled, plain Diffuse, a Diffuse
+fed only by the table's Mapping + 'Sphere' lookup (3 nodes; a cost floor, not a shader) and the
+LUT groups of a smooth and of the full material (without thermal), side by side, with bounces 0
+(part 1 uses 2 bounces, where render time also depends on each material's albedo through Russian
+roulette: Principled's default 0.8 grey keeps more bounce paths than the darker SSMC material).
+
 Part 4 (``--compare REV``) -- the SVM groups built by the program and emitter at git revision REV
 against the current ones, same process, scene and group-node values (a speed change measured
 side by side); ``--parts compare --compare REV`` runs only that part.
@@ -285,6 +291,72 @@ def bench_compare(rev, res, samples, rounds):
     return rows
 
 
+# ---------------------------------------------------------------- part 5: the lookup floor
+def bench_floor(res, samples, rounds):
+    """What a table shader cannot go below: side by side with Principled, the plain Diffuse BSDF,
+    a Diffuse fed only by the LUT's own Mapping + 'Sphere' image lookup (3 nodes, no division, no
+    specular lobe: not a correct shader, a cost floor), and the LUT groups of a smooth (7 nodes)
+    and of the full material without thermal (14 nodes). Bounces 0: with bounces, render time
+    also depends on the albedo (Russian roulette ends dark paths sooner), and the floor material's
+    colour is not the others'; without them every shading point costs one shader evaluation and
+    one shadow ray, whatever its colour."""
+    import bpy
+    from ssmc_addon.blender import compat, lut, materials
+    from ssmc_addon.core.params import HapkeParams
+    scene, ob, sun = setup_scene(res, samples)
+    scene.cycles.max_bounces = 0
+    to_sun, to_view = to_sun_of(sun), lut.view_direction_of(scene.camera)
+    full = HapkeParams.from_dict({k: v for k, v in FULL.items() if k != "temperature"}, nbands=3)
+    smooth = HapkeParams.from_dict({k: v for k, v in FULL.items() if k not in ("theta_bar", "s", "n", "temperature")},
+                                   nbands=3)
+    mats, nodes = {}, {}
+
+    def plain(label, idname):
+        m = bpy.data.materials.new(label)
+        t = compat.set_material_use_nodes(m)
+        for n in list(t.nodes):
+            t.nodes.remove(n)
+        b = t.nodes.new(idname)
+        t.links.new(b.outputs[0], t.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
+        mats[label] = m
+        return m, t, b
+
+    plain("Principled BSDF (baseline)", "ShaderNodeBsdfPrincipled")
+    plain("Diffuse BSDF", "ShaderNodeBsdfDiffuse")
+    for label, p in (("LUT smooth (diffuse+opp)", smooth), ("LUT full, no thermal", full)):
+        m = bpy.data.materials.new(label)
+        rep = materials.build_material(m, p, BANDS, to_sun, {"method": "lut"}, to_view_world=to_view)
+        mats[label], nodes[label] = m, rep.node_count
+    grp = bpy.data.node_groups[lut.group_name(mats["LUT smooth (diffuse+opp)"])]
+    m, t, d = plain("floor: Mapping + Sphere lookup -> Diffuse", "ShaderNodeBsdfDiffuse")
+    g = t.nodes.new("ShaderNodeNewGeometry")
+    mp = t.nodes.new("ShaderNodeMapping")
+    for k in ("Location", "Rotation", "Scale"):
+        mp.inputs[k].default_value = grp.nodes["mapping"].inputs[k].default_value
+    tex = t.nodes.new("ShaderNodeTexImage")
+    tex.image, tex.projection, tex.interpolation, tex.extension = grp.nodes["table"].image, "SPHERE", "Linear", "EXTEND"
+    t.links.new(g.outputs["Normal"], mp.inputs["Vector"])
+    t.links.new(mp.outputs["Vector"], tex.inputs["Vector"])
+    t.links.new(tex.outputs["Color"], d.inputs["Color"])
+    nodes["floor: Mapping + Sphere lookup -> Diffuse"] = 3
+    labels = list(mats)
+    times = {k: [] for k in labels}
+    for k in labels:
+        time_render(scene, ob, "svm", mats[k])
+    for r in range(rounds):
+        for k in (labels if r % 2 == 0 else labels[::-1]):
+            times[k].append(time_render(scene, ob, "svm", mats[k]))
+        log(f"round {r + 1}/{rounds} done")
+    base = statistics.median(times["Principled BSDF (baseline)"])
+    rows = []
+    for k in labels:
+        med = statistics.median(times[k])
+        rows.append({"config": k, "median_s": med, "times_s": times[k], "ratio_to_principled": med / base,
+                     "node_count": nodes.get(k)})
+        log(f"{k:44s} {med:7.3f} s   x{med / base:5.3f} of Principled")
+    return rows
+
+
 # ---------------------------------------------------------------- part 2: sky error
 def sky_error(n_mu=48, n_phi=96):
     from ssmc_addon.core import geometry, hapke
@@ -371,7 +443,7 @@ def main(argv=None):
                     help="part 4: time the SVM groups of git revision REV against the current ones in "
                          "the same process (saved under 'compare')")
     ap.add_argument("--parts", default="sky,render,update",
-                    help="comma list of sky, render, update; parts not run keep their previous results")
+                    help="comma list of sky, render, update, floor; parts not run keep their previous results")
     args = ap.parse_args(argv)
     if args.quick:
         args.res, args.rounds = 48, 1
@@ -410,6 +482,9 @@ def main(argv=None):
         log(f"part 4: SVM groups at {args.compare} vs now, {args.res}x{args.res} px, {args.samples} spp")
         out.update(compare=bench_compare(args.compare, args.res, args.samples, args.rounds),
                    compare_rev=args.compare, compare_command=cmd)
+    if "floor" in parts:
+        log(f"part 5: the table lookup's cost floor, {args.res}x{args.res} px, {args.samples} spp")
+        out.update(floor=bench_floor(args.res, args.samples, args.rounds), floor_command=cmd)
     if "update" in parts:
         log("part 3: per-pass update cost")
         out.update(update=bench_update(), update_command=cmd)
