@@ -200,28 +200,37 @@ def time_render(scene, ob, method, mat):
     return time.perf_counter() - t
 
 
-def bench_render(res, samples, rounds, only=None):
-    scene, ob, sun = setup_scene(res, samples)
-    mats, reports = make_materials(sun)
-    labels = [k for k in mats if k == "Principled BSDF (baseline)" or not only
-              or any(s in k for s in only)]
+def time_side_by_side(scene, ob, mats, rounds, extra=None, what="warm-up"):
+    """Render every configuration once (kernel/OSL compile), then `rounds` times in alternating
+    order; rows with the median and its ratio to "Principled BSDF (baseline)" of the same rounds.
+    mats: label -> (method, material); extra: label -> fields added to that row."""
+    extra = extra or {}
+    labels = list(mats)
     times = {k: [] for k in labels}
-    log(f"warm-up: {len(labels)} configurations")
+    log(f"{what}: {len(labels)} configurations")
     for k in labels:
         time_render(scene, ob, *mats[k])
     for r in range(rounds):
-        order = labels if r % 2 == 0 else labels[::-1]
-        for k in order:
+        for k in (labels if r % 2 == 0 else labels[::-1]):
             times[k].append(time_render(scene, ob, *mats[k]))
         log(f"round {r + 1}/{rounds} done")
     base = statistics.median(times["Principled BSDF (baseline)"])
     rows = []
     for k in labels:
         med = statistics.median(times[k])
-        rows.append({"config": k, "median_s": med, "times_s": times[k], "ratio_to_principled": med / base,
-                     **reports.get(k, {})})
-        log(f"{k:40s} {med:7.3f} s   x{med / base:5.3f} of Principled")
+        row = {"config": k, "median_s": med, "times_s": times[k], "ratio_to_principled": med / base, **extra.get(k, {})}
+        rows.append(row)
+        nodes = f"   nodes {row['node_count']}" if row.get("node_count") is not None else ""
+        log(f"{k:44s} {med:7.3f} s   x{med / base:5.3f} of Principled{nodes}")
     return rows
+
+
+def bench_render(res, samples, rounds, only=None):
+    scene, ob, sun = setup_scene(res, samples)
+    mats, reports = make_materials(sun)
+    labels = [k for k in mats if k == "Principled BSDF (baseline)" or not only
+              or any(s in k for s in only)]
+    return time_side_by_side(scene, ob, {k: mats[k] for k in labels}, rounds, reports)
 
 
 # ---------------------------------------------------------------- part 4: against an older group
@@ -272,23 +281,8 @@ def bench_compare(rev, res, samples, rounds):
             mn = bpy.data.materials.new("new " + label)
             nodes[f"{label} now"] = materials.build_material(mn, p, BANDS, to_sun, st).node_count
             mats[f"{label} now"] = mn
-    labels = list(mats)
-    times = {k: [] for k in labels}
-    log(f"compare with {rev}: warm-up, {len(labels)} configurations")
-    for k in labels:
-        time_render(scene, ob, "svm", mats[k])
-    for r in range(rounds):
-        for k in (labels if r % 2 == 0 else labels[::-1]):
-            times[k].append(time_render(scene, ob, "svm", mats[k]))
-        log(f"round {r + 1}/{rounds} done")
-    base = statistics.median(times["Principled BSDF (baseline)"])
-    rows = []
-    for k in labels:
-        med = statistics.median(times[k])
-        rows.append({"config": k, "median_s": med, "times_s": times[k], "ratio_to_principled": med / base,
-                     "node_count": nodes.get(k)})
-        log(f"{k:40s} {med:7.3f} s   x{med / base:5.3f} of Principled   nodes {nodes.get(k)}")
-    return rows
+    return time_side_by_side(scene, ob, {k: ("svm", m) for k, m in mats.items()}, rounds,
+                             {k: {"node_count": nodes.get(k)} for k in mats}, what=f"compare with {rev}: warm-up")
 
 
 # ---------------------------------------------------------------- part 5: the lookup floor
@@ -339,22 +333,8 @@ def bench_floor(res, samples, rounds):
     t.links.new(mp.outputs["Vector"], tex.inputs["Vector"])
     t.links.new(tex.outputs["Color"], d.inputs["Color"])
     nodes["floor: Mapping + Sphere lookup -> Diffuse"] = 3
-    labels = list(mats)
-    times = {k: [] for k in labels}
-    for k in labels:
-        time_render(scene, ob, "svm", mats[k])
-    for r in range(rounds):
-        for k in (labels if r % 2 == 0 else labels[::-1]):
-            times[k].append(time_render(scene, ob, "svm", mats[k]))
-        log(f"round {r + 1}/{rounds} done")
-    base = statistics.median(times["Principled BSDF (baseline)"])
-    rows = []
-    for k in labels:
-        med = statistics.median(times[k])
-        rows.append({"config": k, "median_s": med, "times_s": times[k], "ratio_to_principled": med / base,
-                     "node_count": nodes.get(k)})
-        log(f"{k:44s} {med:7.3f} s   x{med / base:5.3f} of Principled")
-    return rows
+    return time_side_by_side(scene, ob, {k: ("svm", m) for k, m in mats.items()}, rounds,
+                             {k: {"node_count": nodes.get(k)} for k in mats})
 
 
 # ---------------------------------------------------------------- part 2: sky error
