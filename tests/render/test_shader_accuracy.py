@@ -81,6 +81,24 @@ def _variants():
     return out
 
 
+def render_group(g, geoms, variants, mats, to_sun, *, use_osl=False, off_diagonal=False):
+    """One facet per (geometry, variant) for the phase angle g, lit by J: ([(geometry, variant)],
+    rendered radiance (K, 3)). mats: variant -> material (also used by test_shader_lut_render)."""
+    normals, facet_mats, keys = [], [], []
+    for (i, e, p) in geoms:
+        n, _ = ss.world_normal(i, e, p, g)
+        for v in variants:
+            normals.append(n)
+            facet_mats.append(mats[v])
+            keys.append(((i, e, p), v))
+    col, strength = materials.sun_lamp_color_strength({"j": tuple(J)})
+    scene = ss.build_facet_scene(np.array(normals), to_sun=to_sun, materials=facet_mats,
+                                 sun_strength=strength, sun_color=col)
+    if use_osl:
+        osl.enable_osl(scene)
+    return keys, ss.facet_centres(ss.render_pixels(scene), len(normals), off_diagonal=off_diagonal)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["svm", "osl"])
 @pytest.mark.parametrize("h_function", ["hapke1981", "hapke2002", "exact"])
@@ -101,19 +119,7 @@ def test_render_equals_core(method, h_function):
                 mats[(code, term)] = m
             else:   # the next sun direction: a value update, no rebuild (the cheap per-pass path)
                 materials.update_bands(mats[(code, term)], params[code], {"j": tuple(J)}, to_sun)
-        normals, facet_mats, keys = [], [], []
-        for (i, e, p) in geoms:
-            n, _ = ss.world_normal(i, e, p, g)
-            for v in variants:
-                normals.append(n)
-                facet_mats.append(mats[v])
-                keys.append(((i, e, p), v))
-        col, strength = materials.sun_lamp_color_strength({"j": tuple(J)})
-        scene = ss.build_facet_scene(np.array(normals), to_sun=to_sun, materials=facet_mats,
-                                     sun_strength=strength, sun_color=col)
-        if method == "osl":
-            osl.enable_osl(scene)
-        got = ss.facet_centres(ss.render_pixels(scene), len(normals))
+        keys, got = render_group(g, geoms, variants, mats, to_sun, use_osl=method == "osl")
         for k, ((i, e, p), (code, term)) in enumerate(keys):
             geom = geometry.geometry_from_angles(i, e, p)
             ref = hapke.evaluate(params[code], geom, h_function=h_function, quantity="radiance", irradiance=J)

@@ -38,7 +38,7 @@ _acc, _terms = _sibling("test_shader_accuracy"), _sibling("test_shader_terms")
 GEOMS, MATERIALS = _acc.GEOMS, _acc.MATERIALS          # the same geometry set and materials
 STRESS, _random_normals, _stress_mesh = _terms.STRESS, _terms._random_normals, _terms._stress_mesh
 
-J = np.array([1.0, 2.0, 0.5])
+J = _acc.J                      # W m^-2 um^-1 per channel: the sun render_group lights the facets with
 RTOL, ATOL = 5e-4, 1e-5 * J / math.pi
 VIEW = (0.0, 0.0, 1.0)
 
@@ -80,17 +80,7 @@ def test_lut_render_equals_core():
                 err = rep.table_error or 0.0
             used.add(m["ssmc_method"])
             tol[(code, term)] = RTOL + err
-        normals, facet_mats, keys = [], [], []
-        for (i, e, p) in geoms:
-            n, _ = ss.world_normal(i, e, p, g)
-            for v in variants:
-                normals.append(n)
-                facet_mats.append(mats[v])
-                keys.append(((i, e, p), v))
-        col, strength = materials.sun_lamp_color_strength({"j": tuple(J)})
-        scene = ss.build_facet_scene(np.array(normals), to_sun=to_sun, materials=facet_mats,
-                                     sun_strength=strength, sun_color=col)
-        got = ss.facet_centres(ss.render_pixels(scene), len(normals), off_diagonal=True)
+        keys, got = _acc.render_group(g, geoms, variants, mats, to_sun, off_diagonal=True)
         for k, ((i, e, p), (code, term)) in enumerate(keys):
             ref = hapke.evaluate(params[code], geometry.geometry_from_angles(i, e, p), h_function="exact",
                                  quantity="radiance", irradiance=J)
