@@ -143,7 +143,7 @@ def build_material(material, params, bands3, to_sun_world, settings=None, to_vie
     program = program_for(flags)
     bake, why_not = None, None
     if settings.method == "lut":
-        bake, why_not = _lut_bake(params, bands3, vals, flags, settings, to_view_world)
+        bake, why_not = _lut_bake(params, vals, flags, settings, to_view_world)
     method = "svm" if settings.method == "lut" and bake is None else settings.method
     report = BuildReport(material.name, method, settings.h_function, flags=flags, pruned=pruned,
                          terms=terms_of(flags))
@@ -229,12 +229,12 @@ class _LutOutputs:
         return False
 
 
-def _lut_bake(params, bands3, vals, flags, settings, to_view_world):
+def _lut_bake(params, vals, flags, settings, to_view_world):
     """(bake, None) or (None, why the table method does not apply)."""
     from ..core import shaderlut
     if to_view_world is None:
         return None, "no single view direction: it needs an orthographic camera"
-    b = shaderlut.bake_to_tolerance(params, bands3, vals["sun"], to_view_world, flags=flags, term=settings.term,
+    b = shaderlut.bake_to_tolerance(params, vals["sun"], to_view_world, flags=flags, term=settings.term,
                                     h_function=settings.h_function, vals=vals, tol=settings.lut_tol)
     if b.max_error_rel > settings.lut_tol:
         return None, (f"interpolation error {b.max_error_rel:.2g} > tolerance {settings.lut_tol:g} "
@@ -336,12 +336,12 @@ def update_bands(material, params, bands3, to_sun_world=None, to_view_world=None
                                      "for these bands; call build_material again", entry=material.name,
                                      field=term)
     if material.get("ssmc_method") == "lut":
-        _update_lut(material, params, bands3, vals, flags, settings, to_sun_world, to_view_world)
+        _update_lut(material, params, vals, flags, settings, to_sun_world, to_view_world)
         return
     _set_inputs(node, program_for(flags), vals)
 
 
-def _update_lut(material, params, bands3, vals, flags, settings, to_sun_world, to_view_world):
+def _update_lut(material, params, vals, flags, settings, to_sun_world, to_view_world):
     """Rebake the material's table for the next bands / sun (same terms; same group and images)."""
     from ..core import shaderlut
     from . import lut
@@ -350,7 +350,7 @@ def _update_lut(material, params, bands3, vals, flags, settings, to_sun_world, t
     if view is None:
         raise SSMCInputError("table material has no view direction; call build_material again",
                              entry=material.name, field="to_view_world")
-    b = shaderlut.bake_to_tolerance(params, bands3, sun, np.asarray(view, float), flags=flags,
+    b = shaderlut.bake_to_tolerance(params, sun, np.asarray(view, float), flags=flags,
                                     term=settings.term, h_function=settings.h_function, vals=vals,
                                     tol=settings.lut_tol)
     if b.max_error_rel > settings.lut_tol:

@@ -154,11 +154,10 @@ def specular_split(params, geom):
 class LutValues:
     """Core values at a set of normals: diffuse (..., 3) = pi f_d wired to the Diffuse closure
     (reflectance factor, 0 when the term is not wired), spec_k (...) = pi K of
-    `specular_split` (sr^0; 0 when not wired), emit (..., 3) thermal radiance (W m^-2 sr^-1 um^-1)
-    or None, mu0 and mu (...), and the per-pass constants: fresnel (3,) and the half vector."""
+    `specular_split` (0 when not wired), mu0 and mu (...), and fresnel (3,): R(g/2) per band,
+    a constant of the pass (0 when the specular term is not wired)."""
     diffuse: np.ndarray
     spec_k: np.ndarray
-    emit: np.ndarray | None
     mu0: np.ndarray
     mu: np.ndarray
     fresnel: np.ndarray
@@ -185,28 +184,27 @@ def _sky(params, h_function, vals, mu):
     return np.asarray(vals["e_sky"], float) * q
 
 
-def core_values(params, normals, to_sun, to_view, *, flags, term, h_function, vals) -> LutValues:
-    """The core's quantities the table shader outputs, at unit `normals` (..., 3)."""
+def core_values(params, normals, to_sun, to_view, *, flags, term, h_function) -> LutValues:
+    """The core's direct-sun quantities the table shader outputs, at unit `normals` (..., 3);
+    each term is evaluated only when the selection wires it."""
     from . import hapke
     from .geometry import geometry_from_vectors
     shape = np.shape(normals)[:-1]
     N = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     geom = geometry_from_vectors(N, np.broadcast_to(to_sun, N.shape), np.broadcast_to(to_view, N.shape))
     p = params_for_flags(params, flags)
-    want_d, want_s, want_t = wanted(flags, term)
+    want_d, want_s, _want_t = wanted(flags, term)
     diffuse = np.zeros(shape + (3,))
     spec_k = np.zeros(shape)
+    fresnel = np.zeros(3)
     if want_d:
         diffuse = (np.pi * hapke.diffuse_brdf(p, geom, h_function)).reshape(shape + (3,))
-    R, _tan, K = specular_split(p, geom)
     if want_s:
+        R, _tan, K = specular_split(p, geom)
         spec_k = (np.pi * K).reshape(shape)
-    emit = None
-    if want_t:
-        emit = hapke.thermal_radiance(p, np.asarray(geom.mu), 1.0, planck=np.asarray(vals["planck"], float),
-                                      h_function=h_function).reshape(shape + (3,))
-    return LutValues(diffuse, spec_k, emit, np.asarray(geom.mu0).reshape(shape),
-                     np.asarray(geom.mu).reshape(shape), np.asarray(R).reshape(-1, 3)[0])
+        fresnel = np.asarray(R).reshape(-1, 3)[0]
+    return LutValues(diffuse, spec_k, np.asarray(geom.mu0).reshape(shape), np.asarray(geom.mu).reshape(shape),
+                     fresnel)
 
 
 def _thermal(params, flags, h_function, vals, mu):
@@ -264,70 +262,64 @@ def tan_facet(normals, half):
     return np.linalg.norm(np.cross(N, half), axis=-1) / np.maximum(N @ half, 1e-30)
 
 
-def bake(params, bands3, to_sun, to_view, *, flags, term, h_function, vals, height) -> LutBake:
+def _table_1d(fn, floor_rel=0.0):
+    """A 1-D table of fn(mu) (..., 3) on mu = (k + 0.5)/THERMAL_SIZE, shape (1, THERMAL_SIZE, 3),
+    and its linear-lookup error (relative, per band) between the nodes for mu >= MU_MIN, with
+    relative errors taken against max(|fn|, floor_rel x the band's largest |fn|)."""
+    table = fn((np.arange(THERMAL_SIZE) + 0.5) / THERMAL_SIZE)[None]
+    mu_f = np.linspace(MU_MIN, 1.0, 20001)
+    want = fn(mu_f)
+    got = bilinear(table, np.stack([mu_f, np.full_like(mu_f, 0.5)], axis=-1))
+    floor = np.maximum(floor_rel * np.max(np.abs(want), axis=0), 1e-300)
+    return table, np.max(np.abs(got - want) / np.maximum(np.abs(want), floor), axis=0)
+
+
+def bake(params, to_sun, to_view, *, flags, term, h_function, vals, height) -> LutBake:
     """Tabulate the core at the texel centres; measure the lookup error at the texel corners."""
     L = _unit(to_sun, "to_sun_world")
     V = _unit(to_view, "to_view_world")
     R = lut_frame(L, V)
     A = half_vector(R)
-    kw = dict(flags=flags, term=term, h_function=h_function, vals=vals)
+    kw = dict(flags=flags, term=term, h_function=h_function)
+    want_d, want_s, want_t = wanted(flags, term)
     n_at = lut_normals(height, R)
     W = n_at.shape[1]
     # only |phi| <= 90 deg (+2 texels) can be lit and seen (N.A > 0); N.A <= 0 stores 0 (d = 0)
     cols = np.nonzero(np.abs(2.0 * np.pi * ((np.arange(W) + 0.5) / W - 0.5)) <= np.pi / 2 + 4.0 * np.pi / W)[0]
     c0, c1 = int(cols[0]), int(cols[-1]) + 1
-    part = core_values(params, n_at[:, c0:c1], L, V, **kw)
+    at = core_values(params, n_at[:, c0:c1], L, V, **kw)
     d = np.maximum(n_at[:, c0:c1] @ A, 0.0)[..., None]            # N.A = (mu0 + mu) / (2 cos(g/2))
     rgba = np.zeros(n_at.shape[:2] + (4,))
-    rgba[:, c0:c1] = np.concatenate([part.diffuse * d, part.spec_k[..., None] * d], axis=-1)
-    at = part
-    emit_t = None
-    if part.emit is not None:   # thermal: gamma H(mu) B(T) on a 1-D mu grid (seen wherever N.V > 0)
-        emit_t = _thermal(params, flags, h_function, vals, (np.arange(THERMAL_SIZE) + 0.5) / THERMAL_SIZE)[None]
-    sky_t = None
-    if wanted_sky(flags, term):
-        sky_t = _sky(params, h_function, vals, (np.arange(THERMAL_SIZE) + 0.5) / THERMAL_SIZE)[None]
-    nc = lut_normals(height, R, corners=True)[:, c0:c1 + 1]
-    ref = core_values(params, nc, L, V, **kw)
-    uv = lut_uv(nc, R)
-    want_d, want_s, want_t = wanted(flags, term)
+    rgba[:, c0:c1] = np.concatenate([at.diffuse * d, at.spec_k[..., None] * d], axis=-1)
     s = float(params_for_flags(params, flags).s or 0.0) if want_s else 0.0
-    seen = (ref.mu0 >= MU_MIN) & (ref.mu >= MU_MIN)
     err = np.zeros(3)
     if want_d or want_s:
-        tan_t = tan_facet(nc, A)
-        got = shader_reff(at, rgba, uv, nc, A, s)
-        want = ref.diffuse + (ref.fresnel * (ref.spec_k * np.exp(-s * np.minimum(tan_t, 1e30)))[..., None]
+        nc = lut_normals(height, R, corners=True)[:, c0:c1 + 1]
+        ref = core_values(params, nc, L, V, **kw)
+        seen = (ref.mu0 >= MU_MIN) & (ref.mu >= MU_MIN)
+        got = shader_reff(at, rgba, lut_uv(nc, R), nc, A, s)
+        want = ref.diffuse + (ref.fresnel * (ref.spec_k * np.exp(-s * np.minimum(tan_facet(nc, A), 1e30)))[..., None]
                               if want_s else 0.0)
         rel = np.abs(got - want) / np.maximum(np.abs(want), 1e-30)
         err = np.maximum(err, np.max(np.where(seen[..., None] & (np.abs(want) > 1e-5), rel, 0.0).reshape(-1, 3), axis=0))
-    emit = None
-    if want_t:
-        emit = emit_t.astype(np.float32)
-        mu_f = np.linspace(MU_MIN, 1.0, 20001)        # between the 1-D grid nodes, linear lookup
-        want = _thermal(params, flags, h_function, vals, mu_f)
-        uv = np.stack([mu_f, np.full_like(mu_f, 0.5)], axis=-1)
-        rel = np.abs(bilinear(emit_t, uv) - want) / np.maximum(np.abs(want), 1e-300)
-        err = np.maximum(err, np.max(rel, axis=0))
-    sky = None
-    if sky_t is not None:
-        sky = sky_t.astype(np.float32)
-        mu_f = np.linspace(MU_MIN, 1.0, 20001)
-        want = _sky(params, h_function, vals, mu_f)
-        got = bilinear(sky_t, np.stack([mu_f, np.full_like(mu_f, 0.5)], axis=-1))
-        floor = 1e-6 * np.maximum(np.max(np.abs(want), axis=0), 1e-300)
-        rel = np.abs(got - want) / np.maximum(np.abs(want), floor)
-        err = np.maximum(err, np.max(rel, axis=0))
-    return LutBake(height, R, rgba.astype(np.float32), emit, err, at.fresnel, A, s, want_s, V, sky)
+    emit = sky = None
+    if want_t:   # thermal: gamma H(mu) B(T) on a 1-D mu grid (seen wherever N.V > 0, lit or not)
+        emit, e = _table_1d(lambda mu: _thermal(params, flags, h_function, vals, mu))
+        err = np.maximum(err, e)
+    if wanted_sky(flags, term):
+        sky, e = _table_1d(lambda mu: _sky(params, h_function, vals, mu), floor_rel=1e-6)
+        err = np.maximum(err, e)
+    f32 = (lambda a: None if a is None else a.astype(np.float32))
+    return LutBake(height, R, rgba.astype(np.float32), f32(emit), err, at.fresnel, A, s, want_s, V, f32(sky))
 
 
-def bake_to_tolerance(params, bands3, to_sun, to_view, *, flags, term, h_function, vals, tol,
+def bake_to_tolerance(params, to_sun, to_view, *, flags, term, h_function, vals, tol,
                       heights=LUT_HEIGHTS) -> LutBake:
     """The smallest table in `heights` whose interpolation error is <= tol (relative); the
     largest one tried when none is (the caller compares max_error_rel with tol)."""
     b = None
     for h in heights:
-        b = bake(params, bands3, to_sun, to_view, flags=flags, term=term, h_function=h_function,
+        b = bake(params, to_sun, to_view, flags=flags, term=term, h_function=h_function,
                  vals=vals, height=h)
         if b.max_error_rel <= tol:
             break

@@ -62,13 +62,13 @@ def test_specular_split_is_the_core_specular_brdf():
                                dict(w=[0.95, 0.5, 0.05], h=0.02, xi=[0.5, -0.5, 0.0], theta_bar=50, s=1, n=1.4)])
 def test_reported_error_bounds_the_lookup_error_at_random_normals(d):
     p, b3, L, V, vals, flags = _setup(d)
-    b = SL.bake(p, b3, L, V, flags=flags, term="total", h_function="exact", vals=vals, height=256)
+    b = SL.bake(p, L, V, flags=flags, term="total", h_function="exact", vals=vals, height=256)
     rng = np.random.default_rng(7)
     n = rng.normal(size=(20000, 3))
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     ok = (n @ L >= SL.MU_MIN) & (n @ V >= SL.MU_MIN)
     n = n[ok]
-    at = SL.core_values(p, n, L, V, flags=flags, term="total", h_function="exact", vals=vals)
+    at = SL.core_values(p, n, L, V, flags=flags, term="total", h_function="exact")
     got = SL.shader_reff(at, b.rgba, SL.lut_uv(n, b.frame), n, b.half, b.s)
     gm = geometry.geometry_from_vectors(n, L, V)
     want = np.pi * (hapke.diffuse_brdf(p, gm, "exact") + hapke.specular_brdf(p, gm))
@@ -82,7 +82,7 @@ def test_reported_error_bounds_the_lookup_error_at_random_normals(d):
 
 def test_error_falls_with_the_square_of_the_texel_size():
     p, b3, L, V, vals, flags = _setup(dict(w=[0.5, 0.9, 0.2], h=0.1, xi=[-0.3, 0.0, 0.3]))
-    e = [SL.bake(p, b3, L, V, flags=flags, term="total", h_function="exact", vals=vals, height=h).max_error_rel
+    e = [SL.bake(p, L, V, flags=flags, term="total", h_function="exact", vals=vals, height=h).max_error_rel
          for h in (64, 128, 256)]
     assert e[0] / e[1] > 3.0 and e[1] / e[2] > 3.0      # second order: x4 per halving (bilinear)
 
@@ -91,7 +91,7 @@ def test_thermal_table_is_gamma_h_b():
     p, b3, L, V, vals, flags = _setup(dict(w=[0.3, 0.6, 0.9], h=0.1, temperature=300.0),
                                       bands={"j": J, "wavelength_um": (8.0, 10.0, 12.0)})
     assert flags["THERMAL"]
-    b = SL.bake(p, b3, L, V, flags=flags, term="total", h_function="exact", vals=vals, height=64)
+    b = SL.bake(p, L, V, flags=flags, term="total", h_function="exact", vals=vals, height=64)
     mu = (np.arange(SL.THERMAL_SIZE) + 0.5) / SL.THERMAL_SIZE
     want = hapke.thermal_radiance(p, mu, 300.0, (8.0, 10.0, 12.0))
     assert np.allclose(b.emit[0], want, rtol=2e-6)
@@ -104,11 +104,11 @@ def test_thermal_table_is_gamma_h_b():
 
 def test_bake_to_tolerance_picks_the_smallest_table_that_meets_it():
     p, b3, L, V, vals, flags = _setup(ROUGH_SPEC)
-    loose = SL.bake_to_tolerance(p, b3, L, V, flags=flags, term="total", h_function="exact", vals=vals, tol=1e-2)
-    tight = SL.bake_to_tolerance(p, b3, L, V, flags=flags, term="total", h_function="exact", vals=vals, tol=1e-3)
+    loose = SL.bake_to_tolerance(p, L, V, flags=flags, term="total", h_function="exact", vals=vals, tol=1e-2)
+    tight = SL.bake_to_tolerance(p, L, V, flags=flags, term="total", h_function="exact", vals=vals, tol=1e-3)
     assert loose.height <= tight.height and tight.max_error_rel <= 1e-3 and loose.max_error_rel <= 1e-2
     if tight.height > SL.LUT_HEIGHTS[0]:
-        smaller = SL.bake(p, b3, L, V, flags=flags, term="total", h_function="exact", vals=vals,
+        smaller = SL.bake(p, L, V, flags=flags, term="total", h_function="exact", vals=vals,
                           height=SL.LUT_HEIGHTS[SL.LUT_HEIGHTS.index(tight.height) - 1])
         assert smaller.max_error_rel > 1e-3
 
@@ -122,7 +122,7 @@ def test_tables_are_finite_at_the_parameter_bounds(w, xi, h, s, tb, g):
     if s is not None:
         d.update(s=s, n=1.5)
     p, b3, L, V, vals, flags = _setup(d, g_deg=g)
-    b = SL.bake(p, b3, L, V, flags=flags, term="total", h_function="exact", vals=vals, height=32)
+    b = SL.bake(p, L, V, flags=flags, term="total", h_function="exact", vals=vals, height=32)
     assert np.all(np.isfinite(b.rgba)) and np.all(np.isfinite(b.error_rel))
     assert np.all(b.rgba[..., :3] >= 0)
 
