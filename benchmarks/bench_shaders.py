@@ -119,7 +119,9 @@ def setup_scene(res, samples):
 
 
 def to_sun_of(sun):
+    import bpy
     import mathutils
+    bpy.context.view_layer.update()          # matrix_world of a just-rotated lamp is stale until then
     return tuple((sun.matrix_world.to_3x3() @ mathutils.Vector((0, 0, 1))).normalized())
 
 
