@@ -78,6 +78,8 @@ def test_one_group_per_distinct_configuration_of_the_materials_used():
     ({"settings": {"method": "cuda"}}, "shader_method"),
     ({"settings": {"h_function": "exactish"}}, "h_function"),
     ({"settings": {"prune_tol": -1.0}}, "prune_tolerance"),
+    ({"settings": {"method": "lut", "lut_tol": 0.0}}, "lut_tolerance"),
+    ({"settings": {"method": "lut"}, "view": (0.0, 0.0, 0.0)}, "to_view_world"),
     ({"bands": {"j": (1.0, 2.0)}}, "j"),
     ({"bands": {"wavelength_um": (1, 2, 3)}}, "j"),
     ({"sun": (0.0, 0.0, 0.0)}, "to_sun_world"),
@@ -91,7 +93,7 @@ def test_bad_input_is_rejected_before_anything_is_made(bad, field):
         p = HapkeParams.from_dict(dict(w=[0.5, 0.6], h=0.1))
     with pytest.raises(SSMCInputError) as ei:
         materials.build_material(mat, p, bad.get("bands", BANDS), bad.get("sun", (0, 0, 1)),
-                                 bad.get("settings"))
+                                 bad.get("settings"), to_view_world=bad.get("view"))
     assert ei.value.field == field
     assert nodebuild.tree_signature(mat.node_tree) == before
     assert len(bpy.data.node_groups) == 0

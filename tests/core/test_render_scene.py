@@ -65,6 +65,8 @@ def test_render_scene_hash_follows_file_content(tmp_path):
     ("[atmosphere]\ntransmittance = [1,1,1,1,1,1,1,1,1,1.5]\n", "transmittance", "out of range"),
     ("[render]\nsamples = 4.5\n", "samples", "expected integer"),
     ("[render]\nthreads = true\n", "threads", "expected integer"),
+    ("[render]\nshader_method = 'table'\n", "shader_method", "unknown value"),
+    ("[render]\nlut_tolerance = 0.0\n", "lut_tolerance", "out of range"),
     ("bogus = 1\n", "bogus", "unknown key"),
 ])
 def test_render_scene_bad_values_name_the_key(tmp_path, extra, field, words):
