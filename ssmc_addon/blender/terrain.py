@@ -43,7 +43,7 @@ def material_name(code: int) -> str:
 
 
 def _load_library_or_none():
-    from ..core.dem import cached_library
+    from ..core.library import cached_library
     return cached_library()
 
 

@@ -44,7 +44,7 @@ else:  # pragma: no cover - Blender 4.5+ ships Python 3.11+
     raise ImportError("ssmc_addon needs Python 3.11+ (tomllib)")
 
 __all__ = ["Entry", "Library", "load_library", "validate_files", "read_entry_file", "write_entry",
-           "entry_filename", "r_h", "invert_w", "ENV_VAR", "MU0_LAB_DEFAULT"]
+           "entry_filename", "r_h", "invert_w", "cached_library", "ENV_VAR", "MU0_LAB_DEFAULT"]
 
 ENV_VAR = "SSMC_LIBRARY_PATH"
 MAX_FILE_BYTES = 4 << 20   # an entry is a few kB; refuse absurd files before parsing
@@ -416,6 +416,33 @@ def load_library(paths=None, allow_shadow: bool = False, *, include_bundled: boo
                                  f"'python -m ssmc_addon library validate' to list them)",
                                  file=first.file, entry=first.entry, field=first.field)
         raise first
+    return lib
+
+
+_LIBRARY_CACHE: dict = {}
+
+
+def cached_library():
+    """`load_library()` (bundled + SSMC_LIBRARY_PATH), cached on the files' paths, sizes and
+    modification times (a changed, added or removed entry file reloads it). A library that fails to
+    load raises its own SSMCInputError. (Moved here from core.dem, which re-exports it.)"""
+    key = []
+    for _name, paths in library_layers():
+        for root in paths:
+            root = Path(root)
+            files = sorted(root.rglob("*.toml")) if root.is_dir() else [root]
+            for f in files:
+                try:
+                    st = f.stat()
+                    key.append((str(f), st.st_size, st.st_mtime_ns))
+                except OSError:
+                    key.append((str(f), None, None))
+    key = tuple(key)
+    lib = _LIBRARY_CACHE.get(key)
+    if lib is None:
+        lib = load_library()
+        _LIBRARY_CACHE.clear()
+        _LIBRARY_CACHE[key] = lib
     return lib
 
 

@@ -1,0 +1,181 @@
+"""Georeferencing and projection of DEM grids (bpy-free): WGS84, transverse Mercator.
+
+Geographic (degree) grids are projected to local metres with a transverse Mercator projection on
+the WGS84 ellipsoid, central meridian and latitude of origin at the tile centre, scale 1 on the
+central meridian (Krueger series to n^4, Karney 2011, J. Geodesy 85: 475, Eqs. 6-9 and 35). Its
+error is the point scale distortion `k - 1 ~ x^2 / (2 R^2)` at a distance x from the central
+meridian (`projection_error()`; `tm_grid` measures it per tile). The local y axis is grid north,
+which differs from true north by the meridian convergence `dlon * sin(lat)`.
+Used by `core.dem` (assembly); the readers (`core.rasters`) give source-CRS coordinates.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["tm_forward", "tm_grid", "projection_error", "WGS84_A", "WGS84_F",
+           "PROJECTION_INTERP_TOL_M"]
+
+WGS84_A = 6378137.0               # m, WGS84 semi-major axis
+WGS84_F = 1.0 / 298.257223563     # WGS84 flattening
+
+
+# --------------------------------------------------------------------------------------------
+# projection: transverse Mercator (Krueger series, Karney 2011)
+# --------------------------------------------------------------------------------------------
+def _tm_constants(a=WGS84_A, f=WGS84_F):
+    n = f / (2.0 - f)
+    n2, n3, n4 = n * n, n ** 3, n ** 4
+    big_a = a / (1.0 + n) * (1.0 + n2 / 4.0 + n4 / 64.0)          # Karney 2011 Eq. 14
+    alpha = (n / 2 - 2 * n2 / 3 + 5 * n3 / 16 + 41 * n4 / 180,       # Karney 2011 Eq. 35
+             13 * n2 / 48 - 3 * n3 / 5 + 557 * n4 / 1440,
+             61 * n3 / 240 - 103 * n4 / 140,
+             49561 * n4 / 161280)
+    e = math.sqrt(f * (2.0 - f))
+    return big_a, alpha, e
+
+
+def tm_forward(lon_deg, lat_deg, lon0_deg, lat0_deg, *, a=WGS84_A, f=WGS84_F):
+    """Geographic (deg) -> transverse Mercator (x east, y north) metres, k0 = 1 on lon0, y = 0 at lat0.
+
+    Krueger series (Karney 2011, Eqs. 7-9 and 35); accurate to well under a millimetre within a few
+    degrees of the central meridian. Returns (x_m, y_m, k) with k the point scale factor.
+    """
+    big_a, alpha, e = _tm_constants(a, f)
+
+    def _xi_eta(lon, lat):
+        phi = np.radians(lat)
+        lam = np.radians(lon - lon0_deg)
+        s = np.sin(phi)
+        tau = np.tan(phi)
+        # conformal latitude tau' (Karney 2011 Eq. 7)
+        sigma = np.sinh(e * np.arctanh(e * s))
+        taup = tau * np.sqrt(1.0 + sigma * sigma) - sigma * np.sqrt(1.0 + tau * tau)
+        xip = np.arctan2(taup, np.cos(lam))                      # Eq. 9
+        etap = np.arcsinh(np.sin(lam) / np.hypot(taup, np.cos(lam)))
+        xi, eta = xip.copy(), etap.copy()
+        dp, dq = np.ones_like(xip), np.zeros_like(xip)          # for the scale factor
+        for j, aj in enumerate(alpha, start=1):                   # Eq. 11
+            c2, s2 = np.cos(2 * j * xip), np.sin(2 * j * xip)
+            ch, sh = np.cosh(2 * j * etap), np.sinh(2 * j * etap)
+            xi += aj * s2 * ch
+            eta += aj * c2 * sh
+            dp += 2 * j * aj * c2 * ch
+            dq += 2 * j * aj * s2 * sh
+        # point scale (Eq. 25-26): k = A/a * sqrt(p^2+q^2) * sqrt(1+tau^2)/sqrt(tau'^2+cos^2 lam) * sqrt(1-e^2 sin^2 phi)
+        k = (big_a / a) * np.hypot(dp, dq) * np.sqrt(1 + tau * tau) * np.sqrt(1 - (e * s) ** 2) \
+            / np.hypot(taup, np.cos(lam))
+        return xi, eta, k
+
+    lon = np.asarray(lon_deg, dtype=np.float64)
+    lat = np.asarray(lat_deg, dtype=np.float64)
+    xi, eta, k = _xi_eta(lon, lat)
+    xi0, _, _ = _xi_eta(np.float64(lon0_deg), np.float64(lat0_deg))
+    return big_a * eta, big_a * (xi - xi0), k
+
+
+def projection_error(lon_deg, lat_deg, lon0_deg, lat0_deg):
+    """Max |k - 1| (relative distance error) and max grid convergence (deg) over the given points.
+
+    k is the transverse Mercator point scale: a distance measured on the local grid differs from
+    the ellipsoidal distance by the factor k (Karney 2011 Eq. 25). The convergence (angle between
+    grid north and true north) is ~ (lon - lon0) sin(lat) for small offsets.
+    """
+    _, _, k = tm_forward(lon_deg, lat_deg, lon0_deg, lat0_deg)
+    conv = np.degrees(np.arctan(np.tan(np.radians(np.asarray(lon_deg) - lon0_deg))
+                                * np.sin(np.radians(lat_deg))))
+    return float(np.max(np.abs(k - 1.0))), float(np.max(np.abs(conv)))
+
+
+PROJECTION_INTERP_TOL_M = 2e-3   # m: largest allowed interpolation error (float32 resolves 2 mm at 32 km)
+
+
+def tm_grid(lon, lat, lon0, lat0, *, tol_m=PROJECTION_INTERP_TOL_M, exact_below=1 << 18):
+    """Transverse Mercator of a regular lon/lat grid (1-D `lon` (nx,), `lat` (ny,), degrees).
+
+    Returns (x_m, y_m, info): (ny, nx) local metres and a dict of measured errors.
+    Small grids (< `exact_below` samples) are projected exactly sample by sample. Larger ones are
+    projected exactly on every s-th row and column (plus the last) and bilinearly interpolated in
+    between (the projection is smooth: the error is ~ h^2/8 times its second derivative, e.g. the
+    curvature of the parallels tan(lat)/R); s starts at 16 and is halved until the error measured
+    against the exact projection at the centres of the interpolation cells (where bilinear error
+    peaks) is below `tol_m` (2 mm). The interpolated coordinates are stored as float32 (what the
+    mesh holds anyway; within one ulp, 2 mm at 16 km: `projection_float32_rounding_m`).
+    info: projection_max_scale_error (max |k - 1| on the exact nodes, which include the tile's
+    edges where it peaks), projection_max_convergence_deg, projection_method,
+    projection_interpolation_max_error_m.
+    """
+    lon = np.asarray(lon, np.float64)
+    lat = np.asarray(lat, np.float64)
+    ny, nx = lat.size, lon.size
+    info = {}
+
+    def stats_from(LONc, LATc, k):
+        conv = np.degrees(np.arctan(np.tan(np.radians(LONc - lon0)) * np.sin(np.radians(LATc))))
+        info["projection_max_scale_error"] = float(np.max(np.abs(k - 1.0)))
+        info["projection_max_convergence_deg"] = float(np.max(np.abs(conv)))
+
+    if ny * nx < exact_below:
+        LON, LAT = np.meshgrid(lon, lat)
+        x, y, k = tm_forward(LON, LAT, lon0, lat0)
+        stats_from(LON, LAT, k)
+        info["projection_method"] = "exact at every sample"
+        info["projection_interpolation_max_error_m"] = 0.0
+        return x, y, info
+    s = 16
+    while True:
+        ri = np.unique(np.r_[np.arange(0, ny, s), ny - 1])
+        ci = np.unique(np.r_[np.arange(0, nx, s), nx - 1])
+        LONc, LATc = np.meshgrid(lon[ci], lat[ri])
+        xc, yc, k = tm_forward(LONc, LATc, lon0, lat0)
+        # error check at the centres of the interpolation cells
+        rm = (ri[:-1] + ri[1:]) / 2.0
+        cm = (ci[:-1] + ci[1:]) / 2.0
+        lon_m = np.interp(cm, np.arange(nx), lon)
+        lat_m = np.interp(rm, np.arange(ny), lat)
+        LONm, LATm = np.meshgrid(lon_m, lat_m)
+        xm, ym, _ = tm_forward(LONm, LATm, lon0, lat0)
+        xi = 0.25 * (xc[:-1, :-1] + xc[1:, :-1] + xc[:-1, 1:] + xc[1:, 1:])
+        yi = 0.25 * (yc[:-1, :-1] + yc[1:, :-1] + yc[:-1, 1:] + yc[1:, 1:])
+        err = float(max(np.max(np.abs(xi - xm)), np.max(np.abs(yi - ym))))
+        if err <= tol_m or s <= 2:
+            break
+        s //= 2
+    stats_from(LONc, LATc, k)
+    info["projection_method"] = (f"exact on every {s}th row and column, bilinear in between, "
+                                 "stored as float32")
+    info["projection_interpolation_max_error_m"] = err
+    # float32 storage (the mesh positions are float32 anyway): one ulp at the largest |x|, |y|
+    big = float(max(np.abs(xc).max(), np.abs(yc).max()))
+    info["projection_float32_rounding_m"] = big * 2.0 ** -23
+    return (_bilinear_up(xc, ri, ci, ny, nx, np.float32), _bilinear_up(yc, ri, ci, ny, nx, np.float32),
+            info)
+
+
+def _bilinear_up(a, ri, ci, ny, nx, dtype=np.float64):
+    """Bilinear interpolation of node values a (len(ri), len(ci)) onto the full (ny, nx) grid.
+
+    Nodes are rows/columns 0, s, 2s, ..., m s and the last one (ri, ci from `tm_grid`). The node
+    differences are formed in float64 and only then rounded to `dtype`, so a float32 result is
+    within one ulp of the float64 interpolation.
+    """
+    j = np.clip(np.searchsorted(ci, np.arange(nx), side="right") - 1, 0, ci.size - 2)
+    t = (np.arange(nx) - ci[j]) / (ci[j + 1] - ci[j])
+    b64 = a[:, j] * (1.0 - t) + a[:, j + 1] * t           # (len(ri), nx): along the columns
+    b = b64.astype(dtype)
+    out = np.empty((ny, nx), dtype)
+    s = int(ri[1] - ri[0]) if ri.size > 1 else 1
+    m = (ny - 1) // s                                      # node intervals of full length s
+    full = out[:m * s].reshape(m, s, nx)
+    tr = (np.arange(s) / s).astype(dtype)[None, :, None]
+    np.multiply(tr, (b64[1:m + 1] - b64[:m]).astype(dtype)[:, None, :], out=full)
+    full += b[:m][:, None, :]
+    r0 = m * s
+    if r0 < ny - 1:                                        # a shorter last interval
+        tl = ((np.arange(r0, ny) - r0) / (ny - 1 - r0))[:, None]
+        out[r0:] = b64[m] + tl * (b64[m + 1] - b64[m])
+    else:
+        out[ny - 1] = b[m]
+    return out
+
