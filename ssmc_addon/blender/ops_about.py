@@ -1,7 +1,7 @@
 """`SSMC: About / Check Dependencies` operator (foundation).
 
 Reports the add-on version, the Blender version and whether each bundled runtime dependency
-(scipy, colour-science, OpenEXR, tifffile, matplotlib) imports, with its version: the first thing to
+(scipy, colour-science, OpenEXR, tifffile, imagecodecs, matplotlib) imports, with its version: the first thing to
 run when an install misbehaves, and a provenance line for bug reports. The result is also kept on
 the window manager as `wm["ssmc_about"]` (a JSON string) so scripts and tests can read it.
 """
@@ -15,7 +15,7 @@ import bpy
 
 #: import name -> distribution name, the runtime packages the extension bundles (never numpy).
 BUNDLED = {"scipy": "scipy", "colour": "colour-science", "OpenEXR": "OpenEXR",
-           "tifffile": "tifffile", "matplotlib": "matplotlib"}
+           "tifffile": "tifffile", "imagecodecs": "imagecodecs", "matplotlib": "matplotlib"}
 
 
 def environment_report() -> dict:

@@ -43,10 +43,14 @@ INSTALL = textwrap.dedent(r'''
         if name == "numpy" or name.startswith("numpy.libs") or name.startswith("numpy-"):
             os.symlink(os.path.join(numpy_dir, name), os.path.join(only, name))
     check = ("import sys; sys.path[:] = [p for p in sys.path if 'site-packages' not in p] + sys.argv[1:]\n"
-             "import json, os, numpy, scipy.special, colour, OpenEXR, tifffile, matplotlib\n"
+             "import json, os, io, numpy, scipy.special, colour, OpenEXR, tifffile, imagecodecs, matplotlib\n"
              "matplotlib.use('Agg'); import matplotlib.pyplot as plt\n"
              "fig = plt.figure(); plt.plot([0, 1]); fig.savefig(os.devnull, format='png')\n"
-             "print(json.dumps({m.__name__: m.__file__ for m in (numpy, scipy, colour, OpenEXR, tifffile, matplotlib)}))")
+             "a = numpy.arange(64 * 48, dtype=numpy.float32).reshape(64, 48)\n"
+             "for kw in ({'compression': 'zlib', 'predictor': 3, 'tile': (32, 32)}, {'compression': 'lzw', 'predictor': 2}):\n"
+             "    b = io.BytesIO(); tifffile.imwrite(b, a if 'tile' in kw else a.astype(numpy.int16), **kw)\n"
+             "    assert (tifffile.imread(io.BytesIO(b.getvalue())) == (a if 'tile' in kw else a.astype(numpy.int16))).all()\n"
+             "print(json.dumps({m.__name__: m.__file__ for m in (numpy, scipy, colour, OpenEXR, tifffile, imagecodecs, matplotlib)}))")
     res = __import__("subprocess").run([sys.executable, "-I", "-B", "-c", check, rep["site"][0], only],
                                        capture_output=True, text=True)
     rep["wheels_rc"], rep["wheels_out"], rep["wheels_err"] = res.returncode, res.stdout, res.stderr[-3000:]
@@ -87,14 +91,14 @@ def test_build_install_enable_disable_uninstall(tmp_path):
     assert rep["missing_classes"] == [], rep["missing_classes"]
     assert rep["about"] == ["FINISHED"], rep
     assert all(rep["about_json"]["dependencies"][d] for d in ("scipy", "colour-science", "OpenEXR",
-                                                               "tifffile", "matplotlib"))
+                                                               "tifffile", "imagecodecs", "matplotlib"))
     listing = {n.lower() for n in rep["site_listing"]}
     assert {"scipy", "colour", "matplotlib", "tifffile"} <= listing, listing
     assert "numpy" not in listing  # never bundled: Blender's own numpy is used
     assert rep["wheels_rc"] == 0, rep["wheels_err"]
     files = json.loads(rep["wheels_out"])
     site = rep["site"][0]
-    for mod in ("scipy", "colour", "OpenEXR", "tifffile", "matplotlib"):
+    for mod in ("scipy", "colour", "OpenEXR", "tifffile", "imagecodecs", "matplotlib"):
         assert files[mod].startswith(site), (mod, files[mod])
     assert rep["disable"] == ["FINISHED"] and not rep["operator_after_disable"]
     assert rep["left_classes"] == [], rep["left_classes"]
