@@ -20,7 +20,7 @@ from .progress import operator_progress
 
 def import_terrain(context, filepath, *, classmap_path="", nodata="hole", target_gsd_m=0.0,
                    z_scale=1.0, z_offset_m=0.0, pixel_size_m=0.0, name="", smooth=True,
-                   check_codes=True, progress=None):
+                   check_codes=True, crs="", progress=None):
     """Read, validate and build; returns (object, stats, dem). Raises SSMCInputError."""
     from pathlib import Path
 
@@ -31,6 +31,8 @@ def import_terrain(context, filepath, *, classmap_path="", nodata="hole", target
     opts = dict(nodata=nodata, z_scale=z_scale, z_offset_m=z_offset_m)
     if Path(filepath).suffix.lower() == ".png":
         opts["pixel_size_m"] = pixel_size_m if pixel_size_m > 0 else None
+    if crs.strip():
+        opts["crs"] = crs.strip()
     if progress:
         progress(0.0, f"reading {Path(filepath).name}")
     dem = D.read_dem(bpy.path.abspath(filepath), **opts)
@@ -86,6 +88,11 @@ class SSMC_OT_import_terrain(bpy.types.Operator, ImportHelper):
         name="PNG Pixel Size", default=0.0, min=0.0, unit="LENGTH",
         description="Sample spacing of a PNG heightmap in metres (required for PNG; other formats "
                     "carry their own georeference)")
+    crs: StringProperty(
+        name="CRS", default="",
+        description="State the DEM's CRS when the file does not (GeoTIFF without GeoKeys, .asc "
+                    "without .prj): EPSG:4326 for lon/lat degrees, LOCAL for metres; empty = "
+                    "from the file")
     smooth: BoolProperty(name="Smooth Shading", default=True,
                          description="Interpolate vertex normals (off: one flat normal per face)")
     check_codes: BoolProperty(name="Check Codes", default=True,
@@ -99,6 +106,7 @@ class SSMC_OT_import_terrain(bpy.types.Operator, ImportHelper):
         col.prop(self, "z_scale")
         col.prop(self, "z_offset_m")
         col.prop(self, "pixel_size_m")
+        col.prop(self, "crs")
         col.prop(self, "smooth")
         col.prop(self, "check_codes")
 
@@ -109,7 +117,7 @@ class SSMC_OT_import_terrain(bpy.types.Operator, ImportHelper):
                     context, self.filepath, classmap_path=self.classmap_path, nodata=self.nodata,
                     target_gsd_m=self.target_gsd_m, z_scale=self.z_scale, z_offset_m=self.z_offset_m,
                     pixel_size_m=self.pixel_size_m, smooth=self.smooth, check_codes=self.check_codes,
-                    progress=progress)
+                    crs=self.crs, progress=progress)
         except SSMCInputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -31,8 +31,8 @@ import time
 
 import numpy as np
 
-from ..core.dem import (DEM, ClassMap, check_codes, code_counts, crop_to_valid, decimate,
-                        face_codes)
+from ..core.dem import (DEM, ClassMap, check_code_range, check_codes, code_counts, crop_to_valid,
+                        decimate, face_codes)
 from ..errors import SSMCInputError
 
 __all__ = ["build_terrain", "GridTopology", "grid_topology", "material_name", "get_or_create_code_material"]
@@ -423,6 +423,8 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
         if arr.dtype.kind not in "iu":
             raise SSMCInputError(f"class map must hold integer codes, got {arr.dtype}",
                                  field="classmap")
+        if arr.shape == z.shape:         # before the int32 cast, which would wrap big codes
+            check_code_range(arr, valid0, file=None)
         classmap = ClassMap(codes=arr.astype(np.int32), valid=np.ones(arr.shape, bool))
     if classmap is not None:
         if classmap.codes.shape != z.shape:
@@ -431,6 +433,7 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
         if (valid0 & ~classmap.valid).any():
             raise SSMCInputError("class map has nodata where the DEM has elevation",
                                  file=classmap.source, field="codes")
+        check_code_range(classmap.codes, valid0, file=classmap.source)   # pass_index: 0..32767
         if isinstance(known_codes, str) and known_codes == "library":
             lib = _load_library_or_none()
             known_codes = (set(lib.codes()) or None) if lib is not None else None

@@ -6,7 +6,8 @@ code as File > Import > SSMC Terrain) into an empty scene, which is saved atomic
 written to a temporary name in the target directory and renamed only when complete, so an error or
 an interrupt never leaves a file that looks finished. An existing output is refused unless
 --overwrite. Progress goes to stderr; a JSON summary (sizes, stage times, georeference) to stdout
-with --json. Exit 0 on success, 2 on bad input (message names the file and field).
+with --json. Exit 0 on success, 2 on bad input (message names the file and field; an error caused
+by an option's value names the option, e.g. --z-scale).
 """
 from __future__ import annotations
 
@@ -37,6 +38,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--z-offset", type=float, default=0.0, metavar="M", help="added to elevations, metres")
     p.add_argument("--pixel-size", type=float, default=None, metavar="M",
                    help="sample spacing of a PNG heightmap, metres (required for PNG)")
+    p.add_argument("--crs", default=None, metavar="CRS",
+                   help="state the DEM's CRS: EPSG:4326 (or EPSG:4269, EPSG:4267, WGS84, LONLAT) "
+                        "makes an .asc or a GeoTIFF without GeoKeys lon/lat degrees; LOCAL or a "
+                        "projected EPSG code means metres. Required for files that state no CRS "
+                        "and whose numbers look like degrees")
+    p.add_argument("--max-samples", type=int, default=None, metavar="N",
+                   help="memory budget: refuse rasters declaring more than N samples before "
+                        "decoding them (default 2^26 = 67108864, about 8 GB to import; "
+                        "docs/terrain.md)")
     p.add_argument("--flat", action="store_true", help="flat shading (default: smooth)")
     p.add_argument("--no-code-check", action="store_true",
                    help="accept class-map codes that are not in the SSMC library")
@@ -60,24 +70,55 @@ def _stdout_to_stderr():
         os.close(saved)
 
 
+#: core field names that are this command's options: errors about them name the option
+_OPTION_OF_FIELD = {"z_scale": "--z-scale", "z_offset_m": "--z-offset",
+                    "pixel_size_m": "--pixel-size", "max_samples": "--max-samples"}
+
+
+@contextlib.contextmanager
+def _options_named():
+    """Re-raise an SSMCInputError about an option's value (core field z_scale, ...) naming the
+    command-line option instead (same file, same message)."""
+    try:
+        yield
+    except SSMCInputError as exc:
+        opt = _OPTION_OF_FIELD.get(exc.field)
+        if opt is None:
+            raise
+        raise SSMCInputError(exc.message, file=exc.file, entry=exc.entry, field=opt) from None
+
+
 def run(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".blend":
         raise SSMCInputError("output must end in .blend", file=out, field="--out")
+    if out.is_dir():
+        raise SSMCInputError("is a directory (--out names the .blend file to write)", file=out,
+                             field="--out")
+    if out.exists() and not out.is_file():
+        raise SSMCInputError("exists and is not a regular file", file=out, field="--out")
     if out.exists() and not args.overwrite:
         raise SSMCInputError("output exists (use --overwrite to replace it)", file=out, field="--out")
     if not out.parent.is_dir():
         raise SSMCInputError("output directory does not exist", file=out.parent, field="--out")
     if args.target_gsd is not None and not args.target_gsd > 0:
         raise SSMCInputError(f"must be > 0 metres, got {args.target_gsd}", field="--target-gsd")
+    if args.max_samples is not None and args.max_samples <= 0:
+        raise SSMCInputError(f"must be a positive number of samples, got {args.max_samples}",
+                             field="--max-samples")
 
     from ..core import dem as D
     t0 = time.perf_counter()
     opts = dict(nodata=args.nodata, z_scale=args.z_scale, z_offset_m=args.z_offset)
     if args.pixel_size is not None:
         opts["pixel_size_m"] = args.pixel_size
+    if args.crs is not None:
+        opts["crs"] = args.crs
+    if args.max_samples is not None:
+        opts["max_samples"] = args.max_samples
     _progress(0.0, f"reading {args.dem}")
-    dem = D.read_dem(args.dem, **opts)
+    with _options_named():
+        dem = D.read_dem(args.dem, **opts)
     t_read = time.perf_counter() - t0
     if dem.georef.get("warning"):
         print(f"import-terrain: warning: {args.dem}: {dem.georef['warning']}", file=sys.stderr)
@@ -85,7 +126,9 @@ def run(args) -> int:
     cm = None
     if args.classmap:
         _progress(0.05, f"reading class map {args.classmap}")
-        cm = D.read_classmap(args.classmap, dem, known_codes=known)
+        with _options_named():
+            cm = D.read_classmap(args.classmap, dem, known_codes=known,
+                                 **({"max_samples": args.max_samples} if args.max_samples else {}))
 
     import bpy
 

@@ -60,15 +60,18 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SSMCInputError
-from .georef import (PROJECTION_INTERP_TOL_M, WGS84_A, WGS84_F, projection_error,  # noqa: F401
+from .georef import (MESH_COORD_LIMIT_M, PROJECTION_INTERP_TOL_M, WGS84_A, WGS84_F,  # noqa: F401
+                     check_georeference, local_grid, looks_like_degrees, projection_error,
                      tm_forward, tm_grid)
 from .library import cached_library  # noqa: F401  (re-export: was defined here)
-from .rasters import (_check_grid, _finite, _positive, _sha256, read_asc, read_geotiff,  # noqa: F401
-                      read_npz, read_png, write_asc, write_geotiff, write_png)
+from .library_schema import CODE_MAX
+from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, _sha256,  # noqa: F401
+                      check_max_samples, load_npz, read_asc, read_geotiff, read_npz, read_png,
+                      write_asc, write_geotiff, write_png)
 
 __all__ = [
     "DEM", "ClassMap", "read_dem", "read_classmap", "decimate", "crop_to_valid", "face_codes",
-    "check_codes",
+    "check_codes", "check_code_range",
     "code_counts",
     "tm_forward", "tm_grid", "projection_error", "read_png", "write_png", "write_asc", "write_geotiff",
     "DEM_SUFFIXES", "NODATA_MODES", "WGS84_A", "WGS84_F",
@@ -176,22 +179,43 @@ def _apply_nodata(z, mode, *, file):
 
 
 def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodata, z_scale, z_offset,
-            georef_extra, pixel_is_point=False, stats=None):
+            georef_extra, pixel_is_point=False, stats=None, fields=None):
     """Common tail: elevation floats, nodata, local coordinates, georef dict.
 
     (x0, y0) is the source-CRS coordinate of the CENTRE of sample (row 0, col 0); sx, sy > 0 are the
-    sample spacings in source units; rows run north -> south.
+    sample spacings in source units; rows run north -> south. fields: the tag / header key each of
+    sx, sy, x0, y0 came from (named in errors; `core.georef.check_georeference`).
     """
     _check_grid(z_raw, file=file)
+    ny, nx = z_raw.shape
+    unit = georef_extra.get("linear_unit_m", 1.0)
+    check_georeference(file=file, x0=x0, y0=y0, sx=sx, sy=sy, ny=ny, nx=nx, geographic=geographic,
+                       unit=unit, fields=fields)
     t_conv = time.perf_counter()
     z = _to_float_elevation(z_raw, nodata_value, file=file)
     if z_scale != 1.0 or z_offset != 0.0:
-        z = z * z_scale + z_offset
+        n_finite = np.count_nonzero(np.isfinite(z))
+        with np.errstate(over="ignore", invalid="ignore"):
+            z = z * z_scale + z_offset
+        if np.count_nonzero(np.isfinite(z)) != n_finite:
+            raise SSMCInputError(f"elevation = z_offset_m + z_scale x sample overflows float64 "
+                                 f"(z_scale {z_scale!r}, z_offset_m {z_offset!r})", file=file,
+                                 field=_z_field(z_scale, z_offset))
     z, filled = _apply_nodata(z, nodata, file=file)
+    fin = np.isfinite(z)
+    n_valid = int(np.count_nonzero(fin))
+    if n_valid == z.size:
+        z_range = [float(z.min()), float(z.max())]
+    else:
+        z_range = [float(np.min(z, where=fin, initial=np.inf)),
+                   float(np.max(z, where=fin, initial=-np.inf))]
+    del fin
+    if max(abs(z_range[0]), abs(z_range[1])) > MESH_COORD_LIMIT_M:
+        raise SSMCInputError(f"elevations reach {max(z_range, key=abs):.3g} m (z_scale {z_scale!r}, "
+                             f"z_offset_m {z_offset!r}): the mesh's float32 coordinates would "
+                             f"overflow (limit {MESH_COORD_LIMIT_M:.2g} m)", file=file,
+                             field=_z_field(z_scale, z_offset))
     t_proj = time.perf_counter()
-    ny, nx = z.shape
-    cx = x0 + sx * (nx - 1) / 2.0      # tile centre (source units)
-    cy = y0 - sy * (ny - 1) / 2.0
     georef = {"source_file": str(file), "crs": crs, "geographic": geographic,
               "shape": [ny, nx], "rows": "north_to_south",
               "pixel_size_src": [sx, sy], "first_centre_src": [x0, y0],
@@ -199,41 +223,14 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
               "nodata_count": None,
               "z_scale": z_scale, "z_offset_m": z_offset}
     georef.update(georef_extra)
-    if geographic:
-        if not (-180.0 <= x0 <= 360.0 and -90.0 <= y0 - sy * (ny - 1) and y0 <= 90.0):
-            raise SSMCInputError(f"geographic grid lies outside lon/lat range (first sample "
-                                 f"{x0}, {y0}; last latitude {y0 - sy * (ny - 1)})", file=file,
-                                 field="georeference")
-        lon = x0 + sx * np.arange(nx, dtype=np.float64)
-        lat = y0 - sy * np.arange(ny, dtype=np.float64)
-        x_m, y_m, info = tm_grid(lon, lat, cx, cy)
-        georef["projection"] = ("transverse Mercator, WGS84 ellipsoid, k0=1, centred on the tile "
-                                "(Krueger series, Karney 2011)")
-        georef["local_crs"] = (f"+proj=tmerc +lat_0={cy:.10f} +lon_0={cx:.10f} +k_0=1 +x_0=0 +y_0=0 "
-                               "+ellps=WGS84 +units=m +no_defs")
-        georef.update(info)
-        # nominal metres per sample at the tile centre
-        xc, yc, _ = tm_forward(np.array([cx - sx / 2, cx + sx / 2, cx, cx]),
-                               np.array([cy, cy, cy - sy / 2, cy + sy / 2]), cx, cy)
-        pixel_size_m = (float(xc[1] - xc[0]), float(yc[3] - yc[2]))
-    else:
-        unit = georef.get("linear_unit_m", 1.0)
-        x_m = ((x0 - cx) + sx * np.arange(nx, dtype=np.float64))[None, :] * unit
-        y_m = ((y0 - cy) - sy * np.arange(ny, dtype=np.float64))[:, None] * unit
-        pixel_size_m = (sx * unit, sy * unit)
-        georef["local_crs"] = f"{crs} shifted by -origin"
+    x_m, y_m, pixel_size_m, (cx, cy), info = local_grid(
+        crs=crs, geographic=geographic, x0=x0, y0=y0, sx=sx, sy=sy, ny=ny, nx=nx, unit=unit)
+    georef.update(info)
     georef["pixel_size_m"] = list(pixel_size_m)
     georef["origin_src"] = [cx, cy]
     georef["pixel_is_point"] = bool(pixel_is_point)
-    fin = np.isfinite(z)
-    n_valid = int(np.count_nonzero(fin))
     georef["nodata_count"] = int(z.size - n_valid) if filled is None else int(filled.sum())
-    if n_valid == z.size:
-        georef["elevation_range_m"] = [float(z.min()), float(z.max())]
-    else:
-        georef["elevation_range_m"] = [float(np.min(z, where=fin, initial=np.inf)),
-                                       float(np.max(z, where=fin, initial=-np.inf))]
-    del fin
+    georef["elevation_range_m"] = z_range
     if stats is not None:
         stats["nodata"] = t_proj - t_conv
         stats["project"] = time.perf_counter() - t_proj
@@ -241,18 +238,30 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
                pixel_size_m=pixel_size_m, georef=georef, filled=filled, source=str(file))
 
 
+def _z_field(z_scale, z_offset):
+    """Which vertical option an elevation overflow is blamed on."""
+    if abs(z_offset) > MESH_COORD_LIMIT_M:
+        return "z_offset_m"
+    return "z_scale" if z_scale != 1.0 else "elevation"
+
+
 # --------------------------------------------------------------------------------------------
 # readers
 # --------------------------------------------------------------------------------------------
 def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=0.0,
-             pixel_size_m=None, crs=None, band=0, stats=None) -> DEM:
+             pixel_size_m=None, crs=None, band=0, stats=None, max_samples=MAX_SAMPLES) -> DEM:
     """Read an elevation raster into a `DEM` (metres; see the module docstring).
 
     nodata: "hole" | "fill" | "error". nodata_value: override the file's nodata marker.
     z_scale, z_offset_m: elevation = z_offset_m + z_scale * sample (required scale for PNG).
     pixel_size_m: sample spacing for PNG heightmaps (required there; not allowed elsewhere).
-    crs: override / declare the CRS ("EPSG:4326" makes an .asc grid geographic).
+    crs: override / declare the CRS ("EPSG:4326" makes an .asc grid or a GeoTIFF without
+    GeoKeyDirectory geographic). A GeoTIFF without GeoKeyDirectory whose numbers look like lon/lat
+    degrees (`core.georef.looks_like_degrees`) is refused unless `crs` is given; an .asc without
+    .prj that looks so is read as metres with a warning that says it.
     band: which sample of a multi-band GeoTIFF.
+    max_samples: memory budget in samples (`core.rasters.MAX_SAMPLES`); a file declaring more is
+    refused before it is decoded.
     stats: if a dict, filled with stage times in seconds: "read" (file parsing and decoding,
     hashing), "nodata" (conversion to float metres and nodata handling), "project" (local
     coordinates: the projection for geographic grids).
@@ -276,6 +285,10 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
     if nodata not in NODATA_MODES:
         raise SSMCInputError(f"unknown nodata mode {nodata!r} (expected one of {NODATA_MODES})",
                              file=path, field="nodata")
+    max_samples = check_max_samples(max_samples, file=path)
+    if crs is not None and (not isinstance(crs, str) or not crs.strip()):
+        raise SSMCInputError(f"must be a CRS name such as 'EPSG:4326' or 'LOCAL', got {crs!r}",
+                             file=path, field="crs")
     if suffix != ".png" and pixel_size_m is not None:
         raise SSMCInputError("pixel_size_m applies to PNG heightmaps only (this file carries its "
                              "own georeference)", file=path, field="pixel_size_m")
@@ -283,19 +296,24 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
     common = dict(nodata=nodata, z_scale=z_scale, z_offset=z_offset_m, stats=sub)
     georef_extra = {"sha256": _sha256(path), "format": suffix.lstrip(".")}
     if suffix in (".tif", ".tiff"):
-        raw, g = read_geotiff(path, band=band)
+        raw, g = read_geotiff(path, band=band, crs=crs, max_samples=max_samples)
+        _refuse_unstated_degrees(raw, g, path)
         georef_extra.update(g.pop("extra"))
         nd = g.pop("nodata") if nodata_value is None else nodata_value
         if crs is not None:
             g["crs"] = crs
         dem = _finish(raw, file=path, nodata_value=nd, georef_extra=georef_extra, **g, **common)
     elif suffix == ".asc":
-        raw, g = read_asc(path, crs=crs)
+        raw, g = read_asc(path, crs=crs, max_samples=max_samples)
+        if g["extra"].get("crs_unstated") and looks_like_degrees(g["x0"], g["y0"], g["sx"], g["sy"],
+                                                                  *raw.shape):
+            g["extra"]["warning"] += ("; its numbers look like lon/lat degrees: if they are, "
+                                      "state the CRS (--crs EPSG:4326, crs='EPSG:4326')")
         georef_extra.update(g.pop("extra"))
         nd = g.pop("nodata") if nodata_value is None else nodata_value
         dem = _finish(raw, file=path, nodata_value=nd, georef_extra=georef_extra, **g, **common)
     elif suffix == ".npz":
-        raw, g = read_npz(path)
+        raw, g = read_npz(path, max_samples=max_samples)
         if crs is not None:
             g["crs"] = crs
         dem = _finish(raw, file=path, nodata_value=nodata_value, georef_extra=georef_extra, **g,
@@ -305,12 +323,13 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
             raise SSMCInputError("a PNG heightmap needs pixel_size_m (metres per sample)",
                                  file=path, field="pixel_size_m")
         ps = _positive(pixel_size_m, file=path, field="pixel_size_m")
-        raw, bitdepth = read_png(path)
+        raw, bitdepth = read_png(path, max_samples=max_samples)
         georef_extra["png_bit_depth"] = bitdepth
         if z_scale == 1.0:
             georef_extra["warning"] = "z_scale = 1 m per DN (the PNG carries no vertical scale)"
         dem = _finish(raw, file=path, nodata_value=nodata_value, georef_extra=georef_extra,
-                      crs=crs or "LOCAL", geographic=False, x0=0.0, y0=0.0, sx=ps, sy=ps, **common)
+                      crs=crs or "LOCAL", geographic=False, x0=0.0, y0=0.0, sx=ps, sy=ps,
+                      fields=dict.fromkeys(("sx", "sy", "x0", "y0"), "pixel_size_m"), **common)
     if stats is not None:
         total = time.perf_counter() - t_read
         stats["read"] = total - sub.get("nodata", 0.0) - sub.get("project", 0.0)
@@ -318,6 +337,21 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
     return dem
 
 
+def _refuse_unstated_degrees(raw, g, path):
+    """A GeoTIFF that states no CRS (no GeoKeyDirectory) and whose numbers look like lon/lat
+    degrees: refuse (read as metres it would be a mesh a few metres wide) unless the user states
+    the CRS. (An .asc without .prj only gets a warning saying so: metric local grids without a
+    .prj, e.g. 1 cm cells from (0, 0), are common and valid.)"""
+    where = g["extra"].get("crs_unstated")
+    if where is None or raw.ndim != 2:
+        return
+    ny, nx = raw.shape
+    if looks_like_degrees(g["x0"], g["y0"], g["sx"], g["sy"], ny, nx):
+        raise SSMCInputError(
+            f"states no CRS (no {where}) and its georeference looks like lon/lat degrees (spacing "
+            f"{g['sx']:.6g} x {g['sy']:.6g}, first sample at {g['x0']:.6g}, {g['y0']:.6g}); read as "
+            f"metres it would be a mesh {g['sx'] * nx:.3g} m wide. State the CRS: --crs EPSG:4326 "
+            "(crs='EPSG:4326') for degrees, --crs LOCAL for metres", file=path, field=where)
 
 
 # --------------------------------------------------------------------------------------------
@@ -346,6 +380,22 @@ def code_counts(codes: np.ndarray, mask: np.ndarray | None = None) -> dict:
     return {int(v): int(k) for v, k in zip(vals, cnt)}
 
 
+def check_code_range(codes: np.ndarray, valid: np.ndarray | None, *, file=None):
+    """Refuse codes above CODE_MAX (32767) or below 0 where `valid` (or everywhere), listing each
+    with its pixel count: the code layer is Material.pass_index, which Blender clamps to 0..32767,
+    so such a code would silently become another one (library codes are 1..CODE_MAX)."""
+    c = codes if valid is None or valid.all() else codes[valid]
+    if c.size == 0 or (int(c.min()) >= 0 and int(c.max()) <= CODE_MAX):
+        return
+    bad = code_counts(c[(c < 0) | (c > CODE_MAX)])
+    listing = ", ".join(f"{v} ({n} px)" for v, n in sorted(bad.items())[:20])
+    more = f" and {len(bad) - 20} more" if len(bad) > 20 else ""
+    raise SSMCInputError(f"{len(bad)} code(s) outside 0..{CODE_MAX}: {listing}{more}. The code "
+                         f"layer is the material's pass_index, which Blender holds as 0..{CODE_MAX} "
+                         f"(SSMC codes are 1..{CODE_MAX}); renumber the class map", file=file,
+                         field="codes")
+
+
 def check_codes(codes: np.ndarray, valid: np.ndarray | None, known_codes, *, file=None):
     """Raise SSMCInputError listing each unknown code with its pixel count."""
     counts = code_counts(codes, None if valid is None or valid.all() else valid)
@@ -356,12 +406,16 @@ def check_codes(codes: np.ndarray, valid: np.ndarray | None, known_codes, *, fil
                              f"{sorted(known_codes)}", file=file, field="codes")
 
 
-def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None) -> ClassMap:
+def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
+                  max_samples=MAX_SAMPLES) -> ClassMap:
     """Read a raster of SSMC codes onto `dem`'s grid (see the module docstring).
 
     known_codes: a set of valid codes, "library" (the bundled library when it is available; no check
     when it is not) or None (no check). Class-map nodata pixels where the DEM has elevation are an
     error (a face must have a material); where the DEM has no data they are ignored.
+    Codes above `library_schema.CODE_MAX` (32767) are refused whatever `known_codes` says: the
+    code layer is Material.pass_index, which Blender holds as 0..32767 (`check_code_range`).
+    max_samples: memory budget in samples, checked against the declared size before decoding.
     """
     path = Path(path)
     if not path.is_file():
@@ -369,33 +423,32 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None) -
     if path.stat().st_size == 0:
         raise SSMCInputError("file is empty", file=path, field="classmap")
     suffix = path.suffix.lower()
+    max_samples = check_max_samples(max_samples, file=path)
     georef = None
     nd = nodata_value
     if suffix in (".tif", ".tiff"):
-        arr, g = read_geotiff(path)
+        arr, g = read_geotiff(path, max_samples=max_samples)
         georef = g
         if nd is None:
             nd = g["nodata"]
     elif suffix == ".asc":
-        arr, g = read_asc(path)
+        arr, g = read_asc(path, max_samples=max_samples)
         georef = g
         if nd is None:
             nd = g["nodata"]
     elif suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as d:
-                if "codes" not in d.files:
-                    raise SSMCInputError("missing array 'codes'", file=path, field="codes")
-                arr = d["codes"]
-                if nd is None and "nodata" in d.files:
-                    nd = float(d["nodata"])
-        except SSMCInputError:
-            raise
-        except Exception as exc:
-            raise SSMCInputError(f"not a readable .npz ({type(exc).__name__}: {exc})", file=path,
-                                 field="classmap") from None
+        d = load_npz(path, ("codes", "nodata"), max_samples=max_samples, what="classmap")
+        if "codes" not in d:
+            raise SSMCInputError("missing array 'codes'", file=path, field="codes")
+        arr = d["codes"]
+        if nd is None and "nodata" in d:
+            try:
+                nd = float(d["nodata"])
+            except (TypeError, ValueError):
+                raise SSMCInputError(f"must be a number, got {d['nodata']!r}", file=path,
+                                     field="nodata") from None
     elif suffix == ".png":
-        arr, _ = read_png(path)
+        arr, _ = read_png(path, max_samples=max_samples)
     else:
         raise SSMCInputError(f"unknown class-map format '{suffix}'", file=path, field="classmap")
     arr = np.asarray(arr)
@@ -444,6 +497,7 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None) -
     if missing.any():
         raise SSMCInputError(f"{int(missing.sum())} class-map pixels are nodata (or outside the "
                              "class map) where the DEM has elevation", file=path, field="codes")
+    check_code_range(codes, demvalid, file=path)
     if isinstance(known_codes, str) and known_codes == "library":
         known_codes = _library_codes()
         info["code_check"] = "library" if known_codes is not None else "none (library unavailable)"

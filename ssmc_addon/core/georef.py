@@ -6,7 +6,10 @@ central meridian (Krueger series to n^4, Karney 2011, J. Geodesy 85: 475, Eqs. 6
 error is the point scale distortion `k - 1 ~ x^2 / (2 R^2)` at a distance x from the central
 meridian (`projection_error()`; `tm_grid` measures it per tile). The local y axis is grid north,
 which differs from true north by the meridian convergence `dlon * sin(lat)`.
-Used by `core.dem` (assembly); the readers (`core.rasters`) give source-CRS coordinates.
+Used by `core.dem` (assembly); the readers (`core.rasters`) give source-CRS coordinates, which
+`local_grid` turns into local metres after `check_georeference` has refused numbers that cannot
+make a mesh (non-finite, an extent whose vertex coordinates overflow float32, an origin so large
+that float64 no longer resolves the sample spacing).
 """
 from __future__ import annotations
 
@@ -14,8 +17,11 @@ import math
 
 import numpy as np
 
-__all__ = ["tm_forward", "tm_grid", "projection_error", "WGS84_A", "WGS84_F",
-           "PROJECTION_INTERP_TOL_M"]
+from ..errors import SSMCInputError
+
+__all__ = ["tm_forward", "tm_grid", "projection_error", "local_grid", "check_georeference",
+           "crs_is_geographic", "looks_like_degrees", "WGS84_A", "WGS84_F",
+           "PROJECTION_INTERP_TOL_M", "MESH_COORD_LIMIT_M", "GEOGRAPHIC_CRS"]
 
 WGS84_A = 6378137.0               # m, WGS84 semi-major axis
 WGS84_F = 1.0 / 298.257223563     # WGS84 flattening
@@ -179,3 +185,118 @@ def _bilinear_up(a, ri, ci, ny, nx, dtype=np.float64):
         out[ny - 1] = b[m]
     return out
 
+
+
+# --------------------------------------------------------------------------------------------
+# georeference checks and local coordinates
+# --------------------------------------------------------------------------------------------
+#: Largest |vertex coordinate| in metres a terrain mesh may have. Blender stores positions as
+#: float32 and forms face normals from products of coordinate differences, so a coordinate must
+#: stay below sqrt(float32 max) / 4 (4.6e18 m) for those products to stay finite too.
+MESH_COORD_LIMIT_M = math.sqrt(float(np.finfo(np.float32).max)) / 4.0
+
+#: The sample spacing must be resolved by float64 at the magnitude of the source coordinates to
+#: this fraction of a sample (otherwise the local coordinates, origin - tile centre + k * spacing,
+#: come out wrong): one float64 ulp of the largest coordinate <= 1e-3 of the spacing.
+SPACING_RESOLUTION = 1e-3
+
+#: CRS names that mean lon/lat degrees when the user states the CRS (`crs=`, `--crs`).
+GEOGRAPHIC_CRS = ("EPSG:4326", "EPSG:4269", "EPSG:4267", "WGS84", "LONLAT")
+
+#: A grid without a CRS statement (GeoTIFF without GeoKeyDirectory, .asc without .prj) "could be
+#: lon/lat degrees" when every sample centre lies within lon -180..360, lat -90..90 and both
+#: spacings are below 1/30 (2 arc-minutes): read as metres it would be a mesh a few metres wide.
+DEGREE_LIKE_MAX_SPACING = 1.0 / 30.0
+
+
+def crs_is_geographic(crs: str) -> bool:
+    """True for the CRS names of `GEOGRAPHIC_CRS` (lon/lat degrees)."""
+    return str(crs).strip().upper() in GEOGRAPHIC_CRS
+
+
+def looks_like_degrees(x0, y0, sx, sy, ny, nx) -> bool:
+    """Could this grid (first sample centre (x0, y0), spacings sx, sy > 0, rows north -> south)
+    be lon/lat degrees? See DEGREE_LIKE_MAX_SPACING."""
+    x1, y1 = x0 + sx * (nx - 1), y0 - sy * (ny - 1)
+    return (sx < DEGREE_LIKE_MAX_SPACING and sy < DEGREE_LIKE_MAX_SPACING
+            and -180.0 <= x0 and x1 <= 360.0 and -90.0 <= y1 and y0 <= 90.0)
+
+
+def check_georeference(*, file, x0, y0, sx, sy, ny, nx, geographic, unit=1.0, fields=None):
+    """Refuse georeferencing that cannot make a mesh, naming the tag / header key it came from.
+
+    fields: {"sx", "sy", "x0", "y0"} -> the name of the tag or key each value came from
+    (e.g. "ModelPixelScaleTag", "cellsize"). Refused: a non-finite value; a projected grid whose
+    local vertex coordinates (half the extent, metres) exceed MESH_COORD_LIMIT_M (they would
+    overflow float32); a geographic grid spanning more than 540 deg of longitude or 180 deg of
+    latitude, or lying outside lon -180..360, lat -90..90; coordinates so large that float64
+    cannot resolve the spacing to SPACING_RESOLUTION of a sample.
+    """
+    f = {"sx": "georeference", "sy": "georeference", "x0": "georeference", "y0": "georeference"}
+    f.update(fields or {})
+    for k, v in (("sx", sx), ("sy", sy), ("x0", x0), ("y0", y0)):
+        if not math.isfinite(v):
+            raise SSMCInputError(f"non-finite georeference value {v!r} "
+                                 f"({'sample spacing' if k[0] == 's' else 'origin'})",
+                                 file=file, field=f[k])
+    if not geographic:
+        for k, s, n in (("sx", sx, nx), ("sy", sy, ny)):
+            half = s * unit * (n - 1) / 2.0
+            if not half <= MESH_COORD_LIMIT_M:
+                raise SSMCInputError(
+                    f"sample spacing {s!r} x {n} samples puts vertices {half:.3g} m from the tile "
+                    f"centre: the mesh coordinates would overflow float32 (limit "
+                    f"{MESH_COORD_LIMIT_M:.2g} m)", file=file, field=f[k])
+    else:
+        for k, s, n, span in (("sx", sx, nx, 540.0), ("sy", sy, ny, 180.0)):
+            if not s * (n - 1) <= span:
+                raise SSMCInputError(f"a lon/lat grid of {n} samples {s!r} deg apart spans more "
+                                     f"than {span:g} deg", file=file, field=f[k])
+        x1, y1 = x0 + sx * (nx - 1), y0 - sy * (ny - 1)
+        if not (-180.0 <= x0 and x1 <= 360.0 and -90.0 <= y1 and y0 <= 90.0):
+            raise SSMCInputError(f"geographic grid lies outside lon/lat range (first sample "
+                                 f"{x0}, {y0}; last {x1}, {y1})", file=file,
+                                 field=f["x0"] if not (-180.0 <= x0 and x1 <= 360.0) else f["y0"])
+    for k, c0, c1, s in (("x0", x0, x0 + sx * (nx - 1), sx), ("y0", y0, y0 - sy * (ny - 1), sy)):
+        big = max(abs(c0), abs(c1))
+        if not big * 2.0 ** -52 <= SPACING_RESOLUTION * s:
+            raise SSMCInputError(
+                f"coordinate {c0!r} is too large for its sample spacing {s!r}: float64 resolves "
+                f"only {big * 2.0 ** -52:.3g} there, so local coordinates (and float32 vertices) "
+                "would be wrong", file=file, field=f[k])
+
+
+def local_grid(*, crs, geographic, x0, y0, sx, sy, ny, nx, unit=1.0):
+    """Local metric cell-centre coordinates of a regular grid (rows north -> south).
+
+    (x0, y0): source-CRS coordinate of the centre of sample (0, 0); sx, sy > 0 the spacings in
+    source units (degrees for geographic grids; `unit` metres per unit for projected ones).
+    The numbers must have passed `check_georeference` (callers check before any heavy work).
+    Returns (x_m, y_m, pixel_size_m, (cx, cy),
+    info): x_m (1, nx) / y_m (ny, 1) for projected grids, (ny, nx) each for geographic ones
+    (transverse Mercator about the tile centre, `tm_grid`); pixel_size_m nominal at the centre;
+    (cx, cy) the tile centre in source units (local (0, 0)); info: local_crs and, for geographic
+    grids, the projection and its measured errors.
+    """
+    cx = x0 + sx * (nx - 1) / 2.0      # tile centre (source units)
+    cy = y0 - sy * (ny - 1) / 2.0
+    info = {}
+    if geographic:
+        lon = x0 + sx * np.arange(nx, dtype=np.float64)
+        lat = y0 - sy * np.arange(ny, dtype=np.float64)
+        x_m, y_m, pinfo = tm_grid(lon, lat, cx, cy)
+        info["projection"] = ("transverse Mercator, WGS84 ellipsoid, k0=1, centred on the tile "
+                              "(Krueger series, Karney 2011)")
+        info["local_crs"] = (f"+proj=tmerc +lat_0={cy:.10f} +lon_0={cx:.10f} +k_0=1 +x_0=0 +y_0=0 "
+                             "+ellps=WGS84 +units=m +no_defs")
+        info.update(pinfo)
+        # nominal metres per sample at the tile centre
+        xc, yc, _ = tm_forward(np.array([cx - sx / 2, cx + sx / 2, cx, cx]),
+                               np.array([cy, cy, cy - sy / 2, cy + sy / 2]), cx, cy)
+        pixel_size_m = (float(xc[1] - xc[0]), float(yc[3] - yc[2]))
+    else:
+        x_m = ((x0 - cx) + sx * np.arange(nx, dtype=np.float64))[None, :] * unit
+        y_m = ((y0 - cy) - sy * np.arange(ny, dtype=np.float64))[:, None] * unit
+        pixel_size_m = (sx * unit, sy * unit)
+        info["local_crs"] = f"{crs} shifted by -origin"
+    return x_m, y_m, pixel_size_m, (cx, cy), info

@@ -27,6 +27,7 @@ import numpy as np
 
 from ..errors import SSMCInputError
 from .atomic import atomic_path, atomic_write_bytes
+from .georef import crs_is_geographic
 
 __all__ = ["read_geotiff", "read_asc", "read_npz", "read_png", "write_png", "write_asc",
            "write_geotiff"]
@@ -81,6 +82,36 @@ def _finite(value, *, file, field):
     return v
 
 
+#: Memory budget of one raster, in samples, checked against the size a file DECLARES before any
+#: decoding (docs/terrain.md, "Memory budget"): 2^26 = 67 M samples (8192 x 8192). An import
+#: needs about BYTES_PER_SAMPLE bytes per sample at its peak (read + mesh; benchmarks/bench_terrain.py:
+#: 2.27 GB for 4096^2 including ~0.3 GB of bpy), so about 8 GB at the budget. `max_samples=` (the
+#: command line's --max-samples) raises it.
+MAX_SAMPLES = 1 << 26
+BYTES_PER_SAMPLE = 120
+
+
+def check_max_samples(max_samples, *, file=None):
+    """The budget itself: a positive integer."""
+    if isinstance(max_samples, bool) or not isinstance(max_samples, (int, np.integer)) \
+            or max_samples <= 0:
+        raise SSMCInputError(f"must be a positive integer number of samples, got {max_samples!r}",
+                             file=file, field="max_samples")
+    return int(max_samples)
+
+
+def check_declared_size(ny, nx, *, file, field, max_samples=MAX_SAMPLES, bands=1):
+    """Refuse a raster whose declared ny x nx (x bands) samples exceed the memory budget."""
+    n = int(ny) * int(nx) * int(bands)
+    if n > max_samples:
+        what = f"{ny} x {nx}" + (f" x {bands} bands" if bands > 1 else "")
+        raise SSMCInputError(
+            f"declares {what} = {n:,} samples, above the memory budget of {max_samples:,} samples "
+            f"(an import needs about {n * BYTES_PER_SAMPLE / 1e9:.1f} GB at ~{BYTES_PER_SAMPLE} bytes "
+            f"per sample); to read it anyway raise the budget: --max-samples {n} (max_samples=)",
+            file=file, field=field)
+
+
 def _check_grid(arr, *, file, what="elevation"):
     if arr.ndim != 2:
         raise SSMCInputError(f"expected a 2-D grid, got shape {arr.shape}", file=file, field=what)
@@ -89,7 +120,16 @@ def _check_grid(arr, *, file, what="elevation"):
                              file=file, field=what)
 
 
-def read_geotiff(path, *, band=0):
+def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES):
+    """GeoTIFF -> (samples of `band` (ny, nx) as stored, georeference dict in source units).
+
+    Reads the first IFD, the full-resolution image (overviews of a cloud-optimised GeoTIFF are
+    later IFDs and ignored). The declared size is checked against `max_samples` before decoding.
+    crs: the CRS the user states; used for a file without GeoKeyDirectory (a geographic name from
+    `core.georef.GEOGRAPHIC_CRS` makes it lon/lat), otherwise `core.dem.read_dem` relabels.
+    Compression: whatever tifffile decodes, with the bundled imagecodecs (LZW, DEFLATE with
+    predictors 2 and 3, ZSTD, ...).
+    """
     import tifffile
     try:
         with tifffile.TiffFile(path) as tif:
@@ -97,6 +137,9 @@ def read_geotiff(path, *, band=0):
                 raise SSMCInputError("TIFF has no image", file=path, field="dem")
             page = tif.pages[0]
             tags = {t.code: t.value for t in page.tags.values()}
+            check_declared_size(page.imagelength, page.imagewidth, file=path,
+                                field="ImageLength x ImageWidth", max_samples=max_samples,
+                                bands=max(1, int(page.samplesperpixel)) * max(1, int(page.imagedepth)))
             try:
                 arr = page.asarray()
             except SSMCInputError:
@@ -144,9 +187,13 @@ def read_geotiff(path, *, band=0):
             raise SSMCInputError(f"unsupported linear unit code {unit} (metre 9001, foot 9002, "
                                  "US survey foot 9003)", file=path, field="ProjLinearUnitsGeoKey")
         extra["linear_unit_m"] = _LINEAR_UNITS_M[unit]
+    elif crs is not None:      # no GeoKeyDirectory; the user states the CRS
+        geographic = crs_is_geographic(crs)
+        extra["crs_stated_by_user"] = crs
     else:
         crs = "LOCAL (no GeoKeyDirectory: projected metres assumed)"
         extra["warning"] = "no GeoKeyDirectory: coordinates taken as projected metres"
+        extra["crs_unstated"] = "GeoKeyDirectoryTag"
     # affine georeference: centre of sample (0, 0), spacings
     if _TAG_TRANSFORM in tags and _TAG_PIXEL_SCALE not in tags:
         m = np.asarray(tags[_TAG_TRANSFORM], dtype=np.float64)
@@ -159,6 +206,10 @@ def read_geotiff(path, *, band=0):
                                  field="ModelTransformationTag")
         sx, sy_signed = m[0, 0], m[1, 1]
         tx, ty = m[0, 3], m[1, 3]
+        if not all(math.isfinite(v) for v in (sx, sy_signed, tx, ty)):
+            raise SSMCInputError(f"non-finite georeference: x scale {sx!r}, y scale {sy_signed!r}, "
+                                 f"translation ({tx!r}, {ty!r})", file=path,
+                                 field="ModelTransformationTag")
         if sx <= 0:
             raise SSMCInputError(f"negative or zero x pixel size {sx}", file=path,
                                  field="ModelTransformationTag")
@@ -171,6 +222,7 @@ def read_geotiff(path, *, band=0):
             raise SSMCInputError("zero y pixel size", file=path, field="ModelTransformationTag")
         off = 0.0 if pixel_is_point else 0.5
         x0, y0 = tx + off * sx, ty - off * sy
+        fields = dict.fromkeys(("sx", "sy", "x0", "y0"), "ModelTransformationTag")
     else:
         if _TAG_PIXEL_SCALE not in tags or _TAG_TIEPOINT not in tags:
             raise SSMCInputError("no georeference: needs ModelPixelScale + ModelTiepoint or "
@@ -188,6 +240,8 @@ def read_geotiff(path, *, band=0):
         off = 0.0 if pixel_is_point else 0.5
         x0 = tx + (off - i) * sx
         y0 = ty - (off - j) * sy
+        fields = {"sx": "ModelPixelScaleTag", "sy": "ModelPixelScaleTag",
+                  "x0": "ModelTiepointTag", "y0": "ModelTiepointTag"}
     nodata = None
     if _TAG_GDAL_NODATA in tags:
         txt = str(tags[_TAG_GDAL_NODATA]).strip().strip("\x00")
@@ -198,7 +252,8 @@ def read_geotiff(path, *, band=0):
                                  field="GDAL_NODATA") from None
     extra["dtype"] = str(arr.dtype)
     return arr, dict(crs=crs, geographic=geographic, x0=float(x0), y0=float(y0), sx=float(sx),
-                     sy=float(sy), nodata=nodata, pixel_is_point=pixel_is_point, extra=extra)
+                     sy=float(sy), nodata=nodata, pixel_is_point=pixel_is_point, extra=extra,
+                     fields=fields)
 
 
 def _parse_geokeys(tags, path):
@@ -223,7 +278,12 @@ def _parse_geokeys(tags, path):
     return keys
 
 
-def read_asc(path, *, crs=None):
+def read_asc(path, *, crs=None, max_samples=MAX_SAMPLES):
+    """ESRI ASCII grid -> (values (ny, nx) float64, georeference dict in source units).
+
+    The header's nrows x ncols is checked against `max_samples` before the body is parsed.
+    crs: the CRS the user states (a geographic name makes the grid lon/lat); else the `.prj`
+    sidecar's WKT decides; with neither, projected metres are assumed (with a warning)."""
     try:
         text = path.read_text(encoding="ascii")
     except UnicodeDecodeError:
@@ -249,23 +309,31 @@ def read_asc(path, *, crs=None):
     if nx <= 0 or ny <= 0:
         raise SSMCInputError(f"zero or negative size ({ny} rows x {nx} columns)", file=path,
                              field="nrows" if ny <= 0 else "ncols")
+    check_declared_size(ny, nx, file=path, field="nrows x ncols", max_samples=max_samples)
+    fields = {}
     if "cellsize" in header:
         sx = sy = _positive(header["cellsize"], file=path, field="cellsize")
+        fields["sx"] = fields["sy"] = "cellsize"
     elif "dx" in header and "dy" in header:
         sx = _positive(header["dx"], file=path, field="dx")
         sy = _positive(header["dy"], file=path, field="dy")
+        fields["sx"], fields["sy"] = "dx", "dy"
     else:
         raise SSMCInputError("missing header key", file=path, field="cellsize")
     if "xllcorner" in header:
         xll = _finite(header["xllcorner"], file=path, field="xllcorner") + sx / 2
+        fields["x0"] = "xllcorner"
     elif "xllcenter" in header:
         xll = _finite(header["xllcenter"], file=path, field="xllcenter")
+        fields["x0"] = "xllcenter"
     else:
         raise SSMCInputError("missing header key", file=path, field="xllcorner")
     if "yllcorner" in header:
         yll = _finite(header["yllcorner"], file=path, field="yllcorner") + sy / 2
+        fields["y0"] = "yllcorner"
     elif "yllcenter" in header:
         yll = _finite(header["yllcenter"], file=path, field="yllcenter")
+        fields["y0"] = "yllcenter"
     else:
         raise SSMCInputError("missing header key", file=path, field="yllcorner")
     nodata = None
@@ -290,7 +358,8 @@ def read_asc(path, *, crs=None):
     geographic = False
     prj = path.with_suffix(".prj")
     if crs is not None:
-        geographic = crs.upper() in ("EPSG:4326", "EPSG:4269", "EPSG:4267", "WGS84", "LONLAT")
+        geographic = crs_is_geographic(crs)
+        extra["crs_stated_by_user"] = crs
     elif prj.is_file():
         wkt = prj.read_text(encoding="utf-8", errors="replace").strip()
         extra["prj_wkt"] = wkt
@@ -299,19 +368,58 @@ def read_asc(path, *, crs=None):
     else:
         crs = "LOCAL (no .prj: projected metres assumed)"
         extra["warning"] = "no .prj sidecar: coordinates taken as projected metres"
+        extra["crs_unstated"] = ".prj"
     x0 = xll
     y0 = yll + sy * (ny - 1)       # centre of the first (northern) row
     return vals, dict(crs=crs, geographic=geographic, x0=x0, y0=y0, sx=sx, sy=sy, nodata=nodata,
-                      extra=extra)
+                      extra=extra, fields=fields)
 
 
-def read_npz(path):
+def _npy_shape(npz, name):
+    """Declared shape of member `name` of an open NpzFile, from its .npy header (nothing loaded);
+    None when the member is not a .npy array."""
+    member = name + ".npy" if name + ".npy" in npz.zip.namelist() else name
+    with npz.zip.open(member) as fh:
+        try:
+            version = np.lib.format.read_magic(fh)
+        except ValueError:
+            return None
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+            np.lib.format.read_array_header_2_0
+        shape, _, _ = read(fh)
+    return tuple(int(n) for n in shape)
+
+
+def load_npz(path, names, *, max_samples=MAX_SAMPLES, what="dem"):
+    """{name: array} for those of `names` present in the .npz (never unpickles). Each array's
+    declared shape is checked against `max_samples` before it is read; other members are never
+    read. Callers decide what a missing name means."""
+    out = {}
     try:
         with np.load(path, allow_pickle=False) as d:
-            data = {k: d[k] for k in d.files}
+            for k in names:
+                if k not in d.files:
+                    continue
+                shape = _npy_shape(d, k)
+                if shape:
+                    check_declared_size(shape[0], int(np.prod(shape[1:], dtype=np.int64)),
+                                        file=path, field=k, max_samples=max_samples)
+                out[k] = d[k]
+    except SSMCInputError:
+        raise
     except Exception as exc:
         raise SSMCInputError(f"not a readable .npz ({type(exc).__name__}: {exc})", file=path,
-                             field="dem") from None
+                             field=what) from None
+    return out
+
+
+NPZ_KEYS = ("elevation", "dx", "dy", "xmin", "xmax", "ymin", "ymax")
+
+
+def read_npz(path, *, max_samples=MAX_SAMPLES):
+    """matplotlib-layout .npz (see `core.dem`) -> (elevation (ny, nx) rows north -> south,
+    georeference dict in degrees)."""
+    data = load_npz(path, NPZ_KEYS, max_samples=max_samples)
     for k in ("elevation", "dx", "dy", "xmin", "xmax", "ymin", "ymax"):
         if k not in data:
             raise SSMCInputError("missing array (matplotlib jacksboro layout: elevation, dx, dy, "
@@ -339,7 +447,8 @@ def read_npz(path):
         z = z[::-1]
         y0 = ymax - dy / 2
     return z, dict(crs="EPSG:4326 (assumed: the npz layout names no datum)", geographic=True,
-                   x0=xmin + dx / 2, y0=y0, sx=dx, sy=dy)
+                   x0=xmin + dx / 2, y0=y0, sx=dx, sy=dy,
+                   fields={"sx": "dx", "sy": "dy", "x0": "xmin", "y0": "ymin/ymax"})
 
 
 # --------------------------------------------------------------------------------------------
@@ -348,7 +457,7 @@ def read_npz(path):
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 
 
-def read_png(path, *, unfilter="auto"):
+def read_png(path, *, unfilter="auto", max_samples=MAX_SAMPLES):
     """Decode a greyscale PNG (8 or 16 bit, non-interlaced) -> (array uint8/uint16 (ny, nx), bit depth).
 
     Implements the PNG filters (RFC 2083 section 6). unfilter="rows": row by row (None/Sub/Up
@@ -356,6 +465,8 @@ def read_png(path, *, unfilter="auto"):
     one anti-diagonal of pixels per vectorised step; "auto" (default) takes the wavefront when
     more than half of the rows are Average/Paeth (measured: 2.4x faster for an all-Paeth 1024^2
     16-bit image, equal for pillow's typical mix; benchmarks/bench_terrain.py --png).
+    The IHDR's declared width x height is checked against `max_samples` before the image data is
+    inflated, and inflating stops at the declared size (a small file cannot expand past it).
     """
     path = Path(path)
     data = path.read_bytes()
@@ -374,6 +485,9 @@ def read_png(path, *, unfilter="auto"):
                                  field="dem")
         pos += 12 + length
         if ctype == b"IHDR":
+            if length != 13:
+                raise SSMCInputError(f"PNG IHDR chunk has {length} bytes, not 13", file=path,
+                                     field="IHDR")
             ihdr = struct.unpack(">IIBBBBB", body)
         elif ctype == b"IDAT":
             idat.append(body)
@@ -392,12 +506,16 @@ def read_png(path, *, unfilter="auto"):
         raise SSMCInputError("interlaced PNGs are not supported", file=path, field="dem")
     if w == 0 or h == 0:
         raise SSMCInputError("zero-size PNG", file=path, field="dem")
-    try:
-        raw = zlib.decompress(b"".join(idat))
-    except zlib.error as exc:
-        raise SSMCInputError(f"PNG image data is corrupt ({exc})", file=path, field="dem") from None
+    check_declared_size(h, w, file=path, field="IHDR", max_samples=max_samples)
     bpp = depth // 8
     stride = w * bpp
+    try:       # inflate at most one byte more than the declared image needs
+        raw = zlib.decompressobj().decompress(b"".join(idat), h * (stride + 1) + 1)
+    except zlib.error as exc:
+        raise SSMCInputError(f"PNG image data is corrupt ({exc})", file=path, field="dem") from None
+    if len(raw) > h * (stride + 1):
+        raise SSMCInputError(f"PNG image data holds more than the {h * (stride + 1)} bytes its "
+                             f"IHDR ({w} x {h}, {depth} bit) declares", file=path, field="dem")
     if len(raw) != h * (stride + 1):
         raise SSMCInputError(f"PNG image data has {len(raw)} bytes, expected {h * (stride + 1)}",
                              file=path, field="dem")
@@ -537,9 +655,39 @@ def write_geotiff(path, arr, *, x_ul, y_ul, sx, sy, epsg=None, geographic=False,
                  (_TAG_GEOKEYS, 3, len(keys), tuple(keys), True)]
     if nodata is not None:
         extratags.append((_TAG_GDAL_NODATA, 2, 0, str(nodata), True))
+    arr = np.ascontiguousarray(arr, dtype=np.asarray(arr).dtype.newbyteorder("="))
+    kw = dict(tile=tile, compression=compression, extratags=extratags, photometric="minisblack",
+              metadata=None)
     with atomic_path(path) as tmp:
-        tifffile.imwrite(tmp, np.asarray(arr), tile=tile, compression=compression,
-                         extratags=extratags, photometric="minisblack", metadata=None)
+        if compression in ("zlib", "deflate"):
+            # encode the segments with the standard library's zlib (level 6, tifffile's default)
+            # rather than whichever codec tifffile finds (imagecodecs' libdeflate gives other
+            # bytes): the same file with or without imagecodecs, so scene data rebuilds byte for
+            # byte (tools/make_jacksboro_scene.py --check)
+            segs, rps = _zlib_segments(arr, tile)
+            tifffile.imwrite(tmp, segs, shape=arr.shape, dtype=arr.dtype,
+                             **({} if tile else {"rowsperstrip": rps}), **kw)
+        else:
+            tifffile.imwrite(tmp, arr, **kw)
+
+
+def _zlib_segments(arr, tile):
+    """Strips (or tiles, edge tiles zero-padded) of a 2-D array as zlib streams, in TIFF order,
+    and the rows per strip (tifffile's choice: as many rows as fit in 256 KiB, at least 1)."""
+    ny, nx = arr.shape
+    if tile:
+        th, tw = tile
+
+        def gen():
+            for r in range(0, ny, th):
+                for c in range(0, nx, tw):
+                    t = np.zeros((th, tw), arr.dtype)
+                    blk = arr[r:r + th, c:c + tw]
+                    t[:blk.shape[0], :blk.shape[1]] = blk
+                    yield zlib.compress(t.tobytes(), 6)
+        return gen(), None
+    rps = max(1, min(ny, (1 << 18) // max(1, nx * arr.itemsize)))
+    return (zlib.compress(arr[r:r + rps].tobytes(), 6) for r in range(0, ny, rps)), rps
 
 
 def _atomic_write(path, data: bytes):
