@@ -114,11 +114,10 @@ def run(args) -> int:
         opts["pixel_size_m"] = args.pixel_size
     if args.crs is not None:
         opts["crs"] = args.crs
-    if args.max_samples is not None:
-        opts["max_samples"] = args.max_samples
+    budget = {} if args.max_samples is None else {"max_samples": args.max_samples}
     _progress(0.0, f"reading {args.dem}")
     with _options_named():
-        dem = D.read_dem(args.dem, **opts)
+        dem = D.read_dem(args.dem, **opts, **budget)
     t_read = time.perf_counter() - t0
     if dem.georef.get("warning"):
         print(f"import-terrain: warning: {args.dem}: {dem.georef['warning']}", file=sys.stderr)
@@ -127,8 +126,7 @@ def run(args) -> int:
     if args.classmap:
         _progress(0.05, f"reading class map {args.classmap}")
         with _options_named():
-            cm = D.read_classmap(args.classmap, dem, known_codes=known,
-                                 **({"max_samples": args.max_samples} if args.max_samples else {}))
+            cm = D.read_classmap(args.classmap, dem, known_codes=known, **budget)
 
     import bpy
 

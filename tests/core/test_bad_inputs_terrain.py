@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from ssmc_addon.core import dem as D
 
@@ -106,6 +107,29 @@ def test_geotiff_bad_georeference_is_refused(tmp_path, inp, case, tags, field):
     p = inp / f"{case}.tif"
     _tiff(p, _z(), [(GEOKEYS, 3, PROJECTED_UTM16N), *tags])
     _refused(tmp_path, (p, "--out", inp / "x.blend"), p.name, field)
+
+
+@settings(max_examples=300, deadline=None)
+@given(sx=st.floats(1e-300, 1e300), sy=st.floats(1e-300, 1e300),
+       x0=st.floats(-1e300, 1e300), y0=st.floats(-1e300, 1e300),
+       nx=st.integers(2, 64), ny=st.integers(2, 64), unit=st.sampled_from([1.0, 0.3048]))
+def test_accepted_georeference_gives_finite_centred_float32_vertices(sx, sy, x0, y0, nx, ny, unit):
+    """Property: whatever check_georeference accepts makes local coordinates that are finite in
+    float32, centred on the tile to 1/500 of a sample, with the stated spacing."""
+    from ssmc_addon.core import georef as G
+    from ssmc_addon.errors import SSMCInputError
+    try:
+        G.check_georeference(file="f", x0=x0, y0=y0, sx=sx, sy=sy, ny=ny, nx=nx,
+                             geographic=False, unit=unit)
+    except SSMCInputError as e:
+        assert e.field == "georeference"   # (no fields given) and one line
+        return
+    x, y, ps, _, _ = G.local_grid(crs="LOCAL", geographic=False, x0=x0, y0=y0, sx=sx, sy=sy,
+                                  ny=ny, nx=nx, unit=unit)
+    for a, s in ((x.ravel(), sx * unit), (y.ravel(), sy * unit)):
+        assert np.isfinite(a.astype(np.float32)).all() and np.abs(a).max() <= G.MESH_COORD_LIMIT_M
+        assert abs(a.mean()) <= 2e-3 * s
+        assert np.allclose(np.abs(np.diff(a)), s, rtol=1e-9, atol=0.0)
 
 
 @pytest.mark.parametrize("key, header", [
