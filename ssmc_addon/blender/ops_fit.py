@@ -24,6 +24,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
+from ..core import paramspec
 from ..errors import SSMCInputError
 from .progress import operator_progress
 
@@ -133,9 +134,8 @@ class SSMC_OT_import_measurements(bpy.types.Operator, ImportHelper):
                                description="Name of the entry (default: the file name)")
     klass: EnumProperty(name="Class", items=_CLASS_ITEMS, default="soil")
     h_function: EnumProperty(name="H-function", items=_H_ITEMS, default="exact")
-    phase: EnumProperty(name="Phase Function", default="hg1",
-                        items=[("hg1", "Single lobe (xi)", "The paper's p(g) with asymmetry xi"),
-                               ("dhg", "Double HG (b, c)", "Hapke 2012 double Henyey-Greenstein")])
+    phase: EnumProperty(name="Phase Function", default=paramspec.spec("phase").default,
+                        items=[(c, *paramspec.spec("phase").choice_docs[c]) for c in paramspec.choices("phase")])
     b0_mode: EnumProperty(name="b0", default="shared",
                           items=[("shared", "Fitted, shared", "One opposition amplitude for all bands"),
                                  ("per_band", "Fitted per band", "One b0 per band"),

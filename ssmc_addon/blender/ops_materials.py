@@ -19,13 +19,13 @@ import bpy
 import mathutils
 from bpy.props import EnumProperty
 
+from ..core import paramspec
 from ..errors import SSMCInputError
 
 _ITEMS_CACHE: dict = {"key": None, "items": [], "library": None}
 PREVIEW_BANDS = (("R", 0.65), ("G", 0.55), ("B", 0.45))   # band centres (um) for the viewport preview
 
-_PARAM_UNITS = {"w": "1", "b0": "1", "h": "1", "xi": "1", "b": "1", "c": "1", "theta_bar_deg": "deg",
-                "n": "1", "s": "1", "specular_norm": "", "specular_masking": "", "phase": ""}
+_PARAM_UNITS = {s.name: s.unit for s in paramspec.PARAMS.values()}   # declared in core.paramspec
 
 
 def _library(scene, reload=False):

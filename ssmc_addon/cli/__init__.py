@@ -4,7 +4,8 @@
 Exit status: 0 success, 2 bad input (one line naming the file or argument), 1 internal error.
 Each sub-command lives in its own module `ssmc_addon.cli.cmd_<name>` exposing
 `add_arguments(parser)` and `run(args) -> int`; modules are imported lazily so that `--help`
-and core-only commands never import bpy.
+and core-only commands never import bpy. docs/cli.md (every command, option, exit status and
+example) is generated from these parsers by `tools/gen_docs.py` (`cli.clidocs`); a test checks it.
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import traceback
 
 from ..errors import SSMCInputError
 
-# name -> (module, one-line help). Keep in sync with docs/cli.md.
+# name -> (module, one-line help); docs/cli.md is generated from the parsers (tools/gen_docs.py).
 COMMANDS = {
     "eval": ("cmd_eval", "evaluate a material's Hapke-Shepard terms at geometries (JSON out)"),
     "library": ("cmd_library", "list, show, validate and add SSMC library entries"),

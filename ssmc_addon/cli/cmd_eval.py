@@ -26,19 +26,29 @@ from ..errors import SSMCInputError
 
 
 def add_arguments(parser):
+    # parameter keys, bounds and choices come from core.paramspec, the H-functions from core.hfunc
+    # and the quantities from core.hapke, so that the help and the checks cannot disagree
+    from ..core import paramspec
+    from ..core.hapke import QUANTITIES, QUANTITY_UNITS
+    from ..core.hfunc import H_METHODS
+    keys = "; ".join(
+        f"{s.public} ({'per band or one value' if s.per_band else 'choice' if s.choices else 'one value'}"
+        + (f", {s.unit}" if s.unit not in ("", "1") else "")
+        + (f": {' | '.join(s.choices)}" if s.choices else f", {s.bound.text(s.public)}" if s.bound else "")
+        + ")" for s in paramspec.PARAMS.values())
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--params", metavar="JSON",
-                     help="parameters as JSON (w scalar or per band, b0, h, xi | b+c, theta_bar (deg), n, s, "
-                          "specular_norm, specular_masking, temperature (K)); @FILE reads a JSON file")
+                     help=f"parameters as JSON, e.g. {{\"w\": [0.6, 0.3], \"h\": 0.06, \"xi\": -0.3}}; keys: "
+                          f"{keys}; required: w, h; @FILE reads a JSON file")
     src.add_argument("--code", type=int, metavar="N", help="SSMC library entry code")
     parser.add_argument("--geometry", action="append", default=[], metavar="I,E,PSI",
                         help="incidence, emission, relative azimuth in degrees (psi 0 = backscatter); repeatable")
     parser.add_argument("--geometry-file", metavar="CSV", help="CSV with header columns i, e, psi (degrees)")
-    parser.add_argument("--h-function", default="exact", choices=("hapke1981", "hapke2002", "exact"),
+    parser.add_argument("--h-function", default="exact", choices=H_METHODS,
                         help="H-function (default exact Chandrasekhar)")
-    parser.add_argument("--quantity", default="r", choices=("r", "brdf", "reff", "radiance"),
-                        help="r (sr^-1), brdf (sr^-1), reff (reflectance factor) or radiance "
-                             "(W m^-2 sr^-1 um^-1, needs --irradiance)")
+    parser.add_argument("--quantity", default="r", choices=QUANTITIES,
+                        help=", ".join(f"{q} ({QUANTITY_UNITS[q]})" for q in QUANTITIES)
+                        + " (reff: reflectance factor; radiance needs --irradiance)")
     parser.add_argument("--irradiance", metavar="J[,J...]", action="append",
                         help="collimated irradiance per band (W m^-2 um^-1; one value = every band)")
     parser.add_argument("--temperature", type=float, metavar="K",

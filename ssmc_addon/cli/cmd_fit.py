@@ -21,6 +21,13 @@ from ..errors import SSMCInputError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    # choices, defaults and bounds come from their declarations (core.paramspec, core.hfunc,
+    # core.fitting), so that the help and the checks cannot disagree
+    from ..core import paramspec
+    from ..core.fitting import B0_MODES, DEFAULT_BOUNDS, LOSSES, FitSettings
+    from ..core.hfunc import H_METHODS
+    phase = paramspec.spec("phase")
+    ranges = ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in DEFAULT_BOUNDS.items())
     p.add_argument("measurements", metavar="MEASUREMENTS", help="measurement CSV (docs/fitting.md)")
     p.add_argument("--code", type=int, required=True, help="SSMC code of the new entry (1..32767)")
     p.add_argument("--name", required=True, help="name of the new entry")
@@ -39,17 +46,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quantity", default=None,
                    help="quantity of the values if the file does not say (reff|radiance_factor|brdf|r|radiance)")
     g = p.add_argument_group("fit settings")
-    g.add_argument("--h-function", default="exact", choices=("hapke1981", "hapke2002", "exact"),
-                   help="H-function (default exact)")
-    g.add_argument("--phase", default="hg1", choices=("hg1", "dhg"),
-                   help="phase function: hg1 (paper, xi) or dhg (b, c) (default hg1)")
-    g.add_argument("--b0", default="shared", choices=("paper", "shared", "per_band"),
+    g.add_argument("--h-function", default=FitSettings.h_function, choices=H_METHODS,
+                   help=f"H-function (default {FitSettings.h_function})")
+    g.add_argument("--phase", default=FitSettings.phase, choices=phase.choices,
+                   help="phase function: " + ", ".join(
+                       f"{c} ({phase.choice_docs[c][1]}: {', '.join(paramspec.phase_params(c))})"
+                       for c in phase.choices) + f" (default {FitSettings.phase})")
+    g.add_argument("--b0", default=FitSettings.b0, choices=B0_MODES,
                    help="opposition amplitude: paper = exp(-w/2), shared = one fitted b0, per_band")
     g.add_argument("--theta-bar", action="store_true", help="fit Hapke 1984 roughness theta-bar")
     g.add_argument("--specular", action="store_true", help="fit the Shepard specular term (n, s)")
     g.add_argument("--azimuth-offset", action="store_true",
                    help="fit an offset (deg) added to every azimuth (instrument/sample alignment)")
-    g.add_argument("--loss", default="linear", choices=("linear", "soft_l1", "huber", "cauchy", "arctan"),
+    g.add_argument("--loss", default=FitSettings.loss, choices=LOSSES,
                    help="least-squares loss (robust losses reduce the weight of outliers)")
     g.add_argument("--f-scale", type=float, default=None,
                    help="robust-loss scale in weighted-residual units (default 3 x 1.4826 MAD)")
@@ -63,7 +72,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE",
                    help="hold a parameter fixed, e.g. --fix h=0.06 (repeatable)")
     g.add_argument("--bound", action="append", default=[], metavar="NAME=LO,HI",
-                   help="narrow a parameter's bounds, e.g. --bound xi=-0.5,0.5 (repeatable)")
+                   help=f"narrow a parameter's bounds, e.g. --bound xi=-0.5,0.5 (repeatable); default "
+                        f"bounds: {ranges}")
 
 
 def settings_from_args(args):

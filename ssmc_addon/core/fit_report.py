@@ -25,7 +25,8 @@ import numpy as np
 
 from .. import __version__
 from ..errors import SSMCInputError
-from .fitting import UNITS, FitResult, _kind
+from . import paramspec
+from .fitting import PARAM_UNITS, FitResult, _kind
 from .measurements import phase_angle_deg
 
 REPORT_SCHEMA = "ssmc-fit-report/1"
@@ -52,7 +53,7 @@ def report_dict(result: FitResult) -> dict:
             "name": n, "value": _num(r.values[k]), "sigma": _num(r.sigma[k]),
             "sigma_note": (None if math.isfinite(r.sigma[k]) else
                            "not defined: at a bound" if math.isnan(r.sigma[k]) else "not constrained"),
-            "unit": UNITS[_kind(n)], "bounds": [lo, hi], "identifiable": r.identifiable(n),
+            "unit": PARAM_UNITS[_kind(n)], "bounds": [lo, hi], "identifiable": r.identifiable(n),
             "flags": [d.code for d in r.flagged(parameter=n)],
         })
     g = phase_angle_deg(r.i_deg, r.e_deg, r.psi_deg)
@@ -315,7 +316,7 @@ def library_entry(result: FitResult, *, code: int, name: str, klass: str = "soil
     params["h"] = float(d["h"])
     prov["h"] = _maybe_fixed(r, "h", entry_prov(["h"], _unc(r, "h")))
     params["phase"] = d["phase"]
-    for n in (("xi",) if d["phase"] == "hg1" else ("b", "c")):
+    for n in paramspec.phase_params(d["phase"]):
         params[n] = float(d[n])
         prov[n] = _maybe_fixed(r, n, entry_prov([n], _unc(r, n)))
     params["theta_bar_deg"] = float(d["theta_bar_deg"])

@@ -23,27 +23,30 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..errors import SSMCInputError
+from . import paramspec
+from .hfunc import H_METHODS
 from .measurements import Measurements
 
-H_FUNCTIONS = ("hapke1981", "hapke2002", "exact")
+H_FUNCTIONS = H_METHODS                 # core.hfunc declares the names
 LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
-PHASES = ("hg1", "dhg")
+PHASES = paramspec.choices("phase")
 B0_MODES = ("paper", "shared", "per_band")
 
-# Allowed range of each parameter in a fit: physical bounds of the core (notes section 5: w <= 1 -
-# eps since d gamma/dw is infinite at 1; |xi| < 1; h > 0) narrowed to what published fits use.
-DEFAULT_BOUNDS = {
-    "w": (0.0, 0.999), "b0": (0.0, 3.0), "h": (1e-3, 2.0), "xi": (-0.95, 0.95),
-    "b": (0.0, 0.95), "c": (-1.0, 1.0), "theta_bar_deg": (0.0, 45.0), "n": (1.0, 3.0),
-    "s": (0.0, 50.0), "psi_offset_deg": (-60.0, 60.0),
-}
+# the instrument's azimuth offset: a nuisance parameter of the fit, not a material parameter
+PSI_OFFSET = paramspec.FitSpec((-60.0, 60.0), (-20.0, 20.0))
+# Allowed range of each parameter in a fit (core.paramspec FitSpec.bounds): physical bounds of the
+# core (notes section 5: w <= 1 - eps since d gamma/dw is infinite at 1; |xi| < 1; h > 0) narrowed
+# to what published fits use.
+DEFAULT_BOUNDS = {**{s.name: s.fit.bounds for s in paramspec.PARAMS.values() if s.fit is not None},
+                  "psi_offset_deg": PSI_OFFSET.bounds}
 # where the multistart draws its starts (inside the bounds; typical of natural surfaces)
-START_RANGES = {
-    "b0": (0.1, 1.5), "h": (0.01, 0.5), "xi": (-0.6, 0.6), "b": (0.05, 0.7), "c": (-0.8, 0.8),
-    "theta_bar_deg": (2.0, 30.0), "n": (1.3, 2.0), "s": (0.5, 10.0), "psi_offset_deg": (-20.0, 20.0),
-}
-UNITS = {"w": "1", "b0": "1", "h": "1", "xi": "1", "b": "1", "c": "1", "theta_bar_deg": "deg",
-         "n": "1", "s": "1", "psi_offset_deg": "deg"}
+START_RANGES = {**{s.name: s.fit.start for s in paramspec.PARAMS.values()
+                   if s.fit is not None and s.fit.start is not None},
+                "psi_offset_deg": PSI_OFFSET.start}
+# unit of each fitted parameter (the report's "unit"; was UNITS, renamed: hapke.QUANTITY_UNITS is
+# the unit of an output quantity)
+PARAM_UNITS = {**{k: paramspec.spec(k).unit for k in DEFAULT_BOUNDS if k in paramspec.PARAMS},
+               "psi_offset_deg": "deg"}
 CORRELATION_WARN = 0.95
 POORLY_CONSTRAINED_FRACTION = 0.25   # 1-sigma larger than this fraction of the allowed range
 
@@ -52,7 +55,7 @@ POORLY_CONSTRAINED_FRACTION = 0.25   # 1-sigma larger than this fraction of the 
 class FitSettings:
     """How to fit. Defaults: exact H, the paper's single-lobe phase function, one b0 for all bands."""
     h_function: str = "exact"
-    phase: str = "hg1"
+    phase: str = paramspec.spec("phase").default
     b0: str = "shared"                   # "paper" = exp(-w/2) per band (not fitted)
     fit_theta_bar: bool = False
     specular: bool = False               # fit n and s of the Shepard term
@@ -211,14 +214,13 @@ def _layout(bands, settings: FitSettings):
     free = [(f"w[{b}]", "w", k) for k, b in enumerate(bands)]
     if settings.b0 == "per_band" and "b0" not in fixed:
         free += [(f"b0[{b}]", "b0", k) for k, b in enumerate(bands)]
-    shared = []
-    if settings.b0 == "shared":
-        shared.append("b0")
-    shared.append("h")
-    shared += ["xi"] if settings.phase == "hg1" else ["b", "c"]
-    shared.append("theta_bar_deg")
-    if settings.specular:
-        shared += ["n", "s"]
+    shared = []   # in the order of core.paramspec: b0, h, xi | b, c, theta_bar_deg, n, s
+    for s in paramspec.PARAMS.values():
+        if s.fit is None or s.name == "w" or (s.phase is not None and s.phase != settings.phase):
+            continue
+        if (s.fit.when == "b0" and settings.b0 != "shared") or (s.fit.when == "specular" and not settings.specular):
+            continue
+        shared.append(s.name)
     shared.append("psi_offset_deg")
     free += [(n, n, None) for n in shared if n not in fixed]
     return free, fixed
@@ -242,10 +244,8 @@ def _params_dict(names, values, fixed, bands, settings) -> dict:
         d["b0"] = get("b0")
     d["h"] = get("h")
     d["phase"] = settings.phase
-    if settings.phase == "hg1":
-        d["xi"] = get("xi")
-    else:
-        d["b"], d["c"] = get("b"), get("c")
+    for n in paramspec.phase_params(settings.phase):
+        d[n] = get(n)
     d["theta_bar_deg"] = get("theta_bar_deg") or 0.0
     if settings.specular or "n" in fixed or "s" in fixed:
         d["n"], d["s"] = get("n"), get("s")
@@ -285,10 +285,8 @@ class _Model:
                   theta_bar_deg=float(d["theta_bar_deg"]))
         b0 = d["b0"]
         kw["b0"] = None if b0 is None else np.broadcast_to(np.asarray(b0, float), kw["w"].shape).copy()
-        if d["phase"] == "hg1":
-            kw["xi"] = float(d["xi"])
-        else:
-            kw["b"], kw["c"] = float(d["b"]), float(d["c"])
+        for n in paramspec.phase_params(d["phase"]):
+            kw[n] = float(d[n])
         if d.get("n") is not None:
             kw["n"], kw["s"] = float(d["n"]), float(d["s"])
         return self._params.HapkeParams(**kw)

@@ -28,7 +28,7 @@ from .hfunc import H, H_bands, H_METHODS
 from .params import HapkeParams
 
 __all__ = [
-    "Terms", "QUANTITIES", "UNITS", "phase_function", "opposition", "diffuse_r", "diffuse_brdf",
+    "Terms", "QUANTITIES", "QUANTITY_UNITS", "phase_function", "opposition", "diffuse_r", "diffuse_brdf",
     "Roughness", "roughness_shadowing", "fresnel", "facet_tilt_cos", "slope_probability",
     "smith_lambda", "specular_r", "specular_brdf", "planck_radiance", "band_planck_radiance",
     "thermal_radiance", "directional_emissivity", "hemispherical_directional_r",
@@ -36,7 +36,8 @@ __all__ = [
 ]
 
 QUANTITIES = ("r", "brdf", "reff", "radiance")
-UNITS = {"r": "sr^-1", "brdf": "sr^-1", "reff": "1", "radiance": "W m^-2 sr^-1 um^-1"}
+# unit of each output quantity (renamed from UNITS: fitting.PARAM_UNITS is the unit of a parameter)
+QUANTITY_UNITS = {"r": "sr^-1", "brdf": "sr^-1", "reff": "1", "radiance": "W m^-2 sr^-1 um^-1"}
 
 #: specular_masking="paper": the 1/(4 mu) of Eq. 2 uses max(mu, floor) (and mu0 likewise in the
 #: BRDF), so r_spec <= R P / 4e-3 sr^-1; the floor is cos(89.94 deg).
@@ -627,4 +628,4 @@ def evaluate(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", 
         included.append("thermal")
     total = diffuse + specular + thermal
     return Terms(diffuse=diffuse, specular=specular, thermal=thermal, total=total, quantity=quantity,
-                 unit=UNITS[quantity], h_function=h_function, included=tuple(included))
+                 unit=QUANTITY_UNITS[quantity], h_function=h_function, included=tuple(included))

@@ -12,10 +12,10 @@ An entry is one TOML file (docs/library.md has the full reference with an exampl
     h = 0.06                          # opposition width, > 0
     phase = "hg1"                     # "hg1" (paper p(g), needs xi) or "dhg" (Hapke 2012, needs b, c)
     xi = -0.2                         # |xi| < 1; xi > 0 forward scattering (notes section 1)
-    theta_bar_deg = 0.0               # optional, 0 <= tb < 90, default 0 (the paper's model)
+    theta_bar_deg = 0.0               # optional, 0 <= tb <= 60, default 0 (the paper's model)
     b0 = 1.0                          # optional; absent -> exp(-w/2) per band (paper)
     s = 3.0                           # optional; absent -> no specular term; needs n
-    n = 1.5                           # >= 1; required with s
+    n = 1.5                           # 1 <= n <= 10; required with s
     specular_norm = "paper"           # optional with s: "paper" | "normalised" (notes section 4)
     specular_masking = "smith"        # optional with s: "smith" | "paper" (core.params)
     [params.w]                        # w: a number, a spectral table, or named bands
@@ -41,7 +41,8 @@ An entry is one TOML file (docs/library.md has the full reference with an exampl
 
 Files are parsed with ``tomllib`` (never executed). ``check_entry(doc, file)`` returns the
 normalised entry dict and the list of every problem found (each an ``SSMCInputError`` naming the
-file, the code and the field).
+file, the code and the field). Parameter keys, bounds and choices come from `core.paramspec`
+(declared once; docs/library.md prints the table).
 """
 from __future__ import annotations
 
@@ -50,42 +51,33 @@ import re
 from typing import Any
 
 from ..errors import SSMCInputError
+from . import paramspec
 
 SCHEMA_VERSION = 1
 CODE_MIN, CODE_MAX = 1, 32767    # Material.pass_index is 0..32767; 0 = "no SSMC material"
 CLASSES = ("soil", "sand", "rock", "vegetation", "npv", "pavement", "roofing", "water", "snow",
            "man-made", "synthetic")
-PHASES = ("hg1", "dhg")
-SPECULAR_NORMS = ("paper", "normalised")
+PHASES = paramspec.choices("phase")
+SPECULAR_NORMS = paramspec.choices("specular_norm")
 EMISSIVITY_MODELS = ("kirchhoff",)
 WL_MIN_UM, WL_MAX_UM = 0.2, 100.0
 MAX_TABLE = 10000
 
 TOP_KEYS = ("schema_version", "code", "name", "class", "description", "params", "thermal",
             "provenance", "metadata")
-PARAM_KEYS = ("w", "b0", "h", "phase", "xi", "b", "c", "theta_bar_deg", "n", "s", "specular_norm",
-              "specular_masking")
-SPECULAR_MASKINGS = ("smith", "paper")
-THERMAL_KEYS = ("temperature_k", "emissivity")
+PARAM_KEYS = paramspec.param_keys("params")
+SPECULAR_MASKINGS = paramspec.choices("specular_masking")
+THERMAL_KEYS = paramspec.param_keys("thermal") + ("emissivity",)
 PROV_KEYS = ("source", "method", "nominal", "reasoning", "uncertainty", "licence", "reference")
 # parameters that carry a value (and therefore need provenance); `phase` and `specular_norm` are
 # model choices, recorded in provenance of the parameters they govern
-VALUED = ("w", "b0", "h", "xi", "b", "c", "theta_bar_deg", "n", "s")
+VALUED = tuple(k for k in PARAM_KEYS if paramspec.spec(k).valued)
 
-# (lower, lower_inclusive, upper, upper_inclusive, text)
-BOUNDS = {
-    "w": (0.0, True, 1.0, True, "0 <= w <= 1"),
-    "b0": (0.0, True, math.inf, False, "b0 >= 0"),
-    "h": (0.0, False, math.inf, False, "h > 0"),
-    "xi": (-1.0, False, 1.0, False, "|xi| < 1"),
-    "b": (0.0, True, 1.0, False, "0 <= b < 1"),
-    "c": (-1.0, True, 1.0, True, "-1 <= c <= 1"),
-    "theta_bar_deg": (0.0, True, 90.0, False, "0 <= theta_bar_deg < 90"),
-    "n": (1.0, True, math.inf, False, "n >= 1"),
-    "s": (0.0, True, math.inf, False, "s >= 0"),
-    "temperature_k": (0.0, False, 10000.0, True, "0 < temperature_k <= 10000"),
-}
-SPECTRAL_OK = ("w", "b0")    # parameters that may vary with wavelength / band
+# (lower, lower_inclusive, upper, upper_inclusive, text): a library entry's bound of each valued
+# parameter (core.paramspec: the physical bound, or the library's stricter one where declared)
+BOUNDS = {s.name: (*s.lib_bound.as_tuple(), s.lib_bound.text(s.name))
+          for s in paramspec.PARAMS.values() if s.valued}
+SPECTRAL_OK = tuple(s.name for s in paramspec.PARAMS.values() if s.spectral)  # may vary with wavelength
 
 
 class Checker:
@@ -340,15 +332,15 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
         params = None
     if isinstance(params, dict):
         _check_unknown(ck, params, PARAM_KEYS, "params.")
-        for k in ("w", "h", "phase"):
+        for k in (s.name for s in paramspec.PARAMS.values() if s.library_required):
             if k not in params:
                 ck.err(f"params.{k}", f"missing required parameter '{k}'")
-        for k in ("w", "b0"):
+        for k in SPECTRAL_OK:
             if k in params:
                 v = _check_spectral(ck, f"params.{k}", k, params[k])
                 if v is not None:
                     pout[k] = v
-        for k in ("h", "theta_bar_deg", "n", "s"):
+        for k in (k for k in VALUED if k not in SPECTRAL_OK and not paramspec.spec(k).phase):
             if k in params:
                 v = _check_number(ck, f"params.{k}", k, params[k])
                 if v is not None:
@@ -359,8 +351,8 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
                 ck.err("params.phase", f"unknown phase function {phase!r} (allowed: {', '.join(PHASES)})")
             else:
                 pout["phase"] = phase
-                need = ("xi",) if phase == "hg1" else ("b", "c")
-                other = ("b", "c") if phase == "hg1" else ("xi",)
+                need = paramspec.phase_params(phase)
+                other = tuple(k for ph in PHASES if ph != phase for k in paramspec.phase_params(ph))
                 for k in need:
                     if k not in params:
                         ck.err(f"params.{k}", f"phase '{phase}' needs parameter '{k}'")
@@ -383,9 +375,9 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
             else:
                 pout[key] = params[key]
         if "s" in params:
-            pout.setdefault("specular_norm", "paper")
+            pout.setdefault("specular_norm", paramspec.spec("specular_norm").default)
         if "theta_bar_deg" not in params:
-            pout.setdefault("theta_bar_deg", 0.0)
+            pout.setdefault("theta_bar_deg", paramspec.spec("theta_bar_deg").default)
         # w given per named bands and b0 per named bands must name the same bands
         # a tabulated b0 must be tabulated like w (same wavelengths, or the same band names)
         w, b0 = pout.get("w"), pout.get("b0")

@@ -1,23 +1,9 @@
 """Hapke-Shepard material parameters (paper Eq. 2 + Hapke 1984 roughness), validated.
 
 `HapkeParams` is a frozen dataclass. Per-band fields are float64 arrays of shape (nb,) (read-only);
-the band axis is the last axis of every result (docs/architecture.md). Bounds (each violation raises
-`SSMCInputError(field=...)` naming the parameter, the value and the bound):
-
-| field | meaning (unit) | bound | default |
-|---|---|---|---|
-| w | single-scattering albedo, per band | 0 <= w <= 1 | required |
-| b0 | opposition amplitude, per band | b0 >= 0 | None -> exp(-w/2) (paper Eq. 2 text) |
-| h | opposition width (dimensionless) | h >= 0 (h = 0: no opposition effect) | required |
-| phase | "hg1" (paper, xi) or "dhg" (Hapke 2012, b and c) | | "hg1" |
-| xi | paper's asymmetry, > 0 forward, per band | -1 < xi < 1 | 0 |
-| b, c | double Henyey-Greenstein, per band | 0 <= b < 1, -1 <= c <= 1 | |
-| theta_bar_deg | Hapke 1984 mean slope angle (deg) | 0 <= tb <= 60 | 0 (paper) |
-| n | real refractive index, per band | 1 <= n <= 10 | 1.5 |
-| s | Shepard smoothness | 0 <= s <= 1e12, or None (no specular term) | None |
-| specular_norm | "paper" (P = exp(-s tan theta)) or "normalised" | | "paper" |
-| specular_masking | "smith" (bounded, default) or "paper" (1/mu, floored) | | "smith" |
-| temperature_k | surface temperature (K) | T > 0, or None (no thermal term) | None |
+the band axis is the last axis of every result (docs/architecture.md). Units, bounds, choices and
+defaults are declared once in `core.paramspec` (the table is printed in docs/library.md); each
+violation raises `SSMCInputError(field=...)` naming the parameter, the value and the bound.
 """
 from __future__ import annotations
 
@@ -28,23 +14,22 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..errors import SSMCInputError
+from . import paramspec
+from .paramspec import PARAMS
 
 __all__ = ["HapkeParams", "PHASE_MODELS", "SPECULAR_NORMS", "SPECULAR_MASKINGS", "THETA_BAR_MAX_DEG"]
 
-PHASE_MODELS = ("hg1", "dhg")
-SPECULAR_NORMS = ("paper", "normalised")
-SPECULAR_MASKINGS = ("smith", "paper")
-THETA_BAR_MAX_DEG = 60.0  # Hapke 1984 is stated (and tested here) for mean slopes up to 60 deg
-N_MAX = 10.0
-S_MAX = 1e12  # Shepard smoothness: exp(-1e12 tan theta) is a mirror lobe ~6e-11 deg wide, still finite
+# derived from core.paramspec (declared there once)
+PHASE_MODELS = paramspec.choices("phase")
+SPECULAR_NORMS = paramspec.choices("specular_norm")
+SPECULAR_MASKINGS = paramspec.choices("specular_masking")
+THETA_BAR_MAX_DEG = paramspec.bound("theta_bar_deg").hi
+N_MAX = paramspec.bound("n").hi
+S_MAX = paramspec.bound("s").hi
 
 # Keys accepted by from_dict (the `--params` JSON form of issue #3) -> field names.
-_ALIASES = {
-    "w": "w", "b0": "b0", "h": "h", "phase": "phase", "xi": "xi", "b": "b", "c": "c",
-    "theta_bar": "theta_bar_deg", "theta_bar_deg": "theta_bar_deg", "n": "n", "s": "s",
-    "specular_norm": "specular_norm", "specular_masking": "specular_masking",
-    "temperature": "temperature_k", "temperature_k": "temperature_k",
-}
+_ALIASES = paramspec.aliases()
+_PUBLIC = {s.name: s.public for s in PARAMS.values()}
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -60,15 +45,15 @@ class HapkeParams:
     w: np.ndarray
     h: float
     b0: np.ndarray | None = None
-    phase: str = "hg1"
+    phase: str = PARAMS["phase"].default
     xi: np.ndarray | None = None
     b: np.ndarray | None = None
     c: np.ndarray | None = None
-    theta_bar_deg: float = 0.0
-    n: np.ndarray | float = 1.5
+    theta_bar_deg: float = PARAMS["theta_bar_deg"].default
+    n: np.ndarray | float = PARAMS["n"].default
     s: float | None = None
-    specular_norm: str = "paper"
-    specular_masking: str = "smith"
+    specular_norm: str = PARAMS["specular_norm"].default
+    specular_masking: str = PARAMS["specular_masking"].default
     temperature_k: float | None = None
 
     # ---------------------------------------------------------------- construction / validation
@@ -76,54 +61,47 @@ class HapkeParams:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         w = _band_array(self.w, "w", None)
         nb = w.shape[0]
-        _check(w, "w", lo=0.0, hi=1.0)
+        _check(w, "w", **_bound("w"))
         set_("w", _ro(w))
         if self.b0 is not None:
             b0 = _band_array(self.b0, "b0", nb)
-            _check(b0, "b0", lo=0.0)
+            _check(b0, "b0", **_bound("b0"))
             set_("b0", _ro(b0))
-        set_("h", _scalar(self.h, "h", lo=0.0))
+        set_("h", _scalar(self.h, "h", **_bound("h")))
         if self.phase not in PHASE_MODELS:
             raise SSMCInputError(f"phase model {self.phase!r} is not one of {', '.join(PHASE_MODELS)}",
                                  field="phase")
-        if self.phase == "hg1":
-            if self.b is not None or self.c is not None:
-                raise SSMCInputError("give either xi (paper phase function) or b and c (double HG), not both",
-                                     field="b" if self.b is not None else "c")
-            xi = _band_array(0.0 if self.xi is None else self.xi, "xi", nb)
-            _check(xi, "xi", lo=-1.0, hi=1.0, lo_open=True, hi_open=True)
-            set_("xi", _ro(xi))
-        else:
-            if self.xi is not None:
-                raise SSMCInputError("give either xi (paper phase function) or b and c (double HG), not both",
-                                     field="xi")
-            for name in ("b", "c"):
-                if getattr(self, name) is None:
-                    raise SSMCInputError("the double Henyey-Greenstein phase function needs both b and c",
-                                         field=name)
-            bb = _band_array(self.b, "b", nb)
-            cc = _band_array(self.c, "c", nb)
-            _check(bb, "b", lo=0.0, hi=1.0, hi_open=True)
-            _check(cc, "c", lo=-1.0, hi=1.0)
-            set_("b", _ro(bb))
-            set_("c", _ro(cc))
-        set_("theta_bar_deg", _scalar(self.theta_bar_deg, "theta_bar", lo=0.0, hi=THETA_BAR_MAX_DEG))
+        mine = paramspec.phase_params(self.phase)
+        others = [n for ph in PHASE_MODELS if ph != self.phase for n in paramspec.phase_params(ph)]
+        given = [n for n in others if getattr(self, n) is not None]
+        if given:
+            raise SSMCInputError("give either xi (paper phase function) or b and c (double HG), not both",
+                                 field=given[0])
+        for name in mine:
+            if getattr(self, name) is None and PARAMS[name].default is None:
+                raise SSMCInputError(f"the {PARAMS['phase'].choice_docs[self.phase][1]} phase function "
+                                     f"needs both {' and '.join(mine)}", field=name)
+        for name in mine:
+            v = getattr(self, name)
+            a = _band_array(PARAMS[name].default if v is None else v, name, nb)
+            _check(a, name, **_bound(name))
+            set_(name, _ro(a))
+        set_("theta_bar_deg", _scalar(self.theta_bar_deg, "theta_bar", **_bound("theta_bar_deg")))
         n = _band_array(self.n, "n", nb)
-        _check(n, "n", lo=1.0, hi=N_MAX)
+        _check(n, "n", **_bound("n"))
         set_("n", _ro(n))
         if self.s is not None:
-            set_("s", _scalar(self.s, "s", lo=0.0, hi=S_MAX))
-        if self.specular_norm == "normalized":
-            set_("specular_norm", "normalised")
-        if self.specular_norm not in SPECULAR_NORMS:
-            raise SSMCInputError(f"specular_norm {self.specular_norm!r} is not one of {', '.join(SPECULAR_NORMS)}",
-                                 field="specular_norm")
-        if self.specular_masking not in SPECULAR_MASKINGS:
-            raise SSMCInputError(
-                f"specular_masking {self.specular_masking!r} is not one of {', '.join(SPECULAR_MASKINGS)}",
-                field="specular_masking")
+            set_("s", _scalar(self.s, "s", **_bound("s")))
+        for name in ("specular_norm", "specular_masking"):
+            spec = PARAMS[name]
+            v = getattr(self, name)
+            if isinstance(v, str) and v in spec.choice_aliases:
+                v = spec.choice_aliases[v]
+                set_(name, v)
+            if v not in spec.choices:
+                raise SSMCInputError(f"{name} {v!r} is not one of {', '.join(spec.choices)}", field=name)
         if self.temperature_k is not None:
-            set_("temperature_k", _scalar(self.temperature_k, "temperature", lo=0.0, lo_open=True))
+            set_("temperature_k", _scalar(self.temperature_k, "temperature", **_bound("temperature_k")))
 
     # ---------------------------------------------------------------- derived
     @property
@@ -174,7 +152,9 @@ class HapkeParams:
             raise SSMCInputError("missing required parameter h (opposition width; 0 = no opposition)",
                                  file=file, entry=entry, field="h")
         if "phase" not in kw:
-            kw["phase"] = "dhg" if ("b" in kw or "c" in kw) else "hg1"
+            # the phase function whose parameters are given (b, c -> "dhg"), else the default
+            kw["phase"] = next((ph for ph in PHASE_MODELS if ph != PARAMS["phase"].default
+                                and any(k in kw for k in paramspec.phase_params(ph))), PARAMS["phase"].default)
         w = kw["w"]
         if nbands is not None:
             wa = np.atleast_1d(np.asarray(_numeric(w, "w", file, entry), dtype=np.float64))
@@ -199,11 +179,8 @@ class HapkeParams:
         out: dict[str, Any] = {"w": self.w.tolist(), "h": self.h, "phase": self.phase}
         if self.b0 is not None:
             out["b0"] = self.b0.tolist()
-        if self.phase == "hg1":
-            out["xi"] = self.xi.tolist()
-        else:
-            out["b"] = self.b.tolist()
-            out["c"] = self.c.tolist()
+        for name in paramspec.phase_params(self.phase):
+            out[name] = getattr(self, name).tolist()
         out["theta_bar"] = self.theta_bar_deg
         out["n"] = self.n.tolist()
         if self.s is not None:
@@ -240,7 +217,13 @@ def _numeric(v, name, file=None, entry=None):
 
 
 def _pub(name: str) -> str:
-    return {"theta_bar_deg": "theta_bar", "temperature_k": "temperature"}.get(name, name)
+    return _PUBLIC.get(name, name)
+
+
+def _bound(name: str) -> dict:
+    """Keyword arguments of _check / _scalar for the declared bound of `name` (core.paramspec)."""
+    b = paramspec.bound(name)
+    return dict(lo=b.lo, hi=b.hi, lo_open=b.lo_open, hi_open=b.hi_open)
 
 
 def _band_array(v, name: str, nb: int | None) -> np.ndarray:

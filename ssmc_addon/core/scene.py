@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import SSMCInputError
+from .hfunc import H_METHODS
 
 SCHEMA_VERSION = 1
 
@@ -137,8 +138,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                              "(node group reading a table of the model baked per pass for the sun and an "
                              "orthographic sensor; falls back to 'svm' where it does not apply)",
                              choices=("svm", "osl", "lut")),
-        "h_function": Key((str,), "exact", "", "H-function: 'exact', 'hapke2002', 'hapke1981'",
-                          choices=("exact", "hapke2002", "hapke1981")),
+        "h_function": Key((str,), "exact", "", "H-function: " + ", ".join(f"'{m}'" for m in H_METHODS),
+                          choices=H_METHODS),
         "prune_tolerance": Key(_NUM, 1e-3, "relative", "leave a shader term out when its largest possible "
                                "radiance is <= this x J/pi in every band (J/pi: a white Lambertian facing the "
                                "sun; 0 = keep all; blender.materials)", lo=0.0, hi=1.0),

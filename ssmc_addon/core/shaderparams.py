@@ -16,12 +16,17 @@ from typing import Any
 import numpy as np
 
 from ..errors import SSMCInputError
-from . import paths
+from . import paramspec, paths
+from .hfunc import H_METHODS
 from .shaderexpr import Program, load_program
 
 PROGRAM_FILE = paths.NODES_DIR / "groups" / "hapke_shepard.ssmc"
 METHODS = ("svm", "osl", "lut")
-H_FUNCTIONS = ("hapke1981", "hapke2002", "exact")
+H_FUNCTIONS = H_METHODS                 # core.hfunc declares the names
+PHASES = paramspec.choices("phase")     # core.paramspec declares the phase functions
+#: material parameter -> the program input that carries it (core.paramspec.ParamSpec.shader_input;
+#: per band -> a `band` input, scalar -> a `float` input; tests/core/test_structure_paramspec.py)
+PARAM_INPUTS = {s.name: s.shader_input for s in paramspec.PARAMS.values() if s.shader_input}
 TERMS = ("total", "diffuse", "specular", "thermal", "sky")
 
 
@@ -194,10 +199,23 @@ def _scalar(params, name, default=None):
 
 
 def _phase_kind(params) -> str:
-    ph = str(getattr(params, "phase", "hg1") or "hg1").lower()
-    if ph not in ("hg1", "dhg"):
-        raise SSMCInputError(f"phase function {ph!r} not supported by the shader (hg1, dhg)", field="phase")
+    default = paramspec.spec("phase").default
+    ph = str(getattr(params, "phase", default) or default).lower()
+    if ph not in PHASES:
+        raise SSMCInputError(f"phase function {ph!r} not supported by the shader ({', '.join(PHASES)})",
+                             field="phase")
     return ph
+
+
+# values used where `params` (any object with HapkeParams' attributes) lacks one: the program's
+# input defaults, except s (0: no specular lobe)
+_FALLBACK = {"h": 0.1, "n": 1.5, "s": 0.0, "xi": 0.0, "b": 0.2, "c": 0.0}
+
+
+def _param_input(params, name, default=None):
+    """A material parameter as its program input: one value per channel for a per-band parameter,
+    one number for a scalar one (core.paramspec)."""
+    return (_band_array if paramspec.spec(name).per_band else _scalar)(params, name, default)
 
 
 def _b0(params, w):
@@ -231,18 +249,16 @@ def input_values(params, bands3, to_sun_world, settings=None) -> dict:
     if w is None:
         raise SSMCInputError("HapkeParams has no w", field="w")
     gam = np.sqrt(np.clip(1.0 - w, 0.0, 1.0))
+    I = PARAM_INPUTS
     vals = {
-        "w": w, "gam": gam, "r0": (1.0 - gam) / (1.0 + gam), "b0": _b0(params, w),
-        "h": _scalar(params, "h", 0.1),
-        "n_re": _band_array(params, "n", 1.5),
-        "s_sm": _scalar(params, "s", 0.0) or 0.0,
+        I["w"]: w, "gam": gam, "r0": (1.0 - gam) / (1.0 + gam), I["b0"]: _b0(params, w),
+        I["h"]: _param_input(params, "h", _FALLBACK["h"]),
+        I["n"]: _param_input(params, "n", _FALLBACK["n"]),
+        I["s"]: _param_input(params, "s", _FALLBACK["s"]) or 0.0,
         "e_sky": np.asarray(bands3.e_sky, float),
     }
-    if _phase_kind(params) == "hg1":
-        vals["xi"] = _band_array(params, "xi", 0.0)
-    else:
-        vals["hg_b"] = _band_array(params, "b", 0.2)
-        vals["hg_c"] = _band_array(params, "c", 0.0)
+    for name in paramspec.phase_params(_phase_kind(params)):   # xi, or b and c
+        vals[I[name]] = _param_input(params, name, _FALLBACK[name])
     tb = math.radians(_scalar(params, "theta_bar_deg", 0.0) or 0.0)
     if tb > 0:
         vals["chi"] = 1.0 / math.sqrt(1.0 + math.pi * math.tan(tb) ** 2)   # notes §3
