@@ -21,6 +21,13 @@ API (render and terrain engineers code against this; also docs/shaders.md)
     otherwise; call build_material again).
 ``sun_lamp_color_strength(bands3) -> ((r, g, b), strength)``
     The Sun lamp must deliver J per channel: colour J / max(J), strength max(J) (W m^-2 um^-1).
+``read_state(material) -> (flags, ShaderSettings)``
+    The build state ``build_material`` stores on the material as ``mat["ssmc_state"]``: a small
+    JSON string ``{"version": 1, "flags": {...}, "settings": {...}}`` (parsed, never evaluated).
+    An unknown version, or a material built by an earlier release (state as a Python repr in
+    ``ssmc_flags`` / ``ssmc_settings``, no longer read), raises SSMCInputError saying to call
+    ``build_material`` again; the render does (``blender.render`` builds every material afresh in
+    a job, and rebuilds one whose update fails), and building removes the old keys.
 
 Physics mapping (notes §1): a Diffuse BSDF lit by a Sun lamp of irradiance J renders J C mu0/pi,
 so C = pi BRDF(sun, view) = pi r / mu0 (reflectance factor) gives I = J r exactly for direct sun,
@@ -38,6 +45,7 @@ with the same terms -- all numbers are inputs on each material's group node.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 
@@ -191,12 +199,11 @@ def build_material(material, params, bands3, to_sun_world, settings=None, to_vie
     else:
         _wire_closures(tree, src, program, settings, keep)
         _set_inputs(src, program, vals)
-    material["ssmc_flags"] = repr(sorted((k, v) for k, v in flags.items()))
+    write_state(material, flags, settings)
     # thermal/sky emission is surface radiance, not a light source: no next-event sampling of the
     # terrain as a mesh light (it would light other facets at bounce 0 and cost light-tree time)
     if hasattr(material, "cycles") and hasattr(material.cycles, "emission_sampling"):
         material.cycles.emission_sampling = "NONE"
-    material["ssmc_settings"] = repr(sorted(dataclasses.asdict(settings).items()))
     material["ssmc_method"] = method
     material["ssmc_h_function"] = settings.h_function
     material["ssmc_sun"] = [float(x) for x in vals["sun"]]
@@ -309,8 +316,7 @@ def update_bands(material, params, bands3, to_sun_world=None, to_view_world=None
     thermal band after reflective ones): call build_material again for such a pass."""
     bands3 = Bands3.from_any(bands3)
     node = _source_node(material)
-    flags = dict(_parse_flags(material.get("ssmc_flags", "")))
-    settings = ShaderSettings.from_any(dict(_parse_flags(material.get("ssmc_settings", ""))))
+    flags, settings = read_state(material)
     vals = input_values(params, bands3, to_sun_world, settings)
     exact_flags, _ = flags_and_pruning(params, bands3, vals.get("sun"),
                                        dataclasses.replace(settings, prune_tol=0.0), vals)
@@ -363,7 +369,48 @@ def _update_lut(material, params, vals, flags, settings, to_sun_world, to_view_w
     material["ssmc_table"] = f"{b.rgba.shape[1]}x{b.rgba.shape[0]} error<={b.max_error_rel:.2g}"
 
 
-def _parse_flags(text: str):
-    """Parse the repr(sorted(flags.items())) stored on the material (literals only, never eval)."""
-    import ast
-    return ast.literal_eval(text) if text else []
+# ---- build state on the material --------------------------------------------------------------
+STATE_KEY = "ssmc_state"
+STATE_VERSION = 1
+_OLD_STATE_KEYS = ("ssmc_flags", "ssmc_settings")   # earlier releases: Python repr, no longer read
+
+
+def write_state(material, flags: dict, settings: ShaderSettings) -> None:
+    """Store the build state (term flags, shader settings) as versioned JSON on the material."""
+    material[STATE_KEY] = json.dumps({"version": STATE_VERSION, "flags": dict(sorted(flags.items())),
+                                      "settings": dataclasses.asdict(settings)}, sort_keys=True)
+    for k in _OLD_STATE_KEYS:
+        if k in material:
+            del material[k]
+
+
+def read_state(material) -> tuple[dict, ShaderSettings]:
+    """(flags, settings) that ``build_material`` stored; SSMCInputError (field "ssmc_state") when
+    there is none, it is not JSON, its version is unknown, or it was written by an earlier release:
+    the material must be built again."""
+    def bad(msg):
+        return SSMCInputError(f"{msg}; call build_material again", entry=material.name, field=STATE_KEY)
+    text = material.get(STATE_KEY)
+    if text is None:
+        if any(k in material for k in _OLD_STATE_KEYS):
+            raise bad("the material was built by an earlier release (its build state is not "
+                      f"versioned JSON, version {STATE_VERSION})")
+        raise bad("the material has no SSMC build state")
+    try:
+        d = json.loads(str(text))
+    except ValueError:
+        raise bad("the material's build state is not valid JSON") from None
+    version = d.get("version") if isinstance(d, dict) else None
+    if version != STATE_VERSION:
+        raise bad(f"the material's build state has version {version!r}; this release reads version "
+                  f"{STATE_VERSION}")
+    flags, sett = d.get("flags"), d.get("settings")
+    if not isinstance(flags, dict) or not isinstance(sett, dict):
+        raise bad("the material's build state lacks its flags or settings")
+    try:
+        settings = ShaderSettings(**sett)
+    except TypeError as exc:
+        raise bad(f"the material's build state has unknown settings ({exc})") from None
+    except SSMCInputError as exc:
+        raise bad(f"the material's build state has invalid settings ({exc.message})") from None
+    return flags, settings

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.shaderparams import ShaderSettings
 from ..errors import SSMCInputError
 
 RADIANCE_UNIT = "W m^-2 sr^-1 um^-1"
@@ -36,17 +37,22 @@ RADIANCE_UNIT = "W m^-2 sr^-1 um^-1"
 @dataclass
 class BandJob:
     """What to render: bands (core.spectral.BandSet), per-band direct J and sky irradiance
-    (W m^-2 um^-1), the unit vector to the sun, library entries by code, shader settings."""
+    (W m^-2 um^-1), the unit vector to the sun, library entries by code, shader settings
+    (`core.shaderparams.ShaderSettings`; a mapping of its fields is converted, and so validated,
+    once here)."""
     bands: object
     direct: np.ndarray
     sky: np.ndarray
     to_sun: np.ndarray
     entries: dict
-    settings: dict
+    settings: ShaderSettings = field(default_factory=ShaderSettings)
     temperature_k: float | None = None
     params: dict = field(default_factory=dict)   # code -> HapkeParams over all bands (validated)
     sun_name: str = "SSMC Sun"                   # the Sun lamp object that carries J per pass
     built: dict = field(default_factory=dict)    # code -> terms of the tree built in this job
+
+    def __post_init__(self):
+        self.settings = ShaderSettings.from_any(self.settings)
 
 
 @dataclass
@@ -575,9 +581,9 @@ def job_for(cfg: dict, bands, il, entries, to_sun, params=None) -> BandJob:
     r = cfg["render"]
     return BandJob(bands=bands, direct=il.direct, sky=il.sky, to_sun=np.asarray(to_sun), entries=entries,
                    params=params or {},
-                   settings={"method": r["shader_method"], "h_function": r["h_function"],
-                             "prune_tol": r["prune_tolerance"], "lut_tol": r["lut_tolerance"],
-                             "sky": bool(np.any(np.asarray(il.sky) > 0))},
+                   settings=ShaderSettings(method=r["shader_method"], h_function=r["h_function"],
+                                           prune_tol=r["prune_tolerance"], lut_tol=r["lut_tolerance"],
+                                           sky=bool(np.any(np.asarray(il.sky) > 0))),
                    temperature_k=cfg["sensor"]["temperature_k"])
 
 

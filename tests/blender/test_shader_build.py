@@ -146,3 +146,64 @@ def test_smith_table_survives_save_and_reload(tmp_path):
     materials.build_material(mat, params(), BANDS, (0.3, 0.1, 0.9))
     assert nodebuild.tree_signature(mat.node_tree.nodes["SSMC Hapke"].node_tree) == sig
     assert not any(".00" in x.name for x in list(bpy.data.images) + list(bpy.data.node_groups))
+
+
+def test_build_state_is_versioned_json_read_back_by_update_bands():
+    """The build state is a small JSON string {"version": 1, "flags", "settings"} (parsed, never
+    evaluated); update_bands reads it back."""
+    import json
+    mat = materials.ensure_ssmc_material(14)
+    materials.build_material(mat, params(), BANDS, (0, 0, 1), {"method": "svm", "h_function": "hapke2002",
+                                                              "prune_tol": 1e-4})
+    state = json.loads(mat[materials.STATE_KEY])
+    assert state["version"] == materials.STATE_VERSION == 1
+    assert state["settings"]["h_function"] == "hapke2002" and state["settings"]["prune_tol"] == 1e-4
+    assert state["flags"]["H"] == "hapke2002" and state["flags"]["THERMAL"] is True
+    assert "ssmc_flags" not in mat and "ssmc_settings" not in mat
+    flags, settings = materials.read_state(mat)
+    assert settings == materials.ShaderSettings(h_function="hapke2002", prune_tol=1e-4)
+    assert flags == state["flags"]
+    materials.update_bands(mat, params(w=[0.2, 0.3, 0.4]), BANDS)
+    np.testing.assert_allclose(tuple(mat.node_tree.nodes["SSMC Hapke"].inputs["w"].default_value),
+                               (0.2, 0.3, 0.4), rtol=1e-6)
+
+
+@pytest.mark.parametrize("state, words", [
+    ('{"version": 2, "flags": {}, "settings": {}}', "version 2"),
+    ("not json", "not valid JSON"),
+    ('{"version": 1, "flags": {}, "settings": {"colour": 1}}', "unknown settings"),
+    ('{"version": 1, "flags": {}, "settings": {"method": "bogus"}}', "invalid settings"),
+])
+def test_unknown_build_state_asks_for_a_rebuild_which_works(state, words):
+    mat = materials.ensure_ssmc_material(15)
+    materials.build_material(mat, params(), BANDS, (0, 0, 1))
+    sig = nodebuild.tree_signature(mat.node_tree)
+    mat[materials.STATE_KEY] = state
+    with pytest.raises(SSMCInputError, match=words) as exc:
+        materials.update_bands(mat, params(), BANDS)
+    assert exc.value.field == "ssmc_state" and "build_material again" in exc.value.message
+    materials.build_material(mat, params(), BANDS, (0, 0, 1))     # the clean rebuild
+    assert nodebuild.tree_signature(mat.node_tree) == sig
+    materials.read_state(mat)
+
+
+def test_material_from_an_earlier_release_is_rebuilt_not_parsed():
+    """A .blend saved by the previous release holds the state as Python repr (ssmc_flags,
+    ssmc_settings). It is never parsed: update_bands asks for a rebuild (the render rebuilds,
+    blender.render.update_materials_for_pass), and building replaces it with the JSON state and
+    gives the same tree as a fresh material."""
+    mat = materials.ensure_ssmc_material(16)
+    materials.build_material(mat, params(), BANDS, (0, 0, 1))
+    fresh = nodebuild.tree_signature(mat.node_tree)
+    flags, settings = materials.read_state(mat)
+    del mat[materials.STATE_KEY]
+    import dataclasses
+    mat["ssmc_flags"] = repr(sorted(flags.items()))                       # what 0.x wrote
+    mat["ssmc_settings"] = repr(sorted(dataclasses.asdict(settings).items()))
+    with pytest.raises(SSMCInputError, match="earlier release") as exc:
+        materials.update_bands(mat, params(), BANDS)
+    assert exc.value.field == "ssmc_state" and exc.value.entry == mat.name
+    materials.build_material(mat, params(), BANDS, (0, 0, 1))
+    assert nodebuild.tree_signature(mat.node_tree) == fresh
+    assert "ssmc_flags" not in mat and "ssmc_settings" not in mat
+    assert materials.read_state(mat) == (flags, settings)

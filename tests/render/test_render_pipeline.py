@@ -125,3 +125,28 @@ def test_render_pipeline_progress_lines():
     assert lines[0].startswith("ssmc render: pass 1/2 bands ") and "elapsed" in lines[0] and "remaining" in lines[0]
     assert lines[1].startswith("ssmc render: pass 2/2 bands ")
     assert seen == [0.0, 0.5, 1.0]
+
+
+def test_band_job_carries_validated_shader_settings():
+    """BandJob.settings is a ShaderSettings (a mapping is converted, and validated, once when the
+    job is made); the scene's job (job_for) builds one from the [render] section."""
+    from types import SimpleNamespace
+
+    from ssmc_addon.core.shaderparams import ShaderSettings
+    from ssmc_addon.errors import SSMCInputError
+    bands = BandSet.gaussian([0.45, 0.55, 0.65], [0.05] * 3)
+    kw = dict(bands=bands, direct=np.ones(3), sky=np.zeros(3), to_sun=np.array([0.0, 0.0, 1.0]), entries={})
+    assert render.BandJob(**kw).settings == ShaderSettings()
+    job = render.BandJob(**kw, settings={"method": "osl", "prune_tolerance": 0.01})
+    assert isinstance(job.settings, ShaderSettings)
+    assert (job.settings.method, job.settings.prune_tol) == ("osl", 0.01)
+    with pytest.raises(SSMCInputError) as exc:
+        render.BandJob(**kw, settings={"h_function": "hapke1999"})
+    assert exc.value.field == "h_function"
+    cfg = {"render": {"shader_method": "lut", "h_function": "hapke2002", "prune_tolerance": 1e-3,
+                      "lut_tolerance": 2e-3}, "sensor": {"temperature_k": 290.0}}
+    il = SimpleNamespace(direct=np.ones(3), sky=np.array([0.0, 0.1, 0.0]))
+    job = render.job_for(cfg, bands, il, {}, (0.0, 0.0, 1.0))
+    assert job.settings == ShaderSettings(method="lut", h_function="hapke2002", prune_tol=1e-3, lut_tol=2e-3,
+                                          sky=True)
+    assert job.temperature_k == 290.0
