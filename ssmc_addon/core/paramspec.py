@@ -244,7 +244,8 @@ def markdown_table() -> str:
         where = f"`[{s.library_table}]` `{s.name}`"
         if s.public != s.name:
             where += f" (`--params`: `{s.public}`)"
-        band = ("per band, spectral table" if s.spectral else "per band") if s.per_band else "scalar"
+        band = ("per band; a spectral table or named bands in an entry" if s.spectral
+                else "per band; one number in an entry") if s.per_band else "scalar"
         if s.choices:
             band = "choice"
             bnd = " | ".join(f'"{c}"' for c in s.choices)
