@@ -34,6 +34,9 @@ SCENE_KEY = "ssmc_fit"
 _H_ITEMS = [("exact", "Exact (table)", "Chandrasekhar's H-function (tabulated, 1e-7)"),
             ("hapke2002", "Hapke 2002", "Hapke (2002) approximation, max error 1%"),
             ("hapke1981", "Hapke 1981 (paper)", "The paper's approximation, max error 4%")]
+# phase functions as declared in core.paramspec (module level: bpy evaluates the annotations)
+_PHASE_ITEMS = [(c, *paramspec.spec("phase").choice_docs[c]) for c in paramspec.choices("phase")]
+_PHASE_DEFAULT = paramspec.spec("phase").default
 _CLASS_ITEMS = [(c, c.capitalize(), "") for c in
                 ("soil", "sand", "rock", "vegetation", "npv", "pavement", "roofing", "water", "snow",
                  "man-made", "synthetic")]
@@ -134,8 +137,7 @@ class SSMC_OT_import_measurements(bpy.types.Operator, ImportHelper):
                                description="Name of the entry (default: the file name)")
     klass: EnumProperty(name="Class", items=_CLASS_ITEMS, default="soil")
     h_function: EnumProperty(name="H-function", items=_H_ITEMS, default="exact")
-    phase: EnumProperty(name="Phase Function", default=paramspec.spec("phase").default,
-                        items=[(c, *paramspec.spec("phase").choice_docs[c]) for c in paramspec.choices("phase")])
+    phase: EnumProperty(name="Phase Function", default=_PHASE_DEFAULT, items=_PHASE_ITEMS)
     b0_mode: EnumProperty(name="b0", default="shared",
                           items=[("shared", "Fitted, shared", "One opposition amplitude for all bands"),
                                  ("per_band", "Fitted per band", "One b0 per band"),
