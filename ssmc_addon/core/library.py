@@ -35,6 +35,7 @@ import numpy as np
 
 from ..errors import SSMCInputError
 from . import library_schema as schema
+from . import paramspec
 from .atomic import atomic_write_text
 from .paths import LIBRARY_DIR
 
@@ -113,8 +114,8 @@ def read_entry_file(path) -> tuple[dict | None, list[SSMCInputError]]:
         try:
             Entry(data, path).params()
         except SSMCInputError as exc:
-            f = {"theta_bar": "params.theta_bar_deg", "temperature": "thermal.temperature_k",
-                 "temperature_k": "thermal.temperature_k"}.get(exc.field, f"params.{exc.field}")
+            spec = paramspec.PARAMS.get(paramspec.aliases().get(exc.field))
+            f = f"{spec.library_table}.{spec.name}" if spec is not None else f"params.{exc.field}"
             return None, [SSMCInputError(f"rejected by core.params: {exc.message}", file=path,
                                          entry=data["code"], field=f if exc.field else "params")]
     return data, errs
@@ -222,10 +223,8 @@ class Entry:
         p = self.raw_params
         d = {"w": self.spectral_values("w", bands, average), "b0": self.spectral_values("b0", bands),
              "h": p["h"], "phase": p["phase"], "theta_bar_deg": p.get("theta_bar_deg", 0.0)}
-        if p["phase"] == "hg1":
-            d["xi"] = p["xi"]
-        else:
-            d["b"], d["c"] = p["b"], p["c"]
+        for k in paramspec.phase_params(p["phase"]):   # xi, or b and c
+            d[k] = p[k]
         if "n" in p:
             d["n"] = p["n"]
         d["s"] = p.get("s")
