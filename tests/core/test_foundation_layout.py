@@ -28,7 +28,7 @@ def test_package_imports_itself_relatively():
 def test_root_init_is_thin_and_relative():
     src = (ROOT / "__init__.py").read_text()
     code = [ln for ln in src.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    assert code == ["from .ssmc_addon import register, unregister  # noqa: F401"]
+    assert code == ["if __package__:", "    from .ssmc_addon import register, unregister  # noqa: F401"]
 
 
 def test_layout_and_manifest():
