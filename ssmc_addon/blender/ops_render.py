@@ -1,7 +1,8 @@
 """Artist-facing band rendering: 3D View sidebar tab "SSMC", panel "SSMC Band Render".
 
 - `scene.ssmc_render` (SSMCRenderSettings): sensor preset, sun azimuth/elevation, view zenith and
-  azimuth, projection, resolution, ground sample distance, samples, seed, output directory.
+  azimuth, projection, resolution, ground sample distance, samples, seed, allow large (render over
+  the size budget), output directory.
 - `ssmc.setup_sun_camera` ("Set Up Sun & Camera", undoable): creates/updates the "SSMC Sun" lamp,
   the "SSMC Camera" framing every object that uses an SSMC material, the black "SSMC World" and
   the deterministic Cycles settings (blender.scene_setup).
@@ -11,6 +12,8 @@
   and camera are read from the scene (the SSMC Sun lamp, or the only Sun lamp, and the scene
   camera). The sun lamp's colour/strength and the render output settings are restored afterwards;
   the SSMC materials keep the last pass's band values (rebuild them from the material panel).
+  It holds the output directory's lock while it renders (another render into it is refused) and
+  works in a private folder inside it (core.atomic.output_run).
 Errors (no SSMC material, no sun, sun below the horizon, unknown code) are reported, not raised.
 """
 from __future__ import annotations
@@ -21,7 +24,7 @@ import math
 
 import bpy
 import numpy as np
-from bpy.props import EnumProperty, FloatProperty, IntProperty, IntVectorProperty, PointerProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, IntVectorProperty, PointerProperty, StringProperty
 
 from ..core.sensor import PRESETS
 from ..errors import SSMCInputError
@@ -51,6 +54,9 @@ class SSMCRenderSettings(bpy.types.PropertyGroup):
     samples: IntProperty(name="Samples", default=4, min=1, max=65536,
                          description="Cycles samples per pixel (the sun term is noise-free; samples antialias)")
     seed: IntProperty(name="Seed", default=0, min=0)
+    allow_large: BoolProperty(name="Allow Large", default=False,
+                              description="Render even when the size estimate (pixels, memory, time) is over the "
+                                          "budget of docs/render.md")
     directory: StringProperty(name="Output", subtype="DIR_PATH", default="//ssmc_render/",
                               description="Directory for radiance.exr, render.json, preview.png")
 
@@ -72,7 +78,8 @@ def _cfg_raw(st, codes):
                        "view_azimuth_deg": float(st.view_azimuth_deg),
                        "resolution": [int(st.resolution[0]), int(st.resolution[1])],
                        "gsd_m": float(st.gsd_m) if st.gsd_m > 0 else None},
-            "render": {"samples": int(st.samples), "seed": int(st.seed)}}
+            "render": {"samples": int(st.samples), "seed": int(st.seed),
+                       "allow_large": bool(getattr(st, "allow_large", False))}}
 
 
 def _sun_from_scene(scene):
@@ -199,17 +206,20 @@ def render_current_scene(context, report=None) -> dict:
     out_dir = Path(bpy.path.abspath(st.directory or "//ssmc_render/"))
     lamp = sun_ob.data
     saved = (tuple(lamp.color), lamp.energy)
-    try:
-        rendered = render.render_bands(scene, job)
-    finally:
-        lamp.color, lamp.energy = saved
-    objs = sorted(f"{o.name}:{len(o.data.vertices)}" for o in _terrain_objects(scene))
-    d = cfg.to_dict()
-    d["terrain"] = {"objects": objs}
-    h = hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
-    block = {"name": scene.name, "description": "rendered from the Blender scene (ssmc.render_bands)",
-             "file": bpy.data.filepath or None, "hash": h, "resolved": render._jsonable(d)}
-    return render.finish(out_dir, rendered, cfg.data, block, bands, il, entries, to_sun, to_view, cam_info)
+    from ..core.atomic import output_run
+    with output_run(out_dir, what="render (Blender)", field="directory") as run:   # lock + private folder
+        try:
+            rendered = render.render_bands(scene, job, workdir=run.dir)
+        finally:
+            lamp.color, lamp.energy = saved
+        objs = sorted(f"{o.name}:{len(o.data.vertices)}" for o in _terrain_objects(scene))
+        d = cfg.to_dict()
+        d["terrain"] = {"objects": objs}
+        h = hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+        block = {"name": scene.name, "description": "rendered from the Blender scene (ssmc.render_bands)",
+                 "file": bpy.data.filepath or None, "hash": h, "resolved": render._jsonable(d)}
+        return render.finish(out_dir, rendered, cfg.data, block, bands, il, entries, to_sun, to_view, cam_info,
+                             run=run)
 
 
 class VIEW3D_PT_ssmc_render(bpy.types.Panel):
@@ -239,6 +249,7 @@ class VIEW3D_PT_ssmc_render(bpy.types.Panel):
         col.label(text=f"{n} bands, {math.ceil(n / 3)} Cycles passes")
         col.prop(st, "samples")
         col.prop(st, "seed")
+        col.prop(st, "allow_large")
         col.prop(st, "directory")
         lay.operator(SSMC_OT_render_bands.bl_idname, icon="RENDER_STILL")
 

@@ -218,6 +218,15 @@ def write_reference_sources(directory=None) -> list:
     return out
 
 
+def _private_compile_tmp():
+    """Cycles' compile helper (cycles/osl.py, both series) writes each source and its bytecode to
+    tempfile.NamedTemporaryFile(delete=False) and never removes the .oso of an internal script:
+    every compile, including the one that setting `node.script` triggers, left a tmp*.oso in the
+    system temporary folder. Point `tempfile` at a private folder that is removed afterwards."""
+    from ..core.atomic import private_tempdir
+    return private_tempdir(prefix="ssmc_osl_", as_default=True)
+
+
 def _compile(node):
     compat.ensure_oslquery_importable()
     from cycles import osl as cycles_osl      # Cycles' own compile helper (imports oslquery)
@@ -226,7 +235,8 @@ def _compile(node):
     def report(kind, msg):
         messages.append((sorted(kind)[0] if kind else "INFO", msg))
 
-    ok = cycles_osl.update_script_node(node, report)
+    with _private_compile_tmp():
+        ok = cycles_osl.update_script_node(node, report)
     if not ok:
         errs = "; ".join(m for k, m in messages if k in ("ERROR", "WARNING")) or "unknown error"
         raise RuntimeError(f"OSL compile of '{node.script.name if node.script else node.name}' failed: {errs}")
@@ -251,8 +261,9 @@ def build_osl_node(tree, material, program, images, name, ao_name):
     node = nodebuild.ensure_node(tree, name, "ShaderNodeScript", location=(-400, 0))
     node.mode = "INTERNAL"
     if node.script != txt or node.get("ssmc_digest") != digest or not node.bytecode:
-        node.script = txt
-        _compile(node)
+        with _private_compile_tmp():   # assigning the script compiles it too
+            node.script = txt
+            _compile(node)
         node["ssmc_digest"] = digest
     # drop older generated texts of this material that no node uses any more
     for t in list(bpy.data.texts):

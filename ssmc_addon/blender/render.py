@@ -10,10 +10,13 @@ Two entry points:
   everything first (DEM, class map, library entries, band parameters: bad input raises before any
   datablock or file exists), builds terrain, materials, sun, camera and settings, renders, applies
   the atmosphere (L = T L_ground + L_path), computes DN (Eq. 4.1-2) and the preview, and publishes
-  the outputs atomically (core.outputs).
-Readback: each pass renders to a multilayer float EXR in a private temporary directory (works the
-same on bpy 4.5 and 5.x; only the pass names in the file differ: "IndexMA" vs "Material Index")
-read with the OpenEXR package; the directory is removed afterwards.
+  the outputs atomically (core.outputs). From before the build to the publication it holds the
+  output folder's lock and works in a private run folder inside it (`core.atomic.output_run`):
+  a second render into the folder exits 2, a killed one is cleaned up by the next.
+Readback: each pass renders to a multilayer float EXR in a private temporary directory
+(`core.atomic.private_tempdir`: inside the run folder, or the system temporary folder when
+`render_bands` is called alone; removed on every exit path) read with the OpenEXR package (works
+the same on bpy 4.5 and 5.x; only the pass names in the file differ: "IndexMA" vs "Material Index").
 Progress: terminal lines "pass k/n bands ... elapsed, remaining" and `wm.progress_*` when a window
 manager is there; a `progress(fraction, message)` callable may be passed as well.
 """
@@ -22,7 +25,6 @@ from __future__ import annotations
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 
@@ -284,9 +286,12 @@ class _quiet:
         return False
 
 
-def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream=None) -> BandRender:
+def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream=None,
+                 workdir=None) -> BandRender:
     """Render every band of `job` in ceil(nb/3) Cycles passes (see module docstring).
-    `update_pass(scene, job, idx)` sets the materials for a pass (default: update_materials_for_pass)."""
+    `update_pass(scene, job, idx)` sets the materials for a pass (default: update_materials_for_pass).
+    `workdir`: where the private folder of the pass EXRs goes (default: the system temporary folder)."""
+    from ..core.atomic import private_tempdir
     nb = len(job.bands)
     groups = pass_groups(nb)
     update = update_pass or update_materials_for_pass
@@ -297,7 +302,7 @@ def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream
     secs = []
     passes = []
     try:
-        with tempfile.TemporaryDirectory(prefix="ssmc_render_") as tmp:
+        with private_tempdir(prefix="ssmc_render_", dir=workdir) as tmp:
             for k, idx in enumerate(groups):
                 names = [job.bands[i].name for i in idx]
                 prog.step(k, f"pass {k + 1}/{len(groups)} bands {', '.join(names)}")
@@ -582,8 +587,9 @@ def job_for(cfg: dict, bands, il, entries, to_sun, params=None) -> BandJob:
 
 
 def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, entries, to_sun, to_view,
-           cam_info: dict) -> dict:
-    """Atmosphere, geometry layers, DN, preview, metadata; publish the files. Returns the paths."""
+           cam_info: dict, run=None) -> dict:
+    """Atmosphere, geometry layers, DN, preview, metadata; publish the files. Returns the paths.
+    `run`: the caller's `core.atomic.OutputRun` (holding out_dir's lock), else one is taken here."""
     from ..core import outputs
     nb = len(bands)
     atm = cfg["atmosphere"]
@@ -615,26 +621,37 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
                     dn_cfg=dn_cfg, preview_how=how)
     files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"], "preview": cfg["output"]["preview"]}
     return outputs.write_outputs(out_dir, files, radiance=radiance, band_names=bands.names, layers=layers,
-                                 metadata=meta, preview_rgb8=rgb8, dn=dn)
+                                 metadata=meta, preview_rgb8=rgb8, dn=dn, run=run)
 
 
 def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None) -> dict:
     """The `render` command: scene -> EXR + render.json + preview in `out_dir`, built in the current
     Blender scene. Returns the paths. `prepared`: the result of `prepare(scene_cfg)` if done already."""
     import bpy
+
+    from ..core.atomic import output_run
+    from ..core.outputs import describe_estimate, estimate_render
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
     sc = prep.scene
     print(f"ssmc render: scene {sc['name']!r} hash {sc.hash[:12]}, {len(prep.bands)} bands, "
           f"codes {prep.codes}", file=stream, flush=True)
-    bscene = bpy.context.scene
-    _ob, cam_info = build(prep, bscene)
-    print(f"ssmc render: built terrain and scene in {time.perf_counter() - t0:.1f} s", file=stream, flush=True)
-    job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
-    rendered = render_bands(bscene, job, progress=progress, stream=stream)
-    paths = finish(out_dir, rendered, sc.data, scene_block(sc), prep.bands, prep.illumination, prep.entries,
-                   prep.to_sun, prep.to_view, cam_info)
+    w, h = sc["camera"]["resolution"]
+    est = estimate_render(w, h, len(prep.bands), sc["render"]["samples"], threads=sc["render"]["threads"],
+                          dn=sc["sensor"]["dn"]["enabled"])
+    print(f"ssmc render: estimate {describe_estimate(est)}"
+          + (f" -- over the budget ({', '.join(est['over'])}), allowed" if est["over"] else ""),
+          file=stream, flush=True)
+    with output_run(out_dir, what="render") as run:   # lock, recovery, private run folder
+        bscene = bpy.context.scene
+        _ob, cam_info = build(prep, bscene)
+        print(f"ssmc render: built terrain and scene in {time.perf_counter() - t0:.1f} s", file=stream,
+              flush=True)
+        job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+        rendered = render_bands(bscene, job, progress=progress, stream=stream, workdir=run.dir)
+        paths = finish(out_dir, rendered, sc.data, scene_block(sc), prep.bands, prep.illumination,
+                       prep.entries, prep.to_sun, prep.to_view, cam_info, run=run)
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
           f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
     return paths

@@ -1,7 +1,13 @@
 """Command line: `python -m ssmc_addon <command> ...` (bpy module) or, inside Blender's binary,
 `blender -b --python-exit-code 2 -P tools/blender_cli.py -- <command> ...`.
 
-Exit status: 0 success, 2 bad input (one line naming the file or argument), 1 internal error.
+Exit status: 0 success, 2 bad input (one line naming the file or argument), 1 internal error,
+128 + N after signal N (SIGINT 130, SIGTERM 143: a clean exit, temporaries removed).
+Every command runs with its own temporary folder (`_private_tmp`): TMPDIR/TEMP/TMP and `tempfile`
+point at ``<system temp>/ssmc_cli_~<pid>-<host>~<random>.tmp`` while it runs, so what bpy (its
+``blender_*`` session folder) and any library put there is removed when the command ends, and what
+a killed command left there (and in older versions' ``ssmc_render_*`` folders) is removed by the
+next one (core.atomic.cleanup_system_temps).
 Each sub-command lives in its own module `ssmc_addon.cli.cmd_<name>` exposing
 `add_arguments(parser)` and `run(args) -> int`; modules are imported lazily so that `--help`
 and core-only commands never import bpy.
@@ -9,7 +15,9 @@ and core-only commands never import bpy.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
 import traceback
 
@@ -68,19 +76,39 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ssmc_addon: command '{args.command}' is not available in this build", file=sys.stderr)
         return 2
     try:
-        rc = args._run(args)
+        with _private_tmp():
+            rc = args._run(args)
         return 0 if rc is None else int(rc)
     except SSMCInputError as exc:
         print(f"ssmc_addon {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. `... | head`: the reader left; end quietly like a SIGPIPE'd tool
-        import os
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 141
-    except KeyboardInterrupt:
-        print(f"ssmc_addon {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:   # SIGINT, or SIGTERM/SIGHUP as core.atomic.Interrupted
+        signum = getattr(exc, "signum", 2)
+        print(f"ssmc_addon {args.command}: interrupted (signal {signum})", file=sys.stderr)
+        return 128 + signum
     except Exception:  # internal error: full traceback, exit 1
         traceback.print_exc()
         return 1
+
+
+@contextlib.contextmanager
+def _private_tmp():
+    """The command's private temporary folder (see the module docstring). bpy reads TMPDIR when it
+    is imported, which every command does lazily, inside this block."""
+    from ..core.atomic import cleanup_system_temps, private_tempdir
+    cleanup_system_temps()         # what killed commands left there (dead owners; see core.atomic)
+    saved = {k: os.environ.get(k) for k in ("TMPDIR", "TEMP", "TMP")}
+    with private_tempdir(prefix="ssmc_cli_", as_default=True) as d:
+        os.environ.update({k: str(d) for k in saved})
+        try:
+            yield d
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v

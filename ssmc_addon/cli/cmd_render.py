@@ -4,7 +4,11 @@ Runs under the bpy module (`python -m ssmc_addon render ...`) or inside Blender'
 (`blender -b --python-exit-code 2 -P tools/blender_cli.py -- render ...`). The scene is validated
 and every input loaded (DEM, class map, library entries resampled to the bands) before Blender data
 is created or a file written: bad input exits 2 with one line naming the file, section and key, and
-DIR is left untouched. Outputs are published atomically (core.outputs): render.json appears last.
+DIR is left untouched. A render estimated over the size budget (pixels, peak memory, time;
+docs/render.md) is refused unless --allow-large. The run holds DIR's lock (a second render into DIR
+exits 2 naming the owner's pid), works in a private folder inside DIR that is removed on every exit
+path (SIGTERM/SIGINT included) and publishes the outputs atomically (core.outputs, core.atomic):
+render.json appears last, and what a killed run left is rolled back by the next one.
 Blender starts from empty factory settings (the command line renders only what the scene describes).
 """
 from __future__ import annotations
@@ -21,6 +25,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="override [render] seed")
     parser.add_argument("--resolution", type=int, nargs=2, metavar=("W", "H"), default=None,
                         help="override [camera] resolution (pixels)")
+    parser.add_argument("--allow-large", action="store_true",
+                        help="render even when the size estimate is over the budget (= [render] allow_large)")
 
 
 def overrides_from_args(args) -> dict:
@@ -31,6 +37,8 @@ def overrides_from_args(args) -> dict:
         ov.setdefault("render", {})["seed"] = args.seed
     if getattr(args, "resolution", None) is not None:
         ov.setdefault("camera", {})["resolution"] = list(args.resolution)
+    if getattr(args, "allow_large", False):
+        ov.setdefault("render", {})["allow_large"] = True
     return ov
 
 

@@ -5,7 +5,10 @@ and the optional SSMC class map go through `core.dem` and `blender.terrain.build
 code as File > Import > SSMC Terrain) into an empty scene, which is saved atomically: the .blend is
 written to a temporary name in the target directory and renamed only when complete, so an error or
 an interrupt never leaves a file that looks finished. An existing output is refused unless
---overwrite. Progress goes to stderr; a JSON summary (sizes, stage times, georeference) to stdout
+--overwrite. While it runs it holds the lock ``.<name>.lock`` beside the output (a second import to
+the same file exits 2 naming the owner's pid), SIGTERM/SIGINT end it cleanly, and temporaries that
+dead runs left in the output's folder (``.<name>.~<pid>-<host>~*.tmp.blend``, Blender's ``@`` save
+files) are removed first (core.atomic). Progress goes to stderr; a JSON summary (sizes, stage times, georeference) to stdout
 with --json. Exit 0 on success, 2 on bad input (message names the file and field).
 """
 from __future__ import annotations
@@ -61,6 +64,16 @@ def _stdout_to_stderr():
 
 
 def run(args) -> int:
+    from ..core.atomic import cleanup_stale_temps, dir_lock, signals_as_exceptions
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        return _import(args)           # refused there, naming the folder
+    with signals_as_exceptions(), dir_lock(out.parent, what="import-terrain", lock_name=f".{out.name}.lock"):
+        cleanup_stale_temps(out.parent)   # what killed imports left (pid-tagged: exact)
+        return _import(args)
+
+
+def _import(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".blend":
         raise SSMCInputError("output must end in .blend", file=out, field="--out")

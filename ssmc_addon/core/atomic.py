@@ -22,7 +22,21 @@ API
   on a clean exit the file is published with ``os.replace``; on an exception it is deleted.
 - ``atomic_dir_publish(path)`` context manager yielding a temporary *directory* next to ``path``;
   on a clean exit it replaces ``path`` (see its docstring for the exact guarantee).
-- ``cleanup_stale_temps(directory, older_than_s=3600) -> list[Path]``.
+- ``cleanup_stale_temps(directory, older_than_s=3600, *, prefix=".") -> list[Path]``.
+- ``check_plain_name(name, *, suffix=None) -> str | None``: why ``name`` is not a plain file name.
+- ``dir_lock(directory, ...)``: exclusive lock file (pid, host, start time; O_EXCL; stale ones of
+  dead processes taken over).
+- ``output_run(out_dir, ...) -> OutputRun``: lock + recovery + private run folder for a multi-file
+  output set; ``OutputRun.publish(names)`` publishes the set (journalled, rolled back if it dies);
+  ``recover_output_dir(out_dir)`` does a run's recovery step alone.
+- ``private_tempdir(prefix, ...)``: a private temporary folder removed on every exit path;
+  ``cleanup_system_temps()`` removes what dead processes left of them in the system temp folder.
+- ``signals_as_exceptions()``: SIGTERM/SIGHUP raise ``Interrupted`` so cleanup runs.
+
+Temporary names carry their owner: ``.<dest name>.~<pid>-<host>~<random>.tmp<suffix>`` (``host`` is
+6 hex digits of the host name's SHA-1), so a later run decides exactly whether the writer is dead
+(same host and that pid is not running) instead of guessing by age; only names without that tag (or
+from another host) fall back to the age rule.
 
 ``mode`` is the permission bits of a new file; by default an existing destination keeps its mode and
 a new one gets ``0o666 & ~umask`` (what ``open(path, "w")`` would give), not mkstemp's 0o600.
@@ -30,14 +44,23 @@ a new one gets ``0o666 & ~umask`` (what ``open(path, "w")`` would give), not mks
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
+import re
 import shutil
+import signal
+import socket
 import stat
+import sys
 import tempfile
+import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
+
+from ..errors import SSMCInputError
 
 __all__ = [
     "atomic_write_bytes",
@@ -46,7 +69,19 @@ __all__ = [
     "atomic_path",
     "atomic_dir_publish",
     "cleanup_stale_temps",
+    "check_plain_name",
+    "dir_lock",
+    "output_run",
+    "OutputRun",
+    "recover_output_dir",
+    "private_tempdir",
+    "cleanup_system_temps",
+    "signals_as_exceptions",
+    "Interrupted",
+    "pid_alive",
+    "owner_tag",
     "TEMP_MARK",
+    "LOCK_NAME",
 ]
 
 TEMP_MARK = ".tmp"  # every temporary name is ".<dest name>.<random>.tmp<suffix>"
@@ -95,7 +130,7 @@ def _prepare(path) -> Path:
 
 
 def _mkstemp(path: Path) -> tuple[int, Path]:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_MARK + path.suffix,
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{owner_tag()}", suffix=TEMP_MARK + path.suffix,
                                dir=path.parent if str(path.parent) else ".")
     return fd, Path(tmp)
 
@@ -200,13 +235,13 @@ def atomic_dir_publish(path) -> Iterator[Path]:
         raise FileNotFoundError(f"{parent}: directory does not exist (cannot publish {path.name})")
     if path.exists() and not path.is_dir():
         raise NotADirectoryError(f"{path}: exists and is not a directory")
-    tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=TEMP_MARK, dir=parent))
+    tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.{owner_tag()}", suffix=TEMP_MARK, dir=parent))
     try:
         yield tmpdir
         os.chmod(tmpdir, 0o777 & ~_umask())
         _fsync_tree(tmpdir)
         if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=parent))
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{owner_tag()}", suffix=".old", dir=parent))
             os.rmdir(old)  # reserve a unique name, then rename onto it
             os.rename(path, old)
             try:
@@ -223,9 +258,79 @@ def atomic_dir_publish(path) -> Iterator[Path]:
     _fsync_dir(parent)
 
 
-def cleanup_stale_temps(directory, older_than_s: float = 3600.0) -> list[Path]:
-    """Remove temporary files/dirs left by killed writers (``.*.tmp*`` / ``.*.old``) older than
-    ``older_than_s`` seconds in ``directory`` (not recursive). Returns what was removed."""
+# --- owners of temporary names --------------------------------------------------------------------
+
+_TAG_RE = re.compile(r"~(\d+)-([0-9a-f]{6})~")
+
+
+def _host_tag() -> str:
+    return hashlib.sha1(socket.gethostname().encode("utf-8", "replace")).hexdigest()[:6]
+
+
+def owner_tag(pid: int | None = None) -> str:
+    """``~<pid>-<host>~``: the owner mark every temporary name of this module carries."""
+    return f"~{os.getpid() if pid is None else int(pid)}-{_host_tag()}~"
+
+
+def pid_alive(pid: int) -> bool:
+    """True if a process with this id runs on this machine (a zombie counts as running)."""
+    if pid <= 0:
+        return False
+    if os.name == "nt":  # os.kill(pid, 0) would terminate the process on Windows
+        import ctypes
+        k32 = ctypes.WinDLL("kernel32", use_last_error=True)
+        h = k32.OpenProcess(0x1000, False, int(pid))   # PROCESS_QUERY_LIMITED_INFORMATION
+        if not h:
+            return ctypes.get_last_error() == 5            # access denied: it exists
+        try:
+            code = ctypes.c_ulong()
+            return bool(k32.GetExitCodeProcess(h, ctypes.byref(code))) and code.value == 259  # STILL_ACTIVE
+        finally:
+            k32.CloseHandle(h)
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _proc_start(pid: int) -> str | None:
+    """Start time of `pid` in clock ticks since boot (Linux /proc; None elsewhere): tells a reused
+    pid from the process that wrote a lock."""
+    try:
+        with open(f"/proc/{int(pid)}/stat", "rb") as fh:
+            return fh.read().rsplit(b")", 1)[1].split()[19].decode()
+    except (OSError, IndexError):
+        return None
+
+
+def _owner_state(name: str) -> str:
+    """'dead', 'alive' (or cannot tell: another host) or 'untagged' for a temporary name."""
+    m = _TAG_RE.search(name)
+    if m is None:
+        return "untagged"
+    if m.group(2) != _host_tag():
+        return "foreign"
+    return "alive" if pid_alive(int(m.group(1))) else "dead"
+
+
+def _rm(p: Path) -> None:
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p)
+    else:
+        p.unlink()
+
+
+def cleanup_stale_temps(directory, older_than_s: float = 3600.0, *, prefix: str = ".") -> list[Path]:
+    """Remove temporaries left by killed writers in ``directory`` (not recursive): names starting
+    with ``prefix`` that contain ``.tmp`` or end in ``.old``. A name with an owner tag is removed
+    when its process is dead (same host, pid not running: decided exactly, whatever its age) and
+    kept while it runs; an untagged name (older versions) or one from another host is removed when
+    older than ``older_than_s`` seconds. A run folder (`output_run`) whose publication was cut
+    short is left for `OutputRun` recovery, which needs the output folder's lock. Returns what
+    was removed."""
     directory = Path(directory)
     removed: list[Path] = []
     if not directory.is_dir():
@@ -233,18 +338,396 @@ def cleanup_stale_temps(directory, older_than_s: float = 3600.0) -> list[Path]:
     now = time.time()
     for p in directory.iterdir():
         name = p.name
-        if not name.startswith("."):
+        if not name.startswith(prefix):
             continue
         if TEMP_MARK not in name and not name.endswith(".old"):
             continue
         try:
-            if now - p.lstat().st_mtime < older_than_s:
+            state = _owner_state(name)
+            if state == "alive":
                 continue
-            if p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p)
-            else:
-                p.unlink()
+            if state != "dead" and now - p.lstat().st_mtime < older_than_s:
+                continue
+            if name.startswith(_RUN_PREFIX) and (p / _JOURNAL).exists():
+                continue   # a publication to roll back: only under the folder's lock
+            _rm(p)
             removed.append(p)
         except FileNotFoundError:
             continue
     return removed
+
+
+# --- plain output names -----------------------------------------------------------------------------
+
+_WIN_RESERVED = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)), *(f"lpt{i}" for i in range(10))}
+_BAD_CHARS = set('/\\:<>"|?*')
+MAX_NAME_BYTES = 200   # leaves room for the temporary affix within the usual 255-byte limit
+
+
+def check_plain_name(name, *, suffix: str | None = None) -> str | None:
+    """Why ``name`` is not a plain file name for an output (None when it is): a non-empty string
+    without a path separator or drive (``/``, ``\\``, ``:``), no ``.``/``..``, not hidden (no
+    leading dot: those are this module's temporaries), no control or NUL character, none of
+    ``<>"|?*``, no leading/trailing space, not a Windows device name (CON, NUL, COM1...), at most
+    200 UTF-8 bytes, ending in ``suffix`` (case-insensitive) when given."""
+    if not isinstance(name, str):
+        return f"expected a file name string, got {type(name).__name__}"
+    if name == "":
+        return "is empty: expected a plain file name"
+    shown = ascii(name)
+    if name in (".", ".."):
+        return f"{shown} is a directory, not a file name"
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        return f"{shown} contains a control character"
+    bad = sorted(set(name) & _BAD_CHARS)
+    if bad:
+        return (f"{shown} is not a plain file name (contains {' '.join(bad)}): output names are file "
+                f"names inside the output folder, never paths")
+    if name.startswith("."):
+        return f"{shown} starts with a dot (hidden names are reserved for temporary files)"
+    if name != name.strip() or name.endswith("."):
+        return f"{shown} starts or ends with a space or ends with a dot"
+    if name.split(".")[0].lower() in _WIN_RESERVED:
+        return f"{shown} is a reserved device name on Windows"
+    if len(name.encode("utf-8")) > MAX_NAME_BYTES:
+        return f"{shown} is longer than {MAX_NAME_BYTES} bytes"
+    if suffix is not None and (not name.lower().endswith(suffix.lower()) or len(name) <= len(suffix)):
+        return f"{shown} must end in {suffix}"
+    return None
+
+
+# --- signals ----------------------------------------------------------------------------------------
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM/SIGHUP turned into an exception (like SIGINT's KeyboardInterrupt) so that every
+    ``finally`` runs; ``signum`` is the signal (the command line exits 128 + signum)."""
+
+    def __init__(self, signum: int):
+        super().__init__(f"signal {signum}")
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def signals_as_exceptions():
+    """While the block runs, SIGTERM and SIGHUP raise `Interrupted` (SIGINT raises
+    KeyboardInterrupt as usual). Only in the main thread and only over the default handlers (a
+    handler someone else installed, e.g. Blender's, is left alone); restored afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = {}
+
+    def handler(signum, _frame):
+        raise Interrupted(signum)
+
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
+            saved[sig] = signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, old in saved.items():
+            signal.signal(sig, old)
+
+
+# --- private temporary folders -------------------------------------------------------------------
+
+@contextlib.contextmanager
+def private_tempdir(prefix: str = "ssmc_", dir=None, *, as_default: bool = False) -> Iterator[Path]:
+    """A new folder ``<prefix>~<pid>-<host>~<random>.tmp`` in ``dir`` (default: the system
+    temporary folder), removed with everything in it on every exit path. Stale folders of this
+    prefix left by dead processes are removed first. ``as_default``: `tempfile` creates its files in
+    it while the block runs (for code we do not own that writes to ``tempfile.gettempdir()``, e.g.
+    Cycles' OSL compile helper); the previous default is restored afterwards."""
+    base = Path(dir) if dir is not None else Path(tempfile.gettempdir())
+    cleanup_stale_temps(base, prefix=prefix)
+    d = Path(tempfile.mkdtemp(prefix=f"{prefix}{owner_tag()}", suffix=TEMP_MARK, dir=base))
+    saved = tempfile.tempdir
+    if as_default:
+        tempfile.tempdir = str(d)
+    try:
+        yield d
+    finally:
+        if as_default:
+            tempfile.tempdir = saved
+        shutil.rmtree(d, ignore_errors=True)
+
+
+SYSTEM_TEMP_PREFIXES = ("ssmc_cli_", "ssmc_render_", "ssmc_osl_", "ssmc_shader_")
+
+
+def cleanup_system_temps(prefixes=SYSTEM_TEMP_PREFIXES, older_than_s: float = 3600.0) -> list[Path]:
+    """Remove this extension's folders that dead processes left in the system temporary folder:
+    `private_tempdir` folders of those prefixes whose owner is dead, and the empty, untagged
+    ``ssmc_render_*`` folders older versions leaked (tempfile.TemporaryDirectory, killed) once
+    older than ``older_than_s``. Returns what was removed."""
+    base = Path(tempfile.gettempdir())
+    removed: list[Path] = []
+    for prefix in prefixes:
+        removed += cleanup_stale_temps(base, older_than_s, prefix=prefix)
+    now = time.time()
+    for p in base.glob("ssmc_render_*"):
+        try:
+            if (p.is_dir() and not p.is_symlink() and _TAG_RE.search(p.name) is None
+                    and now - p.lstat().st_mtime > older_than_s and not any(p.iterdir())):
+                p.rmdir()
+                removed.append(p)
+        except OSError:
+            continue
+    return removed
+
+
+# --- exclusive lock on an output folder -------------------------------------------------------------
+
+LOCK_NAME = ".ssmc.lock"
+_STALE_EMPTY_S = 10.0   # an empty/unreadable lock older than this was left by a crash between create and write
+
+
+def _read_lock(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, UnicodeDecodeError):
+        return {}
+
+
+def _owner_alive(owner: dict) -> bool:
+    if owner.get("host") != socket.gethostname():
+        return True                       # another machine: cannot tell, assume it runs
+    pid = owner.get("pid")
+    if not isinstance(pid, int) or not pid_alive(pid):
+        return False
+    rec, now = owner.get("proc_start"), _proc_start(pid)
+    return not (rec is not None and now is not None and rec != now)   # a reused pid is not the owner
+
+
+def _create_exclusive(path: Path, doc: dict) -> bool:
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        fh.write(json.dumps(doc) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    return True
+
+
+def _is_stale(path: Path, owner) -> bool:
+    if owner == {}:   # empty or damaged
+        try:
+            return time.time() - path.stat().st_mtime > _STALE_EMPTY_S
+        except FileNotFoundError:
+            return False
+    return owner is not None and not _owner_alive(owner)
+
+
+def _lock_doc(what: str) -> dict:
+    return {"pid": os.getpid(), "host": socket.gethostname(), "proc_start": _proc_start(os.getpid()),
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "started": time.time(),
+            "what": what, "argv": sys.argv[:8]}
+
+
+def _take_over(lock: Path, owner: dict, me: dict) -> None:
+    """Remove a stale lock, serialised by a short-lived breaker lock so that two processes that
+    both found it stale cannot remove each other's fresh lock."""
+    breaker = lock.with_name(lock.name + ".break")
+    for _ in range(200):
+        if _create_exclusive(breaker, me):
+            try:
+                if _read_lock(lock) == owner:      # still the same stale owner
+                    _unlink_quiet(lock)
+            finally:
+                _unlink_quiet(breaker)
+            return
+        b = _read_lock(breaker)
+        if b is not None and _is_stale(breaker, b):
+            _unlink_quiet(breaker)
+        else:
+            time.sleep(0.01)
+
+
+@contextlib.contextmanager
+def dir_lock(directory, *, what: str = "render", lock_name: str = LOCK_NAME, field: str = "--out"):
+    """Hold an exclusive lock on ``directory`` (which must exist) while the block runs.
+
+    The lock is the file ``directory/lock_name`` created with O_CREAT|O_EXCL, holding JSON
+    ``{pid, host, proc_start, started_utc, started, what, argv}``. A lock whose owner is dead (same
+    host, pid not running, or the pid now belongs to a process started later) is taken over. A
+    live owner (or one on another host, which cannot be checked) makes this raise
+    `SSMCInputError` (exit 2) naming the folder, the owner's pid, host and start time. Released
+    (the file removed, if it is still ours) on every exit path."""
+    directory = Path(directory)
+    lock = directory / lock_name
+    me = _lock_doc(what)
+    for _ in range(100):
+        if _create_exclusive(lock, me):
+            break
+        owner = _read_lock(lock)
+        if owner is None:
+            continue                      # released meanwhile
+        if _is_stale(lock, owner):
+            _take_over(lock, owner, me)
+            continue
+        if owner == {}:                   # being written right now
+            time.sleep(0.05)
+            continue
+        raise SSMCInputError(
+            f"another {owner.get('what', 'writer')} is writing to this folder (pid {owner.get('pid')} on "
+            f"{owner.get('host')}, started {owner.get('started_utc')}); wait for it to finish, or "
+            f"remove {lock} if that process is gone", file=directory, field=field)
+    else:
+        raise SSMCInputError(f"could not take the lock {lock}", file=directory, field=field)
+    try:
+        yield lock
+    finally:
+        if _read_lock(lock) == me:
+            _unlink_quiet(lock)
+
+
+# --- one run writing a set of files into an output folder ---------------------------------------
+
+_RUN_PREFIX = ".ssmc-run."
+_JOURNAL = "publish.json"
+
+
+@dataclass
+class OutputRun:
+    """A run that holds ``out_dir``'s lock: ``dir`` is its private folder inside ``out_dir``
+    (same filesystem, so every rename is atomic), ``staging`` = ``dir/new`` where the files of the
+    set are written under their final names before `publish`."""
+    out_dir: Path
+    dir: Path
+
+    @property
+    def staging(self) -> Path:
+        d = self.dir / "new"
+        d.mkdir(exist_ok=True)
+        return d
+
+    def publish(self, names: list[str]) -> dict:
+        """Move ``staging/<name>`` for every name into ``out_dir``, ``names[-1]`` (render.json)
+        last; returns {name: Path}. Journalled: the journal (names, which already existed) is
+        written first; the old ``names[-1]`` is moved aside first (the old set stops looking
+        complete), each old file is moved into ``dir/old`` before the new one is renamed in, and the
+        rename of ``names[-1]`` is the commit. If this raises, the old set is put back at once; if
+        the process dies, the next run that takes the lock puts it back (`_recover`). Either way
+        the folder ends up with the complete old set or the complete new one, byte for byte."""
+        for n in names:
+            why = check_plain_name(n)
+            if why:
+                raise SSMCInputError(why, file=self.out_dir, field=n)
+        if len({n.lower() for n in names}) != len(names):
+            raise SSMCInputError(f"output names must be distinct, got {names}", file=self.out_dir)
+        new, old = self.dir / "new", self.dir / "old"
+        for n in names:
+            if not (new / n).is_file():
+                raise FileNotFoundError(f"{new / n}: not staged")
+            with open(new / n, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.chmod(new / n, 0o666 & ~_umask())
+        old.mkdir(exist_ok=True)
+        had_old = [n for n in names if (self.out_dir / n).exists()]
+        atomic_write_json(self.dir / _JOURNAL, {"names": names, "had_old": had_old})
+        try:
+            commit = names[-1]
+            if commit in had_old:
+                os.rename(self.out_dir / commit, old / commit)
+            for n in names[:-1]:
+                if n in had_old:
+                    os.rename(self.out_dir / n, old / n)
+                os.rename(new / n, self.out_dir / n)
+            os.rename(new / commit, self.out_dir / commit)   # the commit point
+        except BaseException:
+            _roll_back(self.dir, self.out_dir)
+            raise
+        _fsync_dir(self.out_dir)
+        shutil.rmtree(old, ignore_errors=True)
+        _unlink_quiet(self.dir / _JOURNAL)
+        return {n: self.out_dir / n for n in names}
+
+
+def _roll_back(run_dir: Path, out_dir: Path) -> None:
+    """Undo a publication that did not reach its commit (see `OutputRun.publish`); idempotent, so a
+    recovery that is itself killed can be repeated."""
+    try:
+        j = json.loads((run_dir / _JOURNAL).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return                                    # nothing was moved yet
+    names, had_old = j["names"], set(j["had_old"])
+    if not (run_dir / "new" / names[-1]).exists():
+        return                                    # committed: the new set is complete
+    for n in names:
+        if check_plain_name(n):
+            continue                              # a damaged journal never decides where we write
+        aside, staged, dest = run_dir / "old" / n, run_dir / "new" / n, out_dir / n
+        if aside.exists():
+            os.replace(aside, dest)               # the old file back (over the new one, if moved in)
+        elif n not in had_old and not staged.exists():
+            _unlink_quiet(dest)                   # a new file where there was none
+    _fsync_dir(out_dir)
+    _unlink_quiet(run_dir / _JOURNAL)
+
+
+def _recover(out_dir: Path) -> list[Path]:
+    """Under ``out_dir``'s lock: roll back every other run's unfinished publication and remove its
+    folder (no other run can be alive: it would hold the lock), then remove dead temporaries."""
+    done = []
+    for p in sorted(out_dir.glob(_RUN_PREFIX + "*")):
+        if p.is_dir() and not p.is_symlink():
+            _roll_back(p, out_dir)
+            shutil.rmtree(p, ignore_errors=True)
+            done.append(p)
+    return done + cleanup_stale_temps(out_dir)
+
+
+def recover_output_dir(out_dir, *, what: str = "recovery", field: str = "--out") -> list[Path]:
+    """Take ``out_dir``'s lock and do what every run does first (`_recover`): put back the old set
+    of a publication a killed run left unfinished, remove dead runs' folders and temporaries.
+    Returns what was removed. (For tools and tests; `output_run` does it itself.)"""
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        return []
+    with dir_lock(out_dir, what=what, field=field):
+        return _recover(out_dir)
+
+
+def _make_dirs(d: Path) -> list[Path]:
+    """mkdir -p, returning the folders it created (outermost first)."""
+    made = []
+    for p in reversed([d, *d.parents]):
+        if not p.exists():
+            p.mkdir()
+            made.append(p)
+    return made
+
+
+@contextlib.contextmanager
+def output_run(out_dir, *, what: str = "render", field: str = "--out") -> Iterator[OutputRun]:
+    """Everything a run writing into ``out_dir`` needs, in order: create ``out_dir`` if needed,
+    take its lock (`dir_lock`: a second writer gets exit 2), recover what dead runs left
+    (`_recover`), make the private folder ``out_dir/.ssmc-run.~<pid>-<host>~<random>.tmp``, and
+    turn SIGTERM/SIGHUP into `Interrupted`. On every exit path: the private folder is removed, the
+    lock released, and folders this call created are removed again if they are empty (a failed
+    first run leaves nothing)."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SSMCInputError("exists and is not a directory", file=out_dir, field=field)
+    made = _make_dirs(out_dir)
+    try:
+        with signals_as_exceptions(), dir_lock(out_dir, what=what, field=field):
+            _recover(out_dir)
+            d = Path(tempfile.mkdtemp(prefix=f"{_RUN_PREFIX}{owner_tag()}", suffix=TEMP_MARK, dir=out_dir))
+            try:
+                yield OutputRun(out_dir=out_dir, dir=d)
+            finally:
+                _roll_back(d, out_dir)
+                shutil.rmtree(d, ignore_errors=True)
+    finally:
+        for p in reversed(made):
+            try:
+                p.rmdir()
+            except OSError:
+                break

@@ -14,17 +14,23 @@ Files (names from the scene's [output] table), written by `write_outputs`:
 - `render.json`: the same metadata document (bands, channels with units, geometry, versions...).
 - `preview.png`: 8-bit sRGB, see `preview_srgb` for the exposure.
 
-Atomicity: everything is rendered first; then each file is written to a temporary name in the
-output directory (core.atomic) and renamed. An old render.json is removed before the new files are
-renamed in, and the new render.json is renamed LAST: a directory holding a render.json holds a
-complete, matching set; an interrupted render leaves no file under a final name that was not
-there before, and never a render.json beside a half-set.
+Atomicity and locking (core.atomic): everything is rendered first; the run holds the output folder's
+lock (`atomic.output_run`: a second writer to the same folder gets exit 2) and writes the set
+under its final names into its private folder ``.ssmc-run.~<pid>-<host>~<random>.tmp`` inside the
+output folder; `OutputRun.publish` then moves the old render.json aside first, each old file aside
+as its new one is renamed in, and the new render.json LAST (the commit). An error before the commit
+puts the old set back at once; a killed run's set is put back by the next run that takes the lock.
+A directory holding a render.json holds a complete set from one run, and an interrupted render
+leaves the previous set byte-identical. Output names must be plain file names
+(`atomic.check_plain_name`, checked by the scene validation and again here).
+
+`estimate_render(...)` and `RENDER_BUDGET`: time and peak memory of a render, checked against the
+budget before anything is built (core.scene; `render --allow-large` / `[render] allow_large`).
 """
 from __future__ import annotations
 
 import json
 import math
-import os
 import struct
 import zlib
 from pathlib import Path
@@ -227,42 +233,99 @@ def channel_table(band_names, dn: bool, bands_meta) -> list[dict]:
     return out
 
 
+OUTPUT_SUFFIXES = {"exr": ".exr", "json": ".json", "preview": ".png"}
+
+
+def check_output_names(files: dict) -> str | None:
+    """Why the {kind: name} output names are not plain, distinct file names with the right suffix
+    (None when they are). Kinds: exr (.exr), json (.json), preview (.png)."""
+    from .atomic import check_plain_name
+    for kind, name in files.items():
+        why = check_plain_name(name, suffix=OUTPUT_SUFFIXES.get(kind))
+        if why:
+            return f"{kind}: {why}"
+    seen: dict = {}
+    for kind, name in files.items():
+        key = name.lower()     # case-insensitive file systems (macOS, Windows)
+        if key in seen:
+            return f"{kind}: {name!r} is also the {seen[key]} file name: output names must be distinct"
+        seen[key] = kind
+    return None
+
+
 def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadata, preview_rgb8,
-                  dn=None, progress=None) -> dict:
+                  dn=None, progress=None, run=None) -> dict:
     """Write EXR, preview and render.json into `out_dir` atomically (see module docstring).
-    `files` = {"exr": name, "json": name, "preview": name}. Returns {kind: Path}."""
+    `files` = {"exr": name, "json": name, "preview": name}: plain file names (refused otherwise,
+    whoever calls). `run`: the `core.atomic.OutputRun` of the caller that holds the folder's lock
+    (the render pipeline takes it before rendering); without one, this takes it. Returns
+    {kind: Path}."""
+    from .atomic import output_run
+    why = check_output_names(files)
+    if why:
+        raise SSMCInputError(why, file=out_dir, field=why.split(":")[0])
+    if run is None:
+        with output_run(out_dir) as own:
+            return write_outputs(out_dir, files, radiance=radiance, band_names=band_names, layers=layers,
+                                 metadata=metadata, preview_rgb8=preview_rgb8, dn=dn, progress=progress,
+                                 run=own)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {k: out_dir / v for k, v in files.items()}
     meta = dict(metadata)
     meta["files"] = {k: v for k, v in files.items()}
     meta["channels"] = channel_table(band_names, dn is not None, meta["bands"])
-    # temp files first (nothing under a final name yet)
-    import tempfile
-    tmp_dir = out_dir
-    staged = {}
-    try:
-        for kind in ("exr", "preview", "json"):
-            fd, tmp = tempfile.mkstemp(prefix=f".{paths[kind].name}.", suffix=".tmp", dir=tmp_dir)
-            os.close(fd)
-            staged[kind] = Path(tmp)
-        write_exr(staged["exr"], exr_channels(radiance, band_names, layers, dn), meta)
-        staged["preview"].write_bytes(png_bytes(preview_rgb8))
-        staged["json"].write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False) + "\n",
-                                  encoding="utf-8")
-        for p in staged.values():
-            with open(p, "rb+") as fh:
-                os.fsync(fh.fileno())
-        if paths["json"].exists():
-            paths["json"].unlink()        # the old set no longer looks complete
-        for kind in ("exr", "preview", "json"):   # render.json last
-            os.chmod(staged[kind], 0o644)
-            os.replace(staged[kind], paths[kind])
-    finally:
-        for p in staged.values():
-            if p.exists():
-                p.unlink()
-    return paths
+    stage = run.staging                  # nothing under a final name in out_dir until publish
+    write_exr(stage / files["exr"], exr_channels(radiance, band_names, layers, dn), meta)
+    (stage / files["preview"]).write_bytes(png_bytes(preview_rgb8))
+    (stage / files["json"]).write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False) + "\n",
+                                       encoding="utf-8")
+    published = run.publish([files["exr"], files["preview"], files["json"]])   # render.json last
+    return {kind: published[files[kind]] for kind in ("exr", "json", "preview")}
+
+
+# --- cost of a render, checked before it starts ----------------------------------------------------
+
+# Budget (docs/render.md "Size budget"): a render estimated above any of these is refused unless
+# allowed (`render --allow-large`, `[render] allow_large = true`).
+RENDER_BUDGET = {"pixels": 4096 * 4096, "memory_bytes": 8 << 30, "seconds": 3600.0}
+
+# Measured on the project's 2-core machine (docs/render.md), calibration_flat.toml with 10 bands:
+_BYTES_BASE = 750e6          # B: Python + bpy + Cycles before any pixel (peak RSS at 256 x 256)
+_BYTES_PER_PX = 280.0        # B per pixel, plus _BYTES_PER_PX_BAND per band: 1024^2 -> 2048^2 peak RSS
+_BYTES_PER_PX_BAND = 32.0    #   grew 594 B/px at 10 bands (render buffers, readback, layers, EXR)
+_S_PER_PX_PASS = 2.5e-6      # s per pixel per Cycles pass at 1 sample (sync, readback): 1024^2, 2048^2
+_S_PER_PX_SAMPLE = 1.6e-7    # s per pixel-sample on 2 threads (256^2, 1 vs 64 samples)
+_S_PER_PX_OUT = 5e-6         # s per pixel (10 bands) for layers, DN, preview and the EXR
+_S_START = 4.0               # s: interpreter, bpy import, scene build
+
+
+def estimate_render(width: int, height: int, nbands: int, samples: int, *, threads: int = 2,
+                    dn: bool = False) -> dict:
+    """Rough cost of a render before it starts: {pixels, passes, pixel_samples, memory_bytes,
+    exr_bytes, seconds, over: [what exceeds RENDER_BUDGET]}. memory_bytes is the process's peak
+    (linear in pixels and bands, fitted to measured peaks); exr_bytes the uncompressed size of
+    the float32 channels; seconds scales the measured per-pixel and per-sample costs (a full-model
+    terrain shader is slower than the flat plane they were measured on: an order of magnitude)."""
+    px = int(width) * int(height)
+    passes = -(-int(nbands) // 3)
+    nch = nbands + len(GEOMETRY_CHANNELS) + (nbands if dn else 0)
+    mem = _BYTES_BASE + px * (_BYTES_PER_PX + _BYTES_PER_PX_BAND * nbands * (2 if dn else 1))
+    sec = _S_START + px * (passes * (_S_PER_PX_PASS + _S_PER_PX_SAMPLE * samples * 2.0 / max(1, threads))
+                           + _S_PER_PX_OUT * max(1.0, nbands / 10.0))
+    est = {"pixels": px, "passes": passes, "pixel_samples": px * passes * int(samples),
+           "memory_bytes": int(mem), "exr_bytes": px * nch * 4, "seconds": float(sec)}
+    est["over"] = [k for k in ("pixels", "memory_bytes", "seconds") if est[k] > RENDER_BUDGET[k]]
+    return est
+
+
+def describe_estimate(est: dict) -> str:
+    """One line: pixels, passes, samples, memory and time of `estimate_render`."""
+    return (f"{est['pixels']:,} px x {est['passes']} passes, {est['pixel_samples']:,} pixel-samples, "
+            f"~{est['memory_bytes'] / 2**30:.2f} GiB peak, EXR ~{est['exr_bytes'] / 2**20:.1f} MiB "
+            f"uncompressed, ~{_duration(est['seconds'])} (rough, measured on 2 cores)")
+
+
+def _duration(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else (f"{s / 60:.0f} min" if s < 7200 else f"{s / 3600:.1f} h")
 
 
 def nan_safe(x):

@@ -2,8 +2,11 @@
 
 `load_scene(path) -> Scene` parses (never executes) the file, fills every default, checks every
 value and raises `SSMCInputError(file=path, entry=<section>, field=<key>)` naming the key on bad
-input: unknown keys, wrong types, out-of-range values, missing files, unknown presets, a sun below
-the horizon. `Scene.to_dict()` is the fully resolved scene (defaults filled, paths absolute) and
+input: unknown keys, wrong types, out-of-range values (every integer Blender stores as a 32-bit int
+within Blender's own range), missing files, unknown presets, a sun below the horizon, output names
+that are not plain, distinct file names with the right suffix, and a render estimated above the
+size budget (core.outputs.RENDER_BUDGET) unless `[render] allow_large`. A UTF-8 byte-order mark
+at the start of the file is accepted. `Scene.to_dict()` is the fully resolved scene (defaults filled, paths absolute) and
 `Scene.hash` the SHA-256 of its canonical JSON plus the SHA-256 of every referenced data file
 (DEM, class map, library files), so the same inputs give the same hash on any machine.
 
@@ -43,6 +46,7 @@ class Key:
 
 
 _NUM = (int, float)
+INT32_MAX = 2**31 - 1   # Blender's int properties are C ints
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "": {
@@ -55,7 +59,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
                    nullable=True),
         "classmap": Key((str,), None, "path", "SSMC class map aligned with the DEM (optional)", nullable=True),
         "default_code": Key((int,), None, "SSMC code", "code for the whole DEM when there is no class map, "
-                            "and the code of the flat plane", nullable=True, lo=0),
+                            "and the code of the flat plane", nullable=True, lo=0, hi=32767),
         "flat_size_m": Key(_NUM, 100.0, "m", "side of the flat calibration plane (used when dem is not set)",
                            lo=0.0, lo_open=True),
         "target_gsd_m": Key(_NUM, None, "m", "decimate the mesh to this grid spacing; default: the camera's "
@@ -129,10 +133,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "render": {
         "samples": Key((int,), 4, "samples/px", "Cycles samples per pixel (the sun term is noise-free; "
                        "samples only antialias)", lo=1, hi=65536),
-        "seed": Key((int,), 0, "", "Cycles seed (same seed -> identical pixels)", lo=0),
+        "seed": Key((int,), 0, "", "Cycles seed (same seed -> identical pixels)", lo=0, hi=INT32_MAX),
         "max_bounces": Key((int,), 0, "", "Cycles light bounces between terrain facets (0 = single "
                            "scattering at the terrain scale, the paper's Eq. 2)", lo=0, hi=64),
         "threads": Key((int,), 2, "", "CPU threads", lo=1, hi=1024),
+        "allow_large": Key((bool,), False, "", "render even when the estimate exceeds the size budget "
+                           "(core.outputs.RENDER_BUDGET: pixels, peak memory, time; docs/render.md)"),
         "shader_method": Key((str,), "svm", "", "'svm' (node groups), 'osl' (script nodes) or 'lut' "
                              "(node group reading a table of the model baked per pass for the sun and an "
                              "orthographic sensor; falls back to 'svm' where it does not apply)",
@@ -182,6 +188,7 @@ class Scene:
         d["terrain"]["dem"] = self.file_hashes.get("terrain.dem")
         d["terrain"]["classmap"] = self.file_hashes.get("terrain.classmap")
         d["sensor"]["srf_table"] = self.file_hashes.get("sensor.srf_table")
+        d["render"].pop("allow_large", None)    # a permission, not an input: same pixels either way
         d["library"]["paths"] = [self.file_hashes.get(f"library.paths[{k}]")
                                  for k in range(len(self.data["library"]["paths"]))]
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
@@ -207,6 +214,9 @@ def _check_value(v, spec: Key, file, section, key):
         raise _err(f"must be finite, got {v!r}", file, section, key)
     if isinstance(v, _NUM) and not isinstance(v, bool):
         _check_range(v, spec, file, section, key)
+    if isinstance(v, int) and not isinstance(v, bool) and float not in spec.types and abs(v) > INT32_MAX:
+        raise _err(f"{v} is out of range: Blender stores it as a 32-bit integer (|value| <= {INT32_MAX})",
+                   file, section, key)
     if spec.choices is not None and v not in spec.choices:
         raise _err(f"unknown value {v!r}; expected one of {', '.join(spec.choices)}", file, section, key)
     if float in spec.types and isinstance(v, int) and not isinstance(v, bool):
@@ -237,11 +247,14 @@ def _sha256_file(p: Path) -> str:
 
 
 def parse_scene_text(text: str, *, file=None) -> dict:
-    """TOML text -> dict (parsed with tomllib, never executed)."""
+    """TOML text -> dict (parsed with tomllib, never executed). A leading UTF-8 byte-order mark
+    (as some Windows editors write) is accepted."""
     try:
         import tomllib
     except ModuleNotFoundError:  # pragma: no cover - Python < 3.11 is not supported by either series
         raise SSMCInputError("Python 3.11+ (tomllib) is required to read scene files", file=file)
+    if text.startswith("\ufeff"):
+        text = text[1:]
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -310,6 +323,8 @@ def validate_scene(raw: dict, *, file=None, base_dir=None) -> Scene:
     nb = len(bands)
     _check_per_band(data, file, nb)
     _check_camera(data, file)
+    _check_output_names(data, file)
+    _check_budget(data, file, nb)
     data["sensor"]["resolved_bands"] = bands
     return Scene(path=Path(file) if file is not None else None, data=data, file_hashes=hashes)
 
@@ -457,7 +472,36 @@ def _check_camera(data, file):
     c = data["camera"]
     r = c["resolution"]
     if (len(r) != 2 or any(isinstance(x, bool) or not isinstance(x, int) for x in r)
-            or not all(1 <= x <= 16384 for x in r)):
-        raise _err(f"expected [width, height] in pixels, integers in 1..16384, got {r!r}", file, "camera",
+            or not all(4 <= x <= 16384 for x in r)):   # 4: Blender's minimum (it clamps silently)
+        raise _err(f"expected [width, height] in pixels, integers in 4..16384, got {r!r}", file, "camera",
                    "resolution")
     c["view_azimuth_deg"] = float(c["view_azimuth_deg"]) % 360.0
+
+
+def _check_output_names(data, file):
+    """[output] exr/json/preview: plain, distinct file names with the right suffix (a scene from
+    someone else never decides where we write; core.outputs.check_output_names)."""
+    from .outputs import OUTPUT_SUFFIXES, check_output_names
+    o = data["output"]
+    files = {k: o[k] for k in OUTPUT_SUFFIXES}
+    why = check_output_names(files)
+    if why:
+        key, msg = why.split(": ", 1)
+        raise _err(msg, file, "output", key)
+
+
+def _check_budget(data, file, nb):
+    """Refuse a render estimated above core.outputs.RENDER_BUDGET unless [render] allow_large
+    (the estimate is printed again when the render starts: blender.render)."""
+    from .outputs import RENDER_BUDGET, describe_estimate, estimate_render
+    w, h = data["camera"]["resolution"]
+    r = data["render"]
+    est = estimate_render(w, h, nb, r["samples"], threads=r["threads"], dn=data["sensor"]["dn"]["enabled"])
+    if est["over"] and not r["allow_large"]:
+        limits = {"pixels": f"{RENDER_BUDGET['pixels']:,} px",
+                  "memory_bytes": f"{RENDER_BUDGET['memory_bytes'] / 2**30:.0f} GiB peak memory",
+                  "seconds": f"{RENDER_BUDGET['seconds'] / 60:.0f} min"}
+        key = ("render", "samples") if est["over"] == ["seconds"] else ("camera", "resolution")
+        raise _err(f"the render is over the size budget ({', '.join(limits[k] for k in est['over'])}): "
+                   f"{describe_estimate(est)}; set [render] allow_large = true or pass --allow-large "
+                   f"to render anyway", file, key[0], key[1])

@@ -51,22 +51,24 @@ def test_render_outputs_failure_leaves_nothing(tmp_path, monkeypatch):
 
 
 def test_render_outputs_old_set_never_mixed(tmp_path, monkeypatch):
+    """A publication that fails half-way (the preview's rename) puts the complete old set back,
+    byte for byte, and leaves no temporary (core.atomic.OutputRun.publish)."""
     _write(tmp_path)                     # a complete old set
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     import os
-    real = os.replace
+    real = os.rename
     calls = []
 
     def flaky(src, dst):
         calls.append(dst)
-        if str(dst).endswith("p.png"):
+        if str(dst).endswith("p.png") and "new" in str(src):
             raise OSError("killed")
         return real(src, dst)
-    monkeypatch.setattr(os, "replace", flaky)
+    monkeypatch.setattr(os, "rename", flaky)
     with pytest.raises(OSError):
-        _write(tmp_path)
-    # the interrupted publication removed the old render.json first: nothing looks complete
-    assert not (tmp_path / "render.json").exists()
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+        _write(tmp_path, dn=True)
+    assert any(str(c).endswith("r.exr") for c in calls)   # the new EXR had been renamed in
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
 
 
 def test_render_dn_eq_4_1_2():
