@@ -341,3 +341,48 @@ def test_sigterm_becomes_a_clean_exit(tmp_path):
     p.terminate()
     assert p.wait(timeout=30) == 143
     assert [x.name for x in out.iterdir()] == ["render.json"] and (out / "render.json").read_text() == "previous"
+
+
+def test_import_terrain_into_a_locked_blend_exits_2(tmp_path):
+    """import-terrain holds `.<name>.lock` beside its output: a second import of the same .blend
+    is refused naming the owner's pid, before the DEM is read; nothing else is written."""
+    out = tmp_path / "t.blend"
+    with atomic.dir_lock(tmp_path, what="import-terrain", lock_name=".t.blend.lock"):
+        p, sys_tmp = cli(tmp_path, "import-terrain", ROOT_DIR / "scenes" / "synthetic" / "dem.asc", "--out", out)
+        assert p.returncode == 2, p.stderr
+        line = p.stderr.strip().splitlines()[-1]
+        assert f"pid {os.getpid()}" in line and str(tmp_path) in line and "'--out'" in line, line
+        assert "reading" not in p.stderr                    # refused before the DEM was read
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["systmp"] and list(sys_tmp.iterdir()) == []
+
+
+_LOCK_STRESS = r"""
+import os, sys, time
+sys.path.insert(0, sys.argv[1])
+from ssmc_addon.core import atomic
+from ssmc_addon.errors import SSMCInputError
+d, held = sys.argv[2], 0
+end = time.time() + 1.5
+while time.time() < end:
+    try:
+        with atomic.dir_lock(d):
+            fd = os.open(os.path.join(d, "inside"), os.O_CREAT | os.O_EXCL | os.O_WRONLY)  # two inside: error
+            time.sleep(0.002)
+            os.close(fd)
+            os.unlink(os.path.join(d, "inside"))
+            held += 1
+    except SSMCInputError:
+        pass
+print(held)
+"""
+
+
+def test_lock_is_exclusive_under_contention_with_a_stale_lock_to_take_over(tmp_path):
+    (tmp_path / atomic.LOCK_NAME).write_text(json.dumps({"pid": _dead_pid(), "host": socket.gethostname(),
+                                                         "started_utc": "x"}))
+    procs = [subprocess.Popen([sys.executable, "-c", _LOCK_STRESS, str(ROOT_DIR), str(tmp_path)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(4)]
+    res = [(p.wait(timeout=60), *p.communicate()) for p in procs]
+    assert all(rc == 0 for rc, _o, _e in res), res            # never two holders at once
+    assert sum(int(o) for _rc, o, _e in res) > 0
+    assert list(tmp_path.iterdir()) == []
