@@ -699,8 +699,11 @@ def _make_dirs(d: Path) -> list[Path]:
     made = []
     for p in reversed([d, *d.parents]):
         if not p.exists():
-            p.mkdir()
-            made.append(p)
+            try:
+                p.mkdir()
+                made.append(p)
+            except FileExistsError:   # another run made it meanwhile: not ours to remove
+                pass
     return made
 
 
