@@ -2,7 +2,8 @@
 intact (byte-identical) and no stray temporary file once the next run has started.
 
 - publication (core.atomic.OutputRun.publish): a child process publishes a new output set and
-  SIGKILLs itself just before or just after each of its renames (every point, not a sample);
+  SIGKILLs itself just before or just after each of its renames (every point, not a sample), and
+  the recovery of such a publication is itself killed at each of its renames;
 - render (`python -m ssmc_addon render`, tiny flat scene): killed at seeded random moments;
 - import-terrain (scenes/synthetic DEM): killed at seeded random moments, and just before the
   rename of the saved .blend.
@@ -127,6 +128,48 @@ def test_kill_at_every_rename_of_a_publication(tmp_path):
             else:
                 assert now == previous, (k, when)
             assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []
+
+
+_RECOVER_CHILD = r"""
+import os, signal, sys
+sys.path.insert(0, sys.argv[1])
+from ssmc_addon.core import atomic
+k, when, calls = int(sys.argv[3]), sys.argv[4], [0]
+real = os.replace
+def replace(a, b, *args, **kw):
+    calls[0] += 1
+    if calls[0] == k and when == "before":
+        os.kill(os.getpid(), signal.SIGKILL)
+    r = real(a, b, *args, **kw)
+    if calls[0] == k and when == "after":
+        os.kill(os.getpid(), signal.SIGKILL)
+    return r
+os.replace = replace
+atomic.recover_output_dir(sys.argv[2])
+print("calls", calls[0])
+"""
+
+
+def test_a_recovery_killed_itself_is_finished_by_the_next_one(tmp_path):
+    """The roll back is idempotent: kill the recovery at each of its renames, recover again."""
+    out = tmp_path / "out"
+    for _ in range(2):
+        assert _publish(out, 0, "never", 1.0).returncode == 0
+    previous = snapshot(out)
+    k = 0
+    while True:
+        k += 1
+        # a publication killed with the new EXR in and the old preview aside (the 5th rename)
+        assert _publish(out, 5, "after", 2.0).returncode == -signal.SIGKILL
+        r = subprocess.run([sys.executable, "-c", _RECOVER_CHILD, str(ROOT_DIR), str(out), str(k), "before"],
+                           capture_output=True, text=True, timeout=120)
+        if r.returncode == 0:                       # fewer than k renames: every point was tried
+            assert snapshot(out) == previous
+            break
+        assert r.returncode == -signal.SIGKILL, r.stderr
+        atomic.recover_output_dir(out)
+        assert snapshot(out) == previous, k
+    assert k > 2
 
 
 # --- a real render killed at random moments ------------------------------------------------------
