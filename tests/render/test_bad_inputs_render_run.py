@@ -75,6 +75,7 @@ def json_matches_exr(out: Path) -> None:
 
 # --- item 2: lock -----------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_second_writer_gets_exit_2_naming_folder_and_owner_pid(tmp_path):
     scene = scene_file(tmp_path)
     out = tmp_path / "out"
@@ -120,6 +121,7 @@ def _dead_pid() -> int:
     return p.pid
 
 
+@pytest.mark.slow
 def test_leftovers_of_dead_runs_are_removed_by_the_next_render(tmp_path):
     scene = scene_file(tmp_path)
     out = tmp_path / "out"
