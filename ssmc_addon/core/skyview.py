@@ -1,0 +1,431 @@
+"""Sky-view factor of terrain facets from a DEM's horizon angles (bpy-free, numpy).
+
+The sky term of the rendering equation needs, per facet, the fraction of an isotropic sky's
+irradiance that reaches it. Standard terrain-radiation approach (Dozier & Frew 1990, IEEE TGRS 28:
+963, "Rapid calculation of terrain parameters for radiation modeling from digital elevation model
+data", Eq. 7-10; Dozier 2022, IEEE GRSL 19: 8024605, "Revisiting topographic horizons in the era of
+big data and parallel computing", Eq. 3):
+
+1. horizon angles: per azimuth sector phi_k (k = 0..n-1, phi_k = 2 pi k / n clockwise from north),
+   the elevation angle h_k of the highest terrain seen along that azimuth from the grid point,
+   found by marching along the azimuth on the bilinearly interpolated DEM out to a maximum search
+   distance (`horizon_angles`);
+2. the visible fraction of the isotropic sky on the tilted facet, weighted by the cosine to the
+   facet normal (`view_factor`):
+
+       V_d = (1/pi) Int_visible sky  cos(angle to the facet normal) dOmega
+           = 1/(2 pi) Int_0^2pi [cos S sin^2 H + sin S cos(phi - A) (H - sin H cos H)] dphi,
+
+   S the facet slope, A its aspect, H(phi) the horizon ZENITH angle (pi/2 - h) truncated by the
+   horizontal (H <= pi/2: the sky is the upper hemisphere) and by the facet's own tangent plane
+   (where cos(phi - A) < 0 the plane cuts the sky at tan H_f = cos S / (-sin S cos(phi - A))).
+   It is evaluated as the unobstructed value (1 + cos S)/2 minus the sky the terrain hides
+   between H(phi) and the facet's own horizon, the phi integral of that loss by the midpoint
+   rule over the n sectors. V_d = 1 on flat open ground and (1 + cos S)/2 on an unobstructed
+   infinite slope, exactly (to rounding) whatever n (tested).
+
+Quantity: V_d is dimensionless, in [0, 1]: the sky irradiance on the facet divided by the
+horizontal unobstructed sky irradiance E_sky of `core.illumination` (isotropic sky). It is the
+exact replacement of Cycles' ambient occlusion (cosine-weighted visible fraction) in the sky term
+E_sky q(mu) V_d of docs/shaders.md, without its sampling noise.
+
+Conventions (core.dem, blender.terrain): `z` (ny, nx) elevation in metres, row 0 the NORTHERN
+edge, columns west -> east; grid spacing (dx, dy) in metres; world frame +X east, +Y north, +Z up.
+Azimuths in radians clockwise from north (0 = N, pi/2 = E), as core.solar.
+
+Limits (docs/render.md, "Sky-view factor"):
+- Outside the grid the horizon is open (elevation 0): points near the DEM edge see more sky than
+  they would with the surrounding terrain; give the DEM a halo of at least `max_distance_m`.
+- NaN elevations (nodata) block nothing; V_d is NaN at a NaN sample (there is no surface).
+- The sky is isotropic and ends at the horizontal (no circumsolar brightening; light reflected by
+  the surrounding terrain is not part of V_d).
+- Horizons are resolved on the DEM's own resolution: features narrower than a cell are not seen;
+  marching steps grow with distance (see `horizon_angles`), which can miss a narrow far peak
+  between two steps (the error bound is in the docstring and in docs/render.md).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+__all__ = ["Horizons", "GridGeometry", "horizon_angles", "facet_normals", "view_factor",
+           "sky_view_factor", "sample_grid", "sky_view_at", "azimuths", "default_max_distance_m",
+           "halo_distance_m"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Horizons:
+    """Horizon elevation angles of a DEM grid.
+
+    angles: (n_azimuth, ny, nx) float64 horizon ELEVATION angle h in radians, >= 0 (0 = open
+    horizontal horizon), NaN where the DEM is NaN; azimuths: (n_azimuth,) radians clockwise from
+    north; spacing_m: (dx, dy) metres; max_distance_m: the search distance used (metres).
+    """
+
+    angles: np.ndarray
+    azimuths: np.ndarray
+    spacing_m: tuple
+    max_distance_m: float
+
+    @property
+    def n_azimuth(self) -> int:
+        return int(self.azimuths.shape[0])
+
+
+def azimuths(n_azimuth: int) -> np.ndarray:
+    """Sector centres phi_k = 2 pi k / n (radians, clockwise from north), k = 0..n-1."""
+    return 2.0 * np.pi * np.arange(int(n_azimuth)) / int(n_azimuth)
+
+
+def _spacing(spacing_m):
+    s = np.atleast_1d(np.asarray(spacing_m, dtype=np.float64)).ravel()
+    if s.size == 1:
+        s = np.repeat(s, 2)
+    if s.size != 2 or not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise SSMCInputError(f"grid spacing {spacing_m!r} must be one or two finite numbers > 0 (metres)",
+                             field="spacing_m")
+    return float(s[0]), float(s[1])
+
+
+def _check_z(z):
+    z = np.asarray(z, dtype=np.float64)
+    if z.ndim != 2 or z.shape[0] < 2 or z.shape[1] < 2:
+        raise SSMCInputError(f"elevation grid must be 2-D with at least 2 x 2 samples, got shape {z.shape}",
+                             field="elevation")
+    if np.any(np.isinf(z)):
+        raise SSMCInputError("elevation grid has infinite values", field="elevation")
+    if not np.any(np.isfinite(z)):
+        raise SSMCInputError("elevation grid has no finite sample", field="elevation")
+    return z
+
+
+def _check_n_azimuth(n_azimuth):
+    if isinstance(n_azimuth, bool) or not isinstance(n_azimuth, (int, np.integer)) or not 4 <= n_azimuth <= 4096:
+        raise SSMCInputError(f"n_azimuth = {n_azimuth!r} must be an integer in 4..4096", field="n_azimuth")
+    return int(n_azimuth)
+
+
+def default_max_distance_m(shape, spacing_m) -> float:
+    """The grid's diagonal (metres): every point of the DEM is searched (exact, most expensive)."""
+    dx, dy = _spacing(spacing_m)
+    return float(math.hypot((shape[1] - 1) * dx, (shape[0] - 1) * dy))
+
+
+def halo_distance_m(relief_m: float, tolerance: float = 0.01) -> float:
+    """Search distance (= halo a tile needs) that bounds the V_d error from terrain beyond it.
+
+    Terrain at distance > D that rises at most `relief_m` above a point subtends at most
+    h = atan(relief / D); a horizon h over a whole azimuth range lowers V_d by at most sin^2 h
+    (flat facet, Dozier & Frew Eq.: cos S sin^2 H term), so D = relief / tan(asin(sqrt(tol)))
+    ~ relief / sqrt(tol) keeps the truncation error <= tol (1 % -> 10 x relief).
+    """
+    if not relief_m >= 0 or not 0 < tolerance < 1:
+        raise SSMCInputError("relief must be >= 0 m and tolerance in (0, 1)", field="relief_m")
+    return float(relief_m / math.tan(math.asin(math.sqrt(tolerance))))
+
+
+def _march_distances(spacing, max_distance, growth):
+    """Marching distances (m): steps of one cell (the smaller spacing), growing as growth x
+    distance where that is longer (beyond 1/growth cells), up to and including max_distance."""
+    d = []
+    t = spacing
+    while t < max_distance * (1.0 - 1e-12):
+        d.append(t)
+        t = t + max(spacing, growth * t)
+    d.append(max_distance)
+    return np.asarray(d)
+
+
+def _shifted_bilinear(z, dr, dc):
+    """z sampled at (row + dr, col + dc) for every grid point by bilinear interpolation (constant
+    fractional shift: four shifted slices), NaN where the sample lies outside the grid."""
+    ny, nx = z.shape
+    # offsets within 1e-9 cell of an integer are that integer (cos(pi/2) = 6e-17 must not move
+    # a sample into the row above)
+    dr = float(round(dr)) if abs(dr - round(dr)) < 1e-9 else dr
+    dc = float(round(dc)) if abs(dc - round(dc)) < 1e-9 else dc
+    r0 = math.floor(dr)
+    c0 = math.floor(dc)
+    fr = dr - r0
+    fc = dc - c0
+    out = np.full(z.shape, np.nan)
+    # target rows i with 0 <= i + r0 and i + r0 + 1 <= ny - 1 (the +1 neighbour only if fr > 0)
+    r1 = 1 if fr > 0 else 0
+    c1 = 1 if fc > 0 else 0
+    i_lo, i_hi = max(0, -r0), min(ny, ny - r0 - r1)
+    j_lo, j_hi = max(0, -c0), min(nx, nx - c0 - c1)
+    if i_lo >= i_hi or j_lo >= j_hi:
+        return out
+    a = z[i_lo + r0:i_hi + r0, j_lo + c0:j_hi + c0]
+    if r1 and c1:
+        b = z[i_lo + r0:i_hi + r0, j_lo + c0 + 1:j_hi + c0 + 1]
+        c = z[i_lo + r0 + 1:i_hi + r0 + 1, j_lo + c0:j_hi + c0]
+        d = z[i_lo + r0 + 1:i_hi + r0 + 1, j_lo + c0 + 1:j_hi + c0 + 1]
+        v = (1 - fr) * ((1 - fc) * a + fc * b) + fr * ((1 - fc) * c + fc * d)
+    elif r1:
+        c = z[i_lo + r0 + 1:i_hi + r0 + 1, j_lo + c0:j_hi + c0]
+        v = (1 - fr) * a + fr * c
+    elif c1:
+        b = z[i_lo + r0:i_hi + r0, j_lo + c0 + 1:j_hi + c0 + 1]
+        v = (1 - fc) * a + fc * b
+    else:
+        v = a
+    out[i_lo:i_hi, j_lo:j_hi] = v
+    return out
+
+
+def horizon_angles(z, spacing_m, *, n_azimuth: int = 32, max_distance_m: float | None = None,
+                   growth: float = 0.0, progress=None) -> Horizons:
+    """Horizon elevation angles (radians, >= 0) of every grid point in n_azimuth directions.
+
+    z: (ny, nx) elevation in metres (row 0 north, columns west -> east; NaN = nodata, blocks
+    nothing); spacing_m: dx (east) and dy (north) in metres (one number: both). For each azimuth
+    phi_k the terrain is sampled at distances d_j along (east, north) = d (sin phi, cos phi) by
+    bilinear interpolation (all grid points at once: a constant shift of the grid) and
+    h = max(0, max_j atan((z(d_j) - z0) / d_j)). Samples outside the grid are open horizon.
+    max_distance_m: search distance (None: the grid diagonal, exact); `halo_distance_m` says how
+    to choose it. growth: 0 (default) marches one cell per step; > 0 lets steps grow as
+    growth x distance beyond 1/growth cells (faster; can miss a peak narrower than a step).
+    progress(fraction) is called after each azimuth.
+    """
+    z = _check_z(z)
+    dx, dy = _spacing(spacing_m)
+    n_az = _check_n_azimuth(n_azimuth)
+    if max_distance_m is None:
+        max_distance_m = default_max_distance_m(z.shape, (dx, dy))
+    if not (isinstance(max_distance_m, (int, float, np.floating)) and math.isfinite(max_distance_m)
+            and max_distance_m > 0):
+        raise SSMCInputError(f"max_distance_m = {max_distance_m!r} must be a finite number > 0 (metres)",
+                             field="max_distance_m")
+    if not 0.0 <= growth < 1.0:
+        raise SSMCInputError(f"growth = {growth!r} must be in [0, 1)", field="growth")
+    phis = azimuths(n_az)
+    dist = _march_distances(min(dx, dy), float(max_distance_m), float(growth))
+    out = np.empty((n_az,) + z.shape)
+    for k, phi in enumerate(phis):
+        se, ce = math.sin(phi), math.cos(phi)
+        best = np.zeros(z.shape)            # tan of the horizon elevation, floored at horizontal
+        for d in dist:
+            # east offset d sin(phi) -> columns; north offset d cos(phi) -> rows go south (minus)
+            zs = _shifted_bilinear(z, -d * ce / dy, d * se / dx)
+            np.fmax(best, (zs - z) / d, out=best)        # NaN (outside / nodata) ignored by fmax
+        out[k] = np.arctan(best)
+        if progress is not None:
+            progress((k + 1) / n_az)
+    out[:, ~np.isfinite(z)] = np.nan
+    return Horizons(angles=out, azimuths=phis, spacing_m=(dx, dy), max_distance_m=float(max_distance_m))
+
+
+def facet_normals(z, spacing_m) -> np.ndarray:
+    """Unit surface normals (ny, nx, 3) (east, north, up) of the DEM by central differences
+    (one-sided at the edges and next to NaN samples): n = (-dz/dx, -dz/dy_north, 1) / norm;
+    NaN at NaN samples."""
+    z = _check_z(z)
+    dx, dy = _spacing(spacing_m)
+
+    def deriv(a, step):
+        # d/d(axis 1): central difference; one-sided where a neighbour is missing (the grid edge or
+        # a NaN sample); 0 where both are (an isolated sample is flat)
+        fwd = np.full(a.shape, np.nan)
+        bwd = np.full(a.shape, np.nan)
+        fwd[:, :-1] = a[:, 1:] - a[:, :-1]
+        bwd[:, 1:] = a[:, 1:] - a[:, :-1]
+        out = np.where(np.isfinite(fwd) & np.isfinite(bwd), 0.5 * (fwd + bwd),
+                       np.where(np.isfinite(fwd), fwd, np.where(np.isfinite(bwd), bwd, 0.0)))
+        return np.where(np.isfinite(a), out / step, np.nan)
+
+    dz_dcol = deriv(z, dx)
+    dz_drow = deriv(z.T, dy).T
+    n = np.stack([-dz_dcol, dz_drow, np.ones_like(z)], axis=-1)    # rows run south: d/dnorth = -d/drow
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def view_factor(horizon_elev, azimuths_rad, normals) -> np.ndarray:
+    """V_d from horizon elevation angles and facet normals (Dozier & Frew 1990; module docstring).
+
+    horizon_elev: (n_azimuth, ...) elevation angles in radians (values < 0 are taken as 0: the sky
+    ends at the horizontal); azimuths_rad: (n_azimuth,) sector centres, equally spaced;
+    normals: (..., 3) (east, north, up), normalised here. Returns (...) in [0, 1]; NaN where the
+    horizon is NaN; 0 for a normal pointing down or horizontally away from all sky.
+    """
+    h = np.asarray(horizon_elev, dtype=np.float64)
+    phi = np.asarray(azimuths_rad, dtype=np.float64).ravel()
+    if h.shape[0] != phi.shape[0]:
+        raise SSMCInputError(f"{h.shape[0]} horizon sectors but {phi.shape[0]} azimuths", field="azimuths")
+    n = np.asarray(normals, dtype=np.float64)
+    ln = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = n / np.where(ln > 0, ln, 1.0)
+    nx_, ny_, nz = n[..., 0], n[..., 1], n[..., 2]
+    loss = np.zeros(np.broadcast_shapes(h.shape[1:], nz.shape))
+    for k in range(phi.shape[0]):
+        # component of the normal along the azimuth: sin S cos(phi - A)
+        a = nx_ * math.sin(phi[k]) + ny_ * math.cos(phi[k])
+        H = 0.5 * np.pi - np.clip(h[k], 0.0, 0.5 * np.pi)            # horizon zenith angle, <= pi/2
+        # n.d = nz cos t + a sin t >= 0 on [t1, t_f] within [0, pi/2] (t zenith angle):
+        # nz > 0: t1 = 0, t_f = the facet's own horizon atan2(nz, max(0, -a));
+        # nz <= 0: t1 = atan2(-nz, a), t_f = pi/2 where a > 0 (else no sky: t1 = t_f)
+        t_f = np.where(nz > 0, np.arctan2(nz, np.maximum(0.0, -a)), np.where(a > 0, 0.5 * np.pi, 0.0))
+        t1 = np.where(nz > 0, 0.0, np.where(a > 0, np.arctan2(-nz, np.where(a > 0, a, 1.0)), 0.0))
+        t2 = np.clip(H, t1, t_f)
+        # Dozier & Frew 1990 Eq. 7 integrand F(t) = nz sin^2 t + a (t - sin t cos t), i.e.
+        # 2 Int_0^t (nz cos u + a sin u) sin u du: the sky the terrain hides between t2 and t_f
+        s2, sf = np.sin(t2), np.sin(t_f)
+        loss += nz * (sf * sf - s2 * s2) + a * ((t_f - sf * np.cos(t_f)) - (t2 - s2 * np.cos(t2)))
+    # The unobstructed value (1 + nz)/2 (any unit normal: Int_upper hemisphere max(n.d, 0) dOmega
+    # = pi (1 + nz)/2) minus the hidden part, so an open horizon is exact whatever the sectors.
+    v = 0.5 * (1.0 + nz) - loss / phi.shape[0]
+    return np.clip(v, 0.0, 1.0)
+
+
+def sky_view_factor(z, spacing_m, *, normals=None, n_azimuth: int = 32, max_distance_m: float | None = None,
+                    growth: float = 0.0, progress=None) -> np.ndarray:
+    """Sky-view factor V_d (ny, nx), dimensionless in [0, 1], of every DEM grid point.
+
+    The isotropic-sky irradiance on the facet over that on an unobstructed horizontal surface
+    (module docstring). normals: (ny, nx, 3) facet normals (east, north, up); default the DEM's own
+    (`facet_normals`). The other arguments as `horizon_angles`. NaN where z is NaN.
+    """
+    z = _check_z(z)
+    hz = horizon_angles(z, spacing_m, n_azimuth=n_azimuth, max_distance_m=max_distance_m, growth=growth,
+                        progress=progress)
+    if normals is None:
+        normals = facet_normals(z, spacing_m)
+    normals = np.asarray(normals, dtype=np.float64)
+    if normals.shape != z.shape + (3,):
+        raise SSMCInputError(f"normals must have shape {z.shape + (3,)}, got {normals.shape}", field="normals")
+    return view_factor(hz.angles, hz.azimuths, normals)
+
+
+# ============================================================================================
+# World positions -> grid values (for per-sample lookups of the deferred render)
+# ============================================================================================
+
+@dataclasses.dataclass(frozen=True)
+class GridGeometry:
+    """Where a DEM grid's samples lie in the world (metres, +X east, +Y north).
+
+    Either a regular grid: x0_m, y0_m = centre of sample (row 0, col 0) (the north-west one),
+    dx_m, dy_m > 0 (columns run east, rows run SOUTH), shape (ny, nx); or a curvilinear one (a
+    geographic DEM projected by core.dem: x_m, y_m full (ny, nx) arrays), where positions are
+    inverted to fractional (row, col) by a quadratic fit refined by Newton steps on the bilinear
+    map of the grid (the mesh's quads). Build it with `GridGeometry.from_dem(dem)`: the mesh of
+    blender.terrain has one vertex per sample at exactly these positions.
+    """
+
+    x0_m: float
+    y0_m: float
+    dx_m: float
+    dy_m: float
+    shape: tuple
+    x_m: np.ndarray | None = None
+    y_m: np.ndarray | None = None
+
+    @classmethod
+    def regular(cls, shape, spacing_m, x0_m: float = 0.0, y0_m: float = 0.0) -> "GridGeometry":
+        dx, dy = _spacing(spacing_m)
+        return cls(float(x0_m), float(y0_m), dx, dy, tuple(int(s) for s in shape))
+
+    @classmethod
+    def from_dem(cls, dem) -> "GridGeometry":
+        """From a core.dem.DEM (after decimation / cropping, i.e. the grid the mesh was built from)."""
+        shape = tuple(dem.elevation_m.shape)
+        dx, dy = (float(v) for v in dem.pixel_size_m)
+        X = np.asarray(dem.x_m, dtype=np.float64)
+        Y = np.asarray(dem.y_m, dtype=np.float64)
+        if X.shape[0] == 1 and Y.shape[-1] == 1:
+            xs, ys = X[0], Y[:, 0]
+            if shape[1] > 1:
+                dx = float((xs[-1] - xs[0]) / (shape[1] - 1))
+            if shape[0] > 1:
+                dy = float((ys[0] - ys[-1]) / (shape[0] - 1))
+            return cls(float(xs[0]), float(ys[0]), dx, dy, shape)
+        Xf, Yf = np.broadcast_to(X, shape).copy(), np.broadcast_to(Y, shape).copy()
+        return cls(float(Xf[0, 0]), float(Yf[0, 0]), dx, dy, shape, Xf, Yf)
+
+    def fractional_index(self, x_m, y_m):
+        """(row, col) float arrays of world positions (metres); not clipped."""
+        x = np.asarray(x_m, dtype=np.float64)
+        y = np.asarray(y_m, dtype=np.float64)
+        col = (x - self.x0_m) / self.dx_m
+        row = (self.y0_m - y) / self.dy_m
+        if self.x_m is None:
+            return row, col
+        return _curvilinear_index(self, x, y, row, col)
+
+
+def _curvilinear_index(g, x, y, row, col, iterations=4):
+    ny, nx = g.shape
+    X, Y = g.x_m, g.y_m
+    for _ in range(iterations):
+        r = np.clip(row, 0.0, ny - 1.0)
+        c = np.clip(col, 0.0, nx - 1.0)
+        r0 = np.minimum(np.floor(r).astype(np.intp), max(ny - 2, 0))
+        c0 = np.minimum(np.floor(c).astype(np.intp), max(nx - 2, 0))
+        fr, fc = r - r0, c - c0
+
+        def at(A):
+            a, b = A[r0, c0], A[r0, c0 + 1]
+            cc, d = A[r0 + 1, c0], A[r0 + 1, c0 + 1]
+            val = (1 - fr) * ((1 - fc) * a + fc * b) + fr * ((1 - fc) * cc + fc * d)
+            dval_dc = (1 - fr) * (b - a) + fr * (d - cc)
+            dval_dr = (1 - fc) * (cc - a) + fc * (d - b)
+            return val, dval_dr, dval_dc
+
+        px, xr, xc = at(X)
+        py, yr, yc = at(Y)
+        det = xr * yc - xc * yr
+        det = np.where(np.abs(det) > 0, det, 1.0)
+        ex, ey = x - px, y - py
+        # Newton step on the bilinear map (row, col) -> (x, y), extrapolating linearly outside
+        row = row + (yc * ex - xc * ey) / det
+        col = col + (-yr * ex + xr * ey) / det
+    return row, col
+
+
+_SAMPLE_METHODS = ("bilinear", "nearest")
+
+
+def sample_grid(values, x_m, y_m, grid: GridGeometry, *, method: str = "bilinear"):
+    """Values of a grid at world positions (metres, +X east, +Y north).
+
+    values: (..., ny, nx) (e.g. V_d (ny, nx) or horizon angles (n_azimuth, ny, nx)); x_m, y_m: any
+    shape S (e.g. the deferred render's position buffer). Returns (..., *S). Bilinear (default)
+    or nearest-sample lookup; positions outside the grid take the nearest edge value (clamped);
+    NaN values propagate (bilinear) as NaN.
+    """
+    if method not in _SAMPLE_METHODS:
+        raise SSMCInputError(f"unknown method {method!r}; expected one of {', '.join(_SAMPLE_METHODS)}",
+                             field="method")
+    v = np.asarray(values)
+    ny, nx = grid.shape
+    if v.shape[-2:] != (ny, nx):
+        raise SSMCInputError(f"values have grid shape {v.shape[-2:]}, the grid is {(ny, nx)}", field="values")
+    row, col = grid.fractional_index(x_m, y_m)
+    shape = row.shape
+    row = np.clip(row.ravel(), 0.0, ny - 1.0)
+    col = np.clip(col.ravel(), 0.0, nx - 1.0)
+    lead = v.shape[:-2]
+    vf = v.reshape(lead + (ny * nx,))
+    if method == "nearest":
+        idx = np.rint(row).astype(np.intp) * nx + np.rint(col).astype(np.intp)
+        return vf[..., idx].reshape(lead + shape)
+    r0 = np.minimum(np.floor(row).astype(np.intp), max(ny - 2, 0))
+    c0 = np.minimum(np.floor(col).astype(np.intp), max(nx - 2, 0))
+    fr, fc = row - r0, col - c0
+    r1 = np.minimum(r0 + 1, ny - 1)
+    c1 = np.minimum(c0 + 1, nx - 1)
+    out = ((1 - fr) * ((1 - fc) * vf[..., r0 * nx + c0] + fc * vf[..., r0 * nx + c1])
+           + fr * ((1 - fc) * vf[..., r1 * nx + c0] + fc * vf[..., r1 * nx + c1]))
+    return out.reshape(lead + shape)
+
+
+def sky_view_at(horizons: Horizons, grid: GridGeometry, x_m, y_m, normals) -> np.ndarray:
+    """V_d per sample: the horizons interpolated (bilinearly) to each world position and combined
+    with that sample's own normal (e.g. the render's per-sample facet normal). x_m, y_m: shape S;
+    normals: S + (3,) (east, north, up). Returns S, in [0, 1]."""
+    h = sample_grid(horizons.angles, x_m, y_m, grid)
+    return view_factor(h, horizons.azimuths, normals)
