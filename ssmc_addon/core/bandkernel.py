@@ -1,0 +1,636 @@
+"""Fast band arithmetic of the Hapke-Shepard model for many samples x many bands (bpy-free, numpy).
+
+Light transport of the paper's Eq. 2 without terrain interreflection does not depend on the band
+(which facet is seen, sun visibility, sky view); only the reflectance does. This module evaluates
+`core.hapke` for n samples x nb bands with every band-independent factor computed ONCE per
+sample and reused across the bands:
+
+- per sample (and per material, since they depend on its scalar parameters h, theta_bar, s,
+  specular options): the cosines mu0, mu, the phase angle, the opposition shape h/(h + tan(g/2))
+  (B = b0 x that, paper Eq. 2), the Hapke 1984 roughness factors mu0e, mue, S (notes §3,
+  `hapke.roughness_shadowing`), the geometric factor mu0e/(mu0e+mue) S / (4 pi mu0), the phase
+  function when xi (or b, c) is the same in every band, the whole Shepard specular BRDF when n is
+  the same in every band (`hapke.specular_brdf` of a one-band copy: Fresnel, slope probability,
+  Smith masking), and the exact-H table index and weight of each H argument;
+- per sample and band: only the w-dependent arithmetic, H from per-band columns of the exact table
+  (the same columns and linear interpolation as `hfunc.H_bands`, gathered as table rows), and the
+  per-band parameters (b0, xi / b, c, n when they vary).
+
+The result equals `core.hapke.evaluate` to rounding (tested to 1e-12 relative over random
+geometries and materials, every H choice and the notes' §5 stability rows), except that facets
+turned away from the viewer (mu <= 0) or from the sun (mu0 <= 0) give 0 for every reflected
+term in every quantity (docs/physics.md; issue #12 item 16).
+
+`band_radiance` adds what a deferred render needs: per-sample radiance
+L = J r(i, e, psi) vis + E_sky q(mu) V_d + thermal (W m^-2 sr^-1 um^-1), with the same sky
+physics as the shaders (docs/shaders.md: q = r_hd(mu)/pi for a uniform sky) and the sky-view
+factor V_d (`core.skyview`) in place of ambient occlusion. q comes from `sky_table` (exact r_hd of
+`hapke.hemispherical_directional_r` at nodes in sqrt(mu), interpolated; error documented there).
+
+Throughput: benchmarks/bench_bandkernel.py (side by side with core.hapke.evaluate). Pure numpy;
+no compiled code.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+
+from ..errors import SSMCInputError
+from . import hapke, hfunc
+from .geometry import Geometry, _from_cos_and_vectors, geometry_from_vectors
+from .params import HapkeParams
+
+__all__ = ["evaluate", "brdf_bands", "band_radiance", "sky_table", "SkyTable", "TERMS", "DEFAULT_ROWS",
+           "SKY_TABLE_NODES", "SKY_TABLE_MAX_ERROR"]
+
+#: Terms band_radiance can include.
+TERMS = ("diffuse", "specular", "thermal", "sky")
+
+#: Rows (samples) per inner block: blocks of DEFAULT_ROWS x nb float64 stay in the cache.
+DEFAULT_ROWS = 256
+
+_FOUR_PI = 4.0 * math.pi
+
+
+# ============================================================================================
+# Per-material constants (band-dependent, sample-independent)
+# ============================================================================================
+
+@functools.lru_cache(maxsize=16)
+def _exact_rows(gammas: tuple) -> np.ndarray:
+    """(NFINE, nb) exact-H table: column b is hfunc's fine column for gamma_b (same nodes, same
+    values), laid out as rows so that one gather fetches every band of a sample."""
+    return np.ascontiguousarray(np.stack([hfunc._exact_column(g) for g in gammas], axis=1))
+
+
+class _Material:
+    """Band constants of one HapkeParams for one H method."""
+
+    def __init__(self, params: HapkeParams, h_function: str):
+        hapke._check_h(h_function)
+        self.params = params
+        self.h_function = h_function
+        self.nb = params.nbands
+        w = params.w
+        self.w = w
+        self.wq = w / _FOUR_PI
+        self.b0 = params.b0_effective
+        self.h = float(params.h)
+        self.theta_bar = params.theta_bar
+        gam = hfunc.gamma_of_w(w)
+        self.gamma = gam
+        if h_function == "exact":
+            self.htab = _exact_rows(tuple(float(g) for g in gam))
+        elif h_function == "hapke2002":
+            self.r0 = (1.0 - gam) / (1.0 + gam)
+            self.wc = np.clip(w, 0.0, 1.0)
+        # phase function: once per sample when the same in every band
+        if params.phase == "hg1":
+            self.phase_uniform = bool(np.all(params.xi == params.xi[0]))
+        else:
+            self.phase_uniform = bool(np.all(params.b == params.b[0]) and np.all(params.c == params.c[0]))
+        self.phase1 = _one_band(params) if self.phase_uniform else None
+        # specular: once per sample when n is the same in every band
+        self.has_spec = params.s is not None
+        self.spec_uniform = self.has_spec and bool(np.all(params.n == params.n[0]))
+        self.spec1 = _one_band(params) if self.spec_uniform else None
+
+    # ---- H for every band at per-sample cosines x (m,) -> (m, nb)
+    def h_index(self, x):
+        if self.h_function == "exact":
+            return hfunc._linear_index(x)
+        return np.clip(np.asarray(x, dtype=np.float64), 0.0, None)
+
+    def H(self, idx, out, tmp):
+        """H(x, w_b) into out (m, nb); idx from h_index (m,) (table index and weight, or x)."""
+        if self.h_function == "exact":
+            k, t = idx
+            np.take(self.htab, k, axis=0, out=out, mode="clip")           # c0 = col[k]
+            np.take(self.htab, k + 1, axis=0, out=tmp, mode="clip")       # col[k + 1]
+            tmp -= out
+            tmp *= t[:, None]
+            out += tmp                                          # c0 + t (col[k+1] - c0), as hfunc
+            return out
+        x = idx[:, None]
+        if self.h_function == "hapke1981":
+            # Paper Eq. 2 definitions: H = (1 + 2x)/(1 + 2 gamma x)
+            np.multiply(x, 2.0 * self.gamma, out=tmp)
+            tmp += 1.0
+            np.divide(1.0 + 2.0 * x, tmp, out=out)
+            return out
+        # Hapke (2002) Eq. 13 (notes §2): 1/(1 - w x (r0 + (1 - 2 r0 x)/2 ln((1 + x)/x))), H(0) = 1
+        xs = np.where(idx > 1e-300, idx, 1.0)
+        lg = np.log1p(1.0 / xs)[:, None]
+        xs = xs[:, None]
+        np.multiply(self.r0, xs, out=tmp)
+        np.multiply(tmp, -2.0, out=tmp)
+        tmp += 1.0
+        tmp *= 0.5
+        tmp *= lg
+        tmp += self.r0
+        tmp *= self.wc
+        tmp *= xs
+        np.subtract(1.0, tmp, out=tmp)
+        np.divide(1.0, tmp, out=out)
+        out[idx <= 1e-300] = 1.0
+        return out
+
+
+def _one_band(params: HapkeParams) -> HapkeParams:
+    """A one-band copy (first band's per-band values) for the band-independent per-sample parts."""
+    def first(v):
+        return None if v is None else np.asarray(v)[:1]
+    return dataclasses.replace(params, w=params.w[:1], b0=first(params.b0), xi=first(params.xi),
+                               b=first(params.b), c=first(params.c), n=params.n[:1])
+
+
+@functools.lru_cache(maxsize=32)
+def _material(params: HapkeParams, h_function: str) -> _Material:
+    return _Material(params, h_function)
+
+
+# ============================================================================================
+# Per-sample factors (band-independent)
+# ============================================================================================
+
+@dataclasses.dataclass
+class _Factors:
+    K: np.ndarray            # (m,) geometric factor of the diffuse BRDF, 0 where masked
+    i0: object               # H index of the incidence argument (mu0 or mu0e)
+    i1: object               # H index of the emission argument (mu or mue)
+    imu: object              # H index of mu for the thermal term (i1 itself when smooth)
+    p: np.ndarray | None     # (m,) phase function (uniform phase) or None
+    hb: np.ndarray           # (m,) opposition shape h/(h + tan(g/2)) (B = b0 hb)
+    spec: np.ndarray | None  # (m,) specular BRDF (uniform n), 0 where masked
+    lit: np.ndarray          # (m,) bool: mu0 > 0 and mu > 0
+
+
+def _factors(mat: _Material, geom: Geometry, need_thermal: bool) -> _Factors:
+    mu0 = np.asarray(geom.mu0, dtype=np.float64)
+    mu = np.asarray(geom.mu, dtype=np.float64)
+    lit = (mu0 > 0.0) & (mu > 0.0)
+    params = mat.params
+    if mat.theta_bar <= 0.0:
+        s = mu0 + mu
+        # Paper Eq. 2 / mu0: f = (w/4pi) / (mu0 + mu) [...]; 0 where the facet is turned away
+        K = np.where(lit, 1.0 / np.where(lit, s, 1.0), 0.0) / _FOUR_PI
+        i0 = mat.h_index(mu0)
+        i1 = mat.h_index(mu)
+        imu = i1
+    else:
+        rough = hapke.roughness_shadowing(geom, mat.theta_bar)
+        se = rough.mu0e + rough.mue
+        frac = np.where(se > 0.0, rough.mu0e / np.where(se > 0.0, se, 1.0), 0.0)
+        # Notes §3 (Hapke 1984): f = (w/4pi) mu0e/(mu0e+mue) (S/mu0) [...]
+        K = np.where(lit, frac * rough.S_over_mu0, 0.0) / _FOUR_PI
+        i0 = mat.h_index(rough.mu0e)
+        i1 = mat.h_index(rough.mue)
+        imu = mat.h_index(mu) if need_thermal else None
+    if mat.phase_uniform:
+        p = hapke.phase_function(geom.cos_g, mat.phase1)[..., 0]
+    else:
+        p = None
+    if params.h <= 0.0:
+        hb = np.zeros_like(mu0)
+    else:
+        # paper Eq. 2: B = b0 h / (h + tan(g/2)) = b0 x hb
+        hb = params.h / (params.h + np.tan(0.5 * np.clip(np.asarray(geom.g, dtype=np.float64), 0.0, np.pi)))
+    spec = None
+    if mat.spec_uniform:
+        spec = np.where(lit, hapke.specular_brdf(mat.spec1, geom)[..., 0], 0.0)
+    return _Factors(K=K, i0=i0, i1=i1, imu=imu, p=p, hb=hb, spec=spec, lit=lit)
+
+
+def _rows(idx, a, b):
+    if isinstance(idx, tuple):
+        return idx[0][a:b], idx[1][a:b]
+    return idx[a:b]
+
+
+def _phase_rows(mat: _Material, cos_g, out, tmp):
+    """Per-band phase function p (m, nb) into out (paper Eq. 2 hg1; Hapke 2012 Eq. 6.18 dhg)."""
+    params = mat.params
+    cg = cos_g[:, None]
+    if params.phase == "hg1":
+        xi = params.xi
+        # the same order of operations as hapke.phase_function ((1 + 2 xi cos g) + xi^2): near
+        # g = 180 deg with xi -> 1 the sum cancels to (1 - xi)^2 and its rounding must match
+        np.multiply(cg, 2.0 * xi, out=tmp)
+        tmp += 1.0
+        tmp += xi * xi
+        np.power(tmp, 1.5, out=tmp)
+        np.divide(1.0 - xi * xi, tmp, out=out)
+        return out
+    b, c = params.b, params.c
+    np.multiply(cg, -2.0 * b, out=tmp)
+    tmp += 1.0
+    tmp += b * b
+    np.power(tmp, 1.5, out=tmp)
+    np.divide(1.0 - b * b, tmp, out=out)
+    out *= 0.5 * (1.0 + c)
+    np.multiply(cg, 2.0 * b, out=tmp)
+    tmp += 1.0
+    tmp += b * b
+    np.power(tmp, 1.5, out=tmp)
+    np.divide(1.0 - b * b, tmp, out=tmp)
+    tmp *= 0.5 * (1.0 - c)
+    out += tmp
+    return out
+
+
+def _diffuse_rows(mat: _Material, fac: _Factors, cos_g, a, b, out, t1, t2):
+    """Diffuse BRDF f_d (sr^-1) of rows a:b into out (m, nb); t1, t2 scratch of the same shape."""
+    mat.H(_rows(fac.i0, a, b), out, t1)                    # H(mu0e)
+    mat.H(_rows(fac.i1, a, b), t1, t2)                     # H(mue)
+    out *= t1                                              # H(mu0e) H(mue)
+    hb = fac.hb[a:b, None]
+    if fac.p is not None:
+        p = fac.p[a:b, None]
+        # p (1 + b0 hb) + HH - 1 = HH + (p - 1) + (p hb) b0
+        np.multiply(p * hb, mat.b0, out=t2)
+        out += t2
+        out += p - 1.0
+    else:
+        _phase_rows(mat, cos_g[a:b], t2, t1)
+        np.multiply(hb, mat.b0, out=t1)
+        t1 += 1.0
+        t2 *= t1                                           # p (1 + B)
+        out += t2
+        out -= 1.0
+    # x (w/4pi) x geometric factor (0 where masked)
+    out *= fac.K[a:b, None]
+    out *= mat.w
+    return out
+
+
+# ============================================================================================
+# evaluate(): the drop-in fast equivalent of core.hapke.evaluate
+# ============================================================================================
+
+def _flat_geometry(geom: Geometry):
+    shape = np.shape(geom.mu0)
+    flat = Geometry(*(np.broadcast_to(np.asarray(getattr(geom, f.name), dtype=np.float64), shape).reshape(-1)
+                      for f in dataclasses.fields(geom)))
+    return shape, flat
+
+
+def brdf_bands(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", rows: int | None = None,
+               progress=None):
+    """(f_d, f_s): diffuse (with opposition and roughness) and specular BRDFs (sr^-1), each (..., nb),
+    equal to `hapke.diffuse_brdf` / `hapke.specular_brdf` (0 where mu0 <= 0 or mu <= 0)."""
+    mat = _material(params, h_function)
+    shape, g = _flat_geometry(geom)
+    n, nb = g.mu0.shape[0], mat.nb
+    fd = np.empty((n, nb))
+    fs = np.zeros((n, nb))
+    _brdf_into(mat, g, fd, fs, rows, progress)
+    return fd.reshape(shape + (nb,)), fs.reshape(shape + (nb,))
+
+
+def _brdf_into(mat, g, fd, fs, rows, progress, need_thermal=False):
+    n, nb = fd.shape
+    fac = _factors(mat, g, need_thermal)
+    m = _block_rows(nb, rows)
+    t1 = np.empty((m, nb))
+    t2 = np.empty((m, nb))
+    cos_g = np.asarray(g.cos_g, dtype=np.float64)
+    for a in range(0, n, m):
+        b = min(n, a + m)
+        k = b - a
+        _diffuse_rows(mat, fac, cos_g, a, b, fd[a:b], t1[:k], t2[:k])
+        if progress is not None:
+            progress(b / n)
+    if mat.has_spec:
+        if fac.spec is not None:
+            fs[...] = fac.spec[:, None]
+        else:
+            fs[...] = np.where(fac.lit[:, None], hapke.specular_brdf(mat.params, g), 0.0)
+    return fac
+
+
+def _block_rows(nb, rows):
+    if rows is None:
+        rows = max(16, min(4096, (DEFAULT_ROWS * 64) // max(nb, 1)))
+    if isinstance(rows, bool) or not isinstance(rows, (int, np.integer)) or rows < 1:
+        raise SSMCInputError(f"rows = {rows!r} must be a positive integer", field="rows")
+    return int(rows)
+
+
+def evaluate(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", quantity: str = "r",
+             irradiance=None, temperature_k=None, wavelength_um=None, planck=None, rows: int | None = None,
+             progress=None) -> hapke.Terms:
+    """`core.hapke.evaluate` (same arguments, same Terms), with the band-independent factors computed
+    once per sample. Reflected terms are 0 where mu0 <= 0 or mu <= 0 in every quantity."""
+    hapke._check_h(h_function)
+    if quantity not in hapke.QUANTITIES:
+        raise SSMCInputError(f"unknown quantity {quantity!r}; expected one of {', '.join(hapke.QUANTITIES)}",
+                             field="quantity")
+    if temperature_k is not None and quantity != "radiance":
+        raise SSMCInputError("thermal emission is a radiance: use quantity 'radiance' with a temperature",
+                             field="temperature")
+    mat = _material(params, h_function)
+    nb = mat.nb
+    shape, g = _flat_geometry(geom)
+    n = g.mu0.shape[0]
+    t = temperature_k if temperature_k is not None else params.temperature_k
+    thermal_on = quantity == "radiance" and t is not None
+    if thermal_on and planck is None and wavelength_um is None:
+        raise SSMCInputError("thermal emission needs --wavelength / wavelength_um (one per band, um)",
+                             field="wavelength_um")
+    fd = np.empty((n, nb))
+    fs = np.zeros((n, nb))
+    fac = _brdf_into(mat, g, fd, fs, rows, progress, need_thermal=thermal_on)
+    mu0 = g.mu0[:, None]
+    if quantity == "brdf":
+        scale = 1.0
+    elif quantity == "reff":
+        scale = np.pi
+    elif quantity == "r":
+        scale = mu0
+    else:
+        scale = hapke._irradiance(irradiance, nb) * mu0
+    fd *= scale
+    fs *= scale
+    thermal = np.zeros_like(fd)
+    included = ["diffuse"] + (["specular"] if mat.has_spec else [])
+    if thermal_on:
+        b = _planck_bands(mat, t, wavelength_um, planck)
+        if b.ndim > 1:     # per-sample band radiances (or temperatures): the geometry's shape
+            b = np.broadcast_to(b, shape + (nb,)).reshape(n, nb)
+        thermal = _thermal(mat, fac, g, None, None, b, rows)
+        included.append("thermal")
+    total = fd + fs + thermal
+    rs = shape + (nb,)
+    return hapke.Terms(diffuse=fd.reshape(rs), specular=fs.reshape(rs), thermal=thermal.reshape(rs),
+                       total=total.reshape(rs), quantity=quantity, unit=hapke.UNITS[quantity],
+                       h_function=h_function, included=tuple(included))
+
+
+def _planck_bands(mat, t, wavelength_um, planck):
+    if planck is not None:
+        return np.asarray(planck, dtype=np.float64)
+    wl = np.atleast_1d(np.asarray(wavelength_um, dtype=np.float64))
+    if wl.shape[-1] != mat.nb:
+        raise SSMCInputError(f"{wl.shape[-1]} wavelengths given for {mat.nb} bands", field="wavelength_um")
+    return hapke.planck_radiance(wl, np.asarray(t, dtype=np.float64)[..., None])
+
+
+def _thermal(mat, fac, g, t, wavelength_um, planck, rows):
+    """gamma H(mu) B_lambda(T) (notes §2), (n, nb)."""
+    n, nb = g.mu0.shape[0], mat.nb
+    b = _planck_bands(mat, t, wavelength_um, planck)
+    out = np.empty((n, nb))
+    m = _block_rows(nb, rows)
+    tmp = np.empty((m, nb))
+    for a in range(0, n, m):
+        e = min(n, a + m)
+        mat.H(_rows(fac.imu, a, e), out[a:e], tmp[:e - a])
+    out *= mat.gamma
+    return out * b if b.ndim > 1 else _mul_inplace(out, b)
+
+
+def _mul_inplace(a, b):
+    a *= b
+    return a
+
+
+# ============================================================================================
+# Sky: q(mu) = r_hd(mu)/pi tables
+# ============================================================================================
+
+#: Nodes of the sky table in t = sqrt(mu) (uniform); cubic Lagrange interpolation between them.
+SKY_TABLE_NODES = 65
+#: Stated bound on |q_table - q_direct| / max(q) over mu in (0, 1] (tests/core/test_bandkernel.py;
+#: measured 4.4e-5 just above mu = 0, where r_hd has H's mu ln mu term, and 1-3e-5 elsewhere, the
+#: level of the 64 x 64 quadrature's own error near mu = 1 with an opposition peak; 129 nodes
+#: give 1.3e-5). The shader path's degree-6 polynomial is ~1e-4 absolute.
+SKY_TABLE_MAX_ERROR = 5e-5
+
+_SKY_FINE = 4097
+
+
+@dataclasses.dataclass(frozen=True)
+class SkyTable:
+    """q(mu) = r_hd(mu)/pi (dimensionless; I_sky = E_sky q(mu) V_d) on a fine uniform grid in
+    t = sqrt(mu): `fine` (_SKY_FINE, nb), linear interpolation at run time."""
+    fine: np.ndarray
+    h_function: str
+
+    def __call__(self, mu):
+        """q at cosines mu (m,) -> (m, nb)."""
+        m = np.asarray(mu, dtype=np.float64)
+        out = np.empty(m.shape + (self.fine.shape[1],))
+        tmp = np.empty_like(out)
+        return _sky_rows(self, _sky_index(m), out, tmp)
+
+
+def _sky_index(mu):
+    pos = np.sqrt(np.clip(mu, 0.0, 1.0)) * (_SKY_FINE - 1)
+    k = np.minimum(pos.astype(np.intp), _SKY_FINE - 2)
+    return k, pos - k
+
+
+def _sky_rows(tab: SkyTable, idx, out, tmp):
+    k, t = idx
+    np.take(tab.fine, k, axis=0, out=out, mode="clip")
+    np.take(tab.fine, k + 1, axis=0, out=tmp, mode="clip")
+    tmp -= out
+    tmp *= t[:, None]
+    out += tmp
+    return out
+
+
+def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=None):
+    """r_hd(mu) (dimensionless, (len(mu), nb)) by the quadrature of hapke.hemispherical_directional_r
+    (same rule, same geometry), the BRDF from this module's kernel (equal to rounding)."""
+    mv, wmu, psi, wpsi = hapke._hemi_rule(int(n_mu), int(n_psi))
+    MV, PS = np.meshgrid(mv, psi, indexing="ij")
+    W = (wmu[:, None] * wpsi[None, :])
+    mu = np.clip(np.asarray(mu, dtype=np.float64).ravel(), 0.0, 1.0)
+    out = np.empty((mu.size, params.nbands))
+    mat = _material(params, h_function)
+    per = max(1, 16384 // MV.size)
+    for a in range(0, mu.size, per):
+        mf = mu[a:a + per][:, None, None] * np.ones_like(MV)
+        mvar = np.broadcast_to(MV, mf.shape)
+        ps = np.broadcast_to(PS, mf.shape)
+        mu0, mue = mvar, mf
+        si = np.sqrt(np.maximum(1 - mu0 ** 2, 0.0))
+        se = np.sqrt(np.maximum(1 - mue ** 2, 0.0))
+        to_sun = np.stack([si, np.zeros_like(si), mu0], axis=-1)
+        to_view = np.stack([se * np.cos(ps), se * np.sin(ps), mue], axis=-1)
+        geom = _from_cos_and_vectors(mu0, mue, to_sun, to_view, np.where((si < 1e-12) | (se < 1e-12), 0.0, ps))
+        _, g = _flat_geometry(geom)
+        fd = np.empty((g.mu0.size, mat.nb))
+        fs = np.zeros_like(fd)
+        _brdf_into(mat, g, fd, fs, None, None)
+        fd += fs
+        fd *= (mvar * W).reshape(-1, 1)
+        out[a:a + per] = fd.reshape(mf.shape + (mat.nb,)).sum(axis=(1, 2))
+        if progress is not None:
+            progress(min(1.0, (a + per) / mu.size))
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _sky_table_cached(params: HapkeParams, h_function: str, n_mu: int, n_psi: int) -> SkyTable:
+    t = np.linspace(0.0, 1.0, SKY_TABLE_NODES)
+    # uniform sky radiance L = E_sky / pi: I = r_hd(mu) L = E_sky q(mu), q = r_hd/pi (paper §4.2);
+    # the node at mu = 0 holds the grazing limit (taken at mu = 1e-12: r_hd - r_hd(0) ~ mu ln mu),
+    # not the 0 of a facet seen exactly edge-on, so that interpolation near mu = 0 is right
+    q = _hemi_r_hd(params, np.maximum(t * t, 1e-12), h_function, n_mu, n_psi) / math.pi   # (nodes, nb)
+    i0, ws = hfunc._lagrange4(np.linspace(0.0, 1.0, _SKY_FINE), SKY_TABLE_NODES)
+    fine = sum(wk[:, None] * q[i0 + k] for k, wk in enumerate(ws))
+    fine = np.ascontiguousarray(fine)
+    fine.setflags(write=False)
+    return SkyTable(fine=fine, h_function=h_function)
+
+
+def sky_table(params: HapkeParams, h_function: str = "exact", *, n_mu: int = 64, n_psi: int = 64) -> SkyTable:
+    """The sky factor q(mu) = r_hd(mu)/pi of a material for every band (cached per material).
+
+    r_hd (`hapke.hemispherical_directional_r`, its n_mu x n_psi quadrature) at SKY_TABLE_NODES
+    nodes uniform in t = sqrt(mu), 4-point Lagrange interpolation onto a 4097-node grid in t,
+    linear at run time. Error against r_hd/pi computed directly: <= SKY_TABLE_MAX_ERROR x max q
+    over mu in (0, 1] (tested; the node at mu = 0 holds the grazing limit); the quadrature's own error (1e-7 for smooth surfaces, larger for a narrow
+    opposition peak or a sharp specular lobe) is the same as the shader path's.
+    """
+    hapke._check_h(h_function)
+    return _sky_table_cached(params, h_function, int(n_mu), int(n_psi))
+
+
+# ============================================================================================
+# band_radiance(): per-sample, per-band radiance for the deferred render
+# ============================================================================================
+
+def _unit_rows(v, n, name):
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape == (3,):
+        a = np.broadcast_to(a, (n, 3))
+    if a.shape != (n, 3) or not np.all(np.isfinite(a)):
+        raise SSMCInputError(f"{name} must be finite (3,) or ({n}, 3) vectors, got shape {a.shape}", field=name)
+    return a
+
+
+def _per_sample(v, n, name, default):
+    if v is None:
+        return np.full(n, default)
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(a < 0) or np.any(a > 1):
+        raise SSMCInputError(f"{name} must be ({n},) values in [0, 1]", field=name)
+    return a
+
+
+def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, svf, bands, illumination, *,
+                  h_function: str = "exact", terms=TERMS, temperature_k=None, samples_per_pixel: int = 1,
+                  chunk: int = 8192, dtype=np.float64, sky_tables: dict | None = None, rows: int | None = None,
+                  progress=None) -> np.ndarray:
+    """Ground-leaving radiance (W m^-2 sr^-1 um^-1) per sample (or pixel) and band.
+
+    L = J r(i, e, psi) vis + E_sky q(mu) V_d + gamma H(mu) B_lambda(T)   (paper Eq. 2; notes §2;
+    docs/shaders.md sky term with V_d in place of ambient occlusion).
+
+    materials_by_code: {code: HapkeParams over the nb bands}; codes (n,) integers (< 0:
+    background, radiance 0); normal (n, 3) facet normals; to_sun (3,) or (n, 3), to_view (n, 3)
+    directions from the surface (world frame; need not be unit); vis (n,) sun visibility in [0, 1]
+    (cast shadow; None = 1); svf (n,) sky-view factor V_d in [0, 1] (None = 1, unoccluded);
+    bands: core.spectral.BandSet (band centres: the thermal term's wavelengths, as the shaders);
+    illumination: core.illumination.BandIllumination (`direct` J facing the sun, `sky` E_sky on a
+    horizontal plane, W m^-2 um^-1). temperature_k: overrides every material's (None: each
+    entry's own; no temperature: no thermal term). terms: subset of TERMS. samples_per_pixel: k;
+    consecutive groups of k samples are averaged (radiance, not geometry) -> (n / k, nb).
+    chunk: samples per outer block (a multiple of k). sky_tables: {code: SkyTable} (default
+    `sky_table` per material). progress(fraction) after each chunk.
+    """
+    terms = tuple(terms)
+    for t in terms:
+        if t not in TERMS:
+            raise SSMCInputError(f"unknown term {t!r}; expected some of {', '.join(TERMS)}", field="terms")
+    hapke._check_h(h_function)
+    codes = np.asarray(codes).reshape(-1)
+    if codes.dtype.kind not in "iu":
+        raise SSMCInputError("codes must be integers (negative: background)", field="codes")
+    n = codes.shape[0]
+    normal = _unit_rows(normal, n, "normal")
+    to_sun = _unit_rows(to_sun, n, "to_sun")
+    to_view = _unit_rows(to_view, n, "to_view")
+    vis = _per_sample(vis, n, "vis", 1.0)
+    svf = _per_sample(svf, n, "svf", 1.0)
+    nb = len(bands)
+    direct = np.asarray(illumination.direct, dtype=np.float64).reshape(-1)
+    esky = np.asarray(illumination.sky, dtype=np.float64).reshape(-1)
+    if direct.shape != (nb,) or esky.shape != (nb,):
+        raise SSMCInputError(f"illumination has {direct.shape[0]} direct / {esky.shape[0]} sky values for {nb} bands",
+                             field="illumination")
+    k = int(samples_per_pixel)
+    if k < 1 or n % k:
+        raise SSMCInputError(f"{n} samples are not a whole number of pixels of {k} samples", field="samples_per_pixel")
+    chunk = max(k, (int(chunk) // k) * k)
+    wl = np.array([float(b.center_um) for b in bands])
+    present = [int(c) for c in np.unique(codes) if c >= 0]
+    mats, planck, skyt = {}, {}, {}
+    for c in present:
+        p = materials_by_code.get(c)
+        if p is None:
+            raise SSMCInputError(f"SSMC code {c} has no material", entry=str(c), field="code")
+        if p.nbands != nb:
+            raise SSMCInputError(f"material {c} has {p.nbands} bands, the sensor {nb}", entry=str(c), field="bands")
+        mats[c] = _material(p, h_function)
+        t = temperature_k if temperature_k is not None else p.temperature_k
+        if "thermal" in terms and t is not None:
+            planck[c] = hapke.planck_radiance(wl, float(t))
+        if "sky" in terms and np.any(esky > 0):
+            skyt[c] = (sky_tables or {}).get(c) or sky_table(p, h_function)
+    out = np.zeros((n // k, nb), dtype=dtype)
+    buf = np.empty((min(chunk, n), nb))
+    for a in range(0, n, chunk):
+        b = min(n, a + chunk)
+        L = buf[:b - a]
+        L[...] = 0.0
+        cc = codes[a:b]
+        for c in present:
+            sel = np.nonzero(cc == c)[0]
+            if sel.size == 0:
+                continue
+            rows_ = a + sel
+            L[sel] = _radiance_rows(mats[c], normal[rows_], to_sun[rows_], to_view[rows_], vis[rows_], svf[rows_],
+                                    direct, esky, planck.get(c), skyt.get(c), terms, rows)
+        if k == 1:
+            out[a:b] = L
+        else:
+            out[a // k:b // k] = L.reshape(-1, k, nb).mean(axis=1)
+        if progress is not None:
+            progress(b / n)
+    return out
+
+
+def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck, skyt, terms, rows):
+    g = geometry_from_vectors(normal, to_sun, to_view)
+    m, nb = g.mu0.shape[0], mat.nb
+    L = np.zeros((m, nb))
+    want_d, want_s = "diffuse" in terms, "specular" in terms and mat.has_spec
+    need_th = planck is not None
+    if want_d or want_s or need_th:
+        fd = np.empty((m, nb))
+        fs = np.zeros((m, nb))
+        fac = _brdf_into(mat, g, fd, fs, rows, None, need_thermal=need_th)
+        # direct sun: I = J r vis = J mu0 f vis
+        sun = (g.mu0 * vis)[:, None]
+        if want_d:
+            L += fd
+        if want_s:
+            L += fs
+        L *= sun
+        L *= direct
+        if need_th:
+            L += _thermal(mat, fac, g, None, None, planck, rows)
+    if skyt is not None:
+        # sky: E_sky q(mu) V_d, 0 for a facet turned away from the viewer (as the shaders)
+        q = skyt(g.mu)
+        q *= np.where(g.mu > 0.0, svf, 0.0)[:, None]
+        q *= esky
+        L += q
+    return L
