@@ -11,6 +11,11 @@ approximation of the real filter curves):
 - `multispectral`: 10 VNIR-SWIR bands at the nominal centres/bandwidths of Sentinel-2A MSI bands
   B2-B8A, B11, B12 (ESA Sentinel-2 User Handbook, 2015, Table 1); 4 Cycles passes.
 - `thermal`: one long-wave infrared band at Landsat 8 TIRS band 10 (10.895 um, 0.59 um wide).
+- `hyperspectral`: 224 contiguous bands of 10 nm FWHM, AVIRIS-like (AVIRIS: 224 bands of ~10 nm
+  over 0.37-2.50 um, Green et al. 1998, Remote Sens. Environ. 65: 227), centres evenly spaced from
+  0.412 to 2.438 um (9.13 nm apart) so that every band lies inside the 0.40-2.45 um range the
+  library entries tabulate (less than 1 % of a 10 nm Gaussian lies more than 9.9 nm beyond its
+  centre: core.spectral never extrapolates). Names H001..H224.
 """
 from __future__ import annotations
 
@@ -48,6 +53,26 @@ PRESETS: dict[str, dict] = {
         "source": "USGS Landsat 8 Data Users Handbook v5 (2019), TIRS band 10: 10.60-11.19 um",
         "bands": [_g("TIR10", 10.895, 0.590)],
     },
+}
+
+
+#: hyperspectral preset: band count, first/last centre and FWHM (um); see the module docstring.
+HYPERSPECTRAL_BANDS = 224
+HYPERSPECTRAL_RANGE_UM = (0.412, 2.438)
+HYPERSPECTRAL_FWHM_UM = 0.010
+
+
+def _hyperspectral_bands():
+    lo, hi = HYPERSPECTRAL_RANGE_UM
+    n = HYPERSPECTRAL_BANDS
+    return [_g(f"H{k + 1:03d}", round(lo + (hi - lo) * k / (n - 1), 6), HYPERSPECTRAL_FWHM_UM) for k in range(n)]
+
+
+PRESETS["hyperspectral"] = {
+    "description": "224 contiguous 10 nm bands, 0.412-2.438 um, AVIRIS-like (Gaussian)",
+    "source": "AVIRIS-like: 224 bands of ~10 nm FWHM (Green et al. 1998, Remote Sens. Environ. 65: 227), "
+              "placed inside the library's 0.40-2.45 um range",
+    "bands": _hyperspectral_bands(),
 }
 
 

@@ -23,7 +23,7 @@ GOOD = """
 
 CASES = {
     "missing_dem": ("[terrain]\ndem = 'no_such_dem.tif'\ndefault_code = 4\n", "[terrain]", "'dem'"),
-    "unknown_preset": (GOOD + "[sensor]\npreset = 'hyperspectral'\n", "[sensor]", "'preset'"),
+    "unknown_preset": (GOOD + "[sensor]\npreset = 'hyperspectral-9000'\n", "[sensor]", "'preset'"),
     "negative_samples": (GOOD + "[render]\nsamples = -1\n", "[render]", "'samples'"),
     "band_out_of_range": (GOOD + "[sensor]\nbands = [{name = 'far', center_um = 42.0, fwhm_um = 1.0}]\n",
                           "[sensor]", "'bands[0].center_um'"),

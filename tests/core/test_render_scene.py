@@ -56,7 +56,7 @@ def test_render_scene_hash_follows_file_content(tmp_path):
 @pytest.mark.parametrize("extra,field,words", [
     ("[render]\nsamples = -4\n", "samples", "out of range"),
     ("[render]\nsampels = 4\n", "sampels", "unknown key"),
-    ("[sensor]\npreset = 'hyperspectral'\n", "preset", "unknown preset"),
+    ("[sensor]\npreset = 'hyperspectral-9000'\n", "preset", "unknown preset"),
     ("[sensor]\nbands = [{name='x', center_um=30.0, fwhm_um=0.1}]\n", "bands[0].center_um", "out of range"),
     ("[sensor]\nbands = [{name='x', center_um=0.5, fwhm_um=-0.1}]\n", "bands[0].fwhm_um", "FWHM"),
     ("[camera]\nresolution = [0, 10]\n", "resolution", "16384"),
