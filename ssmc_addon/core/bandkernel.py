@@ -241,8 +241,10 @@ def _phase_rows(mat: _Material, cos_g, out, tmp):
     return out
 
 
-def _diffuse_rows(mat: _Material, fac: _Factors, cos_g, a, b, out, t1, t2):
-    """Diffuse BRDF f_d (sr^-1) of rows a:b into out (m, nb); t1, t2 scratch of the same shape."""
+def _diffuse_inner_rows(mat: _Material, fac: _Factors, cos_g, a, b, out, t1, t2, t3):
+    """[p(g)(1 + B(g)) + H(mu0e) H(mue) - 1] of rows a:b into out (m, nb) (f_d = (w/4pi) K x that);
+    t1, t2, t3 scratch of the same shape. On return t1 holds H of the emission argument (mu, or
+    mue when rough)."""
     mat.H(_rows(fac.i0, a, b), out, t1)                    # H(mu0e)
     mat.H(_rows(fac.i1, a, b), t1, t2)                     # H(mue)
     out *= t1                                              # H(mu0e) H(mue)
@@ -254,12 +256,18 @@ def _diffuse_rows(mat: _Material, fac: _Factors, cos_g, a, b, out, t1, t2):
         out += t2
         out += p - 1.0
     else:
-        _phase_rows(mat, cos_g[a:b], t2, t1)
-        np.multiply(hb, mat.b0, out=t1)
-        t1 += 1.0
-        t2 *= t1                                           # p (1 + B)
+        _phase_rows(mat, cos_g[a:b], t2, t3)
+        np.multiply(hb, mat.b0, out=t3)
+        t3 += 1.0
+        t2 *= t3                                           # p (1 + B)
         out += t2
         out -= 1.0
+    return out
+
+
+def _diffuse_rows(mat: _Material, fac: _Factors, cos_g, a, b, out, t1, t2, t3):
+    """Diffuse BRDF f_d (sr^-1) of rows a:b into out (m, nb) (see _diffuse_inner_rows)."""
+    _diffuse_inner_rows(mat, fac, cos_g, a, b, out, t1, t2, t3)
     # x (w/4pi) x geometric factor (0 where masked)
     out *= fac.K[a:b, None]
     out *= mat.w
@@ -294,13 +302,12 @@ def _brdf_into(mat, g, fd, fs, rows, progress, need_thermal=False):
     n, nb = fd.shape
     fac = _factors(mat, g, need_thermal)
     m = _block_rows(nb, rows)
-    t1 = np.empty((m, nb))
-    t2 = np.empty((m, nb))
+    t1, t2, t3 = (np.empty((m, nb)) for _ in range(3))
     cos_g = np.asarray(g.cos_g, dtype=np.float64)
     for a in range(0, n, m):
         b = min(n, a + m)
         k = b - a
-        _diffuse_rows(mat, fac, cos_g, a, b, fd[a:b], t1[:k], t2[:k])
+        _diffuse_rows(mat, fac, cos_g, a, b, fd[a:b], t1[:k], t2[:k], t3[:k])
         if progress is not None:
             progress(b / n)
     if mat.has_spec:
@@ -418,6 +425,13 @@ class SkyTable:
     t = sqrt(mu): `fine` (_SKY_FINE, nb), linear interpolation at run time."""
     fine: np.ndarray
     h_function: str
+    slope: np.ndarray | None = None      # fine[k + 1] - fine[k] (one gather fewer per lookup)
+
+    def __post_init__(self):
+        if self.slope is None:
+            slope = np.zeros_like(self.fine)
+            slope[:-1] = self.fine[1:] - self.fine[:-1]
+            object.__setattr__(self, "slope", slope)
 
     def __call__(self, mu):
         """q at cosines mu (m,) -> (m, nb)."""
@@ -436,8 +450,7 @@ def _sky_index(mu):
 def _sky_rows(tab: SkyTable, idx, out, tmp):
     k, t = idx
     np.take(tab.fine, k, axis=0, out=out, mode="clip")
-    np.take(tab.fine, k + 1, axis=0, out=tmp, mode="clip")
-    tmp -= out
+    np.take(tab.slope, k, axis=0, out=tmp, mode="clip")
     tmp *= t[:, None]
     out += tmp
     return out
@@ -527,7 +540,7 @@ def _per_sample(v, n, name, default):
 def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, svf, bands, illumination, *,
                   h_function: str = "exact", terms=TERMS, temperature_k=None, samples_per_pixel: int = 1,
                   chunk: int = 8192, dtype=np.float64, sky_tables: dict | None = None, rows: int | None = None,
-                  progress=None) -> np.ndarray:
+                  threads: int = 1, progress=None) -> np.ndarray:
     """Ground-leaving radiance (W m^-2 sr^-1 um^-1) per sample (or pixel) and band.
 
     L = J r(i, e, psi) vis + E_sky q(mu) V_d + gamma H(mu) B_lambda(T)   (paper Eq. 2; notes §2;
@@ -543,7 +556,8 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
     entry's own; no temperature: no thermal term). terms: subset of TERMS. samples_per_pixel: k;
     consecutive groups of k samples are averaged (radiance, not geometry) -> (n / k, nb).
     chunk: samples per outer block (a multiple of k). sky_tables: {code: SkyTable} (default
-    `sky_table` per material). progress(fraction) after each chunk.
+    `sky_table` per material). threads: worker threads over the chunks (numpy releases the GIL in
+    its loops; the result does not depend on it). progress(fraction) after each chunk.
     """
     terms = tuple(terms)
     for t in terms:
@@ -585,52 +599,103 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
         if "sky" in terms and np.any(esky > 0):
             skyt[c] = (sky_tables or {}).get(c) or sky_table(p, h_function)
     out = np.zeros((n // k, nb), dtype=dtype)
-    buf = np.empty((min(chunk, n), nb))
-    for a in range(0, n, chunk):
+
+    def one_chunk(a):
         b = min(n, a + chunk)
-        L = buf[:b - a]
-        L[...] = 0.0
         cc = codes[a:b]
-        for c in present:
-            sel = np.nonzero(cc == c)[0]
-            if sel.size == 0:
-                continue
-            rows_ = a + sel
-            L[sel] = _radiance_rows(mats[c], normal[rows_], to_sun[rows_], to_view[rows_], vis[rows_], svf[rows_],
-                                    direct, esky, planck.get(c), skyt.get(c), terms, rows)
+        c0 = int(cc[0])
+        if c0 >= 0 and np.all(cc == c0):
+            # one material in the whole chunk: no gather/scatter of rows
+            direct_out = out[a:b] if (k == 1 and out.dtype == np.float64) else None
+            L = _radiance_rows(mats[c0], normal[a:b], to_sun[a:b], to_view[a:b], vis[a:b], svf[a:b],
+                               direct, esky, planck.get(c0), skyt.get(c0), terms, rows, out=direct_out)
+            if direct_out is not None:
+                return b
+        else:
+            L = np.zeros((b - a, nb))
+            for c in present:
+                sel = np.nonzero(cc == c)[0]
+                if sel.size == 0:
+                    continue
+                rows_ = a + sel
+                L[sel] = _radiance_rows(mats[c], normal[rows_], to_sun[rows_], to_view[rows_], vis[rows_],
+                                        svf[rows_], direct, esky, planck.get(c), skyt.get(c), terms, rows)
         if k == 1:
             out[a:b] = L
         else:
             out[a // k:b // k] = L.reshape(-1, k, nb).mean(axis=1)
-        if progress is not None:
-            progress(b / n)
+        return b
+
+    starts = range(0, n, chunk)
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise SSMCInputError(f"threads = {threads!r} must be a positive integer", field="threads")
+    if threads == 1 or len(starts) == 1:
+        done = map(one_chunk, starts)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+        pool = ThreadPoolExecutor(max_workers=int(threads))
+        done = pool.map(one_chunk, starts)
+    try:
+        for b in done:
+            if progress is not None:
+                progress(b / n)
+    finally:
+        if threads > 1 and len(starts) > 1:
+            pool.shutdown(wait=True)
     return out
 
 
-def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck, skyt, terms, rows):
+def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck, skyt, terms, rows, out=None):
+    """Radiance (m, nb) of m samples of one material, block by block (blocks of rows stay in the
+    cache: every term is added to the block before the next block starts); into `out` if given."""
     g = geometry_from_vectors(normal, to_sun, to_view)
     m, nb = g.mu0.shape[0], mat.nb
-    L = np.zeros((m, nb))
+    L = np.empty((m, nb)) if out is None else out
     want_d, want_s = "diffuse" in terms, "specular" in terms and mat.has_spec
     need_th = planck is not None
-    if want_d or want_s or need_th:
-        fd = np.empty((m, nb))
-        fs = np.zeros((m, nb))
-        fac = _brdf_into(mat, g, fd, fs, rows, None, need_thermal=need_th)
-        # direct sun: I = J r vis = J mu0 f vis
-        sun = (g.mu0 * vis)[:, None]
+    fac = _factors(mat, g, need_th)
+    fs_full = None
+    if want_s and fac.spec is None:          # n varies per band: the full specular BRDF
+        fs_full = np.where(fac.lit[:, None], hapke.specular_brdf(mat.params, g), 0.0)
+    sun = g.mu0 * vis                        # direct sun: I = J r vis = J mu0 f vis
+    spec = fac.spec * sun if (want_s and fac.spec is not None) else None
+    ksun = fac.K * sun
+    wj = mat.w * direct
+    th = mat.gamma * planck if need_th else None
+    sky_w = np.where(g.mu > 0.0, svf, 0.0) if skyt is not None else None      # 0 seen edge-on / behind
+    sky_idx = _sky_index(g.mu) if skyt is not None else None
+    smooth_h = mat.theta_bar <= 0.0
+    blk = _block_rows(nb, rows)
+    t1, t2, t3 = (np.empty((blk, nb)) for _ in range(3))
+    cos_g = np.asarray(g.cos_g, dtype=np.float64)
+    for a in range(0, m, blk):
+        b = min(m, a + blk)
+        k = b - a
+        out, s1, s2, s3 = L[a:b], t1[:k], t2[:k], t3[:k]
+        h_mu_ready = False
         if want_d:
-            L += fd
-        if want_s:
-            L += fs
-        L *= sun
-        L *= direct
+            # J (w/4pi) K [...] mu0 vis: per-sample and per-band factors applied once each
+            _diffuse_inner_rows(mat, fac, cos_g, a, b, out, s1, s2, s3)
+            out *= ksun[a:b, None]
+            out *= wj
+            h_mu_ready = smooth_h                          # s1 holds H(mu) (mue = mu when smooth)
+        else:
+            out[...] = 0.0
+        if spec is not None:
+            np.multiply(spec[a:b, None], direct, out=s2)
+            out += s2
+        elif fs_full is not None:
+            out += fs_full[a:b] * sun[a:b, None] * direct
         if need_th:
-            L += _thermal(mat, fac, g, None, None, planck, rows)
-    if skyt is not None:
-        # sky: E_sky q(mu) V_d, 0 for a facet turned away from the viewer (as the shaders)
-        q = skyt(g.mu)
-        q *= np.where(g.mu > 0.0, svf, 0.0)[:, None]
-        q *= esky
-        L += q
+            # thermal: gamma H(mu) B_lambda(T) (notes §2)
+            if not h_mu_ready:
+                mat.H(_rows(fac.imu, a, b), s1, s2)
+            s1 *= th
+            out += s1
+        if skyt is not None:
+            # sky: E_sky q(mu) V_d (docs/shaders.md, V_d in place of AO)
+            _sky_rows(skyt, (sky_idx[0][a:b], sky_idx[1][a:b]), s1, s2)
+            s1 *= sky_w[a:b, None]
+            s1 *= esky
+            out += s1
     return L

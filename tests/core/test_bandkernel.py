@@ -310,3 +310,23 @@ def test_band_radiance_bad_input_names_the_field(change, field):
     with pytest.raises(SSMCInputError) as exc:
         bk.band_radiance(**kw)
     assert exc.value.field == field
+
+
+def test_band_radiance_threads_and_chunks_do_not_change_the_result():
+    rng = np.random.default_rng(21)
+    n = 300
+    bands = BandSet.gaussian([0.45, 0.55, 0.65], [0.06, 0.06, 0.06])
+    mats = {1: HapkeParams(w=[0.2, 0.4, 0.6], h=0.06, xi=-0.2, s=5.0),
+            2: HapkeParams(w=[0.5, 0.5, 0.7], h=0.02, xi=0.1, theta_bar_deg=30.0)}
+    codes = rng.choice([1, 2], n)
+    normal, to_sun, to_view = _scene(rng, n)
+    il = BandIllumination(direct=np.array([1500.0, 1600.0, 1400.0]), sky=np.array([200.0, 150.0, 100.0]), source="t")
+    args = (mats, codes, normal, to_sun, to_view, rng.uniform(0, 1, n), rng.uniform(0, 1, n), bands, il)
+    seen = []
+    one = bk.band_radiance(*args, chunk=8192)
+    many = bk.band_radiance(*args, chunk=30, threads=2, progress=seen.append)
+    np.testing.assert_array_equal(one, many)
+    assert seen[-1] == 1.0 and len(seen) == 10 and seen == sorted(seen)
+    with pytest.raises(SSMCInputError) as exc:
+        bk.band_radiance(*args, threads=0)
+    assert exc.value.field == "threads"
