@@ -41,7 +41,7 @@ Limits (docs/render.md, "Sky-view factor"):
   the surrounding terrain is not part of V_d).
 - Horizons are resolved on the DEM's own resolution: features narrower than a cell are not seen;
   marching steps grow with distance (see `horizon_angles`), which can miss a narrow far peak
-  between two steps (the error bound is in the docstring and in docs/render.md).
+  between two steps (measured effect in the docstring and in docs/render.md).
 """
 from __future__ import annotations
 
@@ -141,8 +141,11 @@ def _march_distances(spacing, max_distance, growth):
 
 
 def _shifted_bilinear(z, dr, dc):
-    """z sampled at (row + dr, col + dc) for every grid point by bilinear interpolation (constant
-    fractional shift: four shifted slices), NaN where the sample lies outside the grid."""
+    """z sampled at (row + dr, col + dc) by bilinear interpolation, for every grid point whose
+    sample lies inside the grid (a constant fractional shift: four shifted slices).
+
+    Returns (target, values): the slice pair of the grid points concerned and their samples, or
+    None when no sample lies inside."""
     ny, nx = z.shape
     # offsets within 1e-9 cell of an integer are that integer (cos(pi/2) = 6e-17 must not move
     # a sample into the row above)
@@ -152,14 +155,13 @@ def _shifted_bilinear(z, dr, dc):
     c0 = math.floor(dc)
     fr = dr - r0
     fc = dc - c0
-    out = np.full(z.shape, np.nan)
     # target rows i with 0 <= i + r0 and i + r0 + 1 <= ny - 1 (the +1 neighbour only if fr > 0)
     r1 = 1 if fr > 0 else 0
     c1 = 1 if fc > 0 else 0
     i_lo, i_hi = max(0, -r0), min(ny, ny - r0 - r1)
     j_lo, j_hi = max(0, -c0), min(nx, nx - c0 - c1)
     if i_lo >= i_hi or j_lo >= j_hi:
-        return out
+        return None
     a = z[i_lo + r0:i_hi + r0, j_lo + c0:j_hi + c0]
     if r1 and c1:
         b = z[i_lo + r0:i_hi + r0, j_lo + c0 + 1:j_hi + c0 + 1]
@@ -173,13 +175,12 @@ def _shifted_bilinear(z, dr, dc):
         b = z[i_lo + r0:i_hi + r0, j_lo + c0 + 1:j_hi + c0 + 1]
         v = (1 - fc) * a + fc * b
     else:
-        v = a
-    out[i_lo:i_hi, j_lo:j_hi] = v
-    return out
+        v = a.copy()
+    return (slice(i_lo, i_hi), slice(j_lo, j_hi)), v
 
 
 def horizon_angles(z, spacing_m, *, n_azimuth: int = 32, max_distance_m: float | None = None,
-                   growth: float = 0.0, progress=None) -> Horizons:
+                   growth: float = 0.02, progress=None) -> Horizons:
     """Horizon elevation angles (radians, >= 0) of every grid point in n_azimuth directions.
 
     z: (ny, nx) elevation in metres (row 0 north, columns west -> east; NaN = nodata, blocks
@@ -188,8 +189,11 @@ def horizon_angles(z, spacing_m, *, n_azimuth: int = 32, max_distance_m: float |
     bilinear interpolation (all grid points at once: a constant shift of the grid) and
     h = max(0, max_j atan((z(d_j) - z0) / d_j)). Samples outside the grid are open horizon.
     max_distance_m: search distance (None: the grid diagonal, exact); `halo_distance_m` says how
-    to choose it. growth: 0 (default) marches one cell per step; > 0 lets steps grow as
-    growth x distance beyond 1/growth cells (faster; can miss a peak narrower than a step).
+    to choose it. growth: steps of one cell out to 1/growth cells, then growing as growth x
+    distance (default 0.02: 50 cells, then 2 % of the distance; 0 = one cell all the way). Larger
+    steps can miss a peak narrower than a step: on the Jacksboro DEM (344 x 403, 75-92 m cells,
+    40 km search) 0.02 changes V_d by at most 2.3e-4 against 0 at half the cost (0.05: 8.6e-4,
+    a third); docs/render.md.
     progress(fraction) is called after each azimuth.
     """
     z = _check_z(z)
@@ -211,8 +215,14 @@ def horizon_angles(z, spacing_m, *, n_azimuth: int = 32, max_distance_m: float |
         best = np.zeros(z.shape)            # tan of the horizon elevation, floored at horizontal
         for d in dist:
             # east offset d sin(phi) -> columns; north offset d cos(phi) -> rows go south (minus)
-            zs = _shifted_bilinear(z, -d * ce / dy, d * se / dx)
-            np.fmax(best, (zs - z) / d, out=best)        # NaN (outside / nodata) ignored by fmax
+            hit = _shifted_bilinear(z, -d * ce / dy, d * se / dx)
+            if hit is None:
+                break                                    # every later step is further outside
+            tgt, v = hit
+            v -= z[tgt]
+            v *= 1.0 / d
+            region = best[tgt]
+            np.fmax(region, v, out=region)               # NaN (nodata) ignored by fmax; outside: not sampled
         out[k] = np.arctan(best)
         if progress is not None:
             progress((k + 1) / n_az)
@@ -282,7 +292,7 @@ def view_factor(horizon_elev, azimuths_rad, normals) -> np.ndarray:
 
 
 def sky_view_factor(z, spacing_m, *, normals=None, n_azimuth: int = 32, max_distance_m: float | None = None,
-                    growth: float = 0.0, progress=None) -> np.ndarray:
+                    growth: float = 0.02, progress=None) -> np.ndarray:
     """Sky-view factor V_d (ny, nx), dimensionless in [0, 1], of every DEM grid point.
 
     The isotropic-sky irradiance on the facet over that on an unobstructed horizontal surface

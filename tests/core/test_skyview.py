@@ -295,3 +295,13 @@ def test_random_normals_and_horizons_give_values_in_0_1(n, seed):
     # more horizon never means more sky
     v2 = sv.view_factor(h + 0.1, sv.azimuths(16), np.broadcast_to(np.asarray(n), (5, 3)))
     assert np.all(v2 <= v + 1e-12)
+
+
+def test_growing_steps_change_little(gauss_grid):
+    """The default growth (steps of 2 % of the distance beyond 50 cells) against one-cell steps."""
+    z, g, hz = gauss_grid
+    exact = sv.horizon_angles(z, 2.0, n_azimuth=32, growth=0.0)
+    n = sv.facet_normals(z, 2.0)
+    v = sv.view_factor(hz.angles, hz.azimuths, n)
+    v0 = sv.view_factor(exact.angles, exact.azimuths, n)
+    assert np.max(np.abs(v - v0)) < 1e-3
