@@ -67,6 +67,22 @@ def angles_to_vectors(i_deg, e_deg, psi_deg):
     return to_sun, to_view
 
 
+def _dot(a, b):
+    """a . b over the last axis (einsum: ~7x faster than sum(a * b, axis=-1) for (n, 3))."""
+    return np.einsum("...i,...i->...", a, b)
+
+
+def _norm(a):
+    return np.sqrt(_dot(a, a))
+
+
+def _cross(a, b):
+    """a x b over the last axis, by components (np.cross is ~30x slower for (n, 3))."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def phase_angle(a, b):
     """Angle between vectors a and b (..., 3), radians in [0, pi], as atan2(|a x b|, a . b)."""
     a = np.asarray(a, dtype=np.float64)
@@ -75,8 +91,8 @@ def phase_angle(a, b):
 
 
 def _from_cos_and_vectors(mu0, mu, to_sun, to_view, psi):
-    cr = np.linalg.norm(np.cross(to_sun, to_view), axis=-1)
-    dt = np.sum(to_sun * to_view, axis=-1)
+    cr = _norm(_cross(to_sun, to_view))
+    dt = _dot(to_sun, to_view)
     nrm = np.hypot(cr, dt)
     nrm = np.where(nrm > 0.0, nrm, 1.0)
     g = np.arctan2(cr, dt)
@@ -108,19 +124,19 @@ def geometry_from_vectors(normal, to_sun, to_view) -> Geometry:
     """
     def unit(v):
         v = np.asarray(v, dtype=np.float64)
-        n = np.linalg.norm(v, axis=-1, keepdims=True)
+        n = _norm(v)[..., None]
         return v / np.where(n > 0.0, n, 1.0)
 
     n = unit(normal)
     s = unit(to_sun)
     v = unit(to_view)
     n, s, v = np.broadcast_arrays(n, s, v)
-    ds = np.sum(n * s, axis=-1)
-    dv = np.sum(n * v, axis=-1)
+    ds = _dot(n, s)
+    dv = _dot(n, v)
     st = s - ds[..., None] * n
     vt = v - dv[..., None] * n
-    ls = np.linalg.norm(st, axis=-1)
-    lv = np.linalg.norm(vt, axis=-1)
-    psi = np.arctan2(np.linalg.norm(np.cross(st, vt), axis=-1), np.sum(st * vt, axis=-1))
+    ls = _norm(st)
+    lv = _norm(vt)
+    psi = np.arctan2(_norm(_cross(st, vt)), _dot(st, vt))
     psi = np.where((ls < _TINY) | (lv < _TINY), 0.0, psi)
     return _from_cos_and_vectors(np.clip(ds, 0.0, 1.0), np.clip(dv, 0.0, 1.0), s, v, psi)
