@@ -267,10 +267,48 @@ def view_factor(horizon_elev, azimuths_rad, normals) -> np.ndarray:
     if h.shape[0] != phi.shape[0]:
         raise SSMCInputError(f"{h.shape[0]} horizon sectors but {phi.shape[0]} azimuths", field="azimuths")
     n = np.asarray(normals, dtype=np.float64)
-    ln = np.linalg.norm(n, axis=-1, keepdims=True)
+    ln = np.sqrt(np.einsum("...i,...i->...", n, n))[..., None]
     n = n / np.where(ln > 0, ln, 1.0)
+    shape = np.broadcast_shapes(h.shape[1:], n.shape[:-1])
+    h = np.broadcast_to(h, (phi.shape[0],) + shape)
+    n = np.broadcast_to(n, shape + (3,))
+    up = n[..., 2] > 0
+    if np.all(up):
+        return _view_factor_up(h, phi, n)
+    v = np.empty(shape)
+    v[up] = _view_factor_up(h[:, up], phi, n[up])
+    v[~up] = _view_factor_general(h[:, ~up], phi, n[~up])
+    return v
+
+
+def _view_factor_up(h, phi, n):
+    """view_factor for normals with nz > 0 (every DEM facet): the facet's own horizon is
+    t_f = atan2(nz, max(0, -a)) and the visible zenith range [0, min(H, t_f)]; sines and cosines
+    of t_f and H by algebra (sin t_f = nz / sqrt(nz^2 + m^2), sin H = cos h)."""
     nx_, ny_, nz = n[..., 0], n[..., 1], n[..., 2]
-    loss = np.zeros(np.broadcast_shapes(h.shape[1:], nz.shape))
+    loss = np.zeros(nz.shape)
+    for k in range(phi.shape[0]):
+        a = nx_ * math.sin(phi[k]) + ny_ * math.cos(phi[k])         # sin S cos(phi - A)
+        m = np.maximum(0.0, -a)
+        r = np.hypot(nz, m)                                          # > 0 (nz > 0; no underflow)
+        t_f = np.arctan2(nz, m)                                      # facet horizon (zenith angle)
+        sf, cf = nz / r, m / r
+        hk = np.clip(h[k], 0.0, 0.5 * np.pi)
+        H = 0.5 * np.pi - hk                                         # terrain horizon (zenith angle)
+        hidden = H < t_f
+        t2 = np.where(hidden, H, t_f)
+        s2 = np.where(hidden, np.cos(hk), sf)
+        c2 = np.where(hidden, np.sin(hk), cf)
+        # Dozier & Frew 1990 Eq. 7 integrand F(t) = nz sin^2 t + a (t - sin t cos t): the sky the
+        # terrain hides between t2 and t_f (0 where the terrain is below the facet's horizon)
+        loss += nz * (sf * sf - s2 * s2) + a * ((t_f - sf * cf) - (t2 - s2 * c2))
+    # the unobstructed value (1 + nz)/2 minus the hidden part (see _view_factor_general)
+    return np.clip(0.5 * (1.0 + nz) - loss / phi.shape[0], 0.0, 1.0)
+
+
+def _view_factor_general(h, phi, n):
+    nx_, ny_, nz = n[..., 0], n[..., 1], n[..., 2]
+    loss = np.zeros(nz.shape)
     for k in range(phi.shape[0]):
         # component of the normal along the azimuth: sin S cos(phi - A)
         a = nx_ * math.sin(phi[k]) + ny_ * math.cos(phi[k])

@@ -305,3 +305,16 @@ def test_growing_steps_change_little(gauss_grid):
     v = sv.view_factor(hz.angles, hz.azimuths, n)
     v0 = sv.view_factor(exact.angles, exact.azimuths, n)
     assert np.max(np.abs(v - v0)) < 1e-3
+
+
+def test_fast_and_general_view_factor_paths_agree():
+    """view_factor takes a shorter path for upward normals (every DEM facet); both paths agree."""
+    rng = np.random.default_rng(4)
+    n = rng.normal(size=(2000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    h = rng.uniform(-0.3, 1.6, (24, 2000))
+    az = sv.azimuths(24)
+    np.testing.assert_allclose(sv.view_factor(h, az, n), sv._view_factor_general(h, az, n), rtol=0, atol=1e-14)
+    up = n[:, 2] > 0
+    np.testing.assert_allclose(sv._view_factor_up(h[:, up], az, n[up]), sv._view_factor_general(h[:, up], az, n[up]),
+                               rtol=0, atol=1e-14)
