@@ -465,9 +465,14 @@ def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=
     mu = np.clip(np.asarray(mu, dtype=np.float64).ravel(), 0.0, 1.0)
     out = np.empty((mu.size, params.nbands))
     mat = _material(params, h_function)
-    per = max(1, 16384 // MV.size)
+    wq = (MV * W).ravel()                    # weight x cos(theta_i) of each sky direction
+    nq = wq.size
+    per = max(1, 8192 // nq)                 # mu values per block
+    blk = _block_rows(mat.nb, None)
+    t1, t2, t3 = (np.empty((blk, mat.nb)) for _ in range(3))
     for a in range(0, mu.size, per):
         mf = mu[a:a + per][:, None, None] * np.ones_like(MV)
+        k = mf.shape[0]
         mvar = np.broadcast_to(MV, mf.shape)
         ps = np.broadcast_to(PS, mf.shape)
         mu0, mue = mvar, mf
@@ -477,24 +482,47 @@ def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=
         to_view = np.stack([se * np.cos(ps), se * np.sin(ps), mue], axis=-1)
         geom = _from_cos_and_vectors(mu0, mue, to_sun, to_view, np.where((si < 1e-12) | (se < 1e-12), 0.0, ps))
         _, g = _flat_geometry(geom)
+        fac = _factors(mat, g, False)
         fd = np.empty((g.mu0.size, mat.nb))
-        fs = np.zeros_like(fd)
-        _brdf_into(mat, g, fd, fs, None, None)
-        fd += fs
-        fd *= (mvar * W).reshape(-1, 1)
-        out[a:a + per] = fd.reshape(mf.shape + (mat.nb,)).sum(axis=(1, 2))
+        cos_g = np.asarray(g.cos_g, dtype=np.float64)
+        for r0 in range(0, fd.shape[0], blk):
+            r1 = min(fd.shape[0], r0 + blk)
+            _diffuse_rows(mat, fac, cos_g, r0, r1, fd[r0:r1], t1[:r1 - r0], t2[:r1 - r0], t3[:r1 - r0])
+        # Int f cos(theta_i) d omega_i as the weighted sum over the rule (BLAS), per mu value
+        res = np.matmul(wq, fd.reshape(k, nq, mat.nb))
+        if mat.has_spec:
+            if fac.spec is not None:          # the same specular BRDF in every band
+                res += (fac.spec.reshape(k, nq) @ wq)[:, None]
+            else:
+                fs = np.where(fac.lit[:, None], hapke.specular_brdf(mat.params, g), 0.0)
+                res += np.matmul(wq, fs.reshape(k, nq, mat.nb))
+        out[a:a + per] = res
         if progress is not None:
             progress(min(1.0, (a + per) / mu.size))
     return out
 
 
-@functools.lru_cache(maxsize=16)
-def _sky_table_cached(params: HapkeParams, h_function: str, n_mu: int, n_psi: int) -> SkyTable:
+_SKY_CACHE: dict = {}
+_SKY_CACHE_SIZE = 16
+
+
+def _sky_table_cached(params: HapkeParams, h_function: str, n_mu: int, n_psi: int, progress=None) -> SkyTable:
+    key = (params, h_function, n_mu, n_psi)
+    tab = _SKY_CACHE.get(key)
+    if tab is None:
+        tab = _sky_table_build(params, h_function, n_mu, n_psi, progress)
+        if len(_SKY_CACHE) >= _SKY_CACHE_SIZE:
+            _SKY_CACHE.pop(next(iter(_SKY_CACHE)))
+        _SKY_CACHE[key] = tab
+    return tab
+
+
+def _sky_table_build(params: HapkeParams, h_function: str, n_mu: int, n_psi: int, progress=None) -> SkyTable:
     t = np.linspace(0.0, 1.0, SKY_TABLE_NODES)
     # uniform sky radiance L = E_sky / pi: I = r_hd(mu) L = E_sky q(mu), q = r_hd/pi (paper §4.2);
     # the node at mu = 0 holds the grazing limit (taken at mu = 1e-12: r_hd - r_hd(0) ~ mu ln mu),
     # not the 0 of a facet seen exactly edge-on, so that interpolation near mu = 0 is right
-    q = _hemi_r_hd(params, np.maximum(t * t, 1e-12), h_function, n_mu, n_psi) / math.pi   # (nodes, nb)
+    q = _hemi_r_hd(params, np.maximum(t * t, 1e-12), h_function, n_mu, n_psi, progress) / math.pi   # (nodes, nb)
     i0, ws = hfunc._lagrange4(np.linspace(0.0, 1.0, _SKY_FINE), SKY_TABLE_NODES)
     fine = sum(wk[:, None] * q[i0 + k] for k, wk in enumerate(ws))
     fine = np.ascontiguousarray(fine)
@@ -502,17 +530,21 @@ def _sky_table_cached(params: HapkeParams, h_function: str, n_mu: int, n_psi: in
     return SkyTable(fine=fine, h_function=h_function)
 
 
-def sky_table(params: HapkeParams, h_function: str = "exact", *, n_mu: int = 64, n_psi: int = 64) -> SkyTable:
+def sky_table(params: HapkeParams, h_function: str = "exact", *, n_mu: int = 64, n_psi: int = 64,
+              progress=None) -> SkyTable:
     """The sky factor q(mu) = r_hd(mu)/pi of a material for every band (cached per material).
 
     r_hd (`hapke.hemispherical_directional_r`, its n_mu x n_psi quadrature) at SKY_TABLE_NODES
     nodes uniform in t = sqrt(mu), 4-point Lagrange interpolation onto a 4097-node grid in t,
     linear at run time. Error against r_hd/pi computed directly: <= SKY_TABLE_MAX_ERROR x max q
-    over mu in (0, 1] (tested; the node at mu = 0 holds the grazing limit); the quadrature's own error (1e-7 for smooth surfaces, larger for a narrow
-    opposition peak or a sharp specular lobe) is the same as the shader path's.
+    over mu in (0, 1] (tested; the node at mu = 0 holds the grazing limit); the quadrature's own
+    error (1e-7 for smooth surfaces, larger for a narrow opposition peak or a sharp specular lobe)
+    is the same as the shader path's.
+    progress(fraction) is called while a new table is computed (224 bands: ~0.35 CPU-s with a 32 x 32
+    rule, ~2.7 with the default 64 x 64).
     """
     hapke._check_h(h_function)
-    return _sky_table_cached(params, h_function, int(n_mu), int(n_psi))
+    return _sky_table_cached(params, h_function, int(n_mu), int(n_psi), progress)
 
 
 # ============================================================================================

@@ -190,6 +190,17 @@ def test_sky_table_against_direct_r_hd(k):
     assert np.all(err <= bk.SKY_TABLE_MAX_ERROR), err
 
 
+@pytest.mark.parametrize("n", [1.5, [1.3, 1.6, 2.5]])
+def test_r_hd_nodes_equal_hemispherical_directional_r(n):
+    """The table's nodes: the same quadrature as hapke.hemispherical_directional_r, this module's BRDF."""
+    p = HapkeParams(w=[0.2, 0.6, 0.95], h=0.05, xi=-0.2, theta_bar_deg=20.0, s=5.0, n=n)
+    mu = np.array([0.01, 0.3, 0.7, 1.0])
+    seen = []
+    got = bk._hemi_r_hd(p, mu, "exact", 32, 32, progress=seen.append)
+    np.testing.assert_allclose(got, hapke.hemispherical_directional_r(p, mu, n_mu=32, n_psi=32), rtol=1e-12)
+    assert seen and seen[-1] == 1.0
+
+
 # ---------------------------------------------------------------------------- band_radiance
 def _reference_radiance(mats, codes, normal, to_sun, to_view, vis, svf, bands, il, temperature_k=None):
     """Per sample: J r vis (hapke.evaluate, masked where turned away) + E_sky r_hd(mu)/pi V_d
