@@ -147,7 +147,7 @@ def _one_band(params: HapkeParams) -> HapkeParams:
                                b=first(params.b), c=first(params.c), n=params.n[:1])
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=16)
 def _material(params: HapkeParams, h_function: str) -> _Material:
     return _Material(params, h_function)
 
@@ -416,13 +416,14 @@ SKY_TABLE_NODES = 65
 #: give 1.3e-5). The shader path's degree-6 polynomial is ~1e-4 absolute.
 SKY_TABLE_MAX_ERROR = 5e-5
 
-_SKY_FINE = 4097
+_SKY_FINE = 1025
 
 
 @dataclasses.dataclass(frozen=True)
 class SkyTable:
     """q(mu) = r_hd(mu)/pi (dimensionless; I_sky = E_sky q(mu) V_d) on a fine uniform grid in
-    t = sqrt(mu): `fine` (_SKY_FINE, nb), linear interpolation at run time."""
+    t = sqrt(mu): `fine` (_SKY_FINE, nb), linear interpolation at run time (its own error
+    against the cubic interpolant: 4.6e-7 of max q measured, well inside SKY_TABLE_MAX_ERROR)."""
     fine: np.ndarray
     h_function: str
     slope: np.ndarray | None = None      # fine[k + 1] - fine[k] (one gather fewer per lookup)
@@ -535,7 +536,7 @@ def sky_table(params: HapkeParams, h_function: str = "exact", *, n_mu: int = 64,
     """The sky factor q(mu) = r_hd(mu)/pi of a material for every band (cached per material).
 
     r_hd (`hapke.hemispherical_directional_r`, its n_mu x n_psi quadrature) at SKY_TABLE_NODES
-    nodes uniform in t = sqrt(mu), 4-point Lagrange interpolation onto a 4097-node grid in t,
+    nodes uniform in t = sqrt(mu), 4-point Lagrange interpolation onto a 1025-node grid in t,
     linear at run time. Error against r_hd/pi computed directly: <= SKY_TABLE_MAX_ERROR x max q
     over mu in (0, 1] (tested; the node at mu = 0 holds the grazing limit); the quadrature's own
     error (1e-7 for smooth surfaces, larger for a narrow opposition peak or a sharp specular lobe)
