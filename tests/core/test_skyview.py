@@ -318,3 +318,26 @@ def test_fast_and_general_view_factor_paths_agree():
     up = n[:, 2] > 0
     np.testing.assert_allclose(sv._view_factor_up(h[:, up], az, n[up]), sv._view_factor_general(h[:, up], az, n[up]),
                                rtol=0, atol=1e-14)
+
+
+def test_sample_grid_on_a_geographic_dem_hits_its_mesh_vertices():
+    """The Jacksboro DEM is geographic (lon/lat projected to local metres by core.dem: a bent grid);
+    the mesh puts one vertex at each (x_m, y_m). Looking up (row, col) fields at the vertex
+    positions and between them returns the fractional indices."""
+    from ssmc_addon.core.dem import read_dem
+    from ssmc_addon.core.paths import SCENES_DIR
+    dem = read_dem(SCENES_DIR / "jacksboro" / "dem.tif")
+    assert dem.x_m.shape == dem.elevation_m.shape          # curvilinear
+    g = sv.GridGeometry.from_dem(dem)
+    ny, nx = dem.shape
+    r, c = np.mgrid[0:ny, 0:nx].astype(float)
+    rng = np.random.default_rng(0)
+    iy, ix = rng.integers(0, ny, 200), rng.integers(0, nx, 200)
+    got = sv.sample_grid(np.stack([r, c]), dem.x_m[iy, ix], dem.y_m[iy, ix], g)
+    np.testing.assert_allclose(got, np.stack([iy, ix]).astype(float), atol=1e-6)
+    # the midpoint of a quad's corner vertices maps to the quad's centre
+    iy, ix = np.minimum(iy, ny - 2), np.minimum(ix, nx - 2)
+    xm = 0.25 * (dem.x_m[iy, ix] + dem.x_m[iy + 1, ix] + dem.x_m[iy, ix + 1] + dem.x_m[iy + 1, ix + 1])
+    ym = 0.25 * (dem.y_m[iy, ix] + dem.y_m[iy + 1, ix] + dem.y_m[iy, ix + 1] + dem.y_m[iy + 1, ix + 1])
+    got = sv.sample_grid(np.stack([r, c]), xm, ym, g)
+    np.testing.assert_allclose(got, np.stack([iy + 0.5, ix + 0.5]), atol=1e-3)
