@@ -43,14 +43,15 @@ from . import hapke, hfunc
 from .geometry import Geometry, _from_cos_and_vectors, geometry_from_vectors
 from .params import HapkeParams
 
-__all__ = ["evaluate", "brdf_bands", "band_radiance", "sky_table", "SkyTable", "TERMS", "DEFAULT_ROWS",
+__all__ = ["evaluate", "brdf_bands", "band_radiance", "sky_table", "SkyTable", "TERMS", "BLOCK_ELEMENTS",
            "SKY_TABLE_NODES", "SKY_TABLE_MAX_ERROR"]
 
 #: Terms band_radiance can include.
 TERMS = ("diffuse", "specular", "thermal", "sky")
 
-#: Rows (samples) per inner block: blocks of DEFAULT_ROWS x nb float64 stay in the cache.
-DEFAULT_ROWS = 256
+#: float64 elements per inner block (rows = BLOCK_ELEMENTS // nb samples, 16..4096): the block's
+#: few scratch arrays (128 KiB each) stay in the cache while every band-dependent step runs.
+BLOCK_ELEMENTS = 16384
 
 _FOUR_PI = 4.0 * math.pi
 
@@ -320,7 +321,7 @@ def _brdf_into(mat, g, fd, fs, rows, progress, need_thermal=False):
 
 def _block_rows(nb, rows):
     if rows is None:
-        rows = max(16, min(4096, (DEFAULT_ROWS * 64) // max(nb, 1)))
+        rows = max(16, min(4096, BLOCK_ELEMENTS // max(nb, 1)))
     if isinstance(rows, bool) or not isinstance(rows, (int, np.integer)) or rows < 1:
         raise SSMCInputError(f"rows = {rows!r} must be a positive integer", field="rows")
     return int(rows)
