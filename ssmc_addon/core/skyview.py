@@ -128,14 +128,16 @@ def halo_distance_m(relief_m: float, tolerance: float = 0.01) -> float:
     return float(relief_m / math.tan(math.asin(math.sqrt(tolerance))))
 
 
-def _march_distances(spacing, max_distance, growth):
-    """Marching distances (m): steps of one cell (the smaller spacing), growing as growth x
-    distance where that is longer (beyond 1/growth cells), up to and including max_distance."""
+def _march_distances(cell_m, max_distance, growth):
+    """Marching distances (m) along one azimuth: whole steps of `cell_m` (the distance that moves the
+    sample by one cell along the grid axis the azimuth runs closest to), k = 1, 2, ... out to
+    1/growth steps, then k grows by growth x k (rounded, so every sample stays on a grid line of
+    that axis), up to max_distance (the last step may be a fraction of a cell)."""
     d = []
-    t = spacing
-    while t < max_distance * (1.0 - 1e-12):
-        d.append(t)
-        t = t + max(spacing, growth * t)
+    k = 1
+    while k * cell_m < max_distance * (1.0 - 1e-12):
+        d.append(k * cell_m)
+        k += max(1, int(round(growth * k)))
     d.append(max_distance)
     return np.asarray(d)
 
@@ -187,13 +189,15 @@ def horizon_angles(z, spacing_m, *, n_azimuth: int = 32, max_distance_m: float |
     nothing); spacing_m: dx (east) and dy (north) in metres (one number: both). For each azimuth
     phi_k the terrain is sampled at distances d_j along (east, north) = d (sin phi, cos phi) by
     bilinear interpolation (all grid points at once: a constant shift of the grid) and
-    h = max(0, max_j atan((z(d_j) - z0) / d_j)). Samples outside the grid are open horizon.
+    h = max(0, max_j atan((z(d_j) - z0) / d_j)). The steps are whole cells along the grid axis
+    the azimuth runs closest to, so every sample lies on a grid line (linear interpolation between
+    two samples of it). Samples outside the grid are open horizon.
     max_distance_m: search distance (None: the grid diagonal, exact); `halo_distance_m` says how
     to choose it. growth: steps of one cell out to 1/growth cells, then growing as growth x
     distance (default 0.02: 50 cells, then 2 % of the distance; 0 = one cell all the way). Larger
     steps can miss a peak narrower than a step: on the Jacksboro DEM (344 x 403, 75-92 m cells,
-    40 km search) 0.02 changes V_d by at most 2.3e-4 against 0 at half the cost (0.05: 8.6e-4,
-    a third); docs/render.md.
+    40 km search) 0.02 changes V_d by at most 1.9e-4 against 0 at half the cost (0.05: 7.8e-4,
+    a third; 0.1: 2.1e-3, a fifth); docs/render.md.
     progress(fraction) is called after each azimuth.
     """
     z = _check_z(z)
@@ -208,10 +212,13 @@ def horizon_angles(z, spacing_m, *, n_azimuth: int = 32, max_distance_m: float |
     if not 0.0 <= growth < 1.0:
         raise SSMCInputError(f"growth = {growth!r} must be in [0, 1)", field="growth")
     phis = azimuths(n_az)
-    dist = _march_distances(min(dx, dy), float(max_distance_m), float(growth))
     out = np.empty((n_az,) + z.shape)
     for k, phi in enumerate(phis):
         se, ce = math.sin(phi), math.cos(phi)
+        # one step = one cell along the dominant axis: the sample lies on a grid line and the
+        # bilinear interpolation is linear between two samples of that line (half the work)
+        cell_m = 1.0 / max(abs(se) / dx, abs(ce) / dy)
+        dist = _march_distances(cell_m, float(max_distance_m), float(growth))
         best = np.zeros(z.shape)            # tan of the horizon elevation, floored at horizontal
         for d in dist:
             # east offset d sin(phi) -> columns; north offset d cos(phi) -> rows go south (minus)

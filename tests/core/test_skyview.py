@@ -20,7 +20,7 @@ def brute_force_vd(f, grad, x0, y0, box, *, n_zen=180, n_az=360, dt=0.2):
     box = ((xmin, xmax), (ymin, ymax), zmax): outside it nothing blocks (the terrain is open
     there, as the DEM's outside). Steps dt (m) grow by 0.5 % of the distance. Converged to
     3e-4 (doubling n_zen and n_az and halving dt changes V_d by < 3e-4 at every test point;
-    measured: the module's V_d is within 0.34 % of it at every point, the 1 % bound is the issue's)."""
+    measured: the module's V_d is within 0.3 % of it at every point, the 1 % bound is the issue's)."""
     z0 = f(x0, y0)
     gx, gy = grad(x0, y0)
     n = np.array([-gx, -gy, 1.0])
