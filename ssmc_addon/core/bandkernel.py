@@ -299,9 +299,9 @@ def brdf_bands(params: HapkeParams, geom: Geometry, *, h_function: str = "exact"
     return fd.reshape(shape + (nb,)), fs.reshape(shape + (nb,))
 
 
-def _brdf_into(mat, g, fd, fs, rows, progress, need_thermal=False):
+def _diffuse_into(mat, fac, g, fd, rows=None, progress=None):
+    """The diffuse BRDF of every sample into fd (n, nb), block by block."""
     n, nb = fd.shape
-    fac = _factors(mat, g, need_thermal)
     m = _block_rows(nb, rows)
     t1, t2, t3 = (np.empty((m, nb)) for _ in range(3))
     cos_g = np.asarray(g.cos_g, dtype=np.float64)
@@ -311,6 +311,11 @@ def _brdf_into(mat, g, fd, fs, rows, progress, need_thermal=False):
         _diffuse_rows(mat, fac, cos_g, a, b, fd[a:b], t1[:k], t2[:k], t3[:k])
         if progress is not None:
             progress(b / n)
+
+
+def _brdf_into(mat, g, fd, fs, rows, progress, need_thermal=False):
+    fac = _factors(mat, g, need_thermal)
+    _diffuse_into(mat, fac, g, fd, rows, progress)
     if mat.has_spec:
         if fac.spec is not None:
             fs[...] = fac.spec[:, None]
@@ -470,8 +475,6 @@ def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=
     wq = (MV * W).ravel()                    # weight x cos(theta_i) of each sky direction
     nq = wq.size
     per = max(1, 8192 // nq)                 # mu values per block
-    blk = _block_rows(mat.nb, None)
-    t1, t2, t3 = (np.empty((blk, mat.nb)) for _ in range(3))
     for a in range(0, mu.size, per):
         mf = mu[a:a + per][:, None, None] * np.ones_like(MV)
         k = mf.shape[0]
@@ -486,10 +489,7 @@ def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=
         _, g = _flat_geometry(geom)
         fac = _factors(mat, g, False)
         fd = np.empty((g.mu0.size, mat.nb))
-        cos_g = np.asarray(g.cos_g, dtype=np.float64)
-        for r0 in range(0, fd.shape[0], blk):
-            r1 = min(fd.shape[0], r0 + blk)
-            _diffuse_rows(mat, fac, cos_g, r0, r1, fd[r0:r1], t1[:r1 - r0], t2[:r1 - r0], t3[:r1 - r0])
+        _diffuse_into(mat, fac, g, fd)
         # Int f cos(theta_i) d omega_i as the weighted sum over the rule (BLAS), per mu value
         res = np.matmul(wq, fd.reshape(k, nq, mat.nb))
         if mat.has_spec:
