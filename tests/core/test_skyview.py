@@ -341,3 +341,34 @@ def test_sample_grid_on_a_geographic_dem_hits_its_mesh_vertices():
     ym = 0.25 * (dem.y_m[iy, ix] + dem.y_m[iy + 1, ix] + dem.y_m[iy, ix + 1] + dem.y_m[iy + 1, ix + 1])
     got = sv.sample_grid(np.stack([r, c]), xm, ym, g)
     np.testing.assert_allclose(got, np.stack([iy + 0.5, ix + 0.5]), atol=1e-3)
+
+
+def _synthetic(x, y):
+    """scenes/synthetic's analytic elevation (tools/make_synthetic_scene.py) in the local frame of
+    core.dem (origin at the tile centre: tool x = local x + 48 m, tool y = local y + 32 m)."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    return 12.0 * np.exp(-((x - 16.0) ** 2 + y ** 2) / 200.0) + np.where(x < -16.0, 0.25 * (-16.0 - x), 0.0)
+
+
+def _synthetic_grad(x, y):
+    e = 12.0 * np.exp(-((x - 16.0) ** 2 + y ** 2) / 200.0) / 100.0
+    return -(x - 16.0) * e - 0.25 * (x < -16.0), -y * e
+
+
+@pytest.mark.parametrize("x0,y0", [(0.0, 0.0), (8.0, 6.0), (-30.0, 10.0), (30.0, -20.0)])
+def test_shipped_synthetic_terrain_against_brute_force(x0, y0):
+    """The project's synthetic test terrain (scenes/synthetic/dem.asc through core.dem.read_dem and
+    GridGeometry.from_dem): flat ground beside the hill, the hill's flank, the 14 deg plane, the
+    far side; within 1 % of the brute-force integral over the analytic surface."""
+    from ssmc_addon.core.dem import read_dem
+    from ssmc_addon.core.paths import SCENES_DIR
+    dem = read_dem(SCENES_DIR / "synthetic" / "dem.asc")
+    assert np.max(np.abs(dem.elevation_m - _synthetic(*dem.xy()))) < 1e-5    # the file is the function
+    g = sv.GridGeometry.from_dem(dem)
+    hz = sv.horizon_angles(dem.elevation_m, dem.pixel_size_m)
+    gx, gy = _synthetic_grad(x0, y0)
+    v = sv.sky_view_at(hz, g, np.array([x0]), np.array([y0]), np.array([[-gx, -gy, 1.0]]))[0]
+    b = brute_force_vd(_synthetic, _synthetic_grad, x0, y0, ((-48, 48), (-32, 32), 20.0), dt=0.05)
+    assert b < 0.999
+    assert v == pytest.approx(b, rel=0.01)
