@@ -341,3 +341,24 @@ def test_band_radiance_threads_and_chunks_do_not_change_the_result():
     with pytest.raises(SSMCInputError) as exc:
         bk.band_radiance(*args, threads=0)
     assert exc.value.field == "threads"
+
+
+@pytest.mark.parametrize("h_function", H_METHODS)
+def test_kernel_H_is_hfunc_H(h_function):
+    """The per-band H of the kernel: bit for bit hfunc.H_bands for the exact method (the same fine
+    columns, gathered as rows; their error against the quadrature is hfunc's EXACT_MAX_ABS_ERROR),
+    and the closed forms to rounding."""
+    from ssmc_addon.core import hfunc
+    rng = np.random.default_rng(8)
+    w = np.concatenate([[0.0, 1e-12, 0.5, 1 - 1e-12, 1.0], rng.uniform(0, 1, 11)])
+    x = np.concatenate([[0.0, 1e-300, 1e-8, 0.5, 1.0], rng.uniform(0, 1, 200)])
+    mat = bk._material(HapkeParams(w=w, h=0.0), h_function)
+    out = np.empty((x.size, w.size))
+    got = mat.H(mat.h_index(x), out, np.empty_like(out))
+    ref = hfunc.H_bands(x, w, h_function)
+    if h_function == "exact":
+        assert np.array_equal(got, ref)
+        quad = hfunc.H_exact_quadrature(x[:, None], w[None, :])
+        assert np.max(np.abs(got - quad)) <= hfunc.EXACT_MAX_ABS_ERROR
+    else:
+        np.testing.assert_allclose(got, ref, rtol=1e-14)
