@@ -362,3 +362,29 @@ def test_kernel_H_is_hfunc_H(h_function):
         assert np.max(np.abs(got - quad)) <= hfunc.EXACT_MAX_ABS_ERROR
     else:
         np.testing.assert_allclose(got, ref, rtol=1e-14)
+
+
+@settings(deadline=None, suppress_health_check=[HealthCheck.too_slow], max_examples=40)
+@given(st.integers(0, 2 ** 31 - 1), st.one_of(st.just(0.0), st.floats(1e-9, 60.0)),
+       st.one_of(st.none(), st.floats(0.0, 1e6)), st.sampled_from(H_METHODS), st.floats(0.0, 1.0), st.floats(0.0, 1.0))
+def test_property_band_radiance_finite_nonnegative(seed, tb, s, hf, vis, svf):
+    """Any directions (including zero, grazing, below the facet), visibility and sky view: finite and >= 0.
+
+    theta-bar as in test_physics_properties (0 or >= 1e-9 deg): below ~1e-150 deg
+    hapke.roughness_shadowing divides by an underflowed eta(i) eta(e) where the sun and the viewer
+    are both exactly on the facet's horizon (a RuntimeWarning; the value is masked to 0)."""
+    rng = np.random.default_rng(seed)
+    n = 24
+    vecs = rng.normal(size=(3, n, 3))
+    vecs[:, :3] = [[0, 0, 0], [1, 0, 0], [0, 0, -1]]          # zero, horizontal, downward
+    kw = dict(w=rng.uniform(0, 1, 3), h=float(rng.uniform(0, 1)), xi=float(rng.uniform(-0.9, 0.9)), theta_bar_deg=tb,
+              temperature_k=300.0)
+    if s is not None:
+        kw["s"] = s
+    bands = BandSet.gaussian([0.5, 1.6, 9.0], [0.05, 0.1, 0.5])
+    il = BandIllumination(direct=np.array([1500.0, 250.0, 0.0]), sky=np.array([180.0, 20.0, 0.0]), source="t")
+    p = HapkeParams(**kw)
+    tables = {3: bk.sky_table(p, hf, n_mu=8, n_psi=8)}          # a coarse rule: this test is about edges
+    L = bk.band_radiance({3: p}, np.full(n, 3), vecs[0], vecs[1, 0] + [0, 0, 1e-3], vecs[2],
+                         np.full(n, vis), np.full(n, svf), bands, il, h_function=hf, sky_tables=tables)
+    assert np.all(np.isfinite(L)) and np.all(L >= 0)
