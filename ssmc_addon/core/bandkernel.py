@@ -86,8 +86,10 @@ class _Material:
         if h_function == "exact":
             self.htab = _exact_rows(tuple(float(g) for g in gam))
         elif h_function == "hapke2002":
-            self.r0 = (1.0 - gam) / (1.0 + gam)
-            self.wc = np.clip(w, 0.0, 1.0)
+            r0 = (1.0 - gam) / (1.0 + gam)
+            wc = np.clip(w, 0.0, 1.0)
+            self.wr0 = wc * r0
+            self.w_half = 0.5 * wc
         # phase function: once per sample when the same in every band
         if params.phase == "hg1":
             self.phase_uniform = bool(np.all(params.xi == params.xi[0]))
@@ -122,21 +124,19 @@ class _Material:
             tmp += 1.0
             np.divide(1.0 + 2.0 * x, tmp, out=out)
             return out
-        # Hapke (2002) Eq. 13 (notes §2): 1/(1 - w x (r0 + (1 - 2 r0 x)/2 ln((1 + x)/x))), H(0) = 1
-        xs = np.where(idx > 1e-300, idx, 1.0)
-        lg = np.log1p(1.0 / xs)[:, None]
-        xs = xs[:, None]
-        np.multiply(self.r0, xs, out=tmp)
-        np.multiply(tmp, -2.0, out=tmp)
-        tmp += 1.0
-        tmp *= 0.5
-        tmp *= lg
-        tmp += self.r0
-        tmp *= self.wc
-        tmp *= xs
+        # Hapke (2002) Eq. 13 (notes §2): 1/(1 - w x (r0 + (1 - 2 r0 x)/2 ln((1 + x)/x))), H(0) = 1,
+        # regrouped as 1 / (1 - (w r0) [x (1 - x L)] - (w/2) [x L]), L = ln((1 + x)/x): the brackets
+        # are per sample, w r0 and w/2 per band (two outer products instead of eight passes)
+        pos = idx > 1e-300
+        xs = np.where(pos, idx, 1.0)
+        xl = xs * np.log1p(1.0 / xs)
+        np.multiply((xs - xs * xl)[:, None], self.wr0, out=tmp)
+        np.multiply(xl[:, None], self.w_half, out=out)
+        tmp += out
         np.subtract(1.0, tmp, out=tmp)
         np.divide(1.0, tmp, out=out)
-        out[idx <= 1e-300] = 1.0
+        if not np.all(pos):
+            out[~pos] = 1.0
         return out
 
 
