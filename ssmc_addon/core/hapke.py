@@ -28,7 +28,7 @@ from .hfunc import H, H_bands, H_METHODS
 from .params import HapkeParams
 
 __all__ = [
-    "Terms", "QUANTITIES", "UNITS", "phase_function", "opposition", "diffuse_r", "diffuse_brdf",
+    "Terms", "QUANTITIES", "UNITS", "visible", "phase_function", "opposition", "diffuse_r", "diffuse_brdf",
     "Roughness", "roughness_shadowing", "fresnel", "facet_tilt_cos", "slope_probability",
     "smith_lambda", "specular_r", "specular_brdf", "planck_radiance", "band_planck_radiance",
     "thermal_radiance", "directional_emissivity", "hemispherical_directional_r",
@@ -120,13 +120,33 @@ def _check_h(h_function):
                              field="h_function")
 
 
-def diffuse_brdf(params: HapkeParams, geom: Geometry, h_function: str = "exact"):
+def visible(geom: Geometry) -> np.ndarray:
+    """True where the facet is lit (mu0 > 0) and seen (mu > 0), (...). Geometry sets a cosine below
+    zero (sun below the facet's horizon, facet turned away from the viewer) to 0; there every
+    reflected term is 0 (docs/physics.md, "Visibility")."""
+    return (np.asarray(geom.mu0, dtype=np.float64) > 0.0) & (np.asarray(geom.mu, dtype=np.float64) > 0.0)
+
+
+def _masked(f, geom: Geometry, continued: bool):
+    """f (..., nb) set to 0 where the facet is not both lit and seen, unless ``continued``."""
+    if continued:
+        return f
+    return np.where(visible(geom)[..., None], f, 0.0)
+
+
+def diffuse_brdf(params: HapkeParams, geom: Geometry, h_function: str = "exact", *, continued: bool = False):
     """Diffuse BRDF f_d = r_d / mu0 (sr^-1), (..., nb): paper Eq. 2 first term, with opposition,
     and with Hapke 1984 roughness when theta_bar > 0 (theta_bar = 0 is exactly the paper's model).
 
-    Where mu0 + mu = 0 (sun and viewer both on the horizon) the value is 0 (documented limit;
-    there is no light in and no projected area out).
+    0 where the facet is not lit or not seen (mu0 = 0 or mu = 0, `visible`). ``continued=True``
+    returns the formula's value there instead (its limit at the horizon), for tables that are
+    interpolated across it (core.shaderlut) and for hemispherical integrals at a horizon cosine.
+    Where mu0 + mu = 0 the formula's value is 0 (no light in and no projected area out).
     """
+    return _masked(_diffuse_brdf(params, geom, h_function), geom, continued)
+
+
+def _diffuse_brdf(params: HapkeParams, geom: Geometry, h_function: str):
     _check_h(h_function)
     w = params.w
     p = phase_function(geom.cos_g, params)
@@ -337,8 +357,9 @@ def smith_lambda(mu, s):
     return np.where(b > 0.0, _smith_F(b) / np.maximum(b, 1e-300), 1e300)
 
 
-def specular_brdf(params: HapkeParams, geom: Geometry):
-    """Shepard specular BRDF f_s = r_s / mu0 (sr^-1), (..., nb); zeros if params.s is None.
+def specular_brdf(params: HapkeParams, geom: Geometry, *, continued: bool = False):
+    """Shepard specular BRDF f_s = r_s / mu0 (sr^-1), (..., nb); zeros if params.s is None, and
+    0 where the facet is not both lit and seen unless ``continued`` (as `diffuse_brdf`).
 
     Paper Eq. 2: r_s = R(g/2) P(theta) / (4 mu). Grazing treatment (notes §4-5, docs/physics.md):
     - "smith" (default): times the height-correlated Smith masking-shadowing
@@ -347,6 +368,10 @@ def specular_brdf(params: HapkeParams, geom: Geometry):
       (r_s -> R P pi s / 8) and reciprocal; s = 0 (no normalisable slope density) gives 0.
     - "paper": no masking, mu and mu0 floored at SPECULAR_MU_FLOOR (bounds the 1/mu divergence).
     """
+    return _masked(_specular_brdf(params, geom), geom, continued)
+
+
+def _specular_brdf(params: HapkeParams, geom: Geometry):
     nb = params.nbands
     shape = np.shape(geom.mu0) + (nb,)
     if params.s is None:
@@ -445,9 +470,11 @@ def thermal_radiance(params: HapkeParams, mu, temperature_k, wavelength_um=None,
     The paper's (gamma/pi) H(mu) U(lambda, T) is a radiance when U is the Planck spectral exitance
     pi B_lambda. Give either wavelength_um (nb,) band centres (spectral evaluation) or planck,
     precomputed band radiances (..., nb), e.g. from `band_planck_radiance` (band-averaged).
-    Hapke 1984 roughness is not applied to emission (the paper's term).
+    Hapke 1984 roughness is not applied to emission (the paper's term). 0 where mu = 0 (a viewer
+    behind the facet: Geometry clips its negative cosine to 0).
     """
-    eps = directional_emissivity(params, mu, h_function)
+    mu = np.asarray(mu, dtype=np.float64)
+    eps = directional_emissivity(params, mu, h_function) * (mu > 0.0)[..., None]
     if planck is None:
         if wavelength_um is None:
             raise SSMCInputError("thermal emission needs a wavelength per band (um)", field="wavelength_um")
@@ -495,10 +522,11 @@ def _hemi_integral(params, mu_fixed, h_function, n_mu, n_psi, fixed_is_view, ter
         to_view = np.stack([se * np.cos(ps), se * np.sin(ps), mu], axis=-1)
         geom = _from_cos_and_vectors(mu0, mu, to_sun, to_view, np.where((si < 1e-12) | (se < 1e-12), 0.0, ps))
         f = np.zeros(mf.shape + (params.nbands,))
+        # continued: a horizon cosine of the fixed direction (mu = 0) gives the integral's limit
         if "diffuse" in terms:
-            f = f + diffuse_brdf(params, geom, h_function)
+            f = f + diffuse_brdf(params, geom, h_function, continued=True)
         if "specular" in terms:
-            f = f + specular_brdf(params, geom)
+            f = f + specular_brdf(params, geom, continued=True)
         # Int f cos(theta_var) d omega_var = Int_0^1 Int_0^2pi f mu_var dpsi dmu_var.
         out[a:a + chunk] = np.sum(f * (mvar * W)[..., None], axis=(1, 2))
         if progress is not None:
@@ -594,6 +622,8 @@ def evaluate(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", 
     irradiance J per band in W m^-2 um^-1). Thermal emission (radiance only) is included when a
     temperature is given (argument, else params.temperature_k) together with wavelength_um (nb,)
     band centres (spectral) or planck, band radiances from `band_planck_radiance` (band-averaged).
+    Every quantity and every term is 0 where the facet is not lit and seen (`visible`: the
+    reflected terms) or not seen (mu = 0: the thermal term), docs/physics.md "Visibility".
     """
     _check_h(h_function)
     if quantity not in QUANTITIES:

@@ -129,12 +129,13 @@ MU_MIN = math.cos(math.radians(88.0))
 SPEC_EXP_CUT = 80.0
 
 
-def specular_split(params, geom):
+def specular_split(params, geom, *, continued: bool = False):
     """(R, tan_theta, K) with the core's specular BRDF f_s = R K exp(-s tan theta) (sr^-1):
     R (..., nb) = Fresnel at j = g/2 (notes §4; one value per band for a fixed sun and view),
     tan_theta (...) the facet tilt, K (...) the smooth rest (masking 1/(4Q) or the paper's floored
     1/(4 mu mu0), and the normalised slope law's s^2/(2 pi cos^4)), band-independent. K is
-    obtained from the core's f_s itself (f_s / (R exp(-s tan))), so the split is the core."""
+    obtained from the core's f_s itself (f_s / (R exp(-s tan))), so the split is the core
+    (``continued`` as in `hapke.specular_brdf`: the formula's value where mu0 or mu is 0)."""
     from . import hapke
     c = hapke.facet_tilt_cos(geom)
     cs = np.where(c > 0, c, 1.0)
@@ -143,7 +144,7 @@ def specular_split(params, geom):
     if params.s is None:
         return R, tan_t, np.zeros(np.shape(c))
     arg = float(params.s) * tan_t
-    fs = hapke.specular_brdf(params, geom)[..., 0]
+    fs = hapke.specular_brdf(params, geom, continued=continued)[..., 0]
     r0 = R[..., 0]
     ok = (arg < SPEC_EXP_CUT) & (r0 > 0)
     K = np.where(ok, fs / np.where(ok, r0 * np.exp(-np.minimum(arg, SPEC_EXP_CUT)), 1.0), 0.0)
@@ -186,7 +187,14 @@ def _sky(params, h_function, vals, mu):
 
 def core_values(params, normals, to_sun, to_view, *, flags, term, h_function) -> LutValues:
     """The core's direct-sun quantities the table shader outputs, at unit `normals` (..., 3);
-    each term is evaluated only when the selection wires it."""
+    each term is evaluated only when the selection wires it.
+
+    The values are the core's formula **continued** across the horizons (``continued=True``:
+    where N.L <= 0 or N.V <= 0 the value at mu0 = 0 / mu = 0 instead of the masked 0), on purpose:
+    the table is interpolated, so a 0 there would pull the texels next to the horizon towards 0;
+    Cycles' Diffuse closure gives 0 on the facet's night side itself, and a shading normal turned
+    away from the sensor gets the value continued from the visible side (docs/shaders.md). Only
+    where N.L > 0 and N.V > 0 are these values what `hapke.evaluate` returns."""
     from . import hapke
     from .geometry import geometry_from_vectors
     shape = np.shape(normals)[:-1]
@@ -198,9 +206,9 @@ def core_values(params, normals, to_sun, to_view, *, flags, term, h_function) ->
     spec_k = np.zeros(shape)
     fresnel = np.zeros(3)
     if want_d:
-        diffuse = (np.pi * hapke.diffuse_brdf(p, geom, h_function)).reshape(shape + (3,))
+        diffuse = (np.pi * hapke.diffuse_brdf(p, geom, h_function, continued=True)).reshape(shape + (3,))
     if want_s:
-        R, _tan, K = specular_split(p, geom)
+        R, _tan, K = specular_split(p, geom, continued=True)
         spec_k = (np.pi * K).reshape(shape)
         fresnel = np.asarray(R).reshape(-1, 3)[0]
     return LutValues(diffuse, spec_k, np.asarray(geom.mu0).reshape(shape), np.asarray(geom.mu).reshape(shape),
