@@ -315,7 +315,10 @@ def derive(out_dir: Path, *, quiet=False) -> list[Path]:
         if not quiet:
             print(f"[{k + 1}/{len(ENTRIES)}] {defn['code']:>4} {defn['name']}", flush=True)
         doc = build_entry(defn, sli, rows, sha, version)
-        written.append(library.write_entry(doc, out_dir / library.entry_filename(doc), overwrite=True))
+        # bundled=True: this script is the one writer of materials_library/ (write_entry refuses
+        # the bundled library to everyone else)
+        written.append(library.write_entry(doc, out_dir / library.entry_filename(doc), overwrite=True,
+                                           bundled=True))
     # remove entries that are no longer derived (only files this script names: NNNNN_*.toml)
     keep = {p.name for p in written}
     for p in out_dir.glob("[0-9][0-9][0-9][0-9][0-9]_*.toml"):

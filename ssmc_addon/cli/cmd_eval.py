@@ -14,11 +14,9 @@ quantity's unit. Exit 2 on bad input, naming the argument / file, row and column
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -72,12 +70,11 @@ def _check_angles(i, e, psi, *, file=None, entry=None, field="--geometry"):
 
 
 def _read_geometry_file(path: str):
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8-sig")
-    except OSError as exc:
-        raise SSMCInputError(f"cannot read geometry file: {exc.strerror}", file=path) from None
-    rows = list(csv.reader(line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")))
+    from ..core.textread import csv_cells, read_text
+    text = read_text(path, entry=None, field=None, what="geometry CSV file")
+    rows = [csv_cells(line, file=path, entry=f"line {k}")
+            for k, line in enumerate(text.splitlines(), start=1)
+            if line.strip() and not line.lstrip().startswith("#")]
     if not rows:
         raise SSMCInputError("geometry file is empty (expected a header with columns i, e, psi)", file=path)
     header = [h.strip().lower() for h in rows[0]]
@@ -109,18 +106,12 @@ def _material(args):
         text = args.params
         src = {"params": "--params"}
         fname = None
+        from ..core.textread import parse_json, read_text
         if text.startswith("@"):
             fname = text[1:]
-            try:
-                text = Path(fname).read_text(encoding="utf-8")
-            except OSError as exc:
-                raise SSMCInputError(f"cannot read parameter file: {exc.strerror}", file=fname) from None
+            text = read_text(fname, field=None, what="JSON parameter file")
             src = {"params_file": fname}
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise SSMCInputError(f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}",
-                                 file=fname, field=None if fname else "--params") from None
+        d = parse_json(text, file=fname, field=None if fname else "--params")
         return HapkeParams.from_dict(d, file=fname), src
     try:
         from ..core import library

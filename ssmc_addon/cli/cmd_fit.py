@@ -114,7 +114,7 @@ def check_code_free(code: int, *, overwrite: bool, target: Path | None = None):
 def run(args) -> int:
     from ..core import fit_report
     from ..core.fitting import fit
-    from ..core.library import entry_filename, render_entry
+    from ..core.library import entry_filename, refuse_bundled, render_entry
     from ..core.measurements import read_measurements
 
     settings = settings_from_args(args)
@@ -122,13 +122,14 @@ def run(args) -> int:
         raise SSMCInputError(f"code {args.code} is outside 1..32767", field="--code")
     meas = read_measurements(args.measurements, quantity=args.quantity)
     out = Path(args.out) if args.out else None
-    for label, pth in (("--out", out), ("--report", args.report), ("--figure", args.figure)):
+    for label, pth in (("--out", out or Path.cwd()), ("--report", args.report), ("--figure", args.figure)):
         if pth is None:
             continue
         pth = Path(pth)
         folder = pth if (label == "--out" and pth.suffix != ".toml") else pth.parent
         if not folder.is_dir():
             raise SSMCInputError(f"folder {folder} does not exist", file=pth, field=label)
+        refuse_bundled(pth, field=label, entry=args.code)   # before the fit, nothing written
     if not args.dry_run:
         check_code_free(args.code, overwrite=args.overwrite, target=out)
         target = (out if out is not None and out.suffix == ".toml" else

@@ -12,6 +12,7 @@ import os
 import sys
 from pathlib import Path
 
+from ..core.library_schema import control_character
 from ..errors import SSMCInputError
 
 
@@ -135,7 +136,7 @@ def _show(args) -> int:
 
 
 def _validate(args) -> int:
-    from ..core.library import LIBRARY_DIR, collect_library, library_layers
+    from ..core.library import LIBRARY_DIR, _files_in, collect_library, library_layers
     if args.paths:
         # the given files/directories are one layer (a code twice among them is a duplicate),
         # checked over the bundled library (shadowing a bundled code is a problem too)
@@ -146,6 +147,12 @@ def _validate(args) -> int:
     else:
         layers = library_layers(args.path)
     lib, problems = collect_library(layers, allow_shadow=args.allow_shadow)
+    for p in (Path(x) for x in args.paths):
+        # a folder given to validate that holds no entry at all is a mistake (a wrong folder, or
+        # entries not named *.toml), not "OK: 0 entries"
+        if p.is_dir() and not _files_in(p):
+            problems.append(SSMCInputError("no entry files (*.toml) in this folder: nothing to "
+                                           "validate", file=p, entry="?", field="(path)"))
     n = len(lib) if not args.paths else sum(1 for e in lib if e.layer == "user")
     where = ", ".join(args.paths) if args.paths else ", ".join(str(p) for _, ps in layers for p in ps)
     if args.json:
@@ -174,10 +181,19 @@ def _target_dir(args) -> Path:
 
 def _add(args) -> int:
     from ..core import importers
-    from ..core.library import Entry, load_library, read_entry_file, render_entry, write_entry
+    from ..core.library import Entry, read_entry_file, refuse_bundled, render_entry, write_entry
     src = Path(args.file)
     if not src.exists():
         raise SSMCInputError("no such file", file=src, entry="?", field="(file)")
+    if args.to or os.environ.get("SSMC_LIBRARY_PATH", "").strip():
+        # the bundled library (also through a symlink or a relative path) is refused before any work
+        refuse_bundled(_target_dir(args), field="--to" if args.to else "SSMC_LIBRARY_PATH")
+    for opt, text in (("--name", args.name), ("--class", args.klass)):
+        if text is not None:
+            bad = control_character(text)
+            if bad:
+                raise SSMCInputError(f"{bad} (not allowed in a one-line name)", file=src, entry="?",
+                                     field=opt)
     suffix = src.suffix.lower()
     if suffix == ".toml":
         data, errs = read_entry_file(src)
@@ -209,6 +225,8 @@ def _add(args) -> int:
             spec = sli.spectrum(args.spectrum)
         else:
             spec = importers.read_csv_spectrum(src, wavelength_unit=args.wavelength_unit, scale=args.scale)
+        # the grid is counted (and the step checked) before anything is allocated or inverted
+        importers.grid_count(spec.wavelength_um, args.step_um, file=src, entry=args.code, field="--step-um")
         template = None
         if args.template is not None:
             template = _lib(args).get(args.template)

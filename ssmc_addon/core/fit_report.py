@@ -288,7 +288,9 @@ def library_entry(result: FitResult, *, code: int, name: str, klass: str = "soil
         return p
 
     wl = np.asarray(r.wavelength_um, float)
-    spectral = bool(np.all(np.isfinite(wl)) and np.all(np.diff(wl) > 0) and wl.size >= 1
+    # a spectral table needs 2 wavelengths (library schema); one band is stored as a named band,
+    # its wavelength stated in the provenance (docs/fitting.md, "One band")
+    spectral = bool(np.all(np.isfinite(wl)) and np.all(np.diff(wl) > 0) and wl.size >= 2
                     and wl.min() >= 0.2 and wl.max() <= 100.0)
     wvals = [float(x) for x in d["w"]]
     wsig = [r.uncertainty(f"w[{b}]") for b in r.bands]
@@ -300,6 +302,10 @@ def library_entry(result: FitResult, *, code: int, name: str, klass: str = "soil
         params["w"] = {"bands": dict(zip(r.bands, wvals))}
         wunc = max(wsig_ok) if wsig_ok and len(wsig_ok) == len(wsig) else None
     prov["w"] = entry_prov([f"w[{b}]" for b in r.bands], wunc)
+    if len(r.bands) == 1:
+        at = f" at {wl[0]:g} um" if wl.size == 1 and np.isfinite(wl[0]) else ""
+        prov["w"]["method"] += (f"; measured in one band ('{r.bands[0]}'{at}): valid for that band only, "
+                                "stored as a named band (no spectral table of one wavelength)")
     if d["b0"] is not None:
         if isinstance(d["b0"], list):
             params["b0"] = ({"wavelength_um": [float(x) for x in wl], "value": [float(x) for x in d["b0"]]}

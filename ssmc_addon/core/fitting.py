@@ -45,6 +45,13 @@ START_RANGES = {
 UNITS = {"w": "1", "b0": "1", "h": "1", "xi": "1", "b": "1", "c": "1", "theta_bar_deg": "deg",
          "n": "1", "s": "1", "psi_offset_deg": "deg"}
 CORRELATION_WARN = 0.95
+#: The most bands one fit takes. The fit is joint (w per band and the shared shape parameters), with
+#: a dense Jacobian (values x parameters) and a covariance from its SVD; the report and the entry
+#: carry the parameters' correlation matrix, (bands + shape)^2 numbers, which must fit the library's
+#: entry size limit (library.MAX_FILE_BYTES, 4 MiB: about 400 parameters). Checked before fitting.
+MAX_FIT_BANDS = 256
+#: The most memory the dense Jacobian of the fit (values x parameters x 8 bytes) may take.
+MAX_JACOBIAN_BYTES = 1 << 30
 POORLY_CONSTRAINED_FRACTION = 0.25   # 1-sigma larger than this fraction of the allowed range
 
 
@@ -312,6 +319,7 @@ def fit(meas: Measurements, settings: FitSettings | None = None, *, progress=Non
     say what is weak or wrong otherwise (never a silent number).
     """
     settings = (settings or FitSettings()).validate()
+    _check_size(meas, settings)
     t0 = time.perf_counter()
     y, sig = meas.reff()
     used = meas.mask.copy()
@@ -345,6 +353,27 @@ def fit(meas: Measurements, settings: FitSettings | None = None, *, progress=Non
     if progress:
         progress(1.0, "done")
     return result
+
+
+def _check_size(meas: Measurements, settings: FitSettings):
+    """Refuse, before any work, a fit larger than the documented limits (MAX_FIT_BANDS,
+    MAX_JACOBIAN_BYTES), saying why and what to do."""
+    nb = len(meas.bands)
+    if nb > MAX_FIT_BANDS:
+        raise SSMCInputError(
+            f"{nb} bands: a fit takes at most {MAX_FIT_BANDS} bands (w is fitted jointly in every "
+            f"band with the shared shape parameters; the dense Jacobian, its SVD and the entry's "
+            f"correlation table grow as bands^2). Average the spectrum to broader bands first "
+            f"(e.g. 10 nm steps: 216 bands for 350-2500 nm) or fit part of the range",
+            file=meas.source, entry="bands", field="bands")
+    free, _ = _layout(meas.bands, settings)
+    n_res = int(meas.mask.sum())
+    need = n_res * len(free) * 8
+    if need > MAX_JACOBIAN_BYTES:
+        raise SSMCInputError(
+            f"{n_res} values x {len(free)} parameters: the fit's Jacobian would take "
+            f"{need / 2 ** 30:.2f} GiB, over the limit of {MAX_JACOBIAN_BYTES / 2 ** 30:g} GiB; fit "
+            f"fewer bands or geometries at a time", file=meas.source, entry="values", field="bands")
 
 
 def _check_degenerate(meas: Measurements, settings: FitSettings, used):

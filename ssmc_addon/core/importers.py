@@ -14,9 +14,7 @@ uncertainty rather than hidden.
 """
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import math
 import re
 from dataclasses import dataclass, field
@@ -26,8 +24,9 @@ import numpy as np
 
 from ..errors import SSMCInputError
 from .spectral import BandSet, resample
+from .textread import csv_cells
 
-__all__ = ["Spectrum", "SpectralLibraryFile", "read_csv_spectrum", "read_envi_sli", "spectrum_to_w",
+__all__ = ["Spectrum", "SpectralLibraryFile", "read_csv_spectrum", "read_envi_sli", "spectrum_to_w", "grid_count",
            "entry_from_spectrum", "MU0_UNCERTAINTY_RANGE", "DEFAULT_STEP_UM", "sha256_file"]
 
 MU0_UNCERTAINTY_RANGE = (math.cos(math.radians(60.0)), math.cos(math.radians(20.0)))
@@ -163,7 +162,8 @@ def read_csv_spectrum(path, wavelength_unit: str | None = None, scale: float | N
     delim = ";" if ";" in sample else "\t" if "\t" in sample else "," if "," in sample else None
     rows = []
     for lineno, ln in lines:
-        cells = next(csv.reader(io.StringIO(ln), delimiter=delim)) if delim else ln.split()
+        cells = (csv_cells(ln, file=path, entry=name, field=f"line {lineno}", delimiter=delim)
+                 if delim else ln.split())
         rows.append((lineno, [c.strip() for c in cells if c.strip() != ""]))
     header_unit = None
     header_note = None
@@ -350,14 +350,38 @@ def _envi_unit(u):
 
 
 # ----------------------------------------------------------------------------- spectrum -> w
+def grid_count(wl_um, step_um, *, file=None, entry=None, field="step_um") -> int:
+    """Number of grid wavelengths (multiples of ``step_um``) inside the spectrum's range, checked
+    before any grid is built: ``step_um`` finite and > 0, at most `library_schema.MAX_TABLE`
+    samples (the longest table an entry holds), at least 2."""
+    from .library_schema import MAX_TABLE
+    try:
+        step = float(step_um)
+    except (TypeError, ValueError):
+        step = float("nan")
+    if not (math.isfinite(step) and step > 0.0):
+        raise SSMCInputError(f"the wavelength step must be a finite number > 0 um, got {step_um!r}",
+                             file=file, entry=entry, field=field)
+    lo_um, hi_um = float(wl_um[0]), float(wl_um[-1])
+    span = (hi_um - lo_um) / step           # finite: lo, hi are checked wavelengths, step > 0
+    if span > MAX_TABLE - 1:
+        raise SSMCInputError(f"a {step:g} um step over {lo_um:g}-{hi_um:g} um gives about {span:.3g} "
+                             f"samples; an entry's table holds at most {MAX_TABLE} "
+                             f"(a step of at least {(hi_um - lo_um) / (MAX_TABLE - 1):.3g} um)",
+                             file=file, entry=entry, field=field)
+    lo = math.ceil(lo_um / step - 1e-9)
+    hi = math.floor(hi_um / step + 1e-9)
+    n = hi - lo + 1
+    if n < 2:
+        raise SSMCInputError(f"spectrum {lo_um:g}-{hi_um:g} um too short for a {step:g} um grid",
+                             file=file, entry=entry, field="wavelength")
+    return n
+
+
 def default_grid(wl_um: np.ndarray, step_um: float = DEFAULT_STEP_UM) -> np.ndarray:
     """Multiples of ``step_um`` inside the spectrum's range (e.g. 0.40, 0.45, ..., 2.45 um)."""
+    n = grid_count(wl_um, step_um)
     lo = math.ceil(wl_um[0] / step_um - 1e-9) * step_um
-    hi = math.floor(wl_um[-1] / step_um + 1e-9) * step_um
-    n = int(round((hi - lo) / step_um)) + 1
-    if n < 2:
-        raise SSMCInputError(f"spectrum {wl_um[0]:g}-{wl_um[-1]:g} um too short for a {step_um:g} um grid",
-                             field="wavelength")
     return np.round(lo + step_um * np.arange(n), 6)
 
 

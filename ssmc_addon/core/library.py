@@ -19,7 +19,10 @@ Public API (docs/architecture.md):
   ``Entry.params(bands=None) -> HapkeParams`` (w and b0 resampled to a `spectral.BandSet`).
 - ``validate_files(paths) -> (entries, errors)`` and ``collect_library(layers) -> (Library, errors)``
   for ``library validate`` (every error, not the first).
-- ``write_entry(entry_or_dict, path, overwrite=False) -> Path`` (validated, atomic).
+- ``check_document(doc, file=None) -> (data, errors)``: the one verdict on an entry (schema v1 and
+  core.params), used by reading, validating, adding, fitting and writing.
+- ``write_entry(entry_or_dict, path, overwrite=False, *, bundled=False) -> Path`` (validated,
+  atomic; the bundled library is refused unless ``bundled=True``, for tools/derive_library.py).
 - ``r_h(w, mu0)`` and ``invert_w(r_h, mu0)`` (exact H; notes section 2).
 """
 from __future__ import annotations
@@ -37,13 +40,15 @@ from ..errors import SSMCInputError
 from . import library_schema as schema
 from .atomic import atomic_write_text
 from .paths import LIBRARY_DIR
+from .textread import parse_toml
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Blender 4.5+ ships Python 3.11+
     raise ImportError("ssmc_addon needs Python 3.11+ (tomllib)")
 
-__all__ = ["Entry", "Library", "load_library", "validate_files", "read_entry_file", "write_entry",
+__all__ = ["Entry", "Library", "load_library", "validate_files", "read_entry_file", "check_document",
+           "write_entry", "refuse_bundled",
            "entry_filename", "r_h", "invert_w", "ENV_VAR", "MU0_LAB_DEFAULT"]
 
 ENV_VAR = "SSMC_LIBRARY_PATH"
@@ -96,7 +101,9 @@ def read_entry_file(path) -> tuple[dict | None, list[SSMCInputError]]:
         return fail(f"not UTF-8 text (byte {exc.start}): binary or wrongly encoded file", "(file)",
                     schema.guess_code(raw.decode("utf-8", errors="replace")))
     try:
-        doc = tomllib.loads(text)
+        doc = parse_toml(text, file=path, entry=schema.guess_code(text))
+    except SSMCInputError as exc:   # nested too deeply for the parser
+        return fail(exc.message, exc.field, exc.entry)
     except tomllib.TOMLDecodeError as exc:
         lineno = getattr(exc, "lineno", None)
         if lineno is None:
@@ -106,16 +113,23 @@ def read_entry_file(path) -> tuple[dict | None, list[SSMCInputError]]:
         where = f" at line {lineno}" if lineno else ""
         return fail(f"malformed TOML{where}: {msg}", _toml_error_field(text, lineno),
                     schema.guess_code(text))
-    data, errs = schema.check_entry(doc, path)
+    return check_document(doc, path)
+
+
+def check_document(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
+    """The one verdict on a parsed entry document: schema v1 (`library_schema.check_entry`) and
+    the physics module's own bounds (e.g. theta_bar <= 60 deg for Hapke 1984), so that a validated
+    entry always renders. ``library validate``, ``library add`` (and ``--dry-run``), ``fit``,
+    `load_library` and `write_entry` all decide through this function. Returns (normalised dict
+    or None, every problem found); checking the normalised dict again gives the same dict."""
+    data, errs = schema.check_entry(doc, file)
     if data is not None:
-        # the physics module's own bounds (e.g. theta_bar <= 60 deg for Hapke 1984) must hold too,
-        # so that a validated entry always renders
         try:
-            Entry(data, path).params()
+            Entry(data, None if file is None else Path(file)).params()
         except SSMCInputError as exc:
             f = {"theta_bar": "params.theta_bar_deg", "temperature": "thermal.temperature_k",
                  "temperature_k": "thermal.temperature_k"}.get(exc.field, f"params.{exc.field}")
-            return None, [SSMCInputError(f"rejected by core.params: {exc.message}", file=path,
+            return None, [SSMCInputError(f"rejected by core.params: {exc.message}", file=file,
                                          entry=data["code"], field=f if exc.field else "params")]
     return data, errs
 
@@ -459,26 +473,47 @@ def render_entry(entry_or_dict, *, target: Path | None = None) -> tuple[dict, st
     """Validate an entry and serialise it: returns (normalised dict, TOML text). The text is parsed
     back and re-validated, so what is written is exactly what will be read."""
     doc = _plain(_as_data(entry_or_dict))
-    data, errs = schema.check_entry(doc, target)
+    data, errs = check_document(doc, target)
     if errs:
         raise errs[0]
     text = schema.dumps_toml(data, header=HEADER.format(v=schema.SCHEMA_VERSION))
-    back, errs = schema.check_entry(tomllib.loads(text), target)
+    back, errs = check_document(tomllib.loads(text), target)
     if errs or back != data:  # pragma: no cover - writer bug guard
         raise RuntimeError(f"TOML writer round trip failed for code {data.get('code')}")
     return data, text
 
 
-def write_entry(entry_or_dict, path, overwrite: bool = False) -> Path:
+def is_bundled(path) -> bool:
+    """True if ``path`` (a file or a directory, existing or not) lies in the bundled library,
+    after resolving symbolic links and relative parts."""
+    bundled = Path(LIBRARY_DIR).resolve()
+    p = Path(path).expanduser().resolve()
+    return p == bundled or bundled in p.parents
+
+
+def refuse_bundled(path, *, field="(path)", entry=None):
+    """SSMCInputError if ``path`` is in the bundled library (written only by tools/derive_library.py)."""
+    if is_bundled(path):
+        raise SSMCInputError(f"is the bundled library ({Path(LIBRARY_DIR).resolve()}), which only "
+                             f"tools/derive_library.py writes; write user entries to a folder of "
+                             f"your own (--to DIR / SSMC_LIBRARY_PATH)", file=path, entry=entry,
+                             field=field)
+
+
+def write_entry(entry_or_dict, path, overwrite: bool = False, *, bundled: bool = False) -> Path:
     """Validate and atomically write one entry (temporary file + os.replace, core.atomic).
 
     ``path`` is a file or a library directory (then the file is ``entry_filename(data)`` inside,
     or the existing file that holds the same code). An existing file, or an existing entry with the
     same code anywhere in that directory, is replaced only with ``overwrite=True``; otherwise
-    ``SSMCInputError`` and nothing is written. Returns the path written.
+    ``SSMCInputError`` and nothing is written. A path in the bundled library (symbolic links
+    resolved) is refused unless ``bundled=True`` (tools/derive_library.py only). Returns the path
+    written.
     """
     path = Path(path)
     data, text = render_entry(entry_or_dict, target=path)
+    if not bundled:
+        refuse_bundled(path, entry=data["code"])
     code = data["code"]
     if path.is_dir():
         existing = None

@@ -146,6 +146,10 @@ def _check_spectral(ck: Checker, field, name, v):
             return None
         out = {}
         for bname, bv in bands.items():
+            bad = control_character(bname)
+            if bad:
+                ck.err(f"{field}.bands", f"band name {bname!r}: {bad} (not allowed in a one-line name)")
+                return None
             x = _check_number(ck, f"{field}.bands.{bname}", name, bv)
             if x is not None:
                 out[bname] = x
@@ -192,12 +196,29 @@ def _check_spectral(ck: Checker, field, name, v):
     return {"wavelength_um": wl_out, "value": val_out}
 
 
-def _check_string(ck, field, v, *, required=True, max_len=None):
+#: text fields may hold tab and line breaks; names and band names are one line of printable text
+_MULTILINE_OK = "\t\n\r"
+
+
+def control_character(s: str, allow: str = "") -> str | None:
+    """The first control character (Unicode category Cc: NUL, newline, ESC, DEL, ...) of ``s`` not
+    in ``allow``, described for an error message, or None."""
+    for k, ch in enumerate(s):
+        if (ord(ch) < 0x20 or 0x7F <= ord(ch) <= 0x9F) and ch not in allow:
+            return f"control character U+{ord(ch):04X} at position {k}"
+    return None
+
+
+def _check_string(ck, field, v, *, required=True, max_len=None, multiline=True):
     if not isinstance(v, str):
         ck.err(field, f"must be a string, got {type(v).__name__} {v!r}")
         return None
     if required and not v.strip():
         ck.err(field, "must not be empty")
+        return None
+    bad = control_character(v, _MULTILINE_OK if multiline else "")
+    if bad:
+        ck.err(field, f"{bad} (not allowed in {'text' if multiline else 'a one-line name'})")
         return None
     if max_len is not None and len(v) > max_len:
         ck.err(field, f"longer than {max_len} characters")
@@ -317,11 +338,11 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
         else:
             out["code"] = c
     if "name" in doc:
-        s = _check_string(ck, "name", doc["name"], max_len=128)
+        s = _check_string(ck, "name", doc["name"], max_len=128, multiline=False)
         if s is not None:
             out["name"] = s
     if "class" in doc:
-        s = _check_string(ck, "class", doc["class"])
+        s = _check_string(ck, "class", doc["class"], multiline=False)
         if s is not None:
             if s not in CLASSES:
                 ck.err("class", f"unknown class '{s}' (allowed: {', '.join(CLASSES)})")
@@ -384,8 +405,9 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
                 pout[key] = params[key]
         if "s" in params:
             pout.setdefault("specular_norm", "paper")
-        if "theta_bar_deg" not in params:
-            pout.setdefault("theta_bar_deg", 0.0)
+        # theta_bar_deg absent = 0 (the paper's model) is read as such by Entry.params; it is not
+        # filled in here, so that a normalised entry checks exactly like the file it came from
+        # (a filled-in value would need provenance the file never had)
         # w given per named bands and b0 per named bands must name the same bands
         # a tabulated b0 must be tabulated like w (same wavelengths, or the same band names)
         w, b0 = pout.get("w"), pout.get("b0")

@@ -35,9 +35,7 @@ no usable value raise `SSMCInputError` naming the file, the row (line number) an
 """
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import math
 import re
 from dataclasses import dataclass, field
@@ -46,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SSMCInputError
+from .textread import csv_cells
 
 QUANTITIES = ("reff", "radiance_factor", "brdf", "r", "radiance")
 QUANTITY_UNITS = {"reff": "1", "radiance_factor": "1", "brdf": "sr^-1", "r": "sr^-1",
@@ -250,7 +249,7 @@ def read_measurements(path, *, quantity: str | None = None) -> Measurements:
     if not data_lines:
         raise SSMCInputError("empty measurement file (no header row and no data)", file=src)
     header_lineno, header_line = data_lines[0]
-    header = [h.strip() for h in next(csv.reader(io.StringIO(header_line)))]
+    header = [h.strip() for h in csv_cells(header_line, file=src, entry=f"line {header_lineno}")]
     if len(data_lines) < 2:
         raise SSMCInputError("measurement file has a header but no data rows", file=src,
                              entry=f"line {header_lineno}")
@@ -260,7 +259,7 @@ def read_measurements(path, *, quantity: str | None = None) -> Measurements:
         raise SSMCInputError(f"duplicate column name(s) {dup}", file=src, entry=f"line {header_lineno}")
     rows: list[tuple[int, list[str]]] = []
     for lineno, line in data_lines[1:]:
-        cells = [c.strip() for c in next(csv.reader(io.StringIO(line)))]
+        cells = [c.strip() for c in csv_cells(line, file=src, entry=f"line {lineno}")]
         if len(cells) != len(header):
             raise SSMCInputError(f"{len(cells)} columns, header has {len(header)}", file=src,
                                  entry=f"line {lineno}")
