@@ -242,8 +242,9 @@ def parse_scene_text(text: str, *, file=None) -> dict:
         import tomllib
     except ModuleNotFoundError:  # pragma: no cover - Python < 3.11 is not supported by either series
         raise SSMCInputError("Python 3.11+ (tomllib) is required to read scene files", file=file)
+    from .textread import parse_toml
     try:
-        return tomllib.loads(text)
+        return parse_toml(text, file=file, field=None)   # nesting too deep: SSMCInputError
     except tomllib.TOMLDecodeError as exc:
         raise SSMCInputError(f"not valid TOML: {exc}", file=file) from exc
 

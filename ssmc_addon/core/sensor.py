@@ -14,7 +14,6 @@ approximation of the real filter curves):
 """
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
@@ -100,7 +99,8 @@ def read_srf_table(path) -> list[dict]:
         lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip() and not ln.startswith("#")]
     except (OSError, UnicodeDecodeError) as exc:
         raise SSMCInputError(f"cannot read: {exc}", file=path, field="srf_table") from exc
-    rows = list(csv.reader(lines))
+    from .textread import csv_cells
+    rows = [csv_cells(ln, file=path, field="srf_table") for ln in lines]   # csv.Error -> SSMCInputError
     if len(rows) < 3 or len(rows[0]) < 2 or rows[0][0].strip() != "wavelength_um":
         raise SSMCInputError("expected a header 'wavelength_um,<band>,...' and at least 2 rows",
                              file=path, entry="row 1", field="wavelength_um")

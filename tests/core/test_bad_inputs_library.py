@@ -319,3 +319,24 @@ def test_the_data_folder_is_what_the_tests_use():
     used = {"minimal_no_theta_bar.toml", "name_nul.toml", "name_newline.toml", "name_escape.toml",
             "description_nul.toml", "band_name_bell.toml"}
     assert {p.name for p in DATA.iterdir()} == used
+
+
+# ------------------------------ 14: the same reader weakness in the scene's TOML and SRF table
+def test_14_scene_file_nested_too_deep(tmp_path):
+    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.errors import SSMCInputError
+    f = tmp_path / "deep.toml"
+    f.write_text("x = " + "[" * 100000 + "]" * 100000 + "\n")
+    with pytest.raises(SSMCInputError) as ei:
+        load_scene(f)
+    assert str(f) in str(ei.value) and "nested" in str(ei.value)
+
+
+def test_14_sensor_response_table_cell_too_large(tmp_path):
+    from ssmc_addon.core.sensor import read_srf_table
+    from ssmc_addon.errors import SSMCInputError
+    f = tmp_path / "srf.csv"
+    f.write_text("wavelength_um,b1\n0.5,0.1\n0.6," + "1" * 200000 + "\n0.7,0.1\n")
+    with pytest.raises(SSMCInputError) as ei:
+        read_srf_table(f)
+    assert str(f) in str(ei.value) and ei.value.field == "srf_table"
