@@ -510,7 +510,7 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
     x = best["x"]
     rfull = resid_full(x)
     return {"x": x, "names": names, "lo": lo, "hi": hi, "free": free, "fixed": fixed,
-            "starts": out, "best": best, "jac": jac, "fun": fun, "resid_w": rfull,
+            "starts": out, "best": best, "jac": jac, "fun": fun, "resid_full": resid_full, "resid_w": rfull,
             "f_scale": fscale, "to_dict": to_dict, "band_of": band_of}
 
 
@@ -579,16 +579,35 @@ def _loss_weights(z2, loss):
     raise ValueError(loss)
 
 
-def _central_jac(fun, x, lo, hi):
-    """Dense central-difference Jacobian (one-sided at a bound) for the covariance."""
-    f0 = fun(x)
-    J = np.empty((f0.size, x.size))
-    for k in range(x.size):
-        h = 1e-5 * max(1.0, abs(x[k]))
-        a, b = max(lo[k], x[k] - h), min(hi[k], x[k] + h)
+def _central_jac(resid_full, used, x, lo, hi, free):
+    """Dense central-difference Jacobian (one-sided at a bound) of resid_full(x)[used], for the
+    covariance. A per-band parameter (w_k, b0_k) changes only band k's residuals, so all of one
+    kind are differenced in one pair of model calls, each column read from its own band (the
+    other bands' entries are exactly 0, as one parameter at a time gives them), and the shared
+    ones one at a time: 2 (per-band kinds + shared) model calls instead of 2 p, the same numbers."""
+    per_band: dict = {}
+    groups = []
+    for k, (_, kind, bk) in enumerate(free):
+        if bk is None:
+            groups.append([k])
+        else:
+            per_band.setdefault(kind, []).append(k)
+    J = np.zeros((int(used.sum()), x.size))
+    for grp in list(per_band.values()) + groups:
+        g = np.array(grp)
+        h = 1e-5 * np.maximum(1.0, np.abs(x[g]))
+        a, b = np.maximum(lo[g], x[g] - h), np.minimum(hi[g], x[g] + h)
         xa, xb = x.copy(), x.copy()
-        xa[k], xb[k] = a, b
-        J[:, k] = (fun(xb) - fun(xa)) / (b - a)
+        xa[g], xb[g] = a, b
+        d = resid_full(xb) - resid_full(xa)                       # (m, nb)
+        if free[g[0]][2] is None:
+            J[:, g[0]] = (d / (b[0] - a[0]))[used]
+            continue
+        for j, k in enumerate(g):
+            col = np.zeros_like(d)
+            bk = free[k][2]
+            col[:, bk] = d[:, bk] / (b[j] - a[j])
+            J[:, k] = col[used]
     return J
 
 
@@ -625,7 +644,7 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
     s2 = max(1.0, chi2_red) if weighted else chi2_red
     null_params: set = set()
     if free_idx.size and ok:
-        J = _central_jac(res["fun"], x, lo, hi)[:, free_idx] * np.sqrt(wts)[:, None]
+        J = _central_jac(res["resid_full"], used, x, lo, hi, free)[:, free_idx] * np.sqrt(wts)[:, None]
         U, sv, Vt = np.linalg.svd(J, full_matrices=False)
         tol = sv.max() * max(J.shape) * np.finfo(float).eps * 1e3 if sv.size else 0.0
         good = sv > tol
