@@ -471,7 +471,7 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
 
 
 # --------------------------------------------------------------------------- TOML writer
-_BARE = re.compile(r"^[A-Za-z0-9_-]+$")
+_BARE = re.compile(r"[A-Za-z0-9_-]+\Z")   # \Z, not $: "$" also matches before a final newline
 _ESC = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
 
 

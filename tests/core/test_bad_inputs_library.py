@@ -340,3 +340,13 @@ def test_14_sensor_response_table_cell_too_large(tmp_path):
     with pytest.raises(SSMCInputError) as ei:
         read_srf_table(f)
     assert str(f) in str(ei.value) and ei.value.field == "srf_table"
+
+
+def test_15_toml_writer_quotes_a_key_that_ends_in_a_newline():
+    # the writer's bare-key test used "$", which also matches before a final newline: a key
+    # "0\n" was written bare and the entry could not be read back (found by the writer's own
+    # hypothesis round trip in tests/core/test_library_core.py)
+    import tomllib
+    from ssmc_addon.core import library_schema as schema
+    for doc in ({"0\n": False}, {"a": {"b\n": 1}}, {"x\r\n": "y"}):
+        assert tomllib.loads(schema.dumps_toml(doc)) == doc
