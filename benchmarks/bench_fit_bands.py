@@ -42,16 +42,11 @@ def synthetic(nb):
 
 
 def one_at_a_time(fun, x, lo, hi):
-    """The covariance Jacobian as it was computed before: one parameter per pair of model calls."""
-    f0 = fun(x)
-    J = np.empty((f0.size, x.size))
-    for k in range(x.size):
-        h = 1e-5 * max(1.0, abs(x[k]))
-        a, b = max(lo[k], x[k] - h), min(hi[k], x[k] + h)
-        xa, xb = x.copy(), x.copy()
-        xa[k], xb[k] = a, b
-        J[:, k] = (fun(xb) - fun(xa)) / (b - a)
-    return J
+    """The covariance Jacobian as it was computed before (one parameter per pair of model calls):
+    the reference that tests/core/test_fit_covariance_jacobian.py checks the grouped one against."""
+    sys.path.insert(0, str(ROOT / "tests" / "core"))
+    from test_fit_covariance_jacobian import _one_at_a_time
+    return _one_at_a_time(fun, x, lo, hi)
 
 
 def main():
