@@ -256,8 +256,9 @@ def parse_scene_text(text: str, *, file=None) -> dict:
         raise SSMCInputError("Python 3.11+ (tomllib) is required to read scene files", file=file)
     if text.startswith("\ufeff"):
         text = text[1:]
+    from .textread import parse_toml
     try:
-        return tomllib.loads(text)
+        return parse_toml(text, file=file, field=None)   # nesting too deep: SSMCInputError
     except tomllib.TOMLDecodeError as exc:
         raise SSMCInputError(f"not valid TOML: {exc}", file=file) from exc
 
