@@ -378,7 +378,7 @@ def evaluate(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", 
     total = fd + fs + thermal
     rs = shape + (nb,)
     return hapke.Terms(diffuse=fd.reshape(rs), specular=fs.reshape(rs), thermal=thermal.reshape(rs),
-                       total=total.reshape(rs), quantity=quantity, unit=hapke.UNITS[quantity],
+                       total=total.reshape(rs), quantity=quantity, unit=hapke.QUANTITY_UNITS[quantity],
                        h_function=h_function, included=tuple(included))
 
 
