@@ -402,6 +402,7 @@ def _thermal(mat, fac, g, t, wavelength_um, planck, rows):
         e = min(n, a + m)
         mat.H(_rows(fac.imu, a, e), out[a:e], tmp[:e - a])
     out *= mat.gamma
+    out *= (g.mu > 0.0)[:, None]      # 0 where mu <= 0, as hapke.thermal_radiance
     return out * b if b.ndim > 1 else _mul_inplace(out, b)
 
 
@@ -696,6 +697,7 @@ def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck,
     ksun = fac.K * sun
     wj = mat.w * direct
     th = mat.gamma * planck if need_th else None
+    th_seen = (g.mu > 0.0)[:, None] if need_th else None   # no emission seen edge-on / behind (hapke.thermal_radiance)
     sky_w = np.where(g.mu > 0.0, svf, 0.0) if skyt is not None else None      # 0 seen edge-on / behind
     sky_idx = _sky_index(g.mu) if skyt is not None else None
     smooth_h = mat.theta_bar <= 0.0
@@ -725,6 +727,7 @@ def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck,
             if not h_mu_ready:
                 mat.H(_rows(fac.imu, a, b), s1, s2)
             s1 *= th
+            s1 *= th_seen[a:b]
             out += s1
         if skyt is not None:
             # sky: E_sky q(mu) V_d (docs/shaders.md, V_d in place of AO)
