@@ -203,6 +203,8 @@ def render_current_scene(context, report=None) -> dict:
         rendered = render.render_bands(scene, job)
     finally:
         lamp.color, lamp.energy = saved
+    # the artist's scene has no DEM for the sky-view factor of the deferred method (docs/render.md)
+    rendered.method = {"method": "passes", "method_reason": "passes: the Blender-scene operator renders per band"}
     objs = sorted(f"{o.name}:{len(o.data.vertices)}" for o in _terrain_objects(scene))
     d = cfg.to_dict()
     d["terrain"] = {"objects": objs}

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.deferred import choose_method
 from ..errors import SSMCInputError
 
 RADIANCE_UNIT = "W m^-2 sr^-1 um^-1"
@@ -61,6 +62,7 @@ class BandRender:
     code: np.ndarray
     pass_seconds: list
     passes: list
+    method: dict = field(default_factory=dict)   # method, method_reason (, supersample): render.json
 
 
 # --- progress --------------------------------------------------------------------------------
@@ -284,9 +286,23 @@ class _quiet:
         return False
 
 
-def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream=None) -> BandRender:
+def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream=None,
+                 supersample: int | None = None) -> BandRender:
     """Render every band of `job` in ceil(nb/3) Cycles passes (see module docstring).
-    `update_pass(scene, job, idx)` sets the materials for a pass (default: update_materials_for_pass)."""
+    `update_pass(scene, job, idx)` sets the materials for a pass (default: update_materials_for_pass).
+    `supersample=k`: each pass renders k x k point samples per pixel (blender.deferred.point_sampling,
+    the deferred method's sample pattern) and the radiance is their mean (the cross-check)."""
+    if supersample is not None:
+        from ..core.deferred import Buffers, block_mean, pixel_geometry
+        from .deferred import point_sampling
+        with point_sampling(scene, supersample):
+            r = render_bands(scene, job, progress=progress, update_pass=update_pass, stream=stream)
+        k = int(supersample)
+        code = np.where(np.isfinite(r.code), r.code, -1).astype(np.int64)
+        pts = Buffers(normal=r.normal, position=r.position, code=code, sun=None, alpha=r.alpha, k=k)
+        r.radiance = block_mean(r.radiance, k)
+        r.alpha, r.normal, r.position, r.code = pixel_geometry(pts)
+        return r
     nb = len(job.bands)
     groups = pass_groups(nb)
     update = update_pass or update_materials_for_pass
@@ -553,7 +569,7 @@ def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict,
         "render": {"engine": "CYCLES", "device": "CPU", "samples": r["samples"], "seed": r["seed"],
                    "max_bounces": r["max_bounces"], "shader_method": r["shader_method"],
                    "h_function": r["h_function"], "prune_tolerance": r["prune_tolerance"],
-                   "threads": r["threads"], "passes": rendered.passes},
+                   "threads": r["threads"], **rendered.method, "passes": rendered.passes},
         "library": lib,
         "dn": dn_cfg,
         "preview": {"method": preview_how, "exposure_ev": cfg["output"]["preview_exposure_ev"]},
@@ -632,7 +648,19 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     _ob, cam_info = build(prep, bscene)
     print(f"ssmc render: built terrain and scene in {time.perf_counter() - t0:.1f} s", file=stream, flush=True)
     job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
-    rendered = render_bands(bscene, job, progress=progress, stream=stream)
+    method, why = choose_method(sc["render"], file=sc.path)
+    print(f"ssmc render: method {why}", file=stream, flush=True)
+    if method == "deferred":
+        from .deferred import render_deferred, sky_view_sampler
+        ortho = cam_info["projection"] == "orthographic"
+        rendered = render_deferred(bscene, job, samples=sc["render"]["samples"],
+                                   h_function=sc["render"]["h_function"], reason=why,
+                                   to_view=prep.to_view if ortho else None,
+                                   camera_location=None if ortho else cam_info["location_m"],
+                                   sky_view=sky_view_sampler(prep), progress=progress, stream=stream)
+    else:
+        rendered = render_bands(bscene, job, progress=progress, stream=stream)
+        rendered.method = {"method": "passes", "method_reason": why}
     paths = finish(out_dir, rendered, sc.data, scene_block(sc), prep.bands, prep.illumination, prep.entries,
                    prep.to_sun, prep.to_view, cam_info)
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "

@@ -127,8 +127,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "fov_deg": Key(_NUM, 30.0, "deg", "perspective: horizontal field of view", lo=0.1, hi=170.0),
     },
     "render": {
+        "method": Key((str,), "auto", "", "'deferred' (one Cycles render of band-independent point-sample "
+                      "buffers, every band's radiance from the core; needs max_bounces 0), 'passes' "
+                      "(one Cycles render per 3 bands with the SSMC shaders) or 'auto' (deferred where "
+                      "it applies: max_bounces 0; docs/render.md)", choices=("auto", "deferred", "passes")),
         "samples": Key((int,), 4, "samples/px", "Cycles samples per pixel (the sun term is noise-free; "
-                       "samples only antialias)", lo=1, hi=65536),
+                       "samples only antialias; method deferred: k x k point samples, k^2 >= samples)",
+                       lo=1, hi=65536),
         "seed": Key((int,), 0, "", "Cycles seed (same seed -> identical pixels)", lo=0),
         "max_bounces": Key((int,), 0, "", "Cycles light bounces between terrain facets (0 = single "
                            "scattering at the terrain scale, the paper's Eq. 2)", lo=0, hi=64),
@@ -310,6 +315,8 @@ def validate_scene(raw: dict, *, file=None, base_dir=None) -> Scene:
     nb = len(bands)
     _check_per_band(data, file, nb)
     _check_camera(data, file)
+    from .deferred import choose_method
+    choose_method(data["render"], file=file)     # a deferred request with bounces: names [render] method
     data["sensor"]["resolved_bands"] = bands
     return Scene(path=Path(file) if file is not None else None, data=data, file_hashes=hashes)
 

@@ -33,6 +33,9 @@ CASES = {
                    "time_utc = '2025-01-15T06:00:00Z'\n", "[sun]", "'time_utc'"),
     "unknown_ssmc_code": ("[terrain]\ndefault_code = 77777\n", "[terrain]", "'default_code'"),
     "unknown_key": (GOOD + "[render]\nzoom = 2\n", "[render]", "'zoom'"),
+    # the deferred method needs band-independent light transport (no terrain bounces)
+    "deferred_with_bounces": (GOOD + "[render]\nmethod = 'deferred'\nmax_bounces = 2\n", "[render]", "'method'"),
+    "unknown_method": (GOOD + "[render]\nmethod = 'fast'\n", "[render]", "'method'"),
 }
 
 

@@ -45,7 +45,7 @@ def _oracle(sc):
 
 @pytest.mark.parametrize("method,h", [("svm", "exact"), ("osl", "exact"), ("svm", "hapke2002"), ("lut", "exact")])
 def test_render_calibration_flat_plane_matches_core(tmp_path, method, h):
-    ov = {"render": {"shader_method": method, "h_function": h}}
+    ov = {"render": {"shader_method": method, "h_function": h, "method": "passes"}}   # the shaders, per pass
     sc = load_scene(SCENE, overrides=ov)
     paths = render_file(SCENE, tmp_path / "out", ov)
     chans, header, meta = outputs.read_exr(paths["exr"])
@@ -107,5 +107,5 @@ def test_render_interrupted_leaves_nothing_complete(tmp_path, monkeypatch):
         return real(scene, path)
     monkeypatch.setattr(render_mod, "render_still_to", dying)
     with pytest.raises(KeyboardInterrupt):
-        render_file(SCENE, out)
+        render_file(SCENE, out, {"render": {"method": "passes"}})
     assert not out.exists() or list(out.iterdir()) == []

@@ -104,7 +104,7 @@ def test_render_demo_scene_small(tmp_path):
     legend = json.loads((SCENES_DIR / "jacksboro" / "classes.json").read_text())
     codes = {c["code"] for c in legend["classes"]}
     paths = render_file(SCENES_DIR / "jacksboro.toml", tmp_path / "d",
-                        {"camera": {"resolution": [32, 34]}, "render": {"samples": 1}})
+                        {"camera": {"resolution": [32, 34]}, "render": {"samples": 1, "method": "passes"}})
     ch, _h, meta = outputs.read_exr(paths["exr"])
     on = np.isfinite(ch["id.ssmc_code"])
     assert on.mean() > 0.8     # 1-px border: the decimated mesh ends half a ~1 km cell inside the tile

@@ -1,0 +1,184 @@
+"""Cycles side of the deferred method: the band-independent point-sample buffers, rendered once.
+
+`render_buffers(scene, k)` renders the prepared scene (terrain with `SSMC_<code>` materials, the
+SSMC sun and camera) once at k x the resolution with 1 sample per buffer pixel and a box pixel
+filter of 0.01 px (`point_sampling`), so every buffer pixel is one point sample at (almost) its
+centre -- k x k point samples per image pixel. For that one render every SSMC material slot
+holds a white Lambertian "SSMC buffer <code>" material (pass_index = code, so the Material Index
+pass is the code) and the sun lamp is white with strength 1 (W m^-2): the Combined pass is then
+<mu0 vis>/pi (Cycles' cast shadows, the scene's sun disc), i.e. S/pi with S the sun factor of
+core.deferred. Normal, Position and Material Index passes give the rest. Everything swapped is
+restored afterwards (also on error) and the buffer materials are removed.
+The band arithmetic is core.deferred.shade; blender.render.render_deferred joins the two.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+
+import numpy as np
+
+#: the box pixel filter's width in point-sampling mode (Cycles' minimum, px)
+POINT_FILTER_WIDTH_PX = 0.01
+BUFFER_MATERIAL_PREFIX = "SSMC buffer "
+
+
+class point_sampling:
+    """Context: render at k x the resolution, 1 sample, box filter POINT_FILTER_WIDTH_PX (each
+    buffer pixel is one point sample); restores the scene's settings on exit."""
+
+    def __init__(self, scene, k: int):
+        self.scene, self.k = scene, int(k)
+
+    def __enter__(self):
+        rs, cy = self.scene.render, self.scene.cycles
+        self.saved = (rs.resolution_x, rs.resolution_y, cy.samples, cy.pixel_filter_type, cy.filter_width)
+        rs.resolution_x, rs.resolution_y = rs.resolution_x * self.k, rs.resolution_y * self.k
+        cy.samples = 1
+        cy.pixel_filter_type = "BOX"
+        cy.filter_width = POINT_FILTER_WIDTH_PX
+        return self
+
+    def __exit__(self, *exc):
+        rs, cy = self.scene.render, self.scene.cycles
+        rs.resolution_x, rs.resolution_y, cy.samples, cy.pixel_filter_type, cy.filter_width = self.saved
+        return False
+
+
+def _buffer_material(code: int):
+    import bpy
+    from . import compat
+    name = f"{BUFFER_MATERIAL_PREFIX}{code}"
+    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
+    mat.pass_index = int(code)
+    tree = compat.set_material_use_nodes(mat)
+    tree.nodes.clear()
+    out = tree.nodes.new("ShaderNodeOutputMaterial")
+    d = tree.nodes.new("ShaderNodeBsdfDiffuse")
+    d.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    d.inputs["Roughness"].default_value = 0.0          # Lambert, as the SSMC materials' Diffuse BSDF
+    tree.links.new(d.outputs[0], out.inputs["Surface"])
+    return mat
+
+
+class buffer_materials:
+    """Context: every mesh slot holding an SSMC material (custom property ssmc_code) holds the
+    white buffer material of its code; the sun lamp `sun_name` is white, strength 1. Restored
+    (and the buffer materials removed) on exit."""
+
+    def __init__(self, scene, sun_name: str):
+        self.scene, self.sun_name = scene, sun_name
+
+    def __enter__(self):
+        import bpy
+        self.swapped, self.made = [], {}
+        try:
+            for ob in self.scene.objects:
+                if ob.type != "MESH":
+                    continue
+                mats = ob.data.materials
+                for i, m in enumerate(mats):
+                    if m is None or "ssmc_code" not in m:
+                        continue
+                    code = int(m["ssmc_code"])
+                    if code not in self.made:
+                        self.made[code] = _buffer_material(code)
+                    self.swapped.append((mats, i, m))
+                    mats[i] = self.made[code]
+            sun = bpy.data.objects.get(self.sun_name)
+            if sun is None or sun.type != "LIGHT":
+                raise RuntimeError(f"no '{self.sun_name}' lamp in the scene (blender.scene_setup.setup_sun)")
+            self.sun = sun.data
+            self.sun_saved = (tuple(sun.data.color), float(sun.data.energy))
+            sun.data.color = (1.0, 1.0, 1.0)
+            sun.data.energy = 1.0
+        except BaseException:
+            self._restore()
+            raise
+        return self
+
+    def _restore(self):
+        import bpy
+        for mats, i, m in reversed(self.swapped):
+            mats[i] = m
+        self.swapped = []
+        for mat in self.made.values():
+            bpy.data.materials.remove(mat)
+        self.made = {}
+        if getattr(self, "sun_saved", None) is not None:
+            self.sun.color, self.sun.energy = self.sun_saved
+            self.sun_saved = None
+
+    def __exit__(self, *exc):
+        self._restore()
+        return False
+
+
+def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun"):
+    """core.deferred.Buffers of the prepared scene (module doc). Renders once."""
+    from ..core.deferred import Buffers
+    from .render import _read_pass_exr, render_still_to
+    with tempfile.TemporaryDirectory(prefix="ssmc_buffers_") as tmp:
+        path = os.path.join(tmp, "buffers.exr")
+        with buffer_materials(scene, sun_name), point_sampling(scene, k):
+            render_still_to(scene, path)
+        px = _read_pass_exr(path)
+    comb = px["combined"]
+    alpha = comb[..., 3]
+    cov = alpha > 0.5
+    idx = px.get("index")
+    code = np.where(cov, np.rint(idx), -1).astype(np.int64) if idx is not None else np.where(cov, 0, -1)
+    nan3 = np.full(alpha.shape + (3,), np.nan)
+    return Buffers(normal=px.get("normal", nan3), position=px.get("position", nan3), code=code,
+                   sun=math.pi * comb[..., 0], alpha=alpha, k=int(k))
+
+
+def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, camera_location=None,
+                    sky_view=None, reason: str = "deferred", progress=None, stream=None):
+    """Every band of `job` (blender.render.BandJob; job.params: code -> HapkeParams over all bands)
+    from one buffer render: returns a blender.render.BandRender. `sky_view(position (..., 3)) ->
+    V_d (...)` gives the sky-view factor at world positions (None: V_d = 1, an unoccluded sky)."""
+    import time
+    from ..core import deferred as core_deferred
+    from .render import BandRender, Progress
+    k = core_deferred.supersample_factor(samples)
+    prog = Progress(2, progress, stream)
+    try:
+        prog.step(0, f"buffers: 1 Cycles render at {k}x{k} point samples per pixel")
+        t = time.perf_counter()
+        buf = render_buffers(scene, k, sun_name=job.sun_name)
+        t_buf = time.perf_counter() - t
+        prog.step(1, f"{len(job.bands)} bands from the buffers (core)")
+        vd = None
+        if sky_view is not None and np.any(np.asarray(job.sky) > 0):
+            vd = np.where(buf.alpha > 0.5, 0.0, np.nan)
+            cov = buf.alpha > 0.5
+            vd[cov] = sky_view(buf.position[cov])
+        sh = core_deferred.shade(buf, job.params, direct=job.direct, sky=job.sky, to_sun=job.to_sun,
+                                 to_view=to_view, camera_location=camera_location, h_function=h_function,
+                                 temperature_k=job.temperature_k, wavelength_um=job.bands.centers_um,
+                                 sky_view=vd)
+    except BaseException:
+        prog.end("failed")
+        raise
+    prog.end(f"{len(job.bands)} bands from 1 buffer render")
+    passes = [{"pass": 1, "buffers": "normal, position, material index, sun factor", "supersample": k,
+               "buffer_px": [int(buf.alpha.shape[1]), int(buf.alpha.shape[0])], "seconds": round(t_buf, 3)},
+              {"bands": list(job.bands.names), "seconds": round(sh.seconds, 3),
+               "evaluations": sh.evaluations, "sky_view": "none (V_d = 1)" if vd is None else "dem"}]
+    return BandRender(radiance=sh.radiance, alpha=sh.alpha, normal=sh.normal, position=sh.position,
+                      code=sh.code, pass_seconds=[t_buf, sh.seconds], passes=passes,
+                      method={"method": "deferred", "method_reason": reason, "supersample": k})
+
+
+def sky_view_sampler(prep):
+    """V_d at world positions for a prepared scene (blender.render.Prepared), or None for the flat
+    plane (V_d = 1 exactly) and when core.skyview is not available."""
+    if prep.scene.flat:
+        return None
+    try:
+        from ..core import skyview
+    except ImportError:
+        return None
+    return skyview.sampler_for_dem(prep.dem) if hasattr(skyview, "sampler_for_dem") else None

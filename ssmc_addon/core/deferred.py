@@ -1,0 +1,248 @@
+"""Deferred band rendering: every band's radiance from band-independent point-sample buffers.
+
+With no terrain interreflection (`[render] max_bounces = 0`, paper Eq. 2 single scattering) the
+light transport does not depend on the band: which facet a sample sees, its normal, whether the
+sun reaches it and how much sky it sees. Cycles renders these once (blender.deferred) as point
+samples -- k x k per pixel (`supersample_factor`), 1 sample each, box filter of 0.01 px -- and this
+module computes, per sample and per band (W m^-2 sr^-1 um^-1, J in W m^-2 um^-1):
+
+    L = J f(i, e, g) S  +  E_sky q(mu) V_d  +  gamma H(mu) B_lambda(T)
+
+  f     BRDF of paper Eq. 2 (diffuse + opposition + roughness + specular, sr^-1) at the sun's centre
+        direction and the sample's normal and view direction (core.hapke.evaluate);
+  S     the sun factor, pi x the sample of a white Lambertian lit by a unit sun with Cycles' cast
+        shadows and the scene's sun disc = <mu0 vis> over the disc (1 sample: one disc point);
+        so J f S is what the per-pass shader's Diffuse BSDF of colour pi f renders (blender.materials);
+  q     r_hd(mu)/pi, the hemispherical-directional reflectance of a uniform sky (paper §4.2;
+        core.hapke.hemispherical_directional_r), tabulated in sqrt(mu) and interpolated;
+  V_d   the sky-view factor (fraction of the isotropic sky's irradiance a tilted facet receives,
+        core.skyview), in place of the per-pass path's ambient occlusion;
+  the thermal term as core.hapke.thermal_radiance (band-centre Planck radiance, as the shader).
+
+Radiance is averaged per pixel (the k x k samples), not geometry, so material edges and shadow
+boundaries are as exact as the samples. Off-terrain samples add 0 (premultiplied, like Cycles'
+transparent film). The pixel's geometry layers are the mean normal/position over its terrain
+samples and its code the most frequent code among them.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+METHODS = ("auto", "deferred", "passes")
+
+#: sqrt(mu) nodes of the sky factor table q(mu) = r_hd(mu)/pi; linear interpolation error
+#: ~ h^2/8 max|q''| < 1e-6 relative for h = 1/512 (measured in tests/core/test_render_deferred.py).
+SKY_TABLE_NODES = 513
+
+#: shader guards (nodes/groups/hapke_shepard.ssmc: eps): cosines are clamped to [EPS, 1]
+EPS = 1.0e-6
+
+#: samples x bands evaluated at a time (bounds the temporaries: ~8 arrays of this many float64)
+CHUNK_ELEMENTS = 1 << 21
+
+
+def choose_method(render_cfg: dict, *, file=None) -> tuple[str, str]:
+    """(method, why) for a resolved `[render]` table: 'deferred' where it applies (max_bounces 0),
+    'passes' otherwise or when requested. A 'deferred' request with bounces raises SSMCInputError
+    naming `[render] method`."""
+    m = render_cfg.get("method", "auto")
+    nb = int(render_cfg["max_bounces"])
+    if m not in METHODS:
+        raise SSMCInputError(f"unknown value {m!r}; expected one of {', '.join(METHODS)}", file=file,
+                             entry="[render]", field="method")
+    if m == "passes":
+        return "passes", "passes: requested"
+    if nb > 0:
+        if m == "deferred":
+            raise SSMCInputError(f"method 'deferred' cannot be honoured with max_bounces {nb}: light "
+                                 "bouncing between facets differs per band (use method 'passes' or "
+                                 "'auto', or max_bounces 0)", file=file, entry="[render]", field="method")
+        return "passes", f"passes: max_bounces {nb} needs light transport per band"
+    return "deferred", "deferred: max_bounces 0" + (" (requested)" if m == "deferred" else "")
+
+
+def supersample_factor(samples: int) -> int:
+    """k for k x k point samples per pixel: the smallest k with k^2 >= samples (4 -> 2, 16 -> 4)."""
+    return max(1, int(math.ceil(math.sqrt(int(samples)) - 1e-9)))
+
+
+@dataclass
+class Buffers:
+    """Band-independent point samples at k x the image resolution, (K ny, K nx[, 3]) arrays:
+    world normal (shading normal, not necessarily unit), world position (m), SSMC code (int, -1
+    off terrain), sun factor S = <mu0 vis> (see module doc), coverage (0/1 per point sample)."""
+    normal: np.ndarray
+    position: np.ndarray
+    code: np.ndarray
+    sun: np.ndarray
+    alpha: np.ndarray
+    k: int
+
+    @property
+    def shape(self):
+        k = self.k
+        return self.alpha.shape[0] // k, self.alpha.shape[1] // k
+
+
+@dataclass
+class Shaded:
+    """Per-pixel result: radiance (ny, nx, nb) W m^-2 sr^-1 um^-1, alpha (ny, nx), normal and
+    position (ny, nx, 3) (mean over terrain samples, NaN where none), code (ny, nx) float (NaN
+    off terrain), seconds spent and samples x bands evaluated."""
+    radiance: np.ndarray
+    alpha: np.ndarray
+    normal: np.ndarray
+    position: np.ndarray
+    code: np.ndarray
+    seconds: float
+    evaluations: int
+
+
+def sky_factor_table(params, h_function: str = "exact", nodes: int = SKY_TABLE_NODES):
+    """(t nodes (n,), q (n, nb)): q = r_hd(mu)/pi at mu = t^2 (paper §4.2; uniform sky radiance
+    E_sky/pi gives I = E_sky q(mu))."""
+    from .hapke import hemispherical_directional_r
+    t = np.linspace(0.0, 1.0, int(nodes))
+    q = np.asarray(hemispherical_directional_r(params, t * t, h_function), float) / math.pi
+    return t, q.reshape(t.size, -1)
+
+
+def _interp_bands(x, xp, table):
+    """Linear interpolation of table (n, nb) at x (m,) on the uniform grid xp -> (m, nb)."""
+    n = xp.size
+    u = np.clip(x, 0.0, 1.0) * (n - 1)
+    i0 = np.minimum(u.astype(np.int64), n - 2)
+    a = (u - i0)[:, None]
+    return table[i0] * (1.0 - a) + table[i0 + 1] * a
+
+
+def _unit(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0.0, n, 1.0)
+
+
+class _Material:
+    """Per code: parameters and the band tables that do not depend on the sample."""
+
+    def __init__(self, params, h_function, e_sky, temperature_k, wavelength_um):
+        import dataclasses
+        if temperature_k is not None:
+            params = dataclasses.replace(params, temperature_k=float(temperature_k))
+        self.params = params
+        self.sky = bool(np.any(np.asarray(e_sky) > 0))
+        self.sky_t, self.sky_q = sky_factor_table(params, h_function) if self.sky else (None, None)
+        self.thermal = params.temperature_k is not None and wavelength_um is not None
+
+
+def shade_samples(mat: _Material, normal, to_sun, to_view, sun, vd, *, direct, e_sky, h_function,
+                  wavelength_um):
+    """Radiance (m, nb) of m terrain samples of one material (module doc: L = J f S + sky + thermal).
+    normal (m, 3), to_view (m, 3) or (3,), sun S (m,), vd (m,) sky-view factor or None."""
+    from .geometry import geometry_from_vectors
+    from .hapke import evaluate, thermal_radiance
+    n = _unit(np.asarray(normal, float))
+    v = np.broadcast_to(np.asarray(to_view, float), n.shape)
+    s = np.asarray(to_sun, float)
+    mu0_raw = n @ s
+    mu_raw = np.sum(n * v, axis=-1)
+    lit = (mu0_raw > 0.0) & (mu_raw > 0.0)       # night / back side -> 0 (as the shader's `lit`)
+    geom = geometry_from_vectors(n, s, v)
+    f = evaluate(mat.params, geom, h_function=h_function, quantity="brdf").total   # sr^-1, (m, nb)
+    L = (np.where(lit, np.asarray(sun, float), 0.0)[:, None] * f) * np.asarray(direct, float)
+    mu = np.clip(mu_raw, EPS, 1.0)
+    if mat.sky:
+        q = _interp_bands(np.sqrt(mu), mat.sky_t, mat.sky_q)
+        w = (mu_raw > 0.0).astype(float) if vd is None else np.where(mu_raw > 0.0, vd, 0.0)
+        L += (w[:, None] * q) * np.asarray(e_sky, float)
+    if mat.thermal:
+        L += thermal_radiance(mat.params, mu, mat.params.temperature_k, wavelength_um, h_function=h_function)
+    return L
+
+
+def shade(buffers: Buffers, params: dict, *, direct, sky, to_sun, to_view=None, camera_location=None,
+          h_function="exact", temperature_k=None, wavelength_um=None, sky_view=None, progress=None) -> Shaded:
+    """Every band's radiance per pixel from the point-sample `buffers` (module doc).
+
+    params: {code: HapkeParams over all nb bands}; direct, sky: J and E_sky per band
+    (W m^-2 um^-1); to_view: the unit vector to the sensor (orthographic) or camera_location (m,
+    perspective); sky_view: V_d per buffer sample (K ny, K nx) or None (unoccluded sky, V_d = 1);
+    progress: callable(fraction, message)."""
+    t0 = time.perf_counter()
+    k = buffers.k
+    ny, nx = buffers.shape
+    direct = np.asarray(direct, float)
+    e_sky = np.asarray(sky, float)
+    nb = direct.size
+    if (to_view is None) == (camera_location is None):
+        raise SSMCInputError("give to_view (orthographic) or camera_location (perspective)", field="to_view")
+    codes_present = sorted(int(c) for c in np.unique(buffers.code[buffers.alpha > 0.5]) if c >= 0)
+    missing = [c for c in codes_present if c not in params]
+    if missing:
+        raise SSMCInputError(f"the render shows SSMC codes {missing} that have no parameters",
+                             entry=str(missing[0]), field="code")
+    mats = {c: _Material(params[c], h_function, e_sky, temperature_k, wavelength_um) for c in codes_present}
+    radiance = np.zeros((ny, nx, nb))
+    rows = max(1, int(CHUNK_ELEMENTS // max(1, nx * k * k * nb)))
+    evals = 0
+    for r0 in range(0, ny, rows):
+        r1 = min(ny, r0 + rows)
+        sl = slice(r0 * k, r1 * k)
+        cov = buffers.alpha[sl] > 0.5
+        code = buffers.code[sl]
+        acc = np.zeros(cov.shape + (nb,))
+        for c in codes_present:
+            m = cov & (code == c)
+            if not m.any():
+                continue
+            nrm = buffers.normal[sl][m]
+            if camera_location is not None:
+                tv = _unit(np.asarray(camera_location, float) - buffers.position[sl][m])
+            else:
+                tv = np.asarray(to_view, float)
+            vd = None if sky_view is None else np.asarray(sky_view[sl][m], float)
+            acc[m] = shade_samples(mats[c], nrm, to_sun, tv, buffers.sun[sl][m], vd, direct=direct,
+                                   e_sky=e_sky, h_function=h_function, wavelength_um=wavelength_um)
+            evals += int(m.sum()) * nb
+        radiance[r0:r1] = block_mean(acc, k)
+        if progress is not None:
+            progress(r1 / ny, f"bands from buffers: rows {r1}/{ny}")
+    alpha, normal, position, code = pixel_geometry(buffers)
+    return Shaded(radiance=radiance, alpha=alpha, normal=normal, position=position, code=code,
+                  seconds=time.perf_counter() - t0, evaluations=evals)
+
+
+def block_mean(a, k):
+    """Mean over k x k blocks of the first two axes: (K ny, K nx, ...) -> (ny, nx, ...)."""
+    a = np.asarray(a)
+    ny, nx = a.shape[0] // k, a.shape[1] // k
+    return a.reshape((ny, k, nx, k) + a.shape[2:]).mean(axis=(1, 3))
+
+
+def pixel_geometry(buffers: Buffers):
+    """(alpha, normal, position, code) per pixel: coverage fraction, mean normal / position over
+    the pixel's terrain samples (NaN where none), the most frequent code among them (NaN none)."""
+    k = buffers.k
+    cov = (buffers.alpha > 0.5).astype(float)
+    alpha = block_mean(cov, k)
+    n_cov = block_mean(cov, k) * k * k
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normal = block_mean(np.where(cov[..., None] > 0, buffers.normal, 0.0), k) * (k * k) / n_cov[..., None]
+        position = block_mean(np.where(cov[..., None] > 0, buffers.position, 0.0), k) * (k * k) / n_cov[..., None]
+    ny, nx = alpha.shape
+    blocks = np.where(cov > 0, buffers.code, -1).reshape(ny, k, nx, k).transpose(0, 2, 1, 3).reshape(ny, nx, k * k)
+    code = np.full((ny, nx), np.nan)
+    vals = np.unique(blocks[blocks >= 0])
+    if vals.size:
+        counts = np.stack([(blocks == v).sum(axis=-1) for v in vals], axis=-1)
+        best = vals[np.argmax(counts, axis=-1)].astype(float)
+        code = np.where(n_cov > 0, best, np.nan)
+    none = n_cov == 0
+    normal[none] = np.nan
+    position[none] = np.nan
+    return alpha, normal, position, code

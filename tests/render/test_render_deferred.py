@@ -1,0 +1,229 @@
+"""The deferred method (one Cycles render of band-independent point-sample buffers, every band from
+the core) against the per-pass Cycles path and against the core on the flat plane.
+
+Cross-check (demo scene and synthetic hill): the per-pass path is rendered with the deferred
+method's sample pattern (`render_bands(..., supersample=k)`: k x k point samples per pixel, 1
+sample each, box filter 0.01 px, the same seed and resolution), so both methods shade the very same
+points; what can differ is the shading arithmetic alone: the SVM shader in float32 with the exact-H
+ratio polynomial (< 5e-6, docs/shaders.md) and the Smith masking table against core.hapke in float64,
+plus float32 EXR storage (6e-8). Expected: ~1e-5 or better. The issue's acceptance bounds are
+asserted: 2e-4 relative at the 99th percentile of terrain pixels, 0.2% at the 99.9th, every band.
+Sky light is off in both (sky_scale = 0): the per-pass path's sky term is ambient occlusion, the
+deferred path's the DEM's sky-view factor -- different models by design, compared elsewhere.
+Edge pixels (terrain coverage or SSMC code mixed within the pixel) and shadow-boundary pixels (lit
+and shadowed samples within the pixel) are reported separately, with their own bound: they see the
+same points too, so the same 0.2% holds for their maximum.
+The difference to the per-pass path with Cycles' own pixel sampling (random positions, `samples`
+per pixel) is printed as well: that is antialiasing noise of either method, not an error.
+Relative errors use the per-pass value with a floor of 1e-6 J/pi (shadowed pixels with the sky off
+are 0 in both).
+"""
+import json
+import math
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
+from ssmc_addon.blender import render  # noqa: E402
+from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
+from ssmc_addon.core import deferred, outputs  # noqa: E402
+from ssmc_addon.core.geometry import geometry_from_angles  # noqa: E402
+from ssmc_addon.core.hapke import evaluate, hemispherical_directional_r  # noqa: E402
+from ssmc_addon.core.illumination import scene_illumination  # noqa: E402
+from ssmc_addon.core.library import load_library  # noqa: E402
+from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.scene import load_scene  # noqa: E402
+from ssmc_addon.core.sensor import to_bandset  # noqa: E402
+
+P99, P999 = 2e-4, 2e-3
+SKY_OFF = {"illumination": {"sky_scale": 0.0}, "render": {"prune_tolerance": 0.0}}
+
+
+def _merge(*ovs):
+    out = {}
+    for ov in ovs:
+        for sec, kv in ov.items():
+            out.setdefault(sec, {}).update(kv)
+    return out
+
+
+def _both_methods(scene_path, ov):
+    """(deferred BandRender, point-sampled per-pass BandRender, per-pass with Cycles sampling,
+    buffers, k) for one scene built once."""
+    sc = load_scene(scene_path, overrides=ov)
+    prep = render.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bs = bpy.context.scene
+    _ob, info = render.build(prep, bs)
+    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    k = deferred.supersample_factor(sc["render"]["samples"])
+    ortho = info["projection"] == "orthographic"
+    d = bdeferred.render_deferred(bs, job, samples=sc["render"]["samples"], h_function=sc["render"]["h_function"],
+                                  to_view=prep.to_view if ortho else None,
+                                  camera_location=None if ortho else info["location_m"])
+    buf = bdeferred.render_buffers(bs, k)
+    p = render.render_bands(bs, job, supersample=k)
+    c = render.render_bands(bs, job)
+    return d, p, c, buf, k, job
+
+
+def _classes(buf, k):
+    """Per pixel: interior (fully covered, one code, all samples lit or all shadowed), edge
+    (coverage or code mixed), shadow boundary (lit and shadowed samples, not an edge)."""
+    ny, nx = buf.shape
+
+    def blocks(a):
+        return a.reshape(ny, k, nx, k).transpose(0, 2, 1, 3).reshape(ny, nx, k * k)
+    cov = blocks(buf.alpha > 0.5)
+    code = blocks(np.where(buf.alpha > 0.5, buf.code, -1))
+    lit = blocks(buf.sun > 0.0)
+    full = cov.all(-1)
+    edge = cov.any(-1) & (~full | (code.min(-1) != code.max(-1)))
+    shadow = full & ~edge & lit.any(-1) & ~lit.all(-1)
+    interior = full & ~edge & ~shadow
+    return interior, edge, shadow
+
+
+def _rel(a, b, job):
+    floor = 1e-6 * np.asarray(job.direct, float) / math.pi
+    return np.abs(a - b) / np.maximum(np.abs(b), np.maximum(floor, 1e-30))
+
+
+def _check(name, d, p, c, buf, k, job):
+    interior, edge, shadow = _classes(buf, k)
+    terrain = d.alpha > 0.999                       # fully covered pixels
+    rel = _rel(d.radiance, p.radiance, job)
+    assert interior.sum() >= 50, name
+    p99 = np.percentile(rel[terrain], 99, axis=0)
+    p999 = np.percentile(rel[terrain], 99.9, axis=0)
+    e_max = rel[edge].max(axis=0) if edge.any() else np.zeros(len(job.bands))
+    s_max = rel[shadow].max(axis=0) if shadow.any() else np.zeros(len(job.bands))
+    rc = _rel(d.radiance, c.radiance, job)
+    print(f"\n{name}: k={k}, {interior.sum()} interior, {edge.sum()} edge, {shadow.sum()} shadow-boundary px; "
+          f"deferred vs per-pass (same points): p99 {p99.max():.2e}, p99.9 {p999.max():.2e}, "
+          f"edge max {e_max.max():.2e}, shadow-boundary max {s_max.max():.2e}; vs per-pass with Cycles' "
+          f"sampling ({c.radiance.shape[1]}x{c.radiance.shape[0]} px): interior median "
+          f"{np.median(rc[interior]):.2e}, edge median {np.median(rc[edge]) if edge.any() else 0:.2e}")
+    for b, name_b in enumerate(job.bands.names):
+        assert p99[b] <= P99, f"{name} band {name_b}: p99 {p99[b]:.3g}"
+        assert p999[b] <= P999, f"{name} band {name_b}: p99.9 {p999[b]:.3g}"
+        assert e_max[b] <= P999 and s_max[b] <= P999, f"{name} band {name_b}: edge {e_max[b]:.3g} shadow {s_max[b]:.3g}"
+    np.testing.assert_allclose(d.alpha, p.alpha, atol=1e-12)
+
+
+def test_render_deferred_matches_passes_on_demo_scene():
+    """scenes/jacksboro.toml at 32 x 34 px (the decimated real DEM, 5 SSMC classes, 10 bands)."""
+    ov = _merge(SKY_OFF, {"camera": {"resolution": [32, 34]}})
+    _check("demo", *_both_methods(SCENES_DIR / "jacksboro.toml", ov))
+
+
+@pytest.mark.parametrize("projection", ["orthographic", "perspective"])
+def test_render_deferred_matches_passes_on_synthetic_hill_oblique(projection):
+    """scenes/example.toml (synthetic hill, 30 deg oblique view from azimuth 200) at 48 x 32 px with
+    a low sun (15 deg) so the hill casts shadows, 4 samples (2 x 2 points), multispectral bands."""
+    ov = _merge(SKY_OFF, {"camera": {"resolution": [48, 32], "projection": projection},
+                          "sun": {"elevation_deg": 15.0}, "render": {"samples": 4},
+                          "sensor": {"preset": "multispectral", "dn": {"enabled": False}},
+                          "atmosphere": {"transmittance": None, "path_radiance_w_m2_sr_um": None}})
+    d, p, c, buf, k, job = _both_methods(SCENES_DIR / "example.toml", ov)
+    _interior, _edge, shadow = _classes(buf, k)
+    assert shadow.any(), "the low sun should cast shadow boundaries on the hill"
+    _check(f"synthetic hill {projection}", d, p, c, buf, k, job)
+
+
+def test_render_deferred_thermal_matches_passes():
+    """Thermal emission (LWIR preset, 300 K) on the synthetic hill of SSMC 904 (an entry that
+    tabulates the LWIR): gamma H(mu) B_lambda(T)."""
+    ov = {"camera": {"resolution": [24, 16]}, "render": {"samples": 1},
+          "terrain": {"classmap": None, "default_code": 904},
+          "sensor": {"preset": "thermal", "temperature_k": 300.0, "dn": {"enabled": False}},
+          "atmosphere": {"transmittance": None, "path_radiance_w_m2_sr_um": None}}
+    _check("synthetic hill thermal", *_both_methods(SCENES_DIR / "example.toml", ov))
+
+
+def _flat_oracle(sc):
+    bands = to_bandset(sc["sensor"]["resolved_bands"])
+    il = scene_illumination(sc, bands)
+    i = 90.0 - sc["sun"]["resolved_elevation_deg"]
+    e = sc["camera"]["view_zenith_deg"]
+    d = abs(sc["sun"]["resolved_azimuth_deg"] - sc["camera"]["view_azimuth_deg"]) % 360.0
+    psi = 360.0 - d if d > 180.0 else d
+    params = load_library().get(sc["terrain"]["default_code"]).params(bands)
+    geom = geometry_from_angles(np.array(i), np.array(e), np.array(psi))
+    h = sc["render"]["h_function"]
+    direct = np.asarray(evaluate(params, geom, h_function=h, quantity="radiance", irradiance=il.direct,
+                                 wavelength_um=bands.centers_um).total).reshape(-1)
+    # uniform sky on the open plane (V_d = 1): I = E_sky r_hd(mu)/pi (paper §4.2)
+    sky = np.asarray(il.sky) * np.asarray(hemispherical_directional_r(params, np.cos(np.radians(e)), h)).reshape(-1) / math.pi
+    return bands, direct + sky
+
+
+@pytest.mark.parametrize("sky_scale", [0.0, 1.0])
+def test_render_deferred_flat_plane_calibration(tmp_path, sky_scale):
+    """scenes/calibration_flat.toml through the real `render` command with the default method
+    (deferred): every band equals the core to 1e-5 relative (float32 sun-factor buffer and EXR:
+    ~1e-7; the sky table's interpolation < 1e-6). With sky_scale 1 the sky term E_sky r_hd(e)/pi."""
+    scene = SCENES_DIR / "calibration_flat.toml"
+    ov = {"illumination": {"sky_scale": sky_scale}}
+    sc = load_scene(scene, overrides=ov)
+    paths = render_file(scene, tmp_path / "o", ov)
+    ch, _h, meta = outputs.read_exr(paths["exr"])
+    bands, expect = _flat_oracle(sc)
+    worst = 0.0
+    for kb, b in enumerate(bands):
+        rel = np.abs(ch[f"radiance.{b.name}"] / expect[kb] - 1.0)
+        worst = max(worst, float(rel.max()))
+        assert rel.max() < 1e-5, f"band {b.name}: {rel.max():.2e}"
+    print(f"flat plane deferred (sky_scale {sky_scale}): max relative error {worst:.2e}")
+    r = meta["render"]
+    assert r["method"] == "deferred" and r["method_reason"] == "deferred: max_bounces 0"
+    assert r["supersample"] == deferred.supersample_factor(sc["render"]["samples"])
+    assert json.loads(paths["json"].read_text()) == meta
+
+
+@pytest.mark.parametrize("ov,method,reason", [
+    ({"render": {"method": "passes"}}, "passes", "passes: requested"),
+    ({"render": {"max_bounces": 1}}, "passes", "passes: max_bounces 1 needs light transport per band"),
+    ({"render": {"method": "deferred"}}, "deferred", "deferred: max_bounces 0 (requested)"),
+])
+def test_render_json_records_method_and_why(tmp_path, ov, method, reason):
+    scene = SCENES_DIR / "calibration_flat.toml"
+    ov = _merge(ov, {"camera": {"resolution": [4, 4]}, "render": {"samples": 1}})
+    paths = render_file(scene, tmp_path / "o", ov)
+    r = json.loads(paths["json"].read_text())["render"]
+    assert (r["method"], r["method_reason"]) == (method, reason)
+    assert len(r["passes"]) == (4 if method == "passes" else 2)
+
+
+def test_render_deferred_with_bounces_is_refused_before_anything(tmp_path):
+    """method 'deferred' with max_bounces 2 cannot be honoured: SSMCInputError naming [render]
+    method, raised while the scene is validated (nothing built, nothing written)."""
+    from ssmc_addon.errors import SSMCInputError
+    out = tmp_path / "o"
+    n_obj = len(bpy.data.objects)
+    with pytest.raises(SSMCInputError) as ei:
+        render_file(SCENES_DIR / "calibration_flat.toml", out, {"render": {"method": "deferred", "max_bounces": 2}})
+    assert ei.value.entry == "[render]" and ei.value.field == "method"
+    assert "max_bounces 2" in ei.value.message
+    assert not out.exists() and len(bpy.data.objects) == n_obj
+
+
+def test_render_deferred_restores_the_scene():
+    """The buffer render swaps materials and the sun lamp for one render and restores them."""
+    sc = load_scene(SCENES_DIR / "calibration_flat.toml", overrides={"camera": {"resolution": [4, 4]}})
+    prep = render.prepare(sc)
+    bs = bpy.context.scene
+    ob, _info = render.build(prep, bs)
+    before = [m.name for m in ob.data.materials]
+    sun = bpy.data.objects[render.BandJob.sun_name].data
+    sun.energy, sun.color = 7.0, (0.5, 0.25, 1.0)
+    res = (bs.render.resolution_x, bs.render.resolution_y, bs.cycles.samples, bs.cycles.filter_width)
+    buf = bdeferred.render_buffers(bs, 3)
+    assert buf.alpha.shape == (12, 12) and buf.shape == (4, 4)
+    assert [m.name for m in ob.data.materials] == before
+    assert not [m for m in bpy.data.materials if m.name.startswith(bdeferred.BUFFER_MATERIAL_PREFIX)]
+    assert sun.energy == 7.0 and tuple(sun.color) == pytest.approx((0.5, 0.25, 1.0))
+    assert (bs.render.resolution_x, bs.render.resolution_y, bs.cycles.samples, bs.cycles.filter_width) == res
