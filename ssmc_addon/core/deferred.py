@@ -36,9 +36,14 @@ from ..errors import SSMCInputError
 
 METHODS = ("auto", "deferred", "passes")
 
-#: sqrt(mu) nodes of the sky factor table q(mu) = r_hd(mu)/pi; linear interpolation error
-#: ~ h^2/8 max|q''| < 1e-6 relative for h = 1/512 (measured in tests/core/test_render_deferred.py).
-SKY_TABLE_NODES = 513
+#: the sky factor table q(mu) = r_hd(mu)/pi: SKY_TABLE_NODES nodes uniform in t = sqrt(mu), each a
+#: SKY_QUADRATURE x SKY_QUADRATURE Gauss rule over the sky (core.hapke.hemispherical_directional_r),
+#: cubic spline in t. Measured on the bundled entries against a 96 x 96 rule at 129 points:
+#: <= 4e-4 of q (quadrature ~2e-4 where the opposition peak is narrow, spline ~2e-4 near the horizon);
+#: the sky term is <= ~30% of a pixel's radiance, the sky-view model itself good to ~1%.
+#: tests/core/test_render_deferred_core.py checks the bound.
+SKY_TABLE_NODES = 33
+SKY_QUADRATURE = 32
 
 #: shader guards (nodes/groups/hapke_shepard.ssmc: eps): cosines are clamped to [EPS, 1]
 EPS = 1.0e-6
@@ -104,22 +109,16 @@ class Shaded:
     evaluations: int
 
 
-def sky_factor_table(params, h_function: str = "exact", nodes: int = SKY_TABLE_NODES):
-    """(t nodes (n,), q (n, nb)): q = r_hd(mu)/pi at mu = t^2 (paper §4.2; uniform sky radiance
-    E_sky/pi gives I = E_sky q(mu))."""
+def sky_factor_table(params, h_function: str = "exact", nodes: int = SKY_TABLE_NODES,
+                     quadrature: int = SKY_QUADRATURE):
+    """scipy CubicSpline q(t), t = sqrt(mu), values (nb,): q = r_hd(mu)/pi (paper §4.2: a uniform sky
+    of radiance E_sky/pi gives I = E_sky q(mu)); see SKY_TABLE_NODES for its accuracy."""
+    from scipy.interpolate import CubicSpline
     from .hapke import hemispherical_directional_r
     t = np.linspace(0.0, 1.0, int(nodes))
-    q = np.asarray(hemispherical_directional_r(params, t * t, h_function), float) / math.pi
-    return t, q.reshape(t.size, -1)
-
-
-def _interp_bands(x, xp, table):
-    """Linear interpolation of table (n, nb) at x (m,) on the uniform grid xp -> (m, nb)."""
-    n = xp.size
-    u = np.clip(x, 0.0, 1.0) * (n - 1)
-    i0 = np.minimum(u.astype(np.int64), n - 2)
-    a = (u - i0)[:, None]
-    return table[i0] * (1.0 - a) + table[i0 + 1] * a
+    q = np.asarray(hemispherical_directional_r(params, t * t, h_function, n_mu=quadrature, n_psi=quadrature),
+                   float) / math.pi
+    return CubicSpline(t, q.reshape(t.size, -1), axis=0)
 
 
 def _unit(v):
@@ -136,7 +135,7 @@ class _Material:
             params = dataclasses.replace(params, temperature_k=float(temperature_k))
         self.params = params
         self.sky = bool(np.any(np.asarray(e_sky) > 0))
-        self.sky_t, self.sky_q = sky_factor_table(params, h_function) if self.sky else (None, None)
+        self.sky_q = sky_factor_table(params, h_function) if self.sky else None
         self.thermal = params.temperature_k is not None and wavelength_um is not None
 
 
@@ -157,7 +156,7 @@ def shade_samples(mat: _Material, normal, to_sun, to_view, sun, vd, *, direct, e
     L = (np.where(lit, np.asarray(sun, float), 0.0)[:, None] * f) * np.asarray(direct, float)
     mu = np.clip(mu_raw, EPS, 1.0)
     if mat.sky:
-        q = _interp_bands(np.sqrt(mu), mat.sky_t, mat.sky_q)
+        q = mat.sky_q(np.sqrt(mu))
         w = (mu_raw > 0.0).astype(float) if vd is None else np.where(mu_raw > 0.0, vd, 0.0)
         L += (w[:, None] * q) * np.asarray(e_sky, float)
     if mat.thermal:

@@ -31,7 +31,7 @@ from ssmc_addon.blender import render  # noqa: E402
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
 from ssmc_addon.core import deferred, outputs  # noqa: E402
 from ssmc_addon.core.geometry import geometry_from_angles  # noqa: E402
-from ssmc_addon.core.hapke import evaluate, hemispherical_directional_r  # noqa: E402
+from ssmc_addon.core.hapke import evaluate  # noqa: E402
 from ssmc_addon.core.illumination import scene_illumination  # noqa: E402
 from ssmc_addon.core.library import load_library  # noqa: E402
 from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
@@ -156,8 +156,9 @@ def _flat_oracle(sc):
     h = sc["render"]["h_function"]
     direct = np.asarray(evaluate(params, geom, h_function=h, quantity="radiance", irradiance=il.direct,
                                  wavelength_um=bands.centers_um).total).reshape(-1)
-    # uniform sky on the open plane (V_d = 1): I = E_sky r_hd(mu)/pi (paper §4.2)
-    sky = np.asarray(il.sky) * np.asarray(hemispherical_directional_r(params, np.cos(np.radians(e)), h)).reshape(-1) / math.pi
+    # uniform sky on the open plane (V_d = 1): I = E_sky q(mu), q = r_hd(mu)/pi (paper §4.2), from
+    # the same table the deferred path uses (its accuracy: tests/core/test_render_deferred_core.py)
+    sky = np.asarray(il.sky) * deferred.sky_factor_table(params, h)(math.sqrt(math.cos(math.radians(e))))
     return bands, direct + sky
 
 
@@ -165,7 +166,8 @@ def _flat_oracle(sc):
 def test_render_deferred_flat_plane_calibration(tmp_path, sky_scale):
     """scenes/calibration_flat.toml through the real `render` command with the default method
     (deferred): every band equals the core to 1e-5 relative (float32 sun-factor buffer and EXR:
-    ~1e-7; the sky table's interpolation < 1e-6). With sky_scale 1 the sky term E_sky r_hd(e)/pi."""
+    ~1e-7). With sky_scale 1 plus the sky term E_sky q(mu) of core.deferred's table (V_d = 1 on the
+    open plane)."""
     scene = SCENES_DIR / "calibration_flat.toml"
     ov = {"illumination": {"sky_scale": sky_scale}}
     sc = load_scene(scene, overrides=ov)
