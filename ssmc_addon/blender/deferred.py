@@ -137,8 +137,9 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun"):
 def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, camera_location=None,
                     sky_view=None, reason: str = "deferred", progress=None, stream=None):
     """Every band of `job` (blender.render.BandJob; job.params: code -> HapkeParams over all bands)
-    from one buffer render: returns a blender.render.BandRender. `sky_view(position (..., 3)) ->
-    V_d (...)` gives the sky-view factor at world positions (None: V_d = 1, an unoccluded sky)."""
+    from one buffer render: returns a blender.render.BandRender. `sky_view` = (V_d(positions (m, 3),
+    normals (m, 3)) -> (m,), description) (blender.deferred.sky_view_sampler); V_d = 1 (an
+    unoccluded sky) where the function is None."""
     import time
     from ..core import deferred as core_deferred
     from .render import BandRender, Progress
@@ -151,10 +152,14 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
         t_buf = time.perf_counter() - t
         prog.step(1, f"{len(job.bands)} bands from the buffers (core)")
         vd = None
-        if sky_view is not None and np.any(np.asarray(job.sky) > 0):
-            vd = np.where(buf.alpha > 0.5, 0.0, np.nan)
+        vd_fn, vd_how = sky_view if sky_view is not None else (None, "none: V_d = 1")
+        if not np.any(np.asarray(job.sky) > 0):
+            vd_fn, vd_how = None, "no sky light"
+        if vd_fn is not None:
             cov = buf.alpha > 0.5
-            vd[cov] = sky_view(buf.position[cov])
+            vd = np.full(buf.alpha.shape, np.nan)
+            nrm = buf.normal[cov]
+            vd[cov] = vd_fn(buf.position[cov], nrm / np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-30))
         sh = core_deferred.shade(buf, job.params, direct=job.direct, sky=job.sky, to_sun=job.to_sun,
                                  to_view=to_view, camera_location=camera_location, h_function=h_function,
                                  temperature_k=job.temperature_k, wavelength_um=job.bands.centers_um,
@@ -166,19 +171,46 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
     passes = [{"pass": 1, "buffers": "normal, position, material index, sun factor", "supersample": k,
                "buffer_px": [int(buf.alpha.shape[1]), int(buf.alpha.shape[0])], "seconds": round(t_buf, 3)},
               {"bands": list(job.bands.names), "seconds": round(sh.seconds, 3),
-               "evaluations": sh.evaluations, "sky_view": "none (V_d = 1)" if vd is None else "dem"}]
+               "evaluations": sh.evaluations, "sky_view": vd_how}]
     return BandRender(radiance=sh.radiance, alpha=sh.alpha, normal=sh.normal, position=sh.position,
                       code=sh.code, pass_seconds=[t_buf, sh.seconds], passes=passes,
                       method={"method": "deferred", "method_reason": reason, "supersample": k})
 
 
-def sky_view_sampler(prep):
-    """V_d at world positions for a prepared scene (blender.render.Prepared), or None for the flat
-    plane (V_d = 1 exactly) and when core.skyview is not available."""
+#: horizon search (core.skyview.horizon_angles) for the deferred sky term: sectors, step growth,
+#: and the truncation tolerance of the search distance (core.skyview.halo_distance_m)
+SKY_AZIMUTHS = 32
+SKY_GROWTH = 0.1
+SKY_HALO_TOLERANCE = 0.01
+
+
+def sky_view_sampler(prep, terrain_gsd_m=None, *, stream=None):
+    """(V_d(positions (m, 3), normals (m, 3)) -> (m,), description) for a prepared scene
+    (blender.render.Prepared): core.skyview's horizons of the grid the terrain mesh is built from
+    (the DEM decimated to `terrain_gsd_m` and cropped, as blender.terrain.build_terrain does), looked
+    up bilinearly at each sample's world position and combined with the sample's own normal.
+    The flat calibration plane returns (None, ...): V_d = 1 exactly there."""
+    import sys
+    import time
     if prep.scene.flat:
-        return None
-    try:
-        from ..core import skyview
-    except ImportError:
-        return None
-    return skyview.sampler_for_dem(prep.dem) if hasattr(skyview, "sampler_for_dem") else None
+        return None, "flat plane: V_d = 1"
+    from ..core import skyview
+    from ..core.dem import crop_to_valid, decimate
+    t = time.perf_counter()
+    dem, _cm, _k = decimate(prep.dem, terrain_gsd_m)
+    dem, _cm, _crop = crop_to_valid(dem)
+    z = dem.elevation_m
+    spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
+    relief = float(np.nanmax(z) - np.nanmin(z))
+    dist = min(skyview.halo_distance_m(relief, SKY_HALO_TOLERANCE), skyview.default_max_distance_m(z.shape, spacing))
+    dist = max(dist, min(spacing))
+    hz = skyview.horizon_angles(z, spacing, n_azimuth=SKY_AZIMUTHS, max_distance_m=dist, growth=SKY_GROWTH)
+    grid = skyview.GridGeometry.from_dem(dem)
+    how = (f"dem: core.skyview horizons on the {z.shape[1]}x{z.shape[0]} mesh grid, {SKY_AZIMUTHS} azimuths, "
+           f"search {dist:.0f} m (growth {SKY_GROWTH}), per-sample normal")
+    print(f"ssmc render: sky-view horizons in {time.perf_counter() - t:.1f} s ({how})",
+          file=stream if stream is not None else sys.stderr, flush=True)
+
+    def at(position, normal):
+        return skyview.sky_view_at(hz, grid, position[..., 0], position[..., 1], normal)
+    return at, how

@@ -657,7 +657,8 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
                                    h_function=sc["render"]["h_function"], reason=why,
                                    to_view=prep.to_view if ortho else None,
                                    camera_location=None if ortho else cam_info["location_m"],
-                                   sky_view=sky_view_sampler(prep), progress=progress, stream=stream)
+                                   sky_view=sky_view_sampler(prep, cam_info.get("terrain_gsd_m"), stream=stream),
+                                   progress=progress, stream=stream)
     else:
         rendered = render_bands(bscene, job, progress=progress, stream=stream)
         rendered.method = {"method": "passes", "method_reason": why}

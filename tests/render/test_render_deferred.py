@@ -229,3 +229,29 @@ def test_render_deferred_restores_the_scene():
     assert not [m for m in bpy.data.materials if m.name.startswith(bdeferred.BUFFER_MATERIAL_PREFIX)]
     assert sun.energy == 7.0 and tuple(sun.color) == pytest.approx((0.5, 0.25, 1.0))
     assert (bs.render.resolution_x, bs.render.resolution_y, bs.cycles.samples, bs.cycles.filter_width) == res
+
+
+def test_render_deferred_demo_sky_term_uses_the_dem_sky_view(tmp_path):
+    """The default demo render (sky on) takes V_d from core.skyview on the mesh grid: recorded in
+    render.json; every covered pixel finite and >= 0. The sky-view factor of each sample is <= 1,
+    so the radiance is at most that of the same render with an unoccluded sky (V_d = 1)."""
+    ov = {"camera": {"resolution": [32, 34]}, "render": {"samples": 1}}
+    paths = render_file(SCENES_DIR / "jacksboro.toml", tmp_path / "d", ov)
+    ch, _h, meta = outputs.read_exr(paths["exr"])
+    r = meta["render"]
+    assert r["method"] == "deferred" and r["passes"][1]["sky_view"].startswith("dem: core.skyview")
+    on = np.isfinite(ch["id.ssmc_code"])
+    for b in meta["bands"]:
+        L = ch[f"radiance.{b['name']}"]
+        assert np.all(np.isfinite(L[on])) and np.all(L[on] >= 0.0)
+    sc = load_scene(SCENES_DIR / "jacksboro.toml", overrides=ov)
+    prep = render.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bs = bpy.context.scene
+    _ob, info = render.build(prep, bs)
+    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    kw = dict(samples=1, h_function="exact", to_view=prep.to_view)
+    with_vd = bdeferred.render_deferred(bs, job, sky_view=bdeferred.sky_view_sampler(prep, info["terrain_gsd_m"]), **kw)
+    open_sky = bdeferred.render_deferred(bs, job, sky_view=None, **kw)
+    assert np.all(with_vd.radiance <= open_sky.radiance * (1 + 1e-12))
+    assert np.any(with_vd.radiance < open_sky.radiance * (1 - 1e-4))
