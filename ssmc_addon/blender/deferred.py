@@ -184,16 +184,14 @@ SKY_GROWTH = 0.1
 SKY_HALO_TOLERANCE = 0.01
 
 
-def sky_view_sampler(prep, terrain_gsd_m=None, *, stream=None):
-    """(V_d(positions (m, 3), normals (m, 3)) -> (m,), description) for a prepared scene
-    (blender.render.Prepared): core.skyview's horizons of the grid the terrain mesh is built from
-    (the DEM decimated to `terrain_gsd_m` and cropped, as blender.terrain.build_terrain does), looked
-    up bilinearly at each sample's world position and combined with the sample's own normal.
-    The flat calibration plane returns (None, ...): V_d = 1 exactly there."""
+def mesh_grid_horizons(prep, terrain_gsd_m=None, *, stream=None):
+    """(grid DEM, core.skyview.Horizons, GridGeometry, description) of the grid the terrain mesh is
+    built from (the DEM decimated to `terrain_gsd_m` and cropped, as blender.terrain.build_terrain
+    does: one mesh vertex per valid sample, row-major), or None for the flat plane (V_d = 1)."""
     import sys
     import time
     if prep.scene.flat:
-        return None, "flat plane: V_d = 1"
+        return None
     from ..core import skyview
     from ..core.dem import crop_to_valid, decimate
     t = time.perf_counter()
@@ -205,12 +203,53 @@ def sky_view_sampler(prep, terrain_gsd_m=None, *, stream=None):
     dist = min(skyview.halo_distance_m(relief, SKY_HALO_TOLERANCE), skyview.default_max_distance_m(z.shape, spacing))
     dist = max(dist, min(spacing))
     hz = skyview.horizon_angles(z, spacing, n_azimuth=SKY_AZIMUTHS, max_distance_m=dist, growth=SKY_GROWTH)
-    grid = skyview.GridGeometry.from_dem(dem)
     how = (f"dem: core.skyview horizons on the {z.shape[1]}x{z.shape[0]} mesh grid, {SKY_AZIMUTHS} azimuths, "
-           f"search {dist:.0f} m (growth {SKY_GROWTH}), per-sample normal")
+           f"search {dist:.0f} m (growth {SKY_GROWTH})")
     print(f"ssmc render: sky-view horizons in {time.perf_counter() - t:.1f} s ({how})",
           file=stream if stream is not None else sys.stderr, flush=True)
+    return dem, hz, skyview.GridGeometry.from_dem(dem), how
+
+
+def sky_view_sampler(prep, terrain_gsd_m=None, *, stream=None):
+    """(V_d(positions (m, 3), normals (m, 3)) -> (m,), description) for a prepared scene
+    (blender.render.Prepared): `mesh_grid_horizons` looked up bilinearly at each sample's world
+    position and combined with the sample's own normal (core.skyview.sky_view_at). The flat
+    calibration plane returns (None, ...): V_d = 1 exactly there."""
+    mg = mesh_grid_horizons(prep, terrain_gsd_m, stream=stream)
+    if mg is None:
+        return None, "flat plane: V_d = 1"
+    from ..core import skyview
+    _dem, hz, grid, how = mg
 
     def at(position, normal):
         return skyview.sky_view_at(hz, grid, position[..., 0], position[..., 1], normal)
-    return at, how
+    return at, how + ", per-sample normal"
+
+
+def write_sky_view_attribute(ob, prep, terrain_gsd_m=None, *, stream=None) -> str:
+    """Store V_d per vertex on the terrain mesh `ob` as the FLOAT POINT attribute
+    core.shaderparams.SKY_VIEW_ATTRIBUTE, read by the shaders' sky term with [render] sky_view
+    "dem": the mesh grid's horizons with the grid's own central-difference normals
+    (core.skyview.view_factor); 1 on the flat plane. Returns a description."""
+    from ..core import skyview
+    from ..core.shaderparams import SKY_VIEW_ATTRIBUTE
+    mesh = ob.data
+    mg = mesh_grid_horizons(prep, terrain_gsd_m, stream=stream)
+    if mg is None:
+        vd = np.ones(len(mesh.vertices))
+        how = "flat plane: V_d = 1"
+    else:
+        dem, hz, _grid, how = mg
+        z = dem.elevation_m
+        spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
+        v = skyview.view_factor(hz.angles, hz.azimuths, skyview.facet_normals(z, spacing))
+        vd = v[np.isfinite(z)]                       # one vertex per valid sample, row-major
+        if vd.size != len(mesh.vertices):
+            raise RuntimeError(f"sky view: {vd.size} grid samples for {len(mesh.vertices)} mesh vertices")
+        how += ", per-vertex (grid normals)"
+    attr = mesh.attributes.get(SKY_VIEW_ATTRIBUTE)
+    if attr is not None:
+        mesh.attributes.remove(attr)
+    attr = mesh.attributes.new(SKY_VIEW_ATTRIBUTE, "FLOAT", "POINT")
+    attr.data.foreach_set("value", np.asarray(vd, np.float32).ravel())
+    return how

@@ -53,7 +53,7 @@ def _euler(R):
     return tuple(Matrix([list(map(float, r)) for r in R]).to_euler("XYZ"))
 
 
-def build_group(material, bake: shaderlut.LutBake, *, pack=True, ao_samples=16):
+def build_group(material, bake: shaderlut.LutBake, *, pack=True, ao_samples=16, sky_view="ao"):
     """(Re)build the material's LUT group from `bake`; returns (group, node count). Idempotent:
     same bake -> identical tree, images updated in place, never a `.001` copy."""
     tree = nodebuild.ensure_node_group(group_name(material))
@@ -139,12 +139,16 @@ def build_group(material, bake: shaderlut.LutBake, *, pack=True, ao_samples=16):
         link(mu.outputs["Value"], te.inputs["Vector"])
         col_e = te.outputs["Color"]
         if what == "sky":
-            ao = node("Ambient Occlusion", "ShaderNodeAmbientOcclusion", -200, y + 200,
-                      samples=int(ao_samples), inside=False, only_local=False)
-            nodebuild.set_socket_value(ao.inputs["Distance"], 1000.0)
+            if sky_view == "dem":
+                vis = nodebuild.sky_view_attribute(node("Sky View", "ShaderNodeAttribute", -200, y + 200))
+            else:
+                ao = node("Ambient Occlusion", "ShaderNodeAmbientOcclusion", -200, y + 200,
+                          samples=int(ao_samples), inside=False, only_local=False)
+                nodebuild.set_socket_value(ao.inputs["Distance"], 1000.0)
+                vis = ao.outputs["AO"]
             sc = node("sky_x_ao", "ShaderNodeVectorMath", 0, y, operation="SCALE")
             link(col_e, sc.inputs[0])
-            link(ao.outputs["AO"], sc.inputs["Scale"])
+            link(vis, sc.inputs["Scale"])
             col_e = sc.outputs["Vector"]
         emits.append(col_e)
     if len(emits) == 2:

@@ -120,7 +120,7 @@ def group_name(flags: dict) -> str:
     if flags.get("THERMAL"):
         parts.append("+thermal")
     if flags.get("SKY"):
-        parts.append(f"+sky{flags.get('AO_SAMPLES', 16)}")
+        parts.append("+skydem" if flags.get("SKY_VIEW") == "dem" else f"+sky{flags.get('AO_SAMPLES', 16)}")
     name = " ".join(parts)
     assert len(name.encode()) <= 63, name
     return name
@@ -157,7 +157,8 @@ def build_material(material, params, bands3, to_sun_world, settings=None, to_vie
     if method in ("svm", "lut"):
         if method == "lut":
             from . import lut
-            group, report.node_count = lut.build_group(material, bake, ao_samples=settings.ao_samples)
+            group, report.node_count = lut.build_group(material, bake, ao_samples=settings.ao_samples,
+                                                             sky_view=settings.sky_view)
             report.table_size = (int(bake.rgba.shape[1]), int(bake.rgba.shape[0]))
             report.table_error = bake.max_error_rel
         else:
@@ -357,7 +358,7 @@ def _update_lut(material, params, vals, flags, settings, to_sun_world, to_view_w
         raise SSMCInputError(f"the table cannot meet its tolerance for these bands (error {b.max_error_rel:.2g}); "
                              "call build_material again (it falls back to the analytic group)",
                              entry=material.name, field="lut_tolerance")
-    lut.build_group(material, b, ao_samples=settings.ao_samples)
+    lut.build_group(material, b, ao_samples=settings.ao_samples, sky_view=settings.sky_view)
     material["ssmc_sun"] = [float(x) for x in sun]
     material["ssmc_view"] = [float(x) for x in np.asarray(view, float).reshape(3)]
     material["ssmc_table"] = f"{b.rgba.shape[1]}x{b.rgba.shape[0]} error<={b.max_error_rel:.2g}"

@@ -137,6 +137,16 @@ def ensure_float_image(name, table, what, *, pack=True):
     return img
 
 
+def sky_view_attribute(node):
+    """Make `node` (a ShaderNodeAttribute) read the terrain's sky-view factor V_d (the mesh's
+    POINT attribute core.shaderparams.SKY_VIEW_ATTRIBUTE); returns its Fac output (0 where the
+    mesh has no such attribute)."""
+    from ..core.shaderparams import SKY_VIEW_ATTRIBUTE
+    node.attribute_type = "GEOMETRY"
+    node.attribute_name = SKY_VIEW_ATTRIBUTE
+    return node.outputs["Fac"]
+
+
 def set_socket_value(sock, value) -> None:
     """Set an input socket's default value from a float or a 3-sequence (vector/colour sockets)."""
     dv = sock.default_value
@@ -208,6 +218,8 @@ class _SVMEmitter:
                 if geom is None:
                     geom = self.node("Geometry", "ShaderNodeNewGeometry", -1)
                 self.src[n.id] = geom.outputs["Normal" if n.args[0] == "normal" else "Incoming"]
+            elif n.op == "ao" and p.flags.get("SKY_VIEW") == "dem":
+                self.src[n.id] = sky_view_attribute(self.node("Sky View", "ShaderNodeAttribute", -1))
             elif n.op == "ao":
                 samples = int(p.flags.get("AO_SAMPLES", 16))
                 ao = self.node("Ambient Occlusion", "ShaderNodeAmbientOcclusion", -1,

@@ -184,6 +184,7 @@ def render_current_scene(context, report=None) -> dict:
                               "prune_tolerance": float(ss.prune_tolerance),
                               "lut_tolerance": float(getattr(ss, "lut_tolerance", 1e-3))})
     raw["render"]["threads"] = max(1, scene.render.threads)
+    raw["render"]["sky_view"] = "ao"      # the artist's meshes carry no DEM sky-view factor
     cfg = validate_scene(raw, file=bpy.data.filepath or None)
     bands = to_bandset(cfg["sensor"]["resolved_bands"])
     il = scene_illumination(cfg, bands)
@@ -203,8 +204,8 @@ def render_current_scene(context, report=None) -> dict:
         rendered = render.render_bands(scene, job)
     finally:
         lamp.color, lamp.energy = saved
-    # the artist's scene has no DEM for the sky-view factor of the deferred method (docs/render.md)
-    rendered.method = {"method": "passes", "method_reason": "passes: the Blender-scene operator renders per band"}
+    from ..core.deferred import choose_method
+    rendered.method = dict(zip(("method", "method_reason"), choose_method(cfg["render"])))
     objs = sorted(f"{o.name}:{len(o.data.vertices)}" for o in _terrain_objects(scene))
     d = cfg.to_dict()
     d["terrain"] = {"objects": objs}

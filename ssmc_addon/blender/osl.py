@@ -259,7 +259,10 @@ def build_osl_node(tree, material, program, images, name, ao_name):
         if t.name.startswith(material.name + " ") and t.name.endswith(".osl") and t is not txt and t.users == 0:
             bpy.data.texts.remove(t)
     extra = []
-    if program.uses("ao"):
+    if program.uses("ao") and program.flags.get("SKY_VIEW") == "dem":
+        nodebuild.sky_view_attribute(nodebuild.ensure_node(tree, ao_name, "ShaderNodeAttribute", location=(-650, -200)))
+        extra.append(ao_name)
+    elif program.uses("ao"):
         ao = nodebuild.ensure_node(tree, ao_name, "ShaderNodeAmbientOcclusion", location=(-650, -200))
         ao.samples = int(program.flags.get("AO_SAMPLES", 16))
         ao.inside = False
@@ -272,7 +275,7 @@ def build_osl_node(tree, material, program, images, name, ao_name):
 def link_ao(tree, node, ao_name):
     ao = tree.nodes.get(ao_name)
     if ao is not None and "ao_in" in node.inputs:
-        tree.links.new(ao.outputs["AO"], node.inputs["ao_in"])
+        tree.links.new(ao.outputs["Fac" if ao.bl_idname == "ShaderNodeAttribute" else "AO"], node.inputs["ao_in"])
 
 
 def enable_osl(scene) -> None:

@@ -568,6 +568,7 @@ def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict,
                        atmosphere["path_radiance"], "model": "L_sensor = T L_ground + L_path"},
         "render": {"engine": "CYCLES", "device": "CPU", "samples": r["samples"], "seed": r["seed"],
                    "max_bounces": r["max_bounces"], "shader_method": r["shader_method"],
+                   "sky_view": r.get("sky_view", "ao"),
                    "h_function": r["h_function"], "prune_tolerance": r["prune_tolerance"],
                    "threads": r["threads"], **rendered.method, "passes": rendered.passes},
         "library": lib,
@@ -593,7 +594,7 @@ def job_for(cfg: dict, bands, il, entries, to_sun, params=None) -> BandJob:
                    params=params or {},
                    settings={"method": r["shader_method"], "h_function": r["h_function"],
                              "prune_tol": r["prune_tolerance"], "lut_tol": r["lut_tolerance"],
-                             "sky": bool(np.any(np.asarray(il.sky) > 0))},
+                             "sky": bool(np.any(np.asarray(il.sky) > 0)), "sky_view": r.get("sky_view", "ao")},
                    temperature_k=cfg["sensor"]["temperature_k"])
 
 
@@ -660,6 +661,9 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
                                    sky_view=sky_view_sampler(prep, cam_info.get("terrain_gsd_m"), stream=stream),
                                    progress=progress, stream=stream)
     else:
+        if sc["render"]["sky_view"] == "dem" and job.settings["sky"]:
+            from .deferred import write_sky_view_attribute
+            write_sky_view_attribute(_ob, prep, cam_info.get("terrain_gsd_m"), stream=stream)
         rendered = render_bands(bscene, job, progress=progress, stream=stream)
         rendered.method = {"method": "passes", "method_reason": why}
     paths = finish(out_dir, rendered, sc.data, scene_block(sc), prep.bands, prep.illumination, prep.entries,

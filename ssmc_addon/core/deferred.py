@@ -63,6 +63,12 @@ def choose_method(render_cfg: dict, *, file=None) -> tuple[str, str]:
                              entry="[render]", field="method")
     if m == "passes":
         return "passes", "passes: requested"
+    if render_cfg.get("sky_view", "dem") == "ao":
+        if m == "deferred":
+            raise SSMCInputError("method 'deferred' cannot be honoured with sky_view 'ao': ambient occlusion "
+                                 "is Cycles light transport (use sky_view 'dem', or method 'passes' / 'auto')",
+                                 file=file, entry="[render]", field="sky_view")
+        return "passes", "passes: sky_view 'ao' needs Cycles' ambient occlusion"
     if nb > 0:
         if m == "deferred":
             raise SSMCInputError(f"method 'deferred' cannot be honoured with max_bounces {nb}: light "

@@ -131,6 +131,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                       "buffers, every band's radiance from the core; needs max_bounces 0), 'passes' "
                       "(one Cycles render per 3 bands with the SSMC shaders) or 'auto' (deferred where "
                       "it applies: max_bounces 0; docs/render.md)", choices=("auto", "deferred", "passes")),
+        "sky_view": Key((str,), "dem", "", "what limits the sky term E_sky q(mu): 'dem' the terrain's sky-view "
+                        "factor V_d from the DEM's horizons (core.skyview; noise-free) or 'ao' Cycles' ambient "
+                        "occlusion (method 'passes' only)", choices=("dem", "ao")),
         "samples": Key((int,), 4, "samples/px", "Cycles samples per pixel (the sun term is noise-free; "
                        "samples only antialias; method deferred: k x k point samples, k^2 >= samples)",
                        lo=1, hi=65536),

@@ -23,6 +23,11 @@ PROGRAM_FILE = paths.NODES_DIR / "groups" / "hapke_shepard.ssmc"
 METHODS = ("svm", "osl", "lut")
 H_FUNCTIONS = ("hapke1981", "hapke2002", "exact")
 TERMS = ("total", "diffuse", "specular", "thermal", "sky")
+#: what multiplies the sky term E_sky q(mu): "ao" Cycles' ambient occlusion (noisy, ~8% low on a
+#: 60 deg slope) or "dem" the terrain's sky-view factor V_d (core.skyview), read by an Attribute
+#: node from the mesh's POINT attribute SKY_VIEW_ATTRIBUTE (blender.render writes it)
+SKY_VIEWS = ("ao", "dem")
+SKY_VIEW_ATTRIBUTE = "ssmc_sky_view"
 
 
 # ---- settings and bands -----------------------------------------------------------------------
@@ -43,6 +48,7 @@ class ShaderSettings:
     ao_samples: int = 16
     force_rebuild: bool = False
     lut_tol: float = 1e-3
+    sky_view: str = "ao"
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -53,6 +59,8 @@ class ShaderSettings:
             raise SSMCInputError(f"prune tolerance {self.prune_tol!r} must be finite and >= 0", field="prune_tolerance")
         if not (self.lut_tol > 0.0 and math.isfinite(self.lut_tol)):
             raise SSMCInputError(f"table tolerance {self.lut_tol!r} must be finite and > 0", field="lut_tolerance")
+        if self.sky_view not in SKY_VIEWS:
+            raise SSMCInputError(f"sky view {self.sky_view!r} is not one of {SKY_VIEWS}", field="sky_view")
         if self.term not in TERMS:
             raise SSMCInputError(f"term {self.term!r} is not one of {TERMS}", field="term")
 
@@ -297,7 +305,7 @@ def flags_and_pruning(params, bands3, sun, settings: ShaderSettings, vals):
              "SPECULAR": s is not None and not (float(s) == 0.0 and masking == "smith"),
              "THERMAL": t is not None and bool(np.any(vals["planck"] > 0)),
              "SKY": bool(settings.sky and np.any(np.asarray(bands3.e_sky) > 0)),
-             "AO_SAMPLES": int(settings.ao_samples)}
+             "AO_SAMPLES": int(settings.ao_samples), "SKY_VIEW": settings.sky_view}
     if not flags["OPPOSITION"]:
         pruned.append(PrunedTerm("opposition", (0.0, 0.0, 0.0), 0.0, "b0 = 0 or h = 0: exactly zero"))
     if not flags["ROUGH"]:

@@ -36,6 +36,7 @@ CASES = {
     # the deferred method needs band-independent light transport (no terrain bounces)
     "deferred_with_bounces": (GOOD + "[render]\nmethod = 'deferred'\nmax_bounces = 2\n", "[render]", "'method'"),
     "unknown_method": (GOOD + "[render]\nmethod = 'fast'\n", "[render]", "'method'"),
+    "deferred_with_ao": (GOOD + "[render]\nmethod = 'deferred'\nsky_view = 'ao'\n", "[render]", "'sky_view'"),
 }
 
 

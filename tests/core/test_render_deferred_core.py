@@ -24,6 +24,14 @@ def test_choose_method(method, bounces, expect):
     assert deferred.choose_method({"method": method, "max_bounces": bounces}) == expect
 
 
+def test_choose_method_sky_view_ao_needs_passes():
+    assert deferred.choose_method({"method": "auto", "max_bounces": 0, "sky_view": "ao"}) == (
+        "passes", "passes: sky_view 'ao' needs Cycles' ambient occlusion")
+    with pytest.raises(SSMCInputError) as ei:
+        deferred.choose_method({"method": "deferred", "max_bounces": 0, "sky_view": "ao"})
+    assert ei.value.entry == "[render]" and ei.value.field == "sky_view"
+
+
 def test_choose_method_refuses_deferred_with_bounces():
     with pytest.raises(SSMCInputError) as ei:
         deferred.choose_method({"method": "deferred", "max_bounces": 1}, file="s.toml")
