@@ -137,9 +137,9 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun"):
 def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, camera_location=None,
                     sky_view=None, reason: str = "deferred", progress=None, stream=None):
     """Every band of `job` (blender.render.BandJob; job.params: code -> HapkeParams over all bands)
-    from one buffer render: returns a blender.render.BandRender. `sky_view` = (V_d(positions (m, 3),
-    normals (m, 3)) -> (m,), description) (blender.deferred.sky_view_sampler); V_d = 1 (an
-    unoccluded sky) where the function is None."""
+    from one buffer render: returns a blender.render.BandRender. `sky_view` = (V_d(positions (m, 3))
+    -> (m,), description) (blender.deferred.sky_view_sampler); V_d = 1 (an unoccluded sky) where the
+    function is None."""
     import time
     from ..core import deferred as core_deferred
     from .render import BandRender, Progress
@@ -158,8 +158,7 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
         if vd_fn is not None:
             cov = buf.alpha > 0.5
             vd = np.full(buf.alpha.shape, np.nan)
-            nrm = buf.normal[cov]
-            vd[cov] = vd_fn(buf.position[cov], nrm / np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-30))
+            vd[cov] = vd_fn(buf.position[cov])
         sh = core_deferred.shade(buf, job.params, direct=job.direct, sky=job.sky, to_sun=job.to_sun,
                                  to_view=to_view, camera_location=camera_location, h_function=h_function,
                                  temperature_k=job.temperature_k, wavelength_um=job.bands.centers_um,
@@ -184,10 +183,11 @@ SKY_GROWTH = 0.1
 SKY_HALO_TOLERANCE = 0.01
 
 
-def mesh_grid_horizons(prep, terrain_gsd_m=None, *, stream=None):
-    """(grid DEM, core.skyview.Horizons, GridGeometry, description) of the grid the terrain mesh is
-    built from (the DEM decimated to `terrain_gsd_m` and cropped, as blender.terrain.build_terrain
-    does: one mesh vertex per valid sample, row-major), or None for the flat plane (V_d = 1)."""
+def mesh_grid_sky_view(prep, terrain_gsd_m=None, *, stream=None):
+    """(grid DEM, V_d (ny, nx), core.skyview.GridGeometry, description) on the grid the terrain mesh
+    is built from (the DEM decimated to `terrain_gsd_m` and cropped, as blender.terrain.build_terrain
+    does: one mesh vertex per valid sample, row-major): core.skyview's horizons with the grid's own
+    central-difference normals. None for the flat plane (V_d = 1)."""
     import sys
     import time
     if prep.scene.flat:
@@ -202,51 +202,46 @@ def mesh_grid_horizons(prep, terrain_gsd_m=None, *, stream=None):
     relief = float(np.nanmax(z) - np.nanmin(z))
     dist = min(skyview.halo_distance_m(relief, SKY_HALO_TOLERANCE), skyview.default_max_distance_m(z.shape, spacing))
     dist = max(dist, min(spacing))
-    hz = skyview.horizon_angles(z, spacing, n_azimuth=SKY_AZIMUTHS, max_distance_m=dist, growth=SKY_GROWTH)
-    how = (f"dem: core.skyview horizons on the {z.shape[1]}x{z.shape[0]} mesh grid, {SKY_AZIMUTHS} azimuths, "
+    vd = skyview.sky_view_factor(z, spacing, n_azimuth=SKY_AZIMUTHS, max_distance_m=dist, growth=SKY_GROWTH)
+    how = (f"dem: core.skyview on the {z.shape[1]}x{z.shape[0]} mesh grid, {SKY_AZIMUTHS} azimuths, "
            f"search {dist:.0f} m (growth {SKY_GROWTH})")
-    print(f"ssmc render: sky-view horizons in {time.perf_counter() - t:.1f} s ({how})",
+    print(f"ssmc render: sky-view factor in {time.perf_counter() - t:.1f} s ({how})",
           file=stream if stream is not None else sys.stderr, flush=True)
-    return dem, hz, skyview.GridGeometry.from_dem(dem), how
+    return dem, vd, skyview.GridGeometry.from_dem(dem), how
 
 
 def sky_view_sampler(prep, terrain_gsd_m=None, *, stream=None):
-    """(V_d(positions (m, 3), normals (m, 3)) -> (m,), description) for a prepared scene
-    (blender.render.Prepared): `mesh_grid_horizons` looked up bilinearly at each sample's world
-    position and combined with the sample's own normal (core.skyview.sky_view_at). The flat
-    calibration plane returns (None, ...): V_d = 1 exactly there."""
-    mg = mesh_grid_horizons(prep, terrain_gsd_m, stream=stream)
+    """(V_d(positions (m, 3)) -> (m,), description) for a prepared scene (blender.render.Prepared):
+    `mesh_grid_sky_view` interpolated bilinearly at each sample's world position
+    (core.skyview.sample_grid) -- the field the shader path reads per vertex with sky_view "dem".
+    The flat calibration plane returns (None, ...): V_d = 1 exactly there."""
+    mg = mesh_grid_sky_view(prep, terrain_gsd_m, stream=stream)
     if mg is None:
         return None, "flat plane: V_d = 1"
     from ..core import skyview
-    _dem, hz, grid, how = mg
+    _dem, vd, grid, how = mg
 
-    def at(position, normal):
-        return skyview.sky_view_at(hz, grid, position[..., 0], position[..., 1], normal)
-    return at, how + ", per-sample normal"
+    def at(position):
+        return np.clip(skyview.sample_grid(vd, position[..., 0], position[..., 1], grid), 0.0, 1.0)
+    return at, how + ", bilinear at each sample"
 
 
 def write_sky_view_attribute(ob, prep, terrain_gsd_m=None, *, stream=None) -> str:
     """Store V_d per vertex on the terrain mesh `ob` as the FLOAT POINT attribute
-    core.shaderparams.SKY_VIEW_ATTRIBUTE, read by the shaders' sky term with [render] sky_view
-    "dem": the mesh grid's horizons with the grid's own central-difference normals
-    (core.skyview.view_factor); 1 on the flat plane. Returns a description."""
-    from ..core import skyview
+    core.shaderparams.SKY_VIEW_ATTRIBUTE (`mesh_grid_sky_view`; 1 on the flat plane), read by the
+    shaders' sky term with [render] sky_view "dem". Returns a description."""
     from ..core.shaderparams import SKY_VIEW_ATTRIBUTE
     mesh = ob.data
-    mg = mesh_grid_horizons(prep, terrain_gsd_m, stream=stream)
+    mg = mesh_grid_sky_view(prep, terrain_gsd_m, stream=stream)
     if mg is None:
         vd = np.ones(len(mesh.vertices))
         how = "flat plane: V_d = 1"
     else:
-        dem, hz, _grid, how = mg
-        z = dem.elevation_m
-        spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
-        v = skyview.view_factor(hz.angles, hz.azimuths, skyview.facet_normals(z, spacing))
-        vd = v[np.isfinite(z)]                       # one vertex per valid sample, row-major
+        dem, grid_vd, _grid, how = mg
+        vd = grid_vd[np.isfinite(dem.elevation_m)]          # one vertex per valid sample, row-major
         if vd.size != len(mesh.vertices):
             raise RuntimeError(f"sky view: {vd.size} grid samples for {len(mesh.vertices)} mesh vertices")
-        how += ", per-vertex (grid normals)"
+        how += ", per vertex"
     attr = mesh.attributes.get(SKY_VIEW_ATTRIBUTE)
     if attr is not None:
         mesh.attributes.remove(attr)

@@ -9,12 +9,13 @@ module computes, per sample and per band (W m^-2 sr^-1 um^-1, J in W m^-2 um^-1)
     L = J f(i, e, g) S  +  E_sky q(mu) V_d  +  gamma H(mu) B_lambda(T)
 
   f     BRDF of paper Eq. 2 (diffuse + opposition + roughness + specular, sr^-1) at the sun's centre
-        direction and the sample's normal and view direction (core.hapke.evaluate);
+        direction and the sample's normal and view direction (core.bandkernel.evaluate: equal to
+        core.hapke.evaluate to rounding, band-independent factors computed once per sample);
   S     the sun factor, pi x the sample of a white Lambertian lit by a unit sun with Cycles' cast
         shadows and the scene's sun disc = <mu0 vis> over the disc (1 sample: one disc point);
         so J f S is what the per-pass shader's Diffuse BSDF of colour pi f renders (blender.materials);
   q     r_hd(mu)/pi, the hemispherical-directional reflectance of a uniform sky (paper §4.2;
-        core.hapke.hemispherical_directional_r), tabulated in sqrt(mu) and interpolated;
+        core.bandkernel.sky_table with a SKY_QUADRATURE x SKY_QUADRATURE rule);
   V_d   the sky-view factor (fraction of the isotropic sky's irradiance a tilted facet receives,
         core.skyview), in place of the per-pass path's ambient occlusion;
   the thermal term as core.hapke.thermal_radiance (band-centre Planck radiance, as the shader).
@@ -36,13 +37,10 @@ from ..errors import SSMCInputError
 
 METHODS = ("auto", "deferred", "passes")
 
-#: the sky factor table q(mu) = r_hd(mu)/pi: SKY_TABLE_NODES nodes uniform in t = sqrt(mu), each a
-#: SKY_QUADRATURE x SKY_QUADRATURE Gauss rule over the sky (core.hapke.hemispherical_directional_r),
-#: cubic spline in t. Measured on the bundled entries against a 96 x 96 rule at 129 points:
-#: <= 4e-4 of q (quadrature ~2e-4 where the opposition peak is narrow, spline ~2e-4 near the horizon);
-#: the sky term is <= ~30% of a pixel's radiance, the sky-view model itself good to ~1%.
-#: tests/core/test_render_deferred_core.py checks the bound.
-SKY_TABLE_NODES = 33
+#: Gauss rule (n x n over the sky) of the sky factor table (core.bandkernel.sky_table): 32 x 32
+#: costs a quarter of the 64 x 64 default (0.8 s against 3.1 s per material at 224 bands) and is
+#: within 2e-4 of a 96 x 96 rule for the bundled entries (narrow opposition peaks; measured in
+#: docs/render.md) -- the sky term is <= ~30% of a pixel, the sky-view model good to ~1%.
 SKY_QUADRATURE = 32
 
 #: shader guards (nodes/groups/hapke_shepard.ssmc: eps): cosines are clamped to [EPS, 1]
@@ -115,18 +113,6 @@ class Shaded:
     evaluations: int
 
 
-def sky_factor_table(params, h_function: str = "exact", nodes: int = SKY_TABLE_NODES,
-                     quadrature: int = SKY_QUADRATURE):
-    """scipy CubicSpline q(t), t = sqrt(mu), values (nb,): q = r_hd(mu)/pi (paper §4.2: a uniform sky
-    of radiance E_sky/pi gives I = E_sky q(mu)); see SKY_TABLE_NODES for its accuracy."""
-    from scipy.interpolate import CubicSpline
-    from .hapke import hemispherical_directional_r
-    t = np.linspace(0.0, 1.0, int(nodes))
-    q = np.asarray(hemispherical_directional_r(params, t * t, h_function, n_mu=quadrature, n_psi=quadrature),
-                   float) / math.pi
-    return CubicSpline(t, q.reshape(t.size, -1), axis=0)
-
-
 def _unit(v):
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.where(n > 0.0, n, 1.0)
@@ -141,7 +127,8 @@ class _Material:
             params = dataclasses.replace(params, temperature_k=float(temperature_k))
         self.params = params
         self.sky = bool(np.any(np.asarray(e_sky) > 0))
-        self.sky_q = sky_factor_table(params, h_function) if self.sky else None
+        from .bandkernel import sky_table
+        self.sky_q = sky_table(params, h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE) if self.sky else None
         self.thermal = params.temperature_k is not None and wavelength_um is not None
 
 
@@ -149,8 +136,9 @@ def shade_samples(mat: _Material, normal, to_sun, to_view, sun, vd, *, direct, e
                   wavelength_um):
     """Radiance (m, nb) of m terrain samples of one material (module doc: L = J f S + sky + thermal).
     normal (m, 3), to_view (m, 3) or (3,), sun S (m,), vd (m,) sky-view factor or None."""
+    from .bandkernel import evaluate
     from .geometry import geometry_from_vectors
-    from .hapke import evaluate, thermal_radiance
+    from .hapke import thermal_radiance
     n = _unit(np.asarray(normal, float))
     v = np.broadcast_to(np.asarray(to_view, float), n.shape)
     s = np.asarray(to_sun, float)
@@ -162,7 +150,7 @@ def shade_samples(mat: _Material, normal, to_sun, to_view, sun, vd, *, direct, e
     L = (np.where(lit, np.asarray(sun, float), 0.0)[:, None] * f) * np.asarray(direct, float)
     mu = np.clip(mu_raw, EPS, 1.0)
     if mat.sky:
-        q = mat.sky_q(np.sqrt(mu))
+        q = mat.sky_q(mu)
         w = (mu_raw > 0.0).astype(float) if vd is None else np.where(mu_raw > 0.0, vd, 0.0)
         L += (w[:, None] * q) * np.asarray(e_sky, float)
     if mat.thermal:

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from ssmc_addon.core import deferred
+from ssmc_addon.core import bandkernel, deferred
 from ssmc_addon.core.geometry import geometry_from_vectors
-from ssmc_addon.core.hapke import evaluate, hemispherical_directional_r
+from ssmc_addon.core.hapke import evaluate
 from ssmc_addon.core.library import load_library
 from ssmc_addon.core.sensor import preset_specs, to_bandset
 from ssmc_addon.errors import SSMCInputError
@@ -93,7 +93,7 @@ def test_shade_equals_core_per_sample_and_averages_radiance():
     want = {}
     for c in (4, 7):
         f = np.asarray(evaluate(params[c], g, quantity="brdf").total).reshape(-1)
-        q = np.asarray(deferred.sky_factor_table(params[c])(math.sqrt(mu))).reshape(-1)
+        q = np.asarray(bandkernel.sky_table(params[c], n_mu=deferred.SKY_QUADRATURE, n_psi=deferred.SKY_QUADRATURE)(np.array([mu]))).reshape(-1)
         want[c] = (J * f * 0.7 + E * q * 0.8, E * q * 0.8)
     np.testing.assert_allclose(sh.radiance[1, 0], want[4][0], rtol=1e-12)
     np.testing.assert_allclose(sh.radiance[0, 0], 0.5 * want[4][0], rtol=1e-12)     # half covered
@@ -133,15 +133,3 @@ def test_shade_names_a_code_without_parameters():
         deferred.shade(_buffers(1), {4: _params(4, bands)}, direct=[1.0] * 3, sky=[0.0] * 3,
                        to_sun=np.array([0.0, 0.0, 1.0]), to_view=np.array([0.0, 0.0, 1.0]))
     assert ei.value.field == "code" and "7" in ei.value.message
-
-
-@pytest.mark.parametrize("code", [1, 4, 10, 11])
-def test_sky_factor_table_accuracy(code):
-    """The table (33 nodes in sqrt(mu), 32 x 32 rule, cubic spline) against a 96 x 96 rule at 65
-    points: <= 5e-4 relative (SKY_TABLE_NODES documents the measured 4e-4)."""
-    bands = to_bandset(preset_specs("multispectral"))
-    p = _params(code, bands)
-    t = np.linspace(0.0, 1.0, 65)
-    ref = np.asarray(hemispherical_directional_r(p, t * t, n_mu=96, n_psi=96)) / math.pi
-    got = deferred.sky_factor_table(p)(t)
-    assert np.max(np.abs(got / ref - 1.0)) < 5e-4

@@ -29,7 +29,7 @@ bpy = pytest.importorskip("bpy")
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import render  # noqa: E402
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core import deferred, outputs  # noqa: E402
+from ssmc_addon.core import bandkernel, deferred, outputs  # noqa: E402
 from ssmc_addon.core.geometry import geometry_from_angles  # noqa: E402
 from ssmc_addon.core.hapke import evaluate  # noqa: E402
 from ssmc_addon.core.illumination import scene_illumination  # noqa: E402
@@ -157,8 +157,8 @@ def _flat_oracle(sc):
     direct = np.asarray(evaluate(params, geom, h_function=h, quantity="radiance", irradiance=il.direct,
                                  wavelength_um=bands.centers_um).total).reshape(-1)
     # uniform sky on the open plane (V_d = 1): I = E_sky q(mu), q = r_hd(mu)/pi (paper §4.2), from
-    # the same table the deferred path uses (its accuracy: tests/core/test_render_deferred_core.py)
-    sky = np.asarray(il.sky) * deferred.sky_factor_table(params, h)(math.sqrt(math.cos(math.radians(e))))
+    # the same table the deferred path uses (its accuracy: tests/core/test_bandkernel.py)
+    sky = np.asarray(il.sky) * bandkernel.sky_table(params, h, n_mu=deferred.SKY_QUADRATURE, n_psi=deferred.SKY_QUADRATURE)(np.array([math.cos(math.radians(e))]))[0]
     return bands, direct + sky
 
 
@@ -255,3 +255,40 @@ def test_render_deferred_demo_sky_term_uses_the_dem_sky_view(tmp_path):
     open_sky = bdeferred.render_deferred(bs, job, sky_view=None, **kw)
     assert np.all(with_vd.radiance <= open_sky.radiance * (1 + 1e-12))
     assert np.any(with_vd.radiance < open_sky.radiance * (1 - 1e-4))
+
+
+def test_render_shader_sky_view_dem_attribute(tmp_path):
+    """[render] sky_view 'dem' on the per-pass path: the terrain carries V_d per vertex (the mesh
+    grid's core.skyview values, in [0, 1], < 1 in the valleys), the materials' sky term reads it
+    through an Attribute node (no Ambient Occlusion node anywhere)."""
+    from ssmc_addon.core.shaderparams import SKY_VIEW_ATTRIBUTE
+    ov = {"camera": {"resolution": [16, 17]}, "render": {"samples": 1, "method": "passes", "sky_view": "dem"}}
+    paths = render_file(SCENES_DIR / "jacksboro.toml", tmp_path / "d", ov)
+    meta = json.loads(paths["json"].read_text())
+    assert meta["render"]["sky_view"] == "dem" and meta["render"]["method"] == "passes"
+    ob = bpy.data.objects["SSMC Terrain"]
+    vd = np.empty(len(ob.data.vertices), np.float32)
+    ob.data.attributes[SKY_VIEW_ATTRIBUTE].data.foreach_get("value", vd)
+    assert np.all((vd >= 0) & (vd <= 1)) and vd.min() < 0.999 and vd.max() > 0.9999   # 2 km cells: gentle
+    kinds = {n.bl_idname for g in bpy.data.node_groups for n in g.nodes}
+    kinds |= {n.bl_idname for m in bpy.data.materials if m.node_tree for n in m.node_tree.nodes}
+    assert "ShaderNodeAmbientOcclusion" not in kinds and "ShaderNodeAttribute" in kinds
+    attrs = [n for g in bpy.data.node_groups for n in g.nodes if n.bl_idname == "ShaderNodeAttribute"]
+    assert attrs and all(n.attribute_name == SKY_VIEW_ATTRIBUTE for n in attrs)
+
+
+@pytest.mark.parametrize("shader_method", ["svm", "osl", "lut"])
+def test_render_shader_sky_view_dem_flat_plane_matches_deferred(tmp_path, shader_method):
+    """On the open flat plane V_d = 1: the per-pass sky term with sky_view 'dem' (attribute = 1)
+    equals the deferred render within the shaders' sky polynomial error (~1e-4 of q, docs/shaders.md;
+    measured 7e-5 of the radiance) -- 2e-4 relative, every band, each shader back end."""
+    scene = SCENES_DIR / "calibration_flat.toml"
+    base = {"illumination": {"sky_scale": 1.0}, "render": {"prune_tolerance": 0.0, "shader_method": shader_method}}
+    d = render_file(scene, tmp_path / "d", _merge(base, {"render": {"method": "deferred"}}))
+    p = render_file(scene, tmp_path / "p", _merge(base, {"render": {"method": "passes", "sky_view": "dem"}}))
+    cd, _h, _m = outputs.read_exr(d["exr"])
+    cp, _h, mp = outputs.read_exr(p["exr"])
+    assert mp["render"]["sky_view"] == "dem"
+    for b in mp["bands"]:
+        k = f"radiance.{b['name']}"
+        assert np.max(np.abs(cp[k] / cd[k] - 1.0)) < 2e-4, k
