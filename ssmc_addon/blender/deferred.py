@@ -135,7 +135,7 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun"):
 
 
 def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, camera_location=None,
-                    sky_view=None, reason: str = "deferred", progress=None, stream=None):
+                    sky_view=None, reason: str = "deferred", threads: int = 1, progress=None, stream=None):
     """Every band of `job` (blender.render.BandJob; job.params: code -> HapkeParams over all bands)
     from one buffer render: returns a blender.render.BandRender. `sky_view` = (V_d(positions (m, 3))
     -> (m,), description) (blender.deferred.sky_view_sampler); V_d = 1 (an unoccluded sky) where the
@@ -161,8 +161,7 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
             vd[cov] = vd_fn(buf.position[cov])
         sh = core_deferred.shade(buf, job.params, direct=job.direct, sky=job.sky, to_sun=job.to_sun,
                                  to_view=to_view, camera_location=camera_location, h_function=h_function,
-                                 temperature_k=job.temperature_k, wavelength_um=job.bands.centers_um,
-                                 sky_view=vd)
+                                 temperature_k=job.temperature_k, bands=job.bands, sky_view=vd, threads=threads)
     except BaseException:
         prog.end("failed")
         raise

@@ -9,8 +9,7 @@ module computes, per sample and per band (W m^-2 sr^-1 um^-1, J in W m^-2 um^-1)
     L = J f(i, e, g) S  +  E_sky q(mu) V_d  +  gamma H(mu) B_lambda(T)
 
   f     BRDF of paper Eq. 2 (diffuse + opposition + roughness + specular, sr^-1) at the sun's centre
-        direction and the sample's normal and view direction (core.bandkernel.evaluate: equal to
-        core.hapke.evaluate to rounding, band-independent factors computed once per sample);
+        direction and the sample's normal and view direction;
   S     the sun factor, pi x the sample of a white Lambertian lit by a unit sun with Cycles' cast
         shadows and the scene's sun disc = <mu0 vis> over the disc (1 sample: one disc point);
         so J f S is what the per-pass shader's Diffuse BSDF of colour pi f renders (blender.materials);
@@ -18,7 +17,10 @@ module computes, per sample and per band (W m^-2 sr^-1 um^-1, J in W m^-2 um^-1)
         core.bandkernel.sky_table with a SKY_QUADRATURE x SKY_QUADRATURE rule);
   V_d   the sky-view factor (fraction of the isotropic sky's irradiance a tilted facet receives,
         core.skyview), in place of the per-pass path's ambient occlusion;
-  the thermal term as core.hapke.thermal_radiance (band-centre Planck radiance, as the shader).
+  the thermal term gamma H(mu) B_lambda(T) (band-centre Planck radiance, as the shader).
+All of it is core.bandkernel.band_radiance (equal to core.hapke.evaluate to rounding, the
+band-independent factors computed once per sample); S enters as the visibility S / mu0 of the
+disc centre's direction (J r vis = J mu0 f vis = J f S).
 
 Radiance is averaged per pixel (the k x k samples), not geometry, so material edges and shadow
 boundaries are as exact as the samples. Off-terrain samples add 0 (premultiplied, like Cycles'
@@ -42,9 +44,6 @@ METHODS = ("auto", "deferred", "passes")
 #: within 2e-4 of a 96 x 96 rule for the bundled entries (narrow opposition peaks; measured in
 #: docs/render.md) -- the sky term is <= ~30% of a pixel, the sky-view model good to ~1%.
 SKY_QUADRATURE = 32
-
-#: shader guards (nodes/groups/hapke_shepard.ssmc: eps): cosines are clamped to [EPS, 1]
-EPS = 1.0e-6
 
 #: samples x bands evaluated at a time (bounds the temporaries: ~8 arrays of this many float64)
 CHUNK_ELEMENTS = 1 << 21
@@ -118,54 +117,26 @@ def _unit(v):
     return v / np.where(n > 0.0, n, 1.0)
 
 
-class _Material:
-    """Per code: parameters and the band tables that do not depend on the sample."""
-
-    def __init__(self, params, h_function, e_sky, temperature_k, wavelength_um):
-        import dataclasses
-        if temperature_k is not None:
-            params = dataclasses.replace(params, temperature_k=float(temperature_k))
-        self.params = params
-        self.sky = bool(np.any(np.asarray(e_sky) > 0))
-        from .bandkernel import sky_table
-        self.sky_q = sky_table(params, h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE) if self.sky else None
-        self.thermal = params.temperature_k is not None and wavelength_um is not None
+def _pixel_major(a, k):
+    """(R k, C k, ...) -> (R C k k, ...): each pixel's k x k samples consecutive."""
+    r, c = a.shape[0] // k, a.shape[1] // k
+    tail = a.shape[2:]
+    return a.reshape((r, k, c, k) + tail).swapaxes(1, 2).reshape((r * c * k * k,) + tail)
 
 
-def shade_samples(mat: _Material, normal, to_sun, to_view, sun, vd, *, direct, e_sky, h_function,
-                  wavelength_um):
-    """Radiance (m, nb) of m terrain samples of one material (module doc: L = J f S + sky + thermal).
-    normal (m, 3), to_view (m, 3) or (3,), sun S (m,), vd (m,) sky-view factor or None."""
-    from .bandkernel import evaluate
-    from .geometry import geometry_from_vectors
-    from .hapke import thermal_radiance
-    n = _unit(np.asarray(normal, float))
-    v = np.broadcast_to(np.asarray(to_view, float), n.shape)
-    s = np.asarray(to_sun, float)
-    mu0_raw = n @ s
-    mu_raw = np.sum(n * v, axis=-1)
-    lit = (mu0_raw > 0.0) & (mu_raw > 0.0)       # night / back side -> 0 (as the shader's `lit`)
-    geom = geometry_from_vectors(n, s, v)
-    f = evaluate(mat.params, geom, h_function=h_function, quantity="brdf").total   # sr^-1, (m, nb)
-    L = (np.where(lit, np.asarray(sun, float), 0.0)[:, None] * f) * np.asarray(direct, float)
-    mu = np.clip(mu_raw, EPS, 1.0)
-    if mat.sky:
-        q = mat.sky_q(mu)
-        w = (mu_raw > 0.0).astype(float) if vd is None else np.where(mu_raw > 0.0, vd, 0.0)
-        L += (w[:, None] * q) * np.asarray(e_sky, float)
-    if mat.thermal:
-        L += thermal_radiance(mat.params, mu, mat.params.temperature_k, wavelength_um, h_function=h_function)
-    return L
+def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view=None, camera_location=None,
+          h_function="exact", temperature_k=None, sky_view=None, threads: int = 1, progress=None) -> Shaded:
+    """Every band's radiance per pixel from the point-sample `buffers` (module doc), by
+    core.bandkernel.band_radiance over each pixel's k x k samples.
 
+    params: {code: HapkeParams over all nb bands}; bands: core.spectral.BandSet (band centres: the
+    thermal term's wavelengths, as the shaders); direct, sky: J and E_sky per band (W m^-2 um^-1);
+    to_view: the unit vector to the sensor (orthographic) or camera_location (m, perspective);
+    sky_view: V_d per buffer sample (K ny, K nx) or None (unoccluded sky, V_d = 1); threads:
+    band_radiance's worker threads; progress: callable(fraction, message)."""
+    import types
 
-def shade(buffers: Buffers, params: dict, *, direct, sky, to_sun, to_view=None, camera_location=None,
-          h_function="exact", temperature_k=None, wavelength_um=None, sky_view=None, progress=None) -> Shaded:
-    """Every band's radiance per pixel from the point-sample `buffers` (module doc).
-
-    params: {code: HapkeParams over all nb bands}; direct, sky: J and E_sky per band
-    (W m^-2 um^-1); to_view: the unit vector to the sensor (orthographic) or camera_location (m,
-    perspective); sky_view: V_d per buffer sample (K ny, K nx) or None (unoccluded sky, V_d = 1);
-    progress: callable(fraction, message)."""
+    from .bandkernel import band_radiance, sky_table
     t0 = time.perf_counter()
     k = buffers.k
     ny, nx = buffers.shape
@@ -174,35 +145,50 @@ def shade(buffers: Buffers, params: dict, *, direct, sky, to_sun, to_view=None, 
     nb = direct.size
     if (to_view is None) == (camera_location is None):
         raise SSMCInputError("give to_view (orthographic) or camera_location (perspective)", field="to_view")
-    codes_present = sorted(int(c) for c in np.unique(buffers.code[buffers.alpha > 0.5]) if c >= 0)
+    cov_all = buffers.alpha > 0.5
+    codes_present = sorted(int(c) for c in np.unique(buffers.code[cov_all]) if c >= 0)
     missing = [c for c in codes_present if c not in params]
     if missing:
         raise SSMCInputError(f"the render shows SSMC codes {missing} that have no parameters",
                              entry=str(missing[0]), field="code")
-    mats = {c: _Material(params[c], h_function, e_sky, temperature_k, wavelength_um) for c in codes_present}
+    mats = {}
+    for c in codes_present:
+        p = params[c]
+        if temperature_k is not None:
+            import dataclasses
+            p = dataclasses.replace(p, temperature_k=float(temperature_k))
+        mats[c] = p
+    tables = {}
+    if np.any(e_sky > 0):
+        tables = {c: sky_table(p, h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE) for c, p in mats.items()}
+    il = types.SimpleNamespace(direct=direct, sky=e_sky)
+    s = _unit(np.asarray(to_sun, float))
     radiance = np.zeros((ny, nx, nb))
     rows = max(1, int(CHUNK_ELEMENTS // max(1, nx * k * k * nb)))
     evals = 0
     for r0 in range(0, ny, rows):
         r1 = min(ny, r0 + rows)
         sl = slice(r0 * k, r1 * k)
-        cov = buffers.alpha[sl] > 0.5
-        code = buffers.code[sl]
-        acc = np.zeros(cov.shape + (nb,))
-        for c in codes_present:
-            m = cov & (code == c)
-            if not m.any():
-                continue
-            nrm = buffers.normal[sl][m]
-            if camera_location is not None:
-                tv = _unit(np.asarray(camera_location, float) - buffers.position[sl][m])
-            else:
-                tv = np.asarray(to_view, float)
-            vd = None if sky_view is None else np.asarray(sky_view[sl][m], float)
-            acc[m] = shade_samples(mats[c], nrm, to_sun, tv, buffers.sun[sl][m], vd, direct=direct,
-                                   e_sky=e_sky, h_function=h_function, wavelength_um=wavelength_um)
-            evals += int(m.sum()) * nb
-        radiance[r0:r1] = block_mean(acc, k)
+        cov = _pixel_major(cov_all[sl], k)
+        code = np.where(cov, _pixel_major(buffers.code[sl], k), -1).astype(np.int64)
+        nrm = _unit(np.where(cov[:, None], _pixel_major(buffers.normal[sl], k), (0.0, 0.0, 1.0)))
+        mu0 = nrm @ s
+        # the sun factor S = <mu0 vis> of the buffer as the visibility of the disc centre's
+        # direction (<= 1: the disc average of a cosine is at most its centre value)
+        vis = np.where(cov & (mu0 > 0.0), np.clip(_pixel_major(buffers.sun[sl], k) / np.maximum(mu0, 1e-300),
+                                                  0.0, 1.0), 0.0)
+        svf = None
+        if sky_view is not None:
+            svf = np.where(cov, np.clip(np.nan_to_num(_pixel_major(sky_view[sl], k), nan=1.0), 0.0, 1.0), 1.0)
+        if camera_location is not None:
+            pos = np.where(cov[:, None], _pixel_major(buffers.position[sl], k), 0.0)
+            tv = _unit(np.asarray(camera_location, float) - pos)
+        else:
+            tv = np.asarray(to_view, float)
+        out = band_radiance(mats, code, nrm, s, tv, vis, svf, bands, il, h_function=h_function,
+                            samples_per_pixel=k * k, sky_tables=tables, threads=threads)
+        radiance[r0:r1] = out.reshape(r1 - r0, nx, nb)
+        evals += int(cov.sum()) * nb
         if progress is not None:
             progress(r1 / ny, f"bands from buffers: rows {r1}/{ny}")
     alpha, normal, position, code = pixel_geometry(buffers)

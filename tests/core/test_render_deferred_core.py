@@ -86,7 +86,7 @@ def test_shade_equals_core_per_sample_and_averages_radiance():
     J = np.array([1500.0, 1400.0, 1200.0])
     E = np.array([150.0, 100.0, 60.0])
     vd = np.full(b.alpha.shape, 0.8)
-    sh = deferred.shade(b, params, direct=J, sky=E, to_sun=to_sun, to_view=to_view, sky_view=vd)
+    sh = deferred.shade(b, params, bands=bands, direct=J, sky=E, to_sun=to_sun, to_view=to_view, sky_view=vd)
     n = np.array([0.0, 0.0, 1.0])
     g = geometry_from_vectors(n, to_sun, to_view)
     mu = float(to_view[2])
@@ -107,7 +107,7 @@ def test_shade_back_facing_and_night_side_give_zero_not_nan():
     b = _buffers(1)
     b.normal[0, 0] = (0.0, 0.0, -1.0)                 # faces away from sun and viewer
     b.normal[1, 1] = (1.0, 0.0, 0.0)                  # vertical, sun behind it
-    sh = deferred.shade(b, {4: _params(4, bands), 7: _params(7, bands)}, direct=[1000.0] * 3,
+    sh = deferred.shade(b, {4: _params(4, bands), 7: _params(7, bands)}, bands=bands, direct=[1000.0] * 3,
                         sky=[100.0] * 3, to_sun=np.array([-0.6, 0.0, 0.8]), to_view=np.array([0.0, 0.0, 1.0]))
     assert np.all(np.isfinite(sh.radiance)) and np.all(sh.radiance >= 0.0)
     assert np.all(sh.radiance[1, 1] == 0.0)           # vertical facet seen edge-on from nadir: mu = 0
@@ -118,7 +118,7 @@ def test_shade_perspective_uses_the_ray_to_the_camera():
     b = _buffers(1)
     cam = np.array([10.0, -20.0, 50.0])
     params = {4: _params(4, bands), 7: _params(7, bands)}
-    kw = dict(direct=[1000.0] * 3, sky=[0.0] * 3, to_sun=np.array([0.0, 0.0, 1.0]))
+    kw = dict(bands=bands, direct=[1000.0] * 3, sky=[0.0] * 3, to_sun=np.array([0.0, 0.0, 1.0]))
     sp = deferred.shade(b, params, camera_location=cam, **kw)
     v = cam - b.position[1, 2]
     so = deferred.shade(b, params, to_view=v / np.linalg.norm(v), **kw)
@@ -130,6 +130,6 @@ def test_shade_perspective_uses_the_ray_to_the_camera():
 def test_shade_names_a_code_without_parameters():
     bands = to_bandset(preset_specs("rgb"))
     with pytest.raises(SSMCInputError) as ei:
-        deferred.shade(_buffers(1), {4: _params(4, bands)}, direct=[1.0] * 3, sky=[0.0] * 3,
+        deferred.shade(_buffers(1), {4: _params(4, bands)}, bands=bands, direct=[1.0] * 3, sky=[0.0] * 3,
                        to_sun=np.array([0.0, 0.0, 1.0]), to_view=np.array([0.0, 0.0, 1.0]))
     assert ei.value.field == "code" and "7" in ei.value.message
