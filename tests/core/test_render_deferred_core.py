@@ -133,3 +133,27 @@ def test_shade_names_a_code_without_parameters():
         deferred.shade(_buffers(1), {4: _params(4, bands)}, bands=bands, direct=[1.0] * 3, sky=[0.0] * 3,
                        to_sun=np.array([0.0, 0.0, 1.0]), to_view=np.array([0.0, 0.0, 1.0]))
     assert ei.value.field == "code" and "7" in ei.value.message
+
+
+def test_hyperspectral_demo_scene_is_deferred_with_224_bands():
+    """scenes/jacksboro_hyperspectral.toml (`./ssmc demo --hyperspectral`): 224 bands, the demo's
+    terrain and camera, rendered by the deferred method."""
+    from ssmc_addon.cli import cmd_demo
+    from ssmc_addon.core.scene import load_scene
+    sc = load_scene(cmd_demo.HYPERSPECTRAL_SCENE)
+    demo = load_scene(cmd_demo.DEMO_SCENE)
+    assert len(sc["sensor"]["resolved_bands"]) == 224
+    assert sc["terrain"] == demo["terrain"] and sc["camera"] == demo["camera"]
+    assert deferred.choose_method(sc["render"])[0] == "deferred"
+
+
+def test_demo_hyperspectral_flag_and_scene_are_exclusive(tmp_path):
+    import argparse
+
+    from ssmc_addon.cli import cmd_demo
+    ap = argparse.ArgumentParser()
+    cmd_demo.add_arguments(ap)
+    args = ap.parse_args(["--hyperspectral", "--scene", str(cmd_demo.DEMO_SCENE), "--out", str(tmp_path / "o")])
+    with pytest.raises(SSMCInputError) as ei:
+        cmd_demo.run(args)
+    assert ei.value.field == "--hyperspectral" and not (tmp_path / "o").exists()
