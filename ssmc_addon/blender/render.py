@@ -24,45 +24,14 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..core.deferred import choose_method
+from ..core.renderplan import (RADIANCE_UNIT, BandJob, BandRender, Prepared, _bandset3, _dem_bounds,  # noqa: F401
+                               _flat_dem, _jsonable, _pad3, job_for, library_provenance, library_version,
+                               pass_groups, pass_inputs, scene_block)
 from ..errors import SSMCInputError
-
-RADIANCE_UNIT = "W m^-2 sr^-1 um^-1"
-
-
-@dataclass
-class BandJob:
-    """What to render: bands (core.spectral.BandSet), per-band direct J and sky irradiance
-    (W m^-2 um^-1), the unit vector to the sun, library entries by code, shader settings."""
-    bands: object
-    direct: np.ndarray
-    sky: np.ndarray
-    to_sun: np.ndarray
-    entries: dict
-    settings: dict
-    temperature_k: float | None = None
-    params: dict = field(default_factory=dict)   # code -> HapkeParams over all bands (validated)
-    sun_name: str = "SSMC Sun"                   # the Sun lamp object that carries J per pass
-    built: dict = field(default_factory=dict)    # code -> terms of the tree built in this job
-
-
-@dataclass
-class BandRender:
-    """Render result: `radiance` (ny, nx, nb) float64 ground-leaving radiance (W m^-2 sr^-1 um^-1),
-    `alpha` (ny, nx) coverage, `normal`/`position` (ny, nx, 3) world space, `code` (ny, nx) float
-    (NaN off-terrain), per-pass timing."""
-    radiance: np.ndarray
-    alpha: np.ndarray
-    normal: np.ndarray
-    position: np.ndarray
-    code: np.ndarray
-    pass_seconds: list
-    passes: list
-    method: dict = field(default_factory=dict)   # method, method_reason (, supersample): render.json
 
 
 # --- progress --------------------------------------------------------------------------------
@@ -107,36 +76,6 @@ class Progress:
 
 
 # --- band passes -----------------------------------------------------------------------------
-
-def pass_groups(nb: int) -> list[list[int]]:
-    """Band indices per pass: [[0,1,2],[3,4,5],...]; ceil(nb/3) passes."""
-    return [list(range(k, min(k + 3, nb))) for k in range(0, nb, 3)]
-
-
-def _bandset3(bands, idx):
-    """A 3-band BandSet for one pass (the last band repeated under a suffixed name to fill RGB)."""
-    from ..core.spectral import Band, BandSet
-    sel = [bands[i] for i in idx]
-    while len(sel) < 3:
-        b = sel[-1]
-        sel.append(Band(f"{b.name}~pad{len(sel)}", b.center_um, b.fwhm_um, srf=b.srf))
-    return BandSet(sel)
-
-
-def _pad3(a, idx):
-    v = [float(a[i]) for i in idx]
-    while len(v) < 3:
-        v.append(v[-1])
-    return v
-
-
-def pass_inputs(job: BandJob, idx):
-    """(bands3 BandSet, dict of per-channel band inputs) for the pass holding band indices `idx`."""
-    b3 = _bandset3(job.bands, idx)
-    inputs = {"direct_w_m2_um": _pad3(job.direct, idx), "sky_w_m2_um": _pad3(job.sky, idx),
-              "wavelength_um": [float(b.center_um) for b in b3], "temperature_k": job.temperature_k,
-              "bands": b3}
-    return b3, inputs
 
 
 def ssmc_materials(scene):
@@ -348,41 +287,6 @@ def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream
 
 # --- the `render` command ----------------------------------------------------------------------
 
-@dataclass
-class Prepared:
-    """Everything loaded and validated before Blender is touched."""
-    scene: object
-    bands: object
-    illumination: object
-    library: object
-    entries: dict
-    params: dict
-    dem: object
-    classmap: object
-    codes: list
-    to_sun: np.ndarray
-    to_view: np.ndarray
-    gsd_m: float | None
-
-
-def _flat_dem(size_m: float):
-    from ..core.dem import DEM
-    h = size_m / 2.0
-    x = np.array([[-h, h]])
-    y = np.array([[h], [-h]])
-    return DEM(elevation_m=np.zeros((2, 2)), x_m=x, y_m=y, crs="LOCAL", origin=(0.0, 0.0),
-               pixel_size_m=(size_m, size_m),
-               georef={"local_crs": "LOCAL", "note": "flat calibration plane"}, source=None)
-
-
-def _dem_bounds(dem):
-    x, y = dem.xy()
-    z = dem.elevation_m
-    ok = np.isfinite(z)
-    lo = np.array([x[ok].min(), y[ok].min(), float(np.nanmin(z))])
-    hi = np.array([x[ok].max(), y[ok].max(), float(np.nanmax(z))])
-    return lo, hi
-
 
 def default_gsd(cam_cfg, bounds) -> float:
     """Orthographic GSD that fits the terrain box in the image (same rule as scene_setup)."""
@@ -505,35 +409,6 @@ def versions() -> dict:
     return v
 
 
-def library_provenance(entries: dict) -> dict:
-    """Per used entry: name, class, layer, file and the file's SHA-256 (the entry's version)."""
-    import hashlib
-    out = {}
-    for code, e in entries.items():
-        sha = None
-        if e.source_file is not None and os.path.isfile(e.source_file):
-            with open(e.source_file, "rb") as fh:
-                sha = hashlib.sha256(fh.read()).hexdigest()
-        out[str(code)] = {"name": e.name, "class": e.klass, "layer": e.layer,
-                          "source_file": None if e.source_file is None else str(e.source_file), "sha256": sha}
-    return out
-
-
-def library_version(provenance: dict) -> str:
-    """One SHA-256 over the used entries' (code, file SHA-256): changes when any used entry changes."""
-    import hashlib
-    h = hashlib.sha256()
-    for code in sorted(provenance, key=int):
-        h.update(f"{code}:{provenance[code]['sha256']};".encode())
-    return h.hexdigest()
-
-
-def scene_block(sc) -> dict:
-    """The metadata's "scene" block for a validated core.scene.Scene."""
-    return {"name": sc["name"], "description": sc["description"], "file": str(sc.path),
-            "hash": sc.hash, "resolved": _jsonable(sc.to_dict())}
-
-
 def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict, rendered: BandRender, *,
              atmosphere, dn_cfg, preview_how) -> dict:
     """The render.json / EXR-header document. `cfg` is a resolved scene dict (core.scene layout),
@@ -576,26 +451,6 @@ def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict,
         "preview": {"method": preview_how, "exposure_ev": cfg["output"]["preview_exposure_ev"]},
         "versions": {**versions(), "library_entries_sha256": library_version(lib)},
     }
-
-
-def _jsonable(d):
-    if isinstance(d, dict):
-        return {k: _jsonable(v) for k, v in d.items()}
-    if isinstance(d, (list, tuple)):
-        return [_jsonable(v) for v in d]
-    if isinstance(d, float) and not math.isfinite(d):
-        return None
-    return d
-
-
-def job_for(cfg: dict, bands, il, entries, to_sun, params=None) -> BandJob:
-    r = cfg["render"]
-    return BandJob(bands=bands, direct=il.direct, sky=il.sky, to_sun=np.asarray(to_sun), entries=entries,
-                   params=params or {},
-                   settings={"method": r["shader_method"], "h_function": r["h_function"],
-                             "prune_tol": r["prune_tolerance"], "lut_tol": r["lut_tolerance"],
-                             "sky": bool(np.any(np.asarray(il.sky) > 0)), "sky_view": r.get("sky_view", "ao")},
-                   temperature_k=cfg["sensor"]["temperature_k"])
 
 
 def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, entries, to_sun, to_view,
