@@ -175,9 +175,11 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
                       method={"method": "deferred", "method_reason": reason, "supersample": k})
 
 
-#: horizon search (core.skyview.horizon_angles) for the deferred sky term: sectors, step growth,
-#: and the truncation tolerance of the search distance (core.skyview.halo_distance_m)
-SKY_AZIMUTHS = 32
+#: horizon search (core.skyview.horizon_angles) for the sky term: sectors, step growth, and the
+#: truncation tolerance of the search distance (core.skyview.halo_distance_m). On the demo DEM
+#: (344 x 403, 650 m relief) against 64 sectors / growth 0.05: 24 sectors max |dV_d| 0.0035
+#: (p99 0.0012) in 1.8 s; 32 sectors 0.0019 in 3.4 s; 16 sectors 0.0064 in 1.2 s (docs/render.md)
+SKY_AZIMUTHS = 24
 SKY_GROWTH = 0.1
 SKY_HALO_TOLERANCE = 0.01
 
