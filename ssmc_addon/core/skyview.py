@@ -41,7 +41,7 @@ Limits (docs/render.md, "Sky-view factor"):
   the surrounding terrain is not part of V_d).
 - Horizons are resolved on the DEM's own resolution: features narrower than a cell are not seen;
   marching steps grow with distance (see `horizon_angles`), which can miss a narrow far peak
-  between two steps (the error bound is in the docstring and in docs/render.md).
+  between two steps (measured effect in the docstring and in docs/render.md).
 """
 from __future__ import annotations
 
@@ -128,21 +128,26 @@ def halo_distance_m(relief_m: float, tolerance: float = 0.01) -> float:
     return float(relief_m / math.tan(math.asin(math.sqrt(tolerance))))
 
 
-def _march_distances(spacing, max_distance, growth):
-    """Marching distances (m): steps of one cell (the smaller spacing), growing as growth x
-    distance where that is longer (beyond 1/growth cells), up to and including max_distance."""
+def _march_distances(cell_m, max_distance, growth):
+    """Marching distances (m) along one azimuth: whole steps of `cell_m` (the distance that moves the
+    sample by one cell along the grid axis the azimuth runs closest to), k = 1, 2, ... out to
+    1/growth steps, then k grows by growth x k (rounded, so every sample stays on a grid line of
+    that axis), up to max_distance (the last step may be a fraction of a cell)."""
     d = []
-    t = spacing
-    while t < max_distance * (1.0 - 1e-12):
-        d.append(t)
-        t = t + max(spacing, growth * t)
+    k = 1
+    while k * cell_m < max_distance * (1.0 - 1e-12):
+        d.append(k * cell_m)
+        k += max(1, int(round(growth * k)))
     d.append(max_distance)
     return np.asarray(d)
 
 
 def _shifted_bilinear(z, dr, dc):
-    """z sampled at (row + dr, col + dc) for every grid point by bilinear interpolation (constant
-    fractional shift: four shifted slices), NaN where the sample lies outside the grid."""
+    """z sampled at (row + dr, col + dc) by bilinear interpolation, for every grid point whose
+    sample lies inside the grid (a constant fractional shift: four shifted slices).
+
+    Returns (target, values): the slice pair of the grid points concerned and their samples, or
+    None when no sample lies inside."""
     ny, nx = z.shape
     # offsets within 1e-9 cell of an integer are that integer (cos(pi/2) = 6e-17 must not move
     # a sample into the row above)
@@ -152,14 +157,13 @@ def _shifted_bilinear(z, dr, dc):
     c0 = math.floor(dc)
     fr = dr - r0
     fc = dc - c0
-    out = np.full(z.shape, np.nan)
     # target rows i with 0 <= i + r0 and i + r0 + 1 <= ny - 1 (the +1 neighbour only if fr > 0)
     r1 = 1 if fr > 0 else 0
     c1 = 1 if fc > 0 else 0
     i_lo, i_hi = max(0, -r0), min(ny, ny - r0 - r1)
     j_lo, j_hi = max(0, -c0), min(nx, nx - c0 - c1)
     if i_lo >= i_hi or j_lo >= j_hi:
-        return out
+        return None
     a = z[i_lo + r0:i_hi + r0, j_lo + c0:j_hi + c0]
     if r1 and c1:
         b = z[i_lo + r0:i_hi + r0, j_lo + c0 + 1:j_hi + c0 + 1]
@@ -173,23 +177,27 @@ def _shifted_bilinear(z, dr, dc):
         b = z[i_lo + r0:i_hi + r0, j_lo + c0 + 1:j_hi + c0 + 1]
         v = (1 - fc) * a + fc * b
     else:
-        v = a
-    out[i_lo:i_hi, j_lo:j_hi] = v
-    return out
+        v = a.copy()
+    return (slice(i_lo, i_hi), slice(j_lo, j_hi)), v
 
 
 def horizon_angles(z, spacing_m, *, n_azimuth: int = 32, max_distance_m: float | None = None,
-                   growth: float = 0.0, progress=None) -> Horizons:
+                   growth: float = 0.02, progress=None) -> Horizons:
     """Horizon elevation angles (radians, >= 0) of every grid point in n_azimuth directions.
 
     z: (ny, nx) elevation in metres (row 0 north, columns west -> east; NaN = nodata, blocks
     nothing); spacing_m: dx (east) and dy (north) in metres (one number: both). For each azimuth
     phi_k the terrain is sampled at distances d_j along (east, north) = d (sin phi, cos phi) by
     bilinear interpolation (all grid points at once: a constant shift of the grid) and
-    h = max(0, max_j atan((z(d_j) - z0) / d_j)). Samples outside the grid are open horizon.
+    h = max(0, max_j atan((z(d_j) - z0) / d_j)). The steps are whole cells along the grid axis
+    the azimuth runs closest to, so every sample lies on a grid line (linear interpolation between
+    two samples of it). Samples outside the grid are open horizon.
     max_distance_m: search distance (None: the grid diagonal, exact); `halo_distance_m` says how
-    to choose it. growth: 0 (default) marches one cell per step; > 0 lets steps grow as
-    growth x distance beyond 1/growth cells (faster; can miss a peak narrower than a step).
+    to choose it. growth: steps of one cell out to 1/growth cells, then growing as growth x
+    distance (default 0.02: 50 cells, then 2 % of the distance; 0 = one cell all the way). Larger
+    steps can miss a peak narrower than a step: on the Jacksboro DEM (344 x 403, 75-92 m cells,
+    40 km search) 0.02 changes V_d by at most 1.9e-4 against 0 at half the cost (0.05: 7.8e-4,
+    a third; 0.1: 2.1e-3, a fifth); docs/render.md.
     progress(fraction) is called after each azimuth.
     """
     z = _check_z(z)
@@ -204,15 +212,24 @@ def horizon_angles(z, spacing_m, *, n_azimuth: int = 32, max_distance_m: float |
     if not 0.0 <= growth < 1.0:
         raise SSMCInputError(f"growth = {growth!r} must be in [0, 1)", field="growth")
     phis = azimuths(n_az)
-    dist = _march_distances(min(dx, dy), float(max_distance_m), float(growth))
     out = np.empty((n_az,) + z.shape)
     for k, phi in enumerate(phis):
         se, ce = math.sin(phi), math.cos(phi)
+        # one step = one cell along the dominant axis: the sample lies on a grid line and the
+        # bilinear interpolation is linear between two samples of that line (half the work)
+        cell_m = 1.0 / max(abs(se) / dx, abs(ce) / dy)
+        dist = _march_distances(cell_m, float(max_distance_m), float(growth))
         best = np.zeros(z.shape)            # tan of the horizon elevation, floored at horizontal
         for d in dist:
             # east offset d sin(phi) -> columns; north offset d cos(phi) -> rows go south (minus)
-            zs = _shifted_bilinear(z, -d * ce / dy, d * se / dx)
-            np.fmax(best, (zs - z) / d, out=best)        # NaN (outside / nodata) ignored by fmax
+            hit = _shifted_bilinear(z, -d * ce / dy, d * se / dx)
+            if hit is None:
+                break                                    # every later step is further outside
+            tgt, v = hit
+            v -= z[tgt]
+            v *= 1.0 / d
+            region = best[tgt]
+            np.fmax(region, v, out=region)               # NaN (nodata) ignored by fmax; outside: not sampled
         out[k] = np.arctan(best)
         if progress is not None:
             progress((k + 1) / n_az)
@@ -257,10 +274,48 @@ def view_factor(horizon_elev, azimuths_rad, normals) -> np.ndarray:
     if h.shape[0] != phi.shape[0]:
         raise SSMCInputError(f"{h.shape[0]} horizon sectors but {phi.shape[0]} azimuths", field="azimuths")
     n = np.asarray(normals, dtype=np.float64)
-    ln = np.linalg.norm(n, axis=-1, keepdims=True)
+    ln = np.sqrt(np.einsum("...i,...i->...", n, n))[..., None]
     n = n / np.where(ln > 0, ln, 1.0)
+    shape = np.broadcast_shapes(h.shape[1:], n.shape[:-1])
+    h = np.broadcast_to(h, (phi.shape[0],) + shape)
+    n = np.broadcast_to(n, shape + (3,))
+    up = n[..., 2] > 0
+    if np.all(up):
+        return _view_factor_up(h, phi, n)
+    v = np.empty(shape)
+    v[up] = _view_factor_up(h[:, up], phi, n[up])
+    v[~up] = _view_factor_general(h[:, ~up], phi, n[~up])
+    return v
+
+
+def _view_factor_up(h, phi, n):
+    """view_factor for normals with nz > 0 (every DEM facet): the facet's own horizon is
+    t_f = atan2(nz, max(0, -a)) and the visible zenith range [0, min(H, t_f)]; sines and cosines
+    of t_f and H by algebra (sin t_f = nz / sqrt(nz^2 + m^2), sin H = cos h)."""
     nx_, ny_, nz = n[..., 0], n[..., 1], n[..., 2]
-    loss = np.zeros(np.broadcast_shapes(h.shape[1:], nz.shape))
+    loss = np.zeros(nz.shape)
+    for k in range(phi.shape[0]):
+        a = nx_ * math.sin(phi[k]) + ny_ * math.cos(phi[k])         # sin S cos(phi - A)
+        m = np.maximum(0.0, -a)
+        r = np.hypot(nz, m)                                          # > 0 (nz > 0; no underflow)
+        t_f = np.arctan2(nz, m)                                      # facet horizon (zenith angle)
+        sf, cf = nz / r, m / r
+        hk = np.clip(h[k], 0.0, 0.5 * np.pi)
+        H = 0.5 * np.pi - hk                                         # terrain horizon (zenith angle)
+        hidden = H < t_f
+        t2 = np.where(hidden, H, t_f)
+        s2 = np.where(hidden, np.cos(hk), sf)
+        c2 = np.where(hidden, np.sin(hk), cf)
+        # Dozier & Frew 1990 Eq. 7 integrand F(t) = nz sin^2 t + a (t - sin t cos t): the sky the
+        # terrain hides between t2 and t_f (0 where the terrain is below the facet's horizon)
+        loss += nz * (sf * sf - s2 * s2) + a * ((t_f - sf * cf) - (t2 - s2 * c2))
+    # the unobstructed value (1 + nz)/2 minus the hidden part (see _view_factor_general)
+    return np.clip(0.5 * (1.0 + nz) - loss / phi.shape[0], 0.0, 1.0)
+
+
+def _view_factor_general(h, phi, n):
+    nx_, ny_, nz = n[..., 0], n[..., 1], n[..., 2]
+    loss = np.zeros(nz.shape)
     for k in range(phi.shape[0]):
         # component of the normal along the azimuth: sin S cos(phi - A)
         a = nx_ * math.sin(phi[k]) + ny_ * math.cos(phi[k])
@@ -282,7 +337,7 @@ def view_factor(horizon_elev, azimuths_rad, normals) -> np.ndarray:
 
 
 def sky_view_factor(z, spacing_m, *, normals=None, n_azimuth: int = 32, max_distance_m: float | None = None,
-                    growth: float = 0.0, progress=None) -> np.ndarray:
+                    growth: float = 0.02, progress=None) -> np.ndarray:
     """Sky-view factor V_d (ny, nx), dimensionless in [0, 1], of every DEM grid point.
 
     The isotropic-sky irradiance on the facet over that on an unobstructed horizontal surface

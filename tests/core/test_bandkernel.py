@@ -190,6 +190,17 @@ def test_sky_table_against_direct_r_hd(k):
     assert np.all(err <= bk.SKY_TABLE_MAX_ERROR), err
 
 
+@pytest.mark.parametrize("n", [1.5, [1.3, 1.6, 2.5]])
+def test_r_hd_nodes_equal_hemispherical_directional_r(n):
+    """The table's nodes: the same quadrature as hapke.hemispherical_directional_r, this module's BRDF."""
+    p = HapkeParams(w=[0.2, 0.6, 0.95], h=0.05, xi=-0.2, theta_bar_deg=20.0, s=5.0, n=n)
+    mu = np.array([0.01, 0.3, 0.7, 1.0])
+    seen = []
+    got = bk._hemi_r_hd(p, mu, "exact", 32, 32, progress=seen.append)
+    np.testing.assert_allclose(got, hapke.hemispherical_directional_r(p, mu, n_mu=32, n_psi=32), rtol=1e-12)
+    assert seen and seen[-1] == 1.0
+
+
 # ---------------------------------------------------------------------------- band_radiance
 def _reference_radiance(mats, codes, normal, to_sun, to_view, vis, svf, bands, il, temperature_k=None):
     """Per sample: J r vis (hapke.evaluate, masked where turned away) + E_sky r_hd(mu)/pi V_d
@@ -330,3 +341,50 @@ def test_band_radiance_threads_and_chunks_do_not_change_the_result():
     with pytest.raises(SSMCInputError) as exc:
         bk.band_radiance(*args, threads=0)
     assert exc.value.field == "threads"
+
+
+@pytest.mark.parametrize("h_function", H_METHODS)
+def test_kernel_H_is_hfunc_H(h_function):
+    """The per-band H of the kernel: bit for bit hfunc.H_bands for the exact method (the same fine
+    columns, gathered as rows; their error against the quadrature is hfunc's EXACT_MAX_ABS_ERROR),
+    and the closed forms to rounding."""
+    from ssmc_addon.core import hfunc
+    rng = np.random.default_rng(8)
+    w = np.concatenate([[0.0, 1e-12, 0.5, 1 - 1e-12, 1.0], rng.uniform(0, 1, 11)])
+    x = np.concatenate([[0.0, 1e-300, 1e-8, 0.5, 1.0], rng.uniform(0, 1, 200)])
+    mat = bk._material(HapkeParams(w=w, h=0.0), h_function)
+    out = np.empty((x.size, w.size))
+    got = mat.H(mat.h_index(x), out, np.empty_like(out))
+    ref = hfunc.H_bands(x, w, h_function)
+    if h_function == "exact":
+        assert np.array_equal(got, ref)
+        quad = hfunc.H_exact_quadrature(x[:, None], w[None, :])
+        assert np.max(np.abs(got - quad)) <= hfunc.EXACT_MAX_ABS_ERROR
+    else:
+        np.testing.assert_allclose(got, ref, rtol=1e-14)
+
+
+@settings(deadline=None, suppress_health_check=[HealthCheck.too_slow], max_examples=40)
+@given(st.integers(0, 2 ** 31 - 1), st.one_of(st.just(0.0), st.floats(1e-9, 60.0)),
+       st.one_of(st.none(), st.floats(0.0, 1e6)), st.sampled_from(H_METHODS), st.floats(0.0, 1.0), st.floats(0.0, 1.0))
+def test_property_band_radiance_finite_nonnegative(seed, tb, s, hf, vis, svf):
+    """Any directions (including zero, grazing, below the facet), visibility and sky view: finite and >= 0.
+
+    theta-bar as in test_physics_properties (0 or >= 1e-9 deg): below ~1e-150 deg
+    hapke.roughness_shadowing divides by an underflowed eta(i) eta(e) where the sun and the viewer
+    are both exactly on the facet's horizon (a RuntimeWarning; the value is masked to 0)."""
+    rng = np.random.default_rng(seed)
+    n = 24
+    vecs = rng.normal(size=(3, n, 3))
+    vecs[:, :3] = [[0, 0, 0], [1, 0, 0], [0, 0, -1]]          # zero, horizontal, downward
+    kw = dict(w=rng.uniform(0, 1, 3), h=float(rng.uniform(0, 1)), xi=float(rng.uniform(-0.9, 0.9)), theta_bar_deg=tb,
+              temperature_k=300.0)
+    if s is not None:
+        kw["s"] = s
+    bands = BandSet.gaussian([0.5, 1.6, 9.0], [0.05, 0.1, 0.5])
+    il = BandIllumination(direct=np.array([1500.0, 250.0, 0.0]), sky=np.array([180.0, 20.0, 0.0]), source="t")
+    p = HapkeParams(**kw)
+    tables = {3: bk.sky_table(p, hf, n_mu=8, n_psi=8)}          # a coarse rule: this test is about edges
+    L = bk.band_radiance({3: p}, np.full(n, 3), vecs[0], vecs[1, 0] + [0, 0, 1e-3], vecs[2],
+                         np.full(n, vis), np.full(n, svf), bands, il, h_function=hf, sky_tables=tables)
+    assert np.all(np.isfinite(L)) and np.all(L >= 0)

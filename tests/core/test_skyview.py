@@ -20,7 +20,7 @@ def brute_force_vd(f, grad, x0, y0, box, *, n_zen=180, n_az=360, dt=0.2):
     box = ((xmin, xmax), (ymin, ymax), zmax): outside it nothing blocks (the terrain is open
     there, as the DEM's outside). Steps dt (m) grow by 0.5 % of the distance. Converged to
     3e-4 (doubling n_zen and n_az and halving dt changes V_d by < 3e-4 at every test point;
-    measured: the module's V_d is within 0.34 % of it at every point, the 1 % bound is the issue's)."""
+    measured: the module's V_d is within 0.3 % of it at every point, the 1 % bound is the issue's)."""
     z0 = f(x0, y0)
     gx, gy = grad(x0, y0)
     n = np.array([-gx, -gy, 1.0])
@@ -295,3 +295,80 @@ def test_random_normals_and_horizons_give_values_in_0_1(n, seed):
     # more horizon never means more sky
     v2 = sv.view_factor(h + 0.1, sv.azimuths(16), np.broadcast_to(np.asarray(n), (5, 3)))
     assert np.all(v2 <= v + 1e-12)
+
+
+def test_growing_steps_change_little(gauss_grid):
+    """The default growth (steps of 2 % of the distance beyond 50 cells) against one-cell steps."""
+    z, g, hz = gauss_grid
+    exact = sv.horizon_angles(z, 2.0, n_azimuth=32, growth=0.0)
+    n = sv.facet_normals(z, 2.0)
+    v = sv.view_factor(hz.angles, hz.azimuths, n)
+    v0 = sv.view_factor(exact.angles, exact.azimuths, n)
+    assert np.max(np.abs(v - v0)) < 1e-3
+
+
+def test_fast_and_general_view_factor_paths_agree():
+    """view_factor takes a shorter path for upward normals (every DEM facet); both paths agree."""
+    rng = np.random.default_rng(4)
+    n = rng.normal(size=(2000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    h = rng.uniform(-0.3, 1.6, (24, 2000))
+    az = sv.azimuths(24)
+    np.testing.assert_allclose(sv.view_factor(h, az, n), sv._view_factor_general(h, az, n), rtol=0, atol=1e-14)
+    up = n[:, 2] > 0
+    np.testing.assert_allclose(sv._view_factor_up(h[:, up], az, n[up]), sv._view_factor_general(h[:, up], az, n[up]),
+                               rtol=0, atol=1e-14)
+
+
+def test_sample_grid_on_a_geographic_dem_hits_its_mesh_vertices():
+    """The Jacksboro DEM is geographic (lon/lat projected to local metres by core.dem: a bent grid);
+    the mesh puts one vertex at each (x_m, y_m). Looking up (row, col) fields at the vertex
+    positions and between them returns the fractional indices."""
+    from ssmc_addon.core.dem import read_dem
+    from ssmc_addon.core.paths import SCENES_DIR
+    dem = read_dem(SCENES_DIR / "jacksboro" / "dem.tif")
+    assert dem.x_m.shape == dem.elevation_m.shape          # curvilinear
+    g = sv.GridGeometry.from_dem(dem)
+    ny, nx = dem.shape
+    r, c = np.mgrid[0:ny, 0:nx].astype(float)
+    rng = np.random.default_rng(0)
+    iy, ix = rng.integers(0, ny, 200), rng.integers(0, nx, 200)
+    got = sv.sample_grid(np.stack([r, c]), dem.x_m[iy, ix], dem.y_m[iy, ix], g)
+    np.testing.assert_allclose(got, np.stack([iy, ix]).astype(float), atol=1e-6)
+    # the midpoint of a quad's corner vertices maps to the quad's centre
+    iy, ix = np.minimum(iy, ny - 2), np.minimum(ix, nx - 2)
+    xm = 0.25 * (dem.x_m[iy, ix] + dem.x_m[iy + 1, ix] + dem.x_m[iy, ix + 1] + dem.x_m[iy + 1, ix + 1])
+    ym = 0.25 * (dem.y_m[iy, ix] + dem.y_m[iy + 1, ix] + dem.y_m[iy, ix + 1] + dem.y_m[iy + 1, ix + 1])
+    got = sv.sample_grid(np.stack([r, c]), xm, ym, g)
+    np.testing.assert_allclose(got, np.stack([iy + 0.5, ix + 0.5]), atol=1e-3)
+
+
+def _synthetic(x, y):
+    """scenes/synthetic's analytic elevation (tools/make_synthetic_scene.py) in the local frame of
+    core.dem (origin at the tile centre: tool x = local x + 48 m, tool y = local y + 32 m)."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    return 12.0 * np.exp(-((x - 16.0) ** 2 + y ** 2) / 200.0) + np.where(x < -16.0, 0.25 * (-16.0 - x), 0.0)
+
+
+def _synthetic_grad(x, y):
+    e = 12.0 * np.exp(-((x - 16.0) ** 2 + y ** 2) / 200.0) / 100.0
+    return -(x - 16.0) * e - 0.25 * (x < -16.0), -y * e
+
+
+@pytest.mark.parametrize("x0,y0", [(0.0, 0.0), (8.0, 6.0), (-30.0, 10.0), (30.0, -20.0)])
+def test_shipped_synthetic_terrain_against_brute_force(x0, y0):
+    """The project's synthetic test terrain (scenes/synthetic/dem.asc through core.dem.read_dem and
+    GridGeometry.from_dem): flat ground beside the hill, the hill's flank, the 14 deg plane, the
+    far side; within 1 % of the brute-force integral over the analytic surface."""
+    from ssmc_addon.core.dem import read_dem
+    from ssmc_addon.core.paths import SCENES_DIR
+    dem = read_dem(SCENES_DIR / "synthetic" / "dem.asc")
+    assert np.max(np.abs(dem.elevation_m - _synthetic(*dem.xy()))) < 1e-5    # the file is the function
+    g = sv.GridGeometry.from_dem(dem)
+    hz = sv.horizon_angles(dem.elevation_m, dem.pixel_size_m)
+    gx, gy = _synthetic_grad(x0, y0)
+    v = sv.sky_view_at(hz, g, np.array([x0]), np.array([y0]), np.array([[-gx, -gy, 1.0]]))[0]
+    b = brute_force_vd(_synthetic, _synthetic_grad, x0, y0, ((-48, 48), (-32, 32), 20.0), dt=0.05)
+    assert b < 0.999
+    assert v == pytest.approx(b, rel=0.01)
