@@ -1,0 +1,254 @@
+"""Cycles side of the deferred method: the band-independent point-sample buffers, rendered once.
+
+`render_buffers(scene, k, workdir=None)` renders the prepared scene (terrain with `SSMC_<code>` materials, the
+SSMC sun and camera) once at k x the resolution with 1 sample per buffer pixel and a box pixel
+filter of 0.01 px (`point_sampling`), so every buffer pixel is one point sample at (almost) its
+centre -- k x k point samples per image pixel. For that one render every SSMC material slot
+holds a white Lambertian "SSMC buffer <code>" material (pass_index = code, so the Material Index
+pass is the code) and the sun lamp is white with strength 1 (W m^-2): the Combined pass is then
+<mu0 vis>/pi (Cycles' cast shadows, the scene's sun disc), i.e. S/pi with S the sun factor of
+core.deferred. Normal, Position and Material Index passes give the rest. Everything swapped is
+restored afterwards (also on error) and the buffer materials are removed.
+The band arithmetic is core.deferred.shade; blender.render.render_deferred joins the two.
+"""
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+#: the box pixel filter's width in point-sampling mode (Cycles' minimum, px)
+POINT_FILTER_WIDTH_PX = 0.01
+BUFFER_MATERIAL_PREFIX = "SSMC buffer "
+
+
+class point_sampling:
+    """Context: render at k x the resolution, 1 sample, box filter POINT_FILTER_WIDTH_PX (each
+    buffer pixel is one point sample); restores the scene's settings on exit."""
+
+    def __init__(self, scene, k: int):
+        self.scene, self.k = scene, int(k)
+
+    def __enter__(self):
+        rs, cy = self.scene.render, self.scene.cycles
+        self.saved = (rs.resolution_x, rs.resolution_y, cy.samples, cy.pixel_filter_type, cy.filter_width)
+        rs.resolution_x, rs.resolution_y = rs.resolution_x * self.k, rs.resolution_y * self.k
+        cy.samples = 1
+        cy.pixel_filter_type = "BOX"
+        cy.filter_width = POINT_FILTER_WIDTH_PX
+        return self
+
+    def __exit__(self, *exc):
+        rs, cy = self.scene.render, self.scene.cycles
+        rs.resolution_x, rs.resolution_y, cy.samples, cy.pixel_filter_type, cy.filter_width = self.saved
+        return False
+
+
+def _buffer_material(code: int):
+    import bpy
+    from . import compat
+    name = f"{BUFFER_MATERIAL_PREFIX}{code}"
+    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
+    mat.pass_index = int(code)
+    tree = compat.set_material_use_nodes(mat)
+    tree.nodes.clear()
+    out = tree.nodes.new("ShaderNodeOutputMaterial")
+    d = tree.nodes.new("ShaderNodeBsdfDiffuse")
+    d.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    d.inputs["Roughness"].default_value = 0.0          # Lambert, as the SSMC materials' Diffuse BSDF
+    tree.links.new(d.outputs[0], out.inputs["Surface"])
+    return mat
+
+
+class buffer_materials:
+    """Context: every mesh slot holding an SSMC material (custom property ssmc_code) holds the
+    white buffer material of its code; the sun lamp `sun_name` is white, strength 1. Restored
+    (and the buffer materials removed) on exit."""
+
+    def __init__(self, scene, sun_name: str):
+        self.scene, self.sun_name = scene, sun_name
+
+    def __enter__(self):
+        import bpy
+        self.swapped, self.made = [], {}
+        try:
+            for ob in self.scene.objects:
+                if ob.type != "MESH":
+                    continue
+                mats = ob.data.materials
+                for i, m in enumerate(mats):
+                    if m is None or "ssmc_code" not in m:
+                        continue
+                    code = int(m["ssmc_code"])
+                    if code not in self.made:
+                        self.made[code] = _buffer_material(code)
+                    self.swapped.append((mats, i, m))
+                    mats[i] = self.made[code]
+            sun = bpy.data.objects.get(self.sun_name)
+            if sun is None or sun.type != "LIGHT":
+                raise RuntimeError(f"no '{self.sun_name}' lamp in the scene (blender.scene_setup.setup_sun)")
+            self.sun = sun.data
+            self.sun_saved = (tuple(sun.data.color), float(sun.data.energy))
+            sun.data.color = (1.0, 1.0, 1.0)
+            sun.data.energy = 1.0
+        except BaseException:
+            self._restore()
+            raise
+        return self
+
+    def _restore(self):
+        import bpy
+        for mats, i, m in reversed(self.swapped):
+            mats[i] = m
+        self.swapped = []
+        for mat in self.made.values():
+            bpy.data.materials.remove(mat)
+        self.made = {}
+        if getattr(self, "sun_saved", None) is not None:
+            self.sun.color, self.sun.energy = self.sun_saved
+            self.sun_saved = None
+
+    def __exit__(self, *exc):
+        self._restore()
+        return False
+
+
+def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None):
+    """core.deferred.Buffers of the prepared scene (module doc). Renders once. The buffer EXR goes
+    to a `core.atomic.private_tempdir` in `workdir` (the render's run folder; default: the system
+    temporary folder), removed on every exit path."""
+    from ..core.atomic import private_tempdir
+    from ..core.deferred import Buffers
+    from .render import _read_pass_exr, render_still_to
+    with private_tempdir(prefix="ssmc_buffers_", dir=workdir) as tmp:
+        path = os.path.join(tmp, "buffers.exr")
+        with buffer_materials(scene, sun_name), point_sampling(scene, k):
+            render_still_to(scene, path)
+        px = _read_pass_exr(path)
+    comb = px["combined"]
+    alpha = comb[..., 3]
+    cov = alpha > 0.5
+    idx = px.get("index")
+    code = np.where(cov, np.rint(idx), -1).astype(np.int64) if idx is not None else np.where(cov, 0, -1)
+    nan3 = np.full(alpha.shape + (3,), np.nan)
+    return Buffers(normal=px.get("normal", nan3), position=px.get("position", nan3), code=code,
+                   sun=math.pi * comb[..., 0], alpha=alpha, k=int(k))
+
+
+def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, camera_location=None,
+                    sky_view=None, reason: str = "deferred", threads: int = 1, progress=None, stream=None,
+                    workdir=None):
+    """Every band of `job` (blender.render.BandJob; job.params: code -> HapkeParams over all bands)
+    from one buffer render: returns a blender.render.BandRender. `sky_view` = (V_d(positions (m, 3))
+    -> (m,), description) (blender.deferred.sky_view_sampler); V_d = 1 (an unoccluded sky) where the
+    function is None."""
+    import time
+    from ..core import deferred as core_deferred
+    from .render import BandRender, Progress
+    k = core_deferred.supersample_factor(samples)
+    prog = Progress(2, progress, stream)
+    try:
+        prog.step(0, f"buffers: 1 Cycles render at {k}x{k} point samples per pixel")
+        t = time.perf_counter()
+        buf = render_buffers(scene, k, sun_name=job.sun_name, workdir=workdir)
+        t_buf = time.perf_counter() - t
+        prog.step(1, f"{len(job.bands)} bands from the buffers (core)")
+        vd = None
+        vd_fn, vd_how = sky_view if sky_view is not None else (None, "none: V_d = 1")
+        if not np.any(np.asarray(job.sky) > 0):
+            vd_fn, vd_how = None, "no sky light"
+        if vd_fn is not None:
+            cov = buf.alpha > 0.5
+            vd = np.full(buf.alpha.shape, np.nan)
+            vd[cov] = vd_fn(buf.position[cov])
+        sh = core_deferred.shade(buf, job.params, direct=job.direct, sky=job.sky, to_sun=job.to_sun,
+                                 to_view=to_view, camera_location=camera_location, h_function=h_function,
+                                 temperature_k=job.temperature_k, bands=job.bands, sky_view=vd, threads=threads)
+    except BaseException:
+        prog.end("failed")
+        raise
+    prog.end(f"{len(job.bands)} bands from 1 buffer render")
+    passes = [{"pass": 1, "buffers": "normal, position, material index, sun factor", "supersample": k,
+               "buffer_px": [int(buf.alpha.shape[1]), int(buf.alpha.shape[0])], "seconds": round(t_buf, 3)},
+              {"bands": list(job.bands.names), "seconds": round(sh.seconds, 3),
+               "evaluations": sh.evaluations, "sky_view": vd_how}]
+    return BandRender(radiance=sh.radiance, alpha=sh.alpha, normal=sh.normal, position=sh.position,
+                      code=sh.code, pass_seconds=[t_buf, sh.seconds], passes=passes,
+                      method={"method": "deferred", "method_reason": reason, "supersample": k})
+
+
+#: horizon search (core.skyview.horizon_angles) for the sky term: sectors, step growth, and the
+#: truncation tolerance of the search distance (core.skyview.halo_distance_m). On the demo DEM
+#: (344 x 403, 650 m relief) against 64 sectors / growth 0.05: 24 sectors max |dV_d| 0.0035
+#: (p99 0.0012) in 1.8 s; 32 sectors 0.0019 in 3.4 s; 16 sectors 0.0064 in 1.2 s (docs/render.md)
+SKY_AZIMUTHS = 24
+SKY_GROWTH = 0.1
+SKY_HALO_TOLERANCE = 0.01
+
+
+def mesh_grid_sky_view(prep, terrain_gsd_m=None, *, stream=None):
+    """(grid DEM, V_d (ny, nx), core.skyview.GridGeometry, description) on the grid the terrain mesh
+    is built from (the DEM decimated to `terrain_gsd_m` and cropped, as blender.terrain.build_terrain
+    does: one mesh vertex per valid sample, row-major): core.skyview's horizons with the grid's own
+    central-difference normals. None for the flat plane (V_d = 1)."""
+    import sys
+    import time
+    if prep.scene.flat:
+        return None
+    from ..core import skyview
+    from ..core.dem import crop_to_valid, decimate
+    t = time.perf_counter()
+    dem, _cm, _k = decimate(prep.dem, terrain_gsd_m)
+    dem, _cm, _crop = crop_to_valid(dem)
+    z = dem.elevation_m
+    spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
+    relief = float(np.nanmax(z) - np.nanmin(z))
+    dist = min(skyview.halo_distance_m(relief, SKY_HALO_TOLERANCE), skyview.default_max_distance_m(z.shape, spacing))
+    dist = max(dist, min(spacing))
+    vd = skyview.sky_view_factor(z, spacing, n_azimuth=SKY_AZIMUTHS, max_distance_m=dist, growth=SKY_GROWTH)
+    how = (f"dem: core.skyview on the {z.shape[1]}x{z.shape[0]} mesh grid, {SKY_AZIMUTHS} azimuths, "
+           f"search {dist:.0f} m (growth {SKY_GROWTH})")
+    print(f"ssmc render: sky-view factor in {time.perf_counter() - t:.1f} s ({how})",
+          file=stream if stream is not None else sys.stderr, flush=True)
+    return dem, vd, skyview.GridGeometry.from_dem(dem), how
+
+
+def sky_view_sampler(prep, terrain_gsd_m=None, *, stream=None):
+    """(V_d(positions (m, 3)) -> (m,), description) for a prepared scene (blender.render.Prepared):
+    `mesh_grid_sky_view` interpolated bilinearly at each sample's world position
+    (core.skyview.sample_grid) -- the field the shader path reads per vertex with sky_view "dem".
+    The flat calibration plane returns (None, ...): V_d = 1 exactly there."""
+    mg = mesh_grid_sky_view(prep, terrain_gsd_m, stream=stream)
+    if mg is None:
+        return None, "flat plane: V_d = 1"
+    from ..core import skyview
+    _dem, vd, grid, how = mg
+
+    def at(position):
+        return np.clip(skyview.sample_grid(vd, position[..., 0], position[..., 1], grid), 0.0, 1.0)
+    return at, how + ", bilinear at each sample"
+
+
+def write_sky_view_attribute(ob, prep, terrain_gsd_m=None, *, stream=None) -> str:
+    """Store V_d per vertex on the terrain mesh `ob` as the FLOAT POINT attribute
+    core.shaderparams.SKY_VIEW_ATTRIBUTE (`mesh_grid_sky_view`; 1 on the flat plane), read by the
+    shaders' sky term with [render] sky_view "dem". Returns a description."""
+    from ..core.shaderparams import SKY_VIEW_ATTRIBUTE
+    mesh = ob.data
+    mg = mesh_grid_sky_view(prep, terrain_gsd_m, stream=stream)
+    if mg is None:
+        vd = np.ones(len(mesh.vertices))
+        how = "flat plane: V_d = 1"
+    else:
+        dem, grid_vd, _grid, how = mg
+        vd = grid_vd[np.isfinite(dem.elevation_m)]          # one vertex per valid sample, row-major
+        if vd.size != len(mesh.vertices):
+            raise RuntimeError(f"sky view: {vd.size} grid samples for {len(mesh.vertices)} mesh vertices")
+        how += ", per vertex"
+    attr = mesh.attributes.get(SKY_VIEW_ATTRIBUTE)
+    if attr is not None:
+        mesh.attributes.remove(attr)
+    attr = mesh.attributes.new(SKY_VIEW_ATTRIBUTE, "FLOAT", "POINT")
+    attr.data.foreach_set("value", np.asarray(vd, np.float32).ravel())
+    return how
