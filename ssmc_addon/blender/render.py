@@ -510,8 +510,9 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     print(f"ssmc render: scene {sc['name']!r} hash {sc.hash[:12]}, {len(prep.bands)} bands, "
           f"codes {prep.codes}", file=stream, flush=True)
     w, h = sc["camera"]["resolution"]
+    method, why = choose_method(sc["render"], file=sc.path)
     est = estimate_render(w, h, len(prep.bands), sc["render"]["samples"], threads=sc["render"]["threads"],
-                          dn=sc["sensor"]["dn"]["enabled"])
+                          dn=sc["sensor"]["dn"]["enabled"], method=method)
     print(f"ssmc render: estimate {describe_estimate(est)}"
           + (f" -- over the budget ({', '.join(est['over'])}), allowed" if est["over"] else ""),
           file=stream, flush=True)
@@ -521,7 +522,6 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
         print(f"ssmc render: built terrain and scene in {time.perf_counter() - t0:.1f} s", file=stream,
               flush=True)
         job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
-        method, why = choose_method(sc["render"], file=sc.path)
         print(f"ssmc render: method {why}", file=stream, flush=True)
         if method == "deferred":
             from .deferred import render_deferred, sky_view_sampler

@@ -296,21 +296,28 @@ _S_PER_PX_PASS = 2.5e-6      # s per pixel per Cycles pass at 1 sample (sync, re
 _S_PER_PX_SAMPLE = 1.6e-7    # s per pixel-sample on 2 threads (256^2, 1 vs 64 samples)
 _S_PER_PX_OUT = 5e-6         # s per pixel (10 bands) for layers, DN, preview and the EXR
 _S_START = 4.0               # s: interpreter, bpy import, scene build
+_BAND_EVALS_PER_S = 2.0e7    # method deferred: sample-band radiances per s (bench_bandkernel: 24-29 M/s)
 
 
 def estimate_render(width: int, height: int, nbands: int, samples: int, *, threads: int = 2,
-                    dn: bool = False) -> dict:
+                    dn: bool = False, method: str = "passes") -> dict:
     """Rough cost of a render before it starts: {pixels, passes, pixel_samples, memory_bytes,
     exr_bytes, seconds, over: [what exceeds RENDER_BUDGET]}. memory_bytes is the process's peak
     (linear in pixels and bands, fitted to measured peaks); exr_bytes the uncompressed size of
     the float32 channels; seconds scales the measured per-pixel and per-sample costs (a full-model
-    terrain shader is slower than the flat plane they were measured on: an order of magnitude)."""
+    terrain shader is slower than the flat plane they were measured on: an order of magnitude).
+    method "deferred" (core.deferred.choose_method): one Cycles render of k x k point samples per
+    pixel at 1 sample, then every band's radiance per point sample in the core."""
     px = int(width) * int(height)
-    passes = -(-int(nbands) // 3)
+    deferred = method == "deferred"
+    passes = 1 if deferred else -(-int(nbands) // 3)
     nch = nbands + len(GEOMETRY_CHANNELS) + (nbands if dn else 0)
     mem = _BYTES_BASE + px * (_BYTES_PER_PX + _BYTES_PER_PX_BAND * nbands * (2 if dn else 1))
     sec = _S_START + px * (passes * (_S_PER_PX_PASS + _S_PER_PX_SAMPLE * samples * 2.0 / max(1, threads))
                            + _S_PER_PX_OUT * max(1.0, nbands / 10.0))
+    if deferred:
+        k = math.ceil(math.sqrt(int(samples)) - 1e-9)        # core.deferred.supersample_factor
+        sec += px * k * k * int(nbands) / _BAND_EVALS_PER_S
     est = {"pixels": px, "passes": passes, "pixel_samples": px * passes * int(samples),
            "memory_bytes": int(mem), "exr_bytes": px * nch * 4, "seconds": float(sec)}
     est["over"] = [k for k in ("pixels", "memory_bytes", "seconds") if est[k] > RENDER_BUDGET[k]]

@@ -508,7 +508,9 @@ def _check_budget(data, file, nb):
     from .outputs import RENDER_BUDGET, describe_estimate, estimate_render
     w, h = data["camera"]["resolution"]
     r = data["render"]
-    est = estimate_render(w, h, nb, r["samples"], threads=r["threads"], dn=data["sensor"]["dn"]["enabled"])
+    from .deferred import choose_method
+    est = estimate_render(w, h, nb, r["samples"], threads=r["threads"], dn=data["sensor"]["dn"]["enabled"],
+                          method=choose_method(r, file=file)[0])
     if est["over"] and not r["allow_large"]:
         limits = {"pixels": f"{RENDER_BUDGET['pixels']:,} px",
                   "memory_bytes": f"{RENDER_BUDGET['memory_bytes'] / 2**30:.0f} GiB peak memory",
