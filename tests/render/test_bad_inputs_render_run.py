@@ -35,13 +35,14 @@ SCENE = """
     [render]
     samples = {samples}
     seed = {seed}
+    method = "{method}"
 """
 NAMES = ("preview.png", "radiance.exr", "render.json")
 
 
-def scene_file(tmp_path, name="s.toml", *, preset="rgb", res=8, samples=1, seed=0) -> Path:
+def scene_file(tmp_path, name="s.toml", *, preset="rgb", res=8, samples=1, seed=0, method="auto") -> Path:
     p = tmp_path / name
-    p.write_text(textwrap.dedent(SCENE.format(preset=preset, res=res, samples=samples, seed=seed)))
+    p.write_text(textwrap.dedent(SCENE.format(preset=preset, res=res, samples=samples, seed=seed, method=method)))
     return p
 
 
@@ -157,7 +158,9 @@ def test_signal_mid_render_is_a_clean_exit(tmp_path):
     out = tmp_path / "out"
     assert render(tmp_path, scene, out).returncode == 0
     before = snapshot(out)
-    slow = scene_file(tmp_path, "slow.toml", preset="multispectral", res=96, samples=64, seed=1)
+    # method 'passes': four Cycles passes, so there is a "pass 1/4" to interrupt (the deferred
+    # default renders this scene's buffers once and would be done before the signal)
+    slow = scene_file(tmp_path, "slow.toml", preset="multispectral", res=96, samples=64, seed=1, method="passes")
     for sig, rc in ((signal.SIGTERM, 143), (signal.SIGINT, 130)):
         p = subprocess.Popen([sys.executable, "-m", "ssmc_addon", "render", str(slow), "--out", str(out)],
                              cwd=ROOT_DIR, stderr=subprocess.PIPE, text=True, env=env_for(tmp_path))
