@@ -356,15 +356,7 @@ def evaluate(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", 
     fd = np.empty((n, nb))
     fs = np.zeros((n, nb))
     fac = _brdf_into(mat, g, fd, fs, rows, progress, need_thermal=thermal_on)
-    mu0 = g.mu0[:, None]
-    if quantity == "brdf":
-        scale = 1.0
-    elif quantity == "reff":
-        scale = np.pi
-    elif quantity == "r":
-        scale = mu0
-    else:
-        scale = hapke._irradiance(irradiance, nb) * mu0
+    scale = hapke.brdf_scale(quantity, g.mu0[:, None], irradiance, nb)
     fd *= scale
     fs *= scale
     thermal = np.zeros_like(fd)

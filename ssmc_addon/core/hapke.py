@@ -32,7 +32,7 @@ __all__ = [
     "Roughness", "roughness_shadowing", "fresnel", "facet_tilt_cos", "slope_probability",
     "smith_lambda", "specular_r", "specular_brdf", "planck_radiance", "band_planck_radiance",
     "thermal_radiance", "directional_emissivity", "hemispherical_directional_r",
-    "directional_hemispherical_r", "evaluate", "to_quantity", "SPECULAR_MU_FLOOR", "EVAL_CHUNK",
+    "directional_hemispherical_r", "evaluate", "to_quantity", "brdf_scale", "SPECULAR_MU_FLOOR", "EVAL_CHUNK",
 ]
 
 QUANTITIES = ("r", "brdf", "reff", "radiance")
@@ -581,6 +581,18 @@ def to_quantity(r, mu0, quantity: str, irradiance=None):
     raise SSMCInputError(f"unknown quantity {quantity!r}; expected one of {', '.join(QUANTITIES)}", field="quantity")
 
 
+def brdf_scale(quantity: str, mu0, irradiance, nb: int):
+    """Factor that turns a BRDF f (sr^-1) into `quantity` (notes §1): brdf 1, reff pi, r mu0,
+    radiance J mu0 (J per band, W m^-2 um^-1). `mu0` (..., 1); `quantity` already checked."""
+    if quantity == "brdf":
+        return 1.0
+    if quantity == "reff":
+        return np.pi
+    if quantity == "r":
+        return mu0
+    return _irradiance(irradiance, nb) * mu0
+
+
 def _irradiance(j, nb):
     if j is None:
         raise SSMCInputError("quantity 'radiance' needs the irradiance J per band (W m^-2 um^-1)",
@@ -636,15 +648,7 @@ def evaluate(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", 
     nb = params.nbands
     fd, fs = _brdfs_chunked(params, geom, h_function)
     included = ["diffuse"] + (["specular"] if params.s is not None else [])
-    mu0 = np.asarray(geom.mu0, dtype=np.float64)[..., None]
-    if quantity == "brdf":
-        scale = 1.0
-    elif quantity == "reff":
-        scale = np.pi
-    elif quantity == "r":
-        scale = mu0
-    else:
-        scale = _irradiance(irradiance, nb) * mu0
+    scale = brdf_scale(quantity, np.asarray(geom.mu0, dtype=np.float64)[..., None], irradiance, nb)
     diffuse = fd * scale
     specular = fs * scale
     thermal = np.zeros_like(diffuse)
