@@ -278,6 +278,19 @@ def _parse_geokeys(tags, path):
     return keys
 
 
+def _asc_lower_left(header, axis: str, step: float, path, fields: dict) -> float:
+    """Centre of the lower-left sample along `axis` ("x" or "y"), source-CRS units: the header's
+    <axis>llcorner plus half a sample, or <axis>llcenter; records the key in fields["<axis>0"]."""
+    corner, center = f"{axis}llcorner", f"{axis}llcenter"
+    if corner in header:
+        fields[f"{axis}0"] = corner
+        return _finite(header[corner], file=path, field=corner) + step / 2
+    if center in header:
+        fields[f"{axis}0"] = center
+        return _finite(header[center], file=path, field=center)
+    raise SSMCInputError("missing header key", file=path, field=corner)
+
+
 def read_asc(path, *, crs=None, max_samples=MAX_SAMPLES):
     """ESRI ASCII grid -> (values (ny, nx) float64, georeference dict in source units).
 
@@ -320,22 +333,8 @@ def read_asc(path, *, crs=None, max_samples=MAX_SAMPLES):
         fields["sx"], fields["sy"] = "dx", "dy"
     else:
         raise SSMCInputError("missing header key", file=path, field="cellsize")
-    if "xllcorner" in header:
-        xll = _finite(header["xllcorner"], file=path, field="xllcorner") + sx / 2
-        fields["x0"] = "xllcorner"
-    elif "xllcenter" in header:
-        xll = _finite(header["xllcenter"], file=path, field="xllcenter")
-        fields["x0"] = "xllcenter"
-    else:
-        raise SSMCInputError("missing header key", file=path, field="xllcorner")
-    if "yllcorner" in header:
-        yll = _finite(header["yllcorner"], file=path, field="yllcorner") + sy / 2
-        fields["y0"] = "yllcorner"
-    elif "yllcenter" in header:
-        yll = _finite(header["yllcenter"], file=path, field="yllcenter")
-        fields["y0"] = "yllcenter"
-    else:
-        raise SSMCInputError("missing header key", file=path, field="yllcorner")
+    xll = _asc_lower_left(header, "x", sx, path, fields)
+    yll = _asc_lower_left(header, "y", sy, path, fields)
     nodata = None
     if "nodata_value" in header:
         nodata = _finite(header["nodata_value"], file=path, field="NODATA_value")
