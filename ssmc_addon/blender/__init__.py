@@ -19,6 +19,9 @@ MODULES: list[str] = [
     "ops_render",
     "ops_fit",
     "ops_materials",
+    "props_ui",       # scene.ssmc_browser, material.ssmc_entry, object.ssmc_codes (issue #18)
+    "ops_browser",    # library browser with thumbnails
+    "ops_codes",      # codes on terrain: select by code/class, face counts, sync
 ]
 
 # What is registered now, in registration order: ("class", cls) or ("extra", module).

@@ -233,7 +233,7 @@ class SSMC_OT_fit_add_to_library(bpy.types.Operator):
     """Write the last SSMC fit of this scene into a library folder as a validated entry"""
     bl_idname = "ssmc.fit_add_to_library"
     bl_label = "SSMC: Add Fit to Library"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}   # the scene's library paths change (the entry file stays written)
 
     code: IntProperty(name="SSMC Code", default=0, min=0, max=32767,
                       description="Code of the entry (0 = the one chosen at import)")

@@ -15,6 +15,8 @@
 """
 from __future__ import annotations
 
+import os
+
 import bpy
 import mathutils
 from bpy.props import EnumProperty
@@ -23,7 +25,7 @@ from ..core import paramspec
 from ..errors import SSMCInputError
 
 _ITEMS_CACHE: dict = {"key": None, "items": [], "library": None}
-PREVIEW_BANDS = (("R", 0.65), ("G", 0.55), ("B", 0.45))   # band centres (um) for the viewport preview
+from ..core.previews import PREVIEW_BANDS, preview_bandset  # noqa: E402,F401  (R, G, B band centres, um)
 
 _PARAM_UNITS = {s.name: s.unit for s in paramspec.PARAMS.values()}   # declared in core.paramspec
 
@@ -46,11 +48,6 @@ def _entry_items(self, context):
     except SSMCInputError as exc:          # shown as the only item; the operator reports it too
         _ITEMS_CACHE["items"] = [("-1", f"(library error: {exc})"[:120], str(exc))]
     return _ITEMS_CACHE["items"]
-
-
-def preview_bandset():
-    from ..core.spectral import Band, BandSet
-    return BandSet([Band(n, c, 0.05) for n, c in PREVIEW_BANDS], name="SSMC preview RGB")
 
 
 def scene_sun_direction(scene):
@@ -91,63 +88,103 @@ class SSMC_OT_assign_material(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        ob = context.active_object
-        return ob is not None and ob.type == "MESH"
+        return mesh_poll(cls, context)
 
     def invoke(self, context, event):
         context.window_manager.invoke_search_popup(self)
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        from . import materials
-        ob = context.active_object
-        if ob is None or ob.type != "MESH":
-            self.report({"ERROR"}, "Assign SSMC Material: the active object must be a mesh")
-            return {"CANCELLED"}
         try:
-            lib = _library(context.scene)             # a broken library file is reported first
             code = int(self.entry)
             if code < 0:
+                _library(context.scene)               # a broken library file is reported first
                 raise SSMCInputError("no library entry chosen (the library is empty)", field="entry")
-            entry = lib.get(code)
-            # build first: a bad entry or setting fails here, before the mesh is touched
-            existed = bpy.data.materials.get(materials.material_name(code)) is not None
-            mat = materials.ensure_ssmc_material(code, entry)
-            try:
-                report = build_preview(mat, entry, context.scene)
-            except Exception:
-                if not existed:
-                    bpy.data.materials.remove(mat)
-                raise
+            msg = assign_entry(context, code)
         except SSMCInputError as exc:
             self.report({"ERROR"}, f"Assign SSMC Material: {exc}")
             return {"CANCELLED"}
-        n = self._assign(ob, mat, code)
-        self.report({"INFO"}, f"{mat.name} ({entry.name}) on {n} face(s) of '{ob.name}'; {report.summary()}")
+        self.report({"INFO"}, msg)
         return {"FINISHED"}
 
-    @staticmethod
-    def _assign(ob, mat, code) -> int:
-        import bmesh
-        me = ob.data
-        idx = _slot_index(ob, mat)
-        if ob.mode == "EDIT":
-            bm = bmesh.from_edit_mesh(me)
-            layer = bm.faces.layers.int.get("ssmc_code")
-            faces = [f for f in bm.faces if f.select]
-            for f in faces:
-                f.material_index = idx
-                if layer is not None:
-                    f[layer] = code
-            bmesh.update_edit_mesh(me)
-            return len(faces)
-        n = len(me.polygons)
-        me.polygons.foreach_set("material_index", [idx] * n)
-        attr = me.attributes.get("ssmc_code")
-        if attr is not None and attr.domain == "FACE" and attr.data_type == "INT":
-            attr.data.foreach_set("value", [code] * n)
-        me.update()
-        return n
+
+def mesh_poll(cls, context) -> bool:
+    """poll(): the active object must be a mesh (says why not in the tooltip)."""
+    ob = context.active_object
+    if ob is None or ob.type != "MESH":
+        cls.poll_message_set("The active object must be a mesh (select a terrain)")
+        return False
+    return True
+
+
+def assign_entry(context, code) -> str:
+    """Assign SSMC_<code> to the active mesh object (Object Mode: every face) or its selected
+    faces (Edit Mode); material slot, material index, ``ssmc_code`` face attribute (created from
+    the faces' current materials when the mesh has none) and ``material.ssmc_entry`` change
+    together. The shader is built first: a bad entry or setting raises SSMCInputError before the
+    mesh is touched. Returns the report line."""
+    from . import materials
+    from .props_ui import record_entry
+    ob = context.active_object
+    if ob is None or ob.type != "MESH":
+        raise SSMCInputError("the active object must be a mesh", field="active_object")
+    attr = ob.data.attributes.get("ssmc_code")
+    if attr is not None and (attr.domain != "FACE" or attr.data_type != "INT"):
+        raise SSMCInputError(f"the mesh's ssmc_code attribute is {attr.data_type} on {attr.domain}, "
+                             "not INT on FACE", entry=ob.name, field="ssmc_code")
+    lib = _library(context.scene)             # a broken library file is reported first
+    entry = lib.get(code)
+    existed = bpy.data.materials.get(materials.material_name(code)) is not None
+    mat = materials.ensure_ssmc_material(code, entry)
+    try:
+        report = build_preview(mat, entry, context.scene)
+        record_entry(mat, entry)
+    except Exception:
+        if not existed:
+            bpy.data.materials.remove(mat)
+        raise
+    n = _assign_faces(ob, mat, code)
+    return f"{mat.name} ({entry.name}) on {n} face(s) of '{ob.name}'; {report.summary()}"
+
+
+def slot_codes(ob):
+    """SSMC code of each material slot of `ob` (-1 for a slot without an SSMC material)."""
+    return [int(s.material["ssmc_code"]) if s.material is not None and "ssmc_code" in s.material else -1
+            for s in ob.material_slots]
+
+
+def _assign_faces(ob, mat, code) -> int:
+    import bmesh
+    me = ob.data
+    idx = _slot_index(ob, mat)
+    codes = slot_codes(ob)
+    if ob.mode == "EDIT":
+        bm = bmesh.from_edit_mesh(me)
+        layer = bm.faces.layers.int.get("ssmc_code")
+        if layer is None:                     # start the attribute from the faces' materials
+            layer = bm.faces.layers.int.new("ssmc_code")
+            for f in bm.faces:
+                f[layer] = codes[f.material_index] if f.material_index < len(codes) else -1
+        faces = [f for f in bm.faces if f.select]
+        for f in faces:
+            f.material_index = idx
+            f[layer] = code
+        bmesh.update_edit_mesh(me)
+        return len(faces)
+    n = len(me.polygons)
+    me.polygons.foreach_set("material_index", [idx] * n)
+    attr = me.attributes.get("ssmc_code")    # INT on FACE (checked by assign_entry)
+    if attr is None:
+        attr = me.attributes.new("ssmc_code", "INT", "FACE")
+    attr.data.foreach_set("value", [code] * n)
+    me.update()
+    return n
+
+
+def scene_ssmc_materials(scene):
+    """The SSMC materials (tagged ``ssmc_code``) on the scene's objects, sorted by name."""
+    return sorted({s.material for ob in scene.objects for s in getattr(ob, "material_slots", ())
+                   if s.material is not None and "ssmc_code" in s.material}, key=lambda m: m.name)
 
 
 class SSMC_OT_rebuild_materials(bpy.types.Operator):
@@ -156,9 +193,16 @@ class SSMC_OT_rebuild_materials(bpy.types.Operator):
     bl_label = "Rebuild SSMC Materials"
     bl_options = {"REGISTER", "UNDO"}
 
+    @classmethod
+    def poll(cls, context):
+        if not scene_ssmc_materials(context.scene):
+            cls.poll_message_set("No object of this scene has an SSMC material (assign one first)")
+            return False
+        return True
+
     def execute(self, context):
-        mats = sorted({s.material for ob in context.scene.objects for s in getattr(ob, "material_slots", ())
-                       if s.material is not None and "ssmc_code" in s.material}, key=lambda m: m.name)
+        from .props_ui import record_entry
+        mats = scene_ssmc_materials(context.scene)
         if not mats:
             self.report({"WARNING"}, "No SSMC materials (SSMC_<code>) on the scene's objects")
             return {"CANCELLED"}
@@ -168,7 +212,9 @@ class SSMC_OT_rebuild_materials(bpy.types.Operator):
         try:
             lib = _library(context.scene)
             for k, m in enumerate(mats):
-                rep = build_preview(m, lib.get(int(m["ssmc_code"])), context.scene)
+                entry = lib.get(int(m["ssmc_code"]))
+                rep = build_preview(m, entry, context.scene)
+                record_entry(m, entry)
                 done.append(rep.summary())
                 wm.progress_update(k + 1)
                 print(f"SSMC: rebuilt {k + 1}/{len(mats)}: {rep.summary()}")
@@ -216,12 +262,34 @@ def draw_entry(layout, context, mat):
     code = int(mat["ssmc_code"])
     box = layout.box()
     box.label(text=f"SSMC code {code}  (pass index {mat.pass_index})", icon="MATERIAL")
+    rec = getattr(mat, "ssmc_entry", None)
+    if rec is not None and rec.library_file and not os.path.exists(rec.library_file):
+        box.label(text="The library file this material was built from is missing:", icon="ERROR")
+        box.label(text=f"  {rec.library_file}"[-100:])
     try:
         entry = _library(context.scene).get(code)
     except SSMCInputError as exc:
         box.label(text=f"not in the library: {exc}"[:90], icon="ERROR")
         return
-    box.label(text=f"{entry.name}  [{entry.klass}]")
+    if rec is not None and rec.content_hash and rec.code == code:
+        from ..core.previews import entry_hash
+        if entry_hash(entry) != rec.content_hash:
+            box.label(text="The library entry changed since the build: Rebuild", icon="ERROR")
+    draw_entry_details(box, entry)
+    if mat.get("ssmc_method"):
+        b = layout.box()
+        b.label(text=f"Built: {str(mat['ssmc_method']).upper()}, H = {mat.get('ssmc_h_function', '?')}")
+        if mat.get("ssmc_table"):
+            b.label(text=f"Table: {mat['ssmc_table']} (relative, i, e <= 88 deg)")
+        if mat.get("ssmc_pruned"):
+            b.label(text=f"Left out: {mat['ssmc_pruned']}"[:100])
+
+
+def draw_entry_details(box, entry):
+    """An entry's name, class, parameters with units, bands, thermal settings and provenance."""
+    box.label(text=f"{entry.code}: {entry.name}  [{entry.klass}]")
+    if entry.source_file is not None:
+        box.label(text=f"{entry.layer}: {os.path.basename(str(entry.source_file))}", icon="FILE")
     col = box.column(align=True)
     col.label(text="Parameters (Hapke-Shepard, paper Eq. 2):")
     for k, v in entry.raw_params.items():
@@ -229,6 +297,13 @@ def draw_entry(layout, context, mat):
         col.label(text=f"  {k} = {_fmt(v)}{' ' + unit if unit and unit != '1' else ''}")
     if entry.thermal:
         col.label(text=f"  thermal: {entry.thermal}")
+    wl, names = entry.wavelengths_um, entry.band_names()
+    if wl is not None:
+        col.label(text=f"Bands: spectral, {len(wl)} samples {wl[0]:.3g}-{wl[-1]:.3g} um")
+    elif names:
+        col.label(text=f"Bands: {', '.join(names)}"[:100])
+    else:
+        col.label(text="Bands: one value for every wavelength")
     col = box.column(align=True)
     col.label(text="Provenance:")
     for k, p in entry.provenance.items():
@@ -237,13 +312,25 @@ def draw_entry(layout, context, mat):
         src = str(p.get("source", ""))
         if src:
             col.label(text=f"    {src[:90]}")
-    if mat.get("ssmc_method"):
-        b = layout.box()
-        b.label(text=f"Built: {str(mat['ssmc_method']).upper()}, H = {mat.get('ssmc_h_function', '?')}")
-        if mat.get("ssmc_table"):
-            b.label(text=f"Table: {mat['ssmc_table']} (relative, i, e <= 88 deg)")
-        if mat.get("ssmc_pruned"):
-            b.label(text=f"Left out: {mat['ssmc_pruned']}"[:100])
+
+
+def draw_library_problems(layout, scene) -> bool:
+    """A message per library path of the scene that does not exist, and the library's own error
+    (file, entry, field) if it fails to load. True when the library cannot be used."""
+    from .props import library_path_list
+    bad = False
+    for p in library_path_list(scene):
+        if not os.path.exists(p):
+            layout.label(text=f"Library path not found: {p}"[:100], icon="ERROR")
+            layout.label(text="  (SSMC Materials > Library paths: fix or remove it)")
+            bad = True
+    if not bad:
+        try:
+            _library(scene)
+        except SSMCInputError as exc:
+            layout.label(text=f"Library: {exc}"[:100], icon="ERROR")
+            bad = True
+    return bad
 
 
 def draw_settings(layout, scene):
@@ -260,6 +347,7 @@ def draw_settings(layout, scene):
     sub.enabled = st.sky_term
     sub.prop(st, "ao_samples")
     col.prop(st, "library_paths")
+    draw_library_problems(col, scene)
 
 
 class VIEW3D_PT_ssmc_materials(bpy.types.Panel):

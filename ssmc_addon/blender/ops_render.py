@@ -154,7 +154,7 @@ class SSMC_OT_render_bands(bpy.types.Operator):
     (W m^-2 sr^-1 um^-1) with render.json and an sRGB preview"""
     bl_idname = "ssmc.render_bands"
     bl_label = "Render SSMC Bands"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}   # the materials keep the last pass's band values: undo restores them
 
     def execute(self, context):
         try:
