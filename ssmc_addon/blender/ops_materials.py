@@ -2,16 +2,20 @@
 
 - ``ssmc.assign_material`` (3D View > Sidebar > SSMC, or F3 "Assign SSMC Material"): a searchable
   list of the library's entries ("code: name (class)"); assigns ``SSMC_<code>`` to the active mesh
-  object (Object Mode: every face) or to the selected faces (Edit Mode), keeps the terrain's
-  ``ssmc_code`` face attribute in step when the mesh has one, and builds the shader for a preview
-  with three display bands (0.65 / 0.55 / 0.45 um, J = 1 W m^-2 um^-1, the scene's sun direction).
+  object (Object Mode: every face) or to the selected faces (Edit Mode) (``assign_entry``), keeps
+  the ``ssmc_code`` face attribute in step (creating it from the faces' materials when the mesh
+  has none), records the entry on ``material.ssmc_entry`` with the viewport colour
+  (props_ui.record_entry), and builds the shader for a preview with three display bands
+  (0.65 / 0.55 / 0.45 um, J = 1 W m^-2 um^-1, the scene's sun direction).
   Undoable (REGISTER, UNDO); errors are reported, nothing is half-assigned.
 - ``ssmc.rebuild_materials``: rebuild every SSMC material of the scene's objects with the scene's
-  shader settings (progress in the status bar).
+  shader settings (progress in the status bar); records the entries again.
 - ``ssmc.reload_library``: re-read the library files (after editing them).
-- Panels: the scene's shader settings (``scene.ssmc``), and the active material's SSMC entry:
-  code, name, class, parameters with units, provenance (source, method, nominal or measured) and
-  what the last build left out.
+- Panels: the scene's shader settings (``scene.ssmc``) with a message per library path that does
+  not exist (``draw_library_problems``), and the active material's SSMC entry
+  (``draw_entry_details``: code, name, class, file, parameters with units, bands, provenance),
+  what the last build left out, and whether the library file it was built from is missing or the
+  entry changed since.
 """
 from __future__ import annotations
 

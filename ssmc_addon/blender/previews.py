@@ -1,6 +1,6 @@
 """Library thumbnails: rendered by Cycles from each entry's own Hapke-Shepard shader
 (``materials.build_material``, SVM, exact H) on a unit sphere, cached on disk by content hash
-(``core.previews``: recipe, cache folder, file names), shown through a Blender preview
+(``core.previews``: recipe, file names; the folder: ``cache_folder()``), shown through a Blender preview
 collection (``bpy.utils.previews``).
 
 ``build_thumbnails(entries, folder=None, *, force=False, progress=None) -> dict``
@@ -45,8 +45,20 @@ def release_collection():
         _PCOLL["coll"] = None
 
 
+def cache_folder() -> Path:
+    """``$SSMC_PREVIEW_CACHE`` if set; installed as an extension, its user folder
+    (``bpy.utils.extension_path_user``, what Blender's extension rules ask for) ``/previews``;
+    else the user's cache folder (core.previews.cache_dir)."""
+    import os
+    pkg = __package__ or ""
+    if not os.environ.get(P.ENV_CACHE, "").strip() and pkg.startswith("bl_ext."):
+        base = ".".join(pkg.split(".")[:3])          # bl_ext.<repository>.<extension id>
+        return Path(bpy.utils.extension_path_user(base, path="previews", create=True))
+    return P.cache_dir()
+
+
 def thumbnail_icon(entry, folder=None) -> int:
-    path = P.thumbnail_path(folder or P.cache_dir(), entry)
+    path = P.thumbnail_path(folder or cache_folder(), entry)
     if not path.is_file():
         return 0
     coll = _collection()
@@ -156,7 +168,7 @@ def _render_one(scene, sphere, to_sun, entry, path):
 
 def build_thumbnails(entries, folder=None, *, force=False, progress=None) -> dict:
     """See the module doc. ``progress(fraction, message)`` after each entry."""
-    folder = Path(folder or P.cache_dir())
+    folder = Path(folder or cache_folder())
     folder.mkdir(parents=True, exist_ok=True)
     entries = sorted(entries, key=lambda e: e.code)
     t0 = time.perf_counter()
