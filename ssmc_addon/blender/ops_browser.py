@@ -46,8 +46,10 @@ class SSMC_OT_build_previews(bpy.types.Operator):
         except OSError as exc:
             self.report({"ERROR"}, f"Build Previews: cannot write the thumbnail cache: {exc}")
             return {"CANCELLED"}
-        self.report({"INFO"}, f"SSMC previews: {len(res['built'])} rendered, {len(res['cached'])} cached "
-                              f"({res['seconds']:.1f} s) in {res['folder']}")
+        for code, msg in res["failed"].items():
+            self.report({"WARNING"}, f"SSMC previews: no thumbnail for {code}: {msg}")
+        self.report({"INFO"}, f"SSMC previews: {len(res['built'])} rendered, {len(res['cached'])} cached, "
+                              f"{len(res['failed'])} failed ({res['seconds']:.1f} s) in {res['folder']}")
         return {"FINISHED"}
 
 

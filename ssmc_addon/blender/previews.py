@@ -6,8 +6,9 @@ collection (``bpy.utils.previews``).
 ``build_thumbnails(entries, folder=None, *, force=False, progress=None) -> dict``
     Render every entry whose ``<code>_<hash>.png`` is missing from the cache folder (all of them
     with ``force``), atomically (``core.atomic.atomic_path``); removes that code's thumbnails under
-    another hash. Returns {"built": [codes], "cached": [codes], "paths": {code: path},
-    "seconds": s}. Everything it makes in bpy.data to render (a private scene "SSMC Preview",
+    another hash. Returns {"built": [codes], "cached": [codes], "failed": {code: message},
+    "paths": {code: path}, "seconds": s}; an entry that cannot be shown in the preview bands
+    (named bands only, core.library) is "failed" with its SSMCInputError text, the others go on. Everything it makes in bpy.data to render (a private scene "SSMC Preview",
     sphere, lamp, camera, world, a temporary material per entry, node groups and tables new to
     the file) is removed again, also on an error: the user's .blend is left as it was.
 ``thumbnail_icon(entry, folder=None) -> int``
@@ -25,6 +26,7 @@ import numpy as np
 import bpy
 
 from ..core import previews as P
+from ..errors import SSMCInputError
 from . import compat
 
 SCENE_NAME = "SSMC Preview"
@@ -172,7 +174,7 @@ def build_thumbnails(entries, folder=None, *, force=False, progress=None) -> dic
     folder.mkdir(parents=True, exist_ok=True)
     entries = sorted(entries, key=lambda e: e.code)
     t0 = time.perf_counter()
-    out = {"built": [], "cached": [], "paths": {}, "folder": str(folder)}
+    out = {"built": [], "cached": [], "failed": {}, "paths": {}, "folder": str(folder)}
     todo = []
     for e in entries:
         path = P.thumbnail_path(folder, e)
@@ -186,12 +188,18 @@ def build_thumbnails(entries, folder=None, *, force=False, progress=None) -> dic
         try:
             scene, sphere, to_sun = _preview_scene()
             for k, (e, path) in enumerate(todo):
-                _render_one(scene, sphere, to_sun, e, path)
+                try:
+                    _render_one(scene, sphere, to_sun, e, path)
+                except SSMCInputError as exc:     # e.g. named bands only: no R, G, B values to show
+                    out["failed"][e.code] = str(exc)
+                    out["paths"].pop(e.code, None)
+                    continue
+                finally:
+                    if progress:
+                        progress((k + 1) / len(todo), f"thumbnail {k + 1}/{len(todo)}: {e.code} {e.name}")
                 for old in P.stale_thumbnails(folder, e):
                     old.unlink(missing_ok=True)
                 out["built"].append(e.code)
-                if progress:
-                    progress((k + 1) / len(todo), f"thumbnail {k + 1}/{len(todo)}: {e.code} {e.name}")
         finally:
             snap.remove_new()
     out["seconds"] = time.perf_counter() - t0

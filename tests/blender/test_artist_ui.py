@@ -364,3 +364,50 @@ def test_missing_library_file_after_reopening(registered, tmp_path):
     assert any("Library path not found" in t for t in texts)
     assert any("built from is missing" in t for t in texts), texts
 
+
+
+NAMED_BAND_ENTRY = """schema_version = 1
+code = 7206
+name = "One-band fit"
+class = "soil"
+
+[params]
+h = 0.06
+phase = "hg1"
+xi = -0.1
+
+[params.w.bands]
+nir = 0.4
+""" + "".join(f"""
+[provenance.{k}]
+source = "test fixture"
+method = "hand-written"
+nominal = false
+""" for k in ("w", "h", "xi"))
+
+
+def test_an_entry_without_rgb_bands_fails_alone(registered, tmp_path):
+    (tmp_path / "07206_one_band.toml").write_text(NAMED_BAND_ENTRY)
+    one = load_library([tmp_path], include_bundled=False, env=False).get(7206)
+    r = previews.build_thumbnails([one, load_library().get(901)], tmp_path / "thumbs")
+    assert r["built"] == [901] and list(r["failed"]) == [7206] and "nir" in r["failed"][7206]
+    assert not list((tmp_path / "thumbs").glob("07206_*"))
+
+
+def test_assign_faces_in_edit_mode_undo(registered):
+    ob = _grid()
+    bpy.ops.ssmc.assign_material(entry="4")
+    bpy.ops.object.mode_set(mode="EDIT")
+    bm = bmesh.from_edit_mesh(ob.data)
+    for f in bm.faces:
+        f.select_set(f.index == 3)
+    bmesh.update_edit_mesh(ob.data)
+    bpy.ops.ed.undo_push(message="before")
+    assert _undoable(bpy.ops.ssmc.assign_material, entry="12") == {"FINISHED"}
+    bm = bmesh.from_edit_mesh(bpy.data.objects["terrain"].data)
+    assert [f.material_index for f in bm.faces] == [0, 0, 0, 1]
+    bpy.ops.ed.undo()
+    ob = bpy.data.objects["terrain"]
+    bm = bmesh.from_edit_mesh(ob.data)
+    layer = bm.faces.layers.int.get("ssmc_code")
+    assert [f.material_index for f in bm.faces] == [0, 0, 0, 0] and [f[layer] for f in bm.faces] == [4, 4, 4, 4]
