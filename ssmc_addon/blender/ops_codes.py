@@ -234,14 +234,15 @@ def draw_codes(layout, context):
     head = col.row()
     for t in ("Code", "Entry", "Class", "Faces", ""):
         head.label(text=t)
-    for code, n in code_counts(codes):
+    counts = code_counts(codes)
+    for code, n in counts:
         r = col.row()
         r.label(text=str(code))
         r.label(text=_entry_name(lib, code))
         r.label(text=_entry_class(lib, code))
         r.label(text=str(n))
         r.operator(SSMC_OT_select_code.bl_idname, text="", icon="RESTRICT_SELECT_OFF").code = code
-    layout.label(text=f"{nfaces} faces, {len(code_counts(codes))} code(s)")
+    layout.label(text=f"{nfaces} faces, {len(counts)} code(s)")
     if _code_attr(ob.data) is not None or ob.mode == "EDIT":
         bad = int(np.count_nonzero(codes != by_mat))
         if bad:

@@ -82,6 +82,14 @@ def _cfg_raw(st, codes):
                        "allow_large": bool(getattr(st, "allow_large", False))}}
 
 
+def _poll_terrain(cls, context) -> bool:
+    """poll(): the scene needs an object with an SSMC material (says why not in the tooltip)."""
+    if not _terrain_objects(context.scene):
+        cls.poll_message_set("no object with an SSMC material in the scene (import a terrain or assign one)")
+        return False
+    return True
+
+
 def _sun_from_scene(scene):
     from .scene_setup import SUN_NAME
     ob = scene.objects.get(SUN_NAME)
@@ -126,6 +134,10 @@ class SSMC_OT_setup_sun_camera(bpy.types.Operator):
     bl_label = "Set Up Sun & Camera"
     bl_options = {"REGISTER", "UNDO"}
 
+    @classmethod
+    def poll(cls, context):
+        return _poll_terrain(cls, context)
+
     def execute(self, context):
         from . import scene_setup
         scene = context.scene
@@ -155,6 +167,10 @@ class SSMC_OT_render_bands(bpy.types.Operator):
     bl_idname = "ssmc.render_bands"
     bl_label = "Render SSMC Bands"
     bl_options = {"REGISTER", "UNDO"}   # the materials keep the last pass's band values: undo restores them
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_terrain(cls, context)
 
     def execute(self, context):
         try:

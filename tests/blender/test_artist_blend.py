@@ -160,3 +160,12 @@ def test_fit_import_undo(registered, tmp_path):
     assert "ssmc_fit" in bpy.context.scene and "SSMC Fit" in bpy.data.images
     bpy.ops.ed.undo()
     assert "ssmc_fit" not in bpy.context.scene and "SSMC Fit" not in bpy.data.images
+
+
+def test_setup_sun_camera_undo(registered):
+    _terrain()
+    bpy.ops.ed.undo_push(message="before setup")
+    assert bpy.ops.ssmc.setup_sun_camera("EXEC_DEFAULT", True) == {"FINISHED"}
+    assert "SSMC Sun" in bpy.data.objects and bpy.context.scene.camera is not None
+    bpy.ops.ed.undo()
+    assert "SSMC Sun" not in bpy.data.objects and bpy.context.scene.camera is None

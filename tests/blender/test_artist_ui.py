@@ -134,6 +134,9 @@ def test_registered_properties_and_undo_flags(registered):
     (lambda: bpy.ops.ssmc.select_class(klass="soil"), "must be a mesh"),
     (lambda: bpy.ops.ssmc.sync_codes(), "must be a mesh"),
     (lambda: bpy.ops.ssmc.rebuild_materials(), "No object of this scene has an SSMC material"),
+    (lambda: bpy.ops.ssmc.setup_sun_camera(), "no object with an SSMC material"),
+    (lambda: bpy.ops.ssmc.render_bands(), "no object with an SSMC material"),
+    (lambda: bpy.ops.ssmc.fit_add_to_library(), "Import SSMC measurements"),
 ])
 def test_poll_says_why(registered, call, why):
     with pytest.raises(RuntimeError, match=why):
