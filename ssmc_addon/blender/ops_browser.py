@@ -101,6 +101,12 @@ def draw_browser(layout, context):
     else:
         layout.template_icon_view(st, "entry", show_labels=True, scale=5.0, scale_popup=4.0)
         layout.label(text=f"{len(shown)} of {len(lib)} entries")
+    from ..core.previews import thumbnail_path
+    from .previews import cache_folder
+    folder = cache_folder()
+    missing = sum(not thumbnail_path(folder, e).is_file() for e in shown)
+    if missing:
+        layout.label(text=f"{missing} thumbnail(s) not built yet: Build Previews", icon="INFO")
     row = layout.row(align=True)
     row.operator(SSMC_OT_build_previews.bl_idname, icon="RENDER_STILL")
     row.operator(SSMC_OT_browser_assign.bl_idname, icon="MATERIAL")

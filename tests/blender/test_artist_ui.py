@@ -335,6 +335,8 @@ def test_panels_draw_on_a_terrain_scene(registered):
     lay = draw_all()
     assert ("operator", "ssmc.select_code") in lay.log and ("icons", "entry") in lay.log
     assert "4 faces, 2 code(s)" in lay.texts()
+    n = len(load_library())
+    assert f"{n} thumbnail(s) not built yet: Build Previews" in lay.texts()    # empty cache (tmp folder)
 
 
 def test_panels_draw_with_a_missing_library_file(registered, tmp_path):
@@ -414,3 +416,15 @@ def test_assign_faces_in_edit_mode_undo(registered):
     bm = bmesh.from_edit_mesh(ob.data)
     layer = bm.faces.layers.int.get("ssmc_code")
     assert [f.material_index for f in bm.faces] == [0, 0, 0, 0] and [f[layer] for f in bm.faces] == [4, 4, 4, 4]
+
+
+def test_realtime_material_is_called_when_the_build_has_it(registered, monkeypatch):
+    """Issue #17's blender.realtime, once merged, is called by Assign; absent, nothing happens."""
+    from ssmc_addon.blender import props_ui
+    assert props_ui._realtime_module() is None or hasattr(props_ui._realtime_module(), "ensure_realtime_output")
+    calls = []
+    fake = types.SimpleNamespace(ensure_realtime_output=lambda mat, entry: calls.append((mat.name, entry.code)))
+    monkeypatch.setattr(props_ui, "_realtime_module", lambda: fake)
+    _grid()
+    bpy.ops.ssmc.assign_material(entry="9")
+    assert calls == [("SSMC_9", 9)]
