@@ -173,9 +173,10 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
                "buffer_px": [int(buf.alpha.shape[1]), int(buf.alpha.shape[0])], "seconds": round(t_buf, 3)},
               {"bands": list(job.bands.names), "seconds": round(sh.seconds, 3),
                "evaluations": sh.evaluations, "sky_view": vd_how}]
+    layers = core_deferred.pixel_illumination(buf, job.to_sun, vd)     # classify's layers (issue #16)
     return BandRender(radiance=sh.radiance, alpha=sh.alpha, normal=sh.normal, position=sh.position,
                       code=sh.code, pass_seconds=[t_buf, sh.seconds], passes=passes,
-                      method={"method": "deferred", "method_reason": reason, "supersample": k})
+                      method={"method": "deferred", "method_reason": reason, "supersample": k}, layers=layers)
 
 
 #: horizon search (core.skyview.horizon_angles) for the sky term: sectors, step growth, and the

@@ -468,6 +468,10 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
     T = atm["transmittance"] if atm["transmittance"] is not None else [1.0] * nb
     Lp = atm["path_radiance_w_m2_sr_um"] if atm["path_radiance_w_m2_sr_um"] is not None else [0.0] * nb
     radiance = outputs.at_sensor(rendered.radiance, T, Lp)
+    from ..core import noise
+    noise_model = noise.model_for(cfg["sensor"].get("noise"), bands, il.direct, dn=cfg["sensor"]["dn"])
+    if noise_model["enabled"]:             # core.noise: PSF, shot, read noise, quantisation (seeded)
+        radiance = noise.apply(radiance, noise_model)
     valid = rendered.alpha > 0.5
     if cam_info["projection"] == "orthographic":
         layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun, to_view=to_view, valid=valid)
@@ -479,6 +483,7 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
     layers.update({"normal.X": n_unit[..., 0], "normal.Y": n_unit[..., 1], "normal.Z": n_unit[..., 2],
                    "geometry.elevation_m": np.where(valid, rendered.position[..., 2], np.nan),
                    "id.ssmc_code": rendered.code})
+    layers.update(getattr(rendered, "layers", None) or {})   # sun visibility, sky view, position (deferred)
     dn_cfg = dict(cfg["sensor"]["dn"])
     dn = None
     if dn_cfg["enabled"]:
@@ -491,6 +496,7 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
     meta = metadata(cfg, block, bands, il, entries, to_sun, cam_info, rendered,
                     atmosphere={"transmittance": [float(x) for x in T], "path_radiance": [float(x) for x in Lp]},
                     dn_cfg=dn_cfg, preview_how=how)
+    meta["noise"] = noise_model
     files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"], "preview": cfg["output"]["preview"]}
     return outputs.write_outputs(out_dir, files, radiance=radiance, band_names=bands.names, layers=layers,
                                  metadata=meta, preview_rgb8=rgb8, dn=dn, run=run)

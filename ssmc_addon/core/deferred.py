@@ -225,3 +225,24 @@ def pixel_geometry(buffers: Buffers):
     normal[none] = np.nan
     position[none] = np.nan
     return alpha, normal, position, code
+
+
+def pixel_illumination(buffers: Buffers, to_sun, sky_view=None) -> dict:
+    """Per-pixel layers for core.outputs.OPTIONAL_CHANNELS (what core.classify needs): the sun
+    visibility S / mu0 and the sky-view factor V_d (mean over the pixel's terrain samples, as the
+    module's shade uses them per sample) and the mean world position X, Y (m); NaN where the pixel
+    has no terrain sample. sky_view: V_d per buffer sample or None (1)."""
+    k = buffers.k
+    cov = buffers.alpha > 0.5
+    nrm = _unit(np.where(cov[..., None], buffers.normal, (0.0, 0.0, 1.0)))
+    mu0 = nrm @ _unit(np.asarray(to_sun, float))
+    vis = np.where(cov & (mu0 > 0.0), np.clip(buffers.sun / np.maximum(mu0, 1e-300), 0.0, 1.0), 0.0)
+    svf = np.ones(cov.shape) if sky_view is None else np.clip(np.nan_to_num(sky_view, nan=1.0), 0.0, 1.0)
+    n_cov = block_mean(cov.astype(float), k) * k * k
+    out = {}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for name, a in (("geometry.sun_visibility", vis), ("geometry.sky_view", svf),
+                        ("position.X", buffers.position[..., 0]), ("position.Y", buffers.position[..., 1])):
+            m = block_mean(np.where(cov, np.nan_to_num(a), 0.0), k) * (k * k) / n_cov
+            out[name] = np.where(n_cov > 0, m, np.nan)
+    return out

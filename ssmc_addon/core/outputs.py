@@ -54,6 +54,15 @@ GEOMETRY_CHANNELS = {
     "id.ssmc_code": ("SSMC material code", "code"),
 }
 
+#: per-pixel layers written when the render provides them (the deferred method does; issue #16:
+#: what core.classify needs besides i, e, psi): name -> (quantity, unit)
+OPTIONAL_CHANNELS = {
+    "geometry.sun_visibility": ("sun visibility (cast shadow, 0..1), mean over the pixel's terrain samples", "1"),
+    "geometry.sky_view": ("sky-view factor V_d (0..1), mean over the pixel's terrain samples", "1"),
+    "position.X": ("surface position, east (world frame of the terrain mesh)", "m"),
+    "position.Y": ("surface position, north (world frame of the terrain mesh)", "m"),
+}
+
 
 # --- per-pixel geometry ------------------------------------------------------------------------
 
@@ -186,7 +195,7 @@ def exr_channels(radiance, band_names, layers, dn=None) -> dict:
     ch = {}
     for k, name in enumerate(band_names):
         ch[f"radiance.{name}"] = np.ascontiguousarray(radiance[..., k], dtype=np.float32)
-    for name in GEOMETRY_CHANNELS:
+    for name in (*GEOMETRY_CHANNELS, *OPTIONAL_CHANNELS):
         if name in layers:
             ch[name] = np.ascontiguousarray(layers[name], dtype=np.float32)
     if dn is not None:
@@ -219,12 +228,16 @@ def read_exr(path):
     return chans, header, meta
 
 
-def channel_table(band_names, dn: bool, bands_meta) -> list[dict]:
+def channel_table(band_names, dn: bool, bands_meta, optional=()) -> list[dict]:
+    """render.json's channel list; `optional`: the OPTIONAL_CHANNELS names present."""
     out = []
     for b in bands_meta:
         out.append({"name": f"radiance.{b['name']}", "quantity": "at-sensor spectral radiance",
                     "unit": RADIANCE_UNIT, "type": "FLOAT", "band": b["name"]})
     for name, (q, unit) in GEOMETRY_CHANNELS.items():
+        out.append({"name": name, "quantity": q, "unit": unit, "type": "FLOAT"})
+    for name in optional:
+        q, unit = OPTIONAL_CHANNELS[name]
         out.append({"name": name, "quantity": q, "unit": unit, "type": "FLOAT"})
     if dn:
         for b in bands_meta:
@@ -272,7 +285,8 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
     out_dir = Path(out_dir)
     meta = dict(metadata)
     meta["files"] = {k: v for k, v in files.items()}
-    meta["channels"] = channel_table(band_names, dn is not None, meta["bands"])
+    meta["channels"] = channel_table(band_names, dn is not None, meta["bands"],
+                                     [n for n in OPTIONAL_CHANNELS if n in layers])
     stage = run.staging                  # nothing under a final name in out_dir until publish
     write_exr(stage / files["exr"], exr_channels(radiance, band_names, layers, dn), meta)
     (stage / files["preview"]).write_bytes(png_bytes(preview_rgb8))

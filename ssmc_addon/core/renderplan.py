@@ -55,6 +55,7 @@ class BandRender:
     pass_seconds: list
     passes: list
     method: dict = field(default_factory=dict)   # method, method_reason (, supersample): render.json
+    layers: dict = field(default_factory=dict)   # extra per-pixel layers (core.outputs.OPTIONAL_CHANNELS)
 
 
 def pass_groups(nb: int) -> list[list[int]]:

@@ -118,6 +118,30 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "gamma": Key(_NUM, 1.0, "", "detector response exponent (not Hapke's gamma)", lo=0.0, lo_open=True),
         "bits": Key((int,), 12, "bit", "bit depth; DN full scale = 2^bits - 1", lo=1, hi=32),
     },
+    "sensor.noise": {   # core.noise (issue #16): what a real sensor adds; applied to the radiance outputs
+        "enabled": Key((bool,), False, "", "add sensor noise and blur to the radiance (and DN) outputs"),
+        "seed": Key((int,), 0, "", "noise seed (same seed -> identical noisy pixels)", lo=0, hi=INT32_MAX),
+        "bands": Key((list,), None, "", "band names the noise applies to; default all", nullable=True),
+        "model": Key((str,), "snr", "", "'snr' (shot-noise SNR at a reference radiance) or 'photon' "
+                     "(aperture, IFOV, integration time, quantum efficiency)", choices=("snr", "photon")),
+        "snr": Key((int, float, list), 100.0, "", "model 'snr': shot-noise-limited SNR at the reference "
+                   "radiance, one value or one per band", lo=0.0, lo_open=True),
+        "reference_radiance_w_m2_sr_um": Key((int, float, list), None, "W m^-2 sr^-1 um^-1", "model 'snr': "
+                                             "radiance at which the SNR holds; default J/pi per band",
+                                             nullable=True, lo=0.0, lo_open=True),
+        "aperture_diameter_m": Key(_NUM, None, "m", "model 'photon': aperture diameter", nullable=True,
+                                   lo=0.0, lo_open=True),
+        "ifov_urad": Key(_NUM, None, "urad", "model 'photon': instantaneous field of view of a pixel",
+                         nullable=True, lo=0.0, lo_open=True),
+        "integration_time_s": Key(_NUM, None, "s", "model 'photon': integration time", nullable=True,
+                                  lo=0.0, lo_open=True),
+        "quantum_efficiency": Key((int, float, list), 0.8, "", "model 'photon': electrons per photon, one "
+                                  "value or one per band", lo=0.0, lo_open=True),
+        "read_noise_e": Key(_NUM, 0.0, "electrons", "read noise (rms)", lo=0.0),
+        "quantise": Key((bool,), False, "", "round the radiance to the DN step of [sensor.dn]"),
+        "mtf_nyquist": Key(_NUM, None, "", "Gaussian PSF with this MTF at Nyquist, in (0, 1]; default none",
+                           nullable=True, lo=0.0, lo_open=True, hi=1.0),
+    },
     "camera": {
         "projection": Key((str,), "orthographic", "", "'orthographic' or 'perspective'",
                           choices=("orthographic", "perspective")),
@@ -170,7 +194,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
 }
 
-_SECTION_OF = {"sensor.dn": ("sensor", "dn")}
+_SECTION_OF = {"sensor.dn": ("sensor", "dn"), "sensor.noise": ("sensor", "noise")}
 
 
 @dataclass
@@ -198,6 +222,8 @@ class Scene:
         d["terrain"]["classmap"] = self.file_hashes.get("terrain.classmap")
         d["sensor"]["srf_table"] = self.file_hashes.get("sensor.srf_table")
         d["render"].pop("allow_large", None)    # a permission, not an input: same pixels either way
+        if not d["sensor"].get("noise", {}).get("enabled"):
+            d["sensor"].pop("noise", None)      # noise off: the same pixels and hash as before [sensor.noise]
         d["library"]["paths"] = [self.file_hashes.get(f"library.paths[{k}]")
                                  for k in range(len(self.data["library"]["paths"]))]
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
@@ -312,7 +338,7 @@ def validate_scene(raw: dict, *, file=None, base_dir=None) -> Scene:
         for k, v in src.items():
             if sec == "" and k in sections:
                 continue
-            if sec in ("sensor",) and k == "dn":
+            if sec in ("sensor",) and k in ("dn", "noise"):
                 continue
             if k not in keys:
                 raise _err(f"unknown key '{k}' (known: {', '.join(sorted(keys))})", file, sec, k)
@@ -322,7 +348,7 @@ def validate_scene(raw: dict, *, file=None, base_dir=None) -> Scene:
         if sec == "":
             data.update(out)
         elif sec in _SECTION_OF:
-            data[_SECTION_OF[sec][0]]["dn"] = out
+            data[_SECTION_OF[sec][0]][_SECTION_OF[sec][1]] = out
         else:
             data[sec] = out
     hashes: dict = {}
@@ -332,6 +358,7 @@ def validate_scene(raw: dict, *, file=None, base_dir=None) -> Scene:
     bands = _check_sensor(data, file, base_dir, hashes)
     nb = len(bands)
     _check_per_band(data, file, nb)
+    _check_noise(data, file, bands)
     _check_camera(data, file)
     from .deferred import choose_method
     choose_method(data["render"], file=file)     # a deferred request with bounces: names [render] method
@@ -478,6 +505,24 @@ def _check_per_band(data, file, nb):
     sats = sat if isinstance(sat, list) else [sat]
     if any(x <= dn["i_min_w_m2_sr_um"] for x in sats):
         raise _err("I_sat must exceed I_min", file, "sensor.dn", "i_sat_w_m2_sr_um")
+
+
+def _check_noise(data, file, bands):
+    """[sensor.noise]: per-band lists, band names, the photon model's keys (core.noise.model_for with
+    a unit irradiance: the values that depend on the illumination are resolved at render time)."""
+    nz = data["sensor"]["noise"]
+    for key in ("snr", "reference_radiance_w_m2_sr_um", "quantum_efficiency"):
+        v = nz[key]
+        if isinstance(v, list):
+            for k, x in enumerate(v):
+                if isinstance(x, bool) or not isinstance(x, _NUM) or not math.isfinite(x) or x <= 0:
+                    raise _err(f"value {k} ({x!r}) is not a finite number > 0", file, "sensor.noise", key)
+    if nz["bands"] is not None and not all(isinstance(b, str) for b in nz["bands"]):
+        raise _err("expected a list of band names", file, "sensor.noise", "bands")
+    from . import noise
+    from .sensor import to_bandset
+    bs = to_bandset(bands)
+    noise.model_for(nz, bs, [1.0] * len(bs), dn=data["sensor"]["dn"], file=file)
 
 
 def _check_camera(data, file):

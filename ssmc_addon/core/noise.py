@@ -1,0 +1,196 @@
+"""Sensor noise and spatial model for the render outputs (issue #16 item 1; optional, off by default).
+
+What a real sensor adds to the at-sensor radiance L (W m^-2 sr^-1 um^-1, band-averaged), applied in
+this order, per band, to the bands the scene's `[sensor.noise] bands` names (default all):
+
+1. Optics: a Gaussian point-spread function given by the MTF at Nyquist (0.5 cycle/px):
+   MTF(f) = exp(-2 pi^2 sigma^2 f^2)  =>  sigma_px = sqrt(-2 ln MTF_N) / pi   (applied to L).
+2. Photon shot noise: the signal in electrons is N = k L with k (e- per W m^-2 sr^-1 um^-1)
+   - model "snr":    k = SNR^2 / L_ref (shot-noise-limited SNR at the reference radiance L_ref;
+                     L_ref default J / pi, a white Lambertian facing the sun, per band);
+   - model "photon": k = (pi D^2 / 4) IFOV^2 dlambda t QE lambda / (h c)  (aperture diameter D m,
+                     IFOV rad, band FWHM dlambda um, integration time t s, quantum efficiency QE,
+                     band centre lambda m; radiance x etendue x bandwidth x time = energy, / h c
+                     / lambda = photons);
+   electrons ~ Poisson(k L).
+3. Read noise: + Normal(0, read_noise_e) electrons; back to radiance L' = electrons / k.
+4. Quantisation (optional): L' through the DN step of `[sensor.dn]` (paper Eq. 4.1-2: DN, then
+   back to the radiance at that DN's level), variance step^2 / 12.
+
+The variance the classifier uses (core.classify), in (W m^-2 sr^-1 um^-1)^2:
+    var(L) = L / k + (read_noise_e / k)^2 + step(L)^2 / 12.
+Seeded (numpy PCG64 from `seed`): the same scene gives the same noisy pixels. The whole model, its
+per-band coefficients and the seed go into render.json under "noise" (`describe`), so an image
+carries its own noise model.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+H_PLANCK = 6.62607015e-34      # J s
+C_LIGHT = 2.99792458e8         # m s^-1
+MODELS = ("snr", "photon")
+
+#: the [sensor.noise] keys' defaults (core.scene.SCHEMA holds the same keys with docs and bounds)
+DEFAULTS = {"enabled": False, "seed": 0, "bands": None, "model": "snr", "snr": 100.0,
+            "reference_radiance_w_m2_sr_um": None, "aperture_diameter_m": None, "ifov_urad": None,
+            "integration_time_s": None, "quantum_efficiency": 0.8, "read_noise_e": 0.0,
+            "quantise": False, "mtf_nyquist": None}
+
+
+def _per_band(v, nb, name, *, file=None):
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.size == 1:
+        a = np.full(nb, float(a[0]))
+    if a.size != nb:
+        raise SSMCInputError(f"has {a.size} values but the sensor has {nb} bands", file=file,
+                             entry="[sensor.noise]", field=name)
+    return a
+
+
+def psf_sigma_px(mtf_nyquist) -> float:
+    """Gaussian PSF standard deviation (px) whose MTF at Nyquist (0.5 cycle/px) is `mtf_nyquist`:
+    MTF(f) = exp(-2 pi^2 sigma^2 f^2) -> sigma = sqrt(-2 ln MTF_N) / pi."""
+    m = float(mtf_nyquist)
+    if not 0.0 < m <= 1.0:
+        raise SSMCInputError(f"MTF at Nyquist {m} must be in (0, 1]", entry="[sensor.noise]", field="mtf_nyquist")
+    return math.sqrt(-2.0 * math.log(m)) / math.pi
+
+
+def model_for(cfg: dict, bands, direct, *, dn=None, file=None) -> dict:
+    """The resolved noise model (JSON-able, recorded in render.json) for the [sensor.noise] table
+    `cfg` (defaults: DEFAULTS), core.spectral.BandSet `bands`, direct irradiance J per band
+    (W m^-2 um^-1, for the default reference radiance J/pi) and the [sensor.dn] table `dn`
+    (quantisation). Per band: electrons_per_radiance k, read_noise_e, step (radiance per DN at
+    gamma 1; None when not quantised), applied (bool)."""
+    c = {**DEFAULTS, **(cfg or {})}
+    nb = len(bands)
+    names = list(bands.names)
+    if c["model"] not in MODELS:
+        raise SSMCInputError(f"unknown value {c['model']!r}; expected one of {', '.join(MODELS)}", file=file,
+                             entry="[sensor.noise]", field="model")
+    sel = c["bands"]
+    if sel is None:
+        applied = [True] * nb
+    else:
+        unknown = [b for b in sel if b not in names]
+        if unknown:
+            raise SSMCInputError(f"unknown band(s) {unknown}; the sensor's bands are {names}", file=file,
+                                 entry="[sensor.noise]", field="bands")
+        applied = [n in sel for n in names]
+    if c["model"] == "snr":
+        snr = _per_band(c["snr"], nb, "snr", file=file)
+        if c["reference_radiance_w_m2_sr_um"] is None:
+            lref = np.asarray(direct, dtype=np.float64) / math.pi        # white Lambertian facing the sun
+            how_ref = "J / pi (white Lambertian facing the sun)"
+        else:
+            lref = _per_band(c["reference_radiance_w_m2_sr_um"], nb, "reference_radiance_w_m2_sr_um", file=file)
+            how_ref = "scene"
+        if np.any(snr <= 0) or np.any(lref <= 0):
+            raise SSMCInputError("SNR and reference radiance must be > 0 in every band", file=file,
+                                 entry="[sensor.noise]", field="snr" if np.any(snr <= 0) else
+                                 "reference_radiance_w_m2_sr_um")
+        k = snr ** 2 / lref                                               # N_ref = SNR^2 electrons at L_ref
+        extra = {"snr": snr.tolist(), "reference_radiance_w_m2_sr_um": lref.tolist(), "reference": how_ref}
+    else:
+        for key in ("aperture_diameter_m", "ifov_urad", "integration_time_s"):
+            if c[key] is None:
+                raise SSMCInputError("needed with model 'photon'", file=file, entry="[sensor.noise]", field=key)
+        qe = _per_band(c["quantum_efficiency"], nb, "quantum_efficiency", file=file)
+        area = math.pi * float(c["aperture_diameter_m"]) ** 2 / 4.0      # m^2
+        omega = (float(c["ifov_urad"]) * 1e-6) ** 2                        # sr
+        dl = np.array([float(b.fwhm_um) for b in bands])                   # um
+        lam = np.array([float(b.center_um) for b in bands]) * 1e-6         # m
+        k = area * omega * dl * float(c["integration_time_s"]) * qe * lam / (H_PLANCK * C_LIGHT)
+        extra = {"aperture_diameter_m": float(c["aperture_diameter_m"]), "ifov_urad": float(c["ifov_urad"]),
+                 "integration_time_s": float(c["integration_time_s"]), "quantum_efficiency": qe.tolist()}
+    step = None
+    if c["quantise"]:
+        if dn is None:
+            raise SSMCInputError("quantise needs the [sensor.dn] table", file=file, entry="[sensor.noise]",
+                                 field="quantise")
+        sat = _per_band(dn["i_sat_w_m2_sr_um"], nb, "i_sat_w_m2_sr_um", file=file)
+        step = ((sat - float(dn["i_min_w_m2_sr_um"])) / float(2 ** int(dn["bits"]) - 1)).tolist()
+    sigma = None if c["mtf_nyquist"] is None else psf_sigma_px(c["mtf_nyquist"])
+    return {"enabled": bool(c["enabled"]), "seed": int(c["seed"]), "model": c["model"], **extra,
+            "bands": names, "applied": applied, "electrons_per_radiance": k.tolist(),
+            "read_noise_e": float(c["read_noise_e"]), "quantise": bool(c["quantise"]),
+            "dn": ({k_: dn[k_] for k_ in ("i_min_w_m2_sr_um", "i_sat_w_m2_sr_um", "gamma", "bits")}
+                   if c["quantise"] else None),
+            "dn_step_w_m2_sr_um": step, "mtf_nyquist": c["mtf_nyquist"], "psf_sigma_px": sigma,
+            "order": "PSF blur, Poisson shot noise (electrons = k L), Gaussian read noise, DN quantisation",
+            "variance": "var(L) = L / k + (read_noise_e / k)^2 + step(L)^2 / 12 (W m^-2 sr^-1 um^-1)^2",
+            "unit_k": "electrons per W m^-2 sr^-1 um^-1"}
+
+
+def _quantise(L, dn):
+    """L through paper Eq. 4.1-2 and back: the radiance at the level of its DN."""
+    from .outputs import digital_numbers
+    i_min, gamma, full = float(dn["i_min_w_m2_sr_um"]), float(dn["gamma"]), float(2 ** int(dn["bits"]) - 1)
+    i_sat = np.asarray(dn["i_sat_w_m2_sr_um"], dtype=np.float64)
+    d = digital_numbers(L, i_min=i_min, i_sat=i_sat, gamma=gamma, bits=int(dn["bits"]))
+    return i_min + (d / full) ** (1.0 / gamma) * (i_sat - i_min)
+
+
+def apply(radiance, model: dict, *, progress=None) -> np.ndarray:
+    """The noisy at-sensor radiance (ny, nx, nb) for the resolved `model` (model_for); the input is
+    not changed. Bands not applied are returned as they are. Deterministic for a given seed."""
+    L = np.array(radiance, dtype=np.float64, copy=True)
+    if not model["enabled"]:
+        return L
+    rng = np.random.Generator(np.random.PCG64(int(model["seed"])))
+    k_all = np.asarray(model["electrons_per_radiance"], dtype=np.float64)
+    sigma = model["psf_sigma_px"]
+    nb = L.shape[-1]
+    for b in range(nb):
+        if not model["applied"][b]:
+            continue
+        x = np.nan_to_num(L[..., b], nan=0.0)
+        if sigma:
+            from scipy.ndimage import gaussian_filter
+            x = gaussian_filter(x, sigma=float(sigma), mode="nearest", truncate=4.0)
+        k = float(k_all[b])
+        e = rng.poisson(np.maximum(x, 0.0) * k).astype(np.float64)      # shot noise (electrons)
+        if model["read_noise_e"] > 0:
+            e += rng.normal(0.0, model["read_noise_e"], size=e.shape)
+        L[..., b] = e / k
+        if progress is not None:
+            progress((b + 1) / nb, f"noise: band {b + 1}/{nb}")
+    if model["quantise"]:
+        dn = dict(model["dn"])
+        ap = np.asarray(model["applied"], bool)
+        L[..., ap] = _quantise(L[..., ap], {**dn, "i_sat_w_m2_sr_um": np.broadcast_to(
+            np.asarray(dn["i_sat_w_m2_sr_um"], dtype=np.float64), (nb,))[ap]})
+    return L
+
+
+def variance(L, model: dict | None, *, floor=None) -> np.ndarray:
+    """Noise variance (W m^-2 sr^-1 um^-1)^2 at radiance L (..., nb) under `model` (module doc).
+    Bands the model does not apply to (or model None / disabled) get `floor` (per band or scalar;
+    required then: a classifier needs a variance in every band)."""
+    L = np.asarray(L, dtype=np.float64)
+    nb = L.shape[-1]
+    out = np.zeros(L.shape)
+    applied = np.zeros(nb, bool)
+    if model is not None and model.get("enabled"):
+        applied = np.asarray(model["applied"], bool)
+        k = np.asarray(model["electrons_per_radiance"], dtype=np.float64)
+        out = np.maximum(L, 0.0) / k + (float(model["read_noise_e"]) / k) ** 2
+        if model.get("quantise"):
+            dn = model["dn"]
+            gamma, full = float(dn["gamma"]), float(2 ** int(dn["bits"]) - 1)
+            i_min = float(dn["i_min_w_m2_sr_um"])
+            i_sat = np.broadcast_to(np.asarray(dn["i_sat_w_m2_sr_um"], dtype=np.float64), (nb,))
+            x = np.clip((L - i_min) / (i_sat - i_min), 1e-12, 1.0)
+            step = (i_sat - i_min) / (gamma * full) * x ** (1.0 / gamma - 1.0)   # dI/dDN of Eq. 4.1-2
+            out = out + step ** 2 / 12.0
+    if not applied.all():
+        if floor is None:
+            raise SSMCInputError("no noise model for some bands: give a noise floor", field="noise")
+        fl = np.broadcast_to(np.asarray(floor, dtype=np.float64), (nb,))
+        out = np.where(applied, out, fl)
+    return out
