@@ -67,6 +67,12 @@ EXAMPLES = {
     "demo": [
         (["demo"], "render the bundled Jacksboro scene to out/demo"),
     ],
+    "classify": [
+        (["classify", "out/example/radiance.exr", "--out", "out/example-classes", "--truth", "render"],
+         "classify a noisy render (its render.json noise model), accuracy against its code layer"),
+        (["classify", "out/j/radiance.exr", "--out", "out/j-classes", "--codes", "12,901,902", "--snr", "100"],
+         "three candidate codes, shot noise of SNR 100 at J/pi assumed"),
+    ],
 }
 
 HEADER = """# Command line reference

@@ -1,0 +1,280 @@
+"""`classify IMAGE --out DIR`: per-pixel SSMC codes from a radiance image (issue #16; core.classify).
+
+IMAGE is our own render's radiance EXR with its render.json (per-pixel incidence, emission,
+azimuth, sun visibility and sky-view layers: the deferred render method writes them; per-band
+irradiance, atmosphere and the noise model in render.json). Every valid pixel is classified twice:
+by maximum likelihood with the Hapke-Shepard forward model at the pixel's own geometry, and by the
+flat-ground Lambertian baseline (docs/classify.md). Outputs, published atomically into DIR
+(core.atomic.output_run: the folder's lock, a private run folder, summary.json last):
+- `classes.exr`: image-space layers class/confidence/margin/best_code for both methods;
+- `class_map.tif`, `confidence_map.tif`, `class_map_lambert.tif`: GeoTIFFs on the terrain's DEM
+  grid with its georeference (each DEM cell takes the most confident pixel that falls in it;
+  only when the render.json's DEM is readable and projected);
+- `summary.json`: candidates, confusable groups, label counts, and with a truth map the confusion
+  matrices, overall accuracy and kappa of both methods (all pixels, flat nadir, sloped or oblique).
+Bad input (image and metadata disagreeing in size, bands or units, missing geometry layers, unknown
+codes) exits 2 naming the file and field before anything is written.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+FILES = {"exr": "classes.exr", "class_map": "class_map.tif", "confidence_map": "confidence_map.tif",
+         "class_map_lambert": "class_map_lambert.tif", "summary": "summary.json"}
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("image", help="radiance EXR of an SSMC render (render.json beside it)")
+    parser.add_argument("--out", required=True, help="output directory (created; existing outputs replaced)")
+    parser.add_argument("--meta", default=None, help="the image's render.json (default: beside the image)")
+    parser.add_argument("--library", action="append", default=[], metavar="PATH",
+                        help="extra library directory/file over the bundled one (repeatable)")
+    parser.add_argument("--codes", default=None, metavar="C1,C2,...",
+                        help="candidate SSMC codes (default: every library entry that covers the bands)")
+    parser.add_argument("--snr", type=float, default=None,
+                        help="noise model: shot-noise SNR at J/pi per band, instead of the image's "
+                             "render.json noise model (needed for a noise-free render)")
+    parser.add_argument("--truth", default=None, metavar="render|PATH",
+                        help="truth for the confusion matrices: 'render' (the EXR's id.ssmc_code layer) "
+                             "or a class map on the render's DEM grid")
+
+
+def _codes(text):
+    if text is None:
+        return None
+    out = []
+    for k, tok in enumerate(str(text).split(",")):
+        try:
+            out.append(int(tok.strip()))
+        except ValueError:
+            raise SSMCInputError(f"value {k} ({tok!r}) is not an integer SSMC code", field="--codes") from None
+    return out
+
+
+def _scene_dem(img):
+    """The render's DEM (core.dem.DEM) from render.json's resolved scene, or (None, why)."""
+    t = ((img.meta.get("scene") or {}).get("resolved") or {}).get("terrain") or {}
+    path = t.get("dem")
+    if not path:
+        return None, "flat calibration plane: no DEM"
+    if not Path(path).is_file():
+        return None, f"the render's DEM {path} is not there"
+    from ..core.dem import read_dem
+    dem = read_dem(path)
+    if dem.geographic or np.asarray(dem.x_m).shape[0] != 1:
+        return None, "geographic DEM: the map rasters are written for projected DEMs only"
+    return dem, None
+
+
+def _grid(dem):
+    x = np.asarray(dem.x_m, float)[0]
+    y = np.asarray(dem.y_m, float)[:, 0]
+    return float(x[0]), float(y[0]), abs(float(dem.pixel_size_m[0])), abs(float(dem.pixel_size_m[1]))
+
+
+def _truth(img, spec, dem):
+    from ..core import classify as C
+    if spec is None:
+        return None
+    if spec == "render":
+        if img.truth is None:
+            raise SSMCInputError("the image has no id.ssmc_code layer", file=img.source, field="--truth")
+        return img.truth
+    if dem is None or img.position is None:
+        raise SSMCInputError("a truth class map needs the render's DEM and the position.X/Y layers",
+                             file=spec, field="--truth")
+    from ..core.dem import read_classmap
+    cm = read_classmap(spec, dem, known_codes=None)
+    x0, y0, dx, dy = _grid(dem)
+    p = img.position.reshape(-1, 2)
+    col = np.rint((p[:, 0] - x0) / dx)
+    row = np.rint((y0 - p[:, 1]) / dy)
+    ny, nx = cm.codes.shape
+    ok = img.valid.reshape(-1) & np.isfinite(col) & np.isfinite(row) & (col >= 0) & (col < nx) & (row >= 0) & (row < ny)
+    out = np.full(p.shape[0], C.NODATA, np.int64)
+    r, c = row[ok].astype(np.int64), col[ok].astype(np.int64)
+    out[ok] = np.where(cm.valid[r, c], cm.codes[r, c], C.NODATA)
+    return out.reshape(img.shape)
+
+
+def _progress(stream):
+    state = {"t": 0.0}
+
+    def cb(frac, msg):
+        now = time.perf_counter()
+        if now - state["t"] > 2.0 or frac >= 1.0:
+            state["t"] = now
+            print(f"ssmc classify: {msg} ({100 * frac:.0f} %)", file=stream, flush=True)
+    return cb
+
+
+def _result_block(res, cands, img, truth):
+    from ..core import classify as C
+    labels, counts = np.unique(res.label[res.label != C.NODATA], return_counts=True)
+    block = {"groups": [{"label": C.GROUP_LABEL_BASE + k, "codes": g,
+                         "names": [cands.names.get(c, "") for c in g]} for k, g in enumerate(res.groups)],
+             "label_pixels": {str(int(a)): int(b) for a, b in zip(labels, counts)},
+             "distance_sigma": {"codes": res.codes, "median_mahalanobis": [[None if not math.isfinite(v) else
+                                                                            round(float(v), 4) for v in row]
+                                                                           for row in res.distances]},
+             "confidence_mean": _nanmean(res.confidence), "margin_median": _nanmedian(res.margin)}
+    if truth is not None:
+        block["accuracy"] = C.accuracy_report(img, res, truth)
+    return block
+
+
+def _nanmean(a):
+    a = np.asarray(a, float)
+    return float(np.nanmean(a)) if np.isfinite(a).any() else None
+
+
+def _nanmedian(a):
+    a = np.asarray(a, float)
+    return float(np.nanmedian(a)) if np.isfinite(a).any() else None
+
+
+def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, truth=None, stream=None) -> dict:
+    """The command (module doc). Returns {kind: Path}."""
+    from ..core import classify as C
+    from ..core.atomic import output_run
+    from ..core.library import load_library
+    from .cmd_render import check_out_dir
+    stream = stream if stream is not None else sys.stderr
+    t0 = time.perf_counter()
+    if snr is not None and not (math.isfinite(snr) and snr > 0):
+        raise SSMCInputError(f"{snr} must be a finite number > 0", field="--snr")
+    img = C.read_render(image, meta)
+    lib = load_library(list(library) or None)
+    cands, skipped = C.candidates_from_library(lib, img.bands, _codes(codes))
+    if snr is None and img.noise is None:
+        raise SSMCInputError("the image has no noise model (rendered without [sensor.noise]): give --snr",
+                             file=img.source, field="--snr")
+    dem, no_map = _scene_dem(img)
+    if img.position is None and no_map is None:
+        no_map = "the image has no position.X/Y layers"
+    tr = _truth(img, truth, dem)
+    out = check_out_dir(out)
+    ny, nx = img.shape
+    print(f"ssmc classify: {nx} x {ny} px, {len(img.bands)} bands, {len(cands.codes)} candidates "
+          f"{cands.codes}, {int(img.valid.sum()):,} valid px", file=stream, flush=True)
+    prog = _progress(stream)
+    t1 = time.perf_counter()
+    res = C.classify(img, cands, snr=snr, method="hapke", progress=prog)
+    t_h = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    base = C.classify(img, cands, snr=snr, method="lambert", progress=prog)
+    t_l = time.perf_counter() - t1
+    nvalid = int(img.valid.sum())
+    summary = {
+        "format": "ssmc-classify/1", "image": str(image), "meta": img.meta.get("scene", {}).get("hash"),
+        "shape_px": [nx, ny], "valid_px": nvalid, "bands": list(img.bands.names),
+        "candidates": [{"code": c, "name": cands.names.get(c, "")} for c in cands.codes],
+        "skipped": [{"code": c, "why": w} for c, w in skipped],
+        "noise": ({"source": "--snr", "snr": snr, "reference": "J / pi per band", "model": "shot noise"}
+                  if snr is not None else {"source": "render.json", **img.noise}),
+        "likelihood": "NLL = 1/2 sum_b [(y - m)^2 / v(m) + ln v(m)] (Gaussian, core.noise variance)",
+        "confusable_sigma": C.CONFUSABLE_D, "group_label_base": C.GROUP_LABEL_BASE, "nodata": C.NODATA,
+        "subsets": {"flat_nadir": f"normal within {C.FLAT_DEG} deg of vertical and emission < {C.NADIR_DEG} deg",
+                    "sloped_or_oblique": "every other valid pixel"},
+        "hapke": _result_block(res, cands, img, tr), "lambert": _result_block(base, cands, img, tr),
+        "seconds": {"hapke": round(t_h, 3), "lambert": round(t_l, 3)},
+        "pixels_per_second": {"hapke": nvalid / t_h if t_h > 0 else None,
+                              "lambert": nvalid / t_l if t_l > 0 else None},
+        "maps": None if no_map else "class_map.tif, confidence_map.tif, class_map_lambert.tif on the DEM grid",
+        "maps_skipped": no_map,
+    }
+    names = [FILES["exr"]]
+    with output_run(out, what="classify") as run:
+        st = run.staging
+        _write_exr(st / FILES["exr"], res, base, summary)
+        if no_map is None:
+            names += _write_maps(st, dem, img, res, base)
+        summary["files"] = names + [FILES["summary"]]
+        (st / FILES["summary"]).write_text(json.dumps(_clean(summary), indent=2, sort_keys=True, allow_nan=False,
+                                                      default=_json_default) + "\n", encoding="utf-8")
+        published = run.publish(names + [FILES["summary"]])
+    for m in ("hapke", "lambert"):
+        acc = summary[m].get("accuracy")
+        extra = ""
+        if acc:
+            extra = ", ".join(f"{k} {v['overall_accuracy']:.3f} ({v['pixels']} px)" for k, v in acc.items()
+                              if v["pixels"])
+        print(f"ssmc classify: {m}: groups {res.groups if m == 'hapke' else base.groups}"
+              + (f", accuracy {extra}" if extra else ""), file=stream, flush=True)
+    print(f"ssmc classify: wrote {', '.join(str(p) for p in published.values())} in "
+          f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
+    return published
+
+
+def _clean(o):
+    """NaN / Inf -> None (an empty subset's accuracy), recursively."""
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        v = float(o)
+        return v if math.isfinite(v) else None
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def _write_exr(path, res, base, summary):
+    import OpenEXR
+    ch = {}
+    for tag, r in (("hapke", res), ("lambert", base)):
+        lab = np.where(r.label >= 0, r.label, np.nan).astype(np.float32)
+        ch[f"class.{tag}"] = lab
+        ch[f"confidence.{tag}"] = np.ascontiguousarray(r.confidence, np.float32)
+        ch[f"margin.{tag}"] = np.ascontiguousarray(r.margin, np.float32)
+        ch[f"best_code.{tag}"] = np.where(r.best_code >= 0, r.best_code, np.nan).astype(np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+              "ssmc_classify": json.dumps({"format": summary["format"], "image": summary["image"],
+                                           "groups": summary["hapke"]["groups"]}, sort_keys=True)}
+    OpenEXR.File(header, ch).write(str(path))
+
+
+def _write_maps(stage, dem, img, res, base):
+    from ..core import classify as C
+    from ..core.rasters import write_geotiff
+    g = dem.georef
+    x0, y0, dx, dy = _grid(dem)
+    shape = dem.shape
+    psx, psy = (abs(float(v)) for v in g.get("pixel_size_src", dem.pixel_size_m))
+    cx, cy = g.get("first_centre_src", (x0 + dem.origin[0], y0 + dem.origin[1]))
+    crs = str(g.get("crs", ""))
+    epsg = int(crs.split(":")[1].split()[0]) if crs.upper().startswith("EPSG:") and crs.split(":")[1].split()[0].isdigit() else None
+    geo = dict(x_ul=float(cx) - psx / 2, y_ul=float(cy) + psy / 2, sx=psx, sy=psy, epsg=epsg, compression="zlib")
+    lab, _hit = C.to_map(res.label.astype(np.int32), img.position, img.valid, shape, x0, y0, dx, dy,
+                         priority=res.confidence, fill=np.int32(C.NODATA))
+    conf, _ = C.to_map(res.confidence.astype(np.float32), img.position, img.valid, shape, x0, y0, dx, dy,
+                       priority=res.confidence, fill=np.float32(np.nan))
+    lab_l, _ = C.to_map(base.label.astype(np.int32), img.position, img.valid, shape, x0, y0, dx, dy,
+                        priority=base.confidence, fill=np.int32(C.NODATA))
+    write_geotiff(stage / FILES["class_map"], lab, nodata=C.NODATA, **geo)
+    write_geotiff(stage / FILES["confidence_map"], conf, nodata="nan", **geo)
+    write_geotiff(stage / FILES["class_map_lambert"], lab_l, nodata=C.NODATA, **geo)
+    return [FILES["class_map"], FILES["confidence_map"], FILES["class_map_lambert"]]
+
+
+def run(args) -> int:
+    classify_file(args.image, args.out, meta=args.meta, library=args.library, codes=args.codes, snr=args.snr,
+                  truth=args.truth)
+    return 0

@@ -1,0 +1,489 @@
+"""Intrinsic surface classification (issue #16; the paper's lower path, Fig. 6): from at-sensor
+radiance images back to SSMC codes, per pixel, under a stated sensor noise model.
+
+Forward model per pixel p and candidate code c (the render's own, core.bandkernel.band_radiance,
+paper Eq. 2 with the sky and thermal terms), at the pixel's incidence i, emission e and relative
+azimuth psi, sun visibility vis and sky-view factor V_d (W m^-2 sr^-1 um^-1):
+
+    m_c(p) = T [ J r_c(i, e, psi) vis + E_sky q_c(mu) V_d + thermal ] + L_path.
+
+Maximum likelihood under Gaussian noise with the variance of core.noise (var_b(m) at the model
+radiance, so the log-determinant enters):
+
+    NLL_c(p) = 1/2 sum_b [ (y_b - m_cb)^2 / v_b(m_cb) + ln v_b(m_cb) ].
+
+Per pixel: the label with the least NLL, the margin (NLL of the best candidate outside that label
+minus the best NLL: a log-likelihood ratio, >= 0) and the posterior probability of the label with
+equal priors (the confidence). Confusable groups: two candidates whose model signatures differ by
+less than CONFUSABLE_D noise standard deviations (the median over the image's pixels of the
+Mahalanobis distance sqrt(sum_b (m_i - m_j)^2 / v_b)) are joined (transitively) into one group;
+a pixel whose best candidate is in a group gets the group's label (GROUP_LABEL_BASE + index, not a
+guessed member). CONFUSABLE_D = 2: two equal-variance Gaussians that far apart are told apart by
+ML with an error of Phi(-1) = 16 % each way.
+
+Baseline (what the paper argues against): the same classifier assuming Lambertian reflectance on
+flat ground: the candidate's predicted radiance is m_c = T A_c(mu0_flat) (J mu0_flat + E_sky) / pi
++ L_path with A_c the directional-hemispherical reflectance (albedo, core.hapke) at the flat-ground
+sun zenith, i.e. spectral matching of the reflectance factor pi (y - L_path) / T / (J mu0_flat +
+E_sky), with no shadows, slopes or view angle.
+
+Vectorised in chunks of pixels (CHUNK_ELEMENTS pixel x candidate x band values at a time): the
+working memory is bounded whatever the image size (the image and the output rasters themselves are
+held whole).
+"""
+from __future__ import annotations
+
+import math
+import types
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+#: Mahalanobis distance (noise sigmas) below which two candidates are a confusable group
+CONFUSABLE_D = 2.0
+#: labels >= this are confusable groups (SSMC codes are 0..32767)
+GROUP_LABEL_BASE = 100000
+NODATA = -1
+#: pixel x candidate x band values per chunk (~10 float64 temporaries of this size: ~170 MB)
+CHUNK_ELEMENTS = 1 << 21
+#: pixels used to decide the confusable groups (a deterministic stride over the valid pixels)
+GROUP_SAMPLE = 4096
+#: variance of bands the image's noise model leaves noise-free: SNR 1e4 at J/pi (float32 rounding
+#: of the EXR is ~6e-8 relative; a variance of zero would let one band decide alone)
+NOISE_FREE_SNR = 1.0e4
+#: pixel subsets of the accuracy report: flat nadir = normal within FLAT_DEG of vertical and
+#: emission below NADIR_DEG; everything else is "sloped or oblique"
+FLAT_DEG = 2.0
+NADIR_DEG = 5.0
+
+
+@dataclass
+class Image:
+    """What the classifier needs per pixel, (ny, nx[, nb]) arrays: at-sensor radiance y (W m^-2
+    sr^-1 um^-1), incidence/emission/azimuth (deg), sun visibility and sky-view factor (0..1),
+    valid (bool); per band: direct J and sky E_sky (W m^-2 um^-1), transmittance T, path radiance;
+    the noise model (core.noise.model_for's dict, or None), sun zenith (deg, flat ground), the
+    H-function, the bands (core.spectral.BandSet), optional normal Z, position X/Y (m) and the
+    truth codes where the source has them."""
+    radiance: np.ndarray
+    incidence_deg: np.ndarray
+    emission_deg: np.ndarray
+    azimuth_deg: np.ndarray
+    sun_visibility: np.ndarray
+    sky_view: np.ndarray
+    valid: np.ndarray
+    bands: object
+    direct: np.ndarray
+    sky: np.ndarray
+    transmittance: np.ndarray
+    path_radiance: np.ndarray
+    noise: dict | None
+    sun_zenith_deg: float
+    h_function: str = "exact"
+    normal_z: np.ndarray | None = None
+    position: np.ndarray | None = None
+    truth: np.ndarray | None = None
+    source: str | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def shape(self):
+        return self.valid.shape
+
+
+# --- reading our own render -----------------------------------------------------------------------
+
+REQUIRED_LAYERS = ("geometry.incidence_deg", "geometry.emission_deg", "geometry.azimuth_deg",
+                   "geometry.sun_visibility", "geometry.sky_view")
+
+
+def read_render(exr_path, json_path=None) -> Image:
+    """An Image from our render: the radiance EXR and its render.json (default: the file named in
+    the EXR's metadata, beside it; else render.json beside it). Disagreements between the two
+    (size, bands, units) and missing geometry layers raise SSMCInputError naming the file and the
+    field (channel name or render.json key)."""
+    from pathlib import Path
+
+    from .outputs import RADIANCE_UNIT, read_exr
+    from .sensor import to_bandset
+    from .textread import parse_json, read_text
+    exr_path = Path(exr_path)
+    if not exr_path.is_file():
+        raise SSMCInputError("image not found", file=exr_path, field="IMAGE")
+    try:
+        ch, header, hmeta = read_exr(exr_path)
+    except SSMCInputError:
+        raise
+    except Exception as exc:     # OpenEXR raises plain exceptions on a damaged / foreign file
+        raise SSMCInputError(f"not a readable OpenEXR file: {exc}", file=exr_path, field="IMAGE") from exc
+    if json_path is None:
+        name = ((hmeta or {}).get("files") or {}).get("json", "render.json")
+        json_path = exr_path.parent / name
+    json_path = Path(json_path)
+    if not json_path.is_file():
+        raise SSMCInputError("the image's metadata (render.json) is missing", file=json_path, field="--meta")
+    meta = parse_json(read_text(json_path), file=json_path)
+    if not isinstance(meta, dict) or meta.get("format") != "ssmc-render/1":
+        raise SSMCInputError("not an SSMC render.json (format ssmc-render/1)", file=json_path, field="format")
+
+    def need(d, key, where):
+        if not isinstance(d, dict) or key not in d:
+            raise SSMCInputError(f"missing {where}{key}", file=json_path, field=f"{where}{key}")
+        return d[key]
+
+    units = need(meta, "units", "")
+    if need(units, "radiance", "units.") != RADIANCE_UNIT:
+        raise SSMCInputError(f"radiance unit {units['radiance']!r}, expected {RADIANCE_UNIT!r}", file=json_path,
+                             field="units.radiance")
+    if header.get("ssmc_radiance_unit", RADIANCE_UNIT) != RADIANCE_UNIT:
+        raise SSMCInputError(f"radiance unit {header['ssmc_radiance_unit']!r}, expected {RADIANCE_UNIT!r}",
+                             file=exr_path, field="ssmc_radiance_unit")
+    bands_meta = need(meta, "bands", "")
+    if not isinstance(bands_meta, list) or not bands_meta:
+        raise SSMCInputError("no bands", file=json_path, field="bands")
+    names = []
+    for k, b in enumerate(bands_meta):
+        for key in ("name", "center_um", "fwhm_um", "direct_w_m2_um", "sky_w_m2_um", "unit"):
+            need(b, key, f"bands[{k}].")
+        if b["unit"] != RADIANCE_UNIT:
+            raise SSMCInputError(f"band {b['name']!r} unit {b['unit']!r}, expected {RADIANCE_UNIT!r}",
+                                 file=json_path, field=f"bands[{k}].unit")
+        names.append(str(b["name"]))
+    hb = header.get("ssmc_bands")
+    if hb is not None and str(hb).split(",") != names:
+        raise SSMCInputError(f"the EXR holds bands {hb!r}, render.json {','.join(names)!r}", file=exr_path,
+                             field="ssmc_bands")
+    geo = need(meta, "geometry", "")
+    res = need(geo, "resolution_px", "geometry.")
+    shape = (int(res[1]), int(res[0]))
+    for name in [f"radiance.{n}" for n in names] + list(REQUIRED_LAYERS):
+        if name not in ch:
+            what = "geometry layer" if name.startswith("geometry.") else "band channel"
+            hint = " (rendered with method 'passes'? the deferred method writes it)" if name in REQUIRED_LAYERS[3:] else ""
+            raise SSMCInputError(f"missing {what}{hint}", file=exr_path, field=name)
+        if ch[name].shape != shape:
+            raise SSMCInputError(f"{ch[name].shape[1]} x {ch[name].shape[0]} px, render.json says "
+                                 f"{shape[1]} x {shape[0]} (geometry.resolution_px)", file=exr_path, field=name)
+    y = np.stack([np.asarray(ch[f"radiance.{n}"], np.float64) for n in names], axis=-1)
+    g = {k: np.asarray(ch[k], np.float64) for k in REQUIRED_LAYERS}
+    valid = np.isfinite(g["geometry.incidence_deg"]) & np.isfinite(g["geometry.emission_deg"]) \
+        & np.all(np.isfinite(y), axis=-1)
+    nb = len(names)
+    atm = meta.get("atmosphere") or {}
+    T = np.asarray([b.get("transmittance", 1.0) for b in bands_meta], np.float64)
+    Lp = np.asarray([b.get("path_radiance_w_m2_sr_um", 0.0) for b in bands_meta], np.float64)
+    del atm
+    specs = [{"name": b["name"], "center_um": float(b["center_um"]), "fwhm_um": float(b["fwhm_um"]),
+              "srf": None} for b in bands_meta]
+    if any(b.get("response") == "tabulated" for b in bands_meta):
+        srf = ((meta.get("scene") or {}).get("resolved") or {}).get("sensor", {}).get("resolved_bands")
+        if srf and len(srf) == nb:
+            specs = srf
+    bands = to_bandset(specs)
+    noise = meta.get("noise")
+    sun_el = need(geo, "sun_elevation_deg", "geometry.")
+    render = meta.get("render") or {}
+    pos = None
+    if "position.X" in ch and "position.Y" in ch:
+        pos = np.stack([np.asarray(ch["position.X"], np.float64), np.asarray(ch["position.Y"], np.float64)], -1)
+    truth = None
+    if "id.ssmc_code" in ch:
+        c = np.asarray(ch["id.ssmc_code"], np.float64)
+        truth = np.where(np.isfinite(c), np.rint(np.nan_to_num(c, nan=-1)), NODATA).astype(np.int64)
+    return Image(radiance=y, incidence_deg=g["geometry.incidence_deg"], emission_deg=g["geometry.emission_deg"],
+                 azimuth_deg=np.nan_to_num(g["geometry.azimuth_deg"]),
+                 sun_visibility=np.nan_to_num(g["geometry.sun_visibility"], nan=0.0),
+                 sky_view=np.nan_to_num(g["geometry.sky_view"], nan=1.0), valid=valid, bands=bands,
+                 direct=np.asarray([b["direct_w_m2_um"] for b in bands_meta], np.float64),
+                 sky=np.asarray([b["sky_w_m2_um"] for b in bands_meta], np.float64), transmittance=T,
+                 path_radiance=Lp, noise=noise if (noise or {}).get("enabled") else None,
+                 sun_zenith_deg=90.0 - float(sun_el), h_function=render.get("h_function", "exact"),
+                 normal_z=np.asarray(ch["normal.Z"], np.float64) if "normal.Z" in ch else None,
+                 position=pos, truth=truth, source=str(exr_path), meta=meta)
+
+
+# --- the classifier ---------------------------------------------------------------------------------
+
+@dataclass
+class Candidates:
+    """Candidate materials: codes and their HapkeParams over the image's bands."""
+    codes: list
+    params: dict
+    names: dict = field(default_factory=dict)
+
+
+def candidates_from_library(lib, bands, codes=None) -> tuple[Candidates, list]:
+    """Candidates for the bands from a core.library.Library: `codes` (each must exist and resample
+    to the bands, else SSMCInputError naming the code) or every entry that resamples (the others are
+    returned as (code, reason) skipped)."""
+    skipped = []
+    out, names = {}, {}
+    want = lib.codes() if codes is None else list(codes)
+    for c in want:
+        try:
+            e = lib.get(c)
+        except SSMCInputError as exc:
+            raise SSMCInputError(exc.message, entry=str(c), field="--codes") from exc
+        try:
+            out[int(c)] = e.params(bands)
+        except SSMCInputError as exc:
+            if codes is not None:
+                raise SSMCInputError(f"library entry {c} ({e.name}) cannot be resampled to the image's bands: "
+                                     f"{exc.message}", entry=str(c), field="--codes") from exc
+            skipped.append((int(c), exc.message))
+            continue
+        names[int(c)] = e.name
+    if len(out) < 2:
+        raise SSMCInputError(f"needs at least 2 candidate codes, got {sorted(out)}", field="--codes")
+    return Candidates(codes=sorted(out), params=out, names=names), skipped
+
+
+def _noise_variance(img: Image, m, snr=None):
+    """var (..., nb) at model radiance m: the image's noise model, or SNR `snr` at J/pi (shot
+    noise), noise-free bands at NOISE_FREE_SNR."""
+    from . import noise as nz
+    floor_k = NOISE_FREE_SNR ** 2 / (img.direct / math.pi)
+    if snr is not None:
+        k = float(snr) ** 2 / (img.direct / math.pi)
+        return np.maximum(m, 0.0) / k + 1e-30
+    if img.noise is None:
+        raise SSMCInputError("the image has no noise model (rendered without [sensor.noise]): give --snr",
+                             file=img.source, field="noise")
+    v = nz.variance(m, img.noise, floor=0.0)
+    ap = np.asarray(img.noise["applied"], bool)
+    return np.where(ap, v, np.maximum(m, 0.0) / floor_k) + 1e-30
+
+
+def _sky_tables(cands, h_function):
+    from .bandkernel import sky_table
+    from .deferred import SKY_QUADRATURE
+    return {c: sky_table(p, h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE) for c, p in cands.params.items()}
+
+
+def predict_hapke(img: Image, cands: Candidates, idx, tables=None) -> np.ndarray:
+    """Model at-sensor radiance (n, ncand, nb) of every candidate at the pixels `idx` (flat
+    indices): core.bandkernel.band_radiance at each pixel's own i, e, psi, vis, V_d (module doc)."""
+    from .bandkernel import band_radiance
+    from .geometry import angles_to_vectors
+    n = idx.size
+    i = img.incidence_deg.reshape(-1)[idx]
+    e = img.emission_deg.reshape(-1)[idx]
+    psi = img.azimuth_deg.reshape(-1)[idx]
+    s, v = angles_to_vectors(i, e, psi)                 # normal +Z frame (core.geometry)
+    nrm = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n, 3))
+    vis = img.sun_visibility.reshape(-1)[idx]
+    svf = img.sky_view.reshape(-1)[idx]
+    il = types.SimpleNamespace(direct=img.direct, sky=img.sky)
+    nb = len(img.bands)
+    out = np.empty((n, len(cands.codes), nb))
+    for j, c in enumerate(cands.codes):
+        L = band_radiance({c: cands.params[c]}, np.full(n, c, np.int64), nrm, s, v, vis, svf, img.bands, il,
+                          h_function=img.h_function, sky_tables=tables)
+        out[:, j] = img.transmittance * L + img.path_radiance
+    return out
+
+
+def lambert_albedo(img: Image, cands: Candidates) -> np.ndarray:
+    """(ncand, nb) directional-hemispherical reflectance A_c at the flat-ground sun zenith (core.hapke)."""
+    from .hapke import directional_hemispherical_r
+    mu0 = math.cos(math.radians(img.sun_zenith_deg))
+    return np.stack([np.asarray(directional_hemispherical_r(cands.params[c], np.array(mu0), img.h_function))
+                     .reshape(-1) for c in cands.codes])
+
+
+def predict_lambert(img: Image, albedo, n) -> np.ndarray:
+    """Lambertian flat-ground model at-sensor radiance (n, ncand, nb): T A (J mu0 + E_sky) / pi + L_path."""
+    mu0 = math.cos(math.radians(img.sun_zenith_deg))
+    m = img.transmittance * albedo * (img.direct * mu0 + img.sky) / math.pi + img.path_radiance
+    return np.broadcast_to(m, (n,) + m.shape)
+
+
+def nll(y, m, var):
+    """Gaussian negative log-likelihood (n, ncand): 1/2 sum_b [(y - m)^2 / v + ln v] (module doc)."""
+    return 0.5 * np.sum((y[:, None, :] - m) ** 2 / var + np.log(var), axis=-1)
+
+
+def confusable_groups(m, var, codes, d_max=CONFUSABLE_D) -> tuple[list[list[int]], np.ndarray]:
+    """(groups, distances): groups (lists of codes, >= 2 members) of candidates whose median
+    Mahalanobis distance over the sample pixels (m, var: (n, ncand, nb)) is below d_max
+    (transitive closure); distances (ncand, ncand) those medians in noise sigmas."""
+    nc = len(codes)
+    parent = list(range(nc))
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    dist = np.full((nc, nc), np.inf)
+    for a in range(nc):
+        for b in range(a + 1, nc):
+            v = 0.5 * (var[:, a] + var[:, b])
+            d = np.sqrt(np.sum((m[:, a] - m[:, b]) ** 2 / v, axis=-1))
+            dist[a, b] = dist[b, a] = float(np.median(d)) if d.size else np.inf
+            if dist[a, b] < d_max:
+                parent[find(a)] = find(b)
+    groups: dict = {}
+    for a in range(nc):
+        groups.setdefault(find(a), []).append(codes[a])
+    return [sorted(g) for g in groups.values() if len(g) > 1], dist
+
+
+@dataclass
+class Result:
+    """One classifier's output over the image: label (ny, nx) int64 (code, group label or NODATA),
+    confidence (posterior probability of the label, equal priors), margin (log-likelihood ratio to
+    the best candidate outside the label), best code (before grouping), the groups and the pairwise
+    median distances (noise sigmas)."""
+    method: str
+    label: np.ndarray
+    confidence: np.ndarray
+    margin: np.ndarray
+    best_code: np.ndarray
+    groups: list
+    distances: np.ndarray
+    codes: list
+
+    def label_of(self, code: int) -> int:
+        for k, g in enumerate(self.groups):
+            if code in g:
+                return GROUP_LABEL_BASE + k
+        return int(code)
+
+
+def _sample_idx(valid_idx, n):
+    if valid_idx.size <= n:
+        return valid_idx
+    return valid_idx[np.linspace(0, valid_idx.size - 1, n).round().astype(np.int64)]
+
+
+def classify(img: Image, cands: Candidates, *, snr=None, method="hapke", progress=None,
+             chunk_elements=CHUNK_ELEMENTS) -> Result:
+    """Classify every valid pixel of `img` with method "hapke" (the forward model at each pixel's
+    geometry) or "lambert" (flat-ground Lambertian baseline); module doc. snr: override the
+    image's noise model with shot noise of this SNR at J/pi. progress(fraction, message)."""
+    if method not in ("hapke", "lambert"):
+        raise SSMCInputError(f"unknown method {method!r}", field="method")
+    ny, nx = img.shape
+    nc, nb = len(cands.codes), len(img.bands)
+    y_all = img.radiance.reshape(-1, nb)
+    vidx = np.flatnonzero(img.valid.reshape(-1))
+    tables = _sky_tables(cands, img.h_function) if (method == "hapke" and np.any(img.sky > 0)) else None
+    albedo = lambert_albedo(img, cands) if method == "lambert" else None
+
+    def model(idx):
+        if method == "hapke":
+            return predict_hapke(img, cands, idx, tables)
+        return predict_lambert(img, albedo, idx.size)
+
+    s = _sample_idx(vidx, GROUP_SAMPLE)
+    ms = model(s)
+    groups, dist = confusable_groups(ms, _noise_variance(img, ms, snr), cands.codes)
+    lab_of = np.array([next((GROUP_LABEL_BASE + k for k, g in enumerate(groups) if c in g), c)
+                       for c in cands.codes], np.int64)
+    label = np.full(ny * nx, NODATA, np.int64)
+    best = np.full(ny * nx, NODATA, np.int64)
+    conf = np.full(ny * nx, np.nan, np.float32)
+    margin = np.full(ny * nx, np.nan, np.float32)
+    step = max(1, int(chunk_elements // max(1, nc * nb)))
+    codes_arr = np.asarray(cands.codes, np.int64)
+    for k0 in range(0, vidx.size, step):
+        idx = vidx[k0:k0 + step]
+        m = model(idx)
+        q = nll(y_all[idx], m, _noise_variance(img, m, snr))          # (n, nc)
+        j = np.argmin(q, axis=1)
+        qmin = q[np.arange(idx.size), j]
+        lab = lab_of[j]
+        same = lab_of[None, :] == lab[:, None]
+        w = np.exp(-(q - qmin[:, None]))
+        conf[idx] = (np.sum(np.where(same, w, 0.0), axis=1) / np.sum(w, axis=1)).astype(np.float32)
+        other = np.where(same, np.inf, q).min(axis=1) - qmin
+        margin[idx] = np.where(np.isfinite(other), other, np.nan).astype(np.float32)
+        label[idx] = lab
+        best[idx] = codes_arr[j]
+        if progress is not None:
+            progress(min(1.0, (k0 + idx.size) / max(1, vidx.size)),
+                     f"classify ({method}): {k0 + idx.size:,}/{vidx.size:,} px")
+    return Result(method=method, label=label.reshape(ny, nx), confidence=conf.reshape(ny, nx),
+                  margin=margin.reshape(ny, nx), best_code=best.reshape(ny, nx), groups=groups,
+                  distances=dist, codes=list(cands.codes))
+
+
+# --- accuracy ------------------------------------------------------------------------------------------
+
+def confusion(truth_labels, labels, mask=None) -> dict:
+    """Confusion matrix (rows truth, columns predicted) over the labels present, overall accuracy and
+    Cohen's kappa = (p_o - p_e) / (1 - p_e). Pixels where either is NODATA (or mask False) are left
+    out."""
+    t = np.asarray(truth_labels).reshape(-1)
+    p = np.asarray(labels).reshape(-1)
+    ok = (t != NODATA) & (p != NODATA)
+    if mask is not None:
+        ok &= np.asarray(mask).reshape(-1)
+    t, p = t[ok], p[ok]
+    labs = sorted(set(np.unique(t).tolist()) | set(np.unique(p).tolist()))
+    pos = {v: k for k, v in enumerate(labs)}
+    mat = np.zeros((len(labs), len(labs)), np.int64)
+    if t.size:
+        np.add.at(mat, (np.array([pos[v] for v in t.tolist()]), np.array([pos[v] for v in p.tolist()])), 1)
+    n = int(mat.sum())
+    po = float(np.trace(mat)) / n if n else float("nan")
+    pe = float(np.sum(mat.sum(0) * mat.sum(1))) / n ** 2 if n else float("nan")
+    kappa = (po - pe) / (1.0 - pe) if n and pe < 1.0 else (1.0 if n and po == 1.0 else float("nan"))
+    return {"labels": labs, "matrix": mat.tolist(), "pixels": n, "overall_accuracy": po, "kappa": kappa}
+
+
+def truth_labels(result: Result, truth) -> np.ndarray:
+    """Truth codes mapped to the result's labels (a code in a confusable group -> the group label;
+    a code that is no candidate stays itself and so counts as an error)."""
+    t = np.asarray(truth, np.int64)
+    out = t.copy()
+    for k, g in enumerate(result.groups):
+        out[np.isin(t, g)] = GROUP_LABEL_BASE + k
+    return out
+
+
+def subsets(img: Image) -> dict:
+    """Pixel masks of the accuracy report: all, flat_nadir, sloped_or_oblique (FLAT_DEG, NADIR_DEG)."""
+    v = img.valid
+    if img.normal_z is None:
+        return {"all": v}
+    tilt = np.degrees(np.arccos(np.clip(np.nan_to_num(img.normal_z, nan=1.0), -1.0, 1.0)))
+    flat = v & (tilt < FLAT_DEG) & (np.nan_to_num(img.emission_deg, nan=90.0) < NADIR_DEG)
+    return {"all": v, "flat_nadir": flat, "sloped_or_oblique": v & ~flat}
+
+
+def accuracy_report(img: Image, result: Result, truth) -> dict:
+    """{subset: confusion(...)} for the subsets of `subsets(img)`."""
+    tl = truth_labels(result, truth)
+    return {name: confusion(tl, result.label, mask) for name, mask in subsets(img).items()}
+
+
+# --- map space ---------------------------------------------------------------------------------------
+
+def to_map(values, position, valid, grid_shape, x0, y0, dx, dy, *, priority=None, fill=NODATA):
+    """Image pixels onto a regular map grid (row 0 north; x0, y0 the centre of cell (0, 0), m; dx,
+    dy > 0): each cell takes the pixel whose world position falls in it (the one with the highest
+    `priority` where several do); cells no pixel falls in get `fill`. Returns (grid array, hit mask)."""
+    ny, nx = grid_shape
+    v = np.asarray(values).reshape(-1)
+    p = np.asarray(position).reshape(-1, 2)
+    ok = np.asarray(valid).reshape(-1) & np.all(np.isfinite(p), axis=-1)
+    col = np.rint((p[:, 0] - x0) / dx)
+    row = np.rint((y0 - p[:, 1]) / dy)
+    ok &= (col >= 0) & (col < nx) & (row >= 0) & (row < ny)
+    cell = (row[ok] * nx + col[ok]).astype(np.int64)
+    vals = v[ok]
+    pr = np.zeros(vals.size) if priority is None else np.nan_to_num(np.asarray(priority).reshape(-1)[ok], nan=-1)
+    order = np.lexsort((pr, cell))               # by cell, then priority ascending: the last wins
+    cs = cell[order]
+    last = np.ones(cs.size, bool)
+    last[:-1] = cs[1:] != cs[:-1]
+    out = np.full(ny * nx, fill, dtype=np.asarray(values).dtype)
+    out[cs[last]] = vals[order][last]
+    hit = np.zeros(ny * nx, bool)
+    hit[cell] = True
+    return out.reshape(ny, nx), hit.reshape(ny, nx)
