@@ -4,7 +4,8 @@ What a real sensor adds to the at-sensor radiance L (W m^-2 sr^-1 um^-1, band-av
 this order, per band, to the bands the scene's `[sensor.noise] bands` names (default all):
 
 1. Optics: a Gaussian point-spread function given by the MTF at Nyquist (0.5 cycle/px):
-   MTF(f) = exp(-2 pi^2 sigma^2 f^2)  =>  sigma_px = sqrt(-2 ln MTF_N) / pi   (applied to L).
+   MTF(f) = exp(-2 pi^2 sigma^2 f^2)  =>  sigma_px = sqrt(-2 ln MTF_N) / pi   (applied to L as
+   that transfer function in the Fourier domain, `blur`).
 2. Photon shot noise: the signal in electrons is N = k L with k (e- per W m^-2 sr^-1 um^-1)
    - model "snr":    k = SNR^2 / L_ref (shot-noise-limited SNR at the reference radiance L_ref;
                      L_ref default J / pi, a white Lambertian facing the sun, per band);
@@ -59,6 +60,21 @@ def psf_sigma_px(mtf_nyquist) -> float:
     if not 0.0 < m <= 1.0:
         raise SSMCInputError(f"MTF at Nyquist {m} must be in (0, 1]", entry="[sensor.noise]", field="mtf_nyquist")
     return math.sqrt(-2.0 * math.log(m)) / math.pi
+
+
+def blur(x, sigma_px: float) -> np.ndarray:
+    """x (ny, nx) through the Gaussian PSF of `psf_sigma_px`, applied as its transfer function
+    exp(-2 pi^2 sigma^2 f^2) in the discrete Fourier domain (a sampled Gaussian kernel of sigma < 1 px
+    would not give the stated MTF at Nyquist: it aliases); the image is padded by its edge values
+    (4 sigma + 2 px) so that the borders do not wrap round."""
+    x = np.asarray(x, dtype=np.float64)
+    p = int(math.ceil(4.0 * sigma_px)) + 2
+    xp = np.pad(x, p, mode="edge")
+    fy = np.fft.fftfreq(xp.shape[0])[:, None]
+    fx = np.fft.rfftfreq(xp.shape[1])[None, :]
+    H = np.exp(-2.0 * math.pi ** 2 * sigma_px ** 2 * (fx ** 2 + fy ** 2))
+    y = np.fft.irfft2(np.fft.rfft2(xp) * H, s=xp.shape)
+    return y[p:p + x.shape[0], p:p + x.shape[1]]
 
 
 def model_for(cfg: dict, bands, direct, *, dn=None, file=None) -> dict:
@@ -151,8 +167,7 @@ def apply(radiance, model: dict, *, progress=None) -> np.ndarray:
             continue
         x = np.nan_to_num(L[..., b], nan=0.0)
         if sigma:
-            from scipy.ndimage import gaussian_filter
-            x = gaussian_filter(x, sigma=float(sigma), mode="nearest", truncate=4.0)
+            x = blur(x, float(sigma))
         k = float(k_all[b])
         e = rng.poisson(np.maximum(x, 0.0) * k).astype(np.float64)      # shot noise (electrons)
         if model["read_noise_e"] > 0:
