@@ -146,6 +146,7 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     from ..core import classify as C
     from ..core.atomic import output_run
     from ..core.library import load_library
+    from ..core.renderplan import _jsonable       # NaN / Inf -> None (an empty subset's accuracy)
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
@@ -198,7 +199,7 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
         if no_map is None:
             names += _write_maps(st, dem, img, res, base)
         summary["files"] = names + [FILES["summary"]]
-        (st / FILES["summary"]).write_text(json.dumps(_clean(summary), indent=2, sort_keys=True, allow_nan=False,
+        (st / FILES["summary"]).write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=True, allow_nan=False,
                                                       default=_json_default) + "\n", encoding="utf-8")
         published = run.publish(names + [FILES["summary"]])
     for m in ("hapke", "lambert"):
@@ -212,17 +213,6 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     print(f"ssmc classify: wrote {', '.join(str(p) for p in published.values())} in "
           f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
     return published
-
-
-def _clean(o):
-    """NaN / Inf -> None (an empty subset's accuracy), recursively."""
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return o
 
 
 def _json_default(o):
