@@ -1,6 +1,7 @@
 """Issue #16: classification accuracy against SNR and band count, view independence, speed, memory.
 
     python benchmarks/bench_classify.py [--resolution 96 64] [--snr 50 100 200] [--seeds 3]
+                                        [--psf-mtf 0.3] [--psf-snr 100]
                                         [--speed-px 16384] [--memory-sizes 512 1024 4096]
                                         [--memory-limit-px 131072] [--skip-render]
 
@@ -11,7 +12,8 @@ second oblique one (sun az 240 el 60, view zenith 20 az 45), N nadir (sun az 135
 zenith 0) -- for the rgb and the 10-band multispectral preset, with T = 0.88 and L_path = 8
 W m^-2 sr^-1 um^-1 in every band. Each render gets core.noise's shot
 noise (model "snr", SNR at J/pi per band; the same function the render applies with
-[sensor.noise]) for every SNR and seed, then core.classify with every bundled library entry as a
+[sensor.noise]) for every SNR and seed, and at --psf-snr with a Gaussian PSF of each --psf-mtf
+(MTF at Nyquist: mixed pixels at class and slope boundaries), then core.classify with every bundled library entry as a
 candidate (16 codes), Hapke-aware and the Lambertian flat-ground baseline side by side; accuracy
 and kappa against the render's own code layer, over all pixels, flat nadir ones and sloped or
 oblique ones. Confusable groups per case. View independence: A's and B's Hapke class maps on the
@@ -88,13 +90,16 @@ def accuracy(args, tmp):
             t_render = time.perf_counter() - t
             img0 = C.read_render(exr)
             cands, skipped = C.candidates_from_library(lib, img0.bands)
-            for snr in args.snr:
+            cases = [(snr, None) for snr in args.snr] + [(args.psf_snr, mtf) for mtf in args.psf_mtf]
+            for snr, mtf in cases:
                 for seed in range(args.seeds):
                     img = C.read_render(exr)
-                    m = noise.model_for({"enabled": True, "snr": float(snr), "seed": seed}, img.bands, img.direct)
+                    m = noise.model_for({"enabled": True, "snr": float(snr), "seed": seed, "mtf_nyquist": mtf},
+                                        img.bands, img.direct)
                     img.radiance = noise.apply(img0.radiance, m)
                     img.noise = m
                     row = {"preset": preset, "bands": len(img.bands), "geometry": geom, "snr": snr, "seed": seed,
+                           "mtf_nyquist": mtf,
                            "candidates": len(cands.codes), "render_s": round(t_render, 2),
                            "valid_px": int(img.valid.sum())}
                     for method in ("hapke", "lambert"):
@@ -107,12 +112,12 @@ def accuracy(args, tmp):
                             row[f"{method}_{sub}_kappa"] = v["kappa"] if v["pixels"] else None
                             row[f"{sub}_px"] = v["pixels"]
                         row[f"{method}_groups"] = r.groups
-                        if method == "hapke" and geom in ("A", "B"):
+                        if method == "hapke" and geom in ("A", "B") and mtf is None:
                             lab, hit = C.to_map(r.label, img.position, img.valid, dem.shape, x0, y0, dx, dy,
                                                 priority=r.confidence, fill=C.NODATA)
                             views[(preset, snr, seed, geom)] = (lab, hit, r)
                     rows.append(row)
-                    print(f"{preset:13s} {geom} SNR {snr:5.0f} seed {seed}: hapke {row['hapke_all_acc']:.3f} "
+                    print(f"{preset:13s} {geom} SNR {snr:5.0f}" + (f" MTF {mtf}" if mtf else "") + f" seed {seed}: hapke {row['hapke_all_acc']:.3f} "
                           f"(sloped/oblique {row['hapke_sloped_or_oblique_acc']}, flat nadir "
                           f"{row['hapke_flat_nadir_acc']}), lambert {row['lambert_all_acc']:.3f} (sloped/oblique "
                           f"{row['lambert_sloped_or_oblique_acc']}, flat nadir {row['lambert_flat_nadir_acc']}); "
@@ -145,8 +150,10 @@ def synthetic_image(npx_side, seed=0):
     bands = to_bandset(preset_specs("multispectral"))
     nb, n = len(bands), (npx_side, npx_side)
     rng = np.random.default_rng(seed)
-    img = C.Image(radiance=np.zeros(n + (nb,)), incidence_deg=rng.uniform(5, 75, n), emission_deg=rng.uniform(0, 60, n),
-                  azimuth_deg=rng.uniform(0, 180, n), sun_visibility=np.ones(n), sky_view=np.ones(n),
+    f4 = np.float32                     # as core.classify.read_render holds an EXR's layers
+    img = C.Image(radiance=np.zeros(n + (nb,), f4), incidence_deg=rng.uniform(5, 75, n).astype(f4),
+                  emission_deg=rng.uniform(0, 60, n).astype(f4), azimuth_deg=rng.uniform(0, 180, n).astype(f4),
+                  sun_visibility=np.ones(n, f4), sky_view=np.ones(n, f4),
                   valid=np.ones(n, bool), bands=bands, direct=np.linspace(1500, 300, nb),
                   sky=np.linspace(200, 20, nb), transmittance=np.full(nb, 0.9), path_radiance=np.full(nb, 3.0),
                   noise=None, sun_zenith_deg=40.0)
@@ -225,7 +232,7 @@ def chart(rows, path):
             for method, col in (("hapke", "C0"), ("lambert", "C3")):
                 pts = {}
                 for r in rows:
-                    if r["preset"] == preset and r[f"{method}_{sub}_acc"] is not None:
+                    if r["preset"] == preset and r["mtf_nyquist"] is None and r[f"{method}_{sub}_acc"] is not None:
                         pts.setdefault(r["snr"], []).append(r[f"{method}_{sub}_acc"])
                 if pts:
                     s = sorted(pts)
@@ -246,6 +253,9 @@ def main(argv=None):
     ap.add_argument("--resolution", type=int, nargs=2, default=[96, 64])
     ap.add_argument("--snr", type=float, nargs="+", default=[50.0, 100.0, 200.0])
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--psf-mtf", type=float, nargs="*", default=[0.3],
+                    help="extra cases with a Gaussian PSF of this MTF at Nyquist (at --psf-snr)")
+    ap.add_argument("--psf-snr", type=float, default=100.0)
     ap.add_argument("--speed-px", type=int, default=16384)
     ap.add_argument("--memory-sizes", type=int, nargs="*", default=[512, 1024, 4096])
     ap.add_argument("--skip-render", action="store_true", help="speed and memory only (no bpy)")

@@ -6,7 +6,8 @@ irradiance, atmosphere and the noise model in render.json). Every valid pixel is
 by maximum likelihood with the Hapke-Shepard forward model at the pixel's own geometry, and by the
 flat-ground Lambertian baseline (docs/classify.md). Outputs, published atomically into DIR
 (core.atomic.output_run: the folder's lock, a private run folder, summary.json last):
-- `classes.exr`: image-space layers class/confidence/margin/best_code for both methods;
+- `classes.exr`: image-space layers class/confidence/margin/best_code for both methods (and with
+  --retrieve-w the per-pixel w and its 1-sigma uncertainty per band);
 - `class_map.tif`, `confidence_map.tif`, `class_map_lambert.tif`: GeoTIFFs on the terrain's DEM
   grid with its georeference (each DEM cell takes the most confident pixel that falls in it;
   only when the render.json's DEM is readable and projected);
@@ -42,6 +43,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--snr", type=float, default=None,
                         help="noise model: shot-noise SNR at J/pi per band, instead of the image's "
                              "render.json noise model (needed for a noise-free render)")
+    parser.add_argument("--retrieve-w", action="store_true",
+                        help="also retrieve w per band and pixel for its best code, with 1-sigma "
+                             "uncertainty (classes.exr layers w.<band>, w_sigma.<band>)")
     parser.add_argument("--truth", default=None, metavar="render|PATH",
                         help="truth for the confusion matrices: 'render' (the EXR's id.ssmc_code layer) "
                              "or a class map on the render's DEM grid")
@@ -141,7 +145,8 @@ def _nanmedian(a):
     return float(np.nanmedian(a)) if np.isfinite(a).any() else None
 
 
-def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, truth=None, stream=None) -> dict:
+def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, truth=None, retrieve_w=False,
+                  stream=None) -> dict:
     """The command (module doc). Returns {kind: Path}."""
     from ..core import classify as C
     from ..core.atomic import output_run
@@ -173,6 +178,11 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     t1 = time.perf_counter()
     base = C.classify(img, cands, snr=snr, method="lambert", progress=prog)
     t_l = time.perf_counter() - t1
+    wret = None
+    if retrieve_w:
+        t1 = time.perf_counter()
+        wret = C.retrieve_w(img, cands, res, snr=snr, progress=prog)
+        t_w = time.perf_counter() - t1
     nvalid = int(img.valid.sum())
     summary = {
         "format": "ssmc-classify/1", "image": str(image), "meta": img.meta.get("scene", {}).get("hash"),
@@ -189,13 +199,14 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
         "seconds": {"hapke": round(t_h, 3), "lambert": round(t_l, 3)},
         "pixels_per_second": {"hapke": nvalid / t_h if t_h > 0 else None,
                               "lambert": nvalid / t_l if t_l > 0 else None},
+        "w_retrieval": None if wret is None else _w_block(wret, res, cands, img, t_w),
         "maps": None if no_map else "class_map.tif, confidence_map.tif, class_map_lambert.tif on the DEM grid",
         "maps_skipped": no_map,
     }
     names = [FILES["exr"]]
     with output_run(out, what="classify") as run:
         st = run.staging
-        _write_exr(st / FILES["exr"], res, base, summary)
+        _write_exr(st / FILES["exr"], res, base, summary, wret, list(img.bands.names))
         if no_map is None:
             names += _write_maps(st, dem, img, res, base)
         summary["files"] = names + [FILES["summary"]]
@@ -226,9 +237,30 @@ def _json_default(o):
     raise TypeError(type(o).__name__)
 
 
-def _write_exr(path, res, base, summary):
+def _w_block(wret, res, cands, img, seconds):
+    """summary.json: per best code, the median retrieved w and sigma per band, the library's w."""
+    w, sig = wret
+    out = {"method": "core.classify.retrieve_w: grid uniform in gamma = sqrt(1 - w), linear in gamma; "
+                     "sigma = sqrt(var(y)) / |dm/dw|", "seconds": round(seconds, 3), "bands": list(img.bands.names),
+           "by_code": {}}
+    for c in cands.codes:
+        sel = res.best_code == c
+        if not sel.any():
+            continue
+        out["by_code"][str(c)] = {"pixels": int(sel.sum()), "library_w": [float(x) for x in cands.params[c].w],
+                                  "median_w": [_nanmedian(w[..., b][sel]) for b in range(w.shape[-1])],
+                                  "median_sigma": [_nanmedian(sig[..., b][sel]) for b in range(w.shape[-1])],
+                                  "retrieved_fraction": float(np.isfinite(w[sel]).mean())}
+    return out
+
+
+def _write_exr(path, res, base, summary, wret=None, band_names=()):
     import OpenEXR
     ch = {}
+    if wret is not None:
+        for b, name in enumerate(band_names):
+            ch[f"w.{name}"] = np.ascontiguousarray(wret[0][..., b], np.float32)
+            ch[f"w_sigma.{name}"] = np.ascontiguousarray(wret[1][..., b], np.float32)
     for tag, r in (("hapke", res), ("lambert", base)):
         lab = np.where(r.label >= 0, r.label, np.nan).astype(np.float32)
         ch[f"class.{tag}"] = lab
@@ -266,5 +298,5 @@ def _write_maps(stage, dem, img, res, base):
 
 def run(args) -> int:
     classify_file(args.image, args.out, meta=args.meta, library=args.library, codes=args.codes, snr=args.snr,
-                  truth=args.truth)
+                  truth=args.truth, retrieve_w=args.retrieve_w)
     return 0

@@ -166,8 +166,9 @@ def read_render(exr_path, json_path=None) -> Image:
         if ch[name].shape != shape:
             raise SSMCInputError(f"{ch[name].shape[1]} x {ch[name].shape[0]} px, render.json says "
                                  f"{shape[1]} x {shape[0]} (geometry.resolution_px)", file=exr_path, field=name)
-    y = np.stack([np.asarray(ch[f"radiance.{n}"], np.float64) for n in names], axis=-1)
-    g = {k: np.asarray(ch[k], np.float64) for k in REQUIRED_LAYERS}
+    # float32 as stored (the EXR's precision): half the memory of float64; chunks compute in float64
+    y = np.stack([np.asarray(ch[f"radiance.{n}"], np.float32) for n in names], axis=-1)
+    g = {k: np.asarray(ch[k], np.float32) for k in REQUIRED_LAYERS}
     valid = np.isfinite(g["geometry.incidence_deg"]) & np.isfinite(g["geometry.emission_deg"]) \
         & np.all(np.isfinite(y), axis=-1)
     nb = len(names)
@@ -187,7 +188,7 @@ def read_render(exr_path, json_path=None) -> Image:
     render = meta.get("render") or {}
     pos = None
     if "position.X" in ch and "position.Y" in ch:
-        pos = np.stack([np.asarray(ch["position.X"], np.float64), np.asarray(ch["position.Y"], np.float64)], -1)
+        pos = np.stack([np.asarray(ch["position.X"], np.float32), np.asarray(ch["position.Y"], np.float32)], -1)
     truth = None
     if "id.ssmc_code" in ch:
         c = np.asarray(ch["id.ssmc_code"], np.float64)
@@ -200,7 +201,7 @@ def read_render(exr_path, json_path=None) -> Image:
                  sky=np.asarray([b["sky_w_m2_um"] for b in bands_meta], np.float64), transmittance=T,
                  path_radiance=Lp, noise=noise if (noise or {}).get("enabled") else None,
                  sun_zenith_deg=90.0 - float(sun_el), h_function=render.get("h_function", "exact"),
-                 normal_z=np.asarray(ch["normal.Z"], np.float64) if "normal.Z" in ch else None,
+                 normal_z=np.asarray(ch["normal.Z"], np.float32) if "normal.Z" in ch else None,
                  position=pos, truth=truth, source=str(exr_path), meta=meta)
 
 
@@ -276,6 +277,7 @@ def predict_hapke(img: Image, cands: Candidates, idx, tables=None) -> np.ndarray
     vis = img.sun_visibility.reshape(-1)[idx]
     svf = img.sky_view.reshape(-1)[idx]
     il = types.SimpleNamespace(direct=img.direct, sky=img.sky)
+    i, e, psi, vis, svf = (np.asarray(a, np.float64) for a in (i, e, psi, vis, svf))
     nb = len(img.bands)
     out = np.empty((n, len(cands.codes), nb))
     for j, c in enumerate(cands.codes):
@@ -393,7 +395,7 @@ def classify(img: Image, cands: Candidates, *, snr=None, method="hapke", progres
     for k0 in range(0, vidx.size, step):
         idx = vidx[k0:k0 + step]
         m = model(idx)
-        q = nll(y_all[idx], m, _noise_variance(img, m, snr))          # (n, nc)
+        q = nll(y_all[idx].astype(np.float64), m, _noise_variance(img, m, snr))          # (n, nc)
         j = np.argmin(q, axis=1)
         qmin = q[np.arange(idx.size), j]
         lab = lab_of[j]
@@ -487,3 +489,68 @@ def to_map(values, position, valid, grid_shape, x0, y0, dx, dy, *, priority=None
     hit = np.zeros(ny * nx, bool)
     hit[cell] = True
     return out.reshape(ny, nx), hit.reshape(ny, nx)
+
+
+# --- per-pixel w retrieval (optional) ---------------------------------------------------------------
+
+#: the retrieval's grid, uniform in gamma = sqrt(1 - w) (the radiance is close to linear in gamma:
+#: H(mu, w) = 1 / (1 + 2 mu gamma) to first order, notes §2), w from 0 to 0.999 (the fit range of
+#: core.paramspec); the interpolation is linear in gamma
+GAMMA_GRID = np.linspace(1.0, math.sqrt(1.0 - 0.999), 24)
+W_GRID = 1.0 - GAMMA_GRID ** 2
+#: sky-factor quadrature of the grid materials (n x n; the deferred render uses 32): the sky term is
+#: a fraction of the radiance and the grid only brackets w
+RETRIEVAL_SKY_QUADRATURE = 16
+
+
+def retrieve_w(img: Image, cands: Candidates, result: Result, *, snr=None, progress=None,
+               chunk_elements=CHUNK_ELEMENTS):
+    """Per-pixel single-scattering albedo w per band for the pixel's best code (`result.best_code`;
+    its other parameters the library entry's): band b's model radiance depends on w_b alone, so it
+    is evaluated on W_GRID (core.bandkernel.band_radiance at the pixel's geometry, as `classify`)
+    and inverted by interpolation linear in gamma = sqrt(1 - w) where it increases with w; the 1-sigma uncertainty is
+    sqrt(v_b(y)) / |dm_b/dw| (the noise model's variance through the local slope). Returns (w,
+    sigma), (ny, nx, nb) float32, NaN where the radiance is outside the grid's range or the model
+    is not monotonic in w there."""
+    from .bandkernel import sky_table
+    ny, nx = img.shape
+    nb = len(img.bands)
+    G = W_GRID.size
+    w_out = np.full((ny * nx, nb), np.nan, np.float32)
+    s_out = np.full((ny * nx, nb), np.nan, np.float32)
+    best = result.best_code.reshape(-1)
+    y_all = img.radiance.reshape(-1, nb)
+    step = max(1, int(chunk_elements // (G * nb)))
+    done, total = 0, int(np.sum(best != NODATA))
+    for c in cands.codes:
+        idx_all = np.flatnonzero(best == c)
+        if not idx_all.size:
+            continue
+        p = cands.params[c]
+        grid = Candidates(codes=list(range(G)), params={k: p.replace(w=np.full(nb, float(W_GRID[k]))) for k in range(G)})
+        tables = None
+        if np.any(img.sky > 0):
+            tables = {k: sky_table(q, img.h_function, n_mu=RETRIEVAL_SKY_QUADRATURE, n_psi=RETRIEVAL_SKY_QUADRATURE)
+                      for k, q in grid.params.items()}
+        for k0 in range(0, idx_all.size, step):
+            idx = idx_all[k0:k0 + step]
+            m = predict_hapke(img, grid, idx, tables)                     # (n, G, nb)
+            y = y_all[idx].astype(np.float64)
+            mono = np.all(np.diff(m, axis=1) > 0, axis=1)                 # (n, nb)
+            j = np.sum(m <= y[:, None, :], axis=1) - 1                    # grid points below y
+            jc = np.clip(j, 0, G - 2)
+            m0 = np.take_along_axis(m, jc[:, None, :], axis=1)[:, 0]
+            m1 = np.take_along_axis(m, jc[:, None, :] + 1, axis=1)[:, 0]
+            g0, g1 = GAMMA_GRID[jc], GAMMA_GRID[jc + 1]
+            ok = mono & (y >= m[:, 0]) & (y <= m[:, -1])                  # inside the grid's range
+            with np.errstate(invalid="ignore", divide="ignore"):
+                g_hat = g0 + (y - m0) * (g1 - g0) / (m1 - m0)             # linear in gamma
+                w_hat = 1.0 - g_hat ** 2
+                slope = np.abs((m1 - m0) / (g1 - g0)) / (2.0 * np.maximum(g_hat, 1e-6))   # |dm/dw|
+                sig = np.sqrt(_noise_variance(img, np.maximum(y, 0.0), snr)) / slope
+            w_out[idx] = np.where(ok, w_hat, np.nan)
+            s_out[idx] = np.where(ok, sig, np.nan)
+            done += idx.size
+            if progress is not None:
+                progress(done / max(1, total), f"w retrieval: {done:,}/{total:,} px")
+    return w_out.reshape(ny, nx, nb), s_out.reshape(ny, nx, nb)

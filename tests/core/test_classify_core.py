@@ -130,3 +130,27 @@ def test_classify_to_map_takes_the_most_confident_pixel():
     out, hit = C.to_map(vals, pos, np.ones((2, 2), bool), (2, 2), 0.0, 0.0, 1.0, 1.0,
                         priority=np.array([[0.2, 0.9], [0.5, 0.5]]), fill=-1)
     assert out.tolist() == [[6, -1], [-1, 7]] and hit.sum() == 2
+
+
+def test_classify_retrieve_w_recovers_the_library_w():
+    """Noise-free pixels of known codes: the retrieved w equals the entry's w per band to the
+    interpolation error of the grid (linear in gamma = sqrt(1 - w): measured 0.0089 max); with noise
+    at SNR 100 the error is within 4 of its stated sigmas for >= 99 % of the pixel-bands."""
+    img = make_image()
+    cands = candidates(img)
+    truth = np.asarray(CODES)[np.random.default_rng(6).integers(0, 5, img.shape)]
+    fill(img, cands, truth)
+    r = C.classify(img, cands, snr=1e4)
+    w, s = C.retrieve_w(img, cands, r, snr=1e4)
+    true_w = np.stack([cands.params[c].w for c in truth.reshape(-1)]).reshape(w.shape)
+    assert np.isfinite(w).all()
+    assert np.nanmax(np.abs(w - true_w)) < 0.01
+    img.radiance = noise.apply(img.radiance, noise.model_for({"enabled": True, "snr": 100.0}, img.bands, img.direct))
+    r = C.classify(img, cands, snr=100.0)
+    w, s = C.retrieve_w(img, cands, r, snr=100.0)
+    z = np.abs(w - true_w) / s
+    fin = np.isfinite(z)
+    # NaN where noise puts the radiance outside the grid's range: about half the black body's
+    # pixels (w = 0, the grid's end), none elsewhere
+    assert fin[truth != 904].mean() > 0.95
+    assert np.mean(z[fin] < 4.0) >= 0.99

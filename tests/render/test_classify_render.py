@@ -52,7 +52,8 @@ def test_classify_render_round_trip_snr100(rendered, tmp_path):
     names = [c["name"] for c in meta["channels"]]
     assert {"geometry.sun_visibility", "geometry.sky_view", "position.X", "position.Y"} <= set(names)
     out = tmp_path / "k"
-    r = _run("classify", rendered / "radiance.exr", "--out", out, "--truth", "render", "--codes", CODES)
+    r = _run("classify", rendered / "radiance.exr", "--out", out, "--truth", "render", "--codes", CODES,
+             "--retrieve-w")
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in out.iterdir()) == sorted(
         ["classes.exr", "class_map.tif", "confidence_map.tif", "class_map_lambert.tif", "summary.json"])
@@ -61,6 +62,12 @@ def test_classify_render_round_trip_snr100(rendered, tmp_path):
     assert h["pixels"] == s["valid_px"] > 500
     # the oblique, sloped scene: the Hapke-aware classifier must beat the flat Lambertian one
     assert h["overall_accuracy"] > 0.9 and h["overall_accuracy"] > b["overall_accuracy"]
+    wr = s["w_retrieval"]["by_code"]
+    lib_w, med = np.array(wr["12"]["library_w"]), np.array(wr["12"]["median_w"])
+    assert np.all(np.abs(med - lib_w) < 4 * np.array(wr["12"]["median_sigma"]) + 0.01)   # playa's w back
+    from ssmc_addon.core.outputs import read_exr
+    ch, _h, _m = read_exr(out / "classes.exr")
+    assert {"class.hapke", "class.lambert", "w.blue", "w_sigma.red"} <= set(ch)
     from ssmc_addon.core.rasters import read_geotiff
     z, g = read_geotiff(out / "class_map.tif")
     assert z.shape == (64, 96) and (g["x0"], g["y0"], g["sx"]) == (0.5, 63.5, 1.0)   # the DEM's grid
