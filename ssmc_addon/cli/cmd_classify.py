@@ -2,7 +2,9 @@
 
 IMAGE is our own render's radiance EXR with its render.json (per-pixel incidence, emission,
 azimuth, sun visibility and sky-view layers: the deferred render method writes them; per-band
-irradiance, atmosphere and the noise model in render.json). Every valid pixel is classified twice:
+irradiance, atmosphere and the noise model in render.json), or the JSON of the generic layout
+(at-sensor radiance GeoTIFFs on a DEM's grid, bands with irradiance and atmosphere, sun and view
+direction, optional noise model: core.classify.read_generic, docs/classify.md). Every valid pixel is classified twice:
 by maximum likelihood with the Hapke-Shepard forward model at the pixel's own geometry, and by the
 flat-ground Lambertian baseline (docs/classify.md). Outputs, published atomically into DIR
 (core.atomic.output_run: the folder's lock, a private run folder, summary.json last):
@@ -33,7 +35,8 @@ FILES = {"exr": "classes.exr", "class_map": "class_map.tif", "confidence_map": "
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("image", help="radiance EXR of an SSMC render (render.json beside it)")
+    parser.add_argument("image", help="radiance EXR of an SSMC render (render.json beside it), or the "
+                                      "JSON of the generic layout (GeoTIFF radiance on a DEM grid; docs/classify.md)")
     parser.add_argument("--out", required=True, help="output directory (created; existing outputs replaced)")
     parser.add_argument("--meta", default=None, help="the image's render.json (default: beside the image)")
     parser.add_argument("--library", action="append", default=[], metavar="PATH",
@@ -64,9 +67,10 @@ def _codes(text):
 
 
 def _scene_dem(img):
-    """The render's DEM (core.dem.DEM) from render.json's resolved scene, or (None, why)."""
+    """The render's DEM (core.dem.DEM) from render.json's resolved scene (the generic layout's
+    DEM), or (None, why)."""
     t = ((img.meta.get("scene") or {}).get("resolved") or {}).get("terrain") or {}
-    path = t.get("dem")
+    path = t.get("dem") if "dem" not in img.meta else img.meta["dem"]
     if not path:
         return None, "flat calibration plane: no DEM"
     if not Path(path).is_file():
@@ -157,7 +161,10 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     t0 = time.perf_counter()
     if snr is not None and not (math.isfinite(snr) and snr > 0):
         raise SSMCInputError(f"{snr} must be a finite number > 0", field="--snr")
-    img = C.read_render(image, meta)
+    if str(image).lower().endswith(".json"):
+        img = C.read_generic(image)            # the generic layout (docs/classify.md)
+    else:
+        img = C.read_render(image, meta)
     lib = load_library(list(library) or None)
     cands, skipped = C.candidates_from_library(lib, img.bands, _codes(codes))
     if snr is None and img.noise is None:

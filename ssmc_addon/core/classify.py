@@ -205,6 +205,119 @@ def read_render(exr_path, json_path=None) -> Image:
                  position=pos, truth=truth, source=str(exr_path), meta=meta)
 
 
+# --- the generic layout: GeoTIFF radiance on a DEM grid --------------------------------------------
+
+GENERIC_FORMAT = "ssmc-classify-input/1"
+#: horizon sectors of the generic layout's sun visibility and sky-view factor (core.skyview)
+GENERIC_AZIMUTHS = 32
+
+
+def read_generic(path) -> Image:
+    """An Image from the documented generic layout (docs/classify.md): a JSON file (format
+    GENERIC_FORMAT) naming at-sensor radiance GeoTIFFs (one band each, or `band` of a multi-band
+    file) on the grid of a DEM (an orthorectified image), the bands with their irradiance and
+    atmosphere, the sun and the view direction, optionally a core.noise model. Per pixel: the
+    DEM's facet normals, i, e, psi (core.outputs.geometry_layers), the sky-view factor and the sun
+    visibility from the DEM's horizons (core.skyview; the sun is visible where its elevation
+    exceeds the horizon in its azimuth, interpolated between sectors). Bad input raises
+    SSMCInputError naming the file and the field."""
+    from pathlib import Path
+
+    from . import noise as nz
+    from . import skyview
+    from .dem import read_dem
+    from .outputs import RADIANCE_UNIT, geometry_layers
+    from .rasters import read_geotiff
+    from .sensor import to_bandset
+    from .textread import parse_json, read_text
+    path = Path(path)
+    doc = parse_json(read_text(path), file=path)
+
+    def need(d, key, where, types=None):
+        if not isinstance(d, dict) or key not in d:
+            raise SSMCInputError(f"missing {where}{key}", file=path, field=f"{where}{key}")
+        v = d[key]
+        if types is not None and (isinstance(v, bool) or not isinstance(v, types)):
+            raise SSMCInputError(f"expected {types}, got {v!r}", file=path, field=f"{where}{key}")
+        return v
+
+    if not isinstance(doc, dict) or doc.get("format") != GENERIC_FORMAT:
+        raise SSMCInputError(f"not an {GENERIC_FORMAT} file", file=path, field="format")
+    if need(doc, "unit", "", str) != RADIANCE_UNIT:
+        raise SSMCInputError(f"radiance unit {doc['unit']!r}, expected {RADIANCE_UNIT!r}", file=path, field="unit")
+    base = path.parent
+
+    def file_of(rel, field):
+        p = Path(rel)
+        p = p if p.is_absolute() else base / p
+        if not p.is_file():
+            raise SSMCInputError(f"file not found: {p}", file=path, field=field)
+        return p
+
+    dem = read_dem(file_of(need(doc, "dem", "", str), "dem"))
+    if dem.geographic:
+        raise SSMCInputError("the generic layout needs a projected DEM (metres)", file=path, field="dem")
+    z = dem.elevation_m
+    bands_doc = need(doc, "bands", "", list)
+    if not bands_doc:
+        raise SSMCInputError("no bands", file=path, field="bands")
+    num = (int, float)
+    specs, planes, direct, sky, T, Lp = [], [], [], [], [], []
+    for k, b in enumerate(bands_doc):
+        w = f"bands[{k}]."
+        specs.append({"name": str(need(b, "name", w, str)), "center_um": float(need(b, "center_um", w, num)),
+                      "fwhm_um": float(need(b, "fwhm_um", w, num)), "srf": None})
+        direct.append(float(need(b, "direct_w_m2_um", w, num)))
+        sky.append(float(b.get("sky_w_m2_um", 0.0)))
+        T.append(float(b.get("transmittance", 1.0)))
+        Lp.append(float(b.get("path_radiance_w_m2_sr_um", 0.0)))
+        f = file_of(need(b, "file", w, str), f"{w}file")
+        arr, _geo = read_geotiff(f, band=int(b.get("band", 1)) - 1)
+        if arr.shape != z.shape:
+            raise SSMCInputError(f"{arr.shape[1]} x {arr.shape[0]} px, the DEM {z.shape[1]} x {z.shape[0]}",
+                                 file=f, field=f"{w}file")
+        planes.append(np.asarray(arr, np.float32))
+    bands = to_bandset(specs)
+    sun, view = need(doc, "sun", "", dict), need(doc, "view", "", dict)
+    az, el = (math.radians(float(need(sun, k, "sun.", num))) for k in ("azimuth_deg", "elevation_deg"))
+    vz, vaz = (math.radians(float(need(view, k, "view.", num))) for k in ("zenith_deg", "azimuth_deg"))
+    if not 0.0 < el <= math.pi / 2:
+        raise SSMCInputError("the sun must be above the horizon", file=path, field="sun.elevation_deg")
+    to_sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])  # east, north, up
+    to_view = np.array([math.sin(vz) * math.sin(vaz), math.sin(vz) * math.cos(vaz), math.cos(vz)])
+    spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
+    normals = skyview.facet_normals(z, spacing)
+    hz = skyview.horizon_angles(z, spacing, n_azimuth=GENERIC_AZIMUTHS)
+    svf = skyview.view_factor(hz.angles, hz.azimuths, normals)
+    # the horizon in the sun's azimuth: linear between the two sectors either side
+    step = 2 * math.pi / hz.n_azimuth
+    f = (az % (2 * math.pi)) / step
+    k0 = int(math.floor(f)) % hz.n_azimuth
+    t = f - math.floor(f)
+    h_sun = (1 - t) * hz.angles[k0] + t * hz.angles[(k0 + 1) % hz.n_azimuth]
+    vis = (el > np.nan_to_num(h_sun, nan=0.0)).astype(np.float32)
+    valid = np.isfinite(z)
+    x, y = dem.xy()
+    pos = np.stack([x, y, np.nan_to_num(z)], -1)
+    g = geometry_layers(normals, pos, to_sun, to_view=to_view, valid=valid)
+    rad = np.stack(planes, -1)
+    valid &= np.all(np.isfinite(rad), -1)
+    noise = None
+    if doc.get("noise") is not None:
+        cfg = need(doc, "noise", "", dict)
+        noise = nz.model_for({"enabled": True, **cfg}, bands, direct, dn=cfg.get("dn"), file=path)
+    return Image(radiance=rad, incidence_deg=g["geometry.incidence_deg"].astype(np.float32),
+                 emission_deg=g["geometry.emission_deg"].astype(np.float32),
+                 azimuth_deg=np.nan_to_num(g["geometry.azimuth_deg"]).astype(np.float32),
+                 sun_visibility=vis, sky_view=np.nan_to_num(svf, nan=1.0).astype(np.float32), valid=valid,
+                 bands=bands, direct=np.asarray(direct), sky=np.asarray(sky), transmittance=np.asarray(T),
+                 path_radiance=np.asarray(Lp), noise=noise, sun_zenith_deg=90.0 - math.degrees(el),
+                 h_function=str(doc.get("h_function", "exact")), normal_z=normals[..., 2].astype(np.float32),
+                 position=np.stack([x, y], -1).astype(np.float32), truth=None, source=str(path),
+                 meta={"format": GENERIC_FORMAT, "dem": str(dem.source), "geometry": {"to_sun": to_sun.tolist(),
+                                                                                  "to_view": to_view.tolist()}})
+
+
 # --- the classifier ---------------------------------------------------------------------------------
 
 @dataclass
