@@ -325,7 +325,7 @@ def estimate_render(width: int, height: int, nbands: int, samples: int, *, threa
     px = int(width) * int(height)
     deferred = method == "deferred"
     passes = 1 if deferred else -(-int(nbands) // 3)
-    nch = nbands + len(GEOMETRY_CHANNELS) + (nbands if dn else 0)
+    nch = nbands + len(GEOMETRY_CHANNELS) + (len(OPTIONAL_CHANNELS) if deferred else 0) + (nbands if dn else 0)
     mem = _BYTES_BASE + px * (_BYTES_PER_PX + _BYTES_PER_PX_BAND * nbands * (2 if dn else 1))
     sec = _S_START + px * (passes * (_S_PER_PX_PASS + _S_PER_PX_SAMPLE * samples * 2.0 / max(1, threads))
                            + _S_PER_PX_OUT * max(1.0, nbands / 10.0))
