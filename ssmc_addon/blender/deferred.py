@@ -184,7 +184,7 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
 #: (p99 0.0012) in 1.8 s; 32 sectors 0.0019 in 3.4 s; 16 sectors 0.0064 in 1.2 s (docs/render.md)
 SKY_AZIMUTHS = 24
 SKY_GROWTH = 0.1
-SKY_HALO_TOLERANCE = 0.01
+from ..core.skyview import RENDER_HALO_TOLERANCE as SKY_HALO_TOLERANCE  # noqa: E402  (0.01)
 
 
 def mesh_grid_sky_view(prep, terrain_gsd_m=None, *, stream=None):
@@ -204,8 +204,9 @@ def mesh_grid_sky_view(prep, terrain_gsd_m=None, *, stream=None):
     z = dem.elevation_m
     spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
     relief = float(np.nanmax(z) - np.nanmin(z))
-    dist = min(skyview.halo_distance_m(relief, SKY_HALO_TOLERANCE), skyview.default_max_distance_m(z.shape, spacing))
-    dist = max(dist, min(spacing))
+    dist = skyview.sky_search_distance_m(relief, z.shape, spacing, SKY_HALO_TOLERANCE)
+    if getattr(prep, "sky_max_distance_m", None) is not None:
+        dist = float(prep.sky_max_distance_m)      # a tile: the whole job's distance (core.scaleout)
     vd = skyview.sky_view_factor(z, spacing, n_azimuth=SKY_AZIMUTHS, max_distance_m=dist, growth=SKY_GROWTH)
     how = (f"dem: core.skyview on the {z.shape[1]}x{z.shape[0]} mesh grid, {SKY_AZIMUTHS} azimuths, "
            f"search {dist:.0f} m (growth {SKY_GROWTH})")

@@ -305,8 +305,9 @@ def default_gsd(cam_cfg, bounds) -> float:
     return max(float(np.ptp(corners @ xc)) / resx, float(np.ptp(corners @ yc)) / resy)
 
 
-def prepare(scene_cfg) -> Prepared:
-    """Load and validate every input of a scene (no Blender data is created here)."""
+def prepare(scene_cfg, *, dem=None, classmap=None) -> Prepared:
+    """Load and validate every input of a scene (no Blender data is created here). `dem` /
+    `classmap`: already read (a tile's window, core.scaleout) instead of reading [terrain]."""
     from ..core import dem as dem_mod
     from ..core.illumination import scene_illumination
     from ..core.library import load_library
@@ -325,6 +326,13 @@ def prepare(scene_cfg) -> Prepared:
         dem = _flat_dem(t["flat_size_m"])
         classmap = None
         codes = [int(t["default_code"])]
+    elif dem is not None:
+        if classmap is not None:
+            dem_mod.check_codes(classmap.codes, classmap.valid & dem.valid, set(lib.codes()),
+                                file=t["classmap"])
+            codes = sorted(classmap.counts())
+        else:
+            codes = [int(t["default_code"])]
     else:
         try:
             dem = dem_mod.read_dem(t["dem"])
@@ -390,8 +398,8 @@ def build(prep: Prepared, bscene, *, progress=None):
     cam_cfg = dict(sc["camera"])
     if cam_cfg["gsd_m"] is None and prep.gsd_m is not None:
         cam_cfg["gsd_m"] = prep.gsd_m
-    _cam, info = scene_setup.setup_camera(bscene, cam_cfg, scene_setup.terrain_bounds([ob]),
-                                          sc["camera"]["resolution"])
+    bounds = prep.camera_bounds if prep.camera_bounds is not None else scene_setup.terrain_bounds([ob])
+    _cam, info = scene_setup.setup_camera(bscene, cam_cfg, bounds, sc["camera"]["resolution"])
     info["terrain_gsd_m"] = target
     return ob, info
 

@@ -10,6 +10,9 @@ exits 2 naming the owner's pid), works in a private folder inside DIR that is re
 path (SIGTERM/SIGINT included) and publishes the outputs atomically (core.outputs, core.atomic):
 render.json appears last, and what a killed run left is rolled back by the next one.
 Blender starts from empty factory settings (the command line renders only what the scene describes).
+With --tiles the image is rendered as tiles on a Dask cluster (core.scaleout, docs/scaleout.md):
+each tile in its own bpy process, stitched into one mosaic (EXR, GeoTIFF, render.json); the
+optional `distributed` package is needed (exit 2 naming it otherwise).
 """
 from __future__ import annotations
 
@@ -27,6 +30,14 @@ def add_arguments(parser) -> None:
                         help="override [camera] resolution (pixels)")
     parser.add_argument("--allow-large", action="store_true",
                         help="render even when the size estimate is over the budget (= [render] allow_large)")
+    parser.add_argument("--tiles", default=None, metavar="AUTO|NxM",
+                        help="render as N x M tiles (N columns, M rows; AUTO: tiles of at most 1024 px) on "
+                             "a Dask cluster, each tile with a halo for shadows and the sky-view horizon; "
+                             "finished tiles in DIR/tiles are reused (needs dask + distributed)")
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="with --tiles: the Dask scheduler to use, e.g. tcp://10.0.0.5:8786")
+    parser.add_argument("--local-workers", type=int, default=None, metavar="K",
+                        help="with --tiles: start a local cluster of K worker processes (default 2)")
 
 
 def overrides_from_args(args) -> dict:
@@ -67,5 +78,12 @@ def render_file(scene_path, out, overrides=None) -> dict:
 
 
 def run(args) -> int:
-    render_file(args.scene, args.out, overrides_from_args(args))
+    if args.tiles is None:
+        if args.scheduler is not None or args.local_workers is not None:
+            raise SSMCInputError("needs --tiles", field="--scheduler" if args.scheduler else "--local-workers")
+        render_file(args.scene, args.out, overrides_from_args(args))
+        return 0
+    from ..core.scaleout import run_tiled
+    run_tiled(args.scene, args.out, args.tiles, scheduler=args.scheduler, local_workers=args.local_workers,
+              overrides=overrides_from_args(args))
     return 0

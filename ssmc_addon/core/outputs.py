@@ -254,12 +254,13 @@ def check_output_names(files: dict) -> str | None:
 
 
 def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadata, preview_rgb8,
-                  dn=None, progress=None, run=None) -> dict:
+                  dn=None, progress=None, run=None, extra=()) -> dict:
     """Write EXR, preview and render.json into `out_dir` atomically (see module docstring).
     `files` = {"exr": name, "json": name, "preview": name}: plain file names (refused otherwise,
     whoever calls). `run`: the `core.atomic.OutputRun` of the caller that holds the folder's lock
     (the render pipeline takes it before rendering); without one, this takes it. Returns
-    {kind: Path}."""
+    {kind: Path}. `extra`: names of further files the caller staged in `run.staging`
+    (core.scaleout's GeoTIFF), published in the same set, before render.json."""
     from .atomic import output_run
     why = check_output_names(files)
     if why:
@@ -268,7 +269,7 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
         with output_run(out_dir) as own:
             return write_outputs(out_dir, files, radiance=radiance, band_names=band_names, layers=layers,
                                  metadata=metadata, preview_rgb8=preview_rgb8, dn=dn, progress=progress,
-                                 run=own)
+                                 run=own, extra=extra)
     out_dir = Path(out_dir)
     meta = dict(metadata)
     meta["files"] = {k: v for k, v in files.items()}
@@ -278,7 +279,7 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
     (stage / files["preview"]).write_bytes(png_bytes(preview_rgb8))
     (stage / files["json"]).write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False) + "\n",
                                        encoding="utf-8")
-    published = run.publish([files["exr"], files["preview"], files["json"]])   # render.json last
+    published = run.publish([*extra, files["exr"], files["preview"], files["json"]])   # render.json last
     return {kind: published[files[kind]] for kind in ("exr", "json", "preview")}
 
 

@@ -120,8 +120,12 @@ def _check_grid(arr, *, file, what="elevation"):
                              file=file, field=what)
 
 
-def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES):
+def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None):
     """GeoTIFF -> (samples of `band` (ny, nx) as stored, georeference dict in source units).
+
+    window: (r0, r1, c0, c1) rows r0:r1 and columns c0:c1 only, decoded from the strips / tiles
+    that overlap it (`read_window`; the memory budget applies to the window); the georeference
+    is the whole file's (x0, y0 = centre of sample (0, 0)); extra["full_shape"] = [ny, nx].
 
     Reads the first IFD, the full-resolution image (overviews of a cloud-optimised GeoTIFF are
     later IFDs and ignored). The declared size is checked against `max_samples` before decoding.
@@ -137,11 +141,17 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES):
                 raise SSMCInputError("TIFF has no image", file=path, field="dem")
             page = tif.pages[0]
             tags = {t.code: t.value for t in page.tags.values()}
-            check_declared_size(page.imagelength, page.imagewidth, file=path,
+            full_shape = [int(page.imagelength), int(page.imagewidth)]
+            if window is not None:
+                window = _check_window(window, full_shape, path)
+            wy, wx = ((page.imagelength, page.imagewidth) if window is None
+                      else (window[1] - window[0], window[3] - window[2]))
+            check_declared_size(wy, wx, file=path,
                                 field="ImageLength x ImageWidth", max_samples=max_samples,
-                                bands=max(1, int(page.samplesperpixel)) * max(1, int(page.imagedepth)))
+                                bands=1 if window is not None else
+                                max(1, int(page.samplesperpixel)) * max(1, int(page.imagedepth)))
             try:
-                arr = page.asarray()
+                arr = page.asarray() if window is None else read_window(tif, page, window, band, path)
             except SSMCInputError:
                 raise
             except Exception as exc:  # truncated strips, unsupported compression ...
@@ -214,6 +224,9 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES):
             raise SSMCInputError(f"negative or zero x pixel size {sx}", file=path,
                                  field="ModelTransformationTag")
         if sy_signed > 0:   # rows run south -> north: flip to our north -> south convention
+            if window is not None:
+                raise SSMCInputError("a windowed read needs rows stored north -> south",
+                                     file=path, field="ModelTransformationTag")
             arr = arr[::-1]
             ty = ty + sy_signed * (arr.shape[0])
             extra["flipped_rows"] = True
@@ -251,9 +264,65 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES):
             raise SSMCInputError(f"GDAL_NODATA is not a number: {txt!r}", file=path,
                                  field="GDAL_NODATA") from None
     extra["dtype"] = str(arr.dtype)
+    extra["full_shape"] = full_shape
+    if window is not None:
+        extra["window"] = list(window)
     return arr, dict(crs=crs, geographic=geographic, x0=float(x0), y0=float(y0), sx=float(sx),
                      sy=float(sy), nodata=nodata, pixel_is_point=pixel_is_point, extra=extra,
                      fields=fields)
+
+
+def _check_window(window, full_shape, path):
+    try:
+        r0, r1, c0, c1 = (int(v) for v in window)
+    except (TypeError, ValueError):
+        raise SSMCInputError(f"window must be (r0, r1, c0, c1), got {window!r}", file=path,
+                             field="window") from None
+    ny, nx = full_shape
+    if not (0 <= r0 < r1 <= ny and 0 <= c0 < c1 <= nx):
+        raise SSMCInputError(f"window rows {r0}:{r1}, columns {c0}:{c1} is not inside the "
+                             f"{ny} x {nx} grid", file=path, field="window")
+    return (r0, r1, c0, c1)
+
+
+def read_window(tif, page, window, band, path):
+    """Samples of `band` in rows r0:r1, columns c0:c1 of a TIFF page, decoding only the strips /
+    tiles that overlap the window (tifffile `TiffPage.decode` per segment): the memory held is
+    the window plus one segment, never the whole image."""
+    r0, r1, c0, c1 = window
+    spp = max(1, int(page.samplesperpixel))
+    if not 0 <= band < spp:
+        raise SSMCInputError(f"band {band} out of range (file has {spp})", file=path, field="band")
+    if int(page.imagedepth) > 1:
+        raise SSMCInputError("volumetric TIFFs cannot be read by window", file=path, field="image")
+    out = np.empty((r1 - r0, c1 - c0), dtype=page.dtype)
+    if page.is_tiled:
+        th, tw = int(page.tilelength), int(page.tilewidth)
+    else:
+        th, tw = int(page.rowsperstrip) if page.rowsperstrip else int(page.imagelength), int(page.imagewidth)
+    ny, nx = int(page.imagelength), int(page.imagewidth)
+    per_plane = ((ny + th - 1) // th) * ((nx + tw - 1) // tw)
+    across = (nx + tw - 1) // tw
+    planar = int(page.planarconfig) == 2 and spp > 1
+    fh = tif.filehandle
+    jpt = getattr(page, "jpegtables", None)
+    for ty in range(r0 // th, (r1 - 1) // th + 1):
+        for tx in range(c0 // tw, (c1 - 1) // tw + 1):
+            idx = ty * across + tx + (band * per_plane if planar else 0)
+            off, n = int(page.dataoffsets[idx]), int(page.databytecounts[idx])
+            if n == 0:
+                raise SSMCInputError(f"segment {idx} is empty", file=path, field="image")
+            fh.seek(off)
+            seg, _ix, _shp = page.decode(fh.read(n), idx, jpegtables=jpt)
+            if seg is None:
+                raise SSMCInputError(f"segment {idx} cannot be decoded", file=path, field="image")
+            seg = seg.reshape(seg.shape[-4:])[0]          # (h, w, samples)
+            seg = seg[..., 0] if planar else seg[..., band]
+            ys, xs = ty * th, tx * tw
+            a0, a1 = max(r0, ys), min(r1, ys + seg.shape[0])
+            b0, b1 = max(c0, xs), min(c1, xs + seg.shape[1])
+            out[a0 - r0:a1 - r0, b0 - c0:b1 - c0] = seg[a0 - ys:a1 - ys, b0 - xs:b1 - xs]
+    return out
 
 
 def _parse_geokeys(tags, path):
@@ -637,6 +706,29 @@ def write_geotiff(path, arr, *, x_ul, y_ul, sx, sy, epsg=None, geographic=False,
     sample (pixel_is_point=True).
     """
     import tifffile
+    extratags = geotiff_tags(x_ul=x_ul, y_ul=y_ul, sx=sx, sy=sy, epsg=epsg, geographic=geographic,
+                             nodata=nodata, pixel_is_point=pixel_is_point, linear_unit=linear_unit)
+    arr = np.ascontiguousarray(arr, dtype=np.asarray(arr).dtype.newbyteorder("="))
+    kw = dict(tile=tile, compression=compression, extratags=extratags, photometric="minisblack",
+              metadata=None)
+    with atomic_path(path) as tmp:
+        if compression in ("zlib", "deflate"):
+            # encode the segments with the standard library's zlib (level 6, tifffile's default)
+            # rather than whichever codec tifffile finds (imagecodecs' libdeflate gives other
+            # bytes): the same file with or without imagecodecs, so scene data rebuilds byte for
+            # byte (tools/make_jacksboro_scene.py --check)
+            segs, rps = _zlib_segments(arr, tile)
+            tifffile.imwrite(tmp, segs, shape=arr.shape, dtype=arr.dtype,
+                             **({} if tile else {"rowsperstrip": rps}), **kw)
+        else:
+            tifffile.imwrite(tmp, arr, **kw)
+
+
+def geotiff_tags(*, x_ul, y_ul, sx, sy, epsg=None, geographic=False, nodata=None,
+                 pixel_is_point=False, linear_unit=9001):
+    """tifffile `extratags` of a north-up GeoTIFF: ModelPixelScale, ModelTiepoint (sample (0, 0)
+    at (x_ul, y_ul): its upper-left corner, or its centre with pixel_is_point), GeoKeyDirectory,
+    GDAL_NODATA. Used by `write_geotiff` and core.scaleout's mosaic."""
     keys = [1, 1, 0, 0]
     entries = [(_KEY_MODEL_TYPE, 0, 1, 2 if geographic else 1),
                (_KEY_RASTER_TYPE, 0, 1, 2 if pixel_is_point else 1)]
@@ -654,20 +746,7 @@ def write_geotiff(path, arr, *, x_ul, y_ul, sx, sy, epsg=None, geographic=False,
                  (_TAG_GEOKEYS, 3, len(keys), tuple(keys), True)]
     if nodata is not None:
         extratags.append((_TAG_GDAL_NODATA, 2, 0, str(nodata), True))
-    arr = np.ascontiguousarray(arr, dtype=np.asarray(arr).dtype.newbyteorder("="))
-    kw = dict(tile=tile, compression=compression, extratags=extratags, photometric="minisblack",
-              metadata=None)
-    with atomic_path(path) as tmp:
-        if compression in ("zlib", "deflate"):
-            # encode the segments with the standard library's zlib (level 6, tifffile's default)
-            # rather than whichever codec tifffile finds (imagecodecs' libdeflate gives other
-            # bytes): the same file with or without imagecodecs, so scene data rebuilds byte for
-            # byte (tools/make_jacksboro_scene.py --check)
-            segs, rps = _zlib_segments(arr, tile)
-            tifffile.imwrite(tmp, segs, shape=arr.shape, dtype=arr.dtype,
-                             **({} if tile else {"rowsperstrip": rps}), **kw)
-        else:
-            tifffile.imwrite(tmp, arr, **kw)
+    return extratags
 
 
 def _zlib_segments(arr, tile):

@@ -103,6 +103,10 @@ class Prepared:
     to_sun: np.ndarray
     to_view: np.ndarray
     gsd_m: float | None
+    # a tile of a tiled job (core.scaleout): the camera frames these (lo, hi) world bounds (m)
+    # instead of the terrain's, and the sky-view horizon search uses the whole job's distance (m)
+    camera_bounds: tuple | None = None
+    sky_max_distance_m: float | None = None
 
 
 def _flat_dem(size_m: float):

@@ -128,6 +128,18 @@ def halo_distance_m(relief_m: float, tolerance: float = 0.01) -> float:
     return float(relief_m / math.tan(math.asin(math.sqrt(tolerance))))
 
 
+#: truncation tolerance of the render's horizon search (blender.deferred.SKY_HALO_TOLERANCE)
+RENDER_HALO_TOLERANCE = 0.01
+
+
+def sky_search_distance_m(relief_m, shape, spacing_m, tolerance=RENDER_HALO_TOLERANCE) -> float:
+    """Horizon search distance (m) of the render's sky term on a mesh grid: `halo_distance_m`
+    at `tolerance`, at most the grid's diagonal, at least one sample spacing (blender.deferred;
+    also the sky part of a tiled job's halo, core.scaleout)."""
+    dist = min(halo_distance_m(relief_m, tolerance), default_max_distance_m(shape, spacing_m))
+    return float(max(dist, min(_spacing(spacing_m))))
+
+
 def _march_distances(cell_m, max_distance, growth):
     """Marching distances (m) along one azimuth: whole steps of `cell_m` (the distance that moves the
     sample by one cell along the grid axis the azimuth runs closest to), k = 1, 2, ... out to

@@ -1,0 +1,105 @@
+"""One tile of a tiled render (core.scaleout): `python -m ssmc_addon.blender.tile_render SPEC_JSON`.
+
+Runs in its own bpy process (started by the Dask task core.scaleout.run_tile). SPEC (core.scaleout
+.tile_spec): the scene file and CLI overrides, the tile's key, its DEM window, resolution, the
+whole job's gsd, camera box and horizon search distance. The tile is the ordinary render pipeline
+(blender.render.render_scene_file) on the scene with the tile's resolution, the DEM window
+(core.scaleout.read_dem_window: only the GeoTIFF segments under it are decoded) and the camera
+framing the tile's pixels of the whole image. It renders into a hidden attempt folder
+`tiles/.<key>.~<pid>-<host>~.tmp` and renames it to `tiles/<key>` when complete (an attempt that
+finds the key already there, from a retry that won, removes itself): a partial tile never has the
+key's name. The process exits if its parent (the Dask worker) dies, so a killed worker leaves no
+render running. Exit 0 done, 2 bad input, 1 internal error. The last line on stdout is
+`SSMC_TILE_STATS {json}` (seconds, peak RSS).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+def _exit_with_parent(poll_s=0.5):
+    parent = os.getppid()
+
+    def watch():
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(3)        # the worker died: stop at once (the attempt folder is a dead temporary)
+    threading.Thread(target=watch, daemon=True, name="ssmc-parent-watch").start()
+
+
+def render_tile(spec: dict, stream=None) -> Path:
+    from ..core.atomic import owner_tag
+    from ..core.scaleout import read_classmap_window, read_dem_window, tile_done
+    from ..core.scene import load_scene
+    stream = stream or sys.stderr
+    tiles_dir = Path(spec["tiles_dir"])
+    final = tiles_dir / spec["key"]
+    if tile_done(tiles_dir, spec["key"]):
+        return final
+    ov = json.loads(json.dumps(spec.get("overrides") or {}))
+    ov.setdefault("camera", {}).update({"resolution": list(spec["resolution"]), "gsd_m": spec["gsd_m"]})
+    sc = load_scene(spec["scene"], overrides=ov)
+    t = sc["terrain"]
+    win = tuple(spec["window"])
+    dem = read_dem_window(t["dem"], win)
+    cm = read_classmap_window(t["classmap"], win, dem) if t["classmap"] is not None else None
+    import bpy
+
+    from .render import prepare, render_scene_file
+    prep = prepare(sc, dem=dem, classmap=cm)
+    prep.camera_bounds = tuple(tuple(float(v) for v in b) for b in spec["camera_bounds"])
+    prep.sky_max_distance_m = float(spec["sky_max_distance_m"])
+    print(f"ssmc tile {spec['name']}: DEM window rows {win[0]}:{win[1]}, columns {win[2]}:{win[3]}, "
+          f"{spec['resolution'][0]}x{spec['resolution'][1]} px", file=stream, flush=True)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    attempt = tiles_dir / f".{spec['key']}.{owner_tag()}.tmp"
+    try:
+        render_scene_file(sc, attempt, prepared=prep, stream=stream)
+        try:
+            os.rename(attempt, final)           # the tile's commit: complete or absent
+        except OSError:
+            if not tile_done(tiles_dir, spec["key"]):
+                raise
+    finally:
+        if attempt.exists():
+            shutil.rmtree(attempt, ignore_errors=True)
+    return final
+
+
+def main(argv=None) -> int:
+    import resource
+    import traceback
+
+    from ..cli import _private_tmp
+    from ..errors import SSMCInputError
+    argv = sys.argv[1:] if argv is None else argv
+    t0 = time.perf_counter()
+    _exit_with_parent()
+    try:
+        spec = json.loads(argv[0])
+        with _private_tmp():
+            render_tile(spec)
+    except SSMCInputError as exc:
+        print(f"ssmc tile: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as exc:
+        return 128 + getattr(exc, "signum", 2)
+    except Exception:
+        traceback.print_exc()
+        return 1
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss_mb = rss / 2**20 if sys.platform == "darwin" else rss / 1024.0
+    print("SSMC_TILE_STATS " + json.dumps({"seconds": round(time.perf_counter() - t0, 3),
+                                           "peak_rss_mb": round(rss_mb, 1)}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,588 @@
+"""Tiled render on a Dask cluster (issue #19): plan, windowed DEM reads, tasks, mosaic. bpy-free.
+
+`render SCENE --out DIR --tiles AUTO|NxM [--scheduler ADDRESS | --local-workers K]` (cli.cmd_render)
+calls `run_tiled`. The scene's image (orthographic, nadir camera: pixel size = gsd_m on the
+ground, image up = north) is cut into N x M tiles of whole pixels. Each tile is one Dask task that
+runs one subprocess `python -m ssmc_addon.blender.tile_render SPEC` (its own bpy process): the
+tile's camera frames exactly the tile's pixels of the whole image (the same pixel grid, so nothing
+is resampled or cropped from the image), and its terrain is the DEM window under the tile plus a
+halo (docs/scaleout.md):
+
+    halo_m = max(relief_m / tan(sun elevation),  sky horizon search distance D) + 2 x DEM spacing
+
+relief_m / tan(elev): the longest cast shadow (terrain that rises relief_m above a point shades it
+from at most that far); D = core.skyview.sky_search_distance_m(relief, grid, spacing) = the whole
+job's horizon search distance (relief / tan(asin(sqrt(0.01))) ~ 10 x relief, at most the grid's
+diagonal), which every tile uses, so V_d is the untiled one; 2 spacings: the central-difference
+normals and the smooth-shaded vertex normals at the window edge.
+
+Tasks are keyed by content (`Tile.key` = SHA-256 of the scene hash + the tile's pixel window +
+the halo and search distance): a tile whose folder `DIR/tiles/<key>/` holds its render.json is
+done and skipped on a re-run; a tile is rendered into a hidden attempt folder and renamed to
+its key only when complete (a killed attempt never counts); Dask retries a task whose worker died
+(`retries`; the scheduler reschedules work of a lost worker). The mosaic (one EXR with every
+channel, where the image fits core.outputs.RENDER_BUDGET, plus a tiled, deflate-compressed,
+georeferenced GeoTIFF of the radiance bands with overviews, and render.json with the job) is
+published in one journalled set (core.atomic.OutputRun) that ends with render.json.
+
+DEM inputs larger than memory: the planner scans the DEM window by window and each tile reads only
+its window (`core.rasters.read_geotiff(window=)`: the strips / tiles of the GeoTIFF that overlap
+it), so no process holds the whole DEM. Tiled renders need a projected GeoTIFF DEM (a class map,
+if any, a GeoTIFF on the DEM's grid).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+#: AUTO picks the fewest tiles (dividing the image) whose side is at most this many pixels
+AUTO_MAX_TILE_PX = 1024
+#: rows of the DEM read at a time by the planner's scan (bounded memory)
+SCAN_MAX_SAMPLES = 1 << 22
+#: retries of a task after its worker died or its subprocess failed
+TASK_RETRIES = 3
+#: seconds to reach a scheduler before giving up (exit 2)
+CONNECT_TIMEOUT_S = 10
+TILES_DIR = "tiles"
+PROGRESS_NAME = "progress.json"
+GEOTIFF_TILE = 256
+DASK_PACKAGES = "dask==2026.11.0 distributed==2026.11.0"
+
+
+def require_distributed():
+    """The optional Dask dependency, or SSMCInputError (exit 2) naming the missing package."""
+    try:
+        import dask  # noqa: F401
+        import distributed
+    except ModuleNotFoundError as exc:
+        raise SSMCInputError(f"a tiled render needs the optional package '{exc.name}' "
+                             f"(pip install {DASK_PACKAGES}; requirements/*.txt)", field="--tiles") from None
+    return distributed
+
+
+def parse_tiles(text) -> tuple | str:
+    """'AUTO' or 'NxM' (N columns west -> east, M rows north -> south) -> "AUTO" | (N, M)."""
+    t = str(text).strip()
+    if t.upper() == "AUTO":
+        return "AUTO"
+    m = re.fullmatch(r"(\d+)\s*[xX]\s*(\d+)", t)
+    if not m or int(m.group(1)) < 1 or int(m.group(2)) < 1:
+        raise SSMCInputError(f"expected AUTO or NxM (e.g. 2x2), got {text!r}", field="--tiles")
+    return int(m.group(1)), int(m.group(2))
+
+
+# --------------------------------------------------------------------------------------------
+# the DEM, by window
+# --------------------------------------------------------------------------------------------
+@dataclass
+class DEMInfo:
+    """What the planner learns from one windowed pass over the DEM (nothing else is kept)."""
+    path: str
+    shape: tuple                  # (ny, nx)
+    x_m: np.ndarray               # (nx,) local easting of the sample centres (the whole file's frame)
+    y_m: np.ndarray               # (ny,) local northing
+    spacing_m: tuple              # (dx, dy)
+    z_range: tuple                # (min, max) m over valid samples
+    valid_box: tuple              # (r0, r1, c0, c1) of the valid samples
+    crs: str
+    origin_src: tuple             # source-CRS coordinates of local (0, 0)
+    unit_m: float                 # metres per source unit
+    georef: dict = field(default_factory=dict)
+
+
+def _dem_header(path):
+    from .rasters import read_geotiff
+    p = Path(path)
+    if p.suffix.lower() not in (".tif", ".tiff"):
+        raise SSMCInputError("a tiled render reads the DEM by window: it needs a GeoTIFF DEM "
+                             f"(got '{p.suffix}')", file=p, entry="[terrain]", field="dem")
+    _raw, g = read_geotiff(p, window=(0, 1, 0, 1))
+    if g["geographic"]:
+        raise SSMCInputError("a tiled render needs a projected DEM (metres); this one is lon/lat",
+                             file=p, entry="[terrain]", field="dem")
+    return g
+
+
+def read_dem_window(path, window, g=None, *, nodata="hole"):
+    """The DEM samples in rows r0:r1, columns c0:c1 as a core.dem.DEM in the WHOLE file's local
+    frame (the same coordinates core.dem.read_dem gives those samples), decoding only the
+    GeoTIFF segments under the window."""
+    from .dem import DEM, _finish
+    from .georef import local_grid
+    from .rasters import read_geotiff
+    if g is None:
+        g = _dem_header(path)
+    r0, r1, c0, c1 = window
+    raw, gw = read_geotiff(path, window=window)
+    extra = dict(gw["extra"])
+    unit = extra.get("linear_unit_m", 1.0)
+    sx, sy = gw["sx"], gw["sy"]
+    ny, nx = extra["full_shape"]
+    dem = _finish(raw, file=Path(path), crs=gw["crs"], geographic=False, x0=gw["x0"] + c0 * sx,
+                  y0=gw["y0"] - r0 * sy, sx=sx, sy=sy, nodata_value=gw["nodata"], nodata=nodata,
+                  z_scale=1.0, z_offset=0.0, georef_extra={**extra, "format": "tif"},
+                  pixel_is_point=gw["pixel_is_point"], fields=gw["fields"])
+    xf, yf, _ps, (cx, cy), _info = local_grid(crs=gw["crs"], geographic=False, x0=gw["x0"], y0=gw["y0"],
+                                             sx=sx, sy=sy, ny=ny, nx=nx, unit=unit)
+    georef = dict(dem.georef, window=[r0, r1, c0, c1], origin_src=[cx, cy], full_shape=[ny, nx])
+    return DEM(elevation_m=dem.elevation_m, x_m=xf[:, c0:c1], y_m=yf[r0:r1, :], crs=dem.crs,
+               origin=(cx, cy), pixel_size_m=dem.pixel_size_m, georef=georef, filled=None,
+               source=str(path))
+
+
+def read_classmap_window(path, window, dem):
+    """A class map GeoTIFF on the DEM's grid, rows r0:r1 and columns c0:c1 only (core.dem.ClassMap)."""
+    from .dem import ClassMap, check_code_range
+    from .rasters import read_geotiff
+    raw, g = read_geotiff(path, window=window)
+    if g["extra"]["full_shape"] != list(dem.georef["full_shape"]):
+        raise SSMCInputError(f"a tiled render needs the class map on the DEM's grid: shape "
+                             f"{g['extra']['full_shape']} vs the DEM's {dem.georef['full_shape']}",
+                             file=path, entry="[terrain]", field="classmap")
+    if raw.dtype.kind not in "iu":
+        raise SSMCInputError(f"class map must hold integer codes, got {raw.dtype}", file=path,
+                             entry="[terrain]", field="classmap")
+    valid = np.ones(raw.shape, bool) if g["nodata"] is None else raw != g["nodata"]
+    check_code_range(raw, valid, file=path)
+    return ClassMap(codes=raw.astype(np.int32), valid=valid, source=str(path))
+
+
+def scan_dem(path, *, max_samples=SCAN_MAX_SAMPLES, progress=None) -> DEMInfo:
+    """One pass over the DEM in row bands of at most `max_samples` samples: elevation range and
+    the box of valid samples, the local frame. Memory: one band."""
+    from .georef import local_grid
+    g = _dem_header(path)
+    ny, nx = g["extra"]["full_shape"]
+    unit = g["extra"].get("linear_unit_m", 1.0)
+    rows = max(1, min(ny, max_samples // max(1, nx)))
+    zmin, zmax = math.inf, -math.inf
+    rmin, rmax, cmin, cmax = ny, -1, nx, -1
+    for r0 in range(0, ny, rows):
+        r1 = min(ny, r0 + rows)
+        d = read_dem_window(path, (r0, r1, 0, nx), g)
+        z = d.elevation_m
+        ok = np.isfinite(z)
+        if ok.any():
+            zmin, zmax = min(zmin, float(z[ok].min())), max(zmax, float(z[ok].max()))
+            rr = np.flatnonzero(ok.any(axis=1))
+            cc = np.flatnonzero(ok.any(axis=0))
+            rmin, rmax = min(rmin, r0 + int(rr[0])), max(rmax, r0 + int(rr[-1]))
+            cmin, cmax = min(cmin, int(cc[0])), max(cmax, int(cc[-1]))
+        if progress:
+            progress(r1 / ny, f"scanned DEM rows {r1}/{ny}")
+    if rmax < 0:
+        raise SSMCInputError("every sample is nodata", file=path, entry="[terrain]", field="dem")
+    xf, yf, ps, (cx, cy), _info = local_grid(crs=g["crs"], geographic=False, x0=g["x0"], y0=g["y0"],
+                                             sx=g["sx"], sy=g["sy"], ny=ny, nx=nx, unit=unit)
+    return DEMInfo(path=str(path), shape=(ny, nx), x_m=xf[0].copy(), y_m=yf[:, 0].copy(),
+                   spacing_m=(float(ps[0]), float(ps[1])), z_range=(zmin, zmax),
+                   valid_box=(rmin, rmax + 1, cmin, cmax + 1), crs=g["crs"], origin_src=(cx, cy),
+                   unit_m=unit, georef={"x0": g["x0"], "y0": g["y0"], "sx": g["sx"], "sy": g["sy"]})
+
+
+# --------------------------------------------------------------------------------------------
+# the plan
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Tile:
+    ix: int                       # column of the grid (west -> east)
+    iy: int                       # row of the grid (north -> south)
+    px: tuple                     # (col0, row0, width, height) in pixels of the whole image
+    centre_m: tuple               # (x, y) world metres of the tile image's centre
+    window: tuple                 # (r0, r1, c0, c1) DEM rows / columns: the tile's ground + halo
+    key: str
+
+    @property
+    def name(self) -> str:
+        return f"tile-{self.ix:03d}-{self.iy:03d}"
+
+
+@dataclass
+class Plan:
+    scene_hash: str
+    grid: tuple                   # (N columns, M rows)
+    image_px: tuple               # (W, H)
+    tile_px: tuple                # (w, h)
+    gsd_m: float
+    centre_m: tuple               # (x, y) camera target of the whole image
+    bounds: tuple                 # ((lo x, y, z), (hi x, y, z)): the untiled camera's terrain box
+    halo_m: float
+    halo_parts: dict
+    sky_distance_m: float
+    dem: DEMInfo
+    tiles: list
+
+    def to_dict(self) -> dict:
+        d = {k: v for k, v in asdict(self).items() if k not in ("dem", "tiles")}
+        d["dem"] = {"path": self.dem.path, "shape": list(self.dem.shape), "spacing_m": list(self.dem.spacing_m),
+                    "z_range_m": list(self.dem.z_range), "crs": self.dem.crs}
+        d["tiles"] = [{"name": t.name, "key": t.key, "px": list(t.px), "dem_window": list(t.window)}
+                      for t in self.tiles]
+        return d
+
+
+def check_camera(sc):
+    c = sc["camera"]
+    if c["projection"] != "orthographic":
+        raise SSMCInputError("a tiled render needs an orthographic camera", file=sc.path, entry="[camera]",
+                             field="projection")
+    if c["view_zenith_deg"] != 0.0:
+        raise SSMCInputError("a tiled render needs a nadir view (view_zenith_deg = 0)", file=sc.path,
+                             entry="[camera]", field="view_zenith_deg")
+    if sc.flat:
+        raise SSMCInputError("a tiled render needs a DEM (the flat plane is one tile)", file=sc.path,
+                             entry="[terrain]", field="dem")
+
+
+def halo_m(relief_m, sun_elevation_deg, sky_distance_m, spacing_m) -> tuple[float, dict]:
+    """Halo (m) around a tile's ground (module doc, docs/scaleout.md) and its parts."""
+    shadow = relief_m / math.tan(math.radians(sun_elevation_deg))
+    edge = 2.0 * max(spacing_m)
+    parts = {"shadow_m": shadow, "sky_search_m": sky_distance_m, "normals_m": edge,
+             "formula": "max(relief / tan(sun elevation), sky search distance) + 2 x DEM spacing"}
+    return max(shadow, sky_distance_m) + edge, parts
+
+
+def _auto_grid(W, H, halo_px):
+    def divs(n):
+        return [d for d in range(1, n + 1) if n % d == 0]
+    for n in divs(W):
+        if W // n <= AUTO_MAX_TILE_PX:
+            break
+    for m in divs(H):
+        if H // m <= AUTO_MAX_TILE_PX:
+            break
+    return n, m
+
+
+def plan_tiles(sc, tiles, *, dem_info=None, progress=None) -> Plan:
+    """The tile grid of a validated scene (`core.scene.Scene`) for --tiles `tiles` ("AUTO" or
+    (N, M)). Bad input (a grid that does not divide the image, a halo larger than a tile, a tile
+    over the render budget) raises SSMCInputError before anything is written."""
+    from .outputs import RENDER_BUDGET, describe_estimate, estimate_render
+    from .skyview import sky_search_distance_m
+    check_camera(sc)
+    t = sc["terrain"]
+    if t["target_gsd_m"] is not None:
+        raise SSMCInputError("a tiled render meshes the DEM at its own spacing: leave target_gsd_m unset",
+                             file=sc.path, entry="[terrain]", field="target_gsd_m")
+    info = dem_info or scan_dem(t["dem"], progress=progress)
+    W, H = sc["camera"]["resolution"]
+    r0, r1, c0, c1 = info.valid_box
+    lo = np.array([info.x_m[c0], info.y_m[r1 - 1], info.z_range[0]])
+    hi = np.array([info.x_m[c1 - 1], info.y_m[r0], info.z_range[1]])
+    gsd = sc["camera"]["gsd_m"]
+    if gsd is None:            # blender.render.default_gsd at nadir: the terrain box fits the image
+        gsd = max((hi[0] - lo[0]) / W, (hi[1] - lo[1]) / H)
+    if max(info.spacing_m) < gsd * (1 - 1e-9):
+        raise SSMCInputError(f"the camera's pixel ({gsd:.6g} m) is coarser than the DEM spacing "
+                             f"({max(info.spacing_m):.6g} m): a tiled render meshes the DEM at full "
+                             "resolution; set [camera] gsd_m to the DEM spacing or resample the DEM",
+                             file=sc.path, entry="[camera]", field="gsd_m")
+    # the untiled camera's box in Blender: the mesh's float32 vertex coordinates
+    lo, hi = lo.astype(np.float32).astype(float), hi.astype(np.float32).astype(float)
+    centre = 0.5 * (lo + hi)
+    relief = info.z_range[1] - info.z_range[0]
+    ny, nx = r1 - r0, c1 - c0
+    sky = sky_search_distance_m(relief, (ny, nx), info.spacing_m)
+    elev = sc["sun"]["resolved_elevation_deg"]
+    halo, parts = halo_m(relief, elev, sky, info.spacing_m)
+    halo_px = halo / gsd
+    if tiles == "AUTO":
+        N, M = _auto_grid(W, H, halo_px)
+    else:
+        N, M = tiles
+        if W % N or H % M:
+            raise SSMCInputError(f"a {N}x{M} grid does not divide the {W} x {H} px image into whole "
+                                 "pixels (choose N dividing the width and M the height)", field="--tiles")
+    w, h = W // N, H // M
+    if N * M > 1 and halo > min(w, h) * gsd:
+        raise SSMCInputError(f"the halo ({halo:.1f} m: {parts['formula']}; shadow {parts['shadow_m']:.1f} m, "
+                             f"sky search {sky:.1f} m) is larger than a tile ({w * gsd:.1f} x {h * gsd:.1f} m): "
+                             "use fewer, larger tiles", field="--tiles")
+    r = sc["render"]
+    nb = len(sc["sensor"]["resolved_bands"])
+    est = estimate_render(w, h, nb, r["samples"], threads=r["threads"], dn=sc["sensor"]["dn"]["enabled"],
+                          method="deferred")
+    if est["over"] and not r["allow_large"]:
+        raise SSMCInputError(f"one tile is over the render size budget ({describe_estimate(est)}; "
+                             f"{RENDER_BUDGET}): use more tiles or --allow-large", field="--tiles")
+    tiles_out = []
+    dx, dy = info.spacing_m
+    for iy in range(M):
+        for ix in range(N):
+            col0, row0 = ix * w, iy * h
+            cxm = centre[0] + (col0 + w / 2.0 - W / 2.0) * gsd
+            cym = centre[1] - (row0 + h / 2.0 - H / 2.0) * gsd
+            x_lo, x_hi = cxm - w * gsd / 2 - halo, cxm + w * gsd / 2 + halo
+            y_lo, y_hi = cym - h * gsd / 2 - halo, cym + h * gsd / 2 + halo
+            cols = np.flatnonzero((info.x_m >= x_lo - dx) & (info.x_m <= x_hi + dx))
+            rows = np.flatnonzero((info.y_m >= y_lo - dy) & (info.y_m <= y_hi + dy))
+            if cols.size < 2 or rows.size < 2:
+                raise SSMCInputError(f"tile {ix},{iy} lies outside the DEM", field="--tiles")
+            win = (int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1)
+            key_src = json.dumps({"scene": sc.hash, "px": [col0, row0, w, h], "image": [W, H], "gsd": gsd,
+                                  "halo": halo, "sky": sky, "window": win, "v": 1}, sort_keys=True)
+            key = "ssmc-tile-" + hashlib.sha256(key_src.encode()).hexdigest()[:24]
+            tiles_out.append(Tile(ix=ix, iy=iy, px=(col0, row0, w, h), centre_m=(float(cxm), float(cym)),
+                                  window=win, key=key))
+    return Plan(scene_hash=sc.hash, grid=(N, M), image_px=(W, H), tile_px=(w, h), gsd_m=float(gsd),
+                centre_m=(float(centre[0]), float(centre[1])), bounds=(tuple(lo), tuple(hi)), halo_m=halo,
+                halo_parts=parts, sky_distance_m=sky, dem=info, tiles=tiles_out)
+
+
+def tile_spec(plan: Plan, tile: Tile, scene_path, overrides, tiles_dir) -> dict:
+    """The JSON document a tile subprocess (blender.tile_render) renders from."""
+    d = np.array(tile.centre_m) - np.array(plan.centre_m)
+    lo = [plan.bounds[0][0] + d[0], plan.bounds[0][1] + d[1], plan.bounds[0][2]]
+    hi = [plan.bounds[1][0] + d[0], plan.bounds[1][1] + d[1], plan.bounds[1][2]]
+    return {"scene": str(Path(scene_path).resolve()), "overrides": overrides or {}, "key": tile.key,
+            "name": tile.name, "tiles_dir": str(Path(tiles_dir).resolve()), "window": list(tile.window),
+            "resolution": [tile.px[2], tile.px[3]], "gsd_m": plan.gsd_m, "camera_bounds": [lo, hi],
+            "sky_max_distance_m": plan.sky_distance_m}
+
+
+def tile_done(tiles_dir, key) -> bool:
+    """A tile counts as done only when its folder holds the committed render.json (published last)."""
+    return (Path(tiles_dir) / key / "render.json").is_file()
+
+
+def run_tile(spec: dict) -> dict:
+    """The Dask task: render one tile in its own bpy subprocess (idempotent: a done tile returns at
+    once; a failed subprocess raises, so Dask retries it)."""
+    t0 = time.perf_counter()
+    if tile_done(spec["tiles_dir"], spec["key"]):
+        return {"key": spec["key"], "skipped": True, "seconds": 0.0, "peak_rss_mb": None, "pid": os.getpid()}
+    cmd = [sys.executable, "-m", "ssmc_addon.blender.tile_render", json.dumps(spec)]
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if p.returncode != 0 or not tile_done(spec["tiles_dir"], spec["key"]):
+        tail = (p.stderr or p.stdout or "").strip().splitlines()[-3:]
+        raise RuntimeError(f"tile {spec['name']} failed (exit {p.returncode}): {' | '.join(tail)}")
+    stats = {}
+    for line in p.stdout.splitlines():
+        if line.startswith("SSMC_TILE_STATS "):
+            stats = json.loads(line.split(" ", 1)[1])
+    return {"key": spec["key"], "skipped": False, "seconds": time.perf_counter() - t0,
+            "peak_rss_mb": stats.get("peak_rss_mb"), "pid": os.getpid(), "host": os.uname().nodename}
+
+
+# --------------------------------------------------------------------------------------------
+# the cluster
+# --------------------------------------------------------------------------------------------
+def connect(scheduler=None, local_workers=None, *, stream=None):
+    """(client, cluster or None). Unreachable scheduler: SSMCInputError naming --scheduler."""
+    distributed = require_distributed()
+    stream = stream or sys.stderr
+    if scheduler is not None:
+        try:
+            client = distributed.Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise SSMCInputError(f"cannot reach the Dask scheduler at {scheduler!r} within "
+                                 f"{CONNECT_TIMEOUT_S} s ({type(exc).__name__}: {exc})", field="--scheduler") from None
+        print(f"ssmc tiles: connected to scheduler {scheduler} "
+              f"({len(client.scheduler_info().get('workers', {}))} workers); dashboard {client.dashboard_link}",
+              file=stream, flush=True)
+        return client, None
+    k = int(local_workers or 2)
+    if k < 1:
+        raise SSMCInputError(f"must be >= 1, got {k}", field="--local-workers")
+    cluster = distributed.LocalCluster(n_workers=k, threads_per_worker=1, processes=True,
+                                       dashboard_address="127.0.0.1:0", host="127.0.0.1",
+                                       silence_logs=40)
+    client = distributed.Client(cluster)
+    print(f"ssmc tiles: local cluster of {k} workers; Dask dashboard {client.dashboard_link}",
+          file=stream, flush=True)
+    return client, cluster
+
+
+def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, overrides=None,
+              stream=None, keep_tiles=True) -> dict:
+    """The tiled `render`: plan, tasks on the cluster, mosaic; returns the published paths."""
+    from .atomic import atomic_write_json, output_run
+    from .scene import load_scene
+    stream = stream or sys.stderr
+    require_distributed()
+    grid = parse_tiles(tiles)
+    if scheduler is not None and local_workers is not None:
+        raise SSMCInputError("give --scheduler or --local-workers, not both", field="--local-workers")
+    ov = json.loads(json.dumps(overrides or {}))
+    ov_full = json.loads(json.dumps(ov))
+    ov_full.setdefault("render", {})["allow_large"] = True    # the whole image: budgeted per tile
+    allow = bool((ov.get("render") or {}).get("allow_large", False))
+    sc = load_scene(scene_path, overrides=ov_full)
+    if not allow:
+        sc.data["render"]["allow_large"] = False
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SSMCInputError("exists and is not a directory", file=out, field="--out")
+    t0 = time.perf_counter()
+    plan = plan_tiles(sc, grid)
+    sc.data["render"]["allow_large"] = allow
+    print(f"ssmc tiles: {plan.grid[0]}x{plan.grid[1]} tiles of {plan.tile_px[0]}x{plan.tile_px[1]} px "
+          f"(image {plan.image_px[0]}x{plan.image_px[1]} px at {plan.gsd_m:.4g} m), halo {plan.halo_m:.1f} m "
+          f"(shadow {plan.halo_parts['shadow_m']:.1f} m, sky search {plan.sky_distance_m:.1f} m)",
+          file=stream, flush=True)
+    client, cluster = connect(scheduler, local_workers, stream=stream)
+    try:
+        with output_run(out, what="tiled render") as run:
+            tiles_dir = out / TILES_DIR
+            tiles_dir.mkdir(exist_ok=True)
+            from .atomic import cleanup_stale_temps
+            cleanup_stale_temps(tiles_dir)          # attempts of dead tile processes on this host
+            specs = {t.key: tile_spec(plan, t, scene_path, ov, tiles_dir) for t in plan.tiles}
+            done0 = [t.key for t in plan.tiles if tile_done(tiles_dir, t.key)]
+            todo = [t for t in plan.tiles if t.key not in done0]
+            prog = {"total": len(plan.tiles), "done": len(done0), "skipped": len(done0), "failed_attempts": 0,
+                    "started_utc": _utc(), "eta_s": None, "dashboard": client.dashboard_link, "tiles": {}}
+            for k in done0:
+                prog["tiles"][k] = {"status": "done (earlier run)"}
+            print(f"ssmc tiles: {len(done0)} of {len(plan.tiles)} tiles done already; {len(todo)} to render",
+                  file=stream, flush=True)
+            atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
+            import distributed
+            futs = [client.submit(run_tile, specs[t.key], key=t.key, retries=TASK_RETRIES, pure=False)
+                    for t in todo]
+            t_start = time.perf_counter()
+            n_new = 0
+            for fut in distributed.as_completed(futs):
+                try:
+                    res = fut.result()
+                except Exception as exc:
+                    for f in futs:
+                        f.cancel()
+                    raise RuntimeError(f"tile task {fut.key} failed after {TASK_RETRIES} retries: {exc}") from exc
+                n_new += 1
+                prog["done"] += 1
+                el = time.perf_counter() - t_start
+                left = len(todo) - n_new
+                prog["eta_s"] = round(el / n_new * left, 1)
+                prog["tiles"][res["key"]] = {"status": "done", "seconds": round(res["seconds"], 2),
+                                             "peak_rss_mb": res["peak_rss_mb"], "worker_pid": res["pid"]}
+                atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
+                print(f"ssmc tiles: {prog['done']}/{prog['total']} done, ETA {prog['eta_s']:.0f} s",
+                      file=stream, flush=True)
+            if len({t.key for t in plan.tiles if tile_done(tiles_dir, t.key)}) != len(plan.tiles):
+                raise RuntimeError("not every tile is done after the job")
+            prog["finished_utc"] = _utc()
+            prog["seconds"] = round(time.perf_counter() - t0, 2)
+            paths = write_mosaic(run, out, plan, sc, tiles_dir, prog, stream=stream)
+            atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    print(f"ssmc tiles: wrote {', '.join(str(p) for p in paths.values())} in "
+          f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
+    return paths
+
+
+def _utc():
+    import datetime as dt
+    return dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+# --------------------------------------------------------------------------------------------
+# the mosaic
+# --------------------------------------------------------------------------------------------
+def _tile_channels(tiles_dir, tile):
+    from .outputs import read_exr
+    d = Path(tiles_dir) / tile.key
+    meta = json.loads((d / "render.json").read_text(encoding="utf-8"))
+    ch, _h, _m = read_exr(d / meta["files"]["exr"])
+    return ch, meta
+
+
+def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None) -> dict:
+    """Stitch the tiles: every EXR channel (the image must fit core.outputs.RENDER_BUDGET's pixels,
+    else the GeoTIFF only), a radiance GeoTIFF (tiled 256 x 256, deflate, georeferenced, 2x
+    overviews), preview and render.json, published as one set (render.json last)."""
+    from .outputs import RENDER_BUDGET, preview_srgb, write_outputs
+    W, H = plan.image_px
+    first_ch, meta0 = _tile_channels(tiles_dir, plan.tiles[0])
+    names = sorted(first_ch)
+    band_names = [b["name"] for b in meta0["bands"]]
+    if W * H > RENDER_BUDGET["pixels"]:
+        raise SSMCInputError(f"the mosaic ({W} x {H} px) is over the {RENDER_BUDGET['pixels']:,} px an "
+                             "in-memory mosaic may hold", field="--tiles")
+    mosaic = {n: np.empty((H, W), dtype=first_ch[n].dtype) for n in names}
+    for t in plan.tiles:
+        ch, _meta = (first_ch, meta0) if t is plan.tiles[0] else _tile_channels(tiles_dir, t)
+        c0, r0, w, h = t.px
+        for n in names:
+            mosaic[n][r0:r0 + h, c0:c0 + w] = ch[n]
+    radiance = np.stack([mosaic[f"radiance.{b}"] for b in band_names], axis=-1)
+    layers = {n: a for n, a in mosaic.items() if not n.startswith(("radiance.", "dn."))}
+    dn = None
+    if any(n.startswith("dn.") for n in names):
+        dn = np.stack([mosaic[f"dn.{b}"] for b in band_names], axis=-1)
+    white = np.array([b["direct_w_m2_um"] for b in meta0["bands"]]) / math.pi
+    centers = np.array([b["center_um"] for b in meta0["bands"]])
+    rgb8, how = preview_srgb(radiance, centers, white, exposure_ev=sc["output"]["preview_exposure_ev"])
+    tif_name = Path(sc["output"]["exr"]).stem + ".tif"
+    write_geotiff_mosaic(run.staging / tif_name, radiance, plan, band_names)
+    from .renderplan import scene_block
+    meta = dict(meta0)
+    meta["created_utc"] = _utc()
+    meta["scene"] = scene_block(sc)
+    geo = dict(meta0["geometry"])
+    geo.update({"resolution_px": [W, H], "gsd_m": plan.gsd_m, "target_m": [*plan.centre_m, None]})
+    geo.pop("location_m", None)
+    meta["geometry"] = geo
+    meta["preview"] = {"method": how, "exposure_ev": sc["output"]["preview_exposure_ev"]}
+    meta["tiled"] = {"plan": plan.to_dict(), "progress": prog, "geotiff": tif_name,
+                     "engine": "dask.distributed", "tile_method": meta0["render"].get("method"),
+                     "note": "each tile: one bpy subprocess (blender.tile_render); its camera frames the "
+                             "tile's pixels of this image; terrain = DEM window + halo (docs/scaleout.md)"}
+    meta["render"] = dict(meta0["render"], passes=[{"tiles": len(plan.tiles)}])
+    files = {"exr": sc["output"]["exr"], "json": sc["output"]["json"], "preview": sc["output"]["preview"]}
+    paths = write_outputs(out, files, radiance=radiance, band_names=band_names, layers=layers, metadata=meta,
+                          preview_rgb8=rgb8, dn=dn, run=run, extra=(tif_name,))
+    paths["geotiff"] = Path(out) / tif_name
+    return paths
+
+
+def write_geotiff_mosaic(path, radiance, plan: Plan, band_names):
+    """Radiance (H, W, nb) float32 W m^-2 sr^-1 um^-1 as a cloud-optimised-layout GeoTIFF: 256 x 256
+    tiles, deflate, samples contiguous (one sample per band), the georeference of the image's pixel
+    grid in the DEM's CRS, 2x block-mean overviews in SubIFDs down to one tile."""
+    import tifffile
+    from .rasters import geotiff_tags
+    info = plan.dem
+    W, H = plan.image_px
+    u = info.unit_m
+    x_ul = info.origin_src[0] + (plan.centre_m[0] - W * plan.gsd_m / 2.0) / u
+    y_ul = info.origin_src[1] + (plan.centre_m[1] + H * plan.gsd_m / 2.0) / u
+    m = re.fullmatch(r"EPSG:(\d+)", str(info.crs))
+    tags = geotiff_tags(x_ul=x_ul, y_ul=y_ul, sx=plan.gsd_m / u, sy=plan.gsd_m / u,
+                        epsg=int(m.group(1)) if m else None, nodata="nan")
+    levels = [np.ascontiguousarray(radiance, dtype=np.float32)]
+    while max(levels[-1].shape[:2]) > GEOTIFF_TILE and min(levels[-1].shape[:2]) >= 2:
+        a = levels[-1]
+        hh, ww = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2
+        b = a[:hh, :ww].reshape(hh // 2, 2, ww // 2, 2, -1)
+        ok = np.isfinite(b)
+        n = ok.sum(axis=(1, 3))
+        s = np.where(ok, b, 0.0).sum(axis=(1, 3), dtype=np.float64)
+        levels.append(np.where(n > 0, s / np.maximum(n, 1), np.nan).astype(np.float32))   # mean of valid
+    desc = json.dumps({"bands": band_names, "unit": "W m^-2 sr^-1 um^-1", "quantity": "at-sensor radiance"})
+    kw = dict(tile=(GEOTIFF_TILE, GEOTIFF_TILE), compression="zlib", photometric="minisblack",
+              planarconfig="contig", metadata=None)
+    with tifffile.TiffWriter(path) as tw:
+        tw.write(levels[0], subifds=len(levels) - 1, extratags=tags, description=desc, **kw)
+        for lv in levels[1:]:
+            tw.write(lv, subfiletype=1, **kw)
