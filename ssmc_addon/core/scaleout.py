@@ -54,7 +54,7 @@ SCAN_MAX_SAMPLES = 1 << 22
 #: retries of a task after its worker died or its subprocess failed
 TASK_RETRIES = 3
 #: seconds to reach a scheduler before giving up (exit 2)
-CONNECT_TIMEOUT_S = 10
+CONNECT_TIMEOUT_S = 5
 TILES_DIR = "tiles"
 PROGRESS_NAME = "progress.json"
 GEOTIFF_TILE = 256
@@ -166,11 +166,12 @@ def scan_dem(path, *, max_samples=SCAN_MAX_SAMPLES, progress=None) -> DEMInfo:
     g = _dem_header(path)
     ny, nx = g["extra"]["full_shape"]
     unit = g["extra"].get("linear_unit_m", 1.0)
-    rows = max(1, min(ny, max_samples // max(1, nx)))
+    rows = max(2, min(ny, max_samples // max(1, nx)))
     zmin, zmax = math.inf, -math.inf
     rmin, rmax, cmin, cmax = ny, -1, nx, -1
-    for r0 in range(0, ny, rows):
-        r1 = min(ny, r0 + rows)
+    for r_start in range(0, ny, rows):
+        r1 = min(ny, r_start + rows)
+        r0 = max(0, min(r_start, r1 - 2))       # a band of at least 2 rows (core.dem's smallest grid)
         d = read_dem_window(path, (r0, r1, 0, nx), g)
         z = d.elevation_m
         ok = np.isfinite(z)
@@ -448,7 +449,7 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
             done0 = [t.key for t in plan.tiles if tile_done(tiles_dir, t.key)]
             todo = [t for t in plan.tiles if t.key not in done0]
             prog = {"total": len(plan.tiles), "done": len(done0), "skipped": len(done0), "failed_attempts": 0,
-                    "started_utc": _utc(), "eta_s": None, "dashboard": client.dashboard_link, "tiles": {}}
+                    "started_utc": _utc(), "eta_s": None if todo else 0.0, "dashboard": client.dashboard_link, "tiles": {}}
             for k in done0:
                 prog["tiles"][k] = {"status": "done (earlier run)"}
             print(f"ssmc tiles: {len(done0)} of {len(plan.tiles)} tiles done already; {len(todo)} to render",

@@ -1,0 +1,136 @@
+"""Tiled render on a LocalCluster of 2 workers (issue #19): equal to the untiled render along the
+seams (cast shadows crossing them), one worker killed by its PID mid-run, every tile exactly once,
+a re-run skips finished tiles, the mosaic GeoTIFF is tiled, compressed and georeferenced.
+
+Tolerance 1e-4 relative (the issue's): the tiles render the same point samples of the same mesh
+vertices with the same horizon search, so only float32 ray-origin rounding could differ (measured:
+bit-identical)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from ssmc_addon.core.outputs import read_exr
+from ssmc_addon.core.paths import ROOT_DIR
+from tests.scaleout_scene import make_scene
+
+pytest.importorskip("distributed")
+psutil = pytest.importorskip("psutil")
+
+pytestmark = pytest.mark.slow
+N = 80
+
+
+def _cmd(scene, out, *extra):
+    return [sys.executable, "-m", "ssmc_addon", "render", str(scene), "--out", str(out), *extra]
+
+
+def _env():
+    return dict(os.environ, PYTHONPATH=str(ROOT_DIR))
+
+
+def _tile_processes(out):
+    found = []
+    for p in psutil.process_iter(["pid", "ppid", "cmdline"]):
+        cl = p.info.get("cmdline") or []
+        if "ssmc_addon.blender.tile_render" in cl and any(str(out) in a for a in cl):
+            found.append(p.info)
+    return found
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tiles")
+    scene = make_scene(d)
+    full = subprocess.run(_cmd(scene, d / "full"), capture_output=True, text=True, env=_env(), timeout=300)
+    assert full.returncode == 0, full.stderr
+    out = d / "tiled"
+    job = subprocess.Popen(_cmd(scene, out, "--tiles", "2x2", "--local-workers", "2"), stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, env=_env())
+    killed = killed_key = None
+    t0 = time.monotonic()
+    while killed is None and job.poll() is None and time.monotonic() - t0 < 300:
+        procs = _tile_processes(out)
+        if procs:
+            killed = procs[0]["ppid"]            # the Dask worker running this tile
+            killed_key = json.loads(procs[0]["cmdline"][-1])["key"]
+            time.sleep(1.0)                      # mid-tile: its bpy process is rendering
+            os.kill(killed, signal.SIGKILL)
+        time.sleep(0.2)
+    stdout, stderr = job.communicate(timeout=600)
+    assert job.returncode == 0, stderr
+    assert killed is not None, "no tile process was seen to kill"
+    first = json.loads((out / "tiles" / "progress.json").read_text())
+    rerun = subprocess.run(_cmd(scene, out, "--tiles", "2x2", "--local-workers", "2"), capture_output=True,
+                           text=True, env=_env(), timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    return {"dir": d, "full": d / "full", "tiled": out, "stderr": stderr, "killed": killed, "killed_key": killed_key, "first": first,
+            "rerun": rerun.stderr}
+
+
+def test_tiled_equals_untiled_along_seams_with_shadows(runs):
+    a, _h, _m = read_exr(runs["full"] / "radiance.exr")
+    b, _h, meta = read_exr(runs["tiled"] / "radiance.exr")
+    assert sorted(a) == sorted(b)
+    seam = np.zeros((N, N), bool)
+    seam[:, N // 2 - 2:N // 2 + 2] = True
+    seam[N // 2 - 2:N // 2 + 2, :] = True
+    for name in a:
+        x, y = a[name].astype(np.float64), b[name].astype(np.float64)
+        np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y), err_msg=name)
+        ok = np.isfinite(x)
+        if name.startswith("radiance."):
+            rel = np.abs(x - y)[ok & seam] / np.abs(x)[ok & seam]
+            assert rel.max() <= 1e-4, (name, rel.max())            # worst pixel along the seams
+        np.testing.assert_allclose(y[ok], x[ok], rtol=1e-4, atol=1e-6, err_msg=name)
+    # cast shadows cross the vertical seam (one bump) and the horizontal one (the other): pixels at
+    # under half their material's median radiance, on both sides of the seam
+    r, code = a["radiance.red"], a["id.ssmc_code"]
+    shadow = np.zeros_like(seam)
+    for c in (4, 5):
+        sel = code == c
+        shadow |= sel & (r < 0.5 * np.median(r[sel]))
+    h = N // 2
+    assert shadow[:, h - 1].any() and shadow[:, h].any(), "no shadow across the vertical seam"
+    assert shadow[h - 1, :].any() and shadow[h, :].any(), "no shadow across the horizontal seam"
+    assert meta["tiled"]["plan"]["grid"] == [2, 2]
+
+
+def test_killed_worker_every_tile_once_and_rerun_skips(runs):
+    tiles = runs["tiled"] / "tiles"
+    keys = sorted(p.name for p in tiles.iterdir() if p.is_dir())
+    assert len(keys) == 4 and all(k.startswith("ssmc-tile-") for k in keys)          # no duplicate, none missing
+    assert all((tiles / k / "render.json").is_file() for k in keys)
+    assert sorted(p.name for p in tiles.iterdir() if not p.is_dir()) == ["progress.json"]  # no partial attempt
+    prog = runs["first"]
+    assert prog["total"] == 4 and prog["done"] == 4 and prog["eta_s"] == 0.0 and prog["skipped"] == 0
+    # the killed worker's tile was rendered again by a live worker
+    assert prog["tiles"][runs["killed_key"]]["worker_pid"] != runs["killed"]
+    assert "dashboard" in runs["stderr"] and "4/4 done" in runs["stderr"]
+    assert "4 of 4 tiles done already" in runs["rerun"]
+    assert not any(p.name.startswith(".ssmc") for p in runs["tiled"].iterdir())        # lock and run folder gone
+    meta = json.loads((runs["tiled"] / "render.json").read_text())
+    assert sorted(meta["tiled"]["progress"]["tiles"]) == keys
+
+
+def test_mosaic_geotiff_is_tiled_compressed_georeferenced(runs):
+    import tifffile
+
+    from ssmc_addon.core.rasters import read_geotiff
+    path = runs["tiled"] / "radiance.tif"
+    with tifffile.TiffFile(path) as tif:
+        page = tif.pages[0]
+        assert page.is_tiled and page.compression == tifffile.COMPRESSION.ADOBE_DEFLATE
+        data = page.asarray()
+    ch, _h, meta = read_exr(runs["tiled"] / "radiance.exr")
+    for k, b in enumerate(meta["bands"]):
+        np.testing.assert_array_equal(data[..., k], ch[f"radiance.{b['name']}"])
+    _raw, g = read_geotiff(path)
+    # the image's pixel grid: 80 px of 1 m centred on the DEM's valid box = the DEM's own samples
+    assert g["crs"] == "EPSG:32616" and g["sx"] == g["sy"] == 1.0
+    assert g["x0"] == pytest.approx(500000.5, abs=1e-6) and g["y0"] == pytest.approx(3999999.5, abs=1e-6)

@@ -1,0 +1,44 @@
+"""A small synthetic scene for tiled renders (tests/core/test_scaleout_plan.py,
+tests/render/test_scaleout_tiles.py, benchmarks/bench_scaleout.py): a projected GeoTIFF DEM stored in
+16 x 16 tiles (deflate) with two Gaussian bumps whose cast shadows cross the seams of a 2 x 2 grid
+(the first crosses the vertical seam at column n/2, the second the horizontal one at row n/2; sun
+from azimuth 80 deg at 15 deg elevation), a GeoTIFF class map on the same grid (codes 4 | 5 west |
+east, 11 in the south), 1 m spacing, the camera's pixels = the DEM samples."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ssmc_addon.core.rasters import write_geotiff
+
+
+def make_scene(folder, n: int = 80, *, samples: int = 4, extra: str = "", tile=(16, 16)) -> Path:
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    y, x = np.mgrid[0:n, 0:n].astype(float) * (80.0 / n)       # the same relief at any size
+    z = (100.0 + 2.0 * np.exp(-(((x - 43) / 2.5) ** 2 + ((y - 30) / 6.0) ** 2))
+         + 1.5 * np.exp(-(((x - 25) / 3.0) ** 2 + ((y - 40) / 2.0) ** 2)) + 0.01 * x)
+    geo = dict(x_ul=500000.0, y_ul=4000000.0, sx=1.0, sy=1.0, epsg=32616, tile=tile, compression="zlib")
+    write_geotiff(folder / "dem.tif", z.astype(np.float32), **geo)
+    cm = np.where(x < 50, 4, 5).astype(np.int16)
+    cm[y > 60] = 11
+    write_geotiff(folder / "classes.tif", cm, **geo)
+    (folder / "scene.toml").write_text(f"""schema = 1
+name = "tiles-test"
+[terrain]
+dem = "dem.tif"
+classmap = "classes.tif"
+[sun]
+azimuth_deg = 80.0
+elevation_deg = 15.0
+[sensor]
+preset = "rgb"
+[camera]
+resolution = [{n}, {n}]
+gsd_m = 1.0
+[render]
+samples = {samples}
+threads = 1
+{extra}""", encoding="utf-8")
+    return folder / "scene.toml"
