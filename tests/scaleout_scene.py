@@ -13,12 +13,14 @@ import numpy as np
 from ssmc_addon.core.rasters import write_geotiff
 
 
-def make_scene(folder, n: int = 80, *, samples: int = 4, extra: str = "", tile=(16, 16)) -> Path:
+def make_scene(folder, n: int = 80, *, samples: int = 4, extra: str = "", tile=(16, 16),
+               relief: float = 1.0) -> Path:
+    """The scene file in `folder` (module doc); `relief` scales the bumps (and so the halo)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     y, x = np.mgrid[0:n, 0:n].astype(float) * (80.0 / n)       # the same relief at any size
-    z = (100.0 + 2.0 * np.exp(-(((x - 43) / 2.5) ** 2 + ((y - 30) / 6.0) ** 2))
-         + 1.5 * np.exp(-(((x - 25) / 3.0) ** 2 + ((y - 40) / 2.0) ** 2)) + 0.01 * x)
+    z = (100.0 + relief * (2.0 * np.exp(-(((x - 43) / 2.5) ** 2 + ((y - 30) / 6.0) ** 2))
+                           + 1.5 * np.exp(-(((x - 25) / 3.0) ** 2 + ((y - 40) / 2.0) ** 2)) + 0.01 * x))
     geo = dict(x_ul=500000.0, y_ul=4000000.0, sx=1.0, sy=1.0, epsg=32616, tile=tile, compression="zlib")
     write_geotiff(folder / "dem.tif", z.astype(np.float32), **geo)
     cm = np.where(x < 50, 4, 5).astype(np.int16)

@@ -48,7 +48,7 @@ def render_tile(spec: dict, stream=None) -> Path:
     sc = load_scene(spec["scene"], overrides=ov)
     t = sc["terrain"]
     win = tuple(spec["window"])
-    dem = read_dem_window(t["dem"], win)
+    dem = read_dem_window(t["dem"], win, max_samples=spec.get("max_dem_samples"))
     cm = read_classmap_window(t["classmap"], win, dem) if t["classmap"] is not None else None
     import bpy
 

@@ -30,8 +30,8 @@ def add_arguments(parser) -> None:
                         help="override [camera] resolution (pixels)")
     parser.add_argument("--allow-large", action="store_true",
                         help="render even when the size estimate is over the budget (= [render] allow_large)")
-    parser.add_argument("--tiles", default=None, metavar="AUTO|NxM",
-                        help="render as N x M tiles (N columns, M rows; AUTO: tiles of at most 1024 px) on "
+    parser.add_argument("--tiles", default=None, metavar="GRID",
+                        help="GRID = NxM (N columns, M rows) or AUTO (tiles of at most 1024 px): render as tiles on "
                              "a Dask cluster, each tile with a halo for shadows and the sky-view horizon; "
                              "finished tiles in DIR/tiles are reused (needs dask + distributed)")
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",

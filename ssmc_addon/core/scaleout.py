@@ -36,6 +36,7 @@ import hashlib
 import json
 import math
 import os
+import platform
 import re
 import subprocess
 import sys
@@ -115,17 +116,18 @@ def _dem_header(path):
     return g
 
 
-def read_dem_window(path, window, g=None, *, nodata="hole"):
+def read_dem_window(path, window, g=None, *, nodata="hole", max_samples=None):
     """The DEM samples in rows r0:r1, columns c0:c1 as a core.dem.DEM in the WHOLE file's local
     frame (the same coordinates core.dem.read_dem gives those samples), decoding only the
-    GeoTIFF segments under the window."""
+    GeoTIFF segments under the window. `max_samples`: the DEM budget of the process
+    (core.rasters.MAX_SAMPLES by default); a larger window is refused."""
     from .dem import DEM, _finish
     from .georef import local_grid
-    from .rasters import read_geotiff
+    from .rasters import MAX_SAMPLES, read_geotiff
     if g is None:
         g = _dem_header(path)
     r0, r1, c0, c1 = window
-    raw, gw = read_geotiff(path, window=window)
+    raw, gw = read_geotiff(path, window=window, max_samples=max_samples or MAX_SAMPLES)
     extra = dict(gw["extra"])
     unit = extra.get("linear_unit_m", 1.0)
     sx, sy = gw["sx"], gw["sy"]
@@ -224,6 +226,7 @@ class Plan:
     sky_distance_m: float
     dem: DEMInfo
     tiles: list
+    max_dem_samples: int | None = None    # DEM budget per process (samples); None: core.rasters.MAX_SAMPLES
 
     def to_dict(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if k not in ("dem", "tiles")}
@@ -268,10 +271,11 @@ def _auto_grid(W, H, halo_px):
     return n, m
 
 
-def plan_tiles(sc, tiles, *, dem_info=None, progress=None) -> Plan:
+def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None) -> Plan:
     """The tile grid of a validated scene (`core.scene.Scene`) for --tiles `tiles` ("AUTO" or
     (N, M)). Bad input (a grid that does not divide the image, a halo larger than a tile, a tile
-    over the render budget) raises SSMCInputError before anything is written."""
+    over the render budget, a DEM window over `max_dem_samples`) raises SSMCInputError before
+    anything is written."""
     from .outputs import RENDER_BUDGET, describe_estimate, estimate_render
     from .skyview import sky_search_distance_m
     check_camera(sc)
@@ -279,7 +283,8 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None) -> Plan:
     if t["target_gsd_m"] is not None:
         raise SSMCInputError("a tiled render meshes the DEM at its own spacing: leave target_gsd_m unset",
                              file=sc.path, entry="[terrain]", field="target_gsd_m")
-    info = dem_info or scan_dem(t["dem"], progress=progress)
+    info = dem_info or scan_dem(t["dem"], progress=progress,
+                                **({"max_samples": max_dem_samples} if max_dem_samples else {}))
     W, H = sc["camera"]["resolution"]
     r0, r1, c0, c1 = info.valid_box
     lo = np.array([info.x_m[c0], info.y_m[r1 - 1], info.z_range[0]])
@@ -320,6 +325,10 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None) -> Plan:
     if est["over"] and not r["allow_large"]:
         raise SSMCInputError(f"one tile is over the render size budget ({describe_estimate(est)}; "
                              f"{RENDER_BUDGET}): use more tiles or --allow-large", field="--tiles")
+    if W * H > RENDER_BUDGET["pixels"] and not r["allow_large"]:
+        raise SSMCInputError(f"the mosaic ({W} x {H} px) is assembled in memory and is over the "
+                             f"{RENDER_BUDGET['pixels']:,} px budget: --allow-large to render anyway",
+                             file=sc.path, entry="[camera]", field="resolution")
     tiles_out = []
     dx, dy = info.spacing_m
     for iy in range(M):
@@ -334,12 +343,17 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None) -> Plan:
             if cols.size < 2 or rows.size < 2:
                 raise SSMCInputError(f"tile {ix},{iy} lies outside the DEM", field="--tiles")
             win = (int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1)
+            if max_dem_samples and (win[1] - win[0]) * (win[3] - win[2]) > max_dem_samples:
+                raise SSMCInputError(f"tile {ix},{iy}'s DEM window ({win[1] - win[0]} x {win[3] - win[2]} "
+                                     f"samples with the halo) is over the DEM budget of {max_dem_samples:,} "
+                                     "samples per process: use more tiles", field="--tiles")
             key_src = json.dumps({"scene": sc.hash, "px": [col0, row0, w, h], "image": [W, H], "gsd": gsd,
                                   "halo": halo, "sky": sky, "window": win, "v": 1}, sort_keys=True)
             key = "ssmc-tile-" + hashlib.sha256(key_src.encode()).hexdigest()[:24]
             tiles_out.append(Tile(ix=ix, iy=iy, px=(col0, row0, w, h), centre_m=(float(cxm), float(cym)),
                                   window=win, key=key))
     return Plan(scene_hash=sc.hash, grid=(N, M), image_px=(W, H), tile_px=(w, h), gsd_m=float(gsd),
+                max_dem_samples=max_dem_samples,
                 centre_m=(float(centre[0]), float(centre[1])), bounds=(tuple(lo), tuple(hi)), halo_m=halo,
                 halo_parts=parts, sky_distance_m=sky, dem=info, tiles=tiles_out)
 
@@ -352,7 +366,7 @@ def tile_spec(plan: Plan, tile: Tile, scene_path, overrides, tiles_dir) -> dict:
     return {"scene": str(Path(scene_path).resolve()), "overrides": overrides or {}, "key": tile.key,
             "name": tile.name, "tiles_dir": str(Path(tiles_dir).resolve()), "window": list(tile.window),
             "resolution": [tile.px[2], tile.px[3]], "gsd_m": plan.gsd_m, "camera_bounds": [lo, hi],
-            "sky_max_distance_m": plan.sky_distance_m}
+            "sky_max_distance_m": plan.sky_distance_m, "max_dem_samples": plan.max_dem_samples}
 
 
 def tile_done(tiles_dir, key) -> bool:
@@ -379,7 +393,7 @@ def run_tile(spec: dict) -> dict:
         if line.startswith("SSMC_TILE_STATS "):
             stats = json.loads(line.split(" ", 1)[1])
     return {"key": spec["key"], "skipped": False, "seconds": time.perf_counter() - t0,
-            "peak_rss_mb": stats.get("peak_rss_mb"), "pid": os.getpid(), "host": os.uname().nodename}
+            "peak_rss_mb": stats.get("peak_rss_mb"), "pid": os.getpid(), "host": platform.node()}
 
 
 # --------------------------------------------------------------------------------------------
@@ -412,8 +426,10 @@ def connect(scheduler=None, local_workers=None, *, stream=None):
 
 
 def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, overrides=None,
-              stream=None, keep_tiles=True) -> dict:
-    """The tiled `render`: plan, tasks on the cluster, mosaic; returns the published paths."""
+              stream=None, max_dem_samples=None) -> dict:
+    """The tiled `render`: plan, tasks on the cluster, mosaic; returns the published paths.
+    `max_dem_samples`: DEM samples any one process may hold (the planner's scan bands and every
+    tile's window; default core.rasters.MAX_SAMPLES)."""
     from .atomic import atomic_write_json, output_run
     from .scene import load_scene
     stream = stream or sys.stderr
@@ -432,7 +448,7 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
     if out.exists() and not out.is_dir():
         raise SSMCInputError("exists and is not a directory", file=out, field="--out")
     t0 = time.perf_counter()
-    plan = plan_tiles(sc, grid)
+    plan = plan_tiles(sc, grid, max_dem_samples=max_dem_samples)
     sc.data["render"]["allow_large"] = allow
     print(f"ssmc tiles: {plan.grid[0]}x{plan.grid[1]} tiles of {plan.tile_px[0]}x{plan.tile_px[1]} px "
           f"(image {plan.image_px[0]}x{plan.image_px[1]} px at {plan.gsd_m:.4g} m), halo {plan.halo_m:.1f} m "
@@ -509,17 +525,14 @@ def _tile_channels(tiles_dir, tile):
 
 
 def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None) -> dict:
-    """Stitch the tiles: every EXR channel (the image must fit core.outputs.RENDER_BUDGET's pixels,
-    else the GeoTIFF only), a radiance GeoTIFF (tiled 256 x 256, deflate, georeferenced, 2x
+    """Stitch the tiles in memory (plan_tiles holds the image to core.outputs.RENDER_BUDGET's pixels
+    unless allow_large): every EXR channel, a radiance GeoTIFF (tiled 256 x 256, deflate, georeferenced, 2x
     overviews), preview and render.json, published as one set (render.json last)."""
-    from .outputs import RENDER_BUDGET, preview_srgb, write_outputs
+    from .outputs import preview_srgb, write_outputs
     W, H = plan.image_px
     first_ch, meta0 = _tile_channels(tiles_dir, plan.tiles[0])
     names = sorted(first_ch)
     band_names = [b["name"] for b in meta0["bands"]]
-    if W * H > RENDER_BUDGET["pixels"]:
-        raise SSMCInputError(f"the mosaic ({W} x {H} px) is over the {RENDER_BUDGET['pixels']:,} px an "
-                             "in-memory mosaic may hold", field="--tiles")
     mosaic = {n: np.empty((H, W), dtype=first_ch[n].dtype) for n in names}
     for t in plan.tiles:
         ch, _meta = (first_ch, meta0) if t is plan.tiles[0] else _tile_channels(tiles_dir, t)

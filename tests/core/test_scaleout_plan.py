@@ -151,3 +151,18 @@ def test_cli_bad_input_exit_2_nothing_written(scene, tmp_path, case):
 def test_scheduler_without_tiles_is_refused(scene, tmp_path):
     p = _cli("render", str(scene), "--out", str(tmp_path / "o"), "--local-workers", "2", cwd=tmp_path)
     assert p.returncode == 2 and "needs --tiles" in p.stderr and not (tmp_path / "o").exists()
+
+
+def test_dem_budget_per_process(tmp_path):
+    """A DEM 4x the per-process budget: the whole read is refused at that budget; the scan and
+    every tile window of a 4 x 4 grid fit it (benchmarks/bench_scaleout.py renders it)."""
+    scene = make_scene(tmp_path, n=160, relief=0.25)
+    budget = 160 * 160 // 4
+    with pytest.raises(SSMCInputError, match="budget|too large|exceeds|over"):
+        D.read_dem(tmp_path / "dem.tif", max_samples=budget)
+    plan = S.plan_tiles(load_scene(scene), (4, 4), max_dem_samples=budget)
+    sizes = [(t.window[1] - t.window[0]) * (t.window[3] - t.window[2]) for t in plan.tiles]
+    assert max(sizes) <= budget and plan.max_dem_samples == budget
+    assert S.read_dem_window(tmp_path / "dem.tif", plan.tiles[5].window, max_samples=budget).shape
+    with pytest.raises(SSMCInputError, match="over the DEM budget"):
+        S.plan_tiles(load_scene(scene), (2, 2), max_dem_samples=budget)
