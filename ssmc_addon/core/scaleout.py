@@ -238,6 +238,7 @@ class Plan:
 
 
 def check_camera(sc):
+    """What a tiled render needs of the scene (docs/scaleout.md "Limits"), else SSMCInputError."""
     c = sc["camera"]
     if c["projection"] != "orthographic":
         raise SSMCInputError("a tiled render needs an orthographic camera", file=sc.path, entry="[camera]",
@@ -248,6 +249,14 @@ def check_camera(sc):
     if sc.flat:
         raise SSMCInputError("a tiled render needs a DEM (the flat plane is one tile)", file=sc.path,
                              entry="[terrain]", field="dem")
+    from .deferred import choose_method
+    method, _why = choose_method(sc["render"], file=sc.path)
+    if method != "deferred":
+        # the per-pass method's Cycles samples are jittered per pixel of the image it renders, and
+        # light bounced between facets crosses any halo: tiles would not equal the whole image
+        raise SSMCInputError("a tiled render uses the deferred method (max_bounces 0, sky_view 'dem', "
+                             f"method 'auto' or 'deferred'); this scene resolves to {method!r}",
+                             file=sc.path, entry="[render]", field="method")
 
 
 def halo_m(relief_m, sun_elevation_deg, sky_distance_m, spacing_m) -> tuple[float, dict]:

@@ -105,6 +105,10 @@ def test_plan_refuses_bad_grids(scene):
             S.parse_tiles(bad)
     with pytest.raises(SSMCInputError, match="orthographic"):
         S.plan_tiles(load_scene(scene, overrides={"camera": {"projection": "perspective"}}), (2, 2))
+    with pytest.raises(SSMCInputError, match="deferred method"):
+        S.plan_tiles(load_scene(scene, overrides={"render": {"max_bounces": 1}}), (2, 2))
+    with pytest.raises(SSMCInputError, match="nadir"):
+        S.plan_tiles(load_scene(scene, overrides={"camera": {"view_zenith_deg": 10.0}}), (2, 2))
 
 
 def _cli(*args, cwd, pre=""):
