@@ -1,0 +1,242 @@
+"""Tiled render on Dask (core.scaleout, issue #19): 1 vs 2 workers, memory per tile, DEM reads by
+window, and a projection for 100 km x 100 km at 1 m.
+
+    python benchmarks/bench_scaleout.py [--n 160] [--dem-n 8192]
+
+1. Wall time of the same tiled job (tests/scaleout_scene.py scene, n x n px of 1 m, 2 x 2 tiles,
+   3 bands, 4 samples) on a LocalCluster of 1 and of 2 workers, run one after the other in this
+   process (fresh output folders; the ratio is the number to compare on a loaded machine).
+2. Peak RSS of each tile's bpy process (blender.tile_render, ru_maxrss) for tiles of n/4, n/2 and
+   n px (grids 4x4 is too many for a quick run: n/2 from run 1, n/4 from an (n/2)-px scene 2 x 2,
+   n from a 1 x 1 job).
+3. DEM reads by window: peak numpy memory (tracemalloc) of the planner's scan (core.scaleout
+   .scan_dem) and of one tile's window read against reading the whole DEM (core.dem.read_dem), for a
+   dem-n x dem-n float32 GeoTIFF in 256 x 256 tiles: the DEM is 4x the per-process DEM budget
+   (budget = dem-n^2 / 4 samples: read_dem with max_samples=budget refuses it; scan and window
+   stay under the budget).
+4. Projection for 100 km x 100 km at 1 m (10^10 px) from the measured per-tile seconds (assumptions
+   printed and saved).
+5. (`--part budget`, added to the saved JSON) A render whose DEM is 4x the DEM budget of every
+   process: the scene of part 1 with a quarter of the relief (halo 8.5 m), 4 x 4 tiles on 2 workers,
+   `core.scaleout.run_tiled(max_dem_samples = DEM samples / 4)`: the scan and every tile's window
+   are held to the budget (a larger read is refused, so the run completing is the proof), and the
+   peak RSS of every tile process is measured; equal to the untiled render of the same scene.
+Writes benchmarks/results/bench_scaleout.{json,png}.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from ssmc_addon.core.atomic import atomic_write_bytes, atomic_write_json  # noqa: E402
+from tests.scaleout_scene import make_scene  # noqa: E402
+
+OUT = ROOT / "benchmarks" / "results"
+
+
+def _job(scene, out, grid, workers):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    t = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "ssmc_addon", "render", str(scene), "--out", str(out),
+                        "--tiles", grid, "--local-workers", str(workers)], capture_output=True, text=True,
+                       env=env)
+    wall = time.perf_counter() - t
+    if p.returncode != 0:
+        raise SystemExit(f"tiled job failed: {p.stderr[-2000:]}")
+    prog = json.loads((Path(out) / "tiles" / "progress.json").read_text())
+    tiles = list(prog["tiles"].values())
+    return {"grid": grid, "workers": workers, "wall_s": round(wall, 2),
+            "tile_s": [t["seconds"] for t in tiles], "tile_peak_rss_mb": [t["peak_rss_mb"] for t in tiles]}
+
+
+def dem_memory(dem_n, tmp):
+    from ssmc_addon.core.dem import read_dem
+    from ssmc_addon.core.rasters import write_geotiff
+    from ssmc_addon.core.scaleout import read_dem_window, scan_dem
+    from ssmc_addon.errors import SSMCInputError
+    y, x = np.mgrid[0:dem_n, 0:dem_n].astype(np.float32)
+    z = (100 + 20 * np.sin(x / 300.0) * np.cos(y / 410.0)).astype(np.float32)
+    del x, y
+    path = Path(tmp) / "big_dem.tif"
+    write_geotiff(path, z, x_ul=500000.0, y_ul=4000000.0, sx=1.0, sy=1.0, epsg=32616, tile=(256, 256),
+                  compression="zlib")
+    del z
+    budget = dem_n * dem_n // 4
+    res = {"dem_px": [dem_n, dem_n], "file_mb": round(path.stat().st_size / 2**20, 1),
+           "budget_samples": budget, "budget_mb_float64": round(budget * 8 / 2**20, 1)}
+    try:
+        read_dem(path, max_samples=budget)
+        res["whole_read_refused"] = False
+    except SSMCInputError as exc:
+        res["whole_read_refused"] = True
+        res["whole_read_error"] = str(exc)[:160]
+
+    def peak(fn):
+        tracemalloc.start()
+        t = time.perf_counter()
+        fn()
+        s = time.perf_counter() - t
+        _cur, pk = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        return round(pk / 2**20, 1), round(s, 2)
+    res["scan_peak_mb"], res["scan_s"] = peak(lambda: scan_dem(path, max_samples=budget // 8))
+    w = dem_n // 4
+    res["window_px"] = [w + 60, w + 60]
+    res["window_peak_mb"], res["window_s"] = peak(lambda: read_dem_window(path, (0, w + 60, 0, w + 60)))
+    res["whole_peak_mb"], res["whole_s"] = peak(lambda: read_dem(path))
+    return res
+
+
+def projection(per_tile_s, tile_px, halo_m, workers_list=(16, 64, 256)):
+    """Time and cost for 100 km x 100 km at 1 m from the measured seconds of one tile."""
+    area_px = 100_000 ** 2
+    tiles_1k = area_px / 1024 ** 2
+    # cost of a tile scales with its pixels + halo pixels (the mesh and horizon search) at fixed
+    # samples/bands; the per-tile start-up (bpy import, scene build) measured in the small tiles
+    per_px = per_tile_s["per_px_s"]
+    start = per_tile_s["start_s"]
+    halo_factor = ((1024 + 2 * halo_m) / 1024) ** 2
+    t_tile = start + per_px * 1024 ** 2 * halo_factor
+    out = {"area": "100 km x 100 km at 1 m = 1e10 px", "tile_px": 1024, "tiles": int(round(tiles_1k)),
+           "seconds_per_1024_tile_one_core": round(t_tile, 1), "halo_m": halo_m,
+           "core_hours": round(tiles_1k * t_tile / 3600, 1),
+           "assumptions": [
+               "per-tile time = start-up + per-pixel cost x (tile + halo) pixels, both fitted to the "
+               "measured tiles of this run (2-core machine, shared: pessimistic)",
+               "3 bands, 4 samples/px (2x2 point samples), deferred method, max_bounces 0; more bands "
+               "add the core's band arithmetic (bench_deferred), not Cycles time",
+               f"halo {halo_m:.0f} m (this scene's 2.6 m relief); a real 1 m DEM with 100 m relief "
+               "needs ~1 km of halo for the sky search: 1024 px tiles would then cost ~9x; use "
+               "4096 px tiles (halo overhead 2.2x) or coarsen the sky-view search",
+               "workers: 1 core each, no I/O contention; cloud price 0.04 USD per core-hour (spot)",
+               "mosaic: the in-memory mosaic is limited to 4096^2 px (core.scaleout.write_mosaic); "
+               "a 1e10 px area is written as its tiles (one GeoTIFF per tile group) -- not built here"]}
+    out["by_workers"] = {str(k): {"hours": round(tiles_1k * t_tile / 3600 / k, 2),
+                                  "usd": round(tiles_1k * t_tile / 3600 * 0.04, 0)} for k in workers_list}
+    return out
+
+
+def budget_render(n, tmp):
+    """Part 5 (module doc)."""
+    from ssmc_addon.core.dem import read_dem
+    from ssmc_addon.core.outputs import read_exr
+    from ssmc_addon.core.scaleout import run_tiled
+    from ssmc_addon.errors import SSMCInputError
+    scene = make_scene(tmp / "flat", n=n, relief=0.25)
+    budget = n * n // 4
+    try:
+        read_dem(tmp / "flat" / "dem.tif", max_samples=budget)
+        refused = False
+    except SSMCInputError:
+        refused = True
+    t = time.perf_counter()
+    run_tiled(scene, tmp / "flat_out", "4x4", local_workers=2, max_dem_samples=budget)
+    wall = time.perf_counter() - t
+    meta = json.loads((tmp / "flat_out" / "render.json").read_text())
+    prog, plan = meta["tiled"]["progress"], meta["tiled"]["plan"]
+    windows = [(w[1] - w[0]) * (w[3] - w[2]) for w in (t["dem_window"] for t in plan["tiles"])]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-m", "ssmc_addon", "render", str(scene), "--out", str(tmp / "flat_full")],
+                       capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        raise SystemExit(p.stderr[-2000:])
+    a, _h, _m = read_exr(tmp / "flat_full" / "radiance.exr")
+    b, _h, _m = read_exr(tmp / "flat_out" / "radiance.exr")
+    worst = max(float(np.nanmax(np.abs(a[k].astype(float) - b[k]) / np.maximum(np.abs(a[k]), 1e-30)))
+                for k in a if k.startswith("radiance."))
+    return {"dem_samples": n * n, "budget_samples": budget, "whole_read_refused_at_budget": refused,
+            "largest_window_samples": max(windows), "tiles": len(windows), "halo_m": plan["halo_m"],
+            "wall_s": round(wall, 1), "tile_peak_rss_mb": sorted(t["peak_rss_mb"] for t in prog["tiles"].values()),
+            "max_rel_diff_vs_untiled": worst}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=160, help="image / DEM side of the tiled job (px = m)")
+    ap.add_argument("--dem-n", type=int, default=8192, help="side of the DEM for the window-read test")
+    ap.add_argument("--part", choices=("all", "budget"), default="all",
+                    help="budget: only part 5, added to the saved results")
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="ssmc_bench_scaleout_"))
+    if args.part == "budget":
+        try:
+            res = budget_render(args.n, tmp)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        print(json.dumps(res, indent=1))
+        doc = json.loads((OUT / "bench_scaleout.json").read_text())
+        doc["results"]["dem_budget_render"] = res
+        doc["meta"]["command_budget"] = "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:])
+        atomic_write_json(OUT / "bench_scaleout.json", doc)
+        return 0
+    try:
+        scene = make_scene(tmp / "s", n=args.n)
+        runs = []
+        for workers in (1, 2):
+            print(f"tiled job {args.n}x{args.n} px, 2x2 tiles, {workers} worker(s) ...", flush=True)
+            runs.append(_job(scene, tmp / f"out{workers}", "2x2", workers))
+            print(f"  {runs[-1]['wall_s']} s; tiles {runs[-1]['tile_s']} s", flush=True)
+        small = make_scene(tmp / "small", n=args.n // 2)
+        mem = [_job(small, tmp / "o_small", "2x2", 2), runs[1], _job(scene, tmp / "o_one", "1x1", 1)]
+        sizes = [args.n // 4, args.n // 2, args.n]
+        rss = [{"tile_px": s, "peak_rss_mb": max(m["tile_peak_rss_mb"]), "tile_s": round(float(np.median(m["tile_s"])), 2)}
+               for s, m in zip(sizes, mem)]
+        for r in rss:
+            print(f"  tile {r['tile_px']} px: peak RSS {r['peak_rss_mb']} MB, {r['tile_s']} s", flush=True)
+        print(f"DEM window reads on a {args.dem_n}^2 DEM ...", flush=True)
+        dm = dem_memory(args.dem_n, tmp)
+        print("  " + json.dumps(dm), flush=True)
+        # fit start-up + per-pixel cost to the three tile sizes (least squares over px incl. halo)
+        halo = json.loads((tmp / "out2" / "render.json").read_text())["tiled"]["plan"]["halo_m"]
+        px = np.array([min(s + 2 * halo, args.n) ** 2 for s in sizes], float)
+        ts = np.array([r["tile_s"] for r in rss])
+        A = np.stack([np.ones_like(px), px], axis=1)
+        (start, per_px), *_ = np.linalg.lstsq(A, ts, rcond=None)
+        per = {"start_s": float(max(start, 0.0)), "per_px_s": float(max(per_px, 1e-9))}
+        proj = projection(per, 1024, halo)
+        print("projection: " + json.dumps(proj, indent=1), flush=True)
+        results = {"workers": runs, "speedup_2_vs_1": round(runs[0]["wall_s"] / runs[1]["wall_s"], 2),
+                   "memory_per_tile": rss, "dem_window": dm, "fit": per, "projection": proj}
+        meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]),
+                "machine": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
+                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        OUT.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(OUT / "bench_scaleout.json", {"meta": meta, "results": results})
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+        ax[0].bar(["1 worker", "2 workers"], [r["wall_s"] for r in runs])
+        ax[0].set_ylabel("wall s (2x2 tiles)")
+        ax[0].set_title(f"{args.n}x{args.n} px tiled job")
+        ax[1].plot([r["tile_px"] for r in rss], [r["peak_rss_mb"] for r in rss], "o-")
+        ax[1].set_xlabel("tile side (px)")
+        ax[1].set_ylabel("peak RSS per tile process (MB)")
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        atomic_write_bytes(OUT / "bench_scaleout.png", buf.getvalue())
+        print(f"wrote {OUT / 'bench_scaleout.json'} and {OUT / 'bench_scaleout.png'}")
+        print(f"speed-up 2 vs 1 workers: {results['speedup_2_vs_1']}x")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
