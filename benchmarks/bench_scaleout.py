@@ -124,8 +124,8 @@ def projection(per_tile_s, tile_px, halo_m, workers_list=(16, 64, 256)):
                "needs ~1 km of halo for the sky search: 1024 px tiles would then cost ~9x; use "
                "4096 px tiles (halo overhead 2.2x) or coarsen the sky-view search",
                "workers: 1 core each, no I/O contention; cloud price 0.04 USD per core-hour (spot)",
-               "mosaic: the in-memory mosaic is limited to 4096^2 px (core.scaleout.write_mosaic); "
-               "a 1e10 px area is written as its tiles (one GeoTIFF per tile group) -- not built here"]}
+               "mosaic: at most 16384^2 px per job ([camera] resolution): ~37 jobs, each a streamed "
+               "GeoTIFF (core.scaleout.write_geotiff_streamed) plus its tiles"]}
     out["by_workers"] = {str(k): {"hours": round(tiles_1k * t_tile / 3600 / k, 2),
                                   "usd": round(tiles_1k * t_tile / 3600 * 0.04, 0)} for k in workers_list}
     return out

@@ -334,10 +334,6 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
     if est["over"] and not r["allow_large"]:
         raise SSMCInputError(f"one tile is over the render size budget ({describe_estimate(est)}; "
                              f"{RENDER_BUDGET}): use more tiles or --allow-large", field="--tiles")
-    if W * H > RENDER_BUDGET["pixels"] and not r["allow_large"]:
-        raise SSMCInputError(f"the mosaic ({W} x {H} px) is assembled in memory and is over the "
-                             f"{RENDER_BUDGET['pixels']:,} px budget: --allow-large to render anyway",
-                             file=sc.path, entry="[camera]", field="resolution")
     tiles_out = []
     dx, dy = info.spacing_m
     for iy in range(M):
@@ -533,15 +529,46 @@ def _tile_channels(tiles_dir, tile):
     return ch, meta
 
 
-def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None) -> dict:
-    """Stitch the tiles in memory (plan_tiles holds the image to core.outputs.RENDER_BUDGET's pixels
-    unless allow_large): every EXR channel, a radiance GeoTIFF (tiled 256 x 256, deflate, georeferenced, 2x
-    overviews), preview and render.json, published as one set (render.json last)."""
-    from .outputs import preview_srgb, write_outputs
+def _mosaic_meta(meta0, plan, sc, prog, tif_name):
+    from .renderplan import scene_block
+    meta = dict(meta0)
+    meta["created_utc"] = _utc()
+    meta["scene"] = scene_block(sc)
+    geo = dict(meta0["geometry"])
+    geo.update({"resolution_px": list(plan.image_px), "gsd_m": plan.gsd_m, "target_m": [*plan.centre_m, None]})
+    geo.pop("location_m", None)
+    meta["geometry"] = geo
+    meta["tiled"] = {"plan": plan.to_dict(), "progress": prog, "geotiff": tif_name,
+                     "engine": "dask.distributed", "tile_method": meta0["render"].get("method"),
+                     "note": "each tile: one bpy subprocess (blender.tile_render); its camera frames the "
+                             "tile's pixels of this image; terrain = DEM window + halo (docs/scaleout.md)"}
+    meta["render"] = dict(meta0["render"], passes=[{"tiles": len(plan.tiles)}])
+    return meta
+
+
+def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_pixels=None) -> dict:
+    """Stitch the tiles into `out`, published as one set (render.json last). An image of at most
+    `max_pixels` (core.outputs.RENDER_BUDGET's) is assembled in memory: every EXR channel, a radiance
+    GeoTIFF (tiled 256 x 256, deflate, georeferenced, 2x overviews), preview and render.json. A larger
+    one: the GeoTIFF streamed tile row by tile row (`write_geotiff_streamed`: memory two rows of
+    tiles, no overviews) and render.json."""
+    from .outputs import RENDER_BUDGET, preview_srgb, write_outputs
     W, H = plan.image_px
     first_ch, meta0 = _tile_channels(tiles_dir, plan.tiles[0])
     names = sorted(first_ch)
     band_names = [b["name"] for b in meta0["bands"]]
+    tif_name = Path(sc["output"]["exr"]).stem + ".tif"
+    if W * H > (max_pixels or RENDER_BUDGET["pixels"]):
+        write_geotiff_streamed(run.staging / tif_name, plan, tiles_dir, band_names)
+        meta = _mosaic_meta(meta0, plan, sc, prog, tif_name)
+        meta["files"] = {"geotiff": tif_name, "json": sc["output"]["json"]}
+        meta["tiled"]["mosaic"] = (f"{W} x {H} px is over the {max_pixels or RENDER_BUDGET['pixels']:,} px an "
+                                   "in-memory mosaic may hold: GeoTIFF only (streamed, no overviews); "
+                                   "every channel is in the tiles' EXRs")
+        (run.staging / sc["output"]["json"]).write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False)
+                                                        + "\n", encoding="utf-8")
+        pub = run.publish([tif_name, sc["output"]["json"]])
+        return {"json": pub[sc["output"]["json"]], "geotiff": pub[tif_name]}
     mosaic = {n: np.empty((H, W), dtype=first_ch[n].dtype) for n in names}
     for t in plan.tiles:
         ch, _meta = (first_ch, meta0) if t is plan.tiles[0] else _tile_channels(tiles_dir, t)
@@ -556,22 +583,9 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None) -> d
     white = np.array([b["direct_w_m2_um"] for b in meta0["bands"]]) / math.pi
     centers = np.array([b["center_um"] for b in meta0["bands"]])
     rgb8, how = preview_srgb(radiance, centers, white, exposure_ev=sc["output"]["preview_exposure_ev"])
-    tif_name = Path(sc["output"]["exr"]).stem + ".tif"
     write_geotiff_mosaic(run.staging / tif_name, radiance, plan, band_names)
-    from .renderplan import scene_block
-    meta = dict(meta0)
-    meta["created_utc"] = _utc()
-    meta["scene"] = scene_block(sc)
-    geo = dict(meta0["geometry"])
-    geo.update({"resolution_px": [W, H], "gsd_m": plan.gsd_m, "target_m": [*plan.centre_m, None]})
-    geo.pop("location_m", None)
-    meta["geometry"] = geo
+    meta = _mosaic_meta(meta0, plan, sc, prog, tif_name)
     meta["preview"] = {"method": how, "exposure_ev": sc["output"]["preview_exposure_ev"]}
-    meta["tiled"] = {"plan": plan.to_dict(), "progress": prog, "geotiff": tif_name,
-                     "engine": "dask.distributed", "tile_method": meta0["render"].get("method"),
-                     "note": "each tile: one bpy subprocess (blender.tile_render); its camera frames the "
-                             "tile's pixels of this image; terrain = DEM window + halo (docs/scaleout.md)"}
-    meta["render"] = dict(meta0["render"], passes=[{"tiles": len(plan.tiles)}])
     files = {"exr": sc["output"]["exr"], "json": sc["output"]["json"], "preview": sc["output"]["preview"]}
     paths = write_outputs(out, files, radiance=radiance, band_names=band_names, layers=layers, metadata=meta,
                           preview_rgb8=rgb8, dn=dn, run=run, extra=(tif_name,))
@@ -579,11 +593,7 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None) -> d
     return paths
 
 
-def write_geotiff_mosaic(path, radiance, plan: Plan, band_names):
-    """Radiance (H, W, nb) float32 W m^-2 sr^-1 um^-1 as a cloud-optimised-layout GeoTIFF: 256 x 256
-    tiles, deflate, samples contiguous (one sample per band), the georeference of the image's pixel
-    grid in the DEM's CRS, 2x block-mean overviews in SubIFDs down to one tile."""
-    import tifffile
+def _geotiff_georef(plan: Plan, band_names):
     from .rasters import geotiff_tags
     info = plan.dem
     W, H = plan.image_px
@@ -593,6 +603,59 @@ def write_geotiff_mosaic(path, radiance, plan: Plan, band_names):
     m = re.fullmatch(r"EPSG:(\d+)", str(info.crs))
     tags = geotiff_tags(x_ul=x_ul, y_ul=y_ul, sx=plan.gsd_m / u, sy=plan.gsd_m / u,
                         epsg=int(m.group(1)) if m else None, nodata="nan")
+    desc = json.dumps({"bands": band_names, "unit": "W m^-2 sr^-1 um^-1", "quantity": "at-sensor radiance"})
+    return tags, desc
+
+
+def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names):
+    """The radiance GeoTIFF of `write_geotiff_mosaic` (no overviews) written from the tiles' EXRs
+    one 256-row band at a time: at most the render tiles of two tile rows are held in memory."""
+    import tifffile
+    W, H = plan.image_px
+    nb = len(band_names)
+    T = GEOTIFF_TILE
+    w, h = plan.tile_px
+    N = plan.grid[0]
+    rows = {}
+
+    def strip(iy):
+        if iy not in rows:
+            a = np.empty((h, W, nb), np.float32)
+            for t in plan.tiles[iy * N:(iy + 1) * N]:
+                ch, _meta = _tile_channels(tiles_dir, t)
+                c0 = t.px[0]
+                for k, b in enumerate(band_names):
+                    a[:, c0:c0 + w, k] = ch[f"radiance.{b}"]
+            rows[iy] = a
+        return rows[iy]
+
+    def segments():
+        for r0 in range(0, H, T):
+            r1 = min(H, r0 + T)
+            band = np.full((T, W, nb), np.nan, np.float32)
+            for iy in range(r0 // h, (r1 - 1) // h + 1):
+                s = strip(iy)
+                a0, a1 = max(r0, iy * h), min(r1, (iy + 1) * h)
+                band[a0 - r0:a1 - r0] = s[a0 - iy * h:a1 - iy * h]
+            for iy in [k for k in rows if (k + 1) * h <= r1]:
+                del rows[iy]                      # tile rows above the next band: done
+            for c0 in range(0, W, T):
+                seg = np.full((T, T, nb), np.nan, np.float32)
+                blk = band[:, c0:c0 + T]
+                seg[:, :blk.shape[1]] = blk
+                yield seg
+    tags, desc = _geotiff_georef(plan, band_names)
+    tifffile.imwrite(path, segments(), shape=(H, W, nb), dtype=np.float32, tile=(T, T), compression="zlib",
+                     photometric="minisblack", planarconfig="contig", metadata=None, extratags=tags,
+                     description=desc)
+
+
+def write_geotiff_mosaic(path, radiance, plan: Plan, band_names):
+    """Radiance (H, W, nb) float32 W m^-2 sr^-1 um^-1 as a cloud-optimised-layout GeoTIFF: 256 x 256
+    tiles, deflate, samples contiguous (one sample per band), the georeference of the image's pixel
+    grid in the DEM's CRS, 2x block-mean overviews in SubIFDs down to one tile."""
+    import tifffile
+    tags, desc = _geotiff_georef(plan, band_names)
     levels = [np.ascontiguousarray(radiance, dtype=np.float32)]
     while max(levels[-1].shape[:2]) > GEOTIFF_TILE and min(levels[-1].shape[:2]) >= 2:
         a = levels[-1]
@@ -602,7 +665,6 @@ def write_geotiff_mosaic(path, radiance, plan: Plan, band_names):
         n = ok.sum(axis=(1, 3))
         s = np.where(ok, b, 0.0).sum(axis=(1, 3), dtype=np.float64)
         levels.append(np.where(n > 0, s / np.maximum(n, 1), np.nan).astype(np.float32))   # mean of valid
-    desc = json.dumps({"bands": band_names, "unit": "W m^-2 sr^-1 um^-1", "quantity": "at-sensor radiance"})
     kw = dict(tile=(GEOTIFF_TILE, GEOTIFF_TILE), compression="zlib", photometric="minisblack",
               planarconfig="contig", metadata=None)
     with tifffile.TiffWriter(path) as tw:

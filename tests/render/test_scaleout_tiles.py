@@ -55,12 +55,13 @@ def runs(tmp_path_factory):
     killed = killed_key = None
     t0 = time.monotonic()
     while killed is None and job.poll() is None and time.monotonic() - t0 < 300:
-        procs = _tile_processes(out)
-        if procs:
-            killed = procs[0]["ppid"]            # the Dask worker running this tile
-            killed_key = json.loads(procs[0]["cmdline"][-1])["key"]
-            time.sleep(1.0)                      # mid-tile: its bpy process is rendering
-            os.kill(killed, signal.SIGKILL)
+        if _tile_processes(out):
+            time.sleep(0.5)                      # mid-tile: its bpy process is importing / rendering
+            procs = _tile_processes(out)         # one still running now
+            if procs:
+                killed = procs[0]["ppid"]        # the Dask worker running this tile
+                killed_key = json.loads(procs[0]["cmdline"][-1])["key"]
+                os.kill(killed, signal.SIGKILL)
         time.sleep(0.2)
     stdout, stderr = job.communicate(timeout=600)
     assert job.returncode == 0, stderr
@@ -134,3 +135,25 @@ def test_mosaic_geotiff_is_tiled_compressed_georeferenced(runs):
     # the image's pixel grid: 80 px of 1 m centred on the DEM's valid box = the DEM's own samples
     assert g["crs"] == "EPSG:32616" and g["sx"] == g["sy"] == 1.0
     assert g["x0"] == pytest.approx(500000.5, abs=1e-6) and g["y0"] == pytest.approx(3999999.5, abs=1e-6)
+
+
+def test_mosaic_over_the_memory_limit_is_a_streamed_geotiff(runs, tmp_path):
+    """An image over the in-memory mosaic's pixels: the GeoTIFF written tile row by tile row from
+    the same tiles equals the in-memory one (no overviews), published with render.json only."""
+    import tifffile
+
+    from ssmc_addon.core import scaleout as S
+    from ssmc_addon.core.atomic import output_run
+    from ssmc_addon.core.scene import load_scene
+    sc = load_scene(runs["dir"] / "scene.toml")
+    plan = S.plan_tiles(sc, (2, 2))
+    out = tmp_path / "big"
+    with output_run(out, what="test") as run:
+        paths = S.write_mosaic(run, out, plan, sc, runs["tiled"] / "tiles", {"total": 4}, max_pixels=100)
+    assert sorted(p.name for p in out.iterdir()) == ["radiance.tif", "render.json"] == sorted(
+        p.name for p in paths.values())
+    with tifffile.TiffFile(out / "radiance.tif") as a, tifffile.TiffFile(runs["tiled"] / "radiance.tif") as b:
+        assert a.pages[0].is_tiled and not a.pages[0].subifds
+        np.testing.assert_array_equal(a.pages[0].asarray(), b.pages[0].asarray())
+        assert a.pages[0].tags["ModelTiepointTag"].value == b.pages[0].tags["ModelTiepointTag"].value
+    assert "GeoTIFF only" in json.loads((out / "render.json").read_text())["tiled"]["mosaic"]
