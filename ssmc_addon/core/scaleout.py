@@ -269,15 +269,13 @@ def halo_m(relief_m, sun_elevation_deg, sky_distance_m, spacing_m) -> tuple[floa
 
 
 def _auto_grid(W, H, halo_px):
-    def divs(n):
-        return [d for d in range(1, n + 1) if n % d == 0]
-    for n in divs(W):
-        if W // n <= AUTO_MAX_TILE_PX:
-            break
-    for m in divs(H):
-        if H // m <= AUTO_MAX_TILE_PX:
-            break
-    return n, m
+    """Per axis: the fewest tiles (dividing the side) of at most AUTO_MAX_TILE_PX px whose side is
+    not smaller than the halo; if none is that small, the smallest tiles that still hold the halo."""
+    def pick(side):
+        ok = [d for d in range(1, side + 1) if side % d == 0 and (d == 1 or side // d >= halo_px)]
+        small = [d for d in ok if side // d <= AUTO_MAX_TILE_PX]
+        return small[0] if small else ok[-1]
+    return pick(W), pick(H)
 
 
 def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None) -> Plan:

@@ -94,6 +94,13 @@ def test_plan_halo_grid_and_keys(scene):
     assert S.plan_tiles(load_scene(scene), "AUTO").grid == (1, 1)       # 80 px fit one AUTO tile
 
 
+def test_auto_grid():
+    assert S._auto_grid(80, 80, 26.0) == (1, 1)
+    assert S._auto_grid(4096, 3000, 26.0) == (4, 3)            # 1024 x 1000 px tiles
+    assert S._auto_grid(4099, 2048, 26.0) == (1, 2)            # 4099 is prime: one column
+    assert S._auto_grid(4096, 4096, 1500.0) == (2, 2)          # tiles of 2048 px hold a 1500 px halo
+
+
 def test_plan_refuses_bad_grids(scene):
     sc = load_scene(scene)
     with pytest.raises(SSMCInputError, match="does not divide"):
