@@ -506,8 +506,11 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
+    from .rungs import chosen_scene, describe, render_lambert
+    block = scene_block(prep.scene)          # the user's scene (hash), before an automatic choice
+    prep, choice = chosen_scene(prep)        # [render] accuracy with method "auto" (core.methodchoice)
     sc = prep.scene
-    print(f"ssmc render: scene {sc['name']!r} hash {sc.hash[:12]}, {len(prep.bands)} bands, "
+    print(f"ssmc render: scene {sc['name']!r} hash {block['hash'][:12]}, {len(prep.bands)} bands, "
           f"codes {prep.codes}", file=stream, flush=True)
     w, h = sc["camera"]["resolution"]
     method, why = choose_method(sc["render"], file=sc.path)
@@ -523,7 +526,18 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
               flush=True)
         job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
         print(f"ssmc render: method {why}", file=stream, flush=True)
-        if method == "deferred":
+        if choice is not None:
+            print(f"ssmc render: {describe(choice)}", file=stream, flush=True)
+        if choice is not None and choice.settings["method"] == "lambert":
+            from .deferred import sky_view_sampler
+            ortho = cam_info["projection"] == "orthographic"
+            rendered = render_lambert(bscene, job, samples=sc["render"]["samples"], reason=describe(choice),
+                                      h_function=sc["render"]["h_function"],
+                                      to_view=prep.to_view if ortho else None,
+                                      camera_location=None if ortho else cam_info["location_m"],
+                                      sky_view=sky_view_sampler(prep, cam_info.get("terrain_gsd_m"), stream=stream),
+                                      progress=progress, stream=stream, workdir=run.dir)
+        elif method == "deferred":
             from .deferred import render_deferred, sky_view_sampler
             ortho = cam_info["projection"] == "orthographic"
             rendered = render_deferred(bscene, job, samples=sc["render"]["samples"],
@@ -539,7 +553,9 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
                 write_sky_view_attribute(_ob, prep, cam_info.get("terrain_gsd_m"), stream=stream)
             rendered = render_bands(bscene, job, progress=progress, stream=stream, workdir=run.dir)
             rendered.method = {"method": "passes", "method_reason": why}
-        paths = finish(out_dir, rendered, sc.data, scene_block(sc), prep.bands, prep.illumination,
+        if choice is not None:
+            rendered.method["auto"] = choice.record()
+        paths = finish(out_dir, rendered, sc.data, block, prep.bands, prep.illumination,
                        prep.entries, prep.to_sun, prep.to_view, cam_info, run=run)
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
           f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)

@@ -63,6 +63,8 @@ EXAMPLES = {
     "bench": [
         (["bench", "--list"], "the benchmarks there are"),
         (["bench", "physics"], "run benchmarks/bench_physics.py (numbers and charts into benchmarks/results/)"),
+        (["bench", "pareto", "--quick"], "speed against accuracy of every render method and setting, tiny "
+         "renders (< 5 min; docs/benchmarks.md)"),
     ],
     "demo": [
         (["demo"], "render the bundled Jacksboro scene to out/demo"),

@@ -1,4 +1,4 @@
-"""`bench [NAME ...] [--list] [--args "ARGS"]`: run benchmarks/bench_<NAME>.py (all when no NAME).
+"""`bench [NAME ...] [--list] [--quick] [--args "ARGS"]`: run benchmarks/bench_<NAME>.py (all when no NAME).
 
 Each benchmark is a standalone script that prints its numbers and writes JSON + a PNG chart + the
 command that made them into benchmarks/results/ (docs/developer.md, "Benchmarks"). This command
@@ -43,6 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--list", action="store_true", help="list the benchmarks and exit")
     p.add_argument("--args", dest="script_args", default="", metavar='"ARGS"',
                    help='arguments passed to every benchmark script, as one string (e.g. --args "--quick")')
+    p.add_argument("--quick", action="store_true",
+                   help="pass --quick to every benchmark script (small sizes; `bench pareto --quick` < 5 min)")
 
 
 def run(args) -> int:
@@ -58,6 +60,8 @@ def run(args) -> int:
         extra = shlex.split(args.script_args or "")
     except ValueError as exc:
         raise SSMCInputError(f"cannot split {args.script_args!r}: {exc}", field="--args") from None
+    if getattr(args, "quick", False) and "--quick" not in extra:
+        extra.append("--quick")
     unknown = [n for n in names if n not in benches]
     if unknown:
         raise SSMCInputError(f"unknown benchmark {', '.join(repr(n) for n in unknown)}; available: "

@@ -160,6 +160,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lut_tolerance": Key(_NUM, 1e-3, "relative", "shader_method 'lut': largest interpolation error of "
                              "the baked table against the core (measured per build); above it the material "
                              "uses the 'svm' node group", lo=1e-6, hi=1.0),
+        "accuracy": Key(_NUM, None, "relative", "with method 'auto': render with the cheapest combination "
+                        "(method, H choice, pruning, mesh spacing, samples) whose measured 99th-percentile "
+                        "relative error is within this (core.methodchoice, docs/benchmarks.md); unset: the "
+                        "settings above", nullable=True, lo=0.0, lo_open=True, hi=1.0),
     },
     "output": {
         "exr": Key((str,), "radiance.exr", "file name", "multi-channel float32 OpenEXR"),
@@ -198,6 +202,8 @@ class Scene:
         d["terrain"]["classmap"] = self.file_hashes.get("terrain.classmap")
         d["sensor"]["srf_table"] = self.file_hashes.get("sensor.srf_table")
         d["render"].pop("allow_large", None)    # a permission, not an input: same pixels either way
+        if d["render"].get("accuracy") is None:     # unset: the hash of scenes from before the key
+            d["render"].pop("accuracy", None)
         d["library"]["paths"] = [self.file_hashes.get(f"library.paths[{k}]")
                                  for k in range(len(self.data["library"]["paths"]))]
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
@@ -231,6 +237,11 @@ def _check_value(v, spec: Key, file, section, key):
     if float in spec.types and isinstance(v, int) and not isinstance(v, bool):
         v = float(v)
     return v
+
+
+def check_override_value(section: str, key: str, v, *, file=None):
+    """One [section] key's value checked (and normalised) as the scene file's own would be."""
+    return _check_value(v, SCHEMA[section][key], file, section, key)
 
 
 def _check_range(v, spec, file, section, key):

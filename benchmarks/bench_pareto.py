@@ -1,0 +1,295 @@
+"""Speed against accuracy (issue #14): every render method and setting, timed and compared with a reference.
+
+Scenes: the demo scene (scenes/jacksboro.toml, real DEM, 5 SSMC classes, 10 bands, nadir) and the
+synthetic hill at an oblique view (scenes/example.toml: 30 deg from azimuth 200, sun 15 deg high so
+the hill casts shadows, multispectral), both at a tiny resolution (--quick: 32 x 34 / 48 x 32 px).
+Per scene the Blender scene is built once per mesh spacing (full DEM posts, 1x / 2x / 4x the camera's
+GSD) and each configuration rendered in it:
+- deferred (core.deferred): each H choice, samples 1 / 4 / 16 / 64, each mesh spacing;
+- passes (one Cycles render per 3 bands with the SSMC shaders): svm / osl / lut, each H choice,
+  prune tolerance 0 / 1e-3 / 1e-2;
+- lambert: a Lambertian of the same directional-hemispherical albedo (core.pareto.lambert_shade);
+- PLUGIN_CONFIGS: rungs other features add (issue #17's real-time mapped material; empty today).
+Time: wall seconds of the render call (Cycles + core, the scene already built; per-pass shaders
+rendered twice and the second timed, the first compiles the kernel), as a ratio to a
+Principled BSDF render of the same scene at the same samples, measured in the same run (the median
+of the baseline renders taken before, between and after the configurations). Error: core.pareto
+(relative per band against the reference: deferred, exact H, full DEM mesh, 64 point samples per
+pixel -- the core per point sample from the render's own geometry), median / p99 / max over the
+interior pixels (core.pareto.pixel_classes of the reference's point samples: fully covered, one
+code, not a shadow boundary); edge and shadow-boundary pixels (antialiasing) reported beside it.
+
+Usage: ./ssmc bench pareto [--quick]   (or .venv/bin/python benchmarks/bench_pareto.py [--quick] [--write-table])
+Writes benchmarks/results/bench_pareto.json and bench_pareto.png (+ the command line);
+--write-table also writes ssmc_addon/data/method_bounds.json (core.methodchoice's table).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+RESULTS = ROOT / "benchmarks" / "results"
+
+#: rungs other features plug in: (rung name, settings, render function(bscene, job, prep, info, settings))
+#: -- issue #17's real-time mapped material goes here (and its method name into
+#: core.methodchoice.PLUGIN_RUNGS)
+PLUGIN_CONFIGS: list = []
+
+
+def log(msg):
+    print(msg, flush=True)
+
+
+def scenes(quick):
+    from ssmc_addon.core.paths import SCENES_DIR
+    res_demo = [32, 34] if quick else [64, 68]
+    res_hill = [48, 32] if quick else [96, 64]
+    return [
+        ("demo", SCENES_DIR / "jacksboro.toml", {"camera": {"resolution": res_demo}}),
+        ("hill-oblique", SCENES_DIR / "example.toml",
+         {"camera": {"resolution": res_hill}, "sun": {"elevation_deg": 15.0},
+          "sensor": {"preset": "multispectral", "dn": {"enabled": False}},
+          "atmosphere": {"transmittance": None, "path_radiance_w_m2_sr_um": None}}),
+    ]
+
+
+def settings(method, shader="svm", h="exact", prune=1e-3, mesh=1, samples=4):
+    return {"method": method, "shader_method": shader, "h_function": h, "prune_tolerance": prune,
+            "mesh": mesh, "samples": samples}
+
+
+def rung_name(s):
+    if s["method"] == "passes":
+        head = f"passes/{s['shader_method']}/{s['h_function']}/prune{s['prune_tolerance']:g}"
+    else:
+        head = f"{s['method']}/{s['h_function']}" if s["method"] == "deferred" else s["method"]
+    mesh = "full" if s["mesh"] == "full" else f"{s['mesh']}xGSD"
+    return f"{head}/{mesh}/{s['samples']}spp"
+
+
+def configs(quick):
+    H = ("hapke1981", "hapke2002", "exact")
+    out = []
+    if quick:
+        out += [settings("deferred", h=h) for h in H]
+        out += [settings("deferred", samples=n) for n in (1, 16)]
+        out += [settings("deferred", mesh=m) for m in ("full", 2, 4)]
+        out += [settings("lambert"), settings("lambert", samples=1, mesh=4)]
+        out += [settings("passes", shader=sh) for sh in ("svm", "lut")]
+        out += [settings("passes", prune=0.0), settings("passes", shader="osl")]
+    else:
+        out += [settings("deferred", h=h, samples=n, mesh=m) for h in H for n in (1, 4, 16, 64)
+                for m in ("full", 1, 2, 4) if (h == "exact" or (n == 4 and m == 1))]
+        out += [settings("lambert", samples=n, mesh=m) for n in (1, 4, 16) for m in (1, 4)]
+        out += [settings("passes", shader=sh, h=h, prune=p) for sh in ("svm", "osl", "lut") for h in H
+                for p in (0.0, 1e-3, 1e-2) if (h == "exact" or p == 1e-3)]
+        out += [settings("passes", samples=n) for n in (1, 16)]
+    return out
+
+
+def _mesh_target(mesh, prep):
+    if mesh == "full":
+        return min(abs(float(prep.dem.pixel_size_m[0])), abs(float(prep.dem.pixel_size_m[1])))
+    return float(mesh) * prep.gsd_m
+
+
+def _principled(bscene, ob, samples, workdir):
+    """Wall time of one Cycles render of the scene with every terrain slot a Principled BSDF."""
+    import bpy
+    from ssmc_addon.blender.deferred import point_sampling
+    from ssmc_addon.blender.render import render_still_to
+    from ssmc_addon.core import deferred as cd
+    mat = bpy.data.materials.get("bench principled") or bpy.data.materials.new("bench principled")
+    from ssmc_addon.blender import compat
+    compat.set_material_use_nodes(mat)
+    saved = [s.material for s in ob.material_slots]
+    for s in ob.material_slots:
+        s.material = mat
+    try:
+        t = time.perf_counter()
+        with point_sampling(bscene, cd.supersample_factor(samples)):
+            render_still_to(bscene, os.path.join(workdir, "principled.exr"))
+        return time.perf_counter() - t
+    finally:
+        for s, m in zip(ob.material_slots, saved):
+            s.material = m
+
+
+def run_one(s, bscene, prep, info, job0, workdir):
+    import dataclasses
+
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.deferred import render_deferred, sky_view_sampler, write_sky_view_attribute
+    from ssmc_addon.blender.deferred import point_sampling
+    from ssmc_addon.blender.rungs import render_lambert
+    from ssmc_addon.core import deferred as cd
+    gsd = info.get("terrain_gsd_m")
+    job = dataclasses.replace(job0, built={}, settings=dataclasses.replace(
+        job0.settings, method=s["shader_method"], h_function=s["h_function"], prune_tol=s["prune_tolerance"],
+        force_rebuild=True))
+    sv = sky_view_sampler(prep, gsd, stream=open(os.devnull, "w"))
+    t = time.perf_counter()
+    if s["method"] == "deferred":
+        r = render_deferred(bscene, job, samples=s["samples"], h_function=s["h_function"], to_view=prep.to_view,
+                            sky_view=sv, workdir=workdir)
+    elif s["method"] == "lambert":
+        r = render_lambert(bscene, job, samples=s["samples"], sky_view=sv, to_view=prep.to_view, workdir=workdir)
+    else:
+        write_sky_view_attribute(bscene.objects["SSMC Terrain"], prep, gsd, stream=open(os.devnull, "w"))
+        k = cd.supersample_factor(s["samples"])
+        osl_was = bscene.cycles.shading_system
+        bscene.cycles.shading_system = s["shader_method"] == "osl"
+        try:
+            r = render.render_bands(bscene, job, workdir=workdir, supersample=k)
+        finally:
+            bscene.cycles.shading_system = osl_was
+    return r, time.perf_counter() - t
+
+
+def bench_scene(name, path, ov, cfgs, workdir):
+    import bpy
+
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.deferred import render_buffers
+    from ssmc_addon.core.pareto import error_stats, pixel_classes
+    from ssmc_addon.core.scene import load_scene
+    sc = load_scene(path, overrides=ov)
+    prep0 = render.prepare(sc)
+    meshes = ["full"] + sorted({c["mesh"] for c in cfgs if c["mesh"] != "full"})
+    ref = None
+    rows, base = [], []
+    for mesh in meshes:
+        todo = [c for c in cfgs if c["mesh"] == mesh]
+        if mesh != "full" and not todo:
+            continue
+        ov2 = json.loads(json.dumps(ov))
+        ov2.setdefault("terrain", {})["target_gsd_m"] = _mesh_target(mesh, prep0)
+        sc2 = load_scene(path, overrides=ov2)
+        prep = render.prepare(sc2)
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bs = bpy.context.scene
+        ob, info = render.build(prep, bs)
+        job0 = render.job_for(sc2.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+        log(f"  {name}: mesh {mesh} ({len(ob.data.vertices)} vertices), {len(prep.bands)} bands")
+        base.append(_principled(bs, ob, 4, workdir))
+        if ref is None:
+            r, t = run_one(settings("deferred", mesh="full", samples=64), bs, prep, info, job0, workdir)
+            ref = r
+            classes = pixel_classes(render_buffers(bs, 8, sun_name=job0.sun_name, workdir=workdir))
+            log(f"  {name}: reference (deferred, exact, full mesh, 64 point samples) {t:.2f} s; "
+                + ", ".join(f"{v.sum()} {k}" for k, v in classes.items()) + " px")
+        runs = [(rung_name(s), s, None) for s in todo] + [(n, s, fn) for n, s, fn in PLUGIN_CONFIGS
+                                                            if s["mesh"] == mesh]
+        for rung, s, fn in runs:
+            if fn is None:
+                r, t = run_one(s, bs, prep, info, job0, workdir)
+                if s["method"] == "passes":      # the first render of a shader compiles its kernel:
+                    r, t = run_one(s, bs, prep, info, job0, workdir)   # time the second
+            else:
+                t = time.perf_counter()
+                r = fn(bs, job0, prep, info, s)
+                t = time.perf_counter() - t
+            both = r.alpha > 0.999
+            err = error_stats(r.radiance, ref.radiance, job0.direct, classes["interior"] & both)
+            aa = {k: error_stats(r.radiance, ref.radiance, job0.direct, classes[k] & both)
+                  for k in ("edge", "shadow_boundary") if np.any(classes[k] & both)}
+            rows.append({"scene": name, "rung": rung, "settings": s, "seconds": t, "error": err,
+                         "antialiasing": aa, "vertices": len(ob.data.vertices)})
+            log(f"    {rung:45s} {t:6.2f} s  interior p99 {max(err['p99']):.2e} max {max(err['max']):.2e}"
+                + "".join(f"; {k} p99 {max(v['p99']):.2e}" for k, v in aa.items()))
+        base.append(_principled(bs, ob, 4, workdir))
+    b = statistics.median(base)
+    for r in rows:
+        r["time_ratio"] = r["seconds"] / b
+    return rows, {"principled_seconds": base, "principled_median_s": b, "principled_samples": 4}
+
+
+def chart(rows, path, title):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from ssmc_addon.core.pareto import pareto_front
+    names = sorted({r["scene"] for r in rows})
+    fig, axes = plt.subplots(1, len(names), figsize=(8 * len(names), 7))
+    axes = np.atleast_1d(axes)
+    for ax, sn in zip(axes, names):
+        rs = [r for r in rows if r["scene"] == sn]
+        t = np.array([r["time_ratio"] for r in rs])
+        e = np.array([max(max(r["error"]["p99"]), 1e-9) for r in rs])
+        front = pareto_front(t, e)
+        colours = {"deferred": "C0", "passes": "C1", "lambert": "C2"}
+        for k, r in enumerate(rs):
+            ax.scatter(t[k], e[k], c=colours.get(r["settings"]["method"], "C3"), s=28,
+                       edgecolors="k" if k in front else "none", zorder=3)
+            ax.annotate(r["rung"], (t[k], e[k]), fontsize=5.5, xytext=(3, 2), textcoords="offset points")
+        ft = t[front]
+        fe = e[front]
+        ax.step(ft, fe, where="post", c="k", lw=0.8, label="Pareto front")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("render time / Principled BSDF render (same scene, same run)")
+        ax.set_ylabel("p99 relative error, worst band (floor 1e-9)")
+        ax.set_title(sn, fontsize=9)
+        for m, c in colours.items():
+            ax.scatter([], [], c=c, label=m)
+        ax.legend(fontsize=7)
+        ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="tiny renders, few settings per axis (< 5 min)")
+    ap.add_argument("--write-table", action="store_true",
+                    help="also write ssmc_addon/data/method_bounds.json (the automatic choice's table)")
+    ap.add_argument("--out", default=str(RESULTS), help="results folder")
+    args = ap.parse_args(argv)
+    import bpy
+
+    from ssmc_addon.core.atomic import atomic_write_text, private_tempdir
+    from ssmc_addon.core.pareto import bounds_table
+    t0 = time.perf_counter()
+    cmd = "python benchmarks/bench_pareto.py" + (" --quick" if args.quick else "") + \
+        (" --write-table" if args.write_table else "")
+    cfgs = configs(args.quick)
+    rows, baselines = [], {}
+    with private_tempdir(prefix="ssmc_pareto_") as tmp:
+        for k, (name, path, ov) in enumerate(scenes(args.quick), 1):
+            log(f"bench pareto: scene {k}/2 {name}: {len(cfgs)} configurations")
+            r, b = bench_scene(name, path, ov, cfgs, tmp)
+            rows += r
+            baselines[name] = b
+    machine = f"{platform.platform()}, {os.cpu_count()} CPUs, Blender {bpy.app.version_string}"
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    doc = {"command": cmd, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine,
+           "quick": args.quick, "baselines": baselines, "rows": rows, "seconds": time.perf_counter() - t0}
+    atomic_write_text(out_dir / "bench_pareto.json", json.dumps(doc, indent=1))
+    chart(rows, out_dir / "bench_pareto.png", f"{cmd}  ({machine})")
+    table = bounds_table(rows, command=cmd, machine=machine)
+    if args.write_table:
+        from ssmc_addon.core.methodchoice import BOUNDS_FILE
+        atomic_write_text(BOUNDS_FILE, json.dumps(table, indent=1) + "\n")
+        log(f"bench pareto: wrote {BOUNDS_FILE}")
+    log("bench pareto: rung (worst over scenes)                      time ratio   p99      max")
+    for e in table["rungs"]:
+        log(f"  {e['rung']:55s} {e['time_ratio']:7.2f}x  {e['p99']:.2e} {e['max']:.2e}")
+    log(f"bench pareto: {len(rows)} renders compared in {time.perf_counter() - t0:.0f} s; wrote "
+        f"{out_dir / 'bench_pareto.json'} and .png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
