@@ -514,6 +514,8 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
           f"codes {prep.codes}", file=stream, flush=True)
     w, h = sc["camera"]["resolution"]
     method, why = choose_method(sc["render"], file=sc.path)
+    if choice is not None:
+        why = describe(choice)
     est = estimate_render(w, h, len(prep.bands), sc["render"]["samples"], threads=sc["render"]["threads"],
                           dn=sc["sensor"]["dn"]["enabled"], method=method)
     print(f"ssmc render: estimate {describe_estimate(est)}"
@@ -526,12 +528,10 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
               flush=True)
         job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
         print(f"ssmc render: method {why}", file=stream, flush=True)
-        if choice is not None:
-            print(f"ssmc render: {describe(choice)}", file=stream, flush=True)
         if choice is not None and choice.settings["method"] == "lambert":
             from .deferred import sky_view_sampler
             ortho = cam_info["projection"] == "orthographic"
-            rendered = render_lambert(bscene, job, samples=sc["render"]["samples"], reason=describe(choice),
+            rendered = render_lambert(bscene, job, samples=sc["render"]["samples"], reason=why,
                                       h_function=sc["render"]["h_function"],
                                       to_view=prep.to_view if ortho else None,
                                       camera_location=None if ortho else cam_info["location_m"],

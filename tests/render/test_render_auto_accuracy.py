@@ -1,0 +1,77 @@
+"""`[render] accuracy` with method "auto" (issue #14 item 3) through the real `render` command: the
+demo scene at the benchmark's tiny resolution (32 x 34 px, bench_pareto --quick), rendered at two
+accuracies read off the committed bounds table (ssmc_addon/data/method_bounds.json): a loose one
+(1.0) and a tight one (just above the smallest bound in the table). Each render's measured error --
+core.pareto's metric against the benchmark's reference (deferred, exact H, full DEM mesh, 64 point
+samples per pixel), p99 over interior pixels, worst band -- must be within its accuracy, the
+render.json must record the choice, the predicted and the bound error, and the looser accuracy
+must be the cheaper: checked on the table's cost model (time ratio to a Principled render, measured
+side by side by the benchmark) and printed as the measured seconds of this run (no timed assertion:
+the machine is shared)."""
+import json
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
+from ssmc_addon.blender import render  # noqa: E402
+from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
+from ssmc_addon.core import methodchoice, outputs, pareto  # noqa: E402
+from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.scene import load_scene  # noqa: E402
+
+SCENE = SCENES_DIR / "jacksboro.toml"
+OV = {"camera": {"resolution": [32, 34]}}
+
+
+def _reference():
+    sc0 = load_scene(SCENE, overrides=OV)
+    prep0 = render.prepare(sc0)
+    px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
+    ov = {**OV, "terrain": {"target_gsd_m": px}}
+    sc = load_scene(SCENE, overrides=ov)
+    prep = render.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bs = bpy.context.scene
+    _ob, info = render.build(prep, bs)
+    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    ref = bdeferred.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view,
+                                    sky_view=bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m")))
+    classes = pareto.pixel_classes(bdeferred.render_buffers(bs, 8))
+    return ref, classes, job
+
+
+def test_render_auto_accuracy_two_levels(tmp_path):
+    table = methodchoice.load_bounds()
+    tight = 1.01 * min(r["p99"] for r in table["rungs"])
+    loose = 1.0
+    ref, classes, job = _reference()
+    got = {}
+    for acc in (loose, tight):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        paths = render_file(SCENE, tmp_path / f"acc{acc:g}", {**OV, "render": {"accuracy": acc}})
+        ch, _h, meta = outputs.read_exr(paths["exr"])
+        img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
+        mask = classes["interior"] & np.isfinite(ch["id.ssmc_code"])
+        err = pareto.error_stats(img, ref.radiance, job.direct, mask)
+        auto = meta["render"]["auto"]
+        assert json.loads(paths["json"].read_text())["render"]["auto"] == auto
+        assert auto["accuracy_bound"] == acc and auto["predicted_error_p99"] <= acc
+        assert meta["render"]["method_reason"].startswith(f"auto ({auto['rung']})")
+        assert max(err["p99"]) <= acc, f"accuracy {acc}: measured p99 {max(err['p99']):.3g} ({auto['rung']})"
+        got[acc] = (auto, max(err["p99"]), sum(p["seconds"] for p in meta["render"]["passes"]))
+        print(f"accuracy {acc:g}: {auto['rung']}, predicted p99 {auto['predicted_error_p99']:.3g}, measured "
+              f"{max(err['p99']):.3g}, predicted time {auto['predicted_time_ratio']:.2f}x Principled, "
+              f"measured {got[acc][2]:.2f} s")
+    assert got[loose][0]["rung"] != got[tight][0]["rung"]
+    assert got[loose][0]["predicted_time_ratio"] < got[tight][0]["predicted_time_ratio"]
+
+
+def test_render_auto_accuracy_out_of_reach_is_refused_before_anything(tmp_path):
+    from ssmc_addon.errors import SSMCInputError
+    with pytest.raises(SSMCInputError) as ex:
+        render_file(SCENE, tmp_path / "o", {**OV, "render": {"accuracy": 1e-9}})
+    assert ex.value.field == "accuracy"
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
