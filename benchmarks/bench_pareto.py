@@ -20,7 +20,8 @@ interior pixels (core.pareto.pixel_classes of the reference's point samples: ful
 code, not a shadow boundary); edge and shadow-boundary pixels (antialiasing) reported beside it.
 
 Usage: ./ssmc bench pareto [--quick]   (or .venv/bin/python benchmarks/bench_pareto.py [--quick] [--write-table])
-Writes benchmarks/results/bench_pareto.json and bench_pareto.png (+ the command line);
+Writes benchmarks/results/bench_pareto.json and bench_pareto.png (--quick; the full sweep:
+bench_pareto_full.json / .png) with the command line;
 --write-table also writes ssmc_addon/data/method_bounds.json (core.methodchoice's table).
 """
 from __future__ import annotations
@@ -276,8 +277,9 @@ def main(argv=None):
     out_dir.mkdir(parents=True, exist_ok=True)
     doc = {"command": cmd, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine,
            "quick": args.quick, "baselines": baselines, "rows": rows, "seconds": time.perf_counter() - t0}
-    atomic_write_text(out_dir / "bench_pareto.json", json.dumps(doc, indent=1))
-    chart(rows, out_dir / "bench_pareto.png", f"{cmd}  ({machine})")
+    stem = "bench_pareto" if args.quick else "bench_pareto_full"
+    atomic_write_text(out_dir / f"{stem}.json", json.dumps(doc, indent=1))
+    chart(rows, out_dir / f"{stem}.png", f"{cmd}  ({machine})")
     table = bounds_table(rows, command=cmd, machine=machine)
     if args.write_table:
         from ssmc_addon.core.methodchoice import BOUNDS_FILE
@@ -287,7 +289,7 @@ def main(argv=None):
     for e in table["rungs"]:
         log(f"  {e['rung']:55s} {e['time_ratio']:7.2f}x  {e['p99']:.2e} {e['max']:.2e}")
     log(f"bench pareto: {len(rows)} renders compared in {time.perf_counter() - t0:.0f} s; wrote "
-        f"{out_dir / 'bench_pareto.json'} and .png")
+        f"{out_dir / (stem + '.json')} and .png")
     return 0
 
 

@@ -1,7 +1,7 @@
 """`[render] accuracy` with method "auto" (issue #14 item 3) through the real `render` command: the
 demo scene at the benchmark's tiny resolution (32 x 34 px, bench_pareto --quick), rendered at two
 accuracies read off the committed bounds table (ssmc_addon/data/method_bounds.json): a loose one
-(1.0) and a tight one (just above the smallest bound in the table). Each render's measured error --
+(1.0) and a tight one (between the two smallest bounds in the table). Each render's measured error --
 core.pareto's metric against the benchmark's reference (deferred, exact H, full DEM mesh, 64 point
 samples per pixel), p99 over interior pixels, worst band -- must be within its accuracy, the
 render.json must record the choice, the predicted and the bound error, and the looser accuracy
@@ -45,7 +45,10 @@ def _reference():
 
 def test_render_auto_accuracy_two_levels(tmp_path):
     table = methodchoice.load_bounds()
-    tight = 1.01 * min(r["p99"] for r in table["rungs"])
+    # tight: between the two smallest bounds (geometric mean), so that it selects the most accurate
+    # rung with a margin for Cycles' float differences between the two Blender series
+    b = sorted(r["p99"] for r in table["rungs"])
+    tight = (b[0] * b[1]) ** 0.5
     loose = 1.0
     ref, classes, job = _reference()
     got = {}
