@@ -1,7 +1,8 @@
 """Failure maps (issue #14 item 2): where each approximation departs from its reference (core.failuremaps).
 
 Charts: H approximations against exact Chandrasekhar H over (w, mu) with the 0.1 % / 1 % / 5 %
-contours; the albedo r_h of Hapke 1984 roughness (w = 1) over (i, theta_bar) and of the specular
+contours; Hapke 1984 roughness against a ray-marched Gaussian facet ensemble; the albedo r_h of Hapke 1984
+roughness (w = 1) over (i, theta_bar) and of the specular
 term over (i, s) for "paper" and "smith" masking (r_h > 1: energy not conserved); the lut
 method's lookup error by min(mu0, mu); the DEM decimation error by slope; and the stability sweep
 (NaN / Inf / negative counts) as a table. No Blender: numpy + matplotlib, ~10 s.
@@ -46,7 +47,21 @@ def main(argv=None):
     lm = {h: F.lut_map(height=h) for h in (128, 256)}
     dm = F.decimation_map((2, 4))
     st = F.stability_table()
-    fig, ax = plt.subplots(2, 4, figsize=(20, 9))
+    print("failure maps: roughness against a brute-force facet ensemble", flush=True)
+    rm = F.roughness_map((10.0, 20.0, 30.0), n=96 if args.quick else 128)
+    fig, ax = plt.subplots(2, 5, figsize=(25, 9))
+    a = ax[0, 4]
+    labels = [f"i{g[0]:.0f} e{g[1]:.0f} psi{g[2]:.0f}" for g in F.ROUGH_GEOMS]
+    for j, tb in enumerate((10.0, 20.0, 30.0)):
+        dep = [r["departure"] for r in rm["rows"] if r["theta_bar_deg"] == tb]
+        a.bar(np.arange(len(dep)) + 0.27 * (j - 1), dep, width=0.27, label=f"theta_bar {tb:.0f}")
+    a.axhline(0.0, c="k", lw=0.8)
+    a.set_xticks(range(len(labels)))
+    a.set_xticklabels(labels, rotation=45, fontsize=6)
+    a.set_ylabel("Hapke 1984 / brute force - 1")
+    a.set_title(f"roughness: Hapke 1984 vs ray-marched Gaussian facets ({rm['grid']}^2)", fontsize=8)
+    a.legend(fontsize=7)
+    ax[1, 4].axis("off")
     for a, (m, d) in zip(ax[0, :2], hm.items()):
         rel = np.array(d["rel_error"])
         im = a.pcolormesh(d["mu"], d["w"], np.log10(np.maximum(rel, 1e-9)), shading="auto", cmap="viridis")
@@ -112,7 +127,7 @@ def main(argv=None):
     small = {"h": {m: {k: v for k, v in d.items() if k != "rel_error"} for m, d in hm.items()},
              "energy": {k: v for k, v in em.items()},
              "lut": {h: {k: v for k, v in d.items() if k not in ("u", "v", "rel_error", "min_mu")} for h, d in lm.items()},
-             "decimation": dm, "stability": st, "command": cmd, "seconds": time.perf_counter() - t0}
+             "decimation": dm, "stability": st, "roughness": rm, "command": cmd, "seconds": time.perf_counter() - t0}
     atomic_write_text(out / "bench_failuremaps.json", json.dumps(small, indent=1))
     for m, d in hm.items():
         print(f"  H {m}: max {d['max']:.3%} at w {d['argmax']['w']:.2f} mu {d['argmax']['mu']:.2f}; "
@@ -120,6 +135,9 @@ def main(argv=None):
     for k, v in em["region"].items():
         print(f"  energy {k}: max r_h {v['max_r_h']:.4g}, violations {v['violations']}, "
               f"from i {v['i_min_violating_deg']}")
+    for r in rm["rows"]:
+        print(f"  roughness theta_bar {r['theta_bar_deg']:.0f} i {r['i']:.0f} e {r['e']:.0f} psi {r['psi']:.0f}: "
+              f"Hapke {r['hapke']:.4f} brute force {r['brute_force']:.4f} ({r['departure']:+.1%})")
     for h, d in lm.items():
         print(f"  lut {h}: max {d['max']:.2e} (bake reports {d['reported_max']:.2e}); p99 per min(mu0, mu) bin "
               + ", ".join(f"{x:.1e}" for x in d["p99_per_bin"]))

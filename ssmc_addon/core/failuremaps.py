@@ -11,8 +11,10 @@ Maps:
 - `energy_map`: directional-hemispherical reflectance r_h(mu0) (albedo, 1) of a conservative
   (w = 1) rough surface over (i, theta_bar) -- Hapke 1984's roughness correction -- and of the
   specular term alone over (i, s) for both masking variants ("paper", "smith"): where r_h > 1
-  (energy not conserved) or non-finite. The brute-force facet-ensemble integral is not built here
-  (docs/benchmarks.md says so).
+  (energy not conserved) or non-finite.
+- `roughness_map`: Hapke 1984's rough Lambertian (A/pi) mu0e S against a brute-force facet ensemble
+  (`roughness_bruteforce`: a periodic Gaussian random heightfield of the same mean slope, every
+  facet lit and seen or not by ray marching) over (theta_bar, i, e, psi).
 - `lut_map`: the table method's bilinear interpolation error (core.shaderlut) against the core
   over the normals a pass can see, binned by min(mu0, mu) (the horizon) and by position on the
   table's sphere map.
@@ -95,6 +97,84 @@ def energy_map(*, n_i: int = 19, n_theta: int = 13, n_s: int = 8, quad: int = 48
             "masking_difference": _l(np.abs(spec["paper"] - spec["smith"])),
             "region": {"roughness": summary(rough, theta, "theta_bar"),
                        **{f"specular_{k}": summary(v, s_vals, "s") for k, v in spec.items()}}}
+
+
+def _gaussian_surface(theta_bar_deg, n, corr, seed):
+    """Periodic Gaussian random heightfield (cell units, correlation length ~corr cells) and its
+    spectral gradients, scaled to Hapke's mean slope tan(theta_bar) = (2/pi) <tan theta> (Hapke
+    1984): Rayleigh slopes of per-axis deviation sigma have <tan theta> = sigma sqrt(pi/2), so
+    sigma = tan(theta_bar) sqrt(pi/2)."""
+    rng = np.random.default_rng(seed)
+    k = np.fft.fftfreq(n)
+    spec = np.fft.fft2(rng.normal(size=(n, n))) * np.exp(-((math.pi * corr) ** 2) * (k[:, None] ** 2 + k[None, :] ** 2))
+    ik = 2j * math.pi * k
+    z = np.real(np.fft.ifft2(spec))
+    gx = np.real(np.fft.ifft2(spec * ik[None, :]))
+    gy = np.real(np.fft.ifft2(spec * ik[:, None]))
+    scale = math.tan(math.radians(theta_bar_deg)) * math.sqrt(math.pi / 2.0) / math.sqrt(0.5 * (gx.var() + gy.var()))
+    return z * scale, gx * scale, gy * scale
+
+
+def _clear(z, d, tan_el):
+    """Posts whose ray towards the horizontal unit direction d, rising at tan_el, clears the
+    periodic surface z (bilinear, half-cell steps up to the relief's reach)."""
+    n = z.shape[0]
+    ys, xs = np.mgrid[0:n, 0:n].astype(float)
+    ok = np.ones(z.shape, bool)
+    reach = (z.max() - z.min()) / max(tan_el, 1e-9)
+    for t in np.arange(0.5, min(reach, 2.0 * n) + 0.5, 0.5):
+        x = (xs + t * d[0]) % n
+        y = (ys + t * d[1]) % n
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = x - x0, y - y0
+        x1, y1 = (x0 + 1) % n, (y0 + 1) % n
+        zz = (z[y0, x0] * (1 - fx) * (1 - fy) + z[y0, x1] * fx * (1 - fy) + z[y1, x0] * (1 - fx) * fy
+              + z[y1, x1] * fx * fy)
+        ok &= zz <= z + t * tan_el
+    return ok
+
+
+def roughness_bruteforce(theta_bar_deg, i_deg, e_deg, psi_deg, *, n=192, corr=6.0, seed=0) -> float:
+    """r / A (sr^-1) of a rough surface of Lambertian facets (albedo A): the radiance of every facet
+    (A/pi) J mu0_f, counted where it is lit (mu0_f > 0, ray to the sun clear) and seen (mu_f > 0,
+    ray to the sensor clear), weighted by its projected area mu_f / n_z, over the horizontal area's
+    projection cos e (notes §3's quantity, brute force)."""
+    z, gx, gy = _gaussian_surface(theta_bar_deg, n, corr, seed)
+    nrm = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+    nz = 1.0 / np.linalg.norm(nrm, axis=-1)
+    nrm = nrm * nz[..., None]
+    i, e, p = (math.radians(v) for v in (i_deg, e_deg, psi_deg))
+    L = np.array([math.sin(i), 0.0, math.cos(i)])
+    V = np.array([math.sin(e) * math.cos(p), math.sin(e) * math.sin(p), math.cos(e)])
+
+    def seen(D):
+        h = math.hypot(D[0], D[1])
+        mu = nrm @ D
+        return (mu > 0) & (_clear(z, D[:2] / h, D[2] / h) if h > 1e-12 else True), mu
+    vis_l, mu0f = seen(L)
+    vis_v, muf = seen(V)
+    return float(np.sum(np.where(vis_l & vis_v, mu0f * muf / nz, 0.0)) / (n * n * math.cos(e)) / math.pi)
+
+
+#: geometries of the roughness map (i, e, psi deg): single-direction cases, back- and forward scattering
+ROUGH_GEOMS = [(30.0, 0.0, 0.0), (75.0, 0.0, 0.0), (0.0, 80.0, 0.0), (60.0, 30.0, 0.0), (80.0, 60.0, 90.0),
+               (60.0, 60.0, 180.0), (85.0, 30.0, 180.0)]
+
+
+def roughness_map(theta_bars=(10.0, 20.0, 30.0), geoms=None, *, n=192) -> dict:
+    """Hapke 1984 (core.hapke.roughness_shadowing: r/A = mu0e S / pi for Lambertian facets)
+    against `roughness_bruteforce`; departure = Hapke / brute force - 1."""
+    geoms = ROUGH_GEOMS if geoms is None else geoms
+    rows = []
+    for tb in theta_bars:
+        for (i, e, p) in geoms:
+            g = geometry_from_angles(np.array(i), np.array(e), np.array(p))
+            R = hapke.roughness_shadowing(g, math.radians(tb))
+            model = float(R.mu0e) * float(R.S) / math.pi
+            brute = roughness_bruteforce(tb, i, e, p, n=n)
+            rows.append({"theta_bar_deg": tb, "i": i, "e": e, "psi": p, "hapke": model, "brute_force": brute,
+                         "smooth": math.cos(math.radians(i)) / math.pi, "departure": model / brute - 1.0})
+    return {"rows": rows, "grid": n}
 
 
 #: a material with every term of the table (diffuse, opposition, roughness, specular)

@@ -1,7 +1,8 @@
 """Failure maps (core/failuremaps.py, issue #14 item 2): the region each map documents in
 docs/benchmarks.md is the region the map finds. Each check is a consequence of a known result, not a
 tuned number: Hapke (2002) states his Eq. 13 is within 1 % of the exact H and the 1981 form within
-~4 %; a conservative smooth surface reflects everything (r_h = 1, notes §2); bilinear lookup error
+~4 %; a conservative smooth surface reflects everything (r_h = 1, notes §2); a ray-marched facet
+ensemble agrees with Hapke 1984 where only one direction is oblique; bilinear lookup error
 falls as the table samples the surface more finely, and the sampling is finest away from the
 horizon in mu; decimating a DEM loses more on steep slopes."""
 import numpy as np
@@ -39,6 +40,20 @@ def test_failure_map_energy_regions():
     assert r["specular_smith"]["violations"] == 0
     assert r["specular_paper"]["violations"] > 0 and r["specular_paper"]["i_min_violating_deg"] >= 88.0
     assert r["specular_paper"]["max_r_h"] > 1.0
+
+
+def test_failure_map_roughness_against_a_brute_force_facet_ensemble():
+    """Documented: with one direction vertical Hapke 1984 is within 3 % of the ray-marched Gaussian
+    surface (theta_bar 20 deg); with both oblique it overestimates forward scattering (psi 180)
+    and underestimates backscatter (psi 0) by more than 5 %."""
+    geoms = [(30.0, 0.0, 0.0), (75.0, 0.0, 0.0), (0.0, 80.0, 0.0), (60.0, 30.0, 0.0), (60.0, 60.0, 180.0)]
+    rows = F.roughness_map((20.0,), geoms, n=128)["rows"]
+    dep = {(r["i"], r["e"], r["psi"]): r["departure"] for r in rows}
+    for g in geoms[:3]:
+        assert abs(dep[g]) < 0.03, (g, dep[g])
+    assert dep[(60.0, 30.0, 0.0)] < -0.05 and dep[(60.0, 60.0, 180.0)] > 0.15
+    # the brute force itself: a smooth surface (theta_bar -> 0) is the plain Lambertian mu0 / pi
+    assert abs(F.roughness_bruteforce(0.5, 40.0, 30.0, 90.0, n=64) / (np.cos(np.radians(40.0)) / np.pi) - 1) < 0.01
 
 
 def test_failure_map_lut_grows_towards_the_horizon():
