@@ -108,3 +108,28 @@ def test_methodchoice_bounds_table_is_checked(tmp_path):
     with pytest.raises(SSMCInputError) as ex:
         methodchoice.load_bounds(f)
     assert ex.value.field == "p99"
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, 1.5, "0.01", True])
+def test_scene_accuracy_key_is_checked(bad):
+    from ssmc_addon.core.paths import SCENES_DIR
+    from ssmc_addon.core.scene import load_scene
+    with pytest.raises(SSMCInputError) as ex:
+        load_scene(SCENES_DIR / "calibration_flat.toml", overrides={"render": {"accuracy": bad}})
+    assert ex.value.field == "accuracy" and ex.value.entry == "[render]"
+
+
+def test_scene_accuracy_unset_keeps_the_hash_and_set_changes_it():
+    """Unset, the key is left out of the hashed document (scenes hash as before the key existed)."""
+    import hashlib
+
+    from ssmc_addon.core import scene as S
+    from ssmc_addon.core.paths import SCENES_DIR
+    a = S.load_scene(SCENES_DIR / "calibration_flat.toml")
+    b = S.load_scene(SCENES_DIR / "calibration_flat.toml", overrides={"render": {"accuracy": 0.05}})
+    assert a["render"]["accuracy"] is None and b["render"]["accuracy"] == 0.05
+    assert a.hash != b.hash
+    d = a.to_dict()
+    del d["render"]["accuracy"]
+    old = S.Scene(path=a.path, data=d, file_hashes=a.file_hashes)
+    assert old.hash == a.hash
