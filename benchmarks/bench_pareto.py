@@ -27,6 +27,7 @@ bench_pareto_full.json / .png) with the command line;
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import platform
@@ -138,7 +139,7 @@ def run_one(s, bscene, prep, info, job0, workdir):
     job = dataclasses.replace(job0, built={}, settings=dataclasses.replace(
         job0.settings, method=s["shader_method"], h_function=s["h_function"], prune_tol=s["prune_tolerance"],
         force_rebuild=True))
-    sv = sky_view_sampler(prep, gsd, stream=open(os.devnull, "w"))
+    sv = sky_view_sampler(prep, gsd, stream=io.StringIO())
     t = time.perf_counter()
     if s["method"] == "deferred":
         r = render_deferred(bscene, job, samples=s["samples"], h_function=s["h_function"], to_view=prep.to_view,
@@ -146,7 +147,7 @@ def run_one(s, bscene, prep, info, job0, workdir):
     elif s["method"] == "lambert":
         r = render_lambert(bscene, job, samples=s["samples"], sky_view=sv, to_view=prep.to_view, workdir=workdir)
     else:
-        write_sky_view_attribute(bscene.objects["SSMC Terrain"], prep, gsd, stream=open(os.devnull, "w"))
+        write_sky_view_attribute(bscene.objects["SSMC Terrain"], prep, gsd, stream=io.StringIO())
         k = cd.supersample_factor(s["samples"])
         osl_was = bscene.cycles.shading_system
         bscene.cycles.shading_system = s["shader_method"] == "osl"
