@@ -78,3 +78,39 @@ def test_render_auto_accuracy_out_of_reach_is_refused_before_anything(tmp_path):
         render_file(SCENE, tmp_path / "o", {**OV, "render": {"accuracy": 1e-9}})
     assert ex.value.field == "accuracy"
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def _one_rung_table(tmp_path, settings):
+    t = {"format": "ssmc-method-bounds/1", "rungs": [{"rung": "only", "p99": 0.5, "max": 0.6, "time_ratio": 1.0,
+                                                       "settings": settings}]}
+    f = tmp_path / "bounds.json"
+    f.write_text(json.dumps(t))
+    return f
+
+
+@pytest.mark.parametrize("sky_scale", [0.0, 1.0])
+def test_render_auto_lambert_rung_flat_plane_known_answer(tmp_path, monkeypatch, sky_scale):
+    """The Lambertian rung through the real command on the flat calibration plane (V_d = 1): every
+    band is (A/pi) (J mu0 + E_sky) with A = r_h(mu0) of the entry (core.pareto), to float32 (1e-5)."""
+    import math
+
+    from ssmc_addon.core.illumination import scene_illumination
+    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.sensor import to_bandset
+    scene = SCENES_DIR / "calibration_flat.toml"
+    monkeypatch.setattr(methodchoice, "BOUNDS_FILE", _one_rung_table(tmp_path, {
+        "method": "lambert", "shader_method": "svm", "h_function": "exact", "prune_tolerance": 0.0,
+        "mesh": 1, "samples": 1}))
+    ov = {"illumination": {"sky_scale": sky_scale}, "render": {"accuracy": 0.5}}
+    sc = load_scene(scene, overrides=ov)
+    paths = render_file(scene, tmp_path / "o", ov)
+    ch, _h, meta = outputs.read_exr(paths["exr"])
+    assert meta["render"]["method"] == "lambert" and meta["render"]["auto"]["rung"] == "only"
+    bands = to_bandset(sc["sensor"]["resolved_bands"])
+    il = scene_illumination(sc, bands)
+    mu0 = math.cos(math.radians(90.0 - sc["sun"]["resolved_elevation_deg"]))
+    a = pareto.lambert_albedo(load_library().get(sc["terrain"]["default_code"]).params(bands), mu0)
+    want = a / math.pi * (np.asarray(il.direct) * mu0 + np.asarray(il.sky))
+    for k, b in enumerate(bands):
+        rel = np.abs(ch[f"radiance.{b.name}"] / want[k] - 1.0)
+        assert rel.max() < 1e-5, f"band {b.name}: {rel.max():.2e}"
