@@ -2,7 +2,7 @@
 
 Scenes: the demo scene (scenes/jacksboro.toml, real DEM, 5 SSMC classes, 10 bands, nadir) and the
 synthetic hill at an oblique view (scenes/example.toml: 30 deg from azimuth 200, sun 15 deg high so
-the hill casts shadows, multispectral), both at a tiny resolution (--quick: 32 x 34 / 48 x 32 px).
+the hill casts shadows, multispectral), both at a small resolution (demo 64 x 68 px; hill 72 x 48 px --quick, 96 x 64 px full).
 Per scene the Blender scene is built once per mesh spacing (full DEM posts, 1x / 2x / 4x the camera's
 GSD) and each configuration rendered in it:
 - deferred (core.deferred): each H choice, samples 1 / 4 / 16 / 64, each mesh spacing;
@@ -10,14 +10,16 @@ GSD) and each configuration rendered in it:
   prune tolerance 0 / 1e-3 / 1e-2;
 - lambert: a Lambertian of the same directional-hemispherical albedo (core.pareto.lambert_shade);
 - PLUGIN_CONFIGS: rungs other features add (issue #17's real-time mapped material; empty today).
-Time: wall seconds of the render call (Cycles + core, the scene already built; per-pass shaders
-rendered twice and the second timed, the first compiles the kernel), as a ratio to a
+Time: wall seconds of the render call (Cycles + core, the scene already built; every rung rendered
+twice and the second timed: the first compiles shader kernels and fills per-process caches such as
+the sky-factor tables per material and H choice), as a ratio to a
 Principled BSDF render of the same scene at the same samples, measured in the same run (the median
 of the baseline renders taken before, between and after the configurations). Error: core.pareto
 (relative per band against the reference: deferred, exact H, full DEM mesh, 64 point samples per
 pixel -- the core per point sample from the render's own geometry), median / p99 / max over the
-interior pixels (core.pareto.pixel_classes of the reference's point samples: fully covered, one
-code, not a shadow boundary); edge and shadow-boundary pixels (antialiasing) reported beside it.
+interior pixels of the reference (core.pareto.pixel_classes of its point samples: fully covered,
+one code, not a shadow boundary; a pixel a coarser mesh leaves uncovered counts, as an error of 1);
+edge and shadow-boundary pixels (antialiasing) reported beside it.
 
 Usage: ./ssmc bench pareto [--quick]   (or .venv/bin/python benchmarks/bench_pareto.py [--quick] [--write-table])
 Writes benchmarks/results/bench_pareto.json and bench_pareto.png (--quick; the full sweep:
@@ -54,8 +56,8 @@ def log(msg):
 
 def scenes(quick):
     from ssmc_addon.core.paths import SCENES_DIR
-    res_demo = [32, 34] if quick else [64, 68]
-    res_hill = [48, 32] if quick else [96, 64]
+    res_demo = [64, 68]                      # full: more settings per axis at the same sizes
+    res_hill = [72, 48] if quick else [96, 64]
     return [
         ("demo", SCENES_DIR / "jacksboro.toml", {"camera": {"resolution": res_demo}}),
         ("hill-oblique", SCENES_DIR / "example.toml",
@@ -193,18 +195,20 @@ def bench_scene(name, path, ov, cfgs, workdir):
         runs = [(rung_name(s), s, None) for s in todo] + [(n, s, fn) for n, s, fn in PLUGIN_CONFIGS
                                                             if s["mesh"] == mesh]
         for rung, s, fn in runs:
-            if fn is None:
-                r, t = run_one(s, bs, prep, info, job0, workdir)
-                if s["method"] == "passes":      # the first render of a shader compiles its kernel:
-                    r, t = run_one(s, bs, prep, info, job0, workdir)   # time the second
-            else:
-                t = time.perf_counter()
-                r = fn(bs, job0, prep, info, s)
-                t = time.perf_counter() - t
-            both = r.alpha > 0.999
-            err = error_stats(r.radiance, ref.radiance, job0.direct, classes["interior"] & both)
-            aa = {k: error_stats(r.radiance, ref.radiance, job0.direct, classes[k] & both)
-                  for k in ("edge", "shadow_boundary") if np.any(classes[k] & both)}
+            # every rung is rendered twice and the second timed: the first compiles a shader's
+            # kernel and fills the per-process caches (sky-factor tables per material and H choice,
+            # exact-H columns) that the reference already filled for exact H
+            for _warm in range(2):
+                if fn is None:
+                    r, t = run_one(s, bs, prep, info, job0, workdir)
+                else:
+                    t = time.perf_counter()
+                    r = fn(bs, job0, prep, info, s)
+                    t = time.perf_counter() - t
+            # the reference's pixel classes only: a pixel a coarser mesh leaves uncovered is an error
+            err = error_stats(r.radiance, ref.radiance, job0.direct, classes["interior"])
+            aa = {k: error_stats(r.radiance, ref.radiance, job0.direct, classes[k])
+                  for k in ("edge", "shadow_boundary") if np.any(classes[k])}
             rows.append({"scene": name, "rung": rung, "settings": s, "seconds": t, "error": err,
                          "antialiasing": aa, "vertices": len(ob.data.vertices)})
             log(f"    {rung:45s} {t:6.2f} s  interior p99 {max(err['p99']):.2e} max {max(err['max']):.2e}"

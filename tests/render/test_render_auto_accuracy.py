@@ -1,5 +1,5 @@
 """`[render] accuracy` with method "auto" (issue #14 item 3) through the real `render` command: the
-demo scene at the benchmark's tiny resolution (32 x 34 px, bench_pareto --quick), rendered at two
+demo scene at the benchmark's resolution (64 x 68 px, bench_pareto --quick), rendered at two
 accuracies read off the committed bounds table (ssmc_addon/data/method_bounds.json): a loose one
 (1.0) and a tight one (between the two smallest bounds in the table). Each render's measured error --
 core.pareto's metric against the benchmark's reference (deferred, exact H, full DEM mesh, 64 point
@@ -23,7 +23,7 @@ from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
 from ssmc_addon.core.scene import load_scene  # noqa: E402
 
 SCENE = SCENES_DIR / "jacksboro.toml"
-OV = {"camera": {"resolution": [32, 34]}}
+OV = {"camera": {"resolution": [64, 68]}}
 
 
 def _reference():
@@ -57,8 +57,7 @@ def test_render_auto_accuracy_two_levels(tmp_path):
         paths = render_file(SCENE, tmp_path / f"acc{acc:g}", {**OV, "render": {"accuracy": acc}})
         ch, _h, meta = outputs.read_exr(paths["exr"])
         img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
-        mask = classes["interior"] & np.isfinite(ch["id.ssmc_code"])
-        err = pareto.error_stats(img, ref.radiance, job.direct, mask)
+        err = pareto.error_stats(img, ref.radiance, job.direct, classes["interior"])   # as bench_pareto
         auto = meta["render"]["auto"]
         assert json.loads(paths["json"].read_text())["render"]["auto"] == auto
         assert auto["accuracy_bound"] == acc and auto["predicted_error_p99"] <= acc
