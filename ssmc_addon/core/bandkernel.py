@@ -211,34 +211,34 @@ def _rows(idx, a, b):
     return idx[a:b]
 
 
+def _hg_rows(a, cg, out, tmp):
+    """One Henyey-Greenstein lobe into out (m, nb): the same operations, in the same order, as
+    hapke._hg (cancellation-free near |a| -> 1; paper Eq. 2), so the two agree bit for bit."""
+    a = np.asarray(a, dtype=np.float64)     # scalar or per band (nb,)
+    aa = np.abs(a)
+    om = 1.0 - aa
+    np.multiply(cg, np.sign(a), out=tmp)
+    tmp += 1.0
+    tmp *= 2.0 * aa
+    tmp += om * om
+    np.power(tmp, 1.5, out=tmp)
+    np.divide((1.0 - a) * (1.0 + a), tmp, out=out)
+    return out
+
+
 def _phase_rows(mat: _Material, cos_g, out, tmp):
     """Per-band phase function p (m, nb) into out (paper Eq. 2 hg1; Hapke 2012 Eq. 6.18 dhg)."""
     params = mat.params
     cg = cos_g[:, None]
     if params.phase == "hg1":
-        xi = params.xi
-        # the same order of operations as hapke.phase_function ((1 + 2 xi cos g) + xi^2): near
-        # g = 180 deg with xi -> 1 the sum cancels to (1 - xi)^2 and its rounding must match
-        np.multiply(cg, 2.0 * xi, out=tmp)
-        tmp += 1.0
-        tmp += xi * xi
-        np.power(tmp, 1.5, out=tmp)
-        np.divide(1.0 - xi * xi, tmp, out=out)
-        return out
+        return _hg_rows(params.xi, cg, out, tmp)
     b, c = params.b, params.c
-    np.multiply(cg, -2.0 * b, out=tmp)
-    tmp += 1.0
-    tmp += b * b
-    np.power(tmp, 1.5, out=tmp)
-    np.divide(1.0 - b * b, tmp, out=out)
+    _hg_rows(-b, cg, out, tmp)
     out *= 0.5 * (1.0 + c)
-    np.multiply(cg, 2.0 * b, out=tmp)
-    tmp += 1.0
-    tmp += b * b
-    np.power(tmp, 1.5, out=tmp)
-    np.divide(1.0 - b * b, tmp, out=tmp)
-    tmp *= 0.5 * (1.0 - c)
-    out += tmp
+    fwd = np.empty_like(out)
+    _hg_rows(b, cg, fwd, tmp)
+    fwd *= 0.5 * (1.0 - c)
+    out += fwd
     return out
 
 

@@ -75,6 +75,21 @@ class Terms:
 # Diffuse term
 # ============================================================================================
 
+def _hg(a, cg):
+    """Henyey-Greenstein lobe (1 - a^2)/(1 + 2 a cos g + a^2)^(3/2), dimensionless (paper Eq. 2).
+
+    Written without cancellation near |a| -> 1: 1 - a^2 = (1 - a)(1 + a) and
+    1 + 2 a cos g + a^2 = (1 - |a|)^2 + 2 |a| (1 + sign(a) cos g), a sum of non-negative terms, so
+    at the open bound (|a| = 1 - 1e-9, g at the lobe's peak) it stays (1 - |a|)^2 > 0 instead of
+    rounding to 0 (Inf). Equal to the textbook form to rounding elsewhere.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    aa = np.abs(a)
+    om = 1.0 - aa
+    den = (1.0 + np.sign(a) * cg) * (2.0 * aa) + om * om
+    return (1.0 - a) * (1.0 + a) / den ** 1.5
+
+
 def phase_function(cos_g, params: HapkeParams):
     """Single-particle phase function p(g) (dimensionless, 4pi-normalised), shape (..., nb).
 
@@ -85,13 +100,12 @@ def phase_function(cos_g, params: HapkeParams):
     """
     cg = np.asarray(cos_g, dtype=np.float64)[..., None]
     if params.phase == "hg1":
-        xi = params.xi
-        # Paper Eq. 2 (p(g) definition).
-        return (1.0 - xi * xi) / (1.0 + 2.0 * xi * cg + xi * xi) ** 1.5
+        # Paper Eq. 2 (p(g) definition), in the cancellation-free form of _hg.
+        return _hg(params.xi, cg)
     b, c = params.b, params.c
     # Hapke (2012) Eq. 6.18: double Henyey-Greenstein.
-    back = (1.0 - b * b) / (1.0 - 2.0 * b * cg + b * b) ** 1.5
-    fwd = (1.0 - b * b) / (1.0 + 2.0 * b * cg + b * b) ** 1.5
+    back = _hg(-b, cg)
+    fwd = _hg(b, cg)
     return 0.5 * (1.0 + c) * back + 0.5 * (1.0 - c) * fwd
 
 

@@ -90,8 +90,5 @@ def test_stability_sweep_no_nan_inf_negative():
     assert t["total"]["nan"] == 0 and t["total"]["negative"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="core.hapke.phase_function overflows to Inf at g = 0 for xi or b "
-                   "within 1e-9 of their open bound (1 + 2 xi cos g + xi^2 rounds to 0); documented in "
-                   "docs/benchmarks.md, left to the physics owner")
 def test_stability_sweep_phase_function_at_its_open_bound():
     assert not _bad(F.stability_table()["rows"])
