@@ -79,16 +79,12 @@ def _bad(rows):
     return [r for r in rows if r["nan"] or r["inf"] or r["negative"]]
 
 
-PHASE_POLE = {"xi", "b"}      # the Henyey-Greenstein lobe at its open bound (|xi|, b -> 1) is a delta
-
-
 def test_stability_sweep_no_nan_inf_negative():
+    """Every parameter at each end of its bound (the Henyey-Greenstein poles xi -> -1 and b -> 1,
+    where the lobe tends to a delta, included) x grazing geometries x H choices: no NaN, no Inf,
+    no negative value."""
     t = F.stability_table()
     assert t["total"]["evaluations"] > 1000
-    bad = [r for r in _bad(t["rows"]) if r["param"] not in PHASE_POLE]
+    bad = _bad(t["rows"])
     assert not bad, bad[:5]
-    assert t["total"]["nan"] == 0 and t["total"]["negative"] == 0
-
-
-def test_stability_sweep_phase_function_at_its_open_bound():
-    assert not _bad(F.stability_table()["rows"])
+    assert t["total"]["nan"] == 0 and t["total"]["inf"] == 0 and t["total"]["negative"] == 0
