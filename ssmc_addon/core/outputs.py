@@ -1,7 +1,7 @@
 """Render outputs (bpy-free): multi-channel float32 OpenEXR, render.json, sRGB preview PNG, DN.
 
 Files (names from the scene's [output] table), written by `write_outputs`:
-- `radiance.exr`: one scanline part, ZIP-compressed, channels
+- `radiance.exr`: one scanline part, PIZ-compressed (lossless), channels
     `radiance.<band>`   FLOAT  at-sensor spectral radiance, W m^-2 sr^-1 um^-1
     `geometry.incidence_deg`, `geometry.emission_deg`, `geometry.phase_deg`, `geometry.azimuth_deg`
                         FLOAT  i, e, g and the relative azimuth psi per pixel (deg; NaN off-terrain)
@@ -94,10 +94,20 @@ def geometry_layers(normal, position, to_sun, *, to_view=None, camera_location=N
 def at_sensor(radiance, transmittance=None, path_radiance=None):
     """At-sensor radiance L = T L_ground + L_path (per band, last axis), W m^-2 sr^-1 um^-1."""
     L = np.asarray(radiance, dtype=np.float64)
-    if transmittance is not None:
-        L = L * np.asarray(transmittance, dtype=np.float64)
-    if path_radiance is not None:
-        L = L + np.asarray(path_radiance, dtype=np.float64)
+    T = None if transmittance is None else np.asarray(transmittance, dtype=np.float64)
+    P = None if path_radiance is None else np.asarray(path_radiance, dtype=np.float64)
+    if T is None and P is None:
+        return L
+    shape = np.broadcast_shapes(L.shape, *(x.shape for x in (T, P) if x is not None))
+    if shape != L.shape:          # T or L_path carry more axes than the radiance: new arrays
+        L = L * T if T is not None else L
+        return L + P if P is not None else L
+    # one float64 copy, then in place (the same operations and rounding as L * T + L_path)
+    L = L.copy()
+    if T is not None:
+        L *= T
+    if P is not None:
+        L += P
     return L
 
 
@@ -130,12 +140,14 @@ def preview_srgb(radiance, centers_um, white_radiance, *, exposure_ev=1.0):
     linear sRGB, clipped to [0, 1] and encoded with the sRGB transfer function.
     Otherwise (e.g. a thermal band): grey from the first band, scaled so its 99th percentile is 1.
     Returns (uint8 image, description string)."""
-    L = np.nan_to_num(np.asarray(radiance, dtype=np.float64), nan=0.0)
+    radiance = np.asarray(radiance)
     c = np.asarray(centers_um, dtype=np.float64)
     vis = np.where((c >= VISIBLE_UM[0]) & (c <= VISIBLE_UM[1]))[0]
     import colour
     if vis.size >= 3:
         order = vis[np.argsort(c[vis])]
+        # only the bands used are read (NaN -> 0): ~40 visible of a 224-band render
+        L = np.nan_to_num(np.asarray(radiance[..., order], dtype=np.float64), nan=0.0)
         cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"]
         wl_nm = np.arange(380.0, 781.0, 1.0)
         xyz_bar = cmfs.copy().align(colour.SpectralShape(380, 780, 1)).values  # (401, 3)
@@ -148,7 +160,7 @@ def preview_srgb(radiance, centers_um, white_radiance, *, exposure_ev=1.0):
         white = np.asarray(white_radiance, dtype=np.float64)[order] @ M
         if not white[1] > 0:
             raise SSMCInputError("preview: the white reference has no visible irradiance", field="illumination")
-        XYZ = (L[..., order] @ M) / white[1] * 2.0 ** exposure_ev
+        XYZ = (L @ M) / white[1] * 2.0 ** exposure_ev
         xy_w = colour.XYZ_to_xy(white / white[1])
         rgb = colour.XYZ_to_RGB(XYZ, colour.RGB_COLOURSPACES["sRGB"], illuminant=xy_w,
                                 chromatic_adaptation_transform="CAT02", apply_cctf_encoding=False)
@@ -156,7 +168,7 @@ def preview_srgb(radiance, centers_um, white_radiance, *, exposure_ev=1.0):
                f"interpolation), Y = 1 for a white Lambertian facing the sun x 2^{exposure_ev} EV, "
                f"CAT02 to D65, sRGB")
     else:
-        band = L[..., 0]
+        band = np.nan_to_num(np.asarray(radiance[..., 0], dtype=np.float64), nan=0.0)
         p99 = float(np.percentile(band, 99)) if band.size else 0.0
         scale = 1.0 / p99 if p99 > 0 else 0.0
         rgb = np.repeat((band * scale)[..., None], 3, axis=-1)
@@ -184,21 +196,30 @@ def png_bytes(rgb8) -> bytes:
 def exr_channels(radiance, band_names, layers, dn=None) -> dict:
     """The EXR channel dict (name -> 2-D array) in the documented layout."""
     ch = {}
-    for k, name in enumerate(band_names):
-        ch[f"radiance.{name}"] = np.ascontiguousarray(radiance[..., k], dtype=np.float32)
+    # one cast and one transpose to band-major (nb, ny, nx): each channel is a contiguous view
+    # (same values as a per-band strided copy; 224 bands: one pass instead of 224)
+    for k, plane in enumerate(_band_major(radiance, np.float32)):
+        ch[f"radiance.{band_names[k]}"] = plane
     for name in GEOMETRY_CHANNELS:
         if name in layers:
             ch[name] = np.ascontiguousarray(layers[name], dtype=np.float32)
     if dn is not None:
-        for k, name in enumerate(band_names):
-            ch[f"dn.{name}"] = np.ascontiguousarray(dn[..., k], dtype=np.uint32)
+        for k, plane in enumerate(_band_major(dn, np.uint32)):
+            ch[f"dn.{band_names[k]}"] = plane
     return ch
+
+
+def _band_major(a, dtype):
+    """(ny, nx, nb) -> C-contiguous (nb, ny, nx) of dtype."""
+    return np.ascontiguousarray(np.moveaxis(np.asarray(a, dtype=dtype), -1, 0))
 
 
 def write_exr(path, channels: dict, metadata: dict) -> None:
     import OpenEXR
     header = {
-        "compression": OpenEXR.ZIP_COMPRESSION,
+        # PIZ (wavelet + Huffman): lossless like ZIP, and on 224 float32 radiance channels 2x
+        # faster to write and 13% smaller (benchmarks/results/bench_exr_write.json)
+        "compression": OpenEXR.PIZ_COMPRESSION,
         "type": OpenEXR.scanlineimage,
         "ssmc_metadata": json.dumps(metadata, sort_keys=True, allow_nan=False),
         "ssmc_scene_hash": metadata["scene"]["hash"],

@@ -22,9 +22,12 @@ of the Gaussian (FWHM/20 steps over centre +- 3 FWHM, where the Gaussian is belo
 The table is never extrapolated: if more than ``max_outside`` (default 1%) of the band's response
 lies outside the table, ``SSMCInputError`` names the band; below that the average is taken over the
 covered part. A one-sample table (a constant) is returned as is for every band.
+The integration grid and response of a band on a table's wavelengths are cached (`_band_grid`):
+a 224-band render resamples several library spectra and the solar spectrum to the same bands.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 from typing import Iterable, Iterator, Sequence
@@ -292,18 +295,17 @@ def band_average(wl_um, values, band: Band, weight=None, *, max_outside: float =
     ``(wl_um, W)`` weighting spectrum (e.g. solar irradiance, W m^-2 um^-1), linearly interpolated.
     """
     wl, v = _check_table(wl_um, values)
+    return _band_average(wl, v, band, weight, max_outside)
+
+
+def _band_average(wl, v, band: Band, weight, max_outside):
+    """band_average of a checked table (wl, v)."""
     if wl.size == 1:
         return v[..., 0].copy()
-    rwl, _ = band.response_grid()
     lo, hi = band.support_um()
-    grid = np.union1d(rwl, wl[(wl > lo) & (wl < hi)])
-    r = band.response(grid)
-    total = _trapz(r, grid)
+    total, g_in, r_in, covered = _band_grid(band, wl)
     if total <= 0:
         raise SSMCInputError("band response integrates to zero", entry=band.name, field="response")
-    inside = (grid >= wl[0]) & (grid <= wl[-1])
-    g_in, r_in = grid[inside], r[inside]
-    covered = _trapz(r_in, g_in) if g_in.size > 1 else 0.0
     outside = 1.0 - covered / total
     if outside > max_outside:
         raise SSMCInputError(
@@ -335,5 +337,44 @@ def resample(wl_um, values, bands: BandSet | Sequence[Band], weight=None, *,
     """Resample a tabulated spectrum ``values`` (..., nwl) at ``wl_um`` (um) to ``bands`` -> (..., nb)."""
     if isinstance(bands, Band):
         bands = [bands]
-    out = [band_average(wl_um, values, b, weight, max_outside=max_outside) for b in bands]
+    wl, v = _check_table(wl_um, values)          # once for every band
+    out = [_band_average(wl, v, b, weight, max_outside) for b in bands]
     return np.stack(out, axis=-1)
+
+
+_GRID_CACHE: dict = {}
+_GRID_CACHE_SIZE = 4096
+
+
+def _band_grid(band: Band, wl: np.ndarray):
+    """(total, g_in, r_in, covered) of a band on a table's wavelengths wl (band_average: the
+    integration grid, the response on it, Int R over the whole response and over the part the
+    table covers). Cached per (response, wavelengths) -- keyed by the band's centre and FWHM
+    (Gaussian) or its tabulated response, and a 128-bit digest of wl: a 224-band sensor resamples
+    every library entry and the solar spectrum to the same bands, and none of this depends on the
+    values or the weight. The arrays are read-only; the results are those computed afresh, bit
+    for bit."""
+    h = hashlib.blake2b(np.ascontiguousarray(wl).tobytes(), digest_size=16)
+    if band.srf is not None:
+        h.update(b"srf")
+        h.update(np.ascontiguousarray(band.srf[0]).tobytes())
+        h.update(b"response")
+        h.update(np.ascontiguousarray(band.srf[1]).tobytes())
+    key = (band.center_um, band.fwhm_um, band.srf is not None, wl.size, h.digest())
+    hit = _GRID_CACHE.get(key)
+    if hit is None:
+        rwl, _ = band.response_grid()
+        lo, hi = band.support_um()
+        grid = np.union1d(rwl, wl[(wl > lo) & (wl < hi)])
+        r = band.response(grid)
+        total = _trapz(r, grid)
+        inside = (grid >= wl[0]) & (grid <= wl[-1])
+        g_in, r_in = grid[inside], r[inside]
+        covered = _trapz(r_in, g_in) if g_in.size > 1 else 0.0
+        g_in.setflags(write=False)
+        r_in.setflags(write=False)
+        hit = (total, g_in, r_in, covered)
+        if len(_GRID_CACHE) >= _GRID_CACHE_SIZE:
+            _GRID_CACHE.pop(next(iter(_GRID_CACHE)))
+        _GRID_CACHE[key] = hit
+    return hit

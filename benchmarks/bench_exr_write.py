@@ -1,0 +1,102 @@
+"""EXR compression of a render's channels: write time, read time and size, side by side in one run.
+
+    python benchmarks/bench_exr_write.py [--exr radiance.exr] [--repeat 3] [--name bench_exr_write]
+
+Without --exr it first renders scenes/jacksboro_hyperspectral.toml (224 bands, 256 x 272 px) into a
+temporary folder and uses its radiance.exr. Every compression OpenEXR offers losslessly for FLOAT
+channels (ZIP, ZIPS, PIZ, RLE, ZSTD, none) writes the same channels and header fields
+(core.outputs.write_exr's layout), interleaved, --repeat times each (the minimum is kept; the
+machine is shared: only ratios measured side by side mean anything); every file is read back and
+compared bit for bit with the input. Writes benchmarks/results/NAME.{json,png} with the command.
+core.outputs.write_exr uses PIZ (docs/render.md, "Outputs"); ZSTD is smaller and faster still but
+needs OpenEXR >= 3.4 to read (Blender 4.5 and many tools cannot).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "benchmarks" / "results"
+sys.path.insert(0, str(ROOT))
+
+CODECS = ("ZIP", "ZIPS", "PIZ", "RLE", "ZSTD", "NO")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--exr", help="an SSMC radiance.exr (default: render the 224-band demo scene first)")
+    ap.add_argument("--repeat", type=int, default=3, help="writes per codec (the minimum is kept)")
+    ap.add_argument("--name", default="bench_exr_write", help="results file name (benchmarks/results/NAME.json/.png)")
+    args = ap.parse_args(argv)
+    import numpy as np
+    import OpenEXR
+
+    from ssmc_addon.core.atomic import atomic_write_json
+    from ssmc_addon.core.outputs import read_exr
+    with tempfile.TemporaryDirectory(prefix="ssmc_bench_exr_") as tmp:
+        src = args.exr
+        if src is None:
+            print("rendering scenes/jacksboro_hyperspectral.toml ...", flush=True)
+            from ssmc_addon.cli.cmd_render import render_file
+            src = render_file(str(ROOT / "scenes" / "jacksboro_hyperspectral.toml"), Path(tmp) / "render", {})["exr"]
+        chans, header, _meta = read_exr(src)
+        keep = {k: v for k, v in header.items() if k.startswith("ssmc_")}
+        ny, nx = next(iter(chans.values())).shape
+        raw = sum(a.nbytes for a in chans.values())
+        print(f"{len(chans)} channels of {nx} x {ny} px, {raw / 2**20:.1f} MiB uncompressed", flush=True)
+        times = {c: [] for c in CODECS}
+        reads = {c: [] for c in CODECS}
+        sizes, lossless = {}, {}
+        path = Path(tmp) / "t.exr"
+        for _rep in range(args.repeat):
+            for codec in CODECS:
+                h = {"compression": getattr(OpenEXR, f"{codec}_COMPRESSION"), "type": OpenEXR.scanlineimage, **keep}
+                t = time.perf_counter()
+                OpenEXR.File(h, dict(chans)).write(str(path))
+                times[codec].append(time.perf_counter() - t)
+                sizes[codec] = path.stat().st_size
+                t = time.perf_counter()
+                back, _h, _m = read_exr(path)
+                reads[codec].append(time.perf_counter() - t)
+                lossless[codec] = all(np.array_equal(back[k].view(np.uint8), chans[k].view(np.uint8)) for k in chans)
+    rows = [{"codec": c, "write_s": round(min(times[c]), 3), "write_s_all": [round(x, 3) for x in times[c]],
+             "read_s": round(min(reads[c]), 3), "bytes": sizes[c], "ratio_to_raw": round(sizes[c] / raw, 4),
+             "write_over_zip": round(min(times[c]) / min(times["ZIP"]), 3), "lossless": lossless[c]}
+            for c in CODECS]
+    for r in rows:
+        print(f"{r['codec']:5s} write {r['write_s']:6.3f} s ({r['write_over_zip']:.2f}x ZIP)  read {r['read_s']:6.3f} s  "
+              f"{r['bytes'] / 2**20:6.1f} MiB ({100 * r['ratio_to_raw']:.0f}% of raw)  lossless {r['lossless']}", flush=True)
+    res = {"channels": len(chans), "resolution": [nx, ny], "raw_bytes": raw, "rows": rows,
+           "openexr": OpenEXR.__version__, "threads": OpenEXR.global_thread_count(),
+           "machine": platform.machine(), "cpus": os.cpu_count(),
+           "note": "shared 2-core machine (other engineers' jobs running): compare the ratios, measured side by side",
+           "command": "python benchmarks/bench_exr_write.py " + " ".join(sys.argv[1:] if argv is None else argv)}
+    OUT.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(OUT / f"{args.name}.json", res)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    ax.bar([r["codec"] for r in rows], [r["write_s"] for r in rows], color="tab:blue", label="write (s)")
+    ax.set_ylabel("write time (s, best of %d)" % args.repeat)
+    ax2 = ax.twinx()
+    ax2.plot([r["codec"] for r in rows], [r["bytes"] / 2**20 for r in rows], "ko-", label="size (MiB)")
+    ax2.set_ylabel("file size (MiB)")
+    ax2.set_ylim(0, raw / 2**20 * 1.05)
+    ax.set_title(f"{len(chans)} channels, {nx} x {ny} px: EXR write time and size per compression")
+    fig.text(0.01, 0.01, res["command"], fontsize=5)
+    fig.tight_layout()
+    tmp_png = OUT / f".{args.name}.tmp.png"
+    fig.savefig(tmp_png, dpi=120)
+    os.replace(tmp_png, OUT / f"{args.name}.png")
+    print(f"wrote {OUT / (args.name + '.json')} and .png")
+
+
+if __name__ == "__main__":
+    main()
