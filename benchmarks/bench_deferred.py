@@ -15,7 +15,8 @@ x Cycles ambient occlusion, as the shader path was before the deferred method: "
 lookup tables). Per-pass renders above --passes-max bands are skipped (75 passes at 224 bands).
 Writes benchmarks/results/bench_deferred.{json,png} (or --name) with the command that made them; prints the
 issue's two ratios: deferred / per-pass at 10 bands (target <= 0.4) and deferred 224 bands / a
-3-band render (target <= 2; against both the deferred and the per-pass 3-band render).
+3-band render (target <= 2; against both the deferred and the per-pass 3-band render), and the 224/3 ratio of
+the process CPU time (all threads; less sensitive to the load of other jobs than wall time).
 """
 from __future__ import annotations
 
@@ -59,11 +60,11 @@ def run_once(scene_path, ov, method, out):
     o.setdefault("render", {})["method"] = method
     if method == "passes":
         o["render"]["sky_view"] = PASSES_SKY_VIEW
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     paths = render_file(scene_path, out, o)
-    wall = time.perf_counter() - t
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
     meta = json.loads(Path(paths["json"]).read_text())
-    return wall, meta["render"]
+    return wall, cpu, meta["render"]
 
 
 def main(argv=None):
@@ -89,12 +90,16 @@ def main(argv=None):
             for method in ("deferred", "passes"):
                 if method == "passes" and n > args.passes_max:
                     continue
-                best, rec = None, None
+                best, rec, cpu_best, walls = None, None, None, []
                 for rep in range(args.repeat):
-                    wall, r = run_once(args.scene, ov, method, Path(tmp) / f"{method}_{n}_{rep}")
+                    wall, cpu, r = run_once(args.scene, ov, method, Path(tmp) / f"{method}_{n}_{rep}")
+                    walls.append(round(wall, 3))
                     if best is None or wall < best:
                         best, rec = wall, r
+                    cpu_best = cpu if cpu_best is None else min(cpu_best, cpu)
                 row[f"{method}_s"] = round(best, 3)
+                row[f"{method}_s_all"] = walls
+                row[f"{method}_cpu_s"] = round(cpu_best, 3)
                 if method == "deferred":
                     row["deferred_buffers_s"] = rec["passes"][0]["seconds"]
                     row["deferred_bands_s"] = rec["passes"][1]["seconds"]
@@ -102,7 +107,7 @@ def main(argv=None):
                     row["supersample"] = rec["supersample"]
                 else:
                     row["passes"] = len(rec["passes"])
-                print(f"{n:4d} bands  {method:8s} {best:7.2f} s", flush=True)
+                print(f"{n:4d} bands  {method:8s} {best:7.2f} s  (runs {walls}; CPU {cpu_best:.2f} s)", flush=True)
             rows.append(row)
     by = {r["bands"]: r for r in rows}
     ratios = {}
@@ -112,6 +117,8 @@ def main(argv=None):
         ratios["deferred_224_over_deferred_3"] = round(by[224]["deferred_s"] / by[3]["deferred_s"], 3)
         if "passes_s" in by[3]:
             ratios["deferred_224_over_passes_3"] = round(by[224]["deferred_s"] / by[3]["passes_s"], 3)
+        # process CPU time (every thread, Cycles' included): less sensitive to the other jobs' load
+        ratios["deferred_224_over_deferred_3_cpu"] = round(by[224]["deferred_cpu_s"] / by[3]["deferred_cpu_s"], 3)
     for k, v in ratios.items():
         print(f"{k}: {v}")
     sc_res = None

@@ -6,7 +6,8 @@ Without --exr it first renders scenes/jacksboro_hyperspectral.toml (224 bands, 2
 temporary folder and uses its radiance.exr. Every compression OpenEXR offers losslessly for FLOAT
 channels (ZIP, ZIPS, PIZ, RLE, ZSTD, none) writes the same channels and header fields
 (core.outputs.write_exr's layout), interleaved, --repeat times each (the minimum is kept; the
-machine is shared: only ratios measured side by side mean anything); every file is read back and
+machine is shared: only ratios measured side by side mean anything; the process CPU time of each
+write is recorded too, less sensitive to the load); every file is read back and
 compared bit for bit with the input. Writes benchmarks/results/NAME.{json,png} with the command.
 core.outputs.write_exr uses PIZ (docs/render.md, "Outputs"); ZSTD is smaller and faster still but
 needs OpenEXR >= 3.4 to read (Blender 4.5 and many tools cannot).
@@ -51,26 +52,30 @@ def main(argv=None):
         raw = sum(a.nbytes for a in chans.values())
         print(f"{len(chans)} channels of {nx} x {ny} px, {raw / 2**20:.1f} MiB uncompressed", flush=True)
         times = {c: [] for c in CODECS}
+        cpus = {c: [] for c in CODECS}
         reads = {c: [] for c in CODECS}
         sizes, lossless = {}, {}
         path = Path(tmp) / "t.exr"
         for _rep in range(args.repeat):
             for codec in CODECS:
                 h = {"compression": getattr(OpenEXR, f"{codec}_COMPRESSION"), "type": OpenEXR.scanlineimage, **keep}
-                t = time.perf_counter()
+                t, cpu = time.perf_counter(), time.process_time()
                 OpenEXR.File(h, dict(chans)).write(str(path))
                 times[codec].append(time.perf_counter() - t)
+                cpus[codec].append(time.process_time() - cpu)
                 sizes[codec] = path.stat().st_size
                 t = time.perf_counter()
                 back, _h, _m = read_exr(path)
                 reads[codec].append(time.perf_counter() - t)
                 lossless[codec] = all(np.array_equal(back[k].view(np.uint8), chans[k].view(np.uint8)) for k in chans)
     rows = [{"codec": c, "write_s": round(min(times[c]), 3), "write_s_all": [round(x, 3) for x in times[c]],
+             "write_cpu_s": round(min(cpus[c]), 3), "write_cpu_over_zip": round(min(cpus[c]) / min(cpus["ZIP"]), 3),
              "read_s": round(min(reads[c]), 3), "bytes": sizes[c], "ratio_to_raw": round(sizes[c] / raw, 4),
              "write_over_zip": round(min(times[c]) / min(times["ZIP"]), 3), "lossless": lossless[c]}
             for c in CODECS]
     for r in rows:
-        print(f"{r['codec']:5s} write {r['write_s']:6.3f} s ({r['write_over_zip']:.2f}x ZIP)  read {r['read_s']:6.3f} s  "
+        print(f"{r['codec']:5s} write {r['write_s']:6.3f} s ({r['write_over_zip']:.2f}x ZIP; CPU {r['write_cpu_s']:.3f} s, "
+              f"{r['write_cpu_over_zip']:.2f}x)  read {r['read_s']:6.3f} s  "
               f"{r['bytes'] / 2**20:6.1f} MiB ({100 * r['ratio_to_raw']:.0f}% of raw)  lossless {r['lossless']}", flush=True)
     res = {"channels": len(chans), "resolution": [nx, ny], "raw_bytes": raw, "rows": rows,
            "openexr": OpenEXR.__version__, "threads": OpenEXR.global_thread_count(),

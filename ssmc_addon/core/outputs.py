@@ -102,10 +102,14 @@ def at_sensor(radiance, transmittance=None, path_radiance=None):
     if shape != L.shape:          # T or L_path carry more axes than the radiance: new arrays
         L = L * T if T is not None else L
         return L + P if P is not None else L
-    # one float64 copy, then in place (the same operations and rounding as L * T + L_path)
-    L = L.copy()
-    if T is not None:
-        L *= T
+    # one new float64 array, L_path added in place (the same operations and rounding as
+    # L * T + L_path); a transmittance of exactly 1 in every band (the default) is skipped:
+    # x * 1.0 is x in IEEE arithmetic
+    if T is not None and np.all(T == 1.0):
+        T = None
+    if T is None:
+        return L + P if P is not None else L
+    L = L * T
     if P is not None:
         L += P
     return L
@@ -217,8 +221,8 @@ def _band_major(a, dtype):
 def write_exr(path, channels: dict, metadata: dict) -> None:
     import OpenEXR
     header = {
-        # PIZ (wavelet + Huffman): lossless like ZIP, and on 224 float32 radiance channels 2x
-        # faster to write and 13% smaller (benchmarks/results/bench_exr_write.json)
+        # PIZ (wavelet + Huffman): lossless like ZIP; on the 224-band demo's channels 0.67x ZIP's
+        # write time and 13% smaller (benchmarks/results/bench_exr_write.json)
         "compression": OpenEXR.PIZ_COMPRESSION,
         "type": OpenEXR.scanlineimage,
         "ssmc_metadata": json.dumps(metadata, sort_keys=True, allow_nan=False),
