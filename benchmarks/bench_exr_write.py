@@ -15,6 +15,7 @@ needs OpenEXR >= 3.4 to read (Blender 4.5 and many tools cannot).
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import platform
 import sys
@@ -38,7 +39,7 @@ def main(argv=None):
     import numpy as np
     import OpenEXR
 
-    from ssmc_addon.core.atomic import atomic_write_json
+    from ssmc_addon.core.atomic import atomic_write_bytes, atomic_write_json
     from ssmc_addon.core.outputs import read_exr
     with tempfile.TemporaryDirectory(prefix="ssmc_bench_exr_") as tmp:
         src = args.exr
@@ -97,9 +98,9 @@ def main(argv=None):
     ax.set_title(f"{len(chans)} channels, {nx} x {ny} px: EXR write time and size per compression")
     fig.text(0.01, 0.01, res["command"], fontsize=5)
     fig.tight_layout()
-    tmp_png = OUT / f".{args.name}.tmp.png"
-    fig.savefig(tmp_png, dpi=120)
-    os.replace(tmp_png, OUT / f"{args.name}.png")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
+    atomic_write_bytes(OUT / f"{args.name}.png", buf.getvalue())
     print(f"wrote {OUT / (args.name + '.json')} and .png")
 
 

@@ -578,7 +578,7 @@ def _per_sample(v, n, name, default):
 def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, svf, bands, illumination, *,
                   h_function: str = "exact", terms=TERMS, temperature_k=None, samples_per_pixel: int = 1,
                   chunk: int = 8192, dtype=np.float64, sky_tables: dict | None = None, rows: int | None = None,
-                  threads: int = 1, progress=None) -> np.ndarray:
+                  threads: int = 1, progress=None, out: np.ndarray | None = None) -> np.ndarray:
     """Ground-leaving radiance (W m^-2 sr^-1 um^-1) per sample (or pixel) and band.
 
     L = J r(i, e, psi) vis + E_sky q(mu) V_d + gamma H(mu) B_lambda(T)   (paper Eq. 2; notes §2;
@@ -596,6 +596,8 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
     chunk: samples per outer block (a multiple of k). sky_tables: {code: SkyTable} (default
     `sky_table` per material). threads: worker threads over the chunks (numpy releases the GIL in
     its loops; the result does not depend on it). progress(fraction) after each chunk.
+    out: an (n / k, nb) array of `dtype` to write into (e.g. rows of the caller's image; every
+    row is written) instead of a new one.
     """
     terms = tuple(terms)
     for t in terms:
@@ -636,7 +638,11 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
             planck[c] = hapke.planck_radiance(wl, float(t))
         if "sky" in terms and np.any(esky > 0):
             skyt[c] = (sky_tables or {}).get(c) or sky_table(p, h_function)
-    out = np.zeros((n // k, nb), dtype=dtype)
+    if out is None:
+        out = np.zeros((n // k, nb), dtype=dtype)
+    elif out.shape != (n // k, nb) or out.dtype != np.dtype(dtype):
+        raise SSMCInputError(f"out must be a ({n // k}, {nb}) {np.dtype(dtype)} array, got {out.shape} "
+                             f"{out.dtype}", field="out")
 
     def one_chunk(a):
         b = min(n, a + chunk)

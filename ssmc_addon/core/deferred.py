@@ -163,7 +163,8 @@ def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view
         tables = {c: sky_table(p, h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE) for c, p in mats.items()}
     il = types.SimpleNamespace(direct=direct, sky=e_sky)
     s = _unit(np.asarray(to_sun, float))
-    radiance = np.zeros((ny, nx, nb))
+    radiance = np.empty((ny, nx, nb))      # every row is written by band_radiance below
+    flat = radiance.reshape(ny * nx, nb)   # a view: band_radiance writes each chunk's pixels into it
     rows = max(1, int(CHUNK_ELEMENTS // max(1, nx * k * k * nb)))
     evals = 0
     for r0 in range(0, ny, rows):
@@ -185,9 +186,9 @@ def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view
             tv = _unit(np.asarray(camera_location, float) - pos)
         else:
             tv = np.asarray(to_view, float)
-        out = band_radiance(mats, code, nrm, s, tv, vis, svf, bands, il, h_function=h_function,
-                            samples_per_pixel=k * k, sky_tables=tables, threads=threads)
-        radiance[r0:r1] = out.reshape(r1 - r0, nx, nb)
+        band_radiance(mats, code, nrm, s, tv, vis, svf, bands, il, h_function=h_function,
+                      samples_per_pixel=k * k, sky_tables=tables, threads=threads,
+                      out=flat[r0 * nx:r1 * nx])
         evals += int(cov.sum()) * nb
         if progress is not None:
             progress(r1 / ny, f"bands from buffers: rows {r1}/{ny}")

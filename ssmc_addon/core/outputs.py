@@ -214,8 +214,11 @@ def exr_channels(radiance, band_names, layers, dn=None) -> dict:
 
 
 def _band_major(a, dtype):
-    """(ny, nx, nb) -> C-contiguous (nb, ny, nx) of dtype."""
-    return np.ascontiguousarray(np.moveaxis(np.asarray(a, dtype=dtype), -1, 0))
+    """(ny, nx, nb) -> C-contiguous (nb, ny, nx) of dtype (cast and transposed in one pass)."""
+    a = np.asarray(a)
+    out = np.empty((a.shape[-1],) + a.shape[:-1], dtype=dtype)
+    np.copyto(out, np.moveaxis(a, -1, 0), casting="unsafe")
+    return out
 
 
 def write_exr(path, channels: dict, metadata: dict) -> None:
