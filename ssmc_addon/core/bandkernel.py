@@ -67,16 +67,6 @@ def _exact_rows(gammas: tuple) -> np.ndarray:
     return np.ascontiguousarray(np.stack([hfunc._exact_column(g) for g in gammas], axis=1))
 
 
-@functools.lru_cache(maxsize=16)
-def _exact_slopes(gammas: tuple) -> np.ndarray:
-    """(NFINE, nb) row differences of `_exact_rows`: row k holds col[k + 1] - col[k] (the same
-    float64 subtraction hfunc does per lookup, done once: one pass fewer per H; last row 0)."""
-    rows = _exact_rows(gammas)
-    slope = np.zeros_like(rows)
-    np.subtract(rows[1:], rows[:-1], out=slope[:-1])
-    return slope
-
-
 class _Material:
     """Band constants of one HapkeParams for one H method."""
 
@@ -94,9 +84,7 @@ class _Material:
         gam = hfunc.gamma_of_w(w)
         self.gamma = gam
         if h_function == "exact":
-            key = tuple(float(g) for g in gam)
-            self.htab = _exact_rows(key)
-            self.hslope = _exact_slopes(key)
+            self.htab = _exact_rows(tuple(float(g) for g in gam))
         elif h_function == "hapke2002":
             r0 = (1.0 - gam) / (1.0 + gam)
             wc = np.clip(w, 0.0, 1.0)
@@ -124,7 +112,8 @@ class _Material:
         if self.h_function == "exact":
             k, t = idx
             np.take(self.htab, k, axis=0, out=out, mode="clip")           # c0 = col[k]
-            np.take(self.hslope, k, axis=0, out=tmp, mode="clip")         # col[k + 1] - c0
+            np.take(self.htab, k + 1, axis=0, out=tmp, mode="clip")       # col[k + 1]
+            tmp -= out
             tmp *= t[:, None]
             out += tmp                                          # c0 + t (col[k+1] - c0), as hfunc
             return out
