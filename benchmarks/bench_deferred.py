@@ -13,6 +13,8 @@ AVIRIS-like preset when core.sensor has one. The per-pass renders use `sky_view 
 x Cycles ambient occlusion, as the shader path was before the deferred method: "today's time") unless
 --passes-sky-view dem. A warm-up render first pays the one-time costs (imports,
 lookup tables). Per-pass renders above --passes-max bands are skipped (75 passes at 224 bands).
+Points are timed round-robin (--repeat rounds, every point once per round: a round's renders
+share the load) and the minimum over the rounds is kept.
 Writes benchmarks/results/bench_deferred.{json,png} (or --name) with the command that made them; prints the
 issue's two ratios: deferred / per-pass at 10 bands (target <= 0.4) and deferred 224 bands / a
 3-band render (target <= 2; against both the deferred and the per-pass 3-band render), and the 224/3 ratio of
@@ -80,35 +82,39 @@ def main(argv=None):
     global PASSES_SKY_VIEW
     PASSES_SKY_VIEW = args.passes_sky_view
     import bpy
-    rows = []
+    points = [(n, m) for n in args.bands for m in ("deferred", "passes")
+              if not (m == "passes" and n > args.passes_max)]
+    runs = {pt: [] for pt in points}          # (wall, cpu, render record) per repeat
     with tempfile.TemporaryDirectory(prefix="ssmc_bench_deferred_") as tmp:
         print("warm-up render ...", flush=True)
         run_once(args.scene, band_override(3)[0], "deferred", Path(tmp) / "warm")
-        for n in args.bands:
-            ov, how = band_override(n)
-            row = {"bands": n, "band_set": how}
-            for method in ("deferred", "passes"):
-                if method == "passes" and n > args.passes_max:
-                    continue
-                best, rec, cpu_best, walls = None, None, None, []
-                for rep in range(args.repeat):
-                    wall, cpu, r = run_once(args.scene, ov, method, Path(tmp) / f"{method}_{n}_{rep}")
-                    walls.append(round(wall, 3))
-                    if best is None or wall < best:
-                        best, rec = wall, r
-                    cpu_best = cpu if cpu_best is None else min(cpu_best, cpu)
-                row[f"{method}_s"] = round(best, 3)
-                row[f"{method}_s_all"] = walls
-                row[f"{method}_cpu_s"] = round(cpu_best, 3)
-                if method == "deferred":
-                    row["deferred_buffers_s"] = rec["passes"][0]["seconds"]
-                    row["deferred_bands_s"] = rec["passes"][1]["seconds"]
-                    row["deferred_evaluations"] = rec["passes"][1]["evaluations"]
-                    row["supersample"] = rec["supersample"]
-                else:
-                    row["passes"] = len(rec["passes"])
-                print(f"{n:4d} bands  {method:8s} {best:7.2f} s  (runs {walls}; CPU {cpu_best:.2f} s)", flush=True)
-            rows.append(row)
+        # round-robin: every point once per round, so that each round's points share the load
+        for rep in range(args.repeat):
+            for n, method in points:
+                wall, cpu, r = run_once(args.scene, band_override(n)[0], method, Path(tmp) / f"{method}_{n}_{rep}")
+                runs[(n, method)].append((wall, cpu, r))
+                print(f"round {rep + 1}: {n:4d} bands  {method:8s} {wall:7.2f} s  (CPU {cpu:.2f} s)", flush=True)
+    rows = []
+    for n in args.bands:
+        row = {"bands": n, "band_set": band_override(n)[1]}
+        for method in ("deferred", "passes"):
+            if (n, method) not in runs:
+                continue
+            rr = runs[(n, method)]
+            best, _cpu, rec = min(rr, key=lambda x: x[0])
+            row[f"{method}_s"] = round(best, 3)
+            row[f"{method}_s_all"] = [round(x[0], 3) for x in rr]
+            row[f"{method}_cpu_s"] = round(min(x[1] for x in rr), 3)
+            if method == "deferred":
+                row["deferred_buffers_s"] = rec["passes"][0]["seconds"]
+                row["deferred_bands_s"] = rec["passes"][1]["seconds"]
+                row["deferred_evaluations"] = rec["passes"][1]["evaluations"]
+                row["supersample"] = rec["supersample"]
+            else:
+                row["passes"] = len(rec["passes"])
+            print(f"{n:4d} bands  {method:8s} {best:7.2f} s  (runs {row[f'{method}_s_all']}; "
+                  f"CPU {row[f'{method}_cpu_s']:.2f} s)", flush=True)
+        rows.append(row)
     by = {r["bands"]: r for r in rows}
     ratios = {}
     if 10 in by and "passes_s" in by[10]:
@@ -119,6 +125,9 @@ def main(argv=None):
             ratios["deferred_224_over_passes_3"] = round(by[224]["deferred_s"] / by[3]["passes_s"], 3)
         # process CPU time (every thread, Cycles' included): less sensitive to the other jobs' load
         ratios["deferred_224_over_deferred_3_cpu"] = round(by[224]["deferred_cpu_s"] / by[3]["deferred_cpu_s"], 3)
+        # the same ratio within each round (the two renders minutes apart at most): its spread
+        ratios["deferred_224_over_deferred_3_per_round"] = [
+            round(a[0] / b[0], 3) for a, b in zip(runs[(224, "deferred")], runs[(3, "deferred")])]
     for k, v in ratios.items():
         print(f"{k}: {v}")
     sc_res = None
