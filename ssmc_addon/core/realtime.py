@@ -1,0 +1,510 @@
+"""Real-time mapping of SSMC materials (paper Section 4): OpenGL / Phong and Principled parameters.
+
+bpy-free. Everything here is per band (last axis), in the core's units (docs/architecture.md):
+reflectances r in sr^-1 (radiance per unit collimated irradiance J, notes §1), radiance in
+W m^-2 sr^-1 um^-1 when J is in W m^-2 um^-1.
+
+What the paper's OpenGL equation (Eq. 3) becomes here, with J_d = J_s = J the sun's irradiance
+on a plane facing it and J_a = E_sky the sky irradiance on a horizontal plane:
+
+    r_phong(i, e, g) = rho_d max(l.n, 0) + rho_s [max(h.n, 0)]^zeta          (Eq. 3 / J, sr^-1)
+    ambient radiance = rho_a E_sky
+
+``h.n = cos theta`` is the cosine of the specular facet's tilt (the half vector of sun and view;
+notes §4), the same theta as Shepard's P(theta) -- so Eq. 4.3-1 maps s to zeta directly. This is
+the Blinn form of the specular term that OpenGL's fixed-function pipeline and VRML use.
+
+Three parameter sets per band:
+
+- ``mapped`` (paper Sec. 4.2-4.4): rho_d = r_d(i_ref, e_ref, psi_ref) / mu0_ref (Eq. 4.4-1 over
+  max(l.n, 0)); rho_s = r_s at the sun's mirror geometry (i = e = i_ref, psi = 180 deg, theta = 0,
+  so rho_s = R(j = i_ref) P(0) / (4 mu) with the core's masking: Eq. 4.3-2/4.3-3); zeta = s / 0.34
+  (Eq. 4.3-1); rho_a = r_hd(mu_ref) / pi (Sec. 4.2: hemispherical-directional reflectance; the
+  1/pi turns a uniform sky of irradiance E_sky into its radiance E_sky / pi).
+- ``phong_fit``: rho_d, rho_s >= 0 per band and one zeta in ``ZETA_RANGE`` (OpenGL's
+  GL_SHININESS range) fitted by least squares to the Hapke-Shepard r over ``geometry_set()``.
+- ``principled``: a Lambertian base colour plus a GGX specular lobe with the entry's Fresnel
+  (Blender's Principled BSDF: base colour, roughness, IOR, specular IOR level), fitted the same
+  way. Model: r = mu0 base / pi + 2 level D_GGX(theta; alpha = roughness^2) G1(mu0) G1(mu)
+  F(g/2; n) / (4 mu) (Walter et al. 2007, Eqs. 20, 33-34); level 0.5 leaves F as the IOR gives
+  it (Blender's convention). Blender's energy-conserving layering (diffuse scaled by one minus
+  the specular albedo) and multiple-scattering GGX are not modelled: the rendered difference is
+  measured (benchmarks/bench_realtime.py).
+
+Errors (``errors``): relative RMS difference sqrt(mean (r_model - r_hs)^2) / sqrt(mean r_hs^2)
+and relative bias mean(r_model - r_hs) / mean(r_hs), per band, over the whole set ("overall"),
+the hot spot (g < ``HOT_SPOT_DEG``) and the grazing region (i or e >= ``GRAZING_DEG``).
+
+The gamma step (Eq. 4.1-2 linearised, Eqs. 4.1-3 to 4.1-7): ``gamma_step`` and
+``colour_parameters``. The Eq. 4.3-1 claim: ``eq431_claim``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+
+from ..errors import SSMCInputError
+from . import hapke
+from .geometry import Geometry, geometry_from_angles
+from .params import HapkeParams
+
+#: The geometry set of every fit and error (degrees): i, e on 0..80 step 5, psi on 0..180 step 15.
+GEOMETRY_STEP_DEG = 5.0
+GEOMETRY_MAX_DEG = 80.0
+PSI_STEP_DEG = 15.0
+HOT_SPOT_DEG = 10.0          # hot-spot region: phase angle g < 10 deg (issue #17)
+GRAZING_DEG = 70.0           # grazing region: i >= 70 or e >= 70 deg
+REGIONS = ("overall", "hot_spot", "grazing")
+#: Shininess range of the fit: OpenGL's GL_SHININESS accepts [0, 128] (OpenGL 1.x spec, glMaterial).
+ZETA_RANGE = (1.0, 128.0)
+#: Principled roughness range of the fit (alpha = roughness^2; below 0.05 the GGX peak is
+#: narrower than the 5-degree geometry grid resolves).
+ROUGHNESS_RANGE = (0.05, 1.0)
+#: Eq. 4.3-1's coefficient: exp(-0.34 zeta tan theta) ~ cos(theta)^zeta.
+EQ431_COEFF = 0.34
+#: The reference geometry of the mapping (degrees): the paper's measurements had the sun at 45 deg
+#: elevation (Sec. 3.2.1); the sensor looks at nadir.
+DEFAULT_SUN_I_DEG = 45.0
+DEFAULT_VIEW_E_DEG = 0.0
+#: Default sensor/monitor gamma of the gamma step: 1/2.2 (display encoding). A scene's [dn] gamma
+#: defaults to 1, for which the linearisation is exact.
+DEFAULT_GAMMA = 1.0 / 2.2
+
+
+# ============================================================================================
+# The geometry set
+# ============================================================================================
+
+@dataclasses.dataclass(frozen=True)
+class GeometrySet:
+    """Sun / view geometries (degrees, flat arrays) with their core Geometry and region masks."""
+    i_deg: np.ndarray
+    e_deg: np.ndarray
+    psi_deg: np.ndarray
+    geom: Geometry
+    g_deg: np.ndarray
+    regions: dict
+
+    @property
+    def size(self) -> int:
+        return int(self.i_deg.size)
+
+    def describe(self) -> str:
+        return (f"i, e = 0..{GEOMETRY_MAX_DEG:g} deg step {GEOMETRY_STEP_DEG:g}, psi = 0..180 deg step "
+                f"{PSI_STEP_DEG:g} ({self.size} geometries); hot spot g < {HOT_SPOT_DEG:g} deg "
+                f"({int(self.regions['hot_spot'].sum())}), grazing i or e >= {GRAZING_DEG:g} deg "
+                f"({int(self.regions['grazing'].sum())})")
+
+
+@functools.lru_cache(maxsize=1)
+def geometry_set() -> GeometrySet:
+    """The documented geometry set: a full grid of i, e, psi (module constants)."""
+    ang = np.arange(0.0, GEOMETRY_MAX_DEG + 1e-9, GEOMETRY_STEP_DEG)
+    psi = np.arange(0.0, 180.0 + 1e-9, PSI_STEP_DEG)
+    I, E, P = (a.ravel() for a in np.meshgrid(ang, ang, psi, indexing="ij"))
+    geom = geometry_from_angles(I, E, P)
+    g_deg = np.degrees(np.asarray(geom.g))
+    regions = {"overall": np.ones(I.shape, bool), "hot_spot": g_deg < HOT_SPOT_DEG,
+               "grazing": (I >= GRAZING_DEG) | (E >= GRAZING_DEG)}
+    for a in (I, E, P, g_deg, *regions.values()):
+        a.setflags(write=False)
+    return GeometrySet(I, E, P, geom, g_deg, regions)
+
+
+def hapke_r(params: HapkeParams, geom: Geometry, h_function: str = "exact") -> np.ndarray:
+    """Hapke-Shepard reflected r = r_d + r_s (sr^-1), (..., nb) (paper Eq. 2 without thermal / J)."""
+    t = hapke.evaluate(params, geom, h_function=h_function, quantity="r")
+    return t.diffuse + t.specular
+
+
+# ============================================================================================
+# The two real-time models
+# ============================================================================================
+
+def phong_r(rho_d, rho_s, zeta, geom: Geometry) -> np.ndarray:
+    """Eq. 3 divided by J: rho_d max(l.n, 0) + rho_s max(h.n, 0)^zeta (sr^-1), (..., nb).
+    rho_d, rho_s (nb,) in sr^-1; zeta >= 0 (one value); 0 where the sun or the viewer is below
+    the horizon (as the core, hapke.visible)."""
+    mu0 = np.asarray(geom.mu0, dtype=np.float64)[..., None]
+    spec = _phong_lobe(geom, zeta)[..., None]
+    r = np.asarray(rho_d, float) * mu0 + np.asarray(rho_s, float) * spec
+    return np.where(hapke.visible(geom)[..., None], r, 0.0)
+
+
+def _phong_lobe(geom, zeta):
+    return hapke.facet_tilt_cos(geom) ** float(zeta)          # Eq. 3: [max(s.n, 0)]^zeta, s = h
+
+
+def principled_r(base, level, roughness, ior, geom: Geometry) -> np.ndarray:
+    """The Principled model of the module doc (sr^-1), (..., nb): base (nb,) colour in [0, 1],
+    level (nb,) Specular IOR Level, roughness (one value), ior (one value >= 1)."""
+    mu0 = np.asarray(geom.mu0, dtype=np.float64)[..., None]
+    lobe = _ggx_lobe(geom, float(roughness), float(ior))[..., None]
+    r = mu0 * np.asarray(base, float) / math.pi + 2.0 * np.asarray(level, float) * lobe
+    return np.where(hapke.visible(geom)[..., None], r, 0.0)
+
+
+def _ggx_lobe(geom, roughness, ior):
+    """D G F / (4 mu) (sr^-1 per unit collimated irradiance, i.e. mu0 x BRDF), (...,)."""
+    a2 = max(roughness, 1e-4) ** 4                              # alpha = roughness^2 (Blender)
+    c = np.clip(hapke.facet_tilt_cos(geom), 1e-9, 1.0)
+    t2 = (1.0 - c * c) / (c * c)
+    D = a2 / (math.pi * c ** 4 * (a2 + t2) ** 2)               # Walter et al. 2007 Eq. 33 (GGX)
+
+    def g1(m):
+        m = np.clip(np.asarray(m, dtype=np.float64), 1e-9, 1.0)
+        return 2.0 / (1.0 + np.sqrt(1.0 + a2 * (1.0 - m * m) / (m * m)))   # Walter Eq. 34
+
+    F = hapke.fresnel(np.cos(0.5 * np.asarray(geom.g)), ior)   # notes §4: facet incidence g/2
+    mu = np.clip(np.asarray(geom.mu, dtype=np.float64), 1e-9, 1.0)
+    return D * g1(geom.mu0) * g1(geom.mu) * F / (4.0 * mu)     # Walter Eq. 20 x mu0
+
+
+# ============================================================================================
+# Fitting: non-negative linear least squares per band, a 1-D search for the lobe's width
+# ============================================================================================
+
+def _box_lsq2(A, T, upper):
+    """min ||A c_b - T_b||^2 over 0 <= c <= upper for every column b: A (n, 2), T (n, nb).
+    Exact for two unknowns: the interior solution if feasible, otherwise the best of the four
+    edges (one unknown at a bound, the other clipped to its box). Returns (c (2, nb), ssr)."""
+    M = A.T @ A                                   # (2, 2)
+    v = A.T @ T                                   # (2, nb)
+    tt = np.sum(T * T, axis=0)
+    ub = np.asarray(upper, float)
+
+    def ssr(c):
+        return tt - 2.0 * np.sum(c * v, axis=0) + np.einsum("ib,ij,jb->b", c, M, c)
+
+    cands = []
+    det = M[0, 0] * M[1, 1] - M[0, 1] ** 2
+    if det > 1e-300 * max(M[0, 0] * M[1, 1], 1e-300):
+        c = np.linalg.solve(M, v)
+        feas = np.all((c >= 0.0) & (c <= ub[:, None]), axis=0)
+        cands.append((c, np.where(feas, ssr(c), np.inf)))
+    for fix in (0, 1):
+        free = 1 - fix
+        for val in (0.0, ub[fix]):
+            if not np.isfinite(val):
+                continue
+            c = np.empty_like(v)
+            c[fix] = val
+            c[free] = np.clip((v[free] - M[free, fix] * val) / max(M[free, free], 1e-300), 0.0, ub[free])
+            cands.append((c, ssr(c)))
+    best_c, best_s = cands[0]
+    best_c, best_s = best_c.copy(), best_s.copy()
+    for c, sv in cands[1:]:
+        better = sv < best_s
+        best_c[:, better], best_s[better] = c[:, better], sv[better]
+    return best_c, float(np.sum(np.maximum(best_s, 0.0)))
+
+
+def _fit_two_term(base_col, lobe_of, x_range, target, log_x: bool, upper=(np.inf, np.inf)):
+    """target (n, nb) ~ a_b base_col + k_b lobe_of(x), 0 <= (a, k) <= upper per band, one x in
+    x_range. Returns (a (nb,), k (nb,), x, ssr). Grid over x (log or linear), then bounded
+    refinement (scipy minimize_scalar); the linear part exactly (`_box_lsq2`)."""
+    from scipy.optimize import minimize_scalar
+
+    def solve(x):
+        return _box_lsq2(np.stack([base_col, lobe_of(x)], axis=1), target, upper)
+
+    lo, hi = x_range
+    to_x = (lambda u: math.exp(u)) if log_x else (lambda u: u)
+    ulo, uhi = (math.log(lo), math.log(hi)) if log_x else (lo, hi)
+    grid = np.linspace(ulo, uhi, 41)
+    ssrs = [solve(to_x(u))[1] for u in grid]
+    k = int(np.argmin(ssrs))
+    a, b = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    if b > a:
+        res = minimize_scalar(lambda u: solve(to_x(u))[1], bounds=(a, b), method="bounded",
+                              options={"xatol": 1e-4})
+        u = float(res.x) if res.fun <= ssrs[k] else float(grid[k])
+    else:
+        u = float(grid[k])
+    coef, ssr = solve(to_x(u))
+    return coef[0], coef[1], to_x(u), ssr
+
+
+def errors(model_r, hs_r, gset: GeometrySet | None = None) -> dict:
+    """Error of a model against the Hapke-Shepard r over the regions (module doc), per band:
+    {region: {"rms_rel": [...], "bias_rel": [...], "max_abs": [...] (sr^-1), "n": count}}.
+    rms_rel / bias_rel are None in a band where the reference is 0 there (a black surface)."""
+    gset = gset or geometry_set()
+    model_r, hs_r = np.asarray(model_r, float), np.asarray(hs_r, float)
+    out = {}
+    for name in REGIONS:
+        m = gset.regions[name]
+        d, ref = model_r[m] - hs_r[m], hs_r[m]
+        rms_ref = np.sqrt(np.mean(ref * ref, axis=0))
+        mean_ref = np.mean(ref, axis=0)
+        ok = rms_ref > 1e-12
+        rms = np.sqrt(np.mean(d * d, axis=0)) / np.where(ok, rms_ref, 1.0)
+        bias = np.mean(d, axis=0) / np.where(mean_ref > 1e-12, mean_ref, 1.0)
+        out[name] = {"rms_rel": [float(v) if k else None for v, k in zip(rms, ok)],
+                     "bias_rel": [float(v) if k else None for v, k in zip(bias, mean_ref > 1e-12)],
+                     "max_abs": [float(v) for v in np.max(np.abs(d), axis=0)], "n": int(m.sum())}
+    return out
+
+
+# ============================================================================================
+# The mapping
+# ============================================================================================
+
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """The reference sun / view geometry of the mapping (degrees)."""
+    sun_i_deg: float = DEFAULT_SUN_I_DEG
+    view_e_deg: float = DEFAULT_VIEW_E_DEG
+    view_psi_deg: float = 0.0
+
+    def __post_init__(self):
+        for name, v, hi in (("sun_i_deg", self.sun_i_deg, 89.0), ("view_e_deg", self.view_e_deg, 89.0)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0.0 <= v <= hi):
+                raise SSMCInputError(f"{name} = {v!r} must be in [0, {hi:g}] deg", field=name)
+        if not math.isfinite(self.view_psi_deg):
+            raise SSMCInputError(f"view_psi_deg = {self.view_psi_deg!r} is not finite", field="view_psi_deg")
+
+
+def mapped_phong(params: HapkeParams, ref: Reference = Reference(), h_function: str = "exact") -> dict:
+    """The paper's linearised OpenGL parameters per band (module doc, Sec. 4.2-4.4), sr^-1."""
+    g_ref = geometry_from_angles(np.array([ref.sun_i_deg]), np.array([ref.view_e_deg]), np.array([ref.view_psi_deg]))
+    mu0 = float(g_ref.mu0[0])
+    rho_d = hapke.diffuse_r(params, g_ref, h_function)[0] / mu0        # Eq. 4.4-1 / max(l.n, 0)
+    if params.s is None:
+        rho_s, zeta = np.zeros(params.nbands), 0.0
+    else:
+        g_mir = geometry_from_angles(np.array([ref.sun_i_deg]), np.array([ref.sun_i_deg]), np.array([180.0]))
+        rho_s = hapke.specular_r(params, g_mir)[0]                     # Eq. 4.3-2 at theta = 0: R/(4 mu)
+        zeta = params.s / EQ431_COEFF                                   # Eq. 4.3-1: s = 0.34 zeta
+    mu_ref = math.cos(math.radians(ref.view_e_deg))
+    rho_a = hapke.hemispherical_directional_r(params, np.array([mu_ref]), h_function)[0] / math.pi  # Sec. 4.2
+    return {"rho_a": rho_a, "rho_d": rho_d, "rho_s": rho_s, "zeta": float(zeta)}
+
+
+def fit_phong(hs_r, gset: GeometrySet | None = None) -> dict:
+    """Least-squares Phong (Eq. 3) fit: rho_d, rho_s >= 0 per band, zeta in ZETA_RANGE (sr^-1)."""
+    gset = gset or geometry_set()
+    mu0 = np.asarray(gset.geom.mu0, float)
+    rho_d, rho_s, zeta, _ = _fit_two_term(mu0, lambda z: _phong_lobe(gset.geom, z), ZETA_RANGE,
+                                          np.asarray(hs_r, float), log_x=True)
+    return {"rho_d": rho_d, "rho_s": rho_s, "zeta": float(zeta)}
+
+
+def fit_principled(hs_r, ior: float, gset: GeometrySet | None = None) -> dict:
+    """Least-squares fit of the Principled model (module doc): base colour, Specular IOR Level
+    (per band, each in [0, 1], the sockets' range), one roughness in ROUGHNESS_RANGE; ior fixed (the entry's n)."""
+    gset = gset or geometry_set()
+    mu0 = np.asarray(gset.geom.mu0, float) / math.pi
+    base, k, rough, _ = _fit_two_term(mu0, lambda a: 2.0 * _ggx_lobe(gset.geom, a, ior), ROUGHNESS_RANGE,
+                                      np.asarray(hs_r, float), log_x=False, upper=(1.0, 1.0))
+    return {"base_color": base, "specular_ior_level": k, "roughness": float(rough), "ior": float(ior)}
+
+
+def ambient_error(params: HapkeParams, rho_a, h_function: str = "exact") -> list:
+    """Relative RMS error of a constant ambient rho_a against r_hd(mu)/pi over the view angles of
+    the geometry set (e = 0..80 deg), per band."""
+    e = np.arange(0.0, GEOMETRY_MAX_DEG + 1e-9, GEOMETRY_STEP_DEG)
+    q = hapke.hemispherical_directional_r(params, np.cos(np.radians(e)), h_function) / math.pi
+    d = np.asarray(rho_a)[None, :] - q
+    ref = np.sqrt(np.mean(q * q, axis=0))
+    return [float(v) if r > 1e-12 else None for v, r in zip(np.sqrt(np.mean(d * d, axis=0)) / np.where(ref > 1e-12, ref, 1.0), ref)]
+
+
+# ============================================================================================
+# The gamma step (paper Eq. 4.1-2, linearised in Eqs. 4.1-3 to 4.1-7)
+# ============================================================================================
+
+def dn_exact(radiance, i_min, i_sat, gamma):
+    """Eq. 4.1-2 without rounding: 255 [(I - I_min)/(I_sat - I_min)]^gamma, clipped to [0, 255]."""
+    x = (np.clip(np.asarray(radiance, float), i_min, i_sat) - i_min) / (np.asarray(i_sat) - i_min)
+    return 255.0 * x ** gamma
+
+
+def dn_linear(radiance, i_min, i_sat, gamma, i_av):
+    """Eq. 4.1-3: the tangent of Eq. 4.1-2 at I_av, 255 [x_av^g + g x_av^(g-1) (x - x_av)],
+    clipped to [0, 255] like the display."""
+    span = np.asarray(i_sat, float) - i_min
+    x = (np.asarray(radiance, float) - i_min) / span
+    xa = (np.asarray(i_av, float) - i_min) / span
+    return np.clip(255.0 * (xa ** gamma + gamma * xa ** (gamma - 1.0) * (x - xa)), 0.0, 255.0)
+
+
+def gamma_step(radiance_samples, *, i_min=0.0, i_sat=None, gamma=DEFAULT_GAMMA, i_av=None) -> dict:
+    """The linearised colour scale of Eqs. 4.1-3 to 4.1-6 and its error, per band.
+
+    radiance_samples (n, nb) W m^-2 sr^-1 um^-1: the scene's radiances (e.g. J r over the
+    geometry set). i_sat (nb,) defaults to their maximum, i_av to their mean (the expansion
+    point). Returns per band: ``slope_dn`` = 255 gamma x_av^(gamma-1) / (I_sat - I_min)
+    (DN per W m^-2 sr^-1 um^-1, the factor of Eq. 4.1-6), ``offset_dn`` = 255 (1 - gamma) x_av^gamma
+    (the linear curve's value at I_min: the Delta-variable shift from Eq. 4.1-5 to 4.1-6), and the
+    error of the linear curve against Eq. 4.1-2: max and RMS in DN over the samples and the maximum
+    over the whole radiance range [min, max] of the samples (1001 points).
+    """
+    L = np.asarray(radiance_samples, float)
+    if L.ndim != 2 or L.shape[0] < 1:
+        raise SSMCInputError("radiance samples must be (n, nbands)", field="radiance")
+    if not (isinstance(gamma, (int, float)) and math.isfinite(gamma) and gamma > 0):
+        raise SSMCInputError(f"gamma = {gamma!r} must be a positive number", field="gamma")
+    i_sat = np.max(L, axis=0) if i_sat is None else np.broadcast_to(np.asarray(i_sat, float), L.shape[1:])
+    i_av = np.mean(L, axis=0) if i_av is None else np.broadcast_to(np.asarray(i_av, float), L.shape[1:])
+    if not np.all(i_sat > i_min):
+        raise SSMCInputError(f"I_sat {np.round(i_sat, 6).tolist()} must exceed I_min = {i_min}", field="i_sat")
+    if not np.all(i_av > i_min):
+        raise SSMCInputError(f"the expansion point I_av {np.round(i_av, 6).tolist()} must exceed I_min = {i_min}",
+                             field="i_av")
+    span = i_sat - i_min
+    xa = (i_av - i_min) / span
+    slope = 255.0 * gamma * xa ** (gamma - 1.0) / span                  # Eq. 4.1-6 factor
+    offset = 255.0 * (1.0 - gamma) * xa ** gamma
+    d = dn_linear(L, i_min, i_sat, gamma, i_av) - dn_exact(L, i_min, i_sat, gamma)
+    grid = np.linspace(np.min(L, axis=0), np.max(L, axis=0), 1001)
+    dg = dn_linear(grid, i_min, i_sat, gamma, i_av) - dn_exact(grid, i_min, i_sat, gamma)
+    return {"gamma": float(gamma), "i_min": float(i_min), "i_sat": i_sat.tolist(), "i_av": i_av.tolist(),
+            "x_av": xa.tolist(), "slope_dn": slope.tolist(), "offset_dn": offset.tolist(),
+            "max_err_dn": np.max(np.abs(d), axis=0).tolist(), "rms_err_dn": np.sqrt(np.mean(d * d, axis=0)).tolist(),
+            "max_err_dn_range": np.max(np.abs(dg), axis=0).tolist(),
+            "radiance_range": [np.min(L, axis=0).tolist(), np.max(L, axis=0).tolist()]}
+
+
+def colour_parameters(rho: dict, step: dict, emission=None) -> dict:
+    """Eq. 4.1-7: the 0-255 OpenGL colour parameters mu_x = 255 gamma x_av^(gamma-1) rho_x per band
+    (lights then enter as J_x / (I_sat - I_min), in sr), and mu_e = slope_dn I_e for an emitted
+    radiance I_e (W m^-2 sr^-1 um^-1; 0 if None)."""
+    span = np.asarray(step["i_sat"]) - step["i_min"]
+    scale = np.asarray(step["slope_dn"]) * span                          # 255 gamma x_av^(gamma-1)
+    out = {f"mu_{k[4:]}": (scale * np.asarray(rho[k])).tolist() for k in ("rho_a", "rho_d", "rho_s") if k in rho}
+    out["mu_e"] = (np.asarray(step["slope_dn"]) * (0.0 if emission is None else np.asarray(emission))).tolist()
+    out["zeta"] = rho["zeta"]
+    return out
+
+
+# ============================================================================================
+# Everything for one entry
+# ============================================================================================
+
+def resolve_bands(bands):
+    """A band set from a preset name (core.sensor), a BandSet, or None (rgb)."""
+    from . import sensor
+    if bands is None or isinstance(bands, str):
+        return sensor.to_bandset(sensor.preset_specs(bands or "rgb"))
+    return bands
+
+
+def entry_params(entry, bands):
+    """HapkeParams of a library Entry over `bands`, or HapkeParams given directly (as they are)."""
+    if isinstance(entry, HapkeParams):
+        return entry
+    return entry.params(bands)
+
+
+def realtime_mapping(entry, bands="rgb", *, ref: Reference = Reference(), h_function: str = "exact",
+                     gamma: float = DEFAULT_GAMMA, i_min: float = 0.0, i_sat=None, irradiance=None) -> dict:
+    """The real-time mapping of one material (what `realtime CODE` prints, what blender.realtime
+    builds, the cheap rung of a speed/accuracy chart). JSON-able dict:
+
+    ``bands`` (names, centre um), ``geometry_set`` (description), ``reference`` (degrees),
+    ``mapped`` / ``phong_fit``: rho_a, rho_d, rho_s (sr^-1, per band), zeta, ``errors`` (module doc)
+    and ``colour`` (Eq. 4.1-7, 0-255); ``principled``: base_color, specular_ior_level (per band),
+    roughness, ior, errors; ``ambient_error`` (rms_rel per band); ``gamma_step`` (None, and the
+    colours None, for a black surface whose radiance never exceeds I_min).
+    `irradiance` (nb,) W m^-2 um^-1: J for the gamma step's radiances (default ASTM G173 direct
+    per band, core.illumination); `i_sat` defaults to the largest radiance over the set.
+    """
+    bset = resolve_bands(bands)
+    params = entry_params(entry, bset)
+    if params.nbands != len(bset):
+        raise SSMCInputError(f"{params.nbands} parameter bands for {len(bset)} sensor bands", field="bands")
+    gset = geometry_set()
+    hs = hapke_r(params, gset.geom, h_function)
+    mapped = mapped_phong(params, ref, h_function)
+    fit = fit_phong(hs, gset)
+    fit["rho_a"] = mapped["rho_a"]                # no direct-sun information about the ambient term
+    ior = float(np.mean(params.n))
+    pr = fit_principled(hs, ior, gset)
+    if irradiance is None:
+        from .illumination import band_illumination
+        irradiance = band_illumination(bset).direct
+    J = np.broadcast_to(np.asarray(irradiance, float), (params.nbands,))
+    if np.max(hs * J) > i_min or i_sat is not None:
+        step = gamma_step(hs * J, i_min=i_min, i_sat=i_sat, gamma=gamma)
+    else:    # a black surface: every radiance of the set is at I_min, there is no colour scale
+        step = None
+    I_e = None
+    if params.temperature_k is not None:
+        I_e = hapke.thermal_radiance(params, np.array([math.cos(math.radians(ref.view_e_deg))]),
+                                     params.temperature_k, np.asarray(bset.centers_um), h_function=h_function)[0]
+
+    def block(p, model):
+        d = {k: (np.asarray(v).tolist() if k != "zeta" else v) for k, v in p.items()}
+        d["errors"] = errors(model, hs, gset)
+        return d
+
+    out = {"code": getattr(entry, "code", None), "name": getattr(entry, "name", None),
+           "class": getattr(entry, "klass", None),
+           "bands": [{"name": b.name, "center_um": float(b.center_um)} for b in bset],
+           "h_function": h_function, "geometry_set": gset.describe(),
+           "reference": dataclasses.asdict(ref), "unit": "sr^-1 (r = I/J; rho_a per unit sky irradiance)",
+           "mapped": block(mapped, phong_r(mapped["rho_d"], mapped["rho_s"], mapped["zeta"], gset.geom)),
+           "phong_fit": block(fit, phong_r(fit["rho_d"], fit["rho_s"], fit["zeta"], gset.geom)),
+           "principled": block(pr, principled_r(pr["base_color"], pr["specular_ior_level"], pr["roughness"],
+                                                pr["ior"], gset.geom)),
+           "ambient_error": ambient_error(params, mapped["rho_a"], h_function),
+           "irradiance": J.tolist(), "gamma_step": step}
+    out["mapped"]["colour"] = colour_parameters(mapped, step, I_e) if step else None
+    out["phong_fit"]["colour"] = colour_parameters(fit, step, I_e) if step else None
+    return out
+
+
+def principled_rgb(result: dict) -> dict:
+    """Principled BSDF inputs from a `realtime_mapping` result over three bands: colours in
+    (R, G, B) order (bands sorted by centre wavelength, longest first; each in [0, 1] by the fit's
+    bounds), one Specular IOR Level (the band mean: the socket is not a colour), roughness, IOR."""
+    if len(result["bands"]) != 3:
+        raise SSMCInputError(f"a Principled colour needs 3 bands, got {len(result['bands'])}", field="bands")
+    order = np.argsort([-b["center_um"] for b in result["bands"]])
+    p = result["principled"]
+    base = np.asarray(p["base_color"])[order]
+    return {"base_color": [float(v) for v in base],
+            "specular_ior_level": float(np.mean(p["specular_ior_level"])),
+            "roughness": float(p["roughness"]), "ior": float(p["ior"])}
+
+
+# ============================================================================================
+# The claim behind Eq. 4.3-1
+# ============================================================================================
+
+def eq431_difference(zeta, theta_rad, coeff: float = EQ431_COEFF):
+    """cos(theta)^zeta - exp(-coeff zeta tan theta), both 1 at theta = 0 (Eq. 4.3-1), broadcast."""
+    z = np.asarray(zeta, float)
+    t = np.asarray(theta_rad, float)
+    return np.cos(t) ** z - np.exp(-coeff * z * np.tan(t))
+
+
+def eq431_claim(tol: float = 0.05, zetas=None, n_theta: int = 4001, coeff: float = EQ431_COEFF) -> dict:
+    """Where "to within a few percent" holds (Eq. 4.3-1): absolute difference of the two lobes (both
+    peak at 1) against `tol`, over theta in [0, 90) deg.
+
+    Returns zetas, ``max_diff`` (over theta) per zeta, ``theta_ok_deg`` (largest theta such that the
+    difference stays <= tol on [0, theta]), ``zeta_ok`` (the zetas whose whole lobe agrees) and
+    ``zeta_range`` [min, max] of those (None if none), ``best_coeff`` per zeta (the coefficient
+    minimising the max difference, grid 0.02..1.5) with its max difference."""
+    zetas = np.geomspace(0.25, 1000.0, 81) if zetas is None else np.asarray(zetas, float)
+    th = np.linspace(0.0, 0.5 * math.pi, n_theta)[:-1]
+    d = np.abs(eq431_difference(zetas[:, None], th[None, :], coeff))
+    bad = d > tol
+    first = np.where(bad.any(axis=1), np.argmax(bad, axis=1), th.size)
+    theta_ok = np.degrees(np.where(first > 0, th[np.maximum(first - 1, 0)], 0.0))
+    theta_ok = np.where(first == th.size, 90.0, theta_ok)
+    ok = ~bad.any(axis=1)
+    cs = np.linspace(0.02, 1.5, 149)
+    best = np.empty((zetas.size, 2))
+    for k, z in enumerate(zetas):
+        m = np.max(np.abs(eq431_difference(z, th[None, :], cs[:, None])), axis=1)
+        best[k] = cs[np.argmin(m)], m.min()
+    return {"tol": tol, "coeff": coeff, "zetas": zetas.tolist(), "max_diff": d.max(axis=1).tolist(),
+            "theta_ok_deg": theta_ok.tolist(), "zeta_ok": zetas[ok].tolist(),
+            "zeta_range": [float(zetas[ok].min()), float(zetas[ok].max())] if ok.any() else None,
+            "best_coeff": best[:, 0].tolist(), "best_coeff_max_diff": best[:, 1].tolist()}
