@@ -33,6 +33,7 @@ COMMANDS = {
     "fit": ("cmd_fit", "fit Hapke-Shepard parameters to measurements -> library entry"),
     "bench": ("cmd_bench", "run benchmarks (numbers and charts into benchmarks/results/)"),
     "demo": ("cmd_demo", "render the bundled default scene (what ./ssmc demo runs)"),
+    "realtime": ("cmd_realtime", "map an entry to OpenGL / Principled real-time parameters, with their errors"),
 }
 
 

@@ -29,6 +29,11 @@ COMMAND_EXIT_CODES = {
 
 #: examples per command: argument lists (parsed by the test) with one line of explanation
 EXAMPLES = {
+    "realtime": [
+        (["realtime", "4"], "entry 4's OpenGL and Principled parameters (RGB) with their errors"),
+        (["realtime", "8", "--bands", "multispectral", "--gamma", "1", "--json"], "10 bands, linear sensor, JSON"),
+        (["realtime", "--table", "docs/realtime.md"], "the error table of every bundled entry into docs/realtime.md"),
+    ],
     "eval": [
         (["eval", "--params", '{"w": [0.6, 0.3], "h": 0.06, "xi": -0.3, "s": 5}',
           "--geometry", "30,0,0", "--geometry", "60,45,180", "--quantity", "reff"],

@@ -508,3 +508,83 @@ def eq431_claim(tol: float = 0.05, zetas=None, n_theta: int = 4001, coeff: float
             "theta_ok_deg": theta_ok.tolist(), "zeta_ok": zetas[ok].tolist(),
             "zeta_range": [float(zetas[ok].min()), float(zetas[ok].max())] if ok.any() else None,
             "best_coeff": best[:, 0].tolist(), "best_coeff_max_diff": best[:, 1].tolist()}
+
+
+# ============================================================================================
+# The table of every bundled entry (docs/realtime.md, `realtime --table`)
+# ============================================================================================
+
+TABLE_BEGIN = "<!-- realtime-table:begin -->"
+TABLE_END = "<!-- realtime-table:end -->"
+
+
+def _worst(block, region):
+    v = [x for x in block["errors"][region]["rms_rel"] if x is not None]
+    return "n/a" if not v else f"{100.0 * max(v):.0f}"
+
+
+def markdown_table(results: list, command: str) -> str:
+    """The error table (worst band, relative RMS in %) of `realtime_mapping` results, and the
+    Eq. 4.3-1 claim, as markdown between TABLE_BEGIN / TABLE_END."""
+    if not results:
+        raise SSMCInputError("no entries to tabulate", field="entries")
+    r0 = results[0]
+    lines = [TABLE_BEGIN, "",
+             f"Made by `{command}`. Bands: {', '.join(b['name'] for b in r0['bands'])}; reference sun i = "
+             f"{r0['reference']['sun_i_deg']:g} deg, view e = {r0['reference']['view_e_deg']:g} deg; geometry set: "
+             f"{r0['geometry_set']}. Each cell: relative RMS error (%) of r against the Hapke-Shepard r, worst "
+             "band, overall / hot spot / grazing. zeta: fitted shininess; rough.: fitted Principled roughness; "
+             "ambient: a constant rho_a against r_hd(mu)/pi.", "",
+             "| code | name | class | mapped (paper) | Phong fit | zeta | Principled fit | rough. | ambient |",
+             "|---:|---|---|---|---|---:|---|---:|---:|"]
+    for r in results:
+        cells = [" / ".join(_worst(r[k], g) for g in REGIONS) for k in ("mapped", "phong_fit", "principled")]
+        amb = [x for x in r["ambient_error"] if x is not None]
+        lines.append(f"| {r['code']} | {r['name']} | {r['class']} | {cells[0]} | {cells[1]} | "
+                     f"{r['phong_fit']['zeta']:.3g} | {cells[2]} | {r['principled']['roughness']:.2f} | "
+                     f"{'n/a' if not amb else f'{100 * max(amb):.0f}'} |")
+    c5, c7 = eq431_claim(0.05), eq431_claim(0.07)
+    pts = eq431_claim(0.05, zetas=[0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 100.0, 128.0])
+    fmt = lambda rng: "none" if rng is None else f"{rng[0]:.2f}-{rng[1]:.2f}"   # noqa: E731
+    lines += ["", "Eq. 4.3-1, [cos theta]^zeta against exp(-0.34 zeta tan theta) (absolute difference, both "
+              f"peak at 1, theta in [0, 90) deg): the whole lobe agrees within 5 % for zeta in {fmt(c5['zeta_range'])}, "
+              f"within 7 % for zeta in {fmt(c7['zeta_range'])}.", "",
+              "| zeta | max difference | agrees within 5 % up to theta (deg) | best coefficient (its max difference) |",
+              "|---:|---:|---:|---:|"]
+    for z, m, t, b, bm in zip(pts["zetas"], pts["max_diff"], pts["theta_ok_deg"], pts["best_coeff"],
+                              pts["best_coeff_max_diff"]):
+        lines.append(f"| {z:g} | {m:.3f} | {t:.1f} | {b:.2f} ({bm:.3f}) |")
+    lines += ["", TABLE_END]
+    return "\n".join(lines) + "\n"
+
+
+def write_table(path, *, bands="rgb", progress=None, library=None, **options):
+    """Map every bundled entry (`realtime_mapping(entry, bands, **options)`) and write the table
+    into `path` (markdown, atomically): between the markers if the file has them, else a new
+    file. Returns the path."""
+    from pathlib import Path
+    from .atomic import atomic_write_text
+    from .library import load_library
+    p = Path(path)
+    text = None
+    if p.exists():               # checked before the (slow) mapping: nothing is computed in vain
+        from .textread import read_text
+        text = read_text(p)
+        if TABLE_BEGIN not in text or TABLE_END not in text:
+            raise SSMCInputError(f"has no {TABLE_BEGIN} / {TABLE_END} markers; refusing to overwrite it",
+                                 file=str(p), field="--table")
+    lib = library or load_library(include_bundled=True, env=False)
+    results = []
+    for k, entry in enumerate(sorted(lib, key=lambda e: e.code)):
+        if progress is not None:
+            progress(f"[{k + 1}/{len(lib)}] {entry.code} {entry.name}")
+        results.append(realtime_mapping(entry, bands, **options))
+    command = "python -m ssmc_addon realtime --table " + (p.name if p.is_absolute() else str(path))
+    if bands != "rgb":
+        command += f" --bands {bands}"
+    table = markdown_table(results, command)
+    if text is not None:
+        a, b = text.index(TABLE_BEGIN), text.index(TABLE_END) + len(TABLE_END)
+        table = text[:a] + table.rstrip("\n") + text[b:]
+    atomic_write_text(p, table)
+    return p
