@@ -110,6 +110,9 @@ def ensure_ssmc_material(code, entry=None):
             v = getattr(entry, attr, None)
             if v is not None:
                 mat[key] = str(v)
+        if hasattr(entry, "params"):     # the real-time Principled beside it (blender.realtime)
+            from . import realtime
+            realtime.ensure_realtime_output(mat, entry)
     return mat
 
 
@@ -216,6 +219,8 @@ def build_material(material, params, bands3, to_sun_world, settings=None, to_vie
         material["ssmc_table"] = f"{report.table_size[0]}x{report.table_size[1]} error<={report.table_error:.2g}"
     elif "ssmc_table" in material:
         del material["ssmc_table"]
+    from . import realtime
+    realtime.ensure_realtime_output(material)   # the tree was rebuilt: put the stored real-time output back
     return report
 
 

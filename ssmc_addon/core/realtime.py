@@ -63,6 +63,12 @@ ZETA_RANGE = (1.0, 128.0)
 #: Principled roughness range of the fit (alpha = roughness^2; below 0.05 the GGX peak is
 #: narrower than the 5-degree geometry grid resolves).
 ROUGHNESS_RANGE = (0.05, 1.0)
+#: Largest Specular IOR Level of the fit: 0.5 (the plain Fresnel of the IOR) is the most glTF 2.0
+#: carries (KHR_materials_specular specularFactor = 2 level <= 1; Blender's exporter clips, measured:
+#: 1.0 re-imports as 0.5), so the viewport and the exported world map show the same material.
+#: 1e-4 below 0.5: at exactly 0.5 the exporter omits KHR_materials_specular and with it the IOR
+#: (KHR_materials_ior is written only beside it), and the file would read back glTF's IOR 1.5.
+MAX_SPECULAR_LEVEL = 0.5 - 1e-4
 #: Eq. 4.3-1's coefficient: exp(-0.34 zeta tan theta) ~ cos(theta)^zeta.
 EQ431_COEFF = 0.34
 #: The reference geometry of the mapping (degrees): the paper's measurements had the sun at 45 deg
@@ -294,12 +300,12 @@ def fit_phong(hs_r, gset: GeometrySet | None = None) -> dict:
 
 
 def fit_principled(hs_r, ior: float, gset: GeometrySet | None = None) -> dict:
-    """Least-squares fit of the Principled model (module doc): base colour, Specular IOR Level
-    (per band, each in [0, 1], the sockets' range), one roughness in ROUGHNESS_RANGE; ior fixed (the entry's n)."""
+    """Least-squares fit of the Principled model (module doc): base colour in [0, 1] and Specular
+    IOR Level in [0, MAX_SPECULAR_LEVEL] per band, one roughness in ROUGHNESS_RANGE; ior fixed (the entry's n)."""
     gset = gset or geometry_set()
     mu0 = np.asarray(gset.geom.mu0, float) / math.pi
     base, k, rough, _ = _fit_two_term(mu0, lambda a: 2.0 * _ggx_lobe(gset.geom, a, ior), ROUGHNESS_RANGE,
-                                      np.asarray(hs_r, float), log_x=False, upper=(1.0, 1.0))
+                                      np.asarray(hs_r, float), log_x=False, upper=(1.0, MAX_SPECULAR_LEVEL))
     return {"base_color": base, "specular_ior_level": k, "roughness": float(rough), "ior": float(ior)}
 
 

@@ -55,10 +55,10 @@ def test_phong_fit_recovers_a_phong_surface(rho_d, rho_s, zeta):
 
 def test_principled_fit_recovers_a_principled_surface():
     g = rt.geometry_set()
-    target = rt.principled_r([0.3, 0.6], [0.5, 0.5], 0.4, 1.5, g.geom)
+    target = rt.principled_r([0.3, 0.6], [0.3, 0.3], 0.4, 1.5, g.geom)
     fit = rt.fit_principled(target, 1.5)
     assert fit["base_color"] == pytest.approx([0.3, 0.6], rel=1e-4)
-    assert fit["specular_ior_level"] == pytest.approx([0.5, 0.5], rel=1e-3)
+    assert fit["specular_ior_level"] == pytest.approx([0.3, 0.3], rel=1e-3)
     assert fit["roughness"] == pytest.approx(0.4, rel=1e-3)
 
 
@@ -93,7 +93,7 @@ def test_every_bundled_entry_maps_with_finite_numbers():
                 for v in r[block]["errors"][region]["rms_rel"]:
                     assert v is None or (math.isfinite(v) and v >= 0)
         pr = rt.principled_rgb(r)
-        assert all(0.0 <= v <= 1.0 for v in pr["base_color"]) and 0.0 <= pr["specular_ior_level"] <= 1.0
+        assert all(0.0 <= v <= 1.0 for v in pr["base_color"]) and 0.0 <= pr["specular_ior_level"] <= rt.MAX_SPECULAR_LEVEL
         if entry.code == 904:              # black body: no radiance, no colour scale
             assert r["gamma_step"] is None and r["mapped"]["colour"] is None
         else:
