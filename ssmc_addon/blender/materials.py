@@ -5,7 +5,9 @@ API (render and terrain engineers code against this; also docs/shaders.md)
 ``ensure_ssmc_material(code, entry=None) -> bpy.types.Material``
     Get or create the material ``SSMC_<code>``; sets ``mat["ssmc_code"] = code`` and
     ``mat.pass_index = code`` (so the material-index pass is the SSMC code map) and, when an
-    entry is given, its provenance (``ssmc_name``, ``ssmc_source``) as custom properties.
+    entry is given, its provenance (``ssmc_name``, ``ssmc_source``) as custom properties and its
+    real-time Principled BSDF for the viewport / EEVEE / glTF (``blender.realtime``, kept by
+    ``build_material``).
 ``build_material(material, params, bands3, to_sun_world, settings=None) -> BuildReport``
     Fill the material's node tree (idempotently: building twice gives an identical tree, no
     ``.001`` copies). ``params`` is a ``core.params.HapkeParams`` with 3 bands (R, G, B = one band
