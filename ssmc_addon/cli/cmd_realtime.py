@@ -70,6 +70,10 @@ def _pct(v):
     return "n/a" if v is None else f"{100.0 * v:.1f}%"
 
 
+PHONG_COLS = (("rho_a", "rho_a"), ("rho_d", "rho_d"), ("rho_s", "rho_s"))
+PRINCIPLED_COLS = (("base", "base_color"), ("spec lvl", "specular_ior_level"))
+
+
 def _text(r) -> str:
     names = [b["name"] for b in r["bands"]]
     w = max(10, *(len(n) for n in names))
@@ -78,24 +82,19 @@ def _text(r) -> str:
              f"geometry set: {r['geometry_set']}",
              "r in sr^-1 (radiance per unit sun irradiance); rho_a per unit sky irradiance; errors: relative "
              "RMS vs Hapke-Shepard (overall / hot spot / grazing)"]
-    for key, title in (("mapped", "paper mapping (Sec. 4.2-4.4, zeta = s/0.34)"),
-                       ("phong_fit", "Phong least-squares fit")):
-        b = r[key]
-        lines.append(f"{title}: zeta = {b['zeta']:.4g}")
-        lines.append(f"  {'band':<{w}} {'rho_a':>10} {'rho_d':>10} {'rho_s':>10}   overall  hot spot  grazing")
+    blocks = [(r[key], f"{title}: zeta = {r[key]['zeta']:.4g}", cols)
+              for key, title, cols in (("mapped", "paper mapping (Sec. 4.2-4.4, zeta = s/0.34)", PHONG_COLS),
+                                       ("phong_fit", "Phong least-squares fit", PHONG_COLS))]
+    p = r["principled"]
+    blocks.append((p, f"Principled fit: roughness = {p['roughness']:.3f}, IOR = {p['ior']:.3f}", PRINCIPLED_COLS))
+    for b, title, cols in blocks:
+        lines.append(title)
+        lines.append(f"  {'band':<{w}} " + " ".join(f"{c:>10}" for c, _ in cols) + "   overall  hot spot  grazing")
+        e = b["errors"]
         for k, n in enumerate(names):
-            e = b["errors"]
-            lines.append(f"  {n:<{w}} {b['rho_a'][k]:10.5f} {b['rho_d'][k]:10.5f} {b['rho_s'][k]:10.5f}   "
+            lines.append(f"  {n:<{w}} " + " ".join(f"{b[key][k]:10.5f}" for _, key in cols) + "   "
                          f"{_pct(e['overall']['rms_rel'][k]):>7} {_pct(e['hot_spot']['rms_rel'][k]):>9} "
                          f"{_pct(e['grazing']['rms_rel'][k]):>8}")
-    p = r["principled"]
-    lines.append(f"Principled fit: roughness = {p['roughness']:.3f}, IOR = {p['ior']:.3f}")
-    lines.append(f"  {'band':<{w}} {'base':>10} {'spec lvl':>10}   overall  hot spot  grazing")
-    for k, n in enumerate(names):
-        e = p["errors"]
-        lines.append(f"  {n:<{w}} {p['base_color'][k]:10.4f} {p['specular_ior_level'][k]:10.4f}   "
-                     f"{_pct(e['overall']['rms_rel'][k]):>7} {_pct(e['hot_spot']['rms_rel'][k]):>9} "
-                     f"{_pct(e['grazing']['rms_rel'][k]):>8}")
     lines.append("ambient (constant rho_a vs r_hd(mu)/pi over e = 0..80 deg): "
                  + ", ".join(f"{n} {_pct(v)}" for n, v in zip(names, r["ambient_error"])))
     s = r["gamma_step"]
