@@ -78,6 +78,11 @@ DEFAULT_VIEW_E_DEG = 0.0
 #: Default sensor/monitor gamma of the gamma step: 1/2.2 (display encoding). A scene's [dn] gamma
 #: defaults to 1, for which the linearisation is exact.
 DEFAULT_GAMMA = 1.0 / 2.2
+#: Narrowest radiance range (W m^-2 sr^-1 um^-1) the gamma step scales to 0-255: below it a
+#: surface counts as black (far below any sensor's noise); keeps the slope finite.
+MIN_RADIANCE_SPAN = 1e-9
+#: Smallest expansion point x_av = (I_av - I_min)/(I_sat - I_min) (the tangent is vertical at 0).
+MIN_X_AV = 1e-6
 
 
 # ============================================================================================
@@ -362,7 +367,13 @@ def gamma_step(radiance_samples, *, i_min=0.0, i_sat=None, gamma=DEFAULT_GAMMA, 
         raise SSMCInputError(f"the expansion point I_av {np.round(i_av, 6).tolist()} must exceed I_min = {i_min}",
                              field="i_av")
     span = i_sat - i_min
+    if not np.all(span >= MIN_RADIANCE_SPAN):
+        raise SSMCInputError(f"I_sat - I_min = {np.min(span):.3g} is below {MIN_RADIANCE_SPAN:g} W m^-2 sr^-1 um^-1: "
+                             "no colour scale", field="i_sat")
     xa = (i_av - i_min) / span
+    if not np.all(xa >= MIN_X_AV):
+        raise SSMCInputError(f"the expansion point x_av = {np.min(xa):.3g} is below {MIN_X_AV:g} of the range "
+                             "(the tangent of Eq. 4.1-2 is vertical there)", field="i_av")
     slope = 255.0 * gamma * xa ** (gamma - 1.0) / span                  # Eq. 4.1-6 factor
     offset = 255.0 * (1.0 - gamma) * xa ** gamma
     d = dn_linear(L, i_min, i_sat, gamma, i_av) - dn_exact(L, i_min, i_sat, gamma)
@@ -434,9 +445,9 @@ def realtime_mapping(entry, bands="rgb", *, ref: Reference = Reference(), h_func
         from .illumination import band_illumination
         irradiance = band_illumination(bset).direct
     J = np.broadcast_to(np.asarray(irradiance, float), (params.nbands,))
-    if np.max(hs * J) > i_min or i_sat is not None:
+    if np.max(hs * J) - i_min >= MIN_RADIANCE_SPAN or i_sat is not None:
         step = gamma_step(hs * J, i_min=i_min, i_sat=i_sat, gamma=gamma)
-    else:    # a black surface: every radiance of the set is at I_min, there is no colour scale
+    else:    # a black surface: no radiance of the set above I_min + MIN_RADIANCE_SPAN, no colour scale
         step = None
     I_e = None
     if params.temperature_k is not None:

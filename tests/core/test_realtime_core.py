@@ -143,11 +143,18 @@ def test_colour_parameters_eq_4_1_7():
 
 
 @pytest.mark.parametrize("kw, field", [({"gamma": 0.0}, "gamma"), ({"i_min": 20.0}, "i_sat"),
-                                       ({"i_av": -1.0}, "i_av")])
+                                       ({"i_av": -1.0}, "i_av"), ({"i_av": 1e-12}, "i_av"),
+                                       ({"i_sat": 1e-300}, "i_sat")])
 def test_gamma_step_bad_input(kw, field):
     with pytest.raises(SSMCInputError) as exc:
         rt.gamma_step(np.linspace(1, 10, 5)[:, None], **kw)
     assert exc.value.field == field
+
+
+def test_nearly_black_surface_has_no_colour_scale():
+    # w subnormal (found by hypothesis on Python 3.11: the slope overflowed): radiance ~1e-308
+    r = rt.realtime_mapping(HapkeParams(w=[1e-308, 1e-308, 1e-308], h=1.0))
+    assert r["gamma_step"] is None and r["phong_fit"]["colour"] is None
 
 
 def test_reference_geometry_is_checked():
