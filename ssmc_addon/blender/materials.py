@@ -5,7 +5,9 @@ API (render and terrain engineers code against this; also docs/shaders.md)
 ``ensure_ssmc_material(code, entry=None) -> bpy.types.Material``
     Get or create the material ``SSMC_<code>``; sets ``mat["ssmc_code"] = code`` and
     ``mat.pass_index = code`` (so the material-index pass is the SSMC code map) and, when an
-    entry is given, its provenance (``ssmc_name``, ``ssmc_source``) as custom properties.
+    entry is given, its provenance (``ssmc_name``, ``ssmc_source``) as custom properties and its
+    real-time Principled BSDF for the viewport / EEVEE / glTF (``blender.realtime``, kept by
+    ``build_material``).
 ``build_material(material, params, bands3, to_sun_world, settings=None) -> BuildReport``
     Fill the material's node tree (idempotently: building twice gives an identical tree, no
     ``.001`` copies). ``params`` is a ``core.params.HapkeParams`` with 3 bands (R, G, B = one band
@@ -110,6 +112,9 @@ def ensure_ssmc_material(code, entry=None):
             v = getattr(entry, attr, None)
             if v is not None:
                 mat[key] = str(v)
+        if hasattr(entry, "params"):     # the real-time Principled beside it (blender.realtime)
+            from . import realtime
+            realtime.ensure_realtime_output(mat, entry)
     return mat
 
 
@@ -216,6 +221,8 @@ def build_material(material, params, bands3, to_sun_world, settings=None, to_vie
         material["ssmc_table"] = f"{report.table_size[0]}x{report.table_size[1]} error<={report.table_error:.2g}"
     elif "ssmc_table" in material:
         del material["ssmc_table"]
+    from . import realtime
+    realtime.ensure_realtime_output(material)   # the tree was rebuilt: put the stored real-time output back
     return report
 
 

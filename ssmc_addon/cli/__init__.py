@@ -34,6 +34,7 @@ COMMANDS = {
     "bench": ("cmd_bench", "run benchmarks (numbers and charts into benchmarks/results/)"),
     "demo": ("cmd_demo", "render the bundled default scene (what ./ssmc demo runs)"),
     "classify": ("cmd_classify", "per-pixel SSMC codes from a radiance image (maximum likelihood, noise model)"),
+    "realtime": ("cmd_realtime", "map an entry to OpenGL / Principled real-time parameters, with their errors"),
 }
 
 
