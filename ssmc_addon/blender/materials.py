@@ -108,7 +108,7 @@ def ensure_ssmc_material(code, entry=None):
     mat["ssmc_code"] = code
     mat.pass_index = code
     if entry is not None:
-        for key, attr in (("ssmc_name", "name"), ("ssmc_source", "source"), ("ssmc_file", "file")):
+        for key, attr in (("ssmc_name", "name"), ("ssmc_source", "source"), ("ssmc_file", "source_file")):
             v = getattr(entry, attr, None)
             if v is not None:
                 mat[key] = str(v)

@@ -10,14 +10,17 @@
   file can say which library file it needs and whether the entry changed since.
 - ``object.ssmc_codes`` (SSMCObjectCodes): the code (``code``) and class (``klass``) last used to
   select faces on this terrain in the codes panel.
-``record_entry(material, entry)`` also sets the material's viewport display colour to the entry's
-RGB directional-hemispherical reflectance (core.previews.viewport_rgb): the viewport
-approximation until the real-time material of issue #17 is there; when the build has
-``blender.realtime`` it also calls ``realtime.ensure_realtime_output(material, entry)``.
+``record_entry(material, entry)`` also makes sure of the real-time Principled BSDF beside the
+Cycles material (``blender.realtime.ensure_realtime_output``: the EEVEE / viewport / glTF material,
+docs/realtime.md), which sets the viewport display colour to its fitted base colour; an entry
+that has no real-time output (no visible bands) keeps the entry's RGB directional-hemispherical
+reflectance (core.previews.viewport_rgb) as the viewport colour where it has R, G, B.
 """
 from __future__ import annotations
 
 import bpy
+
+from . import realtime
 from bpy.props import EnumProperty, IntProperty, PointerProperty, StringProperty
 
 from ..core.library_schema import CLASSES as LIBRARY_CLASSES
@@ -96,22 +99,7 @@ def record_entry(material, entry) -> None:
     rec.library_file = str(entry.source_file) if entry.source_file is not None else ""
     rec.content_hash = entry_hash(entry)
     material.diffuse_color = (*viewport_rgb(entry), 1.0)     # r_h(cos 45 deg) in R, G, B (linear)
-    realtime = _realtime_module()
-    if realtime is not None:                                   # issue #17, once merged
-        realtime.ensure_realtime_output(material, entry)
-
-
-def _realtime_module():
-    """blender.realtime (issue #17: the real-time Principled material beside the Cycles one) when
-    this build has it, else None (then the viewport colour above is the documented approximation).
-    Only its absence is tolerated: an error inside it propagates."""
-    import importlib
-    import importlib.util
-    name = f"{__package__}.realtime"
-    if importlib.util.find_spec(name) is None:
-        return None
-    mod = importlib.import_module(name)
-    return mod if hasattr(mod, "ensure_realtime_output") else None
+    realtime.ensure_realtime_output(material, entry)          # the fitted Principled, if it has one
 
 
 CLASSES = (SSMCBrowserSettings, SSMCMaterialEntry, SSMCObjectCodes)

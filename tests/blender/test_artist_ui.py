@@ -159,7 +159,8 @@ def test_assign_object_records_entry_and_undoes(registered):
     entry = load_library().get(4)
     assert rec.code == 4 and rec.name == entry.name and rec.library_file == str(entry.source_file)
     assert rec.content_hash == P.entry_hash(entry)
-    assert tuple(mat.diffuse_color)[:3] == pytest.approx(P.viewport_rgb(entry), abs=1e-6)
+    from ssmc_addon.blender import realtime          # the viewport colour: the real-time base colour (#17)
+    assert tuple(mat.diffuse_color)[:3] == pytest.approx(tuple(realtime.read_state(mat)["base_color"]), abs=1e-6)
     assert set(_codes(ob)) == {4} and mat.pass_index == 4
     bpy.ops.ed.undo()
     ob = bpy.data.objects["terrain"]
@@ -418,13 +419,18 @@ def test_assign_faces_in_edit_mode_undo(registered):
     assert [f.material_index for f in bm.faces] == [0, 0, 0, 0] and [f[layer] for f in bm.faces] == [4, 4, 4, 4]
 
 
-def test_realtime_material_is_called_when_the_build_has_it(registered, monkeypatch):
-    """Issue #17's blender.realtime, once merged, is called by Assign; absent, nothing happens."""
-    from ssmc_addon.blender import props_ui
-    assert props_ui._realtime_module() is None or hasattr(props_ui._realtime_module(), "ensure_realtime_output")
-    calls = []
-    fake = types.SimpleNamespace(ensure_realtime_output=lambda mat, entry: calls.append((mat.name, entry.code)))
-    monkeypatch.setattr(props_ui, "_realtime_module", lambda: fake)
+def test_assign_builds_the_realtime_material_for_the_viewport(registered):
+    """Item 5: Assign gives the material the real-time Principled BSDF of issue #17 (the EEVEE /
+    Material Preview output; Cycles keeps the physics output) and its base colour as the
+    viewport display colour."""
+    from ssmc_addon.blender import realtime
     _grid()
     bpy.ops.ssmc.assign_material(entry="9")
-    assert calls == [("SSMC_9", 9)]
+    mat = bpy.data.materials["SSMC_9"]
+    state = realtime.read_state(mat)
+    assert state is not None and "error" not in state
+    outs = {n.name: n.target for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial"}
+    assert outs.get("SSMC RT Output") == "EEVEE" and outs.get("SSMC Output") == "CYCLES", outs
+    assert tuple(mat.diffuse_color)[:3] == pytest.approx(tuple(state["base_color"]), abs=1e-6)
+    bpy.ops.ssmc.assign_material(entry="9")          # again: the same tree, no .001 nodes
+    assert not [n.name for n in mat.node_tree.nodes if n.name.endswith(".001")]
