@@ -16,6 +16,9 @@ diagnostics following notes section 6. See docs/fitting.md.
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -23,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..errors import SSMCInputError
-from . import paramspec
+from . import bandkernel, hapke, hfunc, paramspec
 from .hfunc import H_METHODS
 from .measurements import Measurements
 
@@ -267,14 +270,27 @@ def _params_dict(names, values, fixed, bands, settings) -> dict:
 # forward model on the physics core
 
 class _Model:
-    """REFF(i, e, psi; params) for all geometries x bands, on `core.hapke.evaluate`."""
+    """REFF(i, e, psi; params) for all geometries x bands: `core.bandkernel`'s evaluation of paper
+    Eq. 2 (equal to `core.hapke.evaluate` to rounding, tests/core/test_bandkernel.py) with two
+    things a fit can exploit:
+
+    - the band-independent per-geometry factors (`bandkernel._factors`: cosines, roughness
+      shadowing, phase function, opposition shape, specular lobe) depend only on the shared shape
+      parameters and the azimuth offset, so they are cached by those: a Jacobian column of w (or
+      b0) and every w-only step reuses them;
+    - the exact H (`_SparseExactMaterial`) is evaluated at the fine-table nodes the geometries use
+      only, bit for bit the values of `hfunc.H_bands` (whose per-w column of 16385 nodes costs
+      ~6 ms and every fit iteration changes every w: that was 3/4 of a fit's time).
+    """
 
     def __init__(self, i_deg, e_deg, psi_deg, settings: FitSettings):
-        from . import geometry as _geometry, hapke as _hapke, params as _params
-        self._geometry, self._hapke, self._params = _geometry, _hapke, _params
+        from . import geometry as _geometry, params as _params
+        self._geometry, self._params = _geometry, _params
         self.i, self.e, self.psi = (np.asarray(x, float) for x in (i_deg, e_deg, psi_deg))
         self.settings = settings
         self._geom_cache = {}
+        self._fac_cache = {}
+        self._node_plans = {}
         self.n_calls = 0
 
     def geom(self, psi_offset_deg=0.0):
@@ -299,11 +315,155 @@ class _Model:
         return self._params.HapkeParams(**kw)
 
     def reff(self, d: dict) -> np.ndarray:
-        """(m, nb) reflectance factor."""
+        """(m, nb) reflectance factor (unitless)."""
         self.n_calls += 1
-        terms = self._hapke.evaluate(self.hapke_params(d), self.geom(d.get("psi_offset_deg", 0.0)),
-                                     h_function=self.settings.h_function, quantity="reff")
-        return np.asarray(terms.total, float)
+        # everything the per-geometry factors and the material's shape part read: the shared
+        # (band-independent) parameters and the azimuth offset
+        psi_off = round(float(d.get("psi_offset_deg", 0.0)), 12)
+        geom = self.geom(psi_off)
+        phase_vals = tuple(float(d[n]) for n in paramspec.phase_params(d["phase"]))
+        # level 1: what bandkernel._factors computes from the geometry (cosines, roughness
+        # shadowing, specular lobe): azimuth offset, theta-bar, n, s
+        key1 = (psi_off, float(d["theta_bar_deg"]), d.get("n"), d.get("s"), d["b0"] is None, d["phase"])
+        # level 2: the phase function and the opposition shape on top (xi or b, c; h)
+        key = key1 + (float(d["h"]), phase_vals)
+        hit = self._fac_cache.get(key)
+        if hit is None:
+            if len(self._fac_cache) > 32:
+                self._fac_cache.clear()
+            base = self._fac_cache.get(key1)
+            params = self.hapke_params(d)         # validated (core.params) once per shape
+            if base is None:
+                mat = _SparseExactMaterial(params, self.settings.h_function, self._node_plans)
+                hit = (mat, bandkernel._factors(mat, geom, False))
+                self._fac_cache[key1] = hit
+            else:
+                mat1, fac1 = base
+                mat = _SparseExactMaterial(params, self.settings.h_function, self._node_plans,
+                                           shape_only=True)
+                # the two factors of bandkernel._factors that h and the phase parameters change,
+                # by the same core functions: p(g) (paper Eq. 2; phase parameters shared by all
+                # bands) and h / (h + tan(g/2)) = B / b0 (paper Eq. 2)
+                p = hapke.phase_function(geom.cos_g, mat.phase1)[..., 0] if fac1.p is not None else None
+                hb = (np.zeros_like(fac1.hb) if params.h <= 0.0 else
+                      hapke.opposition(geom.g, 1.0, params.h)[..., 0])
+                hit = (mat, dataclasses.replace(fac1, p=p, hb=hb))
+            self._fac_cache[key] = hit
+        mat0, fac = hit
+        mat = mat0.with_albedo(d["w"], d["b0"])
+        m, nb = self.i.shape[0], mat.nb
+        fd = np.empty((m, nb))
+        bandkernel._diffuse_into(mat, fac, geom, fd)
+        # REFF = pi x BRDF (hapke.brdf_scale), each term scaled as bandkernel.evaluate does
+        scale = hapke.brdf_scale("reff", np.asarray(geom.mu0, float)[:, None], None, nb)
+        fd *= scale
+        if not mat.has_spec:
+            return fd
+        fs = (fac.spec[:, None] * np.ones((1, nb)) if fac.spec is not None else
+              np.where(fac.lit[:, None], hapke.specular_brdf(self.hapke_params(d), geom), 0.0))
+        return fd + fs * scale
+
+
+class _SparseExactMaterial(bandkernel._Material):
+    """`bandkernel._Material` whose exact H reads only the fine-table nodes it is asked for, and
+    whose albedo part can be replaced without rebuilding (or revalidating) the shape part.
+
+    `hfunc.H_bands` interpolates linearly between nodes k and k + 1 of a 16385-node column per w
+    (`hfunc._exact_column`: the bicubic table interpolated onto the column). Here the same column
+    values are computed at the requested nodes only, with the same operations in the same order
+    (so the same bits), for all bands at once; the other H methods are bandkernel's own.
+    `with_albedo(w, b0)` is a copy with the band constants of other w / b0 (the shape constants:
+    phase, specular, h, theta-bar, stay those of the parameters it was built from; `params` keeps
+    the original w and is read for shape parameters only)."""
+
+    def __init__(self, params, h_function, plans=None, shape_only=False):
+        # the base constructor builds a full column per band for "exact": skip it (1981 builds
+        # nothing band-wise beyond gamma), then answer H from the nodes. shape_only: the band
+        # constants are set by with_albedo (one band is enough here)
+        if shape_only:
+            params = bandkernel._one_band(params)
+        super().__init__(params, "hapke1981" if h_function == "exact" else h_function)
+        self.h_function = h_function
+        self.htab = None
+        self._plans = {} if plans is None else plans      # table-index bytes -> (nodes, inverse)
+        self._coarse = None
+
+    def with_albedo(self, w, b0):
+        new = copy.copy(self)
+        w = np.asarray(w, dtype=np.float64)
+        new.w = w
+        new.nb = w.shape[0]
+        new.wq = w / bandkernel._FOUR_PI
+        # paper Eq. 2 text: b0 = exp(-w/2) where none is given (params.HapkeParams.b0_effective)
+        new.b0 = np.exp(-w / 2.0) if b0 is None else np.broadcast_to(np.asarray(b0, np.float64), w.shape)
+        gam = hfunc.gamma_of_w(w)
+        new.gamma = gam
+        new._coarse = None
+        if self.h_function == "hapke2002":
+            r0 = (1.0 - gam) / (1.0 + gam)
+            wc = np.clip(w, 0.0, 1.0)
+            new.wr0 = wc * r0
+            new.w_half = 0.5 * wc
+        return new
+
+    def h_index(self, x):
+        return hfunc._linear_index(x) if self.h_function == "exact" else super().h_index(x)
+
+    def H(self, idx, out, tmp):
+        if self.h_function != "exact":
+            return super().H(idx, out, tmp)
+        # c0 + t (c1 - c0), as hfunc.H_bands
+        k, t = idx
+        kb = k.tobytes()
+        plan = self._plans.get(kb)
+        if plan is None:
+            plan = np.unique(np.concatenate([k, k + 1]), return_inverse=True)
+            if len(self._plans) > 64:
+                self._plans.clear()
+            self._plans[kb] = plan
+        nodes, inv = plan
+        if self._coarse is None:
+            self._coarse = _coarse_columns(self.gamma)
+        vals = _fine_nodes(self._coarse, nodes)
+        m = k.shape[0]
+        c0 = vals[inv[:m]]
+        np.subtract(vals[inv[m:]], c0, out=tmp)
+        tmp *= t[:, None]
+        np.add(c0, tmp, out=out)
+        return out
+
+
+@functools.lru_cache(maxsize=1)
+def _fine_weights():
+    """hfunc's Lagrange stencil of the fine column nodes on the coarse v grid (as _exact_column)."""
+    from . import hfunc
+    return hfunc._lagrange4(np.linspace(0.0, 1.0, hfunc._NFINE), hfunc._NV)
+
+
+def _coarse_columns(gammas) -> np.ndarray:
+    """(nb, NV): hfunc's table interpolated in sqrt(gamma) for every band (as hfunc._exact_column)."""
+    tab = hfunc._exact_table()
+    i0, ws = hfunc._lagrange4(np.sqrt(np.asarray(gammas, float)), hfunc._NG)
+    coarse = 0
+    for k, wk in enumerate(ws):                       # the same sum, in the same order
+        coarse = coarse + wk[:, None] * tab[i0 + k]
+    return coarse
+
+
+def _fine_nodes(coarse, nodes) -> np.ndarray:
+    """(len(nodes), nb): the fine column (hfunc._exact_column) of every band at `nodes` only."""
+    iv, wv = _fine_weights()
+    ivn = iv[nodes]
+    col = (wv[0][nodes] * coarse[:, ivn] + wv[1][nodes] * coarse[:, ivn + 1]
+           + wv[2][nodes] * coarse[:, ivn + 2] + wv[3][nodes] * coarse[:, ivn + 3])
+    col[:, np.asarray(nodes) == 0] = 1.0
+    return col.T
+
+
+def exact_column_nodes(gammas, nodes) -> np.ndarray:
+    """(len(nodes), nb): `hfunc._exact_column(gamma_b)[nodes]` for every band, bit for bit, without
+    building the columns (notes section 2: exact H from the (sqrt gamma, mu^(1/4)) table)."""
+    return _fine_nodes(_coarse_columns(gammas), nodes)
 
 
 # --------------------------------------------------------------------------------------------
@@ -421,8 +581,17 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
     def to_dict(x):
         return _params_dict(names, x, fixed, bands, settings)
 
+    last = {}
+
     def resid_full(x):
-        return (model.reff(to_dict(x)) - yw) * inv_s          # (m, nb), 0 where unused
+        # the residuals at the last x are kept: least_squares asks for the Jacobian at the point
+        # whose residuals it has just evaluated (same x, same numbers)
+        xb = x.tobytes()
+        if last.get("x") == xb:
+            return last["r"]
+        r = (model.reff(to_dict(x)) - yw) * inv_s          # (m, nb), 0 where unused
+        last["x"], last["r"] = xb, r
+        return r
 
     def fun(x):
         return resid_full(x)[used]
