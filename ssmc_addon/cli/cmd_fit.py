@@ -42,9 +42,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="fit and report, do not write the entry")
     p.add_argument("--overwrite", action="store_true", help="replace an existing entry with this code")
     p.add_argument("--strict", action="store_true",
-                   help="refuse to write an entry with parameters the data cannot constrain")
+                   help="refuse to write an entry with parameters the data cannot constrain (the "
+                        "report and figure are still written, saying why)")
     p.add_argument("--quantity", default=None,
                    help="quantity of the values if the file does not say (reff|radiance_factor|brdf|r|radiance)")
+    p.add_argument("--percent", action="store_true",
+                   help="the values are reflectance in percent (0-100): divide them (and sigma) by 100 "
+                        "(a file whose median reflectance factor exceeds 1.5 is refused without it)")
     g = p.add_argument_group("fit settings")
     g.add_argument("--h-function", default=FitSettings.h_function, choices=H_METHODS,
                    help=f"H-function (default {FitSettings.h_function})")
@@ -130,7 +134,7 @@ def run(args) -> int:
     settings = settings_from_args(args)
     if not (1 <= args.code <= 32767):
         raise SSMCInputError(f"code {args.code} is outside 1..32767", field="--code")
-    meas = read_measurements(args.measurements, quantity=args.quantity)
+    meas = read_measurements(args.measurements, quantity=args.quantity, percent=args.percent)
     out = Path(args.out) if args.out else None
     for label, pth in (("--out", out or Path.cwd()), ("--report", args.report), ("--figure", args.figure)):
         if pth is None:
@@ -156,10 +160,11 @@ def run(args) -> int:
     result = fit(meas, settings, progress=progress)
 
     entry = None
-    if result.ok:
+    flagged = [n for n in result.names if not result.identifiable(n)] if result.ok else []
+    strict_refused = bool(args.strict and flagged)
+    if result.ok and not strict_refused:
         entry = fit_report.library_entry(result, code=args.code, name=args.name, klass=args.klass,
-                                         description=args.description,
-                                         allow_flagged=not args.strict)
+                                         description=args.description)
         data, _ = render_entry(entry)  # validated before anything is written
         if out is None:
             out = Path.cwd() / entry_filename(data)
@@ -175,6 +180,13 @@ def run(args) -> int:
         written = write_entry(entry, out, overwrite=args.overwrite)
     fit_report.write_json(result, report_path)
     fit_report.write_figure(result, figure_path)
+    if strict_refused:
+        # the report and figure say why; the entry is refused with what the user can do about it
+        raise SSMCInputError(
+            f"--strict: parameters not identifiable from these data: {', '.join(flagged)} (the report "
+            f"{report_path} says why); no entry written. Hold them at a value (--fix NAME=VALUE, e.g. "
+            f"--fix h=0.06), narrow them (--bound NAME=LO,HI), add geometries, or leave out --strict "
+            "to write them with their flags", file=meas.source, entry=args.code, field="--strict")
 
     if args.json:
         rep = fit_report.report_dict(result)

@@ -219,6 +219,9 @@ def _principal_plane(ax, r: FitResult, colours):
     for k in range(len(r.bands)):
         u = sel & r.used[:, k]
         ax.scatter(signed[u], r.measured[u, k], s=16, color=colours[k])
+        nu = sel & ~r.used[:, k] & np.isfinite(r.measured[:, k])      # dropped outliers: ringed
+        if nu.any():
+            ax.scatter(signed[nu], r.measured[nu, k], s=40, facecolors="none", edgecolors="red")
     if i_pp is not None:
         try:
             from .fitting import _Model
@@ -262,8 +265,9 @@ def library_entry(result: FitResult, *, code: int, name: str, klass: str = "soil
     flagged = [n for n in r.names if not r.identifiable(n)]
     if flagged and not allow_flagged:
         raise SSMCInputError(f"parameters not identifiable from these data: {', '.join(flagged)} "
-                             "(allow flagged parameters to write them anyway)", file=r.source,
-                             entry=code, field="fit")
+                             "(refused because allow_flagged=False; hold them at a value with "
+                             "FitSettings(fixed=...), or allow_flagged=True writes them with their flags)",
+                             file=r.source, entry=code, field="fit")
     fname = Path(r.source).name if r.source else "arrays"
     src = (f"fit of {fname} (sha256 {r.sha256})" if r.sha256 else f"fit of {fname}")
     settings_txt = ", ".join(f"{k}={v}" for k, v in r.settings.to_dict().items()

@@ -59,6 +59,12 @@ MAX_FIT_BANDS = 256
 #: The most memory the dense Jacobian of the fit (values x parameters x 8 bytes) may take.
 MAX_JACOBIAN_BYTES = 1 << 30
 POORLY_CONSTRAINED_FRACTION = 0.25   # 1-sigma larger than this fraction of the allowed range
+#: A parameter this close to a bound (fraction of its allowed range) is at the bound: a two-sided
+#: 1-sigma would cross it (b0 = 2.998 of [0, 3] is a limit, not a measurement).
+AT_BOUND_FRACTION = 1e-3
+#: Starts whose misfit is within this factor of the best are "as good" for the stability checks of
+#: the azimuth offset and the second-optimum report.
+NEAR_BEST_COST = 1.05
 
 
 @dataclass(frozen=True)
@@ -800,9 +806,10 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
 
     # Uncertainties: cov = s^2 (J^T W J)^-1 on the parameters not at a bound (SVD pseudo-inverse)
     span = hi - lo
-    # at a bound: scipy's active constraints, or within 1e-4 of the range from a bound (TRF keeps
-    # its iterates strictly inside, so a parameter pushed to a bound approaches it asymptotically)
-    at_bound = ((np.abs(x - lo) <= 1e-4 * span) | (np.abs(x - hi) <= 1e-4 * span)
+    # at a bound: scipy's active constraints, or within AT_BOUND_FRACTION (0.1%) of the range from a
+    # bound (TRF keeps its iterates strictly inside, so a parameter pushed to a bound approaches it
+    # asymptotically; and a 1-sigma interval there would cross the bound)
+    at_bound = ((np.abs(x - lo) <= AT_BOUND_FRACTION * span) | (np.abs(x - hi) <= AT_BOUND_FRACTION * span)
                 | np.asarray(best.get("active", np.zeros(p, bool)), bool))
     free_idx = np.flatnonzero(~at_bound)
     sigma = np.full(p, np.nan)
@@ -834,7 +841,8 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
 
     d = res["to_dict"](x)
     modelled = model.reff(d)
-    y_used = np.where(used, y, np.nan)
+    # measured values are kept where they exist (a dropped outlier too: `used` says it was left out)
+    y_used = np.where(np.isfinite(y), y, np.nan)
     diff = np.where(used, modelled - y, np.nan)
     rmse = float(np.sqrt(np.nanmean(diff ** 2)))
     with np.errstate(invalid="ignore"):
@@ -1012,6 +1020,7 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                                 "notes section 4): the Shepard specular lobe (n, s) is not sampled",
                                 tuple(n for n in names if n in ("n", "s"))))
     if "psi_offset_deg" in names:
+        D += _psi_offset_stability(res, at_bound, starts_ok)
         off = float(x[names.index("psi_offset_deg")])
         from .measurements import phase_angle_deg
         g_off = phase_angle_deg(meas.i_deg, meas.e_deg, (meas.psi_deg + off) % 360.0)
@@ -1096,6 +1105,9 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
         y = np.where(out_mask.any(axis=1)[:, None], np.nan, y)
     D += _repeat_scatter(meas, y)
     D += _asymmetry(meas, y, names)
+    D += _duplicates(meas)
+    for w_ in getattr(meas, "warnings", ()):
+        D.append(Diagnostic("data:warning", "warning", w_))
     # -- misfit against stated sigma; Lambertian baseline
     if res.extra.get("weighted") and res.chi2_reduced > 3.0:
         D.append(Diagnostic("misfit", "warning",
@@ -1130,9 +1142,13 @@ def _rel_spread(vals):
         return 0.0
     cols = ok.sum(axis=0) >= 2
     v = vals[:, cols]
-    with np.errstate(invalid="ignore"):
-        rel = (np.nanmax(v, 0) - np.nanmin(v, 0)) / np.nanmean(v, 0)
-    return float(np.nanmax(rel)) if np.isfinite(rel).any() else 0.0
+    mean = np.nanmean(v, 0)
+    pos = mean > 0.0            # a band of zeros (or noise around 0) has no relative spread
+    if not pos.any():
+        return 0.0
+    v, mean = v[:, pos], mean[pos]
+    rel = (np.nanmax(v, 0) - np.nanmin(v, 0)) / mean
+    return float(np.max(rel))
 
 
 def _repeat_scatter(meas: Measurements, y) -> list:
@@ -1166,6 +1182,49 @@ def _repeat_scatter(meas: Measurements, y) -> list:
                        f"repeated measurements agree to {max(allv):.1%} (a noise estimate)")]
 
 
+def _psi_offset_stability(res: FitResult, at_bound, starts_ok) -> list:
+    """The azimuth offset is a nuisance parameter that can absorb misfit the model cannot follow:
+    warn when it sits at its bound, or when starts of nearly the same misfit (NEAR_BEST_COST) end
+    at offsets further apart than max(2 sigma, 1 deg)."""
+    names = res.names
+    k = names.index("psi_offset_deg")
+    off = float(res.values[k])
+    lo, hi = res.bounds[k]
+    why = ("the offset then absorbs misfit the model cannot follow (asymmetric data, a missing term) "
+           "instead of measuring an alignment, and the other parameters move with it; fit it only "
+           "for a known misalignment, compare with --fix psi_offset_deg=0, see docs/fitting.md")
+    D = []
+    if at_bound[k]:
+        D.append(Diagnostic("psi_offset_at_bound", "warning",
+                            f"the azimuth offset {off:.3g} deg sits at its bound ([{lo:g}, {hi:g}] deg): "
+                            + why, ("psi_offset_deg",)))
+    if len(starts_ok) >= 2:
+        best = min(s["cost"] for s in starts_ok)
+        near = [s for s in starts_ok if s["cost"] <= best * NEAR_BEST_COST + 1e-12]
+        offs = [float(s["values"]["psi_offset_deg"]) for s in near]
+        sd = float(res.sigma[k]) if np.isfinite(res.sigma[k]) else 0.0
+        if offs and max(offs) - min(offs) > max(2.0 * sd, 1.0):
+            D.append(Diagnostic("psi_offset_unstable", "warning",
+                                f"{len(near)} starts within {NEAR_BEST_COST - 1:.0%} of the best misfit end at "
+                                f"azimuth offsets from {min(offs):.3g} to {max(offs):.3g} deg (best {off:.3g}): "
+                                + why, ("psi_offset_deg",)))
+    return D
+
+
+def _duplicates(meas: Measurements) -> list:
+    """Rows that copy an earlier row exactly count twice in the fit and shrink every sigma."""
+    dup = meas.duplicate_rows()
+    if not dup:
+        return []
+    lines = meas.lines if meas.lines is not None else np.arange(meas.n_geometries)
+    pairs = ", ".join(f"{int(lines[a])} = {int(lines[b])}" for a, b in dup[:8])
+    return [Diagnostic("data:duplicate_rows", "warning",
+                       f"{len(dup)} row(s) repeat an earlier row exactly (same geometry and values; lines "
+                       f"{pairs}{', ...' if len(dup) > 8 else ''}): a copied row counts twice, so every "
+                       "parameter's sigma shrinks as if the data were more; remove the copies (true "
+                       "repeat measurements differ by their noise)")]
+
+
 def _asymmetry(meas: Measurements, y, names) -> list:
     """Mirror azimuths (psi and 360 - psi) share i, e and g, so the model (smooth, or rough with
     psi folded) predicts equal values there; report how far the data are from that."""
@@ -1180,7 +1239,9 @@ def _asymmetry(meas: Measurements, y, names) -> list:
                                 & (np.abs((meas.psi_deg + meas.psi_deg[k]) % 360.0) < 1e-6))
         for m_ in mirror:
             if m_ > k and np.isfinite(y[m_]).any():
-                both = np.isfinite(y[k]) & np.isfinite(y[m_])
+                # bands where both values exist and their mean is positive (a band of zeros has no
+                # relative difference)
+                both = np.isfinite(y[k]) & np.isfinite(y[m_]) & (y[k] + y[m_] > 0)
                 if both.any():
                     asym.append(float(np.mean(np.abs(y[k, both] - y[m_, both])
                                               / (0.5 * (y[k, both] + y[m_, both])))))

@@ -93,6 +93,7 @@ class Measurements:
     layout: str = "long"
     metadata: dict = field(default_factory=dict)
     flags: tuple = ()                   # plain-words notes on what was dropped or suspicious
+    warnings: tuple = ()                # plain-words notes the fit reports as warnings (data:warning)
 
     @property
     def n_geometries(self) -> int:
@@ -145,7 +146,25 @@ class Measurements:
             bands=self.bands, wavelength_um=self.wavelength_um, values=self.values[keep],
             mask=self.mask[keep], quantity=self.quantity, sigma=take(self.sigma),
             irradiance=take(self.irradiance), source=self.source, sha256=self.sha256,
-            lines=take(self.lines), layout=self.layout, metadata=dict(self.metadata), flags=flags)
+            lines=take(self.lines), layout=self.layout, metadata=dict(self.metadata), flags=flags,
+            warnings=self.warnings)
+
+    def duplicate_rows(self) -> list[tuple[int, int]]:
+        """(row, earlier row) pairs of rows that copy an earlier row exactly: the same i, e, psi
+        and the same value (and sigma) in every band. True repeat measurements differ by their
+        noise; an identical row is a copy, and counting it twice shrinks every sigma."""
+        seen: dict = {}
+        out = []
+        for k in range(self.n_geometries):
+            vals = tuple(np.round(np.where(self.mask[k], self.values[k], np.inf), 12).tolist())
+            sig = () if self.sigma is None else tuple(np.round(np.nan_to_num(self.sigma[k], nan=-1.0), 12).tolist())
+            key = (round(float(self.i_deg[k]), 9), round(float(self.e_deg[k]), 9),
+                   round(float(self.psi_deg[k]), 9), vals, sig)
+            if key in seen:
+                out.append((k, seen[key]))
+            else:
+                seen[key] = k
+        return out
 
     def repeat_groups(self, tol_deg: float = 0.05) -> list[np.ndarray]:
         """Groups (index arrays, size >= 2) of geometries that are physically identical.
@@ -218,8 +237,10 @@ def wavelength_from_band(name: str) -> float:
 # --------------------------------------------------------------------------------------------
 # reading
 
-def read_measurements(path, *, quantity: str | None = None) -> Measurements:
-    """Read a measurement CSV (layouts in the module docstring). `quantity` overrides the file's."""
+def read_measurements(path, *, quantity: str | None = None, percent: bool = False) -> Measurements:
+    """Read a measurement CSV (layouts in the module docstring). `quantity` overrides the file's.
+    A file whose median reflectance factor exceeds MAX_MEDIAN_REFF (values in percent) is refused;
+    `percent=True` divides the values (and sigma) by 100."""
     path = Path(path)
     src = str(path)
     if not path.is_file():
@@ -267,8 +288,10 @@ def read_measurements(path, *, quantity: str | None = None) -> Measurements:
 
     q_meta = quantity if quantity is not None else meta.get("quantity")
     if "value" in lower:
-        return _read_long(src, sha, header, lower, rows, meta, q_meta)
-    return _read_wide(src, sha, header, lower, rows, meta, q_meta)
+        meas = _read_long(src, sha, header, lower, rows, meta, q_meta)
+    else:
+        meas = _read_wide(src, sha, header, lower, rows, meta, q_meta)
+    return _check_scale(meas, percent)
 
 
 def _find(lower: list[str], key: str) -> int | None:
@@ -361,10 +384,69 @@ def _check_value(v, *, src, lineno, col, what="value"):
         return
     if math.isinf(v):
         raise SSMCInputError(f"{what} is infinite", file=src, entry=f"line {lineno}", field=col)
-    if v < 0.0:
-        raise SSMCInputError(f"negative {what} {v:g}: reflectance quantities and radiance cannot "
-                             "be negative (remove the row, or fix its calibration/dark offset)",
-                             file=src, entry=f"line {lineno}", field=col)
+
+
+#: A negative value is instrument noise near zero (kept, with a warning) when it lies within 3 sigma
+#: of zero (sigma given) or, without sigma, within this fraction of its band's largest value.
+NEGATIVE_NOISE_FRACTION = 0.01
+
+
+def _negatives(vals, sig, *, src, line_of, col_of) -> list[str]:
+    """Judge the negative values of (m, nb) `vals`: within the noise (3 sigma, or without sigma
+    NEGATIVE_NOISE_FRACTION of the band's largest value) they are kept as measured (clipping
+    them would bias the fit) and listed in the returned warning; a gross one is an error naming
+    the file, line and column. line_of(k, b) and col_of(b) name a value's line and column."""
+    neg = np.argwhere(np.isfinite(vals) & (vals < 0.0))
+    if not neg.size:
+        return []
+    with np.errstate(invalid="ignore"):
+        top = np.nanmax(np.where(np.isfinite(vals), vals, -np.inf), axis=0)
+    kept = []
+    for k, b in neg:
+        v = float(vals[k, b])
+        if sig is not None and np.isfinite(sig[k, b]):
+            tol, how = 3.0 * float(sig[k, b]), f"3 sigma = {3.0 * float(sig[k, b]):.3g}"
+        else:
+            tol = NEGATIVE_NOISE_FRACTION * max(float(top[b]), 0.0)
+            how = f"{NEGATIVE_NOISE_FRACTION:.0%} of the band's largest value {float(top[b]):.4g}"
+        if -v > tol:
+            raise SSMCInputError(f"negative value {v:g}, beyond the noise ({how}): reflectance "
+                                 "quantities and radiance cannot be negative (remove the row, or fix "
+                                 "its calibration/dark offset)", file=src, entry=f"line {line_of(k, b)}",
+                                 field=col_of(b))
+        kept.append(f"line {line_of(k, b)} {col_of(b)} = {v:g}")
+    return [f"{len(kept)} slightly negative value(s) kept as measured (within the noise near zero: "
+            f"3 sigma, or {NEGATIVE_NOISE_FRACTION:.0%} of the band's largest value without sigma; "
+            f"clipping would bias the fit): {_compact(kept, 6)}"]
+
+
+#: A reflectance factor of a natural surface stays below ~1.5 except in a specular or hot-spot
+#: peak; a file whose median REFF exceeds this is in percent or in the wrong quantity.
+MAX_MEDIAN_REFF = 1.5
+
+
+def _check_scale(meas: "Measurements", percent: bool) -> "Measurements":
+    """Refuse reflectance given in percent (median REFF > MAX_MEDIAN_REFF), naming the file; with
+    `percent=True` divide values and sigma by 100 (said in the flags)."""
+    import dataclasses
+    if percent:
+        if meas.quantity not in ("reff", "radiance_factor"):
+            raise SSMCInputError(f"percent applies to a dimensionless reflectance (reff or "
+                                 f"radiance_factor), not '{meas.quantity}'", file=meas.source,
+                                 field="quantity")
+        meas = dataclasses.replace(
+            meas, values=meas.values / 100.0, sigma=None if meas.sigma is None else meas.sigma / 100.0,
+            flags=meas.flags + ("values given in percent: divided by 100",))
+    y = meas.reff()[0]
+    med = float(np.nanmedian(y[meas.mask]))
+    if med > MAX_MEDIAN_REFF:
+        hint = ("they look like percent (0-100): divide them by 100 or read them with percent=True "
+                "(the fit command's --percent)" if meas.quantity in ("reff", "radiance_factor") and not percent
+                else "check the quantity and unit of the values")
+        raise SSMCInputError(f"median reflectance factor {med:.3g} (largest {float(np.nanmax(y)):.3g}): a "
+                             f"natural surface has REFF below ~{MAX_MEDIAN_REFF:g}; {hint}", file=meas.source,
+                             field="value")
+    return meas
 
 
 def _check_sigma(v, *, src, lineno, col):
@@ -479,6 +561,9 @@ def _read_long(src, sha, header, lower, rows, meta, q_meta) -> Measurements:
             sig[gk, bk] = s
         if jarr is not None:
             jarr[gk, bk] = jv
+    vline = {k: ln for k, (_, _, _, ln) in cells_out.items()}
+    warn = _negatives(vals, sig, src=src, line_of=lambda k, b: vline[(int(k), int(b))],
+                      col_of=lambda b: f"{header[cv]} (band {band_names[b]})")
     flags = []
     if nan_lines:
         flags.append(f"{len(nan_lines)} value(s) missing/NaN and left out of the fit "
@@ -489,7 +574,7 @@ def _read_long(src, sha, header, lower, rows, meta, q_meta) -> Measurements:
     ga = np.array(geoms, dtype=float)
     return _finish(src, sha, "long", ga[:, 0], ga[:, 1], ga[:, 2], tuple(band_names),
                    np.array([band_wl[b] for b in band_names]), vals, sig, jarr, q,
-                   ga[:, 3].astype(int), meta, flags)
+                   ga[:, 3].astype(int), meta, flags, warn)
 
 
 def _read_wide(src, sha, header, lower, rows, meta, q_meta) -> Measurements:
@@ -581,6 +666,8 @@ def _read_wide(src, sha, header, lower, rows, meta, q_meta) -> Measurements:
                     raise SSMCInputError(f"irradiance J must be positive (got {jv:g})", file=src,
                                          entry=f"line {lineno}", field=header[cj])
                 jarr[k, bk] = jv
+    warn = _negatives(vals, sig, src=src, line_of=lambda k, b: rows[int(k)][0],
+                      col_of=lambda b: header[value_cols[int(b)][0]])
     flags = []
     if nan_lines:
         flags.append(f"{len(nan_lines)} value(s) missing/NaN and left out of the fit "
@@ -589,10 +676,10 @@ def _read_wide(src, sha, header, lower, rows, meta, q_meta) -> Measurements:
         flags.append(f"columns ignored (not geometry, value, sigma or J): {', '.join(ignored)}")
     wl = np.array([wavelength_from_band(b) for b in bands])
     return _finish(src, sha, "wide", i, e, psi, bands, wl, vals, sig, jarr, q,
-                   np.array([ln for ln, _ in rows]), meta, flags)
+                   np.array([ln for ln, _ in rows]), meta, flags, warn)
 
 
-def _finish(src, sha, layout, i, e, psi, bands, wl, vals, sig, jarr, q, lines, meta, flags):
+def _finish(src, sha, layout, i, e, psi, bands, wl, vals, sig, jarr, q, lines, meta, flags, warn=()):
     mask = np.isfinite(vals)
     if not mask.any():
         raise SSMCInputError("no usable value in the file (all values missing or NaN)", file=src,
@@ -611,7 +698,7 @@ def _finish(src, sha, layout, i, e, psi, bands, wl, vals, sig, jarr, q, lines, m
         i_deg=i[keep], e_deg=e[keep], psi_deg=psi[keep], bands=tuple(bands),
         wavelength_um=np.asarray(wl, float), values=vals[keep], mask=mask[keep], quantity=q,
         sigma=k_(sig), irradiance=k_(jarr), source=src, sha256=sha, lines=np.asarray(lines)[keep],
-        layout=layout, metadata=meta, flags=tuple(flags))
+        layout=layout, metadata=meta, flags=tuple(flags), warnings=tuple(warn))
 
 
 def _compact(nums: list[int], limit: int = 12) -> str:

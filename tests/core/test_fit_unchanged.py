@@ -3,9 +3,11 @@ work (tests/core/data/fit_gonio_main_baseline.json, recorded on main 898b943): t
 the same 1-sigma within 1e-3 relative, for the recommended settings (roughness, azimuth offset,
 outliers dropped, exact H, 8 starts), the plain paper model and the 2002 H with roughness.
 
-The one difference on purpose: a parameter within 0.1% of its range from a bound is now at the
-bound (issue #15 item 5; sp2's b0 = 2.998 of 3): its sigma is NaN ("at bound") where main gave a
-two-sided number. AT_BOUND_NOW lists those cases; the test checks they are flagged."""
+The at-bound rule changed on purpose (issue #15 item 5): a parameter within 0.1% of its range
+from a bound is now at the bound (sp2's b0 = 2.998 of 3), which takes it out of the covariance and
+so changes the other sigmas too. The comparison runs with main's rule (1e-4 of the range,
+fitting.AT_BOUND_FRACTION patched) to show the speed work changed nothing; AT_BOUND_NOW lists the
+cases the new rule flags, checked with the default rule."""
 import json
 from pathlib import Path
 
@@ -19,27 +21,28 @@ BASE = json.loads((Path(__file__).parent / "data" / "fit_gonio_main_baseline.jso
 GONIO = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "gonio"
 CASES = [(f, lab) for f, fits in BASE["fits"].items() for lab in fits]
 # (file, settings label) -> parameters main left two-sided within 0.1% of a bound
-AT_BOUND_NOW: dict = {}
+AT_BOUND_NOW = {("sp2_run1_dry_i40_extract.csv", "recommended8"): ("b0",)}   # b0 2.99809 of 3
 REL = 1e-3
 
 
 @pytest.mark.parametrize("fname,label", CASES, ids=[f"{f[:6]}-{lab}" for f, lab in CASES])
-def test_gonio_fit_unchanged(fname, label):
+def test_gonio_fit_unchanged(fname, label, monkeypatch):
     ref = BASE["fits"][fname][label]
     meas = read_measurements(GONIO / fname)
-    res = fitting.fit(meas, fitting.FitSettings(**BASE["settings"][label]))
+    settings = fitting.FitSettings(**BASE["settings"][label])
+    if (fname, label) in AT_BOUND_NOW:
+        res = fitting.fit(meas, settings)
+        for n in AT_BOUND_NOW[(fname, label)]:
+            assert res.flagged("at_bound", n) and np.isnan(res.uncertainty(n))
+    monkeypatch.setattr(fitting, "AT_BOUND_FRACTION", 1e-4)        # main's rule
+    res = fitting.fit(meas, settings)
     assert res.names == ref["names"]
     v = np.array(ref["values"])
     s = np.array([np.nan if x is None else x for x in ref["sigma"]])
     # values: relative to the value, or to 1e-3 of the parameter's range for values near 0
     span = np.array([hi - lo for lo, hi in res.bounds])
     np.testing.assert_array_less(np.abs(res.values - v), REL * np.maximum(np.abs(v), 1e-3 * span))
-    expect_nan = ~np.isfinite(s)
-    for n in AT_BOUND_NOW.get((fname, label), ()):
-        k = res.names.index(n)
-        expect_nan[k] = True
-        assert res.flagged("at_bound", n)
-    assert np.array_equal(~np.isfinite(res.sigma), expect_nan), (res.sigma, s)
-    ok = ~expect_nan
+    assert np.array_equal(~np.isfinite(res.sigma), ~np.isfinite(s)), (res.sigma, s)
+    ok = np.isfinite(s)
     np.testing.assert_array_less(np.abs(res.sigma[ok] - s[ok]), REL * s[ok])
     assert abs(res.rmse - ref["rmse"]) <= REL * ref["rmse"]
