@@ -296,7 +296,7 @@ class _Model:
         self.settings = settings
         self._geom_cache = {}
         self._fac_cache = {}
-        self._node_plans = {}
+        self._h_cache = {}
         self.n_calls = 0
 
     def geom(self, psi_offset_deg=0.0):
@@ -338,22 +338,23 @@ class _Model:
             if len(self._fac_cache) > 32:
                 self._fac_cache.clear()
             base = self._fac_cache.get(key1)
-            params = self.hapke_params(d)         # validated (core.params) once per shape
             if base is None:
-                mat = _SparseExactMaterial(params, self.settings.h_function, self._node_plans)
+                params = self.hapke_params(d)         # validated (core.params) once per shape
+                mat = _SparseExactMaterial(params, self.settings.h_function, self._h_cache)
                 hit = (mat, bandkernel._factors(mat, geom, False))
                 self._fac_cache[key1] = hit
             else:
+                # the material's shape part is read by _factors only: level 1's serves. The two
+                # factors of bandkernel._factors that h and the phase parameters change, by the same
+                # core functions: p(g) (paper Eq. 2; phase parameters shared by all bands, so one
+                # band) and h / (h + tan(g/2)) = B / b0 (paper Eq. 2)
                 mat1, fac1 = base
-                mat = _SparseExactMaterial(params, self.settings.h_function, self._node_plans,
-                                           shape_only=True)
-                # the two factors of bandkernel._factors that h and the phase parameters change,
-                # by the same core functions: p(g) (paper Eq. 2; phase parameters shared by all
-                # bands) and h / (h + tan(g/2)) = B / b0 (paper Eq. 2)
-                p = hapke.phase_function(geom.cos_g, mat.phase1)[..., 0] if fac1.p is not None else None
-                hb = (np.zeros_like(fac1.hb) if params.h <= 0.0 else
-                      hapke.opposition(geom.g, 1.0, params.h)[..., 0])
-                hit = (mat, dataclasses.replace(fac1, p=p, hb=hb))
+                d1 = {**d, "w": [0.5], "b0": None if d["b0"] is None else 1.0}
+                p = (hapke.phase_function(geom.cos_g, self.hapke_params(d1))[..., 0]
+                     if fac1.p is not None else None)
+                h = float(d["h"])
+                hb = np.zeros_like(fac1.hb) if h <= 0.0 else hapke.opposition(geom.g, 1.0, h)[..., 0]
+                hit = (mat1, dataclasses.replace(fac1, p=p, hb=hb))
             self._fac_cache[key] = hit
         mat0, fac = hit
         mat = mat0.with_albedo(d["w"], d["b0"])
@@ -382,17 +383,15 @@ class _SparseExactMaterial(bandkernel._Material):
     phase, specular, h, theta-bar, stay those of the parameters it was built from; `params` keeps
     the original w and is read for shape parameters only)."""
 
-    def __init__(self, params, h_function, plans=None, shape_only=False):
+    def __init__(self, params, h_function, cache=None):
         # the base constructor builds a full column per band for "exact": skip it (1981 builds
-        # nothing band-wise beyond gamma), then answer H from the nodes. shape_only: the band
-        # constants are set by with_albedo (one band is enough here)
-        if shape_only:
-            params = bandkernel._one_band(params)
+        # nothing band-wise beyond gamma), then answer H from the nodes
         super().__init__(params, "hapke1981" if h_function == "exact" else h_function)
         self.h_function = h_function
         self.htab = None
-        self._plans = {} if plans is None else plans      # table-index bytes -> (nodes, inverse)
-        self._coarse = None
+        # shared by the copies: (gamma bytes, table-index bytes) -> H (m, nb); a Jacobian column
+        # of a shape parameter keeps w and the H arguments, so its H is the one already computed
+        self._cache = {} if cache is None else cache
 
     def with_albedo(self, w, b0):
         new = copy.copy(self)
@@ -404,7 +403,6 @@ class _SparseExactMaterial(bandkernel._Material):
         new.b0 = np.exp(-w / 2.0) if b0 is None else np.broadcast_to(np.asarray(b0, np.float64), w.shape)
         gam = hfunc.gamma_of_w(w)
         new.gamma = gam
-        new._coarse = None
         if self.h_function == "hapke2002":
             r0 = (1.0 - gam) / (1.0 + gam)
             wc = np.clip(w, 0.0, 1.0)
@@ -420,22 +418,21 @@ class _SparseExactMaterial(bandkernel._Material):
             return super().H(idx, out, tmp)
         # c0 + t (c1 - c0), as hfunc.H_bands
         k, t = idx
-        kb = k.tobytes()
-        plan = self._plans.get(kb)
-        if plan is None:
-            plan = np.unique(np.concatenate([k, k + 1]), return_inverse=True)
-            if len(self._plans) > 64:
-                self._plans.clear()
-            self._plans[kb] = plan
-        nodes, inv = plan
-        if self._coarse is None:
-            self._coarse = _coarse_columns(self.gamma)
-        vals = _fine_nodes(self._coarse, nodes)
+        key = (self.gamma.tobytes(), k.tobytes(), t.tobytes())
+        hit = self._cache.get(key)
+        if hit is not None:
+            np.copyto(out, hit)
+            return out
+        nodes, inv = np.unique(np.concatenate([k, k + 1]), return_inverse=True)
+        vals = _fine_nodes(_coarse_columns(self.gamma), nodes)
         m = k.shape[0]
         c0 = vals[inv[:m]]
         np.subtract(vals[inv[m:]], c0, out=tmp)
         tmp *= t[:, None]
         np.add(c0, tmp, out=out)
+        if len(self._cache) > 64:
+            self._cache.clear()
+        self._cache[key] = out.copy()
         return out
 
 
