@@ -28,7 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from ..core.hfunc import H_METHODS
     phase = paramspec.spec("phase")
     ranges = ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in DEFAULT_BOUNDS.items())
-    p.add_argument("measurements", metavar="MEASUREMENTS", help="measurement CSV (docs/fitting.md)")
+    p.add_argument("measurements", metavar="MEASUREMENTS", nargs="+",
+                   help="measurement CSV(s) (docs/fitting.md); several files (e.g. one per incidence "
+                        "angle, same bands) are fitted together: shape parameters shared, w per band")
     p.add_argument("--code", type=int, required=True, help="SSMC code of the new entry (1..32767)")
     p.add_argument("--name", required=True, help="name of the new entry")
     p.add_argument("--class", dest="klass", default="soil",
@@ -129,12 +131,13 @@ def run(args) -> int:
     from ..core import fit_report
     from ..core.fitting import fit
     from ..core.library import entry_filename, refuse_bundled, render_entry
-    from ..core.measurements import read_measurements
+    from ..core.measurements import combine, read_measurements
 
     settings = settings_from_args(args)
     if not (1 <= args.code <= 32767):
         raise SSMCInputError(f"code {args.code} is outside 1..32767", field="--code")
-    meas = read_measurements(args.measurements, quantity=args.quantity, percent=args.percent)
+    meas = combine([read_measurements(f, quantity=args.quantity, percent=args.percent)
+                    for f in args.measurements])
     out = Path(args.out) if args.out else None
     for label, pth in (("--out", out or Path.cwd()), ("--report", args.report), ("--figure", args.figure)):
         if pth is None:

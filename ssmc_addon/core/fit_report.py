@@ -67,8 +67,10 @@ def report_dict(result: FitResult) -> dict:
             "phase_deg_with_offset": float(g_eff[k]),
             "measured_reff": _list(r.measured[k]), "modelled_reff": _list(r.modelled[k]),
             "residual_reff": _list(r.modelled[k] - r.measured[k]), "used": [bool(u) for u in r.used[k]],
-            "outlier": int(r.lines[k]) in r.outlier_lines or bool(
-                r.extra.get("outlier_mask") is not None and r.extra["outlier_mask"][k].any()),
+            **({"file": str(r.extra["parts"][int(r.extra["part"][k])][0])} if r.extra.get("parts") else {}),
+            # the outlier mask (line numbers repeat across combined files)
+            "outlier": (bool(r.extra["outlier_mask"][k].any()) if r.extra.get("outlier_mask") is not None
+                        else int(r.lines[k]) in r.outlier_lines),
         })
     return {
         "schema": REPORT_SCHEMA,
@@ -78,7 +80,9 @@ def report_dict(result: FitResult) -> dict:
         "input": {"file": r.source, "sha256": r.sha256, "quantity_in_file": r.quantity_in_file,
                   "fitted_quantity": "reff (reflectance factor, unitless)",
                   "bands": list(r.bands), "wavelength_um": _list(r.wavelength_um),
-                  "n_values_used": r.n_values, "flags": list(r.flags), "geometry": r.geometry},
+                  "n_values_used": r.n_values, "flags": list(r.flags), "geometry": r.geometry,
+                  "files": [{"file": str(f), "sha256": h, "quantity_in_file": q}
+                            for f, h, q in r.extra.get("parts", ())]},
         "model": {"equation": "Baer et al. 2000 Eq. 2 (diffuse + opposition; Shepard specular and "
                               "Hapke 1984 roughness when fitted), core.hapke.evaluate",
                   "h_function": r.settings.h_function, "phase": r.settings.phase,
@@ -350,6 +354,8 @@ def library_entry(result: FitResult, *, code: int, name: str, klass: str = "soil
         "fit_diagnostics": [f"{dd.severity}: {dd.code}" for dd in r.diagnostics if dd.severity != "info"],
         "fit_psi_offset_deg": float(d.get("psi_offset_deg") or 0.0),
     }
+    if r.extra.get("parts"):
+        metadata["fit_input_files"] = [f"{f} (sha256 {h})" for f, h, _ in r.extra["parts"]]
     entry = {"schema_version": 1, "code": int(code), "name": str(name), "class": klass,
              "description": description or (f"Fitted to {fname} ({len(r.bands)} bands, "
                                             f"H {r.settings.h_function}); RMSE {r.rmse:.3g} REFF."),

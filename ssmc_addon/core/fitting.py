@@ -814,8 +814,10 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
     np.fill_diagonal(corr, 1.0)
     s2 = max(1.0, chi2_red) if weighted else chi2_red
     null_params: set = set()
+    jac_info = None
     if free_idx.size and ok:
         J = _central_jac(res["resid_full"], used, x, lo, hi, free)[:, free_idx] * np.sqrt(wts)[:, None]
+        jac_info = (J, free_idx, s2)
         U, sv, Vt = np.linalg.svd(J, full_matrices=False)
         tol = sv.max() * max(J.shape) * np.finfo(float).eps * 1e3 if sv.size else 0.0
         good = sv > tol
@@ -876,7 +878,9 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
         sha256=meas.sha256, quantity_in_file=meas.quantity, elapsed_s=0.0,
         geometry=meas.describe_geometry(), n_values=N, flags=meas.flags,
         extra={"f_scale": res["f_scale"], "weighted": weighted, "s2": s2,
-               "model_calls": model.n_calls, "outlier_mask": out_mask, **(zinfo or {})},
+               "model_calls": model.n_calls, "outlier_mask": out_mask, "jac_info": jac_info,
+               "parts": meas.parts, "part": meas.part,
+               **(zinfo or {})},
     )
     result.diagnostics = diagnose(meas, result, at_bound=at_bound, null_params=null_params,
                                   out_mask=out_mask)
@@ -999,6 +1003,8 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                             + (f"weakly constrained: {', '.join(weak)}; " if weak else "")
                             + "predictions at other incidence angles are an extrapolation",
                             tuple(affected + weak)))
+    if len(inc) > 1:
+        D += _incidence_information(meas, res)
     if "theta_bar_deg" in names:
         kk = names.index("theta_bar_deg")
         cw = [res.correlation[kk, j] for j in range(len(names))
@@ -1177,6 +1183,57 @@ def _repeat_scatter(meas: Measurements, y) -> list:
     allv = exact + geo
     return [Diagnostic("data:repeat_scatter", "info",
                        f"repeated measurements agree to {max(allv):.1%} (a noise estimate)")]
+
+
+def _linear_sigma(J, s2):
+    """1-sigma per column of J (s2 (J^T J)^-1, SVD pseudo-inverse); inf along a null direction."""
+    U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    tol = sv.max() * max(J.shape) * np.finfo(float).eps * 1e3 if sv.size else 0.0
+    good = sv > tol
+    var = (Vt.T ** 2) @ np.where(good, 1.0 / np.where(good, sv, 1.0) ** 2, 0.0) * s2
+    for j in np.flatnonzero(~good):
+        var[np.abs(Vt[j]) > 1e-3] = np.inf
+    return np.sqrt(var)
+
+
+def _incidence_information(meas: Measurements, res: FitResult) -> list:
+    """What the extra incidence angles constrain: the linearised 1-sigma of every shared shape
+    parameter from all the data against the data of each incidence alone (same Jacobian at the
+    optimum, its rows of that incidence; inf = not constrained by that incidence alone)."""
+    info = res.extra.get("jac_info")
+    if info is None:
+        return []
+    J, free_idx, s2 = info
+    names = [res.names[k] for k in free_idx]
+    shape = [j for j, n in enumerate(names) if not n.endswith("]")]
+    if not shape:
+        return []
+    row_inc = np.broadcast_to(np.round(meas.i_deg, 3)[:, None], res.used.shape)[res.used]
+    incs = sorted(set(row_inc.tolist()))
+    all_sd = _linear_sigma(J, s2)
+    per = {}
+    for ic in incs:
+        rows = row_inc == ic
+        cols = np.flatnonzero(np.abs(J[rows]).sum(axis=0) > 0)   # the parameters these rows touch
+        sd = np.full(len(names), np.inf)
+        if rows.sum() > cols.size:
+            sd[cols] = _linear_sigma(J[rows][:, cols], s2)
+        per[ic] = sd
+    def f(v):
+        return "inf" if not np.isfinite(v) else f"{v:.3g}"
+    parts, better = [], []
+    for j in shape:
+        alone = " / ".join(f(per[ic][j]) for ic in incs)
+        best1 = min(per[ic][j] for ic in incs)
+        gain = ""
+        if np.isfinite(all_sd[j]) and all_sd[j] < best1:
+            better.append(names[j])
+            gain = f", {best1 / all_sd[j]:.2g}x narrower than the best single incidence" if np.isfinite(best1) \
+                else ", constrained only by the combination"
+        parts.append(f"{names[j]} {f(all_sd[j])} ({alone}{gain})")
+    msg = (f"{len(incs)} incidence angles ({', '.join(f'{ic:g}' for ic in incs)} deg): 1-sigma of the shape "
+           f"parameters from all of them (and from each incidence alone): {'; '.join(parts)}")
+    return [Diagnostic("incidence_information", "info", msg, tuple(better))]
 
 
 def _psi_offset_stability(res: FitResult, at_bound, starts_ok) -> list:

@@ -94,6 +94,8 @@ class Measurements:
     metadata: dict = field(default_factory=dict)
     flags: tuple = ()                   # plain-words notes on what was dropped or suspicious
     warnings: tuple = ()                # plain-words notes the fit reports as warnings (data:warning)
+    parts: tuple = ()                   # combined files: ((source, sha256, quantity), ...) (`combine`)
+    part: np.ndarray | None = None      # (m,) index into `parts` of each geometry's file
 
     @property
     def n_geometries(self) -> int:
@@ -147,7 +149,7 @@ class Measurements:
             mask=self.mask[keep], quantity=self.quantity, sigma=take(self.sigma),
             irradiance=take(self.irradiance), source=self.source, sha256=self.sha256,
             lines=take(self.lines), layout=self.layout, metadata=dict(self.metadata), flags=flags,
-            warnings=self.warnings)
+            warnings=self.warnings, parts=self.parts, part=take(self.part))
 
     def duplicate_rows(self) -> list[tuple[int, int]]:
         """(row, earlier row) pairs of rows that copy an earlier row exactly: the same i, e, psi
@@ -699,6 +701,51 @@ def _finish(src, sha, layout, i, e, psi, bands, wl, vals, sig, jarr, q, lines, m
         wavelength_um=np.asarray(wl, float), values=vals[keep], mask=mask[keep], quantity=q,
         sigma=k_(sig), irradiance=k_(jarr), source=src, sha256=sha, lines=np.asarray(lines)[keep],
         layout=layout, metadata=meta, flags=tuple(flags), warnings=tuple(warn))
+
+
+def combine(measurements) -> Measurements:
+    """One data set from several files (e.g. one per incidence angle) for one joint fit: the
+    values of each converted to the reflectance factor REFF (sigma too), geometries stacked, the
+    bands required to be the same (names, in the same order). `parts` lists each file (source,
+    sha256, quantity) and `part` the file of each geometry; `source` names them all and `sha256`
+    is the hash of their hashes. One file comes back as it is."""
+    ms = list(measurements)
+    if not ms:
+        raise SSMCInputError("no measurement file given", field="measurements")
+    if len(ms) == 1:
+        return ms[0]
+    first = ms[0]
+    for m in ms[1:]:
+        if tuple(m.bands) != tuple(first.bands):
+            raise SSMCInputError(f"bands {list(m.bands)} differ from those of {first.source} "
+                                 f"({list(first.bands)}): files fitted together need the same bands",
+                                 file=m.source, field="bands")
+    vals, sigs, flags, warns = [], [], [], []
+    any_sigma = any(m.sigma is not None for m in ms)
+    if any_sigma and not all(m.sigma is not None for m in ms):
+        missing = next(m for m in ms if m.sigma is None)
+        raise SSMCInputError("some files give sigma and this one does not: give sigma in all files "
+                             "or none (a weighted and an unweighted set cannot share one fit)",
+                             file=missing.source, field="sigma")
+    for m in ms:
+        y, sg = m.reff()
+        vals.append(y)
+        sigs.append(sg)
+        name = Path(m.source).name if m.source else "arrays"
+        flags += [f"{name}: {f}" for f in m.flags]
+        warns += [f"{name}: {w}" for w in m.warnings]
+    cat = np.concatenate
+    parts = tuple((m.source, m.sha256, m.quantity) for m in ms)
+    sha = hashlib.sha256(";".join(str(m.sha256) for m in ms).encode()).hexdigest()
+    return Measurements(
+        i_deg=cat([m.i_deg for m in ms]), e_deg=cat([m.e_deg for m in ms]),
+        psi_deg=cat([m.psi_deg for m in ms]), bands=first.bands, wavelength_um=first.wavelength_um,
+        values=cat(vals), mask=cat([m.mask for m in ms]), quantity="reff",
+        sigma=cat(sigs) if any_sigma else None, irradiance=None,
+        source=" + ".join(str(m.source) for m in ms), sha256=sha,
+        lines=cat([np.asarray(m.lines) for m in ms]), layout="combined",
+        metadata={"files": [str(m.source) for m in ms]}, flags=tuple(flags), warnings=tuple(warns),
+        parts=parts, part=cat([np.full(m.n_geometries, k) for k, m in enumerate(ms)]))
 
 
 def _compact(nums: list[int], limit: int = 12) -> str:
