@@ -1074,6 +1074,7 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                                 f"{len(near)} of {len(res.starts)} starts reach the same misfit (within 0.1%) "
                                 f"with different {', '.join(sorted(differ, key=names.index))}: the optimum "
                                 "is not unique", tuple(sorted(differ, key=names.index))))
+        D += _second_optimum(res, starts_ok, near)
         worse = [s for s in starts_ok if s["cost"] > best * 1.01 + 1e-12]
         if worse:
             D.append(Diagnostic("local_minima", "info",
@@ -1234,6 +1235,40 @@ def _incidence_information(meas: Measurements, res: FitResult) -> list:
     msg = (f"{len(incs)} incidence angles ({', '.join(f'{ic:g}' for ic in incs)} deg): 1-sigma of the shape "
            f"parameters from all of them (and from each incidence alone): {'; '.join(parts)}")
     return [Diagnostic("incidence_information", "info", msg, tuple(better))]
+
+
+#: A start whose misfit is within this factor of the best is a competing optimum when its
+#: parameters are far from the best's (SECOND_OPTIMUM_SEPARATION).
+SECOND_OPTIMUM_COST = 1.01
+#: "Far": more than max(3 sigma, this fraction of the allowed range) in some parameter.
+SECOND_OPTIMUM_SEPARATION = 0.05
+
+
+def _second_optimum(res: FitResult, starts_ok, near) -> list:
+    """Starts within SECOND_OPTIMUM_COST (1%) of the best misfit but far from it in parameters
+    (beyond those that reach the same misfit, `non_unique`) are a real ambiguity: the data cannot
+    choose between the two; report the closest in misfit with both parameter sets."""
+    names = res.names
+    best_s = min(starts_ok, key=lambda s: s["cost"])
+    best = best_s["cost"]
+    near_ids = {s["start"] for s in near}
+    cands = sorted((s for s in starts_ok if s["start"] not in near_ids
+                    and s["cost"] <= best * SECOND_OPTIMUM_COST + 1e-12), key=lambda s: s["cost"])
+    for s in cands:
+        far = []
+        for k, n in enumerate(names):
+            lo, hi = res.bounds[k]
+            sd = res.sigma[k] if np.isfinite(res.sigma[k]) else 0.0
+            if abs(s["values"][n] - best_s["values"][n]) > max(3.0 * sd, SECOND_OPTIMUM_SEPARATION * (hi - lo)):
+                far.append(n)
+        if far:
+            pairs = ", ".join(f"{n} {_fmt(best_s['values'][n])} vs {_fmt(s['values'][n])}" for n in far)
+            return [Diagnostic("second_optimum", "warning",
+                               f"a second optimum: start {s['start'] + 1} reaches {s['cost'] / max(best, 1e-300):.5g}x "
+                               f"the best misfit (within {SECOND_OPTIMUM_COST - 1:.0%}) with {pairs} (best vs "
+                               "second): the data hardly prefer one; quote both or constrain the "
+                               "parameters (more geometries, --fix, --bound)", tuple(far))]
+    return []
 
 
 def _psi_offset_stability(res: FitResult, at_bound, starts_ok) -> list:

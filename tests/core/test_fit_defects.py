@@ -160,3 +160,13 @@ def test_duplicated_rows_are_warned(tmp_path):
     res = fitting.fit(meas, fitting.FitSettings(n_starts=1, h_function="hapke2002"))
     d = res.flagged("data:duplicate_rows")
     assert d and d[0].severity == "warning" and "5" in d[0].message and "sigma" in d[0].message
+
+
+def test_second_optimum_within_1_percent_is_reported():
+    """Issue #15 item 4: sp2 with the paper's model has a start at 1.0097x the best misfit with
+    w450 0.82 vs 0.63 and xi +0.90 vs -0.08; main said nothing."""
+    res = fitting.fit(read_measurements(SP2), fitting.FitSettings(n_starts=8))
+    d = res.flagged("second_optimum")
+    assert d and d[0].severity == "warning"
+    assert "xi" in d[0].parameters and "w[450nm]" in d[0].parameters
+    assert "1.00" in d[0].message and "best vs second" in d[0].message
