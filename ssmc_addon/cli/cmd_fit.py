@@ -75,6 +75,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="flag outliers in the report, or drop them and refit (default flag)")
     g.add_argument("--outlier-threshold", type=float, default=5.0,
                    help="robust z-score beyond which a value is an outlier (default 5)")
+    g.add_argument("--bootstrap", type=int, default=None, metavar="N",
+                   help="also bootstrap over geometries: N refits, 68%%/95%% percentile intervals in the "
+                        "report (uncertainty beyond the linearised sigma; e.g. 100)")
+    g.add_argument("--compare-models", action="store_true",
+                   help="also fit hg1/dhg x roughness on/off x specular on/off on the same values and "
+                        "report a table with AIC and BIC")
     g.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE",
                    help="hold a parameter fixed, e.g. --fix h=0.06 (repeatable)")
     g.add_argument("--bound", action="append", default=[], metavar="NAME=LO,HI",
@@ -104,7 +110,10 @@ def settings_from_args(args):
                        azimuth_offset=args.azimuth_offset, loss=args.loss, f_scale=args.f_scale,
                        n_starts=args.starts, seed=args.seed, use_sigma=not args.no_sigma,
                        outliers=args.outliers, outlier_threshold=args.outlier_threshold,
-                       fixed=tuple(fixed), bounds=tuple(bounds)).validate()
+                       fixed=tuple(fixed), bounds=tuple(bounds),
+                       uncertainty="linear" if args.bootstrap is None else "bootstrap",
+                       n_bootstrap=100 if args.bootstrap is None else args.bootstrap,
+                       compare_models=args.compare_models).validate()
 
 
 def check_code_free(code: int, *, overwrite: bool, target: Path | None = None):

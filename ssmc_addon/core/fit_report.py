@@ -99,12 +99,45 @@ def report_dict(result: FitResult) -> dict:
         "lambertian": {"albedo_reff": _list(r.lambertian["albedo_reff"]),
                        "rmse_reff": _num(r.lambertian["rmse"]), "bic": _num(r.lambertian["bic"])},
         "outlier_lines_dropped": list(r.outlier_lines),
+        "uncertainty_bootstrap": _strict(r.extra.get("bootstrap")),
+        "sigma_repeat_noise": _strict(r.extra.get("repeat_noise")),
+        "model_comparison": _strict(r.extra.get("model_comparison")),
         "starts": [{**{k: (_num(v) if isinstance(v, float) else v) for k, v in s.items() if k != "values"},
                     "values": {k: _num(v) for k, v in s["values"].items()}} for s in r.starts],
         "diagnostics": [d.to_dict() for d in r.diagnostics],
         "residuals": resid,
         "elapsed_s": _num(r.elapsed_s),
     }
+
+
+def _strict(v):
+    """A nested dict/list of numbers as strict JSON (non-finite -> null); None stays None."""
+    if isinstance(v, dict):
+        return {k: _strict(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_strict(x) for x in v]
+    if isinstance(v, (bool, str)) or v is None:
+        return v
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        return _num(v)
+    return str(v)
+
+
+def comparison_table(result: FitResult) -> str:
+    """The model-comparison table (issue #15 item 6) as text, or '' when it was not computed."""
+    rows = result.extra.get("model_comparison")
+    if not rows:
+        return ""
+    out = [f"  {'model':34s} {'k':>3s} {'RMSE':>8s} {'AIC':>10s} {'BIC':>10s} {'dBIC':>8s}"]
+    for r in sorted(rows, key=lambda r: r.get("bic", math.inf)):
+        if "bic" not in r:
+            out.append(f"  {r['model']:34s} not fitted: {r.get('note', '')}")
+            continue
+        out.append(f"  {r['model'] + (' *' if r['current'] else ''):34s} {r['k']:3d} {r['rmse']:8.4g} "
+                   f"{r['aic']:10.5g} {r['bic']:10.5g} {r.get('delta_bic', math.nan):8.3g}")
+    return "\n".join(["model comparison (* = this fit; lower AIC/BIC = better supported):"] + out)
 
 
 def _scipy_version():
@@ -128,6 +161,18 @@ def summary_text(result: FitResult) -> str:
         s = r.sigma[k]
         st = f"+- {s:.3g}" if math.isfinite(s) else ("(at bound)" if math.isnan(s) else "(unconstrained)")
         lines.append(f"  {n:18s} {r.values[k]:10.5g} {st}{'' if r.identifiable(n) else '  [not identifiable]'}")
+    bs = r.extra.get("bootstrap") or {}
+    if "p16" in bs:
+        lines.append(f"  bootstrap ({bs['n']} refits) 68% intervals: " + "; ".join(
+            f"{n} {lo:.4g}..{hi:.4g}" for n, lo, hi in zip(bs["names"], bs["p16"], bs["p84"])))
+    rn = r.extra.get("repeat_noise")
+    if rn:
+        lines.append(f"  sigma from the repeat scatter (noise {rn['noise_weighted']:.3g} against misfit "
+                     f"{rn['misfit_noise_weighted']:.3g}, weighted units): " + "; ".join(
+                         f"{n} {s:.3g}" for n, s in zip(r.names, rn["sigma"]) if math.isfinite(s)))
+    table = comparison_table(r)
+    if table:
+        lines.append(table)
     for d in r.diagnostics:
         if d.severity != "info":
             lines.append(f"  {d.severity.upper()}: {d.message}")

@@ -86,6 +86,9 @@ class FitSettings:
     fixed: tuple = ()                    # ((name, value), ...): parameters held at a value
     bounds: tuple = ()                   # ((name, lo, hi), ...): overrides of DEFAULT_BOUNDS
     max_nfev: int = 400
+    uncertainty: str = "linear"          # "linear" (Jacobian) or "bootstrap" (also resampled geometries)
+    n_bootstrap: int = 100               # bootstrap refits (uncertainty="bootstrap")
+    compare_models: bool = False         # also fit hg1/dhg x roughness on/off x specular on/off (AIC, BIC)
     jacobian: str = "grouped"            # "grouped" finite differences, or scipy's dense "2-point"
     tr_solver: str = "auto"              # least_squares trust-region solver: "exact" (SVD of J),
                                          # "lsmr" (iterative), "auto" = lsmr above 2000 residuals
@@ -115,6 +118,10 @@ class FitSettings:
             bad("jacobian", f"'{self.jacobian}' is not 'grouped' or '2-point'")
         if not (isinstance(self.max_nfev, int) and self.max_nfev >= 10):
             bad("max_nfev", "must be an integer >= 10")
+        if self.uncertainty not in ("linear", "bootstrap"):
+            bad("uncertainty", f"'{self.uncertainty}' is not 'linear' or 'bootstrap'")
+        if not (isinstance(self.n_bootstrap, int) and 10 <= self.n_bootstrap <= 10000):
+            bad("n_bootstrap", f"{self.n_bootstrap!r} must be an integer in [10, 10000]")
         names = set(DEFAULT_BOUNDS)
         for name, value in self.fixed:
             if name not in names or name == "w":
@@ -424,7 +431,11 @@ class _SparseExactMaterial(bandkernel._Material):
             np.copyto(out, hit)
             return out
         nodes, inv = np.unique(np.concatenate([k, k + 1]), return_inverse=True)
-        vals = _fine_nodes(_coarse_columns(self.gamma), nodes)
+        ckey = ("coarse", key[0])                  # the same w for H(mu0e) and H(mue)
+        coarse = self._cache.get(ckey)
+        if coarse is None:
+            coarse = self._cache[ckey] = _coarse_columns(self.gamma)
+        vals = _fine_nodes(coarse, nodes)
         m = k.shape[0]
         c0 = vals[inv[:m]]
         np.subtract(vals[inv[m:]], c0, out=tmp)
@@ -511,9 +522,191 @@ def fit(meas: Measurements, settings: FitSettings | None = None, *, progress=Non
         used = used2
     result = _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask,
                      outlier_lines, t0, zinfo)
+    result.extra["repeat_noise"] = _repeat_noise_sigma(meas, result, y, sig_w, used)
+    if settings.uncertainty == "bootstrap" and result.ok:
+        result.extra["bootstrap"] = _bootstrap(meas, y, sig_w, used, model, settings, weighted, res,
+                                               result, progress)
+        result.diagnostics += _bootstrap_diagnostics(result)
+    if settings.compare_models and result.ok:
+        result.extra["model_comparison"] = compare_models(meas, y, sig_w, used, settings, weighted,
+                                                          result, progress)
+        result.diagnostics += _comparison_diagnostics(result)
+    result.elapsed_s = time.perf_counter() - t0
     if progress:
         progress(1.0, "done")
     return result
+
+
+# --------------------------------------------------------------------------------------------
+# uncertainty beyond the linearised sigma (issue #15 item 3)
+
+def _bootstrap(meas, y, sig_w, used, model, settings, weighted, res, result, progress):
+    """Bootstrap over geometries (Efron & Tibshirani 1993, resampling cases): draw the rows with
+    replacement, refit from the optimum (one start; a row drawn c times weighs c, i.e. its sigma
+    is divided by sqrt(c)), and report percentile intervals of every parameter. Catches what the
+    linearised sigma misses along the degenerate directions (w-xi-b0, b0-h): asymmetric and
+    bound-limited intervals."""
+    rng = np.random.default_rng(settings.seed + 1)
+    m = meas.n_geometries
+    rows = np.flatnonzero(used.any(axis=1))
+    B = settings.n_bootstrap
+    draws, failed = [], 0
+    for b in range(B):
+        if progress and (b % max(1, B // 20) == 0):
+            progress(0.9 + 0.1 * b / B, f"bootstrap {b + 1} of {B}")
+        c = np.bincount(rng.choice(rows, size=rows.size, replace=True), minlength=m).astype(float)
+        used_b = used & (c[:, None] > 0)
+        sig_b = np.where(c[:, None] > 0, sig_w / np.sqrt(np.maximum(c, 1.0))[:, None], sig_w)
+        if int(used_b.sum()) <= len(result.names) or not used_b.any(axis=0).all():
+            failed += 1
+            continue
+        try:
+            rb = _fit_once(meas, y, sig_b, used_b, model, settings, weighted, None, 0.0, 1.0,
+                           x_init=res["x"])
+        except SSMCInputError:
+            failed += 1
+            continue
+        if rb["best"]["ok"]:
+            draws.append(rb["x"])
+        else:
+            failed += 1
+    X = np.array(draws) if draws else np.zeros((0, len(result.names)))
+    out = {"n": int(X.shape[0]), "n_failed": failed, "names": list(result.names),
+           "method": "bootstrap over geometries (rows drawn with replacement), refit from the optimum"}
+    if X.shape[0] >= 10:
+        q = np.percentile(X, [2.5, 16.0, 50.0, 84.0, 97.5], axis=0)
+        out.update({"p2_5": q[0].tolist(), "p16": q[1].tolist(), "median": q[2].tolist(),
+                    "p84": q[3].tolist(), "p97_5": q[4].tolist(), "sd": X.std(axis=0, ddof=1).tolist()})
+    return out
+
+
+def _bootstrap_diagnostics(result: FitResult) -> list:
+    bs = result.extra.get("bootstrap") or {}
+    if "p16" not in bs:
+        return [Diagnostic("bootstrap", "warning",
+                           f"the bootstrap gave too few refits ({bs.get('n', 0)}; {bs.get('n_failed', 0)} "
+                           "failed) for intervals")]
+    wide = []
+    for k, n in enumerate(result.names):
+        half = 0.5 * (bs["p84"][k] - bs["p16"][k])
+        sd = result.sigma[k]
+        if np.isfinite(sd) and sd > 0 and half > 2.0 * sd:
+            wide.append(f"{n} {_fmt(bs['p16'][k])}..{_fmt(bs['p84'][k])} (linearised +- {_fmt(sd)})")
+    msg = (f"bootstrap over geometries ({bs['n']} refits): 68% intervals in the report "
+           "(uncertainty_bootstrap)")
+    if wide:
+        msg += "; wider than 2x the linearised sigma: " + "; ".join(wide)
+        return [Diagnostic("bootstrap", "warning", msg + ": quote the bootstrap interval",
+                           tuple(n.split(" ")[0] for n in wide))]
+    return [Diagnostic("bootstrap", "info", msg + "; they agree with the linearised sigma within 2x")]
+
+
+def _repeat_noise_sigma(meas, result: FitResult, y, sig_w, used):
+    """Parameter 1-sigma from the scatter of repeated rows (identical i, e, psi) instead of the
+    misfit: the noise of the measurement alone (pooled over bands, weighted units); None without
+    repeats. The misfit-based sigma also contains model error and geometry scatter."""
+    info = result.extra.get("jac_info")
+    if info is None:
+        return None
+    key = np.round(np.stack([meas.i_deg, meas.e_deg, meas.psi_deg], 1), 6)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = np.asarray(inv).reshape(-1)
+    z = np.where(used, y / sig_w, np.nan)
+    ss, dof = 0.0, 0
+    for g in np.unique(inv):
+        rows = np.flatnonzero(inv == g)
+        if rows.size < 2:
+            continue
+        zz = z[rows]
+        n = np.isfinite(zz).sum(axis=0)
+        ok = n >= 2
+        if ok.any():
+            ss += float(np.nansum((zz[:, ok] - np.nanmean(zz[:, ok], axis=0)) ** 2))
+            dof += int((n[ok] - 1).sum())
+    if dof < 2:
+        return None
+    s2_rep = ss / dof
+    J, free_idx, s2 = info
+    sd = np.full(len(result.names), np.nan)
+    sd[free_idx] = _linear_sigma(J, s2_rep)
+    return {"noise_weighted": math.sqrt(s2_rep), "dof": dof, "sigma": sd.tolist(),
+            "misfit_noise_weighted": math.sqrt(s2)}
+
+
+# --------------------------------------------------------------------------------------------
+# model comparison (issue #15 item 6)
+
+def _aic(chi2, n, k, weighted):
+    """Akaike information criterion: chi2 + 2k with sigma, else n ln(RSS/n) + 2k (as _bic)."""
+    if weighted:
+        return float(chi2 + 2 * k)
+    return float(n * math.log(max(chi2, 1e-300) / n) + 2 * k)
+
+
+def compare_models(meas, y, sig_w, used, settings, weighted, result, progress=None) -> list:
+    """Fit the model variants hg1 / dhg x roughness on / off x specular on / off on the same
+    values (the result's `used`, outliers not dropped again) with the other settings of the fit,
+    and tabulate k, chi2 (or RSS), RMSE, AIC and BIC; the Lambertian fit is the last row. Lower
+    AIC / BIC: better supported (a difference above ~6-10 is strong, Kass & Raftery 1995)."""
+    rows = []
+    N = int(used.sum())
+    variants = [(ph, tb, sp) for ph in PHASES for tb in (False, True) for sp in (False, True)]
+    for j, (ph, tb, sp) in enumerate(variants):
+        if progress:
+            progress(0.9 + 0.1 * j / len(variants), f"model comparison {j + 1} of {len(variants)}")
+        fixed = tuple((n, v) for n, v in settings.fixed
+                      if not (n in ("theta_bar_deg",) and tb) and n in _allowed_fixed(ph, sp))
+        sv = dataclasses.replace(settings, phase=ph, fit_theta_bar=tb, specular=sp, fixed=fixed,
+                                 compare_models=False, uncertainty="linear", outliers="flag",
+                                 n_starts=min(settings.n_starts, 4))
+        label = f"{ph}{' + roughness' if tb else ''}{' + specular' if sp else ''}"
+        current = (ph == settings.phase and tb == settings.fit_theta_bar and sp == settings.specular)
+        try:
+            model = _Model(meas.i_deg, meas.e_deg, meas.psi_deg, sv)
+            r = _fit_once(meas, y, sig_w, used, model, sv, weighted, None, 0.0, 1.0)
+        except SSMCInputError as exc:
+            rows.append({"model": label, "current": current, "ok": False, "note": exc.message})
+            continue
+        k = len(r["names"])
+        d = np.where(used, model.reff(r["to_dict"](r["x"])) - y, 0.0)
+        chi2 = float(np.sum(d ** 2 / sig_w ** 2 * used))
+        rows.append({"model": label, "current": current, "ok": bool(r["best"]["ok"]), "k": k, "n": N,
+                     "chi2": chi2, "rmse": float(np.sqrt(np.sum(d ** 2) / N)),
+                     "aic": _aic(chi2, N, k, weighted), "bic": _bic(chi2, N, k, weighted)})
+    A, rmse_l, chi2_l = _lambert(y, sig_w, used)
+    nb = len(meas.bands)
+    rows.append({"model": "lambertian (REFF = A per band)", "current": False, "ok": True, "k": nb, "n": N,
+                 "chi2": chi2_l, "rmse": rmse_l, "aic": _aic(chi2_l, N, nb, weighted),
+                 "bic": _bic(chi2_l, N, nb, weighted)})
+    ok = [r_ for r_ in rows if r_.get("ok") and "bic" in r_]
+    if ok:
+        bmin = min(r_["bic"] for r_ in ok)
+        amin = min(r_["aic"] for r_ in ok)
+        for r_ in ok:
+            r_["delta_bic"] = r_["bic"] - bmin
+            r_["delta_aic"] = r_["aic"] - amin
+    return rows
+
+
+def _allowed_fixed(phase, specular):
+    names = {"b0", "h", "theta_bar_deg", "psi_offset_deg"} | set(paramspec.phase_params(phase))
+    return names | ({"n", "s"} if specular else set())
+
+
+def _comparison_diagnostics(result: FitResult) -> list:
+    rows = [r for r in result.extra.get("model_comparison") or [] if "delta_bic" in r]
+    if not rows:
+        return []
+    best = min(rows, key=lambda r: r["bic"])
+    cur = next((r for r in rows if r["current"]), None)
+    msg = (f"model comparison on the same {best['n']} values: lowest BIC {best['model']} (k = {best['k']}); "
+           + "; ".join(f"{r['model']} dBIC {r['delta_bic']:.3g}" for r in sorted(rows, key=lambda r: r["bic"])))
+    if cur is not None and cur["delta_bic"] > 10:
+        return [Diagnostic("model_comparison", "warning",
+                           msg + f": the fitted model ({cur['model']}) is {cur['delta_bic']:.3g} above the "
+                           "best in BIC; the data support a different set of terms (model no more than "
+                           "the data need)")]
+    return [Diagnostic("model_comparison", "info", msg)]
 
 
 def _check_size(meas: Measurements, settings: FitSettings):
