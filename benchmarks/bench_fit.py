@@ -6,6 +6,15 @@ order, median of repeats): the grouped finite-difference Jacobian against scipy'
 
 Writes benchmarks/results/bench_fit.{json,png} with the command that made them.
 Run: python benchmarks/bench_fit.py [--repeats N] [--quick]
+
+`--recommended` (issue #15 item 1): the fit docs/fitting.md recommends for the goniometer files
+(theta-bar, azimuth offset, outliers dropped, exact H, 8 starts) of both shared samples, side by
+side in one run with alternating order: the Lambertian fit of the same file (the baseline), the fit
+with the forward model `fitting._Model` (cached bandkernel factors, exact H at the used table
+nodes) and the same fit with main's forward model (`core.hapke.evaluate` per call, patched in);
+wall and CPU seconds, medians of the repeats, and the ratios. The exact-H table and scipy are
+loaded before timing (a one-time cost per process, reported separately).
+Writes benchmarks/results/bench_fit_recommended.{json,png}.
 """
 from __future__ import annotations
 
@@ -39,11 +48,117 @@ def synthetic(n, nb=8, seed=7):
                        bands=tuple(f"{int(x)}nm" for x in np.linspace(450, 2200, nb)))
 
 
+def _save_json_new_figure(stem, meta, results, figsize):
+    """Write results/<stem>.json; return a new (figure, axes) for results/<stem>.png."""
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / f"{stem}.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1) + "\n")
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=figsize, layout="constrained")
+    return fig, fig.subplots()
+
+
+def _hapke_evaluate_reff(self, d):
+    """main's forward model: core.hapke.evaluate per call (no factor caching, full exact-H columns)."""
+    from ssmc_addon.core import hapke
+    self.n_calls += 1
+    terms = hapke.evaluate(self.hapke_params(d), self.geom(d.get("psi_offset_deg", 0.0)),
+                           h_function=self.settings.h_function, quantity="reff")
+    return np.asarray(terms.total, float)
+
+
+def recommended(reps):
+    from ssmc_addon.core import fitting, hfunc
+    from ssmc_addon.core.measurements import read_measurements
+    t0, c0 = time.perf_counter(), time.process_time()
+    hfunc._exact_table()
+    import scipy.optimize  # noqa: F401  (first import: ~1-2 s)
+    once = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
+    print(f"one-time: exact-H table + scipy import {once['wall_s']:.2f} s wall, {once['cpu_s']:.2f} s CPU",
+          flush=True)
+    settings = fitting.FitSettings(fit_theta_bar=True, azimuth_offset=True, outliers="drop", n_starts=8)
+    fast = fitting._Model.reff
+    runs = {"lambertian": lambda m: fitting.lambertian_fit(m),
+            "fit": lambda m: fitting.fit(m, settings),
+            "fit, main's model": None}
+    out = {}
+    for name in ("BC03-01_run1_dry_i40_extract.csv", "sp2_run1_dry_i40_extract.csv"):
+        meas = read_measurements(GONIO.parent / name)
+        wall = {k: [] for k in runs}
+        cpu = {k: [] for k in runs}
+        info = {}
+        for rep in range(reps):
+            order = list(runs) if rep % 2 == 0 else list(reversed(runs))
+            for k in order:
+                fitting._Model.reff = _hapke_evaluate_reff if k == "fit, main's model" else fast
+                try:
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    r = runs["fit"](meas) if k == "fit, main's model" else runs[k](meas)
+                    wall[k].append(time.perf_counter() - t0)
+                    cpu[k].append(time.process_time() - c0)
+                finally:
+                    fitting._Model.reff = fast
+                if k != "lambertian":
+                    info[k] = {"model_calls": r.extra["model_calls"], "rmse": r.rmse,
+                               "values": r.values.tolist()}
+        R = {k: {"wall_median_s": statistics.median(wall[k]), "cpu_median_s": statistics.median(cpu[k]),
+                 "wall_all_s": wall[k], "cpu_all_s": cpu[k], **info.get(k, {})} for k in runs}
+        lam_w, lam_c = R["lambertian"]["wall_median_s"], R["lambertian"]["cpu_median_s"]
+        R["ratios"] = {
+            "fit_over_lambertian_wall": R["fit"]["wall_median_s"] / lam_w,
+            "fit_over_lambertian_cpu": R["fit"]["cpu_median_s"] / lam_c,
+            "main_model_over_fit_wall": R["fit, main's model"]["wall_median_s"] / R["fit"]["wall_median_s"],
+            "main_model_over_fit_cpu": R["fit, main's model"]["cpu_median_s"] / R["fit"]["cpu_median_s"],
+            "max_rel_value_difference": float(np.max(np.abs(np.array(info["fit"]["values"]) - np.array(
+                info["fit, main's model"]["values"])) / np.maximum(np.abs(info["fit"]["values"]), 1e-9)))}
+        out[name] = R
+        for k in runs:
+            print(f"{name[:8]:8s} {k:18s} wall {R[k]['wall_median_s']:8.4f} s  cpu {R[k]['cpu_median_s']:8.4f} s"
+                  + (f"  ({R[k]['model_calls']} model calls)" if k != "lambertian" else ""), flush=True)
+        print(f"{name[:8]:8s} ratios: " + ", ".join(f"{k} {v:.4g}" for k, v in R["ratios"].items()), flush=True)
+    return once, out
+
+
+def main_recommended(reps):
+    once, out = recommended(reps)
+    import os
+    cmd = f"python benchmarks/bench_fit.py --recommended --repeats {reps}"
+    meta = {"command": cmd, "repeats": reps, "python": sys.version.split()[0], "numpy": np.__version__,
+            "platform": platform.platform(), "cpu_count": os.cpu_count(),
+            "load_average_at_end": list(os.getloadavg()),
+            "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "one_time_s": once,
+            "note": "shared machine: compare ratios within one run; CPU seconds are the less "
+                    "load-dependent number"}
+    fig, ax = _save_json_new_figure("bench_fit_recommended", meta, out, (8, 4.5))
+    keys = ["lambertian", "fit", "fit, main's model"]
+    width = 0.38
+    for j, name in enumerate(out):
+        for q, (metric, hatch) in enumerate((("wall_median_s", ""), ("cpu_median_s", "//"))):
+            vals = [out[name][k][metric] for k in keys]
+            x = [i * 2.2 + j * 0.9 + q * width for i in range(len(keys))]
+            bars = ax.bar(x, vals, width, hatch=hatch, label=f"{name[:7]} {metric.split('_')[0]}")
+            ax.bar_label(bars, fmt="%.3g", fontsize=6)
+    ax.set_xticks([i * 2.2 + 0.65 for i in range(len(keys))], keys)
+    ax.set_yscale("log")
+    ax.set_ylabel("seconds (median)")
+    ax.set_title("recommended gonio fit (39 x 8, exact H, theta-bar, azimuth offset, 8 starts)")
+    ax.legend(fontsize=7)
+    fig.text(0.01, 0.005, cmd, fontsize=6)
+    fig.savefig(OUT / "bench_fit_recommended.png", dpi=120)
+    print(f"wrote {OUT / 'bench_fit_recommended.json'} and {OUT / 'bench_fit_recommended.png'}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="1 repeat, fewer configurations")
+    ap.add_argument("--recommended", action="store_true",
+                    help="only the recommended gonio fit against the Lambertian fit and main's model")
     args = ap.parse_args()
+    if args.recommended:
+        return main_recommended(args.repeats)
     from ssmc_addon.core import fitting
     from ssmc_addon.core.measurements import read_measurements
 
@@ -95,14 +210,7 @@ def main():
             "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "note": "wall time of fitting.fit (all starts + covariance + diagnostics); the machine is "
                     "shared, so compare ratios within one run"}
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "bench_fit.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1) + "\n")
-
-    import matplotlib
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-    fig = Figure(figsize=(9, 4.5), layout="constrained")
-    ax = fig.subplots()
+    fig, ax = _save_json_new_figure("bench_fit", meta, results, (9, 4.5))
     names = list(configs)
     width = 0.8 / len(datasets)
     for k, dname in enumerate(datasets):
