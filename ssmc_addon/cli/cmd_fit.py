@@ -112,7 +112,7 @@ def settings_from_args(args):
                        outliers=args.outliers, outlier_threshold=args.outlier_threshold,
                        fixed=tuple(fixed), bounds=tuple(bounds),
                        uncertainty="linear" if args.bootstrap is None else "bootstrap",
-                       n_bootstrap=100 if args.bootstrap is None else args.bootstrap,
+                       n_bootstrap=FitSettings.n_bootstrap if args.bootstrap is None else args.bootstrap,
                        compare_models=args.compare_models).validate()
 
 
