@@ -9,6 +9,7 @@ so changes the other sigmas too. The comparison runs with main's rule (1e-4 of t
 fitting.AT_BOUND_FRACTION patched) to show the speed work changed nothing; AT_BOUND_NOW lists the
 cases the new rule flags, checked with the default rule."""
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,8 @@ REL = 1e-3
 
 @pytest.mark.parametrize("fname,label", CASES, ids=[f"{f[:6]}-{lab}" for f, lab in CASES])
 def test_gonio_fit_unchanged(fname, label, monkeypatch):
-    ref = BASE["fits"][fname][label]
+    # main's own numbers differ between the numpy/scipy of the two series (up to 2.3e-3 in sigma)
+    ref = BASE["fits_lts" if os.environ.get("SSMC_SERIES", "current") == "lts" else "fits"][fname][label]
     meas = read_measurements(GONIO / fname)
     settings = fitting.FitSettings(**BASE["settings"][label])
     if (fname, label) in AT_BOUND_NOW:
