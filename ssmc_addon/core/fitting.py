@@ -304,6 +304,7 @@ class _Model:
         self._geom_cache = {}
         self._fac_cache = {}
         self._h_cache = {}
+        self._mat_cache = {}
         self.n_calls = 0
 
     def geom(self, psi_offset_deg=0.0):
@@ -346,8 +347,16 @@ class _Model:
                 self._fac_cache.clear()
             base = self._fac_cache.get(key1)
             if base is None:
-                params = self.hapke_params(d)         # validated (core.params) once per shape
-                mat = _SparseExactMaterial(params, self.settings.h_function, self._h_cache)
+                # the material's shape part does not depend on the azimuth offset: an offset step
+                # (its Jacobian column) reuses it
+                mkey = key[1:]
+                mat = self._mat_cache.get(mkey)
+                if mat is None:
+                    if len(self._mat_cache) > 16:
+                        self._mat_cache.clear()
+                    params = self.hapke_params(d)     # validated (core.params) once per shape
+                    mat = self._mat_cache[mkey] = _SparseExactMaterial(params, self.settings.h_function,
+                                                                       self._h_cache)
                 hit = (mat, bandkernel._factors(mat, geom, False))
                 self._fac_cache[key1] = hit
             else:
@@ -430,7 +439,11 @@ class _SparseExactMaterial(bandkernel._Material):
         if hit is not None:
             np.copyto(out, hit)
             return out
-        nodes, inv = np.unique(np.concatenate([k, k + 1]), return_inverse=True)
+        pkey = ("nodes", key[1])                   # the table nodes of these H arguments
+        plan = self._cache.get(pkey)
+        if plan is None:
+            plan = self._cache[pkey] = np.unique(np.concatenate([k, k + 1]), return_inverse=True)
+        nodes, inv = plan
         ckey = ("coarse", key[0])                  # the same w for H(mu0e) and H(mue)
         coarse = self._cache.get(ckey)
         if coarse is None:
@@ -441,7 +454,7 @@ class _SparseExactMaterial(bandkernel._Material):
         np.subtract(vals[inv[m:]], c0, out=tmp)
         tmp *= t[:, None]
         np.add(c0, tmp, out=out)
-        if len(self._cache) > 64:
+        if len(self._cache) > 256:
             self._cache.clear()
         self._cache[key] = out.copy()
         return out
