@@ -89,7 +89,9 @@ class FitSettings:
     uncertainty: str = "linear"          # "linear" (Jacobian) or "bootstrap" (also resampled geometries)
     n_bootstrap: int = 100               # bootstrap refits (uncertainty="bootstrap")
     compare_models: bool = False         # also fit hg1/dhg x roughness on/off x specular on/off (AIC, BIC)
-    jacobian: str = "grouped"            # "grouped" finite differences, or scipy's dense "2-point"
+    jacobian: str = "grouped"            # "grouped": b0, h, xi in closed form, the rest by grouped
+                                         # finite differences; "grouped_fd": all by grouped finite
+                                         # differences; or scipy's dense "2-point"
     tr_solver: str = "auto"              # least_squares trust-region solver: "exact" (SVD of J),
                                          # "lsmr" (iterative), "auto" = lsmr above 2000 residuals
 
@@ -114,8 +116,8 @@ class FitSettings:
             bad("outlier_threshold", "must be positive")
         if self.tr_solver not in ("auto", "exact", "lsmr"):
             bad("tr_solver", f"'{self.tr_solver}' is not auto, exact or lsmr")
-        if self.jacobian not in ("grouped", "2-point"):
-            bad("jacobian", f"'{self.jacobian}' is not 'grouped' or '2-point'")
+        if self.jacobian not in ("grouped", "grouped_fd", "2-point"):
+            bad("jacobian", f"'{self.jacobian}' is not 'grouped', 'grouped_fd' or '2-point'")
         if not (isinstance(self.max_nfev, int) and self.max_nfev >= 10):
             bad("max_nfev", "must be an integer >= 10")
         if self.uncertainty not in ("linear", "bootstrap"):
@@ -331,6 +333,88 @@ class _Model:
     def reff(self, d: dict) -> np.ndarray:
         """(m, nb) reflectance factor (unitless)."""
         self.n_calls += 1
+        mat0, fac, geom = self._shape(d)
+        mat = mat0.with_albedo(d["w"], d["b0"])
+        m, nb = self.i.shape[0], mat.nb
+        fd = np.empty((m, nb))
+        bandkernel._diffuse_into(mat, fac, geom, fd)
+        # REFF = pi x BRDF (hapke.brdf_scale), each term scaled as bandkernel.evaluate does
+        scale = hapke.brdf_scale("reff", np.asarray(geom.mu0, float)[:, None], None, nb)
+        fd *= scale
+        if not mat.has_spec:
+            return fd
+        fs = (fac.spec[:, None] * np.ones((1, nb)) if fac.spec is not None else
+              np.where(fac.lit[:, None], hapke.specular_brdf(self.hapke_params(d), geom), 0.0))
+        return fd + fs * scale
+
+    def analytic_kinds(self, d: dict) -> frozenset:
+        """The parameters whose d REFF / d parameter `derivatives` gives in closed form at `d`: b0
+        (given, shared or per band), h and (hg1) xi, where the phase function is one for all bands
+        (the fit's case); the others (w through H, theta-bar, the azimuth offset, dhg's b, c, n, s)
+        are differenced."""
+        if d["b0"] is None:
+            return frozenset()
+        kinds = {"b0", "h"}
+        if d["phase"] == "hg1":
+            kinds.add("xi")
+        return frozenset(kinds)
+
+    def derivatives(self, d: dict, kinds, steps=None) -> dict:
+        """{kind: (m, nb) d REFF / d kind} at `d` in closed form from the cached factors (no model
+        call: the factors of `d` are those of the residuals just evaluated). Paper Eq. 2 with
+        bandkernel's factors: REFF = pi K w [H(mu0e) H(mue) - 1 + p(g) (1 + b0 hb)] (+ specular,
+        which none of b0, h, xi touches), hb = h / (h + tan(g/2)); REFF is linear in b0, in hb and
+        in p, so
+          d/d b0 = pi K w p hb,
+          d/d h  = pi K w p b0 dhb/dh,
+          d/d xi = pi K w (1 + b0 hb) dp/dxi, p = (1 - xi^2) / (1 + 2 xi cos g + xi^2)^1.5 (hg1).
+        With `steps` ({kind: signed step}) dhb/dh and dp/dxi are the forward-difference quotients
+        (hb(h + step) - hb(h)) / step, (p(xi + step) - p(xi)) / step: then each column is the one
+        the model's forward difference gives (to rounding), so the optimiser takes the same path
+        as with differenced columns; without, the derivatives. For b0 per band the caller reads
+        band k of the b0 column."""
+        mat0, fac, geom = self._shape(d)
+        if fac.p is None:
+            raise ValueError("per-band phase function: no closed-form column")
+        steps = steps or {}
+        w = np.asarray(d["w"], float)
+        nb = w.shape[0]
+        b0 = np.broadcast_to(np.asarray(d["b0"], float), w.shape)
+        scale = hapke.brdf_scale("reff", np.asarray(geom.mu0, float)[:, None], None, nb)
+        common = (scale * fac.K)[:, None] * w[None, :]                   # pi K w, (m, nb)
+        p, hb = fac.p, fac.hb
+        out = {}
+        if "b0" in kinds:
+            out["b0"] = common * (p * hb)[:, None]
+        if "h" in kinds:
+            h = float(d["h"])
+            t = np.tan(0.5 * np.clip(np.asarray(geom.g, float), 0.0, np.pi))
+            if "h" in steps:
+                st = float(steps["h"])
+                h1 = h + st
+                hb1 = h1 / (h1 + t) if h1 > 0.0 else np.zeros_like(t)   # paper Eq. 2, as _factors
+                dhb = (hb1 - hb) / st
+            else:
+                dhb = t / (h + t) ** 2
+            out["h"] = common * (p * dhb)[:, None] * b0[None, :]
+        if "xi" in kinds:
+            xi = float(d["xi"])
+            c = np.asarray(geom.cos_g, float)
+            if "xi" in steps:
+                st = float(steps["xi"])
+                x1 = xi + st
+                # hapke.phase_function's hg1, the same order of operations
+                p1 = (1.0 - x1 * x1) / ((c * (2.0 * x1) + 1.0) + x1 * x1) ** 1.5
+                dp = (p1 - p) / st
+            else:
+                D = 1.0 + 2.0 * xi * c + xi * xi
+                dp = -2.0 * xi * D ** -1.5 - 3.0 * (1.0 - xi * xi) * (c + xi) * D ** -2.5
+            out["xi"] = common * dp[:, None] * (1.0 + hb[:, None] * b0[None, :])
+        return out
+
+    def _shape(self, d: dict):
+        """(material with the shape part of `d`, bandkernel factors, geometry), cached by the
+        shared parameters."""
         # everything the per-geometry factors and the material's shape part read: the shared
         # (band-independent) parameters and the azimuth offset
         psi_off = round(float(d.get("psi_offset_deg", 0.0)), 12)
@@ -373,18 +457,7 @@ class _Model:
                 hit = (mat1, dataclasses.replace(fac1, p=p, hb=hb))
             self._fac_cache[key] = hit
         mat0, fac = hit
-        mat = mat0.with_albedo(d["w"], d["b0"])
-        m, nb = self.i.shape[0], mat.nb
-        fd = np.empty((m, nb))
-        bandkernel._diffuse_into(mat, fac, geom, fd)
-        # REFF = pi x BRDF (hapke.brdf_scale), each term scaled as bandkernel.evaluate does
-        scale = hapke.brdf_scale("reff", np.asarray(geom.mu0, float)[:, None], None, nb)
-        fd *= scale
-        if not mat.has_spec:
-            return fd
-        fs = (fac.spec[:, None] * np.ones((1, nb)) if fac.spec is not None else
-              np.where(fac.lit[:, None], hapke.specular_brdf(self.hapke_params(d), geom), 0.0))
-        return fd + fs * scale
+        return mat0, fac, geom
 
 
 class _SparseExactMaterial(bandkernel._Material):
@@ -805,12 +878,39 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
     def fun(x):
         return resid_full(x)[used]
 
+    kind_of = [kind for _, kind, _ in free]
+
     def jac(x):
         # forward differences grouped by structure (w_k and b0_k only touch band k): 1 + (#shared)
-        # + (1 if per-band b0) model calls instead of 1 + p.
+        # + (1 if per-band b0) model calls instead of 1 + p. With jacobian="grouped" the columns
+        # of b0, h, xi are closed-form (_Model.derivatives, from the factors of the residuals at
+        # x: no model call), which leaves 1 + (#shared - 3) model calls (3 instead of 6 in the
+        # recommended gonio fit).
         f0 = resid_full(x)
         J = np.zeros((f0.size, x.size))
-        groups = [w_idx] + ([b0b_idx] if b0b_idx.size else []) + [np.array([k]) for k in shared_idx]
+        closed = frozenset()
+        if settings.jacobian == "grouped":
+            d = to_dict(x)
+            closed = model.analytic_kinds(d) & set(kind_of)
+            if closed:
+                # the forward-difference quotients (same steps as below), so the columns are the
+                # differenced ones to rounding and the optimiser's path is unchanged
+                steps = {}
+                for k, kind in enumerate(kind_of):
+                    if kind in closed and band_of[k] < 0:
+                        st = 1e-6 * max(1.0, abs(x[k]))
+                        steps[kind] = -st if x[k] + st > hi[k] else st
+                der = model.derivatives(d, closed, steps)
+                for k, kind in enumerate(kind_of):
+                    if kind in closed:
+                        col = der[kind] * inv_s                  # d residual / d parameter
+                        if band_of[k] >= 0:
+                            c1 = np.zeros_like(col)
+                            c1[:, band_of[k]] = col[:, band_of[k]]
+                            col = c1
+                        J[:, k] = col.reshape(-1)
+        groups = ([w_idx] + ([b0b_idx] if b0b_idx.size and "b0" not in closed else [])
+                  + [np.array([k]) for k in shared_idx if kind_of[k] not in closed])
         for grp in groups:
             step = 1e-6 * np.maximum(1.0, np.abs(x[grp]))
             up = x[grp] + step > hi[grp]
@@ -848,7 +948,7 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
             x[w_idx] = _grid_w(model, x, names, fixed, bands, settings, yw, inv_s, used, w_idx)
             starts.append(np.clip(x, lo, hi))
 
-    jac_used = jac if settings.jacobian == "grouped" else "2-point"
+    jac_used = "2-point" if settings.jacobian == "2-point" else jac
     n_res = int(used.sum())
     tr_solver = settings.tr_solver if settings.tr_solver != "auto" else ("lsmr" if n_res > 2000 else "exact")
     fscale = settings.f_scale
