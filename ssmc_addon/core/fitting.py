@@ -21,6 +21,7 @@ import dataclasses
 import functools
 import math
 import time
+import types
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -431,33 +432,52 @@ class _Model:
                 self._fac_cache.clear()
             base = self._fac_cache.get(key1)
             if base is None:
-                # the material's shape part does not depend on the azimuth offset: an offset step
-                # (its Jacobian column) reuses it
-                mkey = key[1:]
-                mat = self._mat_cache.get(mkey)
-                if mat is None:
-                    if len(self._mat_cache) > 16:
-                        self._mat_cache.clear()
-                    params = self.hapke_params(d)     # validated (core.params) once per shape
-                    mat = self._mat_cache[mkey] = _SparseExactMaterial(params, self.settings.h_function,
-                                                                       self._h_cache)
-                hit = (mat, bandkernel._factors(mat, geom, False))
-                self._fac_cache[key1] = hit
-            else:
-                # the material's shape part is read by _factors only: level 1's serves. The two
-                # factors of bandkernel._factors that h and the phase parameters change, by the same
-                # core functions: p(g) (paper Eq. 2; phase parameters shared by all bands, so one
-                # band) and h / (h + tan(g/2)) = B / b0 (paper Eq. 2)
-                mat1, fac1 = base
-                d1 = {**d, "w": [0.5], "b0": None if d["b0"] is None else 1.0}
-                p = (hapke.phase_function(geom.cos_g, self.hapke_params(d1))[..., 0]
-                     if fac1.p is not None else None)
-                h = float(d["h"])
-                hb = np.zeros_like(fac1.hb) if h <= 0.0 else hapke.opposition(geom.g, 1.0, h)[..., 0]
-                hit = (mat1, dataclasses.replace(fac1, p=p, hb=hb))
+                mat = self._material(d, key[1:])
+                base = self._fac_cache[key1] = (mat, bandkernel._factors(mat, geom, False))
+            # The two factors of bandkernel._factors that h and the phase parameters change, by
+            # the same core functions, on top of level 1's (whose material may carry another h and
+            # phase: see _material): p(g) (paper Eq. 2; the phase parameters are shared by all
+            # bands: one column, bandkernel._phase_rows, the order of operations of
+            # hapke.phase_function) and h / (h + tan(g/2)) = B / b0 (paper Eq. 2)
+            mat1, fac1 = base
+            p = None
+            if fac1.p is not None:
+                one = types.SimpleNamespace(params=types.SimpleNamespace(
+                    phase=d["phase"], **{n: float(d[n]) for n in paramspec.phase_params(d["phase"])}))
+                col, tmp = np.empty((fac1.p.shape[0], 1)), np.empty((fac1.p.shape[0], 1))
+                p = bandkernel._phase_rows(one, np.asarray(geom.cos_g, float), col, tmp)[:, 0]
+            h = float(d["h"])
+            hb = np.zeros_like(fac1.hb) if h <= 0.0 else hapke.opposition(geom.g, 1.0, h)[..., 0]
+            hit = (mat1, dataclasses.replace(fac1, p=p, hb=hb))
             self._fac_cache[key] = hit
         mat0, fac = hit
         return mat0, fac, geom
+
+
+    def _material(self, d: dict, mkey):
+        """The material of `d`'s shape for bandkernel._factors. Validated (core.params) once per
+        (n, s, b0 given, phase model): bandkernel._factors reads of the material only theta-bar,
+        the phase function and h (whose factors p, hb _shape replaces) and the specular lobe, so
+        without a specular lobe another theta-bar is a copy with `theta_bar` set (radians, as
+        HapkeParams.theta_bar) instead of a new, revalidated material. With a specular lobe (it
+        reads the parameters' theta-bar) one material per shape `mkey`."""
+        skey = ("template", d.get("n"), d.get("s"), d["b0"] is None, d["phase"])
+        tmpl = self._mat_cache.get(skey)
+        if tmpl is None or tmpl.has_spec:
+            key = skey if tmpl is None else mkey
+            mat = self._mat_cache.get(key)
+            if mat is None:
+                if len(self._mat_cache) > 16:
+                    self._mat_cache.clear()
+                mat = self._mat_cache[key] = _SparseExactMaterial(self.hapke_params(d), self.settings.h_function,
+                                                                  self._h_cache)
+            return mat
+        tb = math.radians(float(d["theta_bar_deg"]))
+        if tb == tmpl.theta_bar:
+            return tmpl
+        mat = copy.copy(tmpl)
+        mat.theta_bar = tb
+        return mat
 
 
 class _SparseExactMaterial(bandkernel._Material):
