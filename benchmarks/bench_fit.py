@@ -11,14 +11,19 @@ Run: python benchmarks/bench_fit.py [--repeats N] [--quick]
 (theta-bar, azimuth offset, outliers dropped, exact H, 8 starts) of both shared samples, side by
 side in one run with alternating order: the Lambertian fit of the same file (the baseline), the fit
 with the forward model `fitting._Model` (cached bandkernel factors, exact H at the used table
-nodes) and the same fit with main's forward model (`core.hapke.evaluate` per call, patched in);
+nodes) and its Jacobian (b0, h, xi columns in closed form), the same fit with the previous
+commit's all-differenced Jacobian (`jacobian="grouped_fd"`), and that with main's forward model
+(`core.hapke.evaluate` per call, patched in);
 wall and CPU seconds, medians of the repeats, and the ratios. The exact-H table and scipy are
 loaded before timing (a one-time cost per process, reported separately).
+`--previous REV` adds the same fit with the code of git commit REV (its `ssmc_addon`, from `git
+archive`, imported under another name), side by side in the same run.
 Writes benchmarks/results/bench_fit_recommended.{json,png}.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import statistics
@@ -68,7 +73,30 @@ def _hapke_evaluate_reff(self, d):
     return np.asarray(terms.total, float)
 
 
-def recommended(reps):
+def _previous_package(rev):
+    """The package `ssmc_addon` of commit `rev` (git archive), imported under another name so that
+    it runs side by side with this checkout's in one process; returns (fitting, read_measurements)."""
+    import importlib
+    import subprocess
+    import tarfile
+    import tempfile
+    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", rev], check=True,
+                         capture_output=True, text=True).stdout.strip()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_fit_prev_"))
+    tar = tmp / "prev.tar"
+    subprocess.run(["git", "-C", str(ROOT), "archive", "-o", str(tar), sha, "ssmc_addon"], check=True)
+    with tarfile.open(tar) as t:
+        t.extractall(tmp, filter="data")
+    name = f"ssmc_prev_{sha}"
+    (tmp / "ssmc_addon").rename(tmp / name)
+    sys.path.insert(0, str(tmp))
+    fitting = importlib.import_module(f"{name}.core.fitting")
+    meas = importlib.import_module(f"{name}.core.measurements")
+    importlib.import_module(f"{name}.core.hfunc")._exact_table()
+    return sha, fitting, meas.read_measurements
+
+
+def recommended(reps, previous=None):
     from ssmc_addon.core import fitting, hfunc
     from ssmc_addon.core.measurements import read_measurements
     t0, c0 = time.perf_counter(), time.process_time()
@@ -78,13 +106,26 @@ def recommended(reps):
     print(f"one-time: exact-H table + scipy import {once['wall_s']:.2f} s wall, {once['cpu_s']:.2f} s CPU",
           flush=True)
     settings = fitting.FitSettings(fit_theta_bar=True, azimuth_offset=True, outliers="drop", n_starts=8)
+    # the previous commit's (a5e74d9) Jacobian: every column by grouped forward differences of the
+    # model (b0, h, xi too); main's model is timed with it as well (every column a model call)
+    fd = dataclasses.replace(settings, jacobian="grouped_fd")
     fast = fitting._Model.reff
     runs = {"lambertian": lambda m: fitting.lambertian_fit(m),
             "fit": lambda m: fitting.fit(m, settings),
+            "fit, differenced jac": lambda m: fitting.fit(m, fd),
             "fit, main's model": None}
+    prev = None
+    if previous:
+        sha, pfit, pread = _previous_package(previous)
+        psettings = pfit.FitSettings(fit_theta_bar=True, azimuth_offset=True, outliers="drop", n_starts=8)
+        prev = f"fit, previous commit {sha}"
+        pmeas = {}                                           # id(meas) -> the previous code's reading
+        runs[prev] = lambda m: pfit.fit(pmeas[id(m)], psettings)
     out = {}
     for name in ("BC03-01_run1_dry_i40_extract.csv", "sp2_run1_dry_i40_extract.csv"):
         meas = read_measurements(GONIO.parent / name)
+        if prev:
+            pmeas[id(meas)] = pread(GONIO.parent / name)     # the previous code's own reader
         wall = {k: [] for k in runs}
         cpu = {k: [] for k in runs}
         info = {}
@@ -94,7 +135,7 @@ def recommended(reps):
                 fitting._Model.reff = _hapke_evaluate_reff if k == "fit, main's model" else fast
                 try:
                     t0, c0 = time.perf_counter(), time.process_time()
-                    r = runs["fit"](meas) if k == "fit, main's model" else runs[k](meas)
+                    r = runs["fit, differenced jac"](meas) if k == "fit, main's model" else runs[k](meas)
                     wall[k].append(time.perf_counter() - t0)
                     cpu[k].append(time.process_time() - c0)
                 finally:
@@ -108,22 +149,32 @@ def recommended(reps):
         R["ratios"] = {
             "fit_over_lambertian_wall": R["fit"]["wall_median_s"] / lam_w,
             "fit_over_lambertian_cpu": R["fit"]["cpu_median_s"] / lam_c,
+            "differenced_jac_over_fit_wall": R["fit, differenced jac"]["wall_median_s"] / R["fit"]["wall_median_s"],
+            "differenced_jac_over_fit_cpu": R["fit, differenced jac"]["cpu_median_s"] / R["fit"]["cpu_median_s"],
             "main_model_over_fit_wall": R["fit, main's model"]["wall_median_s"] / R["fit"]["wall_median_s"],
             "main_model_over_fit_cpu": R["fit, main's model"]["cpu_median_s"] / R["fit"]["cpu_median_s"],
             "max_rel_value_difference": float(np.max(np.abs(np.array(info["fit"]["values"]) - np.array(
-                info["fit, main's model"]["values"])) / np.maximum(np.abs(info["fit"]["values"]), 1e-9)))}
+                info["fit, main's model"]["values"])) / np.maximum(np.abs(info["fit"]["values"]), 1e-9))),
+            **({"previous_commit_over_fit_wall": R[prev]["wall_median_s"] / R["fit"]["wall_median_s"],
+                "previous_commit_over_fit_cpu": R[prev]["cpu_median_s"] / R["fit"]["cpu_median_s"],
+                "max_rel_value_difference_vs_previous_commit": float(np.max(np.abs(np.array(
+                    info["fit"]["values"]) - np.array(info[prev]["values"])) / np.maximum(np.abs(
+                    info["fit"]["values"]), 1e-9)))} if prev else {}),
+            "max_rel_value_difference_vs_differenced_jac": float(np.max(np.abs(np.array(info["fit"]["values"])
+                - np.array(info["fit, differenced jac"]["values"])) / np.maximum(np.abs(info["fit"]["values"]), 1e-9)))}
         out[name] = R
         for k in runs:
-            print(f"{name[:8]:8s} {k:18s} wall {R[k]['wall_median_s']:8.4f} s  cpu {R[k]['cpu_median_s']:8.4f} s"
+            print(f"{name[:8]:8s} {k:30s} wall {R[k]['wall_median_s']:8.4f} s  cpu {R[k]['cpu_median_s']:8.4f} s"
                   + (f"  ({R[k]['model_calls']} model calls)" if k != "lambertian" else ""), flush=True)
         print(f"{name[:8]:8s} ratios: " + ", ".join(f"{k} {v:.4g}" for k, v in R["ratios"].items()), flush=True)
     return once, out
 
 
-def main_recommended(reps):
-    once, out = recommended(reps)
+def main_recommended(reps, previous=None):
+    once, out = recommended(reps, previous)
     import os
-    cmd = f"python benchmarks/bench_fit.py --recommended --repeats {reps}"
+    cmd = f"python benchmarks/bench_fit.py --recommended --repeats {reps}" + (
+        f" --previous {previous}" if previous else "")
     meta = {"command": cmd, "repeats": reps, "python": sys.version.split()[0], "numpy": np.__version__,
             "platform": platform.platform(), "cpu_count": os.cpu_count(),
             "load_average_at_end": list(os.getloadavg()),
@@ -132,7 +183,7 @@ def main_recommended(reps):
             "note": "shared machine: compare ratios within one run; CPU seconds are the less "
                     "load-dependent number"}
     fig, ax = _save_json_new_figure("bench_fit_recommended", meta, out, (8, 4.5))
-    keys = ["lambertian", "fit", "fit, main's model"]
+    keys = [k for k in next(iter(out.values())) if k != "ratios"]
     width = 0.38
     for j, name in enumerate(out):
         for q, (metric, hatch) in enumerate((("wall_median_s", ""), ("cpu_median_s", "//"))):
@@ -140,7 +191,7 @@ def main_recommended(reps):
             x = [i * 2.2 + j * 0.9 + q * width for i in range(len(keys))]
             bars = ax.bar(x, vals, width, hatch=hatch, label=f"{name[:7]} {metric.split('_')[0]}")
             ax.bar_label(bars, fmt="%.3g", fontsize=6)
-    ax.set_xticks([i * 2.2 + 0.65 for i in range(len(keys))], keys)
+    ax.set_xticks([i * 2.2 + 0.65 for i in range(len(keys))], [k.replace(", ", ",\n") for k in keys], fontsize=7)
     ax.set_yscale("log")
     ax.set_ylabel("seconds (median)")
     ax.set_title("recommended gonio fit (39 x 8, exact H, theta-bar, azimuth offset, 8 starts)")
@@ -156,9 +207,11 @@ def main():
     ap.add_argument("--quick", action="store_true", help="1 repeat, fewer configurations")
     ap.add_argument("--recommended", action="store_true",
                     help="only the recommended gonio fit against the Lambertian fit and main's model")
+    ap.add_argument("--previous", metavar="REV", default=None,
+                    help="with --recommended: also time the fit of git commit REV's code, side by side")
     args = ap.parse_args()
     if args.recommended:
-        return main_recommended(args.repeats)
+        return main_recommended(args.repeats, args.previous)
     from ssmc_addon.core import fitting
     from ssmc_addon.core.measurements import read_measurements
 
