@@ -535,13 +535,14 @@ class _SparseExactMaterial(bandkernel._Material):
         pkey = ("nodes", key[1])                   # the table nodes of these H arguments
         plan = self._cache.get(pkey)
         if plan is None:
-            plan = self._cache[pkey] = np.unique(np.concatenate([k, k + 1]), return_inverse=True)
-        nodes, inv = plan
+            nodes, inv = np.unique(np.concatenate([k, k + 1]), return_inverse=True)
+            plan = self._cache[pkey] = (_fine_stencil(nodes), inv)
+        stencil, inv = plan
         ckey = ("coarse", key[0])                  # the same w for H(mu0e) and H(mue)
         coarse = self._cache.get(ckey)
         if coarse is None:
             coarse = self._cache[ckey] = _coarse_columns(self.gamma)
-        vals = _fine_nodes(coarse, nodes)
+        vals = _fine_at(coarse, stencil)
         m = k.shape[0]
         c0 = vals[inv[:m]]
         np.subtract(vals[inv[m:]], c0, out=tmp)
@@ -570,14 +571,26 @@ def _coarse_columns(gammas) -> np.ndarray:
     return coarse
 
 
-def _fine_nodes(coarse, nodes) -> np.ndarray:
-    """(len(nodes), nb): the fine column (hfunc._exact_column) of every band at `nodes` only."""
+def _fine_stencil(nodes):
+    """The Lagrange stencil of the fine-column `nodes` on the coarse v grid (start indices, the
+    four weights, node 0), read once per set of H arguments (`_SparseExactMaterial.H` keeps it)."""
     iv, wv = _fine_weights()
     ivn = iv[nodes]
-    col = (wv[0][nodes] * coarse[:, ivn] + wv[1][nodes] * coarse[:, ivn + 1]
-           + wv[2][nodes] * coarse[:, ivn + 2] + wv[3][nodes] * coarse[:, ivn + 3])
-    col[:, np.asarray(nodes) == 0] = 1.0
+    return ivn, tuple(w[nodes] for w in wv), np.asarray(nodes) == 0
+
+
+def _fine_at(coarse, stencil) -> np.ndarray:
+    """(len(nodes), nb): the fine column (hfunc._exact_column) of every band at the stencil's nodes,
+    the same sum in the same order as hfunc._exact_column."""
+    ivn, (w0, w1, w2, w3), zero = stencil
+    col = (w0 * coarse[:, ivn] + w1 * coarse[:, ivn + 1] + w2 * coarse[:, ivn + 2] + w3 * coarse[:, ivn + 3])
+    col[:, zero] = 1.0
     return col.T
+
+
+def _fine_nodes(coarse, nodes) -> np.ndarray:
+    """(len(nodes), nb): the fine column (hfunc._exact_column) of every band at `nodes` only."""
+    return _fine_at(coarse, _fine_stencil(nodes))
 
 
 def exact_column_nodes(gammas, nodes) -> np.ndarray:
