@@ -14,7 +14,8 @@ with the forward model `fitting._Model` (cached bandkernel factors, exact H at t
 nodes) and its Jacobian (b0, h, xi columns in closed form), the same fit with the previous
 commit's all-differenced Jacobian (`jacobian="grouped_fd"`), and that with main's forward model
 (`core.hapke.evaluate` per call, patched in);
-wall and CPU seconds, medians of the repeats, and the ratios. The exact-H table and scipy are
+wall and CPU seconds, medians (and minima: the least disturbed run on a shared machine) of the
+repeats, and the ratios of the medians. The exact-H table and scipy are
 loaded before timing (a one-time cost per process, reported separately).
 `--previous REV` adds the same fit with the code of git commit REV (its `ssmc_addon`, from `git
 archive`, imported under another name), side by side in the same run.
@@ -144,6 +145,7 @@ def recommended(reps, previous=None):
                     info[k] = {"model_calls": r.extra["model_calls"], "rmse": r.rmse,
                                "values": r.values.tolist()}
         R = {k: {"wall_median_s": statistics.median(wall[k]), "cpu_median_s": statistics.median(cpu[k]),
+                 "wall_min_s": min(wall[k]), "cpu_min_s": min(cpu[k]),
                  "wall_all_s": wall[k], "cpu_all_s": cpu[k], **info.get(k, {})} for k in runs}
         lam_w, lam_c = R["lambertian"]["wall_median_s"], R["lambertian"]["cpu_median_s"]
         R["ratios"] = {
@@ -165,6 +167,7 @@ def recommended(reps, previous=None):
         out[name] = R
         for k in runs:
             print(f"{name[:8]:8s} {k:30s} wall {R[k]['wall_median_s']:8.4f} s  cpu {R[k]['cpu_median_s']:8.4f} s"
+                  f"  (min wall {R[k]['wall_min_s']:.4f} s, cpu {R[k]['cpu_min_s']:.4f} s)"
                   + (f"  ({R[k]['model_calls']} model calls)" if k != "lambertian" else ""), flush=True)
         print(f"{name[:8]:8s} ratios: " + ", ".join(f"{k} {v:.4g}" for k, v in R["ratios"].items()), flush=True)
     return once, out
