@@ -436,16 +436,16 @@ class _Model:
                 base = self._fac_cache[key1] = (mat, bandkernel._factors(mat, geom, False))
             # The two factors of bandkernel._factors that h and the phase parameters change, by
             # the same core functions, on top of level 1's (whose material may carry another h and
-            # phase: see _material): p(g) (paper Eq. 2; the phase parameters are shared by all
-            # bands: one column, bandkernel._phase_rows, the order of operations of
-            # hapke.phase_function) and h / (h + tan(g/2)) = B / b0 (paper Eq. 2)
+            # phase: see _material): p(g) (paper Eq. 2, Hapke 2012 Eq. 6.18; the phase parameters
+            # are shared by all bands: one band, hapke.phase_function on the fields it reads, as a
+            # one-band HapkeParams holds them, without revalidating one) and h / (h + tan(g/2)) =
+            # B / b0 (paper Eq. 2)
             mat1, fac1 = base
             p = None
             if fac1.p is not None:
-                one = types.SimpleNamespace(params=types.SimpleNamespace(
-                    phase=d["phase"], **{n: float(d[n]) for n in paramspec.phase_params(d["phase"])}))
-                col, tmp = np.empty((fac1.p.shape[0], 1)), np.empty((fac1.p.shape[0], 1))
-                p = bandkernel._phase_rows(one, np.asarray(geom.cos_g, float), col, tmp)[:, 0]
+                one = types.SimpleNamespace(phase=d["phase"], **{
+                    n: np.array([float(d[n])]) for n in paramspec.phase_params(d["phase"])})
+                p = hapke.phase_function(geom.cos_g, one)[..., 0]
             h = float(d["h"])
             hb = np.zeros_like(fac1.hb) if h <= 0.0 else hapke.opposition(geom.g, 1.0, h)[..., 0]
             hit = (mat1, dataclasses.replace(fac1, p=p, hb=hb))
