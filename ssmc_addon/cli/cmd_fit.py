@@ -28,7 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from ..core.hfunc import H_METHODS
     phase = paramspec.spec("phase")
     ranges = ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in DEFAULT_BOUNDS.items())
-    p.add_argument("measurements", metavar="MEASUREMENTS", help="measurement CSV (docs/fitting.md)")
+    p.add_argument("measurements", metavar="MEASUREMENTS", nargs="+",
+                   help="measurement CSV(s) (docs/fitting.md); several files (e.g. one per incidence "
+                        "angle, same bands) are fitted together: shape parameters shared, w per band")
     p.add_argument("--code", type=int, required=True, help="SSMC code of the new entry (1..32767)")
     p.add_argument("--name", required=True, help="name of the new entry")
     p.add_argument("--class", dest="klass", default="soil",
@@ -42,9 +44,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="fit and report, do not write the entry")
     p.add_argument("--overwrite", action="store_true", help="replace an existing entry with this code")
     p.add_argument("--strict", action="store_true",
-                   help="refuse to write an entry with parameters the data cannot constrain")
+                   help="refuse to write an entry with parameters the data cannot constrain (the "
+                        "report and figure are still written, saying why)")
     p.add_argument("--quantity", default=None,
                    help="quantity of the values if the file does not say (reff|radiance_factor|brdf|r|radiance)")
+    p.add_argument("--percent", action="store_true",
+                   help="the values are reflectance in percent (0-100): divide them (and sigma) by 100 "
+                        "(a file whose median reflectance factor exceeds 1.5 is refused without it)")
     g = p.add_argument_group("fit settings")
     g.add_argument("--h-function", default=FitSettings.h_function, choices=H_METHODS,
                    help=f"H-function (default {FitSettings.h_function})")
@@ -69,6 +75,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="flag outliers in the report, or drop them and refit (default flag)")
     g.add_argument("--outlier-threshold", type=float, default=5.0,
                    help="robust z-score beyond which a value is an outlier (default 5)")
+    g.add_argument("--bootstrap", type=int, default=None, metavar="N",
+                   help="also bootstrap over geometries: N refits, 68%%/95%% percentile intervals in the "
+                        "report (uncertainty beyond the linearised sigma; e.g. 100)")
+    g.add_argument("--compare-models", action="store_true",
+                   help="also fit hg1/dhg x roughness on/off x specular on/off on the same values and "
+                        "report a table with AIC and BIC")
     g.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE",
                    help="hold a parameter fixed, e.g. --fix h=0.06 (repeatable)")
     g.add_argument("--bound", action="append", default=[], metavar="NAME=LO,HI",
@@ -98,7 +110,10 @@ def settings_from_args(args):
                        azimuth_offset=args.azimuth_offset, loss=args.loss, f_scale=args.f_scale,
                        n_starts=args.starts, seed=args.seed, use_sigma=not args.no_sigma,
                        outliers=args.outliers, outlier_threshold=args.outlier_threshold,
-                       fixed=tuple(fixed), bounds=tuple(bounds)).validate()
+                       fixed=tuple(fixed), bounds=tuple(bounds),
+                       uncertainty="linear" if args.bootstrap is None else "bootstrap",
+                       n_bootstrap=FitSettings.n_bootstrap if args.bootstrap is None else args.bootstrap,
+                       compare_models=args.compare_models).validate()
 
 
 def check_code_free(code: int, *, overwrite: bool, target: Path | None = None):
@@ -125,12 +140,13 @@ def run(args) -> int:
     from ..core import fit_report
     from ..core.fitting import fit
     from ..core.library import entry_filename, refuse_bundled, render_entry
-    from ..core.measurements import read_measurements
+    from ..core.measurements import combine, read_measurements
 
     settings = settings_from_args(args)
     if not (1 <= args.code <= 32767):
         raise SSMCInputError(f"code {args.code} is outside 1..32767", field="--code")
-    meas = read_measurements(args.measurements, quantity=args.quantity)
+    meas = combine([read_measurements(f, quantity=args.quantity, percent=args.percent)
+                    for f in args.measurements])
     out = Path(args.out) if args.out else None
     for label, pth in (("--out", out or Path.cwd()), ("--report", args.report), ("--figure", args.figure)):
         if pth is None:
@@ -156,10 +172,11 @@ def run(args) -> int:
     result = fit(meas, settings, progress=progress)
 
     entry = None
-    if result.ok:
+    flagged = [n for n in result.names if not result.identifiable(n)] if result.ok else []
+    strict_refused = bool(args.strict and flagged)
+    if result.ok and not strict_refused:
         entry = fit_report.library_entry(result, code=args.code, name=args.name, klass=args.klass,
-                                         description=args.description,
-                                         allow_flagged=not args.strict)
+                                         description=args.description)
         data, _ = render_entry(entry)  # validated before anything is written
         if out is None:
             out = Path.cwd() / entry_filename(data)
@@ -175,6 +192,13 @@ def run(args) -> int:
         written = write_entry(entry, out, overwrite=args.overwrite)
     fit_report.write_json(result, report_path)
     fit_report.write_figure(result, figure_path)
+    if strict_refused:
+        # the report and figure say why; the entry is refused with what the user can do about it
+        raise SSMCInputError(
+            f"--strict: parameters not identifiable from these data: {', '.join(flagged)} (the report "
+            f"{report_path} says why); no entry written. Hold them at a value (--fix NAME=VALUE, e.g. "
+            f"--fix h=0.06), narrow them (--bound NAME=LO,HI), add geometries, or leave out --strict "
+            "to write them with their flags", file=meas.source, entry=args.code, field="--strict")
 
     if args.json:
         rep = fit_report.report_dict(result)

@@ -67,8 +67,10 @@ def report_dict(result: FitResult) -> dict:
             "phase_deg_with_offset": float(g_eff[k]),
             "measured_reff": _list(r.measured[k]), "modelled_reff": _list(r.modelled[k]),
             "residual_reff": _list(r.modelled[k] - r.measured[k]), "used": [bool(u) for u in r.used[k]],
-            "outlier": int(r.lines[k]) in r.outlier_lines or bool(
-                r.extra.get("outlier_mask") is not None and r.extra["outlier_mask"][k].any()),
+            **({"file": str(r.extra["parts"][int(r.extra["part"][k])][0])} if r.extra.get("parts") else {}),
+            # the outlier mask (line numbers repeat across combined files)
+            "outlier": (bool(r.extra["outlier_mask"][k].any()) if r.extra.get("outlier_mask") is not None
+                        else int(r.lines[k]) in r.outlier_lines),
         })
     return {
         "schema": REPORT_SCHEMA,
@@ -78,7 +80,9 @@ def report_dict(result: FitResult) -> dict:
         "input": {"file": r.source, "sha256": r.sha256, "quantity_in_file": r.quantity_in_file,
                   "fitted_quantity": "reff (reflectance factor, unitless)",
                   "bands": list(r.bands), "wavelength_um": _list(r.wavelength_um),
-                  "n_values_used": r.n_values, "flags": list(r.flags), "geometry": r.geometry},
+                  "n_values_used": r.n_values, "flags": list(r.flags), "geometry": r.geometry,
+                  "files": [{"file": str(f), "sha256": h, "quantity_in_file": q}
+                            for f, h, q in r.extra.get("parts", ())]},
         "model": {"equation": "Baer et al. 2000 Eq. 2 (diffuse + opposition; Shepard specular and "
                               "Hapke 1984 roughness when fitted), core.hapke.evaluate",
                   "h_function": r.settings.h_function, "phase": r.settings.phase,
@@ -95,12 +99,45 @@ def report_dict(result: FitResult) -> dict:
         "lambertian": {"albedo_reff": _list(r.lambertian["albedo_reff"]),
                        "rmse_reff": _num(r.lambertian["rmse"]), "bic": _num(r.lambertian["bic"])},
         "outlier_lines_dropped": list(r.outlier_lines),
+        "uncertainty_bootstrap": _strict(r.extra.get("bootstrap")),
+        "sigma_repeat_noise": _strict(r.extra.get("repeat_noise")),
+        "model_comparison": _strict(r.extra.get("model_comparison")),
         "starts": [{**{k: (_num(v) if isinstance(v, float) else v) for k, v in s.items() if k != "values"},
                     "values": {k: _num(v) for k, v in s["values"].items()}} for s in r.starts],
         "diagnostics": [d.to_dict() for d in r.diagnostics],
         "residuals": resid,
         "elapsed_s": _num(r.elapsed_s),
     }
+
+
+def _strict(v):
+    """A nested dict/list of numbers as strict JSON (non-finite -> null); None stays None."""
+    if isinstance(v, dict):
+        return {k: _strict(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_strict(x) for x in v]
+    if isinstance(v, (bool, str)) or v is None:
+        return v
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        return _num(v)
+    return str(v)
+
+
+def comparison_table(result: FitResult) -> str:
+    """The model-comparison table (issue #15 item 6) as text, or '' when it was not computed."""
+    rows = result.extra.get("model_comparison")
+    if not rows:
+        return ""
+    out = [f"  {'model':34s} {'k':>3s} {'RMSE':>8s} {'AIC':>10s} {'BIC':>10s} {'dBIC':>8s}"]
+    for r in sorted(rows, key=lambda r: r.get("bic", math.inf)):
+        if "bic" not in r:
+            out.append(f"  {r['model']:34s} not fitted: {r.get('note', '')}")
+            continue
+        out.append(f"  {r['model'] + (' *' if r['current'] else ''):34s} {r['k']:3d} {r['rmse']:8.4g} "
+                   f"{r['aic']:10.5g} {r['bic']:10.5g} {r.get('delta_bic', math.nan):8.3g}")
+    return "\n".join(["model comparison (* = this fit; lower AIC/BIC = better supported):"] + out)
 
 
 def _scipy_version():
@@ -124,6 +161,18 @@ def summary_text(result: FitResult) -> str:
         s = r.sigma[k]
         st = f"+- {s:.3g}" if math.isfinite(s) else ("(at bound)" if math.isnan(s) else "(unconstrained)")
         lines.append(f"  {n:18s} {r.values[k]:10.5g} {st}{'' if r.identifiable(n) else '  [not identifiable]'}")
+    bs = r.extra.get("bootstrap") or {}
+    if "p16" in bs:
+        lines.append(f"  bootstrap ({bs['n']} refits) 68% intervals: " + "; ".join(
+            f"{n} {lo:.4g}..{hi:.4g}" for n, lo, hi in zip(bs["names"], bs["p16"], bs["p84"])))
+    rn = r.extra.get("repeat_noise")
+    if rn:
+        lines.append(f"  sigma from the repeat scatter (noise {rn['noise_weighted']:.3g} against misfit "
+                     f"{rn['misfit_noise_weighted']:.3g}, weighted units): " + "; ".join(
+                         f"{n} {s:.3g}" for n, s in zip(r.names, rn["sigma"]) if math.isfinite(s)))
+    table = comparison_table(r)
+    if table:
+        lines.append(table)
     for d in r.diagnostics:
         if d.severity != "info":
             lines.append(f"  {d.severity.upper()}: {d.message}")
@@ -219,6 +268,9 @@ def _principal_plane(ax, r: FitResult, colours):
     for k in range(len(r.bands)):
         u = sel & r.used[:, k]
         ax.scatter(signed[u], r.measured[u, k], s=16, color=colours[k])
+        nu = sel & ~r.used[:, k] & np.isfinite(r.measured[:, k])      # dropped outliers: ringed
+        if nu.any():
+            ax.scatter(signed[nu], r.measured[nu, k], s=40, facecolors="none", edgecolors="red")
     if i_pp is not None:
         try:
             from .fitting import _Model
@@ -262,8 +314,9 @@ def library_entry(result: FitResult, *, code: int, name: str, klass: str = "soil
     flagged = [n for n in r.names if not r.identifiable(n)]
     if flagged and not allow_flagged:
         raise SSMCInputError(f"parameters not identifiable from these data: {', '.join(flagged)} "
-                             "(allow flagged parameters to write them anyway)", file=r.source,
-                             entry=code, field="fit")
+                             "(refused because allow_flagged=False; hold them at a value with "
+                             "FitSettings(fixed=...), or allow_flagged=True writes them with their flags)",
+                             file=r.source, entry=code, field="fit")
     fname = Path(r.source).name if r.source else "arrays"
     src = (f"fit of {fname} (sha256 {r.sha256})" if r.sha256 else f"fit of {fname}")
     settings_txt = ", ".join(f"{k}={v}" for k, v in r.settings.to_dict().items()
@@ -346,6 +399,8 @@ def library_entry(result: FitResult, *, code: int, name: str, klass: str = "soil
         "fit_diagnostics": [f"{dd.severity}: {dd.code}" for dd in r.diagnostics if dd.severity != "info"],
         "fit_psi_offset_deg": float(d.get("psi_offset_deg") or 0.0),
     }
+    if r.extra.get("parts"):
+        metadata["fit_input_files"] = [f"{f} (sha256 {h})" for f, h, _ in r.extra["parts"]]
     entry = {"schema_version": 1, "code": int(code), "name": str(name), "class": klass,
              "description": description or (f"Fitted to {fname} ({len(r.bands)} bands, "
                                             f"H {r.settings.h_function}); RMSE {r.rmse:.3g} REFF."),

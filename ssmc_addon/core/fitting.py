@@ -16,14 +16,18 @@ diagnostics following notes section 6. See docs/fitting.md.
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
+import functools
 import math
 import time
+import types
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from ..errors import SSMCInputError
-from . import paramspec
+from . import bandkernel, hapke, hfunc, paramspec
 from .hfunc import H_METHODS
 from .measurements import Measurements
 
@@ -56,6 +60,12 @@ MAX_FIT_BANDS = 256
 #: The most memory the dense Jacobian of the fit (values x parameters x 8 bytes) may take.
 MAX_JACOBIAN_BYTES = 1 << 30
 POORLY_CONSTRAINED_FRACTION = 0.25   # 1-sigma larger than this fraction of the allowed range
+#: A parameter this close to a bound (fraction of its allowed range) is at the bound: a two-sided
+#: 1-sigma would cross it (b0 = 2.998 of [0, 3] is a limit, not a measurement).
+AT_BOUND_FRACTION = 1e-3
+#: Starts whose misfit is within this factor of the best are "as good" for the stability checks of
+#: the azimuth offset and the second-optimum report.
+NEAR_BEST_COST = 1.05
 
 
 @dataclass(frozen=True)
@@ -77,7 +87,12 @@ class FitSettings:
     fixed: tuple = ()                    # ((name, value), ...): parameters held at a value
     bounds: tuple = ()                   # ((name, lo, hi), ...): overrides of DEFAULT_BOUNDS
     max_nfev: int = 400
-    jacobian: str = "grouped"            # "grouped" finite differences, or scipy's dense "2-point"
+    uncertainty: str = "linear"          # "linear" (Jacobian) or "bootstrap" (also resampled geometries)
+    n_bootstrap: int = 100               # bootstrap refits (uncertainty="bootstrap")
+    compare_models: bool = False         # also fit hg1/dhg x roughness on/off x specular on/off (AIC, BIC)
+    jacobian: str = "grouped"            # "grouped": b0, h, xi in closed form, the rest by grouped
+                                         # finite differences; "grouped_fd": all by grouped finite
+                                         # differences; or scipy's dense "2-point"
     tr_solver: str = "auto"              # least_squares trust-region solver: "exact" (SVD of J),
                                          # "lsmr" (iterative), "auto" = lsmr above 2000 residuals
 
@@ -102,10 +117,14 @@ class FitSettings:
             bad("outlier_threshold", "must be positive")
         if self.tr_solver not in ("auto", "exact", "lsmr"):
             bad("tr_solver", f"'{self.tr_solver}' is not auto, exact or lsmr")
-        if self.jacobian not in ("grouped", "2-point"):
-            bad("jacobian", f"'{self.jacobian}' is not 'grouped' or '2-point'")
+        if self.jacobian not in ("grouped", "grouped_fd", "2-point"):
+            bad("jacobian", f"'{self.jacobian}' is not 'grouped', 'grouped_fd' or '2-point'")
         if not (isinstance(self.max_nfev, int) and self.max_nfev >= 10):
             bad("max_nfev", "must be an integer >= 10")
+        if self.uncertainty not in ("linear", "bootstrap"):
+            bad("uncertainty", f"'{self.uncertainty}' is not 'linear' or 'bootstrap'")
+        if not (isinstance(self.n_bootstrap, int) and 10 <= self.n_bootstrap <= 10000):
+            bad("n_bootstrap", f"{self.n_bootstrap!r} must be an integer in [10, 10000]")
         names = set(DEFAULT_BOUNDS)
         for name, value in self.fixed:
             if name not in names or name == "w":
@@ -267,14 +286,28 @@ def _params_dict(names, values, fixed, bands, settings) -> dict:
 # forward model on the physics core
 
 class _Model:
-    """REFF(i, e, psi; params) for all geometries x bands, on `core.hapke.evaluate`."""
+    """REFF(i, e, psi; params) for all geometries x bands: `core.bandkernel`'s evaluation of paper
+    Eq. 2 (equal to `core.hapke.evaluate` to rounding, tests/core/test_bandkernel.py) with two
+    things a fit can exploit:
+
+    - the band-independent per-geometry factors (`bandkernel._factors`: cosines, roughness
+      shadowing, phase function, opposition shape, specular lobe) depend only on the shared shape
+      parameters and the azimuth offset, so they are cached by those: a Jacobian column of w (or
+      b0) and every w-only step reuses them;
+    - the exact H (`_SparseExactMaterial`) is evaluated at the fine-table nodes the geometries use
+      only, bit for bit the values of `hfunc.H_bands` (whose per-w column of 16385 nodes costs
+      ~6 ms and every fit iteration changes every w: that was 3/4 of a fit's time).
+    """
 
     def __init__(self, i_deg, e_deg, psi_deg, settings: FitSettings):
-        from . import geometry as _geometry, hapke as _hapke, params as _params
-        self._geometry, self._hapke, self._params = _geometry, _hapke, _params
+        from . import geometry as _geometry, params as _params
+        self._geometry, self._params = _geometry, _params
         self.i, self.e, self.psi = (np.asarray(x, float) for x in (i_deg, e_deg, psi_deg))
         self.settings = settings
         self._geom_cache = {}
+        self._fac_cache = {}
+        self._h_cache = {}
+        self._mat_cache = {}
         self.n_calls = 0
 
     def geom(self, psi_offset_deg=0.0):
@@ -299,11 +332,271 @@ class _Model:
         return self._params.HapkeParams(**kw)
 
     def reff(self, d: dict) -> np.ndarray:
-        """(m, nb) reflectance factor."""
+        """(m, nb) reflectance factor (unitless)."""
         self.n_calls += 1
-        terms = self._hapke.evaluate(self.hapke_params(d), self.geom(d.get("psi_offset_deg", 0.0)),
-                                     h_function=self.settings.h_function, quantity="reff")
-        return np.asarray(terms.total, float)
+        mat0, fac, geom = self._shape(d)
+        mat = mat0.with_albedo(d["w"], d["b0"])
+        m, nb = self.i.shape[0], mat.nb
+        fd = np.empty((m, nb))
+        bandkernel._diffuse_into(mat, fac, geom, fd)
+        # REFF = pi x BRDF (hapke.brdf_scale), each term scaled as bandkernel.evaluate does
+        scale = hapke.brdf_scale("reff", np.asarray(geom.mu0, float)[:, None], None, nb)
+        fd *= scale
+        if not mat.has_spec:
+            return fd
+        fs = (fac.spec[:, None] * np.ones((1, nb)) if fac.spec is not None else
+              np.where(fac.lit[:, None], hapke.specular_brdf(self.hapke_params(d), geom), 0.0))
+        return fd + fs * scale
+
+    def analytic_kinds(self, d: dict) -> frozenset:
+        """The parameters whose d REFF / d parameter `derivatives` gives in closed form at `d`: b0
+        (given, shared or per band), h and (hg1) xi, where the phase function is one for all bands
+        (the fit's case); the others (w through H, theta-bar, the azimuth offset, dhg's b, c, n, s)
+        are differenced."""
+        if d["b0"] is None:
+            return frozenset()
+        kinds = {"b0", "h"}
+        if d["phase"] == "hg1":
+            kinds.add("xi")
+        return frozenset(kinds)
+
+    def derivatives(self, d: dict, kinds, steps=None) -> dict:
+        """{kind: (m, nb) d REFF / d kind} at `d` in closed form from the cached factors (no model
+        call: the factors of `d` are those of the residuals just evaluated). Paper Eq. 2 with
+        bandkernel's factors: REFF = pi K w [H(mu0e) H(mue) - 1 + p(g) (1 + b0 hb)] (+ specular,
+        which none of b0, h, xi touches), hb = h / (h + tan(g/2)); REFF is linear in b0, in hb and
+        in p, so
+          d/d b0 = pi K w p hb,
+          d/d h  = pi K w p b0 dhb/dh,
+          d/d xi = pi K w (1 + b0 hb) dp/dxi, p = (1 - xi^2) / (1 + 2 xi cos g + xi^2)^1.5 (hg1).
+        With `steps` ({kind: signed step}) dhb/dh and dp/dxi are the forward-difference quotients
+        (hb(h + step) - hb(h)) / step, (p(xi + step) - p(xi)) / step: then each column is the one
+        the model's forward difference gives (to rounding), so the optimiser takes the same path
+        as with differenced columns; without, the derivatives. For b0 per band the caller reads
+        band k of the b0 column."""
+        mat0, fac, geom = self._shape(d)
+        if fac.p is None:
+            raise ValueError("per-band phase function: no closed-form column")
+        steps = steps or {}
+        w = np.asarray(d["w"], float)
+        nb = w.shape[0]
+        b0 = np.broadcast_to(np.asarray(d["b0"], float), w.shape)
+        scale = hapke.brdf_scale("reff", np.asarray(geom.mu0, float)[:, None], None, nb)
+        common = (scale * fac.K)[:, None] * w[None, :]                   # pi K w, (m, nb)
+        p, hb = fac.p, fac.hb
+        out = {}
+        if "b0" in kinds:
+            out["b0"] = common * (p * hb)[:, None]
+        if "h" in kinds:
+            h = float(d["h"])
+            t = np.tan(0.5 * np.clip(np.asarray(geom.g, float), 0.0, np.pi))
+            if "h" in steps:
+                st = float(steps["h"])
+                h1 = h + st
+                hb1 = h1 / (h1 + t) if h1 > 0.0 else np.zeros_like(t)   # paper Eq. 2, as _factors
+                dhb = (hb1 - hb) / st
+            else:
+                dhb = t / (h + t) ** 2
+            out["h"] = common * (p * dhb)[:, None] * b0[None, :]
+        if "xi" in kinds:
+            xi = float(d["xi"])
+            c = np.asarray(geom.cos_g, float)
+            if "xi" in steps:
+                st = float(steps["xi"])
+                x1 = xi + st
+                # hapke.phase_function's hg1, the same order of operations
+                p1 = (1.0 - x1 * x1) / ((c * (2.0 * x1) + 1.0) + x1 * x1) ** 1.5
+                dp = (p1 - p) / st
+            else:
+                D = 1.0 + 2.0 * xi * c + xi * xi
+                dp = -2.0 * xi * D ** -1.5 - 3.0 * (1.0 - xi * xi) * (c + xi) * D ** -2.5
+            out["xi"] = common * dp[:, None] * (1.0 + hb[:, None] * b0[None, :])
+        return out
+
+    def _shape(self, d: dict):
+        """(material with the shape part of `d`, bandkernel factors, geometry), cached by the
+        shared parameters."""
+        # everything the per-geometry factors and the material's shape part read: the shared
+        # (band-independent) parameters and the azimuth offset
+        psi_off = round(float(d.get("psi_offset_deg", 0.0)), 12)
+        geom = self.geom(psi_off)
+        phase_vals = tuple(float(d[n]) for n in paramspec.phase_params(d["phase"]))
+        # level 1: what bandkernel._factors computes from the geometry (cosines, roughness
+        # shadowing, specular lobe): azimuth offset, theta-bar, n, s
+        key1 = (psi_off, float(d["theta_bar_deg"]), d.get("n"), d.get("s"), d["b0"] is None, d["phase"])
+        # level 2: the phase function and the opposition shape on top (xi or b, c; h)
+        key = key1 + (float(d["h"]), phase_vals)
+        hit = self._fac_cache.get(key)
+        if hit is None:
+            if len(self._fac_cache) > 32:
+                self._fac_cache.clear()
+            base = self._fac_cache.get(key1)
+            if base is None:
+                mat = self._material(d, key[1:])
+                base = self._fac_cache[key1] = (mat, bandkernel._factors(mat, geom, False))
+            # The two factors of bandkernel._factors that h and the phase parameters change, by
+            # the same core functions, on top of level 1's (whose material may carry another h and
+            # phase: see _material): p(g) (paper Eq. 2, Hapke 2012 Eq. 6.18; the phase parameters
+            # are shared by all bands: one band, hapke.phase_function on the fields it reads, as a
+            # one-band HapkeParams holds them, without revalidating one) and h / (h + tan(g/2)) =
+            # B / b0 (paper Eq. 2)
+            mat1, fac1 = base
+            p = None
+            if fac1.p is not None:
+                one = types.SimpleNamespace(phase=d["phase"], **{
+                    n: np.array([float(d[n])]) for n in paramspec.phase_params(d["phase"])})
+                p = hapke.phase_function(geom.cos_g, one)[..., 0]
+            h = float(d["h"])
+            hb = np.zeros_like(fac1.hb) if h <= 0.0 else hapke.opposition(geom.g, 1.0, h)[..., 0]
+            hit = (mat1, dataclasses.replace(fac1, p=p, hb=hb))
+            self._fac_cache[key] = hit
+        mat0, fac = hit
+        return mat0, fac, geom
+
+
+    def _material(self, d: dict, mkey):
+        """The material of `d`'s shape for bandkernel._factors. Validated (core.params) once per
+        (n, s, b0 given, phase model): bandkernel._factors reads of the material only theta-bar,
+        the phase function and h (whose factors p, hb _shape replaces) and the specular lobe, so
+        without a specular lobe another theta-bar is a copy with `theta_bar` set (radians, as
+        HapkeParams.theta_bar) instead of a new, revalidated material. With a specular lobe (it
+        reads the parameters' theta-bar) one material per shape `mkey`."""
+        skey = ("template", d.get("n"), d.get("s"), d["b0"] is None, d["phase"])
+        tmpl = self._mat_cache.get(skey)
+        if tmpl is None or tmpl.has_spec:
+            key = skey if tmpl is None else mkey
+            mat = self._mat_cache.get(key)
+            if mat is None:
+                if len(self._mat_cache) > 16:
+                    self._mat_cache.clear()
+                mat = self._mat_cache[key] = _SparseExactMaterial(self.hapke_params(d), self.settings.h_function,
+                                                                  self._h_cache)
+            return mat
+        tb = math.radians(float(d["theta_bar_deg"]))
+        if tb == tmpl.theta_bar:
+            return tmpl
+        mat = copy.copy(tmpl)
+        mat.theta_bar = tb
+        return mat
+
+
+class _SparseExactMaterial(bandkernel._Material):
+    """`bandkernel._Material` whose exact H reads only the fine-table nodes it is asked for, and
+    whose albedo part can be replaced without rebuilding (or revalidating) the shape part.
+
+    `hfunc.H_bands` interpolates linearly between nodes k and k + 1 of a 16385-node column per w
+    (`hfunc._exact_column`: the bicubic table interpolated onto the column). Here the same column
+    values are computed at the requested nodes only, with the same operations in the same order
+    (so the same bits), for all bands at once; the other H methods are bandkernel's own.
+    `with_albedo(w, b0)` is a copy with the band constants of other w / b0 (the shape constants:
+    phase, specular, h, theta-bar, stay those of the parameters it was built from; `params` keeps
+    the original w and is read for shape parameters only)."""
+
+    def __init__(self, params, h_function, cache=None):
+        # the base constructor builds a full column per band for "exact": skip it (1981 builds
+        # nothing band-wise beyond gamma), then answer H from the nodes
+        super().__init__(params, "hapke1981" if h_function == "exact" else h_function)
+        self.h_function = h_function
+        self.htab = None
+        # shared by the copies: (gamma bytes, table-index bytes) -> H (m, nb); a Jacobian column
+        # of a shape parameter keeps w and the H arguments, so its H is the one already computed
+        self._cache = {} if cache is None else cache
+
+    def with_albedo(self, w, b0):
+        new = copy.copy(self)
+        w = np.asarray(w, dtype=np.float64)
+        new.w = w
+        new.nb = w.shape[0]
+        new.wq = w / bandkernel._FOUR_PI
+        # paper Eq. 2 text: b0 = exp(-w/2) where none is given (params.HapkeParams.b0_effective)
+        new.b0 = np.exp(-w / 2.0) if b0 is None else np.broadcast_to(np.asarray(b0, np.float64), w.shape)
+        gam = hfunc.gamma_of_w(w)
+        new.gamma = gam
+        if self.h_function == "hapke2002":
+            r0 = (1.0 - gam) / (1.0 + gam)
+            wc = np.clip(w, 0.0, 1.0)
+            new.wr0 = wc * r0
+            new.w_half = 0.5 * wc
+        return new
+
+    def h_index(self, x):
+        return hfunc._linear_index(x) if self.h_function == "exact" else super().h_index(x)
+
+    def H(self, idx, out, tmp):
+        if self.h_function != "exact":
+            return super().H(idx, out, tmp)
+        # c0 + t (c1 - c0), as hfunc.H_bands
+        k, t = idx
+        key = (self.gamma.tobytes(), k.tobytes(), t.tobytes())
+        hit = self._cache.get(key)
+        if hit is not None:
+            np.copyto(out, hit)
+            return out
+        pkey = ("nodes", key[1])                   # the table nodes of these H arguments
+        plan = self._cache.get(pkey)
+        if plan is None:
+            nodes, inv = np.unique(np.concatenate([k, k + 1]), return_inverse=True)
+            plan = self._cache[pkey] = (_fine_stencil(nodes), inv)
+        stencil, inv = plan
+        ckey = ("coarse", key[0])                  # the same w for H(mu0e) and H(mue)
+        coarse = self._cache.get(ckey)
+        if coarse is None:
+            coarse = self._cache[ckey] = _coarse_columns(self.gamma)
+        vals = _fine_at(coarse, stencil)
+        m = k.shape[0]
+        c0 = vals[inv[:m]]
+        np.subtract(vals[inv[m:]], c0, out=tmp)
+        tmp *= t[:, None]
+        np.add(c0, tmp, out=out)
+        if len(self._cache) > 256:
+            self._cache.clear()
+        self._cache[key] = out.copy()
+        return out
+
+
+@functools.lru_cache(maxsize=1)
+def _fine_weights():
+    """hfunc's Lagrange stencil of the fine column nodes on the coarse v grid (as _exact_column)."""
+    from . import hfunc
+    return hfunc._lagrange4(np.linspace(0.0, 1.0, hfunc._NFINE), hfunc._NV)
+
+
+def _coarse_columns(gammas) -> np.ndarray:
+    """(nb, NV): hfunc's table interpolated in sqrt(gamma) for every band (as hfunc._exact_column)."""
+    tab = hfunc._exact_table()
+    i0, ws = hfunc._lagrange4(np.sqrt(np.asarray(gammas, float)), hfunc._NG)
+    coarse = 0
+    for k, wk in enumerate(ws):                       # the same sum, in the same order
+        coarse = coarse + wk[:, None] * tab[i0 + k]
+    return coarse
+
+
+def _fine_stencil(nodes):
+    """The Lagrange stencil of the fine-column `nodes` on the coarse v grid (start indices, the
+    four weights, node 0), read once per set of H arguments (`_SparseExactMaterial.H` keeps it)."""
+    iv, wv = _fine_weights()
+    ivn = iv[nodes]
+    return ivn, tuple(w[nodes] for w in wv), np.asarray(nodes) == 0
+
+
+def _fine_at(coarse, stencil) -> np.ndarray:
+    """(len(nodes), nb): the fine column (hfunc._exact_column) of every band at the stencil's nodes,
+    the same sum in the same order as hfunc._exact_column."""
+    ivn, (w0, w1, w2, w3), zero = stencil
+    col = (w0 * coarse[:, ivn] + w1 * coarse[:, ivn + 1] + w2 * coarse[:, ivn + 2] + w3 * coarse[:, ivn + 3])
+    col[:, zero] = 1.0
+    return col.T
+
+
+def _fine_nodes(coarse, nodes) -> np.ndarray:
+    """(len(nodes), nb): the fine column (hfunc._exact_column) of every band at `nodes` only."""
+    return _fine_at(coarse, _fine_stencil(nodes))
+
+
+def exact_column_nodes(gammas, nodes) -> np.ndarray:
+    """(len(nodes), nb): `hfunc._exact_column(gamma_b)[nodes]` for every band, bit for bit, without
+    building the columns (notes section 2: exact H from the (sqrt gamma, mu^(1/4)) table)."""
+    return _fine_nodes(_coarse_columns(gammas), nodes)
 
 
 # --------------------------------------------------------------------------------------------
@@ -348,9 +641,191 @@ def fit(meas: Measurements, settings: FitSettings | None = None, *, progress=Non
         used = used2
     result = _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask,
                      outlier_lines, t0, zinfo)
+    result.extra["repeat_noise"] = _repeat_noise_sigma(meas, result, y, sig_w, used)
+    if settings.uncertainty == "bootstrap" and result.ok:
+        result.extra["bootstrap"] = _bootstrap(meas, y, sig_w, used, model, settings, weighted, res,
+                                               result, progress)
+        result.diagnostics += _bootstrap_diagnostics(result)
+    if settings.compare_models and result.ok:
+        result.extra["model_comparison"] = compare_models(meas, y, sig_w, used, settings, weighted,
+                                                          result, progress)
+        result.diagnostics += _comparison_diagnostics(result)
+    result.elapsed_s = time.perf_counter() - t0
     if progress:
         progress(1.0, "done")
     return result
+
+
+# --------------------------------------------------------------------------------------------
+# uncertainty beyond the linearised sigma (issue #15 item 3)
+
+def _bootstrap(meas, y, sig_w, used, model, settings, weighted, res, result, progress):
+    """Bootstrap over geometries (Efron & Tibshirani 1993, resampling cases): draw the rows with
+    replacement, refit from the optimum (one start; a row drawn c times weighs c, i.e. its sigma
+    is divided by sqrt(c)), and report percentile intervals of every parameter. Catches what the
+    linearised sigma misses along the degenerate directions (w-xi-b0, b0-h): asymmetric and
+    bound-limited intervals."""
+    rng = np.random.default_rng(settings.seed + 1)
+    m = meas.n_geometries
+    rows = np.flatnonzero(used.any(axis=1))
+    B = settings.n_bootstrap
+    draws, failed = [], 0
+    for b in range(B):
+        if progress and (b % max(1, B // 20) == 0):
+            progress(0.9 + 0.1 * b / B, f"bootstrap {b + 1} of {B}")
+        c = np.bincount(rng.choice(rows, size=rows.size, replace=True), minlength=m).astype(float)
+        used_b = used & (c[:, None] > 0)
+        sig_b = np.where(c[:, None] > 0, sig_w / np.sqrt(np.maximum(c, 1.0))[:, None], sig_w)
+        if int(used_b.sum()) <= len(result.names) or not used_b.any(axis=0).all():
+            failed += 1
+            continue
+        try:
+            rb = _fit_once(meas, y, sig_b, used_b, model, settings, weighted, None, 0.0, 1.0,
+                           x_init=res["x"])
+        except SSMCInputError:
+            failed += 1
+            continue
+        if rb["best"]["ok"]:
+            draws.append(rb["x"])
+        else:
+            failed += 1
+    X = np.array(draws) if draws else np.zeros((0, len(result.names)))
+    out = {"n": int(X.shape[0]), "n_failed": failed, "names": list(result.names),
+           "method": "bootstrap over geometries (rows drawn with replacement), refit from the optimum"}
+    if X.shape[0] >= 10:
+        q = np.percentile(X, [2.5, 16.0, 50.0, 84.0, 97.5], axis=0)
+        out.update({"p2_5": q[0].tolist(), "p16": q[1].tolist(), "median": q[2].tolist(),
+                    "p84": q[3].tolist(), "p97_5": q[4].tolist(), "sd": X.std(axis=0, ddof=1).tolist()})
+    return out
+
+
+def _bootstrap_diagnostics(result: FitResult) -> list:
+    bs = result.extra.get("bootstrap") or {}
+    if "p16" not in bs:
+        return [Diagnostic("bootstrap", "warning",
+                           f"the bootstrap gave too few refits ({bs.get('n', 0)}; {bs.get('n_failed', 0)} "
+                           "failed) for intervals")]
+    wide = []
+    for k, n in enumerate(result.names):
+        half = 0.5 * (bs["p84"][k] - bs["p16"][k])
+        sd = result.sigma[k]
+        if np.isfinite(sd) and sd > 0 and half > 2.0 * sd:
+            wide.append(f"{n} {_fmt(bs['p16'][k])}..{_fmt(bs['p84'][k])} (linearised +- {_fmt(sd)})")
+    msg = (f"bootstrap over geometries ({bs['n']} refits): 68% intervals in the report "
+           "(uncertainty_bootstrap)")
+    if wide:
+        msg += "; wider than 2x the linearised sigma: " + "; ".join(wide)
+        return [Diagnostic("bootstrap", "warning", msg + ": quote the bootstrap interval",
+                           tuple(n.split(" ")[0] for n in wide))]
+    return [Diagnostic("bootstrap", "info", msg + "; they agree with the linearised sigma within 2x")]
+
+
+def _repeat_noise_sigma(meas, result: FitResult, y, sig_w, used):
+    """Parameter 1-sigma from the scatter of repeated rows (identical i, e, psi) instead of the
+    misfit: the noise of the measurement alone (pooled over bands, weighted units); None without
+    repeats. The misfit-based sigma also contains model error and geometry scatter."""
+    info = result.extra.get("jac_info")
+    if info is None:
+        return None
+    key = np.round(np.stack([meas.i_deg, meas.e_deg, meas.psi_deg], 1), 6)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = np.asarray(inv).reshape(-1)
+    z = np.where(used, y / sig_w, np.nan)
+    ss, dof = 0.0, 0
+    for g in np.unique(inv):
+        rows = np.flatnonzero(inv == g)
+        if rows.size < 2:
+            continue
+        zz = z[rows]
+        n = np.isfinite(zz).sum(axis=0)
+        ok = n >= 2
+        if ok.any():
+            ss += float(np.nansum((zz[:, ok] - np.nanmean(zz[:, ok], axis=0)) ** 2))
+            dof += int((n[ok] - 1).sum())
+    if dof < 2:
+        return None
+    s2_rep = ss / dof
+    J, free_idx, s2 = info
+    sd = np.full(len(result.names), np.nan)
+    sd[free_idx] = _linear_sigma(J, s2_rep)
+    return {"noise_weighted": math.sqrt(s2_rep), "dof": dof, "sigma": sd.tolist(),
+            "misfit_noise_weighted": math.sqrt(s2)}
+
+
+# --------------------------------------------------------------------------------------------
+# model comparison (issue #15 item 6)
+
+def _aic(chi2, n, k, weighted):
+    """Akaike information criterion: chi2 + 2k with sigma, else n ln(RSS/n) + 2k (as _bic)."""
+    if weighted:
+        return float(chi2 + 2 * k)
+    return float(n * math.log(max(chi2, 1e-300) / n) + 2 * k)
+
+
+def compare_models(meas, y, sig_w, used, settings, weighted, result, progress=None) -> list:
+    """Fit the model variants hg1 / dhg x roughness on / off x specular on / off on the same
+    values (the result's `used`, outliers not dropped again) with the other settings of the fit,
+    and tabulate k, chi2 (or RSS), RMSE, AIC and BIC; the Lambertian fit is the last row. Lower
+    AIC / BIC: better supported (a difference above ~6-10 is strong, Kass & Raftery 1995)."""
+    rows = []
+    N = int(used.sum())
+    variants = [(ph, tb, sp) for ph in PHASES for tb in (False, True) for sp in (False, True)]
+    for j, (ph, tb, sp) in enumerate(variants):
+        if progress:
+            progress(0.9 + 0.1 * j / len(variants), f"model comparison {j + 1} of {len(variants)}")
+        fixed = tuple((n, v) for n, v in settings.fixed
+                      if not (n in ("theta_bar_deg",) and tb) and n in _allowed_fixed(ph, sp))
+        sv = dataclasses.replace(settings, phase=ph, fit_theta_bar=tb, specular=sp, fixed=fixed,
+                                 compare_models=False, uncertainty="linear", outliers="flag",
+                                 n_starts=min(settings.n_starts, 4))
+        label = f"{ph}{' + roughness' if tb else ''}{' + specular' if sp else ''}"
+        current = (ph == settings.phase and tb == settings.fit_theta_bar and sp == settings.specular)
+        try:
+            model = _Model(meas.i_deg, meas.e_deg, meas.psi_deg, sv)
+            r = _fit_once(meas, y, sig_w, used, model, sv, weighted, None, 0.0, 1.0)
+        except SSMCInputError as exc:
+            rows.append({"model": label, "current": current, "ok": False, "note": exc.message})
+            continue
+        k = len(r["names"])
+        d = np.where(used, model.reff(r["to_dict"](r["x"])) - y, 0.0)
+        chi2 = float(np.sum(d ** 2 / sig_w ** 2 * used))
+        rows.append({"model": label, "current": current, "ok": bool(r["best"]["ok"]), "k": k, "n": N,
+                     "chi2": chi2, "rmse": float(np.sqrt(np.sum(d ** 2) / N)),
+                     "aic": _aic(chi2, N, k, weighted), "bic": _bic(chi2, N, k, weighted)})
+    A, rmse_l, chi2_l = _lambert(y, sig_w, used)
+    nb = len(meas.bands)
+    rows.append({"model": "lambertian (REFF = A per band)", "current": False, "ok": True, "k": nb, "n": N,
+                 "chi2": chi2_l, "rmse": rmse_l, "aic": _aic(chi2_l, N, nb, weighted),
+                 "bic": _bic(chi2_l, N, nb, weighted)})
+    ok = [r_ for r_ in rows if r_.get("ok") and "bic" in r_]
+    if ok:
+        bmin = min(r_["bic"] for r_ in ok)
+        amin = min(r_["aic"] for r_ in ok)
+        for r_ in ok:
+            r_["delta_bic"] = r_["bic"] - bmin
+            r_["delta_aic"] = r_["aic"] - amin
+    return rows
+
+
+def _allowed_fixed(phase, specular):
+    names = {"b0", "h", "theta_bar_deg", "psi_offset_deg"} | set(paramspec.phase_params(phase))
+    return names | ({"n", "s"} if specular else set())
+
+
+def _comparison_diagnostics(result: FitResult) -> list:
+    rows = [r for r in result.extra.get("model_comparison") or [] if "delta_bic" in r]
+    if not rows:
+        return []
+    best = min(rows, key=lambda r: r["bic"])
+    cur = next((r for r in rows if r["current"]), None)
+    msg = (f"model comparison on the same {best['n']} values: lowest BIC {best['model']} (k = {best['k']}); "
+           + "; ".join(f"{r['model']} dBIC {r['delta_bic']:.3g}" for r in sorted(rows, key=lambda r: r["bic"])))
+    if cur is not None and cur["delta_bic"] > 10:
+        return [Diagnostic("model_comparison", "warning",
+                           msg + f": the fitted model ({cur['model']}) is {cur['delta_bic']:.3g} above the "
+                           "best in BIC; the data support a different set of terms (model no more than "
+                           "the data need)")]
+    return [Diagnostic("model_comparison", "info", msg)]
 
 
 def _check_size(meas: Measurements, settings: FitSettings):
@@ -421,18 +896,54 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
     def to_dict(x):
         return _params_dict(names, x, fixed, bands, settings)
 
+    last = {}
+
     def resid_full(x):
-        return (model.reff(to_dict(x)) - yw) * inv_s          # (m, nb), 0 where unused
+        # the residuals at the last x are kept: least_squares asks for the Jacobian at the point
+        # whose residuals it has just evaluated (same x, same numbers)
+        xb = x.tobytes()
+        if last.get("x") == xb:
+            return last["r"]
+        r = (model.reff(to_dict(x)) - yw) * inv_s          # (m, nb), 0 where unused
+        last["x"], last["r"] = xb, r
+        return r
 
     def fun(x):
         return resid_full(x)[used]
 
+    kind_of = [kind for _, kind, _ in free]
+
     def jac(x):
         # forward differences grouped by structure (w_k and b0_k only touch band k): 1 + (#shared)
-        # + (1 if per-band b0) model calls instead of 1 + p.
+        # + (1 if per-band b0) model calls instead of 1 + p. With jacobian="grouped" the columns
+        # of b0, h, xi are closed-form (_Model.derivatives, from the factors of the residuals at
+        # x: no model call), which leaves 1 + (#shared - 3) model calls (3 instead of 6 in the
+        # recommended gonio fit).
         f0 = resid_full(x)
         J = np.zeros((f0.size, x.size))
-        groups = [w_idx] + ([b0b_idx] if b0b_idx.size else []) + [np.array([k]) for k in shared_idx]
+        closed = frozenset()
+        if settings.jacobian == "grouped":
+            d = to_dict(x)
+            closed = model.analytic_kinds(d) & set(kind_of)
+            if closed:
+                # the forward-difference quotients (same steps as below), so the columns are the
+                # differenced ones to rounding and the optimiser's path is unchanged
+                steps = {}
+                for k, kind in enumerate(kind_of):
+                    if kind in closed and band_of[k] < 0:
+                        st = 1e-6 * max(1.0, abs(x[k]))
+                        steps[kind] = -st if x[k] + st > hi[k] else st
+                der = model.derivatives(d, closed, steps)
+                for k, kind in enumerate(kind_of):
+                    if kind in closed:
+                        col = der[kind] * inv_s                  # d residual / d parameter
+                        if band_of[k] >= 0:
+                            c1 = np.zeros_like(col)
+                            c1[:, band_of[k]] = col[:, band_of[k]]
+                            col = c1
+                        J[:, k] = col.reshape(-1)
+        groups = ([w_idx] + ([b0b_idx] if b0b_idx.size and "b0" not in closed else [])
+                  + [np.array([k]) for k in shared_idx if kind_of[k] not in closed])
         for grp in groups:
             step = 1e-6 * np.maximum(1.0, np.abs(x[grp]))
             up = x[grp] + step > hi[grp]
@@ -470,7 +981,7 @@ def _fit_once(meas, y, sig_w, used, model: _Model, settings, weighted, progress,
             x[w_idx] = _grid_w(model, x, names, fixed, bands, settings, yw, inv_s, used, w_idx)
             starts.append(np.clip(x, lo, hi))
 
-    jac_used = jac if settings.jacobian == "grouped" else "2-point"
+    jac_used = "2-point" if settings.jacobian == "2-point" else jac
     n_res = int(used.sum())
     tr_solver = settings.tr_solver if settings.tr_solver != "auto" else ("lsmr" if n_res > 2000 else "exact")
     fscale = settings.f_scale
@@ -631,9 +1142,10 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
 
     # Uncertainties: cov = s^2 (J^T W J)^-1 on the parameters not at a bound (SVD pseudo-inverse)
     span = hi - lo
-    # at a bound: scipy's active constraints, or within 1e-4 of the range from a bound (TRF keeps
-    # its iterates strictly inside, so a parameter pushed to a bound approaches it asymptotically)
-    at_bound = ((np.abs(x - lo) <= 1e-4 * span) | (np.abs(x - hi) <= 1e-4 * span)
+    # at a bound: scipy's active constraints, or within AT_BOUND_FRACTION (0.1%) of the range from a
+    # bound (TRF keeps its iterates strictly inside, so a parameter pushed to a bound approaches it
+    # asymptotically; and a 1-sigma interval there would cross the bound)
+    at_bound = ((np.abs(x - lo) <= AT_BOUND_FRACTION * span) | (np.abs(x - hi) <= AT_BOUND_FRACTION * span)
                 | np.asarray(best.get("active", np.zeros(p, bool)), bool))
     free_idx = np.flatnonzero(~at_bound)
     sigma = np.full(p, np.nan)
@@ -641,8 +1153,10 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
     np.fill_diagonal(corr, 1.0)
     s2 = max(1.0, chi2_red) if weighted else chi2_red
     null_params: set = set()
+    jac_info = None
     if free_idx.size and ok:
         J = _central_jac(res["resid_full"], used, x, lo, hi, free)[:, free_idx] * np.sqrt(wts)[:, None]
+        jac_info = (J, free_idx, s2)
         U, sv, Vt = np.linalg.svd(J, full_matrices=False)
         tol = sv.max() * max(J.shape) * np.finfo(float).eps * 1e3 if sv.size else 0.0
         good = sv > tol
@@ -665,7 +1179,8 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
 
     d = res["to_dict"](x)
     modelled = model.reff(d)
-    y_used = np.where(used, y, np.nan)
+    # measured values are kept where they exist (a dropped outlier too: `used` says it was left out)
+    y_used = np.where(np.isfinite(y), y, np.nan)
     diff = np.where(used, modelled - y, np.nan)
     rmse = float(np.sqrt(np.nanmean(diff ** 2)))
     with np.errstate(invalid="ignore"):
@@ -702,7 +1217,9 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
         sha256=meas.sha256, quantity_in_file=meas.quantity, elapsed_s=0.0,
         geometry=meas.describe_geometry(), n_values=N, flags=meas.flags,
         extra={"f_scale": res["f_scale"], "weighted": weighted, "s2": s2,
-               "model_calls": model.n_calls, "outlier_mask": out_mask, **(zinfo or {})},
+               "model_calls": model.n_calls, "outlier_mask": out_mask, "jac_info": jac_info,
+               "parts": meas.parts, "part": meas.part,
+               **(zinfo or {})},
     )
     result.diagnostics = diagnose(meas, result, at_bound=at_bound, null_params=null_params,
                                   out_mask=out_mask)
@@ -825,6 +1342,8 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                             + (f"weakly constrained: {', '.join(weak)}; " if weak else "")
                             + "predictions at other incidence angles are an extrapolation",
                             tuple(affected + weak)))
+    if len(inc) > 1:
+        D += _incidence_information(meas, res)
     if "theta_bar_deg" in names:
         kk = names.index("theta_bar_deg")
         cw = [res.correlation[kk, j] for j in range(len(names))
@@ -843,6 +1362,7 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                                 "notes section 4): the Shepard specular lobe (n, s) is not sampled",
                                 tuple(n for n in names if n in ("n", "s"))))
     if "psi_offset_deg" in names:
+        D += _psi_offset_stability(res, at_bound, starts_ok)
         off = float(x[names.index("psi_offset_deg")])
         from .measurements import phase_angle_deg
         g_off = phase_angle_deg(meas.i_deg, meas.e_deg, (meas.psi_deg + off) % 360.0)
@@ -893,6 +1413,7 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                                 f"{len(near)} of {len(res.starts)} starts reach the same misfit (within 0.1%) "
                                 f"with different {', '.join(sorted(differ, key=names.index))}: the optimum "
                                 "is not unique", tuple(sorted(differ, key=names.index))))
+        D += _second_optimum(res, starts_ok, near)
         worse = [s for s in starts_ok if s["cost"] > best * 1.01 + 1e-12]
         if worse:
             D.append(Diagnostic("local_minima", "info",
@@ -927,6 +1448,9 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
         y = np.where(out_mask.any(axis=1)[:, None], np.nan, y)
     D += _repeat_scatter(meas, y)
     D += _asymmetry(meas, y, names)
+    D += _duplicates(meas)
+    for w_ in getattr(meas, "warnings", ()):
+        D.append(Diagnostic("data:warning", "warning", w_))
     # -- misfit against stated sigma; Lambertian baseline
     if res.extra.get("weighted") and res.chi2_reduced > 3.0:
         D.append(Diagnostic("misfit", "warning",
@@ -961,9 +1485,13 @@ def _rel_spread(vals):
         return 0.0
     cols = ok.sum(axis=0) >= 2
     v = vals[:, cols]
-    with np.errstate(invalid="ignore"):
-        rel = (np.nanmax(v, 0) - np.nanmin(v, 0)) / np.nanmean(v, 0)
-    return float(np.nanmax(rel)) if np.isfinite(rel).any() else 0.0
+    mean = np.nanmean(v, 0)
+    pos = mean > 0.0            # a band of zeros (or noise around 0) has no relative spread
+    if not pos.any():
+        return 0.0
+    v, mean = v[:, pos], mean[pos]
+    rel = (np.nanmax(v, 0) - np.nanmin(v, 0)) / mean
+    return float(np.max(rel))
 
 
 def _repeat_scatter(meas: Measurements, y) -> list:
@@ -997,6 +1525,134 @@ def _repeat_scatter(meas: Measurements, y) -> list:
                        f"repeated measurements agree to {max(allv):.1%} (a noise estimate)")]
 
 
+def _linear_sigma(J, s2):
+    """1-sigma per column of J (s2 (J^T J)^-1, SVD pseudo-inverse); inf along a null direction."""
+    U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    tol = sv.max() * max(J.shape) * np.finfo(float).eps * 1e3 if sv.size else 0.0
+    good = sv > tol
+    var = (Vt.T ** 2) @ np.where(good, 1.0 / np.where(good, sv, 1.0) ** 2, 0.0) * s2
+    for j in np.flatnonzero(~good):
+        var[np.abs(Vt[j]) > 1e-3] = np.inf
+    return np.sqrt(var)
+
+
+def _incidence_information(meas: Measurements, res: FitResult) -> list:
+    """What the extra incidence angles constrain: the linearised 1-sigma of every shared shape
+    parameter from all the data against the data of each incidence alone (same Jacobian at the
+    optimum, its rows of that incidence; inf = not constrained by that incidence alone)."""
+    info = res.extra.get("jac_info")
+    if info is None:
+        return []
+    J, free_idx, s2 = info
+    names = [res.names[k] for k in free_idx]
+    shape = [j for j, n in enumerate(names) if not n.endswith("]")]
+    if not shape:
+        return []
+    row_inc = np.broadcast_to(np.round(meas.i_deg, 3)[:, None], res.used.shape)[res.used]
+    incs = sorted(set(row_inc.tolist()))
+    all_sd = _linear_sigma(J, s2)
+    per = {}
+    for ic in incs:
+        rows = row_inc == ic
+        cols = np.flatnonzero(np.abs(J[rows]).sum(axis=0) > 0)   # the parameters these rows touch
+        sd = np.full(len(names), np.inf)
+        if rows.sum() > cols.size:
+            sd[cols] = _linear_sigma(J[rows][:, cols], s2)
+        per[ic] = sd
+    def f(v):
+        return "inf" if not np.isfinite(v) else f"{v:.3g}"
+    parts, better = [], []
+    for j in shape:
+        alone = " / ".join(f(per[ic][j]) for ic in incs)
+        best1 = min(per[ic][j] for ic in incs)
+        gain = ""
+        if np.isfinite(all_sd[j]) and all_sd[j] < best1:
+            better.append(names[j])
+            gain = f", {best1 / all_sd[j]:.2g}x narrower than the best single incidence" if np.isfinite(best1) \
+                else ", constrained only by the combination"
+        parts.append(f"{names[j]} {f(all_sd[j])} ({alone}{gain})")
+    msg = (f"{len(incs)} incidence angles ({', '.join(f'{ic:g}' for ic in incs)} deg): 1-sigma of the shape "
+           f"parameters from all of them (and from each incidence alone): {'; '.join(parts)}")
+    return [Diagnostic("incidence_information", "info", msg, tuple(better))]
+
+
+#: A start whose misfit is within this factor of the best is a competing optimum when its
+#: parameters are far from the best's (SECOND_OPTIMUM_SEPARATION).
+SECOND_OPTIMUM_COST = 1.01
+#: "Far": more than max(3 sigma, this fraction of the allowed range) in some parameter.
+SECOND_OPTIMUM_SEPARATION = 0.05
+
+
+def _second_optimum(res: FitResult, starts_ok, near) -> list:
+    """Starts within SECOND_OPTIMUM_COST (1%) of the best misfit but far from it in parameters
+    (beyond those that reach the same misfit, `non_unique`) are a real ambiguity: the data cannot
+    choose between the two; report the closest in misfit with both parameter sets."""
+    names = res.names
+    best_s = min(starts_ok, key=lambda s: s["cost"])
+    best = best_s["cost"]
+    near_ids = {s["start"] for s in near}
+    cands = sorted((s for s in starts_ok if s["start"] not in near_ids
+                    and s["cost"] <= best * SECOND_OPTIMUM_COST + 1e-12), key=lambda s: s["cost"])
+    for s in cands:
+        far = []
+        for k, n in enumerate(names):
+            lo, hi = res.bounds[k]
+            sd = res.sigma[k] if np.isfinite(res.sigma[k]) else 0.0
+            if abs(s["values"][n] - best_s["values"][n]) > max(3.0 * sd, SECOND_OPTIMUM_SEPARATION * (hi - lo)):
+                far.append(n)
+        if far:
+            pairs = ", ".join(f"{n} {_fmt(best_s['values'][n])} vs {_fmt(s['values'][n])}" for n in far)
+            return [Diagnostic("second_optimum", "warning",
+                               f"a second optimum: start {s['start'] + 1} reaches {s['cost'] / max(best, 1e-300):.5g}x "
+                               f"the best misfit (within {SECOND_OPTIMUM_COST - 1:.0%}) with {pairs} (best vs "
+                               "second): the data hardly prefer one; quote both or constrain the "
+                               "parameters (more geometries, --fix, --bound)", tuple(far))]
+    return []
+
+
+def _psi_offset_stability(res: FitResult, at_bound, starts_ok) -> list:
+    """The azimuth offset is a nuisance parameter that can absorb misfit the model cannot follow:
+    warn when it sits at its bound, or when starts of nearly the same misfit (NEAR_BEST_COST) end
+    at offsets further apart than max(2 sigma, 1 deg)."""
+    names = res.names
+    k = names.index("psi_offset_deg")
+    off = float(res.values[k])
+    lo, hi = res.bounds[k]
+    why = ("the offset then absorbs misfit the model cannot follow (asymmetric data, a missing term) "
+           "instead of measuring an alignment, and the other parameters move with it; fit it only "
+           "for a known misalignment, compare with --fix psi_offset_deg=0, see docs/fitting.md")
+    D = []
+    if at_bound[k]:
+        D.append(Diagnostic("psi_offset_at_bound", "warning",
+                            f"the azimuth offset {off:.3g} deg sits at its bound ([{lo:g}, {hi:g}] deg): "
+                            + why, ("psi_offset_deg",)))
+    if len(starts_ok) >= 2:
+        best = min(s["cost"] for s in starts_ok)
+        near = [s for s in starts_ok if s["cost"] <= best * NEAR_BEST_COST + 1e-12]
+        offs = [float(s["values"]["psi_offset_deg"]) for s in near]
+        sd = float(res.sigma[k]) if np.isfinite(res.sigma[k]) else 0.0
+        if offs and max(offs) - min(offs) > max(2.0 * sd, 1.0):
+            D.append(Diagnostic("psi_offset_unstable", "warning",
+                                f"{len(near)} starts within {NEAR_BEST_COST - 1:.0%} of the best misfit end at "
+                                f"azimuth offsets from {min(offs):.3g} to {max(offs):.3g} deg (best {off:.3g}): "
+                                + why, ("psi_offset_deg",)))
+    return D
+
+
+def _duplicates(meas: Measurements) -> list:
+    """Rows that copy an earlier row exactly count twice in the fit and shrink every sigma."""
+    dup = meas.duplicate_rows()
+    if not dup:
+        return []
+    lines = meas.lines if meas.lines is not None else np.arange(meas.n_geometries)
+    pairs = ", ".join(f"{int(lines[a])} = {int(lines[b])}" for a, b in dup[:8])
+    return [Diagnostic("data:duplicate_rows", "warning",
+                       f"{len(dup)} row(s) repeat an earlier row exactly (same geometry and values; lines "
+                       f"{pairs}{', ...' if len(dup) > 8 else ''}): a copied row counts twice, so every "
+                       "parameter's sigma shrinks as if the data were more; remove the copies (true "
+                       "repeat measurements differ by their noise)")]
+
+
 def _asymmetry(meas: Measurements, y, names) -> list:
     """Mirror azimuths (psi and 360 - psi) share i, e and g, so the model (smooth, or rough with
     psi folded) predicts equal values there; report how far the data are from that."""
@@ -1011,7 +1667,9 @@ def _asymmetry(meas: Measurements, y, names) -> list:
                                 & (np.abs((meas.psi_deg + meas.psi_deg[k]) % 360.0) < 1e-6))
         for m_ in mirror:
             if m_ > k and np.isfinite(y[m_]).any():
-                both = np.isfinite(y[k]) & np.isfinite(y[m_])
+                # bands where both values exist and their mean is positive (a band of zeros has no
+                # relative difference)
+                both = np.isfinite(y[k]) & np.isfinite(y[m_]) & (y[k] + y[m_] > 0)
                 if both.any():
                     asym.append(float(np.mean(np.abs(y[k, both] - y[m_, both])
                                               / (0.5 * (y[k, both] + y[m_, both])))))
