@@ -176,7 +176,7 @@ def _options(parser: argparse.ArgumentParser) -> list[str]:
                 default = ""
             else:
                 default = _default(a.default)
-            text = (a.help or "").replace("|", "\\|").replace("\n", " ").rstrip()
+            text = (a.help or "").replace("%%", "%").replace("|", "\\|").replace("\n", " ").rstrip()
             if text and not text.endswith("."):
                 text += "."
             if a.choices and not isinstance(a.choices, dict):
