@@ -9,7 +9,11 @@ GSD) and each configuration rendered in it:
 - passes (one Cycles render per 3 bands with the SSMC shaders): svm / osl / lut, each H choice,
   prune tolerance 0 / 1e-3 / 1e-2;
 - lambert: a Lambertian of the same directional-hemispherical albedo (core.pareto.lambert_shade);
-- PLUGIN_CONFIGS: rungs other features add (issue #17's real-time mapped material; empty today).
+- realtime (issue #17): Cycles rendering each SSMC material's real-time Principled BSDF, fitted over
+  each pass's 3 bands (blender.rungs.render_realtime; sky a uniform world E_sky/pi);
+- phong (issue #17): the OpenGL lighting model (Eq. 3) with the least-squares Phong fit, evaluated by
+  the core per point sample from the buffers (core.rtrung.phong_shade; no Blender material is OpenGL);
+- PLUGIN_CONFIGS: rungs other features add (empty today).
 Time: wall seconds of the render call (Cycles + core, the scene already built; every rung rendered
 twice and the second timed: the first compiles shader kernels and fills per-process caches such as
 the sky-factor tables per material and H choice), as a ratio to a
@@ -44,9 +48,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "benchmarks" / "results"
 
-#: rungs other features plug in: (rung name, settings, render function(bscene, job, prep, info, settings))
-#: -- issue #17's real-time mapped material goes here (and its method name into
-#: core.methodchoice.PLUGIN_RUNGS)
+#: rungs other features plug in: (rung name, settings, render function(bscene, job, prep, info, settings));
+#: the real-time mapped rungs of issue #17 (realtime, phong) are in configs() (blender.rungs.RUNG_RENDERERS)
 PLUGIN_CONFIGS: list = []
 
 
@@ -76,7 +79,8 @@ def rung_name(s):
     if s["method"] == "passes":
         head = f"passes/{s['shader_method']}/{s['h_function']}/prune{s['prune_tolerance']:g}"
     else:
-        head = f"{s['method']}/{s['h_function']}" if s["method"] == "deferred" else s["method"]
+        head = f"{s['method']}/{s['h_function']}" if s["method"] == "deferred" else \
+            {"phong": "phong-eq3-core", "realtime": "realtime-principled"}.get(s["method"], s["method"])
     mesh = "full" if s["mesh"] == "full" else f"{s['mesh']}xGSD"
     return f"{head}/{mesh}/{s['samples']}spp"
 
@@ -91,6 +95,7 @@ def configs(quick):
         out += [settings("lambert"), settings("lambert", samples=1, mesh=4)]
         out += [settings("passes", shader=sh) for sh in ("svm", "lut")]
         out += [settings("passes", prune=0.0), settings("passes", shader="osl")]
+        out += [settings("realtime"), settings("phong"), settings("phong", samples=1, mesh=4)]
     else:
         out += [settings("deferred", h=h, samples=n, mesh=m) for h in H for n in (1, 4, 16, 64)
                 for m in ("full", 1, 2, 4) if (h == "exact" or (n == 4 and m == 1))]
@@ -98,6 +103,8 @@ def configs(quick):
         out += [settings("passes", shader=sh, h=h, prune=p) for sh in ("svm", "osl", "lut") for h in H
                 for p in (0.0, 1e-3, 1e-2) if (h == "exact" or p == 1e-3)]
         out += [settings("passes", samples=n) for n in (1, 16)]
+        out += [settings("realtime", samples=n) for n in (1, 4, 16)] + [settings("realtime", mesh=4)]
+        out += [settings("phong", samples=n, mesh=m) for n in (1, 4, 16) for m in (1, 4)]
     return out
 
 
@@ -135,7 +142,7 @@ def run_one(s, bscene, prep, info, job0, workdir):
     from ssmc_addon.blender import render
     from ssmc_addon.blender.deferred import render_deferred, sky_view_sampler, write_sky_view_attribute
     from ssmc_addon.blender.deferred import point_sampling
-    from ssmc_addon.blender.rungs import render_lambert
+    from ssmc_addon.blender.rungs import RUNG_RENDERERS
     from ssmc_addon.core import deferred as cd
     gsd = info.get("terrain_gsd_m")
     job = dataclasses.replace(job0, built={}, settings=dataclasses.replace(
@@ -146,8 +153,9 @@ def run_one(s, bscene, prep, info, job0, workdir):
     if s["method"] == "deferred":
         r = render_deferred(bscene, job, samples=s["samples"], h_function=s["h_function"], to_view=prep.to_view,
                             sky_view=sv, workdir=workdir)
-    elif s["method"] == "lambert":
-        r = render_lambert(bscene, job, samples=s["samples"], sky_view=sv, to_view=prep.to_view, workdir=workdir)
+    elif s["method"] in RUNG_RENDERERS:      # lambert, phong, realtime
+        r = RUNG_RENDERERS[s["method"]](bscene, job, samples=s["samples"], sky_view=sv, to_view=prep.to_view,
+                                        workdir=workdir)
     else:
         write_sky_view_attribute(bscene.objects["SSMC Terrain"], prep, gsd, stream=io.StringIO())
         k = cd.supersample_factor(s["samples"])
@@ -233,7 +241,7 @@ def chart(rows, path, title):
         t = np.array([r["time_ratio"] for r in rs])
         e = np.array([max(max(r["error"]["p99"]), 1e-9) for r in rs])
         front = pareto_front(t, e)
-        colours = {"deferred": "C0", "passes": "C1", "lambert": "C2"}
+        colours = {"deferred": "C0", "passes": "C1", "lambert": "C2", "realtime": "C4", "phong": "C5"}
         for k, r in enumerate(rs):
             ax.scatter(t[k], e[k], c=colours.get(r["settings"]["method"], "C3"), s=28,
                        edgecolors="k" if k in front else "none", zorder=3)

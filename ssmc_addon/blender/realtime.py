@@ -122,12 +122,7 @@ def _apply(material, state: dict) -> None:
     bsdf = nodebuild.ensure_node(tree, NODE_RT_BSDF, "ShaderNodeBsdfPrincipled", location=(0, -400),
                                  label="SSMC real-time (EEVEE / viewport / glTF)")
     out = nodebuild.ensure_node(tree, NODE_RT_OUT, "ShaderNodeOutputMaterial", location=(400, -400))
-    bsdf.inputs["Base Color"].default_value = (*base, 1.0)
-    bsdf.inputs["Roughness"].default_value = rough
-    bsdf.inputs["IOR"].default_value = ior
-    bsdf.inputs["Specular IOR Level"].default_value = level
-    bsdf.inputs["Metallic"].default_value = 0.0
-    bsdf.inputs["Diffuse Roughness"].default_value = 0.0       # Lambertian, as fitted
+    _set_inputs(bsdf, base, rough, ior, level)
     for link in list(out.inputs["Surface"].links):
         tree.links.remove(link)
     tree.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
@@ -139,6 +134,27 @@ def _apply(material, state: dict) -> None:
     material.diffuse_color = (*base, 1.0)    # viewport display (Solid mode)
     material.roughness = rough
     material.metallic = 0.0
+
+
+def _set_inputs(bsdf, base, rough, ior, level):
+    bsdf.inputs["Base Color"].default_value = (*base, 1.0)
+    bsdf.inputs["Roughness"].default_value = rough
+    bsdf.inputs["IOR"].default_value = ior
+    bsdf.inputs["Specular IOR Level"].default_value = level
+    bsdf.inputs["Metallic"].default_value = 0.0
+    bsdf.inputs["Diffuse Roughness"].default_value = 0.0       # Lambertian, as fitted
+
+
+def set_principled_inputs(material, state: dict) -> None:
+    """Only the real-time Principled node's inputs from `state` (base_color (3,), roughness, ior,
+    specular_ior_level), nothing else of the tree (no output targets, no stored state): for a
+    render inside ``cycles_renders_realtime`` (blender.rungs.render_realtime). The node must exist."""
+    bsdf = material.node_tree.nodes.get(NODE_RT_BSDF) if material.node_tree is not None else None
+    if bsdf is None:
+        raise SSMCInputError("material has no real-time output; call ensure_realtime_output first",
+                             entry=material.name, field=NODE_RT_BSDF)
+    _set_inputs(bsdf, [float(v) for v in state["base_color"]], float(state["roughness"]), float(state["ior"]),
+                float(state["specular_ior_level"]))
 
 
 @contextlib.contextmanager

@@ -520,7 +520,7 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
-    from .rungs import chosen_scene, describe, render_lambert
+    from .rungs import RUNG_RENDERERS, chosen_scene, describe
     block = scene_block(prep.scene)          # the user's scene (hash), before an automatic choice
     prep, choice = chosen_scene(prep)        # [render] accuracy with method "auto" (core.methodchoice)
     sc = prep.scene
@@ -542,10 +542,10 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
               flush=True)
         job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
         print(f"ssmc render: method {why}", file=stream, flush=True)
-        if choice is not None and choice.settings["method"] == "lambert":
+        if choice is not None and choice.settings["method"] in RUNG_RENDERERS:   # lambert, phong, realtime
             from .deferred import sky_view_sampler
             ortho = cam_info["projection"] == "orthographic"
-            rendered = render_lambert(bscene, job, samples=sc["render"]["samples"], reason=why,
+            rendered = RUNG_RENDERERS[choice.settings["method"]](bscene, job, samples=sc["render"]["samples"], reason=why,
                                       h_function=sc["render"]["h_function"],
                                       to_view=prep.to_view if ortho else None,
                                       camera_location=None if ortho else cam_info["location_m"],

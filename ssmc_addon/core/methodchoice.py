@@ -10,9 +10,9 @@ time as a ratio to a Principled BSDF render of the same scene. The table is pars
 executed; a malformed one is an SSMCInputError naming the file, the rung and the field.
 
 Rungs a renderer can execute: RENDER_METHODS. The cheap end of the ladder is the Lambertian rung
-(`lambert`: the same directional-hemispherical albedo, core.pareto.lambert_shade); a real-time
-mapped material (issue #17) plugs in by adding its render method name to PLUGIN_RUNGS and its rows
-to the table (bench_pareto's PLUGIN_CONFIGS) -- until then no table row names it.
+(`lambert`: the same directional-hemispherical albedo, core.pareto.lambert_shade) and the real-time
+mapped materials of issue #17 (PLUGIN_RUNGS: `phong`, `realtime`; core.rtrung), all rendered by
+blender.rungs.RUNG_RENDERERS.
 """
 from __future__ import annotations
 
@@ -29,7 +29,12 @@ RENDER_METHODS = ("deferred", "passes", "lambert")
 
 #: render methods plugged in by other features (issue #17's real-time mapped material goes here:
 #: name -> a one-line description); rungs naming them are chosen only when the renderer knows them
-PLUGIN_RUNGS: dict[str, str] = {}
+PLUGIN_RUNGS: dict[str, str] = {
+    "phong": "the OpenGL lighting model (paper Eq. 3) with each material's least-squares Phong fit, "
+             "evaluated by the core per point sample from one buffer render (core.rtrung.phong_shade)",
+    "realtime": "Cycles rendering each material's real-time Principled BSDF (issue #17), fitted over each "
+                "pass's 3 bands (blender.rungs.render_realtime)",
+}
 
 #: the rungs' mesh spacing: "full" = the DEM's own posts, or a multiple of the camera's GSD
 MESHES = ("full", 1, 2, 4)
