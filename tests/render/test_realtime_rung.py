@@ -1,0 +1,75 @@
+"""The real-time mapped rungs (issues #14 + #17) render: Cycles with each material's real-time
+Principled BSDF (blender.rungs.render_realtime) and the core's OpenGL Eq. 3 from the buffers
+(render_phong), on the demo scene at a tiny size; their error against the deferred reference
+(core.pareto's metric, as bench_pareto) is finite, the scene is left as it was (world black, the
+real-time output for EEVEE and the Cycles output for Cycles), and the `render` command renders a
+rung of either method when `[render] accuracy` with method "auto" chooses it (a one-rung bounds
+table)."""
+import io
+import json
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
+from ssmc_addon.blender import realtime, render, rungs  # noqa: E402
+from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
+from ssmc_addon.core import methodchoice, outputs, pareto  # noqa: E402
+from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.scene import load_scene  # noqa: E402
+
+SCENE = SCENES_DIR / "jacksboro.toml"
+OV = {"camera": {"resolution": [24, 26]}}
+
+
+def _targets(bs):
+    return {m.name: sorted((n.name, n.target) for n in m.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+            for m in render.ssmc_materials(bs).values()}
+
+
+def test_realtime_rungs_render_with_a_finite_error():
+    sc = load_scene(SCENE, overrides=OV)
+    prep = render.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bs = bpy.context.scene
+    _ob, info = render.build(prep, bs)
+    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    sv = bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m"), stream=io.StringIO())
+    ref = bdeferred.render_deferred(bs, job, samples=16, h_function="exact", to_view=prep.to_view, sky_view=sv)
+    interior = pareto.pixel_classes(bdeferred.render_buffers(bs, 4))["interior"]
+    before = _targets(bs)
+    for name in ("realtime", "phong"):
+        r = rungs.RUNG_RENDERERS[name](bs, job, samples=4, sky_view=sv, to_view=prep.to_view)
+        assert r.method["method"] == name and r.radiance.shape == ref.radiance.shape
+        assert np.all(np.isfinite(r.radiance)) and np.all(r.radiance >= 0.0)
+        err = pareto.error_stats(r.radiance, ref.radiance, job.direct, interior)
+        assert all(np.isfinite(err[k]).all() for k in ("median", "p99", "max")), err
+        # a mapping, not noise: the median pixel within a factor of 2 of the physics in every band
+        assert max(err["median"]) < 1.0, (name, err["median"])
+        print(name, "median", [f"{v:.3g}" for v in err["median"]], "p99", [f"{v:.3g}" for v in err["p99"]])
+    bg = next(n for n in bs.world.node_tree.nodes if n.type == "BACKGROUND")
+    assert bg.inputs["Strength"].default_value == 0.0
+    assert _targets(bs) == before
+    for m in render.ssmc_materials(bs).values():        # the stored RGB preview parameters again
+        st = realtime.read_state(m)
+        base = tuple(m.node_tree.nodes[realtime.NODE_RT_BSDF].inputs["Base Color"].default_value)[:3]
+        np.testing.assert_allclose(base, st["base_color"], rtol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["realtime", "phong"])
+def test_render_command_renders_a_chosen_realtime_rung(method, tmp_path, monkeypatch):
+    table = {"format": "ssmc-method-bounds/1", "rungs": [
+        {"rung": f"{method}/1xGSD/1spp", "p99": 0.5, "max": 1.0, "median": 0.1, "time_ratio": 1.0,
+         "settings": {"method": method, "shader_method": "svm", "h_function": "exact", "prune_tolerance": 0.001,
+                      "mesh": 1, "samples": 1}}]}
+    f = tmp_path / "bounds.json"
+    f.write_text(json.dumps(table))
+    monkeypatch.setattr(methodchoice, "BOUNDS_FILE", f)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    paths = render_file(SCENE, tmp_path / "out", {**OV, "render": {"accuracy": 0.6}})
+    ch, _h, meta = outputs.read_exr(paths["exr"])
+    assert meta["render"]["method"] == method and meta["render"]["auto"]["rung"] == f"{method}/1xGSD/1spp"
+    img = np.stack([v for k, v in sorted(ch.items()) if k.startswith("radiance.")], axis=-1)
+    assert np.all(np.isfinite(img)) and float(img.max()) > 0.0
