@@ -254,8 +254,10 @@ def chart(rows, path, title):
         ax.set_xlabel("render time / Principled BSDF render (same scene, same run)")
         ax.set_ylabel("p99 relative error, worst band (floor 1e-9)")
         ax.set_title(sn, fontsize=9)
+        labels = {"realtime": "realtime (Cycles, real-time Principled BSDF)",
+                  "phong": "phong (OpenGL Eq. 3 by the core; no Blender material)"}
         for m, c in colours.items():
-            ax.scatter([], [], c=c, label=m)
+            ax.scatter([], [], c=c, label=labels.get(m, m))
         ax.legend(fontsize=7)
         ax.grid(True, which="both", alpha=0.3)
     fig.suptitle(title, fontsize=8)
