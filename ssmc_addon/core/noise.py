@@ -84,6 +84,8 @@ def model_for(cfg: dict, bands, direct, *, dn=None, file=None) -> dict:
     (quantisation). Per band: electrons_per_radiance k, read_noise_e, step (radiance per DN at
     gamma 1; None when not quantised), applied (bool)."""
     c = {**DEFAULTS, **(cfg or {})}
+    if not c["enabled"]:          # off (the default): nothing to resolve, the radiance is left as it is
+        return {"enabled": False, "note": "[sensor.noise] off: the radiance is noise-free"}
     nb = len(bands)
     names = list(bands.names)
     if c["model"] not in MODELS:
@@ -106,6 +108,11 @@ def model_for(cfg: dict, bands, direct, *, dn=None, file=None) -> dict:
         else:
             lref = _per_band(c["reference_radiance_w_m2_sr_um"], nb, "reference_radiance_w_m2_sr_um", file=file)
             how_ref = "scene"
+        if c["reference_radiance_w_m2_sr_um"] is None and np.any(lref <= 0) and not np.any(snr <= 0):
+            dark = [n for n, v in zip(names, lref) if v <= 0]
+            raise SSMCInputError(f"the default reference radiance J/pi is 0 in band(s) {dark} (no direct "
+                                 f"sun there, e.g. thermal bands): give reference_radiance_w_m2_sr_um",
+                                 file=file, entry="[sensor.noise]", field="reference_radiance_w_m2_sr_um")
         if np.any(snr <= 0) or np.any(lref <= 0):
             raise SSMCInputError("SNR and reference radiance must be > 0 in every band", file=file,
                                  entry="[sensor.noise]", field="snr" if np.any(snr <= 0) else

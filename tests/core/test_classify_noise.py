@@ -29,6 +29,22 @@ def test_noise_off_by_default_returns_the_radiance_unchanged():
     assert np.array_equal(noise.apply(L, m), L)
 
 
+def test_noise_off_needs_nothing_from_the_bands():
+    """Off, the model is not resolved: a thermal band (no direct sun, J = 0) does not make the
+    default reference radiance J/pi invalid (regression: every thermal render failed)."""
+    thermal = to_bandset(preset_specs("thermal"))
+    assert noise.model_for(None, thermal, np.zeros(len(thermal)))["enabled"] is False
+
+
+def test_noise_on_a_band_without_sun_needs_a_reference_radiance():
+    thermal = to_bandset(preset_specs("thermal"))
+    with pytest.raises(SSMCInputError) as e:
+        noise.model_for({"enabled": True}, thermal, np.zeros(len(thermal)))
+    assert e.value.field == "reference_radiance_w_m2_sr_um" and "J/pi is 0" in e.value.message
+    m = noise.model_for({"enabled": True, "reference_radiance_w_m2_sr_um": 9.0}, thermal, np.zeros(len(thermal)))
+    assert m["enabled"] and m["reference_radiance_w_m2_sr_um"] == [9.0] * len(thermal)
+
+
 def test_noise_is_seeded():
     L = np.full((16, 16, 3), 80.0)
     a = noise.apply(L, model(seed=3))
