@@ -52,6 +52,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--truth", default=None, metavar="render|PATH",
                         help="truth for the confusion matrices: 'render' (the EXR's id.ssmc_code layer) "
                              "or a class map on the render's DEM grid")
+    parser.add_argument("--tiles", default=None, metavar="GRID",
+                        help="GRID = NxM (N columns, M rows) or AUTO (blocks of at most 1024 px): classify the "
+                             "image as chunked Dask arrays, one task per block, outputs written tile by tile; "
+                             "finished blocks in DIR/classify-tiles are reused (needs dask + distributed; "
+                             "docs/scaleout.md)")
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="with --tiles: the Dask scheduler to use, e.g. tcp://10.0.0.5:8786")
+    parser.add_argument("--local-workers", type=int, default=None, metavar="K",
+                        help="with --tiles: start a local cluster of K worker processes (default 2)")
 
 
 def _codes(text):
@@ -127,16 +136,22 @@ def _progress(stream):
 def _result_block(res, cands, img, truth):
     from ..core import classify as C
     labels, counts = np.unique(res.label[res.label != C.NODATA], return_counts=True)
-    block = {"groups": [{"label": C.GROUP_LABEL_BASE + k, "codes": g,
-                         "names": [cands.names.get(c, "") for c in g]} for k, g in enumerate(res.groups)],
+    block = {**_groups_block(res.groups, res.distances, res.codes, cands),
              "label_pixels": {str(int(a)): int(b) for a, b in zip(labels, counts)},
-             "distance_sigma": {"codes": res.codes, "median_mahalanobis": [[None if not math.isfinite(v) else
-                                                                            round(float(v), 4) for v in row]
-                                                                           for row in res.distances]},
              "confidence_mean": _nanmean(res.confidence), "margin_median": _nanmedian(res.margin)}
     if truth is not None:
         block["accuracy"] = C.accuracy_report(img, res, truth)
     return block
+
+
+def _groups_block(groups, distances, codes, cands):
+    """summary.json: the confusable groups and the pairwise median distances (noise sigmas)."""
+    from ..core import classify as C
+    return {"groups": [{"label": C.GROUP_LABEL_BASE + k, "codes": g,
+                        "names": [cands.names.get(c, "") for c in g]} for k, g in enumerate(groups)],
+            "distance_sigma": {"codes": list(codes), "median_mahalanobis": [[None if not math.isfinite(v) else
+                                                                             round(float(v), 4) for v in row]
+                                                                            for row in distances]}}
 
 
 def _nanmean(a):
@@ -149,16 +164,10 @@ def _nanmedian(a):
     return float(np.nanmedian(a)) if np.isfinite(a).any() else None
 
 
-def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, truth=None, retrieve_w=False,
-                  stream=None) -> dict:
-    """The command (module doc). Returns {kind: Path}."""
+def _load(image, meta, library, codes, snr):
+    """(Image, Candidates, skipped) of the command's inputs; bad input raises SSMCInputError."""
     from ..core import classify as C
-    from ..core.atomic import output_run
     from ..core.library import load_library
-    from ..core.renderplan import _jsonable       # NaN / Inf -> None (an empty subset's accuracy)
-    from .cmd_render import check_out_dir
-    stream = stream if stream is not None else sys.stderr
-    t0 = time.perf_counter()
     if snr is not None and not (math.isfinite(snr) and snr > 0):
         raise SSMCInputError(f"{snr} must be a finite number > 0", field="--snr")
     if str(image).lower().endswith(".json"):
@@ -170,6 +179,19 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     if snr is None and img.noise is None:
         raise SSMCInputError("the image has no noise model (rendered without [sensor.noise]): give --snr",
                              file=img.source, field="--snr")
+    return img, cands, skipped
+
+
+def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, truth=None, retrieve_w=False,
+                  stream=None) -> dict:
+    """The command (module doc). Returns {kind: Path}."""
+    from ..core import classify as C
+    from ..core.atomic import output_run
+    from ..core.renderplan import _jsonable       # NaN / Inf -> None (an empty subset's accuracy)
+    from .cmd_render import check_out_dir
+    stream = stream if stream is not None else sys.stderr
+    t0 = time.perf_counter()
+    img, cands, skipped = _load(image, meta, library, codes, snr)
     dem, no_map = _scene_dem(img)
     if img.position is None and no_map is None:
         no_map = "the image has no position.X/Y layers"
@@ -192,16 +214,7 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
         t_w = time.perf_counter() - t1
     nvalid = int(img.valid.sum())
     summary = {
-        "format": "ssmc-classify/1", "image": str(image), "meta": img.meta.get("scene", {}).get("hash"),
-        "shape_px": [nx, ny], "valid_px": nvalid, "bands": list(img.bands.names),
-        "candidates": [{"code": c, "name": cands.names.get(c, "")} for c in cands.codes],
-        "skipped": [{"code": c, "why": w} for c, w in skipped],
-        "noise": ({"source": "--snr", "snr": snr, "reference": "J / pi per band", "model": "shot noise"}
-                  if snr is not None else {"source": "render.json", **img.noise}),
-        "likelihood": "NLL = 1/2 sum_b [(y - m)^2 / v(m) + ln v(m)] (Gaussian, core.noise variance)",
-        "confusable_sigma": C.CONFUSABLE_D, "group_label_base": C.GROUP_LABEL_BASE, "nodata": C.NODATA,
-        "subsets": {"flat_nadir": f"normal within {C.FLAT_DEG} deg of vertical and emission < {C.NADIR_DEG} deg",
-                    "sloped_or_oblique": "every other valid pixel"},
+        **_summary_head(image, img, cands, skipped, snr),
         "hapke": _result_block(res, cands, img, tr), "lambert": _result_block(base, cands, img, tr),
         "seconds": {"hapke": round(t_h, 3), "lambert": round(t_l, 3)},
         "pixels_per_second": {"hapke": nvalid / t_h if t_h > 0 else None,
@@ -231,6 +244,24 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     print(f"ssmc classify: wrote {', '.join(str(p) for p in published.values())} in "
           f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
     return published
+
+
+def _summary_head(image, img, cands, skipped, snr):
+    """summary.json: what the untiled and the tiled run (classify_tiled_file) say alike."""
+    from ..core import classify as C
+    ny, nx = img.shape
+    return {
+        "format": "ssmc-classify/1", "image": str(image), "meta": img.meta.get("scene", {}).get("hash"),
+        "shape_px": [nx, ny], "valid_px": int(img.valid.sum()), "bands": list(img.bands.names),
+        "candidates": [{"code": c, "name": cands.names.get(c, "")} for c in cands.codes],
+        "skipped": [{"code": c, "why": w} for c, w in skipped],
+        "noise": ({"source": "--snr", "snr": snr, "reference": "J / pi per band", "model": "shot noise"}
+                  if snr is not None else {"source": "render.json", **img.noise}),
+        "likelihood": "NLL = 1/2 sum_b [(y - m)^2 / v(m) + ln v(m)] (Gaussian, core.noise variance)",
+        "confusable_sigma": C.CONFUSABLE_D, "group_label_base": C.GROUP_LABEL_BASE, "nodata": C.NODATA,
+        "subsets": {"flat_nadir": f"normal within {C.FLAT_DEG} deg of vertical and emission < {C.NADIR_DEG} deg",
+                    "sloped_or_oblique": "every other valid pixel"},
+    }
 
 
 def _json_default(o):
@@ -303,7 +334,170 @@ def _write_maps(stage, dem, img, res, base):
     return [FILES["class_map"], FILES["confidence_map"], FILES["class_map_lambert"]]
 
 
+TILED_FILES = {"exr": "classes.exr", "class": "class_image.tif", "confidence": "confidence_image.tif",
+               "class_lambert": "class_image_lambert.tif", "summary": "summary.json"}
+
+
+def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None, meta=None, library=(),
+                        codes=None, snr=None, stream=None, max_pixels=None) -> dict:
+    """`classify --tiles` (core.scaleclassify, docs/scaleout.md): the classifier over the image as
+    chunked Dask arrays, one task per block; each finished block saved in DIR/classify-tiles (re-runs
+    skip it); class / confidence written tile by tile as TIFFs on the image's pixel grid, classes.exr
+    where the image fits `max_pixels` (core.outputs.RENDER_BUDGET's), summary.json last, published
+    as one set. Bad input (a grid that does not divide, an unreachable scheduler, ...) raises
+    SSMCInputError before anything is written. Returns {name: Path}."""
+    from ..core import classify as C
+    from ..core import scaleclassify as SC
+    from ..core.atomic import atomic_write_json, cleanup_stale_temps, output_run
+    from ..core.outputs import RENDER_BUDGET
+    from ..core.renderplan import _jsonable
+    from ..core.scaleout import TASK_RETRIES, connect, require_distributed
+    from .cmd_render import check_out_dir
+    stream = stream if stream is not None else sys.stderr
+    t0 = time.perf_counter()
+    require_distributed()
+    if scheduler is not None and local_workers is not None:
+        raise SSMCInputError("give --scheduler or --local-workers, not both", field="--local-workers")
+    img, cands, skipped = _load(image, meta, library, codes, snr)
+    ny, nx = img.shape
+    grid, rows, cols = SC.plan_blocks(img.shape, tiles)
+    out = check_out_dir(out)
+    print(f"ssmc classify: {nx} x {ny} px, {len(img.bands)} bands, {len(cands.codes)} candidates "
+          f"{cands.codes}, {int(img.valid.sum()):,} valid px; {grid[0]}x{grid[1]} blocks of "
+          f"{cols[0]} x {rows[0]} px", file=stream, flush=True)
+    shared = SC.decide(img, cands, snr)          # groups + sky tables of the whole image
+    packed = SC.pack(img)
+    keys = SC.block_keys(packed, rows, cols, img, cands, snr, shared)
+    client, cluster = connect(scheduler, local_workers, stream=stream)
+    import dask.array as da
+    import distributed
+    try:
+        with output_run(out, what="classify") as run:
+            tiles_dir = out / SC.TILES_DIR
+            tiles_dir.mkdir(exist_ok=True)
+            cleanup_stale_temps(tiles_dir)
+            x = da.from_array(packed, chunks=(rows, cols, packed.shape[-1]))
+            y = da.map_blocks(SC.classify_block, x, dtype=np.float64,
+                              chunks=(rows, cols, (len(SC.CHANNELS),)), proto=SC._proto(img), cands=cands,
+                              snr=snr, groups=shared["groups"], tables=shared["tables"])
+            blocks = y.to_delayed()
+            todo = [(i, j) for i in range(len(rows)) for j in range(len(cols))
+                    if not SC.block_done(tiles_dir, keys[i][j], (rows[i], cols[j]))]
+            total = len(rows) * len(cols)
+            prog = {"total": total, "done": total - len(todo), "skipped": total - len(todo),
+                    "dashboard": client.dashboard_link, "eta_s": None if todo else 0.0}
+            print(f"ssmc classify: {prog['skipped']} of {total} blocks done already; {len(todo)} to classify",
+                  file=stream, flush=True)
+            futs = client.compute([blocks[i, j, 0] for i, j in todo], retries=TASK_RETRIES)
+            where = {f.key: ij for f, ij in zip(futs, todo)}
+            t1 = time.perf_counter()
+            for n, fut in enumerate(distributed.as_completed(futs), 1):
+                i, j = where[fut.key]
+                SC.save_block(tiles_dir, keys[i][j], fut.result())
+                fut.release()
+                prog["done"] += 1
+                prog["eta_s"] = round((time.perf_counter() - t1) / n * (len(todo) - n), 1)
+                print(f"ssmc classify: {prog['done']}/{total} blocks done, ETA {prog['eta_s']:.0f} s",
+                      file=stream, flush=True)
+            t_cls = time.perf_counter() - t1
+            atomic_write_json(tiles_dir / "progress.json", prog)
+            nvalid = int(img.valid.sum())
+            summary = {**_summary_head(image, img, cands, skipped, snr),
+                       "tiled": {"grid": list(grid), "block_px": [cols[0], rows[0]], "engine": "dask.array map_blocks",
+                                 "blocks": [[k for k in r] for r in keys], "progress": prog,
+                                 "workers": len(client.scheduler_info().get("workers", {}))},
+                       "seconds": {"hapke+lambert": round(t_cls, 3)},
+                       "pixels_per_second": {"hapke+lambert": (nvalid / t_cls if t_cls > 0 and todo else None)},
+                       "w_retrieval": None, "maps": None,
+                       "maps_skipped": "a tiled run writes the image-grid rasters (class_image*.tif); "
+                                       "the DEM-grid maps are the untiled run's"}
+            st = run.staging
+            desc = {"class": "label (SSMC code, group label >= group_label_base, nodata -1), hapke",
+                    "confidence": "posterior probability of the label (equal priors), hapke",
+                    "class_lambert": "label, flat-ground Lambertian baseline"}
+            for name, ch, dt, nd in (("class", "label.hapke", np.int32, C.NODATA),
+                                     ("confidence", "confidence.hapke", np.float32, "nan"),
+                                     ("class_lambert", "label.lambert", np.int32, C.NODATA)):
+                SC.write_tiff_streamed(st / TILED_FILES[name], img.shape, tiles_dir, keys, rows, cols, ch,
+                                       dtype=dt, nodata=nd, description=json.dumps(
+                                           {"quantity": desc[name], "grid": "the image's pixels (row 0 = top)"}))
+            names = [TILED_FILES["class"], TILED_FILES["confidence"], TILED_FILES["class_lambert"]]
+            if ny * nx <= (max_pixels or RENDER_BUDGET["pixels"]):
+                res = {m: _tiled_result(SC, tiles_dir, keys, rows, cols, img.shape, m, shared, cands)
+                       for m in ("hapke", "lambert")}
+                summary["hapke"] = _result_block(res["hapke"], cands, img, None)
+                summary["lambert"] = _result_block(res["lambert"], cands, img, None)
+                _write_exr(st / TILED_FILES["exr"], res["hapke"], res["lambert"], summary)
+                names.insert(0, TILED_FILES["exr"])
+            else:
+                for m in ("hapke", "lambert"):
+                    summary[m] = _tiled_block_streamed(SC, tiles_dir, keys, rows, cols, m, shared, cands)
+                summary["tiled"]["exr"] = (f"{nx} x {ny} px is over the {max_pixels or RENDER_BUDGET['pixels']:,} px "
+                                           "an in-memory output may hold: TIFFs only")
+            summary["files"] = names + [TILED_FILES["summary"]]
+            (st / TILED_FILES["summary"]).write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=True,
+                                                                allow_nan=False, default=_json_default) + "\n",
+                                                     encoding="utf-8")
+            published = run.publish(names + [TILED_FILES["summary"]])
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    print(f"ssmc classify: wrote {', '.join(str(p) for p in published.values())} in "
+          f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
+    return published
+
+
+def _tiled_result(SC, tiles_dir, keys, rows, cols, shape, method, shared, cands):
+    """core.classify.Result of one method assembled from the block files (an image that fits)."""
+    from ..core import classify as C
+    H, W = shape
+
+    def ch(name, dtype, fill):
+        return SC.load_channel(tiles_dir, keys, rows, cols, f"{name}.{method}", 0, H, 0, W, dtype, fill)
+    groups, dist = shared["groups"][method]
+    return C.Result(method=method, label=ch("label", np.int64, C.NODATA), confidence=ch("confidence", np.float32, np.nan),
+                    margin=ch("margin", np.float32, np.nan), best_code=ch("best_code", np.int64, C.NODATA),
+                    groups=groups, distances=dist, codes=list(cands.codes))
+
+
+def _tiled_block_streamed(SC, tiles_dir, keys, rows, cols, method, shared, cands):
+    """summary.json's block of one method from the block files one block at a time (an image over
+    the in-memory limit): label counts and the mean confidence exact, no margin median."""
+    from ..core import classify as C
+    groups, dist = shared["groups"][method]
+    counts, csum, cn = {}, 0.0, 0
+    r0 = 0
+    for i, h in enumerate(rows):
+        c0 = 0
+        for j, w in enumerate(cols):
+            lab = SC.load_channel(tiles_dir, keys, rows, cols, f"label.{method}", r0, r0 + h, c0, c0 + w,
+                                  np.int64, C.NODATA)
+            conf = SC.load_channel(tiles_dir, keys, rows, cols, f"confidence.{method}", r0, r0 + h, c0, c0 + w,
+                                   np.float64, np.nan)
+            a, b = np.unique(lab[lab != C.NODATA], return_counts=True)
+            for v, k in zip(a.tolist(), b.tolist()):
+                counts[str(v)] = counts.get(str(v), 0) + k
+            ok = np.isfinite(conf)
+            csum += float(conf[ok].sum())
+            cn += int(ok.sum())
+            c0 += w
+        r0 += h
+    return {**_groups_block(groups, dist, cands.codes, cands), "label_pixels": counts,
+            "confidence_mean": csum / cn if cn else None, "margin_median": None}
+
+
 def run(args) -> int:
+    if args.tiles is not None:
+        if args.truth is not None or args.retrieve_w:
+            raise SSMCInputError("a tiled classification writes the classes only (no --truth, --retrieve-w)",
+                                 field="--truth" if args.truth is not None else "--retrieve-w")
+        classify_tiled_file(args.image, args.out, args.tiles, scheduler=args.scheduler,
+                            local_workers=args.local_workers, meta=args.meta, library=args.library,
+                            codes=args.codes, snr=args.snr)
+        return 0
+    if args.scheduler is not None or args.local_workers is not None:
+        raise SSMCInputError("needs --tiles", field="--scheduler" if args.scheduler else "--local-workers")
     classify_file(args.image, args.out, meta=args.meta, library=args.library, codes=args.codes, snr=args.snr,
                   truth=args.truth, retrieve_w=args.retrieve_w)
     return 0

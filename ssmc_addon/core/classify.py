@@ -447,6 +447,20 @@ def confusable_groups(m, var, codes, d_max=CONFUSABLE_D) -> tuple[list[list[int]
     return [sorted(g) for g in groups.values() if len(g) > 1], dist
 
 
+def decide_groups(img: Image, cands: Candidates, *, snr=None, method="hapke", tables=None):
+    """(groups, distances) of `classify` from the whole image's sample (GROUP_SAMPLE pixels at a
+    deterministic stride over the valid pixels), for runs that classify the image block by block."""
+    vidx = np.flatnonzero(img.valid.reshape(-1))
+    s = _sample_idx(vidx, GROUP_SAMPLE)
+    if method == "hapke":
+        if tables is None and np.any(img.sky > 0):
+            tables = _sky_tables(cands, img.h_function)
+        ms = predict_hapke(img, cands, s, tables)
+    else:
+        ms = predict_lambert(img, lambert_albedo(img, cands), s.size)
+    return confusable_groups(ms, _noise_variance(img, ms, snr), cands.codes)
+
+
 @dataclass
 class Result:
     """One classifier's output over the image: label (ny, nx) int64 (code, group label or NODATA),
@@ -476,17 +490,22 @@ def _sample_idx(valid_idx, n):
 
 
 def classify(img: Image, cands: Candidates, *, snr=None, method="hapke", progress=None,
-             chunk_elements=CHUNK_ELEMENTS) -> Result:
+             chunk_elements=CHUNK_ELEMENTS, groups=None, tables=None) -> Result:
     """Classify every valid pixel of `img` with method "hapke" (the forward model at each pixel's
     geometry) or "lambert" (flat-ground Lambertian baseline); module doc. snr: override the
-    image's noise model with shot noise of this SNR at J/pi. progress(fraction, message)."""
+    image's noise model with shot noise of this SNR at J/pi. progress(fraction, message).
+    groups: (groups, distances) decided elsewhere (`decide_groups` over the whole image: a block of
+    a tiled run, core.scaleclassify) instead of from `img`'s own sample; tables: the sky tables
+    (`_sky_tables`) already computed. Per pixel the result depends only on that pixel's data, the
+    candidates and the groups."""
     if method not in ("hapke", "lambert"):
         raise SSMCInputError(f"unknown method {method!r}", field="method")
     ny, nx = img.shape
     nc, nb = len(cands.codes), len(img.bands)
     y_all = img.radiance.reshape(-1, nb)
     vidx = np.flatnonzero(img.valid.reshape(-1))
-    tables = _sky_tables(cands, img.h_function) if (method == "hapke" and np.any(img.sky > 0)) else None
+    if tables is None:
+        tables = _sky_tables(cands, img.h_function) if (method == "hapke" and np.any(img.sky > 0)) else None
     albedo = lambert_albedo(img, cands) if method == "lambert" else None
 
     def model(idx):
@@ -494,9 +513,7 @@ def classify(img: Image, cands: Candidates, *, snr=None, method="hapke", progres
             return predict_hapke(img, cands, idx, tables)
         return predict_lambert(img, albedo, idx.size)
 
-    s = _sample_idx(vidx, GROUP_SAMPLE)
-    ms = model(s)
-    groups, dist = confusable_groups(ms, _noise_variance(img, ms, snr), cands.codes)
+    groups, dist = groups if groups is not None else decide_groups(img, cands, snr=snr, method=method, tables=tables)
     lab_of = np.array([next((GROUP_LABEL_BASE + k for k, g in enumerate(groups) if c in g), c)
                        for c in cands.codes], np.int64)
     label = np.full(ny * nx, NODATA, np.int64)
