@@ -4,6 +4,8 @@
                                         [--psf-mtf 0.3] [--psf-snr 100]
                                         [--speed-px 16384] [--memory-sizes 512 1024 4096]
                                         [--memory-limit-px 131072] [--skip-render]
+    python benchmarks/bench_classify.py --dask-only [--dask-workers 1 2] [--dask-px 262144]
+                                        [--dask-grid 4] [--dask-repeats 3]
 
 Accuracy (needs bpy): the synthetic hill (scenes/example.toml: tilted plane, flat ground, a
 Gaussian hill, five SSMC codes) rendered noise-free (deferred, 1 sample per pixel) under three
@@ -27,7 +29,11 @@ output rasters whole and classifies --memory-limit-px of its pixels (every chunk
 size, so the working set peaks in the first: the full 4096 x 4096 run would take ~25 min here),
 with the image's own arrays reported apart from the working set (core.classify.CHUNK_ELEMENTS).
 
-Writes benchmarks/results/bench_classify.{json,png} with the command that made them.
+Tiled (issue #19 item 3, --dask-only): the speed image classified block by block on a Dask
+LocalCluster of 1 and of 2 workers (dask_speed): pixels/s side by side in one run.
+
+Writes benchmarks/results/bench_classify.{json,png} (--dask-only: bench_classify_dask.json) with
+the command that made them.
 """
 from __future__ import annotations
 
@@ -222,6 +228,59 @@ def memory(args):
     return out
 
 
+def dask_speed(args):
+    """Issue #19 item 3: pixels/s of the tiled classifier (core.scaleclassify.compute_blocks, Hapke
+    and baseline per block) on a LocalCluster of K worker processes (1 thread each), the same
+    synthetic image cut into --dask-grid blocks; the cluster is started and warmed (imports, one
+    block) before the clock starts; the runs alternate K (and the untiled in-process classifier,
+    workers = 0 in the results) to share the machine's load fairly."""
+    from ssmc_addon.core import scaleclassify as SC
+    from ssmc_addon.core.scaleout import connect
+    side = int(round(args.dask_px ** 0.5))
+    img, cands = synthetic_image(side)
+    g = args.dask_grid
+    shape, rows, cols = SC.plan_blocks(img.shape, f"{g}x{g}")
+    shared = SC.decide(img, cands, 100.0)
+    packed = SC.pack(img)
+    todo = [(i, j) for i in range(len(rows)) for j in range(len(cols))]
+    from ssmc_addon.core import classify as C
+    runs = []
+    C.classify(img, cands, snr=100.0)                     # warm-up
+    for rep in range(args.dask_repeats):
+        t = time.perf_counter()
+        for m in ("hapke", "lambert"):
+            C.classify(img, cands, snr=100.0, method=m)
+        dt = time.perf_counter() - t
+        runs.append({"workers": 0, "repeat": rep, "pixels": side * side, "blocks": 1, "seconds": dt,
+                     "pixels_per_second": side * side / dt})
+        print(f"untiled core.classify (hapke + lambert) in this process: {side}x{side} px: {dt:.2f} s, "
+              f"{side * side / dt:,.0f} px/s", flush=True)
+        for k in args.dask_workers:
+            client, cluster = connect(None, k, stream=sys.stdout)
+            try:
+                list(SC.compute_blocks(client, img, cands, 100.0, shared, rows, cols, todo[:k], packed=packed))
+                t = time.perf_counter()
+                n = sum(1 for _ in SC.compute_blocks(client, img, cands, 100.0, shared, rows, cols, todo,
+                                                     packed=packed))
+                dt = time.perf_counter() - t
+            finally:
+                client.close()
+                cluster.close()
+            runs.append({"workers": k, "repeat": rep, "pixels": side * side, "blocks": n, "seconds": dt,
+                         "pixels_per_second": side * side / dt})
+            print(f"dask classify (hapke + lambert): {side}x{side} px in {g}x{g} blocks, {k} worker(s): "
+                  f"{dt:.2f} s, {side * side / dt:,.0f} px/s", flush=True)
+    best = {k: max(r["pixels_per_second"] for r in runs if r["workers"] == k) for k in [0, *args.dask_workers]}
+    print(f"dask classify: {args.dask_workers[0]} worker vs untiled in-process: "
+          f"{best[args.dask_workers[0]] / best[0]:.2f} x the pixels/s", flush=True)
+    k0 = args.dask_workers[0]
+    for k in args.dask_workers[1:]:
+        print(f"dask classify: {k} vs {k0} worker(s): {best[k] / best[k0]:.2f} x the pixels/s (best of "
+              f"{args.dask_repeats}; {os.cpu_count()} CPUs on this machine, shared)", flush=True)
+    return {"runs": runs, "best_pixels_per_second": best, "grid": [g, g], "bands": len(img.bands),
+            "candidates": len(cands.codes)}
+
+
 def chart(rows, path):
     import matplotlib
     matplotlib.use("Agg")
@@ -262,6 +321,12 @@ def main(argv=None):
     ap.add_argument("--name", default="bench_classify")
     ap.add_argument("--memory-limit-px", type=int, default=131072,
                     help="pixels classified in each memory run (0: all; see one_size)")
+    ap.add_argument("--dask-only", action="store_true",
+                    help="only the tiled classifier's pixels/s on 1 vs 2 Dask workers (results/<name>_dask.json)")
+    ap.add_argument("--dask-workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--dask-px", type=int, default=262144, help="pixels of the dask speed image (square)")
+    ap.add_argument("--dask-grid", type=int, default=4, help="blocks per side of the dask speed image")
+    ap.add_argument("--dask-repeats", type=int, default=3)
     ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--limit", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -271,6 +336,12 @@ def main(argv=None):
     res = {"command": "python benchmarks/bench_classify.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0]},
            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if args.dask_only:
+        res["dask"] = dask_speed(args)
+        OUT.mkdir(parents=True, exist_ok=True)
+        (OUT / f"{args.name}_dask.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
+        print(f"wrote {OUT / (args.name + '_dask.json')}")
+        return 0
     if not args.skip_render:
         with tempfile.TemporaryDirectory(prefix="ssmc_bench_classify_") as tmp:
             rows, vi, cands = accuracy(args, Path(tmp))

@@ -351,7 +351,7 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     from ..core.atomic import atomic_write_json, cleanup_stale_temps, output_run
     from ..core.outputs import RENDER_BUDGET
     from ..core.renderplan import _jsonable
-    from ..core.scaleout import TASK_RETRIES, connect, require_distributed
+    from ..core.scaleout import connect, require_distributed
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
@@ -369,18 +369,11 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     packed = SC.pack(img)
     keys = SC.block_keys(packed, rows, cols, img, cands, snr, shared)
     client, cluster = connect(scheduler, local_workers, stream=stream)
-    import dask.array as da
-    import distributed
     try:
         with output_run(out, what="classify") as run:
             tiles_dir = out / SC.TILES_DIR
             tiles_dir.mkdir(exist_ok=True)
             cleanup_stale_temps(tiles_dir)
-            x = da.from_array(packed, chunks=(rows, cols, packed.shape[-1]))
-            y = da.map_blocks(SC.classify_block, x, dtype=np.float64,
-                              chunks=(rows, cols, (len(SC.CHANNELS),)), proto=SC._proto(img), cands=cands,
-                              snr=snr, groups=shared["groups"], tables=shared["tables"])
-            blocks = y.to_delayed()
             todo = [(i, j) for i in range(len(rows)) for j in range(len(cols))
                     if not SC.block_done(tiles_dir, keys[i][j], (rows[i], cols[j]))]
             total = len(rows) * len(cols)
@@ -388,13 +381,10 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
                     "dashboard": client.dashboard_link, "eta_s": None if todo else 0.0}
             print(f"ssmc classify: {prog['skipped']} of {total} blocks done already; {len(todo)} to classify",
                   file=stream, flush=True)
-            futs = client.compute([blocks[i, j, 0] for i, j in todo], retries=TASK_RETRIES)
-            where = {f.key: ij for f, ij in zip(futs, todo)}
             t1 = time.perf_counter()
-            for n, fut in enumerate(distributed.as_completed(futs), 1):
-                i, j = where[fut.key]
-                SC.save_block(tiles_dir, keys[i][j], fut.result())
-                fut.release()
+            done = SC.compute_blocks(client, img, cands, snr, shared, rows, cols, todo, packed=packed)
+            for n, ((i, j), arr) in enumerate(done, 1):
+                SC.save_block(tiles_dir, keys[i][j], arr)
                 prog["done"] += 1
                 prog["eta_s"] = round((time.perf_counter() - t1) / n * (len(todo) - n), 1)
                 print(f"ssmc classify: {prog['done']}/{total} blocks done, ETA {prog['eta_s']:.0f} s",

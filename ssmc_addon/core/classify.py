@@ -490,13 +490,13 @@ def _sample_idx(valid_idx, n):
 
 
 def classify(img: Image, cands: Candidates, *, snr=None, method="hapke", progress=None,
-             chunk_elements=CHUNK_ELEMENTS, groups=None, tables=None) -> Result:
+             chunk_elements=CHUNK_ELEMENTS, groups=None, tables=None, albedo=None) -> Result:
     """Classify every valid pixel of `img` with method "hapke" (the forward model at each pixel's
     geometry) or "lambert" (flat-ground Lambertian baseline); module doc. snr: override the
     image's noise model with shot noise of this SNR at J/pi. progress(fraction, message).
     groups: (groups, distances) decided elsewhere (`decide_groups` over the whole image: a block of
     a tiled run, core.scaleclassify) instead of from `img`'s own sample; tables: the sky tables
-    (`_sky_tables`) already computed. Per pixel the result depends only on that pixel's data, the
+    (`_sky_tables`), albedo: `lambert_albedo` already computed. Per pixel the result depends only on that pixel's data, the
     candidates and the groups."""
     if method not in ("hapke", "lambert"):
         raise SSMCInputError(f"unknown method {method!r}", field="method")
@@ -506,7 +506,8 @@ def classify(img: Image, cands: Candidates, *, snr=None, method="hapke", progres
     vidx = np.flatnonzero(img.valid.reshape(-1))
     if tables is None:
         tables = _sky_tables(cands, img.h_function) if (method == "hapke" and np.any(img.sky > 0)) else None
-    albedo = lambert_albedo(img, cands) if method == "lambert" else None
+    if albedo is None and method == "lambert":
+        albedo = lambert_albedo(img, cands)
 
     def model(idx):
         if method == "hapke":

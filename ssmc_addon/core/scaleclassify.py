@@ -68,16 +68,18 @@ def pack(img) -> np.ndarray:
                            np.asarray(img.radiance, np.float32)], -1)
 
 
-def classify_block(x, *, proto, cands, snr, groups, tables):
-    """One block (h, w, 6 + nb) -> (h, w, len(CHANNELS)) float64 (the map_blocks function)."""
+def classify_block(x, ctx):
+    """One block (h, w, 6 + nb) -> (h, w, len(CHANNELS)) float64 (the map_blocks function); ctx:
+    what every block shares (`context`)."""
     from .classify import classify
+    proto, cands, snr, groups = ctx["proto"], ctx["cands"], ctx["snr"], ctx["groups"]
     sub = dataclasses.replace(proto, incidence_deg=x[..., 0], emission_deg=x[..., 1], azimuth_deg=x[..., 2],
                               sun_visibility=x[..., 3], sky_view=x[..., 4], valid=x[..., 5] > 0.5,
                               radiance=x[..., 6:])
     out = np.empty(x.shape[:2] + (len(CHANNELS),), np.float64)
     for k, method in enumerate(("hapke", "lambert")):
         r = classify(sub, cands, snr=snr, method=method, groups=groups[method],
-                     tables=tables if method == "hapke" else None)
+                     tables=ctx["tables"] if method == "hapke" else None, albedo=ctx["albedo"])
         out[..., 4 * k + 0] = r.label
         out[..., 4 * k + 1] = r.confidence
         out[..., 4 * k + 2] = r.margin
@@ -87,12 +89,44 @@ def classify_block(x, *, proto, cands, snr, groups, tables):
 
 def decide(img, cands, snr):
     """What the blocks share, decided once on the whole image: {"groups": {method: (groups,
-    distances)}, "tables": sky tables or None} (core.classify.decide_groups, _sky_tables)."""
-    from .classify import _sky_tables, decide_groups
+    distances)}, "tables": sky tables or None, "albedo": the baseline's A_c} (core.classify.
+    decide_groups, _sky_tables, lambert_albedo)."""
+    from .classify import _sky_tables, decide_groups, lambert_albedo
     tables = _sky_tables(cands, img.h_function) if np.any(img.sky > 0) else None
-    return {"tables": tables,
+    return {"tables": tables, "albedo": lambert_albedo(img, cands),
             "groups": {m: decide_groups(img, cands, snr=snr, method=m, tables=tables if m == "hapke" else None)
                        for m in ("hapke", "lambert")}}
+
+
+def compute_blocks(client, img, cands, snr, shared, rows, cols, todo, *, packed=None, retries=None):
+    """Yield ((i, j), result block (h, w, len(CHANNELS)) float64) for the blocks `todo` as they
+    finish on `client`'s cluster: `dask.array.map_blocks(classify_block)` over the packed pixel
+    arrays (chunks = the blocks), only the blocks asked for computed; a task whose worker died is
+    retried `retries` times (default core.scaleout.TASK_RETRIES)."""
+    import dask.array as da
+    import distributed
+
+    from .scaleout import TASK_RETRIES
+    packed = pack(img) if packed is None else packed
+    import uuid
+    # keys of their own per call: a second call on the same client never meets keys the first is
+    # still releasing (distributed cancels such tasks: "lost dependencies")
+    run = uuid.uuid4().hex[:12]
+    x = da.from_array(packed, chunks=(tuple(rows), tuple(cols), packed.shape[-1]), name=f"ssmc-classify-in-{run}")
+    import dask
+    # the shared context (sky tables: MBs) one key of the graph, not embedded in every task
+    ctx = dask.delayed({"proto": _proto(img), "cands": cands, "snr": snr, **shared}, traverse=False,
+                       name=f"ssmc-classify-ctx-{run}")
+    y = da.map_blocks(classify_block, x, ctx, dtype=np.float64,
+                      chunks=(tuple(rows), tuple(cols), (len(CHANNELS),)), name=f"ssmc-classify-block-{run}")
+    blocks = y.to_delayed()
+    futs = client.compute([blocks[i, j, 0] for i, j in todo],
+                          retries=TASK_RETRIES if retries is None else retries)
+    where = {f.key: ij for f, ij in zip(futs, todo)}
+    for fut in distributed.as_completed(futs):
+        out = fut.result()
+        fut.release()
+        yield where[fut.key], out
 
 
 def _jsonable_params(p):
