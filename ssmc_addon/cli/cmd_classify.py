@@ -17,6 +17,10 @@ flat-ground Lambertian baseline (docs/classify.md). Outputs, published atomicall
   matrices, overall accuracy and kappa of both methods (all pixels, flat nadir, sloped or oblique).
 Bad input (image and metadata disagreeing in size, bands or units, missing geometry layers, unknown
 codes) exits 2 naming the file and field before anything is written.
+With --tiles AUTO|NxM [--scheduler ADDRESS | --local-workers K] (`classify_tiled_file`,
+core.scaleclassify, docs/scaleout.md "Classification"): the same classifier over the image as
+chunked Dask arrays, one task per block, the same result per pixel; class / confidence written
+tile by tile as image-grid TIFFs, classes.exr where the image fits, one summary.json.
 """
 from __future__ import annotations
 
