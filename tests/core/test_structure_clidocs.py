@@ -70,11 +70,17 @@ def test_every_command_has_an_example_and_every_example_parses():
 def _returned_codes(path: Path) -> set:
     """Integer literals a command module's run() path returns (return 3, return 2 if ... else 0)."""
     codes = set()
+
+    def status_literals(node):       # int literals of the returned value itself, not a call's arguments
+        if isinstance(node, ast.Constant) and type(node.value) is int:
+            codes.add(node.value)
+        elif not isinstance(node, (ast.Call, ast.Subscript, ast.Dict, ast.List, ast.ListComp, ast.DictComp)):
+            for child in ast.iter_child_nodes(node):
+                status_literals(child)
+
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.Return) and node.value is not None:
-            for sub in ast.walk(node.value):
-                if isinstance(sub, ast.Constant) and type(sub.value) is int:
-                    codes.add(sub.value)
+            status_literals(node.value)
     return codes
 
 
