@@ -213,16 +213,19 @@ def _rows(idx, a, b):
 
 def _hg_rows(a, cg, out, tmp):
     """One Henyey-Greenstein lobe into out (m, nb): the same operations, in the same order, as
-    hapke._hg (cancellation-free near |a| -> 1; paper Eq. 2), so the two agree bit for bit."""
+    hapke._hg (textbook form; the cancellation-free one below hapke.HG_STABLE_BELOW; paper Eq. 2),
+    so the two agree bit for bit."""
     a = np.asarray(a, dtype=np.float64)     # scalar or per band (nb,)
-    aa = np.abs(a)
-    om = 1.0 - aa
-    np.multiply(cg, np.sign(a), out=tmp)
+    np.multiply(cg, 2.0 * a, out=tmp)
     tmp += 1.0
-    tmp *= 2.0 * aa
-    tmp += om * om
+    tmp += a * a
+    near = None
+    if np.any((1.0 - np.abs(a)) ** 2 < hapke.HG_STABLE_BELOW):
+        near = tmp < hapke.HG_STABLE_BELOW
     np.power(tmp, 1.5, out=tmp)
-    np.divide((1.0 - a) * (1.0 + a), tmp, out=out)
+    np.divide(1.0 - a * a, tmp, out=out)
+    if near is not None and near.any():
+        out[near] = hapke._hg_stable(np.broadcast_to(a, out.shape)[near], np.broadcast_to(cg, out.shape)[near])
     return out
 
 

@@ -75,19 +75,36 @@ class Terms:
 # Diffuse term
 # ============================================================================================
 
+#: Henyey-Greenstein denominators below this are evaluated in the cancellation-free form (_hg):
+#: the textbook sum 1 + 2 a cos g + a^2 has a relative rounding error of about 2e-16 / value, so it
+#: is kept (bit for bit as before) down to here, where that error is 2e-10.
+HG_STABLE_BELOW = 1e-6
+
+
+def _hg_stable(a, cg):
+    """(1 - a)(1 + a) / [(1 - |a|)^2 + 2|a|(1 + sign(a) cos g)]^(3/2): the lobe near its pole."""
+    aa = np.abs(a)
+    om = 1.0 - aa
+    return (1.0 - a) * (1.0 + a) / ((1.0 + np.sign(a) * cg) * (2.0 * aa) + om * om) ** 1.5
+
+
 def _hg(a, cg):
     """Henyey-Greenstein lobe (1 - a^2)/(1 + 2 a cos g + a^2)^(3/2), dimensionless (paper Eq. 2).
 
-    Written without cancellation near |a| -> 1: 1 - a^2 = (1 - a)(1 + a) and
-    1 + 2 a cos g + a^2 = (1 - |a|)^2 + 2 |a| (1 + sign(a) cos g), a sum of non-negative terms, so
-    at the open bound (|a| = 1 - 1e-9, g at the lobe's peak) it stays (1 - |a|)^2 > 0 instead of
-    rounding to 0 (Inf). Equal to the textbook form to rounding elsewhere.
+    The textbook form, except where its denominator is below HG_STABLE_BELOW (|a| > 0.999 near
+    the lobe's peak): there the sum cancels (at |a| = 1 - 1e-9, g at the peak, it rounds to 0 and
+    the lobe to Inf) and _hg_stable, a sum of non-negative terms >= (1 - |a|)^2 > 0, is used.
     """
     a = np.asarray(a, dtype=np.float64)
-    aa = np.abs(a)
-    om = 1.0 - aa
-    den = (1.0 + np.sign(a) * cg) * (2.0 * aa) + om * om
-    return (1.0 - a) * (1.0 + a) / den ** 1.5
+    den = 1.0 + 2.0 * a * cg + a * a
+    p = (1.0 - a * a) / den ** 1.5
+    if np.any((1.0 - np.abs(a)) ** 2 < HG_STABLE_BELOW):       # only a lobe that close to its pole
+        near = den < HG_STABLE_BELOW
+        if np.any(near):
+            shape = np.broadcast_shapes(np.shape(a), np.shape(cg))
+            p = np.array(np.broadcast_to(p, shape))
+            p[near] = _hg_stable(np.broadcast_to(a, shape)[near], np.broadcast_to(cg, shape)[near])
+    return p
 
 
 def phase_function(cos_g, params: HapkeParams):
