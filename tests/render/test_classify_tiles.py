@@ -9,11 +9,15 @@ unreachable scheduler): exit 2 naming the field, nothing written."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
+from ssmc_addon.core.paths import ROOT_DIR
 from tests.render.test_classify_render import CODES, _run, _scene
 
 pytest.importorskip("distributed")
@@ -61,15 +65,22 @@ def test_tiled_classification_equals_untiled(runs):
 
 def test_rerun_skips_blocks_and_streamed_summary(runs, tmp_path):
     tmp, img, _err = runs
-    from ssmc_addon.cli.cmd_classify import classify_tiled_file
     out = tmp_path / "again"
     out.mkdir()
     shutil.copytree(tmp / "tiled" / "classify-tiles", out / "classify-tiles")   # keyed by content
-    import io
-    stream = io.StringIO()
-    pub = classify_tiled_file(img, out, "2x2", local_workers=1, codes=CODES, stream=stream, max_pixels=100)
-    assert "4 of 4 blocks done already; 0 to classify" in stream.getvalue()
-    assert sorted(pub) == ["class_image.tif", "class_image_lambert.tif", "confidence_image.tif", "summary.json"]
+    # the Python API (max_pixels forces the large-image path) in its own process: a LocalCluster
+    # started inside the pytest process kept it from exiting on Python 3.11 (bpy 4.5 series)
+    code = ("import io, json, sys; from ssmc_addon.cli.cmd_classify import classify_tiled_file; "
+            "s = io.StringIO(); "
+            f"pub = classify_tiled_file({str(img)!r}, {str(out)!r}, '2x2', local_workers=1, codes={CODES!r}, "
+            "stream=s, max_pixels=100); "
+            "print(json.dumps({'log': s.getvalue(), 'pub': sorted(pub)}))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT_DIR, capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "PYTHONNOUSERSITE": "1"})
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert "4 of 4 blocks done already; 0 to classify" in res["log"]
+    assert res["pub"] == ["class_image.tif", "class_image_lambert.tif", "confidence_image.tif", "summary.json"]
     s0 = json.loads((tmp / "full" / "summary.json").read_text())
     s1 = json.loads((out / "summary.json").read_text())
     for m in ("hapke", "lambert"):
