@@ -59,3 +59,22 @@ def shared_dir() -> Path:
 @pytest.fixture
 def series() -> str:
     return os.environ.get("SSMC_SERIES", "current")
+
+
+# The bpy 4.5 (Python 3.11) test process stayed alive after the whole suite had passed, idle with
+# four threads waiting (seen in CI since the Dask scale-out tests; the current series exits). So
+# once pytest has finished and printed its summary, the process ends with pytest's own exit
+# status instead of waiting on threads at interpreter shutdown.
+_SESSION = {}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _SESSION["status"] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    if "status" in _SESSION and os.environ.get("SSMC_TEST_HARD_EXIT", "1") == "1":
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_SESSION["status"])
