@@ -14,7 +14,15 @@ Round-robin over the methods in each round (they share the machine's load); medi
 `repeats` rounds, as sample-band evaluations per second of wall time, and per second of process
 CPU time (all threads; on a machine shared with other jobs the wall-time rate of a single-threaded
 method is its CPU-time rate divided by the load it competes with). Also at 224 bands: each H method and the
-smooth (theta_bar 0) case. Writes benchmarks/results/bench_bandkernel.{json,png} with the command.
+smooth (theta_bar 0) case.
+Mixed materials (`mixed_224`, also alone with --mixed-only): what the deferred render of a land-cover
+map feeds band_radiance: 4 materials (2 smooth, 2 rough) in patches with 20% of the pixels mixed,
+4 samples per pixel averaged, 224 bands, sun visibility and sky term: the per-material path (each
+material's rows gathered, evaluated, scattered, then the pixel mean) against the stacked path
+(`bandkernel._stacked_rows`: one gather per step from the materials' stacked tables, pixel mean per
+block) at block sizes of 16384 and 65536 elements, with one thread and with two; the outputs are
+checked equal bit for bit. Writes benchmarks/results/bench_bandkernel.{json,png} with the command
+(--mixed-only: bench_bandkernel_mixed.json).
 """
 from __future__ import annotations
 
@@ -58,6 +66,73 @@ def timed(fns, reps):
     return times, cpu
 
 
+def _meta(cmd):
+    return {"command": cmd, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "load_average": list(os.getloadavg()),
+            "note": "2 CPU cores shared with other processes during the run: medians of round-robin rounds"}
+
+
+def mixed_materials(reps, nb=224, width=256, rows=36, k=4):
+    """The mixed-material comparison of the module doc: {method: {median_s, best_s, cpu_s,
+    evals_per_s}} plus the checks; printed."""
+    rng = np.random.default_rng(5)
+    npx = width * rows
+    # land-cover patches of 16 x 16 pixels, 20% of the pixels with one sample of another material
+    patch = rng.integers(0, 4, size=(rows // 16 + 1, width // 16 + 1))
+    px_code = np.repeat(np.repeat(patch, 16, axis=0), 16, axis=1)[:rows, :width].reshape(-1)
+    codes = np.repeat(px_code, k)
+    mixed = rng.random(npx) < 0.2
+    codes[np.nonzero(mixed)[0] * k] = rng.integers(0, 4, int(mixed.sum()))
+    n = codes.size
+    normal = rng.normal(size=(n, 3)) * [0.3, 0.3, 1.0]
+    normal[:, 2] = np.abs(normal[:, 2]) + 0.2
+    to_sun = np.array([0.35, -0.25, 0.9])
+    to_view = np.broadcast_to([0.0, 0.0, 1.0], (n, 3))
+    vis = (rng.random(n) > 0.1).astype(float)
+    svf = rng.uniform(0.6, 1.0, n)
+    wl = np.linspace(0.412, 2.438, nb)
+    bands = BandSet.gaussian(wl, np.full(nb, 0.01))
+    il = BandIllumination(direct=rng.uniform(200, 1800, nb), sky=rng.uniform(10, 200, nb), source="bench")
+    mats = {c: HapkeParams(w=rng.uniform(0.05, 0.95, nb), h=0.05 + 0.01 * c, xi=-0.2 + 0.1 * c,
+                           theta_bar_deg=(0.0, 0.0, 15.0, 25.0)[c]) for c in range(4)}
+    tables = {c: bandkernel.sky_table(p) for c, p in mats.items()}
+    out = np.empty((npx, nb))
+
+    def run(stacked, block, threads):
+        def f():
+            keep_s, keep_b = bandkernel._stackable, bandkernel.STACK_BLOCK_ELEMENTS
+            if not stacked:
+                bandkernel._stackable = lambda mat: False
+            bandkernel.STACK_BLOCK_ELEMENTS = block
+            try:
+                return bandkernel.band_radiance(mats, codes, normal, to_sun, to_view, vis, svf, bands, il,
+                                                samples_per_pixel=k, sky_tables=tables, threads=threads, out=out)
+            finally:
+                bandkernel._stackable, bandkernel.STACK_BLOCK_ELEMENTS = keep_s, keep_b
+        return f
+
+    fns = {"per material": run(False, 65536, 1), "per material, 2 threads": run(False, 65536, 2),
+           "stacked, block 16384": run(True, 16384, 1), "stacked, block 65536": run(True, 65536, 1),
+           "stacked, block 65536, 2 threads": run(True, 65536, 2)}
+    ref = None
+    for name, f in fns.items():            # warm caches; every method gives the same bits
+        got = f().copy()
+        ref = got if ref is None else ref
+        assert np.array_equal(got, ref), name
+    times, cpu = timed(fns, reps)
+    res = {"samples": n, "pixels": npx, "bands": nb, "samples_per_pixel": k, "bit_identical": True,
+           "mixed_pixels": float(np.mean(np.any(codes.reshape(-1, k) != codes.reshape(-1, k)[:, :1], axis=1)))}
+    base = _median(times["per material"])
+    for name, ts in times.items():
+        res[name] = {"median_s": _median(ts), "best_s": min(ts), "cpu_s": _median(cpu[name]),
+                     "evals_per_s": n * nb / _median(ts), "speedup_vs_per_material": base / _median(ts)}
+        print(f"mixed materials, 224 bands, {n:,} samples: {name:32s} {_median(ts):.3f} s median "
+              f"(best {min(ts):.3f}, CPU {_median(cpu[name]):.3f} s), {n * nb / _median(ts) / 1e6:5.1f} M/s, "
+              f"{base / _median(ts):.2f}x per material", flush=True)
+    return res
+
+
 def material(nb, rng, theta_bar=20.0):
     return HapkeParams(w=rng.uniform(0.05, 0.95, nb), h=0.05, xi=-0.2, theta_bar_deg=theta_bar, s=5.0, n=1.5,
                        temperature_k=300.0)
@@ -68,8 +143,16 @@ def main() -> int:
     ap.add_argument("--n", type=int, default=20000, help="samples (geometries), default 20000")
     ap.add_argument("--bands", type=int, nargs="+", default=[3, 10, 30, 60, 120, 224])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--mixed-only", action="store_true", help="only the mixed-material comparison")
     args = ap.parse_args()
     n, reps = args.n, args.repeats
+    if args.mixed_only:
+        res = mixed_materials(reps)
+        cmd = f"python benchmarks/bench_bandkernel.py --mixed-only --repeats {reps}"
+        OUT.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(OUT / "bench_bandkernel_mixed.json", {"meta": _meta(cmd), "mixed_224": res})
+        print(f"wrote {OUT / 'bench_bandkernel_mixed.json'}")
+        return 0
     rng = np.random.default_rng(0)
     i, e, psi = rng.uniform(0, 89, n), rng.uniform(0, 89, n), rng.uniform(0, 180, n)
     g = geometry_from_angles(i, e, psi)
@@ -135,14 +218,12 @@ def main() -> int:
         print(f"224 bands, {label:18s}: " + "  ".join(f"{k} {row[k]['evals_per_s'] / 1e6:6.1f} M/s" for k in fns),
               flush=True)
 
+    results["mixed_224"] = mixed_materials(reps)
     cmd = f"python benchmarks/bench_bandkernel.py --n {n} --bands {' '.join(map(str, args.bands))} --repeats {reps}"
-    meta = {"command": cmd, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
-            "numpy": np.__version__, "n_samples": n,
-            "model": "diffuse + opposition + hg1 + roughness 20 deg + Shepard specular (Smith) + thermal 300 K, "
-                     "exact H, radiance, float64; band_radiance also sun visibility, sky term with V_d",
-            "load_average": list(os.getloadavg()),
-            "note": "2 CPU cores shared with other processes during the run: medians of round-robin rounds"}
+    meta = _meta(cmd)
+    meta.update({"n_samples": n,
+                 "model": "diffuse + opposition + hg1 + roughness 20 deg + Shepard specular (Smith) + thermal 300 K, "
+                          "exact H, radiance, float64; band_radiance also sun visibility, sky term with V_d"})
     OUT.mkdir(parents=True, exist_ok=True)
     atomic_write_json(OUT / "bench_bandkernel.json", {"meta": meta, "results": results})
 

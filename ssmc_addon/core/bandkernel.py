@@ -52,6 +52,11 @@ TERMS = ("diffuse", "specular", "thermal", "sky")
 #: float64 elements per inner block (rows = BLOCK_ELEMENTS // nb samples, 16..4096): the block's
 #: few scratch arrays (128 KiB each) stay in the cache while every band-dependent step runs.
 BLOCK_ELEMENTS = 16384
+#: The same for band_radiance's blocks of mixed materials (`_stacked_rows`; rows a multiple of the
+#: samples per pixel): larger, as fewer numpy calls per sample-band outweigh the cache there
+#: (`python benchmarks/bench_bandkernel.py --mixed-only`: 4 materials, 224 bands, 1 thread: 0.21 s
+#: at 65536 against 0.26 s at 16384; 0.15 s on 2 threads; the per-material path 0.27 s).
+STACK_BLOCK_ELEMENTS = 65536
 
 _FOUR_PI = 4.0 * math.pi
 
@@ -615,6 +620,9 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
     if k < 1 or n % k:
         raise SSMCInputError(f"{n} samples are not a whole number of pixels of {k} samples", field="samples_per_pixel")
     chunk = max(k, (int(chunk) // k) * k)
+    if isinstance(threads, (int, np.integer)) and not isinstance(threads, bool) and threads > 1:
+        # at least one chunk per thread, of equal size (the result does not depend on the chunks)
+        chunk = min(chunk, max(k, -(-(-(-n // int(threads))) // k) * k))
     wl = np.array([float(b.center_um) for b in bands])
     present = [int(c) for c in np.unique(codes) if c >= 0]
     mats, planck, skyt = {}, {}, {}
@@ -636,8 +644,25 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
         raise SSMCInputError(f"out must be a ({n // k}, {nb}) {np.dtype(dtype)} array, got {out.shape} "
                              f"{out.dtype}", field="out")
 
+    stack = mi = None
+    if present and all(_stackable(mats[c]) for c in present):
+        # every material's band work is gathers and per-band vectors: blocks may mix materials
+        stack = _Stack([mats[c] for c in present], direct, esky, [planck.get(c) for c in present],
+                       [skyt[c] for c in present] if skyt else None)
+        pa = np.asarray(present)
+        j = np.minimum(np.searchsorted(pa, codes), pa.size - 1)
+        mi = np.where(pa[j] == codes, j, -1)
+
     def one_chunk(a):
         b = min(n, a + chunk)
+        if stack is not None:
+            dst = out[a // k:b // k]
+            tgt = dst if out.dtype == np.float64 else np.empty(dst.shape)
+            _stacked_rows(stack, mi[a:b], normal[a:b], to_sun[a:b], to_view[a:b], vis[a:b], svf[a:b], direct,
+                          terms, k, rows, tgt)
+            if tgt is not dst:
+                dst[...] = tgt
+            return b
         cc = codes[a:b]
         c0 = int(cc[0])
         if c0 >= 0 and np.all(cc == c0):
@@ -737,3 +762,192 @@ def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck,
             s1 *= esky
             out += s1
     return L
+
+
+# ============================================================================================
+# band_radiance over rows of several materials: one gather per step from stacked tables
+# ============================================================================================
+
+def _stackable(mat: _Material) -> bool:
+    """Materials whose band-dependent work is table gathers and per-band vectors only (exact H,
+    one phase function and one specular exponent for every band): their rows can be mixed in one
+    block (`_Stack`). Others go through `_radiance_rows`, one material at a time."""
+    return mat.h_function == "exact" and mat.phase_uniform and (not mat.has_spec or mat.spec_uniform)
+
+
+_STACK_CACHE: list = []      # [(materials, sky tables, _StackTables)], most recent last (at most 2)
+
+
+@dataclasses.dataclass
+class _StackTables:
+    htab: np.ndarray         # (nm NFINE, nb): material j's exact-H rows at j NFINE (same values as _exact_rows)
+    sky: np.ndarray | None   # (nm _SKY_FINE, nb) q(mu) rows, material j at j _SKY_FINE
+    sky_slope: np.ndarray | None
+
+
+def _stack_tables(mats: tuple, skyts: tuple | None) -> _StackTables:
+    """The stacked tables of `mats` (and their sky tables), kept for the next call with the same
+    objects (shade calls band_radiance once per band of image rows). The cache holds references to
+    the keys' objects, so an id is never reused while its entry lives."""
+    key = (tuple(id(m) for m in mats), None if skyts is None else tuple(id(s) for s in skyts))
+    for i, (k, _m, _s, tab) in enumerate(_STACK_CACHE):
+        if k == key:
+            return tab
+    htab = np.concatenate([m.htab for m in mats], axis=0)
+    sky = slope = None
+    if skyts is not None:
+        sky = np.concatenate([s.fine for s in skyts], axis=0)
+        slope = np.concatenate([s.slope for s in skyts], axis=0)
+    tab = _StackTables(htab=htab, sky=sky, sky_slope=slope)
+    _STACK_CACHE.append((key, mats, skyts, tab))
+    del _STACK_CACHE[:-2]
+    return tab
+
+
+class _Stack:
+    """Per-band vectors of the materials of one band_radiance call, one row per material (the
+    per-sample material index selects the row), and the stacked tables."""
+
+    def __init__(self, mats: list, direct, esky, planck: list, skyts: list | None):
+        nb = mats[0].nb
+        self.mats = mats
+        self.nb = nb
+        self.tables = _stack_tables(tuple(mats), None if skyts is None else tuple(skyts))
+        self.wj = np.stack([m.w * direct for m in mats])                      # J w per band
+        self.b0 = np.stack([np.broadcast_to(np.asarray(m.b0, dtype=np.float64), (nb,)) for m in mats])
+        self.has_spec = np.array([m.has_spec for m in mats])
+        self.has_th = np.array([pl is not None for pl in planck])
+        self.th = np.stack([m.gamma * pl if pl is not None else np.zeros(nb) for m, pl in zip(mats, planck)])
+        self.esky = esky
+        self.smooth = np.array([m.theta_bar <= 0.0 for m in mats])
+
+
+def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, direct, terms, k, rows, out):
+    """Radiance of m samples of the stacked materials (mi (m,): material row, < 0 background: 0),
+    averaged over consecutive groups of k samples into out (m / k, nb) float64, block by block.
+
+    The same operations, in the same order, on the same values as `_radiance_rows` (per material)
+    followed by band_radiance's pixel mean, so the two agree bit for bit: the per-sample factors
+    are computed per material (1-D), every band-dependent step is one pass over a block that may
+    mix materials (a gather of the material's row where it does), and no array larger than a
+    block is made."""
+    g = geometry_from_vectors(normal, to_sun, to_view)
+    m, nb = mi.shape[0], st.nb
+    mu0 = np.asarray(g.mu0, dtype=np.float64)
+    mu = np.asarray(g.mu, dtype=np.float64)
+    want_d = "diffuse" in terms
+    want_s = "specular" in terms and bool(st.has_spec.any())
+    need_th = bool(st.has_th.any())
+    want_sky = st.tables.sky is not None
+    K = np.zeros(m)
+    p = np.ones(m)
+    hb = np.zeros(m)
+    spec = np.zeros(m) if want_s else None
+    nfine = hfunc._NFINE
+    k0, t0 = np.zeros(m, dtype=np.intp), np.zeros(m)
+    k1, t1 = np.zeros(m, dtype=np.intp), np.zeros(m)
+    kmu, tmu = (np.zeros(m, dtype=np.intp), np.zeros(m)) if need_th else (None, None)
+    fields = [f.name for f in dataclasses.fields(Geometry)]
+    present = np.unique(mi[mi >= 0])
+    for j in present.tolist():
+        sel = np.nonzero(mi == j)[0]
+        whole = sel.size == m
+        sub = g if whole else Geometry(*(np.asarray(getattr(g, f))[sel] for f in fields))
+        mat = st.mats[j]
+        fac = _factors(mat, sub, need_th and bool(st.has_th[j]))
+        rows_ = slice(None) if whole else sel
+        K[rows_] = fac.K
+        p[rows_] = fac.p
+        hb[rows_] = fac.hb
+        k0[rows_], t0[rows_] = fac.i0[0] + j * nfine, fac.i0[1]
+        k1[rows_], t1[rows_] = fac.i1[0] + j * nfine, fac.i1[1]
+        if kmu is not None and fac.imu is not None:
+            kmu[rows_], tmu[rows_] = fac.imu[0] + j * nfine, fac.imu[1]
+        if spec is not None and fac.spec is not None:
+            spec[rows_] = fac.spec
+    bg = mi < 0
+    sun = mu0 * vis                         # direct sun: I = J r vis = J mu0 f vis
+    ksun = K * sun
+    if spec is not None:
+        spec *= sun
+    th_seen = ((mu > 0.0) & ~bg)[:, None] if need_th else None    # no emission seen edge-on / behind
+    if want_sky:
+        sky_w = np.where((mu > 0.0) & ~bg, svf, 0.0)               # 0 seen edge-on / behind
+        sk, stt = _sky_index(mu)
+        sk = sk + np.where(bg, 0, mi) * _SKY_FINE
+    htab = st.tables.htab
+    blk = max(k, (_block_rows(nb, rows if rows is not None else max(16, STACK_BLOCK_ELEMENTS // max(nb, 1))) // k) * k)
+    s0, s1, s2 = (np.empty((blk, nb)) for _ in range(3))
+    for a in range(0, m, blk):
+        b = min(m, a + blk)
+        n_ = b - a
+        cb = mi[a:b]
+        lo, hi = int(cb.min()), int(cb.max())
+        o = out[a // k:b // k]
+        if hi < 0:
+            o[...] = 0.0
+            continue
+        one = lo == hi                       # one material in the block: broadcast its row
+        L, u, v = s0[:n_], s1[:n_], s2[:n_]
+
+        def gathered(tab, dst):
+            if one:
+                return tab[lo]
+            np.take(tab, cb, axis=0, out=dst, mode="clip")
+            return dst
+
+        if want_d:
+            # J (w/4pi) K [p(g)(1 + B(g)) + H(mu0e) H(mue) - 1] mu0 vis (paper Eq. 2; _diffuse_inner_rows)
+            np.take(htab, k0[a:b], axis=0, out=L, mode="clip")          # H(mu0e)
+            np.take(htab, k0[a:b] + 1, axis=0, out=u, mode="clip")
+            u -= L
+            u *= t0[a:b, None]
+            L += u
+            np.take(htab, k1[a:b], axis=0, out=u, mode="clip")          # H(mue)
+            np.take(htab, k1[a:b] + 1, axis=0, out=v, mode="clip")
+            v -= u
+            v *= t1[a:b, None]
+            u += v
+            L *= u
+            ph = p[a:b, None] * hb[a:b, None]
+            if one:
+                np.multiply(ph, st.b0[lo], out=v)
+            else:
+                np.take(st.b0, cb, axis=0, out=v, mode="clip")
+                v *= ph
+            L += v
+            L += p[a:b, None] - 1.0
+            L *= ksun[a:b, None]
+            L *= gathered(st.wj, v)
+        else:
+            L[...] = 0.0
+        if spec is not None:
+            np.multiply(spec[a:b, None], direct, out=v)
+            L += v
+        if need_th and bool(st.has_th[cb[cb >= 0]].any()):
+            # thermal: gamma H(mu) B_lambda(T) (notes §2)
+            np.take(htab, kmu[a:b], axis=0, out=u, mode="clip")
+            np.take(htab, kmu[a:b] + 1, axis=0, out=v, mode="clip")
+            v -= u
+            v *= tmu[a:b, None]
+            u += v
+            u *= gathered(st.th, v)
+            u *= th_seen[a:b]
+            L += u
+        if want_sky:
+            # sky: E_sky q(mu) V_d (docs/shaders.md, V_d in place of AO)
+            np.take(st.tables.sky, sk[a:b], axis=0, out=u, mode="clip")
+            np.take(st.tables.sky_slope, sk[a:b], axis=0, out=v, mode="clip")
+            v *= stt[a:b, None]
+            u += v
+            u *= sky_w[a:b, None]
+            u *= st.esky
+            L += u
+        if lo < 0:
+            L[bg[a:b]] = 0.0
+        if k == 1:
+            o[...] = L
+        else:
+            np.add.reduce(L.reshape(-1, k, nb), axis=1, out=o)       # the pixel mean, as ndarray.mean
+            o /= k
+    return out

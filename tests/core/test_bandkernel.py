@@ -388,3 +388,55 @@ def test_property_band_radiance_finite_nonnegative(seed, tb, s, hf, vis, svf):
     L = bk.band_radiance({3: p}, np.full(n, 3), vecs[0], vecs[1, 0] + [0, 0, 1e-3], vecs[2],
                          np.full(n, vis), np.full(n, svf), bands, il, h_function=hf, sky_tables=tables)
     assert np.all(np.isfinite(L)) and np.all(L >= 0)
+
+
+@pytest.mark.parametrize("k", [1, 4])
+def test_mixed_material_blocks_equal_the_per_material_path(monkeypatch, k):
+    """Blocks that mix materials (bandkernel._stacked_rows: stacked tables, one gather per step)
+    give the per-material path's radiance bit for bit: smooth and rough, thermal and not, uniform
+    specular, background samples inside pixels, pixel averaging, float32 output."""
+    rng = np.random.default_rng(31)
+    n = 4 * 150
+    bands = BandSet.gaussian([0.45, 0.55, 0.65, 1.6, 9.5], [0.06, 0.06, 0.06, 0.1, 0.5])
+    nb = len(bands)
+    mats = {3: HapkeParams(w=rng.uniform(0.1, 0.9, nb), h=0.06, xi=-0.2),
+            5: HapkeParams(w=rng.uniform(0.1, 0.9, nb), h=0.03, xi=0.25, theta_bar_deg=25.0, temperature_k=310.0),
+            8: HapkeParams(w=rng.uniform(0.1, 0.9, nb), h=0.0, xi=-0.4, s=4.0, temperature_k=290.0),
+            9: HapkeParams(w=rng.uniform(0.1, 0.9, nb), b0=rng.uniform(0.2, 1.0, nb), h=0.1, xi=0.1, theta_bar_deg=10.0)}
+    codes = rng.choice([-1, 3, 5, 8, 9], n, p=[0.1, 0.3, 0.2, 0.2, 0.2])
+    codes[:40] = 3                                          # a run of one material (broadcast blocks)
+    normal, to_sun, to_view = _scene(rng, n)
+    vis, svf = rng.uniform(0, 1, n), rng.uniform(0.2, 1, n)
+    il = BandIllumination(direct=rng.uniform(100, 1800, nb), sky=rng.uniform(5, 300, nb), source="test")
+    tables = {c: bk.sky_table(p, n_mu=8, n_psi=8) for c, p in mats.items()}
+    args = (mats, codes, normal, to_sun, to_view, vis, svf, bands, il)
+    kw = dict(samples_per_pixel=k, sky_tables=tables, rows=16)
+    assert all(bk._stackable(bk._material(p, "exact")) for p in mats.values())
+    stacked = bk.band_radiance(*args, chunk=64, **kw)
+    stacked32 = bk.band_radiance(*args, dtype=np.float32, threads=2, **kw)
+    monkeypatch.setattr(bk, "_stackable", lambda mat: False)
+    per_material = bk.band_radiance(*args, chunk=64, **kw)
+    per_material32 = bk.band_radiance(*args, dtype=np.float32, threads=2, **kw)
+    assert np.array_equal(stacked, per_material)
+    assert np.array_equal(stacked32, per_material32) and stacked32.dtype == np.float32
+    assert np.all(np.isfinite(stacked)) and np.all(stacked >= 0) and np.any(stacked > 0)
+
+
+def test_materials_that_cannot_be_stacked_use_the_per_material_path():
+    """A per-band phase function (or a non-exact H) is evaluated one material at a time, and gives
+    the same radiance as evaluated alone."""
+    rng = np.random.default_rng(32)
+    n = 80
+    bands = BandSet.gaussian([0.45, 0.55, 0.65], [0.06, 0.06, 0.06])
+    mats = {1: HapkeParams(w=[0.2, 0.4, 0.6], h=0.06, xi=[-0.3, 0.0, 0.2]),
+            2: HapkeParams(w=[0.5, 0.5, 0.7], h=0.02, xi=0.1)}
+    assert not bk._stackable(bk._material(mats[1], "exact")) and bk._stackable(bk._material(mats[2], "exact"))
+    assert not bk._stackable(bk._material(mats[2], "hapke2002"))
+    codes = rng.choice([1, 2], n)
+    normal, to_sun, to_view = _scene(rng, n)
+    il = BandIllumination(direct=np.array([1500.0, 1600.0, 1400.0]), sky=np.array([200.0, 150.0, 100.0]), source="t")
+    both = bk.band_radiance(mats, codes, normal, to_sun, to_view, None, None, bands, il)
+    for c in (1, 2):
+        alone = bk.band_radiance({c: mats[c]}, np.where(codes == c, c, -1), normal, to_sun, to_view, None, None,
+                                 bands, il)
+        assert np.array_equal(both[codes == c], alone[codes == c])
