@@ -8,9 +8,12 @@ channels (ZIP, ZIPS, PIZ, RLE, ZSTD, none) writes the same channels and header f
 (core.outputs.write_exr's layout), interleaved, --repeat times each (the minimum is kept; the
 machine is shared: only ratios measured side by side mean anything; the process CPU time of each
 write is recorded too, less sensitive to the load); every file is read back and
-compared bit for bit with the input. Writes benchmarks/results/NAME.{json,png} with the command.
-core.outputs.write_exr uses PIZ (docs/render.md, "Outputs"); ZSTD is smaller and faster still but
-needs OpenEXR >= 3.4 to read (Blender 4.5 and many tools cannot).
+compared bit for bit with the input. Each codec is written with each OpenEXR thread-pool size of
+--threads (default 0 and 2: in the calling thread, and the 2 threads core.outputs.write_exr uses
+with [render] threads = 2; the file's bytes are the same). Writes benchmarks/results/NAME.{json,png}
+with the command. core.outputs.write_exr uses PIZ unless [output] exr_compression says otherwise
+(docs/render.md, "Outputs"); ZSTD is smaller and faster still but needs OpenEXR >= 3.4 to read
+(Blender 4.5 and many tools cannot), so it is not offered.
 """
 from __future__ import annotations
 
@@ -35,6 +38,7 @@ def main(argv=None):
     ap.add_argument("--exr", help="an SSMC radiance.exr (default: render the 224-band demo scene first)")
     ap.add_argument("--repeat", type=int, default=3, help="writes per codec (the minimum is kept)")
     ap.add_argument("--name", default="bench_exr_write", help="results file name (benchmarks/results/NAME.json/.png)")
+    ap.add_argument("--threads", type=int, nargs="+", default=[0, 2], help="OpenEXR thread-pool sizes to compare")
     args = ap.parse_args(argv)
     import numpy as np
     import OpenEXR
@@ -52,34 +56,43 @@ def main(argv=None):
         ny, nx = next(iter(chans.values())).shape
         raw = sum(a.nbytes for a in chans.values())
         print(f"{len(chans)} channels of {nx} x {ny} px, {raw / 2**20:.1f} MiB uncompressed", flush=True)
-        times = {c: [] for c in CODECS}
-        cpus = {c: [] for c in CODECS}
-        reads = {c: [] for c in CODECS}
+        combos = [(c, th) for th in args.threads for c in CODECS]
+        times = {x: [] for x in combos}
+        cpus = {x: [] for x in combos}
+        reads = {x: [] for x in combos}
         sizes, lossless = {}, {}
         path = Path(tmp) / "t.exr"
-        for _rep in range(args.repeat):
-            for codec in CODECS:
-                h = {"compression": getattr(OpenEXR, f"{codec}_COMPRESSION"), "type": OpenEXR.scanlineimage, **keep}
-                t, cpu = time.perf_counter(), time.process_time()
-                OpenEXR.File(h, dict(chans)).write(str(path))
-                times[codec].append(time.perf_counter() - t)
-                cpus[codec].append(time.process_time() - cpu)
-                sizes[codec] = path.stat().st_size
-                t = time.perf_counter()
-                back, _h, _m = read_exr(path)
-                reads[codec].append(time.perf_counter() - t)
-                lossless[codec] = all(np.array_equal(back[k].view(np.uint8), chans[k].view(np.uint8)) for k in chans)
-    rows = [{"codec": c, "write_s": round(min(times[c]), 3), "write_s_all": [round(x, 3) for x in times[c]],
-             "write_cpu_s": round(min(cpus[c]), 3), "write_cpu_over_zip": round(min(cpus[c]) / min(cpus["ZIP"]), 3),
-             "read_s": round(min(reads[c]), 3), "bytes": sizes[c], "ratio_to_raw": round(sizes[c] / raw, 4),
-             "write_over_zip": round(min(times[c]) / min(times["ZIP"]), 3), "lossless": lossless[c]}
-            for c in CODECS]
+        pool0 = OpenEXR.global_thread_count()
+        try:
+            for _rep in range(args.repeat):
+                for codec, th in combos:
+                    OpenEXR.set_global_thread_count(th)
+                    h = {"compression": getattr(OpenEXR, f"{codec}_COMPRESSION"), "type": OpenEXR.scanlineimage, **keep}
+                    t, cpu = time.perf_counter(), time.process_time()
+                    OpenEXR.File(h, dict(chans)).write(str(path))
+                    times[codec, th].append(time.perf_counter() - t)
+                    cpus[codec, th].append(time.process_time() - cpu)
+                    sizes[codec, th] = path.stat().st_size
+                    t = time.perf_counter()
+                    back, _h, _m = read_exr(path)
+                    reads[codec, th].append(time.perf_counter() - t)
+                    lossless[codec, th] = all(np.array_equal(back[k].view(np.uint8), chans[k].view(np.uint8))
+                                              for k in chans)
+        finally:
+            OpenEXR.set_global_thread_count(pool0)
+    z = ("ZIP", args.threads[0])
+    rows = [{"codec": c, "threads": th, "write_s": round(min(times[c, th]), 3),
+             "write_s_all": [round(x, 3) for x in times[c, th]],
+             "write_cpu_s": round(min(cpus[c, th]), 3), "write_cpu_over_zip": round(min(cpus[c, th]) / min(cpus[z]), 3),
+             "read_s": round(min(reads[c, th]), 3), "bytes": sizes[c, th], "ratio_to_raw": round(sizes[c, th] / raw, 4),
+             "write_over_zip": round(min(times[c, th]) / min(times[z]), 3), "lossless": lossless[c, th]}
+            for c, th in combos]
     for r in rows:
-        print(f"{r['codec']:5s} write {r['write_s']:6.3f} s ({r['write_over_zip']:.2f}x ZIP; CPU {r['write_cpu_s']:.3f} s, "
-              f"{r['write_cpu_over_zip']:.2f}x)  read {r['read_s']:6.3f} s  "
+        print(f"{r['codec']:5s} {r['threads']} threads: write {r['write_s']:6.3f} s ({r['write_over_zip']:.2f}x ZIP at "
+              f"{z[1]} threads; CPU {r['write_cpu_s']:.3f} s, {r['write_cpu_over_zip']:.2f}x)  read {r['read_s']:6.3f} s  "
               f"{r['bytes'] / 2**20:6.1f} MiB ({100 * r['ratio_to_raw']:.0f}% of raw)  lossless {r['lossless']}", flush=True)
     res = {"channels": len(chans), "resolution": [nx, ny], "raw_bytes": raw, "rows": rows,
-           "openexr": OpenEXR.__version__, "threads": OpenEXR.global_thread_count(),
+           "openexr": OpenEXR.__version__, "threads_compared": args.threads,
            "machine": platform.machine(), "cpus": os.cpu_count(),
            "note": "shared 2-core machine (other engineers' jobs running): compare the ratios, measured side by side",
            "command": "python benchmarks/bench_exr_write.py " + " ".join(sys.argv[1:] if argv is None else argv)}
@@ -89,10 +102,13 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    ax.bar([r["codec"] for r in rows], [r["write_s"] for r in rows], color="tab:blue", label="write (s)")
+    labels = [f"{r['codec']}/{r['threads']}" for r in rows]
+    ax.bar(labels, [r["write_s"] for r in rows], color="tab:blue", label="write (s)")
     ax.set_ylabel("write time (s, best of %d)" % args.repeat)
+    ax.set_xlabel("codec / OpenEXR threads")
+    ax.tick_params(axis="x", labelsize=7)
     ax2 = ax.twinx()
-    ax2.plot([r["codec"] for r in rows], [r["bytes"] / 2**20 for r in rows], "ko-", label="size (MiB)")
+    ax2.plot(labels, [r["bytes"] / 2**20 for r in rows], "ko-", label="size (MiB)")
     ax2.set_ylabel("file size (MiB)")
     ax2.set_ylim(0, raw / 2**20 * 1.05)
     ax.set_title(f"{len(chans)} channels, {nx} x {ny} px: EXR write time and size per compression")

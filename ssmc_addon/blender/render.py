@@ -507,7 +507,8 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
     meta["noise"] = noise_model
     files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"], "preview": cfg["output"]["preview"]}
     return outputs.write_outputs(out_dir, files, radiance=radiance, band_names=bands.names, layers=layers,
-                                 metadata=meta, preview_rgb8=rgb8, dn=dn, run=run)
+                                 metadata=meta, preview_rgb8=rgb8, dn=dn, run=run,
+                                 exr_compression=cfg["output"].get("exr_compression", "piz"), threads=cfg["render"]["threads"])
 
 
 def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None) -> dict:

@@ -586,7 +586,8 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
     meta["preview"] = {"method": how, "exposure_ev": sc["output"]["preview_exposure_ev"]}
     files = {"exr": sc["output"]["exr"], "json": sc["output"]["json"], "preview": sc["output"]["preview"]}
     paths = write_outputs(out, files, radiance=radiance, band_names=band_names, layers=layers, metadata=meta,
-                          preview_rgb8=rgb8, dn=dn, run=run, extra=(tif_name,))
+                          preview_rgb8=rgb8, dn=dn, run=run, extra=(tif_name,),
+                          exr_compression=sc["output"].get("exr_compression", "piz"), threads=sc["render"].get("threads", 1))
     paths["geotiff"] = Path(out) / tif_name
     return paths
 

@@ -195,6 +195,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "preview": Key((str,), "preview.png", "file name", "sRGB preview PNG"),
         "preview_exposure_ev": Key(_NUM, 1.0, "EV", "preview exposure: Y = 1 is a white Lambertian "
                                    "surface facing the sun, times 2^EV", lo=-20.0, hi=20.0),
+        "exr_compression": Key((str,), "piz", "", "lossless OpenEXR compression of the EXR: 'piz' (wavelet; "
+                               "about 18% smaller than 'none' on radiance), 'zip', 'zips', 'rle' or 'none' "
+                               "(largest file, fastest write: 224 bands of the demo ~0.1 s against ~0.6 s; "
+                               "benchmarks/bench_exr_write.py). The pixels are the same",
+                               choices=("piz", "zip", "zips", "rle", "none")),
     },
 }
 
@@ -230,6 +235,7 @@ class Scene:
             d["sensor"].pop("noise", None)      # noise off: the same pixels and hash as before [sensor.noise]
         if d["render"].get("accuracy") is None:     # unset: the hash of scenes from before the key
             d["render"].pop("accuracy", None)
+        d["output"].pop("exr_compression", None)    # lossless: the same pixels whatever the codec
         d["library"]["paths"] = [self.file_hashes.get(f"library.paths[{k}]")
                                  for k in range(len(self.data["library"]["paths"]))]
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)

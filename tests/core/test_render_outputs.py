@@ -111,3 +111,54 @@ def test_render_geometry_layers_flat():
     assert np.allclose(L["geometry.azimuth_deg"], psi)
     cos_g = np.cos(ri) * np.cos(re) + np.sin(ri) * np.sin(re) * np.cos(rp)   # paper Eq. 1
     assert np.allclose(L["geometry.phase_deg"], np.degrees(np.arccos(cos_g)))
+
+
+@pytest.mark.parametrize("codec", sorted(outputs.EXR_COMPRESSION))
+def test_exr_compression_is_lossless_and_recorded(tmp_path, codec):
+    """[output] exr_compression: every codec offered reads back the same float32 / uint32 pixels,
+    render.json says which, and OpenEXR's thread pool is back as it was after the write."""
+    import OpenEXR
+    names = ["a", "b", "c"]
+    rng = np.random.default_rng(2)
+    rad = rng.random((33, 17, 3)) * 300.0
+    layers = {"geometry.incidence_deg": rng.random((33, 17)) * 90.0}
+    d = outputs.digital_numbers(rad, i_min=0, i_sat=300, gamma=1, bits=12)
+    files = {"exr": "r.exr", "json": "render.json", "preview": "p.png"}
+    before = OpenEXR.global_thread_count()
+    paths = outputs.write_outputs(tmp_path, files, radiance=rad, band_names=names, layers=layers,
+                                  metadata=_meta(names), preview_rgb8=np.zeros((33, 17, 3), np.uint8), dn=d,
+                                  exr_compression=codec, threads=2)
+    assert OpenEXR.global_thread_count() == before
+    chans, header, meta = outputs.read_exr(paths["exr"])
+    for k, n in enumerate(names):
+        assert np.array_equal(chans[f"radiance.{n}"], rad[..., k].astype(np.float32))
+        assert np.array_equal(chans[f"dn.{n}"], d[..., k])
+    assert meta["exr"] == {"compression": codec, "lossless": True}
+    assert str(header["compression"]).endswith(outputs.EXR_COMPRESSION[codec])
+
+
+def test_exr_compression_unknown_names_the_field(tmp_path):
+    from ssmc_addon.errors import SSMCInputError
+    with pytest.raises(SSMCInputError) as exc:
+        outputs.write_exr(tmp_path / "x.exr", {"radiance.a": np.zeros((2, 2), np.float32)},
+                          _meta(["a"]), compression="dwaa")
+    assert exc.value.field == "exr_compression" and not (tmp_path / "x.exr").exists()
+
+
+def test_band_major_blocks_equal_one_copy():
+    """exr_channels' band-major planes, copied a few image rows at a time: the same values as one
+    whole-array cast and transpose, for any row count (blocks not dividing it included)."""
+    rng = np.random.default_rng(3)
+    for shape in [(1, 1, 1), (7, 5, 3), (301, 64, 224), (3, 4)]:
+        a = rng.random(shape) * 1e3
+        want = np.empty((shape[-1],) + shape[:-1], np.float32)
+        np.copyto(want, np.moveaxis(a, -1, 0), casting="unsafe")
+        got = outputs._band_major(a, np.float32)
+        assert got.flags["C_CONTIGUOUS"] and np.array_equal(got, want)
+
+
+def test_at_sensor_skips_an_identity_atmosphere():
+    L = np.random.default_rng(4).random((3, 4, 2))
+    assert outputs.at_sensor(L, [1.0, 1.0], [0.0, 0.0]) is L
+    np.testing.assert_array_equal(outputs.at_sensor(L, [0.5, 1.0], [0.0, 2.0]), L * [0.5, 1.0] + [0.0, 2.0])
+    np.testing.assert_array_equal(outputs.at_sensor(L, [1.0, 1.0], [0.0, 2.0]), L + [0.0, 2.0])
