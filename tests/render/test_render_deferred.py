@@ -29,7 +29,7 @@ bpy = pytest.importorskip("bpy")
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import render  # noqa: E402
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core import bandkernel, deferred, outputs  # noqa: E402
+from ssmc_addon.core import bandkernel, deferred, outputs, pareto  # noqa: E402
 from ssmc_addon.core.geometry import geometry_from_angles  # noqa: E402
 from ssmc_addon.core.hapke import evaluate  # noqa: E402
 from ssmc_addon.core.illumination import scene_illumination  # noqa: E402
@@ -70,21 +70,10 @@ def _both_methods(scene_path, ov):
     return d, p, c, buf, k, job
 
 
-def _classes(buf, k):
-    """Per pixel: interior (fully covered, one code, all samples lit or all shadowed), edge
-    (coverage or code mixed), shadow boundary (lit and shadowed samples, not an edge)."""
-    ny, nx = buf.shape
-
-    def blocks(a):
-        return a.reshape(ny, k, nx, k).transpose(0, 2, 1, 3).reshape(ny, nx, k * k)
-    cov = blocks(buf.alpha > 0.5)
-    code = blocks(np.where(buf.alpha > 0.5, buf.code, -1))
-    lit = blocks(buf.sun > 0.0)
-    full = cov.all(-1)
-    edge = cov.any(-1) & (~full | (code.min(-1) != code.max(-1)))
-    shadow = full & ~edge & lit.any(-1) & ~lit.all(-1)
-    interior = full & ~edge & ~shadow
-    return interior, edge, shadow
+def _classes(buf):
+    """(interior, edge, shadow boundary) per-pixel masks: core.pareto.pixel_classes of the buffers."""
+    c = pareto.pixel_classes(buf)
+    return c["interior"], c["edge"], c["shadow_boundary"]
 
 
 def _rel(a, b, job):
@@ -93,7 +82,7 @@ def _rel(a, b, job):
 
 
 def _check(name, d, p, c, buf, k, job):
-    interior, edge, shadow = _classes(buf, k)
+    interior, edge, shadow = _classes(buf)
     terrain = d.alpha > 0.999                       # fully covered pixels
     rel = _rel(d.radiance, p.radiance, job)
     assert interior.sum() >= 50, name
@@ -129,7 +118,7 @@ def test_render_deferred_matches_passes_on_synthetic_hill_oblique(projection):
                           "sensor": {"preset": "multispectral", "dn": {"enabled": False}},
                           "atmosphere": {"transmittance": None, "path_radiance_w_m2_sr_um": None}})
     d, p, c, buf, k, job = _both_methods(SCENES_DIR / "example.toml", ov)
-    _interior, _edge, shadow = _classes(buf, k)
+    _interior, _edge, shadow = _classes(buf)
     assert shadow.any(), "the low sun should cast shadow boundaries on the hill"
     _check(f"synthetic hill {projection}", d, p, c, buf, k, job)
 
