@@ -136,6 +136,34 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None):
                    sun=math.pi * comb[..., 0], alpha=alpha, k=int(k))
 
 
+def buffers_and_sky_view(scene, job, samples: int, sky_view, prog, step1: str, workdir=None):
+    """The common start of every band-from-buffers method (render_deferred, blender.rungs' cheap
+    rungs), inside the caller's 2-step blender.render.Progress: step 0 renders the buffers
+    (render_buffers at k = core.deferred.supersample_factor(samples)); step 1, named `step1`, begins
+    with the sky-view factor V_d sampled at each covered point sample's world position (m) by
+    sky_view[0] (see render_deferred). Returns (k, buffers, seconds of the buffer render, V_d
+    ((K ny, K nx), NaN off terrain; None where V_d = 1: no function or no sky light), description
+    of V_d, time.perf_counter() at the start of step 1)."""
+    import time
+    from ..core.deferred import supersample_factor
+    k = supersample_factor(samples)
+    prog.step(0, f"buffers: 1 Cycles render at {k}x{k} point samples per pixel")
+    t = time.perf_counter()
+    buf = render_buffers(scene, k, sun_name=job.sun_name, workdir=workdir)
+    t_buf = time.perf_counter() - t
+    prog.step(1, step1)
+    t1 = time.perf_counter()
+    vd = None
+    vd_fn, vd_how = sky_view if sky_view is not None else (None, "none: V_d = 1")
+    if not np.any(np.asarray(job.sky) > 0):
+        vd_fn, vd_how = None, "no sky light"
+    if vd_fn is not None:
+        cov = buf.alpha > 0.5
+        vd = np.full(buf.alpha.shape, np.nan)
+        vd[cov] = vd_fn(buf.position[cov])
+    return k, buf, t_buf, vd, vd_how, t1
+
+
 def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, camera_location=None,
                     sky_view=None, reason: str = "deferred", threads: int = 1, progress=None, stream=None,
                     workdir=None):
@@ -143,25 +171,12 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
     from one buffer render: returns a blender.render.BandRender. `sky_view` = (V_d(positions (m, 3))
     -> (m,), description) (blender.deferred.sky_view_sampler); V_d = 1 (an unoccluded sky) where the
     function is None."""
-    import time
     from ..core import deferred as core_deferred
     from .render import BandRender, Progress
-    k = core_deferred.supersample_factor(samples)
     prog = Progress(2, progress, stream)
     try:
-        prog.step(0, f"buffers: 1 Cycles render at {k}x{k} point samples per pixel")
-        t = time.perf_counter()
-        buf = render_buffers(scene, k, sun_name=job.sun_name, workdir=workdir)
-        t_buf = time.perf_counter() - t
-        prog.step(1, f"{len(job.bands)} bands from the buffers (core)")
-        vd = None
-        vd_fn, vd_how = sky_view if sky_view is not None else (None, "none: V_d = 1")
-        if not np.any(np.asarray(job.sky) > 0):
-            vd_fn, vd_how = None, "no sky light"
-        if vd_fn is not None:
-            cov = buf.alpha > 0.5
-            vd = np.full(buf.alpha.shape, np.nan)
-            vd[cov] = vd_fn(buf.position[cov])
+        k, buf, t_buf, vd, vd_how, _t1 = buffers_and_sky_view(
+            scene, job, samples, sky_view, prog, f"{len(job.bands)} bands from the buffers (core)", workdir)
         sh = core_deferred.shade(buf, job.params, direct=job.direct, sky=job.sky, to_sun=job.to_sun,
                                  to_view=to_view, camera_location=camera_location, h_function=h_function,
                                  temperature_k=job.temperature_k, bands=job.bands, sky_view=vd, threads=threads)

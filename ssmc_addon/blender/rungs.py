@@ -67,23 +67,12 @@ def _buffer_rung(scene, job, samples, shade, sky_view, method, reason, what, mod
     """One buffer render (blender.deferred.render_buffers) and every band from `shade(buffers,
     sky_view_per_sample)`: the cheap rungs' common frame. Returns a blender.render.BandRender."""
     from ..core import deferred as core_deferred
-    from .deferred import render_buffers
+    from .deferred import buffers_and_sky_view
     from .render import BandRender, Progress
-    k = core_deferred.supersample_factor(samples)
     prog = Progress(2, progress, stream)
     try:
-        prog.step(0, f"buffers: 1 Cycles render at {k}x{k} point samples per pixel")
-        t = time.perf_counter()
-        buf = render_buffers(scene, k, sun_name=job.sun_name, workdir=workdir)
-        t_buf = time.perf_counter() - t
-        prog.step(1, f"{len(job.bands)} {what} bands from the buffers")
-        t = time.perf_counter()
-        vd = None
-        fn = sky_view[0] if sky_view is not None else None
-        if fn is not None and np.any(np.asarray(job.sky) > 0):
-            cov = buf.alpha > 0.5
-            vd = np.full(buf.alpha.shape, np.nan)
-            vd[cov] = fn(buf.position[cov])
+        k, buf, t_buf, vd, _how, t = buffers_and_sky_view(
+            scene, job, samples, sky_view, prog, f"{len(job.bands)} {what} bands from the buffers", workdir)
         rad = shade(buf, vd)
         t_sh = time.perf_counter() - t
     except BaseException:
