@@ -355,7 +355,7 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     from ..core.atomic import atomic_write_json, cleanup_stale_temps, output_run
     from ..core.outputs import RENDER_BUDGET
     from ..core.renderplan import _jsonable
-    from ..core.scaleout import connect, require_distributed
+    from ..core.scaleout import dask_run, require_distributed
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
@@ -372,8 +372,7 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     shared = SC.decide(img, cands, snr)          # groups + sky tables of the whole image
     packed = SC.pack(img)
     keys = SC.block_keys(packed, rows, cols, img, cands, snr, shared)
-    client, cluster = connect(scheduler, local_workers, stream=stream)
-    try:
+    with dask_run(scheduler, local_workers, label="ssmc classify", t0=t0, stream=stream) as (client, written):
         with output_run(out, what="classify") as run:
             tiles_dir = out / SC.TILES_DIR
             tiles_dir.mkdir(exist_ok=True)
@@ -433,12 +432,7 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
                                                                 allow_nan=False, default=_json_default) + "\n",
                                                      encoding="utf-8")
             published = run.publish(names + [TILED_FILES["summary"]])
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-    print(f"ssmc classify: wrote {', '.join(str(p) for p in published.values())} in "
-          f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
+        written.update(published)
     return published
 
 

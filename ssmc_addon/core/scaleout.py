@@ -32,6 +32,7 @@ if any, a GeoTIFF on the DEM's grid).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -412,9 +413,13 @@ def connect(scheduler=None, local_workers=None, *, stream=None):
         except (OSError, TimeoutError, ValueError) as exc:
             raise SSMCInputError(f"cannot reach the Dask scheduler at {scheduler!r} within "
                                  f"{CONNECT_TIMEOUT_S} s ({type(exc).__name__}: {exc})", field="--scheduler") from None
-        print(f"ssmc tiles: connected to scheduler {scheduler} "
-              f"({len(client.scheduler_info().get('workers', {}))} workers); dashboard {client.dashboard_link}",
-              file=stream, flush=True)
+        try:
+            print(f"ssmc tiles: connected to scheduler {scheduler} "
+                  f"({len(client.scheduler_info().get('workers', {}))} workers); dashboard {client.dashboard_link}",
+                  file=stream, flush=True)
+        except BaseException:
+            close_cluster(client, None)
+            raise
         return client, None
     k = int(local_workers or 2)
     if k < 1:
@@ -422,10 +427,45 @@ def connect(scheduler=None, local_workers=None, *, stream=None):
     cluster = distributed.LocalCluster(n_workers=k, threads_per_worker=1, processes=True,
                                        dashboard_address="127.0.0.1:0", host="127.0.0.1",
                                        silence_logs=40)
-    client = distributed.Client(cluster)
-    print(f"ssmc tiles: local cluster of {k} workers; Dask dashboard {client.dashboard_link}",
-          file=stream, flush=True)
+    client = None
+    try:
+        client = distributed.Client(cluster)
+        print(f"ssmc tiles: local cluster of {k} workers; Dask dashboard {client.dashboard_link}",
+              file=stream, flush=True)
+    except BaseException:
+        close_cluster(client, cluster)      # a LocalCluster left behind keeps the process alive
+        raise
     return client, cluster
+
+
+def close_cluster(client, cluster) -> None:
+    """Close the client (None: none made) and then the local cluster (None: an external scheduler,
+    left running), the cluster also where closing the client fails."""
+    try:
+        if client is not None:
+            client.close()
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+@contextlib.contextmanager
+def dask_run(scheduler=None, local_workers=None, *, label: str, t0: float, stream=None):
+    """Context for one job on a Dask cluster (run_tiled; cli.cmd_classify's `classify --tiles`):
+    `connect` on entry; yields (client, written), `written` a dict the body fills with the published
+    {name: Path}. On exit the client and any local cluster are closed on every path, an error or
+    Ctrl-C included (a LocalCluster left behind kept the bpy 4.5 test process alive: tests/conftest.py);
+    after a body that finished, one line "<label>: wrote <paths> in <s> s" (s: seconds since `t0`, a
+    time.perf_counter() value)."""
+    stream = stream or sys.stderr
+    client, cluster = connect(scheduler, local_workers, stream=stream)
+    written: dict = {}
+    try:
+        yield client, written
+    finally:
+        close_cluster(client, cluster)
+    print(f"{label}: wrote {', '.join(str(p) for p in written.values())} in "
+          f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
 
 
 def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, overrides=None,
@@ -457,8 +497,7 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
           f"(image {plan.image_px[0]}x{plan.image_px[1]} px at {plan.gsd_m:.4g} m), halo {plan.halo_m:.1f} m "
           f"(shadow {plan.halo_parts['shadow_m']:.1f} m, sky search {plan.sky_distance_m:.1f} m)",
           file=stream, flush=True)
-    client, cluster = connect(scheduler, local_workers, stream=stream)
-    try:
+    with dask_run(scheduler, local_workers, label="ssmc tiles", t0=t0, stream=stream) as (client, written):
         with output_run(out, what="tiled render") as run:
             tiles_dir = out / TILES_DIR
             tiles_dir.mkdir(exist_ok=True)
@@ -502,12 +541,7 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
             prog["seconds"] = round(time.perf_counter() - t0, 2)
             paths = write_mosaic(run, out, plan, sc, tiles_dir, prog, stream=stream)
             atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-    print(f"ssmc tiles: wrote {', '.join(str(p) for p in paths.values())} in "
-          f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
+        written.update(paths)
     return paths
 
 
