@@ -61,14 +61,9 @@ class SSMC_OT_browser_assign(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        ob = context.active_object
-        if ob is None or ob.type != "MESH":
-            cls.poll_message_set("The active object must be a mesh")
-            return False
-        if context.scene.ssmc_browser.code < 0:
-            cls.poll_message_set("Choose an entry in the SSMC browser first")
-            return False
-        return True
+        from .ops_materials import mesh_poll
+        return mesh_poll(cls, context, (lambda c: c.scene.ssmc_browser.code >= 0,
+                                        "Choose an entry in the SSMC browser first"))
 
     def execute(self, context):
         from .ops_materials import assign_entry

@@ -108,9 +108,17 @@ def select_faces(ob, mask, extend=False) -> int:
     return int(sel.sum())
 
 
-def _mesh_poll(cls, context):
+def _mesh_poll(cls, context, *then):
     from .ops_materials import mesh_poll
-    return mesh_poll(cls, context)
+    return mesh_poll(cls, context, *then)
+
+
+def select_codes(ob, wanted, extend=False) -> tuple[int, int]:
+    """Select the faces of `ob` whose code (face_codes) is one of `wanted` (and, unless `extend`,
+    deselect the others): (faces of those codes, faces selected now)."""
+    codes, _ = face_codes(ob)
+    mask = np.isin(codes, wanted)
+    return int(np.count_nonzero(mask)), select_faces(ob, mask, extend)
 
 
 class SSMC_OT_select_code(bpy.types.Operator):
@@ -128,11 +136,9 @@ class SSMC_OT_select_code(bpy.types.Operator):
 
     def execute(self, context):
         ob = context.active_object
-        codes, _ = face_codes(ob)
-        n = select_faces(ob, codes == self.code, self.extend)
+        found, n = select_codes(ob, [self.code], self.extend)
         ob.ssmc_codes.code = max(0, self.code)
-        self.report({"INFO"}, f"{int(np.count_nonzero(codes == self.code))} face(s) of code {self.code}; "
-                              f"{n} selected on '{ob.name}'")
+        self.report({"INFO"}, f"{found} face(s) of code {self.code}; {n} selected on '{ob.name}'")
         return {"FINISHED"}
 
 
@@ -158,11 +164,9 @@ class SSMC_OT_select_class(bpy.types.Operator):
             self.report({"ERROR"}, f"Select Faces by Class: {exc}")
             return {"CANCELLED"}
         wanted = [e.code for e in lib if e.klass == self.klass]
-        codes, _ = face_codes(ob)
-        mask = np.isin(codes, wanted)
-        n = select_faces(ob, mask, self.extend)
+        found, n = select_codes(ob, wanted, self.extend)
         ob.ssmc_codes.klass = self.klass
-        self.report({"INFO"}, f"{int(mask.sum())} face(s) of class {self.klass} (codes {wanted}); {n} selected")
+        self.report({"INFO"}, f"{found} face(s) of class {self.klass} (codes {wanted}); {n} selected")
         return {"FINISHED"}
 
 
@@ -174,12 +178,7 @@ class SSMC_OT_sync_codes(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not _mesh_poll(cls, context):
-            return False
-        if context.active_object.mode == "EDIT":
-            cls.poll_message_set("Switch to Object Mode first")
-            return False
-        return True
+        return _mesh_poll(cls, context, (lambda c: c.active_object.mode != "EDIT", "Switch to Object Mode first"))
 
     def execute(self, context):
         ob = context.active_object

@@ -112,12 +112,17 @@ class SSMC_OT_assign_material(bpy.types.Operator):
         return {"FINISHED"}
 
 
-def mesh_poll(cls, context) -> bool:
-    """poll(): the active object must be a mesh (says why not in the tooltip)."""
+def mesh_poll(cls, context, *then) -> bool:
+    """poll(): the active object must be a mesh, then each (test(context) -> bool, why) of `then`
+    must hold, in turn; the first that fails says why in the tooltip."""
     ob = context.active_object
     if ob is None or ob.type != "MESH":
         cls.poll_message_set("The active object must be a mesh (select a terrain)")
         return False
+    for test, why in then:
+        if not test(context):
+            cls.poll_message_set(why)
+            return False
     return True
 
 

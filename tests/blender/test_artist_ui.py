@@ -133,6 +133,7 @@ def test_registered_properties_and_undo_flags(registered):
     (lambda: bpy.ops.ssmc.select_code(code=4), "must be a mesh"),
     (lambda: bpy.ops.ssmc.select_class(klass="soil"), "must be a mesh"),
     (lambda: bpy.ops.ssmc.sync_codes(), "must be a mesh"),
+    (lambda: bpy.ops.ssmc.browser_assign(), "must be a mesh"),
     (lambda: bpy.ops.ssmc.rebuild_materials(), "No object of this scene has an SSMC material"),
     (lambda: bpy.ops.ssmc.setup_sun_camera(), "no object with an SSMC material"),
     (lambda: bpy.ops.ssmc.render_bands(), "no object with an SSMC material"),
@@ -147,6 +148,13 @@ def test_browser_assign_poll_needs_a_choice(registered):
     _grid()
     with pytest.raises(RuntimeError, match="Choose an entry"):
         bpy.ops.ssmc.browser_assign()
+
+
+def test_sync_codes_poll_needs_object_mode(registered):
+    _grid()
+    bpy.ops.object.mode_set(mode="EDIT")
+    with pytest.raises(RuntimeError, match="Switch to Object Mode first"):
+        bpy.ops.ssmc.sync_codes()
 
 
 # ---------------------------------------------------------------- assignment and undo
