@@ -6,23 +6,12 @@ tolerance). Undo is checked with bpy.ops.ed.undo after each operator run the way
 (an undo step pushed).
 """
 import numpy as np
-import pytest
 
 import bpy  # noqa: I001  (bpy first: bmesh is importable only after it)
 import bmesh
 
-import ssmc_addon
 from ssmc_addon.core import dem as D
 from ssmc_addon.core import outputs
-from ssmc_addon.core import previews as P
-
-
-@pytest.fixture
-def registered(tmp_path, monkeypatch):
-    monkeypatch.setenv(P.ENV_CACHE, str(tmp_path / "cache"))
-    ssmc_addon.register()
-    yield
-    ssmc_addon.unregister()
 
 
 def _terrain():

@@ -14,18 +14,9 @@ import bmesh
 import numpy as np
 import pytest
 
-import ssmc_addon
 from ssmc_addon.blender import ops_codes, previews
 from ssmc_addon.core import previews as P
 from ssmc_addon.core.library import load_library
-
-
-@pytest.fixture
-def registered(tmp_path, monkeypatch):
-    monkeypatch.setenv(P.ENV_CACHE, str(tmp_path / "cache"))
-    ssmc_addon.register()
-    yield
-    ssmc_addon.unregister()
 
 
 # ---------------------------------------------------------------- a fake layout for draw()

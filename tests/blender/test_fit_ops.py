@@ -6,20 +6,12 @@ import pytest
 
 import bpy
 
-import ssmc_addon
 from ssmc_addon.core.geometry import geometry_from_angles
 from ssmc_addon.core.hapke import evaluate
 from ssmc_addon.core.library import load_library
 from ssmc_addon.core.params import HapkeParams
 
 FAST = dict(h_function="hapke2002", n_starts=2)
-
-
-@pytest.fixture
-def registered():
-    ssmc_addon.register()
-    yield
-    ssmc_addon.unregister()
 
 
 @pytest.fixture

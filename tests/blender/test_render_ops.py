@@ -5,15 +5,6 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-import ssmc_addon  # noqa: E402
-
-
-@pytest.fixture
-def registered():
-    ssmc_addon.register()
-    yield
-    ssmc_addon.unregister()
-
 
 def _ssmc_plane(code=4):
     bpy.ops.mesh.primitive_plane_add(size=50)

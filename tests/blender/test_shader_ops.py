@@ -3,15 +3,7 @@ import bpy  # noqa: I001  (bpy first: bmesh is importable only after it)
 import bmesh
 import pytest
 
-import ssmc_addon
 from ssmc_addon.blender import ops_materials
-
-
-@pytest.fixture
-def registered():
-    ssmc_addon.register()
-    yield
-    ssmc_addon.unregister()
 
 
 def _grid_object(name="terrain"):

@@ -11,17 +11,9 @@ import pytest
 
 import bpy
 
-import ssmc_addon
 from ssmc_addon.core import dem as D
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture
-def registered():
-    ssmc_addon.register()
-    yield
-    ssmc_addon.unregister()
 
 
 def _files(tmp_path):
