@@ -21,16 +21,7 @@ from ssmc_addon.core import atomic, outputs
 from ssmc_addon.core.paths import ROOT_DIR
 from ssmc_addon.core.scene import load_scene
 from ssmc_addon.errors import SSMCInputError
-
-GOOD = """
-    [terrain]
-    default_code = 4
-    [sun]
-    azimuth_deg = 135.0
-    elevation_deg = 50.0
-    [camera]
-    resolution = [8, 8]
-"""
+from tests.flat_scene import GOOD
 
 
 def cli(tmp_path, *args, timeout=120):

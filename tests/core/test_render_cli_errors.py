@@ -10,16 +10,7 @@ import textwrap
 import pytest
 
 from ssmc_addon.core.paths import ROOT_DIR
-
-GOOD = """
-    [terrain]
-    default_code = 4
-    [sun]
-    azimuth_deg = 135.0
-    elevation_deg = 50.0
-    [camera]
-    resolution = [8, 8]
-"""
+from tests.flat_scene import GOOD
 
 CASES = {
     "missing_dem": ("[terrain]\ndem = 'no_such_dem.tif'\ndefault_code = 4\n", "[terrain]", "'dem'"),
