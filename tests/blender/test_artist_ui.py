@@ -14,18 +14,9 @@ import bmesh
 import numpy as np
 import pytest
 
-import ssmc_addon
 from ssmc_addon.blender import ops_codes, previews
 from ssmc_addon.core import previews as P
 from ssmc_addon.core.library import load_library
-
-
-@pytest.fixture
-def registered(tmp_path, monkeypatch):
-    monkeypatch.setenv(P.ENV_CACHE, str(tmp_path / "cache"))
-    ssmc_addon.register()
-    yield
-    ssmc_addon.unregister()
 
 
 # ---------------------------------------------------------------- a fake layout for draw()
@@ -133,6 +124,7 @@ def test_registered_properties_and_undo_flags(registered):
     (lambda: bpy.ops.ssmc.select_code(code=4), "must be a mesh"),
     (lambda: bpy.ops.ssmc.select_class(klass="soil"), "must be a mesh"),
     (lambda: bpy.ops.ssmc.sync_codes(), "must be a mesh"),
+    (lambda: bpy.ops.ssmc.browser_assign(), "must be a mesh"),
     (lambda: bpy.ops.ssmc.rebuild_materials(), "No object of this scene has an SSMC material"),
     (lambda: bpy.ops.ssmc.setup_sun_camera(), "no object with an SSMC material"),
     (lambda: bpy.ops.ssmc.render_bands(), "no object with an SSMC material"),
@@ -147,6 +139,13 @@ def test_browser_assign_poll_needs_a_choice(registered):
     _grid()
     with pytest.raises(RuntimeError, match="Choose an entry"):
         bpy.ops.ssmc.browser_assign()
+
+
+def test_sync_codes_poll_needs_object_mode(registered):
+    _grid()
+    bpy.ops.object.mode_set(mode="EDIT")
+    with pytest.raises(RuntimeError, match="Switch to Object Mode first"):
+        bpy.ops.ssmc.sync_codes()
 
 
 # ---------------------------------------------------------------- assignment and undo
