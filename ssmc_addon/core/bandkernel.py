@@ -69,7 +69,7 @@ _FOUR_PI = 4.0 * math.pi
 def _exact_rows(gammas: tuple) -> np.ndarray:
     """(NFINE, nb) exact-H table: column b is hfunc's fine column for gamma_b (same nodes, same
     values), laid out as rows so that one gather fetches every band of a sample."""
-    return np.ascontiguousarray(np.stack([hfunc._exact_column(g) for g in gammas], axis=1))
+    return hfunc.exact_rows(gammas)
 
 
 class _Material:
@@ -476,6 +476,18 @@ def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=
     wq = (MV * W).ravel()                    # weight x cos(theta_i) of each sky direction
     nq = wq.size
     per = max(1, 8192 // nq)                 # mu values per block
+    # smooth surface, one phase function for every band: the band-dependent part of the sum over
+    # the rule factorises (paper Eq. 2: f = w K [H(mu0) H(mu) + (p - 1) + b0 p hb], K and p, hb per
+    # direction, H(mu) per mu value, H(mu0) only at the rule's n_mu incidence cosines), so
+    # Int f mu0 d omega = w [H(mu) (A @ H(mu_i)) + sum wq K (p - 1) + b0 sum wq K p hb], A the
+    # psi-sums of wq K: no (directions x bands) array (224 bands: ~1 ms a mu value instead of ~20);
+    # equal to the direction-by-direction sum to rounding (tests/core/test_bandkernel.py)
+    separable = mat.theta_bar <= 0.0 and mat.phase_uniform
+    if separable:
+        n_i = mv.size
+        h_i = mat.H(mat.h_index(mv), np.empty((n_i, mat.nb)), np.empty((n_i, mat.nb)))   # H(mu_i) per band
+        b0 = np.broadcast_to(np.asarray(mat.b0, dtype=np.float64), (mat.nb,))
+        per = max(1, 262144 // nq)
     for a in range(0, mu.size, per):
         mf = mu[a:a + per][:, None, None] * np.ones_like(MV)
         k = mf.shape[0]
@@ -489,10 +501,18 @@ def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=
         geom = _from_cos_and_vectors(mu0, mue, to_sun, to_view, np.where((si < 1e-12) | (se < 1e-12), 0.0, ps))
         _, g = _flat_geometry(geom)
         fac = _factors(mat, g, False)
-        fd = np.empty((g.mu0.size, mat.nb))
-        _diffuse_into(mat, fac, g, fd)
-        # Int f cos(theta_i) d omega_i as the weighted sum over the rule (BLAS), per mu value
-        res = np.matmul(wq, fd.reshape(k, nq, mat.nb))
+        if separable:
+            wk = (fac.K.reshape(k, nq) * wq).reshape(k, mv.size, -1)           # wq K per direction
+            h_mu = mat.H(mat.h_index(mu[a:a + per]), np.empty((k, mat.nb)), np.empty((k, mat.nb)))
+            res = (wk.sum(axis=2) @ h_i) * h_mu                                # H(mu) sum wq K H(mu0)
+            res += (wk * (fac.p.reshape(wk.shape) - 1.0)).sum(axis=(1, 2))[:, None]
+            res += (wk * (fac.p * fac.hb).reshape(wk.shape)).sum(axis=(1, 2))[:, None] * b0
+            res *= mat.w
+        else:
+            fd = np.empty((g.mu0.size, mat.nb))
+            _diffuse_into(mat, fac, g, fd)
+            # Int f cos(theta_i) d omega_i as the weighted sum over the rule (BLAS), per mu value
+            res = np.matmul(wq, fd.reshape(k, nq, mat.nb))
         if mat.has_spec:
             if fac.spec is not None:          # the same specular BRDF in every band
                 res += (fac.spec.reshape(k, nq) @ wq)[:, None]

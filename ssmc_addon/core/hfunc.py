@@ -162,6 +162,36 @@ def _lagrange4(u, n):
 _NFINE = 16385  # fine v grid of the per-w columns (linear interpolation at run time)
 
 
+@functools.lru_cache(maxsize=1)
+def _fine_stencil():
+    """The fine v grid's 4-point Lagrange stencil on the table's _NV nodes (gamma-independent)."""
+    return _lagrange4(np.linspace(0.0, 1.0, _NFINE), _NV)
+
+
+def exact_rows(gammas) -> np.ndarray:
+    """(_NFINE, len(gammas)) C-contiguous: column b is `_exact_column(gammas[b])`, bit for bit (the
+    same operations on the same values, every gamma at once: 224 bands in ~0.1 s instead of 224
+    separate columns, ~0.7 s)."""
+    tab = _exact_table()
+    g = np.asarray(gammas, dtype=np.float64).reshape(-1)
+    coarse = np.empty((_NV, g.size))
+    for b, gb in enumerate(g.tolist()):        # (_NV,) per gamma, as _exact_column
+        i0, ws = _lagrange4(np.sqrt(np.asarray(gb)), _NG)
+        coarse[:, b] = sum(wk * tab[int(i0) + k] for k, wk in enumerate(ws))
+    iv, wv = _fine_stencil()
+    out = np.empty((_NFINE, g.size))
+    tmp = np.empty((256, g.size))
+    for a in range(0, _NFINE, 256):            # blocks of fine rows: the temporaries stay in the cache
+        b = min(_NFINE, a + 256)
+        o, t = out[a:b], tmp[:b - a]
+        np.multiply(wv[0][a:b, None], coarse[iv[a:b]], out=o)
+        for k in (1, 2, 3):
+            np.multiply(wv[k][a:b, None], coarse[iv[a:b] + k], out=t)
+            o += t
+    out[0] = 1.0
+    return out
+
+
 @functools.lru_cache(maxsize=64)
 def _exact_column(gamma: float):
     """H on a fine uniform v = mu^(1/4) grid (_NFINE nodes) for one gamma: bicubic interpolation

@@ -440,3 +440,22 @@ def test_materials_that_cannot_be_stacked_use_the_per_material_path():
         alone = bk.band_radiance({c: mats[c]}, np.where(codes == c, c, -1), normal, to_sun, to_view, None, None,
                                  bands, il)
         assert np.array_equal(both[codes == c], alone[codes == c])
+
+
+@pytest.mark.parametrize("kw", [dict(h=0.05, xi=-0.2), dict(h=0.0, xi=0.3, s=4.0),
+                                dict(h=0.1, b0=[0.3, 0.9, 1.0], xi=-0.5, s=6.0, n=[1.3, 1.6, 2.5]),
+                                dict(h=0.02, phase="dhg", b=0.4, c=0.3)])
+@pytest.mark.parametrize("h_function", H_METHODS)
+def test_r_hd_of_a_smooth_surface_by_the_factorised_sum(kw, h_function):
+    """Smooth surfaces with one phase function: r_hd from the factorised sum over the rule (H(mu0)
+    at its incidence cosines only) equals the direction-by-direction sum and
+    hapke.hemispherical_directional_r to rounding, w from 0 to 1 included."""
+    p = HapkeParams(w=[0.0, 0.6, 1.0], **kw)
+    mat = bk._material(p, h_function)
+    assert mat.theta_bar <= 0 and mat.phase_uniform
+    mu = np.array([1e-12, 0.01, 0.3, 0.7, 1.0])
+    got = bk._hemi_r_hd(p, mu, h_function, 24, 24)
+    ref = hapke.hemispherical_directional_r(p, mu, h_function=h_function, n_mu=24, n_psi=24)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
+    if p.s is None:
+        assert np.all(got[:, 0] == 0.0)            # w = 0: nothing scattered
