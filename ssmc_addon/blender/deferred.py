@@ -166,11 +166,12 @@ def buffers_and_sky_view(scene, job, samples: int, sky_view, prog, step1: str, w
 
 def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, camera_location=None,
                     sky_view=None, reason: str = "deferred", threads: int = 1, progress=None, stream=None,
-                    workdir=None):
+                    workdir=None, precision: str = "float32"):
     """Every band of `job` (blender.render.BandJob; job.params: code -> HapkeParams over all bands)
     from one buffer render: returns a blender.render.BandRender. `sky_view` = (V_d(positions (m, 3))
     -> (m,), description) (blender.deferred.sky_view_sampler); V_d = 1 (an unoccluded sky) where the
-    function is None."""
+    function is None. precision: the arithmetic of the per-band steps (core.deferred.shade; [render]
+    band_precision), recorded in the returned method."""
     from ..core import deferred as core_deferred
     from .render import BandRender, Progress
     prog = Progress(2, progress, stream)
@@ -179,7 +180,8 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
             scene, job, samples, sky_view, prog, f"{len(job.bands)} bands from the buffers (core)", workdir)
         sh = core_deferred.shade(buf, job.params, direct=job.direct, sky=job.sky, to_sun=job.to_sun,
                                  to_view=to_view, camera_location=camera_location, h_function=h_function,
-                                 temperature_k=job.temperature_k, bands=job.bands, sky_view=vd, threads=threads)
+                                 temperature_k=job.temperature_k, bands=job.bands, sky_view=vd, threads=threads,
+                                 precision=precision)
     except BaseException:
         prog.end("failed")
         raise
@@ -191,7 +193,8 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
     layers = core_deferred.pixel_illumination(buf, job.to_sun, vd)     # classify's layers (issue #16)
     return BandRender(radiance=sh.radiance, alpha=sh.alpha, normal=sh.normal, position=sh.position,
                       code=sh.code, pass_seconds=[t_buf, sh.seconds], passes=passes,
-                      method={"method": "deferred", "method_reason": reason, "supersample": k}, layers=layers)
+                      method={"method": "deferred", "method_reason": reason, "supersample": k,
+                              "band_precision": precision}, layers=layers)
 
 
 #: horizon search (core.skyview.horizon_angles) for the sky term: sectors, step growth, and the

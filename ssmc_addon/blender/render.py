@@ -558,6 +558,7 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
             rendered = render_deferred(bscene, job, samples=sc["render"]["samples"],
                                        h_function=sc["render"]["h_function"], reason=why,
                                        threads=sc["render"]["threads"],
+                                       precision=sc["render"].get("band_precision", "float32"),
                                        to_view=prep.to_view if ortho else None,
                                        camera_location=None if ortho else cam_info["location_m"],
                                        sky_view=sky_view_sampler(prep, cam_info.get("terrain_gsd_m"), stream=stream),

@@ -57,6 +57,10 @@ BLOCK_ELEMENTS = 16384
 #: (`python benchmarks/bench_bandkernel.py --mixed-only`: 4 materials, 224 bands, 1 thread: 0.21 s
 #: at 65536 against 0.26 s at 16384; 0.15 s on 2 threads; the per-material path 0.27 s).
 STACK_BLOCK_ELEMENTS = 65536
+#: band_radiance(precision=...): the arithmetic of the band-dependent steps
+PRECISIONS = {"float64": np.float64, "float32": np.float32}
+#: Stated bound on |L_float32 - L_float64| / max(L_float64 of the sample's bands) (tests/core/test_bandkernel.py)
+PRECISION_FLOAT32_RTOL = 2e-6
 
 _FOUR_PI = 4.0 * math.pi
 
@@ -595,7 +599,8 @@ def _per_sample(v, n, name, default):
 def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, svf, bands, illumination, *,
                   h_function: str = "exact", terms=TERMS, temperature_k=None, samples_per_pixel: int = 1,
                   chunk: int = 8192, dtype=np.float64, sky_tables: dict | None = None, rows: int | None = None,
-                  threads: int = 1, progress=None, out: np.ndarray | None = None) -> np.ndarray:
+                  threads: int = 1, progress=None, out: np.ndarray | None = None,
+                  precision: str = "float64") -> np.ndarray:
     """Ground-leaving radiance (W m^-2 sr^-1 um^-1) per sample (or pixel) and band.
 
     L = J r(i, e, psi) vis + E_sky q(mu) V_d + gamma H(mu) B_lambda(T)   (paper Eq. 2; notes §2;
@@ -615,7 +620,14 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
     its loops; the result does not depend on it). progress(fraction) after each chunk.
     out: an (n / k, nb) array of `dtype` to write into (e.g. rows of the caller's image; every
     row is written) instead of a new one.
+    precision: the arithmetic of the band-dependent steps, "float64" (default; the core's) or
+    "float32" (tables, per-band vectors and blocks in float32: half the memory traffic; relative
+    rounding of the result ~1e-7 -- PRECISION_FLOAT32_RTOL -- the resolution of the float32 EXR
+    that stores it). It applies where every material of the call can be stacked (exact H, one
+    phase function and specular exponent for all bands: `_stackable`); others stay float64.
     """
+    if precision not in PRECISIONS:
+        raise SSMCInputError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}", field="precision")
     terms = tuple(terms)
     for t in terms:
         if t not in TERMS:
@@ -668,7 +680,7 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
     if present and all(_stackable(mats[c]) for c in present):
         # every material's band work is gathers and per-band vectors: blocks may mix materials
         stack = _Stack([mats[c] for c in present], direct, esky, [planck.get(c) for c in present],
-                       [skyt[c] for c in present] if skyt else None)
+                       [skyt[c] for c in present] if skyt else None, ftype=PRECISIONS[precision])
         pa = np.asarray(present)
         j = np.minimum(np.searchsorted(pa, codes), pa.size - 1)
         mi = np.where(pa[j] == codes, j, -1)
@@ -805,19 +817,19 @@ class _StackTables:
     sky_slope: np.ndarray | None
 
 
-def _stack_tables(mats: tuple, skyts: tuple | None) -> _StackTables:
+def _stack_tables(mats: tuple, skyts: tuple | None, ftype=np.float64) -> _StackTables:
     """The stacked tables of `mats` (and their sky tables), kept for the next call with the same
     objects (shade calls band_radiance once per band of image rows). The cache holds references to
     the keys' objects, so an id is never reused while its entry lives."""
-    key = (tuple(id(m) for m in mats), None if skyts is None else tuple(id(s) for s in skyts))
+    key = (tuple(id(m) for m in mats), None if skyts is None else tuple(id(s) for s in skyts), np.dtype(ftype).str)
     for i, (k, _m, _s, tab) in enumerate(_STACK_CACHE):
         if k == key:
             return tab
-    htab = np.concatenate([m.htab for m in mats], axis=0)
+    htab = np.concatenate([m.htab for m in mats], axis=0, dtype=ftype)
     sky = slope = None
     if skyts is not None:
-        sky = np.concatenate([s.fine for s in skyts], axis=0)
-        slope = np.concatenate([s.slope for s in skyts], axis=0)
+        sky = np.concatenate([s.fine for s in skyts], axis=0, dtype=ftype)
+        slope = np.concatenate([s.slope for s in skyts], axis=0, dtype=ftype)
     tab = _StackTables(htab=htab, sky=sky, sky_slope=slope)
     _STACK_CACHE.append((key, mats, skyts, tab))
     del _STACK_CACHE[:-2]
@@ -828,17 +840,21 @@ class _Stack:
     """Per-band vectors of the materials of one band_radiance call, one row per material (the
     per-sample material index selects the row), and the stacked tables."""
 
-    def __init__(self, mats: list, direct, esky, planck: list, skyts: list | None):
+    def __init__(self, mats: list, direct, esky, planck: list, skyts: list | None, ftype=np.float64):
         nb = mats[0].nb
+        ft = np.dtype(ftype)
+        self.ftype = ft
         self.mats = mats
         self.nb = nb
-        self.tables = _stack_tables(tuple(mats), None if skyts is None else tuple(skyts))
-        self.wj = np.stack([m.w * direct for m in mats])                      # J w per band
-        self.b0 = np.stack([np.broadcast_to(np.asarray(m.b0, dtype=np.float64), (nb,)) for m in mats])
+        self.tables = _stack_tables(tuple(mats), None if skyts is None else tuple(skyts), ft)
+        self.wj = np.stack([m.w * direct for m in mats]).astype(ft, copy=False)          # J w per band
+        self.b0 = np.stack([np.broadcast_to(np.asarray(m.b0, dtype=np.float64), (nb,)) for m in mats]).astype(ft, copy=False)
         self.has_spec = np.array([m.has_spec for m in mats])
         self.has_th = np.array([pl is not None for pl in planck])
-        self.th = np.stack([m.gamma * pl if pl is not None else np.zeros(nb) for m, pl in zip(mats, planck)])
-        self.esky = esky
+        self.th = np.stack([m.gamma * pl if pl is not None else np.zeros(nb)
+                            for m, pl in zip(mats, planck)]).astype(ft, copy=False)
+        self.esky = np.asarray(esky, dtype=ft)
+        self.direct = np.asarray(direct, dtype=ft)
         self.smooth = np.array([m.theta_bar <= 0.0 for m in mats])
 
 
@@ -886,18 +902,27 @@ def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, direct, ter
         if spec is not None and fac.spec is not None:
             spec[rows_] = fac.spec
     bg = mi < 0
+    ft = st.ftype
     sun = mu0 * vis                         # direct sun: I = J r vis = J mu0 f vis
-    ksun = K * sun
+    ksun = (K * sun).astype(ft, copy=False)
+    ph = (p * hb).astype(ft, copy=False)
+    pm1 = (p - 1.0).astype(ft, copy=False)
+    t0, t1 = t0.astype(ft, copy=False), t1.astype(ft, copy=False)
+    if tmu is not None:
+        tmu = tmu.astype(ft, copy=False)
     if spec is not None:
         spec *= sun
+        spec = spec.astype(ft, copy=False)
     th_seen = ((mu > 0.0) & ~bg)[:, None] if need_th else None    # no emission seen edge-on / behind
     if want_sky:
-        sky_w = np.where((mu > 0.0) & ~bg, svf, 0.0)               # 0 seen edge-on / behind
+        sky_w = np.where((mu > 0.0) & ~bg, svf, 0.0).astype(ft, copy=False)   # 0 seen edge-on / behind
         sk, stt = _sky_index(mu)
+        stt = stt.astype(ft, copy=False)
         sk = sk + np.where(bg, 0, mi) * _SKY_FINE
     htab = st.tables.htab
     blk = max(k, (_block_rows(nb, rows if rows is not None else max(16, STACK_BLOCK_ELEMENTS // max(nb, 1))) // k) * k)
-    s0, s1, s2 = (np.empty((blk, nb)) for _ in range(3))
+    s0, s1, s2 = (np.empty((blk, nb), dtype=ft) for _ in range(3))
+    px = np.empty((blk // k, nb), dtype=ft) if (k > 1 and ft != np.float64) else None
     for a in range(0, m, blk):
         b = min(m, a + blk)
         n_ = b - a
@@ -929,20 +954,19 @@ def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, direct, ter
             v *= t1[a:b, None]
             u += v
             L *= u
-            ph = p[a:b, None] * hb[a:b, None]
             if one:
-                np.multiply(ph, st.b0[lo], out=v)
+                np.multiply(ph[a:b, None], st.b0[lo], out=v)
             else:
                 np.take(st.b0, cb, axis=0, out=v, mode="clip")
-                v *= ph
+                v *= ph[a:b, None]
             L += v
-            L += p[a:b, None] - 1.0
+            L += pm1[a:b, None]
             L *= ksun[a:b, None]
             L *= gathered(st.wj, v)
         else:
             L[...] = 0.0
         if spec is not None:
-            np.multiply(spec[a:b, None], direct, out=v)
+            np.multiply(spec[a:b, None], st.direct, out=v)
             L += v
         if need_th and bool(st.has_th[cb[cb >= 0]].any()):
             # thermal: gamma H(mu) B_lambda(T) (notes §2)
@@ -967,7 +991,12 @@ def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, direct, ter
             L[bg[a:b]] = 0.0
         if k == 1:
             o[...] = L
-        else:
+        elif px is None:
             np.add.reduce(L.reshape(-1, k, nb), axis=1, out=o)       # the pixel mean, as ndarray.mean
             o /= k
+        else:
+            q = px[:n_ // k]
+            np.add.reduce(L.reshape(-1, k, nb), axis=1, out=q)
+            q /= k
+            o[...] = q
     return out

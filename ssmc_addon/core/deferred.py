@@ -125,7 +125,8 @@ def _pixel_major(a, k):
 
 
 def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view=None, camera_location=None,
-          h_function="exact", temperature_k=None, sky_view=None, threads: int = 1, progress=None) -> Shaded:
+          h_function="exact", temperature_k=None, sky_view=None, threads: int = 1, progress=None,
+          precision: str = "float64") -> Shaded:
     """Every band's radiance per pixel from the point-sample `buffers` (module doc), by
     core.bandkernel.band_radiance over each pixel's k x k samples.
 
@@ -133,7 +134,8 @@ def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view
     thermal term's wavelengths, as the shaders); direct, sky: J and E_sky per band (W m^-2 um^-1);
     to_view: the unit vector to the sensor (orthographic) or camera_location (m, perspective);
     sky_view: V_d per buffer sample (K ny, K nx) or None (unoccluded sky, V_d = 1); threads:
-    band_radiance's worker threads; progress: callable(fraction, message)."""
+    band_radiance's worker threads; progress: callable(fraction, message); precision: band_radiance's
+    (the arithmetic of the per-band steps: "float64" or "float32")."""
     import types
 
     from .bandkernel import band_radiance, sky_table
@@ -188,7 +190,7 @@ def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view
             tv = np.asarray(to_view, float)
         band_radiance(mats, code, nrm, s, tv, vis, svf, bands, il, h_function=h_function,
                       samples_per_pixel=k * k, sky_tables=tables, threads=threads,
-                      out=flat[r0 * nx:r1 * nx])
+                      out=flat[r0 * nx:r1 * nx], precision=precision)
         evals += int(cov.sum()) * nb
         if progress is not None:
             progress(r1 / ny, f"bands from buffers: rows {r1}/{ny}")

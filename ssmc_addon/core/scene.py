@@ -178,6 +178,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                              choices=("svm", "osl", "lut")),
         "h_function": Key((str,), "exact", "", "H-function: " + ", ".join(f"'{m}'" for m in H_METHODS),
                           choices=H_METHODS),
+        "band_precision": Key((str,), "float32", "", "method deferred: arithmetic of the per-band steps "
+                              "(core.bandkernel.band_radiance precision): 'float32' (default: half the memory "
+                              "traffic; relative rounding <= 2e-6, measured 2.6e-7 on the demo, the resolution "
+                              "of the float32 EXR) or 'float64' (the core's own, to cross-check)",
+                              choices=("float32", "float64")),
         "prune_tolerance": Key(_NUM, 1e-3, "relative", "leave a shader term out when its largest possible "
                                "radiance is <= this x J/pi in every band (J/pi: a white Lambertian facing the "
                                "sun; 0 = keep all; blender.materials)", lo=0.0, hi=1.0),
@@ -236,6 +241,8 @@ class Scene:
         if d["render"].get("accuracy") is None:     # unset: the hash of scenes from before the key
             d["render"].pop("accuracy", None)
         d["output"].pop("exr_compression", None)    # lossless: the same pixels whatever the codec
+        if d["render"].get("band_precision") == "float32":   # the default: the hash of scenes from before the key
+            d["render"].pop("band_precision", None)
         d["library"]["paths"] = [self.file_hashes.get(f"library.paths[{k}]")
                                  for k in range(len(self.data["library"]["paths"]))]
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)

@@ -459,3 +459,36 @@ def test_r_hd_of_a_smooth_surface_by_the_factorised_sum(kw, h_function):
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
     if p.s is None:
         assert np.all(got[:, 0] == 0.0)            # w = 0: nothing scattered
+
+
+def test_band_radiance_float32_precision_within_the_stated_bound():
+    """precision="float32": within PRECISION_FLOAT32_RTOL of each sample's largest band of the
+    float64 result (smooth and rough, thermal, specular, background, pixel averaging), the same
+    bits whatever the chunks and threads, and a bad value names the field."""
+    rng = np.random.default_rng(33)
+    n = 4 * 200
+    bands = BandSet.gaussian([0.45, 0.55, 0.65, 1.6, 9.5], [0.06, 0.06, 0.06, 0.1, 0.5])
+    nb = len(bands)
+    mats = {3: HapkeParams(w=rng.uniform(0.01, 0.99, nb), h=0.06, xi=-0.2),
+            5: HapkeParams(w=rng.uniform(0.01, 0.99, nb), h=0.03, xi=0.25, theta_bar_deg=25.0, temperature_k=310.0),
+            8: HapkeParams(w=np.array([1e-6, 0.3, 0.999999, 0.5, 0.2]), h=0.0, xi=-0.4, s=4.0, temperature_k=290.0)}
+    codes = rng.choice([-1, 3, 5, 8], n)
+    normal, to_sun, to_view = _scene(rng, n)
+    vis, svf = rng.uniform(0, 1, n), rng.uniform(0.2, 1, n)
+    il = BandIllumination(direct=rng.uniform(100, 1800, nb), sky=rng.uniform(5, 300, nb), source="test")
+    tables = {c: bk.sky_table(p, n_mu=8, n_psi=8) for c, p in mats.items()}
+    args = (mats, codes, normal, to_sun, to_view, vis, svf, bands, il)
+    for k in (1, 4):
+        ref = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables)
+        f32 = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables, precision="float32")
+        f32b = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables, precision="float32", chunk=40,
+                                threads=2, rows=8)
+        assert np.array_equal(f32, f32b)
+        scale = np.max(np.abs(ref), axis=-1, keepdims=True)
+        rel = np.abs(f32 - ref) / np.where(scale > 0, scale, 1.0)
+        assert np.all(np.isfinite(f32)) and np.all(f32 >= 0)
+        assert rel.max() <= bk.PRECISION_FLOAT32_RTOL, rel.max()
+        assert rel.max() > 0                                  # float32 arithmetic did run
+    with pytest.raises(SSMCInputError) as exc:
+        bk.band_radiance(*args, precision="float16")
+    assert exc.value.field == "precision"

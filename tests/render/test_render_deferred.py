@@ -171,8 +171,29 @@ def test_render_deferred_flat_plane_calibration(tmp_path, sky_scale):
     print(f"flat plane deferred (sky_scale {sky_scale}): max relative error {worst:.2e}")
     r = meta["render"]
     assert r["method"] == "deferred" and r["method_reason"] == "deferred: max_bounces 0"
+    assert r["band_precision"] == "float32"                 # the default
     assert r["supersample"] == deferred.supersample_factor(sc["render"]["samples"])
     assert json.loads(paths["json"].read_text()) == meta
+
+
+def test_render_deferred_band_precision(tmp_path):
+    """[render] band_precision: float32 (default) and float64 per-band arithmetic give the same
+    radiance to core.bandkernel.PRECISION_FLOAT32_RTOL of each pixel's largest band (plus the float32
+    EXR's own rounding), and render.json says which ran."""
+    scene = SCENES_DIR / "jacksboro.toml"
+    base = {"camera": {"resolution": [24, 20]}, "render": {"samples": 4}}
+    got = {}
+    for prec in ("float32", "float64"):
+        ov = _merge(base, {"render": {"band_precision": prec}}) if prec == "float64" else base
+        paths = render_file(scene, tmp_path / prec, ov)
+        ch, _h, meta = outputs.read_exr(paths["exr"])
+        assert meta["render"]["method"] == "deferred" and meta["render"]["band_precision"] == prec
+        got[prec] = np.stack([ch[f"radiance.{b['name']}"] for b in meta["bands"]], axis=-1).astype(np.float64)
+    a, b = got["float32"], got["float64"]
+    assert np.array_equal(np.isfinite(a), np.isfinite(b)) and np.nanmax(b) > 0
+    scale = np.nanmax(np.abs(b), axis=-1, keepdims=True)
+    rel = np.abs(a - b) / np.where(scale > 0, scale, 1.0)
+    assert np.nanmax(rel) <= bandkernel.PRECISION_FLOAT32_RTOL + 2 ** -23, np.nanmax(rel)
 
 
 @pytest.mark.parametrize("ov,method,reason", [
