@@ -19,6 +19,9 @@ Writes benchmarks/results/bench_deferred.{json,png} (or --name) with the command
 issue's two ratios: deferred / per-pass at 10 bands (target <= 0.4) and deferred 224 bands / a
 3-band render (target <= 2; against both the deferred and the per-pass 3-band render), and the 224/3 ratio of
 the process CPU time (all threads; less sensitive to the load of other jobs than wall time).
+--cold: every render in a fresh Python process (bpy imported before the clock starts, then the
+same `render_file` call timed), as a command-line render runs: the per-process tables (exact-H
+columns for the bands' albedos, sky tables, spectral grids) are paid by every render, no warm-up.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -69,6 +73,19 @@ def run_once(scene_path, ov, method, out):
     return wall, cpu, meta["render"]
 
 
+def run_cold(scene_path, n, method, out):
+    """run_once in a fresh interpreter (module doc, --cold): (wall, cpu, render record)."""
+    code = (f"import json, sys; sys.path.insert(0, {str(Path(__file__).resolve().parent)!r}); import bpy; "
+            f"import bench_deferred as b; b.PASSES_SKY_VIEW = {PASSES_SKY_VIEW!r}; "
+            f"w, c, r = b.run_once({str(scene_path)!r}, b.band_override({int(n)})[0], {method!r}, {str(out)!r}); "
+            f"print('SSMC_BENCH_COLD ' + json.dumps([w, c, r]))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(ROOT))
+    for line in p.stdout.splitlines():
+        if line.startswith("SSMC_BENCH_COLD "):
+            return tuple(json.loads(line.split(" ", 1)[1]))
+    raise RuntimeError(f"cold render {n} bands {method} failed (exit {p.returncode}):\n{p.stderr[-2000:]}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default=str(ROOT / "scenes" / "jacksboro.toml"))
@@ -76,6 +93,7 @@ def main(argv=None):
     ap.add_argument("--passes-max", type=int, default=224, help="largest band count rendered per pass")
     ap.add_argument("--repeat", type=int, default=1, help="runs per point (the minimum is kept)")
     ap.add_argument("--name", default="bench_deferred", help="results file name (benchmarks/results/NAME.json/.png)")
+    ap.add_argument("--cold", action="store_true", help="every render in a fresh process (module doc)")
     ap.add_argument("--passes-sky-view", choices=("ao", "dem"), default="ao",
                     help="[render] sky_view of the per-pass renders (default ao: the shader path before #13)")
     args = ap.parse_args(argv)
@@ -86,12 +104,14 @@ def main(argv=None):
               if not (m == "passes" and n > args.passes_max)]
     runs = {pt: [] for pt in points}          # (wall, cpu, render record) per repeat
     with tempfile.TemporaryDirectory(prefix="ssmc_bench_deferred_") as tmp:
-        print("warm-up render ...", flush=True)
-        run_once(args.scene, band_override(3)[0], "deferred", Path(tmp) / "warm")
+        if not args.cold:
+            print("warm-up render ...", flush=True)
+            run_once(args.scene, band_override(3)[0], "deferred", Path(tmp) / "warm")
         # round-robin: every point once per round, so that each round's points share the load
         for rep in range(args.repeat):
             for n, method in points:
-                wall, cpu, r = run_once(args.scene, band_override(n)[0], method, Path(tmp) / f"{method}_{n}_{rep}")
+                once = run_cold if args.cold else (lambda sc, nn, m, o: run_once(sc, band_override(nn)[0], m, o))
+                wall, cpu, r = once(args.scene, n, method, Path(tmp) / f"{method}_{n}_{rep}")
                 runs[(n, method)].append((wall, cpu, r))
                 print(f"round {rep + 1}: {n:4d} bands  {method:8s} {wall:7.2f} s  (CPU {cpu:.2f} s)", flush=True)
     rows = []
@@ -136,7 +156,7 @@ def main(argv=None):
         sc_res = load_scene(args.scene)["camera"]["resolution"]
     except Exception:
         pass
-    res = {"passes_sky_view": PASSES_SKY_VIEW, "scene": str(Path(args.scene).resolve().relative_to(ROOT)) if Path(args.scene).resolve().is_relative_to(ROOT)
+    res = {"cold": bool(args.cold), "passes_sky_view": PASSES_SKY_VIEW, "scene": str(Path(args.scene).resolve().relative_to(ROOT)) if Path(args.scene).resolve().is_relative_to(ROOT)
            else args.scene, "resolution": sc_res, "rows": rows, "ratios": ratios,
            "targets": {"deferred_over_passes_10_bands": 0.4, "deferred_224_over_3_bands": 2.0},
            "blender": bpy.app.version_string, "machine": platform.machine(), "cpus": os.cpu_count(),
@@ -161,7 +181,8 @@ def main(argv=None):
     ax.set_xticks(args.bands)
     ax.set_xticklabels([str(b) for b in args.bands])
     ax.grid(True, which="both", alpha=0.3)
-    ax.set_title(f"{Path(args.scene).name}: wall time against band count")
+    ax.set_title(f"{Path(args.scene).name}: wall time against band count"
+                 + (" (each render in a fresh process)" if args.cold else ""))
     ax.legend(fontsize=8)
     fig.text(0.01, 0.01, res["command"] + "   " + ", ".join(f"{k} {v}" for k, v in ratios.items()), fontsize=5)
     fig.tight_layout()
