@@ -192,8 +192,6 @@ def render_still_to(scene, path):
     try:
         with _quiet():
             bpy.ops.render.render(write_still=True, scene=scene.name)
-        from ..core.atomic import raise_if_interrupted
-        raise_if_interrupted()       # a signal whose exception Blender printed inside Cycles' engine
     finally:   # the artist's output settings come back (the operator renders in their scene)
         rs.filepath, rs.use_file_extension = saved
         for a, v in saved_fmt:

@@ -31,8 +31,7 @@ API
   ``recover_output_dir(out_dir)`` does a run's recovery step alone.
 - ``private_tempdir(prefix, ...)``: a private temporary folder removed on every exit path;
   ``cleanup_system_temps()`` removes what dead processes left of them in the system temp folder.
-- ``signals_as_exceptions()``: SIGTERM/SIGHUP/SIGINT raise ``Interrupted`` so cleanup runs;
-  ``raise_if_interrupted()`` re-raises one that foreign code (Blender) swallowed.
+- ``signals_as_exceptions()``: SIGTERM/SIGHUP raise ``Interrupted`` so cleanup runs.
 
 Temporary names carry their owner: ``.<dest name>.~<pid>-<host>~<random>.tmp<suffix>`` (``host`` is
 6 hex digits of the host name's SHA-1), so a later run decides exactly whether the writer is dead
@@ -78,7 +77,6 @@ __all__ = [
     "private_tempdir",
     "cleanup_system_temps",
     "signals_as_exceptions",
-    "raise_if_interrupted",
     "Interrupted",
     "pid_alive",
     "owner_tag",
@@ -409,48 +407,28 @@ class Interrupted(KeyboardInterrupt):
         self.signum = signum
 
 
-#: Signals received inside `signals_as_exceptions` (see `raise_if_interrupted`).
-_PENDING: list = []
-
-
 @contextlib.contextmanager
 def signals_as_exceptions():
-    """While the block runs, SIGTERM, SIGHUP and SIGINT raise `Interrupted` (a KeyboardInterrupt;
-    `signum` the signal). Only in the main thread and only over the default handlers (a handler
-    someone else installed, e.g. Blender's, is left alone); restored afterwards. Each signal is
-    also remembered, for `raise_if_interrupted`."""
+    """While the block runs, SIGTERM and SIGHUP raise `Interrupted` (SIGINT raises
+    KeyboardInterrupt as usual). Only in the main thread and only over the default handlers (a
+    handler someone else installed, e.g. Blender's, is left alone); restored afterwards."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     saved = {}
 
     def handler(signum, _frame):
-        _PENDING.append(signum)
         raise Interrupted(signum)
 
-    for name in ("SIGTERM", "SIGHUP", "SIGINT"):
+    for name in ("SIGTERM", "SIGHUP"):
         sig = getattr(signal, name, None)
-        if sig is None:
-            continue
-        cur = signal.getsignal(sig)
-        if cur in (signal.SIG_DFL, None) or (name == "SIGINT" and cur is signal.default_int_handler):
+        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
             saved[sig] = signal.signal(sig, handler)
     try:
         yield
     finally:
         for sig, old in saved.items():
             signal.signal(sig, old)
-        _PENDING.clear()
-
-
-def raise_if_interrupted() -> None:
-    """Raise `Interrupted` if a signal arrived inside `signals_as_exceptions` whose exception did
-    not reach the caller. Call it after foreign code that runs Python callbacks and reports their
-    exceptions instead of raising them: Blender runs Cycles' Python engine inside
-    `bpy.ops.render.render` and prints an exception raised there (a SIGINT during a pass ended
-    that pass and the render went on; tests/render/test_bad_inputs_render_run.py)."""
-    if _PENDING:
-        raise Interrupted(_PENDING[-1])
 
 
 # --- private temporary folders -------------------------------------------------------------------
