@@ -162,8 +162,12 @@ def test_signal_mid_render_is_a_clean_exit(tmp_path):
     # default renders this scene's buffers once and would be done before the signal)
     slow = scene_file(tmp_path, "slow.toml", preset="multispectral", res=96, samples=64, seed=1, method="passes")
     for sig, rc in ((signal.SIGTERM, 143), (signal.SIGINT, 130)):
+        # SIGINT at its default in the child: a shell runs a background job (`.ci/run &`) with SIGINT
+        # ignored, the child would inherit that and rightly ignore the signal (Python installs its
+        # KeyboardInterrupt handler only where SIGINT is not ignored at start)
         p = subprocess.Popen([sys.executable, "-m", "ssmc_addon", "render", str(slow), "--out", str(out)],
-                             cwd=ROOT_DIR, stderr=subprocess.PIPE, text=True, env=env_for(tmp_path))
+                             cwd=ROOT_DIR, stderr=subprocess.PIPE, text=True, env=env_for(tmp_path),
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         for line in p.stderr:
             if "pass 1/4" in line:
                 break
