@@ -19,10 +19,7 @@ Methods (notes §2, paper Eq. 2):
   interpolated linearly: 12 M evaluations/s. Error against the direct quadrature over the whole
   domain (tests/core/test_physics_hfunc.py, 10 000 random points biased to the edges): 4.4e-8
   (array w, bicubic) and 2.3e-8 (scalar w); stated bound ``EXACT_MAX_ABS_ERROR`` = 1e-7
-  absolute (H >= 1, so also relative). The table is read from ssmc_addon/data/h_exact_table.npy
-  (written by tools/gen_h_table.py from `exact_table_quadrature`; tests/core/test_physics_hfunc.py
-  checks it against a fresh quadrature): the same values on every machine, and no ~1 s quadrature
-  in every process. Without the file it is computed on first use; either way it is cached.
+  absolute (H >= 1, so also relative). The table (~0.4 s) is built on first use and cached.
 """
 from __future__ import annotations
 
@@ -139,40 +136,13 @@ def H_exact_quadrature(x, w):
     return out.reshape(shape)
 
 
-def exact_table_quadrature():
-    """H on the (q = sqrt(gamma), v = mu^(1/4)) grid, shape (_NG, _NV), by H_exact_quadrature (~1 s)."""
+@functools.lru_cache(maxsize=1)
+def _exact_table():
+    """H on the (q = sqrt(gamma), v = mu^(1/4)) grid, shape (_NG, _NV)."""
     q = np.linspace(0.0, 1.0, _NG)   # q = sqrt(gamma)
     v = np.linspace(0.0, 1.0, _NV)   # v = mu^(1/4)
     Q, V = np.meshgrid(q, v, indexing="ij")
-    return H_exact_quadrature((V * V) ** 2, 1.0 - Q ** 4)
-
-
-def _table_path():
-    from .paths import DATA_DIR
-    return DATA_DIR / "h_exact_table.npy"
-
-
-def read_exact_table(path):
-    """The shipped table (module doc): a (_NG, _NV) float64 .npy, parsed without pickles; H >= 1 and
-    H(mu = 0) = 1. A file that is not that raises SSMCInputError naming it."""
-    from ..errors import SSMCInputError
-    try:
-        tab = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise SSMCInputError(f"cannot read the exact-H table: {exc}", file=path, field="h_exact_table") from exc
-    if (tab.shape != (_NG, _NV) or tab.dtype != np.float64 or not np.all(np.isfinite(tab))
-            or np.any(tab < 1.0) or np.any(tab[:, 0] != 1.0)):
-        raise SSMCInputError(f"the exact-H table is not a ({_NG}, {_NV}) float64 table of H >= 1 with H(0) = 1 "
-                             f"(shape {tab.shape}, {tab.dtype})", file=path, field="h_exact_table")
-    return np.ascontiguousarray(tab)
-
-
-@functools.lru_cache(maxsize=1)
-def _exact_table():
-    """H on the (q = sqrt(gamma), v = mu^(1/4)) grid, shape (_NG, _NV): the shipped table, else the
-    quadrature (module doc)."""
-    path = _table_path()
-    tab = read_exact_table(path) if path.is_file() else exact_table_quadrature()
+    tab = H_exact_quadrature((V * V) ** 2, 1.0 - Q ** 4)
     tab.setflags(write=False)
     return tab
 

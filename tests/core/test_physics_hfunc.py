@@ -108,35 +108,3 @@ def test_exact_w1_value_at_mu1():
 def test_unknown_method_is_input_error():
     with pytest.raises(SSMCInputError, match="h_function"):
         H(0.5, 0.5, "hapke1984")
-
-
-def test_shipped_exact_table_is_the_quadrature():
-    """ssmc_addon/data/h_exact_table.npy (tools/gen_h_table.py) equals a fresh quadrature of the same
-    grid to rounding, and is the table in use (so every machine interpolates the same values)."""
-    shipped = hfunc.read_exact_table(hfunc._table_path())
-    fresh = hfunc.exact_table_quadrature()
-    np.testing.assert_allclose(shipped, fresh, rtol=1e-14, atol=0)
-    assert np.array_equal(hfunc._exact_table(), shipped)
-
-
-@pytest.mark.parametrize("bad", ["shape", "nan", "below1", "pickle", "text"])
-def test_bad_exact_table_file_names_it(tmp_path, bad):
-    path = tmp_path / "h.npy"
-    good = hfunc.read_exact_table(hfunc._table_path())
-    if bad == "shape":
-        np.save(path, good[:, :5])
-    elif bad == "nan":
-        t = good.copy()
-        t[3, 4] = np.nan
-        np.save(path, t)
-    elif bad == "below1":
-        t = good.copy()
-        t[3, 4] = 0.5
-        np.save(path, t)
-    elif bad == "pickle":
-        np.save(path, np.array([{"a": 1}], dtype=object), allow_pickle=True)
-    else:
-        path.write_text("import os\n")
-    with pytest.raises(SSMCInputError) as exc:
-        hfunc.read_exact_table(path)
-    assert exc.value.field == "h_exact_table" and str(path) in str(exc.value.file)
