@@ -119,13 +119,7 @@ class _Material:
     def H(self, idx, out, tmp):
         """H(x, w_b) into out (m, nb); idx from h_index (m,) (table index and weight, or x)."""
         if self.h_function == "exact":
-            k, t = idx
-            np.take(self.htab, k, axis=0, out=out, mode="clip")           # c0 = col[k]
-            np.take(self.htab, k + 1, axis=0, out=tmp, mode="clip")       # col[k + 1]
-            tmp -= out
-            tmp *= t[:, None]
-            out += tmp                                          # c0 + t (col[k+1] - c0), as hfunc
-            return out
+            return _interp_rows(self.htab, idx[0], idx[1], out, tmp)
         x = idx[:, None]
         if self.h_function == "hapke1981":
             # Paper Eq. 2 definitions: H = (1 + 2x)/(1 + 2 gamma x)
@@ -147,6 +141,17 @@ class _Material:
         if not np.all(pos):
             out[~pos] = 1.0
         return out
+
+
+def _interp_rows(tab, k, t, out, tmp):
+    """Rows k of a table interpolated linearly towards rows k + 1 with weights t (m,) into out
+    (m, nb): c0 + t (c1 - c0), as hfunc's exact H (tmp: scratch of out's shape)."""
+    np.take(tab, k, axis=0, out=out, mode="clip")                 # c0 = col[k]
+    np.take(tab, k + 1, axis=0, out=tmp, mode="clip")             # col[k + 1]
+    tmp -= out
+    tmp *= t[:, None]
+    out += tmp
+    return out
 
 
 def _one_band(params: HapkeParams) -> HapkeParams:
@@ -460,9 +465,13 @@ def _sky_index(mu):
 
 
 def _sky_rows(tab: SkyTable, idx, out, tmp):
-    k, t = idx
-    np.take(tab.fine, k, axis=0, out=out, mode="clip")
-    np.take(tab.slope, k, axis=0, out=tmp, mode="clip")
+    return _slope_rows(tab.fine, tab.slope, idx[0], idx[1], out, tmp)
+
+
+def _slope_rows(fine, slope, k, t, out, tmp):
+    """fine[k] + t slope[k] into out (m, nb): linear interpolation on a table with its slopes."""
+    np.take(fine, k, axis=0, out=out, mode="clip")
+    np.take(slope, k, axis=0, out=tmp, mode="clip")
     tmp *= t[:, None]
     out += tmp
     return out
@@ -651,10 +660,13 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
     k = int(samples_per_pixel)
     if k < 1 or n % k:
         raise SSMCInputError(f"{n} samples are not a whole number of pixels of {k} samples", field="samples_per_pixel")
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise SSMCInputError(f"threads = {threads!r} must be a positive integer", field="threads")
     chunk = max(k, (int(chunk) // k) * k)
-    if isinstance(threads, (int, np.integer)) and not isinstance(threads, bool) and threads > 1:
+    if threads > 1:
         # at least one chunk per thread, of equal size (the result does not depend on the chunks)
-        chunk = min(chunk, max(k, -(-(-(-n // int(threads))) // k) * k))
+        per_thread = -(-n // int(threads))
+        chunk = min(chunk, max(k, -(-per_thread // k) * k))
     wl = np.array([float(b.center_um) for b in bands])
     present = [int(c) for c in np.unique(codes) if c >= 0]
     mats, planck, skyt = {}, {}, {}
@@ -690,7 +702,7 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
         if stack is not None:
             dst = out[a // k:b // k]
             tgt = dst if out.dtype == np.float64 else np.empty(dst.shape)
-            _stacked_rows(stack, mi[a:b], normal[a:b], to_sun[a:b], to_view[a:b], vis[a:b], svf[a:b], direct,
+            _stacked_rows(stack, mi[a:b], normal[a:b], to_sun[a:b], to_view[a:b], vis[a:b], svf[a:b],
                           terms, k, rows, tgt)
             if tgt is not dst:
                 dst[...] = tgt
@@ -720,8 +732,6 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
         return b
 
     starts = range(0, n, chunk)
-    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
-        raise SSMCInputError(f"threads = {threads!r} must be a positive integer", field="threads")
     if threads == 1 or len(starts) == 1:
         done = map(one_chunk, starts)
     else:
@@ -807,7 +817,7 @@ def _stackable(mat: _Material) -> bool:
     return mat.h_function == "exact" and mat.phase_uniform and (not mat.has_spec or mat.spec_uniform)
 
 
-_STACK_CACHE: list = []      # [(materials, sky tables, _StackTables)], most recent last (at most 2)
+_STACK_CACHE: list = []      # [(key, materials, sky tables, _StackTables)], most recent last (at most 2)
 
 
 @dataclasses.dataclass
@@ -822,7 +832,7 @@ def _stack_tables(mats: tuple, skyts: tuple | None, ftype=np.float64) -> _StackT
     objects (shade calls band_radiance once per band of image rows). The cache holds references to
     the keys' objects, so an id is never reused while its entry lives."""
     key = (tuple(id(m) for m in mats), None if skyts is None else tuple(id(s) for s in skyts), np.dtype(ftype).str)
-    for i, (k, _m, _s, tab) in enumerate(_STACK_CACHE):
+    for k, _m, _s, tab in _STACK_CACHE:
         if k == key:
             return tab
     htab = np.concatenate([m.htab for m in mats], axis=0, dtype=ftype)
@@ -855,10 +865,9 @@ class _Stack:
                             for m, pl in zip(mats, planck)]).astype(ft, copy=False)
         self.esky = np.asarray(esky, dtype=ft)
         self.direct = np.asarray(direct, dtype=ft)
-        self.smooth = np.array([m.theta_bar <= 0.0 for m in mats])
 
 
-def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, direct, terms, k, rows, out):
+def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, terms, k, rows, out):
     """Radiance of m samples of the stacked materials (mi (m,): material row, < 0 background: 0),
     averaged over consecutive groups of k samples into out (m / k, nb) float64, block by block.
 
@@ -943,16 +952,8 @@ def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, direct, ter
 
         if want_d:
             # J (w/4pi) K [p(g)(1 + B(g)) + H(mu0e) H(mue) - 1] mu0 vis (paper Eq. 2; _diffuse_inner_rows)
-            np.take(htab, k0[a:b], axis=0, out=L, mode="clip")          # H(mu0e)
-            np.take(htab, k0[a:b] + 1, axis=0, out=u, mode="clip")
-            u -= L
-            u *= t0[a:b, None]
-            L += u
-            np.take(htab, k1[a:b], axis=0, out=u, mode="clip")          # H(mue)
-            np.take(htab, k1[a:b] + 1, axis=0, out=v, mode="clip")
-            v -= u
-            v *= t1[a:b, None]
-            u += v
+            _interp_rows(htab, k0[a:b], t0[a:b], L, u)                  # H(mu0e)
+            _interp_rows(htab, k1[a:b], t1[a:b], u, v)                  # H(mue)
             L *= u
             if one:
                 np.multiply(ph[a:b, None], st.b0[lo], out=v)
@@ -970,20 +971,13 @@ def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, direct, ter
             L += v
         if need_th and bool(st.has_th[cb[cb >= 0]].any()):
             # thermal: gamma H(mu) B_lambda(T) (notes §2)
-            np.take(htab, kmu[a:b], axis=0, out=u, mode="clip")
-            np.take(htab, kmu[a:b] + 1, axis=0, out=v, mode="clip")
-            v -= u
-            v *= tmu[a:b, None]
-            u += v
+            _interp_rows(htab, kmu[a:b], tmu[a:b], u, v)                # H(mu)
             u *= gathered(st.th, v)
             u *= th_seen[a:b]
             L += u
         if want_sky:
             # sky: E_sky q(mu) V_d (docs/shaders.md, V_d in place of AO)
-            np.take(st.tables.sky, sk[a:b], axis=0, out=u, mode="clip")
-            np.take(st.tables.sky_slope, sk[a:b], axis=0, out=v, mode="clip")
-            v *= stt[a:b, None]
-            u += v
+            _slope_rows(st.tables.sky, st.tables.sky_slope, sk[a:b], stt[a:b], u, v)
             u *= sky_w[a:b, None]
             u *= st.esky
             L += u

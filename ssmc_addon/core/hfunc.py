@@ -169,13 +169,13 @@ def _fine_stencil():
 
 
 def exact_rows(gammas) -> np.ndarray:
-    """(_NFINE, len(gammas)) C-contiguous: column b is `_exact_column(gammas[b])`, bit for bit (the
-    same operations on the same values, every gamma at once: 224 bands in ~0.1 s instead of 224
-    separate columns, ~0.7 s)."""
+    """(_NFINE, len(gammas)) C-contiguous: column b is H on the fine v grid for gammas[b]
+    (`_exact_column`): the table's 4-point Lagrange interpolation in q = sqrt(gamma), then in v,
+    for every gamma at once (224 bands in ~0.05 s instead of 224 separate columns, ~0.2 s)."""
     tab = _exact_table()
     g = np.asarray(gammas, dtype=np.float64).reshape(-1)
     coarse = np.empty((_NV, g.size))
-    for b, gb in enumerate(g.tolist()):        # (_NV,) per gamma, as _exact_column
+    for b, gb in enumerate(g.tolist()):        # (_NV,) per gamma
         i0, ws = _lagrange4(np.sqrt(np.asarray(gb)), _NG)
         coarse[:, b] = sum(wk * tab[int(i0) + k] for k, wk in enumerate(ws))
     iv, wv = _fine_stencil()
@@ -196,12 +196,7 @@ def exact_rows(gammas) -> np.ndarray:
 def _exact_column(gamma: float):
     """H on a fine uniform v = mu^(1/4) grid (_NFINE nodes) for one gamma: bicubic interpolation
     of the table (<= 5e-8), then linear interpolation at run time (<= 2e-8 on this grid)."""
-    tab = _exact_table()
-    i0, ws = _lagrange4(np.sqrt(np.asarray(gamma)), _NG)
-    coarse = sum(wk * tab[int(i0) + k] for k, wk in enumerate(ws))      # (_NV,)
-    iv, wv = _lagrange4(np.linspace(0.0, 1.0, _NFINE), _NV)
-    col = wv[0] * coarse[iv] + wv[1] * coarse[iv + 1] + wv[2] * coarse[iv + 2] + wv[3] * coarse[iv + 3]
-    col[0] = 1.0
+    col = np.ascontiguousarray(exact_rows([gamma])[:, 0])
     col.setflags(write=False)
     return col
 

@@ -264,7 +264,7 @@ def write_exr(path, channels: dict, metadata: dict, *, compression: str = "piz",
         "ssmc_version": metadata["versions"]["ssmc_addon"],
     }
     before = OpenEXR.global_thread_count()
-    want = max(0, int(threads)) if int(threads) > 1 else 0
+    want = int(threads) if int(threads) > 1 else 0       # 0: compress in the calling thread
     if want != before:
         OpenEXR.set_global_thread_count(want)
     try:

@@ -390,6 +390,17 @@ def test_property_band_radiance_finite_nonnegative(seed, tb, s, hf, vis, svf):
     assert np.all(np.isfinite(L)) and np.all(L >= 0)
 
 
+def _mixed_args(rng, mats, codes, bands):
+    """band_radiance's positional arguments for `codes` (random directions, sun visibility, sky
+    view and illumination) and coarse sky tables of `mats`."""
+    n, nb = codes.size, len(bands)
+    normal, to_sun, to_view = _scene(rng, n)
+    vis, svf = rng.uniform(0, 1, n), rng.uniform(0.2, 1, n)
+    il = BandIllumination(direct=rng.uniform(100, 1800, nb), sky=rng.uniform(5, 300, nb), source="test")
+    tables = {c: bk.sky_table(p, n_mu=8, n_psi=8) for c, p in mats.items()}
+    return (mats, codes, normal, to_sun, to_view, vis, svf, bands, il), tables
+
+
 @pytest.mark.parametrize("k", [1, 4])
 def test_mixed_material_blocks_equal_the_per_material_path(monkeypatch, k):
     """Blocks that mix materials (bandkernel._stacked_rows: stacked tables, one gather per step)
@@ -405,11 +416,7 @@ def test_mixed_material_blocks_equal_the_per_material_path(monkeypatch, k):
             9: HapkeParams(w=rng.uniform(0.1, 0.9, nb), b0=rng.uniform(0.2, 1.0, nb), h=0.1, xi=0.1, theta_bar_deg=10.0)}
     codes = rng.choice([-1, 3, 5, 8, 9], n, p=[0.1, 0.3, 0.2, 0.2, 0.2])
     codes[:40] = 3                                          # a run of one material (broadcast blocks)
-    normal, to_sun, to_view = _scene(rng, n)
-    vis, svf = rng.uniform(0, 1, n), rng.uniform(0.2, 1, n)
-    il = BandIllumination(direct=rng.uniform(100, 1800, nb), sky=rng.uniform(5, 300, nb), source="test")
-    tables = {c: bk.sky_table(p, n_mu=8, n_psi=8) for c, p in mats.items()}
-    args = (mats, codes, normal, to_sun, to_view, vis, svf, bands, il)
+    args, tables = _mixed_args(rng, mats, codes, bands)
     kw = dict(samples_per_pixel=k, sky_tables=tables, rows=16)
     assert all(bk._stackable(bk._material(p, "exact")) for p in mats.values())
     stacked = bk.band_radiance(*args, chunk=64, **kw)
@@ -473,11 +480,7 @@ def test_band_radiance_float32_precision_within_the_stated_bound():
             5: HapkeParams(w=rng.uniform(0.01, 0.99, nb), h=0.03, xi=0.25, theta_bar_deg=25.0, temperature_k=310.0),
             8: HapkeParams(w=np.array([1e-6, 0.3, 0.999999, 0.5, 0.2]), h=0.0, xi=-0.4, s=4.0, temperature_k=290.0)}
     codes = rng.choice([-1, 3, 5, 8], n)
-    normal, to_sun, to_view = _scene(rng, n)
-    vis, svf = rng.uniform(0, 1, n), rng.uniform(0.2, 1, n)
-    il = BandIllumination(direct=rng.uniform(100, 1800, nb), sky=rng.uniform(5, 300, nb), source="test")
-    tables = {c: bk.sky_table(p, n_mu=8, n_psi=8) for c, p in mats.items()}
-    args = (mats, codes, normal, to_sun, to_view, vis, svf, bands, il)
+    args, tables = _mixed_args(rng, mats, codes, bands)
     for k in (1, 4):
         ref = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables)
         f32 = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables, precision="float32")
