@@ -26,6 +26,7 @@ checked equal bit for bit. Writes benchmarks/results/bench_bandkernel.{json,png}
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import io
 import os
@@ -40,7 +41,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ssmc_addon.core import bandkernel, hapke  # noqa: E402
-from ssmc_addon.core.atomic import atomic_write_bytes, atomic_write_json  # noqa: E402
+from ssmc_addon.core.atomic import atomic_write_bytes  # noqa: E402
 from ssmc_addon.core.geometry import angles_to_vectors, geometry_from_angles  # noqa: E402
 from ssmc_addon.core.illumination import BandIllumination  # noqa: E402
 from ssmc_addon.core.params import HapkeParams  # noqa: E402
@@ -150,7 +151,7 @@ def main() -> int:
         res = mixed_materials(reps)
         cmd = f"python benchmarks/bench_bandkernel.py --mixed-only --repeats {reps}"
         OUT.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(OUT / "bench_bandkernel_mixed.json", {"meta": _meta(cmd), "mixed_224": res})
+        write_results(OUT / "bench_bandkernel_mixed.json", {"meta": _meta(cmd), "mixed_224": res})
         print(f"wrote {OUT / 'bench_bandkernel_mixed.json'}")
         return 0
     rng = np.random.default_rng(0)
@@ -225,7 +226,7 @@ def main() -> int:
                  "model": "diffuse + opposition + hg1 + roughness 20 deg + Shepard specular (Smith) + thermal 300 K, "
                           "exact H, radiance, float64; band_radiance also sun visibility, sky term with V_d"})
     OUT.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(OUT / "bench_bandkernel.json", {"meta": meta, "results": results})
+    write_results(OUT / "bench_bandkernel.json", {"meta": meta, "results": results})
 
     import matplotlib
     matplotlib.use("Agg")

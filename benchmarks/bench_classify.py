@@ -37,6 +37,7 @@ the command that made them.
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -339,7 +340,7 @@ def main(argv=None):
     if args.dask_only:
         res["dask"] = dask_speed(args)
         OUT.mkdir(parents=True, exist_ok=True)
-        (OUT / f"{args.name}_dask.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
+        write_results(OUT / f"{args.name}_dask.json", res)
         print(f"wrote {OUT / (args.name + '_dask.json')}")
         return 0
     if not args.skip_render:
@@ -349,7 +350,7 @@ def main(argv=None):
     res["speed"] = speed(args)
     res["memory"] = memory(args)
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"{args.name}.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
+    write_results(OUT / f"{args.name}.json", res)
     if not args.skip_render:
         chart(res["accuracy"], OUT / f"{args.name}.png")
     print(f"wrote {OUT / (args.name + '.json')}")

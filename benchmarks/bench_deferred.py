@@ -25,6 +25,7 @@ columns for the bands' albedos, sky tables, spectral grids) are paid by every re
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -163,8 +164,7 @@ def main(argv=None):
            "note": "shared 2-core machine (other engineers' jobs running): compare the ratios, measured side by side",
            "command": "python benchmarks/bench_deferred.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     OUT.mkdir(parents=True, exist_ok=True)
-    from ssmc_addon.core.atomic import atomic_write_json
-    atomic_write_json(OUT / f"{args.name}.json", res)
+    write_results(OUT / f"{args.name}.json", res)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -17,6 +17,7 @@ with the command. core.outputs.write_exr uses PIZ unless [output] exr_compressio
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import io
 import os
@@ -43,7 +44,7 @@ def main(argv=None):
     import numpy as np
     import OpenEXR
 
-    from ssmc_addon.core.atomic import atomic_write_bytes, atomic_write_json
+    from ssmc_addon.core.atomic import atomic_write_bytes
     from ssmc_addon.core.outputs import read_exr
     with tempfile.TemporaryDirectory(prefix="ssmc_bench_exr_") as tmp:
         src = args.exr
@@ -97,7 +98,7 @@ def main(argv=None):
            "note": "shared 2-core machine (other engineers' jobs running): compare the ratios, measured side by side",
            "command": "python benchmarks/bench_exr_write.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     OUT.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(OUT / f"{args.name}.json", res)
+    write_results(OUT / f"{args.name}.json", res)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

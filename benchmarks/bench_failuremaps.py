@@ -12,8 +12,8 @@ Writes benchmarks/results/bench_failuremaps.json and bench_failuremaps.png (+ th
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -35,7 +35,6 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     from ssmc_addon.core import failuremaps as F
-    from ssmc_addon.core.atomic import atomic_write_text
     t0 = time.perf_counter()
     n = 41 if args.quick else 101
     cmd = "python benchmarks/bench_failuremaps.py" + (" --quick" if args.quick else "")
@@ -128,7 +127,7 @@ def main(argv=None):
              "energy": {k: v for k, v in em.items()},
              "lut": {h: {k: v for k, v in d.items() if k not in ("u", "v", "rel_error", "min_mu")} for h, d in lm.items()},
              "decimation": dm, "stability": st, "roughness": rm, "command": cmd, "seconds": time.perf_counter() - t0}
-    atomic_write_text(out / "bench_failuremaps.json", json.dumps(small, indent=1))
+    write_results(out / "bench_failuremaps.json", small)
     for m, d in hm.items():
         print(f"  H {m}: max {d['max']:.3%} at w {d['argmax']['w']:.2f} mu {d['argmax']['mu']:.2f}; "
               + ", ".join(f"> {float(t):.1%}: {v['fraction']:.1%} of (w, mu)" for t, v in d["region"].items()))

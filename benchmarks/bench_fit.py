@@ -23,9 +23,9 @@ Writes benchmarks/results/bench_fit_recommended.{json,png}.
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import dataclasses
-import json
 import platform
 import statistics
 import sys
@@ -57,7 +57,7 @@ def synthetic(n, nb=8, seed=7):
 def _save_json_new_figure(stem, meta, results, figsize):
     """Write results/<stem>.json; return a new (figure, axes) for results/<stem>.png."""
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"{stem}.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1) + "\n")
+    write_results(OUT / f"{stem}.json", {"meta": meta, "results": results})
     import matplotlib
     matplotlib.use("Agg")
     from matplotlib.figure import Figure

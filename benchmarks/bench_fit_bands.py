@@ -12,8 +12,8 @@ Run: python benchmarks/bench_fit_bands.py [--repeats 3] [--bands 16,64,128,256] 
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
-import json
 import platform
 import statistics
 import sys
@@ -103,8 +103,7 @@ def main():
             "max_fit_bands": fitting.MAX_FIT_BANDS,
             "note": "wall times on a shared machine: compare the ratios of part 1 (side by side)"}
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "bench_fit_bands.json").write_text(json.dumps(
-        {"meta": meta, "covariance_jacobian": jac, "fits": fits}, indent=1) + "\n")
+    write_results(OUT / "bench_fit_bands.json", {"meta": meta, "covariance_jacobian": jac, "fits": fits})
 
     import matplotlib
     matplotlib.use("Agg")

@@ -9,6 +9,7 @@ tests/render test pays two resets.
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -69,7 +70,7 @@ def main() -> int:
             "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "machine": platform.platform(), "cpus": os.cpu_count(),
             "note": "2 shared cores: other processes ran at the same time; medians reported"}
-    (OUT / "bench_foundation.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
+    write_results(OUT / "bench_foundation.json", {"meta": meta, "results": results})
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

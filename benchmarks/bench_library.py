@@ -12,8 +12,8 @@ Writes benchmarks/results/bench_library.{json,png} with the command that made th
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
-import json
 import platform
 import sys
 import time
@@ -77,8 +77,8 @@ def main() -> int:
     res = {"meta": meta, "load_library_median_s": load_med, "load_library_entries": len(lib),
            "invert_w_median_s": {str(k): v for k, v in inv.items()},
            "band_average_vs_albedo_average": diffs}
-    from ssmc_addon.core.atomic import atomic_path, atomic_write_json
-    atomic_write_json(OUT / "bench_library.json", res)
+    from ssmc_addon.core.atomic import atomic_path
+    write_results(OUT / "bench_library.json", res)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

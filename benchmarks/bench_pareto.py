@@ -32,6 +32,7 @@ bench_pareto_full.json / .png) with the command line;
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import io
 import json
@@ -293,7 +294,7 @@ def main(argv=None):
     doc = {"command": cmd, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine,
            "quick": args.quick, "baselines": baselines, "rows": rows, "seconds": time.perf_counter() - t0}
     stem = "bench_pareto" if args.quick else "bench_pareto_full"
-    atomic_write_text(out_dir / f"{stem}.json", json.dumps(doc, indent=1))
+    write_results(out_dir / f"{stem}.json", doc)
     chart(rows, out_dir / f"{stem}.png", f"{cmd}  ({machine})")
     table = bounds_table(rows, command=cmd, machine=machine)
     if args.write_table:

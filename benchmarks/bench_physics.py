@@ -12,6 +12,7 @@ with the command that made them.
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import os
 import platform
@@ -25,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ssmc_addon.core import hapke, hfunc  # noqa: E402
-from ssmc_addon.core.atomic import atomic_write_bytes, atomic_write_json  # noqa: E402
+from ssmc_addon.core.atomic import atomic_write_bytes  # noqa: E402
 from ssmc_addon.core.geometry import geometry_from_angles  # noqa: E402
 from ssmc_addon.core.params import HapkeParams  # noqa: E402
 
@@ -121,7 +122,7 @@ def main() -> int:
             "model": "diffuse + opposition + Shepard specular (smith masking), quantity r, float64",
             "note": "2 CPU cores shared with other processes during the run: medians (and best) of round-robin runs"}
     OUT.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(OUT / "bench_physics.json", {"meta": meta, "results": results})
+    write_results(OUT / "bench_physics.json", {"meta": meta, "results": results})
 
     import io
 

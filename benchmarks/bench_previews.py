@@ -16,6 +16,7 @@ first series) at --sheet.
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -127,7 +128,6 @@ def main(argv=None):
     ap.add_argument("--sheet", type=Path, default=ROOT / "docs" / "previews.png")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
-    from ssmc_addon.core.atomic import atomic_write_json
     series = ["current", "lts"] if a.series == "both" else [a.series]
     results = {}
     with tempfile.TemporaryDirectory(prefix="ssmc_bench_previews_") as td:
@@ -151,7 +151,7 @@ def main(argv=None):
     for r in doc["results"].values():
         for run in r["runs"]:
             run["paths"] = {k: Path(v).name for k, v in run["paths"].items()}   # names only (temp folder)
-    atomic_write_json(a.out, doc)
+    write_results(a.out, doc)
     chart(results, a.out.with_suffix(".png"))
     print(f"bench_previews: {a.out}, {a.out.with_suffix('.png')}")
 

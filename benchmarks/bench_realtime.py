@@ -23,8 +23,8 @@ bench_realtime_<class>.png (+ the command line in the JSON).
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
-import json
 import math
 import sys
 import time
@@ -230,8 +230,7 @@ def main(argv=None):
            "blender": bpy.app.version_string, "size": args.size, "sun_zenith_deg": SUN_ZENITH,
            "entries": compare(one_per_class(lib), args.size),
            "eq431": eq431_chart(RESULTS / "bench_realtime.png")}
-    from ssmc_addon.core.atomic import atomic_write_text
-    atomic_write_text(RESULTS / "bench_realtime.json", json.dumps(res, indent=1) + "\n")
+    write_results(RESULTS / "bench_realtime.json", res)
     log(f"wrote {RESULTS / 'bench_realtime.json'}")
 
 

@@ -13,8 +13,8 @@ with the command that made them. The machine is shared with other engineers: num
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
-import json
 import os
 import platform
 import sys
@@ -81,8 +81,7 @@ def main(argv=None):
            "note": "shared 2-core machine (other engineers' jobs running): upper bounds",
            "command": "python benchmarks/bench_render.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     OUT.mkdir(parents=True, exist_ok=True)
-    from ssmc_addon.core.atomic import atomic_write_json
-    atomic_write_json(OUT / "bench_render.json", res)
+    write_results(OUT / "bench_render.json", res)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

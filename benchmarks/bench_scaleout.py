@@ -25,6 +25,7 @@ Writes benchmarks/results/bench_scaleout.{json,png}.
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import io
 import json
@@ -43,7 +44,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core.atomic import atomic_write_bytes, atomic_write_json  # noqa: E402
+from ssmc_addon.core.atomic import atomic_write_bytes  # noqa: E402
 from tests.scaleout_scene import make_scene  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
@@ -182,7 +183,7 @@ def main() -> int:
         doc = json.loads((OUT / "bench_scaleout.json").read_text())
         doc["results"]["dem_budget_render"] = res
         doc["meta"]["command_budget"] = "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:])
-        atomic_write_json(OUT / "bench_scaleout.json", doc)
+        write_results(OUT / "bench_scaleout.json", doc)
         return 0
     try:
         scene = make_scene(tmp / "s", n=args.n)
@@ -216,7 +217,7 @@ def main() -> int:
                 "machine": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         OUT.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(OUT / "bench_scaleout.json", {"meta": meta, "results": results})
+        write_results(OUT / "bench_scaleout.json", {"meta": meta, "results": results})
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt

@@ -32,6 +32,7 @@ Writes benchmarks/results/bench_shaders.json and bench_shaders.png (+ the comman
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import math
@@ -472,8 +473,7 @@ def main(argv=None):
         out.update(update=bench_update(), update_command=cmd)
     rows = out.get("render", [])
     RESULTS.mkdir(parents=True, exist_ok=True)
-    from ssmc_addon.core.atomic import atomic_write_text
-    atomic_write_text(RESULTS / "bench_shaders.json", json.dumps(out, indent=1))
+    write_results(RESULTS / "bench_shaders.json", out)
     try:
         if not rows:
             raise ImportError

@@ -10,6 +10,7 @@ and a 10 km search limit against the whole grid. Writes benchmarks/results/bench
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import io
 import os
@@ -24,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ssmc_addon.core import skyview  # noqa: E402
-from ssmc_addon.core.atomic import atomic_write_bytes, atomic_write_json  # noqa: E402
+from ssmc_addon.core.atomic import atomic_write_bytes  # noqa: E402
 from ssmc_addon.core.dem import read_dem  # noqa: E402
 from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
 
@@ -80,7 +81,7 @@ def main() -> int:
             "load_average": list(os.getloadavg()),
             "note": "2 CPU cores shared with other processes: CPU seconds are the load-independent figure"}
     OUT.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(OUT / "bench_skyview.json", {"meta": meta, "results": results})
+    write_results(OUT / "bench_skyview.json", {"meta": meta, "results": results})
 
     import matplotlib
     matplotlib.use("Agg")

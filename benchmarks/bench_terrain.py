@@ -32,6 +32,7 @@ Results: benchmarks/results/bench_terrain.json and bench_terrain.png, with this 
 """
 from __future__ import annotations
 
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -151,7 +152,7 @@ def png_decode_bench(n: int, out_json: Path, cmd: str) -> int:
     from PIL import Image
     sys.path.insert(0, str(ROOT))
     from ssmc_addon.core import dem as D
-    from ssmc_addon.core.atomic import atomic_path, atomic_write_json
+    from ssmc_addon.core.atomic import atomic_path
     y, x = np.mgrid[0:n, 0:n]
     a = (30000 + 10000 * np.sin(x / 50.0) * np.cos(y / 70.0)
          + np.random.default_rng(0).normal(0, 30, (n, n))).astype(np.uint16)
@@ -188,7 +189,7 @@ def png_decode_bench(n: int, out_json: Path, cmd: str) -> int:
             r = res[f"{label} / rows"] / res[f"{label} / wavefront"]
             print(f"PNG {n}^2 16-bit, {label}: rows {res[label + ' / rows']:.2f} s, wavefront "
                   f"{res[label + ' / wavefront']:.2f} s (rows / wavefront = {r:.2f})")
-    atomic_write_json(out_json, {"meta": {"command": cmd, "size": n, "date_utc": time.strftime(
+    write_results(out_json, {"meta": {"command": cmd, "size": n, "date_utc": time.strftime(
         "%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average_at_end": os.getloadavg(),
         "note": "2 shared CPU cores, other engineers' jobs running"}, "results_s": res})
     import matplotlib
@@ -283,8 +284,8 @@ def main(argv=None) -> int:
     outp = Path(a.out)
     outp.parent.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(ROOT))
-    from ssmc_addon.core.atomic import atomic_path, atomic_write_json
-    atomic_write_json(outp, {"meta": meta, "results": results, "build_normals_ratio_to_nodes": ratios})
+    from ssmc_addon.core.atomic import atomic_path
+    write_results(outp, {"meta": meta, "results": results, "build_normals_ratio_to_nodes": ratios})
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

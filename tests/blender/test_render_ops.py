@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-bpy = pytest.importorskip("bpy")
+import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 
 def _ssmc_plane(code=4):

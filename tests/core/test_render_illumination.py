@@ -23,7 +23,7 @@ def test_render_g173_integrals_match_the_notes():
 
 
 def test_render_g173_extraction_is_reproducible(tmp_path):
-    pytest.importorskip("pvlib")
+    import pvlib  # noqa: F401  (pinned test dependency: missing fails, never skips)
     out = tmp_path / "g.csv"
     subprocess.run([sys.executable, str(ROOT_DIR / "tools" / "extract_astm_g173.py"), "--out", str(out)],
                    check=True, capture_output=True)

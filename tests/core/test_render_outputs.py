@@ -92,7 +92,7 @@ def test_render_preview_grey_is_neutral_and_exposure_documented():
 
 
 def test_render_png_decodes():
-    PIL = pytest.importorskip("PIL.Image")
+    from PIL import Image as PIL  # pinned runtime dependency (pillow): missing fails, never skips
     import io
     img = (np.arange(2 * 3 * 3).reshape(2, 3, 3) * 10).astype(np.uint8)
     back = np.asarray(PIL.open(io.BytesIO(outputs.png_bytes(img))))

@@ -12,8 +12,8 @@ import pytest
 from ssmc_addon.core.solar import julian_day, parse_utc, sun_position
 from ssmc_addon.errors import SSMCInputError
 
-pd = pytest.importorskip("pandas")
-pvlib = pytest.importorskip("pvlib")
+import pandas as pd  # pinned test dependencies (requirements/*.txt): missing fails, never skips
+import pvlib
 
 SITES = [(-60.0, -70.0), (-33.9, 18.4), (0.0, 0.0), (33.2, -98.2), (52.0, 5.0), (70.0, 25.0)]
 

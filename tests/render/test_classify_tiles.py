@@ -20,7 +20,7 @@ import pytest
 from ssmc_addon.core.paths import ROOT_DIR
 from tests.render.test_classify_render import CODES, _run, _scene
 
-pytest.importorskip("distributed")
+import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-bpy = pytest.importorskip("bpy")
+import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import render  # noqa: E402

@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-bpy = pytest.importorskip("bpy")
+import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
 from ssmc_addon.core import outputs  # noqa: E402

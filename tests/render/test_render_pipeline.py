@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-bpy = pytest.importorskip("bpy")
+import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import compat, render, scene_setup  # noqa: E402
 from ssmc_addon.core.spectral import BandSet  # noqa: E402

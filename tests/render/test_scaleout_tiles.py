@@ -19,8 +19,8 @@ from ssmc_addon.core.outputs import read_exr
 from ssmc_addon.core.paths import ROOT_DIR
 from tests.scaleout_scene import make_scene
 
-pytest.importorskip("distributed")
-psutil = pytest.importorskip("psutil")
+import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
+import psutil  # pinned test dependency
 
 pytestmark = pytest.mark.slow
 N = 80
