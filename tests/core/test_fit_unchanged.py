@@ -1,6 +1,7 @@
 """The fits of the shared goniometer samples are what they were on main before issue #15's speed
-work (tests/core/data/fit_gonio_main_baseline.json, recorded on main 898b943): the same optimum and
-the same 1-sigma within 1e-3 relative, for the recommended settings (roughness, azimuth offset,
+work (tests/core/data/fit_gonio_main_baseline.json, recorded on main 898b943 by
+tools/record_fit_baseline.py --commit 898b943, once per series): the same optimum and
+the same 1-sigma within 1e-3 relative (sigma: or twice the baseline's own spread between series), for the recommended settings (roughness, azimuth offset,
 outliers dropped, exact H, 8 starts), the plain paper model and the 2002 H with roughness.
 
 The at-bound rule changed on purpose (issue #15 item 5): a parameter within 0.1% of its range
@@ -45,6 +46,13 @@ def test_gonio_fit_unchanged(fname, label, monkeypatch):
     span = np.array([hi - lo for lo, hi in res.bounds])
     np.testing.assert_array_less(np.abs(res.values - v), REL * np.maximum(np.abs(v), 1e-3 * span))
     assert np.array_equal(~np.isfinite(res.sigma), ~np.isfinite(s)), (res.sigma, s)
+    # sigma: REL, or twice what the baseline itself moves between the two series' numpy/scipy on
+    # the machine that recorded it, where that is larger: the ill-conditioned sp2 recommended fit's
+    # h sigma moved 2.35e-3 there, and by 2.27e-3 on another CPU (AMD EPYC, 2026-12-24) with
+    # main's own code (tools/record_fit_baseline.py --commit 898b943 --check); elsewhere <= 2.6e-4
     ok = np.isfinite(s)
-    np.testing.assert_array_less(np.abs(res.sigma[ok] - s[ok]), REL * s[ok])
+    other = BASE["fits" if os.environ.get("SSMC_SERIES", "current") == "lts" else "fits_lts"][fname][label]
+    s_other = np.array([np.nan if x is None else x for x in other["sigma"]])
+    tol = np.maximum(REL, 2 * np.abs(s_other - s) / s)
+    np.testing.assert_array_less(np.abs(res.sigma[ok] - s[ok]), tol[ok] * s[ok])
     assert abs(res.rmse - ref["rmse"]) <= REL * ref["rmse"]
