@@ -1,0 +1,113 @@
+"""docs/architecture.md describes every module there is (issue #26: "a test fails when a core
+module is missing from it"), and the package has no import cycle among the modules that have
+none today (a new cycle fails; the two known ones are issue #26 item 1's to break)."""
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+PKG = ROOT / "ssmc_addon"
+DOC = (ROOT / "docs" / "architecture.md").read_text()
+
+
+def _modules(area: str) -> list[str]:
+    return sorted(p.stem for p in (PKG / area).glob("*.py") if p.stem != "__init__")
+
+
+def test_every_core_module_is_in_the_architecture_doc():
+    missing = [m for m in _modules("core") if not re.search(rf"`core\.{m}\b", DOC)]
+    assert not missing, f"docs/architecture.md does not describe core modules: {missing}"
+
+
+def test_every_blender_module_is_in_the_architecture_doc():
+    section = DOC[DOC.index("## Blender layer"):DOC.index("## Command line")]
+    missing = [m for m in _modules("blender")
+               if not re.search(rf"`(blender\.)?{m}\b", section)]
+    assert not missing, f"docs/architecture.md's Blender layer does not describe: {missing}"
+
+
+def test_the_doc_check_fails_for_an_undescribed_module():
+    assert not re.search(r"`core\.no_such_module\b", DOC)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> the package modules it imports (module level and inside functions alike)."""
+    mods = {}
+    for f in PKG.rglob("*.py"):
+        parts = f.relative_to(ROOT).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        mods[name] = f
+    graph = {}
+    for m, f in mods.items():
+        pkg = m if f.name == "__init__.py" else m.rsplit(".", 1)[0]
+        deps = set()
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = pkg.split(".")[:len(pkg.split(".")) - (node.level - 1)]
+                    b = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    b = node.module or ""
+                cands = [f"{b}.{a.name}" if f"{b}.{a.name}" in mods else b for a in node.names]
+            elif isinstance(node, ast.Import):
+                cands = [a.name for a in node.names]
+            else:
+                continue
+            for d in cands:
+                while d not in mods and "." in d:
+                    d = d.rsplit(".", 1)[0]
+                if d in mods and d != m and not m.startswith(d + "."):
+                    deps.add(d)
+        graph[m] = deps
+    return graph
+
+
+def cycles(graph) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+#: cycles that exist today (issue #26 item 1 names them); none may grow, none may be added
+KNOWN = [["ssmc_addon.blender.deferred", "ssmc_addon.blender.render", "ssmc_addon.blender.rungs"],
+         ["ssmc_addon.blender.ops_materials", "ssmc_addon.blender.props_ui"]]
+
+
+def test_no_new_import_cycle():
+    found = cycles(import_graph())
+    new = [c for c in found if c not in KNOWN]
+    assert not new, f"import cycles: {new}"
+    core = [c for c in found if any(".core." in m for m in c)]
+    assert not core, f"the core has an import cycle: {core}"
+
+
+def test_the_cycle_check_finds_a_cycle():
+    g = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert cycles(g) == [["a", "b", "c"]]
