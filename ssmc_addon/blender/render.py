@@ -523,6 +523,9 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
     from .rungs import RUNG_RENDERERS, chosen_scene, describe
     block = scene_block(prep.scene)          # the user's scene (hash), before an automatic choice
+    if block.get("dem") and prep.camera_bounds is None:   # the whole DEM (a tile's is a window)
+        from ..core.classify_inputs import dem_record
+        block["dem"] = dem_record(prep.dem, block["dem"]["sha256"])
     prep, choice = chosen_scene(prep)        # [render] accuracy with method "auto" (core.methodchoice)
     sc = prep.scene
     print(f"ssmc render: scene {sc['name']!r} hash {block['hash'][:12]}, {len(prep.bands)} bands, "

@@ -80,19 +80,18 @@ def _codes(text):
 
 
 def _scene_dem(img):
-    """The render's DEM (core.dem.DEM) from render.json's resolved scene (the generic layout's
-    DEM), or (None, why)."""
-    t = ((img.meta.get("scene") or {}).get("resolved") or {}).get("terrain") or {}
-    path = t.get("dem") if "dem" not in img.meta else img.meta["dem"]
-    if not path:
-        return None, "flat calibration plane: no DEM"
-    if not Path(path).is_file():
-        return None, f"the render's DEM {path} is not there"
-    from ..core.dem import read_dem
-    dem = read_dem(path)
-    if dem.geographic or np.asarray(dem.x_m).shape[0] != 1:
-        return None, "geographic DEM: the map rasters are written for projected DEMs only"
-    return dem, None
+    """The render's DEM (core.dem.DEM) from render.json's resolved scene, checked against the
+    sha256 and georeference render.json recorded (core.classify_inputs.render_dem; a changed DEM
+    raises SSMCInputError), or the generic layout's DEM. Returns (dem or None, why no maps, note)."""
+    from ..core import classify_inputs as V
+    if "dem" in img.meta:                      # the generic layout: its own DEM, just read
+        from ..core.dem import read_dem
+        dem, why, note = read_dem(img.meta["dem"]), None, None
+    else:
+        dem, why, note = V.render_dem(img.meta, file=img.meta_file or img.source)
+    if dem is not None and (dem.geographic or np.asarray(dem.x_m).shape[0] != 1):
+        return None, "geographic DEM: the map rasters are written for projected DEMs only", note
+    return dem, why, note
 
 
 def _grid(dem):
@@ -172,17 +171,19 @@ def _load(image, meta, library, codes, snr):
     """(Image, Candidates, skipped) of the command's inputs; bad input raises SSMCInputError."""
     from ..core import classify as C
     from ..core.library import load_library
-    if snr is not None and not (math.isfinite(snr) and snr > 0):
-        raise SSMCInputError(f"{snr} must be a finite number > 0", field="--snr")
+    from ..core import classify_inputs as V
+    V.check_snr(snr)                           # SNR_RANGE, before anything is read
     if str(image).lower().endswith(".json"):
         img = C.read_generic(image)            # the generic layout (docs/classify.md)
     else:
         img = C.read_render(image, meta)
+    V.check_snr(snr, img.direct)               # k = SNR^2 / (J/pi) finite > 0 in every band
     lib = load_library(list(library) or None)
     cands, skipped = C.candidates_from_library(lib, img.bands, _codes(codes))
     if snr is None and img.noise is None:
         raise SSMCInputError("the image has no noise model (rendered without [sensor.noise]): give --snr",
                              file=img.source, field="--snr")
+    V.check_radiance(img, snr)                 # a valid pixel; no radiance negative beyond the noise
     return img, cands, skipped
 
 
@@ -196,7 +197,9 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     img, cands, skipped = _load(image, meta, library, codes, snr)
-    dem, no_map = _scene_dem(img)
+    dem, no_map, dem_note = _scene_dem(img)
+    if dem_note and dem_note.startswith("warning"):
+        print(f"ssmc classify: {dem_note}", file=stream, flush=True)
     if img.position is None and no_map is None:
         no_map = "the image has no position.X/Y layers"
     tr = _truth(img, truth, dem)
@@ -226,6 +229,7 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
         "w_retrieval": None if wret is None else _w_block(wret, res, cands, img, t_w),
         "maps": None if no_map else "class_map.tif, confidence_map.tif, class_map_lambert.tif on the DEM grid",
         "maps_skipped": no_map,
+        "dem_check": dem_note,
     }
     names = [FILES["exr"]]
     with output_run(out, what="classify") as run:

@@ -87,6 +87,7 @@ class Image:
     truth: np.ndarray | None = None
     source: str | None = None
     meta: dict = field(default_factory=dict)
+    meta_file: str | None = None           # the render.json read (read_render), for its errors
 
     @property
     def shape(self):
@@ -102,10 +103,13 @@ REQUIRED_LAYERS = ("geometry.incidence_deg", "geometry.emission_deg", "geometry.
 def read_render(exr_path, json_path=None) -> Image:
     """An Image from our render: the radiance EXR and its render.json (default: the file named in
     the EXR's metadata, beside it; else render.json beside it). Disagreements between the two
-    (size, bands, units) and missing geometry layers raise SSMCInputError naming the file and the
-    field (channel name or render.json key)."""
+    (scene hash, size, bands, units), missing geometry layers and values of the wrong type or out
+    of their physical range (core.classify_inputs) raise SSMCInputError naming the file and the
+    field (channel name, header attribute or render.json's JSON path)."""
+    import json
     from pathlib import Path
 
+    from . import classify_inputs as V
     from .outputs import RADIANCE_UNIT, read_exr
     from .sensor import to_bandset
     from .textread import parse_json, read_text
@@ -116,10 +120,15 @@ def read_render(exr_path, json_path=None) -> Image:
         ch, header, hmeta = read_exr(exr_path)
     except SSMCInputError:
         raise
+    except json.JSONDecodeError as exc:    # the header's ssmc_metadata
+        raise SSMCInputError(f"not valid JSON: {exc}", file=exr_path, field="ssmc_metadata") from exc
     except Exception as exc:     # OpenEXR raises plain exceptions on a damaged / foreign file
         raise SSMCInputError(f"not a readable OpenEXR file: {exc}", file=exr_path, field="IMAGE") from exc
+    if hmeta is not None:
+        V.obj(hmeta, file=exr_path, field="ssmc_metadata")
     if json_path is None:
-        name = ((hmeta or {}).get("files") or {}).get("json", "render.json")
+        files = V.obj(hmeta.get("files", {}), file=exr_path, field="ssmc_metadata.files") if hmeta else {}
+        name = V.string(files.get("json", "render.json"), file=exr_path, field="ssmc_metadata.files.json")
         json_path = exr_path.parent / name
     json_path = Path(json_path)
     if not json_path.is_file():
@@ -127,37 +136,56 @@ def read_render(exr_path, json_path=None) -> Image:
     meta = parse_json(read_text(json_path), file=json_path)
     if not isinstance(meta, dict) or meta.get("format") != "ssmc-render/1":
         raise SSMCInputError("not an SSMC render.json (format ssmc-render/1)", file=json_path, field="format")
+    F = json_path
 
-    def need(d, key, where):
-        if not isinstance(d, dict) or key not in d:
-            raise SSMCInputError(f"missing {where}{key}", file=json_path, field=f"{where}{key}")
-        return d[key]
-
-    units = need(meta, "units", "")
-    if need(units, "radiance", "units.") != RADIANCE_UNIT:
-        raise SSMCInputError(f"radiance unit {units['radiance']!r}, expected {RADIANCE_UNIT!r}", file=json_path,
+    # the same render: the EXR's scene hash (header attribute and its embedded metadata) is render.json's
+    scene = V.obj(V.need(meta, "scene", file=F), file=F, field="scene")
+    shash = V.string(V.need(scene, "hash", file=F, where="scene."), file=F, field="scene.hash")
+    hh = header.get("ssmc_scene_hash")
+    if hh is None:
+        raise SSMCInputError("the EXR has no ssmc_scene_hash: not an SSMC render", file=exr_path,
+                             field="ssmc_scene_hash")
+    emb = (hmeta or {}).get("scene")
+    for what, h in (("ssmc_scene_hash", hh), ("ssmc_metadata.scene.hash", emb.get("hash") if isinstance(emb, dict)
+                                               else shash)):
+        if h != shash:
+            raise SSMCInputError(f"render.json is another render's: its scene hash {shash[:16]}... is not the EXR's "
+                                 f"{what} {str(h)[:16]}... (give the image's own render.json with --meta)",
+                                 file=F, field="scene.hash")
+    units = V.obj(V.need(meta, "units", file=F), file=F, field="units")
+    if V.need(units, "radiance", file=F, where="units.") != RADIANCE_UNIT:
+        raise SSMCInputError(f"radiance unit {units['radiance']!r}, expected {RADIANCE_UNIT!r}", file=F,
                              field="units.radiance")
     if header.get("ssmc_radiance_unit", RADIANCE_UNIT) != RADIANCE_UNIT:
         raise SSMCInputError(f"radiance unit {header['ssmc_radiance_unit']!r}, expected {RADIANCE_UNIT!r}",
                              file=exr_path, field="ssmc_radiance_unit")
-    bands_meta = need(meta, "bands", "")
-    if not isinstance(bands_meta, list) or not bands_meta:
-        raise SSMCInputError("no bands", file=json_path, field="bands")
-    names = []
+    bands_meta = V.array(V.need(meta, "bands", file=F), file=F, field="bands")
+    if not bands_meta:
+        raise SSMCInputError("no bands", file=F, field="bands")
+    names, vals, seen = [], [], {}
     for k, b in enumerate(bands_meta):
-        for key in ("name", "center_um", "fwhm_um", "direct_w_m2_um", "sky_w_m2_um", "unit"):
-            need(b, key, f"bands[{k}].")
-        if b["unit"] != RADIANCE_UNIT:
+        V.obj(b, file=F, field=f"bands[{k}]")
+        names.append(V.band_name(V.need(b, "name", file=F, where=f"bands[{k}]."), k, file=F, seen=seen))
+        vals.append(V.band_values(b, k, file=F))
+        if V.need(b, "unit", file=F, where=f"bands[{k}].") != RADIANCE_UNIT:
             raise SSMCInputError(f"band {b['name']!r} unit {b['unit']!r}, expected {RADIANCE_UNIT!r}",
-                                 file=json_path, field=f"bands[{k}].unit")
-        names.append(str(b["name"]))
+                                 file=F, field=f"bands[{k}].unit")
     hb = header.get("ssmc_bands")
     if hb is not None and str(hb).split(",") != names:
         raise SSMCInputError(f"the EXR holds bands {hb!r}, render.json {','.join(names)!r}", file=exr_path,
                              field="ssmc_bands")
-    geo = need(meta, "geometry", "")
-    res = need(geo, "resolution_px", "geometry.")
-    shape = (int(res[1]), int(res[0]))
+    geo = V.obj(V.need(meta, "geometry", file=F), file=F, field="geometry")
+    res = V.array(V.need(geo, "resolution_px", file=F, where="geometry."), file=F, field="geometry.resolution_px", n=2)
+    w_px, h_px = (V.number(v, V.Num(1, None, integer=True, unit="px"), file=F, field=f"geometry.resolution_px[{j}]")
+                  for j, v in enumerate(res))
+    shape = (h_px, w_px)
+    sun_el = V.number(V.need(geo, "sun_elevation_deg", file=F, where="geometry."), V.SUN_ELEVATION, file=F,
+                      field="geometry.sun_elevation_deg")
+    render = V.obj(meta.get("render") or {}, file=F, field="render")
+    h_fn = V.h_function(render.get("h_function", "exact"), file=F, field="render.h_function")
+    nb = len(names)
+    direct = np.asarray([v["direct_w_m2_um"] for v in vals], np.float64)
+    noise = V.check_noise_model(meta.get("noise"), names, direct, file=F)
     for name in [f"radiance.{n}" for n in names] + list(REQUIRED_LAYERS):
         if name not in ch:
             what = "geometry layer" if name.startswith("geometry.") else "band channel"
@@ -169,23 +197,25 @@ def read_render(exr_path, json_path=None) -> Image:
     # float32 as stored (the EXR's precision): half the memory of float64; chunks compute in float64
     y = np.stack([np.asarray(ch[f"radiance.{n}"], np.float32) for n in names], axis=-1)
     g = {k: np.asarray(ch[k], np.float32) for k in REQUIRED_LAYERS}
+    V.check_layers(g, file=exr_path)
     valid = np.isfinite(g["geometry.incidence_deg"]) & np.isfinite(g["geometry.emission_deg"]) \
         & np.all(np.isfinite(y), axis=-1)
-    nb = len(names)
-    atm = meta.get("atmosphere") or {}
-    T = np.asarray([b.get("transmittance", 1.0) for b in bands_meta], np.float64)
-    Lp = np.asarray([b.get("path_radiance_w_m2_sr_um", 0.0) for b in bands_meta], np.float64)
-    del atm
-    specs = [{"name": b["name"], "center_um": float(b["center_um"]), "fwhm_um": float(b["fwhm_um"]),
-              "srf": None} for b in bands_meta]
+    T = np.asarray([v["transmittance"] for v in vals], np.float64)
+    Lp = np.asarray([v["path_radiance_w_m2_sr_um"] for v in vals], np.float64)
+    specs = [{"name": n, "center_um": v["center_um"], "fwhm_um": v["fwhm_um"], "srf": None}
+             for n, v in zip(names, vals)]
     if any(b.get("response") == "tabulated" for b in bands_meta):
-        srf = ((meta.get("scene") or {}).get("resolved") or {}).get("sensor", {}).get("resolved_bands")
+        srf = ((scene.get("resolved") or {}).get("sensor", {}) or {}).get("resolved_bands")
         if srf and len(srf) == nb:
             specs = srf
-    bands = to_bandset(specs)
-    noise = meta.get("noise")
-    sun_el = need(geo, "sun_elevation_deg", "geometry.")
-    render = meta.get("render") or {}
+    try:
+        bands = to_bandset(specs)
+    except SSMCInputError as exc:
+        raise SSMCInputError(exc.message, file=F, field="scene.resolved.sensor.resolved_bands"
+                             if specs is not None and specs and specs[0].get("srf") else "bands") from None
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise SSMCInputError(f"not a list of band specs ({type(exc).__name__}: {exc})", file=F,
+                             field="scene.resolved.sensor.resolved_bands") from None
     pos = None
     if "position.X" in ch and "position.Y" in ch:
         pos = np.stack([np.asarray(ch["position.X"], np.float32), np.asarray(ch["position.Y"], np.float32)], -1)
@@ -197,12 +227,11 @@ def read_render(exr_path, json_path=None) -> Image:
                  azimuth_deg=np.nan_to_num(g["geometry.azimuth_deg"]),
                  sun_visibility=np.nan_to_num(g["geometry.sun_visibility"], nan=0.0),
                  sky_view=np.nan_to_num(g["geometry.sky_view"], nan=1.0), valid=valid, bands=bands,
-                 direct=np.asarray([b["direct_w_m2_um"] for b in bands_meta], np.float64),
-                 sky=np.asarray([b["sky_w_m2_um"] for b in bands_meta], np.float64), transmittance=T,
-                 path_radiance=Lp, noise=noise if (noise or {}).get("enabled") else None,
-                 sun_zenith_deg=90.0 - float(sun_el), h_function=render.get("h_function", "exact"),
+                 direct=direct, sky=np.asarray([v["sky_w_m2_um"] for v in vals], np.float64), transmittance=T,
+                 path_radiance=Lp, noise=noise,
+                 sun_zenith_deg=90.0 - float(sun_el), h_function=h_fn,
                  normal_z=np.asarray(ch["normal.Z"], np.float32) if "normal.Z" in ch else None,
-                 position=pos, truth=truth, source=str(exr_path), meta=meta)
+                 position=pos, truth=truth, source=str(exr_path), meta=meta, meta_file=str(json_path))
 
 
 # --- the generic layout: GeoTIFF radiance on a DEM grid --------------------------------------------
@@ -223,7 +252,7 @@ def read_generic(path) -> Image:
     SSMCInputError naming the file and the field."""
     from pathlib import Path
 
-    from . import noise as nz
+    from . import classify_inputs as V
     from . import skyview
     from .dem import read_dem
     from .outputs import RADIANCE_UNIT, geometry_layers
@@ -232,19 +261,14 @@ def read_generic(path) -> Image:
     from .textread import parse_json, read_text
     path = Path(path)
     doc = parse_json(read_text(path), file=path)
-
-    def need(d, key, where, types=None):
-        if not isinstance(d, dict) or key not in d:
-            raise SSMCInputError(f"missing {where}{key}", file=path, field=f"{where}{key}")
-        v = d[key]
-        if types is not None and (isinstance(v, bool) or not isinstance(v, types)):
-            raise SSMCInputError(f"expected {types}, got {v!r}", file=path, field=f"{where}{key}")
-        return v
-
+    F = path
     if not isinstance(doc, dict) or doc.get("format") != GENERIC_FORMAT:
         raise SSMCInputError(f"not an {GENERIC_FORMAT} file", file=path, field="format")
-    if need(doc, "unit", "", str) != RADIANCE_UNIT:
+    V.obj(doc, file=F, field="", keys=V.LAYOUT_KEYS)
+    if V.string(V.need(doc, "unit", file=F), file=F, field="unit") != RADIANCE_UNIT:
         raise SSMCInputError(f"radiance unit {doc['unit']!r}, expected {RADIANCE_UNIT!r}", file=path, field="unit")
+    if "description" in doc:
+        V.string(doc["description"], file=F, field="description")
     base = path.parent
 
     def file_of(rel, field):
@@ -254,35 +278,51 @@ def read_generic(path) -> Image:
             raise SSMCInputError(f"file not found: {p}", file=path, field=field)
         return p
 
-    dem = read_dem(file_of(need(doc, "dem", "", str), "dem"))
+    # every value of the document first (core.classify_inputs), then the files
+    dem_name = V.string(V.need(doc, "dem", file=F), file=F, field="dem")
+    bands_doc = V.array(V.need(doc, "bands", file=F), file=F, field="bands")
+    if not bands_doc:
+        raise SSMCInputError("no bands", file=path, field="bands")
+    specs, vals, files, seen = [], [], [], {}
+    for k, b in enumerate(bands_doc):
+        V.obj(b, file=F, field=f"bands[{k}]", keys=V.LAYOUT_BAND_KEYS)
+        name = V.band_name(V.need(b, "name", file=F, where=f"bands[{k}]."), k, file=F, seen=seen)
+        v = V.band_values(b, k, file=F)
+        vals.append(v)
+        specs.append({"name": name, "center_um": v["center_um"], "fwhm_um": v["fwhm_um"], "srf": None})
+        files.append((V.string(V.need(b, "file", file=F, where=f"bands[{k}]."), file=F, field=f"bands[{k}].file"),
+                      V.number(b.get("band", 1), V.Num(1, None, integer=True), file=F, field=f"bands[{k}].band")))
+    direct = [v["direct_w_m2_um"] for v in vals]
+    sky = [v["sky_w_m2_um"] for v in vals]
+    T = [v["transmittance"] for v in vals]
+    Lp = [v["path_radiance_w_m2_sr_um"] for v in vals]
+    bands = to_bandset(specs)
+    sun = V.obj(V.need(doc, "sun", file=F), file=F, field="sun", keys=("azimuth_deg", "elevation_deg"))
+    view = V.obj(V.need(doc, "view", file=F), file=F, field="view", keys=("zenith_deg", "azimuth_deg"))
+    az = math.radians(V.number(V.need(sun, "azimuth_deg", file=F, where="sun."), V.AZIMUTH, file=F,
+                               field="sun.azimuth_deg"))
+    el = math.radians(V.number(V.need(sun, "elevation_deg", file=F, where="sun."), V.SUN_ELEVATION, file=F,
+                               field="sun.elevation_deg"))
+    vz = math.radians(V.number(V.need(view, "zenith_deg", file=F, where="view."), V.VIEW_ZENITH, file=F,
+                               field="view.zenith_deg"))
+    vaz = math.radians(V.number(V.need(view, "azimuth_deg", file=F, where="view."), V.AZIMUTH, file=F,
+                                field="view.azimuth_deg"))
+    h_fn = V.h_function(doc.get("h_function", "exact"), file=F, field="h_function")
+    noise = V.layout_noise(doc.get("noise"), bands, direct, file=F)
+
+    dem = read_dem(file_of(dem_name, "dem"))
     if dem.geographic:
         raise SSMCInputError("the generic layout needs a projected DEM (metres)", file=path, field="dem")
     z = dem.elevation_m
-    bands_doc = need(doc, "bands", "", list)
-    if not bands_doc:
-        raise SSMCInputError("no bands", file=path, field="bands")
-    num = (int, float)
-    specs, planes, direct, sky, T, Lp = [], [], [], [], [], []
-    for k, b in enumerate(bands_doc):
+    planes = []
+    for k, (rel, band) in enumerate(files):
         w = f"bands[{k}]."
-        specs.append({"name": str(need(b, "name", w, str)), "center_um": float(need(b, "center_um", w, num)),
-                      "fwhm_um": float(need(b, "fwhm_um", w, num)), "srf": None})
-        direct.append(float(need(b, "direct_w_m2_um", w, num)))
-        sky.append(float(b.get("sky_w_m2_um", 0.0)))
-        T.append(float(b.get("transmittance", 1.0)))
-        Lp.append(float(b.get("path_radiance_w_m2_sr_um", 0.0)))
-        f = file_of(need(b, "file", w, str), f"{w}file")
-        arr, _geo = read_geotiff(f, band=int(b.get("band", 1)) - 1)
+        f = file_of(rel, f"{w}file")
+        arr, _geo = read_geotiff(f, band=band - 1)
         if arr.shape != z.shape:
             raise SSMCInputError(f"{arr.shape[1]} x {arr.shape[0]} px, the DEM {z.shape[1]} x {z.shape[0]}",
                                  file=f, field=f"{w}file")
         planes.append(np.asarray(arr, np.float32))
-    bands = to_bandset(specs)
-    sun, view = need(doc, "sun", "", dict), need(doc, "view", "", dict)
-    az, el = (math.radians(float(need(sun, k, "sun.", num))) for k in ("azimuth_deg", "elevation_deg"))
-    vz, vaz = (math.radians(float(need(view, k, "view.", num))) for k in ("zenith_deg", "azimuth_deg"))
-    if not 0.0 < el <= math.pi / 2:
-        raise SSMCInputError("the sun must be above the horizon", file=path, field="sun.elevation_deg")
     to_sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])  # east, north, up
     to_view = np.array([math.sin(vz) * math.sin(vaz), math.sin(vz) * math.cos(vaz), math.cos(vz)])
     spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
@@ -302,17 +342,13 @@ def read_generic(path) -> Image:
     g = geometry_layers(normals, pos, to_sun, to_view=to_view, valid=valid)
     rad = np.stack(planes, -1)
     valid &= np.all(np.isfinite(rad), -1)
-    noise = None
-    if doc.get("noise") is not None:
-        cfg = need(doc, "noise", "", dict)
-        noise = nz.model_for({"enabled": True, **cfg}, bands, direct, dn=cfg.get("dn"), file=path)
     return Image(radiance=rad, incidence_deg=g["geometry.incidence_deg"].astype(np.float32),
                  emission_deg=g["geometry.emission_deg"].astype(np.float32),
                  azimuth_deg=np.nan_to_num(g["geometry.azimuth_deg"]).astype(np.float32),
                  sun_visibility=vis, sky_view=np.nan_to_num(svf, nan=1.0).astype(np.float32), valid=valid,
                  bands=bands, direct=np.asarray(direct), sky=np.asarray(sky), transmittance=np.asarray(T),
                  path_radiance=np.asarray(Lp), noise=noise, sun_zenith_deg=90.0 - math.degrees(el),
-                 h_function=str(doc.get("h_function", "exact")), normal_z=normals[..., 2].astype(np.float32),
+                 h_function=h_fn, normal_z=normals[..., 2].astype(np.float32),
                  position=np.stack([x, y], -1).astype(np.float32), truth=None, source=str(path),
                  meta={"format": GENERIC_FORMAT, "dem": str(dem.source), "geometry": {"to_sun": to_sun.tolist(),
                                                                                   "to_view": to_view.tolist()}})

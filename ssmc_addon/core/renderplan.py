@@ -153,9 +153,13 @@ def library_version(provenance: dict) -> str:
 
 
 def scene_block(sc) -> dict:
-    """The metadata's "scene" block for a validated core.scene.Scene."""
+    """The metadata's "scene" block for a validated core.scene.Scene. `dem`: the DEM file's path and
+    sha256 as the scene read it (None: the flat plane); the render adds its georeference
+    (core.classify_inputs.dem_record), and classify compares both with the DEM it finds."""
+    dem = sc["terrain"]["dem"]
     return {"name": sc["name"], "description": sc["description"], "file": str(sc.path),
-            "hash": sc.hash, "resolved": _jsonable(sc.to_dict())}
+            "hash": sc.hash, "resolved": _jsonable(sc.to_dict()),
+            "dem": None if dem is None else {"file": str(dem), "sha256": sc.file_hashes.get("terrain.dem")}}
 
 
 def _jsonable(d):
