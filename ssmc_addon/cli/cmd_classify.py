@@ -15,8 +15,10 @@ flat-ground Lambertian baseline (docs/classify.md). Outputs, published atomicall
   only when the render.json's DEM is readable and projected);
 - `summary.json`: candidates, confusable groups, label counts, and with a truth map the confusion
   matrices, overall accuracy and kappa of both methods (all pixels, flat nadir, sloped or oblique).
-Bad input (image and metadata disagreeing in size, bands or units, missing geometry layers, unknown
-codes) exits 2 naming the file and field before anything is written.
+Bad input (image and metadata disagreeing in scene hash, size, bands or units, missing geometry
+layers, values of the wrong type or out of their physical range (core.classify_inputs), a DEM
+changed since the render, negative radiance beyond the noise, no valid pixel, unknown codes) exits
+2 naming the file and field before anything is written.
 With --tiles AUTO|NxM [--scheduler ADDRESS | --local-workers K] (`classify_tiled_file`,
 core.scaleclassify, docs/scaleout.md "Classification"): the same classifier over the image as
 chunked Dask arrays, one task per block, the same result per pixel; class / confidence written
@@ -48,8 +50,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--codes", default=None, metavar="C1,C2,...",
                         help="candidate SSMC codes (default: every library entry that covers the bands)")
     parser.add_argument("--snr", type=float, default=None,
-                        help="noise model: shot-noise SNR at J/pi per band, instead of the image's "
-                             "render.json noise model (needed for a noise-free render)")
+                        help="noise model: shot-noise SNR at J/pi per band (0.01 to 1e8), instead of the "
+                             "image's render.json noise model (needed for a noise-free render)")
     parser.add_argument("--retrieve-w", action="store_true",
                         help="also retrieve w per band and pixel for its best code, with 1-sigma "
                              "uncertainty (classes.exr layers w.<band>, w_sigma.<band>)")

@@ -205,7 +205,8 @@ def read_render(exr_path, json_path=None) -> Image:
     specs = [{"name": n, "center_um": v["center_um"], "fwhm_um": v["fwhm_um"], "srf": None}
              for n, v in zip(names, vals)]
     if any(b.get("response") == "tabulated" for b in bands_meta):
-        srf = ((scene.get("resolved") or {}).get("sensor", {}) or {}).get("resolved_bands")
+        resolved = V.obj(scene.get("resolved") or {}, file=F, field="scene.resolved")
+        srf = V.obj(resolved.get("sensor") or {}, file=F, field="scene.resolved.sensor").get("resolved_bands")
         if srf and len(srf) == nb:
             specs = srf
     try:

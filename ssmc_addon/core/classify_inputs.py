@@ -386,9 +386,8 @@ def render_dem(meta, *, file):
 
     from .dem import read_dem
     scene = obj(meta.get("scene") or {}, file=file, field="scene")
-    t = ((scene.get("resolved") or {}).get("terrain") or {}) if isinstance(scene.get("resolved"), dict) else {}
-    if not isinstance(t, dict):
-        raise SSMCInputError(f"expected an object, got {_type_name(t)}", file=file, field="scene.resolved.terrain")
+    resolved = obj(scene.get("resolved") or {}, file=file, field="scene.resolved")
+    t = obj(resolved.get("terrain") or {}, file=file, field="scene.resolved.terrain")
     path = t.get("dem")
     if path is None:
         return None, "flat calibration plane: no DEM", None
