@@ -185,7 +185,7 @@ def _load(image, meta, library, codes, snr):
     if snr is None and img.noise is None:
         raise SSMCInputError("the image has no noise model (rendered without [sensor.noise]): give --snr",
                              file=img.source, field="--snr")
-    V.check_radiance(img, snr)                 # a valid pixel; no radiance negative beyond the noise
+    C.check_radiance(img, snr)                 # a valid pixel; no radiance negative beyond the noise
     return img, cands, skipped
 
 

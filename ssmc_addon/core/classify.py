@@ -391,6 +391,41 @@ def candidates_from_library(lib, bands, codes=None) -> tuple[Candidates, list]:
     return Candidates(codes=sorted(out), params=out, names=names), skipped
 
 
+def check_radiance(img, snr=None):
+    """Refuse an image with no valid pixel, or whose radiance in some band is negative beyond the
+    noise: L < -NEGATIVE_SIGMAS sigma_b(L = 0) (the variance core.classify uses, at L = 0) in any
+    valid pixel: at-sensor radiance T L_ground + L_path is >= 0 (a negated image, a wrong
+    offset). Names the band, the fraction of its valid pixels and the worst value."""
+    from .classify_inputs import _RAD, NEGATIVE_SIGMAS
+    names = list(img.bands.names)
+    generic = (img.meta or {}).get("format") == GENERIC_FORMAT
+
+    def where(b):
+        return f"bands[{b}].file" if generic else f"radiance.{names[b]}"
+    nvalid = int(img.valid.sum())
+    if nvalid == 0:
+        geo_ok = np.isfinite(img.incidence_deg) & np.isfinite(img.emission_deg)
+        if not geo_ok.any():
+            field = "dem" if generic else "geometry.incidence_deg"
+            why = "the DEM has no valid sample" if generic else "no pixel has finite incidence and emission angles"
+        else:
+            fin = [int(np.isfinite(img.radiance[..., b])[geo_ok].sum()) for b in range(len(names))]
+            b = int(np.argmin(fin))
+            field = where(b)
+            why = f"band {names[b]!r} is NaN or infinite in {int(geo_ok.sum()) - fin[b]} of the {int(geo_ok.sum())} terrain px"
+        raise SSMCInputError(f"no valid pixel to classify: {why}", file=img.source, field=field)
+    y = img.radiance.reshape(-1, len(names))[img.valid.reshape(-1)]
+    sigma0 = np.sqrt(_noise_variance(img, np.zeros((1, len(names))), snr))[0]
+    for b in range(len(names)):
+        neg = y[:, b] < -NEGATIVE_SIGMAS * sigma0[b]
+        if neg.any():
+            raise SSMCInputError(
+                f"band {names[b]!r}: {neg.mean():.1%} of the {nvalid} valid px have negative radiance beyond the "
+                f"noise (down to {float(y[:, b].min()):.6g} {_RAD}; -{NEGATIVE_SIGMAS:g} sigma at L = 0 is "
+                f"{-NEGATIVE_SIGMAS * float(sigma0[b]):.3g}): at-sensor radiance T L_ground + L_path cannot be "
+                "negative (a negated image or a wrong offset?)", file=img.source, field=where(b))
+
+
 def _noise_variance(img: Image, m, snr=None):
     """var (..., nb) at model radiance m: the image's noise model, or SNR `snr` at J/pi (shot
     noise), noise-free bands at NOISE_FREE_SNR."""

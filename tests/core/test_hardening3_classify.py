@@ -252,7 +252,7 @@ def test_hardening3_negative_radiance_threshold_is_six_sigma_of_the_read_noise()
     """With read noise the radiance of a dark pixel can be negative: sigma(L = 0) = read_noise_e / k
     (core.noise: var(0) = (read_noise_e / k)^2). k = 4 e- per unit radiance, 20 e- read noise:
     sigma = 5 units; -29 (5.8 sigma) is accepted, -31 (6.2 sigma) refused, naming the band."""
-    from ssmc_addon.core.classify_inputs import check_radiance
+    from ssmc_addon.core.classify import check_radiance
     from ssmc_addon.core.sensor import preset_specs, to_bandset
     from ssmc_addon.errors import SSMCInputError
     bands = to_bandset(preset_specs("rgb"))
