@@ -36,6 +36,18 @@ H_PLANCK = 6.62607015e-34      # J s
 C_LIGHT = 2.99792458e8         # m s^-1
 MODELS = ("snr", "photon")
 
+# What makes a noise model's outputs finite and meaningful (checked by `check_model` before any
+# rendering; the outputs are float32 radiance):
+F32_MAX = float(np.finfo(np.float32).max)    # largest float32 radiance, W m^-2 sr^-1 um^-1
+F32_EPS = float(np.finfo(np.float32).eps)    # float32 relative step, 2^-23
+#: electrons at the reference brightness above which the relative shot noise 1/sqrt(N) is below half
+#: a float32 step (eps/2): the noise is no longer representable in the output, (2 / eps)^2 ~ 2.8e14
+#: (SNR <= 2 / eps ~ 1.7e7); also 3.3e4 times below numpy's Poisson limit (~9.2e18)
+MAX_ELECTRONS = (2.0 / F32_EPS) ** 2
+#: standard deviations (and electrons) of headroom that must stay finite in float32 (a Gaussian
+#: beyond 10 sigma: probability 1.5e-23 per pixel)
+TAIL = 10.0
+
 #: the [sensor.noise] keys' defaults (core.scene.SCHEMA holds the same keys with docs and bounds)
 DEFAULTS = {"enabled": False, "seed": 0, "bands": None, "model": "snr", "snr": 100.0,
             "reference_radiance_w_m2_sr_um": None, "aperture_diameter_m": None, "ifov_urad": None,
@@ -117,20 +129,23 @@ def model_for(cfg: dict, bands, direct, *, dn=None, file=None) -> dict:
             raise SSMCInputError("SNR and reference radiance must be > 0 in every band", file=file,
                                  entry="[sensor.noise]", field="snr" if np.any(snr <= 0) else
                                  "reference_radiance_w_m2_sr_um")
-        k = snr ** 2 / lref                                               # N_ref = SNR^2 electrons at L_ref
+        with np.errstate(over="ignore", under="ignore"):   # out of float64: 0 or inf, refused by check_model
+            k = snr ** 2 / lref                                           # N_ref = SNR^2 electrons at L_ref
         extra = {"snr": snr.tolist(), "reference_radiance_w_m2_sr_um": lref.tolist(), "reference": how_ref}
     else:
         for key in ("aperture_diameter_m", "ifov_urad", "integration_time_s"):
             if c[key] is None:
                 raise SSMCInputError("needed with model 'photon'", file=file, entry="[sensor.noise]", field=key)
         qe = _per_band(c["quantum_efficiency"], nb, "quantum_efficiency", file=file)
-        area = math.pi * float(c["aperture_diameter_m"]) ** 2 / 4.0      # m^2
-        omega = (float(c["ifov_urad"]) * 1e-6) ** 2                        # sr
         dl = np.array([float(b.fwhm_um) for b in bands])                   # um
         lam = np.array([float(b.center_um) for b in bands]) * 1e-6         # m
-        k = area * omega * dl * float(c["integration_time_s"]) * qe * lam / (H_PLANCK * C_LIGHT)
+        with np.errstate(over="ignore", under="ignore"):   # out of float64: 0 or inf, refused by check_model
+            area = np.pi * np.float64(c["aperture_diameter_m"]) ** 2 / 4.0    # m^2
+            omega = (np.float64(c["ifov_urad"]) * 1e-6) ** 2                  # sr
+            k = area * omega * dl * float(c["integration_time_s"]) * qe * lam / (H_PLANCK * C_LIGHT)
         extra = {"aperture_diameter_m": float(c["aperture_diameter_m"]), "ifov_urad": float(c["ifov_urad"]),
                  "integration_time_s": float(c["integration_time_s"]), "quantum_efficiency": qe.tolist()}
+    check_model(k, c, names, applied, direct, lref if c["model"] == "snr" else None, file=file)
     step = None
     if c["quantise"]:
         if dn is None:
@@ -148,6 +163,80 @@ def model_for(cfg: dict, bands, direct, *, dn=None, file=None) -> dict:
             "order": "PSF blur, Poisson shot noise (electrons = k L), Gaussian read noise, DN quantisation",
             "variance": "var(L) = L / k + (read_noise_e / k)^2 + step(L)^2 / 12 (W m^-2 sr^-1 um^-1)^2",
             "unit_k": "electrons per W m^-2 sr^-1 um^-1"}
+
+
+#: nominal values of the photon model's factors (for naming the key that is out of scale)
+_PHOTON_NOMINAL = {"aperture_diameter_m": 0.1, "ifov_urad": 20.0, "integration_time_s": 1e-3,
+                   "quantum_efficiency": 0.8}
+
+
+def _k_field(c, band: int) -> str:
+    """The [sensor.noise] key that makes the electrons per radiance k out of range in `band`."""
+    if c["model"] == "snr":
+        snr = float(c["snr"][band] if isinstance(c["snr"], list) else c["snr"])
+        bad_snr = not 0.0 < snr * snr < math.inf or snr * snr > MAX_ELECTRONS
+        return "snr" if bad_snr or c["reference_radiance_w_m2_sr_um"] is None else "reference_radiance_w_m2_sr_um"
+    qe = c["quantum_efficiency"]
+    with np.errstate(over="ignore", under="ignore"):
+        vals = {"aperture_diameter_m": float(np.pi * np.float64(c["aperture_diameter_m"]) ** 2 / 4.0),
+                "ifov_urad": float((np.float64(c["ifov_urad"]) * 1e-6) ** 2),
+                "integration_time_s": float(c["integration_time_s"]),
+                "quantum_efficiency": float(qe[band] if isinstance(qe, list) else qe)}
+    for key, v in vals.items():          # one factor that is itself 0 or infinite in float64
+        if not 0.0 < v < math.inf:
+            return key
+    return max(_PHOTON_NOMINAL, key=lambda key: abs(math.log10(float(
+        c[key][band] if isinstance(c[key], list) else c[key]) / _PHOTON_NOMINAL[key])))
+
+
+def check_model(k, c, names, applied, direct, lref=None, *, file=None) -> None:
+    """Refuse a noise model whose outputs would not be finite, meaningful float32 radiance (before any
+    rendering: core.scene validates it with the scene's illumination). Per applied band, with k the
+    electrons per radiance (e- per W m^-2 sr^-1 um^-1), r = read_noise_e (e-) and B the reference
+    brightness (W m^-2 sr^-1 um^-1) = the larger of the SNR's reference radiance and J/pi (a white
+    Lambertian surface facing the sun):
+      - 0 < k < inf in float64 (an SNR^2 or an aperture area that under- or overflows gives 0 or
+        inf: radiance 0/0 = NaN, or a Poisson draw of inf);
+      - TAIL r finite in float64 (the electrons of a read-noise draw);
+      - k B <= MAX_ELECTRONS (electrons at B: above it the shot noise is below half a float32 step,
+        and numpy's Poisson draw fails for k L > 9.2e18 after the render);
+      - B + TAIL (sigma(B) + 1/k) <= F32_MAX, sigma(B) = sqrt(B / k + (r / k)^2) the noise at B
+        (radiance of TAIL standard deviations, or of TAIL electrons, must be a finite float32).
+    Raises SSMCInputError naming the file, [sensor.noise] and the key."""
+    direct = np.broadcast_to(np.asarray(direct, dtype=np.float64), (len(names),))
+    r = float(c["read_noise_e"])
+    unit = "W m^-2 sr^-1 um^-1"
+    if not TAIL * r < math.inf:
+        raise SSMCInputError(f"read noise {r:g} electrons rms is beyond float64 ({TAIL:g} sigma would overflow)",
+                             file=file, entry="[sensor.noise]", field="read_noise_e")
+    for b, name in enumerate(names):
+        if not applied[b]:
+            continue
+        kb = float(k[b])
+        if not 0.0 < kb < math.inf:
+            raise SSMCInputError(
+                f"band {name}: the electrons per radiance k = {kb:g} e- per {unit} (it under- or overflows "
+                f"float64): the noisy radiance would be NaN or infinite; use values that give 0 < k < inf",
+                file=file, entry="[sensor.noise]", field=_k_field(c, b))
+        white = max(float(direct[b]) / math.pi, 0.0)
+        B = max(white, float(lref[b]) if lref is not None else 0.0)
+        what = ("the reference radiance" if lref is not None and float(lref[b]) >= white
+                else "a white Lambertian surface facing the sun, J/pi")
+        if B > 0.0 and not kb * B <= MAX_ELECTRONS:
+            raise SSMCInputError(
+                f"band {name}: {kb * B:.3g} electrons at {B:.4g} {unit} ({what}; k = {kb:.3g} e- per {unit}) "
+                f"exceed {MAX_ELECTRONS:.3g}: the shot noise would be below half a float32 step of the "
+                f"radiance (SNR above {math.sqrt(MAX_ELECTRONS):.3g}); lower the SNR or turn the noise off",
+                file=file, entry="[sensor.noise]", field=_k_field(c, b))
+        rk = r / kb
+        sig = math.sqrt(B / kb + rk * rk) if rk < 1e150 else math.inf
+        if not B + TAIL * (sig + 1.0 / kb) <= F32_MAX:
+            read = rk >= max(1.0 / kb, math.sqrt(B / kb))
+            raise SSMCInputError(
+                f"band {name}: {TAIL:g} x the noise at {B:.4g} {unit} ({what}) is "
+                f"{TAIL * (sig + 1.0 / kb):.3g} {unit} (read noise {rk:.3g}, one electron {1.0 / kb:.3g}): beyond "
+                f"float32 ({F32_MAX:.3g}), the radiance would be infinite",
+                file=file, entry="[sensor.noise]", field="read_noise_e" if read else _k_field(c, b))
 
 
 def _quantise(L, dn):

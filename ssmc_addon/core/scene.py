@@ -532,8 +532,9 @@ def _check_per_band(data, file, nb):
 
 
 def _check_noise(data, file, bands):
-    """[sensor.noise]: per-band lists, band names, the photon model's keys (core.noise.model_for with
-    a unit irradiance: the values that depend on the illumination are resolved at render time)."""
+    """[sensor.noise]: per-band lists, band names, the photon model's keys, and every value finite
+    and meaningful in the outputs (core.noise.model_for and check_model with the scene's direct
+    irradiance, as the render resolves it)."""
     nz = data["sensor"]["noise"]
     for key in ("snr", "reference_radiance_w_m2_sr_um", "quantum_efficiency"):
         v = nz[key]
@@ -544,9 +545,14 @@ def _check_noise(data, file, bands):
     if nz["bands"] is not None and not all(isinstance(b, str) for b in nz["bands"]):
         raise _err("expected a list of band names", file, "sensor.noise", "bands")
     from . import noise
+    from .illumination import scene_illumination
     from .sensor import to_bandset
     bs = to_bandset(bands)
-    noise.model_for(nz, bs, [1.0] * len(bs), dn=data["sensor"]["dn"], file=file)
+    if not nz["enabled"]:
+        return
+    # the model as the render resolves it (the scene's own direct irradiance: the default reference
+    # radiance J/pi and core.noise.check_model's bounds), so that a bad value exits 2 before rendering
+    noise.model_for(nz, bs, scene_illumination(data, bs).direct, dn=data["sensor"]["dn"], file=file)
 
 
 def _check_camera(data, file):
