@@ -55,7 +55,11 @@ def add_arguments(parser):
                         help="band centre wavelengths (um): thermal emission, and --code band resampling")
     parser.add_argument("--fwhm", type=float, default=0.01, metavar="UM",
                         help="band width (FWHM, um) for --code with --wavelength (default 0.01)")
-    parser.add_argument("--indent", type=int, default=2, help="JSON indentation (0 = one line)")
+    parser.add_argument("--indent", type=int, default=2, help="JSON indentation, 0..16 spaces (0 = one line)")
+
+
+#: the widest --indent (spaces per JSON level)
+MAX_INDENT = 16
 
 
 def _floats(text: str, field: str, count: int | None = None) -> list[float]:
@@ -153,6 +157,8 @@ def run(args) -> int:
     from ..core import hapke
     from ..core.geometry import geometry_from_angles
 
+    if not 0 <= args.indent <= MAX_INDENT:     # json.dump would build indent x depth spaces per line
+        raise SSMCInputError(f"must be 0..{MAX_INDENT} spaces, got {args.indent}", field="--indent")
     # per-band lists: "--wavelength 0.55,0.86" and "--wavelength 0.55 --wavelength 0.86" are the same
     for name in ("wavelength", "irradiance"):
         if getattr(args, name) is not None:

@@ -69,7 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--f-scale", type=float, default=None,
                    help="robust-loss scale in weighted-residual units (default 3 x 1.4826 MAD)")
     g.add_argument("--starts", type=int, default=8, help="number of Latin-hypercube starts (default 8)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the starts (default 0)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the starts, 0..2147483647 (default 0)")
     g.add_argument("--no-sigma", action="store_true", help="ignore sigma columns (unweighted fit)")
     g.add_argument("--outliers", default="flag", choices=("flag", "drop"),
                    help="flag outliers in the report, or drop them and refit (default flag)")
@@ -90,6 +90,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings_from_args(args):
     from ..core.fitting import FitSettings
+    from ..core.scene import INT32_MAX
+    if not 0 <= args.seed <= INT32_MAX:      # numpy refuses a negative seed (a traceback after reading)
+        raise SSMCInputError(f"must be an integer in 0..{INT32_MAX}, got {args.seed}", field="--seed")
     fixed = []
     for item in args.fix:
         name, _, val = item.partition("=")

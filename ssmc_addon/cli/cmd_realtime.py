@@ -119,6 +119,8 @@ def run(args) -> int:
     if args.table:
         if args.code is not None:
             raise SSMCInputError("give either CODE or --table (every bundled entry), not both", field="--table")
+        from ..core.atomic import check_output_file
+        check_output_file(args.table, field="--table")     # before the (slow) mapping of every entry
         path = realtime.write_table(args.table, bands=args.bands, progress=lambda t: print(t, file=sys.stderr),
                                     **opts)
         print(f"wrote {path}")

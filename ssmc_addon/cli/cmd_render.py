@@ -35,9 +35,10 @@ def add_arguments(parser) -> None:
                              "a Dask cluster, each tile with a halo for shadows and the sky-view horizon; "
                              "finished tiles in DIR/tiles are reused (needs dask + distributed)")
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                        help="with --tiles: the Dask scheduler to use, e.g. tcp://10.0.0.5:8786")
+                        help="with --tiles: the Dask scheduler to use, e.g. tcp://10.0.0.5:8786 (checked to "
+                             "be one within 5 s)")
     parser.add_argument("--local-workers", type=int, default=None, metavar="K",
-                        help="with --tiles: start a local cluster of K worker processes (default 2)")
+                        help="with --tiles: start a local cluster of K worker processes, 1..256 (default 2)")
 
 
 def overrides_from_args(args) -> dict:
@@ -54,22 +55,16 @@ def overrides_from_args(args) -> dict:
 
 
 def check_out_dir(out) -> Path:
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise SSMCInputError("exists and is not a directory", file=out, field="--out")
-    parent = out.resolve().parent
-    while not parent.exists():
-        parent = parent.parent
-    import os
-    if not os.access(parent, os.W_OK):
-        raise SSMCInputError(f"directory {parent} is not writable", file=out, field="--out")
-    return out
+    """--out checked before any work (core.atomic.check_output_dir: a folder that exists or can be
+    created; not below a file, not a dangling symbolic link)."""
+    from ..core.atomic import check_output_dir
+    return check_output_dir(out, field="--out")
 
 
 def render_file(scene_path, out, overrides=None) -> dict:
     from ..core.scene import load_scene
-    sc = load_scene(scene_path, overrides=overrides)
     out = check_out_dir(out)
+    sc = load_scene(scene_path, overrides=overrides)
     import bpy
     from ..blender.render import prepare, render_scene_file
     prep = prepare(sc)                         # every input error before Blender data exists

@@ -24,6 +24,8 @@ API
   on a clean exit it replaces ``path`` (see its docstring for the exact guarantee).
 - ``cleanup_stale_temps(directory, older_than_s=3600, *, prefix=".") -> list[Path]``.
 - ``check_plain_name(name, *, suffix=None) -> str | None``: why ``name`` is not a plain file name.
+- ``check_output_dir(out, *, field="--out")`` / ``check_output_file(path, *, field)``: an output
+  folder / file that can be written (no file or dangling link on its way), checked before any work.
 - ``dir_lock(directory, ...)``: exclusive lock file (pid, host, start time; O_EXCL; stale ones of
   dead processes taken over).
 - ``output_run(out_dir, ...) -> OutputRun``: lock + recovery + private run folder for a multi-file
@@ -70,6 +72,8 @@ __all__ = [
     "atomic_dir_publish",
     "cleanup_stale_temps",
     "check_plain_name",
+    "check_output_dir",
+    "check_output_file",
     "dir_lock",
     "output_run",
     "OutputRun",
@@ -394,6 +398,70 @@ def check_plain_name(name, *, suffix: str | None = None) -> str | None:
     if suffix is not None and (not name.lower().endswith(suffix.lower()) or len(name) <= len(suffix)):
         return f"{shown} must end in {suffix}"
     return None
+
+
+# --- output paths checked before any work -----------------------------------------------------------
+
+def _nearest_existing(p: Path) -> Path:
+    """The nearest of ``p``'s ancestors (lexically, ``p`` absolute) that exists as a name (a dangling
+    symbolic link counts: it is there, pointing nowhere)."""
+    for a in p.parents:
+        if os.path.lexists(a):
+            return a
+    return Path(p.anchor)
+
+
+def _why_not_a_folder(a: Path) -> str | None:
+    if a.is_symlink() and not a.exists():
+        return f"{a} is a symbolic link to {os.readlink(a)!r}, which does not exist"
+    if not a.is_dir():
+        return f"{a} exists and is not a folder"
+    if not os.access(a, os.W_OK | os.X_OK):
+        return f"folder {a} is not writable"
+    return None
+
+
+def check_output_dir(out, *, field: str = "--out") -> Path:
+    """An output folder checked before any work is done (every command with a folder ``--out``
+    calls this first): ``out`` is an existing writable folder, or a name that can be created:
+    not a dangling symbolic link, no existing file or dangling link among its ancestors (``a/b``
+    below the file ``a``), the nearest existing ancestor a writable folder. Raises SSMCInputError
+    naming ``out`` and ``field``; creates nothing. Returns ``Path(out)``."""
+    out = Path(out)
+    if out.is_symlink() and not out.exists():
+        raise SSMCInputError(f"is a symbolic link to {os.readlink(out)!r}, which does not exist; give an "
+                             "existing folder or a new name", file=out, field=field)
+    if os.path.lexists(out):
+        why = _why_not_a_folder(out)
+        if why:
+            raise SSMCInputError("exists and is not a directory" if not out.is_dir() else why,
+                                 file=out, field=field)
+        return out
+    why = _why_not_a_folder(_nearest_existing(out.absolute()))
+    if why:
+        raise SSMCInputError(f"cannot create the output folder: {why}", file=out, field=field)
+    return out
+
+
+def check_output_file(path, *, field: str) -> Path:
+    """An output file checked before any work is done: its folder exists and is a writable folder
+    (not a file, not a dangling symbolic link), and ``path`` itself is not a folder, a dangling
+    symbolic link or anything but a regular file where it exists. Raises SSMCInputError naming
+    ``path`` and ``field``; creates nothing. Returns ``Path(path)``."""
+    p = Path(path)
+    if p.is_symlink() and not p.exists():
+        raise SSMCInputError(f"is a symbolic link to {os.readlink(p)!r}, which does not exist", file=p,
+                             field=field)
+    if p.exists() and not p.is_file():
+        raise SSMCInputError("exists and is not a regular file" + (" (a folder)" if p.is_dir() else ""),
+                             file=p, field=field)
+    parent = p.absolute().parent
+    if not os.path.lexists(parent):
+        raise SSMCInputError(f"folder {parent} does not exist", file=p, field=field)
+    why = _why_not_a_folder(parent)
+    if why:
+        raise SSMCInputError(why, file=p, field=field)
+    return p
 
 
 # --- signals ----------------------------------------------------------------------------------------
