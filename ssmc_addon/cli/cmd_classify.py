@@ -62,9 +62,10 @@ def add_arguments(parser) -> None:
                              "finished blocks in DIR/classify-tiles are reused (needs dask + distributed; "
                              "docs/scaleout.md)")
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                        help="with --tiles: the Dask scheduler to use, e.g. tcp://10.0.0.5:8786")
+                        help="with --tiles: the Dask scheduler to use, e.g. tcp://10.0.0.5:8786 (checked to "
+                             "be one within 5 s)")
     parser.add_argument("--local-workers", type=int, default=None, metavar="K",
-                        help="with --tiles: start a local cluster of K worker processes (default 2)")
+                        help="with --tiles: start a local cluster of K worker processes, 1..256 (default 2)")
 
 
 def _codes(text):
@@ -195,12 +196,12 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
+    out = check_out_dir(out)                     # before any work (below a file: exit 2 at once)
     img, cands, skipped = _load(image, meta, library, codes, snr)
     dem, no_map = _scene_dem(img)
     if img.position is None and no_map is None:
         no_map = "the image has no position.X/Y layers"
     tr = _truth(img, truth, dem)
-    out = check_out_dir(out)
     ny, nx = img.shape
     print(f"ssmc classify: {nx} x {ny} px, {len(img.bands)} bands, {len(cands.codes)} candidates "
           f"{cands.codes}, {int(img.valid.sum()):,} valid px", file=stream, flush=True)
@@ -355,17 +356,16 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     from ..core.atomic import atomic_write_json, cleanup_stale_temps, output_run
     from ..core.outputs import RENDER_BUDGET
     from ..core.renderplan import _jsonable
-    from ..core.scaleout import dask_run, require_distributed
+    from ..core.scaleout import check_cluster_options, dask_run, require_distributed
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     require_distributed()
-    if scheduler is not None and local_workers is not None:
-        raise SSMCInputError("give --scheduler or --local-workers, not both", field="--local-workers")
+    check_cluster_options(scheduler, local_workers)
+    out = check_out_dir(out)                     # before any work
     img, cands, skipped = _load(image, meta, library, codes, snr)
     ny, nx = img.shape
     grid, rows, cols = SC.plan_blocks(img.shape, tiles)
-    out = check_out_dir(out)
     print(f"ssmc classify: {nx} x {ny} px, {len(img.bands)} bands, {len(cands.codes)} candidates "
           f"{cands.codes}, {int(img.valid.sum()):,} valid px; {grid[0]}x{grid[1]} blocks of "
           f"{cols[0]} x {rows[0]} px", file=stream, flush=True)

@@ -403,10 +403,101 @@ def run_tile(spec: dict) -> dict:
 # --------------------------------------------------------------------------------------------
 # the cluster
 # --------------------------------------------------------------------------------------------
+#: the most local worker processes --local-workers may start
+MAX_LOCAL_WORKERS = 256
+#: a Dask handshake frame larger than this is not one (it is a few hundred bytes: msgpack of a dict)
+MAX_HANDSHAKE_BYTES = 1 << 20
+DEFAULT_SCHEDULER_PORT = 8786
+
+
+def check_cluster_options(scheduler=None, local_workers=None) -> None:
+    """--scheduler / --local-workers checked before any work: not both; K an integer in
+    1..MAX_LOCAL_WORKERS (0 is refused, not replaced by the default 2); ADDRESS a non-empty string
+    that is a Dask scheduler (`probe_scheduler`, at most CONNECT_TIMEOUT_S)."""
+    if scheduler is not None and local_workers is not None:
+        raise SSMCInputError("give --scheduler or --local-workers, not both", field="--local-workers")
+    if local_workers is not None and (isinstance(local_workers, bool) or not isinstance(local_workers, int)
+                                      or not 1 <= local_workers <= MAX_LOCAL_WORKERS):
+        raise SSMCInputError(f"must be a number of worker processes in 1..{MAX_LOCAL_WORKERS}, got "
+                             f"{local_workers!r}", field="--local-workers")
+    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler.strip()):
+        raise SSMCInputError(f"expected a scheduler address such as tcp://10.0.0.5:8786, got {scheduler!r}",
+                             field="--scheduler")
+    if scheduler is not None:
+        probe_scheduler(scheduler)
+
+
+def _recv_exact(sock, n: int, deadline: float, address: str, timeout_s: float) -> bytes:
+    import socket
+    buf = b""
+    while len(buf) < n:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise socket.timeout
+        sock.settimeout(left)
+        chunk = sock.recv(n - len(buf))
+        if not chunk:
+            raise SSMCInputError(f"{address!r} closed the connection without a Dask handshake: not a Dask "
+                                 "scheduler", field="--scheduler")
+        buf += chunk
+    return buf
+
+
+def probe_scheduler(address: str, *, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Check, within `timeout_s` seconds in all, that a tcp:// (or scheme-less host:port) address is
+    a Dask scheduler before distributed.Client is given it: a TCP connect, then the first frame of
+    the handshake every Dask listener sends on accepting a connection (distributed.comm.tcp: a
+    uint64 byte count, a uint64 frame count, then the frame sizes; a handshake is a few hundred
+    bytes). An HTTP server (the dashboard port, 8787 by default) or any silent port sends nothing
+    and times out; a peer that sends something else (an HTTP reply read as a byte count asked the
+    client for 3.07 EiB) is refused. Raises SSMCInputError naming --scheduler. Other schemes
+    (tls://, ws://, ...) are left to distributed.Client's own timeout."""
+    import socket
+    import struct
+    from distributed.comm.addressing import parse_address, parse_host_port
+    try:
+        scheme, loc = parse_address(address)
+        if scheme != "tcp":
+            return
+        host, port = parse_host_port(loc, default_port=DEFAULT_SCHEDULER_PORT)
+    except (ValueError, TypeError) as exc:
+        raise SSMCInputError(f"not a scheduler address ({exc}); expected e.g. tcp://10.0.0.5:8786",
+                             field="--scheduler") from None
+    deadline = time.monotonic() + timeout_s
+    try:
+        sock = socket.create_connection((host, int(port)), timeout=timeout_s)
+    except (OSError, ValueError, OverflowError) as exc:
+        raise SSMCInputError(f"cannot reach the Dask scheduler at {address!r} within {timeout_s:g} s "
+                             f"({type(exc).__name__}: {exc})", field="--scheduler") from None
+    with sock:
+        try:
+            head = _recv_exact(sock, 16, deadline, address, timeout_s)
+            total, nframes = struct.unpack("=QQ", head)
+            if not (1 <= nframes <= 64 and 8 + 8 * nframes <= total <= MAX_HANDSHAKE_BYTES):
+                what = "an HTTP reply" if head.startswith(b"HTTP/") else f"first bytes {head[:16]!r}"
+                raise SSMCInputError(f"{address!r} does not speak the Dask protocol ({what}, not a Dask "
+                                     "handshake): not a Dask scheduler (a scheduler listens on port 8786 "
+                                     "by default; 8787 is its dashboard)", field="--scheduler")
+            sizes = struct.unpack(f"={nframes}Q", _recv_exact(sock, 8 * nframes, deadline, address, timeout_s))
+            if total - 8 - 8 * nframes > sum(sizes):
+                raise SSMCInputError(f"{address!r} does not speak the Dask protocol (inconsistent frame "
+                                     "sizes): not a Dask scheduler", field="--scheduler")
+        except (socket.timeout, TimeoutError):
+            raise SSMCInputError(f"{address!r} accepted the connection but sent no Dask handshake within "
+                                 f"{timeout_s:g} s: not a Dask scheduler (a silent port, or an HTTP server "
+                                 "such as the Dask dashboard, port 8787 by default; the scheduler listens "
+                                 "on 8786)", field="--scheduler") from None
+        except OSError as exc:
+            raise SSMCInputError(f"lost the connection to {address!r} during the Dask handshake "
+                                 f"({type(exc).__name__}: {exc})", field="--scheduler") from None
+
+
 def connect(scheduler=None, local_workers=None, *, stream=None):
-    """(client, cluster or None). Unreachable scheduler: SSMCInputError naming --scheduler."""
+    """(client, cluster or None). Unreachable scheduler, or an address that is not a Dask scheduler
+    (`probe_scheduler`): SSMCInputError naming --scheduler within CONNECT_TIMEOUT_S."""
     distributed = require_distributed()
     stream = stream or sys.stderr
+    check_cluster_options(scheduler, local_workers)      # a scheduler address is probed there
     if scheduler is not None:
         try:
             client = distributed.Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
@@ -421,9 +512,7 @@ def connect(scheduler=None, local_workers=None, *, stream=None):
             close_cluster(client, None)
             raise
         return client, None
-    k = int(local_workers or 2)
-    if k < 1:
-        raise SSMCInputError(f"must be >= 1, got {k}", field="--local-workers")
+    k = 2 if local_workers is None else local_workers       # checked: 1..MAX_LOCAL_WORKERS
     cluster = distributed.LocalCluster(n_workers=k, threads_per_worker=1, processes=True,
                                        dashboard_address="127.0.0.1:0", host="127.0.0.1",
                                        silence_logs=40)
@@ -478,8 +567,9 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
     stream = stream or sys.stderr
     require_distributed()
     grid = parse_tiles(tiles)
-    if scheduler is not None and local_workers is not None:
-        raise SSMCInputError("give --scheduler or --local-workers, not both", field="--local-workers")
+    check_cluster_options(scheduler, local_workers)
+    from .atomic import check_output_dir
+    out = check_output_dir(out)                  # before any work: not below a file, no dangling link
     ov = json.loads(json.dumps(overrides or {}))
     ov_full = json.loads(json.dumps(ov))
     ov_full.setdefault("render", {})["allow_large"] = True    # the whole image: budgeted per tile
@@ -487,9 +577,11 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
     sc = load_scene(scene_path, overrides=ov_full)
     if not allow:
         sc.data["render"]["allow_large"] = False
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise SSMCInputError("exists and is not a directory", file=out, field="--out")
+    if sc["sensor"]["noise"]["enabled"]:
+        raise SSMCInputError("sensor noise cannot be rendered with --tiles yet: each tile would draw its own "
+                             "noise from the seed and blur only to its own edges, so the mosaic would not "
+                             "equal the untiled render; render without --tiles, or set enabled = false",
+                             file=scene_path, entry="[sensor.noise]", field="enabled")
     t0 = time.perf_counter()
     plan = plan_tiles(sc, grid, max_dem_samples=max_dem_samples)
     sc.data["render"]["allow_large"] = allow

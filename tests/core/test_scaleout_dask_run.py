@@ -47,6 +47,9 @@ def fake(monkeypatch):
     def make(**kw):
         f = _Fake([], **kw)
         monkeypatch.setattr(scaleout, "require_distributed", lambda: f)
+        # the fake scheduler has no socket: the probe of a real address (probe_scheduler, tested in
+        # tests/core/test_hardening3_render.py) is not what these tests are about
+        monkeypatch.setattr(scaleout, "probe_scheduler", lambda address, **kw: None)
         return f
     return make
 
