@@ -156,6 +156,8 @@ def run(args) -> int:
             continue
         pth = Path(pth)
         folder = pth if (label == "--out" and pth.suffix != ".toml") else pth.parent
+        from ..core.atomic import check_output_dir, check_output_file   # not below a file, no dangling link
+        (check_output_dir if folder == pth else check_output_file)(pth, field=label)
         if not folder.is_dir():
             raise SSMCInputError(f"folder {folder} does not exist", file=pth, field=label)
         refuse_bundled(pth, field=label, entry=args.code)   # before the fit, nothing written

@@ -94,6 +94,9 @@ def _options_named():
 def run(args) -> int:
     from ..core.atomic import cleanup_stale_temps, dir_lock, signals_as_exceptions
     out = Path(args.out)
+    if out.suffix.lower() == ".blend" and not out.is_dir():   # other refusals: _import's own messages
+        from ..core.atomic import check_output_file
+        check_output_file(out, field="--out")    # before any work: not below a file, no dangling link
     if not out.parent.is_dir():
         return _import(args)           # refused there, naming the folder
     with signals_as_exceptions(), dir_lock(out.parent, what="import-terrain", lock_name=f".{out.name}.lock"):

@@ -238,6 +238,33 @@ def test_item15_fit_negative_seed_refused(tmp_path):
                                      tmp_path / "work", "--seed", "-1"], "'--seed'", "-1")
 
 
+@pytest.mark.parametrize("where", ["below_a_file", "dangling_link", "below_dangling"])
+def test_item15_import_terrain_out_refused(tmp_path, where):
+    """import-terrain: on main a dangling-link --out was replaced by the .blend (a link we did not make)."""
+    work = _plant(tmp_path)
+    os.symlink(work / "nowhere.blend", work / "dangling.blend")
+    out = {"below_a_file": work / "afile" / "t.blend", "dangling_link": work / "dangling.blend",
+           "below_dangling": work / "dangling" / "t.blend"}[where]
+    refused_without_trace(tmp_path, ["import-terrain", ROOT_DIR / "scenes" / "synthetic" / "dem.asc", "--out", out],
+                          "'--out'", out)
+
+
+@pytest.mark.parametrize("option,where", [("--out", "below_a_file"), ("--out", "dangling_link"),
+                                          ("--out", "dangling_toml"), ("--report", "dangling_link"),
+                                          ("--figure", "below_a_file")])
+def test_item15_fit_outputs_refused_before_the_fit(tmp_path, option, where):
+    if not GONIO_CSV.is_file():
+        pytest.fail(f"goniometer data not found at {GONIO_CSV}")
+    work = _plant(tmp_path)
+    os.symlink(work / "nowhere.toml", work / "dangling.toml")
+    bad = {"below_a_file": work / "afile" / ("e.toml" if option == "--out" else "f.png"),
+           "dangling_link": work / "dangling", "dangling_toml": work / "dangling.toml"}[where]
+    args = ["fit", GONIO_CSV, "--code", "5001", "--name", "x", option, bad]
+    if option != "--out":
+        args += ["--out", work]
+    refused_without_trace(tmp_path, args, f"'{option}'", bad)     # one line: no "fit: ..." progress before it
+
+
 @pytest.mark.parametrize("indent", ["1000000000", "-1"])
 def test_item15_eval_indent_out_of_range(tmp_path, indent):
     p = cli(tmp_path, "eval", "--code", "4", "--geometry", "30,0,0", "--indent", indent)
