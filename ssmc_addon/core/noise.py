@@ -44,6 +44,9 @@ F32_EPS = float(np.finfo(np.float32).eps)    # float32 relative step, 2^-23
 #: a float32 step (eps/2): the noise is no longer representable in the output, (2 / eps)^2 ~ 2.8e14
 #: (SNR <= 2 / eps ~ 1.7e7); also 3.3e4 times below numpy's Poisson limit (~9.2e18)
 MAX_ELECTRONS = (2.0 / F32_EPS) ** 2
+#: mean electrons above which `apply` draws the shot noise as Normal(lam, sqrt(lam)) (numpy's Poisson
+#: refuses lam above ~9.2e18)
+POISSON_LAM_MAX = 1e18
 #: standard deviations (and electrons) of headroom that must stay finite in float32 (a Gaussian
 #: beyond 10 sigma: probability 1.5e-23 per pixel)
 TAIL = 10.0
@@ -265,7 +268,15 @@ def apply(radiance, model: dict, *, progress=None) -> np.ndarray:
         if sigma:
             x = blur(x, float(sigma))
         k = float(k_all[b])
-        e = rng.poisson(np.maximum(x, 0.0) * k).astype(np.float64)      # shot noise (electrons)
+        lam = np.maximum(x, 0.0) * k                                     # mean electrons
+        big = lam > POISSON_LAM_MAX
+        if not big.any():
+            e = rng.poisson(lam).astype(np.float64)                      # shot noise (electrons)
+        else:   # numpy's Poisson refuses lam > ~9.2e18 (a pixel far above the checked brightness,
+            # e.g. a large path radiance): there Normal(lam, sqrt(lam)), relative skewness < 1e-9
+            e = np.empty(lam.shape)
+            e[~big] = rng.poisson(lam[~big])
+            e[big] = lam[big] + np.sqrt(lam[big]) * rng.standard_normal(int(big.sum()))
         if model["read_noise_e"] > 0:
             e += rng.normal(0.0, model["read_noise_e"], size=e.shape)
         L[..., b] = e / k

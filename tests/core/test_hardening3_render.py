@@ -182,6 +182,28 @@ def test_item9_accepted_extremes_give_finite_float32_radiance(tmp_path, case):
     assert np.isfinite(out).all()
 
 
+def test_item9_pixels_far_above_the_checked_brightness_do_not_crash_the_poisson_draw(tmp_path):
+    """A pixel at 1e19 / k electrons (e.g. a huge path radiance; numpy's Poisson refuses > 9.2e18,
+    which crashed after the render): drawn as Normal(lam, sqrt(lam)); the other pixels as before."""
+    from ssmc_addon.core.sensor import to_bandset
+    sc = _load(tmp_path, "snr = 100.0", "bright.toml")           # k = 10 e- per W m^-2 sr^-1 um^-1
+    m = noise.model_for(sc["sensor"]["noise"], to_bandset(sc["sensor"]["resolved_bands"]), [1000.0 * np.pi])
+    k = m["electrons_per_radiance"][0]
+    assert k == pytest.approx(10.0, rel=1e-12)
+    L = np.full((64, 64, 1), 1000.0)
+    L[:32] = 1e19 / k                                             # 1e19 electrons per pixel
+    with pytest.raises(ValueError):                               # what numpy's Poisson alone does
+        np.random.default_rng(0).poisson(L[:32, :, 0] * k)
+    out = noise.apply(L, m)
+    top = out[:32, :, 0] * k                                      # electrons, expected 1e19 +- 3.16e9
+    assert np.isfinite(top).all()
+    n = top.size
+    assert abs(top.mean() - 1e19) < 5 * np.sqrt(1e19) / np.sqrt(n)     # 5 standard errors
+    assert 0.9 < top.std() / np.sqrt(1e19) < 1.1                      # n = 2048: std error of std 1.6%
+    rest = out[32:, :, 0] * k                                     # the other pixels: Poisson counts
+    assert np.all(np.abs(rest - np.round(rest)) < 1e-6) and 9000 < rest.mean() < 11000
+
+
 # --- item 13: noise with --tiles ---------------------------------------------------------------------
 
 def test_item13_noise_with_tiles_refused(tmp_path):
