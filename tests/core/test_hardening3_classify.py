@@ -346,7 +346,8 @@ LAYOUT_CASES = {
     "duplicate_band_name": (_set(["bands", 2, "name"], "blue"), "bands[2].name"),
     "noise_unknown_key": (_set(["noise"], {"snr": 100.0, "snrr": 50.0}), "noise.snrr"),
     "noise_dn_unknown_key": (_set(["noise"], {"quantise": True, "dn": {"bitz": 8}}), "noise.dn.bitz"),
-    "noise_snr_underflows": (_set(["noise"], {"snr": 1e-300}), "noise.electrons_per_radiance[0]"),
+    # k = 0: core.noise.check_model (inside model_for) names the key the user wrote
+    "noise_snr_underflows": (_set(["noise"], {"snr": 1e-300}), "noise.snr"),
     "misspelt_band_key": (_set(["bands", 0, "transmitance"], 0.5), "bands[0].transmitance"),
 }
 
