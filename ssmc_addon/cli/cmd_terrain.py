@@ -75,7 +75,8 @@ def _stdout_to_stderr():
 
 #: core field names that are this command's options: errors about them name the option
 _OPTION_OF_FIELD = {"z_scale": "--z-scale", "z_offset_m": "--z-offset",
-                    "pixel_size_m": "--pixel-size", "max_samples": "--max-samples"}
+                    "pixel_size_m": "--pixel-size", "max_samples": "--max-samples",
+                    "crs": "--crs"}
 
 
 @contextlib.contextmanager

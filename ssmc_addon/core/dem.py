@@ -61,8 +61,9 @@ import numpy as np
 
 from ..errors import SSMCInputError
 from .georef import (MESH_COORD_LIMIT_M, PROJECTION_INTERP_TOL_M, WGS84_A, WGS84_F,  # noqa: F401
-                     check_georeference, local_grid, looks_like_degrees, projection_error,
-                     tm_forward, tm_grid)
+                     check_georeference, crs_label, crs_transformer, local_grid,
+                     looks_like_degrees, parse_crs, projection_error, tm_forward, tm_grid,
+                     transform_xy)
 from .library import cached_library  # noqa: F401  (re-export: was defined here)
 from .library_schema import CODE_MAX
 from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, _sha256,  # noqa: F401
@@ -224,7 +225,8 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
               "z_scale": z_scale, "z_offset_m": z_offset}
     georef.update(georef_extra)
     x_m, y_m, pixel_size_m, (cx, cy), info = local_grid(
-        crs=crs, geographic=geographic, x0=x0, y0=y0, sx=sx, sy=sy, ny=ny, nx=nx, unit=unit)
+        crs=crs, geographic=geographic, x0=x0, y0=y0, sx=sx, sy=sy, ny=ny, nx=nx, unit=unit,
+        crs_wkt=georef_extra.get("crs_wkt"))
     georef.update(info)
     georef["pixel_size_m"] = list(pixel_size_m)
     georef["origin_src"] = [cx, cy]
@@ -289,6 +291,7 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
     if crs is not None and (not isinstance(crs, str) or not crs.strip()):
         raise SSMCInputError(f"must be a CRS name such as 'EPSG:4326' or 'LOCAL', got {crs!r}",
                              file=path, field="crs")
+    user_crs = parse_crs(crs, file=path, field="crs") if crs is not None else None
     if suffix != ".png" and pixel_size_m is not None:
         raise SSMCInputError("pixel_size_m applies to PNG heightmaps only (this file carries its "
                              "own georeference)", file=path, field="pixel_size_m")
@@ -302,6 +305,7 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
         nd = g.pop("nodata") if nodata_value is None else nodata_value
         if crs is not None:
             g["crs"] = crs
+            _user_crs_wkt(georef_extra, user_crs)
         dem = _finish(raw, file=path, nodata_value=nd, georef_extra=georef_extra, **g, **common)
     elif suffix == ".asc":
         raw, g = read_asc(path, crs=crs, max_samples=max_samples)
@@ -314,8 +318,10 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
         dem = _finish(raw, file=path, nodata_value=nd, georef_extra=georef_extra, **g, **common)
     elif suffix == ".npz":
         raw, g = read_npz(path, max_samples=max_samples)
+        georef_extra["crs_wkt"] = parse_crs("EPSG:4326").to_wkt()     # the layout's assumption
         if crs is not None:
             g["crs"] = crs
+            _user_crs_wkt(georef_extra, user_crs)
         dem = _finish(raw, file=path, nodata_value=nodata_value, georef_extra=georef_extra, **g,
                       **common)
     else:  # .png
@@ -325,6 +331,7 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
         ps = _positive(pixel_size_m, file=path, field="pixel_size_m")
         raw, bitdepth = read_png(path, max_samples=max_samples)
         georef_extra["png_bit_depth"] = bitdepth
+        _user_crs_wkt(georef_extra, user_crs)
         if z_scale == 1.0:
             georef_extra["warning"] = "z_scale = 1 m per DN (the PNG carries no vertical scale)"
         dem = _finish(raw, file=path, nodata_value=nodata_value, georef_extra=georef_extra,
@@ -335,6 +342,15 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
         stats["read"] = total - sub.get("nodata", 0.0) - sub.get("project", 0.0)
         stats.update(sub)
     return dem
+
+
+def _user_crs_wkt(georef_extra, user_crs):
+    """The CRS the user stated (`crs=`, `--crs`) replaces the file's in georef["crs_wkt"]
+    ("LOCAL": no CRS)."""
+    georef_extra.pop("crs_wkt", None)
+    georef_extra.pop("crs_unparsed", None)
+    if user_crs is not None:
+        georef_extra["crs_wkt"] = user_crs.to_wkt()
 
 
 def _refuse_unstated_degrees(raw, g, path):
@@ -476,12 +492,21 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
     del src
     resampled = False
     info = {"source_file": str(path), "sha256": _sha256(path)}
-    if arr.shape != dem.shape:
+    inside = None
+    how = _alignment(georef, dem, path, info)
+    if how == "proj":
+        codes, valid, inside = _resample_proj(codes, valid, georef, dem, path)
+        resampled = True
+        info["resampled"] = (f"nearest neighbour through PROJ: the DEM's cell centres "
+                             f"({info['dem_crs']}) transformed into the class map's CRS "
+                             f"({info['classmap_crs']}), each takes the class-map pixel it "
+                             "falls in")
+    elif arr.shape != dem.shape:
         if georef is None or not dem.georef or "first_centre_src" not in dem.georef:
             raise SSMCInputError(f"class map has shape {arr.shape} but the DEM has {dem.shape} "
                                  "and the class map carries no georeference to resample it",
                                  file=path, field="shape")
-        codes, valid = _resample_nearest(codes, valid, georef, dem, path)
+        codes, valid, inside = _resample_nearest(codes, valid, georef, dem, path)
         resampled = True
         info["resampled"] = "nearest neighbour onto the DEM cell centres"
     elif georef is not None and "first_centre_src" in dem.georef:
@@ -489,14 +514,22 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
         sx, sy = dem.georef["pixel_size_src"]
         if (abs(georef["x0"] - x0) > 0.01 * sx or abs(georef["y0"] - y0) > 0.01 * sy
                 or abs(georef["sx"] - sx) > 1e-6 * sx or abs(georef["sy"] - sy) > 1e-6 * sy):
-            codes, valid = _resample_nearest(codes, valid, georef, dem, path)
+            codes, valid, inside = _resample_nearest(codes, valid, georef, dem, path)
             resampled = True
             info["resampled"] = "nearest neighbour onto the DEM cell centres (grids differ)"
     demvalid = dem.valid
     missing = demvalid & ~valid
-    if missing.any():
-        raise SSMCInputError(f"{int(missing.sum())} class-map pixels are nodata (or outside the "
-                             "class map) where the DEM has elevation", file=path, field="codes")
+    n_dem = int(np.count_nonzero(demvalid))
+    n_missing = int(np.count_nonzero(missing))
+    info["coverage_fraction"] = 1.0 - n_missing / n_dem if n_dem else 1.0
+    if n_missing:
+        n_out = int(np.count_nonzero(missing & ~inside)) if inside is not None else 0
+        raise SSMCInputError(
+            f"{n_missing} class-map pixels are nodata (or outside the class map) where the DEM "
+            f"has elevation: the class map covers {100 * info['coverage_fraction']:.2f} % of the "
+            f"{n_dem} DEM cells with elevation ({n_out} lie outside its extent, "
+            f"{n_missing - n_out} on its nodata); {_mismatch(georef, dem, arr.shape, info)}",
+            file=path, field="codes")
     check_code_range(codes, demvalid, file=path)
     if isinstance(known_codes, str) and known_codes == "library":
         known_codes = _library_codes()
@@ -507,24 +540,93 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
     return ClassMap(codes=codes, valid=valid, source=str(path), resampled=resampled, info=info)
 
 
+def _alignment(g, dem, path, info):
+    """How a georeferenced class map meets the DEM: "proj" (CRSs differ: through PROJ) or
+    "numbers" (same CRS, or one side states none: by the georeference numbers). Fills info with
+    both CRSs and, when one side has no CRS, a warning that says what was assumed."""
+    if g is None or not dem.georef or "first_centre_src" not in dem.georef:
+        return "numbers"
+    ext = g.get("extra", {})
+    dem_wkt, cm_wkt = dem.georef.get("crs_wkt"), ext.get("crs_wkt")
+    info["dem_crs"] = crs_label(dem_wkt) if dem_wkt else f"no CRS ({dem.crs})"
+    info["classmap_crs"] = crs_label(cm_wkt) if cm_wkt else f"no CRS ({g['crs']})"
+    if dem_wkt and cm_wkt:
+        if parse_crs(dem_wkt).equals(parse_crs(cm_wkt), ignore_axis_order=True):
+            return "numbers"
+        return "proj"
+    unparsed = ext.get("crs_unparsed") if not cm_wkt else dem.georef.get("crs_unparsed")
+    if unparsed and (dem_wkt or cm_wkt):
+        raise SSMCInputError(f"cannot align the class map ({info['classmap_crs']}) with the DEM "
+                             f"({info['dem_crs']}): {unparsed}", file=path if not cm_wkt else
+                             dem.source, field="coordinate reference system")
+    if dem_wkt or cm_wkt:
+        info["warning"] = (f"the class map states {info['classmap_crs']} and the DEM "
+                           f"{info['dem_crs']}: the class map's coordinates are taken to be in "
+                           "the DEM's CRS")
+    return "numbers"
+
+
+def _mismatch(g, dem, shape, info):
+    """What the class map and the DEM each are (for a coverage error)."""
+    if g is None or "first_centre_src" not in dem.georef:
+        return f"class map {shape[0]} x {shape[1]} pixels without georeference"
+    x0, y0 = dem.georef["first_centre_src"]
+    sx, sy = dem.georef["pixel_size_src"]
+    ny, nx = dem.shape
+    cny, cnx = shape
+    return (f"class map {info.get('classmap_crs', g['crs'])}: {cny} x {cnx} pixels of "
+            f"{g['sx']:.6g} x {g['sy']:.6g}, first centre ({g['x0']:.6f}, {g['y0']:.6f}); DEM "
+            f"{info.get('dem_crs', dem.crs)}: {ny} x {nx} samples of {sx:.6g} x {sy:.6g}, first "
+            f"centre ({x0:.6f}, {y0:.6f})"
+            + ("" if info.get("resampled", "").startswith("nearest neighbour through PROJ")
+               or not info.get("warning") else f"; {info['warning']}"))
+
+
+def _nearest_lookup(codes, valid, g, xs, ys):
+    """Class-map pixel containing each point (xs, ys: class-map CRS coordinates, equal shapes
+    or broadcastable): (codes, valid, inside)."""
+    cols = np.floor((xs - g["x0"]) / g["sx"] + 0.5)
+    rows = np.floor((g["y0"] - ys) / g["sy"] + 0.5)
+    cny, cnx = codes.shape
+    inside = (cols >= 0) & (cols < cnx) & (rows >= 0) & (rows < cny)   # False for inf / NaN
+    ci = np.where(inside, cols, 0).astype(np.int64)
+    ri = np.where(inside, rows, 0).astype(np.int64)
+    return codes[ri, ci], valid[ri, ci] & inside, inside
+
+
 def _resample_nearest(codes, valid, g, dem, path):
     """Nearest-neighbour lookup of class-map pixels at the DEM's cell centres (same CRS)."""
     if bool(g["geographic"]) != dem.geographic:
         raise SSMCInputError("class map and DEM are in different coordinate systems "
-                             f"({g['crs']} vs {dem.crs})", file=path, field="crs")
+                             f"({g['crs']} vs {dem.crs})", file=path, field="coordinate reference system")
     ny, nx = dem.shape
     x0, y0 = dem.georef["first_centre_src"]
     sx, sy = dem.georef["pixel_size_src"]
+    xs = (x0 + sx * np.arange(nx))[None, :]
+    ys = (y0 - sy * np.arange(ny))[:, None]
+    xs, ys = np.broadcast_arrays(xs, ys)
+    return _nearest_lookup(codes, valid, g, xs, ys)
+
+
+def _resample_proj(codes, valid, g, dem, path, *, rows_per_chunk=None):
+    """Nearest-neighbour lookup through PROJ: each DEM cell centre (DEM CRS) is transformed into
+    the class map's CRS (datum shift included: `core.georef.crs_transformer`) and takes the code
+    of the class-map pixel it falls in. Memory: a block of rows at a time."""
+    ny, nx = dem.shape
+    x0, y0 = dem.georef["first_centre_src"]
+    sx, sy = dem.georef["pixel_size_src"]
+    tr = crs_transformer(dem.georef["crs_wkt"], g["extra"]["crs_wkt"])
+    out_c = np.empty((ny, nx), codes.dtype)
+    out_v = np.empty((ny, nx), bool)
+    out_i = np.empty((ny, nx), bool)
     xs = x0 + sx * np.arange(nx)
-    ys = y0 - sy * np.arange(ny)
-    cols = np.floor((xs - g["x0"]) / g["sx"] + 0.5).astype(np.int64)
-    rows = np.floor((g["y0"] - ys) / g["sy"] + 0.5).astype(np.int64)
-    cny, cnx = codes.shape
-    cin = (cols >= 0) & (cols < cnx)
-    rin = (rows >= 0) & (rows < cny)
-    out = codes[np.clip(rows, 0, cny - 1)][:, np.clip(cols, 0, cnx - 1)]
-    ov = valid[np.clip(rows, 0, cny - 1)][:, np.clip(cols, 0, cnx - 1)] & rin[:, None] & cin[None, :]
-    return out, ov
+    step = rows_per_chunk or max(1, (1 << 20) // nx)
+    for r0 in range(0, ny, step):
+        r1 = min(ny, r0 + step)
+        X, Y = np.broadcast_arrays(xs[None, :], (y0 - sy * np.arange(r0, r1))[:, None])
+        U, V = transform_xy(tr, X, Y)
+        out_c[r0:r1], out_v[r0:r1], out_i[r0:r1] = _nearest_lookup(codes, valid, g, U, V)
+    return out_c, out_v, out_i
 
 
 # --------------------------------------------------------------------------------------------

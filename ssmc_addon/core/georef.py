@@ -1,11 +1,22 @@
-"""Georeferencing and projection of DEM grids (bpy-free): WGS84, transverse Mercator.
+"""Georeferencing and projection of DEM grids (bpy-free): coordinate reference systems through
+PROJ (pyproj), transverse Mercator.
 
-Geographic (degree) grids are projected to local metres with a transverse Mercator projection on
-the WGS84 ellipsoid, central meridian and latitude of origin at the tile centre, scale 1 on the
-central meridian (Krueger series to n^4, Karney 2011, J. Geodesy 85: 475, Eqs. 6-9 and 35). Its
-error is the point scale distortion `k - 1 ~ x^2 / (2 R^2)` at a distance x from the central
-meridian (`projection_error()`; `tm_grid` measures it per tile). The local y axis is grid north,
-which differs from true north by the meridian convergence `dlon * sin(lat)`.
+CRSs (`parse_crs`): any EPSG code, WKT (1 or 2, ESRI's too) or PROJ string PROJ understands; the
+GeoTIFF / .asc readers turn what a file states into a `pyproj.CRS` and keep its WKT
+(`georef["crs_wkt"]`); what PROJ cannot parse is an SSMCInputError naming the GeoKey / field.
+`crs_transformer` / `transform_xy` move coordinates between two CRSs (with PROJ's datum shifts:
+its best available operation, the one GDAL uses too).
+
+Geographic (degree) grids are projected to local metres with PROJ's transverse Mercator on the
+grid's OWN datum and ellipsoid (`local_tm_crs`; NAD27 grids on Clarke 1866, not WGS84), central
+meridian and latitude of origin at the tile centre, scale 1 on the central meridian (PROJ's
+`tmerc`: the Poder / Engsager extended series). The hand-written Krueger series (`tm_forward`,
+Karney 2011, J. Geodesy 85: 475, Eqs. 6-9 and 35) is kept as an independent reference and for
+`projection_error()`: tests/core/test_crs_proj.py shows it equal to PROJ to < 1 mm within 2 deg
+of the central meridian. The projection's error is the point scale distortion
+`k - 1 ~ x^2 / (2 R^2)` at a distance x from the central meridian (`tm_grid` measures it per tile
+from PROJ's own scale factors). The local y axis is grid north, which differs from true north by
+the meridian convergence `dlon * sin(lat)`.
 Used by `core.dem` (assembly); the readers (`core.rasters`) give source-CRS coordinates, which
 `local_grid` turns into local metres after `check_georeference` has refused numbers that cannot
 make a mesh (non-finite, an extent whose vertex coordinates overflow float32, an origin so large
@@ -16,12 +27,18 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pyproj
+from pyproj.crs import ProjectedCRS
+from pyproj.crs.coordinate_operation import TransverseMercatorConversion
+from pyproj.exceptions import CRSError
 
 from ..errors import SSMCInputError
 
 __all__ = ["tm_forward", "tm_grid", "projection_error", "local_grid", "check_georeference",
            "crs_is_geographic", "looks_like_degrees", "WGS84_A", "WGS84_F",
-           "PROJECTION_INTERP_TOL_M", "MESH_COORD_LIMIT_M", "GEOGRAPHIC_CRS"]
+           "PROJECTION_INTERP_TOL_M", "MESH_COORD_LIMIT_M", "GEOGRAPHIC_CRS",
+           "parse_crs", "crs_label", "crs_transformer", "transform_xy", "local_tm_crs",
+           "NO_CRS_NAMES"]
 
 WGS84_A = 6378137.0               # m, WGS84 semi-major axis
 WGS84_F = 1.0 / 298.257223563     # WGS84 flattening
@@ -97,7 +114,8 @@ def projection_error(lon_deg, lat_deg, lon0_deg, lat0_deg):
 PROJECTION_INTERP_TOL_M = 2e-3   # m: largest allowed interpolation error (float32 resolves 2 mm at 32 km)
 
 
-def tm_grid(lon, lat, lon0, lat0, *, tol_m=PROJECTION_INTERP_TOL_M, exact_below=1 << 18):
+def tm_grid(lon, lat, lon0, lat0, *, tol_m=PROJECTION_INTERP_TOL_M, exact_below=1 << 18,
+            forward=None):
     """Transverse Mercator of a regular lon/lat grid (1-D `lon` (nx,), `lat` (ny,), degrees).
 
     Returns (x_m, y_m, info): (ny, nx) local metres and a dict of measured errors.
@@ -111,7 +129,12 @@ def tm_grid(lon, lat, lon0, lat0, *, tol_m=PROJECTION_INTERP_TOL_M, exact_below=
     info: projection_max_scale_error (max |k - 1| on the exact nodes, which include the tile's
     edges where it peaks), projection_max_convergence_deg, projection_method,
     projection_interpolation_max_error_m.
+    forward: (lon, lat) -> (x_m, y_m, k) (`_proj_tm_forward`, what `local_grid` uses: PROJ on the
+    grid's datum); default the hand-written WGS84 `tm_forward` about (lon0, lat0).
     """
+    if forward is None:
+        def forward(lo, la, with_k=True):
+            return tm_forward(lo, la, lon0, lat0)
     lon = np.asarray(lon, np.float64)
     lat = np.asarray(lat, np.float64)
     ny, nx = lat.size, lon.size
@@ -124,7 +147,7 @@ def tm_grid(lon, lat, lon0, lat0, *, tol_m=PROJECTION_INTERP_TOL_M, exact_below=
 
     if ny * nx < exact_below:
         LON, LAT = np.meshgrid(lon, lat)
-        x, y, k = tm_forward(LON, LAT, lon0, lat0)
+        x, y, k = forward(LON, LAT)
         stats_from(LON, LAT, k)
         info["projection_method"] = "exact at every sample"
         info["projection_interpolation_max_error_m"] = 0.0
@@ -134,14 +157,14 @@ def tm_grid(lon, lat, lon0, lat0, *, tol_m=PROJECTION_INTERP_TOL_M, exact_below=
         ri = np.unique(np.r_[np.arange(0, ny, s), ny - 1])
         ci = np.unique(np.r_[np.arange(0, nx, s), nx - 1])
         LONc, LATc = np.meshgrid(lon[ci], lat[ri])
-        xc, yc, k = tm_forward(LONc, LATc, lon0, lat0)
+        xc, yc, k = forward(LONc, LATc)
         # error check at the centres of the interpolation cells
         rm = (ri[:-1] + ri[1:]) / 2.0
         cm = (ci[:-1] + ci[1:]) / 2.0
         lon_m = np.interp(cm, np.arange(nx), lon)
         lat_m = np.interp(rm, np.arange(ny), lat)
         LONm, LATm = np.meshgrid(lon_m, lat_m)
-        xm, ym, _ = tm_forward(LONm, LATm, lon0, lat0)
+        xm, ym, _ = forward(LONm, LATm, with_k=False)
         xi = 0.25 * (xc[:-1, :-1] + xc[1:, :-1] + xc[:-1, 1:] + xc[1:, 1:])
         yi = 0.25 * (yc[:-1, :-1] + yc[1:, :-1] + yc[:-1, 1:] + yc[1:, 1:])
         err = float(max(np.max(np.abs(xi - xm)), np.max(np.abs(yi - ym))))
@@ -188,6 +211,121 @@ def _bilinear_up(a, ri, ci, ny, nx, dtype=np.float64):
 
 
 # --------------------------------------------------------------------------------------------
+# coordinate reference systems through PROJ
+# --------------------------------------------------------------------------------------------
+#: Names that mean "no CRS: local metres" when the user states the CRS (`--crs LOCAL`).
+NO_CRS_NAMES = ("LOCAL",)
+
+
+def parse_crs(spec, *, file=None, field="crs"):
+    """A CRS statement -> `pyproj.CRS`, or None for "no CRS" (`NO_CRS_NAMES`, None, "").
+
+    spec: "EPSG:32616", an integer EPSG code, WKT 1 / 2 (ESRI's too), a PROJ string, or one of
+    `GEOGRAPHIC_CRS` ("LONLAT" is EPSG:4326). What PROJ cannot parse is an SSMCInputError naming
+    `file` and `field` (the GeoKey, .prj or option the text came from).
+    """
+    if spec is None:
+        return None
+    if isinstance(spec, pyproj.CRS):
+        return spec
+    if isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+        text = f"EPSG:{int(spec)}"
+    else:
+        text = str(spec).strip()
+    if not text or text.split()[0].upper() in NO_CRS_NAMES:
+        return None
+    if text.upper() == "LONLAT":
+        text = "EPSG:4326"
+    if text.upper().startswith("ESRI PE STRING ="):     # GDAL's citation of an ESRI WKT
+        text = text.split("=", 1)[1].strip()
+    try:
+        crs = pyproj.CRS.from_user_input(text)
+    except CRSError as exc:
+        short = text if len(text) <= 80 else text[:77] + "..."
+        raise SSMCInputError(f"PROJ cannot parse the coordinate reference system {short!r} "
+                             f"({str(exc).splitlines()[0][:200]})", file=file, field=field) from None
+    if not (crs.is_geographic or crs.is_projected):
+        raise SSMCInputError(f"coordinate reference system {crs.name!r} is neither geographic "
+                             f"nor projected ({crs.type_name}): a DEM grid needs one of them",
+                             file=file, field=field)
+    return crs
+
+
+def crs_label(crs) -> str:
+    """Short name of a CRS for messages and metadata: "EPSG:32616 (WGS 84 / UTM zone 16N)"."""
+    if crs is None:
+        return "no CRS"
+    crs = pyproj.CRS.from_user_input(crs)
+    auth = crs.to_authority(min_confidence=90)
+    return f"{auth[0]}:{auth[1]} ({crs.name})" if auth else crs.name
+
+
+def crs_transformer(src, dst):
+    """`pyproj.Transformer` from CRS `src` to `dst` (CRS, WKT or code), x = easting / longitude
+    first (always_xy). PROJ picks its best available operation (datum shifts included)."""
+    return pyproj.Transformer.from_crs(pyproj.CRS.from_user_input(src),
+                                       pyproj.CRS.from_user_input(dst), always_xy=True)
+
+
+def transform_xy(transformer, x, y, *, chunk=1 << 20):
+    """Transform coordinate arrays (any equal shapes) in chunks of `chunk` points; points PROJ
+    cannot transform come back as +inf. Returns float64 arrays of the input shape."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    xf, yf = x.ravel(), y.ravel()
+    ox = np.empty(xf.size, np.float64)
+    oy = np.empty(xf.size, np.float64)
+    for i in range(0, xf.size, chunk):
+        a, b = transformer.transform(xf[i:i + chunk], yf[i:i + chunk], errcheck=False)
+        ox[i:i + chunk], oy[i:i + chunk] = a, b
+    bad = ~(np.isfinite(ox) & np.isfinite(oy))
+    ox[bad] = np.inf
+    oy[bad] = np.inf
+    return ox.reshape(x.shape), oy.reshape(x.shape)
+
+
+def local_tm_crs(src, lon0, lat0):
+    """The local frame of a geographic grid: transverse Mercator on `src`'s own geodetic datum
+    (and so its ellipsoid), origin (lon0, lat0) in degrees, k0 = 1, no false easting / northing."""
+    src = pyproj.CRS.from_user_input(src)
+    conv = TransverseMercatorConversion(latitude_natural_origin=float(lat0),
+                                        longitude_natural_origin=float(lon0),
+                                        false_easting=0.0, false_northing=0.0,
+                                        scale_factor_natural_origin=1.0)
+    return ProjectedCRS(conversion=conv, geodetic_crs=src.geodetic_crs,
+                        name=f"SSMC local transverse Mercator at {lon0:.8f}, {lat0:.8f} "
+                             f"({src.geodetic_crs.name})")
+
+
+def _proj_ellps(ell) -> str:
+    """PROJ string term of an ellipsoid: "+ellps=WGS84" when PROJ has it by name, else +a +rf."""
+    a, rf = float(ell.semi_major_metre), float(ell.inverse_flattening)
+    for key, d in pyproj.get_ellps_map().items():
+        if d.get("a") == a and (d.get("rf") == rf
+                                or abs(d.get("b", 0.0) - float(ell.semi_minor_metre)) < 1e-6):
+            return f"+ellps={key}"
+    return f"+a={a!r} +rf={rf!r}" if rf else f"+a={a!r} +b={float(ell.semi_minor_metre)!r}"
+
+
+def _proj_tm_forward(src, lon0, lat0):
+    """forward(lon, lat) -> (x_m, y_m, k) through PROJ's tmerc on src's datum (`local_tm_crs`);
+    k is PROJ's point scale factor (meridional = parallel scale: tmerc is conformal)."""
+    local = local_tm_crs(src, lon0, lat0)
+    tr = pyproj.Transformer.from_crs(pyproj.CRS.from_user_input(src).geodetic_crs, local,
+                                     always_xy=True)
+    pj = pyproj.Proj(local)
+
+    def forward(lon, lat, with_k=True):
+        x, y = transform_xy(tr, lon, lat)
+        k = None
+        if with_k:
+            k = np.asarray(pj.get_factors(np.asarray(lon, np.float64), np.asarray(lat, np.float64),
+                                          errcheck=False).meridional_scale, np.float64)
+        return x, y, k
+    return forward, local
+
+
+# --------------------------------------------------------------------------------------------
 # georeference checks and local coordinates
 # --------------------------------------------------------------------------------------------
 #: Largest |vertex coordinate| in metres a terrain mesh may have. Blender stores positions as
@@ -209,9 +347,16 @@ GEOGRAPHIC_CRS = ("EPSG:4326", "EPSG:4269", "EPSG:4267", "WGS84", "LONLAT")
 DEGREE_LIKE_MAX_SPACING = 1.0 / 30.0
 
 
-def crs_is_geographic(crs: str) -> bool:
-    """True for the CRS names of `GEOGRAPHIC_CRS` (lon/lat degrees)."""
-    return str(crs).strip().upper() in GEOGRAPHIC_CRS
+def crs_is_geographic(crs) -> bool:
+    """True for a lon/lat CRS: the names of `GEOGRAPHIC_CRS` or anything PROJ parses as
+    geographic (EPSG:4258, a GEOGCRS WKT, ...); False for "LOCAL" and what PROJ cannot parse."""
+    if str(crs).strip().upper() in GEOGRAPHIC_CRS:
+        return True
+    try:
+        c = parse_crs(crs)
+    except SSMCInputError:
+        return False
+    return bool(c is not None and c.is_geographic)
 
 
 def looks_like_degrees(x0, y0, sx, sy, ny, nx) -> bool:
@@ -266,15 +411,18 @@ def check_georeference(*, file, x0, y0, sx, sy, ny, nx, geographic, unit=1.0, fi
                 "would be wrong", file=file, field=f[k])
 
 
-def local_grid(*, crs, geographic, x0, y0, sx, sy, ny, nx, unit=1.0):
+def local_grid(*, crs, geographic, x0, y0, sx, sy, ny, nx, unit=1.0, crs_wkt=None):
     """Local metric cell-centre coordinates of a regular grid (rows north -> south).
 
     (x0, y0): source-CRS coordinate of the centre of sample (0, 0); sx, sy > 0 the spacings in
     source units (degrees for geographic grids; `unit` metres per unit for projected ones).
     The numbers must have passed `check_georeference` (callers check before any heavy work).
+    crs_wkt: the grid's CRS as PROJ reads it (`parse_crs`); for a geographic grid its datum gives
+    the ellipsoid of the local projection (None: EPSG:4326, WGS84).
     Returns (x_m, y_m, pixel_size_m, (cx, cy),
     info): x_m (1, nx) / y_m (ny, 1) for projected grids, (ny, nx) each for geographic ones
-    (transverse Mercator about the tile centre, `tm_grid`); pixel_size_m nominal at the centre;
+    (PROJ's transverse Mercator about the tile centre on the grid's datum, `tm_grid` with
+    `_proj_tm_forward`); pixel_size_m nominal at the centre;
     (cx, cy) the tile centre in source units (local (0, 0)); info: local_crs and, for geographic
     grids, the projection and its measured errors.
     """
@@ -282,17 +430,24 @@ def local_grid(*, crs, geographic, x0, y0, sx, sy, ny, nx, unit=1.0):
     cy = y0 - sy * (ny - 1) / 2.0
     info = {}
     if geographic:
+        src = pyproj.CRS.from_user_input(crs_wkt) if crs_wkt else pyproj.CRS.from_epsg(4326)
+        if not src.is_geographic:
+            src = src.geodetic_crs
+        forward, local = _proj_tm_forward(src, cx, cy)
         lon = x0 + sx * np.arange(nx, dtype=np.float64)
         lat = y0 - sy * np.arange(ny, dtype=np.float64)
-        x_m, y_m, pinfo = tm_grid(lon, lat, cx, cy)
-        info["projection"] = ("transverse Mercator, WGS84 ellipsoid, k0=1, centred on the tile "
-                              "(Krueger series, Karney 2011)")
+        x_m, y_m, pinfo = tm_grid(lon, lat, cx, cy, forward=forward)
+        ell = src.ellipsoid
+        info["projection"] = (f"transverse Mercator through PROJ {pyproj.proj_version_str} "
+                              f"(tmerc), datum {src.datum.name}, ellipsoid {ell.name}, k0=1, "
+                              "centred on the tile")
         info["local_crs"] = (f"+proj=tmerc +lat_0={cy:.10f} +lon_0={cx:.10f} +k_0=1 +x_0=0 +y_0=0 "
-                             "+ellps=WGS84 +units=m +no_defs")
+                             f"{_proj_ellps(ell)} +units=m +no_defs")
+        info["local_crs_wkt"] = local.to_wkt()
         info.update(pinfo)
         # nominal metres per sample at the tile centre
-        xc, yc, _ = tm_forward(np.array([cx - sx / 2, cx + sx / 2, cx, cx]),
-                               np.array([cy, cy, cy - sy / 2, cy + sy / 2]), cx, cy)
+        xc, yc, _ = forward(np.array([cx - sx / 2, cx + sx / 2, cx, cx]),
+                            np.array([cy, cy, cy - sy / 2, cy + sy / 2]), with_k=False)
         pixel_size_m = (float(xc[1] - xc[0]), float(yc[3] - yc[2]))
     else:
         x_m = ((x0 - cx) + sx * np.arange(nx, dtype=np.float64))[None, :] * unit

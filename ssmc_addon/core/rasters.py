@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import SSMCInputError
 from .atomic import atomic_path, atomic_write_bytes
-from .georef import crs_is_geographic
+from .georef import crs_is_geographic, parse_crs
 
 __all__ = ["read_geotiff", "read_asc", "read_npz", "read_png", "write_png", "write_asc",
            "write_geotiff"]
@@ -49,6 +49,7 @@ _KEY_PROJECTED_TYPE = 3072
 _KEY_PCS_CITATION = 3073
 _KEY_PROJ_LINEAR_UNITS = 3076
 _LINEAR_UNITS_M = {9001: 1.0, 9002: 0.3048, 9003: 1200.0 / 3937.0}
+MAX_PRJ_BYTES = 1 << 20      # a .prj sidecar is one WKT string: refuse anything larger unread
 
 
 # --------------------------------------------------------------------------------------------
@@ -188,6 +189,8 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
         code = keys.get(_KEY_GEOGRAPHIC_TYPE)
         crs = f"EPSG:{code}" if isinstance(code, int) and code != 32767 else \
             (keys.get(_KEY_GEOG_CITATION) or "geographic (user-defined; WGS84 ellipsoid assumed)")
+        _geokey_crs(extra, code, (_KEY_GEOG_CITATION, _KEY_CITATION), keys, path,
+                    "GeographicTypeGeoKey", geographic=True)
     elif model_type == 1:
         code = keys.get(_KEY_PROJECTED_TYPE)
         crs = f"EPSG:{code}" if isinstance(code, int) and code != 32767 else \
@@ -197,9 +200,14 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
             raise SSMCInputError(f"unsupported linear unit code {unit} (metre 9001, foot 9002, "
                                  "US survey foot 9003)", file=path, field="ProjLinearUnitsGeoKey")
         extra["linear_unit_m"] = _LINEAR_UNITS_M[unit]
+        _geokey_crs(extra, code, (_KEY_PCS_CITATION, _KEY_CITATION), keys, path,
+                    "ProjectedCSTypeGeoKey", geographic=False)
     elif crs is not None:      # no GeoKeyDirectory; the user states the CRS
         geographic = crs_is_geographic(crs)
         extra["crs_stated_by_user"] = crs
+        c = parse_crs(crs, file=path, field="crs")
+        if c is not None:
+            extra["crs_wkt"] = c.to_wkt()
     else:
         crs = "LOCAL (no GeoKeyDirectory: projected metres assumed)"
         extra["warning"] = "no GeoKeyDirectory: coordinates taken as projected metres"
@@ -325,6 +333,41 @@ def read_window(tif, page, window, band, path):
     return out
 
 
+def _geokey_crs(extra, code, citation_keys, keys, path, field, *, geographic):
+    """The CRS a GeoKeyDirectory states, through PROJ, into extra["crs_wkt"].
+
+    An EPSG code PROJ does not know is an SSMCInputError naming the GeoKey. A user-defined CRS
+    (code 32767, or none) is looked up by its citation (GDAL writes the CRS name or an ESRI WKT
+    there); when PROJ cannot read that either, the file is still read (as today: projected
+    metres / WGS84 degrees) with extra["crs_unparsed"] saying why, and it cannot be aligned with
+    a raster in another CRS (`core.dem.read_classmap` refuses then).
+    """
+    if isinstance(code, int) and code != 32767:
+        c = parse_crs(f"EPSG:{code}", file=path, field=f"{field} = {code}")
+        if c.is_geographic != geographic:
+            raise SSMCInputError(f"EPSG:{code} ({c.name}) is {'geographic' if c.is_geographic else 'projected'} "
+                                 f"but GTModelTypeGeoKey says {'geographic' if geographic else 'projected'}",
+                                 file=path, field=field)
+        extra["crs_wkt"] = c.to_wkt()
+        return
+    for k in citation_keys:
+        cit = keys.get(k)
+        if isinstance(cit, str) and cit.strip():
+            try:
+                c = parse_crs(cit, file=path, field=str(k))
+            except SSMCInputError:
+                continue
+            if c is not None and c.is_geographic == geographic:
+                extra["crs_wkt"] = c.to_wkt()
+                extra["crs_from_citation"] = cit
+                return
+    if code is None:
+        extra["crs_unstated_key"] = f"{field} (absent)"     # no CRS stated: like no GeoKeys
+        return
+    extra["crs_unparsed"] = (f"{field} is user-defined ({code!r}) and PROJ cannot read a CRS from "
+                             "its citation GeoKeys")
+
+
 def _parse_geokeys(tags, path):
     if _TAG_GEOKEYS not in tags:
         return {}
@@ -428,10 +471,20 @@ def read_asc(path, *, crs=None, max_samples=MAX_SAMPLES):
     if crs is not None:
         geographic = crs_is_geographic(crs)
         extra["crs_stated_by_user"] = crs
+        c = parse_crs(crs, file=path, field="crs")
+        if c is not None:
+            extra["crs_wkt"] = c.to_wkt()
     elif prj.is_file():
+        if prj.stat().st_size > MAX_PRJ_BYTES:
+            raise SSMCInputError(f"larger than {MAX_PRJ_BYTES} bytes: not a WKT sidecar", file=prj,
+                                 field=".prj")
         wkt = prj.read_text(encoding="utf-8", errors="replace").strip()
         extra["prj_wkt"] = wkt
-        geographic = wkt.upper().startswith("GEOGCS") or wkt.upper().startswith("GEOGCRS")
+        c = parse_crs(wkt, file=prj, field=".prj (WKT)")
+        if c is None:
+            raise SSMCInputError("states no coordinate reference system", file=prj, field=".prj")
+        geographic = bool(c.is_geographic)
+        extra["crs_wkt"] = c.to_wkt()
         crs = wkt.split('"')[1] if '"' in wkt else wkt[:60]
     else:
         crs = "LOCAL (no .prj: projected metres assumed)"

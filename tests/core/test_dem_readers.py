@@ -102,10 +102,18 @@ def test_asc_center_header_and_prj(tmp_path):
     p = tmp_path / "c.asc"
     p.write_text("ncols 3\nnrows 2\nxllcenter -84.0\nyllcenter 36.0\ncellsize 0.001\n"
                  "1 2 3\n4 5 6\n")
-    (tmp_path / "c.prj").write_text('GEOGCS["GCS_WGS_1984",DATUM["D_WGS_1984"]]')
+    # the ESRI WKT 1 of WGS84 as ArcGIS writes it in a .prj
+    (tmp_path / "c.prj").write_text('GEOGCS["GCS_WGS_1984",DATUM["D_WGS_1984",SPHEROID["WGS_1984",'
+                                    '6378137.0,298.257223563]],PRIMEM["Greenwich",0.0],'
+                                    'UNIT["Degree",0.0174532925199433]]')
     d = D.read_dem(p)
     assert d.geographic and d.crs == "GCS_WGS_1984"
     assert d.georef["first_centre_src"] == pytest.approx([-84.0, 36.001])
+    # a WKT PROJ cannot parse (no ellipsoid) is refused naming the .prj (issue #25 item 10)
+    (tmp_path / "c.prj").write_text('GEOGCS["GCS_WGS_1984",DATUM["D_WGS_1984"]]')
+    with pytest.raises(SSMCInputError, match="PROJ cannot parse") as e:
+        D.read_dem(p)
+    assert e.value.file.endswith("c.prj") and e.value.field == ".prj (WKT)"
 
 
 # ------------------------------------------------------------------ npz (matplotlib layout)
