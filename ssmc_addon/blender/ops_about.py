@@ -1,7 +1,8 @@
 """`SSMC: About / Check Dependencies` operator (foundation).
 
 Reports the add-on version, the Blender version and whether each bundled runtime dependency
-(scipy, colour-science, OpenEXR, tifffile, imagecodecs, matplotlib) imports, with its version: the first thing to
+(scipy, colour-science, OpenEXR, tifffile, imagecodecs, matplotlib, pyproj with its PROJ
+version) imports, with its version: the first thing to
 run when an install misbehaves, and a provenance line for bug reports. The result is also kept on
 the window manager as `wm["ssmc_about"]` (a JSON string) so scripts and tests can read it.
 """
@@ -15,7 +16,8 @@ import bpy
 
 #: import name -> distribution name, the runtime packages the extension bundles (never numpy).
 BUNDLED = {"scipy": "scipy", "colour": "colour-science", "OpenEXR": "OpenEXR",
-           "tifffile": "tifffile", "imagecodecs": "imagecodecs", "matplotlib": "matplotlib"}
+           "tifffile": "tifffile", "imagecodecs": "imagecodecs", "matplotlib": "matplotlib",
+           "pyproj": "pyproj"}
 
 
 def environment_report() -> dict:
@@ -30,6 +32,9 @@ def environment_report() -> dict:
         except Exception as exc:  # reported, not hidden: the operator turns it into an ERROR
             deps[dist] = None
             deps[f"{dist}_error"] = f"{type(exc).__name__}: {exc}"
+    if deps.get("pyproj"):
+        import pyproj
+        deps["PROJ"] = pyproj.proj_version_str        # the PROJ library inside the pyproj wheel
     return {"ssmc_addon": __version__, "blender": bpy.app.version_string,
             "python": sys.version.split()[0], "numpy": numpy.__version__, "dependencies": deps}
 

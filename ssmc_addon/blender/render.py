@@ -527,6 +527,10 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     sc = prep.scene
     print(f"ssmc render: scene {sc['name']!r} hash {block['hash'][:12]}, {len(prep.bands)} bands, "
           f"codes {prep.codes}", file=stream, flush=True)
+    if getattr(prep.classmap, "info", None):     # a class map on another CRS / grid: say how it met the DEM
+        from ..core.dem import classmap_notes
+        for line in classmap_notes(prep.classmap):
+            print(f"ssmc render: {line}", file=stream, flush=True)
     w, h = sc["camera"]["resolution"]
     method, why = choose_method(sc["render"], file=sc.path)
     if choice is not None:

@@ -112,8 +112,10 @@ def _truth(img, spec, dem):
     if dem is None or img.position is None:
         raise SSMCInputError("a truth class map needs the render's DEM and the position.X/Y layers",
                              file=spec, field="--truth")
-    from ..core.dem import read_classmap
+    from ..core.dem import classmap_notes, read_classmap
     cm = read_classmap(spec, dem, known_codes=None)
+    for line in classmap_notes(cm):            # another CRS: resampled through PROJ, said so
+        print(f"ssmc classify: --truth {line}", file=sys.stderr)
     x0, y0, dx, dy = _grid(dem)
     p = img.position.reshape(-1, 2)
     col = np.rint((p[:, 0] - x0) / dx)

@@ -141,6 +141,8 @@ def _import(args) -> int:
         _progress(0.05, f"reading class map {args.classmap}")
         with _options_named():
             cm = D.read_classmap(args.classmap, dem, known_codes=known, **budget)
+        for line in D.classmap_notes(cm):      # a CRS assumed or a resampling, with its coverage
+            print(f"import-terrain: {line}", file=sys.stderr)
 
     import bpy
 

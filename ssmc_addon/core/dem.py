@@ -73,7 +73,7 @@ from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, _sha256,  # 
 __all__ = [
     "DEM", "ClassMap", "read_dem", "read_classmap", "decimate", "crop_to_valid", "face_codes",
     "check_codes", "check_code_range",
-    "code_counts",
+    "code_counts", "classmap_notes",
     "tm_forward", "tm_grid", "projection_error", "read_png", "write_png", "write_asc", "write_geotiff",
     "DEM_SUFFIXES", "NODATA_MODES", "WGS84_A", "WGS84_F",
 ]
@@ -538,6 +538,21 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
         check_codes(codes, demvalid, set(int(c) for c in known_codes), file=path)
         info["checked_codes"] = sorted(int(c) for c in known_codes)
     return ClassMap(codes=codes, valid=valid, source=str(path), resampled=resampled, info=info)
+
+
+def classmap_notes(cm: ClassMap) -> list:
+    """The lines a command prints about how a class map met the DEM: a warning when one of them
+    states no CRS, and the resampling (method, both CRSs, covered fraction) when it was resampled."""
+    info = cm.info
+    out = []
+    if info.get("warning"):
+        out.append(f"warning: {cm.source}: {info['warning']}")
+    if info.get("resampled"):
+        cov = info.get("coverage_fraction")
+        out.append(f"class map {cm.source}: {info['resampled']}"
+                   + (f"; covers {100 * cov:.2f} % of the DEM cells with elevation"
+                      if cov is not None else ""))
+    return out
 
 
 def _alignment(g, dem, path, info):

@@ -42,15 +42,25 @@ INSTALL = textwrap.dedent(r'''
     for name in os.listdir(numpy_dir):
         if name == "numpy" or name.startswith("numpy.libs") or name.startswith("numpy-"):
             os.symlink(os.path.join(numpy_dir, name), os.path.join(only, name))
+    certifi_dir = os.path.dirname(os.path.dirname(__import__("certifi").__file__))  # Blender ships it
+    for name in os.listdir(certifi_dir):
+        if name == "certifi" or name.startswith("certifi-"):
+            os.symlink(os.path.join(certifi_dir, name), os.path.join(only, name))
     check = ("import sys; sys.path[:] = [p for p in sys.path if 'site-packages' not in p] + sys.argv[1:]\n"
-             "import json, os, io, numpy, scipy.special, colour, OpenEXR, tifffile, imagecodecs, matplotlib\n"
+             "import json, os, io, numpy, scipy.special, colour, OpenEXR, tifffile, imagecodecs, matplotlib, pyproj\n"
+             "x, y = pyproj.Transformer.from_crs('EPSG:4326', 'EPSG:32616', always_xy=True).transform(-87.0, 36.0)\n"
+             "e2 = (1 / 298.257223563) * (2 - 1 / 298.257223563); phi = numpy.linspace(0, numpy.radians(36.0), 200001)\n"
+             "m = 6378137.0 * (1 - e2) / (1 - e2 * numpy.sin(phi) ** 2) ** 1.5; arc = float(((m[1:] + m[:-1]) / 2 * numpy.diff(phi)).sum())  # meridian arc, m\n"
+             "assert abs(x - 500000.0) < 1e-6 and abs(y - 0.9996 * arc) < 1e-3, (x, y, arc)  # proj.db from the wheel\n"
+             "t = pyproj.Transformer.from_crs('EPSG:4267', 'EPSG:4326', always_xy=True)  # NAD27 datum shift\n"
+             "assert t.transform(-87.0, 36.0) != (-87.0, 36.0)\n"
              "matplotlib.use('Agg'); import matplotlib.pyplot as plt\n"
              "fig = plt.figure(); plt.plot([0, 1]); fig.savefig(os.devnull, format='png')\n"
              "a = numpy.arange(64 * 48, dtype=numpy.float32).reshape(64, 48)\n"
              "for kw in ({'compression': 'zlib', 'predictor': 3, 'tile': (32, 32)}, {'compression': 'lzw', 'predictor': 2}):\n"
              "    b = io.BytesIO(); tifffile.imwrite(b, a if 'tile' in kw else a.astype(numpy.int16), **kw)\n"
              "    assert (tifffile.imread(io.BytesIO(b.getvalue())) == (a if 'tile' in kw else a.astype(numpy.int16))).all()\n"
-             "print(json.dumps({m.__name__: m.__file__ for m in (numpy, scipy, colour, OpenEXR, tifffile, imagecodecs, matplotlib)}))")
+             "print(json.dumps({m.__name__: m.__file__ for m in (numpy, scipy, colour, OpenEXR, tifffile, imagecodecs, matplotlib, pyproj)}))")
     res = __import__("subprocess").run([sys.executable, "-I", "-B", "-c", check, rep["site"][0], only],
                                        capture_output=True, text=True)
     rep["wheels_rc"], rep["wheels_out"], rep["wheels_err"] = res.returncode, res.stdout, res.stderr[-3000:]
@@ -91,14 +101,15 @@ def test_build_install_enable_disable_uninstall(tmp_path):
     assert rep["missing_classes"] == [], rep["missing_classes"]
     assert rep["about"] == ["FINISHED"], rep
     assert all(rep["about_json"]["dependencies"][d] for d in ("scipy", "colour-science", "OpenEXR",
-                                                               "tifffile", "imagecodecs", "matplotlib"))
+                                                               "tifffile", "imagecodecs", "matplotlib",
+                                                               "pyproj", "PROJ"))
     listing = {n.lower() for n in rep["site_listing"]}
-    assert {"scipy", "colour", "matplotlib", "tifffile"} <= listing, listing
+    assert {"scipy", "colour", "matplotlib", "tifffile", "pyproj"} <= listing, listing
     assert "numpy" not in listing  # never bundled: Blender's own numpy is used
     assert rep["wheels_rc"] == 0, rep["wheels_err"]
     files = json.loads(rep["wheels_out"])
     site = rep["site"][0]
-    for mod in ("scipy", "colour", "OpenEXR", "tifffile", "imagecodecs", "matplotlib"):
+    for mod in ("scipy", "colour", "OpenEXR", "tifffile", "imagecodecs", "matplotlib", "pyproj"):
         assert files[mod].startswith(site), (mod, files[mod])
     assert rep["disable"] == ["FINISHED"] and not rep["operator_after_disable"]
     assert rep["left_classes"] == [], rep["left_classes"]
