@@ -154,12 +154,36 @@ def read_classmap_window(path, window, dem):
         raise SSMCInputError(f"a tiled render needs the class map on the DEM's grid: shape "
                              f"{g['extra']['full_shape']} vs the DEM's {dem.georef['full_shape']}",
                              file=path, entry="[terrain]", field="classmap")
+    _same_grid_and_crs(g, window, dem, path)
     if raw.dtype.kind not in "iu":
         raise SSMCInputError(f"class map must hold integer codes, got {raw.dtype}", file=path,
                              entry="[terrain]", field="classmap")
     valid = np.ones(raw.shape, bool) if g["nodata"] is None else raw != g["nodata"]
     check_code_range(raw, valid, file=path)
     return ClassMap(codes=raw.astype(np.int32), valid=valid, source=str(path))
+
+
+def _same_grid_and_crs(g, window, dem, path):
+    """A tile reads the class map by window, so it must be on the DEM's grid in the DEM's CRS
+    (an untiled render or import-terrain resamples another grid / CRS through PROJ,
+    `core.dem.read_classmap`): refuse another CRS or other grid numbers instead of misusing them."""
+    from .georef import crs_label, parse_crs
+    dem_wkt, cm_wkt = dem.georef.get("crs_wkt"), g["extra"].get("crs_wkt")
+    if dem_wkt and cm_wkt and not parse_crs(dem_wkt).equals(parse_crs(cm_wkt), ignore_axis_order=True):
+        raise SSMCInputError(f"a tiled render needs the class map in the DEM's CRS: it is in "
+                             f"{crs_label(cm_wkt)}, the DEM in {crs_label(dem_wkt)} (render "
+                             "untiled, which resamples it through PROJ, or reproject it first)",
+                             file=path, entry="[terrain]", field="classmap")
+    r0, _r1, c0, _c1 = window
+    x0, y0 = dem.georef["first_centre_src"]
+    sx, sy = dem.georef["pixel_size_src"]
+    x0, y0 = x0 - c0 * sx, y0 + r0 * sy                  # the whole DEM's first sample centre
+    if (abs(g["x0"] - x0) > 0.01 * sx or abs(g["y0"] - y0) > 0.01 * sy
+            or abs(g["sx"] - sx) > 1e-6 * sx or abs(g["sy"] - sy) > 1e-6 * sy):
+        raise SSMCInputError(f"a tiled render needs the class map on the DEM's grid: its first "
+                             f"sample centre ({g['x0']:.6f}, {g['y0']:.6f}) and spacing "
+                             f"{g['sx']:.6g} x {g['sy']:.6g}, the DEM's ({x0:.6f}, {y0:.6f}) and "
+                             f"{sx:.6g} x {sy:.6g}", file=path, entry="[terrain]", field="classmap")
 
 
 def scan_dem(path, *, max_samples=SCAN_MAX_SAMPLES, progress=None) -> DEMInfo:

@@ -287,3 +287,30 @@ def test_crs_truth_map_on_another_crs_is_resampled(tmp_path):
     truth = cmd_classify._truth(img, str(cm_p), dem)
     agree = (truth == ref[::3, ::3]).mean()
     assert agree >= 0.995, agree
+
+
+# ------------------------------------------------------------------ tiled renders (by window)
+def test_crs_tiled_window_refuses_a_classmap_on_another_crs_or_grid(tmp_path):
+    """A tile reads the class map by window on the DEM's grid: one in another CRS with the same
+    shape and numbers (was: used as is), or on other grid numbers, is refused naming both."""
+    from ssmc_addon.core import scaleout as S
+    dem_p = tmp_path / "dem.tif"
+    write_cog_dem(dem_p)
+    win = (10, 40, 20, 70)
+    dem = S.read_dem_window(dem_p, win)
+    codes = _blobs(DEM_NY, DEM_NX, 5)
+
+    def cm(name, crs, x_ul=DEM_X_UL):
+        p = tmp_path / name
+        with rasterio.open(p, "w", driver="GTiff", width=DEM_NX, height=DEM_NY, count=1,
+                           dtype="uint8", crs=crs,
+                           transform=from_origin(x_ul, DEM_Y_UL, DEM_CELL, DEM_CELL)) as ds:
+            ds.write(codes, 1)
+        return p
+    ok = S.read_classmap_window(cm("same.tif", "EPSG:32616"), win, dem)
+    np.testing.assert_array_equal(ok.codes, codes[10:40, 20:70])
+    with pytest.raises(SSMCInputError, match="in the DEM's CRS.*EPSG:32617.*EPSG:32616") as e:
+        S.read_classmap_window(cm("z17.tif", "EPSG:32617"), win, dem)
+    assert e.value.field == "classmap"
+    with pytest.raises(SSMCInputError, match="on the DEM's grid"):
+        S.read_classmap_window(cm("shifted.tif", "EPSG:32616", DEM_X_UL + 90.0), win, dem)
