@@ -589,12 +589,21 @@ def _mismatch(g, dem, shape, info):
     sx, sy = dem.georef["pixel_size_src"]
     ny, nx = dem.shape
     cny, cnx = shape
+    cu = _src_unit(g["geographic"], g.get("extra", {}).get("linear_unit_m", 1.0))
+    du = _src_unit(dem.geographic, dem.georef.get("linear_unit_m", 1.0))
     return (f"class map {info.get('classmap_crs', g['crs'])}: {cny} x {cnx} pixels of "
-            f"{g['sx']:.6g} x {g['sy']:.6g}, first centre ({g['x0']:.6f}, {g['y0']:.6f}); DEM "
-            f"{info.get('dem_crs', dem.crs)}: {ny} x {nx} samples of {sx:.6g} x {sy:.6g}, first "
-            f"centre ({x0:.6f}, {y0:.6f})"
+            f"{g['sx']:.6g} x {g['sy']:.6g} {cu}, first centre ({g['x0']:.6f}, {g['y0']:.6f}) "
+            f"{cu}; DEM {info.get('dem_crs', dem.crs)}: {ny} x {nx} samples of {sx:.6g} x "
+            f"{sy:.6g} {du}, first centre ({x0:.6f}, {y0:.6f}) {du}"
             + ("" if info.get("resampled", "").startswith("nearest neighbour through PROJ")
                or not info.get("warning") else f"; {info['warning']}"))
+
+
+def _src_unit(geographic, unit_m):
+    """Name of a grid's source-CRS unit for messages."""
+    if geographic:
+        return "deg"
+    return "m" if unit_m == 1.0 else f"ft ({unit_m:.10g} m)"
 
 
 def _nearest_lookup(codes, valid, g, xs, ys):
