@@ -225,7 +225,7 @@ def read_generic(path) -> Image:
 
     from . import noise as nz
     from . import skyview
-    from .dem import read_dem
+    from .dem import read_dem, resample_to_dem
     from .outputs import RADIANCE_UNIT, geometry_layers
     from .rasters import read_geotiff
     from .sensor import to_bandset
@@ -263,6 +263,7 @@ def read_generic(path) -> Image:
         raise SSMCInputError("no bands", file=path, field="bands")
     num = (int, float)
     specs, planes, direct, sky, T, Lp = [], [], [], [], [], []
+    resampled = {}
     for k, b in enumerate(bands_doc):
         w = f"bands[{k}]."
         specs.append({"name": str(need(b, "name", w, str)), "center_um": float(need(b, "center_um", w, num)),
@@ -272,10 +273,11 @@ def read_generic(path) -> Image:
         T.append(float(b.get("transmittance", 1.0)))
         Lp.append(float(b.get("path_radiance_w_m2_sr_um", 0.0)))
         f = file_of(need(b, "file", w, str), f"{w}file")
-        arr, _geo = read_geotiff(f, band=int(b.get("band", 1)) - 1)
-        if arr.shape != z.shape:
-            raise SSMCInputError(f"{arr.shape[1]} x {arr.shape[0]} px, the DEM {z.shape[1]} x {z.shape[0]}",
-                                 file=f, field=f"{w}file")
+        arr, geo = read_geotiff(f, band=int(b.get("band", 1)) - 1)
+        # on another grid or CRS: bilinear onto the DEM grid (through PROJ), said in meta
+        arr, rinfo = resample_to_dem(arr, geo, dem, file=f, field=f"{w}file")
+        if rinfo.get("resampled") or rinfo.get("warning"):
+            resampled[specs[-1]["name"]] = rinfo
         planes.append(np.asarray(arr, np.float32))
     bands = to_bandset(specs)
     sun, view = need(doc, "sun", "", dict), need(doc, "view", "", dict)
@@ -315,7 +317,8 @@ def read_generic(path) -> Image:
                  h_function=str(doc.get("h_function", "exact")), normal_z=normals[..., 2].astype(np.float32),
                  position=np.stack([x, y], -1).astype(np.float32), truth=None, source=str(path),
                  meta={"format": GENERIC_FORMAT, "dem": str(dem.source), "geometry": {"to_sun": to_sun.tolist(),
-                                                                                  "to_view": to_view.tolist()}})
+                                                                                  "to_view": to_view.tolist()},
+                       **({"bands_resampled": resampled} if resampled else {})})
 
 
 # --- the classifier ---------------------------------------------------------------------------------

@@ -73,7 +73,7 @@ from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, _sha256,  # 
 __all__ = [
     "DEM", "ClassMap", "read_dem", "read_classmap", "decimate", "crop_to_valid", "face_codes",
     "check_codes", "check_code_range",
-    "code_counts", "classmap_notes",
+    "code_counts", "classmap_notes", "resample_to_dem",
     "tm_forward", "tm_grid", "projection_error", "read_png", "write_png", "write_asc", "write_geotiff",
     "DEM_SUFFIXES", "NODATA_MODES", "WGS84_A", "WGS84_F",
 ]
@@ -555,43 +555,44 @@ def classmap_notes(cm: ClassMap) -> list:
     return out
 
 
-def _alignment(g, dem, path, info):
-    """How a georeferenced class map meets the DEM: "proj" (CRSs differ: through PROJ) or
-    "numbers" (same CRS, or one side states none: by the georeference numbers). Fills info with
-    both CRSs and, when one side has no CRS, a warning that says what was assumed."""
+def _alignment(g, dem, path, info, what="class map", key="classmap_crs"):
+    """How a georeferenced class map (or another raster: `what`, its CRS under info[key]) meets
+    the DEM: "proj" (CRSs differ: through PROJ) or "numbers" (same CRS, or one side states none:
+    by the georeference numbers). Fills info with both CRSs and, when one side has no CRS, a
+    warning that says what was assumed."""
     if g is None or not dem.georef or "first_centre_src" not in dem.georef:
         return "numbers"
     ext = g.get("extra", {})
     dem_wkt, cm_wkt = dem.georef.get("crs_wkt"), ext.get("crs_wkt")
     info["dem_crs"] = crs_label(dem_wkt) if dem_wkt else f"no CRS ({dem.crs})"
-    info["classmap_crs"] = crs_label(cm_wkt) if cm_wkt else f"no CRS ({g['crs']})"
+    info[key] = crs_label(cm_wkt) if cm_wkt else f"no CRS ({g['crs']})"
     if dem_wkt and cm_wkt:
         if parse_crs(dem_wkt).equals(parse_crs(cm_wkt), ignore_axis_order=True):
             return "numbers"
         return "proj"
     unparsed = ext.get("crs_unparsed") if not cm_wkt else dem.georef.get("crs_unparsed")
     if unparsed and (dem_wkt or cm_wkt):
-        raise SSMCInputError(f"cannot align the class map ({info['classmap_crs']}) with the DEM "
+        raise SSMCInputError(f"cannot align the {what} ({info[key]}) with the DEM "
                              f"({info['dem_crs']}): {unparsed}", file=path if not cm_wkt else
                              dem.source, field="coordinate reference system")
     if dem_wkt or cm_wkt:
-        info["warning"] = (f"the class map states {info['classmap_crs']} and the DEM "
-                           f"{info['dem_crs']}: the class map's coordinates are taken to be in "
+        info["warning"] = (f"the {what} states {info[key]} and the DEM "
+                           f"{info['dem_crs']}: the {what}'s coordinates are taken to be in "
                            "the DEM's CRS")
     return "numbers"
 
 
-def _mismatch(g, dem, shape, info):
-    """What the class map and the DEM each are (for a coverage error)."""
+def _mismatch(g, dem, shape, info, what="class map", key="classmap_crs"):
+    """What the class map (or raster) and the DEM each are (for a coverage error)."""
     if g is None or "first_centre_src" not in dem.georef:
-        return f"class map {shape[0]} x {shape[1]} pixels without georeference"
+        return f"{what} {shape[0]} x {shape[1]} pixels without georeference"
     x0, y0 = dem.georef["first_centre_src"]
     sx, sy = dem.georef["pixel_size_src"]
     ny, nx = dem.shape
     cny, cnx = shape
     cu = _src_unit(g["geographic"], g.get("extra", {}).get("linear_unit_m", 1.0))
     du = _src_unit(dem.geographic, dem.georef.get("linear_unit_m", 1.0))
-    return (f"class map {info.get('classmap_crs', g['crs'])}: {cny} x {cnx} pixels of "
+    return (f"{what} {info.get(key, g['crs'])}: {cny} x {cnx} pixels of "
             f"{g['sx']:.6g} x {g['sy']:.6g} {cu}, first centre ({g['x0']:.6f}, {g['y0']:.6f}) "
             f"{cu}; DEM {info.get('dem_crs', dem.crs)}: {ny} x {nx} samples of {sx:.6g} x "
             f"{sy:.6g} {du}, first centre ({x0:.6f}, {y0:.6f}) {du}"
@@ -632,25 +633,110 @@ def _resample_nearest(codes, valid, g, dem, path):
     return _nearest_lookup(codes, valid, g, xs, ys)
 
 
-def _resample_proj(codes, valid, g, dem, path, *, rows_per_chunk=None):
-    """Nearest-neighbour lookup through PROJ: each DEM cell centre (DEM CRS) is transformed into
-    the class map's CRS (datum shift included: `core.georef.crs_transformer`) and takes the code
-    of the class-map pixel it falls in. Memory: a block of rows at a time."""
+def _dem_centres_in(g, dem, transformer=None, *, rows_per_chunk=None):
+    """Yield (r0, r1, U, V): the DEM's cell centres of rows r0:r1 in the coordinates of the
+    raster whose georeference is `g`: the DEM's own source coordinates (transformer None: same
+    CRS), or transformed through PROJ (`core.georef.transform_xy`: inf where PROJ fails). A block
+    of rows at a time (about 1 M points) bounds the memory."""
     ny, nx = dem.shape
     x0, y0 = dem.georef["first_centre_src"]
     sx, sy = dem.georef["pixel_size_src"]
-    tr = crs_transformer(dem.georef["crs_wkt"], g["extra"]["crs_wkt"])
-    out_c = np.empty((ny, nx), codes.dtype)
-    out_v = np.empty((ny, nx), bool)
-    out_i = np.empty((ny, nx), bool)
     xs = x0 + sx * np.arange(nx)
     step = rows_per_chunk or max(1, (1 << 20) // nx)
     for r0 in range(0, ny, step):
         r1 = min(ny, r0 + step)
         X, Y = np.broadcast_arrays(xs[None, :], (y0 - sy * np.arange(r0, r1))[:, None])
-        U, V = transform_xy(tr, X, Y)
+        if transformer is not None:
+            X, Y = transform_xy(transformer, X, Y)
+        yield r0, r1, X, Y
+
+
+def _resample_proj(codes, valid, g, dem, path, *, rows_per_chunk=None):
+    """Nearest-neighbour lookup through PROJ: each DEM cell centre (DEM CRS) is transformed into
+    the class map's CRS (datum shift included: `core.georef.crs_transformer`) and takes the code
+    of the class-map pixel it falls in."""
+    tr = crs_transformer(dem.georef["crs_wkt"], g["extra"]["crs_wkt"])
+    out_c = np.empty(dem.shape, codes.dtype)
+    out_v = np.empty(dem.shape, bool)
+    out_i = np.empty(dem.shape, bool)
+    for r0, r1, U, V in _dem_centres_in(g, dem, tr, rows_per_chunk=rows_per_chunk):
         out_c[r0:r1], out_v[r0:r1], out_i[r0:r1] = _nearest_lookup(codes, valid, g, U, V)
     return out_c, out_v, out_i
+
+
+def _bilinear_lookup(values, g, xs, ys):
+    """Bilinear interpolation of a continuous raster (NaN = no data) at points (xs, ys) in its
+    CRS: the four pixel centres around each point, weighted by distance; NaN when one of them is
+    NaN or the point lies outside the raster's footprint (within the outer half pixel the edge
+    pixels are extended)."""
+    ny, nx = values.shape
+    fc = (xs - g["x0"]) / g["sx"]
+    fr = (g["y0"] - ys) / g["sy"]
+    inside = (fc >= -0.5) & (fc < nx - 0.5) & (fr >= -0.5) & (fr < ny - 0.5)
+    fc = np.clip(np.where(inside, fc, 0.0), 0.0, max(nx - 1, 0))
+    fr = np.clip(np.where(inside, fr, 0.0), 0.0, max(ny - 1, 0))
+    c0 = np.minimum(np.floor(fc).astype(np.int64), max(nx - 2, 0))
+    r0 = np.minimum(np.floor(fr).astype(np.int64), max(ny - 2, 0))
+    c1, r1 = np.minimum(c0 + 1, nx - 1), np.minimum(r0 + 1, ny - 1)
+    tc, tr = fc - c0, fr - r0
+    v = ((values[r0, c0] * (1 - tc) + values[r0, c1] * tc) * (1 - tr)
+         + (values[r1, c0] * (1 - tc) + values[r1, c1] * tc) * tr)
+    return np.where(inside, v, np.nan), inside
+
+
+def resample_to_dem(values, g, dem, *, file=None, field="file"):
+    """A continuous raster (an image band: radiance, ...) onto the DEM's grid.
+
+    values: (ny, nx) samples as read, `g` its georeference (`core.rasters.read_geotiff`'s dict,
+    nodata -> NaN). On the DEM's grid in the DEM's CRS: returned as they are. Otherwise
+    **bilinear** at the DEM's cell centres, in the raster's own CRS (through PROJ when the CRSs
+    differ; one side without a CRS: taken to be in the DEM's, with a warning, as for class maps).
+    Returns (float64 (ny, nx) on the DEM grid, info: method, both CRSs, coverage_fraction,
+    warning). A DEM cell with elevation that gets no value is an SSMCInputError naming `file`,
+    `field`, the covered fraction and both grids.
+    """
+    vals = np.asarray(values, np.float64)
+    if g.get("nodata") is not None and math.isfinite(g["nodata"]):
+        vals = np.where(vals == g["nodata"], np.nan, vals)
+    info = {}
+    how = _alignment(g, dem, file, info, "raster", "raster_crs")
+    tr = None
+    if how == "proj":
+        tr = crs_transformer(dem.georef["crs_wkt"], g["extra"]["crs_wkt"])
+    elif vals.shape == dem.shape:
+        x0, y0 = dem.georef["first_centre_src"]
+        sx, sy = dem.georef["pixel_size_src"]
+        if not (abs(g["x0"] - x0) > 0.01 * sx or abs(g["y0"] - y0) > 0.01 * sy
+                or abs(g["sx"] - sx) > 1e-6 * sx or abs(g["sy"] - sy) > 1e-6 * sy):
+            out = vals
+            info["coverage_fraction"] = _coverage(out, dem, g, vals.shape, info, file, field)
+            return out, info
+    if bool(g["geographic"]) != dem.geographic and how != "proj":
+        raise SSMCInputError("raster and DEM are in different coordinate systems "
+                             f"({g['crs']} vs {dem.crs})", file=file, field=field)
+    out = np.empty(dem.shape, np.float64)
+    for r0, r1, U, V in _dem_centres_in(g, dem, tr):
+        out[r0:r1], _ = _bilinear_lookup(vals, g, U, V)
+    info["resampled"] = ("bilinear at the DEM's cell centres"
+                         + (f" through PROJ ({info['dem_crs']} -> {info['raster_crs']})"
+                            if how == "proj" else " (grids differ)"))
+    info["coverage_fraction"] = _coverage(out, dem, g, vals.shape, info, file, field)
+    return out, info
+
+
+def _coverage(out, dem, g, shape, info, file, field):
+    """Fraction of the DEM cells with elevation that got a finite value; an error if not all."""
+    demvalid = dem.valid
+    n_dem = int(np.count_nonzero(demvalid))
+    miss = int(np.count_nonzero(demvalid & ~np.isfinite(out)))
+    cov = 1.0 - miss / n_dem if n_dem else 1.0
+    if miss:
+        raise SSMCInputError(f"{miss} DEM cells with elevation get no value from this raster: it "
+                             f"covers {100 * cov:.2f} % of the {n_dem} DEM cells with elevation "
+                             f"(no data, or outside its extent); "
+                             f"{_mismatch(g, dem, shape, info, 'raster', 'raster_crs')}",
+                             file=file, field=field)
+    return cov
 
 
 # --------------------------------------------------------------------------------------------

@@ -314,3 +314,49 @@ def test_crs_tiled_window_refuses_a_classmap_on_another_crs_or_grid(tmp_path):
     assert e.value.field == "classmap"
     with pytest.raises(SSMCInputError, match="on the DEM's grid"):
         S.read_classmap_window(cm("shifted.tif", "EPSG:32616", DEM_X_UL + 90.0), win, dem)
+
+
+# ------------------------------------------------------------------ image bands (continuous)
+def test_crs_band_raster_on_another_crs_is_bilinear_through_proj(tmp_path):
+    """A continuous band raster (radiance) in Albers at 60 m beside the UTM DEM: bilinear at the
+    DEM's cell centres in the raster's CRS. A field linear in the raster's own coordinates is
+    reproduced exactly by bilinear interpolation, so the expected values are that field at the
+    DEM cell centres transformed by GDAL (rasterio.warp.transform), not by the code under test."""
+    from rasterio.warp import transform as gdal_transform
+    dem_p, b_p = tmp_path / "dem.tif", tmp_path / "band.tif"
+    write_cog_dem(dem_p)
+    dem_bounds = (DEM_X_UL, DEM_Y_UL - DEM_CELL * DEM_NY, DEM_X_UL + DEM_CELL * DEM_NX, DEM_Y_UL)
+    w, s, e, n = transform_bounds("EPSG:32616", "EPSG:5070", *dem_bounds, densify_pts=51)
+    w, s, e, n = w - 600, s - 600, e + 600, n + 600
+    res = 60.0
+    nx, ny = int(math.ceil((e - w) / res)), int(math.ceil((n - s) / res))
+    uc = w + res * (np.arange(nx) + 0.5)
+    vc = n - res * (np.arange(ny) + 0.5)
+    U, V = np.meshgrid(uc, vc)
+
+    def field(u, v):                 # W m^-2 sr^-1 um^-1, linear in Albers metres
+        return 50.0 + 2e-3 * (u - w) + 1e-3 * (n - v)
+    with rasterio.open(b_p, "w", driver="GTiff", width=nx, height=ny, count=1, dtype="float64",
+                       crs="EPSG:5070", transform=from_origin(w, n, res, res)) as ds:
+        ds.write(field(U, V), 1)
+    dem = D.read_dem(dem_p)
+    from ssmc_addon.core.rasters import read_geotiff
+    arr, g = read_geotiff(b_p)
+    out, info = D.resample_to_dem(arr, g, dem, file=b_p, field="bands[0].file")
+    assert "bilinear" in info["resampled"] and "PROJ" in info["resampled"]
+    assert info["coverage_fraction"] == 1.0 and "EPSG:5070" in info["raster_crs"]
+    xs = DEM_X_UL + DEM_CELL * (np.arange(DEM_NX) + 0.5)
+    ys = DEM_Y_UL - DEM_CELL * (np.arange(DEM_NY) + 0.5)
+    X, Y = np.meshgrid(xs, ys)
+    u, v = gdal_transform("EPSG:32616", "EPSG:5070", X.ravel().tolist(), Y.ravel().tolist())
+    expect = field(np.array(u), np.array(v)).reshape(X.shape)
+    assert np.abs(out - expect).max() < 1e-6          # W m^-2 sr^-1 um^-1 (values ~50-60)
+    # the same grid and CRS: returned unchanged; a raster not covering the DEM: refused
+    same, info2 = D.resample_to_dem(np.full(dem.shape, 7.0), {
+        "x0": DEM_X_UL + 15, "y0": DEM_Y_UL - 15, "sx": 30.0, "sy": 30.0, "geographic": False,
+        "crs": "EPSG:32616", "nodata": None, "extra": {"crs_wkt": dem.georef["crs_wkt"]}}, dem)
+    assert "resampled" not in info2 and (same == 7.0).all()
+    part = arr[: ny // 2]
+    with pytest.raises(SSMCInputError, match=r"covers \d+\.\d+ % .*EPSG:5070.*EPSG:32616") as e:
+        D.resample_to_dem(part, g, dem, file=b_p, field="bands[0].file")
+    assert e.value.field == "bands[0].file" and e.value.file == str(b_p)
