@@ -8,6 +8,7 @@ exactly what was wrong with which file) in the info area. The same import from t
 """
 from __future__ import annotations
 
+import json
 import time
 
 import bpy
@@ -69,7 +70,8 @@ class SSMC_OT_import_terrain(bpy.types.Operator, ImportHelper):
     classmap_path: StringProperty(
         name="Class Map", subtype="FILE_PATH", default="",
         description="Optional raster of SSMC codes on the DEM grid (GeoTIFF, .asc, .npz 'codes', PNG); "
-                    "georeferenced maps on another grid are resampled by nearest neighbour")
+                    "georeferenced maps on another grid or CRS are resampled by nearest neighbour "
+                    "(through PROJ)")
     nodata: EnumProperty(
         name="No Data", default="hole",
         items=[("hole", "Holes", "Leave nodata samples out of the mesh"),
@@ -133,6 +135,9 @@ class SSMC_OT_import_terrain(bpy.types.Operator, ImportHelper):
                      f"{dem.georef['projection_max_scale_error']:.1e})")
         if dem.georef.get("warning"):
             self.report({"WARNING"}, f"{dem.source}: {dem.georef['warning']}")
+        from ..core.dem import classmap_notes      # a CRS assumed, or a resampling with its coverage
+        for line in classmap_notes(json.loads(obj["ssmc_georef"]).get("classmap")):
+            self.report({"WARNING"} if line.startswith("warning") else {"INFO"}, line)
         self.report({"INFO"},
                     f"SSMC terrain '{obj.name}': {stats['vertices']} vertices, {stats['faces']} faces"
                     f" (decimation {stats['decimation'][0]} x {stats['decimation'][1]}), {len(codes)} SSMC code(s), "

@@ -540,16 +540,18 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
     return ClassMap(codes=codes, valid=valid, source=str(path), resampled=resampled, info=info)
 
 
-def classmap_notes(cm: ClassMap) -> list:
+def classmap_notes(cm) -> list:
     """The lines a command prints about how a class map met the DEM: a warning when one of them
-    states no CRS, and the resampling (method, both CRSs, covered fraction) when it was resampled."""
-    info = cm.info
+    states no CRS, and the resampling (method, both CRSs, covered fraction) when it was resampled.
+    cm: a `ClassMap`, or its `info` dict (as the .blend's ssmc_georef["classmap"] keeps it)."""
+    info = cm.info if isinstance(cm, ClassMap) else dict(cm or {})
+    source = cm.source if isinstance(cm, ClassMap) else info.get("source_file")
     out = []
     if info.get("warning"):
-        out.append(f"warning: {cm.source}: {info['warning']}")
+        out.append(f"warning: {source}: {info['warning']}")
     if info.get("resampled"):
         cov = info.get("coverage_fraction")
-        out.append(f"class map {cm.source}: {info['resampled']}"
+        out.append(f"class map {source}: {info['resampled']}"
                    + (f"; covers {100 * cov:.2f} % of the DEM cells with elevation"
                       if cov is not None else ""))
     return out

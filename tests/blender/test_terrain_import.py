@@ -125,3 +125,19 @@ def test_cli_bad_input_exit_2_and_no_file(tmp_path):
         assert needle in r.stderr and r.stderr.strip().splitlines()[-1].startswith("ssmc_addon")
         assert not out.exists()
         assert not any(p.name.startswith(".x.blend") for p in tmp_path.iterdir())
+
+
+def test_operator_classmap_on_another_crs(tmp_path, registered):
+    """File > Import with an Albers (EPSG:5070) class map beside a UTM COG DEM written by GDAL:
+    resampled through PROJ (issue #29 item 1), stated in the object's georef."""
+    pytest.importorskip("rasterio")
+    from tests.crs_inputs import CODES, write_classmap, write_cog_dem
+    dem_p, cm_p = tmp_path / "dem.tif", tmp_path / "cm.tif"
+    write_cog_dem(dem_p)
+    write_classmap(cm_p, "EPSG:5070", 60.0)
+    assert bpy.ops.import_scene.ssmc_terrain(filepath=str(dem_p), classmap_path=str(cm_p)) == {"FINISHED"}
+    obj = bpy.context.view_layer.objects.active
+    info = json.loads(obj["ssmc_georef"])["classmap"]
+    assert "through PROJ" in info["resampled"] and info["coverage_fraction"] == 1.0
+    assert "EPSG:5070" in info["classmap_crs"]
+    assert sorted(int(m["ssmc_code"]) for m in obj.data.materials) == sorted(CODES)
