@@ -27,7 +27,9 @@ from ..errors import SSMCInputError
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dem", help="elevation raster: .tif/.tiff (GeoTIFF), .asc, .npz, .png")
-    p.add_argument("--classmap", default=None, help="raster of SSMC codes on the DEM grid")
+    p.add_argument("--classmap", default=None,
+                   help="raster of SSMC codes on the DEM grid; on another grid or CRS it is "
+                        "resampled by nearest neighbour (through PROJ), said on stderr")
     p.add_argument("--out", required=True, help="output .blend file")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--name", default=None, help="object name (default: the DEM file's stem)")
@@ -42,9 +44,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pixel-size", type=float, default=None, metavar="M",
                    help="sample spacing of a PNG heightmap, metres (required for PNG)")
     p.add_argument("--crs", default=None, metavar="CRS",
-                   help="state the DEM's CRS: EPSG:4326 (or EPSG:4269, EPSG:4267, WGS84, LONLAT) "
-                        "makes an .asc or a GeoTIFF without GeoKeys lon/lat degrees; LOCAL or a "
-                        "projected EPSG code means metres. Required for files that state no CRS "
+                   help="state the DEM's CRS: any EPSG code, WKT or PROJ string PROJ reads (exit 2 "
+                        "if it cannot); a geographic one (EPSG:4326, EPSG:4269, EPSG:4267, WGS84, "
+                        "LONLAT) makes an .asc or a GeoTIFF without GeoKeys lon/lat degrees; LOCAL "
+                        "or a projected code means metres. Required for files that state no CRS "
                         "and whose numbers look like degrees")
     p.add_argument("--max-samples", type=int, default=None, metavar="N",
                    help="memory budget: refuse rasters declaring more than N samples before "
