@@ -30,9 +30,10 @@ Conventions of the returned `DEM` (architecture.md "core.dem"):
   geographic grids give full (ny, nx) arrays because the projection bends the grid.
 - `origin`: the point of the source CRS (its units: metres, or degrees lon/lat) that is local (0, 0):
   the centre of the tile.
-- Geographic (degree) grids are projected to local metres with a transverse Mercator projection
-  on the WGS84 ellipsoid, central meridian and latitude of origin at the tile centre, scale 1 on the
-  central meridian (Krueger series to n^4, Karney 2011, J. Geodesy 85: 475, Eqs. 6-9 and 35).
+- Geographic (degree) grids are projected to local metres with PROJ's transverse Mercator on
+  the grid's own datum and ellipsoid (`core.georef.local_tm_crs`), central meridian and latitude
+  of origin at the tile centre, scale 1 on the central meridian (equal to the hand-written Krueger
+  series, Karney 2011, J. Geodesy 85: 475, to < 1 mm on WGS84: tests/core/test_crs_proj.py).
   Its error is the point scale distortion `k - 1 ~ x^2 / (2 R^2)` at a distance x from the central
   meridian: measured per tile into `DEM.georef["projection_max_scale_error"]` (the Jacksboro tile,
   30 x 32 km: 2.8e-6, i.e. under 5 cm over 15 km; `projection_error()` computes it for any points). The local y axis is grid north, which differs from
@@ -45,10 +46,14 @@ valid sample, scipy.ndimage.distance_transform_edt; `DEM.filled` marks which), o
 Non-finite values (NaN) are nodata; +-Inf is an error. A DEM with no valid sample is an error.
 
 Class maps (`read_classmap(path, dem, known_codes=...)`): integer SSMC codes on the DEM grid; same
-formats (GeoTIFF, .asc, .npz with a `codes` array, 8/16-bit PNG). Same shape -> used as is (for
-georeferenced files the grids must agree to 1/100 pixel); georeferenced class maps on another
-grid of the same CRS are resampled by NEAREST NEIGHBOUR onto the DEM's cell centres; anything else
-is an error naming both shapes. Unknown codes: an error listing each unknown code and its pixel count.
+formats (GeoTIFF, .asc, .npz with a `codes` array, 8/16-bit PNG). Same CRS and shape -> used as
+is (for georeferenced files the grids must agree to 1/100 pixel); georeferenced class maps on
+another grid of the same CRS are resampled by NEAREST NEIGHBOUR onto the DEM's cell centres, and
+those in another CRS (PROJ's CRS.equals) by nearest neighbour through PROJ (`_resample_proj`);
+one side without a CRS: taken to be in the other's, with a warning in `ClassMap.info`; a shape
+mismatch without georeference is an error naming both shapes; DEM cells left without a class, an
+error with the covered fraction and both grids. Unknown codes: an error listing each unknown code
+and its pixel count. Continuous rasters (image bands): `resample_to_dem` (bilinear).
 """
 from __future__ import annotations
 
