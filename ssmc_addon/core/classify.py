@@ -255,7 +255,7 @@ def read_generic(path) -> Image:
 
     from . import classify_inputs as V
     from . import skyview
-    from .dem import read_dem
+    from .dem import read_dem, resample_to_dem
     from .outputs import RADIANCE_UNIT, geometry_layers
     from .rasters import read_geotiff
     from .sensor import to_bandset
@@ -315,14 +315,15 @@ def read_generic(path) -> Image:
     if dem.geographic:
         raise SSMCInputError("the generic layout needs a projected DEM (metres)", file=path, field="dem")
     z = dem.elevation_m
-    planes = []
+    planes, resampled = [], {}
     for k, (rel, band) in enumerate(files):
         w = f"bands[{k}]."
         f = file_of(rel, f"{w}file")
-        arr, _geo = read_geotiff(f, band=band - 1)
-        if arr.shape != z.shape:
-            raise SSMCInputError(f"{arr.shape[1]} x {arr.shape[0]} px, the DEM {z.shape[1]} x {z.shape[0]}",
-                                 file=f, field=f"{w}file")
+        arr, geo = read_geotiff(f, band=band - 1)
+        # on another grid or CRS: bilinear onto the DEM grid (through PROJ), said in meta
+        arr, rinfo = resample_to_dem(arr, geo, dem, file=f, field=f"{w}file")
+        if rinfo.get("resampled") or rinfo.get("warning"):
+            resampled[specs[k]["name"]] = rinfo
         planes.append(np.asarray(arr, np.float32))
     to_sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])  # east, north, up
     to_view = np.array([math.sin(vz) * math.sin(vaz), math.sin(vz) * math.cos(vaz), math.cos(vz)])
@@ -352,7 +353,8 @@ def read_generic(path) -> Image:
                  h_function=h_fn, normal_z=normals[..., 2].astype(np.float32),
                  position=np.stack([x, y], -1).astype(np.float32), truth=None, source=str(path),
                  meta={"format": GENERIC_FORMAT, "dem": str(dem.source), "geometry": {"to_sun": to_sun.tolist(),
-                                                                                  "to_view": to_view.tolist()}})
+                                                                                  "to_view": to_view.tolist()},
+                       **({"bands_resampled": resampled} if resampled else {})})
 
 
 # --- the classifier ---------------------------------------------------------------------------------

@@ -30,9 +30,10 @@ Conventions of the returned `DEM` (architecture.md "core.dem"):
   geographic grids give full (ny, nx) arrays because the projection bends the grid.
 - `origin`: the point of the source CRS (its units: metres, or degrees lon/lat) that is local (0, 0):
   the centre of the tile.
-- Geographic (degree) grids are projected to local metres with a transverse Mercator projection
-  on the WGS84 ellipsoid, central meridian and latitude of origin at the tile centre, scale 1 on the
-  central meridian (Krueger series to n^4, Karney 2011, J. Geodesy 85: 475, Eqs. 6-9 and 35).
+- Geographic (degree) grids are projected to local metres with PROJ's transverse Mercator on
+  the grid's own datum and ellipsoid (`core.georef.local_tm_crs`), central meridian and latitude
+  of origin at the tile centre, scale 1 on the central meridian (equal to the hand-written Krueger
+  series, Karney 2011, J. Geodesy 85: 475, to < 1 mm on WGS84: tests/core/test_crs_proj.py).
   Its error is the point scale distortion `k - 1 ~ x^2 / (2 R^2)` at a distance x from the central
   meridian: measured per tile into `DEM.georef["projection_max_scale_error"]` (the Jacksboro tile,
   30 x 32 km: 2.8e-6, i.e. under 5 cm over 15 km; `projection_error()` computes it for any points). The local y axis is grid north, which differs from
@@ -45,10 +46,14 @@ valid sample, scipy.ndimage.distance_transform_edt; `DEM.filled` marks which), o
 Non-finite values (NaN) are nodata; +-Inf is an error. A DEM with no valid sample is an error.
 
 Class maps (`read_classmap(path, dem, known_codes=...)`): integer SSMC codes on the DEM grid; same
-formats (GeoTIFF, .asc, .npz with a `codes` array, 8/16-bit PNG). Same shape -> used as is (for
-georeferenced files the grids must agree to 1/100 pixel); georeferenced class maps on another
-grid of the same CRS are resampled by NEAREST NEIGHBOUR onto the DEM's cell centres; anything else
-is an error naming both shapes. Unknown codes: an error listing each unknown code and its pixel count.
+formats (GeoTIFF, .asc, .npz with a `codes` array, 8/16-bit PNG). Same CRS and shape -> used as
+is (for georeferenced files the grids must agree to 1/100 pixel); georeferenced class maps on
+another grid of the same CRS are resampled by NEAREST NEIGHBOUR onto the DEM's cell centres, and
+those in another CRS (PROJ's CRS.equals) by nearest neighbour through PROJ (`_resample_proj`);
+one side without a CRS: taken to be in the other's, with a warning in `ClassMap.info`; a shape
+mismatch without georeference is an error naming both shapes; DEM cells left without a class, an
+error with the covered fraction and both grids. Unknown codes: an error listing each unknown code
+and its pixel count. Continuous rasters (image bands): `resample_to_dem` (bilinear).
 """
 from __future__ import annotations
 
@@ -61,8 +66,9 @@ import numpy as np
 
 from ..errors import SSMCInputError
 from .georef import (MESH_COORD_LIMIT_M, PROJECTION_INTERP_TOL_M, WGS84_A, WGS84_F,  # noqa: F401
-                     check_georeference, local_grid, looks_like_degrees, projection_error,
-                     tm_forward, tm_grid)
+                     check_georeference, crs_label, crs_transformer, local_grid,
+                     looks_like_degrees, parse_crs, projection_error, tm_forward, tm_grid,
+                     transform_xy)
 from .library import cached_library  # noqa: F401  (re-export: was defined here)
 from .library_schema import CODE_MAX
 from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, _sha256,  # noqa: F401
@@ -72,7 +78,7 @@ from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, _sha256,  # 
 __all__ = [
     "DEM", "ClassMap", "read_dem", "read_classmap", "decimate", "crop_to_valid", "face_codes",
     "check_codes", "check_code_range",
-    "code_counts",
+    "code_counts", "classmap_notes", "resample_to_dem",
     "tm_forward", "tm_grid", "projection_error", "read_png", "write_png", "write_asc", "write_geotiff",
     "DEM_SUFFIXES", "NODATA_MODES", "WGS84_A", "WGS84_F",
 ]
@@ -224,7 +230,8 @@ def _finish(z_raw, *, file, crs, geographic, x0, y0, sx, sy, nodata_value, nodat
               "z_scale": z_scale, "z_offset_m": z_offset}
     georef.update(georef_extra)
     x_m, y_m, pixel_size_m, (cx, cy), info = local_grid(
-        crs=crs, geographic=geographic, x0=x0, y0=y0, sx=sx, sy=sy, ny=ny, nx=nx, unit=unit)
+        crs=crs, geographic=geographic, x0=x0, y0=y0, sx=sx, sy=sy, ny=ny, nx=nx, unit=unit,
+        crs_wkt=georef_extra.get("crs_wkt"))
     georef.update(info)
     georef["pixel_size_m"] = list(pixel_size_m)
     georef["origin_src"] = [cx, cy]
@@ -289,6 +296,7 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
     if crs is not None and (not isinstance(crs, str) or not crs.strip()):
         raise SSMCInputError(f"must be a CRS name such as 'EPSG:4326' or 'LOCAL', got {crs!r}",
                              file=path, field="crs")
+    user_crs = parse_crs(crs, file=path, field="crs") if crs is not None else None
     if suffix != ".png" and pixel_size_m is not None:
         raise SSMCInputError("pixel_size_m applies to PNG heightmaps only (this file carries its "
                              "own georeference)", file=path, field="pixel_size_m")
@@ -302,6 +310,7 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
         nd = g.pop("nodata") if nodata_value is None else nodata_value
         if crs is not None:
             g["crs"] = crs
+            _user_crs_wkt(georef_extra, user_crs)
         dem = _finish(raw, file=path, nodata_value=nd, georef_extra=georef_extra, **g, **common)
     elif suffix == ".asc":
         raw, g = read_asc(path, crs=crs, max_samples=max_samples)
@@ -314,8 +323,10 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
         dem = _finish(raw, file=path, nodata_value=nd, georef_extra=georef_extra, **g, **common)
     elif suffix == ".npz":
         raw, g = read_npz(path, max_samples=max_samples)
+        georef_extra["crs_wkt"] = parse_crs("EPSG:4326").to_wkt()     # the layout's assumption
         if crs is not None:
             g["crs"] = crs
+            _user_crs_wkt(georef_extra, user_crs)
         dem = _finish(raw, file=path, nodata_value=nodata_value, georef_extra=georef_extra, **g,
                       **common)
     else:  # .png
@@ -325,6 +336,7 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
         ps = _positive(pixel_size_m, file=path, field="pixel_size_m")
         raw, bitdepth = read_png(path, max_samples=max_samples)
         georef_extra["png_bit_depth"] = bitdepth
+        _user_crs_wkt(georef_extra, user_crs)
         if z_scale == 1.0:
             georef_extra["warning"] = "z_scale = 1 m per DN (the PNG carries no vertical scale)"
         dem = _finish(raw, file=path, nodata_value=nodata_value, georef_extra=georef_extra,
@@ -335,6 +347,15 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
         stats["read"] = total - sub.get("nodata", 0.0) - sub.get("project", 0.0)
         stats.update(sub)
     return dem
+
+
+def _user_crs_wkt(georef_extra, user_crs):
+    """The CRS the user stated (`crs=`, `--crs`) replaces the file's in georef["crs_wkt"]
+    ("LOCAL": no CRS)."""
+    georef_extra.pop("crs_wkt", None)
+    georef_extra.pop("crs_unparsed", None)
+    if user_crs is not None:
+        georef_extra["crs_wkt"] = user_crs.to_wkt()
 
 
 def _refuse_unstated_degrees(raw, g, path):
@@ -476,12 +497,21 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
     del src
     resampled = False
     info = {"source_file": str(path), "sha256": _sha256(path)}
-    if arr.shape != dem.shape:
+    inside = None
+    how = _alignment(georef, dem, path, info)
+    if how == "proj":
+        codes, valid, inside = _resample_proj(codes, valid, georef, dem, path)
+        resampled = True
+        info["resampled"] = (f"nearest neighbour through PROJ: the DEM's cell centres "
+                             f"({info['dem_crs']}) transformed into the class map's CRS "
+                             f"({info['classmap_crs']}), each takes the class-map pixel it "
+                             "falls in")
+    elif arr.shape != dem.shape:
         if georef is None or not dem.georef or "first_centre_src" not in dem.georef:
             raise SSMCInputError(f"class map has shape {arr.shape} but the DEM has {dem.shape} "
                                  "and the class map carries no georeference to resample it",
                                  file=path, field="shape")
-        codes, valid = _resample_nearest(codes, valid, georef, dem, path)
+        codes, valid, inside = _resample_nearest(codes, valid, georef, dem, path)
         resampled = True
         info["resampled"] = "nearest neighbour onto the DEM cell centres"
     elif georef is not None and "first_centre_src" in dem.georef:
@@ -489,14 +519,22 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
         sx, sy = dem.georef["pixel_size_src"]
         if (abs(georef["x0"] - x0) > 0.01 * sx or abs(georef["y0"] - y0) > 0.01 * sy
                 or abs(georef["sx"] - sx) > 1e-6 * sx or abs(georef["sy"] - sy) > 1e-6 * sy):
-            codes, valid = _resample_nearest(codes, valid, georef, dem, path)
+            codes, valid, inside = _resample_nearest(codes, valid, georef, dem, path)
             resampled = True
             info["resampled"] = "nearest neighbour onto the DEM cell centres (grids differ)"
     demvalid = dem.valid
     missing = demvalid & ~valid
-    if missing.any():
-        raise SSMCInputError(f"{int(missing.sum())} class-map pixels are nodata (or outside the "
-                             "class map) where the DEM has elevation", file=path, field="codes")
+    n_dem = int(np.count_nonzero(demvalid))
+    n_missing = int(np.count_nonzero(missing))
+    info["coverage_fraction"] = 1.0 - n_missing / n_dem if n_dem else 1.0
+    if n_missing:
+        n_out = int(np.count_nonzero(missing & ~inside)) if inside is not None else 0
+        raise SSMCInputError(
+            f"{n_missing} class-map pixels are nodata (or outside the class map) where the DEM "
+            f"has elevation: the class map covers {100 * info['coverage_fraction']:.2f} % of the "
+            f"{n_dem} DEM cells with elevation ({n_out} lie outside its extent, "
+            f"{n_missing - n_out} on its nodata); {_mismatch(georef, dem, arr.shape, info)}",
+            file=path, field="codes")
     check_code_range(codes, demvalid, file=path)
     if isinstance(known_codes, str) and known_codes == "library":
         known_codes = _library_codes()
@@ -507,24 +545,205 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
     return ClassMap(codes=codes, valid=valid, source=str(path), resampled=resampled, info=info)
 
 
+def classmap_notes(cm) -> list:
+    """The lines a command prints about how a class map met the DEM: a warning when one of them
+    states no CRS, and the resampling (method, both CRSs, covered fraction) when it was resampled.
+    cm: a `ClassMap`, or its `info` dict (as the .blend's ssmc_georef["classmap"] keeps it)."""
+    info = cm.info if isinstance(cm, ClassMap) else dict(cm or {})
+    source = cm.source if isinstance(cm, ClassMap) else info.get("source_file")
+    out = []
+    if info.get("warning"):
+        out.append(f"warning: {source}: {info['warning']}")
+    if info.get("resampled"):
+        cov = info.get("coverage_fraction")
+        out.append(f"class map {source}: {info['resampled']}"
+                   + (f"; covers {100 * cov:.2f} % of the DEM cells with elevation"
+                      if cov is not None else ""))
+    return out
+
+
+def _alignment(g, dem, path, info, what="class map", key="classmap_crs"):
+    """How a georeferenced class map (or another raster: `what`, its CRS under info[key]) meets
+    the DEM: "proj" (CRSs differ: through PROJ) or "numbers" (same CRS, or one side states none:
+    by the georeference numbers). Fills info with both CRSs and, when one side has no CRS, a
+    warning that says what was assumed."""
+    if g is None or not dem.georef or "first_centre_src" not in dem.georef:
+        return "numbers"
+    ext = g.get("extra", {})
+    dem_wkt, cm_wkt = dem.georef.get("crs_wkt"), ext.get("crs_wkt")
+    info["dem_crs"] = crs_label(dem_wkt) if dem_wkt else f"no CRS ({dem.crs})"
+    info[key] = crs_label(cm_wkt) if cm_wkt else f"no CRS ({g['crs']})"
+    if dem_wkt and cm_wkt:
+        if parse_crs(dem_wkt).equals(parse_crs(cm_wkt), ignore_axis_order=True):
+            return "numbers"
+        return "proj"
+    unparsed = ext.get("crs_unparsed") if not cm_wkt else dem.georef.get("crs_unparsed")
+    if unparsed and (dem_wkt or cm_wkt):
+        raise SSMCInputError(f"cannot align the {what} ({info[key]}) with the DEM "
+                             f"({info['dem_crs']}): {unparsed}", file=path if not cm_wkt else
+                             dem.source, field="coordinate reference system")
+    if dem_wkt or cm_wkt:
+        info["warning"] = (f"the {what} states {info[key]} and the DEM "
+                           f"{info['dem_crs']}: the {what}'s coordinates are taken to be in "
+                           "the DEM's CRS")
+    return "numbers"
+
+
+def _mismatch(g, dem, shape, info, what="class map", key="classmap_crs"):
+    """What the class map (or raster) and the DEM each are (for a coverage error)."""
+    if g is None or "first_centre_src" not in dem.georef:
+        return f"{what} {shape[0]} x {shape[1]} pixels without georeference"
+    x0, y0 = dem.georef["first_centre_src"]
+    sx, sy = dem.georef["pixel_size_src"]
+    ny, nx = dem.shape
+    cny, cnx = shape
+    cu = _src_unit(g["geographic"], g.get("extra", {}).get("linear_unit_m", 1.0))
+    du = _src_unit(dem.geographic, dem.georef.get("linear_unit_m", 1.0))
+    return (f"{what} {info.get(key, g['crs'])}: {cny} x {cnx} pixels of "
+            f"{g['sx']:.6g} x {g['sy']:.6g} {cu}, first centre ({g['x0']:.6f}, {g['y0']:.6f}) "
+            f"{cu}; DEM {info.get('dem_crs', dem.crs)}: {ny} x {nx} samples of {sx:.6g} x "
+            f"{sy:.6g} {du}, first centre ({x0:.6f}, {y0:.6f}) {du}"
+            + ("" if info.get("resampled", "").startswith("nearest neighbour through PROJ")
+               or not info.get("warning") else f"; {info['warning']}"))
+
+
+def _src_unit(geographic, unit_m):
+    """Name of a grid's source-CRS unit for messages."""
+    if geographic:
+        return "deg"
+    return "m" if unit_m == 1.0 else f"ft ({unit_m:.10g} m)"
+
+
+def _nearest_lookup(codes, valid, g, xs, ys):
+    """Class-map pixel containing each point (xs, ys: class-map CRS coordinates, equal shapes
+    or broadcastable): (codes, valid, inside)."""
+    cols = np.floor((xs - g["x0"]) / g["sx"] + 0.5)
+    rows = np.floor((g["y0"] - ys) / g["sy"] + 0.5)
+    cny, cnx = codes.shape
+    inside = (cols >= 0) & (cols < cnx) & (rows >= 0) & (rows < cny)   # False for inf / NaN
+    ci = np.where(inside, cols, 0).astype(np.int64)
+    ri = np.where(inside, rows, 0).astype(np.int64)
+    return codes[ri, ci], valid[ri, ci] & inside, inside
+
+
 def _resample_nearest(codes, valid, g, dem, path):
     """Nearest-neighbour lookup of class-map pixels at the DEM's cell centres (same CRS)."""
     if bool(g["geographic"]) != dem.geographic:
         raise SSMCInputError("class map and DEM are in different coordinate systems "
-                             f"({g['crs']} vs {dem.crs})", file=path, field="crs")
+                             f"({g['crs']} vs {dem.crs})", file=path, field="coordinate reference system")
+    ny, nx = dem.shape
+    x0, y0 = dem.georef["first_centre_src"]
+    sx, sy = dem.georef["pixel_size_src"]
+    xs = (x0 + sx * np.arange(nx))[None, :]
+    ys = (y0 - sy * np.arange(ny))[:, None]
+    xs, ys = np.broadcast_arrays(xs, ys)
+    return _nearest_lookup(codes, valid, g, xs, ys)
+
+
+def _dem_centres_in(g, dem, transformer=None, *, rows_per_chunk=None):
+    """Yield (r0, r1, U, V): the DEM's cell centres of rows r0:r1 in the coordinates of the
+    raster whose georeference is `g`: the DEM's own source coordinates (transformer None: same
+    CRS), or transformed through PROJ (`core.georef.transform_xy`: inf where PROJ fails). A block
+    of rows at a time (about 1 M points) bounds the memory."""
     ny, nx = dem.shape
     x0, y0 = dem.georef["first_centre_src"]
     sx, sy = dem.georef["pixel_size_src"]
     xs = x0 + sx * np.arange(nx)
-    ys = y0 - sy * np.arange(ny)
-    cols = np.floor((xs - g["x0"]) / g["sx"] + 0.5).astype(np.int64)
-    rows = np.floor((g["y0"] - ys) / g["sy"] + 0.5).astype(np.int64)
-    cny, cnx = codes.shape
-    cin = (cols >= 0) & (cols < cnx)
-    rin = (rows >= 0) & (rows < cny)
-    out = codes[np.clip(rows, 0, cny - 1)][:, np.clip(cols, 0, cnx - 1)]
-    ov = valid[np.clip(rows, 0, cny - 1)][:, np.clip(cols, 0, cnx - 1)] & rin[:, None] & cin[None, :]
-    return out, ov
+    step = rows_per_chunk or max(1, (1 << 20) // nx)
+    for r0 in range(0, ny, step):
+        r1 = min(ny, r0 + step)
+        X, Y = np.broadcast_arrays(xs[None, :], (y0 - sy * np.arange(r0, r1))[:, None])
+        if transformer is not None:
+            X, Y = transform_xy(transformer, X, Y)
+        yield r0, r1, X, Y
+
+
+def _resample_proj(codes, valid, g, dem, path, *, rows_per_chunk=None):
+    """Nearest-neighbour lookup through PROJ: each DEM cell centre (DEM CRS) is transformed into
+    the class map's CRS (datum shift included: `core.georef.crs_transformer`) and takes the code
+    of the class-map pixel it falls in."""
+    tr = crs_transformer(dem.georef["crs_wkt"], g["extra"]["crs_wkt"])
+    out_c = np.empty(dem.shape, codes.dtype)
+    out_v = np.empty(dem.shape, bool)
+    out_i = np.empty(dem.shape, bool)
+    for r0, r1, U, V in _dem_centres_in(g, dem, tr, rows_per_chunk=rows_per_chunk):
+        out_c[r0:r1], out_v[r0:r1], out_i[r0:r1] = _nearest_lookup(codes, valid, g, U, V)
+    return out_c, out_v, out_i
+
+
+def _bilinear_lookup(values, g, xs, ys):
+    """Bilinear interpolation of a continuous raster (NaN = no data) at points (xs, ys) in its
+    CRS: the four pixel centres around each point, weighted by distance; NaN when one of them is
+    NaN or the point lies outside the raster's footprint (within the outer half pixel the edge
+    pixels are extended)."""
+    ny, nx = values.shape
+    fc = (xs - g["x0"]) / g["sx"]
+    fr = (g["y0"] - ys) / g["sy"]
+    inside = (fc >= -0.5) & (fc < nx - 0.5) & (fr >= -0.5) & (fr < ny - 0.5)
+    fc = np.clip(np.where(inside, fc, 0.0), 0.0, max(nx - 1, 0))
+    fr = np.clip(np.where(inside, fr, 0.0), 0.0, max(ny - 1, 0))
+    c0 = np.minimum(np.floor(fc).astype(np.int64), max(nx - 2, 0))
+    r0 = np.minimum(np.floor(fr).astype(np.int64), max(ny - 2, 0))
+    c1, r1 = np.minimum(c0 + 1, nx - 1), np.minimum(r0 + 1, ny - 1)
+    tc, tr = fc - c0, fr - r0
+    v = ((values[r0, c0] * (1 - tc) + values[r0, c1] * tc) * (1 - tr)
+         + (values[r1, c0] * (1 - tc) + values[r1, c1] * tc) * tr)
+    return np.where(inside, v, np.nan), inside
+
+
+def resample_to_dem(values, g, dem, *, file=None, field="file"):
+    """A continuous raster (an image band: radiance, ...) onto the DEM's grid.
+
+    values: (ny, nx) samples as read, `g` its georeference (`core.rasters.read_geotiff`'s dict,
+    nodata -> NaN). On the DEM's grid in the DEM's CRS: returned as they are. Otherwise
+    **bilinear** at the DEM's cell centres, in the raster's own CRS (through PROJ when the CRSs
+    differ; one side without a CRS: taken to be in the DEM's, with a warning, as for class maps).
+    Returns (float64 (ny, nx) on the DEM grid, info: method, both CRSs, coverage_fraction,
+    warning). A DEM cell with elevation that gets no value is an SSMCInputError naming `file`,
+    `field`, the covered fraction and both grids.
+    """
+    vals = np.asarray(values, np.float64)
+    if g.get("nodata") is not None and math.isfinite(g["nodata"]):
+        vals = np.where(vals == g["nodata"], np.nan, vals)
+    info = {}
+    how = _alignment(g, dem, file, info, "raster", "raster_crs")
+    tr = None
+    if how == "proj":
+        tr = crs_transformer(dem.georef["crs_wkt"], g["extra"]["crs_wkt"])
+    elif vals.shape == dem.shape:
+        x0, y0 = dem.georef["first_centre_src"]
+        sx, sy = dem.georef["pixel_size_src"]
+        if not (abs(g["x0"] - x0) > 0.01 * sx or abs(g["y0"] - y0) > 0.01 * sy
+                or abs(g["sx"] - sx) > 1e-6 * sx or abs(g["sy"] - sy) > 1e-6 * sy):
+            out = vals
+            info["coverage_fraction"] = _coverage(out, dem, g, vals.shape, info, file, field)
+            return out, info
+    if bool(g["geographic"]) != dem.geographic and how != "proj":
+        raise SSMCInputError("raster and DEM are in different coordinate systems "
+                             f"({g['crs']} vs {dem.crs})", file=file, field=field)
+    out = np.empty(dem.shape, np.float64)
+    for r0, r1, U, V in _dem_centres_in(g, dem, tr):
+        out[r0:r1], _ = _bilinear_lookup(vals, g, U, V)
+    info["resampled"] = ("bilinear at the DEM's cell centres"
+                         + (f" through PROJ ({info['dem_crs']} -> {info['raster_crs']})"
+                            if how == "proj" else " (grids differ)"))
+    info["coverage_fraction"] = _coverage(out, dem, g, vals.shape, info, file, field)
+    return out, info
+
+
+def _coverage(out, dem, g, shape, info, file, field):
+    """Fraction of the DEM cells with elevation that got a finite value; an error if not all."""
+    demvalid = dem.valid
+    n_dem = int(np.count_nonzero(demvalid))
+    miss = int(np.count_nonzero(demvalid & ~np.isfinite(out)))
+    cov = 1.0 - miss / n_dem if n_dem else 1.0
+    if miss:
+        raise SSMCInputError(f"{miss} DEM cells with elevation get no value from this raster: it "
+                             f"covers {100 * cov:.2f} % of the {n_dem} DEM cells with elevation "
+                             f"(no data, or outside its extent); "
+                             f"{_mismatch(g, dem, shape, info, 'raster', 'raster_crs')}",
+                             file=file, field=field)
+    return cov
 
 
 # --------------------------------------------------------------------------------------------
