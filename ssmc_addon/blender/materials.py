@@ -64,6 +64,9 @@ HTABLE_IMAGE = "SSMC H-exact ratio table"
 SMITH_IMAGE = "SSMC Smith masking table"
 NODE_GROUP, NODE_DIFFUSE, NODE_EMISSION, NODE_ADD, NODE_OUT, NODE_OSL, NODE_AO = (
     "SSMC Hapke", "SSMC Diffuse", "SSMC Emission", "SSMC Add", "SSMC Output", "SSMC OSL", "SSMC AO")
+#: the emission gate (sky + thermal radiance only where the ray has made at most max_bounces
+#: bounces: see _wire_closures and set_emission_depth)
+NODE_LIGHT_PATH, NODE_EMISSION_GATE = "SSMC Light Path", "SSMC Emission Gate"
 
 
 def _ensure_table_image(name, table2d, what):
@@ -282,9 +285,26 @@ def _wire_closures(tree, src, program, settings, keep):
         shaders.append(d.outputs[0])
     if need_emit:
         e = nodebuild.ensure_node(tree, NODE_EMISSION, "ShaderNodeEmission", location=(0, -100))
-        e.inputs["Strength"].default_value = 1.0
         tree.links.new(src.outputs[emit_out], e.inputs["Color"])
-        names.append(NODE_EMISSION)
+        # Strength 1 where the ray that found this surface has made at most `max_bounces` bounces
+        # (0: camera rays only), else 0. Without the gate a BSDF-sampled ray from another facet's
+        # Diffuse BSDF that hits this surface picks up its sky/thermal emission as light, even at
+        # max_bounces 0 (Cycles counts an emitter found by the last bounce's BSDF ray as direct
+        # light; emission_sampling NONE only stops next-event sampling): one order of terrain
+        # inter-reflection more for the sky than for the sun, reflected with the sun-geometry
+        # colour -- at 1 sample per pixel +7-66% on a few SSMC 3 samples of the demo (issue #25
+        # item 19, docs/shaders.md "Sky").
+        lp = nodebuild.ensure_node(tree, NODE_LIGHT_PATH, "ShaderNodeLightPath", location=(-200, -300))
+        old = tree.nodes.get(NODE_EMISSION_GATE)
+        fresh = old is None or old.bl_idname != "ShaderNodeMath"
+        gate = nodebuild.ensure_node(tree, NODE_EMISSION_GATE, "ShaderNodeMath", location=(-100, -250))
+        gate.operation = "LESS_THAN"
+        gate.use_clamp = False
+        if fresh:
+            gate.inputs[1].default_value = 0.5          # max_bounces 0 until set_emission_depth says
+        tree.links.new(lp.outputs["Ray Depth"], gate.inputs[0])
+        tree.links.new(gate.outputs["Value"], e.inputs["Strength"])
+        names += [NODE_EMISSION, NODE_LIGHT_PATH, NODE_EMISSION_GATE]
         shaders.append(e.outputs[0])
     if len(shaders) == 2:
         add = nodebuild.ensure_node(tree, NODE_ADD, "ShaderNodeAddShader", location=(200, 0))
@@ -298,6 +318,23 @@ def _wire_closures(tree, src, program, settings, keep):
     if program.uses("ao") and tree.nodes.get(NODE_AO) is not None:
         from . import osl
         osl.link_ao(tree, src, NODE_AO)
+
+
+def set_emission_depth(material, max_bounces: int) -> bool:
+    """Let the material's sky + thermal emission be seen by rays of at most `max_bounces` bounces
+    (Cycles' max_bounces of the scene it renders in): the camera ray (depth 0) always; with
+    max_bounces N > 0 also the indirect rays of N bounces, so the emission reaches the camera after
+    at most N terrain reflections, as the sun's light does. Returns False where the material has no
+    emission gate (no sky or thermal term). blender.render sets it every pass."""
+    n = int(max_bounces)
+    if n < 0:
+        raise SSMCInputError(f"max_bounces {n} < 0", entry=material.name, field="max_bounces")
+    tree = material.node_tree
+    gate = tree.nodes.get(NODE_EMISSION_GATE) if tree is not None else None
+    if gate is None:
+        return False
+    gate.inputs[1].default_value = n + 0.5
+    return True
 
 
 def _source_node(material):

@@ -134,6 +134,9 @@ def update_materials_for_pass(scene, job: BandJob, idx):
         rep = materials.build_material(mat, params3, bands3, job.to_sun, job.settings, to_view_world=to_view)
         job.built[code] = "+".join(rep.terms)
         reports.append(rep.summary() + note)
+    depth = int(scene.cycles.max_bounces)
+    for mat in ssmc_materials(scene).values():
+        materials.set_emission_depth(mat, depth)   # sky/thermal emission: no more bounces than the sun's
     color, strength = materials.sun_lamp_color_strength(bands3)
     sun = bpy.data.objects.get(job.sun_name)
     if sun is None or sun.type != "LIGHT":

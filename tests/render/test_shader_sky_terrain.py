@@ -1,0 +1,201 @@
+"""Each shader term against the core on terrain with the sky on (issue #25 item 19).
+
+Scene: the demo (scenes/jacksboro.toml: the real DEM, SSMC 3, 4 and 11, 10 bands, nadir, sun ~40 deg
+high, sky on) at 32 x 34 px, 4 samples -> 2 x 2 point samples per pixel, rendered with the per-pass
+shaders (SVM, OSL, LUT) and `sky_view = "dem"` (the terrain's V_d per vertex). The core (the oracle)
+is core.bandkernel.band_radiance at every point sample of the deferred method's buffer render
+(blender.deferred.render_buffers: the same k x k points, seed and resolution), per term, with the
+sun visibility of that render and V_d of the same mesh grid interpolated bilinearly. So both shade
+the very same points (asserted: the positions agree) and every difference is the shading itself.
+
+What may differ, per point sample and band (derived bounds, not tuned):
+- direct terms (diffuse, specular) and thermal: RTOL = 5e-4 relative + ATOL = 1e-5 J/pi, the
+  derivation in tests/render/test_shader_accuracy.py (float32 shading ~1e-5, exact-H polynomial
+  < 1e-5 on r, Smith table < 2e-4 on the specular term; Cycles drops closures below 1e-5); the LUT
+  group adds its measured table error (BuildReport.table_error, relative).
+- sky, E_sky q(mu) V_d: the shader's q is the degree-6 polynomial of shaderparams.sky_fit (its
+  reported max |q_fit - q_64| on 201 nodes, q_64 = r_hd/pi by the 64 x 64 rule), the core's the
+  sky table (core.bandkernel.sky_table: <= SKY_TABLE_MAX_ERROR x max q of its own 32 x 32 rule,
+  whose difference to the 64 x 64 rule is evaluated here on 201 mu); V_d: the shader interpolates
+  the per-vertex values over the triangle, the core bilinearly over the cell -- both convex
+  combinations of the cell's four corner values, so they differ by at most the corners' range
+  (computed per sample); float32: 1e-5 relative.
+- total: the sum of the term bounds.
+
+Before the fix (materials._wire_closures' emission gate) the total failed: a Diffuse BSDF's
+BSDF-sampled ray that hit another facet picked up that facet's sky emission as light at
+max_bounces 0, +7-66% of the sky term on 11 of 4039 point samples (docs/shaders.md "Sky").
+"""
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
+from ssmc_addon.blender import materials, render  # noqa: E402
+from ssmc_addon.blender.deferred import point_sampling  # noqa: E402
+from ssmc_addon.core import bandkernel, deferred, hapke, shaderparams, skyview  # noqa: E402
+from ssmc_addon.core.params import HapkeParams  # noqa: E402
+from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.scene import load_scene  # noqa: E402
+from ssmc_addon.errors import SSMCInputError  # noqa: E402
+
+RTOL, ATOL_J = 5e-4, 1e-5            # test_shader_accuracy.py's derivation; ATOL in units of J/pi
+F32 = 1e-5
+TERMS = ("total", "diffuse", "specular", "thermal", "sky")
+CORE_TERMS = {"total": ("diffuse", "specular", "thermal", "sky"), "diffuse": ("diffuse",),
+              "specular": ("specular",), "thermal": ("thermal",), "sky": ("sky",)}
+
+
+def _unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _corner_range(vd_grid, grid, pos):
+    """max - min of V_d over the four corners of the grid cell holding each position."""
+    ny, nx = grid.shape
+    row, col = grid.fractional_index(pos[:, 0], pos[:, 1])
+    r0 = np.clip(np.floor(np.clip(row, 0, ny - 1)).astype(np.intp), 0, ny - 2)
+    c0 = np.clip(np.floor(np.clip(col, 0, nx - 1)).astype(np.intp), 0, nx - 2)
+    corners = np.stack([vd_grid[r0, c0], vd_grid[r0, c0 + 1], vd_grid[r0 + 1, c0], vd_grid[r0 + 1, c0 + 1]])
+    return corners.max(axis=0) - corners.min(axis=0)
+
+
+def _sky_q_bound(p, h):
+    """Per band: bound on |q_shader - q_core| (dimensionless): sky_fit's error, the table's stated
+    interpolation error and the 32 x 32 against 64 x 64 rule difference on 201 mu."""
+    _coef, fit_err = shaderparams.sky_fit(p, h)
+    mu = np.linspace(0.0, 1.0, 201) ** 2
+    tab = bandkernel.sky_table(p, h, n_mu=deferred.SKY_QUADRATURE, n_psi=deferred.SKY_QUADRATURE)
+    q64 = hapke.hemispherical_directional_r(p, mu, h) / math.pi
+    q32 = hapke.hemispherical_directional_r(p, mu, h, n_mu=deferred.SKY_QUADRATURE,
+                                            n_psi=deferred.SKY_QUADRATURE) / math.pi
+    return fit_err + bandkernel.SKY_TABLE_MAX_ERROR * np.abs(tab(mu)).max(axis=0) + np.abs(q32 - q64).max(axis=0), tab
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return SCENES_DIR / "jacksboro.toml"
+
+
+def _setup(scene_path, method):
+    ov = {"camera": {"resolution": [32, 34]},
+          "render": {"prune_tolerance": 0.0, "method": "passes", "sky_view": "dem", "shader_method": method}}
+    sc = load_scene(scene_path, overrides=ov)
+    prep = render.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bs = bpy.context.scene
+    ob, info = render.build(prep, bs)
+    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    assert job.settings.sky and np.all(np.asarray(job.sky) > 0) and bs.cycles.max_bounces == 0
+    gsd = info.get("terrain_gsd_m")
+    bdeferred.write_sky_view_attribute(ob, prep, gsd)
+    k = deferred.supersample_factor(sc["render"]["samples"])
+    buf = bdeferred.render_buffers(bs, k, sun_name=job.sun_name)
+    _dem, vd_grid, grid, _how = bdeferred.mesh_grid_sky_view(prep, gsd)
+    return sc, prep, bs, job, k, buf, vd_grid, grid
+
+
+def _core_terms(sc, prep, job, buf, vd_grid, grid):
+    """Per covered point sample: {term: (n, nb) core radiance}, the tolerances and the sample mask."""
+    cov = buf.alpha > 0.5
+    code = buf.code[cov]
+    nrm = _unit(buf.normal[cov])
+    s = _unit(np.asarray(job.to_sun, float))
+    mu0 = nrm @ s
+    vis = np.where(mu0 > 0, np.clip(buf.sun[cov] / np.maximum(mu0, 1e-300), 0.0, 1.0), 0.0)
+    pos = buf.position[cov]
+    vd = np.clip(skyview.sample_grid(vd_grid, pos[:, 0], pos[:, 1], grid), 0.0, 1.0)
+    h = sc["render"]["h_function"]
+    tables, qb = {}, {}
+    for c in np.unique(code):
+        qb[int(c)], tables[int(c)] = _sky_q_bound(job.params[int(c)], h)
+    il = type("IL", (), {"direct": np.asarray(job.direct, float), "sky": np.asarray(job.sky, float)})()
+    tv = np.broadcast_to(np.asarray(prep.to_view, float), nrm.shape)
+    core = {t: bandkernel.band_radiance(job.params, code, nrm, s, tv, vis, vd, job.bands, il, h_function=h,
+                                        terms=CORE_TERMS[t], temperature_k=job.temperature_k, sky_tables=tables)
+            for t in TERMS}
+    mu = np.clip(nrm @ np.asarray(prep.to_view, float), 0.0, 1.0)
+    q_err = np.empty((code.size, len(job.bands)))
+    q = np.empty_like(q_err)
+    for c in tables:
+        m = code == c
+        q_err[m] = qb[c]
+        q[m] = tables[c](mu[m])
+    sky_tol = np.asarray(job.sky, float) * (q_err * vd[:, None] + q * _corner_range(vd_grid, grid, pos)[:, None])
+    atol = ATOL_J * np.asarray(job.direct, float) / math.pi
+    return cov, core, sky_tol, atol
+
+
+def _shader_term(bs, job, k, term):
+    job.settings = dataclasses.replace(job.settings, term=term)
+    job.built = {}                                   # every material built afresh for this term
+    with point_sampling(bs, k):
+        return render.render_bands(bs, job)
+
+
+@pytest.mark.parametrize("method", ["svm", "osl", "lut"])
+def test_each_shader_term_equals_core_on_terrain_with_sky(demo, method):
+    sc, prep, bs, job, k, buf, vd_grid, grid = _setup(demo, method)
+    cov, core, sky_tol, atol = _core_terms(sc, prep, job, buf, vd_grid, grid)
+    assert cov.sum() > 3000
+    failures = []
+    for term in TERMS:
+        r = _shader_term(bs, job, k, term)
+        np.testing.assert_allclose(r.position[cov], buf.position[cov], rtol=0, atol=1e-3)   # the same points (m)
+        mats = render.ssmc_materials(bs)
+        assert all(m["ssmc_method"] == method for m in mats.values()), {c: m["ssmc_method"] for c, m in mats.items()}
+        lut_err = max((float(m["ssmc_table"].split("<=")[1]) for m in mats.values() if "ssmc_table" in m), default=0.0)
+        rtol = RTOL + lut_err
+        got = r.radiance[cov]
+        want = core[term]
+        direct_tol = rtol * np.abs(core["diffuse"] + core["specular"] + core["thermal"]) + atol
+        tol = {"total": direct_tol + sky_tol + (F32 + lut_err) * np.abs(core["sky"]),
+               "sky": sky_tol + (F32 + lut_err) * np.abs(want) + 1e-30}.get(term, rtol * np.abs(want) + atol)
+        bad = np.abs(got - want) > tol
+        if bad.any():
+            i, b = np.argwhere(bad)[np.argmax((np.abs(got - want) / tol)[bad])]
+            failures.append(f"{term}: {bad.sum()} of {bad.size} sample-bands, worst band {job.bands.names[b]} "
+                            f"shader {got[i, b]:.6g} core {want[i, b]:.6g} (sky part {core['sky'][i, b]:.4g}, "
+                            f"tolerance {tol[i, b]:.2g})")
+        print(f"{method} {term}: max |shader - core| / tolerance {np.max(np.abs(got - want) / tol):.3f}, "
+              f"max relative {np.max(np.abs(got - want) / np.maximum(np.abs(want), atol)):.2e}")
+    assert not failures, "\n".join(failures)
+
+
+def test_emission_gate_follows_max_bounces(demo):
+    """The sky/thermal emission is seen by rays of at most max_bounces bounces: 0 (camera rays
+    only) when built; blender.render sets the scene's max_bounces on every material each pass."""
+    p = HapkeParams.from_dict(dict(w=[0.6, 0.3, 0.9], h=0.06, xi=-0.2), nbands=3)
+    m = bpy.data.materials.new("gate")
+    materials.build_material(m, p, {"j": (1.0, 1.0, 1.0), "e_sky": (50.0, 50.0, 50.0)}, (0, 0, 1), {"sky": True})
+    gate = m.node_tree.nodes[materials.NODE_EMISSION_GATE]
+    em = m.node_tree.nodes[materials.NODE_EMISSION]
+    assert gate.operation == "LESS_THAN" and gate.inputs[1].default_value == 0.5
+    assert em.inputs["Strength"].links[0].from_node == gate
+    assert gate.inputs[0].links[0].from_socket.name == "Ray Depth"
+    assert materials.set_emission_depth(m, 2) and gate.inputs[1].default_value == 2.5
+    materials.build_material(m, p, {"j": (1.0, 1.0, 1.0), "e_sky": (50.0, 50.0, 50.0)}, (0, 0, 1), {"sky": True})
+    assert m.node_tree.nodes[materials.NODE_EMISSION_GATE].inputs[1].default_value == 2.5     # rebuild keeps it
+    with pytest.raises(SSMCInputError) as ei:
+        materials.set_emission_depth(m, -1)
+    assert ei.value.field == "max_bounces"
+    plain = bpy.data.materials.new("no sky")
+    materials.build_material(plain, p, {"j": (1.0, 1.0, 1.0)}, (0, 0, 1), {"sky": False})
+    assert materials.NODE_EMISSION_GATE not in plain.node_tree.nodes
+    assert not materials.set_emission_depth(plain, 1)
+    # the render sets the scene's max_bounces on every SSMC material
+    ov = {"camera": {"resolution": [8, 8]}, "render": {"samples": 1, "method": "passes", "max_bounces": 1}}
+    sc = load_scene(demo, overrides=ov)
+    prep = render.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bs = bpy.context.scene
+    render.build(prep, bs)
+    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    render.update_materials_for_pass(bs, job, [0, 1, 2])
+    mats = render.ssmc_materials(bs)
+    assert mats and all(mm.node_tree.nodes[materials.NODE_EMISSION_GATE].inputs[1].default_value == 1.5
+                        for mm in mats.values())
