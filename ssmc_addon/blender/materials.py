@@ -21,6 +21,9 @@ API (render and terrain engineers code against this; also docs/shaders.md)
     Cheap per-pass update for the next 3 bands: sets group-input (or OSL-script) default values
     only, never rebuilds a tree. The set of terms must be the same as at build time (it raises
     otherwise; call build_material again).
+``set_emission_depth(material, max_bounces) -> bool``
+    The emission gate: the sky/thermal emission is seen by rays of at most ``max_bounces``
+    bounces (0 when built: camera rays only); ``blender.render`` sets the scene's every pass.
 ``sun_lamp_color_strength(bands3) -> ((r, g, b), strength)``
     The Sun lamp must deliver J per channel: colour J / max(J), strength max(J) (W m^-2 um^-1).
 ``read_state(material) -> (flags, ShaderSettings)``
@@ -34,7 +37,8 @@ API (render and terrain engineers code against this; also docs/shaders.md)
 Physics mapping (notes §1): a Diffuse BSDF lit by a Sun lamp of irradiance J renders J C mu0/pi,
 so C = pi BRDF(sun, view) = pi r / mu0 (reflectance factor) gives I = J r exactly for direct sun,
 with Cycles' shadows. The specular term is direct-sun too and is folded into C. Thermal and sky
-radiance go to an Emission closure of strength 1 (radiance = colour; tested). World must be black:
+radiance go to an Emission closure of strength 1 (radiance = colour; tested) for rays of at most
+max_bounces bounces, 0 for others (the emission gate, ``set_emission_depth``). World must be black:
 sky light is the material's sky term (see docs/shaders.md for what is exact and what approximate).
 Output radiance unit: W m^-2 sr^-1 um^-1 when J is in W m^-2 um^-1.
 
@@ -293,7 +297,8 @@ def _wire_closures(tree, src, program, settings, keep):
         # light; emission_sampling NONE only stops next-event sampling): one order of terrain
         # inter-reflection more for the sky than for the sun, reflected with the sun-geometry
         # colour -- at 1 sample per pixel +7-66% on a few SSMC 3 samples of the demo (issue #25
-        # item 19, docs/shaders.md "Sky").
+        # item 19, docs/shaders.md "Sky"). At max_bounces 1 Cycles itself stops at depth 1 (the
+        # gate changes nothing there, measured); the gate makes 0 behave the same way.
         lp = nodebuild.ensure_node(tree, NODE_LIGHT_PATH, "ShaderNodeLightPath", location=(-200, -300))
         old = tree.nodes.get(NODE_EMISSION_GATE)
         fresh = old is None or old.bl_idname != "ShaderNodeMath"

@@ -76,15 +76,28 @@ def _sky_q_bound(p, h):
     return fit_err + bandkernel.SKY_TABLE_MAX_ERROR * np.abs(tab(mu)).max(axis=0) + np.abs(q32 - q64).max(axis=0), tab
 
 
+#: (scene, overrides): the demo (SSMC 3, 4, 11: the issue's case) and the synthetic hill of the glint
+#: entry (SSMC 903: a Shepard specular lobe; 30 deg oblique view, orthographic) at 4 samples
+CASES = {
+    "demo": ("jacksboro.toml", {"camera": {"resolution": [32, 34]}}),
+    "glint hill": ("example.toml", {"camera": {"resolution": [48, 32]}, "render": {"samples": 4},
+                                    "terrain": {"classmap": None, "default_code": 903},
+                                    "sensor": {"preset": "multispectral", "dn": {"enabled": False}},
+                                    "atmosphere": {"transmittance": None, "path_radiance_w_m2_sr_um": None}}),
+}
+
+
 @pytest.fixture(scope="module")
 def demo():
     return SCENES_DIR / "jacksboro.toml"
 
 
-def _setup(scene_path, method):
-    ov = {"camera": {"resolution": [32, 34]},
-          "render": {"prune_tolerance": 0.0, "method": "passes", "sky_view": "dem", "shader_method": method}}
-    sc = load_scene(scene_path, overrides=ov)
+def _setup(case, method):
+    name, extra = CASES[case]
+    ov = {"render": {"prune_tolerance": 0.0, "method": "passes", "sky_view": "dem", "shader_method": method}}
+    for sec, kv in extra.items():
+        ov.setdefault(sec, {}).update(kv)
+    sc = load_scene(SCENES_DIR / name, overrides=ov)
     prep = render.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
@@ -137,11 +150,13 @@ def _shader_term(bs, job, k, term):
         return render.render_bands(bs, job)
 
 
+@pytest.mark.parametrize("case", list(CASES))
 @pytest.mark.parametrize("method", ["svm", "osl", "lut"])
-def test_each_shader_term_equals_core_on_terrain_with_sky(demo, method):
-    sc, prep, bs, job, k, buf, vd_grid, grid = _setup(demo, method)
+def test_each_shader_term_equals_core_on_terrain_with_sky(case, method):
+    sc, prep, bs, job, k, buf, vd_grid, grid = _setup(case, method)
     cov, core, sky_tol, atol = _core_terms(sc, prep, job, buf, vd_grid, grid)
-    assert cov.sum() > 3000
+    assert cov.sum() > 2000
+    assert np.any(core["sky"] > 0) and np.any(vd_grid < 0.99)           # sky on, partly occluded
     failures = []
     for term in TERMS:
         r = _shader_term(bs, job, k, term)
@@ -161,8 +176,10 @@ def test_each_shader_term_equals_core_on_terrain_with_sky(demo, method):
             failures.append(f"{term}: {bad.sum()} of {bad.size} sample-bands, worst band {job.bands.names[b]} "
                             f"shader {got[i, b]:.6g} core {want[i, b]:.6g} (sky part {core['sky'][i, b]:.4g}, "
                             f"tolerance {tol[i, b]:.2g})")
-        print(f"{method} {term}: max |shader - core| / tolerance {np.max(np.abs(got - want) / tol):.3f}, "
-              f"max relative {np.max(np.abs(got - want) / np.maximum(np.abs(want), atol)):.2e}")
+        rel = np.abs(got - want) / np.maximum(np.abs(want), atol)
+        i, b = np.unravel_index(np.argmax(rel), rel.shape)
+        print(f"{case} {method} {term}: max |shader - core| / tolerance {np.max(np.abs(got - want) / tol):.3f}, "
+              f"max relative {rel[i, b]:.2e} (shader {got[i, b]:.4g}, core {want[i, b]:.4g}, tolerance {tol[i, b]:.2g})")
     assert not failures, "\n".join(failures)
 
 
