@@ -109,7 +109,7 @@ def _setup(case, method):
     k = deferred.supersample_factor(sc["render"]["samples"])
     buf = bdeferred.render_buffers(bs, k, sun_name=job.sun_name)
     _dem, vd_grid, grid, _how = bdeferred.mesh_grid_sky_view(prep, gsd)
-    return sc, prep, bs, job, k, buf, vd_grid, grid
+    return sc, prep, bs, job, k, buf, vd_grid, grid, gsd
 
 
 def _core_terms(sc, prep, job, buf, vd_grid, grid):
@@ -143,6 +143,17 @@ def _core_terms(sc, prep, job, buf, vd_grid, grid):
     return cov, core, sky_tol, atol
 
 
+def _tolerance(term, core, sky_tol, atol, lut_err=0.0):
+    """Per sample and band (W m^-2 sr^-1 um^-1): the module doc's bound for `term`."""
+    rtol = RTOL + lut_err
+    if term == "sky":
+        return sky_tol + (F32 + lut_err) * np.abs(core["sky"]) + 1e-30
+    if term == "total":
+        direct = rtol * np.abs(core["diffuse"] + core["specular"] + core["thermal"]) + atol
+        return direct + sky_tol + (F32 + lut_err) * np.abs(core["sky"])
+    return rtol * np.abs(core[term]) + atol
+
+
 def _shader_term(bs, job, k, term):
     job.settings = dataclasses.replace(job.settings, term=term)
     job.built = {}                                   # every material built afresh for this term
@@ -153,7 +164,7 @@ def _shader_term(bs, job, k, term):
 @pytest.mark.parametrize("case", list(CASES))
 @pytest.mark.parametrize("method", ["svm", "osl", "lut"])
 def test_each_shader_term_equals_core_on_terrain_with_sky(case, method):
-    sc, prep, bs, job, k, buf, vd_grid, grid = _setup(case, method)
+    sc, prep, bs, job, k, buf, vd_grid, grid, _gsd = _setup(case, method)
     cov, core, sky_tol, atol = _core_terms(sc, prep, job, buf, vd_grid, grid)
     assert cov.sum() > 2000
     assert np.any(core["sky"] > 0) and np.any(vd_grid < 0.99)           # sky on, partly occluded
@@ -167,9 +178,7 @@ def test_each_shader_term_equals_core_on_terrain_with_sky(case, method):
         rtol = RTOL + lut_err
         got = r.radiance[cov]
         want = core[term]
-        direct_tol = rtol * np.abs(core["diffuse"] + core["specular"] + core["thermal"]) + atol
-        tol = {"total": direct_tol + sky_tol + (F32 + lut_err) * np.abs(core["sky"]),
-               "sky": sky_tol + (F32 + lut_err) * np.abs(want) + 1e-30}.get(term, rtol * np.abs(want) + atol)
+        tol = _tolerance(term, core, sky_tol, atol, lut_err)
         bad = np.abs(got - want) > tol
         if bad.any():
             i, b = np.argwhere(bad)[np.argmax((np.abs(got - want) / tol)[bad])]
@@ -181,6 +190,31 @@ def test_each_shader_term_equals_core_on_terrain_with_sky(case, method):
         print(f"{case} {method} {term}: max |shader - core| / tolerance {np.max(np.abs(got - want) / tol):.3f}, "
               f"max relative {rel[i, b]:.2e} (shader {got[i, b]:.4g}, core {want[i, b]:.4g}, tolerance {tol[i, b]:.2g})")
     assert not failures, "\n".join(failures)
+
+
+def test_per_pass_equals_deferred_per_pixel_on_terrain_with_sky():
+    """The same comparison per pixel, through both render paths as a render runs them: the
+    per-pass SVM render at the deferred method's point samples (render_bands(supersample=k))
+    against render_deferred (V_d sampled at each point, float64 band arithmetic), demo 32 x 34 px,
+    sky on. Bound: the pixel mean of the per-sample bounds (fully covered pixels). Prints median,
+    p99 and max relative difference (docs/render.md quotes them)."""
+    sc, prep, bs, job, k, buf, vd_grid, grid, gsd = _setup("demo", "svm")
+    cov, core, sky_tol, atol = _core_terms(sc, prep, job, buf, vd_grid, grid)
+    tol_s = np.zeros(buf.alpha.shape + (len(job.bands),))
+    tol_s[cov] = _tolerance("total", core, sky_tol, atol)
+    tol = deferred.block_mean(tol_s, k)
+    d = bdeferred.render_deferred(bs, job, samples=sc["render"]["samples"], h_function=sc["render"]["h_function"],
+                                  to_view=prep.to_view, precision="float64",
+                                  sky_view=bdeferred.sky_view_sampler(prep, gsd))
+    p = render.render_bands(bs, job, supersample=k)
+    full = d.alpha > 0.999
+    assert full.sum() > 900
+    diff = np.abs(p.radiance - d.radiance)[full]
+    rel = diff / np.abs(d.radiance[full])
+    print(f"demo per pixel, per pass (SVM) vs deferred, sky on: {full.sum()} px, relative median "
+          f"{np.median(rel):.2e}, p99 {np.percentile(rel, 99):.2e}, max {rel.max():.2e}; "
+          f"max difference / bound {np.max(diff / tol[full]):.3f}")
+    assert np.all(diff <= tol[full])
 
 
 def test_emission_gate_follows_max_bounces(demo):
