@@ -28,6 +28,7 @@ max_bounces 0, +7-66% of the sky term on 11 of 4039 point samples (docs/shaders.
 """
 import dataclasses
 import math
+import types
 
 import numpy as np
 import pytest
@@ -126,7 +127,7 @@ def _core_terms(sc, prep, job, buf, vd_grid, grid):
     tables, qb = {}, {}
     for c in np.unique(code):
         qb[int(c)], tables[int(c)] = _sky_q_bound(job.params[int(c)], h)
-    il = type("IL", (), {"direct": np.asarray(job.direct, float), "sky": np.asarray(job.sky, float)})()
+    il = types.SimpleNamespace(direct=np.asarray(job.direct, float), sky=np.asarray(job.sky, float))
     tv = np.broadcast_to(np.asarray(prep.to_view, float), nrm.shape)
     core = {t: bandkernel.band_radiance(job.params, code, nrm, s, tv, vis, vd, job.bands, il, h_function=h,
                                         terms=CORE_TERMS[t], temperature_k=job.temperature_k, sky_tables=tables)
@@ -188,7 +189,8 @@ def test_each_shader_term_equals_core_on_terrain_with_sky(case, method):
         rel = np.abs(got - want) / np.maximum(np.abs(want), atol)
         i, b = np.unravel_index(np.argmax(rel), rel.shape)
         print(f"{case} {method} {term}: max |shader - core| / tolerance {np.max(np.abs(got - want) / tol):.3f}, "
-              f"max relative {rel[i, b]:.2e} (shader {got[i, b]:.4g}, core {want[i, b]:.4g}, tolerance {tol[i, b]:.2g})")
+              f"max relative {rel[i, b]:.2e} (shader {got[i, b]:.4g}, core {want[i, b]:.4g}, "
+              f"tolerance {tol[i, b]:.2g})")
     assert not failures, "\n".join(failures)
 
 
