@@ -65,6 +65,7 @@ from .georef import (MESH_COORD_LIMIT_M, PROJECTION_INTERP_TOL_M, WGS84_A, WGS84
                      tm_forward, tm_grid)
 from .library import cached_library  # noqa: F401  (re-export: was defined here)
 from .library_schema import CODE_MAX
+from .textread import check_regular_file
 from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, _sha256,  # noqa: F401
                       check_max_samples, load_npz, read_asc, read_geotiff, read_npz, read_png,
                       write_asc, write_geotiff, write_png)
@@ -268,8 +269,7 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
     """
     t_read = time.perf_counter()
     path = Path(path)
-    if not path.is_file():
-        raise SSMCInputError("no such file", file=path, field="dem")
+    check_regular_file(path, field="dem", what="DEM file")   # a FIFO / device / folder says so
     suffix = path.suffix.lower()
     if suffix not in DEM_SUFFIXES:
         raise SSMCInputError(f"unknown DEM format '{suffix}' (expected one of {DEM_SUFFIXES})",
@@ -418,8 +418,7 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
     max_samples: memory budget in samples, checked against the declared size before decoding.
     """
     path = Path(path)
-    if not path.is_file():
-        raise SSMCInputError("no such file", file=path, field="classmap")
+    check_regular_file(path, field="classmap", what="class map file")   # a FIFO / device / folder says so
     if path.stat().st_size == 0:
         raise SSMCInputError("file is empty", file=path, field="classmap")
     suffix = path.suffix.lower()

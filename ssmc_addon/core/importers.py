@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import SSMCInputError
 from .spectral import BandSet, resample
-from .textread import csv_cells
+from .textread import MAX_TEXT_BYTES, check_regular_file, csv_cells, read_bytes_bounded
 
 __all__ = ["Spectrum", "SpectralLibraryFile", "read_csv_spectrum", "read_envi_sli", "spectrum_to_w", "grid_count",
            "entry_from_spectrum", "MU0_UNCERTAINTY_RANGE", "DEFAULT_STEP_UM", "sha256_file"]
@@ -142,11 +142,7 @@ def read_csv_spectrum(path, wavelength_unit: str | None = None, scale: float | N
     ``#`` comment lines. ``scale`` multiplies the reflectance (0.01 for percent)."""
     path = Path(path)
     name = name or path.stem
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise SSMCInputError(f"cannot read: {exc.strerror or exc}", file=path, entry=name,
-                             field="(file)") from None
+    raw = read_bytes_bounded(path, max_bytes=MAX_TEXT_BYTES, entry=name, what="spectrum CSV")
     if b"\x00" in raw:
         raise SSMCInputError("binary data (NUL bytes): not a CSV text file", file=path, entry=name,
                              field="(file)")
@@ -274,8 +270,10 @@ def read_envi_sli(path) -> SpectralLibraryFile:
     for p, what in ((hdr, "header"), (data, "data file")):
         if not p.exists():
             raise SSMCInputError(f"ENVI {what} not found", file=p, entry="?", field="(file)")
+    check_regular_file(data, entry="?", what="ENVI spectral library data file")
     try:
-        htext = hdr.read_bytes().decode("utf-8", errors="strict")
+        htext = read_bytes_bounded(hdr, max_bytes=MAX_TEXT_BYTES, entry="?", field="(header)",
+                                   what="ENVI header").decode("utf-8", errors="strict")
     except UnicodeDecodeError:
         raise SSMCInputError("header is not text", file=hdr, entry="?", field="(header)") from None
     h = parse_envi_header(htext, hdr)

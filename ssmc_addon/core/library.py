@@ -41,7 +41,7 @@ from . import library_schema as schema
 from . import paramspec
 from .atomic import atomic_write_text
 from .paths import LIBRARY_DIR
-from .textread import parse_toml
+from .textread import parse_toml, read_bytes_bounded
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -82,15 +82,10 @@ def read_entry_file(path) -> tuple[dict | None, list[SSMCInputError]]:
     def fail(msg, field=None, code=None):
         return None, [SSMCInputError(msg, file=path, entry=code if code is not None else "?", field=field)]
 
-    try:
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            return fail(f"file is {size} bytes; an entry is at most {MAX_FILE_BYTES} bytes", "(file)")
-        raw = path.read_bytes()
-    except IsADirectoryError:
-        return fail("is a directory, not an entry file", "(file)")
-    except OSError as exc:
-        return fail(f"cannot read: {exc.strerror or exc}", "(file)")
+    try:   # regular files of bounded size only (a FIFO or /dev/zero behind an entry name)
+        raw = read_bytes_bounded(path, max_bytes=MAX_FILE_BYTES, entry="?", what="entry file")
+    except SSMCInputError as exc:
+        return None, [exc]
     if not raw.strip():
         return fail("empty file (an entry needs schema_version, code, name, class, params, provenance)",
                     "(file)")
@@ -545,7 +540,11 @@ def write_entry(entry_or_dict, path, overwrite: bool = False, *, bundled: bool =
         existing = None
         for f in _files_in(path):
             d, _ = read_entry_file(f)
-            c = d["code"] if d else schema.guess_code(f.read_text(errors="replace"))
+            try:
+                c = d["code"] if d else schema.guess_code(
+                    read_bytes_bounded(f, max_bytes=MAX_FILE_BYTES).decode("utf-8", errors="replace"))
+            except SSMCInputError:   # not a regular file of bounded size: holds no code
+                c = None
             if c == code:
                 existing = f
                 break

@@ -245,9 +245,10 @@ def read_measurements(path, *, quantity: str | None = None, percent: bool = Fals
     `percent=True` divides the values (and sigma) by 100."""
     path = Path(path)
     src = str(path)
-    if not path.is_file():
+    if not path.exists():
         raise SSMCInputError("measurement file not found", file=src)
-    raw = path.read_bytes()
+    from .textread import MAX_TEXT_BYTES, read_bytes_bounded
+    raw = read_bytes_bounded(path, max_bytes=MAX_TEXT_BYTES, field=None, what="measurement CSV")
     if b"\x00" in raw[:4096]:
         raise SSMCInputError("not a text CSV file (binary content)", file=src)
     try:

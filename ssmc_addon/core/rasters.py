@@ -28,6 +28,7 @@ import numpy as np
 from ..errors import SSMCInputError
 from .atomic import atomic_path, atomic_write_bytes
 from .georef import crs_is_geographic
+from .textread import check_regular_file, read_bytes_bounded
 
 __all__ = ["read_geotiff", "read_asc", "read_npz", "read_png", "write_png", "write_asc",
            "write_geotiff"]
@@ -91,6 +92,19 @@ MAX_SAMPLES = 1 << 26
 BYTES_PER_SAMPLE = 120
 
 
+#: File-size limits of the formats read whole (ESRI ASCII, PNG), from the memory budget: an ASCII
+#: sample is at most ~32 characters ("-1234.56789012345678e+00 " and a line end), a PNG sample at
+#: most 2 bytes + the filter byte per row, compressed (zlib's worst case expands by 0.03 %), plus
+#: 1 MiB for headers and ancillary chunks.
+ASC_BYTES_PER_SAMPLE = 32
+PNG_BYTES_PER_SAMPLE = 3
+
+
+def max_file_bytes(max_samples, bytes_per_sample) -> int:
+    """The largest file a reader of a format read whole accepts for this sample budget (bytes)."""
+    return int(max_samples) * int(bytes_per_sample) + (1 << 20)
+
+
 def check_max_samples(max_samples, *, file=None):
     """The budget itself: a positive integer."""
     if isinstance(max_samples, bool) or not isinstance(max_samples, (int, np.integer)) \
@@ -135,6 +149,7 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
     predictors 2 and 3, ZSTD, ...).
     """
     import tifffile
+    check_regular_file(path, field="dem", what="GeoTIFF")   # tifffile would open a FIFO / device
     try:
         with tifffile.TiffFile(path) as tif:
             if not tif.pages:
@@ -366,8 +381,11 @@ def read_asc(path, *, crs=None, max_samples=MAX_SAMPLES):
     The header's nrows x ncols is checked against `max_samples` before the body is parsed.
     crs: the CRS the user states (a geographic name makes the grid lon/lat); else the `.prj`
     sidecar's WKT decides; with neither, projected metres are assumed (with a warning)."""
+    path = Path(path)
+    raw = read_bytes_bounded(path, max_bytes=max_file_bytes(max_samples, ASC_BYTES_PER_SAMPLE),
+                             field="dem", what="ESRI ASCII grid")
     try:
-        text = path.read_text(encoding="ascii")
+        text = raw.decode("ascii")
     except UnicodeDecodeError:
         raise SSMCInputError("not an ESRI ASCII grid (non-ASCII bytes)", file=path,
                              field="dem") from None
@@ -428,8 +446,9 @@ def read_asc(path, *, crs=None, max_samples=MAX_SAMPLES):
     if crs is not None:
         geographic = crs_is_geographic(crs)
         extra["crs_stated_by_user"] = crs
-    elif prj.is_file():
-        wkt = prj.read_text(encoding="utf-8", errors="replace").strip()
+    elif prj.exists():   # a .prj that is a FIFO / device / too large: refused (read_bytes_bounded)
+        wkt = read_bytes_bounded(prj, max_bytes=1 << 20, field=".prj", what="WKT sidecar (.prj)"
+                                 ).decode("utf-8", errors="replace").strip()
         extra["prj_wkt"] = wkt
         geographic = wkt.upper().startswith("GEOGCS") or wkt.upper().startswith("GEOGCRS")
         crs = wkt.split('"')[1] if '"' in wkt else wkt[:60]
@@ -463,6 +482,7 @@ def load_npz(path, names, *, max_samples=MAX_SAMPLES, what="dem"):
     declared shape is checked against `max_samples` before it is read; other members are never
     read. Callers decide what a missing name means."""
     out = {}
+    check_regular_file(path, field=what, what=".npz file")   # numpy would open a FIFO / device
     try:
         with np.load(path, allow_pickle=False) as d:
             for k in names:
@@ -537,7 +557,8 @@ def read_png(path, *, unfilter="auto", max_samples=MAX_SAMPLES):
     inflated, and inflating stops at the declared size (a small file cannot expand past it).
     """
     path = Path(path)
-    data = path.read_bytes()
+    data = read_bytes_bounded(path, max_bytes=max_file_bytes(max_samples, PNG_BYTES_PER_SAMPLE),
+                              field="dem", what="PNG heightmap")
     if not data.startswith(_PNG_SIG):
         raise SSMCInputError("not a PNG file (bad signature)", file=path, field="dem")
     pos, ihdr, idat, ended = 8, None, [], False

@@ -586,7 +586,7 @@ def write_table(path, *, bands="rgb", progress=None, library=None, **options):
     text = None
     if p.exists():               # checked before the (slow) mapping: nothing is computed in vain
         from .textread import read_text
-        text = read_text(p)
+        text = read_text(p, field="--table", what="Markdown table file")
         if TABLE_BEGIN not in text or TABLE_END not in text:
             raise SSMCInputError(f"has no {TABLE_BEGIN} / {TABLE_END} markers; refusing to overwrite it",
                                  file=str(p), field="--table")

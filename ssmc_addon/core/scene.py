@@ -325,12 +325,10 @@ def load_scene(path, *, overrides: dict | None = None) -> Scene:
     """Read, default-fill and validate a scene file. `overrides` ({section: {key: value}}) are
     applied on top of the file before validation (used by the CLI and tests)."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise SSMCInputError("scene file not found", file=path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SSMCInputError(f"cannot read scene file: {exc}", file=path) from exc
+    from .textread import read_text
+    text = read_text(path, field=None, what="scene file (TOML)")   # regular files of bounded size only
     raw = parse_scene_text(text, file=path)
     if overrides:
         for sec, kv in overrides.items():
@@ -392,20 +390,34 @@ def validate_scene(raw: dict, *, file=None, base_dir=None) -> Scene:
     return Scene(path=Path(file) if file is not None else None, data=data, file_hashes=hashes)
 
 
-def _resolve_file(rel, base_dir, file, section, key, hashes, hkey=None):
+def _resolve_file(rel, base_dir, file, section, key, hashes, hkey=None, *, dir_ok=False):
+    """The absolute path of an input the scene names, hashed into ``hashes``: a regular file (or,
+    with ``dir_ok``, a directory: a library path, whose entry files are hashed); a FIFO, device or
+    socket is refused here, before anything opens it (textread.check_regular_file)."""
+    from .textread import check_regular_file
     p = Path(rel).expanduser()
     if not p.is_absolute():
-        p = (base_dir / p).resolve()
+        p = base_dir / p
+    given, p = p, p.resolve()   # messages name the path as written (a link to /dev/zero says so)
     if not p.exists():
         raise _err(f"file not found: {p}", file, section, key)
-    if p.is_file():
-        hashes[hkey or f"{section}.{key}"] = _sha256_file(p)
-    else:  # a directory (library path): hash the sorted TOML files in it
+    if dir_ok and p.is_dir():   # a library path: hash its entry files (the ones the library reads)
+        from .library import _files_in
         h = hashlib.sha256()
-        for q in sorted(p.rglob("*.toml")):
+        for q in _files_in(p):
+            try:
+                check_regular_file(q, what="library entry file")
+            except SSMCInputError as exc:
+                raise _err(f"{q}: {exc.message}", file, section, key) from None
             h.update(str(q.relative_to(p)).encode())
             h.update(_sha256_file(q).encode())
         hashes[hkey or f"{section}.{key}"] = h.hexdigest()
+        return str(p)
+    try:
+        check_regular_file(given, what=f"[{section}] {key} file")
+    except SSMCInputError as exc:
+        raise _err(f"{given}: {exc.message}", file, section, key) from None
+    hashes[hkey or f"{section}.{key}"] = _sha256_file(p)
     return str(p)
 
 
@@ -431,7 +443,7 @@ def _check_library(data, file, base_dir, hashes):
         if not isinstance(p, str):
             raise _err(f"expected a path string, got {p!r}", file, "library", f"paths[{k}]")
         out.append(_resolve_file(p, base_dir, file, "library", f"paths[{k}]", hashes,
-                                 hkey=f"library.paths[{k}]"))
+                                 hkey=f"library.paths[{k}]", dir_ok=True))
     data["library"]["paths"] = out
 
 

@@ -120,11 +120,9 @@ def read_srf_table(path) -> list[dict]:
     >= 0 (any scale; peak-normalised here). '#' lines are comments. Centre = response-weighted mean
     wavelength, FWHM = width between the outermost half-maximum crossings."""
     path = Path(path)
-    try:
-        lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip() and not ln.startswith("#")]
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SSMCInputError(f"cannot read: {exc}", file=path, field="srf_table") from exc
-    from .textread import csv_cells
+    from .textread import csv_cells, read_text
+    text = read_text(path, field="srf_table", what="spectral response table (CSV)")   # regular, bounded
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
     rows = [csv_cells(ln, file=path, field="srf_table") for ln in lines]   # csv.Error -> SSMCInputError
     if len(rows) < 3 or len(rows[0]) < 2 or rows[0][0].strip() != "wavelength_um":
         raise SSMCInputError("expected a header 'wavelength_um,<band>,...' and at least 2 rows",
