@@ -109,9 +109,12 @@ def read_render(exr_path, json_path=None) -> Image:
     from .outputs import RADIANCE_UNIT, read_exr
     from .sensor import to_bandset
     from .textread import parse_json, read_text
+    from .atomic import check_plain_name
+    from .textread import check_regular_file
     exr_path = Path(exr_path)
-    if not exr_path.is_file():
+    if not exr_path.exists():
         raise SSMCInputError("image not found", file=exr_path, field="IMAGE")
+    check_regular_file(exr_path, field="IMAGE", what="OpenEXR image")   # a FIFO / device says so
     try:
         ch, header, hmeta = read_exr(exr_path)
     except SSMCInputError:
@@ -120,11 +123,18 @@ def read_render(exr_path, json_path=None) -> Image:
         raise SSMCInputError(f"not a readable OpenEXR file: {exc}", file=exr_path, field="IMAGE") from exc
     if json_path is None:
         name = ((hmeta or {}).get("files") or {}).get("json", "render.json")
+        # the header names the metadata file beside the image by plain name ([output] json, default
+        # render.json); a path (absolute, with a separator or ..) is never followed: --meta gives one
+        why = check_plain_name(name, suffix=".json")
+        if why:
+            raise SSMCInputError(f"names {why}: only a sibling file by plain name (default render.json) "
+                                 f"is read from the image's header; give another metadata file with --meta",
+                                 file=exr_path, field="ssmc_metadata.files.json")
         json_path = exr_path.parent / name
     json_path = Path(json_path)
-    if not json_path.is_file():
+    if not json_path.exists():
         raise SSMCInputError("the image's metadata (render.json) is missing", file=json_path, field="--meta")
-    meta = parse_json(read_text(json_path), file=json_path)
+    meta = parse_json(read_text(json_path, field="--meta", what="render.json"), file=json_path)
     if not isinstance(meta, dict) or meta.get("format") != "ssmc-render/1":
         raise SSMCInputError("not an SSMC render.json (format ssmc-render/1)", file=json_path, field="format")
 
@@ -229,9 +239,9 @@ def read_generic(path) -> Image:
     from .outputs import RADIANCE_UNIT, geometry_layers
     from .rasters import read_geotiff
     from .sensor import to_bandset
-    from .textread import parse_json, read_text
+    from .textread import check_regular_file, parse_json, read_text
     path = Path(path)
-    doc = parse_json(read_text(path), file=path)
+    doc = parse_json(read_text(path, field="LAYOUT", what="generic layout (JSON)"), file=path)
 
     def need(d, key, where, types=None):
         if not isinstance(d, dict) or key not in d:
@@ -250,8 +260,12 @@ def read_generic(path) -> Image:
     def file_of(rel, field):
         p = Path(rel)
         p = p if p.is_absolute() else base / p
-        if not p.is_file():
+        if not p.exists():
             raise SSMCInputError(f"file not found: {p}", file=path, field=field)
+        try:
+            check_regular_file(p, what="raster")
+        except SSMCInputError as exc:
+            raise SSMCInputError(f"{p}: {exc.message}", file=path, field=field) from None
         return p
 
     dem = read_dem(file_of(need(doc, "dem", "", str), "dem"))

@@ -274,9 +274,31 @@ def write_exr(path, channels: dict, metadata: dict, *, compression: str = "piz",
             OpenEXR.set_global_thread_count(before)
 
 
-def read_exr(path):
-    """(channels {name: array}, header dict, metadata dict) of an SSMC render EXR."""
+#: Memory budget of `read_exr`: the decoded pixels an EXR declares (width x height x channels x 4
+#: bytes: float32, half counted as 4) are checked against it from the header alone, before any pixel
+#: is decoded (a 35 KB file can declare 60000 x 60000 px = 13.4 GiB per channel). 8 GiB: a 4096 x
+#: 4096 render with 10 bands and its geometry layers holds ~1.5 GiB.
+EXR_MAX_BYTES = 8 << 30
+
+
+def read_exr(path, *, max_bytes: int = EXR_MAX_BYTES, field: str = "IMAGE"):
+    """(channels {name: array}, header dict, metadata dict) of an SSMC render EXR. Only a regular
+    file is opened (textread.check_regular_file), and its declared size (header only) is checked
+    against ``max_bytes`` before the pixels are read; either -> SSMCInputError naming the file."""
     import OpenEXR
+
+    from .textread import check_regular_file
+    check_regular_file(path, field=field, what="OpenEXR image")
+    header = dict(OpenEXR.File(str(path), header_only=True).header())
+    lo, hi = header.get("dataWindow", ((0, 0), (-1, -1)))
+    width, height = int(hi[0]) - int(lo[0]) + 1, int(hi[1]) - int(lo[1]) + 1
+    nch = len(header.get("channels") or ())
+    need = max(width, 0) * max(height, 0) * max(nch, 1) * 4
+    if need > max_bytes:
+        raise SSMCInputError(
+            f"declares {width} x {height} px x {nch} channels = {need / 2**30:.1f} GiB of float32 "
+            f"pixels (dataWindow), above the memory budget of {max_bytes / 2**30:.1f} GiB; refused "
+            f"before reading the pixels", file=path, field=f"{field} dataWindow")
     f = OpenEXR.File(str(path))
     header = dict(f.header())
     chans = {k: np.asarray(v.pixels) for k, v in f.channels().items()}
