@@ -11,7 +11,8 @@ same dir + os.replace)"). The recipe, for each helper:
 
 If anything fails before step 3 the temporary file is removed and the destination is untouched; the
 exception propagates. A process killed with SIGKILL mid-write can leave a stray ``.<name>.*.tmp*``
-file behind but never a damaged destination; `cleanup_stale_temps` removes such leftovers.
+file behind but never a damaged destination; `cleanup_stale_temps` removes such leftovers (only
+names with this program's owner tag whose owner is dead: never a name the user made).
 
 API
 - ``atomic_write_bytes(path, data, *, mode=None) -> Path``
@@ -24,6 +25,7 @@ API
   on a clean exit it replaces ``path`` (see its docstring for the exact guarantee).
 - ``cleanup_stale_temps(directory, older_than_s=3600, *, prefix=".") -> list[Path]``.
 - ``check_plain_name(name, *, suffix=None) -> str | None``: why ``name`` is not a plain file name.
+- ``check_distinct_files(inputs, outputs)``: no output of a command is an input or another output.
 - ``dir_lock(directory, ...)``: exclusive lock file (pid, host, start time; O_EXCL; stale ones of
   dead processes taken over).
 - ``output_run(out_dir, ...) -> OutputRun``: lock + recovery + private run folder for a multi-file
@@ -35,8 +37,8 @@ API
 
 Temporary names carry their owner: ``.<dest name>.~<pid>-<host>~<random>.tmp<suffix>`` (``host`` is
 6 hex digits of the host name's SHA-1), so a later run decides exactly whether the writer is dead
-(same host and that pid is not running) instead of guessing by age; only names without that tag (or
-from another host) fall back to the age rule.
+(same host and that pid is not running) instead of guessing by age; names without that tag (or
+from another host) are never removed, whatever their age.
 
 ``mode`` is the permission bits of a new file; by default an existing destination keeps its mode and
 a new one gets ``0o666 & ~umask`` (what ``open(path, "w")`` would give), not mkstemp's 0o600.
@@ -70,6 +72,7 @@ __all__ = [
     "atomic_dir_publish",
     "cleanup_stale_temps",
     "check_plain_name",
+    "check_distinct_files",
     "dir_lock",
     "output_run",
     "OutputRun",
@@ -261,6 +264,11 @@ def atomic_dir_publish(path) -> Iterator[Path]:
 # --- owners of temporary names --------------------------------------------------------------------
 
 _TAG_RE = re.compile(r"~(\d+)-([0-9a-f]{6})~")
+# The whole shape of a temporary name this program makes (mkstemp/mkdtemp add 8 random characters
+# from [a-z0-9_]; a tile attempt none): ``<prefix...>~<pid>-<host>~<random>.tmp[<suffix>]`` or
+# ``...~<random>.old``. Only such names are ever removed by `cleanup_stale_temps` (a user's
+# ``.env.tmpl`` or ``.bashrc.old`` never matches).
+_TEMP_NAME_RE = re.compile(r"~(\d+)-([0-9a-f]{6})~[a-z0-9_]*(?:\.tmp(?:\.[^.~/\\]+)?|\.old)\Z")
 
 
 def _host_tag() -> str:
@@ -307,8 +315,9 @@ def _proc_start(pid: int) -> str | None:
 
 
 def _owner_state(name: str) -> str:
-    """'dead', 'alive' (or cannot tell: another host) or 'untagged' for a temporary name."""
-    m = _TAG_RE.search(name)
+    """'dead', 'alive', 'foreign' (another host: cannot tell) or 'untagged' for a name: 'untagged'
+    unless the whole name has the shape of this module's temporaries (`_TEMP_NAME_RE`)."""
+    m = _TEMP_NAME_RE.search(name)
     if m is None:
         return "untagged"
     if m.group(2) != _host_tag():
@@ -323,38 +332,82 @@ def _rm(p: Path) -> None:
         p.unlink()
 
 
+def _warn(text: str) -> None:
+    print(f"ssmc_addon: warning: {text}", file=sys.stderr)
+
+
 def cleanup_stale_temps(directory, older_than_s: float = 3600.0, *, prefix: str = ".") -> list[Path]:
-    """Remove temporaries left by killed writers in ``directory`` (not recursive): names starting
-    with ``prefix`` that contain ``.tmp`` or end in ``.old``. A name with an owner tag is removed
-    when its process is dead (same host, pid not running: decided exactly, whatever its age) and
-    kept while it runs; an untagged name (older versions) or one from another host is removed when
-    older than ``older_than_s`` seconds. A run folder (`output_run`) whose publication was cut
-    short is left for `OutputRun` recovery, which needs the output folder's lock. Returns what
-    was removed."""
+    """Remove the temporaries killed writers of this program left in ``directory`` (not
+    recursive): names starting with ``prefix`` that have the whole shape of this module's
+    temporary names, ``<prefix...>~<pid>-<host>~<random>.tmp[<suffix>]`` or ``....old``, whose
+    owner is dead (this host, pid not running). Nothing else is ever removed, whatever its age: a
+    live owner's, another host's (cannot tell) and every name without that owner tag (the user's
+    ``.env.tmpl``, ``.bashrc.old``, a folder ``.config.old``; temporaries of versions before the
+    tag) are kept. A run folder (`output_run`) whose publication was cut short is left for
+    `OutputRun` recovery, which needs the output folder's lock. A dead owner's temporary that cannot
+    be removed (another user's, in the shared system temporary folder) is skipped with a warning on
+    stderr. Returns what was removed. (``older_than_s`` is kept for callers; it no longer decides
+    anything: age never makes a name ours.)"""
     directory = Path(directory)
     removed: list[Path] = []
     if not directory.is_dir():
         return removed
-    now = time.time()
-    for p in directory.iterdir():
+    try:
+        listing = list(directory.iterdir())
+    except OSError as exc:
+        _warn(f"cannot list {directory} to remove dead processes' temporaries ({exc.strerror or exc}); skipped")
+        return removed
+    for p in listing:
         name = p.name
-        if not name.startswith(prefix):
-            continue
-        if TEMP_MARK not in name and not name.endswith(".old"):
+        if not name.startswith(prefix) or _owner_state(name) != "dead":
             continue
         try:
-            state = _owner_state(name)
-            if state == "alive":
-                continue
-            if state != "dead" and now - p.lstat().st_mtime < older_than_s:
-                continue
             if name.startswith(_RUN_PREFIX) and (p / _JOURNAL).exists():
                 continue   # a publication to roll back: only under the folder's lock
             _rm(p)
             removed.append(p)
         except FileNotFoundError:
             continue
+        except OSError as exc:   # e.g. another user's, in /tmp: not ours to force
+            _warn(f"cannot remove {p}, a temporary left by a dead process ({type(exc).__name__}: "
+                  f"{exc.strerror or exc}); skipped")
     return removed
+
+
+# --- inputs and outputs of one command are distinct files ---------------------------------------
+
+def _file_key(path) -> tuple:
+    """What identifies the file ``path`` names: (device, inode) when it exists (symbolic and hard
+    links to one file agree), else its absolute path with symbolic links resolved."""
+    try:
+        st = os.stat(path)
+        return ("inode", st.st_dev, st.st_ino)
+    except OSError:
+        return ("path", os.path.normcase(str(Path(path).expanduser().resolve())))
+
+
+def check_distinct_files(inputs, outputs) -> None:
+    """Refuse a command whose outputs collide: ``inputs`` and ``outputs`` are (label, path)
+    pairs (label: the option or argument that names it, e.g. "--report", "MEASUREMENTS"; a None
+    path is skipped). An output that is the same file as an input (it would replace what was
+    read) or as another output (one would replace the other) raises `SSMCInputError` naming both
+    labels and the file. Same file = same (device, inode) for files that exist (symbolic and hard
+    links included), same resolved path otherwise. Call it before any work or write."""
+    inputs, seen = list(inputs), {}
+    for label, p in inputs:
+        if p is not None:
+            seen.setdefault(_file_key(p), label)
+    for label, p in outputs:
+        if p is None:
+            continue
+        key = _file_key(p)
+        if key in seen:
+            other = seen[key]
+            what = "an input it reads" if any(other == lb for lb, _ in inputs) else "another output"
+            raise SSMCInputError(f"names the same file as {other} ({what}); an output never replaces "
+                                 f"an input or another output: give {label} another file",
+                                 file=p, field=label)
+        seen[key] = label
 
 
 # --- plain output names -----------------------------------------------------------------------------
@@ -459,38 +512,46 @@ SYSTEM_TEMP_PREFIXES = ("ssmc_cli_", "ssmc_render_", "ssmc_osl_", "ssmc_shader_"
 
 def cleanup_system_temps(prefixes=SYSTEM_TEMP_PREFIXES, older_than_s: float = 3600.0) -> list[Path]:
     """Remove this extension's folders that dead processes left in the system temporary folder:
-    `private_tempdir` folders of those prefixes whose owner is dead, and the empty, untagged
-    ``ssmc_render_*`` folders older versions leaked (tempfile.TemporaryDirectory, killed) once
-    older than ``older_than_s``. Returns what was removed."""
+    `private_tempdir` folders of those prefixes whose owner is dead (`cleanup_stale_temps`: one
+    that cannot be removed, another user's, is skipped with a warning). Untagged names are never
+    removed (the empty ``ssmc_render_*`` folders versions before the owner tag leaked stay: they
+    cannot be told from someone else's). Returns what was removed."""
     base = Path(tempfile.gettempdir())
     removed: list[Path] = []
     for prefix in prefixes:
         removed += cleanup_stale_temps(base, older_than_s, prefix=prefix)
-    now = time.time()
-    for p in base.glob("ssmc_render_*"):
-        try:
-            if (p.is_dir() and not p.is_symlink() and _TAG_RE.search(p.name) is None
-                    and now - p.lstat().st_mtime > older_than_s and not any(p.iterdir())):
-                p.rmdir()
-                removed.append(p)
-        except OSError:
-            continue
     return removed
 
 
 # --- exclusive lock on an output folder -------------------------------------------------------------
 
 LOCK_NAME = ".ssmc.lock"
-_STALE_EMPTY_S = 10.0   # an empty/unreadable lock older than this was left by a crash between create and write
+_STALE_EMPTY_S = 10.0   # an empty/unreadable lock older than this was left by a crash between create and
+                        # write (versions before the lock was written in full before it got its name)
 
 
-def _read_lock(path: Path):
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
+_MAX_LOCK_BYTES = 64 << 10   # a lock this program writes is ~300 bytes
+
+
+def _read_lock(path: Path, *, field: str = "--out"):
+    """The owner document of a lock file; None when there is none; {} when it is empty or damaged.
+    A lock name that is not a regular file of at most 64 KiB (a FIFO, /dev/zero, a folder, ...) was
+    not made by this program: SSMCInputError naming it (it is never read, waited on or removed)."""
+    from .textread import read_bytes_bounded
+    if not os.path.lexists(path):
         return None
-    except (OSError, ValueError, UnicodeDecodeError):
+    try:
+        raw = read_bytes_bounded(path, max_bytes=_MAX_LOCK_BYTES, field=field, what="lock file")
+    except SSMCInputError as exc:
+        if not os.path.lexists(path):
+            return None                   # released meanwhile
+        raise SSMCInputError(f"{exc.message}; this is not a lock this program wrote: remove {path} "
+                             f"yourself if it is not needed", file=path.parent, field=field) from None
+    try:
+        doc = json.loads(raw.decode("utf-8"))
+    except (ValueError, UnicodeDecodeError):
         return {}
+    return doc if isinstance(doc, dict) else {}
 
 
 def _owner_alive(owner: dict) -> bool:
@@ -504,15 +565,39 @@ def _owner_alive(owner: dict) -> bool:
 
 
 def _create_exclusive(path: Path, doc: dict) -> bool:
+    """Create the lock ``path`` holding ``doc`` if no file of that name exists (False otherwise).
+    The document is written in full into an owner-tagged temporary first, and only then given the
+    lock's name with ``os.link`` (which fails if the name exists: as exclusive as O_EXCL), so the
+    lock is never seen empty or half-written; a process killed before the link leaves only the
+    temporary, which the next run's cleanup removes (its owner is dead). Where hard links are not
+    supported, O_CREAT|O_EXCL and a write (the empty window of one write; see `_is_stale`)."""
+    if os.path.lexists(path):
+        return False                       # taken (or something else there): no temporary needed
+    text = (json.dumps(doc) + "\n").encode("utf-8")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{owner_tag()}", suffix=TEMP_MARK, dir=path.parent)
     try:
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-    except FileExistsError:
-        return False
-    with os.fdopen(fd, "w", encoding="utf-8") as fh:
-        fh.write(json.dumps(doc) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    return True
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        except OSError:                    # no hard links on this filesystem
+            try:
+                lfd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                return False
+            with os.fdopen(lfd, "wb") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+        _fsync_dir(path.parent)
+        return True
+    finally:
+        _unlink_quiet(Path(tmp))
 
 
 def _is_stale(path: Path, owner) -> bool:
@@ -553,8 +638,11 @@ def _take_over(lock: Path, owner: dict, me: dict) -> None:
 def dir_lock(directory, *, what: str = "render", lock_name: str = LOCK_NAME, field: str = "--out"):
     """Hold an exclusive lock on ``directory`` (which must exist) while the block runs.
 
-    The lock is the file ``directory/lock_name`` created with O_CREAT|O_EXCL, holding JSON
-    ``{pid, host, proc_start, started_utc, started, what, argv}``. A lock whose owner is dead (same
+    The lock is the file ``directory/lock_name`` holding JSON ``{pid, host, proc_start,
+    started_utc, started, what, argv}``, written in full under a temporary name and then linked to
+    the lock's name (exclusive like O_CREAT|O_EXCL; `_create_exclusive`), so a kill can never leave
+    it empty. A lock name that is not a regular file (a FIFO, a link to /dev/zero) is refused with
+    `SSMCInputError`, never read or removed. A lock whose owner is dead (same
     host, pid not running, or the pid now belongs to a process started later) is taken over. A
     live owner (or one on another host, which cannot be checked) makes this raise
     `SSMCInputError` (exit 2) naming the folder, the owner's pid, host and start time. Released
@@ -565,7 +653,7 @@ def dir_lock(directory, *, what: str = "render", lock_name: str = LOCK_NAME, fie
     for _ in range(100):
         if _create_exclusive(lock, me):
             break
-        owner = _read_lock(lock)
+        owner = _read_lock(lock, field=field)
         if owner is None:
             continue                      # released meanwhile
         if _is_stale(lock, owner):
@@ -583,8 +671,11 @@ def dir_lock(directory, *, what: str = "render", lock_name: str = LOCK_NAME, fie
     try:
         yield lock
     finally:
-        if _read_lock(lock) == me:
-            _unlink_quiet(lock)
+        try:
+            if _read_lock(lock, field=field) == me:
+                _unlink_quiet(lock)
+        except SSMCInputError:
+            pass                          # replaced by something else meanwhile: not ours to remove
 
 
 # --- one run writing a set of files into an output folder ---------------------------------------

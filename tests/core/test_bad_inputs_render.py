@@ -287,8 +287,10 @@ def test_cleanup_removes_dead_owners_exactly_and_keeps_live_ones(tmp_path):
     keep = tmp_path / "radiance.exr"
     keep.write_text("ok")
     removed = atomic.cleanup_stale_temps(tmp_path)
-    assert sorted(removed) == sorted(fresh_dead + [run_dir, legacy_old])
-    assert sorted(x.name for x in tmp_path.iterdir()) == sorted([live.name, legacy_new.name, keep.name])
+    # untagged names are never removed, whatever their age (they may be the user's: issue 25 item 1)
+    assert sorted(removed) == sorted(fresh_dead + [run_dir])
+    assert sorted(x.name for x in tmp_path.iterdir()) == sorted([live.name, legacy_old.name, legacy_new.name,
+                                                                 keep.name])
 
 
 def test_private_tempdir_removed_on_error_and_dead_ones_cleaned(tmp_path):

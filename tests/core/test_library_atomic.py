@@ -108,14 +108,20 @@ def test_dir_publish_new_replace_and_abort(tmp_path):
 
 
 def test_cleanup_stale_temps(tmp_path):
-    stale = tmp_path / ".x.toml.abc.tmp.toml"
+    # only a temporary with this program's owner tag whose owner is dead goes; an untagged one of
+    # any age (it may be the user's) stays (issue 25 item 1)
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    stale = tmp_path / f".x.toml.{atomic.owner_tag(p.pid)}abc.tmp.toml"
     stale.write_text("half")
+    untagged = tmp_path / ".x.toml.abc.tmp.toml"
+    untagged.write_text("half")
     keep = tmp_path / "x.toml"
     keep.write_text("ok")
     old = time.time() - 7200
-    os.utime(stale, (old, old))
+    os.utime(untagged, (old, old))
     removed = cleanup_stale_temps(tmp_path)
-    assert removed == [stale] and keep.exists()
+    assert removed == [stale] and keep.exists() and untagged.read_text() == "half"
 
 
 _KILL_CHILD = r"""
