@@ -156,10 +156,20 @@ def run(args) -> int:
         if not folder.is_dir():
             raise SSMCInputError(f"folder {folder} does not exist", file=pth, field=label)
         refuse_bundled(pth, field=label, entry=args.code)   # before the fit, nothing written
+    base = (out if out is not None and out.suffix == ".toml" else
+            (out or Path.cwd()) / entry_filename({"code": args.code, "name": args.name}))
+    stem = base.with_suffix("")
+    report_path = Path(args.report) if args.report else stem.with_name(stem.name + ".fit.json")
+    figure_path = Path(args.figure) if args.figure else stem.with_name(stem.name + ".fit.png")
+    # no output may be an input or another output (same file after symlinks / hard links): before
+    # the fit, so that nothing is computed in vain and nothing is replaced
+    from ..core.atomic import check_distinct_files
+    check_distinct_files([("MEASUREMENTS", f) for f in args.measurements],
+                         ([] if args.dry_run else [("--out", base)])
+                         + [("--report", report_path), ("--figure", figure_path)])
     if not args.dry_run:
         check_code_free(args.code, overwrite=args.overwrite, target=out)
-        target = (out if out is not None and out.suffix == ".toml" else
-                  (out or Path.cwd()) / entry_filename({"code": args.code, "name": args.name}))
+        target = base
         if target.exists() and not args.overwrite:  # say so before spending time on the fit
             raise SSMCInputError("file exists; refusing to overwrite (use --overwrite)", file=target,
                                  entry=args.code, field="--out")
@@ -180,12 +190,6 @@ def run(args) -> int:
         data, _ = render_entry(entry)  # validated before anything is written
         if out is None:
             out = Path.cwd() / entry_filename(data)
-    base = (out if out is not None and out.suffix == ".toml" else
-            (out or Path.cwd()) / entry_filename({"code": args.code, "name": args.name}))
-    stem = base.with_suffix("")
-    report_path = Path(args.report) if args.report else stem.with_name(stem.name + ".fit.json")
-    figure_path = Path(args.figure) if args.figure else stem.with_name(stem.name + ".fit.png")
-
     written = None
     if entry is not None and not args.dry_run:
         from ..core.library import write_entry
