@@ -65,10 +65,10 @@ from .georef import (MESH_COORD_LIMIT_M, PROJECTION_INTERP_TOL_M, WGS84_A, WGS84
                      tm_forward, tm_grid)
 from .library import cached_library  # noqa: F401  (re-export: was defined here)
 from .library_schema import CODE_MAX
-from .textread import check_regular_file
 from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, _sha256,  # noqa: F401
                       check_max_samples, load_npz, read_asc, read_geotiff, read_npz, read_png,
                       write_asc, write_geotiff, write_png)
+from .textread import check_regular_file
 
 __all__ = [
     "DEM", "ClassMap", "read_dem", "read_classmap", "decimate", "crop_to_valid", "face_codes",
