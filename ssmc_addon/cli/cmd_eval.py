@@ -149,6 +149,29 @@ def _material(args):
     return p, src
 
 
+def _check_finite(terms, temp, source, irr):
+    """Exit 2 (naming the input) where a term overflows float64: Planck's law at temperature
+    1e308 K, or J r beyond 1.8e308 -- the output would otherwise hold NaN / Infinity (not JSON)."""
+    bad = [name for name in ("diffuse", "specular", "thermal", "total")
+           if not np.all(np.isfinite(getattr(terms, name)))]
+    if not bad:
+        return
+    if "thermal" in bad or (bad == ["total"] and "thermal" in terms.included):
+        if temp is not None:
+            where = dict(field="--temperature")
+        elif "params_file" in source:
+            where = dict(file=source["params_file"], field="temperature")
+        elif "code" in source:
+            where = dict(file=source.get("file") or None, entry=source["code"], field="thermal.temperature_k")
+        else:
+            where = dict(field="--params")
+        raise SSMCInputError("the thermal radiance overflows the float64 range (Planck's law at this "
+                             "temperature is beyond 1.8e308 W m^-2 sr^-1 um^-1): no finite output", **where)
+    raise SSMCInputError(f"the {', '.join(bad)} term(s) overflow the float64 range (irradiance "
+                         f"{np.max(irr) if irr is not None else None!r} W m^-2 um^-1 times r): no finite output",
+                         field="--irradiance")
+
+
 def run(args) -> int:
     from ..core import hapke
     from ..core.geometry import geometry_from_angles
@@ -202,8 +225,10 @@ def run(args) -> int:
 
     a = np.array(geoms, dtype=np.float64)
     g = geometry_from_angles(a[:, 0], a[:, 1], a[:, 2])
-    terms = hapke.evaluate(params, g, h_function=args.h_function, quantity=args.quantity,
-                           irradiance=irr, temperature_k=temp, wavelength_um=wl)
+    with np.errstate(over="ignore", invalid="ignore"):   # an overflow is reported by _check_finite
+        terms = hapke.evaluate(params, g, h_function=args.h_function, quantity=args.quantity,
+                               irradiance=irr, temperature_k=temp, wavelength_um=wl)
+    _check_finite(terms, temp, source, irr)
     out = {
         "quantity": terms.quantity, "unit": terms.unit, "h_function": terms.h_function,
         "terms_included": list(terms.included), "nbands": nb, "material": source,
@@ -221,6 +246,7 @@ def run(args) -> int:
             "diffuse": terms.diffuse[k].tolist(), "specular": terms.specular[k].tolist(),
             "thermal": terms.thermal[k].tolist(), "total": terms.total[k].tolist(),
         })
-    json.dump(out, sys.stdout, indent=args.indent or None)
+    # RFC 8259 JSON: every number finite (checked above; allow_nan=False makes a miss a bug, not NaN)
+    json.dump(out, sys.stdout, indent=args.indent or None, allow_nan=False)
     sys.stdout.write("\n")
     return 0

@@ -45,16 +45,19 @@ def add_arguments(parser):
                         help="write the error table of every bundled entry into FILE (markdown)")
 
 
-def _finite(v, field, lo=None, lo_open=False):
+def _finite(v, field, lo=None, lo_open=False, hi=None):
     if v is None:
         return
-    if not math.isfinite(v) or (lo is not None and (v <= lo if lo_open else v < lo)):
-        raise SSMCInputError(f"{v} is out of range", field=field)
+    if not math.isfinite(v) or (lo is not None and (v <= lo if lo_open else v < lo)) \
+            or (hi is not None and v > hi):
+        rng = ("" if lo is None else f"{'>' if lo_open else '>='} {lo:g}") + \
+              ("" if hi is None else f"{' and ' if lo is not None else ''}<= {hi:g}")
+        raise SSMCInputError(f"{v} is out of range (must be finite{', ' + rng if rng else ''})", field=field)
 
 
 def _options(args):
     from ..core import realtime
-    _finite(args.gamma, "--gamma", 0.0, True)
+    _finite(args.gamma, "--gamma", 0.0, True, hi=realtime.MAX_GAMMA)
     _finite(args.i_min, "--i-min")
     _finite(args.i_sat, "--i-sat")
     if args.i_sat is not None and args.i_sat <= args.i_min:
@@ -126,6 +129,13 @@ def run(args) -> int:
     if args.code is None:
         raise SSMCInputError("give an SSMC code (or --table FILE)", field="CODE")
     entry = load_library().get(args.code)
-    r = realtime.realtime_mapping(entry, args.bands, **opts)
-    print(json.dumps(r, indent=2) if args.json else _text(r))
+    try:
+        r = realtime.realtime_mapping(entry, args.bands, **opts)
+    except SSMCInputError as exc:   # the core names its argument; the user typed the option
+        opt = {"i_min": "--i-min", "i_sat": "--i-sat", "gamma": "--gamma"}.get(exc.field)
+        if opt is None:
+            raise
+        raise SSMCInputError(exc.message, file=exc.file, entry=args.code, field=opt) from None
+    # RFC 8259 JSON: a non-finite number is a bug (never printed as NaN / Infinity)
+    print(json.dumps(r, indent=2, allow_nan=False) if args.json else _text(r))
     return 0

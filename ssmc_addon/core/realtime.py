@@ -78,6 +78,10 @@ DEFAULT_VIEW_E_DEG = 0.0
 #: Default sensor/monitor gamma of the gamma step: 1/2.2 (display encoding). A scene's [dn] gamma
 #: defaults to 1, for which the linearisation is exact.
 DEFAULT_GAMMA = 1.0 / 2.2
+#: Largest gamma of Eq. 4.1-2 accepted: at gamma = 10 mid-grey (x = 0.5) is already
+#: 255 x 0.5^10 = 0.25 DN (a black image; display and sensor gammas are 0.3-3), and far beyond it
+#: the colour scale's arithmetic overflows (255 (1 - gamma) at gamma = 1e308 is -inf, the JSON NaN).
+MAX_GAMMA = 10.0
 #: Narrowest radiance range (W m^-2 sr^-1 um^-1) the gamma step scales to 0-255: below it a
 #: surface counts as black (far below any sensor's noise); keeps the slope finite.
 MIN_RADIANCE_SPAN = 1e-9
@@ -357,8 +361,9 @@ def gamma_step(radiance_samples, *, i_min=0.0, i_sat=None, gamma=DEFAULT_GAMMA, 
     L = np.asarray(radiance_samples, float)
     if L.ndim != 2 or L.shape[0] < 1:
         raise SSMCInputError("radiance samples must be (n, nbands)", field="radiance")
-    if not (isinstance(gamma, (int, float)) and math.isfinite(gamma) and gamma > 0):
-        raise SSMCInputError(f"gamma = {gamma!r} must be a positive number", field="gamma")
+    if not (isinstance(gamma, (int, float)) and math.isfinite(gamma) and 0 < gamma <= MAX_GAMMA):
+        raise SSMCInputError(f"gamma = {gamma!r} must be in (0, {MAX_GAMMA:g}] (module constant MAX_GAMMA)",
+                             field="gamma")
     i_sat = np.max(L, axis=0) if i_sat is None else np.broadcast_to(np.asarray(i_sat, float), L.shape[1:])
     i_av = np.mean(L, axis=0) if i_av is None else np.broadcast_to(np.asarray(i_av, float), L.shape[1:])
     if not np.all(i_sat > i_min):
@@ -445,10 +450,15 @@ def realtime_mapping(entry, bands="rgb", *, ref: Reference = Reference(), h_func
         from .illumination import band_illumination
         irradiance = band_illumination(bset).direct
     J = np.broadcast_to(np.asarray(irradiance, float), (params.nbands,))
-    if np.max(hs * J) - i_min >= MIN_RADIANCE_SPAN or i_sat is not None:
+    top = float(np.max(hs * J))
+    if top - i_min >= MIN_RADIANCE_SPAN or i_sat is not None:
         step = gamma_step(hs * J, i_min=i_min, i_sat=i_sat, gamma=gamma)
-    else:    # a black surface: no radiance of the set above I_min + MIN_RADIANCE_SPAN, no colour scale
+    elif top < MIN_RADIANCE_SPAN:   # a black surface: no radiance of the set above MIN_RADIANCE_SPAN
         step = None
+    else:                           # a surface that reflects, all of it below the chosen I_min
+        raise SSMCInputError(f"I_min = {i_min:g} W m^-2 sr^-1 um^-1 is at or above the largest radiance of this "
+                             f"entry over the geometry set ({top:.4g} W m^-2 sr^-1 um^-1 under the irradiance "
+                             "J): no colour scale; choose an I_min below it", field="i_min")
     I_e = None
     if params.temperature_k is not None:
         I_e = hapke.thermal_radiance(params, np.array([math.cos(math.radians(ref.view_e_deg))]),
