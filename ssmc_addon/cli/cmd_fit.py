@@ -105,6 +105,14 @@ def settings_from_args(args):
         except ValueError:
             raise SSMCInputError(f"--bound needs NAME=LO,HI, got {item!r}", field="--bound") from None
         bounds.append((name.strip(), lo, hi))
+    both = sorted({n for n, _ in fixed} & {n for n, _, _ in bounds})
+    if both:   # the fixed value wins inside the fit, so the bound would be silently ignored
+        n = both[0]
+        fx = next(item for item in args.fix if item.partition("=")[0].strip() == n)
+        bd = next(item for item in args.bound if item.partition("=")[0].strip() == n)
+        raise SSMCInputError(f"--fix {fx} and --bound {bd} name the same parameter '{n}': a fixed parameter is "
+                             "not fitted, so the bound would be ignored; give one or the other",
+                             field="--fix/--bound")
     return FitSettings(h_function=args.h_function, phase=args.phase, b0=args.b0,
                        fit_theta_bar=args.theta_bar, specular=args.specular,
                        azimuth_offset=args.azimuth_offset, loss=args.loss, f_scale=args.f_scale,

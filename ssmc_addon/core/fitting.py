@@ -132,7 +132,12 @@ class FitSettings:
             lo, hi = DEFAULT_BOUNDS[name]
             if not (lo <= value <= hi):
                 bad("fixed", f"{name} = {value} is outside [{lo}, {hi}]")
+        held = dict(self.fixed)
         for name, lo, hi in self.bounds:
+            if name in held:
+                bad("fixed, bounds", f"'{name}' is both held fixed ({name} = {held[name]:g}) and bounded "
+                                     f"([{lo:g}, {hi:g}]): a fixed parameter is not fitted, so its bound would "
+                                     "be ignored; give one or the other")
             if name not in names:
                 bad("bounds", f"unknown parameter '{name}'")
             plo, phi = DEFAULT_BOUNDS[name]

@@ -388,6 +388,31 @@ def _check_value(v, *, src, lineno, col, what="value"):
         raise SSMCInputError(f"{what} is infinite", file=src, entry=f"line {lineno}", field=col)
 
 
+#: Largest reflectance factor (REFF, unitless) a measurement may hold. The model's REFF grows like
+#: 1/mu0 towards grazing: within the fit's parameter ranges (core.fitting.DEFAULT_BOUNDS: s <= 50
+#: normalised, n <= 3) it reaches 3.1e8 at i = e = 89.99 deg in the mirror geometry (measured with
+#: hapke.evaluate), so 1e12 refuses no value a surface can give at a measurable angle, while a
+#: value like 1e308 (a unit or file error) would overflow the fit's sums of squares.
+MAX_VALUE_REFF = 1e12
+
+
+def _too_large(vals, i_deg, jarr, q, *, src, line_of, col_of):
+    """Refuse a value whose reflectance factor exceeds MAX_VALUE_REFF, naming its line and column
+    (the fit would otherwise fail with "did not converge"). vals (m, nb) in quantity `q`."""
+    mu0 = np.cos(np.radians(np.asarray(i_deg, float)))[:, None]
+    factor = {"reff": 1.0, "radiance_factor": 1.0 / mu0, "brdf": math.pi, "r": math.pi / mu0}
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        f = factor[q] if q in factor else math.pi / (np.asarray(jarr, float) * mu0)
+        reff = np.abs(np.asarray(vals, float) * f)
+    big = np.argwhere(np.isfinite(np.asarray(vals, float)) & (reff > MAX_VALUE_REFF))
+    if big.size:
+        k, b = (int(x) for x in big[0])
+        raise SSMCInputError(f"value {float(vals[k, b]):g} ({q}; reflectance factor {float(reff[k, b]):.3g}) is "
+                             f"beyond the largest reflectance factor a surface gives at a measurable angle "
+                             f"({MAX_VALUE_REFF:g}): a unit or file error", file=src,
+                             entry=f"line {line_of(k, b)}", field=col_of(b))
+
+
 #: A negative value is instrument noise near zero (kept, with a warning) when it lies within 3 sigma
 #: of zero (sigma given) or, without sigma, within this fraction of its band's largest value.
 NEGATIVE_NOISE_FRACTION = 0.01
@@ -564,6 +589,8 @@ def _read_long(src, sha, header, lower, rows, meta, q_meta) -> Measurements:
         if jarr is not None:
             jarr[gk, bk] = jv
     vline = {k: ln for k, (_, _, _, ln) in cells_out.items()}
+    _too_large(vals, [g[0] for g in geoms], jarr, q, src=src, line_of=lambda k, b: vline[(int(k), int(b))],
+               col_of=lambda b: f"{header[cv]} (band {band_names[b]})")
     warn = _negatives(vals, sig, src=src, line_of=lambda k, b: vline[(int(k), int(b))],
                       col_of=lambda b: f"{header[cv]} (band {band_names[b]})")
     flags = []
@@ -668,6 +695,8 @@ def _read_wide(src, sha, header, lower, rows, meta, q_meta) -> Measurements:
                     raise SSMCInputError(f"irradiance J must be positive (got {jv:g})", file=src,
                                          entry=f"line {lineno}", field=header[cj])
                 jarr[k, bk] = jv
+    _too_large(vals, i, jarr, q, src=src, line_of=lambda k, b: rows[int(k)][0],
+               col_of=lambda b: header[value_cols[int(b)][0]])
     warn = _negatives(vals, sig, src=src, line_of=lambda k, b: rows[int(k)][0],
                       col_of=lambda b: header[value_cols[int(b)][0]])
     flags = []
