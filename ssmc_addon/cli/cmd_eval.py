@@ -128,7 +128,7 @@ def _material(args):
     except ModuleNotFoundError:
         raise SSMCInputError("--code needs the SSMC library (ssmc_addon.core.library), which is not "
                              "available in this build; use --params", field="--code") from None
-    lib = library.load_library()
+    lib = library.load_library(strict=False)   # an invalid file blocks only its own code
     entry = lib.get(args.code)
     bands = None
     if args.wavelength is not None:

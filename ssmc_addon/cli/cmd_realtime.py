@@ -128,7 +128,7 @@ def run(args) -> int:
         return 0
     if args.code is None:
         raise SSMCInputError("give an SSMC code (or --table FILE)", field="CODE")
-    entry = load_library().get(args.code)
+    entry = load_library(strict=False).get(args.code)   # an invalid file blocks only its own code
     try:
         r = realtime.realtime_mapping(entry, args.bands, **opts)
     except SSMCInputError as exc:   # the core names its argument; the user typed the option

@@ -12,7 +12,8 @@ that also exists in a lower one is an error ("shadowing") unless ``allow_shadow=
 higher layer wins and `Library.shadowed` records it.
 
 Public API (docs/architecture.md):
-- ``load_library(paths=None, allow_shadow=False, *, include_bundled=True, env=True) -> Library``
+- ``load_library(paths=None, allow_shadow=False, *, include_bundled=True, env=True, strict=True) -> Library``
+  (``strict=False``: an invalid file blocks only its own code, `Library.blocked`)
 - ``Library.get(code) -> Entry`` (``SSMCInputError`` for an unknown code), ``.codes()``, iteration
   in code order, ``len``, ``in``, ``.by_name(name)``.
 - ``Entry.code, .name, .klass, .description, .provenance, .source_file, .layer, .data`` and
@@ -289,20 +290,33 @@ class Library:
     """The layered library: code -> Entry."""
 
     def __init__(self, entries: Iterable[Entry] = (), layers: list[tuple[str, list[Path]]] | None = None,
-                 shadowed: list[tuple[int, str, str]] | None = None):
+                 shadowed: list[tuple[int, str, str]] | None = None, *,
+                 blocked: dict | None = None, unattributed: list | None = None):
         self._entries: dict[int, Entry] = {}
         for e in entries:
             self._entries[e.code] = e
         self.layers = layers or []
         self.shadowed = shadowed or []
+        #: code -> the SSMCInputError of the invalid file that defines it (load_library(strict=False)):
+        #: asking for that code raises it; every other code stays usable
+        self.blocked: dict[int, SSMCInputError] = dict(blocked or {})
+        #: problems that name no code (an empty or binary file, a missing folder): said when a code
+        #: is not found, since such a file may have been meant to define it
+        self.unattributed: list[SSMCInputError] = list(unattributed or [])
 
     def get(self, code) -> Entry:
         c = _as_code(code)
+        if c in self.blocked:
+            raise self.blocked[c]
         try:
             return self._entries[c]
         except KeyError:
             known = ", ".join(str(k) for k in self.codes()[:40])
-            raise SSMCInputError(f"unknown SSMC code {c} (known: {known or 'none'})", entry=c,
+            more = ""
+            if self.unattributed:
+                more = (f"; {len(self.unattributed)} library file(s) could not be read and may define it, "
+                        f"first: {self.unattributed[0]}")
+            raise SSMCInputError(f"unknown SSMC code {c} (known: {known or 'none'}){more}", entry=c,
                                  field="code") from None
 
     def by_name(self, name: str) -> Entry:
@@ -361,7 +375,26 @@ def library_layers(paths=None, *, include_bundled=True, env=True) -> list[tuple[
         out += [("env", [p]) for p in _env_paths()]
     if include_bundled:
         out.append(("bundled", [LIBRARY_DIR]))
-    return out
+    # the same folder (or file) twice -- e.g. in --path and in SSMC_LIBRARY_PATH, or the bundled
+    # folder named again -- is one layer, at its highest place: otherwise its entries would be
+    # reported as shadowing themselves
+    seen: set = set()
+    unique = []
+    for name, ps in out:
+        key = _same_key(ps[0])
+        if key in seen:
+            continue
+        seen.add(key)
+        unique.append((name, ps))
+    return unique
+
+
+def _same_key(p: Path):
+    """What makes two library paths the same: the resolved path (symlinks and '..' followed)."""
+    try:
+        return str(Path(p).resolve())
+    except (OSError, RuntimeError):   # a symlink loop: compare the spelling
+        return str(Path(p).absolute())
 
 
 def validate_files(paths: Iterable, layer: str = "user") -> tuple[list[Entry], list[SSMCInputError]]:
@@ -398,7 +431,21 @@ def collect_library(layers: list[tuple[str, list[Path]]], allow_shadow: bool = F
     merged: dict[int, Entry] = {}
     shadowed: list[tuple[int, str, str]] = []
     errors: list[SSMCInputError] = []
-    for name, paths in reversed(layers):  # lowest layer first, so higher layers shadow lower ones
+    # a file reached through two layers (a folder and a file inside it, or a symlink) is read once,
+    # in the highest layer that reaches it
+    seen: set = set()
+    files_of = []
+    for name, paths in layers:
+        files = []
+        for p in paths:
+            p = Path(p)
+            for f in (_files_in(p) if p.exists() else [p]):   # a missing path: validate_files says so
+                key = _same_key(f)
+                if key not in seen:
+                    seen.add(key)
+                    files.append(f)
+        files_of.append((name, files))
+    for name, paths in reversed(files_of):  # lowest layer first, so higher layers shadow lower ones
         entries, errs = validate_files(paths, layer=name)
         errors += errs
         for e in entries:
@@ -416,12 +463,39 @@ def collect_library(layers: list[tuple[str, list[Path]]], allow_shadow: bool = F
     return Library(merged.values(), layers, shadowed), errors
 
 
+def _code_of(err: SSMCInputError):
+    """The SSMC code an entry file's error is about: its entry when that is a code, else the
+    number that starts the file name (``00951_name.toml``, `entry_filename`), else None."""
+    if isinstance(err.entry, int) and not isinstance(err.entry, bool):
+        return err.entry
+    if err.file:
+        m = re.match(r"(\d{1,5})_", Path(err.file).name)
+        if m:
+            return int(m.group(1))
+    return None
+
+
 def load_library(paths=None, allow_shadow: bool = False, *, include_bundled: bool = True,
-                 env: bool = True) -> Library:
+                 env: bool = True, strict: bool = True) -> Library:
     """Load the layered library (see the module docstring). Raises the first `SSMCInputError`
-    (with a count of the others; `library validate` lists them all)."""
+    (with a count of the others; `library validate` lists them all).
+
+    ``strict=False`` (eval, realtime: commands that use one code): an invalid file blocks only
+    the code it defines -- `Library.get` of that code raises the file's own error (file, entry,
+    field), every other code loads; a problem that names no code (an empty or binary file, a
+    missing folder) blocks nothing and is said when a code is not found (`Library.unattributed`)."""
     lib, errors = collect_library(library_layers(paths, include_bundled=include_bundled, env=env),
                                   allow_shadow)
+    if errors and not strict:
+        blocked: dict[int, SSMCInputError] = {}
+        unattributed = []
+        for err in errors:
+            code = _code_of(err)
+            if code is None:
+                unattributed.append(err)
+            else:
+                blocked.setdefault(code, err)
+        return Library(lib, lib.layers, lib.shadowed, blocked=blocked, unattributed=unattributed)
     if errors:
         first = errors[0]
         if len(errors) > 1:
