@@ -510,14 +510,59 @@ def eq431_difference(zeta, theta_rad, coeff: float = EQ431_COEFF):
     return np.cos(t) ** z - np.exp(-coeff * z * np.tan(t))
 
 
-def eq431_claim(tol: float = 0.05, zetas=None, n_theta: int = 4001, coeff: float = EQ431_COEFF) -> dict:
+#: theta grid of the Eq. 4.3-1 maximum (points on [0, 90] deg, the last dropped) before its refinement
+EQ431_N_THETA = 4001
+
+
+def eq431_max_difference(zeta: float, coeff: float = EQ431_COEFF, n_theta: int = EQ431_N_THETA) -> float:
+    """max over theta in [0, 90) deg of |cos(theta)^zeta - exp(-coeff zeta tan theta)| (Eq. 4.3-1),
+    to ~1e-12: the largest grid value, each local maximum of the grid refined by a bounded scalar
+    search between its neighbours (the difference can have two lobes of opposite sign)."""
+    from scipy.optimize import minimize_scalar
+    th = np.linspace(0.0, 0.5 * math.pi, n_theta)[:-1]
+    d = np.abs(eq431_difference(zeta, th, coeff))
+    best = float(d.max())
+    peaks = np.flatnonzero((d[1:-1] >= d[:-2]) & (d[1:-1] >= d[2:])) + 1
+    for k in peaks[np.argsort(d[peaks])[::-1][:4]]:
+        res = minimize_scalar(lambda t: -abs(float(eq431_difference(zeta, t, coeff))),
+                              bounds=(th[k - 1], th[k + 1]), method="bounded", options={"xatol": 1e-13})
+        best = max(best, -float(res.fun))
+    return best
+
+
+def eq431_zeta_interval(tol: float, coeff: float = EQ431_COEFF, span=(0.25, 1000.0), xtol: float = 1e-10):
+    """The zetas whose whole lobe agrees within `tol` (Eq. 4.3-1): the interval [lo, hi] around the
+    best zeta where eq431_max_difference <= tol, its ends found by root finding (scipy brentq on
+    eq431_max_difference(zeta) - tol, to `xtol`) from a log grid of 81 zetas over `span`; None
+    when even the best zeta errs by more than tol. An end that reaches `span` is that end."""
+    from scipy.optimize import brentq, minimize_scalar
+    grid = np.geomspace(span[0], span[1], 81)
+    m = np.array([eq431_max_difference(z, coeff) for z in grid])
+    k = int(np.argmin(m))
+    a, b = math.log(grid[max(k - 1, 0)]), math.log(grid[min(k + 1, grid.size - 1)])
+    res = minimize_scalar(lambda u: eq431_max_difference(math.exp(u), coeff), bounds=(a, b), method="bounded",
+                          options={"xatol": 1e-10})
+    z_best, m_best = (math.exp(res.x), float(res.fun)) if res.fun <= m[k] else (float(grid[k]), float(m[k]))
+    if m_best > tol:
+        return None
+    f = lambda z: eq431_max_difference(z, coeff) - tol   # noqa: E731
+    left = [j for j in range(grid.size) if grid[j] < z_best and m[j] > tol]
+    right = [j for j in range(grid.size) if grid[j] > z_best and m[j] > tol]
+    lo = brentq(f, grid[left[-1]], z_best, xtol=xtol) if left else float(grid[0])
+    hi = brentq(f, z_best, grid[right[0]], xtol=xtol) if right else float(grid[-1])
+    return [float(lo), float(hi)]
+
+
+def eq431_claim(tol: float = 0.05, zetas=None, n_theta: int = EQ431_N_THETA, coeff: float = EQ431_COEFF) -> dict:
     """Where "to within a few percent" holds (Eq. 4.3-1): absolute difference of the two lobes (both
     peak at 1) against `tol`, over theta in [0, 90) deg.
 
     Returns zetas, ``max_diff`` (over theta) per zeta, ``theta_ok_deg`` (largest theta such that the
     difference stays <= tol on [0, theta]), ``zeta_ok`` (the zetas whose whole lobe agrees) and
     ``zeta_range`` [min, max] of those (None if none), ``best_coeff`` per zeta (the coefficient
-    minimising the max difference, grid 0.02..1.5) with its max difference."""
+    minimising the max difference, grid 0.02..1.5) with its max difference. ``zeta_range`` comes
+    from root finding (`eq431_zeta_interval`), not from the zeta grid: a grid only brackets the ends
+    (the 81-point grid gave 1.07-1.18 for 7 %, the roots are 0.976-1.280)."""
     zetas = np.geomspace(0.25, 1000.0, 81) if zetas is None else np.asarray(zetas, float)
     th = np.linspace(0.0, 0.5 * math.pi, n_theta)[:-1]
     d = np.abs(eq431_difference(zetas[:, None], th[None, :], coeff))
@@ -533,7 +578,7 @@ def eq431_claim(tol: float = 0.05, zetas=None, n_theta: int = 4001, coeff: float
         best[k] = cs[np.argmin(m)], m.min()
     return {"tol": tol, "coeff": coeff, "zetas": zetas.tolist(), "max_diff": d.max(axis=1).tolist(),
             "theta_ok_deg": theta_ok.tolist(), "zeta_ok": zetas[ok].tolist(),
-            "zeta_range": [float(zetas[ok].min()), float(zetas[ok].max())] if ok.any() else None,
+            "zeta_range": eq431_zeta_interval(tol, coeff),
             "best_coeff": best[:, 0].tolist(), "best_coeff_max_diff": best[:, 1].tolist()}
 
 

@@ -167,7 +167,9 @@ def test_reference_geometry_is_checked():
 def test_eq_4_3_1_claim_and_its_range():
     """Rationale: Sec. 4.3 says [cos theta]^zeta and exp(-0.34 zeta tan theta) agree "to within a
     few percent". Expected (measured over theta in [0, 90) deg, absolute difference, both lobes
-    peak at 1): over the whole lobe it holds within 7 % only for zeta in about [1.07, 1.18] and
+    peak at 1): over the whole lobe it holds within 7 % only for zeta in [0.976, 1.280] (root
+    finding; an 81-point zeta grid gave the artefact [1.07, 1.18]: issue #25 item 21, the ends
+    checked independently in test_eq_4_3_1_interval_ends_by_root_finding) and
     within 5 % for no zeta; 0.34 is the best coefficient only near zeta = 1; for zeta >= 2 it holds
     within 5 % only for theta below 5 deg; for a mirror-like zeta = 100 the lobes differ by 0.7.
     Why: near theta = 0 the cosine power is a Gaussian exp(-zeta theta^2 / 2), the exponential a
@@ -176,7 +178,7 @@ def test_eq_4_3_1_claim_and_its_range():
     assert c5["zeta_range"] is None
     c7 = rt.eq431_claim(tol=0.07)
     lo, hi = c7["zeta_range"]
-    assert 1.0 <= lo <= 1.1 and 1.15 <= hi <= 1.3
+    assert lo == pytest.approx(0.976, abs=5e-4) and hi == pytest.approx(1.280, abs=5e-4)
     c = rt.eq431_claim(tol=0.05, zetas=[1.0, 2.0, 5.0, 100.0])
     assert c["best_coeff"][0] == pytest.approx(0.34, abs=0.01)
     assert c["max_diff"][0] == pytest.approx(0.0668, abs=0.001)
@@ -185,6 +187,31 @@ def test_eq_4_3_1_claim_and_its_range():
     # small-angle asymptotics: the difference grows as 0.34 zeta theta for zeta theta^2 << 1
     th = 1e-4
     assert rt.eq431_difference(10.0, th) == pytest.approx(0.34 * 10.0 * th, rel=1e-3)
+
+
+def _dense_max_difference(zeta, n=2_000_001):
+    """Independent of core.realtime: max |cos^zeta - exp(-0.34 zeta tan)| on a dense theta grid
+    (spacing 7.9e-7 rad; the sampled maximum of this smooth function errs by < 1e-9 there)."""
+    th = np.linspace(0.0, 0.5 * math.pi, n)[:-1]
+    return float(np.max(np.abs(np.cos(th) ** zeta - np.exp(-0.34 * zeta * np.tan(th)))))
+
+
+def test_eq_4_3_1_interval_ends_by_root_finding():
+    """Issue #25 item 21: the 7 % interval's ends are roots of max_theta |difference| - 0.07.
+    Independent check: at each end a dense-grid maximum (not the code under test) is 0.07 to
+    1e-8, it exceeds 0.07 just outside (zeta -/+ 1e-3) and stays below just inside; the ends are
+    the issue's 0.976 and 1.280 (independent cross-check) to 5e-4. A coarse grid of zetas (the
+    old implementation) misses them by 0.09 and 0.10, which this test would reject."""
+    lo, hi = rt.eq431_zeta_interval(0.07)
+    for end in (lo, hi):
+        assert _dense_max_difference(end) == pytest.approx(0.07, abs=1e-8)
+    assert _dense_max_difference(lo - 1e-3) > 0.07 > _dense_max_difference(lo + 1e-3)
+    assert _dense_max_difference(hi + 1e-3) > 0.07 > _dense_max_difference(hi - 1e-3)
+    assert (lo, hi) == (pytest.approx(0.976, abs=5e-4), pytest.approx(1.280, abs=5e-4))
+    assert rt.eq431_claim(0.07)["zeta_range"] == [lo, hi]
+    # 5 %: the best zeta itself errs by more (its dense maximum is above 0.05)
+    assert rt.eq431_zeta_interval(0.05) is None
+    assert min(_dense_max_difference(z) for z in np.linspace(lo, hi, 41)) > 0.05
 
 
 # ---- property tests: no NaN/Inf anywhere in the domain ------------------------------------------
