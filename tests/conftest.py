@@ -15,6 +15,26 @@ if str(ROOT) not in sys.path:
 
 SHARED = (ROOT.parent / "shared")  # ../shared beside the checkout (gonio data, reference)
 
+# Hypothesis profiles (issue #25 item 18). "ci", the default of ./ssmc test and .ci/run: derandomised
+# (the same examples on every run and every machine, so a green suite stays green; a fresh clone
+# once failed by the luck of the draw) and no example database written into the checkout.
+# "explore": randomised (new examples each run, to look for new failures), selected with
+# SSMC_HYPOTHESIS_PROFILE=explore. Registered here, before any test module is imported, because
+# @settings(...) on a test inherits every field it does not set (derandomize among them) from the
+# profile loaded when its module is imported.
+HYPOTHESIS_PROFILE_ENV = "SSMC_HYPOTHESIS_PROFILE"
+try:
+    from hypothesis import settings as _hyp_settings
+except ImportError:  # pragma: no cover - hypothesis is pinned in both series' test requirements
+    _hyp_settings = None
+if _hyp_settings is not None:
+    _hyp_settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+    _hyp_settings.register_profile("explore", derandomize=False, database=None, print_blob=True)
+    _profile = os.environ.get(HYPOTHESIS_PROFILE_ENV, "ci")
+    if _profile not in ("ci", "explore"):
+        raise pytest.UsageError(f"{HYPOTHESIS_PROFILE_ENV}={_profile!r}: expected 'ci' or 'explore'")
+    _hyp_settings.load_profile(_profile)
+
 _MARK_BY_DIR = {"core": ("core",), "blender": ("blender",), "render": ("render", "blender")}
 
 

@@ -45,22 +45,105 @@ def geoms(draw, n=8):
     return a
 
 
+#: Relative rounding allowed in the diffuse term's reciprocity (i <-> e): the i <= e and i > e
+#: branches of the roughness correction are different expressions, each a few dozen rounded
+#: operations; 1e-12 (~4500 ulps) has held for every draw since the suite began.
+RECIPROCITY_RTOL_BASE = 1e-12
+#: ulps of relative error in the facet tilt cos(theta) = (mu0 + mu) / (2 cos(g/2)) of one side:
+#: angles -> vectors (sin, cos, products: ~4), g by atan2 of a cross and a dot product (~4),
+#: cos(g/2), the sum and the division (~3), the clip; ~16 per side, two sides (i, e swapped): 32;
+#: x2 for the other specular factors (Fresnel at g/2, Smith masking, cos^4) that share c: 64.
+TILT_ULPS = 64
+
+
+def reciprocity_rtol(i_deg, e_deg, psi_deg, s, specular_fraction):
+    """Per-geometry relative tolerance of BRDF reciprocity, from the conditioning (issue #25 item
+    18). The specular term is exp(-s tan theta) (x a smooth factor); tan theta = sqrt(1 - c^2) / c
+    from c = cos theta, so a relative error d of c becomes an absolute error of tan theta of
+    d (1 + t^2) / t (t = tan theta) and a relative error of the term of s d (1 + t^2) / t: a
+    shininess s amplifies rounding s-fold (the s = 140 draw that once failed at 1.003e-12), more
+    where theta -> 0 (c near 1: 1 - c^2 cancels) or theta -> 90 deg. With d = TILT_ULPS eps, in the
+    proportion of the specular term in the BRDF. t comes from the angles here (paper Eq. 1), not
+    from the code under test."""
+    i, e, psi = (np.radians(np.asarray(v, float)) for v in (i_deg, e_deg, psi_deg))
+    cos_g = np.cos(i) * np.cos(e) + np.sin(i) * np.sin(e) * np.cos(psi)
+    c = np.clip((np.cos(i) + np.cos(e)) / np.sqrt(np.maximum(2.0 * (1.0 + cos_g), 1e-300)), 1e-300, 1.0)
+    t = np.sqrt(np.maximum(1.0 - c * c, 0.0)) / c
+    with np.errstate(over="ignore", divide="ignore"):
+        amp = (s or 0.0) * (1.0 + t * t) / np.maximum(t, 1e-300)
+    return RECIPROCITY_RTOL_BASE + TILT_ULPS * np.finfo(float).eps * amp[:, None] * specular_fraction
+
+
+def assert_reciprocal(f, fs, spec, spec_s, a, s):
+    """f, fs: BRDF (n, nb) at (i, e, psi) and (e, i, psi); spec, spec_s their specular parts."""
+    big = np.maximum(np.abs(f), np.abs(fs))
+    frac = np.where(big > 0, np.maximum(np.abs(spec), np.abs(spec_s)) / np.where(big > 0, big, 1.0), 0.0)
+    rtol = reciprocity_rtol(a[:, 0], a[:, 1], a[:, 2], s, np.minimum(frac, 1.0))
+    bad = ~(np.abs(f - fs) <= rtol * big + 1e-300)
+    assert not bad.any(), (f"reciprocity broken at {a[np.any(bad, axis=1)][:3].tolist()}: "
+                           f"relative mismatch {(np.abs(f - fs) / np.where(big > 0, big, 1.0))[bad][:3]} "
+                           f"> tolerance {rtol[bad][:3]}")
+
+
+def _brdf_both_ways(p, a, h_function):
+    g = geometry_from_angles(a[:, 0], a[:, 1], a[:, 2])
+    gs = geometry_from_angles(a[:, 1], a[:, 0], a[:, 2])
+    t = hapke.evaluate(p, g, h_function=h_function, quantity="brdf")
+    ts = hapke.evaluate(p, gs, h_function=h_function, quantity="brdf")
+    return t.total, ts.total, t.specular, ts.specular
+
+
 @settings(max_examples=150, **SETTINGS)
 @given(p=materials(), h_function=st.sampled_from(H_METHODS), data=st.data())
 def test_finite_nonnegative_and_reciprocal_everywhere(p, h_function, data):
     a = geoms(data.draw)
     g = geometry_from_angles(a[:, 0], a[:, 1], a[:, 2])
-    gs = geometry_from_angles(a[:, 1], a[:, 0], a[:, 2])
     with np.errstate(divide="raise", over="raise", invalid="raise"):
         for q in ("r", "brdf", "reff", "radiance"):
             t = hapke.evaluate(p, g, h_function=h_function, quantity=q, irradiance=1000.0)
             for arr in (t.diffuse, t.specular, t.thermal, t.total):
                 assert arr.shape == (len(a), p.nbands)
                 assert np.all(np.isfinite(arr)) and np.all(arr >= 0)
-        f = hapke.evaluate(p, g, h_function=h_function, quantity="brdf").total
-        fs = hapke.evaluate(p, gs, h_function=h_function, quantity="brdf").total
-    # BRDF reciprocity (i <-> e), smooth and rough, every term: to 1e-12 relative
-    np.testing.assert_allclose(f, fs, rtol=1e-12, atol=1e-300)
+        f, fs, sp, sps = _brdf_both_ways(p, a, h_function)
+    # BRDF reciprocity (i <-> e), smooth and rough, every term: to the rounding the conditioning
+    # allows (reciprocity_rtol: 1e-12, plus s-fold amplified ulps in the specular part)
+    assert_reciprocal(f, fs, sp, sps, a, p.s)
+
+
+# the draw that failed on a fresh clone's 4.5 series (issue #25 item 18), and its neighbours
+FAILED_DRAW = dict(w=0.0, h=0.1, s=140.0, n=1.5)
+_GRID = np.array([[i, e, psi] for i in np.arange(0.0, 90.0, 7.3) for e in np.arange(0.0, 90.0, 6.1)
+                  for psi in (0.0, 33.0, 97.0, 180.0)]
+                 # near the mirror (theta -> 0), where a constant 1e-12 fails: mismatch 8.8e-12,
+                 # 4.9e-12, 3.5e-12 relative (bpy 4.5 series, this code)
+                 + [[76.4, 75.3, 180.3], [23.2, 23.9, -180.4], [59.0, 61.0, -180.2]])
+
+
+@pytest.mark.parametrize("norm", ["paper", "normalised"])
+@pytest.mark.parametrize("h_function", H_METHODS)
+def test_reciprocity_at_high_shininess_within_its_conditioning(norm, h_function):
+    p = HapkeParams(**FAILED_DRAW, specular_norm=norm)
+    assert_reciprocal(*_brdf_both_ways(p, _GRID, h_function), _GRID, p.s)
+
+
+def test_reciprocity_tolerance_catches_a_broken_term(monkeypatch):
+    """The conditioning-derived tolerance still fails when reciprocity is really broken: a facet
+    tilt that favours the sun's direction by 1e-10 relative (mutation of hapke.facet_tilt_cos)
+    is caught at s = 140, as is the same 1e-10 asymmetry in the diffuse term's BRDF."""
+    p = HapkeParams(**FAILED_DRAW)
+    good = hapke.facet_tilt_cos
+
+    def lopsided(geom):
+        return np.clip(good(geom) * (1.0 + 1e-10 * (np.asarray(geom.mu0) - np.asarray(geom.mu))), 0.0, 1.0)
+    monkeypatch.setattr(hapke, "facet_tilt_cos", lopsided)
+    with pytest.raises(AssertionError, match="reciprocity broken"):
+        assert_reciprocal(*_brdf_both_ways(p, _GRID, "hapke1981"), _GRID, p.s)
+    monkeypatch.setattr(hapke, "facet_tilt_cos", good)
+    pd = HapkeParams(w=0.6, h=0.1, theta_bar_deg=20.0)
+    f, fs, sp, sps = _brdf_both_ways(pd, _GRID, "exact")
+    mu0 = np.cos(np.radians(_GRID[:, 0]))[:, None]
+    with pytest.raises(AssertionError, match="reciprocity broken"):
+        assert_reciprocal(f * (1.0 + 1e-10 * mu0), fs, sp, sps, _GRID, pd.s)
 
 
 @settings(max_examples=40, **SETTINGS)
