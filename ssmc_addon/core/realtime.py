@@ -20,7 +20,9 @@ Three parameter sets per band:
   max(l.n, 0)); rho_s = r_s at the sun's mirror geometry (i = e = i_ref, psi = 180 deg, theta = 0,
   so rho_s = R(j = i_ref) P(0) / (4 mu) with the core's masking: Eq. 4.3-2/4.3-3); zeta = s / 0.34
   (Eq. 4.3-1); rho_a = r_hd(mu_ref) / pi (Sec. 4.2: hemispherical-directional reflectance; the
-  1/pi turns a uniform sky of irradiance E_sky into its radiance E_sky / pi).
+  1/pi turns a uniform sky of irradiance E_sky into its radiance E_sky / pi), by `r_hd`: rules
+  centred on each lobe, refined until they agree to RHD_RTOL = 1e-6 (error stated as
+  ``rho_a_abs_err``, sr^-1).
 - ``phong_fit``: rho_d, rho_s >= 0 per band and one zeta in ``ZETA_RANGE`` (OpenGL's
   GL_SHININESS range) fitted by least squares to the Hapke-Shepard r over ``geometry_set()``.
 - ``principled``: a Lambertian base colour plus a GGX specular lobe with the entry's Fresnel
@@ -295,8 +297,97 @@ def mapped_phong(params: HapkeParams, ref: Reference = Reference(), h_function: 
         rho_s = hapke.specular_r(params, g_mir)[0]                     # Eq. 4.3-2 at theta = 0: R/(4 mu)
         zeta = params.s / EQ431_COEFF                                   # Eq. 4.3-1: s = 0.34 zeta
     mu_ref = math.cos(math.radians(ref.view_e_deg))
-    rho_a = hapke.hemispherical_directional_r(params, np.array([mu_ref]), h_function)[0] / math.pi  # Sec. 4.2
-    return {"rho_a": rho_a, "rho_d": rho_d, "rho_s": rho_s, "zeta": float(zeta)}
+    q, q_err = r_hd(params, np.array([mu_ref]), h_function)                                # Sec. 4.2
+    return {"rho_a": q[0] / math.pi, "rho_d": rho_d, "rho_s": rho_s, "zeta": float(zeta),
+            "rho_a_abs_err": q_err[0] / math.pi}
+
+
+# --------------------------------------------------------------------------------------------
+# r_hd(mu) by a rule that converges on narrow lobes (issue #25 item 20)
+# --------------------------------------------------------------------------------------------
+
+#: Relative accuracy of `r_hd` (and so of rho_a and the ambient error): rules are doubled until two
+#: successive estimates agree to this in every band.
+RHD_RTOL = 1e-6
+#: First and largest rule of `r_hd`: nodes per polar and per azimuthal axis of each lobe's sphere.
+RHD_N_START = 24
+RHD_N_MAX = 768
+
+
+def _pole_rule(pole, n):
+    """Directions over the upper hemisphere with weights (sr), in polar coordinates (alpha, beta)
+    around `pole` (a unit vector in the x-z plane, pole_z >= 0): Gauss-Legendre in beta over
+    [0, pi] (x2: the integrands are mirror-symmetric about the x-z plane) and in alpha over
+    [0, alpha_max(beta)], the horizon along that great circle, weight sin(alpha). A lobe peaked at
+    the pole (a cusp exp(-k alpha) on the sphere) is a smooth function of alpha here, so the rule
+    converges fast; the horizon (where the integrand vanishes with mu0) is an end of the alpha
+    range. Returns dirs (m, 3) and weights (m,)."""
+    px, pz = float(pole[0]), float(pole[2])
+    t1 = np.array([pz, 0.0, -px]) if pz < 1.0 else np.array([1.0, 0.0, 0.0])   # in the x-z plane, _|_ pole
+    if t1[2] > 0.0 or (t1[2] == 0.0 and t1[0] < 0.0):
+        t1 = -t1
+    t2 = np.array([0.0, 1.0, 0.0])
+    yb, wb = np.polynomial.legendre.leggauss(n)
+    beta, wbeta = 0.5 * np.pi * (yb + 1.0), 0.5 * np.pi * wb * 2.0      # [0, pi], x2 for the mirror half
+    a_z = np.cos(beta) * t1[2]                                          # z of the tangent direction
+    amax = np.arctan2(a_z, pz) + 0.5 * np.pi                            # d_z = pz cos(alpha) + a_z sin(alpha) > 0
+    ya, wa = np.polynomial.legendre.leggauss(n)
+    alpha = 0.5 * amax[:, None] * (ya[None, :] + 1.0)                   # (n_beta, n_alpha)
+    w = (wbeta * 0.5 * amax)[:, None] * wa[None, :] * np.sin(alpha)
+    tang = np.cos(beta)[:, None, None] * t1 + np.sin(beta)[:, None, None] * t2   # (n_beta, 1, 3)
+    d = np.cos(alpha)[..., None] * np.asarray(pole, float) + np.sin(alpha)[..., None] * tang
+    return d.reshape(-1, 3), w.ravel()
+
+
+def _rhd_once(params, mu, h_function, n):
+    """r_hd at each mu (..., nb) with the n x n pole rules: the diffuse term around the view (its
+    opposition peak is at the sun = view direction), the specular term around the view's mirror
+    direction (where its facet tilt is 0)."""
+    from .geometry import geometry_from_vectors
+    out = np.zeros((mu.size, params.nbands))
+    for k, m in enumerate(mu):
+        se = math.sqrt(max(1.0 - m * m, 0.0))
+        view = np.array([se, 0.0, m])
+        for pole, term in ((view, "diffuse"), (np.array([-se, 0.0, m]), "specular")):
+            if term == "specular" and params.s is None:
+                continue
+            d, w = _pole_rule(pole, n)
+            geom = geometry_from_vectors(np.array([0.0, 0.0, 1.0]), d, np.broadcast_to(view, d.shape))
+            if term == "diffuse":
+                f = hapke.diffuse_brdf(params, geom, h_function, continued=True)
+            else:
+                f = hapke.specular_brdf(params, geom, continued=True)
+            out[k] += np.sum(f * (np.asarray(geom.mu0) * w)[:, None], axis=0)   # Int f mu0 d omega_i
+    return out
+
+
+def r_hd(params: HapkeParams, mu, h_function: str = "exact", *, rtol: float = RHD_RTOL):
+    """Hemispherical-directional reflectance r_hd(mu) (dimensionless), (..., nb), with its error
+    (paper Sec. 4.2; the quantity of `hapke.hemispherical_directional_r`, whose fixed 64 x 64 rule
+    is 1.01 % low for the glint entry 903 and 2.5e-4 for the backscatterer 902 at nadir).
+
+    Pole-centred Gauss rules (`_pole_rule`) doubled from RHD_N_START until two successive
+    estimates agree to `rtol` relative in every band and mu (at most RHD_N_MAX). Returns
+    (value, abs_err): the finer estimate and |finer - coarser| per element (an upper estimate of
+    the finer one's error, since the rule converges faster than linearly). Raises if RHD_N_MAX
+    does not reach `rtol` (never for the bundled entries; tests/core/test_realtime_rhd.py)."""
+    mu = np.clip(np.asarray(mu, dtype=np.float64), 0.0, 1.0)
+    flat = mu.ravel()
+    n = RHD_N_START
+    prev = _rhd_once(params, flat, h_function, n)
+    cur, err = prev.copy(), np.full_like(prev, np.inf)
+    todo = np.arange(flat.size)            # each mu is refined until it has converged
+    while todo.size and n < RHD_N_MAX:
+        n *= 2
+        new = _rhd_once(params, flat[todo], h_function, n)
+        cur[todo], err[todo] = new, np.abs(new - prev[todo])
+        prev[todo] = new
+        todo = todo[~np.all(err[todo] <= rtol * np.abs(cur[todo]), axis=1)]
+    if todo.size:
+        worst = float(np.max(err[todo] / np.maximum(np.abs(cur[todo]), 1e-300)))
+        raise RuntimeError(f"r_hd did not reach {rtol:g} relative with {n} x {n} nodes at mu = "
+                           f"{flat[todo][:3].tolist()} (largest relative change {worst:.3g})")
+    return cur.reshape(mu.shape + (params.nbands,)), err.reshape(mu.shape + (params.nbands,))
 
 
 def fit_phong(hs_r, gset: GeometrySet | None = None) -> dict:
@@ -322,7 +413,7 @@ def ambient_error(params: HapkeParams, rho_a, h_function: str = "exact") -> list
     """Relative RMS error of a constant ambient rho_a against r_hd(mu)/pi over the view angles of
     the geometry set (e = 0..80 deg), per band."""
     e = np.arange(0.0, GEOMETRY_MAX_DEG + 1e-9, GEOMETRY_STEP_DEG)
-    q = hapke.hemispherical_directional_r(params, np.cos(np.radians(e)), h_function) / math.pi
+    q = r_hd(params, np.cos(np.radians(e)), h_function)[0] / math.pi
     d = np.asarray(rho_a)[None, :] - q
     ref = np.sqrt(np.mean(q * q, axis=0))
     return [float(v) if r > 1e-12 else None for v, r in zip(np.sqrt(np.mean(d * d, axis=0)) / np.where(ref > 1e-12, ref, 1.0), ref)]
@@ -617,10 +708,10 @@ def markdown_table(results: list, command: str) -> str:
                      f"{'n/a' if not amb else f'{100 * max(amb):.0f}'} |")
     c5, c7 = eq431_claim(0.05), eq431_claim(0.07)
     pts = eq431_claim(0.05, zetas=[0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 100.0, 128.0])
-    fmt = lambda rng: "none" if rng is None else f"{rng[0]:.2f}-{rng[1]:.2f}"   # noqa: E731
+    fmt = lambda rng: "none" if rng is None else f"{rng[0]:.3f}-{rng[1]:.3f}"   # noqa: E731
     lines += ["", "Eq. 4.3-1, [cos theta]^zeta against exp(-0.34 zeta tan theta) (absolute difference, both "
               f"peak at 1, theta in [0, 90) deg): the whole lobe agrees within 5 % for zeta in {fmt(c5['zeta_range'])}, "
-              f"within 7 % for zeta in {fmt(c7['zeta_range'])}.", "",
+              f"within 7 % for zeta in {fmt(c7['zeta_range'])} (ends by root finding).", "",
               "| zeta | max difference | agrees within 5 % up to theta (deg) | best coefficient (its max difference) |",
               "|---:|---:|---:|---:|"]
     for z, m, t, b, bm in zip(pts["zetas"], pts["max_diff"], pts["theta_ok_deg"], pts["best_coeff"],
