@@ -58,6 +58,10 @@ GEOMETRY_STEP_DEG = 5.0
 GEOMETRY_MAX_DEG = 80.0
 PSI_STEP_DEG = 15.0
 HOT_SPOT_DEG = 10.0          # hot-spot region: phase angle g < 10 deg (issue #17)
+#: 55 geometries of the set have g = 10 deg exactly (i = 0, e = 10; e = i +- 10, psi = 0; ...),
+#: computed as 10 -+ 7e-15 deg depending on the numpy build: they are outside the hot spot on
+#: every series (g < HOT_SPOT_DEG - REGION_SLACK_DEG), so both series count 129, not 137 or 138.
+REGION_SLACK_DEG = 1e-9
 GRAZING_DEG = 70.0           # grazing region: i >= 70 or e >= 70 deg
 REGIONS = ("overall", "hot_spot", "grazing")
 #: Shininess range of the fit: OpenGL's GL_SHININESS accepts [0, 128] (OpenGL 1.x spec, glMaterial).
@@ -124,7 +128,7 @@ def geometry_set() -> GeometrySet:
     I, E, P = (a.ravel() for a in np.meshgrid(ang, ang, psi, indexing="ij"))
     geom = geometry_from_angles(I, E, P)
     g_deg = np.degrees(np.asarray(geom.g))
-    regions = {"overall": np.ones(I.shape, bool), "hot_spot": g_deg < HOT_SPOT_DEG,
+    regions = {"overall": np.ones(I.shape, bool), "hot_spot": g_deg < HOT_SPOT_DEG - REGION_SLACK_DEG,
                "grazing": (I >= GRAZING_DEG) | (E >= GRAZING_DEG)}
     for a in (I, E, P, g_deg, *regions.values()):
         a.setflags(write=False)

@@ -24,6 +24,21 @@ def test_geometry_set_is_the_documented_grid():
     assert "3757 geometries" in g.describe()
 
 
+def test_hot_spot_region_is_the_same_on_every_series():
+    """55 geometries have g = 10 deg exactly (i = 0, e = 10 at every psi; e = i +- 10 at psi = 0;
+    i = e = 5 at psi = 180), which numpy builds compute as 10 -+ 7e-15 deg: the bpy 4.5 series
+    counted 137 hot-spot geometries, bpy 5.3 138, and the docs table (made on one series) failed
+    on the other. Expected from exact arithmetic, cos g = cos i cos e + sin i sin e cos psi:
+    those 55 are not below 10 deg, so 129 on both."""
+    g = rt.geometry_set()
+    i, e, psi = (np.radians(a) for a in (g.i_deg, g.e_deg, g.psi_deg))
+    exact_10 = np.isclose(np.cos(i) * np.cos(e) + np.sin(i) * np.sin(e) * np.cos(psi),
+                          math.cos(math.radians(10.0)), rtol=0, atol=1e-12)
+    assert exact_10.sum() == 55
+    assert not np.any(g.regions["hot_spot"] & exact_10)
+    assert g.regions["hot_spot"].sum() == 129 and "hot spot g < 10 deg (129)" in g.describe()
+
+
 def test_mapped_specular_is_eq_4_3_3_and_shininess_eq_4_3_1():
     # paper masking: r_s = R P / (4 mu); at the sun's mirror geometry theta = 0, P = 1, j = i
     p = HapkeParams(w=[0.3, 0.5], h=0.05, n=1.5, s=6.8, specular_masking="paper")
