@@ -79,7 +79,8 @@ def assert_reciprocal(f, fs, spec, spec_s, a, s):
     big = np.maximum(np.abs(f), np.abs(fs))
     frac = np.where(big > 0, np.maximum(np.abs(spec), np.abs(spec_s)) / np.where(big > 0, big, 1.0), 0.0)
     rtol = reciprocity_rtol(a[:, 0], a[:, 1], a[:, 2], s, np.minimum(frac, 1.0))
-    bad = ~(np.abs(f - fs) <= rtol * big + 1e-300)
+    with np.errstate(over="ignore"):      # an ill-conditioned geometry: rtol * big -> inf (anything goes)
+        bad = ~(np.abs(f - fs) <= rtol * big + 1e-300)
     assert not bad.any(), (f"reciprocity broken at {a[np.any(bad, axis=1)][:3].tolist()}: "
                            f"relative mismatch {(np.abs(f - fs) / np.where(big > 0, big, 1.0))[bad][:3]} "
                            f"> tolerance {rtol[bad][:3]}")
