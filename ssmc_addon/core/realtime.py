@@ -20,7 +20,9 @@ Three parameter sets per band:
   max(l.n, 0)); rho_s = r_s at the sun's mirror geometry (i = e = i_ref, psi = 180 deg, theta = 0,
   so rho_s = R(j = i_ref) P(0) / (4 mu) with the core's masking: Eq. 4.3-2/4.3-3); zeta = s / 0.34
   (Eq. 4.3-1); rho_a = r_hd(mu_ref) / pi (Sec. 4.2: hemispherical-directional reflectance; the
-  1/pi turns a uniform sky of irradiance E_sky into its radiance E_sky / pi).
+  1/pi turns a uniform sky of irradiance E_sky into its radiance E_sky / pi), by `r_hd`: rules
+  centred on each lobe, refined until they agree to RHD_RTOL = 1e-6 (error stated as
+  ``rho_a_abs_err``, sr^-1).
 - ``phong_fit``: rho_d, rho_s >= 0 per band and one zeta in ``ZETA_RANGE`` (OpenGL's
   GL_SHININESS range) fitted by least squares to the Hapke-Shepard r over ``geometry_set()``.
 - ``principled``: a Lambertian base colour plus a GGX specular lobe with the entry's Fresnel
@@ -56,6 +58,10 @@ GEOMETRY_STEP_DEG = 5.0
 GEOMETRY_MAX_DEG = 80.0
 PSI_STEP_DEG = 15.0
 HOT_SPOT_DEG = 10.0          # hot-spot region: phase angle g < 10 deg (issue #17)
+#: 55 geometries of the set have g = 10 deg exactly (i = 0, e = 10; e = i +- 10, psi = 0; ...),
+#: computed as 10 -+ 7e-15 deg depending on the numpy build: they are outside the hot spot on
+#: every series (g < HOT_SPOT_DEG - REGION_SLACK_DEG), so both series count 129, not 137 or 138.
+REGION_SLACK_DEG = 1e-9
 GRAZING_DEG = 70.0           # grazing region: i >= 70 or e >= 70 deg
 REGIONS = ("overall", "hot_spot", "grazing")
 #: Shininess range of the fit: OpenGL's GL_SHININESS accepts [0, 128] (OpenGL 1.x spec, glMaterial).
@@ -78,6 +84,10 @@ DEFAULT_VIEW_E_DEG = 0.0
 #: Default sensor/monitor gamma of the gamma step: 1/2.2 (display encoding). A scene's [dn] gamma
 #: defaults to 1, for which the linearisation is exact.
 DEFAULT_GAMMA = 1.0 / 2.2
+#: Largest gamma of Eq. 4.1-2 accepted: at gamma = 10 mid-grey (x = 0.5) is already
+#: 255 x 0.5^10 = 0.25 DN (a black image; display and sensor gammas are 0.3-3), and far beyond it
+#: the colour scale's arithmetic overflows (255 (1 - gamma) at gamma = 1e308 is -inf, the JSON NaN).
+MAX_GAMMA = 10.0
 #: Narrowest radiance range (W m^-2 sr^-1 um^-1) the gamma step scales to 0-255: below it a
 #: surface counts as black (far below any sensor's noise); keeps the slope finite.
 MIN_RADIANCE_SPAN = 1e-9
@@ -118,7 +128,7 @@ def geometry_set() -> GeometrySet:
     I, E, P = (a.ravel() for a in np.meshgrid(ang, ang, psi, indexing="ij"))
     geom = geometry_from_angles(I, E, P)
     g_deg = np.degrees(np.asarray(geom.g))
-    regions = {"overall": np.ones(I.shape, bool), "hot_spot": g_deg < HOT_SPOT_DEG,
+    regions = {"overall": np.ones(I.shape, bool), "hot_spot": g_deg < HOT_SPOT_DEG - REGION_SLACK_DEG,
                "grazing": (I >= GRAZING_DEG) | (E >= GRAZING_DEG)}
     for a in (I, E, P, g_deg, *regions.values()):
         a.setflags(write=False)
@@ -291,8 +301,97 @@ def mapped_phong(params: HapkeParams, ref: Reference = Reference(), h_function: 
         rho_s = hapke.specular_r(params, g_mir)[0]                     # Eq. 4.3-2 at theta = 0: R/(4 mu)
         zeta = params.s / EQ431_COEFF                                   # Eq. 4.3-1: s = 0.34 zeta
     mu_ref = math.cos(math.radians(ref.view_e_deg))
-    rho_a = hapke.hemispherical_directional_r(params, np.array([mu_ref]), h_function)[0] / math.pi  # Sec. 4.2
-    return {"rho_a": rho_a, "rho_d": rho_d, "rho_s": rho_s, "zeta": float(zeta)}
+    q, q_err = r_hd(params, np.array([mu_ref]), h_function)                                # Sec. 4.2
+    return {"rho_a": q[0] / math.pi, "rho_d": rho_d, "rho_s": rho_s, "zeta": float(zeta),
+            "rho_a_abs_err": q_err[0] / math.pi}
+
+
+# --------------------------------------------------------------------------------------------
+# r_hd(mu) by a rule that converges on narrow lobes (issue #25 item 20)
+# --------------------------------------------------------------------------------------------
+
+#: Relative accuracy of `r_hd` (and so of rho_a and the ambient error): rules are doubled until two
+#: successive estimates agree to this in every band.
+RHD_RTOL = 1e-6
+#: First and largest rule of `r_hd`: nodes per polar and per azimuthal axis of each lobe's sphere.
+RHD_N_START = 24
+RHD_N_MAX = 768
+
+
+def _pole_rule(pole, n):
+    """Directions over the upper hemisphere with weights (sr), in polar coordinates (alpha, beta)
+    around `pole` (a unit vector in the x-z plane, pole_z >= 0): Gauss-Legendre in beta over
+    [0, pi] (x2: the integrands are mirror-symmetric about the x-z plane) and in alpha over
+    [0, alpha_max(beta)], the horizon along that great circle, weight sin(alpha). A lobe peaked at
+    the pole (a cusp exp(-k alpha) on the sphere) is a smooth function of alpha here, so the rule
+    converges fast; the horizon (where the integrand vanishes with mu0) is an end of the alpha
+    range. Returns dirs (m, 3) and weights (m,)."""
+    px, pz = float(pole[0]), float(pole[2])
+    t1 = np.array([pz, 0.0, -px]) if pz < 1.0 else np.array([1.0, 0.0, 0.0])   # in the x-z plane, _|_ pole
+    if t1[2] > 0.0 or (t1[2] == 0.0 and t1[0] < 0.0):
+        t1 = -t1
+    t2 = np.array([0.0, 1.0, 0.0])
+    yb, wb = np.polynomial.legendre.leggauss(n)
+    beta, wbeta = 0.5 * np.pi * (yb + 1.0), 0.5 * np.pi * wb * 2.0      # [0, pi], x2 for the mirror half
+    a_z = np.cos(beta) * t1[2]                                          # z of the tangent direction
+    amax = np.arctan2(a_z, pz) + 0.5 * np.pi                            # d_z = pz cos(alpha) + a_z sin(alpha) > 0
+    ya, wa = np.polynomial.legendre.leggauss(n)
+    alpha = 0.5 * amax[:, None] * (ya[None, :] + 1.0)                   # (n_beta, n_alpha)
+    w = (wbeta * 0.5 * amax)[:, None] * wa[None, :] * np.sin(alpha)
+    tang = np.cos(beta)[:, None, None] * t1 + np.sin(beta)[:, None, None] * t2   # (n_beta, 1, 3)
+    d = np.cos(alpha)[..., None] * np.asarray(pole, float) + np.sin(alpha)[..., None] * tang
+    return d.reshape(-1, 3), w.ravel()
+
+
+def _rhd_once(params, mu, h_function, n):
+    """r_hd at each mu (..., nb) with the n x n pole rules: the diffuse term around the view (its
+    opposition peak is at the sun = view direction), the specular term around the view's mirror
+    direction (where its facet tilt is 0)."""
+    from .geometry import geometry_from_vectors
+    out = np.zeros((mu.size, params.nbands))
+    for k, m in enumerate(mu):
+        se = math.sqrt(max(1.0 - m * m, 0.0))
+        view = np.array([se, 0.0, m])
+        for pole, term in ((view, "diffuse"), (np.array([-se, 0.0, m]), "specular")):
+            if term == "specular" and params.s is None:
+                continue
+            d, w = _pole_rule(pole, n)
+            geom = geometry_from_vectors(np.array([0.0, 0.0, 1.0]), d, np.broadcast_to(view, d.shape))
+            if term == "diffuse":
+                f = hapke.diffuse_brdf(params, geom, h_function, continued=True)
+            else:
+                f = hapke.specular_brdf(params, geom, continued=True)
+            out[k] += np.sum(f * (np.asarray(geom.mu0) * w)[:, None], axis=0)   # Int f mu0 d omega_i
+    return out
+
+
+def r_hd(params: HapkeParams, mu, h_function: str = "exact", *, rtol: float = RHD_RTOL):
+    """Hemispherical-directional reflectance r_hd(mu) (dimensionless), (..., nb), with its error
+    (paper Sec. 4.2; the quantity of `hapke.hemispherical_directional_r`, whose fixed 64 x 64 rule
+    is 1.01 % low for the glint entry 903 and 2.5e-4 for the backscatterer 902 at nadir).
+
+    Pole-centred Gauss rules (`_pole_rule`) doubled from RHD_N_START until two successive
+    estimates agree to `rtol` relative in every band and mu (at most RHD_N_MAX). Returns
+    (value, abs_err): the finer estimate and |finer - coarser| per element (an upper estimate of
+    the finer one's error, since the rule converges faster than linearly). Raises if RHD_N_MAX
+    does not reach `rtol` (never for the bundled entries; tests/core/test_realtime_rhd.py)."""
+    mu = np.clip(np.asarray(mu, dtype=np.float64), 0.0, 1.0)
+    flat = mu.ravel()
+    n = RHD_N_START
+    prev = _rhd_once(params, flat, h_function, n)
+    cur, err = prev.copy(), np.full_like(prev, np.inf)
+    todo = np.arange(flat.size)            # each mu is refined until it has converged
+    while todo.size and n < RHD_N_MAX:
+        n *= 2
+        new = _rhd_once(params, flat[todo], h_function, n)
+        cur[todo], err[todo] = new, np.abs(new - prev[todo])
+        prev[todo] = new
+        todo = todo[~np.all(err[todo] <= rtol * np.abs(cur[todo]), axis=1)]
+    if todo.size:
+        worst = float(np.max(err[todo] / np.maximum(np.abs(cur[todo]), 1e-300)))
+        raise RuntimeError(f"r_hd did not reach {rtol:g} relative with {n} x {n} nodes at mu = "
+                           f"{flat[todo][:3].tolist()} (largest relative change {worst:.3g})")
+    return cur.reshape(mu.shape + (params.nbands,)), err.reshape(mu.shape + (params.nbands,))
 
 
 def fit_phong(hs_r, gset: GeometrySet | None = None) -> dict:
@@ -318,7 +417,7 @@ def ambient_error(params: HapkeParams, rho_a, h_function: str = "exact") -> list
     """Relative RMS error of a constant ambient rho_a against r_hd(mu)/pi over the view angles of
     the geometry set (e = 0..80 deg), per band."""
     e = np.arange(0.0, GEOMETRY_MAX_DEG + 1e-9, GEOMETRY_STEP_DEG)
-    q = hapke.hemispherical_directional_r(params, np.cos(np.radians(e)), h_function) / math.pi
+    q = r_hd(params, np.cos(np.radians(e)), h_function)[0] / math.pi
     d = np.asarray(rho_a)[None, :] - q
     ref = np.sqrt(np.mean(q * q, axis=0))
     return [float(v) if r > 1e-12 else None for v, r in zip(np.sqrt(np.mean(d * d, axis=0)) / np.where(ref > 1e-12, ref, 1.0), ref)]
@@ -357,8 +456,9 @@ def gamma_step(radiance_samples, *, i_min=0.0, i_sat=None, gamma=DEFAULT_GAMMA, 
     L = np.asarray(radiance_samples, float)
     if L.ndim != 2 or L.shape[0] < 1:
         raise SSMCInputError("radiance samples must be (n, nbands)", field="radiance")
-    if not (isinstance(gamma, (int, float)) and math.isfinite(gamma) and gamma > 0):
-        raise SSMCInputError(f"gamma = {gamma!r} must be a positive number", field="gamma")
+    if not (isinstance(gamma, (int, float)) and math.isfinite(gamma) and 0 < gamma <= MAX_GAMMA):
+        raise SSMCInputError(f"gamma = {gamma!r} must be in (0, {MAX_GAMMA:g}] (module constant MAX_GAMMA)",
+                             field="gamma")
     i_sat = np.max(L, axis=0) if i_sat is None else np.broadcast_to(np.asarray(i_sat, float), L.shape[1:])
     i_av = np.mean(L, axis=0) if i_av is None else np.broadcast_to(np.asarray(i_av, float), L.shape[1:])
     if not np.all(i_sat > i_min):
@@ -445,10 +545,15 @@ def realtime_mapping(entry, bands="rgb", *, ref: Reference = Reference(), h_func
         from .illumination import band_illumination
         irradiance = band_illumination(bset).direct
     J = np.broadcast_to(np.asarray(irradiance, float), (params.nbands,))
-    if np.max(hs * J) - i_min >= MIN_RADIANCE_SPAN or i_sat is not None:
+    top = float(np.max(hs * J))
+    if top - i_min >= MIN_RADIANCE_SPAN or i_sat is not None:
         step = gamma_step(hs * J, i_min=i_min, i_sat=i_sat, gamma=gamma)
-    else:    # a black surface: no radiance of the set above I_min + MIN_RADIANCE_SPAN, no colour scale
+    elif top < MIN_RADIANCE_SPAN:   # a black surface: no radiance of the set above MIN_RADIANCE_SPAN
         step = None
+    else:                           # a surface that reflects, all of it below the chosen I_min
+        raise SSMCInputError(f"I_min = {i_min:g} W m^-2 sr^-1 um^-1 is at or above the largest radiance of this "
+                             f"entry over the geometry set ({top:.4g} W m^-2 sr^-1 um^-1 under the irradiance "
+                             "J): no colour scale; choose an I_min below it", field="i_min")
     I_e = None
     if params.temperature_k is not None:
         I_e = hapke.thermal_radiance(params, np.array([math.cos(math.radians(ref.view_e_deg))]),
@@ -500,14 +605,59 @@ def eq431_difference(zeta, theta_rad, coeff: float = EQ431_COEFF):
     return np.cos(t) ** z - np.exp(-coeff * z * np.tan(t))
 
 
-def eq431_claim(tol: float = 0.05, zetas=None, n_theta: int = 4001, coeff: float = EQ431_COEFF) -> dict:
+#: theta grid of the Eq. 4.3-1 maximum (points on [0, 90] deg, the last dropped) before its refinement
+EQ431_N_THETA = 4001
+
+
+def eq431_max_difference(zeta: float, coeff: float = EQ431_COEFF, n_theta: int = EQ431_N_THETA) -> float:
+    """max over theta in [0, 90) deg of |cos(theta)^zeta - exp(-coeff zeta tan theta)| (Eq. 4.3-1),
+    to ~1e-12: the largest grid value, each local maximum of the grid refined by a bounded scalar
+    search between its neighbours (the difference can have two lobes of opposite sign)."""
+    from scipy.optimize import minimize_scalar
+    th = np.linspace(0.0, 0.5 * math.pi, n_theta)[:-1]
+    d = np.abs(eq431_difference(zeta, th, coeff))
+    best = float(d.max())
+    peaks = np.flatnonzero((d[1:-1] >= d[:-2]) & (d[1:-1] >= d[2:])) + 1
+    for k in peaks[np.argsort(d[peaks])[::-1][:4]]:
+        res = minimize_scalar(lambda t: -abs(float(eq431_difference(zeta, t, coeff))),
+                              bounds=(th[k - 1], th[k + 1]), method="bounded", options={"xatol": 1e-13})
+        best = max(best, -float(res.fun))
+    return best
+
+
+def eq431_zeta_interval(tol: float, coeff: float = EQ431_COEFF, span=(0.25, 1000.0), xtol: float = 1e-10):
+    """The zetas whose whole lobe agrees within `tol` (Eq. 4.3-1): the interval [lo, hi] around the
+    best zeta where eq431_max_difference <= tol, its ends found by root finding (scipy brentq on
+    eq431_max_difference(zeta) - tol, to `xtol`) from a log grid of 81 zetas over `span`; None
+    when even the best zeta errs by more than tol. An end that reaches `span` is that end."""
+    from scipy.optimize import brentq, minimize_scalar
+    grid = np.geomspace(span[0], span[1], 81)
+    m = np.array([eq431_max_difference(z, coeff) for z in grid])
+    k = int(np.argmin(m))
+    a, b = math.log(grid[max(k - 1, 0)]), math.log(grid[min(k + 1, grid.size - 1)])
+    res = minimize_scalar(lambda u: eq431_max_difference(math.exp(u), coeff), bounds=(a, b), method="bounded",
+                          options={"xatol": 1e-10})
+    z_best, m_best = (math.exp(res.x), float(res.fun)) if res.fun <= m[k] else (float(grid[k]), float(m[k]))
+    if m_best > tol:
+        return None
+    f = lambda z: eq431_max_difference(z, coeff) - tol   # noqa: E731
+    left = [j for j in range(grid.size) if grid[j] < z_best and m[j] > tol]
+    right = [j for j in range(grid.size) if grid[j] > z_best and m[j] > tol]
+    lo = brentq(f, grid[left[-1]], z_best, xtol=xtol) if left else float(grid[0])
+    hi = brentq(f, z_best, grid[right[0]], xtol=xtol) if right else float(grid[-1])
+    return [float(lo), float(hi)]
+
+
+def eq431_claim(tol: float = 0.05, zetas=None, n_theta: int = EQ431_N_THETA, coeff: float = EQ431_COEFF) -> dict:
     """Where "to within a few percent" holds (Eq. 4.3-1): absolute difference of the two lobes (both
     peak at 1) against `tol`, over theta in [0, 90) deg.
 
     Returns zetas, ``max_diff`` (over theta) per zeta, ``theta_ok_deg`` (largest theta such that the
     difference stays <= tol on [0, theta]), ``zeta_ok`` (the zetas whose whole lobe agrees) and
     ``zeta_range`` [min, max] of those (None if none), ``best_coeff`` per zeta (the coefficient
-    minimising the max difference, grid 0.02..1.5) with its max difference."""
+    minimising the max difference, grid 0.02..1.5) with its max difference. ``zeta_range`` comes
+    from root finding (`eq431_zeta_interval`), not from the zeta grid: a grid only brackets the ends
+    (the 81-point grid gave 1.07-1.18 for 7 %, the roots are 0.976-1.280)."""
     zetas = np.geomspace(0.25, 1000.0, 81) if zetas is None else np.asarray(zetas, float)
     th = np.linspace(0.0, 0.5 * math.pi, n_theta)[:-1]
     d = np.abs(eq431_difference(zetas[:, None], th[None, :], coeff))
@@ -523,7 +673,7 @@ def eq431_claim(tol: float = 0.05, zetas=None, n_theta: int = 4001, coeff: float
         best[k] = cs[np.argmin(m)], m.min()
     return {"tol": tol, "coeff": coeff, "zetas": zetas.tolist(), "max_diff": d.max(axis=1).tolist(),
             "theta_ok_deg": theta_ok.tolist(), "zeta_ok": zetas[ok].tolist(),
-            "zeta_range": [float(zetas[ok].min()), float(zetas[ok].max())] if ok.any() else None,
+            "zeta_range": eq431_zeta_interval(tol, coeff),
             "best_coeff": best[:, 0].tolist(), "best_coeff_max_diff": best[:, 1].tolist()}
 
 
@@ -562,10 +712,10 @@ def markdown_table(results: list, command: str) -> str:
                      f"{'n/a' if not amb else f'{100 * max(amb):.0f}'} |")
     c5, c7 = eq431_claim(0.05), eq431_claim(0.07)
     pts = eq431_claim(0.05, zetas=[0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 100.0, 128.0])
-    fmt = lambda rng: "none" if rng is None else f"{rng[0]:.2f}-{rng[1]:.2f}"   # noqa: E731
+    fmt = lambda rng: "none" if rng is None else f"{rng[0]:.3f}-{rng[1]:.3f}"   # noqa: E731
     lines += ["", "Eq. 4.3-1, [cos theta]^zeta against exp(-0.34 zeta tan theta) (absolute difference, both "
               f"peak at 1, theta in [0, 90) deg): the whole lobe agrees within 5 % for zeta in {fmt(c5['zeta_range'])}, "
-              f"within 7 % for zeta in {fmt(c7['zeta_range'])}.", "",
+              f"within 7 % for zeta in {fmt(c7['zeta_range'])} (ends by root finding).", "",
               "| zeta | max difference | agrees within 5 % up to theta (deg) | best coefficient (its max difference) |",
               "|---:|---:|---:|---:|"]
     for z, m, t, b, bm in zip(pts["zetas"], pts["max_diff"], pts["theta_ok_deg"], pts["best_coeff"],
