@@ -24,22 +24,18 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
-from ..core import paramspec
+from ..core import hfunc, library_schema, paramspec
 from ..errors import SSMCInputError
 from .progress import operator_progress
 
 IMAGE_NAME = "SSMC Fit"
 SCENE_KEY = "ssmc_fit"
 
-_H_ITEMS = [("exact", "Exact (table)", "Chandrasekhar's H-function (tabulated, 1e-7)"),
-            ("hapke2002", "Hapke 2002", "Hapke (2002) approximation, max error 1%"),
-            ("hapke1981", "Hapke 1981 (paper)", "The paper's approximation, max error 4%")]
+_H_ITEMS = [(m, *hfunc.H_CHOICES[m]) for m in hfunc.H_CHOICES]   # declared in core.hfunc
 # phase functions as declared in core.paramspec (module level: bpy evaluates the annotations)
 _PHASE_ITEMS = [(c, *paramspec.spec("phase").choice_docs[c]) for c in paramspec.choices("phase")]
 _PHASE_DEFAULT = paramspec.spec("phase").default
-_CLASS_ITEMS = [(c, c.capitalize(), "") for c in
-                ("soil", "sand", "rock", "vegetation", "npv", "pavement", "roofing", "water", "snow",
-                 "man-made", "synthetic")]
+_CLASS_ITEMS = [(c, c.capitalize(), "") for c in library_schema.CLASSES]   # declared in core.library_schema
 
 
 def default_library_dir() -> str:

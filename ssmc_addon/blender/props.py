@@ -3,7 +3,8 @@
 Fields (units in the tooltips):
 - ``shader_method``: "svm" (Cycles nodes; CPU and GPU), "osl" (OSL script; CPU only) or "lut"
   (nodes + a table baked per pass for an orthographic sensor; docs/shaders.md).
-- ``h_function``: "exact" (H_2002 x fitted correction, default), "hapke2002", "hapke1981" (paper).
+- ``h_function``: one of ``core.hfunc.H_CHOICES`` ("exact", the default; "hapke2002"; "hapke1981",
+  the paper's), with the descriptions declared there.
 - ``prune_tolerance``: terms whose largest radiance in the scene is at most this fraction of
   J/pi (a white Lambertian surface facing the sun) in every band are left out (0 = keep all).
 - ``sky_term`` / ``ao_samples``: uniform-sky term E_sky q(mu) x AO (approximate, docs/shaders.md).
@@ -15,6 +16,8 @@ from __future__ import annotations
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+from ..core import hfunc
 
 
 class SSMCSceneSettings(bpy.types.PropertyGroup):
@@ -30,9 +33,7 @@ class SSMCSceneSettings(bpy.types.PropertyGroup):
     h_function: EnumProperty(
         name="H-function",
         description="Chandrasekhar H-function used for multiple scattering",
-        items=[("exact", "Exact", "Chandrasekhar's integral: H_2002 x fitted correction (error < 5e-6)"),
-               ("hapke2002", "Hapke 2002", "Hapke (2002) approximation, max error 1%"),
-               ("hapke1981", "Hapke 1981 (paper)", "The paper's (1+2x)/(1+2 gamma x), max error 4%")],
+        items=[(m, *hfunc.H_CHOICES[m]) for m in hfunc.H_CHOICES],   # declared in core.hfunc
         default="exact")
     prune_tolerance: FloatProperty(
         name="Prune tolerance",

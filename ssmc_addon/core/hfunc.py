@@ -27,12 +27,23 @@ import functools
 
 import numpy as np
 
-__all__ = ["H", "H_bands", "H_METHODS", "H_exact_quadrature", "EXACT_MAX_ABS_ERROR", "gamma_of_w"]
+__all__ = ["H", "H_bands", "H_METHODS", "H_CHOICES", "H_exact_quadrature", "EXACT_MAX_ABS_ERROR",
+           "gamma_of_w"]
 
 H_METHODS = ("hapke1981", "hapke2002", "exact")
 
 #: Stated bound on |H_table - H_quadrature| over x in [0,1], w in [0,1] (tested, see module doc).
 EXACT_MAX_ABS_ERROR = 1e-7
+
+#: method -> (label, description), in the order a menu offers them (exact first: the default).
+#: The one description of each method every interface shows (the Blender layer's menus read it).
+H_CHOICES = {
+    "exact": ("Exact", "Chandrasekhar's integral (notes §2): the core's table within "
+              f"{EXACT_MAX_ABS_ERROR:g}; the shaders' H_2002 x fitted correction within 5e-6"),
+    "hapke2002": ("Hapke 2002", "Hapke (2002) approximation, max relative error 0.97%"),
+    "hapke1981": ("Hapke 1981 (paper)", "The paper's (1 + 2x) / (1 + 2 gamma x), max relative error 4.0%"),
+}
+assert set(H_CHOICES) == set(H_METHODS)
 
 # Table resolution: q = sqrt(gamma) in [0, 1] with _NG nodes, v = mu^(1/4) in [0, 1] with _NV nodes.
 _NG = 97
