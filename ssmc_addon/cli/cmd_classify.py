@@ -137,15 +137,39 @@ def _progress(stream):
     return cb
 
 
+SAM_METHOD = ("spectral angle mapper: smallest angle between (y - L_path) / T and each candidate's ground radiance "
+              "on flat ground, nadir view, the image's sun (core.classify.classify_sam)")
+
+
 def _result_block(res, cands, img, truth):
     from ..core import classify as C
     labels, counts = np.unique(res.label[res.label != C.NODATA], return_counts=True)
-    block = {**_groups_block(res.groups, res.distances, res.codes, cands),
-             "label_pixels": {str(int(a)): int(b) for a, b in zip(labels, counts)},
-             "confidence_mean": _nanmean(res.confidence), "margin_median": _nanmedian(res.margin)}
+    if res.method == "sam":
+        block = {"method": SAM_METHOD,
+                 "label_pixels": {str(int(a)): int(b) for a, b in zip(labels, counts)},
+                 "margin_median_deg": _nanmedian(res.margin),
+                 "reference_angle_deg": {"codes": list(res.codes),
+                                         "angle": [[round(float(v), 4) for v in row] for row in res.distances]}}
+    else:
+        block = {**_groups_block(res.groups, res.distances, res.codes, cands),
+                 "label_pixels": {str(int(a)): int(b) for a, b in zip(labels, counts)},
+                 "confidence_mean": _nanmean(res.confidence), "margin_median": _nanmedian(res.margin),
+                 **_mixture_block(res, cands)}
     if truth is not None:
         block["accuracy"] = C.accuracy_report(img, res, truth)
+        if res.method != "sam":
+            block["reliability"] = C.reliability(res, truth)
     return block
+
+
+def _mixture_block(res, cands, mixed_mean=None):
+    """summary.json: the priors the classifier estimated from the image and the mean P(mixed)."""
+    p = res.priors if hasattr(res, "priors") else res
+    if p is None:
+        return {"priors": None, "mixed_mean": None}
+    return {"priors": {"source": p["source"], "iterations": p["iterations"], "mixture": p["mixture"],
+                       "pure": {str(c): float(v) for c, v in zip(cands.codes, p["pure"])}},
+            "mixed_mean": _nanmean(res.mixed) if mixed_mean is None else mixed_mean}
 
 
 def _groups_block(groups, distances, codes, cands):
@@ -211,6 +235,9 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     t1 = time.perf_counter()
     base = C.classify(img, cands, snr=snr, method="lambert", progress=prog)
     t_l = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    sam = C.classify_sam(img, cands)
+    t_s = time.perf_counter() - t1
     wret = None
     if retrieve_w:
         t1 = time.perf_counter()
@@ -220,9 +247,11 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     summary = {
         **_summary_head(image, img, cands, skipped, snr),
         "hapke": _result_block(res, cands, img, tr), "lambert": _result_block(base, cands, img, tr),
-        "seconds": {"hapke": round(t_h, 3), "lambert": round(t_l, 3)},
+        "sam": _result_block(sam, cands, img, tr),
+        "seconds": {"hapke": round(t_h, 3), "lambert": round(t_l, 3), "sam": round(t_s, 3)},
         "pixels_per_second": {"hapke": nvalid / t_h if t_h > 0 else None,
-                              "lambert": nvalid / t_l if t_l > 0 else None},
+                              "lambert": nvalid / t_l if t_l > 0 else None,
+                              "sam": nvalid / t_s if t_s > 0 else None},
         "w_retrieval": None if wret is None else _w_block(wret, res, cands, img, t_w),
         "maps": None if no_map else "class_map.tif, confidence_map.tif, class_map_lambert.tif on the DEM grid",
         "maps_skipped": no_map,
@@ -230,20 +259,20 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     names = [FILES["exr"]]
     with output_run(out, what="classify") as run:
         st = run.staging
-        _write_exr(st / FILES["exr"], res, base, summary, wret, list(img.bands.names))
+        _write_exr(st / FILES["exr"], res, base, summary, wret, list(img.bands.names), sam=sam)
         if no_map is None:
             names += _write_maps(st, dem, img, res, base)
         summary["files"] = names + [FILES["summary"]]
         (st / FILES["summary"]).write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=True, allow_nan=False,
                                                       default=_json_default) + "\n", encoding="utf-8")
         published = run.publish(names + [FILES["summary"]])
-    for m in ("hapke", "lambert"):
+    for m in ("hapke", "lambert", "sam"):
         acc = summary[m].get("accuracy")
         extra = ""
         if acc:
-            extra = ", ".join(f"{k} {v['overall_accuracy']:.3f} ({v['pixels']} px)" for k, v in acc.items()
-                              if v["pixels"])
-        print(f"ssmc classify: {m}: groups {res.groups if m == 'hapke' else base.groups}"
+            extra = ", ".join(f"{k} {v['overall_accuracy']:.3f} (strict {v['strict_accuracy']:.3f}, {v['pixels']} px)"
+                              for k, v in acc.items() if v["pixels"])
+        print(f"ssmc classify: {m}: groups {({'hapke': res, 'lambert': base, 'sam': sam})[m].groups}"
               + (f", accuracy {extra}" if extra else ""), file=stream, flush=True)
     print(f"ssmc classify: wrote {', '.join(str(p) for p in published.values())} in "
           f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
@@ -264,7 +293,16 @@ def _summary_head(image, img, cands, skipped, snr):
         "likelihood": "NLL = 1/2 sum_b [(y - m)^2 / v(m) + ln v(m)] (Gaussian, core.noise variance)",
         "confusable_sigma": C.CONFUSABLE_D, "group_label_base": C.GROUP_LABEL_BASE, "nodata": C.NODATA,
         "subsets": {"flat_nadir": f"normal within {C.FLAT_DEG} deg of vertical and emission < {C.NADIR_DEG} deg",
-                    "sloped_or_oblique": "every other valid pixel"},
+                    "sloped_or_oblique": "every other valid pixel",
+                    **{name: f"terrain slope (angle of the normal from vertical) in [{lo:g}, {hi:g}"
+                                 + ("] deg" if last else ") deg") for name, lo, hi, last in C.slope_classes()}},
+        "mixtures": {"prior": "estimated from the image by EM (core.classify.estimate_priors), starting from "
+                              f"{C.MIXTURE_PRIOR}", "model": "two-class linear mixtures, area fraction uniform in [0, 1], "
+                              "a mixture's posterior counted for its majority class"},
+        "accuracy_kinds": {"overall_accuracy": "group-lenient: a truth code in a confusable group is right when the "
+                                               "pixel gets the group's label",
+                           "strict_accuracy": "the label must be the truth code itself",
+                           "best_code_accuracy": "the most likely pure code (a guess inside a group) is the truth code"},
     }
 
 
@@ -296,7 +334,7 @@ def _w_block(wret, res, cands, img, seconds):
     return out
 
 
-def _write_exr(path, res, base, summary, wret=None, band_names=()):
+def _write_exr(path, res, base, summary, wret=None, band_names=(), sam=None):
     import OpenEXR
     ch = {}
     if wret is not None:
@@ -309,6 +347,11 @@ def _write_exr(path, res, base, summary, wret=None, band_names=()):
         ch[f"confidence.{tag}"] = np.ascontiguousarray(r.confidence, np.float32)
         ch[f"margin.{tag}"] = np.ascontiguousarray(r.margin, np.float32)
         ch[f"best_code.{tag}"] = np.where(r.best_code >= 0, r.best_code, np.nan).astype(np.float32)
+        if r.mixed is not None:
+            ch[f"mixed.{tag}"] = np.ascontiguousarray(r.mixed, np.float32)
+    if sam is not None:
+        ch["class.sam"] = np.where(sam.label >= 0, sam.label, np.nan).astype(np.float32)
+        ch["margin.sam"] = np.ascontiguousarray(sam.margin, np.float32)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
               "ssmc_classify": json.dumps({"format": summary["format"], "image": summary["image"],
                                            "groups": summary["hapke"]["groups"]}, sort_keys=True)}
@@ -417,13 +460,13 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
             names = [TILED_FILES["class"], TILED_FILES["confidence"], TILED_FILES["class_lambert"]]
             if ny * nx <= (max_pixels or RENDER_BUDGET["pixels"]):
                 res = {m: _tiled_result(SC, tiles_dir, keys, rows, cols, img.shape, m, shared, cands)
-                       for m in ("hapke", "lambert")}
-                summary["hapke"] = _result_block(res["hapke"], cands, img, None)
-                summary["lambert"] = _result_block(res["lambert"], cands, img, None)
-                _write_exr(st / TILED_FILES["exr"], res["hapke"], res["lambert"], summary)
+                       for m in ("hapke", "lambert", "sam")}
+                for m in ("hapke", "lambert", "sam"):
+                    summary[m] = _result_block(res[m], cands, img, None)
+                _write_exr(st / TILED_FILES["exr"], res["hapke"], res["lambert"], summary, sam=res["sam"])
                 names.insert(0, TILED_FILES["exr"])
             else:
-                for m in ("hapke", "lambert"):
+                for m in ("hapke", "lambert", "sam"):
                     summary[m] = _tiled_block_streamed(SC, tiles_dir, keys, rows, cols, m, shared, cands)
                 summary["tiled"]["exr"] = (f"{nx} x {ny} px is over the {max_pixels or RENDER_BUDGET['pixels']:,} px "
                                            "an in-memory output may hold: TIFFs only")
@@ -443,36 +486,56 @@ def _tiled_result(SC, tiles_dir, keys, rows, cols, shape, method, shared, cands)
 
     def ch(name, dtype, fill):
         return SC.load_channel(tiles_dir, keys, rows, cols, f"{name}.{method}", 0, H, 0, W, dtype, fill)
+    if method == "sam":
+        lab = ch("label", np.int64, C.NODATA)
+        return C.Result(method="sam", label=lab, confidence=np.full(shape, np.nan, np.float32),
+                        margin=ch("margin", np.float32, np.nan), best_code=lab.copy(), groups=[],
+                        distances=C.sam_angles(shared["sam_reference"]), codes=list(cands.codes))
     groups, dist = shared["groups"][method]
     return C.Result(method=method, label=ch("label", np.int64, C.NODATA), confidence=ch("confidence", np.float32, np.nan),
                     margin=ch("margin", np.float32, np.nan), best_code=ch("best_code", np.int64, C.NODATA),
-                    groups=groups, distances=dist, codes=list(cands.codes))
+                    groups=groups, distances=dist, codes=list(cands.codes), mixed=ch("mixed", np.float32, np.nan),
+                    priors=shared["priors"][method])
 
 
 def _tiled_block_streamed(SC, tiles_dir, keys, rows, cols, method, shared, cands):
     """summary.json's block of one method from the block files one block at a time (an image over
-    the in-memory limit): label counts and the mean confidence exact, no margin median."""
+    the in-memory limit): label counts, the mean confidence and mean P(mixed) exact, no margin
+    median."""
     from ..core import classify as C
-    groups, dist = shared["groups"][method]
-    counts, csum, cn = {}, 0.0, 0
+    counts, csum, cn, msum, mn = {}, 0.0, 0, 0.0, 0
     r0 = 0
     for i, h in enumerate(rows):
         c0 = 0
         for j, w in enumerate(cols):
             lab = SC.load_channel(tiles_dir, keys, rows, cols, f"label.{method}", r0, r0 + h, c0, c0 + w,
                                   np.int64, C.NODATA)
-            conf = SC.load_channel(tiles_dir, keys, rows, cols, f"confidence.{method}", r0, r0 + h, c0, c0 + w,
-                                   np.float64, np.nan)
             a, b = np.unique(lab[lab != C.NODATA], return_counts=True)
             for v, k in zip(a.tolist(), b.tolist()):
                 counts[str(v)] = counts.get(str(v), 0) + k
-            ok = np.isfinite(conf)
-            csum += float(conf[ok].sum())
-            cn += int(ok.sum())
+            if method != "sam":
+                conf = SC.load_channel(tiles_dir, keys, rows, cols, f"confidence.{method}", r0, r0 + h, c0, c0 + w,
+                                       np.float64, np.nan)
+                mix = SC.load_channel(tiles_dir, keys, rows, cols, f"mixed.{method}", r0, r0 + h, c0, c0 + w,
+                                      np.float64, np.nan)
+                ok = np.isfinite(conf)
+                csum += float(conf[ok].sum())
+                cn += int(ok.sum())
+                ok = np.isfinite(mix)
+                msum += float(mix[ok].sum())
+                mn += int(ok.sum())
             c0 += w
         r0 += h
+    counts = dict(sorted(counts.items(), key=lambda kv: int(kv[0])))
+    if method == "sam":
+        return {"method": SAM_METHOD, "label_pixels": counts, "margin_median_deg": None,
+                "reference_angle_deg": {"codes": list(cands.codes),
+                                        "angle": [[round(float(v), 4) for v in row]
+                                                  for row in C.sam_angles(shared["sam_reference"])]}}
+    groups, dist = shared["groups"][method]
     return {**_groups_block(groups, dist, cands.codes, cands), "label_pixels": counts,
-            "confidence_mean": csum / cn if cn else None, "margin_median": None}
+            "confidence_mean": csum / cn if cn else None, "margin_median": None,
+            **_mixture_block(shared["priors"][method], cands, mixed_mean=msum / mn if mn else None)}
 
 
 def run(args) -> int:

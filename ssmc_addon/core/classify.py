@@ -57,6 +57,14 @@ NOISE_FREE_SNR = 1.0e4
 #: emission below NADIR_DEG; everything else is "sloped or oblique"
 FLAT_DEG = 2.0
 NADIR_DEG = 5.0
+#: terrain slope classes of the accuracy report (deg from vertical, [lo, hi)): every view has pixels
+#: in them, unlike the flat nadir subset (empty for any oblique view)
+SLOPE_CLASSES_DEG = (0.0, 5.0, 15.0, 30.0, 90.0)
+#: prior probability that a pixel is a two-class mixture (spread equally over the candidate pairs,
+#: the area fraction uniform in [0, 1]); the pure candidates share the rest equally
+MIXTURE_PRIOR = 0.2
+#: confidence bins of the reliability table (summary.json): [lo, hi), the last closed
+RELIABILITY_BINS = (0.0, 0.5, 0.8, 0.9, 0.95, 0.99, 0.999, 1.0)
 
 
 @dataclass
@@ -447,9 +455,10 @@ def confusable_groups(m, var, codes, d_max=CONFUSABLE_D) -> tuple[list[list[int]
     return [sorted(g) for g in groups.values() if len(g) > 1], dist
 
 
-def decide_groups(img: Image, cands: Candidates, *, snr=None, method="hapke", tables=None):
-    """(groups, distances) of `classify` from the whole image's sample (GROUP_SAMPLE pixels at a
-    deterministic stride over the valid pixels), for runs that classify the image block by block."""
+def _sample_model(img: Image, cands: Candidates, *, snr=None, method="hapke", tables=None):
+    """(sample flat indices, model (n, ncand, nb), variance) at GROUP_SAMPLE pixels at a
+    deterministic stride over the valid pixels: what the whole-image decisions (groups, priors)
+    are made from."""
     vidx = np.flatnonzero(img.valid.reshape(-1))
     s = _sample_idx(vidx, GROUP_SAMPLE)
     if method == "hapke":
@@ -458,15 +467,84 @@ def decide_groups(img: Image, cands: Candidates, *, snr=None, method="hapke", ta
         ms = predict_hapke(img, cands, s, tables)
     else:
         ms = predict_lambert(img, lambert_albedo(img, cands), s.size)
-    return confusable_groups(ms, _noise_variance(img, ms, snr), cands.codes)
+    return s, ms, _noise_variance(img, ms, snr)
+
+
+def decide_groups(img: Image, cands: Candidates, *, snr=None, method="hapke", tables=None):
+    """(groups, distances) of `classify` from the whole image's sample (GROUP_SAMPLE pixels at a
+    deterministic stride over the valid pixels), for runs that classify the image block by block."""
+    _s, ms, var = _sample_model(img, cands, snr=snr, method=method, tables=tables)
+    return confusable_groups(ms, var, cands.codes)
+
+
+#: EM for the priors (`estimate_priors`): iterations at most, and the change of every prior below
+#: which it stops
+PRIOR_EM_ITER = 5000
+PRIOR_EM_TOL = 1e-7
+
+
+def equal_priors(nc) -> dict:
+    """The priors before any estimate: 1 - MIXTURE_PRIOR shared equally by the pure candidates,
+    MIXTURE_PRIOR by the candidate pairs' mixtures."""
+    npairs = nc * (nc - 1) // 2
+    return {"pure": [(1.0 - MIXTURE_PRIOR) / nc] * nc, "pairs": [MIXTURE_PRIOR / max(1, npairs)] * npairs,
+            "mixture": MIXTURE_PRIOR, "iterations": 0, "source": "equal"}
+
+
+#: weight (in pixels) of `equal_priors` in the EM estimate of the priors (`estimate_priors`)
+PRIOR_PSEUDO_PIXELS = 1.0
+
+
+def estimate_priors(q, mix, *, max_iter=PRIOR_EM_ITER, tol=PRIOR_EM_TOL) -> dict:
+    """Prior probabilities of the hypotheses "pure candidate c" and "mixture of the pair (i, j)"
+    (mixture_log_evidence's pairs) estimated from an image's sample pixels by expectation-
+    maximisation (empirical Bayes; module doc, "Mixed pixels"): q (n, nc) pure NLLs, mix the
+    (pairs, log evidence) of mixture_log_evidence. E-step: each pixel's posterior over the
+    hypotheses; M-step: each hypothesis's prior = (its summed posterior + PRIOR_PSEUDO_PIXELS x its
+    equal prior) / (n + PRIOR_PSEUDO_PIXELS): the posterior mean under a Dirichlet prior worth one
+    pixel of `equal_priors`, so no class or pair ever gets prior zero and one the image lacks keeps
+    ~1/n of its equal share. Each pair's own mixture rate is estimated (pairs that border each
+    other in the scene mix, others do not), not derived from the class abundances. Starts from
+    `equal_priors`. Returns {"pure": (nc,), "pairs": (npairs,), "mixture": the pairs' sum,
+    "iterations": k, "source": "EM"}."""
+    n, nc = q.shape
+    pairs, ev = mix
+    eq = equal_priors(nc)
+    w0 = np.asarray(eq["pure"] + eq["pairs"], np.float64)
+    ll = np.concatenate([-q, np.logaddexp(ev[..., 0], ev[..., 1])], axis=1)          # (n, H) log evidence
+    L = np.exp(ll - ll.max(axis=1, keepdims=True))
+    w = w0.copy()
+    it = 0
+    for it in range(1, max_iter + 1):
+        R = w * (L.T @ (1.0 / (L @ w)))                    # summed posterior of each hypothesis
+        new = (R + PRIOR_PSEUDO_PIXELS * w0) / (n + PRIOR_PSEUDO_PIXELS)
+        done = np.max(np.abs(new - w)) < tol
+        w = new
+        if done:
+            break
+    return {"pure": w[:nc].tolist(), "pairs": w[nc:].tolist(), "mixture": float(w[nc:].sum()), "iterations": it,
+            "source": "EM"}
+
+
+def decide_priors(img: Image, cands: Candidates, *, snr=None, method="hapke", tables=None) -> dict:
+    """`estimate_priors` over the whole image's sample (as `decide_groups`), for `classify`'s
+    `priors` (a tiled run decides them once on the driver)."""
+    s, ms, var = _sample_model(img, cands, snr=snr, method=method, tables=tables)
+    y = img.radiance.reshape(-1, len(img.bands))[s].astype(np.float64)
+    if not s.size:
+        return equal_priors(len(cands.codes))
+    return estimate_priors(nll(y, ms, var), mixture_log_evidence(img, y, ms, snr))
 
 
 @dataclass
 class Result:
     """One classifier's output over the image: label (ny, nx) int64 (code, group label or NODATA),
-    confidence (posterior probability of the label, equal priors), margin (log-likelihood ratio to
-    the best candidate outside the label), best code (before grouping), the groups and the pairwise
-    median distances (noise sigmas)."""
+    confidence (posterior probability that the label is the pixel's majority class, equal priors
+    over the pure candidates, MIXTURE_PRIOR on two-class mixtures), margin (NLL of the best pure
+    candidate outside the label minus that of the best one inside it), best code (the label's
+    most likely pure member), the groups, the pairwise median distances (noise sigmas), mixed
+    (posterior probability that the pixel is a two-class mixture; None where not modelled) and the
+    priors used (`estimate_priors`)."""
     method: str
     label: np.ndarray
     confidence: np.ndarray
@@ -475,6 +553,8 @@ class Result:
     groups: list
     distances: np.ndarray
     codes: list
+    mixed: np.ndarray | None = None
+    priors: dict | None = None
 
     def label_of(self, code: int) -> int:
         for k, g in enumerate(self.groups):
@@ -489,14 +569,102 @@ def _sample_idx(valid_idx, n):
     return valid_idx[np.linspace(0, valid_idx.size - 1, n).round().astype(np.int64)]
 
 
+def _log_ndtr_diff(b, a):
+    """ln(Phi(b) - Phi(a)) for b >= a, stable in both tails (Phi the standard normal CDF)."""
+    from scipy.special import log_ndtr
+    up = a > 0                                     # both in the upper tail: Phi(b) - Phi(a) = Phi(-a) - Phi(-b)
+    hi = np.where(up, -a, b)
+    lo = np.where(up, -b, a)
+    lh, ll = log_ndtr(hi), log_ndtr(lo)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return lh + np.log1p(-np.exp(np.minimum(ll - lh, 0.0)))
+
+
+def mixture_log_evidence(img: Image, y, m, snr=None):
+    """Two-class linear mixtures (module doc, "Mixed pixels"): for every candidate pair (i < j) the
+    log of the likelihood integrated over the area fraction a of i (m(a) = a m_i + (1 - a) m_j,
+    uniform prior on a in [0, 1]), split at a = 1/2 into the part where i is the majority
+    (a in [1/2, 1]) and where j is. Laplace (Gaussian in a) with the noise variance fixed at the
+    mixture radiance of the weighted least-squares fraction (clipped to [0, 1]); the Gaussian
+    integral truncated to each half exactly (normal CDF). y (n, nb), m (n, nc, nb). Returns
+    (pairs (npairs, 2) int candidate indices, log evidence (n, npairs, 2): [..., 0] majority i,
+    [..., 1] majority j)."""
+    n, nc, nb = m.shape
+    pairs, out = [], []
+    vy = _noise_variance(img, np.maximum(y, 0.0), snr)[:, None, :]                 # (n, 1, nb)
+    half_ln_2pi = 0.5 * math.log(2.0 * math.pi)
+    for i in range(nc - 1):
+        J = np.arange(i + 1, nc)
+        mj = m[:, i + 1:, :]
+        d = m[:, i:i + 1, :] - mj                                                 # (n, k, nb)
+        r = y[:, None, :] - mj
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a1 = np.clip(np.sum(r * d / vy, -1) / np.sum(d * d / vy, -1), 0.0, 1.0)
+        a1 = np.nan_to_num(a1, nan=0.5)
+        vv = _noise_variance(img, mj + a1[..., None] * d, snr)
+        S = np.sum(d * d / vv, -1)                                                # 1 / sigma_a^2
+        flat = S < 1e-12                                                          # identical signatures
+        Ss = np.where(flat, 1.0, S)
+        au = np.where(flat, 0.5, np.sum(r * d / vv, -1) / Ss)
+        q_u = 0.5 * np.sum((r - au[..., None] * d) ** 2 / vv + np.log(vv), -1)
+        s = 1.0 / np.sqrt(Ss)
+        base = -q_u + np.log(s) + half_ln_2pi
+        lo_half = base + _log_ndtr_diff((0.5 - au) / s, (0.0 - au) / s)           # a in [0, 1/2]: j majority
+        hi_half = base + _log_ndtr_diff((1.0 - au) / s, (0.5 - au) / s)           # a in [1/2, 1]: i majority
+        lo_half = np.where(flat, -q_u + math.log(0.5), lo_half)
+        hi_half = np.where(flat, -q_u + math.log(0.5), hi_half)
+        out.append(np.stack([hi_half, lo_half], -1))
+        pairs.extend((i, int(j)) for j in J)
+    if not pairs:
+        return np.zeros((0, 2), np.int64), np.zeros((n, 0, 2))
+    return np.asarray(pairs, np.int64), np.concatenate(out, axis=1)
+
+
+def _label_posterior(q, lab_of, mix=None, priors=None):
+    """(distinct labels, label index per candidate, posterior (n, nL) of each label, P(mixed) (n,))
+    from the pure NLLs q (n, nc) and the mixture evidence `mix` ((pairs, log evidence) of
+    mixture_log_evidence, or None: pure candidates only, equal priors) under `priors`
+    (`estimate_priors` / `equal_priors`): a mixture's mass goes to the label of its majority class."""
+    n, nc = q.shape
+    labels, inv = np.unique(lab_of, return_inverse=True)
+    if mix is None:
+        lw_pure = -q - math.log(nc)
+    else:
+        priors = priors or equal_priors(nc)
+        lw_pure = -q + np.log(np.asarray(priors["pure"], np.float64))
+    parts = [lw_pure]
+    if mix is not None and mix[0].size:
+        pairs, ev = mix
+        lw_mix = ev + np.log(np.asarray(priors["pairs"], np.float64))[None, :, None]  # (n, npairs, 2)
+        parts.append(lw_mix.reshape(n, -1))
+    ref = np.max(np.concatenate([p.max(axis=1, keepdims=True) for p in parts], axis=1), axis=1, keepdims=True)
+    mass = np.zeros((n, labels.size))
+    wp = np.exp(lw_pure - ref)
+    for c in range(nc):
+        mass[:, inv[c]] += wp[:, c]
+    pmix = np.zeros(n)
+    if len(parts) > 1:
+        wm = np.exp(lw_mix - ref[..., None])
+        for k in range(pairs.shape[0]):
+            mass[:, inv[pairs[k, 0]]] += wm[:, k, 0]
+            mass[:, inv[pairs[k, 1]]] += wm[:, k, 1]
+        pmix = wm.sum(axis=(1, 2))
+    tot = mass.sum(axis=1, keepdims=True)
+    return labels, inv, mass / tot, pmix / tot[:, 0]
+
+
 def classify(img: Image, cands: Candidates, *, snr=None, method="hapke", progress=None,
-             chunk_elements=CHUNK_ELEMENTS, groups=None, tables=None, albedo=None) -> Result:
+             chunk_elements=CHUNK_ELEMENTS, groups=None, tables=None, albedo=None, mixtures=True,
+             priors=None) -> Result:
     """Classify every valid pixel of `img` with method "hapke" (the forward model at each pixel's
     geometry) or "lambert" (flat-ground Lambertian baseline); module doc. snr: override the
     image's noise model with shot noise of this SNR at J/pi. progress(fraction, message).
     groups: (groups, distances) decided elsewhere (`decide_groups` over the whole image: a block of
     a tiled run, core.scaleclassify) instead of from `img`'s own sample; tables: the sky tables
-    (`_sky_tables`), albedo: `lambert_albedo` already computed. Per pixel the result depends only on that pixel's data, the
+    (`_sky_tables`), albedo: `lambert_albedo` already computed. mixtures: two-class mixtures
+    compete with the pure candidates under priors estimated from the image (module doc, "Mixed
+    pixels"; False: pure candidates only, equal priors: the classifier before issue #25); priors:
+    `decide_priors` made elsewhere (a tiled run) instead of from `img`'s own sample. Per pixel the result depends only on that pixel's data, the
     candidates and the groups."""
     if method not in ("hapke", "lambert"):
         raise SSMCInputError(f"unknown method {method!r}", field="method")
@@ -515,34 +683,106 @@ def classify(img: Image, cands: Candidates, *, snr=None, method="hapke", progres
         return predict_lambert(img, albedo, idx.size)
 
     groups, dist = groups if groups is not None else decide_groups(img, cands, snr=snr, method=method, tables=tables)
+    if mixtures and priors is None:
+        priors = decide_priors(img, cands, snr=snr, method=method, tables=tables)
     lab_of = np.array([next((GROUP_LABEL_BASE + k for k, g in enumerate(groups) if c in g), c)
                        for c in cands.codes], np.int64)
     label = np.full(ny * nx, NODATA, np.int64)
     best = np.full(ny * nx, NODATA, np.int64)
     conf = np.full(ny * nx, np.nan, np.float32)
     margin = np.full(ny * nx, np.nan, np.float32)
-    step = max(1, int(chunk_elements // max(1, nc * nb)))
+    mixed = np.full(ny * nx, np.nan, np.float32) if mixtures else None
+    # per pixel: nc x nb model values and (with mixtures) ~nc (nc - 1) mixture evidences
+    per_px = nc * nb + (nc * (nc - 1) if mixtures else 0)
+    step = max(1, int(chunk_elements // max(1, per_px)))
     codes_arr = np.asarray(cands.codes, np.int64)
     for k0 in range(0, vidx.size, step):
         idx = vidx[k0:k0 + step]
+        y = y_all[idx].astype(np.float64)
         m = model(idx)
-        q = nll(y_all[idx].astype(np.float64), m, _noise_variance(img, m, snr))          # (n, nc)
-        j = np.argmin(q, axis=1)
-        qmin = q[np.arange(idx.size), j]
-        lab = lab_of[j]
-        same = lab_of[None, :] == lab[:, None]
-        w = np.exp(-(q - qmin[:, None]))
-        conf[idx] = (np.sum(np.where(same, w, 0.0), axis=1) / np.sum(w, axis=1)).astype(np.float32)
-        other = np.where(same, np.inf, q).min(axis=1) - qmin
+        q = nll(y, m, _noise_variance(img, m, snr))                                  # (n, nc)
+        mix = mixture_log_evidence(img, y, m, snr) if mixtures else None
+        labels, inv, post, pmix = _label_posterior(q, lab_of, mix, priors)
+        u = np.argmax(post, axis=1)
+        rows = np.arange(idx.size)
+        lab = labels[u]
+        same = inv[None, :] == u[:, None]                                             # (n, nc)
+        j = np.argmin(np.where(same, q, np.inf), axis=1)                             # label's best member
+        conf[idx] = post[rows, u].astype(np.float32)
+        other = np.where(same, np.inf, q).min(axis=1) - q[rows, j]
         margin[idx] = np.where(np.isfinite(other), other, np.nan).astype(np.float32)
         label[idx] = lab
         best[idx] = codes_arr[j]
+        if mixtures:
+            mixed[idx] = pmix.astype(np.float32)
         if progress is not None:
             progress(min(1.0, (k0 + idx.size) / max(1, vidx.size)),
                      f"classify ({method}): {k0 + idx.size:,}/{vidx.size:,} px")
     return Result(method=method, label=label.reshape(ny, nx), confidence=conf.reshape(ny, nx),
                   margin=margin.reshape(ny, nx), best_code=best.reshape(ny, nx), groups=groups,
-                  distances=dist, codes=list(cands.codes))
+                  distances=dist, codes=list(cands.codes),
+                  mixed=None if mixed is None else mixed.reshape(ny, nx), priors=priors)
+
+
+def sam_reference(img: Image, cands: Candidates, tables=None) -> np.ndarray:
+    """(ncand, nb) reference spectra of the spectral angle mapper: each candidate's ground-leaving
+    radiance (W m^-2 sr^-1 um^-1, without T and L_path) on flat ground under the image's sun
+    (incidence = the flat-ground sun zenith), viewed at nadir, in full sun and open sky
+    (core.bandkernel.band_radiance, as `predict_hapke`)."""
+    import dataclasses
+    one = np.ones((1, 1))
+    ref_img = dataclasses.replace(
+        img, radiance=np.zeros((1, 1, len(img.bands))), incidence_deg=one * img.sun_zenith_deg,
+        emission_deg=0 * one, azimuth_deg=0 * one, sun_visibility=one, sky_view=one,
+        valid=np.ones((1, 1), bool), normal_z=None, position=None, truth=None)
+    if tables is None and np.any(img.sky > 0):
+        tables = _sky_tables(cands, img.h_function)
+    m = predict_hapke(ref_img, cands, np.array([0]), tables)[0]
+    return (m - img.path_radiance) / img.transmittance
+
+
+def classify_sam(img: Image, cands: Candidates, *, reference=None, tables=None,
+                 chunk_elements=CHUNK_ELEMENTS) -> Result:
+    """Spectral angle mapper (SAM; Kruse et al. 1993), the standard remote-sensing spectral
+    classifier, as a second baseline: the angle between the pixel's path-corrected spectrum
+    (y - L_path) / T and each candidate's `sam_reference` spectrum (flat ground, nadir view, the
+    image's sun); the smallest angle wins. Brightness (slope, shadow) scales the spectrum and does
+    not change the angle; the spectral shape's change with the geometry does. No noise model and no
+    probability: confidence NaN, margin = second-smallest minus smallest angle (deg), no groups;
+    distances = the pairwise angles between the reference spectra (deg). A pixel whose spectrum has
+    no positive length gets NODATA."""
+    ny, nx = img.shape
+    nc, nb = len(cands.codes), len(img.bands)
+    ref = sam_reference(img, cands, tables) if reference is None else np.asarray(reference, np.float64)
+    rn = ref / np.linalg.norm(ref, axis=1, keepdims=True)
+    y_all = img.radiance.reshape(-1, nb)
+    vidx = np.flatnonzero(img.valid.reshape(-1))
+    label = np.full(ny * nx, NODATA, np.int64)
+    margin = np.full(ny * nx, np.nan, np.float32)
+    codes_arr = np.asarray(cands.codes, np.int64)
+    step = max(1, int(chunk_elements // max(1, nc * nb)))
+    for k0 in range(0, vidx.size, step):
+        idx = vidx[k0:k0 + step]
+        x = (y_all[idx].astype(np.float64) - img.path_radiance) / img.transmittance
+        xn = np.linalg.norm(x, axis=1)
+        ok = xn > 0
+        cosang = np.clip((x / np.where(ok, xn, 1.0)[:, None]) @ rn.T, -1.0, 1.0)
+        ang = np.degrees(np.arccos(cosang))                                            # (n, nc)
+        order = np.argsort(ang, axis=1, kind="stable")
+        rows = np.arange(idx.size)
+        label[idx] = np.where(ok, codes_arr[order[:, 0]], NODATA)
+        gap = ang[rows, order[:, 1]] - ang[rows, order[:, 0]] if nc > 1 else np.full(idx.size, np.nan)
+        margin[idx] = np.where(ok, gap, np.nan).astype(np.float32)
+    return Result(method="sam", label=label.reshape(ny, nx), confidence=np.full((ny, nx), np.nan, np.float32),
+                  margin=margin.reshape(ny, nx), best_code=label.reshape(ny, nx).copy(), groups=[],
+                  distances=sam_angles(ref), codes=list(cands.codes))
+
+
+def sam_angles(reference) -> np.ndarray:
+    """(ncand, ncand) angles (deg) between the SAM reference spectra."""
+    ref = np.asarray(reference, np.float64)
+    rn = ref / np.linalg.norm(ref, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(rn @ rn.T, -1.0, 1.0)))
 
 
 # --- accuracy ------------------------------------------------------------------------------------------
@@ -579,20 +819,77 @@ def truth_labels(result: Result, truth) -> np.ndarray:
     return out
 
 
-def subsets(img: Image) -> dict:
-    """Pixel masks of the accuracy report: all, flat_nadir, sloped_or_oblique (FLAT_DEG, NADIR_DEG)."""
-    v = img.valid
+def slope_deg(img: Image):
+    """Terrain slope per pixel (deg from vertical, from the normal's Z), or None without normals."""
     if img.normal_z is None:
+        return None
+    return np.degrees(np.arccos(np.clip(np.nan_to_num(np.asarray(img.normal_z, np.float64), nan=1.0), -1.0, 1.0)))
+
+
+def subsets(img: Image) -> dict:
+    """Pixel masks of the accuracy report: all, flat_nadir, sloped_or_oblique (FLAT_DEG, NADIR_DEG)
+    and one per terrain slope class of SLOPE_CLASSES_DEG ("slope_0_5_deg", ..., [lo, hi) deg; the
+    last includes 90), whatever the view."""
+    v = img.valid
+    tilt = slope_deg(img)
+    if tilt is None:
         return {"all": v}
-    tilt = np.degrees(np.arccos(np.clip(np.nan_to_num(img.normal_z, nan=1.0), -1.0, 1.0)))
     flat = v & (tilt < FLAT_DEG) & (np.nan_to_num(img.emission_deg, nan=90.0) < NADIR_DEG)
-    return {"all": v, "flat_nadir": flat, "sloped_or_oblique": v & ~flat}
+    out = {"all": v, "flat_nadir": flat, "sloped_or_oblique": v & ~flat}
+    for name, lo, hi, top in slope_classes():
+        out[name] = v & (tilt >= lo) & ((tilt <= hi) if top else (tilt < hi))
+    return out
+
+
+def slope_classes() -> list:
+    """[(subset name, lo, hi, last)] of SLOPE_CLASSES_DEG: "slope_0_5_deg", ... ([lo, hi) deg, the
+    last closed)."""
+    e = SLOPE_CLASSES_DEG
+    return [(f"slope_{lo:g}_{hi:g}_deg", lo, hi, k == len(e) - 2) for k, (lo, hi) in enumerate(zip(e[:-1], e[1:]))]
 
 
 def accuracy_report(img: Image, result: Result, truth) -> dict:
-    """{subset: confusion(...)} for the subsets of `subsets(img)`."""
+    """{subset: confusion(...)} for the subsets of `subsets(img)`, each with, beside the
+    group-lenient overall_accuracy (a truth code in a confusable group counts as right when the
+    pixel gets the group's label), strict_accuracy (the label must be the truth code itself: a group
+    label is never right) and best_code_accuracy (the most likely pure code, a guess inside a group,
+    equals the truth code), over the same pixels."""
     tl = truth_labels(result, truth)
-    return {name: confusion(tl, result.label, mask) for name, mask in subsets(img).items()}
+    t = np.asarray(truth, np.int64)
+    out = {}
+    for name, mask in subsets(img).items():
+        c = confusion(tl, result.label, mask)
+        ok = mask & (tl != NODATA) & (result.label != NODATA)
+        n = int(ok.sum())
+        c["strict_accuracy"] = float(np.sum(result.label[ok] == t[ok])) / n if n else float("nan")
+        c["best_code_accuracy"] = float(np.sum(result.best_code[ok] == t[ok])) / n if n else float("nan")
+        out[name] = c
+    return out
+
+
+def reliability(result: Result, truth, mask=None, bins=RELIABILITY_BINS) -> list:
+    """Calibration of the confidence against a truth: per confidence bin ([lo, hi), the last closed)
+    the pixels, their mean confidence, the fraction whose label is right (group-lenient, as
+    overall_accuracy), the gap (accuracy - mean confidence), the expected number of wrong labels if
+    the confidence were calibrated (sum of 1 - confidence) and the number observed."""
+    tl = truth_labels(result, truth).reshape(-1)
+    lab = result.label.reshape(-1)
+    cf = np.asarray(result.confidence, np.float64).reshape(-1)
+    ok = (tl != NODATA) & (lab != NODATA) & np.isfinite(cf)
+    if mask is not None:
+        ok &= np.asarray(mask).reshape(-1)
+    rows = []
+    for k, (lo, hi) in enumerate(zip(bins[:-1], bins[1:])):
+        top = k == len(bins) - 2
+        sel = ok & (cf >= lo) & ((cf <= hi) if top else (cf < hi))
+        n = int(sel.sum())
+        right = lab[sel] == tl[sel]
+        rows.append({"confidence": [lo, hi], "pixels": n,
+                     "mean_confidence": float(cf[sel].mean()) if n else None,
+                     "accuracy": float(right.mean()) if n else None,
+                     "gap": float(right.mean() - cf[sel].mean()) if n else None,
+                     "expected_wrong": float(np.sum(1.0 - cf[sel])), "wrong": int(n - right.sum())})
+    return rows
 
 
 # --- map space ---------------------------------------------------------------------------------------

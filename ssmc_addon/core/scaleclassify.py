@@ -33,8 +33,10 @@ from ..errors import SSMCInputError
 TILES_DIR = "classify-tiles"
 #: channels of one block's result (float64: labels up to GROUP_LABEL_BASE + k are exact)
 CHANNELS = ("label.hapke", "confidence.hapke", "margin.hapke", "best_code.hapke",
-            "label.lambert", "confidence.lambert", "margin.lambert", "best_code.lambert")
-KEY_VERSION = "ssmc-classify-block/1"
+            "label.lambert", "confidence.lambert", "margin.lambert", "best_code.lambert",
+            "mixed.hapke", "mixed.lambert", "label.sam", "margin.sam")
+#: /2: the mixture model, the image's priors and the SAM baseline (issue #25 item 22)
+KEY_VERSION = "ssmc-classify-block/2"
 SEGMENT = 256
 
 
@@ -72,6 +74,7 @@ def classify_block(x, ctx):
     """One block (h, w, 6 + nb) -> (h, w, len(CHANNELS)) float64 (the map_blocks function); ctx:
     what every block shares (`context`)."""
     from .classify import classify
+    from .classify import classify_sam
     proto, cands, snr, groups = ctx["proto"], ctx["cands"], ctx["snr"], ctx["groups"]
     sub = dataclasses.replace(proto, incidence_deg=x[..., 0], emission_deg=x[..., 1], azimuth_deg=x[..., 2],
                               sun_visibility=x[..., 3], sky_view=x[..., 4], valid=x[..., 5] > 0.5,
@@ -79,23 +82,31 @@ def classify_block(x, ctx):
     out = np.empty(x.shape[:2] + (len(CHANNELS),), np.float64)
     for k, method in enumerate(("hapke", "lambert")):
         r = classify(sub, cands, snr=snr, method=method, groups=groups[method],
-                     tables=ctx["tables"] if method == "hapke" else None, albedo=ctx["albedo"])
+                     tables=ctx["tables"] if method == "hapke" else None, albedo=ctx["albedo"],
+                     priors=ctx["priors"][method])
         out[..., 4 * k + 0] = r.label
         out[..., 4 * k + 1] = r.confidence
         out[..., 4 * k + 2] = r.margin
         out[..., 4 * k + 3] = r.best_code
+        out[..., 8 + k] = r.mixed
+    r = classify_sam(sub, cands, reference=ctx["sam_reference"])
+    out[..., 10] = r.label
+    out[..., 11] = r.margin
     return out
 
 
 def decide(img, cands, snr):
     """What the blocks share, decided once on the whole image: {"groups": {method: (groups,
-    distances)}, "tables": sky tables or None, "albedo": the baseline's A_c} (core.classify.
-    decide_groups, _sky_tables, lambert_albedo)."""
-    from .classify import _sky_tables, decide_groups, lambert_albedo
+    distances)}, "priors": {method: the EM priors}, "tables": sky tables or None, "albedo": the
+    baseline's A_c, "sam_reference": the SAM baseline's spectra} (core.classify.decide_groups,
+    decide_priors, _sky_tables, lambert_albedo, sam_reference)."""
+    from .classify import _sky_tables, decide_groups, decide_priors, lambert_albedo, sam_reference
     tables = _sky_tables(cands, img.h_function) if np.any(img.sky > 0) else None
+    tab = {"hapke": tables, "lambert": None}
     return {"tables": tables, "albedo": lambert_albedo(img, cands),
-            "groups": {m: decide_groups(img, cands, snr=snr, method=m, tables=tables if m == "hapke" else None)
-                       for m in ("hapke", "lambert")}}
+            "sam_reference": sam_reference(img, cands, tables),
+            "groups": {m: decide_groups(img, cands, snr=snr, method=m, tables=tab[m]) for m in ("hapke", "lambert")},
+            "priors": {m: decide_priors(img, cands, snr=snr, method=m, tables=tab[m]) for m in ("hapke", "lambert")}}
 
 
 def compute_blocks(client, img, cands, snr, shared, rows, cols, todo, *, packed=None, retries=None):
@@ -144,7 +155,8 @@ def block_keys(packed, rows, cols, img, cands, snr, shared) -> list:
         "direct": np.asarray(img.direct).tolist(), "sky": np.asarray(img.sky).tolist(),
         "T": np.asarray(img.transmittance).tolist(), "Lp": np.asarray(img.path_radiance).tolist(),
         "sun_zenith_deg": img.sun_zenith_deg, "h_function": img.h_function,
-        "groups": {m: g[0] for m, g in shared["groups"].items()}}, sort_keys=True, default=str).encode())
+        "groups": {m: g[0] for m, g in shared["groups"].items()}, "priors": shared["priors"],
+        "sam_reference": np.asarray(shared["sam_reference"]).tolist()}, sort_keys=True, default=str).encode())
     keys, r0 = [], 0
     for h in rows:
         row, c0 = [], 0

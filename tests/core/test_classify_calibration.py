@@ -1,0 +1,191 @@
+"""Issue #25 item 22: the classifier's confidence is calibrated at mixed pixels, on scenes made for
+this test only (no other test uses them; their terrain, sun, view and classes are their own).
+
+Rationale: a confidence c means "right with probability c". On a scene whose pixels straddle
+class edges the pure-candidate classifier gave c >= 0.999 to boundary pixels that were right 59-74 %
+of the time. The fix (core.classify, "Mixed pixels" in docs/classify.md) lets two-class mixtures
+compete with the pure candidates under priors estimated from the image. Two seeds: 20251225 was
+the first run of this test, and it failed the first design (pair priors from the class abundances:
+3 wrong labels in the boundary pixels' [0.99, 0.999) bin, 0.11 expected), which led to per-pair
+priors; 7310 is a hold-out drawn after that change and run once, unchanged since.
+
+The scene: a ridged terrain (three 1 - |sin| ridge trains, slopes 0-80 deg, self-shadowed slopes),
+10 bands, an oblique view (so the flat nadir subset is empty), five library classes on Voronoi
+cells whose edges cut the pixels anywhere: each pixel is 5 x 5 sub-samples, its radiance the
+area-weighted mean of the sub-samples' radiance (core.classify.predict_hapke at the pixel's
+geometry: the render's own forward model), then core.noise at SNR 100 or 20. Truth: the pixel's
+majority class (pixels whose plurality is tied have no majority and are left out). Candidates:
+all 16 library entries.
+
+Expected behaviour, computed here independently of core.classify's own summary: per confidence bin
+the number of wrong labels is what the confidences predict. If the confidences c_i of a bin's
+pixels are calibrated, the count of wrong labels is Poisson-binomial (independent Bernoulli with
+p_i = 1 - c_i); the observed count must lie inside both tails at alpha = 1e-3 each (exact
+distribution by recursion; with 7 bins x 2 subsets x 2 tails per SNR a calibrated classifier fails
+one scene and SNR with probability <= 2.8 %). That is also what a calibrated ">= 0.999" means for
+the sample size: with n such pixels the expected number wrong is sum(1 - c_i) (< 0.2 here), and k
+wrong are allowed while P(X >= k) >= 1e-3 (one wrong of 98 passes; "right at >= 0.99" would not
+be a calibrated statement for n < 100).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ssmc_addon.core import classify as C
+from ssmc_addon.core import noise
+from ssmc_addon.core.library import load_library
+from ssmc_addon.core.outputs import geometry_layers
+from ssmc_addon.core.sensor import preset_specs, to_bandset
+
+SCENE_CODES = [2, 4, 7, 8, 10]
+SUB = 5                                     # sub-samples per pixel side
+BINS = (0.0, 0.5, 0.8, 0.9, 0.95, 0.99, 0.999, 1.0)
+ALPHA = 1e-3
+
+
+def ridged_scene(seed, shape=(44, 60)):
+    rng = np.random.default_rng(seed)
+    ny, nx = shape
+    bands = to_bandset(preset_specs("multispectral"))
+    nb = len(bands)
+    dirs, lam = rng.uniform(0, np.pi, 3), rng.uniform(12, 28, 3)
+    ph, amp = rng.uniform(0, 2 * np.pi, 3), rng.uniform(3, 8, 3)
+
+    def z(x, y):
+        out = 0.0
+        for d, w, p, a in zip(dirs, lam, ph, amp):
+            out = out + a * (1 - np.abs(np.sin(2 * np.pi * (x * np.cos(d) + y * np.sin(d)) / w + p))) ** 1.5
+        return out
+    yy, xx = np.mgrid[0:ny, 0:nx].astype(float)
+    X, Y = xx + 0.5, -(yy + 0.5)                                    # 1 m pixels, +Y north
+    h = 1e-4
+    zx = (z(X + h, Y) - z(X - h, Y)) / (2 * h)
+    zy = (z(X, Y + h) - z(X, Y - h)) / (2 * h)
+    nrm = np.stack([-zx, -zy, np.ones_like(zx)], -1)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    saz, sel, vz, vaz = (math.radians(a) for a in (200.0, 35.0, 30.0, 60.0))
+    to_sun = np.array([math.sin(saz) * math.cos(sel), math.cos(saz) * math.cos(sel), math.sin(sel)])
+    to_view = np.array([math.sin(vz) * math.sin(vaz), math.sin(vz) * math.cos(vaz), math.cos(vz)])
+    g = geometry_layers(nrm, np.stack([X, Y, z(X, Y)], -1), to_sun, to_view=to_view)
+    i, e = g["geometry.incidence_deg"], g["geometry.emission_deg"]
+    # classes on Voronoi cells of random sites, sampled SUB x SUB per pixel
+    ns = 20
+    sx, sy = rng.uniform(0, nx, ns), rng.uniform(0, ny, ns)
+    site_class = rng.integers(0, len(SCENE_CODES), ns)
+    off = (np.arange(SUB) + 0.5) / SUB
+    SX, SY = np.meshgrid((np.arange(nx)[:, None] + off).reshape(-1), (np.arange(ny)[:, None] + off).reshape(-1))
+    sub = site_class[np.argmin((SX[..., None] - sx) ** 2 + (SY[..., None] - sy) ** 2, axis=-1)]
+    sub = sub.reshape(ny, SUB, nx, SUB).transpose(0, 2, 1, 3).reshape(ny, nx, SUB * SUB)
+    frac = np.stack([(sub == k).mean(-1) for k in range(len(SCENE_CODES))], -1)           # (ny, nx, 5)
+    top = np.sort(frac, -1)
+    majority = top[..., -1] > top[..., -2]                          # a unique plurality class
+    truth = np.asarray(SCENE_CODES)[np.argmax(frac, -1)]
+    img = C.Image(radiance=np.zeros((ny, nx, nb)), incidence_deg=i, emission_deg=e,
+                  azimuth_deg=np.nan_to_num(g["geometry.azimuth_deg"]), sun_visibility=(i < 90).astype(float),
+                  sky_view=0.5 * (1 + nrm[..., 2]), valid=e < 85, bands=bands, direct=np.linspace(1450, 320, nb),
+                  sky=np.linspace(160, 12, nb), transmittance=np.linspace(0.85, 0.93, nb),
+                  path_radiance=np.linspace(7, 1.5, nb), noise=None, sun_zenith_deg=55.0, normal_z=nrm[..., 2])
+    return img, frac, truth, majority
+
+
+@pytest.fixture(scope="module", params=[20251225, 7310])
+def scene(request):
+    img, frac, truth, majority = ridged_scene(request.param)
+    cands, _ = C.candidates_from_library(load_library(), img.bands)
+    tables = C._sky_tables(cands, img.h_function)
+    m = C.predict_hapke(img, cands, np.arange(truth.size), tables)
+    cols = [cands.codes.index(c) for c in SCENE_CODES]
+    clean = np.einsum("pk,pkb->pb", frac.reshape(-1, len(SCENE_CODES)), m[:, cols]).reshape(img.radiance.shape)
+    return img, frac, truth, majority, cands, tables, clean
+
+
+def _noisy(scene, snr):
+    img, frac, truth, majority, cands, tables, clean = scene
+    nm = noise.model_for({"enabled": True, "snr": snr, "seed": 1000 + int(snr)}, img.bands, img.direct)
+    img.radiance = noise.apply(clean, nm)
+    img.noise = nm
+    return img
+
+
+def poisson_binomial_tails(p, k):
+    """(P(X <= k), P(X >= k)) for X the number of successes of independent Bernoulli(p_i)."""
+    dist = np.zeros(k + 2)                  # P(X = 0..k), and P(X > k) in the last cell
+    dist[0] = 1.0
+    for pi in np.asarray(p, float):
+        new = dist * (1.0 - pi)
+        new[1:] += dist[:-1] * pi
+        new[-1] += dist[-1] * pi
+        dist = new
+    return float(dist[:k + 1].sum()), float(dist[k:].sum())
+
+
+def _right(r, truth):
+    """Group-lenient correctness, from the result's groups (independent of core.classify's report)."""
+    ok = r.label == truth
+    for k, g in enumerate(r.groups):
+        ok |= (r.label == C.GROUP_LABEL_BASE + k) & np.isin(truth, g)
+    return ok
+
+
+def _calibration_failures(r, img, frac, truth, majority):
+    right = _right(r, truth)
+    conf = np.asarray(r.confidence, float)
+    use = img.valid & majority & (r.label != C.NODATA)
+    boundary = frac.max(-1) < 1.0
+    fails, rows = [], []
+    for name, sub in (("all", use), ("boundary", use & boundary)):
+        for k, (lo, hi) in enumerate(zip(BINS[:-1], BINS[1:])):
+            sel = sub & (conf >= lo) & ((conf <= hi) if k == len(BINS) - 2 else (conf < hi))
+            n = int(sel.sum())
+            if not n:
+                continue
+            wrong = int(n - right[sel].sum())
+            le, ge = poisson_binomial_tails(1.0 - conf[sel], wrong)
+            row = (name, lo, hi, n, round(float(np.sum(1.0 - conf[sel])), 2), wrong)
+            rows.append(row)
+            if le < ALPHA or ge < ALPHA:
+                fails.append(row)
+    return fails, rows
+
+
+@pytest.mark.parametrize("snr", [100.0, 20.0])
+def test_calibration_confidence_is_calibrated_at_mixed_pixels(scene, snr):
+    img, frac, truth, majority, cands, tables, _clean = scene
+    img = _noisy(scene, snr)
+    r = C.classify(img, cands, tables=tables)
+    fails, rows = _calibration_failures(r, img, frac, truth, majority)
+    assert not fails, (fails, rows)
+    boundary = img.valid & majority & (frac.max(-1) < 1.0)
+    assert boundary.sum() > 150                                     # the scene has mixed pixels to test
+    assert np.sum(boundary & (r.confidence >= 0.999)) >= 10         # and the top bin has some of them
+
+
+def test_calibration_pure_candidate_classifier_fails_the_same_check(scene):
+    """The check has power: the classifier before the fix (pure candidates, equal priors) fails
+    it at SNR 100, most of all at boundary pixels with confidence >= 0.999."""
+    img, frac, truth, majority, cands, tables, _clean = scene
+    img = _noisy(scene, 100.0)
+    r = C.classify(img, cands, tables=tables, mixtures=False)
+    assert r.mixed is None and r.priors is None
+    fails, _rows = _calibration_failures(r, img, frac, truth, majority)
+    assert ("boundary", 0.999, 1.0) in [f[:3] for f in fails]
+
+
+def test_calibration_mixed_flag_and_priors(scene):
+    """The mixed flag P(mixed) is > 1/2 on most pixels that are clearly mixed (minority class >= 0.3
+    of the area: tens of noise sigmas from any pure class where the sun shines) and < 1/2 on most
+    pure pixels; the EM priors put every scene class above every class the scene lacks."""
+    img, frac, truth, majority, cands, tables, _clean = scene
+    img = _noisy(scene, 100.0)
+    r = C.classify(img, cands, tables=tables)
+    v = img.valid
+    minority = 1.0 - frac.max(-1)
+    assert np.mean(r.mixed[v & (minority >= 0.3)] > 0.5) > 0.5
+    assert np.mean(r.mixed[v & (minority == 0.0)] < 0.5) > 0.5
+    pi = dict(zip(cands.codes, r.priors["pure"]))
+    assert min(pi[c] for c in SCENE_CODES) > max(p for c, p in pi.items() if c not in SCENE_CODES)
+    assert abs(r.priors["mixture"] - sum(r.priors["pairs"])) < 1e-12
+    assert abs(sum(r.priors["pure"]) + r.priors["mixture"] - 1.0) < 1e-9
