@@ -60,6 +60,12 @@ def test_blocks_equal_the_whole_image_exactly():
             assert r.groups == [[12, 13]]                                 # identical candidates: a group
         for j, a in enumerate((r.label, r.confidence, r.margin, r.best_code)):
             assert np.array_equal(np.asarray(a, np.float64), out[..., 4 * k + j], equal_nan=True), (m, j)
+        assert r.priors == shared["priors"][m]
+        assert np.array_equal(np.asarray(r.mixed, np.float64), out[..., SC.CHANNELS.index(f"mixed.{m}")],
+                              equal_nan=True), m
+    s = C.classify_sam(img, cands)
+    assert np.array_equal(np.asarray(s.label, np.float64), out[..., SC.CHANNELS.index("label.sam")])
+    assert np.array_equal(np.asarray(s.margin, np.float64), out[..., SC.CHANNELS.index("margin.sam")], equal_nan=True)
 
 
 def test_block_keys_follow_content_and_tiff_streams(tmp_path):
