@@ -4,7 +4,7 @@ edges, oblique view, 10 bands, 16 candidates), at SNR 100 and 20; strict and gro
 accuracy, the two baselines (flat Lambertian, spectral angle mapper) by terrain slope class; speed
 with and without mixtures.
 
-    python benchmarks/bench_classify_calib.py [--seeds 20251225 7310] [--speed-px 4096]
+    python benchmarks/bench_classify_calib.py [--seeds 20251225 7310] [--speed-side 128]
 
 Per case: accuracy (lenient / strict) over the pixels with a majority class, the reliability of
 the confidence over all and over boundary pixels (footprint with more than one class): per bin the
@@ -79,9 +79,40 @@ def baselines(scene, snr):
     return out
 
 
+def speed(side):
+    """Pixels per second with and without mixtures (groups and priors decided before the clock),
+    the EM priors' time, SAM: a side x side image of the forward model at random geometries (the
+    speed image of tests.core.test_classify_core.make_image), 10 bands x 16 candidates, SNR 100."""
+    from ssmc_addon.core import noise
+    from ssmc_addon.core.library import load_library
+    from tests.core.test_classify_core import fill, make_image
+    img = make_image(n=(side, side), seed=3)
+    cands, _ = C.candidates_from_library(load_library(), img.bands)
+    tables = C._sky_tables(cands, img.h_function)
+    truth = np.asarray(cands.codes)[np.random.default_rng(1).integers(0, len(cands.codes), img.shape)]
+    fill(img, cands, truth)
+    img.radiance = noise.apply(img.radiance, noise.model_for({"enabled": True, "snr": 100.0}, img.bands, img.direct))
+    t = time.perf_counter()
+    pr = C.decide_priors(img, cands, snr=100.0, tables=tables)
+    t_em = time.perf_counter() - t
+    g = C.decide_groups(img, cands, snr=100.0, tables=tables)
+    out = {"pixels": int(img.valid.sum()), "candidates": len(cands.codes), "bands": len(img.bands),
+           "em_seconds": round(t_em, 3), "em_iterations": pr["iterations"]}
+    for mix in (False, True):
+        t = time.perf_counter()
+        C.classify(img, cands, snr=100.0, tables=tables, groups=g, priors=pr, mixtures=mix)
+        out[f"px_per_s_mixtures_{mix}"] = round(img.valid.sum() / (time.perf_counter() - t))
+    t = time.perf_counter()
+    C.classify_sam(img, cands, tables=tables)
+    out["px_per_s_sam"] = round(img.valid.sum() / (time.perf_counter() - t))
+    out["load_average"] = [round(x, 2) for x in __import__("os").getloadavg()]
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[20251225, 7310])
+    ap.add_argument("--speed-side", type=int, default=128, help="side (px) of the speed image; 0: no speed run")
     args = ap.parse_args(argv)
     res = {"command": "python benchmarks/bench_classify_calib.py " + " ".join(sys.argv[1:]), "scenes": []}
     for seed in args.seeds:
@@ -107,6 +138,9 @@ def main(argv=None):
                 print(f"   {name}: " + ", ".join(f"{k} {x['lenient']} / {x['strict']} ({x['pixels']} px)"
                                                for k, x in v.items() if x["pixels"]), flush=True)
         res["scenes"].append(entry)
+    if args.speed_side:
+        res["speed"] = sp = speed(args.speed_side)
+        print("speed:", sp, flush=True)
     out = ROOT / "benchmarks" / "results" / "bench_classify_calib.json"
     out.write_text(json.dumps(res, indent=1) + "\n")
     print("wrote", out)
