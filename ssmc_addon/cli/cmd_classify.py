@@ -154,7 +154,7 @@ def _result_block(res, cands, img, truth):
         block = {**_groups_block(res.groups, res.distances, res.codes, cands),
                  "label_pixels": {str(int(a)): int(b) for a, b in zip(labels, counts)},
                  "confidence_mean": _nanmean(res.confidence), "margin_median": _nanmedian(res.margin),
-                 **_mixture_block(res, cands)}
+                 **_mixture_block(res.priors, cands, None if res.mixed is None else _nanmean(res.mixed))}
     if truth is not None:
         block["accuracy"] = C.accuracy_report(img, res, truth)
         if res.method != "sam":
@@ -162,14 +162,13 @@ def _result_block(res, cands, img, truth):
     return block
 
 
-def _mixture_block(res, cands, mixed_mean=None):
+def _mixture_block(priors, cands, mixed_mean):
     """summary.json: the priors the classifier estimated from the image and the mean P(mixed)."""
-    p = res.priors if hasattr(res, "priors") else res
-    if p is None:
+    if priors is None:
         return {"priors": None, "mixed_mean": None}
-    return {"priors": {"source": p["source"], "iterations": p["iterations"], "mixture": p["mixture"],
-                       "pure": {str(c): float(v) for c, v in zip(cands.codes, p["pure"])}},
-            "mixed_mean": _nanmean(res.mixed) if mixed_mean is None else mixed_mean}
+    return {"priors": {"source": priors["source"], "iterations": priors["iterations"], "mixture": priors["mixture"],
+                       "pure": {str(c): float(v) for c, v in zip(cands.codes, priors["pure"])}},
+            "mixed_mean": mixed_mean}
 
 
 def _groups_block(groups, distances, codes, cands):
@@ -535,7 +534,7 @@ def _tiled_block_streamed(SC, tiles_dir, keys, rows, cols, method, shared, cands
     groups, dist = shared["groups"][method]
     return {**_groups_block(groups, dist, cands.codes, cands), "label_pixels": counts,
             "confidence_mean": csum / cn if cn else None, "margin_median": None,
-            **_mixture_block(shared["priors"][method], cands, mixed_mean=msum / mn if mn else None)}
+            **_mixture_block(shared["priors"][method], cands, msum / mn if mn else None)}
 
 
 def run(args) -> int:

@@ -12,9 +12,18 @@ radiance, so the log-determinant enters):
 
     NLL_c(p) = 1/2 sum_b [ (y_b - m_cb)^2 / v_b(m_cb) + ln v_b(m_cb) ].
 
-Per pixel: the label with the least NLL, the margin (NLL of the best candidate outside that label
-minus the best NLL: a log-likelihood ratio, >= 0) and the posterior probability of the label with
-equal priors (the confidence). Confusable groups: two candidates whose model signatures differ by
+Per pixel: the label with the largest posterior probability, that probability (the confidence:
+the probability that the label is the pixel's majority class), the margin (NLL of the best pure
+candidate outside the label minus that of the best one inside it) and P(mixed).
+
+Mixed pixels (issue #25 item 22): besides the pure candidates, every pair (i, j) is a hypothesis,
+the linear mixture m(a) = a m_i + (1 - a) m_j with the area fraction a uniform in [0, 1]; its
+evidence is the likelihood integrated over a (Laplace: the variance fixed at the mixture radiance
+of the weighted least-squares fraction, the Gaussian in a integrated exactly over [1/2, 1] and
+[0, 1/2], mixture_log_evidence), and its posterior counts for the label of its majority class.
+The priors of the pure candidates and of each pair's mixture are estimated from the image's
+sample by EM (estimate_priors, decide_priors: empirical Bayes, no truth). classify(...,
+mixtures=False) is the pure-candidate classifier with equal priors (before issue #25). Confusable groups: two candidates whose model signatures differ by
 less than CONFUSABLE_D noise standard deviations (the median over the image's pixels of the
 Mahalanobis distance sqrt(sum_b (m_i - m_j)^2 / v_b)) are joined (transitively) into one group;
 a pixel whose best candidate is in a group gets the group's label (GROUP_LABEL_BASE + index, not a
@@ -25,7 +34,9 @@ Baseline (what the paper argues against): the same classifier assuming Lambertia
 flat ground: the candidate's predicted radiance is m_c = T A_c(mu0_flat) (J mu0_flat + E_sky) / pi
 + L_path with A_c the directional-hemispherical reflectance (albedo, core.hapke) at the flat-ground
 sun zenith, i.e. spectral matching of the reflectance factor pi (y - L_path) / T / (J mu0_flat +
-E_sky), with no shadows, slopes or view angle.
+E_sky), with no shadows, slopes or view angle. Second baseline: the spectral angle mapper
+(classify_sam): the smallest angle between (y - L_path) / T and each candidate's ground radiance on
+flat ground at nadir under the image's sun.
 
 Vectorised in chunks of pixels (CHUNK_ELEMENTS pixel x candidate x band values at a time): the
 working memory is bounded whatever the image size (the image and the output rasters themselves are

@@ -56,7 +56,7 @@ def test_tiled_classification_equals_untiled(runs):
     assert np.array_equal(conf, a["confidence.hapke"], equal_nan=True)
     s0 = json.loads((tmp / "full" / "summary.json").read_text())
     s1 = json.loads((tmp / "tiled" / "summary.json").read_text())
-    for m in ("hapke", "lambert"):
+    for m in ("hapke", "lambert", "sam"):
         assert s1[m] == s0[m]
     assert s1["tiled"]["grid"] == [2, 2] and s1["tiled"]["workers"] == 2
     assert s1["files"][-1] == "summary.json" and sorted(p.name for p in (tmp / "tiled").iterdir()) == sorted(
@@ -86,6 +86,9 @@ def test_rerun_skips_blocks_and_streamed_summary(runs, tmp_path):
     for m in ("hapke", "lambert"):
         assert s1[m]["label_pixels"] == s0[m]["label_pixels"] and s1[m]["groups"] == s0[m]["groups"]
         assert s1[m]["confidence_mean"] == pytest.approx(s0[m]["confidence_mean"], rel=1e-6)   # float32 sums
+        assert s1[m]["mixed_mean"] == pytest.approx(s0[m]["mixed_mean"], rel=1e-6) and s1[m]["priors"] == s0[m]["priors"]
+    assert s1["sam"]["label_pixels"] == s0["sam"]["label_pixels"]
+    assert s1["sam"]["reference_angle_deg"] == s0["sam"]["reference_angle_deg"]
     import tifffile
     assert np.array_equal(tifffile.imread(out / "class_image.tif"), tifffile.imread(tmp / "tiled" / "class_image.tif"))
 
