@@ -4,17 +4,21 @@ IMAGE is our own render's radiance EXR with its render.json (per-pixel incidence
 azimuth, sun visibility and sky-view layers: the deferred render method writes them; per-band
 irradiance, atmosphere and the noise model in render.json), or the JSON of the generic layout
 (at-sensor radiance GeoTIFFs on a DEM's grid, bands with irradiance and atmosphere, sun and view
-direction, optional noise model: core.classify.read_generic, docs/classify.md). Every valid pixel is classified twice:
-by maximum likelihood with the Hapke-Shepard forward model at the pixel's own geometry, and by the
-flat-ground Lambertian baseline (docs/classify.md). Outputs, published atomically into DIR
+direction, optional noise model: core.classify.read_generic, docs/classify.md). Every valid pixel is classified three
+times: by maximum likelihood with the Hapke-Shepard forward model at the pixel's own geometry (pure
+candidates and two-class mixtures, priors estimated from the image), by the flat-ground Lambertian
+baseline and by the spectral angle mapper (docs/classify.md). Outputs, published atomically into DIR
 (core.atomic.output_run: the folder's lock, a private run folder, summary.json last):
-- `classes.exr`: image-space layers class/confidence/margin/best_code for both methods (and with
-  --retrieve-w the per-pixel w and its 1-sigma uncertainty per band);
+- `classes.exr`: image-space layers class/confidence/margin/best_code/mixed for both likelihood
+  methods, class/margin for SAM (and with --retrieve-w the per-pixel w and its 1-sigma
+  uncertainty per band);
 - `class_map.tif`, `confidence_map.tif`, `class_map_lambert.tif`: GeoTIFFs on the terrain's DEM
   grid with its georeference (each DEM cell takes the most confident pixel that falls in it;
   only when the render.json's DEM is readable and projected);
-- `summary.json`: candidates, confusable groups, label counts, and with a truth map the confusion
-  matrices, overall accuracy and kappa of both methods (all pixels, flat nadir, sloped or oblique).
+- `summary.json`: candidates, confusable groups, label counts, the priors, and with a truth map the
+  confusion matrices, group-lenient, strict and best-code accuracy and kappa of the three methods
+  (all pixels, flat nadir, sloped or oblique, four terrain slope classes) and the confidence's
+  reliability table.
 Bad input (image and metadata disagreeing in size, bands or units, missing geometry layers, unknown
 codes) exits 2 naming the file and field before anything is written.
 With --tiles AUTO|NxM [--scheduler ADDRESS | --local-workers K] (`classify_tiled_file`,
