@@ -30,6 +30,7 @@ be a calibrated statement for n < 100).
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 import pytest
@@ -189,3 +190,36 @@ def test_calibration_mixed_flag_and_priors(scene):
     assert min(pi[c] for c in SCENE_CODES) > max(p for c, p in pi.items() if c not in SCENE_CODES)
     assert abs(r.priors["mixture"] - sum(r.priors["pairs"])) < 1e-12
     assert abs(sum(r.priors["pure"]) + r.priors["mixture"] - 1.0) < 1e-9
+
+
+def test_calibration_mixture_evidence_equals_quadrature_where_laplace_is_exact():
+    """With a (nearly) constant noise variance the mixture's NLL is quadratic in the area fraction
+    a, so the Laplace evidence is exact: it must equal the direct quadrature of exp(-q(a)) over
+    a in [1/2, 1] and [0, 1/2] (trapezoid, 400,001 points: error ~1e-11). Read noise 0.5 radiance
+    units, shot noise ~1e-9 of it (variance constant to 4e-7 relative over the pixel's radiances).
+    Identical spectra: the likelihood does not depend on a, each half gets ln(1/2) - q."""
+    nb = 3
+    k, read = 1e9, 0.5e9                      # electrons per radiance unit, read noise (e): sd 0.5
+    nm = {"enabled": True, "applied": [True] * nb, "electrons_per_radiance": [k] * nb, "read_noise_e": read}
+    img = types.SimpleNamespace(noise=nm, direct=np.full(nb, 1000.0))
+    mi, mj = np.array([40.0, 30.0, 20.0]), np.array([38.0, 33.0, 19.0])
+    y = np.array([[0.3 * 40 + 0.7 * 38 + 0.2, 0.3 * 30 + 0.7 * 33 - 0.4, 0.3 * 20 + 0.7 * 19 + 0.1],
+                  [mi[0] + 0.3, mi[1] - 0.2, mi[2]]])
+    m = np.broadcast_to(np.stack([mi, mj, mi]), (2, 3, nb))
+    pairs, ev = C.mixture_log_evidence(img, y, m)
+    assert pairs.tolist() == [[0, 1], [0, 2], [1, 2]]
+    a = np.linspace(0.0, 1.0, 400001)
+    for p in range(2):
+        mm = a[:, None] * mi + (1 - a[:, None]) * mj
+        v = mm / k + (read / k) ** 2
+        q = 0.5 * np.sum((y[p] - mm) ** 2 / v + np.log(v), -1)
+        q0 = q.min()
+        f = np.exp(-(q - q0))
+        h = a[1] - a[0]
+        half = a.size // 2
+        lo = np.log(h * (f[:half + 1].sum() - 0.5 * (f[0] + f[half]))) - q0
+        hi = np.log(h * (f[half:].sum() - 0.5 * (f[half] + f[-1]))) - q0
+        assert abs(ev[p, 0, 0] - hi) < 1e-6 and abs(ev[p, 0, 1] - lo) < 1e-6, (p, ev[p, 0], hi, lo)
+        vi = mi / k + (read / k) ** 2
+        qi = 0.5 * np.sum((y[p] - mi) ** 2 / vi + np.log(vi))
+        assert np.allclose(ev[p, 1], qi * -1 + math.log(0.5), atol=1e-9)          # identical spectra
