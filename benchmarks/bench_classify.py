@@ -1,7 +1,7 @@
 """Issue #16: classification accuracy against SNR and band count, view independence, speed, memory.
 
     python benchmarks/bench_classify.py [--resolution 96 64] [--snr 50 100 200] [--seeds 3]
-                                        [--psf-mtf 0.3] [--psf-snr 100]
+                                        [--psf-mtf 0.3] [--psf-snr 100] [--accuracy-only] [--name NAME]
                                         [--speed-px 16384] [--memory-sizes 512 1024 4096]
                                         [--memory-limit-px 131072] [--skip-render]
     python benchmarks/bench_classify.py --dask-only [--dask-workers 1 2] [--dask-px 262144]
@@ -16,9 +16,9 @@ W m^-2 sr^-1 um^-1 in every band. Each render gets core.noise's shot
 noise (model "snr", SNR at J/pi per band; the same function the render applies with
 [sensor.noise]) for every SNR and seed, and at --psf-snr with a Gaussian PSF of each --psf-mtf
 (MTF at Nyquist: mixed pixels at class and slope boundaries), then core.classify with every bundled library entry as a
-candidate (16 codes), Hapke-aware and the Lambertian flat-ground baseline side by side; accuracy
-and kappa against the render's own code layer, over all pixels, flat nadir ones and sloped or
-oblique ones. Confusable groups per case. View independence: A's and B's Hapke class maps on the
+candidate (16 codes), Hapke-aware, the Lambertian flat-ground baseline and the spectral angle
+mapper side by side; accuracy (group-lenient and strict) and kappa against the render's own code
+layer, over all pixels, flat nadir ones, sloped or oblique ones and the terrain slope classes. Confusable groups per case. View independence: A's and B's Hapke class maps on the
 DEM grid (core.classify.to_map), agreement over the cells both see, and each against the class
 map.
 
@@ -108,15 +108,18 @@ def accuracy(args, tmp):
                            "mtf_nyquist": mtf,
                            "candidates": len(cands.codes), "render_s": round(t_render, 2),
                            "valid_px": int(img.valid.sum())}
-                    for method in ("hapke", "lambert"):
+                    for method in ("hapke", "lambert", "sam"):
                         t = time.perf_counter()
-                        r = C.classify(img, cands, method=method)
+                        r = C.classify_sam(img, cands) if method == "sam" else C.classify(img, cands, method=method)
                         row[f"{method}_s"] = round(time.perf_counter() - t, 3)
                         rep = C.accuracy_report(img, r, img.truth)
                         for sub, v in rep.items():
                             row[f"{method}_{sub}_acc"] = v["overall_accuracy"] if v["pixels"] else None
+                            row[f"{method}_{sub}_strict"] = v["strict_accuracy"] if v["pixels"] else None
                             row[f"{method}_{sub}_kappa"] = v["kappa"] if v["pixels"] else None
                             row[f"{sub}_px"] = v["pixels"]
+                        if method != "sam":
+                            row[f"{method}_mixture_prior"] = r.priors["mixture"] if r.priors else None
                         row[f"{method}_groups"] = r.groups
                         if method == "hapke" and geom in ("A", "B") and mtf is None:
                             lab, hit = C.to_map(r.label, img.position, img.valid, dem.shape, x0, y0, dx, dy,
@@ -124,10 +127,13 @@ def accuracy(args, tmp):
                             views[(preset, snr, seed, geom)] = (lab, hit, r)
                     rows.append(row)
                     print(f"{preset:13s} {geom} SNR {snr:5.0f}" + (f" MTF {mtf}" if mtf else "") + f" seed {seed}: hapke {row['hapke_all_acc']:.3f} "
-                          f"(sloped/oblique {row['hapke_sloped_or_oblique_acc']}, flat nadir "
+                          f"(strict {row['hapke_all_strict']:.3f}; sloped/oblique {row['hapke_sloped_or_oblique_acc']}, flat nadir "
                           f"{row['hapke_flat_nadir_acc']}), lambert {row['lambert_all_acc']:.3f} (sloped/oblique "
-                          f"{row['lambert_sloped_or_oblique_acc']}, flat nadir {row['lambert_flat_nadir_acc']}); "
-                          f"groups {row['hapke_groups']}", flush=True)
+                          f"{row['lambert_sloped_or_oblique_acc']}, flat nadir {row['lambert_flat_nadir_acc']}), "
+                          f"sam {row['sam_all_acc']:.3f}; by slope (px: hapke / lambert / sam) "
+                          + ", ".join(f"{n} ({row[n + '_px']}: {row['hapke_' + n + '_acc']} / {row['lambert_' + n + '_acc']} / "
+                                      f"{row['sam_' + n + '_acc']})" for n, *_r in C.slope_classes())
+                          + f"; groups {row['hapke_groups']}", flush=True)
     vi = []
     for preset in PRESETS:
         for snr in args.snr:
@@ -318,6 +324,7 @@ def main(argv=None):
     ap.add_argument("--speed-px", type=int, default=16384)
     ap.add_argument("--memory-sizes", type=int, nargs="*", default=[512, 1024, 4096])
     ap.add_argument("--skip-render", action="store_true", help="speed and memory only (no bpy)")
+    ap.add_argument("--accuracy-only", action="store_true", help="the accuracy part only (no speed, memory)")
     ap.add_argument("--name", default="bench_classify")
     ap.add_argument("--memory-limit-px", type=int, default=131072,
                     help="pixels classified in each memory run (0: all; see one_size)")
@@ -346,8 +353,9 @@ def main(argv=None):
         with tempfile.TemporaryDirectory(prefix="ssmc_bench_classify_") as tmp:
             rows, vi, cands = accuracy(args, Path(tmp))
         res.update(accuracy=rows, view_independence=vi, candidates=cands)
-    res["speed"] = speed(args)
-    res["memory"] = memory(args)
+    if not args.accuracy_only:
+        res["speed"] = speed(args)
+        res["memory"] = memory(args)
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / f"{args.name}.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
     if not args.skip_render:
