@@ -170,7 +170,8 @@ def _mixture_block(priors, cands, mixed_mean):
     """summary.json: the priors the classifier estimated from the image and the mean P(mixed)."""
     if priors is None:
         return {"priors": None, "mixed_mean": None}
-    return {"priors": {"source": priors["source"], "iterations": priors["iterations"], "mixture": priors["mixture"],
+    return {"priors": {"source": priors["source"], "iterations": priors["iterations"],
+                       "converged": priors["converged"], "mixture": priors["mixture"],
                        "pure": {str(c): float(v) for c, v in zip(cands.codes, priors["pure"])}},
             "mixed_mean": mixed_mean}
 

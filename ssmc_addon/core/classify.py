@@ -499,7 +499,7 @@ def equal_priors(nc) -> dict:
     MIXTURE_PRIOR by the candidate pairs' mixtures."""
     npairs = nc * (nc - 1) // 2
     return {"pure": [(1.0 - MIXTURE_PRIOR) / nc] * nc, "pairs": [MIXTURE_PRIOR / max(1, npairs)] * npairs,
-            "mixture": MIXTURE_PRIOR, "iterations": 0, "source": "equal"}
+            "mixture": MIXTURE_PRIOR, "iterations": 0, "converged": True, "source": "equal"}
 
 
 #: weight (in pixels) of `equal_priors` in the EM estimate of the priors (`estimate_priors`)
@@ -517,7 +517,8 @@ def estimate_priors(q, mix, *, max_iter=PRIOR_EM_ITER, tol=PRIOR_EM_TOL) -> dict
     ~1/n of its equal share. Each pair's own mixture rate is estimated (pairs that border each
     other in the scene mix, others do not), not derived from the class abundances. Starts from
     `equal_priors`. Returns {"pure": (nc,), "pairs": (npairs,), "mixture": the pairs' sum,
-    "iterations": k, "source": "EM"}."""
+    "iterations": k, "converged": whether the change fell below `tol` within `max_iter`,
+    "source": "EM"}."""
     n, nc = q.shape
     pairs, ev = mix
     eq = equal_priors(nc)
@@ -525,7 +526,7 @@ def estimate_priors(q, mix, *, max_iter=PRIOR_EM_ITER, tol=PRIOR_EM_TOL) -> dict
     ll = np.concatenate([-q, np.logaddexp(ev[..., 0], ev[..., 1])], axis=1)          # (n, H) log evidence
     L = np.exp(ll - ll.max(axis=1, keepdims=True))
     w = w0.copy()
-    it = 0
+    it, done = 0, False
     for it in range(1, max_iter + 1):
         R = w * (L.T @ (1.0 / (L @ w)))                    # summed posterior of each hypothesis
         new = (R + PRIOR_PSEUDO_PIXELS * w0) / (n + PRIOR_PSEUDO_PIXELS)
@@ -534,7 +535,7 @@ def estimate_priors(q, mix, *, max_iter=PRIOR_EM_ITER, tol=PRIOR_EM_TOL) -> dict
         if done:
             break
     return {"pure": w[:nc].tolist(), "pairs": w[nc:].tolist(), "mixture": float(w[nc:].sum()), "iterations": it,
-            "source": "EM"}
+            "converged": bool(done), "source": "EM"}
 
 
 def decide_priors(img: Image, cands: Candidates, *, snr=None, method="hapke", tables=None) -> dict:
