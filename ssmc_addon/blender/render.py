@@ -467,9 +467,11 @@ def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict,
 
 
 def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, entries, to_sun, to_view,
-           cam_info: dict, run=None) -> dict:
+           cam_info: dict, run=None, *, dem=None, gis: bool = True) -> dict:
     """Atmosphere, geometry layers, DN, preview, metadata; publish the files. Returns the paths.
-    `run`: the caller's `core.atomic.OutputRun` (holding out_dir's lock), else one is taken here."""
+    `run`: the caller's `core.atomic.OutputRun` (holding out_dir's lock), else one is taken here.
+    gis: also the GIS outputs (core.outputs.write_gis: COG in the DEM's CRS for a nadir orthographic
+    view of `dem`, ENVI cube, STAC Item); a tile of a tiled render passes False (the mosaic has them)."""
     from ..core import outputs
     nb = len(bands)
     atm = cfg["atmosphere"]
@@ -506,14 +508,21 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
                     dn_cfg=dn_cfg, preview_how=how)
     meta["noise"] = noise_model
     files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"], "preview": cfg["output"]["preview"]}
+    gis_cfg = None
+    if gis:
+        from ..core import cog, stac
+        georef, why = cog.ortho_georef(dem, cam_info)
+        gis_cfg = {"georef": georef, "reason": why, "datetime_utc": stac.rfc3339(cfg["sun"].get("time_utc"))}
     return outputs.write_outputs(out_dir, files, radiance=radiance, band_names=bands.names, layers=layers,
                                  metadata=meta, preview_rgb8=rgb8, dn=dn, run=run,
-                                 exr_compression=cfg["output"].get("exr_compression", "piz"), threads=cfg["render"]["threads"])
+                                 exr_compression=cfg["output"].get("exr_compression", "piz"), threads=cfg["render"]["threads"],
+                                 gis=gis_cfg)
 
 
-def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None) -> dict:
-    """The `render` command: scene -> EXR + render.json + preview in `out_dir`, built in the current
-    Blender scene. Returns the paths. `prepared`: the result of `prepare(scene_cfg)` if done already."""
+def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None, gis: bool = True) -> dict:
+    """The `render` command: scene -> EXR + render.json + preview in `out_dir` (and the GIS outputs of
+    `finish` unless gis is False), built in the current Blender scene. Returns the paths. `prepared`:
+    the result of `prepare(scene_cfg)` if done already."""
     import bpy
 
     from ..core.atomic import output_run
@@ -572,7 +581,7 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
         if choice is not None:
             rendered.method["auto"] = choice.record()
         paths = finish(out_dir, rendered, sc.data, block, prep.bands, prep.illumination,
-                       prep.entries, prep.to_sun, prep.to_view, cam_info, run=run)
+                       prep.entries, prep.to_sun, prep.to_view, cam_info, run=run, dem=prep.dem, gis=gis)
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
           f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
     return paths

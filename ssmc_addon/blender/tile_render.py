@@ -61,7 +61,7 @@ def render_tile(spec: dict, stream=None) -> Path:
     bpy.ops.wm.read_factory_settings(use_empty=True)
     attempt = tiles_dir / f".{spec['key']}.{owner_tag()}.tmp"
     try:
-        render_scene_file(sc, attempt, prepared=prep, stream=stream)
+        render_scene_file(sc, attempt, prepared=prep, stream=stream, gis=False)   # the mosaic has them
         try:
             os.rename(attempt, final)           # the tile's commit: complete or absent
         except OSError:

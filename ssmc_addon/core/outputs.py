@@ -208,12 +208,14 @@ def png_bytes(rgb8) -> bytes:
 
 # --- EXR + JSON --------------------------------------------------------------------------------
 
-def exr_channels(radiance, band_names, layers, dn=None) -> dict:
-    """The EXR channel dict (name -> 2-D array) in the documented layout."""
+def exr_channels(radiance, band_names, layers, dn=None, *, radiance_planes=None) -> dict:
+    """The EXR channel dict (name -> 2-D array) in the documented layout. radiance_planes: the
+    radiance already band-major float32 (nb, ny, nx) (`_band_major`), else made here."""
     ch = {}
     # one cast and one transpose to band-major (nb, ny, nx): each channel is a contiguous view
     # (same values as a per-band strided copy; 224 bands: one pass instead of 224)
-    for k, plane in enumerate(_band_major(radiance, np.float32)):
+    planes = _band_major(radiance, np.float32) if radiance_planes is None else radiance_planes
+    for k, plane in enumerate(planes):
         ch[f"radiance.{band_names[k]}"] = plane
     for name in (*GEOMETRY_CHANNELS, *OPTIONAL_CHANNELS):
         if name in layers:
@@ -324,14 +326,17 @@ def check_output_names(files: dict) -> str | None:
 
 def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadata, preview_rgb8,
                   dn=None, progress=None, run=None, extra=(), exr_compression: str = "piz",
-                  threads: int = 1) -> dict:
+                  threads: int = 1, gis: dict | None = None) -> dict:
     """Write EXR, preview and render.json into `out_dir` atomically (see module docstring).
     `files` = {"exr": name, "json": name, "preview": name}: plain file names (refused otherwise,
     whoever calls). `run`: the `core.atomic.OutputRun` of the caller that holds the folder's lock
     (the render pipeline takes it before rendering); without one, this takes it. Returns
     {kind: Path}. `extra`: names of further files the caller staged in `run.staging`
     (core.scaleout's GeoTIFF), published in the same set, before render.json. exr_compression and
-    threads: write_exr's (recorded in render.json "exr")."""
+    threads: write_exr's (recorded in render.json "exr"). gis: {"georef": core.cog.Georef or None,
+    "reason": how / why not, "datetime_utc": the scene's sun time or None}: also the GIS files of
+    `write_gis` (radiance COG, ENVI cube for more than cog.ENVI_MIN_BANDS bands, the DN likewise,
+    the STAC Item), recorded in render.json "files" and "gis"."""
     from .atomic import output_run
     why = check_output_names(files)
     if why:
@@ -340,7 +345,8 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
         with output_run(out_dir) as own:
             return write_outputs(out_dir, files, radiance=radiance, band_names=band_names, layers=layers,
                                  metadata=metadata, preview_rgb8=preview_rgb8, dn=dn, progress=progress,
-                                 run=own, extra=extra, exr_compression=exr_compression, threads=threads)
+                                 run=own, extra=extra, exr_compression=exr_compression, threads=threads,
+                                 gis=gis)
     out_dir = Path(out_dir)
     meta = dict(metadata)
     meta["files"] = {k: v for k, v in files.items()}
@@ -348,13 +354,117 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
                                      [n for n in OPTIONAL_CHANNELS if n in layers])
     meta["exr"] = {"compression": exr_compression, "lossless": True}
     stage = run.staging                  # nothing under a final name in out_dir until publish
-    write_exr(stage / files["exr"], exr_channels(radiance, band_names, layers, dn), meta,
-              compression=exr_compression, threads=threads)
+    planes = _band_major(radiance, np.float32)
+    channels = exr_channels(radiance, band_names, layers, dn, radiance_planes=planes)
+    gis_files = {}
+    if gis is not None:
+        gis_files = gis_names(files)
+        dn_planes = None if dn is None else np.stack([channels[f"dn.{b}"] for b in band_names])
+        meta["gis"] = write_gis(stage, gis_files, planes, dn_planes, meta, gis, threads=threads)
+        gis_files = {k: v for k, v in gis_files.items() if k in meta["gis"]["written"]}
+        meta["files"].update(gis_files)
+    write_exr(stage / files["exr"], channels, meta, compression=exr_compression, threads=threads)
     (stage / files["preview"]).write_bytes(png_bytes(preview_rgb8))
+    if "stac" in gis_files:
+        doc = render_stac(meta, files, gis_files, gis)
+        (stage / gis_files["stac"]).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n",
+                                               encoding="utf-8")
     (stage / files["json"]).write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False) + "\n",
                                        encoding="utf-8")
-    published = run.publish([*extra, files["exr"], files["preview"], files["json"]])   # render.json last
-    return {kind: published[files[kind]] for kind in ("exr", "json", "preview")}
+    names = [*extra, files["exr"], *(v for k, v in gis_files.items() if k != "stac"), files["preview"],
+             *([gis_files["stac"]] if "stac" in gis_files else []), files["json"]]
+    published = run.publish(names)   # render.json last
+    out = {kind: published[files[kind]] for kind in ("exr", "json", "preview")}
+    out.update({kind: published[name] for kind, name in gis_files.items()})
+    return out
+
+
+def gis_names(files: dict) -> dict:
+    """{kind: file name} of the GIS outputs beside an EXR / render.json pair: the radiance COG
+    (<exr stem>.tif), its ENVI cube (.img + .hdr), the DN's (<exr stem>_dn.*), the STAC Item
+    (<json stem>.stac.json). Which are written depends on the render (`write_gis`)."""
+    from .stac import item_name
+    stem = Path(files["exr"]).stem
+    return {"geotiff": f"{stem}.tif", "envi": f"{stem}.img", "envi_header": f"{stem}.hdr",
+            "dn_geotiff": f"{stem}_dn.tif", "dn_envi": f"{stem}_dn.img", "dn_envi_header": f"{stem}_dn.hdr",
+            "stac": item_name(files["json"])}
+
+
+def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, threads: int = 1) -> dict:
+    """Write the GIS files of a render into `stage` (core.cog): the radiance COG (float32, NaN nodata)
+    where gis["georef"] is a Georef, the DN COG when DN are on (uint16 for <= 16 bits, else uint32;
+    no nodata: 0 is a DN), their ENVI cubes when there are more than cog.ENVI_MIN_BANDS - 1 bands
+    (georeferenced with map info when the COG is). Returns render.json's "gis" block: written kinds,
+    reason, georeference, seconds."""
+    import time
+
+    from . import cog
+    t0 = time.perf_counter()
+    georef = gis.get("georef")
+    bands = meta["bands"]
+    written = ["stac"]
+    info = {"reason": gis.get("reason"), "georef": None if georef is None else georef.to_dict()}
+    envi = len(bands) >= cog.ENVI_MIN_BANDS
+    desc = f"SSMC render {meta['scene'].get('name')} (scene hash {meta['scene'].get('hash')})"
+    if georef is not None:
+        rad = georef.sample(planes, np.nan)
+        info["geotiff"] = cog.write_cog(stage / names["geotiff"], rad, georef, bands=bands, unit=RADIANCE_UNIT,
+                                        nodata="nan", threads=threads,
+                                        dataset={"QUANTITY": "at-sensor spectral radiance", "SSMC_SCENE_HASH":
+                                                 meta["scene"].get("hash"), "SSMC_GRID": georef.mode})
+        written.append("geotiff")
+    else:
+        rad = planes
+    if envi:
+        cog.write_envi(stage / names["envi"], rad, georef, bands=bands, unit=RADIANCE_UNIT, nodata="nan",
+                       description=desc + ", at-sensor spectral radiance " + RADIANCE_UNIT)
+        written += ["envi", "envi_header"]
+    if dn_planes is not None:
+        bits = int((meta.get("dn") or {}).get("bits", 32))
+        dn = dn_planes.astype(cog.dn_dtype(bits), copy=False)
+        if georef is not None:
+            dn = georef.sample(dn, 0)
+            info["dn_geotiff"] = cog.write_cog(stage / names["dn_geotiff"], dn, georef, bands=bands, unit="DN",
+                                               nodata=None, threads=threads,
+                                               dataset={"QUANTITY": "digital number (paper Eq. 4.1-2)"})
+            written.append("dn_geotiff")
+        if envi:
+            cog.write_envi(stage / names["dn_envi"], dn, georef, bands=bands, unit="DN",
+                           description=desc + ", digital numbers (paper Eq. 4.1-2)")
+            written += ["dn_envi", "dn_envi_header"]
+    info["written"] = written
+    info["envi_rule"] = f"ENVI cube (BSQ .img + .hdr) for renders of at least {cog.ENVI_MIN_BANDS} bands"
+    info["seconds"] = round(time.perf_counter() - t0, 3)
+    return info
+
+
+def render_stac(meta: dict, files: dict, gis_files: dict, gis: dict) -> dict:
+    """The STAC Item of a render's output set (core.stac)."""
+    from . import stac
+    roles = {"exr": (["data"], "radiance and geometry layers (OpenEXR)", True, False),
+             "preview": (["overview"], "sRGB preview", False, False),
+             "json": (["metadata"], "render.json (the render's metadata)", False, False),
+             "geotiff": (["data"], "at-sensor spectral radiance, " + RADIANCE_UNIT + " (COG)", True, True),
+             "envi": (["data"], "radiance cube, ENVI band-sequential", True, True),
+             "envi_header": (["metadata"], "ENVI header of the radiance cube", False, False),
+             "dn_geotiff": (["data"], "digital numbers (COG)", True, True),
+             "dn_envi": (["data"], "digital numbers, ENVI band-sequential", True, True),
+             "dn_envi_header": (["metadata"], "ENVI header of the DN cube", False, False)}
+    georef = gis.get("georef")
+    assets = {}
+    for kind, name in [*files.items(), *gis_files.items()]:
+        if kind == "stac":
+            continue
+        r, title, has_bands, geo = roles[kind]
+        assets[kind] = {"href": name, "roles": r, "title": title, "bands": has_bands,
+                        "georef": geo and georef is not None}
+    if "envi" in assets:
+        assets["envi"]["type"] = "application/x-envi"
+    sc = meta["scene"]
+    return stac.item(item_id=f"{sc.get('name', 'render')}-{str(sc.get('hash', ''))[:12]}", assets=assets,
+                     georef=georef, bands=meta["bands"], datetime_utc=gis.get("datetime_utc"),
+                     created_utc=meta.get("created_utc"), scene=sc, version=meta["versions"]["ssmc_addon"],
+                     fmt=meta.get("format"), properties={"ssmc:gis": gis.get("reason")})
 
 
 # --- cost of a render, checked before it starts ----------------------------------------------------

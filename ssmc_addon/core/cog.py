@@ -1,0 +1,391 @@
+"""GIS rasters of a render (bpy-free, issue #29 items 2-3): Cloud-Optimised GeoTIFF, ENVI cube, the
+georeference of an orthographic image.
+
+`write_cog(path, planes, georef, ...)`: one float32 (or unsigned integer) band per sensor band, in the
+DEM's CRS, written by this module's own TIFF writer in GDAL's COG layout (what rio-cogeo's and GDAL's
+validators check): the header, then every IFD (full resolution first, then each 2x overview as a
+following IFD with NewSubfileType = 1, smallest last), then the tile data of the smallest overview
+first and of the full resolution last; 256 x 256 tiles, DEFLATE (zlib, level 6), bands as separate
+planes (PlanarConfiguration 2, GDAL's INTERLEAVE=BAND: one band's tile is 256 KiB however many bands
+the sensor has); overviews down to one tile (NaN-aware 2x2 mean for float, every second sample for
+integers); classic TIFF below 4 GiB, BigTIFF above. Tags: ModelPixelScale + ModelTiepoint +
+GeoKeyDirectory (core.rasters.geotiff_tags), GDAL_NODATA, GDAL_METADATA (per band: DESCRIPTION
+"name: centre C um, FWHM F um", UNITTYPE, wavelength / fwhm / wavelength_units (ENVI's names, which
+GDAL shows in the band metadata), and GDAL's IMAGERY-domain CENTRAL_WAVELENGTH_UM / FWHM_UM).
+
+`write_envi(path_img, planes, georef, ...)`: the same cube as ENVI Standard band-sequential raw
+(.img, little-endian) and its text header (.hdr: wavelength, fwhm, wavelength units, band names,
+data ignore value, map info and the CRS's WKT as coordinate system string), for ENVI, SPy and QGIS.
+
+`ortho_georef(dem, cam_info) -> (Georef | None, reason)`: where the image's pixels lie in the DEM's CRS.
+- projected DEM, nadir orthographic camera: the image's own pixel grid (pixel = gsd_m, north up) in
+  the DEM's CRS; the GeoTIFF's values are the EXR's.
+- geographic DEM (lon/lat: the mesh is in a local transverse Mercator frame, so the image grid is not
+  a lon/lat grid): the DEM's own grid (its CRS and transform), each cell taking the image pixel that
+  contains the cell centre's local position (nearest; NaN outside the image) -- the orthorectified
+  image on the DEM grid, as `classify` writes its maps.
+- no GeoTIFF (reason recorded in render.json "gis"): a perspective or off-nadir view (pixels are not a
+  map), a flat plane or a DEM without a CRS PROJ names by an EPSG code.
+"""
+from __future__ import annotations
+
+import math
+import re
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from xml.sax.saxutils import escape
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+TILE = 256
+DEFLATE_LEVEL = 6
+#: renders with more bands than this also get an ENVI cube (the multispectral preset has 10)
+ENVI_MIN_BANDS = 11
+COG_MEDIA_TYPE = "image/tiff; application=geotiff; profile=cloud-optimized"
+
+
+@dataclass
+class Georef:
+    """A north-up raster grid in a CRS: upper-left CORNER (x_ul, y_ul) and pixel sizes (sx, sy) > 0 in
+    the CRS's units; shape (H, W). `index`: None (the image's own grid) or (rows, cols, inside) arrays
+    of shape (H, W) picking each cell's image pixel (the DEM-grid mode)."""
+    crs: str
+    epsg: int
+    geographic: bool
+    x_ul: float
+    y_ul: float
+    sx: float
+    sy: float
+    shape: tuple
+    mode: str
+    note: str
+    linear_unit: int = 9001
+    index: tuple | None = field(default=None, repr=False)
+
+    @property
+    def transform(self) -> list:
+        """GDAL / rasterio affine (a, b, c, d, e, f): x = a col + b row + c, y = d col + e row + f."""
+        return [self.sx, 0.0, self.x_ul, 0.0, -self.sy, self.y_ul]
+
+    def sample(self, planes: np.ndarray, fill) -> np.ndarray:
+        """(nb, H, W) planes on this grid from the image's (nb, h, w) planes."""
+        if self.index is None:
+            return planes
+        rows, cols, inside = self.index
+        out = planes[:, rows, cols]
+        out[:, ~inside] = fill
+        return out
+
+    def to_dict(self) -> dict:
+        return {"crs": self.crs, "epsg": self.epsg, "geographic": self.geographic, "mode": self.mode,
+                "shape": list(self.shape), "transform": self.transform,
+                "transform_note": "GDAL order (a, b, c, d, e, f): x = a col + b row + c, y = d col + e row + f, "
+                                  "(col, row) = (0, 0) the upper-left corner; CRS units",
+                "note": self.note}
+
+
+def epsg_of(crs) -> int | None:
+    """The EPSG code of a CRS name ("EPSG:32616", a WKT PROJ reads), else None."""
+    m = re.fullmatch(r"\s*EPSG:(\d+)\s*", str(crs), flags=re.I)
+    if m:
+        return int(m.group(1))
+    try:
+        import pyproj
+        return pyproj.CRS.from_user_input(str(crs)).to_epsg()
+    except Exception:
+        return None
+
+
+def ortho_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
+    """(Georef, how) of an orthographic render of `dem` (core.dem.DEM) with the camera `cam_info`
+    (blender.scene_setup.setup_camera's: projection, view_zenith_deg, gsd_m, target_m,
+    resolution_px), or (None, why not). See the module docstring."""
+    if cam_info.get("projection") != "orthographic":
+        return None, "perspective view: its pixels are not a map grid (no GeoTIFF)"
+    if float(cam_info.get("view_zenith_deg", 0.0)) != 0.0:
+        return None, ("off-nadir orthographic view: a pixel's ground position depends on its height "
+                      "(no GeoTIFF; nadir views only)")
+    if dem is None or str(dem.crs).upper() in ("LOCAL", "") or not dem.georef.get("crs"):
+        return None, "the terrain has no CRS (flat plane or a DEM in local metres): no GeoTIFF"
+    epsg = epsg_of(dem.georef.get("crs", dem.crs))
+    if epsg is None:
+        return None, f"the DEM's CRS {dem.crs!r} has no EPSG code for the GeoTIFF keys: no GeoTIFF"
+    W, H = (int(v) for v in cam_info["resolution_px"])
+    gsd = float(cam_info["gsd_m"])
+    tx, ty = float(cam_info["target_m"][0]), float(cam_info["target_m"][1])
+    left_m, top_m = tx - W * gsd / 2.0, ty + H * gsd / 2.0           # local metres, image corner
+    g = dem.georef
+    if not dem.geographic:
+        unit = float(g.get("linear_unit_m", 1.0))
+        ox, oy = (float(v) for v in dem.origin)
+        return (Georef(crs=f"EPSG:{epsg}", epsg=epsg, geographic=False, x_ul=ox + left_m / unit,
+                       y_ul=oy + top_m / unit, sx=gsd / unit, sy=gsd / unit, shape=(H, W), mode="image_grid",
+                       note="the image's own pixel grid (nadir orthographic): values = the EXR's",
+                       linear_unit=int(g.get("geokeys", {}).get("3076", 9001))),
+                f"image grid {W} x {H} px of {gsd:g} m in EPSG:{epsg}")
+    psx, psy = (abs(float(v)) for v in g["pixel_size_src"])
+    cx, cy = (float(v) for v in g["first_centre_src"])
+    for key in ("cropped_to_valid", "window"):          # a sub-grid of the file: its first sample
+        if g.get(key):
+            r0, _r1, c0, _c1 = (int(v) for v in g[key])
+            cx, cy = cx + c0 * psx, cy - r0 * psy
+    ny, nx = dem.shape
+    x_m, y_m = dem.xy()
+    cols = np.floor((x_m - left_m) / gsd)
+    rows = np.floor((top_m - y_m) / gsd)
+    inside = (cols >= 0) & (cols < W) & (rows >= 0) & (rows < H)
+    index = (np.where(inside, rows, 0).astype(np.intp), np.where(inside, cols, 0).astype(np.intp), inside)
+    return (Georef(crs=f"EPSG:{epsg}", epsg=epsg, geographic=True, x_ul=cx - psx / 2.0, y_ul=cy + psy / 2.0,
+                   sx=psx, sy=psy, shape=(ny, nx), mode="dem_grid",
+                   note=("the DEM's grid (lon/lat): each cell = the image pixel containing the cell "
+                         "centre's position in the mesh's local frame (nearest); NaN outside the image"),
+                   index=index),
+            f"DEM grid {nx} x {ny} cells of the geographic DEM (EPSG:{epsg}), nearest image pixel")
+
+
+# --- GDAL metadata -----------------------------------------------------------------------------
+
+def band_description(b: dict) -> str:
+    return f"{b['name']}: centre {float(b['center_um']):.6g} um, FWHM {float(b['fwhm_um']):.6g} um"
+
+
+def gdal_metadata(bands: list, unit: str, dataset: dict | None = None) -> str:
+    """The GDAL_METADATA XML: dataset items, then per band (sample k) the description, unit type,
+    ENVI-style wavelength / fwhm / wavelength_units and the IMAGERY domain's wavelengths (um)."""
+    out = ["<GDALMetadata>"]
+    for k, v in (dataset or {}).items():
+        out.append(f'<Item name="{escape(str(k))}">{escape(str(v))}</Item>')
+    for i, b in enumerate(bands):
+        c, f = float(b["center_um"]), float(b["fwhm_um"])
+        out += [f'<Item name="DESCRIPTION" sample="{i}" role="description">{escape(band_description(b))}</Item>',
+                f'<Item name="UNITTYPE" sample="{i}" role="unittype">{escape(unit)}</Item>',
+                f'<Item name="wavelength" sample="{i}">{c!r}</Item>',
+                f'<Item name="fwhm" sample="{i}">{f!r}</Item>',
+                f'<Item name="wavelength_units" sample="{i}">Micrometers</Item>',
+                f'<Item name="CENTRAL_WAVELENGTH_UM" sample="{i}" domain="IMAGERY">{c!r}</Item>',
+                f'<Item name="FWHM_UM" sample="{i}" domain="IMAGERY">{f!r}</Item>']
+    out.append("</GDALMetadata>")
+    return "\n".join(out)
+
+
+# --- the TIFF writer ---------------------------------------------------------------------------
+
+_SAMPLE_FORMAT = {"f": 3, "u": 1, "i": 2}
+
+
+def overview_levels(planes: np.ndarray, tile: int = TILE) -> list:
+    """[full, 1/2, 1/4, ...] (nb, h, w) levels down to one tile: each ceil(h/2) x ceil(w/2); float:
+    the mean of the finite samples of each 2 x 2 block (NaN where none), integer: the block's
+    upper-left sample."""
+    levels = [planes]
+    while max(levels[-1].shape[1:]) > tile:
+        a = levels[-1]
+        nb, h, w = a.shape
+        h2, w2 = -(-h // 2), -(-w // 2)
+        if a.dtype.kind == "f":
+            p = np.full((nb, 2 * h2, 2 * w2), np.nan, np.float32)
+            p[:, :h, :w] = a
+            b = p.reshape(nb, h2, 2, w2, 2)
+            ok = np.isfinite(b)
+            n = ok.sum(axis=(2, 4))
+            s = np.where(ok, b, 0.0).sum(axis=(2, 4), dtype=np.float64)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                levels.append(np.where(n > 0, s / np.maximum(n, 1), np.nan).astype(np.float32))
+        else:
+            levels.append(np.ascontiguousarray(a[:, ::2, ::2]))
+    return levels
+
+
+def _tiles(level: np.ndarray, tile: int, fill):
+    """Tiles of (nb, h, w) in TIFF order for PlanarConfiguration 2: band by band, rows of tiles."""
+    nb, h, w = level.shape
+    for k in range(nb):
+        for r in range(0, h, tile):
+            for c in range(0, w, tile):
+                blk = level[k, r:r + tile, c:c + tile]
+                if blk.shape != (tile, tile):
+                    t = np.full((tile, tile), fill, level.dtype)
+                    t[:blk.shape[0], :blk.shape[1]] = blk
+                    blk = t
+                yield np.ascontiguousarray(blk)
+
+
+def _compress(t) -> bytes:
+    return zlib.compress(t.astype(t.dtype.newbyteorder("<"), copy=False).tobytes(), DEFLATE_LEVEL)
+
+
+def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=None, dataset: dict | None = None,
+              tile: int = TILE, threads: int = 1, bigtiff: bool | None = None) -> dict:
+    """Write (nb, H, W) planes (float32, uint16 or uint32) on `georef`'s grid as a Cloud-Optimised
+    GeoTIFF at `path` (the caller stages it: core.atomic.OutputRun). bands: [{name, center_um,
+    fwhm_um}] per plane; unit: the values' unit (GDAL's unit type); nodata: the GDAL_NODATA value
+    ("nan" for float) or None. threads: zlib compresses tiles on that many threads. bigtiff: None
+    (automatic: BigTIFF when the raw tiles approach 4 GiB) or forced. Returns
+    {overviews: [(h, w)...], bytes, bigtiff}."""
+    from .rasters import geotiff_tags
+    planes = np.asarray(planes)
+    if planes.ndim != 3 or planes.shape[0] != len(bands):
+        raise ValueError(f"planes {planes.shape} for {len(bands)} bands")
+    if planes.dtype.kind not in "fu" or (planes.dtype.kind == "f" and planes.dtype.itemsize != 4):
+        raise ValueError(f"dtype {planes.dtype}: float32, uint16 or uint32")
+    fill = np.nan if planes.dtype.kind == "f" else 0
+    levels = overview_levels(planes, tile)
+    nb = planes.shape[0]
+    geo = geotiff_tags(x_ul=georef.x_ul, y_ul=georef.y_ul, sx=georef.sx, sy=georef.sy, epsg=georef.epsg,
+                       geographic=georef.geographic, nodata=None, linear_unit=georef.linear_unit)
+    extra = [(code, {12: 12, 3: 3}[typ], tuple(val)) for code, typ, _n, val, _w in geo]
+    text = [(42112, gdal_metadata(bands, unit, dataset))]
+    if nodata is not None:
+        text.append((42113, str(nodata)))
+    itemsize = planes.dtype.itemsize
+    raw = sum(lv.shape[0] * (-(-lv.shape[1] // tile)) * (-(-lv.shape[2] // tile)) * tile * tile * itemsize
+              for lv in levels)
+    # zlib never grows data by more than a few bytes per 16 KiB: BigTIFF when the raw tiles near 4 GiB
+    big = raw > (4 << 30) - (64 << 20) if bigtiff is None else bool(bigtiff)
+    ntiles = [nb * (-(-lv.shape[1] // tile)) * (-(-lv.shape[2] // tile)) for lv in levels]
+
+    def ifd_entries(i, offsets, counts):
+        lv = levels[i]
+        _nb, h, w = lv.shape
+        long_t = 16 if big else 4             # LONG8 / LONG
+        e = [(254, 4, (0 if i == 0 else 1,)), (256, 4, (w,)), (257, 4, (h,)), (258, 3, (itemsize * 8,) * nb),
+             (259, 3, (8,)), (262, 3, (1,)), (277, 3, (nb,)), (284, 3, (2,)), (322, 3, (tile,)), (323, 3, (tile,)),
+             (324, long_t, offsets), (325, long_t, counts)]
+        if nb > 1:
+            e.append((338, 3, (0,) * (nb - 1)))
+        e.append((339, 3, (_SAMPLE_FORMAT[lv.dtype.kind],) * nb))
+        if i == 0:
+            e += extra
+            e += [(code, 2, s.encode("ascii", "xmlcharrefreplace") + b"\0") for code, s in text]
+        elif nodata is not None:
+            e.append((42113, 2, str(nodata).encode("ascii") + b"\0"))
+        return sorted(e, key=lambda t: t[0])
+
+    fmt = {3: "H", 4: "I", 12: "d", 16: "Q"}
+    size = {2: 1, 3: 2, 4: 4, 12: 8, 16: 8}
+    entry_size, count_fmt, off_fmt, inline = (20, "Q", "Q", 8) if big else (12, "H", "I", 4)
+
+    def ifd_bytes(i, start, offsets, counts, next_ifd):
+        ents = ifd_entries(i, offsets, counts)
+        head = struct.calcsize("<" + count_fmt)
+        n = len(ents)
+        table_len = head + n * entry_size + struct.calcsize("<" + off_fmt)
+        body = bytearray()
+        table = bytearray(struct.pack("<" + count_fmt, n))
+        for code, typ, val in ents:
+            data = val if typ == 2 else struct.pack("<" + fmt[typ] * len(val), *val)
+            count = len(val)
+            if len(data) <= inline:
+                field_ = data.ljust(inline, b"\0")
+            else:
+                if (start + table_len + len(body)) % 2:
+                    body += b"\0"                  # word boundary
+                field_ = struct.pack("<" + off_fmt, start + table_len + len(body))
+                body += data
+            table += struct.pack("<HH" + ("Q" if big else "I"), code, typ, count) + field_
+        table += struct.pack("<" + off_fmt, next_ifd)
+        return bytes(table + body)
+
+    header = (b"II" + struct.pack("<HHHQ", 43, 8, 0, 0)) if big else (b"II" + struct.pack("<HI", 42, 0))
+    # sizes of the IFD blocks do not depend on the offsets' values: lay them out with zeros first
+    starts, pos = [], len(header)
+    for i in range(len(levels)):
+        pos += pos % 2
+        starts.append(pos)
+        pos += len(ifd_bytes(i, pos, (0,) * ntiles[i], (0,) * ntiles[i], 0))
+    data_start = pos
+    offsets, counts = [None] * len(levels), [None] * len(levels)
+    pool = None
+    if threads > 1:
+        from concurrent.futures import ThreadPoolExecutor
+        pool = ThreadPoolExecutor(max_workers=int(threads))
+    try:
+        with open(path, "wb") as f:
+            f.seek(data_start)
+            pos = data_start
+            for i in reversed(range(len(levels))):        # smallest overview first, full resolution last
+                tiles = _tiles(levels[i], tile, fill)
+                chunks = pool.map(_compress, tiles) if pool else map(_compress, tiles)
+                offs, cnts = [], []
+                for c in chunks:
+                    offs.append(pos)
+                    cnts.append(len(c))
+                    f.write(c)
+                    pos += len(c)
+                offsets[i], counts[i] = tuple(offs), tuple(cnts)
+            total = pos
+            if not big and total >= 1 << 32:
+                raise SSMCInputError(f"GeoTIFF of {total} bytes needs BigTIFF (estimate was off)", file=path)
+            f.seek(0)
+            f.write(header[:-(8 if big else 4)] + struct.pack("<" + off_fmt, starts[0]))
+            for i in range(len(levels)):
+                nxt = starts[i + 1] if i + 1 < len(levels) else 0
+                blk = ifd_bytes(i, starts[i], offsets[i], counts[i], nxt)
+                f.seek(starts[i])
+                f.write(blk)
+            f.flush()
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return {"overviews": [list(lv.shape[1:]) for lv in levels[1:]], "bytes": int(total), "bigtiff": big,
+            "tile_px": tile, "compression": f"deflate (zlib level {DEFLATE_LEVEL})", "interleave": "band"}
+
+
+# --- ENVI --------------------------------------------------------------------------------------
+
+_ENVI_TYPE = {"f4": 4, "u2": 12, "u4": 13}
+
+
+def _envi_text(s: str) -> str:
+    return re.sub(r"[{},]", "_", str(s))
+
+
+def envi_header(shape, dtype, georef: Georef | None, *, bands: list, unit: str, nodata=None,
+                description: str = "") -> str:
+    """The ENVI .hdr text of a band-sequential little-endian cube."""
+    nb, h, w = shape
+    key = np.dtype(dtype).str[1:]
+    lines = ["ENVI", f"description = {{{_envi_text(description)}}}", f"samples = {w}", f"lines = {h}",
+             f"bands = {nb}", "header offset = 0", "file type = ENVI Standard",
+             f"data type = {_ENVI_TYPE[key]}", "interleave = bsq", "byte order = 0"]
+    if georef is not None:
+        import pyproj
+        crs = pyproj.CRS.from_epsg(georef.epsg)
+        units = "Degrees" if georef.geographic else "Meters"
+        name = "Geographic Lat/Lon" if georef.geographic else _envi_text(crs.name)
+        datum = _envi_text(crs.datum.name) if crs.datum else "unknown"
+        lines.append(f"map info = {{{name}, 1, 1, {georef.x_ul!r}, {georef.y_ul!r}, {georef.sx!r}, "
+                     f"{georef.sy!r}, {datum}, units={units}}}")
+        lines.append(f"coordinate system string = {{{crs.to_wkt('WKT1_ESRI')}}}")
+    lines += ["wavelength units = Micrometers",
+              "wavelength = {" + ", ".join(repr(float(b["center_um"])) for b in bands) + "}",
+              "fwhm = {" + ", ".join(repr(float(b["fwhm_um"])) for b in bands) + "}",
+              "band names = {" + ", ".join(_envi_text(b["name"]) for b in bands) + "}"]
+    if nodata is not None:
+        lines.append(f"data ignore value = {nodata}")
+    lines.append(f"radiance units = {{{_envi_text(unit)}}}")
+    return "\n".join(lines) + "\n"
+
+
+def write_envi(path_img, planes, georef: Georef | None, *, bands: list, unit: str, nodata=None,
+               description: str = "") -> Path:
+    """Write (nb, H, W) planes as ENVI BSQ raw `path_img` and its header beside it (same stem, .hdr);
+    the caller stages both. Returns the header's path."""
+    planes = np.asarray(planes)
+    path_img = Path(path_img)
+    hdr = path_img.with_suffix(".hdr")
+    with open(path_img, "wb") as f:
+        for k in range(planes.shape[0]):
+            f.write(np.ascontiguousarray(planes[k], dtype=planes.dtype.newbyteorder("<")).tobytes())
+    hdr.write_text(envi_header(planes.shape, planes.dtype, georef, bands=bands, unit=unit, nodata=nodata,
+                               description=description), encoding="ascii")
+    return hdr
+
+
+def dn_dtype(bits: int):
+    return np.uint16 if int(bits) <= 16 else np.uint32
+
