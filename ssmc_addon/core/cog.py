@@ -129,7 +129,7 @@ def ortho_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
                 f"image grid {W} x {H} px of {gsd:g} m in EPSG:{epsg}")
     psx, psy = (abs(float(v)) for v in g["pixel_size_src"])
     cx, cy = (float(v) for v in g["first_centre_src"])
-    for key in ("cropped_to_valid", "window"):          # a sub-grid of the file: its first sample
+    for key in ("cropped_to_valid",):                   # a sub-grid of the file: its first sample
         if g.get(key):
             r0, _r1, c0, _c1 = (int(v) for v in g[key])
             cx, cy = cx + c0 * psx, cy - r0 * psy

@@ -580,10 +580,11 @@ def _mosaic_meta(meta0, plan, sc, prog, tif_name):
 
 def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_pixels=None) -> dict:
     """Stitch the tiles into `out`, published as one set (render.json last). An image of at most
-    `max_pixels` (core.outputs.RENDER_BUDGET's) is assembled in memory: every EXR channel, a radiance
-    GeoTIFF (tiled 256 x 256, deflate, georeferenced, 2x overviews), preview and render.json. A larger
+    `max_pixels` (core.outputs.RENDER_BUDGET's) is assembled in memory: every EXR channel, the
+    render's GIS outputs (core.outputs.write_gis: the radiance Cloud-Optimised GeoTIFF of core.cog in
+    the DEM's CRS, the ENVI cube for many bands, the STAC Item), preview and render.json. A larger
     one: the GeoTIFF streamed tile row by tile row (`write_geotiff_streamed`: memory two rows of
-    tiles, no overviews) and render.json."""
+    tiles, no overviews, so not a COG), its STAC Item and render.json."""
     from .outputs import RENDER_BUDGET, preview_srgb, write_outputs
     W, H = plan.image_px
     first_ch, meta0 = _tile_channels(tiles_dir, plan.tiles[0])
@@ -591,16 +592,28 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
     band_names = [b["name"] for b in meta0["bands"]]
     tif_name = Path(sc["output"]["exr"]).stem + ".tif"
     if W * H > (max_pixels or RENDER_BUDGET["pixels"]):
-        write_geotiff_streamed(run.staging / tif_name, plan, tiles_dir, band_names)
+        write_geotiff_streamed(run.staging / tif_name, plan, tiles_dir, band_names, bands=meta0["bands"])
         meta = _mosaic_meta(meta0, plan, sc, prog, tif_name)
         meta["files"] = {"geotiff": tif_name, "json": sc["output"]["json"]}
         meta["tiled"]["mosaic"] = (f"{W} x {H} px is over the {max_pixels or RENDER_BUDGET['pixels']:,} px an "
                                    "in-memory mosaic may hold: GeoTIFF only (streamed, no overviews); "
                                    "every channel is in the tiles' EXRs")
+        from .stac import item, item_name
+        stac_name = item_name(sc["output"]["json"])
+        meta["files"]["stac"] = stac_name
+        doc = item(item_id=f"{meta['scene'].get('name', 'render')}-{str(meta['scene'].get('hash', ''))[:12]}",
+                   assets={"geotiff": {"href": tif_name, "roles": ["data"], "bands": True, "georef": True,
+                                       "type": "image/tiff; application=geotiff",
+                                       "title": "at-sensor spectral radiance (GeoTIFF, streamed: no overviews)"},
+                           "json": {"href": sc["output"]["json"], "roles": ["metadata"], "title": "render.json"}},
+                   georef=plan_georef(plan), bands=meta["bands"], datetime_utc=_sun_time(sc),
+                   created_utc=meta.get("created_utc"), scene=meta["scene"],
+                   version=meta["versions"]["ssmc_addon"], fmt=meta.get("format"))
+        (run.staging / stac_name).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         (run.staging / sc["output"]["json"]).write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False)
                                                         + "\n", encoding="utf-8")
-        pub = run.publish([tif_name, sc["output"]["json"]])
-        return {"json": pub[sc["output"]["json"]], "geotiff": pub[tif_name]}
+        pub = run.publish([tif_name, stac_name, sc["output"]["json"]])
+        return {"json": pub[sc["output"]["json"]], "geotiff": pub[tif_name], "stac": pub[stac_name]}
     mosaic = {n: np.empty((H, W), dtype=first_ch[n].dtype) for n in names}
     for t in plan.tiles:
         ch, _meta = (first_ch, meta0) if t is plan.tiles[0] else _tile_channels(tiles_dir, t)
@@ -615,18 +628,37 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
     white = np.array([b["direct_w_m2_um"] for b in meta0["bands"]]) / math.pi
     centers = np.array([b["center_um"] for b in meta0["bands"]])
     rgb8, how = preview_srgb(radiance, centers, white, exposure_ev=sc["output"]["preview_exposure_ev"])
-    write_geotiff_mosaic(run.staging / tif_name, radiance, plan, band_names)
     meta = _mosaic_meta(meta0, plan, sc, prog, tif_name)
     meta["preview"] = {"method": how, "exposure_ev": sc["output"]["preview_exposure_ev"]}
     files = {"exr": sc["output"]["exr"], "json": sc["output"]["json"], "preview": sc["output"]["preview"]}
     paths = write_outputs(out, files, radiance=radiance, band_names=band_names, layers=layers, metadata=meta,
-                          preview_rgb8=rgb8, dn=dn, run=run, extra=(tif_name,),
-                          exr_compression=sc["output"].get("exr_compression", "piz"), threads=sc["render"].get("threads", 1))
-    paths["geotiff"] = Path(out) / tif_name
+                          preview_rgb8=rgb8, dn=dn, run=run,
+                          exr_compression=sc["output"].get("exr_compression", "piz"), threads=sc["render"].get("threads", 1),
+                          gis={"georef": plan_georef(plan), "datetime_utc": _sun_time(sc),
+                               "reason": f"the mosaic's pixel grid {W} x {H} px of {plan.gsd_m:g} m in {plan.dem.crs}"})
     return paths
 
 
-def _geotiff_georef(plan: Plan, band_names):
+def _sun_time(sc):
+    from .stac import rfc3339
+    return rfc3339(sc["sun"].get("time_utc"))
+
+
+def plan_georef(plan: Plan):
+    """core.cog.Georef of the mosaic's pixel grid (nadir orthographic) in the DEM's CRS."""
+    from .cog import Georef, epsg_of
+    info = plan.dem
+    W, H = plan.image_px
+    u = info.unit_m
+    epsg = epsg_of(info.crs)
+    return Georef(crs=f"EPSG:{epsg}", epsg=epsg, geographic=False,
+                  x_ul=info.origin_src[0] + (plan.centre_m[0] - W * plan.gsd_m / 2.0) / u,
+                  y_ul=info.origin_src[1] + (plan.centre_m[1] + H * plan.gsd_m / 2.0) / u,
+                  sx=plan.gsd_m / u, sy=plan.gsd_m / u, shape=(H, W), mode="image_grid",
+                  note="the mosaic's own pixel grid (nadir orthographic): values = the EXR's")
+
+
+def _geotiff_georef(plan: Plan, band_names, bands=None):
     from .rasters import geotiff_tags
     info = plan.dem
     W, H = plan.image_px
@@ -636,13 +668,18 @@ def _geotiff_georef(plan: Plan, band_names):
     m = re.fullmatch(r"EPSG:(\d+)", str(info.crs))
     tags = geotiff_tags(x_ul=x_ul, y_ul=y_ul, sx=plan.gsd_m / u, sy=plan.gsd_m / u,
                         epsg=int(m.group(1)) if m else None, nodata="nan")
+    if bands:                 # band descriptions, unit and wavelengths as core.cog's COG has them
+        from .cog import gdal_metadata
+        from .outputs import RADIANCE_UNIT
+        tags.append((42112, "s", 0, gdal_metadata(bands, RADIANCE_UNIT), True))
     desc = json.dumps({"bands": band_names, "unit": "W m^-2 sr^-1 um^-1", "quantity": "at-sensor radiance"})
     return tags, desc
 
 
-def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names):
-    """The radiance GeoTIFF of `write_geotiff_mosaic` (no overviews) written from the tiles' EXRs
-    one 256-row band at a time: at most the render tiles of two tile rows are held in memory."""
+def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, bands=None):
+    """The radiance GeoTIFF of a mosaic over the in-memory limit (samples contiguous, no overviews:
+    not a COG) written from the tiles' EXRs one 256-row band at a time: at most the render tiles of
+    two tile rows are held in memory."""
     import tifffile
     W, H = plan.image_px
     nb = len(band_names)
@@ -677,30 +714,8 @@ def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names):
                 blk = band[:, c0:c0 + T]
                 seg[:, :blk.shape[1]] = blk
                 yield seg
-    tags, desc = _geotiff_georef(plan, band_names)
+    tags, desc = _geotiff_georef(plan, band_names, bands)
     tifffile.imwrite(path, segments(), shape=(H, W, nb), dtype=np.float32, tile=(T, T), compression="zlib",
                      photometric="minisblack", planarconfig="contig", metadata=None, extratags=tags,
                      description=desc)
 
-
-def write_geotiff_mosaic(path, radiance, plan: Plan, band_names):
-    """Radiance (H, W, nb) float32 W m^-2 sr^-1 um^-1 as a cloud-optimised-layout GeoTIFF: 256 x 256
-    tiles, deflate, samples contiguous (one sample per band), the georeference of the image's pixel
-    grid in the DEM's CRS, 2x block-mean overviews in SubIFDs down to one tile."""
-    import tifffile
-    tags, desc = _geotiff_georef(plan, band_names)
-    levels = [np.ascontiguousarray(radiance, dtype=np.float32)]
-    while max(levels[-1].shape[:2]) > GEOTIFF_TILE and min(levels[-1].shape[:2]) >= 2:
-        a = levels[-1]
-        hh, ww = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2
-        b = a[:hh, :ww].reshape(hh // 2, 2, ww // 2, 2, -1)
-        ok = np.isfinite(b)
-        n = ok.sum(axis=(1, 3))
-        s = np.where(ok, b, 0.0).sum(axis=(1, 3), dtype=np.float64)
-        levels.append(np.where(n > 0, s / np.maximum(n, 1), np.nan).astype(np.float32))   # mean of valid
-    kw = dict(tile=(GEOTIFF_TILE, GEOTIFF_TILE), compression="zlib", photometric="minisblack",
-              planarconfig="contig", metadata=None)
-    with tifffile.TiffWriter(path) as tw:
-        tw.write(levels[0], subifds=len(levels) - 1, extratags=tags, description=desc, **kw)
-        for lv in levels[1:]:
-            tw.write(lv, subfiletype=1, **kw)
