@@ -37,7 +37,7 @@ SCENE = """
     seed = {seed}
     method = "{method}"
 """
-NAMES = ("preview.png", "radiance.exr", "render.json")
+NAMES = ("preview.png", "radiance.exr", "render.json", "render.stac.json")   # STAC Item: issue #29
 
 
 def scene_file(tmp_path, name="s.toml", *, preset="rgb", res=8, samples=1, seed=0, method="auto") -> Path:

@@ -44,7 +44,7 @@ SCENE = """
     [render]
     samples = 2
 """
-NAMES = ["preview.png", "radiance.exr", "render.json"]
+NAMES = ["preview.png", "radiance.exr", "render.json", "render.stac.json"]   # STAC Item: issue #29
 
 
 def env_for(tmp_path) -> dict:

@@ -127,14 +127,27 @@ def test_mosaic_geotiff_is_tiled_compressed_georeferenced(runs):
     with tifffile.TiffFile(path) as tif:
         page = tif.pages[0]
         assert page.is_tiled and page.compression == tifffile.COMPRESSION.ADOBE_DEFLATE
-        data = page.asarray()
+        data = page.asarray()                     # (bands, rows, cols): one plane per band (core.cog)
     ch, _h, meta = read_exr(runs["tiled"] / "radiance.exr")
     for k, b in enumerate(meta["bands"]):
-        np.testing.assert_array_equal(data[..., k], ch[f"radiance.{b['name']}"])
+        np.testing.assert_array_equal(data[k], ch[f"radiance.{b['name']}"])
     _raw, g = read_geotiff(path)
     # the image's pixel grid: 80 px of 1 m centred on the DEM's valid box = the DEM's own samples
     assert g["crs"] == "EPSG:32616" and g["sx"] == g["sy"] == 1.0
     assert g["x0"] == pytest.approx(500000.5, abs=1e-6) and g["y0"] == pytest.approx(3999999.5, abs=1e-6)
+    # issue #29: the mosaic is a COG GDAL reads with the DEM's CRS, the transform and the band
+    # descriptions, and a STAC Item sits beside it
+    rasterio = pytest.importorskip("rasterio")
+    cogeo = pytest.importorskip("rio_cogeo.cogeo")
+    pystac = pytest.importorskip("pystac")
+    assert cogeo.cog_validate(str(path), strict=True)[0]
+    with rasterio.open(path) as f:
+        assert f.crs.to_epsg() == 32616
+        assert tuple(f.transform)[:6] == pytest.approx((1.0, 0.0, 500000.0, 0.0, -1.0, 4000000.0), abs=1e-9)
+        for k, b in enumerate(meta["bands"]):
+            assert f.descriptions[k].startswith(b["name"]) and f"{b['center_um']:g} um" in f.descriptions[k]
+            np.testing.assert_array_equal(f.read(k + 1), ch[f"radiance.{b['name']}"])
+    pystac.Item.from_file(str(runs["tiled"] / "render.stac.json")).validate()
 
 
 def test_mosaic_over_the_memory_limit_is_a_streamed_geotiff(runs, tmp_path):
@@ -150,10 +163,12 @@ def test_mosaic_over_the_memory_limit_is_a_streamed_geotiff(runs, tmp_path):
     out = tmp_path / "big"
     with output_run(out, what="test") as run:
         paths = S.write_mosaic(run, out, plan, sc, runs["tiled"] / "tiles", {"total": 4}, max_pixels=100)
-    assert sorted(p.name for p in out.iterdir()) == ["radiance.tif", "render.json"] == sorted(
+    assert sorted(p.name for p in out.iterdir()) == ["radiance.tif", "render.json", "render.stac.json"] == sorted(
         p.name for p in paths.values())
     with tifffile.TiffFile(out / "radiance.tif") as a, tifffile.TiffFile(runs["tiled"] / "radiance.tif") as b:
-        assert a.pages[0].is_tiled and not a.pages[0].subifds
-        np.testing.assert_array_equal(a.pages[0].asarray(), b.pages[0].asarray())
+        assert a.pages[0].is_tiled and not a.pages[0].subifds and len(a.pages) == 1
+        # streamed: samples contiguous (rows, cols, bands); the in-memory COG: one plane per band
+        np.testing.assert_array_equal(np.moveaxis(a.pages[0].asarray(), -1, 0), b.pages[0].asarray())
         assert a.pages[0].tags["ModelTiepointTag"].value == b.pages[0].tags["ModelTiepointTag"].value
+        assert a.pages[0].tags["GDAL_METADATA"].value == b.pages[0].tags["GDAL_METADATA"].value
     assert "GeoTIFF only" in json.loads((out / "render.json").read_text())["tiled"]["mosaic"]
