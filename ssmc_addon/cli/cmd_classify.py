@@ -233,10 +233,11 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
         _write_exr(st / FILES["exr"], res, base, summary, wret, list(img.bands.names))
         if no_map is None:
             names += _write_maps(st, dem, img, res, base)
-        summary["files"] = names + [FILES["summary"]]
+        stac_name = _write_stac(st, names, FILES["summary"], img, None if no_map else dem)
+        summary["files"] = names + [stac_name, FILES["summary"]]
         (st / FILES["summary"]).write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=True, allow_nan=False,
                                                       default=_json_default) + "\n", encoding="utf-8")
-        published = run.publish(names + [FILES["summary"]])
+        published = run.publish(names + [stac_name, FILES["summary"]])
     for m in ("hapke", "lambert"):
         acc = summary[m].get("accuracy")
         extra = ""
@@ -248,6 +249,34 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     print(f"ssmc classify: wrote {', '.join(str(p) for p in published.values())} in "
           f"{time.perf_counter() - t0:.1f} s", file=stream, flush=True)
     return published
+
+
+def _write_stac(stage, names, summary_name, img, dem) -> str:
+    """The STAC Item (core.stac) of classify's output set into `stage`; returns its file name.
+    dem: the DEM whose grid the map GeoTIFFs are on (geometry, proj: fields), or None (maps on the
+    image's pixel grid or none: geometry null). datetime: the render's sun time."""
+    from ..core import stac
+    from ..core.cog import dem_georef
+    georef = dem_georef(dem) if dem is not None else None
+    titles = {"classes.exr": "per-pixel classes, confidence, margin (OpenEXR)"}
+    assets = {}
+    for n in names:
+        key = Path(n).stem
+        assets[key] = {"href": n, "roles": ["data"], "title": titles.get(n, key.replace("_", " ")),
+                       "georef": n.endswith(".tif") and georef is not None, "bands": False}
+    assets["summary"] = {"href": summary_name, "roles": ["metadata"], "title": "summary.json"}
+    meta = img.meta or {}
+    sc = meta.get("scene") or {}
+    sun = ((sc.get("resolved") or {}).get("sun") or {})
+    from .. import __version__
+    doc = stac.item(item_id=f"classify-{str(sc.get('hash', 'image'))[:12]}", assets=assets, georef=georef,
+                    bands=None, datetime_utc=stac.rfc3339(sun.get("time_utc")),
+                    created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), scene=sc or None,
+                    version=__version__, fmt="ssmc-classify/1",
+                    properties={"ssmc:bands": [b.get("name") for b in meta.get("bands", [])]})
+    name = stac.item_name(summary_name)
+    (stage / name).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return name
 
 
 def _summary_head(image, img, cands, skipped, snr):
@@ -427,11 +456,12 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
                     summary[m] = _tiled_block_streamed(SC, tiles_dir, keys, rows, cols, m, shared, cands)
                 summary["tiled"]["exr"] = (f"{nx} x {ny} px is over the {max_pixels or RENDER_BUDGET['pixels']:,} px "
                                            "an in-memory output may hold: TIFFs only")
-            summary["files"] = names + [TILED_FILES["summary"]]
+            stac_name = _write_stac(st, names, TILED_FILES["summary"], img, None)
+            summary["files"] = names + [stac_name, TILED_FILES["summary"]]
             (st / TILED_FILES["summary"]).write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=True,
                                                                 allow_nan=False, default=_json_default) + "\n",
                                                      encoding="utf-8")
-            published = run.publish(names + [TILED_FILES["summary"]])
+            published = run.publish(names + [stac_name, TILED_FILES["summary"]])
         written.update(published)
     return published
 

@@ -127,24 +127,36 @@ def ortho_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
                        note="the image's own pixel grid (nadir orthographic): values = the EXR's",
                        linear_unit=int(g.get("geokeys", {}).get("3076", 9001))),
                 f"image grid {W} x {H} px of {gsd:g} m in EPSG:{epsg}")
-    psx, psy = (abs(float(v)) for v in g["pixel_size_src"])
-    cx, cy = (float(v) for v in g["first_centre_src"])
-    for key in ("cropped_to_valid",):                   # a sub-grid of the file: its first sample
-        if g.get(key):
-            r0, _r1, c0, _c1 = (int(v) for v in g[key])
-            cx, cy = cx + c0 * psx, cy - r0 * psy
+    grid = dem_georef(dem)
     ny, nx = dem.shape
     x_m, y_m = dem.xy()
     cols = np.floor((x_m - left_m) / gsd)
     rows = np.floor((top_m - y_m) / gsd)
     inside = (cols >= 0) & (cols < W) & (rows >= 0) & (rows < H)
     index = (np.where(inside, rows, 0).astype(np.intp), np.where(inside, cols, 0).astype(np.intp), inside)
-    return (Georef(crs=f"EPSG:{epsg}", epsg=epsg, geographic=True, x_ul=cx - psx / 2.0, y_ul=cy + psy / 2.0,
-                   sx=psx, sy=psy, shape=(ny, nx), mode="dem_grid",
-                   note=("the DEM's grid (lon/lat): each cell = the image pixel containing the cell "
-                         "centre's position in the mesh's local frame (nearest); NaN outside the image"),
-                   index=index),
-            f"DEM grid {nx} x {ny} cells of the geographic DEM (EPSG:{epsg}), nearest image pixel")
+    grid.index = index
+    grid.note = ("the DEM's grid (lon/lat): each cell = the image pixel containing the cell centre's "
+                 "position in the mesh's local frame (nearest); NaN outside the image")
+    return grid, f"DEM grid {nx} x {ny} cells of the geographic DEM (EPSG:{epsg}), nearest image pixel"
+
+
+def dem_georef(dem) -> Georef | None:
+    """The DEM's own grid (core.dem.DEM: its CRS, first sample centre and spacing in source units) as
+    a Georef (mode "dem_grid"), or None when its CRS has no EPSG code. Used by the GeoTIFF of a
+    render of a geographic DEM and by `classify`'s maps' STAC Item."""
+    g = dem.georef
+    epsg = epsg_of(g.get("crs", dem.crs))
+    if epsg is None or "pixel_size_src" not in g or "first_centre_src" not in g:
+        return None
+    psx, psy = (abs(float(v)) for v in g["pixel_size_src"])
+    cx, cy = (float(v) for v in g["first_centre_src"])
+    for key in ("cropped_to_valid",):                   # a sub-grid of the file: its first sample
+        if g.get(key):
+            r0, _r1, c0, _c1 = (int(v) for v in g[key])
+            cx, cy = cx + c0 * psx, cy - r0 * psy
+    return Georef(crs=f"EPSG:{epsg}", epsg=epsg, geographic=bool(dem.geographic), x_ul=cx - psx / 2.0,
+                  y_ul=cy + psy / 2.0, sx=psx, sy=psy, shape=tuple(dem.shape), mode="dem_grid",
+                  note="the DEM's grid")
 
 
 # --- GDAL metadata -----------------------------------------------------------------------------

@@ -56,7 +56,16 @@ def test_classify_render_round_trip_snr100(rendered, tmp_path):
              "--retrieve-w")
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in out.iterdir()) == sorted(
-        ["classes.exr", "class_map.tif", "confidence_map.tif", "class_map_lambert.tif", "summary.json"])
+        ["classes.exr", "class_map.tif", "confidence_map.tif", "class_map_lambert.tif", "summary.json",
+         "summary.stac.json"])
+    pystac = pytest.importorskip("pystac")          # issue #29: the STAC Item of the classify set
+    item = pystac.Item.from_file(str(out / "summary.stac.json"))
+    item.validate()
+    rasterio = pytest.importorskip("rasterio")
+    with rasterio.open(out / "class_map.tif") as f:
+        assert item.assets["class_map"].extra_fields["proj:code"] == f"EPSG:{f.crs.to_epsg()}"
+        assert item.assets["class_map"].extra_fields["proj:transform"] == pytest.approx(list(f.transform)[:6])
+        assert item.assets["class_map"].extra_fields["proj:shape"] == [f.height, f.width]
     s = json.loads((out / "summary.json").read_text())
     h, b = s["hapke"]["accuracy"]["all"], s["lambert"]["accuracy"]["all"]
     assert h["pixels"] == s["valid_px"] > 500

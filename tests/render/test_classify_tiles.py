@@ -80,7 +80,8 @@ def test_rerun_skips_blocks_and_streamed_summary(runs, tmp_path):
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert "4 of 4 blocks done already; 0 to classify" in res["log"]
-    assert res["pub"] == ["class_image.tif", "class_image_lambert.tif", "confidence_image.tif", "summary.json"]
+    assert res["pub"] == ["class_image.tif", "class_image_lambert.tif", "confidence_image.tif", "summary.json",
+                          "summary.stac.json"]
     s0 = json.loads((tmp / "full" / "summary.json").read_text())
     s1 = json.loads((out / "summary.json").read_text())
     for m in ("hapke", "lambert"):

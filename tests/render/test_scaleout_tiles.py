@@ -170,5 +170,8 @@ def test_mosaic_over_the_memory_limit_is_a_streamed_geotiff(runs, tmp_path):
         # streamed: samples contiguous (rows, cols, bands); the in-memory COG: one plane per band
         np.testing.assert_array_equal(np.moveaxis(a.pages[0].asarray(), -1, 0), b.pages[0].asarray())
         assert a.pages[0].tags["ModelTiepointTag"].value == b.pages[0].tags["ModelTiepointTag"].value
-        assert a.pages[0].tags["GDAL_METADATA"].value == b.pages[0].tags["GDAL_METADATA"].value
+    rasterio = pytest.importorskip("rasterio")
+    with rasterio.open(out / "radiance.tif") as a, rasterio.open(runs["tiled"] / "radiance.tif") as b:
+        assert a.descriptions == b.descriptions and a.units == b.units      # band names, wavelengths, unit
+        assert a.crs == b.crs and a.transform == b.transform
     assert "GeoTIFF only" in json.loads((out / "render.json").read_text())["tiled"]["mosaic"]
