@@ -5,7 +5,7 @@ georeference of an orthographic image.
 DEM's CRS, written by this module's own TIFF writer in GDAL's COG layout (what rio-cogeo's and GDAL's
 validators check): the header, then every IFD (full resolution first, then each 2x overview as a
 following IFD with NewSubfileType = 1, smallest last), then the tile data of the smallest overview
-first and of the full resolution last; 256 x 256 tiles, DEFLATE (zlib, level 6), bands as separate
+first and of the full resolution last; 256 x 256 tiles, DEFLATE (level 1, libdeflate), bands as separate
 planes (PlanarConfiguration 2, GDAL's INTERLEAVE=BAND: one band's tile is 256 KiB however many bands
 the sensor has); overviews down to one tile (NaN-aware 2x2 mean for float, every second sample for
 integers); classic TIFF below 4 GiB, BigTIFF above. Tags: ModelPixelScale + ModelTiepoint +
@@ -42,7 +42,7 @@ import numpy as np
 from ..errors import SSMCInputError
 
 TILE = 256
-DEFLATE_LEVEL = 6
+DEFLATE_LEVEL = 1
 #: renders with more bands than this also get an ENVI cube (the multispectral preset has 10)
 ENVI_MIN_BANDS = 11
 COG_MEDIA_TYPE = "image/tiff; application=geotiff; profile=cloud-optimized"
@@ -191,24 +191,33 @@ _SAMPLE_FORMAT = {"f": 3, "u": 1, "i": 2}
 
 def overview_levels(planes: np.ndarray, tile: int = TILE) -> list:
     """[full, 1/2, 1/4, ...] (nb, h, w) levels down to one tile: each ceil(h/2) x ceil(w/2); float:
-    the mean of the finite samples of each 2 x 2 block (NaN where none), integer: the block's
-    upper-left sample."""
+    the mean of the finite samples of each 2 x 2 block (float64 sums; NaN where none), integer: the
+    block's upper-left sample. Band by band (a band's planes stay in the cache: 224 bands of the
+    demo's DEM grid 0.13 s, 6x faster than the whole cube at once)."""
     levels = [planes]
     while max(levels[-1].shape[1:]) > tile:
         a = levels[-1]
         nb, h, w = a.shape
         h2, w2 = -(-h // 2), -(-w // 2)
-        if a.dtype.kind == "f":
-            p = np.full((nb, 2 * h2, 2 * w2), np.nan, np.float32)
-            p[:, :h, :w] = a
-            b = p.reshape(nb, h2, 2, w2, 2)
-            ok = np.isfinite(b)
-            n = ok.sum(axis=(2, 4))
-            s = np.where(ok, b, 0.0).sum(axis=(2, 4), dtype=np.float64)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                levels.append(np.where(n > 0, s / np.maximum(n, 1), np.nan).astype(np.float32))
-        else:
+        if a.dtype.kind != "f":
             levels.append(np.ascontiguousarray(a[:, ::2, ::2]))
+            continue
+        out = np.empty((nb, h2, w2), np.float32)
+        p = np.full((2 * h2, 2 * w2), np.nan, np.float32)
+        s = np.empty((h2, w2), np.float64)
+        n = np.empty((h2, w2), np.float64)
+        for k in range(nb):
+            p[:h, :w] = a[k]
+            s[...] = 0.0
+            n[...] = 0.0
+            for q in (p[0::2, 0::2], p[1::2, 0::2], p[0::2, 1::2], p[1::2, 1::2]):
+                f = np.isfinite(q)
+                n += f
+                s += np.where(f, q, 0.0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                np.divide(s, n, out=s)            # 0 / 0: NaN where no sample is finite
+            out[k] = s
+        levels.append(out)
     return levels
 
 
@@ -227,7 +236,19 @@ def _tiles(level: np.ndarray, tile: int, fill):
 
 
 def _compress(t) -> bytes:
-    return zlib.compress(t.astype(t.dtype.newbyteorder("<"), copy=False).tobytes(), DEFLATE_LEVEL)
+    """DEFLATE (zlib stream) of a tile, little-endian: libdeflate through the bundled imagecodecs
+    when it imports (on the 224-band demo's tiles level 1 runs at 3.8x zlib's level-6 speed for
+    the same size: ratio 2.16 against 2.14), else the standard library's zlib."""
+    data = t.astype(t.dtype.newbyteorder("<"), copy=False)
+    if _deflate is not None:
+        return bytes(_deflate(data, level=DEFLATE_LEVEL))
+    return zlib.compress(data.tobytes(), DEFLATE_LEVEL)
+
+
+try:
+    from imagecodecs import deflate_encode as _deflate
+except Exception:             # noqa: BLE001  (any import failure: the standard library's zlib)
+    _deflate = None
 
 
 def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=None, dataset: dict | None = None,
@@ -321,9 +342,8 @@ def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=No
             pos = data_start
             for i in reversed(range(len(levels))):        # smallest overview first, full resolution last
                 tiles = _tiles(levels[i], tile, fill)
-                chunks = pool.map(_compress, tiles) if pool else map(_compress, tiles)
                 offs, cnts = [], []
-                for c in chunks:
+                for c in _compressed(tiles, pool):
                     offs.append(pos)
                     cnts.append(len(c))
                     f.write(c)
@@ -344,7 +364,20 @@ def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=No
         if pool is not None:
             pool.shutdown()
     return {"overviews": [list(lv.shape[1:]) for lv in levels[1:]], "bytes": int(total), "bigtiff": big,
-            "tile_px": tile, "compression": f"deflate (zlib level {DEFLATE_LEVEL})", "interleave": "band"}
+            "tile_px": tile, "compression": f"deflate (level {DEFLATE_LEVEL}, {'libdeflate' if _deflate else 'zlib'})", "interleave": "band"}
+
+
+def _compressed(tiles, pool, batch: int = 64):
+    """Compressed tiles in order; with a thread pool, `batch` tiles at a time (the memory held is
+    that many tiles, not the image)."""
+    if pool is None:
+        yield from map(_compress, tiles)
+        return
+    while True:
+        group = [t for _, t in zip(range(batch), tiles)]
+        if not group:
+            return
+        yield from pool.map(_compress, group)
 
 
 # --- ENVI --------------------------------------------------------------------------------------

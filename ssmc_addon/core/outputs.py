@@ -406,19 +406,26 @@ def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, t
     info = {"reason": gis.get("reason"), "georef": None if georef is None else georef.to_dict()}
     envi = len(bands) >= cog.ENVI_MIN_BANDS
     desc = f"SSMC render {meta['scene'].get('name')} (scene hash {meta['scene'].get('hash')})"
+    parts = {}
     if georef is not None:
+        t = time.perf_counter()
         rad = georef.sample(planes, np.nan)
+        parts["sample"] = time.perf_counter() - t
+        t = time.perf_counter()
         info["geotiff"] = cog.write_cog(stage / names["geotiff"], rad, georef, bands=bands, unit=RADIANCE_UNIT,
                                         nodata="nan", threads=threads,
                                         dataset={"QUANTITY": "at-sensor spectral radiance", "SSMC_SCENE_HASH":
                                                  meta["scene"].get("hash"), "SSMC_GRID": georef.mode})
         written.append("geotiff")
+        parts["geotiff"] = time.perf_counter() - t
     else:
         rad = planes
     if envi:
+        t = time.perf_counter()
         cog.write_envi(stage / names["envi"], rad, georef, bands=bands, unit=RADIANCE_UNIT, nodata="nan",
                        description=desc + ", at-sensor spectral radiance " + RADIANCE_UNIT)
         written += ["envi", "envi_header"]
+        parts["envi"] = time.perf_counter() - t
     if dn_planes is not None:
         bits = int((meta.get("dn") or {}).get("bits", 32))
         dn = dn_planes.astype(cog.dn_dtype(bits), copy=False)
@@ -435,6 +442,7 @@ def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, t
     info["written"] = written
     info["envi_rule"] = f"ENVI cube (BSQ .img + .hdr) for renders of at least {cog.ENVI_MIN_BANDS} bands"
     info["seconds"] = round(time.perf_counter() - t0, 3)
+    info["seconds_parts"] = {k: round(v, 3) for k, v in parts.items()}
     return info
 
 
