@@ -62,10 +62,10 @@ def test_classify_render_round_trip_snr100(rendered, tmp_path):
     item = pystac.Item.from_file(str(out / "summary.stac.json"))
     item.validate()
     rasterio = pytest.importorskip("rasterio")
-    with rasterio.open(out / "class_map.tif") as f:
-        assert item.assets["class_map"].extra_fields["proj:code"] == f"EPSG:{f.crs.to_epsg()}"
-        assert item.assets["class_map"].extra_fields["proj:transform"] == pytest.approx(list(f.transform)[:6])
-        assert item.assets["class_map"].extra_fields["proj:shape"] == [f.height, f.width]
+    with rasterio.open(out / "class_map.tif") as f:     # the synthetic DEM (.asc, no .prj) has no CRS:
+        assert f.crs is None or f.crs.to_epsg() is None  # GDAL: a local CS (metres); no proj: fields
+    assert item.geometry is None and "proj:code" not in item.assets["class_map"].extra_fields
+    assert [a.roles for a in item.assets.values()].count(["metadata"]) == 1
     s = json.loads((out / "summary.json").read_text())
     h, b = s["hapke"]["accuracy"]["all"], s["lambert"]["accuracy"]["all"]
     assert h["pixels"] == s["valid_px"] > 500

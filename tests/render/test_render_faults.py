@@ -45,6 +45,7 @@ SCENE = """
     samples = 2
 """
 NAMES = ["preview.png", "radiance.exr", "render.json", "render.stac.json"]   # STAC Item: issue #29
+PUBLISH_NAMES = ["preview.png", "radiance.exr", "render.json"]    # write_outputs without gis=
 
 
 def env_for(tmp_path) -> dict:
@@ -63,10 +64,11 @@ def no_strays(tmp_path, out: Path, top: set) -> None:
     assert list((tmp_path / "systmp").iterdir()) == []
 
 
-def consistent(out: Path) -> None:
-    """render.json present -> the complete set of one run (the EXR header is the same document)."""
+def consistent(out: Path, names=None) -> None:
+    """render.json present -> the complete set of one run (the EXR header is the same document).
+    names: the set's files (default NAMES, a render's)."""
     if (out / "render.json").exists():
-        assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == NAMES
+        assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == (names or NAMES)
         _c, _h, meta = outputs.read_exr(out / "radiance.exr")
         assert json.loads((out / "render.json").read_text()) == meta
 
@@ -79,6 +81,11 @@ sys.path.insert(0, sys.argv[1])
 import numpy as np
 from ssmc_addon.core import outputs
 out, k, when, value = sys.argv[2], int(sys.argv[3]), sys.argv[4], float(sys.argv[5])
+gis = None
+if sys.argv[6] == "gis":       # issue #29: the COG and STAC Item in the same publication
+    from ssmc_addon.core.cog import Georef
+    gis = {"georef": Georef(crs="EPSG:32616", epsg=32616, geographic=False, x_ul=5e5, y_ul=4e6, sx=1.0, sy=1.0,
+                            shape=(4, 4), mode="image_grid", note="test"), "reason": "test", "datetime_utc": None}
 calls = [0]
 def wrap(real):
     def f(a, b, *args, **kw):
@@ -91,39 +98,42 @@ def wrap(real):
         return r
     return f
 os.rename, os.replace = wrap(os.rename), wrap(os.replace)
-bands = [{"name": "a"}, {"name": "b"}]
-meta = {"scene": {"hash": str(value)}, "bands": bands, "versions": {"ssmc_addon": "test"}}
+bands = [{"name": "a", "center_um": 0.5, "fwhm_um": 0.01}, {"name": "b", "center_um": 0.6, "fwhm_um": 0.01}]
+meta = {"scene": {"hash": str(value)}, "bands": bands, "versions": {"ssmc_addon": "test"},
+        "created_utc": "2026-01-01T00:00:00Z"}
 outputs.write_outputs(out, {"exr": "radiance.exr", "json": "render.json", "preview": "preview.png"},
                       radiance=np.full((4, 4, 2), value), band_names=["a", "b"], layers={}, metadata=meta,
-                      preview_rgb8=np.full((4, 4, 3), int(value) % 256, np.uint8))
+                      preview_rgb8=np.full((4, 4, 3), int(value) % 256, np.uint8), gis=gis)
 print("calls", calls[0])
 """
 
 
-def _publish(out, k, when, value):
-    return subprocess.run([sys.executable, "-c", _PUBLISH_CHILD, str(ROOT_DIR), str(out), str(k), when, str(value)],
-                          capture_output=True, text=True, timeout=120)
+def _publish(out, k, when, value, gis="none"):
+    return subprocess.run([sys.executable, "-c", _PUBLISH_CHILD, str(ROOT_DIR), str(out), str(k), when, str(value),
+                           gis], capture_output=True, text=True, timeout=120)
 
 
-def test_kill_at_every_rename_of_a_publication(tmp_path):
+@pytest.mark.parametrize("gis", ["none", "gis"])
+def test_kill_at_every_rename_of_a_publication(tmp_path, gis):
     out = tmp_path / "out"
+    names = PUBLISH_NAMES if gis == "none" else sorted(PUBLISH_NAMES + ["radiance.tif", "render.stac.json"])
     for _ in range(2):                                 # the previous set (twice: count the renames
-        r = _publish(out, 0, "never", 1.0)             # of a publication over an existing set)
+        r = _publish(out, 0, "never", 1.0, gis)        # of a publication over an existing set)
         assert r.returncode == 0, r.stderr
     n = int(r.stdout.split()[-1])
-    assert n >= 7                                      # journal + 3 old aside + 3 new in
+    assert n >= 1 + 2 * len(names)                     # journal + each old aside + each new in
     previous = snapshot(out)
     for k in range(1, n + 1):
         for when in ("before", "after"):
-            r = _publish(out, k, when, 2.0)
+            r = _publish(out, k, when, 2.0, gis)
             assert r.returncode == -signal.SIGKILL, (k, when, r.stderr)
-            consistent(out)                            # even before recovery: never a mixed set
+            consistent(out, names)                     # even before recovery: never a mixed set
             atomic.recover_output_dir(out)
             now = snapshot(out)
             if (k, when) == (n, "after"):              # killed after the commit: the new set, complete
-                assert now != previous and sorted(now) == NAMES
-                consistent(out)
-                r = _publish(out, 0, "never", 1.0)     # back to the previous content for the next point
+                assert now != previous and sorted(now) == names
+                consistent(out, names)
+                r = _publish(out, 0, "never", 1.0, gis)   # back to the previous content for the next point
                 previous = snapshot(out)
             else:
                 assert now == previous, (k, when)
