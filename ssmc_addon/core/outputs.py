@@ -309,7 +309,8 @@ OUTPUT_SUFFIXES = {"exr": ".exr", "json": ".json", "preview": ".png"}
 
 def check_output_names(files: dict) -> str | None:
     """Why the {kind: name} output names are not plain, distinct file names with the right suffix
-    (None when they are). Kinds: exr (.exr), json (.json), preview (.png)."""
+    (None when they are). Kinds: exr (.exr), json (.json), preview (.png); the GIS names made from
+    the exr and json names (`gis_names`) must be plain file names too."""
     from .atomic import check_plain_name
     for kind, name in files.items():
         why = check_plain_name(name, suffix=OUTPUT_SUFFIXES.get(kind))
@@ -321,6 +322,14 @@ def check_output_names(files: dict) -> str | None:
         if key in seen:
             return f"{kind}: {name!r} is also the {seen[key]} file name: output names must be distinct"
         seen[key] = kind
+    if "exr" in files and "json" in files:
+        # the GIS files' names are made from these (gis_names): refused here, before any render,
+        # rather than at the publication
+        for kind, name in gis_names(files).items():
+            why = check_plain_name(name)
+            if why:
+                src = "json" if kind == "stac" else "exr"
+                return f"{src}: the {kind} file name made from it, {why}"
     return None
 
 

@@ -277,3 +277,16 @@ def test_write_outputs_gis_set_and_render_json(tmp_path):
     assert it.assets["preview"].roles == ["overview"]
     img = spectral.open_image(str(tmp_path / "radiance.hdr"))
     assert img.bands.centers == [b["center_um"] for b in bands]
+
+
+def test_output_names_too_long_for_the_gis_names_refused():
+    """An EXR name of 198 bytes is plain, but its DN files (<stem>_dn.tif, 201 bytes) would not:
+    refused by the scene's name check (before any render), naming the exr entry."""
+    from ssmc_addon.core.outputs import check_output_names
+    ok = {"exr": "r" * 193 + ".exr", "json": "render.json", "preview": "p.png"}      # stem 193: _dn.hdr 200 bytes
+    assert check_output_names(ok) is None
+    bad = dict(ok, exr="r" * 194 + ".exr")
+    why = check_output_names(bad)
+    assert why.startswith("exr:") and "_dn." in why and "longer than 200 bytes" in why
+    why = check_output_names(dict(ok, json="j" * 192 + ".json"))                    # .stac.json: 202 bytes
+    assert why.startswith("json:") and "stac" in why
