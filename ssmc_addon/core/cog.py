@@ -109,7 +109,9 @@ def ortho_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
     if float(cam_info.get("view_zenith_deg", 0.0)) != 0.0:
         return None, ("off-nadir orthographic view: a pixel's ground position depends on its height "
                       "(no GeoTIFF; nadir views only)")
-    if dem is None or str(dem.crs).upper() in ("LOCAL", "") or not dem.georef.get("crs"):
+    if dem is None:
+        return None, "no DEM behind the render (the Blender scene's own meshes): no GeoTIFF"
+    if str(dem.crs).upper().startswith("LOCAL") or not str(dem.crs).strip() or not dem.georef.get("crs"):
         return None, "the terrain has no CRS (flat plane or a DEM in local metres): no GeoTIFF"
     epsg = epsg_of(dem.georef.get("crs", dem.crs))
     if epsg is None:
