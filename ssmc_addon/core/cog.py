@@ -24,8 +24,9 @@ data ignore value, map info and the CRS's WKT as coordinate system string), for 
   a lon/lat grid): the DEM's own grid (its CRS and transform), each cell taking the image pixel that
   contains the cell centre's local position (nearest; NaN outside the image) -- the orthorectified
   image on the DEM grid, as `classify` writes its maps.
+- a DEM that states no CRS ("LOCAL ..."): the image grid in its local metres, no CRS keys.
 - no GeoTIFF (reason recorded in render.json "gis"): a perspective or off-nadir view (pixels are not a
-  map), a flat plane or a DEM without a CRS PROJ names by an EPSG code.
+  map), the flat plane, a DEM whose CRS has no EPSG code.
 """
 from __future__ import annotations
 
@@ -51,7 +52,7 @@ COG_MEDIA_TYPE = "image/tiff; application=geotiff; profile=cloud-optimized"
 @dataclass
 class Georef:
     """A north-up raster grid in a CRS: upper-left CORNER (x_ul, y_ul) and pixel sizes (sx, sy) > 0 in
-    the CRS's units; shape (H, W). `index`: None (the image's own grid) or (rows, cols, inside) arrays
+    the CRS's units; shape (H, W); epsg None: a DEM that states no CRS (crs "LOCAL", metres). `index`: None (the image's own grid) or (rows, cols, inside) arrays
     of shape (H, W) picking each cell's image pixel (the DEM-grid mode)."""
     crs: str
     epsg: int
@@ -111,10 +112,11 @@ def ortho_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
                       "(no GeoTIFF; nadir views only)")
     if dem is None:
         return None, "no DEM behind the render (the Blender scene's own meshes): no GeoTIFF"
-    if str(dem.crs).upper().startswith("LOCAL") or not str(dem.crs).strip() or not dem.georef.get("crs"):
-        return None, "the terrain has no CRS (flat plane or a DEM in local metres): no GeoTIFF"
-    epsg = epsg_of(dem.georef.get("crs", dem.crs))
-    if epsg is None:
+    if not dem.georef.get("crs") or not str(dem.crs).strip():
+        return None, "the flat calibration plane has no georeference: no GeoTIFF"
+    local = str(dem.crs).upper().startswith("LOCAL")
+    epsg = None if local else epsg_of(dem.georef.get("crs", dem.crs))
+    if epsg is None and not local:
         return None, f"the DEM's CRS {dem.crs!r} has no EPSG code for the GeoTIFF keys: no GeoTIFF"
     W, H = (int(v) for v in cam_info["resolution_px"])
     gsd = float(cam_info["gsd_m"])
@@ -124,11 +126,13 @@ def ortho_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
     if not dem.geographic:
         unit = float(g.get("linear_unit_m", 1.0))
         ox, oy = (float(v) for v in dem.origin)
-        return (Georef(crs=f"EPSG:{epsg}", epsg=epsg, geographic=False, x_ul=ox + left_m / unit,
+        crs = "LOCAL" if epsg is None else f"EPSG:{epsg}"
+        return (Georef(crs=crs, epsg=epsg, geographic=False, x_ul=ox + left_m / unit,
                        y_ul=oy + top_m / unit, sx=gsd / unit, sy=gsd / unit, shape=(H, W), mode="image_grid",
-                       note="the image's own pixel grid (nadir orthographic): values = the EXR's",
+                       note="the image's own pixel grid (nadir orthographic): values = the EXR's"
+                            + ("; the DEM states no CRS: the GeoTIFF has none (local metres)" if epsg is None else ""),
                        linear_unit=int(g.get("geokeys", {}).get("3076", 9001))),
-                f"image grid {W} x {H} px of {gsd:g} m in EPSG:{epsg}")
+                f"image grid {W} x {H} px of {gsd:g} m in {crs}")
     grid = dem_georef(dem)
     ny, nx = dem.shape
     x_m, y_m = dem.xy()
@@ -399,7 +403,10 @@ def envi_header(shape, dtype, georef: Georef | None, *, bands: list, unit: str, 
     lines = ["ENVI", f"description = {{{_envi_text(description)}}}", f"samples = {w}", f"lines = {h}",
              f"bands = {nb}", "header offset = 0", "file type = ENVI Standard",
              f"data type = {_ENVI_TYPE[key]}", "interleave = bsq", "byte order = 0"]
-    if georef is not None:
+    if georef is not None and georef.epsg is None:          # a DEM that states no CRS: local metres
+        lines.append(f"map info = {{Arbitrary, 1, 1, {georef.x_ul!r}, {georef.y_ul!r}, {georef.sx!r}, "
+                     f"{georef.sy!r}, units=Meters}}")
+    elif georef is not None:
         import pyproj
         crs = pyproj.CRS.from_epsg(georef.epsg)
         units = "Degrees" if georef.geographic else "Meters"

@@ -635,7 +635,9 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
                           preview_rgb8=rgb8, dn=dn, run=run,
                           exr_compression=sc["output"].get("exr_compression", "piz"), threads=sc["render"].get("threads", 1),
                           gis={"georef": plan_georef(plan), "datetime_utc": _sun_time(sc),
-                               "reason": f"the mosaic's pixel grid {W} x {H} px of {plan.gsd_m:g} m in {plan.dem.crs}"})
+                               "reason": (f"the mosaic's pixel grid {W} x {H} px of {plan.gsd_m:g} m in {plan.dem.crs}"
+                                          if plan_georef(plan) is not None else
+                                          f"the DEM's CRS {plan.dem.crs!r} has no EPSG code: no GeoTIFF")})
     return paths
 
 
@@ -645,13 +647,17 @@ def _sun_time(sc):
 
 
 def plan_georef(plan: Plan):
-    """core.cog.Georef of the mosaic's pixel grid (nadir orthographic) in the DEM's CRS."""
+    """core.cog.Georef of the mosaic's pixel grid (nadir orthographic) in the DEM's CRS; None when the
+    CRS has no EPSG code (a DEM in local metres)."""
     from .cog import Georef, epsg_of
     info = plan.dem
     W, H = plan.image_px
     u = info.unit_m
-    epsg = epsg_of(info.crs)
-    return Georef(crs=f"EPSG:{epsg}", epsg=epsg, geographic=False,
+    local = str(info.crs).upper().startswith("LOCAL")
+    epsg = None if local else epsg_of(info.crs)
+    if epsg is None and not local:
+        return None
+    return Georef(crs="LOCAL" if local else f"EPSG:{epsg}", epsg=epsg, geographic=False,
                   x_ul=info.origin_src[0] + (plan.centre_m[0] - W * plan.gsd_m / 2.0) / u,
                   y_ul=info.origin_src[1] + (plan.centre_m[1] + H * plan.gsd_m / 2.0) / u,
                   sx=plan.gsd_m / u, sy=plan.gsd_m / u, shape=(H, W), mode="image_grid",

@@ -77,10 +77,13 @@ def item(*, item_id: str, assets: dict, georef=None, bands=None, datetime_utc=No
     if created_utc:
         props["created"] = created_utc
     exts = []
-    if bands:
+    if bands and any(a.get("bands") for a in assets.values()):
+        # the eo schema allows eo:bands in the properties only when an asset carries them too
         props["eo:bands"] = eo_bands(bands)
         exts.append(EO)
     proj = {}
+    if georef is not None and georef.epsg is None:
+        georef = None           # local metres, no CRS: no WGS84 footprint, no proj: fields
     if georef is not None:
         proj = {"proj:code": f"EPSG:{georef.epsg}", "proj:shape": [int(v) for v in georef.shape],
                 "proj:transform": [float(v) for v in georef.transform]}

@@ -290,3 +290,29 @@ def test_output_names_too_long_for_the_gis_names_refused():
     assert why.startswith("exr:") and "_dn." in why and "longer than 200 bytes" in why
     why = check_output_names(dict(ok, json="j" * 192 + ".json"))                    # .stac.json: 202 bytes
     assert why.startswith("json:") and "stac" in why
+
+
+def test_dem_without_crs_gets_a_georeferenced_cog_without_crs(tmp_path):
+    """A DEM that states no CRS (.asc without .prj: "LOCAL"): the COG has the transform in its local
+    metres and no CRS (GDAL: none or an engineering CS), the STAC Item no geometry and no proj:
+    fields, and still validates; the flat plane (no georeference) gets no COG."""
+    from ssmc_addon.core.dem import read_dem
+    from ssmc_addon.core.renderplan import _flat_dem
+    (tmp_path / "d.asc").write_text("ncols 4\nnrows 3\nxllcorner 1000\nyllcorner 2000\ncellsize 5\n"
+                                    + "\n".join(" ".join(["1"] * 4) for _ in range(3)) + "\n")
+    dem = read_dem(tmp_path / "d.asc")
+    cam = {"projection": "orthographic", "view_zenith_deg": 0.0, "gsd_m": 2.5, "target_m": [0.0, 0.0, 1.0],
+           "resolution_px": [8, 6]}
+    g, why = cog.ortho_georef(dem, cam)
+    assert g.epsg is None and g.crs == "LOCAL" and "LOCAL" in why
+    assert (g.x_ul, g.y_ul) == (1010.0 - 10.0, 2007.5 + 7.5)   # grid centre (1010, 2007.5) -/+ half the image
+    cog.write_cog(tmp_path / "r.tif", np.ones((1, 6, 8), np.float32), g, bands=_bands(1), unit=UNIT, nodata="nan")
+    with rasterio.open(tmp_path / "r.tif") as d:
+        assert d.crs is None or d.crs.to_epsg() is None
+        assert tuple(d.transform)[:6] == (2.5, 0.0, 1000.0, 0.0, -2.5, 2015.0)
+    doc = stac.item(item_id="l", assets={"cog": {"href": "r.tif", "roles": ["data"], "georef": True}}, georef=g,
+                    bands=_bands(1), datetime_utc="2024-10-15T15:30:00Z")
+    assert doc["geometry"] is None and "bbox" not in doc and "proj:code" not in doc["assets"]["cog"]
+    pystac.validation.validate_dict(doc)
+    g_flat, why_flat = cog.ortho_georef(_flat_dem(100.0), cam)
+    assert g_flat is None and "flat" in why_flat
