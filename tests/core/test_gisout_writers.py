@@ -316,3 +316,15 @@ def test_dem_without_crs_gets_a_georeferenced_cog_without_crs(tmp_path):
     pystac.validation.validate_dict(doc)
     g_flat, why_flat = cog.ortho_georef(_flat_dem(100.0), cam)
     assert g_flat is None and "flat" in why_flat
+
+
+def test_envi_cube_without_georeference(tmp_path):
+    """A perspective render's cube (no georeference): an ENVI header with the wavelengths and no map
+    info, on the image's pixel grid."""
+    a = _cube(12, 6, 9, seed=6)
+    bands = _bands(12)
+    hdr = cog.write_envi(tmp_path / "p.img", a, None, bands=bands, unit=UNIT, nodata="nan")
+    text = hdr.read_text()
+    assert "map info" not in text and "coordinate system string" not in text
+    img = spectral.open_image(str(hdr))
+    assert img.shape == (6, 9, 12) and img.bands.centers == [b["center_um"] for b in bands]
