@@ -15,7 +15,7 @@ benchmarks/results/bench_classify_calib.json with the command that made it.
 from __future__ import annotations
 
 import argparse
-import json
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
 import sys
 import time
 from pathlib import Path
@@ -142,7 +142,7 @@ def main(argv=None):
         res["speed"] = sp = speed(args.speed_side)
         print("speed:", sp, flush=True)
     out = ROOT / "benchmarks" / "results" / "bench_classify_calib.json"
-    out.write_text(json.dumps(res, indent=1) + "\n")
+    write_results(out, res)
     print("wrote", out)
 
 

@@ -130,7 +130,7 @@ def test_cli_bad_input_exit_2_and_no_file(tmp_path):
 def test_operator_classmap_on_another_crs(tmp_path, registered):
     """File > Import with an Albers (EPSG:5070) class map beside a UTM COG DEM written by GDAL:
     resampled through PROJ (issue #29 item 1), stated in the object's georef."""
-    pytest.importorskip("rasterio")
+    import rasterio  # noqa: F401
     from tests.crs_inputs import CODES, write_classmap, write_cog_dem
     dem_p, cm_p = tmp_path / "dem.tif", tmp_path / "cm.tif"
     write_cog_dem(dem_p)

@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-rasterio = pytest.importorskip("rasterio")
+import rasterio
 from rasterio.transform import from_origin  # noqa: E402
 from rasterio.warp import transform_bounds  # noqa: E402
 

@@ -9,11 +9,11 @@ import json
 import numpy as np
 import pytest
 
-rasterio = pytest.importorskip("rasterio")
-cogeo = pytest.importorskip("rio_cogeo.cogeo")
-pystac = pytest.importorskip("pystac")
-pytest.importorskip("pystac.validation")
-spectral = pytest.importorskip("spectral")
+import rasterio
+from rio_cogeo import cogeo
+import pystac
+import pystac.validation  # noqa: F401
+import spectral
 
 from ssmc_addon.core import cog, stac  # noqa: E402
 from ssmc_addon.core.outputs import RADIANCE_UNIT  # noqa: E402

@@ -58,10 +58,10 @@ def test_classify_render_round_trip_snr100(rendered, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == sorted(
         ["classes.exr", "class_map.tif", "confidence_map.tif", "class_map_lambert.tif", "summary.json",
          "summary.stac.json"])
-    pystac = pytest.importorskip("pystac")          # issue #29: the STAC Item of the classify set
+    import pystac          # issue #29: the STAC Item of the classify set
     item = pystac.Item.from_file(str(out / "summary.stac.json"))
     item.validate()
-    rasterio = pytest.importorskip("rasterio")
+    import rasterio
     with rasterio.open(out / "class_map.tif") as f:     # the synthetic DEM (.asc, no .prj) has no CRS:
         assert f.crs is None or f.crs.to_epsg() is None  # GDAL: a local CS (metres); no proj: fields
     assert item.geometry is None and "proj:code" not in item.assets["class_map"].extra_fields

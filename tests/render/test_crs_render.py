@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-bpy = pytest.importorskip("bpy")
-pytest.importorskip("rasterio")
+import bpy
+import rasterio  # noqa: F401
 
 from ssmc_addon.core import dem as D  # noqa: E402
 from tests.crs_inputs import CODES, gdal_nearest, on_boundary, write_classmap, write_cog_dem  # noqa: E402

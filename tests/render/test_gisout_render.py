@@ -9,12 +9,12 @@ import json
 import numpy as np
 import pytest
 
-bpy = pytest.importorskip("bpy")
-rasterio = pytest.importorskip("rasterio")
-cogeo = pytest.importorskip("rio_cogeo.cogeo")
-pystac = pytest.importorskip("pystac")
-spectral = pytest.importorskip("spectral")
-pyproj = pytest.importorskip("pyproj")
+import bpy
+import rasterio
+from rio_cogeo import cogeo
+import pystac
+import spectral
+import pyproj
 
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
 from ssmc_addon.core.outputs import read_exr  # noqa: E402

@@ -137,9 +137,9 @@ def test_mosaic_geotiff_is_tiled_compressed_georeferenced(runs):
     assert g["x0"] == pytest.approx(500000.5, abs=1e-6) and g["y0"] == pytest.approx(3999999.5, abs=1e-6)
     # issue #29: the mosaic is a COG GDAL reads with the DEM's CRS, the transform and the band
     # descriptions, and a STAC Item sits beside it
-    rasterio = pytest.importorskip("rasterio")
-    cogeo = pytest.importorskip("rio_cogeo.cogeo")
-    pystac = pytest.importorskip("pystac")
+    import rasterio
+    from rio_cogeo import cogeo
+    import pystac
     assert cogeo.cog_validate(str(path), strict=True)[0]
     with rasterio.open(path) as f:
         assert f.crs.to_epsg() == 32616
@@ -170,7 +170,7 @@ def test_mosaic_over_the_memory_limit_is_a_streamed_geotiff(runs, tmp_path):
         # streamed: samples contiguous (rows, cols, bands); the in-memory COG: one plane per band
         np.testing.assert_array_equal(np.moveaxis(a.pages[0].asarray(), -1, 0), b.pages[0].asarray())
         assert a.pages[0].tags["ModelTiepointTag"].value == b.pages[0].tags["ModelTiepointTag"].value
-    rasterio = pytest.importorskip("rasterio")
+    import rasterio
     with rasterio.open(out / "radiance.tif") as a, rasterio.open(runs["tiled"] / "radiance.tif") as b:
         assert a.descriptions == b.descriptions and a.units == b.units      # band names, wavelengths, unit
         assert a.crs == b.crs and a.transform == b.transform
