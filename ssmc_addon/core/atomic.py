@@ -506,7 +506,8 @@ def check_output_file(path, *, field: str) -> Path:
         raise SSMCInputError(f"is a symbolic link to {os.readlink(p)!r}, which does not exist", file=p,
                              field=field)
     if p.exists() and not p.is_file():
-        raise SSMCInputError("exists and is not a regular file" + (" (a folder)" if p.is_dir() else ""),
+        from .textread import file_kind
+        raise SSMCInputError(f"exists and is a {file_kind(p.stat().st_mode)}, not a regular file",
                              file=p, field=field)
     parent = p.absolute().parent
     if not os.path.lexists(parent):

@@ -43,7 +43,8 @@ MAX_TEXT_BYTES = 64 << 20
 NESTING_MESSAGE = "nested too deeply (arrays/tables inside each other beyond what the parser can follow)"
 
 
-def _kind(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """What a file that is not a regular file is, in words, from its ``st_mode``."""
     for test, name in ((stat.S_ISFIFO, "FIFO (named pipe)"), (stat.S_ISCHR, "character device"),
                        (stat.S_ISBLK, "block device"), (stat.S_ISSOCK, "socket"),
                        (stat.S_ISDIR, "directory")):
@@ -56,7 +57,7 @@ def _check_stat(st: os.stat_result, path, *, max_bytes, entry, field, what) -> o
     if stat.S_ISDIR(st.st_mode):
         raise SSMCInputError(f"is a directory, not a {what}", file=path, entry=entry, field=field)
     if not stat.S_ISREG(st.st_mode):
-        raise SSMCInputError(f"is a {_kind(st.st_mode)}, not a regular file (a {what} must be one)",
+        raise SSMCInputError(f"is a {file_kind(st.st_mode)}, not a regular file (a {what} must be one)",
                              file=path, entry=entry, field=field)
     if max_bytes is not None and st.st_size > max_bytes:
         raise SSMCInputError(f"file is {st.st_size} bytes; a {what} here is at most {max_bytes} bytes",
