@@ -25,8 +25,12 @@ data ignore value, map info and the CRS's WKT as coordinate system string), for 
   contains the cell centre's local position (nearest; NaN outside the image) -- the orthorectified
   image on the DEM grid, as `classify` writes its maps.
 - a DEM that states no CRS ("LOCAL ..."): the image grid in its local metres, no CRS keys.
-- no GeoTIFF (reason recorded in render.json "gis"): a perspective or off-nadir view (pixels are not a
-  map), the flat plane, a DEM whose CRS has no EPSG code.
+- off-nadir orthographic camera (projected or geographic DEM): the DEM's own grid, orthorectified by
+  the render's seen surface points (`seen_cells`: each cell the pixel whose seen point is nearest its
+  centre; NaN where no pixel sees the cell: hidden by relief or outside the image; the covered
+  fraction in render.json "gis").
+- no GeoTIFF (reason recorded in render.json "gis"): a perspective view (pixels are not a map), the
+  flat plane, a DEM whose CRS has no EPSG code.
 """
 from __future__ import annotations
 
@@ -101,15 +105,50 @@ def epsg_of(crs) -> int | None:
         return None
 
 
-def ortho_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
+def seen_cells(dem, position, valid) -> tuple[tuple, float]:
+    """(index, covered fraction) of the DEM grid seen by an image: for each DEM cell the image pixel
+    whose seen surface point (the render's position layer: x, y in the mesh's local metres) is the
+    nearest to the cell centre among those nearest to that cell, within 0.75 of the larger cell
+    spacing; index = (rows, cols, inside) arrays of the DEM's shape, inside False where no pixel
+    sees the cell (hidden by relief, outside the image, or a cell finer than the pixels)."""
+    from scipy.spatial import cKDTree
+    ny, nx = dem.shape
+    h, w = np.asarray(position).shape[:2]
+    p = np.asarray(position, dtype=np.float64)[..., :2].reshape(-1, 2)
+    ok = np.asarray(valid, dtype=bool).reshape(-1) & np.all(np.isfinite(p), axis=-1)
+    pix = np.flatnonzero(ok)
+    rows = np.zeros(ny * nx, np.intp)
+    cols = np.zeros(ny * nx, np.intp)
+    inside = np.zeros(ny * nx, bool)
+    if pix.size:
+        reach = 0.75 * max(abs(float(v)) for v in dem.pixel_size_m)
+        x, y = (np.asarray(a, np.float64).reshape(-1) for a in dem.xy())
+        lo, hi = p[pix].min(axis=0) - 2 * reach, p[pix].max(axis=0) + 2 * reach
+        cand = np.flatnonzero((x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1]))
+        if cand.size:
+            d, k = cKDTree(np.column_stack([x[cand], y[cand]])).query(p[pix])
+            near = d <= reach
+            cell, d, pix = cand[k[near]], d[near], pix[near]
+            order = np.lexsort((d, cell))                 # by cell, nearest first: the first wins
+            first = np.ones(order.size, bool)
+            first[1:] = cell[order][1:] != cell[order][:-1]
+            win = order[first]
+            rows[cell[win]], cols[cell[win]] = np.divmod(pix[win], w)
+            inside[cell[win]] = True
+    return (rows.reshape(ny, nx), cols.reshape(ny, nx), inside.reshape(ny, nx)), float(inside.mean())
+
+
+def ortho_georef(dem, cam_info: dict, *, position=None, valid=None) -> tuple[Georef | None, str]:
     """(Georef, how) of an orthographic render of `dem` (core.dem.DEM) with the camera `cam_info`
     (blender.scene_setup.setup_camera's: projection, view_zenith_deg, gsd_m, target_m,
-    resolution_px), or (None, why not). See the module docstring."""
+    resolution_px), or (None, why not). `position` (h, w, >= 2) / `valid` (h, w): the render's seen
+    surface points, needed for an off-nadir view (`seen_cells`). See the module docstring."""
     if cam_info.get("projection") != "orthographic":
         return None, "perspective view: its pixels are not a map grid (no GeoTIFF)"
-    if float(cam_info.get("view_zenith_deg", 0.0)) != 0.0:
-        return None, ("off-nadir orthographic view: a pixel's ground position depends on its height "
-                      "(no GeoTIFF; nadir views only)")
+    off_nadir = float(cam_info.get("view_zenith_deg", 0.0)) != 0.0
+    if off_nadir and position is None:
+        return None, ("off-nadir orthographic view without the render's surface positions: a pixel's "
+                      "ground position depends on its height (no GeoTIFF)")
     if dem is None:
         return None, "no DEM behind the render (the Blender scene's own meshes): no GeoTIFF"
     if not dem.georef.get("crs") or not str(dem.crs).strip():
@@ -118,6 +157,18 @@ def ortho_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
     epsg = None if local else epsg_of(dem.georef.get("crs", dem.crs))
     if epsg is None and not local:
         return None, f"the DEM's CRS {dem.crs!r} has no EPSG code for the GeoTIFF keys: no GeoTIFF"
+    if off_nadir:
+        grid = dem_georef(dem)
+        if grid is None:
+            return None, f"the DEM's CRS {dem.crs!r} has no EPSG code for the GeoTIFF keys: no GeoTIFF"
+        grid.index, covered = seen_cells(dem, position, valid)
+        ny, nx = dem.shape
+        grid.note = ("off-nadir orthographic view, orthorectified onto the DEM's grid: each cell = the image "
+                     "pixel whose seen surface point (the render's position layer) is nearest the cell centre; "
+                     f"NaN where no pixel sees the cell (hidden by relief, outside the image); {covered:.1%} "
+                     "of the cells seen")
+        return grid, (f"DEM grid {nx} x {ny} cells (EPSG:{grid.epsg}), orthorectified from an off-nadir "
+                      f"view by the seen surface points; {covered:.1%} of the cells seen")
     W, H = (int(v) for v in cam_info["resolution_px"])
     gsd = float(cam_info["gsd_m"])
     tx, ty = float(cam_info["target_m"][0]), float(cam_info["target_m"][1])

@@ -171,3 +171,40 @@ def test_hyperspectral_demo_envi_header_read_by_spy(tmp_path):
         spy = np.moveaxis(np.asarray(img.load()), -1, 0)
     np.testing.assert_array_equal(spy, cube)   # ENVI cube = the COG, cell for cell
     pystac.Item.from_file(str(out / "render.stac.json")).validate()
+
+
+def test_off_nadir_render_cog_is_orthorectified_on_the_dem_grid(tmp_path):
+    """An oblique orthographic render (view 35 deg off nadir): radiance.tif on the DEM's grid (GDAL's
+    own transform), each seen cell holding the EXR value of the pixel whose seen surface point
+    (the EXR's position layers) is nearest the cell centre (brute force here), NaN elsewhere."""
+    scene, tr, (n_y, n_x) = _utm_scene(tmp_path)
+    text = scene.read_text().replace("view_zenith_deg = 0.0", "view_zenith_deg = 35.0\nview_azimuth_deg = 200.0")
+    text = text.replace("gsd_m = 20.0", "gsd_m = 12.0")
+    scene.write_text(text)
+    paths = render_file(scene, tmp_path / "o")
+    ch, _h, meta = read_exr(paths["exr"])
+    assert "geotiff" in meta["files"] and "orthorectified" in meta["gis"]["reason"]
+    with rasterio.open(tmp_path / "o" / "radiance.tif") as f:
+        assert f.crs == rasterio.crs.CRS.from_epsg(32616) and f.shape == (n_y, n_x)
+        assert tuple(f.transform)[:6] == pytest.approx(tuple(tr)[:6])
+        got = f.read()
+    assert cogeo.cog_validate(str(tmp_path / "o" / "radiance.tif"), strict=True)[0]
+    px, py = ch["position.X"].astype(float), ch["position.Y"].astype(float)
+    ok = np.isfinite(px) & np.isfinite(py)
+    cols, rows = np.meshgrid(np.arange(n_x) + 0.5, np.arange(n_y) + 0.5)
+    cx, cy = (cols - n_x / 2) * 10.0, (n_y / 2 - rows) * 10.0          # local metres (docs/terrain.md)
+    p = np.column_stack([px[ok], py[ok]])
+    d = np.hypot(p[:, None, 0] - cx.reshape(1, -1), p[:, None, 1] - cy.reshape(1, -1))
+    near = np.argmin(d, axis=1)
+    dn = d[np.arange(len(p)), near]
+    b0 = meta["bands"][0]["name"]
+    want = np.full(n_y * n_x, np.nan, np.float32)
+    vals = ch[f"radiance.{b0}"][ok]
+    for cell in range(n_y * n_x):
+        mine = np.flatnonzero((near == cell) & (dn <= 7.5))
+        if mine.size:
+            want[cell] = vals[mine[np.argmin(dn[mine])]]
+    np.testing.assert_array_equal(got[0].reshape(-1), want)
+    # 40 x 32 px of 12 m see about a fifth of the 960 x 800 m DEM
+    frac = float(np.isfinite(want).mean())
+    assert 0.1 < frac < 0.4 and f"{frac:.1%} of the cells seen" in meta["gis"]["reason"]
