@@ -69,9 +69,15 @@ def reciprocity_rtol(i_deg, e_deg, psi_deg, s, specular_fraction):
     cos_g = np.cos(i) * np.cos(e) + np.sin(i) * np.sin(e) * np.cos(psi)
     c = np.clip((np.cos(i) + np.cos(e)) / np.sqrt(np.maximum(2.0 * (1.0 + cos_g), 1e-300)), 1e-300, 1.0)
     t = np.sqrt(np.maximum(1.0 - c * c, 0.0)) / c
+    d = TILT_ULPS * np.finfo(float).eps
+    # absolute error of tan theta: d (1 + t^2) / t, but never more than that of sqrt(1 - c^2) / c
+    # with 1 - c^2 wrong by 2 d at t -> 0 (mirror geometry): sqrt(2 d) (1 + t^2)
     with np.errstate(over="ignore", divide="ignore"):
-        amp = (s or 0.0) * (1.0 + t * t) / np.maximum(t, 1e-300)
-    return RECIPROCITY_RTOL_BASE + TILT_ULPS * np.finfo(float).eps * amp[:, None] * specular_fraction
+        dt = np.minimum(d * (1.0 + t * t) / np.maximum(t, 1e-300), np.sqrt(2.0 * d) * (1.0 + t * t))
+    amp = (s or 0.0) * dt
+    with np.errstate(over="ignore", invalid="ignore"):
+        spec = np.where(np.asarray(specular_fraction) > 0, amp[:, None] * specular_fraction, 0.0)
+    return RECIPROCITY_RTOL_BASE + spec
 
 
 def assert_reciprocal(f, fs, spec, spec_s, a, s):
