@@ -123,7 +123,7 @@ def _dead_pid() -> int:
 
 
 @pytest.mark.slow
-def test_leftovers_of_dead_runs_are_removed_by_the_next_render(tmp_path):
+def test_leftovers_of_dead_runs_are_removed_by_the_next_render_untagged_names_kept(tmp_path):
     scene = scene_file(tmp_path)
     out = tmp_path / "out"
     out.mkdir()
@@ -132,7 +132,7 @@ def test_leftovers_of_dead_runs_are_removed_by_the_next_render(tmp_path):
                                                     "started_utc": "2026-01-01T00:00:00Z"}))
     (out / f".radiance.exr.{dead}x1.tmp").write_bytes(b"partial exr" * 1000)
     (out / f".ssmc-run.{dead}x2.tmp" / "ssmc_render_x" / "sub").mkdir(parents=True)
-    legacy = out / ".render.json.abcd1234.tmp"           # from a version without owner tags
+    legacy = out / ".render.json.abcd1234.tmp"           # no owner tag: may be the user's (issue #25 item 1)
     legacy.write_text("{")
     old = time.time() - 7200
     os.utime(legacy, (old, old))
@@ -147,6 +147,11 @@ def test_leftovers_of_dead_runs_are_removed_by_the_next_render(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "ssmc render: estimate" in p.stderr and "GiB peak" in p.stderr       # item 5: printed
     json_matches_exr(out)
+    # names without the owner tag are never removed, whatever their age (issue #25 item 1): they
+    # stay byte for byte; everything the dead owners left is gone
+    assert legacy.read_text() == "{" and (sys_tmp / "ssmc_render_k2j3h4g5").is_dir()
+    legacy.unlink()
+    (sys_tmp / "ssmc_render_k2j3h4g5").rmdir()
     assert_clean(tmp_path, out)
 
 
