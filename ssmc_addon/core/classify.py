@@ -264,9 +264,8 @@ def read_generic(path) -> Image:
     from pathlib import Path
 
     from . import classify_inputs as V
-    from . import skyview
     from .dem import read_dem, resample_to_dem
-    from .outputs import RADIANCE_UNIT, geometry_layers
+    from .outputs import RADIANCE_UNIT
     from .rasters import read_geotiff
     from .sensor import to_bandset
     from .textread import check_regular_file, parse_json, read_text
@@ -328,7 +327,6 @@ def read_generic(path) -> Image:
     dem = read_dem(file_of(dem_name, "dem"))
     if dem.geographic:
         raise SSMCInputError("the generic layout needs a projected DEM (metres)", file=path, field="dem")
-    z = dem.elevation_m
     planes, resampled = [], {}
     for k, (rel, band) in enumerate(files):
         w = f"bands[{k}]."
@@ -339,6 +337,35 @@ def read_generic(path) -> Image:
         if rinfo.get("resampled") or rinfo.get("warning"):
             resampled[specs[k]["name"]] = rinfo
         planes.append(np.asarray(arr, np.float32))
+    t = terrain_geometry(dem, az, el, vz, vaz)
+    to_sun, to_view, normals, svf, vis, valid, x, y, g = (t[k] for k in (
+        "to_sun", "to_view", "normals", "sky_view", "sun_visibility", "valid", "x", "y", "layers"))
+    rad = np.stack(planes, -1)
+    valid &= np.all(np.isfinite(rad), -1)
+    return Image(radiance=rad, incidence_deg=g["geometry.incidence_deg"].astype(np.float32),
+                 emission_deg=g["geometry.emission_deg"].astype(np.float32),
+                 azimuth_deg=np.nan_to_num(g["geometry.azimuth_deg"]).astype(np.float32),
+                 sun_visibility=vis, sky_view=np.nan_to_num(svf, nan=1.0).astype(np.float32), valid=valid,
+                 bands=bands, direct=np.asarray(direct), sky=np.asarray(sky), transmittance=np.asarray(T),
+                 path_radiance=np.asarray(Lp), noise=noise, sun_zenith_deg=90.0 - math.degrees(el),
+                 h_function=h_fn, normal_z=normals[..., 2].astype(np.float32),
+                 position=np.stack([x, y], -1).astype(np.float32), truth=None, source=str(path),
+                 meta={"format": GENERIC_FORMAT, "dem": str(dem.source), "geometry": {"to_sun": to_sun.tolist(),
+                                                                                  "to_view": to_view.tolist()},
+                       **({"bands_resampled": resampled} if resampled else {})})
+
+
+def terrain_geometry(dem, az, el, vz, vaz) -> dict:
+    """Per-pixel geometry of an orthorectified image on the DEM grid (the generic layout's, also
+    core.imagery's): sun azimuth az / elevation el and view zenith vz / azimuth vaz in RADIANS
+    (azimuths clockwise from grid north). Returns to_sun, to_view (unit vectors east, north, up),
+    the DEM's facet normals (core.skyview central differences on dem.pixel_size_m), the sky-view
+    factor and the sun visibility from the DEM's horizons (GENERIC_AZIMUTHS sectors; visible where
+    the sun's elevation exceeds the horizon in its azimuth, linear between sectors), valid
+    (finite elevation), local x, y (m) and the geometry layers (core.outputs.geometry_layers)."""
+    from . import skyview
+    from .outputs import geometry_layers
+    z = dem.elevation_m
     to_sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])  # east, north, up
     to_view = np.array([math.sin(vz) * math.sin(vaz), math.sin(vz) * math.cos(vaz), math.cos(vz)])
     spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
@@ -356,19 +383,8 @@ def read_generic(path) -> Image:
     x, y = dem.xy()
     pos = np.stack([x, y, np.nan_to_num(z)], -1)
     g = geometry_layers(normals, pos, to_sun, to_view=to_view, valid=valid)
-    rad = np.stack(planes, -1)
-    valid &= np.all(np.isfinite(rad), -1)
-    return Image(radiance=rad, incidence_deg=g["geometry.incidence_deg"].astype(np.float32),
-                 emission_deg=g["geometry.emission_deg"].astype(np.float32),
-                 azimuth_deg=np.nan_to_num(g["geometry.azimuth_deg"]).astype(np.float32),
-                 sun_visibility=vis, sky_view=np.nan_to_num(svf, nan=1.0).astype(np.float32), valid=valid,
-                 bands=bands, direct=np.asarray(direct), sky=np.asarray(sky), transmittance=np.asarray(T),
-                 path_radiance=np.asarray(Lp), noise=noise, sun_zenith_deg=90.0 - math.degrees(el),
-                 h_function=h_fn, normal_z=normals[..., 2].astype(np.float32),
-                 position=np.stack([x, y], -1).astype(np.float32), truth=None, source=str(path),
-                 meta={"format": GENERIC_FORMAT, "dem": str(dem.source), "geometry": {"to_sun": to_sun.tolist(),
-                                                                                  "to_view": to_view.tolist()},
-                       **({"bands_resampled": resampled} if resampled else {})})
+    return {"to_sun": to_sun, "to_view": to_view, "normals": normals, "sky_view": svf, "sun_visibility": vis,
+            "valid": valid, "x": x, "y": y, "layers": g}
 
 
 # --- the classifier ---------------------------------------------------------------------------------
