@@ -1,10 +1,13 @@
 """Spectral response functions of common Earth-observation sensors (issue #28 item 2), bpy-free.
 
 `sensor_bands(sensor, band_ids)` -> (core.spectral.BandSet, record): each band with its MEASURED
-relative spectral response where this project ships one (ssmc_addon/data/srf/<SENSOR>.csv, made by
-tools/derive_srf.py from the tables a registry package carries; provenance, licence and a sha256
-of the values in ssmc_addon/data/srf/provenance.json), else a Gaussian of the band's published
-limits (centre = their mean, FWHM = their difference: `BAND_LIMITS_UM`), said in the record.
+relative spectral response where this project ships one (ssmc_addon/data/srf/srf.json, made by
+tools/derive_srf.py from the tables the Py6S package carries, with the package, version, file,
+its sha256, the licence and a sha256 of each band's values), else a Gaussian of the band's
+published limits (centre = their mean, FWHM = their difference: `BAND_LIMITS_UM`), said in the
+record. Shipped (measured): Landsat 8 OLI bands 1-9 (also used for Landsat 9 OLI-2, stated),
+Sentinel-2A and 2B MSI B01-B12, B8A. Not shipped: Landsat 4/5 TM and 7 ETM+ (Py6S gives only their
+start/end wavelengths; no registry package reachable here carries the tables): Gaussians.
 
 Sensors (`SENSORS`; band ids as the products name them):
 - LANDSAT_5_TM / LANDSAT_4_TM: 1-5, 7 reflective, 6 thermal (USGS Landsat 4-5 TM Data Users
@@ -37,7 +40,7 @@ from ..errors import SSMCInputError
 from .paths import DATA_DIR
 
 SRF_DIR = DATA_DIR / "srf"
-PROVENANCE_FILE = SRF_DIR / "provenance.json"
+SRF_FILE = SRF_DIR / "srf.json"
 #: the wavelength range the bundled library entries tabulate, um (materials_library)
 LIBRARY_RANGE_UM = (0.40, 2.45)
 #: a band with more than this fraction of its response outside LIBRARY_RANGE_UM is truncated
@@ -84,23 +87,23 @@ def band_name(sensor: str, band_id: str) -> str:
 
 @functools.lru_cache(maxsize=1)
 def provenance() -> dict:
-    """ssmc_addon/data/srf/provenance.json ({} when no table is shipped)."""
-    if not PROVENANCE_FILE.exists():
+    """ssmc_addon/data/srf/srf.json (parsed; {} when no table is shipped)."""
+    if not SRF_FILE.exists():
         return {}
-    return json.loads(PROVENANCE_FILE.read_text(encoding="utf-8"))
+    return json.loads(SRF_FILE.read_text(encoding="utf-8"))
 
 
 @functools.lru_cache(maxsize=None)
 def measured(sensor: str) -> dict:
     """{band id: (wl_um, response peak 1)} of the shipped table of `sensor` ({} when none)."""
-    info = provenance().get("sensors", {}).get(sensor)
+    sensors = provenance().get("sensors", {})
+    info = sensors.get(sensor)
+    if info and "same_as" in info:
+        info = sensors.get(info["same_as"])
     if not info:
         return {}
-    from .sensor import read_srf_table
-    specs = read_srf_table(SRF_DIR / info["file"])
-    ids = info["band_ids"]
-    return {bid: (np.asarray(s["srf"]["wavelength_um"]), np.asarray(s["srf"]["response"]))
-            for bid, s in zip(ids, specs)}
+    return {bid: (np.asarray(b["wavelength_um"], float), np.asarray(b["response"], float))
+            for bid, b in info["bands"].items()}
 
 
 def table_sha256(wl, columns) -> str:
@@ -127,11 +130,12 @@ def sensor_bands(sensor: str, band_ids, *, library_range=LIBRARY_RANGE_UM, file=
     """(BandSet, record) for the bands `band_ids` of `sensor` (module doc). record: per band the
     response's source, centre and FWHM (um), the fraction of its response outside the library's
     range, and the bands truncated to it with their warnings. Unknown sensor or band: SSMCInputError."""
-    from .spectral import Band, BandSet, gaussian_response
+    from .spectral import Band, BandSet
     if sensor not in BAND_LIMITS_UM:
         raise SSMCInputError(f"unknown sensor {sensor!r}; known: {', '.join(SENSORS)}", file=file, field="sensor")
     table = measured(sensor)
-    prov = provenance().get("sensors", {}).get(sensor, {})
+    prov = provenance()
+    alias = prov.get("sensors", {}).get(sensor, {}).get("same_as")
     lo, hi = library_range
     bands, rec = [], {"sensor": sensor, "bands": {}, "truncated": [], "warnings": []}
     for bid in band_ids:
@@ -143,13 +147,13 @@ def sensor_bands(sensor: str, band_ids, *, library_range=LIBRARY_RANGE_UM, file=
         a, b = BAND_LIMITS_UM[sensor][bid]
         if bid in table:
             wl, r = table[bid]
-            how = f"measured: {prov.get('source', '?')}"
+            how = (f"measured: {prov.get('source', '?')}, licence {prov.get('licence', '?').split(';')[0]}"
+                   + (f"; {alias}'s table ({prov['sensors'][sensor]['note']})" if alias else ""))
+            full = Band.from_srf(name, wl, r)
         else:
-            c, w = 0.5 * (a + b), b - a
-            wl = np.linspace(c - 3 * w, c + 3 * w, 121)
-            r = gaussian_response(wl, c, w)
+            full = Band(name, 0.5 * (a + b), b - a)            # core.spectral's Gaussian
+            wl, r = full.response_grid()
             how = f"Gaussian of the published limits {a}-{b} um ({LIMITS_SOURCE[sensor]}): no measured table shipped"
-        full = Band.from_srf(name, wl, r)
         out, g, ri = _fraction_outside(np.asarray(wl, float), np.asarray(r, float), lo, hi)
         entry = {"response": how, "center_um": full.center_um, "fwhm_um": full.fwhm_um,
                  "published_limits_um": [a, b], "fraction_outside_library": out,
