@@ -35,6 +35,7 @@ COMMANDS = {
     "demo": ("cmd_demo", "render the bundled default scene (what ./ssmc demo runs)"),
     "classify": ("cmd_classify", "per-pixel SSMC codes from a radiance image (maximum likelihood, noise model)"),
     "realtime": ("cmd_realtime", "map an entry to OpenGL / Principled real-time parameters, with their errors"),
+    "product-info": ("cmd_product_info", "the parsed metadata of a Landsat Level-1 product folder as JSON"),
 }
 
 

@@ -29,6 +29,12 @@ COMMAND_EXIT_CODES = {
 
 #: examples per command: argument lists (parsed by the test) with one line of explanation
 EXAMPLES = {
+    "product-info": [
+        (["product-info", "../shared/data/landsat5_tm_224063"], "the MTL's band table, sun, date as JSON"),
+        (["product-info", "../shared/data/landsat5_tm_224063", "--dem", "../shared/data/landsat5_tm_224063/srtm_dem.tif",
+          "--atmosphere", '{"aod500": 0.2, "bands": {"B1": {"transmittance": 0.8}}}'],
+         "also the band responses and the per-band atmosphere the reader derives (B1's transmittance given)"),
+    ],
     "realtime": [
         (["realtime", "4"], "entry 4's OpenGL and Principled parameters (RGB) with their errors"),
         (["realtime", "8", "--bands", "multispectral", "--gamma", "1", "--json"], "10 bands, linear sensor, JSON"),

@@ -394,15 +394,18 @@ def _on_dem(values, nodata_mask, g, dem, *, file, field, resample):
     mask and georeference `g`; bilinear through core.dem.resample_to_dem unless on the grid
     already (resample None: refused then)."""
     from .dem import resample_to_dem
+    if resample not in (None, "bilinear"):
+        raise SSMCInputError(f"unknown resampling {resample!r} (bilinear or None)", field="resample")
+    if resample is None and not on_dem_grid(values.shape, g, dem):
+        raise SSMCInputError(f"the band is not on the DEM's grid ({g['crs']}, {values.shape[0]} x {values.shape[1]} px "
+                             f"of {g['sx']:g} x {g['sy']:g}, first centre ({g['x0']:.3f}, {g['y0']:.3f}); DEM "
+                             f"{dem.crs}, {dem.shape[0]} x {dem.shape[1]}, first centre "
+                             f"{tuple(round(v, 3) for v in dem.georef.get('first_centre_src', ()))}); resampling "
+                             "is off (resample=None): give the band on the DEM grid, or allow bilinear resampling",
+                             file=file, field="georeference")
     g2 = dict(g, nodata=None)
     filled = np.where(nodata_mask, 0.0, values).astype(np.float64)
     out, info = resample_to_dem(filled, g2, dem, file=file, field=field)
-    if info.get("resampled") and resample is None:
-        raise SSMCInputError(f"the band is not on the DEM's grid ({info['resampled']}); resampling is off "
-                             f"(resample=None): give the band on the DEM grid, or allow bilinear resampling",
-                             file=file, field="georeference")
-    if info.get("resampled") and resample != "bilinear":
-        raise SSMCInputError(f"unknown resampling {resample!r} (bilinear or None)", field="resample")
     if nodata_mask.any():
         m, _ = resample_to_dem(nodata_mask.astype(np.float64), g2, dem, file=file, field=field)
         out = np.where(m > 0, np.nan, out)
@@ -410,6 +413,24 @@ def _on_dem(values, nodata_mask, g, dem, *, file, field, resample):
         out = out.copy()
     out[~dem.valid] = np.nan
     return out, info
+
+
+def on_dem_grid(shape, g, dem) -> bool:
+    """True when a raster of `shape` with georeference `g` (core.rasters.read_geotiff's) is on the
+    DEM's grid: same CRS (PROJ's equals; one side without a CRS: the numbers decide), same shape,
+    first cell centre within 1/100 pixel and the same spacing (core.dem.resample_to_dem's test)."""
+    from .georef import parse_crs
+    if tuple(shape) != tuple(dem.shape):
+        return False
+    if "first_centre_src" not in dem.georef:
+        return True
+    a, b = dem.georef.get("crs_wkt"), g.get("extra", {}).get("crs_wkt")
+    if a and b and not parse_crs(a).equals(parse_crs(b), ignore_axis_order=True):
+        return False
+    x0, y0 = dem.georef["first_centre_src"]
+    sx, sy = dem.georef["pixel_size_src"]
+    return not (abs(g["x0"] - x0) > 0.01 * sx or abs(g["y0"] - y0) > 0.01 * sy
+                or abs(g["sx"] - sx) > 1e-6 * sx or abs(g["sy"] - sy) > 1e-6 * sy)
 
 
 def _load_dem(dem, dem_options):
@@ -434,7 +455,8 @@ def _noise_model(names, gains, noise_dn):
 
 
 def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, sun_el, view, atmosphere,
-                  distance_factor, noise, h_function, source, meta, file, radiance_for_dark=True):
+                  distance_factor, noise, h_function, source, meta, file, radiance_for_dark=True,
+                  atmosphere_file=None):
     """Geometry, atmosphere and the Image (shared by both readers)."""
     from . import atmosphere as A
     from . import classify_inputs as V
@@ -445,7 +467,7 @@ def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, s
     t = terrain_geometry(dem, math.radians(sun_az), math.radians(sun_el), math.radians(vz), math.radians(vaz))
     rad = np.stack(planes, -1)
     valid = t["valid"] & np.all(np.isfinite(rad), -1)
-    cfg = A.check_config(atmosphere, names, file=file)
+    cfg = A.check_config(atmosphere, names, file=atmosphere_file)
     mean_z = float(np.nanmean(dem.elevation_m))
     dark = {n: rad[..., k][valid] for k, n in enumerate(names)} if radiance_for_dark else None
     rec = A.band_atmosphere(full_bands, cfg, sun_zenith_deg=90.0 - sun_el, view_zenith_deg=vz,
@@ -474,8 +496,9 @@ def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, s
 # --- Landsat Level-1 --------------------------------------------------------------------------------
 
 def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0), noise_dn=NOISE_DN,
-                    h_function="exact", resample="bilinear", dem_options=None):
-    """A Landsat Level-1 product folder and its DEM -> core.classify.Image (module doc)."""
+                    h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None):
+    """A Landsat Level-1 product folder and its DEM -> core.classify.Image (module doc).
+    atmosphere_file: the file `atmosphere` was read from, named in its errors (None: none)."""
     from . import classify_inputs as V
     from .classify import check_radiance
     from .rasters import read_geotiff
@@ -539,7 +562,7 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
     img = _finish_image(dem=dem, planes=planes, names=names, bandset=bandset, srf_rec=srf_rec, full_bands=full,
                         sun_az=prod.sun_azimuth_deg, sun_el=prod.sun_elevation_deg, view=view,
                         atmosphere=atmosphere, distance_factor=1.0 / prod.earth_sun_distance_au ** 2, noise=noise,
-                        h_function=h_function, source=F, file=F,
+                        h_function=h_function, source=F, file=F, atmosphere_file=atmosphere_file,
                         meta={"format": "landsat-l1", "input": "at-sensor radiance (Level-1 DN calibrated with the "
                               "MTL's RADIANCE_MULT / RADIANCE_ADD)", "product": prod.to_dict(), "calibration": calib,
                               "nodata": nodata, **({"bands_resampled": resampled} if resampled else {}),
@@ -587,7 +610,7 @@ def gdal_band_names(path, nb):
 
 def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None, scale=1.0, offset=0.0,
                            nodata=None, atmosphere=None, view=(0.0, 0.0), noise_reflectance=0.005,
-                           h_function="exact", resample="bilinear", dem_options=None):
+                           h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None):
     """A multi-band GeoTIFF of surface reflectance factors and its DEM -> core.classify.Image
     (module doc). sun: (azimuth_deg, elevation_deg) of the acquisition; date: its ISO date or
     datetime (the Earth-Sun distance); sensor: a core.srf sensor (the bands' responses) or None
@@ -655,7 +678,7 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
         planes.append(out)
         nd_rec[name] = {"pixels": int(mask.sum()), "value": nv}
     from . import atmosphere as A
-    cfg = A.check_config({**(atmosphere or {}), "path_radiance": "none"}, names, file=path)
+    cfg = A.check_config({**(atmosphere or {}), "path_radiance": "none"}, names, file=atmosphere_file)
     rec = A.band_atmosphere(full, cfg, sun_zenith_deg=90.0 - el, view_zenith_deg=view[0],
                             distance_factor=1.0 / d_au ** 2, elevation_m=float(np.nanmean(dem.elevation_m)),
                             file=path)

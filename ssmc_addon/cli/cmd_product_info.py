@@ -1,0 +1,46 @@
+"""`product-info FOLDER`: the parsed metadata of a Landsat Level-1 product folder as JSON on stdout
+(core.imagery.read_landsat_product: spacecraft, sensor, scene id, date and UTC time, sun azimuth and
+elevation in deg, Earth-Sun distance in AU, and the band table: file, RADIANCE_MULT gain in
+W m^-2 sr^-1 um^-1 per DN, RADIANCE_ADD offset in W m^-2 sr^-1 um^-1, QUANTIZE_CAL_MIN/MAX in DN,
+RADIANCE_MINIMUM/MAXIMUM, thermal or not). With --dem, also the bands' spectral responses
+(core.srf) and the atmosphere the reader derives (core.atmosphere): per band J, E_sky (W m^-2 um^-1),
+T and the dark-object path radiance (W m^-2 sr^-1 um^-1), each with its source. Writes nothing."""
+from __future__ import annotations
+
+import json
+import sys
+
+
+def add_arguments(p):
+    p.add_argument("folder", metavar="FOLDER", help="Landsat Level-1 product folder (band GeoTIFFs + *_MTL.txt)")
+    p.add_argument("--dem", metavar="DEM", default=None,
+                   help="the product's DEM: adds the band responses and the derived atmosphere per band")
+    p.add_argument("--atmosphere", metavar="JSON", default=None,
+                   help="atmosphere configuration as a JSON object (core.atmosphere keys; per-band values under "
+                        "\"bands\" override the model), with --dem")
+
+
+def run(args) -> int:
+    from ..core.imagery import read_landsat_l1, read_landsat_product
+    from ..core.textread import parse_json
+    from ..errors import SSMCInputError
+    prod = read_landsat_product(args.folder)
+    out = prod.to_dict()
+    if args.atmosphere is not None and args.dem is None:
+        raise SSMCInputError("needs --dem (the atmosphere is derived for the image on its DEM)", field="--atmosphere")
+    if args.dem is not None:
+        atm = None
+        if args.atmosphere is not None:
+            try:
+                atm = parse_json(args.atmosphere, field="--atmosphere")
+            except SSMCInputError as exc:
+                raise SSMCInputError(exc.message, field="--atmosphere") from None
+        img = read_landsat_l1(args.folder, args.dem, atmosphere=atm)
+        m = img.meta
+        out["image"] = {"bands": list(img.bands.names), "shape_px": list(img.shape),
+                        "valid_px": int(img.valid.sum()), "srf": m["srf"], "atmosphere": m["atmosphere"],
+                        "nodata": m["nodata"], "bands_resampled": m.get("bands_resampled", {}),
+                        "noise": img.noise, "warnings": m["warnings"]}
+    json.dump(out, sys.stdout, indent=1, allow_nan=False)
+    sys.stdout.write("\n")
+    return 0
