@@ -13,6 +13,8 @@ import subprocess
 import sys
 
 import numpy as np
+
+_trapz = getattr(np, "trapezoid", None) or np.trapz   # numpy 1.26 (bpy 4.5) has only trapz
 import pytest
 import tifffile
 
@@ -350,10 +352,10 @@ def test_geographic_dem_with_projected_bands(product, tmp_path):
 
 def _stack(path, planes, names, *, dtype=np.float32, nodata=None):
     import rasterio
-    from rasterio.transform import from_origin
+    from affine import Affine
     with rasterio.open(path, "w", driver="GTiff", width=planes[0].shape[1], height=planes[0].shape[0],
                        count=len(planes), dtype=np.dtype(dtype).name, crs="EPSG:32622",
-                       transform=from_origin(X_UL, Y_UL, PX, PX), nodata=nodata) as ds:
+                       transform=Affine(PX, 0.0, X_UL, 0.0, -PX, Y_UL), nodata=nodata) as ds:
         for k, (p, n) in enumerate(zip(planes, names), start=1):
             ds.write(p.astype(dtype), k)
             ds.set_band_description(k, n)
@@ -394,7 +396,7 @@ def test_reflectance_stack(shared_dir, tmp_path):
     dni = dni * m["earth_sun_distance_factor"]
     g = np.union1d(wl_r, wl[(wl > wl_r[0]) & (wl < wl_r[-1])])
     rr = np.interp(g, wl_r, r)
-    want = np.trapezoid(np.interp(g, wl, dni) * rr, g) / np.trapezoid(rr, g)
+    want = _trapz(np.interp(g, wl, dni) * rr, g) / _trapz(rr, g)
     assert img.direct[1] == pytest.approx(want, rel=1e-9)
 
 
