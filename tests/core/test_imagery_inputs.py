@@ -416,3 +416,70 @@ def test_reflectance_stack_bad_scale_and_names_refused(shared_dir, tmp_path):
         I.read_reflectance_stack(tmp_path / "s.tif", dem, sensor="SENTINEL_2A_MSI", sun=(140.0, 55.0),
                                  date="2020-06-21", scale=1e-4, band_names=["B02", "B99"])
     assert ei.value.field == "band"
+
+
+# --- a Collection 2 Landsat 8 OLI product (another MTL layout) -------------------------------------------
+
+C2_MTL = """GROUP = LANDSAT_METADATA_FILE
+  GROUP = PRODUCT_CONTENTS
+    LANDSAT_PRODUCT_ID = "LC08_L1TP_224063_20200814_20200920_02_T1"
+    PROCESSING_LEVEL = "L1TP"
+    FILE_NAME_BAND_4 = "LC08_B4.TIF"
+    FILE_NAME_BAND_5 = "LC08_B5.TIF"
+    FILE_NAME_BAND_10 = "LC08_B10.TIF"
+    FILE_NAME_QUALITY_L1_PIXEL = "LC08_QA_PIXEL.TIF"
+  END_GROUP = PRODUCT_CONTENTS
+  GROUP = IMAGE_ATTRIBUTES
+    SPACECRAFT_ID = "LANDSAT_8"
+    SENSOR_ID = "OLI_TIRS"
+    DATE_ACQUIRED = 2020-08-14
+    SCENE_CENTER_TIME = "13:28:10.1234560Z"
+    SUN_AZIMUTH = 58.12345678
+    SUN_ELEVATION = 55.43210000
+    EARTH_SUN_DISTANCE = 1.0128500
+  END_GROUP = IMAGE_ATTRIBUTES
+  GROUP = LEVEL1_MIN_MAX_RADIANCE
+    RADIANCE_MAXIMUM_BAND_4 = 622.97491
+    RADIANCE_MINIMUM_BAND_4 = -51.44530
+    RADIANCE_MAXIMUM_BAND_5 = 381.22480
+    RADIANCE_MINIMUM_BAND_5 = -31.48213
+  END_GROUP = LEVEL1_MIN_MAX_RADIANCE
+  GROUP = LEVEL1_MIN_MAX_PIXEL_VALUE
+    QUANTIZE_CAL_MAX_BAND_4 = 65535
+    QUANTIZE_CAL_MIN_BAND_4 = 1
+    QUANTIZE_CAL_MAX_BAND_5 = 65535
+    QUANTIZE_CAL_MIN_BAND_5 = 1
+  END_GROUP = LEVEL1_MIN_MAX_PIXEL_VALUE
+  GROUP = LEVEL1_RADIOMETRIC_RESCALING
+    RADIANCE_MULT_BAND_4 = 1.0291E-02
+    RADIANCE_MULT_BAND_5 = 6.2976E-03
+    RADIANCE_MULT_BAND_10 = 3.3420E-04
+    RADIANCE_ADD_BAND_4 = -51.45559
+    RADIANCE_ADD_BAND_5 = -31.48843
+    RADIANCE_ADD_BAND_10 = 0.10000
+  END_GROUP = LEVEL1_RADIOMETRIC_RESCALING
+END_GROUP = LANDSAT_METADATA_FILE
+END
+"""
+
+
+def test_collection2_oli_product(shared_dir, tmp_path):
+    """Landsat 8 OLI in the Collection 2 MTL layout (groups PRODUCT_CONTENTS, LEVEL1_*; quoted
+    SCENE_CENTER_TIME; EARTH_SUN_DISTANCE given; a QA file that is no band): bands 4 and 5 read with
+    the measured OLI responses, radiance = gain DN + offset, the thermal band 10 left out."""
+    folder = tmp_path / "LC08"
+    folder.mkdir()
+    (folder / "LC08_MTL.txt").write_text(C2_MTL)
+    src = shared_dir / "data" / SCENE
+    dn = {b: (_dn(src, tm) * 200 + 5000).astype(np.uint16) for b, tm in (("4", "3"), ("5", "4"), ("10", "6"))}
+    for b, a in dn.items():
+        write_geotiff(folder / f"LC08_B{b}.TIF", a, x_ul=X_UL, y_ul=Y_UL, sx=PX, sy=PX, epsg=32622, nodata=0)
+    prod = I.read_landsat_product(folder)
+    assert prod.sensor == "LANDSAT_8_OLI" and [b.band_id for b in prod.bands] == ["4", "5", "10"]
+    assert prod.earth_sun_distance_au == 1.01285 and prod.earth_sun_distance_from == "MTL EARTH_SUN_DISTANCE"
+    assert [b.band_id for b in prod.reflective] == ["4", "5"]
+    img = I.read_landsat_l1(folder, src / "srtm_dem.tif")
+    assert list(img.bands.names) == ["B4", "B5"] and all(b.is_tabulated for b in img.bands)
+    for k, (b, g, o) in enumerate((("4", 1.0291e-02, -51.45559), ("5", 6.2976e-03, -31.48843))):
+        np.testing.assert_allclose(img.radiance[..., k], g * dn[b].astype(np.int64) + o, rtol=6e-8, atol=1e-5)
+    assert img.meta["atmosphere"]["model"]["earth_sun_distance_factor"] == pytest.approx(1 / 1.01285 ** 2, rel=1e-12)
