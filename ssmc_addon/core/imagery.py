@@ -81,6 +81,11 @@ SENSOR_OF = {("LANDSAT_4", "TM"): "LANDSAT_4_TM", ("LANDSAT_5", "TM"): "LANDSAT_
              ("LANDSAT_8", "OLI"): "LANDSAT_8_OLI", ("LANDSAT_9", "OLI_TIRS"): "LANDSAT_9_OLI",
              ("LANDSAT_9", "OLI"): "LANDSAT_9_OLI"}
 
+#: the MTL's sun angles must agree with core.solar's sun at the MTL's scene centre (the mean of its
+#: CORNER_*_LAT/LON_PRODUCT) and acquisition time within this (deg): a scene is 185 km across (the
+#: sun moves < 1.5 deg over it), the shared one agrees to 0.015 deg; a wrong date or hour does not
+SUN_CHECK_DEG = 1.0
+
 _KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
@@ -211,6 +216,7 @@ class LandsatProduct:
     earth_sun_distance_from: str
     bands: list = field(default_factory=list)
     raw: dict = field(default_factory=dict)
+    sun_check: dict | None = None
 
     def band(self, band_id):
         for b in self.bands:
@@ -227,7 +233,7 @@ class LandsatProduct:
                 "spacecraft": self.spacecraft, "sensor_id": self.sensor_id, "sensor": self.sensor,
                 "scene_id": self.scene_id, "date": self.date, "time_utc": self.time_utc,
                 "sun": {"azimuth_deg": self.sun_azimuth_deg, "elevation_deg": self.sun_elevation_deg,
-                        "source": "MTL SUN_AZIMUTH / SUN_ELEVATION (scene centre)"},
+                        "source": "MTL SUN_AZIMUTH / SUN_ELEVATION (scene centre)", "check": self.sun_check},
                 "earth_sun_distance_au": self.earth_sun_distance_au,
                 "earth_sun_distance_from": self.earth_sun_distance_from,
                 "units": {"gain": "W m^-2 sr^-1 um^-1 per DN", "offset": "W m^-2 sr^-1 um^-1",
@@ -316,6 +322,26 @@ def read_landsat_product(folder) -> LandsatProduct:
         esd_v = float(_position(0.0, 0.0, julian_day(t), 0.0, 69.0, False).distance_au)
         esd_from = "core.solar (Meeus ch. 25) at DATE_ACQUIRED + SCENE_CENTER_TIME (the MTL has no EARTH_SUN_DISTANCE)"
 
+    corners = [get(f"CORNER_{c}_{q}_PRODUCT", required=False) for c in ("UL", "UR", "LL", "LR") for q in ("LAT", "LON")]
+    sun_check = None
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in corners):
+        from .solar import sun_position
+        lat_c, lon_c = float(np.mean(corners[0::2])), float(np.mean(corners[1::2]))
+        if -90 <= lat_c <= 90 and -180 <= lon_c <= 180:
+            sp = sun_position(lat_c, lon_c, t)
+            daz = (float(az) - sp.azimuth_deg + 180.0) % 360.0 - 180.0
+            sun_check = {"latitude_deg": lat_c, "longitude_deg": lon_c, "azimuth_deg": sp.azimuth_deg,
+                         "elevation_deg": sp.elevation_deg, "d_azimuth_deg": daz,
+                         "d_elevation_deg": float(el) - sp.elevation_deg,
+                         "how": "core.solar at the mean of the MTL's CORNER_*_PRODUCT and the acquisition time"}
+            for key, diff in (("SUN_ELEVATION", sun_check["d_elevation_deg"]), ("SUN_AZIMUTH", daz)):
+                if abs(diff) > SUN_CHECK_DEG:
+                    raise SSMCInputError(
+                        f"inconsistent metadata: {key} {float(el if key == 'SUN_ELEVATION' else az):.4f} deg, but the "
+                        f"sun at the scene centre ({lat_c:.3f}, {lon_c:.3f}) deg on DATE_ACQUIRED {date} "
+                        f"SCENE_CENTER_TIME {tstr} is at {sp.elevation_deg if key == 'SUN_ELEVATION' else sp.azimuth_deg:.4f} "
+                        f"deg ({diff:+.3f} deg; at most {SUN_CHECK_DEG} expected)", file=F, field=key)
+
     # the band table: FILE_NAME_BAND_n and RADIANCE_MULT/ADD_BAND_n must name the same bands
     def ids(prefix):
         return {k[len(prefix):] for k in flat if k.startswith(prefix)}
@@ -379,7 +405,7 @@ def read_landsat_product(folder) -> LandsatProduct:
     return LandsatProduct(folder=folder, mtl=mtl, spacecraft=spacecraft, sensor_id=sensor_id, sensor=sensor,
                           scene_id=str(scene_id), date=d.isoformat(), time_utc=t.isoformat().replace("+00:00", "Z"),
                           sun_azimuth_deg=float(az), sun_elevation_deg=float(el), earth_sun_distance_au=esd_v,
-                          earth_sun_distance_from=esd_from, bands=bands, raw=raw)
+                          earth_sun_distance_from=esd_from, bands=bands, raw=raw, sun_check=sun_check)
 
 
 def _band_key(b):
@@ -431,6 +457,24 @@ def on_dem_grid(shape, g, dem) -> bool:
     sx, sy = dem.georef["pixel_size_src"]
     return not (abs(g["x0"] - x0) > 0.01 * sx or abs(g["y0"] - y0) > 0.01 * sy
                 or abs(g["sx"] - sx) > 1e-6 * sx or abs(g["sy"] - sy) > 1e-6 * sy)
+
+
+def _sun_at_dem_centre(dem, time_utc):
+    """core.solar's sun (deg) at the DEM's centre and the acquisition time, for the record (the
+    readers use the product's own sun angles); None where the DEM has no CRS PROJ knows."""
+    from .georef import crs_transformer
+    from .solar import sun_position
+    wkt = dem.georef.get("crs_wkt")
+    if not wkt:
+        return None
+    try:
+        lon, lat = crs_transformer(wkt, "EPSG:4326").transform(*dem.origin)
+        sp = sun_position(lat, lon, time_utc)
+    except Exception:            # PROJ cannot place it: nothing to record
+        return None
+    return {"latitude_deg": float(lat), "longitude_deg": float(lon), "azimuth_deg": sp.azimuth_deg,
+            "elevation_deg": sp.elevation_deg, "how": "core.solar at the DEM's centre and the acquisition time "
+            "(for comparison: the product's SUN_AZIMUTH / SUN_ELEVATION are used)"}
 
 
 def _load_dem(dem, dem_options):
@@ -496,9 +540,13 @@ def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, s
 # --- Landsat Level-1 --------------------------------------------------------------------------------
 
 def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0), noise_dn=NOISE_DN,
-                    h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None):
+                    h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None,
+                    sun="product"):
     """A Landsat Level-1 product folder and its DEM -> core.classify.Image (module doc).
-    atmosphere_file: the file `atmosphere` was read from, named in its errors (None: none)."""
+    atmosphere_file: the file `atmosphere` was read from, named in its errors (None: none).
+    sun: "product" (the MTL's SUN_AZIMUTH / SUN_ELEVATION, for the scene centre) or "dem_centre"
+    (core.solar at the DEM's centre and SCENE_CENTER_TIME: on the shared subset, 64 km from the
+    scene centre, 0.44 deg higher and 0.48 deg further east than the MTL's)."""
     from . import classify_inputs as V
     from .classify import check_radiance
     from .rasters import read_geotiff
@@ -559,12 +607,21 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
                        "unit": "W m^-2 sr^-1 um^-1"}
         nodata[name] = {"pixels": int(mask.sum()), "values": how}
     noise = _noise_model(names, [b.gain for b in chosen], nd)
+    sun_here = _sun_at_dem_centre(dem, prod.time_utc)
+    if sun not in ("product", "dem_centre"):
+        raise SSMCInputError(f"unknown sun {sun!r} (product or dem_centre)", field="sun")
+    if sun == "dem_centre" and sun_here is None:
+        raise SSMCInputError("the DEM has no CRS PROJ can place: the sun at its centre is unknown", file=dem.source,
+                             field="sun")
+    s_az, s_el = ((prod.sun_azimuth_deg, prod.sun_elevation_deg) if sun == "product"
+                  else (sun_here["azimuth_deg"], sun_here["elevation_deg"]))
     img = _finish_image(dem=dem, planes=planes, names=names, bandset=bandset, srf_rec=srf_rec, full_bands=full,
-                        sun_az=prod.sun_azimuth_deg, sun_el=prod.sun_elevation_deg, view=view,
+                        sun_az=s_az, sun_el=s_el, view=view,
                         atmosphere=atmosphere, distance_factor=1.0 / prod.earth_sun_distance_au ** 2, noise=noise,
                         h_function=h_function, source=F, file=F, atmosphere_file=atmosphere_file,
                         meta={"format": "landsat-l1", "input": "at-sensor radiance (Level-1 DN calibrated with the "
                               "MTL's RADIANCE_MULT / RADIANCE_ADD)", "product": prod.to_dict(), "calibration": calib,
+                              "sun_at_dem_centre": sun_here, "sun_used": sun,
                               "nodata": nodata, **({"bands_resampled": resampled} if resampled else {}),
                               "view": {"zenith_deg": view[0], "azimuth_deg": view[1],
                                        "note": "orthographic; Landsat looks within 7.5 deg of nadir"}})

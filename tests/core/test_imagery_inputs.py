@@ -483,3 +483,33 @@ def test_collection2_oli_product(shared_dir, tmp_path):
     for k, (b, g, o) in enumerate((("4", 1.0291e-02, -51.45559), ("5", 6.2976e-03, -31.48843))):
         np.testing.assert_allclose(img.radiance[..., k], g * dn[b].astype(np.int64) + o, rtol=6e-8, atol=1e-5)
     assert img.meta["atmosphere"]["model"]["earth_sun_distance_factor"] == pytest.approx(1 / 1.01285 ** 2, rel=1e-12)
+
+
+@pytest.mark.parametrize("old,new,field", [
+    (b"SCENE_CENTER_TIME = 13:00:47.3750190Z", b"SCENE_CENTER_TIME = 14:00:47.3750190Z", "SUN_ELEVATION"),
+    (b"DATE_ACQUIRED = 1988-08-14", b"DATE_ACQUIRED = 1988-02-14", "SUN_ELEVATION"),
+    (b"SUN_AZIMUTH = 61.96724978", b"SUN_AZIMUTH = 241.96724978", "SUN_AZIMUTH"),
+])
+def test_sun_inconsistent_with_date_time_and_place_refused(product, old, new, field):
+    """The MTL's sun agrees with core.solar at the mean of its corners and its time to 0.015 deg; an
+    hour off (15 deg of hour angle), February for August, the azimuth turned by 180 deg: refused."""
+    assert abs(I.read_landsat_product(product).sun_check["d_elevation_deg"]) < 0.01
+    _edit(product, old, new)
+    _refused(product, field, words=("inconsistent metadata",))
+
+
+def test_sun_at_the_dem_centre(shared_dir):
+    """sun="dem_centre": pvlib's SPA at the DEM's centre (transformed to lon/lat by pyproj here) and
+    the MTL's time, within core.solar's 0.01 deg of SPA."""
+    import pandas as pd
+    import pvlib
+    from pyproj import Transformer
+    folder = shared_dir / "data" / SCENE
+    img = I.read_landsat_l1(folder, folder / "srtm_dem.tif", sun="dem_centre")
+    # the DEM's centre: between its cells 143/144 (287 columns) and at cell 154.5 (310 rows)
+    lon, lat = Transformer.from_crs("EPSG:32622", "EPSG:4326", always_xy=True).transform(
+        619410.0 + 143 * 30.0, -410220.0 - 154.5 * 30.0)
+    sp = pvlib.solarposition.spa_python(pd.DatetimeIndex(["1988-08-14T13:00:47.375Z"]), lat, lon)
+    assert 90.0 - img.sun_zenith_deg == pytest.approx(float(sp["elevation"].iloc[0]), abs=0.01)
+    assert img.meta["geometry"]["sun_azimuth_deg"] == pytest.approx(float(sp["azimuth"].iloc[0]), abs=0.01)
+    assert img.meta["sun_used"] == "dem_centre"
