@@ -513,3 +513,26 @@ def test_sun_at_the_dem_centre(shared_dir):
     assert 90.0 - img.sun_zenith_deg == pytest.approx(float(sp["elevation"].iloc[0]), abs=0.01)
     assert img.meta["geometry"]["sun_azimuth_deg"] == pytest.approx(float(sp["azimuth"].iloc[0]), abs=0.01)
     assert img.meta["sun_used"] == "dem_centre"
+
+
+def test_geographic_band_on_a_projected_dem(product):
+    """Band 4 delivered in lon/lat (EPSG:4326, 0.0005 deg cells) over the UTM DEM, DN = 1 + column:
+    bilinear interpolation reproduces a field linear in longitude exactly, so each DEM cell's radiance
+    is gain (1 + (lon - lon_0) / 0.0005) + offset at its centre's longitude (pyproj here)."""
+    from pyproj import Transformer
+    to_ll = Transformer.from_crs("EPSG:32622", "EPSG:4326", always_xy=True)
+    xs = 619410.0 + 30.0 * np.arange(287)
+    ys = -410220.0 - 30.0 * np.arange(310)
+    X, Y = np.meshgrid(xs, ys)
+    LON, LAT = to_ll.transform(X, Y)
+    d = 0.0005
+    lon0, lat0 = LON.min() - 2 * d, LAT.max() + 2 * d
+    nx = int(np.ceil((LON.max() - lon0) / d)) + 3
+    ny = int(np.ceil((lat0 - LAT.min()) / d)) + 3
+    dn = np.broadcast_to(1 + np.arange(nx)[None, :], (ny, nx)).astype(np.uint8)
+    write_geotiff(product / f"{STEM}_B4.TIF", dn, x_ul=lon0 - d / 2, y_ul=lat0 + d / 2, sx=d, sy=d, epsg=4326,
+                  geographic=True, nodata=255)
+    img = I.read_landsat_l1(product, product / "srtm_dem.tif", bands=["4"])
+    assert "through PROJ" in img.meta["bands_resampled"]["B4"]["resampled"]
+    want = GAIN["4"] * (1.0 + (LON - lon0) / d) + OFFSET["4"]
+    np.testing.assert_allclose(img.radiance[..., 0], want, rtol=1e-6)     # float32 storage: 6e-8
