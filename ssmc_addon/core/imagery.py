@@ -500,7 +500,7 @@ def _noise_model(names, gains, noise_dn):
 
 def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, sun_el, view, atmosphere,
                   distance_factor, noise, h_function, source, meta, file, radiance_for_dark=True,
-                  atmosphere_file=None):
+                  atmosphere_file=None, band_where=None):
     """Geometry, atmosphere and the Image (shared by both readers)."""
     from . import atmosphere as A
     from . import classify_inputs as V
@@ -511,6 +511,15 @@ def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, s
     t = terrain_geometry(dem, math.radians(sun_az), math.radians(sun_el), math.radians(vz), math.radians(vaz))
     rad = np.stack(planes, -1)
     valid = t["valid"] & np.all(np.isfinite(rad), -1)
+    if not valid.any():
+        if not t["valid"].any():
+            raise SSMCInputError("the DEM has no valid sample", file=dem.source, field="dem")
+        fin = [int(np.isfinite(rad[..., k])[t["valid"]].sum()) for k in range(rad.shape[-1])]
+        k = int(np.argmin(fin))
+        f, fld = band_where[k] if band_where else (file, names[k])
+        raise SSMCInputError(f"no valid pixel: band {names[k]} has data in {fin[k]} of the "
+                             f"{int(t['valid'].sum())} DEM cells with elevation (nodata everywhere else)",
+                             file=f, field=fld)
     cfg = A.check_config(atmosphere, names, file=atmosphere_file)
     mean_z = float(np.nanmean(dem.elevation_m))
     dark = {n: rad[..., k][valid] for k, n in enumerate(names)} if radiance_for_dark else None
@@ -619,6 +628,7 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
                         sun_az=s_az, sun_el=s_el, view=view,
                         atmosphere=atmosphere, distance_factor=1.0 / prod.earth_sun_distance_au ** 2, noise=noise,
                         h_function=h_function, source=F, file=F, atmosphere_file=atmosphere_file,
+                        band_where=[(prod.folder / b.file, f"FILE_NAME_BAND_{b.band_id}") for b in chosen],
                         meta={"format": "landsat-l1", "input": "at-sensor radiance (Level-1 DN calibrated with the "
                               "MTL's RADIANCE_MULT / RADIANCE_ADD)", "product": prod.to_dict(), "calibration": calib,
                               "sun_at_dem_centre": sun_here, "sun_used": sun,
@@ -630,8 +640,12 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
         check_radiance(img)
     except SSMCInputError as exc:
         k = next((i for i, n in enumerate(names) if f"'{n}'" in exc.message), None)
-        raise SSMCInputError(f"after calibration: {exc.message}", file=F,
-                             field=f"RADIANCE_ADD_BAND_{chosen[k].band_id}" if k is not None else exc.field) from None
+        if k is None:
+            raise SSMCInputError(exc.message, file=F, field="bands") from None
+        if "negative radiance" in exc.message:
+            raise SSMCInputError(f"after calibration: {exc.message}", file=F,
+                                 field=f"RADIANCE_ADD_BAND_{chosen[k].band_id}") from None
+        raise SSMCInputError(exc.message, file=prod.folder / chosen[k].file, field=f"FILE_NAME_BAND_{chosen[k].band_id}") from None
     return img
 
 
@@ -756,7 +770,7 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
                          sun_az=az, sun_el=el, view=view, atmosphere={**(atmosphere or {}), "bands": over,
                                                                       "path_radiance": "none"},
                          distance_factor=1.0 / d_au ** 2, noise=noise, h_function=h_function, source=path, file=path,
-                         radiance_for_dark=False,
+                         radiance_for_dark=False, band_where=[(path, f"band {k + 1} ({n})") for k, n in enumerate(names)],
                          meta={"format": "reflectance-stack",
                                "input": "surface reflectance factors R (scale x stored + offset) converted to "
                                         "surface-leaving radiance L = R (J cos z + E_sky) / pi with SPECTRL2's J, "

@@ -536,3 +536,12 @@ def test_geographic_band_on_a_projected_dem(product):
     assert "through PROJ" in img.meta["bands_resampled"]["B4"]["resampled"]
     want = GAIN["4"] * (1.0 + (LON - lon0) / d) + OFFSET["4"]
     np.testing.assert_allclose(img.radiance[..., 0], want, rtol=1e-6)     # float32 storage: 6e-8
+
+
+def test_band_all_nodata_refused(product):
+    """Every pixel of band 5 no data: nothing to classify, refused naming that band's file."""
+    _write_band(product, 5, np.full((310, 287), 255))
+    with pytest.raises(SSMCInputError) as ei:
+        I.read_landsat_l1(product, product / "srtm_dem.tif")
+    assert ei.value.field == "FILE_NAME_BAND_5" and ei.value.file.endswith("_B5.TIF") and "no valid pixel" in str(ei.value)
+    assert "band B5 has data in 0 of the 88970" in ei.value.message
