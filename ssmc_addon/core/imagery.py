@@ -657,6 +657,26 @@ REFLECTANCE_SLACK = 0.05
 MAX_REFLECTANCE = 2.0
 
 
+def stack_band_id(sensor, name) -> str:
+    """core.srf's band id of a stack's band name: Landsat "B4", "SR_B4", "4" -> "4"; Sentinel-2
+    "B4", "B04" -> "B04", "B8A" stays; anything else is returned as it is (core.srf refuses it)."""
+    from .srf import BAND_LIMITS_UM
+    lim = BAND_LIMITS_UM.get(sensor, {})
+    n = str(name).strip()
+    if n in lim:
+        return n
+    m = re.fullmatch(r"(?:SR_)?B?(\d{1,2})", n, flags=re.IGNORECASE)
+    if m and sensor.startswith("LANDSAT") and str(int(m.group(1))) in lim:
+        return str(int(m.group(1)))
+    m = re.fullmatch(r"B?(\d{1,2}|8A)", n, flags=re.IGNORECASE)
+    if m and sensor.startswith("SENTINEL"):
+        g = m.group(1).upper()
+        bid = "B8A" if g == "8A" else f"B{int(g):02d}"
+        if bid in lim:
+            return bid
+    return n
+
+
 def gdal_band_names(path, nb):
     """Band descriptions of a GeoTIFF's GDAL_METADATA (tag 42112, <Item name="DESCRIPTION" sample="k"
     role="description">), or None."""
@@ -717,13 +737,7 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
                              file=path, field="band_names")
     if len(names_in) != spp:
         raise SSMCInputError(f"{len(names_in)} band names for {spp} bands", file=path, field="band_names")
-    lim = BAND_LIMITS_UM.get(sensor, {})
-    ids = []
-    for n in names_in:
-        bid = str(n)
-        if bid not in lim and bid.lstrip("Bb") in lim:      # Landsat "B4" -> band id "4"
-            bid = bid.lstrip("Bb")
-        ids.append(bid)
+    ids = [stack_band_id(sensor, n) for n in names_in]
     bandset, srf_rec = sensor_bands(sensor, ids, file=path)
     full = full_response_bands(bandset, srf_rec)
     names = list(bandset.names)

@@ -545,3 +545,25 @@ def test_band_all_nodata_refused(product):
         I.read_landsat_l1(product, product / "srtm_dem.tif")
     assert ei.value.field == "FILE_NAME_BAND_5" and ei.value.file.endswith("_B5.TIF") and "no valid pixel" in str(ei.value)
     assert "band B5 has data in 0 of the 88970" in ei.value.message
+
+
+def test_stack_band_names():
+    """Band names as products spell them, to core.srf's ids."""
+    f = I.stack_band_id
+    assert [f("LANDSAT_8_OLI", n) for n in ("SR_B4", "B4", "4", "sr_b7")] == ["4", "4", "4", "7"]
+    assert [f("SENTINEL_2A_MSI", n) for n in ("B4", "B04", "8A", "b8a")] == ["B04", "B04", "B8A", "B8A"]
+    assert f("SENTINEL_2A_MSI", "red") == "red"          # core.srf refuses it, naming the band
+
+
+def test_landsat_level2_stack(shared_dir, tmp_path):
+    """Landsat Collection 2 Level-2 surface reflectance (SR_B* names, scale 2.75e-5, offset -0.2)."""
+    dem = shared_dir / "data" / SCENE / "srtm_dem.tif"
+    R = np.full((310, 287), 0.12)
+    stored = np.rint((R + 0.2) / 2.75e-5)
+    _stack(tmp_path / "l2.tif", [stored, stored], ["SR_B4", "SR_B5"], dtype=np.uint16, nodata=0)
+    img = I.read_reflectance_stack(tmp_path / "l2.tif", dem, sensor="LANDSAT_8_OLI", sun=(60.0, 50.0),
+                                   date="2020-08-14", scale=2.75e-5, offset=-0.2)
+    assert list(img.bands.names) == ["B4", "B5"] and all(b.is_tabulated for b in img.bands)
+    cz = math.cos(math.radians(40.0))
+    got = img.radiance[..., 1] / ((img.direct[1] * cz + img.sky[1]) / math.pi)
+    np.testing.assert_allclose(got, stored * 2.75e-5 - 0.2, rtol=1e-6)
