@@ -13,7 +13,8 @@ Python API (stable; other modules build on it):
   sr^-1 um^-1 per DN, offset W m^-2 sr^-1 um^-1), QUANTIZE_CAL_MIN/MAX (DN), RADIANCE_MINIMUM/MAXIMUM,
   thermal or not. `LandsatProduct.to_dict()` is JSON-able (`product-info` prints it).
 - `read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0), noise_dn=NOISE_DN,
-  h_function="exact", resample="bilinear", dem_options=None) -> Image`: at-sensor radiance
+  h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None, sun="product")
+  -> Image`: at-sensor radiance
   L = RADIANCE_MULT x DN + RADIANCE_ADD (W m^-2 sr^-1 um^-1) of the reflective bands (default; `bands`
   a list of ids), on the DEM grid, with the DEM's per-pixel geometry (core.classify.terrain_geometry),
   the bands' spectral responses (core.srf), the atmosphere (core.atmosphere: SPECTRL2 irradiance,
@@ -29,6 +30,8 @@ Python API (stable; other modules build on it):
   surface-leaving radiance it stands for, L = R (J cos z + E_sky) / pi with SPECTRL2's J and E_sky
   for the sun and date given, T = 1 and L_path = 0 (the product is already at the surface); the
   record says so (`Image.meta["input"]`).
+- `stack_band_id(sensor, name)` (SR_B4 / B4 / B04 / B8A -> core.srf's id), `on_dem_grid(shape, g, dem)`,
+  `find_mtl(folder)`, `LandsatProduct.sun_check` (the MTL's sun against core.solar, SUN_CHECK_DEG).
 
 What the Image holds (core.classify.Image): radiance (ny, nx, nb) float32 W m^-2 sr^-1 um^-1 on the
 DEM grid (NaN: nodata), i / e / psi (deg), sun visibility, sky-view factor, valid = DEM has
