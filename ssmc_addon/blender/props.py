@@ -19,6 +19,10 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, Po
 
 from ..core import hfunc
 
+# declared in core.hfunc; at module level: bpy evaluates the annotations, and a comprehension
+# inside one cannot see module names on Python 3.11
+_H_ITEMS = [(m, *hfunc.H_CHOICES[m]) for m in hfunc.H_CHOICES]
+
 
 class SSMCSceneSettings(bpy.types.PropertyGroup):
     shader_method: EnumProperty(
@@ -33,7 +37,7 @@ class SSMCSceneSettings(bpy.types.PropertyGroup):
     h_function: EnumProperty(
         name="H-function",
         description="Chandrasekhar H-function used for multiple scattering",
-        items=[(m, *hfunc.H_CHOICES[m]) for m in hfunc.H_CHOICES],   # declared in core.hfunc
+        items=_H_ITEMS,
         default="exact")
     prune_tolerance: FloatProperty(
         name="Prune tolerance",
