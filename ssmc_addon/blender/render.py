@@ -400,8 +400,23 @@ def build(prep: Prepared, bscene, *, progress=None):
         cam_cfg["gsd_m"] = prep.gsd_m
     bounds = prep.camera_bounds if prep.camera_bounds is not None else scene_setup.terrain_bounds([ob])
     _cam, info = scene_setup.setup_camera(bscene, cam_cfg, bounds, sc["camera"]["resolution"])
-    info["terrain_gsd_m"] = target
+    info.update(terrain_spacing(prep, target))
     return ob, info
+
+
+def terrain_spacing(prep: Prepared, target) -> dict:
+    """The geometry block's mesh spacing as used: `terrain_target_gsd_m` the target the mesh was
+    decimated for (m; the scene's target_gsd_m or, unset, the camera's GSD; None: the DEM's own
+    posts), `terrain_gsd_m` the spacing of the mesh built (m: the DEM's post spacing times the
+    integer decimation factor, core.dem.decimation_factor; None on the flat plane) and
+    `terrain_decimation` the factor [ky, kx]."""
+    if prep.scene.flat:
+        return {"terrain_target_gsd_m": None, "terrain_gsd_m": None, "terrain_decimation": [1, 1]}
+    from ..core.dem import decimation_factor
+    ky, kx = decimation_factor(prep.dem, target)
+    dx, dy = (abs(float(v)) for v in prep.dem.pixel_size_m)
+    return {"terrain_target_gsd_m": None if target is None else float(target),
+            "terrain_gsd_m": max(kx * dx, ky * dy), "terrain_decimation": [int(ky), int(kx)]}
 
 
 def versions() -> dict:
@@ -511,9 +526,11 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
                                  exr_compression=cfg["output"].get("exr_compression", "piz"), threads=cfg["render"]["threads"])
 
 
-def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None) -> dict:
+def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None, verify=False) -> dict:
     """The `render` command: scene -> EXR + render.json + preview in `out_dir`, built in the current
-    Blender scene. Returns the paths. `prepared`: the result of `prepare(scene_cfg)` if done already."""
+    Blender scene. Returns the paths. `prepared`: the result of `prepare(scene_cfg)` if done already.
+    With `[render] accuracy` the adaptive render (blender.adaptive.render_accuracy) runs; `verify`:
+    it also measures its error against a reference render of a pixel sample (render.json)."""
     import bpy
 
     from ..core.atomic import output_run
@@ -521,19 +538,17 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
-    from .rungs import RUNG_RENDERERS, chosen_scene, describe
     block = scene_block(prep.scene)          # the user's scene (hash), before an automatic choice
     if block.get("dem") and prep.camera_bounds is None:   # the whole DEM (a tile's is a window)
         from ..core.classify_inputs import dem_record
         block["dem"] = dem_record(prep.dem, block["dem"]["sha256"])
-    prep, choice = chosen_scene(prep)        # [render] accuracy with method "auto" (core.methodchoice)
+    from ..core.methodchoice import check_accuracy
+    budget = check_accuracy(prep.scene["render"], file=prep.scene.path)   # refused before anything
     sc = prep.scene
     print(f"ssmc render: scene {sc['name']!r} hash {block['hash'][:12]}, {len(prep.bands)} bands, "
           f"codes {prep.codes}", file=stream, flush=True)
     w, h = sc["camera"]["resolution"]
     method, why = choose_method(sc["render"], file=sc.path)
-    if choice is not None:
-        why = describe(choice)
     est = estimate_render(w, h, len(prep.bands), sc["render"]["samples"], threads=sc["render"]["threads"],
                           dn=sc["sensor"]["dn"]["enabled"], method=method)
     print(f"ssmc render: estimate {describe_estimate(est)}"
@@ -541,21 +556,24 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
           file=stream, flush=True)
     with output_run(out_dir, what="render") as run:   # lock, recovery, private run folder
         bscene = bpy.context.scene
+        if budget is not None:        # [render] accuracy: the adaptive deferred render (blender.adaptive)
+            from .adaptive import render_accuracy
+            rendered, cam_info = render_accuracy(prep, bscene, budget, verify=verify, progress=progress,
+                                                 stream=stream, workdir=run.dir)
+            used = sc.to_dict()           # render.json's render block: the settings used
+            used["render"].update(samples=int(rendered.method["supersample"]) ** 2, h_function="exact",
+                                  band_precision=rendered.method["band_precision"], method="deferred")
+            paths = finish(out_dir, rendered, used, block, prep.bands, prep.illumination,
+                           prep.entries, prep.to_sun, prep.to_view, cam_info, run=run)
+            print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
+                  f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
+            return paths
         _ob, cam_info = build(prep, bscene)
         print(f"ssmc render: built terrain and scene in {time.perf_counter() - t0:.1f} s", file=stream,
               flush=True)
         job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
         print(f"ssmc render: method {why}", file=stream, flush=True)
-        if choice is not None and choice.settings["method"] in RUNG_RENDERERS:   # lambert, phong, realtime
-            from .deferred import sky_view_sampler
-            ortho = cam_info["projection"] == "orthographic"
-            rendered = RUNG_RENDERERS[choice.settings["method"]](bscene, job, samples=sc["render"]["samples"], reason=why,
-                                      h_function=sc["render"]["h_function"],
-                                      to_view=prep.to_view if ortho else None,
-                                      camera_location=None if ortho else cam_info["location_m"],
-                                      sky_view=sky_view_sampler(prep, cam_info.get("terrain_gsd_m"), stream=stream),
-                                      progress=progress, stream=stream, workdir=run.dir)
-        elif method == "deferred":
+        if method == "deferred":
             from .deferred import render_deferred, sky_view_sampler
             ortho = cam_info["projection"] == "orthographic"
             rendered = render_deferred(bscene, job, samples=sc["render"]["samples"],
@@ -572,8 +590,6 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
                 write_sky_view_attribute(_ob, prep, cam_info.get("terrain_gsd_m"), stream=stream)
             rendered = render_bands(bscene, job, progress=progress, stream=stream, workdir=run.dir)
             rendered.method = {"method": "passes", "method_reason": why}
-        if choice is not None:
-            rendered.method["auto"] = choice.record()
         paths = finish(out_dir, rendered, sc.data, block, prep.bands, prep.illumination,
                        prep.entries, prep.to_sun, prep.to_view, cam_info, run=run)
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "

@@ -2,13 +2,13 @@
 
 `render_lambert`: the Lambertian rung -- the deferred method's buffer render (blender.deferred) with
 every band from core.pareto.lambert_shade (a Lambertian of the same directional-hemispherical
-albedo as each Hapke material). `chosen_scene(prep)`: with `[render] accuracy` and method "auto",
-the scene with the settings of the rung core.methodchoice picks (mesh spacing resolved against
-the camera's GSD and the DEM's posts), and the choice to record in render.json.
+albedo as each Hapke material); `render_phong`, `render_realtime`: the real-time mapped materials
+(issue #17). They are rungs of the speed / accuracy chart (benchmarks/bench_pareto.py); `[render]
+accuracy` never picks them (it runs blender.adaptive, whose run-time error estimate needs the
+deferred method: core.methodchoice).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 
@@ -175,33 +175,3 @@ def _principled_of(code, entry, b3, h_function):
 
 #: the rungs a renderer runs through a render function of this module (core.methodchoice.PLUGIN_RUNGS)
 RUNG_RENDERERS = {"lambert": render_lambert, "phong": render_phong, "realtime": render_realtime}
-
-
-def chosen_scene(prep):
-    """(prep', choice) -- `prep` with the scene of the chosen rung, or (prep, None) without
-    `[render] accuracy` (core.methodchoice.choose). The rung's values pass the scene schema's
-    checks again (core.scene.check_override_value)."""
-    from ..core import methodchoice
-    from ..core.scene import check_override_value
-    sc = prep.scene
-    choice = methodchoice.choose(sc["render"], file=sc.path)
-    if choice is None:
-        return prep, None
-    px = None
-    if not sc.flat:
-        px = min(abs(float(prep.dem.pixel_size_m[0])), abs(float(prep.dem.pixel_size_m[1])))
-    ov = methodchoice.scene_overrides(choice, camera_gsd_m=prep.gsd_m, dem_pixel_m=px)
-    data = sc.to_dict()
-    for sec, kv in ov.items():
-        for k, v in kv.items():
-            data[sec][k] = check_override_value(sec, k, v, file=methodchoice.BOUNDS_FILE)
-    return dataclasses.replace(prep, scene=dataclasses.replace(sc, data=data)), choice
-
-
-def describe(choice) -> str:
-    s = choice.settings
-    return (f"auto ({choice.rung}): {s['method']}, shader {s['shader_method']}, H {s['h_function']}, prune "
-            f"{s['prune_tolerance']:g}, mesh {s['mesh']}{'' if s['mesh'] == 'full' else 'x GSD'}, "
-            f"{s['samples']} samples; predicted p99 {choice.predicted_p99:.2g} <= accuracy {choice.bound:g} "
-            f"(time {choice.time_ratio:.2f}x Principled)")
-

@@ -30,6 +30,9 @@ def add_arguments(parser) -> None:
                         help="override [camera] resolution (pixels)")
     parser.add_argument("--allow-large", action="store_true",
                         help="render even when the size estimate is over the budget (= [render] allow_large)")
+    parser.add_argument("--verify", action="store_true",
+                        help="with [render] accuracy: also measure the error against a reference render (the "
+                             "DEM's own mesh, exact H, 64 samples) of a pixel sample, recorded in render.json")
     parser.add_argument("--tiles", default=None, metavar="GRID",
                         help="GRID = NxM (N columns, M rows) or AUTO (tiles of at most 1024 px): render as tiles on "
                              "a Dask cluster, each tile with a halo for shadows and the sky-view horizon; "
@@ -66,7 +69,7 @@ def check_out_dir(out) -> Path:
     return out
 
 
-def render_file(scene_path, out, overrides=None) -> dict:
+def render_file(scene_path, out, overrides=None, *, verify=False) -> dict:
     from ..core.scene import load_scene
     sc = load_scene(scene_path, overrides=overrides)
     out = check_out_dir(out)
@@ -74,14 +77,14 @@ def render_file(scene_path, out, overrides=None) -> dict:
     from ..blender.render import prepare, render_scene_file
     prep = prepare(sc)                         # every input error before Blender data exists
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    return render_scene_file(sc, out, prepared=prep)
+    return render_scene_file(sc, out, prepared=prep, verify=verify)
 
 
 def run(args) -> int:
     if args.tiles is None:
         if args.scheduler is not None or args.local_workers is not None:
             raise SSMCInputError("needs --tiles", field="--scheduler" if args.scheduler else "--local-workers")
-        render_file(args.scene, args.out, overrides_from_args(args))
+        render_file(args.scene, args.out, overrides_from_args(args), verify=getattr(args, "verify", False))
         return 0
     from ..core.scaleout import run_tiled
     run_tiled(args.scene, args.out, args.tiles, scheduler=args.scheduler, local_workers=args.local_workers,

@@ -530,6 +530,18 @@ def _resample_nearest(codes, valid, g, dem, path):
 # --------------------------------------------------------------------------------------------
 # decimation and per-face codes
 # --------------------------------------------------------------------------------------------
+def decimation_factor(dem: DEM, target_gsd_m) -> tuple[int, int]:
+    """(ky, kx): the integer block factors `decimate` uses for `target_gsd_m` (m; None: (1, 1)).
+    The mesh's grid spacing is then (kx dx, ky dy) m."""
+    if target_gsd_m is None:
+        return 1, 1
+    t = _positive(target_gsd_m, file=dem.source, field="target_gsd_m")
+    ny, nx = dem.shape
+    kx = max(1, min(int(math.floor(t / dem.pixel_size_m[0] + 1e-9)), nx // 2))
+    ky = max(1, min(int(math.floor(t / dem.pixel_size_m[1] + 1e-9)), ny // 2))
+    return ky, kx
+
+
 def decimate(dem: DEM, target_gsd_m, classmap: ClassMap | None = None):
     """Coarsen to a ground sample distance as close to target_gsd_m as possible, never coarser.
 
@@ -540,14 +552,10 @@ def decimate(dem: DEM, target_gsd_m, classmap: ClassMap | None = None):
     of each block (ties -> the smallest code). Returns (dem, classmap, (ky, kx)); a factor of
     (1, 1) returns the inputs themselves.
     """
-    if target_gsd_m is None:
-        return dem, classmap, (1, 1)
-    t = _positive(target_gsd_m, file=dem.source, field="target_gsd_m")
-    ny, nx = dem.shape
-    kx = max(1, min(int(math.floor(t / dem.pixel_size_m[0] + 1e-9)), nx // 2))
-    ky = max(1, min(int(math.floor(t / dem.pixel_size_m[1] + 1e-9)), ny // 2))
+    ky, kx = decimation_factor(dem, target_gsd_m)
     if kx == 1 and ky == 1:
         return dem, classmap, (1, 1)
+    ny, nx = dem.shape
     my, mx = ny // ky, nx // kx
 
     def blocks(a):

@@ -1,21 +1,28 @@
-"""The automatic method choice (issue #14 item 3): `[render] accuracy` (relative, 99th percentile)
-with `[render] method = "auto"` renders with the cheapest rung of the ladder whose measured error
-bound is within it.
+"""The method bounds table and the starting point of a render with `[render] accuracy` (issues #14, #27).
 
-The ladder and its bounds are the table `ssmc_addon/data/method_bounds.json` written by
-`bench pareto` (benchmarks/bench_pareto.py, core.pareto.bounds_table): per rung its settings
-(render method, shader method, H choice, pruning tolerance, mesh spacing, samples), the worst
-99th-percentile / maximum relative error over the benchmark scenes and bands, and the worst render
-time as a ratio to a Principled BSDF render of the same scene. The table is parsed (JSON), never
-executed; a malformed one is an SSMCInputError naming the file, the rung and the field.
+`[render] accuracy = A` (relative p99, in (ACCURACY_MIN, ACCURACY_MAX] = (0, 1]) with method "auto"
+or "deferred" runs the adaptive deferred render (blender.adaptive): it estimates its own error on
+the scene being rendered (core.accuracy) and refines until the estimate meets A, or exits 2. This
+module gives it its starting point only (`starting_guess`): the cheapest deferred rung of the
+table `ssmc_addon/data/method_bounds.json` whose measured p99 is within A *and* whose recorded
+conditions (bounces, projection, view zenith and sun elevation ranges, SSMC codes: the benchmark
+scenes it was measured on) cover the scene; else DEFAULT_GUESS. A bound is never applied outside
+those conditions, and never as the final word. `check_accuracy` refuses what the estimate does not
+cover (method "passes", max_bounces > 0, sky_view "ao"), before anything is built.
 
-Rungs a renderer can execute: RENDER_METHODS. The cheap end of the ladder is the Lambertian rung
-(`lambert`: the same directional-hemispherical albedo, core.pareto.lambert_shade) and the real-time
-mapped materials of issue #17 (PLUGIN_RUNGS: `phong`, `realtime`; core.rtrung), all rendered by
-blender.rungs.RUNG_RENDERERS.
+The table is written by `bench pareto --write-table` (benchmarks/bench_pareto.py,
+core.pareto.bounds_table): per rung its settings (render method, shader method, H choice, pruning
+tolerance, mesh spacing, samples), the worst 99th-percentile / maximum relative error over the
+benchmark scenes and bands, the worst median CPU-time ratio to a Principled BSDF render of the same
+scene, and the conditions; the file records the command, commit and machine. It is parsed (JSON),
+never executed; a malformed one is an SSMCInputError naming the file, the rung and the field.
+The rungs other than "deferred" (the Lambertian rung, the real-time mapped materials of issue #17:
+PLUGIN_RUNGS, blender.rungs.RUNG_RENDERERS; per-pass shaders) are in the table for the speed /
+accuracy chart; the adaptive render has no run-time estimate for them, so `accuracy` never picks them.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from ..errors import SSMCInputError
@@ -43,24 +50,37 @@ _SETTING_KEYS = {"method": str, "shader_method": str, "h_function": str, "prune_
                  "mesh": (str, int), "samples": int}
 
 
+#: the accuracy range the schema (core.scene: [render] accuracy), this table and docs/benchmarks.md
+#: agree on: a relative p99 error in (ACCURACY_MIN, ACCURACY_MAX] (1 = 100 %)
+ACCURACY_MIN, ACCURACY_MAX = 0.0, 1.0
+
+#: the starting guess where no measured rung applies: the renderer's default mesh (1 x the camera's
+#: GSD) and 4 point samples per pixel (2 x 2)
+DEFAULT_GUESS = {"mesh": 1, "samples": 4}
+
+
 @dataclass(frozen=True)
-class Choice:
-    """The chosen rung: its name and settings, the predicted error (the rung's measured p99 and
-    maximum relative error) and the bound asked for ([render] accuracy), the predicted time ratio."""
-    rung: str
-    settings: dict
-    predicted_p99: float
-    predicted_max: float
-    bound: float
-    time_ratio: float
-    considered: int
+class Guess:
+    """Where the adaptive render starts (blender.adaptive): a mesh spacing and samples per pixel,
+    from the cheapest applicable deferred rung of the table whose measured p99 is within the budget,
+    or DEFAULT_GUESS with the reason none applied."""
+    mesh: object
+    samples: int
+    rung: str | None
+    why: str
+    table_sha256: str | None
 
     def record(self) -> dict:
-        """The render.json block."""
-        return {"rung": self.rung, "settings": dict(self.settings), "accuracy_bound": self.bound,
-                "predicted_error_p99": self.predicted_p99, "predicted_error_max": self.predicted_max,
-                "predicted_time_ratio": self.time_ratio, "rungs_considered": self.considered,
-                "table": BOUNDS_FILE.name}
+        return {"mesh": self.mesh, "samples": self.samples, "rung": self.rung, "why": self.why,
+                "table": BOUNDS_FILE.name, "table_sha256": self.table_sha256}
+
+
+def table_sha256(path=None) -> str:
+    """SHA-256 of the bounds table file (render.json render.auto records it)."""
+    import hashlib
+    path = BOUNDS_FILE if path is None else path
+    with open(path, "rb") as fh:
+        return hashlib.sha256(fh.read(4 << 20)).hexdigest()
 
 
 def load_bounds(path=None) -> dict:
@@ -92,44 +112,90 @@ def load_bounds(path=None) -> dict:
         if s["mesh"] not in MESHES:
             raise SSMCInputError(f"settings.mesh {s['mesh']!r} is not one of {MESHES}", file=path, entry=entry,
                                  field="settings.mesh")
+    rng = doc.get("accuracy_range")
+    if rng is not None and rng != [ACCURACY_MIN, ACCURACY_MAX]:
+        raise SSMCInputError(f"accuracy_range {rng!r} differs from the scene schema's "
+                             f"[{ACCURACY_MIN:g}, {ACCURACY_MAX:g}]", file=path, field="accuracy_range")
     return doc
 
 
-def choose(render_cfg: dict, table: dict | None = None, *, file=None) -> Choice | None:
-    """The cheapest rung predicted within `[render] accuracy` (None when accuracy is not set or
-    the method is not "auto": the scene's own settings are used). Rungs are limited to what the
-    scene allows: with max_bounces > 0 or sky_view "ao" only per-pass ("passes") rungs."""
+def check_accuracy(render_cfg: dict, *, file=None) -> float | None:
+    """The budget of `[render] accuracy` where it applies, None where it is unset. Refused
+    (SSMCInputError naming `[render] accuracy`, before anything is built): method "passes" (the
+    estimate needs the deferred method's point samples; "auto" and "deferred" both run the adaptive
+    deferred render), max_bounces > 0 and sky_view "ao" (the estimate's reference is single
+    scattering with the DEM's sky-view factor), a value outside (ACCURACY_MIN, ACCURACY_MAX]."""
     acc = render_cfg.get("accuracy")
-    if acc is None or render_cfg.get("method", "auto") != "auto":
+    if acc is None:
         return None
-    table = load_bounds() if table is None else table
-    allowed = set(RENDER_METHODS) | set(PLUGIN_RUNGS)
-    if int(render_cfg.get("max_bounces", 0)) > 0 or render_cfg.get("sky_view", "dem") == "ao":
-        allowed = {"passes"}
-    cands = [r for r in table["rungs"] if r["settings"]["method"] in allowed]
-    ok = [r for r in cands if r["p99"] <= acc]
-    if not ok:
-        best = min((r["p99"] for r in cands), default=None)
-        raise SSMCInputError(f"no method is known to reach accuracy {acc:g} (the best measured p99 relative "
-                             f"error of the allowed rungs is {best:.3g})" if best is not None else
-                             "no rung of the bounds table applies to this scene", file=file, entry="[render]",
-                             field="accuracy")
-    r = min(ok, key=lambda r: (r["time_ratio"], r["p99"]))
-    return Choice(rung=r["rung"], settings=dict(r["settings"]), predicted_p99=float(r["p99"]),
-                  predicted_max=float(r["max"]), bound=float(acc), time_ratio=float(r["time_ratio"]),
-                  considered=len(cands))
+    def bad(msg):
+        return SSMCInputError(msg, file=file, entry="[render]", field="accuracy")
+    if isinstance(acc, bool) or not isinstance(acc, (int, float)) or not (ACCURACY_MIN < acc <= ACCURACY_MAX):
+        raise bad(f"{acc!r} is out of range: must be > {ACCURACY_MIN:g} and <= {ACCURACY_MAX:g} (relative p99)")
+    m = render_cfg.get("method", "auto")
+    if m == "passes":
+        raise bad("accuracy needs method 'auto' or 'deferred' (the error estimate is made from the deferred "
+                  "method's point samples); method 'passes' has none: unset accuracy or the method")
+    if int(render_cfg.get("max_bounces", 0)) > 0:
+        raise bad(f"accuracy is estimated against single scattering (max_bounces 0); max_bounces "
+                  f"{render_cfg['max_bounces']} is outside it: unset accuracy or set max_bounces 0")
+    if render_cfg.get("sky_view", "dem") == "ao":
+        raise bad("accuracy is estimated with the DEM's sky-view factor (sky_view 'dem'); sky_view 'ao' is "
+                  "outside it")
+    return float(acc)
 
 
-def scene_overrides(choice: Choice, *, camera_gsd_m: float | None, dem_pixel_m: float | None) -> dict:
-    """The [render] / [terrain] values the chosen rung sets (as core.scene overrides)."""
-    s = choice.settings
-    r = {"shader_method": s["shader_method"], "h_function": s["h_function"],
-         "prune_tolerance": float(s["prune_tolerance"]), "samples": int(s["samples"]),
-         "method": "passes" if s["method"] == "passes" else "deferred"}
-    t = {}
-    if s["mesh"] == "full":
-        if dem_pixel_m is not None:
-            t["target_gsd_m"] = float(dem_pixel_m)
-    elif camera_gsd_m is not None:
-        t["target_gsd_m"] = float(s["mesh"]) * float(camera_gsd_m)
-    return {"render": r, **({"terrain": t} if t else {})}
+def scene_conditions(render_cfg: dict, camera_cfg: dict, sun_cfg: dict, codes) -> dict:
+    """The conditions a bound is measured under / applied to: bounces, projection, view zenith,
+    sun elevation (deg) and the SSMC codes present."""
+    return {"max_bounces": int(render_cfg.get("max_bounces", 0)), "projection": camera_cfg["projection"],
+            "view_zenith_deg": float(camera_cfg["view_zenith_deg"]),
+            "sun_elevation_deg": float(sun_cfg["resolved_elevation_deg"]),
+            "codes": sorted(int(c) for c in codes)}
+
+
+def outside_conditions(rung: dict, cond: dict) -> str | None:
+    """Why rung `rung`'s measured bound does not apply to a scene of conditions `cond` (None: it
+    applies). A rung without recorded conditions never applies."""
+    rc = rung.get("conditions")
+    if not isinstance(rc, dict):
+        return "the table records no conditions for it"
+    if cond["max_bounces"] not in rc.get("max_bounces", []):
+        return f"max_bounces {cond['max_bounces']} not among the measured {rc.get('max_bounces')}"
+    if cond["projection"] not in rc.get("projection", []):
+        return f"projection {cond['projection']} not among the measured {rc.get('projection')}"
+    for f in ("view_zenith_deg", "sun_elevation_deg"):
+        lo, hi = rc.get(f, [math.inf, -math.inf])
+        if not (lo <= cond[f] <= hi):
+            return f"{f} {cond[f]:g} outside the measured {lo:g}-{hi:g}"
+    extra = sorted(set(cond["codes"]) - set(rc.get("codes", [])))
+    if extra:
+        return f"SSMC codes {extra} never measured"
+    return None
+
+
+def starting_guess(budget: float, cond: dict, table: dict | None = None, *, path=None) -> Guess:
+    """The adaptive render's starting point (Guess): the cheapest deferred rung (by time ratio) whose
+    measured p99 is within `budget` and whose conditions cover `cond`; DEFAULT_GUESS otherwise."""
+    path = BOUNDS_FILE if path is None else path
+    table = load_bounds(path) if table is None else table
+    sha = table_sha256(path)
+    why_not = []
+    ok = []
+    for r in table["rungs"]:
+        if r["settings"]["method"] != "deferred":
+            continue
+        w = outside_conditions(r, cond)
+        if w is not None:
+            why_not.append(f"{r['rung']}: {w}")
+        elif r["p99"] <= budget:
+            ok.append(r)
+    if ok:
+        r = min(ok, key=lambda r: (r["time_ratio"], r["p99"]))
+        s = r["settings"]
+        return Guess(mesh=s["mesh"], samples=max(int(s["samples"]), DEFAULT_GUESS["samples"]), rung=r["rung"],
+                     why=f"table rung {r['rung']} (measured p99 {r['p99']:.3g} <= {budget:g}, conditions cover "
+                         "the scene)", table_sha256=sha)
+    why = "no deferred rung of the table within the budget applies" + (f" ({why_not[0]})" if why_not else "")
+    return Guess(mesh=DEFAULT_GUESS["mesh"], samples=DEFAULT_GUESS["samples"], rung=None, why=why,
+                 table_sha256=sha)

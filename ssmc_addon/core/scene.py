@@ -189,10 +189,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lut_tolerance": Key(_NUM, 1e-3, "relative", "shader_method 'lut': largest interpolation error of "
                              "the baked table against the core (measured per build); above it the material "
                              "uses the 'svm' node group", lo=1e-6, hi=1.0),
-        "accuracy": Key(_NUM, None, "relative", "with method 'auto': render with the cheapest combination "
-                        "(method, H choice, pruning, mesh spacing, samples) whose measured 99th-percentile "
-                        "relative error is within this (core.methodchoice, docs/benchmarks.md); unset: the "
-                        "settings above", nullable=True, lo=0.0, lo_open=True, hi=1.0),
+        "accuracy": Key(_NUM, None, "relative", "p99 relative error budget per band, in (0, 1]: with method "
+                        "'auto' or 'deferred' the render estimates its own error on this scene and refines "
+                        "mesh and samples until the estimate meets it, or exits 2 (core.accuracy, "
+                        "blender.adaptive, docs/render.md); unset: the settings above",
+                        nullable=True, lo=0.0, lo_open=True, hi=1.0),
     },
     "output": {
         "exr": Key((str,), "radiance.exr", "file name", "multi-channel float32 OpenEXR"),

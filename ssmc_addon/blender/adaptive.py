@@ -1,0 +1,402 @@
+"""The adaptive render of `[render] accuracy` (issue #27): the deferred method estimating its own
+error on the scene being rendered and refining until the estimate meets the budget.
+
+`render_accuracy(prep, bscene, budget, ...)` (called by blender.render.render_scene_file inside the
+output folder's run, so a refusal leaves nothing written):
+
+1. Starting point: core.methodchoice.starting_guess -- the cheapest deferred rung of the bounds
+   table within the budget whose measured conditions cover this scene, else 1 x the camera's GSD at
+   4 samples per pixel. Only the mesh spacing and the samples are taken from it; H is exact.
+2. Mesh: the DEM's own mesh is built (it frames the camera, as the reference's does). Where the
+   starting mesh is coarser (its decimation factor > 1), it is built beside it and both are sampled
+   at every pixel centre (1 point sample per pixel each, the same camera); the 99.5th percentile of
+   the relative difference over the interior pixels is the mesh part of the estimate
+   (core.accuracy). The coarse mesh is kept when that part is at most half the budget, else the
+   render uses the DEM's own mesh (mesh part 0).
+3. Samples: the buffers of the chosen mesh at k x k point samples per pixel (k from the starting
+   samples, at least 2), every sample shaded (core.deferred.shade per sample), the pixel mean and
+   its standard error; the sampling part is core.accuracy.sampling_quantile over the interior
+   pixels. While the sum of the parts is over the budget, the pixels whose own error may exceed
+   what the budget leaves (core.accuracy.refine_mask) -- e.g. the glint material's -- are rendered
+   again at the next k of core.accuracy.K_LEVELS (2, 4, 8, 16 per side: 4 ... 256 samples), in one
+   Cycles render cropped to their bounding box (render border), and only they are shaded. Other
+   pixels keep their samples.
+4. Stop when the estimate meets the budget; past k = 16 it exits 2 (SSMCInputError naming
+   `[render] accuracy`) with the best estimate, the seconds spent and the samples per pixel the
+   sampling part would need (its standard error falls as 1/sqrt(samples)).
+5. `verify`: the reference (DEM mesh, exact H, 64 point samples, float64) rendered on a pixel
+   sample -- VERIFY_WINDOWS windows of VERIFY_WINDOW_PX px at seeded positions -- and core.pareto's
+   error of the render against it over the windows' interior pixels, per band, recorded beside the
+   estimate.
+
+render.json `render.auto` records the budget and the estimate per band with how each part was made,
+the starting guess (and the table's SHA-256), the settings used (mesh spacing, H, precision, the
+samples per pixel: how many pixels at each level, per material), every step's seconds, and the
+verification.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+#: the verification's pixel sample: windows of this many pixels per side, at most this many windows
+VERIFY_WINDOW_PX = 8
+VERIFY_WINDOWS = 4
+VERIFY_SEED = 27
+#: the reference's point samples per pixel side (64 samples: core.pareto, bench_pareto)
+REFERENCE_K = 8
+
+
+class _border:
+    """Context: Cycles renders only the pixel box [x0, x1) x [y0, y1) (rows from the top), cropped;
+    restores the scene's border settings on exit. The fractions are placed a quarter of a buffer
+    pixel inside so that Blender's rounding lands on the box's pixel edges at k x the resolution."""
+
+    def __init__(self, scene, box, k):
+        self.scene, self.box, self.k = scene, box, int(k)
+
+    def __enter__(self):
+        rs = self.scene.render
+        self.saved = (rs.use_border, rs.use_crop_to_border, rs.border_min_x, rs.border_max_x,
+                      rs.border_min_y, rs.border_max_y)
+        if self.box is None:
+            return self
+        x0, x1, y0, y1 = self.box
+        W, H, K = rs.resolution_x, rs.resolution_y, self.k
+        rs.use_border = True
+        rs.use_crop_to_border = True
+        rs.border_min_x = (x0 * K + 0.25) / (W * K)
+        rs.border_max_x = (x1 * K + 0.25) / (W * K)
+        rs.border_max_y = 1.0 - (y0 * K - 0.25) / (H * K)
+        rs.border_min_y = 1.0 - (y1 * K - 0.25) / (H * K)
+        return self
+
+    def __exit__(self, *exc):
+        rs = self.scene.render
+        (rs.use_border, rs.use_crop_to_border, rs.border_min_x, rs.border_max_x, rs.border_min_y,
+         rs.border_max_y) = self.saved
+        return False
+
+
+class _Ctx:
+    """What every step needs: the scene, the job, the view and the sky-view samplers per mesh."""
+
+    def __init__(self, prep, bscene, job, cam_info, threads, precision, workdir):
+        self.prep, self.bscene, self.job, self.cam_info = prep, bscene, job, cam_info
+        self.threads, self.precision, self.workdir = threads, precision, workdir
+        ortho = cam_info["projection"] == "orthographic"
+        self.to_view = prep.to_view if ortho else None
+        self.camera_location = None if ortho else cam_info["location_m"]
+        self.seconds = {"cycles": 0.0, "shading": 0.0}
+
+    def buffers(self, k, box=None, show=None, hide=()):
+        """Point-sample buffers at k x k per pixel over `box` (None: the whole image), with the
+        objects in `hide` left out of the render."""
+        from .deferred import render_buffers
+        t = time.perf_counter()
+        saved = [(ob, ob.hide_render) for ob in hide]
+        try:
+            for ob in hide:
+                ob.hide_render = True
+            with _border(self.bscene, box, k):
+                buf = render_buffers(self.bscene, k, sun_name=self.job.sun_name, workdir=self.workdir)
+        finally:
+            for ob, h in saved:
+                ob.hide_render = h
+        self.seconds["cycles"] += time.perf_counter() - t
+        return buf
+
+    def shade_samples(self, buf, sky_view, only=None, precision=None):
+        """Radiance per point sample (K ny, K nx, nb) of `buf` (exact H), only where `only` (a
+        per-sample bool mask) is true (0 elsewhere)."""
+        from ..core import deferred as cd
+        t = time.perf_counter()
+        cov = buf.alpha > 0.5
+        if only is not None:
+            cov = cov & only
+        b1 = cd.Buffers(normal=buf.normal, position=buf.position, code=np.where(cov, buf.code, -1),
+                        sun=buf.sun, alpha=np.where(cov, 1.0, 0.0), k=1)
+        vd = None
+        fn = sky_view[0] if sky_view is not None else None
+        if fn is not None and np.any(np.asarray(self.job.sky) > 0) and cov.any():
+            vd = np.full(cov.shape, np.nan)
+            vd[cov] = fn(buf.position[cov])
+        sh = cd.shade(b1, self.job.params, bands=self.job.bands, direct=self.job.direct, sky=self.job.sky,
+                      to_sun=self.job.to_sun, to_view=self.to_view, camera_location=self.camera_location,
+                      h_function="exact", temperature_k=self.job.temperature_k, sky_view=vd,
+                      threads=self.threads, precision=precision or self.precision)
+        self.seconds["shading"] += time.perf_counter() - t
+        return sh.radiance, vd
+
+
+def _expand(mask, k):
+    """Per-pixel bool (ny, nx) -> per-sample (k ny, k nx)."""
+    return np.repeat(np.repeat(mask, k, axis=0), k, axis=1)
+
+
+def _bbox(mask):
+    ys, xs = np.nonzero(mask)
+    return int(xs.min()), int(xs.max()) + 1, int(ys.min()), int(ys.max()) + 1
+
+
+def _log(stream, msg):
+    print(f"ssmc render: accuracy: {msg}", file=stream if stream is not None else sys.stderr, flush=True)
+
+
+def render_accuracy(prep, bscene, budget: float, *, verify=False, progress=None, stream=None, workdir=None):
+    """(BandRender, cam_info) of the adaptive render (module doc). Raises SSMCInputError naming
+    `[render] accuracy` when the budget cannot be met."""
+    import dataclasses
+
+    from ..core import accuracy as A
+    from ..core import methodchoice
+    from ..core import deferred as cd
+    from ..core.bandkernel import PRECISION_FLOAT32_RTOL
+    from ..core.pareto import pixel_classes
+    from ..core.renderplan import job_for
+    from . import terrain
+    from .deferred import sky_view_sampler
+    from .render import BandRender, Progress, build
+    import io
+    t0 = time.perf_counter()
+    sc = prep.scene
+    rcfg = sc["render"]
+    file = sc.path
+    cond = methodchoice.scene_conditions(rcfg, sc["camera"], sc["sun"], prep.codes)
+    guess = methodchoice.starting_guess(budget, cond)
+    _log(stream, f"budget p99 {budget:g} per band; start: mesh {guess.mesh}, {guess.samples} samples ({guess.why})")
+    precision = "float64" if budget < A.FLOAT64_BELOW else "float32"
+    prog = Progress(3, progress, stream, label="ssmc render accuracy")
+    nb = len(prep.bands)
+    quiet = io.StringIO()
+
+    # -- meshes: the DEM's own (the reference's; it frames the camera) and the starting one
+    px = None if sc.flat else min(abs(float(v)) for v in prep.dem.pixel_size_m)
+    data = sc.to_dict()
+    data["terrain"]["target_gsd_m"] = px
+    prep_full = dataclasses.replace(prep, scene=dataclasses.replace(sc, data=data))
+    prog.step(0, "building the DEM's own mesh")
+    ob_full, cam_info = build(prep_full, bscene)
+    target = None
+    if not sc.flat and prep.gsd_m is not None and guess.mesh != "full":
+        target = float(guess.mesh) * float(prep.gsd_m)
+    if target is not None and cam_info_factor(prep, target) == [1, 1]:
+        target = None                                  # the starting mesh is the DEM's own
+    job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    ctx = _Ctx(prep, bscene, job, cam_info, int(rcfg["threads"]), precision, workdir)
+    sv_full = sky_view_sampler(prep, cam_info.get("terrain_gsd_m"), stream=quiet)
+    record = {"budget_p99": budget, "start": guess.record(), "steps": []}
+    ob, sv, mesh_part, mesh_how = ob_full, sv_full, np.zeros(nb), "the DEM's own mesh (the reference's): 0"
+    coarse = None
+    mesh_diff = None
+    if target is not None:
+        cm = prep.classmap
+        if cm is None:
+            cm = np.full(prep.dem.shape, prep.codes[0], dtype=np.int32)
+        coarse = terrain.build_terrain(prep.dem, cm, name="SSMC Terrain coarse", target_gsd_m=target,
+                                       known_codes=set(prep.library.codes()))
+        from .render import terrain_spacing
+        coarse_spacing = terrain_spacing(prep, target)
+        sv_coarse = sky_view_sampler(prep, coarse_spacing["terrain_gsd_m"], stream=quiet)
+        bf = ctx.buffers(1, hide=[coarse])
+        bc = ctx.buffers(1, hide=[ob_full])
+        rf, _ = ctx.shade_samples(bf, sv_full)
+        rc, _ = ctx.shade_samples(bc, sv_coarse)
+        rf = np.where((bf.alpha > 0.5)[..., None], rf, np.nan)
+        rc = np.where((bc.alpha > 0.5)[..., None], rc, np.nan)
+        both_off = np.isnan(rf[..., 0]) & np.isnan(rc[..., 0])
+        mesh_diff = np.where(both_off[..., None], 0.0, A.relative_difference(rc, rf, job.direct))
+        record["steps"].append({"step": "mesh check", "mesh_gsd_m": coarse_spacing["terrain_gsd_m"],
+                                "samples_per_pixel": 1, "seconds": round(time.perf_counter() - t0, 3)})
+
+    # -- the main render at the starting samples on the starting mesh (and the mesh decision)
+    k0 = max(2, cd.supersample_factor(guess.samples))
+    levels = [k for k in A.K_LEVELS if k > k0]
+
+    def main_render(obj, hide, svf):
+        buf = ctx.buffers(k0, hide=hide)
+        ps, vd = ctx.shade_samples(buf, svf)
+        mean, sem = A.pixel_mean_sem(ps, k0)
+        return buf, vd, mean, sem
+
+    prog.step(1, f"buffers at {k0}x{k0} point samples per pixel")
+    if coarse is not None:
+        buf, vd0, mean, sem = main_render(coarse, [ob_full], sv_coarse)
+        interior = pixel_classes(buf)["interior"]
+        mesh_part = A.mesh_quantile(mesh_diff, interior)
+        _log(stream, f"mesh {coarse_spacing['terrain_gsd_m']:g} m: estimated p{A.PART_PERCENTILE:g} "
+                     f"{mesh_part.max():.3g} against the DEM's own mesh ({interior.sum()} interior px)")
+        if mesh_part.max() <= 0.5 * budget:
+            ob, sv = coarse, sv_coarse
+            mesh_how = (f"the {coarse_spacing['terrain_gsd_m']:g} m mesh against the DEM's own at every "
+                        f"pixel centre (1 point sample per pixel each), p{A.PART_PERCENTILE:g} of the relative "
+                        f"difference over {int(interior.sum())} interior pixels (an upper estimate of the "
+                        "pixel mean's)")
+            cam_info = {**cam_info, **coarse_spacing}
+        else:
+            mesh_how = (f"the {coarse_spacing['terrain_gsd_m']:g} m mesh's estimate {mesh_part.max():.3g} is over "
+                        f"half the budget: the DEM's own mesh is used (0)")
+            mesh_part = np.zeros(nb)
+            import bpy
+            bpy.data.objects.remove(coarse)
+            coarse = None
+    if ob is ob_full:
+        buf, vd0, mean, sem = main_render(ob_full, [], sv_full)
+    hide = [] if ob is ob_full else [ob_full]
+    interior = pixel_classes(buf)["interior"]
+    ny, nx = interior.shape
+    kpix = np.full((ny, nx), k0)
+    scale = A.relative_scale(mean, job.direct)
+    rsem = sem / scale
+    prec_part = np.full(nb, PRECISION_FLOAT32_RTOL if precision == "float32" else 0.0)
+    record["steps"].append({"step": "main", "samples_per_pixel": k0 * k0, "pixels": int(ny * nx),
+                            "seconds": round(time.perf_counter() - t0, 3)})
+
+    def estimate():
+        e = A.Estimate(budget=budget, bands=list(prep.bands.names), pixels=int(interior.sum()))
+        e.parts["sampling"] = A.sampling_quantile(rsem[interior], kpix[interior] ** 2)
+        e.parts["mesh"] = mesh_part
+        e.parts["h_function"] = np.zeros(nb)
+        e.parts["pruning"] = np.zeros(nb)
+        e.parts["lut"] = np.zeros(nb)
+        e.parts["precision"] = prec_part
+        return e
+
+    prog.step(2, "estimate and refinement")
+    est = estimate()
+    _log(stream, f"{k0 * k0} samples: estimated p99 {est.worst:.3g} (sampling {est.parts['sampling'].max():.3g}, "
+                 f"mesh {mesh_part.max():.3g})")
+    for k in levels:
+        if est.meets:
+            break
+        share = budget - float(mesh_part.max()) - float(prec_part.max())
+        flag = A.refine_mask(rsem, kpix ** 2, interior, share)
+        if not flag.any():                     # many pixels a little under: refine the worst 5 %
+            worst = rsem.max(axis=-1)
+            flag = interior & (worst >= np.percentile(worst[interior], 95.0)) & (worst > 0)
+        if not flag.any():
+            break
+        box = _bbox(flag)
+        x0, x1, y0, y1 = box
+        b = ctx.buffers(k, box=box, hide=hide)
+        sub = flag[y0:y1, x0:x1]
+        ps, _ = ctx.shade_samples(b, sv, only=_expand(sub, k))
+        m2, s2 = A.pixel_mean_sem(ps, k)
+        win = (slice(y0, y1), slice(x0, x1))
+        mean[win] = np.where(sub[..., None], m2, mean[win])
+        sem[win] = np.where(sub[..., None], s2, sem[win])
+        kpix[win] = np.where(sub, k, kpix[win])
+        scale = A.relative_scale(mean, job.direct)
+        rsem = sem / scale
+        est = estimate()
+        record["steps"].append({"step": "refine", "samples_per_pixel": k * k, "pixels": int(flag.sum()),
+                                "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
+        _log(stream, f"{int(flag.sum())} px to {k * k} samples: estimated p99 {est.worst:.3g} "
+                     f"(sampling {est.parts['sampling'].max():.3g})")
+    seconds = time.perf_counter() - t0
+    if not est.meets:
+        prog.end("budget not met")
+        samp = float(est.parts["sampling"].max())
+        left = budget - float(mesh_part.max()) - float(prec_part.max())
+        need = A.samples_to_meet(samp, left, int(kpix.max()) ** 2) if left > 0 else None
+        cost = (f"; the sampling part would need about {need} samples per pixel where it is largest "
+                f"(error ~ 1/sqrt(samples)), above the {A.K_LEVELS[-1] ** 2} this render goes to" if need else "")
+        raise SSMCInputError(f"{budget:g} cannot be met on this scene: the best estimated p99 relative error is "
+                             f"{est.worst:.3g} (band {prep.bands.names[int(np.argmax(est.total))]}; sampling "
+                             f"{samp:.3g}, mesh {mesh_part.max():.3g}) after {seconds:.1f} s at up to "
+                             f"{int(kpix.max()) ** 2} samples per pixel{cost}; nothing written",
+                             file=file, entry="[render]", field="accuracy")
+    sk = sv[1] if sv is not None else "none"
+    est.how = {
+        "sampling": (f"per pixel the standard error of the mean of its k x k point samples (s/sqrt(n), ddof 1), "
+                     f"a normal error of that size per pixel, p{A.PART_PERCENTILE:g} of the mixture over the "
+                     "interior pixels (core.accuracy.sampling_quantile)"),
+        "mesh": mesh_how,
+        "h_function": "exact H (Chandrasekhar, core.hfunc): the reference's own, 0",
+        "pruning": "the deferred method evaluates every term: 0",
+        "lut": "no baked table in the deferred method: 0",
+        "precision": (f"band_precision {precision}: analytic bound "
+                      f"{prec_part.max():g} relative (core.bandkernel.PRECISION_FLOAT32_RTOL)"),
+        "interior": "core.pareto.pixel_classes of the render's own point samples at its starting samples",
+    }
+    record["estimate"] = est.record()
+    pcode = cd.pixel_geometry(buf)[3]
+    codes = np.where(np.isfinite(pcode), pcode, -1).astype(int)
+    levels_used = sorted(set(int(v) for v in np.unique(kpix)))
+    record["settings"] = {
+        "method": "deferred", "h_function": "exact", "band_precision": precision, "prune_tolerance": 0.0,
+        "mesh": "full" if ob is ob_full else guess.mesh, "mesh_gsd_m": cam_info.get("terrain_gsd_m"),
+        "samples_per_pixel": {str(k * k): int((kpix == k).sum()) for k in levels_used},
+        "samples_per_pixel_by_code": {str(c): {str(k * k): int(((kpix == k) & (codes == c)).sum())
+                                               for k in levels_used} for c in prep.codes},
+    }
+    record["seconds"] = {"total": round(seconds, 3), "cycles": round(ctx.seconds["cycles"], 3),
+                         "shading": round(ctx.seconds["shading"], 3)}
+    if verify:
+        record["verify"] = _verify(ctx, mean, ob_full, [o for o in (coarse,) if o is not None and o is not ob_full],
+                                   sv_full, budget)
+        _log(stream, f"verify: measured p99 {record['verify']['measured_p99_worst_band']:.3g} on "
+                     f"{record['verify']['interior_pixels']} interior px of {record['verify']['windows']} windows "
+                     f"(estimate {est.worst:.3g}, budget {budget:g})")
+    prog.end(f"estimated p99 {est.worst:.3g} <= {budget:g}")
+    _log(stream, f"estimated p99 {est.worst:.3g} <= budget {budget:g} in {seconds:.1f} s "
+                 f"(samples per pixel: {record['settings']['samples_per_pixel']})")
+    alpha, normal, position, code = cd.pixel_geometry(buf)
+    layers = cd.pixel_illumination(buf, job.to_sun, vd0)
+    reason = (f"auto (accuracy {budget:g}): deferred, exact H, mesh {record['settings']['mesh']}, "
+              f"{k0 * k0}-{int(kpix.max()) ** 2} samples per pixel; estimated p99 {est.worst:.3g} <= {budget:g} "
+              f"(core.accuracy, this scene)")
+    passes = [{"pass": 1, "buffers": "adaptive: normal, position, material index, sun factor", "supersample": k0,
+               "seconds": round(ctx.seconds["cycles"], 3), "sky_view": sk},
+              {"bands": list(job.bands.names), "seconds": round(ctx.seconds["shading"], 3)}]
+    r = BandRender(radiance=mean, alpha=alpha, normal=normal, position=position, code=code,
+                   pass_seconds=[ctx.seconds["cycles"], ctx.seconds["shading"]], passes=passes,
+                   method={"method": "deferred", "method_reason": reason, "supersample": k0,
+                           "band_precision": precision, "auto": record}, layers=layers)
+    return r, cam_info
+
+
+def cam_info_factor(prep, target):
+    from ..core.dem import decimation_factor
+    return list(decimation_factor(prep.dem, target))
+
+
+def _verify(ctx, radiance, ob_full, hide, sv_full, budget) -> dict:
+    """core.pareto's error of `radiance` against the reference (DEM mesh, exact H, 64 point samples,
+    float64) on VERIFY_WINDOWS seeded windows (module doc)."""
+    from ..core.pareto import error_stats, pixel_classes
+    ny, nx = radiance.shape[:2]
+    w = min(VERIFY_WINDOW_PX, ny, nx)
+    rng = np.random.default_rng(VERIFY_SEED)
+    n = max(1, min(VERIFY_WINDOWS, (ny // w) * (nx // w)))
+    cells = rng.choice((ny // w) * (nx // w), size=n, replace=False)
+    refs, cands, masks, boxes = [], [], [], []
+    for c in sorted(int(v) for v in cells):
+        y0, x0 = (c // (nx // w)) * w, (c % (nx // w)) * w
+        box = (x0, x0 + w, y0, y0 + w)
+        b = ctx.buffers(REFERENCE_K, box=box, hide=hide)
+        ps, _ = ctx.shade_samples(b, sv_full, precision="float64")
+        from ..core.accuracy import pixel_mean_sem
+        ref, _s = pixel_mean_sem(ps, REFERENCE_K)
+        refs.append(ref.reshape(-1, ref.shape[-1]))
+        cands.append(radiance[y0:y0 + w, x0:x0 + w].reshape(-1, ref.shape[-1]))
+        masks.append(pixel_classes(b)["interior"].reshape(-1))
+        boxes.append(list(box))
+    ref = np.concatenate(refs)[:, None, :]
+    cand = np.concatenate(cands)[:, None, :]
+    mask = np.concatenate(masks)[:, None]
+    out = {"reference": "deferred, exact H, the DEM's own mesh, 64 point samples per pixel, float64",
+           "windows": len(boxes), "window_px": w, "boxes_px": boxes, "seed": VERIFY_SEED,
+           "interior_pixels": int(mask.sum()), "metric": "core.pareto (interior pixels of the reference)"}
+    if mask.sum() == 0:
+        out.update(measured_p99=None, measured_p99_worst_band=float("nan"), within_budget=None)
+        return out
+    st = error_stats(cand, ref, ctx.job.direct, mask)
+    out.update(measured_p99=st["p99"], measured_max=st["max"], measured_p99_worst_band=max(st["p99"]),
+               within_budget=bool(max(st["p99"]) <= budget))
+    return out

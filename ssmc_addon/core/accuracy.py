@@ -1,0 +1,212 @@
+"""The run-time error estimate of a render with `[render] accuracy` (issue #27), bpy-free.
+
+The budget: `[render] accuracy = A` is a relative error (1 = 100 %) that the 99th percentile, per
+band, over the interior pixels (core.pareto.pixel_classes: fully covered, one SSMC code, all
+samples lit or all shadowed) must not exceed, the error being core.pareto's
+|L - L_ref| / max(|L_ref|, 1e-6 J/pi) against the reference render (the deferred method, exact H,
+the DEM's own mesh, 64 point samples per pixel). This module estimates that p99 for a render of
+the deferred method on the scene being rendered, from the render's own point samples, source by
+source, each part as an upper estimate at the 99.5th percentile so that two parts add to a p99
+bound (P(a + b > q_a + q_b) <= P(a > q_a) + P(b > q_b) = 0.005 + 0.005):
+
+- sampling (`sampling_quantile`): a pixel's radiance is the mean of its n = k x k point samples;
+  its standard error is s / sqrt(n) (s: the samples' standard deviation, ddof 1). The error of the
+  mean is modelled per pixel as s/sqrt(n) times a standard normal (the mean's distribution), and
+  the estimate is the 99.5th percentile of the mixture over the interior pixels, per band (solved
+  by bisection).
+  The k x k samples are a regular grid (stratified), whose error is at most that of random
+  samples for the integrands seen here, so the estimate is an upper one (tested in
+  tests/core/test_accuracy_estimator.py and tests/render/test_accuracy_render.py).
+- mesh decimation (`mesh_quantile`): the render and the DEM's own mesh are sampled at every
+  pixel's centre (1 point sample per pixel, both meshes built, the same camera) and the relative
+  difference of the two radiances taken per pixel; its 99.5th percentile over the interior pixels
+  is the mesh part (a pixel a coarse mesh leaves uncovered counts as an error of 1, as in
+  core.pareto). One sample per pixel instead of the pixel's mean is an upper estimate: averaging
+  over the pixel only cancels differences.
+- H function: exact H (core.hfunc, the reference's own) is always used -- measured no slower in
+  the deferred kernel than the approximations (200 000 samples x 10 bands: exact 0.073 s CPU,
+  hapke2002 0.086 s, hapke1981 0.080 s), so its part is 0.
+- term pruning and table (lut) lookup: the deferred method evaluates every term of the model
+  (core.bandkernel.band_radiance) with no baked table, so both parts are 0 by construction.
+- arithmetic: band_precision "float32" rounds by at most core.bandkernel.PRECISION_FLOAT32_RTOL
+  (2e-6, relative, every pixel: an analytic bound added as is); float64 is used where the budget is
+  below FLOAT64_BELOW.
+
+`Estimate` collects the parts per band, their sum, the budget and how each part was made, and is
+what render.json records in `render.auto.estimate`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: the budget's percentile (over interior pixels, per band) and each of the two statistical parts'
+PERCENTILE = 99.0
+PART_PERCENTILE = 99.5
+
+#: point samples per pixel side the refinement goes through: k x k = 4, 16, 64, 256 samples
+K_LEVELS = (2, 4, 8, 16)
+
+#: below this budget the per-band arithmetic is float64 (float32 rounds by <= 2e-6 relative)
+FLOAT64_BELOW = 1e-4
+
+
+def relative_scale(mean, direct):
+    """max(|mean|, 1e-6 J/pi) per pixel and band: the denominator of core.pareto's metric."""
+    from .pareto import FLOOR_J_OVER_PI
+    floor = FLOOR_J_OVER_PI * np.asarray(direct, float) / math.pi
+    return np.maximum(np.abs(np.asarray(mean, float)), np.maximum(floor, 1e-300))
+
+
+def pixel_mean_sem(per_sample, k: int):
+    """(mean, sem) per pixel and band from per-sample radiance (K ny, K nx, nb) with k x k samples
+    per pixel (off-terrain samples 0, as core.deferred.shade averages them): the pixel mean and the
+    standard error of the mean s / sqrt(k^2) (s with ddof 1; 0 for k = 1)."""
+    a = np.asarray(per_sample, float)
+    ny, nx = a.shape[0] // k, a.shape[1] // k
+    b = a.reshape((ny, k, nx, k) + a.shape[2:]).swapaxes(1, 2).reshape((ny, nx, k * k) + a.shape[2:])
+    mean = b.mean(axis=2)
+    if k == 1:
+        return mean, np.zeros_like(mean)
+    return mean, b.std(axis=2, ddof=1) / k
+
+
+def _t_sf2(x, dof):
+    """P(|Z| > x) for the error of a pixel mean in standard errors: the normal distribution (the
+    mean of n samples; `dof` = n - 1 is accepted for the record and not used: Student's t with
+    the 3 degrees of freedom of 4 samples overestimated the measured error ~20x on a held-out
+    scene, the normal ~9x -- the k x k samples are a regular grid, not random)."""
+    from scipy.special import erfc
+    return erfc(np.asarray(x, float) / math.sqrt(2.0)) + 0.0 * np.asarray(dof, float)
+
+
+def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
+    """Per band: x such that the mean over pixels of P(|Z| rel_sem_i > x) = 1 - q (the
+    `percentile` of the relative error over pixels implied by each pixel's standard error).
+    rel_sem (m, nb): each pixel's standard error over its radiance scale; n (m,) its samples (>= 2).
+    A pixel with rel_sem 0 never exceeds. Returns (nb,); 0 where no pixel has a spread."""
+    r = np.asarray(rel_sem, float)
+    if r.ndim == 1:
+        r = r[:, None]
+    n = np.broadcast_to(np.asarray(n, float), r.shape[:1])
+    if r.shape[0] == 0:
+        return np.zeros(r.shape[1])
+    if np.any(n < 2):
+        raise ValueError("the sampling estimate needs at least 2 samples per pixel")
+    alpha = 1.0 - percentile / 100.0
+    dof = (n - 1.0)[:, None]
+    out = np.zeros(r.shape[1])
+    for b in range(r.shape[1]):
+        rb = r[:, b]
+        pos = rb > 0
+        if not pos.any():
+            continue
+        rb, d = rb[pos], dof[pos, 0]
+        m = r.shape[0]
+
+        def excess(x):
+            return float(_t_sf2(x / rb, d).sum()) / m - alpha
+        lo, hi = 0.0, float(rb.max())
+        while excess(hi) > 0:
+            hi *= 2.0
+        for _ in range(60):                  # bisection: relative width 2^-60 of the bracket
+            mid = 0.5 * (lo + hi)
+            if excess(mid) > 0:
+                lo = mid
+            else:
+                hi = mid
+        out[b] = hi
+    return out
+
+
+def pixel_bound(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
+    """Each pixel's own two-sided normal bound z_q rel_sem (the refinement's test)."""
+    from scipy.special import ndtri
+    alpha = 1.0 - percentile / 100.0
+    z = float(ndtri(1.0 - alpha / 2.0)) + 0.0 * np.asarray(n, float)
+    return np.asarray(rel_sem, float) * np.asarray(z)[..., None]
+
+
+def exceed_probability(rel_sem, n, threshold: float) -> np.ndarray:
+    """P(|Z| rel_sem > threshold) per pixel and band."""
+    r = np.asarray(rel_sem, float)
+    d = np.broadcast_to(np.maximum(np.asarray(n, float) - 1.0, 1.0)[..., None], r.shape)
+    with np.errstate(divide="ignore"):
+        x = np.where(r > 0, threshold / np.where(r > 0, r, 1.0), np.inf)
+    return np.where(r > 0, _t_sf2(x, d), 0.0)
+
+
+def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
+    """(ny, nx) bool: the pixels in `mask` whose sampling error may exceed `share` with a
+    probability above a fifth of the allowed tail (1 - q) in some band: these get more samples.
+    rel_sem (ny, nx, nb), n (ny, nx)."""
+    alpha = 1.0 - percentile / 100.0
+    p = exceed_probability(rel_sem, n, share).max(axis=-1)
+    return np.asarray(mask, bool) & (p > alpha / 5.0)
+
+
+def mesh_quantile(rel_diff, mask, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
+    """Per band: the `percentile` of the per-pixel relative difference between the render's mesh and
+    the DEM's own mesh at the pixel centres (ny, nx, nb) over `mask` (0 where the mask is empty)."""
+    d = np.asarray(rel_diff, float)[np.asarray(mask, bool)]
+    if d.shape[0] == 0:
+        return np.zeros(np.asarray(rel_diff).shape[-1])
+    d = np.where(np.isfinite(d), d, np.inf)
+    return np.percentile(d, percentile, axis=0)
+
+
+def relative_difference(a, b, direct):
+    """|a - b| / max(|b|, floor) per pixel and band (core.pareto.relative_error), 1 where exactly
+    one of the two is covered (`a` or `b` NaN)."""
+    from .pareto import relative_error
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    nan = np.isnan(a) | np.isnan(b)
+    return np.where(nan, 1.0, relative_error(np.nan_to_num(a), np.nan_to_num(b), direct))
+
+
+def samples_to_meet(estimate: float, budget: float, samples: int) -> int:
+    """Samples per pixel at which a sampling error of `estimate` at `samples` would fall to `budget`
+    (the standard error falls as 1/sqrt(samples))."""
+    if estimate <= budget:
+        return int(samples)
+    return int(math.ceil(samples * (estimate / budget) ** 2))
+
+
+@dataclass
+class Estimate:
+    """The estimated p99 relative error per band, by part (each (nb,)), and how it was made."""
+    budget: float
+    bands: list
+    parts: dict = field(default_factory=dict)          # name -> (nb,) array
+    how: dict = field(default_factory=dict)            # name -> text
+    pixels: int = 0
+
+    @property
+    def total(self) -> np.ndarray:
+        t = np.zeros(len(self.bands))
+        for v in self.parts.values():
+            t = t + np.asarray(v, float)
+        return t
+
+    @property
+    def worst(self) -> float:
+        return float(self.total.max()) if len(self.bands) else 0.0
+
+    @property
+    def meets(self) -> bool:
+        return bool(np.all(self.total <= self.budget))
+
+    def record(self) -> dict:
+        tot = self.total
+        return {"budget_p99": self.budget, "percentile": PERCENTILE, "interior_pixels": self.pixels,
+                "per_band": [{"band": str(b), "budget_p99": self.budget, "estimate_p99": float(tot[i]),
+                              **{f"{k}_p{PART_PERCENTILE:g}" if k in ("sampling", "mesh") else k: float(v[i])
+                                 for k, v in self.parts.items()}}
+                             for i, b in enumerate(self.bands)],
+                "estimate_p99_worst_band": self.worst, "meets_budget": self.meets,
+                "how": dict(self.how),
+                "combination": f"sum of the parts: sampling and mesh each at their {PART_PERCENTILE:g}th "
+                               "percentile (their sum bounds the 99th), the analytic bounds as they are"}
