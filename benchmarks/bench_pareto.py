@@ -14,11 +14,13 @@ GSD) and each configuration rendered in it:
 - phong (issue #17): the OpenGL lighting model (Eq. 3) with the least-squares Phong fit, evaluated by
   the core per point sample from the buffers (core.rtrung.phong_shade; no Blender material is OpenGL);
 - PLUGIN_CONFIGS: rungs other features add (empty today).
-Time: wall seconds of the render call (Cycles + core, the scene already built; every rung rendered
-twice and the second timed: the first compiles shader kernels and fills per-process caches such as
-the sky-factor tables per material and H choice), as a ratio to a
-Principled BSDF render of the same scene at the same samples, measured in the same run (the median
-of the baseline renders taken before, between and after the configurations). Error: core.pareto
+Time: CPU seconds of this process (time.process_time: Cycles' threads and the core) of the render
+call, the scene already built; every rung rendered once to warm up (shader kernels, per-process
+caches such as the sky-factor tables per material and H choice) and then REPEATS times, the median
+taken; as a ratio to a Principled BSDF render of the same scene at the same samples, measured in
+the same run (the median of the baseline renders taken before, between and after the
+configurations). Each row records its scene's conditions (core.methodchoice.scene_conditions),
+which the table keeps per rung: the automatic choice never applies a bound outside them. Error: core.pareto
 (relative per band against the reference: deferred, exact H, full DEM mesh, 64 point samples per
 pixel -- the core per point sample from the render's own geometry), median / p99 / max over the
 interior pixels of the reference (core.pareto.pixel_classes of its point samples: fully covered,
@@ -128,10 +130,10 @@ def _principled(bscene, ob, samples, workdir):
     for s in ob.material_slots:
         s.material = mat
     try:
-        t = time.perf_counter()
+        t = time.process_time()
         with point_sampling(bscene, cd.supersample_factor(samples)):
             render_still_to(bscene, os.path.join(workdir, "principled.exr"))
-        return time.perf_counter() - t
+        return time.process_time() - t
     finally:
         for s, m in zip(ob.material_slots, saved):
             s.material = m
@@ -150,7 +152,7 @@ def run_one(s, bscene, prep, info, job0, workdir):
         job0.settings, method=s["shader_method"], h_function=s["h_function"], prune_tol=s["prune_tolerance"],
         force_rebuild=True))
     sv = sky_view_sampler(prep, gsd, stream=io.StringIO())
-    t = time.perf_counter()
+    t = time.process_time()
     if s["method"] == "deferred":
         r = render_deferred(bscene, job, samples=s["samples"], h_function=s["h_function"], to_view=prep.to_view,
                             sky_view=sv, workdir=workdir)
@@ -166,7 +168,11 @@ def run_one(s, bscene, prep, info, job0, workdir):
             r = render.render_bands(bscene, job, workdir=workdir, supersample=k)
         finally:
             bscene.cycles.shading_system = osl_was
-    return r, time.perf_counter() - t
+    return r, time.process_time() - t
+
+
+#: timed repeats per rung after one warm-up render; the time is their median (CPU seconds of the process)
+REPEATS = 3
 
 
 def bench_scene(name, path, ov, cfgs, workdir):
@@ -176,8 +182,10 @@ def bench_scene(name, path, ov, cfgs, workdir):
     from ssmc_addon.blender.deferred import render_buffers
     from ssmc_addon.core.pareto import error_stats, pixel_classes
     from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.methodchoice import scene_conditions
     sc = load_scene(path, overrides=ov)
     prep0 = render.prepare(sc)
+    cond = scene_conditions(sc["render"], sc["camera"], sc["sun"], prep0.codes)
     meshes = ["full"] + sorted({c["mesh"] for c in cfgs if c["mesh"] != "full"})
     ref = None
     rows, base = [], []
@@ -207,19 +215,23 @@ def bench_scene(name, path, ov, cfgs, workdir):
             # every rung is rendered twice and the second timed: the first compiles a shader's
             # kernel and fills the per-process caches (sky-factor tables per material and H choice,
             # exact-H columns) that the reference already filled for exact H
-            for _warm in range(2):
+            times = []
+            for _rep in range(1 + REPEATS):
                 if fn is None:
                     r, t = run_one(s, bs, prep, info, job0, workdir)
                 else:
-                    t = time.perf_counter()
+                    t = time.process_time()
                     r = fn(bs, job0, prep, info, s)
-                    t = time.perf_counter() - t
+                    t = time.process_time() - t
+                times.append(t)
+            t = statistics.median(times[1:])
             # the reference's pixel classes only: a pixel a coarser mesh leaves uncovered is an error
             err = error_stats(r.radiance, ref.radiance, job0.direct, classes["interior"])
             aa = {k: error_stats(r.radiance, ref.radiance, job0.direct, classes[k])
                   for k in ("edge", "shadow_boundary") if np.any(classes[k])}
-            rows.append({"scene": name, "rung": rung, "settings": s, "seconds": t, "error": err,
-                         "antialiasing": aa, "vertices": len(ob.data.vertices)})
+            rows.append({"scene": name, "rung": rung, "settings": s, "seconds": t, "cpu_seconds_repeats": times[1:],
+                         "error": err, "antialiasing": aa, "vertices": len(ob.data.vertices),
+                         "conditions": cond})
             log(f"    {rung:45s} {t:6.2f} s  interior p99 {max(err['p99']):.2e} max {max(err['max']):.2e}"
                 + "".join(f"; {k} p99 {max(v['p99']):.2e}" for k, v in aa.items()))
         base.append(_principled(bs, ob, 4, workdir))
@@ -296,7 +308,8 @@ def main(argv=None):
     stem = "bench_pareto" if args.quick else "bench_pareto_full"
     write_results(out_dir / f"{stem}.json", doc)
     chart(rows, out_dir / f"{stem}.png", f"{cmd}  ({machine})")
-    table = bounds_table(rows, command=cmd, machine=machine)
+    from benchlib import provenance
+    table = bounds_table(rows, command=cmd, machine=machine, commit=provenance().get("commit"))
     if args.write_table:
         from ssmc_addon.core.methodchoice import BOUNDS_FILE
         atomic_write_text(BOUNDS_FILE, json.dumps(table, indent=1) + "\n")

@@ -110,10 +110,14 @@ def lambert_shade(buffers, albedo: dict, *, direct, sky, sky_view=None, to_view=
     return block_mean(per, buffers.k)
 
 
-def bounds_table(results: list[dict], *, command: str, machine: str) -> dict:
+def bounds_table(results: list[dict], *, command: str, machine: str, commit: str | None = None) -> dict:
     """The table core.methodchoice reads, from bench_pareto's per-scene results: per rung (the
     same `settings` across scenes) the worst p99 / max / median relative error over scenes and
-    bands and the worst time ratio to the Principled baseline."""
+    bands, the worst time ratio to the Principled baseline, and the conditions the scenes were
+    measured under (core.methodchoice.scene_conditions of each row: the bounces and projections,
+    the ranges of view zenith and sun elevation, the union of the SSMC codes). The table records
+    the command, the commit and the machine, and the accuracy range (core.methodchoice)."""
+    from .methodchoice import ACCURACY_MAX, ACCURACY_MIN
     by = {}
     for r in results:
         key = r["rung"]
@@ -124,6 +128,20 @@ def bounds_table(results: list[dict], *, command: str, machine: str) -> dict:
         e["median"] = max(e["median"], max(r["error"]["median"]))
         e["time_ratio"] = max(e["time_ratio"], r["time_ratio"])
         e["scenes"].append(r["scene"])
+        c = r.get("conditions")
+        if c is not None:
+            ec = e.setdefault("conditions", {"max_bounces": [], "projection": [], "view_zenith_deg": [math.inf, -math.inf],
+                                             "sun_elevation_deg": [math.inf, -math.inf], "codes": []})
+            ec["max_bounces"] = sorted(set(ec["max_bounces"]) | {c["max_bounces"]})
+            ec["projection"] = sorted(set(ec["projection"]) | {c["projection"]})
+            for f in ("view_zenith_deg", "sun_elevation_deg"):
+                ec[f] = [min(ec[f][0], c[f]), max(ec[f][1], c[f])]
+            ec["codes"] = sorted(set(ec["codes"]) | set(c["codes"]))
     return {"format": "ssmc-method-bounds/1", "metric": "relative error against the reference render "
-            "(core.pareto), worst band and scene; time as a ratio to a Principled BSDF render of the same scene",
-            "command": command, "machine": machine, "rungs": sorted(by.values(), key=lambda e: e["time_ratio"])}
+            "(core.pareto), worst band and scene; time as a ratio to a Principled BSDF render of the same scene "
+            "(medians of repeated renders, CPU seconds)",
+            "command": command, "commit": commit, "machine": machine,
+            "accuracy_range": [ACCURACY_MIN, ACCURACY_MAX],
+            "use": "the starting guess of the adaptive render (core.methodchoice.starting_guess) within each rung's "
+                   "conditions; never the final word (core.accuracy estimates every render's own error)",
+            "rungs": sorted(by.values(), key=lambda e: e["time_ratio"])}
