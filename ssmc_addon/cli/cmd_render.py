@@ -72,6 +72,8 @@ def check_out_dir(out) -> Path:
 def render_file(scene_path, out, overrides=None, *, verify=False) -> dict:
     from ..core.scene import load_scene
     sc = load_scene(scene_path, overrides=overrides)
+    from ..core.methodchoice import check_accuracy
+    check_accuracy(sc["render"], file=sc.path)    # [render] accuracy where its estimate applies
     out = check_out_dir(out)
     import bpy
     from ..blender.render import prepare, render_scene_file
