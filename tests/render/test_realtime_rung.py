@@ -2,9 +2,8 @@
 Principled BSDF (blender.rungs.render_realtime) and the core's OpenGL Eq. 3 from the buffers
 (render_phong), on the demo scene at a tiny size; their error against the deferred reference
 (core.pareto's metric, as bench_pareto) is finite, the scene is left as it was (world black, the
-real-time output for EEVEE and the Cycles output for Cycles), and the `render` command renders a
-rung of either method when `[render] accuracy` with method "auto" chooses it (a one-rung bounds
-table)."""
+real-time output for EEVEE and the Cycles output for Cycles); `[render] accuracy` never picks them
+(issue #27: the adaptive render's error estimate needs the deferred method)."""
 import io
 import json
 
@@ -59,7 +58,10 @@ def test_realtime_rungs_render_with_a_finite_error():
 
 
 @pytest.mark.parametrize("method", ["realtime", "phong"])
-def test_render_command_renders_a_chosen_realtime_rung(method, tmp_path, monkeypatch):
+def test_render_command_never_lets_accuracy_pick_a_realtime_rung(method, tmp_path, monkeypatch):
+    """Issue #27: the table is only the adaptive render's starting guess and the run-time error
+    estimate needs the deferred method, so a table whose only rung is a real-time rung (even one
+    claiming p99 0.5) renders deferred, with the estimate, and says the rung was not used."""
     table = {"format": "ssmc-method-bounds/1", "rungs": [
         {"rung": f"{method}/1xGSD/1spp", "p99": 0.5, "max": 1.0, "median": 0.1, "time_ratio": 1.0,
          "settings": {"method": method, "shader_method": "svm", "h_function": "exact", "prune_tolerance": 0.001,
@@ -70,6 +72,8 @@ def test_render_command_renders_a_chosen_realtime_rung(method, tmp_path, monkeyp
     bpy.ops.wm.read_factory_settings(use_empty=True)
     paths = render_file(SCENE, tmp_path / "out", {**OV, "render": {"accuracy": 0.6}})
     ch, _h, meta = outputs.read_exr(paths["exr"])
-    assert meta["render"]["method"] == method and meta["render"]["auto"]["rung"] == f"{method}/1xGSD/1spp"
+    auto = meta["render"]["auto"]
+    assert meta["render"]["method"] == "deferred" and auto["start"]["rung"] is None
+    assert auto["estimate"]["estimate_p99_worst_band"] <= 0.6
     img = np.stack([v for k, v in sorted(ch.items()) if k.startswith("radiance.")], axis=-1)
     assert np.all(np.isfinite(img)) and float(img.max()) > 0.0

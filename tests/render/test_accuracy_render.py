@@ -1,0 +1,84 @@
+"""`[render] accuracy` through the real `render` command on seeded scenes that no table or
+calibration used (tools/make_heldout_scene.py; seeds 91 and 92, disjoint from the held-out
+benchmark's): the adaptive render's estimate (core.accuracy, blender.adaptive) must hold -- the
+error measured against an independent reference render (the deferred method, exact H, the DEM's
+own mesh, 64 point samples per pixel, float64; core.pareto's metric over the reference's interior
+pixels) is within the estimate in every band and so within the budget -- render.json must record
+the budget, estimate, settings, table hash and the verification; a budget the render cannot
+reach exits 2 naming the key, with nothing written."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
+
+from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
+from ssmc_addon.blender import render  # noqa: E402
+from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
+from ssmc_addon.core import methodchoice, outputs, pareto  # noqa: E402
+from ssmc_addon.core.paths import ROOT_DIR  # noqa: E402
+from ssmc_addon.core.scene import load_scene  # noqa: E402
+
+sys.path.insert(0, str(ROOT_DIR / "tools"))
+from make_heldout_scene import make_scene  # noqa: E402
+
+
+def _reference(scene):
+    sc0 = load_scene(scene)
+    prep0 = render.prepare(sc0)
+    px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
+    sc = load_scene(scene, overrides={"terrain": {"target_gsd_m": px}})
+    prep = render.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bs = bpy.context.scene
+    _ob, info = render.build(prep, bs)
+    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    ref = bdeferred.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view, precision="float64",
+                                    sky_view=bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m")))
+    classes = pareto.pixel_classes(bdeferred.render_buffers(bs, 8))
+    return ref, classes, job
+
+
+def test_accuracy_estimate_holds_on_a_heldout_scene(tmp_path):
+    scene = make_scene(tmp_path / "s", seed=91, px=20, codes=(11, 10, 902, 903))
+    ref, classes, job = _reference(scene)
+    budget = 0.2
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    paths = render_file(scene, tmp_path / "o", {"render": {"accuracy": budget}}, verify=True)
+    ch, _h, meta = outputs.read_exr(paths["exr"])
+    assert json.loads(paths["json"].read_text())["render"]["auto"] == meta["render"]["auto"]
+    img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
+    err = pareto.error_stats(img, ref.radiance, job.direct, classes["interior"])
+    auto = meta["render"]["auto"]
+    est = [b["estimate_p99"] for b in auto["estimate"]["per_band"]]
+    print("measured p99", [f"{v:.3g}" for v in err["p99"]], "estimated", [f"{v:.3g}" for v in est],
+          "samples", auto["settings"]["samples_per_pixel"], "verify", auto["verify"]["measured_p99_worst_band"])
+    assert all(m <= e for m, e in zip(err["p99"], est)), (err["p99"], est)
+    assert max(est) <= budget and auto["estimate"]["meets_budget"]
+    assert [b["band"] for b in auto["estimate"]["per_band"]] == list(job.bands.names)
+    assert all(b["budget_p99"] == budget for b in auto["estimate"]["per_band"])
+    assert set(auto["estimate"]["how"]) >= {"sampling", "mesh", "h_function", "pruning", "lut", "precision"}
+    assert auto["start"]["table_sha256"] == methodchoice.table_sha256()
+    # the table's conditions (views 0-30 deg) do not cover a 35 deg view: the default start, said why
+    assert auto["start"]["rung"] is None and "view_zenith_deg 35" in auto["start"]["why"]
+    assert auto["verify"]["interior_pixels"] > 0 and auto["verify"]["within_budget"] is True
+    g = meta["geometry"]
+    assert g["terrain_gsd_m"] in (0.5, 1.0) and g["terrain_gsd_m"] == auto["settings"]["mesh_gsd_m"]
+    assert meta["render"]["samples"] == min(int(k) for k in auto["settings"]["samples_per_pixel"])
+    assert meta["render"]["h_function"] == "exact" and meta["render"]["method"] == "deferred"
+
+
+def test_unmeetable_budget_exits_2_with_nothing_written(tmp_path):
+    scene = make_scene(tmp_path / "s", seed=92, px=10, codes=(903, 11))
+    out = tmp_path / "out"
+    text = scene.read_text().replace("samples = 4\n", "samples = 4\naccuracy = 0.0005\n")
+    scene.write_text(text)
+    p = subprocess.run([sys.executable, "-m", "ssmc_addon", "render", str(scene), "--out", str(out)], cwd=ROOT_DIR, capture_output=True,
+                       text=True, timeout=300, env=dict(os.environ, PYTHONNOUSERSITE="1"))
+    assert p.returncode == 2, p.stderr[-2000:]
+    last = [ln for ln in p.stderr.splitlines() if ln.strip()][-1]
+    assert "[render]" in last and "'accuracy'" in last and "cannot be met" in last and "samples per pixel" in last, last
+    assert not out.exists()
