@@ -86,8 +86,8 @@ class _border:
 class _Ctx:
     """What every step needs: the scene, the job, the view and the sky-view samplers per mesh."""
 
-    def __init__(self, prep, bscene, job, cam_info, threads, precision, workdir):
-        self.prep, self.bscene, self.job, self.cam_info = prep, bscene, job, cam_info
+    def __init__(self, prep, bscene, job, cam_info, threads, precision, workdir, tools):
+        self.prep, self.bscene, self.job, self.cam_info, self.tools = prep, bscene, job, cam_info, tools
         self.threads, self.precision, self.workdir = threads, precision, workdir
         ortho = cam_info["projection"] == "orthographic"
         self.to_view = prep.to_view if ortho else None
@@ -97,14 +97,13 @@ class _Ctx:
     def buffers(self, k, box=None, show=None, hide=()):
         """Point-sample buffers at k x k per pixel over `box` (None: the whole image), with the
         objects in `hide` left out of the render."""
-        from .deferred import render_buffers
         t = time.perf_counter()
         saved = [(ob, ob.hide_render) for ob in hide]
         try:
             for ob in hide:
                 ob.hide_render = True
             with _border(self.bscene, box, k):
-                buf = render_buffers(self.bscene, k, sun_name=self.job.sun_name, workdir=self.workdir)
+                buf = self.tools.render_buffers(self.bscene, k, sun_name=self.job.sun_name, workdir=self.workdir)
         finally:
             for ob, h in saved:
                 ob.hide_render = h
@@ -148,9 +147,12 @@ def _log(stream, msg):
     print(f"ssmc render: accuracy: {msg}", file=stream if stream is not None else sys.stderr, flush=True)
 
 
-def render_accuracy(prep, bscene, budget: float, *, verify=False, progress=None, stream=None, workdir=None):
+def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progress=None, stream=None, workdir=None):
     """(BandRender, cam_info) of the adaptive render (module doc). Raises SSMCInputError naming
-    `[render] accuracy` when the budget cannot be met."""
+    `[render] accuracy` when the budget cannot be met. `tools`: blender.render.adaptive_tools() --
+    the renderer's build, Progress, terrain_spacing and blender.deferred's render_buffers and
+    sky_view_sampler, passed in so that this module imports neither (no new import cycle:
+    tests/core/test_structure_architecture.py)."""
     import dataclasses
 
     from ..core import accuracy as A
@@ -159,9 +161,9 @@ def render_accuracy(prep, bscene, budget: float, *, verify=False, progress=None,
     from ..core.bandkernel import PRECISION_FLOAT32_RTOL
     from ..core.pareto import pixel_classes
     from ..core.renderplan import job_for
+    from ..core.renderplan import BandRender
     from . import terrain
-    from .deferred import sky_view_sampler
-    from .render import BandRender, Progress, build
+    build, Progress, sky_view_sampler = tools.build, tools.Progress, tools.sky_view_sampler
     import io
     t0 = time.perf_counter()
     sc = prep.scene
@@ -188,7 +190,7 @@ def render_accuracy(prep, bscene, budget: float, *, verify=False, progress=None,
     if target is not None and cam_info_factor(prep, target) == [1, 1]:
         target = None                                  # the starting mesh is the DEM's own
     job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
-    ctx = _Ctx(prep, bscene, job, cam_info, int(rcfg["threads"]), precision, workdir)
+    ctx = _Ctx(prep, bscene, job, cam_info, int(rcfg["threads"]), precision, workdir, tools)
     sv_full = sky_view_sampler(prep, cam_info.get("terrain_gsd_m"), stream=quiet)
     record = {"budget_p99": budget, "start": guess.record(), "steps": []}
     ob, sv, mesh_part, mesh_how = ob_full, sv_full, np.zeros(nb), "the DEM's own mesh (the reference's): 0"
@@ -200,8 +202,7 @@ def render_accuracy(prep, bscene, budget: float, *, verify=False, progress=None,
             cm = np.full(prep.dem.shape, prep.codes[0], dtype=np.int32)
         coarse = terrain.build_terrain(prep.dem, cm, name="SSMC Terrain coarse", target_gsd_m=target,
                                        known_codes=set(prep.library.codes()))
-        from .render import terrain_spacing
-        coarse_spacing = terrain_spacing(prep, target)
+        coarse_spacing = tools.terrain_spacing(prep, target)
         sv_coarse = sky_view_sampler(prep, coarse_spacing["terrain_gsd_m"], stream=quiet)
         bf = ctx.buffers(1, hide=[coarse])
         bc = ctx.buffers(1, hide=[ob_full])

@@ -526,6 +526,15 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
                                  exr_compression=cfg["output"].get("exr_compression", "piz"), threads=cfg["render"]["threads"])
 
 
+def adaptive_tools():
+    """What blender.adaptive.render_accuracy uses of this module and blender.deferred."""
+    import types
+
+    from .deferred import render_buffers, sky_view_sampler
+    return types.SimpleNamespace(build=build, Progress=Progress, terrain_spacing=terrain_spacing,
+                                 render_buffers=render_buffers, sky_view_sampler=sky_view_sampler)
+
+
 def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None, verify=False) -> dict:
     """The `render` command: scene -> EXR + render.json + preview in `out_dir`, built in the current
     Blender scene. Returns the paths. `prepared`: the result of `prepare(scene_cfg)` if done already.
@@ -558,8 +567,8 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
         bscene = bpy.context.scene
         if budget is not None:        # [render] accuracy: the adaptive deferred render (blender.adaptive)
             from .adaptive import render_accuracy
-            rendered, cam_info = render_accuracy(prep, bscene, budget, verify=verify, progress=progress,
-                                                 stream=stream, workdir=run.dir)
+            rendered, cam_info = render_accuracy(prep, bscene, budget, adaptive_tools(), verify=verify,
+                                                 progress=progress, stream=stream, workdir=run.dir)
             used = sc.to_dict()           # render.json's render block: the settings used
             used["render"].update(samples=int(rendered.method["supersample"]) ** 2, h_function="exact",
                                   band_precision=rendered.method["band_precision"], method="deferred")

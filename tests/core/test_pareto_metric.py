@@ -81,18 +81,20 @@ TABLE = _table([("cheap", "lambert", 0.3, 0.5), ("mid", "deferred", 0.05, 1.0), 
                 ("shader", "passes", 2e-3, 9.0)])
 
 
-def test_methodchoice_cheapest_within_accuracy():
-    pick = lambda acc, **kw: methodchoice.choose({"accuracy": acc, "method": "auto", "max_bounces": 0, **kw}, TABLE)
-    assert pick(0.5).rung == "cheap" and pick(0.1).rung == "mid" and pick(0.01).rung == "exact"
-    c = pick(0.1)
-    assert c.predicted_p99 == 0.05 and c.bound == 0.1 and c.time_ratio == 1.0
-    assert json.loads(json.dumps(c.record()))["predicted_error_p99"] == 0.05
-    assert pick(0.01, max_bounces=2).rung == "shader"      # bounces: only per-pass rungs
-    assert methodchoice.choose({"accuracy": None, "method": "auto", "max_bounces": 0}, TABLE) is None
-    assert methodchoice.choose({"accuracy": 0.1, "method": "passes", "max_bounces": 0}, TABLE) is None
-    with pytest.raises(SSMCInputError) as ex:
-        pick(1e-4)
-    assert ex.value.field == "accuracy" and "0.001" in str(ex.value)
+def test_methodchoice_starting_guess_is_the_cheapest_deferred_rung_within_accuracy(tmp_path):
+    cond = {"max_bounces": 0, "projection": "orthographic", "view_zenith_deg": 0.0, "sun_elevation_deg": 40.0,
+            "codes": [4]}
+    t = json.loads(json.dumps(TABLE))
+    for r in t["rungs"]:
+        r["conditions"] = {"max_bounces": [0], "projection": ["orthographic"], "view_zenith_deg": [0, 30],
+                           "sun_elevation_deg": [10, 60], "codes": [4]}
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps(t))
+    pick = lambda acc: methodchoice.starting_guess(acc, cond, t, path=f)
+    # the Lambertian and per-pass rungs are never a start (no run-time estimate for them)
+    assert pick(0.5).rung == "mid" and pick(0.1).rung == "mid" and pick(0.01).rung == "exact"
+    assert pick(1e-4).rung is None and "no deferred rung" in pick(1e-4).why
+    assert json.loads(json.dumps(pick(0.1).record()))["table_sha256"] == methodchoice.table_sha256(f)
 
 
 def test_methodchoice_bounds_table_is_checked(tmp_path):

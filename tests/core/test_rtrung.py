@@ -91,10 +91,13 @@ def test_chart_json_and_bounds_table_hold_the_realtime_rungs(method):
     assert _rows(table, method) and method in methodchoice.PLUGIN_RUNGS
 
 
-def test_methodchoice_can_choose_a_realtime_rung_for_a_loose_accuracy():
+def test_methodchoice_never_starts_from_a_realtime_rung():
+    """Issue #27: the real-time rungs stay in the table (the chart) but `[render] accuracy` never
+    starts from one: the adaptive render's estimate needs the deferred method."""
     table = methodchoice.load_bounds()
     ph = min(_rows(table, "phong"), key=lambda r: r["time_ratio"])
-    # only the rungs at least as cheap as the cheapest Phong rung: it is the one chosen for its own p99
-    sub = dict(table, rungs=[r for r in table["rungs"] if r["time_ratio"] > ph["time_ratio"] or r is ph])
-    c = methodchoice.choose({"accuracy": ph["p99"], "method": "auto", "max_bounces": 0}, sub)
-    assert c.settings["method"] == "phong" and c.rung == ph["rung"]
+    cond = {"max_bounces": 0, "projection": "orthographic", "view_zenith_deg": 0.0, "sun_elevation_deg": 30.0,
+            "codes": [4]}
+    sub = dict(table, rungs=[ph])
+    g = methodchoice.starting_guess(1.0, cond, sub)
+    assert g.rung is None and g.mesh == methodchoice.DEFAULT_GUESS["mesh"]

@@ -102,7 +102,7 @@ KNOWN = [["ssmc_addon.blender.deferred", "ssmc_addon.blender.render", "ssmc_addo
 
 def test_no_new_import_cycle():
     found = cycles(import_graph())
-    new = [c for c in found if c not in KNOWN]
+    new = [c for c in found if not any(set(c) <= set(k) for k in KNOWN)]   # a known one may shrink
     assert not new, f"import cycles: {new}"
     core = [c for c in found if any(".core." in m for m in c)]
     assert not core, f"the core has an import cycle: {core}"
