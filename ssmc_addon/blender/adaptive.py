@@ -48,6 +48,8 @@ from ..errors import SSMCInputError
 VERIFY_WINDOW_PX = 8
 VERIFY_WINDOWS = 4
 VERIFY_SEED = 27
+#: refinement rounds at most (each raises the flagged pixels one level of core.accuracy.K_LEVELS)
+MAX_ROUNDS = 12
 #: the reference's point samples per pixel side (64 samples: core.pareto, bench_pareto)
 REFERENCE_K = 8
 
@@ -217,7 +219,6 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
 
     # -- the main render at the starting samples on the starting mesh (and the mesh decision)
     k0 = max(2, cd.supersample_factor(guess.samples))
-    levels = [k for k in A.K_LEVELS if k > k0]
 
     def main_render(obj, hide, svf):
         buf = ctx.buffers(k0, hide=hide)
@@ -272,33 +273,40 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     est = estimate()
     _log(stream, f"{k0 * k0} samples: estimated p99 {est.worst:.3g} (sampling {est.parts['sampling'].max():.3g}, "
                  f"mesh {mesh_part.max():.3g})")
-    for k in levels:
+    kmax = A.K_LEVELS[-1]
+    for _round in range(MAX_ROUNDS):
         if est.meets:
             break
         share = budget - float(mesh_part.max()) - float(prec_part.max())
-        flag = A.refine_mask(rsem, kpix ** 2, interior, share)
-        if not flag.any():                     # many pixels a little under: refine the worst 5 %
+        open_ = interior & (kpix < kmax)
+        flag = A.refine_mask(rsem, kpix ** 2, open_, share)
+        if not flag.any() and open_.any():    # many pixels a little under: refine the worst 5 %
             worst = rsem.max(axis=-1)
-            flag = interior & (worst >= np.percentile(worst[interior], 95.0)) & (worst > 0)
+            flag = open_ & (worst >= np.percentile(worst[open_], 95.0)) & (worst > 0)
         if not flag.any():
             break
-        box = _bbox(flag)
-        x0, x1, y0, y1 = box
-        b = ctx.buffers(k, box=box, hide=hide)
-        sub = flag[y0:y1, x0:x1]
-        ps, _ = ctx.shade_samples(b, sv, only=_expand(sub, k))
-        m2, s2 = A.pixel_mean_sem(ps, k)
-        win = (slice(y0, y1), slice(x0, x1))
-        mean[win] = np.where(sub[..., None], m2, mean[win])
-        sem[win] = np.where(sub[..., None], s2, sem[win])
-        kpix[win] = np.where(sub, k, kpix[win])
+        nxt = np.full(kpix.shape, kmax)
+        for lv in reversed(A.K_LEVELS):
+            nxt = np.where(kpix < lv, lv, nxt)
+        for k in sorted(set(int(v) for v in nxt[flag])):
+            sel = flag & (nxt == k)
+            box = _bbox(sel)
+            x0, x1, y0, y1 = box
+            b = ctx.buffers(k, box=box, hide=hide)
+            sub = sel[y0:y1, x0:x1]
+            ps, _ = ctx.shade_samples(b, sv, only=_expand(sub, k))
+            m2, s2 = A.pixel_mean_sem(ps, k)
+            win = (slice(y0, y1), slice(x0, x1))
+            mean[win] = np.where(sub[..., None], m2, mean[win])
+            sem[win] = np.where(sub[..., None], s2, sem[win])
+            kpix[win] = np.where(sub, k, kpix[win])
+            record["steps"].append({"step": "refine", "samples_per_pixel": k * k, "pixels": int(sel.sum()),
+                                    "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
         scale = A.relative_scale(mean, job.direct)
         rsem = sem / scale
         est = estimate()
-        record["steps"].append({"step": "refine", "samples_per_pixel": k * k, "pixels": int(flag.sum()),
-                                "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
-        _log(stream, f"{int(flag.sum())} px to {k * k} samples: estimated p99 {est.worst:.3g} "
-                     f"(sampling {est.parts['sampling'].max():.3g})")
+        _log(stream, f"{int(flag.sum())} px refined (samples per pixel now {dict(zip(*[a.tolist() for a in np.unique(kpix ** 2, return_counts=True)]))}): "
+                     f"estimated p99 {est.worst:.3g} (sampling {est.parts['sampling'].max():.3g})")
     seconds = time.perf_counter() - t0
     if not est.meets:
         prog.end("budget not met")

@@ -1,0 +1,308 @@
+"""Held-out benchmark of `[render] accuracy` (issue #27): the adaptive render on seeded scenes that
+neither the bounds table nor any test uses, against a 64-sample exact-H full-resolution reference.
+
+Scenes (tools/make_heldout_scene.py, seeds HELDOUT_SEEDS = 2701-2705, 48 x 48 px --quick / 64 x 64
+full, camera GSD 1 m on 0.5 m DEM posts, Voronoi class maps: mixed material edges):
+  steep      relief to 55 deg, sun 40 deg, nadir view, codes 11 10 902
+  low-sun    relief 35 deg, sun 12 deg (long shadows), view 20 deg, codes 11 4 902
+  oblique    relief 40 deg, sun 35 deg, view 45 deg off nadir, codes 10 11 12
+  glint      relief 45 deg, sun 25 deg, view 35 deg near the specular direction, codes 903 11 10
+  backscatter relief 40 deg, sun 50 deg behind the sensor (phase angle ~10 deg), view 40 deg,
+             codes 902 11 4 12 10
+Budgets 0.2, 0.05, 0.01, 0.002 (p99 relative error per band over the reference's interior pixels,
+core.pareto). Per scene:
+- the reference: the deferred method, exact H, the DEM's own mesh, 64 point samples per pixel,
+  float64 (and one at 256 samples, to show the 64-sample reference's own sampling error);
+- the fixed settings (oracle sweep): the deferred method with exact H on the DEM's mesh and 1x /
+  2x the camera's GSD, 1 / 4 / 16 / 64 / 256 samples: measured p99 and CPU time (mesh build +
+  render); the oracle for a budget is the cheapest fixed setting whose measured p99 meets it;
+- the adaptive render (blender.adaptive.render_accuracy) per budget: refused (with the reason) or
+  its measured p99 per band, its estimate, CPU time, and the ratios to the oracle's and to the
+  reference's time.
+Chart (bench_accuracy.png): per fixed setting on the glint scene, the estimated p99 (core.accuracy
+applied to that render: sampling from its own samples + mesh at the pixel centres) beside the
+measured one, against time; and the adaptive renders' estimated / measured p99 per budget.
+Time: CPU seconds of this process (time.process_time: Cycles' threads and the core), one run each
+(the machine is shared; ratios measured side by side in one run).
+
+Usage: ./ssmc bench accuracy [--quick]   (or .venv/bin/python benchmarks/bench_accuracy.py [--quick])
+Writes benchmarks/results/bench_accuracy.json (benchlib.write_results) and bench_accuracy.png.
+"""
+from __future__ import annotations
+
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+import argparse
+import io
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+RESULTS = ROOT / "benchmarks" / "results"
+
+BUDGETS = (0.2, 0.05, 0.01, 0.002)
+SAMPLES = (1, 4, 16, 64, 256)
+MESHES = ("full", 1, 2)
+
+
+def scene_specs():
+    from make_heldout_scene import HELDOUT_SEEDS
+    s = HELDOUT_SEEDS
+    return [
+        ("steep", dict(seed=s[0], relief_deg=55.0, sun_elevation_deg=40.0, view_zenith_deg=0.0, codes=(11, 10, 902))),
+        ("low-sun", dict(seed=s[1], relief_deg=35.0, sun_elevation_deg=12.0, view_zenith_deg=20.0, codes=(11, 4, 902))),
+        ("oblique", dict(seed=s[2], relief_deg=40.0, sun_elevation_deg=35.0, view_zenith_deg=45.0, codes=(10, 11, 12))),
+        ("glint", dict(seed=s[3], relief_deg=45.0, sun_elevation_deg=25.0, sun_azimuth_deg=20.0, view_zenith_deg=35.0,
+                       view_azimuth_deg=200.0, codes=(903, 11, 10))),
+        ("backscatter", dict(seed=s[4], relief_deg=40.0, sun_elevation_deg=50.0, sun_azimuth_deg=200.0,
+                             view_zenith_deg=40.0, view_azimuth_deg=200.0, codes=(902, 11, 4, 12, 10))),
+    ]
+
+
+def log(msg):
+    print(msg, flush=True)
+
+
+def _build(scene_path, target):
+    import bpy
+
+    from ssmc_addon.blender import render
+    from ssmc_addon.core.scene import load_scene
+    sc = load_scene(scene_path, overrides={"terrain": {"target_gsd_m": target}})
+    prep = render.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bs = bpy.context.scene
+    t = time.process_time()
+    ob, info = render.build(prep, bs)
+    t = time.process_time() - t
+    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    return prep, bs, info, job, t
+
+
+def bench_scene(name, scene_path, chart_scene: bool):
+    from ssmc_addon.blender import deferred as bd
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.adaptive import render_accuracy
+    from ssmc_addon.core import accuracy as A
+    from ssmc_addon.core.pareto import error_stats, pixel_classes
+    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.errors import SSMCInputError
+    q = io.StringIO()
+    sc0 = load_scene(scene_path)
+    prep0 = render.prepare(sc0)
+    px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
+    gsd = float(prep0.gsd_m)
+    # reference (timed: build + render)
+    prep, bs, info, job, tb = _build(scene_path, px)
+    sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+    t = time.process_time()
+    ref = bd.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view, sky_view=sv,
+                             precision="float64", stream=q)
+    t_ref = tb + time.process_time() - t
+    classes = pixel_classes(bd.render_buffers(bs, 8, sun_name=job.sun_name))
+    interior = classes["interior"]
+    ref256 = bd.render_deferred(bs, job, samples=256, h_function="exact", to_view=prep.to_view, sky_view=sv,
+                                precision="float64", stream=q)
+    ref_own = error_stats(ref.radiance, ref256.radiance, job.direct, interior)
+    log(f"  {name}: reference {t_ref:.2f} CPU-s, {int(interior.sum())} interior px; the 64-sample reference "
+        f"against a 256-sample one: p99 {max(ref_own['p99']):.3g}")
+    fixed = []
+    chart_rows = []
+    for mesh in MESHES:
+        target = px if mesh == "full" else mesh * gsd
+        prep, bs, info, job, tb = _build(scene_path, target)
+        sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+        for n in SAMPLES:
+            t = time.process_time()
+            r = bd.render_deferred(bs, job, samples=n, h_function="exact", to_view=prep.to_view, sky_view=sv, stream=q)
+            tt = tb + time.process_time() - t
+            err = error_stats(r.radiance, ref.radiance, job.direct, interior)
+            row = {"mesh": mesh, "mesh_gsd_m": info["terrain_gsd_m"], "samples": n, "cpu_s": tt,
+                   "measured_p99": err["p99"], "measured_p99_worst": max(err["p99"])}
+            fixed.append(row)
+            log(f"    fixed mesh {mesh} {n:3d} spp: {tt:6.2f} CPU-s  measured p99 {max(err['p99']):.3g}")
+        if chart_scene:
+            chart_rows += _estimates_per_fixed(scene_path, prep, bs, info, job, mesh, px, fixed)
+    adaptive = []
+    for b in BUDGETS:
+        import bpy
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        sc = load_scene(scene_path, overrides={"render": {"accuracy": b}})
+        p = render.prepare(sc)
+        t = time.process_time()
+        w = time.perf_counter()
+        try:
+            rr, _ci = render_accuracy(p, bpy.context.scene, b, render.adaptive_tools(), stream=q)
+        except SSMCInputError as exc:
+            tt = time.process_time() - t
+            adaptive.append({"budget": b, "refused": True, "reason": exc.message, "cpu_s": tt})
+            log(f"    adaptive {b:g}: refused after {tt:.2f} CPU-s: {exc.message[:160]}")
+            continue
+        tt, wall = time.process_time() - t, time.perf_counter() - w
+        auto = rr.method["auto"]
+        err = error_stats(rr.radiance, ref.radiance, job.direct, interior)
+        err256 = error_stats(rr.radiance, ref256.radiance, job.direct, interior)
+        ok = [f for f in fixed if f["measured_p99_worst"] <= b]
+        oracle = min(ok, key=lambda f: f["cpu_s"]) if ok else None
+        row = {"budget": b, "refused": False, "cpu_s": tt, "wall_s": wall,
+               "estimate_p99": [e["estimate_p99"] for e in auto["estimate"]["per_band"]],
+               "measured_p99": err["p99"], "measured_p99_vs_256": err256["p99"],
+               "within_budget_every_band": bool(max(err["p99"]) <= b),
+               "estimate_bounds_measured": bool(all(m <= e["estimate_p99"] for m, e in
+                                                    zip(err["p99"], auto["estimate"]["per_band"]))),
+               "settings": auto["settings"], "start": auto["start"], "steps": auto["steps"],
+               "oracle": oracle, "ratio_to_oracle": (tt / oracle["cpu_s"]) if oracle else None,
+               "ratio_to_reference": tt / t_ref}
+        adaptive.append(row)
+        log(f"    adaptive {b:g}: {tt:.2f} CPU-s, measured p99 {max(err['p99']):.3g} (est {max(row['estimate_p99']):.3g})"
+            f", {'within' if row['within_budget_every_band'] else 'OVER'}; oracle "
+            + (f"mesh {oracle['mesh']} {oracle['samples']} spp {oracle['cpu_s']:.2f} CPU-s -> {row['ratio_to_oracle']:.2f}x"
+               if oracle else "none meets it") + f"; {row['ratio_to_reference']:.2f}x the reference")
+    return {"scene": name, "interior_pixels": int(interior.sum()), "reference_cpu_s": t_ref,
+            "reference64_vs_256_p99": ref_own["p99"], "fixed": fixed, "adaptive": adaptive,
+            "chart": chart_rows}
+
+
+def _estimates_per_fixed(scene_path, prep, bs, info, job, mesh, px, fixed):
+    """core.accuracy's estimate of each fixed setting on this mesh (untimed): sampling from the
+    render's own samples, mesh from the pixel centres against the DEM's own mesh."""
+    from ssmc_addon.blender import deferred as bd
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.adaptive import _Ctx
+    from ssmc_addon.core import accuracy as A
+    from ssmc_addon.core.pareto import pixel_classes
+    q = io.StringIO()
+    tools = render.adaptive_tools()
+    ctx = _Ctx(prep, bs, job, info, 1, "float32", None, tools)
+    sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+    mesh_part = np.zeros(len(job.bands))
+    if mesh != "full":
+        # the DEM's own mesh beside it, sampled at the pixel centres
+        from ssmc_addon.blender import terrain
+        cm = prep.classmap
+        full = terrain.build_terrain(prep.dem, cm, name="bench full", target_gsd_m=None,
+                                     known_codes=set(prep.library.codes()))
+        coarse = bs.objects["SSMC Terrain"]
+        bf = ctx.buffers(1, hide=[coarse])
+        bc = ctx.buffers(1, hide=[full])
+        rf, _ = ctx.shade_samples(bf, bd.sky_view_sampler(prep, px, stream=q))
+        rc, _ = ctx.shade_samples(bc, sv)
+        rf = np.where((bf.alpha > 0.5)[..., None], rf, np.nan)
+        rc = np.where((bc.alpha > 0.5)[..., None], rc, np.nan)
+        off = np.isnan(rf[..., 0]) & np.isnan(rc[..., 0])
+        diff = np.where(off[..., None], 0.0, A.relative_difference(rc, rf, job.direct))
+        full.hide_render = True
+    else:
+        diff = None
+    out = []
+    for n in SAMPLES:
+        if n < 4:
+            continue                  # one sample: no standard error
+        k = int(round(n ** 0.5))
+        buf = ctx.buffers(k)
+        ps, _ = ctx.shade_samples(buf, sv)
+        mean, sem = A.pixel_mean_sem(ps, k)
+        interior = pixel_classes(buf)["interior"]
+        rs = sem / A.relative_scale(mean, job.direct)
+        samp = A.sampling_quantile(rs[interior], np.full(int(interior.sum()), n))
+        if diff is not None:
+            mesh_part = A.mesh_quantile(diff, interior)
+        est = samp + mesh_part + 2e-6
+        f = next(r for r in fixed if r["mesh"] == mesh and r["samples"] == n)
+        out.append({"mesh": mesh, "samples": n, "cpu_s": f["cpu_s"], "measured_p99_worst": f["measured_p99_worst"],
+                    "estimated_p99_worst": float(est.max()), "sampling": float(samp.max()),
+                    "mesh_part": float(mesh_part.max())})
+    return out
+
+
+def chart(doc, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(15, 6.5))
+    cs = next(s for s in doc["scenes"] if s["chart"])
+    ax = axes[0]
+    for r in cs["chart"]:
+        lab = f"mesh {r['mesh']}, {r['samples']} spp"
+        ax.scatter(r["cpu_s"], r["measured_p99_worst"], c="C0", marker="o", zorder=3)
+        ax.scatter(r["cpu_s"], r["estimated_p99_worst"], c="C3", marker="^", zorder=3)
+        ax.plot([r["cpu_s"]] * 2, [r["measured_p99_worst"], r["estimated_p99_worst"]], c="0.6", lw=0.8)
+        ax.annotate(lab, (r["cpu_s"], r["estimated_p99_worst"]), fontsize=6, xytext=(3, 2), textcoords="offset points")
+    ax.scatter([], [], c="C0", marker="o", label="measured p99 (vs 64-sample reference)")
+    ax.scatter([], [], c="C3", marker="^", label="estimated p99 (core.accuracy, from the render itself)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("CPU seconds (mesh build + render)")
+    ax.set_ylabel("p99 relative error, worst band")
+    ax.set_title(f"fixed deferred settings on the held-out scene '{cs['scene']}'", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
+    ax = axes[1]
+    for k, s in enumerate(doc["scenes"]):
+        for a in s["adaptive"]:
+            if a["refused"]:
+                ax.scatter(a["budget"], a["budget"] * 1.6, c=f"C{k}", marker="x")
+                continue
+            ax.scatter(a["budget"], max(a["measured_p99"]), c=f"C{k}", marker="o")
+            ax.scatter(a["budget"], max(a["estimate_p99"]), c=f"C{k}", marker="^")
+        ax.scatter([], [], c=f"C{k}", label=s["scene"])
+    b = np.array(BUDGETS)
+    ax.plot(b, b, c="k", lw=0.8, label="budget")
+    ax.scatter([], [], c="0.3", marker="o", label="measured")
+    ax.scatter([], [], c="0.3", marker="^", label="estimated")
+    ax.scatter([], [], c="0.3", marker="x", label="refused (plotted at 1.6x budget)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("[render] accuracy (budget, p99)")
+    ax.set_ylabel("p99 relative error, worst band")
+    ax.set_title("adaptive render on the 5 held-out scenes", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle(doc["command"], fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="48 x 48 px scenes (the default is 64 x 64)")
+    ap.add_argument("--out", default=str(RESULTS))
+    a = ap.parse_args(argv)
+    import bpy  # noqa: F401
+
+    from make_heldout_scene import make_scene
+    from ssmc_addon.core.atomic import private_tempdir
+    t0 = time.perf_counter()
+    px = 48 if a.quick else 64
+    cmd = "python benchmarks/bench_accuracy.py" + (" --quick" if a.quick else "")
+    scenes = []
+    with private_tempdir(prefix="ssmc_bench_accuracy_") as tmp:
+        for k, (name, spec) in enumerate(scene_specs()):
+            log(f"bench accuracy: scene {k + 1}/5 {name} ({px} x {px} px, seed {spec['seed']})")
+            p = make_scene(Path(tmp) / name, px=px, name=name, **spec)
+            scenes.append({**bench_scene(name, p, chart_scene=(name == "glint")), "spec": spec})
+    doc = {"command": cmd, "budgets": list(BUDGETS), "px": px, "scenes": scenes,
+           "seconds": time.perf_counter() - t0}
+    out = Path(a.out)
+    write_results(out / "bench_accuracy.json", doc)
+    chart(doc, out / "bench_accuracy.png")
+    log("bench accuracy: scene       budget  result      measured p99  estimate  x oracle  x reference")
+    for s in scenes:
+        for r in s["adaptive"]:
+            if r["refused"]:
+                log(f"  {s['scene']:12s} {r['budget']:6g}  refused")
+            else:
+                ro = f"{r['ratio_to_oracle']:.2f}" if r["ratio_to_oracle"] is not None else "-"
+                log(f"  {s['scene']:12s} {r['budget']:6g}  {'within' if r['within_budget_every_band'] else 'OVER':6s}"
+                    f"      {max(r['measured_p99']):.3g}       {max(r['estimate_p99']):.3g}     {ro:>6s}    "
+                    f"{r['ratio_to_reference']:.2f}")
+    log(f"bench accuracy: {time.perf_counter() - t0:.0f} s; wrote {out / 'bench_accuracy.json'} and .png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
