@@ -228,27 +228,33 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
 
     prog.step(1, f"buffers at {k0}x{k0} point samples per pixel")
     if coarse is not None:
-        buf, vd0, mean, sem = main_render(coarse, [ob_full], sv_coarse)
-        interior = pixel_classes(buf)["interior"]
-        mesh_part = A.mesh_quantile(mesh_diff, interior)
+        # decided on every pixel the DEM's own mesh covers at its centre (edges included: an upper
+        # estimate), before the main render; recomputed over the interior pixels when kept
+        covered = bf.alpha > 0.5
+        mesh_part = A.mesh_quantile(mesh_diff, covered)
         _log(stream, f"mesh {coarse_spacing['terrain_gsd_m']:g} m: estimated p{A.PART_PERCENTILE:g} "
-                     f"{mesh_part.max():.3g} against the DEM's own mesh ({interior.sum()} interior px)")
+                     f"{mesh_part.max():.3g} against the DEM's own mesh ({int(covered.sum())} covered px)")
         if mesh_part.max() <= 0.5 * budget:
             ob, sv = coarse, sv_coarse
-            mesh_how = (f"the {coarse_spacing['terrain_gsd_m']:g} m mesh against the DEM's own at every "
-                        f"pixel centre (1 point sample per pixel each), p{A.PART_PERCENTILE:g} of the relative "
-                        f"difference over {int(interior.sum())} interior pixels (an upper estimate of the "
-                        "pixel mean's)")
             cam_info = {**cam_info, **coarse_spacing}
         else:
-            mesh_how = (f"the {coarse_spacing['terrain_gsd_m']:g} m mesh's estimate {mesh_part.max():.3g} is over "
-                        f"half the budget: the DEM's own mesh is used (0)")
+            mesh_how = (f"the {coarse_spacing['terrain_gsd_m']:g} m mesh's estimate {mesh_part.max():.3g} (over "
+                        f"{int(covered.sum())} covered pixel centres) is over half the budget: the DEM's own "
+                        "mesh is used (0)")
             mesh_part = np.zeros(nb)
             import bpy
             bpy.data.objects.remove(coarse)
             coarse = None
     if ob is ob_full:
         buf, vd0, mean, sem = main_render(ob_full, [], sv_full)
+    else:
+        buf, vd0, mean, sem = main_render(coarse, [ob_full], sv_coarse)
+        interior = pixel_classes(buf)["interior"]
+        mesh_part = A.mesh_quantile(mesh_diff, interior)
+        mesh_how = (f"the {coarse_spacing['terrain_gsd_m']:g} m mesh against the DEM's own at every "
+                    f"pixel centre (1 point sample per pixel each), p{A.PART_PERCENTILE:g} of the relative "
+                    f"difference over {int(interior.sum())} interior pixels (an upper estimate of the "
+                    "pixel mean's)")
     hide = [] if ob is ob_full else [ob_full]
     interior = pixel_classes(buf)["interior"]
     ny, nx = interior.shape
@@ -300,6 +306,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             mean[win] = np.where(sub[..., None], m2, mean[win])
             sem[win] = np.where(sub[..., None], s2, sem[win])
             kpix[win] = np.where(sub, k, kpix[win])
+            # the interior as the finer samples see it: a pixel they show an edge or a shadow
+            # boundary in is antialiasing (core.pareto.pixel_classes), outside the budget's pixels
+            interior[win] = np.where(sub, pixel_classes(b)["interior"], interior[win])
             record["steps"].append({"step": "refine", "samples_per_pixel": k * k, "pixels": int(sel.sum()),
                                     "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
         scale = A.relative_scale(mean, job.direct)
@@ -331,7 +340,8 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         "lut": "no baked table in the deferred method: 0",
         "precision": (f"band_precision {precision}: analytic bound "
                       f"{prec_part.max():g} relative (core.bandkernel.PRECISION_FLOAT32_RTOL)"),
-        "interior": "core.pareto.pixel_classes of the render's own point samples at its starting samples",
+        "interior": "core.pareto.pixel_classes of the render's own point samples, each pixel at the most "
+                    "samples it got",
     }
     record["estimate"] = est.record()
     pcode = cd.pixel_geometry(buf)[3]
