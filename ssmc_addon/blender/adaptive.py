@@ -5,7 +5,7 @@ error on the scene being rendered and refining until the estimate meets the budg
 output folder's run, so a refusal leaves nothing written):
 
 1. Starting point: core.methodchoice.starting_guess -- the cheapest deferred rung of the bounds
-   table within the budget whose measured conditions cover this scene, else 1 x the camera's GSD at
+   table within the budget whose measured conditions cover this scene, else the DEM's own mesh at
    4 samples per pixel. Only the mesh spacing and the samples are taken from it; H is exact.
 2. Mesh: the DEM's own mesh is built (it frames the camera, as the reference's does). Where the
    starting mesh is coarser (its decimation factor > 1), it is built beside it and both are sampled

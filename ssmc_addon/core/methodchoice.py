@@ -54,9 +54,12 @@ _SETTING_KEYS = {"method": str, "shader_method": str, "h_function": str, "prune_
 #: agree on: a relative p99 error in (ACCURACY_MIN, ACCURACY_MAX] (1 = 100 %)
 ACCURACY_MIN, ACCURACY_MAX = 0.0, 1.0
 
-#: the starting guess where no measured rung applies: the renderer's default mesh (1 x the camera's
-#: GSD) and 4 point samples per pixel (2 x 2)
-DEFAULT_GUESS = {"mesh": 1, "samples": 4}
+#: the starting guess where no measured rung applies: the DEM's own mesh (the reference's: no mesh
+#: error, no second mesh to build and check -- a decimated mesh was the largest error source on every
+#: scene measured: p99 0.46 on the demo at 1x its GSD, bench pareto; 1.6-1.8 at the pixel centres of
+#: the rough held-out scenes at 2x their posts) and 4 point samples per pixel (2 x 2: the fewest
+#: that give a standard error)
+DEFAULT_GUESS = {"mesh": "full", "samples": 4}
 
 
 @dataclass(frozen=True)
