@@ -82,3 +82,54 @@ def test_unmeetable_budget_exits_2_with_nothing_written(tmp_path):
     last = [ln for ln in p.stderr.splitlines() if ln.strip()][-1]
     assert "[render]" in last and "'accuracy'" in last and "cannot be met" in last and "samples per pixel" in last, last
     assert not out.exists()
+
+
+def test_accuracy_keeps_a_coarse_mesh_only_where_its_estimate_allows(tmp_path, monkeypatch):
+    """A table rung (deferred, 1x the camera's GSD = 2 DEM posts, conditions covering the scene) is
+    the start; on gentle relief its mesh check (every pixel centre against the DEM's own mesh) keeps
+    it, and the error measured against the 64-sample reference on the DEM's own mesh is within the
+    estimate (mesh + sampling) in every band; on rough relief the same start falls back to the DEM's
+    own mesh."""
+    import json as _json
+    rung = {"rung": "deferred/exact/1xGSD/4spp", "p99": 0.01, "max": 0.02, "median": 0.0, "time_ratio": 1.0,
+            "settings": {"method": "deferred", "shader_method": "svm", "h_function": "exact", "prune_tolerance": 0.0,
+                         "mesh": 1, "samples": 4},
+            "conditions": {"max_bounces": [0], "projection": ["orthographic"], "view_zenith_deg": [0, 40],
+                           "sun_elevation_deg": [10, 60], "codes": [10, 11, 902, 903]}}
+    f = tmp_path / "bounds.json"
+    f.write_text(_json.dumps({"format": "ssmc-method-bounds/1", "rungs": [rung]}))
+    monkeypatch.setattr(methodchoice, "BOUNDS_FILE", f)
+    gentle = make_scene(tmp_path / "g", seed=93, px=16, relief_deg=4.0, sun_elevation_deg=45.0,
+                        view_zenith_deg=0.0, codes=(11,))
+    ref, classes, job = _reference(gentle)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    paths = render_file(gentle, tmp_path / "og", {"render": {"accuracy": 0.2}})
+    ch, _h, meta = outputs.read_exr(paths["exr"])
+    auto = meta["render"]["auto"]
+    assert auto["start"]["rung"] == rung["rung"] and auto["settings"]["mesh"] == 1
+    assert meta["geometry"]["terrain_gsd_m"] == 1.0 and meta["geometry"]["terrain_decimation"] == [2, 2]
+    img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
+    err = pareto.error_stats(img, ref.radiance, job.direct, classes["interior"])
+    est = [b["estimate_p99"] for b in auto["estimate"]["per_band"]]
+    assert all(b["mesh_p99.5"] > 0 for b in auto["estimate"]["per_band"])
+    print("gentle: measured", [f"{v:.3g}" for v in err["p99"]], "estimated", [f"{v:.3g}" for v in est])
+    assert all(m <= e for m, e in zip(err["p99"], est)), (err["p99"], est)
+    rough = make_scene(tmp_path / "r", seed=94, px=16, relief_deg=55.0, sun_elevation_deg=45.0,
+                       view_zenith_deg=10.0, codes=(11, 10))
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    meta = json.loads(render_file(rough, tmp_path / "or", {"render": {"accuracy": 0.05}})["json"].read_text())
+    auto = meta["render"]["auto"]
+    assert auto["settings"]["mesh"] == "full" and "over half the budget" in auto["estimate"]["how"]["mesh"]
+    assert meta["geometry"]["terrain_gsd_m"] == 0.5
+
+
+def test_geometry_records_the_mesh_spacing_used_not_the_requested(tmp_path):
+    """target_gsd_m 1.2 m on 0.5 m posts decimates by 2 (core.dem.decimate: whole factors, never
+    coarser): the mesh is 1.0 m, which geometry.terrain_gsd_m must say (it said 1.2 before)."""
+    scene = make_scene(tmp_path / "s", seed=95, px=8, codes=(11,))
+    sc = load_scene(scene, overrides={"terrain": {"target_gsd_m": 1.2}})
+    prep = render.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    _ob, info = render.build(prep, bpy.context.scene)
+    assert info["terrain_target_gsd_m"] == 1.2 and info["terrain_gsd_m"] == 1.0
+    assert info["terrain_decimation"] == [2, 2]
