@@ -259,6 +259,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     interior = pixel_classes(buf)["interior"]
     ny, nx = interior.shape
     kpix = np.full((ny, nx), k0)
+    bound = np.full(mean.shape, np.nan)      # refined pixels' two-level bound (core.accuracy)
     scale = A.relative_scale(mean, job.direct)
     rsem = sem / scale
     prec_part = np.full(nb, PRECISION_FLOAT32_RTOL if precision == "float32" else 0.0)
@@ -267,7 +268,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
 
     def estimate():
         e = A.Estimate(budget=budget, bands=list(prep.bands.names), pixels=int(interior.sum()))
-        e.parts["sampling"] = A.sampling_quantile(rsem[interior], kpix[interior] ** 2)
+        ref_ = interior & np.isfinite(bound).all(axis=-1)
+        sem_ = interior & ~ref_
+        e.parts["sampling"] = A.sampling_quantile(rsem[sem_], kpix[sem_] ** 2, bounds=bound[ref_])
         e.parts["mesh"] = mesh_part
         e.parts["h_function"] = np.zeros(nb)
         e.parts["pruning"] = np.zeros(nb)
@@ -285,9 +288,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             break
         share = budget - float(mesh_part.max()) - float(prec_part.max())
         open_ = interior & (kpix < kmax)
-        flag = A.refine_mask(rsem, kpix ** 2, open_, share)
+        flag = A.refine_mask(rsem, kpix ** 2, open_, share, bounds=bound)
         if not flag.any() and open_.any():    # many pixels a little under: refine the worst 5 %
-            worst = rsem.max(axis=-1)
+            worst = np.where(np.isfinite(bound).all(axis=-1)[..., None], np.nan_to_num(bound), rsem).max(axis=-1)
             flag = open_ & (worst >= np.percentile(worst[open_], 95.0)) & (worst > 0)
         if not flag.any():
             break
@@ -303,6 +306,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             ps, _ = ctx.shade_samples(b, sv, only=_expand(sub, k))
             m2, s2 = A.pixel_mean_sem(ps, k)
             win = (slice(y0, y1), slice(x0, x1))
+            bound[win] = np.where(sub[..., None], A.two_level_bound(mean[win], m2, job.direct), bound[win])
             mean[win] = np.where(sub[..., None], m2, mean[win])
             sem[win] = np.where(sub[..., None], s2, sem[win])
             kpix[win] = np.where(sub, k, kpix[win])
@@ -332,8 +336,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     sk = sv[1] if sv is not None else "none"
     est.how = {
         "sampling": (f"per pixel the standard error of the mean of its k x k point samples (s/sqrt(n), ddof 1), "
-                     f"a normal error of that size per pixel, p{A.PART_PERCENTILE:g} of the mixture over the "
-                     "interior pixels (core.accuracy.sampling_quantile)"),
+                     f"a normal error of that size per pixel -- a refined pixel instead its two-level bound "
+                     f"|m_k - m_2k| (core.accuracy.two_level_bound) --, p{A.PART_PERCENTILE:g} of the mixture "
+                     "over the interior pixels (core.accuracy.sampling_quantile)"),
         "mesh": mesh_how,
         "h_function": "exact H (Chandrasekhar, core.hfunc): the reference's own, 0",
         "pruning": "the deferred method evaluates every term: 0",

@@ -16,7 +16,10 @@ bound (P(a + b > q_a + q_b) <= P(a > q_a) + P(b > q_b) = 0.005 + 0.005):
   by bisection).
   The k x k samples are a regular grid (stratified), whose error is at most that of random
   samples for the integrands seen here, so the estimate is an upper one (tested in
-  tests/core/test_accuracy_estimator.py and tests/render/test_accuracy_render.py).
+  tests/core/test_accuracy_estimator.py and tests/render/test_accuracy_render.py). A pixel that
+  was refined (its mean known at k and at 2k) counts instead with its two-level bound
+  |m_k - m_2k| (`two_level_bound`: the finer mean's error if an error at least halves when the
+  samples quadruple), which is tighter where the grid converges faster than random samples.
 - mesh decimation (`mesh_quantile`): the render and the DEM's own mesh are sampled at every
   pixel's centre (1 point sample per pixel, both meshes built, the same camera) and the relative
   difference of the two radiances taken per pixel; its 99.5th percentile over the interior pixels
@@ -82,16 +85,19 @@ def _t_sf2(x, dof):
     return erfc(np.asarray(x, float) / math.sqrt(2.0)) + 0.0 * np.asarray(dof, float)
 
 
-def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
-    """Per band: x such that the mean over pixels of P(|Z| rel_sem_i > x) = 1 - q (the
-    `percentile` of the relative error over pixels implied by each pixel's standard error).
-    rel_sem (m, nb): each pixel's standard error over its radiance scale; n (m,) its samples (>= 2).
-    A pixel with rel_sem 0 never exceeds. Returns (nb,); 0 where no pixel has a spread."""
+def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds=None) -> np.ndarray:
+    """Per band: x such that the fraction of pixels expected above x is 1 - q: each pixel of
+    rel_sem (m, nb) -- its standard error over its radiance scale, n (m,) its samples (>= 2) --
+    counts P(|Z| rel_sem_i > x) (a normal error of that size); each pixel of `bounds` (mb, nb) -- a
+    refined pixel's two-level bound (`two_level_bound`) -- counts 1 where its bound is above x, else
+    0. A pixel with rel_sem 0 never exceeds. Returns (nb,); 0 where no pixel has a spread."""
     r = np.asarray(rel_sem, float)
     if r.ndim == 1:
         r = r[:, None]
     n = np.broadcast_to(np.asarray(n, float), r.shape[:1])
-    if r.shape[0] == 0:
+    bd = np.zeros((0, r.shape[1])) if bounds is None else np.asarray(bounds, float).reshape(-1, r.shape[1])
+    m = r.shape[0] + bd.shape[0]
+    if m == 0:
         return np.zeros(r.shape[1])
     if np.any(n < 2):
         raise ValueError("the sampling estimate needs at least 2 samples per pixel")
@@ -101,14 +107,16 @@ def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.
     for b in range(r.shape[1]):
         rb = r[:, b]
         pos = rb > 0
-        if not pos.any():
-            continue
         rb, d = rb[pos], dof[pos, 0]
-        m = r.shape[0]
+        bb = bd[:, b]
+        if rb.size == 0 and not np.any(bb > 0):
+            continue
 
         def excess(x):
-            return float(_t_sf2(x / rb, d).sum()) / m - alpha
-        lo, hi = 0.0, float(rb.max())
+            e = float(_t_sf2(x / rb, d).sum()) if rb.size else 0.0
+            return (e + float(np.count_nonzero(bb > x))) / m - alpha
+        lo = 0.0
+        hi = max(float(rb.max()) if rb.size else 0.0, float(bb.max()) if bb.size else 0.0)
         while excess(hi) > 0:
             hi *= 2.0
         for _ in range(60):                  # bisection: relative width 2^-60 of the bracket
@@ -119,6 +127,14 @@ def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.
                 hi = mid
         out[b] = hi
     return out
+
+
+def two_level_bound(mean_coarse, mean_fine, direct) -> np.ndarray:
+    """|m_k - m_2k| / max(|m_2k|, floor) per pixel and band: the error of the finer (2k x 2k) grid
+    mean, given that an error at least halves when the samples quadruple (the Monte Carlo rate;
+    a grid of a smooth or edged integrand converges faster): then |err_2k| <= |err_k| / 2 and
+    |m_k - m_2k| >= |err_k| - |err_2k| >= |err_2k|."""
+    return np.abs(np.asarray(mean_coarse, float) - np.asarray(mean_fine, float)) / relative_scale(mean_fine, direct)
 
 
 def pixel_bound(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
@@ -138,13 +154,18 @@ def exceed_probability(rel_sem, n, threshold: float) -> np.ndarray:
     return np.where(r > 0, _t_sf2(x, d), 0.0)
 
 
-def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
+def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERCENTILE, bounds=None) -> np.ndarray:
     """(ny, nx) bool: the pixels in `mask` whose sampling error may exceed `share` with a
-    probability above a fifth of the allowed tail (1 - q) in some band: these get more samples.
-    rel_sem (ny, nx, nb), n (ny, nx)."""
+    probability above a fifth of the allowed tail (1 - q) in some band, or whose two-level bound
+    (`bounds` (ny, nx, nb), NaN where a pixel has none; it replaces the standard error there) is
+    above `share`: these get more samples. rel_sem (ny, nx, nb), n (ny, nx)."""
     alpha = 1.0 - percentile / 100.0
-    p = exceed_probability(rel_sem, n, share).max(axis=-1)
-    return np.asarray(mask, bool) & (p > alpha / 5.0)
+    p = exceed_probability(rel_sem, n, share).max(axis=-1) > alpha / 5.0
+    if bounds is not None:
+        bnd = np.asarray(bounds, float)
+        has = np.isfinite(bnd).all(axis=-1)
+        p = np.where(has, np.nan_to_num(bnd, nan=0.0).max(axis=-1) > share, p)
+    return np.asarray(mask, bool) & p
 
 
 def mesh_quantile(rel_diff, mask, *, percentile: float = PART_PERCENTILE) -> np.ndarray:

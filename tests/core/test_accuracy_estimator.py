@@ -231,3 +231,47 @@ def test_decimation_factor_is_decimates():
             filled=None, source="t")
     for t in (None, 0.4, 0.5, 1.0, 1.49, 2.0, 100.0):
         assert tuple(decimate(d, t)[2]) == decimation_factor(d, t)
+
+
+@pytest.mark.parametrize("kind", ["smooth", "edge"])
+def test_two_level_bound_holds_for_grid_means(kind):
+    """The refined pixels' estimate: |m_k - m_2k| bounds the 2k x 2k grid mean's real error, p99
+    over 2000 synthetic pixels with exact means (the integrands of the test above), at 4 ... 256
+    samples."""
+    rng = np.random.default_rng(2737 if kind == "smooth" else 2738)
+    n = 2000
+
+    def grid(k):
+        u = (np.arange(k) + 0.5) / k
+        return np.meshgrid(u, u)
+    for k in (1, 2, 4, 8):
+        (U1, V1), (U2, V2) = grid(k), grid(2 * k)
+        err2, est = np.empty(n), np.empty((n, 1))
+        for i in range(n):
+            if kind == "smooth":
+                a, fx, fy, ph = rng.uniform(0.1, 0.8), rng.uniform(0.05, 1.5), rng.uniform(0.05, 1.5), rng.uniform(0, 6.3)
+
+                def f(U, V):
+                    return 1 + a * np.sin(2 * np.pi * (fx * U + fy * V) + ph)
+                true = 1 + a * _mean_sin(fx, fy, ph)
+            else:
+                c, th, off = rng.uniform(0.2, 3.0), rng.uniform(0, np.pi), rng.uniform(-0.4, 0.4)
+
+                def f(U, V):
+                    return 1 + c * (((U - 0.5) * np.cos(th) + (V - 0.5) * np.sin(th)) > off)
+                true = 1 + c * _area_beyond(np.cos(th), np.sin(th), off)
+            m1, m2 = f(U1, V1).mean(), f(U2, V2).mean()
+            err2[i] = abs(m2 - true) / true
+            est[i] = A.two_level_bound([m1], [m2], [0.0])
+        real = float(np.percentile(err2, 99.0))
+        e = A.sampling_quantile(np.zeros((0, 1)), np.zeros(0), bounds=est)[0]
+        print(f"{kind} {(2 * k) ** 2} samples: real p99 {real:.3g}, two-level estimate {e:.3g}")
+        assert real <= e, (kind, k, real, e)
+
+
+def test_sampling_quantile_with_bounds_known_answer():
+    # 1000 pixels with bounds 0..999 (x 1e-3) and none with a standard error: the 99.5th
+    # percentile is the value with 5 above it (0.5 % of 1000): between 0.994 and 0.995
+    b = (np.arange(1000) * 1e-3)[:, None]
+    q = A.sampling_quantile(np.zeros((0, 1)), np.zeros(0), bounds=b)[0]
+    assert 0.994 <= q <= 0.995
