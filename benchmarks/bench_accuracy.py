@@ -23,7 +23,9 @@ Chart (bench_accuracy.png): per fixed setting on the glint scene, the estimated 
 applied to that render: sampling from its own samples + mesh at the pixel centres) beside the
 measured one, against time; and the adaptive renders' estimated / measured p99 per budget.
 Time: CPU seconds of this process (time.process_time: Cycles' threads and the core), one run each
-(the machine is shared; ratios measured side by side in one run).
+(the machine is shared; ratios measured side by side in one run); a fixed setting's and the
+reference's time is the mesh build, the sky-view factor and the render, as the adaptive render's
+includes them.
 
 Usage: ./ssmc bench accuracy [--quick]   (or .venv/bin/python benchmarks/bench_accuracy.py [--quick])
 Writes benchmarks/results/bench_accuracy.json (benchlib.write_results) and bench_accuracy.png.
@@ -98,8 +100,8 @@ def bench_scene(name, scene_path, chart_scene: bool):
     gsd = float(prep0.gsd_m)
     # reference (timed: build + render)
     prep, bs, info, job, tb = _build(scene_path, px)
-    sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
     t = time.process_time()
+    sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
     ref = bd.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view, sky_view=sv,
                              precision="float64", stream=q)
     t_ref = tb + time.process_time() - t
@@ -115,7 +117,9 @@ def bench_scene(name, scene_path, chart_scene: bool):
     for mesh in MESHES:
         target = px if mesh == "full" else mesh * gsd
         prep, bs, info, job, tb = _build(scene_path, target)
+        t = time.process_time()
         sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+        tb += time.process_time() - t        # the sky-view factor is part of every render
         for n in SAMPLES:
             t = time.process_time()
             r = bd.render_deferred(bs, job, samples=n, h_function="exact", to_view=prep.to_view, sky_view=sv, stream=q)
