@@ -288,6 +288,12 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             break
         share = budget - float(mesh_part.max()) - float(prec_part.max())
         open_ = interior & (kpix < kmax)
+        capped = interior & ~open_ & np.isfinite(bound).all(axis=-1)
+        if capped.any():       # the pixels at the most samples alone (the others as if exact): hopeless?
+            floor_ = A.sampling_quantile(np.zeros((int(open_.sum()), nb)), np.full(int(open_.sum()), 4),
+                                         bounds=bound[capped])
+            if float(floor_.max()) > share:
+                break
         flag = A.refine_mask(rsem, kpix ** 2, open_, share, bounds=bound)
         if not flag.any() and open_.any():    # many pixels a little under: refine the worst 5 %
             worst = np.where(np.isfinite(bound).all(axis=-1)[..., None], np.nan_to_num(bound), rsem).max(axis=-1)
