@@ -61,6 +61,7 @@ def test_accuracy_estimate_holds_on_a_heldout_scene(tmp_path):
     assert [b["band"] for b in auto["estimate"]["per_band"]] == list(job.bands.names)
     assert all(b["budget_p99"] == budget for b in auto["estimate"]["per_band"])
     assert set(auto["estimate"]["how"]) >= {"sampling", "mesh", "h_function", "pruning", "lut", "precision"}
+    assert f"all {auto['estimate']['interior_pixels']} interior pixels" in auto["estimate"]["confidence"]
     assert auto["start"]["table_sha256"] == methodchoice.table_sha256()
     # the table's conditions (views 0-30 deg) do not cover a 35 deg view: the default start, said why
     assert auto["start"]["rung"] is None and "view_zenith_deg 35" in auto["start"]["why"]
