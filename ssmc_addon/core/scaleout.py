@@ -291,6 +291,9 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
     if t["target_gsd_m"] is not None:
         raise SSMCInputError("a tiled render meshes the DEM at its own spacing: leave target_gsd_m unset",
                              file=sc.path, entry="[terrain]", field="target_gsd_m")
+    if sc["render"].get("accuracy") is not None:     # issue #27: the estimate is of one whole render
+        raise SSMCInputError("a tiled render does not estimate its error: leave accuracy unset with --tiles",
+                             file=sc.path, entry="[render]", field="accuracy")
     info = dem_info or scan_dem(t["dem"], progress=progress,
                                 **({"max_samples": max_dem_samples} if max_dem_samples else {}))
     W, H = sc["camera"]["resolution"]

@@ -275,3 +275,15 @@ def test_sampling_quantile_with_bounds_known_answer():
     b = (np.arange(1000) * 1e-3)[:, None]
     q = A.sampling_quantile(np.zeros((0, 1)), np.zeros(0), bounds=b)[0]
     assert 0.994 <= q <= 0.995
+
+
+def test_tiled_render_with_accuracy_is_refused(tmp_path):
+    """A tiled render (core.scaleout) would run the adaptive render per tile, each with its own
+    estimate and none for the mosaic: refused, naming [render] accuracy, before anything is written."""
+    from ssmc_addon.core.scaleout import plan_tiles
+    from ssmc_addon.core.scene import load_scene
+    from tests.scaleout_scene import make_scene
+    sc = load_scene(make_scene(tmp_path / "t", 32, extra="accuracy = 0.1\n"))
+    with pytest.raises(SSMCInputError) as ex:
+        plan_tiles(sc, (2, 2))
+    assert ex.value.field == "accuracy" and ex.value.entry == "[render]"
