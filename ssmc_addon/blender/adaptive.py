@@ -266,11 +266,17 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     record["steps"].append({"step": "main", "samples_per_pixel": k0 * k0, "pixels": int(ny * nx),
                             "seconds": round(time.perf_counter() - t0, 3)})
 
+    # the sampling part at the 99th percentile where it is the only statistical part (the DEM's own
+    # mesh: mesh part 0), else at the 99.5th beside the mesh part's (core.accuracy)
+    q_samp = A.PERCENTILE if ob is ob_full else A.PART_PERCENTILE
+
     def estimate():
-        e = A.Estimate(budget=budget, bands=list(prep.bands.names), pixels=int(interior.sum()))
+        e = A.Estimate(budget=budget, bands=list(prep.bands.names), pixels=int(interior.sum()),
+                       percentiles={"sampling": q_samp, "mesh": A.PART_PERCENTILE})
         ref_ = interior & np.isfinite(bound).all(axis=-1)
         sem_ = interior & ~ref_
-        e.parts["sampling"] = A.sampling_quantile(rsem[sem_], kpix[sem_] ** 2, bounds=bound[ref_])
+        e.parts["sampling"] = A.sampling_quantile(rsem[sem_], kpix[sem_] ** 2, bounds=bound[ref_],
+                                                  percentile=q_samp)
         e.parts["mesh"] = mesh_part
         e.parts["h_function"] = np.zeros(nb)
         e.parts["pruning"] = np.zeros(nb)
@@ -291,10 +297,10 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         capped = interior & ~open_ & np.isfinite(bound).all(axis=-1)
         if capped.any():       # the pixels at the most samples alone (the others as if exact): hopeless?
             floor_ = A.sampling_quantile(np.zeros((int(open_.sum()), nb)), np.full(int(open_.sum()), 4),
-                                         bounds=bound[capped])
+                                         bounds=bound[capped], percentile=q_samp)
             if float(floor_.max()) > share:
                 break
-        flag = A.refine_mask(rsem, kpix ** 2, open_, share, bounds=bound)
+        flag = A.refine_mask(rsem, kpix ** 2, open_, share, bounds=bound, percentile=q_samp)
         if not flag.any() and open_.any():    # many pixels a little under: refine the worst 5 %
             worst = np.where(np.isfinite(bound).all(axis=-1)[..., None], np.nan_to_num(bound), rsem).max(axis=-1)
             flag = open_ & (worst >= np.percentile(worst[open_], 95.0)) & (worst > 0)
@@ -343,7 +349,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     est.how = {
         "sampling": (f"per pixel the standard error of the mean of its k x k point samples (s/sqrt(n), ddof 1), "
                      f"a normal error of that size per pixel -- a refined pixel instead its two-level bound "
-                     f"|m_k - m_2k| (core.accuracy.two_level_bound) --, p{A.PART_PERCENTILE:g} of the mixture "
+                     f"|m_k - m_2k| (core.accuracy.two_level_bound) --, p{q_samp:g} of the mixture "
                      "over the interior pixels (core.accuracy.sampling_quantile)"),
         "mesh": mesh_how,
         "h_function": "exact H (Chandrasekhar, core.hfunc): the reference's own, 0",

@@ -7,7 +7,8 @@ samples lit or all shadowed) must not exceed, the error being core.pareto's
 the DEM's own mesh, 64 point samples per pixel). This module estimates that p99 for a render of
 the deferred method on the scene being rendered, from the render's own point samples, source by
 source, each part as an upper estimate at the 99.5th percentile so that two parts add to a p99
-bound (P(a + b > q_a + q_b) <= P(a > q_a) + P(b > q_b) = 0.005 + 0.005):
+bound (P(a + b > q_a + q_b) <= P(a > q_a) + P(b > q_b) = 0.005 + 0.005) -- or the sampling part
+alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
 
 - sampling (`sampling_quantile`): a pixel's radiance is the mean of its n = k x k point samples;
   its standard error is s / sqrt(n) (s: the samples' standard deviation, ddof 1). The error of the
@@ -204,6 +205,8 @@ class Estimate:
     parts: dict = field(default_factory=dict)          # name -> (nb,) array
     how: dict = field(default_factory=dict)            # name -> text
     pixels: int = 0
+    #: the percentile each statistical part is taken at (the others are bounds at every pixel)
+    percentiles: dict = field(default_factory=lambda: {"sampling": PART_PERCENTILE, "mesh": PART_PERCENTILE})
 
     @property
     def total(self) -> np.ndarray:
@@ -224,10 +227,12 @@ class Estimate:
         tot = self.total
         return {"budget_p99": self.budget, "percentile": PERCENTILE, "interior_pixels": self.pixels,
                 "per_band": [{"band": str(b), "budget_p99": self.budget, "estimate_p99": float(tot[i]),
-                              **{f"{k}_p{PART_PERCENTILE:g}" if k in ("sampling", "mesh") else k: float(v[i])
-                                 for k, v in self.parts.items()}}
+                              **{k: float(v[i]) for k, v in self.parts.items()}}
                              for i, b in enumerate(self.bands)],
+                "part_percentiles": dict(self.percentiles),
                 "estimate_p99_worst_band": self.worst, "meets_budget": self.meets,
                 "how": dict(self.how),
-                "combination": f"sum of the parts: sampling and mesh each at their {PART_PERCENTILE:g}th "
-                               "percentile (their sum bounds the 99th), the analytic bounds as they are"}
+                "combination": "sum of the parts: sampling and mesh each at their part_percentiles (99.5 "
+                               "each when both are there: their sum bounds the 99th; the sampling part at "
+                               "the 99th when the mesh is the DEM's own, part 0), the analytic bounds (H, "
+                               "pruning, lut, precision: every pixel) as they are"}

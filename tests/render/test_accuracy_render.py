@@ -61,6 +61,7 @@ def test_accuracy_estimate_holds_on_a_heldout_scene(tmp_path):
     assert [b["band"] for b in auto["estimate"]["per_band"]] == list(job.bands.names)
     assert all(b["budget_p99"] == budget for b in auto["estimate"]["per_band"])
     assert set(auto["estimate"]["how"]) >= {"sampling", "mesh", "h_function", "pruning", "lut", "precision"}
+    assert auto["estimate"]["part_percentiles"]["sampling"] == 99.0       # the DEM's own mesh: the only part
     assert f"all {auto['estimate']['interior_pixels']} interior pixels" in auto["estimate"]["confidence"]
     assert auto["start"]["table_sha256"] == methodchoice.table_sha256()
     # the table's conditions (views 0-30 deg) do not cover a 35 deg view: the default start, said why
@@ -112,7 +113,8 @@ def test_accuracy_keeps_a_coarse_mesh_only_where_its_estimate_allows(tmp_path, m
     img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
     err = pareto.error_stats(img, ref.radiance, job.direct, classes["interior"])
     est = [b["estimate_p99"] for b in auto["estimate"]["per_band"]]
-    assert all(b["mesh_p99.5"] > 0 for b in auto["estimate"]["per_band"])
+    assert all(b["mesh"] > 0 for b in auto["estimate"]["per_band"])
+    assert auto["estimate"]["part_percentiles"] == {"sampling": 99.5, "mesh": 99.5}
     print("gentle: measured", [f"{v:.3g}" for v in err["p99"]], "estimated", [f"{v:.3g}" for v in est])
     assert all(m <= e for m, e in zip(err["p99"], est)), (err["p99"], est)
     rough = make_scene(tmp_path / "r", seed=94, px=16, relief_deg=55.0, sun_elevation_deg=45.0,
