@@ -287,3 +287,15 @@ def test_tiled_render_with_accuracy_is_refused(tmp_path):
     with pytest.raises(SSMCInputError) as ex:
         plan_tiles(sc, (2, 2))
     assert ex.value.field == "accuracy" and ex.value.entry == "[render]"
+
+
+def test_estimate_record_sums_the_parts_per_band():
+    e = A.Estimate(budget=0.05, bands=["b1", "b2"], pixels=7)
+    e.parts["sampling"] = np.array([0.01, 0.03])
+    e.parts["mesh"] = np.array([0.02, 0.03])
+    e.parts["precision"] = np.array([2e-6, 2e-6])
+    r = json.loads(json.dumps(e.record()))
+    assert [b["estimate_p99"] for b in r["per_band"]] == pytest.approx([0.030002, 0.060002])
+    assert r["meets_budget"] is False and r["estimate_p99_worst_band"] == pytest.approx(0.060002)
+    assert r["per_band"][0]["budget_p99"] == 0.05 and r["interior_pixels"] == 7
+    assert r["part_percentiles"] == {"sampling": 99.5, "mesh": 99.5}
