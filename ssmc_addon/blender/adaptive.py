@@ -48,6 +48,10 @@ from ..errors import SSMCInputError
 VERIFY_WINDOW_PX = 8
 VERIFY_WINDOWS = 4
 VERIFY_SEED = 27
+#: point samples of one Cycles buffer render of the refinement (a box is split into strips above
+#: it: 2^22 samples ~ 270 MB of buffers) and samples x bands shaded at a time (2^24 float64 = 128 MiB)
+MAX_BUFFER_SAMPLES = 1 << 22
+MAX_SHADE_ELEMENTS = 1 << 24
 #: refinement rounds at most (each raises the flagged pixels one level of core.accuracy.K_LEVELS)
 MAX_ROUNDS = 12
 #: the reference's point samples per pixel side (64 samples: core.pareto, bench_pareto)
@@ -112,6 +116,31 @@ class _Ctx:
         self.seconds["cycles"] += time.perf_counter() - t
         return buf
 
+    def pixel_stats(self, buf, k, sky_view, only=None, precision=None):
+        """(mean, sem, vd) per pixel of `buf` (k x k samples per pixel): shade_samples over chunks of
+        pixel rows of at most MAX_SHADE_ELEMENTS samples x bands (bounded memory at any size and
+        band count); vd the sky-view factor per sample (None where there is no sky light)."""
+        from ..core import accuracy as A
+        from ..core import deferred as cd
+        ny, nx = buf.alpha.shape[0] // k, buf.alpha.shape[1] // k
+        nb = len(self.job.bands)
+        mean = np.zeros((ny, nx, nb))
+        sem = np.zeros((ny, nx, nb))
+        vd_all = None
+        rows = max(1, MAX_SHADE_ELEMENTS // max(1, nx * k * k * nb))
+        for r0 in range(0, ny, rows):
+            r1 = min(ny, r0 + rows)
+            sl = slice(r0 * k, r1 * k)
+            part = cd.Buffers(normal=buf.normal[sl], position=buf.position[sl], code=buf.code[sl], sun=buf.sun[sl],
+                              alpha=buf.alpha[sl], k=k)
+            ps, vd = self.shade_samples(part, sky_view, only=None if only is None else only[sl], precision=precision)
+            mean[r0:r1], sem[r0:r1] = A.pixel_mean_sem(ps, k)
+            if vd is not None:
+                if vd_all is None:
+                    vd_all = np.full(buf.alpha.shape, np.nan)
+                vd_all[sl] = vd
+        return mean, sem, vd_all
+
     def shade_samples(self, buf, sky_view, only=None, precision=None):
         """Radiance per point sample (K ny, K nx, nb) of `buf` (exact H), only where `only` (a
         per-sample bool mask) is true (0 elsewhere)."""
@@ -138,6 +167,20 @@ class _Ctx:
 def _expand(mask, k):
     """Per-pixel bool (ny, nx) -> per-sample (k ny, k nx)."""
     return np.repeat(np.repeat(mask, k, axis=0), k, axis=1)
+
+
+def _strips(box, k, sel):
+    """The pixel box split into horizontal strips whose buffer render has at most MAX_BUFFER_SAMPLES
+    point samples (k^2 per pixel), each cropped to the selected pixels it holds; strips with none
+    are left out."""
+    x0, x1, y0, y1 = box
+    rows = max(1, MAX_BUFFER_SAMPLES // max(1, (x1 - x0) * k * k))
+    for r0 in range(y0, y1, rows):
+        r1 = min(y1, r0 + rows)
+        part = np.zeros_like(sel)
+        part[r0:r1, x0:x1] = sel[r0:r1, x0:x1]
+        if part.any():
+            yield _bbox(part)
 
 
 def _bbox(mask):
@@ -222,8 +265,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
 
     def main_render(obj, hide, svf):
         buf = ctx.buffers(k0, hide=hide)
-        ps, vd = ctx.shade_samples(buf, svf)
-        mean, sem = A.pixel_mean_sem(ps, k0)
+        mean, sem, vd = ctx.pixel_stats(buf, k0, svf)
         return buf, vd, mean, sem
 
     prog.step(1, f"buffers at {k0}x{k0} point samples per pixel")
@@ -311,22 +353,22 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             nxt = np.where(kpix < lv, lv, nxt)
         for k in sorted(set(int(v) for v in nxt[flag])):
             sel = flag & (nxt == k)
-            box = _bbox(sel)
-            x0, x1, y0, y1 = box
-            b = ctx.buffers(k, box=box, hide=hide)
-            sub = sel[y0:y1, x0:x1]
-            ps, _ = ctx.shade_samples(b, sv, only=_expand(sub, k))
-            m2, s2 = A.pixel_mean_sem(ps, k)
-            win = (slice(y0, y1), slice(x0, x1))
-            bound[win] = np.where(sub[..., None], A.two_level_bound(mean[win], m2, job.direct), bound[win])
-            mean[win] = np.where(sub[..., None], m2, mean[win])
-            sem[win] = np.where(sub[..., None], s2, sem[win])
-            kpix[win] = np.where(sub, k, kpix[win])
-            # the interior as the finer samples see it: a pixel they show an edge or a shadow
-            # boundary in is antialiasing (core.pareto.pixel_classes), outside the budget's pixels
-            interior[win] = np.where(sub, pixel_classes(b)["interior"], interior[win])
-            record["steps"].append({"step": "refine", "samples_per_pixel": k * k, "pixels": int(sel.sum()),
-                                    "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
+            for box in _strips(_bbox(sel), k, sel):
+                x0, x1, y0, y1 = box
+                b = ctx.buffers(k, box=box, hide=hide)
+                sub = sel[y0:y1, x0:x1]
+                m2, s2, _vd = ctx.pixel_stats(b, k, sv, only=_expand(sub, k))
+                win = (slice(y0, y1), slice(x0, x1))
+                bound[win] = np.where(sub[..., None], A.two_level_bound(mean[win], m2, job.direct), bound[win])
+                mean[win] = np.where(sub[..., None], m2, mean[win])
+                sem[win] = np.where(sub[..., None], s2, sem[win])
+                kpix[win] = np.where(sub, k, kpix[win])
+                # the interior as the finer samples see it: a pixel they show an edge or a shadow
+                # boundary in is antialiasing (core.pareto.pixel_classes), outside the budget's pixels
+                interior[win] = np.where(sub, pixel_classes(b)["interior"], interior[win])
+                del b
+                record["steps"].append({"step": "refine", "samples_per_pixel": k * k, "pixels": int(sub.sum()),
+                                        "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
         scale = A.relative_scale(mean, job.direct)
         rsem = sem / scale
         est = estimate()

@@ -136,3 +136,25 @@ def test_geometry_records_the_mesh_spacing_used_not_the_requested(tmp_path):
     _ob, info = render.build(prep, bpy.context.scene)
     assert info["terrain_target_gsd_m"] == 1.2 and info["terrain_gsd_m"] == 1.0
     assert info["terrain_decimation"] == [2, 2]
+
+
+def test_strips_and_shading_chunks_change_nothing(tmp_path, monkeypatch):
+    """Memory bounds of the adaptive render: a refinement box split into strips of at most
+    MAX_BUFFER_SAMPLES point samples and the shading in chunks of MAX_SHADE_ELEMENTS samples x bands
+    give the same pixels, samples and estimate as one render and one shading call."""
+    from ssmc_addon.blender import adaptive
+    scene = make_scene(tmp_path / "s", seed=96, px=12, codes=(903, 11))
+    got = []
+    for limits in ((1 << 22, 1 << 24), (300, 500)):
+        monkeypatch.setattr(adaptive, "MAX_BUFFER_SAMPLES", limits[0])
+        monkeypatch.setattr(adaptive, "MAX_SHADE_ELEMENTS", limits[1])
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        paths = render_file(scene, tmp_path / f"o{limits[0]}", {"render": {"accuracy": 0.2}})
+        ch, _h, meta = outputs.read_exr(paths["exr"])
+        auto = meta["render"]["auto"]
+        got.append((np.stack([v for k, v in sorted(ch.items()) if k.startswith("radiance.")], axis=-1),
+                    auto["settings"]["samples_per_pixel"], auto["estimate"]["estimate_p99_worst_band"],
+                    sum(1 for st in auto["steps"] if st["step"] == "refine")))
+    (a, sa, ea, na), (b, sb, eb, nb_) = got
+    assert sa == sb and ea == eb and np.array_equal(a, b)
+    assert nb_ > na >= 1          # the small limits split the refinement into more renders
