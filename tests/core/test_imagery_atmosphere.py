@@ -13,7 +13,7 @@ from ssmc_addon.core import atmosphere as A
 from ssmc_addon.core.spectral import Band, BandSet, resample
 from ssmc_addon.errors import SSMCInputError
 
-pvlib = pytest.importorskip("pvlib")
+import pvlib  # pinned test dependency (requirements/*.txt): missing fails, never skips
 
 #: (zenith deg, day of year, pressure Pa, water cm, ozone atm-cm, tau500, alpha, albedo)
 CASES = [(40.24, 227, 100000.0, 1.42, 0.3438, 0.084, 1.14, 0.2),
