@@ -28,22 +28,11 @@ from bpy.props import EnumProperty
 from ..core import paramspec
 from ..errors import SSMCInputError
 
-_ITEMS_CACHE: dict = {"key": None, "items": [], "library": None}
+# the scene's library and its menu items, cached (blender.props.library)
+from .props import LIBRARY_CACHE as _ITEMS_CACHE, library as _library  # noqa: E402
 from ..core.previews import PREVIEW_BANDS, preview_bandset  # noqa: E402,F401  (R, G, B band centres, um)
 
 _PARAM_UNITS = {s.name: s.unit for s in paramspec.PARAMS.values()}   # declared in core.paramspec
-
-
-def _library(scene, reload=False):
-    from ..core.library import load_library
-    from .props import library_path_list
-    paths = tuple(library_path_list(scene))
-    if reload or _ITEMS_CACHE["key"] != paths or _ITEMS_CACHE["library"] is None:
-        lib = load_library(list(paths) or None)
-        items = [(str(e.code), f"{e.code}: {e.name}", f"{e.klass} - {e.description}"[:200])
-                 for e in sorted(lib, key=lambda e: e.code)]
-        _ITEMS_CACHE.update(key=paths, library=lib, items=items or [("-1", "(library is empty)", "")])
-    return _ITEMS_CACHE["library"]
 
 
 def _entry_items(self, context):

@@ -68,6 +68,23 @@ def library_path_list(scene) -> list[str]:
     return [bpy.path.abspath(p.strip()) for p in raw.split(";") if p.strip()]
 
 
+#: the last library loaded for the scene's paths and its (code, label, description) menu items
+LIBRARY_CACHE: dict = {"key": None, "items": [], "library": None}
+
+
+def library(scene, reload=False):
+    """The SSMC library of the scene's settings (bundled + ``library_paths``), loaded once per set of
+    paths (``reload`` forces it), with its menu items in ``LIBRARY_CACHE["items"]``."""
+    from ..core.library import load_library
+    paths = tuple(library_path_list(scene))
+    if reload or LIBRARY_CACHE["key"] != paths or LIBRARY_CACHE["library"] is None:
+        lib = load_library(list(paths) or None)
+        items = [(str(e.code), f"{e.code}: {e.name}", f"{e.klass} - {e.description}"[:200])
+                 for e in sorted(lib, key=lambda e: e.code)]
+        LIBRARY_CACHE.update(key=paths, library=lib, items=items or [("-1", "(library is empty)", "")])
+    return LIBRARY_CACHE["library"]
+
+
 def shader_settings(scene):
     from .materials import ShaderSettings
     return ShaderSettings.from_any(scene.ssmc)

@@ -35,7 +35,7 @@ def browser_entries(context):
     """The browser's entries after search and class filter (raises SSMCInputError for a broken
     or missing library file)."""
     from ..core.previews import filter_entries
-    from .ops_materials import _library
+    from .props import library as _library
     st = context.scene.ssmc_browser
     return filter_entries(_library(context.scene), st.search, st.klass)
 

@@ -95,9 +95,9 @@ def cycles(graph) -> list[list[str]]:
     return out
 
 
-#: cycles that exist today (issue #26 item 1 names them); none may grow, none may be added
-KNOWN = [["ssmc_addon.blender.deferred", "ssmc_addon.blender.render", "ssmc_addon.blender.rungs"],
-         ["ssmc_addon.blender.ops_materials", "ssmc_addon.blender.props_ui"]]
+#: cycles that exist today (issue #26 item 1 names them; ops_materials <-> props_ui is broken: the
+#: scene library cache lives in blender.props); none may grow, none may be added
+KNOWN = [["ssmc_addon.blender.deferred", "ssmc_addon.blender.render", "ssmc_addon.blender.rungs"]]
 
 
 def test_no_new_import_cycle():
