@@ -34,6 +34,8 @@ COMMANDS = {
     "bench": ("cmd_bench", "run benchmarks (numbers and charts into benchmarks/results/)"),
     "demo": ("cmd_demo", "render the bundled default scene (what ./ssmc demo runs)"),
     "classify": ("cmd_classify", "per-pixel SSMC codes from a radiance image (maximum likelihood, noise model)"),
+    "imagery": ("cmd_imagery", "a sensor product and its DEM in: learned entries, class / chi-square / w / "
+                               "terrain-normalised reflectance maps"),
     "realtime": ("cmd_realtime", "map an entry to OpenGL / Principled real-time parameters, with their errors"),
 }
 

@@ -598,3 +598,81 @@ def spread_of(entry) -> np.ndarray | None:
         raise SSMCInputError(f"{a.size} values: not a square covariance", file=src, entry=getattr(entry, "code", None),
                              field="metadata.image_spread_reff_cov")
     return a.reshape(n, n)
+
+
+# --- path radiance refined by the terrain ---------------------------------------------------------
+
+#: alternations of (fit the classes, re-estimate the path radiance) in learn_with_path_radiance
+PATH_ITERATIONS = 2
+#: the darkest-pixel quantile that bounds the path radiance from above (L_path <= that radiance)
+PATH_UPPER_QUANTILE = 1.0e-4
+
+
+def path_radiance_step(img, fits, areas) -> tuple[np.ndarray, dict]:
+    """One Gauss-Newton step for the per-band path radiance L_path given the class fits.
+
+    Per band b, over the sunlit training pixels p of every fitted class c: the ground term of the
+    model g_p = m_c,b(p) - L_path,b (T [J r + E_sky q V_d], W m^-2 sr^-1 um^-1) varies with the
+    slope's illumination, the path radiance does not; linear least squares of
+
+        y_p - L_path,b = alpha_c g_p + dL_b        (alpha_c per class: the class's brightness scale)
+
+    separates the additive dL_b from the multiplicative ground signal, as the C-correction's
+    regression on cos i does, with the physical model's shape in place of cos i. Returns (the new
+    L_path clipped to [0, the PATH_UPPER_QUANTILE radiance of the band's valid pixels], record)."""
+    from .classify import Candidates, predict_hapke
+    nb = len(img.bands)
+    codes = list(range(len(fits)))
+    cands = Candidates(codes=codes, params={k: cf.params for k, cf in enumerate(fits)})
+    from .classify import _sky_tables
+    tables = _sky_tables(cands, img.h_function) if np.any(img.sky > 0) else None
+    rows_y, rows_g, rows_c = [], [], []
+    for k, cf in enumerate(fits):
+        lit = sunlit(img, areas.classes[cf.name])
+        m = predict_hapke(img, Candidates(codes=[k], params={k: cf.params}), lit,
+                          None if tables is None else {k: tables[k]})[:, 0, :]
+        rows_y.append(img.radiance.reshape(-1, nb)[lit].astype(np.float64) - img.path_radiance)
+        rows_g.append(m - img.path_radiance)
+        rows_c.append(np.full(lit.size, k))
+    y = np.concatenate(rows_y)
+    g = np.concatenate(rows_g)
+    cl = np.concatenate(rows_c)
+    new = img.path_radiance.astype(np.float64).copy()
+    upper = np.array([float(np.quantile(img.radiance[..., b][img.valid], PATH_UPPER_QUANTILE)) for b in range(nb)])
+    delta = np.zeros(nb)
+    for b in range(nb):
+        A = np.zeros((y.shape[0], len(fits) + 1))
+        A[np.arange(y.shape[0]), cl] = g[:, b]
+        A[:, -1] = 1.0
+        sol, *_ = np.linalg.lstsq(A, y[:, b], rcond=None)
+        delta[b] = sol[-1]
+    new = np.clip(img.path_radiance + delta, 0.0, np.maximum(upper, 0.0))
+    rec = {"delta_w_m2_sr_um": delta.tolist(), "upper_w_m2_sr_um": upper.tolist(), "path_radiance_w_m2_sr_um": new.tolist()}
+    return new, rec
+
+
+def learn_with_path_radiance(img, areas, *, iterations=PATH_ITERATIONS, settings=None, code_base=LEARNED_CODE_BASE,
+                             skip_unfittable=False, progress=None):
+    """learn() alternated with path_radiance_step (`iterations` times), then learned once more
+    with the final path radiance. The image's path_radiance is replaced (a copy of the Image is
+    returned) and every value is recorded: (img, fits, entries, skipped, record)."""
+    import dataclasses
+    first = img.path_radiance.astype(np.float64).copy()
+    steps = []
+    fits, entries, skipped = learn(img, areas, settings=settings, code_base=code_base,
+                                   skip_unfittable=skip_unfittable, progress=progress)
+    for _ in range(max(0, int(iterations))):
+        if not fits:
+            break
+        lp, rec = path_radiance_step(img, fits, areas)
+        steps.append(rec)
+        img = dataclasses.replace(img, path_radiance=lp)
+        fits, entries, skipped = learn(img, areas, settings=settings, code_base=code_base,
+                                       skip_unfittable=skip_unfittable, progress=progress)
+    record = {"method": "terrain leverage (core.imagefit.path_radiance_step): per band, least squares of the "
+                        "training pixels' radiance on the class models' ground term (a scale per class) plus one "
+                        "additive path radiance, alternated with the class fits",
+              "initial_w_m2_sr_um": first.tolist(), "final_w_m2_sr_um": img.path_radiance.tolist(),
+              "iterations": steps, "unit": "W m^-2 sr^-1 um^-1"}
+    img.meta = {**(img.meta or {}), "path_radiance_refined": record}
+    return img, fits, entries, skipped, record

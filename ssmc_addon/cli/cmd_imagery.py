@@ -1,0 +1,284 @@
+"""`imagery PRODUCT --dem DEM --out DIR`: a sensor product and its DEM in, intrinsic maps out
+(issue #28 items 4-6; docs/imagery.md).
+
+PRODUCT is a Landsat Level-1 product folder (band GeoTIFFs + MTL; core.imagery.read_landsat_l1:
+calibration, sun, date, band responses, atmosphere). Steps:
+1. training classes: --training (GeoJSON polygons, or a class raster on the DEM grid) or, without
+   it, the default strata of stated NDVI thresholds (core.imagefit.STRATA);
+2. per class, w per band and the shape parameters fitted jointly over its sunlit pixels
+   (core.imagefit.fit_class: the multi-geometry fit of core.fitting over the slopes' geometries),
+   alternated with the path radiance's refinement by the terrain (core.imagefit.
+   learn_with_path_radiance; --no-refine-path-radiance keeps the dark-object values); each class
+   written as a library entry with its provenance (sensor, date, area, pixels);
+3. every valid pixel classified with those entries (and with --with-library the bundled natural
+   entries; the synthetic test entries never), its chi-square and the "unexplained" label at
+   --p-value (core.goodness);
+4. per pixel w for its class (core.classify.retrieve_w), the terrain-normalised reflectance at the
+   reference geometry, and the C-correction, Minnaert and SCS+C side by side (core.topocorr).
+Outputs, GeoTIFFs on the DEM grid published atomically into DIR (core.atomic.output_run; the
+summary last): class_map.tif (int32: learned codes, -2 unexplained, -1 nodata), confidence.tif,
+chi2.tif, and per band b: w_<b>.tif, tnr_<b>.tif, c_correction_<b>.tif, minnaert_<b>.tif,
+scs_c_<b>.tif (float32, NaN nodata); entry_<code>.toml per learned class; summary.json (every
+input value, the atmosphere and path radiance, the fits with uncertainties and diagnostics, the
+chi-square summary, the statistics of every correction on the sunlit vegetated pixels). Bad input
+exits 2 naming the file and field before anything is written.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SSMCInputError
+
+METHOD_FILES = ("tnr", "c_correction", "minnaert", "scs_c")
+#: the evaluation pixels of the summary: sunlit (core.topocorr.sunlit_mask) with NDVI above this
+VEGETATED_NDVI = 0.5
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("product", help="Landsat Level-1 product folder (band GeoTIFFs + *_MTL.txt)")
+    parser.add_argument("--dem", required=True, help="the DEM (GeoTIFF, .asc, .npz, .png; core.dem.read_dem)")
+    parser.add_argument("--out", required=True, help="output directory (created; our earlier outputs replaced)")
+    parser.add_argument("--training", default=None, metavar="PATH",
+                        help="training areas: GeoJSON polygons (property 'class'; any CRS PROJ reads, default "
+                             "WGS 84) or a class raster (positive integers, 0 = unlabelled) on the DEM grid; "
+                             "default: the NDVI strata of core.imagefit.STRATA")
+    parser.add_argument("--class-property", default=None, help="GeoJSON property naming the class "
+                                                               "(default: class, name or label)")
+    parser.add_argument("--p-value", type=float, default=None,
+                        help="chi-square p-value below which a pixel is 'unexplained' (default 0.001)")
+    parser.add_argument("--with-library", action="store_true",
+                        help="also offer the library's entries as candidates (never the synthetic test entries)")
+    parser.add_argument("--library", action="append", default=[], metavar="PATH",
+                        help="extra library directory/file over the bundled one (with --with-library)")
+    parser.add_argument("--no-refine-path-radiance", action="store_true",
+                        help="keep the dark-object path radiance (no refinement by the terrain)")
+    parser.add_argument("--reference-incidence", type=float, default=None, metavar="DEG",
+                        help="sun zenith of the terrain-normalised reflectance (default: the scene's); view nadir")
+
+
+def _progress(stream):
+    state = {"t": 0.0}
+
+    def cb(frac, msg):
+        now = time.perf_counter()
+        if now - state["t"] > 2.0 or frac >= 1.0:
+            state["t"] = now
+            print(f"ssmc imagery: {msg}", file=stream, flush=True)
+    return cb
+
+
+def _geo(dem):
+    g = dem.georef
+    psx, psy = (abs(float(v)) for v in g["pixel_size_src"])
+    cx, cy = g["first_centre_src"]
+    crs = str(g.get("crs", ""))
+    tail = crs.split(":")[1].split()[0] if crs.upper().startswith("EPSG:") else ""
+    epsg = int(tail) if tail.isdigit() else None
+    return dict(x_ul=float(cx) - psx / 2, y_ul=float(cy) + psy / 2, sx=psx, sy=psy, epsg=epsg,
+                geographic=bool(dem.geographic), compression="zlib")
+
+
+def _fit_block(cf, entry):
+    r = cf.result
+    return {"class": cf.name, "code": entry["code"], "library_class": entry["class"], "sunlit_pixels": cf.n_pixels,
+            "geometry_bins": cf.n_bins, "seconds": round(cf.elapsed_s, 3),
+            "parameters": {n: {"value": float(v), "sigma": (float(s) if math.isfinite(s) else None)}
+                           for n, v, s in zip(r.names, r.values, r.sigma)},
+            "fixed": {k: float(v) for k, v in r.fixed.items()}, "rmse_reff": float(r.rmse),
+            "chi2_reduced": float(r.chi2_reduced),
+            "diagnostics": [d.to_dict() for d in r.diagnostics if d.severity != "info"],
+            "spread_sd_reff": np.sqrt(np.diag(cf.spread)).tolist(), "passes": cf.passes}
+
+
+def _load_training(spec, dem, class_property, img):
+    from ..core import imagefit as F
+    if spec is None:
+        return F.threshold_strata(img), True
+    p = Path(spec)
+    if not p.exists():
+        raise SSMCInputError("training areas file not found", file=p, field="--training")
+    if p.suffix.lower() in (".json", ".geojson"):
+        return F.read_training_geojson(p, dem, class_property=class_property), False
+    return F.read_training_raster(p, dem), False
+
+
+def imagery_run(product, dem_path, out, *, training=None, class_property=None, p_value=None, with_library=False,
+                library=(), refine_path=True, reference_incidence=None, stream=None) -> dict:
+    """The command (module doc). Returns {name: Path}."""
+    from ..core import classify as C
+    from ..core import goodness as G
+    from ..core import imagefit as F
+    from ..core import topocorr as T
+    from ..core.atomic import output_run
+    from ..core.dem import read_dem
+    from ..core.imagery import read_landsat_l1
+    from ..core.library import render_entry
+    from ..core.rasters import write_geotiff
+    from ..core.renderplan import _jsonable
+    from .cmd_render import check_out_dir
+    stream = stream if stream is not None else sys.stderr
+    t0 = time.perf_counter()
+    out = check_out_dir(out)
+    pv = G.check_p_value(G.P_VALUE if p_value is None else p_value)
+    if reference_incidence is not None:
+        from ..core.classify_inputs import Num, number
+        reference_incidence = number(reference_incidence, Num(0.0, 90.0, hi_open=True, unit="deg"), file=None,
+                                     field="--reference-incidence")
+    dem = read_dem(dem_path)
+    img = read_landsat_l1(product, dem)
+    areas, auto = _load_training(training, dem, class_property, img)
+    names = list(img.bands.names)
+    ny, nx = img.shape
+    print(f"ssmc imagery: {nx} x {ny} px, bands {', '.join(names)}, {int(img.valid.sum()):,} valid px; training "
+          f"{areas.kind}: " + ", ".join(f"{k} {v.size:,} px" for k, v in areas.classes.items()), file=stream, flush=True)
+    prog = _progress(stream)
+    t1 = time.perf_counter()
+    if refine_path:
+        img, fits, entries, skipped, lp_rec = F.learn_with_path_radiance(img, areas, skip_unfittable=auto, progress=prog)
+    else:
+        fits, entries, skipped = F.learn(img, areas, skip_unfittable=auto, progress=prog)
+        lp_rec = None
+    t_fit = time.perf_counter() - t1
+    if not fits:
+        raise SSMCInputError(f"no training class could be fitted: {skipped}"[:400], file=areas.source,
+                             field="--training")
+    for name, why in skipped:
+        print(f"ssmc imagery: class {name!r} not learned: {why}", file=stream, flush=True)
+    # candidates: the learned entries as written (rendered and read back: what a later run loads)
+    from ..core.library import Entry
+    cands = C.Candidates(codes=[], params={}, names={})
+    spread = {}
+    for e in entries:
+        data, _ = render_entry(e)
+        ent = Entry(data=data)
+        cands.codes.append(ent.code)
+        cands.params[ent.code] = ent.params(img.bands)
+        cands.names[ent.code] = ent.name
+        spread[ent.code] = F.spread_of(ent)
+    excluded, lib_skipped = [], []
+    if with_library:
+        from ..core.library import load_library
+        lc, lib_skipped, excluded = G.imagery_candidates(load_library(list(library) or None), img.bands)
+        for c in lc.codes:
+            if c not in cands.params:
+                cands.codes.append(c)
+                cands.params[c] = lc.params[c]
+                cands.names[c] = lc.names.get(c, str(c))
+    t1 = time.perf_counter()
+    chk = G.classify_checked(img, cands, spread=spread, p_value=pv, progress=prog)
+    t_cls = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    lab = np.where(chk.best_code >= 0, chk.best_code, C.NODATA)
+    res = C.Result(method="hapke", label=lab, confidence=chk.confidence, margin=chk.confidence, best_code=lab,
+                   groups=[], distances=np.zeros((0, 0)), codes=list(cands.codes))
+    w, w_sig = C.retrieve_w(img, cands, res, progress=prog)
+    ref = None if reference_incidence is None else {"incidence_deg": reference_incidence}
+    tnr, ref_rec = T.terrain_normalised(img, cands, lab, w, reference=ref)
+    t_tnr = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    emp, coefs = T.empirical(img, strata=lab)
+    t_emp = time.perf_counter() - t1
+    # the statistics on the sunlit vegetated pixels (the issue's test) and per learned class
+    v, _, _ = F.ndvi(img)
+    ci = T.cos_incidence(img)
+    veg = T.sunlit_mask(img) & (v > VEGETATED_NDVI)
+    emp_veg, coef_veg = T.empirical(img, mask=veg)
+    stats = {"pixels": f"sunlit (visibility 1, cos i > {T.COS_I_MIN}) with NDVI > {VEGETATED_NDVI}",
+             "ndvi": "of the terrain-aware Lambertian reflectance (core.imagefit.ndvi)",
+             "flat_reflectance": T.stats(T.flat_reflectance(img), ci, veg), "tnr": T.stats(tnr, ci, veg),
+             **{f"{m}_fitted_on_these_pixels": T.stats(emp_veg[m], ci, veg) for m in T.METHODS},
+             **{f"{m}_stratified_by_class_map": T.stats(emp[m], ci, veg) for m in T.METHODS}}
+    per_class = {}
+    lit = T.sunlit_mask(img)
+    for cf, e in zip(fits, entries):
+        m = lit & (chk.label == e["code"])
+        if int(m.sum()) < T.MIN_STRATUM_PIXELS:
+            continue
+        ec, _ = T.empirical(img, mask=m)
+        per_class[cf.name] = {"code": e["code"], "tnr": T.stats(tnr, ci, m),
+                              **{m_: T.stats(ec[m_], ci, m) for m_ in T.METHODS}}
+    summary = {
+        "format": "ssmc-imagery/1", "product": str(product), "dem": str(dem_path),
+        "image": {"shape": [ny, nx], "bands": names, "valid_pixels": int(img.valid.sum()),
+                  "sun_zenith_deg": img.sun_zenith_deg, "meta": img.meta},
+        "atmosphere": {"direct_w_m2_um": img.direct.tolist(), "sky_w_m2_um": img.sky.tolist(),
+                       "transmittance": img.transmittance.tolist(),
+                       "path_radiance_w_m2_sr_um": img.path_radiance.tolist(), "path_radiance_refined": lp_rec},
+        "training": {"kind": areas.kind, "source": areas.source, "notes": areas.notes,
+                     "classes": {k: int(v.size) for k, v in areas.classes.items()}, "areas_m2": areas.areas_m2,
+                     "crs": areas.crs, "not_learned": [{"class": n, "why": w_} for n, w_ in skipped]},
+        "fits": [_fit_block(cf, e) for cf, e in zip(fits, entries)],
+        "candidates": {"codes": list(cands.codes), "names": {str(k): v for k, v in cands.names.items()},
+                       "library_excluded_synthetic": excluded,
+                       "library_skipped": [{"code": c, "why": w_} for c, w_ in lib_skipped]},
+        "goodness_of_fit": {**chk.summary(img.valid), "doc": "core.goodness: chi2 of the best code with the "
+                            "sensor noise and the class's spread; unexplained (-2) above chi2_crit"},
+        "terrain_normalised_reflectance": ref_rec,
+        "empirical_corrections": {"input": "rho = pi (y - L_path) / T / (J cos z_s + E_sky) (core.topocorr)",
+                                  "strata": "the class map's labels (best code)",
+                                  "coefficients": {str(k): v for k, v in coefs.items()}},
+        "statistics_vegetated": stats, "statistics_per_class": per_class,
+        "seconds": {"fit_classes": round(t_fit, 3), "classify": round(t_cls, 3), "w_and_tnr": round(t_tnr, 3),
+                    "empirical": round(t_emp, 3)},
+        "units": {"radiance": "W m^-2 sr^-1 um^-1", "irradiance": "W m^-2 um^-1", "reflectance": "1 (REFF / rho)",
+                  "chi2": "1 (noise-normalised squared residual, dof = bands)", "w": "1", "angles": "deg"},
+    }
+    geo = _geo(dem)
+    files = []
+    with output_run(out, what="imagery") as run:
+        st = run.staging
+
+        def tif(name, arr, nodata):
+            write_geotiff(st / name, arr, nodata=nodata, **geo)
+            files.append(name)
+        tif("class_map.tif", chk.label.astype(np.int32), C.NODATA)
+        tif("confidence.tif", chk.confidence.astype(np.float32), "nan")
+        tif("chi2.tif", chk.chi2.astype(np.float32), "nan")
+        for b, n in enumerate(names):
+            tif(f"w_{n}.tif", w[..., b].astype(np.float32), "nan")
+            tif(f"tnr_{n}.tif", tnr[..., b].astype(np.float32), "nan")
+            for m in T.METHODS:
+                tif(f"{m}_{n}.tif", emp[m][..., b].astype(np.float32), "nan")
+        for e in entries:
+            name = f"entry_{e['code']}.toml"
+            _, text = render_entry(e)
+            (st / name).write_text(text, encoding="utf-8")
+            files.append(name)
+        summary["files"] = files + ["summary.json"]
+        summary["seconds"]["total"] = round(time.perf_counter() - t0, 3)
+        (st / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=True, allow_nan=False,
+                                                    default=_json_default) + "\n", encoding="utf-8")
+        published = run.publish(files + ["summary.json"])
+    s = stats["tnr"]["corr_cos_i"]
+    c = stats["c_correction_fitted_on_these_pixels"]["corr_cos_i"]
+    print("ssmc imagery: sunlit vegetated pixels, correlation with cos(i): terrain-normalised "
+          + ", ".join(f"{n} {x:+.3f}" for n, x in zip(names, s)) + "; C-correction "
+          + ", ".join(f"{n} {x:+.3f}" for n, x in zip(names, c)), file=stream, flush=True)
+    print(f"ssmc imagery: unexplained {chk.summary(img.valid)['unexplained_fraction']:.2%} at p = {pv:g}; wrote "
+          f"{len(published)} files to {out} in {time.perf_counter() - t0:.1f} s", file=stream, flush=True)
+    return published
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+def run(args) -> int:
+    imagery_run(args.product, args.dem, args.out, training=args.training, class_property=args.class_property,
+                p_value=args.p_value, with_library=args.with_library, library=args.library,
+                refine_path=not args.no_refine_path_radiance, reference_incidence=args.reference_incidence)
+    return 0
