@@ -140,6 +140,37 @@ def pooled_covariance(values, bin_index, n_bins):
     return d.T @ d / dof
 
 
+#: the spread is a trimmed covariance: pixels beyond this chi-square quantile (nb degrees of freedom)
+#: of their Mahalanobis distance are left out, SPREAD_TRIM_ITERATIONS times, then the consistency
+#: factor of a Gaussian truncated there restores the variance (training areas hold mixed pixels)
+SPREAD_TRIM_P = 0.01
+SPREAD_TRIM_ITERATIONS = 3
+
+
+def robust_covariance(d, trim_p=SPREAD_TRIM_P, iterations=SPREAD_TRIM_ITERATIONS) -> np.ndarray:
+    """(nb, nb) covariance of the residuals d (n, nb) about zero (the model), trimmed: iteratively
+    leave out the residuals whose squared Mahalanobis distance exceeds q = chi2_nb quantile at
+    1 - trim_p, and scale by (1 - trim_p) / P(chi2_{nb+2} <= q), the variance a Gaussian keeps
+    inside that ellipsoid (the consistency factor of a trimmed covariance)."""
+    from scipy.stats import chi2
+    d = np.asarray(d, np.float64)
+    nb = d.shape[1]
+    cov = d.T @ d / max(1, d.shape[0] - 1)
+    q = chi2.isf(trim_p, nb)
+    factor = (1.0 - trim_p) / chi2.cdf(q, nb + 2)
+    for _ in range(int(iterations)):
+        try:
+            m2 = np.einsum("ij,jk,ik->i", d, np.linalg.inv(cov), d)
+        except np.linalg.LinAlgError:
+            break
+        keep = m2 <= q
+        if keep.sum() <= nb + 1:
+            break
+        k = d[keep]
+        cov = factor * (k.T @ k) / max(1, k.shape[0] - 1)
+    return cov
+
+
 def bin_index(i, e, psi, bin_deg=BIN_DEG):
     """(index (n,), n_bins): each pixel's (i, e, psi) bin (bin_geometries' bins, same order)."""
     key = np.stack([np.floor(np.asarray(i) / bin_deg[0]), np.floor(np.asarray(e) / bin_deg[1]),
@@ -206,8 +237,7 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
     from .hapke import evaluate
     model = np.asarray(evaluate(params, geometry_from_angles(i[ok], e[ok], psi[ok]), h_function=img.h_function,
                                 quantity="reff").total).reshape(-1, len(names))
-    d = reff[ok] - model
-    spread = d.T @ d / max(1, d.shape[0] - 1)
+    spread = robust_covariance(reff[ok] - model)
     return ClassFit(name=name, result=res, params=params, n_pixels=int(lit.size), n_bins=int(nbins),
                     sky_q=np.asarray(q), elapsed_s=time.perf_counter() - t0, passes=log, spread=spread)
 
