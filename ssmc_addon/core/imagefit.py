@@ -687,6 +687,7 @@ def learn_with_path_radiance(img, areas, *, iterations=PATH_ITERATIONS, settings
     with the final path radiance. The image's path_radiance is replaced (a copy of the Image is
     returned) and every value is recorded: (img, fits, entries, skipped, record)."""
     import dataclasses
+    img = dataclasses.replace(img)                     # the caller's Image is left as it was
     first = img.path_radiance.astype(np.float64).copy()
     steps = []
     fits, entries, skipped = learn(img, areas, settings=settings, code_base=code_base,
