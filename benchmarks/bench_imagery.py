@@ -1,0 +1,122 @@
+"""bench_imagery: issue #28 on the real Landsat 5 TM scene (../shared/data/landsat5_tm_224063).
+
+1. Fit time of one class of 50,000 sunlit pixels x 6 bands (the forest stratum of the scene,
+   NDVI > 0.8; core.imagefit.fit_class with its default settings: 2 sky passes, 3 starts), the
+   median and minimum of --repeats runs, wall and CPU seconds (target: < 30 s on the 2-core machine).
+2. This method (entries learned from the default strata, path radiance refined by the terrain,
+   w per pixel, terrain-normalised reflectance) against the C-correction, Minnaert and SCS+C
+   (core.topocorr; coefficients fitted on the evaluated pixels themselves) on the sunlit vegetated
+   pixels (NDVI > 0.5) and on the forest stratum (NDVI > 0.8): correlation with cos(i) and the
+   coefficient of variation per band, and the time of each.
+
+Writes benchmarks/results/bench_imagery.json (benchlib.write_results: commit, command, machine)
+and prints the markdown table of docs/imagery.md.
+Run: python benchmarks/bench_imagery.py [--repeats N]
+"""
+from __future__ import annotations
+
+from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+OUT = ROOT / "benchmarks" / "results"
+SCENE = ROOT.parent / "shared" / "data" / "landsat5_tm_224063"
+N_CLASS = 50_000
+
+
+def _timed(fn):
+    w0, c0 = time.perf_counter(), time.process_time()
+    r = fn()
+    return r, time.perf_counter() - w0, time.process_time() - c0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args(argv)
+    from ssmc_addon.core import classify as C
+    from ssmc_addon.core import goodness as G
+    from ssmc_addon.core import imagefit as F
+    from ssmc_addon.core import topocorr as T
+    from ssmc_addon.core.imagery import read_landsat_l1
+
+    img, t_read, _ = _timed(lambda: read_landsat_l1(SCENE, SCENE / "srtm_dem.tif"))
+    names = list(img.bands.names)
+    v, _, _ = F.ndvi(img)
+    forest = F.sunlit(img, np.flatnonzero((v > 0.8).reshape(-1)))
+    assert forest.size >= N_CLASS, forest.size
+    idx = forest[np.linspace(0, forest.size - 1, N_CLASS).round().astype(np.int64)]
+    F.fit_class(img, idx[:2000])                        # scipy, the exact-H table: loaded before timing
+    fit_runs = []
+    for _ in range(a.repeats):
+        cf, wall, cpu = _timed(lambda: F.fit_class(img, idx, name="forest"))
+        fit_runs.append({"wall_s": wall, "cpu_s": cpu, "bins": cf.n_bins, "pixels": cf.n_pixels})
+    walls = [r["wall_s"] for r in fit_runs]
+    fit = {"pixels": N_CLASS, "bands": len(names), "bins": fit_runs[0]["bins"], "runs": fit_runs,
+           "wall_s_median": statistics.median(walls), "wall_s_min": min(walls),
+           "cpu_s_median": statistics.median(r["cpu_s"] for r in fit_runs), "target_s": 30.0}
+    print(f"fit of {N_CLASS} px x {len(names)} bands: median {fit['wall_s_median']:.1f} s wall "
+          f"(min {fit['wall_s_min']:.1f} s), {fit['cpu_s_median']:.1f} CPU-s, {fit['bins']} geometry bins")
+
+    # this method, end to end
+    areas = F.threshold_strata(img)
+    (img2, fits, entries, skipped, lp), t_learn, _ = _timed(lambda: F.learn_with_path_radiance(img, areas,
+                                                                                               skip_unfittable=True))
+    cands = C.Candidates(codes=[e["code"] for e in entries], params={e["code"]: f.params for f, e in zip(fits, entries)})
+    spread = {e["code"]: f.spread for f, e in zip(fits, entries)}
+    chk, t_cls, _ = _timed(lambda: G.classify_checked(img2, cands, spread=spread))
+    lab = np.where(chk.best_code >= 0, chk.best_code, C.NODATA)
+    res = C.Result(method="hapke", label=lab, confidence=chk.confidence, margin=chk.confidence, best_code=lab,
+                   groups=[], distances=np.zeros((0, 0)), codes=list(cands.codes))
+
+    def tnr_of():
+        w, _ = C.retrieve_w(img2, cands, res)
+        return T.terrain_normalised(img2, cands, lab, w)[0]
+    tnr, t_tnr, _ = _timed(tnr_of)
+    ci = T.cos_incidence(img2)
+    lit = T.sunlit_mask(img2)
+    sets = {"vegetated (NDVI > 0.5)": lit & (v > 0.5), "forest (NDVI > 0.8)": lit & (v > 0.8)}
+    table = {}
+    for sname, m in sets.items():
+        rows = {"uncorrected": (T.stats(T.flat_reflectance(img2), ci, m), 0.0),
+                "this method (terrain-normalised REFF)": (T.stats(tnr, ci, m), t_learn + t_cls + t_tnr)}
+        for meth in T.METHODS:
+            (out, _), t, _ = _timed(lambda meth=meth: T.empirical(img2, mask=m))
+            rows[meth] = (T.stats(out[meth], ci, m), t)
+        table[sname] = {k: {"corr_cos_i": s["corr_cos_i"], "cv": s["cv"], "pixels": s["pixels"][0], "seconds": t}
+                        for k, (s, t) in rows.items()}
+    doc = {"meta": {"scene": str(SCENE), "bands": names, "read_s": t_read,
+                    "this_method_seconds": {"learn (3 classes, path radiance refined)": t_learn, "classify": t_cls,
+                                            "w and terrain-normalised reflectance": t_tnr},
+                    "path_radiance": lp, "classes": {f.name: f.n_pixels for f in fits},
+                    "not_learned": skipped, "unexplained_fraction": chk.summary(img2.valid)["unexplained_fraction"],
+                    "empirical_note": "coefficients fitted on the evaluated pixels themselves (per set), "
+                                      "applied to rho = pi (y - L_path) / T / (J cos z_s + E_sky)"},
+           "fit_50000": fit, "table": table}
+    write_results(OUT / "bench_imagery.json", doc)
+    print(markdown(doc))
+
+
+def markdown(doc) -> str:
+    names = doc["meta"]["bands"]
+    lines = []
+    for sname, rows in doc["table"].items():
+        lines.append(f"\n{sname}, {next(iter(rows.values()))['pixels']:,} px: correlation with cos(i) / "
+                     "coefficient of variation per band, seconds\n")
+        lines.append("| method | " + " | ".join(names) + " | s |")
+        lines.append("|---|" + "---|" * (len(names) + 1))
+        for k, r in rows.items():
+            cells = [f"{c:+.3f} / {v:.3f}" for c, v in zip(r["corr_cos_i"], r["cv"])]
+            lines.append(f"| {k} | " + " | ".join(cells) + f" | {r['seconds']:.2f} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
