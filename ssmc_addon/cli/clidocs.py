@@ -80,6 +80,12 @@ EXAMPLES = {
         (["classify", "out/j/radiance.exr", "--out", "out/j-classes", "--codes", "12,901,902", "--snr", "100"],
          "three candidate codes, shot noise of SNR 100 at J/pi assumed"),
     ],
+    "imagery": [
+        (["imagery", "../shared/data/landsat5_tm_224063", "--dem", "../shared/data/landsat5_tm_224063/srtm_dem.tif",
+          "--out", "out/landsat"], "the Landsat 5 scene: default NDVI strata learned, every map on the DEM grid"),
+        (["imagery", "L1_FOLDER", "--dem", "dem.tif", "--out", "out/l1", "--training", "areas.geojson",
+          "--p-value", "0.01"], "training polygons (GeoJSON, any CRS); unexplained below p = 0.01"),
+    ],
 }
 
 HEADER = """# Command line reference
