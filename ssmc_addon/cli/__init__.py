@@ -37,6 +37,7 @@ COMMANDS = {
     "imagery": ("cmd_imagery", "a sensor product and its DEM in: learned entries, class / chi-square / w / "
                                "terrain-normalised reflectance maps"),
     "realtime": ("cmd_realtime", "map an entry to OpenGL / Principled real-time parameters, with their errors"),
+    "product-info": ("cmd_product_info", "the parsed metadata of a Landsat Level-1 product folder as JSON"),
 }
 
 

@@ -13,7 +13,8 @@ Python API (stable; other modules build on it):
   sr^-1 um^-1 per DN, offset W m^-2 sr^-1 um^-1), QUANTIZE_CAL_MIN/MAX (DN), RADIANCE_MINIMUM/MAXIMUM,
   thermal or not. `LandsatProduct.to_dict()` is JSON-able (`product-info` prints it).
 - `read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0), noise_dn=NOISE_DN,
-  h_function="exact", resample="bilinear", dem_options=None) -> Image`: at-sensor radiance
+  h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None, sun="product")
+  -> Image`: at-sensor radiance
   L = RADIANCE_MULT x DN + RADIANCE_ADD (W m^-2 sr^-1 um^-1) of the reflective bands (default; `bands`
   a list of ids), on the DEM grid, with the DEM's per-pixel geometry (core.classify.terrain_geometry),
   the bands' spectral responses (core.srf), the atmosphere (core.atmosphere: SPECTRL2 irradiance,
@@ -29,6 +30,8 @@ Python API (stable; other modules build on it):
   surface-leaving radiance it stands for, L = R (J cos z + E_sky) / pi with SPECTRL2's J and E_sky
   for the sun and date given, T = 1 and L_path = 0 (the product is already at the surface); the
   record says so (`Image.meta["input"]`).
+- `stack_band_id(sensor, name)` (SR_B4 / B4 / B04 / B8A -> core.srf's id), `on_dem_grid(shape, g, dem)`,
+  `find_mtl(folder)`, `LandsatProduct.sun_check` (the MTL's sun against core.solar, SUN_CHECK_DEG).
 
 What the Image holds (core.classify.Image): radiance (ny, nx, nb) float32 W m^-2 sr^-1 um^-1 on the
 DEM grid (NaN: nodata), i / e / psi (deg), sun visibility, sky-view factor, valid = DEM has
@@ -80,6 +83,11 @@ SENSOR_OF = {("LANDSAT_4", "TM"): "LANDSAT_4_TM", ("LANDSAT_5", "TM"): "LANDSAT_
              ("LANDSAT_7", "ETM"): "LANDSAT_7_ETM", ("LANDSAT_8", "OLI_TIRS"): "LANDSAT_8_OLI",
              ("LANDSAT_8", "OLI"): "LANDSAT_8_OLI", ("LANDSAT_9", "OLI_TIRS"): "LANDSAT_9_OLI",
              ("LANDSAT_9", "OLI"): "LANDSAT_9_OLI"}
+
+#: the MTL's sun angles must agree with core.solar's sun at the MTL's scene centre (the mean of its
+#: CORNER_*_LAT/LON_PRODUCT) and acquisition time within this (deg): a scene is 185 km across (the
+#: sun moves < 1.5 deg over it), the shared one agrees to 0.015 deg; a wrong date or hour does not
+SUN_CHECK_DEG = 1.0
 
 _KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -211,6 +219,7 @@ class LandsatProduct:
     earth_sun_distance_from: str
     bands: list = field(default_factory=list)
     raw: dict = field(default_factory=dict)
+    sun_check: dict | None = None
 
     def band(self, band_id):
         for b in self.bands:
@@ -227,7 +236,7 @@ class LandsatProduct:
                 "spacecraft": self.spacecraft, "sensor_id": self.sensor_id, "sensor": self.sensor,
                 "scene_id": self.scene_id, "date": self.date, "time_utc": self.time_utc,
                 "sun": {"azimuth_deg": self.sun_azimuth_deg, "elevation_deg": self.sun_elevation_deg,
-                        "source": "MTL SUN_AZIMUTH / SUN_ELEVATION (scene centre)"},
+                        "source": "MTL SUN_AZIMUTH / SUN_ELEVATION (scene centre)", "check": self.sun_check},
                 "earth_sun_distance_au": self.earth_sun_distance_au,
                 "earth_sun_distance_from": self.earth_sun_distance_from,
                 "units": {"gain": "W m^-2 sr^-1 um^-1 per DN", "offset": "W m^-2 sr^-1 um^-1",
@@ -316,6 +325,26 @@ def read_landsat_product(folder) -> LandsatProduct:
         esd_v = float(_position(0.0, 0.0, julian_day(t), 0.0, 69.0, False).distance_au)
         esd_from = "core.solar (Meeus ch. 25) at DATE_ACQUIRED + SCENE_CENTER_TIME (the MTL has no EARTH_SUN_DISTANCE)"
 
+    corners = [get(f"CORNER_{c}_{q}_PRODUCT", required=False) for c in ("UL", "UR", "LL", "LR") for q in ("LAT", "LON")]
+    sun_check = None
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in corners):
+        from .solar import sun_position
+        lat_c, lon_c = float(np.mean(corners[0::2])), float(np.mean(corners[1::2]))
+        if -90 <= lat_c <= 90 and -180 <= lon_c <= 180:
+            sp = sun_position(lat_c, lon_c, t)
+            daz = (float(az) - sp.azimuth_deg + 180.0) % 360.0 - 180.0
+            sun_check = {"latitude_deg": lat_c, "longitude_deg": lon_c, "azimuth_deg": sp.azimuth_deg,
+                         "elevation_deg": sp.elevation_deg, "d_azimuth_deg": daz,
+                         "d_elevation_deg": float(el) - sp.elevation_deg,
+                         "how": "core.solar at the mean of the MTL's CORNER_*_PRODUCT and the acquisition time"}
+            for key, diff in (("SUN_ELEVATION", sun_check["d_elevation_deg"]), ("SUN_AZIMUTH", daz)):
+                if abs(diff) > SUN_CHECK_DEG:
+                    raise SSMCInputError(
+                        f"inconsistent metadata: {key} {float(el if key == 'SUN_ELEVATION' else az):.4f} deg, but the "
+                        f"sun at the scene centre ({lat_c:.3f}, {lon_c:.3f}) deg on DATE_ACQUIRED {date} "
+                        f"SCENE_CENTER_TIME {tstr} is at {sp.elevation_deg if key == 'SUN_ELEVATION' else sp.azimuth_deg:.4f} "
+                        f"deg ({diff:+.3f} deg; at most {SUN_CHECK_DEG} expected)", file=F, field=key)
+
     # the band table: FILE_NAME_BAND_n and RADIANCE_MULT/ADD_BAND_n must name the same bands
     def ids(prefix):
         return {k[len(prefix):] for k in flat if k.startswith(prefix)}
@@ -379,7 +408,7 @@ def read_landsat_product(folder) -> LandsatProduct:
     return LandsatProduct(folder=folder, mtl=mtl, spacecraft=spacecraft, sensor_id=sensor_id, sensor=sensor,
                           scene_id=str(scene_id), date=d.isoformat(), time_utc=t.isoformat().replace("+00:00", "Z"),
                           sun_azimuth_deg=float(az), sun_elevation_deg=float(el), earth_sun_distance_au=esd_v,
-                          earth_sun_distance_from=esd_from, bands=bands, raw=raw)
+                          earth_sun_distance_from=esd_from, bands=bands, raw=raw, sun_check=sun_check)
 
 
 def _band_key(b):
@@ -394,15 +423,18 @@ def _on_dem(values, nodata_mask, g, dem, *, file, field, resample):
     mask and georeference `g`; bilinear through core.dem.resample_to_dem unless on the grid
     already (resample None: refused then)."""
     from .dem import resample_to_dem
+    if resample not in (None, "bilinear"):
+        raise SSMCInputError(f"unknown resampling {resample!r} (bilinear or None)", field="resample")
+    if resample is None and not on_dem_grid(values.shape, g, dem):
+        raise SSMCInputError(f"the band is not on the DEM's grid ({g['crs']}, {values.shape[0]} x {values.shape[1]} px "
+                             f"of {g['sx']:g} x {g['sy']:g}, first centre ({g['x0']:.3f}, {g['y0']:.3f}); DEM "
+                             f"{dem.crs}, {dem.shape[0]} x {dem.shape[1]}, first centre "
+                             f"{tuple(round(v, 3) for v in dem.georef.get('first_centre_src', ()))}); resampling "
+                             "is off (resample=None): give the band on the DEM grid, or allow bilinear resampling",
+                             file=file, field="georeference")
     g2 = dict(g, nodata=None)
     filled = np.where(nodata_mask, 0.0, values).astype(np.float64)
     out, info = resample_to_dem(filled, g2, dem, file=file, field=field)
-    if info.get("resampled") and resample is None:
-        raise SSMCInputError(f"the band is not on the DEM's grid ({info['resampled']}); resampling is off "
-                             f"(resample=None): give the band on the DEM grid, or allow bilinear resampling",
-                             file=file, field="georeference")
-    if info.get("resampled") and resample != "bilinear":
-        raise SSMCInputError(f"unknown resampling {resample!r} (bilinear or None)", field="resample")
     if nodata_mask.any():
         m, _ = resample_to_dem(nodata_mask.astype(np.float64), g2, dem, file=file, field=field)
         out = np.where(m > 0, np.nan, out)
@@ -410,6 +442,42 @@ def _on_dem(values, nodata_mask, g, dem, *, file, field, resample):
         out = out.copy()
     out[~dem.valid] = np.nan
     return out, info
+
+
+def on_dem_grid(shape, g, dem) -> bool:
+    """True when a raster of `shape` with georeference `g` (core.rasters.read_geotiff's) is on the
+    DEM's grid: same CRS (PROJ's equals; one side without a CRS: the numbers decide), same shape,
+    first cell centre within 1/100 pixel and the same spacing (core.dem.resample_to_dem's test)."""
+    from .georef import parse_crs
+    if tuple(shape) != tuple(dem.shape):
+        return False
+    if "first_centre_src" not in dem.georef:
+        return True
+    a, b = dem.georef.get("crs_wkt"), g.get("extra", {}).get("crs_wkt")
+    if a and b and not parse_crs(a).equals(parse_crs(b), ignore_axis_order=True):
+        return False
+    x0, y0 = dem.georef["first_centre_src"]
+    sx, sy = dem.georef["pixel_size_src"]
+    return not (abs(g["x0"] - x0) > 0.01 * sx or abs(g["y0"] - y0) > 0.01 * sy
+                or abs(g["sx"] - sx) > 1e-6 * sx or abs(g["sy"] - sy) > 1e-6 * sy)
+
+
+def _sun_at_dem_centre(dem, time_utc):
+    """core.solar's sun (deg) at the DEM's centre and the acquisition time, for the record (the
+    readers use the product's own sun angles); None where the DEM has no CRS PROJ knows."""
+    from .georef import crs_transformer
+    from .solar import sun_position
+    wkt = dem.georef.get("crs_wkt")
+    if not wkt:
+        return None
+    try:
+        lon, lat = crs_transformer(wkt, "EPSG:4326").transform(*dem.origin)
+        sp = sun_position(lat, lon, time_utc)
+    except Exception:            # PROJ cannot place it: nothing to record
+        return None
+    return {"latitude_deg": float(lat), "longitude_deg": float(lon), "azimuth_deg": sp.azimuth_deg,
+            "elevation_deg": sp.elevation_deg, "how": "core.solar at the DEM's centre and the acquisition time "
+            "(for comparison: the product's SUN_AZIMUTH / SUN_ELEVATION are used)"}
 
 
 def _load_dem(dem, dem_options):
@@ -434,7 +502,8 @@ def _noise_model(names, gains, noise_dn):
 
 
 def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, sun_el, view, atmosphere,
-                  distance_factor, noise, h_function, source, meta, file, radiance_for_dark=True):
+                  distance_factor, noise, h_function, source, meta, file, radiance_for_dark=True,
+                  atmosphere_file=None, band_where=None):
     """Geometry, atmosphere and the Image (shared by both readers)."""
     from . import atmosphere as A
     from . import classify_inputs as V
@@ -445,7 +514,16 @@ def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, s
     t = terrain_geometry(dem, math.radians(sun_az), math.radians(sun_el), math.radians(vz), math.radians(vaz))
     rad = np.stack(planes, -1)
     valid = t["valid"] & np.all(np.isfinite(rad), -1)
-    cfg = A.check_config(atmosphere, names, file=file)
+    if not valid.any():
+        if not t["valid"].any():
+            raise SSMCInputError("the DEM has no valid sample", file=dem.source, field="dem")
+        fin = [int(np.isfinite(rad[..., k])[t["valid"]].sum()) for k in range(rad.shape[-1])]
+        k = int(np.argmin(fin))
+        f, fld = band_where[k] if band_where else (file, names[k])
+        raise SSMCInputError(f"no valid pixel: band {names[k]} has data in {fin[k]} of the "
+                             f"{int(t['valid'].sum())} DEM cells with elevation (nodata everywhere else)",
+                             file=f, field=fld)
+    cfg = A.check_config(atmosphere, names, file=atmosphere_file)
     mean_z = float(np.nanmean(dem.elevation_m))
     dark = {n: rad[..., k][valid] for k, n in enumerate(names)} if radiance_for_dark else None
     rec = A.band_atmosphere(full_bands, cfg, sun_zenith_deg=90.0 - sun_el, view_zenith_deg=vz,
@@ -474,8 +552,13 @@ def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, s
 # --- Landsat Level-1 --------------------------------------------------------------------------------
 
 def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0), noise_dn=NOISE_DN,
-                    h_function="exact", resample="bilinear", dem_options=None):
-    """A Landsat Level-1 product folder and its DEM -> core.classify.Image (module doc)."""
+                    h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None,
+                    sun="product"):
+    """A Landsat Level-1 product folder and its DEM -> core.classify.Image (module doc).
+    atmosphere_file: the file `atmosphere` was read from, named in its errors (None: none).
+    sun: "product" (the MTL's SUN_AZIMUTH / SUN_ELEVATION, for the scene centre) or "dem_centre"
+    (core.solar at the DEM's centre and SCENE_CENTER_TIME: on the shared subset, 64 km from the
+    scene centre, 0.44 deg higher and 0.48 deg further east than the MTL's)."""
     from . import classify_inputs as V
     from .classify import check_radiance
     from .rasters import read_geotiff
@@ -536,12 +619,22 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
                        "unit": "W m^-2 sr^-1 um^-1"}
         nodata[name] = {"pixels": int(mask.sum()), "values": how}
     noise = _noise_model(names, [b.gain for b in chosen], nd)
+    sun_here = _sun_at_dem_centre(dem, prod.time_utc)
+    if sun not in ("product", "dem_centre"):
+        raise SSMCInputError(f"unknown sun {sun!r} (product or dem_centre)", field="sun")
+    if sun == "dem_centre" and sun_here is None:
+        raise SSMCInputError("the DEM has no CRS PROJ can place: the sun at its centre is unknown", file=dem.source,
+                             field="sun")
+    s_az, s_el = ((prod.sun_azimuth_deg, prod.sun_elevation_deg) if sun == "product"
+                  else (sun_here["azimuth_deg"], sun_here["elevation_deg"]))
     img = _finish_image(dem=dem, planes=planes, names=names, bandset=bandset, srf_rec=srf_rec, full_bands=full,
-                        sun_az=prod.sun_azimuth_deg, sun_el=prod.sun_elevation_deg, view=view,
+                        sun_az=s_az, sun_el=s_el, view=view,
                         atmosphere=atmosphere, distance_factor=1.0 / prod.earth_sun_distance_au ** 2, noise=noise,
-                        h_function=h_function, source=F, file=F,
+                        h_function=h_function, source=F, file=F, atmosphere_file=atmosphere_file,
+                        band_where=[(prod.folder / b.file, f"FILE_NAME_BAND_{b.band_id}") for b in chosen],
                         meta={"format": "landsat-l1", "input": "at-sensor radiance (Level-1 DN calibrated with the "
                               "MTL's RADIANCE_MULT / RADIANCE_ADD)", "product": prod.to_dict(), "calibration": calib,
+                              "sun_at_dem_centre": sun_here, "sun_used": sun,
                               "nodata": nodata, **({"bands_resampled": resampled} if resampled else {}),
                               "view": {"zenith_deg": view[0], "azimuth_deg": view[1],
                                        "note": "orthographic; Landsat looks within 7.5 deg of nadir"}})
@@ -550,8 +643,12 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
         check_radiance(img)
     except SSMCInputError as exc:
         k = next((i for i, n in enumerate(names) if f"'{n}'" in exc.message), None)
-        raise SSMCInputError(f"after calibration: {exc.message}", file=F,
-                             field=f"RADIANCE_ADD_BAND_{chosen[k].band_id}" if k is not None else exc.field) from None
+        if k is None:
+            raise SSMCInputError(exc.message, file=F, field="bands") from None
+        if "negative radiance" in exc.message:
+            raise SSMCInputError(f"after calibration: {exc.message}", file=F,
+                                 field=f"RADIANCE_ADD_BAND_{chosen[k].band_id}") from None
+        raise SSMCInputError(exc.message, file=prod.folder / chosen[k].file, field=f"FILE_NAME_BAND_{chosen[k].band_id}") from None
     return img
 
 
@@ -561,6 +658,26 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
 #: (noise around 0 in dark water stays), above MAX_REFLECTANCE a unit mistake (unscaled integers)
 REFLECTANCE_SLACK = 0.05
 MAX_REFLECTANCE = 2.0
+
+
+def stack_band_id(sensor, name) -> str:
+    """core.srf's band id of a stack's band name: Landsat "B4", "SR_B4", "4" -> "4"; Sentinel-2
+    "B4", "B04" -> "B04", "B8A" stays; anything else is returned as it is (core.srf refuses it)."""
+    from .srf import BAND_LIMITS_UM
+    lim = BAND_LIMITS_UM.get(sensor, {})
+    n = str(name).strip()
+    if n in lim:
+        return n
+    m = re.fullmatch(r"(?:SR_)?B?(\d{1,2})", n, flags=re.IGNORECASE)
+    if m and sensor.startswith("LANDSAT") and str(int(m.group(1))) in lim:
+        return str(int(m.group(1)))
+    m = re.fullmatch(r"B?(\d{1,2}|8A)", n, flags=re.IGNORECASE)
+    if m and sensor.startswith("SENTINEL"):
+        g = m.group(1).upper()
+        bid = "B8A" if g == "8A" else f"B{int(g):02d}"
+        if bid in lim:
+            return bid
+    return n
 
 
 def gdal_band_names(path, nb):
@@ -587,7 +704,7 @@ def gdal_band_names(path, nb):
 
 def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None, scale=1.0, offset=0.0,
                            nodata=None, atmosphere=None, view=(0.0, 0.0), noise_reflectance=0.005,
-                           h_function="exact", resample="bilinear", dem_options=None):
+                           h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None):
     """A multi-band GeoTIFF of surface reflectance factors and its DEM -> core.classify.Image
     (module doc). sun: (azimuth_deg, elevation_deg) of the acquisition; date: its ISO date or
     datetime (the Earth-Sun distance); sensor: a core.srf sensor (the bands' responses) or None
@@ -623,13 +740,7 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
                              file=path, field="band_names")
     if len(names_in) != spp:
         raise SSMCInputError(f"{len(names_in)} band names for {spp} bands", file=path, field="band_names")
-    lim = BAND_LIMITS_UM.get(sensor, {})
-    ids = []
-    for n in names_in:
-        bid = str(n)
-        if bid not in lim and bid.lstrip("Bb") in lim:      # Landsat "B4" -> band id "4"
-            bid = bid.lstrip("Bb")
-        ids.append(bid)
+    ids = [stack_band_id(sensor, n) for n in names_in]
     bandset, srf_rec = sensor_bands(sensor, ids, file=path)
     full = full_response_bands(bandset, srf_rec)
     names = list(bandset.names)
@@ -655,7 +766,7 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
         planes.append(out)
         nd_rec[name] = {"pixels": int(mask.sum()), "value": nv}
     from . import atmosphere as A
-    cfg = A.check_config({**(atmosphere or {}), "path_radiance": "none"}, names, file=path)
+    cfg = A.check_config({**(atmosphere or {}), "path_radiance": "none"}, names, file=atmosphere_file)
     rec = A.band_atmosphere(full, cfg, sun_zenith_deg=90.0 - el, view_zenith_deg=view[0],
                             distance_factor=1.0 / d_au ** 2, elevation_m=float(np.nanmean(dem.elevation_m)),
                             file=path)
@@ -676,7 +787,7 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
                          sun_az=az, sun_el=el, view=view, atmosphere={**(atmosphere or {}), "bands": over,
                                                                       "path_radiance": "none"},
                          distance_factor=1.0 / d_au ** 2, noise=noise, h_function=h_function, source=path, file=path,
-                         radiance_for_dark=False,
+                         radiance_for_dark=False, band_where=[(path, f"band {k + 1} ({n})") for k, n in enumerate(names)],
                          meta={"format": "reflectance-stack",
                                "input": "surface reflectance factors R (scale x stored + offset) converted to "
                                         "surface-leaving radiance L = R (J cos z + E_sky) / pi with SPECTRL2's J, "
