@@ -184,7 +184,13 @@ def _load(image, meta, library, codes, snr):
         img = C.read_render(image, meta)
     V.check_snr(snr, img.direct)               # k = SNR^2 / (J/pi) finite > 0 in every band
     lib = load_library(list(library) or None)
-    cands, skipped = C.candidates_from_library(lib, img.bands, _codes(codes))
+    if str(image).lower().endswith(".json") and codes is None:
+        # imagery from elsewhere: the synthetic test entries are never default candidates (issue #28
+        # item 4; core.goodness.imagery_candidates); --codes names them where wanted
+        from ..core.goodness import imagery_candidates
+        cands, skipped, _excluded = imagery_candidates(lib, img.bands)
+    else:
+        cands, skipped = C.candidates_from_library(lib, img.bands, _codes(codes))
     if snr is None and img.noise is None:
         raise SSMCInputError("the image has no noise model (rendered without [sensor.noise]): give --snr",
                              file=img.source, field="--snr")

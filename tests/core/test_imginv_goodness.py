@@ -166,3 +166,19 @@ def test_imginv_bad_p_value_is_refused(p):
     with pytest.raises(SSMCInputError) as ei:
         G.classify_checked(img, cands_of(img, [4, 12]), snr=SNR, p_value=p)
     assert ei.value.field == "p_value"
+
+
+def test_imginv_classify_of_a_generic_layout_offers_no_synthetic_entry_by_default(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from ssmc_addon.cli.cmd_classify import _load
+    spec = importlib.util.spec_from_file_location("_generic_layout", Path(__file__).with_name("test_classify_generic.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    path, _ = mod.make_layout(tmp_path)
+    img, cands, skipped = _load(path, None, (), None, 100.0)
+    lib = load_library()
+    assert cands.codes and not {c for c in cands.codes if lib.get(c).klass == "synthetic"}
+    img, cands, skipped = _load(path, None, (), "12,901", 100.0)         # named: taken
+    assert cands.codes == [12, 901]
