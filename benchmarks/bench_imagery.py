@@ -2,7 +2,9 @@
 
 1. Fit time of one class of 50,000 sunlit pixels x 6 bands (the forest stratum of the scene,
    NDVI > 0.8; core.imagefit.fit_class with its default settings: 2 sky passes, 3 starts), the
-   median and minimum of --repeats runs, wall and CPU seconds (target: < 30 s on the 2-core machine).
+   median and minimum of --repeats runs, wall and CPU seconds (target: < 30 s on the 2-core machine);
+   and once a synthetic class of 50,000 facets with slopes uniform in 0-35 deg and any aspect (more
+   distinct geometries, so more bins, than the scene's forest: the slow case).
 2. This method (entries learned from the default strata, path radiance refined by the terrain,
    w per pixel, terrain-normalised reflectance) against the C-correction, Minnaert and SCS+C
    (core.topocorr; coefficients fitted on the evaluated pixels themselves) on the sunlit vegetated
@@ -64,6 +66,11 @@ def main(argv=None):
            "cpu_s_median": statistics.median(r["cpu_s"] for r in fit_runs), "target_s": 30.0}
     print(f"fit of {N_CLASS} px x {len(names)} bands: median {fit['wall_s_median']:.1f} s wall "
           f"(min {fit['wall_s_min']:.1f} s), {fit['cpu_s_median']:.1f} CPU-s, {fit['bins']} geometry bins")
+    syn = synthetic_class(img)
+    cf, wall, cpu = _timed(lambda: F.fit_class(syn, np.flatnonzero(syn.valid.reshape(-1))[:N_CLASS], name="synthetic"))
+    fit["synthetic_steep"] = {"wall_s": wall, "cpu_s": cpu, "bins": cf.n_bins, "pixels": cf.n_pixels,
+                              "slopes_deg": [0, 35], "theta_bar_deg_fitted": cf.params.theta_bar_deg}
+    print(f"synthetic class, slopes 0-35 deg: {cf.n_pixels} px, {cf.n_bins} bins, {wall:.1f} s wall, {cpu:.1f} CPU-s")
 
     # this method, end to end
     areas = F.threshold_strata(img)
@@ -102,6 +109,33 @@ def main(argv=None):
            "fit_50000": fit, "table": table}
     write_results(OUT / "bench_imagery.json", doc)
     print(markdown(doc))
+
+
+def synthetic_class(img, n=(220, 240), seed=1):
+    """50,000+ facets of random slope (0-35 deg) and aspect under the scene's sun, nadir view, with the
+    scene's bands and atmosphere; radiance of a known Hapke material (w, xi -0.3, theta_bar 20 deg)
+    with 3 % multiplicative scatter."""
+    import math
+    from ssmc_addon.core import classify as C
+    from ssmc_addon.core.outputs import geometry_layers
+    from ssmc_addon.core.params import HapkeParams
+    rng = np.random.default_rng(seed)
+    slope = np.radians(rng.uniform(0, 35, n))
+    asp = rng.uniform(0, 2 * np.pi, n)
+    nrm = np.stack([np.sin(slope) * np.sin(asp), np.sin(slope) * np.cos(asp), np.cos(slope)], -1)
+    s = np.asarray(img.meta["geometry"]["to_sun"])
+    g = geometry_layers(nrm, np.zeros(n + (3,)), s, to_view=np.array([0.0, 0.0, 1.0]))
+    i = g["geometry.incidence_deg"]
+    syn = C.Image(radiance=np.zeros(n + (len(img.bands),)), incidence_deg=i, emission_deg=g["geometry.emission_deg"],
+                  azimuth_deg=g["geometry.azimuth_deg"], sun_visibility=np.ones(n), sky_view=(1 + np.cos(slope)) / 2,
+                  valid=i < 85, bands=img.bands, direct=img.direct, sky=img.sky, transmittance=img.transmittance,
+                  path_radiance=img.path_radiance, noise=None, sun_zenith_deg=img.sun_zenith_deg)
+    p = HapkeParams(w=[0.07, 0.12, 0.09, 0.7, 0.36, 0.17], h=0.1, b0=0.0, xi=-0.3, theta_bar_deg=20.0)
+    cand = C.Candidates(codes=[1], params={1: p})
+    m = C.predict_hapke(syn, cand, np.arange(i.size), C._sky_tables(cand, "exact"))[:, 0, :]
+    syn.radiance = ((m - img.path_radiance) * (1 + 0.03 * rng.standard_normal(m.shape))
+                    + img.path_radiance).reshape(syn.radiance.shape)
+    return syn
 
 
 def markdown(doc) -> str:

@@ -20,9 +20,11 @@ The pixels are pooled into geometry bins (BIN_DEG in i, e, psi; each bin at its 
 geometry, with their mean REFF and a 1-sigma of s_b / sqrt(n): s_b the pooled within-bin
 standard deviation of the class in band b, which holds the natural pixel-to-pixel variability
 of the material as well as the sensor noise): the least-squares misfit over bins equals the one
-over pixels up to the model's curvature within a bin (second order in the bin width: ~1e-4
-relative for 1 deg bins), and the fit costs per bin, not per pixel (a 50,000-pixel class is a
-few thousand bins: benchmarks/bench_imagery.py).
+over pixels up to the model's curvature within a bin (second order in the bin width: each bin
+sits at its pixels' mean geometry, so the error is ~ curvature x width^2 / 12, ~1e-4 relative for
+2 deg), and the fit costs per bin, not per pixel (a 50,000-pixel class is under a thousand bins:
+benchmarks/bench_imagery.py; 1 x 1 x 5 deg bins gave the same parameters within their 1-sigma
+at 3.7x the bins and 16x the time on the steep synthetic class).
 
 What one image cannot constrain: a nadir-looking sensor sees every pixel at the same phase angle
 g (the angle between the directions to the sun and to the sensor does not depend on the slope),
@@ -42,7 +44,7 @@ import numpy as np
 from ..errors import SSMCInputError
 
 #: geometry bins (deg) in incidence, emission and relative azimuth
-BIN_DEG = (1.0, 1.0, 5.0)
+BIN_DEG = (2.0, 2.0, 10.0)
 #: sky-factor passes: Lambertian q first, then the fitted parameters' own q
 SKY_PASSES = 2
 #: the fewest sunlit pixels a class may be fitted from (fewer are refused naming the class)
