@@ -75,7 +75,7 @@ def test_imginv_forest_terrain_normalised_reflectance_is_as_flat_as_the_c_correc
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md): within-class CV 0.1-1.2 % above the "
+@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md): within-class CV up to 1.1 % above the "
                                        "C-correction's; on all NDVI > 0.5 pixels (forest and pasture together) "
                                        "the correlation is 0.03-0.04")
 def test_imginv_issue_targets_not_met_yet(run):
