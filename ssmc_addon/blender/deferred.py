@@ -197,12 +197,9 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
                               "band_precision": precision}, layers=layers)
 
 
-#: horizon search (core.skyview.horizon_angles) for the sky term: sectors, step growth, and the
-#: truncation tolerance of the search distance (core.skyview.halo_distance_m). On the demo DEM
-#: (344 x 403, 650 m relief) against 64 sectors / growth 0.05: 24 sectors max |dV_d| 0.0035
-#: (p99 0.0012) in 1.8 s; 32 sectors 0.0019 in 3.4 s; 16 sectors 0.0064 in 1.2 s (docs/render.md)
-SKY_AZIMUTHS = 24
-SKY_GROWTH = 0.1
+#: horizon search (core.skyview.horizon_angles) for the sky term: sectors, step growth (core.skyview,
+#: shared with the raster method core.raster), and the truncation tolerance of the search distance
+from ..core.skyview import SKY_AZIMUTHS, SKY_GROWTH  # noqa: E402,F401
 from ..core.skyview import RENDER_HALO_TOLERANCE as SKY_HALO_TOLERANCE  # noqa: E402  (0.01)
 
 

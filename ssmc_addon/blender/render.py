@@ -298,11 +298,10 @@ def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream
 
 def default_gsd(cam_cfg, bounds) -> float:
     """Orthographic GSD that fits the terrain box in the image (same rule as scene_setup)."""
-    from .scene_setup import _look_rotation, view_vector
+    from ..core.geometry import image_axes, view_vector
     lo, hi = bounds
     v = view_vector(cam_cfg["view_zenith_deg"], cam_cfg["view_azimuth_deg"])
-    rot = _look_rotation(v)
-    xc, yc = np.array(rot.col[0][:3]), np.array(rot.col[1][:3])
+    xc, yc, _zc = image_axes(v)
     corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
     resx, resy = cam_cfg["resolution"]
     return max(float(np.ptp(corners @ xc)) / resx, float(np.ptp(corners @ yc)) / resy)
@@ -314,8 +313,8 @@ def prepare(scene_cfg, *, dem=None, classmap=None) -> Prepared:
     from ..core import dem as dem_mod
     from ..core.illumination import scene_illumination
     from ..core.library import load_library
+    from ..core.geometry import sun_vector, view_vector
     from ..core.sensor import to_bandset
-    from .scene_setup import sun_vector, view_vector
     sc = scene_cfg
     file = sc.path
     bands = to_bandset(sc["sensor"]["resolved_bands"])

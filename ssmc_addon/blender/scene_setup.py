@@ -34,16 +34,7 @@ CAMERA_NAME = "SSMC Camera"
 WORLD_NAME = "SSMC World"
 
 
-def sun_vector(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
-    """Unit vector ground -> sun (azimuth clockwise from north, elevation above the horizon)."""
-    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
-    return np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
-
-
-def view_vector(zenith_deg: float, azimuth_deg: float) -> np.ndarray:
-    """Unit vector ground -> sensor (view zenith, sensor azimuth clockwise from north)."""
-    z, az = math.radians(zenith_deg), math.radians(azimuth_deg)
-    return np.array([math.sin(z) * math.sin(az), math.sin(z) * math.cos(az), math.cos(z)])
+from ..core.geometry import sun_vector, view_vector  # noqa: E402,F401  (moved to the core; re-exported)
 
 
 def _look_rotation(back: np.ndarray) -> Matrix:

@@ -16,7 +16,8 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["Geometry", "angles_to_vectors", "phase_angle", "geometry_from_angles", "geometry_from_vectors"]
+__all__ = ["Geometry", "angles_to_vectors", "phase_angle", "geometry_from_angles", "geometry_from_vectors",
+           "sun_vector", "view_vector", "image_axes"]
 
 _TINY = 1e-12  # |sin| below this: the azimuth is undefined
 
@@ -140,3 +141,32 @@ def geometry_from_vectors(normal, to_sun, to_view) -> Geometry:
     psi = np.arctan2(_norm(_cross(st, vt)), _dot(st, vt))
     psi = np.where((ls < _TINY) | (lv < _TINY), 0.0, psi)
     return _from_cos_and_vectors(np.clip(ds, 0.0, 1.0), np.clip(dv, 0.0, 1.0), s, v, psi)
+
+
+# ---- world directions (+X east, +Y north, +Z up; azimuths clockwise from north), moved here from
+# ---- blender.scene_setup (which re-exports them) so that bpy-free renders (core.raster) use them
+
+def sun_vector(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """Unit vector ground -> sun (azimuth clockwise from north, elevation above the horizon)."""
+    import math
+    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
+    return np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
+
+
+def view_vector(zenith_deg: float, azimuth_deg: float) -> np.ndarray:
+    """Unit vector ground -> sensor (view zenith, sensor azimuth clockwise from north)."""
+    import math
+    z, az = math.radians(zenith_deg), math.radians(azimuth_deg)
+    return np.array([math.sin(z) * math.sin(az), math.sin(z) * math.cos(az), math.cos(z)])
+
+
+def image_axes(back) -> tuple:
+    """(x, y, z) unit axes of a camera whose local +Z is `back` (it looks along -Z), local +Y image
+    up: north at nadir, the projection of +Z otherwise (blender.scene_setup._look_rotation's
+    columns, in numpy)."""
+    zc = np.asarray(back, dtype=np.float64)
+    zc = zc / np.linalg.norm(zc)
+    up = np.array([0.0, 1.0, 0.0]) if abs(zc[2]) > 1.0 - 1e-9 else np.array([0.0, 0.0, 1.0])
+    yc = up - up.dot(zc) * zc
+    yc = yc / np.linalg.norm(yc)
+    return np.cross(yc, zc), yc, zc

@@ -52,7 +52,8 @@ import numpy as np
 
 from ..errors import SSMCInputError
 
-__all__ = ["Horizons", "GridGeometry", "horizon_angles", "facet_normals", "view_factor",
+__all__ = ["Horizons", "GridGeometry", "horizon_angles", "horizon_tan", "far_field", "far_tan", "FarField",
+           "pyramid_level", "facet_normals", "view_factor",
            "sky_view_factor", "sample_grid", "sky_view_at", "azimuths", "default_max_distance_m",
            "halo_distance_m"]
 
@@ -226,27 +227,181 @@ def horizon_angles(z, spacing_m, *, n_azimuth: int = 32, max_distance_m: float |
     phis = azimuths(n_az)
     out = np.empty((n_az,) + z.shape)
     for k, phi in enumerate(phis):
-        se, ce = math.sin(phi), math.cos(phi)
-        # one step = one cell along the dominant axis: the sample lies on a grid line and the
-        # bilinear interpolation is linear between two samples of that line (half the work)
-        cell_m = 1.0 / max(abs(se) / dx, abs(ce) / dy)
-        dist = _march_distances(cell_m, float(max_distance_m), float(growth))
-        best = np.zeros(z.shape)            # tan of the horizon elevation, floored at horizontal
-        for d in dist:
-            # east offset d sin(phi) -> columns; north offset d cos(phi) -> rows go south (minus)
-            hit = _shifted_bilinear(z, -d * ce / dy, d * se / dx)
-            if hit is None:
-                break                                    # every later step is further outside
-            tgt, v = hit
-            v -= z[tgt]
-            v *= 1.0 / d
-            region = best[tgt]
-            np.fmax(region, v, out=region)               # NaN (nodata) ignored by fmax; outside: not sampled
-        out[k] = np.arctan(best)
+        out[k] = np.arctan(_march_tan(z, dx, dy, phi, float(max_distance_m), float(growth)))
         if progress is not None:
             progress((k + 1) / n_az)
     out[:, ~np.isfinite(z)] = np.nan
     return Horizons(angles=out, azimuths=phis, spacing_m=(dx, dy), max_distance_m=float(max_distance_m))
+
+
+def _cell_m(phi, dx, dy):
+    """One marching step (m) along azimuth phi: one cell along the grid axis it runs closest to."""
+    return 1.0 / max(abs(math.sin(phi)) / dx, abs(math.cos(phi)) / dy)
+
+
+def _march_tan(z, dx, dy, phi, max_distance_m, growth, best=None):
+    """max(0, max_d (z(d) - z0) / d) over the marching distances along azimuth phi (radians) out to
+    max_distance_m: the tangent of the horizon elevation of every grid point (horizon_angles)."""
+    se, ce = math.sin(phi), math.cos(phi)
+    # one step = one cell along the dominant axis: the sample lies on a grid line and the
+    # bilinear interpolation is linear between two samples of that line (half the work)
+    dist = _march_distances(_cell_m(phi, dx, dy), max_distance_m, growth)
+    if best is None:
+        best = np.zeros(z.shape)            # tan of the horizon elevation, floored at horizontal
+    for d in dist:
+        # east offset d sin(phi) -> columns; north offset d cos(phi) -> rows go south (minus)
+        hit = _shifted_bilinear(z, -d * ce / dy, d * se / dx)
+        if hit is None:
+            break                                    # every later step is further outside
+        tgt, v = hit
+        v -= z[tgt]
+        v *= 1.0 / d
+        region = best[tgt]
+        np.fmax(region, v, out=region)               # NaN (nodata) ignored by fmax; outside: not sampled
+    return best
+
+
+# ============================================================================================
+# Horizons at any relief: near field at full resolution, far field from a coarser pyramid level
+# ============================================================================================
+
+#: horizon search of the render's sky term (moved here from blender.deferred, which re-exports
+#: them): sectors and step growth. On the demo DEM (344 x 403, 650 m relief) against 64 sectors /
+#: growth 0.05: 24 sectors max |dV_d| 0.0035 (p99 0.0012) in 1.8 s; 32 sectors 0.0019 in 3.4 s;
+#: 16 sectors 0.0064 in 1.2 s (docs/render.md)
+SKY_AZIMUTHS = 24
+SKY_GROWTH = 0.1
+#: the near field of `horizon_tan` in posts: searched at full resolution; beyond it the far field
+#: comes from the pyramid level (so a tile's full-resolution halo is this many posts, whatever the
+#: relief; docs/render.md "Raster method", error measured there and in tests/core/test_raster_render.py)
+NEAR_POSTS = 256
+#: the pyramid level's coarsening factor (posts per coarse cell along each axis)
+PYRAMID_FACTOR = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class FarField:
+    """Far-field horizons of a whole DEM, computed once on a coarse pyramid level (`far_field`).
+
+    Per azimuth k and coarse node (I, J) (node centre at fine row I f + (f - 1)/2, column
+    J f + (f - 1)/2): the highest obstacle beyond `near_m` seen from the node -- its elevation
+    `obstacle_z` (m above the datum; NaN: none above the node's horizontal) and its distance
+    `obstacle_d` (m) along the azimuth. A fine post p takes the obstacle of its nearest node q
+    and sees it at tan h = (Z* - z(p)) / (d* + (q - p) . u), u the azimuth's unit vector
+    (`far_tan`). factor: f; near_m: where the near field ends (m); azimuths: radians;
+    spacing_m: the fine grid's (dx, dy) (m); shape: the fine grid's (ny, nx); max_distance_m:
+    the search distance (m)."""
+
+    obstacle_z: np.ndarray
+    obstacle_d: np.ndarray
+    azimuths: np.ndarray
+    factor: int
+    near_m: float
+    spacing_m: tuple
+    shape: tuple
+    max_distance_m: float
+
+
+def pyramid_level(z, factor: int) -> np.ndarray:
+    """The coarse pyramid level of `z`: the MAXIMUM of the finite samples of each factor x factor
+    block (trailing blocks partial; NaN where a block has none). The maximum keeps every peak, so
+    the far field never misses terrain that rises into a horizon (its error is one-sided: a
+    horizon at most the block's relief too high, tested)."""
+    z = np.asarray(z, dtype=np.float64)
+    f = int(factor)
+    ny, nx = z.shape
+    my, mx = -(-ny // f), -(-nx // f)
+    pad = np.full((my * f, mx * f), -np.inf)
+    pad[:ny, :nx] = np.where(np.isfinite(z), z, -np.inf)
+    out = pad.reshape(my, f, mx, f).max(axis=(1, 3))
+    out[~np.isfinite(out)] = np.nan
+    return out
+
+
+def far_field(z, spacing_m, azimuths_rad, *, max_distance_m: float, near_m: float,
+              factor: int = PYRAMID_FACTOR, growth: float = 0.0) -> FarField:
+    """The far-field horizons (`FarField`) of the whole grid `z` (m; row 0 north) in the given
+    azimuths (radians clockwise from north), for distances in (near_m, max_distance_m]: marched
+    on `pyramid_level(z, factor)` from each coarse node (steps of one coarse cell, growing by
+    `growth` as in horizon_angles). Computed once for a whole area; tiles read it by
+    `far_tan` with their global offset."""
+    z = _check_z(z)
+    dx, dy = _spacing(spacing_m)
+    f = int(factor)
+    if f < 2:
+        raise SSMCInputError(f"pyramid factor {factor!r} must be an integer >= 2", field="factor")
+    zc = pyramid_level(z, f)
+    cdx, cdy = dx * f, dy * f
+    phis = np.atleast_1d(np.asarray(azimuths_rad, dtype=np.float64))
+    oz = np.full((phis.size,) + zc.shape, np.nan)
+    od = np.full((phis.size,) + zc.shape, np.nan)
+    for k, phi in enumerate(phis):
+        se, ce = math.sin(phi), math.cos(phi)
+        dist = _march_distances(_cell_m(phi, cdx, cdy), float(max_distance_m), float(growth))
+        best = np.zeros(zc.shape)
+        bz, bd = oz[k], od[k]
+        for d in dist[dist > near_m]:
+            hit = _shifted_bilinear(zc, -d * ce / cdy, d * se / cdx)
+            if hit is None:
+                break
+            tgt, v = hit
+            t = (v - zc[tgt]) / d
+            region = best[tgt]
+            better = t > region                          # NaN compares False: nodata blocks nothing
+            region[better] = t[better]
+            bz[tgt][better] = v[better]
+            bd[tgt][better] = d
+    return FarField(obstacle_z=oz, obstacle_d=od, azimuths=phis, factor=f, near_m=float(near_m),
+                    spacing_m=(dx, dy), shape=tuple(z.shape), max_distance_m=float(max_distance_m))
+
+
+def far_tan(ff: FarField, k: int, z, offset=(0, 0)) -> np.ndarray:
+    """tan of the far-field horizon (floored at 0) in azimuth ff.azimuths[k] for the fine posts of
+    `z` (a window of the grid whose first sample is the grid's (row, col) = offset): each post
+    sees the obstacle of its nearest coarse node at its own distance (`FarField`). (The highest
+    of the 2 x 2 nodes around the post was measured worse: p99 0.37 deg against 0.20 deg on the
+    2 km fractal of docs/render.md.)"""
+    z = np.asarray(z, dtype=np.float64)
+    f = ff.factor
+    dx, dy = ff.spacing_m
+    rows = np.arange(z.shape[0]) + int(offset[0])
+    cols = np.arange(z.shape[1]) + int(offset[1])
+    ir = np.minimum(rows // f, ff.obstacle_z.shape[1] - 1)
+    ic = np.minimum(cols // f, ff.obstacle_z.shape[2] - 1)
+    # offset (m) of the node from the post, east and north, projected on the azimuth
+    off_e = (ic * f + 0.5 * (f - 1) - cols) * dx
+    off_n = -(ir * f + 0.5 * (f - 1) - rows) * dy
+    phi = ff.azimuths[k]
+    proj = off_n[:, None] * math.cos(phi) + off_e[None, :] * math.sin(phi)
+    zs = ff.obstacle_z[k][np.ix_(ir, ic)]
+    ds = ff.obstacle_d[k][np.ix_(ir, ic)] + proj
+    with np.errstate(invalid="ignore"):
+        t = (zs - z) / ds
+    return np.where(np.isfinite(t) & (ds > 0) & (t > 0), t, 0.0)
+
+
+def horizon_tan(z, spacing_m, azimuths_rad, *, max_distance_m: float, growth: float = SKY_GROWTH,
+                far: FarField | None = None, offset=(0, 0)) -> np.ndarray:
+    """(n_azimuth, ny, nx) tan of the horizon elevation (>= 0; NaN where z is NaN) in each azimuth
+    (radians clockwise from north) of every post of `z`: the march of horizon_angles out to
+    max_distance_m, or, with `far` (a FarField of the whole grid whose azimuths are these), the
+    march out to far.near_m at full resolution and beyond it the far field (the larger of the
+    two). `offset`: the (row, col) of z's first post in the grid `far` was made from (a tile's
+    window)."""
+    z = _check_z(z)
+    dx, dy = _spacing(spacing_m)
+    phis = np.atleast_1d(np.asarray(azimuths_rad, dtype=np.float64))
+    out = np.empty((phis.size,) + z.shape)
+    for k, phi in enumerate(phis):
+        if far is None:
+            out[k] = _march_tan(z, dx, dy, float(phi), float(max_distance_m), float(growth))
+            continue
+        if abs(float(far.azimuths[k]) - float(phi)) > 1e-12:
+            raise SSMCInputError("the far field's azimuths differ from the ones asked for", field="far")
+        near = _march_tan(z, dx, dy, float(phi), min(far.near_m, float(max_distance_m)), float(growth))
+        out[k] = np.fmax(near, far_tan(far, k, z, offset)) if far.near_m < max_distance_m else near
+    out[:, ~np.isfinite(z)] = np.nan
+    return out
 
 
 def facet_normals(z, spacing_m) -> np.ndarray:

@@ -1,0 +1,335 @@
+"""The raster render method: the orthorectified image on the DEM's own grid, no Blender process.
+
+An Earth-observation product is an image on a map grid. Where the camera is orthographic and its
+pixels are the posts of the terrain mesh's grid (the DEM, or the DEM decimated by an integer factor
+by core.dem.decimate: the grid blender.terrain meshes and blender.deferred computes V_d on), every
+pixel's geometry comes from the grid itself, so nothing needs a ray tracer:
+
+- facet normals: core.skyview.facet_normals (central differences; one-sided at edges / nodata);
+- i, e, psi: from that normal, the sun vector and the (constant) view vector;
+- cast shadows: the horizon elevation in the sun's azimuth (core.skyview.horizon_tan) against the
+  sun's elevation: lit where the sun is above it (a collimated sun); with a sun disc of diameter
+  `angle_deg` the visible fraction of the disc above the horizon (circular segment);
+- occlusion of the view (oblique orthographic views): a post is seen where the view elevation
+  is above its horizon in the view azimuth, else it is left out (alpha 0);
+- the sky-view factor V_d: core.skyview.view_factor on the horizons of SKY_AZIMUTHS sectors
+  (the deferred method's sectors, growth and search distance), with the post's own normal;
+- every band: core.deferred.shade on a one-sample-per-pixel core.deferred.Buffers (normal,
+  position, code, sun factor S = mu0 vis), i.e. core.bandkernel.band_radiance.
+
+Horizons at any relief (issue #30 item 2): beyond NEAR_POSTS posts the horizons come from the
+far field (core.skyview.far_field), computed once for the whole grid on a pyramid level coarser by
+PYRAMID_FACTOR; the full-resolution march stops at NEAR_POSTS posts. So a tile of the Dask path
+needs a halo of NEAR_POSTS + 2 posts whatever the relief, and reads the whole-area far field.
+
+Dask (optional): with `chunks` the grid is a dask array and each block is shaded by
+dask.array.map_overlap with the halo as overlap (boundary "none"): equal to the numpy path
+(tested bit for bit). Without dask (or chunks None) one numpy call does the whole grid.
+
+What differs from the Cycles deferred render of the same scene (docs/render.md "Raster method"):
+the deferred method shades Cycles' point samples of the mesh (k x k per pixel, each at its own
+point of the triangulated quads, Blender's interpolated vertex normals, ray-traced shadows), the
+raster method the post itself (central-difference normal, horizon shadows); the same V_d field.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import SSMCInputError
+from . import skyview
+from .skyview import NEAR_POSTS, PYRAMID_FACTOR, SKY_AZIMUTHS, SKY_GROWTH
+
+__all__ = ["RasterResult", "render_raster", "raster_geometry", "applies", "raster_grid", "sun_disc_fraction",
+           "halo_posts", "REL_GRID_TOL"]
+
+#: the camera's pixel and the grid's spacing are "equal" within this relative difference
+REL_GRID_TOL = 1e-6
+#: growth of the marching steps of the shadow horizon (0: one cell every step, exact to the grid)
+SHADOW_GROWTH = 0.0
+
+
+@dataclass
+class RasterResult:
+    """radiance (ny, nx, nb) W m^-2 sr^-1 um^-1; alpha (ny, nx) (1 on a seen post, 0 on nodata
+    or a post hidden from an oblique view); normal, position (ny, nx, 3); code (ny, nx) float (NaN
+    off terrain); layers: core.outputs.OPTIONAL_CHANNELS (sun visibility, sky view, X, Y);
+    info: what was computed (distances in m, posts, seconds) for render.json."""
+    radiance: np.ndarray
+    alpha: np.ndarray
+    normal: np.ndarray
+    position: np.ndarray
+    code: np.ndarray
+    layers: dict
+    info: dict
+
+
+def sun_disc_fraction(elev_rad, horizon_rad, angle_rad):
+    """Fraction of the sun's disc (diameter angle_rad; 0 = a point) above a horizon at horizon_rad
+    when its centre is at elev_rad (radians): a straight horizon across the disc, the circular
+    segment's area over the disc's. 1 / 0 for a point sun above / not above."""
+    t = np.asarray(elev_rad, float) - np.asarray(horizon_rad, float)
+    if angle_rad <= 0.0:
+        return (t > 0.0).astype(float)
+    u = np.clip(t / (0.5 * angle_rad), -1.0, 1.0)
+    return 0.5 + (np.arcsin(u) + u * np.sqrt(1.0 - u * u)) / math.pi
+
+
+def halo_posts(near_m: float, spacing_m) -> int:
+    """Posts of overlap a block needs: the near-field march (near_m) plus the bilinear neighbour
+    and the normals' central difference."""
+    return int(math.ceil(near_m / min(spacing_m) - 1e-9)) + 2
+
+
+def _distances(z, spacing, to_sun, sun_angle_deg, near_posts):
+    dx, dy = spacing
+    relief = float(np.nanmax(z) - np.nanmin(z))
+    diag = skyview.default_max_distance_m(z.shape, spacing)
+    sky_d = skyview.sky_search_distance_m(relief, z.shape, spacing)
+    elev = math.asin(max(min(float(to_sun[2]), 1.0), -1.0))
+    low = max(elev - 0.5 * math.radians(sun_angle_deg), 1e-6)
+    shadow_d = float(max(min(relief / math.tan(low) + 2 * max(dx, dy), diag), min(dx, dy)))
+    near_m = float(near_posts) * min(dx, dy)
+    return relief, sky_d, shadow_d, near_m
+
+
+def _even_chunks(n, c):
+    """n split into max(1, n // c) near-equal blocks, each at least c long (the last block of a
+    plain split may be shorter than the halo, which map_overlap would rechunk)."""
+    m = max(1, n // max(1, c))
+    base, extra = divmod(n, m)
+    return tuple(base + (1 if k < extra else 0) for k in range(m))
+
+
+def _azimuth_of(v):
+    return math.atan2(float(v[0]), float(v[1])) % (2.0 * math.pi)
+
+
+def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0, sky: bool = True,
+                    sky_distance_m: float, shadow_distance_m: float, far=None, offset=(0, 0)) -> dict:
+    """Per-post geometry of the grid `z` (m, row 0 north; spacing (dx, dy) m): normal (ny, nx, 3),
+    vis (sun visibility in [0, 1]), svf (V_d, or None without sky), seen (bool: the view reaches
+    the post). far: {"sun": FarField, "view": FarField | None, "sky": FarField | None} of the
+    whole grid (None: no far field, the full march out to the distances) and `offset` the
+    (row, col) of z's first post in that grid (a Dask block)."""
+    far = far or {}
+    dx, dy = spacing_m
+    normal = skyview.facet_normals(z, (dx, dy))
+    s = np.asarray(to_sun, float)
+    el_sun = math.asin(max(min(s[2] / np.linalg.norm(s), 1.0), -1.0))
+    t_sun = skyview.horizon_tan(z, (dx, dy), [_azimuth_of(s)], max_distance_m=shadow_distance_m,
+                                growth=SHADOW_GROWTH, far=far.get("sun"), offset=offset)[0]
+    vis = sun_disc_fraction(el_sun, np.arctan(t_sun), math.radians(sun_angle_deg))
+    v = np.asarray(to_view, float)
+    v = v / np.linalg.norm(v)
+    seen = np.isfinite(z)
+    if v[2] < 1.0 - 1e-12:            # oblique: posts behind terrain in the view azimuth are hidden
+        t_view = skyview.horizon_tan(z, (dx, dy), [_azimuth_of(v)], max_distance_m=shadow_distance_m,
+                                     growth=SHADOW_GROWTH, far=far.get("view"), offset=offset)[0]
+        seen &= np.arctan(t_view) < math.asin(v[2])
+    svf = None
+    if sky:
+        t_sky = skyview.horizon_tan(z, (dx, dy), skyview.azimuths(SKY_AZIMUTHS), max_distance_m=sky_distance_m,
+                                    growth=SKY_GROWTH, far=far.get("sky"), offset=offset)
+        svf = skyview.view_factor(np.arctan(t_sky), skyview.azimuths(SKY_AZIMUTHS), np.nan_to_num(normal, nan=0.0))
+        svf = np.where(np.isfinite(z), svf, np.nan)
+    return {"normal": normal, "vis": np.where(np.isfinite(z), vis, 0.0), "svf": svf, "seen": seen}
+
+
+def _far_fields(z, spacing, to_sun, to_view, sky, sky_d, shadow_d, near_m, factor):
+    """The whole grid's far fields (None where the near field covers the distance)."""
+    out = {}
+    if min(z.shape) < 2 * factor:
+        return out
+    if shadow_d > near_m:
+        out["sun"] = skyview.far_field(z, spacing, [_azimuth_of(to_sun)], max_distance_m=shadow_d,
+                                       near_m=near_m, factor=factor, growth=SHADOW_GROWTH)
+        v = np.asarray(to_view, float)
+        if v[2] / np.linalg.norm(v) < 1.0 - 1e-12:
+            out["view"] = skyview.far_field(z, spacing, [_azimuth_of(v)], max_distance_m=shadow_d,
+                                            near_m=near_m, factor=factor, growth=SHADOW_GROWTH)
+    if sky and sky_d > near_m:
+        out["sky"] = skyview.far_field(z, spacing, skyview.azimuths(SKY_AZIMUTHS), max_distance_m=sky_d,
+                                       near_m=near_m, factor=factor, growth=SKY_GROWTH)
+    return out
+
+
+def _shade(z, codes, X, Y, geo, params, *, bands, direct, sky, to_sun, to_view, h_function, temperature_k,
+           threads, precision):
+    """(radiance (ny, nx, nb), Buffers, V_d): core.deferred.shade on one sample per post."""
+    from .deferred import Buffers, shade
+    valid = np.isfinite(z) & geo["seen"] & (codes >= 0)
+    s = np.asarray(to_sun, float)
+    s = s / np.linalg.norm(s)
+    n = np.where(valid[..., None], geo["normal"], 0.0)
+    mu0 = n @ s
+    buf = Buffers(normal=np.where(valid[..., None], geo["normal"], np.nan),
+                  position=np.stack([np.broadcast_to(X, z.shape), np.broadcast_to(Y, z.shape),
+                                     np.where(valid, z, np.nan)], axis=-1),
+                  code=np.where(valid, codes, -1).astype(np.int64),
+                  sun=np.where(valid, np.maximum(mu0, 0.0) * geo["vis"], 0.0),
+                  alpha=valid.astype(float), k=1)
+    svf = geo["svf"]
+    sh = shade(buf, params, bands=bands, direct=direct, sky=sky, to_sun=s, to_view=np.asarray(to_view, float),
+               h_function=h_function, temperature_k=temperature_k, sky_view=svf, threads=threads,
+               precision=precision)
+    return sh, buf, svf
+
+
+def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_sun, to_view, x_m=None, y_m=None,
+                  h_function: str = "exact", temperature_k=None, sun_angle_deg: float = 0.0, threads: int = 1,
+                  precision: str = "float32", chunks=None, near_posts: int = NEAR_POSTS,
+                  factor: int = PYRAMID_FACTOR, progress=None) -> RasterResult:
+    """Every band of the orthorectified image on the grid `z` (module doc).
+
+    z: (ny, nx) elevation (m, row 0 north, NaN nodata); codes: (ny, nx) SSMC codes (< 0: none);
+    spacing_m: (dx, dy) m; params: {code: HapkeParams over the bands}; bands: core.spectral.BandSet;
+    direct, sky: J and E_sky per band (W m^-2 um^-1); to_sun, to_view: unit vectors (world);
+    x_m, y_m: the posts' local easting / northing (m; default a regular grid centred on 0);
+    sun_angle_deg: the sun disc's diameter (deg); chunks: None (numpy) or the block size in posts
+    (int or (rows, cols)) of the Dask path (blocks at least the halo); near_posts, factor: the
+    near field (posts) and the pyramid factor of the far field."""
+    t0 = time.perf_counter()
+    z = np.asarray(z, dtype=np.float64)
+    codes = np.asarray(codes)
+    if codes.shape != z.shape:
+        raise SSMCInputError(f"codes have shape {codes.shape}, the grid {z.shape}", field="codes")
+    if codes.dtype.kind not in "iu":
+        raise SSMCInputError("codes must be integers (negative: no code)", field="codes")
+    spacing = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing_m, float), (2,)))
+    if not all(math.isfinite(v) and v > 0 for v in spacing):
+        raise SSMCInputError(f"grid spacing {spacing_m!r} must be finite and > 0 (m)", field="spacing_m")
+    ny, nx = z.shape
+    if x_m is None or y_m is None:
+        x_m = ((np.arange(nx) - 0.5 * (nx - 1)) * spacing[0])[None, :]
+        y_m = ((0.5 * (ny - 1) - np.arange(ny)) * spacing[1])[:, None]
+    X = np.broadcast_to(np.asarray(x_m, float), z.shape)
+    Y = np.broadcast_to(np.asarray(y_m, float), z.shape)
+    to_sun = np.asarray(to_sun, float) / np.linalg.norm(to_sun)
+    to_view = np.asarray(to_view, float) / np.linalg.norm(to_view)
+    if to_view[2] <= 0.0:
+        raise SSMCInputError("the view must come from above the horizon", field="to_view")
+    has_sky = bool(np.any(np.asarray(sky, float) > 0))
+    relief, sky_d, shadow_d, near_m = _distances(z, spacing, to_sun, sun_angle_deg, int(near_posts))
+    far = _far_fields(z, spacing, to_sun, to_view, has_sky, sky_d, shadow_d, near_m, int(factor))
+    t_far = time.perf_counter() - t0
+    nb = len(bands)
+    kw = dict(bands=bands, direct=direct, sky=sky, to_sun=to_sun, to_view=to_view, h_function=h_function,
+              temperature_k=temperature_k, threads=threads, precision=precision)
+    gkw = dict(sun_angle_deg=sun_angle_deg, sky=has_sky, sky_distance_m=sky_d, shadow_distance_m=shadow_d)
+    halo = halo_posts(min(near_m, max(sky_d, shadow_d)) if far else max(sky_d, shadow_d), spacing)
+    how = "numpy"
+    if chunks is not None:
+        try:
+            import dask.array as da
+        except ImportError:
+            da = None
+        if da is not None:
+            how = "dask"
+    if how == "numpy":
+        geo = raster_geometry(z, spacing, to_sun, to_view, far=far, **gkw)
+        sh, buf, svf = _shade(z, codes, X, Y, geo, params, **kw)
+        radiance, vis_layer, alpha = sh.radiance, geo["vis"], sh.alpha
+        svf_all = svf
+        n_blocks = 1
+    else:
+        ch = (int(chunks), int(chunks)) if np.ndim(chunks) == 0 else tuple(int(c) for c in chunks)
+        ch = (max(ch[0], halo), max(ch[1], halo))      # map_overlap needs blocks at least the halo
+        stack = np.stack([z, codes.astype(np.float64), X, Y], axis=-1)
+        zd = da.from_array(stack, chunks=(_even_chunks(ny, ch[0]), _even_chunks(nx, ch[1]), 4))
+        rows_c, cols_c = zd.chunks[0], zd.chunks[1]
+        r_starts = np.concatenate([[0], np.cumsum(rows_c)])
+        c_starts = np.concatenate([[0], np.cumsum(cols_c)])
+        nc = nb + 3                                      # radiance, alpha, vis, svf
+
+        def block(a, block_info=None):
+            i, j = block_info[0]["chunk-location"][:2]
+            lr = halo if i > 0 else 0
+            lc = halo if j > 0 else 0
+            off = (int(r_starts[i]) - lr, int(c_starts[j]) - lc)
+            zb, cb = a[..., 0], np.rint(a[..., 1]).astype(np.int64)
+            geo = raster_geometry(zb, spacing, to_sun, to_view, far=far, offset=off, **gkw)
+            sh, _buf, svf = _shade(zb, cb, a[..., 2], a[..., 3], geo, params, **kw)
+            out = np.concatenate([sh.radiance, sh.alpha[..., None], geo["vis"][..., None],
+                                  (svf if svf is not None else np.ones(zb.shape))[..., None]], axis=-1)
+            return out[lr:lr + rows_c[i], lc:lc + cols_c[j]]
+
+        res = da.map_overlap(block, zd, depth={0: halo, 1: halo, 2: 0}, boundary="none", trim=False,
+                             dtype=np.float64, chunks=(rows_c, cols_c, (nc,)), meta=np.empty((0, 0, 0)))
+        out = res.compute(scheduler="threads" if threads > 1 else "synchronous")
+        radiance, alpha, vis_layer = out[..., :nb], out[..., nb], out[..., nb + 1]
+        svf_all = out[..., nb + 2] if has_sky else None
+        n_blocks = len(rows_c) * len(cols_c)
+        geo = {"normal": skyview.facet_normals(z, spacing), "seen": alpha > 0.5}
+        buf = None
+    valid = alpha > 0.5
+    normal = np.where(valid[..., None], geo["normal"], np.nan)
+    position = np.where(valid[..., None], np.stack([X, Y, z], axis=-1), np.nan)
+    code = np.where(valid, codes, np.nan).astype(float)
+    layers = {"geometry.sun_visibility": np.where(valid, vis_layer, np.nan),
+              "geometry.sky_view": np.where(valid, svf_all if svf_all is not None else 1.0, np.nan),
+              "position.X": np.where(valid, X, np.nan), "position.Y": np.where(valid, Y, np.nan)}
+    info = {"grid_px": [int(nx), int(ny)], "spacing_m": list(spacing), "relief_m": relief,
+            "shadow_search_m": shadow_d, "sky_search_m": sky_d if has_sky else None,
+            "sky_azimuths": SKY_AZIMUTHS, "sky_growth": SKY_GROWTH, "near_field_posts": int(near_posts),
+            "near_field_m": near_m, "pyramid_factor": int(factor) if far else None,
+            "far_field": sorted(far), "halo_posts": int(halo), "arrays": how, "blocks": n_blocks,
+            "seconds": round(time.perf_counter() - t0, 3), "far_field_seconds": round(t_far, 3)}
+    return RasterResult(radiance=radiance, alpha=alpha, normal=normal, position=position, code=code,
+                        layers=layers, info=info)
+
+
+# --- where the method applies ------------------------------------------------------------------
+
+def raster_grid(dem, classmap, gsd_m):
+    """(grid DEM, codes (ny, nx) int, decimation (ky, kx)) for a camera GSD (m): the grid the
+    terrain mesh is built from (core.dem.decimate to gsd_m, then crop_to_valid: blender.terrain,
+    blender.deferred.mesh_grid_sky_view). codes: the class map's (-1 on nodata)."""
+    from .dem import crop_to_valid, decimate
+    g, cm, fac = decimate(dem, gsd_m, classmap)
+    g, cm, _crop = crop_to_valid(g, cm)
+    if cm is None:
+        codes = None
+    else:
+        codes = np.where(cm.valid & np.isfinite(g.elevation_m), cm.codes, -1).astype(np.int64)
+    return g, codes, fac
+
+
+def applies(scene_cfg, dem, gsd_m, *, requested: bool) -> tuple[bool, str]:
+    """(applies, why) for a resolved scene (core.scene dict), its DEM and the camera's GSD (m; None:
+    fit to the terrain). The raster method needs an orthographic camera, max_bounces 0, sky_view
+    "dem" and a DEM (not the flat plane). Chosen automatically (`requested` False: method "auto",
+    no [render] accuracy) only where it renders the very image the camera frames: a nadir view
+    whose pixel is the grid's spacing after decimation (square cells, within REL_GRID_TOL) and whose
+    resolution is the grid's size; `requested` (method "raster"): any orthographic view, on that
+    grid (an oblique view gives the orthorectified product, not the camera's image plane)."""
+    r = scene_cfg["render"]
+    cam = scene_cfg["camera"]
+    if scene_cfg["terrain"]["dem"] is None:
+        return False, "raster: needs a DEM (the flat calibration plane is framed by the camera)"
+    if cam["projection"] != "orthographic":
+        return False, "raster: needs an orthographic camera"
+    if int(r["max_bounces"]) > 0 or r.get("sky_view", "dem") != "dem":
+        return False, "raster: needs max_bounces 0 and sky_view 'dem'"
+    if requested:
+        return True, "raster: requested (orthographic view on the DEM grid)"
+    if r.get("accuracy") is not None:
+        return False, "raster: not a rung of [render] accuracy's table"
+    if abs(float(cam["view_zenith_deg"])) > 0.0:
+        return False, "raster: auto only at nadir (an oblique raster is the orthorectified product)"
+    if gsd_m is None:
+        return False, "raster: the camera's GSD is not the DEM grid's"
+    g, _codes, _fac = raster_grid(dem, None, scene_cfg["terrain"]["target_gsd_m"] or gsd_m)
+    X, Y = g.x_m, g.y_m
+    if not (X.shape[0] == 1 and Y.shape[-1] == 1):
+        return False, "raster: the DEM grid is not regular in local metres (a geographic DEM)"
+    dx, dy = (abs(float(v)) for v in g.pixel_size_m)
+    if abs(dx - gsd_m) > REL_GRID_TOL * gsd_m or abs(dy - gsd_m) > REL_GRID_TOL * gsd_m:
+        return False, f"raster: the camera's GSD {gsd_m:g} m is not the grid's spacing {dx:g} x {dy:g} m"
+    w, h = cam["resolution"]
+    if (int(w), int(h)) != (g.shape[1], g.shape[0]):
+        return False, f"raster: the resolution {w}x{h} px is not the grid's {g.shape[1]}x{g.shape[0]} posts"
+    return True, f"raster: nadir orthographic view on the {g.shape[1]}x{g.shape[0]} DEM grid"
