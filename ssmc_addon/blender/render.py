@@ -406,11 +406,19 @@ def build(prep: Prepared, bscene, *, progress=None):
     return ob, info
 
 
-def versions() -> dict:
-    import bpy
+def versions(*, blender: bool = True) -> dict:
+    """Versions for render.json; `blender` False (the raster method): bpy is not imported and
+    "blender" is None."""
     from .. import __version__
-    v = {"ssmc_addon": __version__, "blender": bpy.app.version_string, "numpy": np.__version__,
-         "python": sys.version.split()[0]}
+    if blender:
+        import bpy
+    v = {"ssmc_addon": __version__, "blender": bpy.app.version_string if blender else None,
+         "numpy": np.__version__, "python": sys.version.split()[0]}
+    try:
+        import dask
+        v["dask"] = dask.__version__
+    except Exception:
+        pass
     try:
         import OpenEXR
         v["openexr"] = OpenEXR.__version__
@@ -464,7 +472,8 @@ def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict,
         "library": lib,
         "dn": dn_cfg,
         "preview": {"method": preview_how, "exposure_ev": cfg["output"]["preview_exposure_ev"]},
-        "versions": {**versions(), "library_entries_sha256": library_version(lib)},
+        "versions": {**versions(blender=rendered.method.get("method") != "raster"),
+                     "library_entries_sha256": library_version(lib)},
     }
 
 
@@ -513,16 +522,104 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
                                  exr_compression=cfg["output"].get("exr_compression", "piz"), threads=cfg["render"]["threads"])
 
 
+def raster_choice(prep: Prepared) -> tuple[bool, str]:
+    """(use the raster method, why) for a prepared scene (core.raster.applies; method "raster"
+    where it cannot apply raises SSMCInputError naming [render] method). No bpy."""
+    from ..core import raster
+    sc = prep.scene
+    method, _why = choose_method(sc["render"], file=sc.path)
+    if method not in ("raster", "deferred") or prep.camera_bounds is not None:   # a tile: its own path
+        if method == "raster":
+            raise SSMCInputError("method 'raster' renders a whole grid, not a tile of a tiled Cycles job",
+                                 file=sc.path, entry="[render]", field="method")
+        return False, ""
+    requested = method == "raster"
+    if not requested and sc["render"].get("method", "auto") != "auto":
+        return False, ""
+    ok, why = raster.applies(sc, prep.dem, prep.gsd_m, requested=requested)
+    if requested and not ok:
+        raise SSMCInputError(f"method 'raster' cannot be honoured: {why.split(': ', 1)[-1]} (use method "
+                             "'auto' or 'deferred')", file=sc.path, entry="[render]", field="method")
+    return ok, why
+
+
+def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progress=None) -> dict:
+    """The `render` command by the raster method (core.raster): no Blender process, bpy never
+    imported. The image is the terrain mesh's grid (the DEM decimated to the camera's GSD, cropped
+    to its valid samples), one pixel per post; outputs as every render (finish: EXR, render.json,
+    preview, DN, noise). Returns the paths."""
+    from ..core import raster
+    from ..core.atomic import output_run
+    stream = stream if stream is not None else sys.stderr
+    t0 = time.perf_counter()
+    sc = prep.scene
+    block = scene_block(sc)
+    if block.get("dem"):
+        from ..core.classify_inputs import dem_record
+        block["dem"] = dem_record(prep.dem, block["dem"]["sha256"])
+    target = sc["terrain"]["target_gsd_m"] or prep.gsd_m
+    grid, codes, fac = raster.raster_grid(prep.dem, prep.classmap, target)
+    if codes is None:
+        codes = np.where(np.isfinite(grid.elevation_m), prep.codes[0], -1).astype(np.int64)
+    dx, dy = (abs(float(v)) for v in grid.pixel_size_m)
+    ny, nx = grid.elevation_m.shape
+    r = sc["render"]
+    blk = int(r.get("raster_block_px", 1024))
+    chunks = blk if blk > 0 and max(ny, nx) > blk else None
+    print(f"ssmc render: scene {sc['name']!r} hash {block['hash'][:12]}, {len(prep.bands)} bands, "
+          f"codes {prep.codes}", file=stream, flush=True)
+    print(f"ssmc render: method {why}; {nx}x{ny} posts of {dx:.4g} x {dy:.4g} m (DEM decimated {fac[1]}x{fac[0]}), "
+          f"no Blender", file=stream, flush=True)
+    with output_run(out_dir, what="render") as run:
+        res = raster.render_raster(grid.elevation_m, codes, (dx, dy), prep.params, bands=prep.bands,
+                                   direct=prep.illumination.direct, sky=prep.illumination.sky, to_sun=prep.to_sun,
+                                   to_view=prep.to_view, x_m=grid.x_m, y_m=grid.y_m, h_function=r["h_function"],
+                                   temperature_k=sc["sensor"]["temperature_k"], sun_angle_deg=sc["sun"]["angle_deg"],
+                                   threads=r["threads"], precision=r.get("band_precision", "float32"),
+                                   chunks=chunks)
+        info = res.info
+        print(f"ssmc render: {nx}x{ny} px, {len(prep.bands)} bands in {info['seconds']:.1f} s ({info['arrays']}, "
+              f"{info['blocks']} block(s), halo {info['halo_posts']} posts, shadow search "
+              f"{info['shadow_search_m']:.0f} m, far field {', '.join(info['far_field']) or 'none'})",
+              file=stream, flush=True)
+        rendered = BandRender(radiance=res.radiance, alpha=res.alpha, normal=res.normal, position=res.position,
+                              code=res.code, pass_seconds=[info["seconds"]],
+                              passes=[{"bands": list(prep.bands.names), "seconds": info["seconds"],
+                                       "raster": info}],
+                              method={"method": "raster", "method_reason": why,
+                                      "engine": "none: core.raster on the DEM grid (no Blender process)",
+                                      "device": "CPU", "band_precision": r.get("band_precision", "float32")},
+                              layers=res.layers)
+        cam = sc["camera"]
+        x0, y0 = float(np.asarray(grid.x_m).ravel()[0]), float(np.asarray(grid.y_m).ravel()[0])
+        cam_info = {"projection": "orthographic", "view_zenith_deg": cam["view_zenith_deg"],
+                    "view_azimuth_deg": cam["view_azimuth_deg"], "to_view_world": [float(x) for x in prep.to_view],
+                    "resolution_px": [int(nx), int(ny)], "gsd_m": float(max(dx, dy)),
+                    "gsd_note": "the DEM grid's post spacing (orthorectified: pixels on the ground, row 0 north)",
+                    "grid": {"spacing_m": [dx, dy], "first_post_m": [x0, y0], "decimation": [int(fac[0]), int(fac[1])],
+                             "pixel": "one post of the terrain mesh's grid (pixel centre = post)"},
+                    "terrain_gsd_m": target}
+        paths = finish(out_dir, rendered, sc.data, block, prep.bands, prep.illumination, prep.entries,
+                       prep.to_sun, prep.to_view, cam_info, run=run)
+    print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
+          f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
+    return paths
+
+
 def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None) -> dict:
     """The `render` command: scene -> EXR + render.json + preview in `out_dir`, built in the current
-    Blender scene. Returns the paths. `prepared`: the result of `prepare(scene_cfg)` if done already."""
+    Blender scene (the raster method, where it is chosen, without Blender: render_raster_scene).
+    Returns the paths. `prepared`: the result of `prepare(scene_cfg)` if done already."""
+    prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
+    use_raster, why = raster_choice(prep)
+    if use_raster:
+        return render_raster_scene(prep, out_dir, why, stream=stream, progress=progress)
     import bpy
 
     from ..core.atomic import output_run
     from ..core.outputs import describe_estimate, estimate_render
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
-    prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
     from .rungs import RUNG_RENDERERS, chosen_scene, describe
     block = scene_block(prep.scene)          # the user's scene (hash), before an automatic choice
     if block.get("dem") and prep.camera_bounds is None:   # the whole DEM (a tile's is a window)

@@ -65,9 +65,12 @@ def render_file(scene_path, out, overrides=None) -> dict:
     from ..core.scene import load_scene
     out = check_out_dir(out)
     sc = load_scene(scene_path, overrides=overrides)
-    import bpy
-    from ..blender.render import prepare, render_scene_file
+    from ..blender.render import prepare, raster_choice, render_raster_scene, render_scene_file
     prep = prepare(sc)                         # every input error before Blender data exists
+    use_raster, why = raster_choice(prep)
+    if use_raster:                             # core.raster: no Blender process, bpy never imported
+        return render_raster_scene(prep, out, why)
+    import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
     return render_scene_file(sc, out, prepared=prep)
 

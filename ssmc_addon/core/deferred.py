@@ -37,7 +37,7 @@ import numpy as np
 
 from ..errors import SSMCInputError
 
-METHODS = ("auto", "deferred", "passes")
+METHODS = ("auto", "deferred", "passes", "raster")
 
 #: Gauss rule (n x n over the sky) of the sky factor table (core.bandkernel.sky_table): 32 x 32
 #: costs a quarter of the 64 x 64 default (0.8 s against 3.1 s per material at 224 bands) and is
@@ -51,7 +51,8 @@ CHUNK_ELEMENTS = 1 << 21
 
 def choose_method(render_cfg: dict, *, file=None) -> tuple[str, str]:
     """(method, why) for a resolved `[render]` table: 'deferred' where it applies (max_bounces 0),
-    'passes' otherwise or when requested. A 'deferred' request with bounces raises SSMCInputError
+    'passes' otherwise or when requested, 'raster' when requested (max_bounces 0, sky_view 'dem';
+    whether the view allows it is core.raster.applies; 'auto' becomes 'raster' there too). A 'deferred' request with bounces raises SSMCInputError
     naming `[render] method`."""
     m = render_cfg.get("method", "auto")
     nb = int(render_cfg["max_bounces"])
@@ -61,17 +62,19 @@ def choose_method(render_cfg: dict, *, file=None) -> tuple[str, str]:
     if m == "passes":
         return "passes", "passes: requested"
     if render_cfg.get("sky_view", "dem") == "ao":
-        if m == "deferred":
-            raise SSMCInputError("method 'deferred' cannot be honoured with sky_view 'ao': ambient occlusion "
+        if m in ("deferred", "raster"):
+            raise SSMCInputError(f"method {m!r} cannot be honoured with sky_view 'ao': ambient occlusion "
                                  "is Cycles light transport (use sky_view 'dem', or method 'passes' / 'auto')",
                                  file=file, entry="[render]", field="sky_view")
         return "passes", "passes: sky_view 'ao' needs Cycles' ambient occlusion"
     if nb > 0:
-        if m == "deferred":
-            raise SSMCInputError(f"method 'deferred' cannot be honoured with max_bounces {nb}: light "
+        if m in ("deferred", "raster"):
+            raise SSMCInputError(f"method {m!r} cannot be honoured with max_bounces {nb}: light "
                                  "bouncing between facets differs per band (use method 'passes' or "
                                  "'auto', or max_bounces 0)", file=file, entry="[render]", field="method")
         return "passes", f"passes: max_bounces {nb} needs light transport per band"
+    if m == "raster":    # where the view allows it: core.raster.applies (needs the DEM and camera)
+        return "raster", "raster: requested"
     return "deferred", "deferred: max_bounces 0" + (" (requested)" if m == "deferred" else "")
 
 

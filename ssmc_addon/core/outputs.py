@@ -406,7 +406,7 @@ def estimate_render(width: int, height: int, nbands: int, samples: int, *, threa
     method "deferred" (core.deferred.choose_method): one Cycles render of k x k point samples per
     pixel at 1 sample, then every band's radiance per point sample in the core."""
     px = int(width) * int(height)
-    deferred = method == "deferred"
+    deferred = method in ("deferred", "raster")     # raster: no Cycles render, estimated as deferred
     passes = 1 if deferred else -(-int(nbands) // 3)
     nch = nbands + len(GEOMETRY_CHANNELS) + (len(OPTIONAL_CHANNELS) if deferred else 0) + (nbands if dn else 0)
     mem = _BYTES_BASE + px * (_BYTES_PER_PX + _BYTES_PER_PX_BAND * nbands * (2 if dn else 1))

@@ -158,8 +158,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "render": {
         "method": Key((str,), "auto", "", "'deferred' (one Cycles render of band-independent point-sample "
                       "buffers, every band's radiance from the core; needs max_bounces 0), 'passes' "
-                      "(one Cycles render per 3 bands with the SSMC shaders) or 'auto' (deferred where "
-                      "it applies: max_bounces 0; docs/render.md)", choices=("auto", "deferred", "passes")),
+                      "(one Cycles render per 3 bands with the SSMC shaders), 'raster' (no Blender: the orthorectified "
+                      "image on the DEM's grid, core.raster; orthographic views) or 'auto' (raster where the "
+                      "nadir camera's pixels are the DEM grid's posts, else deferred where it applies: "
+                      "max_bounces 0; docs/render.md)", choices=("auto", "deferred", "passes", "raster")),
+        "raster_block_px": Key((int,), 1024, "posts", "method raster: blocks of at most this many posts a side "
+                               "on Dask arrays (map_overlap, the halo as overlap) when dask is installed and the "
+                               "grid is larger; 0 = one numpy call (core.raster)", lo=0, hi=1 << 20),
         "sky_view": Key((str,), "dem", "", "what limits the sky term E_sky q(mu): 'dem' the terrain's sky-view "
                         "factor V_d from the DEM's horizons (core.skyview; noise-free) or 'ao' Cycles' ambient "
                         "occlusion (method 'passes' only)", choices=("dem", "ao")),
