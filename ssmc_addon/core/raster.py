@@ -5,7 +5,10 @@ pixels are the posts of the terrain mesh's grid (the DEM, or the DEM decimated b
 by core.dem.decimate: the grid blender.terrain meshes and blender.deferred computes V_d on), every
 pixel's geometry comes from the grid itself, so nothing needs a ray tracer:
 
-- facet normals: core.skyview.facet_normals (central differences; one-sided at edges / nodata);
+- facet normals: `mesh_normals`, the mean of the four quad facets' normals around the post
+  (corner-angle weighted: the terrain mesh's own vertex normal, which Cycles interpolates); the
+  sky-view factor uses core.skyview.facet_normals (central differences), as the deferred method's
+  V_d field does;
 - i, e, psi: from that normal, the sun vector and the (constant) view vector;
 - cast shadows: the horizon elevation in the sun's azimuth (core.skyview.horizon_tan) against the
   sun's elevation: lit where the sun is above it (a collimated sun); with a sun disc of diameter
@@ -43,7 +46,7 @@ from ..errors import SSMCInputError
 from . import skyview
 from .skyview import NEAR_POSTS, PYRAMID_FACTOR, SKY_AZIMUTHS, SKY_GROWTH
 
-__all__ = ["RasterResult", "render_raster", "raster_geometry", "applies", "raster_grid", "sun_disc_fraction",
+__all__ = ["RasterResult", "render_raster", "raster_geometry", "mesh_normals", "applies", "raster_grid", "sun_disc_fraction",
            "halo_posts", "REL_GRID_TOL"]
 
 #: the camera's pixel and the grid's spacing are "equal" within this relative difference
@@ -84,6 +87,39 @@ def halo_posts(near_m: float, spacing_m) -> int:
     return int(math.ceil(near_m / min(spacing_m) - 1e-9)) + 2
 
 
+def mesh_normals(z, spacing_m) -> np.ndarray:
+    """Unit normals (ny, nx, 3) (east, north, up) of the posts as the terrain mesh has them: the
+    mean of the normals of the (up to four) quad facets around the post, each facet's normal by
+    Newell's method (for a quad: the cross product of its diagonals), weighted by the facet's
+    corner angle at the post -- Blender's vertex normal of blender.terrain's quad grid, which
+    Cycles interpolates over the facets (smooth shading). NaN where the post is NaN; a post with
+    no complete facet takes core.skyview.facet_normals' (central differences)."""
+    z = np.asarray(z, dtype=np.float64)
+    dx, dy = spacing_m
+    ny, nx = z.shape
+    X = np.broadcast_to((np.arange(nx) * dx)[None, :], z.shape)
+    Y = np.broadcast_to((-np.arange(ny) * dy)[:, None], z.shape)
+    P = np.stack([X, Y, z], axis=-1)
+    a, b, c, d = P[:-1, :-1], P[:-1, 1:], P[1:, 1:], P[1:, :-1]      # NW, NE, SE, SW corners of each quad
+    fn = np.cross(c - a, b - d)                                     # diagonals: points up for a flat quad
+    fn /= np.linalg.norm(fn, axis=-1, keepdims=True)
+    ok = np.isfinite(fn).all(-1)
+    acc = np.zeros(z.shape + (3,))
+
+    def corner(at, p, q):
+        u, v = p - at, q - at
+        return np.arctan2(np.linalg.norm(np.cross(u, v), axis=-1), np.sum(u * v, axis=-1))
+
+    # each quad adds its normal to its four corners, weighted by the corner's angle
+    for (sl, at, p, q) in (((slice(0, -1), slice(0, -1)), a, b, d), ((slice(0, -1), slice(1, None)), b, c, a),
+                           ((slice(1, None), slice(1, None)), c, d, b), ((slice(1, None), slice(0, -1)), d, a, c)):
+        w = np.where(ok, corner(at, p, q), 0.0)
+        acc[sl] += np.where(ok[..., None], fn, 0.0) * w[..., None]
+    nrm = np.linalg.norm(acc, axis=-1, keepdims=True)
+    out = np.where(nrm > 0, acc / np.where(nrm > 0, nrm, 1.0), skyview.facet_normals(z, spacing_m))
+    return np.where(np.isfinite(z)[..., None], out, np.nan)
+
+
 def _distances(z, spacing, to_sun, sun_angle_deg, near_posts):
     dx, dy = spacing
     relief = float(np.nanmax(z) - np.nanmin(z))
@@ -117,7 +153,8 @@ def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0
     (row, col) of z's first post in that grid (a Dask block)."""
     far = far or {}
     dx, dy = spacing_m
-    normal = skyview.facet_normals(z, (dx, dy))
+    normal = mesh_normals(z, (dx, dy))
+    grid_normal = skyview.facet_normals(z, (dx, dy))   # V_d's, as blender.deferred.mesh_grid_sky_view
     s = np.asarray(to_sun, float)
     el_sun = math.asin(max(min(s[2] / np.linalg.norm(s), 1.0), -1.0))
     t_sun = skyview.horizon_tan(z, (dx, dy), [_azimuth_of(s)], max_distance_m=shadow_distance_m,
@@ -134,7 +171,7 @@ def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0
     if sky:
         t_sky = skyview.horizon_tan(z, (dx, dy), skyview.azimuths(SKY_AZIMUTHS), max_distance_m=sky_distance_m,
                                     growth=SKY_GROWTH, far=far.get("sky"), offset=offset)
-        svf = skyview.view_factor(np.arctan(t_sky), skyview.azimuths(SKY_AZIMUTHS), np.nan_to_num(normal, nan=0.0))
+        svf = skyview.view_factor(np.arctan(t_sky), skyview.azimuths(SKY_AZIMUTHS), np.nan_to_num(grid_normal, nan=0.0))
         svf = np.where(np.isfinite(z), svf, np.nan)
     return {"normal": normal, "vis": np.where(np.isfinite(z), vis, 0.0), "svf": svf, "seen": seen}
 
@@ -263,7 +300,7 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
         radiance, alpha, vis_layer = out[..., :nb], out[..., nb], out[..., nb + 1]
         svf_all = out[..., nb + 2] if has_sky else None
         n_blocks = len(rows_c) * len(cols_c)
-        geo = {"normal": skyview.facet_normals(z, spacing), "seen": alpha > 0.5}
+        geo = {"normal": mesh_normals(z, spacing), "seen": alpha > 0.5}
         buf = None
     valid = alpha > 0.5
     normal = np.where(valid[..., None], geo["normal"], np.nan)
