@@ -564,7 +564,7 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
     dx, dy = (abs(float(v)) for v in grid.pixel_size_m)
     ny, nx = grid.elevation_m.shape
     r = sc["render"]
-    blk = int(r.get("raster_block_px", 1024))
+    blk = int(r.get("raster_block_px", 2048))
     chunks = blk if blk > 0 and max(ny, nx) > blk else None
     print(f"ssmc render: scene {sc['name']!r} hash {block['hash'][:12]}, {len(prep.bands)} bands, "
           f"codes {prep.codes}", file=stream, flush=True)

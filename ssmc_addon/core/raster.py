@@ -169,10 +169,15 @@ def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0
         seen &= np.arctan(t_view) < math.asin(v[2])
     svf = None
     if sky:
-        t_sky = skyview.horizon_tan(z, (dx, dy), skyview.azimuths(SKY_AZIMUTHS), max_distance_m=sky_distance_m,
-                                    growth=SKY_GROWTH, far=far.get("sky"), offset=offset)
-        svf = skyview.view_factor(np.arctan(t_sky), skyview.azimuths(SKY_AZIMUTHS), np.nan_to_num(grid_normal, nan=0.0))
-        svf = np.where(np.isfinite(z), svf, np.nan)
+        phis = skyview.azimuths(SKY_AZIMUTHS)
+        far_sky = far.get("sky")
+
+        def horizon(k):          # one sector at a time: the n horizon grids are never held together
+            ff = far_sky.sector(k) if far_sky is not None else None
+            return np.arctan(skyview.horizon_tan(z, (dx, dy), phis[k:k + 1], max_distance_m=sky_distance_m,
+                                                 growth=SKY_GROWTH, far=ff, offset=offset)[0])
+        up = np.where(np.isfinite(grid_normal), grid_normal, (0.0, 0.0, 1.0))
+        svf = np.where(np.isfinite(z), skyview.view_factor_streamed(horizon, phis, up), np.nan)
     return {"normal": normal, "vis": np.where(np.isfinite(z), vis, 0.0), "svf": svf, "seen": seen}
 
 

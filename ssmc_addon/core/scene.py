@@ -162,7 +162,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
                       "image on the DEM's grid, core.raster; orthographic views) or 'auto' (raster where the "
                       "nadir camera's pixels are the DEM grid's posts, else deferred where it applies: "
                       "max_bounces 0; docs/render.md)", choices=("auto", "deferred", "passes", "raster")),
-        "raster_block_px": Key((int,), 1024, "posts", "method raster: blocks of at most this many posts a side "
+        "raster_block_px": Key((int,), 2048, "posts", "method raster: blocks of at most this many posts a side "
                                "on Dask arrays (map_overlap, the halo as overlap) when dask is installed and the "
                                "grid is larger; 0 = one numpy call (core.raster)", lo=0, hi=1 << 20),
         "sky_view": Key((str,), "dem", "", "what limits the sky term E_sky q(mu): 'dem' the terrain's sky-view "

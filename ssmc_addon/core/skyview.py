@@ -53,7 +53,7 @@ import numpy as np
 from ..errors import SSMCInputError
 
 __all__ = ["Horizons", "GridGeometry", "horizon_angles", "horizon_tan", "far_field", "far_tan", "FarField",
-           "pyramid_level", "facet_normals", "view_factor",
+           "pyramid_level", "view_factor_streamed", "facet_normals", "view_factor",
            "sky_view_factor", "sample_grid", "sky_view_at", "azimuths", "default_max_distance_m",
            "halo_distance_m"]
 
@@ -301,6 +301,11 @@ class FarField:
     shape: tuple
     max_distance_m: float
 
+    def sector(self, k: int) -> "FarField":
+        """The far field of azimuth k alone (views, no copy)."""
+        return dataclasses.replace(self, obstacle_z=self.obstacle_z[k:k + 1], obstacle_d=self.obstacle_d[k:k + 1],
+                                   azimuths=self.azimuths[k:k + 1])
+
 
 def pyramid_level(z, factor: int) -> np.ndarray:
     """The coarse pyramid level of `z`: the MAXIMUM of the finite samples of each factor x factor
@@ -459,23 +464,40 @@ def _view_factor_up(h, phi, n):
     """view_factor for normals with nz > 0 (every DEM facet): the facet's own horizon is
     t_f = atan2(nz, max(0, -a)) and the visible zenith range [0, min(H, t_f)]; sines and cosines
     of t_f and H by algebra (sin t_f = nz / sqrt(nz^2 + m^2), sin H = cos h)."""
+    return view_factor_streamed(lambda k: h[k], phi, n)
+
+
+def _sector_loss_up(hk, phi_k, nx_, ny_, nz):
+    """The sky sector phi_k's share of the hidden sky (x n sectors) for normals with nz > 0."""
+    a = nx_ * math.sin(phi_k) + ny_ * math.cos(phi_k)              # sin S cos(phi - A)
+    m = np.maximum(0.0, -a)
+    r = np.hypot(nz, m)                                              # > 0 (nz > 0; no underflow)
+    t_f = np.arctan2(nz, m)                                          # facet horizon (zenith angle)
+    sf, cf = nz / r, m / r
+    hk = np.clip(hk, 0.0, 0.5 * np.pi)
+    H = 0.5 * np.pi - hk                                             # terrain horizon (zenith angle)
+    hidden = H < t_f
+    t2 = np.where(hidden, H, t_f)
+    s2 = np.where(hidden, np.cos(hk), sf)
+    c2 = np.where(hidden, np.sin(hk), cf)
+    # Dozier & Frew 1990 Eq. 7 integrand F(t) = nz sin^2 t + a (t - sin t cos t): the sky the
+    # terrain hides between t2 and t_f (0 where the terrain is below the facet's horizon)
+    return nz * (sf * sf - s2 * s2) + a * ((t_f - sf * cf) - (t2 - s2 * c2))
+
+
+def view_factor_streamed(horizon_of, azimuths_rad, normals) -> np.ndarray:
+    """view_factor for normals with nz > 0 (every DEM facet; normalised here) with the horizon
+    elevation of sector k (radians, (...) like the normals) given by `horizon_of(k)` one sector
+    at a time, so that the n_azimuth horizon grids are never held together (core.raster's blocks).
+    Equal to view_factor bit for bit (the same arithmetic in the same order)."""
+    phi = np.asarray(azimuths_rad, dtype=np.float64).ravel()
+    n = np.asarray(normals, dtype=np.float64)
+    ln = np.sqrt(np.einsum("...i,...i->...", n, n))[..., None]
+    n = n / np.where(ln > 0, ln, 1.0)
     nx_, ny_, nz = n[..., 0], n[..., 1], n[..., 2]
     loss = np.zeros(nz.shape)
     for k in range(phi.shape[0]):
-        a = nx_ * math.sin(phi[k]) + ny_ * math.cos(phi[k])         # sin S cos(phi - A)
-        m = np.maximum(0.0, -a)
-        r = np.hypot(nz, m)                                          # > 0 (nz > 0; no underflow)
-        t_f = np.arctan2(nz, m)                                      # facet horizon (zenith angle)
-        sf, cf = nz / r, m / r
-        hk = np.clip(h[k], 0.0, 0.5 * np.pi)
-        H = 0.5 * np.pi - hk                                         # terrain horizon (zenith angle)
-        hidden = H < t_f
-        t2 = np.where(hidden, H, t_f)
-        s2 = np.where(hidden, np.cos(hk), sf)
-        c2 = np.where(hidden, np.sin(hk), cf)
-        # Dozier & Frew 1990 Eq. 7 integrand F(t) = nz sin^2 t + a (t - sin t cos t): the sky the
-        # terrain hides between t2 and t_f (0 where the terrain is below the facet's horizon)
-        loss += nz * (sf * sf - s2 * s2) + a * ((t_f - sf * cf) - (t2 - s2 * c2))
+        loss += _sector_loss_up(np.broadcast_to(horizon_of(k), nz.shape), phi[k], nx_, ny_, nz)
     # the unobstructed value (1 + nz)/2 minus the hidden part (see _view_factor_general)
     return np.clip(0.5 * (1.0 + nz) - loss / phi.shape[0], 0.0, 1.0)
 
