@@ -132,6 +132,17 @@ def _distances(z, spacing, to_sun, sun_angle_deg, near_posts):
     return relief, sky_d, shadow_d, near_m
 
 
+def _view_distance(relief, z, spacing, to_view):
+    """Search distance (m) of the view's horizon (oblique views): relief / tan(view elevation) +
+    2 cells, at most the grid's diagonal; 0 at nadir (nothing hides a post from straight above)."""
+    v = np.asarray(to_view, float) / np.linalg.norm(to_view)
+    if v[2] >= 1.0 - 1e-12:
+        return 0.0
+    el = math.asin(min(float(v[2]), 1.0))
+    diag = skyview.default_max_distance_m(z.shape, spacing)
+    return float(max(min(relief / math.tan(el) + 2 * max(spacing), diag), min(spacing)))
+
+
 def _even_chunks(n, c):
     """n split into max(1, n // c) near-equal blocks, each at least c long (the last block of a
     plain split may be shorter than the halo, which map_overlap would rechunk)."""
@@ -145,7 +156,8 @@ def _azimuth_of(v):
 
 
 def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0, sky: bool = True,
-                    sky_distance_m: float, shadow_distance_m: float, far=None, offset=(0, 0)) -> dict:
+                    sky_distance_m: float, shadow_distance_m: float, view_distance_m: float = 0.0, far=None,
+                    offset=(0, 0)) -> dict:
     """Per-post geometry of the grid `z` (m, row 0 north; spacing (dx, dy) m): normal (ny, nx, 3),
     vis (sun visibility in [0, 1]), svf (V_d, or None without sky), seen (bool: the view reaches
     the post). far: {"sun": FarField, "view": FarField | None, "sky": FarField | None} of the
@@ -164,7 +176,7 @@ def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0
     v = v / np.linalg.norm(v)
     seen = np.isfinite(z)
     if v[2] < 1.0 - 1e-12:            # oblique: posts behind terrain in the view azimuth are hidden
-        t_view = skyview.horizon_tan(z, (dx, dy), [_azimuth_of(v)], max_distance_m=shadow_distance_m,
+        t_view = skyview.horizon_tan(z, (dx, dy), [_azimuth_of(v)], max_distance_m=view_distance_m,
                                      growth=SHADOW_GROWTH, far=far.get("view"), offset=offset)[0]
         seen &= np.arctan(t_view) < math.asin(v[2])
     svf = None
@@ -181,7 +193,7 @@ def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0
     return {"normal": normal, "vis": np.where(np.isfinite(z), vis, 0.0), "svf": svf, "seen": seen}
 
 
-def _far_fields(z, spacing, to_sun, to_view, sky, sky_d, shadow_d, near_m, factor):
+def _far_fields(z, spacing, to_sun, to_view, sky, sky_d, shadow_d, view_d, near_m, factor):
     """The whole grid's far fields (None where the near field covers the distance)."""
     out = {}
     if min(z.shape) < 2 * factor:
@@ -189,10 +201,9 @@ def _far_fields(z, spacing, to_sun, to_view, sky, sky_d, shadow_d, near_m, facto
     if shadow_d > near_m:
         out["sun"] = skyview.far_field(z, spacing, [_azimuth_of(to_sun)], max_distance_m=shadow_d,
                                        near_m=near_m, factor=factor, growth=SHADOW_GROWTH)
-        v = np.asarray(to_view, float)
-        if v[2] / np.linalg.norm(v) < 1.0 - 1e-12:
-            out["view"] = skyview.far_field(z, spacing, [_azimuth_of(v)], max_distance_m=shadow_d,
-                                            near_m=near_m, factor=factor, growth=SHADOW_GROWTH)
+    if view_d > near_m:
+        out["view"] = skyview.far_field(z, spacing, [_azimuth_of(to_view)], max_distance_m=view_d,
+                                        near_m=near_m, factor=factor, growth=SHADOW_GROWTH)
     if sky and sky_d > near_m:
         out["sky"] = skyview.far_field(z, spacing, skyview.azimuths(SKY_AZIMUTHS), max_distance_m=sky_d,
                                        near_m=near_m, factor=factor, growth=SKY_GROWTH)
@@ -256,13 +267,18 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
         raise SSMCInputError("the view must come from above the horizon", field="to_view")
     has_sky = bool(np.any(np.asarray(sky, float) > 0))
     relief, sky_d, shadow_d, near_m = _distances(z, spacing, to_sun, sun_angle_deg, int(near_posts))
-    far = _far_fields(z, spacing, to_sun, to_view, has_sky, sky_d, shadow_d, near_m, int(factor))
+    view_d = _view_distance(relief, z, spacing, to_view)
+    far = _far_fields(z, spacing, to_sun, to_view, has_sky, sky_d, shadow_d, view_d, near_m, int(factor))
     t_far = time.perf_counter() - t0
     nb = len(bands)
     kw = dict(bands=bands, direct=direct, sky=sky, to_sun=to_sun, to_view=to_view, h_function=h_function,
               temperature_k=temperature_k, threads=threads, precision=precision)
-    gkw = dict(sun_angle_deg=sun_angle_deg, sky=has_sky, sky_distance_m=sky_d, shadow_distance_m=shadow_d)
-    halo = halo_posts(min(near_m, max(sky_d, shadow_d)) if far else max(sky_d, shadow_d), spacing)
+    gkw = dict(sun_angle_deg=sun_angle_deg, sky=has_sky, sky_distance_m=sky_d, shadow_distance_m=shadow_d,
+               view_distance_m=view_d)
+    reach = max(sky_d if has_sky else 0.0, shadow_d, view_d)
+    # every search longer than the near field has a far field (unless the grid is too small for the
+    # pyramid: then the whole search is the halo)
+    halo = halo_posts(min(near_m, reach) if min(z.shape) >= 2 * int(factor) else reach, spacing)
     how = "numpy"
     if chunks is not None:
         try:
@@ -316,6 +332,7 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
               "position.X": np.where(valid, X, np.nan), "position.Y": np.where(valid, Y, np.nan)}
     info = {"grid_px": [int(nx), int(ny)], "spacing_m": list(spacing), "relief_m": relief,
             "shadow_search_m": shadow_d, "sky_search_m": sky_d if has_sky else None,
+            "view_search_m": view_d or None,
             "sky_azimuths": SKY_AZIMUTHS, "sky_growth": SKY_GROWTH, "near_field_posts": int(near_posts),
             "near_field_m": near_m, "pyramid_factor": int(factor) if far else None,
             "far_field": sorted(far), "halo_posts": int(halo), "arrays": how, "blocks": n_blocks,

@@ -292,3 +292,33 @@ def test_cli_render_raster_without_bpy(tmp_path):
     assert meta["render"]["method"] == "raster" and meta["versions"]["blender"] is None
     assert meta["geometry"]["resolution_px"] == [96, 64]
     assert (out / "radiance.exr").is_file()
+
+
+def test_raster_without_dask_is_the_numpy_path(monkeypatch):
+    """dask is optional: with it unimportable, chunks fall back to one numpy call (the same image)."""
+    z, dx = _hill(n=40)
+    kw = dict(bands=BANDS, direct=DIRECT, sky=SKY, to_sun=sun_vector(120.0, 20.0), to_view=view_vector(0.0, 0.0))
+    a = raster.render_raster(z, np.full(z.shape, 4), dx, _params(4), **kw)
+    monkeypatch.setitem(sys.modules, "dask", None)
+    monkeypatch.setitem(sys.modules, "dask.array", None)
+    b = raster.render_raster(z, np.full(z.shape, 4), dx, _params(4), chunks=16, **kw)
+    assert b.info["arrays"] == "numpy"
+    np.testing.assert_array_equal(a.radiance, b.radiance)
+
+
+def test_raster_oblique_view_hides_posts_behind_the_hill():
+    """An oblique orthographic view (60 deg from the west): posts on the hill's east foot, behind
+    it seen from the west, are left out (alpha 0) exactly where the brute-force horizon in the
+    view azimuth is above the view elevation (30 deg), outside grazing posts."""
+    z, dx = _hill()
+    v = view_vector(60.0, 270.0)
+    res = raster.render_raster(z, np.full(z.shape, 4), dx, _params(4), bands=BANDS, direct=DIRECT, sky=SKY,
+                               to_sun=sun_vector(180.0, 60.0), to_view=v)
+    rows, cols = np.mgrid[0:z.shape[0], 0:z.shape[1]]
+    t = _brute_tan(z, dx, rows.ravel(), cols.ravel(), math.radians(270.0)).reshape(z.shape)
+    tv = math.tan(math.radians(30.0))
+    clear = np.abs(t - tv) > _bilinear_bound(z, dx) / dx
+    hidden_brute = t >= tv
+    assert (hidden_brute & clear).sum() > 50
+    np.testing.assert_array_equal((res.alpha < 0.5)[clear], hidden_brute[clear])
+    assert np.all(res.radiance[res.alpha < 0.5] == 0.0)
