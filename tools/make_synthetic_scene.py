@@ -43,6 +43,19 @@ def elevation():
     return X, Y, z
 
 
+def fractal_dem(n: int = 320, relief_m: float = 2000.0, seed: int = 30, beta: float = 3.2) -> np.ndarray:
+    """A seeded mountain DEM (issue #30: relief >= 1.5 km for the horizon tests and benchmarks):
+    spectral synthesis, amplitude ~ k^(-beta/2) (power spectrum k^-beta) with random phases from
+    numpy's default_rng(seed), scaled to [0, relief_m] metres on an n x n grid (periodic)."""
+    rng = np.random.default_rng(seed)
+    k = np.hypot(*np.meshgrid(np.fft.fftfreq(n), np.fft.fftfreq(n)))
+    k[0, 0] = 1.0
+    amp = k ** (-beta / 2.0)
+    amp[0, 0] = 0.0
+    z = np.real(np.fft.ifft2(amp * np.exp(2j * np.pi * rng.random((n, n)))))
+    return (z - z.min()) / np.ptp(z) * relief_m
+
+
 def build(out: Path):
     from ssmc_addon.core.library import load_library
     lib = load_library()

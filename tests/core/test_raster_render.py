@@ -146,8 +146,9 @@ def test_raster_hill_shadows_equal_brute_force():
 def test_raster_dask_overlap_equals_numpy():
     """The Dask path (3 x 3 blocks, map_overlap with a halo of NEAR + 2 posts) with the far field
     exercised (near field 12 posts, pyramid factor 4; shadows and sky search reach across blocks)
-    equals the numpy path bit for bit: radiance, alpha and every layer."""
-    pytest.importorskip("dask")
+    equals the numpy path bit for bit: radiance, alpha and every layer. (dask is pinned in
+    requirements/*.txt: imported plainly, a missing dask fails.)"""
+    import dask.array  # noqa: F401
     z, dx = _hill(n=96, height=400.0)
     codes = np.where(np.arange(96)[None, :] < 48, 4, 12) + np.zeros((96, 1), int)
     p = _params(4, 12)
@@ -164,14 +165,12 @@ def test_raster_dask_overlap_equals_numpy():
 
 
 def fractal_dem(n=320, relief=2000.0, seed=30, beta=3.2):
-    """Seeded spectral-synthesis fractal surface (power spectrum ~ k^-beta), scaled to `relief` m."""
-    rng = np.random.default_rng(seed)
-    k = np.hypot(*np.meshgrid(np.fft.fftfreq(n), np.fft.fftfreq(n)))
-    k[0, 0] = 1.0
-    amp = k ** (-beta / 2.0)
-    amp[0, 0] = 0.0
-    z = np.real(np.fft.ifft2(amp * np.exp(2j * np.pi * rng.random((n, n)))))
-    return (z - z.min()) / np.ptp(z) * relief
+    """tools/make_synthetic_scene.py's seeded fractal mountain (relief in m)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("make_synthetic_scene", ROOT_DIR / "tools" / "make_synthetic_scene.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.fractal_dem(n, relief, seed, beta)
 
 
 def test_far_field_horizons_against_brute_force_on_a_mountain():
