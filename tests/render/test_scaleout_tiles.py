@@ -46,7 +46,9 @@ def _tile_processes(out):
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiles")
-    scene = make_scene(d)
+    # the tiled path renders with the deferred method; so must the untiled render it is compared with
+    # ("auto" would choose the raster method: the camera's pixels are the DEM's posts)
+    scene = make_scene(d, extra='method = "deferred"\n')
     full = subprocess.run(_cmd(scene, d / "full"), capture_output=True, text=True, env=_env(), timeout=300)
     assert full.returncode == 0, full.stderr
     out = d / "tiled"
