@@ -46,7 +46,7 @@ from ..errors import SSMCInputError
 from . import skyview
 from .skyview import NEAR_POSTS, PYRAMID_FACTOR, SKY_AZIMUTHS, SKY_GROWTH
 
-__all__ = ["RasterResult", "render_raster", "raster_geometry", "mesh_normals", "applies", "raster_grid", "sun_disc_fraction",
+__all__ = ["RasterResult", "render_raster", "raster_geometry", "mesh_normals", "AreaHorizons", "area_horizons", "applies", "raster_grid", "sun_disc_fraction",
            "halo_posts", "REL_GRID_TOL"]
 
 #: the camera's pixel and the grid's spacing are "equal" within this relative difference
@@ -193,6 +193,44 @@ def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0
     return {"normal": normal, "vis": np.where(np.isfinite(z), vis, 0.0), "svf": svf, "seen": seen}
 
 
+@dataclass(frozen=True)
+class AreaHorizons:
+    """What a whole area's raster render shares between its windows (`area_horizons`): relief
+    (m), the search distances (m) of the sky, the shadows and an oblique view's occlusion, the near
+    field (posts and m), the pyramid factor, the far fields ({"sun" | "view" | "sky":
+    core.skyview.FarField}) and the halo a window needs (posts)."""
+    relief_m: float
+    sky_m: float
+    shadow_m: float
+    view_m: float
+    near_posts: int
+    near_m: float
+    factor: int
+    far: dict
+    halo_posts: int
+
+
+def area_horizons(z, spacing_m, *, to_sun, to_view, sky: bool = True, sun_angle_deg: float = 0.0,
+                  near_posts: int = NEAR_POSTS, factor: int = PYRAMID_FACTOR) -> AreaHorizons:
+    """The search distances and far fields of a whole area `z` (m; spacing (dx, dy) m), computed
+    once: a window of the area rendered with them (render_raster(area=, offset=)) equals the
+    whole render at its posts `halo_posts` or more from the window's edges. The far fields can be
+    computed from a coarse read of the area, as they use only its pyramid level."""
+    z = np.asarray(z, dtype=np.float64)
+    spacing = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing_m, float), (2,)))
+    s = np.asarray(to_sun, float) / np.linalg.norm(to_sun)
+    v = np.asarray(to_view, float) / np.linalg.norm(to_view)
+    relief, sky_d, shadow_d, near_m = _distances(z, spacing, s, sun_angle_deg, int(near_posts))
+    view_d = _view_distance(relief, z, spacing, v)
+    far = _far_fields(z, spacing, s, v, sky, sky_d, shadow_d, view_d, near_m, int(factor))
+    reach = max(sky_d if sky else 0.0, shadow_d, view_d)
+    # every search longer than the near field has a far field (unless the grid is too small for the
+    # pyramid: then the whole search is the halo)
+    halo = halo_posts(min(near_m, reach) if min(z.shape) >= 2 * int(factor) else reach, spacing)
+    return AreaHorizons(relief_m=relief, sky_m=sky_d, shadow_m=shadow_d, view_m=view_d, near_posts=int(near_posts),
+                        near_m=near_m, factor=int(factor), far=far, halo_posts=int(halo))
+
+
 def _far_fields(z, spacing, to_sun, to_view, sky, sky_d, shadow_d, view_d, near_m, factor):
     """The whole grid's far fields (None where the near field covers the distance)."""
     out = {}
@@ -235,7 +273,8 @@ def _shade(z, codes, X, Y, geo, params, *, bands, direct, sky, to_sun, to_view, 
 def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_sun, to_view, x_m=None, y_m=None,
                   h_function: str = "exact", temperature_k=None, sun_angle_deg: float = 0.0, threads: int = 1,
                   precision: str = "float32", chunks=None, near_posts: int = NEAR_POSTS,
-                  factor: int = PYRAMID_FACTOR, progress=None) -> RasterResult:
+                  factor: int = PYRAMID_FACTOR, area: "AreaHorizons | None" = None, offset=(0, 0),
+                  progress=None) -> RasterResult:
     """Every band of the orthorectified image on the grid `z` (module doc).
 
     z: (ny, nx) elevation (m, row 0 north, NaN nodata); codes: (ny, nx) SSMC codes (< 0: none);
@@ -244,7 +283,11 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
     x_m, y_m: the posts' local easting / northing (m; default a regular grid centred on 0);
     sun_angle_deg: the sun disc's diameter (deg); chunks: None (numpy) or the block size in posts
     (int or (rows, cols)) of the Dask path (blocks at least the halo); near_posts, factor: the
-    near field (posts) and the pyramid factor of the far field."""
+    near field (posts) and the pyramid factor of the far field.
+    area, offset: a window of a larger area (a tile read with its halo): `area_horizons` of the
+    whole area (its far fields and search distances, computed once) and the (row, col) of z's
+    first post in the area's grid; the window's posts at least `area.halo_posts` from its edges
+    then equal the whole area's render bit for bit (tested). near_posts / factor come from area."""
     t0 = time.perf_counter()
     z = np.asarray(z, dtype=np.float64)
     codes = np.asarray(codes)
@@ -266,19 +309,19 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
     if to_view[2] <= 0.0:
         raise SSMCInputError("the view must come from above the horizon", field="to_view")
     has_sky = bool(np.any(np.asarray(sky, float) > 0))
-    relief, sky_d, shadow_d, near_m = _distances(z, spacing, to_sun, sun_angle_deg, int(near_posts))
-    view_d = _view_distance(relief, z, spacing, to_view)
-    far = _far_fields(z, spacing, to_sun, to_view, has_sky, sky_d, shadow_d, view_d, near_m, int(factor))
+    if area is None:
+        area = area_horizons(z, spacing, to_sun=to_sun, to_view=to_view, sky=has_sky, sun_angle_deg=sun_angle_deg,
+                             near_posts=near_posts, factor=factor)
+        offset = (0, 0)
+    relief, sky_d, shadow_d, view_d, near_m = area.relief_m, area.sky_m, area.shadow_m, area.view_m, area.near_m
+    near_posts, factor, far = area.near_posts, area.factor, area.far
     t_far = time.perf_counter() - t0
     nb = len(bands)
     kw = dict(bands=bands, direct=direct, sky=sky, to_sun=to_sun, to_view=to_view, h_function=h_function,
               temperature_k=temperature_k, threads=threads, precision=precision)
     gkw = dict(sun_angle_deg=sun_angle_deg, sky=has_sky, sky_distance_m=sky_d, shadow_distance_m=shadow_d,
                view_distance_m=view_d)
-    reach = max(sky_d if has_sky else 0.0, shadow_d, view_d)
-    # every search longer than the near field has a far field (unless the grid is too small for the
-    # pyramid: then the whole search is the halo)
-    halo = halo_posts(min(near_m, reach) if min(z.shape) >= 2 * int(factor) else reach, spacing)
+    halo = area.halo_posts
     how = "numpy"
     if chunks is not None:
         try:
@@ -287,8 +330,9 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
             da = None
         if da is not None:
             how = "dask"
+    off0 = (int(offset[0]), int(offset[1]))
     if how == "numpy":
-        geo = raster_geometry(z, spacing, to_sun, to_view, far=far, **gkw)
+        geo = raster_geometry(z, spacing, to_sun, to_view, far=far, offset=off0, **gkw)
         sh, buf, svf = _shade(z, codes, X, Y, geo, params, **kw)
         radiance, vis_layer, alpha = sh.radiance, geo["vis"], sh.alpha
         svf_all = svf
@@ -307,7 +351,7 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
             i, j = block_info[0]["chunk-location"][:2]
             lr = halo if i > 0 else 0
             lc = halo if j > 0 else 0
-            off = (int(r_starts[i]) - lr, int(c_starts[j]) - lc)
+            off = (off0[0] + int(r_starts[i]) - lr, off0[1] + int(c_starts[j]) - lc)
             zb, cb = a[..., 0], np.rint(a[..., 1]).astype(np.int64)
             geo = raster_geometry(zb, spacing, to_sun, to_view, far=far, offset=off, **gkw)
             sh, _buf, svf = _shade(zb, cb, a[..., 2], a[..., 3], geo, params, **kw)

@@ -321,3 +321,26 @@ def test_raster_oblique_view_hides_posts_behind_the_hill():
     assert (hidden_brute & clear).sum() > 50
     np.testing.assert_array_equal((res.alpha < 0.5)[clear], hidden_brute[clear])
     assert np.all(res.radiance[res.alpha < 0.5] == 0.0)
+
+
+def test_raster_window_with_area_horizons_equals_the_whole():
+    """A window of the area (a tile read with its halo) rendered with the whole area's horizons
+    (raster.area_horizons: search distances and far fields computed once) equals the whole render
+    bit for bit at its posts area.halo_posts or more from the window's edges; with the window's
+    own horizons instead (its own relief and far field) it does not."""
+    z, dx = _hill(n=96, height=400.0)
+    p = _params(4)
+    kw = dict(bands=BANDS, direct=DIRECT, sky=SKY, to_sun=sun_vector(120.0, 14.0), to_view=view_vector(0.0, 0.0))
+    area = raster.area_horizons(z, dx, to_sun=kw["to_sun"], to_view=kw["to_view"], near_posts=12, factor=4)
+    whole = raster.render_raster(z, np.full(z.shape, 4), dx, p, area=area, **kw)
+    h = area.halo_posts
+    assert h == 14 and area.far and area.shadow_m > area.near_m
+    r0, r1, c0, c1 = 30 - h, 70 + h, 20 - h, 60 + h
+    win = raster.render_raster(z[r0:r1, c0:c1], np.full((r1 - r0, c1 - c0), 4), dx, p, area=area,
+                               offset=(r0, c0), **kw)
+    inner = (slice(h, -h), slice(h, -h))
+    np.testing.assert_array_equal(win.radiance[inner], whole.radiance[30:70, 20:60])
+    for k in ("geometry.sun_visibility", "geometry.sky_view"):
+        np.testing.assert_array_equal(win.layers[k][inner], whole.layers[k][30:70, 20:60], err_msg=k)
+    own = raster.render_raster(z[r0:r1, c0:c1], np.full((r1 - r0, c1 - c0), 4), dx, p, near_posts=12, factor=4, **kw)
+    assert not np.array_equal(own.radiance[inner], whole.radiance[30:70, 20:60])
