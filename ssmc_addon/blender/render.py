@@ -564,6 +564,13 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
     dx, dy = (abs(float(v)) for v in grid.pixel_size_m)
     ny, nx = grid.elevation_m.shape
     r = sc["render"]
+    from ..core.outputs import describe_estimate, estimate_render
+    est = estimate_render(nx, ny, len(prep.bands), r["samples"], threads=r["threads"],
+                          dn=sc["sensor"]["dn"]["enabled"], method="raster")
+    if est["over"] and not r["allow_large"]:     # the grid, not the camera's resolution, is the image
+        raise SSMCInputError(f"the raster image ({nx}x{ny} posts) is over the size budget: {describe_estimate(est)}; "
+                             "set [render] allow_large = true or pass --allow-large to render anyway",
+                             file=sc.path, entry="[render]", field="allow_large")
     blk = int(r.get("raster_block_px", 2048))
     chunks = blk if blk > 0 and max(ny, nx) > blk else None
     print(f"ssmc render: scene {sc['name']!r} hash {block['hash'][:12]}, {len(prep.bands)} bands, "

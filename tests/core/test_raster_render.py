@@ -344,3 +344,18 @@ def test_raster_window_with_area_horizons_equals_the_whole():
         np.testing.assert_array_equal(win.layers[k][inner], whole.layers[k][30:70, 20:60], err_msg=k)
     own = raster.render_raster(z[r0:r1, c0:c1], np.full((r1 - r0, c1 - c0), 4), dx, p, near_posts=12, factor=4, **kw)
     assert not np.array_equal(own.radiance[inner], whole.radiance[30:70, 20:60])
+
+
+def test_raster_grid_over_the_size_budget_is_refused(tmp_path, monkeypatch):
+    """method 'raster' renders the grid (96 x 64 posts here), not the camera's 16 x 16 px: the size
+    budget is checked on the grid (exit 2 naming [render] allow_large), before anything is written."""
+    from ssmc_addon.cli.cmd_render import render_file
+    from ssmc_addon.core import outputs
+    from ssmc_addon.errors import SSMCInputError
+    monkeypatch.setitem(outputs.RENDER_BUDGET, "pixels", 1000)
+    scene = _scene(tmp_path, resolution=[16, 16])
+    out = tmp_path / "out"
+    with pytest.raises(SSMCInputError) as ei:
+        render_file(scene, out, {"render": {"method": "raster"}})
+    assert ei.value.field == "allow_large" and "96x64" in str(ei.value)
+    assert not out.exists() or not any(out.iterdir())
