@@ -359,3 +359,22 @@ def test_raster_grid_over_the_size_budget_is_refused(tmp_path, monkeypatch):
         render_file(scene, out, {"render": {"method": "raster"}})
     assert ei.value.field == "allow_large" and "96x64" in str(ei.value)
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_raster_nodata_holes():
+    """NaN posts (nodata): alpha 0 and no radiance there, every other post finite; the Dask path
+    equals the numpy path with the holes too."""
+    import dask.array  # noqa: F401  (pinned)
+    z, dx = _hill(n=64, height=200.0)
+    z[10:14, 20:30] = np.nan
+    z[40, :] = np.nan
+    codes = np.full(z.shape, 4)
+    kw = dict(bands=BANDS, direct=DIRECT, sky=SKY, to_sun=sun_vector(200.0, 25.0), to_view=view_vector(0.0, 0.0),
+              near_posts=8, factor=4)
+    a = raster.render_raster(z, codes, dx, _params(4), **kw)
+    b = raster.render_raster(z, codes, dx, _params(4), chunks=20, **kw)
+    hole = ~np.isfinite(z)
+    assert np.all(a.alpha[hole] == 0.0) and np.all(a.alpha[~hole] == 1.0)
+    assert np.all(a.radiance[hole] == 0.0) and np.all(np.isfinite(a.radiance)) and np.all(a.radiance[~hole].max(-1) > 0)
+    assert np.all(np.isfinite(a.layers["geometry.sky_view"][~hole]))
+    np.testing.assert_array_equal(a.radiance, b.radiance)
