@@ -273,8 +273,8 @@ def _shade(z, codes, X, Y, geo, params, *, bands, direct, sky, to_sun, to_view, 
 def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_sun, to_view, x_m=None, y_m=None,
                   h_function: str = "exact", temperature_k=None, sun_angle_deg: float = 0.0, threads: int = 1,
                   precision: str = "float32", chunks=None, near_posts: int = NEAR_POSTS,
-                  factor: int = PYRAMID_FACTOR, area: "AreaHorizons | None" = None, offset=(0, 0),
-                  progress=None) -> RasterResult:
+                  factor: int = PYRAMID_FACTOR, area: "AreaHorizons | None" = None,
+                  offset=(0, 0)) -> RasterResult:
     """Every band of the orthorectified image on the grid `z` (module doc).
 
     z: (ny, nx) elevation (m, row 0 north, NaN nodata); codes: (ny, nx) SSMC codes (< 0: none);
