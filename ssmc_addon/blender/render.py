@@ -577,6 +577,8 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
           f"codes {prep.codes}", file=stream, flush=True)
     print(f"ssmc render: method {why}; {nx}x{ny} posts of {dx:.4g} x {dy:.4g} m (DEM decimated {fac[1]}x{fac[0]}), "
           f"no Blender", file=stream, flush=True)
+    if progress is not None:
+        progress(0.0, f"raster: {nx}x{ny} posts, {len(prep.bands)} bands")
     with output_run(out_dir, what="render") as run:
         res = raster.render_raster(grid.elevation_m, codes, (dx, dy), prep.params, bands=prep.bands,
                                    direct=prep.illumination.direct, sky=prep.illumination.sky, to_sun=prep.to_sun,
@@ -608,6 +610,8 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
                     "terrain_gsd_m": target}
         paths = finish(out_dir, rendered, sc.data, block, prep.bands, prep.illumination, prep.entries,
                        prep.to_sun, prep.to_view, cam_info, run=run)
+    if progress is not None:
+        progress(1.0, "raster: written")
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
           f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
     return paths
