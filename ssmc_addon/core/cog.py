@@ -146,6 +146,8 @@ def ortho_georef(dem, cam_info: dict, *, position=None, valid=None) -> tuple[Geo
     if cam_info.get("projection") != "orthographic":
         return None, "perspective view: its pixels are not a map grid (no GeoTIFF)"
     off_nadir = float(cam_info.get("view_zenith_deg", 0.0)) != 0.0
+    if "grid" in cam_info:                  # the raster method: pixels are the posts of the mesh's grid
+        return _raster_grid_georef(dem, cam_info)
     if off_nadir and position is None:
         return None, ("off-nadir orthographic view without the render's surface positions: a pixel's "
                       "ground position depends on its height (no GeoTIFF)")
@@ -195,6 +197,34 @@ def ortho_georef(dem, cam_info: dict, *, position=None, valid=None) -> tuple[Geo
     grid.note = ("the DEM's grid (lon/lat): each cell = the image pixel containing the cell centre's "
                  "position in the mesh's local frame (nearest); NaN outside the image")
     return grid, f"DEM grid {nx} x {ny} cells of the geographic DEM (EPSG:{epsg}), nearest image pixel"
+
+
+def _raster_grid_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
+    """A raster-method render (core.raster; cam_info["grid"]: spacing_m, first_post_m in the mesh's
+    local metres, row 0 north): the posts' own grid in the DEM's CRS for a projected DEM, whatever
+    the view (the product is orthorectified); none for a geographic DEM (its posts are not a regular
+    grid in any CRS the GeoTIFF could state after decimation)."""
+    if dem is None or not dem.georef.get("crs") or not str(dem.crs).strip():
+        return None, "no georeferenced DEM behind the render: no GeoTIFF"
+    if dem.geographic:
+        return None, "raster method on a geographic DEM: its decimated posts are not a grid in the DEM's CRS (no GeoTIFF)"
+    local = str(dem.crs).upper().startswith("LOCAL")
+    epsg = None if local else epsg_of(dem.georef.get("crs", dem.crs))
+    if epsg is None and not local:
+        return None, f"the DEM's CRS {dem.crs!r} has no EPSG code for the GeoTIFF keys: no GeoTIFF"
+    g = cam_info["grid"]
+    dx, dy = (float(v) for v in g["spacing_m"])
+    x0, y0 = (float(v) for v in g["first_post_m"])
+    W, H = (int(v) for v in cam_info["resolution_px"])
+    unit = float(dem.georef.get("linear_unit_m", 1.0))
+    ox, oy = (float(v) for v in dem.origin)
+    crs = "LOCAL" if epsg is None else f"EPSG:{epsg}"
+    return (Georef(crs=crs, epsg=epsg, geographic=False, x_ul=ox + (x0 - dx / 2.0) / unit,
+                   y_ul=oy + (y0 + dy / 2.0) / unit, sx=dx / unit, sy=dy / unit, shape=(H, W), mode="image_grid",
+                   note="the raster method's grid: one pixel per post of the terrain mesh (the DEM decimated "
+                        "to the camera's GSD): values = the EXR's",
+                   linear_unit=int(dem.georef.get("geokeys", {}).get("3076", 9001))),
+            f"raster grid {W} x {H} posts of {dx:g} x {dy:g} m in {crs}")
 
 
 def dem_georef(dem) -> Georef | None:

@@ -124,7 +124,7 @@ def load_bounds(path=None) -> dict:
 
 def check_accuracy(render_cfg: dict, *, file=None) -> float | None:
     """The budget of `[render] accuracy` where it applies, None where it is unset. Refused
-    (SSMCInputError naming `[render] accuracy`, before anything is built): method "passes" (the
+    (SSMCInputError naming `[render] accuracy`, before anything is built): method "passes" or "raster" (the
     estimate needs the deferred method's point samples; "auto" and "deferred" both run the adaptive
     deferred render), max_bounces > 0 and sky_view "ao" (the estimate's reference is single
     scattering with the DEM's sky-view factor), a value outside (ACCURACY_MIN, ACCURACY_MAX]."""
@@ -136,9 +136,9 @@ def check_accuracy(render_cfg: dict, *, file=None) -> float | None:
     if isinstance(acc, bool) or not isinstance(acc, (int, float)) or not (ACCURACY_MIN < acc <= ACCURACY_MAX):
         raise bad(f"{acc!r} is out of range: must be > {ACCURACY_MIN:g} and <= {ACCURACY_MAX:g} (relative p99)")
     m = render_cfg.get("method", "auto")
-    if m == "passes":
+    if m in ("passes", "raster"):
         raise bad("accuracy needs method 'auto' or 'deferred' (the error estimate is made from the deferred "
-                  "method's point samples); method 'passes' has none: unset accuracy or the method")
+                  f"method's point samples); method {m!r} has none: unset accuracy or the method")
     if int(render_cfg.get("max_bounces", 0)) > 0:
         raise bad(f"accuracy is estimated against single scattering (max_bounces 0); max_bounces "
                   f"{render_cfg['max_bounces']} is outside it: unset accuracy or set max_bounces 0")

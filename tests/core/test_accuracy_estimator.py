@@ -195,6 +195,7 @@ def test_table_with_another_accuracy_range_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("cfg,word", [({"accuracy": 0.1, "method": "passes"}, "passes"),
+                                      ({"accuracy": 0.1, "method": "raster"}, "raster"),
                                       ({"accuracy": 0.1, "max_bounces": 2}, "max_bounces"),
                                       ({"accuracy": 0.1, "sky_view": "ao"}, "ao"),
                                       ({"accuracy": 7.9}, "out of range")])
