@@ -123,3 +123,39 @@ def test_off_nadir_without_positions_gives_no_geotiff(tmp_path):
     g, why = cog.ortho_georef(dem, {"projection": "orthographic", "view_zenith_deg": 20.0, "gsd_m": 10,
                                     "target_m": [0, 0, 0], "resolution_px": [8, 8]})
     assert g is None and "off-nadir" in why
+
+
+def test_raster_method_render_cog_is_the_dem_grid(tmp_path):
+    """A nadir render whose pixels are the DEM's posts runs by the raster method (no Blender); its
+    radiance.tif is on the DEM's own grid (GDAL's transform of the DEM file), values = the EXR's."""
+    import json
+    import subprocess
+    import sys
+
+    from ssmc_addon.core.outputs import read_exr
+    from ssmc_addon.core.paths import ROOT_DIR
+    ny, nx = 32, 48
+    yy, xx = np.mgrid[0:ny, 0:nx].astype(float)
+    tr = rasterio.Affine(10.0, 0, 512340.0, 0, -10.0, 4050960.0)
+    with rasterio.open(tmp_path / "dem.tif", "w", driver="GTiff", width=nx, height=ny, count=1,
+                       dtype="float32", crs="EPSG:32616", transform=tr) as d:
+        d.write((200.0 + 2.0 * xx + 20.0 * np.exp(-((xx - 24) ** 2 + (yy - 16) ** 2) / 60.0)).astype(np.float32), 1)
+    (tmp_path / "s.toml").write_text('schema = 1\nname = "raster-cog"\n[terrain]\ndem = "dem.tif"\ndefault_code = 4\n'
+                                     '[sun]\nazimuth_deg = 135.0\nelevation_deg = 40.0\n[sensor]\npreset = "rgb"\n'
+                                     '[camera]\nprojection = "orthographic"\nview_zenith_deg = 0.0\n'
+                                     f'resolution = [{nx}, {ny}]\ngsd_m = 10.0\n')
+    code = ("import sys; from ssmc_addon.cli import main; rc = main(['render', sys.argv[1], '--out', sys.argv[2]]); "
+            "assert 'bpy' not in sys.modules, 'bpy imported'; sys.exit(rc)")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "s.toml"), str(tmp_path / "o")], capture_output=True,
+                       text=True, cwd=str(tmp_path), timeout=300, env={**__import__("os").environ, "PYTHONPATH": str(ROOT_DIR)})
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((tmp_path / "o" / "render.json").read_text())
+    assert meta["render"]["method"] == "raster" and "geotiff" in meta["files"], meta.get("gis")
+    ch, _h, _m = read_exr(tmp_path / "o" / "radiance.exr")
+    assert cogeo.cog_validate(str(tmp_path / "o" / "radiance.tif"), strict=True)[0]
+    with rasterio.open(tmp_path / "o" / "radiance.tif") as f:
+        assert f.crs == rasterio.crs.CRS.from_epsg(32616)
+        assert tuple(f.transform)[:6] == pytest.approx(tuple(tr)[:6], abs=1e-6)
+        assert f.shape == (ny, nx)
+        for k, b in enumerate(meta["bands"]):
+            np.testing.assert_array_equal(f.read(k + 1), ch[f"radiance.{b['name']}"])
