@@ -469,10 +469,25 @@ def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict,
     }
 
 
+def _crop_render(rendered: BandRender, radiance, crop, cam_info):
+    """The rendered image's rows r0:r0+h, columns c0:c0+w (a tile's own pixels without its PSF halo)."""
+    r0, c0, h, w = (int(v) for v in crop)
+    sl = (slice(r0, r0 + h), slice(c0, c0 + w))
+    for name in ("radiance", "alpha", "normal", "position", "code"):
+        setattr(rendered, name, getattr(rendered, name)[sl])
+    rendered.layers = {k: v[sl] for k, v in (getattr(rendered, "layers", None) or {}).items()}
+    cam_info = dict(cam_info, resolution_px=[w, h], rendered_px=list(cam_info.get("resolution_px", [])),
+                    kept_window_px=[r0, c0, h, w])
+    return rendered, radiance[sl], cam_info
+
+
 def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, entries, to_sun, to_view,
-           cam_info: dict, run=None) -> dict:
+           cam_info: dict, run=None, *, noise_origin=(0, 0), crop=None) -> dict:
     """Atmosphere, geometry layers, DN, preview, metadata; publish the files. Returns the paths.
-    `run`: the caller's `core.atomic.OutputRun` (holding out_dir's lock), else one is taken here."""
+    `run`: the caller's `core.atomic.OutputRun` (holding out_dir's lock), else one is taken here.
+    A tile (core.scaleout): `noise_origin` = (row, column) of this image's first pixel in the whole
+    image (the noise's global pixel coordinates); `crop` = (row0, col0, height, width) kept after
+    the noise (the rest was rendered for the PSF's halo)."""
     from ..core import outputs
     nb = len(bands)
     atm = cfg["atmosphere"]
@@ -482,7 +497,9 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
     from ..core import noise
     noise_model = noise.model_for(cfg["sensor"].get("noise"), bands, il.direct, dn=cfg["sensor"]["dn"])
     if noise_model["enabled"]:             # core.noise: PSF, shot, read noise, quantisation (seeded)
-        radiance = noise.apply(radiance, noise_model)
+        radiance = noise.apply(radiance, noise_model, origin=noise_origin)
+    if crop is not None:
+        rendered, radiance, cam_info = _crop_render(rendered, radiance, crop, cam_info)
     valid = rendered.alpha > 0.5
     if cam_info["projection"] == "orthographic":
         layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun, to_view=to_view, valid=valid)
@@ -582,7 +599,8 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
         if choice is not None:
             rendered.method["auto"] = choice.record()
         paths = finish(out_dir, rendered, sc.data, block, prep.bands, prep.illumination,
-                       prep.entries, prep.to_sun, prep.to_view, cam_info, run=run)
+                       prep.entries, prep.to_sun, prep.to_view, cam_info, run=run,
+                       noise_origin=prep.noise_origin, crop=prep.crop)
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
           f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
     return paths

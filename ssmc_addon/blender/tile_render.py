@@ -56,6 +56,8 @@ def render_tile(spec: dict, stream=None) -> Path:
     prep = prepare(sc, dem=dem, classmap=cm)
     prep.camera_bounds = tuple(tuple(float(v) for v in b) for b in spec["camera_bounds"])
     prep.sky_max_distance_m = float(spec["sky_max_distance_m"])
+    prep.noise_origin = tuple(int(v) for v in spec.get("noise_origin", (0, 0)))
+    prep.crop = tuple(int(v) for v in spec["crop"]) if spec.get("crop") else None
     print(f"ssmc tile {spec['name']}: DEM window rows {win[0]}:{win[1]}, columns {win[2]}:{win[3]}, "
           f"{spec['resolution'][0]}x{spec['resolution'][1]} px", file=stream, flush=True)
     bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -20,12 +20,18 @@ this order, per band, to the bands the scene's `[sensor.noise] bands` names (def
 
 The variance the classifier uses (core.classify), in (W m^-2 sr^-1 um^-1)^2:
     var(L) = L / k + (read_noise_e / k)^2 + step(L)^2 / 12.
-Seeded (numpy PCG64 from `seed`): the same scene gives the same noisy pixels. The whole model, its
+Seeded and counter-based (`pixel_words`: numpy's Philox-4x64 keyed by (seed, band, global row),
+counter = global column): a pixel's noise depends on where it is in the whole image, not on the
+window it is computed in, and the PSF is a finite separable kernel (`psf_kernel`, radius
+`psf_radius_px`), so a tile with that halo equals the untiled image bit for bit (core.scaleout).
+(Before issue #30 the draws were one PCG64 stream over the image and the PSF an FFT filter: the
+noisy pixels of a given seed differ from those of earlier versions; the distribution is the same.) The whole model, its
 per-band coefficients and the seed go into render.json under "noise" (`describe`), so an image
 carries its own noise model.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -77,19 +83,70 @@ def psf_sigma_px(mtf_nyquist) -> float:
     return math.sqrt(-2.0 * math.log(m)) / math.pi
 
 
+#: radius (px) of the PSF's kernel at least (psf_radius_px): its response (`psf_response`) is exact
+#: at 0 and at Nyquist and within 1e-2 of the transfer function between (measured 8.6e-3 at MTF_N
+#: 0.3, 7.3e-3 at 0.6, 3.6e-3 at 0.05; tests/core/test_tiles30_noise.py)
+PSF_MIN_RADIUS_PX = 16
+#: quadrature points over 0..0.5 cycle/px for the kernel's taps
+_PSF_QUAD = 2048
+
+
+def psf_radius_px(sigma_px: float) -> int:
+    """Radius (px) of the PSF kernel of `blur`: the halo of pixels a tile needs around its own for
+    the PSF to equal the untiled one (core.scaleout): max(PSF_MIN_RADIUS_PX, ceil(6 sigma))."""
+    return max(PSF_MIN_RADIUS_PX, int(math.ceil(6.0 * float(sigma_px))))
+
+
+@functools.lru_cache(maxsize=64)
+def psf_kernel(sigma_px: float) -> tuple:
+    """The PSF's 1-D kernel taps k[-R..R] (R = psf_radius_px; the 2-D PSF is k x k, separable like
+    its transfer function exp(-2 pi^2 sigma^2 (fx^2 + fy^2))): the band-limited Gaussian
+    k[n] = 2 int_0^0.5 H(f) cos(2 pi f n) df (the inverse of the sampled transfer function, not the
+    sampled Gaussian, which aliases for sigma < 1 px), truncated at R and corrected by the
+    smallest change that makes its response exactly 1 at f = 0 (a constant stays constant) and
+    exactly MTF_N at Nyquist (the stated MTF). Computed with Python's math (the same taps on every
+    machine of a cluster)."""
+    s = float(sigma_px)
+    R = psf_radius_px(s)
+    m = _PSF_QUAD
+    fs = [0.5 * (j + 0.5) / m for j in range(m)]                 # midpoint rule over 0..0.5
+    Hs = [math.exp(-2.0 * math.pi ** 2 * s * s * f * f) for f in fs]
+    k = [2.0 * sum(h * math.cos(2.0 * math.pi * f * n) for f, h in zip(fs, Hs)) * (0.5 / m)
+         for n in range(R + 1)]
+    hn = math.exp(-2.0 * math.pi ** 2 * s * s * 0.25)
+    # response A(f) = k0 + 2 sum k_n cos(2 pi f n): constraints A(0) = 1, A(0.5) = hn; minimum-norm
+    # correction d_n = a + b (-1)^n (weights 1 for n = 0, 2 otherwise, as the taps enter A)
+    w = [1.0] + [2.0] * R
+    sg = [(-1.0) ** n for n in range(R + 1)]
+    e0 = 1.0 - sum(wi * ki for wi, ki in zip(w, k))
+    e1 = hn - sum(wi * si * ki for wi, si, ki in zip(w, sg, k))
+    s00 = sum(wi * wi for wi in w)
+    s01 = sum(wi * wi * si for wi, si in zip(w, sg))
+    det = s00 * s00 - s01 * s01
+    a = (e0 * s00 - e1 * s01) / det
+    b = (e1 * s00 - e0 * s01) / det
+    k = [ki + wi * (a + b * si) for ki, wi, si in zip(k, w, sg)]
+    return tuple(k[:0:-1] + k)
+
+
+def psf_response(sigma_px: float, f) -> np.ndarray:
+    """The kernel's response at frequencies f (cycle/px): k0 + 2 sum k_n cos(2 pi f n)."""
+    k = np.asarray(psf_kernel(sigma_px))
+    R = (k.size - 1) // 2
+    n = np.arange(-R, R + 1)
+    return np.cos(2.0 * np.pi * np.asarray(f, dtype=np.float64)[..., None] * n) @ k
+
+
 def blur(x, sigma_px: float) -> np.ndarray:
-    """x (ny, nx) through the Gaussian PSF of `psf_sigma_px`, applied as its transfer function
-    exp(-2 pi^2 sigma^2 f^2) in the discrete Fourier domain (a sampled Gaussian kernel of sigma < 1 px
-    would not give the stated MTF at Nyquist: it aliases); the image is padded by its edge values
-    (4 sigma + 2 px) so that the borders do not wrap round."""
+    """x (ny, nx) through the Gaussian PSF of `psf_sigma_px`: the separable kernel `psf_kernel`
+    (radius psf_radius_px), rows then columns, the image's edge values repeated beyond its border.
+    Each output pixel is the same arithmetic on its (2R+1)^2 neighbours wherever the image is cut:
+    a window with R px of halo around a part of the image gives that part's pixels bit for bit."""
+    from scipy.ndimage import correlate1d
     x = np.asarray(x, dtype=np.float64)
-    p = int(math.ceil(4.0 * sigma_px)) + 2
-    xp = np.pad(x, p, mode="edge")
-    fy = np.fft.fftfreq(xp.shape[0])[:, None]
-    fx = np.fft.rfftfreq(xp.shape[1])[None, :]
-    H = np.exp(-2.0 * math.pi ** 2 * sigma_px ** 2 * (fx ** 2 + fy ** 2))
-    y = np.fft.irfft2(np.fft.rfft2(xp) * H, s=xp.shape)
-    return y[p:p + x.shape[0], p:p + x.shape[1]]
+    k = np.asarray(psf_kernel(float(sigma_px)), dtype=np.float64)
+    y = correlate1d(x, k, axis=1, mode="nearest")
+    return correlate1d(y, k, axis=0, mode="nearest")
 
 
 def model_for(cfg: dict, bands, direct, *, dn=None, file=None) -> dict:
@@ -251,16 +308,124 @@ def _quantise(L, dn):
     return i_min + (d / full) ** (1.0 / gamma) * (i_sat - i_min)
 
 
-def apply(radiance, model: dict, *, progress=None) -> np.ndarray:
+#: Philox-4x64 blocks (4 x 64-bit words) per pixel and band: words 0-13 the uniform pairs of the
+#: PTRS attempts (7), word 14 the read noise, word 15 the inversion of a small mean
+PIXEL_BLOCKS = 4
+PIXEL_WORDS = 4 * PIXEL_BLOCKS
+PTRS_ATTEMPTS = 7
+#: mean electrons below which the shot noise is drawn by inverting the Poisson CDF at one uniform
+#: (above: Hoermann's transformed rejection PTRS, numpy's own method for lam >= 10)
+POISSON_INVERSION_MAX = 10.0
+#: pixels per chunk of the draws (memory: PIXEL_WORDS x 8 B per pixel)
+DRAW_CHUNK_PX = 1 << 18
+
+
+def pixel_words(seed: int, band: int, row0: int, col0: int, shape) -> np.ndarray:
+    """The random words (ny, nx, PIXEL_WORDS) uint64 of the pixels rows row0.., columns col0.. of
+    the WHOLE image in band `band`: numpy's counter-based Philox-4x64 with key (seed, band << 40 |
+    global row) and counter = PIXEL_BLOCKS x global column (+ the block within the pixel). A pixel's
+    words depend on (seed, band, row, column) only, not on the window it is drawn in, so a tile
+    draws the untiled image's noise (core.scaleout)."""
+    ny, nx = shape
+    out = np.empty((ny, nx, PIXEL_WORDS), np.uint64)
+    start = (int(col0) * PIXEL_BLOCKS - 1) % (1 << 256)     # Philox increments before its first block
+    for i in range(ny):
+        key = np.array([int(seed), (int(band) << 40) | (int(row0) + i)], dtype=np.uint64)
+        out[i] = np.random.Philox(key=key, counter=start).random_raw(nx * PIXEL_WORDS).reshape(nx, PIXEL_WORDS)
+    return out
+
+
+def _uniform(w) -> np.ndarray:
+    """Doubles in (0, 1) from 64-bit words: the top 53 bits, + half a step."""
+    return ((np.asarray(w) >> np.uint64(11)).astype(np.float64) + 0.5) * (2.0 ** -53)
+
+
+def poisson_from_words(lam, words, *, seed=0, band=0, rows=None, cols=None) -> np.ndarray:
+    """Poisson(lam) counts (float64), each pixel's from its own words (`pixel_words`, (..., 16)):
+    lam < POISSON_INVERSION_MAX by inverting the CDF at word 15; up to POISSON_LAM_MAX by PTRS
+    (Hoermann 1993, as numpy's Generator.poisson) on the uniform pairs of words 0-13, the first
+    accepted of PTRS_ATTEMPTS; a pixel whose attempts were all rejected (probability < 1e-6) by
+    numpy's Generator.poisson on a Philox stream keyed by (seed, band, its global row and column:
+    `rows`, `cols`); above POISSON_LAM_MAX Normal(lam, sqrt(lam)) at word 0. Exact Poisson draws."""
+    from scipy.special import gammaln, ndtri
+    lam = np.asarray(lam, dtype=np.float64)
+    out = np.empty(lam.shape)
+    small = lam < POISSON_INVERSION_MAX
+    big = lam > POISSON_LAM_MAX
+    mid = ~small & ~big
+    if small.any():
+        lm = lam[small]
+        u = _uniform(words[small][:, 15])
+        k = np.zeros(lm.shape)
+        p = np.exp(-lm)
+        F = p.copy()
+        todo = u > F
+        j = 0
+        while todo.any():            # terms below 1e-30 of the total add nothing in float64
+            j += 1
+            p = p * lm / j
+            k[todo] += 1.0
+            F = F + p
+            todo &= (u > F) & (p > 1e-30)
+        out[small] = k
+    if mid.any():
+        lm = lam[mid]
+        w = words[mid]
+        slam, loglam = np.sqrt(lm), np.log(lm)
+        b = 0.931 + 2.53 * slam
+        a = -0.059 + 0.02483 * b
+        invalpha = 1.1239 + 1.1328 / (b - 3.4)
+        vr = 0.9277 - 3.6224 / (b - 2.0)
+        res = np.zeros(lm.shape)
+        pending = np.ones(lm.shape, bool)
+        for j in range(PTRS_ATTEMPTS):
+            U = _uniform(w[:, 2 * j]) - 0.5
+            V = _uniform(w[:, 2 * j + 1])
+            us = 0.5 - np.abs(U)
+            k = np.floor((2.0 * a / us + b) * U + lm + 0.43)
+            quick = (us >= 0.07) & (V <= vr)
+            reject = (k < 0) | ((us < 0.013) & (V > us))
+            kk = np.maximum(k, 0.0)
+            slow = ~reject & (np.log(V) + np.log(invalpha) - np.log(a / (us * us) + b)
+                              <= -lm + kk * loglam - gammaln(kk + 1.0))
+            acc = pending & (quick | slow)
+            res[acc] = k[acc]
+            pending &= ~acc
+            if not pending.any():
+                break
+        if pending.any():
+            rr = np.asarray(rows)[mid][pending]
+            cc = np.asarray(cols)[mid][pending]
+            vals = []
+            for r, c, lv in zip(rr.tolist(), cc.tolist(), lm[pending].tolist()):
+                key = np.array([int(seed) | (1 << 62), (int(band) << 40) | int(r)], dtype=np.uint64)
+                vals.append(np.random.Generator(np.random.Philox(key=key, counter=int(c))).poisson(lv))
+            res[pending] = vals
+        out[mid] = res
+    if big.any():    # numpy's Poisson refuses lam > ~9.2e18: Normal(lam, sqrt(lam)), skewness < 1e-9
+        lb = lam[big]
+        out[big] = lb + np.sqrt(lb) * ndtri(_uniform(words[big][:, 0]))
+    return out
+
+
+def apply(radiance, model: dict, *, progress=None, origin=(0, 0)) -> np.ndarray:
     """The noisy at-sensor radiance (ny, nx, nb) for the resolved `model` (model_for); the input is
-    not changed. Bands not applied are returned as they are. Deterministic for a given seed."""
+    not changed. Bands not applied are returned as they are. `origin`: (row, column) of
+    radiance[0, 0] in the whole image. Every random draw is a function of (seed, band, global row,
+    global column) (`pixel_words`) and the PSF of a pixel a function of its (2R+1)^2 neighbours
+    (`blur`, R = psf_radius_px): a window of the image with R px of halo (clipped at the image's
+    edges) gives the untiled image's noisy pixels bit for bit (core.scaleout tiles)."""
+    from scipy.special import ndtri
     L = np.array(radiance, dtype=np.float64, copy=True)
     if not model["enabled"]:
         return L
-    rng = np.random.Generator(np.random.PCG64(int(model["seed"])))
+    seed = int(model["seed"])
+    r0, c0 = (int(v) for v in origin)
     k_all = np.asarray(model["electrons_per_radiance"], dtype=np.float64)
     sigma = model["psf_sigma_px"]
-    nb = L.shape[-1]
+    ny, nx, nb = L.shape
+    rows_per = max(1, DRAW_CHUNK_PX // max(1, nx))
+    cols = np.arange(c0, c0 + nx)
     for b in range(nb):
         if not model["applied"][b]:
             continue
@@ -269,16 +434,14 @@ def apply(radiance, model: dict, *, progress=None) -> np.ndarray:
             x = blur(x, float(sigma))
         k = float(k_all[b])
         lam = np.maximum(x, 0.0) * k                                     # mean electrons
-        big = lam > POISSON_LAM_MAX
-        if not big.any():
-            e = rng.poisson(lam).astype(np.float64)                      # shot noise (electrons)
-        else:   # numpy's Poisson refuses lam > ~9.2e18 (a pixel far above the checked brightness,
-            # e.g. a large path radiance): there Normal(lam, sqrt(lam)), relative skewness < 1e-9
-            e = np.empty(lam.shape)
-            e[~big] = rng.poisson(lam[~big])
-            e[big] = lam[big] + np.sqrt(lam[big]) * rng.standard_normal(int(big.sum()))
-        if model["read_noise_e"] > 0:
-            e += rng.normal(0.0, model["read_noise_e"], size=e.shape)
+        e = np.empty(lam.shape)
+        for i0 in range(0, ny, rows_per):
+            i1 = min(ny, i0 + rows_per)
+            w = pixel_words(seed, b, r0 + i0, c0, (i1 - i0, nx))
+            rr, cc = np.meshgrid(np.arange(r0 + i0, r0 + i1), cols, indexing="ij")
+            e[i0:i1] = poisson_from_words(lam[i0:i1], w, seed=seed, band=b, rows=rr, cols=cc)   # shot noise
+            if model["read_noise_e"] > 0:
+                e[i0:i1] += model["read_noise_e"] * ndtri(_uniform(w[..., 14]))
         L[..., b] = e / k
         if progress is not None:
             progress((b + 1) / nb, f"noise: band {b + 1}/{nb}")

@@ -108,6 +108,11 @@ class Prepared:
     # instead of the terrain's, and the sky-view horizon search uses the whole job's distance (m)
     camera_bounds: tuple | None = None
     sky_max_distance_m: float | None = None
+    # a tile: (row, column) of its rendered image's first pixel in the whole image (the noise's
+    # global pixel coordinates, core.noise.apply) and the (row0, col0, height, width) of the
+    # rendered image kept after the noise (the rest is the PSF's halo)
+    noise_origin: tuple = (0, 0)
+    crop: tuple | None = None
 
 
 def _flat_dem(size_m: float):

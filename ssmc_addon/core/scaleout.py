@@ -58,7 +58,8 @@ TASK_RETRIES = 3
 #: seconds to reach a scheduler before giving up (exit 2)
 CONNECT_TIMEOUT_S = 5
 TILES_DIR = "tiles"
-PROGRESS_NAME = "progress.json"
+#: one progress file per run of a job, `tiles/progress/run-NNNN-<UTC>-<pid>.json` (a re-run adds one)
+PROGRESS_DIR = "progress"
 GEOTIFF_TILE = 256
 DASK_PACKAGES = "dask==2026.11.0 distributed==2026.11.0"
 
@@ -231,6 +232,8 @@ class Tile:
     centre_m: tuple               # (x, y) world metres of the tile image's centre
     window: tuple                 # (r0, r1, c0, c1) DEM rows / columns: the tile's ground + halo
     key: str
+    render_px: tuple = None       # (col0, row0, width, height) rendered: px + the PSF's halo, in the image
+    # (centre_m is the rendered image's centre)
 
     @property
     def name(self) -> str:
@@ -252,12 +255,14 @@ class Plan:
     dem: DEMInfo
     tiles: list
     max_dem_samples: int | None = None    # DEM budget per process (samples); None: core.rasters.MAX_SAMPLES
+    psf_halo_px: int = 0          # image pixels rendered around each tile for the sensor PSF (psf_halo_px)
 
     def to_dict(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if k not in ("dem", "tiles")}
         d["dem"] = {"path": self.dem.path, "shape": list(self.dem.shape), "spacing_m": list(self.dem.spacing_m),
                     "z_range_m": list(self.dem.z_range), "crs": self.dem.crs}
-        d["tiles"] = [{"name": t.name, "key": t.key, "px": list(t.px), "dem_window": list(t.window)}
+        d["tiles"] = [{"name": t.name, "key": t.key, "px": list(t.px), "dem_window": list(t.window),
+                       "rendered_px": list(t.render_px or t.px)}
                       for t in self.tiles]
         return d
 
@@ -346,13 +351,14 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
             raise SSMCInputError(f"a {N}x{M} grid does not divide the {W} x {H} px image into whole "
                                  "pixels (choose N dividing the width and M the height)", field="--tiles")
     w, h = W // N, H // M
+    psf_px = psf_halo_px(sc)
     if N * M > 1 and halo > min(w, h) * gsd:
         raise SSMCInputError(f"the halo ({halo:.1f} m: {parts['formula']}; shadow {parts['shadow_m']:.1f} m, "
                              f"sky search {sky:.1f} m) is larger than a tile ({w * gsd:.1f} x {h * gsd:.1f} m): "
                              "use fewer, larger tiles", field="--tiles")
     r = sc["render"]
     nb = len(sc["sensor"]["resolved_bands"])
-    est = estimate_render(w, h, nb, r["samples"], threads=r["threads"], dn=sc["sensor"]["dn"]["enabled"],
+    est = estimate_render(min(W, w + 2 * psf_px), min(H, h + 2 * psf_px), nb, r["samples"], threads=r["threads"], dn=sc["sensor"]["dn"]["enabled"],
                           method="deferred")
     if est["over"] and not r["allow_large"]:
         raise SSMCInputError(f"one tile is over the render size budget ({describe_estimate(est)}; "
@@ -362,10 +368,13 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
     for iy in range(M):
         for ix in range(N):
             col0, row0 = ix * w, iy * h
-            cxm = centre[0] + (col0 + w / 2.0 - W / 2.0) * gsd
-            cym = centre[1] - (row0 + h / 2.0 - H / 2.0) * gsd
-            x_lo, x_hi = cxm - w * gsd / 2 - halo, cxm + w * gsd / 2 + halo
-            y_lo, y_hi = cym - h * gsd / 2 - halo, cym + h * gsd / 2 + halo
+            # rendered: the tile's pixels + the PSF's halo (clipped at the image's edges)
+            rc0, rr0 = max(0, col0 - psf_px), max(0, row0 - psf_px)
+            rw, rh = min(W, col0 + w + psf_px) - rc0, min(H, row0 + h + psf_px) - rr0
+            cxm = centre[0] + (rc0 + rw / 2.0 - W / 2.0) * gsd
+            cym = centre[1] - (rr0 + rh / 2.0 - H / 2.0) * gsd
+            x_lo, x_hi = cxm - rw * gsd / 2 - halo, cxm + rw * gsd / 2 + halo
+            y_lo, y_hi = cym - rh * gsd / 2 - halo, cym + rh * gsd / 2 + halo
             cols = np.flatnonzero((info.x_m >= x_lo - dx) & (info.x_m <= x_hi + dx))
             rows = np.flatnonzero((info.y_m >= y_lo - dy) & (info.y_m <= y_hi + dy))
             if cols.size < 2 or rows.size < 2:
@@ -375,26 +384,44 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
                 raise SSMCInputError(f"tile {ix},{iy}'s DEM window ({win[1] - win[0]} x {win[3] - win[2]} "
                                      f"samples with the halo) is over the DEM budget of {max_dem_samples:,} "
                                      "samples per process: use more tiles", field="--tiles")
-            key_src = json.dumps({"scene": sc.hash, "px": [col0, row0, w, h], "image": [W, H], "gsd": gsd,
-                                  "halo": halo, "sky": sky, "window": win, "v": 1}, sort_keys=True)
-            key = "ssmc-tile-" + hashlib.sha256(key_src.encode()).hexdigest()[:24]
+            kd = {"scene": sc.hash, "px": [col0, row0, w, h], "image": [W, H], "gsd": gsd,
+                  "halo": halo, "sky": sky, "window": win, "v": 1}
+            if psf_px:
+                kd["render_px"] = [rc0, rr0, rw, rh]
+            key = "ssmc-tile-" + hashlib.sha256(json.dumps(kd, sort_keys=True).encode()).hexdigest()[:24]
             tiles_out.append(Tile(ix=ix, iy=iy, px=(col0, row0, w, h), centre_m=(float(cxm), float(cym)),
-                                  window=win, key=key))
+                                  window=win, key=key, render_px=(rc0, rr0, rw, rh)))
     return Plan(scene_hash=sc.hash, grid=(N, M), image_px=(W, H), tile_px=(w, h), gsd_m=float(gsd),
-                max_dem_samples=max_dem_samples,
+                max_dem_samples=max_dem_samples, psf_halo_px=psf_px,
                 centre_m=(float(centre[0]), float(centre[1])), bounds=(tuple(lo), tuple(hi)), halo_m=halo,
                 halo_parts=parts, sky_distance_m=sky, dem=info, tiles=tiles_out)
 
 
+def psf_halo_px(sc) -> int:
+    """Image pixels a tile renders beyond its own on each side so that the sensor PSF of its pixels
+    equals the untiled one: core.noise.psf_radius_px of the PSF with [sensor.noise] on and
+    mtf_nyquist set, else 0 (the noise draws need no halo: core.noise.pixel_words)."""
+    nz = sc["sensor"]["noise"]
+    if not nz["enabled"] or nz.get("mtf_nyquist") is None:
+        return 0
+    from .noise import psf_radius_px, psf_sigma_px
+    return psf_radius_px(psf_sigma_px(nz["mtf_nyquist"]))
+
+
 def tile_spec(plan: Plan, tile: Tile, scene_path, overrides, tiles_dir) -> dict:
-    """The JSON document a tile subprocess (blender.tile_render) renders from."""
+    """The JSON document a tile subprocess (blender.tile_render) renders from: it renders
+    `tile.render_px` (its pixels + the PSF's halo), draws the noise at those global pixel
+    coordinates (noise_origin) and keeps its own pixels (crop)."""
+    rc0, rr0, rw, rh = tile.render_px or tile.px
+    c0, r0, w, h = tile.px
     d = np.array(tile.centre_m) - np.array(plan.centre_m)
     lo = [plan.bounds[0][0] + d[0], plan.bounds[0][1] + d[1], plan.bounds[0][2]]
     hi = [plan.bounds[1][0] + d[0], plan.bounds[1][1] + d[1], plan.bounds[1][2]]
     return {"scene": str(Path(scene_path).resolve()), "overrides": overrides or {}, "key": tile.key,
             "name": tile.name, "tiles_dir": str(Path(tiles_dir).resolve()), "window": list(tile.window),
-            "resolution": [tile.px[2], tile.px[3]], "gsd_m": plan.gsd_m, "camera_bounds": [lo, hi],
-            "sky_max_distance_m": plan.sky_distance_m, "max_dem_samples": plan.max_dem_samples}
+            "resolution": [rw, rh], "gsd_m": plan.gsd_m, "camera_bounds": [lo, hi],
+            "sky_max_distance_m": plan.sky_distance_m, "max_dem_samples": plan.max_dem_samples,
+            "noise_origin": [rr0, rc0], "crop": [r0 - rr0, c0 - rc0, h, w] if (rw, rh) != (w, h) else None}
 
 
 def tile_done(tiles_dir, key) -> bool:
@@ -408,6 +435,7 @@ def run_tile(spec: dict) -> dict:
     t0 = time.perf_counter()
     if tile_done(spec["tiles_dir"], spec["key"]):
         return {"key": spec["key"], "skipped": True, "seconds": 0.0, "peak_rss_mb": None, "pid": os.getpid()}
+    mark_attempt(spec)
     cmd = [sys.executable, "-m", "ssmc_addon.blender.tile_render", json.dumps(spec)]
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
@@ -601,11 +629,6 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
     sc = load_scene(scene_path, overrides=ov_full)
     if not allow:
         sc.data["render"]["allow_large"] = False
-    if sc["sensor"]["noise"]["enabled"]:
-        raise SSMCInputError("sensor noise cannot be rendered with --tiles yet: each tile would draw its own "
-                             "noise from the seed and blur only to its own edges, so the mosaic would not "
-                             "equal the untiled render; render without --tiles, or set enabled = false",
-                             file=scene_path, entry="[sensor.noise]", field="enabled")
     t0 = time.perf_counter()
     plan = plan_tiles(sc, grid, max_dem_samples=max_dem_samples)
     sc.data["render"]["allow_large"] = allow
@@ -619,16 +642,21 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
             tiles_dir.mkdir(exist_ok=True)
             from .atomic import cleanup_stale_temps
             cleanup_stale_temps(tiles_dir)          # attempts of dead tile processes on this host
-            specs = {t.key: tile_spec(plan, t, scene_path, ov, tiles_dir) for t in plan.tiles}
+            attempts = run.dir / "attempts"      # this run's attempt marks: inside its private run folder,
+            attempts.mkdir()                     # removed with it on every path
+            specs = {t.key: dict(tile_spec(plan, t, scene_path, ov, tiles_dir), attempts_dir=str(attempts.resolve()))
+                     for t in plan.tiles}
             done0 = [t.key for t in plan.tiles if tile_done(tiles_dir, t.key)]
             todo = [t for t in plan.tiles if t.key not in done0]
-            prog = {"total": len(plan.tiles), "done": len(done0), "skipped": len(done0), "failed_attempts": 0,
-                    "started_utc": _utc(), "eta_s": None if todo else 0.0, "dashboard": client.dashboard_link, "tiles": {}}
+            log = ProgressLog(tiles_dir)
+            prog = {"run": log.name, "earlier_runs": log.earlier, "total": len(plan.tiles), "done": len(done0),
+                    "skipped": len(done0), "failed_attempts": 0, "status": "running", "started_utc": _utc(),
+                    "eta_s": None if todo else 0.0, "dashboard": client.dashboard_link, "tiles": {}}
             for k in done0:
                 prog["tiles"][k] = {"status": "done (earlier run)"}
             print(f"ssmc tiles: {len(done0)} of {len(plan.tiles)} tiles done already; {len(todo)} to render",
                   file=stream, flush=True)
-            atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
+            log.write(prog)
             import distributed
             futs = [client.submit(run_tile, specs[t.key], key=t.key, retries=TASK_RETRIES, pure=False)
                     for t in todo]
@@ -640,25 +668,72 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
                 except Exception as exc:
                     for f in futs:
                         f.cancel()
+                    n_all = sum(count_attempts(attempts, t.key) for t in todo)
+                    prog.update(status="failed", failed_utc=_utc(), error=str(exc)[:500],
+                                failed_attempts=n_all - sum(1 for t in todo if tile_done(tiles_dir, t.key)))
+                    log.write(prog)              # the history keeps the failed run and its attempts
                     raise RuntimeError(f"tile task {fut.key} failed after {TASK_RETRIES} retries: {exc}") from exc
                 n_new += 1
                 prog["done"] += 1
                 el = time.perf_counter() - t_start
                 left = len(todo) - n_new
                 prog["eta_s"] = round(el / n_new * left, 1)
+                n_att = count_attempts(attempts, res["key"])
                 prog["tiles"][res["key"]] = {"status": "done", "seconds": round(res["seconds"], 2),
-                                             "peak_rss_mb": res["peak_rss_mb"], "worker_pid": res["pid"]}
-                atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
-                print(f"ssmc tiles: {prog['done']}/{prog['total']} done, ETA {prog['eta_s']:.0f} s",
+                                             "peak_rss_mb": res["peak_rss_mb"], "worker_pid": res["pid"],
+                                             "attempts": n_att}
+                prog["failed_attempts"] += max(0, n_att - 1)
+                log.write(prog)
+                print(f"ssmc tiles: {prog['done']}/{prog['total']} done, ETA {prog['eta_s']:.0f} s"
+                      + (f", {prog['failed_attempts']} failed attempt(s) retried" if prog["failed_attempts"] else ""),
                       file=stream, flush=True)
             if len({t.key for t in plan.tiles if tile_done(tiles_dir, t.key)}) != len(plan.tiles):
                 raise RuntimeError("not every tile is done after the job")
+            prog["status"] = "done"
             prog["finished_utc"] = _utc()
             prog["seconds"] = round(time.perf_counter() - t0, 2)
             paths = write_mosaic(run, out, plan, sc, tiles_dir, prog, stream=stream)
-            atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
+            log.write(prog)
         written.update(paths)
     return paths
+
+
+class ProgressLog:
+    """The progress of one run of a tiled job: `tiles/progress/run-NNNN-<UTC>-<pid>.json`, created
+    exclusively by this run (NNNN = 1 + the runs before it, under OUT's lock) and rewritten atomically
+    by it only; the files of earlier runs are read (their names listed) and never written, so a
+    re-run adds to the history instead of replacing it."""
+
+    def __init__(self, tiles_dir):
+        self.dir = Path(tiles_dir) / PROGRESS_DIR
+        self.dir.mkdir(exist_ok=True)
+        self.earlier = sorted(p.name for p in self.dir.iterdir() if re.fullmatch(r"run-\d{4,}-.+\.json", p.name))
+        n = 1 + max((int(x.split("-")[1]) for x in self.earlier), default=0)
+        import datetime as dt
+        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        self.name = f"run-{n:04d}-{stamp}-{os.getpid()}.json"
+        self.path = self.dir / self.name
+        with open(self.path, "x", encoding="utf-8") as f:      # never an earlier run's file
+            f.write("{}\n")
+
+    def write(self, prog: dict) -> None:
+        from .atomic import atomic_write_json
+        atomic_write_json(self.path, prog)
+
+
+def mark_attempt(spec: dict) -> None:
+    """One attempt of a tile's task starts: an empty file `<key>.<pid>.<ns>` in the job run's attempt
+    folder (spec["attempts_dir"]), made by this worker process; `count_attempts` counts them."""
+    d = spec.get("attempts_dir")
+    if d:
+        with open(Path(d) / f"{spec['key']}.{os.getpid()}.{time.time_ns()}", "x"):
+            pass
+
+
+def count_attempts(attempts_dir, key) -> int:
+    """Attempts of the tile `key` started in this run (a killed worker's, a failed subprocess's and
+    the one that succeeded): attempts - 1 of a done tile failed."""
+    return sum(1 for p in Path(attempts_dir).iterdir() if p.name.startswith(key + "."))
 
 
 def _utc():

@@ -206,12 +206,8 @@ def test_item9_pixels_far_above_the_checked_brightness_do_not_crash_the_poisson_
 
 # --- item 13: noise with --tiles ---------------------------------------------------------------------
 
-def test_item13_noise_with_tiles_refused(tmp_path):
-    scene = write_scene(tmp_path, "[sensor.noise]\nenabled = true\n")
-    (tmp_path / "work").mkdir()
-    line = refused_without_trace(tmp_path, ["render", scene, "--out", tmp_path / "work" / "out", "--tiles", "2x2",
-                                            "--local-workers", "1"], scene, "[sensor.noise]", "'enabled'")
-    assert "--tiles" in line
+# (issue #30 item 4 lifted the refusal: noise now tiles; tests/core/test_tiles30_noise.py and
+# tests/render/test_tiles30_noise_tiles.py)
 
 
 # --- item 15: output paths checked first -------------------------------------------------------------
