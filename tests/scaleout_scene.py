@@ -6,6 +6,11 @@ from azimuth 80 deg at 15 deg elevation), a GeoTIFF class map on the same grid (
 east, 11 in the south), 1 m spacing, the camera's pixels = the DEM samples."""
 from __future__ import annotations
 
+import json
+import os
+import signal
+import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -44,3 +49,39 @@ samples = {samples}
 threads = 1
 {extra}""", encoding="utf-8")
     return folder / "scene.toml"
+
+
+def tile_processes(out):
+    """The tile bpy processes (blender.tile_render) of the job writing into `out`."""
+    import psutil
+    found = []
+    for p in psutil.process_iter(["pid", "ppid", "cmdline"]):
+        cl = p.info.get("cmdline") or []
+        if "ssmc_addon.blender.tile_render" in cl and any(str(out) in a for a in cl):
+            found.append(p.info)
+    return found
+
+
+def run_killing_one_worker(cmd, out, env, *, timeout=600):
+    """Run the tiled job `cmd` and SIGKILL the Dask worker of the first tile seen rendering (mid-tile).
+    Returns (completed process-like (returncode, stdout, stderr), killed worker pid, killed tile key)."""
+    job = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    killed = killed_key = None
+    t0 = time.monotonic()
+    while killed is None and job.poll() is None and time.monotonic() - t0 < 300:
+        if tile_processes(out):
+            time.sleep(0.5)                      # mid-tile: its bpy process is importing / rendering
+            procs = tile_processes(out)          # one still running now
+            if procs:
+                killed = procs[0]["ppid"]        # the Dask worker running this tile
+                killed_key = json.loads(procs[0]["cmdline"][-1])["key"]
+                os.kill(killed, signal.SIGKILL)
+        time.sleep(0.2)
+    stdout, stderr = job.communicate(timeout=timeout)
+    return subprocess.CompletedProcess(cmd, job.returncode, stdout, stderr), killed, killed_key
+
+
+def progress_runs(out):
+    """The tiled job's progress files (tiles/progress/run-*.json), oldest first: (name, document)."""
+    d = Path(out) / "tiles" / "progress"
+    return [(p.name, json.loads(p.read_text(encoding="utf-8"))) for p in sorted(d.iterdir())]

@@ -782,11 +782,12 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
     band_names = [b["name"] for b in meta0["bands"]]
     tif_name = Path(sc["output"]["exr"]).stem + ".tif"
     if W * H > (max_pixels or RENDER_BUDGET["pixels"]):
-        write_geotiff_streamed(run.staging / tif_name, plan, tiles_dir, band_names)
+        write_geotiff_streamed(run.staging / tif_name, plan, tiles_dir, band_names, workdir=run.dir)
         meta = _mosaic_meta(meta0, plan, sc, prog, tif_name)
         meta["files"] = {"geotiff": tif_name, "json": sc["output"]["json"]}
         meta["tiled"]["mosaic"] = (f"{W} x {H} px is over the {max_pixels or RENDER_BUDGET['pixels']:,} px an "
-                                   "in-memory mosaic may hold: GeoTIFF only (streamed, no overviews); "
+                                   "in-memory mosaic may hold: GeoTIFF only (streamed by windows, with "
+                                   "2x overviews as reduced-resolution IFDs); "
                                    "every channel is in the tiles' EXRs")
         (run.staging / sc["output"]["json"]).write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False)
                                                         + "\n", encoding="utf-8")
@@ -831,9 +832,35 @@ def _geotiff_georef(plan: Plan, band_names):
     return tags, desc
 
 
-def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names):
-    """The radiance GeoTIFF of `write_geotiff_mosaic` (no overviews) written from the tiles' EXRs
-    one 256-row band at a time: at most the render tiles of two tile rows are held in memory."""
+def _block_mean2(a: np.ndarray) -> np.ndarray:
+    """2 x 2 block mean of the finite values of (h, w, nb) (NaN where a block has none); an odd last
+    row / column is dropped (as the in-memory mosaic's overviews)."""
+    hh, ww = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2
+    b = a[:hh, :ww].reshape(hh // 2, 2, ww // 2, 2, -1)
+    ok = np.isfinite(b)
+    n = ok.sum(axis=(1, 3))
+    s = np.where(ok, b, 0.0).sum(axis=(1, 3), dtype=np.float64)
+    return np.where(n > 0, s / np.maximum(n, 1), np.nan).astype(np.float32)
+
+
+def overview_shapes(H: int, W: int, tile: int = GEOTIFF_TILE) -> list:
+    """(h, w) of each 2x overview level below (H, W): halved (floor) while the level is larger than
+    one tile and at least 2 px a side."""
+    out, h, w = [], H, W
+    while max(h, w) > tile and min(h, w) >= 2:
+        h, w = h // 2, w // 2
+        out.append((h, w))
+    return out
+
+
+def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, workdir=None):
+    """The radiance GeoTIFF of `write_geotiff_mosaic` written from the tiles' EXRs by windows: full
+    resolution one 256-row band at a time (at most the render tiles of two tile rows in memory),
+    then its 2x block-mean overviews as reduced-resolution IFDs (NewSubfileType 1: GDAL's internal
+    overviews), each computed from the level above one 256-row band at a time. The levels below full
+    resolution are spilled to float32 memory maps in `workdir` (a folder of this run, removed with
+    it; 1/3 of the image's bytes in all) as the full resolution streams past: memory is bounded by
+    the bands and the tile rows, not the image."""
     import tifffile
     W, H = plan.image_px
     nb = len(band_names)
@@ -841,6 +868,10 @@ def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names):
     w, h = plan.tile_px
     N = plan.grid[0]
     rows = {}
+    shapes = overview_shapes(H, W)
+    workdir = Path(workdir) if workdir is not None else Path(path).parent
+    maps = [np.lib.format.open_memmap(workdir / f"overview-{k + 1}.npy", mode="w+", dtype=np.float32,
+                                      shape=(sh[0], sh[1], nb)) for k, sh in enumerate(shapes)]
 
     def strip(iy):
         if iy not in rows:
@@ -853,25 +884,53 @@ def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names):
             rows[iy] = a
         return rows[iy]
 
-    def segments():
+    def tiles_of(band, width):
+        for c0 in range(0, width, T):
+            seg = np.full((T, T, nb), np.nan, np.float32)
+            blk = band[:, c0:c0 + T]
+            seg[:blk.shape[0], :blk.shape[1]] = blk
+            yield seg
+
+    def level0():
         for r0 in range(0, H, T):
             r1 = min(H, r0 + T)
-            band = np.full((T, W, nb), np.nan, np.float32)
+            band = np.full((r1 - r0, W, nb), np.nan, np.float32)
             for iy in range(r0 // h, (r1 - 1) // h + 1):
-                s = strip(iy)
+                s_ = strip(iy)
                 a0, a1 = max(r0, iy * h), min(r1, (iy + 1) * h)
-                band[a0 - r0:a1 - r0] = s[a0 - iy * h:a1 - iy * h]
+                band[a0 - r0:a1 - r0] = s_[a0 - iy * h:a1 - iy * h]
             for iy in [k for k in rows if (k + 1) * h <= r1]:
                 del rows[iy]                      # tile rows above the next band: done
-            for c0 in range(0, W, T):
-                seg = np.full((T, T, nb), np.nan, np.float32)
-                blk = band[:, c0:c0 + T]
-                seg[:, :blk.shape[1]] = blk
-                yield seg
+            if maps:                              # rows r0/2 .. of the first overview (T is even)
+                m = _block_mean2(band)
+                q0 = r0 // 2
+                q1 = min(maps[0].shape[0], q0 + m.shape[0])
+                maps[0][q0:q1] = m[:q1 - q0, :maps[0].shape[1]]
+            yield from tiles_of(band, W)
+
+    def level(k):                                 # overview k (1-based) from its memory map
+        src = maps[k - 1]
+        for r0 in range(0, src.shape[0], T):
+            band = np.asarray(src[r0:r0 + T])
+            if k < len(maps):                     # and the next one from these rows
+                m = _block_mean2(band)
+                q0 = r0 // 2
+                q1 = min(maps[k].shape[0], q0 + m.shape[0])
+                maps[k][q0:q1] = m[:q1 - q0, :maps[k].shape[1]]
+            yield from tiles_of(band, src.shape[1])
     tags, desc = _geotiff_georef(plan, band_names)
-    tifffile.imwrite(path, segments(), shape=(H, W, nb), dtype=np.float32, tile=(T, T), compression="zlib",
-                     photometric="minisblack", planarconfig="contig", metadata=None, extratags=tags,
-                     description=desc)
+    kw = dict(dtype=np.float32, tile=(T, T), compression="zlib", photometric="minisblack",
+              planarconfig="contig", metadata=None)
+    try:
+        with tifffile.TiffWriter(path, bigtiff=H * W * nb * 4 > 2 ** 31) as tw:
+            tw.write(level0(), shape=(H, W, nb), extratags=tags, description=desc, **kw)
+            for k, sh in enumerate(shapes, start=1):
+                tw.write(level(k), shape=(sh[0], sh[1], nb), subfiletype=1, **kw)
+    finally:
+        names = [m.filename for m in maps]
+        maps.clear()
+        for name in names:                        # this run's own spill files
+            Path(name).unlink(missing_ok=True)
 
 
 def write_geotiff_mosaic(path, radiance, plan: Plan, band_names):

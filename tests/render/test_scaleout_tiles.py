@@ -7,20 +7,18 @@ vertices with the same horizon search, so only float32 ray-origin rounding could
 bit-identical)."""
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
 from ssmc_addon.core.outputs import read_exr
 from ssmc_addon.core.paths import ROOT_DIR
-from tests.scaleout_scene import make_scene
+from tests.scaleout_scene import make_scene, progress_runs, run_killing_one_worker
 
 import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
-import psutil  # pinned test dependency
+import psutil  # noqa: F401  (pinned test dependency: tests.scaleout_scene.tile_processes)
 
 pytestmark = pytest.mark.slow
 N = 80
@@ -34,15 +32,6 @@ def _env():
     return dict(os.environ, PYTHONPATH=str(ROOT_DIR))
 
 
-def _tile_processes(out):
-    found = []
-    for p in psutil.process_iter(["pid", "ppid", "cmdline"]):
-        cl = p.info.get("cmdline") or []
-        if "ssmc_addon.blender.tile_render" in cl and any(str(out) in a for a in cl):
-            found.append(p.info)
-    return found
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiles")
@@ -50,28 +39,18 @@ def runs(tmp_path_factory):
     full = subprocess.run(_cmd(scene, d / "full"), capture_output=True, text=True, env=_env(), timeout=300)
     assert full.returncode == 0, full.stderr
     out = d / "tiled"
-    job = subprocess.Popen(_cmd(scene, out, "--tiles", "2x2", "--local-workers", "2"), stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True, env=_env())
-    killed = killed_key = None
-    t0 = time.monotonic()
-    while killed is None and job.poll() is None and time.monotonic() - t0 < 300:
-        if _tile_processes(out):
-            time.sleep(0.5)                      # mid-tile: its bpy process is importing / rendering
-            procs = _tile_processes(out)         # one still running now
-            if procs:
-                killed = procs[0]["ppid"]        # the Dask worker running this tile
-                killed_key = json.loads(procs[0]["cmdline"][-1])["key"]
-                os.kill(killed, signal.SIGKILL)
-        time.sleep(0.2)
-    stdout, stderr = job.communicate(timeout=600)
+    job, killed, killed_key = run_killing_one_worker(_cmd(scene, out, "--tiles", "2x2", "--local-workers", "2"),
+                                                     out, _env())
+    stderr = job.stderr
     assert job.returncode == 0, stderr
     assert killed is not None, "no tile process was seen to kill"
-    first = json.loads((out / "tiles" / "progress.json").read_text())
+    [(first_name, first)] = progress_runs(out)
+    first_bytes = (out / "tiles" / "progress" / first_name).read_bytes()
     rerun = subprocess.run(_cmd(scene, out, "--tiles", "2x2", "--local-workers", "2"), capture_output=True,
                            text=True, env=_env(), timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     return {"dir": d, "full": d / "full", "tiled": out, "stderr": stderr, "killed": killed, "killed_key": killed_key, "first": first,
-            "rerun": rerun.stderr}
+            "rerun": rerun.stderr, "first_name": first_name, "first_bytes": first_bytes}
 
 
 def test_tiled_equals_untiled_along_seams_with_shadows(runs):
@@ -104,14 +83,26 @@ def test_tiled_equals_untiled_along_seams_with_shadows(runs):
 
 def test_killed_worker_every_tile_once_and_rerun_skips(runs):
     tiles = runs["tiled"] / "tiles"
-    keys = sorted(p.name for p in tiles.iterdir() if p.is_dir())
+    keys = sorted(p.name for p in tiles.iterdir() if p.is_dir() and p.name != "progress")
     assert len(keys) == 4 and all(k.startswith("ssmc-tile-") for k in keys)          # no duplicate, none missing
     assert all((tiles / k / "render.json").is_file() for k in keys)
-    assert sorted(p.name for p in tiles.iterdir() if not p.is_dir()) == ["progress.json"]  # no partial attempt
+    assert sorted(p.name for p in tiles.iterdir() if not p.is_dir()) == []    # no partial attempt
     prog = runs["first"]
     assert prog["total"] == 4 and prog["done"] == 4 and prog["eta_s"] == 0.0 and prog["skipped"] == 0
-    # the killed worker's tile was rendered again by a live worker
+    assert prog["status"] == "done" and prog["earlier_runs"] == []
+    # the killed worker's tile was rendered again by a live worker, and its lost attempt counted
+    # (issue #30 item 5: failed_attempts was always 0)
     assert prog["tiles"][runs["killed_key"]]["worker_pid"] != runs["killed"]
+    assert prog["tiles"][runs["killed_key"]]["attempts"] >= 2 and prog["failed_attempts"] >= 1
+    assert prog["failed_attempts"] == sum(t["attempts"] - 1 for t in prog["tiles"].values())
+    # the re-run added its own progress file and left the first run's as it was (item 5: it was
+    # overwritten)
+    runs_now = progress_runs(runs["tiled"])
+    assert [n for n, _ in runs_now][0] == runs["first_name"] and len(runs_now) == 2
+    assert (tiles / "progress" / runs["first_name"]).read_bytes() == runs["first_bytes"]
+    second = runs_now[1][1]
+    assert second["earlier_runs"] == [runs["first_name"]] and second["skipped"] == 4 and second["failed_attempts"] == 0
+    assert runs_now[1][0].startswith("run-0002-") and runs["first_name"].startswith("run-0001-")
     assert "dashboard" in runs["stderr"] and "4/4 done" in runs["stderr"]
     assert "4 of 4 tiles done already" in runs["rerun"]
     assert not any(p.name.startswith(".ssmc") for p in runs["tiled"].iterdir())        # lock and run folder gone
