@@ -85,3 +85,28 @@ def progress_runs(out):
     """The tiled job's progress files (tiles/progress/run-*.json), oldest first: (name, document)."""
     d = Path(out) / "tiles" / "progress"
     return [(p.name, json.loads(p.read_text(encoding="utf-8"))) for p in sorted(d.iterdir())]
+
+
+def split_dem(src, folder, grid=(2, 2), *, buffer=2, skip=(), epsg=32616, nodata=None):
+    """Cut the GeoTIFF DEM `src` into grid[0] x grid[1] GeoTIFF tiles in `folder` (as lidar ships:
+    each tile with `buffer` samples of overlap into its neighbours; tiles (ix, iy) in `skip` left
+    out), on the source's grid. Returns the tile paths."""
+    from ssmc_addon.core.rasters import read_geotiff
+    z, g = read_geotiff(src)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ny, nx = z.shape
+    N, M = grid
+    out = []
+    for iy in range(M):
+        for ix in range(N):
+            if (ix, iy) in skip:
+                continue
+            r0, r1 = max(0, iy * ny // M - buffer), min(ny, (iy + 1) * ny // M + buffer)
+            c0, c1 = max(0, ix * nx // N - buffer), min(nx, (ix + 1) * nx // N + buffer)
+            p = folder / f"dem_{ix}_{iy}.tif"
+            write_geotiff(p, z[r0:r1, c0:c1], x_ul=g["x0"] - g["sx"] / 2 + c0 * g["sx"],
+                          y_ul=g["y0"] + g["sy"] / 2 - r0 * g["sy"], sx=g["sx"], sy=g["sy"], epsg=epsg,
+                          nodata=nodata, tile=(16, 16), compression="zlib")
+            out.append(p)
+    return out

@@ -325,6 +325,9 @@ def prepare(scene_cfg, *, dem=None, classmap=None) -> Prepared:
     except SSMCInputError:
         raise
     t = sc["terrain"]
+    roi_view = None
+    if not sc.flat and dem is None and (t.get("roi") is not None or _is_mosaic(t["dem"])):
+        dem, classmap, roi_view = _read_by_window(sc)      # a region of interest / a mosaic of tiles
     if sc.flat:
         dem = _flat_dem(t["flat_size_m"])
         classmap = None
@@ -370,10 +373,50 @@ def prepare(scene_cfg, *, dem=None, classmap=None) -> Prepared:
     cam = sc["camera"]
     to_view = view_vector(cam["view_zenith_deg"], cam["view_azimuth_deg"])
     gsd = cam["gsd_m"]
+    if roi_view is not None:
+        gsd = roi_view["gsd_m"]
     if gsd is None and cam["projection"] == "orthographic":
         gsd = default_gsd(cam, _dem_bounds(dem))
-    return Prepared(scene=sc, bands=bands, illumination=illum, library=lib, entries=entries, params=params,
+    prep = Prepared(scene=sc, bands=bands, illumination=illum, library=lib, entries=entries, params=params,
                     dem=dem, classmap=classmap, codes=codes, to_sun=to_sun, to_view=to_view, gsd_m=gsd)
+    if roi_view is not None:
+        prep.camera_bounds = roi_view["camera_bounds"]
+        prep.sky_max_distance_m = roi_view["sky_max_distance_m"]
+    return prep
+
+
+def _is_mosaic(dem) -> bool:
+    from ..core.demtiles import is_mosaic
+    return is_mosaic(dem)
+
+
+def _read_by_window(sc):
+    """[terrain] roi (a region of interest in the DEM's CRS) or a DEM given as a mosaic of tiles,
+    untiled: the job of one tile (core.scaleout.plan_tiles with a 1 x 1 grid: the ROI's samples, or
+    the DEM's valid box, and the halo of cast shadows and the sky search around them), read by
+    window. Returns (DEM window, class map window or None, view): the camera frames the ROI (the
+    tiled render's pixel grid), the image is the ROI at gsd_m ([camera] resolution set from it),
+    the horizon search is the plan's. Orthographic nadir, deferred (core.scaleout.check_camera)."""
+    from ..core.scaleout import plan_tiles, read_classmap_window, read_dem_window, tile_spec
+    t = sc["terrain"]
+    plan = plan_tiles(sc, (1, 1))
+    tile = plan.tiles[0]
+    dem = read_dem_window(t["dem"], tile.window)
+    cm = read_classmap_window(t["classmap"], tile.window, dem) if t["classmap"] is not None else None
+    from ..core.outputs import RENDER_BUDGET, describe_estimate, estimate_render
+    r = sc["render"]
+    est = estimate_render(*plan.image_px, len(sc["sensor"]["resolved_bands"]), r["samples"], threads=r["threads"],
+                          dn=sc["sensor"]["dn"]["enabled"], method="deferred")
+    if est["over"] and not r["allow_large"]:
+        raise SSMCInputError(f"the image of the region of interest, {plan.image_px[0]} x {plan.image_px[1]} px, is "
+                             f"over the render size budget ({describe_estimate(est)}; {RENDER_BUDGET}): render "
+                             "it with --tiles, or --allow-large", file=sc.path, entry="[terrain]",
+                             field="roi" if t.get("roi") is not None else "dem")
+    spec = tile_spec(plan, tile, sc.path, {}, ".")
+    sc.data["camera"]["resolution"] = [int(plan.image_px[0]), int(plan.image_px[1])]
+    sc.data["camera"]["gsd_m"] = float(plan.gsd_m)
+    return dem, cm, {"camera_bounds": tuple(tuple(float(v) for v in b) for b in spec["camera_bounds"]),
+                     "sky_max_distance_m": float(plan.sky_distance_m), "gsd_m": float(plan.gsd_m)}
 
 
 def build(prep: Prepared, bscene, *, progress=None):

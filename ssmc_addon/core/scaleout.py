@@ -106,7 +106,14 @@ class DEMInfo:
 
 
 def _dem_header(path):
+    """The DEM's header in core.rasters.read_geotiff's layout; a mosaic of tiles (core.demtiles: a
+    folder or list) carries its core.demtiles.MosaicDEM under "mosaic" (read_dem_window reads
+    through it)."""
+    from .demtiles import is_mosaic, open_mosaic
     from .rasters import read_geotiff
+    if is_mosaic(path):
+        m = open_mosaic(path)
+        return dict(m.header, mosaic=m)
     p = Path(path)
     if p.suffix.lower() not in (".tif", ".tiff"):
         raise SSMCInputError("a tiled render reads the DEM by window: it needs a GeoTIFF DEM "
@@ -129,7 +136,12 @@ def read_dem_window(path, window, g=None, *, nodata="hole", max_samples=None):
     if g is None:
         g = _dem_header(path)
     r0, r1, c0, c1 = window
-    raw, gw = read_geotiff(path, window=window, max_samples=max_samples or MAX_SAMPLES)
+    if g.get("mosaic") is not None:
+        from .demtiles import read_window
+        raw, gw = read_window(g["mosaic"], window, max_samples=max_samples or MAX_SAMPLES)
+        path = str(g["mosaic"])
+    else:
+        raw, gw = read_geotiff(path, window=window, max_samples=max_samples or MAX_SAMPLES)
     extra = dict(gw["extra"])
     unit = extra.get("linear_unit_m", 1.0)
     sx, sy = gw["sx"], gw["sy"]
@@ -215,7 +227,7 @@ def scan_dem(path, *, max_samples=SCAN_MAX_SAMPLES, progress=None) -> DEMInfo:
         raise SSMCInputError("every sample is nodata", file=path, entry="[terrain]", field="dem")
     xf, yf, ps, (cx, cy), _info = local_grid(crs=g["crs"], geographic=False, x0=g["x0"], y0=g["y0"],
                                              sx=g["sx"], sy=g["sy"], ny=ny, nx=nx, unit=unit)
-    return DEMInfo(path=str(path), shape=(ny, nx), x_m=xf[0].copy(), y_m=yf[:, 0].copy(),
+    return DEMInfo(path=str(g["mosaic"]) if g.get("mosaic") is not None else str(path), shape=(ny, nx), x_m=xf[0].copy(), y_m=yf[:, 0].copy(),
                    spacing_m=(float(ps[0]), float(ps[1])), z_range=(zmin, zmax),
                    valid_box=(rmin, rmax + 1, cmin, cmax + 1), crs=g["crs"], origin_src=(cx, cy),
                    unit_m=unit, georef={"x0": g["x0"], "y0": g["y0"], "sx": g["sx"], "sy": g["sy"]})
@@ -323,10 +335,15 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
     info = dem_info or scan_dem(t["dem"], progress=progress,
                                 **({"max_samples": max_dem_samples} if max_dem_samples else {}))
     W, H = sc["camera"]["resolution"]
-    r0, r1, c0, c1 = info.valid_box
+    roi = t.get("roi")
+    r0, r1, c0, c1 = info.valid_box if roi is None else roi_box(info, roi, file=sc.path)
     lo = np.array([info.x_m[c0], info.y_m[r1 - 1], info.z_range[0]])
     hi = np.array([info.x_m[c1 - 1], info.y_m[r0], info.z_range[1]])
     gsd = sc["camera"]["gsd_m"]
+    if roi is not None:        # the image: the ROI's samples at gsd (the DEM spacing by default)
+        gsd = gsd if gsd is not None else max(info.spacing_m)
+        W = max(1, round((c1 - c0) * info.spacing_m[0] / gsd))
+        H = max(1, round((r1 - r0) * info.spacing_m[1] / gsd))
     if gsd is None:            # blender.render.default_gsd at nadir: the terrain box fits the image
         gsd = max((hi[0] - lo[0]) / W, (hi[1] - lo[1]) / H)
     if max(info.spacing_m) < gsd * (1 - 1e-9):
@@ -338,8 +355,8 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
     lo, hi = lo.astype(np.float32).astype(float), hi.astype(np.float32).astype(float)
     centre = 0.5 * (lo + hi)
     relief = info.z_range[1] - info.z_range[0]
-    ny, nx = r1 - r0, c1 - c0
-    sky = sky_search_distance_m(relief, (ny, nx), info.spacing_m)
+    vb = info.valid_box           # the search's cap: the whole DEM's diagonal, also for a region of interest
+    sky = sky_search_distance_m(relief, (vb[1] - vb[0], vb[3] - vb[2]), info.spacing_m)
     elev = sc["sun"]["resolved_elevation_deg"]
     halo, parts = halo_m(relief, elev, sky, info.spacing_m)
     halo_px = halo / gsd
@@ -395,6 +412,27 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
                 max_dem_samples=max_dem_samples, psf_halo_px=psf_px,
                 centre_m=(float(centre[0]), float(centre[1])), bounds=(tuple(lo), tuple(hi)), halo_m=halo,
                 halo_parts=parts, sky_distance_m=sky, dem=info, tiles=tiles_out)
+
+
+def roi_box(info: DEMInfo, roi, *, file=None) -> tuple:
+    """(r0, r1, c0, c1): the DEM samples whose centres lie in the region of interest [xmin, ymin,
+    xmax, ymax] (the DEM's CRS units, [terrain] roi); at least 2 x 2 samples, inside the DEM's
+    extent (sample centres +- half a spacing), else SSMCInputError naming [terrain] roi."""
+    xs = info.origin_src[0] + info.x_m / info.unit_m
+    ys = info.origin_src[1] + info.y_m / info.unit_m
+    hx, hy = 0.5 * abs(xs[1] - xs[0]), 0.5 * abs(ys[1] - ys[0])
+    xmin, ymin, xmax, ymax = roi
+    ext = (xs.min() - hx, ys.min() - hy, xs.max() + hx, ys.max() + hy)
+    if xmin < ext[0] - 1e-9 * hx or ymin < ext[1] - 1e-9 * hy or xmax > ext[2] + 1e-9 * hx or ymax > ext[3] + 1e-9 * hy:
+        raise SSMCInputError(f"the region of interest {list(roi)} extends beyond the DEM ({ext[0]:.3f}, "
+                             f"{ext[1]:.3f}, {ext[2]:.3f}, {ext[3]:.3f} in its CRS)", file=file,
+                             entry="[terrain]", field="roi")
+    cols = np.flatnonzero((xs >= xmin) & (xs <= xmax))
+    rows = np.flatnonzero((ys >= ymin) & (ys <= ymax))
+    if cols.size < 2 or rows.size < 2:
+        raise SSMCInputError(f"the region of interest {list(roi)} holds {cols.size} x {rows.size} DEM samples: "
+                             "at least 2 x 2 are needed", file=file, entry="[terrain]", field="roi")
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
 
 def psf_halo_px(sc) -> int:

@@ -56,8 +56,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "description": Key((str,), "", "", "free text recorded in the metadata"),
     },
     "terrain": {
-        "dem": Key((str,), None, "path", "DEM file (GeoTIFF, .asc, .npz, 16-bit PNG), relative to the scene file",
-                   nullable=True),
+        "dem": Key((str, list), None, "path", "DEM file (GeoTIFF, .asc, .npz, 16-bit PNG), relative to the scene "
+                   "file; or a folder / list of GeoTIFF tiles read as one mosaic (core.demtiles)", nullable=True),
+        "roi": Key((list,), None, "DEM CRS units", "region of interest [xmin, ymin, xmax, ymax] in the DEM's "
+                   "CRS: the image covers the DEM samples inside it, read by window (plus the halo); "
+                   "[camera] resolution follows from it and gsd_m", nullable=True),
         "classmap": Key((str,), None, "path", "SSMC class map aligned with the DEM (optional)", nullable=True),
         "default_code": Key((int,), None, "SSMC code", "code for the whole DEM when there is no class map, "
                             "and the code of the flat plane", nullable=True, lo=0, hi=32767),
@@ -236,6 +239,8 @@ class Scene:
         d["terrain"]["classmap"] = self.file_hashes.get("terrain.classmap")
         d["sensor"]["srf_table"] = self.file_hashes.get("sensor.srf_table")
         d["render"].pop("allow_large", None)    # a permission, not an input: same pixels either way
+        if d["terrain"].get("roi") is None:
+            d["terrain"].pop("roi", None)       # no region of interest: the same hash as before the key
         if not d["sensor"].get("noise", {}).get("enabled"):
             d["sensor"].pop("noise", None)      # noise off: the same pixels and hash as before [sensor.noise]
         if d["render"].get("accuracy") is None:     # unset: the hash of scenes from before the key
@@ -421,10 +426,57 @@ def _resolve_file(rel, base_dir, file, section, key, hashes, hkey=None, *, dir_o
     return str(p)
 
 
+def _resolve_dem_mosaic(dem, base_dir, file, hashes):
+    """A [terrain] dem folder or list of GeoTIFF tiles (core.demtiles): absolute paths (a folder
+    stays a folder), fingerprinted into ``hashes`` by name, size and mtime (not content)."""
+    from .demtiles import fingerprint, tile_paths
+    if isinstance(dem, list):
+        out = []
+        for k, q in enumerate(dem):
+            if not isinstance(q, str):
+                raise _err(f"expected a path string, got {q!r}", file, "terrain", f"dem[{k}]")
+            p = Path(q).expanduser()
+            p = (p if p.is_absolute() else base_dir / p).resolve()
+            if not p.exists():
+                raise _err(f"file not found: {p}", file, "terrain", f"dem[{k}]")
+            out.append(str(p))
+        resolved = out
+    else:
+        resolved = str(dem)
+    try:
+        paths = tile_paths(resolved, file=file)
+    except SSMCInputError as exc:
+        raise _err(exc.message, file, "terrain", exc.field or "dem") from None
+    hashes["terrain.dem"] = fingerprint(paths)
+    return resolved
+
+
+def _check_roi(t, file):
+    roi = t.get("roi")
+    if roi is None:
+        return
+    if t["dem"] is None:
+        raise _err("a region of interest needs a DEM (set terrain.dem)", file, "terrain", "roi")
+    if (len(roi) != 4 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in roi)
+            or not all(math.isfinite(float(v)) for v in roi)):
+        raise _err(f"expected [xmin, ymin, xmax, ymax], four finite numbers in the DEM's CRS, got {roi!r}",
+                   file, "terrain", "roi")
+    if not (roi[0] < roi[2] and roi[1] < roi[3]):
+        raise _err(f"expected xmin < xmax and ymin < ymax, got {roi!r}", file, "terrain", "roi")
+    t["roi"] = [float(v) for v in roi]
+
+
 def _check_terrain(data, file, base_dir, hashes):
     t = data["terrain"]
-    if t["dem"] is not None:
+    if isinstance(t["dem"], list) or (isinstance(t["dem"], str) and _is_dir_input(t["dem"], base_dir)):
+        d = t["dem"]
+        if isinstance(d, str):
+            d = Path(d).expanduser()
+            d = str((d if d.is_absolute() else base_dir / d).resolve())
+        t["dem"] = _resolve_dem_mosaic(d, base_dir, file, hashes)
+    elif t["dem"] is not None:
         t["dem"] = _resolve_file(t["dem"], base_dir, file, "terrain", "dem", hashes)
+    _check_roi(t, file)
     if t["classmap"] is not None:
         if t["dem"] is None:
             raise _err("a class map needs a DEM (set terrain.dem)", file, "terrain", "classmap")
@@ -434,6 +486,11 @@ def _check_terrain(data, file, base_dir, hashes):
                    "or give terrain.dem", file, "terrain", "default_code")
     if t["dem"] is not None and t["classmap"] is None and t["default_code"] is None:
         raise _err("without a class map the DEM needs terrain.default_code", file, "terrain", "default_code")
+
+
+def _is_dir_input(rel, base_dir) -> bool:
+    p = Path(rel).expanduser()
+    return (p if p.is_absolute() else base_dir / p).is_dir()
 
 
 def _check_library(data, file, base_dir, hashes):
