@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ssmc_addon.core.atomic import atomic_write_bytes  # noqa: E402
-from tests.scaleout_scene import make_scene  # noqa: E402
+from tests.scaleout_scene import make_scene, progress_runs  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
 
@@ -59,7 +59,7 @@ def _job(scene, out, grid, workers):
     wall = time.perf_counter() - t
     if p.returncode != 0:
         raise SystemExit(f"tiled job failed: {p.stderr[-2000:]}")
-    prog = json.loads((Path(out) / "tiles" / "progress.json").read_text())
+    prog = progress_runs(out)[-1][1]              # this run's progress file (tiles/progress/run-*.json)
     tiles = list(prog["tiles"].values())
     return {"grid": grid, "workers": workers, "wall_s": round(wall, 2),
             "tile_s": [t["seconds"] for t in tiles], "tile_peak_rss_mb": [t["peak_rss_mb"] for t in tiles]}
