@@ -21,6 +21,17 @@ window, and a projection for 100 km x 100 km at 1 m.
    `core.scaleout.run_tiled(max_dem_samples = DEM samples / 4)`: the scan and every tile's window
    are held to the budget (a larger read is refused, so the run completing is the proof), and the
    peak RSS of every tile process is measured; equal to the untiled render of the same scene.
+6. (`--part area`, its own files benchmarks/results/bench_scaleout_area.{json,png}; issue #30) Wall
+   time against image area, 10 bands (preset multispectral), the tests/scaleout_scene.py scene at
+   1 m (2.6 m relief), each run a fresh `python -m ssmc_addon render` process: the raster method
+   (method auto: no Blender), the untiled Cycles deferred render (method deferred, 4 samples) and the
+   tiled Cycles path (2 x 2 tiles on a LocalCluster of 2 workers), side by side on this machine;
+   the peak RSS of each process (the render's; per tile process for the tiled path). Sizes are
+   chosen so that the run stays under ~15 min on this 2-core machine (`--quick`: fewer); the other
+   areas up to 64 Mpx are extrapolated by the least-squares line t = a + b x px fitted per method
+   (stated in the JSON). Then the projection for 100 km x 100 km at 1 m (10^10 px) in core-hours
+   from the raster method's fitted cost per pixel, at 10 bands and at 224 bands (the 224-band cost
+   per pixel measured at one size).
 Writes benchmarks/results/bench_scaleout.{json,png}.
 """
 from __future__ import annotations
@@ -166,14 +177,148 @@ def budget_render(n, tmp):
             "max_rel_diff_vs_untiled": worst}
 
 
+_RSS_LAUNCH = ("import resource, runpy, sys\n"
+               "sys.argv = ['ssmc_addon'] + sys.argv[1:]\n"
+               "try:\n    runpy.run_module('ssmc_addon', run_name='__main__')\n"
+               "finally:\n    print('SSMC_PEAK_RSS_MB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,"
+               " file=sys.stderr)\n")
+
+
+def _area_scene(tmp, n, method, bands="multispectral"):
+    scene = make_scene(tmp / f"{method}-{n}-{bands}", n=n, tile=(256, 256), extra=f'method = "{method}"\n')
+    scene.write_text(scene.read_text().replace('preset = "rgb"', f'preset = "{bands}"'), encoding="utf-8")
+    return scene
+
+
+def _timed_render(scene, out, *extra):
+    """Wall s and peak RSS (MB) of one `render` process (the CLI run in-process by a launcher that
+    prints its ru_maxrss), plus the tiled job's per-tile peak RSS."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    t = time.perf_counter()
+    p = subprocess.run([sys.executable, "-c", _RSS_LAUNCH, "render", str(scene), "--out", str(out), *extra],
+                       capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t
+    if p.returncode != 0:
+        raise SystemExit(f"render failed: {p.stderr[-2000:]}")
+    rss = [float(line.split()[1]) for line in p.stderr.splitlines() if line.startswith("SSMC_PEAK_RSS_MB")]
+    meta = json.loads((Path(out) / "render.json").read_text())
+    rec = {"wall_s": round(wall, 2), "peak_rss_mb": round(rss[-1], 1) if rss else None,
+           "method": meta["render"].get("method")}
+    if "tiled" in meta:
+        rec["tile_peak_rss_mb"] = [t["peak_rss_mb"] for t in meta["tiled"]["progress"]["tiles"].values()]
+        rec["tile_s"] = [t["seconds"] for t in meta["tiled"]["progress"]["tiles"].values()]
+    shutil.rmtree(out, ignore_errors=True)
+    return rec
+
+
+def _fit(points):
+    """Least-squares t = a + b px over [(px, t)] (a >= 0 clipped to 0 where negative)."""
+    px = np.array([p for p, _ in points], float)
+    ts = np.array([t for _, t in points], float)
+    (a, b), *_ = np.linalg.lstsq(np.stack([np.ones_like(px), px], axis=1), ts, rcond=None)
+    return {"a_s": float(max(a, 0.0)), "b_s_per_px": float(b), "points": len(points)}
+
+
+def area_chart(tmp, quick=False):
+    """Part 6 (module doc)."""
+    sizes = {"raster": [512, 1024, 2048] if not quick else [256, 512],
+             "deferred": [256, 512, 1024] if not quick else [128, 256],
+             "tiled": [256, 512] if not quick else [128]}
+    runs = {m: [] for m in sizes}
+    for m, ns in sizes.items():
+        for n in ns:
+            meth = "auto" if m == "raster" else "deferred"
+            scene = _area_scene(tmp, n, meth)
+            extra = ("--tiles", "2x2", "--local-workers", "2") if m == "tiled" else ()
+            print(f"area: {m} {n}x{n} px ...", flush=True)
+            rec = _timed_render(scene, tmp / f"o-{m}-{n}", *extra)
+            rec.update(n=n, px=n * n)
+            runs[m].append(rec)
+            print(f"  {rec['wall_s']} s, peak RSS {rec['peak_rss_mb']} MB ({rec['method']})", flush=True)
+    n224 = sizes["raster"][1]
+    print(f"area: raster {n224}x{n224} px, 224 bands ...", flush=True)
+    h = _timed_render(_area_scene(tmp, n224, "auto", "hyperspectral"), tmp / "o-h")
+    h.update(n=n224, px=n224 * n224, bands=224)
+    fits = {m: _fit([(r["px"], r["wall_s"]) for r in rs]) for m, rs in runs.items()}
+    areas = [1 << 20, 1 << 22, 1 << 24, 1 << 26]             # 1, 4, 16, 64 Mpx
+    table = {m: [{"px": a, "wall_s": round(fits[m]["a_s"] + fits[m]["b_s_per_px"] * a, 1),
+                  "measured": any(r["px"] == a for r in runs[m])} for a in areas] for m in runs}
+    r10 = next(r for r in runs["raster"] if r["n"] == n224)
+    per10 = fits["raster"]["b_s_per_px"]
+    per224 = per10 * (h["wall_s"] - fits["raster"]["a_s"]) / max(r10["wall_s"] - fits["raster"]["a_s"], 1e-9)
+    total_px = 1e10
+    proj = {"area": "100 km x 100 km at 1 m = 1e10 px",
+            "core_hours_10_bands": round(total_px * per10 / 3600, 1),
+            "core_hours_224_bands": round(total_px * per224 / 3600, 1),
+            "target_10_bands_core_hours": 10.0,
+            "per_px_s_10_bands": per10, "per_px_s_224_bands": per224,
+            "assumptions": [
+                "the raster method (no Blender process): the fitted cost per pixel b of t = a + b px over "
+                f"the measured sizes {sizes['raster']} px a side (one process, one thread, numpy, this "
+                "2-core machine shared with other work: pessimistic); the start-up a is paid once per task "
+                "and left out (tasks of >= 4 Mpx make it < 5 %)",
+                "224 bands: b scaled by the ratio of the 224-band to the 10-band wall time (minus a) at "
+                f"{n224} px a side, measured once",
+                "the test scene's relief (2.6 m): the horizon search and halo of a mountain DEM add the "
+                "far-field pyramid once and a halo of NEAR_POSTS per block (core.raster), not measured here",
+                "no noise ([sensor.noise] off), no DN; outputs streamed per block; I/O of the DEM and "
+                "outputs on a shared file system not contended; core-hours = 1 core per task"]}
+    return {"sizes": sizes, "runs": runs, "hyperspectral_224": h, "fits": fits, "table_1_to_64_mpx": table,
+            "projection": proj}
+
+
+def _area_main(args, tmp):
+    res = area_chart(tmp, quick=args.quick)
+    print(json.dumps(res["projection"], indent=1))
+    meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]),
+            "machine": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
+            "load_average": list(os.getloadavg()), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    write_results(OUT / "bench_scaleout_area.json", {"meta": meta, "results": res})
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    labels = {"raster": "raster method (no Blender)", "deferred": "untiled Cycles deferred",
+              "tiled": "tiled Cycles (2x2, 2 workers)"}
+    xs = np.geomspace(min(r["px"] for rs in res["runs"].values() for r in rs), 1 << 26, 50)
+    for m, rs in res["runs"].items():
+        f = res["fits"][m]
+        line, = ax[0].plot([r["px"] / 1e6 for r in rs], [r["wall_s"] for r in rs], "o", label=labels[m])
+        ax[0].plot(xs / 1e6, f["a_s"] + f["b_s_per_px"] * xs, "--", color=line.get_color(), lw=1)
+        ax[1].plot([r["px"] / 1e6 for r in rs], [r["peak_rss_mb"] for r in rs], "o-", color=line.get_color(),
+                   label=labels[m] + " (job process)")
+        if m == "tiled":
+            ax[1].plot([r["px"] / 1e6 for r in rs], [max(r["tile_peak_rss_mb"]) for r in rs], "s:",
+                       color=line.get_color(), label="tiled: per tile process")
+    for a in (1, 4, 16, 64):
+        ax[0].axvline(a, color="0.85", lw=0.8)
+    ax[0].set(xscale="log", yscale="log", xlabel="image area (Mpx, 10 bands)", ylabel="wall time (s)",
+              title="measured (dots), fit t = a + b px (dashed)")
+    ax[1].set(xscale="log", xlabel="image area (Mpx)", ylabel="peak RSS (MB)", title="memory per process")
+    ax[0].legend(fontsize=7)
+    ax[1].legend(fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write_bytes(OUT / "bench_scaleout_area.png", buf.getvalue())
+    print(f"wrote {OUT / 'bench_scaleout_area.json'} and {OUT / 'bench_scaleout_area.png'}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=160, help="image / DEM side of the tiled job (px = m)")
     ap.add_argument("--dem-n", type=int, default=8192, help="side of the DEM for the window-read test")
-    ap.add_argument("--part", choices=("all", "budget"), default="all",
-                    help="budget: only part 5, added to the saved results")
+    ap.add_argument("--part", choices=("all", "budget", "area"), default="all",
+                    help="budget: only part 5, added to the saved results; area: part 6, its own files")
+    ap.add_argument("--quick", action="store_true", help="area: smaller sizes (a smoke run)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="ssmc_bench_scaleout_"))
+    if args.part == "area":
+        try:
+            return _area_main(args, tmp)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     if args.part == "budget":
         try:
             res = budget_render(args.n, tmp)

@@ -35,7 +35,7 @@ def _env():
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiles")
-    scene = make_scene(d)
+    scene = make_scene(d, extra='method = "deferred"\n')    # Cycles untiled too ("auto": the raster method)
     full = subprocess.run(_cmd(scene, d / "full"), capture_output=True, text=True, env=_env(), timeout=300)
     assert full.returncode == 0, full.stderr
     out = d / "tiled"

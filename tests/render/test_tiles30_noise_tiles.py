@@ -2,7 +2,8 @@
 untiled render bit for bit, one Dask worker killed mid-tile: every draw is keyed by the pixel's
 global coordinates (core.noise.pixel_words) and each tile renders the PSF's halo (16 px here) and
 keeps its own pixels (core.scaleout.psf_halo_px). Before, the refusal read "sensor noise cannot be
-rendered with --tiles yet" (and the mosaic had differed in 98 % of pixels)."""
+rendered with --tiles yet" (and the mosaic had differed in 98 % of pixels). Both renders by the
+Cycles deferred method (method "auto" would render the untiled image by the raster method)."""
 import json
 import os
 import subprocess
@@ -18,7 +19,8 @@ from tests.scaleout_scene import make_scene, progress_runs, run_killing_one_work
 import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
 
 pytestmark = pytest.mark.slow
-NOISE = "[sensor.noise]\nenabled = true\nseed = 5\nsnr = 40.0\nread_noise_e = 3.0\nmtf_nyquist = 0.3\n"
+NOISE = ('method = "deferred"\n'
+         "[sensor.noise]\nenabled = true\nseed = 5\nsnr = 40.0\nread_noise_e = 3.0\nmtf_nyquist = 0.3\n")
 
 
 def _cmd(scene, out, *extra):

@@ -3,7 +3,8 @@ DEM given as a folder of GeoTIFF tiles (2 x 2, with 2 samples of overlap, as lid
 untiled (camera offset onto the ROI, the DEM read by window: the ROI + the halo) and tiled (2 x 2 on
 a local cluster), equals the same pixels of the untiled render of the whole DEM written as one file.
 Tolerance as tests/render/test_scaleout_tiles.py (1e-4 relative; the same point samples of the same
-mesh vertices with the same horizon search)."""
+mesh vertices with the same horizon search). Cycles deferred throughout (method "auto" would render
+the whole DEM by the raster method)."""
 import json
 import os
 import subprocess
@@ -41,7 +42,7 @@ def _same(a, b):
 
 
 def test_roi_of_a_tile_folder_untiled_and_tiled_equal_the_whole_render(tmp_path):
-    scene = make_scene(tmp_path, relief=0.5)          # halo 14.9 m: fits 24 px tiles
+    scene = make_scene(tmp_path, relief=0.5, extra='method = "deferred"\n')   # halo 14.9 m: fits 24 px tiles
     split_dem(tmp_path / "dem.tif", tmp_path / "lidar", grid=(2, 2), buffer=2)
     roi_scene = tmp_path / "roi.toml"
     roi_scene.write_text(scene.read_text().replace('dem = "dem.tif"', f'dem = "lidar"\n{ROI}'), encoding="utf-8")
