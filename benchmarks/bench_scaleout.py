@@ -261,8 +261,12 @@ def area_chart(tmp, quick=False):
                 f"{n224} px a side, measured once",
                 "the test scene's relief (2.6 m): the horizon search and halo of a mountain DEM add the "
                 "far-field pyramid once and a halo of NEAR_POSTS per block (core.raster), not measured here",
-                "no noise ([sensor.noise] off), no DN; outputs streamed per block; I/O of the DEM and "
-                "outputs on a shared file system not contended; core-hours = 1 core per task"]}
+                "the area cut into tasks of >= 4 Mpx (e.g. 2048^2 px), each a raster render of its window "
+                "plus halo (a tiled raster job: today core.scaleout tiles the Cycles path; the raster method "
+                "renders one grid per process, in Dask blocks); the halo's extra pixels (NEAR_POSTS + 2 "
+                "posts a side: a few % at 2048 px) and the mosaic writing are not counted",
+                "no noise ([sensor.noise] off), no DN; the DEM and outputs on a shared file system without "
+                "contention; core-hours = one core per task, one thread each"]}
     return {"sizes": sizes, "runs": runs, "hyperspectral_224": h, "fits": fits, "table_1_to_64_mpx": table,
             "projection": proj}
 
