@@ -308,11 +308,12 @@ def _quantise(L, dn):
     return i_min + (d / full) ** (1.0 / gamma) * (i_sat - i_min)
 
 
-#: Philox-4x64 blocks (4 x 64-bit words) per pixel and band: words 0-13 the uniform pairs of the
-#: PTRS attempts (7), word 14 the read noise, word 15 the inversion of a small mean
-PIXEL_BLOCKS = 4
+#: Philox-4x64 blocks (4 x 64-bit words) per pixel and band: words 0-5 the uniform pairs of the
+#: PTRS attempts (3), word 6 the read noise, word 7 the inversion of a small mean
+PIXEL_BLOCKS = 2
 PIXEL_WORDS = 4 * PIXEL_BLOCKS
-PTRS_ATTEMPTS = 7
+PTRS_ATTEMPTS = 3
+_W_READ, _W_SMALL = 6, 7
 #: mean electrons below which the shot noise is drawn by inverting the Poisson CDF at one uniform
 #: (above: Hoermann's transformed rejection PTRS, numpy's own method for lam >= 10)
 POISSON_INVERSION_MAX = 10.0
@@ -340,13 +341,46 @@ def _uniform(w) -> np.ndarray:
     return ((np.asarray(w) >> np.uint64(11)).astype(np.float64) + 0.5) * (2.0 ** -53)
 
 
-def poisson_from_words(lam, words, *, seed=0, band=0, rows=None, cols=None) -> np.ndarray:
-    """Poisson(lam) counts (float64), each pixel's from its own words (`pixel_words`, (..., 16)):
-    lam < POISSON_INVERSION_MAX by inverting the CDF at word 15; up to POISSON_LAM_MAX by PTRS
-    (Hoermann 1993, as numpy's Generator.poisson) on the uniform pairs of words 0-13, the first
-    accepted of PTRS_ATTEMPTS; a pixel whose attempts were all rejected (probability < 1e-6) by
-    numpy's Generator.poisson on a Philox stream keyed by (seed, band, its global row and column:
-    `rows`, `cols`); above POISSON_LAM_MAX Normal(lam, sqrt(lam)) at word 0. Exact Poisson draws."""
+def _poisson_invert(u, lam) -> np.ndarray:
+    """The Poisson(lam) quantile at u in (0, 1): the smallest k with CDF(k) >= u, found from the
+    mode k0 = floor(lam) (CDF(k0) = scipy.special.pdtr) by stepping the pmf recursion up or down
+    (a few standard deviations; vectorised over the pixels still moving)."""
+    from scipy.special import gammaln, pdtr
+    u = np.asarray(u, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    k = np.floor(lam)
+    out = np.zeros(lam.shape)
+    pos = lam > 0
+    if not pos.any():
+        return out
+    lp, kp, up = lam[pos], k[pos], u[pos]
+    F = pdtr(kp, lp)                                            # CDF(k0)
+    p = np.exp(-lp + kp * np.log(lp) - gammaln(kp + 1.0))       # pmf(k0)
+    down = up <= F                                               # the quantile is k0 or below
+    i = np.flatnonzero(down)
+    while i.size:                     # step down while CDF(k - 1) = F - p still reaches u
+        go = (kp[i] > 0) & (up[i] <= F[i] - p[i])
+        i = i[go]
+        F[i] -= p[i]
+        p[i] *= kp[i] / lp[i]
+        kp[i] -= 1.0
+    i = np.flatnonzero(~down)
+    while i.size:                     # step up until CDF(k) reaches u (terms of 1e-300 add nothing)
+        kp[i] += 1.0
+        p[i] *= lp[i] / kp[i]
+        F[i] += p[i]
+        i = i[(up[i] > F[i]) & (p[i] > 1e-300)]
+    out[pos] = kp
+    return out
+
+
+def poisson_from_words(lam, words) -> np.ndarray:
+    """Poisson(lam) counts (float64), each pixel's from its own words (`pixel_words`, (..., 8)):
+    lam < POISSON_INVERSION_MAX by inverting the CDF at word 7 (`_poisson_invert`); up to POISSON_LAM_MAX by PTRS
+    (Hoermann 1993, as numpy's Generator.poisson) on the uniform pairs of words 0-5, the first
+    accepted of PTRS_ATTEMPTS; a pixel whose attempts were all rejected (0.2-1.5 % of them, lam 2500
+    to 10) by inverting the CDF (`_poisson_invert`) at word 7, independent of words 0-5, so the
+    mixture is exactly Poisson; above POISSON_LAM_MAX Normal(lam, sqrt(lam)) at word 0."""
     from scipy.special import gammaln, ndtri
     lam = np.asarray(lam, dtype=np.float64)
     out = np.empty(lam.shape)
@@ -354,53 +388,35 @@ def poisson_from_words(lam, words, *, seed=0, band=0, rows=None, cols=None) -> n
     big = lam > POISSON_LAM_MAX
     mid = ~small & ~big
     if small.any():
-        lm = lam[small]
-        u = _uniform(words[small][:, 15])
-        k = np.zeros(lm.shape)
-        p = np.exp(-lm)
-        F = p.copy()
-        todo = u > F
-        j = 0
-        while todo.any():            # terms below 1e-30 of the total add nothing in float64
-            j += 1
-            p = p * lm / j
-            k[todo] += 1.0
-            F = F + p
-            todo &= (u > F) & (p > 1e-30)
-        out[small] = k
+        out[small] = _poisson_invert(_uniform(words[..., _W_SMALL][small]), lam[small])
     if mid.any():
         lm = lam[mid]
         w = words[mid]
-        slam, loglam = np.sqrt(lm), np.log(lm)
-        b = 0.931 + 2.53 * slam
-        a = -0.059 + 0.02483 * b
-        invalpha = 1.1239 + 1.1328 / (b - 3.4)
-        vr = 0.9277 - 3.6224 / (b - 2.0)
         res = np.zeros(lm.shape)
-        pending = np.ones(lm.shape, bool)
+        idx = np.arange(lm.size)                  # the pixels still pending, shrinking per attempt
         for j in range(PTRS_ATTEMPTS):
-            U = _uniform(w[:, 2 * j]) - 0.5
-            V = _uniform(w[:, 2 * j + 1])
+            l_ = lm[idx]
+            slam, loglam = np.sqrt(l_), np.log(l_)
+            b = 0.931 + 2.53 * slam
+            a = -0.059 + 0.02483 * b
+            invalpha = 1.1239 + 1.1328 / (b - 3.4)
+            vr = 0.9277 - 3.6224 / (b - 2.0)
+            U = _uniform(w[idx, 2 * j]) - 0.5
+            V = _uniform(w[idx, 2 * j + 1])
             us = 0.5 - np.abs(U)
-            k = np.floor((2.0 * a / us + b) * U + lm + 0.43)
-            quick = (us >= 0.07) & (V <= vr)
-            reject = (k < 0) | ((us < 0.013) & (V > us))
-            kk = np.maximum(k, 0.0)
-            slow = ~reject & (np.log(V) + np.log(invalpha) - np.log(a / (us * us) + b)
-                              <= -lm + kk * loglam - gammaln(kk + 1.0))
-            acc = pending & (quick | slow)
-            res[acc] = k[acc]
-            pending &= ~acc
-            if not pending.any():
+            k = np.floor((2.0 * a / us + b) * U + l_ + 0.43)
+            acc = (us >= 0.07) & (V <= vr)
+            rest = ~acc & (k >= 0) & ~((us < 0.013) & (V > us))
+            if rest.any():                        # the squeeze failed: the exact test
+                kk = k[rest]
+                acc[rest] = (np.log(V[rest]) + np.log(invalpha[rest]) - np.log(a[rest] / (us[rest] ** 2) + b[rest])
+                             <= -l_[rest] + kk * loglam[rest] - gammaln(kk + 1.0))
+            res[idx[acc]] = k[acc]
+            idx = idx[~acc]
+            if idx.size == 0:
                 break
-        if pending.any():
-            rr = np.asarray(rows)[mid][pending]
-            cc = np.asarray(cols)[mid][pending]
-            vals = []
-            for r, c, lv in zip(rr.tolist(), cc.tolist(), lm[pending].tolist()):
-                key = np.array([int(seed) | (1 << 62), (int(band) << 40) | int(r)], dtype=np.uint64)
-                vals.append(np.random.Generator(np.random.Philox(key=key, counter=int(c))).poisson(lv))
-            res[pending] = vals
+        if idx.size:                              # every attempt rejected: invert the CDF at word 7
+            res[idx] = _poisson_invert(_uniform(w[idx, _W_SMALL]), lm[idx])
         out[mid] = res
     if big.any():    # numpy's Poisson refuses lam > ~9.2e18: Normal(lam, sqrt(lam)), skewness < 1e-9
         lb = lam[big]
@@ -425,7 +441,6 @@ def apply(radiance, model: dict, *, progress=None, origin=(0, 0)) -> np.ndarray:
     sigma = model["psf_sigma_px"]
     ny, nx, nb = L.shape
     rows_per = max(1, DRAW_CHUNK_PX // max(1, nx))
-    cols = np.arange(c0, c0 + nx)
     for b in range(nb):
         if not model["applied"][b]:
             continue
@@ -438,10 +453,9 @@ def apply(radiance, model: dict, *, progress=None, origin=(0, 0)) -> np.ndarray:
         for i0 in range(0, ny, rows_per):
             i1 = min(ny, i0 + rows_per)
             w = pixel_words(seed, b, r0 + i0, c0, (i1 - i0, nx))
-            rr, cc = np.meshgrid(np.arange(r0 + i0, r0 + i1), cols, indexing="ij")
-            e[i0:i1] = poisson_from_words(lam[i0:i1], w, seed=seed, band=b, rows=rr, cols=cc)   # shot noise
+            e[i0:i1] = poisson_from_words(lam[i0:i1], w)                # shot noise (electrons)
             if model["read_noise_e"] > 0:
-                e[i0:i1] += model["read_noise_e"] * ndtri(_uniform(w[..., 14]))
+                e[i0:i1] += model["read_noise_e"] * ndtri(_uniform(w[..., _W_READ]))
         L[..., b] = e / k
         if progress is not None:
             progress((b + 1) / nb, f"noise: band {b + 1}/{nb}")

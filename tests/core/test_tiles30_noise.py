@@ -65,14 +65,14 @@ def test_a_window_with_the_psf_halo_equals_the_whole_image(keys):
     assert not np.array_equal(noise.apply(L[35:70, 45:90], m), whole[35:70, 45:90])
 
 
-@pytest.mark.parametrize("lam", [0.7, 4.0, 9.99, 10.0, 37.0, 2500.0])
+@pytest.mark.parametrize("lam", [0.7, 4.0, 9.99, 10.0, 11.5, 37.0, 2500.0])
 def test_shot_noise_counts_follow_the_poisson_pmf(lam):
     """40000 draws at one mean against scipy's Poisson pmf: chi-square over bins of >= 50 expected
     counts (the draws are fixed by the seed, so the test is deterministic; p > 1e-3), and the sample
     mean within 5 standard errors."""
     n = 40000
     w = noise.pixel_words(11, 0, 3, 0, (1, n))[0]
-    k = noise.poisson_from_words(np.full(n, lam), w, seed=11, band=0, rows=np.full(n, 3), cols=np.arange(n))
+    k = noise.poisson_from_words(np.full(n, lam), w)
     assert np.array_equal(k, np.round(k)) and k.min() >= 0
     assert abs(k.mean() - lam) < 5 * math.sqrt(lam / n)
     lo, hi = int(stats.poisson.ppf(1e-4, lam)), int(stats.poisson.isf(1e-4, lam))
@@ -125,3 +125,14 @@ def test_plan_renders_the_psf_halo_around_each_tile(tmp_path):
     off = S.plan_tiles(load_scene(make_scene(tmp_path / "off")), (2, 2))
     assert off.psf_halo_px == 0 and all(t.render_px == t.px for t in off.tiles)
     assert S.tile_spec(off, off.tiles[0], scene, {}, tmp_path / "tiles")["crop"] is None
+
+
+def test_poisson_inversion_is_scipys_quantile():
+    """The CDF inversion (small means and PTRS's rare fallback) against scipy.stats.poisson.ppf, the
+    independent quantile, at 20000 random (u, lam), lam up to 3000 and 0."""
+    from ssmc_addon.core.noise import _poisson_invert
+    rng = np.random.default_rng(3)
+    u, lam = rng.random(20000), rng.uniform(0.0, 3000.0, 20000)
+    lam[:50] = 0.0
+    lam[50:2000] = rng.uniform(0.0, 12.0, 1950)
+    np.testing.assert_array_equal(_poisson_invert(u, lam), stats.poisson.ppf(u, lam))
