@@ -20,12 +20,18 @@ this order, per band, to the bands the scene's `[sensor.noise] bands` names (def
 
 The variance the classifier uses (core.classify), in (W m^-2 sr^-1 um^-1)^2:
     var(L) = L / k + (read_noise_e / k)^2 + step(L)^2 / 12.
-Seeded (numpy PCG64 from `seed`): the same scene gives the same noisy pixels. The whole model, its
+Seeded and counter-based (`pixel_words`: numpy's Philox-4x64 keyed by (seed, band, global row),
+counter = global column): a pixel's noise depends on where it is in the whole image, not on the
+window it is computed in, and the PSF is a finite separable kernel (`psf_kernel`, radius
+`psf_radius_px`), so a tile with that halo equals the untiled image bit for bit (core.scaleout).
+(Before issue #30 the draws were one PCG64 stream over the image and the PSF an FFT filter: the
+noisy pixels of a given seed differ from those of earlier versions; the distribution is the same.) The whole model, its
 per-band coefficients and the seed go into render.json under "noise" (`describe`), so an image
 carries its own noise model.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -77,19 +83,70 @@ def psf_sigma_px(mtf_nyquist) -> float:
     return math.sqrt(-2.0 * math.log(m)) / math.pi
 
 
+#: radius (px) of the PSF's kernel at least (psf_radius_px): its response (`psf_response`) is exact
+#: at 0 and at Nyquist and within 1e-2 of the transfer function between (measured 8.6e-3 at MTF_N
+#: 0.3, 7.3e-3 at 0.6, 3.6e-3 at 0.05; tests/core/test_tiles30_noise.py)
+PSF_MIN_RADIUS_PX = 16
+#: quadrature points over 0..0.5 cycle/px for the kernel's taps
+_PSF_QUAD = 2048
+
+
+def psf_radius_px(sigma_px: float) -> int:
+    """Radius (px) of the PSF kernel of `blur`: the halo of pixels a tile needs around its own for
+    the PSF to equal the untiled one (core.scaleout): max(PSF_MIN_RADIUS_PX, ceil(6 sigma))."""
+    return max(PSF_MIN_RADIUS_PX, int(math.ceil(6.0 * float(sigma_px))))
+
+
+@functools.lru_cache(maxsize=64)
+def psf_kernel(sigma_px: float) -> tuple:
+    """The PSF's 1-D kernel taps k[-R..R] (R = psf_radius_px; the 2-D PSF is k x k, separable like
+    its transfer function exp(-2 pi^2 sigma^2 (fx^2 + fy^2))): the band-limited Gaussian
+    k[n] = 2 int_0^0.5 H(f) cos(2 pi f n) df (the inverse of the sampled transfer function, not the
+    sampled Gaussian, which aliases for sigma < 1 px), truncated at R and corrected by the
+    smallest change that makes its response exactly 1 at f = 0 (a constant stays constant) and
+    exactly MTF_N at Nyquist (the stated MTF). Computed with Python's math (the same taps on every
+    machine of a cluster)."""
+    s = float(sigma_px)
+    R = psf_radius_px(s)
+    m = _PSF_QUAD
+    fs = [0.5 * (j + 0.5) / m for j in range(m)]                 # midpoint rule over 0..0.5
+    Hs = [math.exp(-2.0 * math.pi ** 2 * s * s * f * f) for f in fs]
+    k = [2.0 * sum(h * math.cos(2.0 * math.pi * f * n) for f, h in zip(fs, Hs)) * (0.5 / m)
+         for n in range(R + 1)]
+    hn = math.exp(-2.0 * math.pi ** 2 * s * s * 0.25)
+    # response A(f) = k0 + 2 sum k_n cos(2 pi f n): constraints A(0) = 1, A(0.5) = hn; minimum-norm
+    # correction d_n = a + b (-1)^n (weights 1 for n = 0, 2 otherwise, as the taps enter A)
+    w = [1.0] + [2.0] * R
+    sg = [(-1.0) ** n for n in range(R + 1)]
+    e0 = 1.0 - sum(wi * ki for wi, ki in zip(w, k))
+    e1 = hn - sum(wi * si * ki for wi, si, ki in zip(w, sg, k))
+    s00 = sum(wi * wi for wi in w)
+    s01 = sum(wi * wi * si for wi, si in zip(w, sg))
+    det = s00 * s00 - s01 * s01
+    a = (e0 * s00 - e1 * s01) / det
+    b = (e1 * s00 - e0 * s01) / det
+    k = [ki + wi * (a + b * si) for ki, wi, si in zip(k, w, sg)]
+    return tuple(k[:0:-1] + k)
+
+
+def psf_response(sigma_px: float, f) -> np.ndarray:
+    """The kernel's response at frequencies f (cycle/px): k0 + 2 sum k_n cos(2 pi f n)."""
+    k = np.asarray(psf_kernel(sigma_px))
+    R = (k.size - 1) // 2
+    n = np.arange(-R, R + 1)
+    return np.cos(2.0 * np.pi * np.asarray(f, dtype=np.float64)[..., None] * n) @ k
+
+
 def blur(x, sigma_px: float) -> np.ndarray:
-    """x (ny, nx) through the Gaussian PSF of `psf_sigma_px`, applied as its transfer function
-    exp(-2 pi^2 sigma^2 f^2) in the discrete Fourier domain (a sampled Gaussian kernel of sigma < 1 px
-    would not give the stated MTF at Nyquist: it aliases); the image is padded by its edge values
-    (4 sigma + 2 px) so that the borders do not wrap round."""
+    """x (ny, nx) through the Gaussian PSF of `psf_sigma_px`: the separable kernel `psf_kernel`
+    (radius psf_radius_px), rows then columns, the image's edge values repeated beyond its border.
+    Each output pixel is the same arithmetic on its (2R+1)^2 neighbours wherever the image is cut:
+    a window with R px of halo around a part of the image gives that part's pixels bit for bit."""
+    from scipy.ndimage import correlate1d
     x = np.asarray(x, dtype=np.float64)
-    p = int(math.ceil(4.0 * sigma_px)) + 2
-    xp = np.pad(x, p, mode="edge")
-    fy = np.fft.fftfreq(xp.shape[0])[:, None]
-    fx = np.fft.rfftfreq(xp.shape[1])[None, :]
-    H = np.exp(-2.0 * math.pi ** 2 * sigma_px ** 2 * (fx ** 2 + fy ** 2))
-    y = np.fft.irfft2(np.fft.rfft2(xp) * H, s=xp.shape)
-    return y[p:p + x.shape[0], p:p + x.shape[1]]
+    k = np.asarray(psf_kernel(float(sigma_px)), dtype=np.float64)
+    y = correlate1d(x, k, axis=1, mode="nearest")
+    return correlate1d(y, k, axis=0, mode="nearest")
 
 
 def model_for(cfg: dict, bands, direct, *, dn=None, file=None) -> dict:
@@ -251,16 +308,139 @@ def _quantise(L, dn):
     return i_min + (d / full) ** (1.0 / gamma) * (i_sat - i_min)
 
 
-def apply(radiance, model: dict, *, progress=None) -> np.ndarray:
+#: Philox-4x64 blocks (4 x 64-bit words) per pixel and band: words 0-5 the uniform pairs of the
+#: PTRS attempts (3), word 6 the read noise, word 7 the inversion of a small mean
+PIXEL_BLOCKS = 2
+PIXEL_WORDS = 4 * PIXEL_BLOCKS
+PTRS_ATTEMPTS = 3
+_W_READ, _W_SMALL = 6, 7
+#: mean electrons below which the shot noise is drawn by inverting the Poisson CDF at one uniform
+#: (above: Hoermann's transformed rejection PTRS, numpy's own method for lam >= 10)
+POISSON_INVERSION_MAX = 10.0
+#: pixels per chunk of the draws (memory: PIXEL_WORDS x 8 B per pixel)
+DRAW_CHUNK_PX = 1 << 18
+
+
+def pixel_words(seed: int, band: int, row0: int, col0: int, shape) -> np.ndarray:
+    """The random words (ny, nx, PIXEL_WORDS) uint64 of the pixels rows row0.., columns col0.. of
+    the WHOLE image in band `band`: numpy's counter-based Philox-4x64 with key (seed, band << 40 |
+    global row) and counter = PIXEL_BLOCKS x global column (+ the block within the pixel). A pixel's
+    words depend on (seed, band, row, column) only, not on the window it is drawn in, so a tile
+    draws the untiled image's noise (core.scaleout)."""
+    ny, nx = shape
+    out = np.empty((ny, nx, PIXEL_WORDS), np.uint64)
+    start = (int(col0) * PIXEL_BLOCKS - 1) % (1 << 256)     # Philox increments before its first block
+    for i in range(ny):
+        key = np.array([int(seed), (int(band) << 40) | (int(row0) + i)], dtype=np.uint64)
+        out[i] = np.random.Philox(key=key, counter=start).random_raw(nx * PIXEL_WORDS).reshape(nx, PIXEL_WORDS)
+    return out
+
+
+def _uniform(w) -> np.ndarray:
+    """Doubles in (0, 1) from 64-bit words: the top 53 bits, + half a step."""
+    return ((np.asarray(w) >> np.uint64(11)).astype(np.float64) + 0.5) * (2.0 ** -53)
+
+
+def _poisson_invert(u, lam) -> np.ndarray:
+    """The Poisson(lam) quantile at u in (0, 1): the smallest k with CDF(k) >= u, found from the
+    mode k0 = floor(lam) (CDF(k0) = scipy.special.pdtr) by stepping the pmf recursion up or down
+    (a few standard deviations; vectorised over the pixels still moving)."""
+    from scipy.special import gammaln, pdtr
+    u = np.asarray(u, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    k = np.floor(lam)
+    out = np.zeros(lam.shape)
+    pos = lam > 0
+    if not pos.any():
+        return out
+    lp, kp, up = lam[pos], k[pos], u[pos]
+    F = pdtr(kp, lp)                                            # CDF(k0)
+    p = np.exp(-lp + kp * np.log(lp) - gammaln(kp + 1.0))       # pmf(k0)
+    down = up <= F                                               # the quantile is k0 or below
+    i = np.flatnonzero(down)
+    while i.size:                     # step down while CDF(k - 1) = F - p still reaches u
+        go = (kp[i] > 0) & (up[i] <= F[i] - p[i])
+        i = i[go]
+        F[i] -= p[i]
+        p[i] *= kp[i] / lp[i]
+        kp[i] -= 1.0
+    i = np.flatnonzero(~down)
+    while i.size:                     # step up until CDF(k) reaches u (terms of 1e-300 add nothing)
+        kp[i] += 1.0
+        p[i] *= lp[i] / kp[i]
+        F[i] += p[i]
+        i = i[(up[i] > F[i]) & (p[i] > 1e-300)]
+    out[pos] = kp
+    return out
+
+
+def poisson_from_words(lam, words) -> np.ndarray:
+    """Poisson(lam) counts (float64), each pixel's from its own words (`pixel_words`, (..., 8)):
+    lam < POISSON_INVERSION_MAX by inverting the CDF at word 7 (`_poisson_invert`); up to POISSON_LAM_MAX by PTRS
+    (Hoermann 1993, as numpy's Generator.poisson) on the uniform pairs of words 0-5, the first
+    accepted of PTRS_ATTEMPTS; a pixel whose attempts were all rejected (0.2-1.5 % of them, lam 2500
+    to 10) by inverting the CDF (`_poisson_invert`) at word 7, independent of words 0-5, so the
+    mixture is exactly Poisson; above POISSON_LAM_MAX Normal(lam, sqrt(lam)) at word 0."""
+    from scipy.special import gammaln, ndtri
+    lam = np.asarray(lam, dtype=np.float64)
+    out = np.empty(lam.shape)
+    small = lam < POISSON_INVERSION_MAX
+    big = lam > POISSON_LAM_MAX
+    mid = ~small & ~big
+    if small.any():
+        out[small] = _poisson_invert(_uniform(words[..., _W_SMALL][small]), lam[small])
+    if mid.any():
+        lm = lam[mid]
+        w = words[mid]
+        res = np.zeros(lm.shape)
+        idx = np.arange(lm.size)                  # the pixels still pending, shrinking per attempt
+        for j in range(PTRS_ATTEMPTS):
+            l_ = lm[idx]
+            slam, loglam = np.sqrt(l_), np.log(l_)
+            b = 0.931 + 2.53 * slam
+            a = -0.059 + 0.02483 * b
+            invalpha = 1.1239 + 1.1328 / (b - 3.4)
+            vr = 0.9277 - 3.6224 / (b - 2.0)
+            U = _uniform(w[idx, 2 * j]) - 0.5
+            V = _uniform(w[idx, 2 * j + 1])
+            us = 0.5 - np.abs(U)
+            k = np.floor((2.0 * a / us + b) * U + l_ + 0.43)
+            acc = (us >= 0.07) & (V <= vr)
+            rest = ~acc & (k >= 0) & ~((us < 0.013) & (V > us))
+            if rest.any():                        # the squeeze failed: the exact test
+                kk = k[rest]
+                acc[rest] = (np.log(V[rest]) + np.log(invalpha[rest]) - np.log(a[rest] / (us[rest] ** 2) + b[rest])
+                             <= -l_[rest] + kk * loglam[rest] - gammaln(kk + 1.0))
+            res[idx[acc]] = k[acc]
+            idx = idx[~acc]
+            if idx.size == 0:
+                break
+        if idx.size:                              # every attempt rejected: invert the CDF at word 7
+            res[idx] = _poisson_invert(_uniform(w[idx, _W_SMALL]), lm[idx])
+        out[mid] = res
+    if big.any():    # numpy's Poisson refuses lam > ~9.2e18: Normal(lam, sqrt(lam)), skewness < 1e-9
+        lb = lam[big]
+        out[big] = lb + np.sqrt(lb) * ndtri(_uniform(words[big][:, 0]))
+    return out
+
+
+def apply(radiance, model: dict, *, progress=None, origin=(0, 0)) -> np.ndarray:
     """The noisy at-sensor radiance (ny, nx, nb) for the resolved `model` (model_for); the input is
-    not changed. Bands not applied are returned as they are. Deterministic for a given seed."""
+    not changed. Bands not applied are returned as they are. `origin`: (row, column) of
+    radiance[0, 0] in the whole image. Every random draw is a function of (seed, band, global row,
+    global column) (`pixel_words`) and the PSF of a pixel a function of its (2R+1)^2 neighbours
+    (`blur`, R = psf_radius_px): a window of the image with R px of halo (clipped at the image's
+    edges) gives the untiled image's noisy pixels bit for bit (core.scaleout tiles)."""
+    from scipy.special import ndtri
     L = np.array(radiance, dtype=np.float64, copy=True)
     if not model["enabled"]:
         return L
-    rng = np.random.Generator(np.random.PCG64(int(model["seed"])))
+    seed = int(model["seed"])
+    r0, c0 = (int(v) for v in origin)
     k_all = np.asarray(model["electrons_per_radiance"], dtype=np.float64)
     sigma = model["psf_sigma_px"]
-    nb = L.shape[-1]
+    ny, nx, nb = L.shape
+    rows_per = max(1, DRAW_CHUNK_PX // max(1, nx))
     for b in range(nb):
         if not model["applied"][b]:
             continue
@@ -269,16 +449,13 @@ def apply(radiance, model: dict, *, progress=None) -> np.ndarray:
             x = blur(x, float(sigma))
         k = float(k_all[b])
         lam = np.maximum(x, 0.0) * k                                     # mean electrons
-        big = lam > POISSON_LAM_MAX
-        if not big.any():
-            e = rng.poisson(lam).astype(np.float64)                      # shot noise (electrons)
-        else:   # numpy's Poisson refuses lam > ~9.2e18 (a pixel far above the checked brightness,
-            # e.g. a large path radiance): there Normal(lam, sqrt(lam)), relative skewness < 1e-9
-            e = np.empty(lam.shape)
-            e[~big] = rng.poisson(lam[~big])
-            e[big] = lam[big] + np.sqrt(lam[big]) * rng.standard_normal(int(big.sum()))
-        if model["read_noise_e"] > 0:
-            e += rng.normal(0.0, model["read_noise_e"], size=e.shape)
+        e = np.empty(lam.shape)
+        for i0 in range(0, ny, rows_per):
+            i1 = min(ny, i0 + rows_per)
+            w = pixel_words(seed, b, r0 + i0, c0, (i1 - i0, nx))
+            e[i0:i1] = poisson_from_words(lam[i0:i1], w)                # shot noise (electrons)
+            if model["read_noise_e"] > 0:
+                e[i0:i1] += model["read_noise_e"] * ndtri(_uniform(w[..., _W_READ]))
         L[..., b] = e / k
         if progress is not None:
             progress((b + 1) / nb, f"noise: band {b + 1}/{nb}")

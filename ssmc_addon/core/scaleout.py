@@ -58,7 +58,8 @@ TASK_RETRIES = 3
 #: seconds to reach a scheduler before giving up (exit 2)
 CONNECT_TIMEOUT_S = 5
 TILES_DIR = "tiles"
-PROGRESS_NAME = "progress.json"
+#: one progress file per run of a job, `tiles/progress/run-NNNN-<UTC>-<pid>.json` (a re-run adds one)
+PROGRESS_DIR = "progress"
 GEOTIFF_TILE = 256
 DASK_PACKAGES = "dask==2026.11.0 distributed==2026.11.0"
 
@@ -105,7 +106,14 @@ class DEMInfo:
 
 
 def _dem_header(path):
+    """The DEM's header in core.rasters.read_geotiff's layout; a mosaic of tiles (core.demtiles: a
+    folder or list) carries its core.demtiles.MosaicDEM under "mosaic" (read_dem_window reads
+    through it)."""
+    from .demtiles import is_mosaic, open_mosaic
     from .rasters import read_geotiff
+    if is_mosaic(path):
+        m = open_mosaic(path)
+        return dict(m.header, mosaic=m)
     p = Path(path)
     if p.suffix.lower() not in (".tif", ".tiff"):
         raise SSMCInputError("a tiled render reads the DEM by window: it needs a GeoTIFF DEM "
@@ -128,7 +136,12 @@ def read_dem_window(path, window, g=None, *, nodata="hole", max_samples=None):
     if g is None:
         g = _dem_header(path)
     r0, r1, c0, c1 = window
-    raw, gw = read_geotiff(path, window=window, max_samples=max_samples or MAX_SAMPLES)
+    if g.get("mosaic") is not None:
+        from .demtiles import read_window
+        raw, gw = read_window(g["mosaic"], window, max_samples=max_samples or MAX_SAMPLES)
+        path = str(g["mosaic"])
+    else:
+        raw, gw = read_geotiff(path, window=window, max_samples=max_samples or MAX_SAMPLES)
     extra = dict(gw["extra"])
     unit = extra.get("linear_unit_m", 1.0)
     sx, sy = gw["sx"], gw["sy"]
@@ -214,7 +227,7 @@ def scan_dem(path, *, max_samples=SCAN_MAX_SAMPLES, progress=None) -> DEMInfo:
         raise SSMCInputError("every sample is nodata", file=path, entry="[terrain]", field="dem")
     xf, yf, ps, (cx, cy), _info = local_grid(crs=g["crs"], geographic=False, x0=g["x0"], y0=g["y0"],
                                              sx=g["sx"], sy=g["sy"], ny=ny, nx=nx, unit=unit)
-    return DEMInfo(path=str(path), shape=(ny, nx), x_m=xf[0].copy(), y_m=yf[:, 0].copy(),
+    return DEMInfo(path=str(g["mosaic"]) if g.get("mosaic") is not None else str(path), shape=(ny, nx), x_m=xf[0].copy(), y_m=yf[:, 0].copy(),
                    spacing_m=(float(ps[0]), float(ps[1])), z_range=(zmin, zmax),
                    valid_box=(rmin, rmax + 1, cmin, cmax + 1), crs=g["crs"], origin_src=(cx, cy),
                    unit_m=unit, georef={"x0": g["x0"], "y0": g["y0"], "sx": g["sx"], "sy": g["sy"]})
@@ -231,6 +244,8 @@ class Tile:
     centre_m: tuple               # (x, y) world metres of the tile image's centre
     window: tuple                 # (r0, r1, c0, c1) DEM rows / columns: the tile's ground + halo
     key: str
+    render_px: tuple = None       # (col0, row0, width, height) rendered: px + the PSF's halo, in the image
+    # (centre_m is the rendered image's centre)
 
     @property
     def name(self) -> str:
@@ -252,12 +267,14 @@ class Plan:
     dem: DEMInfo
     tiles: list
     max_dem_samples: int | None = None    # DEM budget per process (samples); None: core.rasters.MAX_SAMPLES
+    psf_halo_px: int = 0          # image pixels rendered around each tile for the sensor PSF (psf_halo_px)
 
     def to_dict(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if k not in ("dem", "tiles")}
         d["dem"] = {"path": self.dem.path, "shape": list(self.dem.shape), "spacing_m": list(self.dem.spacing_m),
                     "z_range_m": list(self.dem.z_range), "crs": self.dem.crs}
-        d["tiles"] = [{"name": t.name, "key": t.key, "px": list(t.px), "dem_window": list(t.window)}
+        d["tiles"] = [{"name": t.name, "key": t.key, "px": list(t.px), "dem_window": list(t.window),
+                       "rendered_px": list(t.render_px or t.px)}
                       for t in self.tiles]
         return d
 
@@ -321,10 +338,15 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
     info = dem_info or scan_dem(t["dem"], progress=progress,
                                 **({"max_samples": max_dem_samples} if max_dem_samples else {}))
     W, H = sc["camera"]["resolution"]
-    r0, r1, c0, c1 = info.valid_box
+    roi = t.get("roi")
+    r0, r1, c0, c1 = info.valid_box if roi is None else roi_box(info, roi, file=sc.path)
     lo = np.array([info.x_m[c0], info.y_m[r1 - 1], info.z_range[0]])
     hi = np.array([info.x_m[c1 - 1], info.y_m[r0], info.z_range[1]])
     gsd = sc["camera"]["gsd_m"]
+    if roi is not None:        # the image: the ROI's samples at gsd (the DEM spacing by default)
+        gsd = gsd if gsd is not None else max(info.spacing_m)
+        W = max(1, round((c1 - c0) * info.spacing_m[0] / gsd))
+        H = max(1, round((r1 - r0) * info.spacing_m[1] / gsd))
     if gsd is None:            # blender.render.default_gsd at nadir: the terrain box fits the image
         gsd = max((hi[0] - lo[0]) / W, (hi[1] - lo[1]) / H)
     if max(info.spacing_m) < gsd * (1 - 1e-9):
@@ -336,8 +358,8 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
     lo, hi = lo.astype(np.float32).astype(float), hi.astype(np.float32).astype(float)
     centre = 0.5 * (lo + hi)
     relief = info.z_range[1] - info.z_range[0]
-    ny, nx = r1 - r0, c1 - c0
-    sky = sky_search_distance_m(relief, (ny, nx), info.spacing_m)
+    vb = info.valid_box           # the search's cap: the whole DEM's diagonal, also for a region of interest
+    sky = sky_search_distance_m(relief, (vb[1] - vb[0], vb[3] - vb[2]), info.spacing_m)
     elev = sc["sun"]["resolved_elevation_deg"]
     halo, parts = halo_m(relief, elev, sky, info.spacing_m)
     halo_px = halo / gsd
@@ -349,13 +371,14 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
             raise SSMCInputError(f"a {N}x{M} grid does not divide the {W} x {H} px image into whole "
                                  "pixels (choose N dividing the width and M the height)", field="--tiles")
     w, h = W // N, H // M
+    psf_px = psf_halo_px(sc)
     if N * M > 1 and halo > min(w, h) * gsd:
         raise SSMCInputError(f"the halo ({halo:.1f} m: {parts['formula']}; shadow {parts['shadow_m']:.1f} m, "
                              f"sky search {sky:.1f} m) is larger than a tile ({w * gsd:.1f} x {h * gsd:.1f} m): "
                              "use fewer, larger tiles", field="--tiles")
     r = sc["render"]
     nb = len(sc["sensor"]["resolved_bands"])
-    est = estimate_render(w, h, nb, r["samples"], threads=r["threads"], dn=sc["sensor"]["dn"]["enabled"],
+    est = estimate_render(min(W, w + 2 * psf_px), min(H, h + 2 * psf_px), nb, r["samples"], threads=r["threads"], dn=sc["sensor"]["dn"]["enabled"],
                           method="deferred")
     if est["over"] and not r["allow_large"]:
         raise SSMCInputError(f"one tile is over the render size budget ({describe_estimate(est)}; "
@@ -365,10 +388,13 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
     for iy in range(M):
         for ix in range(N):
             col0, row0 = ix * w, iy * h
-            cxm = centre[0] + (col0 + w / 2.0 - W / 2.0) * gsd
-            cym = centre[1] - (row0 + h / 2.0 - H / 2.0) * gsd
-            x_lo, x_hi = cxm - w * gsd / 2 - halo, cxm + w * gsd / 2 + halo
-            y_lo, y_hi = cym - h * gsd / 2 - halo, cym + h * gsd / 2 + halo
+            # rendered: the tile's pixels + the PSF's halo (clipped at the image's edges)
+            rc0, rr0 = max(0, col0 - psf_px), max(0, row0 - psf_px)
+            rw, rh = min(W, col0 + w + psf_px) - rc0, min(H, row0 + h + psf_px) - rr0
+            cxm = centre[0] + (rc0 + rw / 2.0 - W / 2.0) * gsd
+            cym = centre[1] - (rr0 + rh / 2.0 - H / 2.0) * gsd
+            x_lo, x_hi = cxm - rw * gsd / 2 - halo, cxm + rw * gsd / 2 + halo
+            y_lo, y_hi = cym - rh * gsd / 2 - halo, cym + rh * gsd / 2 + halo
             cols = np.flatnonzero((info.x_m >= x_lo - dx) & (info.x_m <= x_hi + dx))
             rows = np.flatnonzero((info.y_m >= y_lo - dy) & (info.y_m <= y_hi + dy))
             if cols.size < 2 or rows.size < 2:
@@ -378,26 +404,65 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
                 raise SSMCInputError(f"tile {ix},{iy}'s DEM window ({win[1] - win[0]} x {win[3] - win[2]} "
                                      f"samples with the halo) is over the DEM budget of {max_dem_samples:,} "
                                      "samples per process: use more tiles", field="--tiles")
-            key_src = json.dumps({"scene": sc.hash, "px": [col0, row0, w, h], "image": [W, H], "gsd": gsd,
-                                  "halo": halo, "sky": sky, "window": win, "v": 1}, sort_keys=True)
-            key = "ssmc-tile-" + hashlib.sha256(key_src.encode()).hexdigest()[:24]
+            kd = {"scene": sc.hash, "px": [col0, row0, w, h], "image": [W, H], "gsd": gsd,
+                  "halo": halo, "sky": sky, "window": win, "v": 1}
+            if psf_px:
+                kd["render_px"] = [rc0, rr0, rw, rh]
+            key = "ssmc-tile-" + hashlib.sha256(json.dumps(kd, sort_keys=True).encode()).hexdigest()[:24]
             tiles_out.append(Tile(ix=ix, iy=iy, px=(col0, row0, w, h), centre_m=(float(cxm), float(cym)),
-                                  window=win, key=key))
+                                  window=win, key=key, render_px=(rc0, rr0, rw, rh)))
     return Plan(scene_hash=sc.hash, grid=(N, M), image_px=(W, H), tile_px=(w, h), gsd_m=float(gsd),
-                max_dem_samples=max_dem_samples,
+                max_dem_samples=max_dem_samples, psf_halo_px=psf_px,
                 centre_m=(float(centre[0]), float(centre[1])), bounds=(tuple(lo), tuple(hi)), halo_m=halo,
                 halo_parts=parts, sky_distance_m=sky, dem=info, tiles=tiles_out)
 
 
+def roi_box(info: DEMInfo, roi, *, file=None) -> tuple:
+    """(r0, r1, c0, c1): the DEM samples whose centres lie in the region of interest [xmin, ymin,
+    xmax, ymax] (the DEM's CRS units, [terrain] roi); at least 2 x 2 samples, inside the DEM's
+    extent (sample centres +- half a spacing), else SSMCInputError naming [terrain] roi."""
+    xs = info.origin_src[0] + info.x_m / info.unit_m
+    ys = info.origin_src[1] + info.y_m / info.unit_m
+    hx, hy = 0.5 * abs(xs[1] - xs[0]), 0.5 * abs(ys[1] - ys[0])
+    xmin, ymin, xmax, ymax = roi
+    ext = (xs.min() - hx, ys.min() - hy, xs.max() + hx, ys.max() + hy)
+    if xmin < ext[0] - 1e-9 * hx or ymin < ext[1] - 1e-9 * hy or xmax > ext[2] + 1e-9 * hx or ymax > ext[3] + 1e-9 * hy:
+        raise SSMCInputError(f"the region of interest {list(roi)} extends beyond the DEM ({ext[0]:.3f}, "
+                             f"{ext[1]:.3f}, {ext[2]:.3f}, {ext[3]:.3f} in its CRS)", file=file,
+                             entry="[terrain]", field="roi")
+    cols = np.flatnonzero((xs >= xmin) & (xs <= xmax))
+    rows = np.flatnonzero((ys >= ymin) & (ys <= ymax))
+    if cols.size < 2 or rows.size < 2:
+        raise SSMCInputError(f"the region of interest {list(roi)} holds {cols.size} x {rows.size} DEM samples: "
+                             "at least 2 x 2 are needed", file=file, entry="[terrain]", field="roi")
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+def psf_halo_px(sc) -> int:
+    """Image pixels a tile renders beyond its own on each side so that the sensor PSF of its pixels
+    equals the untiled one: core.noise.psf_radius_px of the PSF with [sensor.noise] on and
+    mtf_nyquist set, else 0 (the noise draws need no halo: core.noise.pixel_words)."""
+    nz = sc["sensor"]["noise"]
+    if not nz["enabled"] or nz.get("mtf_nyquist") is None:
+        return 0
+    from .noise import psf_radius_px, psf_sigma_px
+    return psf_radius_px(psf_sigma_px(nz["mtf_nyquist"]))
+
+
 def tile_spec(plan: Plan, tile: Tile, scene_path, overrides, tiles_dir) -> dict:
-    """The JSON document a tile subprocess (blender.tile_render) renders from."""
+    """The JSON document a tile subprocess (blender.tile_render) renders from: it renders
+    `tile.render_px` (its pixels + the PSF's halo), draws the noise at those global pixel
+    coordinates (noise_origin) and keeps its own pixels (crop)."""
+    rc0, rr0, rw, rh = tile.render_px or tile.px
+    c0, r0, w, h = tile.px
     d = np.array(tile.centre_m) - np.array(plan.centre_m)
     lo = [plan.bounds[0][0] + d[0], plan.bounds[0][1] + d[1], plan.bounds[0][2]]
     hi = [plan.bounds[1][0] + d[0], plan.bounds[1][1] + d[1], plan.bounds[1][2]]
     return {"scene": str(Path(scene_path).resolve()), "overrides": overrides or {}, "key": tile.key,
             "name": tile.name, "tiles_dir": str(Path(tiles_dir).resolve()), "window": list(tile.window),
-            "resolution": [tile.px[2], tile.px[3]], "gsd_m": plan.gsd_m, "camera_bounds": [lo, hi],
-            "sky_max_distance_m": plan.sky_distance_m, "max_dem_samples": plan.max_dem_samples}
+            "resolution": [rw, rh], "gsd_m": plan.gsd_m, "camera_bounds": [lo, hi],
+            "sky_max_distance_m": plan.sky_distance_m, "max_dem_samples": plan.max_dem_samples,
+            "noise_origin": [rr0, rc0], "crop": [r0 - rr0, c0 - rc0, h, w] if (rw, rh) != (w, h) else None}
 
 
 def tile_done(tiles_dir, key) -> bool:
@@ -411,6 +476,7 @@ def run_tile(spec: dict) -> dict:
     t0 = time.perf_counter()
     if tile_done(spec["tiles_dir"], spec["key"]):
         return {"key": spec["key"], "skipped": True, "seconds": 0.0, "peak_rss_mb": None, "pid": os.getpid()}
+    mark_attempt(spec)
     cmd = [sys.executable, "-m", "ssmc_addon.blender.tile_render", json.dumps(spec)]
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
@@ -604,11 +670,6 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
     sc = load_scene(scene_path, overrides=ov_full)
     if not allow:
         sc.data["render"]["allow_large"] = False
-    if sc["sensor"]["noise"]["enabled"]:
-        raise SSMCInputError("sensor noise cannot be rendered with --tiles yet: each tile would draw its own "
-                             "noise from the seed and blur only to its own edges, so the mosaic would not "
-                             "equal the untiled render; render without --tiles, or set enabled = false",
-                             file=scene_path, entry="[sensor.noise]", field="enabled")
     t0 = time.perf_counter()
     plan = plan_tiles(sc, grid, max_dem_samples=max_dem_samples)
     sc.data["render"]["allow_large"] = allow
@@ -622,16 +683,21 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
             tiles_dir.mkdir(exist_ok=True)
             from .atomic import cleanup_stale_temps
             cleanup_stale_temps(tiles_dir)          # attempts of dead tile processes on this host
-            specs = {t.key: tile_spec(plan, t, scene_path, ov, tiles_dir) for t in plan.tiles}
+            attempts = run.dir / "attempts"      # this run's attempt marks: inside its private run folder,
+            attempts.mkdir()                     # removed with it on every path
+            specs = {t.key: dict(tile_spec(plan, t, scene_path, ov, tiles_dir), attempts_dir=str(attempts.resolve()))
+                     for t in plan.tiles}
             done0 = [t.key for t in plan.tiles if tile_done(tiles_dir, t.key)]
             todo = [t for t in plan.tiles if t.key not in done0]
-            prog = {"total": len(plan.tiles), "done": len(done0), "skipped": len(done0), "failed_attempts": 0,
-                    "started_utc": _utc(), "eta_s": None if todo else 0.0, "dashboard": client.dashboard_link, "tiles": {}}
+            log = ProgressLog(tiles_dir)
+            prog = {"run": log.name, "earlier_runs": log.earlier, "total": len(plan.tiles), "done": len(done0),
+                    "skipped": len(done0), "failed_attempts": 0, "status": "running", "started_utc": _utc(),
+                    "eta_s": None if todo else 0.0, "dashboard": client.dashboard_link, "tiles": {}}
             for k in done0:
                 prog["tiles"][k] = {"status": "done (earlier run)"}
             print(f"ssmc tiles: {len(done0)} of {len(plan.tiles)} tiles done already; {len(todo)} to render",
                   file=stream, flush=True)
-            atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
+            log.write(prog)
             import distributed
             futs = [client.submit(run_tile, specs[t.key], key=t.key, retries=TASK_RETRIES, pure=False)
                     for t in todo]
@@ -643,25 +709,72 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
                 except Exception as exc:
                     for f in futs:
                         f.cancel()
+                    n_all = sum(count_attempts(attempts, t.key) for t in todo)
+                    prog.update(status="failed", failed_utc=_utc(), error=str(exc)[:500],
+                                failed_attempts=n_all - sum(1 for t in todo if tile_done(tiles_dir, t.key)))
+                    log.write(prog)              # the history keeps the failed run and its attempts
                     raise RuntimeError(f"tile task {fut.key} failed after {TASK_RETRIES} retries: {exc}") from exc
                 n_new += 1
                 prog["done"] += 1
                 el = time.perf_counter() - t_start
                 left = len(todo) - n_new
                 prog["eta_s"] = round(el / n_new * left, 1)
+                n_att = count_attempts(attempts, res["key"])
                 prog["tiles"][res["key"]] = {"status": "done", "seconds": round(res["seconds"], 2),
-                                             "peak_rss_mb": res["peak_rss_mb"], "worker_pid": res["pid"]}
-                atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
-                print(f"ssmc tiles: {prog['done']}/{prog['total']} done, ETA {prog['eta_s']:.0f} s",
+                                             "peak_rss_mb": res["peak_rss_mb"], "worker_pid": res["pid"],
+                                             "attempts": n_att}
+                prog["failed_attempts"] += max(0, n_att - 1)
+                log.write(prog)
+                print(f"ssmc tiles: {prog['done']}/{prog['total']} done, ETA {prog['eta_s']:.0f} s"
+                      + (f", {prog['failed_attempts']} failed attempt(s) retried" if prog["failed_attempts"] else ""),
                       file=stream, flush=True)
             if len({t.key for t in plan.tiles if tile_done(tiles_dir, t.key)}) != len(plan.tiles):
                 raise RuntimeError("not every tile is done after the job")
+            prog["status"] = "done"
             prog["finished_utc"] = _utc()
             prog["seconds"] = round(time.perf_counter() - t0, 2)
             paths = write_mosaic(run, out, plan, sc, tiles_dir, prog, stream=stream)
-            atomic_write_json(tiles_dir / PROGRESS_NAME, prog)
+            log.write(prog)
         written.update(paths)
     return paths
+
+
+class ProgressLog:
+    """The progress of one run of a tiled job: `tiles/progress/run-NNNN-<UTC>-<pid>.json`, created
+    exclusively by this run (NNNN = 1 + the runs before it, under OUT's lock) and rewritten atomically
+    by it only; the files of earlier runs are read (their names listed) and never written, so a
+    re-run adds to the history instead of replacing it."""
+
+    def __init__(self, tiles_dir):
+        self.dir = Path(tiles_dir) / PROGRESS_DIR
+        self.dir.mkdir(exist_ok=True)
+        self.earlier = sorted(p.name for p in self.dir.iterdir() if re.fullmatch(r"run-\d{4,}-.+\.json", p.name))
+        n = 1 + max((int(x.split("-")[1]) for x in self.earlier), default=0)
+        import datetime as dt
+        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        self.name = f"run-{n:04d}-{stamp}-{os.getpid()}.json"
+        self.path = self.dir / self.name
+        with open(self.path, "x", encoding="utf-8") as f:      # never an earlier run's file
+            f.write("{}\n")
+
+    def write(self, prog: dict) -> None:
+        from .atomic import atomic_write_json
+        atomic_write_json(self.path, prog)
+
+
+def mark_attempt(spec: dict) -> None:
+    """One attempt of a tile's task starts: an empty file `<key>.<pid>.<ns>` in the job run's attempt
+    folder (spec["attempts_dir"]), made by this worker process; `count_attempts` counts them."""
+    d = spec.get("attempts_dir")
+    if d:
+        with open(Path(d) / f"{spec['key']}.{os.getpid()}.{time.time_ns()}", "x"):
+            pass
+
+
+def count_attempts(attempts_dir, key) -> int:
+    """Attempts of the tile `key` started in this run (a killed worker's, a failed subprocess's and
+    the one that succeeded): attempts - 1 of a done tile failed."""
+    return sum(1 for p in Path(attempts_dir).iterdir() if p.name.startswith(key + "."))
 
 
 def _utc():
@@ -711,11 +824,13 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
     band_names = [b["name"] for b in meta0["bands"]]
     tif_name = Path(sc["output"]["exr"]).stem + ".tif"
     if W * H > (max_pixels or RENDER_BUDGET["pixels"]):
-        write_geotiff_streamed(run.staging / tif_name, plan, tiles_dir, band_names, bands=meta0["bands"])
+        write_geotiff_streamed(run.staging / tif_name, plan, tiles_dir, band_names, bands=meta0["bands"],
+                               workdir=run.dir)
         meta = _mosaic_meta(meta0, plan, sc, prog, tif_name)
         meta["files"] = {"geotiff": tif_name, "json": sc["output"]["json"]}
         meta["tiled"]["mosaic"] = (f"{W} x {H} px is over the {max_pixels or RENDER_BUDGET['pixels']:,} px an "
-                                   "in-memory mosaic may hold: GeoTIFF only (streamed, no overviews); "
+                                   "in-memory mosaic may hold: GeoTIFF only (streamed by windows, with "
+                                   "2x overviews as reduced-resolution IFDs); "
                                    "every channel is in the tiles' EXRs")
         from .stac import item, item_name
         stac_name = item_name(sc["output"]["json"])
@@ -801,10 +916,36 @@ def _geotiff_georef(plan: Plan, band_names, bands=None):
     return tags, desc
 
 
-def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, bands=None):
-    """The radiance GeoTIFF of a mosaic over the in-memory limit (samples contiguous, no overviews:
-    not a COG) written from the tiles' EXRs one 256-row band at a time: at most the render tiles of
-    two tile rows are held in memory."""
+def _block_mean2(a: np.ndarray) -> np.ndarray:
+    """2 x 2 block mean of the finite values of (h, w, nb) (NaN where a block has none); an odd last
+    row / column is dropped (as the in-memory mosaic's overviews)."""
+    hh, ww = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2
+    b = a[:hh, :ww].reshape(hh // 2, 2, ww // 2, 2, -1)
+    ok = np.isfinite(b)
+    n = ok.sum(axis=(1, 3))
+    s = np.where(ok, b, 0.0).sum(axis=(1, 3), dtype=np.float64)
+    return np.where(n > 0, s / np.maximum(n, 1), np.nan).astype(np.float32)
+
+
+def overview_shapes(H: int, W: int, tile: int = GEOTIFF_TILE) -> list:
+    """(h, w) of each 2x overview level below (H, W): halved (floor) while the level is larger than
+    one tile and at least 2 px a side."""
+    out, h, w = [], H, W
+    while max(h, w) > tile and min(h, w) >= 2:
+        h, w = h // 2, w // 2
+        out.append((h, w))
+    return out
+
+
+def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, bands=None, workdir=None):
+    """The radiance GeoTIFF of a mosaic over the in-memory limit (band descriptions from `bands`,
+    render.json's) written from the tiles' EXRs by windows: full
+    resolution one 256-row band at a time (at most the render tiles of two tile rows in memory),
+    then its 2x block-mean overviews as reduced-resolution IFDs (NewSubfileType 1: GDAL's internal
+    overviews), each computed from the level above one 256-row band at a time. The levels below full
+    resolution are spilled to float32 memory maps in `workdir` (a folder of this run, removed with
+    it; 1/3 of the image's bytes in all) as the full resolution streams past: memory is bounded by
+    the bands and the tile rows, not the image."""
     import tifffile
     W, H = plan.image_px
     nb = len(band_names)
@@ -812,6 +953,10 @@ def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, bands=Non
     w, h = plan.tile_px
     N = plan.grid[0]
     rows = {}
+    shapes = overview_shapes(H, W)
+    workdir = Path(workdir) if workdir is not None else Path(path).parent
+    maps = [np.lib.format.open_memmap(workdir / f"overview-{k + 1}.npy", mode="w+", dtype=np.float32,
+                                      shape=(sh[0], sh[1], nb)) for k, sh in enumerate(shapes)]
 
     def strip(iy):
         if iy not in rows:
@@ -824,23 +969,51 @@ def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, bands=Non
             rows[iy] = a
         return rows[iy]
 
-    def segments():
+    def tiles_of(band, width):
+        for c0 in range(0, width, T):
+            seg = np.full((T, T, nb), np.nan, np.float32)
+            blk = band[:, c0:c0 + T]
+            seg[:blk.shape[0], :blk.shape[1]] = blk
+            yield seg
+
+    def level0():
         for r0 in range(0, H, T):
             r1 = min(H, r0 + T)
-            band = np.full((T, W, nb), np.nan, np.float32)
+            band = np.full((r1 - r0, W, nb), np.nan, np.float32)
             for iy in range(r0 // h, (r1 - 1) // h + 1):
-                s = strip(iy)
+                s_ = strip(iy)
                 a0, a1 = max(r0, iy * h), min(r1, (iy + 1) * h)
-                band[a0 - r0:a1 - r0] = s[a0 - iy * h:a1 - iy * h]
+                band[a0 - r0:a1 - r0] = s_[a0 - iy * h:a1 - iy * h]
             for iy in [k for k in rows if (k + 1) * h <= r1]:
                 del rows[iy]                      # tile rows above the next band: done
-            for c0 in range(0, W, T):
-                seg = np.full((T, T, nb), np.nan, np.float32)
-                blk = band[:, c0:c0 + T]
-                seg[:, :blk.shape[1]] = blk
-                yield seg
+            if maps:                              # rows r0/2 .. of the first overview (T is even)
+                m = _block_mean2(band)
+                q0 = r0 // 2
+                q1 = min(maps[0].shape[0], q0 + m.shape[0])
+                maps[0][q0:q1] = m[:q1 - q0, :maps[0].shape[1]]
+            yield from tiles_of(band, W)
+
+    def level(k):                                 # overview k (1-based) from its memory map
+        src = maps[k - 1]
+        for r0 in range(0, src.shape[0], T):
+            band = np.asarray(src[r0:r0 + T])
+            if k < len(maps):                     # and the next one from these rows
+                m = _block_mean2(band)
+                q0 = r0 // 2
+                q1 = min(maps[k].shape[0], q0 + m.shape[0])
+                maps[k][q0:q1] = m[:q1 - q0, :maps[k].shape[1]]
+            yield from tiles_of(band, src.shape[1])
     tags, desc = _geotiff_georef(plan, band_names, bands)
-    tifffile.imwrite(path, segments(), shape=(H, W, nb), dtype=np.float32, tile=(T, T), compression="zlib",
-                     photometric="minisblack", planarconfig="contig", metadata=None, extratags=tags,
-                     description=desc)
+    kw = dict(dtype=np.float32, tile=(T, T), compression="zlib", photometric="minisblack",
+              planarconfig="contig", metadata=None)
+    try:
+        with tifffile.TiffWriter(path, bigtiff=H * W * nb * 4 > 2 ** 31) as tw:
+            tw.write(level0(), shape=(H, W, nb), extratags=tags, description=desc, **kw)
+            for k, sh in enumerate(shapes, start=1):
+                tw.write(level(k), shape=(sh[0], sh[1], nb), subfiletype=1, **kw)
+    finally:
+        names = [m.filename for m in maps]
+        maps.clear()
+        for name in names:                        # this run's own spill files
+            Path(name).unlink(missing_ok=True)
 
