@@ -342,9 +342,9 @@ def _uniform(w) -> np.ndarray:
 
 
 def _poisson_invert(u, lam) -> np.ndarray:
-    """The Poisson(lam) quantile at u in (0, 1): the smallest k with CDF(k) >= u, found from the
-    mode k0 = floor(lam) (CDF(k0) = scipy.special.pdtr) by stepping the pmf recursion up or down
-    (a few standard deviations; vectorised over the pixels still moving)."""
+    """The Poisson(lam) quantile at u in (0, 1) for small means: the smallest k with CDF(k) >= u,
+    found from the mode k0 = floor(lam) (CDF(k0) = scipy.special.pdtr) by stepping the pmf
+    recursion up or down (a few steps; vectorised over the pixels still moving)."""
     from scipy.special import gammaln, pdtr
     u = np.asarray(u, dtype=np.float64)
     lam = np.asarray(lam, dtype=np.float64)
@@ -374,12 +374,40 @@ def _poisson_invert(u, lam) -> np.ndarray:
     return out
 
 
+def _poisson_quantile(u, lam) -> np.ndarray:
+    """The Poisson(lam) quantile at u in (0, 1) for any mean (the rare PTRS fallback): from the
+    Cornish-Fisher guess lam + z sqrt(lam) + (z^2 - 1) / 6 (z = the normal quantile of u; within a
+    step or two of the answer), stepped with the CDF itself (scipy.special.pdtr) until
+    CDF(k - 1) < u <= CDF(k). (The pmf recursion loses all precision at lam ~ 1e14, and scipy's
+    continuous inverse pdtrik takes milliseconds there or fails.)"""
+    from scipy.special import ndtri, pdtr
+    u = np.asarray(u, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    z = ndtri(u)
+    k = np.maximum(np.floor(lam + z * np.sqrt(lam) + (z * z - 1.0) / 6.0), 0.0)
+    i = np.flatnonzero(pdtr(k, lam) < u)
+    for _ in range(10000):            # up: a step or two (bounded: CDF rounding at huge means)
+        if not i.size:
+            break
+        k[i] += 1.0
+        i = i[pdtr(k[i], lam[i]) < u[i]]
+    i = np.flatnonzero(k > 0)
+    i = i[pdtr(k[i] - 1.0, lam[i]) >= u[i]]
+    for _ in range(10000):            # down while the CDF one below still reaches u
+        if not i.size:
+            break
+        k[i] -= 1.0
+        i = i[(k[i] > 0)]
+        i = i[pdtr(k[i] - 1.0, lam[i]) >= u[i]]
+    return k
+
+
 def poisson_from_words(lam, words) -> np.ndarray:
     """Poisson(lam) counts (float64), each pixel's from its own words (`pixel_words`, (..., 8)):
     lam < POISSON_INVERSION_MAX by inverting the CDF at word 7 (`_poisson_invert`); up to POISSON_LAM_MAX by PTRS
     (Hoermann 1993, as numpy's Generator.poisson) on the uniform pairs of words 0-5, the first
     accepted of PTRS_ATTEMPTS; a pixel whose attempts were all rejected (0.2-1.5 % of them, lam 2500
-    to 10) by inverting the CDF (`_poisson_invert`) at word 7, independent of words 0-5, so the
+    to 10) by inverting the CDF (`_poisson_quantile`) at word 7, independent of words 0-5, so the
     mixture is exactly Poisson; above POISSON_LAM_MAX Normal(lam, sqrt(lam)) at word 0."""
     from scipy.special import gammaln, ndtri
     lam = np.asarray(lam, dtype=np.float64)
@@ -416,7 +444,7 @@ def poisson_from_words(lam, words) -> np.ndarray:
             if idx.size == 0:
                 break
         if idx.size:                              # every attempt rejected: invert the CDF at word 7
-            res[idx] = _poisson_invert(_uniform(w[idx, _W_SMALL]), lm[idx])
+            res[idx] = _poisson_quantile(_uniform(w[idx, _W_SMALL]), lm[idx])
         out[mid] = res
     if big.any():    # numpy's Poisson refuses lam > ~9.2e18: Normal(lam, sqrt(lam)), skewness < 1e-9
         lb = lam[big]

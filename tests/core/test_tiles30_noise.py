@@ -136,3 +136,11 @@ def test_poisson_inversion_is_scipys_quantile():
     lam[:50] = 0.0
     lam[50:2000] = rng.uniform(0.0, 12.0, 1950)
     np.testing.assert_array_equal(_poisson_invert(u, lam), stats.poisson.ppf(u, lam))
+    from ssmc_addon.core.noise import _poisson_quantile
+    np.testing.assert_array_equal(_poisson_quantile(u, lam), stats.poisson.ppf(u, lam))
+    # PTRS's fallback at huge means (the pmf recursion hung there): the quantile's definition,
+    # CDF(k - 1) < u <= CDF(k), with scipy's CDF (its ppf fails to NaN up there)
+    from scipy.special import pdtr
+    big = np.geomspace(1e4, 5e14, 2000)
+    k = _poisson_quantile(u[:2000], big)
+    assert np.all(pdtr(k, big) >= u[:2000]) and np.all(pdtr(k - 1.0, big) < u[:2000])
