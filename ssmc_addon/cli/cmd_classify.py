@@ -135,14 +135,8 @@ def _truth(img, spec, dem):
 
 
 def _progress(stream):
-    state = {"t": 0.0}
-
-    def cb(frac, msg):
-        now = time.perf_counter()
-        if now - state["t"] > 2.0 or frac >= 1.0:
-            state["t"] = now
-            print(f"ssmc classify: {msg} ({100 * frac:.0f} %)", file=stream, flush=True)
-    return cb
+    from .progress import throttled
+    return throttled(stream, "classify", percent=True)
 
 
 SAM_METHOD = ("spectral angle mapper: smallest angle between (y - L_path) / T and each candidate's ground radiance "

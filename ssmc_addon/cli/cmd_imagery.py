@@ -63,14 +63,8 @@ def add_arguments(parser) -> None:
 
 
 def _progress(stream):
-    state = {"t": 0.0}
-
-    def cb(frac, msg):
-        now = time.perf_counter()
-        if now - state["t"] > 2.0 or frac >= 1.0:
-            state["t"] = now
-            print(f"ssmc imagery: {msg}", file=stream, flush=True)
-    return cb
+    from .progress import throttled
+    return throttled(stream, "imagery")
 
 
 def _geo(dem):
