@@ -109,12 +109,77 @@ def speed(side):
     return out
 
 
+def _cost_one(img, cands, tables, snr, mixtures):
+    """(seconds, peak MiB) of one whole classify call (groups and priors included): the time without
+    tracing, then the peak of the traced allocations (tracemalloc: numpy's buffers included) of a
+    second, identical call."""
+    import tracemalloc
+    t = time.perf_counter()
+    C.classify(img, cands, snr=snr, tables=tables, mixtures=mixtures)
+    sec = time.perf_counter() - t
+    tracemalloc.start()
+    C.classify(img, cands, snr=snr, tables=tables, mixtures=mixtures)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return round(sec, 3), round(peak / 2 ** 20, 1)
+
+
+def cost(demo_exr, n_cands=(4, 8, 16), n_cands_scene=(4, 8, 16, 32)):
+    """Time and peak traced memory of classify with mixtures off and on, side by side: the first
+    calibration scene (SNR 100, noise seed 1100; n_cands_scene) and the demo render `demo_exr`
+    (`./ssmc demo`; it has no noise model: --snr 100; n_cands), with the first n of the 16 library
+    candidates (the pairs grow as n (n - 1) / 2); beyond 16 the library's entries again under codes
+    20000 + code (same parameters: the memory and work of n candidates, not their accuracy)."""
+    from ssmc_addon.core.library import load_library
+    lib = load_library()
+    out = []
+    cases = [("calibration scene 20251225", None)]
+    if demo_exr:
+        cases.append(("demo (" + str(demo_exr) + ")", demo_exr))
+    for name, path in cases:
+        if path is None:
+            img, frac, truth, majority = T.ridged_scene(20251225)
+            cands_all, _ = C.candidates_from_library(lib, img.bands)
+            tables = C._sky_tables(cands_all, img.h_function)
+            m = C.predict_hapke(img, cands_all, np.arange(truth.size), tables)
+            cols = [cands_all.codes.index(c) for c in T.SCENE_CODES]
+            clean = np.einsum("pk,pkb->pb", frac.reshape(-1, len(T.SCENE_CODES)), m[:, cols]).reshape(img.radiance.shape)
+            img = T._noisy((img, frac, truth, majority, cands_all, tables, clean), 100.0)
+            snr = None
+        else:
+            img = C.read_render(path)
+            cands_all, _ = C.candidates_from_library(lib, img.bands)
+            snr = 100.0
+        for n in (n_cands_scene if path is None else n_cands):
+            pool = dict(cands_all.params)
+            pool.update({20000 + c: p for c, p in cands_all.params.items()})
+            codes = sorted(pool)[:n] if n > len(cands_all.codes) else cands_all.codes[:n]
+            cands = C.Candidates(codes=codes, params={c: pool[c] for c in codes})
+            tables = C._sky_tables(cands, img.h_function) if np.any(img.sky > 0) else None
+            row = {"image": name, "valid_px": int(img.valid.sum()), "bands": len(img.bands), "candidates": n,
+                   "pairs": n * (n - 1) // 2}
+            for mix in (False, True):
+                sec, mib = _cost_one(img, cands, tables, snr, mix)
+                row[f"seconds_mixtures_{mix}"], row[f"peak_mib_mixtures_{mix}"] = sec, mib
+            out.append(row)
+            print("cost:", row, flush=True)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[20251225, 7310])
     ap.add_argument("--speed-side", type=int, default=128, help="side (px) of the speed image; 0: no speed run")
+    ap.add_argument("--cost-only", action="store_true", help="only the time / peak memory table (cost)")
+    ap.add_argument("--demo", default=None, metavar="EXR",
+                    help="the demo render's radiance.exr (./ssmc demo --out DIR) for the cost table")
     args = ap.parse_args(argv)
     res = {"command": "python benchmarks/bench_classify_calib.py " + " ".join(sys.argv[1:]), "scenes": []}
+    if args.cost_only:
+        res["cost"] = cost(args.demo)
+        res["load_average"] = [round(x, 2) for x in __import__("os").getloadavg()]
+        write_results(ROOT / "benchmarks" / "results" / "bench_classify_calib_cost.json", res)
+        return
     for seed in args.seeds:
         img, frac, truth, majority = T.ridged_scene(seed)
         from ssmc_addon.core.library import load_library
