@@ -162,23 +162,17 @@ def _right(r, truth):
     return ok
 
 
-def _calibration_failures(r, img, frac, truth, majority, alpha=ALPHA):
-    """(failures, rows): per confidence bin and data-defined subset (SUBSETS; module doc) the row
-    (subset, lo, hi, pixels, expected wrong, wrong), failing where the count is outside either
-    Poisson-binomial tail at `alpha`; and per bin the one-sided bound of the boundary pixels
-    ("boundary <= all", lo, hi, boundary pixels, expected wrong over all the bin's pixels, wrong
-    boundary pixels), failing where that count is in the upper tail."""
-    right = _right(r, truth)
-    conf = np.asarray(r.confidence, float)
-    use = img.valid & majority & (r.label != C.NODATA)
-    flagged = np.zeros(use.shape, bool) if r.mixed is None else np.asarray(r.mixed) >= 0.5
-    lit = np.asarray(img.sun_visibility) > 0
-    subs = dict(zip(SUBSETS, (use, use & flagged, use & ~flagged, use & lit, use & ~lit)))
-    boundary = use & (frac.max(-1) < 1.0)
+def _bin_failures(conf, right, subsets, boundary, alpha=ALPHA):
+    """(failures, rows): per confidence bin (BINS) and subset ({name: mask}) the row (subset, lo,
+    hi, pixels, expected wrong, wrong), failing where the count is outside either Poisson-binomial
+    tail at `alpha`; and, where `boundary` is a mask, per bin the one-sided bound of those pixels
+    ("boundary <= all", lo, hi, boundary pixels, expected wrong over all the bin's pixels of the
+    first subset, wrong boundary pixels), failing where that count is in the upper tail."""
     fails, rows = [], []
+    use = next(iter(subsets.values()))
     for k, (lo, hi) in enumerate(zip(BINS[:-1], BINS[1:])):
         in_bin = (conf >= lo) & ((conf <= hi) if k == len(BINS) - 2 else (conf < hi))
-        for name, sub in subs.items():
+        for name, sub in subsets.items():
             sel = sub & in_bin
             n = int(sel.sum())
             if not n:
@@ -189,6 +183,8 @@ def _calibration_failures(r, img, frac, truth, majority, alpha=ALPHA):
             rows.append(row)
             if le < alpha or ge < alpha:
                 fails.append(row)
+        if boundary is None:
+            continue
         sel = use & in_bin
         wrong_b = int(np.sum(boundary & in_bin & ~right))
         _le, ge = poisson_binomial_tails(1.0 - conf[sel], wrong_b)
@@ -198,6 +194,18 @@ def _calibration_failures(r, img, frac, truth, majority, alpha=ALPHA):
         if ge < alpha:
             fails.append(row)
     return fails, rows
+
+
+def _calibration_failures(r, img, frac, truth, majority, alpha=ALPHA):
+    """`_bin_failures` of a classify Result over the SUBSETS (module doc) and the boundary pixels'
+    bound."""
+    right = _right(r, truth)
+    conf = np.asarray(r.confidence, float)
+    use = img.valid & majority & (r.label != C.NODATA)
+    flagged = np.zeros(use.shape, bool) if r.mixed is None else np.asarray(r.mixed) >= 0.5
+    lit = np.asarray(img.sun_visibility) > 0
+    subs = dict(zip(SUBSETS, (use, use & flagged, use & ~flagged, use & lit, use & ~lit)))
+    return _bin_failures(conf, right, subs, use & (frac.max(-1) < 1.0), alpha)
 
 
 @pytest.mark.parametrize("noise_seed", NOISE_SEEDS)
@@ -243,6 +251,45 @@ def test_calibration_mixed_flag_and_priors(scene):
     assert min(pi[c] for c in SCENE_CODES) > max(p for c, p in pi.items() if c not in SCENE_CODES)
     assert abs(r.priors["mixture"] - sum(r.priors["pairs"])) < 1e-12
     assert abs(sum(r.priors["pure"]) + r.priors["mixture"] - 1.0) < 1e-9
+
+
+def test_calibration_truth_chosen_subset_is_not_calibrated_even_for_the_exact_posterior():
+    """Why the boundary pixels get a bound and not the two-tailed check (module doc): pixels drawn
+    from a known model whose exact posterior is the confidence pass the check over all pixels and
+    the bound, yet fail the two-tailed check inside the subset chosen by the truth (the mixtures).
+    One band, noise sd 0.05; classes at radiance 0, 1 and 0.5; each pixel pure (prior 0.3 each) or a
+    mixture of a pair (0.1 / 3 each) with the area fraction a of the pair's first class uniform; the
+    label is the majority class (a > 1/2: the first). The exact posterior of each label by dense
+    quadrature in a (trapezoid, 401 points per half: steps of 1/800 against the
+    likelihood's width in a of >= 0.05). A pure 0.5 pixel and a 50/50 mixture of 0
+    and 1 look alike: labelled 0.5 with confidence ~0.98, and always wrong inside the mixtures."""
+    from scipy.integrate import trapezoid
+    from scipy.stats import norm
+    rng = np.random.default_rng(20261224)
+    mu, sd, n = np.array([0.0, 1.0, 0.5]), 0.05, 20000
+    pairs = [(0, 1), (0, 2), (1, 2)]
+    hyp = rng.choice(6, size=n, p=[0.3, 0.3, 0.3] + [0.1 / 3] * 3)
+    a = rng.uniform(0.0, 1.0, n)
+    i = np.array([h if h < 3 else pairs[h - 3][0] for h in hyp])
+    j = np.array([h if h < 3 else pairs[h - 3][1] for h in hyp])
+    a = np.where(hyp < 3, 1.0, a)
+    y = a * mu[i] + (1 - a) * mu[j] + rng.normal(0.0, sd, n)
+    truth = np.where(a > 0.5, i, j)
+    mass = 0.3 * norm.pdf(y[:, None], mu[None, :], sd)                       # (n, 3) pure
+    for (p, q) in pairs:
+        for lo, hi, maj in ((0.5, 1.0, p), (0.0, 0.5, q)):
+            g = np.linspace(lo, hi, 401)
+            f = norm.pdf(y[:, None], g * mu[p] + (1 - g) * mu[q], sd)
+            mass[:, maj] += 0.1 / 3 * trapezoid(f, g, axis=1)
+    post = mass / mass.sum(1, keepdims=True)
+    label, conf = post.argmax(1), post.max(1)
+    right = label == truth
+    mixed = hyp >= 3
+    everything = np.ones(n, bool)
+    fails, rows = _bin_failures(conf, right, {"all": everything}, mixed)
+    assert not fails, (fails, rows)
+    fails, rows = _bin_failures(conf, right, {"truth-chosen mixtures": mixed}, None)
+    assert fails, rows
 
 
 def test_calibration_mixture_evidence_equals_quadrature_where_laplace_is_exact():
