@@ -56,7 +56,8 @@ def case(scene, snr, mixtures):
     rel_b, gap_b = _rel(conf, right, bnd)
     top = bnd & (conf >= 0.999)
     rep = C.accuracy_report(img, r, np.where(use, truth, C.NODATA))
-    return {"snr": snr, "mixtures": mixtures, "seconds": round(sec, 3), "groups": r.groups,
+    fails, _rows = T._calibration_failures(r, img, frac, truth, majority)
+    return {"calibration_check_failures": [list(f) for f in fails],"snr": snr, "mixtures": mixtures, "seconds": round(sec, 3), "groups": r.groups,
             "pixels": int(use.sum()), "boundary_pixels": int(bnd.sum()),
             "lenient": round(rep["all"]["overall_accuracy"], 4), "strict": round(rep["all"]["strict_accuracy"], 4),
             "mixture_prior": None if r.priors is None else round(r.priors["mixture"], 4),
@@ -197,6 +198,7 @@ def main(argv=None):
                 print(f"seed {seed} SNR {snr:g} mixtures {mix}: lenient {c['lenient']:.3f} strict {c['strict']:.3f} "
                       f"max gap all {c['max_gap_all']:.3f} boundary {c['max_gap_boundary']:.3f}; boundary conf>=0.999 "
                       f"{c['boundary_conf_ge_0999']['right']}/{c['boundary_conf_ge_0999']['pixels']} right; "
+                      f"test check failures {len(c['calibration_check_failures'])}; "
                       f"{c['seconds']:.2f} s", flush=True)
             entry["baselines"][str(snr)] = b = baselines(scene, snr)
             for name, v in b.items():
