@@ -36,7 +36,7 @@ mixture), and the check of the first version of this test (both tails inside tha
 does imply there is a bound: the wrong labels of boundary pixels in a bin are at most the wrong
 labels of all the bin's pixels, so their count must not exceed the upper tail of the bin's
 Poisson-binomial over all its pixels ("boundary <= all", one-sided). That is the issue's
-">= 0.999 on class boundaries are 74 % right", and the pure-candidate classifier fails it (30-44
+">= 0.999 on class boundaries are 74 % right", and the pure-candidate classifier fails it (32-55
 wrong where 0.03-0.04 are expected).
 
 Family-wise false-alarm rate: per case (scene x SNR x noise seed) 5 subsets x 7 bins x 2 tails + 7
