@@ -2,7 +2,8 @@
 (issue #28 items 4-6; docs/imagery.md).
 
 PRODUCT is a Landsat Level-1 product folder (band GeoTIFFs + MTL; core.imagery.read_landsat_l1:
-calibration, sun, date, band responses, atmosphere). Steps:
+calibration, sun, date, band responses, atmosphere; the sun at the DEM's centre, --sun product for
+the MTL's; the DEM co-registered to the image, --no-coregister to keep it as georeferenced). Steps:
 1. training classes: --training (GeoJSON polygons, or a class raster on the DEM grid) or, without
    it, the default strata of stated NDVI thresholds (core.imagefit.STRATA);
 2. per class, w per band and the shape parameters fitted jointly over its sunlit pixels
@@ -58,6 +59,12 @@ def add_arguments(parser) -> None:
                         help="extra library directory/file over the bundled one (with --with-library)")
     parser.add_argument("--no-refine-path-radiance", action="store_true",
                         help="keep the dark-object path radiance (no refinement by the terrain)")
+    parser.add_argument("--no-coregister", action="store_true",
+                        help="keep the DEM where its georeference puts it (default: its sub-pixel offset against "
+                             "the image is estimated and removed, core.imagery.estimate_dem_shift)")
+    parser.add_argument("--sun", choices=("dem_centre", "product"), default="dem_centre",
+                        help="the sun's position: at the DEM's centre and the scene time (core.solar; default) "
+                             "or the MTL's SUN_AZIMUTH / SUN_ELEVATION (the whole scene's centre)")
     parser.add_argument("--reference-incidence", type=float, default=None, metavar="DEG",
                         help="sun zenith of the terrain-normalised reflectance (default: the scene's); view nadir")
 
@@ -103,7 +110,8 @@ def _load_training(spec, dem, class_property, img):
 
 
 def imagery_run(product, dem_path, out, *, training=None, class_property=None, p_value=None, with_library=False,
-                library=(), refine_path=True, reference_incidence=None, stream=None) -> dict:
+                library=(), refine_path=True, reference_incidence=None, coregister=True, sun="dem_centre",
+                stream=None) -> dict:
     """The command (module doc). Returns {name: Path}."""
     from ..core import classify as C
     from ..core import goodness as G
@@ -125,7 +133,7 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
         reference_incidence = number(reference_incidence, Num(0.0, 90.0, hi_open=True, unit="deg"), file=None,
                                      field="--reference-incidence")
     dem = read_dem(dem_path)
-    img = read_landsat_l1(product, dem)
+    img = read_landsat_l1(product, dem, coregister=coregister, sun=sun)
     areas, auto = _load_training(training, dem, class_property, img)
     names = list(img.bands.names)
     ny, nx = img.shape
@@ -274,5 +282,6 @@ def _json_default(o):
 def run(args) -> int:
     imagery_run(args.product, args.dem, args.out, training=args.training, class_property=args.class_property,
                 p_value=args.p_value, with_library=args.with_library, library=args.library,
-                refine_path=not args.no_refine_path_radiance, reference_incidence=args.reference_incidence)
+                refine_path=not args.no_refine_path_radiance, reference_incidence=args.reference_incidence,
+                coregister=not args.no_coregister, sun=args.sun)
     return 0

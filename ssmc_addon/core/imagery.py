@@ -41,7 +41,17 @@ model, the sun zenith (deg), normal Z, position X/Y (m, local). `Image.meta` rec
 used: "format" ("landsat-l1" | "reflectance-stack"), "product" (the parsed table), "calibration"
 per band, "atmosphere" (core.atmosphere.band_atmosphere's record: each value and its source),
 "srf" (core.srf's record, with the bands truncated to the library's range and the warnings),
-"nodata" (pixels per band), "bands_resampled" (method, CRSs, coverage), "geometry", "warnings".
+"nodata" (pixels per band), "bands_resampled" (method, CRSs, coverage), "geometry", "warnings",
+and with coregister=True "coregistration".
+
+**Co-registration of the DEM to the image** (`coregister=True`; the `imagery` command's default):
+a band on the DEM's grid can still be offset from it by a fraction of a pixel (Level-1
+geolocation, a half-pixel convention slip when the DEM was resampled). `estimate_dem_shift`
+finds the DEM shift that maximises the correlation of the radiance with cos i on a dense
+vegetated cover (shaded-relief matching) and `shift_dem` resamples the elevation by it (cubic
+B-spline); the geometry is then recomputed, the record (shift in pixels and metres, the
+correlations before and after) kept in meta["coregistration"]. On the shared Landsat 5 scene:
+-0.35 rows, -0.72 columns (the DEM's relief lies 22 m east and 10 m south of the image's).
 
 Checks on real input (item 7; SSMCInputError naming the file and the field, i.e. exit 2 on the
 command line): an MTL without END (truncated), an unclosed or mismatched GROUP, a line that is
@@ -549,12 +559,126 @@ def _finish_image(*, dem, planes, names, bandset, srf_rec, full_bands, sun_az, s
                  truth=None, source=str(source), meta=meta)
 
 
+# --- co-registration of the DEM to the image --------------------------------------------------------
+
+#: the largest DEM-to-image offset searched, pixels (each axis): 60 m at 30 m, twice the Landsat
+#: Level-1 geolocation accuracy of the era and above any half-pixel convention slip
+COREG_MAX_SHIFT_PX = 2.0
+#: the pixels the offset is estimated on: sunlit, NDVI of the flat reflectance above this (one dense
+#: cover, the forest stratum's threshold core.imagefit.STRATA: across covers the radiance's own
+#: pattern, e.g. water in the valleys, pulls the correlation's optimum away from the terrain's)
+COREG_NDVI = 0.80
+#: fewest such pixels (fewer: no shift is estimated, said in the record)
+COREG_MIN_PIXELS = 2000
+#: an estimated shift smaller than this (pixels, both axes) is not applied
+COREG_MIN_SHIFT_PX = 0.05
+#: resampling of the shifted DEM: cubic B-spline (scipy.ndimage order 3) of the elevation
+COREG_ORDER = 3
+
+
+def shift_dem(dem, shift_px, *, order=COREG_ORDER):
+    """A copy of `dem` whose elevation at cell (r, c) is the DEM's at (r - dr, c - dc) (shift_px =
+    (dr, dc) pixels, rows down, columns right; scipy.ndimage.shift's convention), resampled by a
+    cubic B-spline (NaN samples filled from their nearest neighbour for the spline, NaN again
+    after); cells whose source lies outside the grid are NaN (no elevation there). Same grid and
+    georeference; the shift is recorded in georef["coregistration_shift_px"]."""
+    import dataclasses
+
+    from scipy import ndimage
+    dr, dc = (float(v) for v in shift_px)
+    z = np.asarray(dem.elevation_m, np.float64)
+    nan = ~np.isfinite(z)
+    if nan.all():
+        return dem
+    if nan.any():
+        ii = ndimage.distance_transform_edt(nan, return_distances=False, return_indices=True)
+        zf = z[tuple(ii)]
+    else:
+        zf = z
+    out = ndimage.shift(zf, (dr, dc), order=order, mode="nearest")
+    hole = ndimage.shift(nan.astype(np.float64), (dr, dc), order=1, mode="constant", cval=1.0) > 0.0
+    r = np.arange(z.shape[0])[:, None] - dr
+    c = np.arange(z.shape[1])[None, :] - dc
+    outside = (r < 0) | (r > z.shape[0] - 1) | (c < 0) | (c > z.shape[1] - 1)
+    out = np.where(hole | outside, np.nan, out)
+    return dataclasses.replace(dem, elevation_m=out, georef={**dem.georef, "coregistration_shift_px": [dr, dc]})
+
+
+def estimate_dem_shift(img, dem, *, ndvi_min=COREG_NDVI, max_shift_px=COREG_MAX_SHIFT_PX,
+                       min_pixels=COREG_MIN_PIXELS):
+    """((dr, dc) pixels, record): the shift of the DEM (shift_dem's convention) that maximises the
+    mean over the bands of the correlation between the at-sensor radiance and cos i (the DEM's
+    facet normals, core.skyview.facet_normals, against the sun) over the sunlit pixels of one dense
+    cover (NDVI > ndvi_min of the flat reflectance, core.topocorr.flat_reflectance; none within
+    ceil(max_shift_px) + 1 cells of the edge). The illumination of a slope moves the radiance of
+    every band together, so the image and the DEM describe the same ground where that correlation
+    peaks (shaded-relief matching). A 0.5-pixel grid over +-max_shift_px, then Nelder-Mead from its
+    best node (xatol 0.01 px). A peak on the search's edge is not applied (said in the record), nor
+    one below COREG_MIN_SHIFT_PX, nor one from fewer than min_pixels pixels."""
+    from scipy import ndimage
+    from scipy.optimize import minimize
+
+    from . import skyview
+    from .imagefit import NIR_UM, RED_UM, band_index
+    from .topocorr import COS_I_MIN, flat_reflectance
+    rec = {"method": "shaded-relief matching: the DEM shift (cubic B-spline) maximising the mean over bands of "
+                     f"corr(radiance, cos i) on sunlit pixels with NDVI > {ndvi_min:g} "
+                     "(core.imagery.estimate_dem_shift)", "max_shift_px": max_shift_px, "applied": False}
+    rho = flat_reflectance(img)
+    red, nir = band_index(img, RED_UM, "red"), band_index(img, NIR_UM, "near-infrared")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v = (rho[..., nir] - rho[..., red]) / (rho[..., nir] + rho[..., red])
+    ci0 = np.cos(np.radians(img.incidence_deg.astype(np.float64)))
+    m = img.valid & (img.sun_visibility >= 1.0) & (ci0 > COS_I_MIN) & (np.nan_to_num(v) > ndvi_min)
+    edge = int(math.ceil(max_shift_px)) + 1
+    m[:edge], m[-edge:], m[:, :edge], m[:, -edge:] = False, False, False, False
+    rec["pixels"] = int(m.sum())
+    if rec["pixels"] < min_pixels:
+        rec["why_not"] = f"{rec['pixels']} pixels with NDVI > {ndvi_min:g} (at least {min_pixels} needed)"
+        return (0.0, 0.0), rec
+    z = np.asarray(dem.elevation_m, np.float64)
+    zf = np.where(np.isfinite(z), z, np.nanmean(z))
+    spacing = tuple(abs(float(x)) for x in dem.pixel_size_m)
+    to_sun = np.asarray(img.meta["geometry"]["to_sun"], np.float64)
+    rad = img.radiance[m].astype(np.float64)
+    rad = (rad - rad.mean(0)) / rad.std(0)
+
+    def corr(p):
+        n = skyview.facet_normals(ndimage.shift(zf, p, order=COREG_ORDER, mode="nearest"), spacing)
+        c = n[m] @ to_sun
+        c = (c - c.mean()) / c.std()
+        return (rad * c[:, None]).mean(0)
+
+    nodes = np.arange(-max_shift_px, max_shift_px + 1e-9, 0.5)
+    grid = [(a, b) for a in nodes for b in nodes]
+    vals = [-float(corr(p).mean()) for p in grid]
+    p0 = grid[int(np.argmin(vals))]
+    r = minimize(lambda p: -float(corr(p).mean()), p0, method="Nelder-Mead", options={"xatol": 0.01, "fatol": 1e-7})
+    dr, dc = (float(x) for x in r.x)
+    sx, sy = (abs(float(x)) for x in dem.pixel_size_m)
+    rec.update({"shift_px": [dr, dc], "corr_before": corr((0.0, 0.0)).tolist(), "corr_after": corr((dr, dc)).tolist(),
+                "dem_sampled_offset_m": {"east": -dc * sx, "north": dr * sy},
+                "note": "the DEM's elevation at each pixel is taken dem_sampled_offset_m (local metres) away from "
+                        "the pixel's nominal position: the DEM's relief lies that far from the image's",
+                "evaluations": int(r.nfev) + len(grid)})
+    if max(abs(dr), abs(dc)) >= max_shift_px - 1e-6:
+        rec["why_not"] = f"the optimum lies on the search's edge ({max_shift_px:g} px): not applied"
+        return (0.0, 0.0), rec
+    if max(abs(dr), abs(dc)) < COREG_MIN_SHIFT_PX:
+        rec["why_not"] = f"below {COREG_MIN_SHIFT_PX} px: not applied"
+        return (0.0, 0.0), rec
+    rec["applied"] = True
+    return (dr, dc), rec
+
+
 # --- Landsat Level-1 --------------------------------------------------------------------------------
 
 def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0), noise_dn=NOISE_DN,
                     h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None,
-                    sun="product"):
+                    sun="product", coregister=False):
     """A Landsat Level-1 product folder and its DEM -> core.classify.Image (module doc).
+    coregister: estimate the DEM's offset against the image (estimate_dem_shift) and, where one is
+    found, redo the geometry on the shifted DEM (shift_dem); meta["coregistration"] records it.
     atmosphere_file: the file `atmosphere` was read from, named in its errors (None: none).
     sun: "product" (the MTL's SUN_AZIMUTH / SUN_ELEVATION, for the scene centre) or "dem_centre"
     (core.solar at the DEM's centre and SCENE_CENTER_TIME: on the shared subset, 64 km from the
@@ -627,7 +751,7 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
                              field="sun")
     s_az, s_el = ((prod.sun_azimuth_deg, prod.sun_elevation_deg) if sun == "product"
                   else (sun_here["azimuth_deg"], sun_here["elevation_deg"]))
-    img = _finish_image(dem=dem, planes=planes, names=names, bandset=bandset, srf_rec=srf_rec, full_bands=full,
+    finish = dict(planes=planes, names=names, bandset=bandset, srf_rec=srf_rec, full_bands=full,
                         sun_az=s_az, sun_el=s_el, view=view,
                         atmosphere=atmosphere, distance_factor=1.0 / prod.earth_sun_distance_au ** 2, noise=noise,
                         h_function=h_function, source=F, file=F, atmosphere_file=atmosphere_file,
@@ -638,6 +762,7 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
                               "nodata": nodata, **({"bands_resampled": resampled} if resampled else {}),
                               "view": {"zenith_deg": view[0], "azimuth_deg": view[1],
                                        "note": "orthographic; Landsat looks within 7.5 deg of nadir"}})
+    img = _finish_image(dem=dem, **finish)
     # negative radiance after calibration beyond the noise: a wrong offset (core.classify.check_radiance)
     try:
         check_radiance(img)
@@ -649,6 +774,11 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
             raise SSMCInputError(f"after calibration: {exc.message}", file=F,
                                  field=f"RADIANCE_ADD_BAND_{chosen[k].band_id}") from None
         raise SSMCInputError(exc.message, file=prod.folder / chosen[k].file, field=f"FILE_NAME_BAND_{chosen[k].band_id}") from None
+    if coregister:
+        shift, crec = estimate_dem_shift(img, dem)
+        if crec["applied"]:
+            img = _finish_image(dem=shift_dem(dem, shift), **finish)
+        img.meta["coregistration"] = crec
     return img
 
 
@@ -704,12 +834,14 @@ def gdal_band_names(path, nb):
 
 def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None, scale=1.0, offset=0.0,
                            nodata=None, atmosphere=None, view=(0.0, 0.0), noise_reflectance=0.005,
-                           h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None):
+                           h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None,
+                           coregister=False):
     """A multi-band GeoTIFF of surface reflectance factors and its DEM -> core.classify.Image
     (module doc). sun: (azimuth_deg, elevation_deg) of the acquisition; date: its ISO date or
     datetime (the Earth-Sun distance); sensor: a core.srf sensor (the bands' responses) or None
     (then band names must be core.srf band names of `sensor`...: a sensor is needed for the
-    responses); noise_reflectance: 1-sigma noise of a reflectance factor (for the noise model)."""
+    responses); noise_reflectance: 1-sigma noise of a reflectance factor (for the noise model);
+    coregister: as read_landsat_l1's (estimate_dem_shift, shift_dem, meta["coregistration"])."""
     from . import classify_inputs as V
     from .rasters import read_geotiff
     from .solar import _position, julian_day, parse_utc
@@ -783,7 +915,7 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
     gains = [noise_reflectance * eh[k] / math.pi / math.sqrt(1.0 / 12.0 + 1.0) for k in range(len(names))]
     noise = _noise_model(names, gains, 1.0)
     noise["note"] = f"reflectance factor noise {noise_reflectance} (1 sigma) times (J cos z + E_sky) / pi"
-    return _finish_image(dem=dem, planes=planes, names=names, bandset=bandset, srf_rec=srf_rec, full_bands=full,
+    finish = dict(planes=planes, names=names, bandset=bandset, srf_rec=srf_rec, full_bands=full,
                          sun_az=az, sun_el=el, view=view, atmosphere={**(atmosphere or {}), "bands": over,
                                                                       "path_radiance": "none"},
                          distance_factor=1.0 / d_au ** 2, noise=noise, h_function=h_function, source=path, file=path,
@@ -796,3 +928,10 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
                                "earth_sun_distance_au": d_au, "nodata": nd_rec,
                                "horizontal_irradiance_w_m2_um": eh.tolist(),
                                **({"bands_resampled": resampled} if resampled else {})})
+    img = _finish_image(dem=dem, **finish)
+    if coregister:
+        shift, crec = estimate_dem_shift(img, dem)
+        if crec["applied"]:
+            img = _finish_image(dem=shift_dem(dem, shift), **finish)
+        img.meta["coregistration"] = crec
+    return img
