@@ -5,7 +5,8 @@
    median and minimum of --repeats runs, wall and CPU seconds (target: < 30 s on the 2-core machine);
    and once a synthetic class of 50,000 facets with slopes uniform in 0-35 deg and any aspect (more
    distinct geometries, so more bins, than the scene's forest: the slow case).
-2. This method (entries learned from the default strata, path radiance refined by the terrain,
+2. This method (the scene read as the imagery command reads it: the sun at the DEM's centre, the
+   DEM co-registered to the image; entries learned from the default strata, path radiance refined by the terrain,
    w per pixel, terrain-normalised reflectance) against the C-correction, Minnaert and SCS+C
    (core.topocorr; coefficients fitted on the evaluated pixels themselves) on the sunlit vegetated
    pixels (NDVI > 0.5) and on the forest stratum (NDVI > 0.8): correlation with cos(i) and the
@@ -49,7 +50,8 @@ def main(argv=None):
     from ssmc_addon.core import topocorr as T
     from ssmc_addon.core.imagery import read_landsat_l1
 
-    img, t_read, _ = _timed(lambda: read_landsat_l1(SCENE, SCENE / "srtm_dem.tif"))
+    # as the imagery command reads it: the sun at the DEM's centre, the DEM co-registered to the image
+    img, t_read, _ = _timed(lambda: read_landsat_l1(SCENE, SCENE / "srtm_dem.tif", coregister=True, sun="dem_centre"))
     names = list(img.bands.names)
     v, _, _ = F.ndvi(img)
     forest = F.sunlit(img, np.flatnonzero((v > 0.8).reshape(-1)))
@@ -100,6 +102,7 @@ def main(argv=None):
         table[sname] = {k: {"corr_cos_i": s["corr_cos_i"], "cv": s["cv"], "pixels": s["pixels"][0], "seconds": t}
                         for k, (s, t) in rows.items()}
     doc = {"meta": {"scene": str(SCENE), "bands": names, "read_s": t_read,
+                    "coregistration": img.meta.get("coregistration"), "sun_used": img.meta.get("sun_used"),
                     "this_method_seconds": {"learn (3 classes, path radiance refined)": t_learn, "classify": t_cls,
                                             "w and terrain-normalised reflectance": t_tnr},
                     "path_radiance": lp, "classes": {f.name: f.n_pixels for f in fits},

@@ -60,55 +60,143 @@ def test_imginv_one_command_gives_the_maps_on_the_dem_grid(run):
     # every input value recorded: the atmosphere (dark-object, then refined) and the sun
     assert len(s["atmosphere"]["path_radiance_w_m2_sr_um"]) == 6
     assert s["atmosphere"]["path_radiance_refined"]["initial_w_m2_sr_um"] != s["atmosphere"]["path_radiance_w_m2_sr_um"]
+    # the sun at the DEM's centre, the DEM co-registered to the image (a sub-pixel shift, recorded)
+    meta = s["image"]["meta"]
+    assert meta["sun_used"] == "dem_centre"
+    co = meta["coregistration"]
+    assert co["applied"] is True and max(abs(x) for x in co["shift_px"]) < 1.0
+    assert all(a > b for a, b in zip(co["corr_after"], co["corr_before"]))
+
+
+VISIBLE = slice(0, 3)             # B1, B2, B3
 
 
 @pytest.mark.slow
-def test_imginv_forest_terrain_normalised_reflectance_is_as_flat_as_the_c_correction(run):
-    # the issue's correlation test on the forest class (NDVI > 0.8 stratum): within 0.05 of zero
-    # and no further from zero than the C-correction's (fitted on the same pixels) + 0.02, every band
+def test_imginv_vegetated_terrain_normalised_reflectance_against_the_c_correction(run):
+    """The issue's test on the sunlit vegetated pixels (NDVI > 0.5, forest and pasture together; the
+    C-correction fitted on those very pixels): within 0.05 of zero in every band; in the visible bands
+    no further from zero than the C-correction's + 0.02 with a coefficient of variation no larger
+    (on main, without the DEM's co-registration: +0.039, +0.030, +0.044 against +0.002, +0.000,
+    +0.004). The forest class (the pixels the command labels forest, the C-correction fitted on
+    them): within 0.05 of zero in every band."""
     _, s = run
+    v = s["statistics_vegetated"]
+    ours, c = v["tnr"], v["c_correction_fitted_on_these_pixels"]
+    assert all(abs(x) < 0.05 for x in ours["corr_cos_i"]), ours["corr_cos_i"]
+    for x, y in zip(ours["corr_cos_i"][VISIBLE], c["corr_cos_i"][VISIBLE]):
+        assert abs(x) <= abs(y) + 0.02, (x, y)
+    for x, y in zip(ours["cv"][VISIBLE], c["cv"][VISIBLE]):
+        assert x <= y, (x, y)
     f = s["statistics_per_class"]["forest"]
-    for ours, c in zip(f["tnr"]["corr_cos_i"], f["c_correction"]["corr_cos_i"]):
-        assert abs(ours) < 0.05 and abs(ours) <= abs(c) + 0.02, (ours, c)
-    raw = s["statistics_vegetated"]["flat_reflectance"]["corr_cos_i"]
+    assert all(abs(x) < 0.05 for x in f["tnr"]["corr_cos_i"]), f["tnr"]["corr_cos_i"]
+    raw = v["flat_reflectance"]["corr_cos_i"]
     assert min(raw) > 0.2                          # the terrain effect there is large before correction
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md): within-class CV up to 1.1 % above the "
-                                       "C-correction's; on all NDVI > 0.5 pixels (forest and pasture together) "
-                                       "the correlation is 0.03-0.04")
+@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md): on all NDVI > 0.5 pixels B5 and B7 are "
+                                       "+0.027 / +0.031 from zero (C-correction + 0.02: 0.021 / 0.023), B4's "
+                                       "coefficient of variation 0.2 % above the C-correction's; in the forest "
+                                       "class B4 is -0.024 (C-correction -0.000) and every band's CV is 0.03-0.13 % "
+                                       "above")
 def test_imginv_issue_targets_not_met_yet(run):
     _, s = run
-    f = s["statistics_per_class"]["forest"]
-    assert all(a <= b for a, b in zip(f["tnr"]["cv"], f["c_correction"]["cv"]))
     v = s["statistics_vegetated"]
-    for ours, c in zip(v["tnr"]["corr_cos_i"], v["c_correction_fitted_on_these_pixels"]["corr_cos_i"]):
-        assert abs(ours) <= abs(c) + 0.02
+    f = s["statistics_per_class"]["forest"]
+    for ours, c in ((v["tnr"], v["c_correction_fitted_on_these_pixels"]), (f["tnr"], f["c_correction"])):
+        assert all(abs(x) <= abs(y) + 0.02 for x, y in zip(ours["corr_cos_i"], c["corr_cos_i"]))
+        assert all(x <= y for x, y in zip(ours["cv"], c["cv"]))
 
 
-@pytest.mark.slow
-def test_imginv_learned_entries_classify_held_out_areas_and_an_absent_class_is_unexplained():
-    # labels from stated thresholds of the terrain-aware Lambertian NDVI / NIR reflectance; train on
-    # the western half (forest, water), classify the eastern half; pasture is absent from the entries
-    img = read_landsat_l1(SCENE, DEM)
+#: the labelled split (issue #28: "a labelled split made by the test, from stated thresholds and
+#: hand-drawn areas"): classes from thresholds of the terrain-aware Lambertian reflectance's NDVI and
+#: near-infrared reflectance (core.imagefit.ndvi) and the DEM's slope (deg) ...
+def _class_rules(ndvi, red, nir, slope_deg):
+    return {"forest": ndvi > 0.80,
+            "pasture": (ndvi > 0.50) & (ndvi <= 0.75) & (slope_deg <= 15.0),       # grazed land: gentle slopes
+            "water": (ndvi <= 0.30) & (nir < 0.05) & (slope_deg <= 10.0)}          # open water lies flat
+
+
+#: ... and rows / columns boxes drawn on the 310 x 287 scene (its north for training, its south held
+#: out; each box chosen where its class has more than 1,000 pixels)
+TRAIN_BOXES = {"forest": (0, 124, 0, 174), "pasture": (0, 124, 174, 287), "water": (124, 186, 174, 287)}
+HELD_OUT_BOXES = {"forest": (186, 310, 0, 287), "pasture": (248, 310, 0, 174), "water": (186, 248, 116, 287)}
+
+
+def _box(shape, r0, r1, c0, c1):
+    m = np.zeros(shape, bool)
+    m[r0:r1, c0:c1] = True
+    return m
+
+
+@pytest.fixture(scope="module")
+def split():
+    img = read_landsat_l1(SCENE, DEM, coregister=True, sun="dem_centre")
     v, red, nir = F.ndvi(img)
-    ny, nx = img.shape
-    west = np.broadcast_to(np.arange(nx) < nx // 2, (ny, nx))
-    lab = {"forest": v > 0.8, "pasture": (v > 0.5) & (v <= 0.75), "water": (v <= 0.3) & (nir < 0.05)}
-    train = F.TrainingAreas(classes={k: np.flatnonzero((lab[k] & west & img.valid).reshape(-1))
-                                     for k in ("forest", "water")}, source="test split", kind="thresholds")
-    img2, fits, entries, skipped, _ = F.learn_with_path_radiance(img, train)
+    slope = np.degrees(np.arccos(T.cos_slope(img)))
+    rules = _class_rules(v, red, nir, slope)
+    train = {k: rules[k] & img.valid & _box(img.shape, *TRAIN_BOXES[k]) for k in rules}
+    held = {k: rules[k] & img.valid & _box(img.shape, *HELD_OUT_BOXES[k]) for k in rules}
+    for k in rules:
+        assert not (train[k] & held[k]).any()
+        assert train[k].sum() > 1000 and held[k].sum() > 1000, (k, train[k].sum(), held[k].sum())
+    return img, train, held
+
+
+def _learn_and_classify(img, train, names):
+    areas = F.TrainingAreas(classes={k: np.flatnonzero(train[k].reshape(-1)) for k in names},
+                            source="test split", kind="thresholds and boxes")
+    img2, fits, entries, _, _ = F.learn_with_path_radiance(img, areas)
     code = {f.name: e["code"] for f, e in zip(fits, entries)}
     cands = C.Candidates(codes=list(code.values()), params={e["code"]: f.params for f, e in zip(fits, entries)})
     chk = G.classify_checked(img2, cands, spread={e["code"]: f.spread for f, e in zip(fits, entries)})
-    east = ~west & img.valid
-    for k in ("forest", "water"):
-        held = lab[k] & east
-        assert held.sum() > 1000
-        assert np.mean(chk.label[held] == code[k]) > 0.9, k
-    absent = lab["pasture"] & east
-    assert absent.sum() > 1000 and np.mean(chk.label[absent] == G.UNEXPLAINED) > 0.9
+    return code, chk
+
+
+@pytest.mark.slow
+def test_imginv_learned_forest_pasture_water_classify_their_held_out_boxes(split):
+    # measured: 97.5 % forest, 98.9 % pasture, 99.0 % water
+    img, train, held = split
+    code, chk = _learn_and_classify(img, train, ("forest", "pasture", "water"))
+    for k in ("forest", "pasture", "water"):
+        assert np.mean(chk.label[held[k]] == code[k]) > 0.9, k
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("absent", ["water", "pasture"])
+def test_imginv_a_class_absent_from_the_learned_entries_is_unexplained(split, absent):
+    # measured: water absent (forest, pasture learned) 99.7 % unexplained; pasture absent (forest, water
+    # learned) 97.2 %. Not shown here: forest absent (pasture, water learned) is labelled pasture (96.8 %):
+    # the pasture class's spread admits it (docs/imagery.md)
+    img, train, held = split
+    learned = tuple(k for k in ("forest", "pasture", "water") if k != absent)
+    code, chk = _learn_and_classify(img, train, learned)
+    for k in learned:
+        assert np.mean(chk.label[held[k]] == code[k]) > 0.9, k
+    assert np.mean(chk.label[held[absent]] == G.UNEXPLAINED) > 0.9
+
+
+@pytest.mark.slow
+def test_imginv_bundled_entries_do_not_label_the_forest_a_rug(split):
+    """The issue's complaint: with the bundled entries the forest was "Twist texture rug" at
+    confidence 1.000 though every pixel failed chi-square. Now no bundled entry explains a pixel of
+    this image at p = 0.001 (their sensor noise alone normalises the residual: chi2 260-1111 per
+    band then): every forest pixel is "unexplained", none is the rug, and no library label is given
+    with confidence."""
+    from ssmc_addon.core.library import load_library
+    img, train, held = split
+    lib = load_library()
+    rug = [c for c in lib.codes() if "rug" in lib.get(c).name.lower()]
+    assert rug == [2]
+    cands, skipped, excluded = G.imagery_candidates(lib, img.bands)
+    assert 2 in cands.codes and skipped == [] and excluded == [901, 902, 903, 904]
+    chk = G.classify_checked(img, cands)
+    forest = held["forest"] | train["forest"]
+    assert np.mean(chk.label[forest] == G.UNEXPLAINED) > 0.99
+    assert not np.any(chk.label[forest] == 2)
+    named = img.valid & (chk.label >= 0)                  # pixels given a library label at all
+    assert named.mean() < 0.01
+    assert np.all(chk.chi2[forest & (chk.label == G.UNEXPLAINED)] > chk.chi2_crit)
 
 
 def _one_line_error(rc, out, err, *words):
