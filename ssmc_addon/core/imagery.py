@@ -473,8 +473,8 @@ def on_dem_grid(shape, g, dem) -> bool:
 
 
 def _sun_at_dem_centre(dem, time_utc):
-    """core.solar's sun (deg) at the DEM's centre and the acquisition time, for the record (the
-    readers use the product's own sun angles); None where the DEM has no CRS PROJ knows."""
+    """core.solar's sun (deg) at the DEM's centre and the acquisition time: recorded always, used
+    with sun="dem_centre" (the imagery command's default); None where the DEM has no CRS PROJ knows."""
     from .georef import crs_transformer
     from .solar import sun_position
     wkt = dem.georef.get("crs_wkt")
@@ -487,7 +487,7 @@ def _sun_at_dem_centre(dem, time_utc):
         return None
     return {"latitude_deg": float(lat), "longitude_deg": float(lon), "azimuth_deg": sp.azimuth_deg,
             "elevation_deg": sp.elevation_deg, "how": "core.solar at the DEM's centre and the acquisition time "
-            "(for comparison: the product's SUN_AZIMUTH / SUN_ELEVATION are used)"}
+            "(used with sun='dem_centre'; meta['sun_used'] says which sun the geometry has)"}
 
 
 def _load_dem(dem, dem_options):
