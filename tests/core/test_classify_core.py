@@ -134,8 +134,16 @@ def test_classify_to_map_takes_the_most_confident_pixel():
 
 def test_classify_retrieve_w_recovers_the_library_w():
     """Noise-free pixels of known codes: the retrieved w equals the entry's w per band to the
-    interpolation error of the grid (linear in gamma = sqrt(1 - w): measured 0.0089 max); with noise
-    at SNR 100 the error is within 4 of its stated sigmas for >= 99 % of the pixel-bands."""
+    interpolation error of the grid (linear in gamma = sqrt(1 - w): measured 0.0089 max). With noise
+    at SNR 100 the stated sigma is the noise's: NaN only where noise can put the radiance below
+    the grid's end w = 0 (the black body 904, w = 0: about half its pixel-bands; the glint 903,
+    w = 0.02: a few); elsewhere every pixel-band is finite, and the standardised errors
+    z = (w - w_true) / sigma of the entries away from the grid's ends (12, 901, 902) have
+    mean(z^2) within the two-sided 1e-6 chi-square interval for their n independent draws (each
+    pixel-band's noise is its own draw): sigmas 1.5x too small (mean(z^2) ~ 2.25) or too large
+    (~ 0.44) fail. 903 / 904 are left out of that check: their finite values are a truncated
+    sample (the draws below w = 0 removed)."""
+    from scipy.stats import binom, chi2
     img = make_image()
     cands = candidates(img)
     truth = np.asarray(CODES)[np.random.default_rng(6).integers(0, 5, img.shape)]
@@ -147,10 +155,19 @@ def test_classify_retrieve_w_recovers_the_library_w():
     assert np.nanmax(np.abs(w - true_w)) < 0.01
     img.radiance = noise.apply(img.radiance, noise.model_for({"enabled": True, "snr": 100.0}, img.bands, img.direct))
     r = C.classify(img, cands, snr=100.0)
+    assert np.array_equal(r.label, truth)             # the retrieval below is for the right entry
     w, s = C.retrieve_w(img, cands, r, snr=100.0)
-    z = np.abs(w - true_w) / s
-    fin = np.isfinite(z)
-    # NaN where noise puts the radiance outside the grid's range: about half the black body's
-    # pixels (w = 0, the grid's end), none elsewhere
-    assert fin[truth != 904].mean() > 0.95
-    assert np.mean(z[fin] < 4.0) >= 0.99
+    z = (w.astype(float) - true_w) / s
+    tc = np.broadcast_to(truth[..., None], w.shape)
+    inner = np.isin(tc, (12, 901, 902))
+    assert np.isfinite(z[inner]).all()                # none outside the grid's range away from its ends
+    assert np.isfinite(z[tc == 903]).mean() > 0.5
+    # w = 0 is the grid's end: the radiance falls below m(w = 0) for half the noise draws
+    # (symmetric noise); two-sided 1e-6 binomial interval for that count
+    n904 = int(np.sum(tc == 904))
+    nan904 = int(np.sum(~np.isfinite(z[tc == 904])))
+    assert binom.ppf(5e-7, n904, 0.5) <= nan904 <= binom.isf(5e-7, n904, 0.5), (nan904, n904)
+    zi = z[inner]
+    n = zi.size
+    lo, hi = chi2.ppf(5e-7, n) / n, chi2.isf(5e-7, n) / n
+    assert lo <= float(np.mean(zi ** 2)) <= hi, (np.mean(zi ** 2), lo, hi, n)

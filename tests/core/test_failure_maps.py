@@ -60,7 +60,13 @@ def test_failure_map_lut_grows_towards_the_horizon():
     m = F.lut_map(height=128, n=20000)
     p99 = [v for v in m["p99_per_bin"] if v is not None]
     assert p99[0] > 5 * p99[-1]                       # the worst error is near the horizon
-    assert m["max"] <= 1.1 * m["reported_max"]        # the bake's own bound covers random normals
+    # the bake's own bound covers random normals, with no slack: it measures the lookup at the texel
+    # corners, the centres of the bilinear cells, where the interpolation error
+    # s(1-s) h^2 f_uu/2 + t(1-t) h^2 f_vv/2 (+ O(h^3)) of a cell is largest when f_uu and f_vv
+    # share a sign (where they do not, an edge midpoint can be worse: then this assertion is what
+    # finds it); the 20,000 normals fall inside those cells (measured: max 0.0106 against the
+    # reported 0.0115 at 128 texels, 0.0019 against 0.0029 at 256)
+    assert m["max"] <= m["reported_max"]
     finer = F.lut_map(height=256, n=20000)
     assert finer["max"] < m["max"] / 2                # second order in the texel size
 

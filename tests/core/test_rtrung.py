@@ -15,7 +15,6 @@ import pytest
 
 from ssmc_addon.core import methodchoice, realtime, rtrung
 from ssmc_addon.core.deferred import Buffers
-from ssmc_addon.core.geometry import angles_to_vectors, geometry_from_angles
 from ssmc_addon.core.params import HapkeParams
 from ssmc_addon.core.paths import ROOT_DIR as ROOT
 
@@ -31,24 +30,47 @@ def _flat(mu0, k=2, n=3, sun=None):
                    k=k)
 
 
-@pytest.mark.parametrize("i,e,psi", [(30.0, 0.0, 0.0), (60.0, 40.0, 150.0), (45.0, 45.0, 180.0)])
-def test_phong_rung_flat_plane_known_answer(i, e, psi):
+def _textbook_phong(rho_d, rho_s, zeta, n, l, v):
+    """OpenGL's lighting model (Eq. 3 / J, sr^-1) written out from its definition, not from
+    core.realtime: rho_d max(l.n, 0) + rho_s max(h.n, 0)^zeta, h = (l + v)/|l + v|."""
+    n, l, v = (np.asarray(x, float) / np.linalg.norm(x) for x in (n, l, v))
+    h = (l + v) / np.linalg.norm(l + v)
+    return np.asarray(rho_d) * max(float(l @ n), 0.0) + np.asarray(rho_s) * max(float(h @ n), 0.0) ** zeta
+
+
+def _tilted(normal, mu0, k=2, n=3, sun=None):
+    b = _flat(mu0, k=k, n=n, sun=sun)
+    b.normal[...] = np.asarray(normal, float) / np.linalg.norm(normal)
+    return b
+
+
+@pytest.mark.parametrize("i,e,psi,tilt", [(30.0, 0.0, 0.0, 0.0), (60.0, 40.0, 150.0, 0.0), (45.0, 45.0, 180.0, 0.0),
+                                          (50.0, 10.0, 70.0, 25.0), (40.0, 40.0, 180.0, 0.0),
+                                          (50.0, 10.0, 180.0, 20.0)])
+def test_phong_rung_flat_plane_known_answer(i, e, psi, tilt):
+    """Sun and view vectors built here (psi: the azimuth between the sun's and the view's
+    planes, cos g = cos i cos e + sin i sin e cos psi), the plane's normal tilted by `tilt` deg
+    about y; the expected radiance is the textbook Phong formula above with the rung's fitted
+    parameters, J r + rho_a E_sky (sun factor S = l.n: no cast shadow). The last two cases are
+    mirror geometries (h = n: the whole lobe, rho_s ~ 1/4 of r with this material's zeta = 128)."""
     ph = rtrung.phong_parameters(P)
-    to_sun, to_view = (np.asarray(v, float).reshape(3) for v in angles_to_vectors(np.array(i), np.array(e),
-                                                                                   np.array(psi)))
-    mu0 = math.cos(math.radians(i))
-    out = rtrung.phong_shade(_flat(mu0), {5: ph}, direct=J, sky=E_SKY, to_sun=to_sun, to_view=to_view)
-    g = geometry_from_angles(np.array([i]), np.array([e]), np.array([psi]))
-    want = J * realtime.phong_r(ph["rho_d"], ph["rho_s"], ph["zeta"], g)[0] + np.asarray(ph["rho_a"]) * E_SKY
+    ri, re, rp, rt = (math.radians(x) for x in (i, e, psi, tilt))
+    to_sun = np.array([math.sin(ri), 0.0, math.cos(ri)])
+    to_view = np.array([math.sin(re) * math.cos(rp), math.sin(re) * math.sin(rp), math.cos(re)])
+    nrm = np.array([math.sin(rt), 0.0, math.cos(rt)])
+    mu0 = float(nrm @ to_sun)
+    out = rtrung.phong_shade(_tilted(nrm, mu0), {5: ph}, direct=J, sky=E_SKY, to_sun=to_sun, to_view=to_view)
+    want = J * _textbook_phong(ph["rho_d"], ph["rho_s"], ph["zeta"], nrm, to_sun, to_view) \
+        + np.asarray(ph["rho_a"]) * E_SKY
     assert out.shape == (3, 3, 3)
     np.testing.assert_allclose(out, np.broadcast_to(want, out.shape), rtol=1e-9)
     # in cast shadow (S = 0) only the ambient term; with the sky view V_d it scales
-    shadow = rtrung.phong_shade(_flat(mu0, sun=np.zeros((6, 6))), {5: ph}, direct=J, sky=E_SKY, to_sun=to_sun,
-                                to_view=to_view, sky_view=np.full((6, 6), 0.5))
+    shadow = rtrung.phong_shade(_tilted(nrm, mu0, sun=np.zeros((6, 6))), {5: ph}, direct=J, sky=E_SKY,
+                                to_sun=to_sun, to_view=to_view, sky_view=np.full((6, 6), 0.5))
     np.testing.assert_allclose(shadow, np.broadcast_to(0.5 * np.asarray(ph["rho_a"]) * E_SKY, out.shape),
                                rtol=1e-12)
     # a facet turned away from the sensor adds nothing; perspective camera below the plane: the same
-    away = rtrung.phong_shade(_flat(mu0), {5: ph}, direct=J, sky=E_SKY, to_sun=to_sun,
+    away = rtrung.phong_shade(_tilted(nrm, mu0), {5: ph}, direct=J, sky=E_SKY, to_sun=to_sun,
                               camera_location=[0.0, 0.0, -100.0])
     assert np.all(away == 0.0)
 
@@ -101,3 +123,39 @@ def test_methodchoice_never_starts_from_a_realtime_rung():
     sub = dict(table, rungs=[ph])
     g = methodchoice.starting_guess(1.0, cond, sub)
     assert g.rung is None and g.mesh == methodchoice.DEFAULT_GUESS["mesh"]
+
+
+def test_methodchoice_on_the_committed_table_starts_from_the_cheapest_deferred_rung():
+    """The committed bounds table (ssmc_addon/data/method_bounds.json, made by bench_pareto, not by
+    this test): for every budget between its rungs' p99s, the starting guess is the cheapest
+    deferred rung (time ratio) whose p99 is within the budget, found here by a plain search over the
+    table's rows; at some budget a real-time rung of that table is cheaper still and within the
+    budget (so the deferred-only rule decides something), and it is never the guess."""
+    table = methodchoice.load_bounds()
+    rungs = table["rungs"]
+    rc = rungs[0]["conditions"]
+    cond = {"max_bounces": rc["max_bounces"][0], "projection": rc["projection"][0],
+            "view_zenith_deg": rc["view_zenith_deg"][0], "sun_elevation_deg": rc["sun_elevation_deg"][0],
+            "codes": rc["codes"][:2]}
+    p99s = sorted({r["p99"] for r in rungs})
+    budgets = [p * (1 + 1e-9) for p in p99s] + [max(p99s) * 2.0]
+    tempted = 0
+    for b in budgets:
+        def covers(r):
+            c = r.get("conditions") or {}
+            return (cond["max_bounces"] in c.get("max_bounces", []) and cond["projection"] in c.get("projection", [])
+                    and c["view_zenith_deg"][0] <= cond["view_zenith_deg"] <= c["view_zenith_deg"][1]
+                    and c["sun_elevation_deg"][0] <= cond["sun_elevation_deg"] <= c["sun_elevation_deg"][1]
+                    and set(cond["codes"]) <= set(c.get("codes", [])))
+        fits = [r for r in rungs if r["p99"] <= b and covers(r)]
+        deferred = [r for r in fits if r["settings"]["method"] == "deferred"]
+        g = methodchoice.starting_guess(b, cond, table)
+        if not deferred:
+            assert g.rung is None, (b, g)
+            continue
+        best = min(deferred, key=lambda r: (r["time_ratio"], r["p99"]))
+        assert g.rung == best["rung"], (b, g.rung, best["rung"])
+        assert g.mesh == best["settings"]["mesh"]
+        tempted += any(r["settings"]["method"] in ("phong", "realtime") and r["time_ratio"] < best["time_ratio"]
+                       for r in fits)
+    assert tempted > 0          # the table has a cheaper real-time rung within some budget
