@@ -11,7 +11,9 @@ copy of the committed tree (`git worktree add --detach` of HEAD in a temporary f
 checkout's `.venv` / `.venv-lts` and `../shared` linked beside it; uncommitted changes are not in
 it: commit first), runs each node once unmutated (the baseline: it must pass, or the mutation
 result would mean nothing), then per mutation: apply it, run the node(s) with `./ssmc test`,
-record FAILED as expected / SURVIVED, `git checkout -- .` and `git clean -fdq`. The worktree is
+record FAILED as expected / SURVIVED, `git checkout HEAD -- .` and `git clean -fdq`. With
+`--old REF` each mutation is also run against the test files as they are at REF (the tests before
+they were made able to fail): "pass (let it through)" there is what this work fixed. The worktree is
 removed afterwards (also on Ctrl-C). Exit status 0 when every mutation applied was caught and
 every baseline passed, 1 otherwise, 2 for a bad argument.
 
@@ -136,15 +138,23 @@ def apply(tree: Path, m: dict) -> str | None:
 
 
 def run_tests(tree: Path, nodes, series: str, timeout: float) -> tuple[bool, str]:
-    """(passed, pytest's summary line) of the nodes in the scratch tree."""
+    """(passed, pytest's summary line) of the nodes in the scratch tree; passed is None when pytest
+    found no such test (exit 4 or 5)."""
     try:
-        r = subprocess.run(["./ssmc", "test", "--series", series, *nodes, "-x", "-q"],
+        r = subprocess.run(["./ssmc", "test", "--series", series, *nodes, "-x", "-q", "-rfE"],
                            cwd=tree, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
         return False, f"timed out after {timeout:g} s"
-    lines = [ln for ln in (r.stdout + r.stderr).splitlines()
-             if re.search(r"\d+ (passed|failed|error)", ln) or "no tests ran" in ln]
-    return r.returncode == 0, (lines[-1].strip() if lines else f"exit {r.returncode}")
+    text = (r.stdout + r.stderr).splitlines()
+    lines = [ln for ln in text if re.search(r"\d+ (passed|failed|error)", ln) or "no tests ran" in ln]
+    summary = lines[-1].strip() if lines else f"exit {r.returncode}"
+    why = [ln for ln in text if ln.startswith(("FAILED ", "ERROR "))]
+    if why:                              # pytest's short summary: which assertion
+        reason = why[0].split(" - ", 1)[-1] if " - " in why[0] else why[0]
+        summary += ": " + reason.replace("|", "/")[:160]
+    if r.returncode in (4, 5):           # pytest: usage error (a node id not there) / nothing collected
+        return None, summary
+    return r.returncode == 0, summary
 
 
 def scratch_tree(tmp: Path) -> Path:
@@ -169,6 +179,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-baseline", action="store_true", help="do not run the unmutated tests first")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per test run")
     ap.add_argument("--json", type=Path, help="also write the table as JSON here")
+    ap.add_argument("--old", metavar="REF", help="also run each mutation against the test files as they are "
+                    "at git REF (e.g. main): shows which mutations the tests before this work let through")
     args = ap.parse_args(argv)
     known = {m["id"] for m in MUTATIONS}
     if args.only and set(args.only) - known:
@@ -191,7 +203,7 @@ def main(argv=None) -> int:
             for node in dict.fromkeys(n for m in todo for n in m["tests"]):
                 t0 = time.time()
                 ok, summary = run_tests(tree, [node], args.series, args.timeout)
-                base[node] = ok
+                base[node] = bool(ok)
                 print(f"baseline {'passes' if ok else 'FAILS'}: {node} ({summary}, {time.time() - t0:.0f} s)", flush=True)
         for m in todo:
             why_not = apply(tree, m)
@@ -202,9 +214,17 @@ def main(argv=None) -> int:
                 t0 = time.time()
                 ok, summary = run_tests(tree, m["tests"], args.series, args.timeout)
                 rows.append(dict(id=m["id"], file=m["file"], test=" ".join(m["tests"]),
-                                 result="SURVIVED" if ok else "FAILED as expected", detail=summary,
+                                 result="NO SUCH TEST" if ok is None else "SURVIVED" if ok else "FAILED as expected",
+                                 detail=summary,
                                  seconds=round(time.time() - t0, 1)))
-            _run(["git", "checkout", "--", "."], tree)
+                if args.old:
+                    files = sorted({n.split("::")[0] for n in m["tests"]})
+                    have = _run(["git", "checkout", args.old, "--", *files], tree, check=False).returncode == 0
+                    old_ok, old_summary = run_tests(tree, m["tests"], args.series, args.timeout) if have else \
+                        (None, f"not at {args.old}")
+                    rows[-1]["old_tests"] = ("n/a" if old_ok is None else "pass (let it through)" if old_ok
+                                             else "fail") + f" ({old_summary})"
+            _run(["git", "checkout", "HEAD", "--", "."], tree)
             _run(["git", "clean", "-fdq"], tree)
             print(f"{rows[-1]['id']}: {rows[-1]['result']} ({rows[-1]['detail']})", flush=True)
     finally:
@@ -213,9 +233,11 @@ def main(argv=None) -> int:
         shutil.rmtree(tmp, ignore_errors=True)
         _run(["git", "-C", str(ROOT), "worktree", "prune"], ROOT, check=False)
     print()
-    print(f"| mutation | file | test | result |\n|---|---|---|---|")
+    old = f" | tests at {args.old}" if args.old else ""
+    print(f"| mutation | file | test | result{old} |\n|---|---|---|---|{'---|' if args.old else ''}")
     for r in rows:
-        print(f"| {r['id']} | {r['file']} | {r['test']} | {r['result']} ({r['detail']}) |")
+        extra = f" | {r.get('old_tests', '')}" if args.old else ""
+        print(f"| {r['id']} | {r['file']} | {r['test']} | {r['result']} ({r['detail']}){extra} |")
     bad_base = [n for n, ok in base.items() if not ok]
     if bad_base:
         print(f"baseline failed (results for these mean nothing): {bad_base}")
