@@ -76,9 +76,9 @@ MUTATIONS = [
          why="stated sigmas 1.5x too large"),
     dict(id="retrieve-w-range-cut", file="ssmc_addon/core/classify.py",
          find=r"ok = mono & \(y >= m\[:, 0\]\) & \(y <= m\[:, -1\]\)",
-         repl="ok = mono & (y >= m[:, 0]) & (y <= m[:, -1]) & (np.arange(y.shape[0]) % 40 != 0)[:, None]",
+         repl="ok = mono & (y >= m[:, 0]) & (y <= m[:, -1]) & (np.arange(y.shape[0]) % 100 != 0)[:, None]",
          tests=["tests/core/test_classify_core.py::test_classify_retrieve_w_recovers_the_library_w"],
-         why="NaN for one pixel in 40 inside the grid's range (2.5 %: the old 5 % allowance passed it)"),
+         why="NaN for one pixel in 100 inside the grid's range (1 %: the old 5 % allowance passed it)"),
     dict(id="lut-bound-under-reported", file="ssmc_addon/core/shaderlut.py",
          find=r"return float\(np\.max\(self\.error_rel\)\)",
          repl="return 0.9 * float(np.max(self.error_rel))",
@@ -141,19 +141,18 @@ def run_tests(tree: Path, nodes, series: str, timeout: float) -> tuple[bool, str
     """(passed, pytest's summary line) of the nodes in the scratch tree; passed is None when pytest
     found no such test (exit 4 or 5)."""
     try:
-        r = subprocess.run(["./ssmc", "test", "--series", series, *nodes, "-x", "-q", "-rfE"],
+        r = subprocess.run(["./ssmc", "test", "--series", series, *nodes, "-x", "-q"],
                            cwd=tree, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
         return False, f"timed out after {timeout:g} s"
     text = (r.stdout + r.stderr).splitlines()
     lines = [ln for ln in text if re.search(r"\d+ (passed|failed|error)", ln) or "no tests ran" in ln]
     summary = lines[-1].strip() if lines else f"exit {r.returncode}"
-    why = [ln for ln in text if ln.startswith(("FAILED ", "ERROR "))]
-    if why:                              # pytest's short summary: which assertion
-        reason = why[0].split(" - ", 1)[-1] if " - " in why[0] else why[0]
-        summary += ": " + reason.replace("|", "/")[:160]
-    if r.returncode in (4, 5):           # pytest: usage error (a node id not there) / nothing collected
-        return None, summary
+    why = [ln for ln in text if ln.startswith("E ")]
+    if why:                              # the first line pytest marks "E": which assertion failed
+        summary += ": " + why[0][1:].strip().replace("|", "/")[:160]
+    if r.returncode in (4, 5) or "no tests ran" in summary or "ERROR: not found" in r.stdout + r.stderr:
+        return None, summary             # pytest: no such node / nothing collected (./ssmc makes 5 a 1)
     return r.returncode == 0, summary
 
 
