@@ -76,9 +76,11 @@ MUTATIONS = [
          why="stated sigmas 1.5x too large"),
     dict(id="retrieve-w-range-cut", file="ssmc_addon/core/classify.py",
          find=r"ok = mono & \(y >= m\[:, 0\]\) & \(y <= m\[:, -1\]\)",
-         repl="ok = mono & (y >= m[:, 0]) & (y <= m[:, -1]) & (np.arange(y.shape[0]) % 100 != 0)[:, None]",
+         repl="ok = mono & (y >= m[:, 0]) & (y <= m[:, -2])",
          tests=["tests/core/test_classify_core.py::test_classify_retrieve_w_recovers_the_library_w"],
-         why="NaN for one pixel in 100 inside the grid's range (1 %: the old 5 % allowance passed it)"),
+         why="the grid's last cell (w > 0.9946) counted outside its range: NaN for the noisy pixels of "
+             "the near-Lambertian 901 (w = 0.99) pushed above it, none without noise (the old 5 % allowance "
+             "passed it)"),
     dict(id="lut-bound-under-reported", file="ssmc_addon/core/shaderlut.py",
          find=r"return float\(np\.max\(self\.error_rel\)\)",
          repl="return 0.9 * float(np.max(self.error_rel))",
