@@ -74,13 +74,13 @@ MUTATIONS = [
          repl="s_out[idx] = np.where(ok, sig * 1.5, np.nan)",
          tests=["tests/core/test_classify_core.py::test_classify_retrieve_w_recovers_the_library_w"],
          why="stated sigmas 1.5x too large"),
-    dict(id="retrieve-w-range-cut", file="ssmc_addon/core/classify.py",
-         find=r"ok = mono & \(y >= m\[:, 0\]\) & \(y <= m\[:, -1\]\)",
-         repl="ok = mono & (y >= m[:, 0]) & (y <= m[:, -2])",
+    dict(id="retrieve-w-quality-cut", file="ssmc_addon/core/classify.py",
+         find=r"w_out\[idx\] = np\.where\(ok, w_hat, np\.nan\)",
+         repl="w_out[idx] = np.where(ok & (sig <= 0.018), w_hat, np.nan)",
          tests=["tests/core/test_classify_core.py::test_classify_retrieve_w_recovers_the_library_w"],
-         why="the grid's last cell (w > 0.9946) counted outside its range: NaN for the noisy pixels of "
-             "the near-Lambertian 901 (w = 0.99) pushed above it, none without noise (the old 5 % allowance "
-             "passed it)"),
+         why="NaN where the stated sigma exceeds 0.018 (a quality cut: at SNR 100, 0.14 % of the "
+             "pixel-bands of 12 / 901 / 902, 3.9 % of all but the black body's: the old 5 % allowance "
+             "passed it; none without noise)"),
     dict(id="lut-bound-under-reported", file="ssmc_addon/core/shaderlut.py",
          find=r"return float\(np\.max\(self\.error_rel\)\)",
          repl="return 0.9 * float(np.max(self.error_rel))",
