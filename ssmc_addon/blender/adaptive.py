@@ -18,8 +18,9 @@ output folder's run, so a refusal leaves nothing written):
    its standard error; the sampling part is core.accuracy.sampling_quantile over the interior
    pixels. While the sum of the parts is over the budget, the pixels whose own error may exceed
    what the budget leaves (core.accuracy.refine_mask) -- e.g. the glint material's -- are rendered
-   again at the next k of core.accuracy.K_LEVELS (2, 4, 8, 16 per side: 4 ... 256 samples), in one
-   Cycles render cropped to their bounding box (render border), and only they are shaded. Other
+   again at the next k of core.accuracy.K_LEVELS (2, 4, 8, 16 per side: 4 ... 256 samples), in
+   Cycles renders cropped to the boxes core.accuracy.refine_boxes chooses for them (render
+   border; a render's fixed cost against its point samples), and only they are shaded. Other
    pixels keep their samples.
 4. Stop when the estimate meets the budget; past k = 16 it exits 2 (SSMCInputError naming
    `[render] accuracy`) with the best estimate, the seconds spent and the samples per pixel the
@@ -169,25 +170,6 @@ def _expand(mask, k):
     return np.repeat(np.repeat(mask, k, axis=0), k, axis=1)
 
 
-def _strips(box, k, sel):
-    """The pixel box split into horizontal strips whose buffer render has at most MAX_BUFFER_SAMPLES
-    point samples (k^2 per pixel), each cropped to the selected pixels it holds; strips with none
-    are left out."""
-    x0, x1, y0, y1 = box
-    rows = max(1, MAX_BUFFER_SAMPLES // max(1, (x1 - x0) * k * k))
-    for r0 in range(y0, y1, rows):
-        r1 = min(y1, r0 + rows)
-        part = np.zeros_like(sel)
-        part[r0:r1, x0:x1] = sel[r0:r1, x0:x1]
-        if part.any():
-            yield _bbox(part)
-
-
-def _bbox(mask):
-    ys, xs = np.nonzero(mask)
-    return int(xs.min()), int(xs.max()) + 1, int(ys.min()), int(ys.max()) + 1
-
-
 def _log(stream, msg):
     print(f"ssmc render: accuracy: {msg}", file=stream if stream is not None else sys.stderr, flush=True)
 
@@ -318,7 +300,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         ref_ = interior & np.isfinite(bound).all(axis=-1)
         sem_ = interior & ~ref_
         e.parts["sampling"] = A.sampling_quantile(rsem[sem_], kpix[sem_] ** 2, bounds=bound[ref_],
-                                                  percentile=q_samp)
+                                                  bounds_sem=rsem[ref_], percentile=q_samp)
         e.parts["mesh"] = mesh_part
         e.parts["h_function"] = np.zeros(nb)
         e.parts["pruning"] = np.zeros(nb)
@@ -339,10 +321,10 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         capped = interior & ~open_ & np.isfinite(bound).all(axis=-1)
         if capped.any():       # the pixels at the most samples alone (the others as if exact): hopeless?
             floor_ = A.sampling_quantile(np.zeros((int(open_.sum()), nb)), np.full(int(open_.sum()), 4),
-                                         bounds=bound[capped], percentile=q_samp)
+                                         bounds=bound[capped], bounds_sem=rsem[capped], percentile=q_samp)
             if float(floor_.max()) > share:
                 break
-        flag = A.refine_mask(rsem, kpix ** 2, open_, share, bounds=bound, percentile=q_samp)
+        flag = A.refine_mask(rsem, kpix ** 2, open_, share, bounds=bound, percentile=q_samp, combine=True)
         if not flag.any() and open_.any():    # many pixels a little under: refine the worst 5 %
             worst = np.where(np.isfinite(bound).all(axis=-1)[..., None], np.nan_to_num(bound), rsem).max(axis=-1)
             flag = open_ & (worst >= np.percentile(worst[open_], 95.0)) & (worst > 0)
@@ -353,7 +335,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             nxt = np.where(kpix < lv, lv, nxt)
         for k in sorted(set(int(v) for v in nxt[flag])):
             sel = flag & (nxt == k)
-            for box in _strips(_bbox(sel), k, sel):
+            for box in A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES):
                 x0, x1, y0, y1 = box
                 b = ctx.buffers(k, box=box, hide=hide)
                 sub = sel[y0:y1, x0:x1]

@@ -86,17 +86,23 @@ def _t_sf2(x, dof):
     return erfc(np.asarray(x, float) / math.sqrt(2.0)) + 0.0 * np.asarray(dof, float)
 
 
-def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds=None) -> np.ndarray:
+def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds=None,
+                      bounds_sem=None) -> np.ndarray:
     """Per band: x such that the fraction of pixels expected above x is 1 - q: each pixel of
     rel_sem (m, nb) -- its standard error over its radiance scale, n (m,) its samples (>= 2) --
     counts P(|Z| rel_sem_i > x) (a normal error of that size); each pixel of `bounds` (mb, nb) -- a
     refined pixel's two-level bound (`two_level_bound`) -- counts 1 where its bound is above x, else
-    0. A pixel with rel_sem 0 never exceeds. Returns (nb,); 0 where no pixel has a spread."""
+    0; with `bounds_sem` (mb, nb: the refined pixels' own relative standard errors at their finer
+    level) it counts the smaller of the two upper estimates: 0 where its bound is at most x, else
+    P(|Z| bounds_sem_i > x) (1 where that standard error is 0: the finer samples agree but differ
+    from the coarser mean). A pixel with rel_sem 0 never exceeds. Returns (nb,); 0 where no pixel
+    has a spread."""
     r = np.asarray(rel_sem, float)
     if r.ndim == 1:
         r = r[:, None]
     n = np.broadcast_to(np.asarray(n, float), r.shape[:1])
     bd = np.zeros((0, r.shape[1])) if bounds is None else np.asarray(bounds, float).reshape(-1, r.shape[1])
+    bs = None if bounds_sem is None else np.asarray(bounds_sem, float).reshape(bd.shape)
     m = r.shape[0] + bd.shape[0]
     if m == 0:
         return np.zeros(r.shape[1])
@@ -112,10 +118,23 @@ def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds
         bb = bd[:, b]
         if rb.size == 0 and not np.any(bb > 0):
             continue
+        if bs is None:
+            def above(x):
+                return float(np.count_nonzero(bb > x))
+        else:
+            sb = bs[:, b]
+            spread = sb > 0
+            sb_safe = np.where(spread, sb, 1.0)
+
+            def above(x):
+                over = bb > x
+                if not over.any():
+                    return 0.0
+                return float(np.where(spread[over], _t_sf2(x / sb_safe[over], 0.0), 1.0).sum())
 
         def excess(x):
             e = float(_t_sf2(x / rb, d).sum()) if rb.size else 0.0
-            return (e + float(np.count_nonzero(bb > x))) / m - alpha
+            return (e + above(x)) / m - alpha
         lo = 0.0
         hi = max(float(rb.max()) if rb.size else 0.0, float(bb.max()) if bb.size else 0.0)
         while excess(hi) > 0:
@@ -155,18 +174,81 @@ def exceed_probability(rel_sem, n, threshold: float) -> np.ndarray:
     return np.where(r > 0, _t_sf2(x, d), 0.0)
 
 
-def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERCENTILE, bounds=None) -> np.ndarray:
+def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERCENTILE, bounds=None,
+                combine: bool = False) -> np.ndarray:
     """(ny, nx) bool: the pixels in `mask` whose sampling error may exceed `share` with a
     probability above a fifth of the allowed tail (1 - q) in some band, or whose two-level bound
     (`bounds` (ny, nx, nb), NaN where a pixel has none; it replaces the standard error there) is
-    above `share`: these get more samples. rel_sem (ny, nx, nb), n (ny, nx)."""
+    above `share`: these get more samples. With `combine` a pixel with a bound is flagged only where
+    both say so (its bound above `share` and its own standard error's test, or a standard error of
+    0), as sampling_quantile's `bounds_sem` counts it. rel_sem (ny, nx, nb), n (ny, nx)."""
     alpha = 1.0 - percentile / 100.0
-    p = exceed_probability(rel_sem, n, share).max(axis=-1) > alpha / 5.0
+    ps = exceed_probability(rel_sem, n, share) > alpha / 5.0
+    p = ps.any(axis=-1)
     if bounds is not None:
-        bnd = np.asarray(bounds, float)
-        has = np.isfinite(bnd).all(axis=-1)
-        p = np.where(has, np.nan_to_num(bnd, nan=0.0).max(axis=-1) > share, p)
+        bnd = np.nan_to_num(np.asarray(bounds, float), nan=0.0)
+        has = np.isfinite(np.asarray(bounds, float)).all(axis=-1)
+        over = bnd > share
+        if combine:
+            over = over & (ps | (np.asarray(rel_sem, float) <= 0))
+        p = np.where(has, over.any(axis=-1), p)
     return np.asarray(mask, bool) & p
+
+
+#: the fixed cost of one Cycles buffer render of the refinement in point samples' worth: measured
+#: ~0.015-0.02 CPU-s per render (scene sync, film, EXR write and read) against ~1.7e-6 CPU-s per point
+#: sample (1.04 CPU-s for 768 x 768 samples) on the 48 x 48 px held-out scene (docs/render.md)
+RENDER_OVERHEAD_SAMPLES = 8192
+
+
+def refine_boxes(sel, k: int, *, overhead_samples: int = RENDER_OVERHEAD_SAMPLES,
+                 max_samples: int | None = None) -> list:
+    """The pixel boxes (x0, x1, y0, y1; rows from the top, ends exclusive) that the refinement renders
+    at k x k point samples per pixel so that every pixel of `sel` (ny, nx) bool is in exactly one
+    box, choosing the boxes by the cost model overhead_samples + k^2 x box area per render: a box
+    (cropped to its selected pixels' bounding box) is halved across its longer side (each half
+    cropped again) wherever the halves' cost is below its own; a box of more than `max_samples`
+    point samples is always halved. Scattered flagged pixels (the glint's, shadow edges) get small
+    boxes instead of the bounding box of them all, whose render costs as much as the whole image."""
+    sel = np.asarray(sel, bool)
+    k2 = int(k) * int(k)
+    cap = None if max_samples is None else max(int(max_samples), k2)
+
+    def crop(x0, x1, y0, y1):
+        sub = sel[y0:y1, x0:x1]
+        rows = np.flatnonzero(sub.any(axis=1))
+        if rows.size == 0:
+            return None
+        cols = np.flatnonzero(sub.any(axis=0))
+        return x0 + int(cols[0]), x0 + int(cols[-1]) + 1, y0 + int(rows[0]), y0 + int(rows[-1]) + 1
+
+    def best(box):
+        x0, x1, y0, y1 = box
+        w, h = x1 - x0, y1 - y0
+        own = overhead_samples + k2 * w * h
+        must = cap is not None and k2 * w * h > cap
+        if (w * h == 1) or (not must and own < 2 * overhead_samples):
+            return own, [box]                 # no split can beat it: two renders cost 2 overheads
+        if w >= h:
+            m = x0 + w // 2
+            halves = ((x0, m, y0, y1), (m, x1, y0, y1))
+        else:
+            m = y0 + h // 2
+            halves = ((x0, x1, y0, m), (x0, x1, m, y1))
+        cost, boxes = 0, []
+        for hb in halves:
+            c = crop(*hb)
+            if c is not None:
+                ci, bi = best(c)
+                cost += ci
+                boxes += bi
+        if must or cost < own:
+            return cost, boxes
+        return own, [box]
+
+    ny, nx = sel.shape
+    root = crop(0, nx, 0, ny)
+    return [] if root is None else best(root)[1]
 
 
 def mesh_quantile(rel_diff, mask, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
