@@ -404,6 +404,22 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         "samples_per_pixel_by_code": {str(c): {str(k * k): int(((kpix == k) & (codes == c)).sum())
                                                for k in levels_used} for c in prep.codes},
     }
+    # the estimate per material (SSMC code): where it differs, the samples differ per pixel; mesh and
+    # H are one per render (docs/render.md "[render] accuracy": why not per material)
+    has_b = np.isfinite(bound).all(axis=-1)
+    by_code = {}
+    for c in prep.codes:
+        m = interior & (codes == c)
+        if not m.any():
+            by_code[str(c)] = {"interior_pixels": 0}
+            continue
+        sp = A.sampling_quantile(rsem[m & ~has_b], kpix[m & ~has_b] ** 2, bounds=bound[m & has_b],
+                                 bounds_sem=rsem[m & has_b], percentile=q_samp)
+        mp = A.mesh_quantile(mesh_diff, m) if (mesh_diff is not None and ob is not ob_full) else np.zeros(nb)
+        by_code[str(c)] = {"interior_pixels": int(m.sum()), "sampling_worst_band": float(sp.max()),
+                           "mesh_worst_band": float(mp.max()),
+                           "samples_per_pixel_max": int(kpix[m].max()) ** 2}
+    record["estimate"]["by_code"] = by_code
     record["seconds"] = {"total": round(seconds, 3), "cycles": round(ctx.seconds["cycles"], 3),
                          "shading": round(ctx.seconds["shading"], 3)}
     if verify:
