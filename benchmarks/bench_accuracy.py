@@ -18,7 +18,8 @@ core.pareto). Per scene:
   render); the oracle for a budget is the cheapest fixed setting whose measured p99 meets it;
 - the adaptive render (blender.adaptive.render_accuracy) per budget: refused (with the reason) or
   its measured p99 per band, its estimate, CPU time, and the ratios to the oracle's and to the
-  reference's time.
+  reference's time; where the time went (render.auto.seconds: Cycles, shading; the refinement's
+  renders and the point samples they rendered) and the estimate per material.
 Chart (bench_accuracy.png): per fixed setting on the glint scene, the estimated p99 (core.accuracy
 applied to that render: sampling from its own samples + mesh at the pixel centres) beside the
 measured one, against time; and the adaptive renders' estimated / measured p99 per budget.
@@ -159,6 +160,10 @@ def bench_scene(name, scene_path, chart_scene: bool):
                "estimate_bounds_measured": bool(all(m <= e["estimate_p99"] for m, e in
                                                     zip(err["p99"], auto["estimate"]["per_band"]))),
                "settings": auto["settings"], "start": auto["start"], "steps": auto["steps"],
+               "seconds_breakdown": auto["seconds"], "estimate_by_code": auto["estimate"]["by_code"],
+               "refine_renders": sum(1 for st in auto["steps"] if st["step"] == "refine"),
+               "refine_point_samples": sum((st["box_px"][1] - st["box_px"][0]) * (st["box_px"][3] - st["box_px"][2])
+                                           * st["samples_per_pixel"] for st in auto["steps"] if st["step"] == "refine"),
                "oracle": oracle, "ratio_to_oracle": (tt / oracle["cpu_s"]) if oracle else None,
                "ratio_to_reference": tt / t_ref}
         adaptive.append(row)
@@ -304,6 +309,10 @@ def main(argv=None):
                 log(f"  {s['scene']:12s} {r['budget']:6g}  {'within' if r['within_budget_every_band'] else 'OVER':6s}"
                     f"      {max(r['measured_p99']):.3g}       {max(r['estimate_p99']):.3g}     {ro:>6s}    "
                     f"{r['ratio_to_reference']:.2f}")
+    ratios = [r["ratio_to_oracle"] for s in scenes for r in s["adaptive"] if not r["refused"] and r["ratio_to_oracle"]]
+    if ratios:
+        log(f"bench accuracy: time / oracle's {min(ratios):.2f}-{max(ratios):.2f}x, median {float(np.median(ratios)):.2f}x, "
+            f"<= 2x in {sum(r <= 2.0 for r in ratios)} of {len(ratios)}")
     log(f"bench accuracy: {time.perf_counter() - t0:.0f} s; wrote {out / 'bench_accuracy.json'} and .png")
     return 0
 
