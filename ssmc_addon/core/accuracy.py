@@ -196,9 +196,10 @@ def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERC
 
 
 #: the fixed cost of one Cycles buffer render of the refinement in point samples' worth: measured
-#: ~0.015-0.02 CPU-s per render (scene sync, film, EXR write and read) against ~1.7e-6 CPU-s per point
-#: sample (1.04 CPU-s for 768 x 768 samples) on the 48 x 48 px held-out scene (docs/render.md)
-RENDER_OVERHEAD_SAMPLES = 8192
+#: ~0.02 CPU-s per render (scene sync, film, EXR write and read) against ~1.7e-6 CPU-s per point
+#: sample (k = 4, 8, 16: 0.08, 0.28, 1.04 CPU-s for the whole 48 x 48 px held-out scene 'steep',
+#: 0.023, 0.024, 0.048 for an 8 x 8 px box; Blender 5.3, 2 shared cores; docs/render.md)
+RENDER_OVERHEAD_SAMPLES = 12000
 
 
 def refine_boxes(sel, k: int, *, overhead_samples: int = RENDER_OVERHEAD_SAMPLES,
