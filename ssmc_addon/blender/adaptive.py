@@ -389,9 +389,10 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     record["estimate"]["confidence"] = (
         f"an upper estimate over all {int(interior.sum())} interior pixels of the {ny * nx} (no pixel sample): "
         f"{int(interior.sum()) - nref} by their standard error (a normal error; 2.6-24x the real p99 on the "
-        f"synthetic pixels of tests/core/test_accuracy_estimator.py), {nref} refined ones by their two-level "
-        "bound (1.9-7.8x there); the mesh part at every pixel centre. On the held-out scenes of "
-        "docs/benchmarks.md section 4 the measured p99 was 1.1-10x below the estimate in every band"
+        f"synthetic pixels of tests/core/test_accuracy_estimator.py), {nref} refined ones by the smaller of "
+        "their two-level bound and their own standard error (1.9-5.5x there: tests/core/test_accuracy_refine.py); "
+        "the mesh part at every pixel centre. On the held-out scenes of "
+        "docs/benchmarks.md section 4 the measured p99 was 1.1-9.9x below the estimate in every band"
         + ("; measured here on a pixel sample: render.auto.verify" if verify else "; `render --verify` measures it "
            "on a pixel sample"))
     pcode = cd.pixel_geometry(buf)[3]
