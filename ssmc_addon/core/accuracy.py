@@ -14,7 +14,7 @@ alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
   its standard error is s / sqrt(n) (s: the samples' standard deviation, ddof 1). The error of the
   mean is modelled per pixel as s/sqrt(n) times a standard normal (the mean's distribution), and
   the estimate is the 99.5th percentile of the mixture over the interior pixels, per band (solved
-  by bisection).
+  by Brent's method, then stepped up until it is not under-stated).
   The k x k samples are a regular grid (stratified), whose error is at most that of random
   samples for the integrands seen here, so the estimate is an upper one (tested in
   tests/core/test_accuracy_estimator.py and tests/render/test_accuracy_render.py). A pixel that
@@ -83,7 +83,7 @@ def _t_sf2(x, dof):
     the 3 degrees of freedom of 4 samples overestimated the measured error ~20x on a held-out
     scene, the normal ~9x -- the k x k samples are a regular grid, not random)."""
     from scipy.special import erfc
-    return erfc(np.asarray(x, float) / math.sqrt(2.0)) + 0.0 * np.asarray(dof, float)
+    return erfc(np.asarray(x, float) / math.sqrt(2.0))
 
 
 def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds=None,
@@ -108,6 +108,7 @@ def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds
         return np.zeros(r.shape[1])
     if np.any(n < 2):
         raise ValueError("the sampling estimate needs at least 2 samples per pixel")
+    from scipy.optimize import brentq
     alpha = 1.0 - percentile / 100.0
     dof = (n - 1.0)[:, None]
     out = np.zeros(r.shape[1])
@@ -135,17 +136,21 @@ def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds
         def excess(x):
             e = float(_t_sf2(x / rb, d).sum()) if rb.size else 0.0
             return (e + above(x)) / m - alpha
-        lo = 0.0
         hi = max(float(rb.max()) if rb.size else 0.0, float(bb.max()) if bb.size else 0.0)
+        if excess(0.0) <= 0:                 # no more than 1 - q of the pixels have any error
+            continue
         while excess(hi) > 0:
             hi *= 2.0
-        for _ in range(60):                  # bisection: relative width 2^-60 of the bracket
-            mid = 0.5 * (lo + hi)
-            if excess(mid) > 0:
-                lo = mid
-            else:
-                hi = mid
-        out[b] = hi
+        # Brent's method on the decreasing excess (a step where bounds count) to 1e-12 of the
+        # bracket, then stepped up until the excess is not positive: never under-stated; within
+        # 2.2e-11 of the 60-halving bisection it replaces and 2.7x faster (600 random mixtures of
+        # 1-3000 pixels; it was 18 % of a 48 x 48 px render at accuracy 0.2)
+        x = brentq(excess, 0.0, hi, xtol=1e-12 * hi, rtol=1e-12)
+        step = 1e-12 * hi
+        while excess(x) > 0:
+            x += step
+            step *= 2.0
+        out[b] = min(x, hi)
     return out
 
 

@@ -123,3 +123,38 @@ def test_combined_estimate_bounds_the_real_error_and_is_tighter(kind):
         print(f"{kind} {(2 * k) ** 2} samples: real p99 {real:.3g}, combined {comb:.3g} ({comb / real:.1f}x), "
               f"bound {only_b:.3g}, standard error {only_s:.3g}")
         assert real <= comb <= min(only_b, only_s) * (1 + 1e-12), (kind, k, real, comb, only_b, only_s)
+
+
+def _fraction_above(x, rsem, bounds=None, bounds_sem=None):
+    """The expected fraction of pixels whose error exceeds x (the mixture sampling_quantile
+    inverts), written out: normal tails erfc(x / (sqrt 2 s)) of the standard errors, the bounds'
+    indicators, the combined pixels' product."""
+    from scipy.special import erfc
+    tail = lambda s: np.where(s > 0, erfc(x / np.sqrt(2.0) / np.where(s > 0, s, 1.0)), 0.0)  # noqa: E731
+    tot = float(tail(rsem).sum())
+    m = rsem.size
+    if bounds is not None:
+        m += bounds.size
+        if bounds_sem is None:
+            tot += float(np.count_nonzero(bounds > x))
+        else:
+            tot += float(np.where(bounds > x, np.where(bounds_sem > 0, tail(bounds_sem), 1.0), 0.0).sum())
+    return tot / m
+
+
+@pytest.mark.parametrize("case", ["sem", "bounds", "combined"])
+def test_sampling_quantile_is_the_smallest_x_within_the_tail(case):
+    """The solver (Brent's method, then stepped up) returns x with at most 0.5 % of the pixels
+    expected above it, and 1e-9 below x more than that: never an under-statement, and tight."""
+    rng = np.random.default_rng({"sem": 2761, "bounds": 2762, "combined": 2763}[case])
+    r = rng.lognormal(-4, 1.5, 1500) * (rng.random(1500) < 0.9)
+    kw = {}
+    if case != "sem":
+        kw["bounds"] = rng.lognormal(-4, 1.5, 400)
+    if case == "combined":
+        kw["bounds_sem"] = rng.lognormal(-4, 1.5, 400) * (rng.random(400) < 0.9)
+    x = A.sampling_quantile(r[:, None], np.full(1500, 4), bounds=None if not kw else kw["bounds"][:, None],
+                            bounds_sem=kw["bounds_sem"][:, None] if "bounds_sem" in kw else None)[0]
+    # 1e-15: the two sums' rounding (another summation order), far below the 1e-9 tightness asked
+    assert _fraction_above(x, r, **kw) <= 0.005 + 1e-15
+    assert _fraction_above(x * (1 - 1e-9), r, **kw) > 0.005 + 1e-15
