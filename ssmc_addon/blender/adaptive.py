@@ -395,8 +395,8 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         "docs/benchmarks.md section 4 the measured p99 was 1.1-9.9x below the estimate in every band"
         + ("; measured here on a pixel sample: render.auto.verify" if verify else "; `render --verify` measures it "
            "on a pixel sample"))
-    pcode = cd.pixel_geometry(buf)[3]
-    codes = np.where(np.isfinite(pcode), pcode, -1).astype(int)
+    alpha, normal, position, code = cd.pixel_geometry(buf)        # once: the codes here, the layers below
+    codes = np.where(np.isfinite(code), code, -1).astype(int)
     levels_used = sorted(set(int(v) for v in np.unique(kpix)))
     record["settings"] = {
         "method": "deferred", "h_function": "exact", "band_precision": precision, "prune_tolerance": 0.0,
@@ -432,7 +432,6 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     prog.end(f"estimated p99 {est.worst:.3g} <= {budget:g}")
     _log(stream, f"estimated p99 {est.worst:.3g} <= budget {budget:g} in {seconds:.1f} s "
                  f"(samples per pixel: {record['settings']['samples_per_pixel']})")
-    alpha, normal, position, code = cd.pixel_geometry(buf)
     layers = cd.pixel_illumination(buf, job.to_sun, vd0)
     reason = (f"auto (accuracy {budget:g}): deferred, exact H, mesh {record['settings']['mesh']}, "
               f"{k0 * k0}-{int(kpix.max()) ** 2} samples per pixel; estimated p99 {est.worst:.3g} <= {budget:g} "
