@@ -1,5 +1,5 @@
 """`[render] accuracy` at budgets that make the adaptive render refine (issue #27): on seeded
-held-out scenes (tools/make_heldout_scene.py, seeds 97 and 98: no table, calibration, benchmark or
+held-out scenes (tools/make_heldout_scene.py, seeds 97, 98 and 2792 (drawn after round 2's change): no table, calibration, benchmark or
 other test uses them) the error measured against an independent reference render (the deferred
 method, exact H, the DEM's own mesh, 64 point samples per pixel, float64; core.pareto's metric over
 the reference's interior pixels) is within the render's own estimate in every band, the refinement
@@ -18,6 +18,7 @@ import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
 from ssmc_addon.core import outputs, pareto  # noqa: E402
 from ssmc_addon.core.paths import ROOT_DIR  # noqa: E402
+from ssmc_addon.errors import SSMCInputError  # noqa: E402
 from tests.render.test_accuracy_render import _reference  # noqa: E402
 
 sys.path.insert(0, str(ROOT_DIR / "tools"))
@@ -28,19 +29,31 @@ SCENES = {
                           codes=(903, 11, 4)),
     "oblique-mixed": dict(seed=98, px=20, relief_deg=50.0, sun_elevation_deg=35.0, view_zenith_deg=40.0,
                           codes=(10, 902, 12)),
+    # seed 2792 drawn after core.accuracy.refine_fewest (round 2 of #27): steep relief, nadir, glint
+    "steep-new": dict(seed=2792, px=20, relief_deg=55.0, sun_elevation_deg=30.0, view_zenith_deg=0.0,
+                      codes=(11, 903, 902)),
 }
+#: scenes where a budget may instead be refused (exit 2 naming `accuracy`, the issue's other allowed
+#: outcome): steep-new's glint pixels (903) are refused at 0.01 (estimate 0.019 at 256 samples)
+MAY_REFUSE = {"steep-new"}
 
 
 @pytest.mark.parametrize("name", sorted(SCENES))
 def test_estimate_holds_where_the_render_refines(tmp_path, name):
     scene = make_scene(tmp_path / "s", **SCENES[name])
     ref, classes, job = _reference(scene)
+    rendered = 0
     for budget in (0.05, 0.01):
         bpy.ops.wm.read_factory_settings(use_empty=True)
         try:
             paths = render_file(scene, tmp_path / f"o{budget}", {"render": {"accuracy": budget}})
-        except Exception as exc:           # a refusal must say why; this test wants renders
-            pytest.fail(f"{name} {budget}: {exc}")
+        except SSMCInputError as exc:      # a refusal must say why; the other scenes must render
+            if name not in MAY_REFUSE:
+                pytest.fail(f"{name} {budget}: {exc}")
+            assert exc.field == "accuracy" and "cannot be met" in exc.message, exc
+            assert not (tmp_path / f"o{budget}").exists() or not any((tmp_path / f"o{budget}").iterdir())
+            print(name, budget, "refused:", exc.message[:120])
+            continue
         ch, _h, meta = outputs.read_exr(paths["exr"])
         auto = meta["render"]["auto"]
         img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
@@ -61,6 +74,8 @@ def test_estimate_holds_where_the_render_refines(tmp_path, name):
         assert set(by) == {str(c) for c in SCENES[name]["codes"]}
         assert sum(v["interior_pixels"] for v in by.values()) == auto["estimate"]["interior_pixels"]
         assert json.loads(paths["json"].read_text())["render"]["auto"] == auto
+        rendered += 1
+    assert rendered >= 1, "every budget refused"
 
 
 def test_unmeetable_budget_leaves_the_users_folder_as_it_was(tmp_path):
