@@ -341,7 +341,8 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                 sub = sel[y0:y1, x0:x1]
                 m2, s2, _vd = ctx.pixel_stats(b, k, sv, only=_expand(sub, k))
                 win = (slice(y0, y1), slice(x0, x1))
-                bound[win] = np.where(sub[..., None], A.two_level_bound(mean[win], m2, job.direct), bound[win])
+                bound[win] = np.where(sub[..., None], A.two_level_bound(mean[win], m2, job.direct, samples_fine=k * k),
+                                      bound[win])
                 mean[win] = np.where(sub[..., None], m2, mean[win])
                 sem[win] = np.where(sub[..., None], s2, sem[win])
                 kpix[win] = np.where(sub, k, kpix[win])
@@ -373,7 +374,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     est.how = {
         "sampling": (f"per pixel the standard error of the mean of its k x k point samples (s/sqrt(n), ddof 1), "
                      f"a normal error of that size per pixel -- a refined pixel instead its two-level bound "
-                     f"|m_k - m_2k| (core.accuracy.two_level_bound) --, p{q_samp:g} of the mixture "
+                     f"|m_k - m_2k| / (4^a - 1) (core.accuracy.two_level_bound: an error falling at least as n^-a, "
+                     f"a {A.GRID_RATE:g} to {A.GRID_RATE_SAMPLES} samples, {A.MC_RATE:g} beyond) or its standard "
+                     f"error, the smaller --, p{q_samp:g} of the mixture "
                      "over the interior pixels (core.accuracy.sampling_quantile)"),
         "mesh": mesh_how,
         "h_function": "exact H (Chandrasekhar, core.hfunc): the reference's own, 0",
@@ -390,9 +393,10 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         f"an upper estimate over all {int(interior.sum())} interior pixels of the {ny * nx} (no pixel sample): "
         f"{int(interior.sum()) - nref} by their standard error (a normal error; 2.6-24x the real p99 on the "
         f"synthetic pixels of tests/core/test_accuracy_estimator.py), {nref} refined ones by the smaller of "
-        "their two-level bound and their own standard error (1.9-5.5x there: tests/core/test_accuracy_refine.py); "
+        "their two-level bound (rate n^-3/4 to 16 samples: core.accuracy.GRID_RATE) and their own standard error (1.6-3.7x "
+        "there: tests/core/test_accuracy_refine.py); "
         "the mesh part at every pixel centre. On the held-out scenes of "
-        "docs/benchmarks.md section 4 the measured p99 was 1.1-9.9x below the estimate in every band"
+        "docs/benchmarks.md section 4 the measured p99 was 1.06-10.3x below the estimate in every band"
         + ("; measured here on a pixel sample: render.auto.verify" if verify else "; `render --verify` measures it "
            "on a pixel sample"))
     alpha, normal, position, code = cd.pixel_geometry(buf)        # once: the codes here, the layers below

@@ -18,9 +18,10 @@ alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
   The k x k samples are a regular grid (stratified), whose error is at most that of random
   samples for the integrands seen here, so the estimate is an upper one (tested in
   tests/core/test_accuracy_estimator.py and tests/render/test_accuracy_render.py). A pixel that
-  was refined (its mean known at k and at 2k) counts instead with its two-level bound
-  |m_k - m_2k| (`two_level_bound`: the finer mean's error if an error at least halves when the
-  samples quadruple), which is tighter where the grid converges faster than random samples.
+  was refined (its mean known at k and at 2k) counts instead with the smaller of its two-level
+  bound |m_k - m_2k| / (4^a - 1) (`two_level_bound`: the finer mean's error if an error falls at
+  least as n^-a: a = GRID_RATE = 3/4, a grid's rate across an edge, from 4 to 16 samples; the
+  Monte Carlo 1/2 beyond) and its own standard error.
 - mesh decimation (`mesh_quantile`): the render and the DEM's own mesh are sampled at every
   pixel's centre (1 point sample per pixel, both meshes built, the same camera) and the relative
   difference of the two radiances taken per pixel; its 99.5th percentile over the interior pixels
@@ -154,12 +155,32 @@ def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds
     return out
 
 
-def two_level_bound(mean_coarse, mean_fine, direct) -> np.ndarray:
-    """|m_k - m_2k| / max(|m_2k|, floor) per pixel and band: the error of the finer (2k x 2k) grid
-    mean, given that an error at least halves when the samples quadruple (the Monte Carlo rate;
-    a grid of a smooth or edged integrand converges faster): then |err_2k| <= |err_k| / 2 and
-    |m_k - m_2k| >= |err_k| - |err_2k| >= |err_2k|."""
-    return np.abs(np.asarray(mean_coarse, float) - np.asarray(mean_fine, float)) / relative_scale(mean_fine, direct)
+#: the convergence rate the two-level bound assumes of a refined pixel's k x k grid mean from 4 to
+#: 16 point samples (GRID_RATE_SAMPLES): its error falls at least as n^-GRID_RATE with the n = k^2
+#: samples. 3/4 is the midpoint grid's rate across a curve where the integrand jumps (about k of the
+#: k^2 cells cut, errors of 1/k^2 each with unrelated signs: k^-3/2 = n^-3/4); a smooth integrand
+#: converges at n^-1, random samples at n^-1/2. Checked as a p99 over pixels on the held-out scenes,
+#: 4 -> 16 samples against 256 (benchmarks/bench_accuracy_rate.py): the bound's p99 is 1.24-1.29x
+#: the real p99 on the glint lobe (903), 2.2x on low-sun, 6.3x on steep (n^-1 would be 0.77x on
+#: glint: too low). Beyond 16 samples the Monte Carlo rate stays: with 3/4 at every level the glint
+#: scene at 0.05 measured 0.071 against the 64-sample reference above its estimate 0.044
+#: (docs/benchmarks.md section 4).
+GRID_RATE = 0.75
+GRID_RATE_SAMPLES = 16
+MC_RATE = 0.5
+
+
+def two_level_bound(mean_coarse, mean_fine, direct, samples_fine: int | None = None) -> np.ndarray:
+    """|m_k - m_2k| / (4^a - 1) / max(|m_2k|, floor) per pixel and band: the error of the finer
+    (2k x 2k, 4x the samples) grid mean, given that an error falls at least as n^-a: then
+    |err_2k| <= |err_k| / 4^a and |m_k - m_2k| >= |err_k| - |err_2k| >= (4^a - 1) |err_2k|.
+    a = GRID_RATE where the finer mean has GRID_RATE_SAMPLES samples, else MC_RATE (4^a - 1 = 1).
+    It holds as a p99 over pixels on the held-out scenes, not pixel by pixel (26 % of the glint
+    scene's pixels, 7 % of steep's, exceed their own bound at 16 samples; at the Monte Carlo rate
+    13 % and 4 %): sampling_quantile counts it that way."""
+    a = GRID_RATE if samples_fine == GRID_RATE_SAMPLES else MC_RATE
+    d = np.abs(np.asarray(mean_coarse, float) - np.asarray(mean_fine, float))
+    return d / (4.0 ** a - 1.0) / relative_scale(mean_fine, direct)
 
 
 def pixel_bound(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:

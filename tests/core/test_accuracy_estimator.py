@@ -236,9 +236,9 @@ def test_decimation_factor_is_decimates():
 
 @pytest.mark.parametrize("kind", ["smooth", "edge"])
 def test_two_level_bound_holds_for_grid_means(kind):
-    """The refined pixels' estimate: |m_k - m_2k| bounds the 2k x 2k grid mean's real error, p99
-    over 2000 synthetic pixels with exact means (the integrands of the test above), at 4 ... 256
-    samples."""
+    """The refined pixels' estimate: |m_k - m_2k| / (4^a - 1) (a = 3/4 at 16 samples, 1/2 at the
+    others) bounds the 2k x 2k grid mean's real error, p99 over 2000 synthetic pixels with exact
+    means (the integrands of the test above), at 4 ... 256 samples."""
     rng = np.random.default_rng(2737 if kind == "smooth" else 2738)
     n = 2000
 
@@ -263,7 +263,7 @@ def test_two_level_bound_holds_for_grid_means(kind):
                 true = 1 + c * _area_beyond(np.cos(th), np.sin(th), off)
             m1, m2 = f(U1, V1).mean(), f(U2, V2).mean()
             err2[i] = abs(m2 - true) / true
-            est[i] = A.two_level_bound([m1], [m2], [0.0])
+            est[i] = A.two_level_bound([m1], [m2], [0.0], samples_fine=(2 * k) ** 2)
         real = float(np.percentile(err2, 99.0))
         e = A.sampling_quantile(np.zeros((0, 1)), np.zeros(0), bounds=est)[0]
         print(f"{kind} {(2 * k) ** 2} samples: real p99 {real:.3g}, two-level estimate {e:.3g}")

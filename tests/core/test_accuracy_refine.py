@@ -114,7 +114,7 @@ def test_combined_estimate_bounds_the_real_error_and_is_tighter(kind):
             f2 = f(U2, V2)
             m1, m2 = f(U1, V1).mean(), f2.mean()
             err[i] = abs(m2 - true) / true
-            bnd[i] = A.two_level_bound([m1], [m2], [0.0])
+            bnd[i] = A.two_level_bound([m1], [m2], [0.0], samples_fine=(2 * k) ** 2)
             sem[i] = f2.std(ddof=1) / (2 * k) / m2
         real = float(np.percentile(err, 99.0))
         comb = A.sampling_quantile(np.zeros((0, 1)), np.zeros(0), bounds=bnd, bounds_sem=sem)[0]
@@ -158,3 +158,15 @@ def test_sampling_quantile_is_the_smallest_x_within_the_tail(case):
     # 1e-15: the two sums' rounding (another summation order), far below the 1e-9 tightness asked
     assert _fraction_above(x, r, **kw) <= 0.005 + 1e-15
     assert _fraction_above(x * (1 - 1e-9), r, **kw) > 0.005 + 1e-15
+
+
+def test_two_level_bound_assumes_the_grid_rate_across_an_edge_to_16_samples():
+    """The refined pixel's bound: |m_k - m_2k| / (4^a - 1) / |m_2k|; to 16 samples a = 3/4 (the
+    midpoint grid's rate across an edge: 4^(3/4) - 1 = 2^(3/2) - 1 = 1.8284...), beyond (and with no
+    level given) the Monte Carlo 1/2 (4^(1/2) - 1 = 1). m_k 1.2, m_2k 1.0: 0.2 / 1.8284271 = 0.1093836
+    at 16 samples, 0.2 at 64."""
+    assert A.GRID_RATE == 0.75 and A.GRID_RATE_SAMPLES == 16
+    c, f = np.array([[1.2, 0.8]]), np.array([[1.0, 1.0]])
+    assert A.two_level_bound(c, f, [0.0, 0.0], samples_fine=16).tolist()[0] == pytest.approx([0.1093836] * 2, rel=1e-6)
+    assert A.two_level_bound(c, f, [0.0, 0.0], samples_fine=64).tolist()[0] == pytest.approx([0.2, 0.2], rel=1e-12)
+    assert A.two_level_bound(c, f, [0.0, 0.0]).tolist()[0] == pytest.approx([0.2, 0.2], rel=1e-12)

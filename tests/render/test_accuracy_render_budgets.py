@@ -1,5 +1,5 @@
 """`[render] accuracy` at budgets that make the adaptive render refine (issue #27): on seeded
-held-out scenes (tools/make_heldout_scene.py, seeds 97, 98 and 2792 (drawn after round 2's change): no table, calibration, benchmark or
+held-out scenes (tools/make_heldout_scene.py, seeds 97, 98, 2792 and 2793 (the last two drawn in round 2): no table, calibration, benchmark or
 other test uses them) the error measured against an independent reference render (the deferred
 method, exact H, the DEM's own mesh, 64 point samples per pixel, float64; core.pareto's metric over
 the reference's interior pixels) is within the render's own estimate in every band, the refinement
@@ -32,10 +32,14 @@ SCENES = {
     # seed 2792 drawn after core.accuracy.refine_fewest (round 2 of #27): steep relief, nadir, glint
     "steep-new": dict(seed=2792, px=20, relief_deg=55.0, sun_elevation_deg=30.0, view_zenith_deg=0.0,
                       codes=(11, 903, 902)),
+    # seed 2793 drawn after the refined pixels' bound took the grid's rate n^-3/4
+    # (core.accuracy.GRID_RATE): low sun, oblique, glint and backscatter entries
+    "lowsun-new": dict(seed=2793, px=20, relief_deg=45.0, sun_elevation_deg=15.0, view_zenith_deg=30.0,
+                       codes=(903, 4, 10)),
 }
 #: scenes where a budget may instead be refused (exit 2 naming `accuracy`, the issue's other allowed
-#: outcome): steep-new's glint pixels (903) are refused at 0.01 (estimate 0.019 at 256 samples)
-MAY_REFUSE = {"steep-new"}
+#: outcome) on the scenes with the glint entry 903 drawn in round 2: steep-new is at 0.01
+MAY_REFUSE = {"steep-new", "lowsun-new"}
 
 
 @pytest.mark.parametrize("name", sorted(SCENES))
