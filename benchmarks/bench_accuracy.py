@@ -66,6 +66,22 @@ def scene_specs():
     ]
 
 
+def _point_samples(steps, shape) -> int:
+    """Point samples an adaptive render took, from render.auto.steps: the mesh check's 1 per pixel
+    for each of the two meshes, the main render's, each refinement box's area x its samples."""
+    ny, nx = shape
+    n = 0
+    for st in steps:
+        if st["step"] == "mesh check":
+            n += 2 * ny * nx
+        elif st["step"] == "main":
+            n += st["samples_per_pixel"] * st["pixels"]
+        elif st["step"] == "refine":
+            x0, x1, y0, y1 = st["box_px"]
+            n += (x1 - x0) * (y1 - y0) * st["samples_per_pixel"]
+    return int(n)
+
+
 def log(msg):
     print(msg, flush=True)
 
@@ -165,7 +181,13 @@ def bench_scene(name, scene_path, chart_scene: bool):
                "refine_point_samples": sum((st["box_px"][1] - st["box_px"][0]) * (st["box_px"][3] - st["box_px"][2])
                                            * st["samples_per_pixel"] for st in auto["steps"] if st["step"] == "refine"),
                "oracle": oracle, "ratio_to_oracle": (tt / oracle["cpu_s"]) if oracle else None,
+               # a cost that is not wall time: point samples rendered (every Cycles buffer sample the
+               # render took: the mesh check's, the main render's, every refinement box's whole area)
+               # against the oracle's fixed samples per pixel x the image's pixels
+               "point_samples": _point_samples(auto["steps"], rr.radiance.shape[:2]),
+               "oracle_point_samples": (oracle["samples"] * int(np.prod(rr.radiance.shape[:2]))) if oracle else None,
                "ratio_to_reference": tt / t_ref}
+        row["ratio_point_samples"] = (row["point_samples"] / row["oracle_point_samples"]) if oracle else None
         adaptive.append(row)
         log(f"    adaptive {b:g}: {tt:.2f} CPU-s, measured p99 {max(err['p99']):.3g} (est {max(row['estimate_p99']):.3g})"
             f", {'within' if row['within_budget_every_band'] else 'OVER'}; oracle "
@@ -313,6 +335,10 @@ def main(argv=None):
     if ratios:
         log(f"bench accuracy: time / oracle's {min(ratios):.2f}-{max(ratios):.2f}x, median {float(np.median(ratios)):.2f}x, "
             f"<= 2x in {sum(r <= 2.0 for r in ratios)} of {len(ratios)}")
+    pr = [r["ratio_point_samples"] for s in scenes for r in s["adaptive"] if not r["refused"] and r["ratio_point_samples"]]
+    if pr:
+        log(f"bench accuracy: point samples / oracle's {min(pr):.2f}-{max(pr):.2f}x, median {float(np.median(pr)):.2f}x, "
+            f"<= 2x in {sum(r <= 2.0 for r in pr)} of {len(pr)}")
     log(f"bench accuracy: {time.perf_counter() - t0:.0f} s; wrote {out / 'bench_accuracy.json'} and .png")
     return 0
 

@@ -1,0 +1,90 @@
+"""How far the sampling estimate of `[render] accuracy` is from the real error, per pixel level, on
+the held-out scenes of bench_accuracy (issue #27, round 2: can it be tightened safely?).
+
+For each named scene (bench_accuracy.scene_specs, seeds 2701-2705, 48 x 48 px): the DEM's own mesh,
+exact H, per-sample radiance at k = 2, 4, 16 (4, 16, 256 point samples per pixel, float64), the
+interior pixels (core.pareto.pixel_classes at 256 samples) and, per band:
+- the real p99 relative error of the 16-sample and the 4-sample pixel means against the 256-sample
+  ones (a 16-sample mean's own error is that of its grid);
+- the estimate core.accuracy.sampling_quantile makes from the 16-sample standard errors (p99);
+- the same with a per-pixel rate extrapolated from the pixel's own samples (the spread of its four
+  interleaved 2 x 2 sub-grid means against the spread of its samples: e16 ~ e4^2 / e1);
+- the p99 over pixels of the two-level bound |m4 - m16| / (4^a - 1) for an assumed rate n^-a:
+  a = 1/2 (Monte Carlo, what core.accuracy.two_level_bound uses), 3/4 (a grid across an edge),
+  1 (a smooth integrand on a midpoint grid), and the fraction of pixels whose real error exceeds it.
+Nothing is written; the numbers are in docs/benchmarks.md section 4.
+
+Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...]   (default: steep glint)
+"""
+from __future__ import annotations
+
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tools"))
+sys.path.insert(0, str(HERE))
+
+
+def main(names):
+    import bench_accuracy as B
+    from make_heldout_scene import make_scene
+
+    from ssmc_addon.blender import adaptive as AD
+    from ssmc_addon.blender import render
+    from ssmc_addon.core import accuracy as A
+    from ssmc_addon.core.pareto import pixel_classes
+    from ssmc_addon.core.scene import load_scene
+    specs = dict(B.scene_specs())
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in names:
+            path = make_scene(Path(tmp) / name, px=48, name=name, **specs[name])
+            pr = render.prepare(load_scene(path))
+            px = min(abs(float(v)) for v in pr.dem.pixel_size_m)
+            prep, bs, info, job, _ = B._build(path, px)
+            tools = render.adaptive_tools()
+            ctx = AD._Ctx(prep, bs, job, info, 2, "float64", None, tools)
+            sv = tools.sky_view_sampler(prep, info["terrain_gsd_m"], stream=None)
+
+            def samples(k):
+                buf = ctx.buffers(k)
+                return buf, ctx.shade_samples(buf, sv)[0]
+            _b, p2 = samples(2)
+            _b, p4 = samples(4)
+            b16, p16 = samples(16)
+            inter = pixel_classes(b16)["interior"]
+            m256, _ = A.pixel_mean_sem(p16, 16)
+            m16, s16 = A.pixel_mean_sem(p4, 4)
+            m4, _ = A.pixel_mean_sem(p2, 2)
+            scale = A.relative_scale(m256, job.direct)
+            ny, nx, nb = m16.shape
+            blk = p4.reshape(ny, 4, nx, 4, nb)
+            sub = np.stack([blk[:, a::2, :, b::2].mean(axis=(1, 3)) for a in (0, 1) for b in (0, 1)])
+            true16 = (np.abs(m16 - m256) / scale)[inter]
+            true4 = (np.abs(m4 - m256) / scale)[inter]
+            sem = (s16 / scale)[inter]
+            e1 = 4.0 * sem
+            e4 = (sub.std(axis=0, ddof=1) / scale)[inter]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ext = np.minimum(np.where(e1 > 0, e4 * e4 / e1, 0.0), sem)
+            n = np.full(int(inter.sum()), 16)
+            q16 = np.percentile(true16, 99, axis=0)
+            print(f"{name}: {int(inter.sum())} interior px; real p99 at 4 samples {np.round(np.percentile(true4, 99, axis=0), 4)}, "
+                  f"at 16 {np.round(q16, 4)}")
+            for label, v in (("standard error (as used)", sem), ("extrapolated rate", ext)):
+                e = A.sampling_quantile(v, n, percentile=99.0)
+                print(f"  16 samples, estimate from the {label}: {np.round(e, 4)} ({np.round(e / q16, 2)} x the real p99)")
+            d = (np.abs(m4 - m16) / scale)[inter]
+            for label, f in (("a=1/2", 1.0), ("a=3/4", 2 ** 1.5 - 1.0), ("a=1", 3.0)):
+                bnd = d / f
+                qb = np.percentile(bnd, 99, axis=0)
+                print(f"  two-level bound {label}: p99 {np.round(qb, 4)} ({np.round(qb / q16, 2)} x the real p99); "
+                      f"pixels whose real error exceeds it {np.round((true16 > bnd).mean(axis=0), 3)}")
+
+
+if __name__ == "__main__":
+    import bpy  # noqa: F401  (pinned; the scenes are rendered with Cycles)
+    main(sys.argv[1:] or ["steep", "glint"])
