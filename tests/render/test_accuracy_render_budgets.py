@@ -38,8 +38,8 @@ SCENES = {
                        codes=(903, 4, 10)),
 }
 #: scenes where a budget may instead be refused (exit 2 naming `accuracy`, the issue's other allowed
-#: outcome) on the scenes with the glint entry 903 drawn in round 2: steep-new is at 0.01
-MAY_REFUSE = {"steep-new", "lowsun-new"}
+#: outcome): steep-new's glint pixels (903) are refused at 0.01 (estimate 0.019 at 256 samples)
+MAY_REFUSE = {"steep-new"}
 
 
 @pytest.mark.parametrize("name", sorted(SCENES))
