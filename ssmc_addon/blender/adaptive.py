@@ -18,8 +18,9 @@ output folder's run, so a refusal leaves nothing written):
    its standard error; the sampling part is core.accuracy.sampling_quantile over the interior
    pixels. While the sum of the parts is over the budget, the pixels whose own error may exceed
    what the budget leaves (core.accuracy.refine_mask) -- e.g. the glint material's -- are rendered
-   again at the next k of core.accuracy.K_LEVELS (2, 4, 8, 16 per side: 4 ... 256 samples), in one
-   Cycles render cropped to their bounding box (render border), and only they are shaded. Other
+   again at the next k of core.accuracy.K_LEVELS (2, 4, 8, 16 per side: 4 ... 256 samples), in
+   Cycles renders cropped to the boxes core.accuracy.refine_boxes chooses for them (render
+   border; a render's fixed cost against its point samples), and only they are shaded. Other
    pixels keep their samples.
 4. Stop when the estimate meets the budget; past k = 16 it exits 2 (SSMCInputError naming
    `[render] accuracy`) with the best estimate, the seconds spent and the samples per pixel the
@@ -169,25 +170,6 @@ def _expand(mask, k):
     return np.repeat(np.repeat(mask, k, axis=0), k, axis=1)
 
 
-def _strips(box, k, sel):
-    """The pixel box split into horizontal strips whose buffer render has at most MAX_BUFFER_SAMPLES
-    point samples (k^2 per pixel), each cropped to the selected pixels it holds; strips with none
-    are left out."""
-    x0, x1, y0, y1 = box
-    rows = max(1, MAX_BUFFER_SAMPLES // max(1, (x1 - x0) * k * k))
-    for r0 in range(y0, y1, rows):
-        r1 = min(y1, r0 + rows)
-        part = np.zeros_like(sel)
-        part[r0:r1, x0:x1] = sel[r0:r1, x0:x1]
-        if part.any():
-            yield _bbox(part)
-
-
-def _bbox(mask):
-    ys, xs = np.nonzero(mask)
-    return int(xs.min()), int(xs.max()) + 1, int(ys.min()), int(ys.max()) + 1
-
-
 def _log(stream, msg):
     print(f"ssmc render: accuracy: {msg}", file=stream if stream is not None else sys.stderr, flush=True)
 
@@ -318,7 +300,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         ref_ = interior & np.isfinite(bound).all(axis=-1)
         sem_ = interior & ~ref_
         e.parts["sampling"] = A.sampling_quantile(rsem[sem_], kpix[sem_] ** 2, bounds=bound[ref_],
-                                                  percentile=q_samp)
+                                                  bounds_sem=rsem[ref_], percentile=q_samp)
         e.parts["mesh"] = mesh_part
         e.parts["h_function"] = np.zeros(nb)
         e.parts["pruning"] = np.zeros(nb)
@@ -339,10 +321,10 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         capped = interior & ~open_ & np.isfinite(bound).all(axis=-1)
         if capped.any():       # the pixels at the most samples alone (the others as if exact): hopeless?
             floor_ = A.sampling_quantile(np.zeros((int(open_.sum()), nb)), np.full(int(open_.sum()), 4),
-                                         bounds=bound[capped], percentile=q_samp)
+                                         bounds=bound[capped], bounds_sem=rsem[capped], percentile=q_samp)
             if float(floor_.max()) > share:
                 break
-        flag = A.refine_mask(rsem, kpix ** 2, open_, share, bounds=bound, percentile=q_samp)
+        flag = A.refine_mask(rsem, kpix ** 2, open_, share, bounds=bound, percentile=q_samp, combine=True)
         if not flag.any() and open_.any():    # many pixels a little under: refine the worst 5 %
             worst = np.where(np.isfinite(bound).all(axis=-1)[..., None], np.nan_to_num(bound), rsem).max(axis=-1)
             flag = open_ & (worst >= np.percentile(worst[open_], 95.0)) & (worst > 0)
@@ -353,13 +335,14 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             nxt = np.where(kpix < lv, lv, nxt)
         for k in sorted(set(int(v) for v in nxt[flag])):
             sel = flag & (nxt == k)
-            for box in _strips(_bbox(sel), k, sel):
+            for box in A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES):
                 x0, x1, y0, y1 = box
                 b = ctx.buffers(k, box=box, hide=hide)
                 sub = sel[y0:y1, x0:x1]
                 m2, s2, _vd = ctx.pixel_stats(b, k, sv, only=_expand(sub, k))
                 win = (slice(y0, y1), slice(x0, x1))
-                bound[win] = np.where(sub[..., None], A.two_level_bound(mean[win], m2, job.direct), bound[win])
+                bound[win] = np.where(sub[..., None], A.two_level_bound(mean[win], m2, job.direct, samples_fine=k * k),
+                                      bound[win])
                 mean[win] = np.where(sub[..., None], m2, mean[win])
                 sem[win] = np.where(sub[..., None], s2, sem[win])
                 kpix[win] = np.where(sub, k, kpix[win])
@@ -391,7 +374,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     est.how = {
         "sampling": (f"per pixel the standard error of the mean of its k x k point samples (s/sqrt(n), ddof 1), "
                      f"a normal error of that size per pixel -- a refined pixel instead its two-level bound "
-                     f"|m_k - m_2k| (core.accuracy.two_level_bound) --, p{q_samp:g} of the mixture "
+                     f"|m_k - m_2k| / (4^a - 1) (core.accuracy.two_level_bound: an error falling at least as n^-a, "
+                     f"a {A.GRID_RATE:g} to {A.GRID_RATE_SAMPLES} samples, {A.MC_RATE:g} beyond) or its standard "
+                     f"error, the smaller --, p{q_samp:g} of the mixture "
                      "over the interior pixels (core.accuracy.sampling_quantile)"),
         "mesh": mesh_how,
         "h_function": "exact H (Chandrasekhar, core.hfunc): the reference's own, 0",
@@ -407,13 +392,15 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     record["estimate"]["confidence"] = (
         f"an upper estimate over all {int(interior.sum())} interior pixels of the {ny * nx} (no pixel sample): "
         f"{int(interior.sum()) - nref} by their standard error (a normal error; 2.6-24x the real p99 on the "
-        f"synthetic pixels of tests/core/test_accuracy_estimator.py), {nref} refined ones by their two-level "
-        "bound (1.9-7.8x there); the mesh part at every pixel centre. On the held-out scenes of "
-        "docs/benchmarks.md section 4 the measured p99 was 1.1-10x below the estimate in every band"
+        f"synthetic pixels of tests/core/test_accuracy_estimator.py), {nref} refined ones by the smaller of "
+        "their two-level bound (rate n^-3/4 to 16 samples: core.accuracy.GRID_RATE) and their own standard error (1.6-3.7x "
+        "there: tests/core/test_accuracy_refine.py); "
+        "the mesh part at every pixel centre. On the held-out scenes of "
+        "docs/benchmarks.md section 4 the measured p99 was 1.06-10.3x below the estimate in every band"
         + ("; measured here on a pixel sample: render.auto.verify" if verify else "; `render --verify` measures it "
            "on a pixel sample"))
-    pcode = cd.pixel_geometry(buf)[3]
-    codes = np.where(np.isfinite(pcode), pcode, -1).astype(int)
+    alpha, normal, position, code = cd.pixel_geometry(buf)        # once: the codes here, the layers below
+    codes = np.where(np.isfinite(code), code, -1).astype(int)
     levels_used = sorted(set(int(v) for v in np.unique(kpix)))
     record["settings"] = {
         "method": "deferred", "h_function": "exact", "band_precision": precision, "prune_tolerance": 0.0,
@@ -422,6 +409,22 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         "samples_per_pixel_by_code": {str(c): {str(k * k): int(((kpix == k) & (codes == c)).sum())
                                                for k in levels_used} for c in prep.codes},
     }
+    # the estimate per material (SSMC code): where it differs, the samples differ per pixel; mesh and
+    # H are one per render (docs/render.md "[render] accuracy": why not per material)
+    has_b = np.isfinite(bound).all(axis=-1)
+    by_code = {}
+    for c in prep.codes:
+        m = interior & (codes == c)
+        if not m.any():
+            by_code[str(c)] = {"interior_pixels": 0}
+            continue
+        sp = A.sampling_quantile(rsem[m & ~has_b], kpix[m & ~has_b] ** 2, bounds=bound[m & has_b],
+                                 bounds_sem=rsem[m & has_b], percentile=q_samp)
+        mp = A.mesh_quantile(mesh_diff, m) if (mesh_diff is not None and ob is not ob_full) else np.zeros(nb)
+        by_code[str(c)] = {"interior_pixels": int(m.sum()), "sampling_worst_band": float(sp.max()),
+                           "mesh_worst_band": float(mp.max()),
+                           "samples_per_pixel_max": int(kpix[m].max()) ** 2}
+    record["estimate"]["by_code"] = by_code
     record["seconds"] = {"total": round(seconds, 3), "cycles": round(ctx.seconds["cycles"], 3),
                          "shading": round(ctx.seconds["shading"], 3)}
     if verify:
@@ -433,7 +436,6 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     prog.end(f"estimated p99 {est.worst:.3g} <= {budget:g}")
     _log(stream, f"estimated p99 {est.worst:.3g} <= budget {budget:g} in {seconds:.1f} s "
                  f"(samples per pixel: {record['settings']['samples_per_pixel']})")
-    alpha, normal, position, code = cd.pixel_geometry(buf)
     layers = cd.pixel_illumination(buf, job.to_sun, vd0)
     reason = (f"auto (accuracy {budget:g}): deferred, exact H, mesh {record['settings']['mesh']}, "
               f"{k0 * k0}-{int(kpix.max()) ** 2} samples per pixel; estimated p99 {est.worst:.3g} <= {budget:g} "

@@ -14,13 +14,14 @@ alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
   its standard error is s / sqrt(n) (s: the samples' standard deviation, ddof 1). The error of the
   mean is modelled per pixel as s/sqrt(n) times a standard normal (the mean's distribution), and
   the estimate is the 99.5th percentile of the mixture over the interior pixels, per band (solved
-  by bisection).
+  by Brent's method, then stepped up until it is not under-stated).
   The k x k samples are a regular grid (stratified), whose error is at most that of random
   samples for the integrands seen here, so the estimate is an upper one (tested in
   tests/core/test_accuracy_estimator.py and tests/render/test_accuracy_render.py). A pixel that
-  was refined (its mean known at k and at 2k) counts instead with its two-level bound
-  |m_k - m_2k| (`two_level_bound`: the finer mean's error if an error at least halves when the
-  samples quadruple), which is tighter where the grid converges faster than random samples.
+  was refined (its mean known at k and at 2k) counts instead with the smaller of its two-level
+  bound |m_k - m_2k| / (4^a - 1) (`two_level_bound`: the finer mean's error if an error falls at
+  least as n^-a: a = GRID_RATE = 3/4, a grid's rate across an edge, from 4 to 16 samples; the
+  Monte Carlo 1/2 beyond) and its own standard error.
 - mesh decimation (`mesh_quantile`): the render and the DEM's own mesh are sampled at every
   pixel's centre (1 point sample per pixel, both meshes built, the same camera) and the relative
   difference of the two radiances taken per pixel; its 99.5th percentile over the interior pixels
@@ -83,25 +84,32 @@ def _t_sf2(x, dof):
     the 3 degrees of freedom of 4 samples overestimated the measured error ~20x on a held-out
     scene, the normal ~9x -- the k x k samples are a regular grid, not random)."""
     from scipy.special import erfc
-    return erfc(np.asarray(x, float) / math.sqrt(2.0)) + 0.0 * np.asarray(dof, float)
+    return erfc(np.asarray(x, float) / math.sqrt(2.0))
 
 
-def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds=None) -> np.ndarray:
+def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds=None,
+                      bounds_sem=None) -> np.ndarray:
     """Per band: x such that the fraction of pixels expected above x is 1 - q: each pixel of
     rel_sem (m, nb) -- its standard error over its radiance scale, n (m,) its samples (>= 2) --
     counts P(|Z| rel_sem_i > x) (a normal error of that size); each pixel of `bounds` (mb, nb) -- a
     refined pixel's two-level bound (`two_level_bound`) -- counts 1 where its bound is above x, else
-    0. A pixel with rel_sem 0 never exceeds. Returns (nb,); 0 where no pixel has a spread."""
+    0; with `bounds_sem` (mb, nb: the refined pixels' own relative standard errors at their finer
+    level) it counts the smaller of the two upper estimates: 0 where its bound is at most x, else
+    P(|Z| bounds_sem_i > x) (1 where that standard error is 0: the finer samples agree but differ
+    from the coarser mean). A pixel with rel_sem 0 never exceeds. Returns (nb,); 0 where no pixel
+    has a spread."""
     r = np.asarray(rel_sem, float)
     if r.ndim == 1:
         r = r[:, None]
     n = np.broadcast_to(np.asarray(n, float), r.shape[:1])
     bd = np.zeros((0, r.shape[1])) if bounds is None else np.asarray(bounds, float).reshape(-1, r.shape[1])
+    bs = None if bounds_sem is None else np.asarray(bounds_sem, float).reshape(bd.shape)
     m = r.shape[0] + bd.shape[0]
     if m == 0:
         return np.zeros(r.shape[1])
     if np.any(n < 2):
         raise ValueError("the sampling estimate needs at least 2 samples per pixel")
+    from scipy.optimize import brentq
     alpha = 1.0 - percentile / 100.0
     dof = (n - 1.0)[:, None]
     out = np.zeros(r.shape[1])
@@ -112,30 +120,67 @@ def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds
         bb = bd[:, b]
         if rb.size == 0 and not np.any(bb > 0):
             continue
+        if bs is None:
+            def above(x):
+                return float(np.count_nonzero(bb > x))
+        else:
+            sb = bs[:, b]
+            spread = sb > 0
+            sb_safe = np.where(spread, sb, 1.0)
+
+            def above(x):
+                over = bb > x
+                if not over.any():
+                    return 0.0
+                return float(np.where(spread[over], _t_sf2(x / sb_safe[over], 0.0), 1.0).sum())
 
         def excess(x):
             e = float(_t_sf2(x / rb, d).sum()) if rb.size else 0.0
-            return (e + float(np.count_nonzero(bb > x))) / m - alpha
-        lo = 0.0
+            return (e + above(x)) / m - alpha
         hi = max(float(rb.max()) if rb.size else 0.0, float(bb.max()) if bb.size else 0.0)
+        if excess(0.0) <= 0:                 # no more than 1 - q of the pixels have any error
+            continue
         while excess(hi) > 0:
             hi *= 2.0
-        for _ in range(60):                  # bisection: relative width 2^-60 of the bracket
-            mid = 0.5 * (lo + hi)
-            if excess(mid) > 0:
-                lo = mid
-            else:
-                hi = mid
-        out[b] = hi
+        # Brent's method on the decreasing excess (a step where bounds count) to 1e-12 of the
+        # bracket, then stepped up until the excess is not positive: never under-stated; within
+        # 2.2e-11 of the 60-halving bisection it replaces and 2.7x faster (600 random mixtures of
+        # 1-3000 pixels; it was 18 % of a 48 x 48 px render at accuracy 0.2)
+        x = brentq(excess, 0.0, hi, xtol=1e-12 * hi, rtol=1e-12)
+        step = 1e-12 * hi
+        while excess(x) > 0:
+            x += step
+            step *= 2.0
+        out[b] = min(x, hi)
     return out
 
 
-def two_level_bound(mean_coarse, mean_fine, direct) -> np.ndarray:
-    """|m_k - m_2k| / max(|m_2k|, floor) per pixel and band: the error of the finer (2k x 2k) grid
-    mean, given that an error at least halves when the samples quadruple (the Monte Carlo rate;
-    a grid of a smooth or edged integrand converges faster): then |err_2k| <= |err_k| / 2 and
-    |m_k - m_2k| >= |err_k| - |err_2k| >= |err_2k|."""
-    return np.abs(np.asarray(mean_coarse, float) - np.asarray(mean_fine, float)) / relative_scale(mean_fine, direct)
+#: the convergence rate the two-level bound assumes of a refined pixel's k x k grid mean from 4 to
+#: 16 point samples (GRID_RATE_SAMPLES): its error falls at least as n^-GRID_RATE with the n = k^2
+#: samples. 3/4 is the midpoint grid's rate across a curve where the integrand jumps (about k of the
+#: k^2 cells cut, errors of 1/k^2 each with unrelated signs: k^-3/2 = n^-3/4); a smooth integrand
+#: converges at n^-1, random samples at n^-1/2. Checked as a p99 over pixels on the held-out scenes,
+#: 4 -> 16 samples against 256 (benchmarks/bench_accuracy_rate.py): the bound's p99 is 1.24-1.29x
+#: the real p99 on the glint lobe (903), 2.2x on low-sun, 6.3x on steep (n^-1 would be 0.77x on
+#: glint: too low). Beyond 16 samples the Monte Carlo rate stays: with 3/4 at every level the glint
+#: scene at 0.05 measured 0.071 against the 64-sample reference above its estimate 0.044
+#: (docs/benchmarks.md section 4).
+GRID_RATE = 0.75
+GRID_RATE_SAMPLES = 16
+MC_RATE = 0.5
+
+
+def two_level_bound(mean_coarse, mean_fine, direct, samples_fine: int | None = None) -> np.ndarray:
+    """|m_k - m_2k| / (4^a - 1) / max(|m_2k|, floor) per pixel and band: the error of the finer
+    (2k x 2k, 4x the samples) grid mean, given that an error falls at least as n^-a: then
+    |err_2k| <= |err_k| / 4^a and |m_k - m_2k| >= |err_k| - |err_2k| >= (4^a - 1) |err_2k|.
+    a = GRID_RATE where the finer mean has GRID_RATE_SAMPLES samples, else MC_RATE (4^a - 1 = 1).
+    It holds as a p99 over pixels on the held-out scenes, not pixel by pixel (26 % of the glint
+    scene's pixels, 7 % of steep's, exceed their own bound at 16 samples; at the Monte Carlo rate
+    13 % and 4 %): sampling_quantile counts it that way."""
+    a = GRID_RATE if samples_fine == GRID_RATE_SAMPLES else MC_RATE
+    d = np.abs(np.asarray(mean_coarse, float) - np.asarray(mean_fine, float))
+    return d / (4.0 ** a - 1.0) / relative_scale(mean_fine, direct)
 
 
 def pixel_bound(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
@@ -155,18 +200,82 @@ def exceed_probability(rel_sem, n, threshold: float) -> np.ndarray:
     return np.where(r > 0, _t_sf2(x, d), 0.0)
 
 
-def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERCENTILE, bounds=None) -> np.ndarray:
+def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERCENTILE, bounds=None,
+                combine: bool = False) -> np.ndarray:
     """(ny, nx) bool: the pixels in `mask` whose sampling error may exceed `share` with a
     probability above a fifth of the allowed tail (1 - q) in some band, or whose two-level bound
     (`bounds` (ny, nx, nb), NaN where a pixel has none; it replaces the standard error there) is
-    above `share`: these get more samples. rel_sem (ny, nx, nb), n (ny, nx)."""
+    above `share`: these get more samples. With `combine` a pixel with a bound is flagged only where
+    both say so (its bound above `share` and its own standard error's test, or a standard error of
+    0), as sampling_quantile's `bounds_sem` counts it. rel_sem (ny, nx, nb), n (ny, nx)."""
     alpha = 1.0 - percentile / 100.0
-    p = exceed_probability(rel_sem, n, share).max(axis=-1) > alpha / 5.0
+    ps = exceed_probability(rel_sem, n, share) > alpha / 5.0
+    p = ps.any(axis=-1)
     if bounds is not None:
-        bnd = np.asarray(bounds, float)
-        has = np.isfinite(bnd).all(axis=-1)
-        p = np.where(has, np.nan_to_num(bnd, nan=0.0).max(axis=-1) > share, p)
+        bnd = np.nan_to_num(np.asarray(bounds, float), nan=0.0)
+        has = np.isfinite(np.asarray(bounds, float)).all(axis=-1)
+        over = bnd > share
+        if combine:
+            over = over & (ps | (np.asarray(rel_sem, float) <= 0))
+        p = np.where(has, over.any(axis=-1), p)
     return np.asarray(mask, bool) & p
+
+
+#: the fixed cost of one Cycles buffer render of the refinement in point samples' worth: measured
+#: ~0.02 CPU-s per render (scene sync, film, EXR write and read) against ~1.7e-6 CPU-s per point
+#: sample (k = 4, 8, 16: 0.08, 0.28, 1.04 CPU-s for the whole 48 x 48 px held-out scene 'steep',
+#: 0.023, 0.024, 0.048 for an 8 x 8 px box; Blender 5.3, 2 shared cores; docs/render.md)
+RENDER_OVERHEAD_SAMPLES = 12000
+
+
+def refine_boxes(sel, k: int, *, overhead_samples: int = RENDER_OVERHEAD_SAMPLES,
+                 max_samples: int | None = None) -> list:
+    """The pixel boxes (x0, x1, y0, y1; rows from the top, ends exclusive) that the refinement renders
+    at k x k point samples per pixel so that every pixel of `sel` (ny, nx) bool is in exactly one
+    box, choosing the boxes by the cost model overhead_samples + k^2 x box area per render: a box
+    (cropped to its selected pixels' bounding box) is halved across its longer side (each half
+    cropped again) wherever the halves' cost is below its own; a box of more than `max_samples`
+    point samples is always halved. Scattered flagged pixels (the glint's, shadow edges) get small
+    boxes instead of the bounding box of them all, whose render costs as much as the whole image."""
+    sel = np.asarray(sel, bool)
+    k2 = int(k) * int(k)
+    cap = None if max_samples is None else max(int(max_samples), k2)
+
+    def crop(x0, x1, y0, y1):
+        sub = sel[y0:y1, x0:x1]
+        rows = np.flatnonzero(sub.any(axis=1))
+        if rows.size == 0:
+            return None
+        cols = np.flatnonzero(sub.any(axis=0))
+        return x0 + int(cols[0]), x0 + int(cols[-1]) + 1, y0 + int(rows[0]), y0 + int(rows[-1]) + 1
+
+    def best(box):
+        x0, x1, y0, y1 = box
+        w, h = x1 - x0, y1 - y0
+        own = overhead_samples + k2 * w * h
+        must = cap is not None and k2 * w * h > cap
+        if (w * h == 1) or (not must and own < 2 * overhead_samples):
+            return own, [box]                 # no split can beat it: two renders cost 2 overheads
+        if w >= h:
+            m = x0 + w // 2
+            halves = ((x0, m, y0, y1), (m, x1, y0, y1))
+        else:
+            m = y0 + h // 2
+            halves = ((x0, x1, y0, m), (x0, x1, m, y1))
+        cost, boxes = 0, []
+        for hb in halves:
+            c = crop(*hb)
+            if c is not None:
+                ci, bi = best(c)
+                cost += ci
+                boxes += bi
+        if must or cost < own:
+            return cost, boxes
+        return own, [box]
+
+    ny, nx = sel.shape
+    root = crop(0, nx, 0, ny)
+    return [] if root is None else best(root)[1]
 
 
 def mesh_quantile(rel_diff, mask, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
