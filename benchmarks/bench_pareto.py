@@ -121,7 +121,7 @@ def _principled(bscene, ob, samples, workdir):
     """Wall time of one Cycles render of the scene with every terrain slot a Principled BSDF."""
     import bpy
     from ssmc_addon.blender.deferred import point_sampling
-    from ssmc_addon.blender.render import render_still_to
+    from ssmc_addon.blender.cycles_io import render_still_to
     from ssmc_addon.core import deferred as cd
     mat = bpy.data.materials.get("bench principled") or bpy.data.materials.new("bench principled")
     from ssmc_addon.blender import compat

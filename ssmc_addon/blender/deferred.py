@@ -120,12 +120,12 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None):
     temporary folder), removed on every exit path."""
     from ..core.atomic import private_tempdir
     from ..core.deferred import Buffers
-    from .render import _read_pass_exr, render_still_to
+    from .cycles_io import read_pass_exr, render_still_to
     with private_tempdir(prefix="ssmc_buffers_", dir=workdir) as tmp:
         path = os.path.join(tmp, "buffers.exr")
         with buffer_materials(scene, sun_name), point_sampling(scene, k):
             render_still_to(scene, path)
-        px = _read_pass_exr(path)
+        px = read_pass_exr(path)
     comb = px["combined"]
     alpha = comb[..., 3]
     cov = alpha > 0.5
@@ -138,7 +138,7 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None):
 
 def buffers_and_sky_view(scene, job, samples: int, sky_view, prog, step1: str, workdir=None):
     """The common start of every band-from-buffers method (render_deferred, blender.rungs' cheap
-    rungs), inside the caller's 2-step blender.render.Progress: step 0 renders the buffers
+    rungs), inside the caller's 2-step blender.cycles_io.Progress: step 0 renders the buffers
     (render_buffers at k = core.deferred.supersample_factor(samples)); step 1, named `step1`, begins
     with the sky-view factor V_d sampled at each covered point sample's world position (m) by
     sky_view[0] (see render_deferred). Returns (k, buffers, seconds of the buffer render, V_d
@@ -173,7 +173,8 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
     function is None. precision: the arithmetic of the per-band steps (core.deferred.shade; [render]
     band_precision), recorded in the returned method."""
     from ..core import deferred as core_deferred
-    from .render import BandRender, Progress
+    from ..core.renderplan import BandRender
+    from .cycles_io import Progress
     prog = Progress(2, progress, stream)
     try:
         k, buf, t_buf, vd, vd_how, _t1 = buffers_and_sky_view(

@@ -153,7 +153,7 @@ def _preview_scene():
 def _render_one(scene, sphere, to_sun, entry, path):
     from ..core.atomic import atomic_path
     from . import materials
-    from .render import _quiet
+    from .cycles_io import quiet
     mat = bpy.data.materials.new(f"SSMC preview {entry.code}")
     materials.build_material(mat, entry.params(P.preview_bandset()),
                              {"j": (P.PREVIEW_J,) * 3, "wavelength_um": tuple(P.RECIPE["bands_um"])},
@@ -162,7 +162,7 @@ def _render_one(scene, sphere, to_sun, entry, path):
     sphere.data.materials.append(mat)
     with atomic_path(path) as tmp:
         scene.render.filepath = str(tmp)
-        with _quiet():
+        with quiet():
             bpy.ops.render.render(write_still=True, scene=scene.name)
         if not Path(tmp).is_file():
             raise RuntimeError(f"Cycles did not write the thumbnail {tmp}")

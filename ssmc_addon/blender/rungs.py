@@ -68,7 +68,8 @@ def _buffer_rung(scene, job, samples, shade, sky_view, method, reason, what, mod
     sky_view_per_sample)`: the cheap rungs' common frame. Returns a blender.render.BandRender."""
     from ..core import deferred as core_deferred
     from .deferred import buffers_and_sky_view
-    from .render import BandRender, Progress
+    from ..core.renderplan import BandRender
+    from .cycles_io import Progress
     prog = Progress(2, progress, stream)
     try:
         k, buf, t_buf, vd, _how, t = buffers_and_sky_view(

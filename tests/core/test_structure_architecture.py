@@ -1,6 +1,5 @@
 """docs/architecture.md describes every module there is (issue #26: "a test fails when a core
-module is missing from it"), and the package has no import cycle among the modules that have
-none today (a new cycle fails; the two known ones are issue #26 item 1's to break)."""
+module is missing from it"), and the package has no import cycle at all (any cycle fails: issue #26 item 1 broke the last ones)."""
 from __future__ import annotations
 
 import ast
@@ -95,17 +94,15 @@ def cycles(graph) -> list[list[str]]:
     return out
 
 
-#: cycles that exist today (issue #26 item 1 names them; ops_materials <-> props_ui is broken: the
-#: scene library cache lives in blender.props); none may grow, none may be added
-KNOWN = [["ssmc_addon.blender.deferred", "ssmc_addon.blender.render", "ssmc_addon.blender.rungs"]]
+#: cycles allowed: none (issue #26 item 1 broke the last, blender.deferred <-> blender.render: the
+#: Cycles primitives live in blender.cycles_io; ops_materials <-> props_ui before it)
+KNOWN: list = []
 
 
-def test_no_new_import_cycle():
+def test_no_import_cycle():
     found = cycles(import_graph())
-    new = [c for c in found if not any(set(c) <= set(k) for k in KNOWN)]   # a known one may shrink
+    new = [c for c in found if not any(set(c) <= set(k) for k in KNOWN)]
     assert not new, f"import cycles: {new}"
-    core = [c for c in found if any(".core." in m for m in c)]
-    assert not core, f"the core has an import cycle: {core}"
 
 
 def test_the_cycle_check_finds_a_cycle():
