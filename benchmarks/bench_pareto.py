@@ -13,7 +13,8 @@ GSD) and each configuration rendered in it:
   each pass's 3 bands (blender.rungs.render_realtime; sky a uniform world E_sky/pi);
 - phong (issue #17): the OpenGL lighting model (Eq. 3) with the least-squares Phong fit, evaluated by
   the core per point sample from the buffers (core.rtrung.phong_shade; no Blender material is OpenGL);
-- PLUGIN_CONFIGS: rungs other features add (empty today).
+The rungs are core.rendermethods.RUNGS (the one registry: names, labels, runners); configs() sweeps
+each of them.
 Time: CPU seconds of this process (time.process_time: Cycles' threads and the core) of the render
 call, the scene already built; every rung rendered once to warm up (shader kernels, per-process
 caches such as the sky-factor tables per material and H choice) and then REPEATS times, the median
@@ -51,11 +52,6 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "benchmarks" / "results"
 
-#: rungs other features plug in: (rung name, settings, render function(bscene, job, prep, info, settings));
-#: the real-time mapped rungs of issue #17 (realtime, phong) are in configs() (blender.rungs.RUNG_RENDERERS)
-PLUGIN_CONFIGS: list = []
-
-
 def log(msg):
     print(msg, flush=True)
 
@@ -79,11 +75,14 @@ def settings(method, shader="svm", h="exact", prune=1e-3, mesh=1, samples=4):
 
 
 def rung_name(s):
+    """The rung's name in the results and method_bounds.json: the registry's label
+    (core.rendermethods.METHODS[method].label), then the settings that vary for it."""
+    from ssmc_addon.core.rendermethods import METHODS
+    label = METHODS[s["method"]].label
     if s["method"] == "passes":
-        head = f"passes/{s['shader_method']}/{s['h_function']}/prune{s['prune_tolerance']:g}"
+        head = f"{label}/{s['shader_method']}/{s['h_function']}/prune{s['prune_tolerance']:g}"
     else:
-        head = f"{s['method']}/{s['h_function']}" if s["method"] == "deferred" else \
-            {"phong": "phong-eq3-core", "realtime": "realtime-principled"}.get(s["method"], s["method"])
+        head = f"{label}/{s['h_function']}" if s["method"] == "deferred" else label
     mesh = "full" if s["mesh"] == "full" else f"{s['mesh']}xGSD"
     return f"{head}/{mesh}/{s['samples']}spp"
 
@@ -209,20 +208,14 @@ def bench_scene(name, path, ov, cfgs, workdir):
             classes = pixel_classes(render_buffers(bs, 8, sun_name=job0.sun_name, workdir=workdir))
             log(f"  {name}: reference (deferred, exact, full mesh, 64 point samples) {t:.2f} s; "
                 + ", ".join(f"{v.sum()} {k}" for k, v in classes.items()) + " px")
-        runs = [(rung_name(s), s, None) for s in todo] + [(n, s, fn) for n, s, fn in PLUGIN_CONFIGS
-                                                            if s["mesh"] == mesh]
-        for rung, s, fn in runs:
+        for s in todo:
+            rung = rung_name(s)
             # every rung is rendered twice and the second timed: the first compiles a shader's
             # kernel and fills the per-process caches (sky-factor tables per material and H choice,
             # exact-H columns) that the reference already filled for exact H
             times = []
             for _rep in range(1 + REPEATS):
-                if fn is None:
-                    r, t = run_one(s, bs, prep, info, job0, workdir)
-                else:
-                    t = time.process_time()
-                    r = fn(bs, job0, prep, info, s)
-                    t = time.process_time() - t
+                r, t = run_one(s, bs, prep, info, job0, workdir)
                 times.append(t)
             t = statistics.median(times[1:])
             # the reference's pixel classes only: a pixel a coarser mesh leaves uncovered is an error
@@ -246,6 +239,7 @@ def chart(rows, path, title):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from ssmc_addon.core.pareto import pareto_front
+    from ssmc_addon.core.rendermethods import METHODS, RUNGS
     names = sorted({r["scene"] for r in rows})
     fig, axes = plt.subplots(1, len(names), figsize=(8 * len(names), 7))
     axes = np.atleast_1d(axes)
@@ -254,7 +248,7 @@ def chart(rows, path, title):
         t = np.array([r["time_ratio"] for r in rs])
         e = np.array([max(max(r["error"]["p99"]), 1e-9) for r in rs])
         front = pareto_front(t, e)
-        colours = {"deferred": "C0", "passes": "C1", "lambert": "C2", "realtime": "C4", "phong": "C5"}
+        colours = {m: f"C{k}" for k, m in enumerate(RUNGS)}     # one colour per rung of the registry
         for k, r in enumerate(rs):
             ax.scatter(t[k], e[k], c=colours.get(r["settings"]["method"], "C3"), s=28,
                        edgecolors="k" if k in front else "none", zorder=3)
@@ -267,10 +261,8 @@ def chart(rows, path, title):
         ax.set_xlabel("render time / Principled BSDF render (same scene, same run)")
         ax.set_ylabel("p99 relative error, worst band (floor 1e-9)")
         ax.set_title(sn, fontsize=9)
-        labels = {"realtime": "realtime (Cycles, real-time Principled BSDF)",
-                  "phong": "phong (OpenGL Eq. 3 by the core; no Blender material)"}
         for m, c in colours.items():
-            ax.scatter([], [], c=c, label=labels.get(m, m))
+            ax.scatter([], [], c=c, label=f"{m} ({METHODS[m].summary.split(' (')[0]})")
         ax.legend(fontsize=7)
         ax.grid(True, which="both", alpha=0.3)
     fig.suptitle(title, fontsize=8)

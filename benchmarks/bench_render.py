@@ -47,8 +47,10 @@ def run_once(scene_path, samples):
     t["passes"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
-        render.finish(d, rendered, sc.data, render.scene_block(sc), prep.bands, prep.illumination,
-                      prep.entries, prep.to_sun, prep.to_view, cam)
+        from ssmc_addon.core.renderrun import finish
+        from ssmc_addon.core.scene import scene_block
+        finish(d, rendered, sc.data, scene_block(sc), prep.bands, prep.illumination,
+               prep.entries, prep.to_sun, prep.to_view, cam, blender_version=render.blender_version())
     t["finish"] = time.perf_counter() - t3
     t["total"] = time.perf_counter() - t0
     return {"samples": samples, "stages_s": t, "pass_s": rendered.pass_seconds, "vertices": nverts,

@@ -206,18 +206,17 @@ from ..core.skyview import RENDER_HALO_TOLERANCE as SKY_HALO_TOLERANCE  # noqa: 
 
 def mesh_grid_sky_view(prep, terrain_gsd_m=None, *, stream=None):
     """(grid DEM, V_d (ny, nx), core.skyview.GridGeometry, description) on the grid the terrain mesh
-    is built from (the DEM decimated to `terrain_gsd_m` and cropped, as blender.terrain.build_terrain
-    does: one mesh vertex per valid sample, row-major): core.skyview's horizons with the grid's own
+    is built from (core.dem.mesh_grid at `terrain_gsd_m`, the grid blender.terrain.build_terrain
+    meshes: one mesh vertex per valid sample, row-major): core.skyview's horizons with the grid's own
     central-difference normals. None for the flat plane (V_d = 1)."""
     import sys
     import time
     if prep.scene.flat:
         return None
     from ..core import skyview
-    from ..core.dem import crop_to_valid, decimate
+    from ..core.dem import mesh_grid
     t = time.perf_counter()
-    dem, _cm, _k = decimate(prep.dem, terrain_gsd_m)
-    dem, _cm, _crop = crop_to_valid(dem)
+    dem, _cm, _k, _crop = mesh_grid(prep.dem, terrain_gsd_m)
     z = dem.elevation_m
     spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
     relief = float(np.nanmax(z) - np.nanmin(z))

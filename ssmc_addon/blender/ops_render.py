@@ -26,6 +26,8 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, IntVectorProperty, PointerProperty, StringProperty
 
+from ..core.geometry import sun_vector
+from ..core.rendermethods import SHADER_SKY_VIEW
 from ..core.sensor import PRESETS
 from ..errors import SSMCInputError
 
@@ -149,7 +151,7 @@ class SSMC_OT_setup_sun_camera(bpy.types.Operator):
         cfg_render = {"samples": st.samples, "seed": st.seed, "max_bounces": 0, "threads": 0,
                       "shader_method": getattr(getattr(scene, "ssmc", None), "shader_method", "svm").lower()}
         scene_setup.setup_world(scene)
-        scene_setup.setup_sun(scene, scene_setup.sun_vector(st.sun_azimuth_deg, st.sun_elevation_deg))
+        scene_setup.setup_sun(scene, sun_vector(st.sun_azimuth_deg, st.sun_elevation_deg))
         scene_setup.setup_render(scene, {**cfg_render, "threads": max(1, scene.render.threads)}, tuple(st.resolution))
         scene.render.threads_mode = "AUTO"
         cam_cfg = {"projection": st.projection, "view_zenith_deg": st.view_zenith_deg,
@@ -207,7 +209,7 @@ def render_current_scene(context, report=None) -> dict:
                               "prune_tolerance": float(ss.prune_tolerance),
                               "lut_tolerance": float(getattr(ss, "lut_tolerance", 1e-3))})
     raw["render"]["threads"] = max(1, scene.render.threads)
-    raw["render"]["sky_view"] = "ao"      # the artist's meshes carry no DEM sky-view factor
+    raw["render"]["sky_view"] = SHADER_SKY_VIEW      # the artist's meshes carry no DEM sky-view factor
     cfg = validate_scene(raw, file=bpy.data.filepath or None)
     bands = to_bandset(cfg["sensor"]["resolved_bands"])
     il = scene_illumination(cfg, bands)
@@ -229,16 +231,18 @@ def render_current_scene(context, report=None) -> dict:
             rendered = render.render_bands(scene, job, workdir=run.dir)
         finally:
             lamp.color, lamp.energy = saved
-        from ..core.deferred import choose_method
+        from ..core.rendermethods import choose_method
+        from ..core.outputs import jsonable
+        from ..core.renderrun import finish
         rendered.method = dict(zip(("method", "method_reason"), choose_method(cfg["render"])))
         objs = sorted(f"{o.name}:{len(o.data.vertices)}" for o in _terrain_objects(scene))
         d = cfg.to_dict()
         d["terrain"] = {"objects": objs}
         h = hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
         block = {"name": scene.name, "description": "rendered from the Blender scene (ssmc.render_bands)",
-                 "file": bpy.data.filepath or None, "hash": h, "resolved": render._jsonable(d)}
-        return render.finish(out_dir, rendered, cfg.data, block, bands, il, entries, to_sun, to_view, cam_info,
-                             run=run)
+                 "file": bpy.data.filepath or None, "hash": h, "resolved": jsonable(d)}
+        return finish(out_dir, rendered, cfg.data, block, bands, il, entries, to_sun, to_view, cam_info,
+                      run=run, blender_version=bpy.app.version_string)
 
 
 class VIEW3D_PT_ssmc_render(bpy.types.Panel):

@@ -14,6 +14,8 @@ import time
 
 import numpy as np
 
+from ..core.rendermethods import runners
+
 
 def render_lambert(scene, job, *, samples: int, to_view=None, camera_location=None, sky_view=None,
                    reason: str = "lambert", h_function="exact", progress=None, stream=None, workdir=None):
@@ -174,5 +176,6 @@ def _principled_of(code, entry, b3, h_function):
     return hit[1]
 
 
-#: the rungs a renderer runs through a render function of this module (core.methodchoice.PLUGIN_RUNGS)
-RUNG_RENDERERS = {"lambert": render_lambert, "phong": render_phong, "realtime": render_realtime}
+#: the rungs whose registry runner (core.rendermethods.METHODS[name].runner) is a function of this
+#: module, resolved here: name -> render function (core.methodchoice.PLUGIN_RUNGS, bench_pareto)
+RUNG_RENDERERS = {name: globals()[fn] for name, fn in runners("rungs").items()}

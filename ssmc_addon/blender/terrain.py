@@ -31,8 +31,7 @@ import time
 
 import numpy as np
 
-from ..core.dem import (DEM, ClassMap, check_code_range, check_codes, code_counts, crop_to_valid,
-                        decimate, face_codes)
+from ..core.dem import DEM, ClassMap, check_code_range, check_codes, code_counts, face_codes, mesh_grid
 from ..errors import SSMCInputError
 
 __all__ = ["build_terrain", "GridTopology", "grid_topology", "material_name", "get_or_create_code_material"]
@@ -450,8 +449,7 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     # ---- decimate ---------------------------------------------------------------------------
     _progress(progress, 0.02, "decimating" if target_gsd_m else "preparing grid")
     t = time.perf_counter()
-    dem2, cm2, k = decimate(dem, target_gsd_m, classmap)
-    dem2, cm2, crop = crop_to_valid(dem2, cm2)      # nodata borders: nothing to mesh there
+    dem2, cm2, k, crop = mesh_grid(dem, target_gsd_m, classmap)   # the one mesh grid (core.dem)
     times["decimate"] = time.perf_counter() - t
     z = dem2.elevation_m
     ny, nx = z.shape

@@ -52,7 +52,8 @@ def render_tile(spec: dict, stream=None) -> Path:
     cm = read_classmap_window(t["classmap"], win, dem) if t["classmap"] is not None else None
     import bpy
 
-    from .render import prepare, render_scene_file
+    from ..core.renderplan import prepare
+    from .render import render_scene_file
     prep = prepare(sc, dem=dem, classmap=cm)
     prep.camera_bounds = tuple(tuple(float(v) for v in b) for b in spec["camera_bounds"])
     prep.sky_max_distance_m = float(spec["sky_max_distance_m"])

@@ -225,7 +225,7 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     """The command (module doc). Returns {kind: Path}."""
     from ..core import classify as C
     from ..core.atomic import output_run
-    from ..core.renderplan import _jsonable       # NaN / Inf -> None (an empty subset's accuracy)
+    from ..core.outputs import jsonable as _jsonable   # NaN / Inf -> None (an empty subset's accuracy)
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
@@ -439,7 +439,7 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     from ..core import scaleclassify as SC
     from ..core.atomic import atomic_write_json, cleanup_stale_temps, output_run
     from ..core.outputs import RENDER_BUDGET
-    from ..core.renderplan import _jsonable
+    from ..core.outputs import jsonable as _jsonable
     from ..core.scaleout import check_cluster_options, dask_run, require_distributed
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr

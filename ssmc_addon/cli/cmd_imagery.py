@@ -114,7 +114,7 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
     from ..core.imagery import read_landsat_l1
     from ..core.library import render_entry
     from ..core.rasters import write_geotiff
-    from ..core.renderplan import _jsonable
+    from ..core.outputs import jsonable as _jsonable
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()

@@ -70,12 +70,15 @@ def render_file(scene_path, out, overrides=None, *, verify=False) -> dict:
     sc = load_scene(scene_path, overrides=overrides)
     from ..core.methodchoice import check_accuracy
     check_accuracy(sc["render"], file=sc.path)    # [render] accuracy where its estimate applies
-    from ..blender.render import prepare, raster_choice, render_raster_scene, render_scene_file
+    from ..core.renderplan import prepare
+    from ..core.renderrun import raster_choice, render_raster_scene
     prep = prepare(sc)                         # every input error before Blender data exists
     use_raster, why = raster_choice(prep)
     if use_raster:                             # core.raster: no Blender process, bpy never imported
         return render_raster_scene(prep, out, why)
     import bpy
+
+    from ..blender.render import render_scene_file
     bpy.ops.wm.read_factory_settings(use_empty=True)
     return render_scene_file(sc, out, prepared=prep, verify=verify)
 

@@ -383,10 +383,11 @@ def terrain_geometry(dem, az, el, vz, vaz) -> dict:
     the sun's elevation exceeds the horizon in its azimuth, linear between sectors), valid
     (finite elevation), local x, y (m) and the geometry layers (core.outputs.geometry_layers)."""
     from . import skyview
+    from .geometry import sun_vector_rad, view_vector_rad
     from .outputs import geometry_layers
     z = dem.elevation_m
-    to_sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])  # east, north, up
-    to_view = np.array([math.sin(vz) * math.sin(vaz), math.sin(vz) * math.cos(vaz), math.cos(vz)])
+    to_sun = sun_vector_rad(az, el)            # east, north, up (core.geometry: the one definition)
+    to_view = view_vector_rad(vz, vaz)
     spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
     normals = skyview.facet_normals(z, spacing)
     hz = skyview.horizon_angles(z, spacing, n_azimuth=GENERIC_AZIMUTHS)

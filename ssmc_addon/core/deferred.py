@@ -36,8 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SSMCInputError
-
-METHODS = ("auto", "deferred", "passes", "raster")
+from .geometry import unit_vectors
 
 #: Gauss rule (n x n over the sky) of the sky factor table (core.bandkernel.sky_table): 32 x 32
 #: costs a quarter of the 64 x 64 default (0.8 s against 3.1 s per material at 224 bands) and is
@@ -47,35 +46,6 @@ SKY_QUADRATURE = 32
 
 #: samples x bands evaluated at a time (bounds the temporaries: ~8 arrays of this many float64)
 CHUNK_ELEMENTS = 1 << 21
-
-
-def choose_method(render_cfg: dict, *, file=None) -> tuple[str, str]:
-    """(method, why) for a resolved `[render]` table: 'deferred' where it applies (max_bounces 0),
-    'passes' otherwise or when requested, 'raster' when requested (max_bounces 0, sky_view 'dem';
-    whether the view allows it is core.raster.applies; 'auto' becomes 'raster' there too). A 'deferred' request with bounces raises SSMCInputError
-    naming `[render] method`."""
-    m = render_cfg.get("method", "auto")
-    nb = int(render_cfg["max_bounces"])
-    if m not in METHODS:
-        raise SSMCInputError(f"unknown value {m!r}; expected one of {', '.join(METHODS)}", file=file,
-                             entry="[render]", field="method")
-    if m == "passes":
-        return "passes", "passes: requested"
-    if render_cfg.get("sky_view", "dem") == "ao":
-        if m in ("deferred", "raster"):
-            raise SSMCInputError(f"method {m!r} cannot be honoured with sky_view 'ao': ambient occlusion "
-                                 "is Cycles light transport (use sky_view 'dem', or method 'passes' / 'auto')",
-                                 file=file, entry="[render]", field="sky_view")
-        return "passes", "passes: sky_view 'ao' needs Cycles' ambient occlusion"
-    if nb > 0:
-        if m in ("deferred", "raster"):
-            raise SSMCInputError(f"method {m!r} cannot be honoured with max_bounces {nb}: light "
-                                 "bouncing between facets differs per band (use method 'passes' or "
-                                 "'auto', or max_bounces 0)", file=file, entry="[render]", field="method")
-        return "passes", f"passes: max_bounces {nb} needs light transport per band"
-    if m == "raster":    # where the view allows it: core.raster.applies (needs the DEM and camera)
-        return "raster", "raster: requested"
-    return "deferred", "deferred: max_bounces 0" + (" (requested)" if m == "deferred" else "")
 
 
 def supersample_factor(samples: int) -> int:
@@ -115,16 +85,75 @@ class Shaded:
     evaluations: int
 
 
-def _unit(v):
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0.0, n, 1.0)
-
-
 def _pixel_major(a, k):
     """(R k, C k, ...) -> (R C k k, ...): each pixel's k x k samples consecutive."""
     r, c = a.shape[0] // k, a.shape[1] // k
     tail = a.shape[2:]
     return a.reshape((r, k, c, k) + tail).swapaxes(1, 2).reshape((r * c * k * k,) + tail)
+
+
+@dataclass
+class PointSamples:
+    """The buffers unpacked per point sample, pixel-major (each pixel's k x k samples consecutive;
+    m = pixels x k^2): `cov` (m,) terrain coverage, `code` (m,) int (-1 off terrain), `normal` (m, 3)
+    unit world normal (+Z off terrain), `mu0` (m,) cosine to the sun centre, `sun` (m,) the sun
+    factor S = <mu0 vis> (0 off terrain), `vis` (m,) the disc centre's visibility S / mu0 in [0, 1]
+    (0 off terrain or facing away; mu0 and vis None without to_sun), `sky_view` (m,) V_d in [0, 1] (1 where none is given or off
+    terrain), `to_view` the unit vector to the sensor per sample (m, 3) (camera_location given),
+    the given `to_view` (3,), or None."""
+    cov: np.ndarray
+    code: np.ndarray
+    normal: np.ndarray
+    mu0: np.ndarray
+    sun: np.ndarray
+    vis: np.ndarray
+    sky_view: np.ndarray
+    to_view: np.ndarray
+    k: int
+
+
+def point_samples(buffers: Buffers, to_sun=None, *, to_view=None, camera_location=None, sky_view=None,
+                  rows: tuple | None = None) -> PointSamples:
+    """`buffers` (or its pixel rows r0:r1 of `rows`) as PointSamples: the one unpacking of the
+    deferred buffers that every band-from-buffers method uses (core.deferred.shade, the Lambertian
+    rung core.pareto.lambert_shade, the Phong rung core.rtrung.phong_shade). `to_sun`: the vector to
+    the sun (None: mu0 and vis are None); `to_view` (orthographic) or `camera_location` (m,
+    perspective; neither: to_view is None); `sky_view`: V_d per buffer sample (K ny, K nx) or None.
+    Back to pixels: `pixel_mean`."""
+    k = buffers.k
+    sl = slice(None) if rows is None else slice(rows[0] * k, rows[1] * k)
+    cov = _pixel_major(buffers.alpha[sl] > 0.5, k)
+    code = np.where(cov, _pixel_major(buffers.code[sl], k), -1).astype(np.int64)
+    nrm = unit_vectors(np.where(cov[:, None], _pixel_major(np.nan_to_num(np.asarray(buffers.normal[sl], float)), k),
+                         (0.0, 0.0, 1.0)))
+    sun = np.where(cov, _pixel_major(np.asarray(buffers.sun[sl], float), k), 0.0)
+    mu0 = vis = None
+    if to_sun is not None:
+        mu0 = nrm @ unit_vectors(np.asarray(to_sun, float))
+        # the sun factor S = <mu0 vis> of the buffer as the visibility of the disc centre's
+        # direction (<= 1: the disc average of a cosine is at most its centre value)
+        vis = np.where(cov & (mu0 > 0.0), np.clip(sun / np.maximum(mu0, 1e-300), 0.0, 1.0), 0.0)
+    if sky_view is None:
+        svf = np.ones(cov.shape)
+    else:
+        svf = np.where(cov, np.clip(np.nan_to_num(_pixel_major(sky_view[sl], k), nan=1.0), 0.0, 1.0), 1.0)
+    if camera_location is not None:
+        pos = np.where(cov[:, None], _pixel_major(np.nan_to_num(np.asarray(buffers.position[sl], float)), k), 0.0)
+        tv = unit_vectors(np.asarray(camera_location, float) - pos)
+    else:
+        tv = None if to_view is None else np.asarray(to_view, float)
+    return PointSamples(cov=cov, code=code, normal=nrm, mu0=mu0, sun=sun, vis=vis, sky_view=svf, to_view=tv, k=k)
+
+
+def pixel_mean(per_sample, shape, k: int):
+    """Per-sample values in PointSamples order (m, ...) -> their mean per pixel (ny, nx, ...) for an
+    image of `shape` = (ny, nx) pixels of k x k samples (the inverse of the pixel-major order, then
+    `block_mean`)."""
+    ny, nx = shape
+    a = np.asarray(per_sample)
+    tail = a.shape[1:]
+    img = a.reshape((ny, nx, k, k) + tail).swapaxes(1, 2).reshape((ny * k, nx * k) + tail)
+    return block_mean(img, k)
 
 
 def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view=None, camera_location=None,
@@ -167,34 +196,19 @@ def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view
     if np.any(e_sky > 0):
         tables = {c: sky_table(p, h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE) for c, p in mats.items()}
     il = types.SimpleNamespace(direct=direct, sky=e_sky)
-    s = _unit(np.asarray(to_sun, float))
+    s = unit_vectors(np.asarray(to_sun, float))
     radiance = np.empty((ny, nx, nb))      # every row is written by band_radiance below
     flat = radiance.reshape(ny * nx, nb)   # a view: band_radiance writes each chunk's pixels into it
     rows = max(1, int(CHUNK_ELEMENTS // max(1, nx * k * k * nb)))
     evals = 0
     for r0 in range(0, ny, rows):
         r1 = min(ny, r0 + rows)
-        sl = slice(r0 * k, r1 * k)
-        cov = _pixel_major(cov_all[sl], k)
-        code = np.where(cov, _pixel_major(buffers.code[sl], k), -1).astype(np.int64)
-        nrm = _unit(np.where(cov[:, None], _pixel_major(buffers.normal[sl], k), (0.0, 0.0, 1.0)))
-        mu0 = nrm @ s
-        # the sun factor S = <mu0 vis> of the buffer as the visibility of the disc centre's
-        # direction (<= 1: the disc average of a cosine is at most its centre value)
-        vis = np.where(cov & (mu0 > 0.0), np.clip(_pixel_major(buffers.sun[sl], k) / np.maximum(mu0, 1e-300),
-                                                  0.0, 1.0), 0.0)
-        svf = None
-        if sky_view is not None:
-            svf = np.where(cov, np.clip(np.nan_to_num(_pixel_major(sky_view[sl], k), nan=1.0), 0.0, 1.0), 1.0)
-        if camera_location is not None:
-            pos = np.where(cov[:, None], _pixel_major(buffers.position[sl], k), 0.0)
-            tv = _unit(np.asarray(camera_location, float) - pos)
-        else:
-            tv = np.asarray(to_view, float)
-        band_radiance(mats, code, nrm, s, tv, vis, svf, bands, il, h_function=h_function,
-                      samples_per_pixel=k * k, sky_tables=tables, threads=threads,
-                      out=flat[r0 * nx:r1 * nx], precision=precision)
-        evals += int(cov.sum()) * nb
+        ps = point_samples(buffers, to_sun, to_view=to_view, camera_location=camera_location, sky_view=sky_view,
+                           rows=(r0, r1))
+        band_radiance(mats, ps.code, ps.normal, s, ps.to_view, ps.vis, None if sky_view is None else ps.sky_view,
+                      bands, il, h_function=h_function, samples_per_pixel=k * k, sky_tables=tables,
+                      threads=threads, out=flat[r0 * nx:r1 * nx], precision=precision)
+        evals += int(ps.cov.sum()) * nb
         if progress is not None:
             progress(r1 / ny, f"bands from buffers: rows {r1}/{ny}")
     alpha, normal, position, code = pixel_geometry(buffers)
@@ -240,8 +254,8 @@ def pixel_illumination(buffers: Buffers, to_sun, sky_view=None) -> dict:
     has no terrain sample. sky_view: V_d per buffer sample or None (1)."""
     k = buffers.k
     cov = buffers.alpha > 0.5
-    nrm = _unit(np.where(cov[..., None], buffers.normal, (0.0, 0.0, 1.0)))
-    mu0 = nrm @ _unit(np.asarray(to_sun, float))
+    nrm = unit_vectors(np.where(cov[..., None], buffers.normal, (0.0, 0.0, 1.0)))
+    mu0 = nrm @ unit_vectors(np.asarray(to_sun, float))
     vis = np.where(cov & (mu0 > 0.0), np.clip(buffers.sun / np.maximum(mu0, 1e-300), 0.0, 1.0), 0.0)
     svf = np.ones(cov.shape) if sky_view is None else np.clip(np.nan_to_num(sky_view, nan=1.0), 0.0, 1.0)
     n_cov = block_mean(cov.astype(float), k) * k * k

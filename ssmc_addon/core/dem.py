@@ -848,6 +848,17 @@ def crop_to_valid(dem: DEM, classmap: ClassMap | None = None):
     return out, cm, (r0, r1, c0, c1)
 
 
+def mesh_grid(dem: DEM, target_gsd_m, classmap: ClassMap | None = None):
+    """The grid the terrain mesh is built from (one mesh vertex per valid sample, row-major):
+    `decimate` to `target_gsd_m` (m; None: the DEM's own posts), then `crop_to_valid`. Returns
+    (dem, classmap, (ky, kx) decimation, (r0, r1, c0, c1) kept rows / columns of the decimated
+    grid). The one definition blender.terrain.build_terrain meshes and blender.deferred's sky-view
+    factor is computed on."""
+    g, cm, fac = decimate(dem, target_gsd_m, classmap)
+    g, cm, crop = crop_to_valid(g, cm)      # nodata borders: nothing to mesh there
+    return g, cm, fac, crop
+
+
 def face_codes(codes: np.ndarray) -> np.ndarray:
     """Per-face codes of a grid mesh whose vertices are the samples: face (r, c) has corners
     (r, c), (r, c+1), (r+1, c), (r+1, c+1); its code is the most frequent of the four corner

@@ -146,17 +146,35 @@ def geometry_from_vectors(normal, to_sun, to_view) -> Geometry:
 # ---- world directions (+X east, +Y north, +Z up; azimuths clockwise from north), moved here from
 # ---- blender.scene_setup (which re-exports them) so that bpy-free renders (core.raster) use them
 
+def unit_vectors(v):
+    """`v` (..., 3) divided by its length along the last axis (a zero vector stays zero)."""
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0.0, n, 1.0)
+
+
 def sun_vector(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
-    """Unit vector ground -> sun (azimuth clockwise from north, elevation above the horizon)."""
+    """Unit vector ground -> sun (azimuth clockwise from north, elevation above the horizon; deg)."""
     import math
-    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
+    return sun_vector_rad(math.radians(azimuth_deg), math.radians(elevation_deg))
+
+
+def sun_vector_rad(azimuth_rad: float, elevation_rad: float) -> np.ndarray:
+    """`sun_vector` of angles in radians: (sin az cos el, cos az cos el, sin el), east, north, up."""
+    import math
+    az, el = azimuth_rad, elevation_rad
     return np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
 
 
 def view_vector(zenith_deg: float, azimuth_deg: float) -> np.ndarray:
-    """Unit vector ground -> sensor (view zenith, sensor azimuth clockwise from north)."""
+    """Unit vector ground -> sensor (view zenith, sensor azimuth clockwise from north; deg)."""
     import math
-    z, az = math.radians(zenith_deg), math.radians(azimuth_deg)
+    return view_vector_rad(math.radians(zenith_deg), math.radians(azimuth_deg))
+
+
+def view_vector_rad(zenith_rad: float, azimuth_rad: float) -> np.ndarray:
+    """`view_vector` of angles in radians: (sin z sin az, sin z cos az, cos z), east, north, up."""
+    import math
+    z, az = zenith_rad, azimuth_rad
     return np.array([math.sin(z) * math.sin(az), math.sin(z) * math.cos(az), math.cos(z)])
 
 

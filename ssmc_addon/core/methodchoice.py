@@ -27,21 +27,18 @@ from dataclasses import dataclass
 
 from ..errors import SSMCInputError
 from .paths import DATA_DIR
+from .rendermethods import METHODS, RUNGS, runners, sky_view_of
 
 BOUNDS_FILE = DATA_DIR / "method_bounds.json"
 
-#: render methods of a rung: the deferred method (core.deferred), one Cycles render per 3 bands with
-#: the SSMC shaders, and the Lambertian rung (deferred buffers, core.pareto.lambert_shade)
-RENDER_METHODS = ("deferred", "passes", "lambert")
+#: render methods of a rung (core.rendermethods.RUNGS: the registry's): the deferred method
+#: (core.deferred), one Cycles render per 3 bands with the SSMC shaders, the Lambertian rung and the
+#: real-time mapped materials of issue #17
+RENDER_METHODS = RUNGS
 
-#: render methods plugged in by other features (issue #17's real-time mapped material goes here:
-#: name -> a one-line description); rungs naming them are chosen only when the renderer knows them
-PLUGIN_RUNGS: dict[str, str] = {
-    "phong": "the OpenGL lighting model (paper Eq. 3) with each material's least-squares Phong fit, "
-             "evaluated by the core per point sample from one buffer render (core.rtrung.phong_shade)",
-    "realtime": "Cycles rendering each material's real-time Principled BSDF (issue #17), fitted over each "
-                "pass's 3 bands (blender.rungs.render_realtime)",
-}
+#: the rungs a function of blender.rungs renders (name -> the registry's one-line summary): in the
+#: table for the speed / accuracy chart, never chosen by the adaptive render (no run-time estimate)
+PLUGIN_RUNGS: dict[str, str] = {n: METHODS[n].summary for n in runners("rungs")}
 
 #: the rungs' mesh spacing: "full" = the DEM's own posts, or a multiple of the camera's GSD
 MESHES = ("full", 1, 2, 4)
@@ -112,6 +109,9 @@ def load_bounds(path=None) -> dict:
             if not isinstance(s.get(f), t) or isinstance(s.get(f), bool):
                 raise SSMCInputError(f"settings.{f} missing or of the wrong type", file=path, entry=entry,
                                      field=f"settings.{f}")
+        if s["method"] not in RUNGS:
+            raise SSMCInputError(f"settings.method {s['method']!r} is not a rung of core.rendermethods "
+                                 f"({', '.join(RUNGS)})", file=path, entry=entry, field="settings.method")
         if s["mesh"] not in MESHES:
             raise SSMCInputError(f"settings.mesh {s['mesh']!r} is not one of {MESHES}", file=path, entry=entry,
                                  field="settings.mesh")
@@ -136,13 +136,13 @@ def check_accuracy(render_cfg: dict, *, file=None) -> float | None:
     if isinstance(acc, bool) or not isinstance(acc, (int, float)) or not (ACCURACY_MIN < acc <= ACCURACY_MAX):
         raise bad(f"{acc!r} is out of range: must be > {ACCURACY_MIN:g} and <= {ACCURACY_MAX:g} (relative p99)")
     m = render_cfg.get("method", "auto")
-    if m in ("passes", "raster"):
+    if m in METHODS and METHODS[m].scene and not METHODS[m].estimable:     # passes, raster
         raise bad("accuracy needs method 'auto' or 'deferred' (the error estimate is made from the deferred "
                   f"method's point samples); method {m!r} has none: unset accuracy or the method")
     if int(render_cfg.get("max_bounces", 0)) > 0:
         raise bad(f"accuracy is estimated against single scattering (max_bounces 0); max_bounces "
                   f"{render_cfg['max_bounces']} is outside it: unset accuracy or set max_bounces 0")
-    if render_cfg.get("sky_view", "dem") == "ao":
+    if sky_view_of(render_cfg) == "ao":
         raise bad("accuracy is estimated with the DEM's sky-view factor (sky_view 'dem'); sky_view 'ao' is "
                   "outside it")
     return float(acc)

@@ -530,10 +530,11 @@ def estimate_render(width: int, height: int, nbands: int, samples: int, *, threa
     (linear in pixels and bands, fitted to measured peaks); exr_bytes the uncompressed size of
     the float32 channels; seconds scales the measured per-pixel and per-sample costs (a full-model
     terrain shader is slower than the flat plane they were measured on: an order of magnitude).
-    method "deferred" (core.deferred.choose_method): one Cycles render of k x k point samples per
+    method "deferred" (core.rendermethods.choose_method): one Cycles render of k x k point samples per
     pixel at 1 sample, then every band's radiance per point sample in the core."""
     px = int(width) * int(height)
-    deferred = method in ("deferred", "raster")     # raster: no Cycles render, estimated as deferred
+    from .rendermethods import METHODS                # the registry's cost model of each method
+    deferred = method in METHODS and METHODS[method].cost == "buffers"   # raster: estimated as deferred
     passes = 1 if deferred else -(-int(nbands) // 3)
     nch = nbands + len(GEOMETRY_CHANNELS) + (len(OPTIONAL_CHANNELS) if deferred else 0) + (nbands if dn else 0)
     mem = _BYTES_BASE + px * (_BYTES_PER_PX + _BYTES_PER_PX_BAND * nbands * (2 if dn else 1))
@@ -563,3 +564,15 @@ def nan_safe(x):
     """JSON-safe float (NaN/Inf -> None)."""
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+def jsonable(d):
+    """`d` (dicts, lists, tuples of JSON values) with every non-finite float None (render.json's
+    scene block, classify's and imagery's summaries: strict JSON)."""
+    if isinstance(d, dict):
+        return {k: jsonable(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [jsonable(v) for v in d]
+    if isinstance(d, float) and not math.isfinite(d):
+        return None
+    return d

@@ -89,25 +89,19 @@ def lambert_shade(buffers, albedo: dict, *, direct, sky, sky_view=None, to_view=
     the sample's normal faces away from the sensor (mu <= 0, as core.hapke.visible), given
     `to_view` (orthographic) or `camera_location` (m, perspective).
     albedo: {code: A (nb,)}. Returns (ny, nx, nb)."""
-    from .deferred import block_mean
+    from .deferred import pixel_mean, point_samples
     direct = np.asarray(direct, float)
     e_sky = np.asarray(sky, float)
-    cov = buffers.alpha > 0.5
-    code = np.where(cov, buffers.code, -1)
+    ps = point_samples(buffers, to_view=to_view, camera_location=camera_location, sky_view=sky_view)
+    cov, code = ps.cov, ps.code
     a = np.zeros(code.shape + (direct.size,))
     for c, alb in albedo.items():
         a[code == int(c)] = np.asarray(alb, float)
-    vd = np.ones(code.shape) if sky_view is None else np.clip(np.nan_to_num(sky_view, nan=1.0), 0.0, 1.0)
-    if to_view is not None or camera_location is not None:
-        nrm = np.nan_to_num(np.asarray(buffers.normal, float))
-        if to_view is not None:
-            tv = np.asarray(to_view, float)
-        else:
-            tv = np.asarray(camera_location, float) - np.nan_to_num(np.asarray(buffers.position, float))
-        cov = cov & (np.sum(nrm * tv, axis=-1) > 0.0)
-    s = np.where(cov, np.clip(buffers.sun, 0.0, None), 0.0)
-    per = np.where(cov[..., None], a / math.pi * (direct * s[..., None] + e_sky * vd[..., None]), 0.0)
-    return block_mean(per, buffers.k)
+    if ps.to_view is not None:
+        cov = cov & (np.sum(ps.normal * ps.to_view, axis=-1) > 0.0)
+    s = np.where(cov, np.clip(ps.sun, 0.0, None), 0.0)
+    per = np.where(cov[..., None], a / math.pi * (direct * s[..., None] + e_sky * ps.sky_view[..., None]), 0.0)
+    return pixel_mean(per, buffers.shape, buffers.k)
 
 
 def bounds_table(results: list[dict], *, command: str, machine: str, commit: str | None = None) -> dict:

@@ -1,21 +1,26 @@
-"""The render plan, bpy-free: what a band render does, decided before Blender is touched.
+"""The render plan, bpy-free: what a render does, decided before Blender is touched.
 
-Moved from blender/render.py (issue #13 item 4; the Blender layer executes the plan and only
-produces buffers): the job (`BandJob`: bands, per-band direct and sky irradiance, sun, entries,
-shader settings; `job_for` builds it from a resolved scene), the result container (`BandRender`),
-the per-pass band grouping (`pass_groups`, `pass_inputs`), the prepared inputs (`Prepared`) and the
-provenance blocks of the metadata (`library_provenance`, `library_version`, `scene_block`).
-The render method and its reason are `core.deferred.choose_method`. blender/render.py re-exports
-every name here, so `from ssmc_addon.blender.render import BandJob` keeps working.
+The Blender layer executes the plan and only produces buffers (issues #13 item 4, #26 item 1).
+Inputs: `prepare(scene)` loads and validates every input (DEM or its window for a region of
+interest / a mosaic of tiles, class map, library entries resampled to the bands, illumination,
+sun and view vectors, the orthographic GSD `default_gsd`) into a `Prepared`; bad input raises
+SSMCInputError before any datablock or file exists. Mesh: `mesh_target_gsd(prep)` the spacing the
+terrain mesh is decimated for (its grid: core.dem.mesh_grid), `terrain_spacing(prep, target)`
+the geometry block's record of it. Job: `BandJob` (bands, per-band direct and sky irradiance, sun,
+entries, shader settings; `job_for` builds it from a resolved scene), the per-pass band grouping
+(`pass_groups`, `pass_inputs`), the result container (`BandRender`). Provenance: `library_provenance`,
+`library_version` (the scene block: core.scene.scene_block). The method and its reason: core.rendermethods.choose_method;
+what is done with the result: core.renderrun.finish.
 """
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import SSMCInputError
+from .rendermethods import sky_view_of
 from .shaderparams import ShaderSettings
 
 RADIANCE_UNIT = "W m^-2 sr^-1 um^-1"
@@ -157,26 +162,6 @@ def library_version(provenance: dict) -> str:
     return h.hexdigest()
 
 
-def scene_block(sc) -> dict:
-    """The metadata's "scene" block for a validated core.scene.Scene. `dem`: the DEM file's path and
-    sha256 as the scene read it (None: the flat plane); the render adds its georeference
-    (core.classify_inputs.dem_record), and classify compares both with the DEM it finds."""
-    dem = sc["terrain"]["dem"]
-    return {"name": sc["name"], "description": sc["description"], "file": str(sc.path),
-            "hash": sc.hash, "resolved": _jsonable(sc.to_dict()),
-            "dem": None if dem is None else {"file": str(dem), "sha256": sc.file_hashes.get("terrain.dem")}}
-
-
-def _jsonable(d):
-    if isinstance(d, dict):
-        return {k: _jsonable(v) for k, v in d.items()}
-    if isinstance(d, (list, tuple)):
-        return [_jsonable(v) for v in d]
-    if isinstance(d, float) and not math.isfinite(d):
-        return None
-    return d
-
-
 def job_for(cfg: dict, bands, il, entries, to_sun, params=None) -> BandJob:
     r = cfg["render"]
     return BandJob(bands=bands, direct=il.direct, sky=il.sky, to_sun=np.asarray(to_sun), entries=entries,
@@ -184,5 +169,151 @@ def job_for(cfg: dict, bands, il, entries, to_sun, params=None) -> BandJob:
                    settings=ShaderSettings(method=r["shader_method"], h_function=r["h_function"],
                                            prune_tol=r["prune_tolerance"], lut_tol=r["lut_tolerance"],
                                            sky=bool(np.any(np.asarray(il.sky) > 0)),
-                                           sky_view=r.get("sky_view", "ao")),
+                                           sky_view=sky_view_of(r)),
                    temperature_k=cfg["sensor"]["temperature_k"])
+
+
+def default_gsd(cam_cfg, bounds) -> float:
+    """Orthographic GSD (m) that fits the terrain box `bounds` ((lo, hi) world corners, m) in the
+    image (the rule blender.scene_setup.setup_camera frames by)."""
+    from .geometry import image_axes, view_vector
+    lo, hi = bounds
+    v = view_vector(cam_cfg["view_zenith_deg"], cam_cfg["view_azimuth_deg"])
+    xc, yc, _zc = image_axes(v)
+    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+    resx, resy = cam_cfg["resolution"]
+    return max(float(np.ptp(corners @ xc)) / resx, float(np.ptp(corners @ yc)) / resy)
+
+
+def prepare(scene_cfg, *, dem=None, classmap=None) -> Prepared:
+    """Load and validate every input of a scene (bpy-free: bad input raises SSMCInputError before
+    any Blender datablock or file exists). `dem` / `classmap`: already read (a tile's window,
+    core.scaleout) instead of reading [terrain]."""
+    from . import dem as dem_mod
+    from .illumination import scene_illumination
+    from .library import load_library
+    from .demtiles import is_mosaic
+    from .geometry import sun_vector, view_vector
+    from .sensor import to_bandset
+    sc = scene_cfg
+    file = sc.path
+    bands = to_bandset(sc["sensor"]["resolved_bands"])
+    illum = scene_illumination(sc, bands)
+    lib = load_library(sc["library"]["paths"] or None, allow_shadow=sc["library"]["allow_shadow"])
+    t = sc["terrain"]
+    roi_view = None
+    if not sc.flat and dem is None and (t.get("roi") is not None or is_mosaic(t["dem"])):
+        dem, classmap, roi_view = _read_by_window(sc)      # a region of interest / a mosaic of tiles
+    if sc.flat:
+        dem = _flat_dem(t["flat_size_m"])
+        classmap = None
+        codes = [int(t["default_code"])]
+    elif dem is not None:
+        if classmap is not None:
+            dem_mod.check_codes(classmap.codes, classmap.valid & dem.valid, set(lib.codes()),
+                                file=t["classmap"])
+            codes = sorted(classmap.counts())
+        else:
+            codes = [int(t["default_code"])]
+    else:
+        try:
+            dem = dem_mod.read_dem(t["dem"])
+        except SSMCInputError as exc:
+            raise SSMCInputError(exc.message, file=file, entry="[terrain] dem " + str(t["dem"]),
+                                 field="dem") from exc
+        if t["classmap"] is not None:
+            try:
+                classmap = dem_mod.read_classmap(t["classmap"], dem, known_codes=set(lib.codes()))
+            except SSMCInputError as exc:
+                raise SSMCInputError(exc.message, file=file, entry=f"[terrain] classmap {t['classmap']}",
+                                     field=exc.field or "classmap") from exc
+            codes = sorted(classmap.counts())
+        else:
+            classmap = None
+            codes = [int(t["default_code"])]
+    entries, params = {}, {}
+    for code in codes:
+        try:
+            e = lib.get(code)
+        except SSMCInputError as exc:
+            raise SSMCInputError(exc.message, file=file, entry="[terrain]",
+                                 field="default_code" if classmap is None else "classmap") from exc
+        try:
+            params[code] = e.params(bands)
+        except SSMCInputError as exc:
+            raise SSMCInputError(f"library entry {code} ({e.name}) cannot be resampled to the sensor "
+                                 f"bands: {exc.message}", file=file, entry="[sensor]", field="bands") from exc
+        entries[code] = e
+    s = sc["sun"]
+    to_sun = sun_vector(s["resolved_azimuth_deg"], s["resolved_elevation_deg"])
+    cam = sc["camera"]
+    to_view = view_vector(cam["view_zenith_deg"], cam["view_azimuth_deg"])
+    gsd = cam["gsd_m"]
+    if roi_view is not None:
+        gsd = roi_view["gsd_m"]
+    if gsd is None and cam["projection"] == "orthographic":
+        gsd = default_gsd(cam, _dem_bounds(dem))
+    prep = Prepared(scene=sc, bands=bands, illumination=illum, library=lib, entries=entries, params=params,
+                    dem=dem, classmap=classmap, codes=codes, to_sun=to_sun, to_view=to_view, gsd_m=gsd)
+    if roi_view is not None:
+        prep.camera_bounds = roi_view["camera_bounds"]
+        prep.sky_max_distance_m = roi_view["sky_max_distance_m"]
+    return prep
+
+
+def _read_by_window(sc):
+    """[terrain] roi (a region of interest in the DEM's CRS) or a DEM given as a mosaic of tiles,
+    untiled: the job of one tile (core.scaleout.plan_tiles with a 1 x 1 grid: the ROI's samples, or
+    the DEM's valid box, and the halo of cast shadows and the sky search around them), read by
+    window. Returns (DEM window, class map window or None, view): the camera frames the ROI (the
+    tiled render's pixel grid), the image is the ROI at gsd_m ([camera] resolution set from it),
+    the horizon search is the plan's. Orthographic nadir, deferred (core.scaleout.check_camera)."""
+    from .scaleout import plan_tiles, read_classmap_window, read_dem_window, tile_spec
+    t = sc["terrain"]
+    plan = plan_tiles(sc, (1, 1))
+    tile = plan.tiles[0]
+    dem = read_dem_window(t["dem"], tile.window)
+    cm = read_classmap_window(t["classmap"], tile.window, dem) if t["classmap"] is not None else None
+    from .outputs import RENDER_BUDGET, describe_estimate, estimate_render
+    r = sc["render"]
+    est = estimate_render(*plan.image_px, len(sc["sensor"]["resolved_bands"]), r["samples"], threads=r["threads"],
+                          dn=sc["sensor"]["dn"]["enabled"], method="deferred")
+    if est["over"] and not r["allow_large"]:
+        raise SSMCInputError(f"the image of the region of interest, {plan.image_px[0]} x {plan.image_px[1]} px, is "
+                             f"over the render size budget ({describe_estimate(est)}; {RENDER_BUDGET}): render "
+                             "it with --tiles, or --allow-large", file=sc.path, entry="[terrain]",
+                             field="roi" if t.get("roi") is not None else "dem")
+    spec = tile_spec(plan, tile, sc.path, {}, ".")
+    sc.data["camera"]["resolution"] = [int(plan.image_px[0]), int(plan.image_px[1])]
+    sc.data["camera"]["gsd_m"] = float(plan.gsd_m)
+    return dem, cm, {"camera_bounds": tuple(tuple(float(v) for v in b) for b in spec["camera_bounds"]),
+                     "sky_max_distance_m": float(plan.sky_distance_m), "gsd_m": float(plan.gsd_m)}
+
+
+def terrain_spacing(prep: Prepared, target) -> dict:
+    """The geometry block's mesh spacing as used: `terrain_target_gsd_m` the target the mesh was
+    decimated for (m; the scene's target_gsd_m or, unset, the camera's GSD; None: the DEM's own
+    posts), `terrain_gsd_m` the spacing of the mesh built (m: the DEM's post spacing times the
+    integer decimation factor, core.dem.decimation_factor; None on the flat plane) and
+    `terrain_decimation` the factor [ky, kx]."""
+    if prep.scene.flat:
+        return {"terrain_target_gsd_m": None, "terrain_gsd_m": None, "terrain_decimation": [1, 1]}
+    from .dem import decimation_factor
+    ky, kx = decimation_factor(prep.dem, target)
+    dx, dy = (abs(float(v)) for v in prep.dem.pixel_size_m)
+    return {"terrain_target_gsd_m": None if target is None else float(target),
+            "terrain_gsd_m": max(kx * dx, ky * dy), "terrain_decimation": [int(ky), int(kx)]}
+
+
+def mesh_target_gsd(prep: Prepared):
+    """The spacing (m) the terrain mesh is decimated for: [terrain] target_gsd_m, else the camera's
+    GSD; None (the DEM's own posts) on the flat plane or where the DEM is already coarser than a
+    pixel (core.dem.mesh_grid, blender.render.build)."""
+    sc = prep.scene
+    target = sc["terrain"]["target_gsd_m"]
+    if target is None and not sc.flat:
+        target = prep.gsd_m
+        px = min(abs(float(prep.dem.pixel_size_m[0])), abs(float(prep.dem.pixel_size_m[1])))
+        if target is not None and target <= px:
+            target = None          # the DEM is already coarser than a pixel
+    return target

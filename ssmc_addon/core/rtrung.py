@@ -18,7 +18,8 @@ from __future__ import annotations
 import numpy as np
 
 from . import realtime as core_rt
-from .deferred import _pixel_major, _unit, block_mean
+from .deferred import pixel_mean, point_samples
+from .geometry import unit_vectors
 
 
 def phong_parameters(params, h_function: str = "exact") -> dict:
@@ -54,24 +55,10 @@ def phong_shade(buffers, phong: dict, *, direct, sky, to_sun, sky_view=None, to_
     direct = np.asarray(direct, float)
     e_sky = np.asarray(sky, float)
     nb = direct.size
-    k = buffers.k
-    ny, nx = buffers.shape
-    cov = _pixel_major(buffers.alpha > 0.5, k)
-    code = np.where(cov, _pixel_major(buffers.code, k), -1).astype(np.int64)
-    nrm = _unit(np.where(cov[:, None], _pixel_major(np.nan_to_num(np.asarray(buffers.normal, float)), k),
-                         (0.0, 0.0, 1.0)))
-    s = _unit(np.asarray(to_sun, float))
-    if camera_location is not None:
-        pos = np.where(cov[:, None], _pixel_major(np.nan_to_num(np.asarray(buffers.position, float)), k), 0.0)
-        tv = _unit(np.asarray(camera_location, float) - pos)
-    else:
-        tv = np.broadcast_to(_unit(np.asarray(to_view, float)), nrm.shape)
-    geom = geometry_from_vectors(nrm, s, tv)
-    mu0 = nrm @ s
-    vis = np.where(cov & (mu0 > 0.0), np.clip(_pixel_major(buffers.sun, k) / np.maximum(mu0, 1e-300), 0.0, 1.0),
-                   0.0)
-    vd = np.ones(cov.shape) if sky_view is None else np.clip(np.nan_to_num(_pixel_major(sky_view, k), nan=1.0),
-                                                              0.0, 1.0)
+    ps = point_samples(buffers, to_sun, to_view=to_view, camera_location=camera_location, sky_view=sky_view)
+    cov, code, vis, vd = ps.cov, ps.code, ps.vis, ps.sky_view
+    tv = ps.to_view if camera_location is not None else np.broadcast_to(unit_vectors(ps.to_view), ps.normal.shape)
+    geom = geometry_from_vectors(ps.normal, unit_vectors(np.asarray(to_sun, float)), tv)
     seen = cov & (np.asarray(geom.mu) > 0.0)
     out = np.zeros((cov.size, nb))
     for c, p in phong.items():
@@ -80,9 +67,7 @@ def phong_shade(buffers, phong: dict, *, direct, sky, to_sun, sky_view=None, to_
             continue
         r = core_rt.phong_r(p["rho_d"], p["rho_s"], p["zeta"], geom[m])         # Eq. 3 / J, sr^-1
         out[m] = direct * r * vis[m][:, None] + np.asarray(p["rho_a"], float) * e_sky * vd[m][:, None]
-    # back to (K ny, K nx, nb) image order, then the per-pixel mean
-    img = out.reshape(ny, nx, k, k, nb).swapaxes(1, 2).reshape(ny * k, nx * k, nb)
-    return block_mean(img, k)
+    return pixel_mean(out, buffers.shape, buffers.k)
 
 
 __all__ = ["phong_parameters", "principled_pass", "phong_shade"]

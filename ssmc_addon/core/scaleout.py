@@ -3,7 +3,8 @@
 `render SCENE --out DIR --tiles AUTO|NxM [--scheduler ADDRESS | --local-workers K]` (cli.cmd_render)
 calls `run_tiled`. The scene's image (orthographic, nadir camera: pixel size = gsd_m on the
 ground, image up = north) is cut into N x M tiles of whole pixels. Each tile is one Dask task that
-runs one subprocess `python -m ssmc_addon.blender.tile_render SPEC` (its own bpy process): the
+runs one subprocess `python -m ssmc_addon.blender.tile_render SPEC` (its own bpy process; the module
+is core.rendermethods.TILE_RUNNER, or run_tiled(runner=)): the
 tile's camera frames exactly the tile's pixels of the whole image (the same pixel grid, so nothing
 is resampled or cropped from the image), and its terrain is the DEM window under the tile plus a
 halo (docs/scaleout.md):
@@ -48,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SSMCInputError
+from .rendermethods import TILE_RUNNER
 
 #: AUTO picks the fewest tiles (dividing the image) whose side is at most this many pixels
 AUTO_MAX_TILE_PX = 1024
@@ -291,7 +293,7 @@ def check_camera(sc):
     if sc.flat:
         raise SSMCInputError("a tiled render needs a DEM (the flat plane is one tile)", file=sc.path,
                              entry="[terrain]", field="dem")
-    from .deferred import choose_method
+    from .rendermethods import choose_method
     method, _why = choose_method(sc["render"], file=sc.path)
     if method != "deferred":
         # the per-pass method's Cycles samples are jittered per pixel of the image it renders, and
@@ -347,7 +349,7 @@ def plan_tiles(sc, tiles, *, dem_info=None, progress=None, max_dem_samples=None)
         gsd = gsd if gsd is not None else max(info.spacing_m)
         W = max(1, round((c1 - c0) * info.spacing_m[0] / gsd))
         H = max(1, round((r1 - r0) * info.spacing_m[1] / gsd))
-    if gsd is None:            # blender.render.default_gsd at nadir: the terrain box fits the image
+    if gsd is None:            # core.renderplan.default_gsd at nadir: the terrain box fits the image
         gsd = max((hi[0] - lo[0]) / W, (hi[1] - lo[1]) / H)
     if max(info.spacing_m) < gsd * (1 - 1e-9):
         raise SSMCInputError(f"the camera's pixel ({gsd:.6g} m) is coarser than the DEM spacing "
@@ -477,7 +479,7 @@ def run_tile(spec: dict) -> dict:
     if tile_done(spec["tiles_dir"], spec["key"]):
         return {"key": spec["key"], "skipped": True, "seconds": 0.0, "peak_rss_mb": None, "pid": os.getpid()}
     mark_attempt(spec)
-    cmd = [sys.executable, "-m", "ssmc_addon.blender.tile_render", json.dumps(spec)]
+    cmd = [sys.executable, "-m", spec.get("runner", TILE_RUNNER), json.dumps(spec)]   # core.rendermethods
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -651,10 +653,12 @@ def dask_run(scheduler=None, local_workers=None, *, label: str, t0: float, strea
 
 
 def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, overrides=None,
-              stream=None, max_dem_samples=None) -> dict:
+              stream=None, max_dem_samples=None, runner: str = TILE_RUNNER) -> dict:
     """The tiled `render`: plan, tasks on the cluster, mosaic; returns the published paths.
     `max_dem_samples`: DEM samples any one process may hold (the planner's scan bands and every
-    tile's window; default core.rasters.MAX_SAMPLES)."""
+    tile's window; default core.rasters.MAX_SAMPLES). `runner`: the module each tile's subprocess
+    runs (`python -m runner SPEC_JSON`; default core.rendermethods.TILE_RUNNER, the Blender layer's
+    executor of one tile)."""
     from .atomic import atomic_write_json, output_run
     from .scene import load_scene
     stream = stream or sys.stderr
@@ -685,7 +689,8 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
             cleanup_stale_temps(tiles_dir)          # attempts of dead tile processes on this host
             attempts = run.dir / "attempts"      # this run's attempt marks: inside its private run folder,
             attempts.mkdir()                     # removed with it on every path
-            specs = {t.key: dict(tile_spec(plan, t, scene_path, ov, tiles_dir), attempts_dir=str(attempts.resolve()))
+            specs = {t.key: dict(tile_spec(plan, t, scene_path, ov, tiles_dir), attempts_dir=str(attempts.resolve()),
+                                 runner=runner)
                      for t in plan.tiles}
             done0 = [t.key for t in plan.tiles if tile_done(tiles_dir, t.key)]
             todo = [t for t in plan.tiles if t.key not in done0]
@@ -794,7 +799,7 @@ def _tile_channels(tiles_dir, tile):
 
 
 def _mosaic_meta(meta0, plan, sc, prog, tif_name):
-    from .renderplan import scene_block
+    from .scene import scene_block
     meta = dict(meta0)
     meta["created_utc"] = _utc()
     meta["scene"] = scene_block(sc)

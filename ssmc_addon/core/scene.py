@@ -26,6 +26,7 @@ from pathlib import Path
 
 from ..errors import SSMCInputError
 from .hfunc import H_METHODS
+from .rendermethods import DEFAULT_METHOD, DEFAULT_SKY_VIEW, SCENE_METHODS, SKY_VIEWS, choose_method
 
 SCHEMA_VERSION = 1
 
@@ -159,18 +160,18 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "fov_deg": Key(_NUM, 30.0, "deg", "perspective: horizontal field of view", lo=0.1, hi=170.0),
     },
     "render": {
-        "method": Key((str,), "auto", "", "'deferred' (one Cycles render of band-independent point-sample "
+        "method": Key((str,), DEFAULT_METHOD, "", "'deferred' (one Cycles render of band-independent point-sample "
                       "buffers, every band's radiance from the core; needs max_bounces 0), 'passes' "
                       "(one Cycles render per 3 bands with the SSMC shaders), 'raster' (no Blender: the orthorectified "
                       "image on the DEM's grid, core.raster; orthographic views) or 'auto' (raster where the "
                       "nadir camera's pixels are the DEM grid's posts, else deferred where it applies: "
-                      "max_bounces 0; docs/render.md)", choices=("auto", "deferred", "passes", "raster")),
+                      "max_bounces 0; docs/render.md)", choices=SCENE_METHODS),
         "raster_block_px": Key((int,), 2048, "posts", "method raster: blocks of at most this many posts a side "
                                "on Dask arrays (map_overlap, the halo as overlap) when dask is installed and the "
                                "grid is larger; 0 = one numpy call (core.raster)", lo=0, hi=1 << 20),
-        "sky_view": Key((str,), "dem", "", "what limits the sky term E_sky q(mu): 'dem' the terrain's sky-view "
+        "sky_view": Key((str,), DEFAULT_SKY_VIEW, "", "what limits the sky term E_sky q(mu): 'dem' the terrain's sky-view "
                         "factor V_d from the DEM's horizons (core.skyview; noise-free) or 'ao' Cycles' ambient "
-                        "occlusion (method 'passes' only)", choices=("dem", "ao")),
+                        "occlusion (method 'passes' only)", choices=SKY_VIEWS),
         "samples": Key((int,), 4, "samples/px", "Cycles samples per pixel (the sun term is noise-free; "
                        "samples only antialias; method deferred: k x k point samples, k^2 >= samples)",
                        lo=1, hi=65536),
@@ -393,7 +394,6 @@ def validate_scene(raw: dict, *, file=None, base_dir=None) -> Scene:
     _check_per_band(data, file, nb)
     _check_noise(data, file, bands)
     _check_camera(data, file)
-    from .deferred import choose_method
     choose_method(data["render"], file=file)     # a deferred request with bounces: names [render] method
     _check_output_names(data, file)
     _check_budget(data, file, nb)
@@ -658,7 +658,6 @@ def _check_budget(data, file, nb):
     from .outputs import RENDER_BUDGET, describe_estimate, estimate_render
     w, h = data["camera"]["resolution"]
     r = data["render"]
-    from .deferred import choose_method
     est = estimate_render(w, h, nb, r["samples"], threads=r["threads"], dn=data["sensor"]["dn"]["enabled"],
                           method=choose_method(r, file=file)[0])
     if est["over"] and not r["allow_large"]:
@@ -669,3 +668,14 @@ def _check_budget(data, file, nb):
         raise _err(f"the render is over the size budget ({', '.join(limits[k] for k in est['over'])}): "
                    f"{describe_estimate(est)}; set [render] allow_large = true or pass --allow-large "
                    f"to render anyway", file, key[0], key[1])
+
+
+def scene_block(sc) -> dict:
+    """The metadata's "scene" block for a validated Scene. `dem`: the DEM file's path and
+    sha256 as the scene read it (None: the flat plane); the render adds its georeference
+    (core.classify_inputs.dem_record), and classify compares both with the DEM it finds."""
+    from .outputs import jsonable
+    dem = sc["terrain"]["dem"]
+    return {"name": sc["name"], "description": sc["description"], "file": str(sc.path),
+            "hash": sc.hash, "resolved": jsonable(sc.to_dict()),
+            "dem": None if dem is None else {"file": str(dem), "sha256": sc.file_hashes.get("terrain.dem")}}

@@ -31,7 +31,7 @@ TERMS = ("total", "diffuse", "specular", "thermal", "sky")
 #: what multiplies the sky term E_sky q(mu): "ao" Cycles' ambient occlusion (noisy, ~8% low on a
 #: 60 deg slope) or "dem" the terrain's sky-view factor V_d (core.skyview), read by an Attribute
 #: node from the mesh's POINT attribute SKY_VIEW_ATTRIBUTE (blender.render writes it)
-SKY_VIEWS = ("ao", "dem")
+from .rendermethods import SHADER_SKY_VIEW, SKY_VIEWS  # noqa: E402  (the registry's)
 SKY_VIEW_ATTRIBUTE = "ssmc_sky_view"
 
 
@@ -53,7 +53,7 @@ class ShaderSettings:
     ao_samples: int = 16
     force_rebuild: bool = False
     lut_tol: float = 1e-3
-    sky_view: str = "ao"
+    sky_view: str = SHADER_SKY_VIEW
 
     def __post_init__(self):
         if self.method not in METHODS:

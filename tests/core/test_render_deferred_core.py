@@ -1,11 +1,11 @@
-"""core.deferred: method choice, supersampling, per-pixel averaging, the sky factor table, and the
+"""core.deferred (and core.rendermethods.choose_method): method choice, supersampling, per-pixel averaging, the sky factor table, and the
 per-sample band arithmetic against core.hapke.evaluate (no bpy)."""
 import math
 
 import numpy as np
 import pytest
 
-from ssmc_addon.core import bandkernel, deferred
+from ssmc_addon.core import bandkernel, deferred, rendermethods
 from ssmc_addon.core.geometry import geometry_from_vectors
 from ssmc_addon.core.hapke import evaluate
 from ssmc_addon.core.library import load_library
@@ -21,20 +21,20 @@ from ssmc_addon.errors import SSMCInputError
     ("passes", 3, ("passes", "passes: requested")),
 ])
 def test_choose_method(method, bounces, expect):
-    assert deferred.choose_method({"method": method, "max_bounces": bounces}) == expect
+    assert rendermethods.choose_method({"method": method, "max_bounces": bounces}) == expect
 
 
 def test_choose_method_sky_view_ao_needs_passes():
-    assert deferred.choose_method({"method": "auto", "max_bounces": 0, "sky_view": "ao"}) == (
+    assert rendermethods.choose_method({"method": "auto", "max_bounces": 0, "sky_view": "ao"}) == (
         "passes", "passes: sky_view 'ao' needs Cycles' ambient occlusion")
     with pytest.raises(SSMCInputError) as ei:
-        deferred.choose_method({"method": "deferred", "max_bounces": 0, "sky_view": "ao"})
+        rendermethods.choose_method({"method": "deferred", "max_bounces": 0, "sky_view": "ao"})
     assert ei.value.entry == "[render]" and ei.value.field == "sky_view"
 
 
 def test_choose_method_refuses_deferred_with_bounces():
     with pytest.raises(SSMCInputError) as ei:
-        deferred.choose_method({"method": "deferred", "max_bounces": 1}, file="s.toml")
+        rendermethods.choose_method({"method": "deferred", "max_bounces": 1}, file="s.toml")
     assert ei.value.entry == "[render]" and ei.value.field == "method" and "max_bounces 1" in ei.value.message
 
 
@@ -144,7 +144,7 @@ def test_hyperspectral_demo_scene_is_deferred_with_224_bands():
     demo = load_scene(cmd_demo.DEMO_SCENE)
     assert len(sc["sensor"]["resolved_bands"]) == 224
     assert sc["terrain"] == demo["terrain"] and sc["camera"] == demo["camera"]
-    assert deferred.choose_method(sc["render"])[0] == "deferred"
+    assert rendermethods.choose_method(sc["render"])[0] == "deferred"
 
 
 def test_demo_hyperspectral_flag_and_scene_are_exclusive(tmp_path):

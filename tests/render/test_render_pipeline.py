@@ -15,6 +15,7 @@ import pytest
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import compat, render, scene_setup  # noqa: E402
+from ssmc_addon.core import renderplan  # noqa: E402
 from ssmc_addon.core.spectral import BandSet  # noqa: E402
 
 
@@ -37,7 +38,7 @@ def _diffuse_plane(size=20.0, code=5):
 
 
 def _test_update(scene, job, idx):
-    j = render._pad3(job.direct, idx)
+    j = renderplan._pad3(job.direct, idx)
     m = max(j)
     sun = bpy.data.objects[scene_setup.SUN_NAME]
     sun.data.color = tuple(x / m for x in j)
