@@ -148,6 +148,8 @@ def test_band_job_carries_validated_shader_settings():
                       "lut_tolerance": 2e-3}, "sensor": {"temperature_k": 290.0}}
     il = SimpleNamespace(direct=np.ones(3), sky=np.array([0.0, 0.1, 0.0]))
     job = render.job_for(cfg, bands, il, {}, (0.0, 0.0, 1.0))
+    # no [render] sky_view: the scene default (core.rendermethods.DEFAULT_SKY_VIEW "dem", what every
+    # resolved scene carries), not the shader's "ao" (issue #26: one sky_view default)
     assert job.settings == ShaderSettings(method="lut", h_function="hapke2002", prune_tol=1e-3, lut_tol=2e-3,
-                                          sky=True)
+                                          sky=True, sky_view="dem")
     assert job.temperature_k == 290.0
