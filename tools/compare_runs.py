@@ -36,6 +36,8 @@ IGNORED_FIELDS = (
     "render.passes[*].seconds",       # render.json: wall time of each pass / step (s)
     "gis.seconds",                    # render.json: wall time of the GIS outputs (s)
     "gis.seconds_parts.*",            # render.json: their parts (s)
+    "render.passes[*].raster.seconds",             # render.json, method raster: wall time (s)
+    "render.passes[*].raster.*_seconds",           # render.json, method raster: its parts (s)
     "properties.created",             # render.stac.json: when the Item was made (UTC)
     "properties.updated",             # render.stac.json: when the Item was made (UTC)
 )
