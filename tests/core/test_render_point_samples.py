@@ -73,12 +73,14 @@ def test_pixel_mean_is_the_per_pixel_mean():
 
 def test_the_lambertian_rung_by_hand():
     """core.pareto.lambert_shade on the buffers above: L = (A/pi)(J S + E_sky V_d) per covered sample
-    facing the sensor, averaged over the pixel's 4 samples (off-terrain samples add 0)."""
+    facing the sensor, averaged over the pixel's 4 samples (off-terrain samples and samples facing
+    away add 0). The sensor is low in the south, (0, -1, 0.1): the +Z normals see it (n.v = 0.1),
+    the (0, 0.6, 0.8) normal of sample (0, 1) faces away (n.v = -0.52)."""
     from ssmc_addon.core.pareto import lambert_shade
     buf, sky = _buffers()
     alb = {3: [0.2], 4: [0.4], 5: [0.1]}
-    got = lambert_shade(buf, alb, direct=[1000.0], sky=[100.0], sky_view=sky, to_view=(0.0, 0.0, 1.0))
-    a = [0.2, 0.2, 0.2, 0.1]
+    got = lambert_shade(buf, alb, direct=[1000.0], sky=[100.0], sky_view=sky, to_view=(0.0, -1.0, 0.1))
+    a = [0.2, 0.0, 0.2, 0.1]                  # sample 1 faces away: it adds 0
     s = [0.5, 0.7, 0.0, 0.4]
     v = [0.9, 1.0, 1.0, 0.0]
     p0 = sum(a[i] / math.pi * (1000 * s[i] + 100 * v[i]) for i in range(4)) / 4
