@@ -120,12 +120,12 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None):
     temporary folder), removed on every exit path."""
     from ..core.atomic import private_tempdir
     from ..core.deferred import Buffers
-    from .render import _read_pass_exr, render_still_to
+    from .cycles_io import read_pass_exr, render_still_to
     with private_tempdir(prefix="ssmc_buffers_", dir=workdir) as tmp:
         path = os.path.join(tmp, "buffers.exr")
         with buffer_materials(scene, sun_name), point_sampling(scene, k):
             render_still_to(scene, path)
-        px = _read_pass_exr(path)
+        px = read_pass_exr(path)
     comb = px["combined"]
     alpha = comb[..., 3]
     cov = alpha > 0.5
@@ -138,7 +138,7 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None):
 
 def buffers_and_sky_view(scene, job, samples: int, sky_view, prog, step1: str, workdir=None):
     """The common start of every band-from-buffers method (render_deferred, blender.rungs' cheap
-    rungs), inside the caller's 2-step blender.render.Progress: step 0 renders the buffers
+    rungs), inside the caller's 2-step blender.cycles_io.Progress: step 0 renders the buffers
     (render_buffers at k = core.deferred.supersample_factor(samples)); step 1, named `step1`, begins
     with the sky-view factor V_d sampled at each covered point sample's world position (m) by
     sky_view[0] (see render_deferred). Returns (k, buffers, seconds of the buffer render, V_d
@@ -173,7 +173,8 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
     function is None. precision: the arithmetic of the per-band steps (core.deferred.shade; [render]
     band_precision), recorded in the returned method."""
     from ..core import deferred as core_deferred
-    from .render import BandRender, Progress
+    from ..core.renderplan import BandRender
+    from .cycles_io import Progress
     prog = Progress(2, progress, stream)
     try:
         k, buf, t_buf, vd, vd_how, _t1 = buffers_and_sky_view(
@@ -205,18 +206,17 @@ from ..core.skyview import RENDER_HALO_TOLERANCE as SKY_HALO_TOLERANCE  # noqa: 
 
 def mesh_grid_sky_view(prep, terrain_gsd_m=None, *, stream=None):
     """(grid DEM, V_d (ny, nx), core.skyview.GridGeometry, description) on the grid the terrain mesh
-    is built from (the DEM decimated to `terrain_gsd_m` and cropped, as blender.terrain.build_terrain
-    does: one mesh vertex per valid sample, row-major): core.skyview's horizons with the grid's own
+    is built from (core.dem.mesh_grid at `terrain_gsd_m`, the grid blender.terrain.build_terrain
+    meshes: one mesh vertex per valid sample, row-major): core.skyview's horizons with the grid's own
     central-difference normals. None for the flat plane (V_d = 1)."""
     import sys
     import time
     if prep.scene.flat:
         return None
     from ..core import skyview
-    from ..core.dem import crop_to_valid, decimate
+    from ..core.dem import mesh_grid
     t = time.perf_counter()
-    dem, _cm, _k = decimate(prep.dem, terrain_gsd_m)
-    dem, _cm, _crop = crop_to_valid(dem)
+    dem, _cm, _k, _crop = mesh_grid(prep.dem, terrain_gsd_m)
     z = dem.elevation_m
     spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
     relief = float(np.nanmax(z) - np.nanmin(z))

@@ -15,6 +15,7 @@ import pytest
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import compat, render, scene_setup  # noqa: E402
+from ssmc_addon.core import renderplan  # noqa: E402
 from ssmc_addon.core.spectral import BandSet  # noqa: E402
 
 
@@ -37,7 +38,7 @@ def _diffuse_plane(size=20.0, code=5):
 
 
 def _test_update(scene, job, idx):
-    j = render._pad3(job.direct, idx)
+    j = renderplan._pad3(job.direct, idx)
     m = max(j)
     sun = bpy.data.objects[scene_setup.SUN_NAME]
     sun.data.color = tuple(x / m for x in j)
@@ -147,6 +148,8 @@ def test_band_job_carries_validated_shader_settings():
                       "lut_tolerance": 2e-3}, "sensor": {"temperature_k": 290.0}}
     il = SimpleNamespace(direct=np.ones(3), sky=np.array([0.0, 0.1, 0.0]))
     job = render.job_for(cfg, bands, il, {}, (0.0, 0.0, 1.0))
+    # no [render] sky_view: the scene default (core.rendermethods.DEFAULT_SKY_VIEW "dem", what every
+    # resolved scene carries), not the shader's "ao" (issue #26: one sky_view default)
     assert job.settings == ShaderSettings(method="lut", h_function="hapke2002", prune_tol=1e-3, lut_tol=2e-3,
-                                          sky=True)
+                                          sky=True, sky_view="dem")
     assert job.temperature_k == 290.0
