@@ -100,7 +100,7 @@ MUTATIONS = [
     dict(id="import-cycle", file="ssmc_addon/core/hfunc.py",
          find=r"^import numpy as np$",
          repl="import numpy as np\nfrom . import hapke  # noqa: F401  (mutation: hapke imports hfunc)",
-         tests=["tests/core/test_structure_architecture.py::test_no_new_import_cycle"],
+         tests=["tests/core/test_structure_architecture.py::test_no_import_cycle"],
          why="a new import cycle core.hfunc <-> core.hapke"),
     dict(id="module-missing-from-doc", file="ssmc_addon/core/zz_mutation_undocumented.py", create=True,
          repl='"""A core module docs/architecture.md does not describe (mutation)."""\n',
