@@ -95,28 +95,41 @@ def mesh_normals(z, spacing_m) -> np.ndarray:
     Cycles interpolates over the facets (smooth shading). NaN where the post is NaN; a post with
     no complete facet takes core.skyview.facet_normals' (central differences)."""
     z = np.asarray(z, dtype=np.float64)
-    dx, dy = spacing_m
-    ny, nx = z.shape
-    X = np.broadcast_to((np.arange(nx) * dx)[None, :], z.shape)
-    Y = np.broadcast_to((-np.arange(ny) * dy)[:, None], z.shape)
-    P = np.stack([X, Y, z], axis=-1)
-    a, b, c, d = P[:-1, :-1], P[:-1, 1:], P[1:, 1:], P[1:, :-1]      # NW, NE, SE, SW corners of each quad
-    fn = np.cross(c - a, b - d)                                     # diagonals: points up for a flat quad
-    fn /= np.linalg.norm(fn, axis=-1, keepdims=True)
-    ok = np.isfinite(fn).all(-1)
-    acc = np.zeros(z.shape + (3,))
-
-    def corner(at, p, q):
-        u, v = p - at, q - at
-        return np.arctan2(np.linalg.norm(np.cross(u, v), axis=-1), np.sum(u * v, axis=-1))
-
-    # each quad adds its normal to its four corners, weighted by the corner's angle
-    for (sl, at, p, q) in (((slice(0, -1), slice(0, -1)), a, b, d), ((slice(0, -1), slice(1, None)), b, c, a),
-                           ((slice(1, None), slice(1, None)), c, d, b), ((slice(1, None), slice(0, -1)), d, a, c)):
-        w = np.where(ok, corner(at, p, q), 0.0)
-        acc[sl] += np.where(ok[..., None], fn, 0.0) * w[..., None]
-    nrm = np.linalg.norm(acc, axis=-1, keepdims=True)
-    out = np.where(nrm > 0, acc / np.where(nrm > 0, nrm, 1.0), skyview.facet_normals(z, spacing_m))
+    dx, dy = (float(v) for v in spacing_m)
+    # the quad (i, j) has corners a = NW (i, j), b = NE (i, j+1), c = SE (i+1, j+1), d = SW (i+1, j);
+    # its edges: ht = z_b - z_a, hb = z_c - z_d (east), vl = z_d - z_a, vr = z_c - z_b (south)
+    ht, hb = z[:-1, 1:] - z[:-1, :-1], z[1:, 1:] - z[1:, :-1]
+    vl, vr = z[1:, :-1] - z[:-1, :-1], z[1:, 1:] - z[:-1, 1:]
+    # Newell's normal of the quad = (c - a) x (b - d) = (-dy (ht + hb), dx (vl + vr), 2 dx dy)
+    fx, fy = -dy * (ht + hb), dx * (vl + vr)
+    fz = 2.0 * dx * dy
+    inv = 1.0 / np.sqrt(fx * fx + fy * fy + fz * fz)
+    fx *= inv
+    fy *= inv
+    fz = fz * inv
+    ok = np.isfinite(fx) & np.isfinite(fy)
+    fx, fy, fz = (np.where(ok, c, 0.0) for c in (fx, fy, fz))
+    # the corner angle between an east edge (+-dx, 0, e) and a south/north edge (0, +-dy, g):
+    # atan2(|u x v|, u . v), |u x v|^2 = dy^2 e^2 + dx^2 g^2 + dx^2 dy^2, u . v = e g (signs by corner)
+    dd = (dx * dy) ** 2
+    sh = [(dy * ht) ** 2, (dy * hb) ** 2]
+    sv = [(dx * vl) ** 2, (dx * vr) ** 2]
+    corners = (((slice(0, -1), slice(0, -1)), sh[0] + sv[0], ht * vl),         # a: edges to b and d
+               ((slice(0, -1), slice(1, None)), sh[0] + sv[1], -(ht * vr)),    # b: to c and a
+               ((slice(1, None), slice(1, None)), sh[1] + sv[1], hb * vr),     # c: to d and b
+               ((slice(1, None), slice(0, -1)), sh[1] + sv[0], -(hb * vl)))    # d: to a and c
+    acc = np.zeros((3,) + z.shape)
+    for sl, cr2, dot in corners:
+        w = np.where(ok, np.arctan2(np.sqrt(cr2 + dd), dot), 0.0)
+        acc[0][sl] += fx * w
+        acc[1][sl] += fy * w
+        acc[2][sl] += fz * w
+    nrm = np.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])
+    pos = nrm > 0
+    acc /= np.where(pos, nrm, 1.0)
+    out = np.moveaxis(acc, 0, -1)
+    if not pos.all():
+        out = np.where(pos[..., None], out, skyview.facet_normals(z, (dx, dy)))
     return np.where(np.isfinite(z)[..., None], out, np.nan)
 
 
@@ -155,14 +168,41 @@ def _azimuth_of(v):
     return math.atan2(float(v[0]), float(v[1])) % (2.0 * math.pi)
 
 
+def sky_z_ref(z) -> float:
+    """The reference elevation (m) of the float32 sky march: the middle of z's range, rounded to a
+    float32 value (so |z - z_ref| <= relief / 2 and float32 rounds it to <= ulp(relief / 2) / 2)."""
+    lo, hi = float(np.nanmin(z)), float(np.nanmax(z))
+    return float(np.float32(0.5 * (lo + hi)))
+
+
+def sky_float32_bound(relief_m: float, spacing_m) -> float:
+    """Upper bound on |V_d(float32) - V_d(float64)| of `raster_geometry`'s sky term (dimensionless).
+    Derivation: the march differences z(d) - z0 of z - z_ref (|z - z_ref| <= relief / 2) carry the
+    float32 rounding of both samples and of the interpolation, <= 2 ulp(relief / 2) m, and the
+    tangent (z(d) - z0) / d (d >= one spacing) <= 2 ulp / spacing + 4 eps32 tan_max (tan_max =
+    relief / spacing); a horizon error dh (|dh| <= |dT|) changes a sector's hidden sky by at most
+    2 sin t (n . d) dh <= 2 dh (the derivative of Dozier & Frew's integrand), so V_d by <= 2 max
+    |dT|; plus the float32 evaluation of the n sector terms and their sum, <= 64 eps32 (24 terms
+    of ~20 rounded operations of magnitude <= 2, averaged; generous)."""
+    eps = float(np.finfo(np.float32).eps)
+    dmin = float(min(spacing_m))
+    r = max(0.5 * float(relief_m), 1e-30)
+    ulp = float(np.spacing(np.float32(r)))
+    return 2.0 * (2.0 * ulp / dmin + 4.0 * eps * float(relief_m) / dmin) + 64.0 * eps
+
+
 def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0, sky: bool = True,
                     sky_distance_m: float, shadow_distance_m: float, view_distance_m: float = 0.0, far=None,
-                    offset=(0, 0)) -> dict:
+                    offset=(0, 0), z_ref: float | None = None) -> dict:
     """Per-post geometry of the grid `z` (m, row 0 north; spacing (dx, dy) m): normal (ny, nx, 3),
     vis (sun visibility in [0, 1]), svf (V_d, or None without sky), seen (bool: the view reaches
     the post). far: {"sun": FarField, "view": FarField | None, "sky": FarField | None} of the
     whole grid (None: no far field, the full march out to the distances) and `offset` the
-    (row, col) of z's first post in that grid (a Dask block)."""
+    (row, col) of z's first post in that grid (a Dask block).
+    The sun's and the view's horizons (binary shadows and occlusion) are marched in float64; the
+    sky's SKY_AZIMUTHS sectors in float32 on z - z_ref (z_ref: the whole area's `sky_z_ref`, the
+    same for every block; None: z's own), with V_d from the horizons' tangents
+    (skyview.view_factor_streamed(tangent=True)): within `sky_float32_bound` of float64."""
     far = far or {}
     dx, dy = spacing_m
     normal = mesh_normals(z, (dx, dy))
@@ -184,12 +224,16 @@ def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0
         phis = skyview.azimuths(SKY_AZIMUTHS)
         far_sky = far.get("sky")
 
+        zr = sky_z_ref(z) if z_ref is None else float(z_ref)
+        z32 = (z - zr).astype(np.float32)
+
         def horizon(k):          # one sector at a time: the n horizon grids are never held together
             ff = far_sky.sector(k) if far_sky is not None else None
-            return np.arctan(skyview.horizon_tan(z, (dx, dy), phis[k:k + 1], max_distance_m=sky_distance_m,
-                                                 growth=SKY_GROWTH, far=ff, offset=offset)[0])
-        up = np.where(np.isfinite(grid_normal), grid_normal, (0.0, 0.0, 1.0))
-        svf = np.where(np.isfinite(z), skyview.view_factor_streamed(horizon, phis, up), np.nan)
+            return skyview.horizon_tan(z32, (dx, dy), phis[k:k + 1], max_distance_m=sky_distance_m,
+                                       growth=SKY_GROWTH, far=ff, offset=offset, z_ref=zr)[0]
+        up = np.where(np.isfinite(grid_normal), grid_normal, (0.0, 0.0, 1.0)).astype(np.float32)
+        v32 = skyview.view_factor_streamed(horizon, phis, up, tangent=True)
+        svf = np.where(np.isfinite(z), v32.astype(np.float64), np.nan)
     return {"normal": normal, "vis": np.where(np.isfinite(z), vis, 0.0), "svf": svf, "seen": seen}
 
 
@@ -198,7 +242,8 @@ class AreaHorizons:
     """What a whole area's raster render shares between its windows (`area_horizons`): relief
     (m), the search distances (m) of the sky, the shadows and an oblique view's occlusion, the near
     field (posts and m), the pyramid factor, the far fields ({"sun" | "view" | "sky":
-    core.skyview.FarField}) and the halo a window needs (posts)."""
+    core.skyview.FarField}), the halo a window needs (posts) and the reference elevation (m) of
+    the float32 sky march (`sky_z_ref` of the whole area)."""
     relief_m: float
     sky_m: float
     shadow_m: float
@@ -208,6 +253,7 @@ class AreaHorizons:
     factor: int
     far: dict
     halo_posts: int
+    z_ref_m: float = 0.0
 
 
 def area_horizons(z, spacing_m, *, to_sun, to_view, sky: bool = True, sun_angle_deg: float = 0.0,
@@ -228,7 +274,7 @@ def area_horizons(z, spacing_m, *, to_sun, to_view, sky: bool = True, sun_angle_
     # pyramid: then the whole search is the halo)
     halo = halo_posts(min(near_m, reach) if min(z.shape) >= 2 * int(factor) else reach, spacing)
     return AreaHorizons(relief_m=relief, sky_m=sky_d, shadow_m=shadow_d, view_m=view_d, near_posts=int(near_posts),
-                        near_m=near_m, factor=int(factor), far=far, halo_posts=int(halo))
+                        near_m=near_m, factor=int(factor), far=far, halo_posts=int(halo), z_ref_m=sky_z_ref(z))
 
 
 def _far_fields(z, spacing, to_sun, to_view, sky, sky_d, shadow_d, view_d, near_m, factor):
@@ -320,7 +366,7 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
     kw = dict(bands=bands, direct=direct, sky=sky, to_sun=to_sun, to_view=to_view, h_function=h_function,
               temperature_k=temperature_k, threads=threads, precision=precision)
     gkw = dict(sun_angle_deg=sun_angle_deg, sky=has_sky, sky_distance_m=sky_d, shadow_distance_m=shadow_d,
-               view_distance_m=view_d)
+               view_distance_m=view_d, z_ref=area.z_ref_m)
     halo = area.halo_posts
     how = "numpy"
     if chunks is not None:

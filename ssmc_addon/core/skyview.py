@@ -92,8 +92,9 @@ def _spacing(spacing_m):
     return float(s[0]), float(s[1])
 
 
-def _check_z(z):
-    z = np.asarray(z, dtype=np.float64)
+def _check_z(z, keep_float32=False):
+    z = np.asarray(z)
+    z = z if keep_float32 and z.dtype == np.float32 else np.asarray(z, dtype=np.float64)
     if z.ndim != 2 or z.shape[0] < 2 or z.shape[1] < 2:
         raise SSMCInputError(f"elevation grid must be 2-D with at least 2 x 2 samples, got shape {z.shape}",
                              field="elevation")
@@ -155,13 +156,11 @@ def _march_distances(cell_m, max_distance, growth):
     return np.asarray(d)
 
 
-def _shifted_bilinear(z, dr, dc):
-    """z sampled at (row + dr, col + dc) by bilinear interpolation, for every grid point whose
-    sample lies inside the grid (a constant fractional shift: four shifted slices).
-
-    Returns (target, values): the slice pair of the grid points concerned and their samples, or
-    None when no sample lies inside."""
-    ny, nx = z.shape
+def _shift_plan(shape, dr, dc):
+    """The slices of a constant shift (dr, dc) (cells) of a grid of `shape`: (r0, c0, fr, fc, r1, c1,
+    i_lo, i_hi, j_lo, j_hi), the whole and fractional offsets, whether the +1 neighbours are
+    needed, and the target rows / columns whose sample lies inside; None when none does."""
+    ny, nx = shape
     # offsets within 1e-9 cell of an integer are that integer (cos(pi/2) = 6e-17 must not move
     # a sample into the row above)
     dr = float(round(dr)) if abs(dr - round(dr)) < 1e-9 else dr
@@ -177,20 +176,48 @@ def _shifted_bilinear(z, dr, dc):
     j_lo, j_hi = max(0, -c0), min(nx, nx - c0 - c1)
     if i_lo >= i_hi or j_lo >= j_hi:
         return None
+    return r0, c0, fr, fc, r1, c1, i_lo, i_hi, j_lo, j_hi
+
+
+def _shifted_bilinear(z, dr, dc, rows=None, plan=None, buf=None):
+    """z sampled at (row + dr, col + dc) by bilinear interpolation, for every grid point whose
+    sample lies inside the grid (a constant fractional shift: four shifted slices); `rows`
+    (lo, hi): only the grid points of those rows (a strip of `_march_tan`); `plan`: the shift's
+    `_shift_plan` if made already; `buf`: two flat arrays of z's dtype at least the target's size,
+    written into instead of new arrays (the same arithmetic: bit for bit).
+
+    Returns (target, values): the slice pair of the grid points concerned and their samples, or
+    None when no sample lies inside."""
+    plan = _shift_plan(z.shape, dr, dc) if plan is None else plan
+    if plan is None:
+        return None
+    r0, c0, fr, fc, r1, c1, i_lo, i_hi, j_lo, j_hi = plan
+    if rows is not None:
+        i_lo, i_hi = max(i_lo, int(rows[0])), min(i_hi, int(rows[1]))
+        if i_lo >= i_hi:
+            return None
     a = z[i_lo + r0:i_hi + r0, j_lo + c0:j_hi + c0]
     if r1 and c1:
         b = z[i_lo + r0:i_hi + r0, j_lo + c0 + 1:j_hi + c0 + 1]
         c = z[i_lo + r0 + 1:i_hi + r0 + 1, j_lo + c0:j_hi + c0]
         d = z[i_lo + r0 + 1:i_hi + r0 + 1, j_lo + c0 + 1:j_hi + c0 + 1]
         v = (1 - fr) * ((1 - fc) * a + fc * b) + fr * ((1 - fc) * c + fc * d)
-    elif r1:
-        c = z[i_lo + r0 + 1:i_hi + r0 + 1, j_lo + c0:j_hi + c0]
-        v = (1 - fr) * a + fr * c
-    elif c1:
-        b = z[i_lo + r0:i_hi + r0, j_lo + c0 + 1:j_hi + c0 + 1]
-        v = (1 - fc) * a + fc * b
-    else:
+    elif r1 or c1:
+        b = z[i_lo + r0 + 1:i_hi + r0 + 1, j_lo + c0:j_hi + c0] if r1 else z[i_lo + r0:i_hi + r0, j_lo + c0 + 1:j_hi + c0 + 1]
+        f = fr if r1 else fc
+        if buf is None:
+            v = (1 - f) * a + f * b
+        else:                                            # (1 - f) a + f b into the buffers
+            n = a.size
+            v, t = buf[0][:n].reshape(a.shape), buf[1][:n].reshape(a.shape)
+            np.multiply(a, 1 - f, out=v)
+            np.multiply(b, f, out=t)
+            v += t
+    elif buf is None:
         v = a.copy()
+    else:
+        v = buf[0][:a.size].reshape(a.shape)
+        np.copyto(v, a)
     return (slice(i_lo, i_hi), slice(j_lo, j_hi)), v
 
 
@@ -239,25 +266,46 @@ def _cell_m(phi, dx, dy):
     return 1.0 / max(abs(math.sin(phi)) / dx, abs(math.cos(phi)) / dy)
 
 
+#: elements of one row strip of `_march_tan` (its temporaries stay in the CPU cache: 64 k float64
+#: = 512 KiB; the whole march over a 1 Mpx grid was memory-bound at ~6 passes of the grid per step)
+STRIP_ELEMENTS = 65536
+
+
 def _march_tan(z, dx, dy, phi, max_distance_m, growth, best=None):
     """max(0, max_d (z(d) - z0) / d) over the marching distances along azimuth phi (radians) out to
-    max_distance_m: the tangent of the horizon elevation of every grid point (horizon_angles)."""
+    max_distance_m: the tangent of the horizon elevation of every grid point (horizon_angles).
+    In the dtype of z (float64; core.raster's sky sectors give float32). Marched one strip of
+    rows (STRIP_ELEMENTS) at a time, every step over the strip before the next strip: each post's
+    arithmetic is the same as marching the whole grid per step (bit for bit), the temporaries a
+    strip's."""
     se, ce = math.sin(phi), math.cos(phi)
     # one step = one cell along the dominant axis: the sample lies on a grid line and the
     # bilinear interpolation is linear between two samples of that line (half the work)
     dist = _march_distances(_cell_m(phi, dx, dy), max_distance_m, growth)
     if best is None:
-        best = np.zeros(z.shape)            # tan of the horizon elevation, floored at horizontal
+        best = np.zeros(z.shape, dtype=z.dtype)   # tan of the horizon elevation, floored at horizontal
+    one = z.dtype.type(1.0)
+    ny, nx = z.shape
+    # east offset d sin(phi) -> columns; north offset d cos(phi) -> rows go south (minus)
+    plans = []
     for d in dist:
-        # east offset d sin(phi) -> columns; north offset d cos(phi) -> rows go south (minus)
-        hit = _shifted_bilinear(z, -d * ce / dy, d * se / dx)
-        if hit is None:
-            break                                    # every later step is further outside
-        tgt, v = hit
-        v -= z[tgt]
-        v *= 1.0 / d
-        region = best[tgt]
-        np.fmax(region, v, out=region)               # NaN (nodata) ignored by fmax; outside: not sampled
+        plan = _shift_plan(z.shape, -d * ce / dy, d * se / dx)
+        if plan is None:
+            break                # every later step is further outside (the shift grows monotonically)
+        plans.append((plan, one / z.dtype.type(d)))
+    step = min(ny, max(1, STRIP_ELEMENTS // max(1, nx)))
+    buf = (np.empty(step * nx, dtype=z.dtype), np.empty(step * nx, dtype=z.dtype))
+    for lo in range(0, ny, step):
+        rows = (lo, min(ny, lo + step))
+        for plan, inv_d in plans:
+            hit = _shifted_bilinear(z, 0.0, 0.0, rows, plan, buf)
+            if hit is None:
+                break            # outside for this strip, and for every later step
+            tgt, v = hit
+            v -= z[tgt]
+            v *= inv_d
+            region = best[tgt]
+            np.fmax(region, v, out=region)           # NaN (nodata) ignored by fmax; outside: not sampled
     return best
 
 
@@ -360,13 +408,16 @@ def far_field(z, spacing_m, azimuths_rad, *, max_distance_m: float, near_m: floa
                     spacing_m=(dx, dy), shape=tuple(z.shape), max_distance_m=float(max_distance_m))
 
 
-def far_tan(ff: FarField, k: int, z, offset=(0, 0)) -> np.ndarray:
+def far_tan(ff: FarField, k: int, z, offset=(0, 0), z_ref: float = 0.0) -> np.ndarray:
     """tan of the far-field horizon (floored at 0) in azimuth ff.azimuths[k] for the fine posts of
     `z` (a window of the grid whose first sample is the grid's (row, col) = offset): each post
     sees the obstacle of its nearest coarse node at its own distance (`FarField`). (The highest
     of the 2 x 2 nodes around the post was measured worse: p99 0.37 deg against 0.20 deg on the
-    2 km fractal of docs/render.md.)"""
-    z = np.asarray(z, dtype=np.float64)
+    2 km fractal of docs/render.md.) z: elevation minus `z_ref` (m), float64 or float32 (the
+    arithmetic in z's dtype: core.raster's sky sectors)."""
+    z = np.asarray(z)
+    dt = np.float32 if z.dtype == np.float32 else np.float64
+    z = z.astype(dt, copy=False)
     f = ff.factor
     dx, dy = ff.spacing_m
     rows = np.arange(z.shape[0]) + int(offset[0])
@@ -377,26 +428,31 @@ def far_tan(ff: FarField, k: int, z, offset=(0, 0)) -> np.ndarray:
     off_e = (ic * f + 0.5 * (f - 1) - cols) * dx
     off_n = -(ir * f + 0.5 * (f - 1) - rows) * dy
     phi = ff.azimuths[k]
-    proj = off_n[:, None] * math.cos(phi) + off_e[None, :] * math.sin(phi)
-    zs = ff.obstacle_z[k][np.ix_(ir, ic)]
-    ds = ff.obstacle_d[k][np.ix_(ir, ic)] + proj
+    proj = (off_n[:, None] * math.cos(phi) + off_e[None, :] * math.sin(phi)).astype(dt, copy=False)
+    # the coarse nodes' values in z's frame and dtype, then gathered per post (rows, then columns)
+    oz = ff.obstacle_z[k] - z_ref if z_ref else ff.obstacle_z[k]
+    zs = oz.astype(dt, copy=False).take(ir, axis=0).take(ic, axis=1)
+    ds = ff.obstacle_d[k].astype(dt, copy=False).take(ir, axis=0).take(ic, axis=1)
+    ds += proj
     with np.errstate(invalid="ignore"):
         t = (zs - z) / ds
     return np.where(np.isfinite(t) & (ds > 0) & (t > 0), t, 0.0)
 
 
 def horizon_tan(z, spacing_m, azimuths_rad, *, max_distance_m: float, growth: float = SKY_GROWTH,
-                far: FarField | None = None, offset=(0, 0)) -> np.ndarray:
+                far: FarField | None = None, offset=(0, 0), z_ref: float = 0.0) -> np.ndarray:
     """(n_azimuth, ny, nx) tan of the horizon elevation (>= 0; NaN where z is NaN) in each azimuth
     (radians clockwise from north) of every post of `z`: the march of horizon_angles out to
     max_distance_m, or, with `far` (a FarField of the whole grid whose azimuths are these), the
     march out to far.near_m at full resolution and beyond it the far field (the larger of the
     two). `offset`: the (row, col) of z's first post in the grid `far` was made from (a tile's
-    window)."""
-    z = _check_z(z)
+    window). z float32: the march and far field in float32 (core.raster's sky sectors; z is then
+    elevation minus `z_ref` m, so that float32 resolves elevation differences: its rounding of
+    z - z_ref is the error, docs/render.md "Raster method")."""
+    z = _check_z(z, keep_float32=True)
     dx, dy = _spacing(spacing_m)
     phis = np.atleast_1d(np.asarray(azimuths_rad, dtype=np.float64))
-    out = np.empty((phis.size,) + z.shape)
+    out = np.empty((phis.size,) + z.shape, dtype=z.dtype)
     for k, phi in enumerate(phis):
         if far is None:
             out[k] = _march_tan(z, dx, dy, float(phi), float(max_distance_m), float(growth))
@@ -404,7 +460,7 @@ def horizon_tan(z, spacing_m, azimuths_rad, *, max_distance_m: float, growth: fl
         if abs(float(far.azimuths[k]) - float(phi)) > 1e-12:
             raise SSMCInputError("the far field's azimuths differ from the ones asked for", field="far")
         near = _march_tan(z, dx, dy, float(phi), min(far.near_m, float(max_distance_m)), float(growth))
-        out[k] = np.fmax(near, far_tan(far, k, z, offset)) if far.near_m < max_distance_m else near
+        out[k] = np.fmax(near, far_tan(far, k, z, offset, z_ref)) if far.near_m < max_distance_m else near
     out[:, ~np.isfinite(z)] = np.nan
     return out
 
@@ -485,17 +541,55 @@ def _sector_loss_up(hk, phi_k, nx_, ny_, nz):
     return nz * (sf * sf - s2 * s2) + a * ((t_f - sf * cf) - (t2 - s2 * c2))
 
 
-def view_factor_streamed(horizon_of, azimuths_rad, normals) -> np.ndarray:
+def _sector_loss_tan(T, phi_k, nx_, ny_, nz):
+    """_sector_loss_up with the horizon given by its TANGENT T = tan h >= 0 (the march's own
+    quantity: no arctan of the horizon), in the dtype of the normals (core.raster: float32).
+    The same integral by algebra: with m = max(0, -a) the facet's horizon t_f = atan2(nz, m) and
+    the terrain's H = pi/2 - h, tan H = 1/T:
+      hidden (H < t_f)  <=>  nz T > m;
+      cos^2 h = 1/(1 + T^2), sin h cos h = T/(1 + T^2), sin^2 t_f = nz^2/r^2, sin t_f cos t_f = nz m/r^2
+      (r^2 = nz^2 + m^2), and t_f - H = atan2(nz T - m, m T + nz) (both angles in [0, pi/2]: the
+      tangent of a difference), so that the sector's hidden sky is
+      nz (nz^2/r^2 - 1/(1+T^2)) + a (t_f - H - nz m/r^2 + T/(1+T^2)) where hidden, else 0
+    (tested against _sector_loss_up at arctan(T))."""
+    a = nx_ * nx_.dtype.type(math.sin(phi_k))
+    a += ny_ * ny_.dtype.type(math.cos(phi_k))                     # sin S cos(phi - A)
+    m = np.maximum(-a, 0)
+    inv_r2 = 1 / (nz * nz + m * m)                                   # > 0 (nz > 0)
+    q = 1 / (1 + T * T)
+    out = nz * inv_r2                                                # sin^2 t_f / nz
+    out *= nz
+    out -= q
+    out *= nz
+    dth = np.arctan2(nz * T - m, m * T + nz)                         # t_f - H (> 0 where hidden)
+    dth -= nz * m * inv_r2
+    dth += T * q
+    dth *= a
+    out += dth
+    return np.where(nz * T > m, out, 0)
+
+
+def view_factor_streamed(horizon_of, azimuths_rad, normals, *, tangent: bool = False) -> np.ndarray:
     """view_factor for normals with nz > 0 (every DEM facet; normalised here) with the horizon
     elevation of sector k (radians, (...) like the normals) given by `horizon_of(k)` one sector
     at a time, so that the n_azimuth horizon grids are never held together (core.raster's blocks).
-    Equal to view_factor bit for bit (the same arithmetic in the same order)."""
+    Equal to view_factor bit for bit (the same arithmetic in the same order).
+    tangent: horizon_of(k) gives tan h instead (>= 0), and the arithmetic is in the dtype of the
+    normals (float32 normals: float32; `_sector_loss_tan`; core.raster)."""
     phi = np.asarray(azimuths_rad, dtype=np.float64).ravel()
-    n = np.asarray(normals, dtype=np.float64)
+    n = np.asarray(normals)
+    dt = np.float32 if tangent and n.dtype == np.float32 else np.float64
+    n = n.astype(dt, copy=False)
     ln = np.sqrt(np.einsum("...i,...i->...", n, n))[..., None]
-    n = n / np.where(ln > 0, ln, 1.0)
+    n = n / np.where(ln > 0, ln, 1)
     nx_, ny_, nz = n[..., 0], n[..., 1], n[..., 2]
-    loss = np.zeros(nz.shape)
+    loss = np.zeros(nz.shape, dtype=dt)
+    if tangent:
+        nx_, ny_, nz = (np.ascontiguousarray(c) for c in (nx_, ny_, nz))
+        for k in range(phi.shape[0]):
+            loss += _sector_loss_tan(np.broadcast_to(horizon_of(k), nz.shape).astype(dt, copy=False), phi[k],
+                                     nx_, ny_, nz)
+        return np.clip(0.5 * (1 + nz) - loss / dt(phi.shape[0]), 0, 1)
     for k in range(phi.shape[0]):
         loss += _sector_loss_up(np.broadcast_to(horizon_of(k), nz.shape), phi[k], nx_, ny_, nz)
     # the unobstructed value (1 + nz)/2 minus the hidden part (see _view_factor_general)
