@@ -437,10 +437,10 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     SSMCInputError before anything is written. Returns {name: Path}."""
     from ..core import classify as C
     from ..core import scaleclassify as SC
-    from ..core.atomic import atomic_write_json, cleanup_stale_temps, output_run
+    from ..core.atomic import cleanup_stale_temps, output_run
     from ..core.outputs import RENDER_BUDGET
     from ..core.renderplan import _jsonable
-    from ..core.scaleout import check_cluster_options, dask_run, require_distributed
+    from ..core.scaleout import ProgressLog, check_cluster_options, dask_run, require_distributed
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
@@ -464,20 +464,31 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
             todo = [(i, j) for i in range(len(rows)) for j in range(len(cols))
                     if not SC.block_done(tiles_dir, keys[i][j], (rows[i], cols[j]))]
             total = len(rows) * len(cols)
-            prog = {"total": total, "done": total - len(todo), "skipped": total - len(todo),
-                    "dashboard": client.dashboard_link, "eta_s": None if todo else 0.0}
+            # this run's own progress file, DIR/classify-tiles/progress/run-NNNN-<UTC>-<pid>.json (the
+            # render's helper: an earlier run's file, classify's or a tiled render's, is never written)
+            log = ProgressLog(tiles_dir)
+            prog = {"run": log.name, "earlier_runs": log.earlier, "total": total, "done": total - len(todo),
+                    "skipped": total - len(todo), "status": "running", "dashboard": client.dashboard_link,
+                    "eta_s": None if todo else 0.0}
+            log.write(prog)
             print(f"ssmc classify: {prog['skipped']} of {total} blocks done already; {len(todo)} to classify",
                   file=stream, flush=True)
             t1 = time.perf_counter()
-            done = SC.compute_blocks(client, img, cands, snr, shared, rows, cols, todo, packed=packed)
-            for n, ((i, j), arr) in enumerate(done, 1):
-                SC.save_block(tiles_dir, keys[i][j], arr)
-                prog["done"] += 1
-                prog["eta_s"] = round((time.perf_counter() - t1) / n * (len(todo) - n), 1)
-                print(f"ssmc classify: {prog['done']}/{total} blocks done, ETA {prog['eta_s']:.0f} s",
-                      file=stream, flush=True)
+            try:
+                done = SC.compute_blocks(client, img, cands, snr, shared, rows, cols, todo, packed=packed)
+                for n, ((i, j), arr) in enumerate(done, 1):
+                    SC.save_block(tiles_dir, keys[i][j], arr)
+                    prog["done"] += 1
+                    prog["eta_s"] = round((time.perf_counter() - t1) / n * (len(todo) - n), 1)
+                    log.write(prog)
+                    print(f"ssmc classify: {prog['done']}/{total} blocks done, ETA {prog['eta_s']:.0f} s",
+                          file=stream, flush=True)
+            except BaseException as exc:
+                log.write(dict(prog, status="failed", error=f"{type(exc).__name__}: {exc}"[:500]))
+                raise
             t_cls = time.perf_counter() - t1
-            atomic_write_json(tiles_dir / "progress.json", prog)
+            prog["status"] = "done"
+            log.write(prog)
             nvalid = int(img.valid.sum())
             summary = {**_summary_head(image, img, cands, skipped, snr),
                        "tiled": {"grid": list(grid), "block_px": [cols[0], rows[0]], "engine": "dask.array map_blocks",
