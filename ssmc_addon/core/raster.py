@@ -193,7 +193,7 @@ def sky_float32_bound(relief_m: float, spacing_m) -> float:
 
 def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0, sky: bool = True,
                     sky_distance_m: float, shadow_distance_m: float, view_distance_m: float = 0.0, far=None,
-                    offset=(0, 0), z_ref: float | None = None) -> dict:
+                    offset=(0, 0), z_ref: float | None = None, inner=None) -> dict:
     """Per-post geometry of the grid `z` (m, row 0 north; spacing (dx, dy) m): normal (ny, nx, 3),
     vis (sun visibility in [0, 1]), svf (V_d, or None without sky), seen (bool: the view reaches
     the post). far: {"sun": FarField, "view": FarField | None, "sky": FarField | None} of the
@@ -202,22 +202,32 @@ def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0
     The sun's and the view's horizons (binary shadows and occlusion) are marched in float64; the
     sky's SKY_AZIMUTHS sectors in float32 on z - z_ref (z_ref: the whole area's `sky_z_ref`, the
     same for every block; None: z's own), with V_d from the horizons' tangents
-    (skyview.view_factor_streamed(tangent=True)): within `sky_float32_bound` of float64."""
+    (skyview.view_factor_streamed(tangent=True)): within `sky_float32_bound` of float64.
+    inner (r0, r1, c0, c1): the geometry of those posts only (arrays of that shape; the horizons
+    sample all of z, the normals the posts' neighbours): a Dask block's interior, its halo read but
+    not computed; equal to that crop of the whole grid's geometry bit for bit (tested)."""
     far = far or {}
     dx, dy = spacing_m
-    normal = mesh_normals(z, (dx, dy))
-    grid_normal = skyview.facet_normals(z, (dx, dy))   # V_d's, as blender.deferred.mesh_grid_sky_view
+    ny, nx = z.shape
+    r0, r1, c0, c1 = (0, ny, 0, nx) if inner is None else (int(w) for w in inner)
+    win = (r0, r1, c0, c1)
+    # normals from the window and its neighbour ring (what a post's quads and central differences use)
+    e0, e1, f0, f1 = max(r0 - 1, 0), min(r1 + 1, ny), max(c0 - 1, 0), min(c1 + 1, nx)
+    crop = (slice(r0 - e0, r1 - e0), slice(c0 - f0, c1 - f0))
+    normal = mesh_normals(z[e0:e1, f0:f1], (dx, dy))[crop]
+    grid_normal = skyview.facet_normals(z[e0:e1, f0:f1], (dx, dy))[crop]   # V_d's, as blender.deferred
+    zw = z[r0:r1, c0:c1]
     s = np.asarray(to_sun, float)
     el_sun = math.asin(max(min(s[2] / np.linalg.norm(s), 1.0), -1.0))
     t_sun = skyview.horizon_tan(z, (dx, dy), [_azimuth_of(s)], max_distance_m=shadow_distance_m,
-                                growth=SHADOW_GROWTH, far=far.get("sun"), offset=offset)[0]
+                                growth=SHADOW_GROWTH, far=far.get("sun"), offset=offset, window=win)[0]
     vis = sun_disc_fraction(el_sun, np.arctan(t_sun), math.radians(sun_angle_deg))
     v = np.asarray(to_view, float)
     v = v / np.linalg.norm(v)
-    seen = np.isfinite(z)
+    seen = np.isfinite(zw)
     if v[2] < 1.0 - 1e-12:            # oblique: posts behind terrain in the view azimuth are hidden
         t_view = skyview.horizon_tan(z, (dx, dy), [_azimuth_of(v)], max_distance_m=view_distance_m,
-                                     growth=SHADOW_GROWTH, far=far.get("view"), offset=offset)[0]
+                                     growth=SHADOW_GROWTH, far=far.get("view"), offset=offset, window=win)[0]
         seen &= np.arctan(t_view) < math.asin(v[2])
     svf = None
     if sky:
@@ -230,11 +240,11 @@ def raster_geometry(z, spacing_m, to_sun, to_view, *, sun_angle_deg: float = 0.0
         def horizon(k):          # one sector at a time: the n horizon grids are never held together
             ff = far_sky.sector(k) if far_sky is not None else None
             return skyview.horizon_tan(z32, (dx, dy), phis[k:k + 1], max_distance_m=sky_distance_m,
-                                       growth=SKY_GROWTH, far=ff, offset=offset, z_ref=zr)[0]
+                                       growth=SKY_GROWTH, far=ff, offset=offset, z_ref=zr, window=win)[0]
         up = np.where(np.isfinite(grid_normal), grid_normal, (0.0, 0.0, 1.0)).astype(np.float32)
         v32 = skyview.view_factor_streamed(horizon, phis, up, tangent=True)
-        svf = np.where(np.isfinite(z), v32.astype(np.float64), np.nan)
-    return {"normal": normal, "vis": np.where(np.isfinite(z), vis, 0.0), "svf": svf, "seen": seen}
+        svf = np.where(np.isfinite(zw), v32.astype(np.float64), np.nan)
+    return {"normal": normal, "vis": np.where(np.isfinite(zw), vis, 0.0), "svf": svf, "seen": seen}
 
 
 @dataclass(frozen=True)
@@ -398,12 +408,16 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
             lr = halo if i > 0 else 0
             lc = halo if j > 0 else 0
             off = (off0[0] + int(r_starts[i]) - lr, off0[1] + int(c_starts[j]) - lc)
-            zb, cb = a[..., 0], np.rint(a[..., 1]).astype(np.int64)
-            geo = raster_geometry(zb, spacing, to_sun, to_view, far=far, offset=off, **gkw)
-            sh, _buf, svf = _shade(zb, cb, a[..., 2], a[..., 3], geo, params, **kw)
-            out = np.concatenate([sh.radiance, sh.alpha[..., None], geo["vis"][..., None],
-                                  (svf if svf is not None else np.ones(zb.shape))[..., None]], axis=-1)
-            return out[lr:lr + rows_c[i], lc:lc + cols_c[j]]
+            zb = np.ascontiguousarray(a[..., 0])
+            inner = (lr, lr + rows_c[i], lc, lc + cols_c[j])
+            isl = (slice(inner[0], inner[1]), slice(inner[2], inner[3]))
+            cb = np.rint(a[..., 1][isl]).astype(np.int64)
+            # the block's own posts only: the halo is read (horizons, normals) but neither its
+            # geometry nor its radiance is computed
+            geo = raster_geometry(zb, spacing, to_sun, to_view, far=far, offset=off, inner=inner, **gkw)
+            sh, _buf, svf = _shade(zb[isl], cb, a[..., 2][isl], a[..., 3][isl], geo, params, **kw)
+            return np.concatenate([sh.radiance, sh.alpha[..., None], geo["vis"][..., None],
+                                   (svf if svf is not None else np.ones(cb.shape))[..., None]], axis=-1)
 
         res = da.map_overlap(block, zd, depth={0: halo, 1: halo, 2: 0}, boundary="none", trim=False,
                              dtype=np.float64, chunks=(rows_c, cols_c, (nc,)), meta=np.empty((0, 0, 0)))

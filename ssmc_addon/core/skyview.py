@@ -179,10 +179,10 @@ def _shift_plan(shape, dr, dc):
     return r0, c0, fr, fc, r1, c1, i_lo, i_hi, j_lo, j_hi
 
 
-def _shifted_bilinear(z, dr, dc, rows=None, plan=None, buf=None):
+def _shifted_bilinear(z, dr, dc, rows=None, plan=None, buf=None, cols=None):
     """z sampled at (row + dr, col + dc) by bilinear interpolation, for every grid point whose
-    sample lies inside the grid (a constant fractional shift: four shifted slices); `rows`
-    (lo, hi): only the grid points of those rows (a strip of `_march_tan`); `plan`: the shift's
+    sample lies inside the grid (a constant fractional shift: four shifted slices); `rows`, `cols`
+    (lo, hi): only the grid points of those rows / columns (a strip of `_march_tan`); `plan`: the shift's
     `_shift_plan` if made already; `buf`: two flat arrays of z's dtype at least the target's size,
     written into instead of new arrays (the same arithmetic: bit for bit).
 
@@ -195,6 +195,10 @@ def _shifted_bilinear(z, dr, dc, rows=None, plan=None, buf=None):
     if rows is not None:
         i_lo, i_hi = max(i_lo, int(rows[0])), min(i_hi, int(rows[1]))
         if i_lo >= i_hi:
+            return None
+    if cols is not None:
+        j_lo, j_hi = max(j_lo, int(cols[0])), min(j_hi, int(cols[1]))
+        if j_lo >= j_hi:
             return None
     a = z[i_lo + r0:i_hi + r0, j_lo + c0:j_hi + c0]
     if r1 and c1:
@@ -271,21 +275,23 @@ def _cell_m(phi, dx, dy):
 STRIP_ELEMENTS = 65536
 
 
-def _march_tan(z, dx, dy, phi, max_distance_m, growth, best=None):
+def _march_tan(z, dx, dy, phi, max_distance_m, growth, best=None, window=None):
     """max(0, max_d (z(d) - z0) / d) over the marching distances along azimuth phi (radians) out to
     max_distance_m: the tangent of the horizon elevation of every grid point (horizon_angles).
     In the dtype of z (float64; core.raster's sky sectors give float32). Marched one strip of
     rows (STRIP_ELEMENTS) at a time, every step over the strip before the next strip: each post's
     arithmetic is the same as marching the whole grid per step (bit for bit), the temporaries a
-    strip's."""
+    strip's. window (r0, r1, c0, c1): only those posts (the result has the window's shape; the
+    samples come from all of z: a block's interior with its halo around it, core.raster)."""
     se, ce = math.sin(phi), math.cos(phi)
     # one step = one cell along the dominant axis: the sample lies on a grid line and the
     # bilinear interpolation is linear between two samples of that line (half the work)
     dist = _march_distances(_cell_m(phi, dx, dy), max_distance_m, growth)
-    if best is None:
-        best = np.zeros(z.shape, dtype=z.dtype)   # tan of the horizon elevation, floored at horizontal
-    one = z.dtype.type(1.0)
     ny, nx = z.shape
+    r_a, r_b, c_a, c_b = (0, ny, 0, nx) if window is None else (int(w) for w in window)
+    if best is None:                              # tan of the horizon elevation, floored at horizontal
+        best = np.zeros((r_b - r_a, c_b - c_a), dtype=z.dtype)
+    one = z.dtype.type(1.0)
     # east offset d sin(phi) -> columns; north offset d cos(phi) -> rows go south (minus)
     plans = []
     for d in dist:
@@ -293,18 +299,19 @@ def _march_tan(z, dx, dy, phi, max_distance_m, growth, best=None):
         if plan is None:
             break                # every later step is further outside (the shift grows monotonically)
         plans.append((plan, one / z.dtype.type(d)))
-    step = min(ny, max(1, STRIP_ELEMENTS // max(1, nx)))
-    buf = (np.empty(step * nx, dtype=z.dtype), np.empty(step * nx, dtype=z.dtype))
-    for lo in range(0, ny, step):
-        rows = (lo, min(ny, lo + step))
+    w = max(1, c_b - c_a)
+    step = max(1, min(r_b - r_a, STRIP_ELEMENTS // w))
+    buf = (np.empty(step * w, dtype=z.dtype), np.empty(step * w, dtype=z.dtype))
+    for lo in range(r_a, r_b, step):
+        rows = (lo, min(r_b, lo + step))
         for plan, inv_d in plans:
-            hit = _shifted_bilinear(z, 0.0, 0.0, rows, plan, buf)
+            hit = _shifted_bilinear(z, 0.0, 0.0, rows, plan, buf, (c_a, c_b))
             if hit is None:
                 break            # outside for this strip, and for every later step
             tgt, v = hit
             v -= z[tgt]
             v *= inv_d
-            region = best[tgt]
+            region = best[tgt[0].start - r_a:tgt[0].stop - r_a, tgt[1].start - c_a:tgt[1].stop - c_a]
             np.fmax(region, v, out=region)           # NaN (nodata) ignored by fmax; outside: not sampled
     return best
 
@@ -440,7 +447,7 @@ def far_tan(ff: FarField, k: int, z, offset=(0, 0), z_ref: float = 0.0) -> np.nd
 
 
 def horizon_tan(z, spacing_m, azimuths_rad, *, max_distance_m: float, growth: float = SKY_GROWTH,
-                far: FarField | None = None, offset=(0, 0), z_ref: float = 0.0) -> np.ndarray:
+                far: FarField | None = None, offset=(0, 0), z_ref: float = 0.0, window=None) -> np.ndarray:
     """(n_azimuth, ny, nx) tan of the horizon elevation (>= 0; NaN where z is NaN) in each azimuth
     (radians clockwise from north) of every post of `z`: the march of horizon_angles out to
     max_distance_m, or, with `far` (a FarField of the whole grid whose azimuths are these), the
@@ -448,20 +455,26 @@ def horizon_tan(z, spacing_m, azimuths_rad, *, max_distance_m: float, growth: fl
     two). `offset`: the (row, col) of z's first post in the grid `far` was made from (a tile's
     window). z float32: the march and far field in float32 (core.raster's sky sectors; z is then
     elevation minus `z_ref` m, so that float32 resolves elevation differences: its rounding of
-    z - z_ref is the error, docs/render.md "Raster method")."""
+    z - z_ref is the error, docs/render.md "Raster method"). window (r0, r1, c0, c1): the horizons of
+    those posts of z only (shape of the window; the march samples all of z), equal to that crop of
+    the whole result bit for bit."""
     z = _check_z(z, keep_float32=True)
     dx, dy = _spacing(spacing_m)
     phis = np.atleast_1d(np.asarray(azimuths_rad, dtype=np.float64))
-    out = np.empty((phis.size,) + z.shape, dtype=z.dtype)
+    r0, r1, c0, c1 = (0, z.shape[0], 0, z.shape[1]) if window is None else (int(w) for w in window)
+    zw = z[r0:r1, c0:c1]
+    win = (r0, r1, c0, c1)
+    out = np.empty((phis.size,) + zw.shape, dtype=z.dtype)
     for k, phi in enumerate(phis):
         if far is None:
-            out[k] = _march_tan(z, dx, dy, float(phi), float(max_distance_m), float(growth))
+            out[k] = _march_tan(z, dx, dy, float(phi), float(max_distance_m), float(growth), window=win)
             continue
         if abs(float(far.azimuths[k]) - float(phi)) > 1e-12:
             raise SSMCInputError("the far field's azimuths differ from the ones asked for", field="far")
-        near = _march_tan(z, dx, dy, float(phi), min(far.near_m, float(max_distance_m)), float(growth))
-        out[k] = np.fmax(near, far_tan(far, k, z, offset, z_ref)) if far.near_m < max_distance_m else near
-    out[:, ~np.isfinite(z)] = np.nan
+        near = _march_tan(z, dx, dy, float(phi), min(far.near_m, float(max_distance_m)), float(growth), window=win)
+        out[k] = (np.fmax(near, far_tan(far, k, zw, (int(offset[0]) + r0, int(offset[1]) + c0), z_ref))
+                  if far.near_m < max_distance_m else near)
+    out[:, ~np.isfinite(zw)] = np.nan
     return out
 
 

@@ -107,7 +107,8 @@ def _newell_reference(z, dx, dy):
                 u, w = p - at, q - at
                 ang = math.acos(np.dot(u, w) / (np.linalg.norm(u) * np.linalg.norm(w)))
                 acc[ii, jj] += ang * fn
-    out = acc / np.linalg.norm(acc, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore"):                     # the NaN post has no facet: 0 / 0
+        out = acc / np.linalg.norm(acc, axis=-1, keepdims=True)
     return np.where(np.isfinite(z)[..., None], out, np.nan)
 
 
@@ -119,3 +120,25 @@ def test_mesh_normals_equal_the_definition():
     got = raster.mesh_normals(z, (2.0, 1.5))
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     assert np.isnan(got[5, 6]).all() and np.isfinite(got[4, 6]).all()
+
+
+@pytest.mark.parametrize("inner", [(0, 30, 0, 41), (17, 60, 22, 64), (50, 80, 61, 90)])
+def test_geometry_of_a_window_equals_that_crop_of_the_whole(inner):
+    """raster_geometry(inner=) (a Dask block's own posts, its halo read but not computed) against
+    the whole grid's geometry cropped: normal, sun visibility, V_d and the seen mask bit for bit, with
+    an oblique view (occlusion), NaN holes and far fields (near field 12 posts, pyramid factor 4)."""
+    z = _fractal(96, 400.0)[:80, :90].copy()
+    z[33:36, 40:47] = np.nan
+    spacing = (5.0, 5.0)
+    s, v = sun_vector(120.0, 14.0), view_vector(30.0, 200.0)
+    area = raster.area_horizons(z, spacing, to_sun=s, to_view=v, near_posts=12, factor=4)
+    assert sorted(area.far) == ["sky", "sun", "view"]
+    kw = dict(sky=True, sky_distance_m=area.sky_m, shadow_distance_m=area.shadow_m, view_distance_m=area.view_m,
+              far=area.far, z_ref=area.z_ref_m)
+    whole = raster.raster_geometry(z, spacing, s, v, **kw)
+    part = raster.raster_geometry(z, spacing, s, v, inner=inner, **kw)
+    r0, r1, c0, c1 = inner
+    for k in ("normal", "vis", "svf", "seen"):
+        assert part[k].shape[:2] == (r1 - r0, c1 - c0)
+        np.testing.assert_array_equal(part[k], whole[k][r0:r1, c0:c1], err_msg=k)
+    assert not whole["seen"].all() and (whole["vis"] < 1).any()
