@@ -32,6 +32,16 @@ window, and a projection for 100 km x 100 km at 1 m.
    (stated in the JSON). Then the projection for 100 km x 100 km at 1 m (10^10 px) in core-hours
    from the raster method's fitted cost per pixel, at 10 bands and at 224 bands (the 224-band cost
    per pixel measured at one size).
+7. (`--part pipeline [--n 2048] [--repeats 2]`, its own file benchmarks/results/bench_scaleout_pipeline.json;
+   issue #30 item 1) The raster method's whole pipeline of one tile: CPU seconds (user + system) of
+   a fresh `render` process of n x n posts of 1 m (default 2048), 10 bands, on the low-relief test
+   scene and on a 300 m relief fractal, noise off and on (MTF 0.3); the best of the repeats. Then the
+   projection for 100 km x 100 km at 1 m in core-hours, with every tile's halo counted (assumptions
+   in the JSON).
+8. (`--part mountain`, its own file benchmarks/results/bench_scaleout_mountain.json; issue #30) A
+   mountain (1.65 km relief, 680 x 680 posts of 100 m) through the tiled Cycles path: 4 x 4 tiles on
+   a LocalCluster of 2 workers, one SIGKILLed mid-tile, against the untiled deferred render, noise
+   off and on; every EXR channel compared; the halo in posts; the sky horizons against brute force.
 Writes benchmarks/results/bench_scaleout.{json,png}.
 """
 from __future__ import annotations
@@ -271,6 +281,246 @@ def area_chart(tmp, quick=False):
             "projection": proj}
 
 
+# --- part 7: the raster method's whole pipeline per tile, CPU seconds per pixel (issue #30 item 1) ---
+
+_CPU_LAUNCH = ("import resource, runpy, sys, time\n"
+               "sys.argv = ['ssmc_addon'] + sys.argv[1:]\n"
+               "try:\n    runpy.run_module('ssmc_addon', run_name='__main__')\n"
+               "finally:\n    r = resource.getrusage(resource.RUSAGE_SELF)\n"
+               "    print('SSMC_CPU_S', r.ru_utime + r.ru_stime, 'SSMC_PEAK_RSS_MB', r.ru_maxrss / 1024.0,"
+               " file=sys.stderr)\n")
+
+#: posts of overlap a tile of the raster method reads around itself (core.raster.halo_posts of the
+#: near field: NEAR_POSTS + 2); the projection counts every tile's halo as rendered pixels
+PIPELINE_TILE = 2048
+
+
+def _pipeline_scene(tmp, n, dem, noise):
+    """A 10-band (preset multispectral) nadir raster scene of n x n posts of 1 m: `dem` "low" (the
+    tests/scaleout_scene.py hills, 2.6 m relief) or "hills300" (tools/make_synthetic_scene.fractal_dem,
+    300 m relief, seed 30, beta 3.6), sun 35 deg high (azimuth 150), [sensor.noise] on or off."""
+    from ssmc_addon.core.rasters import write_geotiff
+    folder = tmp / f"p-{dem}-{n}-{int(noise)}"
+    scene = make_scene(folder, n=n, tile=(256, 256), extra='method = "auto"\n')
+    if dem == "hills300":
+        import importlib.util
+        spec = importlib.util.spec_from_file_location("mss", ROOT / "tools" / "make_synthetic_scene.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        z = 100.0 + mod.fractal_dem(n, 300.0, 30, 3.6)
+        write_geotiff(folder / "dem.tif", z.astype(np.float32), x_ul=500000.0, y_ul=4000000.0, sx=1.0, sy=1.0,
+                      epsg=32616, tile=(256, 256), compression="zlib")
+    text = scene.read_text().replace('preset = "rgb"', 'preset = "multispectral"')
+    text = text.replace("azimuth_deg = 80.0", "azimuth_deg = 150.0").replace("elevation_deg = 15.0",
+                                                                          "elevation_deg = 35.0")
+    if noise:
+        text += "[sensor.noise]\nenabled = true\nmtf_nyquist = 0.3\n"
+    scene.write_text(text, encoding="utf-8")
+    return scene
+
+
+def _pipeline_run(scene, out, pythonpath):
+    env = dict(os.environ, PYTHONPATH=str(pythonpath))
+    t = time.perf_counter()
+    p = subprocess.run([sys.executable, "-c", _CPU_LAUNCH, "render", str(scene), "--out", str(out)],
+                       capture_output=True, text=True, env=env, cwd=str(pythonpath))   # -c puts the cwd first
+    wall = time.perf_counter() - t
+    if p.returncode != 0:
+        raise SystemExit(f"render failed: {p.stderr[-2000:]}")
+    line = next(ln for ln in p.stderr.splitlines() if ln.startswith("SSMC_CPU_S"))
+    cpu, rss = float(line.split()[1]), float(line.split()[3])
+    meta = json.loads((Path(out) / "render.json").read_text())
+    info = meta["render"]["passes"][0]["raster"] if meta["render"].get("passes") else {}
+    shutil.rmtree(out, ignore_errors=True)
+    return {"wall_s": round(wall, 2), "cpu_s": round(cpu, 2), "peak_rss_mb": round(rss, 1),
+            "core_seconds": info.get("seconds"), "halo_posts": info.get("halo_posts"),
+            "far_field": info.get("far_field"), "method": meta["render"].get("method")}
+
+
+def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT):
+    """Part 7 (module doc): the best of `repeats` fresh `render` processes per case; CPU s per px."""
+    cases = [("low", False), ("hills300", False), ("hills300", True)]
+    rows = []
+    for dem, noise in cases:
+        scene = _pipeline_scene(tmp, n, dem, noise)
+        recs = [_pipeline_run(scene, tmp / f"o-{dem}-{int(noise)}-{k}", pythonpath) for k in range(repeats)]
+        best = min(recs, key=lambda r: r["cpu_s"])
+        best.update(dem=dem, noise=noise, n=n, px=n * n, cpu_s_all=[r["cpu_s"] for r in recs],
+                    cpu_s_per_px=best["cpu_s"] / (n * n), px_per_cpu_s=round(n * n / best["cpu_s"]))
+        rows.append(best)
+        print(f"pipeline {dem} noise {'on' if noise else 'off'} {n}x{n} px, 10 bands: CPU {best['cpu_s']} s "
+              f"(runs {best['cpu_s_all']}), wall {best['wall_s']} s, render core {best['core_seconds']} s, "
+              f"{best['px_per_cpu_s']:,} px per CPU-s, peak RSS {best['peak_rss_mb']} MB", flush=True)
+    halo = rows[1]["halo_posts"] or 258           # the 300 m case: the near field + 2
+    over = ((n + 2 * halo) / n) ** 2
+    proj = {}
+    for r in rows:
+        key = f"{r['dem']}_noise_{'on' if r['noise'] else 'off'}"
+        proj[key] = {"core_hours_10_bands": round(1e10 * r["cpu_s_per_px"] / 3600, 1),
+                     "core_hours_10_bands_if_the_halo_were_rendered": round(1e10 * r["cpu_s_per_px"] * over / 3600, 1)}
+    return {"tile_px": n, "rows": rows, "halo_posts": halo, "halo_overhead": round(over, 3),
+            "projection_1e10_px": proj, "target_core_hours_10_bands": 10.0,
+            "assumptions": [
+                f"100 km x 100 km at 1 m = 1e10 px cut into tiles of {n} x {n} px, each one process of the "
+                "raster method (method auto) on its window plus a halo of halo_posts posts a side, the halo "
+                "read but not rendered (core.raster.raster_geometry(inner=), as a Dask block does): the "
+                f"measured process renders the tile alone (a rendered halo would cost x{over:.2f}, also "
+                "given); the halo's DEM read, the far-field pyramid of the whole area (computed once, 1/64 "
+                "of the posts) and the mosaic of the tiles' outputs are not counted",
+                "CPU seconds (user + system) of the whole process: Python start-up and imports, scene load, DEM "
+                "read, normals, horizons, sky view, 10 bands, noise where on, EXR + COG + preview + render.json "
+                "written; one thread; the best of the repeats (this 2-core machine is shared with other work: "
+                "CPU time is inflated by contention too, less than wall time)",
+                "the DEM: 'low' = the tests/scaleout_scene.py hills (2.6 m relief: short searches), 'hills300' = "
+                "a 300 m relief fractal (the sky search 1.4 km, the far field on); a mountain adds only "
+                "far-field reads (the halo stays NEAR_POSTS + 2)"]}
+
+
+def _pipeline_main(args, tmp):
+    res = pipeline(tmp, n=args.n if args.n != 160 else PIPELINE_TILE, repeats=args.repeats)
+    meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]), "platform": platform.platform(),
+            "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
+    write_results(OUT / "bench_scaleout_pipeline.json", {"meta": meta, "results": res})
+    print(json.dumps(res["projection_1e10_px"], indent=1))
+    print(f"wrote {OUT / 'bench_scaleout_pipeline.json'}")
+    return 0
+
+
+# --- part 8: a mountain through the tiled Cycles path, 4 x 4 tiles, one worker killed (issue #30) ---
+
+MOUNTAIN_N, MOUNTAIN_DX = 680, 100.0        # 68 km at 100 m posts: 4 x 4 tiles of 17 km hold the halo
+
+
+def _mountain_scene(folder, noise):
+    """Two peaks and a ridge, 1.65 km of relief, on 680 x 680 posts of 100 m (EPSG:32616); sun 35 deg
+    high from azimuth 120; 3 bands (rgb), 4 samples, method deferred; noise (seed 3, SNR 80, read
+    noise 4 e-, PSF MTF 0.3) on or off. The sky search is 10 x relief (16.4 km) and a tile must hold
+    the halo: with 4 x 4 tiles the grid's side must be >= 40 x relief + 8 posts."""
+    from ssmc_addon.core.rasters import write_geotiff
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    n, dx = MOUNTAIN_N, MOUNTAIN_DX
+    y, x = np.mgrid[0:n, 0:n].astype(float) * dx
+    z = (1650.0 * np.exp(-(((x - 24000) / 9000) ** 2 + ((y - 30000) / 7000) ** 2))
+         + 900.0 * np.exp(-(((x - 44000) / 6000) ** 2 + ((y - 20000) / 9000) ** 2))
+         + 300.0 * np.exp(-(((x - y) / 2500) ** 2)) + 200.0)
+    geo = dict(x_ul=500000.0, y_ul=4000000.0, sx=dx, sy=dx, epsg=32616, tile=(256, 256), compression="zlib")
+    write_geotiff(folder / "dem.tif", z.astype(np.float32), **geo)
+    write_geotiff(folder / "classes.tif", np.where(x < 32000, 4, 5).astype(np.int16), **geo)
+    extra = ("[sensor.noise]\nenabled = true\nseed = 3\nsnr = 80.0\nread_noise_e = 4.0\nmtf_nyquist = 0.3\n"
+             if noise else "")
+    (folder / "scene.toml").write_text(f"""schema = 1
+name = "mountain-tiles"
+[terrain]
+dem = "dem.tif"
+classmap = "classes.tif"
+[sun]
+azimuth_deg = 120.0
+elevation_deg = 35.0
+[sensor]
+preset = "rgb"
+[camera]
+resolution = [{n}, {n}]
+gsd_m = {dx}
+[render]
+samples = 4
+threads = 1
+method = "deferred"
+{extra}""", encoding="utf-8")
+    return folder / "scene.toml", z
+
+
+def _horizon_error(z, dx, sky_m, n_posts=120, seed=1):
+    """The tiled path's sky horizons (the full-resolution march of skyview.horizon_tan: SKY_AZIMUTHS
+    sectors, growth SKY_GROWTH, the plan's search distance) against brute force (scipy's bilinear
+    interpolation in 1/4-cell steps from 1 cell out; tests/core/test_raster_render._brute_tan) at
+    n_posts random posts: |dh| p50 / p99 / max (deg) and V_d's max difference."""
+    from ssmc_addon.core import skyview
+    from tests.core.test_raster_render import _brute_tan
+    rng = np.random.default_rng(seed)
+    rows, cols = rng.integers(0, z.shape[0], n_posts), rng.integers(0, z.shape[1], n_posts)
+    phis = skyview.azimuths(skyview.SKY_AZIMUTHS)
+    got = skyview.horizon_tan(z, dx, phis, max_distance_m=sky_m, growth=skyview.SKY_GROWTH)[:, rows, cols]
+    # brute force over the same search distance (the halo's premise: terrain beyond it is cut off)
+    brute = []
+    for phi in phis:
+        t = _brute_tan(z, dx, rows, cols, phi, step=0.25)
+        brute.append(t)
+    brute = np.stack(brute)
+    e = np.degrees(np.abs(np.arctan(got) - np.arctan(brute)))
+    nrm = skyview.facet_normals(z, dx)[rows, cols]
+    dv = np.abs(skyview.view_factor(np.arctan(got), phis, nrm) - skyview.view_factor(np.arctan(brute), phis, nrm))
+    return {"posts": n_posts, "sectors": int(phis.size), "p50_deg": float(np.percentile(e, 50)),
+            "p99_deg": float(np.percentile(e, 99)), "max_deg": float(e.max()), "v_d_max_abs": float(dv.max()),
+            "note": "brute force searches the whole grid, the march stops at the sky search distance "
+                    "(1 % of V_d by construction)"}
+
+
+def mountain(tmp):
+    """Part 8 (module doc): noise off and on, the untiled deferred render and 4 x 4 tiles on a
+    LocalCluster of 2 workers with one SIGKILLed mid-tile; every EXR channel compared."""
+    from ssmc_addon.core.outputs import read_exr
+    from ssmc_addon.core.scaleout import plan_tiles
+    from ssmc_addon.core.scene import load_scene
+    from tests.scaleout_scene import run_killing_one_worker
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = {"grid_posts": [MOUNTAIN_N, MOUNTAIN_N], "spacing_m": MOUNTAIN_DX, "runs": []}
+    for noise in (False, True):
+        scene, z = _mountain_scene(tmp / f"m{int(noise)}", noise)
+        plan = plan_tiles(load_scene(scene), (4, 4))
+        res.update(relief_m=float(np.ptp(z)), halo_m=plan.halo_m, halo_posts=plan.halo_m / MOUNTAIN_DX,
+                   halo_parts=plan.halo_parts, tile_px=MOUNTAIN_N // 4,
+                   largest_window_posts=max((t.window[1] - t.window[0]) * (t.window[3] - t.window[2])
+                                            for t in plan.tiles))
+        t = time.perf_counter()
+        whole = subprocess.run([sys.executable, "-m", "ssmc_addon", "render", str(scene), "--out",
+                                str(tmp / f"w{int(noise)}")], capture_output=True, text=True, env=env, cwd=ROOT)
+        t_whole = time.perf_counter() - t
+        if whole.returncode != 0:
+            raise SystemExit(f"untiled render failed: {whole.stderr[-2000:]}")
+        out = tmp / f"t{int(noise)}"
+        t = time.perf_counter()
+        job, killed, killed_key = run_killing_one_worker(
+            [sys.executable, "-m", "ssmc_addon", "render", str(scene), "--out", str(out), "--tiles", "4x4",
+             "--local-workers", "2"], out, env, timeout=3600)
+        t_tiled = time.perf_counter() - t
+        if job.returncode != 0:
+            raise SystemExit(f"tiled render failed: {job.stderr[-2000:]}")
+        a, _h, _m = read_exr(tmp / f"w{int(noise)}" / "radiance.exr")
+        b, _h, _m = read_exr(out / "radiance.exr")
+        diff = {k: float(np.nanmax(np.abs(a[k].astype(float) - b[k].astype(float)))) if a[k].size else 0.0
+                for k in sorted(a)}
+        equal = all(np.array_equal(a[k], b[k], equal_nan=True) for k in a) and sorted(a) == sorted(b)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rel = max(float(np.nanmax(np.abs(a[k].astype(float) - b[k].astype(float)) / np.abs(a[k].astype(float))))
+                      for k in a if k.startswith("radiance."))
+        prog = progress_runs(out)[-1][1]
+        rec = {"noise": noise, "untiled_wall_s": round(t_whole, 1), "tiled_wall_s": round(t_tiled, 1),
+               "killed_worker_pid": killed, "killed_tile": killed_key, "failed_attempts": prog.get("failed_attempts"),
+               "channels": len(a), "bit_equal_all_channels": bool(equal), "max_abs_diff": max(diff.values()),
+               "max_abs_diff_per_channel": diff, "radiance_max_rel_diff": rel,
+               "unequal_channels": sorted(k for k in a if not np.array_equal(a[k], b[k], equal_nan=True))}
+        res["runs"].append(rec)
+        print(f"mountain noise {'on' if noise else 'off'}: untiled {rec['untiled_wall_s']} s, 4x4 tiled "
+              f"{rec['tiled_wall_s']} s (worker {killed} killed, failed attempts {rec['failed_attempts']}); "
+              f"{len(a)} channels bit-equal: {equal} (radiance max relative difference {rel:.3g})", flush=True)
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.rmtree(tmp / f"w{int(noise)}", ignore_errors=True)
+    res["horizon_vs_brute_force"] = _horizon_error(z, MOUNTAIN_DX, res["halo_parts"]["sky_search_m"])
+    print(f"mountain: relief {res['relief_m']:.0f} m, halo {res['halo_m']:.0f} m = {res['halo_posts']:.0f} posts "
+          f"(tiles of {res['tile_px']} px), horizons vs brute force {res['horizon_vs_brute_force']}", flush=True)
+    return res
+
+
+def _mountain_main(args, tmp):
+    res = mountain(tmp)
+    meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]), "platform": platform.platform(),
+            "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
+    write_results(OUT / "bench_scaleout_mountain.json", {"meta": meta, "results": res})
+    print(f"wrote {OUT / 'bench_scaleout_mountain.json'}")
+    return 0
+
+
 def _area_main(args, tmp):
     res = area_chart(tmp, quick=args.quick)
     print(json.dumps(res["projection"], indent=1))
@@ -313,11 +563,18 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=160, help="image / DEM side of the tiled job (px = m)")
     ap.add_argument("--dem-n", type=int, default=8192, help="side of the DEM for the window-read test")
-    ap.add_argument("--part", choices=("all", "budget", "area"), default="all",
-                    help="budget: only part 5, added to the saved results; area: part 6, its own files")
+    ap.add_argument("--part", choices=("all", "budget", "area", "pipeline", "mountain"), default="all",
+                    help="budget: only part 5, added to the saved results; area: part 6, its own files; "
+                         "pipeline: part 7, mountain: part 8, their own files")
+    ap.add_argument("--repeats", type=int, default=2, help="pipeline: fresh processes per case (the best counts)")
     ap.add_argument("--quick", action="store_true", help="area: smaller sizes (a smoke run)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="ssmc_bench_scaleout_"))
+    if args.part in ("pipeline", "mountain"):
+        try:
+            return (_pipeline_main if args.part == "pipeline" else _mountain_main)(args, tmp)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     if args.part == "area":
         try:
             return _area_main(args, tmp)
