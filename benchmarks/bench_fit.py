@@ -10,7 +10,7 @@ Run: python benchmarks/bench_fit.py [--repeats N] [--quick]
 `--recommended` (issue #15 item 1): the fit docs/fitting.md recommends for the goniometer files
 (theta-bar, azimuth offset, outliers dropped, exact H, 8 starts) of both shared samples, side by
 side in one run with alternating order: the Lambertian fit of the same file (the baseline), the fit
-with the forward model `fitting._Model` (cached bandkernel factors, exact H at the used table
+with the forward model `fit_model._Model` (cached bandkernel factors, exact H at the used table
 nodes) and its Jacobian (b0, h, xi columns in closed form), the same fit with the previous
 commit's all-differenced Jacobian (`jacobian="grouped_fd"`), and that with main's forward model
 (`core.hapke.evaluate` per call, patched in);
@@ -98,7 +98,7 @@ def _previous_package(rev):
 
 
 def recommended(reps, previous=None):
-    from ssmc_addon.core import fitting, hfunc
+    from ssmc_addon.core import fit_model, fitting, hfunc
     from ssmc_addon.core.measurements import read_measurements
     t0, c0 = time.perf_counter(), time.process_time()
     hfunc._exact_table()
@@ -110,7 +110,7 @@ def recommended(reps, previous=None):
     # the previous commit's (a5e74d9) Jacobian: every column by grouped forward differences of the
     # model (b0, h, xi too); main's model is timed with it as well (every column a model call)
     fd = dataclasses.replace(settings, jacobian="grouped_fd")
-    fast = fitting._Model.reff
+    fast = fit_model._Model.reff
     runs = {"lambertian": lambda m: fitting.lambertian_fit(m),
             "fit": lambda m: fitting.fit(m, settings),
             "fit, differenced jac": lambda m: fitting.fit(m, fd),
@@ -133,14 +133,14 @@ def recommended(reps, previous=None):
         for rep in range(reps):
             order = list(runs) if rep % 2 == 0 else list(reversed(runs))
             for k in order:
-                fitting._Model.reff = _hapke_evaluate_reff if k == "fit, main's model" else fast
+                fit_model._Model.reff = _hapke_evaluate_reff if k == "fit, main's model" else fast
                 try:
                     t0, c0 = time.perf_counter(), time.process_time()
                     r = runs["fit, differenced jac"](meas) if k == "fit, main's model" else runs[k](meas)
                     wall[k].append(time.perf_counter() - t0)
                     cpu[k].append(time.process_time() - c0)
                 finally:
-                    fitting._Model.reff = fast
+                    fit_model._Model.reff = fast
                 if k != "lambertian":
                     info[k] = {"model_calls": r.extra["model_calls"], "rmse": r.rmse,
                                "values": r.values.tolist()}

@@ -55,7 +55,7 @@ def main():
     ap.add_argument("--bands", default="16,64,128,256")
     ap.add_argument("--jac-bands", default="8,32,128")
     args = ap.parse_args()
-    from ssmc_addon.core import fit_report, fitting
+    from ssmc_addon.core import fit_model, fit_report, fitting
     from ssmc_addon.core.library import render_entry
 
     jac = {}
@@ -64,7 +64,7 @@ def main():
         s = fitting.FitSettings(n_starts=1)
         y, _ = meas.reff()
         used = meas.mask.copy()
-        model = fitting._Model(meas.i_deg, meas.e_deg, meas.psi_deg, s)
+        model = fit_model._Model(meas.i_deg, meas.e_deg, meas.psi_deg, s)
         res = fitting._fit_once(meas, y, np.ones_like(y), used, model, s, False, None, 0.0, 1.0)
         x = res["x"]
         t = {"grouped": [], "one_at_a_time": []}

@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     # choices, defaults and bounds come from their declarations (core.paramspec, core.hfunc,
     # core.fitting), so that the help and the checks cannot disagree
     from ..core import paramspec
-    from ..core.fitting import B0_MODES, DEFAULT_BOUNDS, LOSSES, FitSettings
+    from ..core.fit_model import B0_MODES, DEFAULT_BOUNDS, LOSSES, FitSettings
     from ..core.hfunc import H_METHODS
     phase = paramspec.spec("phase")
     ranges = ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in DEFAULT_BOUNDS.items())

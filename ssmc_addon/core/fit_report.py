@@ -26,7 +26,7 @@ import numpy as np
 from .. import __version__
 from ..errors import SSMCInputError
 from . import paramspec
-from .fitting import PARAM_UNITS, FitResult, _kind
+from .fit_model import PARAM_UNITS, FitResult, _kind
 from .measurements import phase_angle_deg
 
 REPORT_SCHEMA = "ssmc-fit-report/1"
@@ -273,7 +273,7 @@ def _principal_plane(ax, r: FitResult, colours):
             ax.scatter(signed[nu], r.measured[nu, k], s=40, facecolors="none", edgecolors="red")
     if i_pp is not None:
         try:
-            from .fitting import _Model
+            from .fit_model import _Model
             ev = np.linspace(-85, 85, 171)
             m = _Model(np.full(ev.size, i_pp), np.abs(ev), np.where(ev < 0, 0.0, 180.0), r.settings)
             curve = m.reff(r.hapke_dict())

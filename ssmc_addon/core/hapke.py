@@ -36,7 +36,7 @@ __all__ = [
 ]
 
 QUANTITIES = ("r", "brdf", "reff", "radiance")
-# unit of each output quantity (renamed from UNITS: fitting.PARAM_UNITS is the unit of a parameter)
+# unit of each output quantity (renamed from UNITS: fit_model.PARAM_UNITS is the unit of a parameter)
 QUANTITY_UNITS = {"r": "sr^-1", "brdf": "sr^-1", "reff": "1", "radiance": "W m^-2 sr^-1 um^-1"}
 
 #: specular_masking="paper": the 1/(4 mu) of Eq. 2 uses max(mu, floor) (and mu0 likewise in the

@@ -4,7 +4,7 @@ differencing one parameter at a time (the previous code, written out here), in f
 import numpy as np
 import pytest
 
-from ssmc_addon.core import fitting
+from ssmc_addon.core import fit_model, fitting
 from ssmc_addon.core.geometry import geometry_from_angles
 from ssmc_addon.core.hapke import evaluate
 from ssmc_addon.core.measurements import read_measurements
@@ -40,7 +40,7 @@ def test_grouped_central_differences_equal_one_at_a_time(tmp_path, settings):
     meas = read_measurements(f)
     yv, _ = meas.reff()
     used = meas.mask.copy()
-    model = fitting._Model(meas.i_deg, meas.e_deg, meas.psi_deg, settings)
+    model = fit_model._Model(meas.i_deg, meas.e_deg, meas.psi_deg, settings)
     res = fitting._fit_once(meas, yv, np.ones_like(yv), used, model, settings, False, None, 0.0, 1.0)
     x = res["x"]
     calls = model.n_calls

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ssmc_addon.cli import main
-from ssmc_addon.core import fit_report, fitting
+from ssmc_addon.core import fit_diagnostics, fit_report, fitting
 from ssmc_addon.core.geometry import geometry_from_angles
 from ssmc_addon.core.hapke import evaluate
 from ssmc_addon.core.measurements import from_arrays, read_measurements
@@ -145,7 +145,7 @@ def test_azimuth_offset_warned_at_a_bound_and_when_unstable_across_starts():
     res.starts.append(other)
     k = res.names.index("psi_offset_deg")
     at_bound = np.zeros(len(res.names), bool)
-    diags = fitting.diagnose(meas, res, at_bound=at_bound, null_params=set(),
+    diags = fit_diagnostics.diagnose(meas, res, at_bound=at_bound, null_params=set(),
                              out_mask=res.extra["outlier_mask"])
     d = [x for x in diags if x.code == "psi_offset_unstable"]
     assert d and d[0].severity == "warning" and "absorb" in d[0].message

@@ -1,5 +1,5 @@
 """The fit's Jacobian with the closed-form columns of b0, h and xi (jacobian="grouped",
-fitting._Model.derivatives) equals the one that differences every column through the model
+fit_model._Model.derivatives) equals the one that differences every column through the model
 (jacobian="grouped_fd"), column by column: REFF is linear in b0, hb and p(g) (paper Eq. 2), so the
 forward-difference quotients in closed form differ from the differenced model only by rounding
 (relative ~1e-10 of the column; 1e-7 leaves room for the 1e-6 step's cancellation). Where no closed
@@ -7,7 +7,7 @@ form applies (b0 from w in the paper mode, the dhg phase function's b, c) the co
 import numpy as np
 import pytest
 
-from ssmc_addon.core import fitting
+from ssmc_addon.core import fit_model, fitting
 from ssmc_addon.core.geometry import geometry_from_angles
 from ssmc_addon.core.hapke import evaluate
 from ssmc_addon.core.measurements import from_arrays
@@ -27,7 +27,7 @@ def _meas(n=40, nb=4, seed=3):
 def _jac(meas, settings):
     y, sig = meas.reff()
     used = meas.mask.copy()
-    model = fitting._Model(meas.i_deg, meas.e_deg, meas.psi_deg, settings)
+    model = fit_model._Model(meas.i_deg, meas.e_deg, meas.psi_deg, settings)
     res = fitting._fit_once(meas, y, np.where(used, sig, 1.0), used, model, settings, True, None, 0, 1)
     return res, model
 
@@ -71,7 +71,7 @@ def test_derivatives_are_the_derivatives():
     """Without steps, _Model.derivatives gives d REFF / d (b0, h, xi) (central differences agree)."""
     meas = _meas()
     s = fitting.FitSettings(fit_theta_bar=True, azimuth_offset=True).validate()
-    model = fitting._Model(meas.i_deg, meas.e_deg, meas.psi_deg, s)
+    model = fit_model._Model(meas.i_deg, meas.e_deg, meas.psi_deg, s)
     d = {"w": [0.3, 0.5, 0.7, 0.9], "b0": 0.8, "h": 0.07, "phase": "hg1", "xi": -0.3,
          "theta_bar_deg": 12.0, "n": None, "s": None, "psi_offset_deg": 4.0}
     der = model.derivatives(d, {"b0", "h", "xi"})

@@ -17,7 +17,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from ssmc_addon.core import fitting, hfunc, library_schema, paramspec, params, scene, shaderparams
+from ssmc_addon.core import fit_model, hfunc, library_schema, paramspec, params, scene, shaderparams
 from ssmc_addon.core.shaderexpr import load_program
 from ssmc_addon.errors import SSMCInputError
 
@@ -35,7 +35,7 @@ if sys.argv[2] == "patch":
     P["phase"] = dataclasses.replace(P["phase"], choices=("hg1",))
     P["n"] = dataclasses.replace(P["n"], bound=ps.Bound(1.0, 4.0),
                                  fit=ps.FitSpec((1.0, 2.5), (1.3, 2.0), when="specular"))
-from ssmc_addon.core import params, library_schema, fitting, shaderparams
+from ssmc_addon.core import params, library_schema, fit_model, shaderparams
 from ssmc_addon.cli import build_parser, clidocs
 from ssmc_addon.errors import SSMCInputError
 from types import SimpleNamespace
@@ -66,11 +66,11 @@ out["lib_n5"] = lib_err(n=5.0)
 out["lib_dhg"] = lib_err(phase="dhg")
 out["lib_bounds_tb"] = list(library_schema.BOUNDS["theta_bar_deg"])
 # the fit
-out["fit_bounds_tb"] = list(fitting.DEFAULT_BOUNDS["theta_bar_deg"])
-out["fit_bounds_n"] = list(fitting.DEFAULT_BOUNDS["n"])
-out["fit_start_tb"] = list(fitting.START_RANGES["theta_bar_deg"])
-out["fit_dhg"] = err(fitting.FitSettings(phase="dhg").validate)
-free, _ = fitting._layout(("B1",), fitting.FitSettings(fit_theta_bar=True, specular=True))
+out["fit_bounds_tb"] = list(fit_model.DEFAULT_BOUNDS["theta_bar_deg"])
+out["fit_bounds_n"] = list(fit_model.DEFAULT_BOUNDS["n"])
+out["fit_start_tb"] = list(fit_model.START_RANGES["theta_bar_deg"])
+out["fit_dhg"] = err(fit_model.FitSettings(phase="dhg").validate)
+free, _ = fit_model._layout(("B1",), fit_model.FitSettings(fit_theta_bar=True, specular=True))
 out["fit_free"] = [n for n, _k, _b in free]
 # the shader
 out["shader_dhg"] = err(shaderparams._phase_kind, SimpleNamespace(phase="dhg"))
@@ -128,7 +128,7 @@ def test_every_layer_takes_bounds_and_choices_from_the_table():
 
 
 def test_h_function_names_are_declared_once():
-    assert fitting.H_FUNCTIONS is hfunc.H_METHODS
+    assert fit_model.H_FUNCTIONS is hfunc.H_METHODS
     assert shaderparams.H_FUNCTIONS is hfunc.H_METHODS
     assert scene.SCHEMA["render"]["h_function"].choices is hfunc.H_METHODS
     from ssmc_addon.cli import build_parser
@@ -155,7 +155,7 @@ def test_theta_bar_has_one_bound_and_the_library_respects_it():
     assert params.THETA_BAR_MAX_DEG == 60.0
     lo, lo_inc, hi, hi_inc, text = library_schema.BOUNDS["theta_bar_deg"]
     assert (lo, hi, hi_inc) == (0.0, params.THETA_BAR_MAX_DEG, True)
-    assert fitting.DEFAULT_BOUNDS["theta_bar_deg"][1] <= params.THETA_BAR_MAX_DEG
+    assert fit_model.DEFAULT_BOUNDS["theta_bar_deg"][1] <= params.THETA_BAR_MAX_DEG
     # every bundled entry is within it
     for f in sorted((ROOT / "materials_library").glob("*.toml")):
         tb = tomllib.loads(f.read_text(encoding="utf-8"))["params"].get("theta_bar_deg", 0.0)
@@ -177,15 +177,15 @@ def test_library_bounds_equal_params_bounds_except_the_declared_stricter_ones():
 
 
 def test_fit_ranges_lie_inside_the_physical_bounds():
-    for name, (lo, hi) in fitting.DEFAULT_BOUNDS.items():
+    for name, (lo, hi) in fit_model.DEFAULT_BOUNDS.items():
         if name in paramspec.PARAMS:
             b = paramspec.bound(name)
             for v in (lo, hi):
                 assert b.contains(v) or v in (b.lo, b.hi), (name, v)
-        if name in fitting.START_RANGES:
-            slo, shi = fitting.START_RANGES[name]
+        if name in fit_model.START_RANGES:
+            slo, shi = fit_model.START_RANGES[name]
             assert lo <= slo < shi <= hi, name
-    assert set(fitting.PARAM_UNITS) == set(fitting.DEFAULT_BOUNDS)
+    assert set(fit_model.PARAM_UNITS) == set(fit_model.DEFAULT_BOUNDS)
 
 
 def test_params_defaults_and_keys_come_from_the_table():
@@ -231,6 +231,6 @@ def test_docs_library_table_is_the_generated_one():
 
 def test_units_names_no_longer_clash():
     from ssmc_addon.core import hapke
-    assert not hasattr(hapke, "UNITS") and not hasattr(fitting, "UNITS")
+    assert not hasattr(hapke, "UNITS") and not hasattr(fit_model, "UNITS")
     assert set(hapke.QUANTITY_UNITS) == set(hapke.QUANTITIES)
-    assert fitting.PARAM_UNITS["theta_bar_deg"] == "deg"
+    assert fit_model.PARAM_UNITS["theta_bar_deg"] == "deg"
