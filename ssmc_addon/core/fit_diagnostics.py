@@ -30,16 +30,37 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
     correlations, non-unique optima, outliers, features of the data (repeat scatter, asymmetry),
     misfit and the Lambertian baseline."""
     D: list[Diagnostic] = []
-    names, x, sd = res.names, res.values, res.sigma
     starts_ok = [s for s in res.starts if s["ok"]]
 
-    # -- convergence
+    D += _convergence(res, starts_ok)
+    D += _at_bounds(res, at_bound)
+    D += _constraint(res, at_bound, null_params)
+    D += _geometry_coverage(meas, res, at_bound, starts_ok)
+    D += _correlations(res)
+    D += _multistart(res, starts_ok)
+    D += _outlier_report(meas, res, out_mask)
+    D += _data_consistency(meas, res, out_mask)
+    D += _misfit(res)
+    for f in meas.flags:
+        D.append(Diagnostic("data:input", "info", f))
+    return D
+
+
+def _convergence(res: FitResult, starts_ok) -> list:
+    """Did the optimiser converge from any start?"""
+    D: list[Diagnostic] = []
     if not starts_ok:
         D.append(Diagnostic("failed", "error",
                             f"the optimiser did not converge from any of {len(res.starts)} starts "
                             f"({res.starts[0]['message'] if res.starts else 'no start'}); the "
                             "parameters are not a fit and must not be used"))
-    # -- bounds
+    return D
+
+
+def _at_bounds(res: FitResult, at_bound) -> list:
+    """Which parameters sit at a bound of their allowed range?"""
+    D: list[Diagnostic] = []
+    names, x = res.names, res.values
     for k in np.flatnonzero(at_bound):
         lo, hi = res.bounds[k]
         side = "lower" if abs(x[k] - lo) <= abs(x[k] - hi) else "upper"
@@ -48,7 +69,14 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                             f"({_fmt(lo if side == 'lower' else hi)}): the data push it outside the "
                             "allowed range, its uncertainty is one-sided and not reported; treat the "
                             "value as a limit, not a measurement", (names[k],)))
-    # -- numerically unconstrained / poorly constrained
+    return D
+
+
+def _constraint(res: FitResult, at_bound, null_params) -> list:
+    """Which parameters do the data not constrain (a null direction) or hardly (1-sigma over
+    POORLY_CONSTRAINED_FRACTION of the range)?"""
+    D: list[Diagnostic] = []
+    names, x, sd = res.names, res.values, res.sigma
     for k in sorted(null_params):
         D.append(Diagnostic("unconstrained", "warning",
                             f"{names[k]} is not constrained by these data: the misfit does not change "
@@ -63,7 +91,14 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                                 f"{n} = {_fmt(x[k])} +- {_fmt(sd[k])} (1 sigma): the uncertainty is more "
                                 f"than {POORLY_CONSTRAINED_FRACTION:.0%} of its allowed range "
                                 f"[{_fmt(lo)}, {_fmt(hi)}], so the data hardly constrain it", (n,)))
-    # -- what the geometry set cannot constrain (notes section 6)
+    return D
+
+
+def _geometry_coverage(meas: Measurements, res: FitResult, at_bound, starts_ok) -> list:
+    """What can the geometry set not constrain (notes section 6): the opposition peak, forward and
+    backward scattering, the sun-angle dependence, the specular lobe, the azimuth offset?"""
+    D: list[Diagnostic] = []
+    names, x = res.names, res.values
     geo = res.geometry
     g = meas.phase_deg()
     opp = [n for n in names if _kind(n) in ("b0", "h")]
@@ -137,7 +172,14 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                                 "opposition peak has a cusp: the optimum sits on a kink of the misfit and "
                                 "the offset's 1-sigma (from the local Jacobian) is only indicative",
                                 ("psi_offset_deg",)))
-    # -- correlations (pairs among the per-band parameters are summarised in one line)
+    return D
+
+
+def _correlations(res: FitResult) -> list:
+    """Which parameters are correlated beyond CORRELATION_WARN (pairs among the per-band parameters
+    summarised in one line)?"""
+    D: list[Diagnostic] = []
+    names = res.names
     p = len(names)
     same = []
     for a in range(p):
@@ -159,7 +201,13 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                             f"correlated (up to {max(abs(c) for *_, c in same):.1%}; {', '.join(involved)}): "
                             "they move together through a shared shape parameter; the band-to-band "
                             "shape is better known than each value", tuple(involved)))
-    # -- multistart: failed or non-unique optimum
+    return D
+
+
+def _multistart(res: FitResult, starts_ok) -> list:
+    """Do the starts agree: a non-unique optimum, a second optimum, worse local minima, failed starts?"""
+    D: list[Diagnostic] = []
+    names, sd = res.names, res.sigma
     if len(starts_ok) >= 2:
         best = min(s["cost"] for s in starts_ok)
         near = [s for s in starts_ok if s["cost"] <= best * (1 + 1e-3) + 1e-12]
@@ -187,7 +235,12 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
     if failed and starts_ok:
         D.append(Diagnostic("start_failed", "info",
                             f"{len(failed)} of {len(res.starts)} starts did not converge"))
-    # -- outliers
+    return D
+
+
+def _outlier_report(meas: Measurements, res: FitResult, out_mask) -> list:
+    """Which geometries have residuals beyond the outlier threshold (or the largest robust z)?"""
+    D: list[Diagnostic] = []
     if out_mask is not None and out_mask.any():
         rows = np.flatnonzero(out_mask.any(axis=1))
         nb = out_mask.shape[1]
@@ -205,7 +258,14 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
                             f"no value beyond {res.settings.outlier_threshold:g} robust sigmas (largest "
                             f"|z| = {res.extra['max_robust_z']:.2g} at line {int(meas.lines[kr])}, band "
                             f"{meas.bands[kb]})"))
-    # -- the data's own consistency: repeat scatter, azimuth asymmetry (values read, outliers out)
+    return D
+
+
+def _data_consistency(meas: Measurements, res: FitResult, out_mask) -> list:
+    """Are the data consistent in themselves: repeat scatter, azimuth asymmetry, duplicated rows, the
+    reader's warnings (values as read, outliers out)?"""
+    D: list[Diagnostic] = []
+    names = res.names
     y = meas.reff()[0]
     if out_mask is not None and out_mask.any():
         y = np.where(out_mask.any(axis=1)[:, None], np.nan, y)
@@ -214,7 +274,12 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
     D += _duplicates(meas)
     for w_ in getattr(meas, "warnings", ()):
         D.append(Diagnostic("data:warning", "warning", w_))
-    # -- misfit against stated sigma; Lambertian baseline
+    return D
+
+
+def _misfit(res: FitResult) -> list:
+    """Does the misfit exceed the stated sigma, and is the fit better than a Lambertian one?"""
+    D: list[Diagnostic] = []
     if res.extra.get("weighted") and res.chi2_reduced > 3.0:
         D.append(Diagnostic("misfit", "warning",
                             f"reduced chi-square {res.chi2_reduced:.3g}: residuals exceed the stated sigma, "
@@ -236,8 +301,6 @@ def diagnose(meas: Measurements, res: FitResult, *, at_bound, null_params, out_m
         D.append(Diagnostic("vs_lambert", "info",
                             f"RMSE{which} {h_rmse:.4g} against {l_rmse:.4g} for a Lambertian fit "
                             f"({h_rmse / l_rmse:.2f}x); BIC {h_bic:.4g} vs {l_bic:.4g}"))
-    for f in meas.flags:
-        D.append(Diagnostic("data:input", "info", f))
     return D
 
 

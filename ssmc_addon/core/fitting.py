@@ -572,26 +572,14 @@ def _central_jac(resid_full, used, x, lo, hi, free):
     return J
 
 
-def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outlier_lines, t0,
-            zinfo=None):
-    x, names, lo, hi = res["x"], res["names"], res["lo"], res["hi"]
-    free, fixed = res["free"], res["fixed"]
-    p = x.size
+def _covariance(res, used, wts, s2, ok):
+    """The parameters' 1-sigma and correlations at the optimum: cov = s2 (J^T W J)^-1 over the
+    parameters not at a bound (SVD pseudo-inverse; infinite along a null direction).
+    -> (at_bound (p,) bool, sigma (p,), correlation (p, p), null_params (indices),
+    jac_info (J, free indices, s2) or None)."""
+    x, lo, hi, free = res["x"], res["lo"], res["hi"], res["free"]
     best = res["best"]
-    ok = bool(best["ok"])
-    resid = res["resid_w"]
-    r = resid[used]
-    N = int(used.sum())
-    dof = max(N - p, 1)
-
-    # Robust-loss weights at the optimum
-    if settings.loss != "linear" and res["f_scale"]:
-        wts = _loss_weights((r / res["f_scale"]) ** 2, settings.loss)
-    else:
-        wts = np.ones_like(r)
-    chi2 = float(np.sum(wts * r ** 2))
-    chi2_red = chi2 / dof
-
+    p = x.size
     # Uncertainties: cov = s^2 (J^T W J)^-1 on the parameters not at a bound (SVD pseudo-inverse)
     span = hi - lo
     # at a bound: scipy's active constraints, or within AT_BOUND_FRACTION (0.1%) of the range from a
@@ -603,7 +591,6 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
     sigma = np.full(p, np.nan)
     corr = np.full((p, p), np.nan)
     np.fill_diagonal(corr, 1.0)
-    s2 = max(1.0, chi2_red) if weighted else chi2_red
     null_params: set = set()
     jac_info = None
     if free_idx.size and ok:
@@ -628,15 +615,12 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
             for b, ib in enumerate(free_idx):
                 corr[ia, ib] = c[a, b] if not (np.isinf(var[a]) or np.isinf(var[b])) else np.nan
             corr[ia, ia] = 1.0
+    return at_bound, sigma, corr, null_params, jac_info
 
-    d = res["to_dict"](x)
-    modelled = model.reff(d)
-    # measured values are kept where they exist (a dropped outlier too: `used` says it was left out)
-    y_used = np.where(np.isfinite(y), y, np.nan)
-    diff = np.where(used, modelled - y, np.nan)
-    rmse = float(np.sqrt(np.nanmean(diff ** 2)))
-    with np.errstate(invalid="ignore"):
-        rmse_b = np.sqrt(np.nanmean(diff ** 2, axis=0))
+
+def _lambert_comparison(meas, y, sig_w, used, out_mask, modelled, diff, rmse, N, p, weighted):
+    """Is the fit better than REFF = A per band? -> (the fit's BIC, the Lambertian fit's albedo,
+    RMSE and BIC on the same values, and without the flagged outliers when they are kept)."""
     # Lambertian comparison: REFF = A per band (weighted mean), RMSE and BIC on the same values;
     # when outliers are only flagged (kept in the fit), both are also compared without them
     A, rmse_l, chi2_l = _lambert(y, sig_w, used)
@@ -654,6 +638,41 @@ def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outl
             "inliers_rmse": rmse_li, "inliers_bic": _bic(chi2_li, int(inl.sum()), len(meas.bands), weighted),
             "hapke_inliers_rmse": float(np.sqrt(np.sum(di ** 2) / inl.sum())),
             "hapke_inliers_bic": _bic(float(np.sum(di ** 2 * wl)), int(inl.sum()), p, weighted)})
+    return bic_h, lamb
+
+
+def _finish(meas, settings, model, res, y, sig_w, used, weighted, out_mask, outlier_lines, t0,
+            zinfo=None):
+    x, names, lo, hi = res["x"], res["names"], res["lo"], res["hi"]
+    fixed = res["fixed"]
+    p = x.size
+    best = res["best"]
+    ok = bool(best["ok"])
+    resid = res["resid_w"]
+    r = resid[used]
+    N = int(used.sum())
+    dof = max(N - p, 1)
+
+    # Robust-loss weights at the optimum
+    if settings.loss != "linear" and res["f_scale"]:
+        wts = _loss_weights((r / res["f_scale"]) ** 2, settings.loss)
+    else:
+        wts = np.ones_like(r)
+    chi2 = float(np.sum(wts * r ** 2))
+    chi2_red = chi2 / dof
+
+    s2 = max(1.0, chi2_red) if weighted else chi2_red
+    at_bound, sigma, corr, null_params, jac_info = _covariance(res, used, wts, s2, ok)
+
+    d = res["to_dict"](x)
+    modelled = model.reff(d)
+    # measured values are kept where they exist (a dropped outlier too: `used` says it was left out)
+    y_used = np.where(np.isfinite(y), y, np.nan)
+    diff = np.where(used, modelled - y, np.nan)
+    rmse = float(np.sqrt(np.nanmean(diff ** 2)))
+    with np.errstate(invalid="ignore"):
+        rmse_b = np.sqrt(np.nanmean(diff ** 2, axis=0))
+    bic_h, lamb = _lambert_comparison(meas, y, sig_w, used, out_mask, modelled, diff, rmse, N, p, weighted)
 
     result = FitResult(
         ok=ok, names=names, values=x.copy(), sigma=sigma, correlation=corr,
