@@ -81,6 +81,7 @@ def render(geom, preset, res, out):
 
 def accuracy(args, tmp):
     from ssmc_addon.core import classify as C
+    from ssmc_addon.core import classify_read as R
     from ssmc_addon.core import noise
     from ssmc_addon.core.dem import read_classmap, read_dem
     from ssmc_addon.core.library import load_library
@@ -95,12 +96,12 @@ def accuracy(args, tmp):
             t = time.perf_counter()
             exr = render(geom, preset, args.resolution, tmp / f"{preset}_{geom}")
             t_render = time.perf_counter() - t
-            img0 = C.read_render(exr)
+            img0 = R.read_render(exr)
             cands, skipped = C.candidates_from_library(lib, img0.bands)
             cases = [(snr, None) for snr in args.snr] + [(args.psf_snr, mtf) for mtf in args.psf_mtf]
             for snr, mtf in cases:
                 for seed in range(args.seeds):
-                    img = C.read_render(exr)
+                    img = R.read_render(exr)
                     m = noise.model_for({"enabled": True, "snr": float(snr), "seed": seed, "mtf_nyquist": mtf},
                                         img.bands, img.direct)
                     img.radiance = noise.apply(img0.radiance, m)
@@ -163,7 +164,7 @@ def synthetic_image(npx_side, seed=0):
     bands = to_bandset(preset_specs("multispectral"))
     nb, n = len(bands), (npx_side, npx_side)
     rng = np.random.default_rng(seed)
-    f4 = np.float32                     # as core.classify.read_render holds an EXR's layers
+    f4 = np.float32                     # as core.classify_read.read_render holds an EXR's layers
     img = C.Image(radiance=np.zeros(n + (nb,), f4), incidence_deg=rng.uniform(5, 75, n).astype(f4),
                   emission_deg=rng.uniform(0, 60, n).astype(f4), azimuth_deg=rng.uniform(0, 180, n).astype(f4),
                   sun_visibility=np.ones(n, f4), sky_view=np.ones(n, f4),

@@ -4,7 +4,7 @@ IMAGE is our own render's radiance EXR with its render.json (per-pixel incidence
 azimuth, sun visibility and sky-view layers: the deferred render method writes them; per-band
 irradiance, atmosphere and the noise model in render.json), or the JSON of the generic layout
 (at-sensor radiance GeoTIFFs on a DEM's grid, bands with irradiance and atmosphere, sun and view
-direction, optional noise model: core.classify.read_generic, docs/classify.md). Every valid pixel is classified three
+direction, optional noise model: core.classify_read.read_generic, docs/classify.md). Every valid pixel is classified three
 times: by maximum likelihood with the Hapke-Shepard forward model at the pixel's own geometry (pure
 candidates and two-class mixtures, priors estimated from the image), by the flat-ground Lambertian
 baseline and by the spectral angle mapper (docs/classify.md). Outputs, published atomically into DIR
@@ -197,13 +197,14 @@ def _nanmedian(a):
 def _load(image, meta, library, codes, snr):
     """(Image, Candidates, skipped) of the command's inputs; bad input raises SSMCInputError."""
     from ..core import classify as C
+    from ..core.classify_read import read_generic, read_render
     from ..core.library import load_library
     from ..core import classify_inputs as V
     V.check_snr(snr)                           # SNR_RANGE, before anything is read
     if str(image).lower().endswith(".json"):
-        img = C.read_generic(image)            # the generic layout (docs/classify.md)
+        img = read_generic(image)              # the generic layout (docs/classify.md)
     else:
-        img = C.read_render(image, meta)
+        img = read_render(image, meta)
     V.check_snr(snr, img.direct)               # k = SNR^2 / (J/pi) finite > 0 in every band
     lib = load_library(list(library) or None)
     if str(image).lower().endswith(".json") and codes is None:

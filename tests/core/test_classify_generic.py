@@ -1,5 +1,5 @@
 """Issue #16 item 2, the generic layout: at-sensor radiance GeoTIFFs on a DEM grid with a JSON
-describing bands, irradiance, atmosphere, sun and view (core.classify.read_generic), classified by
+describing bands, irradiance, atmosphere, sun and view (core.classify_read.read_generic), classified by
 the command's own function into a class map against the truth class map; bad input exits 2."""
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from ssmc_addon.core import classify as C
+from ssmc_addon.core.classify_read import read_generic
 from ssmc_addon.core.bandkernel import band_radiance
 from ssmc_addon.core.library import load_library
 from ssmc_addon.core.paths import ROOT_DIR
@@ -67,7 +68,7 @@ def make_layout(tmp, *, shape=(20, 24), mismatch=False):
 def test_classify_generic_layout_round_trip(tmp_path):
     from ssmc_addon.cli.cmd_classify import classify_file
     path, codes = make_layout(tmp_path)
-    img = C.read_generic(path)
+    img = read_generic(path)
     assert np.all(img.sun_visibility == 1.0) and img.valid.all()
     out = tmp_path / "out"
     import io

@@ -402,7 +402,7 @@ def _exr(path: Path, files_json, *, declare=None):
 @pytest.mark.parametrize("name", ["/etc/hostname", "../elsewhere/render.json", "sub/render.json", ".render.json",
                                   "render.txt"])
 def test_item4_files_json_only_a_sibling_by_plain_name(tmp_path, name):
-    from ssmc_addon.core.classify import read_render
+    from ssmc_addon.core.classify_read import read_render
     d = tmp_path / "img"
     d.mkdir()
     (tmp_path / "elsewhere").mkdir()
@@ -417,7 +417,7 @@ def test_item4_files_json_only_a_sibling_by_plain_name(tmp_path, name):
 
 
 def test_item4_a_plain_sibling_name_is_read(tmp_path):
-    from ssmc_addon.core.classify import read_render
+    from ssmc_addon.core.classify_read import read_render
     exr = _exr(tmp_path / "radiance.exr", "scene_a.json")
     with pytest.raises(SSMCInputError) as ei:         # the sibling it names (absent here) is the one sought
         read_render(exr)
@@ -426,7 +426,7 @@ def test_item4_a_plain_sibling_name_is_read(tmp_path):
 
 _READ_RENDER = """
 import sys
-from ssmc_addon.core.classify import read_render
+from ssmc_addon.core.classify_read import read_render
 from ssmc_addon.errors import SSMCInputError
 try:
     read_render(sys.argv[1])
