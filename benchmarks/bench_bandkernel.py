@@ -108,7 +108,8 @@ def mixed_materials(reps, nb=224, width=256, rows=36, k=4):
             bandkernel.STACK_BLOCK_ELEMENTS = block
             try:
                 return bandkernel.band_radiance(mats, codes, normal, to_sun, to_view, vis, svf, bands, il,
-                                                samples_per_pixel=k, sky_tables=tables, threads=threads, out=out)
+                                                samples_per_pixel=k, sky_tables=tables,
+                                                blocking=bandkernel.Blocking(threads=threads), out=out)
             finally:
                 bandkernel._stackable, bandkernel.STACK_BLOCK_ELEMENTS = keep_s, keep_b
         return f
@@ -179,7 +180,8 @@ def main() -> int:
             "bandkernel.band_radiance": lambda: bandkernel.band_radiance(
                 {1: p}, codes, normal, to_sun, to_view, vis, svf, bands, il, h_function=hf),
             "bandkernel.band_radiance, 2 threads": lambda: bandkernel.band_radiance(
-                {1: p}, codes, normal, to_sun, to_view, vis, svf, bands, il, h_function=hf, chunk=4096, threads=2),
+                {1: p}, codes, normal, to_sun, to_view, vis, svf, bands, il, h_function=hf,
+                blocking=bandkernel.Blocking(chunk_samples=4096, threads=2)),
         }
 
     results = {"by_bands": {}, "at_224": {}}

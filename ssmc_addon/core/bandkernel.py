@@ -43,7 +43,7 @@ from . import hapke, hfunc
 from .geometry import Geometry, _from_cos_and_vectors, geometry_from_vectors
 from .params import HapkeParams
 
-__all__ = ["evaluate", "brdf_bands", "band_radiance", "sky_table", "SkyTable", "TERMS", "BLOCK_ELEMENTS",
+__all__ = ["evaluate", "brdf_bands", "band_radiance", "Blocking", "sky_table", "SkyTable", "TERMS", "BLOCK_ELEMENTS",
            "SKY_TABLE_NODES", "SKY_TABLE_MAX_ERROR"]
 
 #: Terms band_radiance can include.
@@ -57,7 +57,7 @@ BLOCK_ELEMENTS = 16384
 #: (`python benchmarks/bench_bandkernel.py --mixed-only`: 4 materials, 224 bands, 1 thread: 0.21 s
 #: at 65536 against 0.26 s at 16384; 0.15 s on 2 threads; the per-material path 0.27 s).
 STACK_BLOCK_ELEMENTS = 65536
-#: band_radiance(precision=...): the arithmetic of the band-dependent steps
+#: band_radiance's Blocking(arithmetic=...): the float type of the band-dependent steps
 PRECISIONS = {"float64": np.float64, "float32": np.float32}
 #: Stated bound on |L_float32 - L_float64| / max(L_float64 of the sample's bands) (tests/core/test_bandkernel.py)
 PRECISION_FLOAT32_RTOL = 2e-6
@@ -605,11 +605,192 @@ def _per_sample(v, n, name, default):
     return a
 
 
+@dataclasses.dataclass(frozen=True)
+class Blocking:
+    """How band_radiance cuts and runs its work (the result does not depend on it, except
+    `arithmetic`, within PRECISION_FLOAT32_RTOL).
+
+    chunk_samples: samples per outer chunk, the unit of work of one thread and of one progress
+      call (rounded down to a multiple of samples_per_pixel, at least one pixel; with threads > 1
+      cut so that every thread gets at least one chunk of equal size). Was `chunk`.
+    block_rows: samples per inner block, whose scratch arrays of block_rows x nb values (8 bytes
+      each in float64, 4 in float32) stay in the CPU cache while every band-dependent step runs;
+      None: BLOCK_ELEMENTS // nb (16..4096; 128 KiB per array), STACK_BLOCK_ELEMENTS // nb for
+      blocks of mixed materials. Was `rows`.
+    threads: worker threads over the chunks (numpy releases the GIL in its loops).
+    arithmetic: the float type of the band-dependent steps, "float64" (the core's) or "float32"
+      (tables, per-band vectors and blocks in float32: half the memory traffic; relative rounding
+      of the result ~1e-7, PRECISION_FLOAT32_RTOL, the resolution of the float32 EXR that stores
+      it). It applies where every material of the call can be stacked (`_stackable`); others stay
+      float64. Was `precision`.
+    """
+    chunk_samples: int = 8192
+    block_rows: int | None = None
+    threads: int = 1
+    arithmetic: str = "float64"
+
+    def checked(self) -> "Blocking":
+        if self.arithmetic not in PRECISIONS:
+            raise SSMCInputError(f"arithmetic {self.arithmetic!r}: expected one of {', '.join(PRECISIONS)}",
+                                 field="blocking.arithmetic")
+        t = self.threads
+        if isinstance(t, bool) or not isinstance(t, (int, np.integer)) or t < 1:
+            raise SSMCInputError(f"threads = {t!r} must be a positive integer", field="blocking.threads")
+        return self
+
+
+@dataclasses.dataclass
+class _RadianceInputs:
+    """band_radiance's per-sample inputs, checked: n samples in pixels of k, nb bands."""
+    codes: np.ndarray        # (n,) integer SSMC codes, < 0 background
+    normal: np.ndarray       # (n, 3)
+    to_sun: np.ndarray       # (n, 3)
+    to_view: np.ndarray      # (n, 3)
+    vis: np.ndarray          # (n,) sun visibility 0..1
+    svf: np.ndarray          # (n,) sky-view factor 0..1
+    direct: np.ndarray       # (nb,) J, W m^-2 um^-1
+    esky: np.ndarray         # (nb,) E_sky, W m^-2 um^-1
+    terms: tuple
+    n: int
+    nb: int
+    k: int                   # samples per pixel
+
+
+def _radiance_inputs(codes, normal, to_sun, to_view, vis, svf, bands, illumination, h_function, terms,
+                     samples_per_pixel) -> _RadianceInputs:
+    """band_radiance's inputs checked and broadcast (SSMCInputError naming the argument)."""
+    terms = tuple(terms)
+    for t in terms:
+        if t not in TERMS:
+            raise SSMCInputError(f"unknown term {t!r}; expected some of {', '.join(TERMS)}", field="terms")
+    hapke._check_h(h_function)
+    codes = np.asarray(codes).reshape(-1)
+    if codes.dtype.kind not in "iu":
+        raise SSMCInputError("codes must be integers (negative: background)", field="codes")
+    n = codes.shape[0]
+    nb = len(bands)
+    direct = np.asarray(illumination.direct, dtype=np.float64).reshape(-1)
+    esky = np.asarray(illumination.sky, dtype=np.float64).reshape(-1)
+    inp = _RadianceInputs(codes=codes, normal=_unit_rows(normal, n, "normal"), to_sun=_unit_rows(to_sun, n, "to_sun"),
+                          to_view=_unit_rows(to_view, n, "to_view"), vis=_per_sample(vis, n, "vis", 1.0),
+                          svf=_per_sample(svf, n, "svf", 1.0), direct=direct, esky=esky, terms=terms, n=n, nb=nb,
+                          k=int(samples_per_pixel))
+    if direct.shape != (nb,) or esky.shape != (nb,):
+        raise SSMCInputError(f"illumination has {direct.shape[0]} direct / {esky.shape[0]} sky values for {nb} bands",
+                             field="illumination")
+    if inp.k < 1 or n % inp.k:
+        raise SSMCInputError(f"{n} samples are not a whole number of pixels of {inp.k} samples",
+                             field="samples_per_pixel")
+    return inp
+
+
+def _chunk_samples(n, k, blocking: Blocking) -> int:
+    """Samples per outer chunk: a whole number of pixels; with threads, at least one chunk per
+    thread, of equal size (the result does not depend on the chunks)."""
+    chunk = max(k, (int(blocking.chunk_samples) // k) * k)
+    if blocking.threads > 1:
+        per_thread = -(-n // int(blocking.threads))
+        chunk = min(chunk, max(k, -(-per_thread // k) * k))
+    return chunk
+
+
+def _radiance_materials(materials_by_code, present, inp: _RadianceInputs, bands, h_function, temperature_k,
+                        sky_tables):
+    """Per present code: the material's band constants, its Planck radiance (thermal term, W m^-2
+    sr^-1 um^-1 per band) and its sky table (sky term). -> (mats, planck, sky_tabs) dicts by code."""
+    wl = np.array([float(b.center_um) for b in bands])
+    mats, planck, sky_tabs = {}, {}, {}
+    for c in present:
+        p = materials_by_code.get(c)
+        if p is None:
+            raise SSMCInputError(f"SSMC code {c} has no material", entry=str(c), field="code")
+        if p.nbands != inp.nb:
+            raise SSMCInputError(f"material {c} has {p.nbands} bands, the sensor {inp.nb}", entry=str(c), field="bands")
+        mats[c] = _material(p, h_function)
+        t = temperature_k if temperature_k is not None else p.temperature_k
+        if "thermal" in inp.terms and t is not None:
+            planck[c] = hapke.planck_radiance(wl, float(t))
+        if "sky" in inp.terms and np.any(inp.esky > 0):
+            sky_tabs[c] = (sky_tables or {}).get(c) or sky_table(p, h_function)
+    return mats, planck, sky_tabs
+
+
+def _stacked_chunk(inp: _RadianceInputs, stack: "_MaterialStack", mat_row, block_rows, out):
+    """Evaluator of one chunk [a, b) when every material stacks: blocks may mix materials."""
+    k = inp.k
+
+    def one_chunk(a, b):
+        dst = out[a // k:b // k]
+        f64_dst = dst if out.dtype == np.float64 else np.empty(dst.shape)   # _stacked_rows writes float64
+        _stacked_rows(stack, mat_row[a:b], inp.normal[a:b], inp.to_sun[a:b], inp.to_view[a:b], inp.vis[a:b],
+                      inp.svf[a:b], inp.terms, k, block_rows, f64_dst)
+        if f64_dst is not dst:
+            dst[...] = f64_dst
+    return one_chunk
+
+
+def _per_material_chunk(inp: _RadianceInputs, present, mats, planck, sky_tabs, block_rows, out):
+    """Evaluator of one chunk [a, b), one material at a time (gathered rows, or the whole chunk
+    when it holds one material), then the pixel mean."""
+    k, nb, codes = inp.k, inp.nb, inp.codes
+
+    def rows_of(c, r):
+        return _radiance_rows(mats[c], inp.normal[r], inp.to_sun[r], inp.to_view[r], inp.vis[r], inp.svf[r],
+                              inp.direct, inp.esky, planck.get(c), sky_tabs.get(c), inp.terms, block_rows)
+
+    def one_chunk(a, b):
+        cc = codes[a:b]
+        c0 = int(cc[0])
+        if c0 >= 0 and np.all(cc == c0):
+            # one material in the whole chunk: no gather/scatter of rows
+            direct_out = out[a:b] if (k == 1 and out.dtype == np.float64) else None
+            L = _radiance_rows(mats[c0], inp.normal[a:b], inp.to_sun[a:b], inp.to_view[a:b], inp.vis[a:b],
+                               inp.svf[a:b], inp.direct, inp.esky, planck.get(c0), sky_tabs.get(c0), inp.terms,
+                               block_rows, out=direct_out)
+            if direct_out is not None:
+                return
+        else:
+            L = np.zeros((b - a, nb))
+            for c in present:
+                sel = np.nonzero(cc == c)[0]
+                if sel.size == 0:
+                    continue
+                L[sel] = rows_of(c, a + sel)
+        if k == 1:
+            out[a:b] = L
+        else:
+            out[a // k:b // k] = L.reshape(-1, k, nb).mean(axis=1)
+    return one_chunk
+
+
+def _run_chunks(one_chunk, n, chunk, threads, progress):
+    """one_chunk(a, b) over [0, n) in chunks, on `threads` worker threads; progress(fraction) after
+    each chunk, in order."""
+    def run(a):
+        b = min(n, a + chunk)
+        one_chunk(a, b)
+        return b
+
+    starts = range(0, n, chunk)
+    if threads == 1 or len(starts) == 1:
+        done = map(run, starts)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+        pool = ThreadPoolExecutor(max_workers=int(threads))
+        done = pool.map(run, starts)
+    try:
+        for b in done:
+            if progress is not None:
+                progress(b / n)
+    finally:
+        if threads > 1 and len(starts) > 1:
+            pool.shutdown(wait=True)
+
+
 def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, svf, bands, illumination, *,
                   h_function: str = "exact", terms=TERMS, temperature_k=None, samples_per_pixel: int = 1,
-                  chunk: int = 8192, dtype=np.float64, sky_tables: dict | None = None, rows: int | None = None,
-                  threads: int = 1, progress=None, out: np.ndarray | None = None,
-                  precision: str = "float64") -> np.ndarray:
+                  sky_tables: dict | None = None, blocking: Blocking = Blocking(), out_dtype=np.float64,
+                  progress=None, out: np.ndarray | None = None) -> np.ndarray:
     """Ground-leaving radiance (W m^-2 sr^-1 um^-1) per sample (or pixel) and band.
 
     L = J r(i, e, psi) vis + E_sky q(mu) V_d + gamma H(mu) B_lambda(T)   (paper Eq. 2; notes §2;
@@ -624,131 +805,46 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
     horizontal plane, W m^-2 um^-1). temperature_k: overrides every material's (None: each
     entry's own; no temperature: no thermal term). terms: subset of TERMS. samples_per_pixel: k;
     consecutive groups of k samples are averaged (radiance, not geometry) -> (n / k, nb).
-    chunk: samples per outer block (a multiple of k). sky_tables: {code: SkyTable} (default
-    `sky_table` per material). threads: worker threads over the chunks (numpy releases the GIL in
-    its loops; the result does not depend on it). progress(fraction) after each chunk.
-    out: an (n / k, nb) array of `dtype` to write into (e.g. rows of the caller's image; every
+    sky_tables: {code: SkyTable} (default `sky_table` per material). blocking: `Blocking`
+    (samples per chunk, samples per cache block, threads, float32 or float64 band arithmetic).
+    out_dtype: the float type of the result (was `dtype`). progress(fraction) after each chunk.
+    out: an (n / k, nb) array of `out_dtype` to write into (e.g. rows of the caller's image; every
     row is written) instead of a new one.
-    precision: the arithmetic of the band-dependent steps, "float64" (default; the core's) or
-    "float32" (tables, per-band vectors and blocks in float32: half the memory traffic; relative
-    rounding of the result ~1e-7 -- PRECISION_FLOAT32_RTOL -- the resolution of the float32 EXR
-    that stores it). It applies where every material of the call can be stacked (exact H, one
-    phase function and specular exponent for all bands: `_stackable`); others stay float64.
-    """
-    if precision not in PRECISIONS:
-        raise SSMCInputError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}", field="precision")
-    terms = tuple(terms)
-    for t in terms:
-        if t not in TERMS:
-            raise SSMCInputError(f"unknown term {t!r}; expected some of {', '.join(TERMS)}", field="terms")
-    hapke._check_h(h_function)
-    codes = np.asarray(codes).reshape(-1)
-    if codes.dtype.kind not in "iu":
-        raise SSMCInputError("codes must be integers (negative: background)", field="codes")
-    n = codes.shape[0]
-    normal = _unit_rows(normal, n, "normal")
-    to_sun = _unit_rows(to_sun, n, "to_sun")
-    to_view = _unit_rows(to_view, n, "to_view")
-    vis = _per_sample(vis, n, "vis", 1.0)
-    svf = _per_sample(svf, n, "svf", 1.0)
-    nb = len(bands)
-    direct = np.asarray(illumination.direct, dtype=np.float64).reshape(-1)
-    esky = np.asarray(illumination.sky, dtype=np.float64).reshape(-1)
-    if direct.shape != (nb,) or esky.shape != (nb,):
-        raise SSMCInputError(f"illumination has {direct.shape[0]} direct / {esky.shape[0]} sky values for {nb} bands",
-                             field="illumination")
-    k = int(samples_per_pixel)
-    if k < 1 or n % k:
-        raise SSMCInputError(f"{n} samples are not a whole number of pixels of {k} samples", field="samples_per_pixel")
-    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
-        raise SSMCInputError(f"threads = {threads!r} must be a positive integer", field="threads")
-    chunk = max(k, (int(chunk) // k) * k)
-    if threads > 1:
-        # at least one chunk per thread, of equal size (the result does not depend on the chunks)
-        per_thread = -(-n // int(threads))
-        chunk = min(chunk, max(k, -(-per_thread // k) * k))
-    wl = np.array([float(b.center_um) for b in bands])
-    present = [int(c) for c in np.unique(codes) if c >= 0]
-    mats, planck, skyt = {}, {}, {}
-    for c in present:
-        p = materials_by_code.get(c)
-        if p is None:
-            raise SSMCInputError(f"SSMC code {c} has no material", entry=str(c), field="code")
-        if p.nbands != nb:
-            raise SSMCInputError(f"material {c} has {p.nbands} bands, the sensor {nb}", entry=str(c), field="bands")
-        mats[c] = _material(p, h_function)
-        t = temperature_k if temperature_k is not None else p.temperature_k
-        if "thermal" in terms and t is not None:
-            planck[c] = hapke.planck_radiance(wl, float(t))
-        if "sky" in terms and np.any(esky > 0):
-            skyt[c] = (sky_tables or {}).get(c) or sky_table(p, h_function)
-    if out is None:
-        out = np.zeros((n // k, nb), dtype=dtype)
-    elif out.shape != (n // k, nb) or out.dtype != np.dtype(dtype):
-        raise SSMCInputError(f"out must be a ({n // k}, {nb}) {np.dtype(dtype)} array, got {out.shape} "
-                             f"{out.dtype}", field="out")
 
-    stack = mi = None
+    Three evaluation paths, the same numbers: every material stackable (exact H, one phase
+    function and specular exponent for all bands: `_stackable`): blocks that mix materials
+    (`_stacked_rows`); else per chunk, the whole chunk of one material at once, or each
+    material's rows gathered (`_radiance_rows`).
+    """
+    blocking = blocking.checked()
+    inp = _radiance_inputs(codes, normal, to_sun, to_view, vis, svf, bands, illumination, h_function, terms,
+                           samples_per_pixel)
+    n, nb, k = inp.n, inp.nb, inp.k
+    chunk = _chunk_samples(n, k, blocking)
+    present = [int(c) for c in np.unique(inp.codes) if c >= 0]
+    mats, planck, sky_tabs = _radiance_materials(materials_by_code, present, inp, bands, h_function,
+                                                 temperature_k, sky_tables)
+    if out is None:
+        out = np.zeros((n // k, nb), dtype=out_dtype)
+    elif out.shape != (n // k, nb) or out.dtype != np.dtype(out_dtype):
+        raise SSMCInputError(f"out must be a ({n // k}, {nb}) {np.dtype(out_dtype)} array, got {out.shape} "
+                             f"{out.dtype}", field="out")
     if present and all(_stackable(mats[c]) for c in present):
         # every material's band work is gathers and per-band vectors: blocks may mix materials
-        stack = _Stack([mats[c] for c in present], direct, esky, [planck.get(c) for c in present],
-                       [skyt[c] for c in present] if skyt else None, ftype=PRECISIONS[precision])
+        stack = _MaterialStack([mats[c] for c in present], inp.direct, inp.esky, [planck.get(c) for c in present],
+                               [sky_tabs[c] for c in present] if sky_tabs else None,
+                               ftype=PRECISIONS[blocking.arithmetic])
         pa = np.asarray(present)
-        j = np.minimum(np.searchsorted(pa, codes), pa.size - 1)
-        mi = np.where(pa[j] == codes, j, -1)
-
-    def one_chunk(a):
-        b = min(n, a + chunk)
-        if stack is not None:
-            dst = out[a // k:b // k]
-            tgt = dst if out.dtype == np.float64 else np.empty(dst.shape)
-            _stacked_rows(stack, mi[a:b], normal[a:b], to_sun[a:b], to_view[a:b], vis[a:b], svf[a:b],
-                          terms, k, rows, tgt)
-            if tgt is not dst:
-                dst[...] = tgt
-            return b
-        cc = codes[a:b]
-        c0 = int(cc[0])
-        if c0 >= 0 and np.all(cc == c0):
-            # one material in the whole chunk: no gather/scatter of rows
-            direct_out = out[a:b] if (k == 1 and out.dtype == np.float64) else None
-            L = _radiance_rows(mats[c0], normal[a:b], to_sun[a:b], to_view[a:b], vis[a:b], svf[a:b],
-                               direct, esky, planck.get(c0), skyt.get(c0), terms, rows, out=direct_out)
-            if direct_out is not None:
-                return b
-        else:
-            L = np.zeros((b - a, nb))
-            for c in present:
-                sel = np.nonzero(cc == c)[0]
-                if sel.size == 0:
-                    continue
-                rows_ = a + sel
-                L[sel] = _radiance_rows(mats[c], normal[rows_], to_sun[rows_], to_view[rows_], vis[rows_],
-                                        svf[rows_], direct, esky, planck.get(c), skyt.get(c), terms, rows)
-        if k == 1:
-            out[a:b] = L
-        else:
-            out[a // k:b // k] = L.reshape(-1, k, nb).mean(axis=1)
-        return b
-
-    starts = range(0, n, chunk)
-    if threads == 1 or len(starts) == 1:
-        done = map(one_chunk, starts)
+        j = np.minimum(np.searchsorted(pa, inp.codes), pa.size - 1)
+        mat_row = np.where(pa[j] == inp.codes, j, -1)          # per sample: the material's stack row, -1 background
+        one_chunk = _stacked_chunk(inp, stack, mat_row, blocking.block_rows, out)
     else:
-        from concurrent.futures import ThreadPoolExecutor
-        pool = ThreadPoolExecutor(max_workers=int(threads))
-        done = pool.map(one_chunk, starts)
-    try:
-        for b in done:
-            if progress is not None:
-                progress(b / n)
-    finally:
-        if threads > 1 and len(starts) > 1:
-            pool.shutdown(wait=True)
+        one_chunk = _per_material_chunk(inp, present, mats, planck, sky_tabs, blocking.block_rows, out)
+    _run_chunks(one_chunk, n, chunk, blocking.threads, progress)
     return out
 
 
-def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck, skyt, terms, rows, out=None):
+def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck, sky_tab, terms, rows, out=None):
     """Radiance (m, nb) of m samples of one material, block by block (blocks of rows stay in the
     cache: every term is added to the block before the next block starts); into `out` if given."""
     g = geometry_from_vectors(normal, to_sun, to_view)
@@ -766,8 +862,8 @@ def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck,
     wj = mat.w * direct
     th = mat.gamma * planck if need_th else None
     th_seen = (g.mu > 0.0)[:, None] if need_th else None   # no emission seen edge-on / behind (hapke.thermal_radiance)
-    sky_w = np.where(g.mu > 0.0, svf, 0.0) if skyt is not None else None      # 0 seen edge-on / behind
-    sky_idx = _sky_index(g.mu) if skyt is not None else None
+    sky_w = np.where(g.mu > 0.0, svf, 0.0) if sky_tab is not None else None      # 0 seen edge-on / behind
+    sky_idx = _sky_index(g.mu) if sky_tab is not None else None
     smooth_h = mat.theta_bar <= 0.0
     blk = _block_rows(nb, rows)
     t1, t2, t3 = (np.empty((blk, nb)) for _ in range(3))
@@ -797,9 +893,9 @@ def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck,
             s1 *= th
             s1 *= th_seen[a:b]
             out += s1
-        if skyt is not None:
+        if sky_tab is not None:
             # sky: E_sky q(mu) V_d (docs/shaders.md, V_d in place of AO)
-            _sky_rows(skyt, (sky_idx[0][a:b], sky_idx[1][a:b]), s1, s2)
+            _sky_rows(sky_tab, (sky_idx[0][a:b], sky_idx[1][a:b]), s1, s2)
             s1 *= sky_w[a:b, None]
             s1 *= esky
             out += s1
@@ -813,7 +909,7 @@ def _radiance_rows(mat, normal, to_sun, to_view, vis, svf, direct, esky, planck,
 def _stackable(mat: _Material) -> bool:
     """Materials whose band-dependent work is table gathers and per-band vectors only (exact H,
     one phase function and one specular exponent for every band): their rows can be mixed in one
-    block (`_Stack`). Others go through `_radiance_rows`, one material at a time."""
+    block (`_MaterialStack`). Others go through `_radiance_rows`, one material at a time."""
     return mat.h_function == "exact" and mat.phase_uniform and (not mat.has_spec or mat.spec_uniform)
 
 
@@ -846,7 +942,7 @@ def _stack_tables(mats: tuple, skyts: tuple | None, ftype=np.float64) -> _StackT
     return tab
 
 
-class _Stack:
+class _MaterialStack:
     """Per-band vectors of the materials of one band_radiance call, one row per material (the
     per-sample material index selects the row), and the stacked tables."""
 
@@ -867,23 +963,33 @@ class _Stack:
         self.direct = np.asarray(direct, dtype=ft)
 
 
-def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, terms, k, rows, out):
-    """Radiance of m samples of the stacked materials (mi (m,): material row, < 0 background: 0),
-    averaged over consecutive groups of k samples into out (m / k, nb) float64, block by block.
+@dataclasses.dataclass
+class _StackedFactors:
+    """The per-sample factors of m samples of stacked materials (each from its own material's
+    `_factors`), in the band arithmetic's float type where they multiply band rows."""
+    ksun: np.ndarray                 # (m,) K mu0 vis
+    ph: np.ndarray                   # (m,) p(g) B-shape (times b0 per band)
+    pm1: np.ndarray                  # (m,) p(g) - 1
+    k0: np.ndarray                   # (m,) stacked exact-H table row of H(mu0e), and its weight t0
+    t0: np.ndarray
+    k1: np.ndarray                   # (m,) the same for H(mue)
+    t1: np.ndarray
+    kmu: np.ndarray | None           # (m,) the same for H(mu) (thermal term), None without it
+    tmu: np.ndarray | None
+    spec: np.ndarray | None          # (m,) specular BRDF mu0 vis, None without the term
+    th_seen: np.ndarray | None       # (m, 1) thermal emission seen (mu > 0, not background)
+    sky_w: np.ndarray | None         # (m,) V_d where seen, 0 behind or background; None without sky
+    sky_k: np.ndarray | None         # (m,) stacked sky-table row and weight
+    sky_t: np.ndarray | None
+    bg: np.ndarray                   # (m,) background samples
 
-    The same operations, in the same order, on the same values as `_radiance_rows` (per material)
-    followed by band_radiance's pixel mean, so the two agree bit for bit: the per-sample factors
-    are computed per material (1-D), every band-dependent step is one pass over a block that may
-    mix materials (a gather of the material's row where it does), and no array larger than a
-    block is made."""
-    g = geometry_from_vectors(normal, to_sun, to_view)
-    m, nb = mi.shape[0], st.nb
+
+def _stacked_factors(st: "_MaterialStack", mat_row, g: Geometry, vis, svf, want_s, need_th) -> _StackedFactors:
+    """Per material present: `_factors` of its samples (1-D), scattered into per-sample arrays
+    whose table indices point at the material's rows of the stacked tables."""
+    m = mat_row.shape[0]
     mu0 = np.asarray(g.mu0, dtype=np.float64)
     mu = np.asarray(g.mu, dtype=np.float64)
-    want_d = "diffuse" in terms
-    want_s = "specular" in terms and bool(st.has_spec.any())
-    need_th = bool(st.has_th.any())
-    want_sky = st.tables.sky is not None
     K = np.zeros(m)
     p = np.ones(m)
     hb = np.zeros(m)
@@ -893,9 +999,9 @@ def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, terms, k, r
     k1, t1 = np.zeros(m, dtype=np.intp), np.zeros(m)
     kmu, tmu = (np.zeros(m, dtype=np.intp), np.zeros(m)) if need_th else (None, None)
     fields = [f.name for f in dataclasses.fields(Geometry)]
-    present = np.unique(mi[mi >= 0])
+    present = np.unique(mat_row[mat_row >= 0])
     for j in present.tolist():
-        sel = np.nonzero(mi == j)[0]
+        sel = np.nonzero(mat_row == j)[0]
         whole = sel.size == m
         sub = g if whole else Geometry(*(np.asarray(getattr(g, f))[sel] for f in fields))
         mat = st.mats[j]
@@ -910,24 +1016,44 @@ def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, terms, k, r
             kmu[rows_], tmu[rows_] = fac.imu[0] + j * nfine, fac.imu[1]
         if spec is not None and fac.spec is not None:
             spec[rows_] = fac.spec
-    bg = mi < 0
+    bg = mat_row < 0
     ft = st.ftype
     sun = mu0 * vis                         # direct sun: I = J r vis = J mu0 f vis
-    ksun = (K * sun).astype(ft, copy=False)
-    ph = (p * hb).astype(ft, copy=False)
-    pm1 = (p - 1.0).astype(ft, copy=False)
-    t0, t1 = t0.astype(ft, copy=False), t1.astype(ft, copy=False)
     if tmu is not None:
         tmu = tmu.astype(ft, copy=False)
     if spec is not None:
         spec *= sun
         spec = spec.astype(ft, copy=False)
     th_seen = ((mu > 0.0) & ~bg)[:, None] if need_th else None    # no emission seen edge-on / behind
-    if want_sky:
+    sky_w = sk = stt = None
+    if st.tables.sky is not None:
         sky_w = np.where((mu > 0.0) & ~bg, svf, 0.0).astype(ft, copy=False)   # 0 seen edge-on / behind
         sk, stt = _sky_index(mu)
         stt = stt.astype(ft, copy=False)
-        sk = sk + np.where(bg, 0, mi) * _SKY_FINE
+        sk = sk + np.where(bg, 0, mat_row) * _SKY_FINE
+    return _StackedFactors(ksun=(K * sun).astype(ft, copy=False), ph=(p * hb).astype(ft, copy=False),
+                           pm1=(p - 1.0).astype(ft, copy=False), k0=k0, t0=t0.astype(ft, copy=False), k1=k1,
+                           t1=t1.astype(ft, copy=False), kmu=kmu, tmu=tmu, spec=spec, th_seen=th_seen,
+                           sky_w=sky_w, sky_k=sk, sky_t=stt, bg=bg)
+
+
+def _stacked_rows(st: "_MaterialStack", mat_row, normal, to_sun, to_view, vis, svf, terms, k, rows, out):
+    """Radiance of m samples of the stacked materials (mat_row (m,): the material's row of the
+    stack, < 0 background: 0), averaged over consecutive groups of k samples into out (m / k, nb)
+    float64, block by block (rows: samples per block, None: STACK_BLOCK_ELEMENTS // nb).
+
+    The same operations, in the same order, on the same values as `_radiance_rows` (per material)
+    followed by band_radiance's pixel mean, so the two agree bit for bit: the per-sample factors
+    are computed per material (1-D, `_stacked_factors`), every band-dependent step is one pass over
+    a block that may mix materials (a gather of the material's row where it does), and no array
+    larger than a block is made."""
+    g = geometry_from_vectors(normal, to_sun, to_view)
+    m, nb = mat_row.shape[0], st.nb
+    want_d = "diffuse" in terms
+    want_s = "specular" in terms and bool(st.has_spec.any())
+    need_th = bool(st.has_th.any())
+    f = _stacked_factors(st, mat_row, g, vis, svf, want_s, need_th)
+    ft = st.ftype
     htab = st.tables.htab
     blk = max(k, (_block_rows(nb, rows if rows is not None else max(16, STACK_BLOCK_ELEMENTS // max(nb, 1))) // k) * k)
     s0, s1, s2 = (np.empty((blk, nb), dtype=ft) for _ in range(3))
@@ -935,7 +1061,7 @@ def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, terms, k, r
     for a in range(0, m, blk):
         b = min(m, a + blk)
         n_ = b - a
-        cb = mi[a:b]
+        cb = mat_row[a:b]
         lo, hi = int(cb.min()), int(cb.max())
         o = out[a // k:b // k]
         if hi < 0:
@@ -952,37 +1078,37 @@ def _stacked_rows(st: _Stack, mi, normal, to_sun, to_view, vis, svf, terms, k, r
 
         if want_d:
             # J (w/4pi) K [p(g)(1 + B(g)) + H(mu0e) H(mue) - 1] mu0 vis (paper Eq. 2; _diffuse_inner_rows)
-            _interp_rows(htab, k0[a:b], t0[a:b], L, u)                  # H(mu0e)
-            _interp_rows(htab, k1[a:b], t1[a:b], u, v)                  # H(mue)
+            _interp_rows(htab, f.k0[a:b], f.t0[a:b], L, u)              # H(mu0e)
+            _interp_rows(htab, f.k1[a:b], f.t1[a:b], u, v)              # H(mue)
             L *= u
             if one:
-                np.multiply(ph[a:b, None], st.b0[lo], out=v)
+                np.multiply(f.ph[a:b, None], st.b0[lo], out=v)
             else:
                 np.take(st.b0, cb, axis=0, out=v, mode="clip")
-                v *= ph[a:b, None]
+                v *= f.ph[a:b, None]
             L += v
-            L += pm1[a:b, None]
-            L *= ksun[a:b, None]
+            L += f.pm1[a:b, None]
+            L *= f.ksun[a:b, None]
             L *= gathered(st.wj, v)
         else:
             L[...] = 0.0
-        if spec is not None:
-            np.multiply(spec[a:b, None], st.direct, out=v)
+        if f.spec is not None:
+            np.multiply(f.spec[a:b, None], st.direct, out=v)
             L += v
         if need_th and bool(st.has_th[cb[cb >= 0]].any()):
             # thermal: gamma H(mu) B_lambda(T) (notes §2)
-            _interp_rows(htab, kmu[a:b], tmu[a:b], u, v)                # H(mu)
+            _interp_rows(htab, f.kmu[a:b], f.tmu[a:b], u, v)            # H(mu)
             u *= gathered(st.th, v)
-            u *= th_seen[a:b]
+            u *= f.th_seen[a:b]
             L += u
-        if want_sky:
+        if f.sky_w is not None:
             # sky: E_sky q(mu) V_d (docs/shaders.md, V_d in place of AO)
-            _slope_rows(st.tables.sky, st.tables.sky_slope, sk[a:b], stt[a:b], u, v)
-            u *= sky_w[a:b, None]
+            _slope_rows(st.tables.sky, st.tables.sky_slope, f.sky_k[a:b], f.sky_t[a:b], u, v)
+            u *= f.sky_w[a:b, None]
             u *= st.esky
             L += u
         if lo < 0:
-            L[bg[a:b]] = 0.0
+            L[f.bg[a:b]] = 0.0
         if k == 1:
             o[...] = L
         elif px is None:

@@ -138,10 +138,10 @@ def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view
     to_view: the unit vector to the sensor (orthographic) or camera_location (m, perspective);
     sky_view: V_d per buffer sample (K ny, K nx) or None (unoccluded sky, V_d = 1); threads:
     band_radiance's worker threads; progress: callable(fraction, message); precision: band_radiance's
-    (the arithmetic of the per-band steps: "float64" or "float32")."""
+    Blocking.arithmetic (the float type of the per-band steps: "float64" or "float32")."""
     import types
 
-    from .bandkernel import band_radiance, sky_table
+    from .bandkernel import Blocking, band_radiance, sky_table
     t0 = time.perf_counter()
     k = buffers.k
     ny, nx = buffers.shape
@@ -192,8 +192,8 @@ def shade(buffers: Buffers, params: dict, *, bands, direct, sky, to_sun, to_view
         else:
             tv = np.asarray(to_view, float)
         band_radiance(mats, code, nrm, s, tv, vis, svf, bands, il, h_function=h_function,
-                      samples_per_pixel=k * k, sky_tables=tables, threads=threads,
-                      out=flat[r0 * nx:r1 * nx], precision=precision)
+                      samples_per_pixel=k * k, sky_tables=tables,
+                      blocking=Blocking(threads=threads, arithmetic=precision), out=flat[r0 * nx:r1 * nx])
         evals += int(cov.sum()) * nb
         if progress is not None:
             progress(r1 / ny, f"bands from buffers: rows {r1}/{ny}")

@@ -246,7 +246,8 @@ def test_band_radiance_against_the_core_reference():
     vis = rng.uniform(0, 1, n)
     svf = rng.uniform(0.3, 1, n)
     il = BandIllumination(direct=rng.uniform(200, 1800, nb), sky=rng.uniform(20, 300, nb), source="test")
-    got = bk.band_radiance(mats, codes, normal, to_sun, to_view, vis, svf, bands, il, chunk=97)
+    got = bk.band_radiance(mats, codes, normal, to_sun, to_view, vis, svf, bands, il,
+                           blocking=bk.Blocking(chunk_samples=97))
     ref = _reference_radiance(mats, codes, normal, np.broadcast_to(to_sun, (n, 3)), to_view, vis, svf, bands, il)
     assert np.all(got[codes < 0] == 0.0)
     # the only difference: the sky table's interpolation (<= SKY_TABLE_MAX_ERROR x max q, q <= 1/pi)
@@ -260,7 +261,7 @@ def test_band_radiance_against_the_core_reference():
     np.testing.assert_allclose(no_sky, ref0, rtol=1e-12, atol=1e-12 * np.max(ref0))
     # temperature override and pixel averaging
     over = bk.band_radiance(mats, codes, normal, to_sun, to_view, vis, svf, bands, il, temperature_k=250.0,
-                            samples_per_pixel=4, chunk=40)
+                            samples_per_pixel=4, blocking=bk.Blocking(chunk_samples=40))
     ref_over = _reference_radiance(mats, codes, normal, np.broadcast_to(to_sun, (n, 3)), to_view, vis, svf, bands, il,
                                    temperature_k=250.0)
     ref_px = ref_over.reshape(-1, 4, nb).mean(axis=1)
@@ -284,7 +285,7 @@ def test_band_radiance_terms_add_up():
     th = bk.band_radiance(*args, terms=("thermal",))
     behind = np.sum(normal * to_view, axis=1) <= 0
     assert behind[0] and np.all(th[behind] == total[behind]) and np.all(th[~behind, :2] < total[~behind, :2])
-    f32 = bk.band_radiance(*args, dtype=np.float32)
+    f32 = bk.band_radiance(*args, out_dtype=np.float32)
     assert f32.dtype == np.float32
 
 
@@ -334,13 +335,13 @@ def test_band_radiance_threads_and_chunks_do_not_change_the_result():
     il = BandIllumination(direct=np.array([1500.0, 1600.0, 1400.0]), sky=np.array([200.0, 150.0, 100.0]), source="t")
     args = (mats, codes, normal, to_sun, to_view, rng.uniform(0, 1, n), rng.uniform(0, 1, n), bands, il)
     seen = []
-    one = bk.band_radiance(*args, chunk=8192)
-    many = bk.band_radiance(*args, chunk=30, threads=2, progress=seen.append)
+    one = bk.band_radiance(*args, blocking=bk.Blocking(chunk_samples=8192))
+    many = bk.band_radiance(*args, blocking=bk.Blocking(chunk_samples=30, threads=2), progress=seen.append)
     np.testing.assert_array_equal(one, many)
     assert seen[-1] == 1.0 and len(seen) == 10 and seen == sorted(seen)
     with pytest.raises(SSMCInputError) as exc:
-        bk.band_radiance(*args, threads=0)
-    assert exc.value.field == "threads"
+        bk.band_radiance(*args, blocking=bk.Blocking(threads=0))
+    assert exc.value.field == "blocking.threads"
 
 
 @pytest.mark.parametrize("h_function", H_METHODS)
@@ -417,13 +418,13 @@ def test_mixed_material_blocks_equal_the_per_material_path(monkeypatch, k):
     codes = rng.choice([-1, 3, 5, 8, 9], n, p=[0.1, 0.3, 0.2, 0.2, 0.2])
     codes[:40] = 3                                          # a run of one material (broadcast blocks)
     args, tables = _mixed_args(rng, mats, codes, bands)
-    kw = dict(samples_per_pixel=k, sky_tables=tables, rows=16)
+    kw = dict(samples_per_pixel=k, sky_tables=tables)
     assert all(bk._stackable(bk._material(p, "exact")) for p in mats.values())
-    stacked = bk.band_radiance(*args, chunk=64, **kw)
-    stacked32 = bk.band_radiance(*args, dtype=np.float32, threads=2, **kw)
+    stacked = bk.band_radiance(*args, blocking=bk.Blocking(chunk_samples=64, block_rows=16), **kw)
+    stacked32 = bk.band_radiance(*args, out_dtype=np.float32, blocking=bk.Blocking(threads=2, block_rows=16), **kw)
     monkeypatch.setattr(bk, "_stackable", lambda mat: False)
-    per_material = bk.band_radiance(*args, chunk=64, **kw)
-    per_material32 = bk.band_radiance(*args, dtype=np.float32, threads=2, **kw)
+    per_material = bk.band_radiance(*args, blocking=bk.Blocking(chunk_samples=64, block_rows=16), **kw)
+    per_material32 = bk.band_radiance(*args, out_dtype=np.float32, blocking=bk.Blocking(threads=2, block_rows=16), **kw)
     assert np.array_equal(stacked, per_material)
     assert np.array_equal(stacked32, per_material32) and stacked32.dtype == np.float32
     assert np.all(np.isfinite(stacked)) and np.all(stacked >= 0) and np.any(stacked > 0)
@@ -483,9 +484,10 @@ def test_band_radiance_float32_precision_within_the_stated_bound():
     args, tables = _mixed_args(rng, mats, codes, bands)
     for k in (1, 4):
         ref = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables)
-        f32 = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables, precision="float32")
-        f32b = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables, precision="float32", chunk=40,
-                                threads=2, rows=8)
+        f32 = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables,
+                               blocking=bk.Blocking(arithmetic="float32"))
+        f32b = bk.band_radiance(*args, samples_per_pixel=k, sky_tables=tables,
+                                blocking=bk.Blocking(arithmetic="float32", chunk_samples=40, threads=2, block_rows=8))
         assert np.array_equal(f32, f32b)
         scale = np.max(np.abs(ref), axis=-1, keepdims=True)
         rel = np.abs(f32 - ref) / np.where(scale > 0, scale, 1.0)
@@ -493,5 +495,5 @@ def test_band_radiance_float32_precision_within_the_stated_bound():
         assert rel.max() <= bk.PRECISION_FLOAT32_RTOL, rel.max()
         assert rel.max() > 0                                  # float32 arithmetic did run
     with pytest.raises(SSMCInputError) as exc:
-        bk.band_radiance(*args, precision="float16")
-    assert exc.value.field == "precision"
+        bk.band_radiance(*args, blocking=bk.Blocking(arithmetic="float16"))
+    assert exc.value.field == "blocking.arithmetic"
