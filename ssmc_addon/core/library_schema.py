@@ -309,6 +309,26 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
         ck.err(None, "an entry must be a TOML table")
         return None, ck.errors
     _check_unknown(ck, doc, TOP_KEYS, "")
+    out: dict[str, Any] = _check_identity(ck, doc)
+    params, pout = _check_params(ck, doc)
+    out["params"] = {k: pout[k] for k in PARAM_KEYS if k in pout}
+    thermal = doc.get("thermal")
+    if "thermal" in doc:
+        tout = _check_thermal(ck, thermal)
+        if tout is not None:
+            out["thermal"] = tout
+    out["provenance"] = _check_provenance_table(ck, doc, params, thermal, pout)
+    if "metadata" in doc:
+        md = _check_metadata(ck, "metadata", doc["metadata"])
+        if md is not None:
+            out["metadata"] = md
+    if ck.errors:
+        return None, ck.errors
+    return {k: out[k] for k in TOP_KEYS if k in out}, []
+
+
+def _check_identity(ck: Checker, doc: dict) -> dict:
+    """The required keys present; schema_version, code, name, class and description checked."""
     out: dict[str, Any] = {}
     for k in ("schema_version", "code", "name", "class", "params", "provenance"):
         if k not in doc:
@@ -345,93 +365,120 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
         out["description"] = s if s is not None else ""
     else:
         out["description"] = ""
+    return out
 
+
+def _check_params(ck: Checker, doc: dict):
+    """[params]: known keys, the required parameters, each value (spectral or scalar), the phase
+    function's own parameters, the specular options and b0 tabulated like w. -> (the params
+    table as given or None, the normalised parameters)."""
     params = doc.get("params")
     pout: dict[str, Any] = {}
     if "params" in doc and not isinstance(params, dict):
         ck.err("params", f"must be a table, got {type(params).__name__}")
         params = None
-    if isinstance(params, dict):
-        _check_unknown(ck, params, PARAM_KEYS, "params.")
-        for k in (s.name for s in paramspec.PARAMS.values() if s.library_required):
-            if k not in params:
-                ck.err(f"params.{k}", f"missing required parameter '{k}'")
-        for k in SPECTRAL_OK:
-            if k in params:
-                v = _check_spectral(ck, f"params.{k}", k, params[k])
-                if v is not None:
-                    pout[k] = v
-        for k in (k for k in VALUED if k not in SPECTRAL_OK and not paramspec.spec(k).phase):
-            if k in params:
-                v = _check_number(ck, f"params.{k}", k, params[k])
-                if v is not None:
-                    pout[k] = v
-        phase = params.get("phase")
-        if "phase" in params:
-            if phase not in PHASES:
-                ck.err("params.phase", f"unknown phase function {phase!r} (allowed: {', '.join(PHASES)})")
-            else:
-                pout["phase"] = phase
-                need = paramspec.phase_params(phase)
-                other = tuple(k for ph in PHASES if ph != phase for k in paramspec.phase_params(ph))
-                for k in need:
-                    if k not in params:
-                        ck.err(f"params.{k}", f"phase '{phase}' needs parameter '{k}'")
-                    else:
-                        v = _check_number(ck, f"params.{k}", k, params[k])
-                        if v is not None:
-                            pout[k] = v
-                for k in other:
-                    if k in params:
-                        ck.err(f"params.{k}", f"parameter '{k}' does not belong to phase '{phase}'")
-        if "s" in params and "n" not in params:
-            ck.err("params.n", "the specular term (s) needs the refractive index n")
-        for key, allowed in (("specular_norm", SPECULAR_NORMS), ("specular_masking", SPECULAR_MASKINGS)):
-            if key not in params:
-                continue
-            if "s" not in params:
-                ck.err(f"params.{key}", f"{key} given without a specular term (s)")
-            elif params[key] not in allowed:
-                ck.err(f"params.{key}", f"unknown {key} {params[key]!r} (allowed: {', '.join(allowed)})")
-            else:
-                pout[key] = params[key]
-        if "s" in params:
-            pout.setdefault("specular_norm", paramspec.spec("specular_norm").default)
-        # theta_bar_deg absent = 0 (the paper's model) is read as such by Entry.params; it is not
-        # filled in here, so that a normalised entry checks exactly like the file it came from
-        # (a filled-in value would need provenance the file never had)
-        # w given per named bands and b0 per named bands must name the same bands
-        # a tabulated b0 must be tabulated like w (same wavelengths, or the same band names)
-        w, b0 = pout.get("w"), pout.get("b0")
-        if isinstance(b0, dict) and "w" in pout:
-            if not isinstance(w, dict) or ("bands" in w) != ("bands" in b0):
-                ck.err("params.b0", "a tabulated b0 needs w tabulated the same way (both spectral "
-                                    "tables or both named bands)")
-            elif "bands" in w and list(w["bands"]) != list(b0["bands"]):
-                ck.err("params.b0.bands", "b0 and w must name the same bands in the same order")
-            elif "wavelength_um" in w and w["wavelength_um"] != b0["wavelength_um"]:
-                ck.err("params.b0.wavelength_um", "b0 and w must use the same wavelengths")
-    out["params"] = {k: pout[k] for k in PARAM_KEYS if k in pout}
+    if not isinstance(params, dict):
+        return params, pout
+    _check_unknown(ck, params, PARAM_KEYS, "params.")
+    for k in (s.name for s in paramspec.PARAMS.values() if s.library_required):
+        if k not in params:
+            ck.err(f"params.{k}", f"missing required parameter '{k}'")
+    for k in SPECTRAL_OK:
+        if k in params:
+            v = _check_spectral(ck, f"params.{k}", k, params[k])
+            if v is not None:
+                pout[k] = v
+    for k in (k for k in VALUED if k not in SPECTRAL_OK and not paramspec.spec(k).phase):
+        if k in params:
+            v = _check_number(ck, f"params.{k}", k, params[k])
+            if v is not None:
+                pout[k] = v
+    _check_phase(ck, params, pout)
+    _check_specular_options(ck, params, pout)
+    _check_b0_like_w(ck, pout)
+    return params, pout
 
-    thermal = doc.get("thermal")
-    if "thermal" in doc:
-        if not isinstance(thermal, dict):
-            ck.err("thermal", f"must be a table, got {type(thermal).__name__}")
+
+def _check_phase(ck: Checker, params: dict, pout: dict):
+    """The phase function named and its own parameters (and none of another phase function's)."""
+    phase = params.get("phase")
+    if "phase" in params:
+        if phase not in PHASES:
+            ck.err("params.phase", f"unknown phase function {phase!r} (allowed: {', '.join(PHASES)})")
         else:
-            _check_unknown(ck, thermal, THERMAL_KEYS, "thermal.")
-            tout = {}
-            if "temperature_k" in thermal:
-                v = _check_number(ck, "thermal.temperature_k", "temperature_k", thermal["temperature_k"])
-                if v is not None:
-                    tout["temperature_k"] = v
-            em = thermal.get("emissivity", "kirchhoff")
-            if em not in EMISSIVITY_MODELS:
-                ck.err("thermal.emissivity", f"unknown emissivity model {em!r} (allowed: "
-                                             f"{', '.join(EMISSIVITY_MODELS)}: eps = gamma H(mu), notes section 2)")
-            else:
-                tout["emissivity"] = em
-            out["thermal"] = tout
+            pout["phase"] = phase
+            need = paramspec.phase_params(phase)
+            other = tuple(k for ph in PHASES if ph != phase for k in paramspec.phase_params(ph))
+            for k in need:
+                if k not in params:
+                    ck.err(f"params.{k}", f"phase '{phase}' needs parameter '{k}'")
+                else:
+                    v = _check_number(ck, f"params.{k}", k, params[k])
+                    if v is not None:
+                        pout[k] = v
+            for k in other:
+                if k in params:
+                    ck.err(f"params.{k}", f"parameter '{k}' does not belong to phase '{phase}'")
 
+
+def _check_specular_options(ck: Checker, params: dict, pout: dict):
+    """The specular term's n, norm and masking: only with s, from the allowed choices."""
+    if "s" in params and "n" not in params:
+        ck.err("params.n", "the specular term (s) needs the refractive index n")
+    for key, allowed in (("specular_norm", SPECULAR_NORMS), ("specular_masking", SPECULAR_MASKINGS)):
+        if key not in params:
+            continue
+        if "s" not in params:
+            ck.err(f"params.{key}", f"{key} given without a specular term (s)")
+        elif params[key] not in allowed:
+            ck.err(f"params.{key}", f"unknown {key} {params[key]!r} (allowed: {', '.join(allowed)})")
+        else:
+            pout[key] = params[key]
+    if "s" in params:
+        pout.setdefault("specular_norm", paramspec.spec("specular_norm").default)
+
+
+def _check_b0_like_w(ck: Checker, pout: dict):
+    """A tabulated b0 is tabulated like w (same wavelengths, or the same band names).
+
+    (theta_bar_deg absent = 0, the paper's model, is read as such by Entry.params; it is not
+    filled in here, so that a normalised entry checks exactly like the file it came from: a
+    filled-in value would need provenance the file never had.)"""
+    # w given per named bands and b0 per named bands must name the same bands
+    # a tabulated b0 must be tabulated like w (same wavelengths, or the same band names)
+    w, b0 = pout.get("w"), pout.get("b0")
+    if isinstance(b0, dict) and "w" in pout:
+        if not isinstance(w, dict) or ("bands" in w) != ("bands" in b0):
+            ck.err("params.b0", "a tabulated b0 needs w tabulated the same way (both spectral "
+                                "tables or both named bands)")
+        elif "bands" in w and list(w["bands"]) != list(b0["bands"]):
+            ck.err("params.b0.bands", "b0 and w must name the same bands in the same order")
+        elif "wavelength_um" in w and w["wavelength_um"] != b0["wavelength_um"]:
+            ck.err("params.b0.wavelength_um", "b0 and w must use the same wavelengths")
+
+
+def _check_thermal(ck: Checker, thermal) -> dict | None:
+    """[thermal]: temperature_k and the emissivity model. None when it is not a table."""
+    if not isinstance(thermal, dict):
+        ck.err("thermal", f"must be a table, got {type(thermal).__name__}")
+        return None
+    _check_unknown(ck, thermal, THERMAL_KEYS, "thermal.")
+    tout = {}
+    if "temperature_k" in thermal:
+        v = _check_number(ck, "thermal.temperature_k", "temperature_k", thermal["temperature_k"])
+        if v is not None:
+            tout["temperature_k"] = v
+    em = thermal.get("emissivity", "kirchhoff")
+    if em not in EMISSIVITY_MODELS:
+        ck.err("thermal.emissivity", f"unknown emissivity model {em!r} (allowed: "
+                                     f"{', '.join(EMISSIVITY_MODELS)}: eps = gamma H(mu), notes section 2)")
+    else:
+        tout["emissivity"] = em
+    return tout
+
+
+def _check_provenance_table(ck: Checker, doc: dict, params, thermal, pout: dict) -> dict:
+    """[provenance]: one table per parameter the entry sets (and none for another one)."""
     prov = doc.get("provenance")
     prov_out = {}
     if "provenance" in doc and not isinstance(prov, dict):
@@ -452,14 +499,7 @@ def check_entry(doc, file=None) -> tuple[dict | None, list[SSMCInputError]]:
                                       pout.get(k) if k != "temperature_k" else None)
                 if p is not None:
                     prov_out[k] = p
-    out["provenance"] = prov_out
-    if "metadata" in doc:
-        md = _check_metadata(ck, "metadata", doc["metadata"])
-        if md is not None:
-            out["metadata"] = md
-    if ck.errors:
-        return None, ck.errors
-    return {k: out[k] for k in TOP_KEYS if k in out}, []
+    return prov_out
 
 
 # --------------------------------------------------------------------------- TOML writer
