@@ -149,6 +149,24 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
     Compression: whatever tifffile decodes, with the bundled imagecodecs (LZW, DEFLATE with
     predictors 2 and 3, ZSTD, ...).
     """
+    arr, tags, full_shape, window = _decode_first_page(path, band, max_samples, window)
+    arr = _one_band(arr, tags, band, path)
+    crs, geographic, pixel_is_point, extra = _geotiff_crs(tags, crs, path)
+    arr, x0, y0, sx, sy, fields = _geotiff_affine(tags, arr, pixel_is_point, window, extra, path)
+    nodata = _gdal_nodata(tags, path)
+    extra["dtype"] = str(arr.dtype)
+    extra["full_shape"] = full_shape
+    if window is not None:
+        extra["window"] = list(window)
+    return arr, dict(crs=crs, geographic=geographic, x0=float(x0), y0=float(y0), sx=float(sx),
+                     sy=float(sy), nodata=nodata, pixel_is_point=pixel_is_point, extra=extra,
+                     fields=fields)
+
+
+def _decode_first_page(path, band, max_samples, window):
+    """The first IFD's samples (all of them, or the window's strips / tiles), its tags {code: value},
+    its full shape [ny, nx] and the window checked; the declared size is checked against
+    max_samples before decoding."""
     import tifffile
     check_regular_file(path, field="dem", what="GeoTIFF")   # tifffile would open a FIFO / device
     try:
@@ -178,6 +196,11 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
     except Exception as exc:
         raise SSMCInputError(f"not a readable TIFF ({type(exc).__name__}: {exc})", file=path,
                              field="dem") from None
+    return arr, tags, full_shape, window
+
+
+def _one_band(arr, tags, band, path):
+    """`band` of a planar (bands, ny, nx) or contiguous (ny, nx, bands) image; a 2-D array."""
     if arr.ndim == 3:
         # planar (bands, ny, nx) or contiguous (ny, nx, bands)
         spp = int(tags.get(277, 1))
@@ -191,6 +214,13 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
     if arr.ndim != 2:
         raise SSMCInputError(f"expected a single 2-D elevation band, got shape {arr.shape}",
                              file=path, field="image")
+    return arr
+
+
+def _geotiff_crs(tags, crs, path):
+    """The CRS from the GeoKeyDirectory (geographic EPSG code, projected code with its linear
+    unit), else the one the user states, else LOCAL projected metres with a warning.
+    -> (crs, geographic, pixel_is_point, extra with the geokeys)."""
     keys = _parse_geokeys(tags, path)
     model_type = keys.get(_KEY_MODEL_TYPE)
     if model_type == 3:
@@ -227,57 +257,79 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
         crs = "LOCAL (no GeoKeyDirectory: projected metres assumed)"
         extra["warning"] = "no GeoKeyDirectory: coordinates taken as projected metres"
         extra["crs_unstated"] = "GeoKeyDirectoryTag"
-    # affine georeference: centre of sample (0, 0), spacings
+    return crs, geographic, pixel_is_point, extra
+
+
+def _geotiff_affine(tags, arr, pixel_is_point, window, extra, path):
+    """The affine georeference (centre of sample (0, 0) x0, y0 and the spacings sx, sy > 0, rows
+    north -> south: a south -> north file is flipped) from ModelTransformation or from
+    ModelPixelScale + ModelTiepoint. -> (arr, x0, y0, sx, sy, the tag of each number)."""
     if _TAG_TRANSFORM in tags and _TAG_PIXEL_SCALE not in tags:
-        m = np.asarray(tags[_TAG_TRANSFORM], dtype=np.float64)
-        if m.size != 16:
-            raise SSMCInputError(f"ModelTransformation must have 16 values, has {m.size}",
+        return _from_transformation(tags, arr, pixel_is_point, window, extra, path)
+    x0, y0, sx, sy, fields = _from_tiepoint(tags, pixel_is_point, path)
+    return arr, x0, y0, sx, sy, fields
+
+
+def _from_transformation(tags, arr, pixel_is_point, window, extra, path):
+    """The georeference of a 4 x 4 ModelTransformation (no rotation or shear)."""
+    m = np.asarray(tags[_TAG_TRANSFORM], dtype=np.float64)
+    if m.size != 16:
+        raise SSMCInputError(f"ModelTransformation must have 16 values, has {m.size}",
+                             file=path, field="ModelTransformationTag")
+    m = m.reshape(4, 4)
+    if m[0, 1] != 0 or m[1, 0] != 0:
+        raise SSMCInputError("rotated / sheared grids are not supported", file=path,
+                             field="ModelTransformationTag")
+    sx, sy_signed = m[0, 0], m[1, 1]
+    tx, ty = m[0, 3], m[1, 3]
+    if not all(math.isfinite(v) for v in (sx, sy_signed, tx, ty)):
+        raise SSMCInputError(f"non-finite georeference: x scale {sx!r}, y scale {sy_signed!r}, "
+                             f"translation ({tx!r}, {ty!r})", file=path,
+                             field="ModelTransformationTag")
+    if sx <= 0:
+        raise SSMCInputError(f"negative or zero x pixel size {sx}", file=path,
+                             field="ModelTransformationTag")
+    if sy_signed > 0:   # rows run south -> north: flip to our north -> south convention
+        if window is not None:
+            raise SSMCInputError("a windowed read needs rows stored north -> south",
                                  file=path, field="ModelTransformationTag")
-        m = m.reshape(4, 4)
-        if m[0, 1] != 0 or m[1, 0] != 0:
-            raise SSMCInputError("rotated / sheared grids are not supported", file=path,
-                                 field="ModelTransformationTag")
-        sx, sy_signed = m[0, 0], m[1, 1]
-        tx, ty = m[0, 3], m[1, 3]
-        if not all(math.isfinite(v) for v in (sx, sy_signed, tx, ty)):
-            raise SSMCInputError(f"non-finite georeference: x scale {sx!r}, y scale {sy_signed!r}, "
-                                 f"translation ({tx!r}, {ty!r})", file=path,
-                                 field="ModelTransformationTag")
-        if sx <= 0:
-            raise SSMCInputError(f"negative or zero x pixel size {sx}", file=path,
-                                 field="ModelTransformationTag")
-        if sy_signed > 0:   # rows run south -> north: flip to our north -> south convention
-            if window is not None:
-                raise SSMCInputError("a windowed read needs rows stored north -> south",
-                                     file=path, field="ModelTransformationTag")
-            arr = arr[::-1]
-            ty = ty + sy_signed * (arr.shape[0])
-            extra["flipped_rows"] = True
-        sy = abs(sy_signed)
-        if sy == 0:
-            raise SSMCInputError("zero y pixel size", file=path, field="ModelTransformationTag")
-        off = 0.0 if pixel_is_point else 0.5
-        x0, y0 = tx + off * sx, ty - off * sy
-        fields = dict.fromkeys(("sx", "sy", "x0", "y0"), "ModelTransformationTag")
-    else:
-        if _TAG_PIXEL_SCALE not in tags or _TAG_TIEPOINT not in tags:
-            raise SSMCInputError("no georeference: needs ModelPixelScale + ModelTiepoint or "
-                                 "ModelTransformation", file=path, field="ModelPixelScaleTag")
-        scale = np.asarray(tags[_TAG_PIXEL_SCALE], dtype=np.float64).ravel()
-        tie = np.asarray(tags[_TAG_TIEPOINT], dtype=np.float64).ravel()
-        if scale.size < 2 or tie.size < 6:
-            raise SSMCInputError("ModelPixelScale needs 3 values and ModelTiepoint 6", file=path,
-                                 field="ModelPixelScaleTag")
-        sx = _positive(scale[0], file=path, field="ModelPixelScaleTag[0] (x pixel size)")
-        sy = _positive(scale[1], file=path, field="ModelPixelScaleTag[1] (y pixel size)")
-        i, j, _, tx, ty, _ = tie[:6]
-        if not all(math.isfinite(v) for v in (i, j, tx, ty)):
-            raise SSMCInputError("non-finite tiepoint", file=path, field="ModelTiepointTag")
-        off = 0.0 if pixel_is_point else 0.5
-        x0 = tx + (off - i) * sx
-        y0 = ty - (off - j) * sy
-        fields = {"sx": "ModelPixelScaleTag", "sy": "ModelPixelScaleTag",
-                  "x0": "ModelTiepointTag", "y0": "ModelTiepointTag"}
+        arr = arr[::-1]
+        ty = ty + sy_signed * (arr.shape[0])
+        extra["flipped_rows"] = True
+    sy = abs(sy_signed)
+    if sy == 0:
+        raise SSMCInputError("zero y pixel size", file=path, field="ModelTransformationTag")
+    off = 0.0 if pixel_is_point else 0.5
+    x0, y0 = tx + off * sx, ty - off * sy
+    fields = dict.fromkeys(("sx", "sy", "x0", "y0"), "ModelTransformationTag")
+    return arr, x0, y0, sx, sy, fields
+
+
+def _from_tiepoint(tags, pixel_is_point, path):
+    """The georeference of ModelPixelScale + ModelTiepoint (tiepoint (i, j) -> (x, y))."""
+    if _TAG_PIXEL_SCALE not in tags or _TAG_TIEPOINT not in tags:
+        raise SSMCInputError("no georeference: needs ModelPixelScale + ModelTiepoint or "
+                             "ModelTransformation", file=path, field="ModelPixelScaleTag")
+    scale = np.asarray(tags[_TAG_PIXEL_SCALE], dtype=np.float64).ravel()
+    tie = np.asarray(tags[_TAG_TIEPOINT], dtype=np.float64).ravel()
+    if scale.size < 2 or tie.size < 6:
+        raise SSMCInputError("ModelPixelScale needs 3 values and ModelTiepoint 6", file=path,
+                             field="ModelPixelScaleTag")
+    sx = _positive(scale[0], file=path, field="ModelPixelScaleTag[0] (x pixel size)")
+    sy = _positive(scale[1], file=path, field="ModelPixelScaleTag[1] (y pixel size)")
+    i, j, _, tx, ty, _ = tie[:6]
+    if not all(math.isfinite(v) for v in (i, j, tx, ty)):
+        raise SSMCInputError("non-finite tiepoint", file=path, field="ModelTiepointTag")
+    off = 0.0 if pixel_is_point else 0.5
+    x0 = tx + (off - i) * sx
+    y0 = ty - (off - j) * sy
+    fields = {"sx": "ModelPixelScaleTag", "sy": "ModelPixelScaleTag",
+              "x0": "ModelTiepointTag", "y0": "ModelTiepointTag"}
+    return x0, y0, sx, sy, fields
+
+
+def _gdal_nodata(tags, path):
+    """GDAL_NODATA as a float, or None."""
     nodata = None
     if _TAG_GDAL_NODATA in tags:
         txt = str(tags[_TAG_GDAL_NODATA]).strip().strip("\x00")
@@ -286,13 +338,7 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
         except ValueError:
             raise SSMCInputError(f"GDAL_NODATA is not a number: {txt!r}", file=path,
                                  field="GDAL_NODATA") from None
-    extra["dtype"] = str(arr.dtype)
-    extra["full_shape"] = full_shape
-    if window is not None:
-        extra["window"] = list(window)
-    return arr, dict(crs=crs, geographic=geographic, x0=float(x0), y0=float(y0), sx=float(sx),
-                     sy=float(sy), nodata=nodata, pixel_is_point=pixel_is_point, extra=extra,
-                     fields=fields)
+    return nodata
 
 
 def _check_window(window, full_shape, path):
