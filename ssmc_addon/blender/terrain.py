@@ -400,9 +400,90 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     t_start = time.perf_counter()
     times = {}
     src = dem.source
-    lib = None
 
     # ---- validate everything before any datablock is made ---------------------------------
+    classmap, lib = _checked_inputs(dem, classmap, name, method, known_codes)
+    if collection is None:
+        collection = bpy.context.collection or bpy.context.scene.collection
+
+    # ---- decimate ---------------------------------------------------------------------------
+    _progress(progress, 0.02, "decimating" if target_gsd_m else "preparing grid")
+    t = time.perf_counter()
+    dem2, cm2, k = decimate(dem, target_gsd_m, classmap)
+    dem2, cm2, crop = crop_to_valid(dem2, cm2)      # nodata borders: nothing to mesh there
+    times["decimate"] = time.perf_counter() - t
+    z = dem2.elevation_m
+    ny, nx = z.shape
+
+    # ---- which faces exist -------------------------------------------------------------------
+    _progress(progress, 0.08, f"topology of {ny} x {nx} samples")
+    t = time.perf_counter()
+    valid, face_valid, nf = _face_topology(z, src)
+    times["topology"] = time.perf_counter() - t
+
+    # ---- per-face codes ----------------------------------------------------------------------
+    t = time.perf_counter()
+    fc, slot, present = _face_slots(cm2, face_valid)
+    times["codes"] = time.perf_counter() - t
+
+    # ---- Blender datablocks (removed again on any failure) -----------------------------------
+    created_mats: list = []
+    mesh = obj = None
+    try:
+        _progress(progress, 0.15, f"writing mesh: {nf} faces")
+        t = time.perf_counter()
+        if method == "auto":
+            method = "nodes" if face_valid is None else "arrays"
+        mesh, slots = _mesh_data(name, dem2, valid, face_valid, fc, slot, method)
+        del fc, slot
+        times["build"] = time.perf_counter() - t
+
+        _progress(progress, 0.75, "normals")
+        t = time.perf_counter()
+        _shade(mesh, smooth)
+        times["normals"] = time.perf_counter() - t
+
+        _progress(progress, 0.85, f"materials for {len(present)} SSMC codes")
+        t = time.perf_counter()
+        _assign_materials(mesh, present, slots, lib, created_mats)
+        del slots
+        times["materials"] = time.perf_counter() - t
+
+        obj = bpy.data.objects.new(name, mesh)
+        _store_georef(obj, dem2, cm2, k, mesh, nf, present, method)
+        t = time.perf_counter()
+        collection.objects.link(obj)
+        # resync the view layer's bases (the removed temporary objects otherwise linger as None
+        # in view_layer.objects until the next depsgraph update)
+        bpy.context.view_layer.update()
+        times["link"] = time.perf_counter() - t
+        _progress(progress, 1.0, "done")
+    except BaseException:
+        if obj is not None:
+            bpy.data.objects.remove(obj)
+        if mesh is not None:
+            bpy.data.meshes.remove(mesh)
+        for m in created_mats:
+            try:
+                bpy.data.materials.remove(m)
+            except ReferenceError:
+                pass
+        bpy.context.view_layer.update()
+        raise
+    times["total"] = time.perf_counter() - t_start
+    if stats is not None:
+        stats.update(times)
+        stats.update({"vertices": int(len(mesh.vertices)), "faces": int(nf), "decimation": list(k),
+                      "shape": [ny, nx], "method": method})
+    return obj
+
+
+def _checked_inputs(dem, classmap, name, method, known_codes):
+    """Every input of build_terrain checked before any datablock is made (SSMCInputError naming
+    the field). -> (the class map as a ClassMap or None, the library if it was loaded for the
+    code check, else None)."""
+    src = dem.source
+    lib = None
     if not isinstance(dem, DEM):
         raise SSMCInputError(f"expected a core.dem.DEM, got {type(dem).__name__}", field="dem")
     if not isinstance(name, str) or not name.strip():
@@ -443,22 +524,13 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
             # (read_classmap checked the same codes already when `checked` covers them)
             check_codes(classmap.codes, valid0, set(int(c) for c in known_codes),
                         file=classmap.source)
-    if collection is None:
-        collection = bpy.context.collection or bpy.context.scene.collection
-    del valid0
+    return classmap, lib
 
-    # ---- decimate ---------------------------------------------------------------------------
-    _progress(progress, 0.02, "decimating" if target_gsd_m else "preparing grid")
-    t = time.perf_counter()
-    dem2, cm2, k = decimate(dem, target_gsd_m, classmap)
-    dem2, cm2, crop = crop_to_valid(dem2, cm2)      # nodata borders: nothing to mesh there
-    times["decimate"] = time.perf_counter() - t
-    z = dem2.elevation_m
+
+def _face_topology(z, src):
+    """Which faces exist: a face where its 4 corner samples are valid. -> (valid samples,
+    face_valid (ny - 1, nx - 1) or None when every face exists, number of faces)."""
     ny, nx = z.shape
-
-    # ---- which faces exist -------------------------------------------------------------------
-    _progress(progress, 0.08, f"topology of {ny} x {nx} samples")
-    t = time.perf_counter()
     valid = np.isfinite(z)
     if valid.all():
         face_valid = None
@@ -469,96 +541,69 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     if nf == 0:
         raise SSMCInputError("no 2 x 2 block of valid samples: the mesh would have no face",
                              file=src, field="elevation")
-    times["topology"] = time.perf_counter() - t
+    return valid, face_valid, nf
 
-    # ---- per-face codes ----------------------------------------------------------------------
-    t = time.perf_counter()
-    if cm2 is not None:
-        fc = face_codes(cm2.codes)
-        counts = code_counts(fc, face_valid)
-        present = np.array(sorted(counts), np.int32)
-        lut = np.zeros(int(present[-1]) + 1, np.int32)
-        lut[present] = np.arange(present.size, dtype=np.int32)
-        slot = lut[fc]
+
+def _face_slots(cm2, face_valid):
+    """Per face: its SSMC code (majority of the 4 corners, core.dem.face_codes) and its material
+    slot. -> (codes (ny - 1, nx - 1), slots, the codes present in slot order), or None, None and
+    no codes without a class map."""
+    if cm2 is None:
+        return None, None, np.zeros(0, np.int32)
+    fc = face_codes(cm2.codes)
+    counts = code_counts(fc, face_valid)
+    present = np.array(sorted(counts), np.int32)
+    lut = np.zeros(int(present[-1]) + 1, np.int32)
+    lut[present] = np.arange(present.size, dtype=np.int32)
+    return fc, lut[fc], present
+
+
+def _mesh_data(name, dem2, valid, face_valid, fc, slot, method):
+    """The mesh datablock (vertices and faces in row-major order) by `method` ("nodes" or
+    "arrays"). -> (mesh, material slot per face)."""
+    ny, nx = dem2.elevation_m.shape
+    fv = face_valid if face_valid is not None else np.ones((ny - 1, nx - 1), bool)
+    build = _mesh_nodes if method == "nodes" else _mesh_arrays
+    return build(name, dem2, valid, fv, fc, slot)
+
+
+def _shade(mesh, smooth):
+    """Smooth or flat shading; the normals computed now (they are cached)."""
+    mesh.update()
+    if smooth:
+        mesh.shade_smooth()
     else:
-        fc = slot = None
-        present = np.zeros(0, np.int32)
-    times["codes"] = time.perf_counter() - t
+        mesh.shade_flat()
+    _ = mesh.polygon_normals[0].vector   # force the (cached) normal computation
 
-    # ---- Blender datablocks (removed again on any failure) -----------------------------------
-    created_mats: list = []
-    mesh = obj = None
-    try:
-        _progress(progress, 0.15, f"writing mesh: {nf} faces")
-        t = time.perf_counter()
-        fv = face_valid if face_valid is not None else np.ones((ny - 1, nx - 1), bool)
-        if method == "auto":
-            method = "nodes" if face_valid is None else "arrays"
-        build = _mesh_nodes if method == "nodes" else _mesh_arrays
-        mesh, slots = build(name, dem2, valid, fv, fc, slot)
-        del fv, fc, slot
-        times["build"] = time.perf_counter() - t
 
-        _progress(progress, 0.75, "normals")
-        t = time.perf_counter()
-        mesh.update()
-        if smooth:
-            mesh.shade_smooth()
-        else:
-            mesh.shade_flat()
-        _ = mesh.polygon_normals[0].vector   # force the (cached) normal computation
-        times["normals"] = time.perf_counter() - t
+def _assign_materials(mesh, present, slots, lib, created_mats):
+    """One material slot per SSMC code present (made where missing, listed in created_mats) and
+    each face's material_index."""
+    mesh.materials.clear()      # the Grid node's mesh comes with one empty slot
+    if len(present):
+        if lib is None:
+            lib = _load_library_or_none()
+        for code in present:
+            mesh.materials.append(get_or_create_code_material(int(code), created_mats, lib))
+        # after the slots exist (changing slots rewrites material_index)
+        mat_index = mesh.attributes.get("material_index") or \
+            mesh.attributes.new("material_index", "INT", "FACE")
+        mat_index.data.foreach_set("value", slots)
 
-        _progress(progress, 0.85, f"materials for {len(present)} SSMC codes")
-        t = time.perf_counter()
-        mesh.materials.clear()      # the Grid node's mesh comes with one empty slot
-        if len(present):
-            if lib is None:
-                lib = _load_library_or_none()
-            for code in present:
-                mesh.materials.append(get_or_create_code_material(int(code), created_mats, lib))
-            # after the slots exist (changing slots rewrites material_index)
-            mi = mesh.attributes.get("material_index") or \
-                mesh.attributes.new("material_index", "INT", "FACE")
-            mi.data.foreach_set("value", slots)
-        del slots
-        times["materials"] = time.perf_counter() - t
 
-        obj = bpy.data.objects.new(name, mesh)
-        georef = dict(dem2.georef)
-        georef.update({"decimation_factor": list(k), "vertices": int(len(mesh.vertices)),
-                       "faces": int(nf), "codes_present": [int(c) for c in present],
-                       "face_code_rule": "majority of the 4 corner samples (NW, NE, SW, SE)",
-                       "axes": "x east, y north, z up, metres", "mesh_method": method})
-        if cm2 is not None:
-            georef["classmap"] = cm2.info
-        obj["ssmc_crs"] = str(dem2.crs)
-        obj["ssmc_local_crs"] = str(dem2.local_crs)
-        obj["ssmc_origin"] = [float(v) for v in dem2.origin]
-        obj["ssmc_pixel_size"] = [float(v) for v in dem2.pixel_size_m]
-        obj["ssmc_georef"] = json.dumps(georef, sort_keys=True, default=str)
-        t = time.perf_counter()
-        collection.objects.link(obj)
-        # resync the view layer's bases (the removed temporary objects otherwise linger as None
-        # in view_layer.objects until the next depsgraph update)
-        bpy.context.view_layer.update()
-        times["link"] = time.perf_counter() - t
-        _progress(progress, 1.0, "done")
-    except BaseException:
-        if obj is not None:
-            bpy.data.objects.remove(obj)
-        if mesh is not None:
-            bpy.data.meshes.remove(mesh)
-        for m in created_mats:
-            try:
-                bpy.data.materials.remove(m)
-            except ReferenceError:
-                pass
-        bpy.context.view_layer.update()
-        raise
-    times["total"] = time.perf_counter() - t_start
-    if stats is not None:
-        stats.update(times)
-        stats.update({"vertices": int(len(mesh.vertices)), "faces": int(nf), "decimation": list(k),
-                      "shape": [ny, nx], "method": method})
-    return obj
+def _store_georef(obj, dem2, cm2, k, mesh, nf, present, method):
+    """The object's georeference custom properties (CRS, local CRS, origin, pixel size, and
+    ssmc_georef: the DEM's georeference with the decimation, mesh sizes, codes and method)."""
+    georef = dict(dem2.georef)
+    georef.update({"decimation_factor": list(k), "vertices": int(len(mesh.vertices)),
+                   "faces": int(nf), "codes_present": [int(c) for c in present],
+                   "face_code_rule": "majority of the 4 corner samples (NW, NE, SW, SE)",
+                   "axes": "x east, y north, z up, metres", "mesh_method": method})
+    if cm2 is not None:
+        georef["classmap"] = cm2.info
+    obj["ssmc_crs"] = str(dem2.crs)
+    obj["ssmc_local_crs"] = str(dem2.local_crs)
+    obj["ssmc_origin"] = [float(v) for v in dem2.origin]
+    obj["ssmc_pixel_size"] = [float(v) for v in dem2.pixel_size_m]
+    obj["ssmc_georef"] = json.dumps(georef, sort_keys=True, default=str)
