@@ -496,7 +496,7 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
             for name, ch, dt, nd in (("class", "label.hapke", np.int32, C.NODATA),
                                      ("confidence", "confidence.hapke", np.float32, "nan"),
                                      ("class_lambert", "label.lambert", np.int32, C.NODATA)):
-                SC.write_tiff_streamed(st / TILED_FILES[name], img.shape, tiles_dir, keys, rows, cols, ch,
+                SC.write_channel_streamed(st / TILED_FILES[name], img.shape, tiles_dir, keys, rows, cols, ch,
                                        dtype=dt, nodata=nd, description=json.dumps(
                                            {"quantity": desc[name], "grid": "the image's pixels (row 0 = top)"}))
             names = [TILED_FILES["class"], TILED_FILES["confidence"], TILED_FILES["class_lambert"]]

@@ -24,16 +24,62 @@ def read_render(exr_path, json_path=None) -> Image:
     (scene hash, size, bands, units), missing geometry layers and values of the wrong type or out
     of their physical range (core.classify_inputs) raise SSMCInputError naming the file and the
     field (channel name, header attribute or render.json's JSON path)."""
-    import json
     from pathlib import Path
 
     from . import classify_inputs as V
-    from .outputs import RADIANCE_UNIT, read_exr
-    from .sensor import to_bandset
-    from .textread import parse_json, read_text
-    from .atomic import check_plain_name
-    from .textread import check_regular_file
     exr_path = Path(exr_path)
+    ch, header, hmeta = _read_render_exr(exr_path)
+    json_path = _render_json_path(exr_path, hmeta, json_path)
+    meta = _read_render_json(json_path)
+    F = json_path
+    scene = _check_same_render(meta, header, hmeta, exr_path, F)
+    bands_meta, names, vals = _render_bands(meta, header, exr_path, F)
+    geo = V.obj(V.need(meta, "geometry", file=F), file=F, field="geometry")
+    res = V.array(V.need(geo, "resolution_px", file=F, where="geometry."), file=F, field="geometry.resolution_px", n=2)
+    w_px, h_px = (V.number(v, V.Num(1, None, integer=True, unit="px"), file=F, field=f"geometry.resolution_px[{j}]")
+                  for j, v in enumerate(res))
+    shape = (h_px, w_px)
+    sun_el = V.number(V.need(geo, "sun_elevation_deg", file=F, where="geometry."), V.SUN_ELEVATION, file=F,
+                      field="geometry.sun_elevation_deg")
+    render = V.obj(meta.get("render") or {}, file=F, field="render")
+    h_fn = V.h_function(render.get("h_function", "exact"), file=F, field="render.h_function")
+    direct = np.asarray([v["direct_w_m2_um"] for v in vals], np.float64)
+    noise = V.check_noise_model(meta.get("noise"), names, direct, file=F)
+    _check_channels(ch, names, shape, exr_path)
+    # float32 as stored (the EXR's precision): half the memory of float64; chunks compute in float64
+    y = np.stack([np.asarray(ch[f"radiance.{n}"], np.float32) for n in names], axis=-1)
+    g = {k: np.asarray(ch[k], np.float32) for k in REQUIRED_LAYERS}
+    V.check_layers(g, file=exr_path)
+    valid = np.isfinite(g["geometry.incidence_deg"]) & np.isfinite(g["geometry.emission_deg"]) \
+        & np.all(np.isfinite(y), axis=-1)
+    T = np.asarray([v["transmittance"] for v in vals], np.float64)
+    Lp = np.asarray([v["path_radiance_w_m2_sr_um"] for v in vals], np.float64)
+    bands = _render_bandset(bands_meta, scene, names, vals, F)
+    pos = None
+    if "position.X" in ch and "position.Y" in ch:
+        pos = np.stack([np.asarray(ch["position.X"], np.float32), np.asarray(ch["position.Y"], np.float32)], -1)
+    truth = None
+    if "id.ssmc_code" in ch:
+        c = np.asarray(ch["id.ssmc_code"], np.float64)
+        truth = np.where(np.isfinite(c), np.rint(np.nan_to_num(c, nan=-1)), NODATA).astype(np.int64)
+    return Image(radiance=y, incidence_deg=g["geometry.incidence_deg"], emission_deg=g["geometry.emission_deg"],
+                 azimuth_deg=np.nan_to_num(g["geometry.azimuth_deg"]),
+                 sun_visibility=np.nan_to_num(g["geometry.sun_visibility"], nan=0.0),
+                 sky_view=np.nan_to_num(g["geometry.sky_view"], nan=1.0), valid=valid, bands=bands,
+                 direct=direct, sky=np.asarray([v["sky_w_m2_um"] for v in vals], np.float64), transmittance=T,
+                 path_radiance=Lp, noise=noise,
+                 sun_zenith_deg=90.0 - float(sun_el), h_function=h_fn,
+                 normal_z=np.asarray(ch["normal.Z"], np.float32) if "normal.Z" in ch else None,
+                 position=pos, truth=truth, source=str(exr_path), meta=meta, meta_file=str(json_path))
+
+
+def _read_render_exr(exr_path):
+    """The EXR's channels, header and embedded metadata (ssmc_metadata, a JSON object or None)."""
+    import json
+
+    from . import classify_inputs as V
+    from .outputs import read_exr
+    from .textread import check_regular_file
     if not exr_path.exists():
         raise SSMCInputError("image not found", file=exr_path, field="IMAGE")
     check_regular_file(exr_path, field="IMAGE", what="OpenEXR image")   # a FIFO / device says so
@@ -47,6 +93,16 @@ def read_render(exr_path, json_path=None) -> Image:
         raise SSMCInputError(f"not a readable OpenEXR file: {exc}", file=exr_path, field="IMAGE") from exc
     if hmeta is not None:
         V.obj(hmeta, file=exr_path, field="ssmc_metadata")
+    return ch, header, hmeta
+
+
+def _render_json_path(exr_path, hmeta, json_path):
+    """The render.json to read: `json_path` (--meta) if given, else the sibling the EXR's header
+    names by plain name (default render.json); a path in the header is never followed."""
+    from pathlib import Path
+
+    from . import classify_inputs as V
+    from .atomic import check_plain_name
     if json_path is None:
         files = V.obj(hmeta.get("files", {}), file=exr_path, field="ssmc_metadata.files") if hmeta else {}
         name = V.string(files.get("json", "render.json"), file=exr_path, field="ssmc_metadata.files.json")
@@ -58,15 +114,25 @@ def read_render(exr_path, json_path=None) -> Image:
                                  f"is read from the image's header; give another metadata file with --meta",
                                  file=exr_path, field="ssmc_metadata.files.json")
         json_path = exr_path.parent / name
-    json_path = Path(json_path)
+    return Path(json_path)
+
+
+def _read_render_json(json_path) -> dict:
+    """render.json parsed (bounded read), format ssmc-render/1."""
+    from .textread import parse_json, read_text
     if not json_path.exists():
         raise SSMCInputError("the image's metadata (render.json) is missing", file=json_path, field="--meta")
     meta = parse_json(read_text(json_path, field="--meta", what="render.json"), file=json_path)
     if not isinstance(meta, dict) or meta.get("format") != "ssmc-render/1":
         raise SSMCInputError("not an SSMC render.json (format ssmc-render/1)", file=json_path, field="format")
-    F = json_path
+    return meta
 
-    # the same render: the EXR's scene hash (header attribute and its embedded metadata) is render.json's
+
+def _check_same_render(meta, header, hmeta, exr_path, F) -> dict:
+    """The same render: the EXR's scene hash (header attribute and its embedded metadata) is
+    render.json's, and both state the radiance unit. -> render.json's scene object."""
+    from . import classify_inputs as V
+    from .outputs import RADIANCE_UNIT
     scene = V.obj(V.need(meta, "scene", file=F), file=F, field="scene")
     shash = V.string(V.need(scene, "hash", file=F, where="scene."), file=F, field="scene.hash")
     hh = header.get("ssmc_scene_hash")
@@ -87,6 +153,14 @@ def read_render(exr_path, json_path=None) -> Image:
     if header.get("ssmc_radiance_unit", RADIANCE_UNIT) != RADIANCE_UNIT:
         raise SSMCInputError(f"radiance unit {header['ssmc_radiance_unit']!r}, expected {RADIANCE_UNIT!r}",
                              file=exr_path, field="ssmc_radiance_unit")
+    return scene
+
+
+def _render_bands(meta, header, exr_path, F):
+    """render.json's bands (names, values, unit) and the EXR's ssmc_bands agreeing with them.
+    -> (the bands' objects, names, checked values per band)."""
+    from . import classify_inputs as V
+    from .outputs import RADIANCE_UNIT
     bands_meta = V.array(V.need(meta, "bands", file=F), file=F, field="bands")
     if not bands_meta:
         raise SSMCInputError("no bands", file=F, field="bands")
@@ -102,18 +176,11 @@ def read_render(exr_path, json_path=None) -> Image:
     if hb is not None and str(hb).split(",") != names:
         raise SSMCInputError(f"the EXR holds bands {hb!r}, render.json {','.join(names)!r}", file=exr_path,
                              field="ssmc_bands")
-    geo = V.obj(V.need(meta, "geometry", file=F), file=F, field="geometry")
-    res = V.array(V.need(geo, "resolution_px", file=F, where="geometry."), file=F, field="geometry.resolution_px", n=2)
-    w_px, h_px = (V.number(v, V.Num(1, None, integer=True, unit="px"), file=F, field=f"geometry.resolution_px[{j}]")
-                  for j, v in enumerate(res))
-    shape = (h_px, w_px)
-    sun_el = V.number(V.need(geo, "sun_elevation_deg", file=F, where="geometry."), V.SUN_ELEVATION, file=F,
-                      field="geometry.sun_elevation_deg")
-    render = V.obj(meta.get("render") or {}, file=F, field="render")
-    h_fn = V.h_function(render.get("h_function", "exact"), file=F, field="render.h_function")
-    nb = len(names)
-    direct = np.asarray([v["direct_w_m2_um"] for v in vals], np.float64)
-    noise = V.check_noise_model(meta.get("noise"), names, direct, file=F)
+    return bands_meta, names, vals
+
+
+def _check_channels(ch, names, shape, exr_path):
+    """Every band channel and geometry layer present, of render.json's size (h, w) px."""
     for name in [f"radiance.{n}" for n in names] + list(REQUIRED_LAYERS):
         if name not in ch:
             what = "geometry layer" if name.startswith("geometry.") else "band channel"
@@ -122,14 +189,14 @@ def read_render(exr_path, json_path=None) -> Image:
         if ch[name].shape != shape:
             raise SSMCInputError(f"{ch[name].shape[1]} x {ch[name].shape[0]} px, render.json says "
                                  f"{shape[1]} x {shape[0]} (geometry.resolution_px)", file=exr_path, field=name)
-    # float32 as stored (the EXR's precision): half the memory of float64; chunks compute in float64
-    y = np.stack([np.asarray(ch[f"radiance.{n}"], np.float32) for n in names], axis=-1)
-    g = {k: np.asarray(ch[k], np.float32) for k in REQUIRED_LAYERS}
-    V.check_layers(g, file=exr_path)
-    valid = np.isfinite(g["geometry.incidence_deg"]) & np.isfinite(g["geometry.emission_deg"]) \
-        & np.all(np.isfinite(y), axis=-1)
-    T = np.asarray([v["transmittance"] for v in vals], np.float64)
-    Lp = np.asarray([v["path_radiance_w_m2_sr_um"] for v in vals], np.float64)
+
+
+def _render_bandset(bands_meta, scene, names, vals, F):
+    """The sensor's bands (core.spectral.BandSet): Gaussian from render.json's centres and FWHM,
+    or the scene's resolved tabulated responses where the bands are tabulated."""
+    from . import classify_inputs as V
+    from .sensor import to_bandset
+    nb = len(names)
     specs = [{"name": n, "center_um": v["center_um"], "fwhm_um": v["fwhm_um"], "srf": None}
              for n, v in zip(names, vals)]
     if any(b.get("response") == "tabulated" for b in bands_meta):
@@ -138,29 +205,13 @@ def read_render(exr_path, json_path=None) -> Image:
         if srf and len(srf) == nb:
             specs = srf
     try:
-        bands = to_bandset(specs)
+        return to_bandset(specs)
     except SSMCInputError as exc:
         raise SSMCInputError(exc.message, file=F, field="scene.resolved.sensor.resolved_bands"
                              if specs is not None and specs and specs[0].get("srf") else "bands") from None
     except (TypeError, KeyError, ValueError, AttributeError) as exc:
         raise SSMCInputError(f"not a list of band specs ({type(exc).__name__}: {exc})", file=F,
                              field="scene.resolved.sensor.resolved_bands") from None
-    pos = None
-    if "position.X" in ch and "position.Y" in ch:
-        pos = np.stack([np.asarray(ch["position.X"], np.float32), np.asarray(ch["position.Y"], np.float32)], -1)
-    truth = None
-    if "id.ssmc_code" in ch:
-        c = np.asarray(ch["id.ssmc_code"], np.float64)
-        truth = np.where(np.isfinite(c), np.rint(np.nan_to_num(c, nan=-1)), NODATA).astype(np.int64)
-    return Image(radiance=y, incidence_deg=g["geometry.incidence_deg"], emission_deg=g["geometry.emission_deg"],
-                 azimuth_deg=np.nan_to_num(g["geometry.azimuth_deg"]),
-                 sun_visibility=np.nan_to_num(g["geometry.sun_visibility"], nan=0.0),
-                 sky_view=np.nan_to_num(g["geometry.sky_view"], nan=1.0), valid=valid, bands=bands,
-                 direct=direct, sky=np.asarray([v["sky_w_m2_um"] for v in vals], np.float64), transmittance=T,
-                 path_radiance=Lp, noise=noise,
-                 sun_zenith_deg=90.0 - float(sun_el), h_function=h_fn,
-                 normal_z=np.asarray(ch["normal.Z"], np.float32) if "normal.Z" in ch else None,
-                 position=pos, truth=truth, source=str(exr_path), meta=meta, meta_file=str(json_path))
 
 
 # --- the generic layout: GeoTIFF radiance on a DEM grid --------------------------------------------
@@ -181,7 +232,7 @@ def read_generic(path) -> Image:
     from .outputs import RADIANCE_UNIT
     from .rasters import read_geotiff
     from .sensor import to_bandset
-    from .textread import check_regular_file, parse_json, read_text
+    from .textread import parse_json, read_text
     path = Path(path)
     doc = parse_json(read_text(path, field="LAYOUT", what="generic layout (JSON)"), file=path)
     F = path
@@ -192,58 +243,26 @@ def read_generic(path) -> Image:
         raise SSMCInputError(f"radiance unit {doc['unit']!r}, expected {RADIANCE_UNIT!r}", file=path, field="unit")
     if "description" in doc:
         V.string(doc["description"], file=F, field="description")
-    base = path.parent
-
-    def file_of(rel, field):
-        p = Path(rel)
-        p = p if p.is_absolute() else base / p
-        if not p.exists():
-            raise SSMCInputError(f"file not found: {p}", file=path, field=field)
-        try:
-            check_regular_file(p, what="raster")
-        except SSMCInputError as exc:
-            raise SSMCInputError(f"{p}: {exc.message}", file=path, field=field) from None
-        return p
 
     # every value of the document first (core.classify_inputs), then the files
     dem_name = V.string(V.need(doc, "dem", file=F), file=F, field="dem")
-    bands_doc = V.array(V.need(doc, "bands", file=F), file=F, field="bands")
-    if not bands_doc:
-        raise SSMCInputError("no bands", file=path, field="bands")
-    specs, vals, files, seen = [], [], [], {}
-    for k, b in enumerate(bands_doc):
-        V.obj(b, file=F, field=f"bands[{k}]", keys=V.LAYOUT_BAND_KEYS)
-        name = V.band_name(V.need(b, "name", file=F, where=f"bands[{k}]."), k, file=F, seen=seen)
-        v = V.band_values(b, k, file=F)
-        vals.append(v)
-        specs.append({"name": name, "center_um": v["center_um"], "fwhm_um": v["fwhm_um"], "srf": None})
-        files.append((V.string(V.need(b, "file", file=F, where=f"bands[{k}]."), file=F, field=f"bands[{k}].file"),
-                      V.number(b.get("band", 1), V.Num(1, None, integer=True), file=F, field=f"bands[{k}].band")))
+    specs, vals, files = _layout_bands(doc, F)
     direct = [v["direct_w_m2_um"] for v in vals]
     sky = [v["sky_w_m2_um"] for v in vals]
     T = [v["transmittance"] for v in vals]
     Lp = [v["path_radiance_w_m2_sr_um"] for v in vals]
     bands = to_bandset(specs)
-    sun = V.obj(V.need(doc, "sun", file=F), file=F, field="sun", keys=("azimuth_deg", "elevation_deg"))
-    view = V.obj(V.need(doc, "view", file=F), file=F, field="view", keys=("zenith_deg", "azimuth_deg"))
-    az = math.radians(V.number(V.need(sun, "azimuth_deg", file=F, where="sun."), V.AZIMUTH, file=F,
-                               field="sun.azimuth_deg"))
-    el = math.radians(V.number(V.need(sun, "elevation_deg", file=F, where="sun."), V.SUN_ELEVATION, file=F,
-                               field="sun.elevation_deg"))
-    vz = math.radians(V.number(V.need(view, "zenith_deg", file=F, where="view."), V.VIEW_ZENITH, file=F,
-                               field="view.zenith_deg"))
-    vaz = math.radians(V.number(V.need(view, "azimuth_deg", file=F, where="view."), V.AZIMUTH, file=F,
-                                field="view.azimuth_deg"))
+    az, el, vz, vaz = _layout_sun_view(doc, F)
     h_fn = V.h_function(doc.get("h_function", "exact"), file=F, field="h_function")
     noise = V.layout_noise(doc.get("noise"), bands, direct, file=F)
 
-    dem = read_dem(file_of(dem_name, "dem"))
+    dem = read_dem(_layout_file(path, dem_name, "dem"))
     if dem.geographic:
         raise SSMCInputError("the generic layout needs a projected DEM (metres)", file=path, field="dem")
     planes, resampled = [], {}
     for k, (rel, band) in enumerate(files):
         w = f"bands[{k}]."
-        f = file_of(rel, f"{w}file")
+        f = _layout_file(path, rel, f"{w}file")
         arr, geo = read_geotiff(f, band=band - 1)
         # on another grid or CRS: bilinear onto the DEM grid (through PROJ), said in meta
         arr, rinfo = resample_to_dem(arr, geo, dem, file=f, field=f"{w}file")
@@ -266,3 +285,54 @@ def read_generic(path) -> Image:
                  meta={"format": GENERIC_FORMAT, "dem": str(dem.source), "geometry": {"to_sun": to_sun.tolist(),
                                                                                   "to_view": to_view.tolist()},
                        **({"bands_resampled": resampled} if resampled else {})})
+
+
+def _layout_file(path, rel, field):
+    """A raster the layout names (relative to the layout's folder): an existing regular file."""
+    from pathlib import Path
+
+    from .textread import check_regular_file
+    p = Path(rel)
+    p = p if p.is_absolute() else path.parent / p
+    if not p.exists():
+        raise SSMCInputError(f"file not found: {p}", file=path, field=field)
+    try:
+        check_regular_file(p, what="raster")
+    except SSMCInputError as exc:
+        raise SSMCInputError(f"{p}: {exc.message}", file=path, field=field) from None
+    return p
+
+
+def _layout_bands(doc, F):
+    """The layout's bands: -> (band specs for core.sensor.to_bandset, checked values per band,
+    (file, 1-based band) per band)."""
+    from . import classify_inputs as V
+    bands_doc = V.array(V.need(doc, "bands", file=F), file=F, field="bands")
+    if not bands_doc:
+        raise SSMCInputError("no bands", file=F, field="bands")
+    specs, vals, files, seen = [], [], [], {}
+    for k, b in enumerate(bands_doc):
+        V.obj(b, file=F, field=f"bands[{k}]", keys=V.LAYOUT_BAND_KEYS)
+        name = V.band_name(V.need(b, "name", file=F, where=f"bands[{k}]."), k, file=F, seen=seen)
+        v = V.band_values(b, k, file=F)
+        vals.append(v)
+        specs.append({"name": name, "center_um": v["center_um"], "fwhm_um": v["fwhm_um"], "srf": None})
+        files.append((V.string(V.need(b, "file", file=F, where=f"bands[{k}]."), file=F, field=f"bands[{k}].file"),
+                      V.number(b.get("band", 1), V.Num(1, None, integer=True), file=F, field=f"bands[{k}].band")))
+    return specs, vals, files
+
+
+def _layout_sun_view(doc, F):
+    """The sun's azimuth and elevation and the view's zenith and azimuth, RADIANS (the file: deg)."""
+    from . import classify_inputs as V
+    sun = V.obj(V.need(doc, "sun", file=F), file=F, field="sun", keys=("azimuth_deg", "elevation_deg"))
+    view = V.obj(V.need(doc, "view", file=F), file=F, field="view", keys=("zenith_deg", "azimuth_deg"))
+    az = math.radians(V.number(V.need(sun, "azimuth_deg", file=F, where="sun."), V.AZIMUTH, file=F,
+                               field="sun.azimuth_deg"))
+    el = math.radians(V.number(V.need(sun, "elevation_deg", file=F, where="sun."), V.SUN_ELEVATION, file=F,
+                               field="sun.elevation_deg"))
+    vz = math.radians(V.number(V.need(view, "zenith_deg", file=F, where="view."), V.VIEW_ZENITH, file=F,
+                               field="view.zenith_deg"))
+    vaz = math.radians(V.number(V.need(view, "azimuth_deg", file=F, where="view."), V.AZIMUTH, file=F,
+                                field="view.azimuth_deg"))
+    return az, el, vz, vaz

@@ -454,6 +454,40 @@ def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=No
             "tile_px": tile, "compression": f"deflate (level {DEFLATE_LEVEL}, {'libdeflate' if _deflate else 'zlib'})", "interleave": "band"}
 
 
+def write_tiff_streamed(path, levels, *, dtype, samples: int | None = None, tile: int = TILE,
+                        extratags=(), description=None, bigtiff: bool | None = None) -> None:
+    """The one streamed tiled-TIFF writer (tifffile; for images over the in-memory limit, which
+    `write_cog` holds whole): 256 x 256 tiles (`tile`), DEFLATE (zlib), photometric minisblack,
+    no tifffile metadata, written one tile at a time from generators, so memory is what the
+    generators hold.
+
+    levels: [((h, w), tiles), ...]: the full resolution first, with `extratags` (tifffile's
+    (code, type, count, value, writeonce) tuples: georeference, GDAL_NODATA) and `description`,
+    then each reduced-resolution level as a following IFD with NewSubfileType 1 (GDAL's internal
+    overviews); `tiles` yields (tile, tile) or, with `samples`, (tile, tile, samples) arrays of
+    `dtype` in row-major tile order, padded at the right and bottom edges. samples: None for one
+    band (shape (h, w)), else that many bands per pixel (PlanarConfiguration 1, contiguous).
+    bigtiff: None: BigTIFF when the full resolution holds more than 2^31 bytes uncompressed.
+    Used by core.scaleout (the mosaic GeoTIFF) and core.scaleclassify (the tiled classify maps)."""
+    import tifffile
+    dt = np.dtype(dtype)
+    (h0, w0), _ = levels[0]
+    if bigtiff is None:
+        bigtiff = h0 * w0 * (samples or 1) * dt.itemsize > 2 ** 31
+    kw = dict(dtype=dt, tile=(tile, tile), compression="zlib", photometric="minisblack", metadata=None)
+    if samples is not None:
+        kw["planarconfig"] = "contig"
+
+    def shape(hw):
+        return tuple(hw) if samples is None else (hw[0], hw[1], samples)
+    with tifffile.TiffWriter(path, bigtiff=bigtiff) as tw:
+        for k, (hw, tiles) in enumerate(levels):
+            if k == 0:
+                tw.write(tiles, shape=shape(hw), extratags=list(extratags), description=description, **kw)
+            else:
+                tw.write(tiles, shape=shape(hw), subfiletype=1, **kw)
+
+
 def _compressed(tiles, pool, batch: int = 64):
     """Compressed tiles in order; with a thread pool, `batch` tiles at a time (the memory held is
     that many tiles, not the image)."""

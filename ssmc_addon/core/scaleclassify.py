@@ -13,7 +13,7 @@ classifier's bounded chunk temporaries (core.classify.CHUNK_ELEMENTS).
 Each finished block is saved by the driver as `DIR/classify-tiles/<key>.npy` (atomic; `key` =
 SHA-256 of the block's input pixels, the candidates, the noise model and the groups: content, not
 position), so a re-run skips finished blocks and a killed run never leaves a block that counts as
-done; the outputs are then streamed from those files 256 x 256 px at a time (`write_tiff_streamed`)
+done; the outputs are then streamed from those files 256 x 256 px at a time (`write_channel_streamed`)
 and published in one set (core.atomic.output_run) by the command.
 
 The image itself is read whole by the driver (an EXR has no windowed reads here); the distributed
@@ -219,10 +219,11 @@ def load_channel(tiles_dir, keys, rows, cols, channel, r0, r1, c0, c1, dtype, fi
     return out
 
 
-def write_tiff_streamed(path, shape, tiles_dir, keys, rows, cols, channel, *, dtype, nodata, description):
+def write_channel_streamed(path, shape, tiles_dir, keys, rows, cols, channel, *, dtype, nodata, description):
     """One channel as a tiled (256 x 256), deflate-compressed TIFF on the image's pixel grid (GDAL_NODATA
-    tag), written one 256 x 256 segment at a time from the block files: memory one segment."""
-    import tifffile
+    tag), written one 256 x 256 segment at a time from the block files: memory one segment
+    (core.cog.write_tiff_streamed)."""
+    from .cog import write_tiff_streamed
     H, W = shape
     T = SEGMENT
     fill = np.nan if np.issubdtype(dtype, np.floating) else nodata
@@ -236,5 +237,6 @@ def write_tiff_streamed(path, shape, tiles_dir, keys, rows, cols, channel, *, dt
                                                        dtype, fill)
                 yield seg
     tags = [(42113, "s", 0, str(nodata), True)]        # GDAL_NODATA
-    tifffile.imwrite(path, segments(), shape=(H, W), dtype=dtype, tile=(T, T), compression="zlib",
-                     photometric="minisblack", metadata=None, extratags=tags, description=description)
+    # bigtiff=False: what tifffile.imwrite chose for a compressed stream (before issue #26's one writer)
+    write_tiff_streamed(path, [((H, W), segments())], dtype=dtype, tile=T, extratags=tags,
+                        description=description, bigtiff=False)

@@ -945,8 +945,8 @@ def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, bands=Non
     overviews), each computed from the level above one 256-row band at a time. The levels below full
     resolution are spilled to float32 memory maps in `workdir` (a folder of this run, removed with
     it; 1/3 of the image's bytes in all) as the full resolution streams past: memory is bounded by
-    the bands and the tile rows, not the image."""
-    import tifffile
+    the bands and the tile rows, not the image. Written by core.cog.write_tiff_streamed."""
+    from .cog import write_tiff_streamed
     W, H = plan.image_px
     nb = len(band_names)
     T = GEOTIFF_TILE
@@ -1004,13 +1004,9 @@ def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, bands=Non
                 maps[k][q0:q1] = m[:q1 - q0, :maps[k].shape[1]]
             yield from tiles_of(band, src.shape[1])
     tags, desc = _geotiff_georef(plan, band_names, bands)
-    kw = dict(dtype=np.float32, tile=(T, T), compression="zlib", photometric="minisblack",
-              planarconfig="contig", metadata=None)
     try:
-        with tifffile.TiffWriter(path, bigtiff=H * W * nb * 4 > 2 ** 31) as tw:
-            tw.write(level0(), shape=(H, W, nb), extratags=tags, description=desc, **kw)
-            for k, sh in enumerate(shapes, start=1):
-                tw.write(level(k), shape=(sh[0], sh[1], nb), subfiletype=1, **kw)
+        write_tiff_streamed(path, [((H, W), level0())] + [(sh, level(k)) for k, sh in enumerate(shapes, start=1)],
+                            dtype=np.float32, samples=nb, tile=T, extratags=tags, description=desc)
     finally:
         names = [m.filename for m in maps]
         maps.clear()

@@ -89,8 +89,8 @@ def test_block_keys_follow_content_and_tiff_streams(tmp_path):
             assert SC.block_done(tmp_path, k1[i][j], (h, w)) and not SC.block_done(tmp_path, k1[i][j], (h, w + 1))
     assert not list(tmp_path.glob(".*"))                   # no temporaries left
     import tifffile
-    SC.write_tiff_streamed(tmp_path / "c.tif", img.shape, tmp_path, k1, rows, cols, "label.hapke",
-                           dtype=np.int32, nodata=C.NODATA, description="{}")
+    SC.write_channel_streamed(tmp_path / "c.tif", img.shape, tmp_path, k1, rows, cols, "label.hapke",
+                              dtype=np.int32, nodata=C.NODATA, description="{}")
     t = tifffile.imread(tmp_path / "c.tif")
     assert t.dtype == np.int32 and np.array_equal(t, np.where(np.isfinite(full[..., 0]), full[..., 0], -1))
     assert t[0, 0] == C.NODATA
