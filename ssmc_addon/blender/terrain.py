@@ -459,16 +459,7 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
         times["link"] = time.perf_counter() - t
         _progress(progress, 1.0, "done")
     except BaseException:
-        if obj is not None:
-            bpy.data.objects.remove(obj)
-        if mesh is not None:
-            bpy.data.meshes.remove(mesh)
-        for m in created_mats:
-            try:
-                bpy.data.materials.remove(m)
-            except ReferenceError:
-                pass
-        bpy.context.view_layer.update()
+        _remove_made(obj, mesh, created_mats)
         raise
     times["total"] = time.perf_counter() - t_start
     if stats is not None:
@@ -476,6 +467,21 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
         stats.update({"vertices": int(len(mesh.vertices)), "faces": int(nf), "decimation": list(k),
                       "shape": [ny, nx], "method": method})
     return obj
+
+
+def _remove_made(obj, mesh, created_mats):
+    """What build_terrain made before a failure (object, mesh, new materials), removed again."""
+    import bpy
+    if obj is not None:
+        bpy.data.objects.remove(obj)
+    if mesh is not None:
+        bpy.data.meshes.remove(mesh)
+    for m in created_mats:
+        try:
+            bpy.data.materials.remove(m)
+        except ReferenceError:
+            pass
+    bpy.context.view_layer.update()
 
 
 def _checked_inputs(dem, classmap, name, method, known_codes):
