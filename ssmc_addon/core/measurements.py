@@ -390,7 +390,7 @@ def _check_value(v, *, src, lineno, col, what="value"):
 
 
 #: Largest reflectance factor (REFF, unitless) a measurement may hold. The model's REFF grows like
-#: 1/mu0 towards grazing: within the fit's parameter ranges (core.fitting.DEFAULT_BOUNDS: s <= 50
+#: 1/mu0 towards grazing: within the fit's parameter ranges (core.fit_model.DEFAULT_BOUNDS: s <= 50
 #: normalised, n <= 3) it reaches 3.1e8 at i = e = 89.99 deg in the mirror geometry (measured with
 #: hapke.evaluate), so 1e12 refuses no value a surface can give at a measurable angle, while a
 #: value like 1e308 (a unit or file error) would overflow the fit's sums of squares.

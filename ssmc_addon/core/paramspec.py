@@ -8,7 +8,7 @@ this table instead of spelling them again:
 - `core.params.HapkeParams`: field defaults, bounds, choices, `from_dict` keys and aliases;
 - `core.library_schema`: `BOUNDS`, `PHASES`, `SPECULAR_NORMS`, `SPECULAR_MASKINGS`, `PARAM_KEYS`,
   `VALUED`, `SPECTRAL_OK`, which parameters belong to which phase function;
-- `core.fitting`: `DEFAULT_BOUNDS`, `START_RANGES`, `PARAM_UNITS`, `PHASES` and the list of free
+- `core.fit_model`: `DEFAULT_BOUNDS`, `START_RANGES`, `PARAM_UNITS`, `PHASES` and the list of free
   parameters (`_layout`);
 - `core.shaderparams`: per-band or scalar inputs, the phase-function flag (the shading program
   `nodes/groups/hapke_shepard.ssmc` declares the inputs named by `shader_input`; a test checks
