@@ -1,5 +1,4 @@
 """The core must import and run without bpy (brief: a bpy-free core)."""
-import pkgutil
 import subprocess
 import sys
 from pathlib import Path
@@ -8,8 +7,13 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_every_core_module_imports_with_bpy_blocked():
-    import ssmc_addon.core as core
-    names = [m.name for m in pkgutil.iter_modules(core.__path__)]
+    # every module and package, those in the core's subpackages too (pkgutil.iter_modules would
+    # list a subpackage, not its modules)
+    core = ROOT / "ssmc_addon" / "core"
+    names = sorted(".".join(p.relative_to(core).with_suffix("").parts[:-1] if p.stem == "__init__"
+                            else p.relative_to(core).with_suffix("").parts)
+                   for p in core.rglob("*.py") if p.parent != core or p.stem != "__init__")
+    assert len(names) > 40, names
     code = (
         "import sys; sys.modules['bpy'] = None\n"  # any 'import bpy' now raises ImportError
         "import importlib\n"

@@ -13,11 +13,15 @@ DOC = (ROOT / "docs" / "architecture.md").read_text()
 
 
 def _modules(area: str) -> list[str]:
-    return sorted(p.stem for p in (PKG / area).glob("*.py") if p.stem != "__init__")
+    """The modules of an area, dotted below it ("hapke", or "physics.hapke" in a subpackage)."""
+    return sorted(".".join(p.relative_to(PKG / area).with_suffix("").parts)
+                  for p in (PKG / area).rglob("*.py") if p.stem != "__init__")
 
 
 def test_every_core_module_is_in_the_architecture_doc():
-    missing = [m for m in _modules("core") if not re.search(rf"`core\.{m}\b", DOC)]
+    """Described in "## Core modules" (the generated "Core layout" table only lists names)."""
+    section = DOC[DOC.index("## Core modules"):DOC.index("## Blender layer")]
+    missing = [m for m in _modules("core") if not re.search(rf"`core\.{re.escape(m)}\b", section)]
     assert not missing, f"docs/architecture.md does not describe core modules: {missing}"
 
 
