@@ -113,7 +113,7 @@ CORE = "ssmc_addon/core"
 SELF = ("tools/regroup_core.py", "tests/core/test_structure_regroup.py")
 SKIP_PREFIXES = ("requirements/",)
 TEXT_SUFFIXES = {".py", ".md", ".toml", ".json", ".txt", ".ini", ".cfg", ".sh", ".yml", ".yaml",
-                 ".rst", ".osl"}
+                 ".rst", ".osl", ".ssmc", ".csv"}
 MAX_FILE_BYTES = 8 << 20
 WIDTH = 110
 DOC = "docs/architecture.md"
@@ -279,7 +279,7 @@ def rewrite_import_from(ed: Edits, node: ast.ImportFrom, groups: list[tuple[str,
         end = ed.line_start(node.end_lineno + 1)
         comments = comments_in(ed.text[start:end])
         if comment_filter:
-            comments = [c for c in comments if comment_filter(c)]
+            comments = [c for c in map(comment_filter, comments) if c]
         comment = " ".join(comments)
         body = "\n".join(render_from(m, n, indent, comment) for m, n in stmts_mods)
         newline = "\n" if ed.text[start:end].endswith("\n") else ""
@@ -287,6 +287,18 @@ def rewrite_import_from(ed: Edits, node: ast.ImportFrom, groups: list[tuple[str,
     else:
         body = "; ".join(f"from {m} import {', '.join(n)}" for m, n in stmts_mods) or "pass"
         ed.add(seg_start, seg_end, body)
+
+
+def unshim_comment(c: str) -> str:
+    """A comment of an import whose names are all used now: no F401 waiver, no "re-exported" note."""
+    c = re.sub(r"\s*\([^)]*re-export[^)]*\)", "", c)
+    c = re.sub(r";?\s*re-exported\b[^#]*$", "", c)
+    m = re.search(r"noqa:\s*([A-Z0-9]+(?:\s*,\s*[A-Z0-9]+)*)", c)
+    if m:
+        codes = [x.strip() for x in m.group(1).split(",") if x.strip() and x.strip() != "F401"]
+        c = c[:m.start()] + (f"noqa: {','.join(codes)}" if codes else "") + c[m.end():]
+    c = re.sub(r"#\s*$", "", c.rstrip()).rstrip()
+    return "# " + c.lstrip("# ").strip() if c.strip("# ") else ""
 
 
 def group(pairs: list[tuple[str, str]]) -> list[tuple[str, list[str]]]:
@@ -428,10 +440,22 @@ def rewrite_text_references(tree: Tree, renames: dict[str, str]):
         (re.compile(rf"(ssmc_addon/core/)({alt_p})(\.py)\b"), lambda m: m.group(1) + dotted[m.group(2)] + m.group(3)),
         (re.compile(rf"(?<![\w./-])(core/)({alt_p})(\.py)\b"), lambda m: m.group(1) + dotted[m.group(2)] + m.group(3)),
     ]
+    # `from ssmc_addon.core import a, b` written in text (code in a string, a doc): by new parent
+    moved = {o: n for o, n in rel.items() if "." not in o}
+
+    def from_core(m):
+        prefix, names = m.group(1), [x.strip() for x in m.group(2).split(",")]
+        pairs = []
+        for n in names:
+            mod = n.split(" as ")[0].strip()
+            pairs.append((f"core.{moved[mod].rsplit('.', 1)[0]}" if mod in moved else "core", n))
+        return "; ".join(f"from {prefix}{b} import {', '.join(ns)}" for b, ns in group(pairs))
+
+    from_rx = re.compile(r"from (ssmc_addon\.|\.\.+)core import (\w+(?: as \w+)?(?:, *\w+(?: as \w+)?)*)")
     for path, text in tree.text.items():
         if not tree.editable(path) or "core" not in text:
             continue
-        new = text
+        new = from_rx.sub(from_core, text) if path.endswith(".py") or "from " in text else text
         for rx, rep in subs:
             new = rx.sub(rep, new)
         tree.text[path] = new
@@ -548,21 +572,27 @@ def remove_shims(tree: Tree) -> list[str]:
             m, n = bindings[m][n]
         return m, n
 
+    # only files that name a module with bindings can take a name from it
+    lasts = {m.rsplit(".", 1)[1] for m, b in bindings.items() if b}
+    word = re.compile(r"\b(" + "|".join(sorted(map(re.escape, lasts))) + r")\b") if lasts else None
+    parsed = {p: t for p, t in parsed.items() if word and word.search(tree.text[p])}
     scopes = {p: FileScopes(parsed[p], pkg_of[p], paths) for p in parsed}
     # names patched through M (setattr(M, "name", ...), "ssmc_addon....M.name" strings): M's own
     # binding is what the patch changes, so neither the callers nor M's import are touched
     kept: dict[str, set[str]] = {m: set() for m in bindings}
     for p, mod in parsed.items():
+        if "setattr" not in tree.text[p]:
+            continue
         for node in ast.walk(mod):
             if _is_setattr(node):
                 m = scopes[p].module_of(node.args[0].id, node)
                 if m in bindings and node.args[1].value in bindings[m]:
                     kept[m].add(node.args[1].value)
-    alltext = "\n".join(tree.text.values())
+    strings = set()
+    for t in tree.text.values():
+        strings.update(re.findall(r"['\"](ssmc_addon\.[\w.]+)['\"]", t))
     for m, b in bindings.items():
-        for n in b:
-            if re.search(rf"['\"]{re.escape(m)}\.{re.escape(n)}['\"]", alltext):
-                kept[m].add(n)
+        kept[m].update(n for n in b if f"{m}.{n}" in strings)
 
     def shim(m, n):
         return m in bindings and n in bindings[m] and n not in kept[m]
@@ -606,7 +636,8 @@ def remove_shims(tree: Tree) -> list[str]:
             s, orig = origin(m, node.attr)
             taken[m].add(node.attr)
             # a name that already means S here, else a new import right after the alias's own
-            mine = [n for n, lst in sc.aliases.items() for c in lst if c[1] == s and sc.binding(n, node) is c]
+            mine = [n for n, lst in sc.aliases.items() if any(c[1] == s for c in lst)
+                    and (sc.binding(n, node) or (None, None))[1] == s]
             if mine:
                 new = mine[0]
             else:
@@ -652,16 +683,20 @@ def remove_shims(tree: Tree) -> list[str]:
             continue
         ed = Edits(tree.text[p])
         for node in mod.body:
-            if isinstance(node, ast.ImportFrom) and any((a.asname or a.name) in drop for a in node.names):
-                base = resolve(package_of(p), node)
+            if isinstance(node, ast.ImportFrom):
+                names = [a.asname or a.name for a in node.names]
                 rest = [a for a in node.names if (a.asname or a.name) not in drop]
                 all_used = all((a.asname or a.name) in used for a in rest)
+                seg = "".join(ed.lines[node.lineno - 1:node.end_lineno])
+                stale = all_used and set(names) & set(b) and ("F401" in seg or "re-export" in seg)
+                if not (set(names) & drop or stale):
+                    continue
+                base = resolve(package_of(p), node)
                 rewrite_import_from(ed, node, [(base, [alias_text(a) for a in rest])] if rest else [],
                                     package_of(p) if node.level else None,
-                                    comment_filter=(lambda c: "noqa: F401" not in c) if all_used else None)
+                                    comment_filter=unshim_comment if all_used else None)
                 report.append(f"{p}:{node.lineno}: dropped re-exports "
-                              + ", ".join(sorted((a.asname or a.name) for a in node.names
-                                                 if (a.asname or a.name) in drop)))
+                              + (", ".join(sorted(set(names) & drop)) or "none (a stale F401 waiver)"))
             elif (isinstance(node, ast.Assign) and len(node.targets) == 1
                   and isinstance(node.targets[0], ast.Name) and node.targets[0].id == "__all__"
                   and isinstance(node.value, (ast.List, ast.Tuple))):
@@ -681,6 +716,40 @@ def remove_shims(tree: Tree) -> list[str]:
                     report.append(f"{p}:{node.lineno}: __all__ less " + ", ".join(gone))
         tree.text[p] = ed.apply()
     return report
+
+
+#: sentences that said a shim re-exports names (module name or file, regex, replacement): true
+#: before this script, false after it; a pattern not found (already edited) is skipped
+PROSE = [
+    ("dem", r"Every public name of those\s*\nthat callers used from here is re-exported \(`from "
+            r"ssmc_addon\.core\.terrain\.dem import read_png` keeps working\)\.",
+     "Callers import those\nnames from the modules that define them (no re-exports here)."),
+    ("renderplan", r"blender/render\.py re-exports\s*\nevery name here, so `from ssmc_addon\.blender\.render "
+                   r"import BandJob` keeps working\.",
+     "Callers import these\nnames from here (blender/render.py re-exports none of them)."),
+    ("geometry", r"blender\.scene_setup \(which re-exports them\) so", "blender.scene_setup so"),
+    ("library", r" \(Moved here from core\.terrain\.dem, which re-exports it\.\)", " (Moved here from core.terrain.dem.)"),
+    (DOC, r"moved from blender\.scene_setup, which re-exports them\)", "moved from blender.scene_setup)"),
+    (DOC, r" It re-exports the public names of the two modules\s*\n\s*below \(and `cached_library`\), so "
+          r"`from ssmc_addon\.core\.terrain\.dem import X` works for all of them\.",
+     " Callers import the names of the two modules\n  below (and `cached_library`) from them: no "
+     "re-exports."),
+    (DOC, r"\(moved from\s*\n(\s*)blender/render\.py, which re-exports it\)", r"(moved from\n\1blender/render.py)"),
+]
+
+
+def edit_prose(tree: Tree) -> list[str]:
+    where = {PurePosixPath(p).stem: p for p in tree.text
+             if p.startswith(CORE + "/") and p.endswith(".py")}
+    out = []
+    for name, rx, rep in PROSE:
+        path = where.get(name, name)
+        if path in tree.text and tree.editable(path):
+            new, n = re.subn(rx, rep, tree.text[path])
+            if n:
+                tree.text[path] = new
+                out.append(f"{path}: prose about a re-export rewritten ({n}x)")
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -727,6 +796,7 @@ def regroup(tree: Tree) -> list[str]:
     rewrite_moved_imports(tree, renames)
     rewrite_text_references(tree, renames)
     report = remove_shims(tree)
+    report += edit_prose(tree)
     write_layout(tree)
     return report
 
