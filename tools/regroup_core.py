@@ -45,6 +45,7 @@ import io
 import re
 import subprocess
 import sys
+import textwrap
 import tokenize
 from pathlib import Path, PurePosixPath
 
@@ -702,7 +703,12 @@ def remove_shims(tree: Tree) -> list[str]:
                   and isinstance(node.value, (ast.List, ast.Tuple))):
                 elts = [e for e in node.value.elts if isinstance(e, ast.Constant)]
                 gone = [e.value for e in elts if e.value in b and e.value not in kept[m]]
-                if gone:
+                keep = [e.value for e in elts if e.value not in gone]
+                one = "__all__ = [" + ", ".join(f'"{v}"' for v in keep) + "]"
+                if gone and len(one) <= WIDTH:
+                    ed.add(ed.line_start(node.lineno), ed.line_start(node.end_lineno + 1), one + "\n")
+                    report.append(f"{p}:{node.lineno}: __all__ less " + ", ".join(gone))
+                elif gone:
                     body, cur = ["__all__ = ["], "    "
                     for v in (e.value for e in elts if e.value not in gone):
                         tok = f'"{v}", '
@@ -757,13 +763,14 @@ def edit_prose(tree: Tree) -> list[str]:
 # --------------------------------------------------------------------------------------------
 def layout_section(tree: Tree) -> str:
     found = placement(tree)
-    lines = [BEGIN, "## Core layout",
-             "`ssmc_addon/core/` holds only `__init__.py` and these subpackages (each `__init__.py` a "
+    intro = ("`ssmc_addon/core/` holds only `__init__.py` and these subpackages (each `__init__.py` a "
              "docstring, no re-exports); a module is imported from its subpackage, "
-             "`from ssmc_addon.core.physics import hapke`, `from ..terrain.dem import read_dem`. "
-             "`tools/regroup_core.py` places every module (`MAPPING`) and writes this table; "
-             "tests/core/test_structure_regroup.py fails when a module is not placed or not where the "
-             "mapping says.", "",
+             "`from ssmc_addon.core.physics import hapke`, or inside the core `from ..terrain.dem "
+             "import read_dem`. `tools/regroup_core.py` places every module (its `MAPPING`) and "
+             "writes this table; tests/core/test_structure_regroup.py fails when a core module is "
+             "not placed, or the core is half regrouped.")
+    lines = [BEGIN, "## Core layout", textwrap.fill(intro, 100, break_on_hyphens=False,
+                                                    break_long_words=False), "",
              "| subpackage | area | modules |", "|---|---|---|"]
     for pkg, what in PACKAGES.items():
         mods = sorted(m for m in found if MAPPING[m] == pkg)
