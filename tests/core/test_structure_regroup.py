@@ -289,8 +289,12 @@ def test_this_repository_regrouped_in_a_copy(tmp_path):
             shutil.copy2(src, copy / rel)
     _commit_all(copy)
     assert not _dangling_imports(copy), "dangling imports before the regrouping"
+    regrouped = not [p for p in (copy / "ssmc_addon" / "core").glob("*.py") if p.name != "__init__.py"]
     r = _run(copy)
     assert r.returncode == 0, r.stderr
+    if regrouped:   # once applied, the repository is kept up to date (doc table, shims, names)
+        assert "0 modules moved, 0 subpackage __init__.py created, 0 files edited" in r.stdout, \
+            r.stdout[-3000:]
     core = copy / "ssmc_addon" / "core"
     assert not [p.name for p in core.glob("*.py") if p.name != "__init__.py"]
     found = rc.placement(rc.Tree(copy))
