@@ -341,9 +341,9 @@ def placement(tree: Tree) -> dict[str, str | None]:
 
 
 def init_text(pkg: str) -> str:
-    return (f'"""Core subpackage `{pkg}`: {PACKAGES[pkg]}.\n\n'
-            'Grouped by tools/regroup_core.py; the layout is in docs/architecture.md ("Core layout").\n'
-            '"""\n')
+    head = textwrap.fill(f'"""Core subpackage `{pkg}`: {PACKAGES[pkg]}.', 100, break_on_hyphens=False)
+    return (f'{head}\n\nGrouped by tools/regroup_core.py; the layout is in docs/architecture.md '
+            '("Core layout").\n"""\n')
 
 
 def plan_moves(tree: Tree) -> dict[str, str]:

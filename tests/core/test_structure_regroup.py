@@ -329,6 +329,6 @@ def test_this_repository_regrouped_in_a_copy(tmp_path):
     assert not undescribed, undescribed
     # idempotent
     _git(copy, "add", "-A")
-    _git(copy, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "applied")
+    _git(copy, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "applied")
     again = _run(copy, "--check")
     assert again.returncode == 0, again.stdout[-3000:]
