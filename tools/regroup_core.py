@@ -94,7 +94,7 @@ MAPPING = {
     # render
     "scene": "render", "renderplan": "render", "methodchoice": "render", "deferred": "render",
     "raster": "render", "bandkernel": "render", "accuracy": "render", "pareto": "render",
-    "failuremaps": "render",
+    "failuremaps": "render", "rendermethods": "render", "renderrun": "render",
     # shading
     "shaderexpr": "shading", "shaderparams": "shading", "shadertables": "shading",
     "shaderlut": "shading", "realtime": "shading", "rtrung": "shading", "realtime_rung": "shading",
