@@ -482,9 +482,12 @@ def versions(*, blender: bool = True) -> dict:
         v["openexr"] = OpenEXR.__version__
     except Exception:
         pass
+    # colour-science's version from its distribution metadata, not by importing it: `import colour`
+    # costs ~1.3-1.6 CPU-s (it imports matplotlib) and only the preview (core.outputs.preview_srgb)
+    # needs the package itself
     try:
-        import colour
-        v["colour_science"] = colour.__version__
+        from importlib.metadata import version
+        v["colour_science"] = version("colour-science")
     except Exception:
         pass
     return v
