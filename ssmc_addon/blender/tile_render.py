@@ -10,7 +10,8 @@ framing the tile's pixels of the whole image. It renders into a hidden attempt f
 finds the key already there, from a retry that won, removes itself): a partial tile never has the
 key's name. The process exits if its parent (the Dask worker) dies, so a killed worker leaves no
 render running. Exit 0 done, 2 bad input, 1 internal error. The last line on stdout is
-`SSMC_TILE_STATS {json}` (seconds, peak RSS).
+`SSMC_TILE_STATS {json}` (seconds, peak RSS, whether this attempt committed the tile). The committed
+folder holds `attempt.json` naming the attempt (spec["attempt_id"], core.scaleout.mark_attempt).
 """
 from __future__ import annotations
 
@@ -34,15 +35,16 @@ def _exit_with_parent(poll_s=0.5):
     threading.Thread(target=watch, daemon=True, name="ssmc-parent-watch").start()
 
 
-def render_tile(spec: dict, stream=None) -> Path:
+def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
+    """(the tile folder, whether this attempt committed it: False where another attempt had)."""
     from ..core.atomic import owner_tag
-    from ..core.scaleout import read_classmap_window, read_dem_window, tile_done
+    from ..core.scaleout import TILE_ATTEMPT_FILE, read_classmap_window, read_dem_window, tile_done
     from ..core.scene import load_scene
     stream = stream or sys.stderr
     tiles_dir = Path(spec["tiles_dir"])
     final = tiles_dir / spec["key"]
     if tile_done(tiles_dir, spec["key"]):
-        return final
+        return final, False
     ov = json.loads(json.dumps(spec.get("overrides") or {}))
     ov.setdefault("camera", {}).update({"resolution": list(spec["resolution"]), "gsd_m": spec["gsd_m"]})
     sc = load_scene(spec["scene"], overrides=ov)
@@ -64,15 +66,20 @@ def render_tile(spec: dict, stream=None) -> Path:
     attempt = tiles_dir / f".{spec['key']}.{owner_tag()}.tmp"
     try:
         render_scene_file(sc, attempt, prepared=prep, stream=stream, gis=False)   # the mosaic has them
+        # the attempt that made this folder (core.scaleout.tile_attempts: the mosaic uses exactly it)
+        (attempt / TILE_ATTEMPT_FILE).write_text(json.dumps({"attempt": spec.get("attempt_id")}) + "\n",
+                                                 encoding="utf-8")
+        committed = True
         try:
             os.rename(attempt, final)           # the tile's commit: complete or absent
         except OSError:
             if not tile_done(tiles_dir, spec["key"]):
                 raise
+            committed = False                   # another attempt committed the tile first
     finally:
         if attempt.exists():
             shutil.rmtree(attempt, ignore_errors=True)
-    return final
+    return final, committed
 
 
 def main(argv=None) -> int:
@@ -87,7 +94,7 @@ def main(argv=None) -> int:
     try:
         spec = json.loads(argv[0])
         with _private_tmp():
-            render_tile(spec)
+            _final, committed = render_tile(spec)
     except SSMCInputError as exc:
         print(f"ssmc tile: error: {exc}", file=sys.stderr)
         return 2
@@ -99,7 +106,7 @@ def main(argv=None) -> int:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss_mb = rss / 2**20 if sys.platform == "darwin" else rss / 1024.0
     print("SSMC_TILE_STATS " + json.dumps({"seconds": round(time.perf_counter() - t0, 3),
-                                           "peak_rss_mb": round(rss_mb, 1)}), flush=True)
+                                           "peak_rss_mb": round(rss_mb, 1), "committed": committed}), flush=True)
     return 0
 
 

@@ -472,24 +472,31 @@ def tile_done(tiles_dir, key) -> bool:
 
 def run_tile(spec: dict) -> dict:
     """The Dask task: render one tile in its own bpy subprocess (idempotent: a done tile returns at
-    once; a failed subprocess raises, so Dask retries it)."""
+    once; a failed subprocess raises, so Dask retries it). Each start is an attempt with its own id
+    (`mark_attempt`), told to the subprocess, which writes it into the tile folder it commits
+    (TILE_ATTEMPT_FILE); the attempt's outcome is recorded (`record_outcome`): "committed" (its
+    folder became the tile), "duplicate" (it succeeded, but another attempt had committed the tile
+    first) or "failed"."""
     t0 = time.perf_counter()
     if tile_done(spec["tiles_dir"], spec["key"]):
         return {"key": spec["key"], "skipped": True, "seconds": 0.0, "peak_rss_mb": None, "pid": os.getpid()}
-    mark_attempt(spec)
-    cmd = [sys.executable, "-m", "ssmc_addon.blender.tile_render", json.dumps(spec)]
+    aid = mark_attempt(spec)
+    cmd = [sys.executable, "-m", "ssmc_addon.blender.tile_render", json.dumps(dict(spec, attempt_id=aid))]
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if p.returncode != 0 or not tile_done(spec["tiles_dir"], spec["key"]):
+        record_outcome(spec, aid, "failed")
         tail = (p.stderr or p.stdout or "").strip().splitlines()[-3:]
         raise RuntimeError(f"tile {spec['name']} failed (exit {p.returncode}): {' | '.join(tail)}")
     stats = {}
     for line in p.stdout.splitlines():
         if line.startswith("SSMC_TILE_STATS "):
             stats = json.loads(line.split(" ", 1)[1])
-    return {"key": spec["key"], "skipped": False, "seconds": time.perf_counter() - t0,
+    record_outcome(spec, aid, "committed" if stats.get("committed") else "duplicate")
+    return {"key": spec["key"], "skipped": False, "seconds": time.perf_counter() - t0, "attempt": aid,
+            "committed": bool(stats.get("committed")),
             "peak_rss_mb": stats.get("peak_rss_mb"), "pid": os.getpid(), "host": platform.node()}
 
 
@@ -691,7 +698,7 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
             todo = [t for t in plan.tiles if t.key not in done0]
             log = ProgressLog(tiles_dir)
             prog = {"run": log.name, "earlier_runs": log.earlier, "total": len(plan.tiles), "done": len(done0),
-                    "skipped": len(done0), "failed_attempts": 0, "status": "running", "started_utc": _utc(),
+                    "skipped": len(done0), "failed_attempts": 0, "duplicate_successes": 0, "status": "running", "started_utc": _utc(),
                     "eta_s": None if todo else 0.0, "dashboard": client.dashboard_link, "tiles": {}}
             for k in done0:
                 prog["tiles"][k] = {"status": "done (earlier run)"}
@@ -709,9 +716,11 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
                 except Exception as exc:
                     for f in futs:
                         f.cancel()
-                    n_all = sum(count_attempts(attempts, t.key) for t in todo)
+                    rest = [t for t in todo if t.key not in prog["tiles"]]     # results not collected
+                    n_rest = sum(count_attempts(attempts, t.key) for t in rest)
                     prog.update(status="failed", failed_utc=_utc(), error=str(exc)[:500],
-                                failed_attempts=n_all - sum(1 for t in todo if tile_done(tiles_dir, t.key)))
+                                failed_attempts=prog["failed_attempts"] + n_rest
+                                - sum(1 for t in rest if tile_done(tiles_dir, t.key)))
                     log.write(prog)              # the history keeps the failed run and its attempts
                     raise RuntimeError(f"tile task {fut.key} failed after {TASK_RETRIES} retries: {exc}") from exc
                 n_new += 1
@@ -719,14 +728,18 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
                 el = time.perf_counter() - t_start
                 left = len(todo) - n_new
                 prog["eta_s"] = round(el / n_new * left, 1)
-                n_att = count_attempts(attempts, res["key"])
+                ta = tile_attempts(tiles_dir, attempts, res["key"])    # exactly one successful attempt used
                 prog["tiles"][res["key"]] = {"status": "done", "seconds": round(res["seconds"], 2),
                                              "peak_rss_mb": res["peak_rss_mb"], "worker_pid": res["pid"],
-                                             "attempts": n_att}
-                prog["failed_attempts"] += max(0, n_att - 1)
+                                             "attempts": ta["attempts"], "attempt_used": ta["used"],
+                                             "duplicate_successes": len(ta["duplicate"])}
+                prog["failed_attempts"] += len(ta["failed"])
+                prog["duplicate_successes"] += len(ta["duplicate"])
                 log.write(prog)
                 print(f"ssmc tiles: {prog['done']}/{prog['total']} done, ETA {prog['eta_s']:.0f} s"
-                      + (f", {prog['failed_attempts']} failed attempt(s) retried" if prog["failed_attempts"] else ""),
+                      + (f", {prog['failed_attempts']} failed attempt(s) retried" if prog["failed_attempts"] else "")
+                      + (f", {prog['duplicate_successes']} duplicate success(es) not used"
+                         if prog["duplicate_successes"] else ""),
                       file=stream, flush=True)
             if len({t.key for t in plan.tiles if tile_done(tiles_dir, t.key)}) != len(plan.tiles):
                 raise RuntimeError("not every tile is done after the job")
@@ -762,19 +775,71 @@ class ProgressLog:
         atomic_write_json(self.path, prog)
 
 
-def mark_attempt(spec: dict) -> None:
-    """One attempt of a tile's task starts: an empty file `<key>.<pid>.<ns>` in the job run's attempt
-    folder (spec["attempts_dir"]), made by this worker process; `count_attempts` counts them."""
+#: the file in a committed tile folder naming the attempt that made it ({"attempt": id})
+TILE_ATTEMPT_FILE = "attempt.json"
+#: outcomes of an attempt (`record_outcome`)
+OUTCOMES = ("committed", "duplicate", "failed")
+_ATTEMPT_RE = re.compile(r"(?P<key>.+)\.(?P<pid>\d+)\.(?P<ns>\d+)")
+
+
+def mark_attempt(spec: dict) -> str:
+    """One attempt of a tile's task starts: an empty file `<key>.<pid>.<ns>` (the attempt id) in the
+    job run's attempt folder (spec["attempts_dir"]), made by this worker process; returns the id.
+    `count_attempts` counts them, `tile_attempts` sorts them by outcome."""
+    aid = f"{spec['key']}.{os.getpid()}.{time.time_ns()}"
     d = spec.get("attempts_dir")
     if d:
-        with open(Path(d) / f"{spec['key']}.{os.getpid()}.{time.time_ns()}", "x"):
+        with open(Path(d) / aid, "x"):
+            pass
+    return aid
+
+
+def record_outcome(spec: dict, attempt_id: str, outcome: str) -> None:
+    """The attempt `attempt_id` ended with `outcome` (OUTCOMES): an empty file `<id>.<outcome>` next
+    to its start mark (a killed worker's attempt has none)."""
+    if outcome not in OUTCOMES:
+        raise ValueError(f"outcome {outcome!r} is not one of {OUTCOMES}")
+    d = spec.get("attempts_dir")
+    if d:
+        with open(Path(d) / f"{attempt_id}.{outcome}", "x"):
             pass
 
 
+def _attempt_ids(attempts_dir, key) -> list:
+    return sorted(p.name for p in Path(attempts_dir).iterdir()
+                  if (m := _ATTEMPT_RE.fullmatch(p.name)) and m["key"] == key)
+
+
 def count_attempts(attempts_dir, key) -> int:
-    """Attempts of the tile `key` started in this run (a killed worker's, a failed subprocess's and
-    the one that succeeded): attempts - 1 of a done tile failed."""
-    return sum(1 for p in Path(attempts_dir).iterdir() if p.name.startswith(key + "."))
+    """Attempts of the tile `key` started in this run (a killed worker's, a failed subprocess's, a
+    duplicate success's and the one that committed the tile)."""
+    return len(_attempt_ids(attempts_dir, key))
+
+
+def tile_attempts(tiles_dir, attempts_dir, key) -> dict:
+    """This run's attempts of a tile done in this run, by outcome: the attempt whose folder is the
+    tile (`used`: its TILE_ATTEMPT_FILE, which must be one of this run's attempts, and the only one
+    recorded as committed), the `duplicate` successes (rendered the tile again after it was
+    committed: reported, not used, not failed) and the `failed` ones (a failed subprocess, or a start
+    with no outcome that is not the used one: a killed worker's). Raises RuntimeError where the
+    mosaic could not use exactly one successful attempt of this run."""
+    ids = _attempt_ids(attempts_dir, key)
+    d = Path(attempts_dir)
+    by = {o: [a for a in ids if (d / f"{a}.{o}").exists()] for o in OUTCOMES}
+    f = Path(tiles_dir) / key / TILE_ATTEMPT_FILE
+    try:
+        used = json.loads(f.read_text(encoding="utf-8"))["attempt"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise RuntimeError(f"tile {key}: {f} does not name the attempt that made it ({exc})") from exc
+    if used not in ids:
+        raise RuntimeError(f"tile {key}: its folder was made by attempt {used!r}, not one of this run's {ids}")
+    if len(by["committed"]) > 1 or (by["committed"] and by["committed"] != [used]):
+        raise RuntimeError(f"tile {key}: attempts {by['committed']} each recorded committing the tile "
+                           f"(its folder names {used!r})")
+    if used in by["failed"] or used in by["duplicate"]:
+        raise RuntimeError(f"tile {key}: attempt {used!r} made the tile folder but recorded another outcome")
+    failed = [a for a in ids if a != used and a not in by["duplicate"]]
+    return {"attempts": len(ids), "used": used, "duplicate": by["duplicate"], "failed": failed}
 
 
 def _utc():

@@ -96,7 +96,12 @@ def test_killed_worker_every_tile_once_and_rerun_skips(runs):
     # (issue #30 item 5: failed_attempts was always 0)
     assert prog["tiles"][runs["killed_key"]]["worker_pid"] != runs["killed"]
     assert prog["tiles"][runs["killed_key"]]["attempts"] >= 2 and prog["failed_attempts"] >= 1
-    assert prog["failed_attempts"] == sum(t["attempts"] - 1 for t in prog["tiles"].values())
+    assert prog["failed_attempts"] == sum(t["attempts"] - 1 - t["duplicate_successes"] for t in prog["tiles"].values())
+    # exactly one successful attempt per tile is used: the one its folder names, one of this run's
+    for k in keys:
+        used = json.loads((tiles / k / "attempt.json").read_text())["attempt"]
+        assert prog["tiles"][k]["attempt_used"] == used and used.startswith(k + ".")
+    assert prog["duplicate_successes"] == sum(t["duplicate_successes"] for t in prog["tiles"].values())
     # the re-run added its own progress file and left the first run's as it was (item 5: it was
     # overwritten)
     runs_now = progress_runs(runs["tiled"])
