@@ -295,12 +295,12 @@ _CPU_LAUNCH = ("import resource, runpy, sys, time\n"
 PIPELINE_TILE = 2048
 
 
-def _pipeline_scene(tmp, n, dem, noise):
-    """A 10-band (preset multispectral) nadir raster scene of n x n posts of 1 m: `dem` "low" (the
+def _pipeline_scene(tmp, n, dem, noise, preset="multispectral"):
+    """A 10-band (preset multispectral; `preset` hyperspectral: 224 bands) nadir raster scene of n x n posts of 1 m: `dem` "low" (the
     tests/scaleout_scene.py hills, 2.6 m relief) or "hills300" (tools/make_synthetic_scene.fractal_dem,
     300 m relief, seed 30, beta 3.6), sun 35 deg high (azimuth 150), [sensor.noise] on or off."""
     from ssmc_addon.core.rasters import write_geotiff
-    folder = tmp / f"p-{dem}-{n}-{int(noise)}"
+    folder = tmp / f"p-{dem}-{n}-{int(noise)}-{preset}"
     scene = make_scene(folder, n=n, tile=(256, 256), extra='method = "auto"\n')
     if dem == "hills300":
         import importlib.util
@@ -310,7 +310,7 @@ def _pipeline_scene(tmp, n, dem, noise):
         z = 100.0 + mod.fractal_dem(n, 300.0, 30, 3.6)
         write_geotiff(folder / "dem.tif", z.astype(np.float32), x_ul=500000.0, y_ul=4000000.0, sx=1.0, sy=1.0,
                       epsg=32616, tile=(256, 256), compression="zlib")
-    text = scene.read_text().replace('preset = "rgb"', 'preset = "multispectral"')
+    text = scene.read_text().replace('preset = "rgb"', f'preset = "{preset}"')
     text = text.replace("azimuth_deg = 80.0", "azimuth_deg = 150.0").replace("elevation_deg = 15.0",
                                                                           "elevation_deg = 35.0")
     if noise:
@@ -337,27 +337,31 @@ def _pipeline_run(scene, out, pythonpath):
             "far_field": info.get("far_field"), "method": meta["render"].get("method")}
 
 
-def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT):
-    """Part 7 (module doc): the best of `repeats` fresh `render` processes per case; CPU s per px."""
+def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispectral"):
+    """Part 7 (module doc): the best of `repeats` fresh `render` processes per case; CPU s per px.
+    preset "hyperspectral" (224 bands): the 300 m case without noise only."""
     cases = [("low", False), ("hills300", False), ("hills300", True)]
+    if preset != "multispectral":
+        cases = [("hills300", False)]
     rows = []
     for dem, noise in cases:
-        scene = _pipeline_scene(tmp, n, dem, noise)
+        scene = _pipeline_scene(tmp, n, dem, noise, preset)
         recs = [_pipeline_run(scene, tmp / f"o-{dem}-{int(noise)}-{k}", pythonpath) for k in range(repeats)]
         best = min(recs, key=lambda r: r["cpu_s"])
-        best.update(dem=dem, noise=noise, n=n, px=n * n, cpu_s_all=[r["cpu_s"] for r in recs],
+        best.update(dem=dem, noise=noise, n=n, preset=preset, px=n * n, cpu_s_all=[r["cpu_s"] for r in recs],
                     cpu_s_per_px=best["cpu_s"] / (n * n), px_per_cpu_s=round(n * n / best["cpu_s"]))
         rows.append(best)
-        print(f"pipeline {dem} noise {'on' if noise else 'off'} {n}x{n} px, 10 bands: CPU {best['cpu_s']} s "
+        print(f"pipeline {dem} noise {'on' if noise else 'off'} {n}x{n} px, {preset}: CPU {best['cpu_s']} s "
               f"(runs {best['cpu_s_all']}), wall {best['wall_s']} s, render core {best['core_seconds']} s, "
               f"{best['px_per_cpu_s']:,} px per CPU-s, peak RSS {best['peak_rss_mb']} MB", flush=True)
-    halo = rows[1]["halo_posts"] or 258           # the 300 m case: the near field + 2
+    halo = rows[-1]["halo_posts"] or 258           # the 300 m case: the near field + 2
     over = ((n + 2 * halo) / n) ** 2
     proj = {}
     for r in rows:
         key = f"{r['dem']}_noise_{'on' if r['noise'] else 'off'}"
-        proj[key] = {"core_hours_10_bands": round(1e10 * r["cpu_s_per_px"] / 3600, 1),
-                     "core_hours_10_bands_if_the_halo_were_rendered": round(1e10 * r["cpu_s_per_px"] * over / 3600, 1)}
+        nbs = "10_bands" if preset == "multispectral" else "224_bands"
+        proj[key] = {f"core_hours_{nbs}": round(1e10 * r["cpu_s_per_px"] / 3600, 1),
+                     f"core_hours_{nbs}_if_the_halo_were_rendered": round(1e10 * r["cpu_s_per_px"] * over / 3600, 1)}
     return {"tile_px": n, "rows": rows, "halo_posts": halo, "halo_overhead": round(over, 3),
             "projection_1e10_px": proj, "target_core_hours_10_bands": 10.0,
             "assumptions": [
@@ -377,12 +381,13 @@ def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT):
 
 
 def _pipeline_main(args, tmp):
-    res = pipeline(tmp, n=args.n if args.n != 160 else PIPELINE_TILE, repeats=args.repeats)
+    res = pipeline(tmp, n=args.n if args.n != 160 else PIPELINE_TILE, repeats=args.repeats, preset=args.preset)
     meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]), "platform": platform.platform(),
             "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
-    write_results(OUT / "bench_scaleout_pipeline.json", {"meta": meta, "results": res})
+    name = "bench_scaleout_pipeline.json" if args.preset == "multispectral" else f"bench_scaleout_pipeline_{args.preset}.json"
+    write_results(OUT / name, {"meta": meta, "results": res})
     print(json.dumps(res["projection_1e10_px"], indent=1))
-    print(f"wrote {OUT / 'bench_scaleout_pipeline.json'}")
+    print(f"wrote {OUT / name}")
     return 0
 
 
@@ -568,6 +573,9 @@ def main() -> int:
                          "pipeline: part 7, mountain: part 8, their own files")
     ap.add_argument("--repeats", type=int, default=2, help="pipeline: fresh processes per case (the best counts)")
     ap.add_argument("--quick", action="store_true", help="area: smaller sizes (a smoke run)")
+    ap.add_argument("--preset", choices=("multispectral", "hyperspectral"), default="multispectral",
+                    help="pipeline: the band preset (hyperspectral: 224 bands, the 300 m case only, its own "
+                         "results file)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="ssmc_bench_scaleout_"))
     if args.part in ("pipeline", "mountain"):
