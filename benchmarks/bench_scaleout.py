@@ -37,7 +37,8 @@ window, and a projection for 100 km x 100 km at 1 m.
    a fresh `render` process of n x n posts of 1 m (default 2048), 10 bands, on the low-relief test
    scene and on a 300 m relief fractal, noise off and on (MTF 0.3); the best of the repeats. Then the
    projection for 100 km x 100 km at 1 m in core-hours, with every tile's halo counted (assumptions
-   in the JSON).
+   in the JSON). `--preset hyperspectral`: 224 bands, the 300 m case only, in
+   benchmarks/results/bench_scaleout_pipeline_hyperspectral.json.
 8. (`--part mountain`, its own file benchmarks/results/bench_scaleout_mountain.json; issue #30) A
    mountain (1.65 km relief, 680 x 680 posts of 100 m) through the tiled Cycles path: 4 x 4 tiles on
    a LocalCluster of 2 workers, one SIGKILLed mid-tile, against the untiled deferred render, noise
