@@ -10,7 +10,7 @@ full, camera GSD 1 m on 0.5 m DEM posts, Voronoi class maps: mixed material edge
   backscatter relief 40 deg, sun 50 deg behind the sensor (phase angle ~10 deg), view 40 deg,
              codes 902 11 4 12 10
 Budgets 0.2, 0.05, 0.01, 0.002 (p99 relative error per band over the reference's interior pixels,
-core.pareto). Per scene:
+core.render.pareto). Per scene:
 - the reference: the deferred method, exact H, the DEM's own mesh, 64 point samples per pixel,
   float64 (and one at 256 samples, to show the 64-sample reference's own sampling error);
 - the fixed settings (oracle sweep): the deferred method with exact H on the DEM's mesh and 1x /
@@ -20,7 +20,7 @@ core.pareto). Per scene:
   its measured p99 per band, its estimate, CPU time, and the ratios to the oracle's and to the
   reference's time; where the time went (render.auto.seconds: Cycles, shading; the refinement's
   renders and the point samples they rendered) and the estimate per material.
-Chart (bench_accuracy.png): per fixed setting on the glint scene, the estimated p99 (core.accuracy
+Chart (bench_accuracy.png): per fixed setting on the glint scene, the estimated p99 (core.render.accuracy
 applied to that render: sampling from its own samples + mesh at the pixel centres) beside the
 measured one, against time; and the adaptive renders' estimated / measured p99 per budget.
 Time: CPU seconds of this process (time.process_time: Cycles' threads and the core), one run each
@@ -90,29 +90,31 @@ def _build(scene_path, target):
     import bpy
 
     from ssmc_addon.blender import render
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.render import renderplan
+    from ssmc_addon.core.render.scene import load_scene
     sc = load_scene(scene_path, overrides={"terrain": {"target_gsd_m": target}})
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
     t = time.process_time()
     ob, info = render.build(prep, bs)
     t = time.process_time() - t
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     return prep, bs, info, job, t
 
 
 def bench_scene(name, scene_path, chart_scene: bool):
     from ssmc_addon.blender import deferred as bd
     from ssmc_addon.blender import render
+    from ssmc_addon.core.render import renderplan as renderplan_mod
     from ssmc_addon.blender.adaptive import render_accuracy
-    from ssmc_addon.core import accuracy as A
-    from ssmc_addon.core.pareto import error_stats, pixel_classes
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.render import accuracy as A
+    from ssmc_addon.core.render.pareto import error_stats, pixel_classes
+    from ssmc_addon.core.render.scene import load_scene
     from ssmc_addon.errors import SSMCInputError
     q = io.StringIO()
     sc0 = load_scene(scene_path)
-    prep0 = render.prepare(sc0)
+    prep0 = renderplan_mod.prepare(sc0)
     px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
     gsd = float(prep0.gsd_m)
     # reference (timed: build + render)
@@ -153,7 +155,7 @@ def bench_scene(name, scene_path, chart_scene: bool):
         import bpy
         bpy.ops.wm.read_factory_settings(use_empty=True)
         sc = load_scene(scene_path, overrides={"render": {"accuracy": b}})
-        p = render.prepare(sc)
+        p = renderplan_mod.prepare(sc)
         t = time.process_time()
         w = time.perf_counter()
         try:
@@ -199,13 +201,13 @@ def bench_scene(name, scene_path, chart_scene: bool):
 
 
 def _estimates_per_fixed(scene_path, prep, bs, info, job, mesh, px, fixed):
-    """core.accuracy's estimate of each fixed setting on this mesh (untimed): sampling from the
+    """core.render.accuracy's estimate of each fixed setting on this mesh (untimed): sampling from the
     render's own samples, mesh from the pixel centres against the DEM's own mesh."""
     from ssmc_addon.blender import deferred as bd
     from ssmc_addon.blender import render
     from ssmc_addon.blender.adaptive import _Ctx
-    from ssmc_addon.core import accuracy as A
-    from ssmc_addon.core.pareto import pixel_classes
+    from ssmc_addon.core.render import accuracy as A
+    from ssmc_addon.core.render.pareto import pixel_classes
     q = io.StringIO()
     tools = render.adaptive_tools()
     ctx = _Ctx(prep, bs, job, info, 1, "float32", None, tools)
@@ -264,7 +266,7 @@ def chart(doc, path):
         ax.plot([r["cpu_s"]] * 2, [r["measured_p99_worst"], r["estimated_p99_worst"]], c="0.6", lw=0.8)
         ax.annotate(lab, (r["cpu_s"], r["estimated_p99_worst"]), fontsize=6, xytext=(3, 2), textcoords="offset points")
     ax.scatter([], [], c="C0", marker="o", label="measured p99 (vs 64-sample reference)")
-    ax.scatter([], [], c="C3", marker="^", label="estimated p99 (core.accuracy, from the render itself)")
+    ax.scatter([], [], c="C3", marker="^", label="estimated p99 (core.render.accuracy, from the render itself)")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("CPU seconds (mesh build + render)")
@@ -306,7 +308,7 @@ def main(argv=None):
     import bpy  # noqa: F401
 
     from make_heldout_scene import make_scene
-    from ssmc_addon.core.atomic import private_tempdir
+    from ssmc_addon.core.files.atomic import private_tempdir
     t0 = time.perf_counter()
     px = 48 if a.quick else 64
     cmd = "python benchmarks/bench_accuracy.py" + (" --quick" if a.quick else "")

@@ -3,14 +3,14 @@ the held-out scenes of bench_accuracy (issue #27, round 2: can it be tightened s
 
 For each named scene (bench_accuracy.scene_specs, seeds 2701-2705, 48 x 48 px): the DEM's own mesh,
 exact H, per-sample radiance at k = 2, 4, 16 (4, 16, 256 point samples per pixel, float64), the
-interior pixels (core.pareto.pixel_classes at 256 samples) and, per band:
+interior pixels (core.render.pareto.pixel_classes at 256 samples) and, per band:
 - the real p99 relative error of the 16-sample and the 4-sample pixel means against the 256-sample
   ones (a 16-sample mean's own error is that of its grid);
-- the estimate core.accuracy.sampling_quantile makes from the 16-sample standard errors (p99);
+- the estimate core.render.accuracy.sampling_quantile makes from the 16-sample standard errors (p99);
 - the same with a per-pixel rate extrapolated from the pixel's own samples (the spread of its four
   interleaved 2 x 2 sub-grid means against the spread of its samples: e16 ~ e4^2 / e1);
 - the p99 over pixels of the two-level bound |m4 - m16| / (4^a - 1) for an assumed rate n^-a:
-  a = 1/2 (Monte Carlo, what core.accuracy.two_level_bound uses), 3/4 (a grid across an edge),
+  a = 1/2 (Monte Carlo, what core.render.accuracy.two_level_bound uses), 3/4 (a grid across an edge),
   1 (a smooth integrand on a midpoint grid), and the fraction of pixels whose real error exceeds it.
 Nothing is written; the numbers are in docs/benchmarks.md section 4.
 
@@ -35,14 +35,15 @@ def main(names):
 
     from ssmc_addon.blender import adaptive as AD
     from ssmc_addon.blender import render
-    from ssmc_addon.core import accuracy as A
-    from ssmc_addon.core.pareto import pixel_classes
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.render import renderplan
+    from ssmc_addon.core.render import accuracy as A
+    from ssmc_addon.core.render.pareto import pixel_classes
+    from ssmc_addon.core.render.scene import load_scene
     specs = dict(B.scene_specs())
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
             path = make_scene(Path(tmp) / name, px=48, name=name, **specs[name])
-            pr = render.prepare(load_scene(path))
+            pr = renderplan.prepare(load_scene(path))
             px = min(abs(float(v)) for v in pr.dem.pixel_size_m)
             prep, bs, info, job, _ = B._build(path, px)
             tools = render.adaptive_tools()

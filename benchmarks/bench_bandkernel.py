@@ -1,4 +1,4 @@
-"""Band arithmetic throughput: core.bandkernel against core.hapke.evaluate, side by side, vs band count.
+"""Band arithmetic throughput: core.render.bandkernel against core.physics.hapke.evaluate, side by side, vs band count.
 
     python benchmarks/bench_bandkernel.py [--n 20000] [--bands 3 10 30 60 120 224] [--repeats 3]
 
@@ -40,12 +40,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core import bandkernel, hapke  # noqa: E402
-from ssmc_addon.core.atomic import atomic_write_bytes  # noqa: E402
-from ssmc_addon.core.geometry import angles_to_vectors, geometry_from_angles  # noqa: E402
-from ssmc_addon.core.illumination import BandIllumination  # noqa: E402
-from ssmc_addon.core.params import HapkeParams  # noqa: E402
-from ssmc_addon.core.spectral import BandSet  # noqa: E402
+from ssmc_addon.core.render import bandkernel  # noqa: E402
+from ssmc_addon.core.physics import hapke  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_bytes  # noqa: E402
+from ssmc_addon.core.physics.geometry import angles_to_vectors, geometry_from_angles  # noqa: E402
+from ssmc_addon.core.physics.illumination import BandIllumination  # noqa: E402
+from ssmc_addon.core.physics.params import HapkeParams  # noqa: E402
+from ssmc_addon.core.physics.spectral import BandSet  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
 

@@ -12,14 +12,14 @@ Gaussian hill, five SSMC codes) rendered noise-free (deferred, 1 sample per pixe
 sun/view geometries -- A the example's oblique view (sun az 135 el 40, view zenith 30 az 200), B a
 second oblique one (sun az 240 el 60, view zenith 20 az 45), N nadir (sun az 135 el 40, view
 zenith 0) -- for the rgb and the 10-band multispectral preset, with T = 0.88 and L_path = 8
-W m^-2 sr^-1 um^-1 in every band. Each render gets core.noise's shot
+W m^-2 sr^-1 um^-1 in every band. Each render gets core.sensing.noise's shot
 noise (model "snr", SNR at J/pi per band; the same function the render applies with
 [sensor.noise]) for every SNR and seed, and at --psf-snr with a Gaussian PSF of each --psf-mtf
-(MTF at Nyquist: mixed pixels at class and slope boundaries), then core.classify with every bundled library entry as a
+(MTF at Nyquist: mixed pixels at class and slope boundaries), then core.classification.classify with every bundled library entry as a
 candidate (16 codes), Hapke-aware, the Lambertian flat-ground baseline and the spectral angle
 mapper side by side; accuracy (group-lenient and strict) and kappa against the render's own code
 layer, over all pixels, flat nadir ones, sloped or oblique ones and the terrain slope classes. Confusable groups per case. View independence: A's and B's Hapke class maps on the
-DEM grid (core.classify.to_map), agreement over the cells both see, and each against the class
+DEM grid (core.classification.classify.to_map), agreement over the cells both see, and each against the class
 map.
 
 Speed and memory (core only): images made from the forward model at random geometries, 10 bands x
@@ -27,7 +27,7 @@ Speed and memory (core only): images made from the forward model at random geome
 tables), and the peak RSS of a subprocess that holds an N x N image (N in --memory-sizes) and its
 output rasters whole and classifies --memory-limit-px of its pixels (every chunk has the same
 size, so the working set peaks in the first: the full 4096 x 4096 run would take ~25 min here),
-with the image's own arrays reported apart from the working set (core.classify.CHUNK_ELEMENTS).
+with the image's own arrays reported apart from the working set (core.classification.classify.CHUNK_ELEMENTS).
 
 Tiled (issue #19 item 3, --dask-only): the speed image classified block by block on a Dask
 LocalCluster of 1 and of 2 workers (dask_speed): pixels/s side by side in one run.
@@ -70,7 +70,7 @@ ATM_T, ATM_LP = 0.88, 8.0
 
 def render(geom, preset, res, out):
     from ssmc_addon.cli.cmd_render import render_file
-    from ssmc_addon.core.sensor import preset_specs
+    from ssmc_addon.core.sensing.sensor import preset_specs
     nb = len(preset_specs(preset))
     ov = {"sun": dict(GEOMETRIES[geom]["sun"]), "camera": {**GEOMETRIES[geom]["camera"], "resolution": list(res)},
           "sensor": {"preset": preset, "dn": {"enabled": False}}, "render": {"samples": 1, "method": "deferred"},
@@ -80,11 +80,11 @@ def render(geom, preset, res, out):
 
 
 def accuracy(args, tmp):
-    from ssmc_addon.core import classify as C
-    from ssmc_addon.core import classify_read as R
-    from ssmc_addon.core import noise
-    from ssmc_addon.core.dem import read_classmap, read_dem
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.classification import classify as C
+    from ssmc_addon.core.classification import classify_read as R
+    from ssmc_addon.core.sensing import noise
+    from ssmc_addon.core.terrain.dem import read_classmap, read_dem
+    from ssmc_addon.core.materials.library import load_library
     lib = load_library()
     dem = read_dem(ROOT / "scenes" / "synthetic" / "dem.asc")
     cm = read_classmap(ROOT / "scenes" / "synthetic" / "classmap.asc", dem, known_codes=None)
@@ -157,14 +157,14 @@ def accuracy(args, tmp):
 
 
 def synthetic_image(npx_side, seed=0):
-    """A core.classify.Image of npx_side^2 pixels, 10 bands, random geometry, radiance of random codes."""
-    from ssmc_addon.core import classify as C
-    from ssmc_addon.core.library import load_library
-    from ssmc_addon.core.sensor import preset_specs, to_bandset
+    """A core.classification.classify.Image of npx_side^2 pixels, 10 bands, random geometry, radiance of random codes."""
+    from ssmc_addon.core.classification import classify as C
+    from ssmc_addon.core.materials.library import load_library
+    from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
     bands = to_bandset(preset_specs("multispectral"))
     nb, n = len(bands), (npx_side, npx_side)
     rng = np.random.default_rng(seed)
-    f4 = np.float32                     # as core.classify_read.read_render holds an EXR's layers
+    f4 = np.float32                     # as core.classification.classify_read.read_render holds an EXR's layers
     img = C.Image(radiance=np.zeros(n + (nb,), f4), incidence_deg=rng.uniform(5, 75, n).astype(f4),
                   emission_deg=rng.uniform(0, 60, n).astype(f4), azimuth_deg=rng.uniform(0, 180, n).astype(f4),
                   sun_visibility=np.ones(n, f4), sky_view=np.ones(n, f4),
@@ -181,7 +181,7 @@ def one_size(side, limit):
     """Subprocess body: a side x side image, classified over its first `limit` pixels (all when 0):
     JSON with seconds and peak RSS. Every chunk has the same size, so the working set's peak is
     reached in the first one; the image and output arrays are allocated whole either way."""
-    from ssmc_addon.core import classify as C
+    from ssmc_addon.core.classification import classify as C
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     img, cands = synthetic_image(side)
     npx = side * side if not limit else min(limit, side * side)
@@ -203,7 +203,7 @@ def one_size(side, limit):
 
 
 def speed(args):
-    from ssmc_addon.core import classify as C
+    from ssmc_addon.core.classification import classify as C
     side = int(round(args.speed_px ** 0.5))
     img, cands = synthetic_image(side)
     C.classify(img, cands, snr=100.0)           # warm-up: sky tables, imports
@@ -237,13 +237,13 @@ def memory(args):
 
 
 def dask_speed(args):
-    """Issue #19 item 3: pixels/s of the tiled classifier (core.scaleclassify.compute_blocks, Hapke
+    """Issue #19 item 3: pixels/s of the tiled classifier (core.scale.scaleclassify.compute_blocks, Hapke
     and baseline per block) on a LocalCluster of K worker processes (1 thread each), the same
     synthetic image cut into --dask-grid blocks; the cluster is started and warmed (imports, one
     block) before the clock starts; the runs alternate K (and the untiled in-process classifier,
     workers = 0 in the results) to share the machine's load fairly."""
-    from ssmc_addon.core import scaleclassify as SC
-    from ssmc_addon.core.scaleout import connect
+    from ssmc_addon.core.scale import scaleclassify as SC
+    from ssmc_addon.core.scale.scaleout import connect
     side = int(round(args.dask_px ** 0.5))
     img, cands = synthetic_image(side)
     g = args.dask_grid
@@ -251,7 +251,7 @@ def dask_speed(args):
     shared = SC.decide(img, cands, 100.0)
     packed = SC.pack(img)
     todo = [(i, j) for i in range(len(rows)) for j in range(len(cols))]
-    from ssmc_addon.core import classify as C
+    from ssmc_addon.core.classification import classify as C
     runs = []
     C.classify(img, cands, snr=100.0)                     # warm-up
     for rep in range(args.dask_repeats):
@@ -261,7 +261,7 @@ def dask_speed(args):
         dt = time.perf_counter() - t
         runs.append({"workers": 0, "repeat": rep, "pixels": side * side, "blocks": 1, "seconds": dt,
                      "pixels_per_second": side * side / dt})
-        print(f"untiled core.classify (hapke + lambert) in this process: {side}x{side} px: {dt:.2f} s, "
+        print(f"untiled core.classification.classify (hapke + lambert) in this process: {side}x{side} px: {dt:.2f} s, "
               f"{side * side / dt:,.0f} px/s", flush=True)
         for k in args.dask_workers:
             client, cluster = connect(None, k, stream=sys.stdout)

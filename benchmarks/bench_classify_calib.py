@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core import classify as C  # noqa: E402
+from ssmc_addon.core.classification import classify as C  # noqa: E402
 from tests.core import test_classify_calibration as T  # noqa: E402
 
 
@@ -84,8 +84,8 @@ def speed(side):
     """Pixels per second with and without mixtures (groups and priors decided before the clock),
     the EM priors' time, SAM: a side x side image of the forward model at random geometries (the
     speed image of tests.core.test_classify_core.make_image), 10 bands x 16 candidates, SNR 100."""
-    from ssmc_addon.core import noise
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.sensing import noise
+    from ssmc_addon.core.materials.library import load_library
     from tests.core.test_classify_core import fill, make_image
     img = make_image(n=(side, side), seed=3)
     cands, _ = C.candidates_from_library(load_library(), img.bands)
@@ -131,7 +131,7 @@ def cost(demo_exr, n_cands=(4, 8, 16), n_cands_scene=(4, 8, 16, 32)):
     (`./ssmc demo`; it has no noise model: --snr 100; n_cands), with the first n of the 16 library
     candidates (the pairs grow as n (n - 1) / 2); beyond 16 the library's entries again under codes
     20000 + code (same parameters: the memory and work of n candidates, not their accuracy)."""
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     lib = load_library()
     out = []
     cases = [("calibration scene 20251225", None)]
@@ -183,7 +183,7 @@ def main(argv=None):
         return
     for seed in args.seeds:
         img, frac, truth, majority = T.ridged_scene(seed)
-        from ssmc_addon.core.library import load_library
+        from ssmc_addon.core.materials.library import load_library
         cands, _ = C.candidates_from_library(load_library(), img.bands)
         tables = C._sky_tables(cands, img.h_function)
         m = C.predict_hapke(img, cands, np.arange(truth.size), tables)

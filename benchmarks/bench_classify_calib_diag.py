@@ -10,8 +10,8 @@ subsets both ways and the boundary pixels' one-sided bound, here at --alpha per 
         abundance cv pure] [--scenes 20251225 7310] [--noise-seeds 1100 2000 ...] [--snr 100 20]
         [--alpha 1e-3]
 
-Variants (none is in core.classify; they are the alternatives tried and left):
-- em: core.classify as it is (Laplace evidence, EM priors with one pixel of equal priors);
+Variants (none is in core.classification.classify; they are the alternatives tried and left):
+- em: core.classification.classify as it is (Laplace evidence, EM priors with one pixel of equal priors);
 - quadrature: the mixture evidence by Gauss-Legendre quadrature in a (QUAD_NODES nodes over
   +-QUAD_WINDOW sigma_a of the Laplace peak within each half, the noise variance at each node's
   mixture radiance; the Laplace value where the window misses a half);
@@ -38,9 +38,9 @@ sys.path.insert(0, str(ROOT))
 
 from benchlib import write_results  # noqa: E402  (results JSON with commit, command and machine)
 
-from ssmc_addon.core import classify as C  # noqa: E402
-from ssmc_addon.core import noise  # noqa: E402
-from ssmc_addon.core.library import load_library  # noqa: E402
+from ssmc_addon.core.classification import classify as C  # noqa: E402
+from ssmc_addon.core.sensing import noise  # noqa: E402
+from ssmc_addon.core.materials.library import load_library  # noqa: E402
 from tests.core import test_classify_calibration as T  # noqa: E402
 
 QUAD_NODES = 24

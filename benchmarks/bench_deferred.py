@@ -9,7 +9,7 @@ For each band count the whole `render` (prepare, build, Cycles, bands, finish: w
 only ratios measured side by side mean anything). The 10-band point is the demo's own
 multispectral preset; the other counts are Gaussian bands of 10 nm FWHM evenly spread over
 0.43-2.40 um (inside every bundled library entry's tabulated range); the 224-band point uses the
-AVIRIS-like preset when core.sensor has one. The per-pass renders use `sky_view = "ao"` (the sky term
+AVIRIS-like preset when core.sensing.sensor has one. The per-pass renders use `sky_view = "ao"` (the sky term
 x Cycles ambient occlusion, as the shader path was before the deferred method: "today's time") unless
 --passes-sky-view dem. A warm-up render first pays the one-time costs (imports,
 lookup tables). Per-pass renders above --passes-max bands are skipped (75 passes at 224 bands).
@@ -51,7 +51,7 @@ def band_override(n: int):
     if n == 10:
         return {"sensor": {"preset": "multispectral"}}, "multispectral preset"
     if n == 224:
-        from ssmc_addon.core import sensor
+        from ssmc_addon.core.sensing import sensor
         for name in HYPER_PRESETS:
             if name in sensor.PRESETS:
                 return {"sensor": {"preset": name}}, f"{name} preset"
@@ -153,7 +153,7 @@ def main(argv=None):
         print(f"{k}: {v}")
     sc_res = None
     try:
-        from ssmc_addon.core.scene import load_scene
+        from ssmc_addon.core.render.scene import load_scene
         sc_res = load_scene(args.scene)["camera"]["resolution"]
     except Exception:
         pass

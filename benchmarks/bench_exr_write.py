@@ -5,13 +5,13 @@
 Without --exr it first renders scenes/jacksboro_hyperspectral.toml (224 bands, 256 x 272 px) into a
 temporary folder and uses its radiance.exr. Every compression OpenEXR offers losslessly for FLOAT
 channels (ZIP, ZIPS, PIZ, RLE, ZSTD, none) writes the same channels and header fields
-(core.outputs.write_exr's layout), interleaved, --repeat times each (the minimum is kept; the
+(core.files.outputs.write_exr's layout), interleaved, --repeat times each (the minimum is kept; the
 machine is shared: only ratios measured side by side mean anything; the process CPU time of each
 write is recorded too, less sensitive to the load); every file is read back and
 compared bit for bit with the input. Each codec is written with each OpenEXR thread-pool size of
---threads (default 0 and 2: in the calling thread, and the 2 threads core.outputs.write_exr uses
+--threads (default 0 and 2: in the calling thread, and the 2 threads core.files.outputs.write_exr uses
 with [render] threads = 2; the file's bytes are the same). Writes benchmarks/results/NAME.{json,png}
-with the command. core.outputs.write_exr uses PIZ unless [output] exr_compression says otherwise
+with the command. core.files.outputs.write_exr uses PIZ unless [output] exr_compression says otherwise
 (docs/render.md, "Outputs"); ZSTD is smaller and faster still but needs OpenEXR >= 3.4 to read
 (Blender 4.5 and many tools cannot), so it is not offered.
 """
@@ -44,8 +44,8 @@ def main(argv=None):
     import numpy as np
     import OpenEXR
 
-    from ssmc_addon.core.atomic import atomic_write_bytes
-    from ssmc_addon.core.outputs import read_exr
+    from ssmc_addon.core.files.atomic import atomic_write_bytes
+    from ssmc_addon.core.files.outputs import read_exr
     with tempfile.TemporaryDirectory(prefix="ssmc_bench_exr_") as tmp:
         src = args.exr
         if src is None:

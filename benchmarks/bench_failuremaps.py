@@ -1,4 +1,4 @@
-"""Failure maps (issue #14 item 2): where each approximation departs from its reference (core.failuremaps).
+"""Failure maps (issue #14 item 2): where each approximation departs from its reference (core.render.failuremaps).
 
 Charts: H approximations against exact Chandrasekhar H over (w, mu) with the 0.1 % / 1 % / 5 %
 contours; Hapke 1984 roughness against a ray-marched Gaussian facet ensemble; the albedo r_h of Hapke 1984
@@ -34,7 +34,7 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ssmc_addon.core import failuremaps as F
+    from ssmc_addon.core.render import failuremaps as F
     t0 = time.perf_counter()
     n = 41 if args.quick else 101
     cmd = "python benchmarks/bench_failuremaps.py" + (" --quick" if args.quick else "")

@@ -13,7 +13,7 @@ side in one run with alternating order: the Lambertian fit of the same file (the
 with the forward model `fit_model._Model` (cached bandkernel factors, exact H at the used table
 nodes) and its Jacobian (b0, h, xi columns in closed form), the same fit with the previous
 commit's all-differenced Jacobian (`jacobian="grouped_fd"`), and that with main's forward model
-(`core.hapke.evaluate` per call, patched in);
+(`core.physics.hapke.evaluate` per call, patched in);
 wall and CPU seconds, medians (and minima: the least disturbed run on a shared machine) of the
 repeats, and the ratios of the medians. The exact-H table and scipy are
 loaded before timing (a one-time cost per process, reported separately).
@@ -41,10 +41,10 @@ GONIO = ROOT.parent / "shared" / "data" / "gonio" / "BC03-01_run1_dry_i40_extrac
 
 
 def synthetic(n, nb=8, seed=7):
-    from ssmc_addon.core.geometry import geometry_from_angles
-    from ssmc_addon.core.hapke import evaluate
-    from ssmc_addon.core.measurements import from_arrays
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.physics.geometry import geometry_from_angles
+    from ssmc_addon.core.physics.hapke import evaluate
+    from ssmc_addon.core.fit.measurements import from_arrays
+    from ssmc_addon.core.physics.params import HapkeParams
     rng = np.random.default_rng(seed)
     i, e, psi = rng.uniform(0, 75, n), rng.uniform(0, 80, n), rng.uniform(0, 180, n)
     p = HapkeParams(w=np.linspace(0.3, 0.9, nb), b0=[0.8] * nb, h=0.08, xi=-0.2, theta_bar_deg=12.0)
@@ -66,8 +66,8 @@ def _save_json_new_figure(stem, meta, results, figsize):
 
 
 def _hapke_evaluate_reff(self, d):
-    """main's forward model: core.hapke.evaluate per call (no factor caching, full exact-H columns)."""
-    from ssmc_addon.core import hapke
+    """main's forward model: core.physics.hapke.evaluate per call (no factor caching, full exact-H columns)."""
+    from ssmc_addon.core.physics import hapke
     self.n_calls += 1
     terms = hapke.evaluate(self.hapke_params(d), self.geom(d.get("psi_offset_deg", 0.0)),
                            h_function=self.settings.h_function, quantity="reff")
@@ -91,22 +91,23 @@ def _previous_package(rev):
     name = f"ssmc_prev_{sha}"
     (tmp / "ssmc_addon").rename(tmp / name)
     sys.path.insert(0, str(tmp))
-    fitting = importlib.import_module(f"{name}.core.fitting")
-    meas = importlib.import_module(f"{name}.core.measurements")
-    importlib.import_module(f"{name}.core.hfunc")._exact_table()
+    fitting = importlib.import_module(f"{name}.core.fit.fitting")
+    meas = importlib.import_module(f"{name}.core.fit.measurements")
+    importlib.import_module(f"{name}.core.physics.hfunc")._exact_table()
     return sha, fitting, meas.read_measurements
 
 
 def recommended(reps, previous=None):
-    from ssmc_addon.core import fit_model, fitting, hfunc
-    from ssmc_addon.core.measurements import read_measurements
+    from ssmc_addon.core.fit import fit_model, fitting
+    from ssmc_addon.core.physics import hfunc
+    from ssmc_addon.core.fit.measurements import read_measurements
     t0, c0 = time.perf_counter(), time.process_time()
     hfunc._exact_table()
     import scipy.optimize  # noqa: F401  (first import: ~1-2 s)
     once = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
     print(f"one-time: exact-H table + scipy import {once['wall_s']:.2f} s wall, {once['cpu_s']:.2f} s CPU",
           flush=True)
-    settings = fitting.FitSettings(fit_theta_bar=True, azimuth_offset=True, outliers="drop", n_starts=8)
+    settings = fit_model.FitSettings(fit_theta_bar=True, azimuth_offset=True, outliers="drop", n_starts=8)
     # the previous commit's (a5e74d9) Jacobian: every column by grouped forward differences of the
     # model (b0, h, xi too); main's model is timed with it as well (every column a model call)
     fd = dataclasses.replace(settings, jacobian="grouped_fd")
@@ -215,8 +216,9 @@ def main():
     args = ap.parse_args()
     if args.recommended:
         return main_recommended(args.repeats, args.previous)
-    from ssmc_addon.core import fitting
-    from ssmc_addon.core.measurements import read_measurements
+    from ssmc_addon.core.fit import fitting
+    from ssmc_addon.core.fit import fit_model as fit_model_mod
+    from ssmc_addon.core.fit.measurements import read_measurements
 
     reps = 1 if args.quick else args.repeats
     datasets = {"39x8 (gonio BC03-01)": read_measurements(GONIO), "1000x8 (synthetic)": synthetic(1000)}
@@ -238,7 +240,7 @@ def main():
         for rep in range(reps):
             order = list(configs) if rep % 2 == 0 else list(reversed(configs))
             for c in order:
-                s = fitting.FitSettings(n_starts=8, **configs[c])
+                s = fit_model_mod.FitSettings(n_starts=8, **configs[c])
                 t0, c0 = time.perf_counter(), time.process_time()
                 r = fitting.fit(meas, s)
                 times[c].append(time.perf_counter() - t0)

@@ -29,10 +29,10 @@ OUT = ROOT / "benchmarks" / "results"
 
 def synthetic(nb):
     """45 geometries (i 20-60, e 0-70, psi 0-180 deg) x nb bands of a smooth soil (no noise)."""
-    from ssmc_addon.core.geometry import geometry_from_angles
-    from ssmc_addon.core.hapke import evaluate
-    from ssmc_addon.core.measurements import from_arrays
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.physics.geometry import geometry_from_angles
+    from ssmc_addon.core.physics.hapke import evaluate
+    from ssmc_addon.core.fit.measurements import from_arrays
+    from ssmc_addon.core.physics.params import HapkeParams
     wl = np.linspace(400, 2400, nb)
     I, E, P = np.meshgrid(np.linspace(20, 60, 3), np.linspace(0, 70, 5), np.linspace(0, 180, 3), indexing="ij")
     i, e, psi = I.ravel(), E.ravel(), P.ravel()
@@ -55,13 +55,13 @@ def main():
     ap.add_argument("--bands", default="16,64,128,256")
     ap.add_argument("--jac-bands", default="8,32,128")
     args = ap.parse_args()
-    from ssmc_addon.core import fit_model, fit_report, fitting
-    from ssmc_addon.core.library import render_entry
+    from ssmc_addon.core.fit import fit_model, fit_report, fitting
+    from ssmc_addon.core.materials.library import render_entry
 
     jac = {}
     for nb in (int(x) for x in args.jac_bands.split(",")):
         meas = synthetic(nb)
-        s = fitting.FitSettings(n_starts=1)
+        s = fit_model.FitSettings(n_starts=1)
         y, _ = meas.reff()
         used = meas.mask.copy()
         model = fit_model._Model(meas.i_deg, meas.e_deg, meas.psi_deg, s)
@@ -88,7 +88,7 @@ def main():
     for nb in (int(x) for x in args.bands.split(",")):
         meas = synthetic(nb)
         t0 = time.perf_counter()
-        r = fitting.fit(meas, fitting.FitSettings(n_starts=1))
+        r = fitting.fit(meas, fit_model.FitSettings(n_starts=1))
         wall = time.perf_counter() - t0
         _, text = render_entry(fit_report.library_entry(r, code=7000, name="bench"))
         fits[nb] = {"wall_s": wall, "entry_bytes": len(text.encode()), "ok": r.ok,

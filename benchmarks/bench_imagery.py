@@ -1,14 +1,14 @@
 """bench_imagery: issue #28 on the real Landsat 5 TM scene (../shared/data/landsat5_tm_224063).
 
 1. Fit time of one class of 50,000 sunlit pixels x 6 bands (the forest stratum of the scene,
-   NDVI > 0.8; core.imagefit.fit_class with its default settings: 2 sky passes, 3 starts), the
+   NDVI > 0.8; core.fit.imagefit.fit_class with its default settings: 2 sky passes, 3 starts), the
    median and minimum of --repeats runs, wall and CPU seconds (target: < 30 s on the 2-core machine);
    and once a synthetic class of 50,000 facets with slopes uniform in 0-35 deg and any aspect (more
    distinct geometries, so more bins, than the scene's forest: the slow case).
 2. This method (the scene read as the imagery command reads it: the sun at the DEM's centre, the
    DEM co-registered to the image; entries learned from the default strata, path radiance refined by the terrain,
    w per pixel, terrain-normalised reflectance) against the C-correction, Minnaert and SCS+C
-   (core.topocorr; coefficients fitted on the evaluated pixels themselves) on the sunlit vegetated
+   (core.sensing.topocorr; coefficients fitted on the evaluated pixels themselves) on the sunlit vegetated
    pixels (NDVI > 0.5) and on the forest stratum (NDVI > 0.8): correlation with cos(i) and the
    coefficient of variation per band, and the time of each.
 
@@ -44,11 +44,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args(argv)
-    from ssmc_addon.core import classify as C
-    from ssmc_addon.core import goodness as G
-    from ssmc_addon.core import imagefit as F
-    from ssmc_addon.core import topocorr as T
-    from ssmc_addon.core.imagery import read_landsat_l1
+    from ssmc_addon.core.classification import classify as C
+    from ssmc_addon.core.classification import goodness as G
+    from ssmc_addon.core.fit import imagefit as F
+    from ssmc_addon.core.sensing import topocorr as T
+    from ssmc_addon.core.sensing.imagery import read_landsat_l1
 
     # as the imagery command reads it: the sun at the DEM's centre, the DEM co-registered to the image
     img, t_read, _ = _timed(lambda: read_landsat_l1(SCENE, SCENE / "srtm_dem.tif", coregister=True, sun="dem_centre"))
@@ -119,9 +119,9 @@ def synthetic_class(img, n=(220, 240), seed=1):
     scene's bands and atmosphere; radiance of a known Hapke material (w, xi -0.3, theta_bar 20 deg)
     with 3 % multiplicative scatter."""
     import math
-    from ssmc_addon.core import classify as C
-    from ssmc_addon.core.outputs import geometry_layers
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.classification import classify as C
+    from ssmc_addon.core.files.outputs import geometry_layers
+    from ssmc_addon.core.physics.params import HapkeParams
     rng = np.random.default_rng(seed)
     slope = np.radians(rng.uniform(0, 35, n))
     asp = rng.uniform(0, 2 * np.pi, n)

@@ -2,12 +2,12 @@
 
     python benchmarks/bench_library.py [--repeats N]      (or: ./ssmc bench library)
 
-1. `load_library()` of the bundled library (parse + validate + core.params check of every entry).
+1. `load_library()` of the bundled library (parse + validate + core.physics.params check of every entry).
 2. `invert_w` throughput (vectorised bisection in gamma, exact H) for 1e2..1e5 reflectances.
 3. Band averaging of w is not energy averaging: `Entry.params(bands)` averages w(lambda) over
    each band's response; the alternative averages the albedo r_h(lambda) and inverts it. This
    prints, per bundled spectral entry, the largest |w_avg - invert(avg r_h)| over the 'multispectral'
-   sensor preset (core.sensor), i.e. how much the choice matters (docs/library.md).
+   sensor preset (core.sensing.sensor), i.e. how much the choice matters (docs/library.md).
 Writes benchmarks/results/bench_library.{json,png} with the command that made them.
 """
 from __future__ import annotations
@@ -31,10 +31,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
-    from ssmc_addon.core import hfunc
-    from ssmc_addon.core.library import MU0_LAB_DEFAULT, invert_w, load_library, r_h
-    from ssmc_addon.core.sensor import preset_specs, to_bandset
-    from ssmc_addon.core.spectral import resample
+    from ssmc_addon.core.physics import hfunc
+    from ssmc_addon.core.materials.library import MU0_LAB_DEFAULT, invert_w, load_library, r_h
+    from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
+    from ssmc_addon.core.physics.spectral import resample
 
     hfunc.H(0.5, 0.5, "exact")  # build the exact-H table outside the timings
     t = []
@@ -77,7 +77,7 @@ def main() -> int:
     res = {"meta": meta, "load_library_median_s": load_med, "load_library_entries": len(lib),
            "invert_w_median_s": {str(k): v for k, v in inv.items()},
            "band_average_vs_albedo_average": diffs}
-    from ssmc_addon.core.atomic import atomic_path
+    from ssmc_addon.core.files.atomic import atomic_path
     write_results(OUT / "bench_library.json", res)
     import matplotlib
     matplotlib.use("Agg")

@@ -5,33 +5,33 @@ synthetic hill at an oblique view (scenes/example.toml: 30 deg from azimuth 200,
 the hill casts shadows, multispectral), both at a small resolution (demo 64 x 68 px; hill 72 x 48 px --quick, 96 x 64 px full).
 Per scene the Blender scene is built once per mesh spacing (full DEM posts, 1x / 2x / 4x the camera's
 GSD) and each configuration rendered in it:
-- deferred (core.deferred): each H choice, samples 1 / 4 / 16 / 64, each mesh spacing;
+- deferred (core.render.deferred): each H choice, samples 1 / 4 / 16 / 64, each mesh spacing;
 - passes (one Cycles render per 3 bands with the SSMC shaders): svm / osl / lut, each H choice,
   prune tolerance 0 / 1e-3 / 1e-2;
-- lambert: a Lambertian of the same directional-hemispherical albedo (core.pareto.lambert_shade);
+- lambert: a Lambertian of the same directional-hemispherical albedo (core.render.pareto.lambert_shade);
 - realtime (issue #17): Cycles rendering each SSMC material's real-time Principled BSDF, fitted over
   each pass's 3 bands (blender.rungs.render_realtime; sky a uniform world E_sky/pi);
 - phong (issue #17): the OpenGL lighting model (Eq. 3) with the least-squares Phong fit, evaluated by
-  the core per point sample from the buffers (core.rtrung.phong_shade; no Blender material is OpenGL);
-The rungs are core.rendermethods.RUNGS (the one registry: names, labels, runners); configs() sweeps
+  the core per point sample from the buffers (core.shading.rtrung.phong_shade; no Blender material is OpenGL);
+The rungs are core.render.rendermethods.RUNGS (the one registry: names, labels, runners); configs() sweeps
 each of them.
 Time: CPU seconds of this process (time.process_time: Cycles' threads and the core) of the render
 call, the scene already built; every rung rendered once to warm up (shader kernels, per-process
 caches such as the sky-factor tables per material and H choice) and then REPEATS times, the median
 taken; as a ratio to a Principled BSDF render of the same scene at the same samples, measured in
 the same run (the median of the baseline renders taken before, between and after the
-configurations). Each row records its scene's conditions (core.methodchoice.scene_conditions),
-which the table keeps per rung: the automatic choice never applies a bound outside them. Error: core.pareto
+configurations). Each row records its scene's conditions (core.render.methodchoice.scene_conditions),
+which the table keeps per rung: the automatic choice never applies a bound outside them. Error: core.render.pareto
 (relative per band against the reference: deferred, exact H, full DEM mesh, 64 point samples per
 pixel -- the core per point sample from the render's own geometry), median / p99 / max over the
-interior pixels of the reference (core.pareto.pixel_classes of its point samples: fully covered,
+interior pixels of the reference (core.render.pareto.pixel_classes of its point samples: fully covered,
 one code, not a shadow boundary; a pixel a coarser mesh leaves uncovered counts, as an error of 1);
 edge and shadow-boundary pixels (antialiasing) reported beside it.
 
 Usage: ./ssmc bench pareto [--quick]   (or .venv/bin/python benchmarks/bench_pareto.py [--quick] [--write-table])
 Writes benchmarks/results/bench_pareto.json and bench_pareto.png (--quick; the full sweep:
 bench_pareto_full.json / .png) with the command line;
---write-table also writes ssmc_addon/data/method_bounds.json (core.methodchoice's table).
+--write-table also writes ssmc_addon/data/method_bounds.json (core.render.methodchoice's table).
 """
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ def log(msg):
 
 
 def scenes(quick):
-    from ssmc_addon.core.paths import SCENES_DIR
+    from ssmc_addon.core.files.paths import SCENES_DIR
     res_demo = [64, 68]                      # full: more settings per axis at the same sizes
     res_hill = [72, 48] if quick else [96, 64]
     return [
@@ -76,8 +76,8 @@ def settings(method, shader="svm", h="exact", prune=1e-3, mesh=1, samples=4):
 
 def rung_name(s):
     """The rung's name in the results and method_bounds.json: the registry's label
-    (core.rendermethods.METHODS[method].label), then the settings that vary for it."""
-    from ssmc_addon.core.rendermethods import METHODS
+    (core.render.rendermethods.METHODS[method].label), then the settings that vary for it."""
+    from ssmc_addon.core.render.rendermethods import METHODS
     label = METHODS[s["method"]].label
     if s["method"] == "passes":
         head = f"{label}/{s['shader_method']}/{s['h_function']}/prune{s['prune_tolerance']:g}"
@@ -121,7 +121,7 @@ def _principled(bscene, ob, samples, workdir):
     import bpy
     from ssmc_addon.blender.deferred import point_sampling
     from ssmc_addon.blender.cycles_io import render_still_to
-    from ssmc_addon.core import deferred as cd
+    from ssmc_addon.core.render import deferred as cd
     mat = bpy.data.materials.get("bench principled") or bpy.data.materials.new("bench principled")
     from ssmc_addon.blender import compat
     compat.set_material_use_nodes(mat)
@@ -145,7 +145,7 @@ def run_one(s, bscene, prep, info, job0, workdir):
     from ssmc_addon.blender.deferred import render_deferred, sky_view_sampler, write_sky_view_attribute
     from ssmc_addon.blender.deferred import point_sampling
     from ssmc_addon.blender.rungs import RUNG_RENDERERS
-    from ssmc_addon.core import deferred as cd
+    from ssmc_addon.core.render import deferred as cd
     gsd = info.get("terrain_gsd_m")
     job = dataclasses.replace(job0, built={}, settings=dataclasses.replace(
         job0.settings, method=s["shader_method"], h_function=s["h_function"], prune_tol=s["prune_tolerance"],
@@ -178,12 +178,13 @@ def bench_scene(name, path, ov, cfgs, workdir):
     import bpy
 
     from ssmc_addon.blender import render
+    from ssmc_addon.core.render import renderplan
     from ssmc_addon.blender.deferred import render_buffers
-    from ssmc_addon.core.pareto import error_stats, pixel_classes
-    from ssmc_addon.core.scene import load_scene
-    from ssmc_addon.core.methodchoice import scene_conditions
+    from ssmc_addon.core.render.pareto import error_stats, pixel_classes
+    from ssmc_addon.core.render.scene import load_scene
+    from ssmc_addon.core.render.methodchoice import scene_conditions
     sc = load_scene(path, overrides=ov)
-    prep0 = render.prepare(sc)
+    prep0 = renderplan.prepare(sc)
     cond = scene_conditions(sc["render"], sc["camera"], sc["sun"], prep0.codes)
     meshes = ["full"] + sorted({c["mesh"] for c in cfgs if c["mesh"] != "full"})
     ref = None
@@ -195,11 +196,11 @@ def bench_scene(name, path, ov, cfgs, workdir):
         ov2 = json.loads(json.dumps(ov))
         ov2.setdefault("terrain", {})["target_gsd_m"] = _mesh_target(mesh, prep0)
         sc2 = load_scene(path, overrides=ov2)
-        prep = render.prepare(sc2)
+        prep = renderplan.prepare(sc2)
         bpy.ops.wm.read_factory_settings(use_empty=True)
         bs = bpy.context.scene
         ob, info = render.build(prep, bs)
-        job0 = render.job_for(sc2.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+        job0 = renderplan.job_for(sc2.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
         log(f"  {name}: mesh {mesh} ({len(ob.data.vertices)} vertices), {len(prep.bands)} bands")
         base.append(_principled(bs, ob, 4, workdir))
         if ref is None:
@@ -238,8 +239,8 @@ def chart(rows, path, title):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from ssmc_addon.core.pareto import pareto_front
-    from ssmc_addon.core.rendermethods import METHODS, RUNGS
+    from ssmc_addon.core.render.pareto import pareto_front
+    from ssmc_addon.core.render.rendermethods import METHODS, RUNGS
     names = sorted({r["scene"] for r in rows})
     fig, axes = plt.subplots(1, len(names), figsize=(8 * len(names), 7))
     axes = np.atleast_1d(axes)
@@ -279,8 +280,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     import bpy
 
-    from ssmc_addon.core.atomic import atomic_write_text, private_tempdir
-    from ssmc_addon.core.pareto import bounds_table
+    from ssmc_addon.core.files.atomic import atomic_write_text, private_tempdir
+    from ssmc_addon.core.render.pareto import bounds_table
     t0 = time.perf_counter()
     cmd = "python benchmarks/bench_pareto.py" + (" --quick" if args.quick else "") + \
         (" --write-table" if args.write_table else "")
@@ -303,7 +304,7 @@ def main(argv=None):
     from benchlib import provenance
     table = bounds_table(rows, command=cmd, machine=machine, commit=provenance().get("commit"))
     if args.write_table:
-        from ssmc_addon.core.methodchoice import BOUNDS_FILE
+        from ssmc_addon.core.render.methodchoice import BOUNDS_FILE
         atomic_write_text(BOUNDS_FILE, json.dumps(table, indent=1) + "\n")
         log(f"bench pareto: wrote {BOUNDS_FILE}")
     log("bench pareto: rung (worst over scenes)                      time ratio   p99      max")

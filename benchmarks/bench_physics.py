@@ -25,10 +25,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core import hapke, hfunc  # noqa: E402
-from ssmc_addon.core.atomic import atomic_write_bytes  # noqa: E402
-from ssmc_addon.core.geometry import geometry_from_angles  # noqa: E402
-from ssmc_addon.core.params import HapkeParams  # noqa: E402
+from ssmc_addon.core.physics import hapke, hfunc  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_bytes  # noqa: E402
+from ssmc_addon.core.physics.geometry import geometry_from_angles  # noqa: E402
+from ssmc_addon.core.physics.params import HapkeParams  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
 
@@ -137,7 +137,7 @@ def main() -> int:
     ax.set_yticks(range(len(labels)), labels, fontsize=8)
     ax.invert_yaxis()
     ax.set_xlabel("M geometry-band evaluations / s (higher is better)")
-    ax.set_title(f"core.hapke.evaluate, {n:,} geometries x 3 bands (median of {reps})", fontsize=9)
+    ax.set_title(f"core.physics.hapke.evaluate, {n:,} geometries x 3 bands (median of {reps})", fontsize=9)
     for k, v in enumerate(vals):
         ax.text(v, k, f" {v:.2f}", va="center", fontsize=7)
     fig.text(0.01, 0.01, cmd, fontsize=6)

@@ -8,7 +8,7 @@
 
 Each series runs in a fresh subprocess (its own Blender, an empty factory scene) into a new empty
 cache folder: "cold" = blender.previews.build_thumbnails over the bundled library (every entry
-rendered by Cycles per core.previews.RECIPE: 64 x 64 px, 4 samples, CPU), with the time of each
+rendered by Cycles per core.materials.previews.RECIPE: 64 x 64 px, 4 samples, CPU), with the time of each
 entry; "warm" = the same call again (every thumbnail found by its content hash: nothing rendered).
 The ratio cold / warm is measured side by side in the same process. Results: JSON + a bar chart
 (benchmarks/results/bench_previews.png) with this command line, and the contact sheet (from the
@@ -36,7 +36,7 @@ sys.path.insert(0, sys.argv[1])
 cache, repeats = sys.argv[2], int(sys.argv[3])
 import bpy
 bpy.ops.wm.read_factory_settings(use_empty=True)
-from ssmc_addon.core.library import load_library
+from ssmc_addon.core.materials.library import load_library
 from ssmc_addon.blender import previews
 lib = list(load_library())
 runs = []
@@ -73,9 +73,9 @@ def contact_sheet(paths: dict, out: Path, cols: int = 8) -> None:
     import matplotlib.image as mi
     import matplotlib.pyplot as plt
 
-    from ssmc_addon.core.atomic import atomic_path
-    from ssmc_addon.core.library import load_library
-    from ssmc_addon.core.previews import RECIPE
+    from ssmc_addon.core.files.atomic import atomic_path
+    from ssmc_addon.core.materials.library import load_library
+    from ssmc_addon.core.materials.previews import RECIPE
     lib = load_library()
     codes = sorted(int(c) for c in paths)
     rows = -(-len(codes) // cols)
@@ -100,7 +100,7 @@ def chart(results: dict, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ssmc_addon.core.atomic import atomic_path
+    from ssmc_addon.core.files.atomic import atomic_path
     fig, ax = plt.subplots(figsize=(8, 3.5))
     width = 0.8 / max(1, len(results))
     for k, (series, r) in enumerate(results.items()):

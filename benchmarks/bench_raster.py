@@ -1,16 +1,16 @@
-"""The raster render method (core.raster, no Blender): throughput and memory, and the far-field
+"""The raster render method (core.render.raster, no Blender): throughput and memory, and the far-field
 horizon error against the full-resolution march (issue #30 items 1 and 2).
 
     python benchmarks/bench_raster.py [--sizes 512 1024 2048] [--block 1024] [--quick]
 
 Throughput: for each size N, an N x N seeded fractal DEM of 1 m posts and 300 m relief
 (tools/make_synthetic_scene.fractal_dem), four SSMC codes, the 10-band multispectral preset, sun
-35 deg high, nadir, sky on; `core.raster.render_raster` in a fresh Python process per point (so
+35 deg high, nadir, sky on; `core.render.raster.render_raster` in a fresh Python process per point (so
 the peak resident memory is the point's own), numpy (one call) and Dask (blocks of --block posts,
 map_overlap, 1 thread). Reported: wall and CPU seconds of the render call, Mpx per CPU-second,
 peak RSS (MiB), the halo (posts) and the far fields used.
 Horizons: on a 512 x 512 fractal of 30 m posts and 2 km relief, 16 azimuths searched to the grid's
-diagonal: the near field + pyramid far field (core.skyview.far_field) against the full-resolution
+diagonal: the near field + pyramid far field (core.terrain.skyview.far_field) against the full-resolution
 march for near fields of 64/128/256 posts and pyramid factors 4/8/16: |dh| p99 and max (deg),
 mean (signed), and the time of each.
 Writes benchmarks/results/bench_raster.json (benchlib.write_results: commit, command, machine).
@@ -45,10 +45,10 @@ import numpy as np
 sys.path.insert(0, sys.argv[1])
 sys.path.insert(0, sys.argv[1] + "/benchmarks")
 from bench_raster import fractal
-from ssmc_addon.core import raster
-from ssmc_addon.core.geometry import sun_vector, view_vector
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.sensor import preset_specs, to_bandset
+from ssmc_addon.core.render import raster
+from ssmc_addon.core.physics.geometry import sun_vector, view_vector
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
 n, block = int(sys.argv[2]), int(sys.argv[3])
 bands = to_bandset(preset_specs("multispectral"))
 lib = load_library()
@@ -85,7 +85,7 @@ def throughput(sizes, block):
 
 def horizons(quick):
     import numpy as np
-    from ssmc_addon.core import skyview
+    from ssmc_addon.core.terrain import skyview
     n, dx = (256, 30.0) if quick else (512, 30.0)
     z = fractal(n, 2000.0)
     phis = skyview.azimuths(16)

@@ -9,7 +9,7 @@ Hapke-Shepard physics, RGB = red, green, blue bands) and the same material's rea
 BSDF (blender.realtime.cycles_renders_realtime). Measured over the sphere's pixels whose normal
 sees both sun and camera (mu0, mu > 0.05): the relative RMS difference and the relative bias of
 real-time against physics per channel, and, as a check of the core's Principled model
-(core.realtime.principled_r) against Blender's Principled BSDF, the same numbers between the
+(core.shading.realtime.principled_r) against Blender's Principled BSDF, the same numbers between the
 rendered Principled and the model evaluated at each pixel's normal. The image: physics | real-time |
 difference (real-time - physics, red = brighter, blue = darker, full scale +-50 % of the physics
 mean), written as PNG per class.
@@ -111,8 +111,9 @@ def rel(a, b, m):
 def compare(entries, size):
     import bpy
     from ssmc_addon.blender import materials, realtime, shader_scenes
-    from ssmc_addon.core import realtime as core_rt, sensor
-    from ssmc_addon.core.geometry import geometry_from_vectors
+    from ssmc_addon.core.shading import realtime as core_rt
+    from ssmc_addon.core.sensing import sensor
+    from ssmc_addon.core.physics.geometry import geometry_from_vectors
     ob, to_sun = build_scene(size)
     N, inside = pixel_normals(size)
     view = np.array([0.0, 0.0, 1.0])
@@ -173,7 +174,7 @@ def write_image(path, phys, rt_img, ok, entry, rms):
         a.set_yticks([])
     fig.suptitle(f"SSMC {entry.code} {entry.name} ({entry.klass}); sun {SUN_ZENITH:g} deg from the view", fontsize=10)
     fig.tight_layout()
-    from ssmc_addon.core.atomic import atomic_path
+    from ssmc_addon.core.files.atomic import atomic_path
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90)
     plt.close(fig)
@@ -183,7 +184,7 @@ def eq431_chart(path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from ssmc_addon.core import realtime as core_rt
+    from ssmc_addon.core.shading import realtime as core_rt
     c = core_rt.eq431_claim(0.05)
     z = np.array(c["zetas"])
     fig, ax = plt.subplots(1, 3, figsize=(12, 3.6))
@@ -210,7 +211,7 @@ def eq431_chart(path):
     ins.set_title("zeta 1, 10: cos^z (solid), exp (dashed)", fontsize=6)
     fig.suptitle("Eq. 4.3-1: [cos theta]^zeta against exp(-0.34 zeta tan theta)", fontsize=10)
     fig.tight_layout()
-    from ssmc_addon.core.atomic import atomic_path
+    from ssmc_addon.core.files.atomic import atomic_path
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90)
     plt.close(fig)
@@ -223,7 +224,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
     import bpy
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     bpy.ops.wm.read_factory_settings(use_empty=True)
     lib = load_library(include_bundled=True, env=False)
     res = {"command": "python benchmarks/bench_realtime.py " + " ".join(argv if argv is not None else sys.argv[1:]),

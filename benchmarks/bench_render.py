@@ -30,25 +30,26 @@ sys.path.insert(0, str(ROOT))
 def run_once(scene_path, samples):
     import bpy
     from ssmc_addon.blender import render
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.render import renderplan
+    from ssmc_addon.core.render.scene import load_scene
     t = {}
     t0 = time.perf_counter()
     sc = load_scene(scene_path, overrides={"render": {"samples": samples}})
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     t["prepare"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     bpy.ops.wm.read_factory_settings(use_empty=True)
     ob, cam = render.build(prep, bpy.context.scene)
     t["build"] = time.perf_counter() - t1
     nverts = len(ob.data.vertices)
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     t2 = time.perf_counter()
     rendered = render.render_bands(bpy.context.scene, job)
     t["passes"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
-        from ssmc_addon.core.renderrun import finish
-        from ssmc_addon.core.scene import scene_block
+        from ssmc_addon.core.render.renderrun import finish
+        from ssmc_addon.core.render.scene import scene_block
         finish(d, rendered, sc.data, scene_block(sc), prep.bands, prep.illumination,
                prep.entries, prep.to_sun, prep.to_view, cam, blender_version=render.blender_version())
     t["finish"] = time.perf_counter() - t3

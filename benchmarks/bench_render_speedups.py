@@ -3,14 +3,14 @@
     python benchmarks/bench_render_speedups.py [--quick] [--repeat 3] [--name bench_render_speedups]
 
 No Blender: everything here is the core's part of a deferred render, on a synthetic scene of the
-demo's kind (a hill with ridges, core.failuremaps.synthetic_hill, its facet normals as the point
+demo's kind (a hill with ridges, core.render.failuremaps.synthetic_hill, its facet normals as the point
 samples' normals; the demo's 4 materials (codes 3, 4, 6, 11) in patches; sun 40 deg from the
 zenith, nadir view; sky view 0.8; 2 x 2 point samples per pixel; 224 bands of the hyperspectral
 preset). Image: 256 x 272 px (the demo's size), --quick 96 x 102 px. Claims measured (old way
 against new way, the two interleaved in each round, best of --repeat rounds, wall seconds; process
 CPU seconds recorded too):
 
-- `float32`: core.deferred.shade with precision "float64" against "float32" (1 thread), the sky
+- `float32`: core.render.deferred.shade with precision "float64" against "float32" (1 thread), the sky
   tables built before the clock starts; also the largest difference relative to a pixel's largest
   band (docs/render.md's stated bound: 2e-6).
 - `exact_rows`: the exact-H rows of the 224 albedos one column at a time (hfunc.exact_rows([g])
@@ -18,13 +18,13 @@ CPU seconds recorded too):
 - `sky_table`: r_hd(mu) of each smooth material (theta_bar 0; the demo's 4 are) at the sky table's
   65 nodes with the deferred render's 32 x 32 rule: the direction-by-direction sum that remains in
   the code (hapke.hemispherical_directional_r, the shaders' path) against the factorised sum of
-  core.bandkernel._hemi_r_hd; the largest relative difference. (The unfactorised bandkernel sum
+  core.render.bandkernel._hemi_r_hd; the largest relative difference. (The unfactorised bandkernel sum
   that docs/render.md's earlier "2.0 -> 0.4 s" compared with is no longer in the code, so this
-  ratio also holds the kernel's own speed-up over core.hapke.)
-- `exr_piz_vs_zip`: core.outputs.write_exr of the 224 radiance channels, ZIP against PIZ (1 thread).
+  ratio also holds the kernel's own speed-up over core.physics.hapke.)
+- `exr_piz_vs_zip`: core.files.outputs.write_exr of the 224 radiance channels, ZIP against PIZ (1 thread).
 - `exr_threads`: PIZ written in the calling thread against OpenEXR's pool of 2 threads.
 - `band_major`: the (ny, nx, 224) float64 radiance to 224 contiguous float32 planes, one whole-array
-  cast-and-transpose against core.outputs._band_major (a few image rows at a time); equal bit for bit.
+  cast-and-transpose against core.files.outputs._band_major (a few image rows at a time); equal bit for bit.
 
 Ratio = new / old (below 1: the new way is faster). The machine is shared: only the ratios mean
 anything, and only of a run whose load is recorded (provenance). Writes
@@ -72,9 +72,9 @@ def side_by_side(old, new, repeat):
 
 def scene(ny, nx, bands):
     """Buffers (2 x 2 samples per pixel), params {code: HapkeParams}, illumination and directions."""
-    from ssmc_addon.core import deferred, failuremaps
-    from ssmc_addon.core.library import load_library
-    from ssmc_addon.core.skyview import facet_normals
+    from ssmc_addon.core.render import deferred, failuremaps
+    from ssmc_addon.core.materials.library import load_library
+    from ssmc_addon.core.terrain.skyview import facet_normals
     k = 2
     n = max(ny, nx) * k
     z = failuremaps.synthetic_hill(n=n + 1, spacing_m=10.0)[:ny * k, :nx * k]
@@ -104,9 +104,11 @@ def main(argv=None):
     repeat = args.repeat or (2 if args.quick else 3)
     ny, nx = (102, 96) if args.quick else (272, 256)
 
-    from ssmc_addon.core import bandkernel, deferred, hapke, hfunc, outputs
-    from ssmc_addon.core.atomic import atomic_write_bytes
-    from ssmc_addon.core.sensor import preset_specs, to_bandset
+    from ssmc_addon.core.render import bandkernel, deferred
+    from ssmc_addon.core.physics import hapke, hfunc
+    from ssmc_addon.core.files import outputs
+    from ssmc_addon.core.files.atomic import atomic_write_bytes
+    from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
     bands = to_bandset(preset_specs("hyperspectral"))
     nb = len(bands)
     buf, params, direct, sky, to_sun = scene(ny, nx, bands)

@@ -1,4 +1,4 @@
-"""Tiled render on Dask (core.scaleout, issue #19): 1 vs 2 workers, memory per tile, DEM reads by
+"""Tiled render on Dask (core.scale.scaleout, issue #19): 1 vs 2 workers, memory per tile, DEM reads by
 window, and a projection for 100 km x 100 km at 1 m.
 
     python benchmarks/bench_scaleout.py [--n 160] [--dem-n 8192]
@@ -9,8 +9,8 @@ window, and a projection for 100 km x 100 km at 1 m.
 2. Peak RSS of each tile's bpy process (blender.tile_render, ru_maxrss) for tiles of n/4, n/2 and
    n px (grids 4x4 is too many for a quick run: n/2 from run 1, n/4 from an (n/2)-px scene 2 x 2,
    n from a 1 x 1 job).
-3. DEM reads by window: peak numpy memory (tracemalloc) of the planner's scan (core.scaleout
-   .scan_dem) and of one tile's window read against reading the whole DEM (core.dem.read_dem), for a
+3. DEM reads by window: peak numpy memory (tracemalloc) of the planner's scan (core.scale.scaleout
+   .scan_dem) and of one tile's window read against reading the whole DEM (core.terrain.dem.read_dem), for a
    dem-n x dem-n float32 GeoTIFF in 256 x 256 tiles: the DEM is 4x the per-process DEM budget
    (budget = dem-n^2 / 4 samples: read_dem with max_samples=budget refuses it; scan and window
    stay under the budget).
@@ -18,7 +18,7 @@ window, and a projection for 100 km x 100 km at 1 m.
    printed and saved).
 5. (`--part budget`, added to the saved JSON) A render whose DEM is 4x the DEM budget of every
    process: the scene of part 1 with a quarter of the relief (halo 8.5 m), 4 x 4 tiles on 2 workers,
-   `core.scaleout.run_tiled(max_dem_samples = DEM samples / 4)`: the scan and every tile's window
+   `core.scale.scaleout.run_tiled(max_dem_samples = DEM samples / 4)`: the scan and every tile's window
    are held to the budget (a larger read is refused, so the run completing is the proof), and the
    peak RSS of every tile process is measured; equal to the untiled render of the same scene.
 6. (`--part area`, its own files benchmarks/results/bench_scaleout_area.{json,png}; issue #30) Wall
@@ -66,7 +66,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core.atomic import atomic_write_bytes  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_bytes  # noqa: E402
 from tests.scaleout_scene import make_scene, progress_runs  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
@@ -88,9 +88,9 @@ def _job(scene, out, grid, workers):
 
 
 def dem_memory(dem_n, tmp):
-    from ssmc_addon.core.dem import read_dem
-    from ssmc_addon.core.rasters import write_geotiff
-    from ssmc_addon.core.scaleout import read_dem_window, scan_dem
+    from ssmc_addon.core.terrain.dem import read_dem
+    from ssmc_addon.core.terrain.rasters import write_geotiff
+    from ssmc_addon.core.scale.scaleout import read_dem_window, scan_dem
     from ssmc_addon.errors import SSMCInputError
     y, x = np.mgrid[0:dem_n, 0:dem_n].astype(np.float32)
     z = (100 + 20 * np.sin(x / 300.0) * np.cos(y / 410.0)).astype(np.float32)
@@ -148,7 +148,7 @@ def projection(per_tile_s, tile_px, halo_m, workers_list=(16, 64, 256)):
                "4096 px tiles (halo overhead 2.2x) or coarsen the sky-view search",
                "workers: 1 core each, no I/O contention; cloud price 0.04 USD per core-hour (spot)",
                "mosaic: at most 16384^2 px per job ([camera] resolution): ~37 jobs, each a streamed "
-               "GeoTIFF (core.scaleout.write_geotiff_streamed) plus its tiles"]}
+               "GeoTIFF (core.scale.scaleout.write_geotiff_streamed) plus its tiles"]}
     out["by_workers"] = {str(k): {"hours": round(tiles_1k * t_tile / 3600 / k, 2),
                                   "usd": round(tiles_1k * t_tile / 3600 * 0.04, 0)} for k in workers_list}
     return out
@@ -156,9 +156,9 @@ def projection(per_tile_s, tile_px, halo_m, workers_list=(16, 64, 256)):
 
 def budget_render(n, tmp):
     """Part 5 (module doc)."""
-    from ssmc_addon.core.dem import read_dem
-    from ssmc_addon.core.outputs import read_exr
-    from ssmc_addon.core.scaleout import run_tiled
+    from ssmc_addon.core.terrain.dem import read_dem
+    from ssmc_addon.core.files.outputs import read_exr
+    from ssmc_addon.core.scale.scaleout import run_tiled
     from ssmc_addon.errors import SSMCInputError
     scene = make_scene(tmp / "flat", n=n, relief=0.25)
     budget = n * n // 4
@@ -271,9 +271,9 @@ def area_chart(tmp, quick=False):
                 "224 bands: b scaled by the ratio of the 224-band to the 10-band wall time (minus a) at "
                 f"{n224} px a side, measured once",
                 "the test scene's relief (2.6 m): the horizon search and halo of a mountain DEM add the "
-                "far-field pyramid once and a halo of NEAR_POSTS per block (core.raster), not measured here",
+                "far-field pyramid once and a halo of NEAR_POSTS per block (core.render.raster), not measured here",
                 "the area cut into tasks of >= 4 Mpx (e.g. 2048^2 px), each a raster render of its window "
-                "plus halo (a tiled raster job: today core.scaleout tiles the Cycles path; the raster method "
+                "plus halo (a tiled raster job: today core.scale.scaleout tiles the Cycles path; the raster method "
                 "renders one grid per process, in Dask blocks); the halo's extra pixels (NEAR_POSTS + 2 "
                 "posts a side: a few % at 2048 px) and the mosaic writing are not counted",
                 "no noise ([sensor.noise] off), no DN; the DEM and outputs on a shared file system without "
@@ -291,7 +291,7 @@ _CPU_LAUNCH = ("import resource, runpy, sys, time\n"
                "    print('SSMC_CPU_S', r.ru_utime + r.ru_stime, 'SSMC_PEAK_RSS_MB', r.ru_maxrss / 1024.0,"
                " file=sys.stderr)\n")
 
-#: posts of overlap a tile of the raster method reads around itself (core.raster.halo_posts of the
+#: posts of overlap a tile of the raster method reads around itself (core.render.raster.halo_posts of the
 #: near field: NEAR_POSTS + 2); the projection counts every tile's halo as rendered pixels
 PIPELINE_TILE = 2048
 
@@ -300,7 +300,7 @@ def _pipeline_scene(tmp, n, dem, noise, preset="multispectral"):
     """A 10-band (preset multispectral; `preset` hyperspectral: 224 bands) nadir raster scene of n x n posts of 1 m: `dem` "low" (the
     tests/scaleout_scene.py hills, 2.6 m relief) or "hills300" (tools/make_synthetic_scene.fractal_dem,
     300 m relief, seed 30, beta 3.6), sun 35 deg high (azimuth 150), [sensor.noise] on or off."""
-    from ssmc_addon.core.rasters import write_geotiff
+    from ssmc_addon.core.terrain.rasters import write_geotiff
     folder = tmp / f"p-{dem}-{n}-{int(noise)}-{preset}"
     scene = make_scene(folder, n=n, tile=(256, 256), extra='method = "auto"\n')
     if dem == "hills300":
@@ -368,7 +368,7 @@ def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispec
             "assumptions": [
                 f"100 km x 100 km at 1 m = 1e10 px cut into tiles of {n} x {n} px, each one process of the "
                 "raster method (method auto) on its window plus a halo of halo_posts posts a side, the halo "
-                "read but not rendered (core.raster.raster_geometry(inner=), as a Dask block does): the "
+                "read but not rendered (core.render.raster.raster_geometry(inner=), as a Dask block does): the "
                 f"measured process renders the tile alone (a rendered halo would cost x{over:.2f}, also "
                 "given); the halo's DEM read, the far-field pyramid of the whole area (computed once, 1/64 "
                 "of the posts) and the mosaic of the tiles' outputs are not counted",
@@ -402,7 +402,7 @@ def _mountain_scene(folder, noise):
     high from azimuth 120; 3 bands (rgb), 4 samples, method deferred; noise (seed 3, SNR 80, read
     noise 4 e-, PSF MTF 0.3) on or off. The sky search is 10 x relief (16.4 km) and a tile must hold
     the halo: with 4 x 4 tiles the grid's side must be >= 40 x relief + 8 posts."""
-    from ssmc_addon.core.rasters import write_geotiff
+    from ssmc_addon.core.terrain.rasters import write_geotiff
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     n, dx = MOUNTAIN_N, MOUNTAIN_DX
@@ -441,7 +441,7 @@ def _horizon_error(z, dx, sky_m, n_posts=120, seed=1):
     sectors, growth SKY_GROWTH, the plan's search distance) against brute force (scipy's bilinear
     interpolation in 1/4-cell steps from 1 cell out; tests/core/test_raster_render._brute_tan) at
     n_posts random posts: |dh| p50 / p99 / max (deg) and V_d's max difference."""
-    from ssmc_addon.core import skyview
+    from ssmc_addon.core.terrain import skyview
     from tests.core.test_raster_render import _brute_tan
     rng = np.random.default_rng(seed)
     rows, cols = rng.integers(0, z.shape[0], n_posts), rng.integers(0, z.shape[1], n_posts)
@@ -465,9 +465,9 @@ def _horizon_error(z, dx, sky_m, n_posts=120, seed=1):
 def mountain(tmp):
     """Part 8 (module doc): noise off and on, the untiled deferred render and 4 x 4 tiles on a
     LocalCluster of 2 workers with one SIGKILLed mid-tile; every EXR channel compared."""
-    from ssmc_addon.core.outputs import read_exr
-    from ssmc_addon.core.scaleout import plan_tiles
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.files.outputs import read_exr
+    from ssmc_addon.core.scale.scaleout import plan_tiles
+    from ssmc_addon.core.render.scene import load_scene
     from tests.scaleout_scene import run_killing_one_worker
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     res = {"grid_posts": [MOUNTAIN_N, MOUNTAIN_N], "spacing_m": MOUNTAIN_DX, "runs": []}

@@ -129,7 +129,7 @@ def to_sun_of(sun):
 def make_materials(sun):
     import bpy
     from ssmc_addon.blender import compat, materials
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.physics.params import HapkeParams
     p = HapkeParams.from_dict(FULL, nbands=3)
     to_sun = to_sun_of(sun)
     out, reports = {}, {}
@@ -155,7 +155,7 @@ def make_materials(sun):
                 out[label] = (method, m)
                 reports[label] = {"terms": rep.terms, "node_count": rep.node_count,
                                   "left_out": [(x.term, x.bound_rel) for x in rep.pruned]}
-    # the sensor-view table (method "lut", core/shaderlut.py): the camera is orthographic, so every
+    # the sensor-view table (method "lut", core/shading/shaderlut.py): the camera is orthographic, so every
     # pixel shares one view direction (the camera's +Z, towards the sensor)
     from ssmc_addon.blender import lut
     to_view = lut.view_direction_of(bpy.context.scene.camera)
@@ -256,8 +256,8 @@ def bench_compare(rev, res, samples, rounds):
     import subprocess
     import bpy
     from ssmc_addon.blender import compat, materials
-    from ssmc_addon.core import shaderexpr, shaderparams
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.shading import shaderexpr, shaderparams
+    from ssmc_addon.core.physics.params import HapkeParams
     old_nb = _module_at(rev, "ssmc_addon/blender/nodebuild.py", "ssmc_addon.blender._nodebuild_old")
     old_src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:nodes/groups/hapke_shepard.ssmc"],
                              check=True, capture_output=True, text=True).stdout
@@ -299,7 +299,7 @@ def bench_floor(res, samples, rounds):
     one shadow ray, whatever its colour."""
     import bpy
     from ssmc_addon.blender import compat, lut, materials
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.physics.params import HapkeParams
     scene, ob, sun = setup_scene(res, samples)
     scene.cycles.max_bounces = 0
     to_sun, to_view = to_sun_of(sun), lut.view_direction_of(scene.camera)
@@ -342,8 +342,8 @@ def bench_floor(res, samples, rounds):
 
 # ---------------------------------------------------------------- part 2: sky error
 def sky_error(n_mu=48, n_phi=96):
-    from ssmc_addon.core import geometry, hapke
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.physics import geometry, hapke
+    from ssmc_addon.core.physics.params import HapkeParams
     mats = {"full": FULL, "smooth": dict(w=[0.3, 0.6, 0.9], h=0.1, xi=-0.2),
             "bright rough": dict(w=[0.95, 0.9, 0.85], h=0.05, xi=0.2, theta_bar=30)}
     y, wy = np.polynomial.legendre.leggauss(n_mu)
@@ -386,7 +386,7 @@ def bench_update(repeats=20):
     same material and process; medians over `repeats`."""
     import bpy
     from ssmc_addon.blender import materials
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.physics.params import HapkeParams
     bpy.ops.wm.read_factory_settings(use_empty=True)
     rows = []
     for method in ("svm", "osl"):

@@ -1,9 +1,9 @@
-"""Sky-view factor cost and step-growth error on the demo DEM (core.skyview).
+"""Sky-view factor cost and step-growth error on the demo DEM (core.terrain.skyview).
 
     python benchmarks/bench_skyview.py [--azimuths 32] [--repeats 1]
 
 The Jacksboro DEM of the demo (scenes/jacksboro/dem.tif, 344 x 403 samples of 75 x 92 m, read by
-core.dem) with the whole grid searched (40 km): `horizon_angles` with step growth 0 (one cell per
+core.terrain.dem) with the whole grid searched (40 km): `horizon_angles` with step growth 0 (one cell per
 step), 0.02 (default), 0.05 and 0.1, side by side in one run (wall and process CPU seconds, median
 of `repeats`), the change of V_d against growth 0 (max and 99th percentile), `view_factor` alone,
 and a 10 km search limit against the whole grid. Writes benchmarks/results/bench_skyview.{json,png}.
@@ -24,10 +24,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core import skyview  # noqa: E402
-from ssmc_addon.core.atomic import atomic_write_bytes  # noqa: E402
-from ssmc_addon.core.dem import read_dem  # noqa: E402
-from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.terrain import skyview  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_bytes  # noqa: E402
+from ssmc_addon.core.terrain.dem import read_dem  # noqa: E402
+from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
 
@@ -94,7 +94,7 @@ def main() -> int:
         ax.annotate(f"growth {g}", (x, y), fontsize=7, textcoords="offset points", xytext=(4, 4))
     ax.set_xlabel("horizon_angles CPU seconds")
     ax.set_ylabel("max |V_d - V_d(growth 0)|")
-    ax.set_title(f"core.skyview on the Jacksboro DEM {z.shape[0]}x{z.shape[1]}, {args.azimuths} sectors",
+    ax.set_title(f"core.terrain.skyview on the Jacksboro DEM {z.shape[0]}x{z.shape[1]}, {args.azimuths} sectors",
                  fontsize=9)
     fig.text(0.01, 0.01, cmd, fontsize=6)
     fig.tight_layout()

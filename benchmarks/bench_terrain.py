@@ -59,7 +59,7 @@ def rss(key):
             return int(line.split()[1]) * 1024
 import bpy
 bpy.ops.wm.read_factory_settings(use_empty=True)
-from ssmc_addon.core import dem as D
+from ssmc_addon.core.terrain import dem as D
 from ssmc_addon.blender import terrain as T
 base = rss("VmRSS:")
 out = {"rss_after_import_bytes": base}
@@ -102,8 +102,9 @@ print(json.dumps(out))
 def make_data(d: Path, n: int, geographic: bool, nodata_frac: float = 0.0, layout="border"):
     import numpy as np
     sys.path.insert(0, str(ROOT))
-    from ssmc_addon.core import dem as D
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.terrain import dem as D
+    from ssmc_addon.core.terrain import rasters
+    from ssmc_addon.core.materials.library import load_library
     rng = np.random.default_rng(n)
     y, x = np.mgrid[0:n, 0:n].astype(np.float32) / n
     z = np.zeros((n, n), np.float32)
@@ -125,19 +126,19 @@ def make_data(d: Path, n: int, geographic: bool, nodata_frac: float = 0.0, layou
             z[y0:y1, x0:x1][(yy - cy) ** 2 + (xx - cx) ** 2 <= r * r] = -9999.0
         nd = -9999
     if geographic:
-        D.write_geotiff(dem, z, x_ul=-84.5, y_ul=36.9, sx=1 / 3600, sy=1 / 3600, geographic=True,
+        rasters.write_geotiff(dem, z, x_ul=-84.5, y_ul=36.9, sx=1 / 3600, sy=1 / 3600, geographic=True,
                         nodata=nd)
     else:
-        D.write_geotiff(dem, z, x_ul=500000.0, y_ul=4100000.0, sx=30.0, sy=30.0, epsg=32616,
+        rasters.write_geotiff(dem, z, x_ul=500000.0, y_ul=4100000.0, sx=30.0, sy=30.0, epsg=32616,
                         nodata=nd)
     codes = load_library().codes()[:4]
     q = np.quantile(z, [0.25, 0.5, 0.75])
     cm = np.asarray(codes, np.uint8)[np.searchsorted(q, z)]
     cmp_ = d / f"cm_{n}.tif"
     if geographic:
-        D.write_geotiff(cmp_, cm, x_ul=-84.5, y_ul=36.9, sx=1 / 3600, sy=1 / 3600, geographic=True)
+        rasters.write_geotiff(cmp_, cm, x_ul=-84.5, y_ul=36.9, sx=1 / 3600, sy=1 / 3600, geographic=True)
     else:
-        D.write_geotiff(cmp_, cm, x_ul=500000.0, y_ul=4100000.0, sx=30.0, sy=30.0, epsg=32616)
+        rasters.write_geotiff(cmp_, cm, x_ul=500000.0, y_ul=4100000.0, sx=30.0, sy=30.0, epsg=32616)
     return dem, cmp_
 
 
@@ -151,8 +152,9 @@ def png_decode_bench(n: int, out_json: Path, cmd: str) -> int:
     import numpy as np
     from PIL import Image
     sys.path.insert(0, str(ROOT))
-    from ssmc_addon.core import dem as D
-    from ssmc_addon.core.atomic import atomic_path
+    from ssmc_addon.core.terrain import dem as D
+    from ssmc_addon.core.terrain import rasters as rasters_mod
+    from ssmc_addon.core.files.atomic import atomic_path
     y, x = np.mgrid[0:n, 0:n]
     a = (30000 + 10000 * np.sin(x / 50.0) * np.cos(y / 70.0)
          + np.random.default_rng(0).normal(0, 30, (n, n))).astype(np.uint16)
@@ -183,7 +185,7 @@ def png_decode_bench(n: int, out_json: Path, cmd: str) -> int:
         for label, path in (("pillow filters", pil), ("all Paeth", pae)):
             for how in ("rows", "wavefront"):
                 t = time.perf_counter()
-                got, _ = D.read_png(path, unfilter=how)
+                got, _ = rasters_mod.read_png(path, unfilter=how)
                 res[f"{label} / {how}"] = time.perf_counter() - t
                 assert (got == a).all()
             r = res[f"{label} / rows"] / res[f"{label} / wavefront"]
@@ -284,7 +286,7 @@ def main(argv=None) -> int:
     outp = Path(a.out)
     outp.parent.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(ROOT))
-    from ssmc_addon.core.atomic import atomic_path
+    from ssmc_addon.core.files.atomic import atomic_path
     write_results(outp, {"meta": meta, "results": results, "build_normals_ratio_to_nodes": ratios})
     import matplotlib
     matplotlib.use("Agg")

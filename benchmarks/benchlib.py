@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core.atomic import atomic_write_text  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
 
 __all__ = ["provenance", "write_results"]
 

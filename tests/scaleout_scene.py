@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ssmc_addon.core.rasters import write_geotiff
+from ssmc_addon.core.terrain.rasters import write_geotiff
 
 
 def make_scene(folder, n: int = 80, *, samples: int = 4, extra: str = "", tile=(16, 16),
@@ -91,7 +91,7 @@ def split_dem(src, folder, grid=(2, 2), *, buffer=2, skip=(), epsg=32616, nodata
     """Cut the GeoTIFF DEM `src` into grid[0] x grid[1] GeoTIFF tiles in `folder` (as lidar ships:
     each tile with `buffer` samples of overlap into its neighbours; tiles (ix, iy) in `skip` left
     out), on the source's grid. Returns the tile paths."""
-    from ssmc_addon.core.rasters import read_geotiff
+    from ssmc_addon.core.terrain.rasters import read_geotiff
     z, g = read_geotiff(src)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

@@ -8,9 +8,9 @@
 Spectral w(lambda): the elementwise median of a documented selection of spectra from earthlib's
 ENVI spectral library (``earthlib/data/spectra.sli`` + ``spectra.csv`` metadata, pip package
 earthlib==1.1.0, MIT), resampled to 0.40-2.45 um in 0.05 um steps (Gaussian bands, FWHM 0.05 um;
-core.spectral) and inverted exactly from r_h(mu0) = 1 - gamma H(mu0) at mu0 = cos 45 deg
-(notes section 2; core.library.invert_w; docs/library.md "Which mu0"). The same code path as
-``library add`` (core.importers.entry_from_spectrum). Everything else the paper cannot fix is
+core.physics.spectral) and inverted exactly from r_h(mu0) = 1 - gamma H(mu0) at mu0 = cos 45 deg
+(notes section 2; core.materials.library.invert_w; docs/library.md "Which mu0"). The same code path as
+``library add`` (core.materials.importers.entry_from_spectrum). Everything else the paper cannot fix is
 "nominal" with a sentence of reasoning, and says so in the entry's provenance.
 
 Outputs are deterministic (no timestamps): rerunning gives byte-identical files.
@@ -29,8 +29,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core import importers, library  # noqa: E402
-from ssmc_addon.core.paths import LIBRARY_DIR  # noqa: E402
+from ssmc_addon.core.materials import importers, library  # noqa: E402
+from ssmc_addon.core.files.paths import LIBRARY_DIR  # noqa: E402
 from ssmc_addon.errors import SSMCInputError  # noqa: E402
 
 GRID_UM = [round(0.40 + 0.05 * k, 2) for k in range(42)]          # 0.40 ... 2.45 um, 42 samples

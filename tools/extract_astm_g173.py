@@ -22,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core.atomic import atomic_write_text  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
 
 OUT = ROOT / "ssmc_addon" / "data" / "astm_g173.csv"
 

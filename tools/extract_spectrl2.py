@@ -4,7 +4,7 @@ ssmc_addon/data/spectrl2_bird1986.csv (reproducible: same pvlib -> byte-identica
     .venv/bin/python tools/extract_spectrl2.py
 
 pvlib is a pinned test-only dependency of this project (requirements/*.txt); the shipped table lets
-core.atmosphere run without it. Output: a '#'-commented header (source package, version, file,
+core.sensing.atmosphere run without it. Output: a '#'-commented header (source package, version, file,
 sha256 of that file, licence, units), then `wavelength_um,extraterrestrial_w_m2_um,
 water_vapour_absorption,ozone_absorption,mixed_gas_absorption` for the 122 SPECTRL2 wavelengths
 (0.3-4.0 um): the extraterrestrial spectrum converted from W m^-2 nm^-1 to W m^-2 um^-1 (x1000),
@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core.atomic import atomic_write_text  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
 
 OUT = ROOT / "ssmc_addon" / "data" / "spectrl2_bird1986.csv"
 

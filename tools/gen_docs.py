@@ -7,9 +7,9 @@
 - docs/cli.md: every command, option, exit status and example, from the argparse definitions
   (`ssmc_addon.cli.clidocs.markdown`);
 - docs/library.md, between the `BEGIN generated` / `END generated` markers: the parameter table
-  declared in `ssmc_addon/core/paramspec.py` (`paramspec.markdown_table`).
+  declared in `ssmc_addon/core/physics/paramspec.py` (`paramspec.markdown_table`).
 tests/core/test_structure_clidocs.py and tests/core/test_structure_paramspec.py fail when the
-committed files differ from what this writes. Files are written atomically (core.atomic).
+committed files differ from what this writes. Files are written atomically (core.files.atomic).
 """
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ssmc_addon.cli import clidocs  # noqa: E402
-from ssmc_addon.core import paramspec  # noqa: E402
-from ssmc_addon.core.atomic import atomic_write_text  # noqa: E402
+from ssmc_addon.core.physics import paramspec  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
 
 CLI_MD = ROOT / "docs" / "cli.md"
 LIBRARY_MD = ROOT / "docs" / "library.md"

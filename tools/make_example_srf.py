@@ -5,7 +5,7 @@
 
 The four responses are SYNTHETIC: flat tops with 8 nm cosine-tapered edges centred on the nominal
 Landsat 8 OLI band edges (USGS Landsat 8 Data Users Handbook v5, 2019, Table 1-1) and a 10 % tilt
-across the passband. They illustrate the format read by core.sensor.read_srf_table; they are not
+across the passband. They illustrate the format read by core.sensing.sensor.read_srf_table; they are not
 the measured OLI relative spectral responses.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core.atomic import atomic_write_text  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
 
 OUT = ROOT / "scenes" / "srf" / "oli_like_vnir.csv"
 #: nominal OLI band edges, um (USGS Landsat 8 Data Users Handbook v5, 2019, Table 1-1)
@@ -41,7 +41,7 @@ def responses(wl):
 def main() -> int:
     wl = np.round(np.arange(0.430, 0.9001, 0.002), 3)
     cols = responses(wl)
-    lines = ["# Example spectral-response table for scenes/example_srf.toml (core.sensor.read_srf_table).",
+    lines = ["# Example spectral-response table for scenes/example_srf.toml (core.sensing.sensor.read_srf_table).",
              "# SYNTHETIC shapes: flat-topped responses with 8 nm cosine-tapered edges centred on the nominal",
              "# Landsat 8 OLI band edges (USGS Landsat 8 Data Users Handbook v5, 2019, Table 1-1: B2 0.452-0.512,",
              "# B3 0.533-0.590, B4 0.636-0.673, B5 0.851-0.879 um) and a 10 % tilt across the passband.",

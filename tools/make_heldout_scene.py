@@ -39,7 +39,7 @@ def make_scene(folder, *, seed: int, relief_deg: float = 50.0, sun_elevation_deg
                sun_azimuth_deg: float = 135.0, view_zenith_deg: float = 35.0, view_azimuth_deg: float = 200.0,
                px: int = 48, codes=(11, 10, 902, 903), preset: str = "rgb", name: str | None = None) -> Path:
     """The scene file in `folder` (module doc). Returns its path."""
-    from ssmc_addon.core.rasters import write_geotiff
+    from ssmc_addon.core.terrain.rasters import write_geotiff
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)

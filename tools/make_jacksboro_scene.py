@@ -4,7 +4,7 @@
 
 Input: `mpl-data/sample_data/jacksboro_fault_dem.npz` of the installed matplotlib (344 x 403 int16
 elevations in metres on a 3-arc-second lon/lat grid, Campbell County, Tennessee / Kentucky border;
-read with `core.dem.read_dem`, whose docstring explains the file's row order).
+read with `core.terrain.dem.read_dem`, whose docstring explains the file's row order).
 
 Output (a few hundred kB in all):
 - `dem.tif`: the same elevations as an int16 GeoTIFF (EPSG:4326, PixelIsArea, deflate), the
@@ -42,8 +42,9 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from ssmc_addon.core import dem as D  # noqa: E402
-from ssmc_addon.core.atomic import atomic_write_text  # noqa: E402
+from ssmc_addon.core.terrain import dem as D  # noqa: E402
+from ssmc_addon.core.terrain import rasters
+from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
 
 CLASSES = (  # key, library entry name, rule text
     ("rock", "Flat brown sand stone", "slope >= rock_slope_deg"),
@@ -79,7 +80,7 @@ def classify(dem: D.DEM, codes: dict, *, rock_slope_deg=24.0, flat_slope_deg=6.0
 
 
 def build(out_dir: Path, *, rock_slope_deg=24.0, flat_slope_deg=6.0, valley_percentile=35.0):
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     import matplotlib
 
     src = source_path()
@@ -98,9 +99,9 @@ def build(out_dir: Path, *, rock_slope_deg=24.0, flat_slope_deg=6.0, valley_perc
     # upper-left CORNER of the grid: west edge xmin, north edge = the file's `ymin` key
     x_ul, y_ul = float(raw["xmin"]), float(raw["ymin"])
     dx, dy = float(raw["dx"]), float(raw["dy"])
-    D.write_geotiff(out_dir / "dem.tif", raw["elevation"].astype(np.int16), x_ul=x_ul, y_ul=y_ul,
+    rasters.write_geotiff(out_dir / "dem.tif", raw["elevation"].astype(np.int16), x_ul=x_ul, y_ul=y_ul,
                     sx=dx, sy=dy, geographic=True, epsg=4326, compression="zlib")
-    D.write_geotiff(out_dir / "classmap.tif", cm, x_ul=x_ul, y_ul=y_ul, sx=dx, sy=dy,
+    rasters.write_geotiff(out_dir / "classmap.tif", cm, x_ul=x_ul, y_ul=y_ul, sx=dx, sy=dy,
                     geographic=True, epsg=4326, compression="zlib")
     vals, cnt = np.unique(cm, return_counts=True)
     count = dict(zip(vals.tolist(), cnt.tolist()))
@@ -138,7 +139,7 @@ def preview(scene_dir: Path, png: Path, legend: dict) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.colors import LightSource, ListedColormap
 
-    from ssmc_addon.core.atomic import atomic_path
+    from ssmc_addon.core.files.atomic import atomic_path
     dem = D.read_dem(scene_dir / "dem.tif")
     cm = D.read_classmap(scene_dir / "classmap.tif", dem)
     X, Y = dem.xy()

@@ -26,8 +26,9 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from ssmc_addon.core import dem as D  # noqa: E402
-from ssmc_addon.core.atomic import atomic_write_text  # noqa: E402
+from ssmc_addon.core.terrain import dem as D  # noqa: E402
+from ssmc_addon.core.terrain import rasters
+from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
 
 NY, NX, CELL = 64, 96, 1.0
 NAMES = {"plane": "Test: near-Lambertian", "north": "Playa", "south": "Test: strong backscatterer",
@@ -57,7 +58,7 @@ def fractal_dem(n: int = 320, relief_m: float = 2000.0, seed: int = 30, beta: fl
 
 
 def build(out: Path):
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     lib = load_library()
     codes = {k: lib.by_name(n).code for k, n in NAMES.items()}
     X, Y, z = elevation()
@@ -66,8 +67,8 @@ def build(out: Path):
     cm = np.where(z - np.where(X < 32.0, 0.25 * (32.0 - X), 0.0) >= 2.0, codes["hill"], cm)
     cm = np.where(z >= 10.0, codes["top"], cm)
     out.mkdir(parents=True, exist_ok=True)
-    D.write_asc(out / "dem.asc", z, xllcorner=0.0, yllcorner=0.0, cellsize=CELL, fmt="%.6f")
-    D.write_asc(out / "classmap.asc", cm, xllcorner=0.0, yllcorner=0.0, cellsize=CELL, fmt="%d")
+    rasters.write_asc(out / "dem.asc", z, xllcorner=0.0, yllcorner=0.0, cellsize=CELL, fmt="%.6f")
+    rasters.write_asc(out / "classmap.asc", cm, xllcorner=0.0, yllcorner=0.0, cellsize=CELL, fmt="%d")
     vals, cnt = np.unique(cm, return_counts=True)
     n = dict(zip(vals.tolist(), cnt.tolist()))
     legend = {"schema": 1, "description": __doc__.split("\n\n")[2].replace("\n", " "),

@@ -52,8 +52,8 @@ def _import_ssmc(commit: str | None, tmp: Path):
             tar.extractall(tmp, filter="data")
         root = tmp
     sys.path.insert(0, str(root))
-    from ssmc_addon.core import fitting
-    from ssmc_addon.core.measurements import read_measurements
+    from ssmc_addon.core.fit import fitting
+    from ssmc_addon.core.fit.measurements import read_measurements
     if hasattr(fitting, "AT_BOUND_FRACTION"):
         # main's at-bound rule (1e-4 of the range), as test_fit_unchanged patches it: issue #15
         # changed it to 0.1% on purpose, which takes sp2's b0 out of the covariance
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
         doc["main_commit"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", a.commit],
                                             capture_output=True, text=True, check=True).stdout.strip()
     sys.path.insert(0, str(ROOT))
-    from ssmc_addon.core.atomic import atomic_write_text
+    from ssmc_addon.core.files.atomic import atomic_write_text
     atomic_write_text(a.out, json.dumps(doc, indent=1) + "\n")
     print(f"wrote {key} to {a.out}")
     return 0

@@ -4,29 +4,29 @@ error on the scene being rendered and refining until the estimate meets the budg
 `render_accuracy(prep, bscene, budget, ...)` (called by blender.render.render_scene_file inside the
 output folder's run, so a refusal leaves nothing written):
 
-1. Starting point: core.methodchoice.starting_guess -- the cheapest deferred rung of the bounds
+1. Starting point: core.render.methodchoice.starting_guess -- the cheapest deferred rung of the bounds
    table within the budget whose measured conditions cover this scene, else the DEM's own mesh at
    4 samples per pixel. Only the mesh spacing and the samples are taken from it; H is exact.
 2. Mesh: the DEM's own mesh is built (it frames the camera, as the reference's does). Where the
    starting mesh is coarser (its decimation factor > 1), it is built beside it and both are sampled
    at every pixel centre (1 point sample per pixel each, the same camera); the 99.5th percentile of
    the relative difference over the interior pixels is the mesh part of the estimate
-   (core.accuracy). The coarse mesh is kept when that part is at most half the budget, else the
+   (core.render.accuracy). The coarse mesh is kept when that part is at most half the budget, else the
    render uses the DEM's own mesh (mesh part 0).
 3. Samples: the buffers of the chosen mesh at k x k point samples per pixel (k from the starting
-   samples, at least 2), every sample shaded (core.deferred.shade per sample), the pixel mean and
-   its standard error; the sampling part is core.accuracy.sampling_quantile over the interior
+   samples, at least 2), every sample shaded (core.render.deferred.shade per sample), the pixel mean and
+   its standard error; the sampling part is core.render.accuracy.sampling_quantile over the interior
    pixels. While the sum of the parts is over the budget, the pixels whose own error may exceed
-   what the budget leaves (core.accuracy.refine_mask) -- e.g. the glint material's -- are rendered
-   again at the next k of core.accuracy.K_LEVELS (2, 4, 8, 16 per side: 4 ... 256 samples), in
-   Cycles renders cropped to the boxes core.accuracy.refine_boxes chooses for them (render
+   what the budget leaves (core.render.accuracy.refine_mask) -- e.g. the glint material's -- are rendered
+   again at the next k of core.render.accuracy.K_LEVELS (2, 4, 8, 16 per side: 4 ... 256 samples), in
+   Cycles renders cropped to the boxes core.render.accuracy.refine_boxes chooses for them (render
    border; a render's fixed cost against its point samples), and only they are shaded. Other
    pixels keep their samples.
 4. Stop when the estimate meets the budget; past k = 16 it exits 2 (SSMCInputError naming
    `[render] accuracy`) with the best estimate, the seconds spent and the samples per pixel the
    sampling part would need (its standard error falls as 1/sqrt(samples)).
 5. `verify`: the reference (DEM mesh, exact H, 64 point samples, float64) rendered on a pixel
-   sample -- VERIFY_WINDOWS windows of VERIFY_WINDOW_PX px at seeded positions -- and core.pareto's
+   sample -- VERIFY_WINDOWS windows of VERIFY_WINDOW_PX px at seeded positions -- and core.render.pareto's
    error of the render against it over the windows' interior pixels, per band, recorded beside the
    estimate.
 
@@ -53,9 +53,9 @@ VERIFY_SEED = 27
 #: it: 2^22 samples ~ 270 MB of buffers) and samples x bands shaded at a time (2^24 float64 = 128 MiB)
 MAX_BUFFER_SAMPLES = 1 << 22
 MAX_SHADE_ELEMENTS = 1 << 24
-#: refinement rounds at most (each raises the flagged pixels one level of core.accuracy.K_LEVELS)
+#: refinement rounds at most (each raises the flagged pixels one level of core.render.accuracy.K_LEVELS)
 MAX_ROUNDS = 12
-#: the reference's point samples per pixel side (64 samples: core.pareto, bench_pareto)
+#: the reference's point samples per pixel side (64 samples: core.render.pareto, bench_pareto)
 REFERENCE_K = 8
 
 
@@ -121,8 +121,8 @@ class _Ctx:
         """(mean, sem, vd) per pixel of `buf` (k x k samples per pixel): shade_samples over chunks of
         pixel rows of at most MAX_SHADE_ELEMENTS samples x bands (bounded memory at any size and
         band count); vd the sky-view factor per sample (None where there is no sky light)."""
-        from ..core import accuracy as A
-        from ..core import deferred as cd
+        from ..core.render import accuracy as A
+        from ..core.render import deferred as cd
         ny, nx = buf.alpha.shape[0] // k, buf.alpha.shape[1] // k
         nb = len(self.job.bands)
         mean = np.zeros((ny, nx, nb))
@@ -145,7 +145,7 @@ class _Ctx:
     def shade_samples(self, buf, sky_view, only=None, precision=None):
         """Radiance per point sample (K ny, K nx, nb) of `buf` (exact H), only where `only` (a
         per-sample bool mask) is true (0 elsewhere)."""
-        from ..core import deferred as cd
+        from ..core.render import deferred as cd
         t = time.perf_counter()
         cov = buf.alpha > 0.5
         if only is not None:
@@ -182,13 +182,13 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     tests/core/test_structure_architecture.py)."""
     import dataclasses
 
-    from ..core import accuracy as A
-    from ..core import methodchoice
-    from ..core import deferred as cd
-    from ..core.bandkernel import PRECISION_FLOAT32_RTOL
-    from ..core.pareto import pixel_classes
-    from ..core.renderplan import job_for
-    from ..core.renderplan import BandRender
+    from ..core.render import accuracy as A
+    from ..core.render import methodchoice
+    from ..core.render import deferred as cd
+    from ..core.render.bandkernel import PRECISION_FLOAT32_RTOL
+    from ..core.render.pareto import pixel_classes
+    from ..core.render.renderplan import job_for
+    from ..core.render.renderplan import BandRender
     from . import terrain
     build, Progress, sky_view_sampler = tools.build, tools.Progress, tools.sky_view_sampler
     import io
@@ -283,7 +283,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     interior = pixel_classes(buf)["interior"]
     ny, nx = interior.shape
     kpix = np.full((ny, nx), k0)
-    bound = np.full(mean.shape, np.nan)      # refined pixels' two-level bound (core.accuracy)
+    bound = np.full(mean.shape, np.nan)      # refined pixels' two-level bound (core.render.accuracy)
     scale = A.relative_scale(mean, job.direct)
     rsem = sem / scale
     prec_part = np.full(nb, PRECISION_FLOAT32_RTOL if precision == "float32" else 0.0)
@@ -291,7 +291,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                             "seconds": round(time.perf_counter() - t0, 3)})
 
     # the sampling part at the 99th percentile where it is the only statistical part (the DEM's own
-    # mesh: mesh part 0), else at the 99.5th beside the mesh part's (core.accuracy)
+    # mesh: mesh part 0), else at the 99.5th beside the mesh part's (core.render.accuracy)
     q_samp = A.PERCENTILE if ob is ob_full else A.PART_PERCENTILE
 
     def estimate():
@@ -347,7 +347,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                 sem[win] = np.where(sub[..., None], s2, sem[win])
                 kpix[win] = np.where(sub, k, kpix[win])
                 # the interior as the finer samples see it: a pixel they show an edge or a shadow
-                # boundary in is antialiasing (core.pareto.pixel_classes), outside the budget's pixels
+                # boundary in is antialiasing (core.render.pareto.pixel_classes), outside the budget's pixels
                 interior[win] = np.where(sub, pixel_classes(b)["interior"], interior[win])
                 del b
                 record["steps"].append({"step": "refine", "samples_per_pixel": k * k, "pixels": int(sub.sum()),
@@ -374,17 +374,17 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     est.how = {
         "sampling": (f"per pixel the standard error of the mean of its k x k point samples (s/sqrt(n), ddof 1), "
                      f"a normal error of that size per pixel -- a refined pixel instead its two-level bound "
-                     f"|m_k - m_2k| / (4^a - 1) (core.accuracy.two_level_bound: an error falling at least as n^-a, "
+                     f"|m_k - m_2k| / (4^a - 1) (core.render.accuracy.two_level_bound: an error falling at least as n^-a, "
                      f"a {A.GRID_RATE:g} to {A.GRID_RATE_SAMPLES} samples, {A.MC_RATE:g} beyond) or its standard "
                      f"error, the smaller --, p{q_samp:g} of the mixture "
-                     "over the interior pixels (core.accuracy.sampling_quantile)"),
+                     "over the interior pixels (core.render.accuracy.sampling_quantile)"),
         "mesh": mesh_how,
-        "h_function": "exact H (Chandrasekhar, core.hfunc): the reference's own, 0",
+        "h_function": "exact H (Chandrasekhar, core.physics.hfunc): the reference's own, 0",
         "pruning": "the deferred method evaluates every term: 0",
         "lut": "no baked table in the deferred method: 0",
         "precision": (f"band_precision {precision}: analytic bound "
-                      f"{prec_part.max():g} relative (core.bandkernel.PRECISION_FLOAT32_RTOL)"),
-        "interior": "core.pareto.pixel_classes of the render's own point samples, each pixel at the most "
+                      f"{prec_part.max():g} relative (core.render.bandkernel.PRECISION_FLOAT32_RTOL)"),
+        "interior": "core.render.pareto.pixel_classes of the render's own point samples, each pixel at the most "
                     "samples it got",
     }
     record["estimate"] = est.record()
@@ -393,7 +393,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         f"an upper estimate over all {int(interior.sum())} interior pixels of the {ny * nx} (no pixel sample): "
         f"{int(interior.sum()) - nref} by their standard error (a normal error; 2.6-24x the real p99 on the "
         f"synthetic pixels of tests/core/test_accuracy_estimator.py), {nref} refined ones by the smaller of "
-        "their two-level bound (rate n^-3/4 to 16 samples: core.accuracy.GRID_RATE) and their own standard error (1.6-3.7x "
+        "their two-level bound (rate n^-3/4 to 16 samples: core.render.accuracy.GRID_RATE) and their own standard error (1.6-3.7x "
         "there: tests/core/test_accuracy_refine.py); "
         "the mesh part at every pixel centre. On the held-out scenes of "
         "docs/benchmarks.md section 4 the measured p99 was 1.06-10.3x below the estimate in every band"
@@ -439,7 +439,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     layers = cd.pixel_illumination(buf, job.to_sun, vd0)
     reason = (f"auto (accuracy {budget:g}): deferred, exact H, mesh {record['settings']['mesh']}, "
               f"{k0 * k0}-{int(kpix.max()) ** 2} samples per pixel; estimated p99 {est.worst:.3g} <= {budget:g} "
-              f"(core.accuracy, this scene)")
+              f"(core.render.accuracy, this scene)")
     passes = [{"pass": 1, "buffers": "adaptive: normal, position, material index, sun factor", "supersample": k0,
                "seconds": round(ctx.seconds["cycles"], 3), "sky_view": sk},
               {"bands": list(job.bands.names), "seconds": round(ctx.seconds["shading"], 3)}]
@@ -451,14 +451,14 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
 
 
 def cam_info_factor(prep, target):
-    from ..core.dem import decimation_factor
+    from ..core.terrain.dem import decimation_factor
     return list(decimation_factor(prep.dem, target))
 
 
 def _verify(ctx, radiance, ob_full, hide, sv_full, budget) -> dict:
-    """core.pareto's error of `radiance` against the reference (DEM mesh, exact H, 64 point samples,
+    """core.render.pareto's error of `radiance` against the reference (DEM mesh, exact H, 64 point samples,
     float64) on VERIFY_WINDOWS seeded windows (module doc)."""
-    from ..core.pareto import error_stats, pixel_classes
+    from ..core.render.pareto import error_stats, pixel_classes
     ny, nx = radiance.shape[:2]
     w = min(VERIFY_WINDOW_PX, ny, nx)
     rng = np.random.default_rng(VERIFY_SEED)
@@ -470,7 +470,7 @@ def _verify(ctx, radiance, ob_full, hide, sv_full, budget) -> dict:
         box = (x0, x0 + w, y0, y0 + w)
         b = ctx.buffers(REFERENCE_K, box=box, hide=hide)
         ps, _ = ctx.shade_samples(b, sv_full, precision="float64")
-        from ..core.accuracy import pixel_mean_sem
+        from ..core.render.accuracy import pixel_mean_sem
         ref, _s = pixel_mean_sem(ps, REFERENCE_K)
         refs.append(ref.reshape(-1, ref.shape[-1]))
         cands.append(radiance[y0:y0 + w, x0:x0 + w].reshape(-1, ref.shape[-1]))
@@ -481,7 +481,7 @@ def _verify(ctx, radiance, ob_full, hide, sv_full, budget) -> dict:
     mask = np.concatenate(masks)[:, None]
     out = {"reference": "deferred, exact H, the DEM's own mesh, 64 point samples per pixel, float64",
            "windows": len(boxes), "window_px": w, "boxes_px": boxes, "seed": VERIFY_SEED,
-           "interior_pixels": int(mask.sum()), "metric": "core.pareto (interior pixels of the reference)"}
+           "interior_pixels": int(mask.sum()), "metric": "core.render.pareto (interior pixels of the reference)"}
     if mask.sum() == 0:
         out.update(measured_p99=None, measured_p99_worst_band=float("nan"), within_budget=None)
         return out

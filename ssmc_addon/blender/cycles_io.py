@@ -7,7 +7,7 @@ artist's output settings restored); `read_pass_exr(path)` reads its Combined, No
 and Material Index passes with the OpenEXR package (the pass names bpy 4.5 and 5.x write);
 `quiet()` silences Cycles' per-tile stdout; `Progress` prints "... (elapsed, remaining)" lines
 and drives `wm.progress_*` when a window manager is there. No render planning here (the plan is
-core.renderplan).
+core.render.renderplan).
 """
 from __future__ import annotations
 

@@ -7,9 +7,9 @@ centre -- k x k point samples per image pixel. For that one render every SSMC ma
 holds a white Lambertian "SSMC buffer <code>" material (pass_index = code, so the Material Index
 pass is the code) and the sun lamp is white with strength 1 (W m^-2): the Combined pass is then
 <mu0 vis>/pi (Cycles' cast shadows, the scene's sun disc), i.e. S/pi with S the sun factor of
-core.deferred. Normal, Position and Material Index passes give the rest. Everything swapped is
+core.render.deferred. Normal, Position and Material Index passes give the rest. Everything swapped is
 restored afterwards (also on error) and the buffer materials are removed.
-The band arithmetic is core.deferred.shade; blender.render.render_deferred joins the two.
+The band arithmetic is core.render.deferred.shade; blender.render.render_deferred joins the two.
 """
 from __future__ import annotations
 
@@ -115,11 +115,11 @@ class buffer_materials:
 
 
 def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None):
-    """core.deferred.Buffers of the prepared scene (module doc). Renders once. The buffer EXR goes
-    to a `core.atomic.private_tempdir` in `workdir` (the render's run folder; default: the system
+    """core.render.deferred.Buffers of the prepared scene (module doc). Renders once. The buffer EXR goes
+    to a `core.files.atomic.private_tempdir` in `workdir` (the render's run folder; default: the system
     temporary folder), removed on every exit path."""
-    from ..core.atomic import private_tempdir
-    from ..core.deferred import Buffers
+    from ..core.files.atomic import private_tempdir
+    from ..core.render.deferred import Buffers
     from .cycles_io import read_pass_exr, render_still_to
     with private_tempdir(prefix="ssmc_buffers_", dir=workdir) as tmp:
         path = os.path.join(tmp, "buffers.exr")
@@ -139,13 +139,13 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None):
 def buffers_and_sky_view(scene, job, samples: int, sky_view, prog, step1: str, workdir=None):
     """The common start of every band-from-buffers method (render_deferred, blender.rungs' cheap
     rungs), inside the caller's 2-step blender.cycles_io.Progress: step 0 renders the buffers
-    (render_buffers at k = core.deferred.supersample_factor(samples)); step 1, named `step1`, begins
+    (render_buffers at k = core.render.deferred.supersample_factor(samples)); step 1, named `step1`, begins
     with the sky-view factor V_d sampled at each covered point sample's world position (m) by
     sky_view[0] (see render_deferred). Returns (k, buffers, seconds of the buffer render, V_d
     ((K ny, K nx), NaN off terrain; None where V_d = 1: no function or no sky light), description
     of V_d, time.perf_counter() at the start of step 1)."""
     import time
-    from ..core.deferred import supersample_factor
+    from ..core.render.deferred import supersample_factor
     k = supersample_factor(samples)
     prog.step(0, f"buffers: 1 Cycles render at {k}x{k} point samples per pixel")
     t = time.perf_counter()
@@ -170,10 +170,10 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
     """Every band of `job` (blender.render.BandJob; job.params: code -> HapkeParams over all bands)
     from one buffer render: returns a blender.render.BandRender. `sky_view` = (V_d(positions (m, 3))
     -> (m,), description) (blender.deferred.sky_view_sampler); V_d = 1 (an unoccluded sky) where the
-    function is None. precision: the arithmetic of the per-band steps (core.deferred.shade; [render]
+    function is None. precision: the arithmetic of the per-band steps (core.render.deferred.shade; [render]
     band_precision), recorded in the returned method."""
-    from ..core import deferred as core_deferred
-    from ..core.renderplan import BandRender
+    from ..core.render import deferred as core_deferred
+    from ..core.render.renderplan import BandRender
     from .cycles_io import Progress
     prog = Progress(2, progress, stream)
     try:
@@ -198,23 +198,23 @@ def render_deferred(scene, job, *, samples: int, h_function: str, to_view=None, 
                               "band_precision": precision}, layers=layers)
 
 
-#: horizon search (core.skyview.horizon_angles) for the sky term: sectors, step growth (core.skyview,
-#: shared with the raster method core.raster), and the truncation tolerance of the search distance
-from ..core.skyview import SKY_AZIMUTHS, SKY_GROWTH  # noqa: E402,F401
-from ..core.skyview import RENDER_HALO_TOLERANCE as SKY_HALO_TOLERANCE  # noqa: E402  (0.01)
+#: horizon search (core.terrain.skyview.horizon_angles) for the sky term: sectors, step growth (core.terrain.skyview,
+#: shared with the raster method core.render.raster), and the truncation tolerance of the search distance
+from ..core.terrain.skyview import SKY_AZIMUTHS, SKY_GROWTH  # noqa: E402,F401
+from ..core.terrain.skyview import RENDER_HALO_TOLERANCE as SKY_HALO_TOLERANCE  # noqa: E402  (0.01)
 
 
 def mesh_grid_sky_view(prep, terrain_gsd_m=None, *, stream=None):
-    """(grid DEM, V_d (ny, nx), core.skyview.GridGeometry, description) on the grid the terrain mesh
-    is built from (core.dem.mesh_grid at `terrain_gsd_m`, the grid blender.terrain.build_terrain
-    meshes: one mesh vertex per valid sample, row-major): core.skyview's horizons with the grid's own
+    """(grid DEM, V_d (ny, nx), core.terrain.skyview.GridGeometry, description) on the grid the terrain mesh
+    is built from (core.terrain.dem.mesh_grid at `terrain_gsd_m`, the grid blender.terrain.build_terrain
+    meshes: one mesh vertex per valid sample, row-major): core.terrain.skyview's horizons with the grid's own
     central-difference normals. None for the flat plane (V_d = 1)."""
     import sys
     import time
     if prep.scene.flat:
         return None
-    from ..core import skyview
-    from ..core.dem import mesh_grid
+    from ..core.terrain import skyview
+    from ..core.terrain.dem import mesh_grid
     t = time.perf_counter()
     dem, _cm, _k, _crop = mesh_grid(prep.dem, terrain_gsd_m)
     z = dem.elevation_m
@@ -222,9 +222,9 @@ def mesh_grid_sky_view(prep, terrain_gsd_m=None, *, stream=None):
     relief = float(np.nanmax(z) - np.nanmin(z))
     dist = skyview.sky_search_distance_m(relief, z.shape, spacing, SKY_HALO_TOLERANCE)
     if getattr(prep, "sky_max_distance_m", None) is not None:
-        dist = float(prep.sky_max_distance_m)      # a tile: the whole job's distance (core.scaleout)
+        dist = float(prep.sky_max_distance_m)      # a tile: the whole job's distance (core.scale.scaleout)
     vd = skyview.sky_view_factor(z, spacing, n_azimuth=SKY_AZIMUTHS, max_distance_m=dist, growth=SKY_GROWTH)
-    how = (f"dem: core.skyview on the {z.shape[1]}x{z.shape[0]} mesh grid, {SKY_AZIMUTHS} azimuths, "
+    how = (f"dem: core.terrain.skyview on the {z.shape[1]}x{z.shape[0]} mesh grid, {SKY_AZIMUTHS} azimuths, "
            f"search {dist:.0f} m (growth {SKY_GROWTH})")
     print(f"ssmc render: sky-view factor in {time.perf_counter() - t:.1f} s ({how})",
           file=stream if stream is not None else sys.stderr, flush=True)
@@ -234,12 +234,12 @@ def mesh_grid_sky_view(prep, terrain_gsd_m=None, *, stream=None):
 def sky_view_sampler(prep, terrain_gsd_m=None, *, stream=None):
     """(V_d(positions (m, 3)) -> (m,), description) for a prepared scene (blender.render.Prepared):
     `mesh_grid_sky_view` interpolated bilinearly at each sample's world position
-    (core.skyview.sample_grid) -- the field the shader path reads per vertex with sky_view "dem".
+    (core.terrain.skyview.sample_grid) -- the field the shader path reads per vertex with sky_view "dem".
     The flat calibration plane returns (None, ...): V_d = 1 exactly there."""
     mg = mesh_grid_sky_view(prep, terrain_gsd_m, stream=stream)
     if mg is None:
         return None, "flat plane: V_d = 1"
-    from ..core import skyview
+    from ..core.terrain import skyview
     _dem, vd, grid, how = mg
 
     def at(position):
@@ -249,9 +249,9 @@ def sky_view_sampler(prep, terrain_gsd_m=None, *, stream=None):
 
 def write_sky_view_attribute(ob, prep, terrain_gsd_m=None, *, stream=None) -> str:
     """Store V_d per vertex on the terrain mesh `ob` as the FLOAT POINT attribute
-    core.shaderparams.SKY_VIEW_ATTRIBUTE (`mesh_grid_sky_view`; 1 on the flat plane), read by the
+    core.shading.shaderparams.SKY_VIEW_ATTRIBUTE (`mesh_grid_sky_view`; 1 on the flat plane), read by the
     shaders' sky term with [render] sky_view "dem". Returns a description."""
-    from ..core.shaderparams import SKY_VIEW_ATTRIBUTE
+    from ..core.shading.shaderparams import SKY_VIEW_ATTRIBUTE
     mesh = ob.data
     mg = mesh_grid_sky_view(prep, terrain_gsd_m, stream=stream)
     if mg is None:

@@ -1,4 +1,4 @@
-"""Shader method "lut": the sensor-view reflectance table (core/shaderlut.py) as a Cycles node group.
+"""Shader method "lut": the sensor-view reflectance table (core/shading/shaderlut.py) as a Cycles node group.
 
 One group per material, ``SSMC LUT <material>``, holding the material's table images (Blender
 4.x shader groups cannot take images as inputs). Nodes (Cycles SVM; CPU and GPU):
@@ -20,7 +20,7 @@ import numpy as np
 
 import bpy
 
-from ..core import shaderlut
+from ..core.shading import shaderlut
 from . import nodebuild
 
 GROUP_PREFIX = "SSMC LUT "
@@ -82,7 +82,7 @@ def build_group(material, bake: shaderlut.LutBake, *, pack=True, ao_samples=16, 
     tex = node("table", "ShaderNodeTexImage", -400, 100, interpolation="Linear", extension="EXTEND",
                projection="SPHERE")
     tex.image = ensure_image(image_name(material, "reff"), bake.rgba,
-                             "sensor-view table: RGB = pi f_d (N.A), A = pi K (N.A); core.shaderlut", pack=pack)
+                             "sensor-view table: RGB = pi f_d (N.A), A = pi K (N.A); core.shading.shaderlut", pack=pack)
     link(mp.outputs["Vector"], tex.inputs["Vector"])
     dot = node("n_dot_a", "ShaderNodeVectorMath", -400, -200, operation="DOT_PRODUCT")
     link(geo.outputs["Normal"], dot.inputs[0])
@@ -134,7 +134,7 @@ def build_group(material, bake: shaderlut.LutBake, *, pack=True, ao_samples=16, 
         te = node(f"{what}_table", "ShaderNodeTexImage", -200, y, interpolation="Linear",
                   extension="EXTEND", projection="FLAT")
         te.image = ensure_image(image_name(material, what), table,
-                                f"{what} table: {doc} on mu = (k + 0.5)/N, W m^-2 sr^-1 um^-1; core.shaderlut",
+                                f"{what} table: {doc} on mu = (k + 0.5)/N, W m^-2 sr^-1 um^-1; core.shading.shaderlut",
                                 pack=pack)
         link(mu.outputs["Value"], te.inputs["Vector"])
         col_e = te.outputs["Color"]

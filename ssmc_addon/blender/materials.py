@@ -10,7 +10,7 @@ API (render and terrain engineers code against this; also docs/shaders.md)
     ``build_material``).
 ``build_material(material, params, bands3, to_sun_world, settings=None) -> BuildReport``
     Fill the material's node tree (idempotently: building twice gives an identical tree, no
-    ``.001`` copies). ``params`` is a ``core.params.HapkeParams`` with 3 bands (R, G, B = one band
+    ``.001`` copies). ``params`` is a ``core.physics.params.HapkeParams`` with 3 bands (R, G, B = one band
     each) or a library Entry (``entry.params(...)`` needs bands; pass HapkeParams). ``bands3`` is
     a :class:`Bands3` (or a mapping with its field names): per-channel direct-sun irradiance
     ``j`` (W m^-2 um^-1), diffuse sky irradiance ``e_sky`` (W m^-2 um^-1), ``wavelength_um`` and
@@ -57,10 +57,9 @@ import numpy as np
 
 import bpy
 
-from ..core import shadertables
-from ..core.shaderparams import (H_FUNCTIONS, METHODS, TERMS, Bands3, BuildReport, PrunedTerm,  # noqa: F401
-                                 ShaderSettings, flags_and_pruning, input_values, program_for,
-                                 sun_lamp_color_strength, terms_of)
+from ..core.shading import shadertables
+from ..core.shading.shaderparams import (Bands3, BuildReport, ShaderSettings, flags_and_pruning, input_values,
+                                         program_for, terms_of)
 from ..errors import SSMCInputError
 from . import compat, nodebuild
 
@@ -82,15 +81,15 @@ def _ensure_table_image(name, table2d, what):
 
 
 def ensure_htable_image():
-    """Ratio table H_exact/H_2002: x = sqrt(mu) axis, y = gamma axis (core.shadertables)."""
+    """Ratio table H_exact/H_2002: x = sqrt(mu) axis, y = gamma axis (core.shading.shadertables)."""
     return _ensure_table_image(HTABLE_IMAGE, shadertables.h_ratio_table(),
-                               "H_exact/H_2002 on (sqrt(mu), gamma) grid nodes k/(N-1); core.hfunc exact")
+                               "H_exact/H_2002 on (sqrt(mu), gamma) grid nodes k/(N-1); core.physics.hfunc exact")
 
 
 def ensure_smith_image():
-    """Smith masking integral F(b) on u = b/(1+b) (core.hapke), a N x 1 image."""
+    """Smith masking integral F(b) on u = b/(1+b) (core.physics.hapke), a N x 1 image."""
     return _ensure_table_image(SMITH_IMAGE, shadertables.smith_f_table()[:, None],
-                               "Smith F(b) on u = b/(1+b) grid nodes k/(N-1); core.hapke._smith_F")
+                               "Smith F(b) on u = b/(1+b) grid nodes k/(N-1); core.physics.hapke._smith_F")
 
 
 # ---- public API -----------------------------------------------------------------------------
@@ -241,7 +240,7 @@ class _LutOutputs:
             self.name = name
 
     def __init__(self, flags, term):
-        from ..core import shaderlut
+        from ..core.shading import shaderlut
         _d, _s, want_t = shaderlut.wanted(flags, term)
         self.outputs = [self._Out("reff"), self._Out("emit")]
         self.flags = {"THERMAL": want_t, "SKY": shaderlut.wanted_sky(flags, term)}
@@ -253,7 +252,7 @@ class _LutOutputs:
 
 def _lut_bake(params, vals, flags, settings, to_view_world):
     """(bake, None) or (None, why the table method does not apply)."""
-    from ..core import shaderlut
+    from ..core.shading import shaderlut
     if to_view_world is None:
         return None, "no single view direction: it needs an orthographic camera"
     b = shaderlut.bake_to_tolerance(params, vals["sun"], to_view_world, flags=flags, term=settings.term,
@@ -382,7 +381,7 @@ def update_bands(material, params, bands3, to_sun_world=None, to_view_world=None
             recheck.append(key)
     if recheck:
         # a term left out for these bands' predecessors must still be under the tolerance now
-        from ..core.shaderparams import term_bounds
+        from ..core.shading.shaderparams import term_bounds
         j = np.asarray(bands3.j, float)
         scale = np.where(j > 0, j / np.pi, 1.0)
         on = {k: True for k in recheck}
@@ -399,7 +398,7 @@ def update_bands(material, params, bands3, to_sun_world=None, to_view_world=None
 
 def _update_lut(material, params, vals, flags, settings, to_sun_world, to_view_world):
     """Rebake the material's table for the next bands / sun (same terms; same group and images)."""
-    from ..core import shaderlut
+    from ..core.shading import shaderlut
     from . import lut
     sun = vals["sun"] if to_sun_world is not None else np.asarray(material["ssmc_sun"], float)
     view = to_view_world if to_view_world is not None else material.get("ssmc_view")

@@ -8,7 +8,7 @@ Rules (mitsuba-blender's `ensure_node_type`, docs/architecture.md):
   in materials survive a rebuild); otherwise it is rebuilt.
 
 `build_svm_group(name, program, images=None) -> bpy.types.ShaderNodeTree` turns a compiled
-`core.shaderexpr.Program` into a shader node group (Math / Vector Math / Mix / Geometry / Image
+`core.shading.shaderexpr.Program` into a shader node group (Math / Vector Math / Mix / Geometry / Image
 Texture nodes). Inputs declared `float` become Float sockets, `vec`/`band`/`dir` Vector sockets;
 outputs are Color sockets (band -> RGB channels).
 """
@@ -20,7 +20,7 @@ from collections import Counter
 
 import bpy
 
-from ..core.shaderexpr import FLOAT, VEC, Program
+from ..core.shading.shaderexpr import FLOAT, VEC, Program
 from . import compat
 
 # DAG op -> (Math operation, Vector Math operation or None)
@@ -139,9 +139,9 @@ def ensure_float_image(name, table, what, *, pack=True):
 
 def sky_view_attribute(node):
     """Make `node` (a ShaderNodeAttribute) read the terrain's sky-view factor V_d (the mesh's
-    POINT attribute core.shaderparams.SKY_VIEW_ATTRIBUTE); returns its Fac output (0 where the
+    POINT attribute core.shading.shaderparams.SKY_VIEW_ATTRIBUTE); returns its Fac output (0 where the
     mesh has no such attribute)."""
-    from ..core.shaderparams import SKY_VIEW_ATTRIBUTE
+    from ..core.shading.shaderparams import SKY_VIEW_ATTRIBUTE
     node.attribute_type = "GEOMETRY"
     node.attribute_name = SKY_VIEW_ATTRIBUTE
     return node.outputs["Fac"]

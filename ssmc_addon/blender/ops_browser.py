@@ -31,7 +31,7 @@ class SSMC_OT_build_previews(bpy.types.Operator):
                         description="Render every thumbnail again, also those already cached")
 
     def execute(self, context):
-        from .ops_materials import _library
+        from .props import library as _library
         from .previews import build_thumbnails
         try:
             lib = _library(context.scene)
@@ -77,7 +77,8 @@ class SSMC_OT_browser_assign(bpy.types.Operator):
 
 
 def draw_browser(layout, context):
-    from .ops_materials import _library, draw_entry_details, draw_library_problems
+    from .props import library as _library
+    from .ops_materials import draw_entry_details, draw_library_problems
     st = context.scene.ssmc_browser
     if draw_library_problems(layout, context.scene):
         return
@@ -96,7 +97,7 @@ def draw_browser(layout, context):
     else:
         layout.template_icon_view(st, "entry", show_labels=True, scale=5.0, scale_popup=4.0)
         layout.label(text=f"{len(shown)} of {len(lib)} entries")
-    from ..core.previews import thumbnail_path
+    from ..core.materials.previews import thumbnail_path
     from .previews import cache_folder
     folder = cache_folder()
     missing = sum(not thumbnail_path(folder, e).is_file() for e in shown)

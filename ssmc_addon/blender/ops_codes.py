@@ -23,7 +23,7 @@ import numpy as np
 import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty
 
-from ..core.previews import code_counts
+from ..core.materials.previews import code_counts
 from ..errors import SSMCInputError
 from .props_ui import CLASS_ITEMS
 
@@ -156,7 +156,7 @@ class SSMC_OT_select_class(bpy.types.Operator):
         return _mesh_poll(cls, context)
 
     def execute(self, context):
-        from .ops_materials import _library
+        from .props import library as _library
         ob = context.active_object
         try:
             lib = _library(context.scene)
@@ -203,7 +203,7 @@ def draw_codes(layout, context):
     if ob is None or ob.type != "MESH":
         layout.label(text="Select a terrain (mesh) to see its SSMC codes", icon="INFO")
         return
-    from .ops_materials import _library
+    from .props import library as _library
     try:
         lib = _library(context.scene)
     except SSMCInputError as exc:

@@ -1,14 +1,14 @@
 """File > Import > SSMC Measurements: fit Hapke-Shepard parameters to a measurement CSV, show the
-fit figure in an Image Editor, then "Add to library" (thin over core.fitting / core.fit_report).
+fit figure in an Image Editor, then "Add to library" (thin over core.fit.fitting / core.fit.fit_report).
 
-- `import_scene.ssmc_measurements`: a file dialog with the fit settings (core.fitting.FitSettings)
+- `import_scene.ssmc_measurements`: a file dialog with the fit settings (core.fit.fitting.FitSettings)
   and the new entry's code, name and class; reads and validates the file before anything is made,
   fits with progress (`wm.progress_*` and the status bar, one step per start), writes the JSON
   report and the PNG figure (atomically) to the output folder (default: Blender's session temp
   folder), loads the figure as the image "SSMC Fit" (reused, never ".001"; packed into the
   .blend) and shows it in an Image Editor. The fit's entry (a plain schema-v1 dict) is kept on the
   scene as `scene["ssmc_fit"]` (JSON), so it survives saving and undo.
-- `ssmc.fit_add_to_library`: writes that entry with `core.library.write_entry` (validated,
+- `ssmc.fit_add_to_library`: writes that entry with `core.materials.library.write_entry` (validated,
   atomic, never overwriting an existing code unless asked) into a library folder (default: the
   first folder of SSMC_LIBRARY_PATH, else `<Blender user datafiles>/ssmc/materials_library`), and
   adds the folder to the scene's SSMC library paths when that setting exists.
@@ -24,18 +24,19 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
-from ..core import hfunc, library_schema, paramspec
+from ..core.physics import hfunc, paramspec
+from ..core.materials import library_schema
 from ..errors import SSMCInputError
 from .progress import operator_progress
 
 IMAGE_NAME = "SSMC Fit"
 SCENE_KEY = "ssmc_fit"
 
-_H_ITEMS = [(m, *hfunc.H_CHOICES[m]) for m in hfunc.H_CHOICES]   # declared in core.hfunc
-# phase functions as declared in core.paramspec (module level: bpy evaluates the annotations)
+_H_ITEMS = [(m, *hfunc.H_CHOICES[m]) for m in hfunc.H_CHOICES]   # declared in core.physics.hfunc
+# phase functions as declared in core.physics.paramspec (module level: bpy evaluates the annotations)
 _PHASE_ITEMS = [(c, *paramspec.spec("phase").choice_docs[c]) for c in paramspec.choices("phase")]
 _PHASE_DEFAULT = paramspec.spec("phase").default
-_CLASS_ITEMS = [(c, c.capitalize(), "") for c in library_schema.CLASSES]   # declared in core.library_schema
+_CLASS_ITEMS = [(c, c.capitalize(), "") for c in library_schema.CLASSES]   # declared in core.materials.library_schema
 
 
 def default_library_dir() -> str:
@@ -48,7 +49,7 @@ def default_library_dir() -> str:
 
 
 def _settings(op):
-    from ..core.fitting import FitSettings
+    from ..core.fit.fit_model import FitSettings
     return FitSettings(h_function=op.h_function, phase=op.phase, b0=op.b0_mode,
                        fit_theta_bar=op.fit_theta_bar, specular=op.specular,
                        azimuth_offset=op.azimuth_offset, loss=op.loss, n_starts=op.n_starts,
@@ -59,10 +60,10 @@ def _settings(op):
 def run_fit(filepath, settings, *, code, name, klass, out_dir, progress=None):
     """Read, fit and write report + figure; returns (result, entry dict or None, report, figure).
     Raises SSMCInputError for bad input (nothing written)."""
-    from ..core import fit_report
-    from ..core.fitting import fit
-    from ..core.library import entry_filename
-    from ..core.measurements import read_measurements
+    from ..core.fit import fit_report
+    from ..core.fit.fitting import fit
+    from ..core.materials.library import entry_filename
+    from ..core.fit.measurements import read_measurements
 
     meas = read_measurements(filepath)
     result = fit(meas, settings, progress=progress)
@@ -259,7 +260,7 @@ class SSMC_OT_fit_add_to_library(bpy.types.Operator):
 
     def execute(self, context):
         from ..cli.cmd_fit import check_code_free
-        from ..core.library import write_entry
+        from ..core.materials.library import write_entry
         fit = stored_fit(context.scene)
         if not (fit and fit.get("ok") and fit.get("entry")):
             self.report({"ERROR"}, "no successful SSMC fit in this scene: import measurements first")

@@ -25,14 +25,14 @@ import bpy
 import mathutils
 from bpy.props import EnumProperty
 
-from ..core import paramspec
+from ..core.physics import paramspec
 from ..errors import SSMCInputError
 
 # the scene's library and its menu items, cached (blender.props.library)
 from .props import LIBRARY_CACHE as _ITEMS_CACHE, library as _library  # noqa: E402
-from ..core.previews import PREVIEW_BANDS, preview_bandset  # noqa: E402,F401  (R, G, B band centres, um)
+from ..core.materials.previews import PREVIEW_BANDS, preview_bandset  # noqa: E402  (R, G, B band centres, um)
 
-_PARAM_UNITS = {s.name: s.unit for s in paramspec.PARAMS.values()}   # declared in core.paramspec
+_PARAM_UNITS = {s.name: s.unit for s in paramspec.PARAMS.values()}   # declared in core.physics.paramspec
 
 
 def _entry_items(self, context):
@@ -270,7 +270,7 @@ def draw_entry(layout, context, mat):
         box.label(text=f"not in the library: {exc}"[:90], icon="ERROR")
         return
     if rec is not None and rec.content_hash and rec.code == code:
-        from ..core.previews import entry_hash
+        from ..core.materials.previews import entry_hash
         if entry_hash(entry) != rec.content_hash:
             box.label(text="The library entry changed since the build: Rebuild", icon="ERROR")
     draw_entry_details(box, entry)

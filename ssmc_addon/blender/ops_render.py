@@ -13,7 +13,7 @@
   camera). The sun lamp's colour/strength and the render output settings are restored afterwards;
   the SSMC materials keep the last pass's band values (rebuild them from the material panel).
   It holds the output directory's lock while it renders (another render into it is refused) and
-  works in a private folder inside it (core.atomic.output_run).
+  works in a private folder inside it (core.files.atomic.output_run).
 Errors (no SSMC material, no sun, sun below the horizon, unknown code) are reported, not raised.
 """
 from __future__ import annotations
@@ -26,9 +26,9 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, IntVectorProperty, PointerProperty, StringProperty
 
-from ..core.geometry import sun_vector
-from ..core.rendermethods import SHADER_SKY_VIEW
-from ..core.sensor import PRESETS
+from ..core.physics.geometry import sun_vector
+from ..core.render.rendermethods import SHADER_SKY_VIEW
+from ..core.sensing.sensor import PRESETS
 from ..errors import SSMCInputError
 
 
@@ -37,7 +37,7 @@ _PRESET_ITEMS = [(k, k, v["description"]) for k, v in PRESETS.items()]
 
 class SSMCRenderSettings(bpy.types.PropertyGroup):
     preset: EnumProperty(name="Sensor", items=_PRESET_ITEMS, default="multispectral",
-                         description="Band set (core.sensor presets)")
+                         description="Band set (core.sensing.sensor presets)")
     sun_azimuth_deg: FloatProperty(name="Sun Azimuth", default=135.0, min=-360.0, max=360.0,
                                    description="Degrees clockwise from north (+Y)")
     sun_elevation_deg: FloatProperty(name="Sun Elevation", default=45.0, min=0.1, max=90.0,
@@ -188,11 +188,12 @@ def render_current_scene(context, report=None) -> dict:
     """What `ssmc.render_bands` does (also callable from scripts). Returns the output paths."""
     from pathlib import Path
 
-    from ..core.illumination import scene_illumination
-    from ..core.library import load_library
-    from ..core.scene import validate_scene
-    from ..core.sensor import to_bandset
+    from ..core.physics.illumination import scene_illumination
+    from ..core.materials.library import load_library
+    from ..core.render.scene import validate_scene
+    from ..core.sensing.sensor import to_bandset
     from . import render
+    from ..core.render import renderplan
     from .props import library_path_list
     scene = context.scene
     st = scene.ssmc_render
@@ -220,20 +221,20 @@ def render_current_scene(context, report=None) -> dict:
     to_view, cam_info = _camera_info(scene)
     scene.cycles.samples = int(st.samples)
     scene.cycles.seed = int(st.seed)
-    job = render.job_for(cfg.data, bands, il, entries, to_sun)
+    job = renderplan.job_for(cfg.data, bands, il, entries, to_sun)
     job.sun_name = sun_ob.name
     out_dir = Path(bpy.path.abspath(st.directory or "//ssmc_render/"))
     lamp = sun_ob.data
     saved = (tuple(lamp.color), lamp.energy)
-    from ..core.atomic import output_run
+    from ..core.files.atomic import output_run
     with output_run(out_dir, what="render (Blender)", field="directory") as run:   # lock + private folder
         try:
             rendered = render.render_bands(scene, job, workdir=run.dir)
         finally:
             lamp.color, lamp.energy = saved
-        from ..core.rendermethods import choose_method
-        from ..core.outputs import jsonable
-        from ..core.renderrun import finish
+        from ..core.render.rendermethods import choose_method
+        from ..core.files.outputs import jsonable
+        from ..core.render.renderrun import finish
         rendered.method = dict(zip(("method", "method_reason"), choose_method(cfg["render"])))
         objs = sorted(f"{o.name}:{len(o.data.vertices)}" for o in _terrain_objects(scene))
         d = cfg.to_dict()

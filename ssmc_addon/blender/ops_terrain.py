@@ -25,7 +25,7 @@ def import_terrain(context, filepath, *, classmap_path="", nodata="hole", target
     """Read, validate and build; returns (object, stats, dem). Raises SSMCInputError."""
     from pathlib import Path
 
-    from ..core import dem as D
+    from ..core.terrain import dem as D
     from .terrain import build_terrain
 
     t0 = time.perf_counter()
@@ -135,7 +135,7 @@ class SSMC_OT_import_terrain(bpy.types.Operator, ImportHelper):
                      f"{dem.georef['projection_max_scale_error']:.1e})")
         if dem.georef.get("warning"):
             self.report({"WARNING"}, f"{dem.source}: {dem.georef['warning']}")
-        from ..core.dem import classmap_notes      # a CRS assumed, or a resampling with its coverage
+        from ..core.terrain.dem import classmap_notes  # a CRS assumed, or a resampling with its coverage
         for line in classmap_notes(json.loads(obj["ssmc_georef"]).get("classmap")):
             self.report({"WARNING"} if line.startswith("warning") else {"INFO"}, line)
         self.report({"INFO"},

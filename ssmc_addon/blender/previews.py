@@ -1,14 +1,14 @@
 """Library thumbnails: rendered by Cycles from each entry's own Hapke-Shepard shader
 (``materials.build_material``, SVM, exact H) on a unit sphere, cached on disk by content hash
-(``core.previews``: recipe, file names; the folder: ``cache_folder()``), shown through a Blender preview
+(``core.materials.previews``: recipe, file names; the folder: ``cache_folder()``), shown through a Blender preview
 collection (``bpy.utils.previews``).
 
 ``build_thumbnails(entries, folder=None, *, force=False, progress=None) -> dict``
     Render every entry whose ``<code>_<hash>.png`` is missing from the cache folder (all of them
-    with ``force``), atomically (``core.atomic.atomic_path``); removes that code's thumbnails under
+    with ``force``), atomically (``core.files.atomic.atomic_path``); removes that code's thumbnails under
     another hash. Returns {"built": [codes], "cached": [codes], "failed": {code: message},
     "paths": {code: path}, "seconds": s}; an entry that cannot be shown in the preview bands
-    (named bands only, core.library) is "failed" with its SSMCInputError text, the others go on. Everything it makes in bpy.data to render (a private scene "SSMC Preview",
+    (named bands only, core.materials.library) is "failed" with its SSMCInputError text, the others go on. Everything it makes in bpy.data to render (a private scene "SSMC Preview",
     sphere, lamp, camera, world, a temporary material per entry, node groups and tables new to
     the file) is removed again, also on an error: the user's .blend is left as it was.
 ``thumbnail_icon(entry, folder=None) -> int``
@@ -25,7 +25,7 @@ import numpy as np
 
 import bpy
 
-from ..core import previews as P
+from ..core.materials import previews as P
 from ..errors import SSMCInputError
 from . import compat
 
@@ -50,7 +50,7 @@ def release_collection():
 def cache_folder() -> Path:
     """``$SSMC_PREVIEW_CACHE`` if set; installed as an extension, its user folder
     (``bpy.utils.extension_path_user``, what Blender's extension rules ask for) ``/previews``;
-    else the user's cache folder (core.previews.cache_dir)."""
+    else the user's cache folder (core.materials.previews.cache_dir)."""
     import os
     pkg = __package__ or ""
     if not os.environ.get(P.ENV_CACHE, "").strip() and pkg.startswith("bl_ext."):
@@ -151,7 +151,7 @@ def _preview_scene():
 
 
 def _render_one(scene, sphere, to_sun, entry, path):
-    from ..core.atomic import atomic_path
+    from ..core.files.atomic import atomic_path
     from . import materials
     from .cycles_io import quiet
     mat = bpy.data.materials.new(f"SSMC preview {entry.code}")

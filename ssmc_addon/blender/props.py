@@ -3,7 +3,7 @@
 Fields (units in the tooltips):
 - ``shader_method``: "svm" (Cycles nodes; CPU and GPU), "osl" (OSL script; CPU only) or "lut"
   (nodes + a table baked per pass for an orthographic sensor; docs/shaders.md).
-- ``h_function``: one of ``core.hfunc.H_CHOICES`` ("exact", the default; "hapke2002"; "hapke1981",
+- ``h_function``: one of ``core.physics.hfunc.H_CHOICES`` ("exact", the default; "hapke2002"; "hapke1981",
   the paper's), with the descriptions declared there.
 - ``prune_tolerance``: terms whose largest radiance in the scene is at most this fraction of
   J/pi (a white Lambertian surface facing the sun) in every band are left out (0 = keep all).
@@ -17,9 +17,9 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
-from ..core import hfunc
+from ..core.physics import hfunc
 
-# declared in core.hfunc; at module level: bpy evaluates the annotations, and a comprehension
+# declared in core.physics.hfunc; at module level: bpy evaluates the annotations, and a comprehension
 # inside one cannot see module names on Python 3.11
 _H_ITEMS = [(m, *hfunc.H_CHOICES[m]) for m in hfunc.H_CHOICES]
 
@@ -75,7 +75,7 @@ LIBRARY_CACHE: dict = {"key": None, "items": [], "library": None}
 def library(scene, reload=False):
     """The SSMC library of the scene's settings (bundled + ``library_paths``), loaded once per set of
     paths (``reload`` forces it), with its menu items in ``LIBRARY_CACHE["items"]``."""
-    from ..core.library import load_library
+    from ..core.materials.library import load_library
     paths = tuple(library_path_list(scene))
     if reload or LIBRARY_CACHE["key"] != paths or LIBRARY_CACHE["library"] is None:
         lib = load_library(list(paths) or None)
@@ -86,7 +86,7 @@ def library(scene, reload=False):
 
 
 def shader_settings(scene):
-    from .materials import ShaderSettings
+    from ..core.shading.shaderparams import ShaderSettings
     return ShaderSettings.from_any(scene.ssmc)
 
 

@@ -6,7 +6,7 @@
   when ``entry`` changes; what the panel shows and Assign uses).
 - ``material.ssmc_entry`` (SSMCMaterialEntry): what the material was built from: ``code``,
   ``name``, ``klass``, ``library_file`` (the entry's file, absolute), ``content_hash``
-  (core.previews.entry_hash) -- recorded by Assign and Rebuild (``record_entry``), so a reopened
+  (core.materials.previews.entry_hash) -- recorded by Assign and Rebuild (``record_entry``), so a reopened
   file can say which library file it needs and whether the entry changed since.
 - ``object.ssmc_codes`` (SSMCObjectCodes): the code (``code``) and class (``klass``) last used to
   select faces on this terrain in the codes panel.
@@ -14,7 +14,7 @@
 Cycles material (``blender.realtime.ensure_realtime_output``: the EEVEE / viewport / glTF material,
 docs/realtime.md), which sets the viewport display colour to its fitted base colour; an entry
 that has no real-time output (no visible bands) keeps the entry's RGB directional-hemispherical
-reflectance (core.previews.viewport_rgb) as the viewport colour where it has R, G, B.
+reflectance (core.materials.previews.viewport_rgb) as the viewport colour where it has R, G, B.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ import bpy
 from . import realtime
 from bpy.props import EnumProperty, IntProperty, PointerProperty, StringProperty
 
-from ..core.library_schema import CLASSES as LIBRARY_CLASSES
+from ..core.materials.library_schema import CLASSES as LIBRARY_CLASSES
 from ..errors import SSMCInputError
 
 CLASS_ITEMS = [("ALL", "All classes", "Every class")] + [(c, c.capitalize(), f"Entries of class {c}")
@@ -34,7 +34,7 @@ _ENTRY_ITEMS: dict = {"items": []}     # Blender needs the item strings kept ali
 def browser_entries(context):
     """The browser's entries after search and class filter (raises SSMCInputError for a broken
     or missing library file)."""
-    from ..core.previews import filter_entries
+    from ..core.materials.previews import filter_entries
     from .props import library as _library
     st = context.scene.ssmc_browser
     return filter_entries(_library(context.scene), st.search, st.klass)
@@ -91,7 +91,7 @@ class SSMCObjectCodes(bpy.types.PropertyGroup):
 
 def record_entry(material, entry) -> None:
     """Record what `material` was built from (material.ssmc_entry) and set its viewport colour."""
-    from ..core.previews import entry_hash, viewport_rgb
+    from ..core.materials.previews import entry_hash, viewport_rgb
     rec = material.ssmc_entry
     rec.code = int(entry.code)
     rec.name = entry.name

@@ -1,5 +1,5 @@
 """The real-time material of an SSMC entry: a Principled BSDF fitted to the Hapke-Shepard BRDF
-(core.realtime, paper Section 4), beside the Cycles material, and glTF 2.0 export.
+(core.shading.realtime, paper Section 4), beside the Cycles material, and glTF 2.0 export.
 
 API (the artist UI (#18) and the pareto chart (#14) code against this; also docs/realtime.md)
 ------------------------------------------------------------------------------------------------
@@ -9,7 +9,7 @@ API (the artist UI (#18) and the pareto chart (#14) code against this; also docs
     Material Preview, EEVEE and the glTF exporter use it), while the Cycles output
     ``SSMC Output`` (materials.build_material) gets target 'CYCLES' so Cycles keeps rendering the
     physics. Also sets the viewport display colour / roughness / metallic. The parameters are
-    ``core.realtime.principled_rgb`` of the entry over ``bands`` (fitted once per parameter set,
+    ``core.shading.realtime.principled_rgb`` of the entry over ``bands`` (fitted once per parameter set,
     cached) and are stored as ``material["ssmc_realtime"]`` (JSON: base_color (R, G, B linear),
     roughness, ior, specular_ior_level, the fit's errors, bands). Idempotent: calling it twice
     gives the same tree, no ``.001`` nodes. ``entry=None`` re-applies the stored parameters (what
@@ -23,7 +23,7 @@ API (the artist UI (#18) and the pareto chart (#14) code against this; also docs
     swapped and restored), for side-by-side comparisons with Cycles for both.
 ``export_gltf(path, objects=None) -> Path``
     glTF 2.0 (``.glb``, or ``.gltf`` + ``.bin`` by suffix) of ``objects`` (default: every mesh
-    object) through Blender's own exporter, written atomically (``core.atomic.atomic_path``);
+    object) through Blender's own exporter, written atomically (``core.files.atomic.atomic_path``);
     the materials go out as their real-time Principled BSDF (metallic-roughness, KHR_materials_ior,
     KHR_materials_specular) with the ``ssmc_*`` custom properties as glTF extras.
 """
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import bpy
 
-from ..core import realtime as core_rt
+from ..core.shading import realtime as core_rt
 from ..errors import SSMCInputError
 from . import nodebuild
 
@@ -54,7 +54,7 @@ def _mapping_of(params, bands: str):
 def realtime_parameters(entry, bands: str = "rgb") -> dict:
     """Principled BSDF inputs for `entry` (a library Entry or 3-band HapkeParams): base_color
     (R, G, B, linear, [0, 1]), roughness, ior, specular_ior_level, plus ``errors`` (the fit's
-    relative RMS per band and region, core.realtime.errors) and ``bands``."""
+    relative RMS per band and region, core.shading.realtime.errors) and ``bands``."""
     bset = core_rt.resolve_bands(bands)
     params = core_rt.entry_params(entry, bset)
     r = _mapping_of(params, bands)
@@ -188,7 +188,7 @@ def cycles_renders_realtime(material):
 
 def export_gltf(path, objects=None, *, progress=None) -> Path:
     """glTF 2.0 export of `objects` (default every mesh object) with their real-time materials."""
-    from ..core.atomic import atomic_path
+    from ..core.files.atomic import atomic_path
     path = Path(path)
     fmt = {".glb": "GLB", ".gltf": "GLTF_SEPARATE"}.get(path.suffix.lower())
     if fmt is None:

@@ -10,11 +10,11 @@ Two entry points:
   everything first (DEM, class map, library entries, band parameters: bad input raises before any
   datablock or file exists), builds terrain, materials, sun, camera and settings, renders, applies
   the atmosphere (L = T L_ground + L_path), computes DN (Eq. 4.1-2) and the preview, and publishes
-  the outputs atomically (core.outputs). From before the build to the publication it holds the
-  output folder's lock and works in a private run folder inside it (`core.atomic.output_run`):
+  the outputs atomically (core.files.outputs). From before the build to the publication it holds the
+  output folder's lock and works in a private run folder inside it (`core.files.atomic.output_run`):
   a second render into the folder exits 2, a killed one is cleaned up by the next.
 Readback: each pass renders to a multilayer float EXR in a private temporary directory
-(`core.atomic.private_tempdir`: inside the run folder, or the system temporary folder when
+(`core.files.atomic.private_tempdir`: inside the run folder, or the system temporary folder when
 `render_bands` is called alone; removed on every exit path) read back by blender.cycles_io
 (OpenEXR; the same on bpy 4.5 and 5.x). Progress: blender.cycles_io.Progress; a
 `progress(fraction, message)` callable may be passed as well.
@@ -27,11 +27,11 @@ import time
 
 import numpy as np
 
-from ..core.rendermethods import choose_method
-from ..core.renderplan import (BandJob, BandRender, Prepared, job_for, mesh_target_gsd, pass_groups, pass_inputs,
-                               prepare, terrain_spacing)
-from ..core.renderrun import finish, raster_choice, render_raster_scene
-from ..core.scene import scene_block
+from ..core.render.rendermethods import choose_method
+from ..core.render.renderplan import (BandJob, BandRender, Prepared, job_for, mesh_target_gsd, pass_groups,
+                                      pass_inputs, prepare, terrain_spacing)
+from ..core.render.renderrun import finish, raster_choice, render_raster_scene
+from ..core.render.scene import scene_block
 from ..errors import SSMCInputError
 from .cycles_io import Progress, read_pass_exr, render_still_to
 
@@ -66,9 +66,10 @@ def update_materials_for_pass(scene, job: BandJob, idx):
 
     import bpy
     from . import lut, materials
+    from ..core.shading import shaderparams
     b3, inputs = pass_inputs(job, idx)
     to_view = lut.view_direction_of(scene.camera)     # method "lut": orthographic sensors only
-    bands3 = materials.Bands3(j=tuple(inputs["direct_w_m2_um"]), e_sky=tuple(inputs["sky_w_m2_um"]),
+    bands3 = shaderparams.Bands3(j=tuple(inputs["direct_w_m2_um"]), e_sky=tuple(inputs["sky_w_m2_um"]),
                               wavelength_um=tuple(inputs["wavelength_um"]),
                               temperature_k=inputs["temperature_k"], names=tuple(b3.names))
     reports = []
@@ -96,7 +97,7 @@ def update_materials_for_pass(scene, job: BandJob, idx):
     depth = int(scene.cycles.max_bounces)
     for mat in ssmc_materials(scene).values():
         materials.set_emission_depth(mat, depth)   # sky/thermal emission: no more bounces than the sun's
-    color, strength = materials.sun_lamp_color_strength(bands3)
+    color, strength = shaderparams.sun_lamp_color_strength(bands3)
     sun = bpy.data.objects.get(job.sun_name)
     if sun is None or sun.type != "LIGHT":
         raise RuntimeError(f"no '{job.sun_name}' lamp in the scene (blender.scene_setup.setup_sun)")
@@ -113,7 +114,7 @@ def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream
     `supersample=k`: each pass renders k x k point samples per pixel (blender.deferred.point_sampling,
     the deferred method's sample pattern) and the radiance is their mean (the cross-check)."""
     if supersample is not None:
-        from ..core.deferred import Buffers, block_mean, pixel_geometry
+        from ..core.render.deferred import Buffers, block_mean, pixel_geometry
         from .deferred import point_sampling
         with point_sampling(scene, supersample):
             r = render_bands(scene, job, progress=progress, update_pass=update_pass, stream=stream,
@@ -124,7 +125,7 @@ def render_bands(scene, job: BandJob, *, progress=None, update_pass=None, stream
         r.radiance = block_mean(r.radiance, k)
         r.alpha, r.normal, r.position, r.code = pixel_geometry(pts)
         return r
-    from ..core.atomic import private_tempdir
+    from ..core.files.atomic import private_tempdir
     nb = len(job.bands)
     groups = pass_groups(nb)
     update = update_pass or update_materials_for_pass
@@ -175,7 +176,7 @@ def build(prep: Prepared, bscene, *, progress=None):
     """Build terrain, sun, camera, world and render settings in `bscene`. Returns (terrain, cam info)."""
     from . import scene_setup, terrain
     sc = prep.scene
-    target = mesh_target_gsd(prep)            # the plan (core.renderplan)
+    target = mesh_target_gsd(prep)            # the plan (core.render.renderplan)
     classmap = prep.classmap
     if classmap is None:
         classmap = np.full(prep.dem.shape, prep.codes[0], dtype=np.int32)
@@ -197,7 +198,7 @@ def build(prep: Prepared, bscene, *, progress=None):
 
 
 def blender_version() -> str:
-    """bpy.app.version_string: render.json's versions.blender (core.renderrun.versions)."""
+    """bpy.app.version_string: render.json's versions.blender (core.render.renderrun.versions)."""
     import bpy
     return bpy.app.version_string
 
@@ -219,26 +220,26 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     (blender.adaptive.render_accuracy) runs; `verify`: it also measures its error against a reference
     render of a pixel sample (render.json)."""
     prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
-    from ..core.methodchoice import check_accuracy
+    from ..core.render.methodchoice import check_accuracy
     budget = check_accuracy(prep.scene["render"], file=prep.scene.path)   # refused before any method runs
     use_raster, why = raster_choice(prep)
-    if use_raster:                          # core.raster: no Blender process, bpy never imported
+    if use_raster:                          # core.render.raster: no Blender process, bpy never imported
         return render_raster_scene(prep, out_dir, why, stream=stream, progress=progress, gis=gis)
     import bpy
 
-    from ..core.atomic import output_run
-    from ..core.outputs import describe_estimate, estimate_render
+    from ..core.files.atomic import output_run
+    from ..core.files.outputs import describe_estimate, estimate_render
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     block = scene_block(prep.scene)          # the user's scene (hash), before an automatic choice
     if block.get("dem") and prep.camera_bounds is None:   # the whole DEM (a tile's is a window)
-        from ..core.classify_inputs import dem_record
+        from ..core.classification.classify_inputs import dem_record
         block["dem"] = dem_record(prep.dem, block["dem"]["sha256"])
     sc = prep.scene
     print(f"ssmc render: scene {sc['name']!r} hash {block['hash'][:12]}, {len(prep.bands)} bands, "
           f"codes {prep.codes}", file=stream, flush=True)
     if getattr(prep.classmap, "info", None):     # a class map on another CRS / grid: say how it met the DEM
-        from ..core.dem import classmap_notes
+        from ..core.terrain.dem import classmap_notes
         for line in classmap_notes(prep.classmap):
             print(f"ssmc render: {line}", file=stream, flush=True)
     w, h = sc["camera"]["resolution"]

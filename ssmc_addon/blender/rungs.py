@@ -1,11 +1,11 @@
 """The cheap rungs of the method ladder and the automatic choice, on the Blender side (issue #14).
 
 `render_lambert`: the Lambertian rung -- the deferred method's buffer render (blender.deferred) with
-every band from core.pareto.lambert_shade (a Lambertian of the same directional-hemispherical
+every band from core.render.pareto.lambert_shade (a Lambertian of the same directional-hemispherical
 albedo as each Hapke material); `render_phong`, `render_realtime`: the real-time mapped materials
 (issue #17). They are rungs of the speed / accuracy chart (benchmarks/bench_pareto.py); `[render]
 accuracy` never picks them (it runs blender.adaptive, whose run-time error estimate needs the
-deferred method: core.methodchoice).
+deferred method: core.render.methodchoice).
 """
 from __future__ import annotations
 
@@ -14,14 +14,14 @@ import time
 
 import numpy as np
 
-from ..core.rendermethods import runners
+from ..core.render.rendermethods import runners
 
 
 def render_lambert(scene, job, *, samples: int, to_view=None, camera_location=None, sky_view=None,
                    reason: str = "lambert", h_function="exact", progress=None, stream=None, workdir=None):
-    """Every band of `job` as a Lambertian of albedo r_h(mu0) per material (core.pareto): one
+    """Every band of `job` as a Lambertian of albedo r_h(mu0) per material (core.render.pareto): one
     buffer render. Returns a blender.render.BandRender."""
-    from ..core.pareto import lambert_albedo, lambert_shade
+    from ..core.render.pareto import lambert_albedo, lambert_shade
 
     def shade(buf, vd):
         mu0 = float(np.asarray(job.to_sun, float)[2] / np.linalg.norm(job.to_sun))
@@ -36,9 +36,9 @@ def render_lambert(scene, job, *, samples: int, to_view=None, camera_location=No
 def render_phong(scene, job, *, samples: int, to_view=None, camera_location=None, sky_view=None,
                  reason: str = "phong", h_function="exact", progress=None, stream=None, workdir=None):
     """Every band of `job` by the OpenGL lighting model (paper Eq. 3) with each material's
-    least-squares Phong fit (core.rtrung.phong_shade), evaluated by the core per point sample from
+    least-squares Phong fit (core.shading.rtrung.phong_shade), evaluated by the core per point sample from
     one buffer render: no Blender material is OpenGL. Returns a blender.render.BandRender."""
-    from ..core.rtrung import phong_shade
+    from ..core.shading.rtrung import phong_shade
 
     def shade(buf, vd):
         ph = {c: _phong_of(c, p, h_function) for c, p in job.params.items()}
@@ -46,7 +46,7 @@ def render_phong(scene, job, *, samples: int, to_view=None, camera_location=None
                            to_view=to_view, camera_location=camera_location)
     return _buffer_rung(scene, job, samples, shade, sky_view, "phong", reason, "Phong (Eq. 3)",
                         "OpenGL Eq. 3 (Blinn half vector), least-squares Phong fit per material "
-                        "(core.realtime.fit_phong), ambient r_hd/pi; core per point sample, not a Blender material",
+                        "(core.shading.realtime.fit_phong), ambient r_hd/pi; core per point sample, not a Blender material",
                         progress, stream, workdir)
 
 
@@ -59,7 +59,7 @@ def _phong_of(code, params, h_function):
     key = (id(params), h_function)
     hit = _PHONG_CACHE.get(key)
     if hit is None or hit[0] is not params:
-        from ..core.rtrung import phong_parameters
+        from ..core.shading.rtrung import phong_parameters
         hit = (params, phong_parameters(params, h_function))
         _PHONG_CACHE[key] = hit
     return hit[1]
@@ -68,9 +68,9 @@ def _phong_of(code, params, h_function):
 def _buffer_rung(scene, job, samples, shade, sky_view, method, reason, what, model, progress, stream, workdir):
     """One buffer render (blender.deferred.render_buffers) and every band from `shade(buffers,
     sky_view_per_sample)`: the cheap rungs' common frame. Returns a blender.render.BandRender."""
-    from ..core import deferred as core_deferred
+    from ..core.render import deferred as core_deferred
     from .deferred import buffers_and_sky_view
-    from ..core.renderplan import BandRender
+    from ..core.render.renderplan import BandRender
     from .cycles_io import Progress
     prog = Progress(2, progress, stream)
     try:
@@ -94,7 +94,7 @@ def _buffer_rung(scene, job, samples, shade, sky_view, method, reason, what, mod
 def render_realtime(scene, job, *, samples: int, to_view=None, camera_location=None, sky_view=None,
                     reason: str = "realtime", h_function="exact", progress=None, stream=None, workdir=None):
     """Every band of `job` as Cycles renders each SSMC material's real-time Principled BSDF
-    (blender.realtime, core.rtrung.principled_pass: the fit made over each pass's 3 bands), in the
+    (blender.realtime, core.shading.rtrung.principled_pass: the fit made over each pass's 3 bands), in the
     passes of blender.render.render_bands (same point samples: `samples` as the deferred method).
     Sun: the lamp delivers J per channel; sky: the world is a uniform radiance E_sky / pi
     (irradiance E_sky on the horizontal) that Cycles occludes by the terrain itself (`sky_view`,
@@ -104,9 +104,9 @@ def render_realtime(scene, job, *, samples: int, to_view=None, camera_location=N
 
     import bpy
 
-    from ..core import deferred as core_deferred
-    from ..core.renderplan import pass_inputs
-    from ..core.shaderparams import sun_lamp_color_strength
+    from ..core.render import deferred as core_deferred
+    from ..core.render.renderplan import pass_inputs
+    from ..core.shading.shaderparams import sun_lamp_color_strength
     from . import realtime
     from .render import render_bands, ssmc_materials
     mats = ssmc_materials(scene)
@@ -157,7 +157,7 @@ def render_realtime(scene, job, *, samples: int, to_view=None, camera_location=N
                 realtime.ensure_realtime_output(m)        # the stored RGB real-time parameters again
     r.method = {"method": "realtime", "method_reason": reason, "supersample": k,
                 "model": "Cycles, real-time Principled BSDF per material fitted over each pass's 3 bands "
-                         "(core.rtrung.principled_pass); sky a uniform world E_sky/pi"}
+                         "(core.shading.rtrung.principled_pass); sky a uniform world E_sky/pi"}
     return r
 
 
@@ -165,17 +165,17 @@ _PRINCIPLED_CACHE: dict = {}
 
 
 def _principled_of(code, entry, b3, h_function):
-    """core.rtrung.principled_pass of `entry` over the 3 bands `b3`, cached per process (a fit per
+    """core.shading.rtrung.principled_pass of `entry` over the 3 bands `b3`, cached per process (a fit per
     material and pass, like the per-material tables of the other rungs)."""
     key = (code, id(entry), tuple(b3.names), tuple(float(b.center_um) for b in b3), h_function)
     hit = _PRINCIPLED_CACHE.get(key)
     if hit is None or hit[0] is not entry:
-        from ..core.rtrung import principled_pass
+        from ..core.shading.rtrung import principled_pass
         hit = (entry, principled_pass(entry.params(b3), h_function))
         _PRINCIPLED_CACHE[key] = hit
     return hit[1]
 
 
-#: the rungs whose registry runner (core.rendermethods.METHODS[name].runner) is a function of this
-#: module, resolved here: name -> render function (core.methodchoice.PLUGIN_RUNGS, bench_pareto)
+#: the rungs whose registry runner (core.render.rendermethods.METHODS[name].runner) is a function of this
+#: module, resolved here: name -> render function (core.render.methodchoice.PLUGIN_RUNGS, bench_pareto)
 RUNG_RENDERERS = {name: globals()[fn] for name, fn in runners("rungs").items()}

@@ -1,4 +1,4 @@
-"""Sun, camera, world and Cycles settings for an SSMC band render (thin over core.scene).
+"""Sun, camera, world and Cycles settings for an SSMC band render (thin over core.render.scene).
 
 Conventions (docs/architecture.md, docs/render.md): +X east, +Y north, +Z up, metres; azimuths
 clockwise from north. `sun_vector(az, el)` is the unit vector from the ground TO the sun;
@@ -34,7 +34,7 @@ CAMERA_NAME = "SSMC Camera"
 WORLD_NAME = "SSMC World"
 
 
-from ..core.geometry import sun_vector, view_vector  # noqa: E402,F401  (moved to the core; re-exported)
+from ..core.physics.geometry import view_vector  # noqa: E402
 
 
 def _look_rotation(back: np.ndarray) -> Matrix:

@@ -167,7 +167,7 @@ def clear_facet_scene(name="SSMC facets") -> None:
 def render_pixels(scene=None) -> np.ndarray:
     """Render with Cycles and return float32 RGBA pixels (rows from the bottom), scene-linear."""
     scene = scene or bpy.context.scene
-    from ..core.atomic import private_tempdir
+    from ..core.files.atomic import private_tempdir
     with private_tempdir(prefix="ssmc_shader_") as td:   # pid-tagged: a killed run's folder is cleaned next time
         path = os.path.join(td, "render.exr")
         fmt = scene.render.image_settings

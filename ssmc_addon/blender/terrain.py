@@ -1,4 +1,4 @@
-"""Terrain meshes from `core.dem` grids: vectorised, georeferenced, one material slot per SSMC code.
+"""Terrain meshes from `core.terrain.dem` grids: vectorised, georeferenced, one material slot per SSMC code.
 
 `build_terrain(dem, classmap=None, name=..., target_gsd_m=None, progress=None) -> bpy Object`
 
@@ -9,9 +9,9 @@
   `".edge_verts"`, `".corner_vert"` and `".corner_edge"` (notes section 1: ~2.4x faster than the
   MeshVertex / MeshLoop properties; the edges of a grid are enumerated in numpy instead of
   `mesh.update(calc_edges=True)`, which alone costs more than all the other writes).
-- Decimation: `target_gsd_m` coarsens the grid by an integer factor (block mean, `core.dem.decimate`)
+- Decimation: `target_gsd_m` coarsens the grid by an integer factor (block mean, `core.terrain.dem.decimate`)
   so a scene builds no more triangles than its camera resolves.
-- Materials: face attribute `ssmc_code` (INT, FACE) = the face's SSMC code (`core.dem.face_codes`:
+- Materials: face attribute `ssmc_code` (INT, FACE) = the face's SSMC code (`core.terrain.dem.face_codes`:
   the majority of its four corner samples); one material slot per code present, sorted by code,
   holding material `SSMC_<code>` (existing material reused; otherwise filled by
   `blender.materials.ensure_ssmc_material(code, entry)` when the shader layer provides it, else an
@@ -31,7 +31,8 @@ import time
 
 import numpy as np
 
-from ..core.dem import DEM, ClassMap, check_code_range, check_codes, code_counts, face_codes, mesh_grid
+from ..core.terrain.dem import (DEM, ClassMap, check_code_range, check_codes, code_counts, face_codes,
+                                mesh_grid)
 from ..errors import SSMCInputError
 
 __all__ = ["build_terrain", "GridTopology", "grid_topology", "material_name", "get_or_create_code_material"]
@@ -42,7 +43,7 @@ def material_name(code: int) -> str:
 
 
 def _load_library_or_none():
-    from ..core.library import cached_library
+    from ..core.materials.library import cached_library
     return cached_library()
 
 
@@ -380,7 +381,7 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
                   method: str = "auto", stats: dict | None = None):
     """Build a terrain mesh object from `dem` and link it to the current scene (see module doc).
 
-    classmap: a `core.dem.ClassMap` (from `read_classmap`) or an int array of the DEM's shape.
+    classmap: a `core.terrain.dem.ClassMap` (from `read_classmap`) or an int array of the DEM's shape.
     target_gsd_m: coarsen to this ground sample distance (metres) or None for full resolution.
     progress: callable(fraction in [0, 1], message) or None.
     known_codes: set of valid SSMC codes, "library" (bundled library if available) or None.
@@ -408,7 +409,7 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     # ---- decimate ---------------------------------------------------------------------------
     _progress(progress, 0.02, "decimating" if target_gsd_m else "preparing grid")
     t = time.perf_counter()
-    dem2, cm2, k, crop = mesh_grid(dem, target_gsd_m, classmap)   # the one mesh grid (core.dem)
+    dem2, cm2, k, crop = mesh_grid(dem, target_gsd_m, classmap)   # the one mesh grid (core.terrain.dem)
     times["decimate"] = time.perf_counter() - t
     z = dem2.elevation_m
     ny, nx = z.shape
@@ -489,7 +490,7 @@ def _checked_inputs(dem, classmap, name, method, known_codes):
     src = dem.source
     lib = None
     if not isinstance(dem, DEM):
-        raise SSMCInputError(f"expected a core.dem.DEM, got {type(dem).__name__}", field="dem")
+        raise SSMCInputError(f"expected a core.terrain.dem.DEM, got {type(dem).__name__}", field="dem")
     if not isinstance(name, str) or not name.strip():
         raise SSMCInputError("object name must be a non-empty string", field="name")
     if method not in METHODS:
@@ -549,7 +550,7 @@ def _face_topology(z, src):
 
 
 def _face_slots(cm2, face_valid):
-    """Per face: its SSMC code (majority of the 4 corners, core.dem.face_codes) and its material
+    """Per face: its SSMC code (majority of the 4 corners, core.terrain.dem.face_codes) and its material
     slot. -> (codes (ny - 1, nx - 1), slots, the codes present in slot order), or None, None and
     no codes without a class map."""
     if cm2 is None:

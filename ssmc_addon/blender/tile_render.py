@@ -1,17 +1,17 @@
-"""One tile of a tiled render (core.scaleout): `python -m ssmc_addon.blender.tile_render SPEC_JSON`.
+"""One tile of a tiled render (core.scale.scaleout): `python -m ssmc_addon.blender.tile_render SPEC_JSON`.
 
-Runs in its own bpy process (started by the Dask task core.scaleout.run_tile). SPEC (core.scaleout
+Runs in its own bpy process (started by the Dask task core.scale.scaleout.run_tile). SPEC (core.scale.scaleout
 .tile_spec): the scene file and CLI overrides, the tile's key, its DEM window, resolution, the
 whole job's gsd, camera box and horizon search distance. The tile is the ordinary render pipeline
 (blender.render.render_scene_file) on the scene with the tile's resolution, the DEM window
-(core.scaleout.read_dem_window: only the GeoTIFF segments under it are decoded) and the camera
+(core.scale.scaleout.read_dem_window: only the GeoTIFF segments under it are decoded) and the camera
 framing the tile's pixels of the whole image. It renders into a hidden attempt folder
 `tiles/.<key>.~<pid>-<host>~.tmp` and renames it to `tiles/<key>` when complete (an attempt that
 finds the key already there, from a retry that won, removes itself): a partial tile never has the
 key's name. The process exits if its parent (the Dask worker) dies, so a killed worker leaves no
 render running. Exit 0 done, 2 bad input, 1 internal error. The last line on stdout is
 `SSMC_TILE_STATS {json}` (seconds, peak RSS, whether this attempt committed the tile). The committed
-folder holds `attempt.json` naming the attempt (spec["attempt_id"], core.scaleout.mark_attempt).
+folder holds `attempt.json` naming the attempt (spec["attempt_id"], core.scale.scaleout.mark_attempt).
 """
 from __future__ import annotations
 
@@ -37,9 +37,9 @@ def _exit_with_parent(poll_s=0.5):
 
 def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
     """(the tile folder, whether this attempt committed it: False where another attempt had)."""
-    from ..core.atomic import owner_tag
-    from ..core.scaleout import TILE_ATTEMPT_FILE, read_classmap_window, read_dem_window, tile_done
-    from ..core.scene import load_scene
+    from ..core.files.atomic import owner_tag
+    from ..core.scale.scaleout import TILE_ATTEMPT_FILE, read_classmap_window, read_dem_window, tile_done
+    from ..core.render.scene import load_scene
     stream = stream or sys.stderr
     tiles_dir = Path(spec["tiles_dir"])
     final = tiles_dir / spec["key"]
@@ -54,7 +54,7 @@ def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
     cm = read_classmap_window(t["classmap"], win, dem) if t["classmap"] is not None else None
     import bpy
 
-    from ..core.renderplan import prepare
+    from ..core.render.renderplan import prepare
     from .render import render_scene_file
     prep = prepare(sc, dem=dem, classmap=cm)
     prep.camera_bounds = tuple(tuple(float(v) for v in b) for b in spec["camera_bounds"])
@@ -67,7 +67,7 @@ def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
     attempt = tiles_dir / f".{spec['key']}.{owner_tag()}.tmp"
     try:
         render_scene_file(sc, attempt, prepared=prep, stream=stream, gis=False)   # the mosaic has them
-        # the attempt that made this folder (core.scaleout.tile_attempts: the mosaic uses exactly it)
+        # the attempt that made this folder (core.scale.scaleout.tile_attempts: the mosaic uses exactly it)
         (attempt / TILE_ATTEMPT_FILE).write_text(json.dumps({"attempt": spec.get("attempt_id")}) + "\n",
                                                  encoding="utf-8")
         committed = True

@@ -7,7 +7,7 @@ Every command runs with its own temporary folder (`_private_tmp`): TMPDIR/TEMP/T
 point at ``<system temp>/ssmc_cli_~<pid>-<host>~<random>.tmp`` while it runs, so what bpy (its
 ``blender_*`` session folder) and any library put there is removed when the command ends, and what
 a killed command left there (and in older versions' ``ssmc_render_*`` folders) is removed by the
-next one (core.atomic.cleanup_system_temps).
+next one (core.files.atomic.cleanup_system_temps).
 Each sub-command lives in its own module `ssmc_addon.cli.cmd_<name>` exposing
 `add_arguments(parser)` and `run(args) -> int`; modules are imported lazily so that `--help`
 and core-only commands never import bpy. docs/cli.md (every command, option, exit status and
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 141
-    except KeyboardInterrupt as exc:   # SIGINT, or SIGTERM/SIGHUP as core.atomic.Interrupted
+    except KeyboardInterrupt as exc:   # SIGINT, or SIGTERM/SIGHUP as core.files.atomic.Interrupted
         signum = getattr(exc, "signum", 2)
         print(f"ssmc_addon {args.command}: interrupted (signal {signum})", file=sys.stderr)
         return 128 + signum
@@ -105,8 +105,8 @@ def main(argv: list[str] | None = None) -> int:
 def _private_tmp():
     """The command's private temporary folder (see the module docstring). bpy reads TMPDIR when it
     is imported, which every command does lazily, inside this block."""
-    from ..core.atomic import cleanup_system_temps, private_tempdir
-    cleanup_system_temps()         # what killed commands left there (dead owners; see core.atomic)
+    from ..core.files.atomic import cleanup_system_temps, private_tempdir
+    cleanup_system_temps()         # what killed commands left there (dead owners; see core.files.atomic)
     saved = {k: os.environ.get(k) for k in ("TMPDIR", "TEMP", "TMP")}
     with private_tempdir(prefix="ssmc_cli_", as_default=True) as d:
         os.environ.update({k: str(d) for k in saved})

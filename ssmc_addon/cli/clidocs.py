@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..core import paths
+from ..core.files import paths
 
 #: exit statuses of every command (cli.main); a command adds its own below
 EXIT_CODES = {

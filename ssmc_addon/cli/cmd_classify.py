@@ -1,14 +1,14 @@
-"""`classify IMAGE --out DIR`: per-pixel SSMC codes from a radiance image (issue #16; core.classify).
+"""`classify IMAGE --out DIR`: per-pixel SSMC codes from a radiance image (issue #16; core.classification.classify).
 
 IMAGE is our own render's radiance EXR with its render.json (per-pixel incidence, emission,
 azimuth, sun visibility and sky-view layers: the deferred render method writes them; per-band
 irradiance, atmosphere and the noise model in render.json), or the JSON of the generic layout
 (at-sensor radiance GeoTIFFs on a DEM's grid, bands with irradiance and atmosphere, sun and view
-direction, optional noise model: core.classify_read.read_generic, docs/classify.md). Every valid pixel is classified three
+direction, optional noise model: core.classification.classify_read.read_generic, docs/classify.md). Every valid pixel is classified three
 times: by maximum likelihood with the Hapke-Shepard forward model at the pixel's own geometry (pure
 candidates and two-class mixtures, priors estimated from the image), by the flat-ground Lambertian
 baseline and by the spectral angle mapper (docs/classify.md). Outputs, published atomically into DIR
-(core.atomic.output_run: the folder's lock, a private run folder, summary.json last):
+(core.files.atomic.output_run: the folder's lock, a private run folder, summary.json last):
 - `classes.exr`: image-space layers class/confidence/margin/best_code/mixed for both likelihood
   methods, class/margin for SAM (and with --retrieve-w the per-pixel w and its 1-sigma
   uncertainty per band);
@@ -20,11 +20,11 @@ baseline and by the spectral angle mapper (docs/classify.md). Outputs, published
   (all pixels, flat nadir, sloped or oblique, four terrain slope classes) and the confidence's
   reliability table.
 Bad input (image and metadata disagreeing in scene hash, size, bands or units, missing geometry
-layers, values of the wrong type or out of their physical range (core.classify_inputs), a DEM
+layers, values of the wrong type or out of their physical range (core.classification.classify_inputs), a DEM
 changed since the render, negative radiance beyond the noise, no valid pixel, unknown codes) exits
 2 naming the file and field before anything is written.
 With --tiles AUTO|NxM [--scheduler ADDRESS | --local-workers K] (`classify_tiled_file`,
-core.scaleclassify, docs/scaleout.md "Classification"): the same classifier over the image as
+core.scale.scaleclassify, docs/scaleout.md "Classification"): the same classifier over the image as
 chunked Dask arrays, one task per block, the same result per pixel; class / confidence written
 tile by tile as image-grid TIFFs, classes.exr where the image fits, one summary.json.
 """
@@ -87,12 +87,12 @@ def _codes(text):
 
 
 def _scene_dem(img):
-    """The render's DEM (core.dem.DEM) from render.json's resolved scene, checked against the
-    sha256 and georeference render.json recorded (core.classify_inputs.render_dem; a changed DEM
+    """The render's DEM (core.terrain.dem.DEM) from render.json's resolved scene, checked against the
+    sha256 and georeference render.json recorded (core.classification.classify_inputs.render_dem; a changed DEM
     raises SSMCInputError), or the generic layout's DEM. Returns (dem or None, why no maps, note)."""
-    from ..core import classify_inputs as V
+    from ..core.classification import classify_inputs as V
     if "dem" in img.meta:                      # the generic layout: its own DEM, just read
-        from ..core.dem import read_dem
+        from ..core.terrain.dem import read_dem
         dem, why, note = read_dem(img.meta["dem"]), None, None
     else:
         dem, why, note = V.render_dem(img.meta, file=img.meta_file or img.source)
@@ -108,7 +108,7 @@ def _grid(dem):
 
 
 def _truth(img, spec, dem):
-    from ..core import classify as C
+    from ..core.classification import classify as C
     if spec is None:
         return None
     if spec == "render":
@@ -118,7 +118,7 @@ def _truth(img, spec, dem):
     if dem is None or img.position is None:
         raise SSMCInputError("a truth class map needs the render's DEM and the position.X/Y layers",
                              file=spec, field="--truth")
-    from ..core.dem import classmap_notes, read_classmap
+    from ..core.terrain.dem import classmap_notes, read_classmap
     cm = read_classmap(spec, dem, known_codes=None)
     for line in classmap_notes(cm):            # another CRS: resampled through PROJ, said so
         print(f"ssmc classify: --truth {line}", file=sys.stderr)
@@ -140,11 +140,11 @@ def _progress(stream):
 
 
 SAM_METHOD = ("spectral angle mapper: smallest angle between (y - L_path) / T and each candidate's ground radiance "
-              "on flat ground, nadir view, the image's sun (core.classify.classify_sam)")
+              "on flat ground, nadir view, the image's sun (core.classification.classify.classify_sam)")
 
 
 def _result_block(res, cands, img, truth):
-    from ..core import classify as C
+    from ..core.classification import classify as C
     labels, counts = np.unique(res.label[res.label != C.NODATA], return_counts=True)
     if res.method == "sam":
         block = {"method": SAM_METHOD,
@@ -176,7 +176,7 @@ def _mixture_block(priors, cands, mixed_mean):
 
 def _groups_block(groups, distances, codes, cands):
     """summary.json: the confusable groups and the pairwise median distances (noise sigmas)."""
-    from ..core import classify as C
+    from ..core.classification import classify as C
     return {"groups": [{"label": C.GROUP_LABEL_BASE + k, "codes": g,
                         "names": [cands.names.get(c, "") for c in g]} for k, g in enumerate(groups)],
             "distance_sigma": {"codes": list(codes), "median_mahalanobis": [[None if not math.isfinite(v) else
@@ -196,10 +196,10 @@ def _nanmedian(a):
 
 def _load(image, meta, library, codes, snr):
     """(Image, Candidates, skipped) of the command's inputs; bad input raises SSMCInputError."""
-    from ..core import classify as C
-    from ..core.classify_read import read_generic, read_render
-    from ..core.library import load_library
-    from ..core import classify_inputs as V
+    from ..core.classification import classify as C
+    from ..core.classification.classify_read import read_generic, read_render
+    from ..core.materials.library import load_library
+    from ..core.classification import classify_inputs as V
     V.check_snr(snr)                           # SNR_RANGE, before anything is read
     if str(image).lower().endswith(".json"):
         img = read_generic(image)              # the generic layout (docs/classify.md)
@@ -209,8 +209,8 @@ def _load(image, meta, library, codes, snr):
     lib = load_library(list(library) or None)
     if str(image).lower().endswith(".json") and codes is None:
         # imagery from elsewhere: the synthetic test entries are never default candidates (issue #28
-        # item 4; core.goodness.imagery_candidates); --codes names them where wanted
-        from ..core.goodness import imagery_candidates
+        # item 4; core.classification.goodness.imagery_candidates); --codes names them where wanted
+        from ..core.classification.goodness import imagery_candidates
         cands, skipped, _excluded = imagery_candidates(lib, img.bands)
     else:
         cands, skipped = C.candidates_from_library(lib, img.bands, _codes(codes))
@@ -224,9 +224,9 @@ def _load(image, meta, library, codes, snr):
 def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, truth=None, retrieve_w=False,
                   stream=None) -> dict:
     """The command (module doc). Returns {kind: Path}."""
-    from ..core import classify as C
-    from ..core.atomic import output_run
-    from ..core.outputs import jsonable as _jsonable   # NaN / Inf -> None (an empty subset's accuracy)
+    from ..core.classification import classify as C
+    from ..core.files.atomic import output_run
+    from ..core.files.outputs import jsonable as _jsonable  # NaN / Inf -> None (an empty subset's accuracy)
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
@@ -295,11 +295,11 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
 
 
 def _write_stac(stage, names, summary_name, img, dem) -> str:
-    """The STAC Item (core.stac) of classify's output set into `stage`; returns its file name.
+    """The STAC Item (core.files.stac) of classify's output set into `stage`; returns its file name.
     dem: the DEM whose grid the map GeoTIFFs are on (geometry, proj: fields), or None (maps on the
     image's pixel grid or none: geometry null). datetime: the render's sun time."""
-    from ..core import stac
-    from ..core.cog import dem_georef
+    from ..core.files import stac
+    from ..core.files.cog import dem_georef
     georef = dem_georef(dem) if dem is not None else None
     titles = {"classes.exr": "per-pixel classes, confidence, margin (OpenEXR)"}
     assets = {}
@@ -324,7 +324,7 @@ def _write_stac(stage, names, summary_name, img, dem) -> str:
 
 def _summary_head(image, img, cands, skipped, snr):
     """summary.json: what the untiled and the tiled run (classify_tiled_file) say alike."""
-    from ..core import classify as C
+    from ..core.classification import classify as C
     ny, nx = img.shape
     return {
         "format": "ssmc-classify/1", "image": str(image), "meta": img.meta.get("scene", {}).get("hash"),
@@ -333,13 +333,13 @@ def _summary_head(image, img, cands, skipped, snr):
         "skipped": [{"code": c, "why": w} for c, w in skipped],
         "noise": ({"source": "--snr", "snr": snr, "reference": "J / pi per band", "model": "shot noise"}
                   if snr is not None else {"source": "render.json", **img.noise}),
-        "likelihood": "NLL = 1/2 sum_b [(y - m)^2 / v(m) + ln v(m)] (Gaussian, core.noise variance)",
+        "likelihood": "NLL = 1/2 sum_b [(y - m)^2 / v(m) + ln v(m)] (Gaussian, core.sensing.noise variance)",
         "confusable_sigma": C.CONFUSABLE_D, "group_label_base": C.GROUP_LABEL_BASE, "nodata": C.NODATA,
         "subsets": {"flat_nadir": f"normal within {C.FLAT_DEG} deg of vertical and emission < {C.NADIR_DEG} deg",
                     "sloped_or_oblique": "every other valid pixel",
                     **{name: f"terrain slope (angle of the normal from vertical) in [{lo:g}, {hi:g}"
                                  + ("] deg" if last else ") deg") for name, lo, hi, last in C.slope_classes()}},
-        "mixtures": {"prior": "estimated from the image by EM (core.classify.estimate_priors), starting from "
+        "mixtures": {"prior": "estimated from the image by EM (core.classification.classify.estimate_priors), starting from "
                               f"{C.MIXTURE_PRIOR}", "model": "two-class linear mixtures, area fraction uniform in [0, 1], "
                               "a mixture's posterior counted for its majority class"},
         "accuracy_kinds": {"overall_accuracy": "group-lenient: a truth code in a confusable group is right when the "
@@ -363,7 +363,7 @@ def _json_default(o):
 def _w_block(wret, res, cands, img, seconds):
     """summary.json: per best code, the median retrieved w and sigma per band, the library's w."""
     w, sig = wret
-    out = {"method": "core.classify.retrieve_w: grid uniform in gamma = sqrt(1 - w), linear in gamma; "
+    out = {"method": "core.classification.classify.retrieve_w: grid uniform in gamma = sqrt(1 - w), linear in gamma; "
                      "sigma = sqrt(var(y)) / |dm/dw|", "seconds": round(seconds, 3), "bands": list(img.bands.names),
            "by_code": {}}
     for c in cands.codes:
@@ -402,8 +402,8 @@ def _write_exr(path, res, base, summary, wret=None, band_names=(), sam=None):
 
 
 def _write_maps(stage, dem, img, res, base):
-    from ..core import classify as C
-    from ..core.rasters import write_geotiff
+    from ..core.classification import classify as C
+    from ..core.terrain.rasters import write_geotiff
     g = dem.georef
     x0, y0, dx, dy = _grid(dem)
     shape = dem.shape
@@ -430,18 +430,18 @@ TILED_FILES = {"exr": "classes.exr", "class": "class_image.tif", "confidence": "
 
 def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None, meta=None, library=(),
                         codes=None, snr=None, stream=None, max_pixels=None) -> dict:
-    """`classify --tiles` (core.scaleclassify, docs/scaleout.md): the classifier over the image as
+    """`classify --tiles` (core.scale.scaleclassify, docs/scaleout.md): the classifier over the image as
     chunked Dask arrays, one task per block; each finished block saved in DIR/classify-tiles (re-runs
     skip it); class / confidence written tile by tile as TIFFs on the image's pixel grid, classes.exr
-    where the image fits `max_pixels` (core.outputs.RENDER_BUDGET's), summary.json last, published
+    where the image fits `max_pixels` (core.files.outputs.RENDER_BUDGET's), summary.json last, published
     as one set. Bad input (a grid that does not divide, an unreachable scheduler, ...) raises
     SSMCInputError before anything is written. Returns {name: Path}."""
-    from ..core import classify as C
-    from ..core import scaleclassify as SC
-    from ..core.atomic import cleanup_stale_temps, output_run
-    from ..core.outputs import RENDER_BUDGET
-    from ..core.outputs import jsonable as _jsonable
-    from ..core.scaleout import ProgressLog, check_cluster_options, dask_run, require_distributed
+    from ..core.classification import classify as C
+    from ..core.scale import scaleclassify as SC
+    from ..core.files.atomic import cleanup_stale_temps, output_run
+    from ..core.files.outputs import RENDER_BUDGET
+    from ..core.files.outputs import jsonable as _jsonable
+    from ..core.scale.scaleout import ProgressLog, check_cluster_options, dask_run, require_distributed
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
@@ -534,8 +534,8 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
 
 
 def _tiled_result(SC, tiles_dir, keys, rows, cols, shape, method, shared, cands):
-    """core.classify.Result of one method assembled from the block files (an image that fits)."""
-    from ..core import classify as C
+    """core.classification.classify.Result of one method assembled from the block files (an image that fits)."""
+    from ..core.classification import classify as C
     H, W = shape
 
     def ch(name, dtype, fill):
@@ -556,7 +556,7 @@ def _tiled_block_streamed(SC, tiles_dir, keys, rows, cols, method, shared, cands
     """summary.json's block of one method from the block files one block at a time (an image over
     the in-memory limit): label counts, the mean confidence and mean P(mixed) exact, no margin
     median."""
-    from ..core import classify as C
+    from ..core.classification import classify as C
     counts, csum, cn, msum, mn = {}, 0.0, 0, 0.0, 0
     r0 = 0
     for i, h in enumerate(rows):

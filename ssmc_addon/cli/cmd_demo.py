@@ -5,7 +5,7 @@ AVIRIS-like sensor (scenes/jacksboro_hyperspectral.toml; default DIR out/demo_hy
 What `./ssmc demo` runs; each sized to finish within 2 minutes on 2 cores."""
 from __future__ import annotations
 
-from ..core.paths import ROOT_DIR, SCENES_DIR
+from ..core.files.paths import ROOT_DIR, SCENES_DIR
 from ..errors import SSMCInputError
 
 DEMO_SCENE = SCENES_DIR / "jacksboro.toml"

@@ -24,11 +24,11 @@ from ..errors import SSMCInputError
 
 
 def add_arguments(parser):
-    # parameter keys, bounds and choices come from core.paramspec, the H-functions from core.hfunc
-    # and the quantities from core.hapke, so that the help and the checks cannot disagree
-    from ..core import paramspec
-    from ..core.hapke import QUANTITIES, QUANTITY_UNITS
-    from ..core.hfunc import H_METHODS
+    # parameter keys, bounds and choices come from core.physics.paramspec, the H-functions from core.physics.hfunc
+    # and the quantities from core.physics.hapke, so that the help and the checks cannot disagree
+    from ..core.physics import paramspec
+    from ..core.physics.hapke import QUANTITIES, QUANTITY_UNITS
+    from ..core.physics.hfunc import H_METHODS
     keys = "; ".join(
         f"{s.public} ({'per band or one value' if s.per_band else 'choice' if s.choices else 'one value'}"
         + (f", {s.unit}" if s.unit not in ("", "1") else "")
@@ -84,7 +84,7 @@ def _check_angles(i, e, psi, *, file=None, entry=None, field="--geometry"):
 
 
 def _read_geometry_file(path: str):
-    from ..core.textread import csv_cells, read_text
+    from ..core.files.textread import csv_cells, read_text
     text = read_text(path, entry=None, field=None, what="geometry CSV file")
     rows = [csv_cells(line, file=path, entry=f"line {k}")
             for k, line in enumerate(text.splitlines(), start=1)
@@ -115,12 +115,12 @@ def _read_geometry_file(path: str):
 
 
 def _material(args):
-    from ..core.params import HapkeParams
+    from ..core.physics.params import HapkeParams
     if args.params is not None:
         text = args.params
         src = {"params": "--params"}
         fname = None
-        from ..core.textread import parse_json, read_text
+        from ..core.files.textread import parse_json, read_text
         if text.startswith("@"):
             fname = text[1:]
             text = read_text(fname, field=None, what="JSON parameter file")
@@ -128,15 +128,15 @@ def _material(args):
         d = parse_json(text, file=fname, field=None if fname else "--params")
         return HapkeParams.from_dict(d, file=fname), src
     try:
-        from ..core import library
+        from ..core.materials import library
     except ModuleNotFoundError:
-        raise SSMCInputError("--code needs the SSMC library (ssmc_addon.core.library), which is not "
+        raise SSMCInputError("--code needs the SSMC library (ssmc_addon.core.materials.library), which is not "
                              "available in this build; use --params", field="--code") from None
     lib = library.load_library(strict=False)   # an invalid file blocks only its own code
     entry = lib.get(args.code)
     bands = None
     if args.wavelength is not None:
-        from ..core.spectral import BandSet
+        from ..core.physics.spectral import BandSet
         wl = _floats(args.wavelength, "--wavelength")
         if not (args.fwhm > 0 and math.isfinite(args.fwhm)):
             raise SSMCInputError(f"--fwhm must be > 0 um, got {args.fwhm}", field="--fwhm")
@@ -177,8 +177,8 @@ def _check_finite(terms, temp, source, irr):
 
 
 def run(args) -> int:
-    from ..core import hapke
-    from ..core.geometry import geometry_from_angles
+    from ..core.physics import hapke
+    from ..core.physics.geometry import geometry_from_angles
 
     if not 0 <= args.indent <= MAX_INDENT:     # json.dump would build indent x depth spaces per line
         raise SSMCInputError(f"must be 0..{MAX_INDENT} spaces, got {args.indent}", field="--indent")

@@ -21,11 +21,11 @@ from ..errors import SSMCInputError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    # choices, defaults and bounds come from their declarations (core.paramspec, core.hfunc,
-    # core.fitting), so that the help and the checks cannot disagree
-    from ..core import paramspec
-    from ..core.fit_model import B0_MODES, DEFAULT_BOUNDS, LOSSES, FitSettings
-    from ..core.hfunc import H_METHODS
+    # choices, defaults and bounds come from their declarations (core.physics.paramspec, core.physics.hfunc,
+    # core.fit.fitting), so that the help and the checks cannot disagree
+    from ..core.physics import paramspec
+    from ..core.fit.fit_model import B0_MODES, DEFAULT_BOUNDS, LOSSES, FitSettings
+    from ..core.physics.hfunc import H_METHODS
     phase = paramspec.spec("phase")
     ranges = ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in DEFAULT_BOUNDS.items())
     p.add_argument("measurements", metavar="MEASUREMENTS", nargs="+",
@@ -89,8 +89,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args):
-    from ..core.fitting import FitSettings
-    from ..core.scene import INT32_MAX
+    from ..core.fit.fit_model import FitSettings
+    from ..core.render.scene import INT32_MAX
     if not 0 <= args.seed <= INT32_MAX:      # numpy refuses a negative seed (a traceback after reading)
         raise SSMCInputError(f"must be an integer in 0..{INT32_MAX}, got {args.seed}", field="--seed")
     fixed = []
@@ -131,7 +131,7 @@ def check_code_free(code: int, *, overwrite: bool, target: Path | None = None):
     """An SSMC code already in the loaded library (bundled or SSMC_LIBRARY_PATH) is an error: a
     fitted entry must not silently shadow it (an entry in the target file/dir itself may be
     replaced with overwrite)."""
-    from ..core.library import load_library
+    from ..core.materials.library import load_library
     try:
         lib = load_library()
     except SSMCInputError:
@@ -148,10 +148,10 @@ def check_code_free(code: int, *, overwrite: bool, target: Path | None = None):
 
 
 def run(args) -> int:
-    from ..core import fit_report
-    from ..core.fitting import fit
-    from ..core.library import entry_filename, refuse_bundled, render_entry
-    from ..core.measurements import combine, read_measurements
+    from ..core.fit import fit_report
+    from ..core.fit.fitting import fit
+    from ..core.materials.library import entry_filename, refuse_bundled, render_entry
+    from ..core.fit.measurements import combine, read_measurements
 
     settings = settings_from_args(args)
     if not (1 <= args.code <= 32767):
@@ -164,7 +164,7 @@ def run(args) -> int:
             continue
         pth = Path(pth)
         folder = pth if (label == "--out" and pth.suffix != ".toml") else pth.parent
-        from ..core.atomic import check_output_dir, check_output_file   # not below a file, no dangling link
+        from ..core.files.atomic import (check_output_dir, check_output_file)  # not below a file, no dangling link
         (check_output_dir if folder == pth else check_output_file)(pth, field=label)
         if not folder.is_dir():
             raise SSMCInputError(f"folder {folder} does not exist", file=pth, field=label)
@@ -176,7 +176,7 @@ def run(args) -> int:
     figure_path = Path(args.figure) if args.figure else stem.with_name(stem.name + ".fit.png")
     # no output may be an input or another output (same file after symlinks / hard links): before
     # the fit, so that nothing is computed in vain and nothing is replaced
-    from ..core.atomic import check_distinct_files
+    from ..core.files.atomic import check_distinct_files
     check_distinct_files([("MEASUREMENTS", f) for f in args.measurements],
                          ([] if args.dry_run else [("--out", base)])
                          + [("--report", report_path), ("--figure", figure_path)])
@@ -205,7 +205,7 @@ def run(args) -> int:
             out = Path.cwd() / entry_filename(data)
     written = None
     if entry is not None and not args.dry_run:
-        from ..core.library import write_entry
+        from ..core.materials.library import write_entry
         written = write_entry(entry, out, overwrite=args.overwrite)
     fit_report.write_json(result, report_path)
     fit_report.write_figure(result, figure_path)

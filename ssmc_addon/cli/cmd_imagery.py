@@ -1,22 +1,22 @@
 """`imagery PRODUCT --dem DEM --out DIR`: a sensor product and its DEM in, intrinsic maps out
 (issue #28 items 4-6; docs/imagery.md).
 
-PRODUCT is a Landsat Level-1 product folder (band GeoTIFFs + MTL; core.imagery.read_landsat_l1:
+PRODUCT is a Landsat Level-1 product folder (band GeoTIFFs + MTL; core.sensing.imagery.read_landsat_l1:
 calibration, sun, date, band responses, atmosphere; the sun at the DEM's centre, --sun product for
 the MTL's; the DEM co-registered to the image, --no-coregister to keep it as georeferenced). Steps:
 1. training classes: --training (GeoJSON polygons, or a class raster on the DEM grid) or, without
-   it, the default strata of stated NDVI thresholds (core.imagefit.STRATA);
+   it, the default strata of stated NDVI thresholds (core.fit.imagefit.STRATA);
 2. per class, w per band and the shape parameters fitted jointly over its sunlit pixels
-   (core.imagefit.fit_class: the multi-geometry fit of core.fitting over the slopes' geometries),
-   alternated with the path radiance's refinement by the terrain (core.imagefit.
+   (core.fit.imagefit.fit_class: the multi-geometry fit of core.fit.fitting over the slopes' geometries),
+   alternated with the path radiance's refinement by the terrain (core.fit.imagefit.
    learn_with_path_radiance; --no-refine-path-radiance keeps the dark-object values); each class
    written as a library entry with its provenance (sensor, date, area, pixels);
 3. every valid pixel classified with those entries (and with --with-library the bundled natural
    entries; the synthetic test entries never), its chi-square and the "unexplained" label at
-   --p-value (core.goodness);
-4. per pixel w for its class (core.classify.retrieve_w), the terrain-normalised reflectance at the
-   reference geometry, and the C-correction, Minnaert and SCS+C side by side (core.topocorr).
-Outputs, GeoTIFFs on the DEM grid published atomically into DIR (core.atomic.output_run; the
+   --p-value (core.classification.goodness);
+4. per pixel w for its class (core.classification.classify.retrieve_w), the terrain-normalised reflectance at the
+   reference geometry, and the C-correction, Minnaert and SCS+C side by side (core.sensing.topocorr).
+Outputs, GeoTIFFs on the DEM grid published atomically into DIR (core.files.atomic.output_run; the
 summary last): class_map.tif (int32: learned codes, -2 unexplained, -1 nodata), confidence.tif,
 chi2.tif, and per band b: w_<b>.tif, tnr_<b>.tif, c_correction_<b>.tif, minnaert_<b>.tif,
 scs_c_<b>.tif (float32, NaN nodata); entry_<code>.toml per learned class; summary.json (every
@@ -37,18 +37,18 @@ import numpy as np
 from ..errors import SSMCInputError
 
 METHOD_FILES = ("tnr", "c_correction", "minnaert", "scs_c")
-#: the evaluation pixels of the summary: sunlit (core.topocorr.sunlit_mask) with NDVI above this
+#: the evaluation pixels of the summary: sunlit (core.sensing.topocorr.sunlit_mask) with NDVI above this
 VEGETATED_NDVI = 0.5
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("product", help="Landsat Level-1 product folder (band GeoTIFFs + *_MTL.txt)")
-    parser.add_argument("--dem", required=True, help="the DEM (GeoTIFF, .asc, .npz, .png; core.dem.read_dem)")
+    parser.add_argument("--dem", required=True, help="the DEM (GeoTIFF, .asc, .npz, .png; core.terrain.dem.read_dem)")
     parser.add_argument("--out", required=True, help="output directory (created; our earlier outputs replaced)")
     parser.add_argument("--training", default=None, metavar="PATH",
                         help="training areas: GeoJSON polygons (property 'class'; any CRS PROJ reads, default "
                              "WGS 84) or a class raster (positive integers, 0 = unlabelled) on the DEM grid; "
-                             "default: the NDVI strata of core.imagefit.STRATA")
+                             "default: the NDVI strata of core.fit.imagefit.STRATA")
     parser.add_argument("--class-property", default=None, help="GeoJSON property naming the class "
                                                                "(default: class, name or label)")
     parser.add_argument("--p-value", type=float, default=None,
@@ -61,9 +61,9 @@ def add_arguments(parser) -> None:
                         help="keep the dark-object path radiance (no refinement by the terrain)")
     parser.add_argument("--no-coregister", action="store_true",
                         help="keep the DEM where its georeference puts it (default: its sub-pixel offset against "
-                             "the image is estimated and removed, core.imagery.estimate_dem_shift)")
+                             "the image is estimated and removed, core.sensing.imagery.estimate_dem_shift)")
     parser.add_argument("--sun", choices=("dem_centre", "product"), default="dem_centre",
-                        help="the sun's position: at the DEM's centre and the scene time (core.solar; default) "
+                        help="the sun's position: at the DEM's centre and the scene time (core.physics.solar; default) "
                              "or the MTL's SUN_AZIMUTH / SUN_ELEVATION (the whole scene's centre)")
     parser.add_argument("--reference-incidence", type=float, default=None, metavar="DEG",
                         help="sun zenith of the terrain-normalised reflectance (default: the scene's); view nadir")
@@ -98,7 +98,7 @@ def _fit_block(cf, entry):
 
 
 def _load_training(spec, dem, class_property, img):
-    from ..core import imagefit as F
+    from ..core.fit import imagefit as F
     if spec is None:
         return F.threshold_strata(img), True
     p = Path(spec)
@@ -113,23 +113,23 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
                 library=(), refine_path=True, reference_incidence=None, coregister=True, sun="dem_centre",
                 stream=None) -> dict:
     """The command (module doc). Returns {name: Path}."""
-    from ..core import classify as C
-    from ..core import goodness as G
-    from ..core import imagefit as F
-    from ..core import topocorr as T
-    from ..core.atomic import output_run
-    from ..core.dem import read_dem
-    from ..core.imagery import read_landsat_l1
-    from ..core.library import render_entry
-    from ..core.rasters import write_geotiff
-    from ..core.outputs import jsonable as _jsonable
+    from ..core.classification import classify as C
+    from ..core.classification import goodness as G
+    from ..core.fit import imagefit as F
+    from ..core.sensing import topocorr as T
+    from ..core.files.atomic import output_run
+    from ..core.terrain.dem import read_dem
+    from ..core.sensing.imagery import read_landsat_l1
+    from ..core.materials.library import render_entry
+    from ..core.terrain.rasters import write_geotiff
+    from ..core.files.outputs import jsonable as _jsonable
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     out = check_out_dir(out)
     pv = G.check_p_value(G.P_VALUE if p_value is None else p_value)
     if reference_incidence is not None:
-        from ..core.classify_inputs import Num, number
+        from ..core.classification.classify_inputs import Num, number
         reference_incidence = number(reference_incidence, Num(0.0, 90.0, hi_open=True, unit="deg"), file=None,
                                      field="--reference-incidence")
     dem = read_dem(dem_path)
@@ -153,7 +153,7 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
     for name, why in skipped:
         print(f"ssmc imagery: class {name!r} not learned: {why}", file=stream, flush=True)
     # candidates: the learned entries as written (rendered and read back: what a later run loads)
-    from ..core.library import Entry
+    from ..core.materials.library import Entry
     cands = C.Candidates(codes=[], params={}, names={})
     spread = {}
     for e in entries:
@@ -165,7 +165,7 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
         spread[ent.code] = F.spread_of(ent)
     excluded, lib_skipped = [], []
     if with_library:
-        from ..core.library import load_library
+        from ..core.materials.library import load_library
         lc, lib_skipped, excluded = G.imagery_candidates(load_library(list(library) or None), img.bands)
         for c in lc.codes:
             if c not in cands.params:
@@ -192,7 +192,7 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
     veg = T.sunlit_mask(img) & (v > VEGETATED_NDVI)
     emp_veg, coef_veg = T.empirical(img, mask=veg)
     stats = {"pixels": f"sunlit (visibility 1, cos i > {T.COS_I_MIN}) with NDVI > {VEGETATED_NDVI}",
-             "ndvi": "of the terrain-aware Lambertian reflectance (core.imagefit.ndvi)",
+             "ndvi": "of the terrain-aware Lambertian reflectance (core.fit.imagefit.ndvi)",
              "flat_reflectance": T.stats(T.flat_reflectance(img), ci, veg), "tnr": T.stats(tnr, ci, veg),
              **{f"{m}_fitted_on_these_pixels": T.stats(emp_veg[m], ci, veg) for m in T.METHODS},
              **{f"{m}_stratified_by_class_map": T.stats(emp[m], ci, veg) for m in T.METHODS}}
@@ -219,10 +219,10 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
         "candidates": {"codes": list(cands.codes), "names": {str(k): v for k, v in cands.names.items()},
                        "library_excluded_synthetic": excluded,
                        "library_skipped": [{"code": c, "why": w_} for c, w_ in lib_skipped]},
-        "goodness_of_fit": {**chk.summary(img.valid), "doc": "core.goodness: chi2 of the best code with the "
+        "goodness_of_fit": {**chk.summary(img.valid), "doc": "core.classification.goodness: chi2 of the best code with the "
                             "sensor noise and the class's spread; unexplained (-2) above chi2_crit"},
         "terrain_normalised_reflectance": ref_rec,
-        "empirical_corrections": {"input": "rho = pi (y - L_path) / T / (J cos z_s + E_sky) (core.topocorr)",
+        "empirical_corrections": {"input": "rho = pi (y - L_path) / T / (J cos z_s + E_sky) (core.sensing.topocorr)",
                                   "strata": "the class map's labels (best code)",
                                   "coefficients": {str(k): v for k, v in coefs.items()}},
         "statistics_vegetated": stats, "statistics_per_class": per_class,

@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..core.library_schema import control_character
+from ..core.materials.library_schema import control_character
 from ..errors import SSMCInputError
 
 
@@ -64,7 +64,7 @@ def add_arguments(parser):
 
 
 def _lib(args, **kw):
-    from ..core.library import load_library
+    from ..core.materials.library import load_library
     return load_library(args.path, allow_shadow=args.allow_shadow, **kw)
 
 
@@ -136,7 +136,7 @@ def _show(args) -> int:
 
 
 def _validate(args) -> int:
-    from ..core.library import LIBRARY_DIR, _files_in, collect_library, library_layers
+    from ..core.materials.library import LIBRARY_DIR, _files_in, collect_library, library_layers
     if args.paths:
         # the given files/directories are one layer (a code twice among them is a duplicate),
         # checked over the bundled library (shadowing a bundled code is a problem too)
@@ -180,8 +180,8 @@ def _target_dir(args) -> Path:
 
 
 def _add(args) -> int:
-    from ..core import importers
-    from ..core.library import Entry, read_entry_file, refuse_bundled, render_entry, write_entry
+    from ..core.materials import importers
+    from ..core.materials.library import Entry, read_entry_file, refuse_bundled, render_entry, write_entry
     src = Path(args.file)
     if not src.exists():
         raise SSMCInputError("no such file", file=src, entry="?", field="(file)")

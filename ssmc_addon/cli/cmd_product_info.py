@@ -1,9 +1,9 @@
 """`product-info FOLDER`: the parsed metadata of a Landsat Level-1 product folder as JSON on stdout
-(core.imagery.read_landsat_product: spacecraft, sensor, scene id, date and UTC time, sun azimuth and
+(core.sensing.imagery.read_landsat_product: spacecraft, sensor, scene id, date and UTC time, sun azimuth and
 elevation in deg, Earth-Sun distance in AU, and the band table: file, RADIANCE_MULT gain in
 W m^-2 sr^-1 um^-1 per DN, RADIANCE_ADD offset in W m^-2 sr^-1 um^-1, QUANTIZE_CAL_MIN/MAX in DN,
 RADIANCE_MINIMUM/MAXIMUM, thermal or not). With --dem, also the bands' spectral responses
-(core.srf) and the atmosphere the reader derives (core.atmosphere): per band J, E_sky (W m^-2 um^-1),
+(core.sensing.srf) and the atmosphere the reader derives (core.sensing.atmosphere): per band J, E_sky (W m^-2 um^-1),
 T and the dark-object path radiance (W m^-2 sr^-1 um^-1), each with its source. Writes nothing."""
 from __future__ import annotations
 
@@ -16,13 +16,13 @@ def add_arguments(p):
     p.add_argument("--dem", metavar="DEM", default=None,
                    help="the product's DEM: adds the band responses and the derived atmosphere per band")
     p.add_argument("--atmosphere", metavar="JSON", default=None,
-                   help="atmosphere configuration as a JSON object (core.atmosphere keys; per-band values under "
+                   help="atmosphere configuration as a JSON object (core.sensing.atmosphere keys; per-band values under "
                         "\"bands\" override the model), with --dem")
 
 
 def run(args) -> int:
-    from ..core.imagery import read_landsat_l1, read_landsat_product
-    from ..core.textread import parse_json
+    from ..core.sensing.imagery import read_landsat_l1, read_landsat_product
+    from ..core.files.textread import parse_json
     from ..errors import SSMCInputError
     prod = read_landsat_product(args.folder)
     out = prod.to_dict()

@@ -1,5 +1,5 @@
 """`python -m ssmc_addon realtime`: a library entry mapped to the OpenGL lighting model and to a
-Principled BSDF (paper Section 4; core.realtime), with the error of each mapping.
+Principled BSDF (paper Section 4; core.shading.realtime), with the error of each mapping.
 
     python -m ssmc_addon realtime 4
     python -m ssmc_addon realtime 8 --bands multispectral --json
@@ -23,11 +23,12 @@ from ..errors import SSMCInputError
 
 
 def add_arguments(parser):
-    from ..core import realtime, sensor
-    from ..core.hfunc import H_METHODS
+    from ..core.shading import realtime
+    from ..core.sensing import sensor
+    from ..core.physics.hfunc import H_METHODS
     parser.add_argument("code", nargs="?", type=int, metavar="CODE", help="SSMC library entry code")
     parser.add_argument("--bands", default="rgb", choices=list(sensor.PRESETS),
-                        help="sensor band preset (core.sensor; default rgb: blue, green, red)")
+                        help="sensor band preset (core.sensing.sensor; default rgb: blue, green, red)")
     parser.add_argument("--json", action="store_true", help="print the whole result as JSON")
     parser.add_argument("--sun", type=float, default=realtime.DEFAULT_SUN_I_DEG, metavar="DEG",
                         help=f"reference sun incidence i of the mapping (deg, default {realtime.DEFAULT_SUN_I_DEG:g})")
@@ -56,7 +57,7 @@ def _finite(v, field, lo=None, lo_open=False, hi=None):
 
 
 def _options(args):
-    from ..core import realtime
+    from ..core.shading import realtime
     _finite(args.gamma, "--gamma", 0.0, True, hi=realtime.MAX_GAMMA)
     _finite(args.i_min, "--i-min")
     _finite(args.i_sat, "--i-sat")
@@ -116,13 +117,13 @@ def _text(r) -> str:
 
 
 def run(args) -> int:
-    from ..core import realtime
-    from ..core.library import load_library
+    from ..core.shading import realtime
+    from ..core.materials.library import load_library
     opts = _options(args)
     if args.table:
         if args.code is not None:
             raise SSMCInputError("give either CODE or --table (every bundled entry), not both", field="--table")
-        from ..core.atomic import check_output_file
+        from ..core.files.atomic import check_output_file
         check_output_file(args.table, field="--table")     # before the (slow) mapping of every entry
         path = realtime.write_table(args.table, bands=args.bands, progress=lambda t: print(t, file=sys.stderr),
                                     **opts)

@@ -7,10 +7,10 @@ is created or a file written: bad input exits 2 with one line naming the file, s
 DIR is left untouched. A render estimated over the size budget (pixels, peak memory, time;
 docs/render.md) is refused unless --allow-large. The run holds DIR's lock (a second render into DIR
 exits 2 naming the owner's pid), works in a private folder inside DIR that is removed on every exit
-path (SIGTERM/SIGINT included) and publishes the outputs atomically (core.outputs, core.atomic):
+path (SIGTERM/SIGINT included) and publishes the outputs atomically (core.files.outputs, core.files.atomic):
 render.json appears last, and what a killed run left is rolled back by the next one.
 Blender starts from empty factory settings (the command line renders only what the scene describes).
-With --tiles the image is rendered as tiles on a Dask cluster (core.scaleout, docs/scaleout.md):
+With --tiles the image is rendered as tiles on a Dask cluster (core.scale.scaleout, docs/scaleout.md):
 each tile in its own bpy process, stitched into one mosaic (EXR, GeoTIFF, render.json); the
 optional `distributed` package is needed (exit 2 naming it otherwise).
 """
@@ -58,23 +58,23 @@ def overrides_from_args(args) -> dict:
 
 
 def check_out_dir(out) -> Path:
-    """--out checked before any work (core.atomic.check_output_dir: a folder that exists or can be
+    """--out checked before any work (core.files.atomic.check_output_dir: a folder that exists or can be
     created; not below a file, not a dangling symbolic link)."""
-    from ..core.atomic import check_output_dir
+    from ..core.files.atomic import check_output_dir
     return check_output_dir(out, field="--out")
 
 
 def render_file(scene_path, out, overrides=None, *, verify=False) -> dict:
-    from ..core.scene import load_scene
+    from ..core.render.scene import load_scene
     out = check_out_dir(out)
     sc = load_scene(scene_path, overrides=overrides)
-    from ..core.methodchoice import check_accuracy
+    from ..core.render.methodchoice import check_accuracy
     check_accuracy(sc["render"], file=sc.path)    # [render] accuracy where its estimate applies
-    from ..core.renderplan import prepare
-    from ..core.renderrun import raster_choice, render_raster_scene
+    from ..core.render.renderplan import prepare
+    from ..core.render.renderrun import raster_choice, render_raster_scene
     prep = prepare(sc)                         # every input error before Blender data exists
     use_raster, why = raster_choice(prep)
-    if use_raster:                             # core.raster: no Blender process, bpy never imported
+    if use_raster:                             # core.render.raster: no Blender process, bpy never imported
         return render_raster_scene(prep, out, why)
     import bpy
 
@@ -89,7 +89,7 @@ def run(args) -> int:
             raise SSMCInputError("needs --tiles", field="--scheduler" if args.scheduler else "--local-workers")
         render_file(args.scene, args.out, overrides_from_args(args), verify=getattr(args, "verify", False))
         return 0
-    from ..core.scaleout import run_tiled
+    from ..core.scale.scaleout import run_tiled
     run_tiled(args.scene, args.out, args.tiles, scheduler=args.scheduler, local_workers=args.local_workers,
               overrides=overrides_from_args(args))
     return 0

@@ -1,14 +1,14 @@
 """`import-terrain DEM [--classmap FILE] --out FILE.blend`: build a terrain .blend from a DEM.
 
 The DEM (GeoTIFF, ESRI .asc, matplotlib-layout .npz, 16-bit PNG with --pixel-size and --z-scale)
-and the optional SSMC class map go through `core.dem` and `blender.terrain.build_terrain` (the same
+and the optional SSMC class map go through `core.terrain.dem` and `blender.terrain.build_terrain` (the same
 code as File > Import > SSMC Terrain) into an empty scene, which is saved atomically: the .blend is
 written to a temporary name in the target directory and renamed only when complete, so an error or
 an interrupt never leaves a file that looks finished. An existing output is refused unless
 --overwrite. While it runs it holds the lock ``.<name>.lock`` beside the output (a second import to
 the same file exits 2 naming the owner's pid), SIGTERM/SIGINT end it cleanly, and temporaries that
 dead runs left in the output's folder (``.<name>.~<pid>-<host>~*.tmp.blend``, Blender's ``@`` save
-files) are removed first (core.atomic). Progress goes to stderr; a JSON summary (sizes, stage
+files) are removed first (core.files.atomic). Progress goes to stderr; a JSON summary (sizes, stage
 times, georeference) to stdout with --json. Exit 0 on success, 2 on bad input (message names the file and field; an error caused
 by an option's value names the option, e.g. --z-scale).
 """
@@ -96,10 +96,10 @@ def _options_named():
 
 
 def run(args) -> int:
-    from ..core.atomic import cleanup_stale_temps, dir_lock, signals_as_exceptions
+    from ..core.files.atomic import cleanup_stale_temps, dir_lock, signals_as_exceptions
     out = Path(args.out)
     if out.suffix.lower() == ".blend" and not out.is_dir():   # other refusals: _import's own messages
-        from ..core.atomic import check_output_file
+        from ..core.files.atomic import check_output_file
         check_output_file(out, field="--out")    # before any work: not below a file, no dangling link
     if not out.parent.is_dir():
         return _import(args)           # refused there, naming the folder
@@ -127,7 +127,7 @@ def _import(args) -> int:
         raise SSMCInputError(f"must be a positive number of samples, got {args.max_samples}",
                              field="--max-samples")
 
-    from ..core import dem as D
+    from ..core.terrain import dem as D
     t0 = time.perf_counter()
     opts = dict(nodata=args.nodata, z_scale=args.z_scale, z_offset_m=args.z_offset)
     if args.pixel_size is not None:
@@ -153,7 +153,7 @@ def _import(args) -> int:
     import bpy
 
     from ..blender.terrain import build_terrain
-    from ..core.atomic import atomic_path
+    from ..core.files.atomic import atomic_path
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.context.scene.unit_settings.system = "METRIC"

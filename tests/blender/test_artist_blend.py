@@ -10,8 +10,9 @@ import numpy as np
 import bpy  # noqa: I001  (bpy first: bmesh is importable only after it)
 import bmesh
 
-from ssmc_addon.core import dem as D
-from ssmc_addon.core import outputs
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.terrain import rasters
+from ssmc_addon.core.files import outputs
 
 
 def _terrain():
@@ -121,7 +122,7 @@ def test_render_bands_undo_restores_the_materials(registered, tmp_path):
 def test_import_terrain_undo(registered, tmp_path):
     z = np.add.outer(np.arange(4.0), np.arange(5.0))
     dem = tmp_path / "dem.tif"
-    D.write_geotiff(dem, z.astype(np.float32), x_ul=300000.0, y_ul=4000040.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(dem, z.astype(np.float32), x_ul=300000.0, y_ul=4000040.0, sx=10.0, sy=10.0, epsg=32616)
     counts = (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.materials))
     bpy.ops.ed.undo_push(message="before import")
     assert bpy.ops.import_scene.ssmc_terrain("EXEC_DEFAULT", True, filepath=str(dem)) == {"FINISHED"}
@@ -132,9 +133,9 @@ def test_import_terrain_undo(registered, tmp_path):
 
 
 def test_fit_import_undo(registered, tmp_path):
-    from ssmc_addon.core.geometry import geometry_from_angles
-    from ssmc_addon.core.hapke import evaluate
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.physics.geometry import geometry_from_angles
+    from ssmc_addon.core.physics.hapke import evaluate
+    from ssmc_addon.core.physics.params import HapkeParams
     I, E, Ps = np.meshgrid([20.0, 50.0], [0.0, 15, 30, 50, 70], [0.0, 4, 60, 180], indexing="ij")
     i, e, psi = I.ravel(), E.ravel(), Ps.ravel()
     y = evaluate(HapkeParams(w=[0.4], b0=[1.0], h=0.1, xi=-0.15), geometry_from_angles(i, e, psi),

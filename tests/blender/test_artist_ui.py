@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from ssmc_addon.blender import ops_codes, previews
-from ssmc_addon.core import previews as P
-from ssmc_addon.core.library import load_library
+from ssmc_addon.core.materials import previews as P
+from ssmc_addon.core.materials.library import load_library
 
 
 # ---------------------------------------------------------------- a fake layout for draw()

@@ -15,7 +15,8 @@ import bpy
 
 import ssmc_addon
 from ssmc_addon.blender.terrain import build_terrain
-from ssmc_addon.core import dem as D
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.terrain import rasters
 from ssmc_addon.errors import SSMCInputError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -114,7 +115,7 @@ def test_cloud_optimised_deflate_predictor3_dem_imports(tmp_path):
 
 def test_lonlat_looking_asc_without_prj_warns_naming_the_crs_option(tmp_path):
     p = tmp_path / "noprj.asc"
-    D.write_asc(p, np.ones((3, 3)), xllcorner=-84.25, yllcorner=36.59, cellsize=1 / 3600)
+    rasters.write_asc(p, np.ones((3, 3)), xllcorner=-84.25, yllcorner=36.59, cellsize=1 / 3600)
     r = _cli(tmp_path, p, "--out", tmp_path / "w.blend")
     assert r.returncode == 0, r.stderr
     warning = [ln for ln in r.stderr.splitlines() if "warning" in ln]

@@ -6,10 +6,10 @@ import pytest
 
 import bpy
 
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.physics.params import HapkeParams
 
 FAST = dict(h_function="hapke2002", n_starts=2)
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from ssmc_addon.blender import materials, nodebuild, realtime
-from ssmc_addon.core import dem as D
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 ROOT = Path(__file__).resolve().parents[2]

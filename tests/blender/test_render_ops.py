@@ -49,8 +49,8 @@ def test_render_ops_render_bands_writes_outputs(registered, tmp_path):
     """The operator on a flat SSMC_4 plane: files written, lamp restored, radiance on the plane."""
     import numpy as np
     from ssmc_addon.blender import materials
-    from ssmc_addon.core import outputs
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.files import outputs
+    from ssmc_addon.core.materials.library import load_library
     ob = _ssmc_plane(4)
     materials.ensure_ssmc_material(4, load_library().get(4))
     st = bpy.context.scene.ssmc_render

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from ssmc_addon.blender import materials, nodebuild
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.shading import shaderparams
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 P_FULL = dict(w=[0.7, 0.4, 0.1], h=0.2, xi=0.1, theta_bar=15, n=[1.33, 1.5, 2.0], s=5, temperature=300)
@@ -118,7 +119,7 @@ def test_update_bands_changes_only_values():
 
 
 def test_sun_lamp_colour_strength():
-    col, strength = materials.sun_lamp_color_strength({"j": (1.0, 2.0, 0.5)})
+    col, strength = shaderparams.sun_lamp_color_strength({"j": (1.0, 2.0, 0.5)})
     assert strength == 2.0 and col == (0.5, 1.0, 0.25)
 
 
@@ -161,7 +162,7 @@ def test_build_state_is_versioned_json_read_back_by_update_bands():
     assert state["flags"]["H"] == "hapke2002" and state["flags"]["THERMAL"] is True
     assert "ssmc_flags" not in mat and "ssmc_settings" not in mat
     flags, settings = materials.read_state(mat)
-    assert settings == materials.ShaderSettings(h_function="hapke2002", prune_tol=1e-4)
+    assert settings == shaderparams.ShaderSettings(h_function="hapke2002", prune_tol=1e-4)
     assert flags == state["flags"]
     materials.update_bands(mat, params(w=[0.2, 0.3, 0.4]), BANDS)
     np.testing.assert_allclose(tuple(mat.node_tree.nodes["SSMC Hapke"].inputs["w"].default_value),

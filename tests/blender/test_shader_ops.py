@@ -16,7 +16,7 @@ def _grid_object(name="terrain"):
 
 
 def _first_code():
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     return sorted(load_library().codes())[0]
 
 
@@ -43,7 +43,7 @@ def test_assign_to_object_sets_slots_attribute_and_builds_shader(registered):
 
 def test_assign_to_selected_faces_in_edit_mode(registered):
     ob = _grid_object()
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     codes = sorted(load_library().codes())
     bpy.ops.ssmc.assign_material(entry=str(codes[0]))
     bpy.ops.object.mode_set(mode="EDIT")

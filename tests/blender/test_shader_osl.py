@@ -5,7 +5,7 @@ import bpy
 import pytest
 
 from ssmc_addon.blender import compat, osl
-from ssmc_addon.core import paths
+from ssmc_addon.core.files import paths
 
 
 def test_reference_osl_sources_are_current():

@@ -9,14 +9,15 @@ import pytest
 
 import bpy
 
-from ssmc_addon.core import dem as D
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.terrain import rasters
 from ssmc_addon.blender import terrain as T
 from ssmc_addon.errors import SSMCInputError
 
 
 def _dem_from(z, cell=1.0, tmp_path=None, name="d.tif"):
     p = tmp_path / name
-    D.write_geotiff(p, np.asarray(z, np.float32), x_ul=0.0, y_ul=z.shape[0] * cell, sx=cell,
+    rasters.write_geotiff(p, np.asarray(z, np.float32), x_ul=0.0, y_ul=z.shape[0] * cell, sx=cell,
                     sy=cell, epsg=32616, nodata=-9999)
     return D.read_dem(p)
 

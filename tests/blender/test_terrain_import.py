@@ -11,7 +11,8 @@ import pytest
 
 import bpy
 
-from ssmc_addon.core import dem as D
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.terrain import rasters
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -19,11 +20,11 @@ ROOT = Path(__file__).resolve().parents[2]
 def _files(tmp_path):
     z = np.add.outer(np.arange(6.0), np.arange(8.0)) * 2.0
     dem = tmp_path / "dem.tif"
-    D.write_geotiff(dem, z.astype(np.float32), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0,
+    rasters.write_geotiff(dem, z.astype(np.float32), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0,
                     epsg=32616)
     cm = tmp_path / "cm.tif"
     codes = np.where(z > 10, 2, 1).astype(np.uint8)
-    D.write_geotiff(cm, codes, x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(cm, codes, x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
     return dem, cm, codes
 
 
@@ -46,7 +47,7 @@ def test_operator_imports_with_classmap(tmp_path, registered):
 def test_operator_bad_input_reports_and_creates_nothing(tmp_path, registered):
     dem, cm, codes = _files(tmp_path)
     bad = tmp_path / "bad.png"
-    D.write_png(bad, np.ones((3, 3), np.uint8))          # wrong shape for the 6 x 8 DEM
+    rasters.write_png(bad, np.ones((3, 3), np.uint8))          # wrong shape for the 6 x 8 DEM
     before = _counts()
     with pytest.raises(RuntimeError, match=r"bad.png.*shape"):   # bpy turns ERROR reports into this
         bpy.ops.import_scene.ssmc_terrain(filepath=str(dem), classmap_path=str(bad))
@@ -60,7 +61,7 @@ def test_operator_bad_input_reports_and_creates_nothing(tmp_path, registered):
 
 def test_operator_png_heightmap_and_decimation(tmp_path, registered):
     png = tmp_path / "h.png"
-    D.write_png(png, (np.arange(20 * 30).reshape(20, 30) * 10).astype(np.uint16))
+    rasters.write_png(png, (np.arange(20 * 30).reshape(20, 30) * 10).astype(np.uint16))
     assert bpy.ops.import_scene.ssmc_terrain(filepath=str(png), pixel_size_m=0.5, z_scale=0.001,
                                              target_gsd_m=1.0) == {"FINISHED"}
     obj = bpy.context.view_layer.objects.active
@@ -70,7 +71,7 @@ def test_operator_png_heightmap_and_decimation(tmp_path, registered):
 
 def test_cli_warns_about_assumed_georeference(tmp_path):
     asc = tmp_path / "noprj.asc"
-    D.write_asc(asc, np.ones((3, 3)), xllcorner=0.0, yllcorner=0.0, cellsize=1.0)
+    rasters.write_asc(asc, np.ones((3, 3)), xllcorner=0.0, yllcorner=0.0, cellsize=1.0)
     r = _cli(asc, "--out", tmp_path / "w.blend")
     assert r.returncode == 0, r.stderr
     assert "warning" in r.stderr and "no .prj sidecar: coordinates taken as projected metres" in r.stderr

@@ -5,7 +5,7 @@ import numpy as np
 
 import bpy
 
-from ssmc_addon.core import dem as D
+from ssmc_addon.core.terrain import dem as D
 from ssmc_addon.blender.terrain import build_terrain
 
 ROOT = Path(__file__).resolve().parents[2]

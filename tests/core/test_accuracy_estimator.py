@@ -1,5 +1,5 @@
-"""The run-time error estimate of `[render] accuracy` (core.accuracy, issue #27) and the bounds
-table's role as a starting guess only (core.methodchoice): known answers of the normal mixture, the
+"""The run-time error estimate of `[render] accuracy` (core.render.accuracy, issue #27) and the bounds
+table's role as a starting guess only (core.render.methodchoice): known answers of the normal mixture, the
 estimator's own accuracy on synthetic pixels that are not any calibration scene (smooth and
 discontinuous integrands with exact pixel means), and the refusals of accuracy where the estimate
 does not apply (exit 2 naming the key, nothing written)."""
@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from scipy.special import ndtri
 
-from ssmc_addon.core import accuracy as A
-from ssmc_addon.core import methodchoice as MC
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.render import accuracy as A
+from ssmc_addon.core.render import methodchoice as MC
+from ssmc_addon.core.files.paths import ROOT_DIR
 from ssmc_addon.errors import SSMCInputError
 from tests.flat_scene import GOOD
 
@@ -174,7 +174,7 @@ def test_starting_guess_only_within_measured_conditions(tmp_path):
 
 
 def test_committed_table_agrees_with_schema_and_records_provenance():
-    from ssmc_addon.core.scene import SCHEMA
+    from ssmc_addon.core.render.scene import SCHEMA
     key = SCHEMA["render"]["accuracy"]
     assert (key.lo, key.lo_open, key.hi) == (MC.ACCURACY_MIN, True, MC.ACCURACY_MAX)
     doc = MC.load_bounds()
@@ -224,7 +224,7 @@ def test_render_accuracy_outside_the_estimate_exits_2_and_writes_nothing(tmp_pat
 
 
 def test_decimation_factor_is_decimates():
-    from ssmc_addon.core.dem import DEM, decimate, decimation_factor
+    from ssmc_addon.core.terrain.dem import DEM, decimate, decimation_factor
     z = np.arange(40 * 30, dtype=float).reshape(30, 40)
     x = (np.arange(40) * 0.5)[None, :]
     y = (np.arange(30) * 0.5)[::-1, None]
@@ -279,10 +279,10 @@ def test_sampling_quantile_with_bounds_known_answer():
 
 
 def test_tiled_render_with_accuracy_is_refused(tmp_path):
-    """A tiled render (core.scaleout) would run the adaptive render per tile, each with its own
+    """A tiled render (core.scale.scaleout) would run the adaptive render per tile, each with its own
     estimate and none for the mosaic: refused, naming [render] accuracy, before anything is written."""
-    from ssmc_addon.core.scaleout import plan_tiles
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.scale.scaleout import plan_tiles
+    from ssmc_addon.core.render.scene import load_scene
     from tests.scaleout_scene import make_scene
     sc = load_scene(make_scene(tmp_path / "t", 32, extra="accuracy = 0.1\n"))
     with pytest.raises(SSMCInputError) as ex:

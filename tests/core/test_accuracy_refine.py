@@ -1,13 +1,13 @@
 """The adaptive render's cost controls (issue #27, item "cost"): the refinement's boxes
-(core.accuracy.refine_boxes: every flagged pixel in exactly one box, chosen by a render's fixed cost
+(core.render.accuracy.refine_boxes: every flagged pixel in exactly one box, chosen by a render's fixed cost
 against its point samples) and the refined pixels' combined estimate (the smaller of the two-level
-bound and their own standard error: core.accuracy.sampling_quantile's `bounds_sem`), whose own
+bound and their own standard error: core.render.accuracy.sampling_quantile's `bounds_sem`), whose own
 accuracy is measured on synthetic pixels with exact means (not a render, not a calibration scene)."""
 import numpy as np
 import pytest
 from scipy.special import ndtri
 
-from ssmc_addon.core import accuracy as A
+from ssmc_addon.core.render import accuracy as A
 from tests.core.test_accuracy_estimator import _area_beyond, _mean_sin
 
 OVER = A.RENDER_OVERHEAD_SAMPLES

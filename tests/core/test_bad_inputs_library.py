@@ -106,9 +106,9 @@ def spectrum_csv(folder: Path, name="spec.csv") -> Path:
 
 
 def measurement_csv(folder: Path, wavelengths_nm, name="meas.csv", n_i=3, n_e=5, n_psi=3) -> Path:
-    from ssmc_addon.core.geometry import geometry_from_angles
-    from ssmc_addon.core.hapke import evaluate
-    from ssmc_addon.core.params import HapkeParams
+    from ssmc_addon.core.physics.geometry import geometry_from_angles
+    from ssmc_addon.core.physics.hapke import evaluate
+    from ssmc_addon.core.physics.params import HapkeParams
     wl = np.asarray(wavelengths_nm, float)
     w = 0.3 + 0.4 * (wl - wl.min()) / max(np.ptp(wl), 1.0)
     I, E, P = np.meshgrid(np.linspace(20, 60, n_i), np.linspace(0, 70, n_e), np.linspace(0, 180, n_psi),
@@ -147,7 +147,7 @@ def _verdicts(cli, path: Path) -> dict:
     v = {"validate": cli("library", "validate", path).rc,
          "dry-run": cli("library", "add", path, "--to", lib, "--dry-run").rc,
          "add": cli("library", "add", path, "--to", lib, allowed=(lib,)).rc}
-    code = ("import sys; from ssmc_addon.core.library import load_library\n"
+    code = ("import sys; from ssmc_addon.core.materials.library import load_library\n"
             "from ssmc_addon.errors import SSMCInputError\n"
             f"try:\n    load_library([{str(path)!r}]); sys.exit(0)\nexcept SSMCInputError:\n    sys.exit(2)")
     res = subprocess.run([sys.executable, "-c", code], cwd=cli.work, capture_output=True, text=True,
@@ -164,7 +164,7 @@ def test_11_validate_add_dry_run_and_load_agree(cli):
     for path, verdict in [
         (DATA / "minimal_no_theta_bar.toml", 0),              # theta_bar_deg optional: valid everywhere
         (VALID, 0),
-        (BROKEN / "26_theta_bar_beyond_physics.toml", 2),     # refused by core.params everywhere
+        (BROKEN / "26_theta_bar_beyond_physics.toml", 2),     # refused by core.physics.params everywhere
         (BROKEN / "09_missing_provenance_h.toml", 2),
     ]:
         v = _verdicts(cli, path)
@@ -198,7 +198,7 @@ def test_12_fit_refuses_the_bundled_library_before_fitting(cli):
 
 
 def test_12_write_entry_refuses_unless_the_derivation_tool_asks(tmp_path, monkeypatch):
-    from ssmc_addon.core import library
+    from ssmc_addon.core.materials import library
     from ssmc_addon.errors import SSMCInputError
     data, _ = library.read_entry_file(VALID)
     with pytest.raises(SSMCInputError) as ei:
@@ -323,7 +323,7 @@ def test_the_data_folder_is_what_the_tests_use():
 
 # ------------------------------ 14: the same reader weakness in the scene's TOML and SRF table
 def test_14_scene_file_nested_too_deep(tmp_path):
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.render.scene import load_scene
     from ssmc_addon.errors import SSMCInputError
     f = tmp_path / "deep.toml"
     f.write_text("x = " + "[" * 100000 + "]" * 100000 + "\n")
@@ -333,7 +333,7 @@ def test_14_scene_file_nested_too_deep(tmp_path):
 
 
 def test_14_sensor_response_table_cell_too_large(tmp_path):
-    from ssmc_addon.core.sensor import read_srf_table
+    from ssmc_addon.core.sensing.sensor import read_srf_table
     from ssmc_addon.errors import SSMCInputError
     f = tmp_path / "srf.csv"
     f.write_text("wavelength_um,b1\n0.5,0.1\n0.6," + "1" * 200000 + "\n0.7,0.1\n")
@@ -347,6 +347,6 @@ def test_15_toml_writer_quotes_a_key_that_ends_in_a_newline():
     # "0\n" was written bare and the entry could not be read back (found by the writer's own
     # hypothesis round trip in tests/core/test_library_core.py)
     import tomllib
-    from ssmc_addon.core import library_schema as schema
+    from ssmc_addon.core.materials import library_schema as schema
     for doc in ({"0\n": False}, {"a": {"b\n": 1}}, {"x\r\n": "y"}):
         assert tomllib.loads(schema.dumps_toml(doc)) == doc

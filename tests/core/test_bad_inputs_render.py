@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from ssmc_addon.core import atomic, outputs
-from ssmc_addon.core.paths import ROOT_DIR
-from ssmc_addon.core.scene import load_scene
+from ssmc_addon.core.files import atomic, outputs
+from ssmc_addon.core.files.paths import ROOT_DIR
+from ssmc_addon.core.render.scene import load_scene
 from ssmc_addon.errors import SSMCInputError
 from tests.flat_scene import GOOD
 
@@ -90,7 +90,7 @@ def test_output_name_not_plain_exits_2_before_anything_renders(tmp_path, case):
 
 
 def test_writer_itself_refuses_non_plain_names(tmp_path):
-    """Defence in depth: core.outputs.write_outputs and OutputRun.publish refuse a path as a name,
+    """Defence in depth: core.files.outputs.write_outputs and OutputRun.publish refuse a path as a name,
     whoever calls them, and write nothing (not even the lock)."""
     out = tmp_path / "out"
     out.mkdir()
@@ -218,7 +218,7 @@ def test_lock_refuses_a_live_owner_naming_folder_and_pid(tmp_path):
     with atomic.dir_lock(tmp_path, what="render"):
         doc = json.loads((tmp_path / atomic.LOCK_NAME).read_text())
         assert doc["pid"] == os.getpid() and doc["host"] == socket.gethostname() and doc["started_utc"]
-        code = ("import sys; sys.path.insert(0, sys.argv[1]); from ssmc_addon.core import atomic\n"
+        code = ("import sys; sys.path.insert(0, sys.argv[1]); from ssmc_addon.core.files import atomic\n"
                 "from ssmc_addon.errors import SSMCInputError\n"
                 "try:\n  atomic.dir_lock(sys.argv[2]).__enter__()\n"
                 "except SSMCInputError as e:\n  print(e); sys.exit(2)\n")
@@ -317,7 +317,7 @@ def test_sigterm_becomes_a_clean_exit(tmp_path):
     code = textwrap.dedent("""
         import os, signal, sys, time
         sys.path.insert(0, sys.argv[1])
-        from ssmc_addon.core import atomic
+        from ssmc_addon.core.files import atomic
         try:
             with atomic.output_run(sys.argv[2]) as run:
                 (run.staging / "radiance.exr").write_bytes(b"x" * 1000)
@@ -352,7 +352,7 @@ def test_import_terrain_into_a_locked_blend_exits_2(tmp_path):
 _LOCK_STRESS = r"""
 import os, sys, time
 sys.path.insert(0, sys.argv[1])
-from ssmc_addon.core import atomic
+from ssmc_addon.core.files import atomic
 from ssmc_addon.errors import SSMCInputError
 d, held = sys.argv[2], 0
 end = time.time() + 1.5

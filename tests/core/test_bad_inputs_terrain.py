@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from ssmc_addon.core import dem as D
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.terrain import rasters
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -116,7 +117,7 @@ def test_geotiff_bad_georeference_is_refused(tmp_path, inp, case, tags, field):
 def test_accepted_georeference_gives_finite_centred_float32_vertices(sx, sy, x0, y0, nx, ny, unit):
     """Property: whatever check_georeference accepts makes local coordinates that are finite in
     float32, centred on the tile to 1/500 of a sample, with the stated spacing."""
-    from ssmc_addon.core import georef as G
+    from ssmc_addon.core.terrain import georef as G
     from ssmc_addon.errors import SSMCInputError
     try:
         G.check_georeference(file="f", x0=x0, y0=y0, sx=sx, sy=sy, ny=ny, nx=nx,
@@ -149,10 +150,10 @@ def test_asc_bad_georeference_is_refused(tmp_path, inp, key, header):
 # ----------------------------------------------------------------------------------------------
 def test_classmap_code_above_pass_index_range_is_refused(tmp_path, inp):
     dem, cm = inp / "dem.tif", inp / "cm.tif"
-    D.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
     codes = np.full((6, 8), 4, np.uint16)
     codes[:2, :3] = 40000
-    D.write_geotiff(cm, codes, x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(cm, codes, x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
     last = _refused(tmp_path, (dem, "--classmap", cm, "--out", inp / "x.blend", "--no-code-check"),
                     "cm.tif", "codes", "40000 (6 px)", "32767")
     assert "pass_index" in last
@@ -230,7 +231,7 @@ def test_npz_declaring_a_huge_grid_is_refused_before_loading(tmp_path, inp):
 
 def test_classmap_declaring_a_huge_grid_is_refused(tmp_path, inp):
     dem, cm = inp / "dem.tif", inp / "cm.png"
-    D.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
     cm.write_bytes(b"\x89PNG\r\n\x1a\n"
                    + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", 40000, 40000, 8, 0, 0, 0, 0))
                    + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 100)) + _png_chunk(b"IEND", b""))
@@ -240,7 +241,7 @@ def test_classmap_declaring_a_huge_grid_is_refused(tmp_path, inp):
 
 def test_max_samples_must_be_a_positive_integer(tmp_path, inp):
     dem = inp / "dem.tif"
-    D.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
     _refused(tmp_path, (dem, "--out", inp / "x.blend", "--max-samples", "0"), "--max-samples",
              "positive")
 
@@ -248,7 +249,7 @@ def test_max_samples_must_be_a_positive_integer(tmp_path, inp):
 def test_budget_is_exact_overridable_and_png_inflation_stops_at_the_declared_size(tmp_path):
     from ssmc_addon.errors import SSMCInputError
     dem = tmp_path / "dem.tif"
-    D.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
     with pytest.raises(SSMCInputError, match="6 x 8 = 48 samples") as e:
         D.read_dem(dem, max_samples=47)
     assert e.value.field == "ImageLength x ImageWidth"
@@ -261,7 +262,7 @@ def test_budget_is_exact_overridable_and_png_inflation_stops_at_the_declared_siz
                   + _png_chunk(b"IDAT", zlib.compress(bytes(10 << 20)))
                   + _png_chunk(b"IEND", b""))
     with pytest.raises(SSMCInputError, match="more than the 20 bytes its IHDR"):
-        D.read_png(p)
+        rasters.read_png(p)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -269,7 +270,7 @@ def test_budget_is_exact_overridable_and_png_inflation_stops_at_the_declared_siz
 # ----------------------------------------------------------------------------------------------
 def test_out_is_an_existing_directory(tmp_path, inp):
     dem = inp / "dem.tif"
-    D.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(dem, _z(), x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
     out = inp / "x.blend"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
@@ -284,7 +285,7 @@ def test_out_is_an_existing_directory(tmp_path, inp):
                                         ("--z-offset", "1e39")])
 def test_z_scale_overflow_names_the_option(tmp_path, inp, opt, value):
     dem = inp / "dem.tif"
-    D.write_geotiff(dem, _z() + 3.0, x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(dem, _z() + 3.0, x_ul=300000.0, y_ul=4000060.0, sx=10.0, sy=10.0, epsg=32616)
     last = _refused(tmp_path, (dem, "--out", inp / "x.blend", opt, value), "dem.tif", opt)
     assert "overflow" in last and "2x2 block" not in last
 

@@ -1,4 +1,4 @@
-"""core.bandkernel: equal to core.hapke.evaluate (1e-12 relative) over random and extreme geometries
+"""core.render.bandkernel: equal to core.physics.hapke.evaluate (1e-12 relative) over random and extreme geometries
 and materials, every H choice and quantity; zero for facets turned away; the sky table's error;
 band_radiance against a reference assembled from the core's own functions."""
 import itertools
@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from ssmc_addon.core import bandkernel as bk
-from ssmc_addon.core import hapke
-from ssmc_addon.core.geometry import geometry_from_angles, geometry_from_vectors
-from ssmc_addon.core.hfunc import H_METHODS
-from ssmc_addon.core.illumination import BandIllumination
-from ssmc_addon.core.params import HapkeParams
-from ssmc_addon.core.spectral import BandSet
+from ssmc_addon.core.render import bandkernel as bk
+from ssmc_addon.core.physics import hapke
+from ssmc_addon.core.physics.geometry import geometry_from_angles, geometry_from_vectors
+from ssmc_addon.core.physics.hfunc import H_METHODS
+from ssmc_addon.core.physics.illumination import BandIllumination
+from ssmc_addon.core.physics.params import HapkeParams
+from ssmc_addon.core.physics.spectral import BandSet
 from ssmc_addon.errors import SSMCInputError
 
 pytestmark = pytest.mark.core
@@ -292,7 +292,7 @@ def test_band_radiance_terms_add_up():
 def test_band_radiance_flat_lambert_calibration():
     """A Lambertian-like isotropic scatterer seen at nadir under a zenith sun, sky off: L = J r,
     r from the closed form of paper Eq. 2 (w/4pi) mu0/(mu0+mu) [1 + H(mu0)H(mu) - 1] with h = 0."""
-    from ssmc_addon.core.hfunc import H
+    from ssmc_addon.core.physics.hfunc import H
     bands = BandSet.gaussian([0.55], [0.05])
     p = HapkeParams(w=[0.6], h=0.0)
     il = BandIllumination(direct=np.array([1000.0]), sky=np.array([0.0]), source="test")
@@ -349,7 +349,7 @@ def test_kernel_H_is_hfunc_H(h_function):
     """The per-band H of the kernel: bit for bit hfunc.H_bands for the exact method (the same fine
     columns, gathered as rows; their error against the quadrature is hfunc's EXACT_MAX_ABS_ERROR),
     and the closed forms to rounding."""
-    from ssmc_addon.core import hfunc
+    from ssmc_addon.core.physics import hfunc
     rng = np.random.default_rng(8)
     w = np.concatenate([[0.0, 1e-12, 0.5, 1 - 1e-12, 1.0], rng.uniform(0, 1, 11)])
     x = np.concatenate([[0.0, 1e-300, 1e-8, 0.5, 1.0], rng.uniform(0, 1, 200)])

@@ -4,7 +4,7 @@ any noise draw.
 
 Rationale: a confidence c means "right with probability c". On a scene whose pixels straddle
 class edges the pure-candidate classifier gave c >= 0.999 to boundary pixels that were right 59-74 %
-of the time. The fix (core.classify, "Mixed pixels" in docs/classify.md) lets two-class mixtures
+of the time. The fix (core.classification.classify, "Mixed pixels" in docs/classify.md) lets two-class mixtures
 compete with the pure candidates under priors estimated from the image. Scene seeds: 20251225 was
 the first run of this test, and it failed the first design (pair priors from the class abundances:
 3 wrong labels in the boundary pixels' [0.99, 0.999) bin, 0.11 expected), which led to per-pair
@@ -16,12 +16,12 @@ for SNR 100, were lowered after it (SNR 20 has fewer of both); unchanged since.
 The scene: a ridged terrain (three 1 - |sin| ridge trains, slopes 0-80 deg, self-shadowed slopes),
 10 bands, an oblique view (so the flat nadir subset is empty), five library classes on Voronoi
 cells whose edges cut the pixels anywhere: each pixel is 5 x 5 sub-samples, its radiance the
-area-weighted mean of the sub-samples' radiance (core.classify.predict_hapke at the pixel's
-geometry: the render's own forward model), then core.noise at SNR 100 or 20 with NOISE_SEEDS (five
+area-weighted mean of the sub-samples' radiance (core.classification.classify.predict_hapke at the pixel's
+geometry: the render's own forward model), then core.sensing.noise at SNR 100 or 20 with NOISE_SEEDS (five
 draws each). Truth: the pixel's majority class (pixels whose plurality is tied have no majority and
 are left out). Candidates: all 16 library entries.
 
-Expected behaviour, computed here independently of core.classify's own summary: per confidence bin
+Expected behaviour, computed here independently of core.classification.classify's own summary: per confidence bin
 the number of wrong labels is what the confidences predict. If the confidences c_i of a bin's
 pixels are calibrated, the count of wrong labels is Poisson-binomial (independent Bernoulli with
 p_i = 1 - c_i); the observed count must lie inside both tails at ALPHA each (exact distribution by
@@ -56,11 +56,11 @@ import types
 import numpy as np
 import pytest
 
-from ssmc_addon.core import classify as C
-from ssmc_addon.core import noise
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.outputs import geometry_layers
-from ssmc_addon.core.sensor import preset_specs, to_bandset
+from ssmc_addon.core.classification import classify as C
+from ssmc_addon.core.sensing import noise
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.files.outputs import geometry_layers
+from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
 
 SCENE_CODES = [2, 4, 7, 8, 10]
 SUB = 5                                     # sub-samples per pixel side
@@ -69,7 +69,7 @@ BINS = (0.0, 0.5, 0.8, 0.9, 0.95, 0.99, 0.999, 1.0)
 HELDOUT_SEED = 217636
 SCENE_SEEDS = (20251225, 7310, HELDOUT_SEED)
 SNRS = (100.0, 20.0)
-#: noise seeds of core.noise per (scene, SNR): 1000 + SNR (the first version's draw) and four more
+#: noise seeds of core.sensing.noise per (scene, SNR): 1000 + SNR (the first version's draw) and four more
 NOISE_SEEDS = (None, 2000, 3000, 4000, 5000)
 #: the data-defined subsets checked both ways (`_calibration_failures`)
 SUBSETS = ("all", "flagged mixed", "flagged pure", "sunlit", "shadowed")
@@ -135,7 +135,7 @@ def scene(request):
 
 
 def _noisy(scene, snr, seed=None):
-    """A copy of the scene's image with core.noise at `snr` (noise seed `seed`, None: 1000 + snr)."""
+    """A copy of the scene's image with core.sensing.noise at `snr` (noise seed `seed`, None: 1000 + snr)."""
     img, frac, truth, majority, cands, tables, clean = scene
     nm = noise.model_for({"enabled": True, "snr": snr, "seed": 1000 + int(snr) if seed is None else int(seed)},
                          img.bands, img.direct)
@@ -155,7 +155,7 @@ def poisson_binomial_tails(p, k):
 
 
 def _right(r, truth):
-    """Group-lenient correctness, from the result's groups (independent of core.classify's report)."""
+    """Group-lenient correctness, from the result's groups (independent of core.classification.classify's report)."""
     ok = r.label == truth
     for k, g in enumerate(r.groups):
         ok |= (r.label == C.GROUP_LABEL_BASE + k) & np.isin(truth, g)

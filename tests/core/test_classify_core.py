@@ -1,14 +1,14 @@
-"""Issue #16 items 2, 4, 5 in the core (no render): core.classify on images made from the forward
-model at known geometries, with core.noise."""
+"""Issue #16 items 2, 4, 5 in the core (no render): core.classification.classify on images made from the forward
+model at known geometries, with core.sensing.noise."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from ssmc_addon.core import classify as C
-from ssmc_addon.core import noise
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.sensor import preset_specs, to_bandset
+from ssmc_addon.core.classification import classify as C
+from ssmc_addon.core.sensing import noise
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
 from ssmc_addon.errors import SSMCInputError
 
 CODES = [12, 901, 902, 903, 904]

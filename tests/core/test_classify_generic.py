@@ -1,5 +1,5 @@
 """Issue #16 item 2, the generic layout: at-sensor radiance GeoTIFFs on a DEM grid with a JSON
-describing bands, irradiance, atmosphere, sun and view (core.classify_read.read_generic), classified by
+describing bands, irradiance, atmosphere, sun and view (core.classification.classify_read.read_generic), classified by
 the command's own function into a class map against the truth class map; bad input exits 2."""
 from __future__ import annotations
 
@@ -11,14 +11,14 @@ import sys
 import numpy as np
 import pytest
 
-from ssmc_addon.core import classify as C
-from ssmc_addon.core.classify_read import read_generic
-from ssmc_addon.core.bandkernel import band_radiance
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.paths import ROOT_DIR
-from ssmc_addon.core.rasters import write_geotiff
-from ssmc_addon.core.sensor import preset_specs, to_bandset
-from ssmc_addon.core.skyview import facet_normals
+from ssmc_addon.core.classification import classify as C
+from ssmc_addon.core.classification.classify_read import read_generic
+from ssmc_addon.core.render.bandkernel import band_radiance
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.files.paths import ROOT_DIR
+from ssmc_addon.core.terrain.rasters import write_geotiff
+from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
+from ssmc_addon.core.terrain.skyview import facet_normals
 
 SUN = (135.0, 60.0)        # azimuth, elevation (deg): no cast shadows on this gentle terrain
 VIEW = (25.0, 200.0)       # zenith, azimuth (deg)
@@ -76,7 +76,7 @@ def test_classify_generic_layout_round_trip(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["hapke"]["accuracy"]["all"]["overall_accuracy"] == 1.0
     assert s["hapke"]["accuracy"]["all"]["pixels"] == codes.size
-    from ssmc_addon.core.rasters import read_geotiff
+    from ssmc_addon.core.terrain.rasters import read_geotiff
     z, g = read_geotiff(out / "class_map.tif")
     assert np.array_equal(z, codes) and g["x0"] == 500000.5       # the DEM's georeference
 

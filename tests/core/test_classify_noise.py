@@ -1,4 +1,4 @@
-"""Issue #16 item 1: the sensor noise and spatial model (core.noise) and its scene keys."""
+"""Issue #16 item 1: the sensor noise and spatial model (core.sensing.noise) and its scene keys."""
 from __future__ import annotations
 
 import math
@@ -8,10 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ssmc_addon.core import noise
-from ssmc_addon.core import scene as sc
-from ssmc_addon.core.paths import SCENES_DIR
-from ssmc_addon.core.sensor import preset_specs, to_bandset
+from ssmc_addon.core.sensing import noise
+from ssmc_addon.core.render import scene as sc
+from ssmc_addon.core.files.paths import SCENES_DIR
+from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
 from ssmc_addon.errors import SSMCInputError
 
 BANDS = to_bandset(preset_specs("rgb"))

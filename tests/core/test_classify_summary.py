@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from ssmc_addon.core import classify as C
+from ssmc_addon.core.classification import classify as C
 from tests.core.test_classify_core import candidates, fill, make_image
 from tests.core.test_classify_generic import make_layout
 
@@ -121,6 +121,6 @@ def test_summary_json_has_strict_sam_slopes_reliability_and_priors(tmp_path):
     p = s["hapke"]["priors"]
     assert p["source"] == "EM" and set(p["pure"]) == {"12", "901", "902", "903"} and 0 < p["mixture"] < 1
     assert "sam" in err.getvalue() and "strict" in err.getvalue()
-    from ssmc_addon.core.outputs import read_exr
+    from ssmc_addon.core.files.outputs import read_exr
     ch, _h, _m = read_exr(out / "classes.exr")
     assert {"mixed.hapke", "class.sam", "margin.sam"} <= set(ch)

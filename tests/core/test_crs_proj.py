@@ -18,8 +18,9 @@ import rasterio
 from rasterio.transform import from_origin  # noqa: E402
 from rasterio.warp import transform_bounds  # noqa: E402
 
-from ssmc_addon.core import dem as D  # noqa: E402
-from ssmc_addon.core import georef as G  # noqa: E402
+from ssmc_addon.core.terrain import dem as D  # noqa: E402
+from ssmc_addon.core.terrain import rasters
+from ssmc_addon.core.terrain import georef as G  # noqa: E402
 from ssmc_addon.errors import SSMCInputError  # noqa: E402
 from tests.crs_inputs import (CODES, DEM_CELL, DEM_NX, DEM_NY, DEM_X_UL, DEM_Y_UL,  # noqa: E402
                               _blobs, gdal_nearest, on_boundary, write_classmap, write_cog_dem)
@@ -137,13 +138,13 @@ def test_crs_classmap_same_crs_same_grid_is_used_as_is(tmp_path):
 # ------------------------------------------------------------------ CRSs PROJ cannot parse
 def test_crs_unknown_epsg_geokey_is_refused_naming_the_geokey(tmp_path):
     p = tmp_path / "bad.tif"
-    D.write_geotiff(p, np.ones((4, 5), np.float32), x_ul=0.0, y_ul=0.0, sx=1.0, sy=1.0, epsg=65000)
+    rasters.write_geotiff(p, np.ones((4, 5), np.float32), x_ul=0.0, y_ul=0.0, sx=1.0, sy=1.0, epsg=65000)
     with pytest.raises(SSMCInputError, match="PROJ cannot parse") as e:
         D.read_dem(p)
     assert e.value.file == str(p) and e.value.field.startswith("ProjectedCSTypeGeoKey")
     # the same as a class map beside a good DEM
     good = tmp_path / "good.tif"
-    D.write_geotiff(good, np.ones((4, 5), np.float32), x_ul=0.0, y_ul=0.0, sx=1.0, sy=1.0,
+    rasters.write_geotiff(good, np.ones((4, 5), np.float32), x_ul=0.0, y_ul=0.0, sx=1.0, sy=1.0,
                     epsg=32616)
     with pytest.raises(SSMCInputError, match="PROJ cannot parse") as e:
         D.read_classmap(p, D.read_dem(good), known_codes=None)
@@ -152,7 +153,7 @@ def test_crs_unknown_epsg_geokey_is_refused_naming_the_geokey(tmp_path):
 
 def test_crs_user_crs_proj_cannot_parse_is_refused(tmp_path):
     p = tmp_path / "a.asc"
-    D.write_asc(p, np.ones((3, 3)), xllcorner=0.0, yllcorner=0.0, cellsize=1.0)
+    rasters.write_asc(p, np.ones((3, 3)), xllcorner=0.0, yllcorner=0.0, cellsize=1.0)
     with pytest.raises(SSMCInputError, match="PROJ cannot parse") as e:
         D.read_dem(p, crs="EPSG:99999999")
     assert e.value.field == "crs"
@@ -169,7 +170,7 @@ def test_crs_cli_unparseable_crs_exit_2(tmp_path):
     from pathlib import Path
     root = Path(__file__).resolve().parents[2]
     p = tmp_path / "a.asc"
-    D.write_asc(p, np.ones((3, 3)), xllcorner=0.0, yllcorner=0.0, cellsize=1.0)
+    rasters.write_asc(p, np.ones((3, 3)), xllcorner=0.0, yllcorner=0.0, cellsize=1.0)
     out = tmp_path / "o.blend"
     r = subprocess.run([sys.executable, "-m", "ssmc_addon", "import-terrain", str(p), "--out",
                         str(out), "--crs", "NOT_A_CRS"], capture_output=True, text=True,
@@ -229,7 +230,7 @@ def test_crs_geographic_dem_positions_through_proj(tmp_path):
         ell = G.parse_crs(f"EPSG:{epsg}").ellipsoid
         a, f = ell.semi_major_metre, 1.0 / ell.inverse_flattening
         xr, yr = _tm_reference(LON, LAT, lon0, lat0, a, f)           # the datum's own ellipsoid
-        xw, yw = _tm_reference(LON, LAT, lon0, lat0, D.WGS84_A, D.WGS84_F)   # today's
+        xw, yw = _tm_reference(LON, LAT, lon0, lat0, G.WGS84_A, G.WGS84_F)   # today's
         own = max(np.abs(X - xr).max(), np.abs(Y - yr).max())
         today = float(np.hypot(X - xw, Y - yw).max())
         res[epsg] = (own, today)
@@ -246,7 +247,7 @@ def test_crs_geographic_dem_positions_through_proj(tmp_path):
         return a / math.sqrt(w), a * (1 - e2) / w ** 1.5
     phi = math.radians(lat0)
     n1, m1 = radii(6378206.4, 1 / 294.9786982, phi)          # Clarke 1866
-    n2, m2 = radii(D.WGS84_A, D.WGS84_F, phi)
+    n2, m2 = radii(G.WGS84_A, G.WGS84_F, phi)
     dlam, dphi = math.radians(lon[-1] - lon0), math.radians(lat[0] - lat0)
     expect = math.hypot((n1 - n2) * math.cos(phi) * dlam, (m1 - m2) * dphi)
     assert res[4267][1] == pytest.approx(expect, rel=0.05)
@@ -293,7 +294,7 @@ def test_crs_truth_map_on_another_crs_is_resampled(tmp_path):
 def test_crs_tiled_window_refuses_a_classmap_on_another_crs_or_grid(tmp_path):
     """A tile reads the class map by window on the DEM's grid: one in another CRS with the same
     shape and numbers (was: used as is), or on other grid numbers, is refused naming both."""
-    from ssmc_addon.core import scaleout as S
+    from ssmc_addon.core.scale import scaleout as S
     dem_p = tmp_path / "dem.tif"
     write_cog_dem(dem_p)
     win = (10, 40, 20, 70)
@@ -340,7 +341,7 @@ def test_crs_band_raster_on_another_crs_is_bilinear_through_proj(tmp_path):
                        crs="EPSG:5070", transform=from_origin(w, n, res, res)) as ds:
         ds.write(field(U, V), 1)
     dem = D.read_dem(dem_p)
-    from ssmc_addon.core.rasters import read_geotiff
+    from ssmc_addon.core.terrain.rasters import read_geotiff
     arr, g = read_geotiff(b_p)
     out, info = D.resample_to_dem(arr, g, dem, file=b_p, field="bands[0].file")
     assert "bilinear" in info["resampled"] and "PROJ" in info["resampled"]

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from ssmc_addon.core import dem as D
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.terrain import rasters
 from ssmc_addon.errors import SSMCInputError
 
 
@@ -12,7 +13,7 @@ def _dem(tmp_path, ny=8, nx=10, cell=10.0, hole=None):
     if hole is not None:
         z[hole] = np.nan
     p = tmp_path / "dem.tif"
-    D.write_geotiff(p, z.astype(np.float32), x_ul=1000.0, y_ul=5000.0, sx=cell, sy=cell,
+    rasters.write_geotiff(p, z.astype(np.float32), x_ul=1000.0, y_ul=5000.0, sx=cell, sy=cell,
                     epsg=32616, nodata=-9999 if hole is not None else None)
     return D.read_dem(p)
 
@@ -21,13 +22,13 @@ def test_same_grid_classmap(tmp_path):
     dem = _dem(tmp_path)
     codes = (np.arange(80).reshape(8, 10) % 3 + 1).astype(np.uint16)
     p = tmp_path / "cm.tif"
-    D.write_geotiff(p, codes, x_ul=1000.0, y_ul=5000.0, sx=10.0, sy=10.0, epsg=32616)
+    rasters.write_geotiff(p, codes, x_ul=1000.0, y_ul=5000.0, sx=10.0, sy=10.0, epsg=32616)
     cm = D.read_classmap(p, dem, known_codes={1, 2, 3})
     np.testing.assert_array_equal(cm.codes, codes)
     assert not cm.resampled and cm.counts() == {1: 27, 2: 27, 3: 26}
     # PNG and npz class maps of the same shape
     q = tmp_path / "cm.png"
-    D.write_png(q, codes.astype(np.uint8))
+    rasters.write_png(q, codes.astype(np.uint8))
     np.testing.assert_array_equal(D.read_classmap(q, dem, known_codes={1, 2, 3}).codes, codes)
     r = tmp_path / "cm.npz"
     np.savez(r, codes=codes)
@@ -38,7 +39,7 @@ def test_nearest_neighbour_resampling(tmp_path):
     dem = _dem(tmp_path)              # 10 m cells, 8 x 10
     coarse = np.array([[1, 2], [3, 4]], np.uint8)   # 40 m x 50 m cells over the same extent
     p = tmp_path / "coarse.tif"
-    D.write_geotiff(p, coarse, x_ul=1000.0, y_ul=5000.0, sx=50.0, sy=40.0, epsg=32616)
+    rasters.write_geotiff(p, coarse, x_ul=1000.0, y_ul=5000.0, sx=50.0, sy=40.0, epsg=32616)
     cm = D.read_classmap(p, dem, known_codes={1, 2, 3, 4})
     assert cm.resampled
     expect = np.empty((8, 10), np.int32)
@@ -49,7 +50,7 @@ def test_nearest_neighbour_resampling(tmp_path):
 def test_wrong_shape_without_georef(tmp_path):
     dem = _dem(tmp_path)
     q = tmp_path / "small.png"
-    D.write_png(q, np.ones((7, 10), np.uint8))
+    rasters.write_png(q, np.ones((7, 10), np.uint8))
     with pytest.raises(SSMCInputError, match=r"shape \(7, 10\).*\(8, 10\)") as e:
         D.read_classmap(q, dem, known_codes=None)
     assert str(q) in str(e.value)
@@ -58,7 +59,7 @@ def test_wrong_shape_without_georef(tmp_path):
 def test_classmap_not_covering_dem(tmp_path):
     dem = _dem(tmp_path)
     p = tmp_path / "part.tif"
-    D.write_geotiff(p, np.ones((4, 10), np.uint8), x_ul=1000.0, y_ul=5000.0, sx=10.0, sy=10.0)
+    rasters.write_geotiff(p, np.ones((4, 10), np.uint8), x_ul=1000.0, y_ul=5000.0, sx=10.0, sy=10.0)
     with pytest.raises(SSMCInputError, match="40 class-map pixels are nodata"):
         D.read_classmap(p, dem, known_codes=None)
 
@@ -122,7 +123,7 @@ def test_decimate_block_mean_and_mode(tmp_path):
 def test_decimate_anisotropic_pixels(tmp_path):
     z = np.arange(12 * 20, dtype=np.float32).reshape(12, 20)
     p = tmp_path / "an.tif"
-    D.write_geotiff(p, z, x_ul=0.0, y_ul=0.0, sx=1.0, sy=3.0)
+    rasters.write_geotiff(p, z, x_ul=0.0, y_ul=0.0, sx=1.0, sy=3.0)
     d2, _, k = D.decimate(D.read_dem(p), 6.5)
     assert k == (2, 6) and d2.shape == (6, 3) and d2.pixel_size_m == (6.0, 6.0)
 

@@ -1,4 +1,4 @@
-"""Geographic -> local metres: the transverse Mercator of core.dem against an independent geodesic
+"""Geographic -> local metres: the transverse Mercator of core.terrain.dem against an independent geodesic
 (Vincenty 1975 inverse on WGS84, written here from the paper, not shared with the code under test),
 and the Jacksboro DEM's corners."""
 import math
@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from ssmc_addon.core import dem as D
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.terrain import georef
 
-A, F = D.WGS84_A, D.WGS84_F
+A, F = georef.WGS84_A, georef.WGS84_F
 
 
 def vincenty_inverse(lon1, lat1, lon2, lat2):
@@ -53,9 +54,9 @@ def jacksboro_path():
 
 
 def test_tm_origin_and_axes():
-    x, y, k = D.tm_forward(np.array([10.0]), np.array([45.0]), 10.0, 45.0)
+    x, y, k = georef.tm_forward(np.array([10.0]), np.array([45.0]), 10.0, 45.0)
     assert abs(x[0]) < 1e-9 and abs(y[0]) < 1e-9 and abs(k[0] - 1) < 1e-12
-    x, y, _ = D.tm_forward(np.array([10.01, 10.0]), np.array([45.0, 45.01]), 10.0, 45.0)
+    x, y, _ = georef.tm_forward(np.array([10.01, 10.0]), np.array([45.0, 45.01]), 10.0, 45.0)
     assert x[0] > 0 and abs(y[0]) < 2.0       # east is +x (y: tiny curvature of the parallel)
     assert y[1] > 0 and abs(x[1]) < 1e-9     # north is +y
 
@@ -64,7 +65,7 @@ def test_tm_central_meridian_is_the_meridian_arc():
     # along the central meridian y is the meridian arc length; 1 degree at 45 N = 111132.95 m
     # (geodesic between (0, 44.5) and (0, 45.5), Vincenty)
     s, _ = vincenty_inverse(0.0, 44.5, 0.0, 45.5)
-    _, y, _ = D.tm_forward(np.array([0.0, 0.0]), np.array([44.5, 45.5]), 0.0, 45.0)
+    _, y, _ = georef.tm_forward(np.array([0.0, 0.0]), np.array([44.5, 45.5]), 0.0, 45.0)
     assert abs((y[1] - y[0]) - s) < 1e-3
 
 
@@ -102,7 +103,7 @@ def test_projection_error_is_measured_and_small():
     lon = np.linspace(-1, 1, 21)
     lat = np.linspace(44, 46, 21)
     LON, LAT = np.meshgrid(lon, lat)
-    kerr, conv = D.projection_error(LON, LAT, 0.0, 45.0)
+    kerr, conv = georef.projection_error(LON, LAT, 0.0, 45.0)
     # k - 1 ~ x^2/(2R^2): x = 79 km at 1 deg of longitude, 45 N -> 7.7e-5
     assert 6e-5 < kerr < 9e-5
     assert abs(conv - math.degrees(math.atan(math.tan(math.radians(1)) * math.sin(math.radians(46))))) < 1e-9
@@ -112,7 +113,7 @@ def test_projection_error_is_measured_and_small():
 @given(lat0=st.floats(-80, 80), dlon=st.floats(-2, 2), dlat=st.floats(-2, 2))
 def test_tm_finite_and_consistent_with_geodesic(lat0, dlon, dlat):
     lat = max(-84.0, min(84.0, lat0 + dlat))
-    x, y, k = D.tm_forward(np.array([dlon]), np.array([lat]), 0.0, lat0)
+    x, y, k = georef.tm_forward(np.array([dlon]), np.array([lat]), 0.0, lat0)
     assert np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(k).all()
     assert k[0] >= 1 - 1e-12
     s, _ = vincenty_inverse(0.0, lat0, dlon, lat)
@@ -128,15 +129,15 @@ def test_tm_grid_interpolation_error_is_measured_and_bounded(lat0, step):
     n = 300
     lon = 10.0 + step * np.arange(n + 7)
     lat = lat0 - step * np.arange(n)
-    x, y, info = D.tm_grid(lon, lat, lon.mean(), lat.mean(), exact_below=1000)
+    x, y, info = georef.tm_grid(lon, lat, lon.mean(), lat.mean(), exact_below=1000)
     assert info["projection_method"].startswith("exact on every")
     LON, LAT = np.meshgrid(lon, lat)
-    xe, ye, _ = D.tm_forward(LON, LAT, lon.mean(), lat.mean())
+    xe, ye, _ = georef.tm_forward(LON, LAT, lon.mean(), lat.mean())
     assert x.dtype == np.float32
     err = max(np.abs(x - xe).max(), np.abs(y - ye).max())
     rounding = info["projection_float32_rounding_m"]
-    assert err <= D.PROJECTION_INTERP_TOL_M + rounding
+    assert err <= georef.PROJECTION_INTERP_TOL_M + rounding
     assert err <= info["projection_interpolation_max_error_m"] * 1.05 + rounding + 1e-9
-    xs, ys, info_s = D.tm_grid(lon, lat, lon.mean(), lat.mean())      # small: exact
+    xs, ys, info_s = georef.tm_grid(lon, lat, lon.mean(), lat.mean())      # small: exact
     assert info_s["projection_interpolation_max_error_m"] == 0.0
     np.testing.assert_array_equal(xs, xe)

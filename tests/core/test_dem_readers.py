@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from ssmc_addon.core import dem as D
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.terrain import rasters
 from ssmc_addon.errors import SSMCInputError
 
 DTYPES = ["int16", "uint16", "int32", "float32", "float64"]
@@ -25,7 +26,7 @@ def test_geotiff_roundtrip(tmp_path, dtype, layout):
     ny, nx = (40, 48) if layout.startswith("tiles") else (13, 17)
     a = _grid(dtype, ny, nx)
     p = tmp_path / f"d_{dtype}.tif"
-    D.write_geotiff(p, a, x_ul=500000.0, y_ul=4100000.0, sx=2.0, sy=3.0, epsg=32616,
+    rasters.write_geotiff(p, a, x_ul=500000.0, y_ul=4100000.0, sx=2.0, sy=3.0, epsg=32616,
                     tile=(16, 16) if layout.startswith("tiles") else None,
                     compression="zlib" if "deflate" in layout else None)
     d = D.read_dem(p)
@@ -46,7 +47,7 @@ def test_geotiff_nodata_pixel_is_point_and_feet(tmp_path):
     a = _grid("int16")
     a[2, 3] = -9999
     p = tmp_path / "ft.tif"
-    D.write_geotiff(p, a, x_ul=1000.0, y_ul=2000.0, sx=10.0, sy=10.0, epsg=2264, nodata=-9999,
+    rasters.write_geotiff(p, a, x_ul=1000.0, y_ul=2000.0, sx=10.0, sy=10.0, epsg=2264, nodata=-9999,
                     pixel_is_point=True, linear_unit=9002)
     d = D.read_dem(p)
     assert np.isnan(d.elevation_m[2, 3]) and np.isfinite(d.elevation_m).sum() == a.size - 1
@@ -60,7 +61,7 @@ def test_geotiff_nodata_pixel_is_point_and_feet(tmp_path):
 def test_geotiff_geographic_is_projected(tmp_path):
     a = _grid("float32", 20, 30)
     p = tmp_path / "geo.tif"
-    D.write_geotiff(p, a, x_ul=-84.4, y_ul=36.7, sx=1 / 1200, sy=1 / 1200, geographic=True)
+    rasters.write_geotiff(p, a, x_ul=-84.4, y_ul=36.7, sx=1 / 1200, sy=1 / 1200, geographic=True)
     d = D.read_dem(p)
     assert d.geographic and d.crs == "EPSG:4326"
     assert d.x_m.shape == (20, 30) and "+proj=tmerc" in d.local_crs
@@ -85,7 +86,7 @@ def test_asc_roundtrip(tmp_path, dtype):
     a_f = a.astype(np.float64)
     a_f[0, 0] = np.nan
     p = tmp_path / "g.asc"
-    D.write_asc(p, a_f, xllcorner=100.0, yllcorner=200.0, cellsize=5.0, nodata_value=-9999,
+    rasters.write_asc(p, a_f, xllcorner=100.0, yllcorner=200.0, cellsize=5.0, nodata_value=-9999,
                 fmt="%.17g")
     d = D.read_dem(p)
     np.testing.assert_array_equal(d.elevation_m, a_f)
@@ -186,10 +187,10 @@ def test_png_all_filters_roundtrip(tmp_path, dtype, shape):
     a = rng.integers(0, np.iinfo(dtype).max, size=shape).astype(dtype)
     p = tmp_path / "h.png"
     p.write_bytes(_png_with_filters(a, [0, 1, 2, 3, 4]))
-    got, depth = D.read_png(p)
+    got, depth = rasters.read_png(p)
     np.testing.assert_array_equal(got, a)
     for how in ("rows", "wavefront"):
-        np.testing.assert_array_equal(D.read_png(p, unfilter=how)[0], a)
+        np.testing.assert_array_equal(rasters.read_png(p, unfilter=how)[0], a)
     d = D.read_dem(p, z_scale=0.01, z_offset_m=-100.0, pixel_size_m=2.0)
     np.testing.assert_allclose(d.elevation_m, a * 0.01 - 100.0)
     assert d.pixel_size_m == (2.0, 2.0)
@@ -200,15 +201,15 @@ def test_png_pillow_written_and_own_writer(tmp_path):
     a = (np.add.outer(np.arange(50), np.arange(60)) * 97 % 65535).astype(np.uint16)
     p = tmp_path / "pil.png"
     Image.fromarray(a).save(p)      # pillow picks its own filters
-    np.testing.assert_array_equal(D.read_png(p)[0], a)
+    np.testing.assert_array_equal(rasters.read_png(p)[0], a)
     q = tmp_path / "own.png"
-    D.write_png(q, a)
+    rasters.write_png(q, a)
     np.testing.assert_array_equal(np.asarray(Image.open(q)), a)
 
 
 def test_png_requires_scale_inputs(tmp_path):
     q = tmp_path / "own.png"
-    D.write_png(q, np.ones((4, 4), np.uint16))
+    rasters.write_png(q, np.ones((4, 4), np.uint16))
     with pytest.raises(SSMCInputError, match="pixel_size_m"):
         D.read_dem(q)
     with pytest.raises(SSMCInputError, match="pixel_size_m"):
@@ -222,7 +223,7 @@ def _asc_with_hole(tmp_path, all_nodata=False):
     if all_nodata:
         a[:] = np.nan
     p = tmp_path / "h.asc"
-    D.write_asc(p, a, xllcorner=0.0, yllcorner=0.0, cellsize=1.0, nodata_value=-9999)
+    rasters.write_asc(p, a, xllcorner=0.0, yllcorner=0.0, cellsize=1.0, nodata_value=-9999)
     return p, a
 
 
@@ -243,7 +244,7 @@ def test_nodata_is_never_zero_and_nan_is_nodata(tmp_path):
     a = np.full((5, 5), 100.0, np.float32)
     a[2, 2] = np.nan
     p = tmp_path / "nan.tif"
-    D.write_geotiff(p, a, x_ul=0.0, y_ul=5.0, sx=1.0, sy=1.0, epsg=32616)
+    rasters.write_geotiff(p, a, x_ul=0.0, y_ul=5.0, sx=1.0, sy=1.0, epsg=32616)
     d = D.read_dem(p)
     assert np.isnan(d.elevation_m[2, 2]) and not (d.elevation_m == 0).any()
 
@@ -256,7 +257,7 @@ def test_all_nodata_and_inf(tmp_path):
     a = np.full((4, 4), 1.0)
     a[0, 0] = np.inf
     q = tmp_path / "inf.tif"
-    D.write_geotiff(q, a, x_ul=0.0, y_ul=4.0, sx=1.0, sy=1.0)
+    rasters.write_geotiff(q, a, x_ul=0.0, y_ul=4.0, sx=1.0, sy=1.0)
     with pytest.raises(SSMCInputError, match="Inf"):
         D.read_dem(q)
 
@@ -264,7 +265,7 @@ def test_all_nodata_and_inf(tmp_path):
 # ------------------------------------------------------------------ bad input: every error names the file
 def _good_tif(tmp_path):
     p = tmp_path / "good.tif"
-    D.write_geotiff(p, _grid("int16", 32, 32), x_ul=0.0, y_ul=32.0, sx=1.0, sy=1.0, epsg=32616)
+    rasters.write_geotiff(p, _grid("int16", 32, 32), x_ul=0.0, y_ul=32.0, sx=1.0, sy=1.0, epsg=32616)
     return p
 
 
@@ -303,7 +304,7 @@ def test_bad_files_raise_clear_errors(tmp_path):
 
 def test_negative_pixel_size_geotiff_and_npz(tmp_path):
     p = tmp_path / "neg.tif"
-    D.write_geotiff(p, _grid("int16"), x_ul=0.0, y_ul=0.0, sx=1.0, sy=-1.0)
+    rasters.write_geotiff(p, _grid("int16"), x_ul=0.0, y_ul=0.0, sx=1.0, sy=-1.0)
     with pytest.raises(SSMCInputError, match="ModelPixelScale"):
         D.read_dem(p)
     q = tmp_path / "neg.npz"
@@ -336,7 +337,7 @@ def test_asc_roundtrip_property(tmp_path_factory, ny, nx, seed, cell):
     if not np.isfinite(a).any():
         a[0, 0] = 1.0
     p = tmp_path_factory.mktemp("asc") / "p.asc"
-    D.write_asc(p, a, xllcorner=0.0, yllcorner=0.0, cellsize=cell, nodata_value=-99999,
+    rasters.write_asc(p, a, xllcorner=0.0, yllcorner=0.0, cellsize=cell, nodata_value=-99999,
                 fmt="%.17g")
     d = D.read_dem(p)
     np.testing.assert_array_equal(d.elevation_m, a)

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ssmc_addon.core import dem as D
-from ssmc_addon.core.library import load_library
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.materials.library import load_library
 
 ROOT = Path(__file__).resolve().parents[2]
 JB = ROOT / "scenes" / "jacksboro"

@@ -1,4 +1,4 @@
-"""Failure maps (core/failuremaps.py, issue #14 item 2): the region each map documents in
+"""Failure maps (core/render/failuremaps.py, issue #14 item 2): the region each map documents in
 docs/benchmarks.md is the region the map finds. Each check is a consequence of a known result, not a
 tuned number: Hapke (2002) states his Eq. 13 is within 1 % of the exact H and the 1981 form within
 ~4 %; a conservative smooth surface reflects everything (r_h = 1, notes §2); a ray-marched facet
@@ -8,7 +8,8 @@ horizon in mu; decimating a DEM loses more on steep slopes."""
 import numpy as np
 import pytest
 
-from ssmc_addon.core import failuremaps as F, hfunc
+from ssmc_addon.core.render import failuremaps as F
+from ssmc_addon.core.physics import hfunc
 
 
 def test_failure_map_h_regions():

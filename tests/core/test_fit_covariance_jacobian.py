@@ -4,11 +4,11 @@ differencing one parameter at a time (the previous code, written out here), in f
 import numpy as np
 import pytest
 
-from ssmc_addon.core import fit_model, fitting
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.measurements import read_measurements
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.fit import fit_model, fitting
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.fit.measurements import read_measurements
+from ssmc_addon.core.physics.params import HapkeParams
 
 pytestmark = pytest.mark.core
 
@@ -26,8 +26,8 @@ def _one_at_a_time(fun, x, lo, hi):
 
 
 @pytest.mark.parametrize("settings", [
-    fitting.FitSettings(n_starts=1),
-    fitting.FitSettings(n_starts=1, b0="per_band", fit_theta_bar=True, specular=True, azimuth_offset=True),
+    fit_model.FitSettings(n_starts=1),
+    fit_model.FitSettings(n_starts=1, b0="per_band", fit_theta_bar=True, specular=True, azimuth_offset=True),
 ])
 def test_grouped_central_differences_equal_one_at_a_time(tmp_path, settings):
     truth = HapkeParams(w=[0.35, 0.7, 0.5], b0=[0.9, 0.8, 1.0], h=0.08, xi=-0.2, theta_bar_deg=12, n=1.5, s=4)

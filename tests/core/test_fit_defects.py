@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 from ssmc_addon.cli import main
-from ssmc_addon.core import fit_diagnostics, fit_report, fitting
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.measurements import from_arrays, read_measurements
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.fit import fit_diagnostics, fit_report, fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.fit.measurements import from_arrays, read_measurements
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 GONIO = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "gonio"
@@ -74,7 +75,7 @@ def test_small_negative_within_noise_is_kept_with_a_warning_gross_one_refused(tm
     k = list(meas.lines).index(6)                         # data row 4 is file line 6
     assert meas.values[k, 0] == pytest.approx(-0.0014) and meas.mask[k, 0]
     assert any("negative" in f and "line 6" in f for f in meas.warnings)
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=1, h_function="hapke2002"))
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=1, h_function="hapke2002"))
     assert res.ok and any(d.code == "data:warning" and "negative" in d.message for d in res.diagnostics)
     gross = _with_value(tmp_path, 4, 3, -0.2, "gross.csv")
     with pytest.raises(SSMCInputError, match="negative") as ei:
@@ -89,14 +90,14 @@ def test_parameter_within_0p1_percent_of_a_bound_is_at_bound():
     i, e, psi = I.ravel(), E.ravel(), P.ravel()
     p = HapkeParams(w=[0.4, 0.8], b0=[2.998] * 2, h=0.07, xi=-0.2)
     y = evaluate(p, geometry_from_angles(i, e, psi), quantity="reff").total
-    res = fitting.fit(from_arrays(i, e, psi, y), fitting.FitSettings(n_starts=2))
+    res = fitting.fit(from_arrays(i, e, psi, y), fit_model.FitSettings(n_starts=2))
     assert res.param("b0") == pytest.approx(2.998, abs=2e-4)
     assert res.flagged("at_bound", "b0") and math.isnan(res.uncertainty("b0"))
 
 
 def test_dropped_outlier_keeps_its_measured_value_and_is_marked():
     meas = read_measurements(SP2)
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=1, h_function="hapke2002", outliers="drop"))
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=1, h_function="hapke2002", outliers="drop"))
     assert res.outlier_lines == [19]
     k = list(meas.lines).index(19)
     assert np.all(np.isfinite(res.measured[k])) and not res.used[k].any()
@@ -114,7 +115,7 @@ def test_band_of_zeros_gives_no_nan_message_and_no_runtime_warning(tmp_path):
     meas = read_measurements(p)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        res = fitting.fit(meas, fitting.FitSettings(n_starts=1, h_function="hapke2002"))
+        res = fitting.fit(meas, fit_model.FitSettings(n_starts=1, h_function="hapke2002"))
     for d in res.diagnostics:
         assert "nan" not in d.message.lower(), d.message
     assert res.flagged("at_bound", "w[450nm]")
@@ -133,12 +134,12 @@ def test_strict_writes_the_report_and_names_cli_flags(tmp_path, capsys):
 
 def test_azimuth_offset_warned_at_a_bound_and_when_unstable_across_starts():
     meas = read_measurements(BC03)
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=2, h_function="hapke2002", azimuth_offset=True,
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=2, h_function="hapke2002", azimuth_offset=True,
                                                 bounds=(("psi_offset_deg", -10.0, 10.0),)))
     d = res.flagged("psi_offset_at_bound")
     assert d and d[0].severity == "warning" and "absorb" in d[0].message
     # a start of (nearly) the same misfit with a different offset: unstable
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=2, h_function="hapke2002", azimuth_offset=True))
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=2, h_function="hapke2002", azimuth_offset=True))
     best = min(res.starts, key=lambda s: s["cost"])
     other = {**best, "start": 99, "cost": best["cost"] * 1.004,
              "values": {**best["values"], "psi_offset_deg": best["values"]["psi_offset_deg"] + 15.0}}
@@ -157,7 +158,7 @@ def test_duplicated_rows_are_warned(tmp_path):
     p = tmp_path / "dup.csv"
     p.write_text("\n".join([head] + rows + rows[:5]) + "\n")
     meas = read_measurements(p)
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=1, h_function="hapke2002"))
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=1, h_function="hapke2002"))
     d = res.flagged("data:duplicate_rows")
     assert d and d[0].severity == "warning" and "5" in d[0].message and "sigma" in d[0].message
 
@@ -165,7 +166,7 @@ def test_duplicated_rows_are_warned(tmp_path):
 def test_second_optimum_within_1_percent_is_reported():
     """Issue #15 item 4: sp2 with the paper's model has a start at 1.0097x the best misfit with
     w450 0.82 vs 0.63 and xi +0.90 vs -0.08; main said nothing."""
-    res = fitting.fit(read_measurements(SP2), fitting.FitSettings(n_starts=8))
+    res = fitting.fit(read_measurements(SP2), fit_model.FitSettings(n_starts=8))
     d = res.flagged("second_optimum")
     assert d and d[0].severity == "warning"
     assert "xi" in d[0].parameters and "w[450nm]" in d[0].parameters

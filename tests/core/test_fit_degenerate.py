@@ -2,14 +2,15 @@
 import numpy as np
 import pytest
 
-from ssmc_addon.core import fit_report, fitting
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.measurements import from_arrays, read_measurements
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.fit import fit_report, fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.fit.measurements import from_arrays, read_measurements
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
-FAST = fitting.FitSettings(h_function="hapke2002", n_starts=2)
+FAST = fit_model.FitSettings(h_function="hapke2002", n_starts=2)
 
 
 def _geoms():
@@ -88,7 +89,7 @@ def test_parameter_pushed_to_a_bound_is_flagged():
     p = HapkeParams(w=[0.5], b0=[0.9], h=0.08, xi=-0.6)
     y = evaluate(p, geometry_from_angles(i, e, psi), h_function="hapke2002", quantity="reff").total
     res = fitting.fit(from_arrays(i, e, psi, y),
-                      fitting.FitSettings(h_function="hapke2002", n_starts=2, bounds=(("xi", -0.3, 0.3),)))
+                      fit_model.FitSettings(h_function="hapke2002", n_starts=2, bounds=(("xi", -0.3, 0.3),)))
     assert res.param("xi") == pytest.approx(-0.3, abs=1e-3)
     assert res.flagged("at_bound", "xi") and not res.identifiable("xi")
     assert np.isnan(res.uncertainty("xi"))
@@ -98,7 +99,7 @@ def test_not_converged_is_a_failed_fit_and_never_a_library_entry():
     i, e, psi = _geoms()
     y = _data(i, e, psi)
     res = fitting.fit(from_arrays(i, e, psi, y),
-                      fitting.FitSettings(h_function="hapke2002", n_starts=2, max_nfev=10,
+                      fit_model.FitSettings(h_function="hapke2002", n_starts=2, max_nfev=10,
                                           bounds=(("h", 0.5, 2.0),)))
     if res.ok:   # converged within 10 evaluations: nothing to test on this platform
         pytest.skip("fit converged within 10 function evaluations")
@@ -114,14 +115,14 @@ def test_not_converged_is_a_failed_fit_and_never_a_library_entry():
 ])
 def test_bad_settings_are_errors(kw, field):
     with pytest.raises(SSMCInputError) as exc:
-        fitting.FitSettings(**kw).validate()
+        fit_model.FitSettings(**kw).validate()
     assert exc.value.field == field
 
 
 def test_fixed_parameters_are_held_and_recorded():
     i, e, psi = _geoms()
     res = fitting.fit(from_arrays(i, e, psi, _data(i, e, psi)),
-                      fitting.FitSettings(h_function="hapke2002", n_starts=2, fixed=(("h", 0.08),)))
+                      fit_model.FitSettings(h_function="hapke2002", n_starts=2, fixed=(("h", 0.08),)))
     assert "h" not in res.names and res.param("h") == 0.08
     entry = fit_report.library_entry(res, code=9998, name="fixed h")
     assert entry["provenance"]["h"]["nominal"] is True

@@ -7,11 +7,11 @@ form applies (b0 from w in the paper mode, the dhg phase function's b, c) the co
 import numpy as np
 import pytest
 
-from ssmc_addon.core import fit_model, fitting
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.measurements import from_arrays
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.fit import fit_model, fitting
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.fit.measurements import from_arrays
+from ssmc_addon.core.physics.params import HapkeParams
 
 
 def _meas(n=40, nb=4, seed=3):
@@ -44,8 +44,8 @@ CASES = {
 def test_closed_form_columns_equal_differenced(label):
     meas = _meas()
     kw = dict(n_starts=1, max_nfev=10, **CASES[label])
-    res, model = _jac(meas, fitting.FitSettings(jacobian="grouped", **kw).validate())
-    res_fd, _ = _jac(meas, fitting.FitSettings(jacobian="grouped_fd", **kw).validate())
+    res, model = _jac(meas, fit_model.FitSettings(jacobian="grouped", **kw).validate())
+    res_fd, _ = _jac(meas, fit_model.FitSettings(jacobian="grouped_fd", **kw).validate())
     x = res["x"]
     n0 = model.n_calls
     J = res["jac"](x.copy())
@@ -70,7 +70,7 @@ def test_closed_form_columns_equal_differenced(label):
 def test_derivatives_are_the_derivatives():
     """Without steps, _Model.derivatives gives d REFF / d (b0, h, xi) (central differences agree)."""
     meas = _meas()
-    s = fitting.FitSettings(fit_theta_bar=True, azimuth_offset=True).validate()
+    s = fit_model.FitSettings(fit_theta_bar=True, azimuth_offset=True).validate()
     model = fit_model._Model(meas.i_deg, meas.e_deg, meas.psi_deg, s)
     d = {"w": [0.3, 0.5, 0.7, 0.9], "b0": 0.8, "h": 0.07, "phase": "hg1", "xi": -0.3,
          "theta_bar_deg": 12.0, "n": None, "s": None, "psi_offset_deg": 4.0}

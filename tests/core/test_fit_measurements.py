@@ -1,10 +1,10 @@
-"""Measurement CSV reader (core.measurements): layouts, unit conversion, validation errors."""
+"""Measurement CSV reader (core.fit.measurements): layouts, unit conversion, validation errors."""
 import math
 
 import numpy as np
 import pytest
 
-from ssmc_addon.core.measurements import (from_arrays, phase_angle_deg, read_measurements)
+from ssmc_addon.core.fit.measurements import from_arrays, phase_angle_deg, read_measurements
 from ssmc_addon.errors import SSMCInputError
 
 

@@ -10,16 +10,17 @@ import numpy as np
 import pytest
 
 from ssmc_addon.cli import main
-from ssmc_addon.core import fitting
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.measurements import combine, from_arrays, read_measurements
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.fit import fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.fit.measurements import combine, from_arrays, read_measurements
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 TRUTH = {"w[500nm]": 0.35, "w[900nm]": 0.75, "b0": 1.0, "h": 0.08, "xi": -0.3, "theta_bar_deg": 15.0}
 NOISE = 0.02          # 1-sigma, relative (stated in the sigma column)
-SETTINGS = fitting.FitSettings(fit_theta_bar=True, n_starts=4)
+SETTINGS = fit_model.FitSettings(fit_theta_bar=True, n_starts=4)
 
 
 def one_incidence(i, seed):

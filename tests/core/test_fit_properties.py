@@ -6,8 +6,9 @@ import math
 import numpy as np
 from hypothesis import HealthCheck, event, given, settings, strategies as st
 
-from ssmc_addon.core import fitting
-from ssmc_addon.core.measurements import from_arrays, read_measurements
+from ssmc_addon.core.fit import fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.fit.measurements import from_arrays, read_measurements
 from ssmc_addon.errors import SSMCInputError
 
 EDGE = st.one_of(st.sampled_from(["", "nan", "NaN", "inf", "-inf", "-0", "0", "1e309", "90", "89.999",
@@ -72,7 +73,7 @@ def test_fit_gives_finite_numbers_or_flags(seed, n, nb, edge):
         y += 2.0
     try:
         res = fitting.fit(from_arrays(i, e, psi, y),
-                          fitting.FitSettings(h_function="hapke2002", n_starts=1, seed=seed % 1000))
+                          fit_model.FitSettings(h_function="hapke2002", n_starts=1, seed=seed % 1000))
     except SSMCInputError as exc:
         assert exc.field in ("value", "geometry") and str(exc)
         event("refused")

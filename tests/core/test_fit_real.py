@@ -6,13 +6,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ssmc_addon.core import fit_report, fitting
-from ssmc_addon.core.measurements import read_measurements
+from ssmc_addon.core.fit import fit_report, fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.fit.measurements import read_measurements
 
 SAMPLES = ("BC03-01_run1_dry_i40_extract.csv", "sp2_run1_dry_i40_extract.csv")
 # roughness (the paper's missing self-shadowing), the instrument's azimuth offset and outlier
 # rejection: the settings docs/fitting.md recommends for these files
-SETTINGS = fitting.FitSettings(fit_theta_bar=True, azimuth_offset=True, outliers="drop", n_starts=4)
+SETTINGS = fit_model.FitSettings(fit_theta_bar=True, azimuth_offset=True, outliers="drop", n_starts=4)
 
 
 GONIO = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "gonio"  # as tests/conftest.py
@@ -77,7 +78,7 @@ def test_known_features_of_the_data_are_reported(fitted):
 
 def test_outlier_kept_when_only_flagged(shared_dir):
     meas = read_measurements(shared_dir / "data" / "gonio" / SAMPLES[1])
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=2))
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=2))
     d = res.flagged("outliers")
     assert d and "kept" in d[0].message and "line 19" in d[0].message
     assert res.used.all()

@@ -1,17 +1,18 @@
 """Fit outputs: strict-JSON report, PNG figure, library entry with provenance (written through
-core.library.write_entry, read back by load_library), and the `fit` command line."""
+core.materials.library.write_entry, read back by load_library), and the `fit` command line."""
 import json
 
 import numpy as np
 import pytest
 
 from ssmc_addon.cli import main
-from ssmc_addon.core import fit_report, fitting
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.measurements import read_measurements
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.fit import fit_report, fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.fit.measurements import read_measurements
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 TRUTH = HapkeParams(w=[0.35, 0.7], b0=[0.9, 0.9], h=0.08, xi=-0.2)
@@ -33,7 +34,7 @@ def csv_file(tmp_path):
 
 @pytest.fixture()
 def result(csv_file):
-    return fitting.fit(read_measurements(csv_file), fitting.FitSettings(n_starts=2))
+    return fitting.fit(read_measurements(csv_file), fit_model.FitSettings(n_starts=2))
 
 
 def test_json_report_is_strict_and_complete(result, tmp_path):
@@ -83,7 +84,7 @@ def test_library_entry_round_trip_with_provenance(result, tmp_path):
 
 def test_strict_refuses_flagged_parameters(shared_dir):
     meas = read_measurements(shared_dir / "data" / "gonio" / "BC03-01_run1_dry_i40_extract.csv")
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=2, h_function="hapke2002"))
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=2, h_function="hapke2002"))
     with pytest.raises(SSMCInputError, match="not identifiable"):
         fit_report.library_entry(res, code=9202, name="x", allow_flagged=False)
     entry = fit_report.library_entry(res, code=9202, name="x")

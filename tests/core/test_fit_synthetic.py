@@ -1,14 +1,15 @@
 """Synthetic recovery (issue #8): noise-free data recover the truth; 1% noise gives honest 2-sigma
 intervals; non-identifiable parameters are flagged. Truth is generated with the physics core
-(core.hapke.evaluate), the same forward model the fit inverts."""
+(core.physics.hapke.evaluate), the same forward model the fit inverts."""
 import numpy as np
 import pytest
 
-from ssmc_addon.core import fitting
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.measurements import from_arrays
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.fit import fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.fit.measurements import from_arrays
+from ssmc_addon.core.physics.params import HapkeParams
 
 
 def rich_geometry():
@@ -36,7 +37,7 @@ def test_noise_free_recovery_to_1e3(truth, settings):
     nb = len(truth["w"])
     p = HapkeParams(**{**truth, "b0": None if "b0" not in truth else [truth["b0"]] * nb})
     y = synth(p, i, e, psi, hf)
-    res = fitting.fit(from_arrays(i, e, psi, y), fitting.FitSettings(n_starts=4, **settings))
+    res = fitting.fit(from_arrays(i, e, psi, y), fit_model.FitSettings(n_starts=4, **settings))
     assert res.ok
     for k, w in enumerate(truth["w"]):
         assert res.param(f"w[band{k + 1}]") == pytest.approx(w, abs=1e-3)
@@ -72,7 +73,7 @@ def test_noise_coverage_200_materials():
         sig = 0.01 * y0
         y = y0 + sig * rng.standard_normal(y0.shape)
         res = fitting.fit(from_arrays(i, e, psi, y, sigma=sig),
-                          fitting.FitSettings(h_function="hapke2002", n_starts=2,
+                          fit_model.FitSettings(h_function="hapke2002", n_starts=2,
                                               seed=int(rng.integers(1 << 30))))
         tv = {"w[band1]": truth["w"][0], "w[band2]": truth["w"][1], "b0": truth["b0"],
               "h": truth["h"], "xi": truth["xi"]}
@@ -93,11 +94,11 @@ def test_non_identifiable_parameters_are_flagged():
     constrained by the geometry set (notes section 6)."""
     i, e, psi = np.meshgrid([30.0, 50.0], [0.0, 20, 40, 60], [60.0, 90, 120], indexing="ij")
     i, e, psi = i.ravel(), e.ravel(), psi.ravel()
-    from ssmc_addon.core.measurements import phase_angle_deg
+    from ssmc_addon.core.fit.measurements import phase_angle_deg
     g = phase_angle_deg(i, e, psi)
     assert g.min() > 5 and g.max() < 100
     p = HapkeParams(w=[0.5, 0.7], b0=[1.0, 1.0], h=0.06, xi=-0.2)
-    res = fitting.fit(from_arrays(i, e, psi, synth(p, i, e, psi)), fitting.FitSettings(n_starts=4))
+    res = fitting.fit(from_arrays(i, e, psi, synth(p, i, e, psi)), fit_model.FitSettings(n_starts=4))
     codes = {d.code for d in res.diagnostics}
     assert "geometry:no_opposition" in codes and "geometry:no_forward" in codes
     for n in ("b0", "h", "xi"):
@@ -113,7 +114,7 @@ def test_large_problem_uses_lsmr_and_recovers():
     i[:20], e[:20], psi[:20] = 40.0, rng.uniform(36, 44, 20), rng.uniform(0, 8, 20)   # near g = 0
     truth = dict(w=np.linspace(0.2, 0.9, 8), b0=[0.7] * 8, h=0.09, xi=0.2)
     y = synth(HapkeParams(**truth), i, e, psi, "hapke2002")
-    res = fitting.fit(from_arrays(i, e, psi, y), fitting.FitSettings(h_function="hapke2002", n_starts=2))
+    res = fitting.fit(from_arrays(i, e, psi, y), fit_model.FitSettings(h_function="hapke2002", n_starts=2))
     assert res.n_values > 2000 and res.ok
     np.testing.assert_allclose(res.w(), truth["w"], atol=1e-3)
     for n, t in (("b0", 0.7), ("h", 0.09), ("xi", 0.2)):

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from ssmc_addon.cli import main
-from ssmc_addon.core import fit_report, fitting
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.measurements import from_arrays, read_measurements
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.fit import fit_report, fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.fit.measurements import from_arrays, read_measurements
+from ssmc_addon.core.physics.params import HapkeParams
 
 BC03 = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "gonio" / "BC03-01_run1_dry_i40_extract.csv"
 
@@ -28,7 +29,7 @@ def synthetic(noise=0.01, seed=4):
 
 def test_bootstrap_intervals_cover_the_truth_and_are_reported():
     meas = synthetic()
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=2, h_function="hapke2002",
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=2, h_function="hapke2002",
                                                 uncertainty="bootstrap", n_bootstrap=40))
     bs = res.extra["bootstrap"]
     assert bs["n"] >= 30 and bs["names"] == res.names
@@ -47,21 +48,21 @@ def test_bootstrap_intervals_cover_the_truth_and_are_reported():
 
 def test_sigma_from_repeat_scatter_when_repeats_exist():
     meas = read_measurements(BC03)                     # nadir repeated at identical commanded azimuths
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=1, h_function="hapke2002"))
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=1, h_function="hapke2002"))
     rn = res.extra["repeat_noise"]
     assert rn is not None and rn["dof"] >= 2
     # the repeats agree to ~0.7%, far below the misfit (nadir scatter up to 19%): smaller sigma
     assert rn["noise_weighted"] < rn["misfit_noise_weighted"]
     k = res.names.index("w[450nm]")
     assert 0 < rn["sigma"][k] < res.sigma[k]
-    assert fitting.fit(synthetic(), fitting.FitSettings(n_starts=1)).extra["repeat_noise"] is None
+    assert fitting.fit(synthetic(), fit_model.FitSettings(n_starts=1)).extra["repeat_noise"] is None
 
 
 def test_model_comparison_table_prefers_the_true_terms():
     """Truth: hg1, smooth, no specular; the table on the same values ranks it (or a model that
     contains it and adds nothing) lowest in BIC, and the Lambertian baseline far above."""
     meas = synthetic(noise=0.005)
-    res = fitting.fit(meas, fitting.FitSettings(n_starts=2, h_function="hapke2002", compare_models=True))
+    res = fitting.fit(meas, fit_model.FitSettings(n_starts=2, h_function="hapke2002", compare_models=True))
     rows = res.extra["model_comparison"]
     labels = [r["model"] for r in rows]
     assert len(rows) == 9 and labels[-1].startswith("lambertian")

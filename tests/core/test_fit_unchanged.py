@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ssmc_addon.core import fitting
-from ssmc_addon.core.measurements import read_measurements
+from ssmc_addon.core.fit import fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.fit.measurements import read_measurements
 
 BASE = json.loads((Path(__file__).parent / "data" / "fit_gonio_main_baseline.json").read_text())
 GONIO = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "gonio"
@@ -32,7 +33,7 @@ def test_gonio_fit_unchanged(fname, label, monkeypatch):
     # main's own numbers differ between the numpy/scipy of the two series (up to 2.3e-3 in sigma)
     ref = BASE["fits_lts" if os.environ.get("SSMC_SERIES", "current") == "lts" else "fits"][fname][label]
     meas = read_measurements(GONIO / fname)
-    settings = fitting.FitSettings(**BASE["settings"][label])
+    settings = fit_model.FitSettings(**BASE["settings"][label])
     if (fname, label) in AT_BOUND_NOW:
         res = fitting.fit(meas, settings)
         for n in AT_BOUND_NOW[(fname, label)]:

@@ -12,8 +12,8 @@ import pytest
 import rasterio
 from rio_cogeo import cogeo
 
-from ssmc_addon.core import cog
-from ssmc_addon.core.dem import read_dem
+from ssmc_addon.core.files import cog
+from ssmc_addon.core.terrain.dem import read_dem
 
 S = 30.0            # DEM spacing, m
 NY, NX = 40, 56
@@ -132,8 +132,8 @@ def test_raster_method_render_cog_is_the_dem_grid(tmp_path):
     import subprocess
     import sys
 
-    from ssmc_addon.core.outputs import read_exr
-    from ssmc_addon.core.paths import ROOT_DIR
+    from ssmc_addon.core.files.outputs import read_exr
+    from ssmc_addon.core.files.paths import ROOT_DIR
     ny, nx = 32, 48
     yy, xx = np.mgrid[0:ny, 0:nx].astype(float)
     tr = rasterio.Affine(10.0, 0, 512340.0, 0, -10.0, 4050960.0)

@@ -1,6 +1,6 @@
-"""Issue #29 items 2-4, the writers with synthetic arrays: core.cog's Cloud-Optimised GeoTIFF read by
-GDAL (rasterio) and validated by rio-cogeo, its ENVI cube read by SPy and GDAL, core.stac's Item
-validated by pystac (the schemas it ships: offline), core.outputs.write_outputs' GIS set.
+"""Issue #29 items 2-4, the writers with synthetic arrays: core.files.cog's Cloud-Optimised GeoTIFF read by
+GDAL (rasterio) and validated by rio-cogeo, its ENVI cube read by SPy and GDAL, core.files.stac's Item
+validated by pystac (the schemas it ships: offline), core.files.outputs.write_outputs' GIS set.
 
 Expected values come from the field's tools (GDAL's reading and reprojection, PROJ through rasterio,
 SPy) and from numpy on the input arrays, never from the writers."""
@@ -15,8 +15,8 @@ import pystac
 import pystac.validation  # noqa: F401
 import spectral
 
-from ssmc_addon.core import cog, stac  # noqa: E402
-from ssmc_addon.core.outputs import RADIANCE_UNIT  # noqa: E402
+from ssmc_addon.core.files import cog, stac  # noqa: E402
+from ssmc_addon.core.files.outputs import RADIANCE_UNIT  # noqa: E402
 
 UNIT = RADIANCE_UNIT
 
@@ -176,8 +176,8 @@ def test_stac_rfc3339():
 
 
 def _dem(tmp_path, epsg=32616):
-    """A projected DEM written by GDAL (rasterio), read by core.dem."""
-    from ssmc_addon.core.dem import read_dem
+    """A projected DEM written by GDAL (rasterio), read by core.terrain.dem."""
+    from ssmc_addon.core.terrain.dem import read_dem
     z = (100.0 + np.add.outer(np.arange(50.0), np.arange(70.0))).astype(np.float32)
     p = tmp_path / "dem.tif"
     with rasterio.open(p, "w", driver="GTiff", width=70, height=50, count=1, dtype="float32",
@@ -208,7 +208,7 @@ def test_ortho_georef_geographic_dem_is_the_dem_grid(tmp_path):
     cell centre projected by PROJ onto the mesh's local transverse Mercator (tile centre, WGS84)."""
     import pyproj
 
-    from ssmc_addon.core.dem import read_dem
+    from ssmc_addon.core.terrain.dem import read_dem
     nx, ny, s = 60, 48, 1 / 1200
     p = tmp_path / "geo.tif"
     tr = rasterio.Affine(s, 0, -84.4, 0, -s, 36.7)
@@ -241,7 +241,7 @@ def test_ortho_georef_geographic_dem_is_the_dem_grid(tmp_path):
 def test_write_outputs_gis_set_and_render_json(tmp_path):
     """write_outputs with gis: the COG, ENVI cube (11 bands), DN COG + ENVI, STAC Item published with
     the EXR, recorded in render.json files; the COG equals the EXR's radiance channels."""
-    from ssmc_addon.core.outputs import read_exr, write_outputs
+    from ssmc_addon.core.files.outputs import read_exr, write_outputs
     nb, H, W = 11, 20, 24
     bands = _bands(nb)
     rad = np.moveaxis(_cube(nb, H, W, seed=4), 0, -1)
@@ -282,7 +282,7 @@ def test_write_outputs_gis_set_and_render_json(tmp_path):
 def test_output_names_too_long_for_the_gis_names_refused():
     """An EXR name of 198 bytes is plain, but its DN files (<stem>_dn.tif, 201 bytes) would not:
     refused by the scene's name check (before any render), naming the exr entry."""
-    from ssmc_addon.core.outputs import check_output_names
+    from ssmc_addon.core.files.outputs import check_output_names
     ok = {"exr": "r" * 193 + ".exr", "json": "render.json", "preview": "p.png"}      # stem 193: _dn.hdr 200 bytes
     assert check_output_names(ok) is None
     bad = dict(ok, exr="r" * 194 + ".exr")
@@ -296,8 +296,8 @@ def test_dem_without_crs_gets_a_georeferenced_cog_without_crs(tmp_path):
     """A DEM that states no CRS (.asc without .prj: "LOCAL"): the COG has the transform in its local
     metres and no CRS (GDAL: none or an engineering CS), the STAC Item no geometry and no proj:
     fields, and still validates; the flat plane (no georeference) gets no COG."""
-    from ssmc_addon.core.dem import read_dem
-    from ssmc_addon.core.renderplan import _flat_dem
+    from ssmc_addon.core.terrain.dem import read_dem
+    from ssmc_addon.core.render.renderplan import _flat_dem
     (tmp_path / "d.asc").write_text("ncols 4\nnrows 3\nxllcorner 1000\nyllcorner 2000\ncellsize 5\n"
                                     + "\n".join(" ".join(["1"] * 4) for _ in range(3)) + "\n")
     dem = read_dem(tmp_path / "d.asc")

@@ -4,9 +4,9 @@ render, a DEM changed since the render, impossible per-pixel layers and radiance
 one line naming the file and the field (its JSON path), and nothing written in --out.
 
 The render is built here without Blender, the way the deferred render writes it: a small DEM
-(GeoTIFF, projected), its facet normals (core.skyview) and i, e, psi (core.outputs.geometry_layers)
-for an orthographic view, at-sensor radiance T J r + L_path from core.bandkernel with seeded shot
-noise (core.noise, SNR 100), the EXR with the SSMC header (core.outputs.write_exr) and a
+(GeoTIFF, projected), its facet normals (core.terrain.skyview) and i, e, psi (core.files.outputs.geometry_layers)
+for an orthographic view, at-sensor radiance T J r + L_path from core.render.bandkernel with seeded shot
+noise (core.sensing.noise, SNR 100), the EXR with the SSMC header (core.files.outputs.write_exr) and a
 render.json with the keys classify reads. The untouched image classifies (exit 0), so each refusal
 below comes from its one edit."""
 from __future__ import annotations
@@ -21,9 +21,9 @@ import types
 import numpy as np
 import pytest
 
-from ssmc_addon.core import classify as C
-from ssmc_addon.core import noise as nz
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.classification import classify as C
+from ssmc_addon.core.sensing import noise as nz
+from ssmc_addon.core.files.paths import ROOT_DIR
 
 CODES = "12,901,902"
 SUN = (135.0, 60.0)              # azimuth, elevation (deg)
@@ -52,14 +52,14 @@ def _write_exr(path, channels, header_extra):
 
 def _build(d):
     """radiance.exr + render.json + dem.tif in d (module doc)."""
-    from ssmc_addon.core.bandkernel import band_radiance
-    from ssmc_addon.core.dem import read_dem
-    from ssmc_addon.core.library import load_library
-    from ssmc_addon.core.outputs import exr_channels, geometry_layers, write_exr
-    from ssmc_addon.core.rasters import write_geotiff
-    from ssmc_addon.core.sensor import preset_specs, to_bandset
-    from ssmc_addon.core.skyview import facet_normals
-    from ssmc_addon.core.classify_inputs import dem_record
+    from ssmc_addon.core.render.bandkernel import band_radiance
+    from ssmc_addon.core.terrain.dem import read_dem
+    from ssmc_addon.core.materials.library import load_library
+    from ssmc_addon.core.files.outputs import exr_channels, geometry_layers, write_exr
+    from ssmc_addon.core.terrain.rasters import write_geotiff
+    from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
+    from ssmc_addon.core.terrain.skyview import facet_normals
+    from ssmc_addon.core.classification.classify_inputs import dem_record
     d.mkdir(parents=True, exist_ok=True)
     write_geotiff(d / "dem.tif", _dem_z(), **GEO)
     dem = read_dem(d / "dem.tif")
@@ -250,10 +250,10 @@ def test_hardening3_exr_value_exits_2(made, tmp_path, capsys, case):
 
 def test_hardening3_negative_radiance_threshold_is_six_sigma_of_the_read_noise():
     """With read noise the radiance of a dark pixel can be negative: sigma(L = 0) = read_noise_e / k
-    (core.noise: var(0) = (read_noise_e / k)^2). k = 4 e- per unit radiance, 20 e- read noise:
+    (core.sensing.noise: var(0) = (read_noise_e / k)^2). k = 4 e- per unit radiance, 20 e- read noise:
     sigma = 5 units; -29 (5.8 sigma) is accepted, -31 (6.2 sigma) refused, naming the band."""
-    from ssmc_addon.core.classify import check_radiance
-    from ssmc_addon.core.sensor import preset_specs, to_bandset
+    from ssmc_addon.core.classification.classify import check_radiance
+    from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
     from ssmc_addon.errors import SSMCInputError
     bands = to_bandset(preset_specs("rgb"))
     n = (2, 3)
@@ -280,7 +280,7 @@ def test_hardening3_snr_out_of_range_exits_2(made, tmp_path, capsys):
 
 
 def test_hardening3_dem_replaced_exits_2_and_moved_is_a_stated_warning(made, tmp_path, capsys):
-    from ssmc_addon.core.rasters import write_geotiff
+    from ssmc_addon.core.terrain.rasters import write_geotiff
     d = _copy(made, tmp_path)
     _edit_json(d, lambda m: m["scene"]["resolved"]["terrain"].__setitem__("dem", str(d / "dem.tif")))
     write_geotiff(d / "dem.tif", _dem_z(bump=1.0), **GEO)          # the same grid, other heights
@@ -346,7 +346,7 @@ LAYOUT_CASES = {
     "duplicate_band_name": (_set(["bands", 2, "name"], "blue"), "bands[2].name"),
     "noise_unknown_key": (_set(["noise"], {"snr": 100.0, "snrr": 50.0}), "noise.snrr"),
     "noise_dn_unknown_key": (_set(["noise"], {"quantise": True, "dn": {"bitz": 8}}), "noise.dn.bitz"),
-    # k = 0: core.noise.check_model (inside model_for) names the key the user wrote
+    # k = 0: core.sensing.noise.check_model (inside model_for) names the key the user wrote
     "noise_snr_underflows": (_set(["noise"], {"snr": 1e-300}), "noise.snr"),
     "misspelt_band_key": (_set(["bands", 0, "transmitance"], 0.5), "bands[0].transmitance"),
 }

@@ -121,7 +121,7 @@ def lib_dir(tmp_path, monkeypatch):
     d = tmp_path / "lib"
     d.mkdir()
     good = _entry(d, 952, "Good copy")
-    from ssmc_addon.core.library import read_entry_file
+    from ssmc_addon.core.materials.library import read_entry_file
     assert read_entry_file(good)[1] == []
     bad = d / "00951_bad_copy.toml"
     bad.write_text((BROKEN / "01_w_above_one.toml").read_text().replace("code = 7001", "code = 951"))
@@ -173,11 +173,11 @@ def test_same_folder_in_env_and_path_is_one_layer(capsys, lib_dir, tmp_path, mon
             rc, out, err = _run(capsys, "library", "list", "--path", path)
             assert rc == 0, (env, path, err)
             assert "shadows" not in err and "952" in out
-    from ssmc_addon.core.library import library_layers
+    from ssmc_addon.core.materials.library import library_layers
     layers = library_layers([lib_dir], include_bundled=True, env=True)
     assert [n for n, _ in layers] == ["user", "bundled"]
     monkeypatch.setenv("SSMC_LIBRARY_PATH", str(LIBRARY))    # the bundled folder named again
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     assert 4 in load_library()
 
 
@@ -207,7 +207,7 @@ def test_fit_csv_value_1e308_names_line_and_column(capsys, tmp_path):
 
 
 def test_fit_long_layout_value_1e308_names_line_and_column(tmp_path):
-    from ssmc_addon.core.measurements import read_measurements
+    from ssmc_addon.core.fit.measurements import read_measurements
     csv = tmp_path / "long.csv"
     csv.write_text("# quantity: reff\ni_deg,e_deg,psi_deg,band,value\n30,0,0,red,0.3\n30,20,0,red,0.31\n"
                    "30,40,0,red,1e308\n30,60,0,red,0.35\n")
@@ -218,7 +218,7 @@ def test_fit_long_layout_value_1e308_names_line_and_column(tmp_path):
 
 def test_fit_csv_largest_plausible_value_is_kept(tmp_path):
     # the limit refuses nothing a surface can give: a grazing glint of REFF 3e8 reads fine
-    from ssmc_addon.core.measurements import MAX_VALUE_REFF, read_measurements
+    from ssmc_addon.core.fit.measurements import MAX_VALUE_REFF, read_measurements
     assert MAX_VALUE_REFF == 1e12
     csv = tmp_path / "glint.csv"
     csv.write_text("# quantity: reff\ni_deg,e_deg,psi_deg,band,value\n30,0,0,red,0.3\n30,20,0,red,0.31\n"
@@ -237,7 +237,7 @@ def test_fit_fix_and_bound_same_parameter_exit_2_names_both(capsys, tmp_path):
 
 
 def test_fit_settings_fix_and_bound_same_parameter():
-    from ssmc_addon.core.fitting import FitSettings
+    from ssmc_addon.core.fit.fit_model import FitSettings
     with pytest.raises(SSMCInputError) as ei:
         FitSettings(fixed=(("xi", 0.1),), bounds=(("xi", -0.5, 0.5),)).validate()
     assert ei.value.field == "fixed, bounds" and "'xi'" in ei.value.message

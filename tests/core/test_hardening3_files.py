@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pytest
 
-from ssmc_addon.core import atomic
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.files import atomic
+from ssmc_addon.core.files.paths import ROOT_DIR
 from ssmc_addon.errors import SSMCInputError
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="POSIX FIFOs")
@@ -287,7 +287,7 @@ def test_item3_realtime_table(specials, name):
 
 _LOAD_SCENE = """
 import sys
-from ssmc_addon.core.scene import load_scene
+from ssmc_addon.core.render.scene import load_scene
 from ssmc_addon.errors import SSMCInputError
 try:
     load_scene(sys.argv[1])
@@ -325,7 +325,7 @@ def test_item3_scene_inputs(tmp_path, key, kind):
 
 _TAKE_LOCK = """
 import sys
-from ssmc_addon.core.atomic import output_run
+from ssmc_addon.core.files.atomic import output_run
 from ssmc_addon.errors import SSMCInputError
 try:
     with output_run(sys.argv[1], what="render"):
@@ -354,7 +354,7 @@ def test_item3_lock_that_is_a_special_file(tmp_path, kind):
 @pytest.mark.parametrize("kind", ["dir", "fifo", "zero"])
 @pytest.mark.parametrize("reader", ["dem", "classmap"])
 def test_item3_dem_that_is_not_a_regular_file_says_so(tmp_path, kind, reader):
-    from ssmc_addon.core.dem import read_classmap, read_dem
+    from ssmc_addon.core.terrain.dem import read_classmap, read_dem
     p = tmp_path / "dem.tif"
     if kind == "dir":
         p.mkdir()
@@ -370,7 +370,7 @@ def test_item3_dem_that_is_not_a_regular_file_says_so(tmp_path, kind, reader):
 
 
 def test_item3_size_limit_before_reading(tmp_path):
-    from ssmc_addon.core.textread import MAX_TEXT_BYTES
+    from ssmc_addon.core.files.textread import MAX_TEXT_BYTES
     big = tmp_path / "big.json"
     with open(big, "wb") as fh:            # sparse: no disk used
         fh.truncate(MAX_TEXT_BYTES + 1)
@@ -402,7 +402,7 @@ def _exr(path: Path, files_json, *, declare=None):
 @pytest.mark.parametrize("name", ["/etc/hostname", "../elsewhere/render.json", "sub/render.json", ".render.json",
                                   "render.txt"])
 def test_item4_files_json_only_a_sibling_by_plain_name(tmp_path, name):
-    from ssmc_addon.core.classify_read import read_render
+    from ssmc_addon.core.classification.classify_read import read_render
     d = tmp_path / "img"
     d.mkdir()
     (tmp_path / "elsewhere").mkdir()
@@ -417,7 +417,7 @@ def test_item4_files_json_only_a_sibling_by_plain_name(tmp_path, name):
 
 
 def test_item4_a_plain_sibling_name_is_read(tmp_path):
-    from ssmc_addon.core.classify_read import read_render
+    from ssmc_addon.core.classification.classify_read import read_render
     exr = _exr(tmp_path / "radiance.exr", "scene_a.json")
     with pytest.raises(SSMCInputError) as ei:         # the sibling it names (absent here) is the one sought
         read_render(exr)
@@ -426,7 +426,7 @@ def test_item4_a_plain_sibling_name_is_read(tmp_path):
 
 _READ_RENDER = """
 import sys
-from ssmc_addon.core.classify_read import read_render
+from ssmc_addon.core.classification.classify_read import read_render
 from ssmc_addon.errors import SSMCInputError
 try:
     read_render(sys.argv[1])
@@ -482,7 +482,7 @@ def test_item5_undeletable_dead_temp_in_system_temp_is_skipped(tmp_path, monkeyp
 
 _KILLED_WHILE_LOCKING = """
 import os, signal, sys
-from ssmc_addon.core import atomic
+from ssmc_addon.core.files import atomic
 real = os.fdopen
 def fdopen(*a, **k):               # the first file opened while taking the lock: die right there
     os.kill(os.getpid(), signal.SIGKILL)

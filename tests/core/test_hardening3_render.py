@@ -3,11 +3,11 @@
 Each bad input exits 2 through the real command line (`python -m ssmc_addon ...` in a subprocess)
 with one line naming the file and the key or option, and nothing is written or left behind (the
 work folder and the private system temporary folder are as they were; planted files byte-identical).
-The core pieces (core.noise.check_model's bounds, core.atomic.check_output_dir / check_output_file,
-core.scaleout.probe_scheduler / check_cluster_options) are also tested in-process at their
+The core pieces (core.sensing.noise.check_model's bounds, core.files.atomic.check_output_dir / check_output_file,
+core.scale.scaleout.probe_scheduler / check_cluster_options) are also tested in-process at their
 boundaries. Every refusal here happens before bpy is imported (core tier): no render, no cluster.
 
-The noise bounds' expected values are derived by hand from the documented model (core.noise's
+The noise bounds' expected values are derived by hand from the documented model (core.sensing.noise's
 module doc): electrons N = k L with k = SNR^2 / L_ref; float32 has a 24-bit significand, so its
 relative step is 2^-23 and the shot noise 1/sqrt(N) is at least half a step while N <= 2^48
 (SNR <= 2^24 = 16777216 at the reference); float32's largest value is 3.4028235e38."""
@@ -27,10 +27,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ssmc_addon.core import noise, scaleout
-from ssmc_addon.core.atomic import check_output_dir, check_output_file
-from ssmc_addon.core.paths import ROOT_DIR
-from ssmc_addon.core.scene import load_scene
+from ssmc_addon.core.sensing import noise
+from ssmc_addon.core.scale import scaleout
+from ssmc_addon.core.files.atomic import check_output_dir, check_output_file
+from ssmc_addon.core.files.paths import ROOT_DIR
+from ssmc_addon.core.render.scene import load_scene
 from ssmc_addon.errors import SSMCInputError
 from tests.flat_scene import GOOD
 
@@ -173,7 +174,7 @@ def test_item9_noise_bounds_at_their_boundaries(tmp_path, case):
 def test_item9_accepted_extremes_give_finite_float32_radiance(tmp_path, case):
     """At the accepted side of each bound, the noisy radiance of pixels at 0, B/2, B and 2B
     (W m^-2 sr^-1 um^-1) is finite in float32 and the Poisson draw does not fail."""
-    from ssmc_addon.core.sensor import to_bandset
+    from ssmc_addon.core.sensing.sensor import to_bandset
     sc = _load(tmp_path, BOUNDARY[case][0], f"{case}.toml")
     bands = to_bandset(sc["sensor"]["resolved_bands"])
     m = noise.model_for(sc["sensor"]["noise"], bands, [1000.0 * np.pi])
@@ -185,7 +186,7 @@ def test_item9_accepted_extremes_give_finite_float32_radiance(tmp_path, case):
 def test_item9_pixels_far_above_the_checked_brightness_do_not_crash_the_poisson_draw(tmp_path):
     """A pixel at 1e19 / k electrons (e.g. a huge path radiance; numpy's Poisson refuses > 9.2e18,
     which crashed after the render): drawn as Normal(lam, sqrt(lam)); the other pixels as before."""
-    from ssmc_addon.core.sensor import to_bandset
+    from ssmc_addon.core.sensing.sensor import to_bandset
     sc = _load(tmp_path, "snr = 100.0", "bright.toml")           # k = 10 e- per W m^-2 sr^-1 um^-1
     m = noise.model_for(sc["sensor"]["noise"], to_bandset(sc["sensor"]["resolved_bands"]), [1000.0 * np.pi])
     k = m["electrons_per_radiance"][0]

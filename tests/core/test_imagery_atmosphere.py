@@ -1,4 +1,4 @@
-"""Issue #28 item 3: the atmosphere for real images (core.atmosphere). SPECTRL2's direct and diffuse
+"""Issue #28 item 3: the atmosphere for real images (core.sensing.atmosphere). SPECTRL2's direct and diffuse
 spectra against pvlib's implementation (the test oracle), the view-path transmittance against
 Bird & Riordan's equations evaluated by hand, Chavez's dark-object path radiance against a
 hand-derived value, and the configuration's refusals of physically impossible values."""
@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from ssmc_addon.core import atmosphere as A
-from ssmc_addon.core.spectral import Band, BandSet, resample
+from ssmc_addon.core.sensing import atmosphere as A
+from ssmc_addon.core.physics.spectral import Band, BandSet, resample
 from ssmc_addon.errors import SSMCInputError
 
 import pvlib  # pinned test dependency (requirements/*.txt): missing fails, never skips

@@ -1,5 +1,5 @@
 """Issue #28 item 1 (the terrain's correlation on real imagery): the DEM co-registered to the image
-(core.imagery.estimate_dem_shift, shift_dem). A synthetic reflectance stack is made from an
+(core.sensing.imagery.estimate_dem_shift, shift_dem). A synthetic reflectance stack is made from an
 analytic terrain evaluated at positions offset by a known fraction of a pixel, the DEM from the
 same terrain at the nominal positions; the estimated shift is the offset put in. shift_dem's
 convention on a plane (a cubic B-spline reproduces it exactly)."""
@@ -10,9 +10,9 @@ import math
 import numpy as np
 import pytest
 
-from ssmc_addon.core import imagery as I
-from ssmc_addon.core.dem import read_dem
-from ssmc_addon.core.rasters import write_geotiff
+from ssmc_addon.core.sensing import imagery as I
+from ssmc_addon.core.terrain.dem import read_dem
+from ssmc_addon.core.terrain.rasters import write_geotiff
 
 pytestmark = pytest.mark.core
 PX = 30.0
@@ -113,7 +113,7 @@ def test_imagery_coreg_too_few_vegetated_pixels_is_said(tmp_path):
 
 def test_imagery_shift_dem_convention():
     dem_path = None
-    from ssmc_addon.core.dem import DEM
+    from ssmc_addon.core.terrain.dem import DEM
     r, c = np.mgrid[0:40, 0:50].astype(float)
     # a plane: the cubic B-spline reproduces it up to its prefilter's edge effect, which decays by
     # |sqrt(3) - 2| = 0.268 per cell: 12 cells in, below 1e-7 of the edge's (~0.02 m here)

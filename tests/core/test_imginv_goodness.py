@@ -1,6 +1,6 @@
 """Issue #28 item 4: chi-square per pixel, the "unexplained" label at a stated p-value, the
 confidence with the reject hypothesis, and no synthetic test entry among imagery's default
-candidates (core.goodness). Expected values come from the chi-square distribution and closed
+candidates (core.classification.goodness). Expected values come from the chi-square distribution and closed
 forms, the noise drawn here with the noise model's stated variance."""
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2 as chi2_dist
 
-from ssmc_addon.core import classify as C
-from ssmc_addon.core import goodness as G
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.sensor import preset_specs, to_bandset
+from ssmc_addon.core.classification import classify as C
+from ssmc_addon.core.classification import goodness as G
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
 from ssmc_addon.errors import SSMCInputError
 
 SNR = 100.0

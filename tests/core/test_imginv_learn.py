@@ -1,4 +1,4 @@
-"""Issue #28 item 5: entries learned from an image's training areas (core.imagefit). A synthetic
+"""Issue #28 item 5: entries learned from an image's training areas (core.fit.imagefit). A synthetic
 class on slopes (known Hapke parameters, radiance from the classifier's own forward model with 3 %
 multiplicative scatter) is fitted back; the geometry binning agrees with a fit over every pixel;
 the path radiance is recovered from a wrong start; the entry carries its provenance; training
@@ -12,16 +12,17 @@ import math
 import numpy as np
 import pytest
 
-from ssmc_addon.core import classify as C
-from ssmc_addon.core import fitting
-from ssmc_addon.core import imagefit as F
-from ssmc_addon.core.dem import read_dem
-from ssmc_addon.core.library import Entry, render_entry
-from ssmc_addon.core.measurements import from_arrays
-from ssmc_addon.core.outputs import geometry_layers
-from ssmc_addon.core.params import HapkeParams
-from ssmc_addon.core.rasters import write_geotiff
-from ssmc_addon.core.spectral import BandSet
+from ssmc_addon.core.classification import classify as C
+from ssmc_addon.core.fit import fitting
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.fit import imagefit as F
+from ssmc_addon.core.terrain.dem import read_dem
+from ssmc_addon.core.materials.library import Entry, render_entry
+from ssmc_addon.core.fit.measurements import from_arrays
+from ssmc_addon.core.files.outputs import geometry_layers
+from ssmc_addon.core.physics.params import HapkeParams
+from ssmc_addon.core.terrain.rasters import write_geotiff
+from ssmc_addon.core.physics.spectral import BandSet
 from ssmc_addon.errors import SSMCInputError
 
 NAMES = ["B1", "B2", "B3", "B4", "B5", "B7"]
@@ -31,7 +32,7 @@ TRUE = HapkeParams(w=[0.07, 0.12, 0.09, 0.7, 0.36, 0.17], h=0.1, b0=0.0, xi=-0.3
 def terrain_image(n=(60, 80), seed=1, params=TRUE, scatter=0.03, path=(30.0, 16.0, 7.0, 1.7, 0.0, 0.0),
                   view=(0.0, 0.0, 1.0)):
     """Facets of random slope (0-35 deg) and aspect under a sun at azimuth 62, elevation 50 deg,
-    seen from `view` (default nadir): i, e, psi from the normals (core.outputs.geometry_layers)."""
+    seen from `view` (default nadir): i, e, psi from the normals (core.files.outputs.geometry_layers)."""
     bands = BandSet.gaussian([0.485, 0.56, 0.66, 0.83, 1.65, 2.215], [0.07, 0.08, 0.06, 0.13, 0.2, 0.27], names=NAMES)
     rng = np.random.default_rng(seed)
     slope = np.radians(rng.uniform(0, 35, n))
@@ -71,7 +72,7 @@ def test_imginv_fit_class_recovers_w_xi_and_roughness_within_their_uncertainty()
     assert abs(v - 20.0) < 4 * s, (v, s)
     # nadir view: every pixel at the phase angle of the sun's zenith (40 deg), where two xi give the
     # same single-lobe p(g): what the data fix is p(40 deg), which must come back within 4 sigma
-    from ssmc_addon.core.hapke import phase_function
+    from ssmc_addon.core.physics.hapke import phase_function
     cg = np.array([math.cos(math.radians(40.0))])
 
     def p_of(xi):
@@ -102,7 +103,7 @@ def test_imginv_binned_fit_agrees_with_the_fit_over_every_pixel():
     meas = from_arrays(img.incidence_deg.reshape(-1)[idx], img.emission_deg.reshape(-1)[idx],
                        img.azimuth_deg.reshape(-1)[idx], reff, bands=tuple(NAMES), wavelength_um=[np.nan] * 6,
                        sigma=np.broadcast_to(s, reff.shape))
-    full = fitting.fit(meas, fitting.FitSettings(**F.IMAGE_FIT_SETTINGS))
+    full = fitting.fit(meas, fit_model.FitSettings(**F.IMAGE_FIT_SETTINGS))
     for n in full.names:
         a, sa = cf.result.param(n), cf.result.uncertainty(n)
         b = full.param(n)

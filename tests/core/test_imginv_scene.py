@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from ssmc_addon.cli import main
-from ssmc_addon.core import classify as C
-from ssmc_addon.core import goodness as G
-from ssmc_addon.core import imagefit as F
-from ssmc_addon.core import topocorr as T
-from ssmc_addon.core.dem import read_dem
-from ssmc_addon.core.imagery import read_landsat_l1
-from ssmc_addon.core.rasters import read_geotiff
+from ssmc_addon.core.classification import classify as C
+from ssmc_addon.core.classification import goodness as G
+from ssmc_addon.core.fit import imagefit as F
+from ssmc_addon.core.sensing import topocorr as T
+from ssmc_addon.core.terrain.dem import read_dem
+from ssmc_addon.core.sensing.imagery import read_landsat_l1
+from ssmc_addon.core.terrain.rasters import read_geotiff
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENE = ROOT.parent / "shared" / "data" / "landsat5_tm_224063"
@@ -110,7 +110,7 @@ def test_imginv_issue_targets_not_met_yet(run):
 
 #: the labelled split (issue #28: "a labelled split made by the test, from stated thresholds and
 #: hand-drawn areas"): classes from thresholds of the terrain-aware Lambertian reflectance's NDVI and
-#: near-infrared reflectance (core.imagefit.ndvi) and the DEM's slope (deg) ...
+#: near-infrared reflectance (core.fit.imagefit.ndvi) and the DEM's slope (deg) ...
 def _class_rules(ndvi, red, nir, slope_deg):
     return {"forest": ndvi > 0.80,
             "pasture": (ndvi > 0.50) & (ndvi <= 0.75) & (slope_deg <= 15.0),       # grazed land: gentle slopes
@@ -183,7 +183,7 @@ def test_imginv_bundled_entries_do_not_label_the_forest_a_rug(split):
     this image at p = 0.001 (their sensor noise alone normalises the residual: chi2 260-1111 per
     band then): every forest pixel is "unexplained", none is the rug, and no library label is given
     with confidence."""
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     img, train, held = split
     lib = load_library()
     rug = [c for c in lib.codes() if "rug" in lib.get(c).name.lower()]
@@ -209,7 +209,7 @@ def _one_line_error(rc, out, err, *words):
 
 
 def test_imginv_cli_bad_training_areas_exit_2_naming_file_and_field(tmp_path, capsys):
-    from ssmc_addon.core.rasters import write_geotiff
+    from ssmc_addon.core.terrain.rasters import write_geotiff
     pt = tmp_path / "points.geojson"
     pt.write_text(json.dumps({"type": "FeatureCollection", "features": [
         {"type": "Feature", "properties": {"class": "forest"}, "geometry": {"type": "Point", "coordinates": [-50.5, -4.0]}}]}))

@@ -1,6 +1,6 @@
 """Issue #28 item 6: the empirical topographic corrections (C-correction, Minnaert, SCS+C) against
 reflectances made with their own laws, and the terrain-normalised reflectance against the Hapke
-model evaluated directly at the reference geometry (core.topocorr)."""
+model evaluated directly at the reference geometry (core.sensing.topocorr)."""
 from __future__ import annotations
 
 import math
@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from ssmc_addon.core import classify as C
-from ssmc_addon.core import topocorr as T
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.params import HapkeParams
-from ssmc_addon.core.spectral import BandSet
+from ssmc_addon.core.classification import classify as C
+from ssmc_addon.core.sensing import topocorr as T
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.physics.params import HapkeParams
+from ssmc_addon.core.physics.spectral import BandSet
 
 
 def image_with_rho(rho_fn, n=(40, 50), seed=0):

@@ -1,4 +1,4 @@
-"""core.atomic: a failed or killed write never damages the previous file."""
+"""core.files.atomic: a failed or killed write never damages the previous file."""
 from __future__ import annotations
 
 import os
@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from ssmc_addon.core import atomic
-from ssmc_addon.core.atomic import (atomic_dir_publish, atomic_path, atomic_write_bytes,
-                                    atomic_write_json, atomic_write_text, cleanup_stale_temps)
+from ssmc_addon.core.files import atomic
+from ssmc_addon.core.files.atomic import (atomic_dir_publish, atomic_path, atomic_write_bytes,
+                                          atomic_write_json, atomic_write_text, cleanup_stale_temps)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -127,7 +127,7 @@ def test_cleanup_stale_temps(tmp_path):
 _KILL_CHILD = r"""
 import sys, os
 sys.path.insert(0, sys.argv[1])
-from ssmc_addon.core.atomic import atomic_write_bytes
+from ssmc_addon.core.files.atomic import atomic_write_bytes
 path = sys.argv[2]
 big = b"N" * (16 << 20)        # 16 MiB: the write takes long enough to be killed in the middle
 print("ready", flush=True)

@@ -96,7 +96,7 @@ def test_validate_reports_every_problem_at_once(capsys):
 
 
 def test_load_library_raises_first_error_with_count(tmp_path):
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     from ssmc_addon.errors import SSMCInputError
     with pytest.raises(SSMCInputError) as ei:
         load_library([BROKEN], include_bundled=False, env=False)

@@ -1,4 +1,4 @@
-"""core.library: bundled entries, layering and shadowing, params(bands), writing, kill test."""
+"""core.materials.library: bundled entries, layering and shadowing, params(bands), writing, kill test."""
 from __future__ import annotations
 
 import copy
@@ -16,11 +16,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ssmc_addon.cli import main
-from ssmc_addon.core import library_schema as schema
-from ssmc_addon.core.library import (ENV_VAR, Entry, load_library, read_entry_file, render_entry,
-                                     write_entry)
-from ssmc_addon.core.paths import LIBRARY_DIR
-from ssmc_addon.core.spectral import BandSet
+from ssmc_addon.core.materials import library_schema as schema
+from ssmc_addon.core.materials.library import (ENV_VAR, Entry, load_library, read_entry_file, render_entry,
+                                               write_entry)
+from ssmc_addon.core.files.paths import LIBRARY_DIR
+from ssmc_addon.core.physics.spectral import BandSet
 from ssmc_addon.errors import SSMCInputError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -171,7 +171,7 @@ def test_write_entry_refuses_overwrite_and_roundtrips(tmp_path):
 
 
 def test_write_failure_leaves_previous_library_intact(tmp_path, monkeypatch):
-    from ssmc_addon.core import atomic
+    from ssmc_addon.core.files import atomic
     write_entry(fixture_doc(), tmp_path)
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
 
@@ -189,8 +189,8 @@ def test_write_failure_leaves_previous_library_intact(tmp_path, monkeypatch):
 _KILL_CHILD = r"""
 import os, signal, sys, tomllib
 sys.path.insert(0, sys.argv[1])
-from ssmc_addon.core import atomic
-from ssmc_addon.core.library import write_entry
+from ssmc_addon.core.files import atomic
+from ssmc_addon.core.materials.library import write_entry
 stage, lib, fixture = sys.argv[2], sys.argv[3], sys.argv[4]
 die = lambda: os.kill(os.getpid(), signal.SIGKILL)
 real_replace, real_fsync, real_fdopen, real_mkstemp = (atomic.os.replace, atomic.os.fsync,
@@ -294,14 +294,14 @@ def test_cli_add_toml_and_refusals(tmp_path, capsys):
 def test_albedo_averaging_option():
     """average='albedo' averages r_h(lambda) and inverts: for a band where w is constant the two
     agree exactly; across the red edge they differ (w is not linear in r_h)."""
-    from ssmc_addon.core.library import MU0_LAB_DEFAULT, r_h
-    from ssmc_addon.core.spectral import resample
+    from ssmc_addon.core.materials.library import MU0_LAB_DEFAULT, r_h
+    from ssmc_addon.core.physics.spectral import resample
     e = load_library().get(11)
     bands = BandSet.gaussian([0.72, 1.025], [0.04, 0.002], names=["edge", "flat"])
     a = e.params(bands, average="albedo").w
     wl, w = e.wavelengths_um, np.array(e.raw_params["w"]["value"])
     expect_edge = resample(wl, r_h(w, MU0_LAB_DEFAULT), bands[:1])[0]
-    # 1e-9: core.hfunc evaluates a single w by its own column and arrays by the 2-D table; the two
+    # 1e-9: core.physics.hfunc evaluates a single w by its own column and arrays by the 2-D table; the two
     # agree to ~1e-10 (well inside its stated 2e-7), so a scalar re-evaluation differs at that level
     assert r_h(a[0], MU0_LAB_DEFAULT) == pytest.approx(expect_edge, abs=1e-9)
     assert abs(a[0] - e.params(bands).w[0]) > 1e-3

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from ssmc_addon.cli import main
-from ssmc_addon.core import importers
-from ssmc_addon.core.library import ENV_VAR, MU0_LAB_DEFAULT, load_library, r_h, write_entry
-from ssmc_addon.core.paths import LIBRARY_DIR
+from ssmc_addon.core.materials import importers
+from ssmc_addon.core.materials.library import ENV_VAR, MU0_LAB_DEFAULT, load_library, r_h, write_entry
+from ssmc_addon.core.files.paths import LIBRARY_DIR
 from ssmc_addon.errors import SSMCInputError
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ssmc_addon.core.library import MU0_LAB_DEFAULT, invert_w, r_h
+from ssmc_addon.core.materials.library import MU0_LAB_DEFAULT, invert_w, r_h
 from ssmc_addon.errors import SSMCInputError
 
 

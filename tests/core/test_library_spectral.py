@@ -1,4 +1,4 @@
-"""core.spectral: bands, band sets and resampling of tabulated spectra."""
+"""core.physics.spectral: bands, band sets and resampling of tabulated spectra."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ssmc_addon.core.spectral import Band, BandSet, band_average, resample
+from ssmc_addon.core.physics.spectral import Band, BandSet, band_average, resample
 from ssmc_addon.errors import SSMCInputError
 
 WL = np.linspace(0.4, 2.4, 41)

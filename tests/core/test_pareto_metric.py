@@ -1,10 +1,10 @@
-"""core.pareto (issue #14): the error metric on a case with a known answer -- the flat-plane
-calibration -- and the Pareto front; core.methodchoice: the cheapest rung within the accuracy, the
+"""core.render.pareto (issue #14): the error metric on a case with a known answer -- the flat-plane
+calibration -- and the Pareto front; core.render.methodchoice: the cheapest rung within the accuracy, the
 bounds table parsed and checked (never executed).
 
 Known answer: a flat plane lit at incidence i and seen at emission e. The Lambertian rung (albedo
-A = r_h(mu0), core.pareto.lambert_shade) renders L = A J mu0 / pi; the exact model L = J r(i, e, psi)
-(core.hapke.evaluate). So the metric must give |A mu0 / (pi r) - 1| in every pixel and band --
+A = r_h(mu0), core.render.pareto.lambert_shade) renders L = A J mu0 / pi; the exact model L = J r(i, e, psi)
+(core.physics.hapke.evaluate). So the metric must give |A mu0 / (pi r) - 1| in every pixel and band --
 median, p99 and max equal to it -- and exactly 0 for the exact model against itself."""
 import json
 import math
@@ -12,10 +12,11 @@ import math
 import numpy as np
 import pytest
 
-from ssmc_addon.core import hapke, methodchoice, pareto
-from ssmc_addon.core.deferred import Buffers
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import hapke
+from ssmc_addon.core.render import methodchoice, pareto
+from ssmc_addon.core.render.deferred import Buffers
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 J = np.array([1500.0, 1700.0, 900.0])
@@ -114,8 +115,8 @@ def test_methodchoice_bounds_table_is_checked(tmp_path):
 
 @pytest.mark.parametrize("bad", [0.0, -0.1, 1.5, "0.01", True])
 def test_scene_accuracy_key_is_checked(bad):
-    from ssmc_addon.core.paths import SCENES_DIR
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.files.paths import SCENES_DIR
+    from ssmc_addon.core.render.scene import load_scene
     with pytest.raises(SSMCInputError) as ex:
         load_scene(SCENES_DIR / "calibration_flat.toml", overrides={"render": {"accuracy": bad}})
     assert ex.value.field == "accuracy" and ex.value.entry == "[render]"
@@ -125,8 +126,8 @@ def test_scene_accuracy_unset_keeps_the_hash_and_set_changes_it():
     """Unset, the key is left out of the hashed document (scenes hash as before the key existed)."""
     import hashlib
 
-    from ssmc_addon.core import scene as S
-    from ssmc_addon.core.paths import SCENES_DIR
+    from ssmc_addon.core.render import scene as S
+    from ssmc_addon.core.files.paths import SCENES_DIR
     a = S.load_scene(SCENES_DIR / "calibration_flat.toml")
     b = S.load_scene(SCENES_DIR / "calibration_flat.toml", overrides={"render": {"accuracy": 0.05}})
     assert a["render"]["accuracy"] is None and b["render"]["accuracy"] == 0.05

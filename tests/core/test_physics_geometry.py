@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from ssmc_addon.core.geometry import (angles_to_vectors, geometry_from_angles, geometry_from_vectors,
-                                      phase_angle)
+from ssmc_addon.core.physics.geometry import (angles_to_vectors, geometry_from_angles, geometry_from_vectors,
+                                              phase_angle)
 
 pytestmark = pytest.mark.core
 

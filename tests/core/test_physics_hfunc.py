@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from ssmc_addon.core import hfunc
-from ssmc_addon.core.hfunc import H, H_exact_quadrature, EXACT_MAX_ABS_ERROR
+from ssmc_addon.core.physics import hfunc
+from ssmc_addon.core.physics.hfunc import H, H_exact_quadrature, EXACT_MAX_ABS_ERROR
 from ssmc_addon.errors import SSMCInputError
 
 pytestmark = pytest.mark.core

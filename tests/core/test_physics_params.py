@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 pytestmark = pytest.mark.core

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from ssmc_addon.core import hapke
-from ssmc_addon.core.geometry import geometry_from_angles, phase_angle, angles_to_vectors
-from ssmc_addon.core.hfunc import H, H_METHODS
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import hapke
+from ssmc_addon.core.physics.geometry import geometry_from_angles, phase_angle, angles_to_vectors
+from ssmc_addon.core.physics.hfunc import H, H_METHODS
+from ssmc_addon.core.physics.params import HapkeParams
 
 pytestmark = pytest.mark.core
 SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow])

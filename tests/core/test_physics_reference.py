@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from ssmc_addon.core import hapke
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.hfunc import H
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import hapke
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.hfunc import H
+from ssmc_addon.core.physics.params import HapkeParams
 
 pytestmark = pytest.mark.core
 

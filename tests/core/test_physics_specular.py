@@ -6,9 +6,9 @@ import pytest
 from scipy import special
 from scipy.integrate import quad
 
-from ssmc_addon.core import hapke
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import hapke
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.physics.params import HapkeParams
 
 pytestmark = pytest.mark.core
 
@@ -31,7 +31,7 @@ def test_facet_tilt_is_half_vector_tilt():
     rng = np.random.default_rng(1)
     i, e, psi = rng.uniform(0, 90, 500), rng.uniform(0, 90, 500), rng.uniform(0, 360, 500)
     g = geometry_from_angles(i, e, psi)
-    from ssmc_addon.core.geometry import angles_to_vectors
+    from ssmc_addon.core.physics.geometry import angles_to_vectors
     s, v = angles_to_vectors(i, e, psi)
     hv = (s + v) / np.linalg.norm(s + v, axis=-1, keepdims=True)
     np.testing.assert_allclose(hapke.facet_tilt_cos(g), hv[:, 2], atol=1e-12)

@@ -2,15 +2,16 @@
 (turned away from the viewer), Geometry clips the cosine to 0 and every reflected quantity of the
 core is 0 -- r, brdf, reff, radiance and each term of Terms; thermal emission depends on mu only
 and is 0 towards a viewer behind the facet. docs/physics.md "Visibility". The shader table
-(core.shaderlut) keeps the formula's continuation across the horizons on purpose (docs/shaders.md).
+(core.shading.shaderlut) keeps the formula's continuation across the horizons on purpose (docs/shaders.md).
 """
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from ssmc_addon.core import hapke, shaderlut
-from ssmc_addon.core.geometry import geometry_from_vectors
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import hapke
+from ssmc_addon.core.shading import shaderlut
+from ssmc_addon.core.physics.geometry import geometry_from_vectors
+from ssmc_addon.core.physics.params import HapkeParams
 
 pytestmark = pytest.mark.core
 SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow], max_examples=60)

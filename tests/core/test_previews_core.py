@@ -1,4 +1,4 @@
-"""core.previews (issue #18): thumbnail cache keys, cache folder, search / class filter, face
+"""core.materials.previews (issue #18): thumbnail cache keys, cache folder, search / class filter, face
 counts and the viewport colour, without Blender."""
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ssmc_addon.core import previews as P
-from ssmc_addon.core.library import load_library, r_h
+from ssmc_addon.core.materials import previews as P
+from ssmc_addon.core.materials.library import load_library, r_h
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
 """Issue #30 / tests26: every attempt of a tile records its outcome with its attempt id
-(core.scaleout.mark_attempt / record_outcome), and the mosaic uses exactly one successful attempt
-per tile (core.scaleout.tile_attempts): a second successful render of a tile is a reported
+(core.scale.scaleout.mark_attempt / record_outcome), and the mosaic uses exactly one successful attempt
+per tile (core.scale.scaleout.tile_attempts): a second successful render of a tile is a reported
 duplicate, not a failed attempt; two attempts claiming the tile, or a folder no attempt of this
 run made, stop the job. The files are made here as run_tile and blender.tile_render make them."""
 import json
@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from ssmc_addon.core import scaleout as so
+from ssmc_addon.core.scale import scaleout as so
 
 
 def _tile_folder(tiles, key, attempt_id):

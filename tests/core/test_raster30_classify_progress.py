@@ -1,10 +1,10 @@
 """`classify --tiles` keeps a per-run progress history as `render --tiles` does (issue #30 item 5,
 the classify side): each run creates its own DIR/classify-tiles/progress/run-NNNN-<UTC>-<pid>.json
-(core.scaleout.ProgressLog, the render's helper) and never writes another run's file, so a tiled
+(core.scale.scaleout.ProgressLog, the render's helper) and never writes another run's file, so a tiled
 render's progress file in the same output folder and an earlier classify run's file survive.
 
 The image is a raster-method render (no bpy) of the tests/scaleout_scene.py scene (32 x 32 px); the
-render's progress file is made by the helper a tiled render uses (core.scaleout.ProgressLog in
+render's progress file is made by the helper a tiled render uses (core.scale.scaleout.ProgressLog in
 DIR/tiles), with a tiled render's fields."""
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import os
 import subprocess
 import sys
 
-from ssmc_addon.core.paths import ROOT_DIR
-from ssmc_addon.core.scaleout import ProgressLog
+from ssmc_addon.core.files.paths import ROOT_DIR
+from ssmc_addon.core.scale.scaleout import ProgressLog
 from tests.scaleout_scene import make_scene
 
 import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
@@ -30,7 +30,7 @@ def test_classify_tiles_progress_per_run_and_a_render_progress_file_survives(tmp
     r = _cli("render", make_scene(tmp_path / "s", n=32, extra='method = "auto"\n'), "--out", out)
     assert r.returncode == 0, r.stderr
     (out / "tiles").mkdir()
-    render_log = ProgressLog(out / "tiles")                 # as core.scaleout.run_tiled makes it
+    render_log = ProgressLog(out / "tiles")                 # as core.scale.scaleout.run_tiled makes it
     render_log.write({"run": render_log.name, "earlier_runs": [], "total": 4, "done": 4, "status": "done",
                       "tiles": {}})
     render_bytes = render_log.path.read_bytes()

@@ -1,6 +1,6 @@
 """Issue #30 (raster tiles' per-process overhead): `colour` (colour-science, which imports
 matplotlib: ~1.3-1.6 CPU-s) is imported only where the preview / colour conversion is made
-(core.outputs.preview_srgb), not by importing the render pipeline nor by render.json's versions."""
+(core.files.outputs.preview_srgb), not by importing the render pipeline nor by render.json's versions."""
 import subprocess
 import sys
 from pathlib import Path
@@ -9,8 +9,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 CODE = r"""
 import sys
-import ssmc_addon.core.raster, ssmc_addon.core.outputs, ssmc_addon.core.scaleout, ssmc_addon.core.deferred
-import ssmc_addon.core.renderrun as r
+import ssmc_addon.core.render.raster, ssmc_addon.core.files.outputs, ssmc_addon.core.scale.scaleout, ssmc_addon.core.render.deferred
+import ssmc_addon.core.render.renderrun as r
 v = r.versions(None)
 assert 'colour' not in sys.modules, 'colour imported'
 assert 'matplotlib' not in sys.modules, 'matplotlib imported'

@@ -1,13 +1,13 @@
 """The raster method's faster kernels (issue #30 item 1, throughput) keep its results:
 
-- the horizon march by row strips (core.skyview.STRIP_ELEMENTS) equals the march of the whole grid
+- the horizon march by row strips (core.terrain.skyview.STRIP_ELEMENTS) equals the march of the whole grid
   per step bit for bit (float64: the Cycles deferred path's sky view and the raster's shadows);
 - the sector term of V_d from the horizon's tangent (skyview._sector_loss_tan, no arctan of the
   horizon) equals the angle form (_sector_loss_up) to rounding, and is 0 on an open horizon;
 - the raster's float32 sky (z - z_ref marched in float32, V_d in float32) is within the stated
-  bound core.raster.sky_float32_bound of the float64 horizons + view factor on a 1.6 km mountain
+  bound core.render.raster.sky_float32_bound of the float64 horizons + view factor on a 1.6 km mountain
   and on 300 m hills, and that bound is small (< 1e-3);
-- the mesh's vertex normals (core.raster.mesh_normals, closed forms on the regular grid) equal the
+- the mesh's vertex normals (core.render.raster.mesh_normals, closed forms on the regular grid) equal the
   definition computed quad by quad with numpy's cross product (corner-angle weighted Newell normals).
 """
 import math
@@ -15,9 +15,10 @@ import math
 import numpy as np
 import pytest
 
-from ssmc_addon.core import raster, skyview
-from ssmc_addon.core.geometry import sun_vector, view_vector
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.render import raster
+from ssmc_addon.core.terrain import skyview
+from ssmc_addon.core.physics.geometry import sun_vector, view_vector
+from ssmc_addon.core.files.paths import ROOT_DIR
 
 
 def _fractal(n, relief, seed=30, beta=3.6):

@@ -1,7 +1,7 @@
-"""The raster render method (core.raster) and horizons at any relief (core.skyview far field),
+"""The raster render method (core.render.raster) and horizons at any relief (core.terrain.skyview far field),
 without bpy (issue #30 items 1 and 2).
 
-- flat and tilted planes: every post equals core.hapke.evaluate at the plane's analytic (i, e, psi)
+- flat and tilted planes: every post equals core.physics.hapke.evaluate at the plane's analytic (i, e, psi)
   (direct sun), and the sky term equals E_sky r_hd(mu)/pi from hapke.hemispherical_directional_r
   at a finer rule than the one the render's table uses;
 - a hill at low sun: the sun visibility equals an independent brute-force shadow test (fine
@@ -11,7 +11,7 @@ without bpy (issue #30 items 1 and 2).
 - a seeded fractal mountain DEM (relief 2 km): near field + pyramid far field against brute-force
   horizons within a bound derived from the DEM (block relief and slopes), and the halo stays
   NEAR_POSTS + 2 posts while the shadow and sky searches are far longer;
-- where the method is chosen: core.raster.applies; the command line renders it without bpy.
+- where the method is chosen: core.render.raster.applies; the command line renders it without bpy.
 """
 import json
 import math
@@ -23,12 +23,13 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from ssmc_addon.core import raster, skyview
-from ssmc_addon.core.geometry import geometry_from_vectors, sun_vector, view_vector
-from ssmc_addon.core.hapke import evaluate, hemispherical_directional_r
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.paths import ROOT_DIR, SCENES_DIR
-from ssmc_addon.core.spectral import Band, BandSet
+from ssmc_addon.core.render import raster
+from ssmc_addon.core.terrain import skyview
+from ssmc_addon.core.physics.geometry import geometry_from_vectors, sun_vector, view_vector
+from ssmc_addon.core.physics.hapke import evaluate, hemispherical_directional_r
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.files.paths import ROOT_DIR, SCENES_DIR
+from ssmc_addon.core.physics.spectral import Band, BandSet
 
 BANDS = BandSet([Band("green", 0.56, 0.04), Band("nir", 0.86, 0.04), Band("swir", 1.61, 0.09)])
 DIRECT = np.array([1800.0, 1000.0, 240.0])     # W m^-2 um^-1
@@ -49,7 +50,7 @@ def _core_radiance(params, normal, to_sun, to_view):
 def test_raster_plane_equals_core(slope):
     """A plane z = slope x (east-rising: the normal (-slope, 0, 1)/norm, exact under central
     differences) of SSMC 4, sun 40 deg high in the south-east, view 25 deg from the west: every
-    interior post's radiance is J r(i, e, psi) of core.hapke at the analytic normal (float64
+    interior post's radiance is J r(i, e, psi) of core.physics.hapke at the analytic normal (float64
     arithmetic: 1e-10 relative), with the sky off; no post is shadowed (the plane casts none)."""
     p = _params(4)
     ny, nx, dx = 40, 50, 2.0
@@ -68,9 +69,9 @@ def test_raster_plane_equals_core(slope):
 
 
 def test_raster_flat_sky_term_equals_hemispherical_reflectance():
-    """Flat open ground (V_d = 1 exactly, core.skyview) under sky light only (J = 0): each post is
+    """Flat open ground (V_d = 1 exactly, core.terrain.skyview) under sky light only (J = 0): each post is
     E_sky r_hd(mu)/pi (paper §4.2), r_hd from hapke.hemispherical_directional_r on a 96 x 96 rule.
-    Bound: the render's 32 x 32 sky table is within 2e-4 of a 96 x 96 rule (core.deferred
+    Bound: the render's 32 x 32 sky table is within 2e-4 of a 96 x 96 rule (core.render.deferred
     SKY_QUADRATURE) plus its interpolation error 5e-5 (bandkernel.SKY_TABLE_MAX_ERROR): 2.5e-4."""
     p = _params(4)
     ny, nx = 12, 14
@@ -260,16 +261,18 @@ def _scene(tmp_path, **camera):
     ({"projection": "perspective", "gsd_m": None}, False),
 ])
 def test_raster_chosen_where_it_applies(tmp_path, camera, want):
-    from ssmc_addon.core.scene import load_scene
-    from ssmc_addon.blender.render import prepare, raster_choice
+    from ssmc_addon.core.render.scene import load_scene
+    from ssmc_addon.core.render.renderplan import prepare
+    from ssmc_addon.core.render.renderrun import raster_choice
     sc = load_scene(_scene(tmp_path, **{k: v for k, v in camera.items() if v is not None}))
     ok, why = raster_choice(prepare(sc))
     assert ok is want, why
 
 
 def test_raster_requested_where_it_cannot_apply_names_the_key(tmp_path):
-    from ssmc_addon.blender.render import prepare, raster_choice
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.render.renderplan import prepare
+    from ssmc_addon.core.render.renderrun import raster_choice
+    from ssmc_addon.core.render.scene import load_scene
     from ssmc_addon.errors import SSMCInputError
     sc = load_scene(_scene(tmp_path, projection="perspective"), overrides={"render": {"method": "raster"}})
     with pytest.raises(SSMCInputError) as ei:
@@ -350,7 +353,7 @@ def test_raster_grid_over_the_size_budget_is_refused(tmp_path, monkeypatch):
     """method 'raster' renders the grid (96 x 64 posts here), not the camera's 16 x 16 px: the size
     budget is checked on the grid (exit 2 naming [render] allow_large), before anything is written."""
     from ssmc_addon.cli.cmd_render import render_file
-    from ssmc_addon.core import outputs
+    from ssmc_addon.core.files import outputs
     from ssmc_addon.errors import SSMCInputError
     monkeypatch.setitem(outputs.RENDER_BUDGET, "pixels", 1000)
     scene = _scene(tmp_path, resolution=[16, 16])

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from ssmc_addon.core import realtime as rt
+from ssmc_addon.core.shading import realtime as rt
 
 pytestmark = pytest.mark.core
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,6 +54,6 @@ def test_docs_table_is_current():
     """docs/realtime.md holds the table the command makes now (regenerate: realtime --table docs/realtime.md)."""
     text = (ROOT / "docs" / "realtime.md").read_text()
     a, b = text.index(rt.TABLE_BEGIN), text.index(rt.TABLE_END) + len(rt.TABLE_END)
-    from ssmc_addon.core.library import load_library
+    from ssmc_addon.core.materials.library import load_library
     results = [rt.realtime_mapping(e) for e in sorted(load_library(include_bundled=True, env=False), key=lambda e: e.code)]
     assert text[a:b] == rt.markdown_table(results, "python -m ssmc_addon realtime --table docs/realtime.md").rstrip("\n")

@@ -1,4 +1,4 @@
-"""core.realtime: the paper's Section 4 mapping (Eqs. 3, 4.1-2..4.1-7, 4.3-1..4.3-3), the Phong and
+"""core.shading.realtime: the paper's Section 4 mapping (Eqs. 3, 4.1-2..4.1-7, 4.3-1..4.3-3), the Phong and
 Principled fits, their errors, the gamma step, and the Eq. 4.3-1 claim with its measured range."""
 import math
 
@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from ssmc_addon.core import hapke, realtime as rt
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import hapke
+from ssmc_addon.core.shading import realtime as rt
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 pytestmark = pytest.mark.core
@@ -205,7 +206,7 @@ def test_eq_4_3_1_claim_and_its_range():
 
 
 def _dense_max_difference(zeta, n=2_000_001):
-    """Independent of core.realtime: max |cos^zeta - exp(-0.34 zeta tan)| on a dense theta grid
+    """Independent of core.shading.realtime: max |cos^zeta - exp(-0.34 zeta tan)| on a dense theta grid
     (spacing 7.9e-7 rad; the sampled maximum of this smooth function errs by < 1e-9 there)."""
     th = np.linspace(0.0, 0.5 * math.pi, n)[:-1]
     return float(np.max(np.abs(np.cos(th) ** zeta - np.exp(-0.34 * zeta * np.tan(th)))))

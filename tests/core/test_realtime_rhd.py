@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from ssmc_addon.core import hapke
-from ssmc_addon.core import realtime as rt
-from ssmc_addon.core.geometry import geometry_from_angles
-from ssmc_addon.core.library import load_library
+from ssmc_addon.core.physics import hapke
+from ssmc_addon.core.shading import realtime as rt
+from ssmc_addon.core.physics.geometry import geometry_from_angles
+from ssmc_addon.core.materials.library import load_library
 
 pytestmark = pytest.mark.core
 

@@ -9,7 +9,7 @@ import textwrap
 
 import pytest
 
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.files.paths import ROOT_DIR
 from tests.flat_scene import GOOD
 
 CASES = {

@@ -1,15 +1,15 @@
-"""core.deferred (and core.rendermethods.choose_method): method choice, supersampling, per-pixel averaging, the sky factor table, and the
-per-sample band arithmetic against core.hapke.evaluate (no bpy)."""
+"""core.render.deferred (and core.render.rendermethods.choose_method): method choice, supersampling, per-pixel averaging, the sky factor table, and the
+per-sample band arithmetic against core.physics.hapke.evaluate (no bpy)."""
 import math
 
 import numpy as np
 import pytest
 
-from ssmc_addon.core import bandkernel, deferred, rendermethods
-from ssmc_addon.core.geometry import geometry_from_vectors
-from ssmc_addon.core.hapke import evaluate
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.sensor import preset_specs, to_bandset
+from ssmc_addon.core.render import bandkernel, deferred, rendermethods
+from ssmc_addon.core.physics.geometry import geometry_from_vectors
+from ssmc_addon.core.physics.hapke import evaluate
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
 from ssmc_addon.errors import SSMCInputError
 
 
@@ -74,7 +74,7 @@ def _params(code, bands):
 
 
 def test_shade_equals_core_per_sample_and_averages_radiance():
-    """Each covered sample's radiance is J f S (+ sky q V_d) with f from core.hapke.evaluate; the
+    """Each covered sample's radiance is J f S (+ sky q V_d) with f from core.physics.hapke.evaluate; the
     pixel is their sum / k^2 (off-terrain samples add 0); shadowed samples give the sky term only."""
     bands = to_bandset(preset_specs("rgb"))
     b = _buffers(2)
@@ -139,7 +139,7 @@ def test_hyperspectral_demo_scene_is_deferred_with_224_bands():
     """scenes/jacksboro_hyperspectral.toml (`./ssmc demo --hyperspectral`): 224 bands, the demo's
     terrain and camera, rendered by the deferred method."""
     from ssmc_addon.cli import cmd_demo
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.render.scene import load_scene
     sc = load_scene(cmd_demo.HYPERSPECTRAL_SCENE)
     demo = load_scene(cmd_demo.DEMO_SCENE)
     assert len(sc["sensor"]["resolved_bands"]) == 224

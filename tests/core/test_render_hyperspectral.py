@@ -4,12 +4,12 @@ import math
 import numpy as np
 import pytest
 
-from ssmc_addon.core import scene as sc
-from ssmc_addon.core import sensor
-from ssmc_addon.core.illumination import band_illumination
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.paths import ROOT_DIR, SCENES_DIR
-from ssmc_addon.core.spectral import resample
+from ssmc_addon.core.render import scene as sc
+from ssmc_addon.core.sensing import sensor
+from ssmc_addon.core.physics.illumination import band_illumination
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.files.paths import ROOT_DIR, SCENES_DIR
+from ssmc_addon.core.physics.spectral import resample
 
 pytestmark = pytest.mark.core
 
@@ -29,7 +29,7 @@ def test_hyperspectral_preset_is_224_contiguous_10nm_bands_inside_the_library_ra
 
 
 def test_every_library_entry_and_the_sun_resample_onto_the_hyperspectral_bands():
-    """core.spectral never extrapolates: every band must lie inside every entry's table."""
+    """core.physics.spectral never extrapolates: every band must lie inside every entry's table."""
     bands = sensor.to_bandset(sensor.preset_specs("hyperspectral"))
     lib = load_library(include_bundled=True, env=False)
     for entry in lib:

@@ -1,13 +1,13 @@
-"""core.illumination: the shipped ASTM G173 table, its extraction and the per-band integrals."""
+"""core.physics.illumination: the shipped ASTM G173 table, its extraction and the per-band integrals."""
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from ssmc_addon.core import illumination as il
-from ssmc_addon.core.paths import ROOT_DIR
-from ssmc_addon.core.sensor import preset_specs, to_bandset
+from ssmc_addon.core.physics import illumination as il
+from ssmc_addon.core.files.paths import ROOT_DIR
+from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
 
 _trapz = getattr(np, "trapezoid", None) or np.trapz
 
@@ -35,7 +35,7 @@ def test_render_g173_extraction_is_reproducible(tmp_path):
 def test_render_band_illumination_is_a_weighted_mean():
     # A 1 nm wide band at 0.5 um equals the table value there to the table's own interpolation.
     wl, _et, _gt, dn, _dh = il.load_g173()
-    from ssmc_addon.core.spectral import Band
+    from ssmc_addon.core.physics.spectral import Band
     r = il.band_illumination([Band("n", 0.5, 0.001)])
     assert r.direct[0] == pytest.approx(np.interp(0.5, wl, dn), rel=0.02)
     ms = il.band_illumination(to_bandset(preset_specs("multispectral")))

@@ -1,11 +1,11 @@
-"""core.outputs: EXR + render.json round trip, atomic publication, DN (Eq. 4.1-2), preview, geometry."""
+"""core.files.outputs: EXR + render.json round trip, atomic publication, DN (Eq. 4.1-2), preview, geometry."""
 import json
 import zlib
 
 import numpy as np
 import pytest
 
-from ssmc_addon.core import outputs
+from ssmc_addon.core.files import outputs
 
 
 def _meta(names):
@@ -52,7 +52,7 @@ def test_render_outputs_failure_leaves_nothing(tmp_path, monkeypatch):
 
 def test_render_outputs_old_set_never_mixed(tmp_path, monkeypatch):
     """A publication that fails half-way (the preview's rename) puts the complete old set back,
-    byte for byte, and leaves no temporary (core.atomic.OutputRun.publish)."""
+    byte for byte, and leaves no temporary (core.files.atomic.OutputRun.publish)."""
     _write(tmp_path)                     # a complete old set
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     import os
@@ -80,8 +80,8 @@ def test_render_dn_eq_4_1_2():
 
 
 def test_render_preview_grey_is_neutral_and_exposure_documented():
-    from ssmc_addon.core.sensor import preset_specs, to_bandset
-    from ssmc_addon.core.illumination import band_illumination
+    from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
+    from ssmc_addon.core.physics.illumination import band_illumination
     bs = to_bandset(preset_specs("rgb"))
     white = band_illumination(bs).direct / np.pi
     # reflectance factor 0.18 grey card facing the sun at 0 EV: linear 0.18 -> sRGB 118

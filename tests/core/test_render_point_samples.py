@@ -1,4 +1,4 @@
-"""core.deferred.point_samples / pixel_mean: the one public unpacking of the deferred buffers
+"""core.render.deferred.point_samples / pixel_mean: the one public unpacking of the deferred buffers
 (issue #26 item 3), checked against values derived by hand on a 2 x 1 pixel image of 2 x 2 point
 samples, and the band-from-buffers rungs use it instead of deferred's private helpers."""
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ssmc_addon.core.deferred import Buffers, pixel_mean, point_samples
+from ssmc_addon.core.render.deferred import Buffers, pixel_mean, point_samples
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -72,11 +72,11 @@ def test_pixel_mean_is_the_per_pixel_mean():
 
 
 def test_the_lambertian_rung_by_hand():
-    """core.pareto.lambert_shade on the buffers above: L = (A/pi)(J S + E_sky V_d) per covered sample
+    """core.render.pareto.lambert_shade on the buffers above: L = (A/pi)(J S + E_sky V_d) per covered sample
     facing the sensor, averaged over the pixel's 4 samples (off-terrain samples and samples facing
     away add 0). The sensor is low in the south, (0, -1, 0.1): the +Z normals see it (n.v = 0.1),
     the (0, 0.6, 0.8) normal of sample (0, 1) faces away (n.v = -0.52)."""
-    from ssmc_addon.core.pareto import lambert_shade
+    from ssmc_addon.core.render.pareto import lambert_shade
     buf, sky = _buffers()
     alb = {3: [0.2], 4: [0.4], 5: [0.1]}
     got = lambert_shade(buf, alb, direct=[1000.0], sky=[100.0], sky_view=sky, to_view=(0.0, -1.0, 0.1))

@@ -7,8 +7,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ssmc_addon.core import outputs, scene as sc
-from ssmc_addon.core.solar import sun_position
+from ssmc_addon.core.files import outputs
+from ssmc_addon.core.render import scene as sc
+from ssmc_addon.core.physics.solar import sun_position
 from ssmc_addon.errors import SSMCInputError
 
 finite = st.floats(allow_nan=False, allow_infinity=False)

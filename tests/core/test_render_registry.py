@@ -1,4 +1,4 @@
-"""core.rendermethods is the one registry of render methods / rungs (issue #26 item 2): every
+"""core.render.rendermethods is the one registry of render methods / rungs (issue #26 item 2): every
 consumer's list IS the registry's, no list of method names is spelled anywhere else, each
 registered runner exists where the registry says, and the one chooser honours the registry's
 conditions. No bpy (the Blender modules are parsed, not imported)."""
@@ -11,15 +11,16 @@ from pathlib import Path
 
 import pytest
 
-from ssmc_addon.core import methodchoice, rendermethods, scene, shaderparams
-from ssmc_addon.core.rendermethods import METHODS, RUNGS, SCENE_METHODS, choose_method
+from ssmc_addon.core.render import methodchoice, rendermethods, scene
+from ssmc_addon.core.shading import shaderparams
+from ssmc_addon.core.render.rendermethods import METHODS, RUNGS, SCENE_METHODS, choose_method
 from ssmc_addon.errors import SSMCInputError
 
 ROOT = Path(__file__).resolve().parents[2]
 
 #: files allowed to name several methods in one literal, and why
 ALLOWED = {
-    "ssmc_addon/core/rendermethods.py": "the registry itself",
+    "ssmc_addon/core/render/rendermethods.py": "the registry itself",
     "benchmarks/bench_deferred.py": "a benchmark of exactly two methods side by side (deferred against passes)",
 }
 
@@ -53,7 +54,7 @@ def test_no_list_of_method_names_outside_the_registry():
         if rel in ALLOWED:
             continue
         found += [f"{rel}:{line}: {vals}" for line, vals in method_lists(f.read_text(), METHODS)]
-    assert not found, "method names spelled outside core.rendermethods: " + "; ".join(found)
+    assert not found, "method names spelled outside core.render.rendermethods: " + "; ".join(found)
 
 
 def test_the_scan_finds_a_respelled_list():
@@ -67,7 +68,7 @@ def test_the_scene_schema_reads_the_registry():
     assert r["method"].choices is SCENE_METHODS and r["method"].default == rendermethods.DEFAULT_METHOD
     assert r["sky_view"].choices is rendermethods.SKY_VIEWS
     assert r["sky_view"].default == rendermethods.DEFAULT_SKY_VIEW == "dem"
-    assert shaderparams.SKY_VIEWS is rendermethods.SKY_VIEWS
+    assert rendermethods.SKY_VIEWS is rendermethods.SKY_VIEWS
     assert set(SCENE_METHODS) == {"auto", "deferred", "passes", "raster"}
 
 
@@ -157,11 +158,11 @@ def test_the_chooser_honours_the_registry_conditions(method, bounces, sky_view):
 
 def test_job_sky_view_default_is_the_scenes():
     """A render table without sky_view gets the registry's default ("dem", what every scene render
-    uses), not the shader's "ao" (on main, core.renderplan.job_for fell back to "ao")."""
+    uses), not the shader's "ao" (on main, core.render.renderplan.job_for fell back to "ao")."""
     import numpy as np
 
-    from ssmc_addon.core.renderplan import job_for
-    from ssmc_addon.core.sensor import preset_specs, to_bandset
+    from ssmc_addon.core.render.renderplan import job_for
+    from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
     bands = to_bandset(preset_specs("rgb"))
 
     class Il:

@@ -1,10 +1,10 @@
-"""core.scene: defaults with units, validation errors naming the key, the scene hash."""
+"""core.render.scene: defaults with units, validation errors naming the key, the scene hash."""
 import textwrap
 
 import pytest
 
-from ssmc_addon.core import scene as sc
-from ssmc_addon.core.sensor import PRESETS, preset_specs, read_srf_table
+from ssmc_addon.core.render import scene as sc
+from ssmc_addon.core.sensing.sensor import PRESETS, preset_specs, read_srf_table
 from ssmc_addon.errors import SSMCInputError
 
 
@@ -129,7 +129,7 @@ def test_render_sensor_srf_table(tmp_path):
 
 
 def test_render_example_scene_documents_every_key():
-    from ssmc_addon.core.paths import SCENES_DIR
+    from ssmc_addon.core.files.paths import SCENES_DIR
     text = (SCENES_DIR / "example.toml").read_text()
     for section, keys in sc.SCHEMA.items():
         if section:

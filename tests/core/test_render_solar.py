@@ -1,4 +1,4 @@
-"""core.solar against pvlib's SPA (a test-only oracle) to 0.01 deg over a year at several latitudes.
+"""core.physics.solar against pvlib's SPA (a test-only oracle) to 0.01 deg over a year at several latitudes.
 
 Tolerance: the issue asks for 0.01 deg. The comparison is the angular separation of the two sun
 directions (zenith difference and azimuth difference scaled by sin(zenith), i.e. the great-circle
@@ -9,7 +9,7 @@ import datetime as dt
 import numpy as np
 import pytest
 
-from ssmc_addon.core.solar import julian_day, parse_utc, sun_position
+from ssmc_addon.core.physics.solar import julian_day, parse_utc, sun_position
 from ssmc_addon.errors import SSMCInputError
 
 import pandas as pd  # pinned test dependencies (requirements/*.txt): missing fails, never skips

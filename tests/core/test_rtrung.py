@@ -1,4 +1,4 @@
-"""core.rtrung (issues #14 + #17): the real-time mapped materials as rungs of the method ladder.
+"""core.shading.rtrung (issues #14 + #17): the real-time mapped materials as rungs of the method ladder.
 
 Known answer: a flat plane of one material lit at incidence i (sun factor S = mu0, no shadow) and
 seen at emission e: the Phong rung (phong_shade) must give L = J r_phong(i, e, g) + rho_a E_sky at
@@ -6,17 +6,18 @@ every sample (Eq. 3 with J_d = J_s = J, J_a = E_sky), the ambient term alone in 
 and 0 for a facet turned away from the sensor; never NaN / Inf. The Principled parameters of a pass
 are within the fit's bounds. The bounds table (ssmc_addon/data/method_bounds.json) and the chart's
 JSON (benchmarks/results/bench_pareto.json) hold both rungs with finite errors, and
-core.methodchoice can choose the Phong rung for a loose accuracy."""
+core.render.methodchoice can choose the Phong rung for a loose accuracy."""
 import json
 import math
 
 import numpy as np
 import pytest
 
-from ssmc_addon.core import methodchoice, realtime, rtrung
-from ssmc_addon.core.deferred import Buffers
-from ssmc_addon.core.params import HapkeParams
-from ssmc_addon.core.paths import ROOT_DIR as ROOT
+from ssmc_addon.core.render import methodchoice
+from ssmc_addon.core.shading import realtime, rtrung
+from ssmc_addon.core.render.deferred import Buffers
+from ssmc_addon.core.physics.params import HapkeParams
+from ssmc_addon.core.files.paths import ROOT_DIR as ROOT
 
 J = np.array([1500.0, 1700.0, 900.0])
 E_SKY = np.array([200.0, 150.0, 60.0])
@@ -32,7 +33,7 @@ def _flat(mu0, k=2, n=3, sun=None):
 
 def _textbook_phong(rho_d, rho_s, zeta, n, l, v):
     """OpenGL's lighting model (Eq. 3 / J, sr^-1) written out from its definition, not from
-    core.realtime: rho_d max(l.n, 0) + rho_s max(h.n, 0)^zeta, h = (l + v)/|l + v|."""
+    core.shading.realtime: rho_d max(l.n, 0) + rho_s max(h.n, 0)^zeta, h = (l + v)/|l + v|."""
     n, l, v = (np.asarray(x, float) / np.linalg.norm(x) for x in (n, l, v))
     h = (l + v) / np.linalg.norm(l + v)
     return np.asarray(rho_d) * max(float(l @ n), 0.0) + np.asarray(rho_s) * max(float(h @ n), 0.0) ** zeta

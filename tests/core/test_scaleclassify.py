@@ -1,4 +1,4 @@
-"""core.scaleclassify without a cluster (issue #19 item 3): the block grid, the block function
+"""core.scale.scaleclassify without a cluster (issue #19 item 3): the block grid, the block function
 against the whole-image classifier (exactly: the same per-pixel function on the same float32
 inputs, groups decided once), content keys, the streamed TIFF."""
 from __future__ import annotations
@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ssmc_addon.core import classify as C
-from ssmc_addon.core import noise
-from ssmc_addon.core import scaleclassify as SC
-from ssmc_addon.core.library import load_library
+from ssmc_addon.core.classification import classify as C
+from ssmc_addon.core.sensing import noise
+from ssmc_addon.core.scale import scaleclassify as SC
+from ssmc_addon.core.materials.library import load_library
 from ssmc_addon.errors import SSMCInputError
 from tests.core.test_classify_core import fill, make_image
 

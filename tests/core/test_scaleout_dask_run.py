@@ -1,4 +1,4 @@
-"""core.scaleout.dask_run / connect close the Dask client and the local cluster on every path (a
+"""core.scale.scaleout.dask_run / connect close the Dask client and the local cluster on every path (a
 LocalCluster left behind kept the bpy 4.5 test process alive at exit: tests/conftest.py). A fake
 `distributed` module records what is made and closed: no cluster is started here."""
 from __future__ import annotations
@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from ssmc_addon.core import scaleout
+from ssmc_addon.core.scale import scaleout
 
 
 class _Fake:

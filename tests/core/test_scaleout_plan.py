@@ -1,4 +1,4 @@
-"""Tiled renders, the bpy-free part (core.scaleout; issue #19): windowed GeoTIFF reads, the plan
+"""Tiled renders, the bpy-free part (core.scale.scaleout; issue #19): windowed GeoTIFF reads, the plan
 (grid, halo, content-hash keys) and the command's bad inputs (exit 2, nothing written)."""
 import json
 import math
@@ -12,11 +12,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ssmc_addon.core import dem as D
-from ssmc_addon.core import scaleout as S
-from ssmc_addon.core.paths import ROOT_DIR
-from ssmc_addon.core.rasters import read_geotiff, write_geotiff
-from ssmc_addon.core.scene import load_scene
+from ssmc_addon.core.terrain import dem as D
+from ssmc_addon.core.scale import scaleout as S
+from ssmc_addon.core.files.paths import ROOT_DIR
+from ssmc_addon.core.terrain.rasters import read_geotiff, write_geotiff
+from ssmc_addon.core.render.scene import load_scene
 from ssmc_addon.errors import SSMCInputError
 from tests.scaleout_scene import make_scene
 

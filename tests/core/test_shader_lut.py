@@ -1,4 +1,4 @@
-"""Sensor-view tables (core/shaderlut.py): the parametrisation inverts, the split specular equals
+"""Sensor-view tables (core/shading/shaderlut.py): the parametrisation inverts, the split specular equals
 the core, the reported interpolation error bounds the error at random normals, and the tables are
 finite at the parameter bounds."""
 import math
@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from ssmc_addon.core import geometry, hapke, shaderlut as SL, shaderparams as SP
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import geometry, hapke
+from ssmc_addon.core.shading import shaderlut as SL, shaderparams as SP
+from ssmc_addon.core.physics.params import HapkeParams
 
 J = (1.0, 2.0, 0.5)
 ROUGH_SPEC = dict(w=[0.7, 0.4, 0.1], h=0.2, xi=0.1, theta_bar=15, n=[1.33, 1.5, 2.0], s=5)

@@ -16,8 +16,9 @@ import math
 import numpy as np
 import pytest
 
-from ssmc_addon.core import geometry, hapke, shaderexpr, shaderparams, shadertables
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import geometry, hapke
+from ssmc_addon.core.shading import shaderexpr, shaderparams, shadertables
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 # (i, e, psi) in degrees: g = 0, g < 2 deg, grazing e = 85, forward psi = 180, both roughness branches

@@ -7,7 +7,8 @@ to 1e-7, so the comparison resolves it.
 """
 import numpy as np
 
-from ssmc_addon.core import hapke, hfunc, shadertables
+from ssmc_addon.core.physics import hapke, hfunc
+from ssmc_addon.core.shading import shadertables
 
 H_TABLE_BOUND = 2e-5
 

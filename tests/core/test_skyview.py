@@ -1,4 +1,4 @@
-"""Sky-view factor (core.skyview): analytic limits, a brute-force visible-sky integral on a 60 deg
+"""Sky-view factor (core.terrain.skyview): analytic limits, a brute-force visible-sky integral on a 60 deg
 slope and in two valleys, DEM edges, nodata, world-position lookups, and property tests."""
 import math
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from ssmc_addon.core import skyview as sv
+from ssmc_addon.core.terrain import skyview as sv
 from ssmc_addon.errors import SSMCInputError
 
 pytestmark = pytest.mark.core
@@ -265,7 +265,7 @@ def test_sample_grid_curvilinear_grid():
 
 
 def test_grid_geometry_from_dem_matches_mesh_vertices():
-    from ssmc_addon.core.dem import DEM
+    from ssmc_addon.core.terrain.dem import DEM
     xs = np.arange(5) * 30.0 - 60.0
     ys = 45.0 - np.arange(4) * 30.0
     dem = DEM(elevation_m=np.zeros((4, 5)), x_m=xs[None, :], y_m=ys[:, None], crs="LOCAL", origin=(0, 0),
@@ -321,11 +321,11 @@ def test_fast_and_general_view_factor_paths_agree():
 
 
 def test_sample_grid_on_a_geographic_dem_hits_its_mesh_vertices():
-    """The Jacksboro DEM is geographic (lon/lat projected to local metres by core.dem: a bent grid);
+    """The Jacksboro DEM is geographic (lon/lat projected to local metres by core.terrain.dem: a bent grid);
     the mesh puts one vertex at each (x_m, y_m). Looking up (row, col) fields at the vertex
     positions and between them returns the fractional indices."""
-    from ssmc_addon.core.dem import read_dem
-    from ssmc_addon.core.paths import SCENES_DIR
+    from ssmc_addon.core.terrain.dem import read_dem
+    from ssmc_addon.core.files.paths import SCENES_DIR
     dem = read_dem(SCENES_DIR / "jacksboro" / "dem.tif")
     assert dem.x_m.shape == dem.elevation_m.shape          # curvilinear
     g = sv.GridGeometry.from_dem(dem)
@@ -345,7 +345,7 @@ def test_sample_grid_on_a_geographic_dem_hits_its_mesh_vertices():
 
 def _synthetic(x, y):
     """scenes/synthetic's analytic elevation (tools/make_synthetic_scene.py) in the local frame of
-    core.dem (origin at the tile centre: tool x = local x + 48 m, tool y = local y + 32 m)."""
+    core.terrain.dem (origin at the tile centre: tool x = local x + 48 m, tool y = local y + 32 m)."""
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
     return 12.0 * np.exp(-((x - 16.0) ** 2 + y ** 2) / 200.0) + np.where(x < -16.0, 0.25 * (-16.0 - x), 0.0)
@@ -358,11 +358,11 @@ def _synthetic_grad(x, y):
 
 @pytest.mark.parametrize("x0,y0", [(0.0, 0.0), (8.0, 6.0), (-30.0, 10.0), (30.0, -20.0)])
 def test_shipped_synthetic_terrain_against_brute_force(x0, y0):
-    """The project's synthetic test terrain (scenes/synthetic/dem.asc through core.dem.read_dem and
+    """The project's synthetic test terrain (scenes/synthetic/dem.asc through core.terrain.dem.read_dem and
     GridGeometry.from_dem): flat ground beside the hill, the hill's flank, the 14 deg plane, the
     far side; within 1 % of the brute-force integral over the analytic surface."""
-    from ssmc_addon.core.dem import read_dem
-    from ssmc_addon.core.paths import SCENES_DIR
+    from ssmc_addon.core.terrain.dem import read_dem
+    from ssmc_addon.core.files.paths import SCENES_DIR
     dem = read_dem(SCENES_DIR / "synthetic" / "dem.asc")
     assert np.max(np.abs(dem.elevation_m - _synthetic(*dem.xy()))) < 1e-5    # the file is the function
     g = sv.GridGeometry.from_dem(dem)

@@ -117,19 +117,20 @@ def test_the_cycle_check_finds_a_cycle():
 def test_blender_menus_do_not_respell_core_choices():
     """H-function menus and material classes come from the core (issue #26 item 3): a literal copy
     of the H methods or of library_schema.CLASSES in the Blender layer fails."""
-    from ssmc_addon.core import hfunc, library_schema
+    from ssmc_addon.core.physics import hfunc
+    from ssmc_addon.core.materials import library_schema
     h_literal = re.compile(r"\(\s*[\"']hapke2002[\"']\s*,\s*[\"']Hapke")
     classes = library_schema.CLASSES
     found = []
     for f in sorted((PKG / "blender").glob("*.py")):
         text = f.read_text()
         if h_literal.search(text):
-            found.append(f"{f.name}: H-function menu items spelled out (use core.hfunc.H_CHOICES)")
+            found.append(f"{f.name}: H-function menu items spelled out (use core.physics.hfunc.H_CHOICES)")
         for node in ast.walk(ast.parse(text)):
             if isinstance(node, (ast.Tuple, ast.List)) and len(node.elts) >= 5:
                 vals = [e.value for e in node.elts if isinstance(e, ast.Constant)]
                 if len(vals) == len(node.elts) and set(vals) <= set(classes):
                     found.append(f"{f.name}:{node.lineno}: material classes spelled out "
-                                 "(use core.library_schema.CLASSES)")
+                                 "(use core.materials.library_schema.CLASSES)")
     assert not found, found
     assert list(hfunc.H_CHOICES) == ["exact", "hapke2002", "hapke1981"] and set(hfunc.H_CHOICES) == set(hfunc.H_METHODS)

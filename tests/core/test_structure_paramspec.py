@@ -1,4 +1,4 @@
-"""The material parameters are declared once (core/paramspec.py) and every layer derives from it:
+"""The material parameters are declared once (core/physics/paramspec.py) and every layer derives from it:
 params validation, the library schema, the fit bounds and free parameters, the shader inputs, the
 command line's choices and help, and the parameter table of docs/library.md (issue #20 item 1).
 
@@ -17,8 +17,12 @@ from types import SimpleNamespace
 
 import pytest
 
-from ssmc_addon.core import fit_model, hfunc, library_schema, paramspec, params, scene, shaderparams
-from ssmc_addon.core.shaderexpr import load_program
+from ssmc_addon.core.fit import fit_model
+from ssmc_addon.core.physics import hfunc, paramspec, params
+from ssmc_addon.core.materials import library_schema
+from ssmc_addon.core.render import scene
+from ssmc_addon.core.shading import shaderparams
+from ssmc_addon.core.shading.shaderexpr import load_program
 from ssmc_addon.errors import SSMCInputError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -27,7 +31,7 @@ FIXTURE = Path(__file__).resolve().parent / "data" / "library_valid" / "07001_fi
 # Runs in a fresh interpreter: patch the table, then import the layers and report what they see.
 _PATCHED = r'''
 import dataclasses, json, sys, tomllib
-from ssmc_addon.core import paramspec as ps
+from ssmc_addon.core.physics import paramspec as ps
 if sys.argv[2] == "patch":
     P = ps.PARAMS
     P["theta_bar_deg"] = dataclasses.replace(P["theta_bar_deg"], bound=ps.Bound(0.0, 30.0),
@@ -35,7 +39,7 @@ if sys.argv[2] == "patch":
     P["phase"] = dataclasses.replace(P["phase"], choices=("hg1",))
     P["n"] = dataclasses.replace(P["n"], bound=ps.Bound(1.0, 4.0),
                                  fit=ps.FitSpec((1.0, 2.5), (1.3, 2.0), when="specular"))
-from ssmc_addon.core import params, library_schema, fit_model, shaderparams
+from ssmc_addon.core.physics import params; from ssmc_addon.core.materials import library_schema; from ssmc_addon.core.fit import fit_model; from ssmc_addon.core.shading import shaderparams
 from ssmc_addon.cli import build_parser, clidocs
 from ssmc_addon.errors import SSMCInputError
 from types import SimpleNamespace
@@ -140,7 +144,7 @@ def test_h_function_names_are_declared_once():
 
 def test_no_layer_spells_the_choices_again():
     """The tuples of phase functions and H-functions appear only where they are declared."""
-    spelled = {("hg1", "dhg"): "core/paramspec.py", ("hapke1981", "hapke2002", "exact"): "core/hfunc.py"}
+    spelled = {("hg1", "dhg"): "core/physics/paramspec.py", ("hapke1981", "hapke2002", "exact"): "core/physics/hfunc.py"}
     for path in sorted((ROOT / "ssmc_addon").rglob("*.py")):
         rel = path.relative_to(ROOT / "ssmc_addon").as_posix()
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
@@ -226,11 +230,11 @@ def test_shader_inputs_correspond_to_the_table():
 def test_docs_library_table_is_the_generated_one():
     text = (ROOT / "docs" / "library.md").read_text(encoding="utf-8")
     assert paramspec.replace_doc_block(text, paramspec.markdown_table()) == text, \
-        "docs/library.md's parameter table differs from core/paramspec.py: run tools/gen_docs.py"
+        "docs/library.md's parameter table differs from core/physics/paramspec.py: run tools/gen_docs.py"
 
 
 def test_units_names_no_longer_clash():
-    from ssmc_addon.core import hapke
+    from ssmc_addon.core.physics import hapke
     assert not hasattr(hapke, "UNITS") and not hasattr(fit_model, "UNITS")
     assert set(hapke.QUANTITY_UNITS) == set(hapke.QUANTITIES)
     assert fit_model.PARAM_UNITS["theta_bar_deg"] == "deg"

@@ -2,7 +2,7 @@
 modules import only downwards (fit_model <- fit_diagnostics <- fitting), classify's readers live
 beside the model, not in it, and one function writes streamed tiled TIFFs. Each check reads the
 source (ast), so it fails on the tree before the split (diagnose 214 lines, two TIFF writers,
-readers in core.classify)."""
+readers in core.classification.classify)."""
 from __future__ import annotations
 
 import ast
@@ -25,8 +25,8 @@ def _long_functions():
 #: The functions issue #26 named (214, 186, 159, 158, 144, 143, 141, 127 lines before) and the
 #: pieces they became: none longer than this many lines (def to end, docstring included).
 SPLIT_MAX_LINES = 100
-SPLIT_FILES = ("core/fitting.py", "core/fit_model.py", "core/fit_diagnostics.py", "core/library_schema.py",
-               "core/rasters.py", "core/bandkernel.py", "core/classify_read.py", "blender/terrain.py")
+SPLIT_FILES = ("core/fit/fitting.py", "core/fit/fit_model.py", "core/fit/fit_diagnostics.py", "core/materials/library_schema.py",
+               "core/terrain/rasters.py", "core/render/bandkernel.py", "core/classification/classify_read.py", "blender/terrain.py")
 SPLIT_NAMES = ("diagnose", "_fit_once", "_finish", "check_entry", "read_geotiff", "band_radiance",
                "_stacked_rows", "read_render", "read_generic", "build_terrain")
 
@@ -68,13 +68,13 @@ def test_fit_modules_import_only_downwards(module, not_above):
 
 
 def test_fitting_public_surface_is_declared():
-    from ssmc_addon.core import fitting
+    from ssmc_addon.core.fit import fitting
     assert {"fit", "FitSettings", "FitResult", "lambertian_fit"} <= set(fitting.__all__)
     assert all(not n.startswith("_") and hasattr(fitting, n) for n in fitting.__all__)
 
 
 def test_classify_readers_live_beside_the_model():
-    from ssmc_addon.core import classify, classify_read
+    from ssmc_addon.core.classification import classify, classify_read
     assert callable(classify_read.read_render) and callable(classify_read.read_generic)
     assert not hasattr(classify, "read_render") and not hasattr(classify, "read_generic")
     assert "classify_read" not in _imports(PKG / "core" / "classify.py")   # no cycle back
@@ -88,18 +88,18 @@ def _calls(path: Path, dotted: str) -> int:
 
 
 def test_one_streamed_tiled_tiff_writer():
-    """tifffile.TiffWriter only in core.cog.write_tiff_streamed; tifffile.imwrite only in
-    core.rasters.write_geotiff (an in-memory array, the scene-data writer)."""
+    """tifffile.TiffWriter only in core.files.cog.write_tiff_streamed; tifffile.imwrite only in
+    core.terrain.rasters.write_geotiff (an in-memory array, the scene-data writer)."""
     writers = {str(f.relative_to(PKG)): _calls(f, "tifffile.TiffWriter") for f in PKG.rglob("*.py")}
-    assert {f: n for f, n in writers.items() if n} == {"core/cog.py": 1}
+    assert {f: n for f, n in writers.items() if n} == {"core/files/cog.py": 1}
     imwrite = {str(f.relative_to(PKG)): _calls(f, "tifffile.imwrite") for f in PKG.rglob("*.py")}
-    assert set(f for f, n in imwrite.items() if n) == {"core/rasters.py"}
+    assert set(f for f, n in imwrite.items() if n) == {"core/terrain/rasters.py"}
 
 
 def test_band_radiance_blocking_knobs_are_one_dataclass():
     import inspect
 
-    from ssmc_addon.core import bandkernel
+    from ssmc_addon.core.render import bandkernel
     params = inspect.signature(bandkernel.band_radiance).parameters
     assert "blocking" in params and "out_dtype" in params
     assert not {"chunk", "rows", "dtype", "precision", "threads"} & set(params)

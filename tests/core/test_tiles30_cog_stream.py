@@ -11,8 +11,8 @@ import warnings
 import numpy as np
 import pytest
 
-from ssmc_addon.core import scaleout as S
-from ssmc_addon.core.outputs import write_exr
+from ssmc_addon.core.scale import scaleout as S
+from ssmc_addon.core.files.outputs import write_exr
 
 
 def _fake_job(tmp_path, W=600, H=520, grid=(3, 2), nb=2):

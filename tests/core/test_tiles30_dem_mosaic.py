@@ -1,7 +1,7 @@
 """Issue #30 item 3: areas from tiled DEM sources. A folder or list of GeoTIFF tiles is one virtual
-mosaic read by window (core.demtiles; each window equals the same window of the DEM written as one
+mosaic read by window (core.terrain.demtiles; each window equals the same window of the DEM written as one
 file), and [terrain] roi, a region of interest in the DEM's CRS, makes the image the DEM samples
-inside it (core.scaleout.roi_box / plan_tiles). Bad tile sets and ROIs exit 2 naming the entry."""
+inside it (core.scale.scaleout.roi_box / plan_tiles). Bad tile sets and ROIs exit 2 naming the entry."""
 from __future__ import annotations
 
 import os
@@ -9,9 +9,9 @@ import os
 import numpy as np
 import pytest
 
-from ssmc_addon.core import scaleout as S
-from ssmc_addon.core.rasters import write_geotiff
-from ssmc_addon.core.scene import load_scene
+from ssmc_addon.core.scale import scaleout as S
+from ssmc_addon.core.terrain.rasters import write_geotiff
+from ssmc_addon.core.render.scene import load_scene
 from ssmc_addon.errors import SSMCInputError
 from tests.scaleout_scene import make_scene, split_dem
 

@@ -1,12 +1,12 @@
 """Issue #30 "what must be shown", as far as this branch goes: a mountain DEM (relief >= 1.5 km),
-rendered by the raster method (core.raster, issue #30 items 1-2, no Blender) whole and in 4 x 4
+rendered by the raster method (core.render.raster, issue #30 items 1-2, no Blender) whole and in 4 x 4
 Dask blocks, and its sensor noise (PSF, shot and read noise) applied untiled and per block with the
 PSF's halo on a local Dask cluster whose one worker is killed while blocks are in flight: every
 radiance bit-equal to the untiled image, noise on and off; the halo in posts.
 
-The raster render's Dask path runs on its own scheduler (core.raster.render_raster takes no
+The raster render's Dask path runs on its own scheduler (core.render.raster.render_raster takes no
 distributed client); the blocks of the noise are tasks of a LocalCluster of 2 worker processes
-(core.noise.apply on each block's window with origin = its global pixel coordinates)."""
+(core.sensing.noise.apply on each block's window with origin = its global pixel coordinates)."""
 from __future__ import annotations
 
 import os
@@ -15,10 +15,11 @@ import time
 
 import numpy as np
 
-from ssmc_addon.core import noise, raster
-from ssmc_addon.core.geometry import sun_vector, view_vector
-from ssmc_addon.core.library import load_library
-from ssmc_addon.core.spectral import Band, BandSet
+from ssmc_addon.core.sensing import noise
+from ssmc_addon.core.render import raster
+from ssmc_addon.core.physics.geometry import sun_vector, view_vector
+from ssmc_addon.core.materials.library import load_library
+from ssmc_addon.core.physics.spectral import Band, BandSet
 
 import distributed  # pinned test dependency: missing fails, never skips
 import pytest

@@ -1,7 +1,7 @@
-"""Issue #30 item 4: noise that tiles. core.noise draws every pixel's noise from a counter-based
+"""Issue #30 item 4: noise that tiles. core.sensing.noise draws every pixel's noise from a counter-based
 generator keyed by (seed, band, global row, global column) and applies the PSF as a finite kernel,
 so a window of the image with the PSF's halo gives the untiled image's noisy pixels bit for bit;
-core.scaleout renders that halo around each tile."""
+core.scale.scaleout renders that halo around each tile."""
 from __future__ import annotations
 
 import math
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from ssmc_addon.core import noise
-from ssmc_addon.core.sensor import preset_specs, to_bandset
+from ssmc_addon.core.sensing import noise
+from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
 
 BANDS = to_bandset(preset_specs("rgb"))
 J = np.array([1500.0, 1800.0, 1600.0])     # W m^-2 um^-1
@@ -108,8 +108,8 @@ def test_psf_kernel_response(mtf):
 def test_plan_renders_the_psf_halo_around_each_tile(tmp_path):
     """[sensor.noise] with mtf_nyquist: each tile renders its pixels + psf_radius_px (16 px here),
     clipped at the image's edges, draws the noise at those global coordinates and keeps its own."""
-    from ssmc_addon.core import scaleout as S
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.scale import scaleout as S
+    from ssmc_addon.core.render.scene import load_scene
     from tests.scaleout_scene import make_scene
     scene = make_scene(tmp_path, extra="[sensor.noise]\nenabled = true\nsnr = 40.0\nmtf_nyquist = 0.3\n")
     sc = load_scene(scene)
@@ -130,13 +130,13 @@ def test_plan_renders_the_psf_halo_around_each_tile(tmp_path):
 def test_poisson_inversion_is_scipys_quantile():
     """The CDF inversion (small means and PTRS's rare fallback) against scipy.stats.poisson.ppf, the
     independent quantile, at 20000 random (u, lam), lam up to 3000 and 0."""
-    from ssmc_addon.core.noise import _poisson_invert
+    from ssmc_addon.core.sensing.noise import _poisson_invert
     rng = np.random.default_rng(3)
     u, lam = rng.random(20000), rng.uniform(0.0, 3000.0, 20000)
     lam[:50] = 0.0
     lam[50:2000] = rng.uniform(0.0, 12.0, 1950)
     np.testing.assert_array_equal(_poisson_invert(u, lam), stats.poisson.ppf(u, lam))
-    from ssmc_addon.core.noise import _poisson_quantile
+    from ssmc_addon.core.sensing.noise import _poisson_quantile
     np.testing.assert_array_equal(_poisson_quantile(u, lam), stats.poisson.ppf(u, lam))
     # PTRS's fallback at huge means (the pmf recursion hung there): the quantile's definition,
     # CDF(k - 1) < u <= CDF(k), with scipy's CDF (its ppf fails to NaN up there)

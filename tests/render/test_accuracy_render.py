@@ -1,8 +1,8 @@
 """`[render] accuracy` through the real `render` command on seeded scenes that no table or
 calibration used (tools/make_heldout_scene.py; seeds 91 and 92, disjoint from the held-out
-benchmark's): the adaptive render's estimate (core.accuracy, blender.adaptive) must hold -- the
+benchmark's): the adaptive render's estimate (core.render.accuracy, blender.adaptive) must hold -- the
 error measured against an independent reference render (the deferred method, exact H, the DEM's
-own mesh, 64 point samples per pixel, float64; core.pareto's metric over the reference's interior
+own mesh, 64 point samples per pixel, float64; core.render.pareto's metric over the reference's interior
 pixels) is within the estimate in every band and so within the budget -- render.json must record
 the budget, estimate, settings, table hash and the verification; a budget the render cannot
 reach exits 2 naming the key, with nothing written."""
@@ -17,10 +17,12 @@ import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import render  # noqa: E402
+from ssmc_addon.core.render import renderplan
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core import methodchoice, outputs, pareto  # noqa: E402
-from ssmc_addon.core.paths import ROOT_DIR  # noqa: E402
-from ssmc_addon.core.scene import load_scene  # noqa: E402
+from ssmc_addon.core.render import methodchoice, pareto  # noqa: E402
+from ssmc_addon.core.files import outputs  # noqa: E402
+from ssmc_addon.core.files.paths import ROOT_DIR  # noqa: E402
+from ssmc_addon.core.render.scene import load_scene  # noqa: E402
 
 sys.path.insert(0, str(ROOT_DIR / "tools"))
 from make_heldout_scene import make_scene  # noqa: E402
@@ -28,14 +30,14 @@ from make_heldout_scene import make_scene  # noqa: E402
 
 def _reference(scene):
     sc0 = load_scene(scene)
-    prep0 = render.prepare(sc0)
+    prep0 = renderplan.prepare(sc0)
     px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
     sc = load_scene(scene, overrides={"terrain": {"target_gsd_m": px}})
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
     _ob, info = render.build(prep, bs)
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     ref = bdeferred.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view, precision="float64",
                                     sky_view=bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m")))
     classes = pareto.pixel_classes(bdeferred.render_buffers(bs, 8))
@@ -127,11 +129,11 @@ def test_accuracy_keeps_a_coarse_mesh_only_where_its_estimate_allows(tmp_path, m
 
 
 def test_geometry_records_the_mesh_spacing_used_not_the_requested(tmp_path):
-    """target_gsd_m 1.2 m on 0.5 m posts decimates by 2 (core.dem.decimate: whole factors, never
+    """target_gsd_m 1.2 m on 0.5 m posts decimates by 2 (core.terrain.dem.decimate: whole factors, never
     coarser): the mesh is 1.0 m, which geometry.terrain_gsd_m must say (it said 1.2 before)."""
     scene = make_scene(tmp_path / "s", seed=95, px=8, codes=(11,))
     sc = load_scene(scene, overrides={"terrain": {"target_gsd_m": 1.2}})
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     _ob, info = render.build(prep, bpy.context.scene)
     assert info["terrain_target_gsd_m"] == 1.2 and info["terrain_gsd_m"] == 1.0

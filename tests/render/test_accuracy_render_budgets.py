@@ -1,7 +1,7 @@
 """`[render] accuracy` at budgets that make the adaptive render refine (issue #27): on seeded
 held-out scenes (tools/make_heldout_scene.py, seeds 97, 98, 2792 and 2793 (the last two drawn in round 2): no table, calibration, benchmark or
 other test uses them) the error measured against an independent reference render (the deferred
-method, exact H, the DEM's own mesh, 64 point samples per pixel, float64; core.pareto's metric over
+method, exact H, the DEM's own mesh, 64 point samples per pixel, float64; core.render.pareto's metric over
 the reference's interior pixels) is within the render's own estimate in every band, the refinement
 renders only boxes of flagged pixels, and the estimate is recorded per material; a budget that
 cannot be met exits 2 and leaves a folder the user made exactly as it was."""
@@ -16,8 +16,9 @@ import pytest
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core import outputs, pareto  # noqa: E402
-from ssmc_addon.core.paths import ROOT_DIR  # noqa: E402
+from ssmc_addon.core.files import outputs  # noqa: E402
+from ssmc_addon.core.render import pareto  # noqa: E402
+from ssmc_addon.core.files.paths import ROOT_DIR  # noqa: E402
 from ssmc_addon.errors import SSMCInputError  # noqa: E402
 from tests.render.test_accuracy_render import _reference  # noqa: E402
 
@@ -29,11 +30,11 @@ SCENES = {
                           codes=(903, 11, 4)),
     "oblique-mixed": dict(seed=98, px=20, relief_deg=50.0, sun_elevation_deg=35.0, view_zenith_deg=40.0,
                           codes=(10, 902, 12)),
-    # seed 2792 drawn after core.accuracy.refine_fewest (round 2 of #27): steep relief, nadir, glint
+    # seed 2792 drawn after core.render.accuracy.refine_fewest (round 2 of #27): steep relief, nadir, glint
     "steep-new": dict(seed=2792, px=20, relief_deg=55.0, sun_elevation_deg=30.0, view_zenith_deg=0.0,
                       codes=(11, 903, 902)),
     # seed 2793 drawn after the refined pixels' bound took the grid's rate n^-3/4
-    # (core.accuracy.GRID_RATE): low sun, oblique, glint and backscatter entries
+    # (core.render.accuracy.GRID_RATE): low sun, oblique, glint and backscatter entries
     "lowsun-new": dict(seed=2793, px=20, relief_deg=45.0, sun_elevation_deg=15.0, view_zenith_deg=30.0,
                        codes=(903, 4, 10)),
 }

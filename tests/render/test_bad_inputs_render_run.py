@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from ssmc_addon.core import atomic, outputs
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.files import atomic, outputs
+from ssmc_addon.core.files.paths import ROOT_DIR
 
 SCENE = """
     [terrain]
@@ -190,7 +190,7 @@ def test_osl_compile_leaves_no_oso_in_the_temp_folder(tmp_path, monkeypatch):
     import bpy
 
     from ssmc_addon.blender import compat, osl
-    from ssmc_addon.core.shaderparams import program_for
+    from ssmc_addon.core.shading.shaderparams import program_for
     sys_tmp = tmp_path / "systmp"
     sys_tmp.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(sys_tmp))

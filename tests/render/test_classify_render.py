@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-from ssmc_addon.core.paths import ROOT_DIR, SCENES_DIR
+from ssmc_addon.core.files.paths import ROOT_DIR, SCENES_DIR
 
 CODES = "12,901,902,903,904"
 
@@ -74,10 +74,10 @@ def test_classify_render_round_trip_snr100(rendered, tmp_path):
     wr = s["w_retrieval"]["by_code"]
     lib_w, med = np.array(wr["12"]["library_w"]), np.array(wr["12"]["median_w"])
     assert np.all(np.abs(med - lib_w) < 4 * np.array(wr["12"]["median_sigma"]) + 0.01)   # playa's w back
-    from ssmc_addon.core.outputs import read_exr
+    from ssmc_addon.core.files.outputs import read_exr
     ch, _h, _m = read_exr(out / "classes.exr")
     assert {"class.hapke", "class.lambert", "w.blue", "w_sigma.red"} <= set(ch)
-    from ssmc_addon.core.rasters import read_geotiff
+    from ssmc_addon.core.terrain.rasters import read_geotiff
     z, g = read_geotiff(out / "class_map.tif")
     assert z.shape == (64, 96) and (g["x0"], g["y0"], g["sx"]) == (0.5, 63.5, 1.0)   # the DEM's grid
     assert set(np.unique(z)) <= {-1, 12, 901, 902, 903, 904}
@@ -127,7 +127,7 @@ def test_classify_bad_metadata_exits_2_naming_file_and_field(rendered, tmp_path,
 
 
 def test_classify_missing_geometry_layer_exits_2(rendered, tmp_path):
-    from ssmc_addon.core.outputs import read_exr, write_exr
+    from ssmc_addon.core.files.outputs import read_exr, write_exr
     d = _copy(rendered, tmp_path)
     ch, _h, meta = read_exr(d / "radiance.exr")
     ch.pop("geometry.sun_visibility")

@@ -1,7 +1,7 @@
-"""Issue #19 item 3: `classify --tiles` (core.scaleclassify) on a LocalCluster of 2 workers equals
+"""Issue #19 item 3: `classify --tiles` (core.scale.scaleclassify) on a LocalCluster of 2 workers equals
 the untiled classification of the same noisy render of the synthetic hill (48 x 32 px, SNR 100):
 the same codes, margins and confidences. Tolerance: exact. Every pixel is classified by the same
-function (core.classify.classify, groups and sky tables decided once on the whole image) on the same
+function (core.classification.classify.classify, groups and sky tables decided once on the whole image) on the same
 float32 inputs, so nothing but the block boundaries differs (measured: bit-identical). A re-run
 skips finished blocks; block files are keyed by content; an image over the in-memory limit gets
 the TIFFs only, with the same label counts. Bad input (a grid that does not divide the image, an
@@ -17,7 +17,7 @@ import sys
 import numpy as np
 import pytest
 
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.files.paths import ROOT_DIR
 from tests.render.test_classify_render import CODES, _run, _scene
 
 import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
@@ -38,7 +38,7 @@ def runs(tmp_path_factory):
 
 def test_tiled_classification_equals_untiled(runs):
     tmp, _img, err = runs
-    from ssmc_addon.core.outputs import read_exr
+    from ssmc_addon.core.files.outputs import read_exr
     a, _h, _m = read_exr(tmp / "full" / "classes.exr")
     b, _h, _m = read_exr(tmp / "tiled" / "classes.exr")
     assert sorted(a) == sorted(b)

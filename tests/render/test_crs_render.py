@@ -2,7 +2,7 @@
 map in Albers (EPSG:5070, 60 m: the US land-cover map's CRS) or in EPSG:4326 (WorldCover's):
 `import-terrain` and `render` succeed, and the codes the mesh's faces carry equal those of GDAL's
 own nearest-neighbour reprojection of the class map onto the DEM grid (the same per-face rule,
-core.dem.face_codes, applied to both) in >= 99.5 % of faces, the rest on class boundaries."""
+core.terrain.dem.face_codes, applied to both) in >= 99.5 % of faces, the rest on class boundaries."""
 import json
 import os
 import subprocess
@@ -15,7 +15,7 @@ import pytest
 import bpy
 import rasterio  # noqa: F401
 
-from ssmc_addon.core import dem as D  # noqa: E402
+from ssmc_addon.core.terrain import dem as D  # noqa: E402
 from tests.crs_inputs import CODES, gdal_nearest, on_boundary, write_classmap, write_cog_dem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -87,7 +87,7 @@ samples = 1
     assert r.returncode == 0, r.stderr
     assert "through PROJ" in r.stderr, r.stderr
     meta = json.loads((tmp_path / "r" / "render.json").read_text())
-    from ssmc_addon.core.outputs import read_exr
+    from ssmc_addon.core.files.outputs import read_exr
     chans, _header, _meta = read_exr(tmp_path / "r" / "radiance.exr")
     code_img = chans["id.ssmc_code"]
     seen = set(np.unique(code_img[np.isfinite(code_img) & (code_img > 0)]).astype(int))

@@ -17,8 +17,8 @@ import spectral
 import pyproj
 
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core.outputs import read_exr  # noqa: E402
-from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.files.outputs import read_exr  # noqa: E402
+from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
 
 GDAL_COG = dict(driver="GTiff", tiled=True, blockxsize=32, blockysize=32, compress="deflate", predictor=3)
 
@@ -158,7 +158,7 @@ def test_hyperspectral_demo_envi_header_read_by_spy(tmp_path):
     out = tmp_path / "h"
     meta = json.loads((out / "render.json").read_text())
     img = spectral.open_image(str(out / "radiance.hdr"))
-    # the preset: 224 centres evenly spaced 0.412 .. 2.438 um (core.sensor docstring), 10 nm FWHM
+    # the preset: 224 centres evenly spaced 0.412 .. 2.438 um (core.sensing.sensor docstring), 10 nm FWHM
     want = [round(0.412 + (2.438 - 0.412) * k / 223, 6) for k in range(224)]
     assert len(img.bands.centers) == 224
     np.testing.assert_allclose(img.bands.centers, want, rtol=0, atol=1e-12)

@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from ssmc_addon.core.paths import SCENES_DIR
+from ssmc_addon.core.files.paths import SCENES_DIR
 from tests.render.test_classify_render import CODES, _run, _scene
 
 

@@ -1,18 +1,18 @@
-"""The raster method (core.raster, no Blender) against the Cycles deferred render of the same
+"""The raster method (core.render.raster, no Blender) against the Cycles deferred render of the same
 nadir scene (issue #30 item 1, "What must be shown"): the demo scene (Jacksboro, reduced
 resolution, sky on) and the synthetic hill at a low sun (camera pixels = the DEM's posts).
 
-Both shade with core.bandkernel.band_radiance and the same V_d field (core.skyview on the mesh
+Both shade with core.render.bandkernel.band_radiance and the same V_d field (core.terrain.skyview on the mesh
 grid); what differs is where the geometry comes from:
 - the deferred method averages k x k Cycles point samples per pixel, each on the triangulated
   mesh (quads split by Cycles) with Blender's interpolated vertex normals and ray-traced shadows;
 - the raster method evaluates the post itself: its central-difference normal and its horizon in
   the sun's azimuth.
 Each Cycles pixel is compared with the raster image sampled bilinearly at the pixel's mean world
-position (core.skyview.sample_grid on the mesh grid's GridGeometry); on the hill the pixel centres
+position (core.terrain.skyview.sample_grid on the mesh grid's GridGeometry); on the hill the pixel centres
 are the posts, so the sample is the post itself.
 
-Pixel classes (reported apart): interior (core.pareto.pixel_classes: full coverage, one code, all
+Pixel classes (reported apart): interior (core.render.pareto.pixel_classes: full coverage, one code, all
 samples lit or all shadowed, and the raster posts of the bilinear stencil all lit or all shadowed);
 shadow boundary (lit and shadowed samples in the Cycles pixel, or in the raster stencil).
 
@@ -36,9 +36,11 @@ import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import render  # noqa: E402
-from ssmc_addon.core import deferred, pareto, raster, skyview  # noqa: E402
-from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
-from ssmc_addon.core.scene import load_scene  # noqa: E402
+from ssmc_addon.core.render import renderplan
+from ssmc_addon.core.render import deferred, pareto, raster  # noqa: E402
+from ssmc_addon.core.terrain import skyview  # noqa: E402
+from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.render.scene import load_scene  # noqa: E402
 
 
 #: a Cycles pixel is compared with the post nearest its mean world position when within this many
@@ -48,11 +50,11 @@ POST_TOL = 0.1
 
 def _both(scene_path, ov):
     sc = load_scene(scene_path, overrides=ov)
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
     _ob, info = render.build(prep, bs)
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     samples = sc["render"]["samples"]
     k = deferred.supersample_factor(samples)
     sampler = bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m"))

@@ -1,7 +1,7 @@
 """The real-time mapped rungs (issues #14 + #17) render: Cycles with each material's real-time
 Principled BSDF (blender.rungs.render_realtime) and the core's OpenGL Eq. 3 from the buffers
 (render_phong), on the demo scene at a tiny size; their error against the deferred reference
-(core.pareto's metric, as bench_pareto) is finite and its median pixel within what the rung's fit
+(core.render.pareto's metric, as bench_pareto) is finite and its median pixel within what the rung's fit
 error in docs/realtime.md implies (sqrt(2) x the largest relative RMS of the scene's materials), the scene is left as it was (world black, the
 real-time output for EEVEE and the Cycles output for Cycles); `[render] accuracy` never picks them
 (issue #27: the adaptive render's error estimate needs the deferred method)."""
@@ -17,10 +17,12 @@ import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import realtime, render, rungs  # noqa: E402
+from ssmc_addon.core.render import renderplan
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core import methodchoice, outputs, pareto  # noqa: E402
-from ssmc_addon.core.paths import ROOT_DIR as ROOT, SCENES_DIR  # noqa: E402
-from ssmc_addon.core.scene import load_scene  # noqa: E402
+from ssmc_addon.core.render import methodchoice, pareto  # noqa: E402
+from ssmc_addon.core.files import outputs  # noqa: E402
+from ssmc_addon.core.files.paths import ROOT_DIR as ROOT, SCENES_DIR  # noqa: E402
+from ssmc_addon.core.render.scene import load_scene  # noqa: E402
 
 SCENE = SCENES_DIR / "jacksboro.toml"
 OV = {"camera": {"resolution": [24, 26]}}
@@ -49,11 +51,11 @@ def _targets(bs):
 
 def test_realtime_rungs_render_with_a_finite_error():
     sc = load_scene(SCENE, overrides=OV)
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
     _ob, info = render.build(prep, bs)
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     sv = bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m"), stream=io.StringIO())
     ref = bdeferred.render_deferred(bs, job, samples=16, h_function="exact", to_view=prep.to_view, sky_view=sv)
     buf = bdeferred.render_buffers(bs, 4)

@@ -1,6 +1,6 @@
-"""The Lambertian rung (core.pareto.lambert_shade through blender.rungs.render_lambert, issue #14) on
+"""The Lambertian rung (core.render.pareto.lambert_shade through blender.rungs.render_lambert, issue #14) on
 the flat calibration plane, where the answer is known: every band is (A/pi) (J mu0 + E_sky) with
-A = r_h(mu0) of the entry (core.pareto), to float32 (1e-5). The rung is part of the speed / accuracy
+A = r_h(mu0) of the entry (core.render.pareto), to float32 (1e-5). The rung is part of the speed / accuracy
 chart (bench pareto); `[render] accuracy` no longer picks it from the bounds table (issue #27: the
 adaptive render, tests/render/test_accuracy_render.py). The earlier tests of this file rendered the
 demo scene the table was calibrated on, so they could not fail where the table is wrong; they
@@ -13,23 +13,24 @@ import pytest
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import render, rungs  # noqa: E402
-from ssmc_addon.core import pareto  # noqa: E402
-from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
-from ssmc_addon.core.scene import load_scene  # noqa: E402
+from ssmc_addon.core.render import renderplan
+from ssmc_addon.core.render import pareto  # noqa: E402
+from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.render.scene import load_scene  # noqa: E402
 
 
 @pytest.mark.parametrize("sky_scale", [0.0, 1.0])
 def test_render_lambert_rung_flat_plane_known_answer(sky_scale):
-    from ssmc_addon.core.illumination import scene_illumination
-    from ssmc_addon.core.library import load_library
-    from ssmc_addon.core.sensor import to_bandset
+    from ssmc_addon.core.physics.illumination import scene_illumination
+    from ssmc_addon.core.materials.library import load_library
+    from ssmc_addon.core.sensing.sensor import to_bandset
     scene = SCENES_DIR / "calibration_flat.toml"
     sc = load_scene(scene, overrides={"illumination": {"sky_scale": sky_scale}})
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
     render.build(prep, bs)
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     r = rungs.render_lambert(bs, job, samples=1, to_view=prep.to_view)
     assert r.method["method"] == "lambert"
     bands = to_bandset(sc["sensor"]["resolved_bands"])

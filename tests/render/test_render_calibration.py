@@ -1,6 +1,6 @@
 """Flat-plane calibration through the real `render` path (terrain, build_material, sun, camera, EXR).
 
-Oracle: core.hapke.evaluate at the scene's (i, e, psi) with the same band J (core.illumination) and
+Oracle: core.physics.hapke.evaluate at the scene's (i, e, psi) with the same band J (core.physics.illumination) and
 the library entry resampled to the same bands. Tolerance 0.2% (the issue's), derived: the direct
 sun is collimated (angle 0), the world black, bounces 0 and the plane fills the frame, so Cycles'
 sampling adds no noise (every sample of every pixel has the same geometry); what remains is float32
@@ -17,14 +17,14 @@ import pytest
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core import outputs  # noqa: E402
-from ssmc_addon.core.geometry import geometry_from_angles  # noqa: E402
-from ssmc_addon.core.hapke import evaluate  # noqa: E402
-from ssmc_addon.core.illumination import scene_illumination  # noqa: E402
-from ssmc_addon.core.library import load_library  # noqa: E402
-from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
-from ssmc_addon.core.scene import load_scene  # noqa: E402
-from ssmc_addon.core.sensor import to_bandset  # noqa: E402
+from ssmc_addon.core.files import outputs  # noqa: E402
+from ssmc_addon.core.physics.geometry import geometry_from_angles  # noqa: E402
+from ssmc_addon.core.physics.hapke import evaluate  # noqa: E402
+from ssmc_addon.core.physics.illumination import scene_illumination  # noqa: E402
+from ssmc_addon.core.materials.library import load_library  # noqa: E402
+from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.render.scene import load_scene  # noqa: E402
+from ssmc_addon.core.sensing.sensor import to_bandset  # noqa: E402
 
 SCENE = SCENES_DIR / "calibration_flat.toml"
 
@@ -94,7 +94,7 @@ def test_render_same_scene_same_hash_identical_pixels(tmp_path):
 def test_render_interrupted_leaves_nothing_complete(tmp_path, monkeypatch):
     """A render killed in pass 3 of 4 (here: an exception from the renderer) writes no file; an
     older complete set in the same directory loses its render.json only when the new set is
-    being renamed in (core.outputs), never before the render has finished."""
+    being renamed in (core.files.outputs), never before the render has finished."""
     from ssmc_addon.blender import render as render_mod
     out = tmp_path / "out"
     calls = {"n": 0}

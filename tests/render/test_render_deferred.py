@@ -5,7 +5,7 @@ Cross-check (demo scene and synthetic hill): the per-pass path is rendered with 
 method's sample pattern (`render_bands(..., supersample=k)`: k x k point samples per pixel, 1
 sample each, box filter 0.01 px, the same seed and resolution), so both methods shade the very same
 points; what can differ is the shading arithmetic alone: the SVM shader in float32 with the exact-H
-ratio polynomial (< 5e-6, docs/shaders.md) and the Smith masking table against core.hapke in float64,
+ratio polynomial (< 5e-6, docs/shaders.md) and the Smith masking table against core.physics.hapke in float64,
 plus float32 EXR storage (6e-8). Expected: ~1e-5 or better. The issue's acceptance bounds are
 asserted: 2e-4 relative at the 99th percentile of terrain pixels, 0.2% at the 99.9th, every band.
 Sky light is off in both (sky_scale = 0): the per-pass path's sky term is ambient occlusion, the
@@ -28,15 +28,17 @@ import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import render  # noqa: E402
+from ssmc_addon.core.render import renderplan
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core import bandkernel, deferred, outputs, pareto  # noqa: E402
-from ssmc_addon.core.geometry import geometry_from_angles  # noqa: E402
-from ssmc_addon.core.hapke import evaluate  # noqa: E402
-from ssmc_addon.core.illumination import scene_illumination  # noqa: E402
-from ssmc_addon.core.library import load_library  # noqa: E402
-from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
-from ssmc_addon.core.scene import load_scene  # noqa: E402
-from ssmc_addon.core.sensor import to_bandset  # noqa: E402
+from ssmc_addon.core.render import bandkernel, deferred, pareto  # noqa: E402
+from ssmc_addon.core.files import outputs  # noqa: E402
+from ssmc_addon.core.physics.geometry import geometry_from_angles  # noqa: E402
+from ssmc_addon.core.physics.hapke import evaluate  # noqa: E402
+from ssmc_addon.core.physics.illumination import scene_illumination  # noqa: E402
+from ssmc_addon.core.materials.library import load_library  # noqa: E402
+from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.render.scene import load_scene  # noqa: E402
+from ssmc_addon.core.sensing.sensor import to_bandset  # noqa: E402
 
 P99, P999 = 2e-4, 2e-3
 SKY_OFF = {"illumination": {"sky_scale": 0.0}, "render": {"prune_tolerance": 0.0}}
@@ -54,11 +56,11 @@ def _both_methods(scene_path, ov):
     """(deferred BandRender, point-sampled per-pass BandRender, per-pass with Cycles sampling,
     buffers, k) for one scene built once."""
     sc = load_scene(scene_path, overrides=ov)
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
     _ob, info = render.build(prep, bs)
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     k = deferred.supersample_factor(sc["render"]["samples"])
     ortho = info["projection"] == "orthographic"
     d = bdeferred.render_deferred(bs, job, samples=sc["render"]["samples"], h_function=sc["render"]["h_function"],
@@ -71,7 +73,7 @@ def _both_methods(scene_path, ov):
 
 
 def _classes(buf):
-    """(interior, edge, shadow boundary) per-pixel masks: core.pareto.pixel_classes of the buffers."""
+    """(interior, edge, shadow boundary) per-pixel masks: core.render.pareto.pixel_classes of the buffers."""
     c = pareto.pixel_classes(buf)
     return c["interior"], c["edge"], c["shadow_boundary"]
 
@@ -155,7 +157,7 @@ def _flat_oracle(sc):
 def test_render_deferred_flat_plane_calibration(tmp_path, sky_scale):
     """scenes/calibration_flat.toml through the real `render` command with the default method
     (deferred): every band equals the core to 1e-5 relative (float32 sun-factor buffer and EXR:
-    ~1e-7). With sky_scale 1 plus the sky term E_sky q(mu) of core.deferred's table (V_d = 1 on the
+    ~1e-7). With sky_scale 1 plus the sky term E_sky q(mu) of core.render.deferred's table (V_d = 1 on the
     open plane)."""
     scene = SCENES_DIR / "calibration_flat.toml"
     ov = {"illumination": {"sky_scale": sky_scale}}
@@ -178,7 +180,7 @@ def test_render_deferred_flat_plane_calibration(tmp_path, sky_scale):
 
 def test_render_deferred_band_precision(tmp_path):
     """[render] band_precision: float32 (default) and float64 per-band arithmetic give the same
-    radiance to core.bandkernel.PRECISION_FLOAT32_RTOL of each pixel's largest band (plus the float32
+    radiance to core.render.bandkernel.PRECISION_FLOAT32_RTOL of each pixel's largest band (plus the float32
     EXR's own rounding), and render.json says which ran."""
     scene = SCENES_DIR / "jacksboro.toml"
     base = {"camera": {"resolution": [24, 20]}, "render": {"samples": 4}}
@@ -226,11 +228,11 @@ def test_render_deferred_with_bounces_is_refused_before_anything(tmp_path):
 def test_render_deferred_restores_the_scene():
     """The buffer render swaps materials and the sun lamp for one render and restores them."""
     sc = load_scene(SCENES_DIR / "calibration_flat.toml", overrides={"camera": {"resolution": [4, 4]}})
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bs = bpy.context.scene
     ob, _info = render.build(prep, bs)
     before = [m.name for m in ob.data.materials]
-    sun = bpy.data.objects[render.BandJob.sun_name].data
+    sun = bpy.data.objects[renderplan.BandJob.sun_name].data
     sun.energy, sun.color = 7.0, (0.5, 0.25, 1.0)
     res = (bs.render.resolution_x, bs.render.resolution_y, bs.cycles.samples, bs.cycles.filter_width)
     buf = bdeferred.render_buffers(bs, 3)
@@ -242,24 +244,24 @@ def test_render_deferred_restores_the_scene():
 
 
 def test_render_deferred_demo_sky_term_uses_the_dem_sky_view(tmp_path):
-    """The default demo render (sky on) takes V_d from core.skyview on the mesh grid: recorded in
+    """The default demo render (sky on) takes V_d from core.terrain.skyview on the mesh grid: recorded in
     render.json; every covered pixel finite and >= 0. The sky-view factor of each sample is <= 1,
     so the radiance is at most that of the same render with an unoccluded sky (V_d = 1)."""
     ov = {"camera": {"resolution": [32, 34]}, "render": {"samples": 1}}
     paths = render_file(SCENES_DIR / "jacksboro.toml", tmp_path / "d", ov)
     ch, _h, meta = outputs.read_exr(paths["exr"])
     r = meta["render"]
-    assert r["method"] == "deferred" and r["passes"][1]["sky_view"].startswith("dem: core.skyview")
+    assert r["method"] == "deferred" and r["passes"][1]["sky_view"].startswith("dem: core.terrain.skyview")
     on = np.isfinite(ch["id.ssmc_code"])
     for b in meta["bands"]:
         L = ch[f"radiance.{b['name']}"]
         assert np.all(np.isfinite(L[on])) and np.all(L[on] >= 0.0)
     sc = load_scene(SCENES_DIR / "jacksboro.toml", overrides=ov)
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
     _ob, info = render.build(prep, bs)
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     kw = dict(samples=1, h_function="exact", to_view=prep.to_view)
     with_vd = bdeferred.render_deferred(bs, job, sky_view=bdeferred.sky_view_sampler(prep, info["terrain_gsd_m"]), **kw)
     open_sky = bdeferred.render_deferred(bs, job, sky_view=None, **kw)
@@ -269,9 +271,9 @@ def test_render_deferred_demo_sky_term_uses_the_dem_sky_view(tmp_path):
 
 def test_render_shader_sky_view_dem_attribute(tmp_path):
     """[render] sky_view 'dem' on the per-pass path: the terrain carries V_d per vertex (the mesh
-    grid's core.skyview values, in [0, 1], < 1 in the valleys), the materials' sky term reads it
+    grid's core.terrain.skyview values, in [0, 1], < 1 in the valleys), the materials' sky term reads it
     through an Attribute node (no Ambient Occlusion node anywhere)."""
-    from ssmc_addon.core.shaderparams import SKY_VIEW_ATTRIBUTE
+    from ssmc_addon.core.shading.shaderparams import SKY_VIEW_ATTRIBUTE
     ov = {"camera": {"resolution": [16, 17]}, "render": {"samples": 1, "method": "passes", "sky_view": "dem"}}
     paths = render_file(SCENES_DIR / "jacksboro.toml", tmp_path / "d", ov)
     meta = json.loads(paths["json"].read_text())

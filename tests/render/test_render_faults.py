@@ -1,7 +1,7 @@
 """Issue #12 fault test: renders and terrain imports killed with SIGKILL leave the previous outputs
 intact (byte-identical) and no stray temporary file once the next run has started.
 
-- publication (core.atomic.OutputRun.publish): a child process publishes a new output set and
+- publication (core.files.atomic.OutputRun.publish): a child process publishes a new output set and
   SIGKILLs itself just before or just after each of its renames (every point, not a sample), and
   the recovery of such a publication is itself killed at each of its renames;
 - render (`python -m ssmc_addon render`, tiny flat scene): killed at seeded random moments;
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import pytest
 
-from ssmc_addon.core import atomic, outputs
-from ssmc_addon.core.paths import ROOT_DIR, SCENES_DIR
+from ssmc_addon.core.files import atomic, outputs
+from ssmc_addon.core.files.paths import ROOT_DIR, SCENES_DIR
 
 pytestmark = pytest.mark.slow
 
@@ -79,11 +79,11 @@ _PUBLISH_CHILD = r"""
 import os, signal, sys
 sys.path.insert(0, sys.argv[1])
 import numpy as np
-from ssmc_addon.core import outputs
+from ssmc_addon.core.files import outputs
 out, k, when, value = sys.argv[2], int(sys.argv[3]), sys.argv[4], float(sys.argv[5])
 gis = None
 if sys.argv[6] == "gis":       # issue #29: the COG and STAC Item in the same publication
-    from ssmc_addon.core.cog import Georef
+    from ssmc_addon.core.files.cog import Georef
     gis = {"georef": Georef(crs="EPSG:32616", epsg=32616, geographic=False, x_ul=5e5, y_ul=4e6, sx=1.0, sy=1.0,
                             shape=(4, 4), mode="image_grid", note="test"), "reason": "test", "datetime_utc": None}
 calls = [0]
@@ -143,7 +143,7 @@ def test_kill_at_every_rename_of_a_publication(tmp_path, gis):
 _RECOVER_CHILD = r"""
 import os, signal, sys
 sys.path.insert(0, sys.argv[1])
-from ssmc_addon.core import atomic
+from ssmc_addon.core.files import atomic
 k, when, calls = int(sys.argv[3]), sys.argv[4], [0]
 real = os.replace
 def replace(a, b, *args, **kw):

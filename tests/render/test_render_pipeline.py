@@ -15,8 +15,9 @@ import pytest
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import compat, render, scene_setup  # noqa: E402
-from ssmc_addon.core import renderplan  # noqa: E402
-from ssmc_addon.core.spectral import BandSet  # noqa: E402
+from ssmc_addon.core.physics import geometry
+from ssmc_addon.core.render import renderplan  # noqa: E402
+from ssmc_addon.core.physics.spectral import BandSet  # noqa: E402
 
 
 def _diffuse_plane(size=20.0, code=5):
@@ -51,7 +52,7 @@ def test_render_pipeline_bands_and_geometry(zen, az):
     scene = bpy.context.scene
     ob = _diffuse_plane()
     sun_az, sun_el = 135.0, 50.0
-    to_sun = scene_setup.sun_vector(sun_az, sun_el)
+    to_sun = geometry.sun_vector(sun_az, sun_el)
     scene_setup.setup_world(scene)
     scene_setup.setup_sun(scene, to_sun)
     cfg = {"samples": 2, "seed": 0, "max_bounces": 0, "threads": 1, "shader_method": "svm"}
@@ -61,7 +62,7 @@ def test_render_pipeline_bands_and_geometry(zen, az):
     _c, info = scene_setup.setup_camera(scene, cam, scene_setup.terrain_bounds([ob]), (8, 6))
     bands = BandSet.gaussian([0.45, 0.55, 0.65, 0.85, 1.6], [0.05] * 5)
     J = np.array([1200.0, 1300.0, 1100.0, 900.0, 230.0])
-    job = render.BandJob(bands=bands, direct=J, sky=np.zeros(5), to_sun=to_sun, entries={}, settings={})
+    job = renderplan.BandJob(bands=bands, direct=J, sky=np.zeros(5), to_sun=to_sun, entries={}, settings={})
     r = render.render_bands(scene, job, update_pass=_test_update)
     assert r.radiance.shape == (6, 8, 5)
     assert len(r.passes) == 2                       # ceil(5 / 3)
@@ -69,8 +70,8 @@ def test_render_pipeline_bands_and_geometry(zen, az):
     np.testing.assert_allclose(r.radiance, np.broadcast_to(expect, r.radiance.shape), rtol=1e-5)
     assert np.all(r.alpha > 0.999)
     np.testing.assert_array_equal(r.code, 5.0)
-    from ssmc_addon.core.outputs import geometry_layers
-    v = scene_setup.view_vector(zen, az)
+    from ssmc_addon.core.files.outputs import geometry_layers
+    v = geometry.view_vector(zen, az)
     L = geometry_layers(r.normal, r.position, to_sun, to_view=v, valid=r.alpha > 0.5)
     # flat plane: i = 90 - sun elevation, e = view zenith, g from paper Eq. 1 with psi = az_sun - az_view
     np.testing.assert_allclose(L["geometry.incidence_deg"], 90.0 - sun_el, atol=1e-3)
@@ -86,7 +87,7 @@ def test_render_pipeline_setup_is_idempotent():
     ob = _diffuse_plane()
     for _ in range(2):
         scene_setup.setup_world(scene)
-        scene_setup.setup_sun(scene, scene_setup.sun_vector(10, 40))
+        scene_setup.setup_sun(scene, geometry.sun_vector(10, 40))
         scene_setup.setup_camera(scene, {"projection": "perspective", "view_zenith_deg": 20.0,
                                          "view_azimuth_deg": 0.0, "gsd_m": None, "altitude_m": None,
                                          "fov_deg": 30.0}, scene_setup.terrain_bounds([ob]), (10, 10))
@@ -108,7 +109,7 @@ def test_render_pipeline_progress_lines():
     import io
     scene = bpy.context.scene
     _diffuse_plane()
-    to_sun = scene_setup.sun_vector(180.0, 60.0)
+    to_sun = geometry.sun_vector(180.0, 60.0)
     scene_setup.setup_world(scene)
     scene_setup.setup_sun(scene, to_sun)
     scene_setup.setup_render(scene, {"samples": 1, "seed": 0, "max_bounces": 0, "threads": 1,
@@ -117,7 +118,7 @@ def test_render_pipeline_progress_lines():
                                      "gsd_m": 1.0, "altitude_m": None, "fov_deg": 30.0},
                              scene_setup.terrain_bounds([bpy.data.objects[0]]), (4, 4))
     bands = BandSet.gaussian([0.45, 0.55, 0.65, 0.85], [0.05] * 4)
-    job = render.BandJob(bands=bands, direct=np.full(4, 100.0), sky=np.zeros(4), to_sun=to_sun, entries={},
+    job = renderplan.BandJob(bands=bands, direct=np.full(4, 100.0), sky=np.zeros(4), to_sun=to_sun, entries={},
                          settings={})
     seen = []
     out = io.StringIO()
@@ -133,22 +134,22 @@ def test_band_job_carries_validated_shader_settings():
     job is made); the scene's job (job_for) builds one from the [render] section."""
     from types import SimpleNamespace
 
-    from ssmc_addon.core.shaderparams import ShaderSettings
+    from ssmc_addon.core.shading.shaderparams import ShaderSettings
     from ssmc_addon.errors import SSMCInputError
     bands = BandSet.gaussian([0.45, 0.55, 0.65], [0.05] * 3)
     kw = dict(bands=bands, direct=np.ones(3), sky=np.zeros(3), to_sun=np.array([0.0, 0.0, 1.0]), entries={})
-    assert render.BandJob(**kw).settings == ShaderSettings()
-    job = render.BandJob(**kw, settings={"method": "osl", "prune_tolerance": 0.01})
+    assert renderplan.BandJob(**kw).settings == ShaderSettings()
+    job = renderplan.BandJob(**kw, settings={"method": "osl", "prune_tolerance": 0.01})
     assert isinstance(job.settings, ShaderSettings)
     assert (job.settings.method, job.settings.prune_tol) == ("osl", 0.01)
     with pytest.raises(SSMCInputError) as exc:
-        render.BandJob(**kw, settings={"h_function": "hapke1999"})
+        renderplan.BandJob(**kw, settings={"h_function": "hapke1999"})
     assert exc.value.field == "h_function"
     cfg = {"render": {"shader_method": "lut", "h_function": "hapke2002", "prune_tolerance": 1e-3,
                       "lut_tolerance": 2e-3}, "sensor": {"temperature_k": 290.0}}
     il = SimpleNamespace(direct=np.ones(3), sky=np.array([0.0, 0.1, 0.0]))
-    job = render.job_for(cfg, bands, il, {}, (0.0, 0.0, 1.0))
-    # no [render] sky_view: the scene default (core.rendermethods.DEFAULT_SKY_VIEW "dem", what every
+    job = renderplan.job_for(cfg, bands, il, {}, (0.0, 0.0, 1.0))
+    # no [render] sky_view: the scene default (core.render.rendermethods.DEFAULT_SKY_VIEW "dem", what every
     # resolved scene carries), not the shader's "ao" (issue #26: one sky_view default)
     assert job.settings == ShaderSettings(method="lut", h_function="hapke2002", prune_tol=1e-3, lut_tol=2e-3,
                                           sky=True, sky_view="dem")

@@ -7,10 +7,10 @@ import pytest
 
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
-from ssmc_addon.blender.scene_setup import sun_vector  # noqa: E402
+from ssmc_addon.core.physics.geometry import sun_vector  # noqa: E402
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core import outputs  # noqa: E402
-from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.files import outputs  # noqa: E402
+from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
 
 EXAMPLE = SCENES_DIR / "example.toml"
 
@@ -76,12 +76,12 @@ def test_render_geometry_layers_on_tilted_plane(tmp_path):
 def test_render_thermal_preset_black_body(tmp_path):
     """Thermal preset on the library's black body (w = 0, so gamma = 1, H = 1 and emissivity 1) at
     300 K: the TIR10 channel is the Planck radiance at the band centre (the shader's thermal input),
-    core.hapke.evaluate's thermal term; float32 + shader maths bound the difference far below 0.2%.
+    core.physics.hapke.evaluate's thermal term; float32 + shader maths bound the difference far below 0.2%.
     Solar irradiance there is 0 (beyond ASTM G173), so the value is pure emission."""
-    from ssmc_addon.core.geometry import geometry_from_angles
-    from ssmc_addon.core.hapke import evaluate
-    from ssmc_addon.core.library import load_library
-    from ssmc_addon.core.sensor import preset_specs, to_bandset
+    from ssmc_addon.core.physics.geometry import geometry_from_angles
+    from ssmc_addon.core.physics.hapke import evaluate
+    from ssmc_addon.core.materials.library import load_library
+    from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
     scene = tmp_path / "thermal.toml"
     scene.write_text("[terrain]\ndefault_code = 904\n[sun]\nazimuth_deg = 135.0\nelevation_deg = 50.0\n"
                      "[sensor]\npreset = 'thermal'\ntemperature_k = 300.0\n"
@@ -99,7 +99,7 @@ def test_render_thermal_preset_black_body(tmp_path):
 
 def test_render_demo_scene_small(tmp_path):
     """The demo's real-DEM scene at 32 x 34 px: every layer finite on terrain, codes from the class
-    map legend, elevation layer within the DEM's range, sun from core.solar recorded."""
+    map legend, elevation layer within the DEM's range, sun from core.physics.solar recorded."""
     import json
     legend = json.loads((SCENES_DIR / "jacksboro" / "classes.json").read_text())
     codes = {c["code"] for c in legend["classes"]}
@@ -114,5 +114,5 @@ def test_render_demo_scene_small(tmp_path):
     for b in meta["bands"]:
         L = ch[f"radiance.{b['name']}"]
         assert np.all(np.isfinite(L)) and np.all(L[on] >= 0.0) and L[on].mean() > 0.0
-    assert meta["geometry"]["sun_from"].startswith("core.solar")
+    assert meta["geometry"]["sun_from"].startswith("core.physics.solar")
     assert len(meta["bands"]) == 10 and len(meta["render"]["passes"]) == 4

@@ -13,8 +13,8 @@ import sys
 import numpy as np
 import pytest
 
-from ssmc_addon.core.outputs import read_exr
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.files.outputs import read_exr
+from ssmc_addon.core.files.paths import ROOT_DIR
 from tests.scaleout_scene import make_scene, progress_runs, run_killing_one_worker
 
 import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
@@ -120,12 +120,12 @@ def test_killed_worker_every_tile_once_and_rerun_skips(runs):
 def test_mosaic_geotiff_is_tiled_compressed_georeferenced(runs):
     import tifffile
 
-    from ssmc_addon.core.rasters import read_geotiff
+    from ssmc_addon.core.terrain.rasters import read_geotiff
     path = runs["tiled"] / "radiance.tif"
     with tifffile.TiffFile(path) as tif:
         page = tif.pages[0]
         assert page.is_tiled and page.compression == tifffile.COMPRESSION.ADOBE_DEFLATE
-        data = page.asarray()                     # (bands, rows, cols): one plane per band (core.cog)
+        data = page.asarray()                     # (bands, rows, cols): one plane per band (core.files.cog)
     ch, _h, meta = read_exr(runs["tiled"] / "radiance.exr")
     for k, b in enumerate(meta["bands"]):
         np.testing.assert_array_equal(data[k], ch[f"radiance.{b['name']}"])
@@ -153,9 +153,9 @@ def test_mosaic_over_the_memory_limit_is_a_streamed_geotiff(runs, tmp_path):
     the same tiles equals the in-memory one (no overviews), published with render.json only."""
     import tifffile
 
-    from ssmc_addon.core import scaleout as S
-    from ssmc_addon.core.atomic import output_run
-    from ssmc_addon.core.scene import load_scene
+    from ssmc_addon.core.scale import scaleout as S
+    from ssmc_addon.core.files.atomic import output_run
+    from ssmc_addon.core.render.scene import load_scene
     sc = load_scene(runs["dir"] / "scene.toml")
     plan = S.plan_tiles(sc, (2, 2))
     out = tmp_path / "big"

@@ -25,8 +25,9 @@ import pytest
 
 import bpy
 from ssmc_addon.blender import materials, osl, shader_scenes as ss
-from ssmc_addon.core import geometry, hapke
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.shading import shaderparams
+from ssmc_addon.core.physics import geometry, hapke
+from ssmc_addon.core.physics.params import HapkeParams
 
 J = np.array([1.0, 2.0, 0.5])
 RTOL, ATOL = 5e-4, 1e-5 * J / math.pi
@@ -91,7 +92,7 @@ def render_group(g, geoms, variants, mats, to_sun, *, use_osl=False, off_diagona
             normals.append(n)
             facet_mats.append(mats[v])
             keys.append(((i, e, p), v))
-    col, strength = materials.sun_lamp_color_strength({"j": tuple(J)})
+    col, strength = shaderparams.sun_lamp_color_strength({"j": tuple(J)})
     scene = ss.build_facet_scene(np.array(normals), to_sun=to_sun, materials=facet_mats,
                                  sun_strength=strength, sun_color=col)
     if use_osl:

@@ -1,4 +1,4 @@
-"""Method "lut" (sensor-view table, core/shaderlut.py) rendered by Cycles == the physics core.
+"""Method "lut" (sensor-view table, core/shading/shaderlut.py) rendered by Cycles == the physics core.
 
 Same facet scene and geometry set as test_shader_accuracy.py (31 geometries, g = 0, 1.5 deg,
 e = 85 deg, psi = 180 deg; 7 materials), camera orthographic looking down, so the view direction
@@ -18,8 +18,8 @@ import pytest
 
 import bpy
 from ssmc_addon.blender import lut, materials, nodebuild, shader_scenes as ss
-from ssmc_addon.core import geometry, hapke
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import geometry, hapke
+from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.errors import SSMCInputError
 
 

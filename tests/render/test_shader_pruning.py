@@ -3,7 +3,7 @@ report says what was left out and why, and the pruned render differs from the fu
 the reported bound.
 
 The bound of each term is the largest radiance it adds in this scene's bands (J, B_lambda(T)) over
-the geometry grid i, e in 0-89 deg x psi 0-180 deg (core.shaderparams.term_bounds; thermal in
+the geometry grid i, e in 0-89 deg x psi 0-180 deg (core.shading.shaderparams.term_bounds; thermal in
 closed form). The render check: |I_full - I_pruned| <= sum of the pruned bounds + float32 rounding
 (2e-6 relative of the radiance: two renders of ~300 float32 operations each)."""
 import math
@@ -13,8 +13,8 @@ import pytest
 
 import bpy
 from ssmc_addon.blender import materials, shader_scenes as ss
-from ssmc_addon.core import shaderparams
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.shading import shaderparams
+from ssmc_addon.core.physics.params import HapkeParams
 
 # every prunable term present but tiny: opposition b0 = 1e-4, theta_bar = 0.05 deg, a very rough
 # specular lobe (normalised, s = 1e-3), thermal emission at reflective wavelengths and 300 K
@@ -70,7 +70,7 @@ def test_pruned_render_differs_from_full_by_less_than_reported_bound():
     assert {"opposition", "roughness", "specular", "thermal"} <= set(rep_full.terms)
     assert {x.term for x in rep.pruned if x.by_tolerance} == {"opposition", "roughness", "specular", "thermal"}
     assert rep.node_count < 0.6 * rep_full.node_count
-    col, strength = materials.sun_lamp_color_strength(BANDS)
+    col, strength = shaderparams.sun_lamp_color_strength(BANDS)
     out = []
     for m in (full, pruned):
         ss.clear_facet_scene()

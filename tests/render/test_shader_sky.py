@@ -1,5 +1,5 @@
 """Sky term: an unoccluded facet under a uniform sky of horizontal irradiance E_sky renders
-E_sky q(mu), q = r_hd(mu)/pi (core.hapke.hemispherical_directional_r; paper §4.2).
+E_sky q(mu), q = r_hd(mu)/pi (core.physics.hapke.hemispherical_directional_r; paper §4.2).
 
 What is exact and what is not (docs/shaders.md): for an unoccluded facet whose whole hemisphere is
 sky, I_sky = L_sky r_hd(mu) with L_sky = E_sky/pi exactly; the shader replaces r_hd/pi by a degree-6
@@ -15,8 +15,9 @@ import pytest
 
 import bpy
 from ssmc_addon.blender import materials, osl, shader_scenes as ss
-from ssmc_addon.core import hapke, shaderparams
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import hapke
+from ssmc_addon.core.shading import shaderparams
+from ssmc_addon.core.physics.params import HapkeParams
 
 
 @pytest.mark.parametrize("method", ["svm", "osl", "lut"])

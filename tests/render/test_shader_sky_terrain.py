@@ -3,7 +3,7 @@
 Scene: the demo (scenes/jacksboro.toml: the real DEM, SSMC 3, 4 and 11, 10 bands, nadir, sun ~40 deg
 high, sky on) at 32 x 34 px, 4 samples -> 2 x 2 point samples per pixel, rendered with the per-pass
 shaders (SVM, OSL, LUT) and `sky_view = "dem"` (the terrain's V_d per vertex). The core (the oracle)
-is core.bandkernel.band_radiance at every point sample of the deferred method's buffer render
+is core.render.bandkernel.band_radiance at every point sample of the deferred method's buffer render
 (blender.deferred.render_buffers: the same k x k points, seed and resolution), per term, with the
 sun visibility of that render and V_d of the same mesh grid interpolated bilinearly. So both shade
 the very same points (asserted: the positions agree) and every difference is the shading itself.
@@ -15,7 +15,7 @@ What may differ, per point sample and band (derived bounds, not tuned):
   group adds its measured table error (BuildReport.table_error, relative).
 - sky, E_sky q(mu) V_d: the shader's q is the degree-6 polynomial of shaderparams.sky_fit (its
   reported max |q_fit - q_64| on 201 nodes, q_64 = r_hd/pi by the 64 x 64 rule), the core's the
-  sky table (core.bandkernel.sky_table: <= SKY_TABLE_MAX_ERROR x max q of its own 32 x 32 rule,
+  sky table (core.render.bandkernel.sky_table: <= SKY_TABLE_MAX_ERROR x max q of its own 32 x 32 rule,
   whose difference to the 64 x 64 rule is evaluated here on 201 mu); V_d: the shader interpolates
   the per-vertex values over the triangle, the core bilinearly over the cell -- both convex
   combinations of the cell's four corner values, so they differ by at most the corners' range
@@ -37,11 +37,15 @@ import bpy
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import materials, render  # noqa: E402
+from ssmc_addon.core.render import renderplan
 from ssmc_addon.blender.deferred import point_sampling  # noqa: E402
-from ssmc_addon.core import bandkernel, deferred, hapke, shaderparams, skyview  # noqa: E402
-from ssmc_addon.core.params import HapkeParams  # noqa: E402
-from ssmc_addon.core.paths import SCENES_DIR  # noqa: E402
-from ssmc_addon.core.scene import load_scene  # noqa: E402
+from ssmc_addon.core.render import bandkernel, deferred  # noqa: E402
+from ssmc_addon.core.physics import hapke  # noqa: E402
+from ssmc_addon.core.shading import shaderparams  # noqa: E402
+from ssmc_addon.core.terrain import skyview  # noqa: E402
+from ssmc_addon.core.physics.params import HapkeParams  # noqa: E402
+from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
+from ssmc_addon.core.render.scene import load_scene  # noqa: E402
 from ssmc_addon.errors import SSMCInputError  # noqa: E402
 
 RTOL, ATOL_J = 5e-4, 1e-5            # test_shader_accuracy.py's derivation; ATOL in units of J/pi
@@ -99,11 +103,11 @@ def _setup(case, method):
     for sec, kv in extra.items():
         ov.setdefault(sec, {}).update(kv)
     sc = load_scene(SCENES_DIR / name, overrides=ov)
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
     ob, info = render.build(prep, bs)
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     assert job.settings.sky and np.all(np.asarray(job.sky) > 0) and bs.cycles.max_bounces == 0
     gsd = info.get("terrain_gsd_m")
     bdeferred.write_sky_view_attribute(ob, prep, gsd)
@@ -243,11 +247,11 @@ def test_emission_gate_follows_max_bounces(demo):
     # the render sets the scene's max_bounces on every SSMC material
     ov = {"camera": {"resolution": [8, 8]}, "render": {"samples": 1, "method": "passes", "max_bounces": 1}}
     sc = load_scene(demo, overrides=ov)
-    prep = render.prepare(sc)
+    prep = renderplan.prepare(sc)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bs = bpy.context.scene
     render.build(prep, bs)
-    job = render.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
     render.update_materials_for_pass(bs, job, [0, 1, 2])
     mats = render.ssmc_materials(bs)
     assert mats and all(mm.node_tree.nodes[materials.NODE_EMISSION_GATE].inputs[1].default_value == 1.5

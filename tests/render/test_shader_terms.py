@@ -8,8 +8,9 @@ import pytest
 
 import bpy
 from ssmc_addon.blender import compat, materials, osl, shader_scenes as ss
-from ssmc_addon.core import geometry, hapke, shaderparams
-from ssmc_addon.core.params import HapkeParams
+from ssmc_addon.core.physics import geometry, hapke
+from ssmc_addon.core.shading import shaderparams
+from ssmc_addon.core.physics.params import HapkeParams
 
 
 def _random_normals(k, to_sun, seed=3, min_mu=0.15):
@@ -46,7 +47,7 @@ def test_emission_closure_strength_one_renders_its_colour_as_radiance():
 
 @pytest.mark.parametrize("method", ["svm", "osl"])
 def test_thermal_term_renders_core_radiance(method):
-    """10-12 um at 320 K with no sun: the render is gamma H(mu) B_lambda(T) (core.hapke.thermal_radiance).
+    """10-12 um at 320 K with no sun: the render is gamma H(mu) B_lambda(T) (core.physics.hapke.thermal_radiance).
     Tolerance 5e-5 relative: float32 + exact-H polynomial (5e-6); no Monte-Carlo noise (emission only:
     the term is wired alone, so light that tilted facets exchange with their neighbours, which
     Cycles adds to the diffuse closure, does not enter)."""

@@ -1,7 +1,7 @@
 """Issue #30 item 4: a tiled render with [sensor.noise] on (PSF, shot and read noise) equals the
 untiled render bit for bit, one Dask worker killed mid-tile: every draw is keyed by the pixel's
-global coordinates (core.noise.pixel_words) and each tile renders the PSF's halo (16 px here) and
-keeps its own pixels (core.scaleout.psf_halo_px). Before, the refusal read "sensor noise cannot be
+global coordinates (core.sensing.noise.pixel_words) and each tile renders the PSF's halo (16 px here) and
+keeps its own pixels (core.scale.scaleout.psf_halo_px). Before, the refusal read "sensor noise cannot be
 rendered with --tiles yet" (and the mosaic had differed in 98 % of pixels). Both renders by the
 Cycles deferred method (method "auto" would render the untiled image by the raster method)."""
 import json
@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pytest
 
-from ssmc_addon.core.outputs import read_exr
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.files.outputs import read_exr
+from ssmc_addon.core.files.paths import ROOT_DIR
 from tests.scaleout_scene import make_scene, progress_runs, run_killing_one_worker
 
 import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)

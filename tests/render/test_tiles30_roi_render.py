@@ -13,8 +13,8 @@ import sys
 import numpy as np
 import pytest
 
-from ssmc_addon.core.outputs import read_exr
-from ssmc_addon.core.paths import ROOT_DIR
+from ssmc_addon.core.files.outputs import read_exr
+from ssmc_addon.core.files.paths import ROOT_DIR
 from tests.scaleout_scene import make_scene, split_dem
 
 import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
@@ -55,7 +55,7 @@ def test_roi_of_a_tile_folder_untiled_and_tiled_equal_the_whole_render(tmp_path)
     assert tmeta["tiled"]["plan"]["image_px"] == [48, 48] and tmeta["tiled"]["plan"]["grid"] == [2, 2]
     _same(crop, tiled)
     # the mosaic GeoTIFF's georeference: the ROI's first sample centre
-    from ssmc_addon.core.rasters import read_geotiff
+    from ssmc_addon.core.terrain.rasters import read_geotiff
     _raw, g = read_geotiff(tmp_path / "roi-tiled" / "radiance.tif")
     assert g["x0"] == pytest.approx(500016.5, abs=1e-6) and g["y0"] == pytest.approx(3999979.5, abs=1e-6)
     rec = json.loads((tmp_path / "roi-tiled" / "render.json").read_text())

@@ -1,0 +1,712 @@
+"""Library entries learned from an image's own training areas (issue #28 item 5; bpy-free).
+
+A class's pixels lie on slopes of many aspects, so together they sample many incidence /
+emission / azimuth geometries of one material under one sun: the multi-geometry fit of
+`core.fit.fitting` (w per band and the shared shape parameters, with its 1-sigma uncertainties,
+correlations and identifiability diagnostics) applies to them as it does to a goniometer's.
+
+Per sunlit training pixel p (sun visibility 1, cos i > 0) of a classifier Image (core.classification.classify):
+the at-sensor radiance y = T [J r(i, e, psi) + E_sky q(mu) V_d] + L_path (core.classification.classify's forward
+model) gives the observed reflectance factor
+
+    REFF_p = pi [ (y_p - L_path) / T - E_sky q(mu_p) V_d,p ] / (J cos i_p)     (unitless),
+
+with q(mu) = r_hd(mu)/pi the sky factor of the material being fitted (core.render.bandkernel.sky_table):
+on the first pass the class's Lambertian reflectance rho/pi (rho the class median of
+pi (y - L_path) / T / (J cos i + E_sky V_d)), then the fitted parameters' own q, refitted
+(SKY_PASSES passes in all).
+
+The pixels are pooled into geometry bins (BIN_DEG in i, e, psi; each bin at its pixels' mean
+geometry, with their mean REFF and a 1-sigma of s_b / sqrt(n): s_b the pooled within-bin
+standard deviation of the class in band b, which holds the natural pixel-to-pixel variability
+of the material as well as the sensor noise): the least-squares misfit over bins equals the one
+over pixels up to the model's curvature within a bin (second order in the bin width: each bin
+sits at its pixels' mean geometry, so the error is ~ curvature x width^2 / 12, ~1e-4 relative for
+2 deg), and the fit costs per bin, not per pixel (a 50,000-pixel class is under a thousand bins:
+benchmarks/bench_imagery.py; 1 x 1 x 5 deg bins gave the same parameters within their 1-sigma
+at 3.7x the bins and 16x the time on the steep synthetic class).
+
+What one image cannot constrain: a nadir-looking sensor sees every pixel at the same phase angle
+g (the angle between the directions to the sun and to the sensor does not depend on the slope),
+so the opposition surge B(g) and the phase function p(g) are one constant factor per band there,
+inseparable from w: the default settings (IMAGE_FIT_SETTINGS) hold b0 = 0 (no opposition term)
+and fit w per band, the phase asymmetry xi and the roughness theta_bar; the fit's diagnostics say
+what the class's geometries do not constrain.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...errors import SSMCInputError
+
+#: geometry bins (deg) in incidence, emission and relative azimuth
+BIN_DEG = (2.0, 2.0, 10.0)
+#: sky-factor passes: Lambertian q first, then the fitted parameters' own q
+SKY_PASSES = 2
+#: the fewest sunlit pixels a class may be fitted from (fewer are refused naming the class)
+MIN_CLASS_PIXELS = 200
+#: the fewest distinct geometry bins (the shape parameters need geometries, not only pixels)
+MIN_CLASS_BINS = 20
+#: default fit settings for image classes (module doc): roughness and xi fitted, b0 = 0
+IMAGE_FIT_SETTINGS = dict(fit_theta_bar=True, b0="shared", fixed=(("b0", 0.0), ("h", 0.1)), n_starts=3,
+                          seed=0, outliers="flag")
+
+
+@dataclass
+class ClassFit:
+    """One class's fit: the core.fit.fitting result, the HapkeParams over the image's bands, the
+    pixel and bin counts, the sky factor used, the time taken (s)."""
+    name: str
+    result: object
+    params: object
+    n_pixels: int
+    n_bins: int
+    sky_q: np.ndarray | None
+    elapsed_s: float
+    passes: list = field(default_factory=list)
+    spread: np.ndarray | None = None      # (nb, nb) covariance of REFF about the model (module doc)
+    area_m2: float | None = None
+
+
+def _flat(a):
+    return np.asarray(a).reshape(-1)
+
+
+def sunlit(img, idx) -> np.ndarray:
+    """The pixels of `idx` (flat indices) that see the sun directly (visibility 1, cos i > 0,
+    emission below 90 deg, valid)."""
+    idx = np.asarray(idx, np.int64)
+    i = _flat(img.incidence_deg)[idx]
+    e = _flat(img.emission_deg)[idx]
+    ok = _flat(img.valid)[idx] & (_flat(img.sun_visibility)[idx] >= 1.0) & (i < 89.0) & (e < 89.0)
+    return idx[ok]
+
+
+def lambert_rho(img, idx) -> np.ndarray:
+    """(n, nb) Lambertian reflectance pi (y - L_path) / T / (J cos i vis + E_sky V_d) at `idx`."""
+    y = img.radiance.reshape(-1, len(img.bands))[idx].astype(np.float64)
+    mu0 = np.cos(np.radians(_flat(img.incidence_deg)[idx].astype(np.float64)))
+    vis = _flat(img.sun_visibility)[idx].astype(np.float64)
+    vd = _flat(img.sky_view)[idx].astype(np.float64)
+    ground = (y - img.path_radiance) / img.transmittance
+    return math.pi * ground / (img.direct * (mu0 * vis)[:, None] + img.sky * vd[:, None])
+
+
+def observed_reff(img, idx, q) -> np.ndarray:
+    """(n, nb) observed REFF at the sunlit pixels `idx` (module doc); q: (nb,) or (n, nb) sky factor."""
+    y = img.radiance.reshape(-1, len(img.bands))[idx].astype(np.float64)
+    mu0 = np.cos(np.radians(_flat(img.incidence_deg)[idx].astype(np.float64)))
+    vd = _flat(img.sky_view)[idx].astype(np.float64)
+    ground = (y - img.path_radiance) / img.transmittance - img.sky * np.asarray(q) * vd[:, None]
+    return math.pi * ground / (img.direct * mu0[:, None])
+
+
+def bin_geometries(i, e, psi, values, bin_deg=BIN_DEG):
+    """Pool per-pixel values (n, nb) into (i, e, psi) bins of `bin_deg`: (mean i, mean e, mean
+    psi, mean values (m, nb), 1-sigma (m, nb) = s / sqrt(count), counts (m,), s (nb,)): s the
+    pooled within-bin standard deviation (bins with >= 2 pixels); a single-bin class takes the
+    class's own standard deviation."""
+    i, e, psi = (np.asarray(a, np.float64) for a in (i, e, psi))
+    v = np.asarray(values, np.float64)
+    key = np.stack([np.floor(i / bin_deg[0]), np.floor(e / bin_deg[1]), np.floor(psi / bin_deg[2])], -1)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    m = counts.size
+
+    def mean(a):
+        return np.bincount(inv, weights=a, minlength=m) / counts
+    mi, me, mp = mean(i), mean(e), mean(psi)
+    mv = np.stack([mean(v[:, b]) for b in range(v.shape[1])], -1)
+    dev2 = (v - mv[inv]) ** 2
+    dof = counts.sum() - m
+    if dof > 0:
+        s = np.sqrt(np.sum(dev2, axis=0) / dof)
+    else:
+        s = np.std(v, axis=0, ddof=0)
+    s = np.maximum(s, 1e-6 * np.maximum(np.abs(mv).max(axis=0), 1e-12))
+    return mi, me, mp, mv, s[None, :] / np.sqrt(counts)[:, None], counts, s
+
+
+def pooled_covariance(values, bin_index, n_bins):
+    """(nb, nb) pooled within-bin covariance of per-pixel values (n, nb) about their bin means."""
+    v = np.asarray(values, np.float64)
+    counts = np.bincount(bin_index, minlength=n_bins)
+    mv = np.stack([np.bincount(bin_index, weights=v[:, b], minlength=n_bins) for b in range(v.shape[1])], -1)
+    mv /= np.maximum(counts, 1)[:, None]
+    d = v - mv[bin_index]
+    dof = max(1, v.shape[0] - int(np.sum(counts > 0)))
+    return d.T @ d / dof
+
+
+#: the spread is a trimmed covariance: pixels beyond this chi-square quantile (nb degrees of freedom)
+#: of their Mahalanobis distance are left out, SPREAD_TRIM_ITERATIONS times, then the consistency
+#: factor of a Gaussian truncated there restores the variance (training areas hold mixed pixels)
+SPREAD_TRIM_P = 0.01
+SPREAD_TRIM_ITERATIONS = 3
+
+
+def robust_covariance(d, trim_p=SPREAD_TRIM_P, iterations=SPREAD_TRIM_ITERATIONS) -> np.ndarray:
+    """(nb, nb) covariance of the residuals d (n, nb) about zero (the model), trimmed: iteratively
+    leave out the residuals whose squared Mahalanobis distance exceeds q = chi2_nb quantile at
+    1 - trim_p, and scale by (1 - trim_p) / P(chi2_{nb+2} <= q), the variance a Gaussian keeps
+    inside that ellipsoid (the consistency factor of a trimmed covariance)."""
+    from scipy.stats import chi2
+    d = np.asarray(d, np.float64)
+    nb = d.shape[1]
+    cov = d.T @ d / max(1, d.shape[0] - 1)
+    q = chi2.isf(trim_p, nb)
+    factor = (1.0 - trim_p) / chi2.cdf(q, nb + 2)
+    for _ in range(int(iterations)):
+        try:
+            m2 = np.einsum("ij,jk,ik->i", d, np.linalg.inv(cov), d)
+        except np.linalg.LinAlgError:
+            break
+        keep = m2 <= q
+        if keep.sum() <= nb + 1:
+            break
+        k = d[keep]
+        cov = factor * (k.T @ k) / max(1, k.shape[0] - 1)
+    return cov
+
+
+def bin_index(i, e, psi, bin_deg=BIN_DEG):
+    """(index (n,), n_bins): each pixel's (i, e, psi) bin (bin_geometries' bins, same order)."""
+    key = np.stack([np.floor(np.asarray(i) / bin_deg[0]), np.floor(np.asarray(e) / bin_deg[1]),
+                    np.floor(np.asarray(psi) / bin_deg[2])], -1)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    return inv, int(inv.max()) + 1 if inv.size else 0
+
+
+def _sky_q(img, params, mu):
+    """(n, nb) sky factor q(mu) of `params` (core.render.bandkernel.sky_table, the classifier's quadrature)."""
+    from ..render.bandkernel import sky_table
+    from ..render.deferred import SKY_QUADRATURE
+    return sky_table(params, img.h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE)(mu)
+
+
+def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=SKY_PASSES,
+              min_pixels=MIN_CLASS_PIXELS, progress=None) -> ClassFit:
+    """Fit w per band and the shape parameters of one class to its training pixels `idx` (flat
+    indices into `img`; the sunlit ones are used, module doc). settings: core.fit.fitting.FitSettings
+    (default IMAGE_FIT_SETTINGS with the image's H function). Too few sunlit pixels or geometry
+    bins: SSMCInputError naming the class."""
+    from . import fitting
+    from . import fit_model
+    from .measurements import from_arrays
+    t0 = time.perf_counter()
+    if settings is None:
+        settings = fit_model.FitSettings(h_function=img.h_function, **IMAGE_FIT_SETTINGS)
+    lit = sunlit(img, idx)
+    if lit.size < min_pixels:
+        raise SSMCInputError(f"class {name!r} has {lit.size} sunlit training pixels ({np.asarray(idx).size} in "
+                             f"all): at least {min_pixels} are needed to fit it", entry=name, field="training areas")
+    i = _flat(img.incidence_deg)[lit].astype(np.float64)
+    e = _flat(img.emission_deg)[lit].astype(np.float64)
+    psi = _flat(img.azimuth_deg)[lit].astype(np.float64)
+    names = tuple(img.bands.names)
+    rho = lambert_rho(img, lit)
+    q = np.median(rho, axis=0) / math.pi                 # first pass: Lambertian sky factor
+    res, params, log, nbins = None, None, [], 0
+    for k in range(max(1, int(passes))):
+        reff = observed_reff(img, lit, q)
+        ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
+        mi, me, mp, mv, sig, counts, s = bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
+        nbins = counts.size
+        if nbins < MIN_CLASS_BINS:
+            raise SSMCInputError(f"class {name!r}: its {lit.size} sunlit pixels span only {nbins} geometry bins "
+                                 f"({bin_deg[0]:g} x {bin_deg[1]:g} x {bin_deg[2]:g} deg in i, e, psi): at least "
+                                 f"{MIN_CLASS_BINS} are needed for the shape parameters (a flat area has one "
+                                 "geometry)", entry=name, field="training areas")
+        meas = from_arrays(mi, me, mp, mv, bands=names, wavelength_um=[float("nan")] * len(names), sigma=sig,
+                           source=f"{img.source or 'image'} class {name}")
+        res = fitting.fit(meas, settings)
+        params = _params_of(res)
+        log.append({"pass": k + 1, "sky_q": "lambertian class median" if k == 0 else "fitted parameters",
+                    "rmse_reff": float(res.rmse), "chi2_reduced": float(res.chi2_reduced), "bins": int(nbins),
+                    "within_bin_sd_reff": s.tolist()})
+        if progress is not None:
+            progress((k + 1) / max(1, passes), f"class {name}: pass {k + 1}, RMSE {res.rmse:.4g} REFF")
+        if np.any(img.sky > 0):
+            q = _sky_q(img, params, np.cos(np.radians(e)))
+        else:
+            break
+    # the class's spread: covariance of its pixels' REFF about the fitted model at their own geometry
+    from ..physics.geometry import geometry_from_angles
+    from ..physics.hapke import evaluate
+    model = np.asarray(evaluate(params, geometry_from_angles(i[ok], e[ok], psi[ok]), h_function=img.h_function,
+                                quantity="reff").total).reshape(-1, len(names))
+    spread = robust_covariance(reff[ok] - model)
+    return ClassFit(name=name, result=res, params=params, n_pixels=int(lit.size), n_bins=int(nbins),
+                    sky_q=np.asarray(q), elapsed_s=time.perf_counter() - t0, passes=log, spread=spread)
+
+
+def _params_of(res):
+    """HapkeParams of a core.fit.fitting result (its own model's conversion)."""
+    from ..physics.params import HapkeParams
+    d = res.hapke_dict()
+    kw = dict(w=np.asarray(d["w"], float), h=float(d["h"]), phase=d["phase"], theta_bar_deg=float(d["theta_bar_deg"]))
+    if d["b0"] is not None:
+        kw["b0"] = np.broadcast_to(np.asarray(d["b0"], float), kw["w"].shape).copy()
+    from ..physics import paramspec
+    for n in paramspec.phase_params(d["phase"]):
+        kw[n] = float(d[n])
+    if d.get("n") is not None:
+        kw["n"], kw["s"] = float(d["n"]), float(d["s"])
+    return HapkeParams(**kw)
+
+
+# --- training areas ------------------------------------------------------------------------------
+
+#: a GeoJSON file of training areas is a few polygons: anything larger is not one
+MAX_GEOJSON_BYTES = 16 << 20
+#: the feature property that names a polygon's class (first found)
+CLASS_PROPERTIES = ("class", "name", "label")
+#: RFC 7946: a GeoJSON without a "crs" member is WGS 84 longitude / latitude
+GEOJSON_DEFAULT_CRS = "EPSG:4326"
+
+
+@dataclass
+class TrainingAreas:
+    """Training pixels on the DEM grid: {class name: flat indices}, where they came from, notes."""
+    classes: dict
+    source: str
+    kind: str                      # "geojson" | "class-raster" | "thresholds"
+    notes: list = field(default_factory=list)
+    areas_m2: dict = field(default_factory=dict)
+    crs: str | None = None
+
+
+def _ring_inside(px, py, ring):
+    """Even-odd crossing test of points (px, py) against one closed ring (m, 2)."""
+    x, y = ring[:, 0], ring[:, 1]
+    inside = np.zeros(px.shape, bool)
+    x2, y2 = np.roll(x, -1), np.roll(y, -1)
+    for k in range(ring.shape[0]):
+        xa, ya, xb, yb = x[k], y[k], x2[k], y2[k]
+        if ya == yb:
+            continue
+        cross = (ya > py) != (yb > py)
+        xi = xa + (py - ya) * (xb - xa) / (yb - ya)
+        inside ^= cross & (px < xi)
+    return inside
+
+
+def _polygons(geom, *, file, where):
+    """A GeoJSON geometry -> list of polygons (each a list of rings, (m, 2) arrays)."""
+    from ..classification import classify_inputs as V
+    V.obj(geom, file=file, field=where)
+    t = geom.get("type")
+    if t not in ("Polygon", "MultiPolygon"):
+        raise SSMCInputError(f"geometry type {t!r}: training areas must be Polygon or MultiPolygon (a point or "
+                             "line covers no pixels)", file=file, field=f"{where}.type")
+    coords = V.array(V.need(geom, "coordinates", file=file, where=f"{where}."), file=file, field=f"{where}.coordinates")
+    polys = [coords] if t == "Polygon" else coords
+    out = []
+    for k, poly in enumerate(polys):
+        fld = f"{where}.coordinates" + (f"[{k}]" if t == "MultiPolygon" else "")
+        V.array(poly, file=file, field=fld)
+        rings = []
+        for r, ring in enumerate(poly):
+            try:
+                a = np.asarray(ring, dtype=np.float64)
+            except (TypeError, ValueError):
+                a = None
+            if a is None or a.ndim != 2 or a.shape[1] < 2 or a.shape[0] < 4 or not np.all(np.isfinite(a)):
+                raise SSMCInputError("a ring must be a list of >= 4 finite [x, y] positions (closed)", file=file,
+                                     field=f"{fld}[{r}]")
+            rings.append(a[:, :2])
+        if not rings:
+            raise SSMCInputError("a polygon needs an outer ring", file=file, field=fld)
+        out.append(rings)
+    return out
+
+
+def _geojson_crs(doc, *, file):
+    crs = doc.get("crs")
+    if crs is None:
+        return GEOJSON_DEFAULT_CRS
+    from ..classification import classify_inputs as V
+    V.obj(crs, file=file, field="crs")
+    props = V.obj(crs.get("properties") or {}, file=file, field="crs.properties")
+    name = V.string(V.need(props, "name", file=file, where="crs.properties."), file=file, field="crs.properties.name")
+    m = __import__("re").match(r"^urn:ogc:def:crs:(EPSG|OGC)::?([A-Za-z0-9.]+)$", name)
+    if m:
+        name = "EPSG:4326" if m.group(2) in ("CRS84", "1.3:CRS84") else f"EPSG:{m.group(2)}"
+    return name
+
+
+def read_training_geojson(path, dem, *, class_property=None) -> TrainingAreas:
+    """Training polygons (GeoJSON FeatureCollection, parsed) -> pixels of the DEM grid whose cell
+    centre lies inside (even-odd rule: holes excluded). Class of a feature: its property
+    `class_property` (default the first of CLASS_PROPERTIES). CRS: the file's legacy "crs" member
+    or WGS 84 lon/lat (RFC 7946), reprojected to the DEM's CRS through pyproj. Refused (naming the
+    file and the feature): not a FeatureCollection, a geometry that is not a polygon, a feature
+    without a class, a CRS PROJ cannot read, a feature that covers no DEM cell with elevation
+    (outside the image)."""
+    from pathlib import Path
+
+    from ..classification import classify_inputs as V
+    from ..terrain.georef import crs_transformer, parse_crs, transform_xy
+    from ..files.textread import parse_json, read_text
+    path = Path(path)
+    text = read_text(path, field="--training", what="training areas (GeoJSON)", max_bytes=MAX_GEOJSON_BYTES)
+    doc = parse_json(text, file=path)
+    V.obj(doc, file=path, field="")
+    if doc.get("type") != "FeatureCollection":
+        raise SSMCInputError(f"type {doc.get('type')!r}: expected a GeoJSON FeatureCollection", file=path, field="type")
+    feats = V.array(V.need(doc, "features", file=path), file=path, field="features")
+    if not feats:
+        raise SSMCInputError("no features", file=path, field="features")
+    crs_name = _geojson_crs(doc, file=path)
+    src = parse_crs(crs_name, file=path, field="crs")
+    dst = parse_crs(dem.georef.get("crs_wkt") or dem.crs, file=dem.source, field="crs")
+    tr = None
+    notes = []
+    if src is not None and dst is not None and not src.equals(dst):
+        tr = crs_transformer(src, dst)
+        notes.append(f"training polygons in {crs_name} reprojected to the DEM's {dem.crs} through PROJ")
+    x0, y0 = dem.georef["first_centre_src"]
+    sx, sy = dem.georef["pixel_size_src"]
+    ny, nx = dem.shape
+    classes: dict = {}
+    areas: dict = {}
+    for k, f in enumerate(feats):
+        where = f"features[{k}]"
+        V.obj(f, file=path, field=where)
+        props = V.obj(f.get("properties") or {}, file=path, field=f"{where}.properties")
+        keys = (class_property,) if class_property else CLASS_PROPERTIES
+        name = next((props[c] for c in keys if c in props), None)
+        if not isinstance(name, (str, int)) or isinstance(name, bool) or str(name).strip() == "":
+            raise SSMCInputError(f"no class: give the property {' or '.join(keys)} (a string)", file=path,
+                                 field=f"{where}.properties")
+        name = str(name)
+        polys = _polygons(V.need(f, "geometry", file=path, where=f"{where}."), file=path, where=f"{where}.geometry")
+        mask = np.zeros((ny, nx), bool)
+        for rings in polys:
+            rr = []
+            for ring in rings:
+                if tr is not None:
+                    X, Y = transform_xy(tr, ring[:, 0], ring[:, 1])
+                    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Y))):
+                        raise SSMCInputError(f"PROJ cannot transform this polygon from {crs_name} to {dem.crs}",
+                                             file=path, field=f"{where}.geometry")
+                    ring = np.stack([X, Y], -1)
+                rr.append(np.stack([(ring[:, 0] - x0) / sx, (y0 - ring[:, 1]) / sy], -1))   # (col, row)
+            c0 = max(0, int(np.floor(min(r[:, 0].min() for r in rr))))
+            c1 = min(nx, int(np.ceil(max(r[:, 0].max() for r in rr))) + 1)
+            r0 = max(0, int(np.floor(min(r[:, 1].min() for r in rr))))
+            r1 = min(ny, int(np.ceil(max(r[:, 1].max() for r in rr))) + 1)
+            if c0 >= c1 or r0 >= r1:
+                continue
+            C_, R_ = np.meshgrid(np.arange(c0, c1, dtype=np.float64), np.arange(r0, r1, dtype=np.float64))
+            ins = np.zeros(C_.shape, bool)
+            for ring in rr:
+                ins ^= _ring_inside(C_, R_, ring)
+            mask[r0:r1, c0:c1] |= ins
+        mask &= dem.valid
+        if not mask.any():
+            raise SSMCInputError(f"class {name!r}: the polygon covers no DEM cell with elevation (outside the image "
+                                 f"{nx} x {ny} px, or in another CRS than {crs_name}?)", file=path,
+                                 field=f"{where}.geometry")
+        classes[name] = np.union1d(classes.get(name, np.zeros(0, np.int64)), np.flatnonzero(mask))
+        areas[name] = areas.get(name, 0.0) + float(mask.sum()) * abs(float(dem.pixel_size_m[0] * dem.pixel_size_m[1]))
+    return TrainingAreas(classes=classes, source=str(path), kind="geojson", notes=notes, areas_m2=areas, crs=crs_name)
+
+
+def read_training_raster(path, dem, *, names=None) -> TrainingAreas:
+    """Training classes as a raster of positive integers on the DEM grid (0 or nodata:
+    unlabelled; core.terrain.rasters readers): it must be on the DEM's grid exactly (same CRS, shape,
+    first cell centre and pixel size: a training raster is drawn on the image; one on another grid
+    is refused naming the file and what differs, never resampled). names: {value: class name}."""
+    from pathlib import Path
+
+    from ..terrain.rasters import read_geotiff
+    from ..files.textread import check_regular_file
+    path = Path(path)
+    check_regular_file(path, field="--training", what="training class raster")
+    arr, g = read_geotiff(path)
+    ny, nx = dem.shape
+    if tuple(arr.shape) != (ny, nx):
+        raise SSMCInputError(f"{arr.shape[1]} x {arr.shape[0]} px, the DEM is {nx} x {ny}: a training raster must be "
+                             "on the DEM grid", file=path, field="shape")
+    from ..terrain.georef import parse_crs
+    a = parse_crs((g.get("extra") or {}).get("crs_wkt") or g.get("crs"), file=path, field="crs") \
+        if g.get("crs") not in (None, "LOCAL") else None
+    b = parse_crs(dem.georef.get("crs_wkt") or dem.crs, file=dem.source, field="crs") if dem.crs not in (None, "LOCAL") \
+        else None
+    if (a is None) != (b is None) or (a is not None and not a.equals(b)):
+        raise SSMCInputError(f"CRS {g.get('crs')} is not the DEM's {dem.crs}: a training raster must be on the DEM grid",
+                             file=path, field="crs")
+    fx, fy = dem.georef["first_centre_src"]
+    psx, psy = dem.georef["pixel_size_src"]
+    tol = 1e-6 * max(abs(psx), abs(psy))
+    if abs(g["x0"] - fx) > tol or abs(g["y0"] - fy) > tol:
+        raise SSMCInputError(f"first cell centre ({g['x0']:.3f}, {g['y0']:.3f}) is not the DEM's ({fx:.3f}, {fy:.3f}) "
+                             f"(off by {g['x0'] - fx:+.3f}, {g['y0'] - fy:+.3f} CRS units): a training raster must be "
+                             "on the DEM grid", file=path, field="ModelTiepointTag")
+    if abs(abs(g["sx"]) - abs(psx)) > tol or abs(abs(g["sy"]) - abs(psy)) > tol:
+        raise SSMCInputError(f"pixel size {abs(g['sx']):g} x {abs(g['sy']):g}, the DEM's {psx:g} x {psy:g}: a training "
+                             "raster must be on the DEM grid", file=path, field="ModelPixelScaleTag")
+    v = np.asarray(arr)
+    if not np.issubdtype(v.dtype, np.integer):
+        if not np.all(np.isnan(v) | (v == np.round(v))):
+            raise SSMCInputError("class values must be integers", file=path, field="image")
+        v = np.nan_to_num(v, nan=0.0)
+    v = v.astype(np.int64)
+    if g.get("nodata") is not None and math.isfinite(g["nodata"]):
+        v = np.where(v == int(g["nodata"]), 0, v)
+    if np.any(v < 0):
+        raise SSMCInputError(f"negative class value {int(v.min())}: classes are positive integers (0 = unlabelled)",
+                             file=path, field="image")
+    v = np.where(dem.valid, v, 0).reshape(-1)
+    classes, areas = {}, {}
+    px = abs(float(dem.pixel_size_m[0] * dem.pixel_size_m[1]))
+    for c in np.unique(v[v > 0]):
+        nm = str((names or {}).get(int(c), f"class_{int(c)}"))
+        classes[nm] = np.flatnonzero(v == c)
+        areas[nm] = classes[nm].size * px
+    if not classes:
+        raise SSMCInputError("no labelled pixel (every value 0 or nodata)", file=path, field="image")
+    return TrainingAreas(classes=classes, source=str(path), kind="class-raster", areas_m2=areas, crs=dem.crs)
+
+
+# --- default strata: stated thresholds ---------------------------------------------------------------
+
+#: the default training strata when none are given (Lambertian terrain-aware reflectance
+#: rho = pi (y - L_path) / T / (J cos i vis + E_sky V_d) of the red and near-infrared bands):
+#: name -> (class of the library entry, rule)
+STRATA = {
+    "forest": ("vegetation", "NDVI > 0.80"),
+    "pasture": ("vegetation", "0.50 < NDVI <= 0.75"),
+    "bare": ("soil", "NDVI <= 0.30 and rho_red > 0.08"),
+    "water": ("water", "NDVI <= 0.30 and rho_nir < 0.05"),
+}
+RED_UM = (0.62, 0.70)
+NIR_UM = (0.76, 0.90)
+
+
+def band_index(img, lo_hi, role):
+    """Index of the image's band whose centre lies in lo_hi (um); SSMCInputError naming the role."""
+    for k, b in enumerate(img.bands):
+        if lo_hi[0] <= b.center_um <= lo_hi[1]:
+            return k
+    raise SSMCInputError(f"no {role} band (centre {lo_hi[0]}-{lo_hi[1]} um) among "
+                         f"{', '.join(f'{b.name} {b.center_um:g} um' for b in img.bands)}: the default strata need "
+                         "red and near-infrared; give training areas", field="--training")
+
+
+def ndvi(img) -> np.ndarray:
+    """(ny, nx) NDVI of the Lambertian terrain-aware reflectance (STRATA's rho), NaN off valid."""
+    red, nir = band_index(img, RED_UM, "red"), band_index(img, NIR_UM, "near-infrared")
+    rho = lambert_rho(img, np.arange(img.valid.size)).reshape(img.shape + (len(img.bands),))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v = (rho[..., nir] - rho[..., red]) / (rho[..., nir] + rho[..., red])
+    return np.where(img.valid, v, np.nan), rho[..., red], rho[..., nir]
+
+
+def _pixel_area_m2(img) -> float:
+    """Cell area (m^2) of the image's grid from its positions (0 where unknown)."""
+    if img.position is None or min(img.shape) < 2:
+        return 0.0
+    p = np.asarray(img.position, np.float64)
+    return float(abs(p[0, 1, 0] - p[0, 0, 0]) * abs(p[1, 0, 1] - p[0, 0, 1]))
+
+
+def threshold_strata(img, names=None) -> TrainingAreas:
+    """STRATA (or the subset `names`) as training areas: every valid pixel matching the rule."""
+    v, red, nir = ndvi(img)
+    rules = {"forest": v > 0.80, "pasture": (v > 0.50) & (v <= 0.75), "bare": (v <= 0.30) & (red > 0.08),
+             "water": (v <= 0.30) & (nir < 0.05)}
+    classes, areas = {}, {}
+    px = _pixel_area_m2(img)
+    for n in (names or STRATA):
+        m = rules[n] & img.valid
+        if m.any():
+            classes[n] = np.flatnonzero(m)
+            areas[n] = classes[n].size * px
+    return TrainingAreas(classes=classes, source="thresholds: " + "; ".join(f"{n}: {STRATA[n][1]}" for n in classes),
+                         kind="thresholds", areas_m2=areas,
+                         notes=["no training areas given: the classes are the default strata (core.fit.imagefit.STRATA, "
+                                "NDVI of the terrain-aware Lambertian reflectance)"])
+
+
+# --- learned entries ----------------------------------------------------------------------------------
+
+#: codes of the entries learned from an image: LEARNED_CODE_BASE + k (k = 0, 1, ... in class order)
+LEARNED_CODE_BASE = 30001
+KLASS_KEYWORDS = (("water", "water"), ("bare", "soil"), ("soil", "soil"), ("rock", "rock"), ("sand", "sand"),
+                  ("road", "pavement"), ("urban", "man-made"), ("roof", "roofing"), ("snow", "snow"))
+
+
+def klass_of(name, w, img) -> str:
+    """The library class of a learned entry: STRATA's, a keyword of the name, else from the
+    fitted w (near-infrared over red above 2: vegetation, near-infrared w < 0.1: water, soil)."""
+    if name in STRATA:
+        return STRATA[name][0]
+    low = name.lower()
+    for key, k in KLASS_KEYWORDS:
+        if key in low:
+            return k
+    try:
+        red, nir = band_index(img, RED_UM, "red"), band_index(img, NIR_UM, "near-infrared")
+    except SSMCInputError:
+        return "soil"
+    if w[nir] > 2.0 * w[red]:
+        return "vegetation"
+    return "water" if w[nir] < 0.1 else "soil"
+
+
+def product_info(img) -> dict:
+    """Sensor, scene id and acquisition date/time of the image (core.sensing.imagery's meta), where known."""
+    prod = (img.meta or {}).get("product") or {}
+    keys = ("spacecraft", "sensor", "scene_id", "date", "time_utc")
+    return {k: prod[k] for k in keys if k in prod and prod[k] is not None}
+
+
+def entry_for(cf: ClassFit, img, areas: TrainingAreas, code: int, *, scene=None) -> dict:
+    """A library entry (core.fit.fit_report.library_entry: schema v1, provenance per parameter) of a
+    class fit, with the image provenance in its metadata: sensor, date, scene, training area
+    (source, kind, area m^2), pixel counts, the geometry bins, the sky passes and the class's
+    spread (REFF covariance, flat row-major, used by core.classification.goodness)."""
+    from .fit_report import library_entry
+    info = product_info(img)
+    where = info.get("scene_id") or (scene or img.source or "image")
+    e = library_entry(cf.result, code=code, name=f"{cf.name} ({where})"[:120], klass=klass_of(cf.name, cf.params.w, img),
+                      description=(f"Learned from the image {where} ({', '.join(str(v) for v in info.values())}): "
+                                   f"training class {cf.name!r} ({areas.kind}), {cf.n_pixels} sunlit pixels in "
+                                   f"{cf.n_bins} geometry bins; w per band ({', '.join(img.bands.names)}) valid "
+                                   "for this sensor's bands only."))
+    md = e["metadata"]
+    md.update({"image_source": str(img.source), "image_sensor": str(info.get("sensor", "")),
+               "image_spacecraft": str(info.get("spacecraft", "")), "image_scene_id": str(info.get("scene_id", "")),
+               "image_date_acquired": str(info.get("date", "")),
+               "image_time_utc": str(info.get("time_utc", "")),
+               "training_source": str(areas.source)[:400], "training_kind": areas.kind,
+               "training_class": cf.name, "training_area_m2": float(areas.areas_m2.get(cf.name, 0.0)),
+               "training_pixels": int(areas.classes[cf.name].size), "training_sunlit_pixels": int(cf.n_pixels),
+               "training_geometry_bins": int(cf.n_bins), "training_bin_deg": list(BIN_DEG),
+               "fit_sky_passes": [f"pass {p['pass']}: sky q from {p['sky_q']}, RMSE {p['rmse_reff']:.4g}"
+                                  for p in cf.passes],
+               "image_spread_reff_cov": [float(x) for x in np.ravel(cf.spread)],
+               "image_bands": list(img.bands.names), "fit_elapsed_s": float(cf.elapsed_s)})
+    return e
+
+
+def learn(img, areas: TrainingAreas, *, settings=None, code_base=LEARNED_CODE_BASE, skip_unfittable=False,
+          progress=None):
+    """Fit every class of `areas` (core.fit.imagefit.fit_class) -> (fits, entries, skipped): entries
+    are library-entry dicts (entry_for), codes code_base + k in the classes' order. A class that
+    cannot be fitted (too few sunlit pixels or geometries) raises SSMCInputError naming it, or is
+    skipped with its reason when skip_unfittable (the default strata)."""
+    fits, entries, skipped = [], [], []
+    for k, (name, idx) in enumerate(areas.classes.items()):
+        try:
+            cf = fit_class(img, idx, name=name, settings=settings, progress=progress)
+        except SSMCInputError as exc:
+            if not skip_unfittable:
+                raise SSMCInputError(exc.message, file=areas.source if areas.kind != "thresholds" else None,
+                                     entry=name, field=exc.field) from None
+            skipped.append((name, exc.message))
+            continue
+        fits.append(cf)
+        entries.append(entry_for(cf, img, areas, code_base + k))
+    return fits, entries, skipped
+
+
+def spread_of(entry) -> np.ndarray | None:
+    """The (nb, nb) REFF covariance a learned entry carries (metadata image_spread_reff_cov), or None."""
+    md = entry.metadata if hasattr(entry, "metadata") else entry.get("metadata", {})
+    v = md.get("image_spread_reff_cov")
+    if not v:
+        return None
+    a = np.asarray(v, np.float64)
+    n = int(round(math.sqrt(a.size)))
+    if n * n != a.size or not np.all(np.isfinite(a)):
+        src = getattr(entry, "source_file", None)
+        raise SSMCInputError(f"{a.size} values: not a square covariance", file=src, entry=getattr(entry, "code", None),
+                             field="metadata.image_spread_reff_cov")
+    return a.reshape(n, n)
+
+
+# --- path radiance refined by the terrain ---------------------------------------------------------
+
+#: alternations of (fit the classes, re-estimate the path radiance) in learn_with_path_radiance
+PATH_ITERATIONS = 2
+#: the darkest-pixel quantile that bounds the path radiance from above (L_path <= that radiance)
+PATH_UPPER_QUANTILE = 1.0e-4
+
+
+def path_radiance_step(img, fits, areas) -> tuple[np.ndarray, dict]:
+    """One Gauss-Newton step for the per-band path radiance L_path given the class fits.
+
+    Per band b, over the sunlit training pixels p of every fitted class c: the ground term of the
+    model g_p = m_c,b(p) - L_path,b (T [J r + E_sky q V_d], W m^-2 sr^-1 um^-1) varies with the
+    slope's illumination, the path radiance does not; linear least squares of
+
+        y_p - L_path,b = alpha_c g_p + dL_b        (alpha_c per class: the class's brightness scale)
+
+    separates the additive dL_b from the multiplicative ground signal, as the C-correction's
+    regression on cos i does, with the physical model's shape in place of cos i. Returns (the new
+    L_path clipped to [0, the PATH_UPPER_QUANTILE radiance of the band's valid pixels], record)."""
+    from ..classification.classify import Candidates, predict_hapke
+    nb = len(img.bands)
+    codes = list(range(len(fits)))
+    cands = Candidates(codes=codes, params={k: cf.params for k, cf in enumerate(fits)})
+    from ..classification.classify import _sky_tables
+    tables = _sky_tables(cands, img.h_function) if np.any(img.sky > 0) else None
+    rows_y, rows_g, rows_c = [], [], []
+    for k, cf in enumerate(fits):
+        lit = sunlit(img, areas.classes[cf.name])
+        m = predict_hapke(img, Candidates(codes=[k], params={k: cf.params}), lit,
+                          None if tables is None else {k: tables[k]})[:, 0, :]
+        rows_y.append(img.radiance.reshape(-1, nb)[lit].astype(np.float64) - img.path_radiance)
+        rows_g.append(m - img.path_radiance)
+        rows_c.append(np.full(lit.size, k))
+    y = np.concatenate(rows_y)
+    g = np.concatenate(rows_g)
+    cl = np.concatenate(rows_c)
+    new = img.path_radiance.astype(np.float64).copy()
+    upper = np.array([float(np.quantile(img.radiance[..., b][img.valid], PATH_UPPER_QUANTILE)) for b in range(nb)])
+    delta = np.zeros(nb)
+    for b in range(nb):
+        A = np.zeros((y.shape[0], len(fits) + 1))
+        A[np.arange(y.shape[0]), cl] = g[:, b]
+        A[:, -1] = 1.0
+        sol, *_ = np.linalg.lstsq(A, y[:, b], rcond=None)
+        delta[b] = sol[-1]
+    new = np.clip(img.path_radiance + delta, 0.0, np.maximum(upper, 0.0))
+    rec = {"delta_w_m2_sr_um": delta.tolist(), "upper_w_m2_sr_um": upper.tolist(), "path_radiance_w_m2_sr_um": new.tolist()}
+    return new, rec
+
+
+def learn_with_path_radiance(img, areas, *, iterations=PATH_ITERATIONS, settings=None, code_base=LEARNED_CODE_BASE,
+                             skip_unfittable=False, progress=None):
+    """learn() alternated with path_radiance_step (`iterations` times), then learned once more
+    with the final path radiance. The image's path_radiance is replaced (a copy of the Image is
+    returned) and every value is recorded: (img, fits, entries, skipped, record)."""
+    import dataclasses
+    img = dataclasses.replace(img)                     # the caller's Image is left as it was
+    first = img.path_radiance.astype(np.float64).copy()
+    steps = []
+    fits, entries, skipped = learn(img, areas, settings=settings, code_base=code_base,
+                                   skip_unfittable=skip_unfittable, progress=progress)
+    for _ in range(max(0, int(iterations))):
+        if not fits:
+            break
+        lp, rec = path_radiance_step(img, fits, areas)
+        steps.append(rec)
+        img = dataclasses.replace(img, path_radiance=lp)
+        fits, entries, skipped = learn(img, areas, settings=settings, code_base=code_base,
+                                       skip_unfittable=skip_unfittable, progress=progress)
+    record = {"method": "terrain leverage (core.fit.imagefit.path_radiance_step): per band, least squares of the "
+                        "training pixels' radiance on the class models' ground term (a scale per class) plus one "
+                        "additive path radiance, alternated with the class fits",
+              "initial_w_m2_sr_um": first.tolist(), "final_w_m2_sr_um": img.path_radiance.tolist(),
+              "iterations": steps, "unit": "W m^-2 sr^-1 um^-1"}
+    img.meta = {**(img.meta or {}), "path_radiance_refined": record}
+    return img, fits, entries, skipped, record

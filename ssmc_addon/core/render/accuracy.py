@@ -1,0 +1,347 @@
+"""The run-time error estimate of a render with `[render] accuracy` (issue #27), bpy-free.
+
+The budget: `[render] accuracy = A` is a relative error (1 = 100 %) that the 99th percentile, per
+band, over the interior pixels (core.render.pareto.pixel_classes: fully covered, one SSMC code, all
+samples lit or all shadowed) must not exceed, the error being core.render.pareto's
+|L - L_ref| / max(|L_ref|, 1e-6 J/pi) against the reference render (the deferred method, exact H,
+the DEM's own mesh, 64 point samples per pixel). This module estimates that p99 for a render of
+the deferred method on the scene being rendered, from the render's own point samples, source by
+source, each part as an upper estimate at the 99.5th percentile so that two parts add to a p99
+bound (P(a + b > q_a + q_b) <= P(a > q_a) + P(b > q_b) = 0.005 + 0.005) -- or the sampling part
+alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
+
+- sampling (`sampling_quantile`): a pixel's radiance is the mean of its n = k x k point samples;
+  its standard error is s / sqrt(n) (s: the samples' standard deviation, ddof 1). The error of the
+  mean is modelled per pixel as s/sqrt(n) times a standard normal (the mean's distribution), and
+  the estimate is the 99.5th percentile of the mixture over the interior pixels, per band (solved
+  by Brent's method, then stepped up until it is not under-stated).
+  The k x k samples are a regular grid (stratified), whose error is at most that of random
+  samples for the integrands seen here, so the estimate is an upper one (tested in
+  tests/core/test_accuracy_estimator.py and tests/render/test_accuracy_render.py). A pixel that
+  was refined (its mean known at k and at 2k) counts instead with the smaller of its two-level
+  bound |m_k - m_2k| / (4^a - 1) (`two_level_bound`: the finer mean's error if an error falls at
+  least as n^-a: a = GRID_RATE = 3/4, a grid's rate across an edge, from 4 to 16 samples; the
+  Monte Carlo 1/2 beyond) and its own standard error.
+- mesh decimation (`mesh_quantile`): the render and the DEM's own mesh are sampled at every
+  pixel's centre (1 point sample per pixel, both meshes built, the same camera) and the relative
+  difference of the two radiances taken per pixel; its 99.5th percentile over the interior pixels
+  is the mesh part (a pixel a coarse mesh leaves uncovered counts as an error of 1, as in
+  core.render.pareto). One sample per pixel instead of the pixel's mean is an upper estimate: averaging
+  over the pixel only cancels differences.
+- H function: exact H (core.physics.hfunc, the reference's own) is always used -- measured no slower in
+  the deferred kernel than the approximations (200 000 samples x 10 bands: exact 0.073 s CPU,
+  hapke2002 0.086 s, hapke1981 0.080 s), so its part is 0.
+- term pruning and table (lut) lookup: the deferred method evaluates every term of the model
+  (core.render.bandkernel.band_radiance) with no baked table, so both parts are 0 by construction.
+- arithmetic: band_precision "float32" rounds by at most core.render.bandkernel.PRECISION_FLOAT32_RTOL
+  (2e-6, relative, every pixel: an analytic bound added as is); float64 is used where the budget is
+  below FLOAT64_BELOW.
+
+`Estimate` collects the parts per band, their sum, the budget and how each part was made, and is
+what render.json records in `render.auto.estimate`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: the budget's percentile (over interior pixels, per band) and each of the two statistical parts'
+PERCENTILE = 99.0
+PART_PERCENTILE = 99.5
+
+#: point samples per pixel side the refinement goes through: k x k = 4, 16, 64, 256 samples
+K_LEVELS = (2, 4, 8, 16)
+
+#: below this budget the per-band arithmetic is float64 (float32 rounds by <= 2e-6 relative)
+FLOAT64_BELOW = 1e-4
+
+
+def relative_scale(mean, direct):
+    """max(|mean|, 1e-6 J/pi) per pixel and band: the denominator of core.render.pareto's metric."""
+    from .pareto import FLOOR_J_OVER_PI
+    floor = FLOOR_J_OVER_PI * np.asarray(direct, float) / math.pi
+    return np.maximum(np.abs(np.asarray(mean, float)), np.maximum(floor, 1e-300))
+
+
+def pixel_mean_sem(per_sample, k: int):
+    """(mean, sem) per pixel and band from per-sample radiance (K ny, K nx, nb) with k x k samples
+    per pixel (off-terrain samples 0, as core.render.deferred.shade averages them): the pixel mean and the
+    standard error of the mean s / sqrt(k^2) (s with ddof 1; 0 for k = 1)."""
+    a = np.asarray(per_sample, float)
+    ny, nx = a.shape[0] // k, a.shape[1] // k
+    b = a.reshape((ny, k, nx, k) + a.shape[2:]).swapaxes(1, 2).reshape((ny, nx, k * k) + a.shape[2:])
+    mean = b.mean(axis=2)
+    if k == 1:
+        return mean, np.zeros_like(mean)
+    return mean, b.std(axis=2, ddof=1) / k
+
+
+def _t_sf2(x, dof):
+    """P(|Z| > x) for the error of a pixel mean in standard errors: the normal distribution (the
+    mean of n samples; `dof` = n - 1 is accepted for the record and not used: Student's t with
+    the 3 degrees of freedom of 4 samples overestimated the measured error ~20x on a held-out
+    scene, the normal ~9x -- the k x k samples are a regular grid, not random)."""
+    from scipy.special import erfc
+    return erfc(np.asarray(x, float) / math.sqrt(2.0))
+
+
+def sampling_quantile(rel_sem, n, *, percentile: float = PART_PERCENTILE, bounds=None,
+                      bounds_sem=None) -> np.ndarray:
+    """Per band: x such that the fraction of pixels expected above x is 1 - q: each pixel of
+    rel_sem (m, nb) -- its standard error over its radiance scale, n (m,) its samples (>= 2) --
+    counts P(|Z| rel_sem_i > x) (a normal error of that size); each pixel of `bounds` (mb, nb) -- a
+    refined pixel's two-level bound (`two_level_bound`) -- counts 1 where its bound is above x, else
+    0; with `bounds_sem` (mb, nb: the refined pixels' own relative standard errors at their finer
+    level) it counts the smaller of the two upper estimates: 0 where its bound is at most x, else
+    P(|Z| bounds_sem_i > x) (1 where that standard error is 0: the finer samples agree but differ
+    from the coarser mean). A pixel with rel_sem 0 never exceeds. Returns (nb,); 0 where no pixel
+    has a spread."""
+    r = np.asarray(rel_sem, float)
+    if r.ndim == 1:
+        r = r[:, None]
+    n = np.broadcast_to(np.asarray(n, float), r.shape[:1])
+    bd = np.zeros((0, r.shape[1])) if bounds is None else np.asarray(bounds, float).reshape(-1, r.shape[1])
+    bs = None if bounds_sem is None else np.asarray(bounds_sem, float).reshape(bd.shape)
+    m = r.shape[0] + bd.shape[0]
+    if m == 0:
+        return np.zeros(r.shape[1])
+    if np.any(n < 2):
+        raise ValueError("the sampling estimate needs at least 2 samples per pixel")
+    from scipy.optimize import brentq
+    alpha = 1.0 - percentile / 100.0
+    dof = (n - 1.0)[:, None]
+    out = np.zeros(r.shape[1])
+    for b in range(r.shape[1]):
+        rb = r[:, b]
+        pos = rb > 0
+        rb, d = rb[pos], dof[pos, 0]
+        bb = bd[:, b]
+        if rb.size == 0 and not np.any(bb > 0):
+            continue
+        if bs is None:
+            def above(x):
+                return float(np.count_nonzero(bb > x))
+        else:
+            sb = bs[:, b]
+            spread = sb > 0
+            sb_safe = np.where(spread, sb, 1.0)
+
+            def above(x):
+                over = bb > x
+                if not over.any():
+                    return 0.0
+                return float(np.where(spread[over], _t_sf2(x / sb_safe[over], 0.0), 1.0).sum())
+
+        def excess(x):
+            e = float(_t_sf2(x / rb, d).sum()) if rb.size else 0.0
+            return (e + above(x)) / m - alpha
+        hi = max(float(rb.max()) if rb.size else 0.0, float(bb.max()) if bb.size else 0.0)
+        if excess(0.0) <= 0:                 # no more than 1 - q of the pixels have any error
+            continue
+        while excess(hi) > 0:
+            hi *= 2.0
+        # Brent's method on the decreasing excess (a step where bounds count) to 1e-12 of the
+        # bracket, then stepped up until the excess is not positive: never under-stated; within
+        # 2.2e-11 of the 60-halving bisection it replaces and 2.7x faster (600 random mixtures of
+        # 1-3000 pixels; it was 18 % of a 48 x 48 px render at accuracy 0.2)
+        x = brentq(excess, 0.0, hi, xtol=1e-12 * hi, rtol=1e-12)
+        step = 1e-12 * hi
+        while excess(x) > 0:
+            x += step
+            step *= 2.0
+        out[b] = min(x, hi)
+    return out
+
+
+#: the convergence rate the two-level bound assumes of a refined pixel's k x k grid mean from 4 to
+#: 16 point samples (GRID_RATE_SAMPLES): its error falls at least as n^-GRID_RATE with the n = k^2
+#: samples. 3/4 is the midpoint grid's rate across a curve where the integrand jumps (about k of the
+#: k^2 cells cut, errors of 1/k^2 each with unrelated signs: k^-3/2 = n^-3/4); a smooth integrand
+#: converges at n^-1, random samples at n^-1/2. Checked as a p99 over pixels on the held-out scenes,
+#: 4 -> 16 samples against 256 (benchmarks/bench_accuracy_rate.py): the bound's p99 is 1.24-1.29x
+#: the real p99 on the glint lobe (903), 2.2x on low-sun, 6.3x on steep (n^-1 would be 0.77x on
+#: glint: too low). Beyond 16 samples the Monte Carlo rate stays: with 3/4 at every level the glint
+#: scene at 0.05 measured 0.071 against the 64-sample reference above its estimate 0.044
+#: (docs/benchmarks.md section 4).
+GRID_RATE = 0.75
+GRID_RATE_SAMPLES = 16
+MC_RATE = 0.5
+
+
+def two_level_bound(mean_coarse, mean_fine, direct, samples_fine: int | None = None) -> np.ndarray:
+    """|m_k - m_2k| / (4^a - 1) / max(|m_2k|, floor) per pixel and band: the error of the finer
+    (2k x 2k, 4x the samples) grid mean, given that an error falls at least as n^-a: then
+    |err_2k| <= |err_k| / 4^a and |m_k - m_2k| >= |err_k| - |err_2k| >= (4^a - 1) |err_2k|.
+    a = GRID_RATE where the finer mean has GRID_RATE_SAMPLES samples, else MC_RATE (4^a - 1 = 1).
+    It holds as a p99 over pixels on the held-out scenes, not pixel by pixel (26 % of the glint
+    scene's pixels, 7 % of steep's, exceed their own bound at 16 samples; at the Monte Carlo rate
+    13 % and 4 %): sampling_quantile counts it that way."""
+    a = GRID_RATE if samples_fine == GRID_RATE_SAMPLES else MC_RATE
+    d = np.abs(np.asarray(mean_coarse, float) - np.asarray(mean_fine, float))
+    return d / (4.0 ** a - 1.0) / relative_scale(mean_fine, direct)
+
+
+def pixel_bound(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
+    """Each pixel's own two-sided normal bound z_q rel_sem (the refinement's test)."""
+    from scipy.special import ndtri
+    alpha = 1.0 - percentile / 100.0
+    z = float(ndtri(1.0 - alpha / 2.0)) + 0.0 * np.asarray(n, float)
+    return np.asarray(rel_sem, float) * np.asarray(z)[..., None]
+
+
+def exceed_probability(rel_sem, n, threshold: float) -> np.ndarray:
+    """P(|Z| rel_sem > threshold) per pixel and band."""
+    r = np.asarray(rel_sem, float)
+    d = np.broadcast_to(np.maximum(np.asarray(n, float) - 1.0, 1.0)[..., None], r.shape)
+    with np.errstate(divide="ignore"):
+        x = np.where(r > 0, threshold / np.where(r > 0, r, 1.0), np.inf)
+    return np.where(r > 0, _t_sf2(x, d), 0.0)
+
+
+def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERCENTILE, bounds=None,
+                combine: bool = False) -> np.ndarray:
+    """(ny, nx) bool: the pixels in `mask` whose sampling error may exceed `share` with a
+    probability above a fifth of the allowed tail (1 - q) in some band, or whose two-level bound
+    (`bounds` (ny, nx, nb), NaN where a pixel has none; it replaces the standard error there) is
+    above `share`: these get more samples. With `combine` a pixel with a bound is flagged only where
+    both say so (its bound above `share` and its own standard error's test, or a standard error of
+    0), as sampling_quantile's `bounds_sem` counts it. rel_sem (ny, nx, nb), n (ny, nx)."""
+    alpha = 1.0 - percentile / 100.0
+    ps = exceed_probability(rel_sem, n, share) > alpha / 5.0
+    p = ps.any(axis=-1)
+    if bounds is not None:
+        bnd = np.nan_to_num(np.asarray(bounds, float), nan=0.0)
+        has = np.isfinite(np.asarray(bounds, float)).all(axis=-1)
+        over = bnd > share
+        if combine:
+            over = over & (ps | (np.asarray(rel_sem, float) <= 0))
+        p = np.where(has, over.any(axis=-1), p)
+    return np.asarray(mask, bool) & p
+
+
+#: the fixed cost of one Cycles buffer render of the refinement in point samples' worth: measured
+#: ~0.02 CPU-s per render (scene sync, film, EXR write and read) against ~1.7e-6 CPU-s per point
+#: sample (k = 4, 8, 16: 0.08, 0.28, 1.04 CPU-s for the whole 48 x 48 px held-out scene 'steep',
+#: 0.023, 0.024, 0.048 for an 8 x 8 px box; Blender 5.3, 2 shared cores; docs/render.md)
+RENDER_OVERHEAD_SAMPLES = 12000
+
+
+def refine_boxes(sel, k: int, *, overhead_samples: int = RENDER_OVERHEAD_SAMPLES,
+                 max_samples: int | None = None) -> list:
+    """The pixel boxes (x0, x1, y0, y1; rows from the top, ends exclusive) that the refinement renders
+    at k x k point samples per pixel so that every pixel of `sel` (ny, nx) bool is in exactly one
+    box, choosing the boxes by the cost model overhead_samples + k^2 x box area per render: a box
+    (cropped to its selected pixels' bounding box) is halved across its longer side (each half
+    cropped again) wherever the halves' cost is below its own; a box of more than `max_samples`
+    point samples is always halved. Scattered flagged pixels (the glint's, shadow edges) get small
+    boxes instead of the bounding box of them all, whose render costs as much as the whole image."""
+    sel = np.asarray(sel, bool)
+    k2 = int(k) * int(k)
+    cap = None if max_samples is None else max(int(max_samples), k2)
+
+    def crop(x0, x1, y0, y1):
+        sub = sel[y0:y1, x0:x1]
+        rows = np.flatnonzero(sub.any(axis=1))
+        if rows.size == 0:
+            return None
+        cols = np.flatnonzero(sub.any(axis=0))
+        return x0 + int(cols[0]), x0 + int(cols[-1]) + 1, y0 + int(rows[0]), y0 + int(rows[-1]) + 1
+
+    def best(box):
+        x0, x1, y0, y1 = box
+        w, h = x1 - x0, y1 - y0
+        own = overhead_samples + k2 * w * h
+        must = cap is not None and k2 * w * h > cap
+        if (w * h == 1) or (not must and own < 2 * overhead_samples):
+            return own, [box]                 # no split can beat it: two renders cost 2 overheads
+        if w >= h:
+            m = x0 + w // 2
+            halves = ((x0, m, y0, y1), (m, x1, y0, y1))
+        else:
+            m = y0 + h // 2
+            halves = ((x0, x1, y0, m), (x0, x1, m, y1))
+        cost, boxes = 0, []
+        for hb in halves:
+            c = crop(*hb)
+            if c is not None:
+                ci, bi = best(c)
+                cost += ci
+                boxes += bi
+        if must or cost < own:
+            return cost, boxes
+        return own, [box]
+
+    ny, nx = sel.shape
+    root = crop(0, nx, 0, ny)
+    return [] if root is None else best(root)[1]
+
+
+def mesh_quantile(rel_diff, mask, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
+    """Per band: the `percentile` of the per-pixel relative difference between the render's mesh and
+    the DEM's own mesh at the pixel centres (ny, nx, nb) over `mask` (0 where the mask is empty)."""
+    d = np.asarray(rel_diff, float)[np.asarray(mask, bool)]
+    if d.shape[0] == 0:
+        return np.zeros(np.asarray(rel_diff).shape[-1])
+    d = np.where(np.isfinite(d), d, np.inf)
+    return np.percentile(d, percentile, axis=0)
+
+
+def relative_difference(a, b, direct):
+    """|a - b| / max(|b|, floor) per pixel and band (core.render.pareto.relative_error), 1 where exactly
+    one of the two is covered (`a` or `b` NaN)."""
+    from .pareto import relative_error
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    nan = np.isnan(a) | np.isnan(b)
+    return np.where(nan, 1.0, relative_error(np.nan_to_num(a), np.nan_to_num(b), direct))
+
+
+def samples_to_meet(estimate: float, budget: float, samples: int) -> int:
+    """Samples per pixel at which a sampling error of `estimate` at `samples` would fall to `budget`
+    (the standard error falls as 1/sqrt(samples))."""
+    if estimate <= budget:
+        return int(samples)
+    return int(math.ceil(samples * (estimate / budget) ** 2))
+
+
+@dataclass
+class Estimate:
+    """The estimated p99 relative error per band, by part (each (nb,)), and how it was made."""
+    budget: float
+    bands: list
+    parts: dict = field(default_factory=dict)          # name -> (nb,) array
+    how: dict = field(default_factory=dict)            # name -> text
+    pixels: int = 0
+    #: the percentile each statistical part is taken at (the others are bounds at every pixel)
+    percentiles: dict = field(default_factory=lambda: {"sampling": PART_PERCENTILE, "mesh": PART_PERCENTILE})
+
+    @property
+    def total(self) -> np.ndarray:
+        t = np.zeros(len(self.bands))
+        for v in self.parts.values():
+            t = t + np.asarray(v, float)
+        return t
+
+    @property
+    def worst(self) -> float:
+        return float(self.total.max()) if len(self.bands) else 0.0
+
+    @property
+    def meets(self) -> bool:
+        return bool(np.all(self.total <= self.budget))
+
+    def record(self) -> dict:
+        tot = self.total
+        return {"budget_p99": self.budget, "percentile": PERCENTILE, "interior_pixels": self.pixels,
+                "per_band": [{"band": str(b), "budget_p99": self.budget, "estimate_p99": float(tot[i]),
+                              **{k: float(v[i]) for k, v in self.parts.items()}}
+                             for i, b in enumerate(self.bands)],
+                "part_percentiles": dict(self.percentiles),
+                "estimate_p99_worst_band": self.worst, "meets_budget": self.meets,
+                "how": dict(self.how),
+                "combination": "sum of the parts: sampling and mesh each at their part_percentiles (99.5 "
+                               "each when both are there: their sum bounds the 99th; the sampling part at "
+                               "the 99th when the mesh is the DEM's own, part 0), the analytic bounds (H, "
+                               "pruning, lut, precision: every pixel) as they are"}

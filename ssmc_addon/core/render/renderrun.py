@@ -1,0 +1,263 @@
+"""The `render` command's bpy-free stages (issue #26 item 1: the render plan wholly in the core).
+
+`finish(out_dir, rendered, ...)`: what every render does with the radiance the Blender layer (or
+core.render.raster) produced: the atmosphere (L = T L_ground + L_path), the sensor noise (core.sensing.noise),
+a tile's crop, the geometry layers, DN (paper Eq. 4.1-2), the preview, the metadata
+(`metadata`, `versions`: render.json and the EXR header) and the atomic publication
+(core.files.outputs.write_outputs). `raster_choice(prep)` / `render_raster_scene(prep, out_dir, why)`:
+the raster method's decision and its whole render (core.render.raster; no Blender process, bpy never
+imported). The Blender layer (blender.render) builds the scene, renders the buffers or passes and
+calls `finish`.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+
+from ...errors import SSMCInputError
+from .renderplan import RADIANCE_UNIT, BandRender, Prepared, library_provenance, library_version
+from .rendermethods import DEFAULT_METHOD, VIEW_DECIDES, choose_method, sky_view_of
+from .scene import scene_block
+
+
+def versions(blender_version: str | None = None) -> dict:
+    """Versions for render.json. `blender_version`: bpy.app.version_string of the Blender that
+    rendered (the Blender layer passes it: blender.render.blender_version()); None for the raster
+    method, which never imports bpy."""
+    from ... import __version__
+    v = {"ssmc_addon": __version__, "blender": blender_version,
+         "numpy": np.__version__, "python": sys.version.split()[0]}
+    try:
+        import dask
+        v["dask"] = dask.__version__
+    except Exception:
+        pass
+    try:
+        import OpenEXR
+        v["openexr"] = OpenEXR.__version__
+    except Exception:
+        pass
+    # colour-science's version from its distribution metadata, not by importing it: `import colour`
+    # costs ~1.3-1.6 CPU-s (it imports matplotlib) and only the preview (core.files.outputs.preview_srgb)
+    # needs the package itself
+    try:
+        from importlib.metadata import version
+        v["colour_science"] = version("colour-science")
+    except Exception:
+        pass
+    return v
+
+
+def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict, rendered: BandRender, *,
+             atmosphere, dn_cfg, preview_how, blender_version=None) -> dict:
+    """The render.json / EXR-header document. `cfg` is a resolved scene dict (core.render.scene layout),
+    `block` the "scene" block (name, file, hash, ...), `blender_version` as `versions`."""
+    import datetime as dt
+    s = cfg["sun"]
+    out = []
+    for k, b in enumerate(bands):
+        out.append({"name": b.name, "center_um": float(b.center_um), "fwhm_um": float(b.fwhm_um),
+                    "response": "tabulated" if b.is_tabulated else "gaussian",
+                    "channel": f"radiance.{b.name}", "unit": RADIANCE_UNIT,
+                    "direct_w_m2_um": float(il.direct[k]), "sky_w_m2_um": float(il.sky[k]),
+                    "transmittance": float(atmosphere["transmittance"][k]),
+                    "path_radiance_w_m2_sr_um": float(atmosphere["path_radiance"][k])})
+    r = cfg["render"]
+    lib = library_provenance(entries)
+    return {
+        "format": "ssmc-render/1",
+        "created_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "scene": block,
+        "bands": out,
+        "units": {"radiance": RADIANCE_UNIT, "irradiance": "W m^-2 um^-1", "angles": "deg",
+                  "wavelength": "um", "elevation": "m"},
+        "quantity": "at-sensor spectral radiance L = T L_ground + L_path, band-averaged; L_ground = "
+                    "J r (paper Eq. 2, direct sun) + the materials' sky and thermal terms",
+        "geometry": {"sun_azimuth_deg": s["resolved_azimuth_deg"], "sun_elevation_deg": s["resolved_elevation_deg"],
+                     "sun_zenith_deg": 90.0 - s["resolved_elevation_deg"], "sun_from": s["resolved_by"],
+                     "to_sun_world": [float(x) for x in to_sun], "frame": "+X east, +Y north, +Z up, m",
+                     "azimuth_convention": "clockwise from north", **cam_info},
+        "illumination": il.to_dict(),
+        "atmosphere": {"transmittance": atmosphere["transmittance"], "path_radiance_w_m2_sr_um":
+                       atmosphere["path_radiance"], "model": "L_sensor = T L_ground + L_path"},
+        "render": {"engine": "CYCLES", "device": "CPU", "samples": r["samples"], "seed": r["seed"],
+                   "max_bounces": r["max_bounces"], "shader_method": r["shader_method"],
+                   "sky_view": sky_view_of(r),
+                   "h_function": r["h_function"], "prune_tolerance": r["prune_tolerance"],
+                   "threads": r["threads"], **rendered.method, "passes": rendered.passes},
+        "library": lib,
+        "dn": dn_cfg,
+        "preview": {"method": preview_how, "exposure_ev": cfg["output"]["preview_exposure_ev"]},
+        "versions": {**versions(blender_version),
+                     "library_entries_sha256": library_version(lib)},
+    }
+
+
+def _crop_render(rendered: BandRender, radiance, crop, cam_info):
+    """The rendered image's rows r0:r0+h, columns c0:c0+w (a tile's own pixels without its PSF halo)."""
+    r0, c0, h, w = (int(v) for v in crop)
+    sl = (slice(r0, r0 + h), slice(c0, c0 + w))
+    for name in ("radiance", "alpha", "normal", "position", "code"):
+        setattr(rendered, name, getattr(rendered, name)[sl])
+    rendered.layers = {k: v[sl] for k, v in (getattr(rendered, "layers", None) or {}).items()}
+    cam_info = dict(cam_info, resolution_px=[w, h], rendered_px=list(cam_info.get("resolution_px", [])),
+                    kept_window_px=[r0, c0, h, w])
+    return rendered, radiance[sl], cam_info
+
+
+def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, entries, to_sun, to_view,
+           cam_info: dict, run=None, *, dem=None, gis: bool = True, noise_origin=(0, 0), crop=None,
+           blender_version=None) -> dict:
+    """Atmosphere, geometry layers, DN, preview, metadata; publish the files. Returns the paths.
+    `run`: the caller's `core.files.atomic.OutputRun` (holding out_dir's lock), else one is taken here.
+    gis: also the GIS outputs (core.files.outputs.write_gis: COG in the DEM's CRS for an orthographic
+    view of `dem`, ENVI cube, STAC Item); a tile of a tiled render passes False (the mosaic has them).
+    A tile (core.scale.scaleout): `noise_origin` = (row, column) of this image's first pixel in the whole
+    image (the noise's global pixel coordinates); `crop` = (row0, col0, height, width) kept after
+    the noise (the rest was rendered for the PSF's halo). `blender_version`: as `versions`."""
+    from ..files import outputs
+    nb = len(bands)
+    atm = cfg["atmosphere"]
+    T = atm["transmittance"] if atm["transmittance"] is not None else [1.0] * nb
+    Lp = atm["path_radiance_w_m2_sr_um"] if atm["path_radiance_w_m2_sr_um"] is not None else [0.0] * nb
+    radiance = outputs.at_sensor(rendered.radiance, T, Lp)
+    from ..sensing import noise
+    noise_model = noise.model_for(cfg["sensor"].get("noise"), bands, il.direct, dn=cfg["sensor"]["dn"])
+    if noise_model["enabled"]:             # core.sensing.noise: PSF, shot, read noise, quantisation (seeded)
+        radiance = noise.apply(radiance, noise_model, origin=noise_origin)
+    if crop is not None:
+        rendered, radiance, cam_info = _crop_render(rendered, radiance, crop, cam_info)
+    valid = rendered.alpha > 0.5
+    if cam_info["projection"] == "orthographic":
+        layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun, to_view=to_view, valid=valid)
+    else:
+        layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun,
+                                         camera_location=cam_info["location_m"], valid=valid)
+    nrm = np.linalg.norm(rendered.normal, axis=-1, keepdims=True)
+    n_unit = np.where(valid[..., None], rendered.normal / np.where(nrm > 0, nrm, 1.0), np.nan)
+    layers.update({"normal.X": n_unit[..., 0], "normal.Y": n_unit[..., 1], "normal.Z": n_unit[..., 2],
+                   "geometry.elevation_m": np.where(valid, rendered.position[..., 2], np.nan),
+                   "id.ssmc_code": rendered.code})
+    layers.update(getattr(rendered, "layers", None) or {})   # sun visibility, sky view, position (deferred)
+    dn_cfg = dict(cfg["sensor"]["dn"])
+    dn = None
+    if dn_cfg["enabled"]:
+        dn = outputs.digital_numbers(radiance, i_min=dn_cfg["i_min_w_m2_sr_um"], i_sat=dn_cfg["i_sat_w_m2_sr_um"],
+                                     gamma=dn_cfg["gamma"], bits=dn_cfg["bits"])
+        dn_cfg["equation"] = "paper Eq. 4.1-2: DN = (2^bits-1) ((I-I_min)/(I_sat-I_min))^gamma, clipped"
+    white = np.asarray(il.direct) / math.pi
+    rgb8, how = outputs.preview_srgb(radiance, bands.centers_um, white,
+                                     exposure_ev=cfg["output"]["preview_exposure_ev"])
+    meta = metadata(cfg, block, bands, il, entries, to_sun, cam_info, rendered,
+                    atmosphere={"transmittance": [float(x) for x in T], "path_radiance": [float(x) for x in Lp]},
+                    dn_cfg=dn_cfg, preview_how=how, blender_version=blender_version)
+    meta["noise"] = noise_model
+    files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"], "preview": cfg["output"]["preview"]}
+    gis_cfg = None
+    if gis:
+        from ..files import cog, stac
+        georef, why = cog.ortho_georef(dem, cam_info, position=rendered.position, valid=valid)
+        gis_cfg = {"georef": georef, "reason": why, "datetime_utc": stac.rfc3339(cfg["sun"].get("time_utc"))}
+    return outputs.write_outputs(out_dir, files, radiance=radiance, band_names=bands.names, layers=layers,
+                                 metadata=meta, preview_rgb8=rgb8, dn=dn, run=run,
+                                 exr_compression=cfg["output"].get("exr_compression", "piz"), threads=cfg["render"]["threads"],
+                                 gis=gis_cfg)
+
+
+def raster_choice(prep: Prepared) -> tuple[bool, str]:
+    """(use the raster method, why) for a prepared scene (core.render.raster.applies; method "raster"
+    where it cannot apply raises SSMCInputError naming [render] method). No bpy."""
+    from . import raster
+    sc = prep.scene
+    method, _why = choose_method(sc["render"], file=sc.path)
+    if method not in VIEW_DECIDES or prep.camera_bounds is not None:   # a tile: its own path
+        if method == "raster":
+            raise SSMCInputError("method 'raster' renders a whole grid, not a tile of a tiled Cycles job",
+                                 file=sc.path, entry="[render]", field="method")
+        return False, ""
+    requested = method == "raster"
+    if not requested and sc["render"].get("method", DEFAULT_METHOD) != "auto":
+        return False, ""
+    ok, why = raster.applies(sc, prep.dem, prep.gsd_m, requested=requested)
+    if requested and not ok:
+        raise SSMCInputError(f"method 'raster' cannot be honoured: {why.split(': ', 1)[-1]} (use method "
+                             "'auto' or 'deferred')", file=sc.path, entry="[render]", field="method")
+    return ok, why
+
+
+def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progress=None,
+                        gis: bool = True) -> dict:
+    """The `render` command by the raster method (core.render.raster): no Blender process, bpy never
+    imported. The image is the terrain mesh's grid (the DEM decimated to the camera's GSD, cropped
+    to its valid samples), one pixel per post; outputs as every render (finish: EXR, render.json,
+    preview, DN, noise). Returns the paths."""
+    from . import raster
+    from ..files.atomic import output_run
+    stream = stream if stream is not None else sys.stderr
+    t0 = time.perf_counter()
+    sc = prep.scene
+    block = scene_block(sc)
+    if block.get("dem"):
+        from ..classification.classify_inputs import dem_record
+        block["dem"] = dem_record(prep.dem, block["dem"]["sha256"])
+    target = sc["terrain"]["target_gsd_m"] or prep.gsd_m
+    grid, codes, fac = raster.raster_grid(prep.dem, prep.classmap, target)
+    if codes is None:
+        codes = np.where(np.isfinite(grid.elevation_m), prep.codes[0], -1).astype(np.int64)
+    dx, dy = (abs(float(v)) for v in grid.pixel_size_m)
+    ny, nx = grid.elevation_m.shape
+    r = sc["render"]
+    from ..files.outputs import describe_estimate, estimate_render
+    est = estimate_render(nx, ny, len(prep.bands), r["samples"], threads=r["threads"],
+                          dn=sc["sensor"]["dn"]["enabled"], method="raster")
+    if est["over"] and not r["allow_large"]:     # the grid, not the camera's resolution, is the image
+        raise SSMCInputError(f"the raster image ({nx}x{ny} posts) is over the size budget: {describe_estimate(est)}; "
+                             "set [render] allow_large = true or pass --allow-large to render anyway",
+                             file=sc.path, entry="[render]", field="allow_large")
+    blk = int(r.get("raster_block_px", 2048))
+    chunks = blk if blk > 0 and max(ny, nx) > blk else None
+    print(f"ssmc render: scene {sc['name']!r} hash {block['hash'][:12]}, {len(prep.bands)} bands, "
+          f"codes {prep.codes}", file=stream, flush=True)
+    print(f"ssmc render: method {why}; {nx}x{ny} posts of {dx:.4g} x {dy:.4g} m (DEM decimated {fac[1]}x{fac[0]}), "
+          f"no Blender", file=stream, flush=True)
+    if progress is not None:
+        progress(0.0, f"raster: {nx}x{ny} posts, {len(prep.bands)} bands")
+    with output_run(out_dir, what="render") as run:
+        res = raster.render_raster(grid.elevation_m, codes, (dx, dy), prep.params, bands=prep.bands,
+                                   direct=prep.illumination.direct, sky=prep.illumination.sky, to_sun=prep.to_sun,
+                                   to_view=prep.to_view, x_m=grid.x_m, y_m=grid.y_m, h_function=r["h_function"],
+                                   temperature_k=sc["sensor"]["temperature_k"], sun_angle_deg=sc["sun"]["angle_deg"],
+                                   threads=r["threads"], precision=r.get("band_precision", "float32"),
+                                   chunks=chunks)
+        info = res.info
+        print(f"ssmc render: {nx}x{ny} px, {len(prep.bands)} bands in {info['seconds']:.1f} s ({info['arrays']}, "
+              f"{info['blocks']} block(s), halo {info['halo_posts']} posts, shadow search "
+              f"{info['shadow_search_m']:.0f} m, far field {', '.join(info['far_field']) or 'none'})",
+              file=stream, flush=True)
+        rendered = BandRender(radiance=res.radiance, alpha=res.alpha, normal=res.normal, position=res.position,
+                              code=res.code, pass_seconds=[info["seconds"]],
+                              passes=[{"bands": list(prep.bands.names), "seconds": info["seconds"],
+                                       "raster": info}],
+                              method={"method": "raster", "method_reason": why,
+                                      "engine": "none: core.render.raster on the DEM grid (no Blender process)",
+                                      "device": "CPU", "band_precision": r.get("band_precision", "float32")},
+                              layers=res.layers)
+        cam = sc["camera"]
+        x0, y0 = float(np.asarray(grid.x_m).ravel()[0]), float(np.asarray(grid.y_m).ravel()[0])
+        cam_info = {"projection": "orthographic", "view_zenith_deg": cam["view_zenith_deg"],
+                    "view_azimuth_deg": cam["view_azimuth_deg"], "to_view_world": [float(x) for x in prep.to_view],
+                    "resolution_px": [int(nx), int(ny)], "gsd_m": float(max(dx, dy)),
+                    "gsd_note": "the DEM grid's post spacing (orthorectified: pixels on the ground, row 0 north)",
+                    "grid": {"spacing_m": [dx, dy], "first_post_m": [x0, y0], "decimation": [int(fac[0]), int(fac[1])],
+                             "pixel": "one post of the terrain mesh's grid (pixel centre = post)"},
+                    "terrain_gsd_m": target}
+        paths = finish(out_dir, rendered, sc.data, block, prep.bands, prep.illumination, prep.entries,
+                       prep.to_sun, prep.to_view, cam_info, run=run, dem=prep.dem, gis=gis)
+    if progress is not None:
+        progress(1.0, "raster: written")
+    print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
+          f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
+    return paths
