@@ -107,7 +107,7 @@ MUTATIONS = [
          tests=["tests/core/test_structure_architecture.py::test_every_core_module_is_in_the_architecture_doc"],
          why="a core module missing from docs/architecture.md"),
     dict(id="tiles-failed-attempts-uncounted", file="ssmc_addon/core/scale/scaleout.py", slow=True,
-         find=r'prog\["failed_attempts"\] \+= max\(0, n_att - 1\)',
+         find=r'prog\["failed_attempts"\] \+= len\(ta\["failed"\]\)',
          repl='prog["failed_attempts"] += 0',
          tests=["tests/render/test_scaleout_tiles.py::test_killed_worker_every_tile_once_and_rerun_skips"],
          why="the killed worker's lost attempt not counted (issue #30 item 5)"),

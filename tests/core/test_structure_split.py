@@ -63,21 +63,24 @@ def _imports(path: Path) -> set[str]:
     ("fit_diagnostics", {"fitting", "fit_report"}),
 ])
 def test_fit_modules_import_only_downwards(module, not_above):
-    got = _imports(PKG / "core" / f"{module}.py")
+    got = _imports(Path(importlib.import_module(f"ssmc_addon.core.fit.{module}").__file__))
     assert not (got & not_above), f"core.{module} imports {sorted(got & not_above)}"
 
 
 def test_fitting_public_surface_is_declared():
     from ssmc_addon.core.fit import fitting
-    assert {"fit", "FitSettings", "FitResult", "lambertian_fit"} <= set(fitting.__all__)
+    assert {"fit", "lambertian_fit", "compare_models"} <= set(fitting.__all__)
     assert all(not n.startswith("_") and hasattr(fitting, n) for n in fitting.__all__)
+    # no re-export: every declared name is fitting's own (the settings / result types live in fit_model)
+    assert all(getattr(getattr(fitting, n), "__module__", fitting.__name__) == fitting.__name__
+               for n in fitting.__all__ if callable(getattr(fitting, n)))
 
 
 def test_classify_readers_live_beside_the_model():
     from ssmc_addon.core.classification import classify, classify_read
     assert callable(classify_read.read_render) and callable(classify_read.read_generic)
     assert not hasattr(classify, "read_render") and not hasattr(classify, "read_generic")
-    assert "classify_read" not in _imports(PKG / "core" / "classify.py")   # no cycle back
+    assert "classify_read" not in _imports(Path(classify.__file__))   # no cycle back
 
 
 def _calls(path: Path, dotted: str) -> int:
