@@ -449,11 +449,10 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
 
 def raster_grid(dem, classmap, gsd_m):
     """(grid DEM, codes (ny, nx) int, decimation (ky, kx)) for a camera GSD (m): the grid the
-    terrain mesh is built from (core.terrain.dem.decimate to gsd_m, then crop_to_valid: blender.terrain,
-    blender.deferred.mesh_grid_sky_view). codes: the class map's (-1 on nodata)."""
-    from ..terrain.dem import crop_to_valid, decimate
-    g, cm, fac = decimate(dem, gsd_m, classmap)
-    g, cm, _crop = crop_to_valid(g, cm)
+    terrain mesh is built from (core.terrain.dem.mesh_grid: decimate to gsd_m, then crop_to_valid; as
+    blender.terrain and blender.deferred.mesh_grid_sky_view). codes: the class map's (-1 on nodata)."""
+    from ..terrain.dem import mesh_grid
+    g, cm, fac, _crop = mesh_grid(dem, gsd_m, classmap)
     if cm is None:
         codes = None
     else:
