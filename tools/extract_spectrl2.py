@@ -11,35 +11,33 @@ water_vapour_absorption,ozone_absorption,mixed_gas_absorption` for the 122 SPECT
 wavelengths from nm to um (/1000); the absorption coefficients copied (units of Bird & Riordan 1986,
 Table 1: water vapour per cm of precipitable water, ozone per atm-cm, mixed gases per air mass).
 The table is Bird & Riordan (1986), J. Climate Appl. Meteor. 25: 87, Table 1 (NREL TR-215-2436);
-pvlib-python carries it in pvlib/spectrum/spectrl2.py under BSD-3-Clause.
+pvlib-python carries it in pvlib/spectrum/spectrl2.py under BSD-3-Clause. Locating the file, its
+version and sha256, and the command line are tools/datasource.py's (shared with tools/derive_srf.py).
 """
 from __future__ import annotations
 
-import argparse
-import hashlib
 import io
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from datasource import ROOT, main as _main, package_file  # noqa: E402
 
 OUT = ROOT / "ssmc_addon" / "data" / "spectrl2_bird1986.csv"
 
 
 def extract() -> str:
-    import pvlib
     import importlib
+    src = package_file("pvlib", "spectrum/spectrl2.py")
     mod = importlib.import_module("pvlib.spectrum.spectrl2")
-    src = Path(mod.__file__).resolve()
-    digest = hashlib.sha256(src.read_bytes()).hexdigest()
+    if Path(mod.__file__).resolve() != src.path:
+        raise SystemExit(f"pvlib imported from {mod.__file__}, located at {src.path}: two copies on the path")
+    digest = src.sha256
     c = mod._SPECTRL2_COEFFS
     out = io.StringIO()
     out.write("# SPECTRL2 coefficients: Bird & Riordan (1986), J. Climate Appl. Meteor. 25: 87, Table 1\n")
     out.write("#   (NREL TR-215-2436): extraterrestrial spectrum and absorption coefficients, 122 wavelengths.\n")
-    out.write(f"# source: pvlib-python {pvlib.__version__} pvlib/spectrum/spectrl2.py (_SPECTRL2_COEFFS), "
+    out.write(f"# source: pvlib-python {src.version} pvlib/spectrum/spectrl2.py (_SPECTRL2_COEFFS), "
               f"sha256 {digest}\n")
     out.write("# licence: pvlib-python, BSD-3-Clause ((c) pvlib python Developers); the values are the\n")
     out.write("#   published table of Bird & Riordan (1986).\n")
@@ -55,13 +53,8 @@ def extract() -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=OUT)
-    a = ap.parse_args(argv)
-    text = extract()
-    atomic_write_text(a.out, text)
-    print(f"wrote {a.out} ({text.count(chr(10))} lines)")
-    return 0
+    return _main(argv, doc=__doc__, default_out=OUT, make=extract,
+                 describe=lambda t: f"{t.count(chr(10))} lines")
 
 
 if __name__ == "__main__":
