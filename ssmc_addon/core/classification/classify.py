@@ -124,7 +124,8 @@ def terrain_geometry(dem, az, el, vz, vaz) -> dict:
     """Per-pixel geometry of an orthorectified image on the DEM grid (the generic layout's, also
     core.sensing.imagery's): sun azimuth az / elevation el and view zenith vz / azimuth vaz in RADIANS
     (azimuths clockwise from grid north). Returns to_sun, to_view (unit vectors east, north, up),
-    the DEM's facet normals (core.terrain.skyview central differences on dem.pixel_size_m), the sky-view
+    the DEM's facet normals (core.terrain.skyview central differences on dem.pixel_size_m; a geographic
+    DEM's with each row's own metric spacing, core.terrain.georef.geographic_normals), the sky-view
     factor and the sun visibility from the DEM's horizons (GENERIC_AZIMUTHS sectors; visible where
     the sun's elevation exceeds the horizon in its azimuth, linear between sectors), valid
     (finite elevation), local x, y (m) and the geometry layers (core.files.outputs.geometry_layers)."""
@@ -135,7 +136,11 @@ def terrain_geometry(dem, az, el, vz, vaz) -> dict:
     to_sun = sun_vector_rad(az, el)            # east, north, up (core.physics.geometry: the one definition)
     to_view = view_vector_rad(vz, vaz)
     spacing = tuple(abs(float(v)) for v in dem.pixel_size_m)
-    normals = skyview.facet_normals(z, spacing)
+    if dem.geographic and "first_centre_src" in dem.georef:     # lon/lat posts: each row's own metres
+        from ..terrain.georef import geographic_normals
+        normals = geographic_normals(dem)
+    else:
+        normals = skyview.facet_normals(z, spacing)
     hz = skyview.horizon_angles(z, spacing, n_azimuth=GENERIC_AZIMUTHS)
     svf = skyview.view_factor(hz.angles, hz.azimuths, normals)
     # the horizon in the sun's azimuth: linear between the two sectors either side

@@ -256,9 +256,9 @@ def read_generic(path) -> Image:
     h_fn = V.h_function(doc.get("h_function", "exact"), file=F, field="h_function")
     noise = V.layout_noise(doc.get("noise"), bands, direct, file=F)
 
+    # a projected or a geographic DEM (lon/lat posts: core.classification.classify.terrain_geometry takes each
+    # row's metric spacing, core.terrain.georef.geographic_normals)
     dem = read_dem(_layout_file(path, dem_name, "dem"))
-    if dem.geographic:
-        raise SSMCInputError("the generic layout needs a projected DEM (metres)", file=path, field="dem")
     planes, resampled = [], {}
     for k, (rel, band) in enumerate(files):
         w = f"bands[{k}]."

@@ -38,6 +38,7 @@ __all__ = ["tm_forward", "tm_grid", "projection_error", "local_grid", "check_geo
            "crs_is_geographic", "looks_like_degrees", "WGS84_A", "WGS84_F",
            "PROJECTION_INTERP_TOL_M", "MESH_COORD_LIMIT_M", "GEOGRAPHIC_CRS",
            "parse_crs", "crs_label", "crs_transformer", "transform_xy", "local_tm_crs",
+           "geographic_spacing_m", "geographic_normals",
            "NO_CRS_NAMES"]
 
 WGS84_A = 6378137.0               # m, WGS84 semi-major axis
@@ -455,3 +456,45 @@ def local_grid(*, crs, geographic, x0, y0, sx, sy, ny, nx, unit=1.0, crs_wkt=Non
         pixel_size_m = (sx * unit, sy * unit)
         info["local_crs"] = f"{crs} shifted by -origin"
     return x_m, y_m, pixel_size_m, (cx, cy), info
+
+
+# --------------------------------------------------------------------------------------------
+# metric spacing of a lon/lat grid (slopes of a geographic DEM)
+# --------------------------------------------------------------------------------------------
+
+def geographic_spacing_m(lat_deg, sx_deg, sy_deg, crs_wkt=None):
+    """(dx_m, dy_m): metres of one sample step east (along the parallel, sx_deg of longitude) and
+    north (along the meridian, sy_deg of latitude) centred on each latitude of `lat_deg`, on the
+    grid datum's ellipsoid (crs_wkt; None: WGS 84), as geodesic distances through PROJ's
+    `pyproj.Geod` (Karney 2013). A lon/lat grid's east spacing shrinks with cos(lat): the tile
+    centre's nominal spacing (`local_grid`'s pixel_size_m) is off by 1.5 % one half-degree from
+    the centre at 60 deg (tests/core/test_imgaudit_geographic.py against N cos(lat) dlon, M dlat)."""
+    src = pyproj.CRS.from_user_input(crs_wkt) if crs_wkt else pyproj.CRS.from_epsg(4326)
+    ell = src.ellipsoid
+    geod = pyproj.Geod(a=float(ell.semi_major_metre), b=float(ell.semi_minor_metre))
+    lat = np.asarray(lat_deg, np.float64)
+    zero = np.zeros_like(lat)
+    _, _, dx = geod.inv(zero - sx_deg / 2.0, lat, zero + sx_deg / 2.0, lat)
+    _, _, dy = geod.inv(zero, lat - sy_deg / 2.0, zero, lat + sy_deg / 2.0)
+    return np.asarray(dx, np.float64), np.asarray(dy, np.float64)
+
+
+def geographic_normals(dem):
+    """Unit facet normals (ny, nx, 3) (east, north, up: true north, which is a lon/lat grid's
+    column direction) of a geographic DEM with each row's own metric spacing
+    (`geographic_spacing_m` at the row's latitude): core.terrain.skyview.facet_normals' central
+    differences per sample, divided by the row's metres per sample east and north."""
+    from .skyview import facet_normals
+    g = dem.georef
+    sx, sy = (abs(float(v)) for v in g["pixel_size_src"])
+    _x0, y0 = (float(v) for v in g["first_centre_src"])
+    ky, kx = (int(v) for v in g.get("decimation_factor", (1, 1)))      # core.terrain.dem.decimate's blocks
+    r0 = int(g["cropped_to_valid"][0]) if g.get("cropped_to_valid") else 0
+    rows = r0 + np.arange(dem.shape[0], dtype=np.float64)
+    lat = y0 - sy * (ky * rows + (ky - 1) / 2.0)                          # each (block) row's centre
+    dx, dy = geographic_spacing_m(lat, sx * kx, sy * ky, g.get("crs_wkt"))
+    n = facet_normals(dem.elevation_m, (1.0, 1.0))        # per-sample derivatives: (-dz/dc, -dz/dr_north, 1)
+    gx = n[..., 0] / n[..., 2] / dx[:, None]
+    gy = n[..., 1] / n[..., 2] / dy[:, None]
+    out = np.stack([gx, gy, np.ones_like(gx)], axis=-1)
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
