@@ -3,7 +3,13 @@
 
 PRODUCT is a Landsat Level-1 product folder (band GeoTIFFs + MTL; core.sensing.imagery.read_landsat_l1:
 calibration, sun, date, band responses, atmosphere; the sun at the DEM's centre, --sun product for
-the MTL's; the DEM co-registered to the image, --no-coregister to keep it as georeferenced). Steps:
+the MTL's; the DEM co-registered to the image, --no-coregister to keep it as georeferenced), or a
+surface-reflectance stack: a multi-band GeoTIFF of reflectance factors with band names
+(core.sensing.imagery.read_reflectance_stack; sensor, sun, time and per-band scale / offset from
+--metadata: a Landsat Collection 2 Level-2 MTL, or Sentinel-2 L2A MTD_MSIL2A.xml + MTD_TL.xml,
+core.sensing.imagery.read_sr_metadata; or given with --sensor, --sun-angles, --date, --scale,
+--offset, --band-names, which override the metadata). --atmosphere: a JSON object of
+core.sensing.atmosphere's configuration (per-band values override the model). Steps:
 1. training classes: --training (GeoJSON polygons, or a class raster on the DEM grid) or, without
    it, the default strata of stated NDVI thresholds (core.fit.imagefit.STRATA);
 2. per class, w per band and the shape parameters fitted jointly over its sunlit pixels
@@ -41,8 +47,13 @@ METHOD_FILES = ("tnr", "c_correction", "minnaert", "scs_c")
 VEGETATED_NDVI = 0.5
 
 
+#: the options that only a surface-reflectance stack takes
+STACK_OPTIONS = ("metadata", "sensor", "sun_angles", "date", "scale", "offset", "band_names")
+
+
 def add_arguments(parser) -> None:
-    parser.add_argument("product", help="Landsat Level-1 product folder (band GeoTIFFs + *_MTL.txt)")
+    parser.add_argument("product", help="Landsat Level-1 product folder (band GeoTIFFs + *_MTL.txt), or a "
+                                        "surface-reflectance GeoTIFF stack (band names in the file or --band-names)")
     parser.add_argument("--dem", required=True, help="the DEM (GeoTIFF, .asc, .npz, .png; core.terrain.dem.read_dem)")
     parser.add_argument("--out", required=True, help="output directory (created; our earlier outputs replaced)")
     parser.add_argument("--training", default=None, metavar="PATH",
@@ -67,6 +78,24 @@ def add_arguments(parser) -> None:
                              "or the MTL's SUN_AZIMUTH / SUN_ELEVATION (the whole scene's centre)")
     parser.add_argument("--reference-incidence", type=float, default=None, metavar="DEG",
                         help="sun zenith of the terrain-normalised reflectance (default: the scene's); view nadir")
+    parser.add_argument("--atmosphere", default=None, metavar="JSON",
+                        help="atmosphere configuration (core.sensing.atmosphere: aod500, precipitable_water_cm, ..., "
+                             "bands: {NAME: {direct_w_m2_um, sky_w_m2_um, transmittance, path_radiance_w_m2_sr_um}} "
+                             "overriding the model); default: SPECTRL2 with the standard atmosphere, dark objects")
+    g = parser.add_argument_group("surface-reflectance stacks (PRODUCT a GeoTIFF)")
+    g.add_argument("--metadata", action="append", default=[], metavar="PATH",
+                   help="the product's metadata: a Landsat Collection 2 Level-2 *_MTL.txt, or Sentinel-2 L2A "
+                        "MTD_MSIL2A.xml and its tile's MTD_TL.xml (repeat): sensor, sun, time, per-band scale "
+                        "and offset (2.75e-5 / -0.2; BOA_ADD_OFFSET / BOA_QUANTIFICATION_VALUE), fill value 0")
+    g.add_argument("--sensor", default=None, help="core.sensing.srf sensor of the stack (e.g. SENTINEL_2A_MSI, "
+                                                  "LANDSAT_8_OLI)")
+    g.add_argument("--sun-angles", type=float, nargs=2, default=None, metavar=("AZIMUTH_DEG", "ELEVATION_DEG"),
+                   help="the sun's azimuth (clockwise from north) and elevation, deg")
+    g.add_argument("--date", default=None, help="acquisition date or UTC time, ISO-8601 (the Earth-Sun distance)")
+    g.add_argument("--scale", type=float, default=None, help="reflectance factor per stored unit, every band")
+    g.add_argument("--offset", type=float, default=None, help="reflectance factor added after scaling, every band")
+    g.add_argument("--band-names", default=None, metavar="B1,B2,...",
+                   help="the stack's band names in order (default: the file's GDAL band descriptions)")
 
 
 def _progress(stream):
@@ -109,17 +138,71 @@ def _load_training(spec, dem, class_property, img):
     return F.read_training_raster(p, dem), False
 
 
+def _read_atmosphere(path):
+    """The --atmosphere JSON object (checked by core.sensing.atmosphere.check_config when the image is read)."""
+    from ..core.files.textread import parse_json, read_text
+    p = Path(path)
+    if not p.exists():
+        raise SSMCInputError("atmosphere file not found", file=p, field="--atmosphere")
+    doc = parse_json(read_text(p, field="--atmosphere", what="atmosphere configuration (JSON)"), file=p)
+    if not isinstance(doc, dict):
+        raise SSMCInputError(f"expected a JSON object, got {type(doc).__name__}", file=p, field="atmosphere")
+    return doc
+
+
+def read_image(product, dem, *, coregister=True, sun="dem_centre", atmosphere=None, stack=None):
+    """The Image of PRODUCT (module doc): a Level-1 folder, or a reflectance stack with `stack` =
+    {metadata: [paths], sensor, sun_angles, date, scale, offset, band_names} (None values unset)."""
+    from ..core.sensing.imagery import read_landsat_l1, read_reflectance_stack, read_sr_metadata
+    stack = {k: v for k, v in (stack or {}).items() if v not in (None, [], ())}
+    atm = _read_atmosphere(atmosphere) if atmosphere is not None else None
+    p = Path(product)
+    if p.is_dir():
+        if stack:
+            k = sorted(stack)[0]
+            raise SSMCInputError(f"--{k.replace('_', '-')} is for surface-reflectance stacks; {p} is a Level-1 "
+                                 "product folder (its MTL gives the sensor, sun, date and calibration)", file=p,
+                                 field=f"--{k.replace('_', '-')}")
+        return read_landsat_l1(p, dem, coregister=coregister, sun=sun, atmosphere=atm, atmosphere_file=atmosphere)
+    if not p.exists():
+        raise SSMCInputError("not found (a Landsat Level-1 folder or a reflectance GeoTIFF)", file=p, field="PRODUCT")
+    md = read_sr_metadata(stack.get("metadata", [])) if stack.get("metadata") else {}
+    given = {"sensor": stack.get("sensor"), "sun": tuple(stack["sun_angles"]) if "sun_angles" in stack else None,
+             "time_utc": stack.get("date"), "scale": stack.get("scale"), "offset": stack.get("offset")}
+    chosen = {k: (given[k] if given[k] is not None else md.get(k)) for k in given}
+    if chosen["scale"] in (None, {}):
+        chosen["scale"] = 1.0
+    if chosen["offset"] in (None, {}):
+        chosen["offset"] = 0.0
+    for k, opt in (("sensor", "--sensor"), ("sun", "--sun-angles"), ("time_utc", "--date")):
+        if chosen[k] is None:
+            raise SSMCInputError(f"a reflectance stack needs its {k.replace('_utc', '')}: give {opt} or --metadata "
+                                 "(a Landsat Level-2 MTL; Sentinel-2 MTD_MSIL2A.xml + MTD_TL.xml)", file=p, field=opt)
+    names = None if stack.get("band_names") is None else [n.strip() for n in stack["band_names"].split(",")]
+    product_rec = None
+    if md:
+        t = md.get("time_utc")
+        product_rec = {"spacecraft": md.get("spacecraft"), "scene_id": md.get("scene_id"),
+                       "time_utc": None if t is None else str(t), "date": None if t is None else str(t)[:10],
+                       "metadata": md["sources"],
+                       "given_on_the_command_line": sorted(k for k, v in given.items() if v is not None)}
+    return read_reflectance_stack(p, dem, sun=chosen["sun"], date=chosen["time_utc"], band_names=names,
+                                  sensor=chosen["sensor"], scale=chosen["scale"], offset=chosen["offset"],
+                                  nodata=md.get("nodata"), atmosphere=atm, atmosphere_file=atmosphere,
+                                  coregister=coregister, product=product_rec)
+
+
 def imagery_run(product, dem_path, out, *, training=None, class_property=None, p_value=None, with_library=False,
                 library=(), refine_path=True, reference_incidence=None, coregister=True, sun="dem_centre",
-                stream=None) -> dict:
-    """The command (module doc). Returns {name: Path}."""
+                stream=None, atmosphere=None, stack=None) -> dict:
+    """The command (module doc). Returns {name: Path}. atmosphere: a JSON file's path (--atmosphere);
+    stack: read_image's options of a reflectance stack."""
     from ..core.classification import classify as C
     from ..core.classification import goodness as G
     from ..core.fit import imagefit as F
     from ..core.sensing import topocorr as T
     from ..core.files.atomic import output_run
     from ..core.terrain.dem import read_dem
-    from ..core.sensing.imagery import read_landsat_l1
     from ..core.materials.library import render_entry
     from ..core.terrain.rasters import write_geotiff
     from ..core.files.outputs import jsonable as _jsonable
@@ -133,7 +216,7 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
         reference_incidence = number(reference_incidence, Num(0.0, 90.0, hi_open=True, unit="deg"), file=None,
                                      field="--reference-incidence")
     dem = read_dem(dem_path)
-    img = read_landsat_l1(product, dem, coregister=coregister, sun=sun)
+    img = read_image(product, dem, coregister=coregister, sun=sun, atmosphere=atmosphere, stack=stack)
     areas, auto = _load_training(training, dem, class_property, img)
     names = list(img.bands.names)
     ny, nx = img.shape
@@ -283,5 +366,6 @@ def run(args) -> int:
     imagery_run(args.product, args.dem, args.out, training=args.training, class_property=args.class_property,
                 p_value=args.p_value, with_library=args.with_library, library=args.library,
                 refine_path=not args.no_refine_path_radiance, reference_incidence=args.reference_incidence,
-                coregister=not args.no_coregister, sun=args.sun)
+                coregister=not args.no_coregister, sun=args.sun, atmosphere=args.atmosphere,
+                stack={k: getattr(args, k) for k in STACK_OPTIONS})
     return 0

@@ -832,16 +832,211 @@ def gdal_band_names(path, nb):
     return None
 
 
+# --- surface-reflectance product metadata (Landsat Collection 2 Level-2 MTL, Sentinel-2 L2A XML) ----------
+
+#: a Sentinel-2 metadata XML is tens of kB (MTD_TL.xml with its angle grids ~600 kB); larger is not one
+MAX_XML_BYTES = 8 << 20
+#: Sentinel-2 SPACECRAFT_NAME -> core.sensing.srf sensor
+S2_SENSOR_OF = {"Sentinel-2A": "SENTINEL_2A_MSI", "Sentinel-2B": "SENTINEL_2B_MSI"}
+#: the L2A product's band order of BOA_ADD_OFFSET band_id / Spectral_Information bandId (ESA's
+#: Sentinel-2 Products Specification Document, used where the file has no Spectral_Information)
+S2_BAND_ORDER = ("B01", "B02", "B03", "B04", "B05", "B06", "B07", "B08", "B8A", "B09", "B10", "B11", "B12")
+
+
+def _xml_root(path, field):
+    """The parsed root of a small metadata XML (no DOCTYPE / entities: parsed, never expanded)."""
+    import xml.etree.ElementTree as ET
+
+    from ..files.textread import read_bytes_bounded
+    raw = read_bytes_bounded(path, max_bytes=MAX_XML_BYTES, field=field, what="Sentinel-2 metadata XML")
+    if b"<!DOCTYPE" in raw or b"<!ENTITY" in raw:
+        raise SSMCInputError("the XML declares a DOCTYPE / ENTITY: not a Sentinel-2 metadata file (refused, "
+                             "never expanded)", file=path, field=field)
+    try:
+        return ET.fromstring(raw)
+    except ET.ParseError as exc:
+        raise SSMCInputError(f"not well-formed XML ({exc}): truncated or damaged", file=path, field=field) from None
+
+
+def _local(tag):
+    return tag.rsplit("}", 1)[-1]
+
+
+def _find_all(root, name):
+    return [e for e in root.iter() if _local(e.tag) == name]
+
+
+def _xml_number(path, elem, name, spec):
+    from ..classification import classify_inputs as V
+    txt = (elem.text or "").strip()
+    try:
+        v = float(txt)
+    except ValueError:
+        raise SSMCInputError(f"{name} {txt[:40]!r} is not a number", file=path, field=name) from None
+    return V.number(v, spec, file=path, field=name)
+
+
+def _mtl_group(tree, name):
+    """The first group called `name` anywhere in a parse_mtl tree (None if absent)."""
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            if k == name:
+                return v
+            g = _mtl_group(v, name)
+            if g is not None:
+                return g
+    return None
+
+
+def read_sr_metadata(paths) -> dict:
+    """What a surface-reflectance product's metadata says about its stacked bands: `paths` one or
+    more of a Landsat Collection 2 Level-2 `*_MTL.txt` (SPACECRAFT_ID / SENSOR_ID, DATE_ACQUIRED +
+    SCENE_CENTER_TIME, SUN_AZIMUTH / SUN_ELEVATION, and per band REFLECTANCE_MULT_BAND_n /
+    REFLECTANCE_ADD_BAND_n of GROUP LEVEL2_SURFACE_REFLECTANCE_PARAMETERS: 2.75e-5 and -0.2 in
+    Collection 2; the Level-1 group's TOA values of the same names are not these), a Sentinel-2 L2A
+    `MTD_MSIL2A.xml` (SPACECRAFT_NAME, PRODUCT_START_TIME, BOA_QUANTIFICATION_VALUE and per band
+    BOA_ADD_OFFSET: R = (stored + offset) / quantification, i.e. scale 1 / 10000 and offset -1000 /
+    10000 from processing baseline 04.00; without BOA_ADD_OFFSET the offset is 0) and its tile's
+    `MTD_TL.xml` (Mean_Sun_Angle ZENITH_ANGLE / AZIMUTH_ANGLE, deg). Returns {sensor, sun:
+    (azimuth_deg, elevation_deg) or None, time_utc, scale: {band id: factor}, offset: {band id:
+    value}, nodata (the stored fill value: 0 for both), spacecraft, scene_id, sources}. Every value
+    checked; a missing or impossible one is an SSMCInputError naming the file and the field."""
+    from ..classification import classify_inputs as V
+    out = {"sensor": None, "sun": None, "time_utc": None, "scale": {}, "offset": {}, "nodata": None,
+           "spacecraft": None, "scene_id": None, "sources": []}
+    for p in paths:
+        p = Path(p)
+        if not p.exists():
+            raise SSMCInputError("product metadata file not found", file=p, field="--metadata")
+        from ..files.textread import check_regular_file
+        check_regular_file(p, field="--metadata", what="product metadata")
+        with open(p, "rb") as fh:
+            head = fh.read(512)
+        if p.name.upper().endswith("_MTL.TXT") or head.lstrip().startswith(b"GROUP"):
+            _sr_metadata_mtl(p, out, V)
+        elif head.lstrip().startswith(b"<"):
+            _sr_metadata_s2(p, out, V)
+        else:
+            raise SSMCInputError("neither a Landsat *_MTL.txt nor a Sentinel-2 metadata XML", file=p,
+                                 field="--metadata")
+        out["sources"].append(str(p))
+    return out
+
+
+def _sr_metadata_mtl(p, out, V):
+    tree = parse_mtl(p)
+    flat = _flat(tree)
+
+    def get(key):
+        if key not in flat:
+            raise SSMCInputError("missing", file=p, field=key)
+        return flat[key][0]
+    sp, si = str(get("SPACECRAFT_ID")), str(get("SENSOR_ID"))
+    sensor = SENSOR_OF.get((sp, si))
+    if sensor is None:
+        raise SSMCInputError(f"{sp} {si} is not a Landsat sensor this reader knows", file=p, field="SENSOR_ID")
+    grp = _mtl_group(tree, "LEVEL2_SURFACE_REFLECTANCE_PARAMETERS")
+    if grp is None:
+        raise SSMCInputError("no GROUP LEVEL2_SURFACE_REFLECTANCE_PARAMETERS: not a Level-2 surface-reflectance "
+                             "MTL (a Level-1 folder is read as the product itself)", file=p,
+                             field="LEVEL2_SURFACE_REFLECTANCE_PARAMETERS")
+    mult = {k[len("REFLECTANCE_MULT_BAND_"):]: v for k, v in grp.items() if k.startswith("REFLECTANCE_MULT_BAND_")}
+    add = {k[len("REFLECTANCE_ADD_BAND_"):]: v for k, v in grp.items() if k.startswith("REFLECTANCE_ADD_BAND_")}
+    if not mult or set(mult) != set(add):
+        b = sorted(set(mult) ^ set(add)) or ["1"]
+        raise SSMCInputError(f"inconsistent band count: REFLECTANCE_MULT_BAND_* for {sorted(mult)}, "
+                             f"REFLECTANCE_ADD_BAND_* for {sorted(add)}", file=p,
+                             field=f"REFLECTANCE_{'ADD' if b[0] in mult else 'MULT'}_BAND_{b[0]}")
+    for b in mult:
+        out["scale"][b] = V.number(mult[b], V.Num(0.0, 1.0, lo_open=True), file=p, field=f"REFLECTANCE_MULT_BAND_{b}")
+        out["offset"][b] = V.number(add[b], V.Num(-10.0, 10.0), file=p, field=f"REFLECTANCE_ADD_BAND_{b}")
+    out["sensor"], out["spacecraft"] = sensor, sp
+    out["scene_id"] = flat.get("LANDSAT_PRODUCT_ID", (p.stem,))[0]
+    out["sun"] = (V.number(get("SUN_AZIMUTH"), V.AZIMUTH, file=p, field="SUN_AZIMUTH"),
+                  V.number(get("SUN_ELEVATION"), V.SUN_ELEVATION, file=p, field="SUN_ELEVATION"))
+    d, t = str(get("DATE_ACQUIRED")), str(get("SCENE_CENTER_TIME")).rstrip("Z")
+    try:
+        out["time_utc"] = _dt.datetime.fromisoformat(f"{d}T{t[:15]}").replace(tzinfo=_dt.timezone.utc)
+    except ValueError:
+        raise SSMCInputError(f"{d!r} {t!r} is not a date and UTC time", file=p, field="SCENE_CENTER_TIME") from None
+    out["nodata"] = 0            # Collection 2 Level-2 SR fill value
+
+
+def _sr_metadata_s2(p, out, V):
+    root = _xml_root(p, "--metadata")
+    kind = _local(root.tag)
+    if "User_Product" in kind:                                  # MTD_MSIL2A.xml
+        if "Level-2A" not in kind:
+            raise SSMCInputError(f"{kind}: not a Level-2A (surface reflectance) product", file=p, field=kind)
+        names = _find_all(root, "SPACECRAFT_NAME")
+        if not names:
+            raise SSMCInputError("missing", file=p, field="SPACECRAFT_NAME")
+        sc = (names[0].text or "").strip()
+        if sc not in S2_SENSOR_OF:
+            raise SSMCInputError(f"{sc!r}: no measured responses shipped for it (known: {', '.join(S2_SENSOR_OF)})",
+                                 file=p, field="SPACECRAFT_NAME")
+        st = _find_all(root, "PRODUCT_START_TIME")
+        if not st:
+            raise SSMCInputError("missing", file=p, field="PRODUCT_START_TIME")
+        from ..physics.solar import parse_utc
+        try:
+            out["time_utc"] = parse_utc((st[0].text or "").strip())
+        except SSMCInputError as exc:
+            raise SSMCInputError(exc.message, file=p, field="PRODUCT_START_TIME") from None
+        q = _find_all(root, "BOA_QUANTIFICATION_VALUE")
+        if not q:
+            raise SSMCInputError("missing: the stored integers' scale is unknown", file=p,
+                                 field="BOA_QUANTIFICATION_VALUE")
+        qv = _xml_number(p, q[0], "BOA_QUANTIFICATION_VALUE", V.Num(0.0, None, lo_open=True))
+        order = {}
+        for e in _find_all(root, "Spectral_Information"):
+            if "bandId" in e.attrib and "physicalBand" in e.attrib:
+                order[e.attrib["bandId"]] = stack_band_id(S2_SENSOR_OF[sc], e.attrib["physicalBand"])
+        if not order:
+            order = {str(k): b for k, b in enumerate(S2_BAND_ORDER)}
+        offs = {}
+        for e in _find_all(root, "BOA_ADD_OFFSET"):
+            bid = e.attrib.get("band_id")
+            if bid not in order:
+                raise SSMCInputError(f"band_id {bid!r} is not a band of the product ({', '.join(sorted(order))})",
+                                     file=p, field="BOA_ADD_OFFSET")
+            offs[order[bid]] = _xml_number(p, e, f"BOA_ADD_OFFSET band_id={bid}", V.Num(-1e5, 1e5))
+        for b in order.values():
+            out["scale"][b] = 1.0 / qv
+            out["offset"][b] = offs.get(b, 0.0) / qv
+        out["sensor"], out["spacecraft"] = S2_SENSOR_OF[sc], sc
+        pid = _find_all(root, "PRODUCT_URI")
+        out["scene_id"] = (pid[0].text or "").strip() if pid else p.parent.name
+        out["nodata"] = 0        # L2A NODATA special value
+    elif "Tile_ID" in kind or _find_all(root, "Mean_Sun_Angle"):  # MTD_TL.xml
+        m = _find_all(root, "Mean_Sun_Angle")
+        if not m:
+            raise SSMCInputError("missing", file=p, field="Mean_Sun_Angle")
+        zen = [e for e in m[0] if _local(e.tag) == "ZENITH_ANGLE"]
+        azi = [e for e in m[0] if _local(e.tag) == "AZIMUTH_ANGLE"]
+        if not zen or not azi:
+            raise SSMCInputError("missing", file=p, field="Mean_Sun_Angle." + ("ZENITH_ANGLE" if not zen else
+                                                                                "AZIMUTH_ANGLE"))
+        z = _xml_number(p, zen[0], "Mean_Sun_Angle.ZENITH_ANGLE", V.Num(0.0, 90.0, hi_open=True, unit="deg"))
+        a = _xml_number(p, azi[0], "Mean_Sun_Angle.AZIMUTH_ANGLE", V.AZIMUTH)
+        out["sun"] = (a, 90.0 - z)
+    else:
+        raise SSMCInputError(f"XML root {kind!r}: neither MTD_MSIL2A.xml nor MTD_TL.xml", file=p, field="--metadata")
+
+
 def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None, scale=1.0, offset=0.0,
                            nodata=None, atmosphere=None, view=(0.0, 0.0), noise_reflectance=0.005,
                            h_function="exact", resample="bilinear", dem_options=None, atmosphere_file=None,
-                           coregister=False):
+                           coregister=False, product=None):
     """A multi-band GeoTIFF of surface reflectance factors and its DEM -> core.classification.classify.Image
     (module doc). sun: (azimuth_deg, elevation_deg) of the acquisition; date: its ISO date or
     datetime (the Earth-Sun distance); sensor: a core.sensing.srf sensor (the bands' responses) or None
     (then band names must be core.sensing.srf band names of `sensor`...: a sensor is needed for the
     responses); noise_reflectance: 1-sigma noise of a reflectance factor (for the noise model);
-    coregister: as read_landsat_l1's (estimate_dem_shift, shift_dem, meta["coregistration"])."""
+    coregister: as read_landsat_l1's (estimate_dem_shift, shift_dem, meta["coregistration"]).
+    scale / offset: one number for every band, or {band id: value} per band (read_sr_metadata's; a
+    band it does not list is refused naming `scale`). product: {spacecraft, scene_id, time_utc,
+    sources} recorded as meta["product"] (read_sr_metadata's, for the learned entries' provenance)."""
     from ..classification import classify_inputs as V
     from ..terrain.rasters import read_geotiff
     from ..physics.solar import _position, julian_day, parse_utc
@@ -856,8 +1051,12 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
                              f"{', '.join(BAND_LIMITS_UM)})", file=path, field="sensor")
     az = V.number(sun[0], V.AZIMUTH, file=None, field="sun.azimuth_deg")
     el = V.number(sun[1], V.SUN_ELEVATION, file=None, field="sun.elevation_deg")
-    sc = V.number(scale, V.Num(0.0, None, lo_open=True), file=None, field="scale")
-    of = V.number(offset, V.Num(-10.0, 10.0), file=None, field="offset")
+    def per_band(v, spec, fld):
+        if isinstance(v, dict):
+            return {str(k): V.number(x, spec, file=None, field=f"{fld}.{k}") for k, x in v.items()}
+        return V.number(v, spec, file=None, field=fld)
+    sc_in = per_band(scale, V.Num(0.0, None, lo_open=True), "scale")
+    of_in = per_band(offset, V.Num(-10.0, 10.0), "offset")
     V.h_function(h_function, file=None, field="h_function")
     t = parse_utc(date if not isinstance(date, _dt.date) or isinstance(date, _dt.datetime)
                   else _dt.datetime(date.year, date.month, date.day, 12))
@@ -874,6 +1073,14 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
         raise SSMCInputError(f"{len(names_in)} band names for {spp} bands", file=path, field="band_names")
     ids = [stack_band_id(sensor, n) for n in names_in]
     bandset, srf_rec = sensor_bands(sensor, ids, file=path)
+    for what, v in (("scale", sc_in), ("offset", of_in)):
+        if isinstance(v, dict):
+            missing = [n for n, i in zip(names_in, ids) if i not in v]
+            if missing:
+                raise SSMCInputError(f"the product metadata gives no {what} for band(s) {', '.join(missing)} "
+                                     f"(it lists {', '.join(sorted(v))})", file=path, field=what)
+    scales = [sc_in[i] if isinstance(sc_in, dict) else sc_in for i in ids]
+    offsets = [of_in[i] if isinstance(of_in, dict) else of_in for i in ids]
     full = full_response_bands(bandset, srf_rec)
     names = list(bandset.names)
     dem = _load_dem(dem, dem_options)
@@ -885,6 +1092,7 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
         mask = ~np.isfinite(a)
         if nv is not None and math.isfinite(nv):
             mask |= a == nv
+        sc, of = scales[k], offsets[k]
         R = a * sc + of
         live = R[~mask]
         if live.size and (live.min() < -REFLECTANCE_SLACK or live.max() > MAX_REFLECTANCE):
@@ -924,14 +1132,28 @@ def read_reflectance_stack(path, dem, *, sun, date, band_names=None, sensor=None
                                "input": "surface reflectance factors R (scale x stored + offset) converted to "
                                         "surface-leaving radiance L = R (J cos z + E_sky) / pi with SPECTRL2's J, "
                                         "E_sky; T = 1, L_path = 0",
-                               "scale": sc, "offset": of, "sensor": sensor, "date": t.isoformat(),
+                               "scale": dict(zip(names, scales)), "offset": dict(zip(names, offsets)),
+                               "sensor": sensor, "date": t.isoformat(),
+                               **({"product": {"sensor": sensor, **product}} if product else {}),
                                "earth_sun_distance_au": d_au, "nodata": nd_rec,
                                "horizontal_irradiance_w_m2_um": eh.tolist(),
                                **({"bands_resampled": resampled} if resampled else {})})
-    img = _finish_image(dem=dem, **finish)
+    given = {n: {k for k, v in ((atmosphere or {}).get("bands", {}).get(n) or {}).items() if v is not None}
+             for n in names}
+
+    def sources(im):
+        # the conversion's own values passed as per-band values are not the user's: say where each came from
+        src = im.meta["atmosphere"]["source"]
+        for k, n in enumerate(names):
+            for key, what in (("direct_w_m2_um", "spectrl2"), ("sky_w_m2_um", "spectrl2"),
+                              ("transmittance", "1: surface-reflectance input (already at the surface)"),
+                              ("path_radiance_w_m2_sr_um", "0: surface-reflectance input (already at the surface)")):
+                src[key][k] = "given" if key in given[n] else what
+        return im
+    img = sources(_finish_image(dem=dem, **finish))
     if coregister:
         shift, crec = estimate_dem_shift(img, dem)
         if crec["applied"]:
-            img = _finish_image(dem=shift_dem(dem, shift), **finish)
+            img = sources(_finish_image(dem=shift_dem(dem, shift), **finish))
         img.meta["coregistration"] = crec
     return img
