@@ -74,7 +74,7 @@ def add_arguments(parser) -> None:
                         help="keep the DEM where its georeference puts it (default: its sub-pixel offset against "
                              "the image is estimated and removed, core.sensing.imagery.estimate_dem_shift)")
     parser.add_argument("--sun", choices=("dem_centre", "product"), default="dem_centre",
-                        help="the sun's position: at the DEM's centre and the scene time (core.physics.solar; default) "
+                        help="the sun's position (Level-1 folders): at the DEM's centre and the scene time (core.physics.solar; default) "
                              "or the MTL's SUN_AZIMUTH / SUN_ELEVATION (the whole scene's centre)")
     parser.add_argument("--reference-incidence", type=float, default=None, metavar="DEG",
                         help="sun zenith of the terrain-normalised reflectance (default: the scene's); view nadir")
@@ -104,12 +104,18 @@ def _progress(stream):
 
 
 def _geo(dem):
+    """write_geotiff's georeference of the DEM grid: the DEM's CRS as its EPSG code (core.files.cog.epsg_of:
+    an "EPSG:n" name or a WKT PROJ identifies; a CRS it does not identify is refused: a product
+    without its CRS would be misplaced silently; a DEM without any CRS gives products without one)."""
+    from ..core.files.cog import epsg_of
     g = dem.georef
     psx, psy = (abs(float(v)) for v in g["pixel_size_src"])
     cx, cy = g["first_centre_src"]
-    crs = str(g.get("crs", ""))
-    tail = crs.split(":")[1].split()[0] if crs.upper().startswith("EPSG:") else ""
-    epsg = int(tail) if tail.isdigit() else None
+    wkt = g.get("crs_wkt")
+    epsg = epsg_of(g.get("crs", "")) or (epsg_of(wkt) if wkt else None)
+    if epsg is None and wkt:                   # a DEM without any CRS: its products have none either
+        raise SSMCInputError(f"the DEM's CRS {str(g.get('crs', ''))[:60]!r} has no EPSG code: the GeoTIFF products "
+                             "could not state it", file=dem.source, field="crs")
     return dict(x_ul=float(cx) - psx / 2, y_ul=float(cy) + psy / 2, sx=psx, sy=psy, epsg=epsg,
                 geographic=bool(dem.geographic), compression="zlib")
 
@@ -216,6 +222,7 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
         reference_incidence = number(reference_incidence, Num(0.0, 90.0, hi_open=True, unit="deg"), file=None,
                                      field="--reference-incidence")
     dem = read_dem(dem_path)
+    geo = _geo(dem)
     img = read_image(product, dem, coregister=coregister, sun=sun, atmosphere=atmosphere, stack=stack)
     areas, auto = _load_training(training, dem, class_property, img)
     names = list(img.bands.names)
@@ -314,22 +321,46 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
         "units": {"radiance": "W m^-2 sr^-1 um^-1", "irradiance": "W m^-2 um^-1", "reflectance": "1 (REFF / rho)",
                   "chi2": "1 (noise-normalised squared residual, dof = bands)", "w": "1", "angles": "deg"},
     }
-    geo = _geo(dem)
     files = []
+    from ..core.files.cog import gdal_metadata
+    common = {"SSMC_COMMAND": "imagery", "SSMC_PRODUCT": str(product), "SSMC_DEM": str(dem_path),
+              "SSMC_SUMMARY": "summary.json (every input value)"}
+    ref_items = {"REFERENCE_SUN_ZENITH_DEG": ref_rec.get("incidence_deg"),
+                 "REFERENCE_VIEW_ZENITH_DEG": ref_rec.get("emission_deg"),
+                 "REFERENCE_RELATIVE_AZIMUTH_DEG": ref_rec.get("azimuth_deg"),
+                 "REFERENCE_TERRAIN": "flat (horizontal); direct sun only"}
     with output_run(out, what="imagery") as run:
         st = run.staging
 
-        def tif(name, arr, nodata):
-            write_geotiff(st / name, arr, nodata=nodata, **geo)
+        def tif(name, arr, nodata, description, unit, band=None, items=None):
+            b = {"description": description, **({"name": band.name, "center_um": band.center_um,
+                                                 "fwhm_um": band.fwhm_um} if band is not None else {})}
+            write_geotiff(st / name, arr, nodata=nodata, **geo,
+                          gdal_metadata=gdal_metadata([b], unit, {**common, **(items or {})}))
             files.append(name)
-        tif("class_map.tif", chk.label.astype(np.int32), C.NODATA)
-        tif("confidence.tif", chk.confidence.astype(np.float32), "nan")
-        tif("chi2.tif", chk.chi2.astype(np.float32), "nan")
+        tif("class_map.tif", chk.label.astype(np.int32), C.NODATA,
+            f"class map: code of the learned entry ({F.LEARNED_CODE_BASE} + k), {G.UNEXPLAINED} unexplained at "
+            f"p = {pv:g}, {C.NODATA} nodata", "code")
+        tif("confidence.tif", chk.confidence.astype(np.float32), "nan",
+            "confidence: posterior of the label with the reject hypothesis (core.classification.goodness)", "1")
+        tif("chi2.tif", chk.chi2.astype(np.float32), "nan",
+            f"chi-square of the best code: noise-normalised squared residual, {len(names)} degrees of freedom", "1")
+        label = {"c_correction": "C-correction (Teillet, Guindon and Goodenough 1982)",
+                 "minnaert": "Minnaert with slope (Smith, Lin and Ranson 1980; Colby 1991)",
+                 "scs_c": "SCS+C (Soenen, Peddle and Coburn 2005)"}
         for b, n in enumerate(names):
-            tif(f"w_{n}.tif", w[..., b].astype(np.float32), "nan")
-            tif(f"tnr_{n}.tif", tnr[..., b].astype(np.float32), "nan")
+            band = img.bands[n]
+            tif(f"w_{n}.tif", w[..., b].astype(np.float32), "nan",
+                f"{n}: single-scattering albedo w of the pixel's class (core.classification.classify.retrieve_w)",
+                "1", band)
+            tif(f"tnr_{n}.tif", tnr[..., b].astype(np.float32), "nan",
+                f"{n}: terrain-normalised reflectance factor (REFF on flat ground, sun zenith "
+                f"{ref_rec.get('incidence_deg', float('nan')):.4f} deg, view zenith {ref_rec.get('emission_deg', 0):g} "
+                "deg)", "1 (reflectance factor)", band, ref_items)
             for m in T.METHODS:
-                tif(f"{m}_{n}.tif", emp[m][..., b].astype(np.float32), "nan")
+                tif(f"{m}_{n}.tif", emp[m][..., b].astype(np.float32), "nan",
+                    f"{n}: {label.get(m, m)} reflectance factor, coefficients per class stratum",
+                    "1 (reflectance factor)", band)
         for e in entries:
             name = f"entry_{e['code']}.toml"
             _, text = render_entry(e)

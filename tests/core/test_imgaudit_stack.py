@@ -298,3 +298,36 @@ def test_imgaudit_impossible_atmosphere_file_exit_2(scene, tmp_path, bad, field)
                        timeout=120)
     assert rc == 2 and f"'{field}'" in se and "atm.json" in se, se
     assert len(se.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_imgaudit_products_are_geotiffs_gdal_reads(run):
+    """Item 6: every product GeoTIFF read by GDAL (rasterio): the DEM's CRS (EPSG:32622), geotransform
+    (30 m, upper-left corner (600000, -400000) m) and shape, a nodata value, a band description and a
+    unit; the terrain-normalised reflectance names its reference sun and view zenith."""
+    rasterio = pytest.importorskip("rasterio")
+    out, s = run
+    ref = s["terrain_normalised_reflectance"]
+    for f in s["files"]:
+        if not f.endswith(".tif"):
+            continue
+        with rasterio.open(out / f) as ds:
+            assert ds.crs.to_epsg() == 32622, f
+            assert tuple(ds.transform)[:6] == (PX, 0.0, GEO["x_ul"], 0.0, -PX, GEO["y_ul"]), f
+            assert (ds.height, ds.width, ds.count) == (NY, NX, 1), f
+            assert ds.nodata is not None, f
+            desc, unit = ds.descriptions[0], ds.units[0]
+            assert desc and unit, f
+            tags = ds.tags()
+            assert tags["SSMC_COMMAND"] == "imagery"
+            if f == "class_map.tif":
+                assert ds.nodata == -1 and "-2 unexplained" in desc and unit == "code"
+            elif f.startswith("tnr_"):
+                assert float(tags["REFERENCE_SUN_ZENITH_DEG"]) == pytest.approx(ref["incidence_deg"])
+                assert float(tags["REFERENCE_VIEW_ZENITH_DEG"]) == ref["emission_deg"] == 0.0
+                assert "terrain-normalised reflectance" in desc and unit.startswith("1")
+            elif f.startswith(("c_correction_", "minnaert_", "scs_c_")):
+                assert any(w in desc for w in ("Teillet", "Minnaert", "Soenen")), desc
+            if f[:-4].rsplit("_", 1)[-1] in s["image"]["bands"] and not f.startswith("class"):
+                band = f[:-4].rsplit("_", 1)[-1]
+                assert desc.startswith(f"{band}:"), (f, desc)
+                assert float(ds.tags(1)["wavelength"]) > 0.4

@@ -249,20 +249,26 @@ def dem_georef(dem) -> Georef | None:
 # --- GDAL metadata -----------------------------------------------------------------------------
 
 def band_description(b: dict) -> str:
+    """A band's GDAL description: b["description"] where given, else its name, centre and FWHM."""
+    if "description" in b:
+        return str(b["description"])
     return f"{b['name']}: centre {float(b['center_um']):.6g} um, FWHM {float(b['fwhm_um']):.6g} um"
 
 
 def gdal_metadata(bands: list, unit: str, dataset: dict | None = None) -> str:
     """The GDAL_METADATA XML: dataset items, then per band (sample k) the description, unit type,
-    ENVI-style wavelength / fwhm / wavelength_units and the IMAGERY domain's wavelengths (um)."""
+    ENVI-style wavelength / fwhm / wavelength_units and the IMAGERY domain's wavelengths (um) (a
+    band without center_um, e.g. a class map, has only its description and unit)."""
     out = ["<GDALMetadata>"]
     for k, v in (dataset or {}).items():
         out.append(f'<Item name="{escape(str(k))}">{escape(str(v))}</Item>')
     for i, b in enumerate(bands):
-        c, f = float(b["center_um"]), float(b["fwhm_um"])
         out += [f'<Item name="DESCRIPTION" sample="{i}" role="description">{escape(band_description(b))}</Item>',
-                f'<Item name="UNITTYPE" sample="{i}" role="unittype">{escape(unit)}</Item>',
-                f'<Item name="wavelength" sample="{i}">{c!r}</Item>',
+                f'<Item name="UNITTYPE" sample="{i}" role="unittype">{escape(unit)}</Item>']
+        if "center_um" not in b:
+            continue
+        c, f = float(b["center_um"]), float(b["fwhm_um"])
+        out += [f'<Item name="wavelength" sample="{i}">{c!r}</Item>',
                 f'<Item name="fwhm" sample="{i}">{f!r}</Item>',
                 f'<Item name="wavelength_units" sample="{i}">Micrometers</Item>',
                 f'<Item name="CENTRAL_WAVELENGTH_UM" sample="{i}" domain="IMAGERY">{c!r}</Item>',

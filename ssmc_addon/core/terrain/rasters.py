@@ -816,15 +816,18 @@ def write_asc(path, arr, *, xllcorner, yllcorner, cellsize, nodata_value=None, f
 
 
 def write_geotiff(path, arr, *, x_ul, y_ul, sx, sy, epsg=None, geographic=False, nodata=None,
-                  tile=None, compression=None, pixel_is_point=False, linear_unit=9001):
+                  tile=None, compression=None, pixel_is_point=False, linear_unit=9001, gdal_metadata=None):
     """Write a single-band GeoTIFF (ModelPixelScale + ModelTiepoint + GeoKeys), atomically.
 
     (x_ul, y_ul) is the upper-left CORNER of the grid (PixelIsArea) or the centre of the first
-    sample (pixel_is_point=True).
+    sample (pixel_is_point=True). gdal_metadata: GDAL_METADATA XML (tag 42112: the band's
+    description and unit, dataset items; core.files.cog.gdal_metadata) or None.
     """
     import tifffile
     extratags = geotiff_tags(x_ul=x_ul, y_ul=y_ul, sx=sx, sy=sy, epsg=epsg, geographic=geographic,
                              nodata=nodata, pixel_is_point=pixel_is_point, linear_unit=linear_unit)
+    if gdal_metadata is not None:
+        extratags.append((42112, "s", 0, str(gdal_metadata), True))
     arr = np.ascontiguousarray(arr, dtype=np.asarray(arr).dtype.newbyteorder("="))
     kw = dict(tile=tile, compression=compression, extratags=extratags, photometric="minisblack",
               metadata=None)
