@@ -79,7 +79,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--reference-incidence", type=float, default=None, metavar="DEG",
                         help="sun zenith of the terrain-normalised reflectance (default: the scene's); view nadir")
     parser.add_argument("--atmosphere", default=None, metavar="JSON",
-                        help="atmosphere configuration (core.sensing.atmosphere: aod500, precipitable_water_cm, ..., "
+                        help="atmosphere configuration, a JSON object inline or a JSON file (core.sensing.atmosphere: aod500, precipitable_water_cm, ..., "
                              "bands: {NAME: {direct_w_m2_um, sky_w_m2_um, transmittance, path_radiance_w_m2_sr_um}} "
                              "overriding the model); default: SPECTRL2 with the standard atmosphere, dark objects")
     g = parser.add_argument_group("surface-reflectance stacks (PRODUCT a GeoTIFF)")
@@ -144,16 +144,24 @@ def _load_training(spec, dem, class_property, img):
     return F.read_training_raster(p, dem), False
 
 
-def _read_atmosphere(path):
-    """The --atmosphere JSON object (checked by core.sensing.atmosphere.check_config when the image is read)."""
+def read_atmosphere_option(value):
+    """(config, file) of an --atmosphere value: a JSON object given inline ("{...}") or the path of a
+    JSON file holding one (file None for inline text); checked by core.sensing.atmosphere.check_config
+    when the image is read, which names `file` in its errors. Shared with `product-info`."""
     from ..core.files.textread import parse_json, read_text
-    p = Path(path)
+    if str(value).lstrip().startswith("{"):
+        try:
+            doc = parse_json(str(value), field="--atmosphere")
+        except SSMCInputError as exc:
+            raise SSMCInputError(exc.message, field="--atmosphere") from None
+        return doc, None
+    p = Path(value)
     if not p.exists():
-        raise SSMCInputError("atmosphere file not found", file=p, field="--atmosphere")
+        raise SSMCInputError("atmosphere file not found (or give the JSON object inline)", file=p, field="--atmosphere")
     doc = parse_json(read_text(p, field="--atmosphere", what="atmosphere configuration (JSON)"), file=p)
     if not isinstance(doc, dict):
         raise SSMCInputError(f"expected a JSON object, got {type(doc).__name__}", file=p, field="atmosphere")
-    return doc
+    return doc, p
 
 
 def read_image(product, dem, *, coregister=True, sun="dem_centre", atmosphere=None, stack=None):
@@ -161,7 +169,7 @@ def read_image(product, dem, *, coregister=True, sun="dem_centre", atmosphere=No
     {metadata: [paths], sensor, sun_angles, date, scale, offset, band_names} (None values unset)."""
     from ..core.sensing.imagery import read_landsat_l1, read_reflectance_stack, read_sr_metadata
     stack = {k: v for k, v in (stack or {}).items() if v not in (None, [], ())}
-    atm = _read_atmosphere(atmosphere) if atmosphere is not None else None
+    atm, atm_file = read_atmosphere_option(atmosphere) if atmosphere is not None else (None, None)
     p = Path(product)
     if p.is_dir():
         if stack:
@@ -169,7 +177,7 @@ def read_image(product, dem, *, coregister=True, sun="dem_centre", atmosphere=No
             raise SSMCInputError(f"--{k.replace('_', '-')} is for surface-reflectance stacks; {p} is a Level-1 "
                                  "product folder (its MTL gives the sensor, sun, date and calibration)", file=p,
                                  field=f"--{k.replace('_', '-')}")
-        return read_landsat_l1(p, dem, coregister=coregister, sun=sun, atmosphere=atm, atmosphere_file=atmosphere)
+        return read_landsat_l1(p, dem, coregister=coregister, sun=sun, atmosphere=atm, atmosphere_file=atm_file)
     if not p.exists():
         raise SSMCInputError("not found (a Landsat Level-1 folder or a reflectance GeoTIFF)", file=p, field="PRODUCT")
     md = read_sr_metadata(stack.get("metadata", [])) if stack.get("metadata") else {}
@@ -194,7 +202,7 @@ def read_image(product, dem, *, coregister=True, sun="dem_centre", atmosphere=No
                        "given_on_the_command_line": sorted(k for k, v in given.items() if v is not None)}
     return read_reflectance_stack(p, dem, sun=chosen["sun"], date=chosen["time_utc"], band_names=names,
                                   sensor=chosen["sensor"], scale=chosen["scale"], offset=chosen["offset"],
-                                  nodata=md.get("nodata"), atmosphere=atm, atmosphere_file=atmosphere,
+                                  nodata=md.get("nodata"), atmosphere=atm, atmosphere_file=atm_file,
                                   coregister=coregister, product=product_rec)
 
 

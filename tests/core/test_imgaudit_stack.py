@@ -331,3 +331,34 @@ def test_imgaudit_products_are_geotiffs_gdal_reads(run):
                 band = f[:-4].rsplit("_", 1)[-1]
                 assert desc.startswith(f"{band}:"), (f, desc)
                 assert float(ds.tags(1)["wavelength"]) > 0.4
+
+
+def test_imgaudit_product_info_reads_sr_metadata(scene, tmp_path):
+    """product-info on a Level-2 MTL / Sentinel-2 XML: the SR scale and offset per band, sensor, sun, time."""
+    d, _R, _stored = scene
+    rc, so, se = _cli("product-info", d / "LC08_L2SP_224063_20200814_20200920_02_T1_MTL.txt", timeout=120)
+    assert rc == 0, se
+    m = json.loads(so)
+    assert m["sensor"] == "LANDSAT_8_OLI" and m["scale"]["4"] == 2.75e-5 and m["offset"]["4"] == -0.2
+    assert m["sun"] == [60.0, 50.0] and m["time_utc"].startswith("2020-08-14T13:28:10")
+    md = _s2_mtd(tmp_path)
+    rc, so, se = _cli("product-info", md[0], timeout=120)
+    assert rc == 0, se
+    m = json.loads(so)
+    assert m["sensor"] == "SENTINEL_2B_MSI" and m["offset"]["B8A"] == -0.1 and m["scale"]["B8A"] == 1e-4
+
+
+def test_imgaudit_product_info_atmosphere_from_a_file(shared_dir, tmp_path):
+    """--atmosphere takes a JSON file as well as inline JSON (one helper for both commands); an
+    impossible value in the file is refused naming the file and the key."""
+    folder = shared_dir / "data" / "landsat5_tm_224063"
+    (tmp_path / "atm.json").write_text(json.dumps({"bands": {"B1": {"transmittance": 1.7}}}))
+    rc, so, se = _cli("product-info", folder, "--dem", folder / "srtm_dem.tif", "--atmosphere", tmp_path / "atm.json",
+                      timeout=120)
+    assert rc == 2 and so == "" and "atm.json: field 'atmosphere.bands.B1.transmittance'" in se, se
+    (tmp_path / "atm.json").write_text(json.dumps({"bands": {"B1": {"transmittance": 0.8}}}))
+    rc, so, se = _cli("product-info", folder, "--dem", folder / "srtm_dem.tif", "--atmosphere", tmp_path / "atm.json",
+                      timeout=120)
+    assert rc == 0, se
+    a = json.loads(so)["image"]["atmosphere"]
+    assert a["transmittance"][0] == 0.8 and a["source"]["transmittance"][0] == "given"
