@@ -30,6 +30,10 @@ Python API (stable; other modules build on it):
   surface-leaving radiance it stands for, L = R (J cos z + E_sky) / pi with SPECTRL2's J and E_sky
   for the sun and date given, T = 1 and L_path = 0 (the product is already at the surface); the
   record says so (`Image.meta["input"]`).
+- `read_sr_metadata(paths) -> dict`: a surface-reflectance product's metadata (a Landsat Collection 2
+  Level-2 MTL's LEVEL2_SURFACE_REFLECTANCE_PARAMETERS; Sentinel-2 L2A MTD_MSIL2A.xml's
+  BOA_QUANTIFICATION_VALUE / BOA_ADD_OFFSET and MTD_TL.xml's mean sun angles): sensor, sun (deg),
+  UTC time, per-band scale / offset (reflectance factor per stored unit / added), fill value.
 - `stack_band_id(sensor, name)` (SR_B4 / B4 / B04 / B8A -> core.sensing.srf's id), `on_dem_grid(shape, g, dem)`,
   `find_mtl(folder)`, `LandsatProduct.sun_check` (the MTL's sun against core.physics.solar, SUN_CHECK_DEG).
 
