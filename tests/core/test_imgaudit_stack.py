@@ -362,3 +362,38 @@ def test_imgaudit_product_info_atmosphere_from_a_file(shared_dir, tmp_path):
     assert rc == 0, se
     a = json.loads(so)["image"]["atmosphere"]
     assert a["transmittance"][0] == 0.8 and a["source"]["transmittance"][0] == "given"
+
+
+@pytest.mark.parametrize("case, field", [("shifted_3km", "band 1 (B2)"), ("truncated_mtl", "END"),
+                                         ("no_sr_group", "LEVEL2_SURFACE_REFLECTANCE_PARAMETERS")])
+def test_imgaudit_bad_landsat_stack_exit_2(scene, tmp_path, case, field):
+    """A Level-2 stack placed 3 km east of the DEM (a third of it off the DEM), a truncated Level-2
+    MTL, a Level-1 MTL given as Level-2 metadata: exit 2, one line naming the file and the field."""
+    d, _R, stored = scene
+    stack, mtl = d / "l2.tif", d / "LC08_L2SP_224063_20200814_20200920_02_T1_MTL.txt"
+    if case == "shifted_3km":
+        import tifffile
+
+        from ssmc_addon.core.terrain.rasters import geotiff_tags
+        stack = tmp_path / "l2_off.tif"
+        tags = geotiff_tags(x_ul=GEO["x_ul"] + 3000.0, y_ul=GEO["y_ul"], sx=PX, sy=PX, epsg=GEO["epsg"], nodata=0)
+        xml = "<GDALMetadata>" + "".join(f'<Item name="DESCRIPTION" sample="{k}" role="description">{n}</Item>'
+                                         for k, n in enumerate(OLI)) + "</GDALMetadata>"
+        tags.append((42112, "s", 0, xml, True))
+        tifffile.imwrite(stack, stored.astype(np.uint16), planarconfig="separate", photometric="minisblack",
+                         extratags=tags, metadata=None)
+    elif case == "truncated_mtl":
+        text = mtl.read_text()
+        mtl = tmp_path / mtl.name
+        mtl.write_text(text[:text.index("REFLECTANCE_ADD_BAND_3")])
+    else:
+        text = mtl.read_text().replace("LEVEL2_SURFACE_REFLECTANCE_PARAMETERS", "LEVEL2_OTHER")
+        mtl = tmp_path / mtl.name
+        mtl.write_text(text)
+    rc, _so, se = _cli("imagery", stack, "--dem", d / "dem.tif", "--out", tmp_path / "o", "--metadata", mtl,
+                       timeout=120)
+    assert rc == 2, se[-2000:]
+    lines = se.strip().splitlines()
+    want_file = stack.name if case == "shifted_3km" else mtl.name
+    assert len(lines) == 1 and f"{want_file}: field '{field}'" in lines[0], se
+    assert not (tmp_path / "o").exists()
