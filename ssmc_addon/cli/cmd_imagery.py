@@ -181,6 +181,12 @@ def read_image(product, dem, *, coregister=True, sun="dem_centre", atmosphere=No
     if not p.exists():
         raise SSMCInputError("not found (a Landsat Level-1 folder or a reflectance GeoTIFF)", file=p, field="PRODUCT")
     md = read_sr_metadata(stack.get("metadata", [])) if stack.get("metadata") else {}
+    if stack.get("date") is not None:
+        from ..core.physics.solar import parse_utc
+        try:
+            stack["date"] = parse_utc(stack["date"])
+        except SSMCInputError as exc:
+            raise SSMCInputError(exc.message, field="--date") from None
     given = {"sensor": stack.get("sensor"), "sun": tuple(stack["sun_angles"]) if "sun_angles" in stack else None,
              "time_utc": stack.get("date"), "scale": stack.get("scale"), "offset": stack.get("offset")}
     chosen = {k: (given[k] if given[k] is not None else md.get(k)) for k in given}

@@ -397,3 +397,24 @@ def test_imgaudit_bad_landsat_stack_exit_2(scene, tmp_path, case, field):
     want_file = stack.name if case == "shifted_3km" else mtl.name
     assert len(lines) == 1 and f"{want_file}: field '{field}'" in lines[0], se
     assert not (tmp_path / "o").exists()
+
+
+def test_imgaudit_stack_options_without_metadata_and_overriding_it(scene):
+    """--sensor, --sun-angles, --date, --scale, --offset, --band-names alone give the same factors as
+    the MTL; given with --metadata they win (recorded); a bad --date names --date."""
+    from ssmc_addon.cli.cmd_imagery import read_image
+    d, _R, stored = scene
+    opts = {"sensor": "LANDSAT_8_OLI", "sun_angles": (60.0, 50.0), "date": "2020-08-14T13:28:10Z",
+            "scale": 2.75e-5, "offset": -0.2, "band_names": ",".join(OLI)}
+    img = read_image(d / "l2.tif", d / "dem.tif", coregister=False, stack=opts)
+    got = img.radiance / _eh_over_pi(img)
+    want = np.moveaxis(stored * 2.75e-5 - 0.2, 0, -1)
+    np.testing.assert_allclose(got[img.valid], want[img.valid], rtol=1e-6, atol=1e-7)
+    mtl = d / "LC08_L2SP_224063_20200814_20200920_02_T1_MTL.txt"
+    img2 = read_image(d / "l2.tif", d / "dem.tif", coregister=False,
+                      stack={"metadata": [mtl], "sun_angles": (70.0, 45.0)})
+    assert img2.meta["geometry"]["sun_azimuth_deg"] == 70.0 and img2.meta["geometry"]["sun_elevation_deg"] == 45.0
+    assert img2.meta["product"]["given_on_the_command_line"] == ["sun"]
+    with pytest.raises(SSMCInputError) as ei:
+        read_image(d / "l2.tif", d / "dem.tif", coregister=False, stack={**opts, "date": "2020-13-01"})
+    assert ei.value.field == "--date"
