@@ -223,7 +223,8 @@ def load_channel(tiles_dir, keys, rows, cols, channel, r0, r1, c0, c1, dtype, fi
 def write_channel_streamed(path, shape, tiles_dir, keys, rows, cols, channel, *, dtype, nodata, description):
     """One channel as a tiled (256 x 256), deflate-compressed TIFF on the image's pixel grid (GDAL_NODATA
     tag), written one 256 x 256 segment at a time from the block files: memory one segment
-    (core.files.cog.write_tiff_streamed)."""
+    (core.files.cog.write_tiff_streamed); BigTIFF where the map's size needs it (over 2^31 bytes
+    uncompressed: H x W x the dtype's bytes)."""
     from ..files.cog import write_tiff_streamed
     H, W = shape
     T = SEGMENT
@@ -238,6 +239,8 @@ def write_channel_streamed(path, shape, tiles_dir, keys, rows, cols, channel, *,
                                                        dtype, fill)
                 yield seg
     tags = [(42113, "s", 0, str(nodata), True)]        # GDAL_NODATA
-    # bigtiff=False: what tifffile.imwrite chose for a compressed stream (before issue #26's one writer)
+    # bigtiff=None: core.files.cog.write_tiff_streamed's choice, BigTIFF when the map's uncompressed
+    # bytes exceed 2^31 (a classic TIFF's 32-bit offsets end at 4 GiB; was bigtiff=False: a map over
+    # 4 GiB failed at the end of the run, issue #30)
     write_tiff_streamed(path, [((H, W), segments())], dtype=dtype, tile=T, extratags=tags,
-                        description=description, bigtiff=False)
+                        description=description, bigtiff=None)
