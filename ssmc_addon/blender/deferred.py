@@ -34,6 +34,8 @@ class point_sampling:
         rs, cy = self.scene.render, self.scene.cycles
         self.saved = (rs.resolution_x, rs.resolution_y, cy.samples, cy.pixel_filter_type, cy.filter_width)
         rs.resolution_x, rs.resolution_y = rs.resolution_x * self.k, rs.resolution_y * self.k
+        from .scene_setup import apply_render_region
+        apply_render_region(self.scene)          # a tile's region of the frame, at k x the resolution
         cy.samples = 1
         cy.pixel_filter_type = "BOX"
         cy.filter_width = POINT_FILTER_WIDTH_PX
@@ -42,6 +44,8 @@ class point_sampling:
     def __exit__(self, *exc):
         rs, cy = self.scene.render, self.scene.cycles
         rs.resolution_x, rs.resolution_y, cy.samples, cy.pixel_filter_type, cy.filter_width = self.saved
+        from .scene_setup import apply_render_region
+        apply_render_region(self.scene)
         return False
 
 

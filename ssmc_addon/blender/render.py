@@ -191,6 +191,24 @@ def build(prep: Prepared, bscene, *, progress=None):
     cam_cfg = dict(sc["camera"])
     if cam_cfg["gsd_m"] is None and prep.gsd_m is not None:
         cam_cfg["gsd_m"] = prep.gsd_m
+    frame = getattr(prep, "camera_frame", None)
+    if frame is not None:
+        from ..core.render.deferred import supersample_factor
+        k = supersample_factor(sc["render"]["samples"])
+        if max(int(v) for v in frame["resolution"]) * k > scene_setup.MAX_RESOLUTION_PX:
+            frame = None       # Blender caps a frame's side: the tile's own camera (float32 rounding)
+    if frame is not None:      # a tile: the whole image's camera, only the tile's region rendered
+        full = [int(v) for v in frame["resolution"]]
+        _cam, info = scene_setup.setup_camera(bscene, cam_cfg, frame["camera_bounds"], full)
+        scene_setup.set_render_region(bscene, frame["region_px"], full)
+        info.update(resolution_px=list(sc["camera"]["resolution"]), frame_px=full,
+                    region_px=[int(v) for v in frame["region_px"]], tile_camera="region of the whole image's frame")
+        info.update(terrain_spacing(prep, target))
+        return ob, info
+    scene_setup.set_render_region(bscene, None)
+    if getattr(prep, "camera_frame", None) is not None:
+        print("ssmc render: the whole image's frame is over Blender's largest resolution at this "
+              "supersampling: the tile's own camera (its centre shifted by whole pixels)", file=sys.stderr, flush=True)
     bounds = prep.camera_bounds if prep.camera_bounds is not None else scene_setup.terrain_bounds([ob])
     _cam, info = scene_setup.setup_camera(bscene, cam_cfg, bounds, sc["camera"]["resolution"])
     info.update(terrain_spacing(prep, target))
@@ -213,12 +231,13 @@ def adaptive_tools():
 
 
 def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None, verify=False,
-                      gis: bool = True) -> dict:
+                      gis: bool = True, preview: bool = True) -> dict:
     """The `render` command: scene -> EXR + render.json + preview in `out_dir` (and the GIS outputs of
     `finish` unless gis is False), built in the current Blender scene. Returns the paths. `prepared`:
     the result of `prepare(scene_cfg)` if done already. With `[render] accuracy` the adaptive render
     (blender.adaptive.render_accuracy) runs; `verify`: it also measures its error against a reference
-    render of a pixel sample (render.json)."""
+    render of a pixel sample (render.json). preview: False writes no preview.png (a tile of a tiled
+    render: the mosaic makes its own)."""
     prep = prepared or prepare(scene_cfg)   # all input errors are raised here: nothing built or written
     from ..core.render.methodchoice import check_accuracy
     budget = check_accuracy(prep.scene["render"], file=prep.scene.path)   # refused before any method runs
@@ -260,7 +279,7 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
                                   band_precision=rendered.method["band_precision"], method="deferred")
             paths = finish(out_dir, rendered, used, block, prep.bands, prep.illumination,
                            prep.entries, prep.to_sun, prep.to_view, cam_info, run=run, dem=prep.dem, gis=gis,
-                           blender_version=blender_version())
+                           blender_version=blender_version(), preview=preview)
             print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
                   f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
             return paths
@@ -288,7 +307,8 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
             rendered.method = {"method": "passes", "method_reason": why}
         paths = finish(out_dir, rendered, sc.data, block, prep.bands, prep.illumination,
                        prep.entries, prep.to_sun, prep.to_view, cam_info, run=run, dem=prep.dem, gis=gis,
-                       noise_origin=prep.noise_origin, crop=prep.crop, blender_version=blender_version())
+                       noise_origin=prep.noise_origin, crop=prep.crop, blender_version=blender_version(),
+                       preview=preview)
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "
           f"in {time.perf_counter() - t0:.1f} s total", file=stream, flush=True)
     return paths

@@ -168,6 +168,57 @@ def setup_world(scene):
     return world
 
 
+REGION_PROP = "ssmc_render_region"
+#: Blender's largest render resolution a side (px): a tile's frame (the whole image at k x k point
+#: samples) must fit it, else the tile has its own camera (blender.render.build)
+MAX_RESOLUTION_PX = 65536
+
+
+def set_render_region(scene, region_px, full_resolution=None):
+    """Render only `region_px` = (col0, row0, w, h) (pixels, row 0 at the top) of a frame of
+    `full_resolution` = (W, H) px: the resolution is the whole frame's and a render border, cropped,
+    selects the region (a tile of a tiled render: the camera and raster grid of the whole image, so
+    each ray is the untiled render's). None: no region (the whole frame). The region is kept on the
+    scene (REGION_PROP) so that `apply_render_region` can set the border again after the resolution
+    is scaled (blender.deferred.point_sampling)."""
+    rs = scene.render
+    if region_px is None:
+        if REGION_PROP in scene:
+            del scene[REGION_PROP]
+        rs.use_border = False
+        rs.use_crop_to_border = False
+        return
+    W, H = (int(v) for v in full_resolution)
+    c0, r0, w, h = (int(v) for v in region_px)
+    if not (0 <= c0 < c0 + w <= W and 0 <= r0 < r0 + h <= H):
+        raise ValueError(f"render region {region_px} is not inside the {W} x {H} px frame")
+    scene[REGION_PROP] = [c0, r0, w, h, W, H]
+    rs.resolution_x, rs.resolution_y = W, H
+    apply_render_region(scene)
+
+
+def apply_render_region(scene) -> None:
+    """Set the render border of the region kept by `set_render_region` for the scene's current
+    resolution (the frame's, or k x it): Blender and Cycles take the border's pixels as
+    int(fraction x resolution), so each edge is set half a pixel past it, (edge + 0.5) / resolution,
+    which truncates to the edge whatever the float rounding. Nothing where no region is kept."""
+    if REGION_PROP not in scene:
+        return
+    c0, r0, w, h, W, H = (int(v) for v in scene[REGION_PROP])
+    rs = scene.render
+    X, Y = rs.resolution_x, rs.resolution_y
+    sx, sy = X // W, Y // H
+    if sx * W != X or sy * H != Y:
+        raise ValueError(f"resolution {X} x {Y} px is not a whole multiple of the region's frame {W} x {H} px")
+    rs.use_border = True
+    rs.use_crop_to_border = True
+    # y from the bottom in Blender: rows r0 .. r0 + h from the top are H - r0 - h .. H - r0 from the bottom
+    rs.border_min_x = (c0 * sx + 0.5) / X
+    rs.border_max_x = ((c0 + w) * sx + 0.5) / X if c0 + w < W else 1.0
+    rs.border_min_y = ((H - r0 - h) * sy + 0.5) / Y
+    rs.border_max_y = ((H - r0) * sy + 0.5) / Y if r0 > 0 else 1.0
+
+
 def setup_render(scene, render_cfg: dict, resolution):
     """Cycles settings for a deterministic band render (see module docstring)."""
     scene.render.engine = "CYCLES"

@@ -61,12 +61,14 @@ def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
     prep.sky_max_distance_m = float(spec["sky_max_distance_m"])
     prep.noise_origin = tuple(int(v) for v in spec.get("noise_origin", (0, 0)))
     prep.crop = tuple(int(v) for v in spec["crop"]) if spec.get("crop") else None
+    prep.camera_frame = spec.get("frame")      # the whole image's camera; this tile's region rendered
     print(f"ssmc tile {spec['name']}: DEM window rows {win[0]}:{win[1]}, columns {win[2]}:{win[3]}, "
           f"{spec['resolution'][0]}x{spec['resolution'][1]} px", file=stream, flush=True)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     attempt = tiles_dir / f".{spec['key']}.{owner_tag()}.tmp"
     try:
-        render_scene_file(sc, attempt, prepared=prep, stream=stream, gis=False)   # the mosaic has them
+        # no GIS files nor preview: the mosaic makes its own (and colour-science is not imported)
+        render_scene_file(sc, attempt, prepared=prep, stream=stream, gis=False, preview=False)
         # the attempt that made this folder (core.scale.scaleout.tile_attempts: the mosaic uses exactly it)
         (attempt / TILE_ATTEMPT_FILE).write_text(json.dumps({"attempt": spec.get("attempt_id")}) + "\n",
                                                  encoding="utf-8")

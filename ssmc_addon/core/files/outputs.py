@@ -360,7 +360,7 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
                   threads: int = 1, gis: dict | None = None) -> dict:
     """Write EXR, preview and render.json into `out_dir` atomically (see module docstring).
     `files` = {"exr": name, "json": name, "preview": name}: plain file names (refused otherwise,
-    whoever calls). `run`: the `core.files.atomic.OutputRun` of the caller that holds the folder's lock
+    whoever calls); preview_rgb8 None and no "preview" name: no preview (a tile of a tiled render). `run`: the `core.files.atomic.OutputRun` of the caller that holds the folder's lock
     (the render pipeline takes it before rendering); without one, this takes it. Returns
     {kind: Path}. `extra`: names of further files the caller staged in `run.staging`
     (core.scale.scaleout's GeoTIFF), published in the same set, before render.json. exr_compression and
@@ -395,17 +395,20 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
         gis_files = {k: v for k, v in gis_files.items() if k in meta["gis"]["written"]}
         meta["files"].update(gis_files)
     write_exr(stage / files["exr"], channels, meta, compression=exr_compression, threads=threads)
-    (stage / files["preview"]).write_bytes(png_bytes(preview_rgb8))
+    if preview_rgb8 is not None:
+        (stage / files["preview"]).write_bytes(png_bytes(preview_rgb8))
     if "stac" in gis_files:
         doc = render_stac(meta, files, gis_files, gis)
         (stage / gis_files["stac"]).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n",
                                                encoding="utf-8")
     (stage / files["json"]).write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False) + "\n",
                                        encoding="utf-8")
-    names = [*extra, files["exr"], *(v for k, v in gis_files.items() if k != "stac"), files["preview"],
+    names = [*extra, files["exr"], *(v for k, v in gis_files.items() if k != "stac"),
+             *([files["preview"]] if preview_rgb8 is not None else []),
              *([gis_files["stac"]] if "stac" in gis_files else []), files["json"]]
     published = run.publish(names)   # render.json last
-    out = {kind: published[files[kind]] for kind in ("exr", "json", "preview")}
+    out = {kind: published[files[kind]] for kind in ("exr", "json", "preview")
+           if kind != "preview" or preview_rgb8 is not None}
     out.update({kind: published[name] for kind, name in gis_files.items()})
     return out
 

@@ -118,6 +118,10 @@ class Prepared:
     # rendered image kept after the noise (the rest is the PSF's halo)
     noise_origin: tuple = (0, 0)
     crop: tuple | None = None
+    # a tile: the whole image's camera ({"resolution": [W, H] px, "camera_bounds": the untiled (lo, hi)
+    # (m), "region_px": [col0, row0, w, h] rendered}): Cycles renders only the region of that frame
+    # (a render border), so every ray is the untiled render's (blender.scene_setup.set_render_region)
+    camera_frame: dict | None = None
 
 
 def _flat_dem(size_m: float):

@@ -90,7 +90,8 @@ def metadata(cfg: dict, block: dict, bands, il, entries, to_sun, cam_info: dict,
                    "threads": r["threads"], **rendered.method, "passes": rendered.passes},
         "library": lib,
         "dn": dn_cfg,
-        "preview": {"method": preview_how, "exposure_ev": cfg["output"]["preview_exposure_ev"]},
+        "preview": (None if preview_how is None else
+                    {"method": preview_how, "exposure_ev": cfg["output"]["preview_exposure_ev"]}),
         "versions": {**versions(blender_version),
                      "library_entries_sha256": library_version(lib)},
     }
@@ -110,14 +111,16 @@ def _crop_render(rendered: BandRender, radiance, crop, cam_info):
 
 def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, entries, to_sun, to_view,
            cam_info: dict, run=None, *, dem=None, gis: bool = True, noise_origin=(0, 0), crop=None,
-           blender_version=None) -> dict:
+           blender_version=None, preview: bool = True) -> dict:
     """Atmosphere, geometry layers, DN, preview, metadata; publish the files. Returns the paths.
     `run`: the caller's `core.files.atomic.OutputRun` (holding out_dir's lock), else one is taken here.
     gis: also the GIS outputs (core.files.outputs.write_gis: COG in the DEM's CRS for an orthographic
     view of `dem`, ENVI cube, STAC Item); a tile of a tiled render passes False (the mosaic has them).
     A tile (core.scale.scaleout): `noise_origin` = (row, column) of this image's first pixel in the whole
     image (the noise's global pixel coordinates); `crop` = (row0, col0, height, width) kept after
-    the noise (the rest was rendered for the PSF's halo). `blender_version`: as `versions`."""
+    the noise (the rest was rendered for the PSF's halo). `blender_version`: as `versions`.
+    preview: False makes no preview.png (a tile: the mosaic makes its own; nor is colour-science,
+    which only the preview needs, imported: ~1.3-1.6 CPU-s per process)."""
     from ..files import outputs
     nb = len(bands)
     atm = cfg["atmosphere"]
@@ -148,14 +151,18 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
         dn = outputs.digital_numbers(radiance, i_min=dn_cfg["i_min_w_m2_sr_um"], i_sat=dn_cfg["i_sat_w_m2_sr_um"],
                                      gamma=dn_cfg["gamma"], bits=dn_cfg["bits"])
         dn_cfg["equation"] = "paper Eq. 4.1-2: DN = (2^bits-1) ((I-I_min)/(I_sat-I_min))^gamma, clipped"
-    white = np.asarray(il.direct) / math.pi
-    rgb8, how = outputs.preview_srgb(radiance, bands.centers_um, white,
-                                     exposure_ev=cfg["output"]["preview_exposure_ev"])
+    rgb8 = how = None
+    if preview:
+        white = np.asarray(il.direct) / math.pi
+        rgb8, how = outputs.preview_srgb(radiance, bands.centers_um, white,
+                                         exposure_ev=cfg["output"]["preview_exposure_ev"])
     meta = metadata(cfg, block, bands, il, entries, to_sun, cam_info, rendered,
                     atmosphere={"transmittance": [float(x) for x in T], "path_radiance": [float(x) for x in Lp]},
                     dn_cfg=dn_cfg, preview_how=how, blender_version=blender_version)
     meta["noise"] = noise_model
-    files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"], "preview": cfg["output"]["preview"]}
+    files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"]}
+    if preview:
+        files["preview"] = cfg["output"]["preview"]
     gis_cfg = None
     if gis:
         from ..files import cog, stac

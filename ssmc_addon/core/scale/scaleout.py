@@ -464,7 +464,12 @@ def tile_spec(plan: Plan, tile: Tile, scene_path, overrides, tiles_dir) -> dict:
             "name": tile.name, "tiles_dir": str(Path(tiles_dir).resolve()), "window": list(tile.window),
             "resolution": [rw, rh], "gsd_m": plan.gsd_m, "camera_bounds": [lo, hi],
             "sky_max_distance_m": plan.sky_distance_m, "max_dem_samples": plan.max_dem_samples,
-            "noise_origin": [rr0, rc0], "crop": [r0 - rr0, c0 - rc0, h, w] if (rw, rh) != (w, h) else None}
+            "noise_origin": [rr0, rc0], "crop": [r0 - rr0, c0 - rc0, h, w] if (rw, rh) != (w, h) else None,
+            # the whole image's camera, of which the tile renders the region render_px (a render
+            # border): every ray origin is the untiled render's, so the tiles are bit-equal to it at
+            # any distance from the centre (a camera at the tile's centre rounded them differently)
+            "frame": {"resolution": list(plan.image_px), "region_px": [rc0, rr0, rw, rh],
+                      "camera_bounds": [list(plan.bounds[0]), list(plan.bounds[1])]}}
 
 
 def tile_done(tiles_dir, key) -> bool:
@@ -870,7 +875,8 @@ def _mosaic_meta(meta0, plan, sc, prog, tif_name):
     meta["scene"] = scene_block(sc)
     geo = dict(meta0["geometry"])
     geo.update({"resolution_px": list(plan.image_px), "gsd_m": plan.gsd_m, "target_m": [*plan.centre_m, None]})
-    geo.pop("location_m", None)
+    for k in ("location_m", "frame_px", "region_px", "rendered_px", "kept_window_px"):   # tile 0's own
+        geo.pop(k, None)
     meta["geometry"] = geo
     meta["tiled"] = {"plan": plan.to_dict(), "progress": prog, "geotiff": tif_name,
                      "engine": "dask.distributed", "tile_method": meta0["render"].get("method"),

@@ -1,0 +1,138 @@
+"""Issue #30, the tiled Cycles path (core.scale.scaleout + blender.tile_render):
+
+1. Tiled equals untiled bit for bit where the camera's float32 arithmetic used to differ. Each tile
+   had its own camera at the tile's centre (the untiled centre shifted by whole pixels), so Cycles'
+   float32 ray origins, and hit points, rounded differently from the untiled render's: on the
+   mountain benchmark (680 x 680 posts of 100 m) radiance differed in the last bits (3.7e-7
+   relative), position by up to 2 mm. Now every tile renders with the whole image's camera and
+   resolution and only its region of the frame (a cropped render border,
+   blender.scene_setup.set_render_region), so its rays are the untiled render's rays. The scene
+   here reproduces the old difference at test size: 64 x 64 posts of 100 m (6.4 km), 150 m of
+   relief, 2 x 2 tiles: on main 32-42 radiance pixels per band and 128 position pixels differed.
+   Noise off, and noise on with the PSF (its 16 px halo: the rendered region is then larger than
+   the tile's pixels and cropped after the noise).
+2. A tile writes no preview.png (the mosaic never used it, and it cost the colour-science import
+   in every tile process); the mosaic's own preview is the untiled render's, byte for byte.
+3. The render border's edges (apply_render_region): Blender and Cycles take int(fraction x
+   resolution), so a fraction set half a pixel past each edge gives the edge exactly, for frames
+   up to 16,000 px a side (64,000 at k = 4; Blender caps a side at 65,536) and the supersampled resolutions (k = 1..4)."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ssmc_addon.core.files.outputs import read_exr
+from ssmc_addon.core.files.paths import ROOT_DIR
+from ssmc_addon.core.terrain.rasters import write_geotiff
+
+import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
+
+pytestmark = pytest.mark.slow
+N, DX, RELIEF = 64, 100.0, 150.0
+NOISE = "[sensor.noise]\nenabled = true\nseed = 7\nsnr = 60.0\nread_noise_e = 3.0\nmtf_nyquist = 0.3\n"
+
+
+def _scene(folder, noise: bool):
+    """Two bumps on 64 x 64 posts of 100 m (relief 150 m: halo 1.69 km, 17 posts, inside a 32-post
+    tile), a class map (codes 4 | 5, west | east), sun at 35 deg from azimuth 120, deferred."""
+    folder.mkdir(parents=True, exist_ok=True)
+    y, x = np.mgrid[0:N, 0:N].astype(float) * DX
+    L = N * DX
+    z = 200.0 + RELIEF * (np.exp(-(((x - 0.3 * L) / (0.15 * L)) ** 2 + ((y - 0.45 * L) / (0.1 * L)) ** 2))
+                          + 0.6 * np.exp(-(((x - 0.7 * L) / (0.1 * L)) ** 2 + ((y - 0.6 * L) / (0.2 * L)) ** 2)))
+    geo = dict(x_ul=500000.0, y_ul=4000000.0, sx=DX, sy=DX, epsg=32616, tile=(16, 16), compression="zlib")
+    write_geotiff(folder / "dem.tif", z.astype(np.float32), **geo)
+    write_geotiff(folder / "classes.tif", np.where(x < 0.5 * L, 4, 5).astype(np.int16), **geo)
+    (folder / "scene.toml").write_text(f"""schema = 1
+name = "scalemtn-tiles"
+[terrain]
+dem = "dem.tif"
+classmap = "classes.tif"
+[sun]
+azimuth_deg = 120.0
+elevation_deg = 35.0
+[sensor]
+preset = "rgb"
+[camera]
+resolution = [{N}, {N}]
+gsd_m = {DX}
+[render]
+samples = 4
+threads = 1
+method = "deferred"
+{NOISE if noise else ""}""", encoding="utf-8")
+    return folder / "scene.toml"
+
+
+def _render(scene, out, *extra):
+    p = subprocess.run([sys.executable, "-m", "ssmc_addon", "render", str(scene), "--out", str(out), *extra],
+                       capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT_DIR)),
+                       timeout=600)
+    assert p.returncode == 0, p.stderr
+    return p
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["noise_off", "noise_on"])
+def runs(request, tmp_path_factory):
+    d = tmp_path_factory.mktemp("noise" if request.param else "plain")
+    scene = _scene(d, request.param)
+    _render(scene, d / "full")
+    _render(scene, d / "tiled", "--tiles", "2x2", "--local-workers", "2")
+    return {"full": d / "full", "tiled": d / "tiled", "noise": request.param}
+
+
+def test_tiled_equals_untiled_bit_for_bit_in_every_channel(runs):
+    a, _h, _m = read_exr(runs["full"] / "radiance.exr")
+    b, _h, meta = read_exr(runs["tiled"] / "radiance.exr")
+    assert sorted(a) == sorted(b) and "position.X" in a and "radiance.red" in a
+    unequal = {k: int((~((a[k] == b[k]) | (np.isnan(a[k]) & np.isnan(b[k])))).sum()) for k in a}
+    assert {k: v for k, v in unequal.items() if v} == {}
+    plan = meta["tiled"]["plan"]
+    assert plan["grid"] == [2, 2] and plan["halo_m"] > 10 * DX            # the halo crosses the seams
+    assert plan["psf_halo_px"] == (16 if runs["noise"] else 0)
+    # every tile rendered its region of the whole image's frame
+    for t in plan["tiles"]:
+        tj = json.loads((runs["tiled"] / "tiles" / t["key"] / "render.json").read_text())
+        assert tj["geometry"]["frame_px"] == [N, N] and tj["geometry"]["region_px"] == t["rendered_px"]
+    assert "frame_px" not in meta["geometry"] and meta["geometry"]["resolution_px"] == [N, N]
+
+
+def test_tiles_write_no_preview_and_the_mosaic_preview_is_the_untiled_one(runs):
+    tiles = runs["tiled"] / "tiles"
+    folders = [p for p in tiles.iterdir() if p.is_dir() and p.name.startswith("ssmc-tile-")]
+    assert len(folders) == 4
+    for f in folders:
+        assert not (f / "preview.png").exists() and sorted(p.name for p in f.iterdir()) == [
+            "attempt.json", "radiance.exr", "render.json"]
+        tj = json.loads((f / "render.json").read_text())
+        assert "preview" not in tj["files"] and tj["preview"] is None
+    mosaic = json.loads((runs["tiled"] / "render.json").read_text())
+    assert mosaic["files"]["preview"] == "preview.png" and mosaic["preview"]["method"]
+    assert (runs["tiled"] / "preview.png").read_bytes() == (runs["full"] / "preview.png").read_bytes()
+
+
+def test_render_border_fractions_truncate_to_the_region_edges():
+    import bpy
+    from ssmc_addon.blender.scene_setup import REGION_PROP, apply_render_region, set_render_region
+    sc = bpy.context.scene
+    for W, H, region in ((64, 64, (32, 0, 32, 32)), (680, 680, (170, 340, 170, 170)),
+                         (16_000, 6, (5_333, 1, 5_333, 3)), (7, 5, (0, 0, 7, 5))):
+        set_render_region(sc, region, (W, H))
+        c0, r0, w, h = region
+        for k in (1, 2, 3, 4):
+            sc.render.resolution_x, sc.render.resolution_y = W * k, H * k
+            apply_render_region(sc)
+            rs = sc.render
+            X, Y = W * k, H * k
+            # Blender's disprect (and Cycles' buffer offset): int(border x resolution), y from the bottom
+            got = (int(np.float32(rs.border_min_x) * np.float32(X)), int(np.float32(rs.border_max_x) * np.float32(X)),
+                   int(np.float32(rs.border_min_y) * np.float32(Y)), int(np.float32(rs.border_max_y) * np.float32(Y)))
+            assert got == (c0 * k, (c0 + w) * k, (H - r0 - h) * k, (H - r0) * k), (W, H, region, k)
+            assert rs.use_border and rs.use_crop_to_border
+    set_render_region(sc, None)
+    assert REGION_PROP not in sc and not sc.render.use_border
+    with pytest.raises(ValueError):
+        set_render_region(sc, (60, 0, 8, 8), (64, 64))
