@@ -50,7 +50,7 @@ cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 
 def _mountain():
-    """Two peaks and a ridge on 192 x 192 posts of 12 m: 1.6 km of relief (m)."""
+    """Two peaks and a ridge on 192 x 192 posts of 12 m: 1.57 km of relief (m)."""
     y, x = np.mgrid[0:N, 0:N].astype(float) * SPACING
     return (1350.0 * np.exp(-(((x - 800) / 420) ** 2 + ((y - 950) / 360) ** 2))
             + 900.0 * np.exp(-(((x - 1650) / 300) ** 2 + ((y - 650) / 450) ** 2))
@@ -95,8 +95,9 @@ def test_mountain_raster_4x4_tiles_on_a_cluster_one_worker_killed_noise_off_and_
     y = (0.5 * (N - 1) - np.arange(N)) * SPACING
     to_sun, to_view = sun_vector(120.0, 25.0), view_vector(0.0, 0.0)
     area = raster.area_horizons(z, SPACING, to_sun=to_sun, to_view=to_view, near_posts=NEAR)
-    # the halo in posts: the near field + 2 (26 posts = 312 m), not the sky search (~10 x relief,
-    # 16 km: capped at the grid's diagonal, 3.2 km) nor the shadow (relief / tan 25 deg = 3.4 km)
+    # the halo in posts: the near field + 2 (26 posts = 312 m), not the shadow and sky searches
+    # (relief / tan 25 deg = 3.37 km and ~10 x relief = 15.7 km, both capped near the grid's
+    # diagonal: 3.24 km each, 270 posts)
     H = area.halo_posts
     assert H == NEAR + 2 and {"sun", "sky"} <= set(area.far)
     assert area.shadow_m > 10 * H * SPACING and area.sky_m > 8 * H * SPACING
