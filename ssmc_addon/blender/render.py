@@ -191,7 +191,7 @@ def build(prep: Prepared, bscene, *, progress=None):
     cam_cfg = dict(sc["camera"])
     if cam_cfg["gsd_m"] is None and prep.gsd_m is not None:
         cam_cfg["gsd_m"] = prep.gsd_m
-    frame = getattr(prep, "camera_frame", None)
+    frame = prep.camera_frame
     if frame is not None:
         from ..core.render.deferred import supersample_factor
         k = supersample_factor(sc["render"]["samples"])
@@ -206,7 +206,7 @@ def build(prep: Prepared, bscene, *, progress=None):
         info.update(terrain_spacing(prep, target))
         return ob, info
     scene_setup.set_render_region(bscene, None)
-    if getattr(prep, "camera_frame", None) is not None:
+    if prep.camera_frame is not None:
         print("ssmc render: the whole image's frame is over Blender's largest resolution at this "
               "supersampling: the tile's own camera (its centre shifted by whole pixels)", file=sys.stderr, flush=True)
     bounds = prep.camera_bounds if prep.camera_bounds is not None else scene_setup.terrain_bounds([ob])

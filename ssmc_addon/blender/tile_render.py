@@ -35,16 +35,13 @@ def _exit_with_parent(poll_s=0.5):
     threading.Thread(target=watch, daemon=True, name="ssmc-parent-watch").start()
 
 
-def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
-    """(the tile folder, whether this attempt committed it: False where another attempt had)."""
-    from ..core.files.atomic import owner_tag
-    from ..core.scale.scaleout import TILE_ATTEMPT_FILE, read_classmap_window, read_dem_window, tile_done
+def prepare_tile(spec: dict):
+    """(scene, core.render.renderplan.Prepared) of the tile `spec`: the scene at the tile's
+    resolution, its DEM (and class map) window, the whole job's horizon search, the noise's global
+    origin and crop, and the whole image's camera frame of which the tile renders its region."""
+    from ..core.scale.scaleout import read_classmap_window, read_dem_window
     from ..core.render.scene import load_scene
-    stream = stream or sys.stderr
-    tiles_dir = Path(spec["tiles_dir"])
-    final = tiles_dir / spec["key"]
-    if tile_done(tiles_dir, spec["key"]):
-        return final, False
+    from ..core.render.renderplan import prepare
     ov = json.loads(json.dumps(spec.get("overrides") or {}))
     ov.setdefault("camera", {}).update({"resolution": list(spec["resolution"]), "gsd_m": spec["gsd_m"]})
     sc = load_scene(spec["scene"], overrides=ov)
@@ -52,16 +49,29 @@ def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
     win = tuple(spec["window"])
     dem = read_dem_window(t["dem"], win, max_samples=spec.get("max_dem_samples"))
     cm = read_classmap_window(t["classmap"], win, dem) if t["classmap"] is not None else None
-    import bpy
-
-    from ..core.render.renderplan import prepare
-    from .render import render_scene_file
     prep = prepare(sc, dem=dem, classmap=cm)
     prep.camera_bounds = tuple(tuple(float(v) for v in b) for b in spec["camera_bounds"])
     prep.sky_max_distance_m = float(spec["sky_max_distance_m"])
     prep.noise_origin = tuple(int(v) for v in spec.get("noise_origin", (0, 0)))
     prep.crop = tuple(int(v) for v in spec["crop"]) if spec.get("crop") else None
     prep.camera_frame = spec.get("frame")      # the whole image's camera; this tile's region rendered
+    return sc, prep
+
+
+def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
+    """(the tile folder, whether this attempt committed it: False where another attempt had)."""
+    from ..core.files.atomic import owner_tag
+    from ..core.scale.scaleout import TILE_ATTEMPT_FILE, tile_done
+    stream = stream or sys.stderr
+    tiles_dir = Path(spec["tiles_dir"])
+    final = tiles_dir / spec["key"]
+    if tile_done(tiles_dir, spec["key"]):
+        return final, False
+    sc, prep = prepare_tile(spec)
+    win = tuple(spec["window"])
+    import bpy
+
+    from .render import render_scene_file
     print(f"ssmc tile {spec['name']}: DEM window rows {win[0]}:{win[1]}, columns {win[2]}:{win[3]}, "
           f"{spec['resolution'][0]}x{spec['resolution'][1]} px", file=stream, flush=True)
     bpy.ops.wm.read_factory_settings(use_empty=True)

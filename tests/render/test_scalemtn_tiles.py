@@ -136,3 +136,41 @@ def test_render_border_fractions_truncate_to_the_region_edges():
     assert REGION_PROP not in sc and not sc.render.use_border
     with pytest.raises(ValueError):
         set_render_region(sc, (60, 0, 8, 8), (64, 64))
+
+
+def test_build_frames_the_tile_in_the_whole_image_or_keeps_its_own_camera_past_blenders_largest(tmp_path):
+    """blender.render.build for a tile (blender.tile_render.prepare_tile): the whole image's camera
+    and resolution with a cropped border around the tile; where the frame at k x k point samples
+    (k = 2 at 4 samples) would pass Blender's 65,536 px a side, the tile's own camera at its own
+    resolution, no border."""
+    import bpy
+    from ssmc_addon.blender import render as R
+    from ssmc_addon.blender.scene_setup import CAMERA_NAME, MAX_RESOLUTION_PX
+    from ssmc_addon.blender.tile_render import prepare_tile
+    from ssmc_addon.core.render.scene import load_scene
+    from ssmc_addon.core.scale.scaleout import plan_tiles, tile_spec
+    scene = _scene(tmp_path / "s", noise=False)
+    plan = plan_tiles(load_scene(scene), (2, 2))
+    tile = plan.tiles[3]                                  # the south-east tile
+    spec = tile_spec(plan, tile, scene, {}, tmp_path / "tiles")
+    whole_centre = 0.5 * (np.array(plan.bounds[0]) + np.array(plan.bounds[1]))
+    _sc, prep = prepare_tile(spec)
+    _ob, info = R.build(prep, bpy.context.scene)
+    rs = bpy.context.scene.render
+    assert (rs.resolution_x, rs.resolution_y) == (N, N) and rs.use_border and rs.use_crop_to_border
+    assert info["resolution_px"] == [N // 2, N // 2] and info["region_px"] == [N // 2, N // 2, N // 2, N // 2]
+    loc = bpy.data.objects[CAMERA_NAME].matrix_world.translation
+    assert (loc.x, loc.y) == pytest.approx(tuple(whole_centre[:2]), abs=1e-3)     # the untiled camera
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    _sc, prep = prepare_tile(spec)
+    big = MAX_RESOLUTION_PX // 2 + 1                      # x 2 point samples: over Blender's largest
+    prep.camera_frame = dict(prep.camera_frame, resolution=[big, big])
+    _ob, info = R.build(prep, bpy.context.scene)
+    rs = bpy.context.scene.render
+    assert (rs.resolution_x, rs.resolution_y) == (N // 2, N // 2) and not rs.use_border
+    assert "region_px" not in info
+    tile_centre = 0.5 * (np.array(spec["camera_bounds"][0]) + np.array(spec["camera_bounds"][1]))
+    loc = bpy.data.objects[CAMERA_NAME].matrix_world.translation
+    assert (loc.x, loc.y) == pytest.approx(tuple(tile_centre[:2]), abs=1e-3)      # the tile's own
+    assert abs(tile_centre[0] - whole_centre[0]) > 1000.0
