@@ -4,8 +4,10 @@ Runs in its own bpy process (started by the Dask task core.scale.scaleout.run_ti
 .tile_spec): the scene file and CLI overrides, the tile's key, its DEM window, resolution, the
 whole job's gsd, camera box and horizon search distance. The tile is the ordinary render pipeline
 (blender.render.render_scene_file) on the scene with the tile's resolution, the DEM window
-(core.scale.scaleout.read_dem_window: only the GeoTIFF segments under it are decoded) and the camera
-framing the tile's pixels of the whole image. It renders into a hidden attempt folder
+(core.scale.scaleout.read_dem_window: only the GeoTIFF segments under it are decoded) and the whole
+image's camera and resolution, of which only the tile's region is rendered (a cropped render border,
+blender.scene_setup.set_render_region: every ray is the untiled render's). No preview and no GIS
+files (the mosaic makes its own). It renders into a hidden attempt folder
 `tiles/.<key>.~<pid>-<host>~.tmp` and renames it to `tiles/<key>` when complete (an attempt that
 finds the key already there, from a retry that won, removes itself): a partial tile never has the
 key's name. The process exits if its parent (the Dask worker) dies, so a killed worker leaves no

@@ -5,8 +5,9 @@ calls `run_tiled`. The scene's image (orthographic, nadir camera: pixel size = g
 ground, image up = north) is cut into N x M tiles of whole pixels. Each tile is one Dask task that
 runs one subprocess `python -m ssmc_addon.blender.tile_render SPEC` (its own bpy process; the module
 is core.render.rendermethods.TILE_RUNNER, or run_tiled(runner=)): the
-tile's camera frames exactly the tile's pixels of the whole image (the same pixel grid, so nothing
-is resampled or cropped from the image), and its terrain is the DEM window under the tile plus a
+tile renders its region of the whole image's frame with the untiled camera (a cropped render
+border, tile_spec's "frame": the same rays, so the mosaic is bit-equal to the untiled render; nothing
+is resampled), and its terrain is the DEM window under the tile plus a
 halo (docs/scaleout.md):
 
     halo_m = max(relief_m / tan(sun elevation),  sky horizon search distance D) + 2 x DEM spacing
