@@ -12,7 +12,8 @@
    Noise off, and noise on with the PSF (its 16 px halo: the rendered region is then larger than
    the tile's pixels and cropped after the noise).
 2. A tile writes no preview.png (the mosaic never used it, and it cost the colour-science import
-   in every tile process); the mosaic's own preview is the untiled render's, byte for byte.
+   in every tile process); the mosaic's own preview is the untiled render's, byte for byte; a tile
+   process ends without colour-science imported.
 3. The render border's edges (apply_render_region): Blender and Cycles take int(fraction x
    resolution), so a fraction set half a pixel past each edge gives the edge exactly, for frames
    up to 16,000 px a side (64,000 at k = 4; Blender caps a side at 65,536) and the supersampled resolutions (k = 1..4)."""
@@ -174,3 +175,24 @@ def test_build_frames_the_tile_in_the_whole_image_or_keeps_its_own_camera_past_b
     loc = bpy.data.objects[CAMERA_NAME].matrix_world.translation
     assert (loc.x, loc.y) == pytest.approx(tuple(tile_centre[:2]), abs=1e-3)      # the tile's own
     assert abs(tile_centre[0] - whole_centre[0]) > 1000.0
+
+
+def test_a_tile_process_does_not_import_colour_science(tmp_path):
+    """The preview was the only user of colour-science in a tile process (~1.3-1.6 CPU-s of
+    imports, matplotlib included): one tile rendered by `python -m ssmc_addon.blender.tile_render
+    SPEC` ends without `colour` in sys.modules (it did while tiles made their preview)."""
+    from ssmc_addon.core.render.scene import load_scene
+    from ssmc_addon.core.scale.scaleout import plan_tiles, tile_spec
+    scene = _scene(tmp_path / "s", noise=False)
+    plan = plan_tiles(load_scene(scene), (2, 2))
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    spec = dict(tile_spec(plan, plan.tiles[0], scene, {}, tiles), attempt_id="a-1")
+    code = ("import runpy, sys\nsys.argv = ['tile_render', sys.argv[1]]\ntry:\n"
+            "    runpy.run_module('ssmc_addon.blender.tile_render', run_name='__main__')\nfinally:\n"
+            "    print('SSMC_COLOUR_IMPORTED', 'colour' in sys.modules, flush=True)\n")
+    p = subprocess.run([sys.executable, "-c", code, json.dumps(spec)], capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT_DIR)), timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "SSMC_COLOUR_IMPORTED False" in p.stdout, p.stdout
+    assert (tiles / spec["key"] / "radiance.exr").is_file() and not (tiles / spec["key"] / "preview.png").exists()
