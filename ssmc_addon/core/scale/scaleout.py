@@ -5,8 +5,9 @@ calls `run_tiled`. The scene's image (orthographic, nadir camera: pixel size = g
 ground, image up = north) is cut into N x M tiles of whole pixels. Each tile is one Dask task that
 runs one subprocess `python -m ssmc_addon.blender.tile_render SPEC` (its own bpy process; the module
 is core.render.rendermethods.TILE_RUNNER, or run_tiled(runner=)): the
-tile's camera frames exactly the tile's pixels of the whole image (the same pixel grid, so nothing
-is resampled or cropped from the image), and its terrain is the DEM window under the tile plus a
+tile renders its region of the whole image's frame with the untiled camera (a cropped render
+border, tile_spec's "frame": the same rays, so the mosaic is bit-equal to the untiled render; nothing
+is resampled), and its terrain is the DEM window under the tile plus a
 halo (docs/scaleout.md):
 
     halo_m = max(relief_m / tan(sun elevation),  sky horizon search distance D) + 2 x DEM spacing
@@ -464,7 +465,12 @@ def tile_spec(plan: Plan, tile: Tile, scene_path, overrides, tiles_dir) -> dict:
             "name": tile.name, "tiles_dir": str(Path(tiles_dir).resolve()), "window": list(tile.window),
             "resolution": [rw, rh], "gsd_m": plan.gsd_m, "camera_bounds": [lo, hi],
             "sky_max_distance_m": plan.sky_distance_m, "max_dem_samples": plan.max_dem_samples,
-            "noise_origin": [rr0, rc0], "crop": [r0 - rr0, c0 - rc0, h, w] if (rw, rh) != (w, h) else None}
+            "noise_origin": [rr0, rc0], "crop": [r0 - rr0, c0 - rc0, h, w] if (rw, rh) != (w, h) else None,
+            # the whole image's camera, of which the tile renders the region render_px (a render
+            # border): every ray origin is the untiled render's, so the tiles are bit-equal to it at
+            # any distance from the centre (a camera at the tile's centre rounded them differently)
+            "frame": {"resolution": list(plan.image_px), "region_px": [rc0, rr0, rw, rh],
+                      "camera_bounds": [list(plan.bounds[0]), list(plan.bounds[1])]}}
 
 
 def tile_done(tiles_dir, key) -> bool:
@@ -870,7 +876,8 @@ def _mosaic_meta(meta0, plan, sc, prog, tif_name):
     meta["scene"] = scene_block(sc)
     geo = dict(meta0["geometry"])
     geo.update({"resolution_px": list(plan.image_px), "gsd_m": plan.gsd_m, "target_m": [*plan.centre_m, None]})
-    geo.pop("location_m", None)
+    for k in ("location_m", "frame_px", "region_px", "rendered_px", "kept_window_px"):   # tile 0's own
+        geo.pop(k, None)
     meta["geometry"] = geo
     meta["tiled"] = {"plan": plan.to_dict(), "progress": prog, "geotiff": tif_name,
                      "engine": "dask.distributed", "tile_method": meta0["render"].get("method"),
