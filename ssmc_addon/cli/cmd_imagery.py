@@ -94,7 +94,8 @@ def _fit_block(cf, entry):
             "fixed": {k: float(v) for k, v in r.fixed.items()}, "rmse_reff": float(r.rmse),
             "chi2_reduced": float(r.chi2_reduced),
             "diagnostics": [d.to_dict() for d in r.diagnostics if d.severity != "info"],
-            "spread_sd_reff": np.sqrt(np.diag(cf.spread)).tolist(), "passes": cf.passes}
+            "spread_sd_reff": np.sqrt(np.diag(cf.spread)).tolist(), "passes": cf.passes,
+            "shape_per_band": cf.per_band_record()}
 
 
 def _load_training(spec, dem, class_property, img):

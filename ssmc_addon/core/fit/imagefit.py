@@ -56,10 +56,17 @@ IMAGE_FIT_SETTINGS = dict(fit_theta_bar=True, b0="shared", fixed=(("b0", 0.0), (
                           seed=0, outliers="flag")
 
 
+#: shape parameters per band (module doc, "A mean slope per band"): after the joint fit, w and
+#: theta_bar refitted band by band over the same geometry bins, xi held at the joint value
+SHAPE_PER_BAND = True
+
+
 @dataclass
 class ClassFit:
-    """One class's fit: the core.fit.fitting result, the HapkeParams over the image's bands, the
-    pixel and bin counts, the sky factor used, the time taken (s)."""
+    """One class's fit: the core.fit.fitting result (the joint fit), the HapkeParams over the
+    image's bands, the pixel and bin counts, the sky factor used, the time taken (s); with the
+    shape per band, `band_results` holds each band's core.fit.fitting result (w and theta_bar of
+    that band, xi held at the joint fit's value)."""
     name: str
     result: object
     params: object
@@ -70,6 +77,25 @@ class ClassFit:
     passes: list = field(default_factory=list)
     spread: np.ndarray | None = None      # (nb, nb) covariance of REFF about the model (module doc)
     area_m2: float | None = None
+    band_results: list | None = None
+
+    def per_band_record(self) -> list | None:
+        """Per band: w and theta_bar_deg with their 1-sigma, their correlation, RMSE and the fit's
+        warnings (identifiability diagnostics of core.fit.fitting), or None (one joint shape)."""
+        if not self.band_results:
+            return None
+        out = []
+        for r in self.band_results:
+            b = r.bands[0]
+            names = list(r.names)
+            corr = (float(r.correlation[names.index(f"w[{b}]"), names.index("theta_bar_deg")])
+                    if "theta_bar_deg" in names else float("nan"))
+            out.append({"band": b, "w": r.param(f"w[{b}]"), "w_sigma": r.uncertainty(f"w[{b}]"),
+                        "theta_bar_deg": r.param("theta_bar_deg"), "theta_bar_deg_sigma": r.uncertainty("theta_bar_deg"),
+                        "corr_w_theta_bar": corr, "rmse_reff": float(r.rmse),
+                        "theta_bar_identifiable": bool(r.identifiable("theta_bar_deg")),
+                        "diagnostics": [f"{d.severity}: {d.code}" for d in r.diagnostics if d.severity != "info"]})
+        return out
 
 
 def _flat(a):
@@ -189,12 +215,34 @@ def _sky_q(img, params, mu):
     return sky_table(params, img.h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE)(mu)
 
 
+def _fit_per_band(meas_of, res, names, settings):
+    """Each band's w and theta_bar fitted to its own column of the class's geometry bins, xi (or
+    b, c) held at the joint fit `res`'s values (module doc). meas_of(b): the one-band Measurements
+    of band b. -> (HapkeParams over all bands with theta_bar_band_deg, [per-band results])."""
+    import dataclasses as _dc
+    from . import fitting
+    from ..physics import paramspec
+    d = res.hapke_dict()
+    held = dict(settings.fixed)
+    for n in paramspec.phase_params(d["phase"]):
+        v = np.ravel(d[n])
+        held[n] = float(v[0])
+    held.pop("theta_bar_deg", None)
+    sv = _dc.replace(settings, fit_theta_bar=True, fixed=tuple(held.items()))
+    results = [fitting.fit(meas_of(b), sv) for b in range(len(names))]
+    w = np.array([r.param(f"w[{names[b]}]") for b, r in enumerate(results)])
+    tb = np.array([r.param("theta_bar_deg") for r in results])
+    joint = _params_of(res)
+    return joint.replace(w=w, theta_bar_band_deg=tb), results
+
+
 def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=SKY_PASSES,
-              min_pixels=MIN_CLASS_PIXELS, progress=None) -> ClassFit:
+              min_pixels=MIN_CLASS_PIXELS, shape_per_band=None, progress=None) -> ClassFit:
     """Fit w per band and the shape parameters of one class to its training pixels `idx` (flat
     indices into `img`; the sunlit ones are used, module doc). settings: core.fit.fitting.FitSettings
-    (default IMAGE_FIT_SETTINGS with the image's H function). Too few sunlit pixels or geometry
-    bins: SSMCInputError naming the class."""
+    (default IMAGE_FIT_SETTINGS with the image's H function). shape_per_band (default
+    SHAPE_PER_BAND): then w and theta_bar refitted band by band, xi held at the joint value (module
+    doc). Too few sunlit pixels or geometry bins: SSMCInputError naming the class."""
     from . import fitting
     from . import fit_model
     from .measurements import from_arrays
@@ -211,7 +259,8 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
     names = tuple(img.bands.names)
     rho = lambert_rho(img, lit)
     q = np.median(rho, axis=0) / math.pi                 # first pass: Lambertian sky factor
-    res, params, log, nbins = None, None, [], 0
+    per_band = SHAPE_PER_BAND if shape_per_band is None else bool(shape_per_band)
+    res, params, log, nbins, band_results = None, None, [], 0, None
     for k in range(max(1, int(passes))):
         reff = observed_reff(img, lit, q)
         ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
@@ -226,9 +275,16 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
                            source=f"{img.source or 'image'} class {name}")
         res = fitting.fit(meas, settings)
         params = _params_of(res)
-        log.append({"pass": k + 1, "sky_q": "lambertian class median" if k == 0 else "fitted parameters",
-                    "rmse_reff": float(res.rmse), "chi2_reduced": float(res.chi2_reduced), "bins": int(nbins),
-                    "within_bin_sd_reff": s.tolist()})
+        rec = {"pass": k + 1, "sky_q": "lambertian class median" if k == 0 else "fitted parameters",
+               "rmse_reff": float(res.rmse), "chi2_reduced": float(res.chi2_reduced), "bins": int(nbins),
+               "within_bin_sd_reff": s.tolist()}
+        if per_band:
+            def meas_of(b):
+                return from_arrays(mi, me, mp, mv[:, b:b + 1], bands=(names[b],), wavelength_um=[float("nan")],
+                                   sigma=sig[:, b:b + 1], source=f"{img.source or 'image'} class {name} band {names[b]}")
+            params, band_results = _fit_per_band(meas_of, res, names, settings)
+            rec["rmse_reff_per_band_shape"] = [float(r.rmse) for r in band_results]
+        log.append(rec)
         if progress is not None:
             progress((k + 1) / max(1, passes), f"class {name}: pass {k + 1}, RMSE {res.rmse:.4g} REFF")
         if np.any(img.sky > 0):
@@ -242,7 +298,8 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
                                 quantity="reff").total).reshape(-1, len(names))
     spread = robust_covariance(reff[ok] - model)
     return ClassFit(name=name, result=res, params=params, n_pixels=int(lit.size), n_bins=int(nbins),
-                    sky_q=np.asarray(q), elapsed_s=time.perf_counter() - t0, passes=log, spread=spread)
+                    sky_q=np.asarray(q), elapsed_s=time.perf_counter() - t0, passes=log, spread=spread,
+                    band_results=band_results)
 
 
 def _params_of(res):
@@ -594,7 +651,56 @@ def entry_for(cf: ClassFit, img, areas: TrainingAreas, code: int, *, scene=None)
                                   for p in cf.passes],
                "image_spread_reff_cov": [float(x) for x in np.ravel(cf.spread)],
                "image_bands": list(img.bands.names), "fit_elapsed_s": float(cf.elapsed_s)})
+    rec = cf.per_band_record()
+    if rec:
+        _per_band_entry(e, rec)
     return e
+
+
+def _per_band_entry(e, rec):
+    """The per-band shape of a class (ClassFit.per_band_record) into its library entry: w and
+    theta_bar_band_deg as named bands with their provenance (uncertainty: the largest band
+    1-sigma; flags of any band in the reasoning), the joint theta_bar_deg kept as the one value for
+    consumers that hold one (stated), per-band sigma / correlation / RMSE / warnings in metadata
+    (-1 where a sigma is not finite: a parameter at a bound or unconstrained)."""
+    names = [r["band"] for r in rec]
+    prm, prov, md = e["params"], e["provenance"], e["metadata"]
+    src = prov["w"]["source"]
+
+    def finite(v):
+        return float(v) if math.isfinite(v) else -1.0
+
+    def pv(key, what, sig):
+        p = {"source": src, "nominal": False,
+             "method": (f"least-squares fit (core.fit.fitting) of w and theta_bar to each band's own geometry "
+                        f"bins (one band at a time, xi held at the class's joint fit value, b0 and h as in the "
+                        f"joint fit): {what} per band")}
+        ok = [x for x in sig if math.isfinite(x)]
+        if ok and len(ok) == len(sig):
+            p["uncertainty"] = float(max(ok))
+        flags = [f"{r['band']}: {d}" for r in rec for d in r["diagnostics"]]
+        if not (ok and len(ok) == len(sig)) or flags:
+            p["reasoning"] = ("Per-band fit diagnostics: " + ("; ".join(flags) if flags else "") +
+                              ("" if ok and len(ok) == len(sig) else " (a 1-sigma is not finite: at a bound or "
+                               "unconstrained; per-band sigma in metadata.fit_per_band_*_sigma, -1 there)"))[:2000]
+        return p
+    prm["w"] = {"bands": {b: float(r["w"]) for b, r in zip(names, rec)}}
+    prov["w"] = pv("w", "single-scattering albedo", [r["w_sigma"] for r in rec])
+    prm["theta_bar_band_deg"] = {"bands": {b: float(r["theta_bar_deg"]) for b, r in zip(names, rec)}}
+    prov["theta_bar_band_deg"] = pv("theta_bar_band_deg", "mean slope angle (deg), an effective roughness of the "
+                                    "band", [r["theta_bar_deg_sigma"] for r in rec])
+    tp = dict(prov.get("theta_bar_deg", {}))
+    if tp:
+        tp["method"] = (str(tp.get("method", "")) + "; the joint fit's one value over all bands, used only by a "
+                        "consumer that holds one mean slope per material: theta_bar_band_deg replaces it band by "
+                        "band")[:2000]
+        prov["theta_bar_deg"] = tp
+    md.update({"fit_shape": "per band (w and theta_bar per band, xi joint)",
+               "fit_per_band_w_sigma": [finite(r["w_sigma"]) for r in rec],
+               "fit_per_band_theta_bar_deg_sigma": [finite(r["theta_bar_deg_sigma"]) for r in rec],
+               "fit_per_band_corr_w_theta_bar": [finite(r["corr_w_theta_bar"]) for r in rec],
+               "fit_per_band_rmse_reff": [finite(r["rmse_reff"]) for r in rec],
+               "fit_per_band_diagnostics": [f"{r['band']}: {d}" for r in rec for d in r["diagnostics"]]})
 
 
 def learn(img, areas: TrainingAreas, *, settings=None, code_base=LEARNED_CODE_BASE, skip_unfittable=False,

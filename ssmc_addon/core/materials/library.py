@@ -233,6 +233,8 @@ class Entry:
         p = self.raw_params
         d = {"w": self.spectral_values("w", bands, average), "b0": self.spectral_values("b0", bands),
              "h": p["h"], "phase": p["phase"], "theta_bar_deg": p.get("theta_bar_deg", 0.0)}
+        if "theta_bar_band_deg" in p:       # a mean slope per band, resampled like w
+            d["theta_bar_band_deg"] = self.spectral_values("theta_bar_band_deg", bands)
         for k in paramspec.phase_params(p["phase"]):   # xi, or b and c
             d[k] = p[k]
         if "n" in p:

@@ -13,6 +13,8 @@ An entry is one TOML file (docs/library.md has the full reference with an exampl
     phase = "hg1"                     # "hg1" (paper p(g), needs xi) or "dhg" (Hapke 2012, needs b, c)
     xi = -0.2                         # |xi| < 1; xi > 0 forward scattering (notes section 1)
     theta_bar_deg = 0.0               # optional, 0 <= tb <= 60, default 0 (the paper's model)
+    theta_bar_band_deg = {bands = {B1 = 4.0, ...}}   # optional: a mean slope per band, tabulated like
+                                      # w (or one number), in place of theta_bar_deg band by band
     b0 = 1.0                          # optional; absent -> exp(-w/2) per band (paper)
     s = 3.0                           # optional; absent -> no specular term; needs n
     n = 1.5                           # 1 <= n <= 10; required with s
@@ -446,15 +448,19 @@ def _check_b0_like_w(ck: Checker, pout: dict):
     filled-in value would need provenance the file never had.)"""
     # w given per named bands and b0 per named bands must name the same bands
     # a tabulated b0 must be tabulated like w (same wavelengths, or the same band names)
-    w, b0 = pout.get("w"), pout.get("b0")
-    if isinstance(b0, dict) and "w" in pout:
-        if not isinstance(w, dict) or ("bands" in w) != ("bands" in b0):
-            ck.err("params.b0", "a tabulated b0 needs w tabulated the same way (both spectral "
-                                "tables or both named bands)")
-        elif "bands" in w and list(w["bands"]) != list(b0["bands"]):
-            ck.err("params.b0.bands", "b0 and w must name the same bands in the same order")
-        elif "wavelength_um" in w and w["wavelength_um"] != b0["wavelength_um"]:
-            ck.err("params.b0.wavelength_um", "b0 and w must use the same wavelengths")
+    # (the same for a mean slope per band, theta_bar_band_deg: an effective roughness of each of w's bands)
+    w = pout.get("w")
+    for key in ("b0", "theta_bar_band_deg"):
+        t = pout.get(key)
+        if not (isinstance(t, dict) and "w" in pout):
+            continue
+        if not isinstance(w, dict) or ("bands" in w) != ("bands" in t):
+            ck.err(f"params.{key}", f"a tabulated {key} needs w tabulated the same way (both spectral "
+                                    "tables or both named bands)")
+        elif "bands" in w and list(w["bands"]) != list(t["bands"]):
+            ck.err(f"params.{key}.bands", f"{key} and w must name the same bands in the same order")
+        elif "wavelength_um" in w and w["wavelength_um"] != t["wavelength_um"]:
+            ck.err(f"params.{key}.wavelength_um", f"{key} and w must use the same wavelengths")
 
 
 def _check_thermal(ck: Checker, thermal) -> dict | None:

@@ -180,6 +180,15 @@ def diffuse_brdf(params: HapkeParams, geom: Geometry, h_function: str = "exact",
 
 def _diffuse_brdf(params: HapkeParams, geom: Geometry, h_function: str):
     _check_h(h_function)
+    if params.theta_bar_band_deg is not None:
+        # a mean slope per band (HapkeParams.theta_bar_band_deg): each group of bands with one
+        # theta_bar evaluated as its own material (the bands are independent in Eq. 2)
+        groups = params.band_groups()
+        parts = [(idx, _diffuse_brdf(sub, geom, h_function)) for idx, sub in groups]
+        out = np.empty(parts[0][1].shape[:-1] + (params.nbands,), dtype=np.float64)
+        for idx, f in parts:
+            out[..., idx] = f
+        return out
     w = params.w
     p = phase_function(geom.cos_g, params)
     bg = opposition(geom.g, params.b0_effective, params.h)

@@ -50,6 +50,7 @@ class HapkeParams:
     b: np.ndarray | None = None
     c: np.ndarray | None = None
     theta_bar_deg: float = PARAMS["theta_bar_deg"].default
+    theta_bar_band_deg: np.ndarray | None = None
     n: np.ndarray | float = PARAMS["n"].default
     s: float | None = None
     specular_norm: str = PARAMS["specular_norm"].default
@@ -87,6 +88,10 @@ class HapkeParams:
             _check(a, name, **_bound(name))
             set_(name, _ro(a))
         set_("theta_bar_deg", _scalar(self.theta_bar_deg, "theta_bar", **_bound("theta_bar_deg")))
+        if self.theta_bar_band_deg is not None:
+            tbb = _band_array(self.theta_bar_band_deg, "theta_bar_band_deg", nb)
+            _check(tbb, "theta_bar_band_deg", **_bound("theta_bar_band_deg"))
+            set_("theta_bar_band_deg", _ro(tbb))
         n = _band_array(self.n, "n", nb)
         _check(n, "n", **_bound("n"))
         set_("n", _ro(n))
@@ -115,8 +120,47 @@ class HapkeParams:
 
     @property
     def theta_bar(self) -> float:
-        """Mean slope angle in radians."""
+        """Mean slope angle in radians (the one value; theta_bar_band_deg, where given, replaces it
+        band by band: `band_groups`)."""
         return math.radians(self.theta_bar_deg)
+
+    @property
+    def theta_bar_per_band(self) -> np.ndarray:
+        """(nb,) mean slope angle (deg) of each band: theta_bar_band_deg, or theta_bar_deg in every band."""
+        if self.theta_bar_band_deg is None:
+            return np.full(self.nbands, self.theta_bar_deg)
+        return np.asarray(self.theta_bar_band_deg, dtype=np.float64)
+
+    @property
+    def uniform_theta_bar(self) -> bool:
+        """True when one mean slope holds in every band (no per-band table, or a constant one)."""
+        t = self.theta_bar_band_deg
+        return t is None or bool(np.all(t == t[0]))
+
+    def bands_subset(self, idx) -> "HapkeParams":
+        """The material restricted to the bands `idx` (indices; every per-band field sliced, the
+        per-band roughness kept)."""
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        ch = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray) and v.ndim == 1 and v.shape[0] == self.nbands:
+                ch[f.name] = v[idx]
+        return dataclasses.replace(self, **ch)
+
+    def band_groups(self) -> list:
+        """[(band indices, HapkeParams of those bands with one theta_bar_deg)]: the bands grouped by
+        their mean slope (theta_bar_per_band), each group a material of the usual one-roughness kind
+        (theta_bar_band_deg None). One group, the material itself, when the roughness is uniform."""
+        if self.theta_bar_band_deg is None:
+            return [(np.arange(self.nbands), self)]
+        tb = self.theta_bar_per_band
+        out = []
+        for v in dict.fromkeys(tb.tolist()):
+            idx = np.flatnonzero(tb == v)
+            sub = self.bands_subset(idx)
+            out.append((idx, dataclasses.replace(sub, theta_bar_deg=float(v), theta_bar_band_deg=None)))
+        return out
 
     def replace(self, **changes) -> "HapkeParams":
         """A copy with some fields changed (validated again)."""
@@ -166,7 +210,7 @@ class HapkeParams:
                 raise SSMCInputError(f"w has {wa.shape[0]} values but {nbands} bands are used",
                                      file=file, entry=entry, field="w")
             kw["w"] = wa
-        for k in ("w", "b0", "xi", "b", "c", "n", "h", "theta_bar_deg", "s", "temperature_k"):
+        for k in ("w", "b0", "xi", "b", "c", "n", "h", "theta_bar_deg", "theta_bar_band_deg", "s", "temperature_k"):
             if k in kw and kw[k] is not None:
                 kw[k] = _numeric(kw[k], k, file, entry)
         try:
@@ -182,6 +226,8 @@ class HapkeParams:
         for name in paramspec.phase_params(self.phase):
             out[name] = getattr(self, name).tolist()
         out["theta_bar"] = self.theta_bar_deg
+        if self.theta_bar_band_deg is not None:
+            out["theta_bar_band"] = self.theta_bar_band_deg.tolist()
         out["n"] = self.n.tolist()
         if self.s is not None:
             out["s"] = self.s

@@ -153,6 +153,10 @@ _SPECS = (
               "Hapke 1984; notes §3", key="theta_bar",
               bound=Bound(0.0, THETA_BAR_MAX_DEG), default=0.0, default_doc="0 (the paper's model)",
               fit=FitSpec((0.0, 45.0), (2.0, 30.0))),
+    ParamSpec("theta_bar_band_deg", "deg", "mean slope angle per band, in place of theta_bar_deg band by band "
+              "(an effective roughness of each band: an entry learned from an image, docs/imagery.md)",
+              "Hapke 1984; notes §3", key="theta_bar_band", per_band=True, spectral=True,
+              bound=Bound(0.0, THETA_BAR_MAX_DEG), default_doc="absent: theta_bar_deg in every band"),
     ParamSpec("n", "1", "real refractive index (Fresnel reflectance of the specular term)",
               "Baer et al. 2000 Eq. 2; notes §4", per_band=True, bound=Bound(1.0, 10.0), default=1.5,
               default_doc="1.5", fit=FitSpec((1.0, 3.0), (1.3, 2.0), when="specular"),

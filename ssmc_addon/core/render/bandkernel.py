@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import types
 
 import numpy as np
 
@@ -89,7 +90,12 @@ class _Material:
         self.wq = w / _FOUR_PI
         self.b0 = params.b0_effective
         self.h = float(params.h)
-        self.theta_bar = params.theta_bar
+        if not params.uniform_theta_bar:
+            # the public entry points split such a material into its bands' roughness groups
+            # (_roughness_groups) before they get here; one mean slope per material from here on
+            raise SSMCInputError(f"a mean slope per band ({params.theta_bar_band_deg.tolist()} deg) reached the "
+                                 "one-roughness band constants", field="theta_bar_band_deg")
+        self.theta_bar = math.radians(float(params.theta_bar_per_band[0]))
         gam = hfunc.gamma_of_w(w)
         self.gamma = gam
         if h_function == "exact":
@@ -165,6 +171,35 @@ def _one_band(params: HapkeParams) -> HapkeParams:
 @functools.lru_cache(maxsize=16)
 def _material(params: HapkeParams, h_function: str) -> _Material:
     return _Material(params, h_function)
+
+
+def _roughness_groups(materials) -> list | None:
+    """None when every material holds one mean slope in all its bands; else the band index arrays
+    (in band order) over which every material's mean slope (HapkeParams.theta_bar_per_band) is
+    constant: each is evaluated as materials of one roughness and the bands put back in place (the
+    bands are independent in the model: only w and the per-band parameters differ)."""
+    mats = list(materials)
+    if all(p.uniform_theta_bar for p in mats):
+        return None
+    key = np.stack([p.theta_bar_per_band for p in mats], 0)
+    groups: dict = {}
+    for b in range(key.shape[1]):
+        groups.setdefault(tuple(key[:, b].tolist()), []).append(b)
+    return [np.asarray(v, dtype=np.int64) for v in groups.values()]
+
+
+def _one_roughness(params: HapkeParams, idx) -> HapkeParams:
+    """params restricted to the bands idx, over which its mean slope is one value."""
+    (_, sub), = params.bands_subset(idx).band_groups()
+    return sub
+
+
+def _last_axis(v, idx, nb):
+    """v's values of the bands idx when its last axis is the band axis (else v as given)."""
+    if v is None:
+        return None
+    a = np.asarray(v)
+    return a[..., idx] if a.ndim >= 1 and a.shape[-1] == nb else v
 
 
 # ============================================================================================
@@ -307,6 +342,15 @@ def brdf_bands(params: HapkeParams, geom: Geometry, *, h_function: str = "exact"
                progress=None):
     """(f_d, f_s): diffuse (with opposition and roughness) and specular BRDFs (sr^-1), each (..., nb),
     equal to `hapke.diffuse_brdf` / `hapke.specular_brdf` (0 where mu0 <= 0 or mu <= 0)."""
+    groups = _roughness_groups([params])
+    if groups is not None:
+        parts = [(idx, brdf_bands(_one_roughness(params, idx), geom, h_function=h_function, rows=rows))
+                 for idx in groups]
+        fd = np.empty(parts[0][1][0].shape[:-1] + (params.nbands,))
+        fs = np.empty_like(fd)
+        for idx, (a, b) in parts:
+            fd[..., idx], fs[..., idx] = a, b
+        return fd, fs
     mat = _material(params, h_function)
     shape, g = _flat_geometry(geom)
     n, nb = g.mu0.shape[0], mat.nb
@@ -361,6 +405,21 @@ def evaluate(params: HapkeParams, geom: Geometry, *, h_function: str = "exact", 
     if temperature_k is not None and quantity != "radiance":
         raise SSMCInputError("thermal emission is a radiance: use quantity 'radiance' with a temperature",
                              field="temperature")
+    groups = _roughness_groups([params])
+    if groups is not None:
+        nb = params.nbands
+        parts = [(idx, evaluate(_one_roughness(params, idx), geom, h_function=h_function, quantity=quantity,
+                                irradiance=_last_axis(irradiance, idx, nb), temperature_k=temperature_k,
+                                wavelength_um=_last_axis(wavelength_um, idx, nb), planck=_last_axis(planck, idx, nb),
+                                rows=rows)) for idx in groups]
+        t0 = parts[0][1]
+        arrs = {}
+        for name in ("diffuse", "specular", "thermal", "total"):
+            a = np.empty(np.shape(getattr(t0, name))[:-1] + (nb,))
+            for idx, t in parts:
+                a[..., idx] = getattr(t, name)
+            arrs[name] = a
+        return hapke.Terms(**arrs, quantity=quantity, unit=t0.unit, h_function=h_function, included=t0.included)
     mat = _material(params, h_function)
     nb = mat.nb
     shape, g = _flat_geometry(geom)
@@ -480,6 +539,12 @@ def _slope_rows(fine, slope, k, t, out, tmp):
 def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=None):
     """r_hd(mu) (dimensionless, (len(mu), nb)) by the quadrature of hapke.hemispherical_directional_r
     (same rule, same geometry), the BRDF from this module's kernel (equal to rounding)."""
+    groups = _roughness_groups([params])
+    if groups is not None:
+        out = np.empty((np.size(mu), params.nbands))
+        for idx in groups:
+            out[:, idx] = _hemi_r_hd(_one_roughness(params, idx), mu, h_function, n_mu, n_psi)
+        return out
     mv, wmu, psi, wpsi = hapke._hemi_rule(int(n_mu), int(n_psi))
     MV, PS = np.meshgrid(mv, psi, indexing="ij")
     W = (wmu[:, None] * wpsi[None, :])
@@ -820,6 +885,30 @@ def band_radiance(materials_by_code: dict, codes, normal, to_sun, to_view, vis, 
     inp = _radiance_inputs(codes, normal, to_sun, to_view, vis, svf, bands, illumination, h_function, terms,
                            samples_per_pixel)
     n, nb, k = inp.n, inp.nb, inp.k
+    present0 = [int(c) for c in np.unique(inp.codes) if c >= 0 and int(c) in materials_by_code]
+    groups = _roughness_groups([materials_by_code[c] for c in present0])
+    if groups is not None:
+        # a material with a mean slope per band: the bands in groups of one roughness per material
+        from ..physics.spectral import BandSet
+        if out is None:
+            out = np.zeros((n // k, nb), dtype=out_dtype)
+        elif out.shape != (n // k, nb) or out.dtype != np.dtype(out_dtype):
+            raise SSMCInputError(f"out must be a ({n // k}, {nb}) {np.dtype(out_dtype)} array, got {out.shape} "
+                                 f"{out.dtype}", field="out")
+        for idx in groups:
+            sub = {c: _one_roughness(materials_by_code[c], idx) for c in present0}
+            tabs = None
+            if sky_tables:
+                tabs = {c: SkyTable(fine=np.ascontiguousarray(t.fine[:, idx]), h_function=t.h_function)
+                        for c, t in sky_tables.items() if c in sub and t is not None}
+            il = types.SimpleNamespace(direct=inp.direct[idx], sky=inp.esky[idx])
+            out[:, idx] = band_radiance(sub, inp.codes, inp.normal, inp.to_sun, inp.to_view, inp.vis, inp.svf,
+                                        BandSet([bands[int(b)] for b in idx]), il, h_function=h_function,
+                                        terms=terms, temperature_k=temperature_k, samples_per_pixel=k,
+                                        sky_tables=tabs, blocking=blocking, out_dtype=out_dtype)
+        if progress is not None:
+            progress(1.0)
+        return out
     chunk = _chunk_samples(n, k, blocking)
     present = [int(c) for c in np.unique(inp.codes) if c >= 0]
     mats, planck, sky_tabs = _radiance_materials(materials_by_code, present, inp, bands, h_function,

@@ -113,8 +113,8 @@ def params_for_flags(params, flags):
     p = params
     if not flags.get("OPPOSITION"):
         p = p.replace(h=0.0)
-    if not flags.get("ROUGH") and p.theta_bar_deg:
-        p = p.replace(theta_bar_deg=0.0)
+    if not flags.get("ROUGH") and (p.theta_bar_deg or p.theta_bar_band_deg is not None):
+        p = p.replace(theta_bar_deg=0.0, theta_bar_band_deg=None)
     if not flags.get("SPECULAR") and p.s is not None:
         p = p.replace(s=None)
     return p

@@ -207,6 +207,16 @@ def _scalar(params, name, default=None):
     return float(a[0])
 
 
+def _theta_bar_deg(params) -> float:
+    """The one mean slope (deg) the shading program holds: theta_bar_deg, or, for a material with a
+    mean slope per band (theta_bar_band_deg, an entry learned from an image), that table's value
+    where it is the same in every shaded band (one band rendered, or equal values); a table that
+    varies across the bands is refused naming the field (no value would be right for all three)."""
+    if getattr(params, "theta_bar_band_deg", None) is not None:
+        return _scalar(params, "theta_bar_band_deg", 0.0) or 0.0
+    return _scalar(params, "theta_bar_deg", 0.0) or 0.0
+
+
 def _phase_kind(params) -> str:
     default = paramspec.spec("phase").default
     ph = str(getattr(params, "phase", default) or default).lower()
@@ -268,7 +278,7 @@ def input_values(params, bands3, to_sun_world, settings=None) -> dict:
     }
     for name in paramspec.phase_params(_phase_kind(params)):   # xi, or b and c
         vals[I[name]] = _param_input(params, name, _FALLBACK[name])
-    tb = math.radians(_scalar(params, "theta_bar_deg", 0.0) or 0.0)
+    tb = math.radians(_theta_bar_deg(params))
     if tb > 0:
         vals["chi"] = 1.0 / math.sqrt(1.0 + math.pi * math.tan(tb) ** 2)   # notes §3
         vals["tan_tb"] = math.tan(tb)
@@ -311,7 +321,7 @@ def flags_and_pruning(params, bands3, sun, settings: ShaderSettings, vals):
     j = np.asarray(bands3.j, float)
     scale = np.where(j > 0, j / math.pi, 1.0)          # radiance of a white Lambertian facing the sun
     pruned: list[PrunedTerm] = []
-    tb = _scalar(params, "theta_bar_deg", 0.0) or 0.0
+    tb = _theta_bar_deg(params)
     s = getattr(params, "s", None)
     t = _temperature(params, bands3)
     masking = str(getattr(params, "specular_masking", "smith"))
@@ -422,7 +432,7 @@ def term_bounds(params, bands3, vals, flags, settings):
         out.append(("opposition", bound, "max of J mu0 |f_d - f_d(B = 0)| on the geometry grid"))
     if flags.get("ROUGH"):
         full = hapke.diffuse_brdf(params, geom, hf) + hapke.specular_brdf(params, geom)
-        smooth_p = params.replace(theta_bar_deg=0.0)
+        smooth_p = params.replace(theta_bar_deg=0.0, theta_bar_band_deg=None)
         smooth = hapke.diffuse_brdf(smooth_p, geom, hf) + hapke.specular_brdf(smooth_p, geom)
         bound = np.max(j * mu0 * np.abs(full - smooth), axis=0)
         out.append(("roughness", bound, "max of J mu0 |f(theta_bar) - f(0)| on the geometry grid"))
