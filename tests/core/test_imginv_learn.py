@@ -308,3 +308,63 @@ def test_imginv_class_raster_without_labels_or_negative_is_refused(tmp_path, dem
     with pytest.raises(SSMCInputError) as ei:
         F.read_training_raster(p, dem)
     assert "negative" in ei.value.message
+
+
+#: a class whose roughness differs by band (B4 smoother, the short-wave infrared rougher)
+TB_PER_BAND = [20.0, 20.0, 20.0, 8.0, 30.0, 30.0]
+
+
+def test_imginv_shape_per_band_recovers_each_bands_roughness_within_its_uncertainty():
+    """w and theta_bar per band (xi held at the joint fit's value). Given the joint fit's p(g) right
+    (xi held at the true value here: at one phase angle xi is p(g) there, which a one-shape joint
+    fit of a class with per-band roughness biases, docs/imagery.md), each band's own fit returns its
+    theta_bar and w within 4 sigma, and the learned entry holds them as a table beside w."""
+    img = terrain_image(params=TRUE.replace(theta_bar_band_deg=TB_PER_BAND))
+    idx = np.flatnonzero(img.valid.reshape(-1))
+    st = fit_model.FitSettings(**{**F.IMAGE_FIT_SETTINGS, "fixed": (("b0", 0.0), ("h", 0.1), ("xi", -0.3))})
+    cf = F.fit_class(img, idx, name="rough", settings=st)
+    rec = cf.per_band_record()
+    assert [r["band"] for r in rec] == NAMES
+    for k, r in enumerate(rec):
+        assert r["used"] == "this band's fit", r
+        assert abs(r["theta_bar_deg"] - TB_PER_BAND[k]) < 4 * r["theta_bar_deg_sigma"], r
+        assert abs(r["w"] - TRUE.w[k]) < 4 * r["w_sigma"], r
+    np.testing.assert_array_equal(cf.params.theta_bar_band_deg, [r["theta_bar_deg"] for r in rec])
+    # one shape for all bands cannot hold it: in every band its weighted misfit (chi-square over the
+    # geometry bins) is above that band's own fit's
+    joint = F.fit_class(img, idx, name="rough", settings=st, shape_per_band=False)
+    assert joint.params.theta_bar_band_deg is None
+
+    def chi2(r, k):
+        d = np.where(r.used[:, k], (r.measured[:, k] - r.modelled[:, k]) / r.sigma_data[:, k], 0.0)
+        return float(np.sum(d * d))
+    for k, rb in enumerate(cf.band_results):
+        assert chi2(joint.result, k) > chi2(rb, 0), (NAMES[k], chi2(joint.result, k), chi2(rb, 0))
+    # the learned entry: w and theta_bar_band_deg as named bands with provenance, read back the same
+    areas = F.TrainingAreas(classes={"rough": idx}, source="test", kind="thresholds")
+    data, _ = render_entry(F.entry_for(cf, img, areas, F.LEARNED_CODE_BASE))
+    ent = Entry(data=data)
+    p = ent.params(img.bands)
+    np.testing.assert_allclose(p.theta_bar_band_deg, cf.params.theta_bar_band_deg, rtol=1e-12)
+    np.testing.assert_allclose(p.w, cf.params.w, rtol=1e-12)
+    assert "each band's own geometry bins" in ent.provenance["theta_bar_band_deg"]["method"]
+    assert ent.provenance["theta_bar_band_deg"]["uncertainty"] == max(r["theta_bar_deg_sigma"] for r in rec)
+    assert len(ent.metadata["fit_per_band_theta_bar_deg_sigma"]) == 6
+
+
+def test_imginv_a_band_whose_roughness_is_not_identifiable_keeps_the_joint_shape():
+    """A band in which the class's geometries cannot separate w from theta_bar (the fit's own
+    diagnostics say so) is no measurement of a roughness of its own: the joint fit's w and theta_bar
+    are kept for it. Here every band's data are given only a sliver of slopes (0-3 deg): flat
+    ground under one sun is one geometry."""
+    img = terrain_image(n=(60, 80), params=TRUE)
+    flat = (np.degrees(np.arccos(img.normal_z)) < 3.0).reshape(-1) & img.valid.reshape(-1)
+    idx = np.flatnonzero(flat)
+    cf = F.fit_class(img, idx, name="flat", min_pixels=50, shape_per_band=True)
+    rec = cf.per_band_record()
+    for k, r in enumerate(rec):
+        if r["used"] != "this band's fit":
+            assert not r["theta_bar_identifiable"] and r["diagnostics"], r
+            assert r["theta_bar_deg"] == cf.result.param("theta_bar_deg")
+            assert r["w"] == cf.result.param(f"w[{NAMES[k]}]")
+    assert any(r["used"] != "this band's fit" for r in rec), rec

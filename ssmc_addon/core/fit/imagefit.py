@@ -85,13 +85,19 @@ class ClassFit:
         if not self.band_results:
             return None
         out = []
-        for r in self.band_results:
+        for k, r in enumerate(self.band_results):
             b = r.bands[0]
             names = list(r.names)
             corr = (float(r.correlation[names.index(f"w[{b}]"), names.index("theta_bar_deg")])
                     if "theta_bar_deg" in names else float("nan"))
-            out.append({"band": b, "w": r.param(f"w[{b}]"), "w_sigma": r.uncertainty(f"w[{b}]"),
-                        "theta_bar_deg": r.param("theta_bar_deg"), "theta_bar_deg_sigma": r.uncertainty("theta_bar_deg"),
+            used = bool(r.extra.get("per_band_used", True))
+            out.append({"band": b, "used": "this band's fit" if used else "the joint fit (not identifiable alone)",
+                        "w": float(self.params.w[k]), "theta_bar_deg": float(self.params.theta_bar_per_band[k]),
+                        "w_sigma": (r if used else self.result).uncertainty(f"w[{b}]"),
+                        "theta_bar_deg_sigma": (r if used else self.result).uncertainty("theta_bar_deg"),
+                        "band_fit_w": r.param(f"w[{b}]"), "band_fit_w_sigma": r.uncertainty(f"w[{b}]"),
+                        "band_fit_theta_bar_deg": r.param("theta_bar_deg"),
+                        "band_fit_theta_bar_deg_sigma": r.uncertainty("theta_bar_deg"),
                         "corr_w_theta_bar": corr, "rmse_reff": float(r.rmse),
                         "theta_bar_identifiable": bool(r.identifiable("theta_bar_deg")),
                         "diagnostics": [f"{d.severity}: {d.code}" for d in r.diagnostics if d.severity != "info"]})
@@ -230,9 +236,15 @@ def _fit_per_band(meas_of, res, names, settings):
     held.pop("theta_bar_deg", None)
     sv = _dc.replace(settings, fit_theta_bar=True, fixed=tuple(held.items()))
     results = [fitting.fit(meas_of(b), sv) for b in range(len(names))]
-    w = np.array([r.param(f"w[{names[b]}]") for b, r in enumerate(results)])
-    tb = np.array([r.param("theta_bar_deg") for r in results])
     joint = _params_of(res)
+    # a band whose own data do not constrain its roughness (core.fit.fitting's identifiability
+    # diagnostics: unconstrained, poorly constrained, at a bound) keeps the joint fit's w and theta_bar
+    own = [bool(r.ok and r.identifiable("theta_bar_deg") and r.identifiable(f"w[{names[b]}]"))
+           for b, r in enumerate(results)]
+    w = np.array([r.param(f"w[{names[b]}]") if own[b] else float(joint.w[b]) for b, r in enumerate(results)])
+    tb = np.array([r.param("theta_bar_deg") if own[b] else joint.theta_bar_deg for b, r in enumerate(results)])
+    for b, r in enumerate(results):
+        r.extra["per_band_used"] = own[b]
     return joint.replace(w=w, theta_bar_band_deg=tb), results
 
 
@@ -695,7 +707,9 @@ def _per_band_entry(e, rec):
                         "consumer that holds one mean slope per material: theta_bar_band_deg replaces it band by "
                         "band")[:2000]
         prov["theta_bar_deg"] = tp
-    md.update({"fit_shape": "per band (w and theta_bar per band, xi joint)",
+    md.update({"fit_shape": "per band (w and theta_bar per band, xi joint; a band whose roughness its own data do "
+                            "not constrain keeps the joint fit's w and theta_bar)",
+               "fit_per_band_source": [f"{r['band']}: {r['used']}" for r in rec],
                "fit_per_band_w_sigma": [finite(r["w_sigma"]) for r in rec],
                "fit_per_band_theta_bar_deg_sigma": [finite(r["theta_bar_deg_sigma"]) for r in rec],
                "fit_per_band_corr_w_theta_bar": [finite(r["corr_w_theta_bar"]) for r in rec],
@@ -704,7 +718,7 @@ def _per_band_entry(e, rec):
 
 
 def learn(img, areas: TrainingAreas, *, settings=None, code_base=LEARNED_CODE_BASE, skip_unfittable=False,
-          progress=None):
+          shape_per_band=None, progress=None):
     """Fit every class of `areas` (core.fit.imagefit.fit_class) -> (fits, entries, skipped): entries
     are library-entry dicts (entry_for), codes code_base + k in the classes' order. A class that
     cannot be fitted (too few sunlit pixels or geometries) raises SSMCInputError naming it, or is
@@ -712,7 +726,7 @@ def learn(img, areas: TrainingAreas, *, settings=None, code_base=LEARNED_CODE_BA
     fits, entries, skipped = [], [], []
     for k, (name, idx) in enumerate(areas.classes.items()):
         try:
-            cf = fit_class(img, idx, name=name, settings=settings, progress=progress)
+            cf = fit_class(img, idx, name=name, settings=settings, shape_per_band=shape_per_band, progress=progress)
         except SSMCInputError as exc:
             if not skip_unfittable:
                 raise SSMCInputError(exc.message, file=areas.source if areas.kind != "thresholds" else None,
@@ -791,27 +805,41 @@ def path_radiance_step(img, fits, areas) -> tuple[np.ndarray, dict]:
 
 
 def learn_with_path_radiance(img, areas, *, iterations=PATH_ITERATIONS, settings=None, code_base=LEARNED_CODE_BASE,
-                             skip_unfittable=False, progress=None):
+                             skip_unfittable=False, shape_per_band=None, progress=None):
     """learn() alternated with path_radiance_step (`iterations` times), then learned once more
     with the final path radiance. The image's path_radiance is replaced (a copy of the Image is
-    returned) and every value is recorded: (img, fits, entries, skipped, record)."""
+    returned) and every value is recorded: (img, fits, entries, skipped, record).
+
+    The alternation fits each class with one shape for all bands (shape_per_band=False): an
+    additive path radiance and a band's own roughness both change how strongly that band's
+    radiance follows the illumination, so with a roughness per band the offset loses the leverage
+    that separates it (measured on a synthetic class: tests/core/test_imginv_learn.py); the path
+    radiance is a property of the atmosphere, estimated with the more constrained model, and the
+    last fit, with the final path radiance, has the shape asked for (shape_per_band, default
+    SHAPE_PER_BAND)."""
     import dataclasses
     img = dataclasses.replace(img)                     # the caller's Image is left as it was
     first = img.path_radiance.astype(np.float64).copy()
     steps = []
+    n_it = max(0, int(iterations))
+    final_shape = SHAPE_PER_BAND if shape_per_band is None else bool(shape_per_band)
     fits, entries, skipped = learn(img, areas, settings=settings, code_base=code_base,
-                                   skip_unfittable=skip_unfittable, progress=progress)
-    for _ in range(max(0, int(iterations))):
+                                   skip_unfittable=skip_unfittable, shape_per_band=final_shape if n_it == 0 else False,
+                                   progress=progress)
+    for k in range(n_it):
         if not fits:
             break
         lp, rec = path_radiance_step(img, fits, areas)
         steps.append(rec)
         img = dataclasses.replace(img, path_radiance=lp)
         fits, entries, skipped = learn(img, areas, settings=settings, code_base=code_base,
-                                       skip_unfittable=skip_unfittable, progress=progress)
+                                       skip_unfittable=skip_unfittable,
+                                       shape_per_band=final_shape if k == n_it - 1 else False, progress=progress)
     record = {"method": "terrain leverage (core.fit.imagefit.path_radiance_step): per band, least squares of the "
                         "training pixels' radiance on the class models' ground term (a scale per class) plus one "
-                        "additive path radiance, alternated with the class fits",
+                        "additive path radiance, alternated with the class fits (one shape for all bands in the "
+                        "alternation; the last fit with the final path radiance: "
+                        + ("w and theta_bar per band)" if final_shape else "one shape)"),
               "initial_w_m2_sr_um": first.tolist(), "final_w_m2_sr_um": img.path_radiance.tolist(),
               "iterations": steps, "unit": "W m^-2 sr^-1 um^-1"}
     img.meta = {**(img.meta or {}), "path_radiance_refined": record}

@@ -165,7 +165,8 @@ def _one_band(params: HapkeParams) -> HapkeParams:
     def first(v):
         return None if v is None else np.asarray(v)[:1]
     return dataclasses.replace(params, w=params.w[:1], b0=first(params.b0), xi=first(params.xi),
-                               b=first(params.b), c=first(params.c), n=params.n[:1])
+                               b=first(params.b), c=first(params.c), n=params.n[:1],
+                               theta_bar_band_deg=first(params.theta_bar_band_deg))
 
 
 @functools.lru_cache(maxsize=16)
