@@ -1,8 +1,9 @@
 """bench_imagery: issue #28 on the real Landsat 5 TM scene (../shared/data/landsat5_tm_224063).
 
 1. Fit time of one class of 50,000 sunlit pixels x 6 bands (the forest stratum of the scene,
-   NDVI > 0.8; core.fit.imagefit.fit_class with its default settings: 2 sky passes, 3 starts), the
-   median and minimum of --repeats runs, wall and CPU seconds (target: < 30 s on the 2-core machine);
+   NDVI > 0.8; core.fit.imagefit.fit_class with its default settings: 2 sky passes, 3 starts, w and
+   theta_bar per band after the joint fit), the median and minimum of --repeats runs, wall and CPU
+   seconds (target: < 30 s on the 2-core machine), and one run with one shape for all bands;
    and once a synthetic class of 50,000 facets with slopes uniform in 0-35 deg and any aspect (more
    distinct geometries, so more bins, than the scene's forest: the slow case).
 2. This method (the scene read as the imagery command reads it: the sun at the DEM's centre, the
@@ -67,7 +68,12 @@ def main(argv=None):
            "wall_s_median": statistics.median(walls), "wall_s_min": min(walls),
            "cpu_s_median": statistics.median(r["cpu_s"] for r in fit_runs), "target_s": 30.0}
     print(f"fit of {N_CLASS} px x {len(names)} bands: median {fit['wall_s_median']:.1f} s wall "
-          f"(min {fit['wall_s_min']:.1f} s), {fit['cpu_s_median']:.1f} CPU-s, {fit['bins']} geometry bins")
+          f"(min {fit['wall_s_min']:.1f} s), {fit['cpu_s_median']:.1f} CPU-s, {fit['bins']} geometry bins "
+          f"(shape per band: {F.SHAPE_PER_BAND})")
+    cf1, wall, cpu = _timed(lambda: F.fit_class(img, idx, name="forest", shape_per_band=False))
+    fit["one_shape"] = {"wall_s": wall, "cpu_s": cpu, "note": "the same class with one shape for all bands (one run)"}
+    fit["shape_per_band"] = bool(F.SHAPE_PER_BAND)
+    print(f"the same with one shape for all bands: {wall:.1f} s wall, {cpu:.1f} CPU-s")
     syn = synthetic_class(img)
     cf, wall, cpu = _timed(lambda: F.fit_class(syn, np.flatnonzero(syn.valid.reshape(-1))[:N_CLASS], name="synthetic"))
     fit["synthetic_steep"] = {"wall_s": wall, "cpu_s": cpu, "bins": cf.n_bins, "pixels": cf.n_pixels,

@@ -68,37 +68,55 @@ def test_imginv_one_command_gives_the_maps_on_the_dem_grid(run):
     assert all(a > b for a, b in zip(co["corr_after"], co["corr_before"]))
 
 
-VISIBLE = slice(0, 3)             # B1, B2, B3
+BANDS = ["B1", "B2", "B3", "B4", "B5", "B7"]
+#: bands where the issue's targets are met (measured, docs/imagery.md section 5); the rest: the strict xfail below
+UNION_CORR_MET = ("B1", "B2", "B3", "B5")          # all NDVI > 0.5 pixels: |corr| <= |C-correction's| + 0.02
+UNION_CV_MET = ("B1", "B2", "B3", "B5", "B7")      # all NDVI > 0.5 pixels: CV <= C-correction's
+FOREST_CORR_MET = ("B1", "B2", "B3", "B5", "B7")   # the forest class: |corr| <= |C-correction's| + 0.02
+
+
+def _pick(values, names):
+    return [values[BANDS.index(b)] for b in names]
 
 
 @pytest.mark.slow
 def test_imginv_vegetated_terrain_normalised_reflectance_against_the_c_correction(run):
     """The issue's test on the sunlit vegetated pixels (NDVI > 0.5, forest and pasture together; the
-    C-correction fitted on those very pixels): within 0.05 of zero in every band; in the visible bands
-    no further from zero than the C-correction's + 0.02 with a coefficient of variation no larger
-    (on main, without the DEM's co-registration: +0.039, +0.030, +0.044 against +0.002, +0.000,
-    +0.004). The forest class (the pixels the command labels forest, the C-correction fitted on
-    them): within 0.05 of zero in every band."""
+    C-correction fitted on those very pixels): within 0.05 of zero in every band; no further from
+    zero than the C-correction's + 0.02 in B1-B3 and B5 (with the shape per band: B5 +0.018
+    against +0.002; one shape for all bands gave +0.027), a coefficient of variation no larger in
+    every band but B4. The forest class (the pixels the command labels forest, the C-correction
+    fitted on them): within 0.05 of zero in every band, within the C-correction's + 0.02 in every
+    band but B4."""
     _, s = run
     v = s["statistics_vegetated"]
     ours, c = v["tnr"], v["c_correction_fitted_on_these_pixels"]
     assert all(abs(x) < 0.05 for x in ours["corr_cos_i"]), ours["corr_cos_i"]
-    for x, y in zip(ours["corr_cos_i"][VISIBLE], c["corr_cos_i"][VISIBLE]):
+    for x, y in zip(_pick(ours["corr_cos_i"], UNION_CORR_MET), _pick(c["corr_cos_i"], UNION_CORR_MET)):
         assert abs(x) <= abs(y) + 0.02, (x, y)
-    for x, y in zip(ours["cv"][VISIBLE], c["cv"][VISIBLE]):
+    for x, y in zip(_pick(ours["cv"], UNION_CV_MET), _pick(c["cv"], UNION_CV_MET)):
         assert x <= y, (x, y)
     f = s["statistics_per_class"]["forest"]
     assert all(abs(x) < 0.05 for x in f["tnr"]["corr_cos_i"]), f["tnr"]["corr_cos_i"]
+    for x, y in zip(_pick(f["tnr"]["corr_cos_i"], FOREST_CORR_MET), _pick(f["c_correction"]["corr_cos_i"],
+                                                                          FOREST_CORR_MET)):
+        assert abs(x) <= abs(y) + 0.02, (x, y)
+    # the learned entries carry a mean slope per band where the band's own data constrain it
+    fits = {x["class"]: x for x in s["fits"]}
+    rec = fits["forest"]["shape_per_band"]
+    assert [r["band"] for r in rec] == BANDS
+    own = [r["band"] for r in rec if r["used"] == "this band's fit"]
+    assert own and all(r["theta_bar_identifiable"] for r in rec if r["band"] in own)
     raw = v["flat_reflectance"]["corr_cos_i"]
     assert min(raw) > 0.2                          # the terrain effect there is large before correction
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md): on all NDVI > 0.5 pixels B5 and B7 are "
-                                       "+0.027 / +0.031 from zero (C-correction + 0.02: 0.021 / 0.023), B4's "
-                                       "coefficient of variation 0.2 % above the C-correction's; in the forest "
-                                       "class B4 is -0.024 (C-correction -0.000) and every band's CV is 0.03-0.13 % "
-                                       "above")
+@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md section 5): on all NDVI > 0.5 pixels B4 "
+                                       "is -0.0250 and B7 +0.026 from zero (C-correction + 0.02: 0.0245 / 0.023), "
+                                       "B4's coefficient of variation 0.0018 above the C-correction's; in the forest "
+                                       "class B4 is -0.023 (C-correction +0.000) and every band's CV is "
+                                       "0.0003-0.0013 above")
 def test_imginv_issue_targets_not_met_yet(run):
     _, s = run
     v = s["statistics_vegetated"]
@@ -163,11 +181,34 @@ def test_imginv_learned_forest_pasture_water_classify_their_held_out_boxes(split
 
 
 @pytest.mark.slow
+def test_imginv_forest_absent_lies_inside_the_pasture_spread_at_any_usable_p_value(split):
+    """Issue #28: "classes absent from the library come out unexplained". Forest left out (pasture
+    and water learned) is labelled pasture, not unexplained, and no p-value separates them: the
+    checked classification fits no parameter per pixel (the class's own w, no per-pixel retrieval),
+    and the pasture class's spread is not too loose for its own pixels (its held-out pixels exceed
+    chi2_crit more often than p = 0.001 says); the forest lies a few of the pasture's own standard
+    deviations away, inside the spread of a class that covers NDVI 0.5-0.75. A threshold that made
+    90 % of the held-out forest unexplained (chi2_crit at the forest's 10 % quantile) would mean a
+    p-value above 0.1 and would make more than a quarter of the held-out pasture unexplained too."""
+    from scipy.stats import chi2 as chi2_dist
+    img, train, held = split
+    code, chk = _learn_and_classify(img, train, ("pasture", "water"))
+    forest, pasture = held["forest"], held["pasture"]
+    assert np.mean(chk.label[forest] == code["pasture"]) > 0.9            # measured: 96.8 %
+    assert np.mean(chk.label[forest] == G.UNEXPLAINED) < 0.1
+    own = chk.chi2[pasture & (chk.best_code == code["pasture"])]
+    assert np.mean(own > chk.chi2_crit) > chk.p_value                     # not too loose for its own class
+    q10 = float(np.quantile(chk.chi2[forest], 0.1))
+    assert chi2_dist.sf(q10, chk.dof) > 0.1, q10
+    assert np.mean(own > q10) > 0.25, (q10, np.mean(own > q10))
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("absent", ["water", "pasture"])
 def test_imginv_a_class_absent_from_the_learned_entries_is_unexplained(split, absent):
     # measured: water absent (forest, pasture learned) 99.7 % unexplained; pasture absent (forest, water
-    # learned) 97.2 %. Not shown here: forest absent (pasture, water learned) is labelled pasture (96.8 %):
-    # the pasture class's spread admits it (docs/imagery.md)
+    # learned) 97.2 %. Forest absent (pasture, water learned) is labelled pasture: the pasture class's
+    # spread admits it at any usable p-value (the test above; docs/imagery.md section 7)
     img, train, held = split
     learned = tuple(k for k in ("forest", "pasture", "water") if k != absent)
     code, chk = _learn_and_classify(img, train, learned)
