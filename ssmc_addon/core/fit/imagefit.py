@@ -682,11 +682,15 @@ def _per_band_entry(e, rec):
     def finite(v):
         return float(v) if math.isfinite(v) else -1.0
 
+    joint_bands = [r["band"] for r in rec if r["used"] != "this band's fit"]
+    kept = (f"; bands whose own fit does not constrain the roughness keep the joint fit's w and theta_bar: "
+            f"{', '.join(joint_bands)}" if joint_bands else "")
+
     def pv(key, what, sig):
         p = {"source": src, "nominal": False,
-             "method": (f"least-squares fit (core.fit.fitting) of w and theta_bar to each band's own geometry "
-                        f"bins (one band at a time, xi held at the class's joint fit value, b0 and h as in the "
-                        f"joint fit): {what} per band")}
+             "method": (f"{what}, per band: least-squares fit (core.fit.fitting) of w and theta_bar to each "
+                        f"band's own geometry bins (one band at a time, xi held at the class's joint fit value, "
+                        f"b0 and h as in the joint fit){kept}")}
         ok = [x for x in sig if math.isfinite(x)]
         if ok and len(ok) == len(sig):
             p["uncertainty"] = float(max(ok))
@@ -699,7 +703,7 @@ def _per_band_entry(e, rec):
     prm["w"] = {"bands": {b: float(r["w"]) for b, r in zip(names, rec)}}
     prov["w"] = pv("w", "single-scattering albedo", [r["w_sigma"] for r in rec])
     prm["theta_bar_band_deg"] = {"bands": {b: float(r["theta_bar_deg"]) for b, r in zip(names, rec)}}
-    prov["theta_bar_band_deg"] = pv("theta_bar_band_deg", "mean slope angle (deg), an effective roughness of the "
+    prov["theta_bar_band_deg"] = pv("theta_bar_band_deg", "mean slope angle (deg), an effective roughness of each "
                                     "band", [r["theta_bar_deg_sigma"] for r in rec])
     tp = dict(prov.get("theta_bar_deg", {}))
     if tp:
