@@ -304,7 +304,7 @@ def test_imgaudit_products_are_geotiffs_gdal_reads(run):
     """Item 6: every product GeoTIFF read by GDAL (rasterio): the DEM's CRS (EPSG:32622), geotransform
     (30 m, upper-left corner (600000, -400000) m) and shape, a nodata value, a band description and a
     unit; the terrain-normalised reflectance names its reference sun and view zenith."""
-    rasterio = pytest.importorskip("rasterio")
+    import rasterio
     out, s = run
     ref = s["terrain_normalised_reflectance"]
     for f in s["files"]:
