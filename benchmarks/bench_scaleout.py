@@ -296,13 +296,20 @@ _CPU_LAUNCH = ("import resource, runpy, sys, time\n"
 PIPELINE_TILE = 2048
 
 
-def _pipeline_scene(tmp, n, dem, noise, preset="multispectral"):
+#: [output] products of the pipeline's cases: "all" (the default: EXR, preview, COG, ENVI for >= 11
+#: bands) and "cog" (the map product alone: the COG, render.json and the STAC Item)
+PIPELINE_PRODUCTS = {"all": None, "cog": ["cog"]}
+
+
+def _pipeline_scene(tmp, n, dem, noise, preset="multispectral", products="all"):
     """A 10-band (preset multispectral; `preset` hyperspectral: 224 bands) nadir raster scene of n x n posts of 1 m: `dem` "low" (the
     tests/scaleout_scene.py hills, 2.6 m relief) or "hills300" (tools/make_synthetic_scene.fractal_dem,
     300 m relief, seed 30, beta 3.6), sun 35 deg high (azimuth 150), [sensor.noise] on or off."""
     from ssmc_addon.core.terrain.rasters import write_geotiff
-    folder = tmp / f"p-{dem}-{n}-{int(noise)}-{preset}"
-    scene = make_scene(folder, n=n, tile=(256, 256), extra='method = "auto"\n')
+    folder = tmp / f"p-{dem}-{n}-{int(noise)}-{preset}-{products}"
+    out_cfg = PIPELINE_PRODUCTS[products]
+    extra = 'method = "auto"\n' + (f"[output]\nproducts = {json.dumps(out_cfg)}\n" if out_cfg else "")
+    scene = make_scene(folder, n=n, tile=(256, 256), extra=extra)
     if dem == "hills300":
         import importlib.util
         spec = importlib.util.spec_from_file_location("mss", ROOT / "tools" / "make_synthetic_scene.py")
@@ -338,28 +345,30 @@ def _pipeline_run(scene, out, pythonpath):
             "far_field": info.get("far_field"), "method": meta["render"].get("method")}
 
 
-def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispectral"):
+def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispectral", products=("all", "cog")):
     """Part 7 (module doc): the best of `repeats` fresh `render` processes per case; CPU s per px.
-    preset "hyperspectral" (224 bands): the 300 m case without noise only."""
+    preset "hyperspectral" (224 bands): the 300 m case without noise only. products: the
+    PIPELINE_PRODUCTS variants run for every case."""
     cases = [("low", False), ("hills300", False), ("hills300", True)]
     if preset != "multispectral":
         cases = [("hills300", False)]
     rows = []
-    for dem, noise in cases:
-        scene = _pipeline_scene(tmp, n, dem, noise, preset)
-        recs = [_pipeline_run(scene, tmp / f"o-{dem}-{int(noise)}-{k}", pythonpath) for k in range(repeats)]
+    for (dem, noise), prod in [(c, p) for c in cases for p in products]:
+        scene = _pipeline_scene(tmp, n, dem, noise, preset, prod)
+        recs = [_pipeline_run(scene, tmp / f"o-{dem}-{int(noise)}-{prod}-{k}", pythonpath) for k in range(repeats)]
         best = min(recs, key=lambda r: r["cpu_s"])
-        best.update(dem=dem, noise=noise, n=n, preset=preset, px=n * n, cpu_s_all=[r["cpu_s"] for r in recs],
+        best.update(dem=dem, noise=noise, n=n, preset=preset, products=prod, px=n * n,
+                    cpu_s_all=[r["cpu_s"] for r in recs],
                     cpu_s_per_px=best["cpu_s"] / (n * n), px_per_cpu_s=round(n * n / best["cpu_s"]))
         rows.append(best)
-        print(f"pipeline {dem} noise {'on' if noise else 'off'} {n}x{n} px, {preset}: CPU {best['cpu_s']} s "
+        print(f"pipeline {dem} noise {'on' if noise else 'off'} products {prod} {n}x{n} px, {preset}: CPU {best['cpu_s']} s "
               f"(runs {best['cpu_s_all']}), wall {best['wall_s']} s, render core {best['core_seconds']} s, "
               f"{best['px_per_cpu_s']:,} px per CPU-s, peak RSS {best['peak_rss_mb']} MB", flush=True)
     halo = rows[-1]["halo_posts"] or 258           # the 300 m case: the near field + 2
     over = ((n + 2 * halo) / n) ** 2
     proj = {}
     for r in rows:
-        key = f"{r['dem']}_noise_{'on' if r['noise'] else 'off'}"
+        key = f"{r['dem']}_noise_{'on' if r['noise'] else 'off'}_products_{r['products']}"
         nbs = "10_bands" if preset == "multispectral" else "224_bands"
         proj[key] = {f"core_hours_{nbs}": round(1e10 * r["cpu_s_per_px"] / 3600, 1),
                      f"core_hours_{nbs}_if_the_halo_were_rendered": round(1e10 * r["cpu_s_per_px"] * over / 3600, 1)}
@@ -373,8 +382,9 @@ def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispec
                 "given); the halo's DEM read, the far-field pyramid of the whole area (computed once, 1/64 "
                 "of the posts) and the mosaic of the tiles' outputs are not counted",
                 "CPU seconds (user + system) of the whole process: Python start-up and imports, scene load, DEM "
-                "read, normals, horizons, sky view, 10 bands, noise where on, EXR + COG + preview + render.json "
-                "written; one thread; the best of the repeats (this 2-core machine is shared with other work: "
+                "read, normals, horizons, sky view, 10 bands, noise where on, the outputs written: products "
+                "'all' = EXR + COG + preview (+ ENVI cube at >= 11 bands) + STAC + render.json, products 'cog' = "
+                "the COG + STAC + render.json ([output] products = [\"cog\"]: the map product alone); one thread; the best of the repeats (this 2-core machine is shared with other work: "
                 "CPU time is inflated by contention too, less than wall time)",
                 "the DEM: 'low' = the tests/scaleout_scene.py hills (2.6 m relief: short searches), 'hills300' = "
                 "a 300 m relief fractal (the sky search 1.4 km, the far field on); a mountain adds only "
@@ -382,7 +392,9 @@ def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispec
 
 
 def _pipeline_main(args, tmp):
-    res = pipeline(tmp, n=args.n if args.n != 160 else PIPELINE_TILE, repeats=args.repeats, preset=args.preset)
+    prods = ("all", "cog") if args.products == "both" else (args.products,)
+    res = pipeline(tmp, n=args.n if args.n != 160 else PIPELINE_TILE, repeats=args.repeats, preset=args.preset,
+                   products=prods)
     meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]), "platform": platform.platform(),
             "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
     name = "bench_scaleout_pipeline.json" if args.preset == "multispectral" else f"bench_scaleout_pipeline_{args.preset}.json"
@@ -574,6 +586,9 @@ def main() -> int:
                          "pipeline: part 7, mountain: part 8, their own files")
     ap.add_argument("--repeats", type=int, default=2, help="pipeline: fresh processes per case (the best counts)")
     ap.add_argument("--quick", action="store_true", help="area: smaller sizes (a smoke run)")
+    ap.add_argument("--products", choices=("all", "cog", "both"), default="both",
+                    help="pipeline: [output] products of the cases: all (EXR, preview, COG, ENVI), cog (the COG "
+                         "alone), both (each case twice)")
     ap.add_argument("--preset", choices=("multispectral", "hyperspectral"), default="multispectral",
                     help="pipeline: the band preset (hyperspectral: 224 bands, the 300 m case only, its own "
                          "results file)")

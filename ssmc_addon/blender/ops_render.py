@@ -180,7 +180,7 @@ class SSMC_OT_render_bands(bpy.types.Operator):
         except SSMCInputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report({"INFO"}, f"SSMC bands written: {paths['exr']}")
+        self.report({"INFO"}, f"SSMC bands written: {paths.get('exr') or paths.get('geotiff') or paths.get('envi') or paths['json']}")
         return {"FINISHED"}
 
 

@@ -36,7 +36,7 @@ def run(args) -> int:
     t = time.perf_counter()
     ov = {"render": {"samples": args.samples}} if args.samples is not None else None
     paths = render_file(args.scene, args.out, ov)
-    print(f"demo: done in {time.perf_counter() - t:.1f} s -> {Path(paths['exr']).parent}")
+    print(f"demo: done in {time.perf_counter() - t:.1f} s -> {Path(paths['json']).parent}")
     for kind, p in paths.items():
         print(f"  {kind:8s} {p}")
     return 0

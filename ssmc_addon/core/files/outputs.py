@@ -328,6 +328,24 @@ def channel_table(band_names, dn: bool, bands_meta, optional=()) -> list[dict]:
 
 OUTPUT_SUFFIXES = {"exr": ".exr", "json": ".json", "preview": ".png"}
 
+#: [output] products: the image files a render may write beside render.json (default all of them)
+PRODUCTS = ("exr", "preview", "cog", "envi")
+
+
+def check_products(products) -> str | None:
+    """Why `products` is not a list of distinct PRODUCTS names holding an image (exr, cog or envi;
+    None when it is)."""
+    if not isinstance(products, (list, tuple)) or not products:
+        return f"expected a non-empty list of {', '.join(PRODUCTS)}, got {products!r}"
+    for p in products:
+        if p not in PRODUCTS:
+            return f"unknown product {p!r}; expected some of {', '.join(PRODUCTS)}"
+    if len(set(products)) != len(products):
+        return f"{products!r} names a product twice"
+    if not {"exr", "cog", "envi"} & set(products):
+        return f"{products!r} writes no image: name at least one of exr, cog, envi"
+    return None
+
 
 def check_output_names(files: dict) -> str | None:
     """Why the {kind: name} output names are not plain, distinct file names with the right suffix
@@ -357,7 +375,7 @@ def check_output_names(files: dict) -> str | None:
 
 def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadata, preview_rgb8,
                   dn=None, progress=None, run=None, extra=(), exr_compression: str = "piz",
-                  threads: int = 1, gis: dict | None = None) -> dict:
+                  threads: int = 1, gis: dict | None = None, products=PRODUCTS) -> dict:
     """Write EXR, preview and render.json into `out_dir` atomically (see module docstring).
     `files` = {"exr": name, "json": name, "preview": name}: plain file names (refused otherwise,
     whoever calls). `run`: the `core.files.atomic.OutputRun` of the caller that holds the folder's lock
@@ -367,7 +385,11 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
     threads: write_exr's (recorded in render.json "exr"). gis: {"georef": core.files.cog.Georef or None,
     "reason": how / why not, "datetime_utc": the scene's sun time or None}: also the GIS files of
     `write_gis` (radiance COG, ENVI cube for more than cog.ENVI_MIN_BANDS bands, the DN likewise,
-    the STAC Item), recorded in render.json "files" and "gis"."""
+    the STAC Item), recorded in render.json "files" and "gis". products: the PRODUCTS written
+    ([output] products; render.json "products"): without "exr" / "preview" that file is not made
+    (preview_rgb8 may then be None), without "cog" / "envi" write_gis leaves those out; a set that
+    would write no image (no exr, and no COG or ENVI cube for this render) is refused before
+    anything is published."""
     from .atomic import output_run
     why = check_output_names(files)
     if why:
@@ -377,35 +399,51 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
             return write_outputs(out_dir, files, radiance=radiance, band_names=band_names, layers=layers,
                                  metadata=metadata, preview_rgb8=preview_rgb8, dn=dn, progress=progress,
                                  run=own, extra=extra, exr_compression=exr_compression, threads=threads,
-                                 gis=gis)
+                                 gis=gis, products=products)
+    why = check_products(list(products))
+    if why:
+        raise SSMCInputError(why, file=out_dir, entry="[output]", field="products")
+    products = tuple(products)
     out_dir = Path(out_dir)
     meta = dict(metadata)
-    meta["files"] = {k: v for k, v in files.items()}
-    meta["channels"] = channel_table(band_names, dn is not None, meta["bands"],
-                                     [n for n in OPTIONAL_CHANNELS if n in layers])
-    meta["exr"] = {"compression": exr_compression, "lossless": True}
+    kinds = [k for k in files if k == "json" or k in products]
+    meta["files"] = {k: files[k] for k in kinds}
+    meta["products"] = list(products)
+    if "exr" in products:               # the EXR's channels
+        meta["channels"] = channel_table(band_names, dn is not None, meta["bands"],
+                                         [n for n in OPTIONAL_CHANNELS if n in layers])
+    if "exr" in products:
+        meta["exr"] = {"compression": exr_compression, "lossless": True}
     stage = run.staging                  # nothing under a final name in out_dir until publish
     planes = _band_major(radiance, np.float32)
-    channels = exr_channels(radiance, band_names, layers, dn, radiance_planes=planes)
     gis_files = {}
     if gis is not None:
         gis_files = gis_names(files)
-        dn_planes = None if dn is None else np.stack([channels[f"dn.{b}"] for b in band_names])
-        meta["gis"] = write_gis(stage, gis_files, planes, dn_planes, meta, gis, threads=threads)
+        dn_planes = None if dn is None else _band_major(dn, np.uint32)
+        meta["gis"] = write_gis(stage, gis_files, planes, dn_planes, meta, gis, threads=threads,
+                                cog="cog" in products, envi="envi" in products)
         gis_files = {k: v for k, v in gis_files.items() if k in meta["gis"]["written"]}
         meta["files"].update(gis_files)
-    write_exr(stage / files["exr"], channels, meta, compression=exr_compression, threads=threads)
-    (stage / files["preview"]).write_bytes(png_bytes(preview_rgb8))
+    if "exr" not in products and not set(gis_files) - {"stac"}:
+        raise SSMCInputError(f"[output] products {list(products)} writes no image for this render (no EXR, and "
+                             f"{(gis or {}).get('reason') or 'no GIS output'}): add 'exr'", file=out_dir,
+                             entry="[output]", field="products")
+    if "exr" in products:
+        channels = exr_channels(radiance, band_names, layers, dn, radiance_planes=planes)
+        write_exr(stage / files["exr"], channels, meta, compression=exr_compression, threads=threads)
+    if "preview" in products:
+        (stage / files["preview"]).write_bytes(png_bytes(preview_rgb8))
     if "stac" in gis_files:
-        doc = render_stac(meta, files, gis_files, gis)
+        doc = render_stac(meta, {k: files[k] for k in kinds}, gis_files, gis)
         (stage / gis_files["stac"]).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n",
                                                encoding="utf-8")
     (stage / files["json"]).write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False) + "\n",
                                        encoding="utf-8")
-    names = [*extra, files["exr"], *(v for k, v in gis_files.items() if k != "stac"), files["preview"],
+    names = [*extra, *([files["exr"]] if "exr" in products else []),
+             *(v for k, v in gis_files.items() if k != "stac"), *([files["preview"]] if "preview" in products else []),
              *([gis_files["stac"]] if "stac" in gis_files else []), files["json"]]
     published = run.publish(names)   # render.json last
-    out = {kind: published[files[kind]] for kind in ("exr", "json", "preview")}
+    out = {kind: published[files[kind]] for kind in ("exr", "json", "preview") if kind in kinds}
     out.update({kind: published[name] for kind, name in gis_files.items()})
     return out
 
@@ -421,27 +459,32 @@ def gis_names(files: dict) -> dict:
             "stac": item_name(files["json"])}
 
 
-def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, threads: int = 1) -> dict:
+def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, threads: int = 1,
+              cog: bool = True, envi: bool = True) -> dict:
     """Write the GIS files of a render into `stage` (core.files.cog): the radiance COG (float32, NaN nodata)
     where gis["georef"] is a Georef, the DN COG when DN are on (uint16 for <= 16 bits, else uint32;
     no nodata: 0 is a DN), their ENVI cubes when there are more than cog.ENVI_MIN_BANDS - 1 bands
-    (georeferenced with map info when the COG is). Returns render.json's "gis" block: written kinds,
-    reason, georeference, seconds."""
+    (georeferenced with map info when the COG is). cog / envi False ([output] products): those are
+    not written. Returns render.json's "gis" block: written kinds, reason, georeference, seconds."""
     import time
 
+    want_cog = cog
     from . import cog
     t0 = time.perf_counter()
     georef = gis.get("georef")
     bands = meta["bands"]
     written = ["stac"]
     info = {"reason": gis.get("reason"), "georef": None if georef is None else georef.to_dict()}
-    envi = len(bands) >= cog.ENVI_MIN_BANDS
+    envi = bool(envi) and len(bands) >= cog.ENVI_MIN_BANDS
     desc = f"SSMC render {meta['scene'].get('name')} (scene hash {meta['scene'].get('hash')})"
     parts = {}
-    if georef is not None:
+    if georef is not None and (want_cog or envi):
         t = time.perf_counter()
         rad = georef.sample(planes, np.nan)
         parts["sample"] = time.perf_counter() - t
+    else:
+        rad = planes
+    if georef is not None and want_cog:
         t = time.perf_counter()
         info["geotiff"] = cog.write_cog(stage / names["geotiff"], rad, georef, bands=bands, unit=RADIANCE_UNIT,
                                         nodata="nan", threads=threads,
@@ -449,8 +492,6 @@ def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, t
                                                  meta["scene"].get("hash"), "SSMC_GRID": georef.mode})
         written.append("geotiff")
         parts["geotiff"] = time.perf_counter() - t
-    else:
-        rad = planes
     if envi:
         t = time.perf_counter()
         cog.write_envi(stage / names["envi"], rad, georef, bands=bands, unit=RADIANCE_UNIT, nodata="nan",
@@ -460,8 +501,9 @@ def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, t
     if dn_planes is not None:
         bits = int((meta.get("dn") or {}).get("bits", 32))
         dn = dn_planes.astype(cog.dn_dtype(bits), copy=False)
-        if georef is not None:
+        if georef is not None and (want_cog or envi):
             dn = georef.sample(dn, 0)
+        if georef is not None and want_cog:
             info["dn_geotiff"] = cog.write_cog(stage / names["dn_geotiff"], dn, georef, bands=bands, unit="DN",
                                                nodata=None, threads=threads,
                                                dataset={"QUANTITY": "digital number (paper Eq. 4.1-2)"})

@@ -36,6 +36,7 @@ raster method the post itself (central-difference normal, horizon shadows); the 
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -47,7 +48,7 @@ from ..terrain import skyview
 from ..terrain.skyview import NEAR_POSTS, PYRAMID_FACTOR, SKY_AZIMUTHS, SKY_GROWTH
 
 __all__ = ["RasterResult", "render_raster", "raster_geometry", "mesh_normals", "AreaHorizons", "area_horizons", "applies", "raster_grid", "sun_disc_fraction",
-           "halo_posts", "REL_GRID_TOL"]
+           "halo_posts", "REL_GRID_TOL", "heap_reuse"]
 
 #: the camera's pixel and the grid's spacing are "equal" within this relative difference
 REL_GRID_TOL = 1e-6
@@ -443,6 +444,42 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
             "seconds": round(time.perf_counter() - t0, 3), "far_field_seconds": round(t_far, 3)}
     return RasterResult(radiance=radiance, alpha=alpha, normal=normal, position=position, code=code,
                         layers=layers, info=info)
+
+
+# --- the process's heap during a raster render ---------------------------------------------------
+
+#: glibc mallopt parameters (malloc.h) and their documented defaults
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+_GLIBC_DEFAULTS = {_M_TRIM_THRESHOLD: 128 * 1024, _M_MMAP_MAX: 65536}
+
+
+@contextlib.contextmanager
+def heap_reuse():
+    """Keep freed large arrays in the heap for the next allocation during the block (glibc only:
+    mallopt M_MMAP_MAX = 0, M_TRIM_THRESHOLD = 2^31 - 1), then restore glibc's defaults and return the
+    free heap to the system (malloc_trim). Why: every numpy array above glibc's mmap threshold
+    (<= 32 MiB; a 2048^2 float64 plane is 32 MiB) is a fresh mmap whose pages the kernel zeroes on
+    first touch and unmaps on free: a 2048^2 px, 10-band raster render's ~3.6e5 page faults cost ~4
+    system CPU-s of its ~25 (benchmarks/bench_scaleout.py --part pipeline; docs/scaleout.md). Same
+    arithmetic, same pixels; the peak RSS grows by the freed arrays the heap keeps (~+9 %).
+    Yields what it did (a string for render.json); a no-op off glibc."""
+    import ctypes
+    import ctypes.util
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt, trim = libc.mallopt, libc.malloc_trim
+        ok = bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, ctypes.c_int(2**31 - 1)))
+    except (OSError, AttributeError):
+        ok = False
+    if not ok:
+        yield "default allocator"
+        return
+    try:
+        yield "glibc heap kept across arrays (mallopt M_MMAP_MAX 0, M_TRIM_THRESHOLD 2^31-1; restored after)"
+    finally:
+        for k, v in _GLIBC_DEFAULTS.items():
+            mallopt(k, v)
+        trim(0)
 
 
 # --- where the method applies ------------------------------------------------------------------

@@ -11,6 +11,7 @@ calls `finish`.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import time
@@ -130,27 +131,35 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
         radiance = noise.apply(radiance, noise_model, origin=noise_origin)
     if crop is not None:
         rendered, radiance, cam_info = _crop_render(rendered, radiance, crop, cam_info)
+    # [output] products: what the user asked for (a tile, gis False, always writes the EXR the mosaic reads)
+    products = list(cfg["output"].get("products", outputs.PRODUCTS))
+    if not gis and "exr" not in products:
+        products.insert(0, "exr")
     valid = rendered.alpha > 0.5
-    if cam_info["projection"] == "orthographic":
-        layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun, to_view=to_view, valid=valid)
-    else:
-        layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun,
-                                         camera_location=cam_info["location_m"], valid=valid)
-    nrm = np.linalg.norm(rendered.normal, axis=-1, keepdims=True)
-    n_unit = np.where(valid[..., None], rendered.normal / np.where(nrm > 0, nrm, 1.0), np.nan)
-    layers.update({"normal.X": n_unit[..., 0], "normal.Y": n_unit[..., 1], "normal.Z": n_unit[..., 2],
-                   "geometry.elevation_m": np.where(valid, rendered.position[..., 2], np.nan),
-                   "id.ssmc_code": rendered.code})
-    layers.update(getattr(rendered, "layers", None) or {})   # sun visibility, sky view, position (deferred)
+    layers = {}
+    if "exr" in products:                  # the geometry layers are EXR channels only
+        if cam_info["projection"] == "orthographic":
+            layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun, to_view=to_view, valid=valid)
+        else:
+            layers = outputs.geometry_layers(rendered.normal, rendered.position, to_sun,
+                                             camera_location=cam_info["location_m"], valid=valid)
+        nrm = np.linalg.norm(rendered.normal, axis=-1, keepdims=True)
+        n_unit = np.where(valid[..., None], rendered.normal / np.where(nrm > 0, nrm, 1.0), np.nan)
+        layers.update({"normal.X": n_unit[..., 0], "normal.Y": n_unit[..., 1], "normal.Z": n_unit[..., 2],
+                       "geometry.elevation_m": np.where(valid, rendered.position[..., 2], np.nan),
+                       "id.ssmc_code": rendered.code})
+        layers.update(getattr(rendered, "layers", None) or {})   # sun visibility, sky view, position (deferred)
     dn_cfg = dict(cfg["sensor"]["dn"])
     dn = None
     if dn_cfg["enabled"]:
         dn = outputs.digital_numbers(radiance, i_min=dn_cfg["i_min_w_m2_sr_um"], i_sat=dn_cfg["i_sat_w_m2_sr_um"],
                                      gamma=dn_cfg["gamma"], bits=dn_cfg["bits"])
         dn_cfg["equation"] = "paper Eq. 4.1-2: DN = (2^bits-1) ((I-I_min)/(I_sat-I_min))^gamma, clipped"
-    white = np.asarray(il.direct) / math.pi
-    rgb8, how = outputs.preview_srgb(radiance, bands.centers_um, white,
-                                     exposure_ev=cfg["output"]["preview_exposure_ev"])
+    rgb8, how = None, "not written ([output] products has no 'preview')"
+    if "preview" in products:          # colour-science is imported only here
+        white = np.asarray(il.direct) / math.pi
+        rgb8, how = outputs.preview_srgb(radiance, bands.centers_um, white,
+                                         exposure_ev=cfg["output"]["preview_exposure_ev"])
     meta = metadata(cfg, block, bands, il, entries, to_sun, cam_info, rendered,
                     atmosphere={"transmittance": [float(x) for x in T], "path_radiance": [float(x) for x in Lp]},
                     dn_cfg=dn_cfg, preview_how=how, blender_version=blender_version)
@@ -164,7 +173,7 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
     return outputs.write_outputs(out_dir, files, radiance=radiance, band_names=bands.names, layers=layers,
                                  metadata=meta, preview_rgb8=rgb8, dn=dn, run=run,
                                  exr_compression=cfg["output"].get("exr_compression", "piz"), threads=cfg["render"]["threads"],
-                                 gis=gis_cfg)
+                                 gis=gis_cfg, products=products)
 
 
 def raster_choice(prep: Prepared) -> tuple[bool, str]:
@@ -225,7 +234,10 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
           f"no Blender", file=stream, flush=True)
     if progress is not None:
         progress(0.0, f"raster: {nx}x{ny} posts, {len(prep.bands)} bands")
-    with output_run(out_dir, what="render") as run:
+    # the heap kept across the render's large arrays (raster.heap_reuse) in a process of its own (the
+    # CLI); inside Blender (bpy imported) its allocator is left alone
+    heap_cm = raster.heap_reuse() if "bpy" not in sys.modules else contextlib.nullcontext("default allocator")
+    with heap_cm as heap, output_run(out_dir, what="render") as run:
         res = raster.render_raster(grid.elevation_m, codes, (dx, dy), prep.params, bands=prep.bands,
                                    direct=prep.illumination.direct, sky=prep.illumination.sky, to_sun=prep.to_sun,
                                    to_view=prep.to_view, x_m=grid.x_m, y_m=grid.y_m, h_function=r["h_function"],
@@ -233,6 +245,7 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
                                    threads=r["threads"], precision=r.get("band_precision", "float32"),
                                    chunks=chunks)
         info = res.info
+        info["heap"] = heap
         print(f"ssmc render: {nx}x{ny} px, {len(prep.bands)} bands in {info['seconds']:.1f} s ({info['arrays']}, "
               f"{info['blocks']} block(s), halo {info['halo_posts']} posts, shadow search "
               f"{info['shadow_search_m']:.0f} m, far field {', '.join(info['far_field']) or 'none'})",

@@ -215,6 +215,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                "(largest file, fastest write: 224 bands of the demo ~0.1 s against ~0.6 s; "
                                "benchmarks/bench_exr_write.py). The pixels are the same",
                                choices=("piz", "zip", "zips", "rle", "none")),
+        "products": Key((list,), ["exr", "preview", "cog", "envi"], "", "the image files written beside "
+                        "render.json (the STAC Item with the GIS files): 'exr' (the multi-channel EXR), "
+                        "'preview' (the sRGB PNG: leaving it out skips colour-science's import), 'cog' "
+                        "(the radiance / DN Cloud-Optimised GeoTIFF of an orthographic view of a DEM), "
+                        "'envi' (the ENVI cubes of >= 11 bands); at least one of exr / cog / envi. A tile "
+                        "of a tiled job always writes its EXR (the mosaic reads it)"),
     },
 }
 
@@ -253,6 +259,7 @@ class Scene:
         if d["render"].get("accuracy") is None:     # unset: the hash of scenes from before the key
             d["render"].pop("accuracy", None)
         d["output"].pop("exr_compression", None)    # lossless: the same pixels whatever the codec
+        d["output"].pop("products", None)           # which files, not which pixels
         if d["render"].get("band_precision") == "float32":   # the default: the hash of scenes from before the key
             d["render"].pop("band_precision", None)
         d["library"]["paths"] = [self.file_hashes.get(f"library.paths[{k}]")
@@ -643,13 +650,16 @@ def _check_camera(data, file):
 def _check_output_names(data, file):
     """[output] exr/json/preview: plain, distinct file names with the right suffix (a scene from
     someone else never decides where we write; core.files.outputs.check_output_names)."""
-    from ..files.outputs import OUTPUT_SUFFIXES, check_output_names
+    from ..files.outputs import OUTPUT_SUFFIXES, check_output_names, check_products
     o = data["output"]
     files = {k: o[k] for k in OUTPUT_SUFFIXES}
     why = check_output_names(files)
     if why:
         key, msg = why.split(": ", 1)
         raise _err(msg, file, "output", key)
+    why = check_products(o["products"])
+    if why:
+        raise _err(why, file, "output", "products")
 
 
 def _check_budget(data, file, nb):
