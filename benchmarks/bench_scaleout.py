@@ -230,13 +230,26 @@ def _fit(points):
     return {"a_s": float(max(a, 0.0)), "b_s_per_px": float(b), "points": len(points)}
 
 
-def area_chart(tmp, quick=False):
-    """Part 6 (module doc)."""
+def area_chart(tmp, quick=False, methods=("raster", "deferred", "tiled"), previous=None):
+    """Part 6 (module doc). methods: the ones measured now; the others' runs are taken from
+    `previous` (the results of an earlier run, bench_scaleout_area.json: the Cycles paths' minutes
+    need not be re-spent when only the raster method changed), marked in "reused"."""
     sizes = {"raster": [512, 1024, 2048] if not quick else [256, 512],
              "deferred": [256, 512, 1024] if not quick else [128, 256],
              "tiled": [256, 512] if not quick else [128]}
     runs = {m: [] for m in sizes}
+    reused = {}
+    for m in sizes:
+        if m not in methods:
+            if not previous or m not in previous["results"]["runs"]:
+                raise SystemExit(f"--methods leaves out {m} but there is no earlier run of it to reuse")
+            runs[m] = previous["results"]["runs"][m]
+            sizes[m] = previous["results"]["sizes"][m]
+            reused[m] = {"created": previous["meta"].get("created"), "command": previous["meta"].get("command"),
+                         "load_average": previous["meta"].get("load_average")}
     for m, ns in sizes.items():
+        if m in reused:
+            continue
         for n in ns:
             meth = "auto" if m == "raster" else "deferred"
             scene = _area_scene(tmp, n, meth)
@@ -279,7 +292,8 @@ def area_chart(tmp, quick=False):
                 "no noise ([sensor.noise] off), no DN; the DEM and outputs on a shared file system without "
                 "contention; core-hours = one core per task, one thread each"]}
     return {"sizes": sizes, "runs": runs, "hyperspectral_224": h, "fits": fits, "table_1_to_64_mpx": table,
-            "projection": proj}
+            "projection": proj, "reused": reused,
+            "products": "the default [output] products (EXR, preview, COG; the same outputs for every method)"}
 
 
 # --- part 7: the raster method's whole pipeline per tile, CPU seconds per pixel (issue #30 item 1) ---
@@ -540,7 +554,10 @@ def _mountain_main(args, tmp):
 
 
 def _area_main(args, tmp):
-    res = area_chart(tmp, quick=args.quick)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    prev_path = OUT / "bench_scaleout_area.json"
+    previous = json.loads(prev_path.read_text()) if prev_path.is_file() else None
+    res = area_chart(tmp, quick=args.quick, methods=methods, previous=previous)
     print(json.dumps(res["projection"], indent=1))
     meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]),
             "machine": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
@@ -555,7 +572,8 @@ def _area_main(args, tmp):
     xs = np.geomspace(min(r["px"] for rs in res["runs"].values() for r in rs), 1 << 26, 50)
     for m, rs in res["runs"].items():
         f = res["fits"][m]
-        line, = ax[0].plot([r["px"] / 1e6 for r in rs], [r["wall_s"] for r in rs], "o", label=labels[m])
+        lab = labels[m] + (f" (run of {res['reused'][m]['created']})" if m in res.get("reused", {}) else "")
+        line, = ax[0].plot([r["px"] / 1e6 for r in rs], [r["wall_s"] for r in rs], "o", label=lab)
         ax[0].plot(xs / 1e6, f["a_s"] + f["b_s_per_px"] * xs, "--", color=line.get_color(), lw=1)
         ax[1].plot([r["px"] / 1e6 for r in rs], [r["peak_rss_mb"] for r in rs], "o-", color=line.get_color(),
                    label=labels[m] + " (job process)")
@@ -586,6 +604,9 @@ def main() -> int:
                          "pipeline: part 7, mountain: part 8, their own files")
     ap.add_argument("--repeats", type=int, default=2, help="pipeline: fresh processes per case (the best counts)")
     ap.add_argument("--quick", action="store_true", help="area: smaller sizes (a smoke run)")
+    ap.add_argument("--methods", default="raster,deferred,tiled",
+                    help="area: the methods measured now (comma-separated); the others' runs are reused from "
+                         "the earlier benchmarks/results/bench_scaleout_area.json (recorded as 'reused')")
     ap.add_argument("--products", choices=("all", "cog", "both"), default="both",
                     help="pipeline: [output] products of the cases: all (EXR, preview, COG, ENVI), cog (the COG "
                          "alone), both (each case twice)")
