@@ -25,7 +25,7 @@ import json, sys
 from ssmc_addon.cli.cmd_render import render_file
 paths = render_file(sys.argv[1], sys.argv[2], None)
 print(json.dumps({"colour": "colour" in sys.modules, "matplotlib": "matplotlib" in sys.modules,
-                  "paths": sorted(paths)}))
+                  "dask": "dask" in sys.modules, "openexr": "OpenEXR" in sys.modules, "paths": sorted(paths)}))
 """
 
 
@@ -49,6 +49,9 @@ def test_products_cog_only_writes_the_cog_and_skips_colour(tmp_path):
     b = _render(only, tmp_path / "o_only")
     assert a["colour"]                        # the default writes the preview (colour-science)
     assert not b["colour"] and not b["matplotlib"]
+    # nor dask (a grid of one block: the numpy path) nor OpenEXR (no EXR); render.json's versions
+    # come from the distributions' metadata
+    assert a["openexr"] and not b["openexr"] and not b["dask"]
     assert sorted(p.name for p in (tmp_path / "o_full").iterdir()) == [
         "preview.png", "radiance.exr", "radiance.tif", "render.json", "render.stac.json"]
     assert sorted(p.name for p in (tmp_path / "o_only").iterdir()) == [
@@ -60,6 +63,8 @@ def test_products_cog_only_writes_the_cog_and_skips_colour(tmp_path):
     assert "channels" not in meta and "exr" not in meta           # no EXR: no EXR channel table
     assert "not written" in meta["preview"]["method"]
     assert meta["render"]["method"] == "raster"
+    from importlib.metadata import version
+    assert meta["versions"]["dask"] == version("dask") and meta["versions"]["openexr"] == version("OpenEXR")
     stac = json.loads((tmp_path / "o_only" / "render.stac.json").read_text())
     assert sorted(stac["assets"]) == ["geotiff", "json"]
     meta_full = json.loads((tmp_path / "o_full" / "render.json").read_text())

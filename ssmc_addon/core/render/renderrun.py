@@ -31,24 +31,15 @@ def versions(blender_version: str | None = None) -> dict:
     from ... import __version__
     v = {"ssmc_addon": __version__, "blender": blender_version,
          "numpy": np.__version__, "python": sys.version.split()[0]}
-    try:
-        import dask
-        v["dask"] = dask.__version__
-    except Exception:
-        pass
-    try:
-        import OpenEXR
-        v["openexr"] = OpenEXR.__version__
-    except Exception:
-        pass
-    # colour-science's version from its distribution metadata, not by importing it: `import colour`
+    # the versions from the distributions' metadata, not by importing the packages: `import colour`
     # costs ~1.3-1.6 CPU-s (it imports matplotlib) and only the preview (core.files.outputs.preview_srgb)
-    # needs the package itself
-    try:
-        from importlib.metadata import version
-        v["colour_science"] = version("colour-science")
-    except Exception:
-        pass
+    # needs it; `import dask` ~0.3 s, needed only by a render in Dask blocks; OpenEXR only by the EXR
+    from importlib.metadata import PackageNotFoundError, version
+    for key, dist in (("dask", "dask"), ("openexr", "OpenEXR"), ("colour_science", "colour-science")):
+        try:
+            v[key] = version(dist)
+        except PackageNotFoundError:
+            pass
     return v
 
 
