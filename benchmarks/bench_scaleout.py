@@ -310,9 +310,11 @@ _CPU_LAUNCH = ("import resource, runpy, sys, time\n"
 PIPELINE_TILE = 2048
 
 
-#: [output] products of the pipeline's cases: "all" (the default: EXR, preview, COG, ENVI for >= 11
-#: bands) and "cog" (the map product alone: the COG, render.json and the STAC Item)
-PIPELINE_PRODUCTS = {"all": None, "cog": ["cog"]}
+#: [output] settings of the pipeline's cases: "all" (the default: EXR, preview, COG, ENVI for >= 11
+#: bands), "cog" (the map product alone: the COG, render.json and the STAC Item) and "cog_zstd" (the
+#: same with cog_compression "zstd")
+PIPELINE_PRODUCTS = {"all": "", "cog": 'products = ["cog"]\n',
+                     "cog_zstd": 'products = ["cog"]\ncog_compression = "zstd"\n'}
 
 
 def _pipeline_scene(tmp, n, dem, noise, preset="multispectral", products="all"):
@@ -322,7 +324,7 @@ def _pipeline_scene(tmp, n, dem, noise, preset="multispectral", products="all"):
     from ssmc_addon.core.terrain.rasters import write_geotiff
     folder = tmp / f"p-{dem}-{n}-{int(noise)}-{preset}-{products}"
     out_cfg = PIPELINE_PRODUCTS[products]
-    extra = 'method = "auto"\n' + (f"[output]\nproducts = {json.dumps(out_cfg)}\n" if out_cfg else "")
+    extra = 'method = "auto"\n' + (f"[output]\n{out_cfg}" if out_cfg else "")
     scene = make_scene(folder, n=n, tile=(256, 256), extra=extra)
     if dem == "hills300":
         import importlib.util
@@ -359,7 +361,8 @@ def _pipeline_run(scene, out, pythonpath):
             "far_field": info.get("far_field"), "method": meta["render"].get("method")}
 
 
-def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispectral", products=("all", "cog")):
+def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispectral",
+             products=("all", "cog", "cog_zstd")):
     """Part 7 (module doc): the best of `repeats` fresh `render` processes per case; CPU s per px.
     preset "hyperspectral" (224 bands): the 300 m case without noise only. products: the
     PIPELINE_PRODUCTS variants run for every case."""
@@ -398,7 +401,8 @@ def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispec
                 "CPU seconds (user + system) of the whole process: Python start-up and imports, scene load, DEM "
                 "read, normals, horizons, sky view, 10 bands, noise where on, the outputs written: products "
                 "'all' = EXR + COG + preview (+ ENVI cube at >= 11 bands) + STAC + render.json, products 'cog' = "
-                "the COG + STAC + render.json ([output] products = [\"cog\"]: the map product alone); one thread; the best of the repeats (this 2-core machine is shared with other work: "
+                "the COG + STAC + render.json ([output] products = [\"cog\"]: the map product alone), products "
+                "'cog_zstd' = the same with [output] cog_compression = \"zstd\"; one thread; the best of the repeats (this 2-core machine is shared with other work: "
                 "CPU time is inflated by contention too, less than wall time)",
                 "the DEM: 'low' = the tests/scaleout_scene.py hills (2.6 m relief: short searches), 'hills300' = "
                 "a 300 m relief fractal (the sky search 1.4 km, the far field on); a mountain adds only "
@@ -406,7 +410,9 @@ def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispec
 
 
 def _pipeline_main(args, tmp):
-    prods = ("all", "cog") if args.products == "both" else (args.products,)
+    prods = tuple(p.strip() for p in args.products.split(",") if p.strip())
+    if any(p not in PIPELINE_PRODUCTS for p in prods):
+        raise SystemExit(f"--products: expected some of {', '.join(PIPELINE_PRODUCTS)}")
     res = pipeline(tmp, n=args.n if args.n != 160 else PIPELINE_TILE, repeats=args.repeats, preset=args.preset,
                    products=prods)
     meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]), "platform": platform.platform(),
@@ -607,9 +613,9 @@ def main() -> int:
     ap.add_argument("--methods", default="raster,deferred,tiled",
                     help="area: the methods measured now (comma-separated); the others' runs are reused from "
                          "the earlier benchmarks/results/bench_scaleout_area.json (recorded as 'reused')")
-    ap.add_argument("--products", choices=("all", "cog", "both"), default="both",
-                    help="pipeline: [output] products of the cases: all (EXR, preview, COG, ENVI), cog (the COG "
-                         "alone), both (each case twice)")
+    ap.add_argument("--products", default="all,cog,cog_zstd",
+                    help="pipeline: the [output] variants run for every case (comma-separated): all (EXR, preview, "
+                         "COG, ENVI), cog (the COG alone), cog_zstd (the COG alone, ZSTD)")
     ap.add_argument("--preset", choices=("multispectral", "hyperspectral"), default="multispectral",
                     help="pipeline: the band preset (hyperspectral: 224 bands, the 300 m case only, its own "
                          "results file)")

@@ -48,6 +48,11 @@ from ...errors import SSMCInputError
 
 TILE = 256
 DEFLATE_LEVEL = 1
+#: [output] cog_compression -> (TIFF Compression tag, level): lossless both. DEFLATE (the default:
+#: every GeoTIFF reader) or ZSTD (GDAL >= 2.3, libtiff >= 4.0.10): on a 2048^2 px 10-band radiance
+#: COG level 1 of each gives the same ratio (1.13) and ZSTD takes 0.15 CPU-s against DEFLATE's 1.16
+#: (imagecodecs; docs/scaleout.md "The raster pipeline per tile")
+COG_COMPRESSION = {"deflate": (8, DEFLATE_LEVEL), "zstd": (50000, 1)}
 #: renders with more bands than this also get an ENVI cube (the multispectral preset has 10)
 ENVI_MIN_BANDS = 11
 COG_MEDIA_TYPE = "image/tiff; application=geotiff; profile=cloud-optimized"
@@ -322,11 +327,14 @@ def _tiles(level: np.ndarray, tile: int, fill):
                 yield np.ascontiguousarray(blk)
 
 
-def _compress(t) -> bytes:
+def _compress(t, codec: str = "deflate") -> bytes:
     """DEFLATE (zlib stream) of a tile, little-endian: libdeflate through the bundled imagecodecs
     when it imports (on the 224-band demo's tiles level 1 runs at 3.8x zlib's level-6 speed for
-    the same size: ratio 2.16 against 2.14), else the standard library's zlib."""
+    the same size: ratio 2.16 against 2.14), else the standard library's zlib. codec "zstd": a
+    Zstandard frame (level 1) by imagecodecs (COG_COMPRESSION)."""
     data = t.astype(t.dtype.newbyteorder("<"), copy=False)
+    if codec == "zstd":
+        return bytes(_zstd(data, level=COG_COMPRESSION["zstd"][1]))
     if _deflate is not None:
         return bytes(_deflate(data, level=DEFLATE_LEVEL))
     return zlib.compress(data.tobytes(), DEFLATE_LEVEL)
@@ -336,17 +344,28 @@ try:
     from imagecodecs import deflate_encode as _deflate
 except Exception:             # noqa: BLE001  (any import failure: the standard library's zlib)
     _deflate = None
+try:
+    from imagecodecs import zstd_encode as _zstd
+except Exception:             # noqa: BLE001  (no ZSTD: write_cog refuses compression "zstd")
+    _zstd = None
 
 
 def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=None, dataset: dict | None = None,
-              tile: int = TILE, threads: int = 1, bigtiff: bool | None = None) -> dict:
+              tile: int = TILE, threads: int = 1, bigtiff: bool | None = None, compression: str = "deflate") -> dict:
     """Write (nb, H, W) planes (float32, uint16 or uint32) on `georef`'s grid as a Cloud-Optimised
     GeoTIFF at `path` (the caller stages it: core.files.atomic.OutputRun). bands: [{name, center_um,
     fwhm_um}] per plane; unit: the values' unit (GDAL's unit type); nodata: the GDAL_NODATA value
     ("nan" for float) or None. threads: zlib compresses tiles on that many threads. bigtiff: None
     (automatic: BigTIFF when the raw tiles approach 4 GiB) or forced. Returns
-    {overviews: [(h, w)...], bytes, bigtiff}."""
+    {overviews: [(h, w)...], bytes, bigtiff}. compression: a COG_COMPRESSION key (lossless)."""
     from ..terrain.rasters import geotiff_tags
+    if compression not in COG_COMPRESSION:
+        raise SSMCInputError(f"cog_compression {compression!r}: expected one of {', '.join(COG_COMPRESSION)}",
+                             file=path, entry="[output]", field="cog_compression")
+    if compression == "zstd" and _zstd is None:
+        raise SSMCInputError("cog_compression 'zstd' needs imagecodecs with Zstandard (not importable here); "
+                             "use 'deflate'", file=path, entry="[output]", field="cog_compression")
+    tag259 = COG_COMPRESSION[compression][0]
     planes = np.asarray(planes)
     if planes.ndim != 3 or planes.shape[0] != len(bands):
         raise ValueError(f"planes {planes.shape} for {len(bands)} bands")
@@ -373,7 +392,7 @@ def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=No
         _nb, h, w = lv.shape
         long_t = 16 if big else 4             # LONG8 / LONG
         e = [(254, 4, (0 if i == 0 else 1,)), (256, 4, (w,)), (257, 4, (h,)), (258, 3, (itemsize * 8,) * nb),
-             (259, 3, (8,)), (262, 3, (1,)), (277, 3, (nb,)), (284, 3, (2,)), (322, 3, (tile,)), (323, 3, (tile,)),
+             (259, 3, (tag259,)), (262, 3, (1,)), (277, 3, (nb,)), (284, 3, (2,)), (322, 3, (tile,)), (323, 3, (tile,)),
              (324, long_t, offsets), (325, long_t, counts)]
         if nb > 1:
             e.append((338, 3, (0,) * (nb - 1)))
@@ -430,7 +449,7 @@ def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=No
             for i in reversed(range(len(levels))):        # smallest overview first, full resolution last
                 tiles = _tiles(levels[i], tile, fill)
                 offs, cnts = [], []
-                for c in _compressed(tiles, pool):
+                for c in _compressed(tiles, pool, codec=compression):
                     offs.append(pos)
                     cnts.append(len(c))
                     f.write(c)
@@ -451,7 +470,9 @@ def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=No
         if pool is not None:
             pool.shutdown()
     return {"overviews": [list(lv.shape[1:]) for lv in levels[1:]], "bytes": int(total), "bigtiff": big,
-            "tile_px": tile, "compression": f"deflate (level {DEFLATE_LEVEL}, {'libdeflate' if _deflate else 'zlib'})", "interleave": "band"}
+            "tile_px": tile, "interleave": "band",
+            "compression": (f"deflate (level {DEFLATE_LEVEL}, {'libdeflate' if _deflate else 'zlib'})"
+                            if compression == "deflate" else f"zstd (level {COG_COMPRESSION['zstd'][1]}, imagecodecs)")}
 
 
 def write_tiff_streamed(path, levels, *, dtype, samples: int | None = None, tile: int = TILE,
@@ -488,17 +509,19 @@ def write_tiff_streamed(path, levels, *, dtype, samples: int | None = None, tile
                 tw.write(tiles, shape=shape(hw), subfiletype=1, **kw)
 
 
-def _compressed(tiles, pool, batch: int = 64):
-    """Compressed tiles in order; with a thread pool, `batch` tiles at a time (the memory held is
-    that many tiles, not the image)."""
+def _compressed(tiles, pool, batch: int = 64, codec: str = "deflate"):
+    """Compressed tiles in order (`_compress` by `codec`); with a thread pool, `batch` tiles at a
+    time (the memory held is that many tiles, not the image)."""
+    def one(t):
+        return _compress(t, codec)
     if pool is None:
-        yield from map(_compress, tiles)
+        yield from map(one, tiles)
         return
     while True:
         group = [t for _, t in zip(range(batch), tiles)]
         if not group:
             return
-        yield from pool.map(_compress, group)
+        yield from pool.map(one, group)
 
 
 # --- ENVI --------------------------------------------------------------------------------------

@@ -465,7 +465,7 @@ def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, t
     where gis["georef"] is a Georef, the DN COG when DN are on (uint16 for <= 16 bits, else uint32;
     no nodata: 0 is a DN), their ENVI cubes when there are more than cog.ENVI_MIN_BANDS - 1 bands
     (georeferenced with map info when the COG is). cog / envi False ([output] products): those are
-    not written. Returns render.json's "gis" block: written kinds, reason, georeference, seconds."""
+    not written. gis["cog_compression"]: the COGs' codec (core.files.cog.COG_COMPRESSION; default deflate). Returns render.json's "gis" block: written kinds, reason, georeference, seconds."""
     import time
 
     want_cog = cog
@@ -476,6 +476,7 @@ def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, t
     written = ["stac"]
     info = {"reason": gis.get("reason"), "georef": None if georef is None else georef.to_dict()}
     envi = bool(envi) and len(bands) >= cog.ENVI_MIN_BANDS
+    codec = gis.get("cog_compression", "deflate")           # [output] cog_compression
     desc = f"SSMC render {meta['scene'].get('name')} (scene hash {meta['scene'].get('hash')})"
     parts = {}
     if georef is not None and (want_cog or envi):
@@ -487,7 +488,7 @@ def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, t
     if georef is not None and want_cog:
         t = time.perf_counter()
         info["geotiff"] = cog.write_cog(stage / names["geotiff"], rad, georef, bands=bands, unit=RADIANCE_UNIT,
-                                        nodata="nan", threads=threads,
+                                        nodata="nan", threads=threads, compression=codec,
                                         dataset={"QUANTITY": "at-sensor spectral radiance", "SSMC_SCENE_HASH":
                                                  meta["scene"].get("hash"), "SSMC_GRID": georef.mode})
         written.append("geotiff")
@@ -505,7 +506,7 @@ def write_gis(stage, names: dict, planes, dn_planes, meta: dict, gis: dict, *, t
             dn = georef.sample(dn, 0)
         if georef is not None and want_cog:
             info["dn_geotiff"] = cog.write_cog(stage / names["dn_geotiff"], dn, georef, bands=bands, unit="DN",
-                                               nodata=None, threads=threads,
+                                               nodata=None, threads=threads, compression=codec,
                                                dataset={"QUANTITY": "digital number (paper Eq. 4.1-2)"})
             written.append("dn_geotiff")
         if envi:

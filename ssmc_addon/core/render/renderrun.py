@@ -160,7 +160,8 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
     if gis:
         from ..files import cog, stac
         georef, why = cog.ortho_georef(dem, cam_info, position=rendered.position, valid=valid)
-        gis_cfg = {"georef": georef, "reason": why, "datetime_utc": stac.rfc3339(cfg["sun"].get("time_utc"))}
+        gis_cfg = {"georef": georef, "reason": why, "datetime_utc": stac.rfc3339(cfg["sun"].get("time_utc")),
+                   "cog_compression": cfg["output"].get("cog_compression", "deflate")}
     return outputs.write_outputs(out_dir, files, radiance=radiance, band_names=bands.names, layers=layers,
                                  metadata=meta, preview_rgb8=rgb8, dn=dn, run=run,
                                  exr_compression=cfg["output"].get("exr_compression", "piz"), threads=cfg["render"]["threads"],

@@ -215,6 +215,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                "(largest file, fastest write: 224 bands of the demo ~0.1 s against ~0.6 s; "
                                "benchmarks/bench_exr_write.py). The pixels are the same",
                                choices=("piz", "zip", "zips", "rle", "none")),
+        "cog_compression": Key((str,), "deflate", "", "lossless compression of the COG: 'deflate' (every "
+                               "GeoTIFF reader) or 'zstd' (GDAL >= 2.3; ~8x less CPU at the same size on "
+                               "radiance, docs/scaleout.md). The pixels are the same", choices=("deflate", "zstd")),
         "products": Key((list,), ["exr", "preview", "cog", "envi"], "", "the image files written beside "
                         "render.json (the STAC Item with the GIS files): 'exr' (the multi-channel EXR), "
                         "'preview' (the sRGB PNG: leaving it out skips colour-science's import), 'cog' "
@@ -260,6 +263,7 @@ class Scene:
             d["render"].pop("accuracy", None)
         d["output"].pop("exr_compression", None)    # lossless: the same pixels whatever the codec
         d["output"].pop("products", None)           # which files, not which pixels
+        d["output"].pop("cog_compression", None)    # lossless: the same pixels whatever the codec
         if d["render"].get("band_precision") == "float32":   # the default: the hash of scenes from before the key
             d["render"].pop("band_precision", None)
         d["library"]["paths"] = [self.file_hashes.get(f"library.paths[{k}]")
