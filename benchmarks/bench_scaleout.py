@@ -31,14 +31,17 @@ window, and a projection for 100 km x 100 km at 1 m.
    areas up to 64 Mpx are extrapolated by the least-squares line t = a + b x px fitted per method
    (stated in the JSON). Then the projection for 100 km x 100 km at 1 m (10^10 px) in core-hours
    from the raster method's fitted cost per pixel, at 10 bands and at 224 bands (the 224-band cost
-   per pixel measured at one size).
+   per pixel measured at one size). `--methods raster` measures only those methods and reuses the
+   others' runs from the earlier results file (each reused method's run date in "reused").
 7. (`--part pipeline [--n 2048] [--repeats 2]`, its own file benchmarks/results/bench_scaleout_pipeline.json;
    issue #30 item 1) The raster method's whole pipeline of one tile: CPU seconds (user + system) of
    a fresh `render` process of n x n posts of 1 m (default 2048), 10 bands, on the low-relief test
    scene and on a 300 m relief fractal, noise off and on (MTF 0.3); the best of the repeats. Then the
    projection for 100 km x 100 km at 1 m in core-hours, with every tile's halo counted (assumptions
    in the JSON). `--preset hyperspectral`: 224 bands, the 300 m case only, in
-   benchmarks/results/bench_scaleout_pipeline_hyperspectral.json.
+   benchmarks/results/bench_scaleout_pipeline_hyperspectral.json. `--products all,cog,cog_zstd`
+   (the default): every case with the default outputs (EXR, preview, COG, ENVI), with
+   [output] products = ["cog"] (the map product alone), and with that and cog_compression "zstd".
 8. (`--part mountain`, its own file benchmarks/results/bench_scaleout_mountain.json; issue #30) A
    mountain (1.65 km relief, 680 x 680 posts of 100 m) through the tiled Cycles path: 4 x 4 tiles on
    a LocalCluster of 2 workers, one SIGKILLed mid-tile, against the untiled deferred render, noise
