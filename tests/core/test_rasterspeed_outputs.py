@@ -151,3 +151,21 @@ def test_heap_reuse_keeps_freed_arrays_and_changes_no_pixel():
         r1 = raster.render_raster(z, codes, dx, _params(4), **kw)
     assert np.array_equal(r0.radiance, r1.radiance, equal_nan=True)
     assert np.array_equal(r0.layers["geometry.sky_view"], r1.layers["geometry.sky_view"], equal_nan=True)
+
+
+def test_a_tile_always_writes_its_exr(tmp_path):
+    """A tile of a tiled render (finish(gis=False): the mosaic makes the GIS files) writes its EXR
+    even when [output] products leaves it out: the mosaic reads the tiles' EXRs."""
+    from ssmc_addon.core.render.renderplan import prepare
+    from ssmc_addon.core.render.renderrun import raster_choice, render_raster_scene
+    from ssmc_addon.core.render.scene import load_scene
+    sc = load_scene(make_scene(tmp_path / "s", n=24, extra='method = "auto"\n[output]\nproducts = ["cog"]\n'))
+    prep = prepare(sc)
+    ok, why = raster_choice(prep)
+    assert ok
+    import io
+    paths = render_raster_scene(prep, tmp_path / "o", why, stream=io.StringIO(), gis=False)
+    assert sorted(paths) == ["exr", "json"]
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["radiance.exr", "render.json"]
+    meta = json.loads((tmp_path / "o" / "render.json").read_text())
+    assert meta["products"] == ["exr", "cog"] and "channels" in meta
