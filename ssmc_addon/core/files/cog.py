@@ -51,7 +51,8 @@ DEFLATE_LEVEL = 1
 #: [output] cog_compression -> (TIFF Compression tag, level): lossless both. DEFLATE (the default:
 #: every GeoTIFF reader) or ZSTD (GDAL >= 2.3, libtiff >= 4.0.10): on a 2048^2 px 10-band radiance
 #: COG level 1 of each gives the same ratio (1.13) and ZSTD takes 0.15 CPU-s against DEFLATE's 1.16
-#: (imagecodecs; docs/scaleout.md "The raster pipeline per tile")
+#: (the codecs alone; the whole write_cog with overviews 0.46-0.58 against 1.70-1.84; docs/scaleout.md
+#: "The raster pipeline per tile")
 COG_COMPRESSION = {"deflate": (8, DEFLATE_LEVEL), "zstd": (50000, 1)}
 #: renders with more bands than this also get an ENVI cube (the multispectral preset has 10)
 ENVI_MIN_BANDS = 11

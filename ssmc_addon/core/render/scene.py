@@ -216,8 +216,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                "benchmarks/bench_exr_write.py). The pixels are the same",
                                choices=("piz", "zip", "zips", "rle", "none")),
         "cog_compression": Key((str,), "deflate", "", "lossless compression of the COG: 'deflate' (every "
-                               "GeoTIFF reader) or 'zstd' (GDAL >= 2.3; ~8x less CPU at the same size on "
-                               "radiance, docs/scaleout.md). The pixels are the same", choices=("deflate", "zstd")),
+                               "GeoTIFF reader) or 'zstd' (GDAL >= 2.3; the same size on radiance for ~1/3 of "
+                               "the COG write's CPU time, docs/scaleout.md). The pixels are the same", choices=("deflate", "zstd")),
         "products": Key((list,), ["exr", "preview", "cog", "envi"], "", "the image files written beside "
                         "render.json (the STAC Item with the GIS files): 'exr' (the multi-channel EXR), "
                         "'preview' (the sRGB PNG: leaving it out skips colour-science's import), 'cog' "
