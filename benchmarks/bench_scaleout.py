@@ -31,14 +31,17 @@ window, and a projection for 100 km x 100 km at 1 m.
    areas up to 64 Mpx are extrapolated by the least-squares line t = a + b x px fitted per method
    (stated in the JSON). Then the projection for 100 km x 100 km at 1 m (10^10 px) in core-hours
    from the raster method's fitted cost per pixel, at 10 bands and at 224 bands (the 224-band cost
-   per pixel measured at one size).
+   per pixel measured at one size). `--methods raster` measures only those methods and reuses the
+   others' runs from the earlier results file (each reused method's run date in "reused").
 7. (`--part pipeline [--n 2048] [--repeats 2]`, its own file benchmarks/results/bench_scaleout_pipeline.json;
    issue #30 item 1) The raster method's whole pipeline of one tile: CPU seconds (user + system) of
    a fresh `render` process of n x n posts of 1 m (default 2048), 10 bands, on the low-relief test
    scene and on a 300 m relief fractal, noise off and on (MTF 0.3); the best of the repeats. Then the
    projection for 100 km x 100 km at 1 m in core-hours, with every tile's halo counted (assumptions
    in the JSON). `--preset hyperspectral`: 224 bands, the 300 m case only, in
-   benchmarks/results/bench_scaleout_pipeline_hyperspectral.json.
+   benchmarks/results/bench_scaleout_pipeline_hyperspectral.json. `--products all,cog,cog_zstd`
+   (the default): every case with the default outputs (EXR, preview, COG, ENVI), with
+   [output] products = ["cog"] (the map product alone), and with that and cog_compression "zstd".
 8. (`--part mountain`, its own file benchmarks/results/bench_scaleout_mountain.json; issue #30) A
    mountain (1.65 km relief, 680 x 680 posts of 100 m) through the tiled Cycles path: 4 x 4 tiles on
    a LocalCluster of 2 workers, one SIGKILLed mid-tile, against the untiled deferred render, noise
@@ -230,13 +233,26 @@ def _fit(points):
     return {"a_s": float(max(a, 0.0)), "b_s_per_px": float(b), "points": len(points)}
 
 
-def area_chart(tmp, quick=False):
-    """Part 6 (module doc)."""
+def area_chart(tmp, quick=False, methods=("raster", "deferred", "tiled"), previous=None):
+    """Part 6 (module doc). methods: the ones measured now; the others' runs are taken from
+    `previous` (the results of an earlier run, bench_scaleout_area.json: the Cycles paths' minutes
+    need not be re-spent when only the raster method changed), marked in "reused"."""
     sizes = {"raster": [512, 1024, 2048] if not quick else [256, 512],
              "deferred": [256, 512, 1024] if not quick else [128, 256],
              "tiled": [256, 512] if not quick else [128]}
     runs = {m: [] for m in sizes}
+    reused = {}
+    for m in sizes:
+        if m not in methods:
+            if not previous or m not in previous["results"]["runs"]:
+                raise SystemExit(f"--methods leaves out {m} but there is no earlier run of it to reuse")
+            runs[m] = previous["results"]["runs"][m]
+            sizes[m] = previous["results"]["sizes"][m]
+            reused[m] = {"created": previous["meta"].get("created"), "command": previous["meta"].get("command"),
+                         "load_average": previous["meta"].get("load_average")}
     for m, ns in sizes.items():
+        if m in reused:
+            continue
         for n in ns:
             meth = "auto" if m == "raster" else "deferred"
             scene = _area_scene(tmp, n, meth)
@@ -279,7 +295,8 @@ def area_chart(tmp, quick=False):
                 "no noise ([sensor.noise] off), no DN; the DEM and outputs on a shared file system without "
                 "contention; core-hours = one core per task, one thread each"]}
     return {"sizes": sizes, "runs": runs, "hyperspectral_224": h, "fits": fits, "table_1_to_64_mpx": table,
-            "projection": proj}
+            "projection": proj, "reused": reused,
+            "products": "the default [output] products (EXR, preview, COG; the same outputs for every method)"}
 
 
 # --- part 7: the raster method's whole pipeline per tile, CPU seconds per pixel (issue #30 item 1) ---
@@ -296,13 +313,22 @@ _CPU_LAUNCH = ("import resource, runpy, sys, time\n"
 PIPELINE_TILE = 2048
 
 
-def _pipeline_scene(tmp, n, dem, noise, preset="multispectral"):
+#: [output] settings of the pipeline's cases: "all" (the default: EXR, preview, COG, ENVI for >= 11
+#: bands), "cog" (the map product alone: the COG, render.json and the STAC Item) and "cog_zstd" (the
+#: same with cog_compression "zstd")
+PIPELINE_PRODUCTS = {"all": "", "cog": 'products = ["cog"]\n',
+                     "cog_zstd": 'products = ["cog"]\ncog_compression = "zstd"\n'}
+
+
+def _pipeline_scene(tmp, n, dem, noise, preset="multispectral", products="all"):
     """A 10-band (preset multispectral; `preset` hyperspectral: 224 bands) nadir raster scene of n x n posts of 1 m: `dem` "low" (the
     tests/scaleout_scene.py hills, 2.6 m relief) or "hills300" (tools/make_synthetic_scene.fractal_dem,
     300 m relief, seed 30, beta 3.6), sun 35 deg high (azimuth 150), [sensor.noise] on or off."""
     from ssmc_addon.core.terrain.rasters import write_geotiff
-    folder = tmp / f"p-{dem}-{n}-{int(noise)}-{preset}"
-    scene = make_scene(folder, n=n, tile=(256, 256), extra='method = "auto"\n')
+    folder = tmp / f"p-{dem}-{n}-{int(noise)}-{preset}-{products}"
+    out_cfg = PIPELINE_PRODUCTS[products]
+    extra = 'method = "auto"\n' + (f"[output]\n{out_cfg}" if out_cfg else "")
+    scene = make_scene(folder, n=n, tile=(256, 256), extra=extra)
     if dem == "hills300":
         import importlib.util
         spec = importlib.util.spec_from_file_location("mss", ROOT / "tools" / "make_synthetic_scene.py")
@@ -338,28 +364,31 @@ def _pipeline_run(scene, out, pythonpath):
             "far_field": info.get("far_field"), "method": meta["render"].get("method")}
 
 
-def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispectral"):
+def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispectral",
+             products=("all", "cog", "cog_zstd")):
     """Part 7 (module doc): the best of `repeats` fresh `render` processes per case; CPU s per px.
-    preset "hyperspectral" (224 bands): the 300 m case without noise only."""
+    preset "hyperspectral" (224 bands): the 300 m case without noise only. products: the
+    PIPELINE_PRODUCTS variants run for every case."""
     cases = [("low", False), ("hills300", False), ("hills300", True)]
     if preset != "multispectral":
         cases = [("hills300", False)]
     rows = []
-    for dem, noise in cases:
-        scene = _pipeline_scene(tmp, n, dem, noise, preset)
-        recs = [_pipeline_run(scene, tmp / f"o-{dem}-{int(noise)}-{k}", pythonpath) for k in range(repeats)]
+    for (dem, noise), prod in [(c, p) for c in cases for p in products]:
+        scene = _pipeline_scene(tmp, n, dem, noise, preset, prod)
+        recs = [_pipeline_run(scene, tmp / f"o-{dem}-{int(noise)}-{prod}-{k}", pythonpath) for k in range(repeats)]
         best = min(recs, key=lambda r: r["cpu_s"])
-        best.update(dem=dem, noise=noise, n=n, preset=preset, px=n * n, cpu_s_all=[r["cpu_s"] for r in recs],
+        best.update(dem=dem, noise=noise, n=n, preset=preset, products=prod, px=n * n,
+                    cpu_s_all=[r["cpu_s"] for r in recs],
                     cpu_s_per_px=best["cpu_s"] / (n * n), px_per_cpu_s=round(n * n / best["cpu_s"]))
         rows.append(best)
-        print(f"pipeline {dem} noise {'on' if noise else 'off'} {n}x{n} px, {preset}: CPU {best['cpu_s']} s "
+        print(f"pipeline {dem} noise {'on' if noise else 'off'} products {prod} {n}x{n} px, {preset}: CPU {best['cpu_s']} s "
               f"(runs {best['cpu_s_all']}), wall {best['wall_s']} s, render core {best['core_seconds']} s, "
               f"{best['px_per_cpu_s']:,} px per CPU-s, peak RSS {best['peak_rss_mb']} MB", flush=True)
     halo = rows[-1]["halo_posts"] or 258           # the 300 m case: the near field + 2
     over = ((n + 2 * halo) / n) ** 2
     proj = {}
     for r in rows:
-        key = f"{r['dem']}_noise_{'on' if r['noise'] else 'off'}"
+        key = f"{r['dem']}_noise_{'on' if r['noise'] else 'off'}_products_{r['products']}"
         nbs = "10_bands" if preset == "multispectral" else "224_bands"
         proj[key] = {f"core_hours_{nbs}": round(1e10 * r["cpu_s_per_px"] / 3600, 1),
                      f"core_hours_{nbs}_if_the_halo_were_rendered": round(1e10 * r["cpu_s_per_px"] * over / 3600, 1)}
@@ -373,8 +402,10 @@ def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispec
                 "given); the halo's DEM read, the far-field pyramid of the whole area (computed once, 1/64 "
                 "of the posts) and the mosaic of the tiles' outputs are not counted",
                 "CPU seconds (user + system) of the whole process: Python start-up and imports, scene load, DEM "
-                "read, normals, horizons, sky view, 10 bands, noise where on, EXR + COG + preview + render.json "
-                "written; one thread; the best of the repeats (this 2-core machine is shared with other work: "
+                "read, normals, horizons, sky view, 10 bands, noise where on, the outputs written: products "
+                "'all' = EXR + COG + preview (+ ENVI cube at >= 11 bands) + STAC + render.json, products 'cog' = "
+                "the COG + STAC + render.json ([output] products = [\"cog\"]: the map product alone), products "
+                "'cog_zstd' = the same with [output] cog_compression = \"zstd\"; one thread; the best of the repeats (this 2-core machine is shared with other work: "
                 "CPU time is inflated by contention too, less than wall time)",
                 "the DEM: 'low' = the tests/scaleout_scene.py hills (2.6 m relief: short searches), 'hills300' = "
                 "a 300 m relief fractal (the sky search 1.4 km, the far field on); a mountain adds only "
@@ -382,7 +413,11 @@ def pipeline(tmp, n=PIPELINE_TILE, repeats=2, pythonpath=ROOT, preset="multispec
 
 
 def _pipeline_main(args, tmp):
-    res = pipeline(tmp, n=args.n if args.n != 160 else PIPELINE_TILE, repeats=args.repeats, preset=args.preset)
+    prods = tuple(p.strip() for p in args.products.split(",") if p.strip())
+    if any(p not in PIPELINE_PRODUCTS for p in prods):
+        raise SystemExit(f"--products: expected some of {', '.join(PIPELINE_PRODUCTS)}")
+    res = pipeline(tmp, n=args.n if args.n != 160 else PIPELINE_TILE, repeats=args.repeats, preset=args.preset,
+                   products=prods)
     meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]), "platform": platform.platform(),
             "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
     name = "bench_scaleout_pipeline.json" if args.preset == "multispectral" else f"bench_scaleout_pipeline_{args.preset}.json"
@@ -528,7 +563,10 @@ def _mountain_main(args, tmp):
 
 
 def _area_main(args, tmp):
-    res = area_chart(tmp, quick=args.quick)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    prev_path = OUT / "bench_scaleout_area.json"
+    previous = json.loads(prev_path.read_text()) if prev_path.is_file() else None
+    res = area_chart(tmp, quick=args.quick, methods=methods, previous=previous)
     print(json.dumps(res["projection"], indent=1))
     meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]),
             "machine": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
@@ -543,7 +581,8 @@ def _area_main(args, tmp):
     xs = np.geomspace(min(r["px"] for rs in res["runs"].values() for r in rs), 1 << 26, 50)
     for m, rs in res["runs"].items():
         f = res["fits"][m]
-        line, = ax[0].plot([r["px"] / 1e6 for r in rs], [r["wall_s"] for r in rs], "o", label=labels[m])
+        lab = labels[m] + (f" (run of {res['reused'][m]['created']})" if m in res.get("reused", {}) else "")
+        line, = ax[0].plot([r["px"] / 1e6 for r in rs], [r["wall_s"] for r in rs], "o", label=lab)
         ax[0].plot(xs / 1e6, f["a_s"] + f["b_s_per_px"] * xs, "--", color=line.get_color(), lw=1)
         ax[1].plot([r["px"] / 1e6 for r in rs], [r["peak_rss_mb"] for r in rs], "o-", color=line.get_color(),
                    label=labels[m] + " (job process)")
@@ -574,6 +613,12 @@ def main() -> int:
                          "pipeline: part 7, mountain: part 8, their own files")
     ap.add_argument("--repeats", type=int, default=2, help="pipeline: fresh processes per case (the best counts)")
     ap.add_argument("--quick", action="store_true", help="area: smaller sizes (a smoke run)")
+    ap.add_argument("--methods", default="raster,deferred,tiled",
+                    help="area: the methods measured now (comma-separated); the others' runs are reused from "
+                         "the earlier benchmarks/results/bench_scaleout_area.json (recorded as 'reused')")
+    ap.add_argument("--products", default="all,cog,cog_zstd",
+                    help="pipeline: the [output] variants run for every case (comma-separated): all (EXR, preview, "
+                         "COG, ENVI), cog (the COG alone), cog_zstd (the COG alone, ZSTD)")
     ap.add_argument("--preset", choices=("multispectral", "hyperspectral"), default="multispectral",
                     help="pipeline: the band preset (hyperspectral: 224 bands, the 300 m case only, its own "
                          "results file)")
