@@ -238,7 +238,7 @@ def _estimates_per_fixed(scene_path, prep, bs, info, job, mesh, px, fixed):
         k = int(round(n ** 0.5))
         buf = ctx.buffers(k)
         ps, _ = ctx.shade_samples(buf, sv)
-        mean, sem = A.pixel_mean_sem(ps, k)
+        mean, sem = A.pixel_mean_sem(ps, k, stratified=True)
         interior = pixel_classes(buf)["interior"]
         rs = sem / A.relative_scale(mean, job.direct)
         samp = A.sampling_quantile(rs[interior], np.full(int(interior.sum()), n))

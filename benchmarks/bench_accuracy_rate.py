@@ -14,7 +14,11 @@ interior pixels (core.render.pareto.pixel_classes at 256 samples) and, per band:
   1 (a smooth integrand on a midpoint grid), and the fraction of pixels whose real error exceeds it.
 Nothing is written; the numbers are in docs/benchmarks.md section 4.
 
-Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...]   (default: steep glint)
+Round 3: the same per level (4, 16, 64 samples against 256) for the iid standard error and the
+paired-strata one (core.render.accuracy.paired_strata_sem, what the render uses from 16 samples):
+the estimate's p99 over the real p99.
+
+Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...]   (default: all five)
 """
 from __future__ import annotations
 
@@ -55,6 +59,7 @@ def main(names):
                 return buf, ctx.shade_samples(buf, sv)[0]
             _b, p2 = samples(2)
             _b, p4 = samples(4)
+            _b, p8 = samples(8)
             b16, p16 = samples(16)
             inter = pixel_classes(b16)["interior"]
             m256, _ = A.pixel_mean_sem(p16, 16)
@@ -75,9 +80,21 @@ def main(names):
             q16 = np.percentile(true16, 99, axis=0)
             print(f"{name}: {int(inter.sum())} interior px; real p99 at 4 samples {np.round(np.percentile(true4, 99, axis=0), 4)}, "
                   f"at 16 {np.round(q16, 4)}")
-            for label, v in (("standard error (as used)", sem), ("extrapolated rate", ext)):
+            for label, v in (("iid standard error", sem), ("extrapolated rate", ext)):
                 e = A.sampling_quantile(v, n, percentile=99.0)
                 print(f"  16 samples, estimate from the {label}: {np.round(e, 4)} ({np.round(e / q16, 2)} x the real p99)")
+            # the stratified (paired-strata) standard error against the iid one, at 16 and 64
+            # samples (4 x 4 and 8 x 8 grids), and the iid one at 4 (core.render.accuracy.STRATIFIED_MIN_K)
+            for k, p in ((2, p2), (4, p4), (8, p8)):
+                mk, s_iid = A.pixel_mean_sem(p, k)
+                _m, s_st = A.pixel_mean_sem(p, k, stratified=True)
+                real = np.percentile((np.abs(mk - m256) / scale)[inter], 99, axis=0)
+                nk = np.full(int(inter.sum()), k * k)
+                e_iid = A.sampling_quantile((s_iid / scale)[inter], nk, percentile=99.0)
+                e_st = A.sampling_quantile((s_st / scale)[inter], nk, percentile=99.0)
+                print(f"  {k * k} samples: real p99 {np.round(real, 4)}; estimate, iid standard error "
+                      f"{np.round(e_iid / real, 2)} x, as used (paired strata from {A.STRATIFIED_MIN_K ** 2}) "
+                      f"{np.round(e_st / real, 2)} x the real p99")
             d = (np.abs(m4 - m16) / scale)[inter]
             for label, f in (("a=1/2", 1.0), ("a=3/4", 2 ** 1.5 - 1.0), ("a=1", 3.0)):
                 bnd = d / f
@@ -88,4 +105,4 @@ def main(names):
 
 if __name__ == "__main__":
     import bpy  # noqa: F401  (pinned; the scenes are rendered with Cycles)
-    main(sys.argv[1:] or ["steep", "glint"])
+    main(sys.argv[1:] or ["steep", "low-sun", "oblique", "glint", "backscatter"])

@@ -135,7 +135,7 @@ class _Ctx:
             part = cd.Buffers(normal=buf.normal[sl], position=buf.position[sl], code=buf.code[sl], sun=buf.sun[sl],
                               alpha=buf.alpha[sl], k=k)
             ps, vd = self.shade_samples(part, sky_view, only=None if only is None else only[sl], precision=precision)
-            mean[r0:r1], sem[r0:r1] = A.pixel_mean_sem(ps, k)
+            mean[r0:r1], sem[r0:r1] = A.pixel_mean_sem(ps, k, stratified=True)
             if vd is not None:
                 if vd_all is None:
                     vd_all = np.full(buf.alpha.shape, np.nan)
@@ -372,8 +372,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                              file=file, entry="[render]", field="accuracy")
     sk = sv[1] if sv is not None else "none"
     est.how = {
-        "sampling": (f"per pixel the standard error of the mean of its k x k point samples (s/sqrt(n), ddof 1), "
-                     f"a normal error of that size per pixel -- a refined pixel instead its two-level bound "
+        "sampling": (f"per pixel the standard error of the mean of its k x k point samples (at 4 samples s/sqrt(n), "
+                     f"ddof 1; from {A.STRATIFIED_MIN_K ** 2} samples the paired-strata one, "
+                     f"core.render.accuracy.paired_strata_sem), a normal error of that size per pixel -- a refined pixel instead its two-level bound "
                      f"|m_k - m_2k| / (4^a - 1) (core.render.accuracy.two_level_bound: an error falling at least as n^-a, "
                      f"a {A.GRID_RATE:g} to {A.GRID_RATE_SAMPLES} samples, {A.MC_RATE:g} beyond) or its standard "
                      f"error, the smaller --, p{q_samp:g} of the mixture "

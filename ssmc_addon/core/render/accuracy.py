@@ -65,17 +65,55 @@ def relative_scale(mean, direct):
     return np.maximum(np.abs(np.asarray(mean, float)), np.maximum(floor, 1e-300))
 
 
-def pixel_mean_sem(per_sample, k: int):
+#: the smallest k (point samples per pixel side) whose standard error is the stratified one
+#: (`paired_strata_sem`); at k = 2 the iid formula (module doc)
+STRATIFIED_MIN_K = 4
+
+
+def pixel_mean_sem(per_sample, k: int, *, stratified: bool = False):
     """(mean, sem) per pixel and band from per-sample radiance (K ny, K nx, nb) with k x k samples
     per pixel (off-terrain samples 0, as core.render.deferred.shade averages them): the pixel mean and the
-    standard error of the mean s / sqrt(k^2) (s with ddof 1; 0 for k = 1)."""
+    standard error of the mean s / sqrt(k^2) (s with ddof 1; 0 for k = 1) -- with `stratified` and
+    an even k >= STRATIFIED_MIN_K instead the paired-strata standard error (`paired_strata_sem`)."""
     a = np.asarray(per_sample, float)
     ny, nx = a.shape[0] // k, a.shape[1] // k
-    b = a.reshape((ny, k, nx, k) + a.shape[2:]).swapaxes(1, 2).reshape((ny, nx, k * k) + a.shape[2:])
+    g = a.reshape((ny, k, nx, k) + a.shape[2:]).swapaxes(1, 2)          # (ny, nx, k rows, k cols, ...)
+    b = g.reshape((ny, nx, k * k) + a.shape[2:])
     mean = b.mean(axis=2)
     if k == 1:
         return mean, np.zeros_like(mean)
+    if stratified and k >= STRATIFIED_MIN_K and k % 2 == 0:
+        return mean, _paired_strata_sem(g, k)
     return mean, b.std(axis=2, ddof=1) / k
+
+
+def _paired_strata_sem(g, k):
+    n2 = float(k * k) ** 2
+    vh = np.square(g[:, :, :, 0::2] - g[:, :, :, 1::2]).sum(axis=(2, 3)) / n2
+    vv = np.square(g[:, :, 0::2, :] - g[:, :, 1::2, :]).sum(axis=(2, 3)) / n2
+    return np.sqrt(np.maximum(vh, vv))
+
+
+def paired_strata_sem(per_sample, k: int):
+    """The standard error of each pixel's k x k grid mean as a stratified sample (one point per
+    cell of side 1/k; k even), by collapsing adjacent strata in pairs: v = (1/n^2) sum over the
+    n/2 pairs of (y_a - y_b)^2, n = k^2 -- the collapsed-strata estimator, whose expectation for
+    points anywhere in their cells is sum_h sigma_h^2 / n^2 (the stratified mean's variance) plus
+    (1/n^2) sum (mu_a - mu_b)^2 >= 0: an upper estimate of the variance (the method of collapsed
+    strata, Cochran, Sampling Techniques). Pairs side by side along a row and pairs one above the
+    other give two such estimates; the larger is taken (an edge along the rows is invisible to
+    the first). The iid formula s^2 / n instead counts the spread between the cells' means, which
+    a stratified sample does not have: on a pixel where the radiance is linear its variance is
+    about n/6 times the paired one (standard errors sqrt(n/6): 0.8x, 1.6x, 3.3x at 4, 16, 64
+    samples; on the held-out scenes' interior pixels 0.9x, 1.9x, 3.4x: docs/render.md). Like
+    every sampling estimate it cannot see what falls between the points (a feature smaller than
+    a cell)."""
+    a = np.asarray(per_sample, float)
+    k = int(k)
+    if k < 2 or k % 2:
+        raise ValueError(f"paired strata need an even number of point samples per pixel side, not {k}")
+    ny, nx = a.shape[0] // k, a.shape[1] // k
+    return _paired_strata_sem(a.reshape((ny, k, nx, k) + a.shape[2:]).swapaxes(1, 2), k)
 
 
 def _t_sf2(x, dof):
