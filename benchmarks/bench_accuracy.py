@@ -68,15 +68,16 @@ def scene_specs():
 
 def _point_samples(steps, shape) -> int:
     """Point samples an adaptive render took, from render.auto.steps: the mesh check's 1 per pixel
-    for each of the two meshes, the main render's, each refinement box's area x its samples."""
+    for each of the two meshes, the main render's, the pilot's 1-sample image and its strips, each
+    refinement box's area x its samples."""
     ny, nx = shape
     n = 0
     for st in steps:
         if st["step"] == "mesh check":
             n += 2 * ny * nx
-        elif st["step"] == "main":
+        elif st["step"] in ("main", "pilot"):
             n += st["samples_per_pixel"] * st["pixels"]
-        elif st["step"] == "refine":
+        elif st["step"] in ("refine", "pilot strip"):
             x0, x1, y0, y1 = st["box_px"]
             n += (x1 - x0) * (y1 - y0) * st["samples_per_pixel"]
     return int(n)

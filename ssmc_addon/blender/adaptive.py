@@ -269,30 +269,46 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             import bpy
             bpy.data.objects.remove(coarse)
             coarse = None
-    if ob is ob_full:
-        buf, vd0, mean, sem = main_render(ob_full, [], sv_full)
-    else:
-        buf, vd0, mean, sem = main_render(coarse, [ob_full], sv_coarse)
-        interior = pixel_classes(buf)["interior"]
-        mesh_part = A.mesh_quantile(mesh_diff, interior)
-        mesh_how = (f"the {coarse_spacing['terrain_gsd_m']:g} m mesh against the DEM's own at every "
-                    f"pixel centre (1 point sample per pixel each), p{A.PART_PERCENTILE:g} of the relative "
-                    f"difference over {int(interior.sum())} interior pixels (an upper estimate of the "
-                    "pixel mean's)")
     hide = [] if ob is ob_full else [ob_full]
-    interior = pixel_classes(buf)["interior"]
-    ny, nx = interior.shape
-    kpix = np.full((ny, nx), k0)
-    bound = np.full(mean.shape, np.nan)      # refined pixels' two-level bound (core.render.accuracy)
-    scale = A.relative_scale(mean, job.direct)
-    rsem = sem / scale
     prec_part = np.full(nb, PRECISION_FLOAT32_RTOL if precision == "float32" else 0.0)
-    record["steps"].append({"step": "main", "samples_per_pixel": k0 * k0, "pixels": int(ny * nx),
-                            "seconds": round(time.perf_counter() - t0, 3)})
-
     # the sampling part at the 99th percentile where it is the only statistical part (the DEM's own
     # mesh: mesh part 0), else at the 99.5th beside the mesh part's (core.render.accuracy)
     q_samp = A.PERCENTILE if ob is ob_full else A.PART_PERCENTILE
+    pil = _pilot(ctx, sv, hide, budget - float(mesh_part.max()) - float(prec_part.max()), q_samp, record, t0,
+                 stream)
+    piloted = pil is not None and pil["meets"]
+    if piloted:                 # the 1-sample image is the render (the pilot's strips at 16 samples)
+        buf, vd0, mean, sem, kpix, interior = (pil[key] for key in ("buf", "vd", "mean", "sem", "kpix", "interior"))
+        k0 = 1
+        ny, nx = interior.shape
+        bound = np.full(mean.shape, np.nan)
+    elif ob is ob_full:
+        buf, vd0, mean, sem = main_render(ob_full, [], sv_full)
+    else:
+        buf, vd0, mean, sem = main_render(coarse, [ob_full], sv_coarse)
+    if coarse is not None and ob is coarse:
+        interior_ = pil["interior"] if piloted else pixel_classes(buf)["interior"]
+        mesh_part = A.mesh_quantile(mesh_diff, interior_)
+        mesh_how = (f"the {coarse_spacing['terrain_gsd_m']:g} m mesh against the DEM's own at every "
+                    f"pixel centre (1 point sample per pixel each), p{A.PART_PERCENTILE:g} of the relative "
+                    f"difference over {int(interior_.sum())} interior pixels (an upper estimate of the "
+                    "pixel mean's)")
+    if not piloted:
+        interior = pixel_classes(buf)["interior"]
+        ny, nx = interior.shape
+        kpix = np.full((ny, nx), k0)
+        bound = np.full(mean.shape, np.nan)      # refined pixels' two-level bound (core.render.accuracy)
+        record["steps"].append({"step": "main", "samples_per_pixel": k0 * k0, "pixels": int(ny * nx),
+                                "seconds": round(time.perf_counter() - t0, 3)})
+    if pil is not None and not piloted and A.PILOT_K == 2 * k0:
+        # the pilot's strips at 16 samples are refined pixels already: their two-level bound from
+        # the main render's 4 samples, their own standard error, their interior
+        for (x0, x1, y0, y1), m16, s16, int16 in pil["fine"]:
+            win = (slice(y0, y1), slice(x0, x1))
+            bound[win] = A.two_level_bound(mean[win], m16, job.direct, samples_fine=A.PILOT_K ** 2)
+            mean[win], sem[win], kpix[win], interior[win] = m16, s16, A.PILOT_K, int16
+    scale = A.relative_scale(mean, job.direct)
+    rsem = sem / scale
 
     def estimate():
         e = A.Estimate(budget=budget, bands=list(prep.bands.names), pixels=int(interior.sum()),
@@ -309,7 +325,13 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         return e
 
     prog.step(2, "estimate and refinement")
-    est = estimate()
+    if piloted:
+        est = A.Estimate(budget=budget, bands=list(prep.bands.names), pixels=int(interior.sum()),
+                         percentiles={"sampling": q_samp, "mesh": A.PART_PERCENTILE})
+        est.parts.update(sampling=pil["sampling"], mesh=mesh_part, h_function=np.zeros(nb), pruning=np.zeros(nb),
+                         lut=np.zeros(nb), precision=prec_part)
+    else:
+        est = estimate()
     _log(stream, f"{k0 * k0} samples: estimated p99 {est.worst:.3g} (sampling {est.parts['sampling'].max():.3g}, "
                  f"mesh {mesh_part.max():.3g})")
     kmax = A.K_LEVELS[-1]
@@ -380,6 +402,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                      f"error, the smaller --, p{q_samp:g} of the mixture "
                      "over the interior pixels (core.render.accuracy.sampling_quantile)"),
         "mesh": mesh_how,
+        **({"sampling": pil["how"]} if piloted else {}),
         "h_function": "exact H (Chandrasekhar, core.physics.hfunc): the reference's own, 0",
         "pruning": "the deferred method evaluates every term: 0",
         "lut": "no baked table in the deferred method: 0",
@@ -390,7 +413,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     }
     record["estimate"] = est.record()
     nref = int((interior & np.isfinite(bound).all(axis=-1)).sum())
-    record["estimate"]["confidence"] = (
+    record["estimate"]["confidence"] = pil["confidence"] if piloted else (
         f"an upper estimate over all {int(interior.sum())} interior pixels of the {ny * nx} (no pixel sample): "
         f"{int(interior.sum()) - nref} by their standard error (a normal error; 2.6-24x the real p99 on the "
         f"synthetic pixels of tests/core/test_accuracy_estimator.py), {nref} refined ones by the smaller of "
@@ -419,12 +442,18 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         if not m.any():
             by_code[str(c)] = {"interior_pixels": 0}
             continue
+        mp = A.mesh_quantile(mesh_diff, m) if (mesh_diff is not None and ob is not ob_full) else np.zeros(nb)
+        by_code[str(c)] = {"interior_pixels": int(m.sum()), "mesh_worst_band": float(mp.max()),
+                           "samples_per_pixel_max": int(kpix[m].max()) ** 2}
+        if piloted:             # a bound over the whole interior, not per code (too few pixels each)
+            by_code[str(c)]["sampling_worst_band"] = None
+            by_code[str(c)]["sampling_note"] = (f"the pilot bounds the p{q_samp:g} over all interior pixels, not "
+                                                f"per code ({int((pil['pilot_codes'] == c).sum())} of its pilot "
+                                                "pixels are this code's)")
+            continue
         sp = A.sampling_quantile(rsem[m & ~has_b], kpix[m & ~has_b] ** 2, bounds=bound[m & has_b],
                                  bounds_sem=rsem[m & has_b], percentile=q_samp)
-        mp = A.mesh_quantile(mesh_diff, m) if (mesh_diff is not None and ob is not ob_full) else np.zeros(nb)
-        by_code[str(c)] = {"interior_pixels": int(m.sum()), "sampling_worst_band": float(sp.max()),
-                           "mesh_worst_band": float(mp.max()),
-                           "samples_per_pixel_max": int(kpix[m].max()) ** 2}
+        by_code[str(c)]["sampling_worst_band"] = float(sp.max())
     record["estimate"]["by_code"] = by_code
     record["seconds"] = {"total": round(seconds, 3), "cycles": round(ctx.seconds["cycles"], 3),
                          "shading": round(ctx.seconds["shading"], 3)}
@@ -449,6 +478,81 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                    method={"method": "deferred", "method_reason": reason, "supersample": k0,
                            "band_precision": precision, "auto": record}, layers=layers)
     return r, cam_info
+
+
+def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
+    """The 1-sample pilot (docs/render.md "[render] accuracy", step 3a): None where its strips would
+    cost more than the 1-sample image (core.render.accuracy.pilot_rows), else a dict -- `meets`: the
+    upper confidence bound on the 1-sample image's p`q_samp` (core.render.accuracy.quantile_upper_bound
+    of the pilot pixels' core.render.accuracy.pilot_bounds; the pilot pixels' own 16-sample error
+    counted too) is within `share` in every band; the image (the 1-sample means, the strips'
+    16-sample ones), its interior, the strips' fine means for the refinement to reuse otherwise."""
+    from ..core.render import accuracy as A
+    from ..core.render.pareto import pixel_classes
+    import bpy
+    res = bpy.context.scene.render
+    ny, nx = int(res.resolution_y), int(res.resolution_x)
+    probe = A.pilot_rows(ny, nx, 1.0)
+    if probe is None:                       # not worth it even if every pixel were covered
+        return None
+    buf = ctx.buffers(1, hide=hide)
+    mean, sem, vd = ctx.pixel_stats(buf, 1, sv)
+    interior = pixel_classes(buf)["interior"]
+    record["steps"].append({"step": "pilot", "samples_per_pixel": 1, "pixels": int(ny * nx),
+                            "seconds": round(time.perf_counter() - t0, 3)})
+    rows = A.pilot_rows(ny, nx, float(interior.mean()))
+    if rows is None:
+        return None
+    k = A.PILOT_K
+    boxes = []
+    for run in np.split(np.asarray(rows), np.flatnonzero(np.diff(rows) > 1) + 1):     # each strip its own box
+        sel = np.zeros((ny, nx), bool)
+        sel[run] = True
+        boxes += A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES)
+    fine, u, codes, n16 = [], [], [], []
+    kpix = np.ones((ny, nx), int)
+    mean_img, sem_img, inter_img = mean.copy(), sem.copy(), interior.copy()
+    for box in boxes:
+        x0, x1, y0, y1 = box
+        b = ctx.buffers(k, box=box, hide=hide)
+        m16, s16, _vd = ctx.pixel_stats(b, k, sv)
+        i16 = pixel_classes(b)["interior"]
+        win = (slice(y0, y1), slice(x0, x1))
+        ok = i16 & interior[win]
+        u.append(A.pilot_bounds(mean[win], m16, s16, ctx.job.direct)[ok])
+        n16.append((s16 / A.relative_scale(m16, ctx.job.direct))[ok])
+        codes.append(np.asarray(b.code[::k, ::k])[ok])
+        fine.append((box, m16, s16, i16))
+        mean_img[win], sem_img[win], kpix[win], inter_img[win] = m16, s16, k, i16
+        record["steps"].append({"step": "pilot strip", "samples_per_pixel": k * k, "pixels": int(i16.size),
+                                "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
+    u = np.concatenate(u) if u else np.zeros((0, mean.shape[-1]))
+    n = int(u.shape[0])
+    ucb = A.quantile_upper_bound(u, q_samp)
+    # the strips' pixels keep their 16-sample means: their own error at the same x (its normal
+    # mixture's p`q_samp`), so that the image's fraction above x is at most 1 - q either way
+    own = A.sampling_quantile(np.concatenate(n16), np.full(n, k * k), percentile=q_samp) if n else np.zeros(len(ucb))
+    samp = np.maximum(ucb, own)
+    meets = bool(np.all(np.isfinite(samp)) and np.all(samp <= share))
+    j = A.order_statistic_rank(n, q_samp)
+    _log(stream, f"pilot: 1 sample per pixel, {len(rows)} rows at {k * k} samples ({n} interior px): "
+                 + (f"p{q_samp:g} at most {samp.max():.3g} at {A.PILOT_CONFIDENCE:.0%} confidence"
+                    if np.all(np.isfinite(samp)) else "too few pixels for a bound")
+                 + (" -- within the budget: 1 sample per pixel" if meets else " -- over: the samples are raised"))
+    how = (f"the 1-sample image's error bounded from a pilot: {len(rows)} image rows in "
+           f"{A.PILOT_STRIPS} seeded strips (seed {A.PILOT_SEED}) at {k * k} point samples per pixel; per pilot "
+           f"pixel |m_1 - m_{k * k}| + 2.807 x its paired-strata standard error (core.render.accuracy.pilot_bounds), "
+           f"the {j}-th smallest of the {n} interior pilot pixels (core.render.accuracy.quantile_upper_bound: "
+           f"at least the image's p{q_samp:g} with probability {A.PILOT_CONFIDENCE:g}, distribution-free), "
+           f"and at least the p{q_samp:g} of the strips' own 16-sample errors (their normal mixture)")
+    conf = (f"a {A.PILOT_CONFIDENCE:g} upper confidence bound on the p{q_samp:g} over the {int(inter_img.sum())} "
+            f"interior pixels, from a random sample of {n} of them (the pilot's strips: rows at seeded positions, "
+            "one strip per band of the image's rows -- a cluster sample, the confidence as if its pixels were drawn "
+            "one by one), given each pilot pixel's error is within its own bound (the 16-sample mean's error within "
+            "2.807 standard errors: 99.5 % of a normal error)")
+    return {"meets": meets, "buf": buf, "vd": vd, "mean": mean_img, "sem": sem_img, "kpix": kpix,
+            "interior": inter_img, "fine": fine, "sampling": samp, "how": how, "confidence": conf,
+            "pilot_codes": np.concatenate(codes) if codes else np.zeros(0, int), "rows": rows}
 
 
 def cam_info_factor(prep, target):

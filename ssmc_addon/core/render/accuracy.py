@@ -336,6 +336,79 @@ def relative_difference(a, b, direct):
     return np.where(nan, 1.0, relative_error(np.nan_to_num(a), np.nan_to_num(b), direct))
 
 
+#: the 1-sample pilot (`pilot_rows`, `quantile_upper_bound`; blender.adaptive): its confidence, the
+#: point samples per pixel side of its strips, how many strips, their seed
+PILOT_CONFIDENCE = 0.95
+PILOT_K = 4
+PILOT_STRIPS = 4
+PILOT_SEED = 2770
+
+
+def order_statistic_rank(n: int, percentile: float = PERCENTILE, confidence: float = PILOT_CONFIDENCE):
+    """The smallest rank j (1-based, ascending) such that the j-th smallest of n values drawn at
+    random from a population is at least the population's `percentile` with probability >=
+    `confidence`: P(X_(j) < q_p) = P(Binomial(n, p) >= j) <= 1 - confidence (distribution-free).
+    None where even the largest is not enough (n < log(1 - confidence) / log(p): 299 for the 99th
+    percentile at 95 %)."""
+    from scipy.stats import binom
+    p = percentile / 100.0
+    if n <= 0:
+        return None
+    j = np.arange(1, n + 1)
+    ok = binom.sf(j - 1, n, p) <= 1.0 - confidence
+    return int(j[np.argmax(ok)]) if ok.any() else None
+
+
+def quantile_upper_bound(values, percentile: float = PERCENTILE, confidence: float = PILOT_CONFIDENCE):
+    """Per band (values (n, nb)): the order statistic of `order_statistic_rank` -- an upper
+    confidence bound at `confidence` on the `percentile` of the population the n rows are a random
+    sample of; inf where n is too small for one."""
+    v = np.asarray(values, float)
+    if v.ndim == 1:
+        v = v[:, None]
+    j = order_statistic_rank(v.shape[0], percentile, confidence)
+    if j is None:
+        return np.full(v.shape[1], np.inf)
+    return np.sort(v, axis=0)[j - 1]
+
+
+def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, strips: int = PILOT_STRIPS,
+               seed: int = PILOT_SEED, k: int = PILOT_K):
+    """The image rows (sorted) of the pilot: `strips` strips of equal height, one at a seeded position
+    in each of `strips` equal bands of the image's rows, with enough rows that `covered` (the
+    fraction of pixels a 1-sample render found covered) of them is 1.25 x `need` pixels (default:
+    the smallest sample order_statistic_rank accepts). None where the strips' point samples
+    (rows x nx x k^2) would be more than a 1-sample render of the image (ny x nx): the pilot would
+    cost more than the render it tries to finish."""
+    if need is None:
+        need = next(n for n in range(1, 10 ** 6) if order_statistic_rank(n) is not None)
+    if covered <= 0 or nx <= 0:
+        return None
+    rows = int(math.ceil(1.25 * need / (nx * covered)))
+    h = int(math.ceil(rows / strips))
+    if strips * h * k * k > ny or strips * h > ny:
+        return None
+    rng = np.random.default_rng(seed)
+    band = ny / strips
+    out = []
+    for s in range(strips):
+        lo = int(math.floor(s * band))
+        hi = int(math.floor((s + 1) * band)) - h
+        r0 = lo + int(rng.integers(0, max(0, hi - lo) + 1))
+        out += list(range(r0, r0 + h))
+    return sorted(set(out))
+
+
+def pilot_bounds(m1, m_fine, sem_fine, direct):
+    """Per pilot pixel and band: |m_1 - m_f| / scale + z sem_f / scale (z = 2.807, the normal's two-
+    sided 99.5 %): an upper estimate of the 1-sample pixel's error |m_1 - mu| <= |m_1 - m_f| + |m_f -
+    mu|, the finer mean's error bounded by its standard error (paired strata) at 99.5 %."""
+    from scipy.special import ndtri
+    z = float(ndtri(1.0 - 0.005 / 2.0))
+    sc = relative_scale(m_fine, direct)
+    return np.abs(np.asarray(m1, float) - np.asarray(m_fine, float)) / sc + z * np.asarray(sem_fine, float) / sc
+
+
 def samples_to_meet(estimate: float, budget: float, samples: int) -> int:
     """Samples per pixel at which a sampling error of `estimate` at `samples` would fall to `budget`
     (the standard error falls as 1/sqrt(samples))."""
