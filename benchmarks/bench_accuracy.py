@@ -130,6 +130,12 @@ def bench_scene(name, scene_path, chart_scene: bool):
     ref256 = bd.render_deferred(bs, job, samples=256, h_function="exact", to_view=prep.to_view, sky_view=sv,
                                 precision="float64", stream=q)
     ref_own = error_stats(ref.radiance, ref256.radiance, job.direct, interior)
+    rsem64, ref1024, rsem1024, own64, own1024, inter32 = _reference_sem(prep, bs, info, job, sv, interior)
+    interior_r = interior & inter32          # the refined reference's interior: both references' classes
+    ref_1024 = error_stats(ref.radiance, ref1024, job.direct, interior_r)
+    log(f"  {name}: the references' own estimated p99 (paired-strata standard errors, 99th percentile of the "
+        f"normal mixture): 64 samples {own64.max():.3g}, 1024 samples {own1024.max():.3g}; the 64-sample "
+        f"reference against the 1024-sample one: p99 {max(ref_1024['p99']):.3g}")
     log(f"  {name}: reference {t_ref:.2f} CPU-s, {int(interior.sum())} interior px; the 64-sample reference "
         f"against a 256-sample one: p99 {max(ref_own['p99']):.3g}")
     fixed = []
@@ -170,12 +176,25 @@ def bench_scene(name, scene_path, chart_scene: bool):
         auto = rr.method["auto"]
         err = error_stats(rr.radiance, ref.radiance, job.direct, interior)
         err256 = error_stats(rr.radiance, ref256.radiance, job.direct, interior)
+        # the refined reference: the 64-sample one, with the 1024-sample (32 x 32: a grid no render
+        # level shares) values at the pixels whose own error may exceed a quarter of the budget
+        # (2.807 x its relative paired-strata standard error, any band)
+        need = np.any(Z995 * rsem64 > b / 4.0, axis=-1)
+        ref_r = np.where(need[..., None], ref1024, ref.radiance)
+        err_r = error_stats(rr.radiance, ref_r.astype(np.float64), job.direct, interior_r)
+        rsem_r = np.where(need[..., None], rsem1024, rsem64)
+        own_r = A.sampling_quantile(rsem_r[interior_r], np.full(int(interior_r.sum()), 64), percentile=99.0)
         ok = [f for f in fixed if f["measured_p99_worst"] <= b]
         oracle = min(ok, key=lambda f: f["cpu_s"]) if ok else None
         row = {"budget": b, "refused": False, "cpu_s": tt, "wall_s": wall,
                "estimate_p99": [e["estimate_p99"] for e in auto["estimate"]["per_band"]],
                "measured_p99": err["p99"], "measured_p99_vs_256": err256["p99"],
                "within_budget_every_band": bool(max(err["p99"]) <= b),
+               "measured_p99_vs_refined_reference": err_r["p99"], "refined_reference_pixels": int(need.sum()),
+               "refined_reference_own_p99": own_r.tolist(),
+               # trustworthy: the error against the refined reference plus that reference's own
+               # estimated p99 within the budget in every band (|L - mu| <= |L - R| + |R - mu|)
+               "within_budget_with_reference_error": bool(np.all(np.asarray(err_r["p99"]) + own_r <= b)),
                "estimate_bounds_measured": bool(all(m <= e["estimate_p99"] for m, e in
                                                     zip(err["p99"], auto["estimate"]["per_band"]))),
                "settings": auto["settings"], "start": auto["start"], "steps": auto["steps"],
@@ -197,8 +216,47 @@ def bench_scene(name, scene_path, chart_scene: bool):
             + (f"mesh {oracle['mesh']} {oracle['samples']} spp {oracle['cpu_s']:.2f} CPU-s -> {row['ratio_to_oracle']:.2f}x"
                if oracle else "none meets it") + f"; {row['ratio_to_reference']:.2f}x the reference")
     return {"scene": name, "interior_pixels": int(interior.sum()), "reference_cpu_s": t_ref,
-            "reference64_vs_256_p99": ref_own["p99"], "fixed": fixed, "adaptive": adaptive,
+            "reference64_vs_256_p99": ref_own["p99"], "reference64_vs_1024_p99": ref_1024["p99"],
+            "refined_reference_interior_pixels": int(interior_r.sum()),
+            "reference64_own_estimate_p99": own64.tolist(), "reference1024_own_estimate_p99": own1024.tolist(), "fixed": fixed, "adaptive": adaptive,
             "chart": chart_rows}
+
+
+#: the normal's two-sided 99.5 % point (a pixel's error within Z995 standard errors)
+Z995 = 2.8070337683438042
+
+
+#: the refined reference's point samples per pixel side (1024 samples: a grid no level of
+#: core.render.accuracy.K_LEVELS shares, so a render's pixel is never compared with its own samples)
+REFINED_REFERENCE_K = 32
+
+
+def _reference_sem(prep, bs, info, job, sv, interior):
+    """The reference's own sampling error and the refined reference (untimed): per pixel the
+    paired-strata standard error of the 64-sample (8 x 8) grid mean over the pixel's radiance
+    (core.render.accuracy.paired_strata_sem; the same buffers and shading as the reference), the
+    1024-sample (REFINED_REFERENCE_K) means and their standard errors, and the 99th percentile of
+    the normal mixture each level's standard errors imply over the interior pixels, per band.
+    Returns (rsem64, mean1024, rsem1024, own64, own1024, the interior pixels by the 1024 samples'
+    classes: a pixel whose 32 x 32 samples show an edge or a shadow boundary is antialiasing, as
+    core.render.pareto classes the reference's pixels)."""
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.adaptive import _Ctx
+    from ssmc_addon.core.render import accuracy as A
+    ctx = _Ctx(prep, bs, job, info, 1, "float64", None, render.adaptive_tools())
+    from ssmc_addon.core.render.pareto import pixel_classes
+    out, means = [], []
+    for k in (8, REFINED_REFERENCE_K):
+        b = ctx.buffers(k)
+        ps, _ = ctx.shade_samples(b, sv, precision="float64")
+        mean, sem = A.pixel_mean_sem(ps, k, stratified=True)
+        del ps
+        out.append(sem / A.relative_scale(mean, job.direct))
+        means.append(mean)
+    inter32 = pixel_classes(b)["interior"]
+    n = int(interior.sum())
+    own = [A.sampling_quantile(r[interior], np.full(n, 64), percentile=99.0) for r in out]
+    return out[0], means[1], out[1], own[0], own[1], inter32
 
 
 def _estimates_per_fixed(scene_path, prep, bs, info, job, mesh, px, fixed):
@@ -324,16 +382,21 @@ def main(argv=None):
     out = Path(a.out)
     write_results(out / "bench_accuracy.json", doc)
     chart(doc, out / "bench_accuracy.png")
-    log("bench accuracy: scene       budget  result      measured p99  estimate  x oracle  x reference")
+    log("bench accuracy: scene       budget  result      measured p99  estimate  x oracle  x reference  "
+        "point samples x oracle  vs refined ref + its own p99")
     for s in scenes:
         for r in s["adaptive"]:
             if r["refused"]:
                 log(f"  {s['scene']:12s} {r['budget']:6g}  refused")
             else:
                 ro = f"{r['ratio_to_oracle']:.2f}" if r["ratio_to_oracle"] is not None else "-"
+                rp = f"{r['ratio_point_samples']:.2f}" if r["ratio_point_samples"] is not None else "-"
+                tr = max(np.asarray(r["measured_p99_vs_refined_reference"]) + np.asarray(r["refined_reference_own_p99"]))
                 log(f"  {s['scene']:12s} {r['budget']:6g}  {'within' if r['within_budget_every_band'] else 'OVER':6s}"
                     f"      {max(r['measured_p99']):.3g}       {max(r['estimate_p99']):.3g}     {ro:>6s}    "
-                    f"{r['ratio_to_reference']:.2f}")
+                    f"{r['ratio_to_reference']:.2f}  {rp:>6s}  {tr:.3g} "
+                    f"({'within' if r['within_budget_with_reference_error'] else 'reference-limited'}, "
+                    f"{r['refined_reference_pixels']} px at 1024)")
     ratios = [r["ratio_to_oracle"] for s in scenes for r in s["adaptive"] if not r["refused"] and r["ratio_to_oracle"]]
     if ratios:
         log(f"bench accuracy: time / oracle's {min(ratios):.2f}-{max(ratios):.2f}x, median {float(np.median(ratios)):.2f}x, "

@@ -28,7 +28,12 @@ interior pixels of the reference (core.render.pareto.pixel_classes of its point 
 one code, not a shadow boundary; a pixel a coarser mesh leaves uncovered counts, as an error of 1);
 edge and shadow-boundary pixels (antialiasing) reported beside it.
 
-Usage: ./ssmc bench pareto [--quick]   (or .venv/bin/python benchmarks/bench_pareto.py [--quick] [--write-table])
+Usage: ./ssmc bench pareto [--quick]   (or .venv/bin/python benchmarks/bench_pareto.py [--quick] [--write-table]
+[--heldout])
+--heldout: the quick rungs on the held-out glint scene of bench accuracy (seed 2704, 48 x 48 px), each
+rung's estimated p99 (core.render.accuracy from the render's own point samples: the deferred exact-H
+rungs at >= 4 samples) and the bounds table's p99 beside the measured one; bench_pareto_heldout.json /
+.png, never the table.
 Writes benchmarks/results/bench_pareto.json and bench_pareto.png (--quick; the full sweep:
 bench_pareto_full.json / .png) with the command line;
 --write-table also writes ssmc_addon/data/method_bounds.json (core.render.methodchoice's table).
@@ -54,6 +59,17 @@ RESULTS = ROOT / "benchmarks" / "results"
 
 def log(msg):
     print(msg, flush=True)
+
+
+def heldout_scene(workdir):
+    """The held-out benchmark's glint scene (benchmarks/bench_accuracy.py: tools/make_heldout_scene.py,
+    seed 2704, 48 x 48 px), which neither the bounds table nor a test uses."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_accuracy
+    from make_heldout_scene import make_scene
+    spec = dict(bench_accuracy.scene_specs())["glint"]
+    return [("heldout-glint", make_scene(Path(workdir) / "glint", px=48, name="glint", **spec), {})]
 
 
 def scenes(quick):
@@ -174,7 +190,7 @@ def run_one(s, bscene, prep, info, job0, workdir):
 REPEATS = 3
 
 
-def bench_scene(name, path, ov, cfgs, workdir):
+def bench_scene(name, path, ov, cfgs, workdir, estimates=False):
     import bpy
 
     from ssmc_addon.blender import render
@@ -228,11 +244,39 @@ def bench_scene(name, path, ov, cfgs, workdir):
                          "conditions": cond})
             log(f"    {rung:45s} {t:6.2f} s  interior p99 {max(err['p99']):.2e} max {max(err['max']):.2e}"
                 + "".join(f"; {k} p99 {max(v['p99']):.2e}" for k, v in aa.items()))
+        if estimates:
+            _add_estimates(rows, mesh, path, prep, bs, info, job0, prep0)
         base.append(_principled(bs, ob, 4, workdir))
     b = statistics.median(base)
     for r in rows:
         r["time_ratio"] = r["seconds"] / b
     return rows, {"principled_seconds": base, "principled_median_s": b, "principled_samples": 4}
+
+
+def _add_estimates(rows, mesh, path, prep, bs, info, job0, prep0):
+    """Beside each rung's measured p99 on this mesh (untimed): the bounds table's p99 for the rung
+    (`table_p99`: measured on the demo and the hill, what the automatic choice once took as the
+    answer), and for the deferred exact-H rungs at >= 4 samples core.render.accuracy's run-time
+    estimate from the render's own point samples (`estimated_p99`: bench_accuracy._estimates_per_fixed,
+    the sampling part from the paired-strata standard errors plus the mesh part at the pixel
+    centres plus the float32 bound). The other rungs have no run-time estimate: the adaptive render
+    uses exact H and the deferred method only."""
+    import bench_accuracy
+    from ssmc_addon.core.render.methodchoice import load_bounds
+    table = {e["rung"]: e for e in load_bounds()["rungs"]}
+    mine = [r for r in rows if r["settings"]["mesh"] == mesh and "table_p99" not in r]
+    px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
+    fixed = [{"mesh": mesh, "samples": r["settings"]["samples"], "cpu_s": r["seconds"],
+              "measured_p99_worst": max(r["error"]["p99"])} for r in mine
+             if r["settings"]["method"] == "deferred" and r["settings"]["h_function"] == "exact"]
+    est = {e["samples"]: e for e in bench_accuracy._estimates_per_fixed(path, prep, bs, info, job0, mesh, px, fixed)} \
+        if fixed else {}
+    for r in mine:
+        t = table.get(r["rung"])
+        r["table_p99"] = t["p99"] if t else None
+        s = r["settings"]
+        e = est.get(s["samples"]) if s["method"] == "deferred" and s["h_function"] == "exact" else None
+        r["estimated_p99"] = e["estimated_p99_worst"] if e else None
 
 
 def chart(rows, path, title):
@@ -254,6 +298,11 @@ def chart(rows, path, title):
             ax.scatter(t[k], e[k], c=colours.get(r["settings"]["method"], "C3"), s=28,
                        edgecolors="k" if k in front else "none", zorder=3)
             ax.annotate(r["rung"], (t[k], e[k]), fontsize=5.5, xytext=(3, 2), textcoords="offset points")
+            for key, mk, col in (("estimated_p99", "^", "C3"), ("table_p99", "s", "0.5")):
+                v = r.get(key)
+                if v is not None:
+                    ax.scatter(t[k], max(v, 1e-9), marker=mk, facecolors="none", edgecolors=col, s=34, zorder=4)
+                    ax.plot([t[k]] * 2, [e[k], max(v, 1e-9)], c=col, lw=0.6, zorder=2)
         ft = t[front]
         fe = e[front]
         ax.step(ft, fe, where="post", c="k", lw=0.8, label="Pareto front")
@@ -264,6 +313,12 @@ def chart(rows, path, title):
         ax.set_title(sn, fontsize=9)
         for m, c in colours.items():
             ax.scatter([], [], c=c, label=f"{m} ({METHODS[m].summary.split(' (')[0]})")
+        if any(r.get("estimated_p99") is not None for r in rs):
+            ax.scatter([], [], c="k", marker="o", label="measured p99 (filled, vs the 64-sample reference)")
+            ax.scatter([], [], marker="^", facecolors="none", edgecolors="C3",
+                       label="estimated p99 (core.render.accuracy, from the render itself: deferred exact H, >= 4 spp)")
+            ax.scatter([], [], marker="s", facecolors="none", edgecolors="0.5",
+                       label="the bounds table's p99 for the rung (measured on the demo and the hill)")
         ax.legend(fontsize=7)
         ax.grid(True, which="both", alpha=0.3)
     fig.suptitle(title, fontsize=8)
@@ -277,20 +332,27 @@ def main(argv=None):
     ap.add_argument("--write-table", action="store_true",
                     help="also write ssmc_addon/data/method_bounds.json (the automatic choice's table)")
     ap.add_argument("--out", default=str(RESULTS), help="results folder")
+    ap.add_argument("--heldout", action="store_true",
+                    help="the quick rungs on the held-out glint scene of bench accuracy instead, each rung's "
+                         "estimated p99 (core.render.accuracy) and the table's beside the measured one "
+                         "(bench_pareto_heldout.json / .png; never writes the table)")
     args = ap.parse_args(argv)
+    if args.heldout and args.write_table:
+        ap.error("--heldout never writes the table (it is measured on the calibration scenes)")
     import bpy
 
     from ssmc_addon.core.files.atomic import atomic_write_text, private_tempdir
     from ssmc_addon.core.render.pareto import bounds_table
     t0 = time.perf_counter()
     cmd = "python benchmarks/bench_pareto.py" + (" --quick" if args.quick else "") + \
-        (" --write-table" if args.write_table else "")
-    cfgs = configs(args.quick)
+        (" --write-table" if args.write_table else "") + (" --heldout" if args.heldout else "")
+    cfgs = configs(args.quick or args.heldout)
     rows, baselines = [], {}
     with private_tempdir(prefix="ssmc_pareto_") as tmp:
-        for k, (name, path, ov) in enumerate(scenes(args.quick), 1):
-            log(f"bench pareto: scene {k}/2 {name}: {len(cfgs)} configurations")
-            r, b = bench_scene(name, path, ov, cfgs, tmp)
+        todo = heldout_scene(tmp) if args.heldout else scenes(args.quick)
+        for k, (name, path, ov) in enumerate(todo, 1):
+            log(f"bench pareto: scene {k}/{len(todo)} {name}: {len(cfgs)} configurations")
+            r, b = bench_scene(name, path, ov, cfgs, tmp, estimates=args.heldout)
             rows += r
             baselines[name] = b
     machine = f"{platform.platform()}, {os.cpu_count()} CPUs, Blender {bpy.app.version_string}"
@@ -298,10 +360,18 @@ def main(argv=None):
     out_dir.mkdir(parents=True, exist_ok=True)
     doc = {"command": cmd, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine,
            "quick": args.quick, "baselines": baselines, "rows": rows, "seconds": time.perf_counter() - t0}
-    stem = "bench_pareto" if args.quick else "bench_pareto_full"
+    stem = "bench_pareto_heldout" if args.heldout else ("bench_pareto" if args.quick else "bench_pareto_full")
     write_results(out_dir / f"{stem}.json", doc)
     chart(rows, out_dir / f"{stem}.png", f"{cmd}  ({machine})")
     from benchlib import provenance
+    if args.heldout:
+        log("bench pareto: rung (held-out glint scene)                    time ratio  measured p99  estimated  table's")
+        for r in rows:
+            f = (lambda v: f"{v:.3g}" if v is not None else "-")  # noqa: E731
+            log(f"  {r['rung']:55s} {r['time_ratio']:7.2f}x  {max(r['error']['p99']):.3g}  "
+                f"{f(r.get('estimated_p99'))}  {f(r.get('table_p99'))}")
+        log(f"bench pareto: wrote {out_dir / (stem + '.json')} and .png in {time.perf_counter() - t0:.0f} s")
+        return 0
     table = bounds_table(rows, command=cmd, machine=machine, commit=provenance().get("commit"))
     if args.write_table:
         from ssmc_addon.core.render.methodchoice import BOUNDS_FILE
