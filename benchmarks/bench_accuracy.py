@@ -291,7 +291,7 @@ def _estimates_per_fixed(scene_path, prep, bs, info, job, mesh, px, fixed):
     else:
         diff = None
     out = []
-    for n in SAMPLES:
+    for n in sorted({r["samples"] for r in fixed if r["mesh"] == mesh}):
         if n < 4:
             continue                  # one sample: no standard error
         k = int(round(n ** 0.5))

@@ -319,7 +319,10 @@ def chart(rows, path, title):
                        label="estimated p99 (core.render.accuracy, from the render itself: deferred exact H, >= 4 spp)")
             ax.scatter([], [], marker="s", facecolors="none", edgecolors="0.5",
                        label="the bounds table's p99 for the rung (measured on the demo and the hill)")
-        ax.legend(fontsize=7)
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))     # beside: every point shows
+            fig.set_size_inches(14, 7)
+        else:
+            ax.legend(fontsize=7)
         ax.grid(True, which="both", alpha=0.3)
     fig.suptitle(title, fontsize=8)
     fig.tight_layout()
