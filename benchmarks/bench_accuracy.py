@@ -12,7 +12,12 @@ full, camera GSD 1 m on 0.5 m DEM posts, Voronoi class maps: mixed material edge
 Budgets 0.2, 0.05, 0.01, 0.002 (p99 relative error per band over the reference's interior pixels,
 core.render.pareto). Per scene:
 - the reference: the deferred method, exact H, the DEM's own mesh, 64 point samples per pixel,
-  float64 (and one at 256 samples, to show the 64-sample reference's own sampling error);
+  float64 (and one at 256 samples, to show the 64-sample reference's own sampling error); round 3:
+  its own error per pixel (the paired-strata standard error, core.render.accuracy.paired_strata_sem)
+  and the refined reference -- the 64-sample one with 1024-sample (32 x 32: a grid no render level
+  shares) means at the pixels whose own error may exceed a quarter of the budget, over the pixels
+  interior by both references' classes -- beside the measured p99, with that reference's own
+  estimated p99 (so measured + own bounds the error against the true pixel means);
 - the fixed settings (oracle sweep): the deferred method with exact H on the DEM's mesh and 1x /
   2x the camera's GSD, 1 / 4 / 16 / 64 / 256 samples: measured p99 and CPU time (mesh build +
   render); the oracle for a budget is the cheapest fixed setting whose measured p99 meets it;

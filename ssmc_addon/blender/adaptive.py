@@ -13,19 +13,25 @@ output folder's run, so a refusal leaves nothing written):
    the relative difference over the interior pixels is the mesh part of the estimate
    (core.render.accuracy). The coarse mesh is kept when that part is at most half the budget, else the
    render uses the DEM's own mesh (mesh part 0).
-3. Samples: the buffers of the chosen mesh at k x k point samples per pixel (k from the starting
+3. Pilot (`_pilot`), where its strips cost at most a 1-sample image (core.render.accuracy.pilot_rows:
+   from ~100 x 100 px): the image at 1 point sample per pixel, 4 seeded strips of rows at 16; a
+   distribution-free 95 % upper confidence bound on the 1-sample image's p99 from the strips'
+   pixels (core.render.accuracy.quantile_upper_bound of pilot_bounds); within the budget, the
+   render ends there; else step 4, the strips counted as pixels refined to 16 samples.
+4. Samples: the buffers of the chosen mesh at k x k point samples per pixel (k from the starting
    samples, at least 2), every sample shaded (core.render.deferred.shade per sample), the pixel mean and
-   its standard error; the sampling part is core.render.accuracy.sampling_quantile over the interior
+   its standard error (from 16 samples the paired-strata one, core.render.accuracy.paired_strata_sem);
+   the sampling part is core.render.accuracy.sampling_quantile over the interior
    pixels. While the sum of the parts is over the budget, the pixels whose own error may exceed
    what the budget leaves (core.render.accuracy.refine_mask) -- e.g. the glint material's -- are rendered
    again at the next k of core.render.accuracy.K_LEVELS (2, 4, 8, 16 per side: 4 ... 256 samples), in
    Cycles renders cropped to the boxes core.render.accuracy.refine_boxes chooses for them (render
    border; a render's fixed cost against its point samples), and only they are shaded. Other
    pixels keep their samples.
-4. Stop when the estimate meets the budget; past k = 16 it exits 2 (SSMCInputError naming
+5. Stop when the estimate meets the budget; past k = 16 it exits 2 (SSMCInputError naming
    `[render] accuracy`) with the best estimate, the seconds spent and the samples per pixel the
    sampling part would need (its standard error falls as 1/sqrt(samples)).
-5. `verify`: the reference (DEM mesh, exact H, 64 point samples, float64) rendered on a pixel
+6. `verify`: the reference (DEM mesh, exact H, 64 point samples, float64) rendered on a pixel
    sample -- VERIFY_WINDOWS windows of VERIFY_WINDOW_PX px at seeded positions -- and core.render.pareto's
    error of the render against it over the windows' interior pixels, per band, recorded beside the
    estimate.
@@ -415,12 +421,14 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     nref = int((interior & np.isfinite(bound).all(axis=-1)).sum())
     record["estimate"]["confidence"] = pil["confidence"] if piloted else (
         f"an upper estimate over all {int(interior.sum())} interior pixels of the {ny * nx} (no pixel sample): "
-        f"{int(interior.sum()) - nref} by their standard error (a normal error; 2.6-24x the real p99 on the "
-        f"synthetic pixels of tests/core/test_accuracy_estimator.py), {nref} refined ones by the smaller of "
+        f"{int(interior.sum()) - nref} by their standard error (a normal error; iid at 4 samples: 2.6-24x the real "
+        f"p99 on the synthetic pixels of tests/core/test_accuracy_estimator.py; paired strata from 16: 1.8-16x, "
+        f"tests/core/test_accuracy_stratified.py), {nref} refined ones by the smaller of "
         "their two-level bound (rate n^-3/4 to 16 samples: core.render.accuracy.GRID_RATE) and their own standard error (1.6-3.7x "
         "there: tests/core/test_accuracy_refine.py); "
         "the mesh part at every pixel centre. On the held-out scenes of "
-        "docs/benchmarks.md section 4 the measured p99 was 1.06-10.3x below the estimate in every band"
+        "docs/benchmarks.md section 4 the measured p99 was 1.05-10.3x below the estimate in every band against the "
+        "64-sample reference (against a refined reference once 0.85x: low-sun at 0.002)"
         + ("; measured here on a pixel sample: render.auto.verify" if verify else "; `render --verify` measures it "
            "on a pixel sample"))
     alpha, normal, position, code = cd.pixel_geometry(buf)        # once: the codes here, the layers below

@@ -11,7 +11,10 @@ bound (P(a + b > q_a + q_b) <= P(a > q_a) + P(b > q_b) = 0.005 + 0.005) -- or th
 alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
 
 - sampling (`sampling_quantile`): a pixel's radiance is the mean of its n = k x k point samples;
-  its standard error is s / sqrt(n) (s: the samples' standard deviation, ddof 1). The error of the
+  its standard error is s / sqrt(n) (s: the samples' standard deviation, ddof 1) at k = 2, and from
+  k = STRATIFIED_MIN_K the paired-strata one (`paired_strata_sem`: the grid as a stratified sample,
+  adjacent cells collapsed in pairs; the iid formula counts the spread between the cells' means,
+  which a stratified sample does not have: 2x / 3.4x too high at 16 / 64 samples). The error of the
   mean is modelled per pixel as s/sqrt(n) times a standard normal (the mean's distribution), and
   the estimate is the 99.5th percentile of the mixture over the interior pixels, per band (solved
   by Brent's method, then stepped up until it is not under-stated).
@@ -36,6 +39,12 @@ alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
 - arithmetic: band_precision "float32" rounds by at most core.render.bandkernel.PRECISION_FLOAT32_RTOL
   (2e-6, relative, every pixel: an analytic bound added as is); float64 is used where the budget is
   below FLOAT64_BELOW.
+
+The 1-sample pilot (`pilot_rows`, `pilot_bounds`, `order_statistic_rank`, `quantile_upper_bound`):
+where its strips cost at most a 1-sample image, the image at 1 point sample per pixel and
+PILOT_STRIPS strips of rows at PILOT_K^2 samples; the p99 of the 1-sample error over the interior is
+bounded by an order statistic of the strips' per-pixel bounds, distribution-free, at
+PILOT_CONFIDENCE (blender.adaptive; docs/render.md "[render] accuracy" step 3).
 
 `Estimate` collects the parts per band, their sum, the budget and how each part was made, and is
 what render.json records in `render.auto.estimate`.
