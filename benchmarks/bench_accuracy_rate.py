@@ -16,7 +16,8 @@ Nothing is written; the numbers are in docs/benchmarks.md section 4.
 
 Round 3: the same per level (4, 16, 64 samples against 256) for the iid standard error and the
 paired-strata one (core.render.accuracy.paired_strata_sem, what the render uses from 16 samples):
-the estimate's p99 over the real p99.
+the estimate's p99 over the real p99; and per two-level bound, at x = 0.01 and 0.002, the fraction
+of interior pixels the bound would keep at 16 samples (bound <= x) whose real error is above x.
 
 Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...]   (default: all five)
 """
@@ -101,6 +102,12 @@ def main(names):
                 qb = np.percentile(bnd, 99, axis=0)
                 print(f"  two-level bound {label}: p99 {np.round(qb, 4)} ({np.round(qb / q16, 2)} x the real p99); "
                       f"pixels whose real error exceeds it {np.round((true16 > bnd).mean(axis=0), 3)}")
+                # the refinement keeps at 16 samples the pixels whose bound is at most what the budget
+                # leaves (x): the fraction of all interior pixels kept so whose real error is above x
+                # (a p99 allows 1 %; the bound's population p99 does not hold on the pixels it selects)
+                for x in (0.01, 0.002):
+                    print(f"    kept at 16 samples by it at x = {x:g}: {np.round((bnd <= x).mean(axis=0), 3)} of the "
+                          f"pixels; kept with a real error above x: {np.round(((bnd <= x) & (true16 > x)).mean(axis=0), 4)}")
 
 
 if __name__ == "__main__":
