@@ -427,8 +427,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         "their two-level bound (rate n^-3/4 to 16 samples: core.render.accuracy.GRID_RATE) and their own standard error (1.6-3.7x "
         "there: tests/core/test_accuracy_refine.py); "
         "the mesh part at every pixel centre. On the held-out scenes of "
-        "docs/benchmarks.md section 4 the measured p99 was 1.05-10.3x below the estimate in every band against the "
-        "64-sample reference (against a refined reference once 0.85x: low-sun at 0.002)"
+        "docs/benchmarks.md section 4 the estimate was 1.05-10.3x the measured p99 in every band against the "
+        "64-sample reference but for glint at 0.05 (0.63x: that reference is 0.063 off there), 0.85-10.6x against "
+        "a refined reference (0.85x: low-sun at 0.002, docs/render.md 'Known defect')"
         + ("; measured here on a pixel sample: render.auto.verify" if verify else "; `render --verify` measures it "
            "on a pixel sample"))
     alpha, normal, position, code = cd.pixel_geometry(buf)        # once: the codes here, the layers below
