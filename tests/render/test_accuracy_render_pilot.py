@@ -58,7 +58,8 @@ def test_pilot_estimate_holds_and_ends_at_one_sample_where_it_may(tmp_path, name
     if name == "moderate":
         # the pilot's bound met the budget: 1 sample per pixel outside the strips, nothing refined
         assert set(spp) == {"1", "16"} and spp["16"] == strip_samples // 16
-        assert "pilot" in auto["estimate"]["how"]["sampling"] and "confidence" in auto["estimate"]["confidence"]
+        assert "pilot" in auto["estimate"]["how"]["sampling"]
+        assert auto["estimate"]["confidence"].startswith("a 0.95 upper confidence bound on the p99")
         assert n_px + strip_samples <= 2 * n_px
         assert meta["render"]["samples"] == 1
         assert all(v["sampling_worst_band"] is None for v in auto["estimate"]["by_code"].values())
