@@ -498,8 +498,7 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     16-sample ones), its interior, the strips' fine means for the refinement to reuse otherwise."""
     from ..core.render import accuracy as A
     from ..core.render.pareto import pixel_classes
-    import bpy
-    res = bpy.context.scene.render
+    res = ctx.bscene.render
     ny, nx = int(res.resolution_y), int(res.resolution_x)
     probe = A.pilot_rows(ny, nx, 1.0)
     if probe is None:                       # not worth it even if every pixel were covered
