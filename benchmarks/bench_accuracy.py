@@ -35,6 +35,10 @@ includes them.
 
 Usage: ./ssmc bench accuracy [--quick]   (or .venv/bin/python benchmarks/bench_accuracy.py [--quick])
 Writes benchmarks/results/bench_accuracy.json (benchlib.write_results) and bench_accuracy.png.
+--pilot (round 3): instead the 1-sample pilot (docs/render.md "[render] accuracy" step 3) on the
+same five scenes at 128 x 128 px, where it runs, at budgets 0.2 and 0.05, against the 64-sample
+reference and the cheapest of four fixed settings (full / 1x-GSD mesh, 1 / 4 samples):
+bench_accuracy_pilot.json.
 """
 from __future__ import annotations
 
@@ -364,12 +368,85 @@ def chart(doc, path):
     fig.savefig(path, dpi=120)
 
 
+#: the pilot check (--pilot): image size (px per side), budgets, the fixed settings swept for its
+#: oracle (mesh, samples) -- at these budgets nothing above 4 samples can be the cheapest
+PILOT_PX = 128
+PILOT_BUDGETS = (0.2, 0.05)
+PILOT_FIXED = (("full", 1), ("full", 4), (1, 1), (1, 4))
+
+
+def bench_pilot(name, scene_path):
+    """The 1-sample pilot on a held-out scene at PILOT_PX px (where it runs): per budget the adaptive
+    render's measured p99 against the 64-sample reference, its estimate, whether the pilot ended the
+    render, its point samples against the cheapest of PILOT_FIXED that meets the budget."""
+    from ssmc_addon.blender import deferred as bd
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.adaptive import render_accuracy
+    from ssmc_addon.core.render import renderplan as renderplan_mod
+    from ssmc_addon.core.render.pareto import error_stats, pixel_classes
+    from ssmc_addon.core.render.scene import load_scene
+    from ssmc_addon.errors import SSMCInputError
+    q = io.StringIO()
+    prep0 = renderplan_mod.prepare(load_scene(scene_path))
+    px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
+    gsd = float(prep0.gsd_m)
+    prep, bs, info, job, _tb = _build(scene_path, px)
+    sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+    ref = bd.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view, sky_view=sv,
+                             precision="float64", stream=q)
+    interior = pixel_classes(bd.render_buffers(bs, 8, sun_name=job.sun_name))["interior"]
+    fixed = []
+    for mesh, n in PILOT_FIXED:
+        prep, bs, info, job, _tb = _build(scene_path, px if mesh == "full" else mesh * gsd)
+        svm = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+        r = bd.render_deferred(bs, job, samples=n, h_function="exact", to_view=prep.to_view, sky_view=svm, stream=q)
+        fixed.append({"mesh": mesh, "samples": n,
+                      "measured_p99_worst": max(error_stats(r.radiance, ref.radiance, job.direct, interior)["p99"])})
+    rows = []
+    npx = PILOT_PX * PILOT_PX
+    for b in PILOT_BUDGETS:
+        import bpy
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        p = renderplan_mod.prepare(load_scene(scene_path, overrides={"render": {"accuracy": b}}))
+        t = time.process_time()
+        try:
+            rr, _ci = render_accuracy(p, bpy.context.scene, b, render.adaptive_tools(), stream=q)
+        except SSMCInputError as exc:
+            rows.append({"budget": b, "refused": True, "reason": exc.message, "cpu_s": time.process_time() - t})
+            log(f"    pilot {name} {b:g}: refused")
+            continue
+        auto = rr.method["auto"]
+        err = error_stats(rr.radiance, ref.radiance, job.direct, interior)
+        ok = [f for f in fixed if f["measured_p99_worst"] <= b]
+        oracle = min(ok, key=lambda f: f["samples"]) if ok else None
+        ps = _point_samples(auto["steps"], rr.radiance.shape[:2])
+        row = {"budget": b, "refused": False, "cpu_s": time.process_time() - t,
+               "ended_by_pilot": "pilot" in auto["estimate"]["how"]["sampling"],
+               "estimate_p99": [e["estimate_p99"] for e in auto["estimate"]["per_band"]],
+               "measured_p99": err["p99"], "within_budget_every_band": bool(max(err["p99"]) <= b),
+               "estimate_bounds_measured": bool(all(m <= e["estimate_p99"] for m, e in
+                                                    zip(err["p99"], auto["estimate"]["per_band"]))),
+               "settings": auto["settings"], "point_samples": ps, "oracle": oracle,
+               "ratio_point_samples": ps / (oracle["samples"] * npx) if oracle else None}
+        rows.append(row)
+        log(f"    pilot {name} {b:g}: measured p99 {max(err['p99']):.3g} (est {max(row['estimate_p99']):.3g}), "
+            f"{'ended by the pilot' if row['ended_by_pilot'] else 'refined'}; point samples "
+            + (f"{row['ratio_point_samples']:.2f}x the oracle's ({oracle['mesh']}, {oracle['samples']} spp)"
+               if oracle else "- (no swept setting meets it)"))
+    return {"scene": name, "px": PILOT_PX, "interior_pixels": int(interior.sum()), "fixed": fixed, "adaptive": rows}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="48 x 48 px scenes (the default is 64 x 64)")
+    ap.add_argument("--pilot", action="store_true",
+                    help=f"instead: the 1-sample pilot on the five scenes at {PILOT_PX} x {PILOT_PX} px, budgets "
+                         f"{', '.join(f'{b:g}' for b in PILOT_BUDGETS)} (bench_accuracy_pilot.json)")
     ap.add_argument("--out", default=str(RESULTS))
     a = ap.parse_args(argv)
     import bpy  # noqa: F401
+    if a.pilot:
+        return main_pilot(a)
 
     from make_heldout_scene import make_scene
     from ssmc_addon.core.files.atomic import private_tempdir
@@ -411,6 +488,23 @@ def main(argv=None):
         log(f"bench accuracy: point samples / oracle's {min(pr):.2f}-{max(pr):.2f}x, median {float(np.median(pr)):.2f}x, "
             f"<= 2x in {sum(r <= 2.0 for r in pr)} of {len(pr)}")
     log(f"bench accuracy: {time.perf_counter() - t0:.0f} s; wrote {out / 'bench_accuracy.json'} and .png")
+    return 0
+
+
+def main_pilot(a):
+    from make_heldout_scene import make_scene
+    from ssmc_addon.core.files.atomic import private_tempdir
+    t0 = time.perf_counter()
+    scenes = []
+    with private_tempdir(prefix="ssmc_bench_accuracy_pilot_") as tmp:
+        for k, (name, spec) in enumerate(scene_specs()):
+            log(f"bench accuracy --pilot: scene {k + 1}/5 {name} ({PILOT_PX} x {PILOT_PX} px, seed {spec['seed']})")
+            p = make_scene(Path(tmp) / name, px=PILOT_PX, name=name, **spec)
+            scenes.append({**bench_pilot(name, p), "spec": spec})
+    doc = {"command": "python benchmarks/bench_accuracy.py --pilot", "budgets": list(PILOT_BUDGETS), "px": PILOT_PX,
+           "fixed_swept": [list(f) for f in PILOT_FIXED], "scenes": scenes, "seconds": time.perf_counter() - t0}
+    write_results(Path(a.out) / "bench_accuracy_pilot.json", doc)
+    log(f"bench accuracy --pilot: {time.perf_counter() - t0:.0f} s; wrote {Path(a.out) / 'bench_accuracy_pilot.json'}")
     return 0
 
 
