@@ -12,7 +12,12 @@ full, camera GSD 1 m on 0.5 m DEM posts, Voronoi class maps: mixed material edge
 Budgets 0.2, 0.05, 0.01, 0.002 (p99 relative error per band over the reference's interior pixels,
 core.render.pareto). Per scene:
 - the reference: the deferred method, exact H, the DEM's own mesh, 64 point samples per pixel,
-  float64 (and one at 256 samples, to show the 64-sample reference's own sampling error);
+  float64 (and one at 256 samples, to show the 64-sample reference's own sampling error); round 3:
+  its own error per pixel (the paired-strata standard error, core.render.accuracy.paired_strata_sem)
+  and the refined reference -- the 64-sample one with 1024-sample (32 x 32: a grid no render level
+  shares) means at the pixels whose own error may exceed a quarter of the budget, over the pixels
+  interior by both references' classes -- beside the measured p99, with that reference's own
+  estimated p99 (so measured + own bounds the error against the true pixel means);
 - the fixed settings (oracle sweep): the deferred method with exact H on the DEM's mesh and 1x /
   2x the camera's GSD, 1 / 4 / 16 / 64 / 256 samples: measured p99 and CPU time (mesh build +
   render); the oracle for a budget is the cheapest fixed setting whose measured p99 meets it;
@@ -30,6 +35,10 @@ includes them.
 
 Usage: ./ssmc bench accuracy [--quick]   (or .venv/bin/python benchmarks/bench_accuracy.py [--quick])
 Writes benchmarks/results/bench_accuracy.json (benchlib.write_results) and bench_accuracy.png.
+--pilot (round 3): instead the 1-sample pilot (docs/render.md "[render] accuracy" step 3) on the
+same five scenes at 128 x 128 px, where it runs, at budgets 0.2 and 0.05, against the 64-sample
+reference and the cheapest of four fixed settings (full / 1x-GSD mesh, 1 / 4 samples):
+bench_accuracy_pilot.json.
 """
 from __future__ import annotations
 
@@ -68,15 +77,16 @@ def scene_specs():
 
 def _point_samples(steps, shape) -> int:
     """Point samples an adaptive render took, from render.auto.steps: the mesh check's 1 per pixel
-    for each of the two meshes, the main render's, each refinement box's area x its samples."""
+    for each of the two meshes, the main render's, the pilot's 1-sample image and its strips, each
+    refinement box's area x its samples."""
     ny, nx = shape
     n = 0
     for st in steps:
         if st["step"] == "mesh check":
             n += 2 * ny * nx
-        elif st["step"] == "main":
+        elif st["step"] in ("main", "pilot"):
             n += st["samples_per_pixel"] * st["pixels"]
-        elif st["step"] == "refine":
+        elif st["step"] in ("refine", "pilot strip"):
             x0, x1, y0, y1 = st["box_px"]
             n += (x1 - x0) * (y1 - y0) * st["samples_per_pixel"]
     return int(n)
@@ -129,6 +139,12 @@ def bench_scene(name, scene_path, chart_scene: bool):
     ref256 = bd.render_deferred(bs, job, samples=256, h_function="exact", to_view=prep.to_view, sky_view=sv,
                                 precision="float64", stream=q)
     ref_own = error_stats(ref.radiance, ref256.radiance, job.direct, interior)
+    rsem64, ref1024, rsem1024, own64, own1024, inter32 = _reference_sem(prep, bs, info, job, sv, interior)
+    interior_r = interior & inter32          # the refined reference's interior: both references' classes
+    ref_1024 = error_stats(ref.radiance, ref1024, job.direct, interior_r)
+    log(f"  {name}: the references' own estimated p99 (paired-strata standard errors, 99th percentile of the "
+        f"normal mixture): 64 samples {own64.max():.3g}, 1024 samples {own1024.max():.3g}; the 64-sample "
+        f"reference against the 1024-sample one: p99 {max(ref_1024['p99']):.3g}")
     log(f"  {name}: reference {t_ref:.2f} CPU-s, {int(interior.sum())} interior px; the 64-sample reference "
         f"against a 256-sample one: p99 {max(ref_own['p99']):.3g}")
     fixed = []
@@ -169,12 +185,25 @@ def bench_scene(name, scene_path, chart_scene: bool):
         auto = rr.method["auto"]
         err = error_stats(rr.radiance, ref.radiance, job.direct, interior)
         err256 = error_stats(rr.radiance, ref256.radiance, job.direct, interior)
+        # the refined reference: the 64-sample one, with the 1024-sample (32 x 32: a grid no render
+        # level shares) values at the pixels whose own error may exceed a quarter of the budget
+        # (2.807 x its relative paired-strata standard error, any band)
+        need = np.any(Z995 * rsem64 > b / 4.0, axis=-1)
+        ref_r = np.where(need[..., None], ref1024, ref.radiance)
+        err_r = error_stats(rr.radiance, ref_r.astype(np.float64), job.direct, interior_r)
+        rsem_r = np.where(need[..., None], rsem1024, rsem64)
+        own_r = A.sampling_quantile(rsem_r[interior_r], np.full(int(interior_r.sum()), 64), percentile=99.0)
         ok = [f for f in fixed if f["measured_p99_worst"] <= b]
         oracle = min(ok, key=lambda f: f["cpu_s"]) if ok else None
         row = {"budget": b, "refused": False, "cpu_s": tt, "wall_s": wall,
                "estimate_p99": [e["estimate_p99"] for e in auto["estimate"]["per_band"]],
                "measured_p99": err["p99"], "measured_p99_vs_256": err256["p99"],
                "within_budget_every_band": bool(max(err["p99"]) <= b),
+               "measured_p99_vs_refined_reference": err_r["p99"], "refined_reference_pixels": int(need.sum()),
+               "refined_reference_own_p99": own_r.tolist(),
+               # trustworthy: the error against the refined reference plus that reference's own
+               # estimated p99 within the budget in every band (|L - mu| <= |L - R| + |R - mu|)
+               "within_budget_with_reference_error": bool(np.all(np.asarray(err_r["p99"]) + own_r <= b)),
                "estimate_bounds_measured": bool(all(m <= e["estimate_p99"] for m, e in
                                                     zip(err["p99"], auto["estimate"]["per_band"]))),
                "settings": auto["settings"], "start": auto["start"], "steps": auto["steps"],
@@ -196,8 +225,47 @@ def bench_scene(name, scene_path, chart_scene: bool):
             + (f"mesh {oracle['mesh']} {oracle['samples']} spp {oracle['cpu_s']:.2f} CPU-s -> {row['ratio_to_oracle']:.2f}x"
                if oracle else "none meets it") + f"; {row['ratio_to_reference']:.2f}x the reference")
     return {"scene": name, "interior_pixels": int(interior.sum()), "reference_cpu_s": t_ref,
-            "reference64_vs_256_p99": ref_own["p99"], "fixed": fixed, "adaptive": adaptive,
+            "reference64_vs_256_p99": ref_own["p99"], "reference64_vs_1024_p99": ref_1024["p99"],
+            "refined_reference_interior_pixels": int(interior_r.sum()),
+            "reference64_own_estimate_p99": own64.tolist(), "reference1024_own_estimate_p99": own1024.tolist(), "fixed": fixed, "adaptive": adaptive,
             "chart": chart_rows}
+
+
+#: the normal's two-sided 99.5 % point (a pixel's error within Z995 standard errors)
+Z995 = 2.8070337683438042
+
+
+#: the refined reference's point samples per pixel side (1024 samples: a grid no level of
+#: core.render.accuracy.K_LEVELS shares, so a render's pixel is never compared with its own samples)
+REFINED_REFERENCE_K = 32
+
+
+def _reference_sem(prep, bs, info, job, sv, interior):
+    """The reference's own sampling error and the refined reference (untimed): per pixel the
+    paired-strata standard error of the 64-sample (8 x 8) grid mean over the pixel's radiance
+    (core.render.accuracy.paired_strata_sem; the same buffers and shading as the reference), the
+    1024-sample (REFINED_REFERENCE_K) means and their standard errors, and the 99th percentile of
+    the normal mixture each level's standard errors imply over the interior pixels, per band.
+    Returns (rsem64, mean1024, rsem1024, own64, own1024, the interior pixels by the 1024 samples'
+    classes: a pixel whose 32 x 32 samples show an edge or a shadow boundary is antialiasing, as
+    core.render.pareto classes the reference's pixels)."""
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.adaptive import _Ctx
+    from ssmc_addon.core.render import accuracy as A
+    ctx = _Ctx(prep, bs, job, info, 1, "float64", None, render.adaptive_tools())
+    from ssmc_addon.core.render.pareto import pixel_classes
+    out, means = [], []
+    for k in (8, REFINED_REFERENCE_K):
+        b = ctx.buffers(k)
+        ps, _ = ctx.shade_samples(b, sv, precision="float64")
+        mean, sem = A.pixel_mean_sem(ps, k, stratified=True)
+        del ps
+        out.append(sem / A.relative_scale(mean, job.direct))
+        means.append(mean)
+    inter32 = pixel_classes(b)["interior"]
+    n = int(interior.sum())
+    own = [A.sampling_quantile(r[interior], np.full(n, 64), percentile=99.0) for r in out]
+    return out[0], means[1], out[1], own[0], own[1], inter32
 
 
 def _estimates_per_fixed(scene_path, prep, bs, info, job, mesh, px, fixed):
@@ -232,13 +300,13 @@ def _estimates_per_fixed(scene_path, prep, bs, info, job, mesh, px, fixed):
     else:
         diff = None
     out = []
-    for n in SAMPLES:
+    for n in sorted({r["samples"] for r in fixed if r["mesh"] == mesh}):
         if n < 4:
             continue                  # one sample: no standard error
         k = int(round(n ** 0.5))
         buf = ctx.buffers(k)
         ps, _ = ctx.shade_samples(buf, sv)
-        mean, sem = A.pixel_mean_sem(ps, k)
+        mean, sem = A.pixel_mean_sem(ps, k, stratified=True)
         interior = pixel_classes(buf)["interior"]
         rs = sem / A.relative_scale(mean, job.direct)
         samp = A.sampling_quantile(rs[interior], np.full(int(interior.sum()), n))
@@ -300,12 +368,85 @@ def chart(doc, path):
     fig.savefig(path, dpi=120)
 
 
+#: the pilot check (--pilot): image size (px per side), budgets, the fixed settings swept for its
+#: oracle (mesh, samples) -- at these budgets nothing above 4 samples can be the cheapest
+PILOT_PX = 128
+PILOT_BUDGETS = (0.2, 0.05)
+PILOT_FIXED = (("full", 1), ("full", 4), (1, 1), (1, 4))
+
+
+def bench_pilot(name, scene_path):
+    """The 1-sample pilot on a held-out scene at PILOT_PX px (where it runs): per budget the adaptive
+    render's measured p99 against the 64-sample reference, its estimate, whether the pilot ended the
+    render, its point samples against the cheapest of PILOT_FIXED that meets the budget."""
+    from ssmc_addon.blender import deferred as bd
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.adaptive import render_accuracy
+    from ssmc_addon.core.render import renderplan as renderplan_mod
+    from ssmc_addon.core.render.pareto import error_stats, pixel_classes
+    from ssmc_addon.core.render.scene import load_scene
+    from ssmc_addon.errors import SSMCInputError
+    q = io.StringIO()
+    prep0 = renderplan_mod.prepare(load_scene(scene_path))
+    px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
+    gsd = float(prep0.gsd_m)
+    prep, bs, info, job, _tb = _build(scene_path, px)
+    sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+    ref = bd.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view, sky_view=sv,
+                             precision="float64", stream=q)
+    interior = pixel_classes(bd.render_buffers(bs, 8, sun_name=job.sun_name))["interior"]
+    fixed = []
+    for mesh, n in PILOT_FIXED:
+        prep, bs, info, job, _tb = _build(scene_path, px if mesh == "full" else mesh * gsd)
+        svm = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+        r = bd.render_deferred(bs, job, samples=n, h_function="exact", to_view=prep.to_view, sky_view=svm, stream=q)
+        fixed.append({"mesh": mesh, "samples": n,
+                      "measured_p99_worst": max(error_stats(r.radiance, ref.radiance, job.direct, interior)["p99"])})
+    rows = []
+    npx = PILOT_PX * PILOT_PX
+    for b in PILOT_BUDGETS:
+        import bpy
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        p = renderplan_mod.prepare(load_scene(scene_path, overrides={"render": {"accuracy": b}}))
+        t = time.process_time()
+        try:
+            rr, _ci = render_accuracy(p, bpy.context.scene, b, render.adaptive_tools(), stream=q)
+        except SSMCInputError as exc:
+            rows.append({"budget": b, "refused": True, "reason": exc.message, "cpu_s": time.process_time() - t})
+            log(f"    pilot {name} {b:g}: refused")
+            continue
+        auto = rr.method["auto"]
+        err = error_stats(rr.radiance, ref.radiance, job.direct, interior)
+        ok = [f for f in fixed if f["measured_p99_worst"] <= b]
+        oracle = min(ok, key=lambda f: f["samples"]) if ok else None
+        ps = _point_samples(auto["steps"], rr.radiance.shape[:2])
+        row = {"budget": b, "refused": False, "cpu_s": time.process_time() - t,
+               "ended_by_pilot": "pilot" in auto["estimate"]["how"]["sampling"],
+               "estimate_p99": [e["estimate_p99"] for e in auto["estimate"]["per_band"]],
+               "measured_p99": err["p99"], "within_budget_every_band": bool(max(err["p99"]) <= b),
+               "estimate_bounds_measured": bool(all(m <= e["estimate_p99"] for m, e in
+                                                    zip(err["p99"], auto["estimate"]["per_band"]))),
+               "settings": auto["settings"], "point_samples": ps, "oracle": oracle,
+               "ratio_point_samples": ps / (oracle["samples"] * npx) if oracle else None}
+        rows.append(row)
+        log(f"    pilot {name} {b:g}: measured p99 {max(err['p99']):.3g} (est {max(row['estimate_p99']):.3g}), "
+            f"{'ended by the pilot' if row['ended_by_pilot'] else 'refined'}; point samples "
+            + (f"{row['ratio_point_samples']:.2f}x the oracle's ({oracle['mesh']}, {oracle['samples']} spp)"
+               if oracle else "- (no swept setting meets it)"))
+    return {"scene": name, "px": PILOT_PX, "interior_pixels": int(interior.sum()), "fixed": fixed, "adaptive": rows}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="48 x 48 px scenes (the default is 64 x 64)")
+    ap.add_argument("--pilot", action="store_true",
+                    help=f"instead: the 1-sample pilot on the five scenes at {PILOT_PX} x {PILOT_PX} px, budgets "
+                         f"{', '.join(f'{b:g}' for b in PILOT_BUDGETS)} (bench_accuracy_pilot.json)")
     ap.add_argument("--out", default=str(RESULTS))
     a = ap.parse_args(argv)
     import bpy  # noqa: F401
+    if a.pilot:
+        return main_pilot(a)
 
     from make_heldout_scene import make_scene
     from ssmc_addon.core.files.atomic import private_tempdir
@@ -323,16 +464,21 @@ def main(argv=None):
     out = Path(a.out)
     write_results(out / "bench_accuracy.json", doc)
     chart(doc, out / "bench_accuracy.png")
-    log("bench accuracy: scene       budget  result      measured p99  estimate  x oracle  x reference")
+    log("bench accuracy: scene       budget  result      measured p99  estimate  x oracle  x reference  "
+        "point samples x oracle  vs refined ref + its own p99")
     for s in scenes:
         for r in s["adaptive"]:
             if r["refused"]:
                 log(f"  {s['scene']:12s} {r['budget']:6g}  refused")
             else:
                 ro = f"{r['ratio_to_oracle']:.2f}" if r["ratio_to_oracle"] is not None else "-"
+                rp = f"{r['ratio_point_samples']:.2f}" if r["ratio_point_samples"] is not None else "-"
+                tr = max(np.asarray(r["measured_p99_vs_refined_reference"]) + np.asarray(r["refined_reference_own_p99"]))
                 log(f"  {s['scene']:12s} {r['budget']:6g}  {'within' if r['within_budget_every_band'] else 'OVER':6s}"
                     f"      {max(r['measured_p99']):.3g}       {max(r['estimate_p99']):.3g}     {ro:>6s}    "
-                    f"{r['ratio_to_reference']:.2f}")
+                    f"{r['ratio_to_reference']:.2f}  {rp:>6s}  {tr:.3g} "
+                    f"({'within' if r['within_budget_with_reference_error'] else 'reference-limited'}, "
+                    f"{r['refined_reference_pixels']} px at 1024)")
     ratios = [r["ratio_to_oracle"] for s in scenes for r in s["adaptive"] if not r["refused"] and r["ratio_to_oracle"]]
     if ratios:
         log(f"bench accuracy: time / oracle's {min(ratios):.2f}-{max(ratios):.2f}x, median {float(np.median(ratios)):.2f}x, "
@@ -342,6 +488,23 @@ def main(argv=None):
         log(f"bench accuracy: point samples / oracle's {min(pr):.2f}-{max(pr):.2f}x, median {float(np.median(pr)):.2f}x, "
             f"<= 2x in {sum(r <= 2.0 for r in pr)} of {len(pr)}")
     log(f"bench accuracy: {time.perf_counter() - t0:.0f} s; wrote {out / 'bench_accuracy.json'} and .png")
+    return 0
+
+
+def main_pilot(a):
+    from make_heldout_scene import make_scene
+    from ssmc_addon.core.files.atomic import private_tempdir
+    t0 = time.perf_counter()
+    scenes = []
+    with private_tempdir(prefix="ssmc_bench_accuracy_pilot_") as tmp:
+        for k, (name, spec) in enumerate(scene_specs()):
+            log(f"bench accuracy --pilot: scene {k + 1}/5 {name} ({PILOT_PX} x {PILOT_PX} px, seed {spec['seed']})")
+            p = make_scene(Path(tmp) / name, px=PILOT_PX, name=name, **spec)
+            scenes.append({**bench_pilot(name, p), "spec": spec})
+    doc = {"command": "python benchmarks/bench_accuracy.py --pilot", "budgets": list(PILOT_BUDGETS), "px": PILOT_PX,
+           "fixed_swept": [list(f) for f in PILOT_FIXED], "scenes": scenes, "seconds": time.perf_counter() - t0}
+    write_results(Path(a.out) / "bench_accuracy_pilot.json", doc)
+    log(f"bench accuracy --pilot: {time.perf_counter() - t0:.0f} s; wrote {Path(a.out) / 'bench_accuracy_pilot.json'}")
     return 0
 
 

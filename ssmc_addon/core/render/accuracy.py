@@ -11,7 +11,10 @@ bound (P(a + b > q_a + q_b) <= P(a > q_a) + P(b > q_b) = 0.005 + 0.005) -- or th
 alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
 
 - sampling (`sampling_quantile`): a pixel's radiance is the mean of its n = k x k point samples;
-  its standard error is s / sqrt(n) (s: the samples' standard deviation, ddof 1). The error of the
+  its standard error is s / sqrt(n) (s: the samples' standard deviation, ddof 1) at k = 2, and from
+  k = STRATIFIED_MIN_K the paired-strata one (`paired_strata_sem`: the grid as a stratified sample,
+  adjacent cells collapsed in pairs; the iid formula counts the spread between the cells' means,
+  which a stratified sample does not have: 2x / 3.4x too high at 16 / 64 samples). The error of the
   mean is modelled per pixel as s/sqrt(n) times a standard normal (the mean's distribution), and
   the estimate is the 99.5th percentile of the mixture over the interior pixels, per band (solved
   by Brent's method, then stepped up until it is not under-stated).
@@ -36,6 +39,12 @@ alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
 - arithmetic: band_precision "float32" rounds by at most core.render.bandkernel.PRECISION_FLOAT32_RTOL
   (2e-6, relative, every pixel: an analytic bound added as is); float64 is used where the budget is
   below FLOAT64_BELOW.
+
+The 1-sample pilot (`pilot_rows`, `pilot_bounds`, `order_statistic_rank`, `quantile_upper_bound`):
+where its strips cost at most a 1-sample image, the image at 1 point sample per pixel and
+PILOT_STRIPS strips of rows at PILOT_K^2 samples; the p99 of the 1-sample error over the interior is
+bounded by an order statistic of the strips' per-pixel bounds, distribution-free, at
+PILOT_CONFIDENCE (blender.adaptive; docs/render.md "[render] accuracy" step 3).
 
 `Estimate` collects the parts per band, their sum, the budget and how each part was made, and is
 what render.json records in `render.auto.estimate`.
@@ -65,17 +74,55 @@ def relative_scale(mean, direct):
     return np.maximum(np.abs(np.asarray(mean, float)), np.maximum(floor, 1e-300))
 
 
-def pixel_mean_sem(per_sample, k: int):
+#: the smallest k (point samples per pixel side) whose standard error is the stratified one
+#: (`paired_strata_sem`); at k = 2 the iid formula (module doc)
+STRATIFIED_MIN_K = 4
+
+
+def pixel_mean_sem(per_sample, k: int, *, stratified: bool = False):
     """(mean, sem) per pixel and band from per-sample radiance (K ny, K nx, nb) with k x k samples
     per pixel (off-terrain samples 0, as core.render.deferred.shade averages them): the pixel mean and the
-    standard error of the mean s / sqrt(k^2) (s with ddof 1; 0 for k = 1)."""
+    standard error of the mean s / sqrt(k^2) (s with ddof 1; 0 for k = 1) -- with `stratified` and
+    an even k >= STRATIFIED_MIN_K instead the paired-strata standard error (`paired_strata_sem`)."""
     a = np.asarray(per_sample, float)
     ny, nx = a.shape[0] // k, a.shape[1] // k
-    b = a.reshape((ny, k, nx, k) + a.shape[2:]).swapaxes(1, 2).reshape((ny, nx, k * k) + a.shape[2:])
+    g = a.reshape((ny, k, nx, k) + a.shape[2:]).swapaxes(1, 2)          # (ny, nx, k rows, k cols, ...)
+    b = g.reshape((ny, nx, k * k) + a.shape[2:])
     mean = b.mean(axis=2)
     if k == 1:
         return mean, np.zeros_like(mean)
+    if stratified and k >= STRATIFIED_MIN_K and k % 2 == 0:
+        return mean, _paired_strata_sem(g, k)
     return mean, b.std(axis=2, ddof=1) / k
+
+
+def _paired_strata_sem(g, k):
+    n2 = float(k * k) ** 2
+    vh = np.square(g[:, :, :, 0::2] - g[:, :, :, 1::2]).sum(axis=(2, 3)) / n2
+    vv = np.square(g[:, :, 0::2, :] - g[:, :, 1::2, :]).sum(axis=(2, 3)) / n2
+    return np.sqrt(np.maximum(vh, vv))
+
+
+def paired_strata_sem(per_sample, k: int):
+    """The standard error of each pixel's k x k grid mean as a stratified sample (one point per
+    cell of side 1/k; k even), by collapsing adjacent strata in pairs: v = (1/n^2) sum over the
+    n/2 pairs of (y_a - y_b)^2, n = k^2 -- the collapsed-strata estimator, whose expectation for
+    points anywhere in their cells is sum_h sigma_h^2 / n^2 (the stratified mean's variance) plus
+    (1/n^2) sum (mu_a - mu_b)^2 >= 0: an upper estimate of the variance (the method of collapsed
+    strata, Cochran, Sampling Techniques). Pairs side by side along a row and pairs one above the
+    other give two such estimates; the larger is taken (an edge along the rows is invisible to
+    the first). The iid formula s^2 / n instead counts the spread between the cells' means, which
+    a stratified sample does not have: on a pixel where the radiance is linear its variance is
+    about n/6 times the paired one (standard errors sqrt(n/6): 0.8x, 1.6x, 3.3x at 4, 16, 64
+    samples; on the held-out scenes' interior pixels 0.9x, 1.9x, 3.4x: docs/render.md). Like
+    every sampling estimate it cannot see what falls between the points (a feature smaller than
+    a cell)."""
+    a = np.asarray(per_sample, float)
+    k = int(k)
+    if k < 2 or k % 2:
+        raise ValueError(f"paired strata need an even number of point samples per pixel side, not {k}")
+    ny, nx = a.shape[0] // k, a.shape[1] // k
+    return _paired_strata_sem(a.reshape((ny, k, nx, k) + a.shape[2:]).swapaxes(1, 2), k)
 
 
 def _t_sf2(x, dof):
@@ -296,6 +343,79 @@ def relative_difference(a, b, direct):
     b = np.asarray(b, float)
     nan = np.isnan(a) | np.isnan(b)
     return np.where(nan, 1.0, relative_error(np.nan_to_num(a), np.nan_to_num(b), direct))
+
+
+#: the 1-sample pilot (`pilot_rows`, `quantile_upper_bound`; blender.adaptive): its confidence, the
+#: point samples per pixel side of its strips, how many strips, their seed
+PILOT_CONFIDENCE = 0.95
+PILOT_K = 4
+PILOT_STRIPS = 4
+PILOT_SEED = 2770
+
+
+def order_statistic_rank(n: int, percentile: float = PERCENTILE, confidence: float = PILOT_CONFIDENCE):
+    """The smallest rank j (1-based, ascending) such that the j-th smallest of n values drawn at
+    random from a population is at least the population's `percentile` with probability >=
+    `confidence`: P(X_(j) < q_p) = P(Binomial(n, p) >= j) <= 1 - confidence (distribution-free).
+    None where even the largest is not enough (n < log(1 - confidence) / log(p): 299 for the 99th
+    percentile at 95 %)."""
+    from scipy.stats import binom
+    p = percentile / 100.0
+    if n <= 0:
+        return None
+    j = np.arange(1, n + 1)
+    ok = binom.sf(j - 1, n, p) <= 1.0 - confidence
+    return int(j[np.argmax(ok)]) if ok.any() else None
+
+
+def quantile_upper_bound(values, percentile: float = PERCENTILE, confidence: float = PILOT_CONFIDENCE):
+    """Per band (values (n, nb)): the order statistic of `order_statistic_rank` -- an upper
+    confidence bound at `confidence` on the `percentile` of the population the n rows are a random
+    sample of; inf where n is too small for one."""
+    v = np.asarray(values, float)
+    if v.ndim == 1:
+        v = v[:, None]
+    j = order_statistic_rank(v.shape[0], percentile, confidence)
+    if j is None:
+        return np.full(v.shape[1], np.inf)
+    return np.sort(v, axis=0)[j - 1]
+
+
+def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, strips: int = PILOT_STRIPS,
+               seed: int = PILOT_SEED, k: int = PILOT_K):
+    """The image rows (sorted) of the pilot: `strips` strips of equal height, one at a seeded position
+    in each of `strips` equal bands of the image's rows, with enough rows that `covered` (the
+    fraction of pixels a 1-sample render found covered) of them is 1.25 x `need` pixels (default:
+    the smallest sample order_statistic_rank accepts). None where the strips' point samples
+    (rows x nx x k^2) would be more than a 1-sample render of the image (ny x nx): the pilot would
+    cost more than the render it tries to finish."""
+    if need is None:
+        need = next(n for n in range(1, 10 ** 6) if order_statistic_rank(n) is not None)
+    if covered <= 0 or nx <= 0:
+        return None
+    rows = int(math.ceil(1.25 * need / (nx * covered)))
+    h = int(math.ceil(rows / strips))
+    if strips * h * k * k > ny or strips * h > ny:
+        return None
+    rng = np.random.default_rng(seed)
+    band = ny / strips
+    out = []
+    for s in range(strips):
+        lo = int(math.floor(s * band))
+        hi = int(math.floor((s + 1) * band)) - h
+        r0 = lo + int(rng.integers(0, max(0, hi - lo) + 1))
+        out += list(range(r0, r0 + h))
+    return sorted(set(out))
+
+
+def pilot_bounds(m1, m_fine, sem_fine, direct):
+    """Per pilot pixel and band: |m_1 - m_f| / scale + z sem_f / scale (z = 2.807, the normal's two-
+    sided 99.5 %): an upper estimate of the 1-sample pixel's error |m_1 - mu| <= |m_1 - m_f| + |m_f -
+    mu|, the finer mean's error bounded by its standard error (paired strata) at 99.5 %."""
+    from scipy.special import ndtri
+    z = float(ndtri(1.0 - 0.005 / 2.0))
+    sc = relative_scale(m_fine, direct)
+    return np.abs(np.asarray(m1, float) - np.asarray(m_fine, float)) / sc + z * np.asarray(sem_fine, float) / sc
 
 
 def samples_to_meet(estimate: float, budget: float, samples: int) -> int:
