@@ -27,6 +27,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -399,10 +400,11 @@ def build_terrain(dem: DEM, classmap=None, name: str = "SSMC Terrain", target_gs
     import bpy
     t_start = time.perf_counter()
     times = {}
-    src = dem.source
 
     # ---- validate everything before any datablock is made ---------------------------------
     classmap, lib = _checked_inputs(dem, classmap, name, method, known_codes)
+    src = dem.source
+    _check_call_args(progress, collection, stats, src)
     if collection is None:
         collection = bpy.context.collection or bpy.context.scene.collection
 
@@ -487,24 +489,22 @@ def _checked_inputs(dem, classmap, name, method, known_codes):
     """Every input of build_terrain checked before any datablock is made (SSMCInputError naming
     the field). -> (the class map as a ClassMap or None, the library if it was loaded for the
     code check, else None)."""
-    src = dem.source
     lib = None
-    if not isinstance(dem, DEM):
-        raise SSMCInputError(f"expected a core.terrain.dem.DEM, got {type(dem).__name__}", field="dem")
+    _check_dem(dem)
+    src = dem.source
     if not isinstance(name, str) or not name.strip():
         raise SSMCInputError("object name must be a non-empty string", field="name")
     if method not in METHODS:
         raise SSMCInputError(f"unknown method {method!r} (expected one of {METHODS})",
                              field="method")
     z = dem.elevation_m
-    if z.ndim != 2 or z.shape[0] < 2 or z.shape[1] < 2:
-        raise SSMCInputError(f"DEM grid of shape {z.shape} is too small", file=src,
-                             field="elevation")
     valid0 = np.isfinite(z)
     if not valid0.any():
         raise SSMCInputError("every sample is nodata: nothing to build", file=src,
                              field="elevation")
-    if classmap is not None and not isinstance(classmap, ClassMap):
+    if isinstance(classmap, ClassMap):
+        _check_classmap_arrays(classmap)
+    elif classmap is not None:
         arr = np.asarray(classmap)
         if arr.dtype.kind not in "iu":
             raise SSMCInputError(f"class map must hold integer codes, got {arr.dtype}",
@@ -530,6 +530,91 @@ def _checked_inputs(dem, classmap, name, method, known_codes):
             check_codes(classmap.codes, valid0, set(int(c) for c in known_codes),
                         file=classmap.source)
     return classmap, lib
+
+
+def _check_dem(dem):
+    """`dem` is a core.terrain.dem.DEM whose every field build_terrain reads is what the reader
+    makes (SSMCInputError naming the file and field otherwise: a path, an array, a DEM put together
+    by hand with a 1 x N grid, text samples, a missing pixel size, ... are refused here, before
+    any datablock exists)."""
+    if not isinstance(dem, DEM):
+        hint = ""
+        f = None
+        if isinstance(dem, (str, os.PathLike)):
+            f = dem
+            hint = " (a file name: read it with core.terrain.dem.read_dem first)"
+        raise SSMCInputError(f"expected a core.terrain.dem.DEM, got {type(dem).__name__}{hint}",
+                             file=f, field="dem")
+    src = dem.source
+    if src is not None and not isinstance(src, (str, os.PathLike)):
+        raise SSMCInputError(f"must be a file name or None, got {type(src).__name__}",
+                             field="source")
+    z = dem.elevation_m
+    if not isinstance(z, np.ndarray):
+        raise SSMCInputError(f"must be a numpy array of elevations in metres, got "
+                             f"{type(z).__name__}", file=src, field="elevation")
+    if z.dtype.kind not in "iuf":
+        raise SSMCInputError(f"must hold real numbers (metres), got {z.dtype}", file=src,
+                             field="elevation")
+    if z.ndim != 2 or z.shape[0] < 2 or z.shape[1] < 2:
+        raise SSMCInputError(f"DEM grid of shape {z.shape} is too small (need at least 2 x 2 "
+                             "samples)", file=src, field="elevation")
+    if np.isinf(z).any():
+        raise SSMCInputError(f"{int(np.isinf(z).sum())} samples are +-Inf (not a valid elevation "
+                             "or nodata marker; nodata is NaN)", file=src, field="elevation")
+    ny, nx = z.shape
+    for fld, a, ok in (("x_m", dem.x_m, ((1, nx), (ny, nx))), ("y_m", dem.y_m, ((ny, 1), (ny, nx)))):
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in "iuf" or a.shape not in ok:
+            what = (f"shape {a.shape}, {a.dtype}" if isinstance(a, np.ndarray)
+                    else type(a).__name__)
+            raise SSMCInputError(f"must be a numeric array of shape {ok[0]} or {ok[1]} (local "
+                                 f"metres of the cell centres), got {what}", file=src, field=fld)
+        if not np.isfinite(a).all():
+            raise SSMCInputError("holds a non-finite coordinate", file=src, field=fld)
+    for fld, v, positive in (("pixel_size_m", dem.pixel_size_m, True), ("origin", dem.origin, False)):
+        try:
+            pair = [float(t) for t in v]
+        except (TypeError, ValueError):
+            pair = None
+        if pair is None or len(pair) != 2 or not all(np.isfinite(pair)) or \
+                (positive and not all(t > 0 for t in pair)):
+            raise SSMCInputError(f"must be two finite{' positive' if positive else ''} numbers "
+                                 f"({'dx, dy in metres' if positive else 'source-CRS x, y'}), got "
+                                 f"{v!r}", file=src, field=fld)
+    if not isinstance(dem.crs, str) or not dem.crs.strip():
+        raise SSMCInputError(f"must be a CRS name such as 'EPSG:32616' or 'LOCAL', got "
+                             f"{dem.crs!r}", file=src, field="crs")
+    if not isinstance(dem.georef, dict):
+        raise SSMCInputError(f"must be a dict, got {type(dem.georef).__name__}", file=src,
+                             field="georef")
+
+
+def _check_classmap_arrays(cm):
+    """A ClassMap's codes and valid mask are integer / bool arrays of one shape."""
+    codes, valid = cm.codes, cm.valid
+    if not isinstance(codes, np.ndarray) or codes.dtype.kind not in "iu":
+        raise SSMCInputError("class map codes must be an integer array, got "
+                             f"{getattr(codes, 'dtype', type(codes).__name__)}", file=cm.source,
+                             field="codes")
+    if not isinstance(valid, np.ndarray) or valid.dtype != bool or valid.shape != codes.shape:
+        raise SSMCInputError(f"class map valid mask must be a bool array of the codes' shape "
+                             f"{codes.shape}, got {getattr(valid, 'shape', type(valid).__name__)}",
+                             file=cm.source, field="valid")
+
+
+def _check_call_args(progress, collection, stats, src):
+    """build_terrain's other arguments (before any datablock: `stats` is filled after the build,
+    so a wrong type there would leave the object behind)."""
+    import bpy
+    if progress is not None and not callable(progress):
+        raise SSMCInputError(f"must be callable(fraction, message) or None, got "
+                             f"{type(progress).__name__}", file=src, field="progress")
+    if collection is not None and not isinstance(collection, bpy.types.Collection):
+        raise SSMCInputError(f"must be a bpy Collection or None, got {type(collection).__name__}",
+                             file=src, field="collection")
+    if stats is not None and not isinstance(stats, dict):
+        raise SSMCInputError(f"must be a dict or None, got {type(stats).__name__}", file=src,
+                             field="stats")
 
 
 def _face_topology(z, src):
