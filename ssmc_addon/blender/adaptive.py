@@ -37,7 +37,6 @@ verification.
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 

@@ -61,7 +61,6 @@ def build_group(material, bake: shaderlut.LutBake, *, pack=True, ao_samples=16, 
         ("reff", "COLOR", None, "pi * BRDF (reflectance factor) of the direct-sun terms [1]"),
         ("emit", "COLOR", None, "thermal radiance [W m^-2 sr^-1 um^-1]")])
     nodebuild.clear_links(tree)
-    N = tree.nodes
     names = []
 
     def node(name, idname, x, y, **props):

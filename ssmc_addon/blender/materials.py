@@ -265,13 +265,11 @@ def _lut_bake(params, vals, flags, settings, to_view_world):
 
 def _wire_closures(tree, src, program, settings, keep):
     """Group/script -> Diffuse BSDF (colour = reff) + Emission (colour = emit, strength 1)."""
-    outs = {o.name: o for o in program.outputs}
     reff_out, emit_out = {"total": ("reff", "emit"), "diffuse": ("reff_diffuse", None),
                           "specular": ("reff_specular", None), "thermal": (None, "thermal"),
                           "sky": (None, "sky")}[settings.term]
     need_emit = emit_out is not None and (program.flags.get("THERMAL") or program.flags.get("SKY"))
     need_diff = reff_out is not None and getattr(program, "wire_reff", True)
-    target = "CYCLES"
     names = list(keep)
     for l in list(tree.links):
         tree.links.remove(l)

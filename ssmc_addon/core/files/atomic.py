@@ -267,7 +267,6 @@ def atomic_dir_publish(path) -> Iterator[Path]:
 
 # --- owners of temporary names --------------------------------------------------------------------
 
-_TAG_RE = re.compile(r"~(\d+)-([0-9a-f]{6})~")
 # The whole shape of a temporary name this program makes (mkstemp/mkdtemp add 8 random characters
 # from [a-z0-9_]; a tile attempt none): ``<prefix...>~<pid>-<host>~<random>.tmp[<suffix>]`` or
 # ``...~<random>.old``. Only such names are ever removed by `cleanup_stale_temps` (a user's

@@ -34,7 +34,6 @@ data ignore value, map info and the CRS's WKT as coordinate system string), for 
 """
 from __future__ import annotations
 
-import math
 import re
 import struct
 import zlib
@@ -386,7 +385,6 @@ def write_cog(path, planes, georef: Georef, *, bands: list, unit: str, nodata=No
         return sorted(e, key=lambda t: t[0])
 
     fmt = {3: "H", 4: "I", 12: "d", 16: "Q"}
-    size = {2: 1, 3: 2, 4: 4, 12: 8, 16: 8}
     entry_size, count_fmt, off_fmt, inline = (20, "Q", "Q", 8) if big else (12, "H", "I", 4)
 
     def ifd_bytes(i, start, offsets, counts, next_ifd):

@@ -30,8 +30,6 @@ from .rendermethods import DEFAULT_METHOD, DEFAULT_SKY_VIEW, SCENE_METHODS, SKY_
 
 SCHEMA_VERSION = 1
 
-_REQ = object()  # marker: no default, key required (when its section is used)
-
 
 @dataclass(frozen=True)
 class Key:

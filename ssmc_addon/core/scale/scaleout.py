@@ -666,7 +666,7 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
     tile's window; default core.terrain.rasters.MAX_SAMPLES). `runner`: the module each tile's subprocess
     runs (`python -m runner SPEC_JSON`; default core.render.rendermethods.TILE_RUNNER, the Blender layer's
     executor of one tile)."""
-    from ..files.atomic import atomic_write_json, output_run
+    from ..files.atomic import output_run
     from ..render.scene import load_scene
     stream = stream or sys.stderr
     require_distributed()
