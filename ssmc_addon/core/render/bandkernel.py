@@ -44,7 +44,7 @@ from ..physics.geometry import Geometry, _from_cos_and_vectors, geometry_from_ve
 from ..physics.params import HapkeParams
 
 __all__ = ["evaluate", "brdf_bands", "band_radiance", "Blocking", "sky_table", "SkyTable", "TERMS", "BLOCK_ELEMENTS",
-           "SKY_TABLE_NODES", "SKY_TABLE_MAX_ERROR"]
+           "SKY_TABLE_NODES", "SKY_TABLE_MAX_ERROR", "SKY_QUADRATURE_TOL", "SKY_QUADRATURE_MAX", "sky_factor"]
 
 #: Terms band_radiance can include.
 TERMS = ("diffuse", "specular", "thermal", "sky")
@@ -429,8 +429,19 @@ SKY_TABLE_NODES = 65
 #: Stated bound on |q_table - q_direct| / max(q) over mu in (0, 1] (tests/core/test_bandkernel.py;
 #: measured 4.4e-5 just above mu = 0, where r_hd has H's mu ln mu term, and 1-3e-5 elsewhere, the
 #: level of the 64 x 64 quadrature's own error near mu = 1 with an opposition peak; 129 nodes
-#: give 1.3e-5). The shader path's degree-6 polynomial is ~1e-4 absolute.
+#: give 1.3e-5). The shader path's degree-6 polynomial is ~1e-4 absolute. This is the
+#: interpolation's share; the quadrature's own share is SKY_QUADRATURE_TOL (below).
 SKY_TABLE_MAX_ERROR = 5e-5
+#: Stated tolerance of the quadrature behind the sky table (`sky_factor`), relative to max q of the
+#: band: at every node the n x n rule is doubled until it and the rule of half its size agree to
+#: SKY_QUADRATURE_TOL x max q (the difference, an upper estimate of the finer rule's error where
+#: the rule converges faster than linearly, is kept as `SkyTable.quadrature["error_estimate"]`).
+#: A fixed rule was 23 % off for the glint entry 903 at 32 x 32 (2.6 % at 64 x 64; the grazing
+#: view, where its specular lobe sits on the horizon), <= 1e-4 for smooth entries.
+SKY_QUADRATURE_TOL = 1e-3
+#: Bounded cost: the largest rule (n x n directions) a node is refined to. A node that has not
+#: converged there keeps the finest estimate and the table says so (`quadrature["converged"]`).
+SKY_QUADRATURE_MAX = 512
 
 _SKY_FINE = 1025
 
@@ -443,6 +454,9 @@ class SkyTable:
     fine: np.ndarray
     h_function: str
     slope: np.ndarray | None = None      # fine[k + 1] - fine[k] (one gather fewer per lookup)
+    #: how the node values were integrated (`sky_factor`): tol, the largest rule used, the error
+    #: estimate per band (absolute, q units: max over the nodes), converged (every node within tol)
+    quadrature: dict | None = dataclasses.field(default=None, compare=False)
 
     def __post_init__(self):
         if self.slope is None:
@@ -542,6 +556,50 @@ _SKY_CACHE: dict = {}
 _SKY_CACHE_SIZE = 16
 
 
+def sky_factor(params: HapkeParams, mu, h_function: str = "exact", *, n_mu: int = 64, n_psi: int = 64,
+               tol: float = SKY_QUADRATURE_TOL, n_max: int = SKY_QUADRATURE_MAX, progress=None):
+    """q(mu) = r_hd(mu)/pi (dimensionless, (m, nb)) by a converging rule (`_hemi_r_hd`'s Gauss
+    rule in mu0 = u^2 x psi): the n_mu x n_psi rule and the one of half its size at every mu; where
+    they differ by more than tol x max q of the band (max over these mu), both sizes are doubled at
+    that mu and at its neighbours in mu, until they agree or the rule would exceed n_max x n_max.
+    (The neighbours: two rules that miss a narrow lobe can agree by accident at one mu -- measured
+    on 903 at mu = 0.07: 32 and 64 agreed to 6e-4 with 64 1.6e-3 off -- not at three in a row.)
+    Returns (q, error estimate (m, nb): |q_n - q_n'| of the last doubling, n (m,): the rule size
+    used per mu, converged: every mu within tol)."""
+    mu_in = np.clip(np.asarray(mu, dtype=np.float64).ravel(), 0.0, 1.0)
+    order = np.argsort(mu_in, kind="stable")
+    mu = mu_in[order]
+    tol = float(tol)
+    if not (math.isfinite(tol) and tol > 0):
+        raise SSMCInputError(f"must be a positive number, got {tol!r}", field="tol")
+    n_mu, n_psi = int(n_mu), int(n_psi)
+    coarse = _hemi_r_hd(params, mu, h_function, max(n_mu // 2, 1), max(n_psi // 2, 1)) / math.pi
+    q = _hemi_r_hd(params, mu, h_function, n_mu, n_psi,
+                   None if progress is None else (lambda f: progress(0.8 * f))) / math.pi
+    err = np.abs(q - coarse)
+    used = np.full(mu.size, max(n_mu, n_psi))
+    scale = np.max(np.abs(q), axis=0) if q.size else np.zeros(params.nbands)
+
+    def pending(idx):
+        bad = idx[np.any(err[idx] > tol * scale, axis=1)]
+        return np.unique(np.clip(np.concatenate([bad - 1, bad, bad + 1]), 0, mu.size - 1)), bad.size
+
+    todo, n_bad = pending(np.arange(mu.size))
+    while n_bad and 2 * max(n_mu, n_psi) <= n_max:
+        n_mu, n_psi = 2 * n_mu, 2 * n_psi
+        new = _hemi_r_hd(params, mu[todo], h_function, n_mu, n_psi) / math.pi
+        err[todo] = np.abs(new - q[todo])
+        q[todo] = new
+        used[todo] = max(n_mu, n_psi)
+        scale = np.max(np.abs(q), axis=0)
+        todo, n_bad = pending(todo)
+    if progress is not None:
+        progress(1.0)
+    back = np.empty_like(order)
+    back[order] = np.arange(order.size)
+    return q[back], err[back], used[back], not n_bad
+
+
 def _sky_table_cached(params: HapkeParams, h_function: str, n_mu: int, n_psi: int, progress=None) -> SkyTable:
     key = (params, h_function, n_mu, n_psi)
     tab = _SKY_CACHE.get(key)
@@ -558,24 +616,31 @@ def _sky_table_build(params: HapkeParams, h_function: str, n_mu: int, n_psi: int
     # uniform sky radiance L = E_sky / pi: I = r_hd(mu) L = E_sky q(mu), q = r_hd/pi (paper §4.2);
     # the node at mu = 0 holds the grazing limit (taken at mu = 1e-12: r_hd - r_hd(0) ~ mu ln mu),
     # not the 0 of a facet seen exactly edge-on, so that interpolation near mu = 0 is right
-    q = _hemi_r_hd(params, np.maximum(t * t, 1e-12), h_function, n_mu, n_psi, progress) / math.pi   # (nodes, nb)
+    # (nodes, nb), the rule refined per node until it meets SKY_QUADRATURE_TOL (sky_factor)
+    q, err, used, converged = sky_factor(params, np.maximum(t * t, 1e-12), h_function, n_mu=n_mu, n_psi=n_psi,
+                                         progress=progress)
     i0, ws = hfunc._lagrange4(np.linspace(0.0, 1.0, _SKY_FINE), SKY_TABLE_NODES)
     fine = sum(wk[:, None] * q[i0 + k] for k, wk in enumerate(ws))
     fine = np.ascontiguousarray(fine)
     fine.setflags(write=False)
-    return SkyTable(fine=fine, h_function=h_function)
+    quad = {"tol": SKY_QUADRATURE_TOL, "rule_start": [int(n_mu), int(n_psi)], "rule_max": int(used.max()),
+            "error_estimate": [float(v) for v in err.max(axis=0)], "converged": bool(converged)}
+    return SkyTable(fine=fine, h_function=h_function, quadrature=quad)
 
 
 def sky_table(params: HapkeParams, h_function: str = "exact", *, n_mu: int = 64, n_psi: int = 64,
               progress=None) -> SkyTable:
     """The sky factor q(mu) = r_hd(mu)/pi of a material for every band (cached per material).
 
-    r_hd (`hapke.hemispherical_directional_r`, its n_mu x n_psi quadrature) at SKY_TABLE_NODES
-    nodes uniform in t = sqrt(mu), 4-point Lagrange interpolation onto a 1025-node grid in t,
-    linear at run time. Error against r_hd/pi computed directly: <= SKY_TABLE_MAX_ERROR x max q
-    over mu in (0, 1] (tested; the node at mu = 0 holds the grazing limit); the quadrature's own
-    error (1e-7 for smooth surfaces, larger for a narrow opposition peak or a sharp specular lobe)
-    is the same as the shader path's.
+    r_hd (`hapke.hemispherical_directional_r`'s quadrature, starting from its n_mu x n_psi rule and
+    refined per node until it meets SKY_QUADRATURE_TOL: `sky_factor`) at SKY_TABLE_NODES nodes
+    uniform in t = sqrt(mu), 4-point Lagrange interpolation onto a 1025-node grid in t, linear at
+    run time. Error: interpolation <= SKY_TABLE_MAX_ERROR x max q over mu in (0, 1] (tested; the
+    node at mu = 0 holds the grazing limit) plus the quadrature's, <= SKY_QUADRATURE_TOL x max q
+    when `quadrature["converged"]` (tested against an independent quadrature on the glint entry
+    903 and held-out entries; a fixed 32 x 32 rule was 23 % off for 903). Smooth materials keep
+    the caller's rule (its half-size check costs a quarter more); a narrow lobe is refined at the
+    nodes that need it, at most SKY_QUADRATURE_MAX x SKY_QUADRATURE_MAX.
     progress(fraction) is called while a new table is computed (224 bands: ~0.35 CPU-s with a 32 x 32
     rule, ~2.7 with the default 64 x 64).
     """

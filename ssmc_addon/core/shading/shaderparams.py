@@ -360,24 +360,30 @@ SKY_NODES = 41
 
 @functools.lru_cache(maxsize=256)
 def _sky_fit_cached(params, h_function):
-    from ..physics import hapke
+    from ..render.bandkernel import SKY_TABLE_MAX_ERROR, sky_table
     t = np.linspace(0.0, 1.0, SKY_NODES)
-    mu = t * t
-    # uniform sky radiance L = E_sky / pi: I = r_hd(mu) L = E_sky q(mu), q = r_hd / pi (paper §4.2)
-    q = np.asarray(hapke.hemispherical_directional_r(params, mu, h_function), float) / math.pi
+    tt = np.linspace(0.0, 1.0, 201)
+    # uniform sky radiance L = E_sky / pi: I = r_hd(mu) L = E_sky q(mu), q = r_hd / pi (paper §4.2),
+    # from the core's sky table (one definition of q: its quadrature refined until it meets
+    # bandkernel.SKY_QUADRATURE_TOL; a fixed 64 x 64 rule was 2.6 % off for the glint entry 903)
+    tab = sky_table(params, h_function)
+    q, qt = tab(t * t), tab(tt * tt)
     A = np.vander(t, SKY_DEGREE + 1, increasing=True)
     coef, *_ = np.linalg.lstsq(A, q, rcond=None)           # (degree+1, nb)
-    tt = np.linspace(0.0, 1.0, 201)
     qf = np.vander(tt, SKY_DEGREE + 1, increasing=True) @ coef
-    qt = np.asarray(hapke.hemispherical_directional_r(params, tt * tt, h_function), float) / math.pi
-    err = float(np.max(np.abs(qf - qt)))
+    # against the table, plus the table's own error: interpolation (stated) + quadrature (estimated)
+    own = SKY_TABLE_MAX_ERROR * np.max(np.abs(qt), axis=0) + np.asarray(tab.quadrature["error_estimate"])
+    err = float(np.max(np.max(np.abs(qf - qt), axis=0) + own))
     return coef, err
 
 
 def sky_fit(params, h_function="exact"):
-    """Polynomial q(mu) ~ sum_k c_k mu^(k/2), q = r_hd(mu)/pi (core.physics.hapke.hemispherical_directional_r),
-    least squares on SKY_NODES nodes in sqrt(mu). Returns (coef (SKY_DEGREE+1, 3), max |error| of q
-    on a 201-point check grid). I_sky = E_sky q(mu) for a uniform, unoccluded sky."""
+    """Polynomial q(mu) ~ sum_k c_k mu^(k/2), q = r_hd(mu)/pi (core.render.bandkernel.sky_table:
+    the quadrature of core.physics.hapke.hemispherical_directional_r refined until it meets
+    bandkernel.SKY_QUADRATURE_TOL), least squares on SKY_NODES nodes in sqrt(mu). Returns
+    (coef (SKY_DEGREE+1, 3), bound on |error| of q: the largest difference from the table on a
+    201-point check grid plus the table's interpolation bound and quadrature error estimate).
+    I_sky = E_sky q(mu) for a uniform, unoccluded sky."""
     return _sky_fit_cached(params, h_function)
 
 
