@@ -38,10 +38,11 @@ import numpy as np
 from ...errors import SSMCInputError
 from ..physics.geometry import unit_vectors
 
-#: Gauss rule (n x n over the sky) of the sky factor table (core.render.bandkernel.sky_table): 32 x 32
-#: costs a quarter of the 64 x 64 default (0.8 s against 3.1 s per material at 224 bands) and is
-#: within 2e-4 of a 96 x 96 rule for the bundled entries (narrow opposition peaks; measured in
-#: docs/render.md) -- the sky term is <= ~30% of a pixel, the sky-view model good to ~1%.
+#: First Gauss rule (n x n over the sky) of the sky factor table (core.render.bandkernel.sky_table,
+#: refined per node until it meets bandkernel.SKY_QUADRATURE_TOL): 32 x 32 costs a quarter of the
+#: 64 x 64 default (0.8 s against 3.1 s per material at 224 bands) and meets the tolerance for the
+#: smooth bundled entries as it is; the glint entry 903 is refined (it was 23 % off at a fixed
+#: 32 x 32) -- the sky term is <= ~30% of a pixel, the sky-view model good to ~1%.
 SKY_QUADRATURE = 32
 
 #: samples x bands evaluated at a time (bounds the temporaries: ~8 arrays of this many float64)
