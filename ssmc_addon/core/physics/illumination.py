@@ -78,9 +78,22 @@ def diffuse_horizontal(global_tilt, direct_normal):
     return np.clip(d_h, 0.0, None)
 
 
-def band_illumination(bands) -> BandIllumination:
-    """ASTM G173 direct-normal and horizontal diffuse irradiance averaged over each band."""
+def band_irradiance(wl_um, direct_normal, diffuse_horizontal, band) -> tuple[float, float]:
+    """(J, E_sky) of one band, W m^-2 um^-1: a direct-normal and a horizontal-diffuse spectral
+    irradiance (W m^-2 um^-1 at wl_um, um) averaged over the band's response, both in one
+    `core.physics.spectral.resample` (trapezoid rule on the union of the response's grid and the
+    table's wavelengths, the table linearly interpolated; each spectrum bit for bit its own
+    resample). The one band average of the illumination: ASTM G173 here (`band_illumination`),
+    SPECTRL2 in `core.sensing.atmosphere.band_atmosphere`. Raises resample's SSMCInputError."""
     from .spectral import resample
+    j, e = resample(wl_um, np.stack([np.asarray(direct_normal, float), np.asarray(diffuse_horizontal, float)]),
+                    [band])[:, 0]
+    return float(j), float(e)
+
+
+def band_illumination(bands) -> BandIllumination:
+    """ASTM G173 direct-normal and horizontal diffuse irradiance averaged over each band
+    (`band_irradiance`)."""
     wl, _et, _gt, dn, dh = load_g173()
     direct, sky, notes = [], [], []
     for b in bands:
@@ -91,8 +104,9 @@ def band_illumination(bands) -> BandIllumination:
                          f"solar irradiance set to 0")
             continue
         try:
-            direct.append(float(resample(wl, dn, [b])[0]))
-            sky.append(float(resample(wl, dh, [b])[0]))
+            j, e = band_irradiance(wl, dn, dh, b)
+            direct.append(j)
+            sky.append(e)
         except SSMCInputError as exc:
             raise SSMCInputError(f"band {b.name}: ASTM G173 covers {wl[0]}-{wl[-1]} um: {exc.message}",
                                  entry="[sensor]", field="bands") from exc

@@ -291,8 +291,8 @@ def band_atmosphere(bands, cfg, *, sun_zenith_deg, view_zenith_deg=0.0, distance
     "path_radiance_w_m2_sr_um": [...], "source": {key: [per band "spectrl2" | "given" |
     "dark_object" | ...]}, "dark_object": {band: {l_dark, l_1pct, fraction}}, "model": the SPECTRL2
     inputs, "notes": [...]} (JSON-able, the record the outputs carry)."""
+    from ..physics.illumination import band_irradiance
     from ..physics.spectral import resample
-    names = list(bands.names)
     given = cfg.get("bands") or {}
     pressure = cfg["pressure_pa"] if cfg["pressure_pa"] is not None else pressure_at_elevation(elevation_m)
     sky = spectrl2(sun_zenith_deg, pressure_pa=pressure, precipitable_water_cm=cfg["precipitable_water_cm"],
@@ -312,8 +312,7 @@ def band_atmosphere(bands, cfg, *, sun_zenith_deg, view_zenith_deg=0.0, distance
     for b in bands:
         g = given.get(b.name, {})
         try:
-            J = float(resample(wl, sky.direct_normal, [b])[0])
-            E = float(resample(wl, sky.diffuse_horizontal, [b])[0])
+            J, E = band_irradiance(wl, sky.direct_normal, sky.diffuse_horizontal, b)   # the one band average
             T = float(resample(wl, tv, [b], weight=(wl, np.maximum(ground, 1e-30)))[0])
         except SSMCInputError as exc:
             raise SSMCInputError(f"band {b.name}: SPECTRL2 covers {wl[0]:g}-{wl[-1]:g} um: {exc.message}",
