@@ -186,9 +186,11 @@ def cycles_renders_realtime(material):
     return _realtime_output_for_all(material, "EEVEE")
 
 
-def export_gltf(path, objects=None, *, progress=None) -> Path:
-    """glTF 2.0 export of `objects` (default every mesh object) with their real-time materials."""
-    from ..core.files.atomic import atomic_path
+def export_gltf(path, objects=None, *, progress=None, overwrite: bool = False) -> Path:
+    """glTF 2.0 export of `objects` (default every mesh object) with their real-time materials.
+    An existing `path` is replaced only with overwrite=True (and never when it is not a regular
+    file); the file is written atomically (core.files.atomic.atomic_path)."""
+    from ..core.files.atomic import atomic_path, check_output_file
     path = Path(path)
     fmt = {".glb": "GLB", ".gltf": "GLTF_SEPARATE"}.get(path.suffix.lower())
     if fmt is None:
@@ -196,6 +198,10 @@ def export_gltf(path, objects=None, *, progress=None) -> Path:
     if fmt == "GLTF_SEPARATE":
         raise SSMCInputError(f"{path.name}: .gltf writes a second .bin file that cannot be published "
                              "atomically with it; use .glb", file=str(path), field="path")
+    check_output_file(path, field="path")        # not a folder, not below a file, no dangling link
+    if path.exists() and not overwrite:
+        raise SSMCInputError("file exists; refusing to overwrite (overwrite=True replaces it)",
+                             file=str(path), field="path")
     objs = [o for o in (objects if objects is not None else bpy.data.objects) if o.type == "MESH"]
     if not objs:
         raise SSMCInputError("no mesh object to export", field="objects")

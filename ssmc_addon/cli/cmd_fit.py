@@ -5,7 +5,8 @@ Writes (each atomically; nothing is written when the input, the settings or the 
 - the library entry: PATH (a .toml file or a library directory), default
   `./<code>_<name>.toml`; an existing code is never overwritten without --overwrite;
 - the report `<entry stem>.fit.json` and the figure `<entry stem>.fit.png` beside it (or
-  --report / --figure).
+  --report / --figure); an existing report or figure is not replaced without --overwrite
+  (checked before the fit, with --dry-run too).
 `--dry-run` fits and reports without writing the entry. `--json` prints the report on stdout.
 Exit 0 when the fit is written, 2 for bad input, 3 when the fit failed (nothing written to the
 library), 1 for an internal error.
@@ -42,7 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--figure", default=None, metavar="FILE", help="PNG figure (default beside the entry)")
     p.add_argument("--json", action="store_true", help="print the JSON report on stdout")
     p.add_argument("--dry-run", action="store_true", help="fit and report, do not write the entry")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing entry with this code")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing entry with this code, and an existing report or figure")
     p.add_argument("--strict", action="store_true",
                    help="refuse to write an entry with parameters the data cannot constrain (the "
                         "report and figure are still written, saying why)")
@@ -180,6 +181,12 @@ def run(args) -> int:
     check_distinct_files([("MEASUREMENTS", f) for f in args.measurements],
                          ([] if args.dry_run else [("--out", base)])
                          + [("--report", report_path), ("--figure", figure_path)])
+    # the report and the figure are replaced only with --overwrite, as the entry (they may be a file
+    # the user already has: --report notes.json, or an earlier fit's beside the entry)
+    for label, pth in (("--report", report_path), ("--figure", figure_path)):
+        if (pth.exists() or pth.is_symlink()) and not args.overwrite:
+            raise SSMCInputError("file exists; refusing to overwrite (use --overwrite)", file=pth,
+                                 entry=args.code, field=label)
     if not args.dry_run:
         check_code_free(args.code, overwrite=args.overwrite, target=out)
         target = base

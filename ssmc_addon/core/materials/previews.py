@@ -28,6 +28,7 @@ import functools
 import hashlib
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -90,9 +91,14 @@ def thumbnail_path(folder, entry, digest: str | None = None) -> Path:
 
 
 def stale_thumbnails(folder, entry, digest: str | None = None) -> list[Path]:
-    """Thumbnails of this code under another hash (the entry changed): to be removed."""
+    """Thumbnails of this code under another hash (the entry changed): to be removed. Only names
+    of the form `thumbnail_name` makes (``<code:05d>_<16 hex digits>.png``, regular files): the
+    cache folder may be one the user chose ($SSMC_PREVIEW_CACHE), holding their own
+    ``00004_holiday.png``, which is never touched."""
     keep = thumbnail_name(entry, digest)
-    return sorted(p for p in Path(folder).glob(f"{int(entry.code):05d}_*.png") if p.name != keep)
+    ours = re.compile(rf"{int(entry.code):05d}_[0-9a-f]{{16}}\.png")
+    return sorted(p for p in Path(folder).glob(f"{int(entry.code):05d}_*.png")
+                  if p.name != keep and ours.fullmatch(p.name) and p.is_file() and not p.is_symlink())
 
 
 def filter_entries(entries, search: str = "", klass: str = "ALL") -> list:
