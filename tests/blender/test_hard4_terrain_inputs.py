@@ -146,3 +146,17 @@ def test_command_line_exits_2_with_one_line_and_writes_no_blend(tmp_path):
         assert len(lines) == 1 and str(path) in lines[0] and field in lines[0], r.stderr
         assert "Traceback" not in r.stderr
         assert list(out_dir.iterdir()) == [] and list(private.iterdir()) == []
+
+
+def test_the_import_operator_reports_each_file_and_leaves_nothing(tmp_path):
+    import ssmc_addon
+    ssmc_addon.register()
+    try:
+        for path, field in _files(tmp_path):
+            before = _counts()
+            with pytest.raises(RuntimeError) as e:     # the operator's ERROR report, CANCELLED
+                bpy.ops.import_scene.ssmc_terrain(filepath=str(path), check_codes=False)
+            assert str(path) in str(e.value) and field in str(e.value)
+            assert _counts() == before
+    finally:
+        ssmc_addon.unregister()
