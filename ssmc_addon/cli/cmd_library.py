@@ -258,6 +258,12 @@ def _add(args) -> int:
     if args.dry_run:
         sys.stdout.write(text)
         return 0
+    # the entry file it would write is never the file it read (--overwrite on an entry already in
+    # --to rewrote the input itself, dropping the user's comments and layout)
+    from ..core.files.atomic import check_distinct_files
+    from ..core.materials.library import entry_target
+    if args.overwrite:           # (without it write_entry refuses any existing file already)
+        check_distinct_files([("FILE", src)], [("--to", entry_target(data, target))])
     path = write_entry(data, target, overwrite=args.overwrite)
     entry = Entry(data, path)
     if args.json:

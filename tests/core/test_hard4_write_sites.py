@@ -60,3 +60,27 @@ def test_stale_thumbnails_are_only_the_cache_own_names(tmp_path):
         p.write_bytes(b"png")
     (tmp_path / f"00004_{'1' * 16}.png").mkdir()             # not a regular file
     assert P.stale_thumbnails(tmp_path, entry) == [old]
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_library_add_never_rewrites_its_own_input(tmp_path, capsys, monkeypatch):
+    """`library add lib/mine.toml --to lib --overwrite` rewrote the input itself (the user's
+    comments and layout lost): now exit 2 naming the file; another file with that code may still
+    replace it."""
+    monkeypatch.delenv("SSMC_LIBRARY_PATH", raising=False)
+    text = (ROOT / "materials_library" / "00903_test_mirror_like_glint.toml").read_text()
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    mine = lib / "mine.toml"
+    mine.write_text("# my own notes, keep\n" + text.replace("code = 903", "code = 7777"))
+    before = mine.read_bytes()
+    assert main(["library", "add", str(mine), "--to", str(lib), "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert str(mine) in err and "--to" in err
+    assert mine.read_bytes() == before and [p.name for p in lib.iterdir()] == ["mine.toml"]
+    other = tmp_path / "new.toml"
+    other.write_text(text.replace("code = 903", "code = 7777").replace("mirror-like", "mirror"))
+    assert main(["library", "add", str(other), "--to", str(lib), "--overwrite"]) == 0
+    assert "mirror glint" in mine.read_text() and other.read_text() != ""

@@ -595,6 +595,31 @@ def refuse_bundled(path, *, field="(path)", entry=None):
                              field=field)
 
 
+def _file_with_code(folder: Path, code: int) -> Path | None:
+    """The entry file in `folder` that holds `code` (first in `_files_in` order), or None."""
+    for f in _files_in(folder):
+        d, _ = read_entry_file(f)
+        try:
+            c = d["code"] if d else schema.guess_code(
+                read_bytes_bounded(f, max_bytes=MAX_FILE_BYTES).decode("utf-8", errors="replace"))
+        except SSMCInputError:   # not a regular file of bounded size: holds no code
+            c = None
+        if c == code:
+            return f
+    return None
+
+
+def entry_target(entry_or_dict, path) -> Path:
+    """The file `write_entry(entry, path)` writes (or would refuse to replace): `path` itself, or
+    in a library directory the file that already holds the entry's code, else
+    `entry_filename(data)` there. Writes nothing (callers check it against their inputs)."""
+    data = _as_data(entry_or_dict)
+    path = Path(path)
+    if path.is_dir():
+        return _file_with_code(path, int(data["code"])) or path / entry_filename(data)
+    return path
+
+
 def write_entry(entry_or_dict, path, overwrite: bool = False, *, bundled: bool = False) -> Path:
     """Validate and atomically write one entry (temporary file + os.replace, core.files.atomic).
 
@@ -611,17 +636,7 @@ def write_entry(entry_or_dict, path, overwrite: bool = False, *, bundled: bool =
         refuse_bundled(path, entry=data["code"])
     code = data["code"]
     if path.is_dir():
-        existing = None
-        for f in _files_in(path):
-            d, _ = read_entry_file(f)
-            try:
-                c = d["code"] if d else schema.guess_code(
-                    read_bytes_bounded(f, max_bytes=MAX_FILE_BYTES).decode("utf-8", errors="replace"))
-            except SSMCInputError:   # not a regular file of bounded size: holds no code
-                c = None
-            if c == code:
-                existing = f
-                break
+        existing = _file_with_code(path, code)
         if existing is not None:
             if not overwrite:
                 raise SSMCInputError(f"code {code} already exists in {existing}; refusing to overwrite "
