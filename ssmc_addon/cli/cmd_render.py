@@ -64,10 +64,20 @@ def check_out_dir(out) -> Path:
     return check_output_dir(out, field="--out")
 
 
+def _check_spares_inputs(sc, out) -> None:
+    """Before any work: no output name in `out` is one of the scene's input files (exit 2 naming
+    both; core.files.outputs.check_outputs_spare_inputs)."""
+    from ..core.files.outputs import check_outputs_spare_inputs, scene_inputs
+    o = sc["output"]
+    check_outputs_spare_inputs(out, {"exr": o["exr"], "json": o["json"], "preview": o["preview"]},
+                               scene_inputs(sc.data))
+
+
 def render_file(scene_path, out, overrides=None, *, verify=False) -> dict:
     from ..core.render.scene import load_scene
     out = check_out_dir(out)
     sc = load_scene(scene_path, overrides=overrides)
+    _check_spares_inputs(sc, out)
     from ..core.render.methodchoice import check_accuracy
     check_accuracy(sc["render"], file=sc.path)    # [render] accuracy where its estimate applies
     from ..core.render.renderplan import prepare
@@ -89,7 +99,9 @@ def run(args) -> int:
             raise SSMCInputError("needs --tiles", field="--scheduler" if args.scheduler else "--local-workers")
         render_file(args.scene, args.out, overrides_from_args(args), verify=getattr(args, "verify", False))
         return 0
+    from ..core.render.scene import load_scene
     from ..core.scale.scaleout import run_tiled
+    _check_spares_inputs(load_scene(args.scene, overrides=overrides_from_args(args)), Path(args.out))
     run_tiled(args.scene, args.out, args.tiles, scheduler=args.scheduler, local_workers=args.local_workers,
               overrides=overrides_from_args(args))
     return 0

@@ -410,6 +410,41 @@ def write_outputs(out_dir, files: dict, *, radiance, band_names, layers, metadat
     return out
 
 
+def scene_inputs(cfg: dict) -> list:
+    """[(label, path)] of the files a render reads that could share a name with an output: the
+    [terrain] DEM (its tiles for a folder or list) and class map, the [sensor] srf_table. `cfg` is a
+    loaded scene's data (paths resolved by core.render.scene)."""
+    from ..terrain.demtiles import tile_paths
+    t, out = cfg.get("terrain") or {}, []
+    dem = t.get("dem")
+    if isinstance(dem, (list, tuple)) or (dem is not None and Path(dem).is_dir()):
+        try:
+            out += [("[terrain] dem", p) for p in tile_paths(dem)]
+        except (SSMCInputError, OSError):
+            pass                              # (the scene loader reports a bad mosaic)
+    elif dem is not None:
+        out.append(("[terrain] dem", Path(dem)))
+    if t.get("classmap") is not None:
+        out.append(("[terrain] classmap", Path(t["classmap"])))
+    srf = (cfg.get("sensor") or {}).get("srf_table")
+    if srf is not None:
+        out.append(("[sensor] srf_table", Path(srf)))
+    return out
+
+
+def check_outputs_spare_inputs(out_dir, files: dict, inputs) -> None:
+    """No output of a render set (`files` = {"exr", "json", "preview"} names and the GIS names
+    derived from them, `gis_names`: written or not, they may be) is the same file as one of its
+    `inputs` [(label, path)] (`scene_inputs`): `--out` the DEM's folder with [output] exr =
+    "dem.exr" would have replaced the DEM dem.tif by the radiance COG. SSMCInputError naming both
+    (core.files.atomic.check_distinct_files); call it before rendering."""
+    from .atomic import check_distinct_files
+    out_dir = Path(out_dir)
+    outs = [(f"[output] {k}", out_dir / v) for k, v in files.items()]
+    outs += [("[output] exr", out_dir / v) for v in gis_names(files).values()]   # named after the EXR
+    check_distinct_files(inputs, outs)
+
+
 def gis_names(files: dict) -> dict:
     """{kind: file name} of the GIS outputs beside an EXR / render.json pair: the radiance COG
     (<exr stem>.tif), its ENVI cube (.img + .hdr), the DN's (<exr stem>_dn.*), the STAC Item

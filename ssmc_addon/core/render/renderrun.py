@@ -156,6 +156,7 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
                     dn_cfg=dn_cfg, preview_how=how, blender_version=blender_version)
     meta["noise"] = noise_model
     files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"], "preview": cfg["output"]["preview"]}
+    outputs.check_outputs_spare_inputs(out_dir, files, outputs.scene_inputs(cfg))   # (also before rendering)
     gis_cfg = None
     if gis:
         from ..files import cog, stac
