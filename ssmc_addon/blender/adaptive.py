@@ -43,7 +43,6 @@ verification.
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 

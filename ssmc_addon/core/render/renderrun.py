@@ -163,6 +163,7 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
     files = {"exr": cfg["output"]["exr"], "json": cfg["output"]["json"]}
     if preview:
         files["preview"] = cfg["output"]["preview"]
+    outputs.check_outputs_spare_inputs(out_dir, files, outputs.scene_inputs(cfg))   # (also before rendering)
     gis_cfg = None
     if gis:
         from ..files import cog, stac
