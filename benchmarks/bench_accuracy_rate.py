@@ -19,7 +19,16 @@ paired-strata one (core.render.accuracy.paired_strata_sem, what the render uses 
 the estimate's p99 over the real p99; and per two-level bound, at x = 0.01 and 0.002, the fraction
 of interior pixels the bound would keep at 16 samples (bound <= x) whose real error is above x.
 
-Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...]   (default: all five)
+Round 4 (`--selection`): the selection factor (core.render.accuracy.SELECTION_FACTOR_GRID / _MC):
+per level (16, 64, 256 samples, every interior pixel at that level, its bound from the level below)
+against 1024 samples (32 x 32, the interior by its classes), at x = 0.05, 0.01, 0.002 and factors c
+= 1, 1.5, 2, 3, 4, 6: the fraction of pixels kept (c x bound <= x, the smallest over bands) and the
+fraction kept with a real error above x (the largest over bands; a p99 allows 1 %, the factor is
+chosen for at most 0.5 %). `--seeds` replaces the scenes' seeds (one per scene named, in order):
+the calibration and held-out seeds of core.render.accuracy.SELECTION_FACTOR_GRID's comment.
+
+Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...] [--seeds S,S,...] [--selection]
+(default: all five, seeds 2701-2705)
 """
 from __future__ import annotations
 
@@ -34,7 +43,42 @@ sys.path.insert(0, str(HERE.parent / "tools"))
 sys.path.insert(0, str(HERE))
 
 
-def main(names):
+FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
+SELECTION_X = (0.05, 0.01, 0.002)
+
+
+def selection_table(ctx, sv, job):
+    """The selection factor's table (module doc, round 4) for the scene of `ctx`; returns it as a
+    dict 'samples x=.. c=..' -> (fraction kept, fraction kept with a real error above x)."""
+    from ssmc_addon.core.render import accuracy as A
+    from ssmc_addon.core.render.pareto import pixel_classes
+    M = {}
+    for k in (2, 4, 8, 16, 32):
+        buf = ctx.buffers(k)
+        ps = ctx.shade_samples(buf, sv)[0]
+        M[k], _s = A.pixel_mean_sem(ps, k)
+        if k == 32:
+            inter = pixel_classes(buf)["interior"]
+        del ps, buf
+    scale = A.relative_scale(M[32], job.direct)
+    out = {}
+    for kc, kf in ((2, 4), (4, 8), (8, 16)):
+        n = kf * kf
+        b = A.two_level_bound(M[kc], M[kf], job.direct, samples_fine=n)[inter]
+        real = (np.abs(M[kf] - M[32]) / scale)[inter]
+        for x in SELECTION_X:
+            row = []
+            for c in FACTORS:
+                kept = c * b <= x
+                v = (float(kept.mean(axis=0).min()), float((kept & (real > x)).mean(axis=0).max()))
+                out[f"{n} x={x:g} c={c:g}"] = v
+                row.append(f"{v[0]:.2f}/{100 * v[1]:.2f}%")
+            print(f"  selection, {n:3d} samples, x = {x:<6g} kept / kept above x, c = "
+                  f"{' '.join(f'{c:g}' for c in FACTORS)}: {'  '.join(row)}", flush=True)
+    return out
+
+
+def main(names, seeds=None, selection=False):
     import bench_accuracy as B
     from make_heldout_scene import make_scene
 
@@ -46,14 +90,19 @@ def main(names):
     from ssmc_addon.core.render.scene import load_scene
     specs = dict(B.scene_specs())
     with tempfile.TemporaryDirectory() as tmp:
-        for name in names:
-            path = make_scene(Path(tmp) / name, px=48, name=name, **specs[name])
+        for i, name in enumerate(names):
+            spec = dict(specs[name], **({"seed": seeds[i]} if seeds else {}))
+            print(f"{name} (seed {spec['seed']})", flush=True)
+            path = make_scene(Path(tmp) / name, px=48, name=name, **spec)
             pr = renderplan.prepare(load_scene(path))
             px = min(abs(float(v)) for v in pr.dem.pixel_size_m)
             prep, bs, info, job, _ = B._build(path, px)
             tools = render.adaptive_tools()
             ctx = AD._Ctx(prep, bs, job, info, 2, "float64", None, tools)
             sv = tools.sky_view_sampler(prep, info["terrain_gsd_m"], stream=None)
+            if selection:
+                selection_table(ctx, sv, job)
+                continue
 
             def samples(k):
                 buf = ctx.buffers(k)
@@ -111,5 +160,14 @@ def main(names):
 
 
 if __name__ == "__main__":
+    import argparse
+
     import bpy  # noqa: F401  (pinned; the scenes are rendered with Cycles)
-    main(sys.argv[1:] or ["steep", "low-sun", "oblique", "glint", "backscatter"])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scenes", nargs="*", default=["steep", "low-sun", "oblique", "glint", "backscatter"])
+    ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=None)
+    ap.add_argument("--selection", action="store_true")
+    a = ap.parse_args()
+    if a.seeds is not None and len(a.seeds) != len(a.scenes):
+        ap.error(f"--seeds needs one seed per scene ({len(a.scenes)}), not {len(a.seeds)}")
+    main(a.scenes, a.seeds, a.selection)

@@ -31,10 +31,11 @@ output folder's run, so a refusal leaves nothing written):
 5. Stop when the estimate meets the budget; past k = 16 it exits 2 (SSMCInputError naming
    `[render] accuracy`) with the best estimate, the seconds spent and the samples per pixel the
    sampling part would need (its standard error falls as 1/sqrt(samples)).
-6. `verify`: the reference (DEM mesh, exact H, 64 point samples, float64) rendered on a pixel
-   sample -- VERIFY_WINDOWS windows of VERIFY_WINDOW_PX px at seeded positions -- and core.render.pareto's
-   error of the render against it over the windows' interior pixels, per band, recorded beside the
-   estimate.
+6. `verify`: the refined reference (DEM mesh, exact H, float64, 64 point samples per pixel and 1024
+   where the 64-sample mean's own error may exceed a quarter of the budget:
+   core.render.accuracy.refined_reference_need) rendered on a pixel sample -- VERIFY_WINDOWS windows of
+   VERIFY_WINDOW_PX px at seeded positions -- and core.render.pareto's error of the render against it
+   over the windows' interior pixels (both grids' classes), per band, recorded beside the estimate.
 
 render.json `render.auto` records the budget and the estimate per band with how each part was made,
 the starting guess (and the table's SHA-256), the settings used (mesh spacing, H, precision, the
@@ -310,7 +311,8 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         # the main render's 4 samples, their own standard error, their interior
         for (x0, x1, y0, y1), m16, s16, int16 in pil["fine"]:
             win = (slice(y0, y1), slice(x0, x1))
-            bound[win] = A.two_level_bound(mean[win], m16, job.direct, samples_fine=A.PILOT_K ** 2)
+            bound[win] = A.two_level_bound(mean[win], m16, job.direct, samples_fine=A.PILOT_K ** 2,
+                                            selection=True)
             mean[win], sem[win], kpix[win], interior[win] = m16, s16, A.PILOT_K, int16
     scale = A.relative_scale(mean, job.direct)
     rsem = sem / scale
@@ -368,7 +370,8 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                 sub = sel[y0:y1, x0:x1]
                 m2, s2, _vd = ctx.pixel_stats(b, k, sv, only=_expand(sub, k))
                 win = (slice(y0, y1), slice(x0, x1))
-                bound[win] = np.where(sub[..., None], A.two_level_bound(mean[win], m2, job.direct, samples_fine=k * k),
+                bound[win] = np.where(sub[..., None], A.two_level_bound(mean[win], m2, job.direct, samples_fine=k * k,
+                                                                        selection=True),
                                       bound[win])
                 mean[win] = np.where(sub[..., None], m2, mean[win])
                 sem[win] = np.where(sub[..., None], s2, sem[win])
@@ -403,7 +406,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                      f"ddof 1; from {A.STRATIFIED_MIN_K ** 2} samples the paired-strata one, "
                      f"core.render.accuracy.paired_strata_sem), a normal error of that size per pixel -- a refined pixel instead its two-level bound "
                      f"|m_k - m_2k| / (4^a - 1) (core.render.accuracy.two_level_bound: an error falling at least as n^-a, "
-                     f"a {A.GRID_RATE:g} to {A.GRID_RATE_SAMPLES} samples, {A.MC_RATE:g} beyond) or its standard "
+                     f"a {A.GRID_RATE:g} to {A.GRID_RATE_SAMPLES} samples, {A.MC_RATE:g} beyond; times the selection "
+                     f"factor {A.SELECTION_FACTOR_GRID:g} at {A.GRID_RATE_SAMPLES} samples, {A.SELECTION_FACTOR_MC:g} "
+                     "beyond: core.render.accuracy.SELECTION_FACTOR_GRID, the pixels the bound keeps) or its standard "
                      f"error, the smaller --, p{q_samp:g} of the mixture "
                      "over the interior pixels (core.render.accuracy.sampling_quantile)"),
         "mesh": mesh_how,
@@ -423,12 +428,14 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         f"{int(interior.sum()) - nref} by their standard error (a normal error; iid at 4 samples: 2.6-24x the real "
         f"p99 on the synthetic pixels of tests/core/test_accuracy_estimator.py; paired strata from 16: 1.8-16x, "
         f"tests/core/test_accuracy_stratified.py), {nref} refined ones by the smaller of "
-        "their two-level bound (rate n^-3/4 to 16 samples: core.render.accuracy.GRID_RATE) and their own standard error (1.6-3.7x "
+        "their two-level bound (rate n^-3/4 to 16 samples: core.render.accuracy.GRID_RATE; times the selection factor "
+        f"{A.SELECTION_FACTOR_GRID:g} there: SELECTION_FACTOR_GRID, 1.4-1.5x the real p99 on the facet pixels of "
+        "tests/core/test_accsel_selection.py, where the bound alone was 0.9-1.0x) and their own standard error (1.6-3.7x "
         "there: tests/core/test_accuracy_refine.py); "
         "the mesh part at every pixel centre. On the held-out scenes of "
-        "docs/benchmarks.md section 4 the estimate was 1.05-10.3x the measured p99 in every band against the "
-        "64-sample reference but for glint at 0.05 (0.63x: that reference is 0.063 off there), 0.85-10.6x against "
-        "a refined reference (0.85x: low-sun at 0.002, docs/render.md 'Known defect')"
+        "docs/benchmarks.md section 4 the estimate was 1.10-10.6x the measured p99 in every band against the "
+        "refined reference (1024 samples where the 64-sample one's own error may exceed a quarter of the budget), "
+        "1.23-10.3x against the 64-sample reference but for glint at 0.05 (0.65x: that reference is 0.063 off there)"
         + ("; measured here on a pixel sample: render.auto.verify" if verify else "; `render --verify` measures it "
            "on a pixel sample"))
     alpha, normal, position, code = cd.pixel_geometry(buf)        # once: the codes here, the layers below
@@ -568,8 +575,11 @@ def cam_info_factor(prep, target):
 
 
 def _verify(ctx, radiance, ob_full, hide, sv_full, budget) -> dict:
-    """core.render.pareto's error of `radiance` against the reference (DEM mesh, exact H, 64 point samples,
-    float64) on VERIFY_WINDOWS seeded windows (module doc)."""
+    """core.render.pareto's error of `radiance` against the refined reference (DEM mesh, exact H, float64;
+    64 point samples per pixel, 1024 where the 64-sample mean's own error may exceed a quarter of the
+    budget: core.render.accuracy.refined_reference_need) on VERIFY_WINDOWS seeded windows (module doc),
+    over the pixels interior by both sample grids' classes."""
+    from ..core.render import accuracy as A
     from ..core.render.pareto import error_stats, pixel_classes
     ny, nx = radiance.shape[:2]
     w = min(VERIFY_WINDOW_PX, ny, nx)
@@ -577,23 +587,40 @@ def _verify(ctx, radiance, ob_full, hide, sv_full, budget) -> dict:
     n = max(1, min(VERIFY_WINDOWS, (ny // w) * (nx // w)))
     cells = rng.choice((ny // w) * (nx // w), size=n, replace=False)
     refs, cands, masks, boxes = [], [], [], []
+    refined = 0
+    kr = A.REFINED_REFERENCE_K
     for c in sorted(int(v) for v in cells):
         y0, x0 = (c // (nx // w)) * w, (c % (nx // w)) * w
         box = (x0, x0 + w, y0, y0 + w)
         b = ctx.buffers(REFERENCE_K, box=box, hide=hide)
         ps, _ = ctx.shade_samples(b, sv_full, precision="float64")
-        from ..core.render.accuracy import pixel_mean_sem
-        ref, _s = pixel_mean_sem(ps, REFERENCE_K)
+        ref, sem = A.pixel_mean_sem(ps, REFERENCE_K, stratified=True)
+        inter = pixel_classes(b)["interior"]
+        need = A.refined_reference_need(sem / A.relative_scale(ref, ctx.job.direct), budget)
+        if need.any():
+            b2 = ctx.buffers(kr, box=box, hide=hide)
+            ps2, _ = ctx.shade_samples(b2, sv_full, only=_expand(need, kr), precision="float64")
+            m2, _s2 = A.pixel_mean_sem(ps2, kr)
+            ref = np.where(need[..., None], m2, ref)
+            inter = inter & np.where(need, pixel_classes(b2)["interior"], True)
+            refined += int(need.sum())
+            del b2, ps2
         refs.append(ref.reshape(-1, ref.shape[-1]))
         cands.append(radiance[y0:y0 + w, x0:x0 + w].reshape(-1, ref.shape[-1]))
-        masks.append(pixel_classes(b)["interior"].reshape(-1))
+        masks.append(inter.reshape(-1))
         boxes.append(list(box))
     ref = np.concatenate(refs)[:, None, :]
     cand = np.concatenate(cands)[:, None, :]
     mask = np.concatenate(masks)[:, None]
-    out = {"reference": "deferred, exact H, the DEM's own mesh, 64 point samples per pixel, float64",
+    out = {"reference": (f"deferred, exact H, the DEM's own mesh, float64, {REFERENCE_K ** 2} point samples per pixel; "
+                         f"{kr * kr} ({kr} x {kr}) where the {REFERENCE_K ** 2}-sample mean's own error may exceed "
+                         f"{A.REFINED_REFERENCE_SHARE:g} x the budget ({A.Z_PART:.3f} x its paired-strata standard "
+                         "error, relative, any band: core.render.accuracy.refined_reference_need)"),
+           "refined_pixels": refined, "refined_samples_per_pixel": kr * kr,
            "windows": len(boxes), "window_px": w, "boxes_px": boxes, "seed": VERIFY_SEED,
-           "interior_pixels": int(mask.sum()), "metric": "core.render.pareto (interior pixels of the reference)"}
+           "interior_pixels": int(mask.sum()),
+           "metric": "core.render.pareto (the reference's interior pixels: interior at 64 samples and, where "
+                     "refined, at 1024)"}
     if mask.sum() == 0:
         out.update(measured_p99=None, measured_p99_worst_band=float("nan"), within_budget=None)
         return out

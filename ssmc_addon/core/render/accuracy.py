@@ -216,18 +216,40 @@ GRID_RATE = 0.75
 GRID_RATE_SAMPLES = 16
 MC_RATE = 0.5
 
+#: the selection factor (issue #27 round 4): a refined pixel is kept -- counted as never above x by
+#: sampling_quantile, not refined further by refine_mask -- only where its two-level bound times this
+#: factor is at most x. The bound holds as a p99 over all pixels, not over the pixels it selects (a
+#: pixel whose coarse and fine means agree by chance has a small bound and may still be off): with
+#: factor 1, 1.56-1.84 % of a low-sun scene's interior pixels were kept at 16 samples with a real
+#: error above x = 0.002 (a p99 allows 1 %). Derived on five calibration scenes (tools/
+#: make_heldout_scene.py, the five benchmark specs, seeds 672513 267929 244906 372471 87938 drawn with
+#: secrets.randbelow) as the smallest of 1, 1.5, 2, 3, 4, 6 that keeps at most half the tail (0.5 %)
+#: of every scene's pixels kept with a real error above x (every interior pixel at the level, against
+#: 1024 samples; x = 0.05, 0.01, 0.002), glint at x = 0.002 excepted (no factor up to 6 does: 0.83 %;
+#: such budgets are refused there by its 256-sample pixels): 3 at 16 samples (the grid rate's level:
+#: low-sun 0.36 %), 1 beyond (the Monte Carlo rate: at most 0.32 %). Tested on five held-out scenes
+#: (seeds 897598 33067 534743 230009 945734, drawn likewise): at most 0.55 % (low-sun, x = 0.002;
+#: 0.80 % glint at 0.002) at 16 samples, 0.33 % beyond (benchmarks/bench_accuracy_rate.py --seeds).
+SELECTION_FACTOR_GRID = 3.0
+SELECTION_FACTOR_MC = 1.0
 
-def two_level_bound(mean_coarse, mean_fine, direct, samples_fine: int | None = None) -> np.ndarray:
+
+def two_level_bound(mean_coarse, mean_fine, direct, samples_fine: int | None = None, *,
+                    selection: bool = False) -> np.ndarray:
     """|m_k - m_2k| / (4^a - 1) / max(|m_2k|, floor) per pixel and band: the error of the finer
     (2k x 2k, 4x the samples) grid mean, given that an error falls at least as n^-a: then
     |err_2k| <= |err_k| / 4^a and |m_k - m_2k| >= |err_k| - |err_2k| >= (4^a - 1) |err_2k|.
     a = GRID_RATE where the finer mean has GRID_RATE_SAMPLES samples, else MC_RATE (4^a - 1 = 1).
     It holds as a p99 over pixels on the held-out scenes, not pixel by pixel (26 % of the glint
     scene's pixels, 7 % of steep's, exceed their own bound at 16 samples; at the Monte Carlo rate
-    13 % and 4 %): sampling_quantile counts it that way."""
-    a = GRID_RATE if samples_fine == GRID_RATE_SAMPLES else MC_RATE
+    13 % and 4 %): sampling_quantile counts it that way. With `selection` (what the render uses) it
+    is multiplied by SELECTION_FACTOR_GRID at GRID_RATE_SAMPLES, else SELECTION_FACTOR_MC: the bound
+    as a rule for keeping a pixel, corrected for the pixels it selects (SELECTION_FACTOR_GRID)."""
+    grid = samples_fine == GRID_RATE_SAMPLES
+    a = GRID_RATE if grid else MC_RATE
     d = np.abs(np.asarray(mean_coarse, float) - np.asarray(mean_fine, float))
-    return d / (4.0 ** a - 1.0) / relative_scale(mean_fine, direct)
+    f = (SELECTION_FACTOR_GRID if grid else SELECTION_FACTOR_MC) if selection else 1.0
+    return f * d / (4.0 ** a - 1.0) / relative_scale(mean_fine, direct)
 
 
 def pixel_bound(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
@@ -416,6 +438,23 @@ def pilot_bounds(m1, m_fine, sem_fine, direct):
     z = float(ndtri(1.0 - 0.005 / 2.0))
     sc = relative_scale(m_fine, direct)
     return np.abs(np.asarray(m1, float) - np.asarray(m_fine, float)) / sc + z * np.asarray(sem_fine, float) / sc
+
+
+#: the refined reference (bench accuracy since round 3; `render --verify` since round 4): the 64-sample
+#: reference's mean replaced by that of REFINED_REFERENCE_K x REFINED_REFERENCE_K = 1024 point samples
+#: (a grid no level of K_LEVELS shares, so a render's pixel is never compared with its own samples)
+#: wherever the 64-sample mean's own error may exceed REFINED_REFERENCE_SHARE of the budget
+REFINED_REFERENCE_K = 32
+REFINED_REFERENCE_SHARE = 0.25
+#: the normal's two-sided 99.5 % point: a pixel mean's error within Z_PART standard errors
+Z_PART = 2.8070337683438042
+
+
+def refined_reference_need(rel_sem, budget: float) -> np.ndarray:
+    """(ny, nx) bool from the 64-sample reference's relative paired-strata standard errors (ny, nx,
+    nb): the pixels whose own error may exceed REFINED_REFERENCE_SHARE x `budget` in some band (Z_PART
+    standard errors, 99.5 % of a normal error), where the refined reference takes 1024 samples."""
+    return np.any(Z_PART * np.asarray(rel_sem, float) > REFINED_REFERENCE_SHARE * float(budget), axis=-1)
 
 
 def samples_to_meet(estimate: float, budget: float, samples: int) -> int:
