@@ -188,7 +188,7 @@ def bench_scene(name, scene_path, chart_scene: bool):
         # the refined reference: the 64-sample one, with the 1024-sample (32 x 32: a grid no render
         # level shares) values at the pixels whose own error may exceed a quarter of the budget
         # (2.807 x its relative paired-strata standard error, any band)
-        need = np.any(Z995 * rsem64 > b / 4.0, axis=-1)
+        need = A.refined_reference_need(rsem64, b)
         ref_r = np.where(need[..., None], ref1024, ref.radiance)
         err_r = error_stats(rr.radiance, ref_r.astype(np.float64), job.direct, interior_r)
         rsem_r = np.where(need[..., None], rsem1024, rsem64)
@@ -231,20 +231,11 @@ def bench_scene(name, scene_path, chart_scene: bool):
             "chart": chart_rows}
 
 
-#: the normal's two-sided 99.5 % point (a pixel's error within Z995 standard errors)
-Z995 = 2.8070337683438042
-
-
-#: the refined reference's point samples per pixel side (1024 samples: a grid no level of
-#: core.render.accuracy.K_LEVELS shares, so a render's pixel is never compared with its own samples)
-REFINED_REFERENCE_K = 32
-
-
 def _reference_sem(prep, bs, info, job, sv, interior):
     """The reference's own sampling error and the refined reference (untimed): per pixel the
     paired-strata standard error of the 64-sample (8 x 8) grid mean over the pixel's radiance
     (core.render.accuracy.paired_strata_sem; the same buffers and shading as the reference), the
-    1024-sample (REFINED_REFERENCE_K) means and their standard errors, and the 99th percentile of
+    1024-sample (core.render.accuracy.REFINED_REFERENCE_K) means and their standard errors, and the 99th percentile of
     the normal mixture each level's standard errors imply over the interior pixels, per band.
     Returns (rsem64, mean1024, rsem1024, own64, own1024, the interior pixels by the 1024 samples'
     classes: a pixel whose 32 x 32 samples show an edge or a shadow boundary is antialiasing, as
@@ -255,7 +246,7 @@ def _reference_sem(prep, bs, info, job, sv, interior):
     ctx = _Ctx(prep, bs, job, info, 1, "float64", None, render.adaptive_tools())
     from ssmc_addon.core.render.pareto import pixel_classes
     out, means = [], []
-    for k in (8, REFINED_REFERENCE_K):
+    for k in (8, A.REFINED_REFERENCE_K):
         b = ctx.buffers(k)
         ps, _ = ctx.shade_samples(b, sv, precision="float64")
         mean, sem = A.pixel_mean_sem(ps, k, stratified=True)
