@@ -32,7 +32,8 @@ def add_arguments(parser) -> None:
                         help="render even when the size estimate is over the budget (= [render] allow_large)")
     parser.add_argument("--verify", action="store_true",
                         help="with [render] accuracy: also measure the error against a reference render (the "
-                             "DEM's own mesh, exact H, 64 samples) of a pixel sample, recorded in render.json")
+                             "DEM's own mesh, exact H, 64 samples; 1024 where the 64-sample mean's own error may exceed a "
+                             "quarter of the budget) of a pixel sample, recorded in render.json")
     parser.add_argument("--tiles", default=None, metavar="GRID",
                         help="GRID = NxM (N columns, M rows) or AUTO (tiles of at most 1024 px): render as tiles on "
                              "a Dask cluster, each tile with a halo for shadows and the sky-view horizon; "
