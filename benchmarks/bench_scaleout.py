@@ -204,17 +204,65 @@ def _area_scene(tmp, n, method, bands="multispectral"):
     return scene
 
 
+#: part 6: a render process is SIGKILLed (its point recorded as not measured) when the machine's
+#: MemAvailable falls under this (MB): the machine is shared, and an untiled render that does not fit
+#: must not take the others' memory
+MEM_FLOOR_MB = 3072
+
+
+def _mem_available_mb():
+    with open("/proc/meminfo") as f:
+        for line in f:
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 1024.0
+    return float("inf")
+
+
+def _run_watched(cmd, env):
+    """(returncode, stdout, stderr, wall s, killed (None or why), the process's last VmHWM (MB)) of `cmd`
+    in its own session, SIGKILLed (its session: only what it started) where the machine's MemAvailable
+    falls under MEM_FLOOR_MB."""
+    import threading
+    t = time.perf_counter()
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                         start_new_session=True)
+    got = {}
+    readers = [threading.Thread(target=lambda k, f: got.__setitem__(k, f.read()), args=(k, f), daemon=True)
+               for k, f in (("out", p.stdout), ("err", p.stderr))]
+    for th in readers:
+        th.start()
+    killed, hwm = None, None
+    while p.poll() is None:
+        try:
+            with open(f"/proc/{p.pid}/status") as f:
+                hwm = next((int(line.split()[1]) / 1024.0 for line in f if line.startswith("VmHWM:")), hwm)
+        except OSError:
+            pass
+        if killed is None and _mem_available_mb() < MEM_FLOOR_MB:
+            killed = f"MemAvailable under {MEM_FLOOR_MB} MB after {time.perf_counter() - t:.0f} s"
+            os.killpg(p.pid, 9)
+        time.sleep(0.5)
+    wall = time.perf_counter() - t
+    for th in readers:
+        th.join()
+    return p.returncode, got.get("out", ""), got.get("err", ""), wall, killed, hwm
+
+
 def _timed_render(scene, out, *extra):
     """Wall s and peak RSS (MB) of one `render` process (the CLI run in-process by a launcher that
-    prints its ru_maxrss), plus the tiled job's per-tile peak RSS."""
+    prints its ru_maxrss), plus the tiled job's per-tile peak RSS. The process is killed where
+    MemAvailable falls under MEM_FLOOR_MB (_run_watched): then "killed" says so and the record has the
+    process's last VmHWM (MB)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    t = time.perf_counter()
-    p = subprocess.run([sys.executable, "-c", _RSS_LAUNCH, "render", str(scene), "--out", str(out), *extra],
-                       capture_output=True, text=True, env=env)
-    wall = time.perf_counter() - t
-    if p.returncode != 0:
-        raise SystemExit(f"render failed: {p.stderr[-2000:]}")
-    rss = [float(line.split()[1]) for line in p.stderr.splitlines() if line.startswith("SSMC_PEAK_RSS_MB")]
+    rc, _out, err, wall, killed, hwm = _run_watched(
+        [sys.executable, "-c", _RSS_LAUNCH, "render", str(scene), "--out", str(out), *extra], env)
+    if killed is not None:
+        shutil.rmtree(out, ignore_errors=True)
+        return {"wall_s": round(wall, 2), "peak_rss_mb": round(hwm, 1) if hwm else None, "method": None,
+                "killed": killed}
+    if rc != 0:
+        raise SystemExit(f"render failed: {err[-2000:]}")
+    rss = [float(line.split()[1]) for line in err.splitlines() if line.startswith("SSMC_PEAK_RSS_MB")]
     meta = json.loads((Path(out) / "render.json").read_text())
     rec = {"wall_s": round(wall, 2), "peak_rss_mb": round(rss[-1], 1) if rss else None,
            "method": meta["render"].get("method")}
@@ -222,6 +270,136 @@ def _timed_render(scene, out, *extra):
         rec["tile_peak_rss_mb"] = [t["peak_rss_mb"] for t in meta["tiled"]["progress"]["tiles"].values()]
         rec["tile_s"] = [t["seconds"] for t in meta["tiled"]["progress"]["tiles"].values()]
     shutil.rmtree(out, ignore_errors=True)
+    return rec
+
+
+# --- part 6's tiled raster job: the raster method's tiles on a LocalCluster (no `render --tiles` path) ---
+#
+# `render --tiles` tiles the Cycles path only: a tile with [render] method "raster" is refused
+# (core.render.renderrun.raster_choice) and with "auto" it is a Cycles deferred tile. The raster method's
+# tiles on a cluster exist as core.render.raster.render_raster(area=, offset=) on a DEM window with the
+# whole area's horizons (area_horizons; bit-equal to the untiled render: tests/core/test_scalemtn_raster_tiles.py).
+# This job runs exactly that on the benchmark scene: the driver (this process, which also holds the
+# LocalCluster's scheduler) reads the scene as `render` does (core.render.renderplan.prepare: the whole
+# DEM) and computes area_horizons once; each tile is one task on a worker process that reads its own DEM
+# and class-map window (core.scale.scaleout.read_dem_window / read_classmap_window: its posts + halo),
+# renders it and writes its own posts' radiance (float32 .npy, atomically); no mosaic, EXR, COG or preview.
+
+RASTER_TILE_MAX = 2048          # posts a side of one raster tile (4 Mpx): grid k x k, k = max(2, ceil(n / 2048))
+
+
+def _raster_tile_task(job: dict, shared: dict) -> dict:
+    """One raster tile on a worker (the comment above): seconds, the worker's pid and peak RSS (MB)."""
+    import resource
+    from ssmc_addon.core.render import raster
+    from ssmc_addon.core.scale.scaleout import read_classmap_window, read_dem_window
+    t0 = time.perf_counter()
+    a0, a1, b0, b1 = job["window"]
+    r0, r1, c0, c1 = job["tile"]
+    dem = read_dem_window(job["dem"], (a0, a1, b0, b1))
+    cm = read_classmap_window(job["classmap"], (a0, a1, b0, b1), dem)
+    grid, codes, fac = raster.raster_grid(dem, cm, shared["gsd_m"])
+    if grid.elevation_m.shape != (a1 - a0, b1 - b0) or tuple(fac) != (1, 1):
+        raise RuntimeError(f"tile {job['key']}: the window's grid {grid.elevation_m.shape} (decimation {fac}) "
+                           f"is not its {a1 - a0}x{b1 - b0} posts")
+    blk = shared["block_px"]
+    chunks = blk if blk > 0 and max(grid.elevation_m.shape) > blk else None    # as render_raster_scene
+    res = raster.render_raster(grid.elevation_m, codes, shared["spacing"], shared["params"], bands=shared["bands"],
+                               direct=shared["direct"], sky=shared["sky"], to_sun=shared["to_sun"],
+                               to_view=shared["to_view"], x_m=grid.x_m, y_m=grid.y_m,
+                               h_function=shared["h_function"], temperature_k=shared["temperature_k"],
+                               sun_angle_deg=shared["sun_angle_deg"], precision=shared["precision"],
+                               chunks=chunks, area=shared["area"], offset=(a0, b0))
+    own = res.radiance[r0 - a0:r1 - a0, c0 - b0:c1 - b0].astype(np.float32)
+    buf = io.BytesIO()
+    np.save(buf, own)
+    atomic_write_bytes(Path(job["out"]) / f"{job['key']}.npy", buf.getvalue())
+    return {"key": job["key"], "seconds": round(time.perf_counter() - t0, 2), "pid": os.getpid(),
+            "worker_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+            "halo_posts": res.info["halo_posts"], "window_px": [b1 - b0, a1 - a0]}
+
+
+def raster_tiled_job(scene, out, workers=2) -> dict:
+    """The tiled raster job of `scene` (the comment above) into the folder `out` (made here). Returns
+    the plan, per-tile seconds, per-worker peak RSS (MB) and the driver's peak RSS (MB)."""
+    import resource
+
+    import distributed
+
+    from ssmc_addon.core.render import raster
+    from ssmc_addon.core.render.renderplan import prepare
+    from ssmc_addon.core.render.scene import load_scene
+    from ssmc_addon.core.scale.scaleout import connect, close_cluster
+    out = Path(out)
+    out.mkdir()
+    sc = load_scene(scene, overrides={"render": {"allow_large": True}})
+    prep = prepare(sc)
+    gsd = sc["terrain"]["target_gsd_m"] or prep.gsd_m
+    grid, _codes, _fac = raster.raster_grid(prep.dem, prep.classmap, gsd)
+    spacing = tuple(abs(float(v)) for v in grid.pixel_size_m)
+    z = grid.elevation_m
+    ny, nx = z.shape
+    if (ny, nx) != tuple(prep.dem.elevation_m.shape):
+        raise SystemExit(f"the raster grid {z.shape} is not the DEM's posts {prep.dem.elevation_m.shape}")
+    r = sc["render"]
+    t_h = time.perf_counter()
+    area = raster.area_horizons(z, spacing, to_sun=prep.to_sun, to_view=prep.to_view,
+                                sky=bool(np.any(np.asarray(prep.illumination.sky, float) > 0)),
+                                sun_angle_deg=sc["sun"]["angle_deg"])
+    t_h = time.perf_counter() - t_h
+    del z, grid, _codes
+    H = area.halo_posts
+    k = max(2, -(-max(ny, nx) // RASTER_TILE_MAX))
+    rows = np.linspace(0, ny, k + 1).astype(int)
+    cols = np.linspace(0, nx, k + 1).astype(int)
+    jobs = []
+    for i in range(k):
+        for j in range(k):
+            r0, r1, c0, c1 = int(rows[i]), int(rows[i + 1]), int(cols[j]), int(cols[j + 1])
+            jobs.append({"key": f"raster-tile-{i}-{j}", "tile": (r0, r1, c0, c1),
+                         "window": (max(0, r0 - H), min(ny, r1 + H), max(0, c0 - H), min(nx, c1 + H)),
+                         "dem": str(sc["terrain"]["dem"]), "classmap": str(sc["terrain"]["classmap"]),
+                         "out": str(out)})
+    shared = {"gsd_m": gsd, "spacing": spacing, "params": prep.params, "bands": prep.bands,
+              "direct": prep.illumination.direct, "sky": prep.illumination.sky, "to_sun": prep.to_sun,
+              "to_view": prep.to_view, "h_function": r["h_function"], "temperature_k": sc["sensor"]["temperature_k"],
+              "sun_angle_deg": sc["sun"]["angle_deg"], "precision": r.get("band_precision", "float32"),
+              "block_px": int(r.get("raster_block_px", 2048)), "area": area}
+    client, cluster = connect(None, workers)
+    try:
+        fut_shared = client.scatter(shared, broadcast=True)
+        futs = [client.submit(_raster_tile_task, j, fut_shared, key=j["key"], pure=False) for j in jobs]
+        tiles = [f.result() for f in distributed.as_completed(futs)]
+    finally:
+        close_cluster(client, cluster)
+    per_worker = {}
+    for t in tiles:
+        per_worker[t["pid"]] = max(per_worker.get(t["pid"], 0.0), t["worker_peak_rss_mb"])
+    return {"grid": f"{k}x{k}", "tile_px": int(rows[1] - rows[0]), "halo_posts": H,
+            "area_horizons_s": round(t_h, 2), "far_field": sorted(area.far),
+            "tile_s": [t["seconds"] for t in sorted(tiles, key=lambda t: t["key"])],
+            "worker_peak_rss_mb": sorted(per_worker.values()), "tiles_per_worker": len(jobs) / max(len(per_worker), 1),
+            "driver_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+            "outputs": "each tile's own posts' radiance, float32 .npy (no mosaic, EXR, COG or preview)"}
+
+
+def _timed_raster_tiled(scene, out, workers=2):
+    """Wall s of a fresh process running raster_tiled_job (the workers import this module), its record."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "benchmarks")]))
+    code = ("import json, sys\nimport bench_scaleout as b\n"
+            "print('SSMC_RASTER_TILED', json.dumps(b.raster_tiled_job(sys.argv[1], sys.argv[2], int(sys.argv[3]))))\n")
+    rc, out_s, err, wall, killed, hwm = _run_watched([sys.executable, "-c", code, str(scene), str(out), str(workers)],
+                                                     env)
+    shutil.rmtree(out, ignore_errors=True)
+    if killed is not None:
+        return {"wall_s": round(wall, 2), "peak_rss_mb": round(hwm, 1) if hwm else None, "method": None,
+                "killed": killed}
+    if rc != 0:
+        raise SystemExit(f"tiled raster job failed: {err[-2000:]}")
+    rec = json.loads(next(line.split(" ", 1)[1] for line in out_s.splitlines()
+                          if line.startswith("SSMC_RASTER_TILED ")))
+    rec.update(wall_s=round(wall, 2), peak_rss_mb=rec["driver_peak_rss_mb"], method="raster",
+               tile_peak_rss_mb=rec["worker_peak_rss_mb"])
     return rec
 
 
@@ -233,43 +411,113 @@ def _fit(points):
     return {"a_s": float(max(a, 0.0)), "b_s_per_px": float(b), "points": len(points)}
 
 
-def area_chart(tmp, quick=False, methods=("raster", "deferred", "tiled"), previous=None):
+#: part 6's methods: their default sizes (px a side; `--quick`: the second list) and chart labels
+AREA_METHODS = {"raster": ([512, 1024, 2048], [256, 512]),
+                "raster_tiled": ([1024, 2048, 4096, 8192], [512]),
+                "deferred": ([256, 512, 1024], [128, 256]),
+                "tiled": ([256, 512], [128])}
+AREA_LABELS = {"raster": "raster method, untiled (no Blender)",
+               "raster_tiled": "raster method, tiled (tiles of <= 2048 px, 2 workers)",
+               "deferred": "untiled Cycles deferred", "tiled": "tiled Cycles (2x2, 2 workers)"}
+
+
+def parse_sizes(items) -> dict:
+    """--sizes METHOD=N[,N...] ... -> {method: [N, ...]} (px a side)."""
+    out = {}
+    for it in items or ():
+        m, _, ns = it.partition("=")
+        if m not in AREA_METHODS or not ns:
+            raise SystemExit(f"--sizes {it!r}: expected METHOD=N[,N...] with METHOD one of {', '.join(AREA_METHODS)}")
+        try:
+            out[m] = [int(v) for v in ns.split(",") if v.strip()]
+        except ValueError:
+            raise SystemExit(f"--sizes {it!r}: N must be integers (px a side)") from None
+        if not out[m] or min(out[m]) < 16:
+            raise SystemExit(f"--sizes {it!r}: N must be >= 16 px")
+    return out
+
+
+def _previous_runs(previous, m):
+    """The earlier results file's runs of method m, each with the UTC date of the run that measured it."""
+    if not previous or m not in previous["results"].get("runs", {}):
+        return []
+    res = previous["results"]
+    when = (res.get("reused", {}).get(m) or {}).get("created") or previous["meta"].get("created")
+    return [dict(r, run_utc=r.get("run_utc") or when, measured=r.get("measured", True))
+            for r in res["runs"][m]]
+
+
+def area_chart(tmp, quick=False, methods=("raster", "deferred", "tiled"), previous=None, sizes_now=None):
     """Part 6 (module doc). methods: the ones measured now; the others' runs are taken from
     `previous` (the results of an earlier run, bench_scaleout_area.json: the Cycles paths' minutes
-    need not be re-spent when only the raster method changed), marked in "reused"."""
-    sizes = {"raster": [512, 1024, 2048] if not quick else [256, 512],
-             "deferred": [256, 512, 1024] if not quick else [128, 256],
-             "tiled": [256, 512] if not quick else [128]}
-    runs = {m: [] for m in sizes}
-    reused = {}
-    for m in sizes:
-        if m not in methods:
-            if not previous or m not in previous["results"]["runs"]:
-                raise SystemExit(f"--methods leaves out {m} but there is no earlier run of it to reuse")
-            runs[m] = previous["results"]["runs"][m]
-            sizes[m] = previous["results"]["sizes"][m]
-            reused[m] = {"created": previous["meta"].get("created"), "command": previous["meta"].get("command"),
-                         "load_average": previous["meta"].get("load_average")}
-    for m, ns in sizes.items():
-        if m in reused:
-            continue
-        for n in ns:
-            meth = "auto" if m == "raster" else "deferred"
-            scene = _area_scene(tmp, n, meth)
-            extra = ("--tiles", "2x2", "--local-workers", "2") if m == "tiled" else ()
+    need not be re-spent when only the raster method changed), marked in "reused". sizes_now
+    ({method: [px a side]}, --sizes): measure only these sizes of those methods and keep the earlier
+    run's points of the other sizes (a run adds points without redoing the others)."""
+    sizes_now = sizes_now or {}
+    runs, reused, sizes = {}, {}, {}
+    for m, (full, small) in AREA_METHODS.items():
+        prev = _previous_runs(previous, m)
+        if m in methods:
+            ns = sizes_now.get(m) or (small if quick else full)
+            kept = [r for r in prev if r["n"] not in ns] if m in sizes_now else []
+        else:
+            ns, kept = [], prev
+            if not prev:
+                print(f"area: {m} not measured now and no earlier run of it: left out", flush=True)
+                continue
+        if kept:
+            reused[m] = {"points_px_a_side": [r["n"] for r in kept], "run_utc": sorted({r["run_utc"] for r in kept}),
+                         "created": previous["meta"].get("created"), "command": previous["meta"].get("command")}
+        runs[m] = list(kept)
+        # the largest first: the longest measurement starts while the machine is freshest
+        for n in sorted(ns, reverse=True):
             print(f"area: {m} {n}x{n} px ...", flush=True)
-            rec = _timed_render(scene, tmp / f"o-{m}-{n}", *extra)
-            rec.update(n=n, px=n * n)
+            load0 = os.getloadavg()[0]
+            if m == "raster_tiled":
+                rec = _timed_raster_tiled(_area_scene(tmp, n, "auto"), tmp / f"o-{m}-{n}")
+            else:
+                meth = "auto" if m == "raster" else "deferred"
+                extra = ("--tiles", "2x2", "--local-workers", "2") if m == "tiled" else ("--allow-large",)
+                rec = _timed_render(_area_scene(tmp, n, meth), tmp / f"o-{m}-{n}", *extra)
+            rec.update(n=n, px=n * n, measured=rec.get("killed") is None,
+                       run_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                       load_1min=[round(load0, 2), round(os.getloadavg()[0], 2)])
+            shutil.rmtree(tmp / f"{'auto' if m.startswith('raster') else 'deferred'}-{n}-multispectral",
+                          ignore_errors=True)
             runs[m].append(rec)
-            print(f"  {rec['wall_s']} s, peak RSS {rec['peak_rss_mb']} MB ({rec['method']})", flush=True)
-    n224 = sizes["raster"][1]
-    print(f"area: raster {n224}x{n224} px, 224 bands ...", flush=True)
-    h = _timed_render(_area_scene(tmp, n224, "auto", "hyperspectral"), tmp / "o-h")
-    h.update(n=n224, px=n224 * n224, bands=224)
-    fits = {m: _fit([(r["px"], r["wall_s"]) for r in rs]) for m, rs in runs.items()}
+            print(f"  {rec['wall_s']} s, peak RSS {rec['peak_rss_mb']} MB ({rec['method']})"
+                  + (f", per worker {rec['tile_peak_rss_mb']} MB" if "tile_peak_rss_mb" in rec else "")
+                  + (f"; KILLED: {rec['killed']}" if rec.get("killed") else ""), flush=True)
+        runs[m].sort(key=lambda r: r["px"])
+        sizes[m] = [r["n"] for r in runs[m]]
+    if "raster" in methods and "raster" not in sizes_now:
+        n224 = sizes["raster"][1] if len(sizes["raster"]) > 1 else sizes["raster"][0]
+        print(f"area: raster {n224}x{n224} px, 224 bands ...", flush=True)
+        h = _timed_render(_area_scene(tmp, n224, "auto", "hyperspectral"), tmp / "o-h")
+        h.update(n=n224, px=n224 * n224, bands=224, run_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    else:
+        h = dict(previous["results"]["hyperspectral_224"])
+        h.setdefault("run_utc", (previous["results"].get("reused", {}).get("raster") or {}).get("created")
+                     or previous["meta"].get("created"))
+        n224 = h["n"]
+    fit_runs = {m: [r for r in rs if r.get("measured", True)] for m, rs in runs.items()}
+    fits = {m: _fit([(r["px"], r["wall_s"]) for r in rs]) for m, rs in fit_runs.items() if len(rs) >= 2}
     areas = [1 << 20, 1 << 22, 1 << 24, 1 << 26]             # 1, 4, 16, 64 Mpx
-    table = {m: [{"px": a, "wall_s": round(fits[m]["a_s"] + fits[m]["b_s_per_px"] * a, 1),
-                  "measured": any(r["px"] == a for r in runs[m])} for a in areas] for m in runs}
+    table = {}
+    for m, rs in fit_runs.items():
+        table[m] = []
+        for a in areas:
+            r = next((r for r in rs if r["px"] == a), None)
+            if r is not None:
+                row = {"px": a, "wall_s": r["wall_s"], "measured": True, "peak_rss_mb": r["peak_rss_mb"],
+                       "run_utc": r["run_utc"]}
+                if "tile_peak_rss_mb" in r:
+                    row["per_worker_peak_rss_mb"] = max(r["tile_peak_rss_mb"])
+            elif m in fits:
+                row = {"px": a, "wall_s": round(fits[m]["a_s"] + fits[m]["b_s_per_px"] * a, 1), "measured": False}
+            else:
+                continue
+            table[m].append(row)
     r10 = next(r for r in runs["raster"] if r["n"] == n224)
     per10 = fits["raster"]["b_s_per_px"]
     per224 = per10 * (h["wall_s"] - fits["raster"]["a_s"]) / max(r10["wall_s"] - fits["raster"]["a_s"], 1e-9)
@@ -564,9 +812,15 @@ def _mountain_main(args, tmp):
 
 def _area_main(args, tmp):
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    bad = [m for m in methods if m not in AREA_METHODS]
+    if bad:
+        raise SystemExit(f"--methods: unknown {', '.join(bad)} (known: {', '.join(AREA_METHODS)})")
+    sizes_now = parse_sizes(args.sizes)
+    if set(sizes_now) - set(methods):
+        raise SystemExit(f"--sizes names {', '.join(sorted(set(sizes_now) - set(methods)))}, not in --methods")
     prev_path = OUT / "bench_scaleout_area.json"
     previous = json.loads(prev_path.read_text()) if prev_path.is_file() else None
-    res = area_chart(tmp, quick=args.quick, methods=methods, previous=previous)
+    res = area_chart(tmp, quick=args.quick, methods=methods, previous=previous, sizes_now=sizes_now)
     print(json.dumps(res["projection"], indent=1))
     meta = {"command": "python benchmarks/bench_scaleout.py " + " ".join(sys.argv[1:]),
             "machine": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
@@ -575,27 +829,34 @@ def _area_main(args, tmp):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    labels = {"raster": "raster method (no Blender)", "deferred": "untiled Cycles deferred",
-              "tiled": "tiled Cycles (2x2, 2 workers)"}
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
     xs = np.geomspace(min(r["px"] for rs in res["runs"].values() for r in rs), 1 << 26, 50)
     for m, rs in res["runs"].items():
-        f = res["fits"][m]
-        lab = labels[m] + (f" (run of {res['reused'][m]['created']})" if m in res.get("reused", {}) else "")
-        line, = ax[0].plot([r["px"] / 1e6 for r in rs], [r["wall_s"] for r in rs], "o", label=lab)
-        ax[0].plot(xs / 1e6, f["a_s"] + f["b_s_per_px"] * xs, "--", color=line.get_color(), lw=1)
-        ax[1].plot([r["px"] / 1e6 for r in rs], [r["peak_rss_mb"] for r in rs], "o-", color=line.get_color(),
-                   label=labels[m] + " (job process)")
-        if m == "tiled":
-            ax[1].plot([r["px"] / 1e6 for r in rs], [max(r["tile_peak_rss_mb"]) for r in rs], "s:",
-                       color=line.get_color(), label="tiled: per tile process")
+        ok = [r for r in rs if r.get("measured", True)]
+        line, = ax[0].plot([r["px"] / 1e6 for r in ok], [r["wall_s"] for r in ok], "o", label=AREA_LABELS[m] + ": measured")
+        c = line.get_color()
+        f = res["fits"].get(m)
+        if f:
+            ax[0].plot(xs / 1e6, f["a_s"] + f["b_s_per_px"] * xs, "--", color=c, lw=1)
+            ext = [t for t in res["table_1_to_64_mpx"].get(m, []) if not t["measured"]]
+            ax[0].plot([t["px"] / 1e6 for t in ext], [t["wall_s"] for t in ext], "x", color=c, ms=8, mew=1.5)
+        for r in rs:
+            if r.get("killed"):
+                ax[0].annotate("killed: memory", (r["px"] / 1e6, r["wall_s"]), color=c, fontsize=7)
+        ax[1].plot([r["px"] / 1e6 for r in ok], [r["peak_rss_mb"] for r in ok], "o-", color=c,
+                   label=AREA_LABELS[m] + (": job / driver process" if m.endswith("tiled") else ""))
+        if m.endswith("tiled"):
+            ax[1].plot([r["px"] / 1e6 for r in ok], [max(r["tile_peak_rss_mb"]) for r in ok], "s:", color=c,
+                       label=AREA_LABELS[m].split(" (")[0] + ": per worker" + (" (tile bpy process)" if m == "tiled" else ""))
+    ax[0].plot([], [], "kx", label="extrapolated (fit t = a + b px, dashed)")
     for a in (1, 4, 16, 64):
         ax[0].axvline(a, color="0.85", lw=0.8)
     ax[0].set(xscale="log", yscale="log", xlabel="image area (Mpx, 10 bands)", ylabel="wall time (s)",
-              title="measured (dots), fit t = a + b px (dashed)")
-    ax[1].set(xscale="log", xlabel="image area (Mpx)", ylabel="peak RSS (MB)", title="memory per process")
-    ax[0].legend(fontsize=7)
-    ax[1].legend(fontsize=7)
+              title="wall time: measured (dots), extrapolated (crosses)")
+    ax[1].set(xscale="log", yscale="log", xlabel="image area (Mpx)", ylabel="peak RSS (MB)",
+              title="memory per process (measured)")
+    ax[0].legend(fontsize=6)
+    ax[1].legend(fontsize=6)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
@@ -613,9 +874,13 @@ def main() -> int:
                          "pipeline: part 7, mountain: part 8, their own files")
     ap.add_argument("--repeats", type=int, default=2, help="pipeline: fresh processes per case (the best counts)")
     ap.add_argument("--quick", action="store_true", help="area: smaller sizes (a smoke run)")
-    ap.add_argument("--methods", default="raster,deferred,tiled",
-                    help="area: the methods measured now (comma-separated); the others' runs are reused from "
-                         "the earlier benchmarks/results/bench_scaleout_area.json (recorded as 'reused')")
+    ap.add_argument("--methods", default="raster,raster_tiled,deferred,tiled",
+                    help="area: the methods measured now (comma-separated: raster, raster_tiled, deferred, tiled); "
+                         "the others' runs are reused from the earlier benchmarks/results/bench_scaleout_area.json "
+                         "(recorded as 'reused')")
+    ap.add_argument("--sizes", nargs="+", default=None, metavar="METHOD=N[,N...]",
+                    help="area: measure only these sizes (px a side) of these methods (each also in --methods) "
+                         "and keep the earlier results file's points of their other sizes")
     ap.add_argument("--products", default="all,cog,cog_zstd",
                     help="pipeline: the [output] variants run for every case (comma-separated): all (EXR, preview, "
                          "COG, ENVI), cog (the COG alone), cog_zstd (the COG alone, ZSTD)")
