@@ -23,16 +23,22 @@ window, and a projection for 100 km x 100 km at 1 m.
    peak RSS of every tile process is measured; equal to the untiled render of the same scene.
 6. (`--part area`, its own files benchmarks/results/bench_scaleout_area.{json,png}; issue #30) Wall
    time against image area, 10 bands (preset multispectral), the tests/scaleout_scene.py scene at
-   1 m (2.6 m relief), each run a fresh `python -m ssmc_addon render` process: the raster method
-   (method auto: no Blender), the untiled Cycles deferred render (method deferred, 4 samples) and the
-   tiled Cycles path (2 x 2 tiles on a LocalCluster of 2 workers), side by side on this machine;
-   the peak RSS of each process (the render's; per tile process for the tiled path). Sizes are
-   chosen so that the run stays under ~15 min on this 2-core machine (`--quick`: fewer); the other
-   areas up to 64 Mpx are extrapolated by the least-squares line t = a + b x px fitted per method
-   (stated in the JSON). Then the projection for 100 km x 100 km at 1 m (10^10 px) in core-hours
-   from the raster method's fitted cost per pixel, at 10 bands and at 224 bands (the 224-band cost
-   per pixel measured at one size). `--methods raster` measures only those methods and reuses the
-   others' runs from the earlier results file (each reused method's run date in "reused").
+   1 m (2.6 m relief), each point a fresh process: the raster method untiled (`render`, method auto:
+   no Blender), the raster method tiled (`raster_tiled`: raster_tiled_job below, k x k tiles of at most
+   2048 px on a LocalCluster of 2 workers; `render --tiles` has no raster tiles), the untiled Cycles
+   deferred render (`render`, method deferred, 4 samples) and the tiled Cycles path (`render --tiles
+   2x2 --local-workers 2`), side by side on this machine; the peak RSS of each process (the job's or
+   driver's, and per worker: each tile's bpy process for the tiled Cycles path, each Dask worker
+   process for the tiled raster job). A render is killed (its point kept as "killed", not measured)
+   where the machine's MemAvailable falls under MEM_FLOOR_MB. The areas of 1 / 4 / 16 / 64 Mpx not
+   measured are extrapolated by the least-squares line t = a + b x px fitted per method over its
+   measured points (`table_1_to_64_mpx`: "measured" true / false; the chart: dots / crosses). Then the
+   projection for 100 km x 100 km at 1 m (10^10 px) in core-hours from the raster method's fitted
+   cost per pixel, at 10 bands and at 224 bands (the 224-band cost per pixel measured at one size).
+   `--methods raster` measures only those methods and reuses the others' runs from the earlier
+   results file; `--sizes raster=4096 tiled=1024,2048` measures only those sizes of those methods and
+   keeps the earlier file's points of their other sizes; every point records its run's UTC date and
+   1-minute load average (before, after).
 7. (`--part pipeline [--n 2048] [--repeats 2]`, its own file benchmarks/results/bench_scaleout_pipeline.json;
    issue #30 item 1) The raster method's whole pipeline of one tile: CPU seconds (user + system) of
    a fresh `render` process of n x n posts of 1 m (default 2048), 10 bands, on the low-relief test
