@@ -483,7 +483,10 @@ def area_chart(tmp, quick=False, methods=("raster", "deferred", "tiled"), previo
                 rec = _timed_raster_tiled(_area_scene(tmp, n, "auto"), tmp / f"o-{m}-{n}")
             else:
                 meth = "auto" if m == "raster" else "deferred"
-                extra = ("--tiles", "2x2", "--local-workers", "2") if m == "tiled" else ("--allow-large",)
+                # --allow-large: the size budget (8 GiB estimated peak) refuses 16 Mpx with 10 bands, untiled
+                # and tiled alike; the flag changes no work, only lets the measurement run (and be killed at
+                # MEM_FLOOR_MB)
+                extra = ("--tiles", "2x2", "--local-workers", "2", "--allow-large") if m == "tiled" else ("--allow-large",)
                 rec = _timed_render(_area_scene(tmp, n, meth), tmp / f"o-{m}-{n}", *extra)
             rec.update(n=n, px=n * n, measured=rec.get("killed") is None,
                        run_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
