@@ -16,6 +16,7 @@ optional `distributed` package is needed (exit 2 naming it otherwise).
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from ..errors import SSMCInputError
@@ -102,7 +103,10 @@ def run(args) -> int:
         return 0
     from ..core.render.scene import load_scene
     from ..core.scale.scaleout import run_tiled
-    _check_spares_inputs(load_scene(args.scene, overrides=overrides_from_args(args)), Path(args.out))
+    ov = overrides_from_args(args)
+    ov_full = json.loads(json.dumps(ov))
+    ov_full.setdefault("render", {})["allow_large"] = True      # the whole image: budgeted per tile (run_tiled)
+    _check_spares_inputs(load_scene(args.scene, overrides=ov_full), Path(args.out))
     run_tiled(args.scene, args.out, args.tiles, scheduler=args.scheduler, local_workers=args.local_workers,
               overrides=overrides_from_args(args))
     return 0
