@@ -894,7 +894,7 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
     the DEM's CRS, the ENVI cube for many bands, the STAC Item), preview and render.json. A larger
     one: the GeoTIFF streamed tile row by tile row (`write_geotiff_streamed`: memory two rows of
     tiles, no overviews, so not a COG), its STAC Item and render.json."""
-    from ..files.outputs import RENDER_BUDGET, preview_srgb, write_outputs
+    from ..files.outputs import PRODUCTS, RENDER_BUDGET, preview_srgb, write_outputs
     W, H = plan.image_px
     first_ch, meta0 = _tile_channels(tiles_dir, plan.tiles[0])
     names = sorted(first_ch)
@@ -936,14 +936,24 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
     dn = None
     if any(n.startswith("dn.") for n in names):
         dn = np.stack([mosaic[f"dn.{b}"] for b in band_names], axis=-1)
-    white = np.array([b["direct_w_m2_um"] for b in meta0["bands"]]) / math.pi
-    centers = np.array([b["center_um"] for b in meta0["bands"]])
-    rgb8, how = preview_srgb(radiance, centers, white, exposure_ev=sc["output"]["preview_exposure_ev"])
+    # [output] products, as core.render.renderrun.finish: the mosaic's EXR and preview only when asked
+    # for (each tile wrote its own EXR whatever products says: the mosaic is read from them)
+    products = list(sc["output"].get("products", PRODUCTS))
     meta = _mosaic_meta(meta0, plan, sc, prog, tif_name)
-    meta["preview"] = {"method": how, "exposure_ev": sc["output"]["preview_exposure_ev"]}
+    rgb8 = None
+    if "preview" in products:          # colour-science is imported only here
+        white = np.array([b["direct_w_m2_um"] for b in meta0["bands"]]) / math.pi
+        centers = np.array([b["center_um"] for b in meta0["bands"]])
+        rgb8, how = preview_srgb(radiance, centers, white, exposure_ev=sc["output"]["preview_exposure_ev"])
+        meta["preview"] = {"method": how, "exposure_ev": sc["output"]["preview_exposure_ev"]}
+    else:
+        meta["preview"] = {"method": "not written ([output] products has no 'preview')",
+                           "exposure_ev": sc["output"]["preview_exposure_ev"]}
+    if "exr" not in products:          # the EXR's channels besides the radiance: none to write
+        layers = {}
     files = {"exr": sc["output"]["exr"], "json": sc["output"]["json"], "preview": sc["output"]["preview"]}
     paths = write_outputs(out, files, radiance=radiance, band_names=band_names, layers=layers, metadata=meta,
-                          preview_rgb8=rgb8, dn=dn, run=run,
+                          preview_rgb8=rgb8, dn=dn, run=run, products=products,
                           exr_compression=sc["output"].get("exr_compression", "piz"), threads=sc["render"].get("threads", 1),
                           gis={"georef": plan_georef(plan), "datetime_utc": _sun_time(sc),
                                "reason": (f"the mosaic's pixel grid {W} x {H} px of {plan.gsd_m:g} m in {plan.dem.crs}"
