@@ -13,7 +13,10 @@ this order, per band, to the bands the scene's `[sensor.noise] bands` names (def
                      IFOV rad, band FWHM dlambda um, integration time t s, quantum efficiency QE,
                      band centre lambda m; radiance x etendue x bandwidth x time = energy, / h c
                      / lambda = photons);
-   electrons ~ Poisson(k L).
+   electrons ~ Poisson(k L): below 10 electrons by inverting the CDF, up to POISSON_NORMAL_MIN = 1000
+   by PTRS (exact), from 1000 as the Cornish-Fisher quantile (a skewness- and kurtosis-corrected
+   normal quantile, rounded to a count: within total variation POISSON_CF_MISMATCH = 5e-5 of the
+   Poisson, one electron off where it differs; noise version 2, issue #30).
 3. Read noise: + Normal(0, read_noise_e) electrons; back to radiance L' = electrons / k.
 4. Quantisation (optional): L' through the DN step of `[sensor.dn]` (paper Eq. 4.1-2: DN, then
    back to the radiance at that DN's level), variance step^2 / 12.
@@ -21,11 +24,13 @@ this order, per band, to the bands the scene's `[sensor.noise] bands` names (def
 The variance the classifier uses (core.classification.classify), in (W m^-2 sr^-1 um^-1)^2:
     var(L) = L / k + (read_noise_e / k)^2 + step(L)^2 / 12.
 Seeded and counter-based (`pixel_words`: numpy's Philox-4x64 keyed by (seed, band, global row),
-counter = global column): a pixel's noise depends on where it is in the whole image, not on the
+counter = block 2^64 + global column): a pixel's noise depends on where it is in the whole image, not on the
 window it is computed in, and the PSF is a finite separable kernel (`psf_kernel`, radius
 `psf_radius_px`), so a tile with that halo equals the untiled image bit for bit (core.scale.scaleout).
 (Before issue #30 the draws were one PCG64 stream over the image and the PSF an FFT filter: the
-noisy pixels of a given seed differ from those of earlier versions; the distribution is the same.) The whole model, its
+noisy pixels of a given seed differ from those of earlier versions; the distribution is the same.
+Noise version 2, render.json "noise" "version": the Cornish-Fisher count from 1000 electrons, the
+words by block, the PSF in float32: again other pixels for a seed, ~2.4x less CPU time.) The whole model, its
 per-band coefficients and the seed go into render.json under "noise" (`describe`), so an image
 carries its own noise model.
 """
@@ -50,9 +55,6 @@ F32_EPS = float(np.finfo(np.float32).eps)    # float32 relative step, 2^-23
 #: a float32 step (eps/2): the noise is no longer representable in the output, (2 / eps)^2 ~ 2.8e14
 #: (SNR <= 2 / eps ~ 1.7e7); also 3.3e4 times below numpy's Poisson limit (~9.2e18)
 MAX_ELECTRONS = (2.0 / F32_EPS) ** 2
-#: mean electrons above which `apply` draws the shot noise as Normal(lam, sqrt(lam)) (numpy's Poisson
-#: refuses lam above ~9.2e18)
-POISSON_LAM_MAX = 1e18
 #: standard deviations (and electrons) of headroom that must stay finite in float32 (a Gaussian
 #: beyond 10 sigma: probability 1.5e-23 per pixel)
 TAIL = 10.0
@@ -137,13 +139,15 @@ def psf_response(sigma_px: float, f) -> np.ndarray:
     return np.cos(2.0 * np.pi * np.asarray(f, dtype=np.float64)[..., None] * n) @ k
 
 
-def blur(x, sigma_px: float) -> np.ndarray:
+def blur(x, sigma_px: float, dtype=np.float64) -> np.ndarray:
     """x (ny, nx) through the Gaussian PSF of `psf_sigma_px`: the separable kernel `psf_kernel`
-    (radius psf_radius_px), rows then columns, the image's edge values repeated beyond its border.
+    (radius psf_radius_px), rows then columns, the image's edge values repeated beyond its border,
+    in `dtype` (scipy.ndimage sums each output in float64; float32 rounds the rows' result and the
+    output to float32, relative 2^-24 each: `apply` uses it, its output being float32 radiance).
     Each output pixel is the same arithmetic on its (2R+1)^2 neighbours wherever the image is cut:
     a window with R px of halo around a part of the image gives that part's pixels bit for bit."""
     from scipy.ndimage import correlate1d
-    x = np.asarray(x, dtype=np.float64)
+    x = np.asarray(x, dtype=dtype)
     k = np.asarray(psf_kernel(float(sigma_px)), dtype=np.float64)
     y = correlate1d(x, k, axis=1, mode="nearest")
     return correlate1d(y, k, axis=0, mode="nearest")
@@ -214,13 +218,17 @@ def model_for(cfg: dict, bands, direct, *, dn=None, file=None) -> dict:
         sat = _per_band(dn["i_sat_w_m2_sr_um"], nb, "i_sat_w_m2_sr_um", file=file)
         step = ((sat - float(dn["i_min_w_m2_sr_um"])) / float(2 ** int(dn["bits"]) - 1)).tolist()
     sigma = None if c["mtf_nyquist"] is None else psf_sigma_px(c["mtf_nyquist"])
-    return {"enabled": bool(c["enabled"]), "seed": int(c["seed"]), "model": c["model"], **extra,
+    return {"enabled": bool(c["enabled"]), "version": NOISE_VERSION, "seed": int(c["seed"]), "model": c["model"], **extra,
             "bands": names, "applied": applied, "electrons_per_radiance": k.tolist(),
             "read_noise_e": float(c["read_noise_e"]), "quantise": bool(c["quantise"]),
             "dn": ({k_: dn[k_] for k_ in ("i_min_w_m2_sr_um", "i_sat_w_m2_sr_um", "gamma", "bits")}
                    if c["quantise"] else None),
             "dn_step_w_m2_sr_um": step, "mtf_nyquist": c["mtf_nyquist"], "psf_sigma_px": sigma,
             "order": "PSF blur, Poisson shot noise (electrons = k L), Gaussian read noise, DN quantisation",
+            "draws": (f"counter-based Philox-4x64 per (seed, band, global row, column); shot noise: CDF inversion "
+                      f"below {POISSON_INVERSION_MAX:g} e-, PTRS below {POISSON_NORMAL_MIN:g} e-, Cornish-Fisher "
+                      f"quantile from {POISSON_NORMAL_MIN:g} e- (total variation <= {POISSON_CF_MISMATCH:g} from "
+                      f"Poisson); PSF in float32"),
             "variance": "var(L) = L / k + (read_noise_e / k)^2 + step(L)^2 / 12 (W m^-2 sr^-1 um^-1)^2",
             "unit_k": "electrons per W m^-2 sr^-1 um^-1"}
 
@@ -308,37 +316,102 @@ def _quantise(L, dn):
     return i_min + (d / full) ** (1.0 / gamma) * (i_sat - i_min)
 
 
-#: Philox-4x64 blocks (4 x 64-bit words) per pixel and band: words 0-5 the uniform pairs of the
-#: PTRS attempts (3), word 6 the read noise, word 7 the inversion of a small mean
+#: Philox-4x64 blocks (4 x 64-bit words) per pixel and band. Block 0: word 0 the shot noise's uniform
+#: (the CDF inversion of a small mean, the Cornish-Fisher quantile of a large one, PTRS's fallback),
+#: word 1 the read noise, words 2-3 PTRS's first uniform pair; block 1 (words 4-7): PTRS's second and
+#: third pairs, generated only for the rows that need them (a mean in [POISSON_INVERSION_MAX,
+#: POISSON_NORMAL_MIN) whose first attempt was rejected)
 PIXEL_BLOCKS = 2
 PIXEL_WORDS = 4 * PIXEL_BLOCKS
 PTRS_ATTEMPTS = 3
-_W_READ, _W_SMALL = 6, 7
+_W_SHOT, _W_READ = 0, 1
 #: mean electrons below which the shot noise is drawn by inverting the Poisson CDF at one uniform
 #: (above: Hoermann's transformed rejection PTRS, numpy's own method for lam >= 10)
 POISSON_INVERSION_MAX = 10.0
+#: mean electrons from which the shot noise is the Cornish-Fisher quantile of the Poisson at one
+#: uniform (`poisson_cornish_fisher`, a normal quantile corrected for the Poisson's skewness and
+#: kurtosis), not PTRS: at the same uniform it equals the exact Poisson quantile
+#: (scipy.stats.poisson.ppf) except in a fraction POISSON_CF_MISMATCH of the draws, where it is one
+#: electron off (measured on 10^6 stratified uniforms: 3.0e-5 at 1000 electrons, 2e-6 at 10^4,
+#: falling ~1/lam; never more than one electron): so the counts' distribution is within total
+#: variation distance 3e-5 of Poisson(lam) (tests/core/test_noisespeed_poisson.py)
+POISSON_NORMAL_MIN = 1000.0
+#: the bound stated above (total variation distance of the Cornish-Fisher counts from the Poisson,
+#: lam >= POISSON_NORMAL_MIN)
+POISSON_CF_MISMATCH = 5e-5
+#: the version of the noise draws recorded in render.json's "noise" (1: issue #30's counter-based
+#: draws, 8 words per pixel and band, PTRS above 10 electrons; 2: the Cornish-Fisher quantile from
+#: 1000 electrons, the words by block, the PSF in float32)
+NOISE_VERSION = 2
 #: pixels per chunk of the draws (memory: PIXEL_WORDS x 8 B per pixel)
 DRAW_CHUNK_PX = 1 << 18
 
 
-def pixel_words(seed: int, band: int, row0: int, col0: int, shape) -> np.ndarray:
-    """The random words (ny, nx, PIXEL_WORDS) uint64 of the pixels rows row0.., columns col0.. of
-    the WHOLE image in band `band`: numpy's counter-based Philox-4x64 with key (seed, band << 40 |
-    global row) and counter = PIXEL_BLOCKS x global column (+ the block within the pixel). A pixel's
-    words depend on (seed, band, row, column) only, not on the window it is drawn in, so a tile
-    draws the untiled image's noise (core.scale.scaleout)."""
+def _block_start(block: int, col: int) -> int:
+    """Philox's starting counter for `block` of the pixels from column `col` on: the counter of
+    block b of column c is b 2^64 + c (the blocks of a row in two runs of counters), minus one
+    (Philox increments before its first block)."""
+    return ((int(block) << 64) + int(col) - 1) % (1 << 256)
+
+
+def _row_key(seed: int, band: int, row: int) -> np.ndarray:
+    return np.array([int(seed), (int(band) << 40) | int(row)], dtype=np.uint64)
+
+
+def pixel_words(seed: int, band: int, row0: int, col0: int, shape, blocks=(0, 1), out=None) -> np.ndarray:
+    """The random words (ny, nx, 4 x len(blocks)) uint64 of the pixels rows row0.., columns col0..
+    of the WHOLE image in band `band`: numpy's counter-based Philox-4x64 with key (seed, band << 40
+    | global row) and counter = block 2^64 + global column (one block of 4 words per pixel and
+    block; `blocks` the ones asked, default both: PIXEL_WORDS words). A pixel's words depend on
+    (seed, band, row, column) only, not on the window it is drawn in, so a tile draws the untiled
+    image's noise (core.scale.scaleout). `out`: an array of that shape and dtype to fill (reused by
+    `apply` chunk after chunk)."""
     ny, nx = shape
-    out = np.empty((ny, nx, PIXEL_WORDS), np.uint64)
-    start = (int(col0) * PIXEL_BLOCKS - 1) % (1 << 256)     # Philox increments before its first block
+    blocks = tuple(int(b) for b in blocks)
+    if out is None:
+        out = np.empty((ny, nx, 4 * len(blocks)), np.uint64)
+    elif out.shape != (ny, nx, 4 * len(blocks)) or out.dtype != np.uint64:
+        raise ValueError(f"out: expected uint64 {(ny, nx, 4 * len(blocks))}, got {out.dtype} {out.shape}")
     for i in range(ny):
-        key = np.array([int(seed), (int(band) << 40) | (int(row0) + i)], dtype=np.uint64)
-        out[i] = np.random.Philox(key=key, counter=start).random_raw(nx * PIXEL_WORDS).reshape(nx, PIXEL_WORDS)
+        key = _row_key(seed, band, int(row0) + i)
+        for j, blk in enumerate(blocks):
+            out[i, :, 4 * j:4 * j + 4] = np.random.Philox(key=key, counter=_block_start(blk, col0)).random_raw(
+                nx * 4).reshape(nx, 4)
     return out
+
+
+def _more_words(seed: int, band: int, row0: int, col0: int, nx: int):
+    """For `poisson_from_words(more=)`: the block-1 words (m, 4) of the flat pixel indices `idx` of a
+    window of width nx at (row0, col0), generated per row from its first to its last pixel asked."""
+    def more(idx):
+        idx = np.asarray(idx)
+        out = np.empty((idx.size, 4), np.uint64)
+        rows, cols = np.divmod(idx, nx)
+        for r in np.unique(rows):
+            sel = np.flatnonzero(rows == r)
+            c = cols[sel]
+            lo, hi = int(c.min()), int(c.max())
+            w = np.random.Philox(key=_row_key(seed, band, int(row0) + int(r)),
+                                 counter=_block_start(1, int(col0) + lo)).random_raw((hi - lo + 1) * 4)
+            out[sel] = w.reshape(-1, 4)[c - lo]
+        return out
+    return more
 
 
 def _uniform(w) -> np.ndarray:
     """Doubles in (0, 1) from 64-bit words: the top 53 bits, + half a step."""
     return ((np.asarray(w) >> np.uint64(11)).astype(np.float64) + 0.5) * (2.0 ** -53)
+
+
+#: the normal quantile of the smallest uniform `_uniform` gives, 2^-54: 8.29 (the largest, 1 - 2^-54,
+#: rounds to 1.0 in float64, whose quantile is infinite: `_normal` clips it at this)
+Z_MAX = 8.292361075813597
+
+
+def _normal(u) -> np.ndarray:
+    """Standard normal quantiles of uniforms u in (0, 1], within +-Z_MAX."""
+    from scipy.special import ndtri
+    return np.clip(ndtri(np.asarray(u, dtype=np.float64)), -Z_MAX, Z_MAX)
 
 
 def _poisson_invert(u, lam) -> np.ndarray:
@@ -402,26 +475,51 @@ def _poisson_quantile(u, lam) -> np.ndarray:
     return k
 
 
-def poisson_from_words(lam, words) -> np.ndarray:
-    """Poisson(lam) counts (float64), each pixel's from its own words (`pixel_words`, (..., 8)):
-    lam < POISSON_INVERSION_MAX by inverting the CDF at word 7 (`_poisson_invert`); up to POISSON_LAM_MAX by PTRS
-    (Hoermann 1993, as numpy's Generator.poisson) on the uniform pairs of words 0-5, the first
-    accepted of PTRS_ATTEMPTS; a pixel whose attempts were all rejected (0.2-1.5 % of them, lam 2500
-    to 10) by inverting the CDF (`_poisson_quantile`) at word 7, independent of words 0-5, so the
-    mixture is exactly Poisson; above POISSON_LAM_MAX Normal(lam, sqrt(lam)) at word 0."""
-    from scipy.special import gammaln, ndtri
+def poisson_cornish_fisher(u, lam) -> np.ndarray:
+    """The Poisson(lam) count at u in (0, 1) for large means (lam >= POISSON_NORMAL_MIN): the
+    Cornish-Fisher expansion of its quantile, x = lam + z sqrt(lam) + (z^2 - 1) / 6
+    - z (z^2 + 2) / (72 sqrt(lam)) (z the normal quantile of u; the terms of the Poisson's
+    skewness lam^-1/2 and of its kurtosis and skewness squared, continuity-corrected), rounded to
+    the count whose interval (k - 1/2, k + 1/2] holds x, at least 0. Error: POISSON_NORMAL_MIN's
+    note."""
     lam = np.asarray(lam, dtype=np.float64)
+    z = _normal(u)
+    s = np.sqrt(lam)
+    x = lam + s * z + (z * z - 1.0) / 6.0 - z * (z * z + 2.0) / (72.0 * s)
+    return np.maximum(np.ceil(x - 0.5), 0.0)
+
+
+def poisson_from_words(lam, words, more=None) -> np.ndarray:
+    """Poisson(lam) counts (float64), each pixel's from its own words (`pixel_words`, (..., 8), or
+    block 0 alone, (..., 4), with `more(flat indices) -> (m, 4)` giving the block-1 words of the
+    pixels that need them): lam < POISSON_INVERSION_MAX by inverting the CDF at word 0
+    (`_poisson_invert`, exact); lam >= POISSON_NORMAL_MIN the Cornish-Fisher quantile at word 0
+    (`poisson_cornish_fisher`, within POISSON_CF_MISMATCH of Poisson); between, PTRS (Hoermann
+    1993, as numpy's Generator.poisson) on the uniform pairs of words 2-3, 4-5, 6-7, the first
+    accepted of PTRS_ATTEMPTS; a pixel whose attempts were all rejected (0.2-1.5 % of them, lam 1000
+    to 10) by inverting the CDF (`_poisson_quantile`) at word 0, independent of words 2-7, so the
+    mixture is exactly Poisson."""
+    from scipy.special import gammaln
+    lam = np.asarray(lam, dtype=np.float64)
+    shape = lam.shape
+    lam = lam.reshape(-1)
+    words = np.asarray(words).reshape(lam.size, -1)
     out = np.empty(lam.shape)
     small = lam < POISSON_INVERSION_MAX
-    big = lam > POISSON_LAM_MAX
-    mid = ~small & ~big
+    big = lam >= POISSON_NORMAL_MIN
     if small.any():
-        out[small] = _poisson_invert(_uniform(words[..., _W_SMALL][small]), lam[small])
-    if mid.any():
-        lm = lam[mid]
-        w = words[mid]
+        out[small] = _poisson_invert(_uniform(words[small, _W_SHOT]), lam[small])
+    if big.all():
+        out[:] = poisson_cornish_fisher(_uniform(words[:, _W_SHOT]), lam)
+        return out.reshape(shape)
+    if big.any():
+        out[big] = poisson_cornish_fisher(_uniform(words[big, _W_SHOT]), lam[big])
+    pix = np.flatnonzero(~small & ~big)               # the PTRS means, as flat pixel indices
+    if pix.size:
+        lm = lam[pix]
         res = np.zeros(lm.shape)
         idx = np.arange(lm.size)                  # the pixels still pending, shrinking per attempt
+        w1 = None                                 # block-1 words (4-7) of the pixels after attempt 1
         for j in range(PTRS_ATTEMPTS):
             l_ = lm[idx]
             slam, loglam = np.sqrt(l_), np.log(l_)
@@ -429,8 +527,12 @@ def poisson_from_words(lam, words) -> np.ndarray:
             a = -0.059 + 0.02483 * b
             invalpha = 1.1239 + 1.1328 / (b - 3.4)
             vr = 0.9277 - 3.6224 / (b - 2.0)
-            U = _uniform(w[idx, 2 * j]) - 0.5
-            V = _uniform(w[idx, 2 * j + 1])
+            if j == 0:
+                wu, wv = words[pix, 2], words[pix, 3]
+            else:
+                wu, wv = w1[:, 2 * j - 2], w1[:, 2 * j - 1]
+            U = _uniform(wu) - 0.5
+            V = _uniform(wv)
             us = 0.5 - np.abs(U)
             k = np.floor((2.0 * a / us + b) * U + l_ + 0.43)
             acc = (us >= 0.07) & (V <= vr)
@@ -443,13 +545,19 @@ def poisson_from_words(lam, words) -> np.ndarray:
             idx = idx[~acc]
             if idx.size == 0:
                 break
-        if idx.size:                              # every attempt rejected: invert the CDF at word 7
-            res[idx] = _poisson_quantile(_uniform(w[idx, _W_SMALL]), lm[idx])
-        out[mid] = res
-    if big.any():    # numpy's Poisson refuses lam > ~9.2e18: Normal(lam, sqrt(lam)), skewness < 1e-9
-        lb = lam[big]
-        out[big] = lb + np.sqrt(lb) * ndtri(_uniform(words[big][:, 0]))
-    return out
+            if j == 0:                            # the pixels rejected once: their block-1 words
+                if words.shape[1] >= PIXEL_WORDS:
+                    w1 = words[pix[idx], 4:8]
+                elif more is not None:
+                    w1 = np.asarray(more(pix[idx]), dtype=np.uint64).reshape(idx.size, 4)
+                else:
+                    raise ValueError("PTRS needs block 1's words: pass all PIXEL_WORDS words or more=")
+            else:
+                w1 = w1[~acc]
+        if idx.size:                              # every attempt rejected: invert the CDF at word 0
+            res[idx] = _poisson_quantile(_uniform(words[pix[idx], _W_SHOT]), lm[idx])
+        out[pix] = res
+    return out.reshape(shape)
 
 
 def apply(radiance, model: dict, *, progress=None, origin=(0, 0)) -> np.ndarray:
@@ -457,9 +565,8 @@ def apply(radiance, model: dict, *, progress=None, origin=(0, 0)) -> np.ndarray:
     not changed. Bands not applied are returned as they are. `origin`: (row, column) of
     radiance[0, 0] in the whole image. Every random draw is a function of (seed, band, global row,
     global column) (`pixel_words`) and the PSF of a pixel a function of its (2R+1)^2 neighbours
-    (`blur`, R = psf_radius_px): a window of the image with R px of halo (clipped at the image's
-    edges) gives the untiled image's noisy pixels bit for bit (core.scale.scaleout tiles)."""
-    from scipy.special import ndtri
+    (`blur` in float32, R = psf_radius_px): a window of the image with R px of halo (clipped at the
+    image's edges) gives the untiled image's noisy pixels bit for bit (core.scale.scaleout tiles)."""
     L = np.array(radiance, dtype=np.float64, copy=True)
     if not model["enabled"]:
         return L
@@ -467,24 +574,26 @@ def apply(radiance, model: dict, *, progress=None, origin=(0, 0)) -> np.ndarray:
     r0, c0 = (int(v) for v in origin)
     k_all = np.asarray(model["electrons_per_radiance"], dtype=np.float64)
     sigma = model["psf_sigma_px"]
+    read = float(model["read_noise_e"])
     ny, nx, nb = L.shape
     rows_per = max(1, DRAW_CHUNK_PX // max(1, nx))
+    buf = np.empty((min(rows_per, ny), nx, 4), np.uint64)      # block 0's words, chunk after chunk
     for b in range(nb):
         if not model["applied"][b]:
             continue
-        x = np.nan_to_num(L[..., b], nan=0.0)
-        if sigma:
-            x = blur(x, float(sigma))
         k = float(k_all[b])
-        lam = np.maximum(x, 0.0) * k                                     # mean electrons
-        e = np.empty(lam.shape)
+        if sigma:
+            x = blur(np.nan_to_num(L[..., b].astype(np.float32), nan=0.0), float(sigma), dtype=np.float32)
+            lam = np.maximum(x, np.float32(0.0)).astype(np.float64) * k          # mean electrons
+        else:
+            lam = np.maximum(np.nan_to_num(L[..., b], nan=0.0), 0.0) * k
         for i0 in range(0, ny, rows_per):
             i1 = min(ny, i0 + rows_per)
-            w = pixel_words(seed, b, r0 + i0, c0, (i1 - i0, nx))
-            e[i0:i1] = poisson_from_words(lam[i0:i1], w)                # shot noise (electrons)
-            if model["read_noise_e"] > 0:
-                e[i0:i1] += model["read_noise_e"] * ndtri(_uniform(w[..., _W_READ]))
-        L[..., b] = e / k
+            w = pixel_words(seed, b, r0 + i0, c0, (i1 - i0, nx), blocks=(0,), out=buf[:i1 - i0])
+            e = poisson_from_words(lam[i0:i1], w, more=_more_words(seed, b, r0 + i0, c0, nx))   # electrons
+            if read > 0:
+                e += read * _normal(_uniform(w[..., _W_READ]))
+            L[i0:i1, :, b] = e / k
         if progress is not None:
             progress((b + 1) / nb, f"noise: band {b + 1}/{nb}")
     if model["quantise"]:
