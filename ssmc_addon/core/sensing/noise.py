@@ -382,19 +382,15 @@ def pixel_words(seed: int, band: int, row0: int, col0: int, shape, blocks=(0, 1)
 
 def _more_words(seed: int, band: int, row0: int, col0: int, nx: int):
     """For `poisson_from_words(more=)`: the block-1 words (m, 4) of the flat pixel indices `idx` of a
-    window of width nx at (row0, col0), generated per row from its first to its last pixel asked."""
+    window of width nx at (row0, col0): each row that holds one of them generated once, whole."""
     def more(idx):
-        idx = np.asarray(idx)
-        out = np.empty((idx.size, 4), np.uint64)
-        rows, cols = np.divmod(idx, nx)
-        for r in np.unique(rows):
-            sel = np.flatnonzero(rows == r)
-            c = cols[sel]
-            lo, hi = int(c.min()), int(c.max())
-            w = np.random.Philox(key=_row_key(seed, band, int(row0) + int(r)),
-                                 counter=_block_start(1, int(col0) + lo)).random_raw((hi - lo + 1) * 4)
-            out[sel] = w.reshape(-1, 4)[c - lo]
-        return out
+        rows, cols = np.divmod(np.asarray(idx), nx)
+        ur, inv = np.unique(rows, return_inverse=True)
+        blk = np.empty((ur.size, nx, 4), np.uint64)
+        for j, r in enumerate(ur):
+            blk[j] = np.random.Philox(key=_row_key(seed, band, int(row0) + int(r)),
+                                      counter=_block_start(1, col0)).random_raw(nx * 4).reshape(nx, 4)
+        return blk[inv, cols]
     return more
 
 
