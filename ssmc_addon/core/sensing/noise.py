@@ -30,7 +30,8 @@ window it is computed in, and the PSF is a finite separable kernel (`psf_kernel`
 (Before issue #30 the draws were one PCG64 stream over the image and the PSF an FFT filter: the
 noisy pixels of a given seed differ from those of earlier versions; the distribution is the same.
 Noise version 2, render.json "noise" "version": the Cornish-Fisher count from 1000 electrons, the
-words by block, the PSF in float32: again other pixels for a seed, ~2.4x less CPU time.) The whole model, its
+words by block, the PSF in float32: again other pixels for a seed, 1.7-2.2x less CPU time;
+docs/scaleout.md "Fourth round".) The whole model, its
 per-band coefficients and the seed go into render.json under "noise" (`describe`), so an image
 carries its own noise model.
 """
@@ -334,7 +335,8 @@ POISSON_INVERSION_MAX = 10.0
 #: (scipy.stats.poisson.ppf) except in a fraction POISSON_CF_MISMATCH of the draws, where it is one
 #: electron off (measured on 10^6 stratified uniforms: 3.0e-5 at 1000 electrons, 2e-6 at 10^4,
 #: falling ~1/lam; never more than one electron): so the counts' distribution is within total
-#: variation distance 3e-5 of Poisson(lam) (tests/core/test_noisespeed_poisson.py)
+#: variation distance 3e-5 (at 1000 e-; bound POISSON_CF_MISMATCH) of Poisson(lam)
+#: (tests/core/test_noisespeed_poisson.py)
 POISSON_NORMAL_MIN = 1000.0
 #: the bound stated above (total variation distance of the Cornish-Fisher counts from the Poisson,
 #: lam >= POISSON_NORMAL_MIN)
