@@ -390,7 +390,7 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
     off0 = (int(offset[0]), int(offset[1]))
     if how == "numpy":
         geo = raster_geometry(z, spacing, to_sun, to_view, far=far, offset=off0, **gkw)
-        sh, buf, svf = _shade(z, codes, X, Y, geo, params, **kw)
+        sh, _buf, svf = _shade(z, codes, X, Y, geo, params, **kw)
         radiance, vis_layer, alpha = sh.radiance, geo["vis"], sh.alpha
         svf_all = svf
         n_blocks = 1
@@ -427,7 +427,6 @@ def render_raster(z, codes, spacing_m, params: dict, *, bands, direct, sky, to_s
         svf_all = out[..., nb + 2] if has_sky else None
         n_blocks = len(rows_c) * len(cols_c)
         geo = {"normal": mesh_normals(z, spacing), "seen": alpha > 0.5}
-        buf = None
     valid = alpha > 0.5
     normal = np.where(valid[..., None], geo["normal"], np.nan)
     position = np.where(valid[..., None], np.stack([X, Y, z], axis=-1), np.nan)
