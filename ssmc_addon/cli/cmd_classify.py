@@ -86,6 +86,43 @@ def _codes(text):
     return out
 
 
+def _given_inputs(image, meta, library, truth) -> list:
+    """[(label, path)] of the inputs named on the command line (before anything is read): IMAGE,
+    --meta (default: render.json beside an EXR), --truth (a class map), each --library."""
+    img = Path(image)
+    ins = [("IMAGE", img)]
+    if not str(image).lower().endswith(".json"):
+        ins.append(("--meta", Path(meta) if meta is not None else img.with_name("render.json")))
+    if truth is not None and truth != "render":
+        ins.append(("--truth", Path(truth)))
+    ins += [("--library", Path(p)) for p in library]
+    return ins
+
+
+def _read_inputs(img) -> list:
+    """[(label, path)] of the files the loaded image was read from besides IMAGE: its render.json
+    and the render's DEM / class map / SRF table (core.files.outputs.scene_inputs), or the generic
+    layout's DEM and band GeoTIFFs."""
+    from ..core.files.outputs import scene_inputs
+    ins = [] if img.meta_file is None else [("--meta", Path(img.meta_file))]
+    m = img.meta or {}
+    if "dem" in m:                                # the generic layout
+        ins.append(("LAYOUT dem", Path(m["dem"])))
+        ins += [(f"LAYOUT bands[{k}].file", Path(f)) for k, f in enumerate(m.get("band_files", []))]
+    else:
+        resolved = (m.get("scene") or {}).get("resolved")
+        if isinstance(resolved, dict):
+            ins += [(f"render.json {label}", p) for label, p in scene_inputs(resolved)]
+    return ins
+
+
+def check_outputs_spare_inputs(out, names, inputs) -> None:
+    """classify's output names in `out` are none of its inputs (exit 2 naming both files;
+    core.files.outputs.check_names_spare_inputs)."""
+    from ..core.files.outputs import check_names_spare_inputs
+    check_names_spare_inputs(out, names, inputs)
+
+
 def _scene_dem(img):
     """The render's DEM (core.terrain.dem.DEM) from render.json's resolved scene, checked against the
     sha256 and georeference render.json recorded (core.classification.classify_inputs.render_dem; a changed DEM
@@ -231,7 +268,10 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     out = check_out_dir(out)                     # before any work (below a file: exit 2 at once)
+    names = [*FILES.values(), _stac_name(FILES["summary"])]
+    check_outputs_spare_inputs(out, names, _given_inputs(image, meta, library, truth))
     img, cands, skipped = _load(image, meta, library, codes, snr)
+    check_outputs_spare_inputs(out, names, _read_inputs(img))    # before the classification
     dem, no_map, dem_note = _scene_dem(img)
     if dem_note and dem_note.startswith("warning"):
         print(f"ssmc classify: {dem_note}", file=stream, flush=True)
@@ -320,6 +360,11 @@ def _write_stac(stage, names, summary_name, img, dem) -> str:
     name = stac.item_name(summary_name)
     (stage / name).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return name
+
+
+def _stac_name(summary_name) -> str:
+    from ..core.files import stac
+    return stac.item_name(summary_name)
 
 
 def _summary_head(image, img, cands, skipped, snr):
@@ -448,7 +493,10 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     require_distributed()
     check_cluster_options(scheduler, local_workers)
     out = check_out_dir(out)                     # before any work
+    names = [*TILED_FILES.values(), _stac_name(TILED_FILES["summary"])]
+    check_outputs_spare_inputs(out, names, _given_inputs(image, meta, library, None))
     img, cands, skipped = _load(image, meta, library, codes, snr)
+    check_outputs_spare_inputs(out, names, _read_inputs(img))
     ny, nx = img.shape
     grid, rows, cols = SC.plan_blocks(img.shape, tiles)
     print(f"ssmc classify: {nx} x {ny} px, {len(img.bands)} bands, {len(cands.codes)} candidates "

@@ -213,6 +213,38 @@ def read_image(product, dem, *, coregister=True, sun="dem_centre", atmosphere=No
                                   coregister=coregister, product=product_rec)
 
 
+#: imagery's outputs whatever the product (the per-band and per-class names: `_output_names`)
+FIXED_FILES = ("class_map.tif", "confidence.tif", "chi2.tif", "summary.json")
+
+
+def _output_names(bands=(), n_classes=0) -> list:
+    """Every name imagery may write into --out: FIXED_FILES, per band w_/tnr_/<method>_<band>.tif,
+    per training class (at most `n_classes`) entry_<code>.toml."""
+    from ..core.fit.imagefit import LEARNED_CODE_BASE
+    names = list(FIXED_FILES)
+    for n in bands:
+        names += [f"w_{n}.tif", *(f"{m}_{n}.tif" for m in METHOD_FILES)]
+    return names + [f"entry_{LEARNED_CODE_BASE + k}.toml" for k in range(n_classes)]
+
+
+def _inputs(product, dem_path, training, atmosphere, stack, library) -> list:
+    """[(label, path)] of the files imagery reads: PRODUCT (a Level-1 folder: each regular file in
+    it), --dem, --training, an --atmosphere file, each --metadata and --library."""
+    ins = []
+    p = Path(product)
+    if p.is_dir():
+        ins += [("PRODUCT", f) for f in sorted(p.iterdir()) if f.is_file()]
+    else:
+        ins.append(("PRODUCT", p))
+    ins.append(("--dem", Path(dem_path)))
+    if training is not None:
+        ins.append(("--training", Path(training)))
+    if atmosphere is not None and not str(atmosphere).lstrip().startswith("{"):
+        ins.append(("--atmosphere", Path(atmosphere)))
+    ins += [("--metadata", Path(m)) for m in (stack or {}).get("metadata") or []]
+    return ins + [("--library", Path(x)) for x in library]
+
+
 def imagery_run(product, dem_path, out, *, training=None, class_property=None, p_value=None, with_library=False,
                 library=(), refine_path=True, reference_incidence=None, coregister=True, sun="dem_centre",
                 stream=None, atmosphere=None, stack=None) -> dict:
@@ -230,7 +262,10 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
+    from ..core.files.outputs import check_names_spare_inputs
     out = check_out_dir(out)
+    inputs = _inputs(product, dem_path, training, atmosphere, stack, library)
+    check_names_spare_inputs(out, _output_names(), inputs)          # before anything is read
     pv = G.check_p_value(G.P_VALUE if p_value is None else p_value)
     if reference_incidence is not None:
         from ..core.classification.classify_inputs import Num, number
@@ -241,6 +276,7 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
     img = read_image(product, dem, coregister=coregister, sun=sun, atmosphere=atmosphere, stack=stack)
     areas, auto = _load_training(training, dem, class_property, img)
     names = list(img.bands.names)
+    check_names_spare_inputs(out, _output_names(names, len(areas.classes)), inputs)   # before the fits
     ny, nx = img.shape
     print(f"ssmc imagery: {nx} x {ny} px, bands {', '.join(names)}, {int(img.valid.sum()):,} valid px; training "
           f"{areas.kind}: " + ", ".join(f"{k} {v.size:,} px" for k, v in areas.classes.items()), file=stream, flush=True)

@@ -259,10 +259,11 @@ def read_generic(path) -> Image:
     # a projected or a geographic DEM (lon/lat posts: core.classification.classify.terrain_geometry takes each
     # row's metric spacing, core.terrain.georef.geographic_normals)
     dem = read_dem(_layout_file(path, dem_name, "dem"))
-    planes, resampled = [], {}
+    planes, resampled, band_files = [], {}, []
     for k, (rel, band) in enumerate(files):
         w = f"bands[{k}]."
         f = _layout_file(path, rel, f"{w}file")
+        band_files.append(f)
         arr, geo = read_geotiff(f, band=band - 1)
         # on another grid or CRS: bilinear onto the DEM grid (through PROJ), said in meta
         arr, rinfo = resample_to_dem(arr, geo, dem, file=f, field=f"{w}file")
@@ -282,7 +283,8 @@ def read_generic(path) -> Image:
                  path_radiance=np.asarray(Lp), noise=noise, sun_zenith_deg=90.0 - math.degrees(el),
                  h_function=h_fn, normal_z=normals[..., 2].astype(np.float32),
                  position=np.stack([x, y], -1).astype(np.float32), truth=None, source=str(path),
-                 meta={"format": GENERIC_FORMAT, "dem": str(dem.source), "geometry": {"to_sun": to_sun.tolist(),
+                 meta={"format": GENERIC_FORMAT, "dem": str(dem.source), "band_files": [str(f) for f in band_files],
+                       "geometry": {"to_sun": to_sun.tolist(),
                                                                                   "to_view": to_view.tolist()},
                        **({"bands_resampled": resampled} if resampled else {})})
 

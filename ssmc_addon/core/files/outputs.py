@@ -484,6 +484,19 @@ def check_outputs_spare_inputs(out_dir, files: dict, inputs) -> None:
     check_distinct_files(inputs, outs)
 
 
+def check_names_spare_inputs(out_dir, names, inputs, *, field: str = "--out") -> None:
+    """No file a command writes into `out_dir` under one of `names` (plain file names, written or
+    not: they may be) is the same file as one of its `inputs` [(label, path)] or as another of
+    `names`: a generic-layout JSON called summary.json in classify's --out, or a DEM called
+    class_map.tif there, would have been replaced. SSMCInputError naming the output (file, field
+    "<field> <name>") and the input's label and path (core.files.atomic.check_distinct_files);
+    call it before any work. `inputs` labels get their path appended (the message names both files)."""
+    from .atomic import check_distinct_files
+    out_dir = Path(out_dir)
+    ins = [(f"{label} ({p})", p) for label, p in inputs if p is not None]
+    check_distinct_files(ins, [(f"{field} {n}", out_dir / n) for n in names])
+
+
 def gis_names(files: dict) -> dict:
     """{kind: file name} of the GIS outputs beside an EXR / render.json pair: the radiance COG
     (<exr stem>.tif), its ENVI cube (.img + .hdr), the DN's (<exr stem>_dn.*), the STAC Item

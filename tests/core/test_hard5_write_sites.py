@@ -1,0 +1,225 @@
+"""Hardening round 5, items 1-2: outputs never replace inputs or a user's file.
+
+Item 1: `classify` and `imagery` checked their output names (classes.exr, summary.json,
+class_map.tif, ...) against nothing they read: a generic-layout JSON called summary.json in --out,
+or a DEM called class_map.tif / chi2.tif / w_<band>.tif there, was replaced by an output. Now exit 2
+naming both files, before the classification (core.files.outputs.check_names_spare_inputs).
+Item 2: core.scale.scaleout.write_geotiff_streamed(workdir=None) spilled its overviews to
+overview-<k>.npy in the output's folder (open_memmap "w+": a user's file of that name truncated,
+then removed); now a private pid-tagged folder (core.files.atomic.private_tempdir), removed on
+every exit path."""
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ssmc_addon.cli import main
+from ssmc_addon.core.files.outputs import write_exr
+from ssmc_addon.core.scale import scaleout as S
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENE = ROOT.parent / "shared" / "data" / "landsat5_tm_224063"
+pytestmark = pytest.mark.core
+
+
+def _make_layout():
+    """tests/core/test_classify_generic.py's make_layout (a valid generic layout whose classification
+    succeeds), loaded from its file (test modules are not importable by name: importlib mode)."""
+    spec = importlib.util.spec_from_file_location("_hard5_generic", ROOT / "tests/core/test_classify_generic.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.make_layout
+
+
+def _digest(folder: Path) -> dict:
+    """{relative name: sha256} of every file under `folder` (what must stay byte-equal)."""
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _one_line_error(capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+# --- item 1: classify ---------------------------------------------------------------------------------
+
+def test_classify_refuses_a_layout_named_summary_json_in_out(tmp_path, capsys):
+    """The generic layout is DIR/summary.json and --out DIR: main replaced the layout by the summary
+    (the same command with the layout renamed succeeds: shown below)."""
+    layout, _ = _make_layout()(tmp_path)
+    named = layout.with_name("summary.json")
+    layout.rename(named)
+    before = _digest(tmp_path)
+    rc = main(["classify", str(named), "--out", str(tmp_path), "--codes", "12,901,902", "--snr", "1e4"])
+    line = _one_line_error(capsys)
+    assert rc == 2
+    assert str(named) in line and "IMAGE" in line and "--out summary.json" in line, line
+    assert _digest(tmp_path) == before                        # nothing replaced, nothing added
+    # the same inputs under another name classify into that folder (the refusal is about the name)
+    named.rename(layout)
+    assert main(["classify", str(layout), "--out", str(tmp_path), "--codes", "12,901,902", "--snr", "1e4"]) == 0
+    assert json.loads((tmp_path / "summary.json").read_text())["format"] == "ssmc-classify/1"
+
+
+def test_classify_refuses_a_layout_dem_named_like_a_map(tmp_path, capsys):
+    """The layout's DEM is DIR/class_map.tif (found only once the layout is read): refused before
+    the classification, naming the DEM and the output."""
+    layout, _ = _make_layout()(tmp_path)
+    (tmp_path / "dem.tif").rename(tmp_path / "class_map.tif")
+    doc = json.loads(layout.read_text())
+    doc["dem"] = "class_map.tif"
+    layout.write_text(json.dumps(doc))
+    before = _digest(tmp_path)
+    rc = main(["classify", str(layout), "--out", str(tmp_path), "--codes", "12,901,902", "--snr", "1e4"])
+    line = _one_line_error(capsys)
+    assert rc == 2
+    assert "LAYOUT dem" in line and str(tmp_path / "class_map.tif") in line and "--out class_map.tif" in line, line
+    assert _digest(tmp_path) == before
+
+
+def test_classify_refuses_a_band_file_named_like_an_output_through_a_link(tmp_path, capsys):
+    """The layout's band GeoTIFF is a symbolic link to --out's confidence_map.tif: the same file by
+    inode (another name), refused naming the band entry and the output."""
+    layout, _ = _make_layout()(tmp_path)
+    doc = json.loads(layout.read_text())
+    src = tmp_path / doc["bands"][0]["file"]
+    out = tmp_path / "out"
+    out.mkdir()
+    shutil.move(src, out / "confidence_map.tif")
+    src.symlink_to(out / "confidence_map.tif")
+    before = _digest(out)
+    rc = main(["classify", str(layout), "--out", str(out), "--codes", "12,901,902", "--snr", "1e4"])
+    line = _one_line_error(capsys)
+    assert rc == 2 and "LAYOUT bands[0].file" in line and "--out confidence_map.tif" in line, line
+    assert _digest(out) == before
+
+
+def test_classify_tiled_refuses_the_layout_as_its_summary(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    layout, _ = _make_layout()(tmp_path)
+    named = layout.with_name("summary.json")
+    layout.rename(named)
+    before = _digest(tmp_path)
+    rc = main(["classify", str(named), "--out", str(tmp_path), "--codes", "12,901,902", "--snr", "1e4",
+               "--tiles", "2x2", "--local-workers", "1"])
+    line = _one_line_error(capsys)
+    assert rc == 2 and "IMAGE" in line and "--out summary.json" in line, line
+    assert _digest(tmp_path) == before
+
+
+# --- item 1: imagery ----------------------------------------------------------------------------------
+
+needs_scene = pytest.mark.skipif(not SCENE.is_dir(), reason="the shared Landsat scene is not here")
+
+
+@needs_scene
+@pytest.mark.parametrize("name", ["chi2.tif", "w_B3.tif", "summary.json"])
+def test_imagery_refuses_a_dem_named_like_an_output(tmp_path, capsys, name):
+    """--dem is --out's chi2.tif / w_B3.tif (a per-band name, known once the product is read) /
+    summary.json: main replaced the DEM by that output at the end of the run."""
+    out = tmp_path / "out"
+    out.mkdir()
+    dem = out / name
+    shutil.copyfile(SCENE / "srtm_dem.tif", dem)
+    before = _digest(out)
+    rc = main(["imagery", str(SCENE), "--dem", str(dem), "--out", str(out)])
+    line = _one_line_error(capsys)
+    assert rc == 2 and f"--dem ({dem})" in line and f"--out {name}" in line, line
+    assert _digest(out) == before
+
+
+@needs_scene
+def test_imagery_refuses_an_atmosphere_file_named_summary_json(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    atm = out / "summary.json"
+    atm.write_text('{"aod500": 0.1}\n')
+    before = _digest(out)
+    rc = main(["imagery", str(SCENE), "--dem", str(SCENE / "srtm_dem.tif"), "--out", str(out),
+               "--atmosphere", str(atm)])
+    line = _one_line_error(capsys)
+    assert rc == 2 and "--atmosphere" in line and "--out summary.json" in line, line
+    assert _digest(out) == before
+
+
+# --- item 2: the streamed mosaic's overview spill -----------------------------------------------------
+
+def _fake_job(tmp_path, W=600, H=520, grid=(3, 2), nb=2):
+    """A 600 x 520 px mosaic of 3 x 2 synthetic tile EXRs (two overview levels below it), as in
+    tests/core/test_tiles30_cog_stream.py."""
+    rng = np.random.default_rng(1)
+    image = rng.uniform(1.0, 100.0, (H, W, nb)).astype(np.float32)
+    N, M = grid
+    w, h = W // N, H // M
+    tiles_dir = tmp_path / "tiles"
+    tiles = []
+    for iy in range(M):
+        for ix in range(N):
+            key = f"ssmc-tile-fake{ix}{iy}"
+            d = tiles_dir / key
+            d.mkdir(parents=True)
+            ch = {f"radiance.b{k}": np.ascontiguousarray(image[iy * h:(iy + 1) * h, ix * w:(ix + 1) * w, k])
+                  for k in range(nb)}
+            write_exr(d / "radiance.exr", ch, {"scene": {"hash": "x"}, "bands": [{"name": f"b{k}"} for k in range(nb)],
+                                                "versions": {"ssmc_addon": "test"}})
+            (d / "render.json").write_text(json.dumps({"files": {"exr": "radiance.exr"}}))
+            tiles.append(S.Tile(ix=ix, iy=iy, px=(ix * w, iy * h, w, h), centre_m=(0.0, 0.0), window=(0, 1, 0, 1),
+                                key=key))
+    info = S.DEMInfo(path="x.tif", shape=(H, W), x_m=np.arange(W, dtype=float), y_m=-np.arange(H, dtype=float),
+                     spacing_m=(1.0, 1.0), z_range=(0.0, 1.0), valid_box=(0, H, 0, W), crs="EPSG:32616",
+                     origin_src=(500000.0 + W / 2, 4000000.0 - H / 2), unit_m=1.0)
+    plan = S.Plan(scene_hash="x", grid=grid, image_px=(W, H), tile_px=(w, h), gsd_m=1.0, centre_m=(0.0, 0.0),
+                  bounds=((0, 0, 0), (1, 1, 1)), halo_m=0.0, halo_parts={}, sky_distance_m=0.0, dem=info,
+                  tiles=tiles)
+    return plan, tiles_dir, image
+
+
+def _users_files(folder: Path) -> dict:
+    folder.mkdir(exist_ok=True)
+    rng = np.random.default_rng(7)
+    np.save(folder / "overview-1.npy", rng.uniform(size=(3, 4)))       # a user's arrays of those names
+    (folder / "overview-2.npy").write_bytes(b"not ours" * 100)
+    return _digest(folder)
+
+
+def test_streamed_mosaic_spares_a_users_overview_files(tmp_path):
+    import tifffile
+    plan, tiles_dir, image = _fake_job(tmp_path)
+    out = tmp_path / "out"
+    before = _users_files(out)
+    S.write_geotiff_streamed(out / "radiance.tif", plan, tiles_dir, ["b0", "b1"])     # workdir left out
+    after = _digest(out)
+    assert {k: after[k] for k in before} == before                # byte-equal
+    assert sorted(after) == ["overview-1.npy", "overview-2.npy", "radiance.tif"]   # no spill left
+    with tifffile.TiffFile(out / "radiance.tif") as tif:
+        assert [p.shape for p in tif.pages] == [(520, 600, 2), (260, 300, 2), (130, 150, 2)]
+        np.testing.assert_array_equal(tif.pages[0].asarray(), image)
+
+
+def test_streamed_mosaic_spill_removed_on_error(tmp_path, monkeypatch):
+    """The writer fails after the first overview was spilled: the user's files stay byte-equal and
+    nothing of the spill is left (the caller's staging folder owns the half-written TIFF)."""
+    from ssmc_addon.core.files import cog
+    plan, tiles_dir, _ = _fake_job(tmp_path)
+    out = tmp_path / "out"
+    before = _users_files(out)
+    real = cog.write_tiff_streamed
+
+    def failing(path, levels, **kw):
+        for _seg in levels[0][1]:                 # stream all of level 0 (fills the first spill map)
+            pass
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(cog, "write_tiff_streamed", failing)
+    with pytest.raises(OSError, match="No space"):
+        S.write_geotiff_streamed(out / "radiance.tif", plan, tiles_dir, ["b0", "b1"])
+    monkeypatch.setattr(cog, "write_tiff_streamed", real)
+    assert _digest(out) == before
+    assert sorted(p.name for p in out.iterdir()) == ["overview-1.npy", "overview-2.npy"]
