@@ -1020,9 +1020,18 @@ def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, bands=Non
     resolution one 256-row band at a time (at most the render tiles of two tile rows in memory),
     then its 2x block-mean overviews as reduced-resolution IFDs (NewSubfileType 1: GDAL's internal
     overviews), each computed from the level above one 256-row band at a time. The levels below full
-    resolution are spilled to float32 memory maps in `workdir` (a folder of this run, removed with
-    it; 1/3 of the image's bytes in all) as the full resolution streams past: memory is bounded by
-    the bands and the tile rows, not the image. Written by core.files.cog.write_tiff_streamed."""
+    resolution are spilled to float32 memory maps (1/3 of the image's bytes in all) as the full
+    resolution streams past: memory is bounded by the bands and the tile rows, not the image. The
+    spill files live in a private pid-tagged folder (core.files.atomic.private_tempdir) made inside
+    `workdir` (default: the output's folder), removed with them on every exit path: a file the
+    user keeps there (an overview-1.npy) is never opened. Written by core.files.cog.write_tiff_streamed."""
+    from ..files.atomic import private_tempdir
+    workdir = Path(workdir) if workdir is not None else Path(path).parent
+    with private_tempdir(".ssmc-overviews.", dir=workdir) as spill:
+        _write_geotiff_streamed(path, plan, tiles_dir, band_names, bands, spill)
+
+
+def _write_geotiff_streamed(path, plan, tiles_dir, band_names, bands, workdir):
     from ..files.cog import write_tiff_streamed
     W, H = plan.image_px
     nb = len(band_names)
@@ -1031,7 +1040,6 @@ def write_geotiff_streamed(path, plan: Plan, tiles_dir, band_names, *, bands=Non
     N = plan.grid[0]
     rows = {}
     shapes = overview_shapes(H, W)
-    workdir = Path(workdir) if workdir is not None else Path(path).parent
     maps = [np.lib.format.open_memmap(workdir / f"overview-{k + 1}.npy", mode="w+", dtype=np.float32,
                                       shape=(sh[0], sh[1], nb)) for k, sh in enumerate(shapes)]
 
