@@ -316,6 +316,35 @@ RHD_RTOL = 1e-6
 #: First and largest rule of `r_hd`: nodes per polar and per azimuthal axis of each lobe's sphere.
 RHD_N_START = 24
 RHD_N_MAX = 768
+#: `r_hd` computes a mu below this as 0 (the view on the horizon): r_hd changes by O(mu) there, far
+#: below RHD_RTOL, while a subnormal mu (5e-324) overflowed the BRDF's 1 / (mu0 + mu) into NaN.
+RHD_MU_MIN = 1e-12
+
+
+#: Below this grading scale (rad) `_beta_rule` puts the horizon's jump on its split at pi/2.
+BETA_EPS_MIN = 1e-15
+
+
+def _beta_rule(n, eps):
+    """2 n nodes and weights (rad) of the beta integral over [0, pi] of `_pole_rule`: split at pi/2 and
+    graded towards it on the scale eps = tan(elevation of the pole). The horizon along the great
+    circle at beta, alpha_max = pi/2 - atan(cos(beta) / eps), jumps from ~0 to ~pi within
+    |beta - pi/2| ~ eps: for a pole near the horizon (eps << 1) a plain Gauss rule in beta converges
+    only algebraically there (r_hd of the glint entry 903 at mu = 1e-3 did not reach 1e-6 with 768
+    nodes, and at mu = 1e-4 it stopped 5e-6 off its reference with a stated error of 1.1e-7). Each half
+    is Gauss-Legendre in s in [0, 1] with |beta - pi/2| = eps sinh(A s), A = asinh((pi/2) / eps) (the
+    sinh map for a near-singular point at an end), plain (linear) when eps >= pi/2 or eps <
+    BETA_EPS_MIN = 1e-15 (the jump then falls on the split to within eps rad, a part of the
+    integral of that order; sinh would overflow for the smallest eps: mu = 5e-324 was drawn)."""
+    y, w = np.polynomial.legendre.leggauss(n)
+    s, ws = 0.5 * (y + 1.0), 0.5 * w
+    half = 0.5 * np.pi
+    if eps < BETA_EPS_MIN or eps >= half:
+        u, wu = half * s, half * ws
+    else:
+        a = math.asinh(half / eps)
+        u, wu = eps * np.sinh(a * s), ws * eps * a * np.cosh(a * s)
+    return np.concatenate([half - u, half + u]), np.concatenate([wu, wu])
 
 
 def _pole_rule(pole, n):
@@ -325,14 +354,15 @@ def _pole_rule(pole, n):
     [0, alpha_max(beta)], the horizon along that great circle, weight sin(alpha). A lobe peaked at
     the pole (a cusp exp(-k alpha) on the sphere) is a smooth function of alpha here, so the rule
     converges fast; the horizon (where the integrand vanishes with mu0) is an end of the alpha
-    range. Returns dirs (m, 3) and weights (m,)."""
+    range; beta by `_beta_rule` (n nodes in all, graded where the horizon jumps). Returns dirs (m, 3)
+    and weights (m,)."""
     px, pz = float(pole[0]), float(pole[2])
     t1 = np.array([pz, 0.0, -px]) if pz < 1.0 else np.array([1.0, 0.0, 0.0])   # in the x-z plane, _|_ pole
     if t1[2] > 0.0 or (t1[2] == 0.0 and t1[0] < 0.0):
         t1 = -t1
     t2 = np.array([0.0, 1.0, 0.0])
-    yb, wb = np.polynomial.legendre.leggauss(n)
-    beta, wbeta = 0.5 * np.pi * (yb + 1.0), 0.5 * np.pi * wb * 2.0      # [0, pi], x2 for the mirror half
+    beta, wbeta = _beta_rule(max(n // 2, 1), pz / abs(px) if px != 0.0 else math.inf)
+    wbeta = 2.0 * wbeta                                                 # x2 for the mirror half
     a_z = np.cos(beta) * t1[2]                                          # z of the tangent direction
     amax = np.arctan2(a_z, pz) + 0.5 * np.pi                            # d_z = pz cos(alpha) + a_z sin(alpha) > 0
     ya, wa = np.polynomial.legendre.leggauss(n)
@@ -373,10 +403,13 @@ def r_hd(params: HapkeParams, mu, h_function: str = "exact", *, rtol: float = RH
     Pole-centred Gauss rules (`_pole_rule`) doubled from RHD_N_START until two successive
     estimates agree to `rtol` relative in every band and mu (at most RHD_N_MAX). Returns
     (value, abs_err): the finer estimate and |finer - coarser| per element (an upper estimate of
-    the finer one's error, since the rule converges faster than linearly). Raises if RHD_N_MAX
-    does not reach `rtol` (never for the bundled entries; tests/core/test_realtime_rhd.py)."""
+    the finer one's error, since the rule converges faster than linearly). Where RHD_N_MAX does
+    not reach `rtol` (not seen for the bundled entries over mu in [0, 1]:
+    tests/core/test_hard5_rhd.py) it returns the same, the finest estimate with that last change as
+    its error (abs_err > rtol * value says so; realtime_mapping records it as rho_a_abs_err),
+    never an exception on a valid entry. mu is clipped to [0, 1]; below RHD_MU_MIN it is 0."""
     mu = np.clip(np.asarray(mu, dtype=np.float64), 0.0, 1.0)
-    flat = mu.ravel()
+    flat = np.where(mu.ravel() < RHD_MU_MIN, 0.0, mu.ravel())
     n = RHD_N_START
     prev = _rhd_once(params, flat, h_function, n)
     cur, err = prev.copy(), np.full_like(prev, np.inf)
@@ -387,10 +420,6 @@ def r_hd(params: HapkeParams, mu, h_function: str = "exact", *, rtol: float = RH
         cur[todo], err[todo] = new, np.abs(new - prev[todo])
         prev[todo] = new
         todo = todo[~np.all(err[todo] <= rtol * np.abs(cur[todo]), axis=1)]
-    if todo.size:
-        worst = float(np.max(err[todo] / np.maximum(np.abs(cur[todo]), 1e-300)))
-        raise RuntimeError(f"r_hd did not reach {rtol:g} relative with {n} x {n} nodes at mu = "
-                           f"{flat[todo][:3].tolist()} (largest relative change {worst:.3g})")
     return cur.reshape(mu.shape + (params.nbands,)), err.reshape(mu.shape + (params.nbands,))
 
 
