@@ -65,12 +65,14 @@ def check_out_dir(out) -> Path:
 
 
 def _check_spares_inputs(sc, out) -> None:
-    """Before any work: no output name in `out` is one of the scene's input files (exit 2 naming
+    """Before any work: no output name in `out` is the scene file itself (its suffix is not checked:
+    a TOML scene called render.json in --out) or one of the scene's input files (exit 2 naming
     both; core.files.outputs.check_outputs_spare_inputs)."""
     from ..core.files.outputs import check_outputs_spare_inputs, scene_inputs
     o = sc["output"]
+    scene = [] if sc.path is None else [(f"SCENE ({sc.path})", Path(sc.path))]
     check_outputs_spare_inputs(out, {"exr": o["exr"], "json": o["json"], "preview": o["preview"]},
-                               scene_inputs(sc.data))
+                               scene + scene_inputs(sc.data))
 
 
 def render_file(scene_path, out, overrides=None, *, verify=False) -> dict:
