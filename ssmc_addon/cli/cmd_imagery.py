@@ -228,12 +228,14 @@ def _output_names(bands=(), n_classes=0) -> list:
 
 
 def _inputs(product, dem_path, training, atmosphere, stack, library) -> list:
-    """[(label, path)] of the files imagery reads: PRODUCT (a Level-1 folder: each regular file in
-    it), --dem, --training, an --atmosphere file, each --metadata and --library."""
+    """[(label, path)] of the files imagery reads, as given: PRODUCT (a Level-1 folder: its
+    *_MTL.txt; the band files it names: `_product_inputs`), --dem, --training, an --atmosphere
+    file, each --metadata and --library. (Not every file of the folder: an earlier run's outputs
+    in it are not inputs.)"""
     ins = []
     p = Path(product)
     if p.is_dir():
-        ins += [("PRODUCT", f) for f in sorted(p.iterdir()) if f.is_file()]
+        ins += [("PRODUCT", f) for f in sorted(p.glob("*_MTL.txt"))]
     else:
         ins.append(("PRODUCT", p))
     ins.append(("--dem", Path(dem_path)))
@@ -243,6 +245,17 @@ def _inputs(product, dem_path, training, atmosphere, stack, library) -> list:
         ins.append(("--atmosphere", Path(atmosphere)))
     ins += [("--metadata", Path(m)) for m in (stack or {}).get("metadata") or []]
     return ins + [("--library", Path(x)) for x in library]
+
+
+def _product_inputs(img) -> list:
+    """[(label, path)] of a Level-1 product's files the image was read from (its MTL and the band
+    GeoTIFFs it names, from img.meta["product"])."""
+    prod = (img.meta or {}).get("product") or {}
+    if "folder" not in prod:
+        return []
+    folder = Path(prod["folder"])
+    return ([("PRODUCT MTL", Path(prod["mtl"]))] if prod.get("mtl") else []) + [
+        (f"PRODUCT FILE_NAME_BAND_{b.get('id')}", folder / b["file"]) for b in prod.get("bands", []) if b.get("file")]
 
 
 def imagery_run(product, dem_path, out, *, training=None, class_property=None, p_value=None, with_library=False,
@@ -276,7 +289,8 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
     img = read_image(product, dem, coregister=coregister, sun=sun, atmosphere=atmosphere, stack=stack)
     areas, auto = _load_training(training, dem, class_property, img)
     names = list(img.bands.names)
-    check_names_spare_inputs(out, _output_names(names, len(areas.classes)), inputs)   # before the fits
+    check_names_spare_inputs(out, _output_names(names, len(areas.classes)),
+                             inputs + _product_inputs(img))                           # before the fits
     ny, nx = img.shape
     print(f"ssmc imagery: {nx} x {ny} px, bands {', '.join(names)}, {int(img.valid.sum()):,} valid px; training "
           f"{areas.kind}: " + ", ".join(f"{k} {v.size:,} px" for k, v in areas.classes.items()), file=stream, flush=True)

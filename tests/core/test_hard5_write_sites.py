@@ -223,3 +223,34 @@ def test_streamed_mosaic_spill_removed_on_error(tmp_path, monkeypatch):
     monkeypatch.setattr(cog, "write_tiff_streamed", real)
     assert _digest(out) == before
     assert sorted(p.name for p in out.iterdir()) == ["overview-1.npy", "overview-2.npy"]
+
+
+@needs_scene
+def test_imagery_refuses_a_product_band_linked_to_an_output(tmp_path, capsys):
+    """The Level-1 folder's B3 GeoTIFF is a symbolic link to --out's w_B3.tif (found once the MTL
+    and the bands are read): refused naming the band and the output, the file byte-equal."""
+    prod = tmp_path / "product"
+    shutil.copytree(SCENE, prod)
+    for p in prod.iterdir():
+        p.chmod(0o644)
+    out = tmp_path / "out"
+    out.mkdir()
+    band = prod / "LT52240631988227CUB02_B3.TIF"
+    shutil.move(band, out / "w_B3.tif")
+    band.symlink_to(out / "w_B3.tif")
+    before = _digest(out)
+    rc = main(["imagery", str(prod), "--dem", str(SCENE / "srtm_dem.tif"), "--out", str(out)])
+    line = _one_line_error(capsys)
+    assert rc == 2 and "PRODUCT FILE_NAME_BAND_3" in line and "--out w_B3.tif" in line, line
+    assert _digest(out) == before
+
+
+def test_imagery_inputs_of_a_folder_are_its_mtl_not_earlier_outputs(tmp_path):
+    """--out the product folder, run twice: the first run's summary.json there is not an input of
+    the second (only the MTL, and the band files it names once read)."""
+    from ssmc_addon.cli.cmd_imagery import _inputs
+    (tmp_path / "X_MTL.txt").write_text("GROUP = L1_METADATA_FILE\n")
+    (tmp_path / "summary.json").write_text("{}\n")
+    (tmp_path / "class_map.tif").write_bytes(b"II*\x00")
+    ins = _inputs(tmp_path, tmp_path / "dem.tif", None, None, None, ())
+    assert [(lb, p.name) for lb, p in ins] == [("PRODUCT", "X_MTL.txt"), ("--dem", "dem.tif")]
