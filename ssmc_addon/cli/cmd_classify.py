@@ -116,13 +116,6 @@ def _read_inputs(img) -> list:
     return ins
 
 
-def check_outputs_spare_inputs(out, names, inputs) -> None:
-    """classify's output names in `out` are none of its inputs (exit 2 naming both files;
-    core.files.outputs.check_names_spare_inputs)."""
-    from ..core.files.outputs import check_names_spare_inputs
-    check_names_spare_inputs(out, names, inputs)
-
-
 def _scene_dem(img):
     """The render's DEM (core.terrain.dem.DEM) from render.json's resolved scene, checked against the
     sha256 and georeference render.json recorded (core.classification.classify_inputs.render_dem; a changed DEM
@@ -264,14 +257,15 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     from ..core.classification import classify as C
     from ..core.files.atomic import output_run
     from ..core.files.outputs import jsonable as _jsonable  # NaN / Inf -> None (an empty subset's accuracy)
+    from ..core.files.outputs import check_names_spare_inputs   # no output is an input: exit 2
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     out = check_out_dir(out)                     # before any work (below a file: exit 2 at once)
     names = [*FILES.values(), _stac_name(FILES["summary"])]
-    check_outputs_spare_inputs(out, names, _given_inputs(image, meta, library, truth))
+    check_names_spare_inputs(out, names, _given_inputs(image, meta, library, truth))
     img, cands, skipped = _load(image, meta, library, codes, snr)
-    check_outputs_spare_inputs(out, names, _read_inputs(img))    # before the classification
+    check_names_spare_inputs(out, names, _read_inputs(img))    # before the classification
     dem, no_map, dem_note = _scene_dem(img)
     if dem_note and dem_note.startswith("warning"):
         print(f"ssmc classify: {dem_note}", file=stream, flush=True)
@@ -487,6 +481,7 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     from ..core.files.outputs import RENDER_BUDGET
     from ..core.files.outputs import jsonable as _jsonable
     from ..core.scale.scaleout import ProgressLog, check_cluster_options, dask_run, require_distributed
+    from ..core.files.outputs import check_names_spare_inputs
     from .cmd_render import check_out_dir
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
@@ -494,9 +489,9 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     check_cluster_options(scheduler, local_workers)
     out = check_out_dir(out)                     # before any work
     names = [*TILED_FILES.values(), _stac_name(TILED_FILES["summary"])]
-    check_outputs_spare_inputs(out, names, _given_inputs(image, meta, library, None))
+    check_names_spare_inputs(out, names, _given_inputs(image, meta, library, None))
     img, cands, skipped = _load(image, meta, library, codes, snr)
-    check_outputs_spare_inputs(out, names, _read_inputs(img))
+    check_names_spare_inputs(out, names, _read_inputs(img))
     ny, nx = img.shape
     grid, rows, cols = SC.plan_blocks(img.shape, tiles)
     print(f"ssmc classify: {nx} x {ny} px, {len(img.bands)} bands, {len(cands.codes)} candidates "
