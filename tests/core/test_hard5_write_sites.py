@@ -103,7 +103,7 @@ def test_classify_refuses_a_band_file_named_like_an_output_through_a_link(tmp_pa
 
 
 def test_classify_tiled_refuses_the_layout_as_its_summary(tmp_path, capsys):
-    pytest.importorskip("distributed")
+    import distributed  # noqa: F401  (pinned: a missing one fails)
     layout, _ = _make_layout()(tmp_path)
     named = layout.with_name("summary.json")
     layout.rename(named)
