@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from ssmc_addon.cli import main
-from ssmc_addon.core.files.outputs import write_exr
 from ssmc_addon.core.scale import scaleout as S
+from tests.fake_tiles import fake_tile_job
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENE = ROOT.parent / "shared" / "data" / "landsat5_tm_224063"
@@ -152,36 +152,6 @@ def test_imagery_refuses_an_atmosphere_file_named_summary_json(tmp_path, capsys)
 
 # --- item 2: the streamed mosaic's overview spill -----------------------------------------------------
 
-def _fake_job(tmp_path, W=600, H=520, grid=(3, 2), nb=2):
-    """A 600 x 520 px mosaic of 3 x 2 synthetic tile EXRs (two overview levels below it), as in
-    tests/core/test_tiles30_cog_stream.py."""
-    rng = np.random.default_rng(1)
-    image = rng.uniform(1.0, 100.0, (H, W, nb)).astype(np.float32)
-    N, M = grid
-    w, h = W // N, H // M
-    tiles_dir = tmp_path / "tiles"
-    tiles = []
-    for iy in range(M):
-        for ix in range(N):
-            key = f"ssmc-tile-fake{ix}{iy}"
-            d = tiles_dir / key
-            d.mkdir(parents=True)
-            ch = {f"radiance.b{k}": np.ascontiguousarray(image[iy * h:(iy + 1) * h, ix * w:(ix + 1) * w, k])
-                  for k in range(nb)}
-            write_exr(d / "radiance.exr", ch, {"scene": {"hash": "x"}, "bands": [{"name": f"b{k}"} for k in range(nb)],
-                                                "versions": {"ssmc_addon": "test"}})
-            (d / "render.json").write_text(json.dumps({"files": {"exr": "radiance.exr"}}))
-            tiles.append(S.Tile(ix=ix, iy=iy, px=(ix * w, iy * h, w, h), centre_m=(0.0, 0.0), window=(0, 1, 0, 1),
-                                key=key))
-    info = S.DEMInfo(path="x.tif", shape=(H, W), x_m=np.arange(W, dtype=float), y_m=-np.arange(H, dtype=float),
-                     spacing_m=(1.0, 1.0), z_range=(0.0, 1.0), valid_box=(0, H, 0, W), crs="EPSG:32616",
-                     origin_src=(500000.0 + W / 2, 4000000.0 - H / 2), unit_m=1.0)
-    plan = S.Plan(scene_hash="x", grid=grid, image_px=(W, H), tile_px=(w, h), gsd_m=1.0, centre_m=(0.0, 0.0),
-                  bounds=((0, 0, 0), (1, 1, 1)), halo_m=0.0, halo_parts={}, sky_distance_m=0.0, dem=info,
-                  tiles=tiles)
-    return plan, tiles_dir, image
-
-
 def _users_files(folder: Path) -> dict:
     folder.mkdir(exist_ok=True)
     rng = np.random.default_rng(7)
@@ -192,7 +162,7 @@ def _users_files(folder: Path) -> dict:
 
 def test_streamed_mosaic_spares_a_users_overview_files(tmp_path):
     import tifffile
-    plan, tiles_dir, image = _fake_job(tmp_path)
+    plan, tiles_dir, image = fake_tile_job(tmp_path, holes=False)
     out = tmp_path / "out"
     before = _users_files(out)
     S.write_geotiff_streamed(out / "radiance.tif", plan, tiles_dir, ["b0", "b1"])     # workdir left out
@@ -208,7 +178,7 @@ def test_streamed_mosaic_spill_removed_on_error(tmp_path, monkeypatch):
     """The writer fails after the first overview was spilled: the user's files stay byte-equal and
     nothing of the spill is left (the caller's staging folder owns the half-written TIFF)."""
     from ssmc_addon.core.files import cog
-    plan, tiles_dir, _ = _fake_job(tmp_path)
+    plan, tiles_dir, _ = fake_tile_job(tmp_path, holes=False)
     out = tmp_path / "out"
     before = _users_files(out)
     real = cog.write_tiff_streamed

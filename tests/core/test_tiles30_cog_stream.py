@@ -5,44 +5,13 @@ put side by side, each overview the mean of the finite values of 2 x 2 blocks of
 computed here independently (numpy nanmean)."""
 from __future__ import annotations
 
-import json
 import warnings
 
 import numpy as np
 import pytest
 
 from ssmc_addon.core.scale import scaleout as S
-from ssmc_addon.core.files.outputs import write_exr
-
-
-def _fake_job(tmp_path, W=600, H=520, grid=(3, 2), nb=2):
-    rng = np.random.default_rng(1)
-    image = rng.uniform(1.0, 100.0, (H, W, nb)).astype(np.float32)
-    image[:7, :9] = np.nan                                   # no terrain in a corner
-    image[300:302, 100:103, 1] = np.nan
-    N, M = grid
-    w, h = W // N, H // M
-    tiles_dir = tmp_path / "tiles"
-    tiles = []
-    for iy in range(M):
-        for ix in range(N):
-            key = f"ssmc-tile-fake{ix}{iy}"
-            d = tiles_dir / key
-            d.mkdir(parents=True)
-            ch = {f"radiance.b{k}": np.ascontiguousarray(image[iy * h:(iy + 1) * h, ix * w:(ix + 1) * w, k])
-                  for k in range(nb)}
-            write_exr(d / "radiance.exr", ch, {"scene": {"hash": "x"}, "bands": [{"name": f"b{k}"} for k in range(nb)],
-                                                "versions": {"ssmc_addon": "test"}})
-            (d / "render.json").write_text(json.dumps({"files": {"exr": "radiance.exr"}}))
-            tiles.append(S.Tile(ix=ix, iy=iy, px=(ix * w, iy * h, w, h), centre_m=(0.0, 0.0), window=(0, 1, 0, 1),
-                                key=key))
-    info = S.DEMInfo(path="x.tif", shape=(H, W), x_m=np.arange(W, dtype=float), y_m=-np.arange(H, dtype=float),
-                     spacing_m=(1.0, 1.0), z_range=(0.0, 1.0), valid_box=(0, H, 0, W), crs="EPSG:32616",
-                     origin_src=(500000.0 + W / 2, 4000000.0 - H / 2), unit_m=1.0)
-    plan = S.Plan(scene_hash="x", grid=grid, image_px=(W, H), tile_px=(w, h), gsd_m=1.0, centre_m=(0.0, 0.0),
-                  bounds=((0, 0, 0), (1, 1, 1)), halo_m=0.0, halo_parts={}, sky_distance_m=0.0, dem=info,
-                  tiles=tiles)
-    return plan, tiles_dir, image
+from tests.fake_tiles import fake_tile_job
 
 
 def _means(a):
@@ -55,7 +24,7 @@ def _means(a):
 
 def test_streamed_mosaic_has_overviews_equal_to_block_means(tmp_path):
     import tifffile
-    plan, tiles_dir, image = _fake_job(tmp_path)
+    plan, tiles_dir, image = fake_tile_job(tmp_path)
     work = tmp_path / "work"
     work.mkdir()
     path = tmp_path / "radiance.tif"
@@ -77,7 +46,7 @@ def test_streamed_mosaic_has_overviews_equal_to_block_means(tmp_path):
 def test_streamed_mosaic_overviews_are_gdals(tmp_path):
     """GDAL (rasterio, the test-only oracle) reads the georeference and sees the two overviews."""
     import rasterio  # test-only oracle (requirements/*.txt): missing fails, never skips
-    plan, tiles_dir, image = _fake_job(tmp_path)
+    plan, tiles_dir, image = fake_tile_job(tmp_path)
     path = tmp_path / "radiance.tif"
     S.write_geotiff_streamed(path, plan, tiles_dir, ["b0", "b1"], workdir=tmp_path)
     with rasterio.open(path) as ds:
