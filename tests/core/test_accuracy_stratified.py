@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ssmc_addon.core.render import accuracy as A
-from tests.core.test_accuracy_estimator import _area_beyond, _mean_sin
+from tests.core.test_accuracy_refine import _integrand as _pixel   # smooth / edge pixels with exact means
 
 
 def test_paired_strata_sem_known_answers():
@@ -42,15 +42,6 @@ def test_paired_strata_sem_known_answers():
     np.testing.assert_array_equal(A.pixel_mean_sem(a, 2, stratified=True)[1], A.pixel_mean_sem(a, 2)[1])
     with pytest.raises(ValueError):
         A.paired_strata_sem(np.ones((3, 3, 1)), 3)
-
-
-def _pixel(kind, rng):
-    if kind == "smooth":
-        a, fx, fy, ph = rng.uniform(0.1, 0.8), rng.uniform(0.05, 1.5), rng.uniform(0.05, 1.5), rng.uniform(0, 6.3)
-        return (lambda U, V: 1 + a * np.sin(2 * np.pi * (fx * U + fy * V) + ph)), 1 + a * _mean_sin(fx, fy, ph)
-    c, th, off = rng.uniform(0.2, 3.0), rng.uniform(0, np.pi), rng.uniform(-0.4, 0.4)
-    return ((lambda U, V: 1 + c * (((U - 0.5) * np.cos(th) + (V - 0.5) * np.sin(th)) > off)),
-            1 + c * _area_beyond(np.cos(th), np.sin(th), off))
 
 
 @pytest.mark.parametrize("kind", ["smooth", "edge", "mixed"])
