@@ -8,7 +8,6 @@ misplaced band would be; the expected fields are the MTL keys / the band's file,
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 
@@ -19,35 +18,14 @@ import tifffile
 from ssmc_addon.core.files.paths import ROOT_DIR
 from ssmc_addon.core.terrain.rasters import write_geotiff
 
-SCENE = "landsat5_tm_224063"
-STEM = "LT52240631988227CUB02"
-X_UL, Y_UL, PX = 619395.0, -410205.0, 30.0          # the band GeoTIFFs' grid (EPSG:32622), upper-left corner
-
-
-@pytest.fixture
-def product(shared_dir, tmp_path):
-    dst = tmp_path / "product"
-    shutil.copytree(shared_dir / "data" / SCENE, dst)
-    for p in dst.iterdir():
-        p.chmod(0o644)
-    return dst
+# the product copy, its MTL and the MTL edit, the band grid: those of the readers' own tests
+from tests.core.test_imagery_inputs import PX, STEM, X_UL, Y_UL, _edit, _mtl, product  # noqa: F401
 
 
 def _cli(*args, timeout=600):
     r = subprocess.run([sys.executable, "-m", "ssmc_addon", *map(str, args)], cwd=ROOT_DIR, capture_output=True,
                        text=True, timeout=timeout)
     return r.returncode, r.stdout, r.stderr
-
-
-def _mtl(folder):
-    return folder / f"{STEM}_MTL.txt"
-
-
-def _edit(folder, old: bytes, new: bytes):
-    p = _mtl(folder)
-    raw = p.read_bytes()
-    assert old in raw, old
-    p.write_bytes(raw.replace(old, new, 1))
 
 
 def _truncated(folder):
