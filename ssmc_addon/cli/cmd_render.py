@@ -16,7 +16,6 @@ optional `distributed` package is needed (exit 2 naming it otherwise).
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..errors import SSMCInputError
@@ -66,22 +65,12 @@ def check_out_dir(out) -> Path:
     return check_output_dir(out, field="--out")
 
 
-def _check_spares_inputs(sc, out) -> None:
-    """Before any work: no output name in `out` is the scene file itself (its suffix is not checked:
-    a TOML scene called render.json in --out) or one of the scene's input files (exit 2 naming
-    both; core.files.outputs.check_outputs_spare_inputs)."""
-    from ..core.files.outputs import check_outputs_spare_inputs, scene_inputs
-    o = sc["output"]
-    scene = [] if sc.path is None else [(f"SCENE ({sc.path})", Path(sc.path))]
-    check_outputs_spare_inputs(out, {"exr": o["exr"], "json": o["json"], "preview": o["preview"]},
-                               scene + scene_inputs(sc.data))
-
-
 def render_file(scene_path, out, overrides=None, *, verify=False) -> dict:
     from ..core.render.scene import load_scene
     out = check_out_dir(out)
     sc = load_scene(scene_path, overrides=overrides)
-    _check_spares_inputs(sc, out)
+    from ..core.files.outputs import check_scene_outputs_spare_inputs
+    check_scene_outputs_spare_inputs(sc, out)
     from ..core.render.methodchoice import check_accuracy
     check_accuracy(sc["render"], file=sc.path)    # [render] accuracy where its estimate applies
     from ..core.render.renderplan import prepare
@@ -103,12 +92,7 @@ def run(args) -> int:
             raise SSMCInputError("needs --tiles", field="--scheduler" if args.scheduler else "--local-workers")
         render_file(args.scene, args.out, overrides_from_args(args), verify=getattr(args, "verify", False))
         return 0
-    from ..core.render.scene import load_scene
     from ..core.scale.scaleout import run_tiled
-    ov = overrides_from_args(args)
-    ov_full = json.loads(json.dumps(ov))
-    ov_full.setdefault("render", {})["allow_large"] = True      # the whole image: budgeted per tile (run_tiled)
-    _check_spares_inputs(load_scene(args.scene, overrides=ov_full), Path(args.out))
     run_tiled(args.scene, args.out, args.tiles, scheduler=args.scheduler, local_workers=args.local_workers,
               overrides=overrides_from_args(args))
     return 0

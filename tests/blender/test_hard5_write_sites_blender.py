@@ -1,7 +1,7 @@
 """Hardening round 5, item 1 (render's share): the scene file itself was not among the inputs an
 output may not replace. Its suffix is not checked (a TOML scene may be called anything), so a scene
 called render.json in --out was replaced by the render's metadata: now exit 2 naming both, before
-rendering (cli.cmd_render._check_spares_inputs)."""
+rendering (core.files.outputs.check_scene_outputs_spare_inputs, from the render command and run_tiled)."""
 import os
 import subprocess
 import sys

@@ -497,6 +497,17 @@ def check_names_spare_inputs(out_dir, names, inputs, *, field: str = "--out") ->
     check_distinct_files(ins, [(f"{field} {n}", out_dir / n) for n in names])
 
 
+def check_scene_outputs_spare_inputs(sc, out_dir) -> None:
+    """Before any work: no output name of scene `sc` in `out_dir` is the scene file itself (its
+    suffix is not checked: a TOML scene called render.json in --out) or one of the scene's input
+    files (`scene_inputs`); exit 2 naming both (check_outputs_spare_inputs). Called by the render
+    command and by core.scale.scaleout.run_tiled on the scene each has loaded."""
+    o = sc["output"]
+    scene = [] if sc.path is None else [(f"SCENE ({sc.path})", Path(sc.path))]
+    check_outputs_spare_inputs(out_dir, {"exr": o["exr"], "json": o["json"], "preview": o["preview"]},
+                               scene + scene_inputs(sc.data))
+
+
 def gis_names(files: dict) -> dict:
     """{kind: file name} of the GIS outputs beside an EXR / render.json pair: the radiance COG
     (<exr stem>.tif), its ENVI cube (.img + .hdr), the DN's (<exr stem>_dn.*), the STAC Item

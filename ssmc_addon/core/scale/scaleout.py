@@ -685,6 +685,8 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
     ov_full.setdefault("render", {})["allow_large"] = True    # the whole image: budgeted per tile
     allow = bool((ov.get("render") or {}).get("allow_large", False))
     sc = load_scene(scene_path, overrides=ov_full)
+    from ..files.outputs import check_scene_outputs_spare_inputs
+    check_scene_outputs_spare_inputs(sc, out)    # before any work: no output replaces an input
     if not allow:
         sc.data["render"]["allow_large"] = False
     t0 = time.perf_counter()
