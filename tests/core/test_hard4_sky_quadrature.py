@@ -64,7 +64,7 @@ def _entry(code):
 
 
 def _table_error(params, n):
-    bk._SKY_CACHE.clear()
+    bk._SKY_CACHE.clear(); bk._SPEC_SKY_CACHE.clear()
     tab = bk.sky_table(params, n_mu=n, n_psi=n)
     ref = np.array([q_direct(params, m) for m in MU_CHECK])
     return np.max(np.abs(tab(MU_CHECK) - ref), axis=0) / np.max(ref, axis=0), tab
@@ -118,7 +118,7 @@ def test_smooth_materials_keep_the_callers_rule():
     """No refinement (and the same node values as before) where the caller's rule already meets
     the tolerance: a Lambertian-like entry at the deferred render's 32 x 32."""
     p = _entry(1)
-    bk._SKY_CACHE.clear()
+    bk._SKY_CACHE.clear(); bk._SPEC_SKY_CACHE.clear()
     tab = bk.sky_table(p, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE)
     assert tab.quadrature["rule_max"] == SKY_QUADRATURE
 
@@ -147,3 +147,43 @@ def test_sky_fit_of_903_is_fitted_to_the_converged_q_and_bounds_its_error():
     poly = np.vander(t, shaderparams.SKY_DEGREE + 1, increasing=True) @ coef
     ref = np.array([q_direct(p, m) for m in MU_CHECK])
     assert np.max(np.abs(poly - ref)) <= err
+
+
+def test_diffuse_and_specular_parts_sum_to_the_whole():
+    """`_hemi_r_hd`'s parts: diffuse + specular equals the combined sum to rounding at one rule, for
+    a band-uniform and a per-band refractive index, rough and smooth."""
+    mu = np.array([1e-12, 0.01, 0.2, 0.7, 1.0])
+    for p in (_entry(903), HELD_OUT["glint n 1.5-1.7, s 25"](),
+              HapkeParams(w=[0.4, 0.6], h=0.05, n=[1.33, 1.33], s=8.0, theta_bar_deg=20.0, specular_norm="normalised")):
+        whole = bk._hemi_r_hd(p, mu, "exact", 24, 24)
+        parts = bk._hemi_r_hd(p, mu, "exact", 24, 24, part="diffuse") + bk._hemi_r_hd(p, mu, "exact", 24, 24,
+                                                                                       part="specular")
+        assert np.allclose(parts, whole, rtol=1e-12, atol=1e-15)
+        assert np.all(bk._hemi_r_hd(p, mu, "exact", 24, 24, part="specular") >= 0.0)
+
+
+def test_a_w_grid_refines_the_specular_lobe_once(monkeypatch):
+    """w retrieval builds one sky table per w of its grid: the specular part (independent of w) is
+    refined once, and every table still meets the stated tolerance against the independent reference."""
+    base = _entry(903)
+    calls = []
+    real = bk._hemi_r_hd
+
+    def counting(*a, **k):
+        calls.append(k.get("part", "all"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(bk, "_hemi_r_hd", counting)
+    bk._SKY_CACHE.clear(); bk._SPEC_SKY_CACHE.clear()
+    for w in (0.05, 0.95):
+        p = base.replace(w=np.full(base.nbands, w))
+        tab = bk.sky_table(p, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE)
+        ref = np.array([q_direct(p, m) for m in MU_CHECK])
+        err = np.max(np.abs(tab(MU_CHECK) - ref), axis=0) / np.max(ref, axis=0)
+        assert np.all(err <= bk.SKY_QUADRATURE_TOL + bk.SKY_TABLE_MAX_ERROR), (w, err)
+        assert tab.quadrature["converged"]
+    n_spec = calls.count("specular")
+    assert n_spec >= 3 and calls.count("all") == 0       # refined (coarse, base, doublings): once
+    bk._SKY_CACHE.clear()
+    bk.sky_table(base.replace(w=np.full(base.nbands, 0.3)), n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE)
+    assert calls.count("specular") == n_spec             # a third w: no new specular work

@@ -551,14 +551,16 @@ def _slope_rows(fine, slope, k, t, out, tmp):
     return out
 
 
-def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=None):
+def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=None, part="all"):
     """r_hd(mu) (dimensionless, (len(mu), nb)) by the quadrature of hapke.hemispherical_directional_r
-    (same rule, same geometry), the BRDF from this module's kernel (equal to rounding)."""
+    (same rule, same geometry), the BRDF from this module's kernel (equal to rounding).
+    part: "all" (diffuse + specular), "diffuse" or "specular" alone (their sum is "all" to rounding;
+    the specular term depends on neither w nor the roughness, paper Eq. 2 second term)."""
     groups = _roughness_groups([params])
     if groups is not None:
         out = np.empty((np.size(mu), params.nbands))
         for idx in groups:
-            out[:, idx] = _hemi_r_hd(_one_roughness(params, idx), mu, h_function, n_mu, n_psi)
+            out[:, idx] = _hemi_r_hd(_one_roughness(params, idx), mu, h_function, n_mu, n_psi, part=part)
         return out
     mv, wmu, psi, wpsi = hapke._hemi_rule(int(n_mu), int(n_psi))
     MV, PS = np.meshgrid(mv, psi, indexing="ij")
@@ -593,6 +595,20 @@ def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=
         to_view = np.stack([se * np.cos(ps), se * np.sin(ps), mue], axis=-1)
         geom = _from_cos_and_vectors(mu0, mue, to_sun, to_view, np.where((si < 1e-12) | (se < 1e-12), 0.0, ps))
         _, g = _flat_geometry(geom)
+        if part == "specular":
+            res = np.zeros((k, mat.nb))
+            if mat.has_spec:
+                lit = (np.asarray(g.mu0) > 0.0) & (np.asarray(g.mu) > 0.0)
+                if mat.spec_uniform:      # as _factors' spec: the same specular BRDF in every band
+                    fs1 = np.where(lit, hapke.specular_brdf(mat.spec1, g)[..., 0], 0.0)
+                    res += (fs1.reshape(k, nq) @ wq)[:, None]
+                else:
+                    fs = np.where(lit[..., None], hapke.specular_brdf(mat.params, g), 0.0)
+                    res += np.matmul(wq, fs.reshape(k, nq, mat.nb))
+            out[a:a + per] = res
+            if progress is not None:
+                progress(min(1.0, (a + per) / mu.size))
+            continue
         fac = _factors(mat, g, False)
         if separable:
             wk = (fac.K.reshape(k, nq) * wq).reshape(k, mv.size, -1)           # wq K per direction
@@ -606,7 +622,7 @@ def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=
             _diffuse_into(mat, fac, g, fd)
             # Int f cos(theta_i) d omega_i as the weighted sum over the rule (BLAS), per mu value
             res = np.matmul(wq, fd.reshape(k, nq, mat.nb))
-        if mat.has_spec:
+        if mat.has_spec and part == "all":
             if fac.spec is not None:          # the same specular BRDF in every band
                 res += (fac.spec.reshape(k, nq) @ wq)[:, None]
             else:
@@ -619,6 +635,7 @@ def _hemi_r_hd(params: HapkeParams, mu, h_function, n_mu=64, n_psi=64, progress=
 
 
 _SKY_CACHE: dict = {}
+_SPEC_SKY_CACHE: dict = {}     # sky_factor's specular part, keyed by what it depends on
 _SKY_CACHE_SIZE = 16
 
 
@@ -630,18 +647,48 @@ def sky_factor(params: HapkeParams, mu, h_function: str = "exact", *, n_mu: int 
     that mu and at its neighbours in mu, until they agree or the rule would exceed n_max x n_max.
     (The neighbours: two rules that miss a narrow lobe can agree by accident at one mu -- measured
     on 903 at mu = 0.07: 32 and 64 agreed to 6e-4 with 64 1.6e-3 off -- not at three in a row.)
-    Returns (q, error estimate (m, nb): |q_n - q_n'| of the last doubling, n (m,): the rule size
-    used per mu, converged: every mu within tol)."""
+    A material with a specular term has its diffuse and specular parts converged apart, each to
+    tol/2 of its own max q (see the body). Returns (q, error estimate (m, nb): |q_n - q_n'| of the
+    last doubling (summed over the parts), n (m,): the largest rule size used per mu, converged:
+    every mu within tol)."""
     mu_in = np.clip(np.asarray(mu, dtype=np.float64).ravel(), 0.0, 1.0)
     order = np.argsort(mu_in, kind="stable")
     mu = mu_in[order]
     tol = float(tol)
     if not (math.isfinite(tol) and tol > 0):
         raise SSMCInputError(f"must be a positive number, got {tol!r}", field="tol")
-    n_mu, n_psi = int(n_mu), int(n_psi)
-    coarse = _hemi_r_hd(params, mu, h_function, max(n_mu // 2, 1), max(n_psi // 2, 1)) / math.pi
+    n_mu, n_psi, n_max = int(n_mu), int(n_psi), int(n_max)
+    if params.s is None:
+        q, err, used, converged = _converging_rule(params, mu, h_function, n_mu, n_psi, tol, n_max, "all", progress)
+    else:
+        # diffuse and specular parts apart, each to tol/2 of its own max q (both >= 0, so the sum is
+        # within tol x max q of the total): the smooth diffuse part stays at the caller's rule, only the
+        # narrow specular lobe is refined, and that part, independent of w and roughness (paper Eq. 2
+        # second term), is cached across materials differing only in those (w retrieval's w grid)
+        qd, ed, ud, cd = _converging_rule(params, mu, h_function, n_mu, n_psi, 0.5 * tol, n_max, "diffuse",
+                                          None if progress is None else (lambda f: progress(0.5 * f)))
+        key = (float(params.s), np.asarray(params.n, np.float64).tobytes(), params.specular_norm,
+               params.specular_masking, params.nbands, mu.tobytes(), n_mu, n_psi, 0.5 * tol, n_max)
+        hit = _SPEC_SKY_CACHE.get(key)
+        if hit is None:
+            hit = _converging_rule(params, mu, h_function, n_mu, n_psi, 0.5 * tol, n_max, "specular", None)
+            if len(_SPEC_SKY_CACHE) >= _SKY_CACHE_SIZE:
+                _SPEC_SKY_CACHE.pop(next(iter(_SPEC_SKY_CACHE)))
+            _SPEC_SKY_CACHE[key] = hit
+        qs, es, us, cs = hit
+        q, err, used, converged = qd + qs, ed + es, np.maximum(ud, us), cd and cs
+    if progress is not None:
+        progress(1.0)
+    back = np.empty_like(order)
+    back[order] = np.arange(order.size)
+    return q[back], err[back], used[back], converged
+
+
+def _converging_rule(params, mu, h_function, n_mu, n_psi, tol, n_max, part, progress):
+    """`sky_factor`'s refinement of one part ("all", "diffuse", "specular") of q at sorted mu."""
+    coarse = _hemi_r_hd(params, mu, h_function, max(n_mu // 2, 1), max(n_psi // 2, 1), part=part) / math.pi
     q = _hemi_r_hd(params, mu, h_function, n_mu, n_psi,
-                   None if progress is None else (lambda f: progress(0.8 * f))) / math.pi
+                   None if progress is None else (lambda f: progress(0.8 * f)), part=part) / math.pi
     err = np.abs(q - coarse)
     used = np.full(mu.size, max(n_mu, n_psi))
     scale = np.max(np.abs(q), axis=0) if q.size else np.zeros(params.nbands)
@@ -653,7 +700,7 @@ def sky_factor(params: HapkeParams, mu, h_function: str = "exact", *, n_mu: int 
     todo, n_bad = pending(np.arange(mu.size))
     while n_bad and 2 * max(n_mu, n_psi) <= n_max:
         n_mu, n_psi = 2 * n_mu, 2 * n_psi
-        new = _hemi_r_hd(params, mu[todo], h_function, n_mu, n_psi) / math.pi
+        new = _hemi_r_hd(params, mu[todo], h_function, n_mu, n_psi, part=part) / math.pi
         err[todo] = np.abs(new - q[todo])
         q[todo] = new
         used[todo] = max(n_mu, n_psi)
@@ -661,9 +708,7 @@ def sky_factor(params: HapkeParams, mu, h_function: str = "exact", *, n_mu: int 
         todo, n_bad = pending(todo)
     if progress is not None:
         progress(1.0)
-    back = np.empty_like(order)
-    back[order] = np.arange(order.size)
-    return q[back], err[back], used[back], not n_bad
+    return q, err, used, not n_bad
 
 
 def _sky_table_cached(params: HapkeParams, h_function: str, n_mu: int, n_psi: int, progress=None) -> SkyTable:
