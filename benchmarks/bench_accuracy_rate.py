@@ -27,7 +27,16 @@ fraction kept with a real error above x (the largest over bands; a p99 allows 1 
 chosen for at most 0.5 %). `--seeds` replaces the scenes' seeds (one per scene named, in order):
 the calibration and held-out seeds of core.render.accuracy.SELECTION_FACTOR_GRID's comment.
 
-Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...] [--seeds S,S,...] [--selection]
+Round 5 (`--curvature`): the curvature estimate of a 4-sample pixel mean
+(core.render.accuracy.curvature_bound): every interior pixel (by the 4- and the 1024-sample classes)
+at 4 samples against 1024 (32 x 32); per agreement ratio (CURVATURE_AGREE) the fraction of interior
+pixels that get an estimate (the others fall back to the standard error), and per factor c = 1, 1.5,
+2, 3, 4, 6, 8 at x = 0.05, 0.01, 0.002 the fraction of interior pixels kept (c x term <= x) with a
+real error above x (a p99 allows 1 %; chosen for at most 0.5 %), and the image's estimated p99 (the
+curvature pixels by their bound beside their standard error, the others by their standard error: as
+blender.adaptive counts them) over the real p99 of the 4-sample image.
+
+Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...] [--seeds S,S,...] [--selection | --curvature]
 (default: all five, seeds 2701-2705)
 """
 from __future__ import annotations
@@ -78,7 +87,52 @@ def selection_table(ctx, sv, job):
     return out
 
 
-def main(names, seeds=None, selection=False):
+CURV_FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
+CURV_AGREE = (2.0, 4.0, 8.0, float("inf"))
+
+
+def curvature_table(ctx, sv, job):
+    """The curvature estimate's table (module doc, round 5) for the scene of `ctx`; returns a dict."""
+    from ssmc_addon.core.render import accuracy as A
+    from ssmc_addon.core.render.pareto import pixel_classes
+    b2 = ctx.buffers(2)
+    p2 = ctx.shade_samples(b2, sv)[0]
+    m4, s4 = A.pixel_mean_sem(p2, 2)
+    b32 = ctx.buffers(32)
+    m1024, _s = A.pixel_mean_sem(ctx.shade_samples(b32, sv)[0], 32)
+    inter = pixel_classes(b32)["interior"] & pixel_classes(b2)["interior"]
+    del b32
+    scale = A.relative_scale(m1024, job.direct)
+    real = (np.abs(m4 - m1024) / scale)[inter]
+    rsem = (s4 / A.relative_scale(m4, job.direct))[inter]
+    q_real = np.percentile(real, 99, axis=0)
+    n = int(inter.sum())
+    e_iid = A.sampling_quantile(rsem, np.full(n, 4), percentile=99.0)
+    print(f"  {n} interior px; real p99 at 4 samples {np.round(q_real, 5)}; the standard error's estimate "
+          f"{np.round(e_iid / q_real, 2)} x", flush=True)
+    out = {"interior": n, "real_p99": q_real.tolist(), "iid_ratio": (e_iid / q_real).tolist()}
+    for ag in CURV_AGREE:
+        t = A.curvature_bound(p2, b2.code, b2.sun > 0, job.direct, factor=1.0, agree=ag, mean=m4)[inter]
+        has = np.isfinite(t).all(axis=-1)
+        row = []
+        for c in CURV_FACTORS:
+            bd = c * t[has]
+            e = A.sampling_quantile(rsem[~has], np.full(int((~has).sum()), 4), bounds=bd, bounds_sem=rsem[has],
+                                    percentile=99.0)
+            bad = []
+            for x in SELECTION_X:
+                kept = np.zeros(real.shape, bool)
+                kept[has] = bd <= x
+                bad.append(float((kept & (real > x)).mean(axis=0).max()))
+            out[f"agree={ag:g} c={c:g}"] = {"with_estimate": float(has.mean()), "kept_above_x": bad,
+                                            "estimate_ratio": (e / q_real).tolist()}
+            row.append(f"c={c:g}: {'/'.join(f'{100 * v:.2f}' for v in bad)}% est {np.round(e / q_real, 2).min():.2f}x")
+        print(f"  agree {ag:g}: {100 * has.mean():.1f} % with an estimate; kept above x = "
+              f"{'/'.join(f'{x:g}' for x in SELECTION_X)}: " + "; ".join(row), flush=True)
+    return out
+
+
+def main(names, seeds=None, selection=False, curvature=False):
     import bench_accuracy as B
     from make_heldout_scene import make_scene
 
@@ -102,6 +156,9 @@ def main(names, seeds=None, selection=False):
             sv = tools.sky_view_sampler(prep, info["terrain_gsd_m"], stream=None)
             if selection:
                 selection_table(ctx, sv, job)
+                continue
+            if curvature:
+                curvature_table(ctx, sv, job)
                 continue
 
             def samples(k):
@@ -167,7 +224,8 @@ if __name__ == "__main__":
     ap.add_argument("scenes", nargs="*", default=["steep", "low-sun", "oblique", "glint", "backscatter"])
     ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=None)
     ap.add_argument("--selection", action="store_true")
+    ap.add_argument("--curvature", action="store_true")
     a = ap.parse_args()
     if a.seeds is not None and len(a.seeds) != len(a.scenes):
         ap.error(f"--seeds needs one seed per scene ({len(a.scenes)}), not {len(a.seeds)}")
-    main(a.scenes, a.seeds, a.selection)
+    main(a.scenes, a.seeds, a.selection, a.curvature)

@@ -59,6 +59,9 @@ VERIFY_SEED = 27
 #: it: 2^22 samples ~ 270 MB of buffers) and samples x bands shaded at a time (2^24 float64 = 128 MiB)
 MAX_BUFFER_SAMPLES = 1 << 22
 MAX_SHADE_ELEMENTS = 1 << 24
+#: pixel rows of the neighbours shaded beside each chunk for the curvature bound (a pixel's stencil
+#: reaches one pixel row out, its neighbours' terms one more: core.render.accuracy.curvature_bound)
+CURVATURE_HALO = 2
 #: refinement rounds at most (each raises the flagged pixels one level of core.render.accuracy.K_LEVELS)
 MAX_ROUNDS = 12
 #: the reference's point samples per pixel side (64 samples: core.render.pareto, bench_pareto)
@@ -123,30 +126,41 @@ class _Ctx:
         self.seconds["cycles"] += time.perf_counter() - t
         return buf
 
-    def pixel_stats(self, buf, k, sky_view, only=None, precision=None):
+    def pixel_stats(self, buf, k, sky_view, only=None, precision=None, curvature=False):
         """(mean, sem, vd) per pixel of `buf` (k x k samples per pixel): shade_samples over chunks of
         pixel rows of at most MAX_SHADE_ELEMENTS samples x bands (bounded memory at any size and
-        band count); vd the sky-view factor per sample (None where there is no sky light)."""
+        band count); vd the sky-view factor per sample (None where there is no sky light). With
+        `curvature` (k = core.render.accuracy.CURVATURE_K) also (4th) each pixel's curvature bound
+        (core.render.accuracy.curvature_bound; NaN where it falls back), each chunk shaded with
+        CURVATURE_HALO pixel rows of its neighbours on either side so that the bound (a pixel's
+        stencil and its neighbours' terms) is the same as on the whole image."""
         from ..core.render import accuracy as A
         from ..core.render import deferred as cd
         ny, nx = buf.alpha.shape[0] // k, buf.alpha.shape[1] // k
         nb = len(self.job.bands)
         mean = np.zeros((ny, nx, nb))
         sem = np.zeros((ny, nx, nb))
+        curv = np.full((ny, nx, nb), np.nan) if curvature else None
+        halo = CURVATURE_HALO if curvature else 0
         vd_all = None
         rows = max(1, MAX_SHADE_ELEMENTS // max(1, nx * k * k * nb))
         for r0 in range(0, ny, rows):
             r1 = min(ny, r0 + rows)
-            sl = slice(r0 * k, r1 * k)
+            h0, h1 = max(0, r0 - halo), min(ny, r1 + halo)
+            sl = slice(h0 * k, h1 * k)
             part = cd.Buffers(normal=buf.normal[sl], position=buf.position[sl], code=buf.code[sl], sun=buf.sun[sl],
                               alpha=buf.alpha[sl], k=k)
             ps, vd = self.shade_samples(part, sky_view, only=None if only is None else only[sl], precision=precision)
-            mean[r0:r1], sem[r0:r1] = A.pixel_mean_sem(ps, k, stratified=True)
+            own = slice((r0 - h0) * k, (r1 - h0) * k)
+            mean[r0:r1], sem[r0:r1] = A.pixel_mean_sem(ps[own], k, stratified=True)
+            if curvature:
+                cb = A.curvature_bound(ps, part.code, part.sun > 0.0, self.job.direct)
+                curv[r0:r1] = cb[r0 - h0:r1 - h0]
             if vd is not None:
                 if vd_all is None:
                     vd_all = np.full(buf.alpha.shape, np.nan)
-                vd_all[sl] = vd
-        return mean, sem, vd_all
+                vd_all[r0 * k:r1 * k] = vd[own]
+        return (mean, sem, vd_all, curv) if curvature else (mean, sem, vd_all)
 
     def shade_samples(self, buf, sky_view, only=None, precision=None):
         """Radiance per point sample (K ny, K nx, nb) of `buf` (exact H), only where `only` (a
@@ -253,8 +267,12 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
 
     def main_render(obj, hide, svf):
         buf = ctx.buffers(k0, hide=hide)
-        mean, sem, vd = ctx.pixel_stats(buf, k0, svf)
-        return buf, vd, mean, sem
+        if k0 == A.CURVATURE_K:
+            mean, sem, vd, curv = ctx.pixel_stats(buf, k0, svf, curvature=True)
+        else:
+            mean, sem, vd = ctx.pixel_stats(buf, k0, svf)
+            curv = None
+        return buf, vd, mean, sem, curv
 
     prog.step(1, f"buffers at {k0}x{k0} point samples per pixel")
     if coarse is not None:
@@ -289,9 +307,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         ny, nx = interior.shape
         bound = np.full(mean.shape, np.nan)
     elif ob is ob_full:
-        buf, vd0, mean, sem = main_render(ob_full, [], sv_full)
+        buf, vd0, mean, sem, curv = main_render(ob_full, [], sv_full)
     else:
-        buf, vd0, mean, sem = main_render(coarse, [ob_full], sv_coarse)
+        buf, vd0, mean, sem, curv = main_render(coarse, [ob_full], sv_coarse)
     if coarse is not None and ob is coarse:
         interior_ = pil["interior"] if piloted else pixel_classes(buf)["interior"]
         mesh_part = A.mesh_quantile(mesh_diff, interior_)
@@ -304,6 +322,10 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         ny, nx = interior.shape
         kpix = np.full((ny, nx), k0)
         bound = np.full(mean.shape, np.nan)      # refined pixels' two-level bound (core.render.accuracy)
+        if curv is not None:
+            # round 5: a 4-sample pixel whose curvature bound exists counts by it beside its standard
+            # error (the smaller), as a refined pixel by its two-level bound; the others by the latter
+            bound = np.where((interior[..., None] & np.isfinite(curv).all(axis=-1, keepdims=True)), curv, bound)
         record["steps"].append({"step": "main", "samples_per_pixel": k0 * k0, "pixels": int(ny * nx),
                                 "seconds": round(time.perf_counter() - t0, 3)})
     if pil is not None and not piloted and A.PILOT_K == 2 * k0:
@@ -409,7 +431,11 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                      f"a {A.GRID_RATE:g} to {A.GRID_RATE_SAMPLES} samples, {A.MC_RATE:g} beyond; times the selection "
                      f"factor {A.SELECTION_FACTOR_GRID:g} at {A.GRID_RATE_SAMPLES} samples, {A.SELECTION_FACTOR_MC:g} "
                      "beyond: core.render.accuracy.SELECTION_FACTOR_GRID, the pixels the bound keeps) or its standard "
-                     f"error, the smaller --, p{q_samp:g} of the mixture "
+                     f"error, the smaller --, a {A.CURVATURE_K ** 2}-sample pixel whose curvature bound exists likewise "
+                     f"the smaller of it and its standard error (core.render.accuracy.curvature_bound: {A.CURVATURE_FACTOR:g} x "
+                     "the midpoint rule's leading term (1/24) |D_xx + D_yy| of the sample grid's second differences, "
+                     "pooled over the pixel's same-material neighbours; none at material, coverage or shadow edges or "
+                     f"where its term and its neighbours' differ by more than {A.CURVATURE_AGREE:g}x), p{q_samp:g} of the mixture "
                      "over the interior pixels (core.render.accuracy.sampling_quantile)"),
         "mesh": mesh_how,
         **({"sampling": pil["how"]} if piloted else {}),
@@ -422,16 +448,19 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                     "samples it got",
     }
     record["estimate"] = est.record()
-    nref = int((interior & np.isfinite(bound).all(axis=-1)).sum())
+    ncurv = int((interior & np.isfinite(bound).all(axis=-1) & (kpix == A.CURVATURE_K)).sum()) if k0 == A.CURVATURE_K else 0
+    nref = int((interior & np.isfinite(bound).all(axis=-1)).sum()) - ncurv
     record["estimate"]["confidence"] = pil["confidence"] if piloted else (
         f"an upper estimate over all {int(interior.sum())} interior pixels of the {ny * nx} (no pixel sample): "
-        f"{int(interior.sum()) - nref} by their standard error (a normal error; iid at 4 samples: 2.6-24x the real "
+        f"{int(interior.sum()) - nref - ncurv} by their standard error (a normal error; iid at 4 samples: 2.6-24x the real "
         f"p99 on the synthetic pixels of tests/core/test_accuracy_estimator.py; paired strata from 16: 1.8-16x, "
         f"tests/core/test_accuracy_stratified.py), {nref} refined ones by the smaller of "
         "their two-level bound (rate n^-3/4 to 16 samples: core.render.accuracy.GRID_RATE; times the selection factor "
         f"{A.SELECTION_FACTOR_GRID:g} there: SELECTION_FACTOR_GRID, 1.4-1.5x the real p99 on the facet pixels of "
         "tests/core/test_accsel_selection.py, where the bound alone was 0.9-1.0x) and their own standard error (1.6-3.7x "
-        "there: tests/core/test_accuracy_refine.py); "
+        f"there: tests/core/test_accuracy_refine.py), {ncurv} at {A.CURVATURE_K ** 2} samples by the smaller of their curvature "
+        f"bound (core.render.accuracy.curvature_bound, factor {A.CURVATURE_FACTOR:g} calibrated on five scenes and tested on "
+        "five held-out ones: benchmarks/bench_accuracy_rate.py --curvature, docs/render.md) and their standard error; "
         "the mesh part at every pixel centre. On the held-out scenes of "
         "docs/benchmarks.md section 4 the estimate was 1.10-10.6x the measured p99 in every band against the "
         "refined reference (1024 samples where the 64-sample one's own error may exceed a quarter of the budget), "

@@ -52,6 +52,7 @@ what render.json records in `render.auto.estimate`.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -250,6 +251,88 @@ def two_level_bound(mean_coarse, mean_fine, direct, samples_fine: int | None = N
     d = np.abs(np.asarray(mean_coarse, float) - np.asarray(mean_fine, float))
     f = (SELECTION_FACTOR_GRID if grid else SELECTION_FACTOR_MC) if selection else 1.0
     return f * d / (4.0 ** a - 1.0) / relative_scale(mean_fine, direct)
+
+
+#: the curvature estimate of a 4-sample (2 x 2 grid) pixel mean (issue #27 round 5; `curvature_bound`):
+#: the factor on the leading midpoint-rule term and the neighbours' agreement test (CURVATURE_AGREE:
+#: a pixel whose own term and its same-material neighbours' differ by more than this ratio falls back;
+#: CURVATURE_FLOOR: terms below it, relative, count as this in the ratio). Calibrated and tested in
+#: benchmarks/bench_accuracy_rate.py --curvature (docs/render.md "The curvature estimate at 4 samples").
+CURVATURE_FACTOR = 3.0
+CURVATURE_AGREE = 8.0
+CURVATURE_FLOOR = 1e-4
+CURVATURE_K = 2
+
+
+def curvature_bound(per_sample, code, lit, direct, *, factor: float | None = None, agree: float | None = None,
+                    floor: float | None = None, mean=None):
+    """(ny, nx, nb) the relative error bound of each pixel's 2 x 2 grid mean from the curvature of the
+    radiance, NaN where its assumption is not shown to hold (the caller falls back to the standard
+    error). per_sample (2 ny, 2 nx, nb): the point samples' radiance (a regular grid, spacing d = half a
+    pixel, at the centres of the pixel's four cells); code (2 ny, 2 nx) its SSMC code (< 0 off terrain);
+    lit (2 ny, 2 nx) bool: the sample sees the sun.
+
+    Assumption, stated: where the radiance is twice differentiable over the pixel and its neighbours,
+    the mean over a cell of side d is its midpoint value plus (d^2 / 24) (f_xx + f_yy) + O(d^4), so
+    the pixel mean's error is about (1/24) of the mean over its four samples of the second differences
+    D_xx + D_yy (spacing d, the neighbours' samples included). Per pixel: T = max over its four samples
+    of |D_xx + D_yy| / 24 (at least |that mean| / 24), relative to the pixel's radiance. The estimate
+    is `factor` x the largest T of the pixel and its (up to 8) neighbours of the same code whose own T
+    exists (pooled: the curvature is taken from the neighbourhood, not one pixel). NaN (fallback)
+    where any sample of the pixel's 4 x 4 stencil (its samples and their neighbours) is off terrain,
+    of another code or on the other side of a shadow boundary, where no neighbour of the same code has
+    a T, or where the pixel's T and the median of its neighbours' differ by more than `agree` (both
+    floored at `floor`): the curvature is then not a smooth field's. A feature between the samples
+    (narrower than d) is invisible to it, as to every estimate from these samples."""
+    factor = CURVATURE_FACTOR if factor is None else float(factor)
+    agree = CURVATURE_AGREE if agree is None else float(agree)
+    floor = CURVATURE_FLOOR if floor is None else float(floor)
+    s = np.asarray(per_sample, float)
+    if s.ndim == 2:
+        s = s[..., None]
+    K = CURVATURE_K
+    ny, nx, nb = s.shape[0] // K, s.shape[1] // K, s.shape[2]
+    c = np.asarray(code)
+    ok = (c >= 0)
+    key = np.where(ok, c.astype(np.int64) * 2 + np.asarray(lit, bool), -1)
+    lap = np.full(s.shape, np.nan)
+    same = np.zeros(key.shape, bool)
+    same[1:-1, 1:-1] = ((key[1:-1, 1:-1] >= 0) & (key[1:-1, :-2] == key[1:-1, 1:-1]) & (key[1:-1, 2:] == key[1:-1, 1:-1])
+                        & (key[:-2, 1:-1] == key[1:-1, 1:-1]) & (key[2:, 1:-1] == key[1:-1, 1:-1]))
+    lap[1:-1, 1:-1] = (s[1:-1, :-2] + s[1:-1, 2:] + s[:-2, 1:-1] + s[2:, 1:-1] - 4.0 * s[1:-1, 1:-1])
+    lap[~same] = np.nan
+    blk = lap.reshape(ny, K, nx, K, nb).swapaxes(1, 2).reshape(ny, nx, K * K, nb)
+    kb = key.reshape(ny, K, nx, K).swapaxes(1, 2).reshape(ny, nx, K * K)
+    valid = np.isfinite(blk).all(axis=(2, 3)) & (kb.min(axis=2) == kb.max(axis=2))
+    if mean is None:
+        mean = s.reshape(ny, K, nx, K, nb).mean(axis=(1, 3))
+    sc = relative_scale(mean, direct)
+    with np.errstate(invalid="ignore"):
+        own = np.maximum(np.abs(blk).max(axis=2), np.abs(blk.mean(axis=2))) / 24.0 / sc
+    own = np.where(valid[..., None], own, np.nan)
+    pk = np.where(valid, kb[..., 0], -2)
+    # the neighbours of the same code (and sun state) with a term of their own
+    pad = np.pad(own, ((1, 1), (1, 1), (0, 0)), constant_values=np.nan)
+    pkp = np.pad(pk, 1, constant_values=-3)
+    nbr = []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy == 0 and dx == 0:
+                continue
+            v = pad[1 + dy:1 + dy + ny, 1 + dx:1 + dx + nx]
+            m = (pkp[1 + dy:1 + dy + ny, 1 + dx:1 + dx + nx] == pk) & valid
+            nbr.append(np.where(m[..., None], v, np.nan))
+    nbr = np.stack(nbr, axis=2)                                   # (ny, nx, 8, nb)
+    have = np.isfinite(nbr).all(axis=3).any(axis=2) & valid
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)          # all-NaN neighbour slices: masked below
+        pooled = np.fmax(own, np.nanmax(np.where(have[:, :, None, None], nbr, 0.0), axis=2))
+        med = np.nanmedian(np.where(have[:, :, None, None], nbr, 0.0), axis=2)
+    a, b = np.maximum(own, floor), np.maximum(med, floor)
+    with np.errstate(invalid="ignore"):
+        agrees = (np.maximum(a, b) <= agree * np.minimum(a, b)).all(axis=-1)
+    use = have & agrees
+    return np.where(use[..., None], factor * pooled, np.nan)
 
 
 def pixel_bound(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
