@@ -325,7 +325,9 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         if curv is not None:
             # round 5: a 4-sample pixel whose curvature bound exists counts by it beside its standard
             # error (the smaller), as a refined pixel by its two-level bound; the others by the latter
-            bound = np.where((interior[..., None] & np.isfinite(curv).all(axis=-1, keepdims=True)), curv, bound)
+            has_c = interior & np.isfinite(curv).all(axis=-1)
+            bound = np.where(has_c[..., None], curv, bound)
+            record["curvature"] = {"pixels_with_bound": int(has_c.sum()), "interior_pixels": int(interior.sum())}
         record["steps"].append({"step": "main", "samples_per_pixel": k0 * k0, "pixels": int(ny * nx),
                                 "seconds": round(time.perf_counter() - t0, 3)})
     if pil is not None and not piloted and A.PILOT_K == 2 * k0:
@@ -447,8 +449,19 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         "interior": "core.render.pareto.pixel_classes of the render's own point samples, each pixel at the most "
                     "samples it got",
     }
+
+    def ncurv_kept():
+        return int((interior & np.isfinite(bound).all(axis=-1) & (kpix == A.CURVATURE_K)).sum())
     record["estimate"] = est.record()
-    ncurv = int((interior & np.isfinite(bound).all(axis=-1) & (kpix == A.CURVATURE_K)).sum()) if k0 == A.CURVATURE_K else 0
+    if "curvature" in record:       # round 5: the 4-sample pixels counted by their curvature bound
+        cv = record.pop("curvature")
+        record["estimate"]["curvature"] = {
+            **cv, "kept_at_4_samples": ncurv_kept(), "factor": A.CURVATURE_FACTOR, "agree": A.CURVATURE_AGREE,
+            "how": "core.render.accuracy.curvature_bound: the factor x the midpoint rule's leading term (1/24) "
+                   "|D_xx + D_yy| of the 2 x 2 sample grid's second differences, pooled over the pixel's "
+                   "same-material neighbours; none (the standard error alone) at coverage, material and shadow "
+                   "edges or where the pixel's term and its neighbours' median differ by more than `agree`"}
+    ncurv = ncurv_kept() if (k0 == A.CURVATURE_K and not piloted) else 0
     nref = int((interior & np.isfinite(bound).all(axis=-1)).sum()) - ncurv
     record["estimate"]["confidence"] = pil["confidence"] if piloted else (
         f"an upper estimate over all {int(interior.sum())} interior pixels of the {ny * nx} (no pixel sample): "

@@ -255,9 +255,19 @@ def two_level_bound(mean_coarse, mean_fine, direct, samples_fine: int | None = N
 
 #: the curvature estimate of a 4-sample (2 x 2 grid) pixel mean (issue #27 round 5; `curvature_bound`):
 #: the factor on the leading midpoint-rule term and the neighbours' agreement test (CURVATURE_AGREE:
-#: a pixel whose own term and its same-material neighbours' differ by more than this ratio falls back;
-#: CURVATURE_FLOOR: terms below it, relative, count as this in the ratio). Calibrated and tested in
-#: benchmarks/bench_accuracy_rate.py --curvature (docs/render.md "The curvature estimate at 4 samples").
+#: a pixel whose own term and its same-material neighbours' median differ by more than this ratio
+#: falls back; CURVATURE_FLOOR: terms below it, relative, count as this in the ratio).
+#: CURVATURE_FACTOR derived on five calibration scenes (tools/make_heldout_scene.py, the five
+#: benchmark specs, seeds 145089 651188 760810 768888 263589 drawn with secrets.randbelow for this) as
+#: the smallest of 1, 1.5, 2, 3, 4, 6, 8 that keeps at most half the p99's tail (0.5 %) of every
+#: scene's interior pixels kept (factor x term <= x) with a real error above x (4 samples against
+#: 1024; x = 0.05, 0.01, 0.002): steep needs 3 (1: 12.4 %, 1.5: 4.0 %, 2: 1.40 % at x = 0.01; 3: 0).
+#: Tested on five held-out scenes (seeds 686697 213611 74582 330896 152176, drawn likewise after the
+#: factor was fixed): at most 0.05 % (steep; 2 would give 0.86 %) and on the benchmark's own seeds
+#: 2701-2705 at most 0.05 % (benchmarks/bench_accuracy_rate.py --curvature [--seeds ...]). The
+#: agreement ratio 8 changed no such fraction at factor 3 on these scenes (the same at 2, 4, 8 and
+#: none) and costs 0-10 points of the pixels that get an estimate (81-94 % at 8, 86-94 % with none);
+#: it is kept as the stated smoothness test (tests/core/test_acccurv_estimate.py).
 CURVATURE_FACTOR = 3.0
 CURVATURE_AGREE = 8.0
 CURVATURE_FLOOR = 1e-4
