@@ -111,9 +111,8 @@ def curvature_table(ctx, sv, job):
     print(f"  {n} interior px; real p99 at 4 samples {np.round(q_real, 5)}; the standard error's estimate "
           f"{np.round(e_iid / q_real, 2)} x", flush=True)
     out = {"interior": n, "real_p99": q_real.tolist(), "iid_ratio": (e_iid / q_real).tolist()}
-    for ag, borrow in [(a, False) for a in CURV_AGREE] + [(A.CURVATURE_AGREE, True)]:
-        t = A.curvature_bound(p2, b2.code, b2.sun > 0, job.direct, factor=1.0, agree=ag, mean=m4,
-                              borrow=borrow)[inter]
+    for ag in CURV_AGREE:
+        t = A.curvature_bound(p2, b2.code, b2.sun > 0, job.direct, factor=1.0, agree=ag, mean=m4)[inter]
         has = np.isfinite(t).all(axis=-1)
         row = []
         for c in CURV_FACTORS:
@@ -125,10 +124,10 @@ def curvature_table(ctx, sv, job):
                 kept = np.zeros(real.shape, bool)
                 kept[has] = bd <= x
                 bad.append(float((kept & (real > x)).mean(axis=0).max()))
-            out[f"agree={ag:g}{' borrow' if borrow else ''} c={c:g}"] = {"with_estimate": float(has.mean()), "kept_above_x": bad,
+            out[f"agree={ag:g} c={c:g}"] = {"with_estimate": float(has.mean()), "kept_above_x": bad,
                                             "estimate_ratio": (e / q_real).tolist()}
             row.append(f"c={c:g}: {'/'.join(f'{100 * v:.2f}' for v in bad)}% est {np.round(e / q_real, 2).min():.2f}x")
-        print(f"  agree {ag:g}{', borrowed beside edges' if borrow else ''}: {100 * has.mean():.1f} % with an estimate; kept above x = "
+        print(f"  agree {ag:g}: {100 * has.mean():.1f} % with an estimate; kept above x = "
               f"{'/'.join(f'{x:g}' for x in SELECTION_X)}: " + "; ".join(row), flush=True)
     return out
 

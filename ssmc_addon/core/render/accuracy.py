@@ -272,14 +272,10 @@ CURVATURE_FACTOR = 3.0
 CURVATURE_AGREE = 8.0
 CURVATURE_FLOOR = 1e-4
 CURVATURE_K = 2
-#: beside an edge (`curvature_bound`'s `borrow`): a pixel without a term of its own takes its same-code
-#: neighbours' where at least this many have one
-CURVATURE_BORROW = False
-CURVATURE_MIN_NEIGHBOURS = 3
 
 
 def curvature_bound(per_sample, code, lit, direct, *, factor: float | None = None, agree: float | None = None,
-                    floor: float | None = None, mean=None, borrow: bool | None = None):
+                    floor: float | None = None, mean=None):
     """(ny, nx, nb) the relative error bound of each pixel's 2 x 2 grid mean from the curvature of the
     radiance, NaN where its assumption is not shown to hold (the caller falls back to the standard
     error). per_sample (2 ny, 2 nx, nb): the point samples' radiance (a regular grid, spacing d = half a
@@ -297,12 +293,7 @@ def curvature_bound(per_sample, code, lit, direct, *, factor: float | None = Non
     of another code or on the other side of a shadow boundary, where no neighbour of the same code has
     a T, or where the pixel's T and the median of its neighbours' differ by more than `agree` (both
     floored at `floor`): the curvature is then not a smooth field's. A feature between the samples
-    (narrower than d) is invisible to it, as to every estimate from these samples.
-
-    With `borrow` (default CURVATURE_BORROW) a pixel whose own four samples are one code and sun state
-    but whose stencil reaches across an edge (so no T of its own: beside a material or shadow edge)
-    takes `factor` x the largest T of its same-code neighbours, where at least CURVATURE_MIN_NEIGHBOURS
-    have one and they agree within `agree` (largest over smallest, floored)."""
+    (narrower than d) is invisible to it, as to every estimate from these samples."""
     factor = CURVATURE_FACTOR if factor is None else float(factor)
     agree = CURVATURE_AGREE if agree is None else float(agree)
     floor = CURVATURE_FLOOR if floor is None else float(floor)
@@ -351,29 +342,7 @@ def curvature_bound(per_sample, code, lit, direct, *, factor: float | None = Non
     with np.errstate(invalid="ignore"):
         agrees = (np.maximum(a, b) <= agree * np.minimum(a, b)).all(axis=-1)
     use = have & agrees
-    out = np.where(use[..., None], factor * pooled, np.nan)
-    if CURVATURE_BORROW if borrow is None else borrow:
-        # beside an edge: the pixel's samples one key, its stencil not; the neighbours' terms of that key
-        one = (kb.min(axis=2) == kb.max(axis=2)) & (kb[..., 0] >= 0) & ~valid
-        kp = np.pad(np.where(one, kb[..., 0], -4), 1, constant_values=-3)[1:-1, 1:-1]
-        nb2 = []
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                if dy == 0 and dx == 0:
-                    continue
-                v = pad[1 + dy:1 + dy + ny, 1 + dx:1 + dx + nx]
-                m = (pkp[1 + dy:1 + dy + ny, 1 + dx:1 + dx + nx] == kp) & one
-                nb2.append(np.where(m[..., None], v, np.nan))
-        nb2 = np.stack(nb2, axis=2)
-        cnt = np.isfinite(nb2).all(axis=3).sum(axis=2)
-        enough = one & (cnt >= CURVATURE_MIN_NEIGHBOURS)
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)          # pixels without neighbours: masked
-            hi = np.nanmax(np.where(enough[:, :, None, None], nb2, 0.0), axis=2)
-            lo = np.nanmin(np.where(enough[:, :, None, None], nb2, 0.0), axis=2)
-        ok2 = enough & (np.maximum(hi, floor) <= agree * np.maximum(lo, floor)).all(axis=-1)
-        out = np.where(ok2[..., None], factor * hi, out)
-    return out
+    return np.where(use[..., None], factor * pooled, np.nan)
 
 
 def pixel_bound(rel_sem, n, *, percentile: float = PART_PERCENTILE) -> np.ndarray:
