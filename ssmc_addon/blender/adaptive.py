@@ -22,7 +22,9 @@ output folder's run, so a refusal leaves nothing written):
    samples, at least 2), every sample shaded (core.render.deferred.shade per sample), the pixel mean and
    its standard error (from 16 samples the paired-strata one, core.render.accuracy.paired_strata_sem);
    the sampling part is core.render.accuracy.sampling_quantile over the interior
-   pixels. While the sum of the parts is over the budget, the pixels whose own error may exceed
+   pixels; at 4 samples a pixel whose curvature bound exists (core.render.accuracy.curvature_bound,
+   from the whole sample grid's second differences; `pixel_stats(curvature=True)`) counts with the
+   smaller of it and its standard error. While the sum of the parts is over the budget, the pixels whose own error may exceed
    what the budget leaves (core.render.accuracy.refine_mask) -- e.g. the glint material's -- are rendered
    again at the next k of core.render.accuracy.K_LEVELS (2, 4, 8, 16 per side: 4 ... 256 samples), in
    Cycles renders cropped to the boxes core.render.accuracy.refine_boxes chooses for them (render

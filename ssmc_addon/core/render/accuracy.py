@@ -24,7 +24,10 @@ alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
   was refined (its mean known at k and at 2k) counts instead with the smaller of its two-level
   bound |m_k - m_2k| / (4^a - 1) (`two_level_bound`: the finer mean's error if an error falls at
   least as n^-a: a = GRID_RATE = 3/4, a grid's rate across an edge, from 4 to 16 samples; the
-  Monte Carlo 1/2 beyond) and its own standard error.
+  Monte Carlo 1/2 beyond) and its own standard error. A 4-sample pixel whose curvature bound exists
+  (`curvature_bound`, round 5: CURVATURE_FACTOR x the midpoint rule's leading term from the sample
+  grid's second differences; none at material, coverage and shadow edges or where the neighbours
+  disagree) likewise counts with the smaller of it and its standard error.
 - mesh decimation (`mesh_quantile`): the render and the DEM's own mesh are sampled at every
   pixel's centre (1 point sample per pixel, both meshes built, the same camera) and the relative
   difference of the two radiances taken per pixel; its 99.5th percentile over the interior pixels
