@@ -34,7 +34,8 @@ pixels that get an estimate (the others fall back to the standard error), and pe
 2, 3, 4, 6, 8 at x = 0.05, 0.01, 0.002 the fraction of interior pixels kept (c x term <= x) with a
 real error above x (a p99 allows 1 %; chosen for at most 0.5 %), and the image's estimated p99 (the
 curvature pixels by their bound beside their standard error, the others by their standard error: as
-blender.adaptive counts them) over the real p99 of the 4-sample image.
+blender.adaptive counts them) over the real p99 of the 4-sample image. `--k 4`: the same at 16
+samples (d a quarter pixel; the standard error the paired-strata one), measured, not used.
 
 Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...] [--seeds S,S,...] [--selection | --curvature]
 (default: all five, seeds 2701-2705)
@@ -91,13 +92,15 @@ CURV_FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 CURV_AGREE = (2.0, 4.0, 8.0, float("inf"))
 
 
-def curvature_table(ctx, sv, job):
-    """The curvature estimate's table (module doc, round 5) for the scene of `ctx`; returns a dict."""
+def curvature_table(ctx, sv, job, k=2):
+    """The curvature estimate's table (module doc, round 5) for the scene of `ctx` at k x k samples
+    per pixel (k = 4: beside the paired-strata standard error, what the render uses there); returns
+    a dict."""
     from ssmc_addon.core.render import accuracy as A
     from ssmc_addon.core.render.pareto import pixel_classes
-    b2 = ctx.buffers(2)
+    b2 = ctx.buffers(k)
     p2 = ctx.shade_samples(b2, sv)[0]
-    m4, s4 = A.pixel_mean_sem(p2, 2)
+    m4, s4 = A.pixel_mean_sem(p2, k, stratified=True)
     b32 = ctx.buffers(32)
     m1024, _s = A.pixel_mean_sem(ctx.shade_samples(b32, sv)[0], 32)
     inter = pixel_classes(b32)["interior"] & pixel_classes(b2)["interior"]
@@ -107,17 +110,17 @@ def curvature_table(ctx, sv, job):
     rsem = (s4 / A.relative_scale(m4, job.direct))[inter]
     q_real = np.percentile(real, 99, axis=0)
     n = int(inter.sum())
-    e_iid = A.sampling_quantile(rsem, np.full(n, 4), percentile=99.0)
-    print(f"  {n} interior px; real p99 at 4 samples {np.round(q_real, 5)}; the standard error's estimate "
+    e_iid = A.sampling_quantile(rsem, np.full(n, k * k), percentile=99.0)
+    print(f"  {n} interior px; real p99 at {k * k} samples {np.round(q_real, 5)}; the standard error's estimate "
           f"{np.round(e_iid / q_real, 2)} x", flush=True)
     out = {"interior": n, "real_p99": q_real.tolist(), "iid_ratio": (e_iid / q_real).tolist()}
     for ag in CURV_AGREE:
-        t = A.curvature_bound(p2, b2.code, b2.sun > 0, job.direct, factor=1.0, agree=ag, mean=m4)[inter]
+        t = A.curvature_bound(p2, b2.code, b2.sun > 0, job.direct, factor=1.0, agree=ag, mean=m4, k=k)[inter]
         has = np.isfinite(t).all(axis=-1)
         row = []
         for c in CURV_FACTORS:
             bd = c * t[has]
-            e = A.sampling_quantile(rsem[~has], np.full(int((~has).sum()), 4), bounds=bd, bounds_sem=rsem[has],
+            e = A.sampling_quantile(rsem[~has], np.full(int((~has).sum()), k * k), bounds=bd, bounds_sem=rsem[has],
                                     percentile=99.0)
             bad = []
             for x in SELECTION_X:
@@ -132,7 +135,7 @@ def curvature_table(ctx, sv, job):
     return out
 
 
-def main(names, seeds=None, selection=False, curvature=False):
+def main(names, seeds=None, selection=False, curvature=False, k=2):
     import bench_accuracy as B
     from make_heldout_scene import make_scene
 
@@ -158,7 +161,7 @@ def main(names, seeds=None, selection=False, curvature=False):
                 selection_table(ctx, sv, job)
                 continue
             if curvature:
-                curvature_table(ctx, sv, job)
+                curvature_table(ctx, sv, job, k)
                 continue
 
             def samples(k):
@@ -225,7 +228,8 @@ if __name__ == "__main__":
     ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=None)
     ap.add_argument("--selection", action="store_true")
     ap.add_argument("--curvature", action="store_true")
+    ap.add_argument("--k", type=int, choices=(2, 4), default=2, help="--curvature at k x k samples per pixel")
     a = ap.parse_args()
     if a.seeds is not None and len(a.seeds) != len(a.scenes):
         ap.error(f"--seeds needs one seed per scene ({len(a.scenes)}), not {len(a.seeds)}")
-    main(a.scenes, a.seeds, a.selection, a.curvature)
+    main(a.scenes, a.seeds, a.selection, a.curvature, a.k)

@@ -278,7 +278,7 @@ CURVATURE_K = 2
 
 
 def curvature_bound(per_sample, code, lit, direct, *, factor: float | None = None, agree: float | None = None,
-                    floor: float | None = None, mean=None):
+                    floor: float | None = None, mean=None, k: int = CURVATURE_K):
     """(ny, nx, nb) the relative error bound of each pixel's 2 x 2 grid mean from the curvature of the
     radiance, NaN where its assumption is not shown to hold (the caller falls back to the standard
     error). per_sample (2 ny, 2 nx, nb): the point samples' radiance (a regular grid, spacing d = half a
@@ -296,14 +296,16 @@ def curvature_bound(per_sample, code, lit, direct, *, factor: float | None = Non
     of another code or on the other side of a shadow boundary, where no neighbour of the same code has
     a T, or where the pixel's T and the median of its neighbours' differ by more than `agree` (both
     floored at `floor`): the curvature is then not a smooth field's. A feature between the samples
-    (narrower than d) is invisible to it, as to every estimate from these samples."""
+    (narrower than d) is invisible to it, as to every estimate from these samples. `k`: the samples
+    per pixel side (the render uses CURVATURE_K = 2; k = 4, d a quarter pixel, is measured by
+    benchmarks/bench_accuracy_rate.py --curvature --k 4 and not used)."""
     factor = CURVATURE_FACTOR if factor is None else float(factor)
     agree = CURVATURE_AGREE if agree is None else float(agree)
     floor = CURVATURE_FLOOR if floor is None else float(floor)
     s = np.asarray(per_sample, float)
     if s.ndim == 2:
         s = s[..., None]
-    K = CURVATURE_K
+    K = int(k)
     ny, nx, nb = s.shape[0] // K, s.shape[1] // K, s.shape[2]
     c = np.asarray(code)
     ok = (c >= 0)
