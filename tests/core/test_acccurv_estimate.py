@@ -6,7 +6,7 @@ exactly (closed forms, not the code under test; not a render, not a calibration 
   the bound is the factor times the largest such term of the pixel's neighbourhood;
 - smooth fields (sums of sinusoids, up to 0.4 cycles per pixel): every pixel with an estimate within it;
 - kinked fields (sums of |x - t| and |y - t|: a smooth-shaded faceted DEM's radiance, continuous with
-  jumps of slope at random lines): the factor is needed (without it 3-4 % of the pixels are above
+  jumps of slope at random lines): the factor is needed (without it 4.7 % of the pixels are above
   their bound; with it at most 0.5 %, the p99 estimate above the real p99);
 - a pixel whose own term and its neighbours' disagree (an isolated feature: the smoothness assumption
   fails) falls back;
@@ -105,7 +105,7 @@ def test_kinked_fields_need_the_factor():
     print(f"kinked: {n} px, {frac:.2%} above (worst {worst:.3f}); factor 1: {frac1:.2%} ({worst1:.2f}); "
           f"no agreement test: {frac_i:.2%} ({worst_i:.1f})")
     # as used: at most half the p99's tail (0.5 %) of the pixels above their bound (the calibration's
-    # criterion: benchmarks/bench_accuracy_rate.py --curvature); without the factor 3-5 % are
+    # criterion: benchmarks/bench_accuracy_rate.py --curvature); without the factor 4.7 % are
     assert frac <= 0.005
     assert frac1 > 0.01 and worst1 > 2.0
     # the image's estimate as the render counts it (sampling_quantile, bounds beside the standard error)
