@@ -15,10 +15,14 @@
 3. --terrain-irradiance: only the check of the hypothesis that the forward model misses the
    irradiance reflected by the surrounding terrain (terrain_irradiance_check; docs/imagery.md
    section 6): benchmarks/results/bench_imagery_terrain.json.
+4. --physics-checks: only the checks of what limits B4, B7 and the coefficients of variation
+   (physics_checks; docs/imagery.md section 6, "What limits B4, B7 and the CVs"): the canopy's
+   geometry, the diffuse sky's anisotropy, the adjacency radiance, the pasture fit, per-class
+   against pooled, the path radiance: benchmarks/results/bench_imagery_physics.json.
 
 Writes benchmarks/results/bench_imagery.json (benchlib.write_results: commit, command, machine)
 and prints the markdown table of docs/imagery.md.
-Run: python benchmarks/bench_imagery.py [--repeats N] [--terrain-irradiance]
+Run: python benchmarks/bench_imagery.py [--repeats N] [--terrain-irradiance | --physics-checks]
 """
 from __future__ import annotations
 
@@ -50,6 +54,9 @@ def main(argv=None):
     ap.add_argument("--terrain-irradiance", action="store_true",
                     help="only the check of terrain-reflected irradiance (docs/imagery.md section 6): "
                          "benchmarks/results/bench_imagery_terrain.json")
+    ap.add_argument("--physics-checks", action="store_true",
+                    help="only the checks of what limits B4, B7 and the CVs (docs/imagery.md section 6): "
+                         "benchmarks/results/bench_imagery_physics.json (about 6 full runs of the method)")
     a = ap.parse_args(argv)
     from ssmc_addon.core.classification import classify as C
     from ssmc_addon.core.classification import goodness as G
@@ -61,6 +68,9 @@ def main(argv=None):
     img, t_read, _ = _timed(lambda: read_landsat_l1(SCENE, SCENE / "srtm_dem.tif", coregister=True, sun="dem_centre"))
     if a.terrain_irradiance:
         write_results(OUT / "bench_imagery_terrain.json", terrain_irradiance_check(img))
+        return
+    if a.physics_checks:
+        write_results(OUT / "bench_imagery_physics.json", physics_checks(img))
         return
     names = list(img.bands.names)
     v, _, _ = F.ndvi(img)
@@ -343,6 +353,245 @@ def terrain_irradiance_check(img) -> dict:
                    round(x["slope_on_delta_cos_i_and_slope_held"][0], 2),
                    round(x["slope_on_delta_cos_i_and_slope_held"][1], 2)) for b, x in sig["bands"].items()})
     doc["bands"] = names
+    return doc
+
+
+# --- issue #28: what limits B4, B7 and the coefficients of variation? (docs/imagery.md section 6) ---------
+
+#: the adjacency experiment's environment: a Gaussian weight of this 1-sigma (m) around each pixel
+#: (the scale of the aerosol's environment function, about 1 km: Tanre et al. 1981; Vermote et al. 1997)
+ADJACENCY_SIGMA_M = 1000.0
+#: alternations of the path-radiance refinement in the convergence check (the command: PATH_ITERATIONS)
+CONVERGENCE_STEPS = 6
+
+
+def canopy_exponents(rho, cos_i, cos_s, mask) -> dict:
+    """Per band, least squares of ln rho = a0 + a ln cos i + b ln cos s over `mask` (rho > 0): the
+    terrain response's exponents. A Lambertian facet: a = 1, b = 0; a geotropic canopy whose sunlit
+    fraction goes as cos i / cos s (sun-canopy-sensor, Gu & Gillespie 1998): a = 1, b = -1; the
+    C-correction's weaker response: a < 1. -> {"a": [...], "b": [...], "pixels": n}."""
+    a_, b_ = [], []
+    n = 0
+    for b in range(rho.shape[-1]):
+        ok = mask & np.isfinite(rho[..., b]) & (rho[..., b] > 0)
+        X = np.column_stack([np.ones(int(ok.sum())), np.log(cos_i[ok]), np.log(cos_s[ok])])
+        sol, *_ = np.linalg.lstsq(X, np.log(rho[..., b][ok]), rcond=None)
+        a_.append(float(sol[1]))
+        b_.append(float(sol[2]))
+        n = max(n, int(ok.sum()))
+    return {"a": a_, "b": b_, "pixels": n}
+
+
+def detrended_within(values, cos_i, labels, mask) -> np.ndarray:
+    """`values` (ny, nx, nb) with each class's (labels) own least-squares trend on cos i removed over
+    `mask`, its mean kept: what is left of a correlation with cos i over the pooled pixels is the
+    part between the classes (their means against their mean cos i)."""
+    out = np.array(values, np.float64, copy=True)
+    for c in np.unique(labels[mask]):
+        sel = mask & (labels == c)
+        for b in range(out.shape[-1]):
+            ok = sel & np.isfinite(out[..., b])
+            if ok.sum() < 3:
+                continue
+            slope = np.polyfit(cos_i[ok], out[..., b][ok], 1)[0]
+            out[..., b][ok] -= slope * (cos_i[ok] - cos_i[ok].mean())
+    return out
+
+
+def _spectrl2_of(img, zenith_deg, ground_albedo=None):
+    """SPECTRL2 (core.sensing.atmosphere.spectrl2) with the image's own recorded inputs at `zenith_deg`."""
+    from ssmc_addon.core.sensing.atmosphere import spectrl2
+    md = img.meta["atmosphere"]["model"]
+    return spectrl2(zenith_deg, pressure_pa=md["pressure_pa"], precipitable_water_cm=md["precipitable_water_cm"],
+                    ozone_atm_cm=md["ozone_atm_cm"], aod500=md["aod500"], angstrom_alpha=md["angstrom_alpha"],
+                    ground_albedo=md["ground_albedo"] if ground_albedo is None else ground_albedo,
+                    distance_factor=md["earth_sun_distance_factor"],
+                    scattering_albedo_400nm=md["scattering_albedo_400nm"], aerosol_asymmetry=md["aerosol_asymmetry"])
+
+
+def _band_mean(img, wl, spectrum) -> np.ndarray:
+    from ssmc_addon.core.physics.spectral import resample
+    return np.array([float(resample(wl, spectrum, [b])[0]) for b in img.bands])
+
+
+def circumsolar_split(img, e0):
+    """The Image with Hay's (1979) anisotropic sky: a fraction k = J / E0 of the sky irradiance (the
+    beam's transmittance, per band; e0 the band's extraterrestrial irradiance at the scene's distance,
+    W m^-2 um^-1) comes from the sun's direction and goes with the direct beam (cos i), the rest is
+    isotropic (V_d): J' = J + k E_sky / cos z_s, E_sky' = (1 - k) E_sky, so that
+    J' cos i + E_sky' V_d = J cos i + E_sky [k cos i / cos z_s + (1 - k) V_d] and flat ground gets
+    J cos z_s + E_sky as before. -> (Image, k)."""
+    import dataclasses
+    import math
+    k = np.asarray(img.direct, np.float64) / np.asarray(e0, np.float64)
+    cz = math.cos(math.radians(img.sun_zenith_deg))
+    return dataclasses.replace(img, direct=img.direct + k * img.sky / cz, sky=(1.0 - k) * img.sky), k
+
+
+def adjacency_radiance(img, t_diff, sigma_m=ADJACENCY_SIGMA_M) -> np.ndarray:
+    """(ny, nx, nb) radiance scattered into the view path from the pixel's surroundings (W m^-2 sr^-1
+    um^-1): t_d rho_env (J cos z_s + E_sky) / pi, t_d the view path's diffuse transmittance (band),
+    rho_env the Gaussian-weighted (1-sigma sigma_m) mean of the flat reflectance of the valid pixels
+    (core.sensing.topocorr.flat_reflectance; sigma_m <= 0: the scene mean)."""
+    import math
+    from scipy import ndimage
+    from ssmc_addon.core.sensing import topocorr as T
+    rho = np.nan_to_num(T.flat_reflectance(img))
+    valid = np.asarray(img.valid, bool)
+    if sigma_m <= 0:
+        env = np.broadcast_to(rho[valid].mean(0), rho.shape)
+    else:
+        px = float(np.mean(np.abs(np.diff(np.asarray(img.position)[0, :2, 0])))) if img.position is not None else 30.0
+        s = sigma_m / px
+        w = ndimage.gaussian_filter(valid.astype(np.float64), s, mode="reflect")
+        env = np.stack([ndimage.gaussian_filter(np.where(valid, rho[..., b], 0.0), s, mode="reflect") / w
+                        for b in range(rho.shape[-1])], -1)
+    eg = img.direct * math.cos(math.radians(img.sun_zenith_deg)) + img.sky
+    return np.asarray(t_diff, np.float64) * env * eg / math.pi
+
+
+def with_adjacency_removed(img, t_diff, sigma_m=ADJACENCY_SIGMA_M):
+    """The Image with the adjacency radiance subtracted from its radiance and the dark-object path
+    radiance taken again from what is left (core.sensing.atmosphere's Chavez estimate). -> (Image, L_adj)."""
+    import dataclasses
+    from ssmc_addon.core.sensing.atmosphere import dark_object_path_radiance, dark_object_radiance
+    ladj = adjacency_radiance(img, t_diff, sigma_m)
+    y = img.radiance - ladj
+    lp = [dark_object_path_radiance(dark_object_radiance(y[..., b][img.valid]), img.direct[b], img.sky[b],
+                                    img.sun_zenith_deg, img.transmittance[b])[0] for b in range(y.shape[-1])]
+    return dataclasses.replace(img, radiance=y.astype(img.radiance.dtype), path_radiance=np.array(lp)), ladj
+
+
+def path_shift_first_order(values, img, band, d) -> np.ndarray:
+    """(ny, nx) band `band` of a corrected reflectance `values` had the path radiance been larger by
+    d (W m^-2 sr^-1 um^-1), nothing refitted: each pixel's value scales with its ground signal
+    y - L_path. An under-subtracted path radiance (d > 0 the missing part) leaves an additive d / g(i)
+    that falls with the illumination g(i): a negative correlation with cos i; an over-subtracted one
+    a positive correlation."""
+    y = img.radiance[..., band].astype(np.float64)
+    g = y - img.path_radiance[band]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(g > 0, values[..., band] * (g - d) / g, np.nan)
+
+
+def _class_targets(r) -> dict:
+    """_targets on the NDVI > 0.5 pixels and the forest class, plus the pasture class."""
+    from ssmc_addon.core.fit import imagefit as F
+    from ssmc_addon.core.sensing import topocorr as T
+    img = r["img"]
+    v, _, _ = F.ndvi(img)
+    lit = T.sunlit_mask(img)
+    out = _targets(r, lit & (v > 0.5))
+    if "pasture" in r["codes"]:
+        m = lit & (r["checked"].label == r["codes"]["pasture"])
+        ec, _ = T.empirical(img, mask=m)
+        ci = T.cos_incidence(img)
+        out["pasture class"] = {"pixels": int(m.sum()), "tnr": T.stats(r["tnr"], ci, m),
+                                "c_correction": T.stats(ec["c_correction"], ci, m)}
+    return out
+
+
+def _short(t) -> dict:
+    """The targets' numbers, rounded, for printing."""
+    return {s: {"tnr": np.round(t[s]["tnr"]["corr_cos_i"], 4).tolist(), "tnr_cv": np.round(t[s]["tnr"]["cv"], 4).tolist(),
+                "c": np.round(t[s]["c_correction"]["corr_cos_i"], 4).tolist(),
+                "c_cv": np.round(t[s]["c_correction"]["cv"], 4).tolist()}
+            for s in ("vegetated (NDVI > 0.5)", "forest class", "pasture class") if s in t}
+
+
+def physics_checks(img) -> dict:
+    """What limits B4, B7 and the CVs, each candidate of issue #28's list with its numbers (docs/imagery.md
+    section 6): (a) the canopy's geometry (the terrain response's exponents per class, the SCS and
+    cosine corrections per class); (b) the diffuse sky: Hay's circumsolar part with the beam, the
+    adjacency radiance of the view path, each refitted; (c) the pasture fit (parameters at a bound,
+    its C-correction coefficients); (d) per class against pooled (each class's own trend removed);
+    (e) the path radiance: first-order sensitivity, the B4 dark object with no 1 % reflector, the
+    refinement's alternation run further."""
+    import dataclasses
+    import math
+    from ssmc_addon.core.fit import imagefit as F
+    from ssmc_addon.core.sensing import topocorr as T
+    names = list(img.bands.names)
+    areas = F.threshold_strata(img)
+    base = this_method(img, areas)
+    img2 = base["img"]
+    v, _, _ = F.ndvi(img2)
+    ci, cs, lit = T.cos_incidence(img2), T.cos_slope(img2), T.sunlit_mask(img2)
+    veg = lit & (v > 0.5)
+    lab = base["checked"].label
+    cls = {k: lit & (lab == c) for k, c in base["codes"].items() if k in ("forest", "pasture")}
+    doc = {"bands": names, "baseline": _class_targets(base)}
+    print("baseline", _short(doc["baseline"]), flush=True)
+    # (a) the canopy's geometry
+    rho = T.flat_reflectance(img2)
+    cz = math.cos(math.radians(img2.sun_zenith_deg))
+    a = {}
+    for k, m in cls.items():
+        ec, co = T.empirical(img2, mask=m)
+        a[k] = {"exponents": canopy_exponents(rho, ci, cs, m), "c_correction_c": co["all"]["c"],
+                "scs_c": T.stats(ec["scs_c"], ci, m)["corr_cos_i"],
+                "scs": T.stats(rho * (cs * cz / ci)[..., None], ci, m)["corr_cos_i"],
+                "cosine": T.stats(rho * (cz / ci)[..., None], ci, m)["corr_cos_i"]}
+        print(f"(a) {k}: a", np.round(a[k]["exponents"]["a"], 3), "b", np.round(a[k]["exponents"]["b"], 3),
+              "SCS", np.round(a[k]["scs"], 3), flush=True)
+    doc["a_canopy_geometry"] = a
+    # (b) the diffuse sky: circumsolar (Hay 1979), adjacency
+    s = _spectrl2_of(img, img.sun_zenith_deg)
+    e0 = _band_mean(img, s.wavelength_um, s.extraterrestrial)
+    hay, k = circumsolar_split(img, e0)
+    doc["b_circumsolar"] = {"k": k.tolist(), "e0_w_m2_um": e0.tolist(), **_class_targets(this_method(hay, areas))}
+    print("(b) Hay k", np.round(k, 3), _short(doc["b_circumsolar"]), flush=True)
+    sv = _spectrl2_of(img, float(img.meta.get("view", {}).get("zenith_deg", 0.0) or 0.0), ground_albedo=0.0)
+    t_d = _band_mean(img, sv.wavelength_um, sv.diffuse_horizontal) / _band_mean(img, sv.wavelength_um, sv.extraterrestrial)
+    adj, ladj = with_adjacency_removed(img, t_d)
+    doc["b_adjacency"] = {"t_diff": t_d.tolist(), "sigma_m": ADJACENCY_SIGMA_M,
+                          "l_adj_mean_w_m2_sr_um": np.mean(ladj[img.valid], 0).tolist(),
+                          "dark_object_after_w_m2_sr_um": np.asarray(adj.path_radiance).tolist(),
+                          **_class_targets(this_method(adj, areas))}
+    print("(b) adjacency t_d", np.round(t_d, 4), "L_adj", np.round(doc["b_adjacency"]["l_adj_mean_w_m2_sr_um"], 3),
+          _short(doc["b_adjacency"]), flush=True)
+    # (c) the pasture fit
+    c = {}
+    for f in base["fits"]:
+        c[f.name] = {"theta_bar_band_deg": np.asarray(f.params.theta_bar_per_band).tolist(),
+                     "xi": float(np.ravel(f.params.xi)[0]),
+                     "warnings": sorted({d.code for d in f.result.diagnostics if d.severity != "info"})}
+    doc["c_fits"] = c
+    # (d) per class against pooled
+    strata = np.where(lab >= 0, lab, -1)
+    es, _ = T.empirical(img2, strata)
+    fm, pm = veg & (lab == base["codes"]["forest"]), veg & (lab == base["codes"].get("pasture", -99))
+    tnr = base["tnr"]
+    doc["d_pooled"] = {"as is": T.stats(tnr, ci, veg)["corr_cos_i"],
+                       "forest's own trend removed": T.stats(detrended_within(tnr, ci, lab, fm), ci, veg)["corr_cos_i"],
+                       "pasture's own trend removed": T.stats(detrended_within(tnr, ci, lab, pm), ci, veg)["corr_cos_i"],
+                       "every class's trend removed (between classes)": T.stats(detrended_within(tnr, ci, lab, veg), ci,
+                                                                                 veg)["corr_cos_i"],
+                       "c_correction per class (the class map)": T.stats(es["c_correction"], ci, veg),
+                       "pixels": {"forest": int(fm.sum()), "pasture": int(pm.sum()), "other": int((veg & ~fm & ~pm).sum())}}
+    print("(d)", {k: np.round(x, 4).tolist() for k, x in doc["d_pooled"].items() if isinstance(x, list)}, flush=True)
+    # (e) the path radiance
+    b4 = F.band_index(img, F.NIR_UM, "near-infrared")           # B4 on TM
+    fo = {}
+    for d in (-1.0, 1.0):
+        sh = tnr.copy()
+        sh[..., b4] = path_shift_first_order(tnr, img2, b4, d)
+        fo[f"{d:+.0f}"] = {s_: T.stats(sh[..., b4:b4 + 1], ci, m)["corr_cos_i"][0]
+                           for s_, m in (("vegetated (NDVI > 0.5)", veg), ("forest class", cls["forest"]))}
+    dark = img.meta["atmosphere"]["dark_object"][names[b4]]
+    lp = np.asarray(img2.path_radiance, np.float64).copy()
+    lp[b4] = dark["l_dark_w_m2_sr_um"]
+    held = this_method(dataclasses.replace(img, path_radiance=lp), areas, path_iterations=0)
+    conv = this_method(img, areas, path_iterations=CONVERGENCE_STEPS)
+    doc["e_path_radiance"] = {
+        "band": names[b4], "dark_object": dark, "refined_w_m2_sr_um": float(img2.path_radiance[b4]),
+        "first_order_per_w_m2_sr_um": fo,
+        "dark_object_no_1pct_reflector": {"path_radiance_w_m2_sr_um": lp.tolist(), **_class_targets(held)},
+        f"refinement_{CONVERGENCE_STEPS}_alternations": {"path_radiance_w_m2_sr_um": np.asarray(conv["img"].path_radiance).tolist(),
+                                                      **_class_targets(conv)}}
+    print("(e) first order", fo, "\n  L_dark", _short(doc["e_path_radiance"]["dark_object_no_1pct_reflector"]),
+          f"\n  {CONVERGENCE_STEPS} alternations", np.round(conv["img"].path_radiance, 3),
+          _short(doc["e_path_radiance"][f"refinement_{CONVERGENCE_STEPS}_alternations"]), flush=True)
     return doc
 
 
