@@ -474,6 +474,74 @@ def path_shift_first_order(values, img, band, d) -> np.ndarray:
         return np.where(g > 0, values[..., band] * (g - d) / g, np.nan)
 
 
+def geometry_residual_sd(values, img, mask) -> list:
+    """Per band over `mask`: the standard deviation of values / their mean after least squares on a
+    geometry basis (1, cos i, cos^2 i, cos s, V_d, cos psi): what no smooth function of the pixel's
+    geometry in that basis can remove (compared between two corrections: the excess of one over the
+    other that is not a missing geometric term)."""
+    from ssmc_addon.core.sensing import topocorr as T
+    ci, cs = T.cos_incidence(img)[mask], T.cos_slope(img)[mask]
+    vd = np.asarray(img.sky_view, np.float64)[mask]
+    cp = np.cos(np.radians(np.asarray(img.azimuth_deg, np.float64)))[mask]
+    X = np.column_stack([np.ones(ci.size), ci - ci.mean(), (ci - ci.mean()) ** 2, cs, vd, cp])
+    out = []
+    for b in range(values.shape[-1]):
+        y = values[..., b][mask]
+        ok = np.isfinite(y)
+        y = y[ok] / y[ok].mean()
+        sol, *_ = np.linalg.lstsq(X[ok], y, rcond=None)
+        out.append(float(np.std(y - X[ok] @ sol)))
+    return out
+
+
+class _FitVariant:
+    """An experiment, not the project's fit: core.fit.imagefit's bin_geometries or _fit_per_band
+    replaced while the block runs. "relative_sigma": each bin's 1-sigma s_rel m_b / sqrt(n) (the
+    class's pooled within-bin relative spread times the bin's mean REFF: a multiplicative spread)
+    instead of one s per band; "xi_per_band": the per-band fit frees xi too (b0 = 0, h = 0.1 held)."""
+
+    def __init__(self, kind):
+        self.kind = kind
+
+    def __enter__(self):
+        import dataclasses as _dc
+        from ssmc_addon.core.fit import fitting
+        from ssmc_addon.core.fit import imagefit as F
+        self.saved = (F.bin_geometries, F._fit_per_band)
+        bin_geometries = F.bin_geometries
+        if self.kind == "relative_sigma":
+            def rel(i, e, psi, values, bin_deg=F.BIN_DEG):
+                mi, me, mp, mv, sig, counts, s = bin_geometries(i, e, psi, values, bin_deg)
+                inv, _ = F.bin_index(i, e, psi, bin_deg)
+                r = np.asarray(values, np.float64) / mv[inv] - 1.0
+                s_rel = np.sqrt(np.sum(r ** 2, 0) / max(1, counts.sum() - counts.size))
+                return mi, me, mp, mv, s_rel[None, :] * np.abs(mv) / np.sqrt(counts)[:, None], counts, s
+            F.bin_geometries = rel
+        elif self.kind == "xi_per_band":
+            def per_band(meas_of, res, names, settings):
+                sv = _dc.replace(settings, fit_theta_bar=True)
+                results = [fitting.fit(meas_of(b), sv) for b in range(len(names))]
+                joint = F._params_of(res)
+                own = [bool(r.ok and r.identifiable("theta_bar_deg") and r.identifiable(f"w[{names[b]}]"))
+                       for b, r in enumerate(results)]
+                pick = [(r if own[b] else None) for b, r in enumerate(results)]
+                w = np.array([p.param(f"w[{names[b]}]") if p else float(joint.w[b]) for b, p in enumerate(pick)])
+                tb = np.array([p.param("theta_bar_deg") if p else joint.theta_bar_deg for p in pick])
+                xi = np.array([p.param("xi") if p else float(np.ravel(joint.xi)[0]) for p in pick])
+                for b, r in enumerate(results):
+                    r.extra["per_band_used"] = own[b]
+                return joint.replace(w=w, theta_bar_band_deg=tb, xi=xi), results
+            F._fit_per_band = per_band
+        else:
+            raise ValueError(self.kind)
+        return self
+
+    def __exit__(self, *exc):
+        from ssmc_addon.core.fit import imagefit as F
+        F.bin_geometries, F._fit_per_band = self.saved
+        return False
+
+
 def _class_targets(r) -> dict:
     """_targets on the NDVI > 0.5 pixels and the forest class, plus the pasture class."""
     from ssmc_addon.core.fit import imagefit as F
@@ -557,6 +625,19 @@ def physics_checks(img) -> dict:
                      "xi": float(np.ravel(f.params.xi)[0]),
                      "warnings": sorted({d.code for d in f.result.diagnostics if d.severity != "info"})}
     doc["c_fits"] = c
+    with _FitVariant("xi_per_band"):
+        doc["c_xi_per_band"] = _class_targets(this_method(img, areas))
+    print("(c) xi per band", _short(doc["c_xi_per_band"]), flush=True)
+    with _FitVariant("relative_sigma"):
+        doc["c_relative_sigma"] = _class_targets(this_method(img, areas))
+    print("(c) relative sigma", _short(doc["c_relative_sigma"]), flush=True)
+    fm_ = cls["forest"] & np.all(np.isfinite(base["tnr"]), -1)
+    ecf, _ = T.empirical(img2, mask=fm_)
+    doc["forest_cv_geometry_basis"] = {"tnr": geometry_residual_sd(base["tnr"], img2, fm_),
+                                       "c_correction": geometry_residual_sd(ecf["c_correction"], img2, fm_),
+                                       "basis": "1, cos i, cos^2 i, cos s, V_d, cos psi"}
+    print("forest SD after a geometry basis", {k: np.round(x, 4).tolist() for k, x in doc["forest_cv_geometry_basis"].items()
+                                               if isinstance(x, list)}, flush=True)
     # (d) per class against pooled
     strata = np.where(lab >= 0, lab, -1)
     es, _ = T.empirical(img2, strata)
