@@ -382,6 +382,22 @@ def canopy_exponents(rho, cos_i, cos_s, mask) -> dict:
     return {"a": a_, "b": b_, "pixels": n}
 
 
+def model_exponents(img, params, mask) -> dict:
+    """canopy_exponents of the class model itself: the radiance of `params` (core.classification.classify's
+    forward model at each pixel's own geometry, sun visibility and sky view) made into the flat
+    reflectance as the data are (core.sensing.topocorr.flat_reflectance), over `mask`: the terrain
+    response the model can give, to set beside the data's."""
+    import dataclasses
+    from ssmc_addon.core.classification import classify as C
+    from ssmc_addon.core.sensing import topocorr as T
+    cands = C.Candidates(codes=[1], params={1: params})
+    idx = np.flatnonzero(mask.reshape(-1))
+    y = np.full(img.radiance.shape, np.nan).reshape(-1, len(img.bands))
+    y[idx] = C.predict_hapke(img, cands, idx, C._sky_tables(cands, img.h_function))[:, 0, :]
+    rho = T.flat_reflectance(dataclasses.replace(img, radiance=y.reshape(img.radiance.shape)))
+    return canopy_exponents(rho, T.cos_incidence(img), T.cos_slope(img), mask)
+
+
 def detrended_within(values, cos_i, labels, mask) -> np.ndarray:
     """`values` (ny, nx, nb) with each class's (labels) own least-squares trend on cos i removed over
     `mask`, its mean kept: what is left of a correlation with cos i over the pooled pixels is the
@@ -596,11 +612,14 @@ def physics_checks(img) -> dict:
     a = {}
     for k, m in cls.items():
         ec, co = T.empirical(img2, mask=m)
-        a[k] = {"exponents": canopy_exponents(rho, ci, cs, m), "c_correction_c": co["all"]["c"],
+        fit = next(f for f in base["fits"] if f.name == k)
+        a[k] = {"exponents": canopy_exponents(rho, ci, cs, m), "model_exponents": model_exponents(img2, fit.params, m),
+                "c_correction_c": co["all"]["c"],
                 "scs_c": T.stats(ec["scs_c"], ci, m)["corr_cos_i"],
                 "scs": T.stats(rho * (cs * cz / ci)[..., None], ci, m)["corr_cos_i"],
                 "cosine": T.stats(rho * (cz / ci)[..., None], ci, m)["corr_cos_i"]}
         print(f"(a) {k}: a", np.round(a[k]["exponents"]["a"], 3), "b", np.round(a[k]["exponents"]["b"], 3),
+              "model a", np.round(a[k]["model_exponents"]["a"], 3), "b", np.round(a[k]["model_exponents"]["b"], 3),
               "SCS", np.round(a[k]["scs"], 3), flush=True)
     doc["a_canopy_geometry"] = a
     # (b) the diffuse sky: circumsolar (Hay 1979), adjacency
@@ -639,8 +658,7 @@ def physics_checks(img) -> dict:
     print("forest SD after a geometry basis", {k: np.round(x, 4).tolist() for k, x in doc["forest_cv_geometry_basis"].items()
                                                if isinstance(x, list)}, flush=True)
     # (d) per class against pooled
-    strata = np.where(lab >= 0, lab, -1)
-    es, _ = T.empirical(img2, strata)
+    es, _ = T.empirical(img2, strata=base["labels"])            # as the command: the best code's strata
     fm, pm = veg & (lab == base["codes"]["forest"]), veg & (lab == base["codes"].get("pasture", -99))
     tnr = base["tnr"]
     doc["d_pooled"] = {"as is": T.stats(tnr, ci, veg)["corr_cos_i"],

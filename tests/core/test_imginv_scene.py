@@ -112,11 +112,17 @@ def test_imginv_vegetated_terrain_normalised_reflectance_against_the_c_correctio
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md section 5): on all NDVI > 0.5 pixels B4 "
+@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md sections 5-6): on all NDVI > 0.5 pixels B4 "
                                        "is -0.0250 and B7 +0.026 from zero (C-correction + 0.02: 0.0245 / 0.023), "
                                        "B4's coefficient of variation 0.0018 above the C-correction's; in the forest "
                                        "class B4 is -0.023 (C-correction +0.000) and every band's CV is "
-                                       "0.0003-0.0013 above")
+                                       "0.0003-0.0013 above. Why (bench_imagery.py --physics-checks): B7's miss is "
+                                       "the pasture class's own short-wave-infrared trend (+0.068 within it; its "
+                                       "reflectance rises with the slope at a given cos i beyond any facet or canopy "
+                                       "geometry: C-correction c < 0), B4's half the forest's over-correction (the "
+                                       "model's cos i exponent 0.012 above the data's) and half between the classes; "
+                                       "Hay's circumsolar sky, the adjacency radiance, xi per band, a multiplicative "
+                                       "bin spread and the path radiance (refitted) do not remove them")
 def test_imginv_issue_targets_not_met_yet(run):
     _, s = run
     v = s["statistics_vegetated"]
