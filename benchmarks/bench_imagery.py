@@ -70,7 +70,9 @@ def main(argv=None):
         write_results(OUT / "bench_imagery_terrain.json", terrain_irradiance_check(img))
         return
     if a.physics_checks:
-        write_results(OUT / "bench_imagery_physics.json", physics_checks(img))
+        doc = physics_checks(img)
+        write_results(OUT / "bench_imagery_physics.json", doc)
+        print(physics_markdown(doc))
         return
     names = list(img.bands.names)
     v, _, _ = F.ndvi(img)
@@ -692,6 +694,42 @@ def physics_checks(img) -> dict:
           f"\n  {CONVERGENCE_STEPS} alternations", np.round(conv["img"].path_radiance, 3),
           _short(doc["e_path_radiance"][f"refinement_{CONVERGENCE_STEPS}_alternations"]), flush=True)
     return doc
+
+
+#: the candidates' rows of physics_markdown: (label, key path in the physics_checks document)
+PHYSICS_ROWS = (("baseline (the command)", ("baseline",)),
+                ("(b) Hay circumsolar sky", ("b_circumsolar",)),
+                ("(b) adjacency radiance removed", ("b_adjacency",)),
+                ("(c) xi per band too", ("c_xi_per_band",)),
+                ("(c) multiplicative bin spread", ("c_relative_sigma",)),
+                ("(e) B4 path radiance = L_dark (no 1 % reflector)", ("e_path_radiance", "dark_object_no_1pct_reflector")),
+                (f"(e) refinement, {CONVERGENCE_STEPS} alternations", ("e_path_radiance",
+                                                                      f"refinement_{CONVERGENCE_STEPS}_alternations")))
+
+
+def physics_markdown(doc) -> str:
+    """The physics_checks document as markdown tables (docs/imagery.md section 6): per set of pixels, each
+    candidate's TNR correlation with cos i / CV per band, the C-correction's on the same image beneath."""
+    names = doc["bands"]
+    lines = []
+    def at(path):
+        t = doc
+        for k in path:
+            t = t.get(k, {}) if isinstance(t, dict) else {}
+        return t
+    for sname in ("vegetated (NDVI > 0.5)", "forest class", "pasture class"):
+        rows = [(label, at(path)) for label, path in PHYSICS_ROWS if sname in at(path)]
+        if not rows:
+            continue
+        lines.append(f"\n{sname}: correlation with cos(i) / CV, this method; the C-correction on the same image\n")
+        lines.append("| candidate | | " + " | ".join(names) + " |")
+        lines.append("|---|---|" + "---|" * len(names))
+        for label, t in rows:
+            for who, key in (("TNR", "tnr"), ("C", "c_correction")):
+                st = t[sname][key]
+                cells = [f"{c:+.4f} / {v:.4f}" for c, v in zip(st["corr_cos_i"], st["cv"])]
+                lines.append(f"| {label if who == 'TNR' else ''} | {who} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def synthetic_class(img, n=(220, 240), seed=1):

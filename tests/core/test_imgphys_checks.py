@@ -152,3 +152,15 @@ def test_imgphys_under_subtracted_path_radiance_gives_a_negative_correlation(ben
         shifted = C.Image(**{**img.__dict__, "path_radiance": img.path_radiance - np.array([0.0, d])})
         back = bench.path_shift_first_order(with_error, shifted, 1, d)
         assert np.allclose(back[m], rho[..., 1][m], rtol=1e-12)
+
+
+def test_imgphys_markdown_has_a_row_per_candidate_and_the_c_correction_beneath(bench):
+    st = {"corr_cos_i": [0.01, -0.025], "cv": [0.2835, 0.2084]}
+    cc = {"corr_cos_i": [0.0028, -0.0045], "cv": [0.2925, 0.2066]}
+    sets = {"vegetated (NDVI > 0.5)": {"tnr": st, "c_correction": cc}, "forest class": {"tnr": st, "c_correction": cc}}
+    doc = {"bands": ["B3", "B4"], "baseline": sets, "e_path_radiance": {"dark_object_no_1pct_reflector": sets}}
+    md = bench.physics_markdown(doc)
+    assert "| baseline (the command) | TNR | +0.0100 / 0.2835 | -0.0250 / 0.2084 |" in md
+    assert "|  | C | +0.0028 / 0.2925 | -0.0045 / 0.2066 |" in md
+    assert "(e) B4 path radiance = L_dark (no 1 % reflector)" in md and "Hay" not in md      # absent rows left out
+    assert "pasture class" not in md
