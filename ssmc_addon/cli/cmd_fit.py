@@ -2,8 +2,10 @@
 measured reflectance and write a library entry, a JSON report and a PNG figure (docs/fitting.md).
 
 Writes (each atomically; nothing is written when the input, the settings or the entry are bad):
-- the library entry: PATH (a .toml file or a library directory), default
-  `./<code>_<name>.toml`; an existing code is never overwritten without --overwrite;
+- the library entry: PATH (a .toml file or a library directory: there the file that already holds
+  the code, else `<code>_<name>.toml`), default `./<code>_<name>.toml`; an existing code is never
+  overwritten without --overwrite. That file is resolved once, before the fit, and is the one
+  checked against the inputs and the other outputs and the one written;
 - the report `<entry stem>.fit.json` and the figure `<entry stem>.fit.png` beside it (or
   --report / --figure); an existing report or figure is not replaced without --overwrite
   (checked before the fit, with --dry-run too).
@@ -151,7 +153,7 @@ def check_code_free(code: int, *, overwrite: bool, target: Path | None = None):
 def run(args) -> int:
     from ..core.fit import fit_report
     from ..core.fit.fitting import fit
-    from ..core.materials.library import entry_filename, refuse_bundled, render_entry
+    from ..core.materials.library import entry_filename, entry_target, refuse_bundled, render_entry
     from ..core.fit.measurements import combine, read_measurements
 
     settings = settings_from_args(args)
@@ -170,8 +172,11 @@ def run(args) -> int:
         if not folder.is_dir():
             raise SSMCInputError(f"folder {folder} does not exist", file=pth, field=label)
         refuse_bundled(pth, field=label, entry=args.code)   # before the fit, nothing written
-    base = (out if out is not None and out.suffix == ".toml" else
-            (out or Path.cwd()) / entry_filename({"code": args.code, "name": args.name}))
+    # the one file the entry goes to, resolved once: checked against the inputs and the other
+    # outputs here and written after the fit under exactly this name (in a library folder the file
+    # that already holds the code, as write_entry would pick it, else <code>_<name>.toml)
+    stub = {"code": args.code, "name": args.name}
+    base = (Path.cwd() / entry_filename(stub) if out is None else entry_target(stub, out))
     stem = base.with_suffix("")
     report_path = Path(args.report) if args.report else stem.with_name(stem.name + ".fit.json")
     figure_path = Path(args.figure) if args.figure else stem.with_name(stem.name + ".fit.png")
@@ -188,10 +193,9 @@ def run(args) -> int:
             raise SSMCInputError("file exists; refusing to overwrite (use --overwrite)", file=pth,
                                  entry=args.code, field=label)
     if not args.dry_run:
-        check_code_free(args.code, overwrite=args.overwrite, target=out)
-        target = base
-        if target.exists() and not args.overwrite:  # say so before spending time on the fit
-            raise SSMCInputError("file exists; refusing to overwrite (use --overwrite)", file=target,
+        check_code_free(args.code, overwrite=args.overwrite, target=base)
+        if (base.exists() or base.is_symlink()) and not args.overwrite:  # before spending time on the fit
+            raise SSMCInputError("file exists; refusing to overwrite (use --overwrite)", file=base,
                                  entry=args.code, field="--out")
 
     def progress(frac, text):
@@ -207,13 +211,11 @@ def run(args) -> int:
     if result.ok and not strict_refused:
         entry = fit_report.library_entry(result, code=args.code, name=args.name, klass=args.klass,
                                          description=args.description)
-        data, _ = render_entry(entry)  # validated before anything is written
-        if out is None:
-            out = Path.cwd() / entry_filename(data)
+        render_entry(entry)  # validated before anything is written
     written = None
     if entry is not None and not args.dry_run:
         from ..core.materials.library import write_entry
-        written = write_entry(entry, out, overwrite=args.overwrite)
+        written = write_entry(entry, base, overwrite=args.overwrite)   # the file checked above
     fit_report.write_json(result, report_path)
     fit_report.write_figure(result, figure_path)
     if strict_refused:
