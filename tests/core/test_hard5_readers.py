@@ -115,7 +115,7 @@ def test_a_layout_band_file_that_is_special_is_refused(tmp_path, kind):
     _refused(tmp_path, bad, "classify", layout, "--out", tmp_path / "o", "--snr", "100", field="bands[0].file")
 
 
-@pytest.mark.parametrize("kind", ["fifo", "zero"])     # a folder called x.toml is not an entry: skipped
+@pytest.mark.parametrize("kind", ["fifo", "zero"])     # a folder called x.toml: test_hard6_library_validate.py
 def test_a_library_folder_holding_a_special_entry_is_refused(tmp_path, kind):
     lib = tmp_path / "lib"
     lib.mkdir()

@@ -84,7 +84,7 @@ def read_entry_file(path) -> tuple[dict | None, list[SSMCInputError]]:
         return None, [SSMCInputError(msg, file=path, entry=code if code is not None else "?", field=field)]
 
     try:   # regular files of bounded size only (a FIFO or /dev/zero behind an entry name)
-        raw = read_bytes_bounded(path, max_bytes=MAX_FILE_BYTES, entry="?", what="entry file")
+        raw = read_bytes_bounded(path, max_bytes=MAX_FILE_BYTES, entry="?", what="library entry file")
     except SSMCInputError as exc:
         return None, [exc]
     if not raw.strip():
@@ -394,17 +394,23 @@ def _same_key(p: Path):
         return str(Path(p).absolute())
 
 
-def validate_files(paths: Iterable, layer: str = "user") -> tuple[list[Entry], list[SSMCInputError]]:
+def validate_files(paths: Iterable, layer: str = "user", *, listed: bool = False
+                   ) -> tuple[list[Entry], list[SSMCInputError]]:
     """Read and validate every entry file under ``paths`` (one layer). Returns all entries that
-    validated and every error (including duplicate codes within the layer)."""
+    validated and every error (including duplicate codes within the layer). ``listed``: the paths
+    are entry files already listed from their folders (`collect_library`), each read as a file:
+    a folder, FIFO or link to one named ``*.toml`` in a library folder is an error naming it
+    (it was expanded as a folder and skipped when empty)."""
     entries: list[Entry] = []
     errors: list[SSMCInputError] = []
     for p in paths:
         p = Path(p)
         if not p.exists():
-            errors.append(SSMCInputError("no such file or directory", file=p, entry="?", field="(path)"))
+            why = (f"is a symbolic link to {os.readlink(p)!r}, which does not exist" if p.is_symlink()
+                   else "no such file or directory")
+            errors.append(SSMCInputError(why, file=p, entry="?", field="(path)"))
             continue
-        for f in _files_in(p):
+        for f in ([p] if listed else _files_in(p)):
             data, errs = read_entry_file(f)
             errors += errs
             if data is not None:
@@ -443,7 +449,7 @@ def collect_library(layers: list[tuple[str, list[Path]]], allow_shadow: bool = F
                     files.append(f)
         files_of.append((name, files))
     for name, paths in reversed(files_of):  # lowest layer first, so higher layers shadow lower ones
-        entries, errs = validate_files(paths, layer=name)
+        entries, errs = validate_files(paths, layer=name, listed=True)
         errors += errs
         for e in entries:
             if e.code in merged:
