@@ -91,8 +91,12 @@ def test_smith_masking_bounds_grazing_and_keeps_mirror_peak():
     g = geometry_from_angles(i, 90.0, 180.0)
     R = hapke.fresnel(np.cos(g.g / 2), 1.5)
     P = hapke.slope_probability(hapke.facet_tilt_cos(g), 5.0)
-    # at mu = 0: Q = mu0 F(0)/s = 2 mu0/(pi s), so r_s = mu0 R P / (4 Q) = R P pi s / 8 exactly
-    assert abs(hapke.specular_r(p, g)[0] - R * P * math.pi * 5.0 / 8) < 1e-12
+    # at mu = 0: Q = mu0 F(0)/s = 2 mu0/(pi s), so r_s = mu0 R P / (4 Q) = R P pi s / 8 exactly:
+    # the horizon limit (continued); the facet seen edge-on reflects nothing (cos 90 deg = 6e-17 is
+    # below geometry.MU_MIN: the horizon, docs/physics.md "Visibility")
+    lim = g.mu0[..., None] * hapke.specular_brdf(p, g, continued=True)
+    assert abs(lim[0] - R * P * math.pi * 5.0 / 8) < 1e-12
+    assert np.all(hapke.specular_r(p, g) == 0.0)
     # s = 0 has no normalisable slope density: Smith masking hides every facet (documented)
     assert np.all(hapke.specular_r(p.replace(s=0.0), geometry_from_angles(30.0, 20.0, 180.0)) == 0)
 

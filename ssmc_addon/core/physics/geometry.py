@@ -16,10 +16,23 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["Geometry", "angles_to_vectors", "phase_angle", "geometry_from_angles", "geometry_from_vectors",
+__all__ = ["Geometry", "MU_MIN", "horizon_guard", "angles_to_vectors", "phase_angle", "geometry_from_angles", "geometry_from_vectors",
            "sun_vector", "view_vector", "image_axes"]
 
 _TINY = 1e-12  # |sin| below this: the azimuth is undefined
+
+#: A cosine mu0 or mu (dimensionless) below this is computed as 0, the direction on the horizon,
+#: by the reflectance terms (`Geometry.horizon_guarded`, used by core.physics.hapke.diffuse_brdf /
+#: specular_brdf, core.render.bandkernel and core.shading.realtime.r_hd): a subnormal cosine
+#: (5e-324) overflowed the BRDF's 1 / (mu0 + mu) into inf and NaN, while r = mu0 f changes by
+#: O(mu) below it, far below every accuracy the project states.
+MU_MIN = 1e-12
+
+
+def horizon_guard(mu) -> np.ndarray:
+    """``mu`` (a cosine, any shape) as float64 clipped to [0, 1], and 0 below `MU_MIN`."""
+    mu = np.clip(np.asarray(mu, dtype=np.float64), 0.0, 1.0)
+    return np.where(mu < MU_MIN, 0.0, mu)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +64,11 @@ class Geometry:
 
     def __getitem__(self, idx) -> "Geometry":
         return Geometry(*(np.asarray(getattr(self, f.name))[idx] for f in dataclasses.fields(self)))
+
+    def horizon_guarded(self) -> "Geometry":
+        """The same geometry with mu0 and mu through `horizon_guard` (below MU_MIN: 0, the horizon,
+        where every reflected term is 0, or its horizon limit with ``continued``)."""
+        return dataclasses.replace(self, mu0=horizon_guard(self.mu0), mu=horizon_guard(self.mu))
 
     def swapped(self) -> "Geometry":
         """Sun and viewer exchanged (i <-> e): for reciprocity checks."""

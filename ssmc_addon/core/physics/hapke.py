@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from ...errors import SSMCInputError
-from .geometry import Geometry, _from_cos_and_vectors
+from .geometry import Geometry, _from_cos_and_vectors, horizon_guard
 from .hfunc import H_bands, H_METHODS
 from .params import HapkeParams
 
@@ -155,8 +155,9 @@ def _check_h(h_function):
 def visible(geom: Geometry) -> np.ndarray:
     """True where the facet is lit (mu0 > 0) and seen (mu > 0), (...). Geometry sets a cosine below
     zero (sun below the facet's horizon, facet turned away from the viewer) to 0; there every
-    reflected term is 0 (docs/physics.md, "Visibility")."""
-    return (np.asarray(geom.mu0, dtype=np.float64) > 0.0) & (np.asarray(geom.mu, dtype=np.float64) > 0.0)
+    reflected term is 0 (docs/physics.md, "Visibility"). A cosine below `geometry.MU_MIN` (1e-12,
+    e.g. cos(90 deg) = 6.1e-17 in floating point) counts as 0, the guard of the BRDFs."""
+    return (horizon_guard(geom.mu0) > 0.0) & (horizon_guard(geom.mu) > 0.0)
 
 
 def _masked(f, geom: Geometry, continued: bool):
@@ -173,8 +174,10 @@ def diffuse_brdf(params: HapkeParams, geom: Geometry, h_function: str = "exact",
     0 where the facet is not lit or not seen (mu0 = 0 or mu = 0, `visible`). ``continued=True``
     returns the formula's value there instead (its limit at the horizon), for tables that are
     interpolated across it (core.shading.shaderlut) and for hemispherical integrals at a horizon cosine.
-    Where mu0 + mu = 0 the formula's value is 0 (no light in and no projected area out).
+    Where mu0 + mu = 0 the formula's value is 0 (no light in and no projected area out). A cosine
+    below `geometry.MU_MIN` (1e-12) is taken as 0 (`Geometry.horizon_guarded`; a subnormal one gave inf).
     """
+    geom = geom.horizon_guarded()
     return _masked(_diffuse_brdf(params, geom, h_function), geom, continued)
 
 
@@ -294,7 +297,11 @@ def roughness_shadowing(geom: Geometry, theta_bar: float, *, order: str | None =
     eta_i = np.where(i_le_e, eta_s, eta_l)
     eta_e = np.where(i_le_e, eta_l, eta_s)
     # Notes §3: S = (mue/eta(e)) (mu0/eta(i)) chi / (1 - f + f chi cos(x_s)/eta(x_s)).
-    s_over = np.where(den > 0.0, mue / (eta_e * eta_i) * chi / np.where(den > 0.0, den, 1.0), 0.0)
+    # eta(e) eta(i) underflows to 0 only with both cosines 0 (the horizon, `Geometry.horizon_guarded`)
+    # and theta_bar -> 0 (eta ~ tan(theta_bar) there): no light in, no area out, 0 as the smooth model
+    eta2 = eta_e * eta_i
+    ok = (den > 0.0) & (eta2 > 0.0)
+    s_over = np.where(ok, mue / np.where(ok, eta2, 1.0) * chi / np.where(ok, den, 1.0), 0.0)
     return Roughness(mu0e, mue, mu0 * s_over, s_over)
 
 
@@ -408,7 +415,9 @@ def specular_brdf(params: HapkeParams, geom: Geometry, *, continued: bool = Fals
       f = R P / (4 Q), Q = mu mu0 + (mu F(b_i) sin i + mu0 F(b_e) sin e)/s, finite for mu -> 0
       (r_s -> R P pi s / 8) and reciprocal; s = 0 (no normalisable slope density) gives 0.
     - "paper": no masking, mu and mu0 floored at SPECULAR_MU_FLOOR (bounds the 1/mu divergence).
+    A cosine below `geometry.MU_MIN` is taken as 0, as in `diffuse_brdf` (a subnormal one gave NaN).
     """
+    geom = geom.horizon_guarded()
     return _masked(_specular_brdf(params, geom), geom, continued)
 
 

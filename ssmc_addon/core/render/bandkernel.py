@@ -220,8 +220,13 @@ class _Factors:
 
 
 def _factors(mat: _Material, geom: Geometry, need_thermal: bool) -> _Factors:
-    mu0 = np.asarray(geom.mu0, dtype=np.float64)
-    mu = np.asarray(geom.mu, dtype=np.float64)
+    # the reflected terms see the cosines through the guard of hapke.diffuse_brdf / specular_brdf
+    # (below geometry.MU_MIN: 0; a subnormal cosine overflowed 1 / (mu0 + mu)); the thermal term
+    # (imu) keeps mu as given, as hapke.thermal_radiance
+    mu_raw = np.asarray(geom.mu, dtype=np.float64)
+    geom = geom.horizon_guarded()
+    mu0 = geom.mu0
+    mu = geom.mu
     lit = (mu0 > 0.0) & (mu > 0.0)
     params = mat.params
     if mat.theta_bar <= 0.0:
@@ -230,7 +235,7 @@ def _factors(mat: _Material, geom: Geometry, need_thermal: bool) -> _Factors:
         K = np.where(lit, 1.0 / np.where(lit, s, 1.0), 0.0) / _FOUR_PI
         i0 = mat.h_index(mu0)
         i1 = mat.h_index(mu)
-        imu = i1
+        imu = i1 if not need_thermal or np.array_equal(mu, mu_raw) else mat.h_index(mu_raw)
     else:
         rough = hapke.roughness_shadowing(geom, mat.theta_bar)
         se = rough.mu0e + rough.mue
@@ -239,7 +244,7 @@ def _factors(mat: _Material, geom: Geometry, need_thermal: bool) -> _Factors:
         K = np.where(lit, frac * rough.S_over_mu0, 0.0) / _FOUR_PI
         i0 = mat.h_index(rough.mu0e)
         i1 = mat.h_index(rough.mue)
-        imu = mat.h_index(mu) if need_thermal else None
+        imu = mat.h_index(mu_raw) if need_thermal else None
     if mat.phase_uniform:
         p = hapke.phase_function(geom.cos_g, mat.phase1)[..., 0]
     else:

@@ -50,7 +50,7 @@ import numpy as np
 
 from ...errors import SSMCInputError
 from ..physics import hapke
-from ..physics.geometry import Geometry, geometry_from_angles
+from ..physics.geometry import MU_MIN, Geometry, geometry_from_angles, horizon_guard
 from ..physics.params import HapkeParams
 
 #: The geometry set of every fit and error (degrees): i, e on 0..80 step 5, psi on 0..180 step 15.
@@ -318,7 +318,8 @@ RHD_N_START = 24
 RHD_N_MAX = 768
 #: `r_hd` computes a mu below this as 0 (the view on the horizon): r_hd changes by O(mu) there, far
 #: below RHD_RTOL, while a subnormal mu (5e-324) overflowed the BRDF's 1 / (mu0 + mu) into NaN.
-RHD_MU_MIN = 1e-12
+#: The one guard of the reflectance terms (core.physics.geometry.MU_MIN, `horizon_guard`).
+RHD_MU_MIN = MU_MIN
 
 
 #: Below this grading scale (rad) `_beta_rule` puts the horizon's jump on its split at pi/2.
@@ -408,8 +409,8 @@ def r_hd(params: HapkeParams, mu, h_function: str = "exact", *, rtol: float = RH
     tests/core/test_hard5_rhd.py) it returns the same, the finest estimate with that last change as
     its error (abs_err > rtol * value says so; realtime_mapping records it as rho_a_abs_err),
     never an exception on a valid entry. mu is clipped to [0, 1]; below RHD_MU_MIN it is 0."""
-    mu = np.clip(np.asarray(mu, dtype=np.float64), 0.0, 1.0)
-    flat = np.where(mu.ravel() < RHD_MU_MIN, 0.0, mu.ravel())
+    mu = horizon_guard(mu)
+    flat = mu.ravel()
     n = RHD_N_START
     prev = _rhd_once(params, flat, h_function, n)
     cur, err = prev.copy(), np.full_like(prev, np.inf)
