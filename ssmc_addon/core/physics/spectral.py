@@ -16,9 +16,13 @@ v(lambda) the tabulated values linearly interpolated between samples,
     v_band = Int v(l) R(l) W(l) dl / Int R(l) W(l) dl
 
 over the part of the response that the table covers, W being an optional weighting spectrum (e.g.
-the solar irradiance, so that the band value is irradiance-weighted). Integrals use the trapezoid
-rule on the union of the table's wavelengths, the response's wavelengths (tabulated) and a fine grid
-of the Gaussian (FWHM/20 steps over centre +- 3 FWHM, where the Gaussian is below 2e-11 of its peak).
+the solar irradiance, so that the band value is irradiance-weighted), both linearly interpolated
+too. Integrals use Simpson's rule on each interval of the union of the table's wavelengths, the
+response's wavelengths (tabulated) or a fine grid of the Gaussian (FWHM/20 steps over centre +- 3
+FWHM, where the Gaussian is below 2e-11 of its peak) and the weight's wavelengths, from the factors
+at the interval's ends and midpoint (`_simpson_pieces`): exact for piecewise-linear responses and
+weights (the product is a cubic between nodes; the trapezoid was 4.6e-3 relative off in the 1.38 um
+water band, hardening round 6).
 The table is never extrapolated: if more than ``max_outside`` (default 1%) of the band's response
 lies outside the table, ``SSMCInputError`` names the band; below that the average is taken over the
 covered part. A one-sample table (a constant) is returned as is for every band.
@@ -303,7 +307,7 @@ def _band_average(wl, v, band: Band, weight, max_outside):
     if wl.size == 1:
         return v[..., 0].copy()
     lo, hi = band.support_um()
-    total, g_in, r_in, covered = _band_grid(band, wl)
+    total, g_in, r_in, covered, r_mid = _band_grid(band, wl)
     if total <= 0:
         raise SSMCInputError("band response integrates to zero", entry=band.name, field="response")
     outside = 1.0 - covered / total
@@ -320,15 +324,24 @@ def _band_average(wl, v, band: Band, weight, max_outside):
             raise SSMCInputError(f"weighting spectrum ({wwl[0]:g}-{wwl[-1]:g} um) does not cover band "
                                  f"'{band.name}' ({g_in[0]:g}-{g_in[-1]:g} um)", entry=band.name,
                                  field="weight")
+        # the weight's own knots join the grid, so that R W is exact between nodes too
+        knots = wwl[(wwl > g_in[0]) & (wwl < g_in[-1])]
+        if knots.size and not np.all(np.isin(knots, g_in)):
+            g_in = np.union1d(g_in, knots)
+            r_in, r_mid = band.response(g_in), band.response(_midpoints(g_in))
         r_in = r_in * np.interp(g_in, wwl, wv)
-        covered = _trapz(r_in, g_in)
+        r_mid = r_mid * np.interp(_midpoints(g_in), wwl, wv)
+        covered = _simpson_pieces(g_in, r_in, r_mid)
         if covered <= 0:
             raise SSMCInputError("band response times weight integrates to zero", entry=band.name,
                                  field="weight")
-    # linear interpolation of every leading row onto the covered grid
+    # the table linearly interpolated (every leading row) at the nodes and the midpoints: the
+    # product v R (W) is then integrated exactly between nodes for piecewise-linear R and W
     flat = v.reshape(-1, wl.size)
+    mids = _midpoints(g_in)
     vi = np.stack([np.interp(g_in, wl, row) for row in flat])
-    out = _trapz(vi * r_in, g_in, axis=-1) / covered
+    vm = np.stack([np.interp(mids, wl, row) for row in flat])
+    out = _simpson_pieces(g_in, vi * r_in, vm * r_mid) / covered
     return out.reshape(v.shape[:-1])
 
 
@@ -346,10 +359,22 @@ _GRID_CACHE: dict = {}
 _GRID_CACHE_SIZE = 4096
 
 
+def _simpson_pieces(x, y, y_mid):
+    """Int y dx over the grid x (n,) from y at the nodes (..., n) and at the interval midpoints
+    (..., n-1): Simpson's rule on each interval, exact where y is a polynomial of degree <= 3 between
+    nodes (a product of up to three piecewise-linear functions whose knots are all nodes)."""
+    h = np.diff(x)
+    return np.sum(h * (y[..., :-1] + 4.0 * y_mid + y[..., 1:]), axis=-1) / 6.0
+
+
+def _midpoints(x):
+    return 0.5 * (x[:-1] + x[1:])
+
+
 def _band_grid(band: Band, wl: np.ndarray):
-    """(total, g_in, r_in, covered) of a band on a table's wavelengths wl (band_average: the
-    integration grid, the response on it, Int R over the whole response and over the part the
-    table covers). Cached per (response, wavelengths) -- keyed by the band's centre and FWHM
+    """(total, g_in, r_in, covered, r_mid) of a band on a table's wavelengths wl (band_average:
+    the integration grid, the response on it and at its interval midpoints, Int R over the whole
+    response and over the part the table covers). Cached per (response, wavelengths) -- keyed by the band's centre and FWHM
     (Gaussian) or its tabulated response, and a 128-bit digest of wl: a 224-band sensor resamples
     every library entry and the solar spectrum to the same bands, and none of this depends on the
     values or the weight. The arrays are read-only; the results are those computed afresh, bit
@@ -367,13 +392,14 @@ def _band_grid(band: Band, wl: np.ndarray):
         lo, hi = band.support_um()
         grid = np.union1d(rwl, wl[(wl > lo) & (wl < hi)])
         r = band.response(grid)
-        total = _trapz(r, grid)
+        total = _simpson_pieces(grid, r, band.response(_midpoints(grid)))
         inside = (grid >= wl[0]) & (grid <= wl[-1])
         g_in, r_in = grid[inside], r[inside]
-        covered = _trapz(r_in, g_in) if g_in.size > 1 else 0.0
-        g_in.setflags(write=False)
-        r_in.setflags(write=False)
-        hit = (total, g_in, r_in, covered)
+        r_mid = band.response(_midpoints(g_in))
+        covered = _simpson_pieces(g_in, r_in, r_mid) if g_in.size > 1 else 0.0
+        for a in (g_in, r_in, r_mid):
+            a.setflags(write=False)
+        hit = (total, g_in, r_in, covered, r_mid)
         if len(_GRID_CACHE) >= _GRID_CACHE_SIZE:
             _GRID_CACHE.pop(next(iter(_GRID_CACHE)))
         _GRID_CACHE[key] = hit
