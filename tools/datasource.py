@@ -1,6 +1,7 @@
-"""What the data-deriving tools share (tools/derive_srf.py, tools/extract_spectrl2.py): where a
-registry package's file lies and its provenance (distribution, version, sha256 of the file), and
-the command line that writes the derived text atomically.
+"""What the data-deriving tools share (tools/derive_srf.py, tools/extract_spectrl2.py,
+tools/extract_astm_g173.py): where a registry package's file lies and its provenance
+(distribution, version, sha256 of the file), and the command line that writes the derived text
+atomically.
 
 - `package_file(module, relpath)` -> `Source(path, package, version, sha256)`: a file inside an
   installed package, located through importlib's finder (the package is NOT imported, so a data

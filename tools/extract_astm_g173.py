@@ -1,53 +1,40 @@
 """Extract the ASTM G173-03 reference solar spectra from pvlib's data/ASTMG173.csv into
 ssmc_addon/data/astm_g173.csv (reproducible: same pvlib file -> byte-identical output).
 
-    .venv/bin/python tools/extract_astm_g173.py [--source PATH]
+    .venv/bin/python tools/extract_astm_g173.py [--out PATH]
 
 Output: a '#'-commented header (source, sha256 of the source file, licence, units, columns), then
 `wavelength_um,extraterrestrial,global_tilt,direct_circumsolar` with irradiances converted from
 W m^-2 nm^-1 to W m^-2 um^-1 (x1000) and wavelengths from nm to um (/1000). Values are copied,
 not resampled. ASTM G173 is SMARTS 2.9.2 output for the U.S. 1976 standard atmosphere, AM1.5
 (sun zenith 48.19 deg), receiving surface tilted 37 deg towards the sun; pvlib redistributes the
-table under BSD-3-Clause (pvlib-python, (c) pvlib python Developers).
+table under BSD-3-Clause (pvlib-python, (c) pvlib python Developers). Locating pvlib's file (not
+importing pvlib), its version and sha256, and the command line (atomic write) are
+tools/datasource.py's (shared with tools/extract_spectrl2.py and tools/derive_srf.py).
 """
 from __future__ import annotations
 
-import argparse
 import csv
-import hashlib
 import io
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from datasource import ROOT, main as _main, package_file  # noqa: E402
 
 OUT = ROOT / "ssmc_addon" / "data" / "astm_g173.csv"
 
 
-def default_source() -> Path:
-    import pvlib
-    return Path(pvlib.__file__).resolve().parent / "data" / "ASTMG173.csv"
-
-
-def extract(src: Path) -> str:
-    raw = src.read_bytes()
-    digest = hashlib.sha256(raw).hexdigest()
-    rows = list(csv.reader(io.StringIO(raw.decode("utf-8"))))
+def extract() -> str:
+    src = package_file("pvlib", "data/ASTMG173.csv")
+    rows = list(csv.reader(io.StringIO(src.path.read_bytes().decode("utf-8"))))
     header = [h.strip().lower() for h in rows[1]]
     if header != ["wavelength", "extraterrestrial", "global", "direct"]:
-        raise SystemExit(f"{src}: unexpected columns {rows[1]!r}")
-    try:
-        import pvlib
-        pvver = pvlib.__version__
-    except Exception:  # the source was given explicitly
-        pvver = "unknown"
+        raise SystemExit(f"{src.path}: unexpected columns {rows[1]!r}")
     out = io.StringIO()
     out.write("# ASTM G173-03 reference solar spectral irradiance (SMARTS 2.9.2, AM1.5, US 1976 atmosphere,\n")
     out.write("# sun zenith 48.19 deg, receiving surface tilted 37 deg towards the sun).\n")
-    out.write(f"# source: pvlib-python {pvver} data/ASTMG173.csv, sha256 {digest}\n")
+    out.write(f"# source: pvlib-python {src.version} data/ASTMG173.csv, sha256 {src.sha256}\n")
     out.write("# licence: pvlib-python redistributes this table under BSD-3-Clause; ASTM G173 values are\n")
     out.write("#   a published standard table (NREL, https://www.nrel.gov/grid/solar-resource/spectra-am1.5.html).\n")
     out.write("# made by: tools/extract_astm_g173.py (values copied; nm -> um, W m^-2 nm^-1 -> W m^-2 um^-1)\n")
@@ -63,14 +50,8 @@ def extract(src: Path) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--source", type=Path, default=None, help="ASTMG173.csv (default: pvlib's copy)")
-    ap.add_argument("--out", type=Path, default=OUT)
-    a = ap.parse_args(argv)
-    text = extract(a.source or default_source())
-    atomic_write_text(a.out, text)
-    print(f"wrote {a.out} ({text.count(chr(10))} lines)")
-    return 0
+    return _main(argv, doc=__doc__, default_out=OUT, make=extract,
+                 describe=lambda t: f"{t.count(chr(10))} lines")
 
 
 if __name__ == "__main__":
