@@ -12,11 +12,16 @@ For each Blender series (one wheel set per Python version, because compiled whee
    `pip download --only-binary=:all: --no-deps --python-version X.Y --platform TAG`, cached under
    build/wheels/<pyXY>/<platform>/ (a re-run with a full cache needs no network; `--offline` makes
    that a requirement);
-2. stage the extension in build/stage-<series>/: root __init__.py, ssmc_addon/, nodes/,
+2. stage the extension in a private folder of this run, build/.stage-<series>.~<pid>-<host>~*.tmp/
+   (core.files.atomic.private_tempdir: two builds at once never share it, and it is removed on
+   every exit path; nothing else in build/ is touched): root __init__.py, ssmc_addon/, nodes/,
    materials_library/, scenes/ (files <= 2 MiB), wheels/, and the manifest with
    blender_version_min/max, platforms and wheels filled in (the source manifest has none of them);
 3. run `<bpy LOCAL>/scripts/addons_core/bl_pkg/cli/blender_ext.py build --split-platforms`
-   (one zip per platform, written to dist/), then `validate` on each zip with --validate.
+   (one zip per platform) into a private folder of this run inside the output folder (dist/),
+   then `validate` on each zip with --validate, then move each zip to its name in the output folder
+   (os.replace: atomic). A zip name there that is taken by anything but an earlier zip of this
+   extension (a folder, a file that is not a zip with this manifest id) is refused before the build.
 
 Exit status: 0 success, 2 bad arguments / missing input, 1 a tool failed.
 """
@@ -35,6 +40,10 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from ssmc_addon.core.files.atomic import private_tempdir  # noqa: E402
 
 #: Blender platform -> pip platform tags, most specific first (notes §1: the tags projects publish:
 #: scipy macOS 14.0, openexr macOS 11.0 arm64 / 10.15 x86_64, Linux manylinux_2_28 (Blender's glibc
@@ -209,12 +218,9 @@ def source_files() -> list[str]:
         return sorted(p.relative_to(ROOT).as_posix() for p in ROOT.rglob("*") if p.is_file())
 
 
-def stage(series: str, platforms: list[str], wheels: list[Path]) -> Path:
-    """Fresh build/stage-<series>/ holding exactly what the zip should contain."""
-    dest = ROOT / "build" / f"stage-{series}"
-    if dest.exists():
-        shutil.rmtree(dest)
-    dest.mkdir(parents=True)
+def stage(series: str, platforms: list[str], wheels: list[Path], dest: Path) -> Path:
+    """Fill the empty folder `dest` (this run's own, `build_series`) with exactly what the zip should
+    contain."""
     for rel in source_files():
         if rel.split("/", 1)[0] not in STAGE_ITEMS or _IGNORE_RE.search(rel):
             continue
@@ -240,25 +246,58 @@ def run_tool(args: list[str]) -> str:
     return out
 
 
+def _is_our_zip(path: Path, ext_id: str) -> bool:
+    """True if `path` is a regular file that is a zip of this extension (its blender_manifest.toml
+    has id `ext_id`): an earlier build's zip, which a new build may replace."""
+    import zipfile
+    if path.is_symlink() or not path.is_file():
+        return False
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = [n for n in zf.namelist() if n.rsplit("/", 1)[-1] == "blender_manifest.toml"]
+            info = zf.getinfo(names[0]) if names else None
+            if info is None or info.file_size > 1 << 20:
+                return False
+            return tomllib.loads(zf.read(info).decode("utf-8")).get("id") == ext_id
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, tomllib.TOMLDecodeError, UnicodeDecodeError):
+        return False
+
+
 def build_series(series: str, platforms: list[str], out_dir: Path, validate: bool, offline: bool) -> list[Path]:
-    version = tomllib.loads((ROOT / "blender_manifest.toml").read_text())["version"]
+    manifest = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
+    version, ext_id = manifest["version"], manifest["id"]
     tag = SERIES[series][3]
+    names = [f"ssmc_terrain-{version}-{tag}-{p.replace('-', '_')}.zip" for p in platforms]
+    for n in names:   # before any work: a name taken by something this tool did not make is refused
+        z = out_dir / n
+        if os.path.lexists(z) and not _is_our_zip(z, ext_id):
+            raise BuildError(f"{z} exists and is not a zip of {ext_id} (an earlier build's): refusing to "
+                             "replace it; move it away or choose another --out", 2)
     per_platform = {p: fetch_wheels(series, p, offline) for p in platforms}
     wheels = sorted({w for ws in dedupe_universal2(per_platform).values() for w in ws})
-    src = stage(series, platforms, wheels)
-    log(f"{series}: staged {src.relative_to(ROOT)} ({len({w.name for w in wheels})} wheels)")
+    (ROOT / "build").mkdir(parents=True, exist_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
-    base = out_dir / f"ssmc_terrain-{version}-{tag}.zip"
-    run_tool(["build", "--source-dir", str(src), "--output-filepath", str(base), "--split-platforms"])
-    zips = [out_dir / f"ssmc_terrain-{version}-{tag}-{p.replace('-', '_')}.zip" for p in platforms]
-    for z in zips:
-        if not z.is_file():
-            raise BuildError(f"blender_ext.py build did not write {z}")
-        log(f"{series}: wrote {z.relative_to(ROOT) if z.is_relative_to(ROOT) else z} "
-            f"({z.stat().st_size / 2**20:.1f} MiB)")
-        if validate:
-            run_tool(["validate", str(z)])
-            log(f"{series}: validated {z.name}")
+    # this run's own staging and zip folders (pid-tagged, removed on every exit path): a second
+    # build at the same time has its own, and nothing this run did not create is removed
+    with private_tempdir(prefix=f".stage-{series}.", dir=ROOT / "build") as src, \
+            private_tempdir(prefix=f".zips-{series}.", dir=out_dir) as tmp_out:
+        stage(series, platforms, wheels, src)
+        log(f"{series}: staged {src.relative_to(ROOT)} ({len({w.name for w in wheels})} wheels)")
+        base = tmp_out / f"ssmc_terrain-{version}-{tag}.zip"
+        run_tool(["build", "--source-dir", str(src), "--output-filepath", str(base), "--split-platforms"])
+        for n in names:
+            if not (tmp_out / n).is_file():
+                raise BuildError(f"blender_ext.py build did not write {n}")
+            if validate:
+                run_tool(["validate", str(tmp_out / n)])
+                log(f"{series}: validated {n}")
+        zips = []
+        for n in names:
+            z = out_dir / n
+            os.replace(tmp_out / n, z)      # atomic: the name holds the old zip or the new one
+            zips.append(z)
+            log(f"{series}: wrote {z.relative_to(ROOT) if z.is_relative_to(ROOT) else z} "
+                f"({z.stat().st_size / 2**20:.1f} MiB)")
     return zips
 
 
