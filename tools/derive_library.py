@@ -2,7 +2,7 @@
 """Derive the bundled SSMC library (materials_library/*.toml) reproducibly from registry spectra.
 
     .venv/bin/python tools/derive_library.py              # rewrite materials_library/
-    .venv/bin/python tools/derive_library.py --out DIR    # write elsewhere (the test compares)
+    .venv/bin/python tools/derive_library.py --out DIR    # write into a new or empty folder (the test compares)
     .venv/bin/python tools/derive_library.py --check      # exit 1 if materials_library/ differs
 
 Spectral w(lambda): the elementwise median of a documented selection of spectra from earthlib's
@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import csv
 import difflib
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -302,7 +303,24 @@ def build_entry(defn, sli, rows, sha, version):
     return {k: doc[k] for k in order if k in doc}
 
 
+def _is_bundled_dir(out_dir: Path) -> bool:
+    return Path(out_dir).resolve() == Path(LIBRARY_DIR).resolve()
+
+
 def derive(out_dir: Path, *, quiet=False) -> list[Path]:
+    """Write every derived entry into `out_dir`. The bundled library (the default) is this script's
+    own: its entries are replaced and those no longer derived (NNNNN_*.toml) removed. Any other
+    folder is the user's: an entry file name already there is refused before anything is derived
+    or written (exit 2), and nothing in it is removed."""
+    own = _is_bundled_dir(out_dir)
+    if not own:
+        taken = [library.entry_filename(d) for d in ENTRIES
+                 if os.path.lexists(Path(out_dir) / library.entry_filename(d))]
+        if taken:
+            raise SSMCInputError(f"{len(taken)} entry file(s) exist already ({', '.join(taken[:3])}"
+                                 f"{', ...' if len(taken) > 3 else ''}); derive_library replaces and removes "
+                                 "files only in the bundled library: give an empty or new --out", file=out_dir,
+                                 field="--out")
     sli_path, csv_path, version = earthlib_files()
     sli = importers.read_envi_sli(sli_path)
     with open(csv_path, newline="") as fh:
@@ -317,9 +335,12 @@ def derive(out_dir: Path, *, quiet=False) -> list[Path]:
         doc = build_entry(defn, sli, rows, sha, version)
         # bundled=True: this script is the one writer of materials_library/ (write_entry refuses
         # the bundled library to everyone else)
-        written.append(library.write_entry(doc, out_dir / library.entry_filename(doc), overwrite=True,
-                                           bundled=True))
-    # remove entries that are no longer derived (only files this script names: NNNNN_*.toml)
+        written.append(library.write_entry(doc, out_dir / library.entry_filename(doc), overwrite=own,
+                                           bundled=own))
+    if not own:
+        return written
+    # remove entries that are no longer derived (only files this script names: NNNNN_*.toml, only
+    # in the bundled library, which only this script writes)
     keep = {p.name for p in written}
     for p in out_dir.glob("[0-9][0-9][0-9][0-9][0-9]_*.toml"):
         if p.name not in keep:
