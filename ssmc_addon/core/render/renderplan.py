@@ -144,14 +144,20 @@ def _dem_bounds(dem):
 
 
 def library_provenance(entries: dict) -> dict:
-    """Per used entry: name, class, layer, file and the file's SHA-256 (the entry's version)."""
+    """Per used entry: name, class, layer, file and the file's SHA-256 (the entry's version). The
+    file is read as the library reads it (a regular file of at most library.MAX_FILE_BYTES): one
+    replaced since it was loaded by a FIFO, a device or a huge file is an SSMCInputError naming
+    it (its hash was read unbounded, or left out for a FIFO); a file gone since has no hash."""
     import hashlib
+    from ..files.textread import read_bytes_bounded
+    from ..materials.library import MAX_FILE_BYTES
     out = {}
     for code, e in entries.items():
         sha = None
-        if e.source_file is not None and os.path.isfile(e.source_file):
-            with open(e.source_file, "rb") as fh:
-                sha = hashlib.sha256(fh.read()).hexdigest()
+        if e.source_file is not None and os.path.lexists(e.source_file):
+            raw = read_bytes_bounded(e.source_file, max_bytes=MAX_FILE_BYTES, entry=code,
+                                     what="library entry file")
+            sha = hashlib.sha256(raw).hexdigest()
         out[str(code)] = {"name": e.name, "class": e.klass, "layer": e.layer,
                           "source_file": None if e.source_file is None else str(e.source_file), "sha256": sha}
     return out
