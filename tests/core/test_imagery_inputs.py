@@ -396,7 +396,10 @@ def test_reflectance_stack(shared_dir, tmp_path):
     dni = np.asarray(sp["dni"]).ravel() * 1000.0 / pvlib.irradiance.get_extra_radiation(172, method="spencer",
                                                                                           solar_constant=1)
     dni = dni * m["earth_sun_distance_factor"]
-    g = np.union1d(wl_r, wl[(wl > wl_r[0]) & (wl < wl_r[-1])])
+    # the band mean of the linearly interpolated spectrum and response (docs/library.md): a trapezoid
+    # on a dense grid with both tables' knots (on the knots alone it is not exact for the product:
+    # 8.2e-5 relative here, hardening round 6)
+    g = np.union1d(np.linspace(wl_r[0], wl_r[-1], 200001), np.union1d(wl_r, wl[(wl > wl_r[0]) & (wl < wl_r[-1])]))
     rr = np.interp(g, wl_r, r)
     want = _trapz(np.interp(g, wl, dni) * rr, g) / _trapz(rr, g)
     assert img.direct[1] == pytest.approx(want, rel=1e-9)
