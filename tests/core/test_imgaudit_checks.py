@@ -89,7 +89,9 @@ def test_imgaudit_band_nodata_honoured_in_the_products(product, tmp_path):
     dn[10:20, 30:50] = 255
     write_geotiff(f, dn.astype(np.uint8), x_ul=X_UL, y_ul=Y_UL, sx=PX, sy=PX, epsg=32622, nodata=255)
     out = tmp_path / "out"
-    rc, _so, se = _cli("imagery", product, "--dem", product / "srtm_dem.tif", "--out", out, "--no-coregister")
+    # nodata is a mask on the inputs: one learning pass suffices (no path-radiance refinement, a third of the time)
+    rc, _so, se = _cli("imagery", product, "--dem", product / "srtm_dem.tif", "--out", out, "--no-coregister",
+                       "--no-refine-path-radiance")
     assert rc == 0, se[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["image"]["meta"]["nodata"]["B3"]["pixels"] == 200

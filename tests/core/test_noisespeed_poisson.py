@@ -5,7 +5,7 @@ Poisson at the pixel's uniform (`poisson_cornish_fisher`), not PTRS. The stated 
 uniform it equals the exact Poisson quantile except in a fraction <= POISSON_CF_MISMATCH (5e-5) of
 the draws, where it is one electron off; so its distribution is within total variation 5e-5 of
 Poisson(lam). Checked against scipy (the independent reference): the exact quantile
-scipy.stats.poisson.ppf on 10^6 stratified uniforms (a quadrature of the mismatch's measure, not a
+min{k : CDF(k) >= u} (scipy.special.pdtr, equal to scipy.stats.poisson.ppf) on 10^6 stratified uniforms (a quadrature of the mismatch's measure, not a
 random sample), the CDF definition with scipy.special.pdtr where scipy's ppf does not reach, and a
 chi-square of the seeded draws against scipy's pmf at alpha = 1e-3. PTRS's later attempts take
 their words from block 1, generated only where needed (`more=`): the same words as pixel_words'.
@@ -25,9 +25,22 @@ N_U = 1_000_000
 U = (np.arange(N_U) + 0.5) / N_U          # stratified uniforms: the midpoints of 10^6 equal cells
 
 
+def _poisson_quantile(u, lam):
+    """The exact Poisson quantile min{k : CDF(k) >= u} of sorted-or-not u by its definition: the CDF
+    (scipy.special.pdtr) tabulated over +-10 sigma (which must hold every u) and a binary search.
+    Equals scipy.stats.poisson.ppf on all 10^6 uniforms at each mean below (measured) at ~1/300 of
+    its time; checked against ppf on every 1000th uniform in the test."""
+    sd = math.sqrt(lam)
+    k = np.arange(max(0.0, math.floor(lam - 10.0 * sd)), math.ceil(lam + 10.0 * sd) + 1.0)
+    cdf = special.pdtr(k, lam)
+    assert cdf[0] < np.min(u) and cdf[-1] >= np.max(u)
+    return k[np.searchsorted(cdf, u, side="left")]
+
+
 @pytest.mark.parametrize("lam", [1000.0, 1234.5, 3000.0, 1e4, 1e5])
 def test_cornish_fisher_is_scipys_quantile_but_in_the_stated_fraction(lam):
-    exact = stats.poisson.ppf(U, lam)
+    exact = _poisson_quantile(U, lam)
+    assert np.array_equal(exact[::1000], stats.poisson.ppf(U[::1000], lam))
     cf = noise.poisson_cornish_fisher(U, np.full(N_U, lam))
     d = cf - exact
     assert np.abs(d).max() <= 1.0
@@ -36,7 +49,7 @@ def test_cornish_fisher_is_scipys_quantile_but_in_the_stated_fraction(lam):
     # below the threshold the bound does not hold (why PTRS stays there): at 100 electrons the
     # mismatch is above it
     if lam == 1000.0:
-        low = noise.poisson_cornish_fisher(U, np.full(N_U, 100.0)) - stats.poisson.ppf(U, 100.0)
+        low = noise.poisson_cornish_fisher(U, np.full(N_U, 100.0)) - _poisson_quantile(U, 100.0)
         assert float((low != 0).mean()) > noise.POISSON_CF_MISMATCH
 
 
