@@ -108,3 +108,17 @@ def test_exact_w1_value_at_mu1():
 def test_unknown_method_is_input_error():
     with pytest.raises(SSMCInputError, match="h_function"):
         H(0.5, 0.5, "hapke1984")
+
+
+def test_pointwise_exact_h_against_the_quadrature():
+    """hfunc.H_pointwise (library.invert_w's H: new albedos every bisection step) is within the exact
+    method's stated error of the independent quadrature at seeded (mu, w) pairs, grazing and w -> 1
+    included, and within that of H itself."""
+    from ssmc_addon.core.physics.hfunc import EXACT_MAX_ABS_ERROR, H_exact_quadrature, H_pointwise
+    rng = np.random.default_rng(20261224)
+    mu = np.concatenate([rng.uniform(0, 1, 400), [0.0, 1e-9, 1e-4, 1.0]])
+    w = np.concatenate([rng.uniform(0, 1, 400), [1.0, 0.999999, 0.5, 0.0]])
+    got = H_pointwise(mu, w)
+    assert np.all(np.abs(got - H_exact_quadrature(mu, w)) <= EXACT_MAX_ABS_ERROR)
+    assert np.all(np.abs(got - H(mu, w)) <= 2 * EXACT_MAX_ABS_ERROR)
+    assert H_pointwise(0.0, 0.7) == 1.0

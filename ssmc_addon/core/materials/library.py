@@ -667,8 +667,9 @@ def write_entry(entry_or_dict, path, overwrite: bool = False, *, bundled: bool =
 
 # ----------------------------------------------------------------------------- inversion
 def _H(x, w):
-    from ..physics.hfunc import H
-    return H(x, w, "exact")
+    # exact H pointwise: invert_w bisects on w, so every step brings new albedos (hfunc.H_pointwise)
+    from ..physics.hfunc import H_pointwise
+    return H_pointwise(x, w)
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(48)

@@ -27,7 +27,7 @@ import functools
 
 import numpy as np
 
-__all__ = ["H", "H_bands", "H_METHODS", "H_CHOICES", "H_exact_quadrature", "EXACT_MAX_ABS_ERROR",
+__all__ = ["H", "H_bands", "H_pointwise", "H_METHODS", "H_CHOICES", "H_exact_quadrature", "EXACT_MAX_ABS_ERROR",
            "gamma_of_w"]
 
 H_METHODS = ("hapke1981", "hapke2002", "exact")
@@ -244,6 +244,14 @@ def _hexact(x, w):
             c0 = col[k[m]]
             out[m] = c0 + t[m] * (col[k[m] + 1] - c0)
         return out
+    return _hexact_points(x, w)
+
+
+def _hexact_points(x, w):
+    """Exact H at (x, w) pairs by the table's bicubic interpolation itself (<= 5e-8), no fine
+    columns: ~1 us a point whatever the number of distinct albedos."""
+    x = np.asarray(x, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)
     v = np.sqrt(np.sqrt(np.clip(x, 0.0, 1.0)))  # table variable mu^(1/4)
     iv, wv = _lagrange4(v, _NV)
     tab = _exact_table()
@@ -275,6 +283,13 @@ def H_bands(x, w, method: str = "exact"):
         c0 = col[k]
         out[..., b] = c0 + t * (col[k + 1] - c0)
     return out
+
+
+def H_pointwise(x, w):
+    """Exact H(x, w) (dimensionless) for few cosines per albedo with many distinct albedos (a
+    bisection on w: library.invert_w): the table's bicubic interpolation at each pair (<= 5e-8 of
+    H, as `H`), where `H` would build a fine column (~2 ms) per new albedo. Broadcasts."""
+    return _hexact_points(x, w)
 
 
 def H(x, w, method: str = "exact"):
