@@ -20,10 +20,12 @@ file (and entry/field where the caller knows them). Files are parsed, never exec
 - ``parse_toml(text, file=, entry=)`` -> dict (``tomllib.TOMLDecodeError`` for a syntax error,
   which callers report with the line; nesting too deep is an SSMCInputError)
 - ``csv_cells(line, file=, entry=, delimiter=",")`` -> list[str] (one CSV record)
+- ``sha256_file(path)`` -> str: the SHA-256 hex digest of a file read in 1 MiB chunks (provenance)
 """
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import os
@@ -33,7 +35,7 @@ from pathlib import Path
 
 from ...errors import SSMCInputError
 
-__all__ = ["check_regular_file", "read_bytes_bounded", "decode_text", "read_text", "parse_json",
+__all__ = ["sha256_file", "check_regular_file", "read_bytes_bounded", "decode_text", "read_text", "parse_json",
            "parse_toml", "csv_cells", "NESTING_MESSAGE", "MAX_TEXT_BYTES"]
 
 #: Default size limit of a text input read whole (JSON, CSV, Markdown tables, @FILE parameters):
@@ -169,3 +171,12 @@ def csv_cells(line: str, *, file=None, entry=None, field=None, delimiter: str = 
     except csv.Error as exc:
         raise SSMCInputError(f"not a readable CSV record: {exc}", file=file, entry=entry,
                              field=field) from None
+
+
+def sha256_file(path) -> str:
+    """SHA-256 hex digest of the file at `path`, read in 1 MiB chunks (provenance of inputs)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

@@ -209,14 +209,6 @@ def _n_distinct(i, e, g, tol=0.05) -> int:
     return int(np.unique(key, axis=0).shape[0])
 
 
-def file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def normalise_quantity(name: str, *, file=None, entry=None, field="quantity") -> str:
     q = _QUANTITY_ALIASES.get(str(name).strip().lower())
     if q is None:

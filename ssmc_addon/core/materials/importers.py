@@ -14,7 +14,6 @@ uncertainty rather than hidden.
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import re
 from dataclasses import dataclass, field
@@ -24,7 +23,7 @@ import numpy as np
 
 from ...errors import SSMCInputError
 from ..physics.spectral import BandSet, resample
-from ..files.textread import MAX_TEXT_BYTES, check_regular_file, csv_cells, read_bytes_bounded
+from ..files.textread import MAX_TEXT_BYTES, check_regular_file, csv_cells, read_bytes_bounded, sha256_file
 
 __all__ = ["Spectrum", "SpectralLibraryFile", "read_csv_spectrum", "read_envi_sli", "spectrum_to_w", "grid_count",
            "entry_from_spectrum", "MU0_UNCERTAINTY_RANGE", "DEFAULT_STEP_UM", "sha256_file"]
@@ -32,14 +31,6 @@ __all__ = ["Spectrum", "SpectralLibraryFile", "read_csv_spectrum", "read_envi_sl
 MU0_UNCERTAINTY_RANGE = (math.cos(math.radians(60.0)), math.cos(math.radians(20.0)))
 DEFAULT_STEP_UM = 0.05          # "tens of wavelengths per entry": 0.40-2.40 um -> 41 samples
 CLIP_TOLERANCE = 0.02           # reflectances within 0.02 outside [0, 1] are clipped (noise)
-
-
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 @dataclass

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from ...errors import SSMCInputError
 from ..physics.hfunc import H_METHODS
+from ..files.textread import sha256_file as _sha256_file
 from .rendermethods import DEFAULT_METHOD, DEFAULT_SKY_VIEW, SCENE_METHODS, SKY_VIEWS, choose_method
 
 SCHEMA_VERSION = 1
@@ -316,14 +317,6 @@ def _check_range(v, spec, file, section, key):
 def _tname(types):
     names = {int: "integer", float: "number", str: "string", list: "list", bool: "true/false", dict: "table"}
     return " or ".join(dict.fromkeys(names.get(t, t.__name__) for t in types))
-
-
-def _sha256_file(p: Path) -> str:
-    h = hashlib.sha256()
-    with open(p, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def parse_scene_text(text: str, *, file=None) -> dict:
