@@ -14,10 +14,13 @@ output folder's run, so a refusal leaves nothing written):
    (core.render.accuracy). The coarse mesh is kept when that part is at most half the budget, else the
    render uses the DEM's own mesh (mesh part 0).
 3. Pilot (`_pilot`), where its strips cost at most a 1-sample image (core.render.accuracy.pilot_rows:
-   from ~100 x 100 px): the image at 1 point sample per pixel, 4 seeded strips of rows at 16; a
-   distribution-free 95 % upper confidence bound on the 1-sample image's p99 from the strips'
-   pixels (core.render.accuracy.quantile_upper_bound of pilot_bounds); within the budget, the
-   render ends there; else step 4, the strips counted as pixels refined to 16 samples.
+   from 48 x 48 px, fully covered; round 6, was ~100 x 100 px at 16-sample strips): the image at 1
+   point sample per pixel, 4 seeded strips of rows at 4 (2 x 2) samples, rendered one at a time and
+   stopped where the bound can no longer meet the budget (core.render.accuracy.pilot_hopeless); a
+   distribution-free 95 % upper confidence bound on the 1-sample image's p99 from the strips' pixels
+   (core.render.accuracy.quantile_upper_bound of pilot_bounds at pilot_percentile: each strip pixel's
+   reference error carried as 3.29 standard errors, its 0.1 % tail added to the percentile); within
+   the budget, the render ends there; else step 4 (the strips' point samples are not reused).
 4. Samples: the buffers of the chosen mesh at k x k point samples per pixel (k from the starting
    samples, at least 2), every sample shaded (core.render.deferred.shade per sample), the pixel mean and
    its standard error (from 16 samples the paired-strata one, core.render.accuracy.paired_strata_sem);
@@ -303,7 +306,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     pil = _pilot(ctx, sv, hide, budget - float(mesh_part.max()) - float(prec_part.max()), q_samp, record, t0,
                  stream)
     piloted = pil is not None and pil["meets"]
-    if piloted:                 # the 1-sample image is the render (the pilot's strips at 16 samples)
+    if piloted:                 # the 1-sample image is the render (the pilot's strips at 4 samples)
         buf, vd0, mean, sem, kpix, interior = (pil[key] for key in ("buf", "vd", "mean", "sem", "kpix", "interior"))
         k0 = 1
         ny, nx = interior.shape
@@ -333,6 +336,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         record["steps"].append({"step": "main", "samples_per_pixel": k0 * k0, "pixels": int(ny * nx),
                                 "seconds": round(time.perf_counter() - t0, 3)})
     if pil is not None and not piloted and A.PILOT_K == 2 * k0:
+        # (pilot strips at twice the main render's k, as before round 6: PILOT_K = 4)
         # the pilot's strips at 16 samples are refined pixels already: their two-level bound from
         # the main render's 4 samples, their own standard error, their interior
         for (x0, x1, y0, y1), m16, s16, int16 in pil["fine"]:
@@ -543,14 +547,17 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     """The 1-sample pilot (docs/render.md "[render] accuracy", step 3a): None where its strips would
     cost more than the 1-sample image (core.render.accuracy.pilot_rows), else a dict -- `meets`: the
     upper confidence bound on the 1-sample image's p`q_samp` (core.render.accuracy.quantile_upper_bound
-    of the pilot pixels' core.render.accuracy.pilot_bounds; the pilot pixels' own 16-sample error
-    counted too) is within `share` in every band; the image (the 1-sample means, the strips'
-    16-sample ones), its interior, the strips' fine means for the refinement to reuse otherwise."""
+    at core.render.accuracy.pilot_percentile(q_samp) of the pilot pixels' core.render.accuracy.pilot_bounds:
+    the strips' reference error carried per pixel and its tail in the percentile; the pilot pixels'
+    own 4-sample error counted too) is within `share` in every band; the image (the 1-sample means,
+    the strips' 4-sample ones), its interior. The strips are rendered one at a time and the pilot
+    stops where its bound can no longer meet `share` (core.render.accuracy.pilot_hopeless)."""
     from ..core.render import accuracy as A
     from ..core.render.pareto import pixel_classes
     res = ctx.bscene.render
     ny, nx = int(res.resolution_y), int(res.resolution_x)
-    probe = A.pilot_rows(ny, nx, 1.0)
+    qp = A.pilot_percentile(q_samp)
+    probe = A.pilot_rows(ny, nx, 1.0, percentile=qp)
     if probe is None:                       # not worth it even if every pixel were covered
         return None
     buf = ctx.buffers(1, hide=hide)
@@ -558,7 +565,7 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     interior = pixel_classes(buf)["interior"]
     record["steps"].append({"step": "pilot", "samples_per_pixel": 1, "pixels": int(ny * nx),
                             "seconds": round(time.perf_counter() - t0, 3)})
-    rows = A.pilot_rows(ny, nx, float(interior.mean()))
+    rows = A.pilot_rows(ny, nx, float(interior.mean()), percentile=qp)
     if rows is None:
         return None
     k = A.PILOT_K
@@ -567,47 +574,61 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
         sel = np.zeros((ny, nx), bool)
         sel[run] = True
         boxes += A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES)
-    fine, u, codes, n16 = [], [], [], []
+    fine, u, codes, nf = [], [], [], []
     kpix = np.ones((ny, nx), int)
     mean_img, sem_img, inter_img = mean.copy(), sem.copy(), interior.copy()
-    for box in boxes:
+    n_max = len(rows) * nx                 # the most pilot pixels the strips can give
+    stopped = False
+    for i, box in enumerate(boxes):
         x0, x1, y0, y1 = box
         b = ctx.buffers(k, box=box, hide=hide)
-        m16, s16, _vd = ctx.pixel_stats(b, k, sv)
-        i16 = pixel_classes(b)["interior"]
+        mf, sf, _vd = ctx.pixel_stats(b, k, sv)
+        i_f = pixel_classes(b)["interior"]
         win = (slice(y0, y1), slice(x0, x1))
-        ok = i16 & interior[win]
-        u.append(A.pilot_bounds(mean[win], m16, s16, ctx.job.direct)[ok])
-        n16.append((s16 / A.relative_scale(m16, ctx.job.direct))[ok])
+        ok = i_f & interior[win]
+        u.append(A.pilot_bounds(mean[win], mf, sf, ctx.job.direct)[ok])
+        nf.append((sf / A.relative_scale(mf, ctx.job.direct))[ok])
         codes.append(np.asarray(b.code[::k, ::k])[ok])
-        fine.append((box, m16, s16, i16))
-        mean_img[win], sem_img[win], kpix[win], inter_img[win] = m16, s16, k, i16
-        record["steps"].append({"step": "pilot strip", "samples_per_pixel": k * k, "pixels": int(i16.size),
+        fine.append((box, mf, sf, i_f))
+        mean_img[win], sem_img[win], kpix[win], inter_img[win] = mf, sf, k, i_f
+        record["steps"].append({"step": "pilot strip", "samples_per_pixel": k * k, "pixels": int(i_f.size),
                                 "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
+        n_max -= (x1 - x0) * (y1 - y0) - int(ok.sum())        # pixels not interior: no longer possible
+        if i + 1 < len(boxes) and A.pilot_hopeless(np.concatenate(u), share, n_max, qp):
+            stopped = True
+            break
     u = np.concatenate(u) if u else np.zeros((0, mean.shape[-1]))
     n = int(u.shape[0])
-    ucb = A.quantile_upper_bound(u, q_samp)
-    # the strips' pixels keep their 16-sample means: their own error at the same x (its normal
+    ucb = np.full(mean.shape[-1], np.inf) if stopped else A.quantile_upper_bound(u, qp)
+    # the strips' pixels keep their 4-sample means: their own error at the same x (its normal
     # mixture's p`q_samp`), so that the image's fraction above x is at most 1 - q either way
-    own = A.sampling_quantile(np.concatenate(n16), np.full(n, k * k), percentile=q_samp) if n else np.zeros(len(ucb))
+    own = (A.sampling_quantile(np.concatenate(nf), np.full(n, k * k), percentile=q_samp) if n
+           else np.zeros(len(ucb)))
     samp = np.maximum(ucb, own)
     meets = bool(np.all(np.isfinite(samp)) and np.all(samp <= share))
-    j = A.order_statistic_rank(n, q_samp)
-    _log(stream, f"pilot: 1 sample per pixel, {len(rows)} rows at {k * k} samples ({n} interior px): "
+    j = A.order_statistic_rank(n, qp)
+    _log(stream, f"pilot: 1 sample per pixel, {len(rows)} rows at {k * k} samples ({n} interior px"
+                 + (f", stopped after {len(fine)} of {len(boxes)} strips: over {share:.3g} whatever the rest"
+                    if stopped else "") + "): "
                  + (f"p{q_samp:g} at most {samp.max():.3g} at {A.PILOT_CONFIDENCE:.0%} confidence"
-                    if np.all(np.isfinite(samp)) else "too few pixels for a bound")
+                    if np.all(np.isfinite(samp)) else "no bound within the budget")
                  + (" -- within the budget: 1 sample per pixel" if meets else " -- over: the samples are raised"))
+    record["steps"][-1]["pilot_stopped_early"] = stopped
+    from scipy.special import ndtri
+    zt = float(ndtri(1.0 - A.PILOT_REF_TAIL / 2.0))
     how = (f"the 1-sample image's error bounded from a pilot: {len(rows)} image rows in "
            f"{A.PILOT_STRIPS} seeded strips (seed {A.PILOT_SEED}) at {k * k} point samples per pixel; per pilot "
-           f"pixel |m_1 - m_{k * k}| + 2.807 x its paired-strata standard error (core.render.accuracy.pilot_bounds), "
-           f"the {j}-th smallest of the {n} interior pilot pixels (core.render.accuracy.quantile_upper_bound: "
-           f"at least the image's p{q_samp:g} with probability {A.PILOT_CONFIDENCE:g}, distribution-free), "
-           f"and at least the p{q_samp:g} of the strips' own 16-sample errors (their normal mixture)")
+           f"pixel |m_1 - m_{k * k}| + z x the {k * k}-sample mean's standard error (z {zt:.3f}: "
+           f"exceeded with probability {A.PILOT_REF_TAIL:g} under a normal error, core.render.accuracy.pilot_bounds), "
+           f"the {j}-th smallest of the {n} interior pilot pixels (core.render.accuracy.quantile_upper_bound at the "
+           f"p{qp:g}: the reference's tail {A.PILOT_REF_TAIL:g} carried, core.render.accuracy.pilot_percentile; at least "
+           f"the image's p{q_samp:g} with probability {A.PILOT_CONFIDENCE:g}, distribution-free), "
+           f"and at least the p{q_samp:g} of the strips' own {k * k}-sample errors (their normal mixture)")
     conf = (f"a {A.PILOT_CONFIDENCE:g} upper confidence bound on the p{q_samp:g} over the {int(inter_img.sum())} "
             f"interior pixels, from a random sample of {n} of them (the pilot's strips: rows at seeded positions, "
             "one strip per band of the image's rows -- a cluster sample, the confidence as if its pixels were drawn "
-            "one by one), given each pilot pixel's error is within its own bound (the 16-sample mean's error within "
-            "2.807 standard errors: 99.5 % of a normal error)")
+            f"one by one), each pilot pixel's bound exceeded with probability {A.PILOT_REF_TAIL:g} (the "
+            f"{k * k}-sample mean's error within {zt:.3f} standard errors of a normal error), carried into the percentile")
     return {"meets": meets, "buf": buf, "vd": vd, "mean": mean_img, "sem": sem_img, "kpix": kpix,
             "interior": inter_img, "fine": fine, "sampling": samp, "how": how, "confidence": conf,
             "pilot_codes": np.concatenate(codes) if codes else np.zeros(0, int), "rows": rows}

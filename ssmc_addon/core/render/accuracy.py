@@ -466,11 +466,41 @@ def relative_difference(a, b, direct):
 
 
 #: the 1-sample pilot (`pilot_rows`, `quantile_upper_bound`; blender.adaptive): its confidence, the
-#: point samples per pixel side of its strips, how many strips, their seed
+#: point samples per pixel side of its strips, how many strips, their seed. Round 6: the strips at
+#: 2 x 2 = 4 samples (was 4 x 4 = 16): a strip pixel's 4-sample reference costs a quarter, so the
+#: strips cost at most a 1-sample image from ~43 x 43 px (was ~100 x 100 px; `pilot_rows`).
 PILOT_CONFIDENCE = 0.95
-PILOT_K = 4
+PILOT_K = 2
 PILOT_STRIPS = 4
 PILOT_SEED = 2770
+#: round 6: the probability, per strip pixel, that its reference mean's own error exceeds the bound
+#: pilot_bounds gives it (PILOT_Z_TAIL standard errors: a normal error's two-sided tail of this
+#: size). It is carried into the order statistic: the bound on the image's p99 is the upper
+#: confidence bound on the (99 + 100 x PILOT_REF_TAIL)th percentile of the pilot pixels' bounds
+#: (`pilot_percentile`), since P(e > t) <= P(u > t) + P(e > u) for a pixel's true error e and bound u.
+PILOT_REF_TAIL = 0.001
+#: rows the pilot asks for beyond the pixels the order statistic needs (the interior at 4 samples,
+#: where the samples see edges and shadow boundaries, is smaller than at 1); at most twice that
+PILOT_SLACK = 1.25
+
+
+def pilot_percentile(percentile: float = PERCENTILE, tail: float = PILOT_REF_TAIL) -> float:
+    """The percentile of the pilot pixels' bounds whose upper confidence bound bounds the image's
+    `percentile` of the true 1-sample error, each bound failing with probability at most `tail`:
+    P(e > t) <= P(u > t) + P(e > u) <= (1 - p_u) + tail, so p_u = percentile + 100 tail."""
+    return float(percentile) + 100.0 * float(tail)
+
+
+def pilot_need(percentile: float = PERCENTILE, confidence: float = PILOT_CONFIDENCE) -> int:
+    """The fewest pilot pixels for which order_statistic_rank has a rank (the largest of them):
+    n >= log(1 - confidence) / log(p) (331 for the 99.1th percentile at 95 %, 299 for the 99th)."""
+    p = float(percentile) / 100.0
+    n = int(math.ceil(math.log(1.0 - confidence) / math.log(p)))
+    while order_statistic_rank(n, percentile, confidence) is None:
+        n += 1
+    while n > 1 and order_statistic_rank(n - 1, percentile, confidence) is not None:
+        n -= 1
+    return n
 
 
 def order_statistic_rank(n: int, percentile: float = PERCENTILE, confidence: float = PILOT_CONFIDENCE):
@@ -501,22 +531,44 @@ def quantile_upper_bound(values, percentile: float = PERCENTILE, confidence: flo
     return np.sort(v, axis=0)[j - 1]
 
 
+def pilot_hopeless(values, share: float, n_max: int, percentile: float = PERCENTILE,
+                   confidence: float = PILOT_CONFIDENCE) -> bool:
+    """True where the pilot cannot end below `share` however its remaining pixels fall: of the pilot
+    pixels' bounds so far (values (n, nb)) more are above `share` in some band than the n_max - j
+    (j = order_statistic_rank(n_max)) that the final order statistic may have above it (n - j(n)
+    does not fall as n grows, so no final count up to n_max can absorb them): the render stops the
+    pilot there instead of rendering its remaining strips."""
+    v = np.asarray(values, float)
+    if v.ndim == 1:
+        v = v[:, None]
+    j = order_statistic_rank(int(n_max), percentile, confidence)
+    if j is None:
+        return True
+    over = int((v > share).sum(axis=0).max()) if v.size else 0
+    return over > int(n_max) - j
+
+
 def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, strips: int = PILOT_STRIPS,
-               seed: int = PILOT_SEED, k: int = PILOT_K):
+               seed: int = PILOT_SEED, k: int = PILOT_K, percentile: float | None = None):
     """The image rows (sorted) of the pilot: `strips` strips of equal height, one at a seeded position
-    in each of `strips` equal bands of the image's rows, with enough rows that `covered` (the
-    fraction of pixels a 1-sample render found covered) of them is 1.25 x `need` pixels (default:
-    the smallest sample order_statistic_rank accepts). None where the strips' point samples
-    (rows x nx x k^2) would be more than a 1-sample render of the image (ny x nx): the pilot would
-    cost more than the render it tries to finish."""
+    in each of `strips` equal bands of the image's rows. Each strip has h rows: h_min, enough that
+    `covered` (the fraction of pixels a 1-sample render found interior) of them is PILOT_SLACK x
+    `need` pixels (default: `pilot_need` at `percentile`, default pilot_percentile()), or up to 2 h_min
+    where the cost cap allows. None where even h_min rows' point samples (strips x h x nx x k^2)
+    would be more than a 1-sample render of the image (ny x nx): the pilot would cost more than the
+    render it tries to finish. The break-even size: strips x h_min x k^2 <= ny with h_min =
+    ceil(PILOT_SLACK x need / (strips x nx x covered)): at k = 2 and 332 pixels (the 99.1th
+    percentile), all covered, from 48 x 48 px (44-47 px: 3 rows a strip, 2 affordable); at k = 4 and
+    299 pixels (round 3) from ~100 x 100 px."""
     if need is None:
-        need = next(n for n in range(1, 10 ** 6) if order_statistic_rank(n) is not None)
+        need = pilot_need(pilot_percentile() if percentile is None else percentile)
     if covered <= 0 or nx <= 0:
         return None
-    rows = int(math.ceil(1.25 * need / (nx * covered)))
-    h = int(math.ceil(rows / strips))
-    if strips * h * k * k > ny or strips * h > ny:
+    h_min = int(math.ceil(PILOT_SLACK * need / (nx * covered * strips)))
+    h_cap = ny // (strips * k * k)
+    if h_min > h_cap or strips * h_min > ny:
         return None
+    h = min(h_cap, 2 * h_min)
     rng = np.random.default_rng(seed)
     band = ny / strips
     out = []
@@ -528,12 +580,14 @@ def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, str
     return sorted(set(out))
 
 
-def pilot_bounds(m1, m_fine, sem_fine, direct):
-    """Per pilot pixel and band: |m_1 - m_f| / scale + z sem_f / scale (z = 2.807, the normal's two-
-    sided 99.5 %): an upper estimate of the 1-sample pixel's error |m_1 - mu| <= |m_1 - m_f| + |m_f -
-    mu|, the finer mean's error bounded by its standard error (paired strata) at 99.5 %."""
+def pilot_bounds(m1, m_fine, sem_fine, direct, *, tail: float = PILOT_REF_TAIL):
+    """Per pilot pixel and band: |m_1 - m_f| / scale + z sem_f / scale (z: the normal's two-sided
+    1 - `tail` point, 3.29 at 0.001): an upper estimate of the 1-sample pixel's error
+    |m_1 - mu| <= |m_1 - m_f| + |m_f - mu|, the finer (reference) mean's own error carried as its
+    standard error (iid at 4 samples, paired strata from 16), exceeded with probability `tail` under
+    the normal model -- the `tail` pilot_percentile carries into the order statistic."""
     from scipy.special import ndtri
-    z = float(ndtri(1.0 - 0.005 / 2.0))
+    z = float(ndtri(1.0 - float(tail) / 2.0))
     sc = relative_scale(m_fine, direct)
     return np.abs(np.asarray(m1, float) - np.asarray(m_fine, float)) / sc + z * np.asarray(sem_fine, float) / sc
 
