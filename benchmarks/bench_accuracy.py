@@ -31,7 +31,9 @@ measured one, against time; and the adaptive renders' estimated / measured p99 p
 Time: CPU seconds of this process (time.process_time: Cycles' threads and the core), one run each
 (the machine is shared; ratios measured side by side in one run); a fixed setting's and the
 reference's time is the mesh build, the sky-view factor and the render, as the adaptive render's
-includes them.
+includes them. Round 6: the fixed settings' and the adaptive render's buffer EXRs go to a run folder
+of the benchmark's (as the render command's go to its run folder), not the shared system temporary
+folder, whose stale-temporary scan cost ~0.03-0.045 CPU-s a render on this machine (600 entries).
 
 Usage: ./ssmc bench accuracy [--quick]   (or .venv/bin/python benchmarks/bench_accuracy.py [--quick])
 Writes benchmarks/results/bench_accuracy.json (benchlib.write_results) and bench_accuracy.png.
@@ -113,7 +115,7 @@ def _build(scene_path, target):
     return prep, bs, info, job, t
 
 
-def bench_scene(name, scene_path, chart_scene: bool):
+def bench_scene(name, scene_path, chart_scene: bool, workdir=None):
     from ssmc_addon.blender import deferred as bd
     from ssmc_addon.blender import render
     from ssmc_addon.core.render import renderplan as renderplan_mod
@@ -132,7 +134,7 @@ def bench_scene(name, scene_path, chart_scene: bool):
     t = time.process_time()
     sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
     ref = bd.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view, sky_view=sv,
-                             precision="float64", stream=q)
+                             precision="float64", stream=q, workdir=workdir)
     t_ref = tb + time.process_time() - t
     classes = pixel_classes(bd.render_buffers(bs, 8, sun_name=job.sun_name))
     interior = classes["interior"]
@@ -157,7 +159,8 @@ def bench_scene(name, scene_path, chart_scene: bool):
         tb += time.process_time() - t        # the sky-view factor is part of every render
         for n in SAMPLES:
             t = time.process_time()
-            r = bd.render_deferred(bs, job, samples=n, h_function="exact", to_view=prep.to_view, sky_view=sv, stream=q)
+            r = bd.render_deferred(bs, job, samples=n, h_function="exact", to_view=prep.to_view, sky_view=sv, stream=q,
+                                   workdir=workdir)
             tt = tb + time.process_time() - t
             err = error_stats(r.radiance, ref.radiance, job.direct, interior)
             row = {"mesh": mesh, "mesh_gsd_m": info["terrain_gsd_m"], "samples": n, "cpu_s": tt,
@@ -175,7 +178,7 @@ def bench_scene(name, scene_path, chart_scene: bool):
         t = time.process_time()
         w = time.perf_counter()
         try:
-            rr, _ci = render_accuracy(p, bpy.context.scene, b, render.adaptive_tools(), stream=q)
+            rr, _ci = render_accuracy(p, bpy.context.scene, b, render.adaptive_tools(), stream=q, workdir=workdir)
         except SSMCInputError as exc:
             tt = time.process_time() - t
             adaptive.append({"budget": b, "refused": True, "reason": exc.message, "cpu_s": tt})
@@ -366,7 +369,7 @@ PILOT_BUDGETS = (0.2, 0.05)
 PILOT_FIXED = (("full", 1), ("full", 4), (1, 1), (1, 4))
 
 
-def bench_pilot(name, scene_path):
+def bench_pilot(name, scene_path, workdir=None):
     """The 1-sample pilot on a held-out scene at PILOT_PX px (where it runs): per budget the adaptive
     render's measured p99 against the 64-sample reference, its estimate, whether the pilot ended the
     render, its point samples against the cheapest of PILOT_FIXED that meets the budget."""
@@ -390,7 +393,8 @@ def bench_pilot(name, scene_path):
     for mesh, n in PILOT_FIXED:
         prep, bs, info, job, _tb = _build(scene_path, px if mesh == "full" else mesh * gsd)
         svm = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
-        r = bd.render_deferred(bs, job, samples=n, h_function="exact", to_view=prep.to_view, sky_view=svm, stream=q)
+        r = bd.render_deferred(bs, job, samples=n, h_function="exact", to_view=prep.to_view, sky_view=svm, stream=q,
+                               workdir=workdir)
         fixed.append({"mesh": mesh, "samples": n,
                       "measured_p99_worst": max(error_stats(r.radiance, ref.radiance, job.direct, interior)["p99"])})
     rows = []
@@ -401,7 +405,7 @@ def bench_pilot(name, scene_path):
         p = renderplan_mod.prepare(load_scene(scene_path, overrides={"render": {"accuracy": b}}))
         t = time.process_time()
         try:
-            rr, _ci = render_accuracy(p, bpy.context.scene, b, render.adaptive_tools(), stream=q)
+            rr, _ci = render_accuracy(p, bpy.context.scene, b, render.adaptive_tools(), stream=q, workdir=workdir)
         except SSMCInputError as exc:
             rows.append({"budget": b, "refused": True, "reason": exc.message, "cpu_s": time.process_time() - t})
             log(f"    pilot {name} {b:g}: refused")
@@ -427,17 +431,102 @@ def bench_pilot(name, scene_path):
     return {"scene": name, "px": PILOT_PX, "interior_pixels": int(interior.sum()), "fixed": fixed, "adaptive": rows}
 
 
+#: the per-render cost measurement (--overhead): box sides (px) at each k, repeats (medians)
+OVERHEAD_BOXES = (1, 4, 8, 16, 24, 48)
+OVERHEAD_KS = (2, 4, 8)
+OVERHEAD_REPEATS = 5
+
+
+def bench_overhead(scene_path, workdir):
+    """CPU seconds (time.process_time, median of OVERHEAD_REPEATS) of one refinement render: a Cycles
+    buffer render of a square box of side s px at k x k point samples per pixel through
+    blender.adaptive._Ctx.buffers (render border, the EXR in `workdir` as the render command's run
+    folder), and the per-sample shading of its pixels (pixel_stats, the box's pixels all selected).
+    A least-squares line render CPU-s = a + b x the box's point samples over all boxes gives the fixed
+    cost of a render a, the cost per rendered point sample b and their ratio a / b -- what
+    core.render.accuracy.refine_boxes' RENDER_OVERHEAD_SAMPLES stands for (the shading runs on the
+    selected pixels' samples only, the same whatever boxes hold them: not part of the box choice;
+    its own line is reported beside it)."""
+    from ssmc_addon.blender import deferred as bd
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.adaptive import _Ctx, _expand
+    q = io.StringIO()
+    prep0 = __import__("ssmc_addon.core.render.renderplan", fromlist=["prepare"])
+    from ssmc_addon.core.render.scene import load_scene
+    p0 = prep0.prepare(load_scene(scene_path))
+    px = min(abs(float(v)) for v in p0.dem.pixel_size_m)
+    prep, bs, info, job, _tb = _build(scene_path, px)
+    sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+    ctx = _Ctx(prep, bs, job, info, 1, "float32", workdir, render.adaptive_tools())
+    ny, nx = int(bs.render.resolution_y), int(bs.render.resolution_x)
+    rows = []
+    ctx.buffers(2, box=(0, 4, 0, 4))              # warm-up (first render: kernels, scene sync)
+    for k in OVERHEAD_KS:
+        for side in OVERHEAD_BOXES:
+            side = min(side, nx, ny)
+            box = (0, side, 0, side) if side < nx else None
+            render_s, shade_s = [], []
+            for _ in range(OVERHEAD_REPEATS):
+                t = time.process_time()
+                b = ctx.buffers(k, box=box)
+                render_s.append(time.process_time() - t)
+                t = time.process_time()
+                ctx.pixel_stats(b, k, sv, only=_expand(np.ones((side, side), bool), k))
+                shade_s.append(time.process_time() - t)
+            rows.append({"k": k, "box_px": side, "point_samples": side * side * k * k,
+                         "render_cpu_s": float(np.median(render_s)), "shade_cpu_s": float(np.median(shade_s)),
+                         "render_cpu_s_all": render_s, "shade_cpu_s_all": shade_s})
+            log(f"    k {k} box {side:2d} px ({side * side * k * k:6d} samples): render {rows[-1]['render_cpu_s']:.4f} "
+                f"CPU-s, shading {rows[-1]['shade_cpu_s']:.4f} (medians of {OVERHEAD_REPEATS})")
+    x = np.array([r["point_samples"] for r in rows], float)
+    b_, a_ = np.polyfit(x, np.array([r["render_cpu_s"] for r in rows]), 1)
+    bs_, as_ = np.polyfit(x, np.array([r["shade_cpu_s"] for r in rows]), 1)
+    return {"rows": rows, "fit": {"fixed_cpu_s": float(a_), "cpu_s_per_point_sample": float(b_),
+                                  "overhead_point_samples": float(a_ / b_),
+                                  "shading_fixed_cpu_s": float(as_), "shading_cpu_s_per_point_sample": float(bs_),
+                                  "model": "Cycles render CPU-s = fixed + per_sample x the box's point samples, least "
+                                           "squares over every (k, box) median; the shading's line beside it"}}
+
+
+def main_overhead(a):
+    from make_heldout_scene import make_scene
+    from ssmc_addon.core.files.atomic import private_tempdir
+    t0 = time.perf_counter()
+    name, spec = scene_specs()[0]
+    with private_tempdir(prefix="ssmc_bench_accuracy_overhead_") as tmp:
+        p = make_scene(Path(tmp) / name, px=48, name=name, **spec)
+        run = Path(tmp) / "run"
+        run.mkdir()
+        log(f"bench accuracy --overhead: scene {name} (48 x 48 px, seed {spec['seed']})")
+        res = bench_overhead(p, run)
+    doc = {"command": "python benchmarks/bench_accuracy.py --overhead", "scene": name, "spec": spec, **res,
+           "seconds": time.perf_counter() - t0}
+    write_results(Path(a.out) / "bench_accuracy_overhead.json", doc)
+    f = res["fit"]
+    log(f"bench accuracy --overhead: a render costs {f['fixed_cpu_s']:.4f} CPU-s fixed + "
+        f"{f['cpu_s_per_point_sample']:.3g} CPU-s per point sample: {f['overhead_point_samples']:.0f} point samples' "
+        f"worth (shading {f['shading_fixed_cpu_s']:.4f} + {f['shading_cpu_s_per_point_sample']:.3g} per selected "
+        f"sample); wrote {Path(a.out) / 'bench_accuracy_overhead.json'}")
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="48 x 48 px scenes (the default is 64 x 64)")
     ap.add_argument("--pilot", action="store_true",
                     help=f"instead: the 1-sample pilot on the five scenes at {PILOT_PX} x {PILOT_PX} px, budgets "
                          f"{', '.join(f'{b:g}' for b in PILOT_BUDGETS)} (bench_accuracy_pilot.json)")
+    ap.add_argument("--overhead", action="store_true",
+                    help="instead: one refinement render's CPU cost against its point samples (box sizes x k, "
+                         "medians of repeats): the fixed cost per render refine_boxes' cost model takes "
+                         "(bench_accuracy_overhead.json)")
     ap.add_argument("--out", default=str(RESULTS))
     a = ap.parse_args(argv)
     import bpy  # noqa: F401
     if a.pilot:
         return main_pilot(a)
+    if a.overhead:
+        return main_overhead(a)
 
     from make_heldout_scene import make_scene
     from ssmc_addon.core.files.atomic import private_tempdir
@@ -449,7 +538,9 @@ def main(argv=None):
         for k, (name, spec) in enumerate(scene_specs()):
             log(f"bench accuracy: scene {k + 1}/5 {name} ({px} x {px} px, seed {spec['seed']})")
             p = make_scene(Path(tmp) / name, px=px, name=name, **spec)
-            scenes.append({**bench_scene(name, p, chart_scene=(name == "glint")), "spec": spec})
+            run = Path(tmp) / f"run_{name}"      # the buffers' EXRs in a run folder, as the render command's
+            run.mkdir()
+            scenes.append({**bench_scene(name, p, chart_scene=(name == "glint"), workdir=run), "spec": spec})
     doc = {"command": cmd, "budgets": list(BUDGETS), "px": px, "scenes": scenes,
            "seconds": time.perf_counter() - t0}
     out = Path(a.out)
@@ -491,7 +582,9 @@ def main_pilot(a):
         for k, (name, spec) in enumerate(scene_specs()):
             log(f"bench accuracy --pilot: scene {k + 1}/5 {name} ({PILOT_PX} x {PILOT_PX} px, seed {spec['seed']})")
             p = make_scene(Path(tmp) / name, px=PILOT_PX, name=name, **spec)
-            scenes.append({**bench_pilot(name, p), "spec": spec})
+            run = Path(tmp) / f"run_{name}"
+            run.mkdir()
+            scenes.append({**bench_pilot(name, p, workdir=run), "spec": spec})
     doc = {"command": "python benchmarks/bench_accuracy.py --pilot", "budgets": list(PILOT_BUDGETS), "px": PILOT_PX,
            "fixed_swept": [list(f) for f in PILOT_FIXED], "scenes": scenes, "seconds": time.perf_counter() - t0}
     write_results(Path(a.out) / "bench_accuracy_pilot.json", doc)

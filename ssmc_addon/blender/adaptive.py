@@ -545,58 +545,105 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
 
 def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     """The 1-sample pilot (docs/render.md "[render] accuracy", step 3a): None where its strips would
-    cost more than the 1-sample image (core.render.accuracy.pilot_rows), else a dict -- `meets`: the
-    upper confidence bound on the 1-sample image's p`q_samp` (core.render.accuracy.quantile_upper_bound
-    at core.render.accuracy.pilot_percentile(q_samp) of the pilot pixels' core.render.accuracy.pilot_bounds:
-    the strips' reference error carried per pixel and its tail in the percentile; the pilot pixels'
-    own 4-sample error counted too) is within `share` in every band; the image (the 1-sample means,
-    the strips' 4-sample ones), its interior. The strips are rendered one at a time and the pilot
-    stops where its bound can no longer meet `share` (core.render.accuracy.pilot_hopeless)."""
+    cost more than the 1-sample image even if every pixel were covered (core.render.accuracy.pilot_rows),
+    else a dict -- `meets`: the upper confidence bound on the 1-sample image's p`q_samp`
+    (core.render.accuracy.quantile_upper_bound at core.render.accuracy.pilot_percentile(q_samp) of the
+    pilot pixels' core.render.accuracy.pilot_bounds: the strips' reference error carried per pixel and
+    its tail in the percentile; the pilot pixels' own 4-sample error counted too) is within `share` in
+    every band; where it meets, the image (the 1-sample means, the strips' 4-sample ones) and its
+    interior. Round 6's order (a failed pilot costs little): the first strip at 1 and at 4 point
+    samples; where core.render.accuracy.pilot_hopeless says the bound can no longer meet `share` the
+    pilot stops there (about 5/16 of a 1-sample image's point samples at 48 x 48 px); else the rest of
+    the 1-sample image (the rows above and below that strip: no pixel rendered twice) and the other
+    strips at 4, one at a time, each followed by the same test."""
     from ..core.render import accuracy as A
+    from ..core.render import deferred as cd
     from ..core.render.pareto import pixel_classes
     res = ctx.bscene.render
     ny, nx = int(res.resolution_y), int(res.resolution_x)
     qp = A.pilot_percentile(q_samp)
-    probe = A.pilot_rows(ny, nx, 1.0, percentile=qp)
-    if probe is None:                       # not worth it even if every pixel were covered
-        return None
-    buf = ctx.buffers(1, hide=hide)
-    mean, sem, vd = ctx.pixel_stats(buf, 1, sv)
-    interior = pixel_classes(buf)["interior"]
-    record["steps"].append({"step": "pilot", "samples_per_pixel": 1, "pixels": int(ny * nx),
-                            "seconds": round(time.perf_counter() - t0, 3)})
-    rows = A.pilot_rows(ny, nx, float(interior.mean()), percentile=qp)
-    if rows is None:
+    rows = A.pilot_rows(ny, nx, 1.0, percentile=qp)
+    if rows is None:                        # not worth it even if every pixel were covered
         return None
     k = A.PILOT_K
-    boxes = []
-    for run in np.split(np.asarray(rows), np.flatnonzero(np.diff(rows) > 1) + 1):     # each strip its own box
+    runs = np.split(np.asarray(rows), np.flatnonzero(np.diff(rows) > 1) + 1)
+    strips = []
+    for run in runs:                        # each strip its own box(es)
         sel = np.zeros((ny, nx), bool)
         sel[run] = True
-        boxes += A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES)
+        strips.append(A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES))
+    nb = len(ctx.job.bands)
+    mean = np.zeros((ny, nx, nb))
+    sem = np.zeros((ny, nx, nb))
+    interior = np.zeros((ny, nx), bool)
+    parts = []                              # (y0, y1, 1-sample Buffers, vd) by rows, for the whole image
+
+    def one_sample(box):
+        x0, x1, y0, y1 = box
+        b1 = ctx.buffers(1, box=None if box == (0, nx, 0, ny) else box, hide=hide)
+        m1, s1, vd1 = ctx.pixel_stats(b1, 1, sv)
+        win = (slice(y0, y1), slice(x0, x1))
+        mean[win], sem[win], interior[win] = m1, s1, pixel_classes(b1)["interior"]
+        parts.append((y0, y1, b1, vd1))
+        record["steps"].append({"step": "pilot", "samples_per_pixel": 1, "pixels": int((x1 - x0) * (y1 - y0)),
+                                "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
+
+    # the first strip at 1 sample (full image rows: a box of the 1-sample image)
+    r0, r1 = int(runs[0][0]), int(runs[0][-1]) + 1
+    one_sample((0, nx, r0, r1))
     fine, u, codes, nf = [], [], [], []
     kpix = np.ones((ny, nx), int)
-    mean_img, sem_img, inter_img = mean.copy(), sem.copy(), interior.copy()
-    n_max = len(rows) * nx                 # the most pilot pixels the strips can give
+    fine_img = []                           # (window, 4-sample mean, sem, interior) to put in the image
+    n_max = len(rows) * nx                  # the most pilot pixels the strips can give
     stopped = False
-    for i, box in enumerate(boxes):
-        x0, x1, y0, y1 = box
-        b = ctx.buffers(k, box=box, hide=hide)
-        mf, sf, _vd = ctx.pixel_stats(b, k, sv)
-        i_f = pixel_classes(b)["interior"]
-        win = (slice(y0, y1), slice(x0, x1))
-        ok = i_f & interior[win]
-        u.append(A.pilot_bounds(mean[win], mf, sf, ctx.job.direct)[ok])
-        nf.append((sf / A.relative_scale(mf, ctx.job.direct))[ok])
-        codes.append(np.asarray(b.code[::k, ::k])[ok])
-        fine.append((box, mf, sf, i_f))
-        mean_img[win], sem_img[win], kpix[win], inter_img[win] = mf, sf, k, i_f
-        record["steps"].append({"step": "pilot strip", "samples_per_pixel": k * k, "pixels": int(i_f.size),
-                                "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
-        n_max -= (x1 - x0) * (y1 - y0) - int(ok.sum())        # pixels not interior: no longer possible
-        if i + 1 < len(boxes) and A.pilot_hopeless(np.concatenate(u), share, n_max, qp):
-            stopped = True
+    whole = False
+    n_boxes = sum(len(bx) for bx in strips)
+    done = 0
+    for si, bxs in enumerate(strips):
+        for box in bxs:
+            x0, x1, y0, y1 = box
+            b = ctx.buffers(k, box=box, hide=hide)
+            mf, sf, _vd = ctx.pixel_stats(b, k, sv)
+            i_f = pixel_classes(b)["interior"]
+            win = (slice(y0, y1), slice(x0, x1))
+            ok = i_f & interior[win]
+            u.append(A.pilot_bounds(mean[win], mf, sf, ctx.job.direct)[ok])
+            nf.append((sf / A.relative_scale(mf, ctx.job.direct))[ok])
+            codes.append(np.asarray(b.code[::k, ::k])[ok])
+            fine.append((box, mf, sf, i_f))
+            fine_img.append((win, mf, sf, i_f))
+            record["steps"].append({"step": "pilot strip", "samples_per_pixel": k * k, "pixels": int(i_f.size),
+                                    "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
+            done += 1
+            n_max -= (x1 - x0) * (y1 - y0) - int(ok.sum())    # pixels not interior: no longer possible
+            if done < n_boxes and A.pilot_hopeless(np.concatenate(u), share, n_max, qp):
+                stopped = True
+                break
+        if stopped:
             break
+        if si == 0 and not whole:
+            # the first strip leaves the bound open: the rest of the 1-sample image (above and below it)
+            for box in ((0, nx, 0, r0), (0, nx, r1, ny)):
+                if box[3] > box[2]:
+                    one_sample(box)
+            whole = True
+    if not whole:                          # stopped in the first strip: no 1-sample image
+        record["steps"][-1]["pilot_stopped_early"] = True
+        _log(stream, f"pilot: its first strip ({r1 - r0} rows at 1 and {k * k} samples) puts the bound over "
+                     f"{share:.3g} whatever the rest: stopped, the samples are raised")
+        return {"meets": False, "stopped": True, "fine": fine}
+    # the whole 1-sample image from its row parts, the strips' 4-sample pixels in it
+    parts.sort(key=lambda t: t[0])
+    cat = (lambda f: np.concatenate([f(pb) for _y0, _y1, pb, _v in parts], axis=0))
+    buf = cd.Buffers(normal=cat(lambda b_: b_.normal), position=cat(lambda b_: b_.position),
+                     code=cat(lambda b_: b_.code), sun=cat(lambda b_: b_.sun), alpha=cat(lambda b_: b_.alpha), k=1)
+    vd = None
+    if any(v is not None for *_r, v in parts):
+        vd = np.concatenate([v if v is not None else np.full(pb.alpha.shape, np.nan) for _y0, _y1, pb, v in parts],
+                            axis=0)
+    mean_img, sem_img, inter_img = mean.copy(), sem.copy(), interior.copy()
+    for win, mf, sf, i_f in fine_img:
+        mean_img[win], sem_img[win], kpix[win], inter_img[win] = mf, sf, k, i_f
     u = np.concatenate(u) if u else np.zeros((0, mean.shape[-1]))
     n = int(u.shape[0])
     ucb = np.full(mean.shape[-1], np.inf) if stopped else A.quantile_upper_bound(u, qp)
@@ -608,12 +655,13 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     meets = bool(np.all(np.isfinite(samp)) and np.all(samp <= share))
     j = A.order_statistic_rank(n, qp)
     _log(stream, f"pilot: 1 sample per pixel, {len(rows)} rows at {k * k} samples ({n} interior px"
-                 + (f", stopped after {len(fine)} of {len(boxes)} strips: over {share:.3g} whatever the rest"
+                 + (f", stopped after {len(fine)} of {n_boxes} strips: over {share:.3g} whatever the rest"
                     if stopped else "") + "): "
                  + (f"p{q_samp:g} at most {samp.max():.3g} at {A.PILOT_CONFIDENCE:.0%} confidence"
                     if np.all(np.isfinite(samp)) else "no bound within the budget")
                  + (" -- within the budget: 1 sample per pixel" if meets else " -- over: the samples are raised"))
     record["steps"][-1]["pilot_stopped_early"] = stopped
+    mean = mean_img
     from scipy.special import ndtri
     zt = float(ndtri(1.0 - A.PILOT_REF_TAIL / 2.0))
     how = (f"the 1-sample image's error bounded from a pilot: {len(rows)} image rows in "

@@ -6,8 +6,8 @@ no table, benchmark or other test) at accuracy 0.2 ends at 1 point sample per pi
 strips at 4, its point samples at most twice a 1-sample image's, and the error measured against an
 independent reference (the deferred method, exact H, the DEM's own mesh, 64 point samples per pixel,
 float64; core.render.pareto over the reference's interior pixels) is within the estimate in every band;
-at accuracy 0.002 the pilot stops after its first strip (its bound cannot meet it) and the render
-refines from 4 samples."""
+at accuracy 0.002 the pilot stops after its first strip, rendered at 1 and at 4 samples before the
+rest of the 1-sample image (its bound cannot meet the budget), and the render refines from 4 samples."""
 import sys
 
 import numpy as np
@@ -47,15 +47,20 @@ def test_accpilot_small_image_ends_at_one_sample_within_its_estimate(tmp_path, b
     assert max(est) <= budget
     assert auto["steps"][0]["step"] == "pilot" and all(s["samples_per_pixel"] == 4 for s in strips)
     n_px = 48 * 48
+    ones = [s for s in auto["steps"] if s["step"] == "pilot"]          # the 1-sample renders
     strip_samples = sum((s["box_px"][1] - s["box_px"][0]) * (s["box_px"][3] - s["box_px"][2]) * 4 for s in strips)
     if budget == 0.2:
         assert len(strips) == 4 and not strips[-1]["pilot_stopped_early"]
         assert set(spp) == {"1", "4"} and spp["4"] == strip_samples // 4
         assert "pilot" in auto["estimate"]["how"]["sampling"]
         assert "p99.1" in auto["estimate"]["how"]["sampling"]          # the reference's tail carried
+        # every pixel rendered once at 1 sample (the first strip's rows, then the rows above and below)
+        assert sum(s["pixels"] for s in ones) == n_px and len(ones) <= 3
         assert n_px + strip_samples <= 2 * n_px
         assert meta["render"]["samples"] == 1
     else:
+        # round 6's order: the first strip at 1 and 4 samples, then stopped -- no 1-sample image
         assert len(strips) == 1 and strips[0]["pilot_stopped_early"]
+        assert len(ones) == 1 and ones[0]["box_px"] == strips[0]["box_px"]
         assert "pilot" not in auto["estimate"]["how"]["sampling"]
         assert any(s["step"] == "main" for s in auto["steps"])

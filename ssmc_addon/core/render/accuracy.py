@@ -388,11 +388,14 @@ def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERC
     return np.asarray(mask, bool) & p
 
 
-#: the fixed cost of one Cycles buffer render of the refinement in point samples' worth: measured
-#: ~0.02 CPU-s per render (scene sync, film, EXR write and read) against ~1.7e-6 CPU-s per point
-#: sample (k = 4, 8, 16: 0.08, 0.28, 1.04 CPU-s for the whole 48 x 48 px held-out scene 'steep',
-#: 0.023, 0.024, 0.048 for an 8 x 8 px box; Blender 5.3, 2 shared cores; docs/render.md)
-RENDER_OVERHEAD_SAMPLES = 12000
+#: the fixed cost of one Cycles buffer render of the refinement in point samples' worth, measured
+#: (round 6, `python benchmarks/bench_accuracy.py --overhead`, benchmarks/results/bench_accuracy_overhead.json:
+#: boxes of 1-48 px at k = 2, 4, 8 on the 48 x 48 px held-out scene 'steep', medians of 5, the EXR in a
+#: run folder as the render command's): Cycles render CPU-s = 0.020 + 2.2e-6 x the box's point samples,
+#: 9090 samples' worth (a second run 0.023 s, 8619 with the shading lumped in; round 2's estimate
+#: 0.02 / 1.7e-6 = 12 000). The shading runs on the selected pixels only, whatever boxes hold them
+#: (1.2e-6 CPU-s per sample), so it is not part of the box choice. Blender 5.3, 2 shared cores.
+RENDER_OVERHEAD_SAMPLES = 9000
 
 
 def refine_boxes(sel, k: int, *, overhead_samples: int = RENDER_OVERHEAD_SAMPLES,
