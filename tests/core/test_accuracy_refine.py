@@ -31,12 +31,14 @@ def _check_partition(sel, boxes, k, cap=None):
 def test_refine_boxes_known_answers():
     sel = np.zeros((48, 48), bool)
     sel[2, 3] = sel[40, 44] = True
-    assert OVER == 12000
-    # k = 8: the bounding box (42 x 39 px) costs 12000 + 1638 * 64 = 116 832 samples' worth, two
-    # one-pixel renders 2 * (12000 + 64) = 24 128: two boxes
+    assert OVER == 9000           # round 6: measured (bench_accuracy.py --overhead); was 12000
+    # k = 8: the bounding box (42 x 39 px) costs 9000 + 1638 * 64 = 113 832 samples' worth, two
+    # one-pixel renders 2 * (9000 + 64) = 18 128: two boxes
     assert sorted(A.refine_boxes(sel, 8)) == [(3, 4, 2, 3), (44, 45, 40, 41)]
-    # k = 2: the bounding box 12000 + 1638 * 4 = 18 552 < 2 * (12000 + 4): one render
+    # k = 2: the bounding box 9000 + 1638 * 4 = 15 552 < 2 * (9000 + 4): one render
     assert A.refine_boxes(sel, 2) == [(3, 45, 2, 41)]
+    # k = 4: 9000 + 1638 * 16 = 35 208 > 2 * (9000 + 16) = 18 032: two boxes
+    assert sorted(A.refine_boxes(sel, 4)) == [(3, 4, 2, 3), (44, 45, 40, 41)]
     assert A.refine_boxes(np.ones((48, 48), bool), 8) == [(0, 48, 0, 48)]
     assert A.refine_boxes(np.zeros((5, 5), bool), 4) == []
 
