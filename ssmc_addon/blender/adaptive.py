@@ -596,6 +596,7 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     fine_img = []                           # (window, 4-sample mean, sem, interior) to put in the image
     n_max = len(rows) * nx                  # the most pilot pixels the strips can give
     stopped = False
+    why_stop = None
     whole = False
     n_boxes = sum(len(bx) for bx in strips)
     done = 0
@@ -616,8 +617,11 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
                                     "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
             done += 1
             n_max -= (x1 - x0) * (y1 - y0) - int(ok.sum())    # pixels not interior: no longer possible
-            if done < n_boxes and A.pilot_hopeless(np.concatenate(u), share, n_max, qp):
+            uu = np.concatenate(u)
+            if done < n_boxes and (A.pilot_hopeless(uu, share, n_max, qp) or A.pilot_unlikely(uu, share, n_max, qp)):
                 stopped = True
+                why_stop = ("cannot meet {:.3g} whatever the rest" if A.pilot_hopeless(uu, share, n_max, qp) else
+                            "above {:.3g} at a rate the rest would have to undo").format(share)
                 break
         if stopped:
             break
@@ -629,8 +633,9 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
             whole = True
     if not whole:                          # stopped in the first strip: no 1-sample image
         record["steps"][-1]["pilot_stopped_early"] = True
-        _log(stream, f"pilot: its first strip ({r1 - r0} rows at 1 and {k * k} samples) puts the bound over "
-                     f"{share:.3g} whatever the rest: stopped, the samples are raised")
+        record["steps"][-1]["pilot_stop_reason"] = why_stop
+        _log(stream, f"pilot: its first strip ({r1 - r0} rows at 1 and {k * k} samples): {why_stop}: stopped, "
+                     "the samples are raised")
         return {"meets": False, "stopped": True, "fine": fine}
     # the whole 1-sample image from its row parts, the strips' 4-sample pixels in it
     parts.sort(key=lambda t: t[0])
@@ -655,12 +660,14 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     meets = bool(np.all(np.isfinite(samp)) and np.all(samp <= share))
     j = A.order_statistic_rank(n, qp)
     _log(stream, f"pilot: 1 sample per pixel, {len(rows)} rows at {k * k} samples ({n} interior px"
-                 + (f", stopped after {len(fine)} of {n_boxes} strips: over {share:.3g} whatever the rest"
+                 + (f", stopped after {len(fine)} of {n_boxes} strips: {why_stop}"
                     if stopped else "") + "): "
                  + (f"p{q_samp:g} at most {samp.max():.3g} at {A.PILOT_CONFIDENCE:.0%} confidence"
                     if np.all(np.isfinite(samp)) else "no bound within the budget")
                  + (" -- within the budget: 1 sample per pixel" if meets else " -- over: the samples are raised"))
     record["steps"][-1]["pilot_stopped_early"] = stopped
+    if stopped:
+        record["steps"][-1]["pilot_stop_reason"] = why_stop
     mean = mean_img
     from scipy.special import ndtri
     zt = float(ndtri(1.0 - A.PILOT_REF_TAIL / 2.0))

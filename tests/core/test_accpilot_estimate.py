@@ -111,3 +111,26 @@ def test_pilot_bound_covers_where_the_reference_is_exact_and_the_tail_is_carried
     assert hit / trials >= 0.95 - 3.0 * math.sqrt(0.95 * 0.05 / trials)
     z = float(ndtri(1.0 - A.PILOT_REF_TAIL / 2.0))
     assert z == pytest.approx(3.2905267, rel=1e-6)
+
+
+def test_pilot_unlikely_extrapolates_the_rate_and_is_implied_by_hopeless():
+    # n_max 500 at the p99: rank 499, at most 1 of 500 above. 1 above in the first 100: 5 expected in
+    # 500 > 1 -- unlikely, not yet hopeless; none above: neither; 1 above in 499: 1.002 > 1 unlikely
+    u = np.zeros((100, 1))
+    assert not A.pilot_unlikely(u, 0.5, 500, 99.0) and not A.pilot_hopeless(u, 0.5, 500, 99.0)
+    u[3] = 1.0
+    assert A.pilot_unlikely(u, 0.5, 500, 99.0) and not A.pilot_hopeless(u, 0.5, 500, 99.0)
+    w = np.zeros((499, 1))
+    w[0] = 1.0
+    assert A.pilot_unlikely(w, 0.5, 500, 99.0)
+    w = np.zeros((500, 1))
+    w[0] = 1.0
+    assert not A.pilot_unlikely(w, 0.5, 500, 99.0)          # 1 in 500: the rank allows it
+    assert A.quantile_upper_bound(w, 99.0)[0] == 0.0         # and the bound is indeed below 0.5
+    # wherever hopeless, also unlikely (rate >= count)
+    rng = np.random.default_rng(604117 + 2)
+    for _ in range(200):
+        n = int(rng.integers(1, 400))
+        v = rng.random((n, 2)) * rng.random()
+        if A.pilot_hopeless(v, 0.5, 400, 99.0):
+            assert A.pilot_unlikely(v, 0.5, 400, 99.0)

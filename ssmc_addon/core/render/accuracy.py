@@ -551,6 +551,24 @@ def pilot_hopeless(values, share: float, n_max: int, percentile: float = PERCENT
     return over > int(n_max) - j
 
 
+def pilot_unlikely(values, share: float, n_max: int, percentile: float = PERCENTILE,
+                   confidence: float = PILOT_CONFIDENCE) -> bool:
+    """A cost rule, not a bound (round 6): True where the pilot pixels' bounds so far (values (n, nb))
+    are above `share` at a rate that, kept over all n_max pixels the strips can give, exceeds the
+    n_max - j (j = order_statistic_rank(n_max)) the final order statistic may have above it -- the
+    pilot would most likely fail, and its remaining strips and 1-sample image would be paid for
+    nothing. Implied by `pilot_hopeless`. The pilot's answer where it goes on is its bound alone, so
+    this rule can only make a pilot stop that might have met the budget, never accept one."""
+    v = np.asarray(values, float)
+    if v.ndim == 1:
+        v = v[:, None]
+    j = order_statistic_rank(int(n_max), percentile, confidence)
+    if j is None or v.shape[0] == 0:
+        return j is None
+    over = float((v > share).sum(axis=0).max())
+    return over * float(n_max) / float(v.shape[0]) > int(n_max) - j
+
+
 def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, strips: int = PILOT_STRIPS,
                seed: int = PILOT_SEED, k: int = PILOT_K, percentile: float | None = None):
     """The image rows (sorted) of the pilot: `strips` strips of equal height, one at a seeded position
