@@ -335,15 +335,15 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             record["curvature"] = {"pixels_with_bound": int(has_c.sum()), "interior_pixels": int(interior.sum())}
         record["steps"].append({"step": "main", "samples_per_pixel": k0 * k0, "pixels": int(ny * nx),
                                 "seconds": round(time.perf_counter() - t0, 3)})
-    if pil is not None and not piloted and A.PILOT_K == 2 * k0:
-        # (pilot strips at twice the main render's k, as before round 6: PILOT_K = 4)
-        # the pilot's strips at 16 samples are refined pixels already: their two-level bound from
-        # the main render's 4 samples, their own standard error, their interior
+    if pil is not None and not piloted and pil["k"] == 2 * k0:
+        # the pilot's strips at 16 samples (where it took them: PILOT_KS) are refined pixels already:
+        # their two-level bound from the main render's 4 samples, their own standard error, their
+        # interior (4-sample strips are not reused: the main render has them)
+        pk = pil["k"]
         for (x0, x1, y0, y1), m16, s16, int16 in pil["fine"]:
             win = (slice(y0, y1), slice(x0, x1))
-            bound[win] = A.two_level_bound(mean[win], m16, job.direct, samples_fine=A.PILOT_K ** 2,
-                                            selection=True)
-            mean[win], sem[win], kpix[win], interior[win] = m16, s16, A.PILOT_K, int16
+            bound[win] = A.two_level_bound(mean[win], m16, job.direct, samples_fine=pk ** 2, selection=True)
+            mean[win], sem[win], kpix[win], interior[win] = m16, s16, pk, int16
     scale = A.relative_scale(mean, job.direct)
     rsem = sem / scale
 
@@ -562,10 +562,12 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     res = ctx.bscene.render
     ny, nx = int(res.resolution_y), int(res.resolution_x)
     qp = A.pilot_percentile(q_samp)
-    rows = A.pilot_rows(ny, nx, 1.0, percentile=qp)
+    for k in A.PILOT_KS:                    # the finer strips where they are affordable
+        rows = A.pilot_rows(ny, nx, 1.0, percentile=qp, k=k)
+        if rows is not None:
+            break
     if rows is None:                        # not worth it even if every pixel were covered
         return None
-    k = A.PILOT_K
     runs = np.split(np.asarray(rows), np.flatnonzero(np.diff(rows) > 1) + 1)
     strips = []
     for run in runs:                        # each strip its own box(es)
@@ -636,7 +638,7 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
         record["steps"][-1]["pilot_stop_reason"] = why_stop
         _log(stream, f"pilot: its first strip ({r1 - r0} rows at 1 and {k * k} samples): {why_stop}: stopped, "
                      "the samples are raised")
-        return {"meets": False, "stopped": True, "fine": fine}
+        return {"meets": False, "stopped": True, "fine": fine, "k": k}
     # the whole 1-sample image from its row parts, the strips' 4-sample pixels in it
     parts.sort(key=lambda t: t[0])
     cat = (lambda f: np.concatenate([f(pb) for _y0, _y1, pb, _v in parts], axis=0))
@@ -684,7 +686,7 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
             "one strip per band of the image's rows -- a cluster sample, the confidence as if its pixels were drawn "
             f"one by one), each pilot pixel's bound exceeded with probability {A.PILOT_REF_TAIL:g} (the "
             f"{k * k}-sample mean's error within {zt:.3f} standard errors of a normal error), carried into the percentile")
-    return {"meets": meets, "buf": buf, "vd": vd, "mean": mean_img, "sem": sem_img, "kpix": kpix,
+    return {"meets": meets, "k": k, "buf": buf, "vd": vd, "mean": mean_img, "sem": sem_img, "kpix": kpix,
             "interior": inter_img, "fine": fine, "sampling": samp, "how": how, "confidence": conf,
             "pilot_codes": np.concatenate(codes) if codes else np.zeros(0, int), "rows": rows}
 

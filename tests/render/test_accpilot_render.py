@@ -1,6 +1,6 @@
 """The 4-sample pilot of `[render] accuracy` on a small image (issue #27 round 6; blender.adaptive._pilot,
-core.render.accuracy.pilot_rows at PILOT_K = 2): at 48 x 48 px -- where round 3's 16-sample strips
-cost more than the 1-sample image and the pilot did not run -- a gentle backscatter scene
+core.render.accuracy.pilot_rows at k = 2, PILOT_KS): at 48 x 48 px -- where 16-sample strips
+cost more than the 1-sample image and round 5's pilot did not run -- a gentle backscatter scene
 (tools/make_heldout_scene.py, seed 154840 drawn with `secrets.randbelow(10**6)` for this file, used by
 no table, benchmark or other test) at accuracy 0.2 ends at 1 point sample per pixel with the
 strips at 4, its point samples at most twice a 1-sample image's, and the error measured against an

@@ -45,7 +45,7 @@ alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
 
 The 1-sample pilot (`pilot_rows`, `pilot_bounds`, `order_statistic_rank`, `quantile_upper_bound`):
 where its strips cost at most a 1-sample image, the image at 1 point sample per pixel and
-PILOT_STRIPS strips of rows at PILOT_K^2 samples; the p99 of the 1-sample error over the interior is
+PILOT_STRIPS strips of rows at 16 or 4 samples (PILOT_KS); the p99 of the 1-sample error over the interior is
 bounded by an order statistic of the strips' per-pixel bounds, distribution-free, at
 PILOT_CONFIDENCE (blender.adaptive; docs/render.md "[render] accuracy" step 3).
 
@@ -470,9 +470,13 @@ def relative_difference(a, b, direct):
 
 #: the 1-sample pilot (`pilot_rows`, `quantile_upper_bound`; blender.adaptive): its confidence, the
 #: point samples per pixel side of its strips, how many strips, their seed. Round 6: the strips at
-#: 2 x 2 = 4 samples (was 4 x 4 = 16): a strip pixel's 4-sample reference costs a quarter, so the
-#: strips cost at most a 1-sample image from ~43 x 43 px (was ~100 x 100 px; `pilot_rows`).
+#: 4 x 4 = 16 samples (paired-strata standard errors: the tighter reference) where they cost at most
+#: a 1-sample image (from 128 x 128 px: `pilot_rows`), else at 2 x 2 = 4 (iid standard errors, a
+#: quarter of the cost: from 48 x 48 px) -- PILOT_KS in that order; PILOT_K the smaller (the rows rule's
+#: default). On the held-out scenes at 128 x 128 px the 4-sample reference's 3.29 iid standard errors
+#: put the bound over 0.2 on steep, low-sun and oblique where the 16-sample one ends them at 1 sample.
 PILOT_CONFIDENCE = 0.95
+PILOT_KS = (4, 2)
 PILOT_K = 2
 PILOT_STRIPS = 4
 PILOT_SEED = 2770
