@@ -13,14 +13,15 @@ output folder's run, so a refusal leaves nothing written):
    the relative difference over the interior pixels is the mesh part of the estimate
    (core.render.accuracy). The coarse mesh is kept when that part is at most half the budget, else the
    render uses the DEM's own mesh (mesh part 0).
-3. Pilot (`_pilot`), where its strips cost at most a 1-sample image (core.render.accuracy.pilot_rows:
-   from 48 x 48 px, fully covered; round 6, was ~100 x 100 px at 16-sample strips): the image at 1
-   point sample per pixel, 4 seeded strips of rows at 4 (2 x 2) samples, rendered one at a time and
-   stopped where the bound can no longer meet the budget (core.render.accuracy.pilot_hopeless); a
-   distribution-free 95 % upper confidence bound on the 1-sample image's p99 from the strips' pixels
-   (core.render.accuracy.quantile_upper_bound of pilot_bounds at pilot_percentile: each strip pixel's
-   reference error carried as 3.29 standard errors, its 0.1 % tail added to the percentile); within
-   the budget, the render ends there; else step 4 (the strips' point samples are not reused).
+3. Pilot (`_pilot`), where its strips cost at most a 1-sample image (core.render.accuracy.pilot_rows,
+   PILOT_KS: 16-sample strips from 120 x 120 px, 4-sample ones from 48 x 48 px, round 6): 4 seeded
+   strips of rows, the first at 1 sample and at the strips' samples, then (unless
+   core.render.accuracy.pilot_hopeless or the cost rule pilot_unlikely stops it) the rest of the
+   1-sample image and the other strips one at a time; a distribution-free 95 % upper confidence
+   bound on the 1-sample image's p99 from the strips' pixels (core.render.accuracy.quantile_upper_bound
+   of pilot_bounds at pilot_percentile: each strip pixel's reference error carried as 3.29 standard
+   errors, its 0.1 % tail added to the percentile); within the budget, the render ends there; else
+   step 4 (16-sample strips counted as pixels refined to 16 samples; 4-sample ones not reused).
 4. Samples: the buffers of the chosen mesh at k x k point samples per pixel (k from the starting
    samples, at least 2), every sample shaded (core.render.deferred.shade per sample), the pixel mean and
    its standard error (from 16 samples the paired-strata one, core.render.accuracy.paired_strata_sem);
