@@ -569,12 +569,17 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
             break
     if rows is None:                        # not worth it even if every pixel were covered
         return None
-    runs = np.split(np.asarray(rows), np.flatnonzero(np.diff(rows) > 1) + 1)
-    strips = []
-    for run in runs:                        # each strip its own box(es)
-        sel = np.zeros((ny, nx), bool)
-        sel[run] = True
-        strips.append(A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES))
+
+    def strip_boxes(rows_):
+        out_ = []
+        for run in np.split(np.asarray(rows_), np.flatnonzero(np.diff(rows_) > 1) + 1):   # each strip its own box(es)
+            sel = np.zeros((ny, nx), bool)
+            sel[run] = True
+            out_.append((run, A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES)))
+        return out_
+    first = strip_boxes(rows)
+    runs = [first[0][0]]
+    strips = [first[0][1]]                  # the first strip; the others once its interior is known
     nb = len(ctx.job.bands)
     mean = np.zeros((ny, nx, nb))
     sem = np.zeros((ny, nx, nb))
@@ -597,13 +602,16 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     fine, u, codes, nf = [], [], [], []
     kpix = np.ones((ny, nx), int)
     fine_img = []                           # (window, 4-sample mean, sem, interior) to put in the image
-    n_max = len(rows) * nx                  # the most pilot pixels the strips can give
+    h1 = len(runs[0])
+    n_max = A.PILOT_STRIPS * h1 * nx        # the most pilot pixels the strips can give (updated below)
     stopped = False
     why_stop = None
     whole = False
-    n_boxes = sum(len(bx) for bx in strips)
+    n_boxes = len(strips[0]) + 1            # at least one more box after the first strip
     done = 0
-    for si, bxs in enumerate(strips):
+    si = 0
+    while si < len(strips):
+        bxs = strips[si]
         for box in bxs:
             x0, x1, y0, y1 = box
             b = ctx.buffers(k, box=box, hide=hide)
@@ -621,19 +629,40 @@ def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
             done += 1
             n_max -= (x1 - x0) * (y1 - y0) - int(ok.sum())    # pixels not interior: no longer possible
             uu = np.concatenate(u)
-            if done < n_boxes and (A.pilot_hopeless(uu, share, n_max, qp) or A.pilot_unlikely(uu, share, n_max, qp)):
+            if si > 0 and done < n_boxes and (A.pilot_hopeless(uu, share, n_max, qp)
+                                              or A.pilot_unlikely(uu, share, n_max, qp)):
                 stopped = True
                 why_stop = ("cannot meet {:.3g} whatever the rest" if A.pilot_hopeless(uu, share, n_max, qp) else
                             "above {:.3g} at a rate the rest would have to undo").format(share)
                 break
         if stopped:
             break
+        if si == 0:
+            # the other strips' height from the first strip's interior fraction (at most the cost
+            # cap; where that cannot give the pixels the rank needs, pilot_hopeless stops it)
+            f1 = max(float(np.concatenate(u).shape[0]) / float(h1 * nx), 1e-9)
+            h_rest = min(A.pilot_height_cap(ny, k),
+                         max(h1, int(np.ceil(A.PILOT_SLACK * A.pilot_need(qp) / (A.PILOT_STRIPS * nx * f1)))))
+            rest = A.pilot_rows(ny, nx, 1.0, percentile=qp, k=k, height=h_rest) or []
+            more = strip_boxes(rest)[1:] if rest else []       # the other bands' strips
+            strips += [bx for _run, bx in more]
+            runs += [run for run, _bx in more]
+            n_max = int(np.concatenate(u).shape[0]) + sum(len(run) for run in runs[1:]) * nx
+            n_boxes = done + sum(len(bx) for bx in strips[1:])
+            if A.pilot_hopeless(np.concatenate(u), share, n_max, qp) or (
+                    more and A.pilot_unlikely(np.concatenate(u), share, n_max, qp)):
+                stopped = True
+                why_stop = ("cannot meet {:.3g} whatever the rest" if A.pilot_hopeless(np.concatenate(u), share, n_max, qp)
+                            else "above {:.3g} at a rate the rest would have to undo").format(share)
+                record["steps"][-1]["pilot_stopped_early"] = True
+                break
         if si == 0 and not whole:
             # the first strip leaves the bound open: the rest of the 1-sample image (above and below it)
             for box in ((0, nx, 0, r0), (0, nx, r1, ny)):
                 if box[3] > box[2]:
                     one_sample(box)
             whole = True
+        si += 1
     if not whole:                          # stopped in the first strip: no 1-sample image
         record["steps"][-1]["pilot_stopped_early"] = True
         record["steps"][-1]["pilot_stop_reason"] = why_stop

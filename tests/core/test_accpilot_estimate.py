@@ -30,14 +30,20 @@ def test_pilot_rows_at_4_samples_fit_a_48_px_image():
     # 48 x 48, all covered: h_min = ceil(1.25 x 332 / (4 x 48)) = 3 rows a strip, 48 // (4 x 4) = 3
     # affordable: 12 rows x 48 x 4 = 2304 point samples = the 1-sample image's 48 x 48
     rows = A.pilot_rows(48, 48, 1.0)
-    assert len(rows) == 12 and len(rows) * 48 * 4 == 48 * 48
+    assert len(rows) == 12 and len(rows) * 48 * 4 == 48 * 48 and A.pilot_height_cap(48, 2) == 3
     assert [r // 12 for r in rows] == [0] * 3 + [1] * 3 + [2] * 3 + [3] * 3
     # 44 px: 3 rows needed (ceil(415 / 176) = 3), 44 // 16 = 2 affordable: none
     assert A.pilot_rows(44, 44, 1.0) is None
     # at round 3's 16-sample strips the same 48 px image had none
     assert A.pilot_rows(48, 48, 1.0, k=4, need=299) is None
-    # 128 x 128 at 75 %: h_min = ceil(415 / 384) = 2, up to 2 x 2 = 4 rows (128 // 16 = 8 allowed)
-    assert len(A.pilot_rows(128, 128, 0.75)) == 16
+    # 128 x 128 at 75 %: h_min = ceil(1.25 x 332 / (4 x 128 x 0.75)) = ceil(1.08) = 2 rows a strip;
+    # `height` overrides it within the cap 128 // 16 = 8
+    assert len(A.pilot_rows(128, 128, 0.75)) == 8
+    assert A.pilot_height_cap(128, 2) == 8 and len(A.pilot_rows(128, 128, 1.0, height=8)) == 32
+    assert A.pilot_rows(128, 128, 1.0, height=9) is None
+    # 16-sample strips from 104 px: h_min = ceil(415 / (4 x 104)) = 1 <= 104 // 64 = 1; at 103 px
+    # ceil(415 / 412) = 2 > 1
+    assert A.pilot_rows(104, 104, 1.0, k=4) is not None and A.pilot_rows(103, 103, 1.0, k=4) is None
 
 
 def test_pilot_hopeless_counts_what_the_remaining_pixels_cannot_absorb():

@@ -47,17 +47,17 @@ def test_quantile_upper_bound_covers_the_p99_at_its_confidence(n, seed):
 
 
 def test_pilot_rows_places_strips_and_refuses_where_they_cost_more_than_the_image():
-    # round 3's 16-sample strips (k = 4, 299 pixels), round 6's rule (h_min rows a strip, up to 2 h_min
-    # within the cap ny // (4 k^2)): 128 x 128 px, 75 % covered: h_min = ceil(1.25 x 299 / (128 x 0.75
-    # x 4)) = 1, cap 128 // 64 = 2: 2 rows a strip, one strip in each quarter of the rows
+    # round 3's 16-sample strips (k = 4, 299 pixels), round 6's rule (h_min = ceil(1.25 need / (4 nx
+    # covered)) rows a strip within the cap ny // (4 k^2)): 128 x 128 px, 75 % covered: h_min =
+    # ceil(373.75 / 384) = 1: one row in each quarter of the rows
     rows = A.pilot_rows(128, 128, 0.75, k=4, need=299)
-    assert len(rows) == 8 and [r // 32 for r in rows] == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert len(rows) == 4 and [r // 32 for r in rows] == [0, 1, 2, 3]
     assert rows == A.pilot_rows(128, 128, 0.75, k=4, need=299)             # seeded: the same rows every run
     # 48 x 48 at 16 samples: even fully covered h_min = ceil(373.75 / 192) = 2 > 48 // 64 = 0: none
     assert A.pilot_rows(48, 48, 1.0, k=4, need=299) is None
-    # half covered 200 x 100: h_min = ceil(373.75 / 200) = 2, cap 200 // 64 = 3: 3 rows a strip
+    # half covered 200 x 100: h_min = ceil(373.75 / 200) = 2 <= 200 // 64 = 3: 2 rows a strip
     r = A.pilot_rows(200, 100, 0.5, k=4, need=299)
-    assert len(r) == 12 and all(r[i + 2] == r[i] + 2 for i in range(0, 12, 3))
+    assert len(r) == 8 and all(r[i + 1] == r[i] + 1 for i in range(0, 8, 2))
     assert A.pilot_rows(100, 100, 0.0) is None
 
 

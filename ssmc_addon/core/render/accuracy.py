@@ -574,26 +574,25 @@ def pilot_unlikely(values, share: float, n_max: int, percentile: float = PERCENT
 
 
 def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, strips: int = PILOT_STRIPS,
-               seed: int = PILOT_SEED, k: int = PILOT_K, percentile: float | None = None):
+               seed: int = PILOT_SEED, k: int = PILOT_K, percentile: float | None = None,
+               height: int | None = None):
     """The image rows (sorted) of the pilot: `strips` strips of equal height, one at a seeded position
-    in each of `strips` equal bands of the image's rows. Each strip has h rows: h_min, enough that
-    `covered` (the fraction of pixels a 1-sample render found interior) of them is PILOT_SLACK x
-    `need` pixels (default: `pilot_need` at `percentile`, default pilot_percentile()), or up to 2 h_min
-    where the cost cap allows. None where even h_min rows' point samples (strips x h x nx x k^2)
-    would be more than a 1-sample render of the image (ny x nx): the pilot would cost more than the
-    render it tries to finish. The break-even size: strips x h_min x k^2 <= ny with h_min =
-    ceil(PILOT_SLACK x need / (strips x nx x covered)): at k = 2 and 332 pixels (the 99.1th
-    percentile), all covered, from 48 x 48 px (44-47 px: 3 rows a strip, 2 affordable); at k = 4 and
-    299 pixels (round 3) from ~100 x 100 px."""
+    in each of `strips` equal bands of the image's rows. Each strip has h_min rows, enough that
+    `covered` (the fraction of pixels expected interior) of them is PILOT_SLACK x `need` pixels
+    (default: `pilot_need` at `percentile`, default pilot_percentile()); `height` instead gives h (the
+    render: the other strips' height from the first strip's interior). None where the strips' point
+    samples (strips x h x nx x k^2) would be more than a 1-sample render of the image (ny x nx): the
+    pilot would cost more than the render it tries to finish. The break-even size: strips x h_min x
+    k^2 <= ny with h_min = ceil(PILOT_SLACK x need / (strips x nx x covered)): at k = 2 and 332
+    pixels (the 99.1th percentile), all covered, from 48 x 48 px (44-47 px: 3 rows a strip, 2
+    affordable); at k = 4 from 120 x 120 px (299 pixels, round 3: ~100 x 100 px)."""
     if need is None:
         need = pilot_need(pilot_percentile() if percentile is None else percentile)
     if covered <= 0 or nx <= 0:
         return None
-    h_min = int(math.ceil(PILOT_SLACK * need / (nx * covered * strips)))
-    h_cap = ny // (strips * k * k)
-    if h_min > h_cap or strips * h_min > ny:
+    h = int(math.ceil(PILOT_SLACK * need / (nx * covered * strips))) if height is None else int(height)
+    if h < 1 or strips * h * k * k > ny or strips * h > ny:
         return None
-    h = min(h_cap, 2 * h_min)
     rng = np.random.default_rng(seed)
     band = ny / strips
     out = []
@@ -603,6 +602,12 @@ def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, str
         r0 = lo + int(rng.integers(0, max(0, hi - lo) + 1))
         out += list(range(r0, r0 + h))
     return sorted(set(out))
+
+
+def pilot_height_cap(ny: int, k: int = PILOT_K, strips: int = PILOT_STRIPS) -> int:
+    """The most rows a pilot strip may have: strips x h x k^2 <= ny (the strips cost at most a 1-sample
+    image)."""
+    return int(ny) // (int(strips) * int(k) * int(k))
 
 
 def pilot_bounds(m1, m_fine, sem_fine, direct, *, tail: float = PILOT_REF_TAIL):
