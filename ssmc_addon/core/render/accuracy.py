@@ -471,7 +471,7 @@ def relative_difference(a, b, direct):
 #: the 1-sample pilot (`pilot_rows`, `quantile_upper_bound`; blender.adaptive): its confidence, the
 #: point samples per pixel side of its strips, how many strips, their seed. Round 6: the strips at
 #: 4 x 4 = 16 samples (paired-strata standard errors: the tighter reference) where they cost at most
-#: a 1-sample image (from 128 x 128 px: `pilot_rows`), else at 2 x 2 = 4 (iid standard errors, a
+#: a 1-sample image (from 104 x 104 px: `pilot_rows`), else at 2 x 2 = 4 (iid standard errors, a
 #: quarter of the cost: from 48 x 48 px) -- PILOT_KS in that order; PILOT_K the smaller (the rows rule's
 #: default). On the held-out scenes at 128 x 128 px the 4-sample reference's 3.29 iid standard errors
 #: put the bound over 0.2 on steep, low-sun and oblique where the 16-sample one ends them at 1 sample.
@@ -585,7 +585,7 @@ def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, str
     pilot would cost more than the render it tries to finish. The break-even size: strips x h_min x
     k^2 <= ny with h_min = ceil(PILOT_SLACK x need / (strips x nx x covered)): at k = 2 and 332
     pixels (the 99.1th percentile), all covered, from 48 x 48 px (44-47 px: 3 rows a strip, 2
-    affordable); at k = 4 from 120 x 120 px (299 pixels, round 3: ~100 x 100 px)."""
+    affordable); at k = 4 from 104 x 104 px (round 3, 299 pixels: ~100 x 100 px)."""
     if need is None:
         need = pilot_need(pilot_percentile() if percentile is None else percentile)
     if covered <= 0 or nx <= 0:
