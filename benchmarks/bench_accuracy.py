@@ -40,7 +40,10 @@ Writes benchmarks/results/bench_accuracy.json (benchlib.write_results) and bench
 --pilot (round 3): instead the 1-sample pilot (docs/render.md "[render] accuracy" step 3) on the
 same five scenes at 128 x 128 px, where it runs, at budgets 0.2 and 0.05, against the 64-sample
 reference and the cheapest of four fixed settings (full / 1x-GSD mesh, 1 / 4 samples):
-bench_accuracy_pilot.json.
+bench_accuracy_pilot.json; round 6: with CPU seconds beside the point samples (the oracle by CPU the
+cheapest in CPU seconds of those that meet the budget; the reference's mesh build, sky view, render).
+--overhead (round 6): one refinement render's CPU cost against its point samples
+(bench_accuracy_overhead.json; core.render.accuracy.RENDER_OVERHEAD_SAMPLES).
 """
 from __future__ import annotations
 
@@ -384,18 +387,21 @@ def bench_pilot(name, scene_path, workdir=None):
     prep0 = renderplan_mod.prepare(load_scene(scene_path))
     px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
     gsd = float(prep0.gsd_m)
-    prep, bs, info, job, _tb = _build(scene_path, px)
+    prep, bs, info, job, tb = _build(scene_path, px)
+    t = time.process_time()
     sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
     ref = bd.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view, sky_view=sv,
-                             precision="float64", stream=q)
+                             precision="float64", stream=q, workdir=workdir)
+    t_ref = tb + time.process_time() - t          # round 6: CPU seconds (mesh build, sky view, render)
     interior = pixel_classes(bd.render_buffers(bs, 8, sun_name=job.sun_name))["interior"]
     fixed = []
     for mesh, n in PILOT_FIXED:
-        prep, bs, info, job, _tb = _build(scene_path, px if mesh == "full" else mesh * gsd)
+        prep, bs, info, job, tb = _build(scene_path, px if mesh == "full" else mesh * gsd)
+        t = time.process_time()
         svm = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
         r = bd.render_deferred(bs, job, samples=n, h_function="exact", to_view=prep.to_view, sky_view=svm, stream=q,
                                workdir=workdir)
-        fixed.append({"mesh": mesh, "samples": n,
+        fixed.append({"mesh": mesh, "samples": n, "cpu_s": tb + time.process_time() - t,
                       "measured_p99_worst": max(error_stats(r.radiance, ref.radiance, job.direct, interior)["p99"])})
     rows = []
     npx = PILOT_PX * PILOT_PX
@@ -412,10 +418,14 @@ def bench_pilot(name, scene_path, workdir=None):
             continue
         auto = rr.method["auto"]
         err = error_stats(rr.radiance, ref.radiance, job.direct, interior)
+        cpu = time.process_time() - t
         ok = [f for f in fixed if f["measured_p99_worst"] <= b]
         oracle = min(ok, key=lambda f: f["samples"]) if ok else None
+        oracle_cpu = min(ok, key=lambda f: f["cpu_s"]) if ok else None
         ps = _point_samples(auto["steps"], rr.radiance.shape[:2])
-        row = {"budget": b, "refused": False, "cpu_s": time.process_time() - t,
+        row = {"budget": b, "refused": False, "cpu_s": cpu, "oracle_cpu": oracle_cpu,
+               "ratio_to_oracle_cpu": (cpu / oracle_cpu["cpu_s"]) if oracle_cpu else None,
+               "ratio_to_reference_cpu": cpu / t_ref, "ratio_point_samples_to_reference": ps / (64 * npx),
                "ended_by_pilot": "pilot" in auto["estimate"]["how"]["sampling"],
                "estimate_p99": [e["estimate_p99"] for e in auto["estimate"]["per_band"]],
                "measured_p99": err["p99"], "within_budget_every_band": bool(max(err["p99"]) <= b),
@@ -427,8 +437,11 @@ def bench_pilot(name, scene_path, workdir=None):
         log(f"    pilot {name} {b:g}: measured p99 {max(err['p99']):.3g} (est {max(row['estimate_p99']):.3g}), "
             f"{'ended by the pilot' if row['ended_by_pilot'] else 'refined'}; point samples "
             + (f"{row['ratio_point_samples']:.2f}x the oracle's ({oracle['mesh']}, {oracle['samples']} spp)"
-               if oracle else "- (no swept setting meets it)"))
-    return {"scene": name, "px": PILOT_PX, "interior_pixels": int(interior.sum()), "fixed": fixed, "adaptive": rows}
+               if oracle else "- (no swept setting meets it)")
+            + (f"; CPU {cpu:.2f} s = {row['ratio_to_oracle_cpu']:.2f}x the oracle's" if oracle_cpu else "")
+            + f", {row['ratio_to_reference_cpu']:.2f}x the reference's")
+    return {"scene": name, "px": PILOT_PX, "interior_pixels": int(interior.sum()), "reference_cpu_s": t_ref,
+            "fixed": fixed, "adaptive": rows}
 
 
 #: the per-render cost measurement (--overhead): box sides (px) at each k, repeats (medians)
