@@ -482,7 +482,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         f"bound (core.render.accuracy.curvature_bound, factor {A.CURVATURE_FACTOR:g} calibrated on five scenes and tested on "
         "five held-out ones: benchmarks/bench_accuracy_rate.py --curvature, docs/render.md) and their standard error; "
         "the mesh part at every pixel centre. On the held-out scenes of "
-        "docs/benchmarks.md section 4 (round 5) the estimate was 1.10-8.99x the measured p99 in every band against the "
+        "docs/benchmarks.md section 4 (rounds 5 and 6) the estimate was 1.10-8.99x the measured p99 in every band against the "
         "refined reference (1024 samples where the 64-sample one's own error may exceed a quarter of the budget), "
         "1.23-8.69x against the 64-sample reference but for glint at 0.05 (0.70x: that reference is 0.063 off there)"
         + ("; measured here on a pixel sample: render.auto.verify" if verify else "; `render --verify` measures it "
