@@ -13,11 +13,15 @@ output folder's run, so a refusal leaves nothing written):
    the relative difference over the interior pixels is the mesh part of the estimate
    (core.render.accuracy). The coarse mesh is kept when that part is at most half the budget, else the
    render uses the DEM's own mesh (mesh part 0).
-3. Pilot (`_pilot`), where its strips cost at most a 1-sample image (core.render.accuracy.pilot_rows:
-   from ~100 x 100 px): the image at 1 point sample per pixel, 4 seeded strips of rows at 16; a
-   distribution-free 95 % upper confidence bound on the 1-sample image's p99 from the strips'
-   pixels (core.render.accuracy.quantile_upper_bound of pilot_bounds); within the budget, the
-   render ends there; else step 4, the strips counted as pixels refined to 16 samples.
+3. Pilot (`_pilot`), where its strips cost at most a 1-sample image (core.render.accuracy.pilot_rows,
+   PILOT_KS: 16-sample strips from 104 x 104 px, 4-sample ones from 48 x 48 px, round 6): 4 seeded
+   strips of rows, the first at 1 sample and at the strips' samples, then (unless
+   core.render.accuracy.pilot_hopeless or the cost rule pilot_unlikely stops it) the rest of the
+   1-sample image and the other strips one at a time; a distribution-free 95 % upper confidence
+   bound on the 1-sample image's p99 from the strips' pixels (core.render.accuracy.quantile_upper_bound
+   of pilot_bounds at pilot_percentile: each strip pixel's reference error carried as 3.29 standard
+   errors, its 0.1 % tail added to the percentile); within the budget, the render ends there; else
+   step 4 (16-sample strips counted as pixels refined to 16 samples; 4-sample ones not reused).
 4. Samples: the buffers of the chosen mesh at k x k point samples per pixel (k from the starting
    samples, at least 2), every sample shaded (core.render.deferred.shade per sample), the pixel mean and
    its standard error (from 16 samples the paired-strata one, core.render.accuracy.paired_strata_sem);
@@ -303,7 +307,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     pil = _pilot(ctx, sv, hide, budget - float(mesh_part.max()) - float(prec_part.max()), q_samp, record, t0,
                  stream)
     piloted = pil is not None and pil["meets"]
-    if piloted:                 # the 1-sample image is the render (the pilot's strips at 16 samples)
+    if piloted:                 # the 1-sample image is the render (the pilot's strips at 4 samples)
         buf, vd0, mean, sem, kpix, interior = (pil[key] for key in ("buf", "vd", "mean", "sem", "kpix", "interior"))
         k0 = 1
         ny, nx = interior.shape
@@ -332,14 +336,15 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
             record["curvature"] = {"pixels_with_bound": int(has_c.sum()), "interior_pixels": int(interior.sum())}
         record["steps"].append({"step": "main", "samples_per_pixel": k0 * k0, "pixels": int(ny * nx),
                                 "seconds": round(time.perf_counter() - t0, 3)})
-    if pil is not None and not piloted and A.PILOT_K == 2 * k0:
-        # the pilot's strips at 16 samples are refined pixels already: their two-level bound from
-        # the main render's 4 samples, their own standard error, their interior
+    if pil is not None and not piloted and pil["k"] == 2 * k0:
+        # the pilot's strips at 16 samples (where it took them: PILOT_KS) are refined pixels already:
+        # their two-level bound from the main render's 4 samples, their own standard error, their
+        # interior (4-sample strips are not reused: the main render has them)
+        pk = pil["k"]
         for (x0, x1, y0, y1), m16, s16, int16 in pil["fine"]:
             win = (slice(y0, y1), slice(x0, x1))
-            bound[win] = A.two_level_bound(mean[win], m16, job.direct, samples_fine=A.PILOT_K ** 2,
-                                            selection=True)
-            mean[win], sem[win], kpix[win], interior[win] = m16, s16, A.PILOT_K, int16
+            bound[win] = A.two_level_bound(mean[win], m16, job.direct, samples_fine=pk ** 2, selection=True)
+            mean[win], sem[win], kpix[win], interior[win] = m16, s16, pk, int16
     scale = A.relative_scale(mean, job.direct)
     rsem = sem / scale
 
@@ -477,7 +482,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
         f"bound (core.render.accuracy.curvature_bound, factor {A.CURVATURE_FACTOR:g} calibrated on five scenes and tested on "
         "five held-out ones: benchmarks/bench_accuracy_rate.py --curvature, docs/render.md) and their standard error; "
         "the mesh part at every pixel centre. On the held-out scenes of "
-        "docs/benchmarks.md section 4 (round 5) the estimate was 1.10-8.99x the measured p99 in every band against the "
+        "docs/benchmarks.md section 4 (rounds 5 and 6) the estimate was 1.10-8.99x the measured p99 in every band against the "
         "refined reference (1024 samples where the 64-sample one's own error may exceed a quarter of the budget), "
         "1.23-8.69x against the 64-sample reference but for glint at 0.05 (0.70x: that reference is 0.063 off there)"
         + ("; measured here on a pixel sample: render.auto.verify" if verify else "; `render --verify` measures it "
@@ -541,74 +546,177 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
 
 def _pilot(ctx, sv, hide, share, q_samp, record, t0, stream):
     """The 1-sample pilot (docs/render.md "[render] accuracy", step 3a): None where its strips would
-    cost more than the 1-sample image (core.render.accuracy.pilot_rows), else a dict -- `meets`: the
-    upper confidence bound on the 1-sample image's p`q_samp` (core.render.accuracy.quantile_upper_bound
-    of the pilot pixels' core.render.accuracy.pilot_bounds; the pilot pixels' own 16-sample error
-    counted too) is within `share` in every band; the image (the 1-sample means, the strips'
-    16-sample ones), its interior, the strips' fine means for the refinement to reuse otherwise."""
+    cost more than the 1-sample image even if every pixel were covered (core.render.accuracy.pilot_rows),
+    else a dict -- `meets`: the upper confidence bound on the 1-sample image's p`q_samp`
+    (core.render.accuracy.quantile_upper_bound at core.render.accuracy.pilot_percentile(q_samp) of the
+    pilot pixels' core.render.accuracy.pilot_bounds: the strips' reference error carried per pixel and
+    its tail in the percentile; the pilot pixels' own 4-sample error counted too) is within `share` in
+    every band; where it meets, the image (the 1-sample means, the strips' 4-sample ones) and its
+    interior. Round 6's order (a failed pilot costs little): the first strip at 1 and at 4 point
+    samples; where core.render.accuracy.pilot_hopeless says the bound can no longer meet `share` the
+    pilot stops there (about 5/16 of a 1-sample image's point samples at 48 x 48 px); else the rest of
+    the 1-sample image (the rows above and below that strip: no pixel rendered twice) and the other
+    strips at 4, one at a time, each followed by the same test."""
     from ..core.render import accuracy as A
+    from ..core.render import deferred as cd
     from ..core.render.pareto import pixel_classes
     res = ctx.bscene.render
     ny, nx = int(res.resolution_y), int(res.resolution_x)
-    probe = A.pilot_rows(ny, nx, 1.0)
-    if probe is None:                       # not worth it even if every pixel were covered
+    qp = A.pilot_percentile(q_samp)
+    for k in A.PILOT_KS:                    # the finer strips where they are affordable
+        rows = A.pilot_rows(ny, nx, 1.0, percentile=qp, k=k)
+        if rows is not None:
+            break
+    if rows is None:                        # not worth it even if every pixel were covered
         return None
-    buf = ctx.buffers(1, hide=hide)
-    mean, sem, vd = ctx.pixel_stats(buf, 1, sv)
-    interior = pixel_classes(buf)["interior"]
-    record["steps"].append({"step": "pilot", "samples_per_pixel": 1, "pixels": int(ny * nx),
-                            "seconds": round(time.perf_counter() - t0, 3)})
-    rows = A.pilot_rows(ny, nx, float(interior.mean()))
-    if rows is None:
-        return None
-    k = A.PILOT_K
-    boxes = []
-    for run in np.split(np.asarray(rows), np.flatnonzero(np.diff(rows) > 1) + 1):     # each strip its own box
-        sel = np.zeros((ny, nx), bool)
-        sel[run] = True
-        boxes += A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES)
-    fine, u, codes, n16 = [], [], [], []
-    kpix = np.ones((ny, nx), int)
-    mean_img, sem_img, inter_img = mean.copy(), sem.copy(), interior.copy()
-    for box in boxes:
+
+    def strip_boxes(rows_):
+        out_ = []
+        for run in np.split(np.asarray(rows_), np.flatnonzero(np.diff(rows_) > 1) + 1):   # each strip its own box(es)
+            sel = np.zeros((ny, nx), bool)
+            sel[run] = True
+            out_.append((run, A.refine_boxes(sel, k, max_samples=MAX_BUFFER_SAMPLES)))
+        return out_
+    first = strip_boxes(rows)
+    runs = [first[0][0]]
+    strips = [first[0][1]]                  # the first strip; the others once its interior is known
+    nb = len(ctx.job.bands)
+    mean = np.zeros((ny, nx, nb))
+    sem = np.zeros((ny, nx, nb))
+    interior = np.zeros((ny, nx), bool)
+    parts = []                              # (y0, y1, 1-sample Buffers, vd) by rows, for the whole image
+
+    def one_sample(box):
         x0, x1, y0, y1 = box
-        b = ctx.buffers(k, box=box, hide=hide)
-        m16, s16, _vd = ctx.pixel_stats(b, k, sv)
-        i16 = pixel_classes(b)["interior"]
+        b1 = ctx.buffers(1, box=None if box == (0, nx, 0, ny) else box, hide=hide)
+        m1, s1, vd1 = ctx.pixel_stats(b1, 1, sv)
         win = (slice(y0, y1), slice(x0, x1))
-        ok = i16 & interior[win]
-        u.append(A.pilot_bounds(mean[win], m16, s16, ctx.job.direct)[ok])
-        n16.append((s16 / A.relative_scale(m16, ctx.job.direct))[ok])
-        codes.append(np.asarray(b.code[::k, ::k])[ok])
-        fine.append((box, m16, s16, i16))
-        mean_img[win], sem_img[win], kpix[win], inter_img[win] = m16, s16, k, i16
-        record["steps"].append({"step": "pilot strip", "samples_per_pixel": k * k, "pixels": int(i16.size),
+        mean[win], sem[win], interior[win] = m1, s1, pixel_classes(b1)["interior"]
+        parts.append((y0, y1, b1, vd1))
+        record["steps"].append({"step": "pilot", "samples_per_pixel": 1, "pixels": int((x1 - x0) * (y1 - y0)),
                                 "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
+
+    # the first strip at 1 sample (full image rows: a box of the 1-sample image)
+    r0, r1 = int(runs[0][0]), int(runs[0][-1]) + 1
+    one_sample((0, nx, r0, r1))
+    fine, u, codes, nf = [], [], [], []
+    kpix = np.ones((ny, nx), int)
+    fine_img = []                           # (window, 4-sample mean, sem, interior) to put in the image
+    h1 = len(runs[0])
+    n_max = A.PILOT_STRIPS * h1 * nx        # the most pilot pixels the strips can give (updated below)
+    stopped = False
+    why_stop = None
+    whole = False
+    n_boxes = len(strips[0]) + 1            # at least one more box after the first strip
+    done = 0
+    si = 0
+    while si < len(strips):
+        bxs = strips[si]
+        for box in bxs:
+            x0, x1, y0, y1 = box
+            b = ctx.buffers(k, box=box, hide=hide)
+            mf, sf, _vd = ctx.pixel_stats(b, k, sv)
+            i_f = pixel_classes(b)["interior"]
+            win = (slice(y0, y1), slice(x0, x1))
+            ok = i_f & interior[win]
+            u.append(A.pilot_bounds(mean[win], mf, sf, ctx.job.direct)[ok])
+            nf.append((sf / A.relative_scale(mf, ctx.job.direct))[ok])
+            codes.append(np.asarray(b.code[::k, ::k])[ok])
+            fine.append((box, mf, sf, i_f))
+            fine_img.append((win, mf, sf, i_f))
+            record["steps"].append({"step": "pilot strip", "samples_per_pixel": k * k, "pixels": int(i_f.size),
+                                    "box_px": [x0, x1, y0, y1], "seconds": round(time.perf_counter() - t0, 3)})
+            done += 1
+            n_max -= (x1 - x0) * (y1 - y0) - int(ok.sum())    # pixels not interior: no longer possible
+            uu = np.concatenate(u)
+            if si > 0 and done < n_boxes and (A.pilot_hopeless(uu, share, n_max, qp)
+                                              or A.pilot_unlikely(uu, share, n_max, qp)):
+                stopped = True
+                why_stop = ("cannot meet {:.3g} whatever the rest" if A.pilot_hopeless(uu, share, n_max, qp) else
+                            "above {:.3g} at a rate the rest would have to undo").format(share)
+                break
+        if stopped:
+            break
+        if si == 0:
+            # the other strips' height from the first strip's interior fraction (at most the cost
+            # cap; where that cannot give the pixels the rank needs, pilot_hopeless stops it)
+            f1 = max(float(np.concatenate(u).shape[0]) / float(h1 * nx), 1e-9)
+            h_rest = min(A.pilot_height_cap(ny, k),
+                         max(h1, int(np.ceil(A.PILOT_SLACK * A.pilot_need(qp) / (A.PILOT_STRIPS * nx * f1)))))
+            rest = A.pilot_rows(ny, nx, 1.0, percentile=qp, k=k, height=h_rest) or []
+            more = strip_boxes(rest)[1:] if rest else []       # the other bands' strips
+            strips += [bx for _run, bx in more]
+            runs += [run for run, _bx in more]
+            n_max = int(np.concatenate(u).shape[0]) + sum(len(run) for run in runs[1:]) * nx
+            n_boxes = done + sum(len(bx) for bx in strips[1:])
+            if A.pilot_hopeless(np.concatenate(u), share, n_max, qp) or (
+                    more and A.pilot_unlikely(np.concatenate(u), share, n_max, qp)):
+                stopped = True
+                why_stop = ("cannot meet {:.3g} whatever the rest" if A.pilot_hopeless(np.concatenate(u), share, n_max, qp)
+                            else "above {:.3g} at a rate the rest would have to undo").format(share)
+                record["steps"][-1]["pilot_stopped_early"] = True
+                break
+        if si == 0 and not whole:
+            # the first strip leaves the bound open: the rest of the 1-sample image (above and below it)
+            for box in ((0, nx, 0, r0), (0, nx, r1, ny)):
+                if box[3] > box[2]:
+                    one_sample(box)
+            whole = True
+        si += 1
+    if not whole:                          # stopped in the first strip: no 1-sample image
+        record["steps"][-1]["pilot_stopped_early"] = True
+        record["steps"][-1]["pilot_stop_reason"] = why_stop
+        _log(stream, f"pilot: its first strip ({r1 - r0} rows at 1 and {k * k} samples): {why_stop}: stopped, "
+                     "the samples are raised")
+        return {"meets": False, "stopped": True, "fine": fine, "k": k}
+    # the whole 1-sample image from its row parts, the strips' 4-sample pixels in it
+    parts.sort(key=lambda t: t[0])
+    cat = (lambda f: np.concatenate([f(pb) for _y0, _y1, pb, _v in parts], axis=0))
+    buf = cd.Buffers(normal=cat(lambda b_: b_.normal), position=cat(lambda b_: b_.position),
+                     code=cat(lambda b_: b_.code), sun=cat(lambda b_: b_.sun), alpha=cat(lambda b_: b_.alpha), k=1)
+    vd = None
+    if any(v is not None for *_r, v in parts):
+        vd = np.concatenate([v if v is not None else np.full(pb.alpha.shape, np.nan) for _y0, _y1, pb, v in parts],
+                            axis=0)
+    mean_img, sem_img, inter_img = mean.copy(), sem.copy(), interior.copy()
+    for win, mf, sf, i_f in fine_img:
+        mean_img[win], sem_img[win], kpix[win], inter_img[win] = mf, sf, k, i_f
     u = np.concatenate(u) if u else np.zeros((0, mean.shape[-1]))
     n = int(u.shape[0])
-    ucb = A.quantile_upper_bound(u, q_samp)
-    # the strips' pixels keep their 16-sample means: their own error at the same x (its normal
+    ucb = np.full(mean.shape[-1], np.inf) if stopped else A.quantile_upper_bound(u, qp)
+    # the strips' pixels keep their 4-sample means: their own error at the same x (its normal
     # mixture's p`q_samp`), so that the image's fraction above x is at most 1 - q either way
-    own = A.sampling_quantile(np.concatenate(n16), np.full(n, k * k), percentile=q_samp) if n else np.zeros(len(ucb))
+    own = (A.sampling_quantile(np.concatenate(nf), np.full(n, k * k), percentile=q_samp) if n
+           else np.zeros(len(ucb)))
     samp = np.maximum(ucb, own)
     meets = bool(np.all(np.isfinite(samp)) and np.all(samp <= share))
-    j = A.order_statistic_rank(n, q_samp)
-    _log(stream, f"pilot: 1 sample per pixel, {len(rows)} rows at {k * k} samples ({n} interior px): "
+    j = A.order_statistic_rank(n, qp)
+    _log(stream, f"pilot: 1 sample per pixel, {len(rows)} rows at {k * k} samples ({n} interior px"
+                 + (f", stopped after {len(fine)} of {n_boxes} strips: {why_stop}"
+                    if stopped else "") + "): "
                  + (f"p{q_samp:g} at most {samp.max():.3g} at {A.PILOT_CONFIDENCE:.0%} confidence"
-                    if np.all(np.isfinite(samp)) else "too few pixels for a bound")
+                    if np.all(np.isfinite(samp)) else "no bound within the budget")
                  + (" -- within the budget: 1 sample per pixel" if meets else " -- over: the samples are raised"))
+    record["steps"][-1]["pilot_stopped_early"] = stopped
+    if stopped:
+        record["steps"][-1]["pilot_stop_reason"] = why_stop
+    mean = mean_img
+    from scipy.special import ndtri
+    zt = float(ndtri(1.0 - A.PILOT_REF_TAIL / 2.0))
     how = (f"the 1-sample image's error bounded from a pilot: {len(rows)} image rows in "
            f"{A.PILOT_STRIPS} seeded strips (seed {A.PILOT_SEED}) at {k * k} point samples per pixel; per pilot "
-           f"pixel |m_1 - m_{k * k}| + 2.807 x its paired-strata standard error (core.render.accuracy.pilot_bounds), "
-           f"the {j}-th smallest of the {n} interior pilot pixels (core.render.accuracy.quantile_upper_bound: "
-           f"at least the image's p{q_samp:g} with probability {A.PILOT_CONFIDENCE:g}, distribution-free), "
-           f"and at least the p{q_samp:g} of the strips' own 16-sample errors (their normal mixture)")
+           f"pixel |m_1 - m_{k * k}| + z x the {k * k}-sample mean's standard error (z {zt:.3f}: "
+           f"exceeded with probability {A.PILOT_REF_TAIL:g} under a normal error, core.render.accuracy.pilot_bounds), "
+           f"the {j}-th smallest of the {n} interior pilot pixels (core.render.accuracy.quantile_upper_bound at the "
+           f"p{qp:g}: the reference's tail {A.PILOT_REF_TAIL:g} carried, core.render.accuracy.pilot_percentile; at least "
+           f"the image's p{q_samp:g} with probability {A.PILOT_CONFIDENCE:g}, distribution-free), "
+           f"and at least the p{q_samp:g} of the strips' own {k * k}-sample errors (their normal mixture)")
     conf = (f"a {A.PILOT_CONFIDENCE:g} upper confidence bound on the p{q_samp:g} over the {int(inter_img.sum())} "
             f"interior pixels, from a random sample of {n} of them (the pilot's strips: rows at seeded positions, "
             "one strip per band of the image's rows -- a cluster sample, the confidence as if its pixels were drawn "
-            "one by one), given each pilot pixel's error is within its own bound (the 16-sample mean's error within "
-            "2.807 standard errors: 99.5 % of a normal error)")
-    return {"meets": meets, "buf": buf, "vd": vd, "mean": mean_img, "sem": sem_img, "kpix": kpix,
+            f"one by one), each pilot pixel's bound exceeded with probability {A.PILOT_REF_TAIL:g} (the "
+            f"{k * k}-sample mean's error within {zt:.3f} standard errors of a normal error), carried into the percentile")
+    return {"meets": meets, "k": k, "buf": buf, "vd": vd, "mean": mean_img, "sem": sem_img, "kpix": kpix,
             "interior": inter_img, "fine": fine, "sampling": samp, "how": how, "confidence": conf,
             "pilot_codes": np.concatenate(codes) if codes else np.zeros(0, int), "rows": rows}
 

@@ -1,6 +1,7 @@
 """The 1-sample pilot of `[render] accuracy` through the real `render` command (issue #27 round 3;
 blender.adaptive._pilot): on seeded held-out scenes of 128 x 128 px (the pilot's strips cost at
-most a 1-sample image from about that size; tools/make_heldout_scene.py, seeds 867388 and 248104
+most a 1-sample image from about that size at 16 samples, core.render.accuracy.PILOT_KS; the 4-sample
+strips of smaller images: tests/render/test_accpilot_render.py; tools/make_heldout_scene.py, seeds 867388 and 248104
 drawn with `secrets.randbelow(10**6)` for this file, used by no table, benchmark or other test) at
 accuracy 0.2: the error measured against an independent reference (the deferred method, exact H,
 the DEM's own mesh, 64 point samples per pixel, float64; core.render.pareto over the reference's
@@ -50,13 +51,18 @@ def test_pilot_estimate_holds_and_ends_at_one_sample_where_it_may(tmp_path, name
     assert all(m <= e for m, e in zip(err["p99"], est)), (name, err["p99"], est)
     assert max(est) <= budget
     steps = [s["step"] for s in auto["steps"]]
-    assert steps[0] == "pilot" and steps.count("pilot strip") == 4        # one render per strip
     strips = [s for s in auto["steps"] if s["step"] == "pilot strip"]
+    assert steps[0] == "pilot" and 1 <= len(strips) <= 4                 # one render per strip
+    # round 6: at 128 px the strips at 16 samples (PILOT_KS), rendered one at a time, stopped early
+    # only by pilot_hopeless / pilot_unlikely
+    assert all(s["samples_per_pixel"] == 16 for s in strips)
+    assert (len(strips) == 4) == (not strips[-1]["pilot_stopped_early"])
     n_px = 128 * 128
     strip_samples = sum((s["box_px"][1] - s["box_px"][0]) * (s["box_px"][3] - s["box_px"][2]) * 16 for s in strips)
     assert all(s["box_px"][:2] == [0, 128] for s in strips) and strip_samples <= n_px
     if name == "moderate":
         # the pilot's bound met the budget: 1 sample per pixel outside the strips, nothing refined
+        assert len(strips) == 4
         assert set(spp) == {"1", "16"} and spp["16"] == strip_samples // 16
         assert "pilot" in auto["estimate"]["how"]["sampling"]
         assert auto["estimate"]["confidence"].startswith("a 0.95 upper confidence bound on the p99")

@@ -45,7 +45,7 @@ alone at the 99th where the mesh is the DEM's own (mesh part 0 at every pixel):
 
 The 1-sample pilot (`pilot_rows`, `pilot_bounds`, `order_statistic_rank`, `quantile_upper_bound`):
 where its strips cost at most a 1-sample image, the image at 1 point sample per pixel and
-PILOT_STRIPS strips of rows at PILOT_K^2 samples; the p99 of the 1-sample error over the interior is
+PILOT_STRIPS strips of rows at 16 or 4 samples (PILOT_KS); the p99 of the 1-sample error over the interior is
 bounded by an order statistic of the strips' per-pixel bounds, distribution-free, at
 PILOT_CONFIDENCE (blender.adaptive; docs/render.md "[render] accuracy" step 3).
 
@@ -388,11 +388,14 @@ def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERC
     return np.asarray(mask, bool) & p
 
 
-#: the fixed cost of one Cycles buffer render of the refinement in point samples' worth: measured
-#: ~0.02 CPU-s per render (scene sync, film, EXR write and read) against ~1.7e-6 CPU-s per point
-#: sample (k = 4, 8, 16: 0.08, 0.28, 1.04 CPU-s for the whole 48 x 48 px held-out scene 'steep',
-#: 0.023, 0.024, 0.048 for an 8 x 8 px box; Blender 5.3, 2 shared cores; docs/render.md)
-RENDER_OVERHEAD_SAMPLES = 12000
+#: the fixed cost of one Cycles buffer render of the refinement in point samples' worth, measured
+#: (round 6, `python benchmarks/bench_accuracy.py --overhead`, benchmarks/results/bench_accuracy_overhead.json:
+#: boxes of 1-48 px at k = 2, 4, 8 on the 48 x 48 px held-out scene 'steep', medians of 5, the EXR in a
+#: run folder as the render command's): Cycles render CPU-s = 0.020 + 2.2e-6 x the box's point samples,
+#: 9090 samples' worth (a second run 0.023 s, 8619 with the shading lumped in; round 2's estimate
+#: 0.02 / 1.7e-6 = 12 000). The shading runs on the selected pixels only, whatever boxes hold them
+#: (1.2e-6 CPU-s per sample), so it is not part of the box choice. Blender 5.3, 2 shared cores.
+RENDER_OVERHEAD_SAMPLES = 9000
 
 
 def refine_boxes(sel, k: int, *, overhead_samples: int = RENDER_OVERHEAD_SAMPLES,
@@ -466,11 +469,45 @@ def relative_difference(a, b, direct):
 
 
 #: the 1-sample pilot (`pilot_rows`, `quantile_upper_bound`; blender.adaptive): its confidence, the
-#: point samples per pixel side of its strips, how many strips, their seed
+#: point samples per pixel side of its strips, how many strips, their seed. Round 6: the strips at
+#: 4 x 4 = 16 samples (paired-strata standard errors: the tighter reference) where they cost at most
+#: a 1-sample image (from 104 x 104 px: `pilot_rows`), else at 2 x 2 = 4 (iid standard errors, a
+#: quarter of the cost: from 48 x 48 px) -- PILOT_KS in that order; PILOT_K the smaller (the rows rule's
+#: default). On the held-out scenes at 128 x 128 px the 4-sample reference's 3.29 iid standard errors
+#: put the bound over 0.2 on steep, low-sun and oblique where the 16-sample one ends them at 1 sample.
 PILOT_CONFIDENCE = 0.95
-PILOT_K = 4
+PILOT_KS = (4, 2)
+PILOT_K = 2
 PILOT_STRIPS = 4
 PILOT_SEED = 2770
+#: round 6: the probability, per strip pixel, that its reference mean's own error exceeds the bound
+#: pilot_bounds gives it (PILOT_Z_TAIL standard errors: a normal error's two-sided tail of this
+#: size). It is carried into the order statistic: the bound on the image's p99 is the upper
+#: confidence bound on the (99 + 100 x PILOT_REF_TAIL)th percentile of the pilot pixels' bounds
+#: (`pilot_percentile`), since P(e > t) <= P(u > t) + P(e > u) for a pixel's true error e and bound u.
+PILOT_REF_TAIL = 0.001
+#: rows the pilot asks for beyond the pixels the order statistic needs (the interior at 4 samples,
+#: where the samples see edges and shadow boundaries, is smaller than at 1); at most twice that
+PILOT_SLACK = 1.25
+
+
+def pilot_percentile(percentile: float = PERCENTILE, tail: float = PILOT_REF_TAIL) -> float:
+    """The percentile of the pilot pixels' bounds whose upper confidence bound bounds the image's
+    `percentile` of the true 1-sample error, each bound failing with probability at most `tail`:
+    P(e > t) <= P(u > t) + P(e > u) <= (1 - p_u) + tail, so p_u = percentile + 100 tail."""
+    return float(percentile) + 100.0 * float(tail)
+
+
+def pilot_need(percentile: float = PERCENTILE, confidence: float = PILOT_CONFIDENCE) -> int:
+    """The fewest pilot pixels for which order_statistic_rank has a rank (the largest of them):
+    n >= log(1 - confidence) / log(p) (331 for the 99.1th percentile at 95 %, 299 for the 99th)."""
+    p = float(percentile) / 100.0
+    n = int(math.ceil(math.log(1.0 - confidence) / math.log(p)))
+    while order_statistic_rank(n, percentile, confidence) is None:
+        n += 1
+    while n > 1 and order_statistic_rank(n - 1, percentile, confidence) is not None:
+        n -= 1
+    return n
 
 
 def order_statistic_rank(n: int, percentile: float = PERCENTILE, confidence: float = PILOT_CONFIDENCE):
@@ -501,21 +538,60 @@ def quantile_upper_bound(values, percentile: float = PERCENTILE, confidence: flo
     return np.sort(v, axis=0)[j - 1]
 
 
+def pilot_hopeless(values, share: float, n_max: int, percentile: float = PERCENTILE,
+                   confidence: float = PILOT_CONFIDENCE) -> bool:
+    """True where the pilot cannot end below `share` however its remaining pixels fall: of the pilot
+    pixels' bounds so far (values (n, nb)) more are above `share` in some band than the n_max - j
+    (j = order_statistic_rank(n_max)) that the final order statistic may have above it (n - j(n)
+    does not fall as n grows, so no final count up to n_max can absorb them): the render stops the
+    pilot there instead of rendering its remaining strips."""
+    v = np.asarray(values, float)
+    if v.ndim == 1:
+        v = v[:, None]
+    j = order_statistic_rank(int(n_max), percentile, confidence)
+    if j is None:
+        return True
+    over = int((v > share).sum(axis=0).max()) if v.size else 0
+    return over > int(n_max) - j
+
+
+def pilot_unlikely(values, share: float, n_max: int, percentile: float = PERCENTILE,
+                   confidence: float = PILOT_CONFIDENCE) -> bool:
+    """A cost rule, not a bound (round 6): True where the pilot pixels' bounds so far (values (n, nb))
+    are above `share` at a rate that, kept over all n_max pixels the strips can give, exceeds the
+    n_max - j (j = order_statistic_rank(n_max)) the final order statistic may have above it -- the
+    pilot would most likely fail, and its remaining strips and 1-sample image would be paid for
+    nothing. Implied by `pilot_hopeless`. The pilot's answer where it goes on is its bound alone, so
+    this rule can only make a pilot stop that might have met the budget, never accept one."""
+    v = np.asarray(values, float)
+    if v.ndim == 1:
+        v = v[:, None]
+    j = order_statistic_rank(int(n_max), percentile, confidence)
+    if j is None or v.shape[0] == 0:
+        return j is None
+    over = float((v > share).sum(axis=0).max())
+    return over * float(n_max) / float(v.shape[0]) > int(n_max) - j
+
+
 def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, strips: int = PILOT_STRIPS,
-               seed: int = PILOT_SEED, k: int = PILOT_K):
+               seed: int = PILOT_SEED, k: int = PILOT_K, percentile: float | None = None,
+               height: int | None = None):
     """The image rows (sorted) of the pilot: `strips` strips of equal height, one at a seeded position
-    in each of `strips` equal bands of the image's rows, with enough rows that `covered` (the
-    fraction of pixels a 1-sample render found covered) of them is 1.25 x `need` pixels (default:
-    the smallest sample order_statistic_rank accepts). None where the strips' point samples
-    (rows x nx x k^2) would be more than a 1-sample render of the image (ny x nx): the pilot would
-    cost more than the render it tries to finish."""
+    in each of `strips` equal bands of the image's rows. Each strip has h_min rows, enough that
+    `covered` (the fraction of pixels expected interior) of them is PILOT_SLACK x `need` pixels
+    (default: `pilot_need` at `percentile`, default pilot_percentile()); `height` instead gives h (the
+    render: the other strips' height from the first strip's interior). None where the strips' point
+    samples (strips x h x nx x k^2) would be more than a 1-sample render of the image (ny x nx): the
+    pilot would cost more than the render it tries to finish. The break-even size: strips x h_min x
+    k^2 <= ny with h_min = ceil(PILOT_SLACK x need / (strips x nx x covered)): at k = 2 and 332
+    pixels (the 99.1th percentile), all covered, from 48 x 48 px (44-47 px: 3 rows a strip, 2
+    affordable); at k = 4 from 104 x 104 px (round 3, 299 pixels: ~100 x 100 px)."""
     if need is None:
-        need = next(n for n in range(1, 10 ** 6) if order_statistic_rank(n) is not None)
+        need = pilot_need(pilot_percentile() if percentile is None else percentile)
     if covered <= 0 or nx <= 0:
         return None
-    rows = int(math.ceil(1.25 * need / (nx * covered)))
-    h = int(math.ceil(rows / strips))
-    if strips * h * k * k > ny or strips * h > ny:
+    h = int(math.ceil(PILOT_SLACK * need / (nx * covered * strips))) if height is None else int(height)
+    if h < 1 or strips * h * k * k > ny or strips * h > ny:
         return None
     rng = np.random.default_rng(seed)
     band = ny / strips
@@ -528,12 +604,20 @@ def pilot_rows(ny: int, nx: int, covered: float, *, need: int | None = None, str
     return sorted(set(out))
 
 
-def pilot_bounds(m1, m_fine, sem_fine, direct):
-    """Per pilot pixel and band: |m_1 - m_f| / scale + z sem_f / scale (z = 2.807, the normal's two-
-    sided 99.5 %): an upper estimate of the 1-sample pixel's error |m_1 - mu| <= |m_1 - m_f| + |m_f -
-    mu|, the finer mean's error bounded by its standard error (paired strata) at 99.5 %."""
+def pilot_height_cap(ny: int, k: int = PILOT_K, strips: int = PILOT_STRIPS) -> int:
+    """The most rows a pilot strip may have: strips x h x k^2 <= ny (the strips cost at most a 1-sample
+    image)."""
+    return int(ny) // (int(strips) * int(k) * int(k))
+
+
+def pilot_bounds(m1, m_fine, sem_fine, direct, *, tail: float = PILOT_REF_TAIL):
+    """Per pilot pixel and band: |m_1 - m_f| / scale + z sem_f / scale (z: the normal's two-sided
+    1 - `tail` point, 3.29 at 0.001): an upper estimate of the 1-sample pixel's error
+    |m_1 - mu| <= |m_1 - m_f| + |m_f - mu|, the finer (reference) mean's own error carried as its
+    standard error (iid at 4 samples, paired strata from 16), exceeded with probability `tail` under
+    the normal model -- the `tail` pilot_percentile carries into the order statistic."""
     from scipy.special import ndtri
-    z = float(ndtri(1.0 - 0.005 / 2.0))
+    z = float(ndtri(1.0 - float(tail) / 2.0))
     sc = relative_scale(m_fine, direct)
     return np.abs(np.asarray(m1, float) - np.asarray(m_fine, float)) / sc + z * np.asarray(sem_fine, float) / sc
 
