@@ -14,7 +14,7 @@ output folder's run, so a refusal leaves nothing written):
    (core.render.accuracy). The coarse mesh is kept when that part is at most half the budget, else the
    render uses the DEM's own mesh (mesh part 0).
 3. Pilot (`_pilot`), where its strips cost at most a 1-sample image (core.render.accuracy.pilot_rows,
-   PILOT_KS: 16-sample strips from 104 x 104 px, 4-sample ones from 48 x 48 px, round 6): 4 seeded
+   PILOT_KS: 16-sample strips from 104 x 104 px; 4-sample ones from 48 x 48 px measured in round 6 and off by default): 4 seeded
    strips of rows, the first at 1 sample and at the strips' samples, then (unless
    core.render.accuracy.pilot_hopeless or the cost rule pilot_unlikely stops it) the rest of the
    1-sample image and the other strips one at a time; a distribution-free 95 % upper confidence

@@ -29,7 +29,11 @@ SPEC = dict(seed=154840, px=48, relief_deg=20.0, sun_elevation_deg=50.0, sun_azi
 
 
 @pytest.mark.parametrize("budget", [0.2, 0.002])
-def test_accpilot_small_image_ends_at_one_sample_within_its_estimate(tmp_path, budget):
+def test_accpilot_small_image_ends_at_one_sample_within_its_estimate(tmp_path, budget, monkeypatch):
+    # the 4-sample strips are off by default (core.render.accuracy.PILOT_KS: they cost more than
+    # they save on the held-out benchmark); here they are switched on, as the measurement did
+    from ssmc_addon.core.render import accuracy
+    monkeypatch.setattr(accuracy, "PILOT_KS", (4, 2))
     scene = make_scene(tmp_path / "s", **SPEC)
     ref, classes, job = _reference(scene)
     bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -475,8 +475,12 @@ def relative_difference(a, b, direct):
 #: quarter of the cost: from 48 x 48 px) -- PILOT_KS in that order; PILOT_K the smaller (the rows rule's
 #: default). On the held-out scenes at 128 x 128 px the 4-sample reference's 3.29 iid standard errors
 #: put the bound over 0.2 on steep, low-sun and oblique where the 16-sample one ends them at 1 sample.
+#: Default (4,): 16-sample strips only. The 4-sample strips at 48-103 px (PILOT_KS = (4, 2)) were
+#: measured on the held-out 48 px benchmark and cost more than they save: point samples median 4.31x
+#: the oracle against 4.00x without them, CPU 3.31x against 2.77x (a successful pilot is 7 Cycles
+#: renders against one 4-sample render; docs/benchmarks.md section 4, round 6), so they are off.
 PILOT_CONFIDENCE = 0.95
-PILOT_KS = (4, 2)
+PILOT_KS = (4,)
 PILOT_K = 2
 PILOT_STRIPS = 4
 PILOT_SEED = 2770
