@@ -47,7 +47,7 @@ from ...errors import SSMCInputError
 from ..terrain import skyview
 from ..terrain.skyview import NEAR_POSTS, PYRAMID_FACTOR, SKY_AZIMUTHS, SKY_GROWTH
 
-__all__ = ["RasterResult", "render_raster", "raster_geometry", "mesh_normals", "AreaHorizons", "area_horizons", "applies", "raster_grid", "sun_disc_fraction",
+__all__ = ["RasterResult", "render_raster", "raster_geometry", "mesh_normals", "AreaHorizons", "area_horizons", "area_horizons_from_level", "applies", "raster_grid", "sun_disc_fraction",
            "halo_posts", "REL_GRID_TOL", "heap_reuse"]
 
 #: the camera's pixel and the grid's spacing are "equal" within this relative difference
@@ -135,10 +135,14 @@ def mesh_normals(z, spacing_m) -> np.ndarray:
 
 
 def _distances(z, spacing, to_sun, sun_angle_deg, near_posts):
+    return _distances_of(float(np.nanmax(z) - np.nanmin(z)), z.shape, spacing, to_sun, sun_angle_deg, near_posts)
+
+
+def _distances_of(relief, shape, spacing, to_sun, sun_angle_deg, near_posts):
+    """(relief, sky, shadow, near) m of a grid of `shape` posts and `relief` m (`_distances`)."""
     dx, dy = spacing
-    relief = float(np.nanmax(z) - np.nanmin(z))
-    diag = skyview.default_max_distance_m(z.shape, spacing)
-    sky_d = skyview.sky_search_distance_m(relief, z.shape, spacing)
+    diag = skyview.default_max_distance_m(shape, spacing)
+    sky_d = skyview.sky_search_distance_m(relief, shape, spacing)
     elev = math.asin(max(min(float(to_sun[2]), 1.0), -1.0))
     low = max(elev - 0.5 * math.radians(sun_angle_deg), 1e-6)
     shadow_d = float(max(min(relief / math.tan(low) + 2 * max(dx, dy), diag), min(dx, dy)))
@@ -148,12 +152,13 @@ def _distances(z, spacing, to_sun, sun_angle_deg, near_posts):
 
 def _view_distance(relief, z, spacing, to_view):
     """Search distance (m) of the view's horizon (oblique views): relief / tan(view elevation) +
-    2 cells, at most the grid's diagonal; 0 at nadir (nothing hides a post from straight above)."""
+    2 cells, at most the grid's diagonal; 0 at nadir (nothing hides a post from straight above).
+    z: the grid, or its shape."""
     v = np.asarray(to_view, float) / np.linalg.norm(to_view)
     if v[2] >= 1.0 - 1e-12:
         return 0.0
     el = math.asin(min(float(v[2]), 1.0))
-    diag = skyview.default_max_distance_m(z.shape, spacing)
+    diag = skyview.default_max_distance_m(np.shape(z) if np.ndim(z) == 2 else tuple(z), spacing)
     return float(max(min(relief / math.tan(el) + 2 * max(spacing), diag), min(spacing)))
 
 
@@ -169,10 +174,11 @@ def _azimuth_of(v):
     return math.atan2(float(v[0]), float(v[1])) % (2.0 * math.pi)
 
 
-def sky_z_ref(z) -> float:
-    """The reference elevation (m) of the float32 sky march: the middle of z's range, rounded to a
-    float32 value (so |z - z_ref| <= relief / 2 and float32 rounds it to <= ulp(relief / 2) / 2)."""
-    lo, hi = float(np.nanmin(z)), float(np.nanmax(z))
+def sky_z_ref(z, z_range=None) -> float:
+    """The reference elevation (m) of the float32 sky march: the middle of z's range (or of
+    `z_range` (min, max) m, z then unused), rounded to a float32 value (so |z - z_ref| <= relief / 2
+    and float32 rounds it to <= ulp(relief / 2) / 2)."""
+    lo, hi = (float(np.nanmin(z)), float(np.nanmax(z))) if z_range is None else (float(v) for v in z_range)
     return float(np.float32(0.5 * (lo + hi)))
 
 
@@ -271,37 +277,58 @@ def area_horizons(z, spacing_m, *, to_sun, to_view, sky: bool = True, sun_angle_
                   near_posts: int = NEAR_POSTS, factor: int = PYRAMID_FACTOR) -> AreaHorizons:
     """The search distances and far fields of a whole area `z` (m; spacing (dx, dy) m), computed
     once: a window of the area rendered with them (render_raster(area=, offset=)) equals the
-    whole render at its posts `halo_posts` or more from the window's edges. The far fields can be
-    computed from a coarse read of the area, as they use only its pyramid level."""
+    whole render at its posts `halo_posts` or more from the window's edges. They use only the
+    area's shape, elevation range and pyramid level: `area_horizons_from_level` takes those (a
+    driver that reads the area by windows, core.scale.rastertiles) and equals this bit for bit."""
     z = np.asarray(z, dtype=np.float64)
+    f = int(factor)
+    level = skyview.pyramid_level(z, f) if min(z.shape) >= 2 * f else None
+    return area_horizons_from_level(z.shape, (float(np.nanmin(z)), float(np.nanmax(z))), level, spacing_m,
+                                    to_sun=to_sun, to_view=to_view, sky=sky, sun_angle_deg=sun_angle_deg,
+                                    near_posts=near_posts, factor=f)
+
+
+def area_horizons_from_level(shape, z_range, level, spacing_m, *, to_sun, to_view, sky: bool = True,
+                             sun_angle_deg: float = 0.0, near_posts: int = NEAR_POSTS,
+                             factor: int = PYRAMID_FACTOR) -> AreaHorizons:
+    """`area_horizons` of an area of `shape` (ny, nx) posts from its elevation range z_range (min,
+    max) m and its pyramid level (core.terrain.skyview.pyramid_level(z, factor); None where the
+    grid is smaller than 2 x factor posts a side, which has no far field): never the whole grid."""
+    shape = tuple(int(v) for v in shape)
     spacing = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing_m, float), (2,)))
     s = np.asarray(to_sun, float) / np.linalg.norm(to_sun)
     v = np.asarray(to_view, float) / np.linalg.norm(to_view)
-    relief, sky_d, shadow_d, near_m = _distances(z, spacing, s, sun_angle_deg, int(near_posts))
-    view_d = _view_distance(relief, z, spacing, v)
-    far = _far_fields(z, spacing, s, v, sky, sky_d, shadow_d, view_d, near_m, int(factor))
+    f = int(factor)
+    relief, sky_d, shadow_d, near_m = _distances_of(float(z_range[1] - z_range[0]), shape, spacing, s,
+                                                    sun_angle_deg, int(near_posts))
+    view_d = _view_distance(relief, shape, spacing, v)
+    far = {}
+    if min(shape) >= 2 * f:
+        if level is None:
+            raise SSMCInputError(f"a {shape[0]} x {shape[1]} grid needs its x{f} pyramid level", field="level")
+        far = _far_fields(level, shape, spacing, s, v, sky, sky_d, shadow_d, view_d, near_m, f)
     reach = max(sky_d if sky else 0.0, shadow_d, view_d)
     # every search longer than the near field has a far field (unless the grid is too small for the
     # pyramid: then the whole search is the halo)
-    halo = halo_posts(min(near_m, reach) if min(z.shape) >= 2 * int(factor) else reach, spacing)
+    halo = halo_posts(min(near_m, reach) if min(shape) >= 2 * f else reach, spacing)
     return AreaHorizons(relief_m=relief, sky_m=sky_d, shadow_m=shadow_d, view_m=view_d, near_posts=int(near_posts),
-                        near_m=near_m, factor=int(factor), far=far, halo_posts=int(halo), z_ref_m=sky_z_ref(z))
+                        near_m=near_m, factor=f, far=far, halo_posts=int(halo),
+                        z_ref_m=sky_z_ref(None, z_range))
 
 
-def _far_fields(z, spacing, to_sun, to_view, sky, sky_d, shadow_d, view_d, near_m, factor):
-    """The whole grid's far fields (None where the near field covers the distance)."""
+def _far_fields(level, shape, spacing, to_sun, to_view, sky, sky_d, shadow_d, view_d, near_m, factor):
+    """The whole grid's far fields from its pyramid level (None where the near field covers the distance)."""
     out = {}
-    if min(z.shape) < 2 * factor:
-        return out
+    kw = dict(near_m=near_m, factor=factor)
     if shadow_d > near_m:
-        out["sun"] = skyview.far_field(z, spacing, [_azimuth_of(to_sun)], max_distance_m=shadow_d,
-                                       near_m=near_m, factor=factor, growth=SHADOW_GROWTH)
+        out["sun"] = skyview.far_field_from_level(level, shape, spacing, [_azimuth_of(to_sun)],
+                                                  max_distance_m=shadow_d, growth=SHADOW_GROWTH, **kw)
     if view_d > near_m:
-        out["view"] = skyview.far_field(z, spacing, [_azimuth_of(to_view)], max_distance_m=view_d,
-                                        near_m=near_m, factor=factor, growth=SHADOW_GROWTH)
+        out["view"] = skyview.far_field_from_level(level, shape, spacing, [_azimuth_of(to_view)],
+                                                   max_distance_m=view_d, growth=SHADOW_GROWTH, **kw)
     if sky and sky_d > near_m:
-        out["sky"] = skyview.far_field(z, spacing, skyview.azimuths(SKY_AZIMUTHS), max_distance_m=sky_d,
-                                       near_m=near_m, factor=factor, growth=SKY_GROWTH)
+        out["sky"] = skyview.far_field_from_level(level, shape, spacing, skyview.azimuths(SKY_AZIMUTHS),
+                                                  max_distance_m=sky_d, growth=SKY_GROWTH, **kw)
     return out
 
 
@@ -483,12 +510,17 @@ def heap_reuse():
 
 # --- where the method applies ------------------------------------------------------------------
 
-def raster_grid(dem, classmap, gsd_m):
+def raster_grid(dem, classmap, gsd_m, *, crop: bool = True):
     """(grid DEM, codes (ny, nx) int, decimation (ky, kx)) for a camera GSD (m): the grid the
     terrain mesh is built from (core.terrain.dem.mesh_grid: decimate to gsd_m, then crop_to_valid; as
-    blender.terrain and blender.deferred.mesh_grid_sky_view). codes: the class map's (-1 on nodata)."""
-    from ..terrain.dem import mesh_grid
-    g, cm, fac, _crop = mesh_grid(dem, gsd_m, classmap)
+    blender.terrain and blender.deferred.mesh_grid_sky_view). codes: the class map's (-1 on nodata).
+    crop False: decimated only (a tile's window of an area, core.scale.rastertiles: its nodata
+    border is the area's, not its own)."""
+    from ..terrain.dem import decimate, mesh_grid
+    if crop:
+        g, cm, fac, _crop = mesh_grid(dem, gsd_m, classmap)
+    else:
+        g, cm, fac = decimate(dem, gsd_m, classmap)
     if cm is None:
         codes = None
     else:

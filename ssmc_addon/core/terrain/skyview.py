@@ -52,7 +52,7 @@ import numpy as np
 
 from ...errors import SSMCInputError
 
-__all__ = ["Horizons", "GridGeometry", "horizon_angles", "horizon_tan", "far_field", "far_tan", "FarField",
+__all__ = ["Horizons", "GridGeometry", "horizon_angles", "horizon_tan", "far_field", "far_field_from_level", "pyramid_level_by_rows", "far_tan", "FarField",
            "pyramid_level", "view_factor_streamed", "facet_normals", "view_factor",
            "sky_view_factor", "sample_grid", "sky_view_at", "azimuths", "default_max_distance_m",
            "halo_distance_m"]
@@ -386,11 +386,28 @@ def far_field(z, spacing_m, azimuths_rad, *, max_distance_m: float, near_m: floa
     `growth` as in horizon_angles). Computed once for a whole area; tiles read it by
     `far_tan` with their global offset."""
     z = _check_z(z)
+    f = int(factor)
+    if f < 2:
+        raise SSMCInputError(f"pyramid factor {factor!r} must be an integer >= 2", field="factor")
+    return far_field_from_level(pyramid_level(z, f), z.shape, spacing_m, azimuths_rad, max_distance_m=max_distance_m,
+                                near_m=near_m, factor=f, growth=growth)
+
+
+def far_field_from_level(zc, shape, spacing_m, azimuths_rad, *, max_distance_m: float, near_m: float,
+                         factor: int = PYRAMID_FACTOR, growth: float = 0.0) -> FarField:
+    """`far_field` of a grid of `shape` (ny, nx) posts from its pyramid level `zc` alone
+    (`pyramid_level(z, factor)`, of shape (ceil(ny / factor), ceil(nx / factor))): what a caller that
+    never holds the whole grid passes (core.scale.rastertiles reads the level by windows,
+    `pyramid_level_by_rows`). Equal to far_field(z) bit for bit when zc is z's level."""
     dx, dy = _spacing(spacing_m)
     f = int(factor)
     if f < 2:
         raise SSMCInputError(f"pyramid factor {factor!r} must be an integer >= 2", field="factor")
-    zc = pyramid_level(z, f)
+    zc = np.asarray(zc, dtype=np.float64)
+    ny, nx = (int(v) for v in shape)
+    if zc.shape != (-(-ny // f), -(-nx // f)):
+        raise SSMCInputError(f"pyramid level of shape {zc.shape} is not the x{f} level of a {ny} x {nx} grid",
+                             field="zc")
     cdx, cdy = dx * f, dy * f
     phis = np.atleast_1d(np.asarray(azimuths_rad, dtype=np.float64))
     oz = np.full((phis.size,) + zc.shape, np.nan)
@@ -412,7 +429,29 @@ def far_field(z, spacing_m, azimuths_rad, *, max_distance_m: float, near_m: floa
             bz[tgt][better] = v[better]
             bd[tgt][better] = d
     return FarField(obstacle_z=oz, obstacle_d=od, azimuths=phis, factor=f, near_m=float(near_m),
-                    spacing_m=(dx, dy), shape=tuple(z.shape), max_distance_m=float(max_distance_m))
+                    spacing_m=(dx, dy), shape=(ny, nx), max_distance_m=float(max_distance_m))
+
+
+def pyramid_level_by_rows(read_rows, shape, factor: int = PYRAMID_FACTOR, *, max_samples: int = 1 << 22):
+    """(`pyramid_level` of a grid of `shape` (ny, nx), (min, max) of its finite samples (m; NaN, NaN
+    when it has none)) from bands of rows: read_rows(r0, r1) returns rows r0:r1 of the grid as
+    float (ny_band, nx) (NaN nodata), called for bands of a multiple of `factor` rows holding at
+    most ~max_samples samples (at least `factor` rows). Memory: one band plus the level (1 /
+    factor^2 of the grid). The block maximum of a band of whole blocks is the block maximum of the
+    whole grid, so the level is equal to pyramid_level(z) bit for bit."""
+    f = int(factor)
+    ny, nx = (int(v) for v in shape)
+    rows = max(f, (max(1, int(max_samples) // max(1, nx)) // f) * f)
+    parts = []
+    lo, hi = math.inf, -math.inf
+    for r0 in range(0, ny, rows):
+        z = np.asarray(read_rows(r0, min(ny, r0 + rows)), dtype=np.float64)
+        parts.append(pyramid_level(z, f))
+        ok = np.isfinite(z)
+        if ok.any():
+            lo, hi = min(lo, float(z[ok].min())), max(hi, float(z[ok].max()))
+    level = np.concatenate(parts, axis=0) if parts else np.empty((0, -(-nx // f)))
+    return level, ((lo, hi) if hi >= lo else (math.nan, math.nan))
 
 
 def far_tan(ff: FarField, k: int, z, offset=(0, 0), z_ref: float = 0.0) -> np.ndarray:
