@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import sys
 import threading
 import time
@@ -62,8 +61,7 @@ def prepare_tile(spec: dict):
 
 def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
     """(the tile folder, whether this attempt committed it: False where another attempt had)."""
-    from ..core.files.atomic import owner_tag
-    from ..core.scale.scaleout import TILE_ATTEMPT_FILE, tile_done
+    from ..core.scale.scaleout import commit_tile, tile_done
     stream = stream or sys.stderr
     tiles_dir = Path(spec["tiles_dir"])
     final = tiles_dir / spec["key"]
@@ -77,23 +75,11 @@ def render_tile(spec: dict, stream=None) -> tuple[Path, bool]:
     print(f"ssmc tile {spec['name']}: DEM window rows {win[0]}:{win[1]}, columns {win[2]}:{win[3]}, "
           f"{spec['resolution'][0]}x{spec['resolution'][1]} px", file=stream, flush=True)
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    attempt = tiles_dir / f".{spec['key']}.{owner_tag()}.tmp"
-    try:
-        # no GIS files nor preview: the mosaic makes its own (and colour-science is not imported)
-        render_scene_file(sc, attempt, prepared=prep, stream=stream, gis=False, preview=False)
-        # the attempt that made this folder (core.scale.scaleout.tile_attempts: the mosaic uses exactly it)
-        (attempt / TILE_ATTEMPT_FILE).write_text(json.dumps({"attempt": spec.get("attempt_id")}) + "\n",
-                                                 encoding="utf-8")
-        committed = True
-        try:
-            os.rename(attempt, final)           # the tile's commit: complete or absent
-        except OSError:
-            if not tile_done(tiles_dir, spec["key"]):
-                raise
-            committed = False                   # another attempt committed the tile first
-    finally:
-        if attempt.exists():
-            shutil.rmtree(attempt, ignore_errors=True)
+    # no GIS files nor preview: the mosaic makes its own (and colour-science is not imported); the
+    # attempt folder, its attempt.json and the commit by rename: core.scale.scaleout.commit_tile
+    committed = commit_tile(tiles_dir, spec["key"], spec.get("attempt_id"),
+                            lambda attempt: render_scene_file(sc, attempt, prepared=prep, stream=stream, gis=False,
+                                                              preview=False))
     return final, committed
 
 

@@ -198,11 +198,17 @@ def raster_choice(prep: Prepared) -> tuple[bool, str]:
 
 
 def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progress=None,
-                        gis: bool = True) -> dict:
+                        gis: bool = True, preview: bool = True, tile: dict | None = None) -> dict:
     """The `render` command by the raster method (core.render.raster): no Blender process, bpy never
     imported. The image is the terrain mesh's grid (the DEM decimated to the camera's GSD, cropped
     to its valid samples), one pixel per post; outputs as every render (finish: EXR, render.json,
-    preview, DN, noise). Returns the paths."""
+    preview, DN, noise). Returns the paths.
+    tile: one tile of a raster tiled render (core.scale.rastertiles), prep's DEM its window:
+    {"area": the whole area's core.render.raster.AreaHorizons, "offset": (row, col) of the window in
+    the area's grid, "keep": (r0, r1, c0, c1) the posts rendered (the tile's + the PSF's halo) in
+    the window, "noise_origin": (row, col) of those in the whole image, "crop": (row0, col0, h, w)
+    of the tile's own posts in them or None}; the window is rendered at its own posts (no
+    decimation, no crop to its valid samples) with the area's horizons, and the budget is the plan's."""
     from . import raster
     from ..files.atomic import output_run
     stream = stream if stream is not None else sys.stderr
@@ -213,7 +219,11 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
         from ..classification.classify_inputs import dem_record
         block["dem"] = dem_record(prep.dem, block["dem"]["sha256"])
     target = sc["terrain"]["target_gsd_m"] or prep.gsd_m
-    grid, codes, fac = raster.raster_grid(prep.dem, prep.classmap, target)
+    if tile is None:
+        grid, codes, fac = raster.raster_grid(prep.dem, prep.classmap, target)
+    else:                                        # a window of the area, at the DEM's own posts
+        target = None
+        grid, codes, fac = raster.raster_grid(prep.dem, prep.classmap, None, crop=False)
     if codes is None:
         codes = np.where(np.isfinite(grid.elevation_m), prep.codes[0], -1).astype(np.int64)
     dx, dy = (abs(float(v)) for v in grid.pixel_size_m)
@@ -222,7 +232,7 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
     from ..files.outputs import describe_estimate, estimate_render
     est = estimate_render(nx, ny, len(prep.bands), r["samples"], threads=r["threads"],
                           dn=sc["sensor"]["dn"]["enabled"], method="raster")
-    if est["over"] and not r["allow_large"]:     # the grid, not the camera's resolution, is the image
+    if est["over"] and not r["allow_large"] and tile is None:   # the grid is the image (a tile: the plan's budget)
         raise SSMCInputError(f"the raster image ({nx}x{ny} posts) is over the size budget: {describe_estimate(est)}; "
                              "set [render] allow_large = true or pass --allow-large to render anyway",
                              file=sc.path, entry="[render]", field="allow_large")
@@ -243,8 +253,22 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
                                    to_view=prep.to_view, x_m=grid.x_m, y_m=grid.y_m, h_function=r["h_function"],
                                    temperature_k=sc["sensor"]["temperature_k"], sun_angle_deg=sc["sun"]["angle_deg"],
                                    threads=r["threads"], precision=r.get("band_precision", "float32"),
-                                   chunks=chunks)
+                                   chunks=chunks, **({} if tile is None else {"area": tile["area"],
+                                                                              "offset": tile["offset"]}))
         info = res.info
+        if tile is not None:                     # the posts rendered: the tile's + the PSF's halo
+            k0, k1, m0, m1 = tile["keep"]
+            sl = (slice(k0, k1), slice(m0, m1))
+            res = raster.RasterResult(radiance=res.radiance[sl], alpha=res.alpha[sl], normal=res.normal[sl],
+                                      position=res.position[sl], code=res.code[sl],
+                                      layers={n: a[sl] for n, a in res.layers.items()}, info=info)
+            grid_x = np.broadcast_to(grid.x_m, grid.elevation_m.shape)[sl]
+            grid_y = np.broadcast_to(grid.y_m, grid.elevation_m.shape)[sl]
+            ny, nx = k1 - k0, m1 - m0
+            info["tile"] = {"window_offset_posts": list(tile["offset"]), "kept_posts": [k0, k1, m0, m1],
+                            "noise_origin_px": list(tile["noise_origin"]), "crop": tile["crop"]}
+        else:
+            grid_x, grid_y = grid.x_m, grid.y_m
         info["heap"] = heap
         print(f"ssmc render: {nx}x{ny} px, {len(prep.bands)} bands in {info['seconds']:.1f} s ({info['arrays']}, "
               f"{info['blocks']} block(s), halo {info['halo_posts']} posts, shadow search "
@@ -259,7 +283,7 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
                                       "device": "CPU", "band_precision": r.get("band_precision", "float32")},
                               layers=res.layers)
         cam = sc["camera"]
-        x0, y0 = float(np.asarray(grid.x_m).ravel()[0]), float(np.asarray(grid.y_m).ravel()[0])
+        x0, y0 = float(np.asarray(grid_x).ravel()[0]), float(np.asarray(grid_y).ravel()[0])
         cam_info = {"projection": "orthographic", "view_zenith_deg": cam["view_zenith_deg"],
                     "view_azimuth_deg": cam["view_azimuth_deg"], "to_view_world": [float(x) for x in prep.to_view],
                     "resolution_px": [int(nx), int(ny)], "gsd_m": float(max(dx, dy)),
@@ -268,7 +292,8 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
                              "pixel": "one post of the terrain mesh's grid (pixel centre = post)"},
                     "terrain_gsd_m": target}
         paths = finish(out_dir, rendered, sc.data, block, prep.bands, prep.illumination, prep.entries,
-                       prep.to_sun, prep.to_view, cam_info, run=run, dem=prep.dem, gis=gis)
+                       prep.to_sun, prep.to_view, cam_info, run=run, dem=prep.dem, gis=gis, preview=preview,
+                       **({} if tile is None else {"noise_origin": tile["noise_origin"], "crop": tile["crop"]}))
     if progress is not None:
         progress(1.0, "raster: written")
     print(f"ssmc render: wrote {', '.join(str(p) for p in paths.values())} "

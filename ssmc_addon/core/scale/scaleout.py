@@ -271,6 +271,8 @@ class Plan:
     tiles: list
     max_dem_samples: int | None = None    # DEM budget per process (samples); None: core.terrain.rasters.MAX_SAMPLES
     psf_halo_px: int = 0          # image pixels rendered around each tile for the sensor PSF (psf_halo_px)
+    method: str = "deferred"      # "deferred": Cycles tile processes; "raster": core.scale.rastertiles
+    image_origin: tuple = (0, 0)  # raster: (row, col) of the image's first post in the DEM
 
     def to_dict(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if k not in ("dem", "tiles")}
@@ -478,6 +480,35 @@ def tile_done(tiles_dir, key) -> bool:
     return (Path(tiles_dir) / key / "render.json").is_file()
 
 
+def commit_tile(tiles_dir, key, attempt_id, write) -> bool:
+    """One attempt at the tile `key`: write(folder) fills the hidden attempt folder
+    `tiles/.<key>.~<pid>-<host>~.tmp` (this process's own temporary), which gets TILE_ATTEMPT_FILE
+    naming `attempt_id` and is renamed to `tiles/<key>` in one rename (a partial tile never has the
+    key's name). Returns whether this attempt committed the tile (False: another attempt had
+    committed it first; this one's folder is removed). The attempt folder is removed on every
+    path. Used by blender.tile_render (a Cycles tile) and core.scale.rastertiles (a raster tile)."""
+    import shutil
+
+    from ..files.atomic import owner_tag
+    tiles_dir = Path(tiles_dir)
+    final = tiles_dir / key
+    attempt = tiles_dir / f".{key}.{owner_tag()}.tmp"
+    try:
+        write(attempt)
+        # the attempt that made this folder (tile_attempts: the mosaic uses exactly it)
+        (attempt / TILE_ATTEMPT_FILE).write_text(json.dumps({"attempt": attempt_id}) + "\n", encoding="utf-8")
+        try:
+            os.rename(attempt, final)           # the tile's commit: complete or absent
+        except OSError:
+            if not tile_done(tiles_dir, key):
+                raise
+            return False                        # another attempt committed the tile first
+        return True
+    finally:
+        if attempt.exists():
+            shutil.rmtree(attempt, ignore_errors=True)
+
+
 def run_tile(spec: dict) -> dict:
     """The Dask task: render one tile in its own bpy subprocess (idempotent: a done tile returns at
     once; a failed subprocess raises, so Dask retries it). Each start is an attempt with its own id
@@ -666,12 +697,15 @@ def dask_run(scheduler=None, local_workers=None, *, label: str, t0: float, strea
 
 
 def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, overrides=None,
-              stream=None, max_dem_samples=None, runner: str = TILE_RUNNER) -> dict:
+              stream=None, max_dem_samples=None, runner: str = TILE_RUNNER, max_pixels=None) -> dict:
     """The tiled `render`: plan, tasks on the cluster, mosaic; returns the published paths.
     `max_dem_samples`: DEM samples any one process may hold (the planner's scan bands and every
     tile's window; default core.terrain.rasters.MAX_SAMPLES). `runner`: the module each tile's subprocess
     runs (`python -m runner SPEC_JSON`; default core.render.rendermethods.TILE_RUNNER, the Blender layer's
-    executor of one tile)."""
+    executor of one tile). A scene whose method is "raster" is tiled by core.scale.rastertiles instead
+    (each tile a task in the worker process, no subprocess). `max_pixels`: the in-memory mosaic's
+    limit (default core.files.outputs.RENDER_BUDGET's pixels; `mosaic_outputs`). What the mosaic will
+    write is decided (and a set that can write no image refused, exit 2) before the first tile."""
     from ..files.atomic import output_run
     from ..render.scene import load_scene
     stream = stream or sys.stderr
@@ -690,8 +724,16 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
     if not allow:
         sc.data["render"]["allow_large"] = False
     t0 = time.perf_counter()
-    plan = plan_tiles(sc, grid, max_dem_samples=max_dem_samples)
+    from ..render.rendermethods import choose_method
+    raster_tiles = not sc.flat and choose_method(sc["render"], file=sc.path)[0] == "raster"
+    area = None
+    if raster_tiles:                             # core.scale.rastertiles: the raster method, no Blender
+        from .rastertiles import plan_raster_tiles
+        plan, area = plan_raster_tiles(sc, grid, max_dem_samples=max_dem_samples)
+    else:
+        plan = plan_tiles(sc, grid, max_dem_samples=max_dem_samples)
     sc.data["render"]["allow_large"] = allow
+    mosaic_outputs(plan, sc, max_pixels=max_pixels)    # before any tile: a mosaic that can write no image
     print(f"ssmc tiles: {plan.grid[0]}x{plan.grid[1]} tiles of {plan.tile_px[0]}x{plan.tile_px[1]} px "
           f"(image {plan.image_px[0]}x{plan.image_px[1]} px at {plan.gsd_m:.4g} m), halo {plan.halo_m:.1f} m "
           f"(shadow {plan.halo_parts['shadow_m']:.1f} m, sky search {plan.sky_distance_m:.1f} m)",
@@ -704,9 +746,14 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
             cleanup_stale_temps(tiles_dir)          # attempts of dead tile processes on this host
             attempts = run.dir / "attempts"      # this run's attempt marks: inside its private run folder,
             attempts.mkdir()                     # removed with it on every path
-            specs = {t.key: dict(tile_spec(plan, t, scene_path, ov, tiles_dir), attempts_dir=str(attempts.resolve()),
-                                 runner=runner)
-                     for t in plan.tiles}
+            if raster_tiles:
+                from .rastertiles import raster_tile_spec, run_raster_tile
+                specs = {t.key: dict(raster_tile_spec(plan, t, scene_path, ov, tiles_dir),
+                                     attempts_dir=str(attempts.resolve())) for t in plan.tiles}
+            else:
+                specs = {t.key: dict(tile_spec(plan, t, scene_path, ov, tiles_dir), attempts_dir=str(attempts.resolve()),
+                                     runner=runner)
+                         for t in plan.tiles}
             done0 = [t.key for t in plan.tiles if tile_done(tiles_dir, t.key)]
             todo = [t for t in plan.tiles if t.key not in done0]
             log = ProgressLog(tiles_dir)
@@ -719,8 +766,13 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
                   file=stream, flush=True)
             log.write(prog)
             import distributed
-            futs = [client.submit(run_tile, specs[t.key], key=t.key, retries=TASK_RETRIES, pure=False)
-                    for t in todo]
+            if raster_tiles:                     # the area's horizons: sent to every worker once
+                shared = client.scatter(area, broadcast=True) if todo else None
+                futs = [client.submit(run_raster_tile, specs[t.key], shared, key=t.key, retries=TASK_RETRIES,
+                                      pure=False) for t in todo]
+            else:
+                futs = [client.submit(run_tile, specs[t.key], key=t.key, retries=TASK_RETRIES, pure=False)
+                        for t in todo]
             t_start = time.perf_counter()
             n_new = 0
             for fut in distributed.as_completed(futs):
@@ -759,7 +811,7 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
             prog["status"] = "done"
             prog["finished_utc"] = _utc()
             prog["seconds"] = round(time.perf_counter() - t0, 2)
-            paths = write_mosaic(run, out, plan, sc, tiles_dir, prog, stream=stream)
+            paths = write_mosaic(run, out, plan, sc, tiles_dir, prog, stream=stream, max_pixels=max_pixels)
             log.write(prog)
         written.update(paths)
     return paths
@@ -883,30 +935,95 @@ def _mosaic_meta(meta0, plan, sc, prog, tif_name):
     meta["geometry"] = geo
     meta["tiled"] = {"plan": plan.to_dict(), "progress": prog, "geotiff": tif_name,
                      "engine": "dask.distributed", "tile_method": meta0["render"].get("method"),
-                     "note": "each tile: one bpy subprocess (blender.tile_render); its camera frames the "
-                             "tile's pixels of this image; terrain = DEM window + halo (docs/scaleout.md)"}
+                     "note": ("each tile: one task of core.scale.rastertiles (the raster method on the tile's "
+                              "DEM window + halo, with the whole area's horizons; no Blender)"
+                              if plan.method == "raster" else
+                              "each tile: one bpy subprocess (blender.tile_render); its camera frames the "
+                              "tile's pixels of this image; terrain = DEM window + halo (docs/scaleout.md)")}
     meta["render"] = dict(meta0["render"], passes=[{"tiles": len(plan.tiles)}])
     return meta
 
 
+def mosaic_outputs(plan: Plan, sc, *, max_pixels=None) -> dict:
+    """The one rule of what a tiled render's mosaic writes, for both the in-memory and the streamed
+    mosaic (`write_mosaic` follows it; `run_tiled` calls it before the first tile renders, so a set
+    that can write no image is refused, exit 2, with nothing written). The scene's `[output]
+    products` as an untiled render has them (core.files.outputs.write_outputs): the EXR and the
+    preview when named; the radiance COG when "cog" is named and the DEM's CRS can be recorded
+    (`plan_georef`: an EPSG code, or a DEM that states none, "LOCAL"); the ENVI cube when "envi" is
+    named and there are at least core.files.cog.ENVI_MIN_BANDS bands. Over `max_pixels` (default
+    core.files.outputs.RENDER_BUDGET's) the mosaic is streamed and can write only the GeoTIFF: the
+    products named that it cannot write are listed in `not_written` with the reason. Returns
+    {"streamed", "products" (written, PRODUCTS order), "not_written" {product: why}, "georef",
+    "reason"}; SSMCInputError where no image would be written: naming the DEM file and its CRS where
+    the CRS is what stops the COG, else [output] products."""
+    from ..files.cog import ENVI_MIN_BANDS
+    from ..files.outputs import PRODUCTS, RENDER_BUDGET
+    W, H = plan.image_px
+    limit = int(max_pixels or RENDER_BUDGET["pixels"])
+    asked = [p for p in PRODUCTS if p in list(sc["output"].get("products", PRODUCTS))]
+    georef = plan_georef(plan)
+    crs_why = None if georef is not None else (
+        f"the DEM's CRS {_crs_label(plan.dem.crs)} has no EPSG code, which the COG's GeoKeys and the STAC "
+        "Item's proj:code record")
+    reason = (f"the mosaic's pixel grid {W} x {H} px of {plan.gsd_m:g} m in {_crs_label(plan.dem.crs)}"
+              if georef is not None else crs_why + ": no GeoTIFF")
+    streamed = W * H > limit
+    nb = len(sc["sensor"]["resolved_bands"])
+    why_not = {}
+    for p in asked:
+        if streamed and p != "cog":
+            why_not[p] = (f"{W} x {H} px is over the {limit:,} px an in-memory mosaic may hold: only the GeoTIFF "
+                          "is streamed (every channel is in the tiles' EXRs)")
+        elif p == "cog" and georef is None:
+            why_not[p] = crs_why
+        elif p == "envi" and nb < ENVI_MIN_BANDS:
+            why_not[p] = f"an ENVI cube is written for renders of at least {ENVI_MIN_BANDS} bands ({nb} here)"
+    written = [p for p in asked if p not in why_not]
+    if not set(written) & {"exr", "cog", "envi"}:
+        if "cog" in asked and georef is None:
+            raise SSMCInputError(f"{crs_why}: [output] products {asked} of this tiled render "
+                                 f"({'streamed mosaic' if streamed else 'mosaic'}) would write no image "
+                                 "(reproject the DEM to a CRS with an EPSG code, or add 'exr' to products"
+                                 f"{' under ' + format(limit, ',') + ' px' if streamed else ''})",
+                                 file=plan.dem.path, entry="[terrain] dem", field="crs")
+        raise SSMCInputError(f"[output] products {asked} would write no image for this tiled render: "
+                             + "; ".join(f"{k}: {v}" for k, v in why_not.items())
+                             + (" (add 'cog')" if streamed else ""), file=sc.path, entry="[output]", field="products")
+    return {"streamed": streamed, "products": written, "not_written": why_not, "georef": georef, "reason": reason}
+
+
+def _crs_label(crs) -> str:
+    from ..terrain.georef import crs_label
+    try:
+        return crs_label(crs)
+    except Exception:        # a label only: never an error of its own
+        return repr(str(crs)[:80])
+
+
 def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_pixels=None) -> dict:
-    """Stitch the tiles into `out`, published as one set (render.json last). An image of at most
-    `max_pixels` (core.files.outputs.RENDER_BUDGET's) is assembled in memory: every EXR channel, the
-    render's GIS outputs (core.files.outputs.write_gis: the radiance Cloud-Optimised GeoTIFF of core.files.cog in
+    """Stitch the tiles into `out`, published as one set (render.json last), writing what
+    `mosaic_outputs` decides from [output] products. An image of at most `max_pixels`
+    (core.files.outputs.RENDER_BUDGET's) is assembled in memory: every EXR channel, the render's GIS
+    outputs (core.files.outputs.write_gis: the radiance Cloud-Optimised GeoTIFF of core.files.cog in
     the DEM's CRS, the ENVI cube for many bands, the STAC Item), preview and render.json. A larger
     one: the GeoTIFF streamed tile row by tile row (`write_geotiff_streamed`: memory two rows of
-    tiles, no overviews, so not a COG), its STAC Item and render.json."""
-    from ..files.outputs import PRODUCTS, RENDER_BUDGET, preview_srgb, write_outputs
+    tiles, 2x overviews as reduced-resolution IFDs), its STAC Item and render.json."""
+    from ..files.outputs import RENDER_BUDGET, preview_srgb, write_outputs
     W, H = plan.image_px
+    rule = mosaic_outputs(plan, sc, max_pixels=max_pixels)
     first_ch, meta0 = _tile_channels(tiles_dir, plan.tiles[0])
     names = sorted(first_ch)
     band_names = [b["name"] for b in meta0["bands"]]
     tif_name = Path(sc["output"]["exr"]).stem + ".tif"
-    if W * H > (max_pixels or RENDER_BUDGET["pixels"]):
+    if rule["streamed"]:
         write_geotiff_streamed(run.staging / tif_name, plan, tiles_dir, band_names, bands=meta0["bands"],
                                workdir=run.dir)
         meta = _mosaic_meta(meta0, plan, sc, prog, tif_name)
         meta["files"] = {"geotiff": tif_name, "json": sc["output"]["json"]}
+        meta["products"] = rule["products"]
+        meta["products_not_written"] = rule["not_written"]
+        meta["gis"] = {"reason": rule["reason"], "georef": rule["georef"].to_dict(), "written": ["geotiff", "stac"]}
         meta["tiled"]["mosaic"] = (f"{W} x {H} px is over the {max_pixels or RENDER_BUDGET['pixels']:,} px an "
                                    "in-memory mosaic may hold: GeoTIFF only (streamed by windows, with "
                                    "2x overviews as reduced-resolution IFDs); "
@@ -917,11 +1034,13 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
         doc = item(item_id=f"{meta['scene'].get('name', 'render')}-{str(meta['scene'].get('hash', ''))[:12]}",
                    assets={"geotiff": {"href": tif_name, "roles": ["data"], "bands": True, "georef": True,
                                        "type": "image/tiff; application=geotiff",
-                                       "title": "at-sensor spectral radiance (GeoTIFF, streamed: no overviews)"},
+                                       "title": "at-sensor spectral radiance (GeoTIFF, streamed: overviews as "
+                                                "reduced-resolution IFDs)"},
                            "json": {"href": sc["output"]["json"], "roles": ["metadata"], "title": "render.json"}},
-                   georef=plan_georef(plan), bands=meta["bands"], datetime_utc=_sun_time(sc),
+                   georef=rule["georef"], bands=meta["bands"], datetime_utc=_sun_time(sc),
                    created_utc=meta.get("created_utc"), scene=meta["scene"],
-                   version=meta["versions"]["ssmc_addon"], fmt=meta.get("format"))
+                   version=meta["versions"]["ssmc_addon"], fmt=meta.get("format"),
+                   properties={"ssmc:gis": rule["reason"]})
         (run.staging / stac_name).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         (run.staging / sc["output"]["json"]).write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False)
                                                         + "\n", encoding="utf-8")
@@ -938,10 +1057,11 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
     dn = None
     if any(n.startswith("dn.") for n in names):
         dn = np.stack([mosaic[f"dn.{b}"] for b in band_names], axis=-1)
-    # [output] products, as core.render.renderrun.finish: the mosaic's EXR and preview only when asked
-    # for (each tile wrote its own EXR whatever products says: the mosaic is read from them)
-    products = list(sc["output"].get("products", PRODUCTS))
+    # [output] products (mosaic_outputs), as core.render.renderrun.finish: the mosaic's EXR and preview
+    # only when asked for (each tile wrote its own EXR whatever products says: the mosaic is read from them)
+    products = rule["products"]
     meta = _mosaic_meta(meta0, plan, sc, prog, tif_name)
+    meta["products_not_written"] = rule["not_written"]
     rgb8 = None
     if "preview" in products:          # colour-science is imported only here
         white = np.array([b["direct_w_m2_um"] for b in meta0["bands"]]) / math.pi
@@ -957,10 +1077,8 @@ def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_
     paths = write_outputs(out, files, radiance=radiance, band_names=band_names, layers=layers, metadata=meta,
                           preview_rgb8=rgb8, dn=dn, run=run, products=products,
                           exr_compression=sc["output"].get("exr_compression", "piz"), threads=sc["render"].get("threads", 1),
-                          gis={"georef": plan_georef(plan), "datetime_utc": _sun_time(sc),
-                               "reason": (f"the mosaic's pixel grid {W} x {H} px of {plan.gsd_m:g} m in {plan.dem.crs}"
-                                          if plan_georef(plan) is not None else
-                                          f"the DEM's CRS {plan.dem.crs!r} has no EPSG code: no GeoTIFF")})
+                          gis={"georef": rule["georef"], "datetime_utc": _sun_time(sc), "reason": rule["reason"],
+                               "cog_compression": sc["output"].get("cog_compression", "deflate")})
     return paths
 
 
@@ -984,19 +1102,27 @@ def plan_georef(plan: Plan):
                   x_ul=info.origin_src[0] + (plan.centre_m[0] - W * plan.gsd_m / 2.0) / u,
                   y_ul=info.origin_src[1] + (plan.centre_m[1] + H * plan.gsd_m / 2.0) / u,
                   sx=plan.gsd_m / u, sy=plan.gsd_m / u, shape=(H, W), mode="image_grid",
-                  note="the mosaic's own pixel grid (nadir orthographic): values = the EXR's")
+                  note="the mosaic's own pixel grid (nadir orthographic): values = the EXR's",
+                  linear_unit=_linear_unit_code(u))
+
+
+def _linear_unit_code(unit_m: float) -> int:
+    """The GeoTIFF ProjLinearUnitsGeoKey of a CRS unit of `unit_m` metres (9001 metre, 9002 foot,
+    9003 US survey foot), as core.terrain.rasters reads them."""
+    from ..terrain.rasters import _LINEAR_UNITS_M
+    return min(_LINEAR_UNITS_M, key=lambda k: abs(_LINEAR_UNITS_M[k] - float(unit_m)))
 
 
 def _geotiff_georef(plan: Plan, band_names, bands=None):
+    """GeoTIFF tags of the streamed mosaic: plan_georef's grid and EPSG code (the COG's; a DEM whose
+    CRS has none is refused before any tile by mosaic_outputs), GDAL_NODATA nan, GDAL_METADATA."""
     from ..terrain.rasters import geotiff_tags
-    info = plan.dem
-    W, H = plan.image_px
-    u = info.unit_m
-    x_ul = info.origin_src[0] + (plan.centre_m[0] - W * plan.gsd_m / 2.0) / u
-    y_ul = info.origin_src[1] + (plan.centre_m[1] + H * plan.gsd_m / 2.0) / u
-    m = re.fullmatch(r"EPSG:(\d+)", str(info.crs))
-    tags = geotiff_tags(x_ul=x_ul, y_ul=y_ul, sx=plan.gsd_m / u, sy=plan.gsd_m / u,
-                        epsg=int(m.group(1)) if m else None, nodata="nan")
+    g = plan_georef(plan)
+    if g is None:
+        raise SSMCInputError(f"the DEM's CRS {_crs_label(plan.dem.crs)} has no EPSG code: no GeoTIFF",
+                             file=plan.dem.path, entry="[terrain] dem", field="crs")
+    tags = geotiff_tags(x_ul=g.x_ul, y_ul=g.y_ul, sx=g.sx, sy=g.sy, epsg=g.epsg, nodata="nan",
+                        linear_unit=g.linear_unit)
     if bands:                 # band descriptions, unit and wavelengths as core.files.cog's COG has them
         from ..files.cog import gdal_metadata
         from ..files.outputs import RADIANCE_UNIT
