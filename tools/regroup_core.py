@@ -105,7 +105,7 @@ MAPPING = {
     "classify": "classification", "classify_inputs": "classification",
     "classify_read": "classification", "goodness": "classification",
     # scale
-    "scaleout": "scale", "scaleclassify": "scale",
+    "scaleout": "scale", "scaleclassify": "scale", "rastertiles": "scale",
 }
 
 ROOT = Path(__file__).resolve().parents[1]
