@@ -24,8 +24,8 @@ window, and a projection for 100 km x 100 km at 1 m.
 6. (`--part area`, its own files benchmarks/results/bench_scaleout_area.{json,png}; issue #30) Wall
    time against image area, 10 bands (preset multispectral), the tests/scaleout_scene.py scene at
    1 m (2.6 m relief), each point a fresh process: the raster method untiled (`render`, method auto:
-   no Blender), the raster method tiled (`raster_tiled`: raster_tiled_job below, k x k tiles of at most
-   2048 px on a LocalCluster of 2 workers; `render --tiles` has no raster tiles), the untiled Cycles
+   no Blender), the raster method tiled (`raster_tiled`: raster_tiled_job below, `render --tiles` with
+   method raster through the core, k x k tiles of at most 2048 px on a LocalCluster of 2 workers), the untiled Cycles
    deferred render (`render`, method deferred, 4 samples) and the tiled Cycles path (`render --tiles
    2x2 --local-workers 2`), side by side on this machine; the peak RSS of each process (the job's or
    driver's, and per worker: each tile's bpy process for the tiled Cycles path, each Dask worker
@@ -279,114 +279,45 @@ def _timed_render(scene, out, *extra):
     return rec
 
 
-# --- part 6's tiled raster job: the raster method's tiles on a LocalCluster (no `render --tiles` path) ---
+# --- part 6's tiled raster job: `render --tiles` with the raster method (core.scale.rastertiles) ---
 #
-# `render --tiles` tiles the Cycles path only: a tile with [render] method "raster" is refused
-# (core.render.renderrun.raster_choice) and with "auto" it is a Cycles deferred tile. The raster method's
-# tiles on a cluster exist as core.render.raster.render_raster(area=, offset=) on a DEM window with the
-# whole area's horizons (area_horizons; bit-equal to the untiled render: tests/core/test_scalemtn_raster_tiles.py).
-# This job runs exactly that on the benchmark scene: the driver (this process, which also holds the
-# LocalCluster's scheduler) reads the scene as `render` does (core.render.renderplan.prepare: the whole
-# DEM) and computes area_horizons once; each tile is one task on a worker process that reads its own DEM
-# and class-map window (core.scale.scaleout.read_dem_window / read_classmap_window: its posts + halo),
-# renders it and writes its own posts' radiance (float32 .npy, atomically); no mosaic, EXR, COG or preview.
+# The raster method tiled: core.scale.scaleout.run_tiled on the scene with [render] method "raster"
+# (core.scale.rastertiles, as `render --tiles` runs it): the driver scans the DEM by windows and computes
+# the area's horizons once from the pyramid level read by windows (never the whole DEM); each tile is one
+# task in a worker process that reads its own DEM and class-map window (its posts + the halo), renders
+# it and commits its tile folder (EXR + render.json); then the mosaic (EXR, COG, ... or, over 4096^2 px,
+# the streamed GeoTIFF) as every tiled render.
 
 RASTER_TILE_MAX = 2048          # posts a side of one raster tile (4 Mpx): grid k x k, k = max(2, ceil(n / 2048))
 
 
-def _raster_tile_task(job: dict, shared: dict) -> dict:
-    """One raster tile on a worker (the comment above): seconds, the worker's pid and peak RSS (MB)."""
-    import resource
-    from ssmc_addon.core.render import raster
-    from ssmc_addon.core.scale.scaleout import read_classmap_window, read_dem_window
-    t0 = time.perf_counter()
-    a0, a1, b0, b1 = job["window"]
-    r0, r1, c0, c1 = job["tile"]
-    dem = read_dem_window(job["dem"], (a0, a1, b0, b1))
-    cm = read_classmap_window(job["classmap"], (a0, a1, b0, b1), dem)
-    grid, codes, fac = raster.raster_grid(dem, cm, shared["gsd_m"])
-    if grid.elevation_m.shape != (a1 - a0, b1 - b0) or tuple(fac) != (1, 1):
-        raise RuntimeError(f"tile {job['key']}: the window's grid {grid.elevation_m.shape} (decimation {fac}) "
-                           f"is not its {a1 - a0}x{b1 - b0} posts")
-    blk = shared["block_px"]
-    chunks = blk if blk > 0 and max(grid.elevation_m.shape) > blk else None    # as render_raster_scene
-    res = raster.render_raster(grid.elevation_m, codes, shared["spacing"], shared["params"], bands=shared["bands"],
-                               direct=shared["direct"], sky=shared["sky"], to_sun=shared["to_sun"],
-                               to_view=shared["to_view"], x_m=grid.x_m, y_m=grid.y_m,
-                               h_function=shared["h_function"], temperature_k=shared["temperature_k"],
-                               sun_angle_deg=shared["sun_angle_deg"], precision=shared["precision"],
-                               chunks=chunks, area=shared["area"], offset=(a0, b0))
-    own = res.radiance[r0 - a0:r1 - a0, c0 - b0:c1 - b0].astype(np.float32)
-    buf = io.BytesIO()
-    np.save(buf, own)
-    atomic_write_bytes(Path(job["out"]) / f"{job['key']}.npy", buf.getvalue())
-    return {"key": job["key"], "seconds": round(time.perf_counter() - t0, 2), "pid": os.getpid(),
-            "worker_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
-            "halo_posts": res.info["halo_posts"], "window_px": [b1 - b0, a1 - a0]}
-
-
 def raster_tiled_job(scene, out, workers=2) -> dict:
-    """The tiled raster job of `scene` (the comment above) into the folder `out` (made here). Returns
-    the plan, per-tile seconds, per-worker peak RSS (MB) and the driver's peak RSS (MB)."""
+    """The tiled raster job of `scene` (the comment above) into the folder `out`, through the core
+    (core.scale.scaleout.run_tiled). Returns the plan, per-tile seconds, per-worker peak RSS (MB) and
+    the driver's peak RSS (MB)."""
     import resource
 
-    import distributed
-
-    from ssmc_addon.core.render import raster
-    from ssmc_addon.core.render.renderplan import prepare
     from ssmc_addon.core.render.scene import load_scene
-    from ssmc_addon.core.scale.scaleout import connect, close_cluster
-    out = Path(out)
-    out.mkdir()
-    sc = load_scene(scene, overrides={"render": {"allow_large": True}})
-    prep = prepare(sc)
-    gsd = sc["terrain"]["target_gsd_m"] or prep.gsd_m
-    grid, _codes, _fac = raster.raster_grid(prep.dem, prep.classmap, gsd)
-    spacing = tuple(abs(float(v)) for v in grid.pixel_size_m)
-    z = grid.elevation_m
-    ny, nx = z.shape
-    if (ny, nx) != tuple(prep.dem.elevation_m.shape):
-        raise SystemExit(f"the raster grid {z.shape} is not the DEM's posts {prep.dem.elevation_m.shape}")
-    r = sc["render"]
-    t_h = time.perf_counter()
-    area = raster.area_horizons(z, spacing, to_sun=prep.to_sun, to_view=prep.to_view,
-                                sky=bool(np.any(np.asarray(prep.illumination.sky, float) > 0)),
-                                sun_angle_deg=sc["sun"]["angle_deg"])
-    t_h = time.perf_counter() - t_h
-    del z, grid, _codes
-    H = area.halo_posts
-    k = max(2, -(-max(ny, nx) // RASTER_TILE_MAX))
-    rows = np.linspace(0, ny, k + 1).astype(int)
-    cols = np.linspace(0, nx, k + 1).astype(int)
-    jobs = []
-    for i in range(k):
-        for j in range(k):
-            r0, r1, c0, c1 = int(rows[i]), int(rows[i + 1]), int(cols[j]), int(cols[j + 1])
-            jobs.append({"key": f"raster-tile-{i}-{j}", "tile": (r0, r1, c0, c1),
-                         "window": (max(0, r0 - H), min(ny, r1 + H), max(0, c0 - H), min(nx, c1 + H)),
-                         "dem": str(sc["terrain"]["dem"]), "classmap": str(sc["terrain"]["classmap"]),
-                         "out": str(out)})
-    shared = {"gsd_m": gsd, "spacing": spacing, "params": prep.params, "bands": prep.bands,
-              "direct": prep.illumination.direct, "sky": prep.illumination.sky, "to_sun": prep.to_sun,
-              "to_view": prep.to_view, "h_function": r["h_function"], "temperature_k": sc["sensor"]["temperature_k"],
-              "sun_angle_deg": sc["sun"]["angle_deg"], "precision": r.get("band_precision", "float32"),
-              "block_px": int(r.get("raster_block_px", 2048)), "area": area}
-    client, cluster = connect(None, workers)
-    try:
-        fut_shared = client.scatter(shared, broadcast=True)
-        futs = [client.submit(_raster_tile_task, j, fut_shared, key=j["key"], pure=False) for j in jobs]
-        tiles = [f.result() for f in distributed.as_completed(futs)]
-    finally:
-        close_cluster(client, cluster)
+    from ssmc_addon.core.scale.scaleout import run_tiled
+    sc = load_scene(scene)
+    n = max(sc["camera"]["resolution"])
+    k = max(2, -(-n // RASTER_TILE_MAX))
+    while n % k:                                  # the grid must divide the image
+        k += 1
+    ov = {"render": {"method": "raster", "allow_large": True}}
+    paths = run_tiled(scene, out, f"{k}x{k}", local_workers=workers, overrides=ov, stream=io.StringIO())
+    meta = json.loads(Path(paths["json"]).read_text(encoding="utf-8"))
+    plan, prog = meta["tiled"]["plan"], progress_runs(out)[-1][1]
     per_worker = {}
-    for t in tiles:
-        per_worker[t["pid"]] = max(per_worker.get(t["pid"], 0.0), t["worker_peak_rss_mb"])
-    return {"grid": f"{k}x{k}", "tile_px": int(rows[1] - rows[0]), "halo_posts": H,
-            "area_horizons_s": round(t_h, 2), "far_field": sorted(area.far),
-            "tile_s": [t["seconds"] for t in sorted(tiles, key=lambda t: t["key"])],
-            "worker_peak_rss_mb": sorted(per_worker.values()), "tiles_per_worker": len(jobs) / max(len(per_worker), 1),
+    for t in prog["tiles"].values():
+        if t.get("worker_pid") is not None:
+            per_worker[t["worker_pid"]] = max(per_worker.get(t["worker_pid"], 0.0), t["peak_rss_mb"] or 0.0)
+    return {"grid": f"{k}x{k}", "tile_px": plan["tile_px"][0], "halo_posts": round(plan["halo_m"] / plan["gsd_m"]),
+            "far_field": plan["halo_parts"]["far_field"],
+            "tile_s": [prog["tiles"][t["key"]]["seconds"] for t in plan["tiles"] if t["key"] in prog["tiles"]],
+            "worker_peak_rss_mb": sorted(per_worker.values()), "tiles_per_worker": len(plan["tiles"]) / max(len(per_worker), 1),
             "driver_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
-            "outputs": "each tile's own posts' radiance, float32 .npy (no mosaic, EXR, COG or preview)"}
+            "outputs": sorted(Path(v).name for v in paths.values())}
 
 
 def _timed_raster_tiled(scene, out, workers=2):
