@@ -26,3 +26,22 @@ def write_custom_crs_geotiff(path, arr, *, x_ul=500000.0, y_ul=4000000.0, sx=1.0
             (33922, 12, 6, (0.0, 0.0, 0.0, float(x_ul), float(y_ul), 0.0), True),  # ModelTiepoint
             (34735, 3, len(keys), keys, True), (34737, 2, 0, CUSTOM_WKT + "|", True)]
     tifffile.imwrite(path, np.asarray(arr), tile=tile, extratags=tags, photometric="minisblack", metadata=None)
+
+
+def custom_crs_scene(folder, extra="", n=32, relief=0.1):
+    """tests/scaleout_scene.py's scene (n x n posts of 1 m) with its DEM and class map rewritten in
+    CUSTOM_WKT (same samples, same grid); asserts PROJ finds no EPSG code for it."""
+    from pathlib import Path
+
+    import pyproj
+
+    from ssmc_addon.core.terrain.rasters import read_geotiff
+    from tests.scaleout_scene import make_scene
+    folder = Path(folder)
+    scene = make_scene(folder, n=n, relief=relief, extra=extra)
+    for name in ("dem.tif", "classes.tif"):
+        a, _g = read_geotiff(folder / name)
+        write_custom_crs_geotiff(folder / name, a)
+    _z, g = read_geotiff(folder / "dem.tif")
+    assert pyproj.CRS.from_user_input(g["extra"]["crs_wkt"]).to_epsg() is None       # the premise
+    return scene

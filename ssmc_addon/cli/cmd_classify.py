@@ -271,6 +271,7 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
         print(f"ssmc classify: {dem_note}", file=stream, flush=True)
     if img.position is None and no_map is None:
         no_map = "the image has no position.X/Y layers"
+    map_geo = _map_geo(dem) if no_map is None else None     # the maps' CRS: checked before the work
     tr = _truth(img, truth, dem)
     ny, nx = img.shape
     print(f"ssmc classify: {nx} x {ny} px, {len(img.bands)} bands, {len(cands.codes)} candidates "
@@ -309,7 +310,7 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
         st = run.staging
         _write_exr(st / FILES["exr"], res, base, summary, wret, list(img.bands.names), sam=sam)
         if no_map is None:
-            names += _write_maps(st, dem, img, res, base)
+            names += _write_maps(st, dem, img, res, base, map_geo)
         stac_name = _write_stac(st, names, FILES["summary"], img, None if no_map else dem)
         summary["files"] = names + [stac_name, FILES["summary"]]
         (st / FILES["summary"]).write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=True, allow_nan=False,
@@ -440,26 +441,51 @@ def _write_exr(path, res, base, summary, wret=None, band_names=(), sam=None):
     OpenEXR.File(header, ch).write(str(path))
 
 
-def _write_maps(stage, dem, img, res, base):
-    from ..core.classification import classify as C
-    from ..core.terrain.rasters import write_geotiff
+def _map_geo(dem) -> dict:
+    """write_geotiff's georeference of the DEM-grid maps: the DEM's grid, its CRS by EPSG code
+    (core.files.cog.geotiff_epsg: a stated CRS with no EPSG code is refused, exit 2 naming the DEM;
+    called before the classification). Was: only a CRS named "EPSG:n" got into the maps' GeoKeys (a
+    WKT with an EPSG code, e.g. from a .prj, or a CRS without one gave maps with no CRS at all)."""
+    from ..core.files.cog import geotiff_epsg
     g = dem.georef
-    x0, y0, dx, dy = _grid(dem)
-    shape = dem.shape
+    x0, y0, _dx, _dy = _grid(dem)
     psx, psy = (abs(float(v)) for v in g.get("pixel_size_src", dem.pixel_size_m))
     cx, cy = g.get("first_centre_src", (x0 + dem.origin[0], y0 + dem.origin[1]))
-    crs = str(g.get("crs", ""))
-    epsg = int(crs.split(":")[1].split()[0]) if crs.upper().startswith("EPSG:") and crs.split(":")[1].split()[0].isdigit() else None
-    geo = dict(x_ul=float(cx) - psx / 2, y_ul=float(cy) + psy / 2, sx=psx, sy=psy, epsg=epsg, compression="zlib")
+    epsg = geotiff_epsg(g, file=dem.source)
+    return dict(x_ul=float(cx) - psx / 2, y_ul=float(cy) + psy / 2, sx=psx, sy=psy, epsg=epsg,
+                geographic=bool(dem.geographic), compression="zlib")
+
+
+#: the DEM-grid maps: (description, unit) of their one band (GDAL_METADATA, what GDAL and QGIS show)
+MAP_BANDS = {"class_map": ("class map: SSMC code of the most probable label (group label >= group_label_base), "
+                           "hapke; -1 nodata", "code"),
+             "confidence_map": ("confidence: posterior probability of the label (equal priors), hapke; NaN nodata",
+                                "1"),
+             "class_map_lambert": ("class map: SSMC code, flat-ground Lambertian baseline; -1 nodata", "code")}
+
+
+def _write_maps(stage, dem, img, res, base, geo=None):
+    from ..core.classification import classify as C
+    from ..core.files.cog import gdal_metadata
+    from ..core.terrain.rasters import write_geotiff
+    x0, y0, dx, dy = _grid(dem)
+    shape = dem.shape
+    geo = _map_geo(dem) if geo is None else geo
+
+    def meta(kind):
+        desc, unit = MAP_BANDS[kind]
+        return gdal_metadata([{"description": desc}], unit, {"QUANTITY": desc.split(":")[0],
+                                                            "SSMC_GRID": "the DEM's grid"})
     lab, _hit = C.to_map(res.label.astype(np.int32), img.position, img.valid, shape, x0, y0, dx, dy,
                          priority=res.confidence, fill=np.int32(C.NODATA))
     conf, _ = C.to_map(res.confidence.astype(np.float32), img.position, img.valid, shape, x0, y0, dx, dy,
                        priority=res.confidence, fill=np.float32(np.nan))
     lab_l, _ = C.to_map(base.label.astype(np.int32), img.position, img.valid, shape, x0, y0, dx, dy,
                         priority=base.confidence, fill=np.int32(C.NODATA))
-    write_geotiff(stage / FILES["class_map"], lab, nodata=C.NODATA, **geo)
-    write_geotiff(stage / FILES["confidence_map"], conf, nodata="nan", **geo)
-    write_geotiff(stage / FILES["class_map_lambert"], lab_l, nodata=C.NODATA, **geo)
+    write_geotiff(stage / FILES["class_map"], lab, nodata=C.NODATA, gdal_metadata=meta("class_map"), **geo)
+    write_geotiff(stage / FILES["confidence_map"], conf, nodata="nan", gdal_metadata=meta("confidence_map"), **geo)
+    write_geotiff(stage / FILES["class_map_lambert"], lab_l, nodata=C.NODATA, gdal_metadata=meta("class_map_lambert"),
+                  **geo)
     return [FILES["class_map"], FILES["confidence_map"], FILES["class_map_lambert"]]
 
 
@@ -547,12 +573,14 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
             desc = {"class": "label (SSMC code, group label >= group_label_base, nodata -1), hapke",
                     "confidence": "posterior probability of the label (equal priors), hapke",
                     "class_lambert": "label, flat-ground Lambertian baseline"}
+            units = {"class": "code", "confidence": "1", "class_lambert": "code"}
             for name, ch, dt, nd in (("class", "label.hapke", np.int32, C.NODATA),
                                      ("confidence", "confidence.hapke", np.float32, "nan"),
                                      ("class_lambert", "label.lambert", np.int32, C.NODATA)):
                 SC.write_channel_streamed(st / TILED_FILES[name], img.shape, tiles_dir, keys, rows, cols, ch,
                                        dtype=dt, nodata=nd, description=json.dumps(
-                                           {"quantity": desc[name], "grid": "the image's pixels (row 0 = top)"}))
+                                           {"quantity": desc[name], "grid": "the image's pixels (row 0 = top)"}),
+                                       band=(desc[name], units[name]))
             names = [TILED_FILES["class"], TILED_FILES["confidence"], TILED_FILES["class_lambert"]]
             if ny * nx <= (max_pixels or RENDER_BUDGET["pixels"]):
                 res = {m: _tiled_result(SC, tiles_dir, keys, rows, cols, img.shape, m, shared, cands)

@@ -107,15 +107,11 @@ def _geo(dem):
     """write_geotiff's georeference of the DEM grid: the DEM's CRS as its EPSG code (core.files.cog.epsg_of:
     an "EPSG:n" name or a WKT PROJ identifies; a CRS it does not identify is refused: a product
     without its CRS would be misplaced silently; a DEM without any CRS gives products without one)."""
-    from ..core.files.cog import epsg_of
+    from ..core.files.cog import geotiff_epsg
     g = dem.georef
     psx, psy = (abs(float(v)) for v in g["pixel_size_src"])
     cx, cy = g["first_centre_src"]
-    wkt = g.get("crs_wkt")
-    epsg = epsg_of(g.get("crs", "")) or (epsg_of(wkt) if wkt else None)
-    if epsg is None and wkt:                   # a DEM without any CRS: its products have none either
-        raise SSMCInputError(f"the DEM's CRS {str(g.get('crs', ''))[:60]!r} has no EPSG code: the GeoTIFF products "
-                             "could not state it", file=dem.source, field="crs")
+    epsg = geotiff_epsg(g, file=dem.source)    # a DEM without any CRS: its products have none either
     return dict(x_ul=float(cx) - psx / 2, y_ul=float(cy) + psy / 2, sx=psx, sy=psy, epsg=epsg,
                 geographic=bool(dem.geographic), compression="zlib")
 

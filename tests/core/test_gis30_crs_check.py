@@ -16,22 +16,7 @@ import numpy as np
 import pytest
 
 from ssmc_addon.core.files.paths import ROOT_DIR
-from ssmc_addon.core.terrain.rasters import read_geotiff
-from tests.gis30_crs import write_custom_crs_geotiff
-from tests.scaleout_scene import make_scene
-
-
-def _custom_crs_scene(folder, extra=""):
-    """tests/scaleout_scene.py's scene (32 x 32 posts of 1 m, low relief) with its DEM and class map
-    rewritten in the custom CRS (same samples, same grid)."""
-    scene = make_scene(folder, n=32, relief=0.1, extra=extra)
-    for name in ("dem.tif", "classes.tif"):
-        a, _g = read_geotiff(folder / name)
-        write_custom_crs_geotiff(folder / name, a)
-    z, g = read_geotiff(folder / "dem.tif")
-    import pyproj
-    assert pyproj.CRS.from_user_input(g["extra"]["crs_wkt"]).to_epsg() is None       # the premise
-    return scene
+from tests.gis30_crs import custom_crs_scene as _custom_crs_scene
 
 
 def _render(*args):

@@ -110,6 +110,21 @@ def epsg_of(crs) -> int | None:
         return None
 
 
+def geotiff_epsg(georef: dict, *, file=None) -> int | None:
+    """The EPSG code a GeoTIFF written on a DEM's grid records (its GeoKeys; the STAC Item's
+    proj:code): the code of the DEM's CRS name or of its WKT (`epsg_of`); None for a DEM that states
+    no CRS (its products state none either). A CRS that is stated (georef["crs_wkt"]) but has no EPSG
+    code is refused (SSMCInputError naming `file` and field crs): a product without its CRS would
+    be misplaced silently. Used by the imagery and classify maps (call it before the work)."""
+    wkt = georef.get("crs_wkt")
+    epsg = epsg_of(georef.get("crs", "")) or (epsg_of(wkt) if wkt else None)
+    if epsg is None and wkt:
+        raise SSMCInputError(f"the DEM's CRS {str(georef.get('crs', ''))[:60]!r} has no EPSG code: the GeoTIFF "
+                             "products could not state it (reproject the DEM to a CRS with an EPSG code)",
+                             file=file, field="crs")
+    return epsg
+
+
 def seen_cells(dem, position, valid) -> tuple[tuple, float]:
     """(index, covered fraction) of the DEM grid seen by an image: for each DEM cell the image pixel
     whose seen surface point (the render's position layer: x, y in the mesh's local metres) is the

@@ -220,12 +220,14 @@ def load_channel(tiles_dir, keys, rows, cols, channel, r0, r1, c0, c1, dtype, fi
     return out
 
 
-def write_channel_streamed(path, shape, tiles_dir, keys, rows, cols, channel, *, dtype, nodata, description):
+def write_channel_streamed(path, shape, tiles_dir, keys, rows, cols, channel, *, dtype, nodata, description,
+                           band=None):
     """One channel as a tiled (256 x 256), deflate-compressed TIFF on the image's pixel grid (GDAL_NODATA
     tag), written one 256 x 256 segment at a time from the block files: memory one segment
     (core.files.cog.write_tiff_streamed); BigTIFF where the map's size needs it (over 2^31 bytes
-    uncompressed: H x W x the dtype's bytes)."""
-    from ..files.cog import write_tiff_streamed
+    uncompressed: H x W x the dtype's bytes). band: (description, unit) of its band, as GDAL_METADATA
+    (core.files.cog.gdal_metadata: what GDAL and QGIS show)."""
+    from ..files.cog import gdal_metadata, write_tiff_streamed
     H, W = shape
     T = SEGMENT
     fill = np.nan if np.issubdtype(dtype, np.floating) else nodata
@@ -239,6 +241,9 @@ def write_channel_streamed(path, shape, tiles_dir, keys, rows, cols, channel, *,
                                                        dtype, fill)
                 yield seg
     tags = [(42113, "s", 0, str(nodata), True)]        # GDAL_NODATA
+    if band is not None:
+        tags.append((42112, "s", 0, gdal_metadata([{"description": band[0]}], band[1],
+                                                  {"SSMC_GRID": "the image's pixels (row 0 = top)"}), True))
     # bigtiff=None: core.files.cog.write_tiff_streamed's choice, BigTIFF when the map's uncompressed
     # bytes exceed 2^31 (a classic TIFF's 32-bit offsets end at 4 GiB; was bigtiff=False: a map over
     # 4 GiB failed at the end of the run, issue #30)
