@@ -11,8 +11,9 @@ path (SIGTERM/SIGINT included) and publishes the outputs atomically (core.files.
 render.json appears last, and what a killed run left is rolled back by the next one.
 Blender starts from empty factory settings (the command line renders only what the scene describes).
 With --tiles the image is rendered as tiles on a Dask cluster (core.scale.scaleout, docs/scaleout.md):
-each tile in its own bpy process, stitched into one mosaic (EXR, GeoTIFF, render.json); the
-optional `distributed` package is needed (exit 2 naming it otherwise).
+each tile in its own bpy process (with [render] method "raster": each tile a task of
+core.scale.rastertiles in the worker, no Blender), stitched into one mosaic (EXR, GeoTIFF, render.json);
+the optional `distributed` package is needed (exit 2 naming it otherwise).
 """
 from __future__ import annotations
 
@@ -35,7 +36,8 @@ def add_arguments(parser) -> None:
                              "DEM's own mesh, exact H, 64 samples; 1024 where the 64-sample mean's own error may exceed a "
                              "quarter of the budget) of a pixel sample, recorded in render.json")
     parser.add_argument("--tiles", default=None, metavar="GRID",
-                        help="GRID = NxM (N columns, M rows) or AUTO (tiles of at most 1024 px): render as tiles on "
+                        help="GRID = NxM (N columns, M rows) or AUTO (tiles of at most 1024 px; with [render] method "
+                             "'raster' 2048 posts, no Blender): render as tiles on "
                              "a Dask cluster, each tile with a halo for shadows and the sky-view horizon; "
                              "finished tiles in DIR/tiles are reused (needs dask + distributed)")
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
