@@ -145,3 +145,26 @@ def test_raster_tiles_refuse_a_pixel_that_is_not_a_post(tmp_path):
     scene.write_text(text)
     r = _render(scene, "--out", tmp_path / "o", "--tiles", "2x2", "--local-workers", "1", timeout=300)
     assert r.returncode == 2 and "gsd_m" in r.stderr and not (tmp_path / "o").exists(), r.stderr
+
+
+@pytest.mark.slow
+def test_tiled_raster_region_of_interest_equals_those_posts_of_the_untiled_render(tmp_path):
+    """[terrain] roi with the raster tiles: the image is the ROI's posts (32 x 32 of the 64 x 64 DEM,
+    columns / rows 16..47), the horizons the whole DEM's: equal to those posts of the untiled raster
+    render of the whole DEM bit for bit, and the COG's upper-left corner is the ROI's first post's."""
+    import rasterio  # test-only oracle
+    scene = make_scene(tmp_path / "s", n=64, extra='method = "raster"\n')
+    r = _render(scene, "--out", tmp_path / "u")
+    assert r.returncode == 0, r.stderr
+    text = scene.read_text().replace("[terrain]\n", "[terrain]\nroi = [500016.0, 3999952.0, 500048.0, 3999984.0]\n", 1)
+    (tmp_path / "s" / "roi.toml").write_text(text)
+    t = _render(tmp_path / "s" / "roi.toml", "--out", tmp_path / "t", "--tiles", "2x2", "--local-workers", "1")
+    assert t.returncode == 0, t.stderr
+    a, _h, _m = read_exr(tmp_path / "u" / "radiance.exr")
+    b, _h, _m = read_exr(tmp_path / "t" / "radiance.exr")
+    assert sorted(a) == sorted(b)
+    for n in b:
+        assert b[n].shape == (32, 32)
+        np.testing.assert_array_equal(b[n], a[n][16:48, 16:48], err_msg=n)
+    with rasterio.open(tmp_path / "t" / "radiance.tif") as ds:
+        assert (ds.transform.c, ds.transform.f) == (500016.0, 4000000.0 - 16.0) and ds.crs.to_epsg() == 32616
