@@ -281,7 +281,7 @@ def _timed_render(scene, out, *extra):
 
 # --- part 6's tiled raster job: `render --tiles` with the raster method (core.scale.rastertiles) ---
 #
-# The raster method tiled: core.scale.scaleout.run_tiled on the scene with [render] method "raster"
+# The raster method tiled: core.scale.rastertiles.run_tiled (scaleout.run_tiled with the raster tiles) on the scene with [render] method "raster"
 # (core.scale.rastertiles, as `render --tiles` runs it): the driver scans the DEM by windows and computes
 # the area's horizons once from the pyramid level read by windows (never the whole DEM); each tile is one
 # task in a worker process that reads its own DEM and class-map window (its posts + the halo), renders
@@ -298,7 +298,7 @@ def raster_tiled_job(scene, out, workers=2) -> dict:
     import resource
 
     from ssmc_addon.core.render.scene import load_scene
-    from ssmc_addon.core.scale.scaleout import run_tiled
+    from ssmc_addon.core.scale.rastertiles import run_tiled     # scaleout.run_tiled + the raster tiles
     sc = load_scene(scene)
     n = max(sc["camera"]["resolution"])
     k = max(2, -(-n // RASTER_TILE_MAX))

@@ -94,7 +94,7 @@ def run(args) -> int:
             raise SSMCInputError("needs --tiles", field="--scheduler" if args.scheduler else "--local-workers")
         render_file(args.scene, args.out, overrides_from_args(args), verify=getattr(args, "verify", False))
         return 0
-    from ..core.scale.scaleout import run_tiled
+    from ..core.scale.rastertiles import run_tiled      # core.scale.scaleout.run_tiled + the raster tiles
     run_tiled(args.scene, args.out, args.tiles, scheduler=args.scheduler, local_workers=args.local_workers,
               overrides=overrides_from_args(args))
     return 0

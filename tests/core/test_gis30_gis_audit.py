@@ -37,7 +37,7 @@ import rasterio  # noqa: E402
 pytestmark = pytest.mark.slow
 N = 64
 RADIANCE_UNIT = "W m^-2 sr^-1 um^-1"
-_STREAM = ("import sys\nfrom ssmc_addon.core.scale.scaleout import run_tiled\n"
+_STREAM = ("import sys\nfrom ssmc_addon.core.scale.rastertiles import run_tiled\n"
            "run_tiled(sys.argv[1], sys.argv[2], '2x2', local_workers=1, max_pixels=1000)\n")
 
 

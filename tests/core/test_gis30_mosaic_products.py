@@ -23,7 +23,7 @@ from tests.scaleout_scene import make_scene
 
 import tifffile  # noqa: E402  (pinned dependency)
 
-_JOB = ("import sys\nfrom ssmc_addon.core.scale.scaleout import run_tiled\nfrom ssmc_addon.errors import SSMCInputError\n"
+_JOB = ("import sys\nfrom ssmc_addon.core.scale.rastertiles import run_tiled\nfrom ssmc_addon.errors import SSMCInputError\n"
         "try:\n    run_tiled(sys.argv[1], sys.argv[2], '2x2', local_workers=1, max_pixels=1000)\n"
         "except SSMCInputError as e:\n    print('error:', e, file=sys.stderr); sys.exit(2)\n")
 

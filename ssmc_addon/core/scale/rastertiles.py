@@ -1,5 +1,7 @@
 """Raster tiles of `render --tiles` (issue #30): the raster method (core.render.raster, no Blender) tile
-by tile on the Dask cluster of core.scale.scaleout.run_tiled. bpy-free.
+by tile on the Dask cluster of core.scale.scaleout.run_tiled (its `tilers=` hooks: `TILERS`; `run_tiled`
+here is that with them, what the command line calls). bpy-free; builds on scaleout, which does not
+import it.
 
 A scene whose `[render] method` is "raster" is tiled here instead of in Cycles tile processes:
 
@@ -246,5 +248,29 @@ def render_raster_tile(spec: dict, area, folder) -> dict:
                                      "crop": tuple(spec["crop"]) if spec.get("crop") else None})
 
 
-__all__ = ["plan_raster_tiles", "raster_tile_spec", "run_raster_tile", "render_raster_tile", "area_by_windows",
+class RasterTiler:
+    """The raster tiles' hooks for core.scale.scaleout.run_tiled(tilers=): a scene whose [render] method
+    resolves to "raster" (core.render.rendermethods.choose_method; "auto" keeps the Cycles tiles)."""
+
+    @staticmethod
+    def applies(sc) -> bool:
+        from ..render.rendermethods import choose_method
+        return not sc.flat and choose_method(sc["render"], file=sc.path)[0] == "raster"
+
+    plan = staticmethod(plan_raster_tiles)
+    spec = staticmethod(raster_tile_spec)
+    task = staticmethod(run_raster_tile)
+
+
+#: what `render --tiles` passes to core.scale.scaleout.run_tiled(tilers=)
+TILERS = (RasterTiler,)
+
+
+def run_tiled(scene_path, out, tiles, **kw) -> dict:
+    """core.scale.scaleout.run_tiled with the raster tiles (TILERS): the `render --tiles` command."""
+    from .scaleout import run_tiled as _run
+    return _run(scene_path, out, tiles, tilers=TILERS, **kw)
+
+
+__all__ = ["RasterTiler", "TILERS", "run_tiled", "plan_raster_tiles", "raster_tile_spec", "run_raster_tile", "render_raster_tile", "area_by_windows",
            "check_scene", "scene_vectors", "RASTER_AUTO_MAX_TILE_PX", "KEY_VERSION"]

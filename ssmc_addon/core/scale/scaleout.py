@@ -697,13 +697,16 @@ def dask_run(scheduler=None, local_workers=None, *, label: str, t0: float, strea
 
 
 def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, overrides=None,
-              stream=None, max_dem_samples=None, runner: str = TILE_RUNNER, max_pixels=None) -> dict:
+              stream=None, max_dem_samples=None, runner: str = TILE_RUNNER, max_pixels=None, tilers=()) -> dict:
     """The tiled `render`: plan, tasks on the cluster, mosaic; returns the published paths.
     `max_dem_samples`: DEM samples any one process may hold (the planner's scan bands and every
     tile's window; default core.terrain.rasters.MAX_SAMPLES). `runner`: the module each tile's subprocess
     runs (`python -m runner SPEC_JSON`; default core.render.rendermethods.TILE_RUNNER, the Blender layer's
-    executor of one tile). A scene whose method is "raster" is tiled by core.scale.rastertiles instead
-    (each tile a task in the worker process, no subprocess). `max_pixels`: the in-memory mosaic's
+    executor of one tile). `tilers`: other tilers, the first whose `applies(scene)` is true plans and
+    runs the tiles instead (`plan(scene, grid, max_dem_samples=) -> (Plan, shared)`, `spec(plan, tile,
+    scene_path, overrides, tiles_dir) -> dict`, `task(spec, shared) -> dict`, `shared` sent to every
+    worker once): core.scale.rastertiles.TILERS, the raster method's tiles, which the command line passes
+    (this module does not import it: rastertiles builds on it). `max_pixels`: the in-memory mosaic's
     limit (default core.files.outputs.RENDER_BUDGET's pixels; `mosaic_outputs`). What the mosaic will
     write is decided (and a set that can write no image refused, exit 2) before the first tile."""
     from ..files.atomic import output_run
@@ -724,12 +727,10 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
     if not allow:
         sc.data["render"]["allow_large"] = False
     t0 = time.perf_counter()
-    from ..render.rendermethods import choose_method
-    raster_tiles = not sc.flat and choose_method(sc["render"], file=sc.path)[0] == "raster"
-    area = None
-    if raster_tiles:                             # core.scale.rastertiles: the raster method, no Blender
-        from .rastertiles import plan_raster_tiles
-        plan, area = plan_raster_tiles(sc, grid, max_dem_samples=max_dem_samples)
+    tiler = next((tl for tl in tilers if tl.applies(sc)), None)
+    shared = None
+    if tiler is not None:                        # e.g. core.scale.rastertiles: the raster method, no Blender
+        plan, shared = tiler.plan(sc, grid, max_dem_samples=max_dem_samples)
     else:
         plan = plan_tiles(sc, grid, max_dem_samples=max_dem_samples)
     sc.data["render"]["allow_large"] = allow
@@ -746,9 +747,8 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
             cleanup_stale_temps(tiles_dir)          # attempts of dead tile processes on this host
             attempts = run.dir / "attempts"      # this run's attempt marks: inside its private run folder,
             attempts.mkdir()                     # removed with it on every path
-            if raster_tiles:
-                from .rastertiles import raster_tile_spec, run_raster_tile
-                specs = {t.key: dict(raster_tile_spec(plan, t, scene_path, ov, tiles_dir),
+            if tiler is not None:
+                specs = {t.key: dict(tiler.spec(plan, t, scene_path, ov, tiles_dir),
                                      attempts_dir=str(attempts.resolve())) for t in plan.tiles}
             else:
                 specs = {t.key: dict(tile_spec(plan, t, scene_path, ov, tiles_dir), attempts_dir=str(attempts.resolve()),
@@ -766,9 +766,9 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
                   file=stream, flush=True)
             log.write(prog)
             import distributed
-            if raster_tiles:                     # the area's horizons: sent to every worker once
-                shared = client.scatter(area, broadcast=True) if todo else None
-                futs = [client.submit(run_raster_tile, specs[t.key], shared, key=t.key, retries=TASK_RETRIES,
+            if tiler is not None:                # its shared data (the area's horizons): sent to every worker once
+                fut_shared = client.scatter(shared, broadcast=True) if todo else None
+                futs = [client.submit(tiler.task, specs[t.key], fut_shared, key=t.key, retries=TASK_RETRIES,
                                       pure=False) for t in todo]
             else:
                 futs = [client.submit(run_tile, specs[t.key], key=t.key, retries=TASK_RETRIES, pure=False)
