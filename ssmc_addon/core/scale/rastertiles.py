@@ -121,9 +121,6 @@ def plan_raster_tiles(sc, tiles, *, max_dem_samples=None, progress=None):
                              entry="[terrain]", field="dem")
     info = scan_dem(t["dem"], progress=progress, **({"max_samples": max_dem_samples} if max_dem_samples else {}))
     gsd = check_scene(sc, info)
-    to_sun, to_view, sky = scene_vectors(sc)
-    area = area_by_windows(info, to_sun, to_view, sky=sky, sun_angle_deg=sc["sun"]["angle_deg"],
-                           max_samples=max_dem_samples)
     A0, A1, B0, B1 = info.valid_box
     roi = t.get("roi")
     r0, r1, c0, c1 = info.valid_box if roi is None else roi_box(info, roi, file=sc.path)
@@ -141,6 +138,9 @@ def plan_raster_tiles(sc, tiles, *, max_dem_samples=None, progress=None):
                                  "with valid samples) into whole pixels (choose N dividing the width and M the "
                                  "height)", field="--tiles")
     w, h = W // N, H // M
+    to_sun, to_view, sky = scene_vectors(sc)           # the area's horizons: after the cheap checks
+    area = area_by_windows(info, to_sun, to_view, sky=sky, sun_angle_deg=sc["sun"]["angle_deg"],
+                           max_samples=max_dem_samples)
     psf = psf_halo_px(sc)
     halo = area.halo_posts
     r = sc["render"]
