@@ -11,8 +11,9 @@ path (SIGTERM/SIGINT included) and publishes the outputs atomically (core.files.
 render.json appears last, and what a killed run left is rolled back by the next one.
 Blender starts from empty factory settings (the command line renders only what the scene describes).
 With --tiles the image is rendered as tiles on a Dask cluster (core.scale.scaleout, docs/scaleout.md):
-each tile in its own bpy process, stitched into one mosaic (EXR, GeoTIFF, render.json); the
-optional `distributed` package is needed (exit 2 naming it otherwise).
+each tile in its own bpy process (with [render] method "raster": each tile a task of
+core.scale.rastertiles in the worker, no Blender), stitched into one mosaic (EXR, GeoTIFF, render.json);
+the optional `distributed` package is needed (exit 2 naming it otherwise).
 """
 from __future__ import annotations
 
@@ -35,7 +36,8 @@ def add_arguments(parser) -> None:
                              "DEM's own mesh, exact H, 64 samples; 1024 where the 64-sample mean's own error may exceed a "
                              "quarter of the budget) of a pixel sample, recorded in render.json")
     parser.add_argument("--tiles", default=None, metavar="GRID",
-                        help="GRID = NxM (N columns, M rows) or AUTO (tiles of at most 1024 px): render as tiles on "
+                        help="GRID = NxM (N columns, M rows) or AUTO (tiles of at most 1024 px; with [render] method "
+                             "'raster' 2048 posts, no Blender): render as tiles on "
                              "a Dask cluster, each tile with a halo for shadows and the sky-view horizon; "
                              "finished tiles in DIR/tiles are reused (needs dask + distributed)")
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -92,7 +94,7 @@ def run(args) -> int:
             raise SSMCInputError("needs --tiles", field="--scheduler" if args.scheduler else "--local-workers")
         render_file(args.scene, args.out, overrides_from_args(args), verify=getattr(args, "verify", False))
         return 0
-    from ..core.scale.scaleout import run_tiled
+    from ..core.scale.rastertiles import run_tiled      # core.scale.scaleout.run_tiled + the raster tiles
     run_tiled(args.scene, args.out, args.tiles, scheduler=args.scheduler, local_workers=args.local_workers,
               overrides=overrides_from_args(args))
     return 0
