@@ -30,6 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from ssmc_addon.core.files import textread  # noqa: E402
 from ssmc_addon.core.materials import importers, library  # noqa: E402
 from ssmc_addon.core.files.paths import LIBRARY_DIR  # noqa: E402
 from ssmc_addon.errors import SSMCInputError  # noqa: E402
@@ -327,7 +328,7 @@ def derive(out_dir: Path, *, quiet=False) -> list[Path]:
         rows = list(csv.DictReader(fh))
     if len(rows) != len(sli.names):
         raise SystemExit(f"derive_library: {csv_path} has {len(rows)} rows for {len(sli.names)} spectra")
-    sha = importers.sha256_file(sli_path)
+    sha = textread.sha256_file(sli_path)
     written = []
     for k, defn in enumerate(ENTRIES):
         if not quiet:

@@ -26,7 +26,7 @@ from ..physics.spectral import BandSet, resample
 from ..files.textread import MAX_TEXT_BYTES, check_regular_file, csv_cells, read_bytes_bounded, sha256_file
 
 __all__ = ["Spectrum", "SpectralLibraryFile", "read_csv_spectrum", "read_envi_sli", "spectrum_to_w", "grid_count",
-           "entry_from_spectrum", "MU0_UNCERTAINTY_RANGE", "DEFAULT_STEP_UM", "sha256_file"]
+           "entry_from_spectrum", "MU0_UNCERTAINTY_RANGE", "DEFAULT_STEP_UM"]
 
 MU0_UNCERTAINTY_RANGE = (math.cos(math.radians(60.0)), math.cos(math.radians(20.0)))
 DEFAULT_STEP_UM = 0.05          # "tens of wavelengths per entry": 0.40-2.40 um -> 41 samples
