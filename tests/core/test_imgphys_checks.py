@@ -9,10 +9,7 @@ gives a negative correlation with cos i, an over-subtracted one a positive one (
 candidate (e) said the other way round)."""
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,21 +17,11 @@ import pytest
 from ssmc_addon.core.classification import classify as C
 from ssmc_addon.core.physics.spectral import BandSet
 from ssmc_addon.core.sensing.atmosphere import DARK_OBJECT_REFLECTANCE
+from tests.core.test_imgterr_check import bench  # noqa: F401  (the fixture: benchmarks/bench_imagery.py loaded)
 
-ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.core
 
 
-@pytest.fixture(scope="module")
-def bench():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        spec = importlib.util.spec_from_file_location("bench_imagery_imgphys", ROOT / "benchmarks/bench_imagery.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    return mod
 
 
 def _terrain(n=(40, 50), seed=5, zenith=40.0):

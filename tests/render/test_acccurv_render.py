@@ -10,19 +10,14 @@ and within the budget."""
 import sys
 
 import numpy as np
-from scipy.special import ndtri
 
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
-from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
-from ssmc_addon.blender import render  # noqa: E402
-from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core.files import outputs  # noqa: E402
 from ssmc_addon.core.files.paths import ROOT_DIR  # noqa: E402
 from ssmc_addon.core.render import accuracy as A  # noqa: E402
-from ssmc_addon.core.render import pareto, renderplan  # noqa: E402
-from ssmc_addon.core.render.scene import load_scene  # noqa: E402
-from tests.render.test_accsel_verify import _per_sample  # noqa: E402
+from ssmc_addon.core.render import pareto  # noqa: E402
+from tests.render.test_accsel_verify import refined_reference  # noqa: E402
+from tests.render.test_accuracy_render import render_at_budget  # noqa: E402
 
 sys.path.insert(0, str(ROOT_DIR / "tools"))
 from make_heldout_scene import make_scene  # noqa: E402
@@ -31,39 +26,17 @@ SEED = 629865
 BUDGET = 0.05
 
 
-def _refined_reference(scene):
-    prep0 = renderplan.prepare(load_scene(scene))
-    px = min(abs(float(p)) for p in prep0.dem.pixel_size_m)
-    sc = load_scene(scene, overrides={"terrain": {"target_gsd_m": px}})
-    prep = renderplan.prepare(sc)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bs = bpy.context.scene
-    _ob, info = render.build(prep, bs)
-    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
-    sv = bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m"))
-    m64, rsem, i64 = _per_sample(bs, job, prep, sv, 8)
-    m1024, _r, i1024 = _per_sample(bs, job, prep, sv, 32)
-    need = np.any(ndtri(1 - 0.005 / 2) * rsem > BUDGET / 4.0, axis=-1)
-    return np.where(need[..., None], m1024, m64), i64 & np.where(need, i1024, True), job
-
-
-def _render(scene, out, job):
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    paths = render_file(scene, out, {"render": {"accuracy": BUDGET}})
-    ch, _h, meta = outputs.read_exr(paths["exr"])
-    return np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float), meta["render"]["auto"]
-
-
 def test_curvature_keeps_smooth_pixels_at_4_samples_within_the_estimate(tmp_path, monkeypatch):
     scene = make_scene(tmp_path / "s", seed=SEED, px=24, relief_deg=35.0, sun_elevation_deg=30.0,
                        view_zenith_deg=25.0, codes=(11, 4, 902))
-    ref, interior, job = _refined_reference(scene)
-    img, auto = _render(scene, tmp_path / "o", job)
+    r = refined_reference(scene, BUDGET)
+    ref, interior, job = r.ref, r.interior, r.job
+    img, auto = render_at_budget(scene, tmp_path / "o", BUDGET, job)[:2]
     cv = auto["estimate"]["curvature"]
     # the standard error alone (the rule before round 5): the curvature bound switched off
     monkeypatch.setattr(A, "curvature_bound", lambda s, *a, **k: np.full((s.shape[0] // 2, s.shape[1] // 2,
                                                                            s.shape[2]), np.nan))
-    img0, auto0 = _render(scene, tmp_path / "o0", job)
+    img0, auto0 = render_at_budget(scene, tmp_path / "o0", BUDGET, job)[:2]
     assert "curvature" in auto0["estimate"] and auto0["estimate"]["curvature"]["pixels_with_bound"] == 0
     spp, spp0 = auto["settings"]["samples_per_pixel"], auto0["settings"]["samples_per_pixel"]
     for name, im, au in (("curvature", img, auto), ("standard error alone", img0, auto0)):

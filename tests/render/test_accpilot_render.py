@@ -10,16 +10,13 @@ at accuracy 0.002 the pilot stops after its first strip, rendered at 1 and at 4 
 rest of the 1-sample image (its bound cannot meet the budget), and the render refines from 4 samples."""
 import sys
 
-import numpy as np
 import pytest
 
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
-from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core.files import outputs  # noqa: E402
 from ssmc_addon.core.files.paths import ROOT_DIR  # noqa: E402
 from ssmc_addon.core.render import pareto  # noqa: E402
-from tests.render.test_accuracy_render import _reference  # noqa: E402
+from tests.render.test_accuracy_render import _reference, render_at_budget  # noqa: E402
 
 sys.path.insert(0, str(ROOT_DIR / "tools"))
 from make_heldout_scene import make_scene  # noqa: E402
@@ -36,11 +33,7 @@ def test_accpilot_small_image_ends_at_one_sample_within_its_estimate(tmp_path, b
     monkeypatch.setattr(accuracy, "PILOT_KS", (4, 2))
     scene = make_scene(tmp_path / "s", **SPEC)
     ref, classes, job = _reference(scene)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    paths = render_file(scene, tmp_path / "o", {"render": {"accuracy": budget}})
-    ch, _h, meta = outputs.read_exr(paths["exr"])
-    auto = meta["render"]["auto"]
-    img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
+    img, auto, meta = render_at_budget(scene, tmp_path / "o", budget, job)
     err = pareto.error_stats(img, ref.radiance, job.direct, classes["interior"])
     est = [b["estimate_p99"] for b in auto["estimate"]["per_band"]]
     spp = auto["settings"]["samples_per_pixel"]

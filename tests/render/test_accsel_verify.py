@@ -7,6 +7,7 @@ grids' classes. The expected measurement is rebuilt here from the whole image's 
 scene (seed 660069, drawn with secrets.randbelow for this test; low sun, rough relief)."""
 import json
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -15,17 +16,16 @@ from scipy.special import ndtri
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
-from ssmc_addon.blender import render  # noqa: E402
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
 from ssmc_addon.core.files import outputs  # noqa: E402
 from ssmc_addon.core.files.paths import ROOT_DIR  # noqa: E402
 from ssmc_addon.core.render import deferred as cdeferred  # noqa: E402
-from ssmc_addon.core.render import pareto, renderplan  # noqa: E402
+from ssmc_addon.core.render import pareto  # noqa: E402
 from ssmc_addon.core.render.accuracy import paired_strata_sem  # noqa: E402
-from ssmc_addon.core.render.scene import load_scene  # noqa: E402
 
 sys.path.insert(0, str(ROOT_DIR / "tools"))
 from make_heldout_scene import make_scene  # noqa: E402
+from tests.render.test_accuracy_render import own_mesh_scene  # noqa: E402
 
 SEED = 660069
 BUDGET = 0.01
@@ -49,6 +49,20 @@ def _per_sample(bs, job, prep, sv, k):
     return mean, rsem, pareto.pixel_classes(buf)["interior"]
 
 
+def refined_reference(scene, budget):
+    """The refined reference, independently of the code under test: the DEM's own mesh, the whole
+    image at 64 samples, and at 1024 where the 64-sample mean's 99.5 % error may exceed a quarter
+    of `budget` -> namespace: ref (h, w, nb), interior mask, job (the band job), need (pixels taken
+    at 1024), m64 / i64 (the 64-sample mean and its interior mask)."""
+    prep, bs, info, job = own_mesh_scene(scene)
+    sv = bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m"))
+    m64, rsem, i64 = _per_sample(bs, job, prep, sv, 8)
+    m1024, _r, i1024 = _per_sample(bs, job, prep, sv, 32)
+    need = np.any(ndtri(1 - 0.005 / 2) * rsem > budget / 4.0, axis=-1)
+    return types.SimpleNamespace(ref=np.where(need[..., None], m1024, m64), interior=i64 & np.where(need, i1024, True),
+                                 job=job, need=need, m64=m64, i64=i64)
+
+
 def test_verify_measures_against_the_refined_reference(tmp_path):
     scene = make_scene(tmp_path / "s", seed=SEED, px=16, relief_deg=35.0, sun_elevation_deg=12.0,
                        view_zenith_deg=20.0, codes=(11, 4, 902))
@@ -58,20 +72,8 @@ def test_verify_measures_against_the_refined_reference(tmp_path):
     v = meta["render"]["auto"]["verify"]
     assert json.loads(paths["json"].read_text())["render"]["auto"]["verify"] == v
     # the reference, independently: the DEM's own mesh, whole image at 64 and 1024 samples
-    prep0 = renderplan.prepare(load_scene(scene))
-    px = min(abs(float(p)) for p in prep0.dem.pixel_size_m)
-    sc = load_scene(scene, overrides={"terrain": {"target_gsd_m": px}})
-    prep = renderplan.prepare(sc)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bs = bpy.context.scene
-    _ob, info = render.build(prep, bs)
-    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
-    sv = bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m"))
-    m64, rsem, i64 = _per_sample(bs, job, prep, sv, 8)
-    m1024, _r, i1024 = _per_sample(bs, job, prep, sv, 32)
-    need = np.any(ndtri(1 - 0.005 / 2) * rsem > BUDGET / 4.0, axis=-1)
-    ref = np.where(need[..., None], m1024, m64)
-    interior = i64 & np.where(need, i1024, True)
+    r = refined_reference(scene, BUDGET)
+    ref, interior, job, need, m64, i64 = r.ref, r.interior, r.job, r.need, r.m64, r.i64
     img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
     win = np.zeros(need.shape, bool)
     for x0, x1, y0, y1 in v["boxes_px"]:

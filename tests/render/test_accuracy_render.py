@@ -28,9 +28,10 @@ sys.path.insert(0, str(ROOT_DIR / "tools"))
 from make_heldout_scene import make_scene  # noqa: E402
 
 
-def _reference(scene):
-    sc0 = load_scene(scene)
-    prep0 = renderplan.prepare(sc0)
+def own_mesh_scene(scene):
+    """The scene on the DEM's own mesh (target_gsd_m = the DEM's post spacing), built in an empty
+    Blender scene: (prep, Blender scene, build info, band job) -- the references' setup."""
+    prep0 = renderplan.prepare(load_scene(scene))
     px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
     sc = load_scene(scene, overrides={"terrain": {"target_gsd_m": px}})
     prep = renderplan.prepare(sc)
@@ -38,6 +39,21 @@ def _reference(scene):
     bs = bpy.context.scene
     _ob, info = render.build(prep, bs)
     job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    return prep, bs, info, job
+
+
+def render_at_budget(scene, out, budget, job):
+    """`render_file` with [render] accuracy = budget in an empty Blender scene -> (radiance (h, w, nb)
+    float64 in the job's bands, render.auto, the EXR's metadata)."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    paths = render_file(scene, out, {"render": {"accuracy": budget}})
+    ch, _h, meta = outputs.read_exr(paths["exr"])
+    img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
+    return img, meta["render"]["auto"], meta
+
+
+def _reference(scene):
+    prep, bs, info, job = own_mesh_scene(scene)
     ref = bdeferred.render_deferred(bs, job, samples=64, h_function="exact", to_view=prep.to_view, precision="float64",
                                     sky_view=bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m")))
     classes = pareto.pixel_classes(bdeferred.render_buffers(bs, 8))

@@ -10,16 +10,13 @@ sample per pixel (its point samples at most twice a 1-sample image's), the glint
 bound is over the budget and the render refines from the pilot's strips."""
 import sys
 
-import numpy as np
 import pytest
 
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
-from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
-from ssmc_addon.core.files import outputs  # noqa: E402
 from ssmc_addon.core.files.paths import ROOT_DIR  # noqa: E402
 from ssmc_addon.core.render import pareto  # noqa: E402
-from tests.render.test_accuracy_render import _reference  # noqa: E402
+from tests.render.test_accuracy_render import _reference, render_at_budget  # noqa: E402
 
 sys.path.insert(0, str(ROOT_DIR / "tools"))
 from make_heldout_scene import make_scene  # noqa: E402
@@ -39,11 +36,7 @@ def test_pilot_estimate_holds_and_ends_at_one_sample_where_it_may(tmp_path, name
     scene = make_scene(tmp_path / "s", **SCENES[name])
     ref, classes, job = _reference(scene)
     budget = 0.2
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    paths = render_file(scene, tmp_path / "o", {"render": {"accuracy": budget}})
-    ch, _h, meta = outputs.read_exr(paths["exr"])
-    auto = meta["render"]["auto"]
-    img = np.stack([ch[f"radiance.{b.name}"] for b in job.bands], axis=-1).astype(float)
+    img, auto, meta = render_at_budget(scene, tmp_path / "o", budget, job)
     err = pareto.error_stats(img, ref.radiance, job.direct, classes["interior"])
     est = [b["estimate_p99"] for b in auto["estimate"]["per_band"]]
     spp = auto["settings"]["samples_per_pixel"]
