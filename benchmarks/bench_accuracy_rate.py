@@ -37,7 +37,19 @@ curvature pixels by their bound beside their standard error, the others by their
 blender.adaptive counts them) over the real p99 of the 4-sample image. `--k 4`: the same at 16
 samples (d a quarter pixel; the standard error the paired-strata one), measured, not used.
 
-Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...] [--seeds S,S,...] [--selection | --curvature]
+Round 7 (`--aliasing`): the point samples' pattern (blender.deferred.point_sampling). Per scene, at
+k = 1, 2, 4, 8 (1, 4, 16, 64 samples), the points at the buffer pixels' centres ("centre", the
+pattern every render uses) and jittered inside them ("jitter W": blender.deferred.point_sampling's
+jitter, W = 1 the box filter, uniform in the buffer pixel; W < 1 Cycles' Gaussian filter of width W
+buffer px; `--widths W,W,...`, default 1): the real p99
+of the pixel means against a 1024-sample (32 x 32) jittered reference, the interior by its classes,
+per band; the reference's own error as the p99 of the centre-grid 1024-sample image against it;
+and per k >= 2 the estimate (the iid standard error at 4 samples, the paired-strata one from 16:
+core.render.accuracy.pixel_mean_sem(stratified=True), sampling_quantile at the 99th) over the real
+p99 and, at 4 samples, the fraction of interior pixels whose real error exceeds their curvature
+bound (core.render.accuracy.curvature_bound; of those that have one).
+
+Usage: .venv/bin/python benchmarks/bench_accuracy_rate.py [SCENE ...] [--seeds S,S,...] [--selection | --curvature | --aliasing]
 (default: all five, seeds 2701-2705)
 """
 from __future__ import annotations
@@ -135,7 +147,57 @@ def curvature_table(ctx, sv, job, k=2):
     return out
 
 
-def main(names, seeds=None, selection=False, curvature=False, k=2):
+def aliasing_table(ctx, sv, job, widths=(1.0,)):
+    """Round 7's table (module doc) for the scene of `ctx`, the jittered patterns at box filter
+    `widths` (buffer px; the reference at 1); returns it as a dict."""
+    from ssmc_addon.blender import deferred as bdeferred
+    from ssmc_addon.core.render import accuracy as A
+    from ssmc_addon.core.render.pareto import pixel_classes
+
+    def samples(k, jitter, width=1.0):
+        buf = bdeferred.render_buffers(ctx.bscene, k, sun_name=ctx.job.sun_name, jitter=width if jitter else None)
+        return buf, ctx.shade_samples(buf, sv)[0]
+    bref, pref = samples(32, True)
+    mref, _s = A.pixel_mean_sem(pref, 32)
+    inter = pixel_classes(bref)["interior"]
+    del pref
+    _b, pc = samples(32, False)
+    mc, _s = A.pixel_mean_sem(pc, 32)
+    del pc
+    scale = A.relative_scale(mref, job.direct)
+    own = np.percentile((np.abs(mc - mref) / scale)[inter], 99, axis=0)
+    out = {"interior_px": int(inter.sum()), "reference_own_p99": own.tolist()}
+    print(f"  {int(inter.sum())} interior px; the 1024-sample reference's own error (centre grid against "
+          f"jittered, p99): {np.round(own, 4)}", flush=True)
+    for pattern, jit, w in [("centre", False, 1.0)] + [(f"jitter {w:g}", True, w) for w in widths]:
+        for k in ((1, 2, 4, 8) if not jit or w == 1.0 else (2, 4, 8)):
+            buf, ps = samples(k, jit, w)
+            m, s_st = A.pixel_mean_sem(ps, k, stratified=True)
+            err = (np.abs(m - mref) / scale)[inter]
+            real = np.percentile(err, 99, axis=0)
+            row = {"real_p99": real.tolist()}
+            txt = f"  {pattern:10s} {k * k:3d} samples: real p99 {np.round(real, 4)}"
+            if k >= 2:
+                n = np.full(int(inter.sum()), k * k)
+                e = A.sampling_quantile((s_st / scale)[inter], n, percentile=99.0)
+                row["estimate_over_real"] = (e / real).tolist()
+                row["sem_exceeded_3.29"] = float((err > 3.29 * (s_st / scale)[inter]).mean())
+                txt += f"; estimate {np.round(e / real, 2)} x; real > 3.29 sem {100 * row['sem_exceeded_3.29']:.2f} %"
+            if k == 2:
+                cb = A.curvature_bound(ps, buf.code, buf.sun > 0.0, job.direct, mean=m)[inter]
+                has = np.isfinite(cb).all(axis=-1)
+                above = (err[has] > cb[has]).mean(axis=0) if has.any() else np.zeros(err.shape[-1])
+                row["curvature_with_bound"] = float(has.mean())
+                row["curvature_real_above_bound"] = np.asarray(above).tolist()
+                txt += (f"; curvature bound on {100 * has.mean():.1f} %, real above it "
+                        f"{'/'.join(f'{100 * v:.2f}' for v in np.atleast_1d(above))} %")
+            out[f"{pattern} {k * k}"] = row
+            print(txt, flush=True)
+            del ps, buf
+    return out
+
+
+def main(names, seeds=None, selection=False, curvature=False, k=2, aliasing=False, widths=(1.0,)):
     import bench_accuracy as B
     from make_heldout_scene import make_scene
 
@@ -162,6 +224,9 @@ def main(names, seeds=None, selection=False, curvature=False, k=2):
                 continue
             if curvature:
                 curvature_table(ctx, sv, job, k)
+                continue
+            if aliasing:
+                aliasing_table(ctx, sv, job, widths)
                 continue
 
             def samples(k):
@@ -228,8 +293,11 @@ if __name__ == "__main__":
     ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=None)
     ap.add_argument("--selection", action="store_true")
     ap.add_argument("--curvature", action="store_true")
+    ap.add_argument("--aliasing", action="store_true")
+    ap.add_argument("--widths", type=lambda v: [float(x) for x in v.split(",")], default=[1.0],
+                    help="--aliasing: the jittered patterns' box filter widths (buffer px)")
     ap.add_argument("--k", type=int, choices=(2, 4), default=2, help="--curvature at k x k samples per pixel")
     a = ap.parse_args()
     if a.seeds is not None and len(a.seeds) != len(a.scenes):
         ap.error(f"--seeds needs one seed per scene ({len(a.scenes)}), not {len(a.seeds)}")
-    main(a.scenes, a.seeds, a.selection, a.curvature, a.k)
+    main(a.scenes, a.seeds, a.selection, a.curvature, a.k, a.aliasing, a.widths)

@@ -57,9 +57,10 @@ class Progress:
             self.callback(1.0, message)
 
 
-def read_pass_exr(path):
+def read_pass_exr(path, aovs=()):
     """{'combined': (ny,nx,4), 'normal': (ny,nx,3), 'position': (ny,nx,3), 'index': (ny,nx)} from a
-    Cycles multilayer EXR (pass names as written by bpy 4.5 or 5.x)."""
+    Cycles multilayer EXR (pass names as written by bpy 4.5 or 5.x); and per name in `aovs` that
+    AOV's channels ((ny,nx,c) for a colour AOV's c channels, (ny,nx) for a value AOV)."""
     import OpenEXR
     f = OpenEXR.File(str(path))
     chans = {}
@@ -88,6 +89,16 @@ def read_pass_exr(path):
     idx = find(".IndexMA.X", ".Material Index.X", ".IndexMA", ".Material Index")
     if idx is not None:
         out["index"] = idx.astype(np.float64)
+    for name in aovs:
+        one = find(f".{name}")
+        if one is not None:
+            out[name] = one.astype(np.float64)
+            continue
+        cs = [c for c in (find(f".{name}.{c}") for c in "RGBA") if c is not None] or \
+            [c for c in (find(f".{name}.{c}") for c in "XYZ") if c is not None]
+        if not cs:
+            raise RuntimeError(f"{path}: no AOV pass '{name}' in {sorted(chans)}")
+        out[name] = (np.stack(cs, axis=-1) if len(cs) > 1 else cs[0]).astype(np.float64)
     return out
 
 

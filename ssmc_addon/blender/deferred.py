@@ -1,9 +1,10 @@
 """Cycles side of the deferred method: the band-independent point-sample buffers, rendered once.
 
 `render_buffers(scene, k, workdir=None)` renders the prepared scene (terrain with `SSMC_<code>` materials, the
-SSMC sun and camera) once at k x the resolution with 1 sample per buffer pixel and a box pixel
-filter of 0.01 px (`point_sampling`), so every buffer pixel is one point sample at (almost) its
-centre -- k x k point samples per image pixel. For that one render every SSMC material slot
+SSMC sun and camera) once at k x the resolution with 1 sample per buffer pixel (`point_sampling`),
+so every buffer pixel is one point sample at its centre -- k x k point samples per image pixel,
+a regular grid (`point_sampling`'s `jitter` draws them inside their buffer pixels instead: measured
+in docs/benchmarks.md round 7 and not used by any render). For that one render every SSMC material slot
 holds a white Lambertian "SSMC buffer <code>" material (pass_index = code, so the Material Index
 pass is the code) and the sun lamp is white with strength 1 (W m^-2): the Combined pass is then
 <mu0 vis>/pi (Cycles' cast shadows, the scene's sun disc), i.e. S/pi with S the sun factor of
@@ -18,32 +19,60 @@ import os
 
 import numpy as np
 
-#: the box pixel filter's width in point-sampling mode (Cycles' minimum, px)
+#: the box pixel filter's width in point-sampling mode (Cycles' minimum, px). Measured in round 7
+#: (benchmarks/bench_accuracy_rate.py --aliasing): Cycles draws no offset for a pixel's sample 0 --
+#: it is at the pixel's centre whatever the filter -- and its box filter is 1 px wide whatever
+#: filter_width says; the points are at the centres because the render has 1 sample
 POINT_FILTER_WIDTH_PX = 0.01
 BUFFER_MATERIAL_PREFIX = "SSMC buffer "
 
 
 class point_sampling:
     """Context: render at k x the resolution, 1 sample, box filter POINT_FILTER_WIDTH_PX (each
-    buffer pixel is one point sample); restores the scene's settings on exit."""
+    buffer pixel is one point sample, at its centre); restores the scene's settings on exit.
 
-    def __init__(self, scene, k: int):
+    `jitter` (buffer px; None: at the centres, what every render uses): instead each point drawn
+    inside its buffer pixel by Cycles' pixel filter from the scene's seed -- 1 (the box filter):
+    uniform in the buffer pixel, a stratified jittered sample; below 1 Cycles' Gaussian filter of
+    that width (offsets within half the width) -- by rendering only sample 1 of 2 (Cycles' sample
+    subset), as sample 0 is never jittered. Measured, not adopted (docs/benchmarks.md round 7): on
+    the held-out scenes the jittered points' pixel means are 1.0-5x further from the 1024-sample
+    reference than the centre grid's at 4-64 samples. Cycles writes its Position and Material Index
+    passes at sample 0 only, so `render_buffers` reads them from AOVs there (`buffer_aovs`)."""
+
+    def __init__(self, scene, k: int, jitter: float | None = None):
         self.scene, self.k = scene, int(k)
+        self.jitter = None if jitter is None else float(jitter)
+        if self.jitter is not None and not 0.0 < self.jitter <= 1.0:
+            raise ValueError(f"point jitter is a width in (0, 1] buffer px, not {jitter}")
 
     def __enter__(self):
         rs, cy = self.scene.render, self.scene.cycles
         self.saved = (rs.resolution_x, rs.resolution_y, cy.samples, cy.pixel_filter_type, cy.filter_width)
+        self.saved_sub = tuple(getattr(cy, a) for a in self._SUBSET_ATTRS)
         rs.resolution_x, rs.resolution_y = rs.resolution_x * self.k, rs.resolution_y * self.k
         from .scene_setup import apply_render_region
         apply_render_region(self.scene)          # a tile's region of the frame, at k x the resolution
         cy.samples = 1
         cy.pixel_filter_type = "BOX"
         cy.filter_width = POINT_FILTER_WIDTH_PX
+        cy.use_sample_subset = False
+        if self.jitter is not None:
+            cy.pixel_filter_type = "BOX" if self.jitter == 1.0 else "GAUSSIAN"
+            cy.filter_width = self.jitter
+            cy.use_animated_seed, cy.auto_scrambling_distance, cy.scrambling_distance = False, False, 1.0
+            cy.samples = 2
+            cy.use_sample_subset, cy.sample_offset, cy.sample_subset_length = True, 1, 1
         return self
+
+    _SUBSET_ATTRS = ("use_sample_subset", "sample_offset", "sample_subset_length", "use_animated_seed",
+                     "auto_scrambling_distance", "scrambling_distance")
 
     def __exit__(self, *exc):
         rs, cy = self.scene.render, self.scene.cycles
         rs.resolution_x, rs.resolution_y, cy.samples, cy.pixel_filter_type, cy.filter_width = self.saved
+        for a, v in zip(self._SUBSET_ATTRS, self.saved_sub):
+            setattr(cy, a, v)
         from .scene_setup import apply_render_region
         apply_render_region(self.scene)
         return False
@@ -62,7 +91,44 @@ def _buffer_material(code: int):
     d.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
     d.inputs["Roughness"].default_value = 0.0          # Lambert, as the SSMC materials' Diffuse BSDF
     tree.links.new(d.outputs[0], out.inputs["Surface"])
+    # the jittered render's position and code (AOVs: Cycles writes its Position and Material Index
+    # passes at sample 0 only; an AOV at every sample)
+    geo = tree.nodes.new("ShaderNodeNewGeometry")
+    pos = tree.nodes.new("ShaderNodeOutputAOV")
+    pos.aov_name = AOV_POSITION
+    tree.links.new(geo.outputs["Position"], pos.inputs["Color"])
+    idx = tree.nodes.new("ShaderNodeOutputAOV")
+    idx.aov_name = AOV_CODE
+    idx.inputs["Value"].default_value = float(code)
     return mat
+
+
+#: the buffer materials' AOVs (world position, m; SSMC code) read where the points are jittered
+AOV_POSITION, AOV_CODE = "ssmc_position", "ssmc_code"
+
+
+class buffer_aovs:
+    """Context: the view layer has the AOVs AOV_POSITION (colour) and AOV_CODE (value); the ones
+    it adds are removed on exit."""
+
+    def __init__(self, scene):
+        self.vl = scene.view_layers[0]
+
+    def __enter__(self):
+        self.added = []
+        for name, typ in ((AOV_POSITION, "COLOR"), (AOV_CODE, "VALUE")):
+            if self.vl.aovs.get(name) is None:
+                a = self.vl.aovs.add()
+                a.name, a.type = name, typ
+                self.added.append(name)
+        return self
+
+    def __exit__(self, *exc):
+        for name in reversed(self.added):
+            a = self.vl.aovs.get(name)
+            if a is not None:
+                self.vl.aovs.remove(a)
+        return False
 
 
 class buffer_materials:
@@ -118,18 +184,23 @@ class buffer_materials:
         return False
 
 
-def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None):
+def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None, jitter: float | None = None):
     """core.render.deferred.Buffers of the prepared scene (module doc). Renders once. The buffer EXR goes
     to a `core.files.atomic.private_tempdir` in `workdir` (the render's run folder; default: the system
-    temporary folder), removed on every exit path."""
+    temporary folder), removed on every exit path. `jitter`: point_sampling's (None: the centres)."""
     from ..core.files.atomic import private_tempdir
     from ..core.render.deferred import Buffers
     from .cycles_io import read_pass_exr, render_still_to
+    import contextlib
+    jit = jitter is not None
     with private_tempdir(prefix="ssmc_buffers_", dir=workdir) as tmp:
         path = os.path.join(tmp, "buffers.exr")
-        with buffer_materials(scene, sun_name), point_sampling(scene, k):
+        with buffer_materials(scene, sun_name), point_sampling(scene, k, jitter), \
+                (buffer_aovs(scene) if jit else contextlib.nullcontext()):
             render_still_to(scene, path)
-        px = read_pass_exr(path)
+        px = read_pass_exr(path, aovs=(AOV_POSITION, AOV_CODE) if jit else ())
+    if jit:
+        px["position"], px["index"] = px[AOV_POSITION][..., :3], px[AOV_CODE]
     comb = px["combined"]
     alpha = comb[..., 3]
     cov = alpha > 0.5
