@@ -34,10 +34,11 @@ class point_sampling:
     `jitter` (buffer px; None: at the centres, what every render uses): instead each point drawn
     inside its buffer pixel by Cycles' pixel filter from the scene's seed -- 1 (the box filter):
     uniform in the buffer pixel, a stratified jittered sample; below 1 Cycles' Gaussian filter of
-    that width (offsets within half the width) -- by rendering only sample 1 of 2 (Cycles' sample
-    subset), as sample 0 is never jittered. Measured, not adopted (docs/benchmarks.md round 7): on
-    the held-out scenes the jittered points' pixel means are 1.0-5x further from the 1024-sample
-    reference than the centre grid's at 4-64 samples. Cycles writes its Position and Material Index
+    that width -- by rendering only sample 1 of 2 (Cycles' sample subset), as sample 0 is never
+    jittered. Measured, not adopted (docs/benchmarks.md round 7): on the held-out scenes the box
+    jitter's pixel means are 1.2-5.3x further from a 1024-sample reference than the centre grid's
+    at 4-64 samples (steep at 4: 0.96-1.01x), the 0.25 px Gaussian's up to 1.5x (steep at 4:
+    0.83-0.87x, still worse than 1 sample there). Cycles writes its Position and Material Index
     passes at sample 0 only, so `render_buffers` reads them from AOVs there (`buffer_aovs`)."""
 
     def __init__(self, scene, k: int, jitter: float | None = None):
