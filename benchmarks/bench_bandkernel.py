@@ -26,9 +26,8 @@ checked equal bit for bit. Writes benchmarks/results/bench_bandkernel.{json,png}
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import median as _median, pyplot, write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
-import io
 import os
 import platform
 import sys
@@ -42,17 +41,12 @@ sys.path.insert(0, str(ROOT))
 
 from ssmc_addon.core.render import bandkernel  # noqa: E402
 from ssmc_addon.core.physics import hapke  # noqa: E402
-from ssmc_addon.core.files.atomic import atomic_write_bytes  # noqa: E402
 from ssmc_addon.core.physics.geometry import angles_to_vectors, geometry_from_angles  # noqa: E402
 from ssmc_addon.core.physics.illumination import BandIllumination  # noqa: E402
 from ssmc_addon.core.physics.params import HapkeParams  # noqa: E402
 from ssmc_addon.core.physics.spectral import BandSet  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
-
-
-def _median(xs):
-    return sorted(xs)[len(xs) // 2]
 
 
 def timed(fns, reps):
@@ -231,9 +225,7 @@ def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     write_results(OUT / "bench_bandkernel.json", {"meta": meta, "results": results})
 
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.6))
     xs = list(results["by_bands"])
     for k, style in (("hapke.evaluate", "o-"), ("bandkernel.evaluate", "s-"), ("bandkernel.band_radiance", "^-"),
@@ -249,9 +241,7 @@ def main() -> int:
     ax.legend(fontsize=8)
     fig.text(0.01, 0.01, cmd, fontsize=6)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    atomic_write_bytes(OUT / "bench_bandkernel.png", buf.getvalue())
+    write_png(OUT / "bench_bandkernel.png", fig)
     print(f"wrote {OUT / 'bench_bandkernel.json'} and {OUT / 'bench_bandkernel.png'}")
     return 0
 

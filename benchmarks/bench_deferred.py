@@ -25,7 +25,7 @@ columns for the bands' albedos, sky tables, spectral grids) are paid by every re
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import pyplot, write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -165,9 +165,7 @@ def main(argv=None):
            "command": "python benchmarks/bench_deferred.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     OUT.mkdir(parents=True, exist_ok=True)
     write_results(OUT / f"{args.name}.json", res)
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for method, style in (("deferred", "o-"), ("passes", "s--")):
         pts = [(r["bands"], r[f"{method}_s"]) for r in rows if f"{method}_s" in r]
@@ -186,9 +184,7 @@ def main(argv=None):
     ax.legend(fontsize=8)
     fig.text(0.01, 0.01, res["command"] + "   " + ", ".join(f"{k} {v}" for k, v in ratios.items()), fontsize=5)
     fig.tight_layout()
-    tmp = OUT / f".{args.name}.tmp.png"
-    fig.savefig(tmp, dpi=120)
-    os.replace(tmp, OUT / f"{args.name}.png")
+    write_png(OUT / f"{args.name}.png", fig)
     print(f"wrote {OUT / (args.name + '.json')} and .png")
 
 

@@ -17,9 +17,8 @@ with the command. core.files.outputs.write_exr uses PIZ unless [output] exr_comp
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import pyplot, write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
-import io
 import os
 import platform
 import sys
@@ -44,7 +43,6 @@ def main(argv=None):
     import numpy as np
     import OpenEXR
 
-    from ssmc_addon.core.files.atomic import atomic_write_bytes
     from ssmc_addon.core.files.outputs import read_exr
     with tempfile.TemporaryDirectory(prefix="ssmc_bench_exr_") as tmp:
         src = args.exr
@@ -99,9 +97,7 @@ def main(argv=None):
            "command": "python benchmarks/bench_exr_write.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     OUT.mkdir(parents=True, exist_ok=True)
     write_results(OUT / f"{args.name}.json", res)
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
     labels = [f"{r['codec']}/{r['threads']}" for r in rows]
     ax.bar(labels, [r["write_s"] for r in rows], color="tab:blue", label="write (s)")
@@ -115,9 +111,7 @@ def main(argv=None):
     ax.set_title(f"{len(chans)} channels, {nx} x {ny} px: EXR write time and size per compression")
     fig.text(0.01, 0.01, res["command"], fontsize=5)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    atomic_write_bytes(OUT / f"{args.name}.png", buf.getvalue())
+    write_png(OUT / f"{args.name}.png", fig)
     print(f"wrote {OUT / (args.name + '.json')} and .png")
 
 

@@ -12,7 +12,7 @@ with the command that made them.
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import median as _median, pyplot, write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import os
 import platform
@@ -26,15 +26,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ssmc_addon.core.physics import hapke, hfunc  # noqa: E402
-from ssmc_addon.core.files.atomic import atomic_write_bytes  # noqa: E402
 from ssmc_addon.core.physics.geometry import geometry_from_angles  # noqa: E402
 from ssmc_addon.core.physics.params import HapkeParams  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
-
-
-def _median(xs):
-    return sorted(xs)[len(xs) // 2]
 
 
 def main() -> int:
@@ -124,11 +119,7 @@ def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     write_results(OUT / "bench_physics.json", {"meta": meta, "results": results})
 
-    import io
-
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.4))
     labels = list(ex)
     vals = [ex[lb]["geometry_band_evals_per_s"] / 1e6 for lb in labels]
@@ -142,9 +133,7 @@ def main() -> int:
         ax.text(v, k, f" {v:.2f}", va="center", fontsize=7)
     fig.text(0.01, 0.01, cmd, fontsize=6)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    atomic_write_bytes(OUT / "bench_physics.png", buf.getvalue())
+    write_png(OUT / "bench_physics.png", fig)
     print(f"wrote {OUT / 'bench_physics.json'} and {OUT / 'bench_physics.png'}")
     return 0
 

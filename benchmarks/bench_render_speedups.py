@@ -32,9 +32,8 @@ benchmarks/results/NAME.{json,png} with the commit and the command (benchlib.wri
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import pyplot, write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
-import io
 import math
 import sys
 import tempfile
@@ -107,7 +106,6 @@ def main(argv=None):
     from ssmc_addon.core.render import bandkernel, deferred
     from ssmc_addon.core.physics import hapke, hfunc
     from ssmc_addon.core.files import outputs
-    from ssmc_addon.core.files.atomic import atomic_write_bytes
     from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
     bands = to_bandset(preset_specs("hyperspectral"))
     nb = len(bands)
@@ -199,9 +197,7 @@ def main(argv=None):
         print(f"{key:16s} {c['old_s']:9.3f} {c['new_s']:9.3f} {c['ratio']:8.3f} {c['cpu_ratio']:11.3f}  {check}")
     path = write_results(OUT / f"{args.name}.json", res)
 
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     keys = list(res["claims"])
     fig, ax = plt.subplots(figsize=(7.5, 3.6))
     x = np.arange(len(keys))
@@ -213,9 +209,7 @@ def main(argv=None):
     ax.set_title(f"render speed-ups, side by side ({nx} x {ny} px, {nb} bands, best of {repeat})", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=120)
-    atomic_write_bytes(OUT / f"{args.name}.png", png.getvalue())
+    write_png(OUT / f"{args.name}.png", fig)
     print(f"wrote {path} and .png")
     return 0
 

@@ -56,7 +56,7 @@ Writes benchmarks/results/bench_scaleout.{json,png}.
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import pyplot, write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import io
 import json
@@ -75,7 +75,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core.files.atomic import atomic_write_bytes  # noqa: E402
 from tests.scaleout_scene import make_scene, progress_runs  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
@@ -766,9 +765,7 @@ def _area_main(args, tmp):
             "machine": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
             "load_average": list(os.getloadavg()), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     write_results(OUT / "bench_scaleout_area.json", {"meta": meta, "results": res})
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
     xs = np.geomspace(min(r["px"] for rs in res["runs"].values() for r in rs), 1 << 26, 50)
     for m, rs in res["runs"].items():
@@ -798,9 +795,7 @@ def _area_main(args, tmp):
     ax[0].legend(fontsize=6)
     ax[1].legend(fontsize=6)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    atomic_write_bytes(OUT / "bench_scaleout_area.png", buf.getvalue())
+    write_png(OUT / "bench_scaleout_area.png", fig, dpi=110)
     print(f"wrote {OUT / 'bench_scaleout_area.json'} and {OUT / 'bench_scaleout_area.png'}")
     return 0
 
@@ -883,9 +878,7 @@ def main() -> int:
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         OUT.mkdir(parents=True, exist_ok=True)
         write_results(OUT / "bench_scaleout.json", {"meta": meta, "results": results})
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        plt = pyplot()
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
         ax[0].bar(["1 worker", "2 workers"], [r["wall_s"] for r in runs])
         ax[0].set_ylabel("wall s (2x2 tiles)")
@@ -894,9 +887,7 @@ def main() -> int:
         ax[1].set_xlabel("tile side (px)")
         ax[1].set_ylabel("peak RSS per tile process (MB)")
         fig.tight_layout()
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110)
-        atomic_write_bytes(OUT / "bench_scaleout.png", buf.getvalue())
+        write_png(OUT / "bench_scaleout.png", fig, dpi=110)
         print(f"wrote {OUT / 'bench_scaleout.json'} and {OUT / 'bench_scaleout.png'}")
         print(f"speed-up 2 vs 1 workers: {results['speedup_2_vs_1']}x")
     finally:

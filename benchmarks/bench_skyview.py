@@ -10,9 +10,8 @@ and a 10 km search limit against the whole grid. Writes benchmarks/results/bench
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import median as _median, pyplot, write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
-import io
 import os
 import platform
 import sys
@@ -25,15 +24,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ssmc_addon.core.terrain import skyview  # noqa: E402
-from ssmc_addon.core.files.atomic import atomic_write_bytes  # noqa: E402
 from ssmc_addon.core.terrain.dem import read_dem  # noqa: E402
 from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
-
-
-def _median(xs):
-    return sorted(xs)[len(xs) // 2]
 
 
 def main() -> int:
@@ -83,9 +77,7 @@ def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     write_results(OUT / "bench_skyview.json", {"meta": meta, "results": results})
 
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 3.2))
     xs = [results["horizons"][str(g)]["cpu_s"] for g in growths]
     ys = [results["horizons"][str(g)]["max_abs_dV_vs_growth_0"] for g in growths]
@@ -98,9 +90,7 @@ def main() -> int:
                  fontsize=9)
     fig.text(0.01, 0.01, cmd, fontsize=6)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    atomic_write_bytes(OUT / "bench_skyview.png", buf.getvalue())
+    write_png(OUT / "bench_skyview.png", fig)
     print(f"wrote {OUT / 'bench_skyview.json'} and {OUT / 'bench_skyview.png'}")
     return 0
 

@@ -6,9 +6,15 @@ the git commit of the checkout and whether it had local changes, the command lin
 load average at the end of the run), Python, numpy and, where loaded, bpy. A results file whose
 commit is older than the code it describes is then visible as such (issue #26 item 4).
 tests/core/test_structure_benchmarks.py checks that every benchmark writes its JSON through here.
+
+Also shared by the scripts: `median(xs)` (the middle of the sorted times; of an even count the upper
+middle one, a time that was measured, not a mean of two), `pyplot()` (matplotlib.pyplot on the
+non-interactive Agg backend) and `write_png(path, fig, dpi=120)` (the figure as PNG, written
+atomically).
 """
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -22,9 +28,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core.files.atomic import atomic_write_text  # noqa: E402
+from ssmc_addon.core.files.atomic import atomic_write_bytes, atomic_write_text  # noqa: E402
 
-__all__ = ["provenance", "write_results"]
+__all__ = ["median", "provenance", "pyplot", "write_png", "write_results"]
 
 
 def _git(*args: str) -> str | None:
@@ -89,3 +95,24 @@ def write_results(path, doc, *, indent: int = 1) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return atomic_write_text(path, json.dumps(out, indent=indent, ensure_ascii=False, allow_nan=False) + "\n")
+
+
+def median(xs):
+    """The middle value of the times `xs` once sorted (seconds in, seconds out); of an even count the
+    upper of the two middle values (a time that was measured, not the mean of two)."""
+    return sorted(xs)[len(xs) // 2]
+
+
+def pyplot():
+    """matplotlib.pyplot on the non-interactive Agg backend (no display needed)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def write_png(path, fig, *, dpi: int = 120) -> Path:
+    """Save the matplotlib figure `fig` as PNG (`dpi` dots per inch) to `path`, atomically; return the path."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return atomic_write_bytes(path, buf.getvalue())
