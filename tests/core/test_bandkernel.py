@@ -1,7 +1,6 @@
 """core.render.bandkernel: equal to core.physics.hapke.evaluate (1e-12 relative) over random and extreme geometries
 and materials, every H choice and quantity; zero for facets turned away; the sky table's error;
 band_radiance against a reference assembled from the core's own functions."""
-import itertools
 import math
 
 import numpy as np
@@ -16,6 +15,7 @@ from ssmc_addon.core.physics.illumination import BandIllumination
 from ssmc_addon.core.physics.params import HapkeParams
 from ssmc_addon.core.physics.spectral import BandSet
 from ssmc_addon.errors import SSMCInputError
+from tests.core.test_physics_properties import edge_sweep
 
 pytestmark = pytest.mark.core
 RTOL = 1e-12
@@ -75,21 +75,10 @@ def test_equals_hapke_evaluate_on_the_notes_section5_edges():
     """The deterministic corner sweep of test_physics_properties (subnormal, zero, grazing, 180
     deg, w = 0 and 1, xi -> +-1, s = 0 .. 1e12, h = 0 .. 1e300, theta-bar 0 .. 60), no floating-
     point error raised and the same values where lit."""
-    a_ = [0.0, 1e-300, 1e-10, 1e-3, 30.0, 89.999999, 90.0]
-    psis = [0.0, 1e-9, 90.0, 179.9999999, 180.0, -180.0, 360.0]
-    I, E, S = np.meshgrid(a_, a_, psis, indexing="ij")
-    g = geometry_from_angles(I.ravel(), E.ravel(), S.ravel())
-    combos = itertools.product([None, 0.0, 1e-300, 1.0, 1e4, 1e6, 1e12], [0.0, 1e-300, 60.0], [0.0, 1e-300, 1e300],
-                               [("smith", "paper"), ("paper", "normalised")])
+    n = 0
     with np.errstate(all="raise", under="ignore"):
-        for k, (s, tb, h, (masking, norm)) in enumerate(combos):
-            kw = dict(w=[0.0, 1e-16, 0.5, 1 - 1e-16, 1.0], h=h, b0=[0.0, 1.0, 5.0, 100.0, 1e-300],
-                      xi=[-0.999999, 0.0, 0.5, 0.999999, 0.1], theta_bar_deg=tb, n=[1.0, 1.5, 10.0, 2.0, 3.0],
-                      specular_masking=masking, specular_norm=norm)
-            if s is not None:
-                kw["s"] = s
-            p = HapkeParams(**kw)
-            hf = H_METHODS[k % 3]
+        for g, p, hf, _case in edge_sweep():
+            n += 1
             for q in ("r", "reff", "radiance"):
                 extra = dict(irradiance=1e3, temperature_k=1e4, wavelength_um=[0.5, 1, 2, 4, 10]) \
                     if q == "radiance" else {}
@@ -98,6 +87,7 @@ def test_equals_hapke_evaluate_on_the_notes_section5_edges():
                 for f in FIELDS:
                     assert np.all(np.isfinite(getattr(b, f)))
                 assert_equal_where_lit(a, b, g)
+    assert n == 126
 
 
 def test_brdf_bands_equals_the_term_functions():

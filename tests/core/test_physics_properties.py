@@ -266,9 +266,14 @@ def test_row_theta_bar_to_0():
     assert all(np.isfinite(vals)) and all(abs(v / hapke.diffuse_r(base, g)[0] - 1) < 1e-4 for v in vals)
 
 
-def test_extreme_edges_grid_no_floating_point_errors():
-    # Deterministic sweep of the domain's corners (subnormal, zero, grazing, 180 deg) with every
-    # floating-point error except underflow raised: complements the random search above.
+def edge_sweep():
+    """The deterministic sweep of the domain's corners (notes section 5): one geometry grid (i, e in
+    0, 1e-300, 1e-10, 1e-3, 30, 89.999999, 90 deg; psi in 0, 1e-9, 90, 179.9999999, 180, -180, 360
+    deg) and, one after the other, 126 five-band materials (s: none, 0, 1e-300, 1, 1e4, 1e6, 1e12;
+    theta-bar 0, 1e-300, 60 deg; h 0, 1e-300, 1e300; Smith masking with the paper's norm, the paper's
+    masking with the normalised one; w 0 .. 1, b0 0 .. 100, xi -0.999999 .. 0.999999) with the H
+    methods in turn. Yields (geometry, params, h method, (s, theta-bar, h, masking)); also used by
+    tests/core/test_bandkernel.py."""
     import itertools
     a = [0.0, 1e-300, 1e-10, 1e-3, 30.0, 89.999999, 90.0]
     psis = [0.0, 1e-9, 90.0, 179.9999999, 180.0, -180.0, 360.0]
@@ -276,17 +281,25 @@ def test_extreme_edges_grid_no_floating_point_errors():
     g = geometry_from_angles(I.ravel(), E.ravel(), S.ravel())
     combos = itertools.product([None, 0.0, 1e-300, 1.0, 1e4, 1e6, 1e12], [0.0, 1e-300, 60.0], [0.0, 1e-300, 1e300],
                                [("smith", "paper"), ("paper", "normalised")])
+    for k, (s, tb, h, (masking, norm)) in enumerate(combos):
+        kw = dict(w=[0.0, 1e-16, 0.5, 1 - 1e-16, 1.0], h=h, b0=[0.0, 1.0, 5.0, 100.0, 1e-300],
+                  xi=[-0.999999, 0.0, 0.5, 0.999999, 0.1], theta_bar_deg=tb, n=[1.0, 1.5, 10.0, 2.0, 3.0],
+                  specular_masking=masking, specular_norm=norm)
+        if s is not None:
+            kw["s"] = s
+        yield g, HapkeParams(**kw), H_METHODS[k % 3], (s, tb, h, masking)
+
+
+def test_extreme_edges_grid_no_floating_point_errors():
+    # Deterministic sweep of the domain's corners (subnormal, zero, grazing, 180 deg) with every
+    # floating-point error except underflow raised: complements the random search above.
+    n = 0
     with np.errstate(all="raise", under="ignore"):
-        for k, (s, tb, h, (masking, norm)) in enumerate(combos):
-            kw = dict(w=[0.0, 1e-16, 0.5, 1 - 1e-16, 1.0], h=h, b0=[0.0, 1.0, 5.0, 100.0, 1e-300],
-                      xi=[-0.999999, 0.0, 0.5, 0.999999, 0.1], theta_bar_deg=tb, n=[1.0, 1.5, 10.0, 2.0, 3.0],
-                      specular_masking=masking, specular_norm=norm)
-            if s is not None:
-                kw["s"] = s
-            p = HapkeParams(**kw)
-            hf = H_METHODS[k % 3]
+        for g, p, hf, (s, tb, h, masking) in edge_sweep():
+            n += 1
             for q in ("r", "brdf", "reff", "radiance"):
                 t = hapke.evaluate(p, g, h_function=hf, quantity=q, irradiance=1e3,
                                    temperature_k=1e4 if q == "radiance" else None,
                                    wavelength_um=[0.01, 1.0, 10.0, 1e3, 1e6])
                 assert np.all(np.isfinite(t.total)) and np.all(t.total >= 0), (s, tb, h, masking, hf, q)
+    assert n == 7 * 3 * 3 * 2 and g.mu0.size == 7 * 7 * 7
