@@ -12,6 +12,7 @@ from scipy import stats
 
 from ssmc_addon.core.sensing import noise
 from ssmc_addon.core.sensing.sensor import preset_specs, to_bandset
+from tests.core.test_noisespeed_poisson import _chi2_p
 
 BANDS = to_bandset(preset_specs("rgb"))
 J = np.array([1500.0, 1800.0, 1600.0])     # W m^-2 um^-1
@@ -75,18 +76,7 @@ def test_shot_noise_counts_follow_the_poisson_pmf(lam):
     k = noise.poisson_from_words(np.full(n, lam), w)
     assert np.array_equal(k, np.round(k)) and k.min() >= 0
     assert abs(k.mean() - lam) < 5 * math.sqrt(lam / n)
-    lo, hi = int(stats.poisson.ppf(1e-4, lam)), int(stats.poisson.isf(1e-4, lam))
-    edges = [lo]
-    while edges[-1] <= hi:        # bins of consecutive counts holding >= 50 expected draws
-        e = edges[-1] + 1
-        while e <= hi and n * (stats.poisson.cdf(e - 1, lam) - stats.poisson.cdf(edges[-1] - 1, lam)) < 50:
-            e += 1
-        edges.append(e)
-    cdf = stats.poisson.cdf(np.array(edges) - 1, lam)
-    expected = n * np.diff(np.concatenate([[0.0], cdf[1:-1], [1.0]]))
-    counts = np.histogram(k, bins=[-np.inf, *np.array(edges[1:-1]) - 0.5, np.inf])[0]
-    chi2 = ((counts - expected) ** 2 / expected).sum()
-    assert stats.chi2.sf(chi2, len(expected) - 1) > 1e-3, (chi2, len(expected))
+    assert _chi2_p(k, lam) > 1e-3       # bins of consecutive counts holding >= 50 expected draws
 
 
 @pytest.mark.parametrize("mtf", [0.9, 0.6, 0.3, 0.05, 1e-6])
