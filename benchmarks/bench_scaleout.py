@@ -624,38 +624,18 @@ def _mountain_scene(folder, noise):
     high from azimuth 120; 3 bands (rgb), 4 samples, method deferred; noise (seed 3, SNR 80, read
     noise 4 e-, PSF MTF 0.3) on or off. The sky search is 10 x relief (16.4 km) and a tile must hold
     the halo: with 4 x 4 tiles the grid's side must be >= 40 x relief + 8 posts."""
-    from ssmc_addon.core.terrain.rasters import write_geotiff
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    from tests.scaleout_scene import write_scene
     n, dx = MOUNTAIN_N, MOUNTAIN_DX
     y, x = np.mgrid[0:n, 0:n].astype(float) * dx
     z = (1650.0 * np.exp(-(((x - 24000) / 9000) ** 2 + ((y - 30000) / 7000) ** 2))
          + 900.0 * np.exp(-(((x - 44000) / 6000) ** 2 + ((y - 20000) / 9000) ** 2))
          + 300.0 * np.exp(-(((x - y) / 2500) ** 2)) + 200.0)
-    geo = dict(x_ul=500000.0, y_ul=4000000.0, sx=dx, sy=dx, epsg=32616, tile=(256, 256), compression="zlib")
-    write_geotiff(folder / "dem.tif", z.astype(np.float32), **geo)
-    write_geotiff(folder / "classes.tif", np.where(x < 32000, 4, 5).astype(np.int16), **geo)
     extra = ("[sensor.noise]\nenabled = true\nseed = 3\nsnr = 80.0\nread_noise_e = 4.0\nmtf_nyquist = 0.3\n"
              if noise else "")
-    (folder / "scene.toml").write_text(f"""schema = 1
-name = "mountain-tiles"
-[terrain]
-dem = "dem.tif"
-classmap = "classes.tif"
-[sun]
-azimuth_deg = 120.0
-elevation_deg = 35.0
-[sensor]
-preset = "rgb"
-[camera]
-resolution = [{n}, {n}]
-gsd_m = {dx}
-[render]
-samples = 4
-threads = 1
-method = "deferred"
-{extra}""", encoding="utf-8")
-    return folder / "scene.toml", z
+    scene = write_scene(folder, z, np.where(x < 32000, 4, 5), name="mountain-tiles", azimuth_deg=120.0,
+                        elevation_deg=35.0, spacing_m=dx, samples=4, tile=(256, 256),
+                        extra='method = "deferred"\n' + extra)
+    return scene, z
 
 
 def _horizon_error(z, dx, sky_m, n_posts=120, seed=1):

@@ -3,7 +3,9 @@ tests/render/test_scaleout_tiles.py, benchmarks/bench_scaleout.py): a projected 
 16 x 16 tiles (deflate) with two Gaussian bumps whose cast shadows cross the seams of a 2 x 2 grid
 (the first crosses the vertical seam at column n/2, the second the horizontal one at row n/2; sun
 from azimuth 80 deg at 15 deg elevation), a GeoTIFF class map on the same grid (codes 4 | 5 west |
-east, 11 in the south), 1 m spacing, the camera's pixels = the DEM samples."""
+east, 11 in the south), 1 m spacing, the camera's pixels = the DEM samples. `write_scene` writes such a
+folder from any DEM and class map (also the mountains of tests/render/test_scalemtn_tiles.py and
+benchmarks/bench_scaleout.py)."""
 from __future__ import annotations
 
 import json
@@ -26,24 +28,39 @@ def make_scene(folder, n: int = 80, *, samples: int = 4, extra: str = "", tile=(
     y, x = np.mgrid[0:n, 0:n].astype(float) * (80.0 / n)       # the same relief at any size
     z = (100.0 + relief * (2.0 * np.exp(-(((x - 43) / 2.5) ** 2 + ((y - 30) / 6.0) ** 2))
                            + 1.5 * np.exp(-(((x - 25) / 3.0) ** 2 + ((y - 40) / 2.0) ** 2)) + 0.01 * x))
-    geo = dict(x_ul=500000.0, y_ul=4000000.0, sx=1.0, sy=1.0, epsg=32616, tile=tile, compression="zlib")
-    write_geotiff(folder / "dem.tif", z.astype(np.float32), **geo)
     cm = np.where(x < 50, 4, 5).astype(np.int16)
     cm[y > 60] = 11
-    write_geotiff(folder / "classes.tif", cm, **geo)
+    return write_scene(folder, z, cm, name="tiles-test", azimuth_deg=80.0, elevation_deg=15.0, spacing_m=1.0,
+                       samples=samples, tile=tile, extra=extra)
+
+
+def write_scene(folder, z, classes, *, name: str, azimuth_deg: float, elevation_deg: float, spacing_m: float,
+                samples: int = 4, tile=(16, 16), extra: str = "") -> Path:
+    """A scene folder for tiled renders: `z` (elevation, m; square, n x n posts of `spacing_m` m) as
+    dem.tif (float32) and `classes` (SSMC codes) as classes.tif (int16), both GeoTIFFs in EPSG:32616
+    with the upper-left corner at (500000, 4000000) m, stored in `tile` tiles (zlib); and scene.toml:
+    sun from `azimuth_deg` at `elevation_deg` (deg), preset rgb, n x n px of `spacing_m` m (the
+    camera's pixels = the posts), `samples` samples, 1 thread, then the lines `extra` (in [render]
+    unless they open a table). Returns the scene file's path."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    n = z.shape[0]
+    geo = dict(x_ul=500000.0, y_ul=4000000.0, sx=spacing_m, sy=spacing_m, epsg=32616, tile=tile, compression="zlib")
+    write_geotiff(folder / "dem.tif", z.astype(np.float32), **geo)
+    write_geotiff(folder / "classes.tif", classes.astype(np.int16), **geo)
     (folder / "scene.toml").write_text(f"""schema = 1
-name = "tiles-test"
+name = "{name}"
 [terrain]
 dem = "dem.tif"
 classmap = "classes.tif"
 [sun]
-azimuth_deg = 80.0
-elevation_deg = 15.0
+azimuth_deg = {azimuth_deg}
+elevation_deg = {elevation_deg}
 [sensor]
 preset = "rgb"
 [camera]
 resolution = [{n}, {n}]
-gsd_m = 1.0
+gsd_m = {spacing_m}
 [render]
 samples = {samples}
 threads = 1

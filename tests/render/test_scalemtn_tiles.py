@@ -27,7 +27,7 @@ import pytest
 
 from ssmc_addon.core.files.outputs import read_exr
 from ssmc_addon.core.files.paths import ROOT_DIR
-from ssmc_addon.core.terrain.rasters import write_geotiff
+from tests.scaleout_scene import write_scene
 
 import distributed  # noqa: F401  (pinned test dependency: missing fails, never skips)
 
@@ -39,33 +39,13 @@ NOISE = "[sensor.noise]\nenabled = true\nseed = 7\nsnr = 60.0\nread_noise_e = 3.
 def _scene(folder, noise: bool):
     """Two bumps on 64 x 64 posts of 100 m (relief 150 m: halo 1.69 km, 17 posts, inside a 32-post
     tile), a class map (codes 4 | 5, west | east), sun at 35 deg from azimuth 120, deferred."""
-    folder.mkdir(parents=True, exist_ok=True)
     y, x = np.mgrid[0:N, 0:N].astype(float) * DX
     L = N * DX
     z = 200.0 + RELIEF * (np.exp(-(((x - 0.3 * L) / (0.15 * L)) ** 2 + ((y - 0.45 * L) / (0.1 * L)) ** 2))
                           + 0.6 * np.exp(-(((x - 0.7 * L) / (0.1 * L)) ** 2 + ((y - 0.6 * L) / (0.2 * L)) ** 2)))
-    geo = dict(x_ul=500000.0, y_ul=4000000.0, sx=DX, sy=DX, epsg=32616, tile=(16, 16), compression="zlib")
-    write_geotiff(folder / "dem.tif", z.astype(np.float32), **geo)
-    write_geotiff(folder / "classes.tif", np.where(x < 0.5 * L, 4, 5).astype(np.int16), **geo)
-    (folder / "scene.toml").write_text(f"""schema = 1
-name = "scalemtn-tiles"
-[terrain]
-dem = "dem.tif"
-classmap = "classes.tif"
-[sun]
-azimuth_deg = 120.0
-elevation_deg = 35.0
-[sensor]
-preset = "rgb"
-[camera]
-resolution = [{N}, {N}]
-gsd_m = {DX}
-[render]
-samples = 4
-threads = 1
-method = "deferred"
-{NOISE if noise else ""}""", encoding="utf-8")
-    return folder / "scene.toml"
+    return write_scene(folder, z, np.where(x < 0.5 * L, 4, 5), name="scalemtn-tiles", azimuth_deg=120.0,
+                       elevation_deg=35.0, spacing_m=DX, samples=4, tile=(16, 16),
+                       extra='method = "deferred"\n' + (NOISE if noise else ""))
 
 
 def _render(scene, out, *extra):
