@@ -7,6 +7,9 @@ atomically.
   installed package, located through importlib's finder (the package is NOT imported, so a data
   file is read, never executed), its distribution's version from its metadata, the sha256 of its
   bytes. SystemExit naming the package when it is not on the path.
+- `import_package_file(module, relpath)` -> `(Source, module object)`: the same for a .py file whose
+  values are read by importing it (`module`, e.g. "pvlib.spectrum.spectrl2", is imported), with
+  SystemExit when the import finds another copy than the located file (two copies on the path).
 - `main(argv, *, doc, default_out, make, describe)`: `--out PATH` (default `default_out`), `make()`
   gives the text, written with core.files.atomic.atomic_write_text; prints `wrote PATH (describe(text))`.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib
 import importlib.metadata
 import importlib.util
 import sys
@@ -52,6 +56,17 @@ def package_file(module: str, relpath: str, *, distribution: str | None = None) 
     dist = distribution or module
     return Source(path=path, package=dist, version=importlib.metadata.version(dist),
                   sha256=hashlib.sha256(path.read_bytes()).hexdigest())
+
+
+def import_package_file(module: str, relpath: str):
+    """`relpath` inside the installed top-level package of `module`, with its provenance, and
+    `module` imported from that very file (module doc)."""
+    top = module.split(".")[0]
+    src = package_file(top, relpath)
+    mod = importlib.import_module(module)
+    if Path(mod.__file__).resolve() != src.path:
+        raise SystemExit(f"{top} imported from {mod.__file__}, located at {src.path}: two copies on the path")
+    return src, mod
 
 
 def main(argv, *, doc: str, default_out: Path, make, describe) -> int:

@@ -21,17 +21,13 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from datasource import ROOT, main as _main, package_file  # noqa: E402
+from datasource import ROOT, import_package_file, main as _main  # noqa: E402
 
 OUT = ROOT / "ssmc_addon" / "data" / "spectrl2_bird1986.csv"
 
 
 def extract() -> str:
-    import importlib
-    src = package_file("pvlib", "spectrum/spectrl2.py")
-    mod = importlib.import_module("pvlib.spectrum.spectrl2")
-    if Path(mod.__file__).resolve() != src.path:
-        raise SystemExit(f"pvlib imported from {mod.__file__}, located at {src.path}: two copies on the path")
+    src, mod = import_package_file("pvlib.spectrum.spectrl2", "spectrum/spectrl2.py")
     digest = src.sha256
     c = mod._SPECTRL2_COEFFS
     out = io.StringIO()
