@@ -50,17 +50,26 @@ class BandIllumination:
                 "sky_plane": "horizontal", "source": self.source, "notes": list(self.notes)}
 
 
-@functools.lru_cache(maxsize=1)
-def load_g173():
-    """(wl_um, extraterrestrial, global_tilt, direct_circumsolar, diffuse_horizontal) as float arrays,
-    irradiances in W m^-2 um^-1."""
+def read_spectrum_table(path) -> np.ndarray:
+    """The numbers of one of the package's own spectrum tables (ssmc_addon/data/astm_g173.csv and
+    spectrl2_bird1986.csv, written by tools/extract_astm_g173.py and tools/extract_spectrl2.py) as a
+    float array (rows, columns), in the units its header states: lines starting with '#' (the
+    provenance), the column names (the line starting 'wavelength_um') and blank lines skipped, every
+    other line comma-separated numbers. Used by `load_g173` and core.sensing.atmosphere.load_spectrl2."""
     rows = []
-    with open(G173_FILE, encoding="utf-8") as fh:
+    with open(path, encoding="utf-8") as fh:
         for line in fh:
             if line.startswith("#") or line.startswith("wavelength_um") or not line.strip():
                 continue
             rows.append([float(x) for x in line.split(",")])
-    a = np.asarray(rows, dtype=float)
+    return np.asarray(rows, dtype=float)
+
+
+@functools.lru_cache(maxsize=1)
+def load_g173():
+    """(wl_um, extraterrestrial, global_tilt, direct_circumsolar, diffuse_horizontal) as float arrays,
+    irradiances in W m^-2 um^-1."""
+    a = read_spectrum_table(G173_FILE)
     wl, et, gt, dn = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
     return wl, et, gt, dn, diffuse_horizontal(gt, dn)
 

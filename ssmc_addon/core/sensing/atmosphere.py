@@ -87,13 +87,8 @@ BAND_KEYS = ("direct_w_m2_um", "sky_w_m2_um", "transmittance", "path_radiance_w_
 def load_spectrl2():
     """(wl_um, extraterrestrial W m^-2 um^-1 at 1 AU, water vapour, ozone, mixed-gas absorption) of
     ssmc_addon/data/spectrl2_bird1986.csv, float arrays of 122."""
-    rows = []
-    with open(SPECTRL2_FILE, encoding="utf-8") as fh:
-        for line in fh:
-            if line.startswith("#") or line.startswith("wavelength_um") or not line.strip():
-                continue
-            rows.append([float(x) for x in line.split(",")])
-    a = np.asarray(rows, dtype=float)
+    from ..physics.illumination import read_spectrum_table
+    a = read_spectrum_table(SPECTRL2_FILE)
     for col in range(a.shape[1]):
         a[:, col].setflags(write=False)
     return a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4]
