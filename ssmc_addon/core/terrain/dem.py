@@ -69,9 +69,9 @@ from .georef import (MESH_COORD_LIMIT_M, check_georeference, crs_label, crs_tran
                      looks_like_degrees, parse_crs, transform_xy)
 from ..materials.library import cached_library
 from ..materials.library_schema import CODE_MAX
-from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, _sha256, check_max_samples, load_npz,
+from .rasters import (MAX_SAMPLES, _check_grid, _finite, _positive, check_max_samples, load_npz,
                       read_asc, read_geotiff, read_npz, read_png)
-from ..files.textread import check_regular_file
+from ..files.textread import check_regular_file, sha256_file
 
 __all__ = [
     "DEM", "ClassMap", "read_dem", "read_classmap", "decimate", "crop_to_valid", "face_codes", "check_codes",
@@ -296,7 +296,7 @@ def read_dem(path, *, nodata="hole", nodata_value=None, z_scale=1.0, z_offset_m=
                              "own georeference)", file=path, field="pixel_size_m")
     sub = {}
     common = dict(nodata=nodata, z_scale=z_scale, z_offset=z_offset_m, stats=sub)
-    georef_extra = {"sha256": _sha256(path), "format": suffix.lstrip(".")}
+    georef_extra = {"sha256": sha256_file(path), "format": suffix.lstrip(".")}
     if suffix in (".tif", ".tiff"):
         raw, g = read_geotiff(path, band=band, crs=crs, max_samples=max_samples)
         _refuse_unstated_degrees(raw, g, path)
@@ -489,7 +489,7 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
     codes = src.astype(np.int32)
     del src
     resampled = False
-    info = {"source_file": str(path), "sha256": _sha256(path)}
+    info = {"source_file": str(path), "sha256": sha256_file(path)}
     inside = None
     how = _alignment(georef, dem, path, info)
     if how == "proj":

@@ -17,7 +17,6 @@ Writers (`write_geotiff`, `write_asc`, `write_png`) are atomic (`core.files.atom
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import struct
 import zlib
@@ -56,14 +55,6 @@ MAX_PRJ_BYTES = 1 << 20      # a .prj sidecar is one WKT string: refuse anything
 # --------------------------------------------------------------------------------------------
 # helpers (shared with core.terrain.dem)
 # --------------------------------------------------------------------------------------------
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _positive(value, *, file, field):
     try:
         v = float(value)
