@@ -357,6 +357,18 @@ class _SVMEmitter:
         outs = {s.identifier: s for s in mix.outputs}
         self.src[n.id] = outs[f"Result_{suffix}"]
 
+    def image_lookup(self, img, vector, tex_name, sep_name, d):
+        """The table image `img` read at the coordinate socket `vector` (an Image Texture node,
+        'Linear' interpolation, 'EXTEND', at depth d + 2) and its colour split into x, y, z (a
+        Separate XYZ node at d + 3); returns the Separate XYZ node. Shared by the H and Smith tables."""
+        tex = self.node(tex_name, "ShaderNodeTexImage", d + 2, interpolation="Linear",
+                        extension="EXTEND", projection="FLAT")
+        tex.image = img
+        self.links.append((vector, tex.inputs["Vector"]))
+        sep = self.node(sep_name, "ShaderNodeSeparateXYZ", d + 3)
+        self.links.append((tex.outputs["Color"], sep.inputs[0]))
+        return sep
+
     def emit_htable(self, n, nm, d):
         """Bilinear lookup of the exact-H ratio table: texel centres at (k + 0.5)/N (Cycles
         'Linear' interpolation, 'EXTEND'); grid node k sits at a = k/(N-1)."""
@@ -381,12 +393,7 @@ class _SVMEmitter:
             uv = self.node(f"{nm}_uv{c}", "ShaderNodeCombineXYZ", d + 1)
             self.links.append((ua.outputs[0], uv.inputs[0]))
             self.links.append((vg.outputs[0], uv.inputs[1]))
-            tex = self.node(f"{nm}_tex{c}", "ShaderNodeTexImage", d + 2, interpolation="Linear",
-                            extension="EXTEND", projection="FLAT")
-            tex.image = img
-            self.links.append((uv.outputs[0], tex.inputs["Vector"]))
-            sep = self.node(f"{nm}_sep{c}", "ShaderNodeSeparateXYZ", d + 3)
-            self.links.append((tex.outputs["Color"], sep.inputs[0]))
+            sep = self.image_lookup(img, uv.outputs[0], f"{nm}_tex{c}", f"{nm}_sep{c}", d)
             self.links.append((sep.outputs[0], comb.inputs[c]))
         self.src[n.id] = comb.outputs[0]
 
@@ -400,14 +407,9 @@ class _SVMEmitter:
         ua = self.node(f"{nm}_u", "ShaderNodeMath", d, operation="MULTIPLY_ADD", use_clamp=False)
         self.feed(ua.inputs[0], n.args[0])
         ua.inputs[1].default_value, ua.inputs[2].default_value = (size - 1) / size, 0.5 / size
-        tex = self.node(f"{nm}_tex", "ShaderNodeTexImage", d + 2, interpolation="Linear",
-                        extension="EXTEND", projection="FLAT")
-        tex.image = img
         # the float coordinate goes straight in (-> (u, u, u)): with one row and EXTEND any v reads
         # that row, so no Combine XYZ (3 SVM nodes) is needed
-        self.links.append((ua.outputs[0], tex.inputs["Vector"]))
-        sep = self.node(f"{nm}_sep", "ShaderNodeSeparateXYZ", d + 3)
-        self.links.append((tex.outputs["Color"], sep.inputs[0]))
+        sep = self.image_lookup(img, ua.outputs[0], f"{nm}_tex", f"{nm}_sep", d)
         self.src[n.id] = sep.outputs[0]
         self.depth[n.id] = d + 3
 
