@@ -75,6 +75,21 @@ def consistent(out: Path, names=None) -> None:
 
 # --- publication: every rename ------------------------------------------------------------------------
 
+#: child-program lines: `wrap(real)` counts the calls of `real` in calls[0] and SIGKILLs this process
+#: just before or just after call k (k, when set by the program before wrapping)
+_KILL_AT_CALL = r"""calls = [0]
+def wrap(real):
+    def f(a, b, *args, **kw):
+        calls[0] += 1
+        if calls[0] == k and when == "before":
+            os.kill(os.getpid(), signal.SIGKILL)
+        r = real(a, b, *args, **kw)
+        if calls[0] == k and when == "after":
+            os.kill(os.getpid(), signal.SIGKILL)
+        return r
+    return f
+"""
+
 _PUBLISH_CHILD = r"""
 import os, signal, sys
 sys.path.insert(0, sys.argv[1])
@@ -86,18 +101,7 @@ if sys.argv[6] == "gis":       # issue #29: the COG and STAC Item in the same pu
     from ssmc_addon.core.files.cog import Georef
     gis = {"georef": Georef(crs="EPSG:32616", epsg=32616, geographic=False, x_ul=5e5, y_ul=4e6, sx=1.0, sy=1.0,
                             shape=(4, 4), mode="image_grid", note="test"), "reason": "test", "datetime_utc": None}
-calls = [0]
-def wrap(real):
-    def f(a, b, *args, **kw):
-        calls[0] += 1
-        if calls[0] == k and when == "before":
-            os.kill(os.getpid(), signal.SIGKILL)
-        r = real(a, b, *args, **kw)
-        if calls[0] == k and when == "after":
-            os.kill(os.getpid(), signal.SIGKILL)
-        return r
-    return f
-os.rename, os.replace = wrap(os.rename), wrap(os.replace)
+""" + _KILL_AT_CALL + r"""os.rename, os.replace = wrap(os.rename), wrap(os.replace)
 bands = [{"name": "a", "center_um": 0.5, "fwhm_um": 0.01}, {"name": "b", "center_um": 0.6, "fwhm_um": 0.01}]
 meta = {"scene": {"hash": str(value)}, "bands": bands, "versions": {"ssmc_addon": "test"},
         "created_utc": "2026-01-01T00:00:00Z"}
@@ -144,17 +148,8 @@ _RECOVER_CHILD = r"""
 import os, signal, sys
 sys.path.insert(0, sys.argv[1])
 from ssmc_addon.core.files import atomic
-k, when, calls = int(sys.argv[3]), sys.argv[4], [0]
-real = os.replace
-def replace(a, b, *args, **kw):
-    calls[0] += 1
-    if calls[0] == k and when == "before":
-        os.kill(os.getpid(), signal.SIGKILL)
-    r = real(a, b, *args, **kw)
-    if calls[0] == k and when == "after":
-        os.kill(os.getpid(), signal.SIGKILL)
-    return r
-os.replace = replace
+k, when = int(sys.argv[3]), sys.argv[4]
+""" + _KILL_AT_CALL + r"""os.replace = wrap(os.replace)
 atomic.recover_output_dir(sys.argv[2])
 print("calls", calls[0])
 """
