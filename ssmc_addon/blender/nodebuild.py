@@ -414,16 +414,22 @@ class _SVMEmitter:
         self.depth[n.id] = d + 3
 
 
-def _fma_fusions(program: Program):
-    """add(mul(a, b), c) -> one MULTIPLY_ADD node (Math or Vector Math) where the product has no
-    other use and the same type as the sum: one SVM node instead of two, same float arithmetic.
-    Returns ({add id: (a, b, c)}, {absorbed mul ids})."""
+def _uses(program: Program):
+    """(the nodes the outputs use, in order; how many nodes take each node id as an argument; the
+    ids of the output nodes): what the two fusions below check before merging nodes."""
     used = program.used()
     uses = Counter()
     for n in used:
         if n.op not in ("const", "input", "geom", "ao"):
             uses.update(a for a in n.args if isinstance(a, int))
-    outs = {o.node for o in program.outputs}
+    return used, uses, {o.node for o in program.outputs}
+
+
+def _fma_fusions(program: Program):
+    """add(mul(a, b), c) -> one MULTIPLY_ADD node (Math or Vector Math) where the product has no
+    other use and the same type as the sum: one SVM node instead of two, same float arithmetic.
+    Returns ({add id: (a, b, c)}, {absorbed mul ids})."""
+    used, uses, outs = _uses(program)
     fused, absorbed = {}, set()
     for n in used:
         if n.op != "add":
@@ -442,12 +448,7 @@ def _unit_clamps(program: Program, absorbed):
     """min(max(x, lo), 1) with a constant 0 <= lo <= 1 on floats, the max used only there: one Math
     MAXIMUM with use_clamp (Cycles clamps the result to [0, 1]), same value.
     Returns {min id: (x, lo, max id)}."""
-    used = program.used()
-    uses = Counter()
-    for n in used:
-        if n.op not in ("const", "input", "geom", "ao"):
-            uses.update(a for a in n.args if isinstance(a, int))
-    outs = {o.node for o in program.outputs}
+    used, uses, outs = _uses(program)
     cval = lambda k: program.nodes[k].args[0] if program.nodes[k].op == "const" else None  # noqa: E731
     out = {}
     for n in used:
