@@ -191,14 +191,12 @@ REPEATS = 3
 
 
 def bench_scene(name, path, ov, cfgs, workdir, estimates=False):
-    import bpy
-
-    from ssmc_addon.blender import render
     from ssmc_addon.core.render import renderplan
     from ssmc_addon.blender.deferred import render_buffers
     from ssmc_addon.core.render.pareto import error_stats, pixel_classes
     from ssmc_addon.core.render.scene import load_scene
     from ssmc_addon.core.render.methodchoice import scene_conditions
+    from tests.blender_scene import build_scene
     sc = load_scene(path, overrides=ov)
     prep0 = renderplan.prepare(sc)
     cond = scene_conditions(sc["render"], sc["camera"], sc["sun"], prep0.codes)
@@ -211,12 +209,7 @@ def bench_scene(name, path, ov, cfgs, workdir, estimates=False):
             continue
         ov2 = json.loads(json.dumps(ov))
         ov2.setdefault("terrain", {})["target_gsd_m"] = _mesh_target(mesh, prep0)
-        sc2 = load_scene(path, overrides=ov2)
-        prep = renderplan.prepare(sc2)
-        bpy.ops.wm.read_factory_settings(use_empty=True)
-        bs = bpy.context.scene
-        ob, info = render.build(prep, bs)
-        job0 = renderplan.job_for(sc2.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+        _sc2, prep, bs, ob, info, job0 = build_scene(path, ov2)
         log(f"  {name}: mesh {mesh} ({len(ob.data.vertices)} vertices), {len(prep.bands)} bands")
         base.append(_principled(bs, ob, 4, workdir))
         if ref is None:

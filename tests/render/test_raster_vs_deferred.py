@@ -35,12 +35,10 @@ import pytest
 import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
-from ssmc_addon.blender import render  # noqa: E402
-from ssmc_addon.core.render import renderplan
 from ssmc_addon.core.render import deferred, pareto, raster  # noqa: E402
 from ssmc_addon.core.terrain import skyview  # noqa: E402
 from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
-from ssmc_addon.core.render.scene import load_scene  # noqa: E402
+from tests.blender_scene import build_scene  # noqa: E402  (load, prepare, build in Blender, band job)
 
 
 #: a Cycles pixel is compared with the post nearest its mean world position when within this many
@@ -49,12 +47,7 @@ POST_TOL = 0.1
 
 
 def _both(scene_path, ov):
-    sc = load_scene(scene_path, overrides=ov)
-    prep = renderplan.prepare(sc)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bs = bpy.context.scene
-    _ob, info = render.build(prep, bs)
-    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    sc, prep, bs, _ob, info, job = build_scene(scene_path, ov)
     samples = sc["render"]["samples"]
     k = deferred.supersample_factor(samples)
     sampler = bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m"))

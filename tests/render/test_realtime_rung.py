@@ -17,12 +17,11 @@ import bpy  # pinned (requirements/*.txt): a missing bpy fails, never skips
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import realtime, render, rungs  # noqa: E402
-from ssmc_addon.core.render import renderplan
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
 from ssmc_addon.core.render import methodchoice, pareto  # noqa: E402
 from ssmc_addon.core.files import outputs  # noqa: E402
 from ssmc_addon.core.files.paths import ROOT_DIR as ROOT, SCENES_DIR  # noqa: E402
-from ssmc_addon.core.render.scene import load_scene  # noqa: E402
+from tests.blender_scene import build_scene  # noqa: E402  (load, prepare, build in Blender, band job)
 
 SCENE = SCENES_DIR / "jacksboro.toml"
 OV = {"camera": {"resolution": [24, 26]}}
@@ -50,12 +49,7 @@ def _targets(bs):
 
 
 def test_realtime_rungs_render_with_a_finite_error():
-    sc = load_scene(SCENE, overrides=OV)
-    prep = renderplan.prepare(sc)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bs = bpy.context.scene
-    _ob, info = render.build(prep, bs)
-    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    sc, prep, bs, _ob, info, job = build_scene(SCENE, OV)
     sv = bdeferred.sky_view_sampler(prep, info.get("terrain_gsd_m"), stream=io.StringIO())
     ref = bdeferred.render_deferred(bs, job, samples=16, h_function="exact", to_view=prep.to_view, sky_view=sv)
     buf = bdeferred.render_buffers(bs, 4)

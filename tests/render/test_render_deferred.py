@@ -32,13 +32,12 @@ from ssmc_addon.core.render import renderplan
 from ssmc_addon.cli.cmd_render import render_file  # noqa: E402
 from ssmc_addon.core.render import bandkernel, deferred, pareto  # noqa: E402
 from ssmc_addon.core.files import outputs  # noqa: E402
-from ssmc_addon.core.physics.geometry import geometry_from_angles  # noqa: E402
-from ssmc_addon.core.physics.hapke import evaluate  # noqa: E402
 from ssmc_addon.core.physics.illumination import scene_illumination  # noqa: E402
 from ssmc_addon.core.materials.library import load_library  # noqa: E402
 from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
 from ssmc_addon.core.render.scene import load_scene  # noqa: E402
-from ssmc_addon.core.sensing.sensor import to_bandset  # noqa: E402
+from tests.render.test_render_calibration import _oracle  # noqa: E402  (the flat plane's sunlit term)
+from tests.blender_scene import build_scene  # noqa: E402  (load, prepare, build in Blender, band job)
 
 P99, P999 = 2e-4, 2e-3
 SKY_OFF = {"illumination": {"sky_scale": 0.0}, "render": {"prune_tolerance": 0.0}}
@@ -55,12 +54,7 @@ def _merge(*ovs):
 def _both_methods(scene_path, ov):
     """(deferred BandRender, point-sampled per-pass BandRender, per-pass with Cycles sampling,
     buffers, k) for one scene built once."""
-    sc = load_scene(scene_path, overrides=ov)
-    prep = renderplan.prepare(sc)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bs = bpy.context.scene
-    _ob, info = render.build(prep, bs)
-    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    sc, prep, bs, _ob, info, job = build_scene(scene_path, ov)
     k = deferred.supersample_factor(sc["render"]["samples"])
     ortho = info["projection"] == "orthographic"
     d = bdeferred.render_deferred(bs, job, samples=sc["render"]["samples"], h_function=sc["render"]["h_function"],
@@ -136,17 +130,12 @@ def test_render_deferred_thermal_matches_passes():
 
 
 def _flat_oracle(sc):
-    bands = to_bandset(sc["sensor"]["resolved_bands"])
+    """The flat plane's radiance per band: the sunlit term (test_render_calibration._oracle) plus the
+    sky term."""
+    bands, direct, (_i, e, _psi, _g) = _oracle(sc)
     il = scene_illumination(sc, bands)
-    i = 90.0 - sc["sun"]["resolved_elevation_deg"]
-    e = sc["camera"]["view_zenith_deg"]
-    d = abs(sc["sun"]["resolved_azimuth_deg"] - sc["camera"]["view_azimuth_deg"]) % 360.0
-    psi = 360.0 - d if d > 180.0 else d
     params = load_library().get(sc["terrain"]["default_code"]).params(bands)
-    geom = geometry_from_angles(np.array(i), np.array(e), np.array(psi))
     h = sc["render"]["h_function"]
-    direct = np.asarray(evaluate(params, geom, h_function=h, quantity="radiance", irradiance=il.direct,
-                                 wavelength_um=bands.centers_um).total).reshape(-1)
     # uniform sky on the open plane (V_d = 1): I = E_sky q(mu), q = r_hd(mu)/pi (paper §4.2), from
     # the same table the deferred path uses (its accuracy: tests/core/test_bandkernel.py)
     sky = np.asarray(il.sky) * bandkernel.sky_table(params, h, n_mu=deferred.SKY_QUADRATURE, n_psi=deferred.SKY_QUADRATURE)(np.array([math.cos(math.radians(e))]))[0]
@@ -256,12 +245,7 @@ def test_render_deferred_demo_sky_term_uses_the_dem_sky_view(tmp_path):
     for b in meta["bands"]:
         L = ch[f"radiance.{b['name']}"]
         assert np.all(np.isfinite(L[on])) and np.all(L[on] >= 0.0)
-    sc = load_scene(SCENES_DIR / "jacksboro.toml", overrides=ov)
-    prep = renderplan.prepare(sc)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bs = bpy.context.scene
-    _ob, info = render.build(prep, bs)
-    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    sc, prep, bs, _ob, info, job = build_scene(SCENES_DIR / "jacksboro.toml", ov)
     kw = dict(samples=1, h_function="exact", to_view=prep.to_view)
     with_vd = bdeferred.render_deferred(bs, job, sky_view=bdeferred.sky_view_sampler(prep, info["terrain_gsd_m"]), **kw)
     open_sky = bdeferred.render_deferred(bs, job, sky_view=None, **kw)

@@ -37,7 +37,6 @@ import bpy
 
 from ssmc_addon.blender import deferred as bdeferred  # noqa: E402
 from ssmc_addon.blender import materials, render  # noqa: E402
-from ssmc_addon.core.render import renderplan
 from ssmc_addon.blender.deferred import point_sampling  # noqa: E402
 from ssmc_addon.core.render import bandkernel, deferred  # noqa: E402
 from ssmc_addon.core.physics import hapke  # noqa: E402
@@ -45,8 +44,8 @@ from ssmc_addon.core.shading import shaderparams  # noqa: E402
 from ssmc_addon.core.terrain import skyview  # noqa: E402
 from ssmc_addon.core.physics.params import HapkeParams  # noqa: E402
 from ssmc_addon.core.files.paths import SCENES_DIR  # noqa: E402
-from ssmc_addon.core.render.scene import load_scene  # noqa: E402
 from ssmc_addon.errors import SSMCInputError  # noqa: E402
+from tests.blender_scene import build_scene  # noqa: E402  (load, prepare, build in Blender, band job)
 
 RTOL, ATOL_J = 5e-4, 1e-5            # test_shader_accuracy.py's derivation; ATOL in units of J/pi
 F32 = 1e-5
@@ -102,12 +101,7 @@ def _setup(case, method):
     ov = {"render": {"prune_tolerance": 0.0, "method": "passes", "sky_view": "dem", "shader_method": method}}
     for sec, kv in extra.items():
         ov.setdefault(sec, {}).update(kv)
-    sc = load_scene(SCENES_DIR / name, overrides=ov)
-    prep = renderplan.prepare(sc)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bs = bpy.context.scene
-    ob, info = render.build(prep, bs)
-    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    sc, prep, bs, ob, info, job = build_scene(SCENES_DIR / name, ov)
     assert job.settings.sky and np.all(np.asarray(job.sky) > 0) and bs.cycles.max_bounces == 0
     gsd = info.get("terrain_gsd_m")
     bdeferred.write_sky_view_attribute(ob, prep, gsd)
@@ -246,12 +240,7 @@ def test_emission_gate_follows_max_bounces(demo):
     assert not materials.set_emission_depth(plain, 1)
     # the render sets the scene's max_bounces on every SSMC material
     ov = {"camera": {"resolution": [8, 8]}, "render": {"samples": 1, "method": "passes", "max_bounces": 1}}
-    sc = load_scene(demo, overrides=ov)
-    prep = renderplan.prepare(sc)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bs = bpy.context.scene
-    render.build(prep, bs)
-    job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+    sc, prep, bs, _ob, _info, job = build_scene(demo, ov)
     render.update_materials_for_pass(bs, job, [0, 1, 2])
     mats = render.ssmc_materials(bs)
     assert mats and all(mm.node_tree.nodes[materials.NODE_EMISSION_GATE].inputs[1].default_value == 1.5
