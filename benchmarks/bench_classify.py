@@ -37,7 +37,7 @@ the command that made them.
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -312,7 +312,7 @@ def chart(rows, path):
     axes[0].set_ylabel("overall accuracy")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    write_png(path, fig, dpi=100)
 
 
 def main(argv=None):

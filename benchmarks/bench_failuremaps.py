@@ -12,7 +12,7 @@ Writes benchmarks/results/bench_failuremaps.json and bench_failuremaps.png (+ th
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import sys
 import time
@@ -122,7 +122,7 @@ def main(argv=None):
     fig.tight_layout()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "bench_failuremaps.png", dpi=110)
+    write_png(out / "bench_failuremaps.png", fig, dpi=110)
     small = {"h": {m: {k: v for k, v in d.items() if k != "rel_error"} for m, d in hm.items()},
              "energy": {k: v for k, v in em.items()},
              "lut": {h: {k: v for k, v in d.items() if k not in ("u", "v", "rel_error", "min_mu")} for h, d in lm.items()},

@@ -23,7 +23,7 @@ Writes benchmarks/results/bench_fit_recommended.{json,png}.
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import dataclasses
 import platform
@@ -201,7 +201,7 @@ def main_recommended(reps, previous=None):
     ax.set_title("recommended gonio fit (39 x 8, exact H, theta-bar, azimuth offset, 8 starts)")
     ax.legend(fontsize=7)
     fig.text(0.01, 0.005, cmd, fontsize=6)
-    fig.savefig(OUT / "bench_fit_recommended.png", dpi=120)
+    write_png(OUT / "bench_fit_recommended.png", fig)
     print(f"wrote {OUT / 'bench_fit_recommended.json'} and {OUT / 'bench_fit_recommended.png'}")
 
 
@@ -281,7 +281,7 @@ def main():
     ax.set_title("SSMC fit time (geometries x bands)")
     ax.legend()
     fig.text(0.01, 0.005, cmd, fontsize=6)
-    fig.savefig(OUT / "bench_fit.png", dpi=120)
+    write_png(OUT / "bench_fit.png", fig)
     print(f"wrote {OUT / 'bench_fit.json'} and {OUT / 'bench_fit.png'}")
 
 

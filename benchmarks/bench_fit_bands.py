@@ -12,7 +12,7 @@ Run: python benchmarks/bench_fit_bands.py [--repeats 3] [--bands 16,64,128,256] 
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import platform
 import statistics
@@ -123,7 +123,7 @@ def main():
     a3.axhline(4 * 1.048576, color="r", lw=0.5)
     a3.set_ylabel("library entry, MB (limit 4 MiB)", color="r")
     fig.text(0.01, 0.005, cmd, fontsize=6)
-    fig.savefig(OUT / "bench_fit_bands.png", dpi=120)
+    write_png(OUT / "bench_fit_bands.png", fig)
     print(f"wrote {OUT / 'bench_fit_bands.json'} and {OUT / 'bench_fit_bands.png'}")
 
 

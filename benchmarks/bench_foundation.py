@@ -9,7 +9,7 @@ tests/render test pays two resets.
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -88,7 +88,7 @@ def main() -> int:
     ax.legend(fontsize=8)
     fig.text(0.01, 0.01, meta["command"], fontsize=6)
     fig.tight_layout()
-    fig.savefig(OUT / "bench_foundation.png", dpi=120)
+    write_png(OUT / "bench_foundation.png", fig)
     print(f"wrote {OUT / 'bench_foundation.json'} and {OUT / 'bench_foundation.png'}")
     return 0
 

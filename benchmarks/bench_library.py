@@ -12,7 +12,7 @@ Writes benchmarks/results/bench_library.{json,png} with the command that made th
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import platform
 import sys
@@ -77,7 +77,6 @@ def main() -> int:
     res = {"meta": meta, "load_library_median_s": load_med, "load_library_entries": len(lib),
            "invert_w_median_s": {str(k): v for k, v in inv.items()},
            "band_average_vs_albedo_average": diffs}
-    from ssmc_addon.core.files.atomic import atomic_path
     write_results(OUT / "bench_library.json", res)
     import matplotlib
     matplotlib.use("Agg")
@@ -94,8 +93,7 @@ def main() -> int:
     ax[1].tick_params(axis="y", labelsize=7)
     fig.suptitle(meta["command"], fontsize=8)
     fig.tight_layout()
-    with atomic_path(OUT / "bench_library.png") as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
+    write_png(OUT / "bench_library.png", fig, dpi=100)
     print(f"wrote {OUT / 'bench_library.json'} and .png")
     return 0
 

@@ -40,7 +40,7 @@ bench_pareto_full.json / .png) with the command line;
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import io
 import json
@@ -319,7 +319,7 @@ def chart(rows, path, title):
         ax.grid(True, which="both", alpha=0.3)
     fig.suptitle(title, fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    write_png(path, fig, dpi=130)
 
 
 def main(argv=None):

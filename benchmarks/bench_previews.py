@@ -16,7 +16,7 @@ first series) at --sheet.
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -73,7 +73,6 @@ def contact_sheet(paths: dict, out: Path, cols: int = 8) -> None:
     import matplotlib.image as mi
     import matplotlib.pyplot as plt
 
-    from ssmc_addon.core.files.atomic import atomic_path
     from ssmc_addon.core.materials.library import load_library
     from ssmc_addon.core.materials.previews import RECIPE
     lib = load_library()
@@ -90,8 +89,7 @@ def contact_sheet(paths: dict, out: Path, cols: int = 8) -> None:
                  f"{RECIPE['sun_zenith_deg']:g} deg, view from the zenith; pixel = pi r)", color="white",
                  fontsize=8)
     fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=100, facecolor=fig.get_facecolor(), format="png")
+    write_png(out, fig, dpi=100, facecolor=fig.get_facecolor())
     plt.close(fig)
 
 
@@ -100,7 +98,6 @@ def chart(results: dict, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ssmc_addon.core.files.atomic import atomic_path
     fig, ax = plt.subplots(figsize=(8, 3.5))
     width = 0.8 / max(1, len(results))
     for k, (series, r) in enumerate(results.items()):
@@ -115,8 +112,7 @@ def chart(results: dict, out: Path) -> None:
     ax.set_ylabel("render time per thumbnail (s)")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
+    write_png(out, fig, dpi=100)
     plt.close(fig)
 
 

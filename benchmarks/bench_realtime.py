@@ -23,7 +23,7 @@ bench_realtime_<class>.png (+ the command line in the JSON).
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import math
 import sys
@@ -174,9 +174,7 @@ def write_image(path, phys, rt_img, ok, entry, rms):
         a.set_yticks([])
     fig.suptitle(f"SSMC {entry.code} {entry.name} ({entry.klass}); sun {SUN_ZENITH:g} deg from the view", fontsize=10)
     fig.tight_layout()
-    from ssmc_addon.core.files.atomic import atomic_path
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90)
+    write_png(path, fig, dpi=90)
     plt.close(fig)
 
 
@@ -211,9 +209,7 @@ def eq431_chart(path):
     ins.set_title("zeta 1, 10: cos^z (solid), exp (dashed)", fontsize=6)
     fig.suptitle("Eq. 4.3-1: [cos theta]^zeta against exp(-0.34 zeta tan theta)", fontsize=10)
     fig.tight_layout()
-    from ssmc_addon.core.files.atomic import atomic_path
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90)
+    write_png(path, fig, dpi=90)
     plt.close(fig)
     return {k: c[k] for k in ("zeta_range", "tol")} | {"zeta_range_7pct": core_rt.eq431_claim(0.07)["zeta_range"]}
 

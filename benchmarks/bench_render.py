@@ -13,7 +13,7 @@ with the command that made them. The machine is shared with other engineers: num
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import os
 import platform
@@ -102,9 +102,7 @@ def main(argv=None):
     ax.legend(fontsize=8)
     fig.text(0.01, 0.01, res["command"], fontsize=6)
     fig.tight_layout()
-    tmp = OUT / ".bench_render.tmp.png"
-    fig.savefig(tmp, dpi=120)
-    os.replace(tmp, OUT / "bench_render.png")
+    write_png(OUT / "bench_render.png", fig)
     print(f"wrote {OUT / 'bench_render.json'} and .png")
 
 

@@ -32,7 +32,7 @@ Writes benchmarks/results/bench_shaders.json and bench_shaders.png (+ the comman
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import math
@@ -490,9 +490,7 @@ def main(argv=None):
         ax.set_title(f"SSMC shaders, {bpy.app.version_string}\n{out.get('command', cmd)}", fontsize=8)
         ax.invert_yaxis()
         fig.tight_layout()
-        tmp = RESULTS / ".bench_shaders.png.tmp"
-        fig.savefig(tmp, format="png", dpi=110)
-        os.replace(tmp, RESULTS / "bench_shaders.png")
+        write_png(RESULTS / "bench_shaders.png", fig, dpi=110)
     except ImportError:
         log("matplotlib not available: no chart")
     log(f"wrote {RESULTS / 'bench_shaders.json'}")

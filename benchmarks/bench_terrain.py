@@ -32,7 +32,7 @@ Results: benchmarks/results/bench_terrain.json and bench_terrain.png, with this 
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import json
 import os
@@ -154,7 +154,6 @@ def png_decode_bench(n: int, out_json: Path, cmd: str) -> int:
     sys.path.insert(0, str(ROOT))
     from ssmc_addon.core.terrain import dem as D
     from ssmc_addon.core.terrain import rasters as rasters_mod
-    from ssmc_addon.core.files.atomic import atomic_path
     y, x = np.mgrid[0:n, 0:n]
     a = (30000 + 10000 * np.sin(x / 50.0) * np.cos(y / 70.0)
          + np.random.default_rng(0).normal(0, 30, (n, n))).astype(np.uint16)
@@ -204,8 +203,7 @@ def png_decode_bench(n: int, out_json: Path, cmd: str) -> int:
     ax.tick_params(axis="x", labelsize=7)
     fig.text(0.01, 0.01, cmd, fontsize=6)
     fig.tight_layout()
-    with atomic_path(out_json.with_suffix(".png")) as tmpp:
-        fig.savefig(tmpp, dpi=100, format="png")
+    write_png(out_json.with_suffix(".png"), fig, dpi=100)
     return 0
 
 
@@ -286,7 +284,6 @@ def main(argv=None) -> int:
     outp = Path(a.out)
     outp.parent.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(ROOT))
-    from ssmc_addon.core.files.atomic import atomic_path
     write_results(outp, {"meta": meta, "results": results, "build_normals_ratio_to_nodes": ratios})
     import matplotlib
     matplotlib.use("Agg")
@@ -316,8 +313,7 @@ def main(argv=None) -> int:
     ax2.legend(fontsize=7)
     fig.text(0.01, 0.01, cmd, fontsize=6)
     fig.tight_layout()
-    with atomic_path(outp.with_suffix(".png")) as tmpp:
-        fig.savefig(tmpp, dpi=110, format="png")
+    write_png(outp.with_suffix(".png"), fig, dpi=110)
     print(f"wrote {outp} and {outp.with_suffix('.png')}")
     return 0
 

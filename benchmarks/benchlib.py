@@ -111,8 +111,9 @@ def pyplot():
     return plt
 
 
-def write_png(path, fig, *, dpi: int = 120) -> Path:
-    """Save the matplotlib figure `fig` as PNG (`dpi` dots per inch) to `path`, atomically; return the path."""
+def write_png(path, fig, *, dpi: int = 120, **savefig_kw) -> Path:
+    """Save the matplotlib figure `fig` as PNG (`dpi` dots per inch; other savefig options, e.g.
+    facecolor, passed on) to `path`, atomically; return the path."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
+    fig.savefig(buf, format="png", dpi=dpi, **savefig_kw)
     return atomic_write_bytes(path, buf.getvalue())

@@ -37,3 +37,21 @@ def test_write_png_writes_the_figure_at_its_dpi_atomically(tmp_path):
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
     assert struct.unpack(">II", data[16:24]) == (100, 50)      # 2 in x 50 dpi, 1 in x 50 dpi (px)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.png"]   # no temporary left beside it
+
+
+#: scripts another change owns this round (benchmarks/bench_accuracy*.py): their chart still calls
+#: fig.savefig(path) itself; fold it into write_png when that change is merged
+_NOT_YET = {"bench_accuracy.py"}
+
+
+@pytest.mark.parametrize("script", [p for p in sorted((ROOT / "benchmarks").glob("bench_*.py")) if p.name not in _NOT_YET],
+                         ids=lambda p: p.name)
+def test_every_benchmark_writes_its_chart_through_write_png(script):
+    """A chart is written atomically by benchlib.write_png (house rule: writes are atomic, only our own
+    pid-tagged temporaries): no fig.savefig straight to a file (a reader could see half a PNG), and no
+    temporary of the script's own (a fixed '.NAME.tmp.png' + os.replace, as bench_render,
+    bench_shaders and bench_deferred had)."""
+    text = script.read_text()
+    assert ".savefig(" not in text, f"{script.name} saves a figure itself; use benchlib.write_png"
+    if "matplotlib" in text:
+        assert "write_png(" in text, f"{script.name} draws a chart but does not write it with write_png"
