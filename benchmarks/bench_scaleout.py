@@ -56,7 +56,7 @@ Writes benchmarks/results/bench_scaleout.{json,png}.
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import pyplot, write_png, write_results  # results JSON with commit, command and machine (benchlib)
 import argparse
 import io
 import json
@@ -75,7 +75,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ssmc_addon.core.files.atomic import atomic_write_bytes  # noqa: E402
 from tests.scaleout_scene import make_scene, progress_runs  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results"
@@ -625,38 +624,18 @@ def _mountain_scene(folder, noise):
     high from azimuth 120; 3 bands (rgb), 4 samples, method deferred; noise (seed 3, SNR 80, read
     noise 4 e-, PSF MTF 0.3) on or off. The sky search is 10 x relief (16.4 km) and a tile must hold
     the halo: with 4 x 4 tiles the grid's side must be >= 40 x relief + 8 posts."""
-    from ssmc_addon.core.terrain.rasters import write_geotiff
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    from tests.scaleout_scene import write_scene
     n, dx = MOUNTAIN_N, MOUNTAIN_DX
     y, x = np.mgrid[0:n, 0:n].astype(float) * dx
     z = (1650.0 * np.exp(-(((x - 24000) / 9000) ** 2 + ((y - 30000) / 7000) ** 2))
          + 900.0 * np.exp(-(((x - 44000) / 6000) ** 2 + ((y - 20000) / 9000) ** 2))
          + 300.0 * np.exp(-(((x - y) / 2500) ** 2)) + 200.0)
-    geo = dict(x_ul=500000.0, y_ul=4000000.0, sx=dx, sy=dx, epsg=32616, tile=(256, 256), compression="zlib")
-    write_geotiff(folder / "dem.tif", z.astype(np.float32), **geo)
-    write_geotiff(folder / "classes.tif", np.where(x < 32000, 4, 5).astype(np.int16), **geo)
     extra = ("[sensor.noise]\nenabled = true\nseed = 3\nsnr = 80.0\nread_noise_e = 4.0\nmtf_nyquist = 0.3\n"
              if noise else "")
-    (folder / "scene.toml").write_text(f"""schema = 1
-name = "mountain-tiles"
-[terrain]
-dem = "dem.tif"
-classmap = "classes.tif"
-[sun]
-azimuth_deg = 120.0
-elevation_deg = 35.0
-[sensor]
-preset = "rgb"
-[camera]
-resolution = [{n}, {n}]
-gsd_m = {dx}
-[render]
-samples = 4
-threads = 1
-method = "deferred"
-{extra}""", encoding="utf-8")
-    return folder / "scene.toml", z
+    scene = write_scene(folder, z, np.where(x < 32000, 4, 5), name="mountain-tiles", azimuth_deg=120.0,
+                        elevation_deg=35.0, spacing_m=dx, samples=4, tile=(256, 256),
+                        extra='method = "deferred"\n' + extra)
+    return scene, z
 
 
 def _horizon_error(z, dx, sky_m, n_posts=120, seed=1):
@@ -766,9 +745,7 @@ def _area_main(args, tmp):
             "machine": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
             "load_average": list(os.getloadavg()), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     write_results(OUT / "bench_scaleout_area.json", {"meta": meta, "results": res})
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
     xs = np.geomspace(min(r["px"] for rs in res["runs"].values() for r in rs), 1 << 26, 50)
     for m, rs in res["runs"].items():
@@ -798,9 +775,7 @@ def _area_main(args, tmp):
     ax[0].legend(fontsize=6)
     ax[1].legend(fontsize=6)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    atomic_write_bytes(OUT / "bench_scaleout_area.png", buf.getvalue())
+    write_png(OUT / "bench_scaleout_area.png", fig, dpi=110)
     print(f"wrote {OUT / 'bench_scaleout_area.json'} and {OUT / 'bench_scaleout_area.png'}")
     return 0
 
@@ -883,9 +858,7 @@ def main() -> int:
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         OUT.mkdir(parents=True, exist_ok=True)
         write_results(OUT / "bench_scaleout.json", {"meta": meta, "results": results})
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        plt = pyplot()
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
         ax[0].bar(["1 worker", "2 workers"], [r["wall_s"] for r in runs])
         ax[0].set_ylabel("wall s (2x2 tiles)")
@@ -894,9 +867,7 @@ def main() -> int:
         ax[1].set_xlabel("tile side (px)")
         ax[1].set_ylabel("peak RSS per tile process (MB)")
         fig.tight_layout()
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110)
-        atomic_write_bytes(OUT / "bench_scaleout.png", buf.getvalue())
+        write_png(OUT / "bench_scaleout.png", fig, dpi=110)
         print(f"wrote {OUT / 'bench_scaleout.json'} and {OUT / 'bench_scaleout.png'}")
         print(f"speed-up 2 vs 1 workers: {results['speedup_2_vs_1']}x")
     finally:
