@@ -57,6 +57,14 @@ def main(argv=None):
     ap.add_argument("--physics-checks", action="store_true",
                     help="only the checks of what limits B4, B7 and the CVs (docs/imagery.md section 6): "
                          "benchmarks/results/bench_imagery_physics.json (about 6 full runs of the method)")
+    ap.add_argument("--cover-checks", action="store_true",
+                    help="only the checks of training strata of one cover (docs/imagery.md section 6, issue #28 "
+                         "lead A): benchmarks/results/bench_imagery_cover.json (one full run per scheme)")
+    ap.add_argument("--canopy-law", action="store_true",
+                    help="only the check of the geotropic canopy law (issue #28 lead B, docs/imagery.md section 6): "
+                         "benchmarks/results/bench_imagery_canopy.json")
+    ap.add_argument("--schemes", nargs="+", default=None,
+                    help="with --cover-checks: the strata schemes to run (default: every one of STRATA_SCHEMES)")
     a = ap.parse_args(argv)
     from ssmc_addon.core.classification import classify as C
     from ssmc_addon.core.classification import goodness as G
@@ -68,6 +76,16 @@ def main(argv=None):
     img, t_read, _ = _timed(lambda: read_landsat_l1(SCENE, SCENE / "srtm_dem.tif", coregister=True, sun="dem_centre"))
     if a.terrain_irradiance:
         write_results(OUT / "bench_imagery_terrain.json", terrain_irradiance_check(img))
+        return
+    if a.canopy_law:
+        doc = canopy_law_check(img)
+        write_results(OUT / "bench_imagery_canopy.json", doc)
+        print(canopy_markdown(doc))
+        return
+    if a.cover_checks:
+        doc = cover_checks(img, a.schemes)
+        write_results(OUT / "bench_imagery_cover.json", doc)
+        print(cover_markdown(doc))
         return
     if a.physics_checks:
         doc = physics_checks(img)
@@ -729,6 +747,222 @@ def physics_markdown(doc) -> str:
                 st = t[sname][key]
                 cells = [f"{c:+.4f} / {v:.4f}" for c, v in zip(st["corr_cos_i"], st["cv"])]
                 lines.append(f"| {label if who == 'TNR' else ''} | {who} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# --- issue #28 lead (A): training strata of one cover (docs/imagery.md section 6) ------------------------
+
+def class_homogeneity(img, fit, idx) -> dict:
+    """A stratum's homogeneity on its own training pixels (no evaluated statistic): the relative
+    spread per band, sqrt(diag(spread)) / mean REFF (the class's trimmed REFF covariance about its
+    fitted model, core.fit.imagefit.fit_class, over the mean of its sunlit pixels' terrain-aware
+    Lambertian reflectance), its mean over bands, and the joint fit's reduced chi-square on the
+    training bins (core.fit.fitting)."""
+    from ssmc_addon.core.fit import imagefit as F
+    lit = F.sunlit(img, idx)
+    mean = np.nanmean(F.lambert_rho(img, lit), axis=0)
+    rel = np.sqrt(np.diag(fit.spread)) / mean
+    return {"sunlit_pixels": int(fit.n_pixels), "relative_spread": rel.tolist(),
+            "relative_spread_mean": float(np.mean(rel)), "chi2_reduced": float(fit.result.chi2_reduced),
+            "bins": int(fit.n_bins)}
+
+
+#: the rule that picks a strata scheme, stated before the targets were looked at: the scheme whose
+#: vegetation strata (NDVI > 0.5) have the smaller pixel-weighted mean relative spread about their own
+#: class model on the training pixels (class_homogeneity); the fit's reduced chi-square on the training
+#: bins recorded beside it. Kept as the default only if, in addition, no band or class gets worse.
+COVER_RULE = ("the smaller pixel-weighted mean (over the vegetation strata, NDVI > 0.5) of the relative spread "
+              "about the class model on the training pixels; reduced chi2 on the training bins recorded")
+
+
+def _all_class_targets(r) -> dict:
+    """_targets (NDVI > 0.5 and the forest class) and every learned class as labelled (the C-correction
+    fitted on each set)."""
+    from ssmc_addon.core.fit import imagefit as F
+    from ssmc_addon.core.sensing import topocorr as T
+    img = r["img"]
+    v, _, _ = F.ndvi(img)
+    lit = T.sunlit_mask(img)
+    out = _targets(r, lit & (v > 0.5))
+    ci = T.cos_incidence(img)
+    for name, code in r["codes"].items():
+        m = lit & (r["checked"].label == code)
+        if int(m.sum()) < T.MIN_STRATUM_PIXELS:
+            continue
+        ec, _ = T.empirical(img, mask=m)
+        out[f"{name} class"] = {"pixels": int(m.sum()), "tnr": T.stats(r["tnr"], ci, m),
+                                "c_correction": T.stats(ec["c_correction"], ci, m)}
+    return out
+
+
+def cover_checks(img, schemes=None) -> dict:
+    """Lead (A) of issue #28: each strata scheme of core.fit.imagefit.STRATA_SCHEMES learned and
+    classified as the command does; per scheme the strata's homogeneity on their training pixels
+    (class_homogeneity: the choice, COVER_RULE) and the targets (_all_class_targets)."""
+    from ssmc_addon.core.fit import imagefit as F
+    doc = {"bands": list(img.bands.names), "rule": COVER_RULE, "schemes": {}}
+    for sch in (schemes or list(F.STRATA_SCHEMES)):
+        areas = F.threshold_strata(img, scheme=sch)
+        r = this_method(img, areas)
+        hom = {f.name: class_homogeneity(r["img"], f, areas.classes[f.name]) for f in r["fits"]}
+        veg = [k for k, t in F.STRATA_SCHEMES[sch].items()
+               if k in hom and (t[2] == "kmeans" or (isinstance(t[2], tuple) and t[2][0] >= 0.5))]
+        n = sum(hom[k]["sunlit_pixels"] for k in veg)
+        score = sum(hom[k]["sunlit_pixels"] * hom[k]["relative_spread_mean"] for k in veg) / max(1, n)
+        doc["schemes"][sch] = {"source": areas.source, "homogeneity": hom, "vegetation_relative_spread": score,
+                               "seconds": list(r["seconds"]), "targets": _all_class_targets(r)}
+        print(sch, "spread", round(score, 4), {k: (round(h["relative_spread_mean"], 4), round(h["chi2_reduced"], 2))
+                                               for k, h in hom.items()}, flush=True)
+    sc = {k: v["vegetation_relative_spread"] for k, v in doc["schemes"].items()}
+    doc["chosen_by_rule"] = min(sc, key=sc.get)
+    return doc
+
+
+def cover_markdown(doc) -> str:
+    """cover_checks as markdown: the homogeneity per scheme and class, then per set of pixels the
+    TNR's correlation with cos i / CV per band with the C-correction's beneath."""
+    names = doc["bands"]
+    lines = [f"\nrule: {doc['rule']}; chosen by it: {doc['chosen_by_rule']}\n",
+             "| scheme | class | sunlit px | relative spread per band | mean | chi2/dof (training bins) |",
+             "|---|---|---|---|---|---|"]
+    for sch, d in doc["schemes"].items():
+        for k, h in d["homogeneity"].items():
+            lines.append(f"| {sch} | {k} | {h['sunlit_pixels']} | " + ", ".join(f"{x:.3f}" for x in h["relative_spread"])
+                         + f" | {h['relative_spread_mean']:.4f} | {h['chi2_reduced']:.2f} |")
+        lines.append(f"| {sch} | vegetation, pixel-weighted | | | {d['vegetation_relative_spread']:.4f} | |")
+    sets = []
+    for d in doc["schemes"].values():
+        sets += [s for s in d["targets"] if isinstance(d["targets"][s], dict) and "tnr" in d["targets"][s]
+                 and s not in sets]
+    for sname in sets:
+        lines.append(f"\n{sname}: correlation with cos(i) / CV, this method; the C-correction on the same pixels\n")
+        lines.append("| scheme | | px | " + " | ".join(names) + " |")
+        lines.append("|---|---|---|" + "---|" * len(names))
+        for sch, d in doc["schemes"].items():
+            t = d["targets"].get(sname)
+            if not t:
+                continue
+            for who, key in (("TNR", "tnr"), ("C", "c_correction")):
+                st = t[key]
+                cells = [f"{c:+.4f} / {v:.4f}" for c, v in zip(st["corr_cos_i"], st["cv"])]
+                lines.append(f"| {sch if who == 'TNR' else ''} | {who} | {t['pixels'] if who == 'TNR' else ''} | "
+                             + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# --- issue #28 lead (B): the reflectance law of a geotropic canopy (docs/imagery.md section 6) -------------
+
+def canopy_geometry(geom, sun_zenith_deg, view_zenith_deg=0.0):
+    """The geometry of the canopy law: a canopy whose crowns are geotropic (vertical whatever the
+    slope) takes the incidence on the slope's normal for the irradiance (mu0 = cos i, as `geom`),
+    the emission and the phase about the vertical: mu = cos(view zenith), g the true phase angle
+    (`geom`'s: it does not depend on the frame), psi the sun-view azimuth about the vertical
+    (cos psi = (cos g - cos z_s cos e_v) / (sin z_s sin e_v); 0 for a nadir view, where the law
+    does not depend on it). On flat ground (i = z_s, e = e_v) it is `geom` itself."""
+    import math
+    from ssmc_addon.core.physics.geometry import Geometry
+    mu0 = np.asarray(geom.mu0, np.float64)
+    ev, zs = math.radians(view_zenith_deg), math.radians(sun_zenith_deg)
+    if math.sin(ev) * math.sin(zs) > 1e-9:
+        cpsi = np.clip((np.asarray(geom.cos_g) - math.cos(zs) * math.cos(ev)) / (math.sin(zs) * math.sin(ev)), -1, 1)
+        psi = np.arccos(cpsi)
+    else:
+        psi = np.zeros_like(mu0)
+    return Geometry(mu0=mu0, mu=np.full_like(mu0, math.cos(ev)), cos_g=np.asarray(geom.cos_g, np.float64),
+                    sin_g=np.asarray(geom.sin_g, np.float64), g=np.asarray(geom.g, np.float64), psi=psi)
+
+
+def fit_law(params0, geom, values, sigma, h_function, starts_deg=(5.0, 20.0, 35.0), theta_max_deg=45.0):
+    """Least squares (scipy.optimize.least_squares, bounded) of w per band, xi and theta_bar of the
+    Hapke model (core.physics.hapke.evaluate, REFF; b0, h as in params0) evaluated at `geom` (the
+    true geometry, or canopy_geometry's) against the binned REFF values (m, nb) with 1-sigma sigma
+    (m, nb), from each roughness start -> (best x = [w..., xi, theta_bar_deg], chi2, chi2 per band)."""
+    from scipy.optimize import least_squares
+    from ssmc_addon.core.physics.hapke import evaluate
+    nb = values.shape[1]
+
+    def model(x):
+        p = params0.replace(w=np.asarray(x[:nb]), xi=float(x[nb]), theta_bar_deg=float(x[nb + 1]),
+                            theta_bar_band_deg=None)
+        return np.asarray(evaluate(p, geom, h_function=h_function, quantity="reff").total).reshape(-1, nb)
+    best = None
+    for t0 in starts_deg:
+        x0 = np.r_[np.clip(params0.w, 1e-3, 0.99), float(np.ravel(params0.xi)[0]), t0]
+        r = least_squares(lambda x: ((model(x) - values) / sigma).ravel(), x0,
+                          bounds=([0.0] * nb + [-0.95, 0.0], [0.999] * nb + [0.95, theta_max_deg]))
+        if best is None or r.cost < best.cost:
+            best = r
+    res = (model(best.x) - values) / sigma
+    return best.x, float(np.sum(res ** 2)), np.sum(res ** 2, axis=0).tolist(), model(best.x)
+
+
+def bin_exponents(i_deg, e_deg, reff) -> list:
+    """Per band (a, b) of ln(REFF cos i) = a0 + a ln cos i + b ln cos e over geometry bins (the
+    terrain response's exponents, section 6 (a), on the bins: a Lambertian facet a = 1, b = 0)."""
+    ci, ce = np.cos(np.radians(i_deg)), np.cos(np.radians(e_deg))
+    A = np.column_stack([np.ones_like(ci), np.log(ci), np.log(ce)])
+    return [np.linalg.lstsq(A, np.log(reff[:, b] * ci), rcond=None)[0][1:].tolist() for b in range(reff.shape[1])]
+
+
+def canopy_law_check(img) -> dict:
+    """Lead (B): per default stratum (forest, pasture), the class's geometry bins on its training pixels
+    (core.fit.imagefit.fit_class's, with the path radiance refined as the command does and the fitted sky
+    factor), fitted once with the Hapke law at the true geometry and once with the canopy law
+    (canopy_geometry), the same parameters and starts (fit_law); the choice by BIC = chi2 + k ln(N) on the
+    training bins (the same k for both: the lower chi2), never by the evaluated correlation; the
+    exponents of each law against the data's (bin_exponents)."""
+    import math
+    from ssmc_addon.core.fit import imagefit as F
+    from ssmc_addon.core.physics.geometry import geometry_from_angles
+    areas = F.threshold_strata(img)
+    img2, fits, _, _, _ = F.learn_with_path_radiance(img, areas, skip_unfittable=True, shape_per_band=False)
+    ev = float((img2.meta.get("view") or {}).get("zenith_deg", 0.0) or 0.0)
+    doc = {"bands": list(img.bands.names), "view_zenith_deg": ev, "sun_zenith_deg": img2.sun_zenith_deg,
+           "path_radiance_w_m2_sr_um": np.asarray(img2.path_radiance).tolist(), "classes": {}}
+    for cf in fits:
+        if cf.name not in ("forest", "pasture"):
+            continue
+        t0 = time.perf_counter()
+        lit = F.sunlit(img2, areas.classes[cf.name])
+        i, e, psi = (np.asarray(a, np.float64).reshape(-1)[lit] for a in (img2.incidence_deg, img2.emission_deg,
+                                                                           img2.azimuth_deg))
+        reff = F.observed_reff(img2, lit, cf.sky_q)
+        ok = np.all(np.isfinite(reff), 1) & np.all(reff >= 0, 1)
+        mi, me, mp, mv, sig, counts, _ = F.bin_geometries(i[ok], e[ok], psi[ok], reff[ok])
+        gt = geometry_from_angles(mi, me, mp)
+        gc = canopy_geometry(gt, img2.sun_zenith_deg, ev)
+        p0 = F._params_of(cf.result)
+        xh, chi_h, band_h, mh = fit_law(p0, gt, mv, sig, img2.h_function)
+        xc, chi_c, band_c, mc = fit_law(p0, gc, mv, sig, img2.h_function)
+        n, k = mv.size, len(xh)
+        bic = {"hapke": chi_h + k * math.log(n), "canopy": chi_c + k * math.log(n)}
+        doc["classes"][cf.name] = {
+            "bins": int(counts.size), "values": int(n), "parameters": int(k),
+            "hapke": {"x": xh.tolist(), "chi2": chi_h, "chi2_per_band": band_h, "bic": bic["hapke"],
+                      "exponents_a_b": bin_exponents(mi, me, mh)},
+            "canopy": {"x": xc.tolist(), "chi2": chi_c, "chi2_per_band": band_c, "bic": bic["canopy"],
+                       "exponents_a_b": bin_exponents(mi, me, mc)},
+            "data_exponents_a_b": bin_exponents(mi, me, mv), "chosen": min(bic, key=bic.get),
+            "seconds": time.perf_counter() - t0}
+        print(cf.name, {k_: round(v, 1) for k_, v in bic.items()}, "chosen", doc["classes"][cf.name]["chosen"], flush=True)
+    return doc
+
+
+def canopy_markdown(doc) -> str:
+    """canopy_law_check as markdown: per class and law the chi-square per band on the training bins, the
+    total, BIC, roughness and the exponents a, b (data's beside)."""
+    names = doc["bands"]
+    lines = ["| class | law | chi2 per band (" + ", ".join(names) + ") | chi2 | BIC | theta_bar (deg) | xi | a | b |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for k, d in doc["classes"].items():
+        for law in ("hapke", "canopy"):
+            t = d[law]
+            lines.append(f"| {k} ({d['bins']} bins) | {law}{' (chosen)' if d['chosen'] == law else ''} | "
+                         + ", ".join(f"{x:.0f}" for x in t["chi2_per_band"]) + f" | {t['chi2']:.0f} | {t['bic']:.0f} | "
+                         f"{t['x'][-1]:.1f} | {t['x'][-2]:+.3f} | " + ", ".join(f"{a:.3f}" for a, _ in t["exponents_a_b"])
+                         + " | " + ", ".join(f"{b:+.3f}" for _, b in t["exponents_a_b"]) + " |")
+        lines.append(f"| {k} | data | | | | | | " + ", ".join(f"{a:.3f}" for a, _ in d["data_exponents_a_b"]) + " | "
+                     + ", ".join(f"{b:+.3f}" for _, b in d["data_exponents_a_b"]) + " |")
     return "\n".join(lines)
 
 

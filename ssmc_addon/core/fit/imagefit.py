@@ -348,6 +348,7 @@ class TrainingAreas:
     notes: list = field(default_factory=list)
     areas_m2: dict = field(default_factory=dict)
     crs: str | None = None
+    rules: dict = field(default_factory=dict)   # {class: its rule} for strata (thresholds, k-means centroid)
 
 
 def _ring_inside(px, py, ring):
@@ -547,14 +548,42 @@ def read_training_raster(path, dem, *, names=None) -> TrainingAreas:
 # --- default strata: stated thresholds ---------------------------------------------------------------
 
 #: the default training strata when none are given (Lambertian terrain-aware reflectance
-#: rho = pi (y - L_path) / T / (J cos i vis + E_sky V_d) of the red and near-infrared bands):
-#: name -> (class of the library entry, rule)
-STRATA = {
-    "forest": ("vegetation", "NDVI > 0.80"),
-    "pasture": ("vegetation", "0.50 < NDVI <= 0.75"),
-    "bare": ("soil", "NDVI <= 0.30 and rho_red > 0.08"),
-    "water": ("water", "NDVI <= 0.30 and rho_nir < 0.05"),
+#: rho = pi (y - L_path) / T / (J cos i vis + E_sky V_d) of the red and near-infrared bands), per
+#: scheme: name -> (class of the library entry, rule, NDVI interval (lo, hi] or None for the rules
+#: on rho). "ndvi2": forest and one pasture stratum (0.50-0.75); "ndvi3": the vegetation gradient
+#: cut into three strata of one cover each (docs/imagery.md section 1: chosen by the strata's own
+#: homogeneity on the training pixels, not by the evaluated correlation)
+STRATA_SCHEMES = {
+    "ndvi2": {
+        "forest": ("vegetation", "NDVI > 0.80", (0.80, math.inf)),
+        "pasture": ("vegetation", "0.50 < NDVI <= 0.75", (0.50, 0.75)),
+        "bare": ("soil", "NDVI <= 0.30 and rho_red > 0.08", None),
+        "water": ("water", "NDVI <= 0.30 and rho_nir < 0.05", None),
+    },
+    "ndvi3": {
+        "forest": ("vegetation", "NDVI > 0.80", (0.80, math.inf)),
+        "pasture": ("vegetation", "0.50 < NDVI <= 0.65", (0.50, 0.65)),
+        "open_forest": ("vegetation", "0.65 < NDVI <= 0.80", (0.65, 0.80)),
+        "bare": ("soil", "NDVI <= 0.30 and rho_red > 0.08", None),
+        "water": ("water", "NDVI <= 0.30 and rho_nir < 0.05", None),
+    },
+    "kmeans3": {
+        "forest": ("vegetation", "NDVI > 0.50, k-means cluster of the highest centroid NDVI", "kmeans"),
+        "open_forest": ("vegetation", "NDVI > 0.50, k-means cluster of the middle centroid NDVI", "kmeans"),
+        "pasture": ("vegetation", "NDVI > 0.50, k-means cluster of the lowest centroid NDVI", "kmeans"),
+        "bare": ("soil", "NDVI <= 0.30 and rho_red > 0.08", None),
+        "water": ("water", "NDVI <= 0.30 and rho_nir < 0.05", None),
+    },
 }
+#: kmeans3: k-means (scipy.cluster.vq.kmeans2, k-means++ start, this seed) of the sunlit NDVI > 0.5
+#: pixels in the space of ln rho per band, each band scaled by its standard deviation there; every
+#: valid NDVI > 0.5 pixel then goes to its nearest centroid
+KMEANS_SEED = 0
+KMEANS_NDVI_MIN = 0.50
+#: the scheme used when no training areas are given
+DEFAULT_STRATA = "ndvi2"
+#: the default scheme's strata: name -> (class of the library entry, rule)
+STRATA = {k: v[:2] for k, v in STRATA_SCHEMES[DEFAULT_STRATA].items()}
 RED_UM = (0.62, 0.70)
 NIR_UM = (0.76, 0.90)
 
@@ -578,6 +607,41 @@ def ndvi(img) -> np.ndarray:
     return np.where(img.valid, v, np.nan), rho[..., red], rho[..., nir]
 
 
+def kmeans_strata(img, v, k) -> tuple[np.ndarray, str]:
+    """(labels (ny, nx): 0..k-1 in decreasing centroid NDVI, -1 elsewhere; each cluster's rule with its centroid)
+    of the valid NDVI > KMEANS_NDVI_MIN pixels: k-means (scipy.cluster.vq.kmeans2, '++' start, seed
+    KMEANS_SEED) fitted on the sunlit ones in the space of ln rho (the terrain-aware Lambertian
+    reflectance, every band) scaled per band by its standard deviation over them; each pixel then
+    goes to its nearest centroid."""
+    from scipy.cluster.vq import kmeans2
+    flat_v = v.reshape(-1)
+    veg = img.valid.reshape(-1) & (flat_v > KMEANS_NDVI_MIN)
+    idx = np.flatnonzero(veg)
+    rho = lambert_rho(img, idx)
+    ok = np.all(rho > 0, axis=1) & np.all(np.isfinite(rho), axis=1)
+    idx, rho = idx[ok], rho[ok]
+    x = np.log(rho)
+    lit = np.isin(idx, sunlit(img, idx))
+    mean, sd = x[lit].mean(0), x[lit].std(0)
+    z = (x - mean) / sd
+    cent, _ = kmeans2(z[lit], int(k), minit="++", seed=KMEANS_SEED)
+    d2 = ((z[:, None, :] - cent[None]) ** 2).sum(-1)
+    lab = np.argmin(d2, axis=1)
+    crho = np.exp(cent * sd + mean)                                      # centroids as rho per band
+    red, nir = band_index(img, RED_UM, "red"), band_index(img, NIR_UM, "near-infrared")
+    cndvi = (crho[:, nir] - crho[:, red]) / (crho[:, nir] + crho[:, red])
+    order = np.argsort(-cndvi)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    out = np.full(flat_v.shape, -1, np.int64)
+    out[idx] = rank[lab]
+    rec = [f"k-means cluster {j} of {k} (seed {KMEANS_SEED}, ln rho scaled per band by its SD over the sunlit "
+           f"NDVI > {KMEANS_NDVI_MIN} pixels): centroid rho "
+           f"{', '.join(f'{b} {crho[c, m]:.4f}' for m, b in enumerate(img.bands.names))} (NDVI {cndvi[c]:.3f})"
+           for j, c in enumerate(order)]
+    return out.reshape(v.shape), rec
+
+
 def _pixel_area_m2(img) -> float:
     """Cell area (m^2) of the image's grid from its positions (0 where unknown)."""
     if img.position is None or min(img.shape) < 2:
@@ -586,22 +650,42 @@ def _pixel_area_m2(img) -> float:
     return float(abs(p[0, 1, 0] - p[0, 0, 0]) * abs(p[1, 0, 1] - p[0, 0, 1]))
 
 
-def threshold_strata(img, names=None) -> TrainingAreas:
-    """STRATA (or the subset `names`) as training areas: every valid pixel matching the rule."""
+def threshold_strata(img, names=None, scheme=None) -> TrainingAreas:
+    """The strata of `scheme` (STRATA_SCHEMES; default DEFAULT_STRATA), or its subset `names`, as
+    training areas: every valid pixel matching the rule. The thresholds are in the areas' source
+    and notes (summary.json's training block, the entries' training_source)."""
+    scheme = DEFAULT_STRATA if scheme is None else scheme
+    if scheme not in STRATA_SCHEMES:
+        raise SSMCInputError(f"unknown strata scheme {scheme!r} (known: {', '.join(STRATA_SCHEMES)})",
+                             field="--strata")
+    table = STRATA_SCHEMES[scheme]
     v, red, nir = ndvi(img)
-    rules = {"forest": v > 0.80, "pasture": (v > 0.50) & (v <= 0.75), "bare": (v <= 0.30) & (red > 0.08),
-             "water": (v <= 0.30) & (nir < 0.05)}
+    rules = {"bare": (v <= 0.30) & (red > 0.08), "water": (v <= 0.30) & (nir < 0.05)}
+    notes = []
+    rules_text = {n: t[1] for n, t in table.items()}
+    for n, (_, _, iv) in table.items():
+        if isinstance(iv, tuple):
+            rules[n] = (v > iv[0]) & (v <= iv[1])
+    km = [n for n, t in table.items() if t[2] == "kmeans"]
+    if km:
+        lab, rec = kmeans_strata(img, v, len(km))
+        for j, n in enumerate(km):                   # clusters in decreasing centroid NDVI
+            rules[n] = lab == j
+            rules_text[n] = rec[j]
+        notes.append("k-means strata (core.fit.imagefit.kmeans_strata): " + "; ".join(f"{n}: {rules_text[n]}" for n in km))
     classes, areas = {}, {}
     px = _pixel_area_m2(img)
-    for n in (names or STRATA):
+    for n in (names or table):
         m = rules[n] & img.valid
         if m.any():
             classes[n] = np.flatnonzero(m)
             areas[n] = classes[n].size * px
-    return TrainingAreas(classes=classes, source="thresholds: " + "; ".join(f"{n}: {STRATA[n][1]}" for n in classes),
-                         kind="thresholds", areas_m2=areas,
-                         notes=["no training areas given: the classes are the default strata (core.fit.imagefit.STRATA, "
-                                "NDVI of the terrain-aware Lambertian reflectance)"])
+    return TrainingAreas(classes=classes, source=f"thresholds ({scheme}): " +
+                         "; ".join(f"{n}: {table[n][1]}" for n in classes), kind="thresholds", areas_m2=areas,
+                         rules={n: rules_text[n] for n in classes},
+                         notes=notes + [f"no training areas given: the classes are the default strata (core.fit."
+                                        f"imagefit.STRATA_SCHEMES[{scheme!r}], NDVI of the terrain-aware Lambertian "
+                                        "reflectance)"])
 
 
 # --- learned entries ----------------------------------------------------------------------------------
@@ -615,8 +699,9 @@ KLASS_KEYWORDS = (("water", "water"), ("bare", "soil"), ("soil", "soil"), ("rock
 def klass_of(name, w, img) -> str:
     """The library class of a learned entry: STRATA's, a keyword of the name, else from the
     fitted w (near-infrared over red above 2: vegetation, near-infrared w < 0.1: water, soil)."""
-    if name in STRATA:
-        return STRATA[name][0]
+    for table in STRATA_SCHEMES.values():
+        if name in table:
+            return table[name][0]
     low = name.lower()
     for key, k in KLASS_KEYWORDS:
         if key in low:
@@ -656,7 +741,8 @@ def entry_for(cf: ClassFit, img, areas: TrainingAreas, code: int, *, scene=None)
                "image_date_acquired": str(info.get("date", "")),
                "image_time_utc": str(info.get("time_utc", "")),
                "training_source": str(areas.source)[:400], "training_kind": areas.kind,
-               "training_class": cf.name, "training_area_m2": float(areas.areas_m2.get(cf.name, 0.0)),
+               "training_class": cf.name, "training_rule": str(areas.rules.get(cf.name, ""))[:1000],
+               "training_area_m2": float(areas.areas_m2.get(cf.name, 0.0)),
                "training_pixels": int(areas.classes[cf.name].size), "training_sunlit_pixels": int(cf.n_pixels),
                "training_geometry_bins": int(cf.n_bins), "training_bin_deg": list(BIN_DEG),
                "fit_sky_passes": [f"pass {p['pass']}: sky q from {p['sky_q']}, RMSE {p['rmse_reff']:.4g}"
