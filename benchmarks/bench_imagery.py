@@ -795,25 +795,41 @@ def _all_class_targets(r) -> dict:
     return out
 
 
-def cover_checks(img, schemes=None) -> dict:
+def cover_checks(img, schemes=None, held=True) -> dict:
     """Lead (A) of issue #28: each strata scheme of core.fit.imagefit.STRATA_SCHEMES learned and
-    classified as the command does; per scheme the strata's homogeneity on their training pixels
+    classified as the command does (and, held, each scheme but the default once more with the path
+    radiance held at the default scheme's refined values: the strata's effect apart from the
+    refinement's); per scheme the strata's homogeneity on their training pixels
     (class_homogeneity: the choice, COVER_RULE) and the targets (_all_class_targets)."""
+    import dataclasses
     from ssmc_addon.core.fit import imagefit as F
     doc = {"bands": list(img.bands.names), "rule": COVER_RULE, "schemes": {}}
+    held_lp = None
+    runs = []
     for sch in (schemes or list(F.STRATA_SCHEMES)):
+        runs.append((sch, sch, None))
+        if sch != F.DEFAULT_STRATA and held:
+            runs.append((f"{sch}, path radiance held at {F.DEFAULT_STRATA}'s", sch, "held"))
+    for label, sch, how in runs:
         areas = F.threshold_strata(img, scheme=sch)
-        r = this_method(img, areas)
+        if how == "held":
+            if held_lp is None:
+                held_lp = this_method(img, F.threshold_strata(img))["img"].path_radiance
+            r = this_method(dataclasses.replace(img, path_radiance=np.asarray(held_lp)), areas, path_iterations=0)
+        else:
+            r = this_method(img, areas)
+            if sch == F.DEFAULT_STRATA:
+                held_lp = r["img"].path_radiance
         hom = {f.name: class_homogeneity(r["img"], f, areas.classes[f.name]) for f in r["fits"]}
         veg = [k for k, t in F.STRATA_SCHEMES[sch].items()
                if k in hom and (t[2] == "kmeans" or (isinstance(t[2], tuple) and t[2][0] >= 0.5))]
         n = sum(hom[k]["sunlit_pixels"] for k in veg)
         score = sum(hom[k]["sunlit_pixels"] * hom[k]["relative_spread_mean"] for k in veg) / max(1, n)
-        doc["schemes"][sch] = {"source": areas.source, "homogeneity": hom, "vegetation_relative_spread": score,
-                               "seconds": list(r["seconds"]), "targets": _all_class_targets(r)}
-        print(sch, "spread", round(score, 4), {k: (round(h["relative_spread_mean"], 4), round(h["chi2_reduced"], 2))
+        doc["schemes"][label] = {"source": areas.source, "homogeneity": hom, "vegetation_relative_spread": score,
+                                 "seconds": list(r["seconds"]), "targets": _all_class_targets(r)}
+        print(label, "spread", round(score, 4), {k: (round(h["relative_spread_mean"], 4), round(h["chi2_reduced"], 2))
                                                for k, h in hom.items()}, flush=True)
-    sc = {k: v["vegetation_relative_spread"] for k, v in doc["schemes"].items()}
+    sc = {k: v["vegetation_relative_spread"] for k, v in doc["schemes"].items() if "held" not in k}
     doc["chosen_by_rule"] = min(sc, key=sc.get)
     return doc
 

@@ -122,7 +122,13 @@ def test_imginv_vegetated_terrain_normalised_reflectance_against_the_c_correctio
                                        "geometry: C-correction c < 0), B4's half the forest's over-correction (the "
                                        "model's cos i exponent 0.012 above the data's) and half between the classes; "
                                        "Hay's circumsolar sky, the adjacency radiance, xi per band, a multiplicative "
-                                       "bin spread and the path radiance (refitted) do not remove them")
+                                       "bin spread and the path radiance (refitted) do not remove them; nor strata "
+                                       "of one cover (bench_imagery.py --cover-checks: NDVI 0.50-0.65 / 0.65-0.80 / "
+                                       "> 0.80 gives B4 -0.040 on NDVI > 0.5 and the forest -0.022..-0.038; k-means "
+                                       "in band space, the most homogeneous strata, B4 -0.054 and the forest "
+                                       "-0.045..-0.062), and the geotropic canopy law is not chosen by any class's "
+                                       "training fit (bench_imagery.py --canopy-law: BIC higher by 568 for the "
+                                       "forest, 961 for the pasture)")
 def test_imginv_issue_targets_not_met_yet(run):
     _, s = run
     v = s["statistics_vegetated"]

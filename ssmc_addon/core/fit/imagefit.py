@@ -672,7 +672,8 @@ def threshold_strata(img, names=None, scheme=None) -> TrainingAreas:
         for j, n in enumerate(km):                   # clusters in decreasing centroid NDVI
             rules[n] = lab == j
             rules_text[n] = rec[j]
-        notes.append("k-means strata (core.fit.imagefit.kmeans_strata): " + "; ".join(f"{n}: {rules_text[n]}" for n in km))
+        notes.append("k-means strata (core.fit.imagefit.kmeans_strata): "
+                     + "; ".join(f"{n}: {rules_text[n]}" for n in km))
     classes, areas = {}, {}
     px = _pixel_area_m2(img)
     for n in (names or table):
