@@ -156,9 +156,12 @@ def test_imgcover_training_fit_picks_the_law_that_made_the_data(bench):
         sig = 0.005 * m
         y = m + sig * rng.standard_normal(m.shape)
         start = TRUE.replace(w=np.asarray(TRUE.w) * 1.1, xi=-0.2)
-        _, chi_h, _, _ = bench.fit_law(start, gt, y, sig, "exact", starts_deg=(12.0,))
-        _, chi_c, _, _ = bench.fit_law(start, gc, y, sig, "exact", starts_deg=(12.0,))
+        xh, chi_h, _, _ = bench.fit_law(start, gt, y, sig, "exact", starts_deg=(12.0,))
+        xc, chi_c, _, _ = bench.fit_law(start, gc, y, sig, "exact", starts_deg=(12.0,))
         dof = y.size - 8
-        own, other = (chi_h, chi_c) if law == "hapke" else (chi_c, chi_h)
+        own, other, x = (chi_h, chi_c, xh) if law == "hapke" else (chi_c, chi_h, xc)
         assert own < 1.2 * dof, (law, own, dof)                   # the true law fits to the noise
         assert other > own + 50.0, (law, own, other)              # BIC (same k): the true law chosen
+        # and gives back the roughness that made the data (0.5 % noise on ~650 bins x 6 bands; w and xi
+        # trade at the one phase angle of a nadir image, docs/imagery.md section 2, so they are not compared)
+        assert abs(x[-1] - TRUE.theta_bar_deg) < 1.0, (law, x)
