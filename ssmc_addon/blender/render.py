@@ -30,7 +30,7 @@ import numpy as np
 from ..core.render.rendermethods import choose_method
 from ..core.render.renderplan import (BandJob, BandRender, Prepared, job_for, mesh_target_gsd, pass_groups,
                                       pass_inputs, prepare, terrain_spacing)
-from ..core.render.renderrun import finish, raster_choice, render_raster_scene
+from ..core.render.renderrun import check_products, finish, raster_choice, render_raster_scene
 from ..core.render.scene import scene_block
 from ..errors import SSMCInputError
 from .cycles_io import Progress, read_pass_exr, render_still_to
@@ -244,6 +244,8 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     use_raster, why = raster_choice(prep)
     if use_raster:                          # core.render.raster: no Blender process, bpy never imported
         return render_raster_scene(prep, out_dir, why, stream=stream, progress=progress, gis=gis)
+    if gis:                                 # [output] products: refused before any Blender data or render
+        check_products(prep, raster=False)
     import bpy
 
     from ..core.files.atomic import output_run

@@ -158,27 +158,71 @@ def seen_cells(dem, position, valid) -> tuple[tuple, float]:
     return (rows.reshape(ny, nx), cols.reshape(ny, nx), inside.reshape(ny, nx)), float(inside.mean())
 
 
+def crs_epsg(crs) -> tuple[int | None, bool]:
+    """(EPSG code or None, whether a GeoTIFF can state the CRS `crs`): a name or WKT with an EPSG code
+    (code, True), a DEM that states no CRS ("LOCAL ...": the GeoTIFF has none either; None, True), any
+    other CRS (None, False: the COG's GeoKeys and the STAC Item's proj:code record it by code)."""
+    if str(crs).upper().startswith("LOCAL"):
+        return None, True
+    epsg = epsg_of(crs)
+    return epsg, epsg is not None
+
+
+def grid_epsg(dem) -> int | None:
+    """The EPSG code a GeoTIFF on `dem`'s (core.terrain.dem.DEM) grid records; None for a DEM that states
+    no CRS (callers have checked `georef_blocker`)."""
+    return None if str(dem.crs).upper().startswith("LOCAL") else crs_epsg(dem.georef.get("crs", dem.crs))[0]
+
+
+def georef_blocker(dem, *, projection: str = "orthographic", raster: bool = False) -> tuple[str, bool] | None:
+    """Why a render of `dem` (core.terrain.dem.DEM or None) seen by a `projection` camera can have no
+    GeoTIFF, from the DEM and the view alone, so before any render (core.render.renderrun.check_products)
+    as after it (`ortho_georef`, the raster method's grid: the same reasons): (why, the DEM's CRS is
+    the cause), or None. raster: the raster method (a geographic DEM's decimated posts are no grid)."""
+    if projection != "orthographic":
+        return "perspective view: its pixels are not a map grid (no GeoTIFF)", False
+    if dem is None or not dem.georef.get("crs") or not str(dem.crs).strip():
+        if raster:
+            return "no georeferenced DEM behind the render: no GeoTIFF", False
+        if dem is None:
+            return "no DEM behind the render (the Blender scene's own meshes): no GeoTIFF", False
+        return "the flat calibration plane has no georeference: no GeoTIFF", False
+    if raster and dem.geographic:
+        return ("raster method on a geographic DEM: its decimated posts are not a grid in the DEM's CRS "
+                "(no GeoTIFF)"), False
+    if not str(dem.crs).upper().startswith("LOCAL") and not crs_epsg(dem.georef.get("crs", dem.crs))[1]:
+        return f"the DEM's CRS {crs_name(dem.crs)} has no EPSG code for the GeoTIFF keys: no GeoTIFF", True
+    return None
+
+
+def crs_name(crs) -> str:
+    """A CRS's short name for messages (core.terrain.georef.crs_label: "EPSG:32616 (WGS 84 / UTM zone
+    16N)", a WKT's own name); its first 80 characters quoted where PROJ cannot read it (a label only:
+    never an error of its own)."""
+    from ..terrain.georef import crs_label
+    try:
+        return crs_label(crs)
+    except Exception:
+        return repr(str(crs)[:80])
+
+
 def ortho_georef(dem, cam_info: dict, *, position=None, valid=None) -> tuple[Georef | None, str]:
     """(Georef, how) of an orthographic render of `dem` (core.terrain.dem.DEM) with the camera `cam_info`
     (blender.scene_setup.setup_camera's: projection, view_zenith_deg, gsd_m, target_m,
     resolution_px), or (None, why not). `position` (h, w, >= 2) / `valid` (h, w): the render's seen
     surface points, needed for an off-nadir view (`seen_cells`). See the module docstring."""
     if cam_info.get("projection") != "orthographic":
-        return None, "perspective view: its pixels are not a map grid (no GeoTIFF)"
+        return None, georef_blocker(dem, projection=cam_info.get("projection"))[0]
     off_nadir = float(cam_info.get("view_zenith_deg", 0.0)) != 0.0
     if "grid" in cam_info:                  # the raster method: pixels are the posts of the mesh's grid
         return _raster_grid_georef(dem, cam_info)
     if off_nadir and position is None:
         return None, ("off-nadir orthographic view without the render's surface positions: a pixel's "
                       "ground position depends on its height (no GeoTIFF)")
-    if dem is None:
-        return None, "no DEM behind the render (the Blender scene's own meshes): no GeoTIFF"
-    if not dem.georef.get("crs") or not str(dem.crs).strip():
-        return None, "the flat calibration plane has no georeference: no GeoTIFF"
-    local = str(dem.crs).upper().startswith("LOCAL")
-    epsg = None if local else epsg_of(dem.georef.get("crs", dem.crs))
-    if epsg is None and not local:
-        return None, f"the DEM's CRS {dem.crs!r} has no EPSG code for the GeoTIFF keys: no GeoTIFF"
+    blocked = georef_blocker(dem)
+    if blocked is not None:
+        return None, blocked[0]
+    epsg = grid_epsg(dem)
     if off_nadir:
         grid = dem_georef(dem)
         if grid is None:
@@ -224,14 +268,10 @@ def _raster_grid_georef(dem, cam_info: dict) -> tuple[Georef | None, str]:
     local metres, row 0 north): the posts' own grid in the DEM's CRS for a projected DEM, whatever
     the view (the product is orthorectified); none for a geographic DEM (its posts are not a regular
     grid in any CRS the GeoTIFF could state after decimation)."""
-    if dem is None or not dem.georef.get("crs") or not str(dem.crs).strip():
-        return None, "no georeferenced DEM behind the render: no GeoTIFF"
-    if dem.geographic:
-        return None, "raster method on a geographic DEM: its decimated posts are not a grid in the DEM's CRS (no GeoTIFF)"
-    local = str(dem.crs).upper().startswith("LOCAL")
-    epsg = None if local else epsg_of(dem.georef.get("crs", dem.crs))
-    if epsg is None and not local:
-        return None, f"the DEM's CRS {dem.crs!r} has no EPSG code for the GeoTIFF keys: no GeoTIFF"
+    blocked = georef_blocker(dem, raster=True)
+    if blocked is not None:
+        return None, blocked[0]
+    epsg = grid_epsg(dem)
     g = cam_info["grid"]
     dx, dy = (float(v) for v in g["spacing_m"])
     x0, y0 = (float(v) for v in g["first_post_m"])

@@ -347,6 +347,39 @@ def check_products(products) -> str | None:
     return None
 
 
+def products_rule(sc, *, nbands: int, cog_why: str | None = None, crs_file=None, streamed_why: str | None = None,
+                  what: str = "this render", exr_hint: str = "", products_hint: str = " (add 'exr')") -> dict:
+    """The one rule of which [output] products a render writes, decided before anything renders (the
+    untiled render: core.render.renderrun.check_products; the tiled mosaic: core.scale.scaleout.mosaic_outputs).
+    `sc` the scene (its [output] products, default PRODUCTS); `nbands` the sensor's bands; `cog_why`
+    why the COG cannot be written (core.files.cog.georef_blocker's reason, None when it can) and
+    `crs_file` the DEM file when the DEM's CRS is that reason; `streamed_why` (a streamed mosaic)
+    why only the GeoTIFF can be written. The ENVI cube needs core.files.cog.ENVI_MIN_BANDS bands.
+    Returns {"asked", "products" (those written, PRODUCTS order), "not_written" {product: why}};
+    SSMCInputError where no image (EXR, COG or ENVI cube) would be written: naming `crs_file`, entry
+    [terrain] dem, field crs where the CRS stops the COG, else the scene's [output] products."""
+    from .cog import ENVI_MIN_BANDS
+    asked = [p for p in PRODUCTS if p in list(sc["output"].get("products", PRODUCTS))]
+    why_not = {}
+    for p in asked:
+        if streamed_why and p != "cog":
+            why_not[p] = streamed_why
+        elif p == "cog" and cog_why:
+            why_not[p] = cog_why
+        elif p == "envi" and nbands < ENVI_MIN_BANDS:
+            why_not[p] = f"an ENVI cube is written for renders of at least {ENVI_MIN_BANDS} bands ({nbands} here)"
+    written = [p for p in asked if p not in why_not]
+    if not set(written) & {"exr", "cog", "envi"}:
+        if "cog" in asked and cog_why and crs_file is not None:
+            raise SSMCInputError(f"{cog_why}: [output] products {asked} of {what} would write no image "
+                                 f"(reproject the DEM to a CRS with an EPSG code, or add 'exr' to products{exr_hint})",
+                                 file=crs_file, entry="[terrain] dem", field="crs")
+        raise SSMCInputError(f"[output] products {asked} would write no image for {what}: "
+                             + "; ".join(f"{k}: {v}" for k, v in why_not.items()) + products_hint,
+                             file=sc.path, entry="[output]", field="products")
+    return {"asked": asked, "products": written, "not_written": why_not}
+
+
 def check_output_names(files: dict) -> str | None:
     """Why the {kind: name} output names are not plain, distinct file names with the right suffix
     (None when they are). Kinds: exr (.exr), json (.json), preview (.png); the GIS names made from

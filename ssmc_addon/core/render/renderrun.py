@@ -176,6 +176,21 @@ def finish(out_dir, rendered: BandRender, cfg: dict, block: dict, bands, il, ent
                                  gis=gis_cfg, products=products)
 
 
+def check_products(prep: Prepared, *, raster: bool) -> dict:
+    """[output] products of an untiled render checked before it renders (core.files.outputs.products_rule,
+    the tiled mosaic's rule): the COG's preconditions from the view and the DEM alone
+    (core.files.cog.georef_blocker: an orthographic view of a DEM whose CRS a GeoTIFF can state; by
+    the raster method (`raster`) a projected one), the ENVI cube's from the band count. A set that
+    would write no image is refused (SSMCInputError naming the DEM and field crs where its CRS is
+    the reason, else [output] products) before any Blender data, render or file. Returns the rule."""
+    from ..files import cog, outputs
+    sc = prep.scene
+    blocked = cog.georef_blocker(prep.dem, projection=sc["camera"]["projection"], raster=raster)
+    cog_why, crs_cause = blocked if blocked is not None else (None, False)
+    return outputs.products_rule(sc, nbands=len(prep.bands), cog_why=cog_why,
+                                 crs_file=sc["terrain"].get("dem") if crs_cause else None)
+
+
 def raster_choice(prep: Prepared) -> tuple[bool, str]:
     """(use the raster method, why) for a prepared scene (core.render.raster.applies; method "raster"
     where it cannot apply raises SSMCInputError naming [render] method). No bpy."""
@@ -211,6 +226,8 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
     decimation, no crop to its valid samples) with the area's horizons, and the budget is the plan's."""
     from . import raster
     from ..files.atomic import output_run
+    if gis and tile is None:                     # [output] products checked before anything renders
+        check_products(prep, raster=True)
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     sc = prep.scene

@@ -957,11 +957,9 @@ def mosaic_outputs(plan: Plan, sc, *, max_pixels=None) -> dict:
     {"streamed", "products" (written, PRODUCTS order), "not_written" {product: why}, "georef",
     "reason"}; SSMCInputError where no image would be written: naming the DEM file and its CRS where
     the CRS is what stops the COG, else [output] products."""
-    from ..files.cog import ENVI_MIN_BANDS
-    from ..files.outputs import PRODUCTS, RENDER_BUDGET
+    from ..files.outputs import RENDER_BUDGET, products_rule
     W, H = plan.image_px
     limit = int(max_pixels or RENDER_BUDGET["pixels"])
-    asked = [p for p in PRODUCTS if p in list(sc["output"].get("products", PRODUCTS))]
     georef = plan_georef(plan)
     crs_why = None if georef is not None else (
         f"the DEM's CRS {_crs_label(plan.dem.crs)} has no EPSG code, which the COG's GeoKeys and the STAC "
@@ -969,36 +967,21 @@ def mosaic_outputs(plan: Plan, sc, *, max_pixels=None) -> dict:
     reason = (f"the mosaic's pixel grid {W} x {H} px of {plan.gsd_m:g} m in {_crs_label(plan.dem.crs)}"
               if georef is not None else crs_why + ": no GeoTIFF")
     streamed = W * H > limit
-    nb = len(sc["sensor"]["resolved_bands"])
-    why_not = {}
-    for p in asked:
-        if streamed and p != "cog":
-            why_not[p] = (f"{W} x {H} px is over the {limit:,} px an in-memory mosaic may hold: only the GeoTIFF "
-                          "is streamed (every channel is in the tiles' EXRs)")
-        elif p == "cog" and georef is None:
-            why_not[p] = crs_why
-        elif p == "envi" and nb < ENVI_MIN_BANDS:
-            why_not[p] = f"an ENVI cube is written for renders of at least {ENVI_MIN_BANDS} bands ({nb} here)"
-    written = [p for p in asked if p not in why_not]
-    if not set(written) & {"exr", "cog", "envi"}:
-        if "cog" in asked and georef is None:
-            raise SSMCInputError(f"{crs_why}: [output] products {asked} of this tiled render "
-                                 f"({'streamed mosaic' if streamed else 'mosaic'}) would write no image "
-                                 "(reproject the DEM to a CRS with an EPSG code, or add 'exr' to products"
-                                 f"{' under ' + format(limit, ',') + ' px' if streamed else ''})",
-                                 file=plan.dem.path, entry="[terrain] dem", field="crs")
-        raise SSMCInputError(f"[output] products {asked} would write no image for this tiled render: "
-                             + "; ".join(f"{k}: {v}" for k, v in why_not.items())
-                             + (" (add 'cog')" if streamed else ""), file=sc.path, entry="[output]", field="products")
-    return {"streamed": streamed, "products": written, "not_written": why_not, "georef": georef, "reason": reason}
+    rule = products_rule(sc, nbands=len(sc["sensor"]["resolved_bands"]), cog_why=crs_why,
+                         crs_file=None if crs_why is None else plan.dem.path,
+                         streamed_why=(f"{W} x {H} px is over the {limit:,} px an in-memory mosaic may hold: only "
+                                       "the GeoTIFF is streamed (every channel is in the tiles' EXRs)"
+                                       if streamed else None),
+                         what=f"this tiled render ({'streamed mosaic' if streamed else 'mosaic'})",
+                         exr_hint=f" under {limit:,} px" if streamed else "",
+                         products_hint=" (add 'cog')" if streamed else "")
+    return {"streamed": streamed, "products": rule["products"], "not_written": rule["not_written"],
+            "georef": georef, "reason": reason}
 
 
 def _crs_label(crs) -> str:
-    from ..terrain.georef import crs_label
-    try:
-        return crs_label(crs)
-    except Exception:        # a label only: never an error of its own
-        return repr(str(crs)[:80])
+    from ..files.cog import crs_name
+    return crs_name(crs)
 
 
 def write_mosaic(run, out, plan: Plan, sc, tiles_dir, prog, *, stream=None, max_pixels=None) -> dict:
@@ -1090,15 +1073,14 @@ def _sun_time(sc):
 def plan_georef(plan: Plan):
     """core.files.cog.Georef of the mosaic's pixel grid (nadir orthographic) in the DEM's CRS; None when the
     CRS has no EPSG code (a DEM in local metres)."""
-    from ..files.cog import Georef, epsg_of
+    from ..files.cog import Georef, crs_epsg
     info = plan.dem
     W, H = plan.image_px
     u = info.unit_m
-    local = str(info.crs).upper().startswith("LOCAL")
-    epsg = None if local else epsg_of(info.crs)
-    if epsg is None and not local:
+    epsg, stated = crs_epsg(info.crs)
+    if not stated:
         return None
-    return Georef(crs="LOCAL" if local else f"EPSG:{epsg}", epsg=epsg, geographic=False,
+    return Georef(crs="LOCAL" if epsg is None else f"EPSG:{epsg}", epsg=epsg, geographic=False,
                   x_ul=info.origin_src[0] + (plan.centre_m[0] - W * plan.gsd_m / 2.0) / u,
                   y_ul=info.origin_src[1] + (plan.centre_m[1] + H * plan.gsd_m / 2.0) / u,
                   sx=plan.gsd_m / u, sy=plan.gsd_m / u, shape=(H, W), mode="image_grid",
