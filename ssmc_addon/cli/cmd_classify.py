@@ -265,7 +265,7 @@ def classify_file(image, out, *, meta=None, library=(), codes=None, snr=None, tr
     names = [*FILES.values(), _stac_name(FILES["summary"])]
     check_names_spare_inputs(out, names, _given_inputs(image, meta, library, truth))
     img, cands, skipped = _load(image, meta, library, codes, snr)
-    check_names_spare_inputs(out, names, _read_inputs(img))    # before the classification
+    check_names_spare_inputs(out, names, _read_inputs(img), ours=True)    # before the classification
     dem, no_map, dem_note = _scene_dem(img)
     if dem_note and dem_note.startswith("warning"):
         print(f"ssmc classify: {dem_note}", file=stream, flush=True)
@@ -517,7 +517,7 @@ def classify_tiled_file(image, out, tiles, *, scheduler=None, local_workers=None
     names = [*TILED_FILES.values(), _stac_name(TILED_FILES["summary"])]
     check_names_spare_inputs(out, names, _given_inputs(image, meta, library, None))
     img, cands, skipped = _load(image, meta, library, codes, snr)
-    check_names_spare_inputs(out, names, _read_inputs(img))
+    check_names_spare_inputs(out, names, _read_inputs(img), ours=True)
     ny, nx = img.shape
     grid, rows, cols = SC.plan_blocks(img.shape, tiles)
     print(f"ssmc classify: {nx} x {ny} px, {len(img.bands)} bands, {len(cands.codes)} candidates "

@@ -81,6 +81,9 @@ def _check_angles(i, e, psi, *, file=None, entry=None, field="--geometry"):
                                  field=name if file else field)
     if not math.isfinite(psi):
         raise SSMCInputError(f"psi = {psi} is not finite", file=file, entry=entry, field="psi" if file else field)
+    if not -360.0 <= psi <= 360.0:           # a relative azimuth: one turn either way (as [sun] azimuth_deg)
+        raise SSMCInputError(f"psi = {psi} deg is outside [-360, 360]", file=file, entry=entry,
+                             field="psi" if file else field)
 
 
 def _read_geometry_file(path: str):
@@ -135,11 +138,11 @@ def _material(args):
     lib = library.load_library(strict=False)   # an invalid file blocks only its own code
     entry = lib.get(args.code)
     bands = None
+    if not (args.fwhm > 0 and math.isfinite(args.fwhm)):     # checked whether --wavelength uses it or not
+        raise SSMCInputError(f"--fwhm must be > 0 um, got {args.fwhm}", field="--fwhm")
     if args.wavelength is not None:
         from ..core.physics.spectral import BandSet
         wl = _floats(args.wavelength, "--wavelength")
-        if not (args.fwhm > 0 and math.isfinite(args.fwhm)):
-            raise SSMCInputError(f"--fwhm must be > 0 um, got {args.fwhm}", field="--fwhm")
         bands = BandSet.gaussian(wl, args.fwhm)
     p = entry.params(bands)
     src = {"code": args.code, "file": str(getattr(entry, "source_file", "")),

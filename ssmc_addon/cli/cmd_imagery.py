@@ -286,7 +286,7 @@ def imagery_run(product, dem_path, out, *, training=None, class_property=None, p
     areas, auto = _load_training(training, dem, class_property, img)
     names = list(img.bands.names)
     check_names_spare_inputs(out, _output_names(names, len(areas.classes)),
-                             inputs + _product_inputs(img))                           # before the fits
+                             inputs + _product_inputs(img), ours=True)                # before the fits
     ny, nx = img.shape
     print(f"ssmc imagery: {nx} x {ny} px, bands {', '.join(names)}, {int(img.valid.sum()):,} valid px; training "
           f"{areas.kind}: " + ", ".join(f"{k} {v.size:,} px" for k, v in areas.classes.items()), file=stream, flush=True)

@@ -264,7 +264,7 @@ def read_generic(path) -> Image:
         w = f"bands[{k}]."
         f = _layout_file(path, rel, f"{w}file")
         band_files.append(f)
-        arr, geo = read_geotiff(f, band=band - 1)
+        arr, geo = read_geotiff(f, band=band - 1, field=f"{w}file")
         # on another grid or CRS: bilinear onto the DEM grid (through PROJ), said in meta
         arr, rinfo = resample_to_dem(arr, geo, dem, file=f, field=f"{w}file")
         if rinfo.get("resampled") or rinfo.get("warning"):

@@ -89,6 +89,8 @@ __all__ = [
     "owner_tag",
     "TEMP_MARK",
     "LOCK_NAME",
+    "check_outputs_ours",
+    "foreign_outputs",
 ]
 
 TEMP_MARK = ".tmp"  # every temporary name is ".<dest name>.<random>.tmp<suffix>"
@@ -788,6 +790,7 @@ class OutputRun:
                 os.fsync(fh.fileno())
             os.chmod(new / n, 0o666 & ~_umask())
         old.mkdir(exist_ok=True)
+        check_outputs_ours(self.out_dir, names, field=names[-1], under_lock=True)   # never over a file not ours
         had_old = [n for n in names if (self.out_dir / n).exists()]
         atomic_write_json(self.dir / _JOURNAL, {"names": names, "had_old": had_old})
         try:
@@ -806,6 +809,69 @@ class OutputRun:
         shutil.rmtree(old, ignore_errors=True)
         _unlink_quiet(self.dir / _JOURNAL)
         return {n: self.out_dir / n for n in names}
+
+
+#: The largest record of an earlier output set read (its render.json / summary.json; bytes)
+_SET_RECORD_MAX_BYTES = 64 << 20
+
+
+def _earlier_set(out_dir: Path, names) -> set:
+    """The file names an earlier run of ours published in `out_dir` as one set with any of `names`:
+    each of `names` that is a JSON file there (a regular file of at most 64 MiB) holding an object
+    whose "files" (a {kind: name} object or a list) names itself -- the record every output set
+    publishes last (render.json, summary.json) -- contributes the names it lists."""
+    ours = set()
+    for n in names:
+        p = out_dir / n
+        if not n.lower().endswith(".json") or not os.path.lexists(p):
+            continue
+        try:
+            st = os.lstat(p)
+            if not stat.S_ISREG(st.st_mode) or st.st_size > _SET_RECORD_MAX_BYTES:
+                continue
+            with open(p, "rb") as fh:
+                doc = json.loads(fh.read(_SET_RECORD_MAX_BYTES + 1))
+        except (OSError, ValueError):
+            continue
+        files = doc.get("files") if isinstance(doc, dict) else None
+        listed = files.values() if isinstance(files, dict) else files if isinstance(files, list) else ()
+        listed = {x for x in listed if isinstance(x, str)}
+        if n in listed:
+            ours |= listed
+    return ours
+
+
+def foreign_outputs(out_dir, names) -> list[str]:
+    """Those of `names` (plain file names) that exist in `out_dir` but that no earlier output set of
+    ours there lists (`_earlier_set`: the set's render.json / summary.json names its files): a
+    user's own file, a folder, a symbolic link."""
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        return []
+    names = list(names)
+    existing = [n for n in names if os.path.lexists(out_dir / n)]
+    if not existing:
+        return []
+    ours = _earlier_set(out_dir, names)
+    return [n for n in existing
+            if (out_dir / n).is_symlink() or not (out_dir / n).is_file() or n not in ours]
+
+
+def check_outputs_ours(out_dir, names, *, field: str = "--out", under_lock: bool = False) -> None:
+    """SSMCInputError naming the first of `names` in `out_dir` that a run of ours did not write
+    (`foreign_outputs`): an output replaces only an earlier output of this program, never a file it
+    did not make. Called before the work (core.files.outputs' checks: skipped while a killed run's
+    unfinished publication is in the folder, which the run's recovery puts back first) and by
+    `OutputRun.publish` (`under_lock`, after that recovery)."""
+    if not under_lock and any(p.is_dir() for p in Path(out_dir).glob(_RUN_PREFIX + "*")):
+        return
+    bad = foreign_outputs(out_dir, names)
+    if bad:
+        p = Path(out_dir) / bad[0]
+        what = ("a folder" if p.is_dir() and not p.is_symlink() else "a symbolic link" if p.is_symlink()
+                else "a file no earlier output set of ssmc there lists")
+        raise SSMCInputError(f"{bad[0]!r} in the output folder is {what}: an output never replaces a file it did "
+                             "not make; move it away or choose another folder", file=p, field=field)
 
 
 def _roll_back(run_dir: Path, out_dir: Path) -> None:

@@ -510,24 +510,30 @@ def check_outputs_spare_inputs(out_dir, files: dict, inputs) -> None:
     `inputs` [(label, path)] (`scene_inputs`): `--out` the DEM's folder with [output] exr =
     "dem.exr" would have replaced the DEM dem.tif by the radiance COG. SSMCInputError naming both
     (core.files.atomic.check_distinct_files); call it before rendering."""
-    from .atomic import check_distinct_files
+    from .atomic import check_distinct_files, check_outputs_ours
     out_dir = Path(out_dir)
     outs = [(f"[output] {k}", out_dir / v) for k, v in files.items()]
     outs += [("[output] exr", out_dir / v) for v in gis_names(files).values()]   # named after the EXR
     check_distinct_files(inputs, outs)
+    check_outputs_ours(out_dir, [p.name for _k, p in outs])    # nor a file no run of ours wrote
 
 
-def check_names_spare_inputs(out_dir, names, inputs, *, field: str = "--out") -> None:
+def check_names_spare_inputs(out_dir, names, inputs, *, field: str = "--out", ours: bool = False) -> None:
     """No file a command writes into `out_dir` under one of `names` (plain file names, written or
     not: they may be) is the same file as one of its `inputs` [(label, path)] or as another of
     `names`: a generic-layout JSON called summary.json in classify's --out, or a DEM called
     class_map.tif there, would have been replaced. SSMCInputError naming the output (file, field
     "<field> <name>") and the input's label and path (core.files.atomic.check_distinct_files);
-    call it before any work. `inputs` labels get their path appended (the message names both files)."""
-    from .atomic import check_distinct_files
+    call it before any work. `inputs` labels get their path appended (the message names both files).
+    ours: also no name is a file in `out_dir` that no earlier output set of ours there lists
+    (core.files.atomic.check_outputs_ours; the call that knows every input passes it, so that an input
+    named like an output is reported as that)."""
+    from .atomic import check_distinct_files, check_outputs_ours
     out_dir = Path(out_dir)
     ins = [(f"{label} ({p})", p) for label, p in inputs if p is not None]
     check_distinct_files(ins, [(f"{field} {n}", out_dir / n) for n in names])
+    if ours:
+        check_outputs_ours(out_dir, list(names), field=field)   # nor a file no run of ours wrote
 
 
 def check_scene_outputs_spare_inputs(sc, out_dir) -> None:

@@ -122,7 +122,13 @@ def read_bytes_bounded(path, *, max_bytes: int, entry=None, field="(file)", what
 
 
 def decode_text(raw: bytes, *, file=None, entry=None, field="(file)", what="text file") -> str:
-    """UTF-8 text of ``raw`` (a leading BOM dropped); NUL bytes or invalid UTF-8 -> SSMCInputError."""
+    """UTF-8 text of ``raw`` (a leading BOM dropped); NUL bytes or invalid UTF-8 -> SSMCInputError
+    (a UTF-16 or UTF-32 byte-order mark named as such: the file needs saving as UTF-8)."""
+    for bom, enc in ((b"\xff\xfe\x00\x00", "UTF-32"), (b"\x00\x00\xfe\xff", "UTF-32"),
+                     (b"\xff\xfe", "UTF-16"), (b"\xfe\xff", "UTF-16")):
+        if raw.startswith(bom):
+            raise SSMCInputError(f"{enc} text (byte-order mark {bom.hex(' ').upper()}): not a {what} in UTF-8; "
+                                 "save it as UTF-8", file=file, entry=entry, field=field)
     if b"\x00" in raw:
         raise SSMCInputError(f"binary data (NUL bytes): not a {what}", file=file, entry=entry, field=field)
     try:
@@ -143,15 +149,32 @@ def read_text(path, *, entry=None, field="(file)", what="text file",
 
 
 def parse_json(text: str, *, file=None, entry=None, field=None):
-    """json.loads with syntax errors and too-deep nesting as SSMCInputError."""
+    """json.loads with syntax errors, a key twice in one object (json.loads would keep the last value
+    silently) and too-deep nesting as SSMCInputError."""
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:
+        raise SSMCInputError(f"not usable JSON: key {exc.args[0]!r} appears twice in one object (which value "
+                             "is meant?)", file=file, entry=entry, field=field if field is not None else exc.args[0]) from None
     except json.JSONDecodeError as exc:
         raise SSMCInputError(f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}",
                              file=file, entry=entry, field=field) from None
     except RecursionError:
         raise SSMCInputError(f"not usable JSON: {NESTING_MESSAGE}", file=file, entry=entry,
                              field=field) from None
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs) -> dict:
+    d = {}
+    for k, v in pairs:
+        if k in d:
+            raise _DuplicateKey(k)
+        d[k] = v
+    return d
 
 
 def parse_toml(text: str, *, file=None, entry=None, field="(syntax)") -> dict:

@@ -722,8 +722,8 @@ def read_landsat_l1(folder, dem, *, atmosphere=None, bands=None, view=(0.0, 0.0)
         if not f.exists():
             raise SSMCInputError(f"band file {b.file} is not in the product folder", file=F, field=fld)
         from ..files.textread import check_regular_file
-        check_regular_file(f, field=fld, what="band GeoTIFF")   # the band's own field (read_geotiff says 'dem')
-        dn, g = read_geotiff(f)
+        check_regular_file(f, field=fld, what="band GeoTIFF")
+        dn, g = read_geotiff(f, field=fld)                     # the band's own field
         if not np.issubdtype(dn.dtype, np.integer):
             raise SSMCInputError(f"Level-1 DN must be integers, the file holds {dn.dtype}", file=f, field="image")
         dn = dn.astype(np.int64)

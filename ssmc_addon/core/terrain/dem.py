@@ -441,7 +441,7 @@ def read_classmap(path, dem: DEM, *, known_codes="library", nodata_value=None,
     georef = None
     nd = nodata_value
     if suffix in (".tif", ".tiff"):
-        arr, g = read_geotiff(path, max_samples=max_samples)
+        arr, g = read_geotiff(path, max_samples=max_samples, field="classmap")
         georef = g
         if nd is None:
             nd = g["nodata"]

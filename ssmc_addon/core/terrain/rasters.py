@@ -135,8 +135,11 @@ def _check_grid(arr, *, file, what="elevation"):
                              file=file, field=what)
 
 
-def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None):
+def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None, field="dem"):
     """GeoTIFF -> (samples of `band` (ny, nx) as stored, georeference dict in source units).
+
+    field: the input's name in an error about the file itself (not a regular file, not a readable
+    TIFF, no image): "dem" by default, "classmap" for a class map, a band's own field, ...
 
     window: (r0, r1, c0, c1) rows r0:r1 and columns c0:c1 only, decoded from the strips / tiles
     that overlap it (`read_window`; the memory budget applies to the window); the georeference
@@ -149,7 +152,7 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
     Compression: whatever tifffile decodes, with the bundled imagecodecs (LZW, DEFLATE with
     predictors 2 and 3, ZSTD, ...).
     """
-    arr, tags, full_shape, window = _decode_first_page(path, band, max_samples, window)
+    arr, tags, full_shape, window = _decode_first_page(path, band, max_samples, window, field=field)
     arr = _one_band(arr, tags, band, path)
     crs, geographic, pixel_is_point, extra = _geotiff_crs(tags, crs, path)
     arr, x0, y0, sx, sy, fields = _geotiff_affine(tags, arr, pixel_is_point, window, extra, path)
@@ -163,16 +166,16 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
                      fields=fields)
 
 
-def _decode_first_page(path, band, max_samples, window):
+def _decode_first_page(path, band, max_samples, window, *, field="dem"):
     """The first IFD's samples (all of them, or the window's strips / tiles), its tags {code: value},
     its full shape [ny, nx] and the window checked; the declared size is checked against
     max_samples before decoding."""
     import tifffile
-    check_regular_file(path, field="dem", what="GeoTIFF")   # tifffile would open a FIFO / device
+    check_regular_file(path, field=field, what="GeoTIFF")   # tifffile would open a FIFO / device
     try:
         with tifffile.TiffFile(path) as tif:
             if not tif.pages:
-                raise SSMCInputError("TIFF has no image", file=path, field="dem")
+                raise SSMCInputError("TIFF has no image", file=path, field=field)
             page = tif.pages[0]
             tags = {t.code: t.value for t in page.tags.values()}
             full_shape = [int(page.imagelength), int(page.imagewidth)]
@@ -195,7 +198,7 @@ def _decode_first_page(path, band, max_samples, window):
         raise
     except Exception as exc:
         raise SSMCInputError(f"not a readable TIFF ({type(exc).__name__}: {exc})", file=path,
-                             field="dem") from None
+                             field=field) from None
     return arr, tags, full_shape, window
 
 
