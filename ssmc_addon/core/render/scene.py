@@ -48,6 +48,9 @@ class Key:
 
 _NUM = (int, float)
 INT32_MAX = 2**31 - 1   # Blender's int properties are C ints
+#: The longest ground distance a scene can state (m): one turn of the WGS84 equator, 2 pi a
+#: (a = core.terrain.georef.WGS84_A = 6378137 m); a pixel, plane or sensor height beyond it is a typo
+EARTH_EQUATOR_M = 2.0 * math.pi * 6378137.0
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "": {
@@ -65,9 +68,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "default_code": Key((int,), None, "SSMC code", "code for the whole DEM when there is no class map, "
                             "and the code of the flat plane", nullable=True, lo=0, hi=32767),
         "flat_size_m": Key(_NUM, 100.0, "m", "side of the flat calibration plane (used when dem is not set)",
-                           lo=0.0, lo_open=True),
+                           lo=0.0, lo_open=True, hi=EARTH_EQUATOR_M),
         "target_gsd_m": Key(_NUM, None, "m", "decimate the mesh to this grid spacing; default: the camera's "
-                            "ground sample distance", nullable=True, lo=0.0, lo_open=True),
+                            "ground sample distance", nullable=True, lo=0.0, lo_open=True, hi=EARTH_EQUATOR_M),
     },
     "library": {
         "paths": Key((list,), [], "paths", "extra SSMC library directories/files over the bundled library"),
@@ -153,9 +156,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                 "from north", lo=-360.0, hi=360.0),
         "resolution": Key((list,), [256, 256], "px", "[width, height]"),
         "gsd_m": Key(_NUM, None, "m", "ground sample distance (orthographic pixel size on the ground, "
-                     "perpendicular to the view); default: fit the terrain", nullable=True, lo=0.0, lo_open=True),
+                     "perpendicular to the view); default: fit the terrain", nullable=True, lo=0.0, lo_open=True,
+                     hi=EARTH_EQUATOR_M),
         "altitude_m": Key(_NUM, None, "m", "perspective: sensor height above the terrain centre; default "
-                          "from fov_deg and the terrain size", nullable=True, lo=0.0, lo_open=True),
+                          "from fov_deg and the terrain size", nullable=True, lo=0.0, lo_open=True,
+                          hi=EARTH_EQUATOR_M),
         "fov_deg": Key(_NUM, 30.0, "deg", "perspective: horizontal field of view", lo=0.1, hi=170.0),
     },
     "render": {

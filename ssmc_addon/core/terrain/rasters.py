@@ -166,6 +166,19 @@ def read_geotiff(path, *, band=0, crs=None, max_samples=MAX_SAMPLES, window=None
                      fields=fields)
 
 
+def _check_segments_inside(page, size: int, path, field) -> None:
+    """A truncated file: a strip or tile (StripOffsets / TileOffsets + byte counts) that ends past
+    the end of the file is refused (tifffile would pad it with zeros and say so only in a log line,
+    so half a DEM or band file read as valid data)."""
+    offsets, counts = page.dataoffsets, page.databytecounts
+    if not len(offsets):
+        return
+    end = int(np.max(np.asarray(offsets, dtype=np.int64) + np.asarray(counts, dtype=np.int64)))
+    if end > size:
+        raise SSMCInputError(f"truncated: its image data ends at byte {end:,} but the file has {size:,} bytes",
+                             file=path, field=field)
+
+
 def _decode_first_page(path, band, max_samples, window, *, field="dem"):
     """The first IFD's samples (all of them, or the window's strips / tiles), its tags {code: value},
     its full shape [ny, nx] and the window checked; the declared size is checked against
@@ -178,6 +191,7 @@ def _decode_first_page(path, band, max_samples, window, *, field="dem"):
                 raise SSMCInputError("TIFF has no image", file=path, field=field)
             page = tif.pages[0]
             tags = {t.code: t.value for t in page.tags.values()}
+            _check_segments_inside(page, Path(path).stat().st_size, path, field)
             full_shape = [int(page.imagelength), int(page.imagewidth)]
             if window is not None:
                 window = _check_window(window, full_shape, path)
