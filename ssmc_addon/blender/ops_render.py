@@ -226,6 +226,8 @@ def render_current_scene(context, report=None) -> dict:
     out_dir = Path(bpy.path.abspath(st.directory or "//ssmc_render/"))
     lamp = sun_ob.data
     saved = (tuple(lamp.color), lamp.energy)
+    from ..core.files.outputs import check_scene_outputs_spare_inputs
+    check_scene_outputs_spare_inputs(cfg, out_dir)    # before rendering: no output over an input or a file not ours
     from ..core.files.atomic import output_run
     with output_run(out_dir, what="render (Blender)", field="directory") as run:   # lock + private folder
         try:

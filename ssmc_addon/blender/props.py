@@ -78,7 +78,11 @@ def library(scene, reload=False):
     from ..core.materials.library import load_library
     paths = tuple(library_path_list(scene))
     if reload or LIBRARY_CACHE["key"] != paths or LIBRARY_CACHE["library"] is None:
-        lib = load_library(list(paths) or None)
+        try:
+            lib = load_library(list(paths) or None)
+        except BaseException:          # nothing cached: the next call (paths fixed or not) reads them again
+            LIBRARY_CACHE.update(key=None, library=None)
+            raise
         items = [(str(e.code), f"{e.code}: {e.name}", f"{e.klass} - {e.description}"[:200])
                  for e in sorted(lib, key=lambda e: e.code)]
         LIBRARY_CACHE.update(key=paths, library=lib, items=items or [("-1", "(library is empty)", "")])

@@ -244,8 +244,10 @@ def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepare
     use_raster, why = raster_choice(prep)
     if use_raster:                          # core.render.raster: no Blender process, bpy never imported
         return render_raster_scene(prep, out_dir, why, stream=stream, progress=progress, gis=gis)
-    if gis:                                 # [output] products: refused before any Blender data or render
-        check_products(prep, raster=False)
+    if gis:                                 # refused before any Blender data or render: [output] products,
+        check_products(prep, raster=False)  # an output name that is an input or a file not ours
+        from ..core.files.outputs import check_scene_outputs_spare_inputs
+        check_scene_outputs_spare_inputs(prep.scene, out_dir)
     import bpy
 
     from ..core.files.atomic import output_run

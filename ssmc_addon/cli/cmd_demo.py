@@ -5,6 +5,8 @@ AVIRIS-like sensor (scenes/jacksboro_hyperspectral.toml; default DIR out/demo_hy
 What `./ssmc demo` runs; each sized to finish within 2 minutes on 2 cores."""
 from __future__ import annotations
 
+import os
+
 from ..core.files.paths import ROOT_DIR, SCENES_DIR
 from ..errors import SSMCInputError
 
@@ -31,8 +33,10 @@ def run(args) -> int:
         args.scene = str(HYPERSPECTRAL_SCENE if hyper else DEMO_SCENE)
     if args.out is None:
         args.out = str(ROOT_DIR / "out" / ("demo_hyperspectral" if hyper else "demo"))
-    if not Path(args.scene).is_file():
+    if not os.path.lexists(args.scene):
         raise SSMCInputError("demo scene not found", file=args.scene, field="--scene")
+    from ..core.files.textread import check_regular_file    # a folder / FIFO / device: say which
+    check_regular_file(args.scene, field="--scene", what="scene file (TOML)")
     t = time.perf_counter()
     ov = {"render": {"samples": args.samples}} if args.samples is not None else None
     paths = render_file(args.scene, args.out, ov)

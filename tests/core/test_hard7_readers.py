@@ -142,3 +142,13 @@ def test_eval_geometry_file_psi_out_of_range(tmp_path):
     g = tmp_path / "g.csv"
     g.write_text("i,e,psi\n30,0,30\n30,10,-400\n")
     _exit2(_cli(tmp_path, "eval", "--code", "4", "--geometry-file", g), g, "row 3", "field 'psi'")
+
+
+@pytest.mark.parametrize("kind", ["folder", "fifo"])
+def test_demo_scene_not_a_file_says_what_it_is(tmp_path, kind):
+    """`demo --scene X` said "demo scene not found" for a folder or FIFO that is there."""
+    s = tmp_path / "s.toml"
+    s.mkdir() if kind == "folder" else os.mkfifo(s)
+    line = _exit2(_cli(tmp_path, "demo", "--scene", s, "--out", tmp_path / "out"), s, "field '--scene'")
+    assert ("is a directory" if kind == "folder" else "is a FIFO") in line and "not found" not in line, line
+    assert not (tmp_path / "out").exists()

@@ -761,6 +761,7 @@ class OutputRun:
     set are written under their final names before `publish`."""
     out_dir: Path
     dir: Path
+    field: str = "--out"       # the output folder's name in an error (the command's option)
 
     @property
     def staging(self) -> Path:
@@ -790,7 +791,7 @@ class OutputRun:
                 os.fsync(fh.fileno())
             os.chmod(new / n, 0o666 & ~_umask())
         old.mkdir(exist_ok=True)
-        check_outputs_ours(self.out_dir, names, field=names[-1], under_lock=True)   # never over a file not ours
+        check_outputs_ours(self.out_dir, names, field=self.field, under_lock=True)   # never over a file not ours
         had_old = [n for n in names if (self.out_dir / n).exists()]
         atomic_write_json(self.dir / _JOURNAL, {"names": names, "had_old": had_old})
         try:
@@ -949,7 +950,7 @@ def output_run(out_dir, *, what: str = "render", field: str = "--out") -> Iterat
             _recover(out_dir)
             d = Path(tempfile.mkdtemp(prefix=f"{_RUN_PREFIX}{owner_tag()}", suffix=TEMP_MARK, dir=out_dir))
             try:
-                yield OutputRun(out_dir=out_dir, dir=d)
+                yield OutputRun(out_dir=out_dir, dir=d, field=field)
             finally:
                 _roll_back(d, out_dir)
                 shutil.rmtree(d, ignore_errors=True)

@@ -226,8 +226,10 @@ def render_raster_scene(prep: Prepared, out_dir, why: str, *, stream=None, progr
     decimation, no crop to its valid samples) with the area's horizons, and the budget is the plan's."""
     from . import raster
     from ..files.atomic import output_run
-    if gis and tile is None:                     # [output] products checked before anything renders
-        check_products(prep, raster=True)
+    if gis and tile is None:                     # before anything renders: [output] products, an output
+        check_products(prep, raster=True)        # name that is an input or a file not ours
+        from ..files.outputs import check_scene_outputs_spare_inputs
+        check_scene_outputs_spare_inputs(prep.scene, out_dir)
     stream = stream if stream is not None else sys.stderr
     t0 = time.perf_counter()
     sc = prep.scene
