@@ -81,8 +81,11 @@ def main(argv: list[str] | None = None) -> int:
     if args._run is None:
         print(f"ssmc_addon: command '{args.command}' is not available in this build", file=sys.stderr)
         return 2
+    from ..core.files.atomic import signals_as_exceptions
     try:
-        with _private_tmp():
+        # SIGTERM / SIGHUP anywhere in any command raise core.files.atomic.Interrupted, so that every
+        # atomic write removes its temporary and the private folder goes (exit 128 + signum)
+        with signals_as_exceptions(), _private_tmp():
             rc = args._run(args)
         return 0 if rc is None else int(rc)
     except SSMCInputError as exc:
