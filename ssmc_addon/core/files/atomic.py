@@ -33,6 +33,9 @@ API
 - ``output_run(out_dir, ...) -> OutputRun``: lock + recovery + private run folder for a multi-file
   output set; ``OutputRun.publish(names)`` publishes the set (journalled, rolled back if it dies);
   ``recover_output_dir(out_dir)`` does a run's recovery step alone.
+- ``check_outputs_ours(out_dir, names)`` / ``foreign_outputs(out_dir, names)``: a name already in
+  ``out_dir`` is replaced only when an earlier output set of ours there lists it (its last-published
+  JSON record's "files"); ``publish`` checks it too, so no writer replaces a file it did not make.
 - ``private_tempdir(prefix, ...)``: a private temporary folder removed on every exit path;
   ``cleanup_system_temps()`` removes what dead processes left of them in the system temp folder.
 - ``signals_as_exceptions()``: SIGTERM/SIGHUP raise ``Interrupted`` so cleanup runs.
