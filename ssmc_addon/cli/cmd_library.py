@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 import sys
 from pathlib import Path
 
@@ -243,6 +244,12 @@ def _add(args) -> int:
     code = data["code"]
     target = _target_dir(args)
     if not target.is_dir():
+        if os.path.lexists(target):             # a file, FIFO or dangling link: not "does not exist"
+            from ..core.files.textread import file_kind
+            st = os.lstat(target)
+            what = ("a dangling symbolic link" if stat.S_ISLNK(st.st_mode) and not target.exists() else
+                    "a file" if target.is_file() else "a " + file_kind(os.stat(target).st_mode))
+            raise SSMCInputError(f"is {what}, not a library directory", file=target, entry=code, field="--to")
         raise SSMCInputError("target library directory does not exist (create it first)", file=target,
                              entry=code, field="--to")
     # a code held elsewhere in the layered library would be shadowed by (or shadow) the new entry;

@@ -152,3 +152,13 @@ def test_demo_scene_not_a_file_says_what_it_is(tmp_path, kind):
     line = _exit2(_cli(tmp_path, "demo", "--scene", s, "--out", tmp_path / "out"), s, "field '--scene'")
     assert ("is a directory" if kind == "folder" else "is a FIFO") in line and "not found" not in line, line
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("kind", ["file", "fifo"])
+def test_library_add_to_a_non_folder_says_what_it_is(tmp_path, kind):
+    """`library add E --to X` said "target library directory does not exist" for a file or FIFO X."""
+    entry = sorted((ROOT_DIR / "materials_library").glob("00004_*.toml"))[0]
+    to = tmp_path / "lib"
+    to.write_text("my notes\n") if kind == "file" else os.mkfifo(to)
+    line = _exit2(_cli(tmp_path, "library", "add", entry, "--to", to), to, "field '--to'")
+    assert ("is a file" if kind == "file" else "is a FIFO") in line and "does not exist" not in line, line
