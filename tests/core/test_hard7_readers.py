@@ -162,3 +162,19 @@ def test_library_add_to_a_non_folder_says_what_it_is(tmp_path, kind):
     to.write_text("my notes\n") if kind == "file" else os.mkfifo(to)
     line = _exit2(_cli(tmp_path, "library", "add", entry, "--to", to), to, "field '--to'")
     assert ("is a file" if kind == "file" else "is a FIFO") in line and "does not exist" not in line, line
+
+
+@pytest.mark.parametrize("csv,extra,field,needle", [
+    ("wavelength_um,reflectance,reflectance\n0.4,0.1,0.5\n0.5,0.2,0.5\n2.5,0.3,0.5\n", [], "line 2", "got 3"),
+    ("wavelength_um,reflectance\n0.4,0.1\n0.5,0.2\n2.5,0.3\n", ["--scale", "0"], "--scale", "> 0, got 0.0"),
+])
+def test_library_add_spectrum_nonsense_refused(tmp_path, csv, extra, field, needle):
+    """A spectrum CSV with a third column (which one is the reflectance?) used the first two silently;
+    `--scale 0` made every reflectance 0 (an entry of w = 0). Now exit 2, nothing written."""
+    s = tmp_path / "s.csv"
+    s.write_text(csv)
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    _exit2(_cli(tmp_path, "library", "add", s, "--code", "9001", "--name", "x", "--class", "soil", "--to", lib,
+                *extra), s, f"field '{field}'", needle)
+    assert list(lib.iterdir()) == []

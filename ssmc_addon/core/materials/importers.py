@@ -23,7 +23,8 @@ import numpy as np
 
 from ...errors import SSMCInputError
 from ..physics.spectral import BandSet, resample
-from ..files.textread import MAX_TEXT_BYTES, check_regular_file, csv_cells, read_bytes_bounded, sha256_file
+from ..files.textread import (MAX_TEXT_BYTES, check_regular_file, csv_cells, decode_text, read_bytes_bounded,
+                              sha256_file)
 
 __all__ = ["Spectrum", "SpectralLibraryFile", "read_csv_spectrum", "read_envi_sli", "spectrum_to_w", "grid_count",
            "entry_from_spectrum", "MU0_UNCERTAINTY_RANGE", "DEFAULT_STEP_UM"]
@@ -94,6 +95,9 @@ def _finish(wl, refl, name, file, notes, scale, *, row_offset=0) -> Spectrum:
                              f"{wl[k]:g} um (sample {k + 1 + row_offset})", file=file, entry=name,
                              field="wavelength")
     if scale is not None:
+        if not (math.isfinite(scale) and scale > 0):
+            raise SSMCInputError(f"the reflectance scale must be a finite number > 0, got {scale!r}", file=file,
+                                 entry=name, field="--scale")
         refl = refl * scale
         notes.append(f"reflectance multiplied by {scale:g}")
     lo, hi = float(refl.min()), float(refl.max())
@@ -134,13 +138,7 @@ def read_csv_spectrum(path, wavelength_unit: str | None = None, scale: float | N
     path = Path(path)
     name = name or path.stem
     raw = read_bytes_bounded(path, max_bytes=MAX_TEXT_BYTES, entry=name, what="spectrum CSV")
-    if b"\x00" in raw:
-        raise SSMCInputError("binary data (NUL bytes): not a CSV text file", file=path, entry=name,
-                             field="(file)")
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise SSMCInputError("not UTF-8 text", file=path, entry=name, field="(file)") from None
+    text = decode_text(raw, file=path, entry=name, field="(file)", what="spectrum CSV")   # NUL, UTF-16, ...
     lines = [(k + 1, ln) for k, ln in enumerate(text.splitlines())
              if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
@@ -172,7 +170,7 @@ def read_csv_spectrum(path, wavelength_unit: str | None = None, scale: float | N
         rows = rows[1:]
     wl, refl = [], []
     for lineno, cells in rows:
-        if len(cells) < 2:
+        if len(cells) != 2:           # a third column (a second spectrum, a sigma) is never dropped silently
             raise SSMCInputError(f"line {lineno}: expected 2 columns (wavelength, reflectance), got "
                                  f"{len(cells)}", file=path, entry=name, field=f"line {lineno}")
         try:
