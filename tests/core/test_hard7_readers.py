@@ -167,10 +167,12 @@ def test_library_add_to_a_non_folder_says_what_it_is(tmp_path, kind):
 @pytest.mark.parametrize("csv,extra,field,needle", [
     ("wavelength_um,reflectance,reflectance\n0.4,0.1,0.5\n0.5,0.2,0.5\n2.5,0.3,0.5\n", [], "line 2", "got 3"),
     ("wavelength_um,reflectance\n0.4,0.1\n0.5,0.2\n2.5,0.3\n", ["--scale", "0"], "--scale", "> 0, got 0.0"),
+    ("wavelength_um,reflectance\n-0.4,0.1\n0.5,0.2\n2.5,0.3\n", [], "wavelength", "-0.4 um at sample 1"),
 ])
 def test_library_add_spectrum_nonsense_refused(tmp_path, csv, extra, field, needle):
     """A spectrum CSV with a third column (which one is the reflectance?) used the first two silently;
-    `--scale 0` made every reflectance 0 (an entry of w = 0). Now exit 2, nothing written."""
+    `--scale 0` made every reflectance 0 (an entry of w = 0); a negative wavelength was reported as
+    "entry b1: field 'center_um'" without the file. Now exit 2 naming the file, nothing written."""
     s = tmp_path / "s.csv"
     s.write_text(csv)
     lib = tmp_path / "lib"

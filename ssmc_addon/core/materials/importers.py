@@ -88,6 +88,11 @@ def _finish(wl, refl, name, file, notes, scale, *, row_offset=0) -> Spectrum:
         k = int(np.argmax(bad))
         raise SSMCInputError(f"reflectance is not a finite number at sample {k + row_offset} "
                              f"({wl[k]:g} um)", file=file, entry=name, field="reflectance")
+    nonpos = ~(np.isfinite(wl) & (wl > 0))
+    if nonpos.any():                 # a wavelength is a length: finite and > 0 (was reported as band 'b1')
+        k = int(np.argmax(nonpos))
+        raise SSMCInputError(f"wavelength {wl[k]:g} um at sample {k + row_offset} is not a finite number > 0",
+                             file=file, entry=name, field="wavelength")
     d = np.diff(wl)
     if np.any(d <= 0):
         k = int(np.argmax(d <= 0))
