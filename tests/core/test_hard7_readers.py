@@ -180,3 +180,13 @@ def test_library_add_spectrum_nonsense_refused(tmp_path, csv, extra, field, need
     _exit2(_cli(tmp_path, "library", "add", s, "--code", "9001", "--name", "x", "--class", "soil", "--to", lib,
                 *extra), s, f"field '{field}'", needle)
     assert list(lib.iterdir()) == []
+
+
+def test_fit_measurements_in_utf16_named(tmp_path, shared_dir):
+    """The measurement reader had its own decoding: a UTF-16 file was "not a text CSV file (binary
+    content)"; it now decodes with core.files.textread.decode_text like every text input."""
+    src = (shared_dir / "data" / "gonio" / "BC03-01_run1_dry_i40_extract.csv").read_text()
+    m = tmp_path / "m.csv"
+    m.write_bytes(src.encode("utf-16"))
+    _exit2(_cli(tmp_path, "fit", m, "--code", "9001", "--name", "x", "--out", tmp_path / "e.toml"), m, "UTF-16")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.csv", "systmp"]

@@ -239,14 +239,9 @@ def read_measurements(path, *, quantity: str | None = None, percent: bool = Fals
     src = str(path)
     if not path.exists():
         raise SSMCInputError("measurement file not found", file=src)
-    from ..files.textread import MAX_TEXT_BYTES, read_bytes_bounded
+    from ..files.textread import MAX_TEXT_BYTES, decode_text, read_bytes_bounded
     raw = read_bytes_bounded(path, max_bytes=MAX_TEXT_BYTES, field=None, what="measurement CSV")
-    if b"\x00" in raw[:4096]:
-        raise SSMCInputError("not a text CSV file (binary content)", file=src)
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise SSMCInputError(f"not UTF-8 text ({exc.reason} at byte {exc.start})", file=src) from None
+    text = decode_text(raw, file=src, field=None, what="measurement CSV")   # NUL anywhere, UTF-16, bad UTF-8
     sha = hashlib.sha256(raw).hexdigest()
 
     meta: dict = {}
