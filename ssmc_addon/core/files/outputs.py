@@ -347,6 +347,39 @@ def check_products(products) -> str | None:
     return None
 
 
+def products_rule(sc, *, nbands: int, cog_why: str | None = None, crs_file=None, streamed_why: str | None = None,
+                  what: str = "this render", exr_hint: str = "", products_hint: str = " (add 'exr')") -> dict:
+    """The one rule of which [output] products a render writes, decided before anything renders (the
+    untiled render: core.render.renderrun.check_products; the tiled mosaic: core.scale.scaleout.mosaic_outputs).
+    `sc` the scene (its [output] products, default PRODUCTS); `nbands` the sensor's bands; `cog_why`
+    why the COG cannot be written (core.files.cog.georef_blocker's reason, None when it can) and
+    `crs_file` the DEM file when the DEM's CRS is that reason; `streamed_why` (a streamed mosaic)
+    why only the GeoTIFF can be written. The ENVI cube needs core.files.cog.ENVI_MIN_BANDS bands.
+    Returns {"asked", "products" (those written, PRODUCTS order), "not_written" {product: why}};
+    SSMCInputError where no image (EXR, COG or ENVI cube) would be written: naming `crs_file`, entry
+    [terrain] dem, field crs where the CRS stops the COG, else the scene's [output] products."""
+    from .cog import ENVI_MIN_BANDS
+    asked = [p for p in PRODUCTS if p in list(sc["output"].get("products", PRODUCTS))]
+    why_not = {}
+    for p in asked:
+        if streamed_why and p != "cog":
+            why_not[p] = streamed_why
+        elif p == "cog" and cog_why:
+            why_not[p] = cog_why
+        elif p == "envi" and nbands < ENVI_MIN_BANDS:
+            why_not[p] = f"an ENVI cube is written for renders of at least {ENVI_MIN_BANDS} bands ({nbands} here)"
+    written = [p for p in asked if p not in why_not]
+    if not set(written) & {"exr", "cog", "envi"}:
+        if "cog" in asked and cog_why and crs_file is not None:
+            raise SSMCInputError(f"{cog_why}: [output] products {asked} of {what} would write no image "
+                                 f"(reproject the DEM to a CRS with an EPSG code, or add 'exr' to products{exr_hint})",
+                                 file=crs_file, entry="[terrain] dem", field="crs")
+        raise SSMCInputError(f"[output] products {asked} would write no image for {what}: "
+                             + "; ".join(f"{k}: {v}" for k, v in why_not.items()) + products_hint,
+                             file=sc.path, entry="[output]", field="products")
+    return {"asked": asked, "products": written, "not_written": why_not}
+
+
 def check_output_names(files: dict) -> str | None:
     """Why the {kind: name} output names are not plain, distinct file names with the right suffix
     (None when they are). Kinds: exr (.exr), json (.json), preview (.png); the GIS names made from
@@ -477,24 +510,30 @@ def check_outputs_spare_inputs(out_dir, files: dict, inputs) -> None:
     `inputs` [(label, path)] (`scene_inputs`): `--out` the DEM's folder with [output] exr =
     "dem.exr" would have replaced the DEM dem.tif by the radiance COG. SSMCInputError naming both
     (core.files.atomic.check_distinct_files); call it before rendering."""
-    from .atomic import check_distinct_files
+    from .atomic import check_distinct_files, check_outputs_ours
     out_dir = Path(out_dir)
     outs = [(f"[output] {k}", out_dir / v) for k, v in files.items()]
     outs += [("[output] exr", out_dir / v) for v in gis_names(files).values()]   # named after the EXR
     check_distinct_files(inputs, outs)
+    check_outputs_ours(out_dir, [p.name for _k, p in outs])    # nor a file no run of ours wrote
 
 
-def check_names_spare_inputs(out_dir, names, inputs, *, field: str = "--out") -> None:
+def check_names_spare_inputs(out_dir, names, inputs, *, field: str = "--out", ours: bool = False) -> None:
     """No file a command writes into `out_dir` under one of `names` (plain file names, written or
     not: they may be) is the same file as one of its `inputs` [(label, path)] or as another of
     `names`: a generic-layout JSON called summary.json in classify's --out, or a DEM called
     class_map.tif there, would have been replaced. SSMCInputError naming the output (file, field
     "<field> <name>") and the input's label and path (core.files.atomic.check_distinct_files);
-    call it before any work. `inputs` labels get their path appended (the message names both files)."""
-    from .atomic import check_distinct_files
+    call it before any work. `inputs` labels get their path appended (the message names both files).
+    ours: also no name is a file in `out_dir` that no earlier output set of ours there lists
+    (core.files.atomic.check_outputs_ours; the call that knows every input passes it, so that an input
+    named like an output is reported as that)."""
+    from .atomic import check_distinct_files, check_outputs_ours
     out_dir = Path(out_dir)
     ins = [(f"{label} ({p})", p) for label, p in inputs if p is not None]
     check_distinct_files(ins, [(f"{field} {n}", out_dir / n) for n in names])
+    if ours:
+        check_outputs_ours(out_dir, list(names), field=field)   # nor a file no run of ours wrote
 
 
 def check_scene_outputs_spare_inputs(sc, out_dir) -> None:
