@@ -808,6 +808,10 @@ def run_tiled(scene_path, out, tiles, *, scheduler=None, local_workers=None, ove
                       file=stream, flush=True)
             if len({t.key for t in plan.tiles if tile_done(tiles_dir, t.key)}) != len(plan.tiles):
                 raise RuntimeError("not every tile is done after the job")
+            # the attempt folders of this job's killed writers (a raster tile's worker process, a Cycles
+            # tile's bpy process): uncommitted, never a tile; removed before the mosaic is published
+            # (was: left in OUT/tiles until the next job's start)
+            cleanup_stale_temps(tiles_dir)
             prog["status"] = "done"
             prog["finished_utc"] = _utc()
             prog["seconds"] = round(time.perf_counter() - t0, 2)
