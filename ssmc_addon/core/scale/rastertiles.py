@@ -12,9 +12,10 @@ A scene whose `[render] method` is "raster" is tiled here instead of in Cycles t
   equal the untiled render's bit for bit;
 - the driver computes the area's horizons once (core.render.raster.area_horizons_from_level: the
   search distances from the elevation range and the far fields from the x PYRAMID_FACTOR pyramid
-  level), reading the DEM by windows of whole pyramid rows (core.terrain.skyview.pyramid_level_by_rows):
-  it never holds the DEM, only one band of rows and the level (1/64 of the posts); the level is the
-  whole grid's bit for bit, so the horizons are the untiled render's;
+  level), the level gathered during the planner's one scan of the DEM (`scan_with_level`: scaleout.scan_dem's
+  row bands; was a second read by windows, `area_by_windows`): it never holds the DEM, only one band of
+  rows and the block rows' maxima (1/8 of the posts); the level is the whole grid's bit for bit, so the
+  horizons are the untiled render's;
 - each tile is one task (`run_raster_tile`) that reads its own DEM and class-map window (its posts,
   the sensor PSF's halo and `area.halo_posts`, clipped at the area's edges), renders it with the
   area's horizons (render_raster(area=, offset=)), applies the noise at the rendered posts' global
@@ -84,8 +85,8 @@ def scene_vectors(sc):
 def area_by_windows(info, to_sun, to_view, *, sky: bool, sun_angle_deg: float, max_samples=None):
     """core.render.raster.AreaHorizons of the box of the DEM's valid samples (`info`: scaleout.DEMInfo),
     its far fields from the pyramid level read by windows of whole pyramid rows (at most
-    `max_samples` DEM samples at a time; default scaleout.SCAN_MAX_SAMPLES): never the whole DEM."""
-    from ..render.raster import area_horizons_from_level
+    `max_samples` DEM samples at a time; default scaleout.SCAN_MAX_SAMPLES): never the whole DEM.
+    (A second pass over the DEM after scaleout.scan_dem; the planner uses `scan_with_level`'s one.)"""
     from ..terrain.skyview import PYRAMID_FACTOR, pyramid_level_by_rows
     from .scaleout import SCAN_MAX_SAMPLES, _dem_header, read_dem_window
     A0, A1, B0, B1 = info.valid_box
@@ -99,8 +100,85 @@ def area_by_windows(info, to_sun, to_view, *, sky: bool, sun_angle_deg: float, m
         def rows(r0, r1):
             return read_dem_window(info.path, (A0 + r0, A0 + r1, B0, B1), g, max_samples=budget).elevation_m
         level, _zr = pyramid_level_by_rows(rows, shape, f, max_samples=budget)
-    return area_horizons_from_level(shape, info.z_range, level, info.spacing_m, to_sun=to_sun, to_view=to_view,
-                                    sky=sky, sun_angle_deg=sun_angle_deg, factor=f)
+    return area_of_level(info, level, to_sun, to_view, sky=sky, sun_angle_deg=sun_angle_deg)
+
+
+def area_of_level(info, level, to_sun, to_view, *, sky: bool, sun_angle_deg: float):
+    """core.render.raster.AreaHorizons of the box of the DEM's valid samples from its x PYRAMID_FACTOR
+    pyramid level (`area_by_windows`, `scan_with_level`; None for an area under 2 x factor posts a side)."""
+    from ..render.raster import area_horizons_from_level
+    from ..terrain.skyview import PYRAMID_FACTOR
+    A0, A1, B0, B1 = info.valid_box
+    return area_horizons_from_level((A1 - A0, B1 - B0), info.z_range, level, info.spacing_m, to_sun=to_sun,
+                                    to_view=to_view, sky=sky, sun_angle_deg=sun_angle_deg, factor=PYRAMID_FACTOR)
+
+
+class _BlockRowMax:
+    """The pyramid level of the box of a DEM's valid samples, gathered during scaleout.scan_dem's one
+    pass (its `band` hook), before that box is known: the block rows start at the first row with a
+    valid sample (known when its band is read: the rows above hold none); for each block of `factor`
+    rows the maximum of every column of the file (finite samples; -inf where none) is kept, 1 / factor
+    of the DEM's samples (float64: 1 B per post at factor 8); `level(valid_box)` then takes the box's
+    columns in blocks of `factor`. Rows and columns outside the box hold no valid sample, so the level
+    is core.terrain.skyview.pyramid_level of the box bit for bit (the maximum is exact)."""
+
+    def __init__(self, factor: int):
+        self.f = int(factor)
+        self.a0 = None            # the first row with a valid sample (the box's first row)
+        self.parts = []           # (first block index, (blocks, nx) maxima) per band, in order
+
+    def add(self, r: int, z) -> None:
+        z = np.asarray(z, dtype=np.float64)
+        fin = np.isfinite(z)
+        if self.a0 is None:
+            rows = np.flatnonzero(fin.any(axis=1))
+            if not rows.size:
+                return
+            self.a0 = r + int(rows[0])
+        start = max(r, self.a0)
+        if start >= r + z.shape[0]:
+            return
+        zz = np.where(fin, z, -np.inf)[start - r:]
+        f = self.f
+        lead = (start - self.a0) % f              # rows of the first block before this band
+        nb = -(-(lead + zz.shape[0]) // f)
+        pad = np.full((nb * f, zz.shape[1]), -np.inf)
+        pad[lead:lead + zz.shape[0]] = zz
+        m = pad.reshape(nb, f, zz.shape[1]).max(axis=1)
+        b0 = (start - self.a0) // f
+        if self.parts and self.parts[-1][0] + self.parts[-1][1].shape[0] - 1 == b0:   # a block split by bands
+            last = self.parts[-1][1]
+            last[-1] = np.maximum(last[-1], m[0])
+            m, b0 = m[1:], b0 + 1
+        if m.shape[0]:
+            self.parts.append((b0, m))
+
+    def level(self, valid_box):
+        A0, A1, B0, B1 = valid_box
+        if self.a0 != A0:
+            raise RuntimeError(f"the pyramid level's first row {self.a0} is not the valid box's {A0}")
+        f = self.f
+        my, mx = -(-(A1 - A0) // f), -(-(B1 - B0) // f)
+        rows = np.concatenate([m for _b, m in self.parts], axis=0)[:my, B0:B1]
+        pad = np.full((my, mx * f), -np.inf)
+        pad[:, :B1 - B0] = rows
+        out = pad.reshape(my, mx, f).max(axis=2)
+        out[~np.isfinite(out)] = np.nan
+        return out
+
+
+def scan_with_level(path, *, max_samples=None, progress=None):
+    """(scaleout.DEMInfo, the pyramid level of the box of its valid samples or None where that box is
+    under 2 x PYRAMID_FACTOR posts a side) from ONE pass over the DEM (scaleout.scan_dem with
+    `_BlockRowMax` on its bands; was: the scan, then `area_by_windows` reading the box again).
+    Memory: scan_dem's band plus 1 / PYRAMID_FACTOR of the DEM's samples (float64)."""
+    from ..terrain.skyview import PYRAMID_FACTOR
+    from .scaleout import scan_dem
+    acc = _BlockRowMax(PYRAMID_FACTOR)
+    info = scan_dem(path, progress=progress, band=acc.add, **({"max_samples": max_samples} if max_samples else {}))
+    A0, A1, B0, B1 = info.valid_box
+    level = acc.level(info.valid_box) if min(A1 - A0, B1 - B0) >= 2 * PYRAMID_FACTOR else None
+    return info, level
 
 
 def _auto(side: int) -> int:
@@ -114,12 +192,12 @@ def plan_raster_tiles(sc, tiles, *, max_dem_samples=None, progress=None):
     that does not divide the image, a tile window over `max_dem_samples`, a tile over the render
     budget, a scene the raster tiles cannot render (`check_scene`)."""
     from ..files.outputs import RENDER_BUDGET, describe_estimate, estimate_render
-    from .scaleout import Plan, Tile, psf_halo_px, roi_box, scan_dem
+    from .scaleout import Plan, Tile, psf_halo_px, roi_box
     t = sc["terrain"]
     if sc.flat:
         raise SSMCInputError("a tiled render needs a DEM (the flat plane is one tile)", file=sc.path,
                              entry="[terrain]", field="dem")
-    info = scan_dem(t["dem"], progress=progress, **({"max_samples": max_dem_samples} if max_dem_samples else {}))
+    info, level = scan_with_level(t["dem"], max_samples=max_dem_samples, progress=progress)   # the one read
     gsd = check_scene(sc, info)
     A0, A1, B0, B1 = info.valid_box
     roi = t.get("roi")
@@ -139,8 +217,7 @@ def plan_raster_tiles(sc, tiles, *, max_dem_samples=None, progress=None):
                                  "height)", field="--tiles")
     w, h = W // N, H // M
     to_sun, to_view, sky = scene_vectors(sc)           # the area's horizons: after the cheap checks
-    area = area_by_windows(info, to_sun, to_view, sky=sky, sun_angle_deg=sc["sun"]["angle_deg"],
-                           max_samples=max_dem_samples)
+    area = area_of_level(info, level, to_sun, to_view, sky=sky, sun_angle_deg=sc["sun"]["angle_deg"])
     psf = psf_halo_px(sc)
     halo = area.halo_posts
     r = sc["render"]
@@ -273,4 +350,5 @@ def run_tiled(scene_path, out, tiles, **kw) -> dict:
 
 
 __all__ = ["RasterTiler", "TILERS", "run_tiled", "plan_raster_tiles", "raster_tile_spec", "run_raster_tile", "render_raster_tile", "area_by_windows",
+           "area_of_level", "scan_with_level",
            "check_scene", "scene_vectors", "RASTER_AUTO_MAX_TILE_PX", "KEY_VERSION"]

@@ -135,16 +135,10 @@ def read_dem_window(path, window, g=None, *, nodata="hole", max_samples=None):
     (core.terrain.rasters.MAX_SAMPLES by default); a larger window is refused."""
     from ..terrain.dem import DEM, _finish
     from ..terrain.georef import local_grid
-    from ..terrain.rasters import MAX_SAMPLES, read_geotiff
     if g is None:
         g = _dem_header(path)
     r0, r1, c0, c1 = window
-    if g.get("mosaic") is not None:
-        from ..terrain.demtiles import read_window
-        raw, gw = read_window(g["mosaic"], window, max_samples=max_samples or MAX_SAMPLES)
-        path = str(g["mosaic"])
-    else:
-        raw, gw = read_geotiff(path, window=window, max_samples=max_samples or MAX_SAMPLES)
+    raw, gw, path = _read_window_raw(path, window, g, max_samples)
     extra = dict(gw["extra"])
     unit = extra.get("linear_unit_m", 1.0)
     sx, sy = gw["sx"], gw["sy"]
@@ -159,6 +153,18 @@ def read_dem_window(path, window, g=None, *, nodata="hole", max_samples=None):
     return DEM(elevation_m=dem.elevation_m, x_m=xf[:, c0:c1], y_m=yf[r0:r1, :], crs=dem.crs,
                origin=(cx, cy), pixel_size_m=dem.pixel_size_m, georef=georef, filled=None,
                source=str(path))
+
+
+def _read_window_raw(path, window, g, max_samples=None):
+    """(raw samples, their header, the source's name) of rows r0:r1, columns c0:c1 of the DEM (a GeoTIFF
+    or a core.terrain.demtiles mosaic, `g` its _dem_header), as read_dem_window reads them."""
+    from ..terrain.rasters import MAX_SAMPLES, read_geotiff
+    if g.get("mosaic") is not None:
+        from ..terrain.demtiles import read_window
+        raw, gw = read_window(g["mosaic"], window, max_samples=max_samples or MAX_SAMPLES)
+        return raw, gw, str(g["mosaic"])
+    raw, gw = read_geotiff(path, window=window, max_samples=max_samples or MAX_SAMPLES)
+    return raw, gw, path
 
 
 def read_classmap_window(path, window, dem):
@@ -202,9 +208,13 @@ def _same_grid_and_crs(g, window, dem, path):
                              f"{sx:.6g} x {sy:.6g}", file=path, entry="[terrain]", field="classmap")
 
 
-def scan_dem(path, *, max_samples=SCAN_MAX_SAMPLES, progress=None) -> DEMInfo:
+def scan_dem(path, *, max_samples=SCAN_MAX_SAMPLES, progress=None, band=None) -> DEMInfo:
     """One pass over the DEM in row bands of at most `max_samples` samples: elevation range and
-    the box of valid samples, the local frame. Memory: one band."""
+    the box of valid samples, the local frame. Memory: one band. `band(r, z)`, if given, is called
+    with each band's rows not given before (rows r:r + len(z) of the whole file, every column, m,
+    NaN nodata), top to bottom: what else a caller computes from the same read
+    (core.scale.rastertiles: the pyramid level of the raster tiles' horizons)."""
+    from ..terrain.dem import _to_float_elevation
     from ..terrain.georef import local_grid
     g = _dem_header(path)
     ny, nx = g["extra"]["full_shape"]
@@ -215,8 +225,14 @@ def scan_dem(path, *, max_samples=SCAN_MAX_SAMPLES, progress=None) -> DEMInfo:
     for r_start in range(0, ny, rows):
         r1 = min(ny, r_start + rows)
         r0 = max(0, min(r_start, r1 - 2))       # a band of at least 2 rows (core.terrain.dem's smallest grid)
-        d = read_dem_window(path, (r0, r1, 0, nx), g)
-        z = d.elevation_m
+        # the samples as read_dem_window's elevation (m, NaN nodata), without its DEM: a band with no
+        # valid sample is no error here (was: "every sample is nodata" for a band of nodata rows, e.g.
+        # the top of a footprint taller than one band)
+        raw, gw, src = _read_window_raw(path, (r0, r1, 0, nx), g)
+        z = _to_float_elevation(raw, gw["nodata"], file=Path(src))
+        del raw
+        if band is not None:
+            band(r_start, z[r_start - r0:])
         ok = np.isfinite(z)
         if ok.any():
             zmin, zmax = min(zmin, float(z[ok].min())), max(zmax, float(z[ok].max()))
