@@ -298,7 +298,7 @@ def raster_tiled_job(scene, out, workers=2) -> dict:
 
     from ssmc_addon.core.render.scene import load_scene
     from ssmc_addon.core.scale.rastertiles import run_tiled     # scaleout.run_tiled + the raster tiles
-    sc = load_scene(scene)
+    sc = load_scene(scene, overrides={"render": {"allow_large": True}})    # only its size: the run is budgeted per tile
     n = max(sc["camera"]["resolution"])
     k = max(2, -(-n // RASTER_TILE_MAX))
     while n % k:                                  # the grid must divide the image
@@ -476,8 +476,7 @@ def area_chart(tmp, quick=False, methods=("raster", "deferred", "tiled"), previo
                 "the test scene's relief (2.6 m): the horizon search and halo of a mountain DEM add the "
                 "far-field pyramid once and a halo of NEAR_POSTS per block (core.render.raster), not measured here",
                 "the area cut into tasks of >= 4 Mpx (e.g. 2048^2 px), each a raster render of its window "
-                "plus halo (a tiled raster job: today core.scale.scaleout tiles the Cycles path; the raster method "
-                "renders one grid per process, in Dask blocks); the halo's extra pixels (NEAR_POSTS + 2 "
+                "plus halo (a tiled raster job: `render --tiles` with method raster, core.scale.rastertiles); the halo's extra pixels (NEAR_POSTS + 2 "
                 "posts a side: a few % at 2048 px) and the mosaic writing are not counted",
                 "no noise ([sensor.noise] off), no DN; the DEM and outputs on a shared file system without "
                 "contention; core-hours = one core per task, one thread each"]}
