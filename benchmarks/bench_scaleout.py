@@ -281,8 +281,8 @@ def _timed_render(scene, out, *extra):
 # --- part 6's tiled raster job: `render --tiles` with the raster method (core.scale.rastertiles) ---
 #
 # The raster method tiled: core.scale.rastertiles.run_tiled (scaleout.run_tiled with the raster tiles) on the scene with [render] method "raster"
-# (core.scale.rastertiles, as `render --tiles` runs it): the driver scans the DEM by windows and computes
-# the area's horizons once from the pyramid level read by windows (never the whole DEM); each tile is one
+# (core.scale.rastertiles, as `render --tiles` runs it): the driver scans the DEM by windows once and computes
+# the area's horizons from the pyramid level gathered during that scan (never the whole DEM); each tile is one
 # task in a worker process that reads its own DEM and class-map window (its posts + the halo), renders
 # it and commits its tile folder (EXR + render.json); then the mosaic (EXR, COG, ... or, over 4096^2 px,
 # the streamed GeoTIFF) as every tiled render.
