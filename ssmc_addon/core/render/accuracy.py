@@ -519,13 +519,16 @@ def order_statistic_rank(n: int, percentile: float = PERCENTILE, confidence: flo
     random from a population is at least the population's `percentile` with probability >=
     `confidence`: P(X_(j) < q_p) = P(Binomial(n, p) >= j) <= 1 - confidence (distribution-free).
     None where even the largest is not enough (n < log(1 - confidence) / log(p): 299 for the 99th
-    percentile at 95 %)."""
-    from scipy.stats import binom
+    percentile at 95 %). The binomial tail is scipy.special.bdtrc (P(Binomial(n, p) > j - 1)), not
+    scipy.stats.binom.sf: importing scipy.stats cost ~0.5 CPU-s a process, charged to the first
+    adaptive render (docs/benchmarks.md round 8); the ranks are the same (tests/core/test_accspeed_rank.py
+    compares them with scipy.stats.binom.sf for every n to 3000 and sampled n to 10^6)."""
+    from scipy.special import bdtrc
     p = percentile / 100.0
     if n <= 0:
         return None
     j = np.arange(1, n + 1)
-    ok = binom.sf(j - 1, n, p) <= 1.0 - confidence
+    ok = bdtrc(j - 1, n, p) <= 1.0 - confidence
     return int(j[np.argmax(ok)]) if ok.any() else None
 
 
