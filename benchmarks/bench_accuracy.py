@@ -118,6 +118,22 @@ def _build(scene_path, target):
     return prep, bs, info, job, t
 
 
+#: round 8: the untimed warm-up before a scene's timed renders (docs/benchmarks.md round 8: fairness)
+WARM_UP = (("fixed", "full", 4), ("adaptive", 0.2))
+
+
+def _warm_up(scene_path, workdir):
+    """Untimed, before any of the scene's timed renders (round 8): one fixed render (the DEM's own mesh,
+    4 samples: Cycles' first render of the process, the scene's H and material tables -- the
+    caches every later render of the scene finds) and one adaptive render at budget 0.2 (the modules
+    only it imports: scipy.special, scipy.optimize). Before, the reference (first of each scene)
+    paid the tables and, in the first scene, Cycles' first render; the first adaptive render of the
+    process paid the imports (steep at 0.2: +0.3 CPU-s). Returns the CPU seconds of each."""
+    fixed, _r = _profile_fixed(scene_path, None, WARM_UP[0][2], workdir, full=True)
+    adaptive, _a = _profile_adaptive(scene_path, WARM_UP[1][1], workdir)
+    return {"fixed_full_4spp": fixed, "adaptive_0.2": adaptive}
+
+
 def bench_scene(name, scene_path, chart_scene: bool, workdir=None):
     from ssmc_addon.blender import deferred as bd
     from ssmc_addon.blender import render
@@ -132,6 +148,9 @@ def bench_scene(name, scene_path, chart_scene: bool, workdir=None):
     prep0 = renderplan_mod.prepare(sc0)
     px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
     gsd = float(prep0.gsd_m)
+    warm = _warm_up(scene_path, workdir)          # round 8: every timed render below finds warm caches
+    log(f"  {name}: warm-up (untimed): fixed {warm['fixed_full_4spp']['total_cpu_s']:.2f} CPU-s, adaptive "
+        f"{warm['adaptive_0.2']['total_cpu_s']:.2f} CPU-s")
     # reference (timed: build + render)
     prep, bs, info, job, tb = _build(scene_path, px)
     t = time.process_time()
@@ -231,6 +250,7 @@ def bench_scene(name, scene_path, chart_scene: bool, workdir=None):
             + (f"mesh {oracle['mesh']} {oracle['samples']} spp {oracle['cpu_s']:.2f} CPU-s -> {row['ratio_to_oracle']:.2f}x"
                if oracle else "none meets it") + f"; {row['ratio_to_reference']:.2f}x the reference")
     return {"scene": name, "interior_pixels": int(interior.sum()), "reference_cpu_s": t_ref,
+            "warm_up": {k: v["total_cpu_s"] for k, v in warm.items()},
             "reference64_vs_256_p99": ref_own["p99"], "reference64_vs_1024_p99": ref_1024["p99"],
             "refined_reference_interior_pixels": int(interior_r.sum()),
             "reference64_own_estimate_p99": own64.tolist(), "reference1024_own_estimate_p99": own1024.tolist(), "fixed": fixed, "adaptive": adaptive,
@@ -523,6 +543,274 @@ def main_overhead(a):
     return 0
 
 
+#: the profile (--profile): the scenes (two held-out ones: the first of the run -- where a cold cache
+#: would fall -- and one the round 6-7 text names) and the phases timed (module, attribute, phase);
+#: every phase's time is exclusive (a phase called inside another is not charged to the outer one)
+PROFILE_SCENES = ("steep", "low-sun")
+PROFILE_REPEATS = 3
+PROFILE_PHASES = (
+    ("ssmc_addon.blender.render", "build", "scene build (terrain mesh, camera, sun, SSMC materials)"),
+    ("ssmc_addon.blender.terrain", "build_terrain", "scene build (terrain mesh, camera, sun, SSMC materials)"),
+    ("ssmc_addon.blender.deferred", "sky_view_sampler", "sky-view factor (horizon search on the DEM)"),
+    ("ssmc_addon.blender.deferred.buffer_materials", "__enter__", "buffer material swap and restore"),
+    ("ssmc_addon.blender.deferred.buffer_materials", "_restore", "buffer material swap and restore"),
+    ("ssmc_addon.core.files.atomic", "cleanup_stale_temps", "buffer EXR folder's stale-temporary scan"),
+    ("ssmc_addon.blender.cycles_io", "render_still_to", "bpy.ops.render.render outside Cycles (depsgraph, EXR write)"),
+    ("cycles.engine", "create", "Cycles session create"),
+    ("cycles.engine", "reset", "Cycles scene sync (reset)"),
+    ("cycles.engine", "render", "Cycles render (path tracing)"),
+    ("cycles.engine", "render_frame_finish", "Cycles render frame finish"),
+    ("ssmc_addon.blender.cycles_io", "read_pass_exr", "buffer EXR read"),
+    ("ssmc_addon.core.render.deferred", "shade", "shading (core.render.deferred.shade)"),
+    ("ssmc_addon.core.render.bandkernel", "_material", "H / material tables (bandkernel._material)"),
+    ("ssmc_addon.core.render.bandkernel", "_exact_rows", "H / material tables (bandkernel._material)"),
+    ("ssmc_addon.core.render.deferred", "pixel_geometry", "pixel layers (geometry, illumination)"),
+    ("ssmc_addon.core.render.deferred", "pixel_illumination", "pixel layers (geometry, illumination)"),
+    ("ssmc_addon.core.render.accuracy", "pixel_mean_sem", "estimate: pixel mean and standard error"),
+    ("ssmc_addon.core.render.accuracy", "paired_strata_sem", "estimate: pixel mean and standard error"),
+    ("ssmc_addon.core.render.accuracy", "sampling_quantile", "estimate: sampling quantile"),
+    ("ssmc_addon.core.render.accuracy", "curvature_bound", "estimate: curvature bound"),
+    ("ssmc_addon.core.render.accuracy", "refine_mask", "estimate: refine mask and boxes"),
+    ("ssmc_addon.core.render.accuracy", "refine_boxes", "estimate: refine mask and boxes"),
+    ("ssmc_addon.core.render.accuracy", "two_level_bound", "estimate: two-level bound, mesh part"),
+    ("ssmc_addon.core.render.accuracy", "mesh_quantile", "estimate: two-level bound, mesh part"),
+    ("ssmc_addon.core.render.accuracy", "relative_difference", "estimate: two-level bound, mesh part"),
+    ("ssmc_addon.core.render.pareto", "pixel_classes", "pixel classes (core.render.pareto)"),
+    ("ssmc_addon.core.render.methodchoice", "starting_guess", "starting guess (bounds table)"),
+)
+OTHER_PHASE = "other (Python bookkeeping: the rest of the timed region)"
+
+
+class _Phases:
+    """Exclusive process CPU seconds (time.process_time: every thread's) per phase of PROFILE_PHASES,
+    by wrapping those functions for the block's duration (a stack: a phase called inside another is
+    charged to itself only), and the calls of each; `total` the block's CPU seconds; the rest is
+    OTHER_PHASE. Restores every wrapped function on exit. Times are those of the wrapped code plus
+    one process_time() pair per call (~1 us)."""
+
+    def __init__(self):
+        self.cpu, self.calls, self.stack, self.saved = {}, {}, [], []
+
+    def _wrap(self, fn, phase):
+        me = self
+
+        def wrapper(*a, **kw):
+            now = time.process_time()
+            if me.stack:
+                top = me.stack[-1]
+                me.cpu[top[0]] = me.cpu.get(top[0], 0.0) + now - top[1]
+            me.stack.append([phase, now])
+            me.calls[phase] = me.calls.get(phase, 0) + 1
+            try:
+                return fn(*a, **kw)
+            finally:
+                end = time.process_time()
+                ph, t0 = me.stack.pop()
+                me.cpu[ph] = me.cpu.get(ph, 0.0) + end - t0
+                if me.stack:
+                    me.stack[-1][1] = end
+        wrapper.__wrapped__ = fn
+        return wrapper
+
+    def __enter__(self):
+        import importlib
+        for mod, attr, phase in PROFILE_PHASES:
+            if mod.endswith(".buffer_materials"):
+                owner = importlib.import_module(mod.rsplit(".", 1)[0]).buffer_materials
+            else:
+                owner = importlib.import_module(mod)
+            fn = getattr(owner, attr)
+            self.saved.append((owner, attr, fn))
+            setattr(owner, attr, self._wrap(fn, phase))
+        self.t0 = time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.total = time.process_time() - self.t0
+        for owner, attr, fn in reversed(self.saved):
+            setattr(owner, attr, fn)
+        self.saved = []
+        return False
+
+    def record(self) -> dict:
+        phases = {ph: {"cpu_s": self.cpu.get(ph, 0.0), "calls": self.calls.get(ph, 0)}
+                  for ph in dict.fromkeys(p for _m, _a, p in PROFILE_PHASES)}
+        phases = {ph: v for ph, v in phases.items() if v["calls"]}
+        phases[OTHER_PHASE] = {"cpu_s": self.total - sum(v["cpu_s"] for v in phases.values()), "calls": None}
+        return {"total_cpu_s": self.total, "phases": phases}
+
+
+def _profile_fixed(scene_path, target, samples, workdir, full=False):
+    """One fixed setting's render as bench_scene times it (mesh build, sky-view factor, render_deferred),
+    profiled by _Phases (`target`: the mesh's GSD, m; `full`: the DEM's own). Returns (the profile,
+    the render)."""
+    from ssmc_addon.blender import deferred as bd
+    from ssmc_addon.core.render import renderplan
+    from ssmc_addon.core.render.scene import load_scene
+    import bpy
+    from ssmc_addon.blender import render
+    q = io.StringIO()
+    if full:
+        target = min(abs(float(v)) for v in renderplan.prepare(load_scene(scene_path)).dem.pixel_size_m)
+    sc = load_scene(scene_path, overrides={"terrain": {"target_gsd_m": target}})
+    prep = renderplan.prepare(sc)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bs = bpy.context.scene
+    with _Phases() as ph:
+        ob, info = render.build(prep, bs)
+        sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
+        ph_job = time.process_time()
+        job = renderplan.job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
+        ph.t0 += time.process_time() - ph_job         # the job is made outside bench_scene's timed region
+        r = bd.render_deferred(bs, job, samples=samples, h_function="exact", to_view=prep.to_view, sky_view=sv,
+                               stream=q, workdir=workdir)
+    return ph.record(), r
+
+
+def _profile_adaptive(scene_path, budget, workdir):
+    """One adaptive render as bench_scene times it (render_accuracy), profiled by _Phases: (the profile,
+    the render's render.auto or the refusal's message)."""
+    import bpy
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.adaptive import render_accuracy
+    from ssmc_addon.core.render import renderplan
+    from ssmc_addon.core.render.scene import load_scene
+    from ssmc_addon.errors import SSMCInputError
+    q = io.StringIO()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    p = renderplan.prepare(load_scene(scene_path, overrides={"render": {"accuracy": budget}}))
+    with _Phases() as ph:
+        try:
+            rr, _ci = render_accuracy(p, bpy.context.scene, budget, render.adaptive_tools(), stream=q, workdir=workdir)
+            out = rr.method["auto"]
+        except SSMCInputError as exc:
+            out = exc.message
+    return ph.record(), out
+
+
+class _round7_path:
+    """Context: blender.adaptive.render_accuracy as in round 7, for the profile's side-by-side: without
+    its _hold (each buffer render swaps the materials itself, persistent data as the scene has it) and
+    shading a refinement box's whole buffer (blender.adaptive._Ctx.SHADE_SELECTED_ALONE False)."""
+
+    class _Null:
+        def __init__(self, scene, tools):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def materials(self, sun_name):
+            pass
+
+        def release(self):
+            pass
+
+    def __enter__(self):
+        from ssmc_addon.blender import adaptive
+        self.saved = adaptive._hold, adaptive._Ctx.SHADE_SELECTED_ALONE
+        adaptive._hold, adaptive._Ctx.SHADE_SELECTED_ALONE = self._Null, False
+        return self
+
+    def __exit__(self, *exc):
+        from ssmc_addon.blender import adaptive
+        adaptive._hold, adaptive._Ctx.SHADE_SELECTED_ALONE = self.saved
+        return False
+
+
+def _oracles_from_results(name):
+    """{budget: (mesh, samples)} of the oracle per budget in the committed bench_accuracy.json (the
+    previous `bench accuracy --quick` run), for the scene `name`."""
+    import json
+    doc = json.loads((RESULTS / "bench_accuracy.json").read_text())
+    sc = next(s for s in doc["scenes"] if s["scene"] == name)
+    return {r["budget"]: (r["oracle"]["mesh"], r["oracle"]["samples"]) for r in sc["adaptive"]
+            if not r["refused"] and r.get("oracle")}
+
+
+def main_profile(a):
+    """--profile: per scene of PROFILE_SCENES (48 x 48 px, as --quick), bench_scene's untimed warm-up
+    (_warm_up), then per budget, PROFILE_REPEATS times interleaved, the oracle's fixed render (its
+    setting from the committed bench_accuracy.json), one adaptive render and one on round 7's render
+    path (_round7_path: no _hold, whole boxes shaded; asserted to make the same decisions), each
+    through _Phases; the repeat of median total CPU time is kept."""
+    from make_heldout_scene import make_scene
+    from ssmc_addon.core.files.atomic import private_tempdir
+    from ssmc_addon.core.render import renderplan
+    from ssmc_addon.core.render.scene import load_scene
+    t0 = time.perf_counter()
+    specs = dict(scene_specs())
+    out = []
+    with private_tempdir(prefix="ssmc_bench_accuracy_profile_") as tmp:
+        for name in PROFILE_SCENES:
+            p = make_scene(Path(tmp) / name, px=48, name=name, **specs[name])
+            run = Path(tmp) / f"run_{name}"
+            run.mkdir()
+            prep0 = renderplan.prepare(load_scene(p))
+            px = min(abs(float(v)) for v in prep0.dem.pixel_size_m)
+            gsd = float(prep0.gsd_m)
+            oracles = _oracles_from_results(name)
+            warm = _warm_up(p, run)
+            log(f"bench accuracy --profile: {name}: warm-up (untimed, as bench_scene's): fixed "
+                f"{warm['fixed_full_4spp']['total_cpu_s']:.3f} CPU-s, adaptive {warm['adaptive_0.2']['total_cpu_s']:.3f} CPU-s")
+            rows = []
+            for b in BUDGETS:
+                row = {"budget": b}
+                runs = {"oracle": [], "adaptive": [], "adaptive_round7_path": []}
+                for _rep in range(PROFILE_REPEATS):        # interleaved: the machine's load shared alike
+                    if b in oracles:
+                        mesh, n = oracles[b]
+                        pf, _r = _profile_fixed(p, px if mesh == "full" else mesh * gsd, n, run)
+                        runs["oracle"].append({"mesh": mesh, "samples": n, **pf})
+                    pa, auto = _profile_adaptive(p, b, run)
+                    runs["adaptive"].append(pa)
+                    with _round7_path():
+                        pn, auto_n = _profile_adaptive(p, b, run)
+                    runs["adaptive_round7_path"].append(pn)
+                    # the same render: settings, estimate per band and per code, steps' boxes and samples
+                    if isinstance(auto, str) or isinstance(auto_n, str):
+                        assert auto == auto_n or (isinstance(auto, str) and isinstance(auto_n, str)), (auto, auto_n)
+                    else:
+                        assert auto["settings"] == auto_n["settings"] and auto["estimate"]["per_band"] == \
+                            auto_n["estimate"]["per_band"] and auto["estimate"]["by_code"] == auto_n["estimate"]["by_code"] \
+                            and [(st["step"], st.get("box_px"), st.get("samples_per_pixel"), st.get("pixels"))
+                                 for st in auto["steps"]] == [(st["step"], st.get("box_px"), st.get("samples_per_pixel"),
+                                                               st.get("pixels")) for st in auto_n["steps"]], \
+                            "round 8's render path changed a decision"
+                for key, rs in runs.items():
+                    if rs:     # the repeat of median total CPU time, with its phases
+                        med = sorted(rs, key=lambda r_: r_["total_cpu_s"])[len(rs) // 2]
+                        row[key] = {**med, "total_cpu_s_all": [r_["total_cpu_s"] for r_ in rs]}
+                pa = row["adaptive"]
+                if isinstance(auto, str):
+                    row["refused"] = auto
+                else:
+                    row["samples_per_pixel"] = auto["settings"]["samples_per_pixel"]
+                    row["estimate_p99"] = [e["estimate_p99"] for e in auto["estimate"]["per_band"]]
+                for key in runs:
+                    if key in row:
+                        row[key]["cycles_renders"] = row[key]["phases"].get("Cycles render (path tracing)", {}).get("calls", 0)
+                rows.append(row)
+                log(f"  {name} {b:g}: adaptive {pa['total_cpu_s']:.3f} CPU-s (round 7's path "
+                    f"{row['adaptive_round7_path']['total_cpu_s']:.3f})"
+                    + (f", oracle ({row['oracle']['mesh']}, {row['oracle']['samples']} spp) "
+                       f"{row['oracle']['total_cpu_s']:.3f} CPU-s" if "oracle" in row else ""))
+                for key in ("oracle", "adaptive", "adaptive_round7_path"):
+                    if key in row:
+                        for ph, v in sorted(row[key]["phases"].items(), key=lambda kv: -kv[1]["cpu_s"]):
+                            if v["cpu_s"] >= 0.001:
+                                log(f"      {key[:12]:12s} {v['cpu_s']:.4f} CPU-s  {v['calls'] if v['calls'] is not None else '':>4}  {ph}")
+            out.append({"scene": name, "spec": specs[name], "warm_up": warm, "rows": rows})
+    doc = {"command": "python benchmarks/bench_accuracy.py --profile", "px": 48, "budgets": list(BUDGETS),
+           "phases": [list(p) for p in PROFILE_PHASES], "scenes": out, "seconds": time.perf_counter() - t0}
+    write_results(Path(a.out) / "bench_accuracy_profile.json", doc)
+    log(f"bench accuracy --profile: {time.perf_counter() - t0:.0f} s; wrote {Path(a.out) / 'bench_accuracy_profile.json'}")
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="48 x 48 px scenes (the default is 64 x 64)")
@@ -533,6 +821,9 @@ def main(argv=None):
                     help="instead: one refinement render's CPU cost against its point samples (box sizes x k, "
                          "medians of repeats): the fixed cost per render refine_boxes' cost model takes "
                          "(bench_accuracy_overhead.json)")
+    ap.add_argument("--profile", action="store_true",
+                    help="instead: where the CPU time of one adaptive render per budget and of the oracle's fixed "
+                         "render goes, by phase (bench_accuracy_profile.json)")
     ap.add_argument("--out", default=str(RESULTS))
     a = ap.parse_args(argv)
     import bpy  # noqa: F401
@@ -540,6 +831,8 @@ def main(argv=None):
         return main_pilot(a)
     if a.overhead:
         return main_overhead(a)
+    if a.profile:
+        return main_profile(a)
 
     from make_heldout_scene import make_scene
     from ssmc_addon.core.files.atomic import private_tempdir

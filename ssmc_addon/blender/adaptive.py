@@ -105,12 +105,55 @@ class _border:
         return False
 
 
-class _Ctx:
-    """What every step needs: the scene, the job, the view and the sky-view samplers per mesh."""
+class _hold:
+    """Context for the adaptive render's duration (round 8: work repeated between its Cycles renders):
+    Cycles' persistent data on (`scene.render.use_persistent_data`: the synced scene -- BVH, shaders --
+    kept from one buffer render to the next) and the white buffer materials swapped in once, at the
+    first buffer render (`materials`; blender.deferred.buffer_materials, whose per-render swap inside
+    render_buffers then finds nothing to swap), instead of once per render. `release` puts the SSMC
+    materials back (before a mesh is removed; the next buffer render swaps again). On exit both are
+    restored (the persistent data freed by turning it off where it was off). Same point samples:
+    tests/render/test_accspeed_hold.py."""
 
-    def __init__(self, prep, bscene, job, cam_info, threads, precision, workdir, tools):
+    def __init__(self, scene, tools):
+        self.scene, self.tools, self.held = scene, tools, None
+
+    def __enter__(self):
+        self.saved_persistent = bool(self.scene.render.use_persistent_data)
+        self.scene.render.use_persistent_data = True
+        return self
+
+    def materials(self, sun_name):
+        if self.held is None and getattr(self.tools, "buffer_materials", None) is not None:
+            held = self.tools.buffer_materials(self.scene, sun_name)
+            held.__enter__()
+            self.held = held
+
+    def release(self):
+        if self.held is not None:
+            held, self.held = self.held, None
+            held.__exit__(None, None, None)
+
+    def __exit__(self, *exc):
+        try:
+            self.release()
+        finally:
+            self.scene.render.use_persistent_data = self.saved_persistent
+        return False
+
+
+class _Ctx:
+    """What every step needs: the scene, the job, the view and the sky-view samplers per mesh;
+    `hold` (a _hold, or None: each buffer render swaps the materials itself)."""
+
+    #: round 8: shade_samples with `only` shades the selected samples alone (_shade_selected; the same
+    #: values); False: the whole buffer with code -1 elsewhere, round 7's (benchmarks/bench_accuracy.py
+    #: --profile's side-by-side)
+    SHADE_SELECTED_ALONE = True
+
+    def __init__(self, prep, bscene, job, cam_info, threads, precision, workdir, tools, hold=None):
         self.prep, self.bscene, self.job, self.cam_info, self.tools = prep, bscene, job, cam_info, tools
-        self.threads, self.precision, self.workdir = threads, precision, workdir
+        self.threads, self.precision, self.workdir, self.hold = threads, precision, workdir, hold
         ortho = cam_info["projection"] == "orthographic"
         self.to_view = prep.to_view if ortho else None
         self.camera_location = None if ortho else cam_info["location_m"]
@@ -120,6 +163,8 @@ class _Ctx:
         """Point-sample buffers at k x k per pixel over `box` (None: the whole image), with the
         objects in `hide` left out of the render."""
         t = time.perf_counter()
+        if self.hold is not None:
+            self.hold.materials(self.job.sun_name)
         saved = [(ob, ob.hide_render) for ob in hide]
         try:
             for ob in hide:
@@ -176,6 +221,9 @@ class _Ctx:
         cov = buf.alpha > 0.5
         if only is not None:
             cov = cov & only
+            n_sel = int(cov.sum())
+            if self.SHADE_SELECTED_ALONE and 0 < n_sel < cov.size:
+                return self._shade_selected(buf, cov, n_sel, sky_view, precision, t)
         b1 = cd.Buffers(normal=buf.normal, position=buf.position, code=np.where(cov, buf.code, -1),
                         sun=buf.sun, alpha=np.where(cov, 1.0, 0.0), k=1)
         vd = None
@@ -190,6 +238,31 @@ class _Ctx:
         self.seconds["shading"] += time.perf_counter() - t
         return sh.radiance, vd
 
+    def _shade_selected(self, buf, sel, n_sel, sky_view, precision, t):
+        """shade_samples of the samples `sel` alone (round 8): they are gathered into one row of
+        n_sel samples and shaded there, and put back in place, 0 elsewhere (as the whole buffer's
+        shading gives at code -1) -- a refinement box's unselected pixels are no longer unpacked and
+        carried through the shading. The shading is per sample, so each selected sample's radiance is
+        the one the whole buffer's shading gives it, bit for bit (tests/render/test_accspeed_hold.py)."""
+        from ..core.render import deferred as cd
+        b1 = cd.Buffers(normal=buf.normal[sel][None], position=buf.position[sel][None], code=buf.code[sel][None],
+                        sun=buf.sun[sel][None], alpha=np.ones((1, n_sel)), k=1)
+        vd = vd1 = None
+        fn = sky_view[0] if sky_view is not None else None
+        if fn is not None and np.any(np.asarray(self.job.sky) > 0):
+            vd1 = fn(buf.position[sel])
+            vd = np.full(sel.shape, np.nan)
+            vd[sel] = vd1
+        sh = cd.shade(b1, self.job.params, bands=self.job.bands, direct=self.job.direct, sky=self.job.sky,
+                      to_sun=self.job.to_sun, to_view=self.to_view, camera_location=self.camera_location,
+                      h_function="exact", temperature_k=self.job.temperature_k,
+                      sky_view=None if vd1 is None else vd1[None], threads=self.threads,
+                      precision=precision or self.precision)
+        rad = np.zeros(sel.shape + (sh.radiance.shape[-1],), dtype=sh.radiance.dtype)
+        rad[sel] = sh.radiance[0]
+        self.seconds["shading"] += time.perf_counter() - t
+        return rad, vd
+
 
 def _expand(mask, k):
     """Per-pixel bool (ny, nx) -> per-sample (k ny, k nx)."""
@@ -203,9 +276,18 @@ def _log(stream, msg):
 def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progress=None, stream=None, workdir=None):
     """(BandRender, cam_info) of the adaptive render (module doc). Raises SSMCInputError naming
     `[render] accuracy` when the budget cannot be met. `tools`: blender.render.adaptive_tools() --
-    the renderer's build, Progress, terrain_spacing and blender.deferred's render_buffers and
-    sky_view_sampler, passed in so that this module imports neither (no new import cycle:
-    tests/core/test_structure_architecture.py)."""
+    the renderer's build, Progress, terrain_spacing and blender.deferred's render_buffers,
+    sky_view_sampler and buffer_materials, passed in so that this module imports neither (no new
+    import cycle: tests/core/test_structure_architecture.py). Its Cycles renders run inside one
+    `_hold` (persistent data, the buffer materials swapped once), restored on every exit path."""
+    with _hold(bscene, tools) as hold:
+        return _render_accuracy(prep, bscene, budget, tools, hold, verify=verify, progress=progress, stream=stream,
+                                workdir=workdir)
+
+
+def _render_accuracy(prep, bscene, budget: float, tools, hold, *, verify=False, progress=None, stream=None,
+                     workdir=None):
+    """render_accuracy inside its _hold."""
     import dataclasses
 
     from ..core.render import accuracy as A
@@ -243,7 +325,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
     if target is not None and cam_info_factor(prep, target) == [1, 1]:
         target = None                                  # the starting mesh is the DEM's own
     job = job_for(sc.data, prep.bands, prep.illumination, prep.entries, prep.to_sun, prep.params)
-    ctx = _Ctx(prep, bscene, job, cam_info, int(rcfg["threads"]), precision, workdir, tools)
+    ctx = _Ctx(prep, bscene, job, cam_info, int(rcfg["threads"]), precision, workdir, tools, hold=hold)
     sv_full = sky_view_sampler(prep, cam_info.get("terrain_gsd_m"), stream=quiet)
     record = {"budget_p99": budget, "start": guess.record(), "steps": []}
     ob, sv, mesh_part, mesh_how = ob_full, sv_full, np.zeros(nb), "the DEM's own mesh (the reference's): 0"
@@ -297,6 +379,7 @@ def render_accuracy(prep, bscene, budget: float, tools, *, verify=False, progres
                         "mesh is used (0)")
             mesh_part = np.zeros(nb)
             import bpy
+            hold.release()                             # its slots hold buffer materials: put back first
             bpy.data.objects.remove(coarse)
             coarse = None
     hide = [] if ob is ob_full else [ob_full]

@@ -225,9 +225,10 @@ def adaptive_tools():
     """What blender.adaptive.render_accuracy uses of this module and blender.deferred."""
     import types
 
-    from .deferred import render_buffers, sky_view_sampler
+    from .deferred import buffer_materials, render_buffers, sky_view_sampler
     return types.SimpleNamespace(build=build, Progress=Progress, terrain_spacing=terrain_spacing,
-                                 render_buffers=render_buffers, sky_view_sampler=sky_view_sampler)
+                                 render_buffers=render_buffers, sky_view_sampler=sky_view_sampler,
+                                 buffer_materials=buffer_materials)
 
 
 def render_scene_file(scene_cfg, out_dir, *, progress=None, stream=None, prepared=None, verify=False,
