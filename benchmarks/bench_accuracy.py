@@ -690,8 +690,9 @@ def _profile_adaptive(scene_path, budget, workdir):
 
 class _round7_path:
     """Context: blender.adaptive.render_accuracy as in round 7, for the profile's side-by-side: without
-    its _hold (each buffer render swaps the materials itself, persistent data as the scene has it) and
-    shading a refinement box's whole buffer (blender.adaptive._Ctx.SHADE_SELECTED_ALONE False)."""
+    its _hold (each buffer render swaps the materials itself, persistent data as the scene has it),
+    shading a refinement box's whole buffer (blender.adaptive._Ctx.SHADE_SELECTED_ALONE False) and
+    the buffer EXR ZIP-compressed (_Ctx.EXR_CODEC "ZIP")."""
 
     class _Null:
         def __init__(self, scene, tools):
@@ -711,13 +712,13 @@ class _round7_path:
 
     def __enter__(self):
         from ssmc_addon.blender import adaptive
-        self.saved = adaptive._hold, adaptive._Ctx.SHADE_SELECTED_ALONE
-        adaptive._hold, adaptive._Ctx.SHADE_SELECTED_ALONE = self._Null, False
+        self.saved = adaptive._hold, adaptive._Ctx.SHADE_SELECTED_ALONE, adaptive._Ctx.EXR_CODEC
+        adaptive._hold, adaptive._Ctx.SHADE_SELECTED_ALONE, adaptive._Ctx.EXR_CODEC = self._Null, False, "ZIP"
         return self
 
     def __exit__(self, *exc):
         from ssmc_addon.blender import adaptive
-        adaptive._hold, adaptive._Ctx.SHADE_SELECTED_ALONE = self.saved
+        adaptive._hold, adaptive._Ctx.SHADE_SELECTED_ALONE, adaptive._Ctx.EXR_CODEC = self.saved
         return False
 
 

@@ -150,6 +150,10 @@ class _Ctx:
     #: values); False: the whole buffer with code -1 elsewhere, round 7's (benchmarks/bench_accuracy.py
     #: --profile's side-by-side)
     SHADE_SELECTED_ALONE = True
+    #: round 8: the buffer EXR's compression (blender.deferred.render_buffers' exr_codec): uncompressed,
+    #: as it is read back at once and removed ("ZIP": round 7's); lossless either way. Its size: 4 bytes x
+    #: ~12 channels per point sample, at most ~200 MB for a refinement box (MAX_BUFFER_SAMPLES)
+    EXR_CODEC = "NONE"
 
     def __init__(self, prep, bscene, job, cam_info, threads, precision, workdir, tools, hold=None):
         self.prep, self.bscene, self.job, self.cam_info, self.tools = prep, bscene, job, cam_info, tools
@@ -170,7 +174,8 @@ class _Ctx:
             for ob in hide:
                 ob.hide_render = True
             with _border(self.bscene, box, k):
-                buf = self.tools.render_buffers(self.bscene, k, sun_name=self.job.sun_name, workdir=self.workdir)
+                buf = self.tools.render_buffers(self.bscene, k, sun_name=self.job.sun_name, workdir=self.workdir,
+                                                **({"exr_codec": self.EXR_CODEC} if self.EXR_CODEC != "ZIP" else {}))
         finally:
             for ob, h in saved:
                 ob.hide_render = h

@@ -102,8 +102,9 @@ def read_pass_exr(path, aovs=()):
     return out
 
 
-def render_still_to(scene, path):
-    """Render the scene once and write the multilayer EXR `path` (all enabled passes)."""
+def render_still_to(scene, path, *, codec: str = "ZIP"):
+    """Render the scene once and write the multilayer EXR `path` (all enabled passes; `codec`: the
+    EXR compression, lossless either way -- "NONE" for a temporary file read back at once)."""
     import bpy
     from . import compat
     rs = scene.render
@@ -111,7 +112,7 @@ def render_still_to(scene, path):
     saved_fmt = [(a, getattr(fmt, a)) for a in ("media_type", "file_format", "color_mode", "color_depth",
                                                  "exr_codec") if hasattr(fmt, a)]
     saved = (rs.filepath, rs.use_file_extension)
-    compat.set_format_multilayer_exr(fmt, color_depth="32", codec="ZIP")
+    compat.set_format_multilayer_exr(fmt, color_depth="32", codec=codec)
     rs.filepath = str(path)
     rs.use_file_extension = False
     try:

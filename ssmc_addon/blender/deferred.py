@@ -185,10 +185,13 @@ class buffer_materials:
         return False
 
 
-def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None, jitter: float | None = None):
+def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None, jitter: float | None = None,
+                   exr_codec: str = "ZIP"):
     """core.render.deferred.Buffers of the prepared scene (module doc). Renders once. The buffer EXR goes
     to a `core.files.atomic.private_tempdir` in `workdir` (the render's run folder; default: the system
-    temporary folder), removed on every exit path. `jitter`: point_sampling's (None: the centres)."""
+    temporary folder), removed on every exit path. `jitter`: point_sampling's (None: the centres).
+    `exr_codec`: that EXR's compression (lossless: the same buffers; the adaptive render's many small
+    renders write "NONE", half the write and read CPU time: docs/benchmarks.md round 8)."""
     from ..core.files.atomic import private_tempdir
     from ..core.render.deferred import Buffers
     from .cycles_io import read_pass_exr, render_still_to
@@ -198,7 +201,7 @@ def render_buffers(scene, k: int, *, sun_name: str = "SSMC Sun", workdir=None, j
         path = os.path.join(tmp, "buffers.exr")
         with buffer_materials(scene, sun_name), point_sampling(scene, k, jitter), \
                 (buffer_aovs(scene) if jit else contextlib.nullcontext()):
-            render_still_to(scene, path)
+            render_still_to(scene, path, codec=exr_codec)
         px = read_pass_exr(path, aovs=(AOV_POSITION, AOV_CODE) if jit else ())
     if jit:
         px["position"], px["index"] = px[AOV_POSITION][..., :3], px[AOV_CODE]

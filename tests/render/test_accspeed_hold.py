@@ -64,7 +64,11 @@ def test_accspeed_hold_same_point_samples_and_restored(tmp_path, persistent):
     tools = render.adaptive_tools()
     before = _state(bs, job.sun_name)
     assert not any(n.startswith(bdeferred.BUFFER_MATERIAL_PREFIX) for n in before[4])
-    plain = _renders(adaptive._Ctx(prep, bs, job, info, 1, "float32", None, tools), extra)
+    # round 7's renders: each swapping the materials itself, the EXR ZIP-compressed (round 8: none)
+    assert adaptive._Ctx.EXR_CODEC == "NONE"
+    ctx7 = adaptive._Ctx(prep, bs, job, info, 1, "float32", None, tools)
+    ctx7.EXR_CODEC = "ZIP"
+    plain = _renders(ctx7, extra)
     assert _state(bs, job.sun_name) == before
     made = []
     orig = tools.buffer_materials
