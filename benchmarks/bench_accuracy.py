@@ -34,6 +34,12 @@ reference's time is the mesh build, the sky-view factor and the render, as the a
 includes them. Round 6: the fixed settings' and the adaptive render's buffer EXRs go to a run folder
 of the benchmark's (as the render command's go to its run folder), not the shared system temporary
 folder, whose stale-temporary scan cost ~0.03-0.045 CPU-s a render on this machine (600 entries).
+Round 8 (fairness): before a scene's first timed render, an untimed warm-up (_warm_up: one fixed
+render, the DEM's mesh at 4 samples, and one adaptive render at 0.2), so that every timed render --
+the reference, each fixed setting, each adaptive one -- finds the process's caches warm (Cycles'
+first render, the scene's H and material tables, the modules the adaptive render imports). Before,
+the reference (first of each scene) paid the tables and, in the first scene, Cycles' first render
+(~1 CPU-s), and the first adaptive render of the run (steep at 0.2) the scipy.stats import (~0.5).
 
 Usage: ./ssmc bench accuracy [--quick]   (or .venv/bin/python benchmarks/bench_accuracy.py [--quick])
 Writes benchmarks/results/bench_accuracy.json (benchlib.write_results) and bench_accuracy.png.
@@ -44,6 +50,12 @@ bench_accuracy_pilot.json; round 6: with CPU seconds beside the point samples (t
 cheapest in CPU seconds of those that meet the budget; the reference's mesh build, sky view, render).
 --overhead (round 6): one refinement render's CPU cost against its point samples
 (bench_accuracy_overhead.json; core.render.accuracy.RENDER_OVERHEAD_SAMPLES).
+--profile (round 8): where the CPU time goes (_Phases: exclusive process CPU seconds per phase --
+scene build, sky view, material swaps, Cycles' sync and path tracing, the render operator outside
+Cycles (depsgraph, EXR write), EXR read, shading, pixel layers and classes, each estimate step, the
+rest) of one adaptive render per budget, of the same render on round 7's path (_round7_path) and of
+the oracle's fixed render (from the committed bench_accuracy.json), on PROFILE_SCENES after the
+warm-up, PROFILE_REPEATS interleaved repeats (median): bench_accuracy_profile.json.
 """
 from __future__ import annotations
 
