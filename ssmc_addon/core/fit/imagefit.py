@@ -64,7 +64,9 @@ SHAPE_PER_BAND = True
 @dataclass
 class ClassFit:
     """One class's fit: the core.fit.fitting result (the joint fit), the HapkeParams over the
-    image's bands, the pixel and bin counts, the sky factor used, the time taken (s); with the
+    image's bands, the pixel and bin counts, the sky factor the returned fit was made with (`sky_q`:
+    the last pass's; `sky_q_own`: the one of the returned parameters, which the next pass would use),
+    the time taken (s); with the
     shape per band, `band_results` holds each band's core.fit.fitting result (w and theta_bar of
     that band, xi held at the joint fit's value)."""
     name: str
@@ -78,6 +80,7 @@ class ClassFit:
     spread: np.ndarray | None = None      # (nb, nb) covariance of REFF about the model (module doc)
     area_m2: float | None = None
     band_results: list | None = None
+    sky_q_own: np.ndarray | None = None   # the sky factor of `params` themselves (None: no sky, one pass)
 
     def per_band_record(self) -> list | None:
         """Per band: w and theta_bar_deg with their 1-sigma, their correlation, RMSE and the fit's
@@ -273,7 +276,9 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
     q = np.median(rho, axis=0) / math.pi                 # first pass: Lambertian sky factor
     per_band = SHAPE_PER_BAND if shape_per_band is None else bool(shape_per_band)
     res, params, log, nbins, band_results = None, None, [], 0, None
+    q_own = None
     for k in range(max(1, int(passes))):
+        q_used = q
         reff = observed_reff(img, lit, q)
         ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
         mi, me, mp, mv, sig, counts, s = bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
@@ -300,9 +305,15 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
         if progress is not None:
             progress((k + 1) / max(1, passes), f"class {name}: pass {k + 1}, RMSE {res.rmse:.4g} REFF")
         if np.any(img.sky > 0):
-            q = _sky_q(img, params, np.cos(np.radians(e)))
+            q = q_own = _sky_q(img, params, np.cos(np.radians(e)))
         else:
             break
+    # the returned parameters' misfit on the data they were fitted to (the last pass's sky factor) and
+    # on the data made with their own sky factor (module doc, "sky factor"): a difference says the
+    # sky passes have not settled on a self-consistent point (both recorded, never hidden)
+    log[-1]["chi2_fitted_sky"] = class_chi2(img, lit, params, q_used, bin_deg)
+    log[-1]["chi2_own_sky"] = (log[-1]["chi2_fitted_sky"] if q_own is None
+                               else class_chi2(img, lit, params, q_own, bin_deg))
     # the class's spread: covariance of its pixels' REFF about the fitted model at their own geometry
     from ..physics.geometry import geometry_from_angles
     from ..physics.hapke import evaluate
@@ -310,8 +321,23 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
                                 quantity="reff").total).reshape(-1, len(names))
     spread = robust_covariance(reff[ok] - model)
     return ClassFit(name=name, result=res, params=params, n_pixels=int(lit.size), n_bins=int(nbins),
-                    sky_q=np.asarray(q), elapsed_s=time.perf_counter() - t0, passes=log, spread=spread,
-                    band_results=band_results)
+                    sky_q=np.asarray(q_used), elapsed_s=time.perf_counter() - t0, passes=log, spread=spread,
+                    band_results=band_results, sky_q_own=None if q_own is None else np.asarray(q_own))
+
+
+def class_chi2(img, lit, params, q, bin_deg=BIN_DEG) -> float:
+    """Chi-square (unitless) of HapkeParams `params` on the class's geometry bins (bin_geometries: mean
+    REFF and its 1-sigma) of the sunlit pixels `lit`, their observed REFF made with the sky factor q
+    ((nb,) or (n, nb), observed_reff): sum over bins and bands of ((model - mean) / sigma)^2."""
+    from ..physics.geometry import geometry_from_angles
+    from ..physics.hapke import evaluate
+    i, e, psi = (_flat(a)[lit].astype(np.float64) for a in (img.incidence_deg, img.emission_deg, img.azimuth_deg))
+    reff = observed_reff(img, lit, q)
+    ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
+    mi, me, mp, mv, sig, _, _ = bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
+    m = np.asarray(evaluate(params, geometry_from_angles(mi, me, mp), h_function=img.h_function,
+                            quantity="reff").total).reshape(mv.shape)
+    return float(np.sum(((m - mv) / sig) ** 2))
 
 
 def _params_of(res):
