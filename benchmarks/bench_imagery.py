@@ -922,8 +922,8 @@ def bin_exponents(i_deg, e_deg, reff) -> list:
 
 def canopy_law_check(img) -> dict:
     """Lead (B): per default stratum (forest, pasture), the class's geometry bins on its training pixels
-    (core.fit.imagefit.fit_class's, with the path radiance refined as the command does and the fitted sky
-    factor), fitted once with the Hapke law at the true geometry and once with the canopy law
+    (core.fit.imagefit.fit_class's, with the path radiance refined as the command does and the sky factor
+    the class fit was made with, ClassFit.sky_q: the same data), fitted once with the Hapke law at the true geometry and once with the canopy law
     (canopy_geometry), the same parameters and starts (fit_law); the choice by BIC = chi2 + k ln(N) on the
     training bins (the same k for both: the lower chi2), never by the evaluated correlation; the
     exponents of each law against the data's (bin_exponents)."""
@@ -959,8 +959,16 @@ def canopy_law_check(img) -> dict:
             "canopy": {"x": xc.tolist(), "chi2": chi_c, "chi2_per_band": band_c, "bic": bic["canopy"],
                        "exponents_a_b": bin_exponents(mi, me, mc)},
             "data_exponents_a_b": bin_exponents(mi, me, mv), "chosen": min(bic, key=bic.get),
+            "fit_class": {"x": cf.result.values.tolist(), "names": list(cf.result.names),
+                          "chi2_fitted_sky": cf.passes[-1]["chi2_fitted_sky"],
+                          "chi2_own_sky": cf.passes[-1]["chi2_own_sky"],
+                          "note": "core.fit.imagefit.fit_class's joint fit on the same bins (chi2_fitted_sky) and "
+                                  "on the bins made with its parameters' own sky factor (chi2_own_sky)"},
             "seconds": time.perf_counter() - t0}
-        print(cf.name, {k_: round(v, 1) for k_, v in bic.items()}, "chosen", doc["classes"][cf.name]["chosen"], flush=True)
+        print(cf.name, {k_: round(v, 1) for k_, v in bic.items()}, "chosen", doc["classes"][cf.name]["chosen"],
+              f"| fit_law hapke theta_bar {xh[-1]:.2f} deg chi2 {chi_h:.1f}; fit_class theta_bar "
+              f"{cf.result.param('theta_bar_deg'):.2f} deg chi2 {cf.passes[-1]['chi2_fitted_sky']:.1f} "
+              f"(own sky {cf.passes[-1]['chi2_own_sky']:.1f})", flush=True)
     return doc
 
 
