@@ -14,7 +14,11 @@ model) gives the observed reflectance factor
 with q(mu) = r_hd(mu)/pi the sky factor of the material being fitted (core.render.bandkernel.sky_table):
 on the first pass the class's Lambertian reflectance rho/pi (rho the class median of
 pi (y - L_path) / T / (J cos i + E_sky V_d)), then the fitted parameters' own q, refitted
-(SKY_PASSES passes in all).
+(SKY_PASSES passes in all). ClassFit.sky_q is the q of the data the returned fit was made with (the
+last pass's), ClassFit.sky_q_own the returned parameters' own q, and the last pass records the
+chi-square of the returned parameters on both (chi2_fitted_sky, chi2_own_sky): the passes need not
+settle (docs/imagery.md section 2: on the shared scene's forest they alternate between two roughness
+values), and a difference between the two says so.
 
 The pixels are pooled into geometry bins (BIN_DEG in i, e, psi; each bin at its pixels' mean
 geometry, with their mean REFF and a 1-sigma of s_b / sqrt(n): s_b the pooled within-bin
