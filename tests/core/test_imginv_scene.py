@@ -127,8 +127,8 @@ def test_imginv_vegetated_terrain_normalised_reflectance_against_the_c_correctio
                                        "> 0.80 gives B4 -0.040 on NDVI > 0.5 and the forest -0.022..-0.038; k-means "
                                        "in band space, the most homogeneous strata, B4 -0.054 and the forest "
                                        "-0.045..-0.062), and the geotropic canopy law is not chosen by any class's "
-                                       "training fit (bench_imagery.py --canopy-law: BIC higher by 568 for the "
-                                       "forest, 961 for the pasture)")
+                                       "training fit (bench_imagery.py --canopy-law: BIC higher by 448 for the "
+                                       "forest, 961 for the pasture, on the bins fit_class fitted)")
 def test_imginv_issue_targets_not_met_yet(run):
     _, s = run
     v = s["statistics_vegetated"]
