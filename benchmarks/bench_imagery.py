@@ -63,6 +63,9 @@ def main(argv=None):
     ap.add_argument("--canopy-law", action="store_true",
                     help="only the check of the geotropic canopy law (issue #28 lead B, docs/imagery.md section 6): "
                          "benchmarks/results/bench_imagery_canopy.json")
+    ap.add_argument("--sky-passes", action="store_true",
+                    help="only the check of fit_class's sky passes on the forest (docs/imagery.md section 2): "
+                         "benchmarks/results/bench_imagery_skypasses.json (about 5 min)")
     ap.add_argument("--schemes", nargs="+", default=None,
                     help="with --cover-checks: the strata schemes to run (default: every one of STRATA_SCHEMES)")
     a = ap.parse_args(argv)
@@ -76,6 +79,9 @@ def main(argv=None):
     img, t_read, _ = _timed(lambda: read_landsat_l1(SCENE, SCENE / "srtm_dem.tif", coregister=True, sun="dem_centre"))
     if a.terrain_irradiance:
         write_results(OUT / "bench_imagery_terrain.json", terrain_irradiance_check(img))
+        return
+    if a.sky_passes:
+        write_results(OUT / "bench_imagery_skypasses.json", sky_passes_check(img))
         return
     if a.canopy_law:
         doc = canopy_law_check(img)
@@ -969,6 +975,77 @@ def canopy_law_check(img) -> dict:
               f"| fit_law hapke theta_bar {xh[-1]:.2f} deg chi2 {chi_h:.1f}; fit_class theta_bar "
               f"{cf.result.param('theta_bar_deg'):.2f} deg chi2 {cf.passes[-1]['chi2_fitted_sky']:.1f} "
               f"(own sky {cf.passes[-1]['chi2_own_sky']:.1f})", flush=True)
+    return doc
+
+
+def sky_passes_check(img, name="forest", passes=6, damping=0.5, damped_passes=10):
+    """fit_class's sky passes (docs/imagery.md section 2) on one default stratum, after the path radiance
+    refinement as the command does it (one shape): per pass of a run of `passes` (and of a run whose sky
+    factor is damped, q <- (1 - damping) q + damping q_own after the first pass), the joint theta_bar, xi and
+    the chi2 of that pass's parameters on the data they were fitted to and on the data made with their own
+    sky factor (core.fit.imagefit.class_chi2); then the objective whose sky factor is the fitted material's
+    own minimised directly (scipy least_squares over w, xi, theta_bar, the sky table recomputed at every
+    evaluation; b0 = 0, h = 0.1) from four starts."""
+    import math
+    from scipy.optimize import least_squares
+    from ssmc_addon.core.fit import fitting, fit_model
+    from ssmc_addon.core.fit import imagefit as F
+    from ssmc_addon.core.fit.measurements import from_arrays
+    from ssmc_addon.core.physics.geometry import geometry_from_angles
+    from ssmc_addon.core.physics.hapke import evaluate
+    from ssmc_addon.core.physics.params import HapkeParams
+    areas = F.threshold_strata(img)
+    img2, _, _, _, _ = F.learn_with_path_radiance(img, areas, skip_unfittable=True, shape_per_band=False)
+    lit = F.sunlit(img2, areas.classes[name])
+    i, e, psi = (np.asarray(a, np.float64).reshape(-1)[lit] for a in (img2.incidence_deg, img2.emission_deg,
+                                                                       img2.azimuth_deg))
+    mu, nb, names = np.cos(np.radians(e)), len(img2.bands), tuple(img2.bands.names)
+    st = fit_model.FitSettings(h_function=img2.h_function, **F.IMAGE_FIT_SETTINGS)
+
+    def bins(q):
+        reff = F.observed_reff(img2, lit, q)
+        ok = np.all(np.isfinite(reff), 1) & np.all(reff >= 0, 1)
+        return F.bin_geometries(i[ok], e[ok], psi[ok], reff[ok])
+
+    def run(n, alpha):
+        q, out = np.median(F.lambert_rho(img2, lit), axis=0) / math.pi, []
+        for k in range(n):
+            mi, me, mp, mv, sig, _, _ = bins(q)
+            r = fitting.fit(from_arrays(mi, me, mp, mv, bands=names, wavelength_um=[float("nan")] * nb, sigma=sig), st)
+            p = F._params_of(r)
+            qo = F._sky_q(img2, p, mu)
+            out.append({"pass": k + 1, "theta_bar_deg": p.theta_bar_deg, "xi": r.param("xi"),
+                        "w": np.asarray(p.w).tolist(), "chi2_fitted_sky": F.class_chi2(img2, lit, p, q),
+                        "chi2_own_sky": F.class_chi2(img2, lit, p, qo)})
+            print(f"{name} {'damped ' if alpha < 1 else ''}pass {k + 1}: theta_bar {p.theta_bar_deg:.2f} deg, xi "
+                  f"{r.param('xi'):+.3f}, chi2 {out[-1]['chi2_fitted_sky']:.1f} (own sky {out[-1]['chi2_own_sky']:.1f})",
+                  flush=True)
+            q = qo if (k == 0 or alpha >= 1) else (1 - alpha) * q + alpha * qo
+        return out
+
+    def par(x):
+        return HapkeParams(w=np.asarray(x[:nb]), h=0.1, b0=np.zeros(nb), xi=float(x[nb]), theta_bar_deg=float(x[nb + 1]))
+
+    def resid(x):
+        p = par(x)
+        mi, me, mp, mv, sig, _, _ = bins(F._sky_q(img2, p, mu))
+        m = np.asarray(evaluate(p, geometry_from_angles(mi, me, mp), h_function=img2.h_function,
+                                quantity="reff").total).reshape(mv.shape)
+        return ((m - mv) / sig).ravel()
+    doc = {"class": name, "path_radiance_w_m2_sr_um": np.asarray(img2.path_radiance).tolist(),
+           "passes": run(passes, 1.0), "damping": damping, "damped": run(damped_passes, damping), "direct": []}
+    first = doc["passes"]
+    starts = [(first[0]["w"], first[0]["xi"], first[0]["theta_bar_deg"]), (first[1]["w"], first[1]["xi"], 17.6),
+              (first[1]["w"], -0.33, 20.0), (first[1]["w"], -0.65, 20.0)]
+    for w0, xi0, t0 in starts:
+        w0c, c0 = time.perf_counter(), time.process_time()
+        r = least_squares(resid, np.r_[w0, xi0, t0], bounds=([0.0] * nb + [-0.95, 0.0], [0.999] * nb + [0.95, 45.0]),
+                          x_scale="jac")
+        doc["direct"].append({"start_xi": xi0, "start_theta_bar_deg": t0, "theta_bar_deg": float(r.x[-1]),
+                              "xi": float(r.x[-2]), "w": r.x[:nb].tolist(), "chi2": float(2 * r.cost),
+                              "nfev": int(r.nfev), "wall_s": time.perf_counter() - w0c, "cpu_s": time.process_time() - c0})
+        print(f"{name} direct from theta_bar {t0:.1f}, xi {xi0:+.2f}: theta_bar {r.x[-1]:.2f} deg, xi {r.x[-2]:+.3f}, "
+              f"chi2 {2 * r.cost:.1f} ({doc['direct'][-1]['wall_s']:.0f} s wall)", flush=True)
     return doc
 
 
