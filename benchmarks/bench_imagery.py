@@ -19,10 +19,12 @@
    (physics_checks; docs/imagery.md section 6, "What limits B4, B7 and the CVs"): the canopy's
    geometry, the diffuse sky's anisotropy, the adjacency radiance, the pasture fit, per-class
    against pooled, the path radiance: benchmarks/results/bench_imagery_physics.json.
+5. --sky-passes: only the check of fit_class's sky passes on the forest (sky_passes_check;
+   docs/imagery.md section 2): benchmarks/results/bench_imagery_skypasses.json.
 
 Writes benchmarks/results/bench_imagery.json (benchlib.write_results: commit, command, machine)
 and prints the markdown table of docs/imagery.md.
-Run: python benchmarks/bench_imagery.py [--repeats N] [--terrain-irradiance | --physics-checks]
+Run: python benchmarks/bench_imagery.py [--repeats N] [--terrain-irradiance | --physics-checks | --sky-passes]
 """
 from __future__ import annotations
 
