@@ -480,6 +480,24 @@ def bench_pilot(name, scene_path, workdir=None):
 OVERHEAD_BOXES = (1, 4, 8, 16, 24, 48)
 OVERHEAD_KS = (2, 4, 8)
 OVERHEAD_REPEATS = 5
+#: round 9: the two render paths measured side by side (interleaved sweeps): "hold" as the adaptive
+#: render pays a refinement render since round 8 (inside blender.adaptive._hold: persistent data, the
+#: buffer materials swapped once; uncompressed EXRs, _Ctx.EXR_CODEC), "no hold" as round 6 measured it
+#: (each render swaps the materials itself, persistent data off, ZIP EXRs: bench_accuracy._round7_path)
+OVERHEAD_PATHS = ("hold", "no hold")
+
+
+def _fit_overhead(rows):
+    """Least-squares lines over every (k, box) median: render CPU-s = fixed + per_sample x the box's
+    point samples, and the shading's line beside it; overhead_point_samples = fixed / per_sample (what
+    core.render.accuracy.RENDER_OVERHEAD_SAMPLES stands for)."""
+    x = np.array([r["point_samples"] for r in rows], float)
+    b_, a_ = np.polyfit(x, np.array([r["render_cpu_s"] for r in rows]), 1)
+    bs_, as_ = np.polyfit(x, np.array([r["shade_cpu_s"] for r in rows]), 1)
+    return {"fixed_cpu_s": float(a_), "cpu_s_per_point_sample": float(b_), "overhead_point_samples": float(a_ / b_),
+            "shading_fixed_cpu_s": float(as_), "shading_cpu_s_per_point_sample": float(bs_),
+            "model": "Cycles render CPU-s = fixed + per_sample x the box's point samples, least "
+                     "squares over every (k, box) median; the shading's line beside it"}
 
 
 def bench_overhead(scene_path, workdir):
@@ -491,67 +509,99 @@ def bench_overhead(scene_path, workdir):
     cost of a render a, the cost per rendered point sample b and their ratio a / b -- what
     core.render.accuracy.refine_boxes' RENDER_OVERHEAD_SAMPLES stands for (the shading runs on the
     selected pixels' samples only, the same whatever boxes hold them: not part of the box choice;
-    its own line is reported beside it)."""
+    its own line is reported beside it).
+    Round 9: per render path of OVERHEAD_PATHS, OVERHEAD_REPEATS sweeps of every (k, box), the paths'
+    sweeps interleaved (hold, no hold, hold, ...: the shared machine's load falls on both alike). A
+    "hold" sweep runs inside one blender.adaptive._hold, as the adaptive render's renders do, and
+    starts with an untimed whole-image render at k = 2 (the adaptive render's first render in its hold
+    pays the persistent data's first sync; its refinement renders come after it); its boxes follow in
+    the adaptive render's order (by k, then box). A "no hold" sweep is round 6's measurement
+    (_round7_path's settings: no hold, ZIP EXRs)."""
+    from ssmc_addon.blender import adaptive
     from ssmc_addon.blender import deferred as bd
     from ssmc_addon.blender import render
-    from ssmc_addon.blender.adaptive import _Ctx, _expand
     q = io.StringIO()
     prep0 = __import__("ssmc_addon.core.render.renderplan", fromlist=["prepare"])
     from ssmc_addon.core.render.scene import load_scene
     p0 = prep0.prepare(load_scene(scene_path))
     px = min(abs(float(v)) for v in p0.dem.pixel_size_m)
     prep, bs, info, job, _tb = _build(scene_path, px)
+    tools = render.adaptive_tools()
     sv = bd.sky_view_sampler(prep, info["terrain_gsd_m"], stream=q)
-    ctx = _Ctx(prep, bs, job, info, 1, "float32", workdir, render.adaptive_tools())
     ny, nx = int(bs.render.resolution_y), int(bs.render.resolution_x)
-    rows = []
-    ctx.buffers(2, box=(0, 4, 0, 4))              # warm-up (first render: kernels, scene sync)
-    for k in OVERHEAD_KS:
-        for side in OVERHEAD_BOXES:
-            side = min(side, nx, ny)
+    cases = [(k, min(side, nx, ny)) for k in OVERHEAD_KS for side in OVERHEAD_BOXES]
+    times = {path: {c: ([], []) for c in cases} for path in OVERHEAD_PATHS}
+
+    def sweep(ctx, path):
+        for k, side in cases:
             box = (0, side, 0, side) if side < nx else None
-            render_s, shade_s = [], []
-            for _ in range(OVERHEAD_REPEATS):
-                t = time.process_time()
-                b = ctx.buffers(k, box=box)
-                render_s.append(time.process_time() - t)
-                t = time.process_time()
-                ctx.pixel_stats(b, k, sv, only=_expand(np.ones((side, side), bool), k))
-                shade_s.append(time.process_time() - t)
+            t = time.process_time()
+            b = ctx.buffers(k, box=box)
+            times[path][(k, side)][0].append(time.process_time() - t)
+            t = time.process_time()
+            ctx.pixel_stats(b, k, sv, only=adaptive._expand(np.ones((side, side), bool), k))
+            times[path][(k, side)][1].append(time.process_time() - t)
+
+    adaptive._Ctx(prep, bs, job, info, 1, "float32", workdir, tools).buffers(2, box=(0, 4, 0, 4))  # warm-up
+    for rep in range(OVERHEAD_REPEATS):
+        for path in OVERHEAD_PATHS:
+            if path == "hold":
+                with adaptive._hold(bs, tools) as hold:
+                    ctx = adaptive._Ctx(prep, bs, job, info, 1, "float32", workdir, tools, hold=hold)
+                    ctx.buffers(2)                # untimed: the hold's first render (the persistent data's sync)
+                    sweep(ctx, path)
+            else:
+                with _round7_path():
+                    sweep(adaptive._Ctx(prep, bs, job, info, 1, "float32", workdir, tools), path)
+        log(f"    sweep {rep + 1}/{OVERHEAD_REPEATS} of {len(cases)} boxes per path done")
+    out = {}
+    for path in OVERHEAD_PATHS:
+        rows = []
+        for k, side in cases:
+            render_s, shade_s = times[path][(k, side)]
             rows.append({"k": k, "box_px": side, "point_samples": side * side * k * k,
                          "render_cpu_s": float(np.median(render_s)), "shade_cpu_s": float(np.median(shade_s)),
                          "render_cpu_s_all": render_s, "shade_cpu_s_all": shade_s})
-            log(f"    k {k} box {side:2d} px ({side * side * k * k:6d} samples): render {rows[-1]['render_cpu_s']:.4f} "
-                f"CPU-s, shading {rows[-1]['shade_cpu_s']:.4f} (medians of {OVERHEAD_REPEATS})")
-    x = np.array([r["point_samples"] for r in rows], float)
-    b_, a_ = np.polyfit(x, np.array([r["render_cpu_s"] for r in rows]), 1)
-    bs_, as_ = np.polyfit(x, np.array([r["shade_cpu_s"] for r in rows]), 1)
-    return {"rows": rows, "fit": {"fixed_cpu_s": float(a_), "cpu_s_per_point_sample": float(b_),
-                                  "overhead_point_samples": float(a_ / b_),
-                                  "shading_fixed_cpu_s": float(as_), "shading_cpu_s_per_point_sample": float(bs_),
-                                  "model": "Cycles render CPU-s = fixed + per_sample x the box's point samples, least "
-                                           "squares over every (k, box) median; the shading's line beside it"}}
+            log(f"    {path:7s} k {k} box {side:2d} px ({side * side * k * k:6d} samples): render "
+                f"{rows[-1]['render_cpu_s']:.4f} CPU-s, shading {rows[-1]['shade_cpu_s']:.4f} "
+                f"(medians of {OVERHEAD_REPEATS})")
+        out[path] = {"rows": rows, "fit": _fit_overhead(rows)}
+    return out
 
 
 def main_overhead(a):
+    import json
+
     from make_heldout_scene import make_scene
     from ssmc_addon.core.files.atomic import private_tempdir
     t0 = time.perf_counter()
     name, spec = scene_specs()[0]
+    prev = Path(a.out) / "bench_accuracy_overhead.json"
+    round6 = None
+    if prev.is_file():                            # the previous run's fit (round 6's: no hold), for comparison
+        old = json.loads(prev.read_text())
+        round6 = old.get("round6") or {"fit": old.get("fit"), "provenance": old.get("provenance")}
     with private_tempdir(prefix="ssmc_bench_accuracy_overhead_") as tmp:
         p = make_scene(Path(tmp) / name, px=48, name=name, **spec)
         run = Path(tmp) / "run"
         run.mkdir()
         log(f"bench accuracy --overhead: scene {name} (48 x 48 px, seed {spec['seed']})")
         res = bench_overhead(p, run)
-    doc = {"command": "python benchmarks/bench_accuracy.py --overhead", "scene": name, "spec": spec, **res,
+    doc = {"command": "python benchmarks/bench_accuracy.py --overhead", "scene": name, "spec": spec,
+           "paths": list(OVERHEAD_PATHS), "rows": res["hold"]["rows"], "fit": res["hold"]["fit"],
+           "no_hold": res["no hold"], "round6": round6,
+           "note": "rows / fit: inside blender.adaptive._hold (the adaptive render's path since round 8); "
+                   "no_hold: the same sweeps, interleaved, without it (round 6's path: no hold, ZIP EXRs); "
+                   "round6: round 6's committed fit (no hold), as it was",
            "seconds": time.perf_counter() - t0}
     write_results(Path(a.out) / "bench_accuracy_overhead.json", doc)
-    f = res["fit"]
-    log(f"bench accuracy --overhead: a render costs {f['fixed_cpu_s']:.4f} CPU-s fixed + "
-        f"{f['cpu_s_per_point_sample']:.3g} CPU-s per point sample: {f['overhead_point_samples']:.0f} point samples' "
-        f"worth (shading {f['shading_fixed_cpu_s']:.4f} + {f['shading_cpu_s_per_point_sample']:.3g} per selected "
-        f"sample); wrote {Path(a.out) / 'bench_accuracy_overhead.json'}")
+    for path in OVERHEAD_PATHS:
+        f = res[path]["fit"]
+        log(f"bench accuracy --overhead: {path}: a render costs {f['fixed_cpu_s']:.4f} CPU-s fixed + "
+            f"{f['cpu_s_per_point_sample']:.3g} CPU-s per point sample: {f['overhead_point_samples']:.0f} point "
+            f"samples' worth (shading {f['shading_fixed_cpu_s']:.4f} + {f['shading_cpu_s_per_point_sample']:.3g} "
+            f"per selected sample)")
+    log(f"bench accuracy --overhead: wrote {Path(a.out) / 'bench_accuracy_overhead.json'}")
     return 0
 
 

@@ -31,14 +31,23 @@ def _check_partition(sel, boxes, k, cap=None):
 def test_refine_boxes_known_answers():
     sel = np.zeros((48, 48), bool)
     sel[2, 3] = sel[40, 44] = True
-    assert OVER == 9000           # round 6: measured (bench_accuracy.py --overhead); was 12000
-    # k = 8: the bounding box (42 x 39 px) costs 9000 + 1638 * 64 = 113 832 samples' worth, two
-    # one-pixel renders 2 * (9000 + 64) = 18 128: two boxes
-    assert sorted(A.refine_boxes(sel, 8)) == [(3, 4, 2, 3), (44, 45, 40, 41)]
-    # k = 2: the bounding box 9000 + 1638 * 4 = 15 552 < 2 * (9000 + 4): one render
-    assert A.refine_boxes(sel, 2) == [(3, 45, 2, 41)]
-    # k = 4: 9000 + 1638 * 16 = 35 208 > 2 * (9000 + 16) = 18 032: two boxes
-    assert sorted(A.refine_boxes(sel, 4)) == [(3, 4, 2, 3), (44, 45, 40, 41)]
+    # the bounding box of the two pixels is 42 x 39 = 1638 px; halving it (across x, at x = 24) leaves
+    # the two pixels alone, so refine_boxes weighs one render of the bounding box, OVER + 1638 k^2
+    # point samples' worth, against two one-pixel renders, 2 (OVER + k^2): two boxes exactly where
+    # 2 (OVER + k^2) < OVER + 1638 k^2, i.e. OVER < 1636 k^2 (the expected boxes follow from the
+    # constant, whatever value it is measured at: round 6 9000, round 9 4000)
+    two = [(3, 4, 2, 3), (44, 45, 40, 41)]
+    one = [(3, 45, 2, 41)]
+    seen = set()
+    for k in (1, 2, 4, 8, 16):
+        split = OVER < 1636 * k * k
+        seen.add(split)
+        assert sorted(A.refine_boxes(sel, k)) == (two if split else one), k
+    assert seen == {True, False}      # both outcomes exercised (1636 <= OVER < 1636 * 256)
+    # the same rule with the overhead given: round 6's 9000 keeps k = 2 in one box (9000 >= 6544),
+    # 4000 splits it (4000 < 6544)
+    assert A.refine_boxes(sel, 2, overhead_samples=9000) == one
+    assert sorted(A.refine_boxes(sel, 2, overhead_samples=4000)) == two
     assert A.refine_boxes(np.ones((48, 48), bool), 8) == [(0, 48, 0, 48)]
     assert A.refine_boxes(np.zeros((5, 5), bool), 4) == []
 

@@ -388,14 +388,20 @@ def refine_mask(rel_sem, n, mask, share: float, *, percentile: float = PART_PERC
     return np.asarray(mask, bool) & p
 
 
-#: the fixed cost of one Cycles buffer render of the refinement in point samples' worth, measured
-#: (round 6, `python benchmarks/bench_accuracy.py --overhead`, benchmarks/results/bench_accuracy_overhead.json:
-#: boxes of 1-48 px at k = 2, 4, 8 on the 48 x 48 px held-out scene 'steep', medians of 5, the EXR in a
-#: run folder as the render command's): Cycles render CPU-s = 0.020 + 2.2e-6 x the box's point samples,
-#: 9090 samples' worth (a second run 0.023 s, 8619 with the shading lumped in; round 2's estimate
-#: 0.02 / 1.7e-6 = 12 000). The shading runs on the selected pixels only, whatever boxes hold them
-#: (1.2e-6 CPU-s per sample), so it is not part of the box choice. Blender 5.3, 2 shared cores.
-RENDER_OVERHEAD_SAMPLES = 9000
+#: the fixed cost of one Cycles buffer render of the refinement in point samples' worth: the fixed
+#: CPU-s a of a render over its CPU-s b per point sample of its box, from the least-squares line
+#: render CPU-s = a + b x the box's point samples (`python benchmarks/bench_accuracy.py --overhead`,
+#: benchmarks/results/bench_accuracy_overhead.json "fit": boxes of 1-48 px at k = 2, 4, 8 on the
+#: 48 x 48 px held-out scene 'steep', medians of 5, the EXR in a run folder as the render command's),
+#: rounded to the nearest 1000. Round 9: measured as the adaptive render pays it since round 8, inside
+#: blender.adaptive._hold (persistent data, the buffer materials swapped once, uncompressed EXRs):
+#: 0.0091 CPU-s + 2.09e-6 CPU-s per point sample = 4375 samples' worth (the committed run; a first run
+#: 0.0083 + 2.06e-6 = 4023); the same sweeps without the hold (round 6's path, interleaved with them:
+#: "no_hold") 0.0238 + 2.36e-6 = 10 097 (first run 0.0227 + 2.45e-6 = 9275; round 6 measured
+#: 0.020 + 2.2e-6 = 9090 -> 9000; round 2's estimate 12 000). The shading runs on the selected pixels
+#: only, whatever boxes hold them (1.1e-6 CPU-s per sample), so it is not part of the box choice.
+#: Blender 5.3, 2 shared cores.
+RENDER_OVERHEAD_SAMPLES = 4000
 
 
 def refine_boxes(sel, k: int, *, overhead_samples: int = RENDER_OVERHEAD_SAMPLES,
