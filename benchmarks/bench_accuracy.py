@@ -50,6 +50,10 @@ bench_accuracy_pilot.json; round 6: with CPU seconds beside the point samples (t
 cheapest in CPU seconds of those that meet the budget; the reference's mesh build, sky view, render).
 --overhead (round 6): one refinement render's CPU cost against its point samples
 (bench_accuracy_overhead.json; core.render.accuracy.RENDER_OVERHEAD_SAMPLES).
+--overhead, round 9: measured inside blender.adaptive._hold (the adaptive render's path since round 8)
+beside round 6's path (no hold, ZIP EXRs), interleaved sweeps; "fit" is the hold's.
+--boxes (round 9): the adaptive render with refine_boxes' overhead at round 6's 9000 against the current
+RENDER_OVERHEAD_SAMPLES, interleaved repeats, the same pixels asserted: bench_accuracy_boxes.json.
 --profile (round 8): where the CPU time goes (_Phases: exclusive process CPU seconds per phase --
 scene build, sky view, material swaps, Cycles' sync and path tracing, the render operator outside
 Cycles (depsgraph, EXR write), EXR read, shading, pixel layers and classes, each estimate step, the
@@ -784,6 +788,109 @@ class _round7_path:
         return False
 
 
+#: round 9 (--boxes): the box cost models compared side by side: round 6's RENDER_OVERHEAD_SAMPLES
+#: (measured without the hold) and the current one (measured inside it)
+BOXES_OVERHEADS = (9000, None)
+
+
+class _box_overhead:
+    """Context: core.render.accuracy.refine_boxes with `overhead_samples` = n (None: the module's own
+    RENDER_OVERHEAD_SAMPLES, unchanged), as blender.adaptive calls it (A.refine_boxes)."""
+
+    def __init__(self, n):
+        self.n = n
+
+    def __enter__(self):
+        import functools
+
+        from ssmc_addon.core.render import accuracy as A
+        self.saved = A.refine_boxes
+        if self.n is not None:
+            A.refine_boxes = functools.partial(self.saved, overhead_samples=self.n)
+        return self
+
+    def __exit__(self, *exc):
+        from ssmc_addon.core.render import accuracy as A
+        A.refine_boxes = self.saved
+        return False
+
+
+def _timed_adaptive(scene_path, budget, workdir):
+    """(CPU s, render.auto or the refusal's message, the radiance or None) of one adaptive render as
+    bench_scene times it (time.process_time around render_accuracy)."""
+    import bpy
+    from ssmc_addon.blender import render
+    from ssmc_addon.blender.adaptive import render_accuracy
+    from ssmc_addon.core.render import renderplan
+    from ssmc_addon.core.render.scene import load_scene
+    from ssmc_addon.errors import SSMCInputError
+    q = io.StringIO()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    p = renderplan.prepare(load_scene(scene_path, overrides={"render": {"accuracy": budget}}))
+    t = time.process_time()
+    try:
+        rr, _ci = render_accuracy(p, bpy.context.scene, budget, render.adaptive_tools(), stream=q, workdir=workdir)
+        return time.process_time() - t, rr.method["auto"], rr.radiance
+    except SSMCInputError as exc:
+        return time.process_time() - t, exc.message, None
+
+
+def main_boxes(a):
+    """--boxes (round 9): per held-out scene (48 x 48 px, as --quick) after bench_scene's warm-up, per
+    budget, PROFILE_REPEATS times interleaved, the adaptive render with refine_boxes' overhead at each of
+    BOXES_OVERHEADS (round 6's 9000, the current constant): CPU seconds (median), refinement renders,
+    point samples; asserted: the same radiance bit for bit and the same estimate (the boxes change
+    which renders hold a pixel, never its samples), so only the cost differs. bench_accuracy_boxes.json."""
+    from make_heldout_scene import make_scene
+    from ssmc_addon.core.files.atomic import private_tempdir
+    from ssmc_addon.core.render import accuracy as A
+    t0 = time.perf_counter()
+    labels = [str(n) if n is not None else f"{A.RENDER_OVERHEAD_SAMPLES} (current)" for n in BOXES_OVERHEADS]
+    out = []
+    with private_tempdir(prefix="ssmc_bench_accuracy_boxes_") as tmp:
+        for name, spec in scene_specs():
+            p = make_scene(Path(tmp) / name, px=48, name=name, **spec)
+            run = Path(tmp) / f"run_{name}"
+            run.mkdir()
+            _warm_up(p, run)
+            rows = []
+            for b in BUDGETS:
+                cpu = {lab: [] for lab in labels}
+                seen = {}
+                for _rep in range(PROFILE_REPEATS):          # interleaved: the machine's load shared alike
+                    for n, lab in zip(BOXES_OVERHEADS, labels):
+                        with _box_overhead(n):
+                            c, auto, rad = _timed_adaptive(p, b, run)
+                        cpu[lab].append(c)
+                        seen[lab] = (auto, rad)
+                (a0, r0), (a1, r1) = seen[labels[0]], seen[labels[1]]
+                if isinstance(a0, str) or isinstance(a1, str):
+                    assert isinstance(a0, str) and isinstance(a1, str), (name, b)
+                    rows.append({"budget": b, "refused": True,
+                                 "cpu_s": {lab: float(np.median(v)) for lab, v in cpu.items()}, "cpu_s_all": cpu})
+                    continue
+                assert np.array_equal(r0, r1, equal_nan=True), (name, b, "the boxes changed a pixel")
+                assert a0["estimate"]["per_band"] == a1["estimate"]["per_band"], (name, b)
+                shape = r0.shape[:2]
+                row = {"budget": b, "refused": False, "cpu_s": {lab: float(np.median(v)) for lab, v in cpu.items()},
+                       "cpu_s_all": cpu,
+                       "refine_renders": {lab: sum(1 for st in seen[lab][0]["steps"] if st["step"] == "refine")
+                                          for lab in labels},
+                       "point_samples": {lab: _point_samples(seen[lab][0]["steps"], shape) for lab in labels}}
+                row["cpu_ratio_current_to_9000"] = row["cpu_s"][labels[1]] / row["cpu_s"][labels[0]]
+                rows.append(row)
+                log(f"  {name:11s} {b:6g}: CPU {row['cpu_s'][labels[0]]:.3f} s at {labels[0]}, "
+                    f"{row['cpu_s'][labels[1]]:.3f} at {labels[1]} ({row['cpu_ratio_current_to_9000']:.2f}x); "
+                    f"refine renders {row['refine_renders'][labels[0]]} -> {row['refine_renders'][labels[1]]}, "
+                    f"point samples {row['point_samples'][labels[0]]} -> {row['point_samples'][labels[1]]}")
+            out.append({"scene": name, "rows": rows})
+    doc = {"command": "python benchmarks/bench_accuracy.py --boxes", "px": 48, "budgets": list(BUDGETS),
+           "overheads": labels, "repeats": PROFILE_REPEATS, "scenes": out, "seconds": time.perf_counter() - t0}
+    write_results(Path(a.out) / "bench_accuracy_boxes.json", doc)
+    log(f"bench accuracy --boxes: {time.perf_counter() - t0:.0f} s; wrote {Path(a.out) / 'bench_accuracy_boxes.json'}")
+    return 0
+
+
 def _oracles_from_results(name):
     """{budget: (mesh, samples)} of the oracle per budget in the committed bench_accuracy.json (the
     previous `bench accuracy --quick` run), for the scene `name`."""
@@ -887,6 +994,9 @@ def main(argv=None):
     ap.add_argument("--profile", action="store_true",
                     help="instead: where the CPU time of one adaptive render per budget and of the oracle's fixed "
                          "render goes, by phase (bench_accuracy_profile.json)")
+    ap.add_argument("--boxes", action="store_true",
+                    help="instead: the adaptive render with refine_boxes' overhead at round 6's 9000 and at the current "
+                         "RENDER_OVERHEAD_SAMPLES, interleaved repeats, same pixels asserted (bench_accuracy_boxes.json)")
     ap.add_argument("--out", default=str(RESULTS))
     a = ap.parse_args(argv)
     import bpy  # noqa: F401
@@ -896,6 +1006,8 @@ def main(argv=None):
         return main_overhead(a)
     if a.profile:
         return main_profile(a)
+    if a.boxes:
+        return main_boxes(a)
 
     from make_heldout_scene import make_scene
     from ssmc_addon.core.files.atomic import private_tempdir
