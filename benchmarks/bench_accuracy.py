@@ -63,7 +63,7 @@ warm-up, PROFILE_REPEATS interleaved repeats (median): bench_accuracy_profile.js
 """
 from __future__ import annotations
 
-from benchlib import write_results  # results JSON with commit, command and machine (benchlib)
+from benchlib import pyplot, write_png, write_results  # results JSON with commit, command and machine; charts written atomically (benchlib)
 import argparse
 import io
 import sys
@@ -354,9 +354,7 @@ def _estimates_per_fixed(scene_path, prep, bs, info, job, mesh, px, fixed):
 
 
 def chart(doc, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(15, 6.5))
     cs = next(s for s in doc["scenes"] if s["chart"])
     ax = axes[0]
@@ -398,7 +396,7 @@ def chart(doc, path):
     ax.grid(True, which="both", alpha=0.3)
     fig.suptitle(doc["command"], fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    write_png(path, fig, dpi=120)
 
 
 #: the pilot check (--pilot): image size (px per side), budgets, the fixed settings swept for its

@@ -39,9 +39,8 @@ def test_write_png_writes_the_figure_at_its_dpi_atomically(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.png"]   # no temporary left beside it
 
 
-#: scripts another change owns this round (benchmarks/bench_accuracy*.py): their chart still calls
-#: fig.savefig(path) itself; fold it into write_png when that change is merged
-_NOT_YET = {"bench_accuracy.py"}
+#: scripts whose chart is not yet written through write_png (none left)
+_NOT_YET: set = set()
 
 
 @pytest.mark.parametrize("script", [p for p in sorted((ROOT / "benchmarks").glob("bench_*.py")) if p.name not in _NOT_YET],
