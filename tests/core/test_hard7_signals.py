@@ -87,7 +87,11 @@ def test_ctrl_c_during_library_add_is_clean_too(tmp_path, sig):
     entry.write_text(src.read_text().replace("code = 4\n", "code = 9001\n", 1))
     lib = tmp_path / "lib"
     lib.mkdir()
-    child = CHILD.replace("signal.SIGTERM", "signal.SIGINT")
+    # SIGINT as a terminal delivers it: a test run may inherit it ignored (./ssmc test runs the two
+    # series as background jobs of a script, which start with SIGINT ignored, as nohup-ed jobs do)
+    child = CHILD.replace("signal.SIGTERM", "signal.SIGINT").replace(
+        "import os, signal, sys\n", "import os, signal, sys\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n", 1)
+    assert "default_int_handler" in child
     (tmp_path / "systmp").mkdir()
     r = subprocess.run([sys.executable, "-c", child, str(ROOT_DIR), "library", "add", str(entry), "--to", str(lib)],
                        capture_output=True, text=True, timeout=300,
