@@ -51,6 +51,14 @@ from ...errors import SSMCInputError
 BIN_DEG = (2.0, 2.0, 10.0)
 #: sky-factor passes: Lambertian q first, then the fitted parameters' own q
 SKY_PASSES = 2
+#: the self-consistent fit (fit_class, module doc "sky factor"): q per band tabulated once per class on a
+#: grid of the shape parameters it depends on, 4-point Lagrange interpolation in each (SkyGrid): nodes
+#: uniform in gamma = sqrt(1 - w) (w in 0..0.999), in xi (-0.95..0.95), in theta_bar (0..45 deg) and in
+#: mu = cos e over the class's emission range
+SKY_GRID_NODES = {"gamma": 12, "xi": 9, "theta_bar_deg": 10, "mu": 6}
+#: True: fit_class minimises the chi-square on the data made with the parameters' own sky factor
+#: (interpolated from SkyGrid inside the objective); False: the alternating passes of before (SKY_PASSES)
+SELF_CONSISTENT_SKY = True
 #: the fewest sunlit pixels a class may be fitted from (fewer are refused naming the class)
 MIN_CLASS_PIXELS = 200
 #: the fewest distinct geometry bins (the shape parameters need geometries, not only pixels)
@@ -228,6 +236,171 @@ def _sky_q(img, params, mu):
     return sky_table(params, img.h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE)(mu)
 
 
+class SkyGrid:
+    """The sky factor q_b(mu) = r_hd(mu)/pi of a material as a smooth function of the parameters it
+    depends on (w of the band, xi, theta_bar; h and b0 held), tabulated once per class on SKY_GRID_NODES
+    (core.render.bandkernel.sky_factor, the classifier's quadrature SKY_QUADRATURE, one call per (xi,
+    theta_bar) node holding every w node as a band) and interpolated by 4-point Lagrange weights
+    (core.physics.hfunc._lagrange4) in gamma = sqrt(1 - w), xi, theta_bar and mu: q_pixels(w, xi,
+    theta_bar) is the (n, nb) q at the class's pixels (mu_pixels) for one w per band and a theta_bar
+    for all bands or per band. The interpolation error against the direct evaluation (_sky_q) is
+    measured at random parameter points by error_check (docs/imagery.md section 2)."""
+
+    def __init__(self, img, mu_pixels, *, h, b0=0.0, nodes=None):
+        from ..physics import paramspec
+        from ..physics.hfunc import _lagrange4
+        from ..physics.params import HapkeParams
+        from ..render.bandkernel import sky_factor
+        from ..render.deferred import SKY_QUADRATURE
+        self._lagrange4 = _lagrange4
+        n = dict(SKY_GRID_NODES, **(nodes or {}))
+        self.w_max = paramspec.spec("w").fit.bounds[1]
+        self.xi_lo, self.xi_hi = paramspec.spec("xi").fit.bounds
+        self.t_lo, self.t_hi = paramspec.spec("theta_bar_deg").fit.bounds
+        self.g_lo, self.g_hi = math.sqrt(1.0 - self.w_max), 1.0
+        mu = np.asarray(mu_pixels, np.float64).reshape(-1)
+        lo, hi = float(mu.min()), float(mu.max())
+        pad = max(0.01, 0.05 * (hi - lo))
+        self.mu_lo, self.mu_hi = max(1e-3, lo - pad), min(1.0, hi + pad)
+        gam = np.linspace(self.g_lo, self.g_hi, n["gamma"])
+        self.w_nodes = 1.0 - gam ** 2
+        self.xi_nodes = np.linspace(self.xi_lo, self.xi_hi, n["xi"])
+        self.t_nodes = np.linspace(self.t_lo, self.t_hi, n["theta_bar_deg"])
+        self.mu_nodes = np.linspace(self.mu_lo, self.mu_hi, n["mu"])
+        self.h, self.b0, self.h_function = float(h), float(b0), img.h_function
+        g = np.empty((gam.size, self.xi_nodes.size, self.t_nodes.size, self.mu_nodes.size))
+        nw = self.w_nodes.size
+        for a, xi in enumerate(self.xi_nodes):
+            for b, tb in enumerate(self.t_nodes):
+                p = HapkeParams(w=self.w_nodes, h=self.h, b0=np.full(nw, self.b0), xi=float(xi),
+                                theta_bar_deg=float(tb))
+                q = sky_factor(p, self.mu_nodes, img.h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE)[0]
+                g[:, a, b, :] = np.asarray(q).T
+        self.table = g
+        # each pixel's mu stencil (fixed for the class)
+        self._mu_i0, self._mu_w = _lagrange4(self._unit(mu, self.mu_lo, self.mu_hi), self.mu_nodes.size)
+
+    @staticmethod
+    def _unit(x, lo, hi):
+        return np.clip((np.asarray(x, np.float64) - lo) / (hi - lo), 0.0, 1.0)
+
+    def q_nodes(self, w, xi, theta_bar_deg) -> np.ndarray:
+        """(n_mu nodes, nb) q at the grid's mu nodes for w (nb,), xi, theta_bar (scalar or (nb,))."""
+        w = np.atleast_1d(np.asarray(w, np.float64))
+        tb = np.broadcast_to(np.asarray(theta_bar_deg, np.float64), w.shape)
+        gam = np.sqrt(np.clip(1.0 - w, 0.0, 1.0))
+        ig, wg = self._lagrange4(self._unit(gam, self.g_lo, self.g_hi), self.w_nodes.size)
+        ix, wx = self._lagrange4(self._unit(np.full(w.shape, float(xi)), self.xi_lo, self.xi_hi), self.xi_nodes.size)
+        it, wt = self._lagrange4(self._unit(tb, self.t_lo, self.t_hi), self.t_nodes.size)
+        out = np.zeros((self.mu_nodes.size, w.size))
+        for b in range(w.size):
+            blk = self.table[ig[b]:ig[b] + 4, ix[b]:ix[b] + 4, it[b]:it[b] + 4, :]
+            out[:, b] = np.einsum("i,j,k,ijkm->m", np.array([c[b] for c in wg]), np.array([c[b] for c in wx]),
+                                  np.array([c[b] for c in wt]), blk)
+        return out
+
+    def q_pixels(self, w, xi, theta_bar_deg) -> np.ndarray:
+        """(n, nb) q at the class's pixels (mu stencils of mu_pixels)."""
+        qn = self.q_nodes(w, xi, theta_bar_deg)
+        return sum(wk[:, None] * qn[self._mu_i0 + k] for k, wk in enumerate(self._mu_w))
+
+    def error_check(self, img, mu, nb, n_points=20, seed=0, w_range=(0.0, 0.999)) -> dict:
+        """The interpolation's error against the direct q (_sky_q: the sky table of the parameters
+        themselves) at n_points random (w per band, xi, theta_bar) inside the grid, at the pixels' mu:
+        max |interpolated - direct| / max direct q of the band, the largest over points and bands."""
+        from ..physics.params import HapkeParams
+        rng = np.random.default_rng(seed)
+        err = []
+        for _ in range(int(n_points)):
+            w = rng.uniform(*w_range, nb)
+            xi, tb = rng.uniform(self.xi_lo, self.xi_hi), rng.uniform(self.t_lo, self.t_hi)
+            p = HapkeParams(w=w, h=self.h, b0=np.full(nb, self.b0), xi=float(xi), theta_bar_deg=float(tb))
+            direct = np.asarray(_sky_q(img, p, mu))
+            got = self.q_pixels(w, xi, tb)
+            err.append(float(np.max(np.abs(got - direct).max(axis=0) / np.abs(direct).max(axis=0))))
+        return {"points": int(n_points), "max_relative_error": max(err), "median_relative_error": float(np.median(err))}
+
+
+class _OwnSkyBins:
+    """The class's geometry bins (bin_geometries) of the observed REFF made with a sky factor that
+    follows the parameters (SkyGrid): the pixel set and its bins fixed once (the pixels with a finite,
+    non-negative REFF under the first pass's sky factor), the bin means and their 1-sigma (pooled
+    within-bin sd / sqrt(count)) recomputed per evaluation, as bin_geometries computes them."""
+
+    def __init__(self, img, lit, ok, i, e, psi, bin_deg):
+        self.img, self.lit = img, lit[ok]
+        inv, m = bin_index(i[ok], e[ok], psi[ok], bin_deg)
+        self.inv, self.m = inv, m
+        self.counts = np.bincount(inv, minlength=m).astype(np.float64)
+        self.mi, self.me, self.mp = (np.bincount(inv, weights=a[ok], minlength=m) / self.counts for a in (i, e, psi))
+        self.ok = ok
+        # observed_reff = A - B q, A and B fixed per pixel (the same arithmetic)
+        self.a = observed_reff(img, self.lit, 0.0)
+        self.b = self.a - observed_reff(img, self.lit, 1.0)
+
+    def of(self, q_pix):
+        """(mean REFF (m, nb), 1-sigma (m, nb)) with the sky factor q_pix ((n_lit, nb) over all of `lit`)."""
+        v = self.a - self.b * q_pix[self.ok]
+        inv, m, c = self.inv, self.m, self.counts
+        mv = np.stack([np.bincount(inv, weights=v[:, b], minlength=m) for b in range(v.shape[1])], -1) / c[:, None]
+        dof = c.sum() - m
+        s = (np.sqrt(np.sum((v - mv[inv]) ** 2, axis=0) / dof) if dof > 0 else np.std(v, axis=0, ddof=0))
+        s = np.maximum(s, 1e-6 * np.maximum(np.abs(mv).max(axis=0), 1e-12))
+        return mv, s[None, :] / np.sqrt(c)[:, None]
+
+
+def _own_sky_fit(grid, ob, img, x_starts, *, h, b0, bands=None, xi=None, bounds_w=None):
+    """Minimise the chi-square on the data made with the parameters' own sky factor (interpolated,
+    SkyGrid) by scipy least_squares (trust-region reflective, bounds of core.physics.paramspec) from each
+    of `x_starts`; the lowest kept. Joint (bands None): x = (w per band, xi, theta_bar). One band b
+    (bands=(b,), xi held): x = (w_b, theta_bar_b), the other bands' columns left out (their w and
+    theta_bar irrelevant to band b's q). -> (x, chi2, [per start: x0, x, chi2, nfev])."""
+    from scipy.optimize import least_squares
+    from ..physics import paramspec
+    from ..physics.geometry import geometry_from_angles
+    from ..physics.hapke import evaluate
+    from ..physics.params import HapkeParams
+    nb_all = len(img.bands)
+    geom = geometry_from_angles(ob.mi, ob.me, ob.mp)
+    w_lo, w_hi = paramspec.spec("w").fit.bounds
+    xi_lo, xi_hi = paramspec.spec("xi").fit.bounds
+    t_lo, t_hi = paramspec.spec("theta_bar_deg").fit.bounds
+    if bands is None:
+        nb = nb_all
+        lo, hi = [w_lo] * nb + [xi_lo, t_lo], [w_hi] * nb + [xi_hi, t_hi]
+
+        def unpack(x):
+            return np.asarray(x[:nb]), float(x[nb]), float(x[nb + 1])
+        cols = slice(None)
+    else:
+        (b,) = bands
+        lo, hi = [w_lo, t_lo], [w_hi, t_hi]
+        cols = slice(b, b + 1)
+
+        def unpack(x):
+            return np.array([x[0]]), float(xi), float(x[1])
+
+    def resid(x):
+        w, xv, tb = unpack(x)
+        p = HapkeParams(w=w, h=h, b0=np.full(w.size, b0), xi=xv, theta_bar_deg=tb)
+        if bands is None:
+            q = grid.q_pixels(w, xv, tb)
+        else:
+            q = np.zeros((ob.ok.size, nb_all))
+            q[:, cols] = grid.q_pixels(w, xv, tb)
+        mv, sig = ob.of(q)
+        mv, sig = mv[:, cols], sig[:, cols]
+        m = np.asarray(evaluate(p, geom, h_function=img.h_function, quantity="reff").total).reshape(mv.shape)
+        return ((m - mv) / sig).ravel()
+    out = []
+    for x0 in x_starts:
+        x0 = np.clip(np.asarray(x0, np.float64), np.asarray(lo) + 1e-9, np.asarray(hi) - 1e-9)
+        r = least_squares(resid, x0, bounds=(lo, hi), x_scale="jac", method="trf")
+        out.append({"x0": x0.tolist(), "x": r.x.tolist(), "chi2": float(2 * r.cost), "nfev": int(r.nfev)})
+    best = min(out, key=lambda d: d["chi2"])
+    return np.asarray(best["x"]), best["chi2"], out
+
+
 def _fit_per_band(meas_of, res, names, settings):
     """Each band's w and theta_bar fitted to its own column of the class's geometry bins, xi (or
     b, c) held at the joint fit `res`'s values (module doc). meas_of(b): the one-band Measurements
@@ -281,6 +454,12 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
     per_band = SHAPE_PER_BAND if shape_per_band is None else bool(shape_per_band)
     res, params, log, nbins, band_results = None, None, [], 0, None
     q_own = None
+    held = dict(settings.fixed)
+    own_sky = (SELF_CONSISTENT_SKY and np.any(img.sky > 0) and int(passes) > 1 and settings.phase == "hg1"
+               and "b0" in held and "h" in held and not settings.specular and settings.fit_theta_bar)
+    if own_sky:
+        return _fit_class_own_sky(img, lit, i, e, psi, q, name=name, settings=settings, bin_deg=bin_deg,
+                                  per_band=per_band, progress=progress, t0=t0, n_idx=np.asarray(idx).size)
     for k in range(max(1, int(passes))):
         q_used = q
         reff = observed_reff(img, lit, q)
@@ -327,6 +506,120 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
     return ClassFit(name=name, result=res, params=params, n_pixels=int(lit.size), n_bins=int(nbins),
                     sky_q=np.asarray(q_used), elapsed_s=time.perf_counter() - t0, passes=log, spread=spread,
                     band_results=band_results, sky_q_own=None if q_own is None else np.asarray(q_own))
+
+
+def _class_bins(img, lit, i, e, psi, q, name, bin_deg):
+    """(ok mask, bins of bin_geometries, Measurements) of the class's observed REFF with the sky factor q;
+    too few geometry bins: SSMCInputError naming the class."""
+    from .measurements import from_arrays
+    names = tuple(img.bands.names)
+    reff = observed_reff(img, lit, q)
+    ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
+    b = bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
+    nbins = b[5].size
+    if nbins < MIN_CLASS_BINS:
+        raise SSMCInputError(f"class {name!r}: its {lit.size} sunlit pixels span only {nbins} geometry bins "
+                             f"({bin_deg[0]:g} x {bin_deg[1]:g} x {bin_deg[2]:g} deg in i, e, psi): at least "
+                             f"{MIN_CLASS_BINS} are needed for the shape parameters (a flat area has one "
+                             "geometry)", entry=name, field="training areas")
+    mi, me, mp, mv, sig = b[:5]
+    meas = from_arrays(mi, me, mp, mv, bands=names, wavelength_um=[float("nan")] * len(names), sigma=sig,
+                       source=f"{img.source or 'image'} class {name}")
+    return ok, b, meas
+
+
+def _fit_class_own_sky(img, lit, i, e, psi, q_lambert, *, name, settings, bin_deg, per_band, progress, t0, n_idx):
+    """fit_class with the self-consistent sky factor (module doc, "sky factor"; docs/imagery.md section 2):
+    1. the multi-start fit (core.fit.fitting) of the data made with the Lambertian q (the first pass);
+    2. SkyGrid of the class (h, b0 held); the chi-square on the data made with the parameters' own
+       (interpolated) q minimised from the first pass's parameters and settings.n_starts Latin-hypercube
+       starts in (xi, theta_bar) (core.fit.fitting.latin_hypercube), w from the first pass; lowest kept;
+    3. the record fit: core.fit.fitting on the data made with the minimum's own q (direct, _sky_q), for
+       the uncertainties, correlations and identifiability diagnostics (ClassFit.result; its own
+       optimum holds q, so its values may differ from `params` by the sky factor's dependence);
+    4. shape per band: _fit_per_band on those data says which bands constrain their own roughness;
+       those bands' (w, theta_bar) are refitted on their own-sky objective (xi held at the minimum's),
+       from the band fit's and the joint minimum's values.
+    The returned parameters' own q (direct) is ClassFit.sky_q and sky_q_own alike."""
+    from . import fitting
+    from .measurements import from_arrays
+    from ..physics.params import HapkeParams
+    names = tuple(img.bands.names)
+    nb = len(names)
+    held = dict(settings.fixed)
+    h, b0 = float(held["h"]), float(held["b0"])
+    mu = np.cos(np.radians(e))
+    ok, b1, meas1 = _class_bins(img, lit, i, e, psi, q_lambert, name, bin_deg)
+    res1 = fitting.fit(meas1, settings)
+    p1 = _params_of(res1)
+    log = [{"pass": 1, "sky_q": "lambertian class median", "rmse_reff": float(res1.rmse),
+            "chi2_reduced": float(res1.chi2_reduced), "bins": int(b1[5].size), "within_bin_sd_reff": b1[6].tolist()}]
+    if progress is not None:
+        progress(0.3, f"class {name}: pass 1, RMSE {res1.rmse:.4g} REFF")
+    tg = time.perf_counter()
+    grid = SkyGrid(img, mu, h=h, b0=b0)
+    t_grid = time.perf_counter() - tg
+    ob = _OwnSkyBins(img, lit, ok, i, e, psi, bin_deg)
+    x1 = np.r_[np.asarray(p1.w, float), float(np.ravel(p1.xi)[0]), float(p1.theta_bar_deg)]
+    # the first pass's multi-start end points (its Latin-hypercube starts, each run to its minimum on the
+    # Lambertian data), distinct ones only (0.5 deg in theta_bar, 0.05 in xi), the best first
+    starts = [x1]
+    for st in sorted(res1.starts, key=lambda d: d["cost"]):
+        v = st["values"]
+        if not np.isfinite(st["cost"]) or any(k not in v for k in ("xi", "theta_bar_deg")):
+            continue
+        xs = np.r_[[v.get(f"w[{b}]", x1[k]) for k, b in enumerate(names)], v["xi"], v["theta_bar_deg"]]
+        if all(abs(xs[nb + 1] - o[nb + 1]) > 0.5 or abs(xs[nb] - o[nb]) > 0.05 for o in starts):
+            starts.append(xs)
+    x, chi2_interp, tried = _own_sky_fit(grid, ob, img, starts, h=h, b0=b0)
+    params = HapkeParams(w=x[:nb], h=h, b0=np.full(nb, b0), xi=float(x[nb]), theta_bar_deg=float(x[nb + 1]))
+    if progress is not None:
+        progress(0.7, f"class {name}: own-sky minimum theta_bar {x[nb + 1]:.2f} deg, xi {x[nb]:+.3f}")
+    q_joint = _sky_q(img, params, mu)
+    _, bq, meas = _class_bins(img, lit, i, e, psi, q_joint, name, bin_deg)
+    mi, me, mp, mv, sig, counts, s = bq
+    res = fitting.fit(meas, settings)
+    rec = {"pass": 2, "sky_q": "own sky factor of the parameters (interpolated, SkyGrid; minimised directly)",
+           "rmse_reff": float(res.rmse), "chi2_reduced": float(res.chi2_reduced), "bins": int(counts.size),
+           "within_bin_sd_reff": s.tolist(), "grid_s": t_grid, "grid_nodes": dict(SKY_GRID_NODES),
+           "starts": tried, "chi2_interpolated_sky": chi2_interp,
+           "record_fit": {"note": "core.fit.fitting on the data made with the minimum's own sky factor (q held): "
+                                  "ClassFit.result, for the uncertainties and diagnostics",
+                          "values": dict(zip(res.names, (float(v) for v in res.values)))}}
+    band_results = None
+    if per_band:
+        def meas_of(b):
+            return from_arrays(mi, me, mp, mv[:, b:b + 1], bands=(names[b],), wavelength_um=[float("nan")],
+                               sigma=sig[:, b:b + 1], source=f"{img.source or 'image'} class {name} band {names[b]}")
+        _, band_results = _fit_per_band(meas_of, res, names, settings)
+        w, tb = np.asarray(params.w, float).copy(), np.full(nb, params.theta_bar_deg)
+        rec["per_band_own_sky"] = []
+        for b, r in enumerate(band_results):
+            if not r.extra.get("per_band_used", False):
+                rec["per_band_own_sky"].append(None)
+                continue
+            xb, c2, tr = _own_sky_fit(grid, ob, img, [np.r_[r.param(f"w[{names[b]}]"), r.param("theta_bar_deg")],
+                                                      np.r_[w[b], tb[b]]], h=h, b0=b0, bands=(b,), xi=float(x[nb]))
+            w[b], tb[b] = xb
+            rec["per_band_own_sky"].append({"w": float(xb[0]), "theta_bar_deg": float(xb[1]), "chi2": c2})
+        params = params.replace(w=w, theta_bar_band_deg=tb)
+        rec["rmse_reff_per_band_shape"] = [float(r.rmse) for r in band_results]
+    log.append(rec)
+    q_own = _sky_q(img, params, mu)
+    log[-1]["chi2_fitted_sky"] = class_chi2(img, lit, params, q_own, bin_deg)
+    log[-1]["chi2_own_sky"] = log[-1]["chi2_fitted_sky"]
+    from ..physics.geometry import geometry_from_angles
+    from ..physics.hapke import evaluate
+    reff = observed_reff(img, lit, q_own)
+    okf = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
+    model = np.asarray(evaluate(params, geometry_from_angles(i[okf], e[okf], psi[okf]), h_function=img.h_function,
+                                quantity="reff").total).reshape(-1, nb)
+    spread = robust_covariance(reff[okf] - model)
+    if progress is not None:
+        progress(1.0, f"class {name}: done")
+    return ClassFit(name=name, result=res, params=params, n_pixels=int(lit.size), n_bins=int(counts.size),
+                    sky_q=np.asarray(q_own), elapsed_s=time.perf_counter() - t0, passes=log, spread=spread,
+                    band_results=band_results, sky_q_own=np.asarray(q_own))
 
 
 def class_chi2(img, lit, params, q, bin_deg=BIN_DEG) -> float:
