@@ -6,7 +6,9 @@ q the returned fit was made with (it was the q of the returned parameters, which
 refit on it, benchmarks/bench_imagery.fit_law, then fitted other data); sky_q_own is the returned
 parameters' own q; the last pass records the chi-square of the returned parameters on both data
 (docs/imagery.md section 2: on the scene's forest they differ, the passes alternate between two
-roughness values)."""
+roughness values). These tests hold the alternating passes (SELF_CONSISTENT_SKY False, the path fit_class
+still takes for settings SkyGrid does not cover); the default self-consistent fit is tested in
+tests/core/test_imgsky8_selfconsistent.py."""
 from __future__ import annotations
 
 import dataclasses
@@ -25,7 +27,9 @@ from tests.core.test_imginv_learn import terrain_image
 def fitted():
     img = terrain_image()
     idx = np.flatnonzero(img.valid.reshape(-1))
-    return img, F.sunlit(img, idx), F.fit_class(img, idx, name="synthetic", shape_per_band=False)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(F, "SELF_CONSISTENT_SKY", False)
+        return img, F.sunlit(img, idx), F.fit_class(img, idx, name="synthetic", shape_per_band=False)
 
 
 def _bins(img, lit, q):

@@ -56,6 +56,11 @@ SKY_PASSES = 2
 #: uniform in gamma = sqrt(1 - w) (w in 0..0.999), in xi (-0.95..0.95), in theta_bar (0..45 deg) and in
 #: mu = cos e over the class's emission range
 SKY_GRID_NODES = {"gamma": 12, "xi": 9, "theta_bar_deg": 10, "mu": 6}
+#: the interpolated q's largest error against the direct one (_sky_q) allowed, relative to the band's
+#: largest q (tests/core/test_imgsky8_selfconsistent.py): the sky term is E_sky q V_d against J cos i, so
+#: 1 % of q is at most ~0.3 % of REFF in the bluest band of the shared scene (E_sky / J ~ 0.2-0.3), a tenth
+#: of a class's natural spread (~3 %)
+SKY_GRID_MAX_ERROR = 0.01
 #: True: fit_class minimises the chi-square on the data made with the parameters' own sky factor
 #: (interpolated from SkyGrid inside the objective); False: the alternating passes of before (SKY_PASSES)
 SELF_CONSISTENT_SKY = True
@@ -277,8 +282,11 @@ class SkyGrid:
                 q = sky_factor(p, self.mu_nodes, img.h_function, n_mu=SKY_QUADRATURE, n_psi=SKY_QUADRATURE)[0]
                 g[:, a, b, :] = np.asarray(q).T
         self.table = g
-        # each pixel's mu stencil (fixed for the class)
-        self._mu_i0, self._mu_w = _lagrange4(self._unit(mu, self.mu_lo, self.mu_hi), self.mu_nodes.size)
+        # each pixel's mu stencil (fixed for the class) as a (n, mu nodes) matrix: q at the pixels = M @ q_nodes
+        i0, ws = _lagrange4(self._unit(mu, self.mu_lo, self.mu_hi), self.mu_nodes.size)
+        self.mu_matrix = np.zeros((mu.size, self.mu_nodes.size))
+        for k, wk in enumerate(ws):
+            np.add.at(self.mu_matrix, (np.arange(mu.size), i0 + k), wk)
 
     @staticmethod
     def _unit(x, lo, hi):
@@ -301,8 +309,7 @@ class SkyGrid:
 
     def q_pixels(self, w, xi, theta_bar_deg) -> np.ndarray:
         """(n, nb) q at the class's pixels (mu stencils of mu_pixels)."""
-        qn = self.q_nodes(w, xi, theta_bar_deg)
-        return sum(wk[:, None] * qn[self._mu_i0 + k] for k, wk in enumerate(self._mu_w))
+        return self.mu_matrix @ self.q_nodes(w, xi, theta_bar_deg)
 
     def error_check(self, img, mu, nb, n_points=20, seed=0, w_range=(0.0, 0.999)) -> dict:
         """The interpolation's error against the direct q (_sky_q: the sky table of the parameters
@@ -327,8 +334,9 @@ class _OwnSkyBins:
     non-negative REFF under the first pass's sky factor), the bin means and their 1-sigma (pooled
     within-bin sd / sqrt(count)) recomputed per evaluation, as bin_geometries computes them."""
 
-    def __init__(self, img, lit, ok, i, e, psi, bin_deg):
+    def __init__(self, img, lit, ok, i, e, psi, bin_deg, grid):
         self.img, self.lit = img, lit[ok]
+        self.mu_matrix = np.ascontiguousarray(grid.mu_matrix[ok])
         inv, m = bin_index(i[ok], e[ok], psi[ok], bin_deg)
         self.inv, self.m = inv, m
         self.counts = np.bincount(inv, minlength=m).astype(np.float64)
@@ -338,9 +346,10 @@ class _OwnSkyBins:
         self.a = observed_reff(img, self.lit, 0.0)
         self.b = self.a - observed_reff(img, self.lit, 1.0)
 
-    def of(self, q_pix):
-        """(mean REFF (m, nb), 1-sigma (m, nb)) with the sky factor q_pix ((n_lit, nb) over all of `lit`)."""
-        v = self.a - self.b * q_pix[self.ok]
+    def of(self, q_nodes, cols=slice(None)):
+        """(mean REFF (m, nb), 1-sigma (m, nb)) with the sky factor of q_nodes (SkyGrid.q_nodes: at the grid's
+        mu nodes, for every band or for the bands `cols` only: then the columns `cols` of both)."""
+        v = self.a[:, cols] - self.b[:, cols] * (self.mu_matrix @ q_nodes)
         inv, m, c = self.inv, self.m, self.counts
         mv = np.stack([np.bincount(inv, weights=v[:, b], minlength=m) for b in range(v.shape[1])], -1) / c[:, None]
         dof = c.sum() - m
@@ -383,13 +392,7 @@ def _own_sky_fit(grid, ob, img, x_starts, *, h, b0, bands=None, xi=None, bounds_
     def resid(x):
         w, xv, tb = unpack(x)
         p = HapkeParams(w=w, h=h, b0=np.full(w.size, b0), xi=xv, theta_bar_deg=tb)
-        if bands is None:
-            q = grid.q_pixels(w, xv, tb)
-        else:
-            q = np.zeros((ob.ok.size, nb_all))
-            q[:, cols] = grid.q_pixels(w, xv, tb)
-        mv, sig = ob.of(q)
-        mv, sig = mv[:, cols], sig[:, cols]
+        mv, sig = ob.of(grid.q_nodes(w, xv, tb), cols)
         m = np.asarray(evaluate(p, geom, h_function=img.h_function, quantity="reff").total).reshape(mv.shape)
         return ((m - mv) / sig).ravel()
     out = []
@@ -559,7 +562,7 @@ def _fit_class_own_sky(img, lit, i, e, psi, q_lambert, *, name, settings, bin_de
     tg = time.perf_counter()
     grid = SkyGrid(img, mu, h=h, b0=b0)
     t_grid = time.perf_counter() - tg
-    ob = _OwnSkyBins(img, lit, ok, i, e, psi, bin_deg)
+    ob = _OwnSkyBins(img, lit, ok, i, e, psi, bin_deg, grid)
     x1 = np.r_[np.asarray(p1.w, float), float(np.ravel(p1.xi)[0]), float(p1.theta_bar_deg)]
     # the first pass's multi-start end points (its Latin-hypercube starts, each run to its minimum on the
     # Lambertian data), distinct ones only (0.5 deg in theta_bar, 0.05 in xi), the best first
