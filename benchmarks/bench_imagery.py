@@ -1,9 +1,10 @@
 """bench_imagery: issue #28 on the real Landsat 5 TM scene (../shared/data/landsat5_tm_224063).
 
 1. Fit time of one class of 50,000 sunlit pixels x 6 bands (the forest stratum of the scene,
-   NDVI > 0.8; core.fit.imagefit.fit_class with its default settings: 2 sky passes, 3 starts, w and
-   theta_bar per band after the joint fit), the median and minimum of --repeats runs, wall and CPU
-   seconds (target: < 30 s on the 2-core machine), and one run with one shape for all bands;
+   NDVI > 0.8; core.fit.imagefit.fit_class with its default settings: the self-consistent sky factor
+   (SkyGrid), 3 starts, w and theta_bar per band after the joint fit), the median and minimum of --repeats runs, wall and CPU
+   seconds (target: < 30 s on the 2-core machine), and one run with one shape for all bands; the sky
+   grid's interpolation error against the direct sky table at 20 random parameter points;
    and once a synthetic class of 50,000 facets with slopes uniform in 0-35 deg and any aspect (more
    distinct geometries, so more bins, than the scene's forest: the slow case).
 2. This method (the scene read as the imagery command reads it: the sun at the DEM's centre, the
@@ -111,7 +112,17 @@ def main(argv=None):
         cf, wall, cpu = _timed(lambda: F.fit_class(img, idx, name="forest"))
         fit_runs.append({"wall_s": wall, "cpu_s": cpu, "bins": cf.n_bins, "pixels": cf.n_pixels})
     walls = [r["wall_s"] for r in fit_runs]
-    fit = {"pixels": N_CLASS, "bands": len(names), "bins": fit_runs[0]["bins"], "runs": fit_runs,
+    # the sky factor's interpolation (core.fit.imagefit.SkyGrid) against the direct sky table at random
+    # parameter points, at the class's own pixels (docs/imagery.md section 2)
+    mu = np.cos(np.radians(np.asarray(img.emission_deg, np.float64).reshape(-1)[idx]))
+    w0 = time.perf_counter()
+    grid = F.SkyGrid(img, mu, h=dict(F.IMAGE_FIT_SETTINGS["fixed"])["h"], b0=dict(F.IMAGE_FIT_SETTINGS["fixed"])["b0"])
+    grid_s = time.perf_counter() - w0
+    grid_err = dict(grid.error_check(img, mu, len(names), n_points=20, seed=0), grid_s=grid_s,
+                    nodes=dict(F.SKY_GRID_NODES), bound=F.SKY_GRID_MAX_ERROR)
+    print(f"sky grid ({grid_s:.1f} s): interpolated q against the direct sky table at 20 random (w, xi, theta_bar): "
+          f"max {grid_err['max_relative_error']:.2e}, median {grid_err['median_relative_error']:.2e} of the band's max q")
+    fit = {"pixels": N_CLASS, "bands": len(names), "bins": fit_runs[0]["bins"], "runs": fit_runs, "sky_grid": grid_err,
            "wall_s_median": statistics.median(walls), "wall_s_min": min(walls),
            "cpu_s_median": statistics.median(r["cpu_s"] for r in fit_runs), "target_s": 30.0}
     print(f"fit of {N_CLASS} px x {len(names)} bands: median {fit['wall_s_median']:.1f} s wall "

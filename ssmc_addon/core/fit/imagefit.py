@@ -395,10 +395,39 @@ def _own_sky_fit(grid, ob, img, x_starts, *, h, b0, bands=None, xi=None, bounds_
         mv, sig = ob.of(grid.q_nodes(w, xv, tb), cols)
         m = np.asarray(evaluate(p, geom, h_function=img.h_function, quantity="reff").total).reshape(mv.shape)
         return ((m - mv) / sig).ravel()
+    last = {}
+
+    def fun(x):
+        f = resid(x)
+        last["x"], last["f"] = np.array(x, copy=True), f
+        return f
+
+    def grouped_jac(x):
+        # forward differences with the w of every band stepped at once (w_b moves band b's residuals only,
+        # its REFF and its q: residuals are (bin, band) in C order), xi and theta_bar one at a time
+        f0 = last["f"] if "x" in last and np.array_equal(last["x"], x) else resid(x)
+        hi_a = np.asarray(hi)
+        step = 1.4901161193847656e-08 * np.maximum(1.0, np.abs(x))
+        step = np.where(x + step > hi_a, -step, step)
+        jm = np.empty((f0.size, x.size))
+        xs = x.copy()
+        xs[:nb] += step[:nb]
+        d = (resid(xs) - f0).reshape(-1, nb)
+        band = np.zeros((d.shape[0], nb))
+        for b in range(nb):
+            band[:] = 0.0
+            band[:, b] = d[:, b] / step[b]
+            jm[:, b] = band.ravel()
+        for k in range(nb, x.size):
+            xs = x.copy()
+            xs[k] += step[k]
+            jm[:, k] = (resid(xs) - f0) / step[k]
+        return jm
     out = []
     for x0 in x_starts:
         x0 = np.clip(np.asarray(x0, np.float64), np.asarray(lo) + 1e-9, np.asarray(hi) - 1e-9)
-        r = least_squares(resid, x0, bounds=(lo, hi), x_scale="jac", method="trf")
+        r = (least_squares(fun, x0, jac=grouped_jac, bounds=(lo, hi), x_scale="jac", method="trf")
+             if bands is None else least_squares(resid, x0, bounds=(lo, hi), x_scale="jac", method="trf"))
         out.append({"x0": x0.tolist(), "x": r.x.tolist(), "chi2": float(2 * r.cost), "nfev": int(r.nfev)})
     best = min(out, key=lambda d: d["chi2"])
     return np.asarray(best["x"]), best["chi2"], out
@@ -535,8 +564,10 @@ def _fit_class_own_sky(img, lit, i, e, psi, q_lambert, *, name, settings, bin_de
     """fit_class with the self-consistent sky factor (module doc, "sky factor"; docs/imagery.md section 2):
     1. the multi-start fit (core.fit.fitting) of the data made with the Lambertian q (the first pass);
     2. SkyGrid of the class (h, b0 held); the chi-square on the data made with the parameters' own
-       (interpolated) q minimised from the first pass's parameters and settings.n_starts Latin-hypercube
-       starts in (xi, theta_bar) (core.fit.fitting.latin_hypercube), w from the first pass; lowest kept;
+       (interpolated) q minimised from the first pass's distinct multi-start end points (its
+       settings.n_starts Latin-hypercube starts, each run to its minimum on the Lambertian data); lowest
+       kept (further Latin-hypercube starts of their own cost 40-80 evaluations each: 52 s for the
+       benchmark's forest class, over the 30 s target; docs/imagery.md section 2);
     3. the record fit: core.fit.fitting on the data made with the minimum's own q (direct, _sky_q), for
        the uncertainties, correlations and identifiability diagnostics (ClassFit.result; its own
        optimum holds q, so its values may differ from `params` by the sky factor's dependence);
