@@ -55,7 +55,7 @@ SKY_PASSES = 2
 #: grid of the shape parameters it depends on, 4-point Lagrange interpolation in each (SkyGrid): nodes
 #: uniform in gamma = sqrt(1 - w) (w in 0..0.999), in xi (-0.95..0.95), in theta_bar (0..45 deg) and in
 #: mu = cos e over the class's emission range
-SKY_GRID_NODES = {"gamma": 12, "xi": 9, "theta_bar_deg": 10, "mu": 6}
+SKY_GRID_NODES = {"gamma": 20, "xi": 9, "theta_bar_deg": 10, "mu": 8}
 #: the interpolated q's largest error against the direct one (_sky_q) allowed, relative to the band's
 #: largest q (tests/core/test_imgsky8_selfconsistent.py): the sky term is E_sky q V_d against J cos i, so
 #: 1 % of q is at most ~0.3 % of REFF in the bluest band of the shared scene (E_sky / J ~ 0.2-0.3), a tenth
