@@ -84,11 +84,11 @@ def test_imginv_vegetated_terrain_normalised_reflectance_against_the_c_correctio
     """The issue's test on the sunlit vegetated pixels (NDVI > 0.5, forest and pasture together; the
     C-correction fitted on those very pixels): within 0.05 of zero in every band; no further from
     zero than the C-correction's + 0.02 in B1, B2 and B5 (the self-consistent sky factor: B5 +0.022
-    against +0.002; B3 +0.0248 against +0.0047, 0.0001 over, was met with the alternating passes), a
+    against +0.002; B3 +0.0248 against +0.0046, 0.0002 over, was met with the alternating passes), a
     coefficient of variation no larger in every band but B4. The forest class (the pixels the
     command labels forest, the C-correction fitted on them): within 0.05 of zero in every band,
     within the C-correction's + 0.02 in B1, B4, B5, B7 (B2 +0.029, B3 +0.030 against -0.001,
-    +0.001: the forest's joint roughness is 0.15 deg on its own sky factor, docs/imagery.md
+    +0.001: the forest's joint roughness is 0.1 deg on its own sky factor, docs/imagery.md
     section 2)."""
     _, s = run
     v = s["statistics_vegetated"]
@@ -115,8 +115,8 @@ def test_imginv_vegetated_terrain_normalised_reflectance_against_the_c_correctio
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md sections 5-6): on all NDVI > 0.5 pixels B3 "
-                                       "is +0.0248, B4 -0.0293 and B7 +0.0299 from zero (C-correction + 0.02: "
-                                       "0.0247 / 0.0245 / 0.0234), B4's coefficient of variation 0.0024 above the "
+                                       "is +0.0248, B4 -0.0294 and B7 +0.0298 from zero (C-correction + 0.02: "
+                                       "0.0246 / 0.0245 / 0.0234), B4's coefficient of variation 0.0025 above the "
                                        "C-correction's; in the forest class B2 is +0.029 and B3 +0.030 (C-correction "
                                        "-0.001 / +0.001) and the CV of B2-B7 is 0.0002-0.0020 above (measured with "
                                        "the self-consistent sky factor; with the alternating passes of before: B4 and "
