@@ -12,7 +12,12 @@ model) gives the observed reflectance factor
     REFF_p = pi [ (y_p - L_path) / T - E_sky q(mu_p) V_d,p ] / (J cos i_p)     (unitless),
 
 with q(mu) = r_hd(mu)/pi the sky factor of the material being fitted (core.render.bandkernel.sky_table):
-on the first pass the class's Lambertian reflectance rho/pi (rho the class median of
+by default (SELF_CONSISTENT_SKY) the parameters' own q inside the objective, interpolated from a
+per-class grid in the parameters it depends on (SkyGrid; _fit_class_own_sky: started from the
+multi-start end points of a first pass with the Lambertian q), so the returned parameters are a
+minimum of the chi-square on the data made with their own q (ClassFit.sky_q = sky_q_own). Otherwise
+(SELF_CONSISTENT_SKY False, or settings the grid does not cover) alternating passes: on the first pass
+the class's Lambertian reflectance rho/pi (rho the class median of
 pi (y - L_path) / T / (J cos i + E_sky V_d)), then the fitted parameters' own q, refitted
 (SKY_PASSES passes in all). ClassFit.sky_q is the q of the data the returned fit was made with (the
 last pass's), ClassFit.sky_q_own the returned parameters' own q, and the last pass records the
