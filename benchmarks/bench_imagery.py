@@ -20,7 +20,7 @@
    (physics_checks; docs/imagery.md section 6, "What limits B4, B7 and the CVs"): the canopy's
    geometry, the diffuse sky's anisotropy, the adjacency radiance, the pasture fit, per-class
    against pooled, the path radiance: benchmarks/results/bench_imagery_physics.json.
-5. --sky-passes: only the check of fit_class's sky passes on the forest (sky_passes_check;
+5. --sky-passes: only the check of the alternating sky passes on the forest (sky_passes_check;
    docs/imagery.md section 2): benchmarks/results/bench_imagery_skypasses.json.
 
 Writes benchmarks/results/bench_imagery.json (benchlib.write_results: commit, command, machine)
@@ -992,7 +992,8 @@ def canopy_law_check(img) -> dict:
 
 
 def sky_passes_check(img, name="forest", passes=6, damping=0.5, damped_passes=10):
-    """fit_class's sky passes (docs/imagery.md section 2) on one default stratum, after the path radiance
+    """The alternating sky passes (fit_class's before its self-consistent sky factor; with
+    SELF_CONSISTENT_SKY False still; docs/imagery.md section 2) on one default stratum, after the path radiance
     refinement as the command does it (one shape): per pass of a run of `passes` (and of a run whose sky
     factor is damped, q <- (1 - damping) q + damping q_own after the first pass), the joint theta_bar, xi and
     the chi2 of that pass's parameters on the data they were fitted to and on the data made with their own
