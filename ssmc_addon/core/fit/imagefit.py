@@ -379,7 +379,14 @@ def _own_sky_fit(grid, ob, img, x_starts, *, h, b0, bands=None, xi=None, bounds_
     w_lo, w_hi = paramspec.spec("w").fit.bounds
     xi_lo, xi_hi = paramspec.spec("xi").fit.bounds
     t_lo, t_hi = paramspec.spec("theta_bar_deg").fit.bounds
-    if bands is None:
+    if bands is None and xi is not None:          # joint, xi held (settings.fixed): x = (w per band, theta_bar)
+        nb = nb_all
+        lo, hi = [w_lo] * nb + [t_lo], [w_hi] * nb + [t_hi]
+
+        def unpack(x):
+            return np.asarray(x[:nb]), float(xi), float(x[nb])
+        cols = slice(None)
+    elif bands is None:
         nb = nb_all
         lo, hi = [w_lo] * nb + [xi_lo, t_lo], [w_hi] * nb + [xi_hi, t_hi]
 
@@ -610,7 +617,12 @@ def _fit_class_own_sky(img, lit, i, e, psi, q_lambert, *, name, settings, bin_de
         xs = np.r_[[v.get(f"w[{b}]", x1[k]) for k, b in enumerate(names)], v["xi"], v["theta_bar_deg"]]
         if all(abs(xs[nb + 1] - o[nb + 1]) > 0.5 or abs(xs[nb] - o[nb]) > 0.05 for o in starts):
             starts.append(xs)
-    x, chi2_interp, tried = _own_sky_fit(grid, ob, img, starts, h=h, b0=b0)
+    if "xi" in held:                              # xi held by the settings: x = (w per band, theta_bar)
+        x, chi2_interp, tried = _own_sky_fit(grid, ob, img, [np.r_[st[:nb], st[nb + 1]] for st in starts], h=h,
+                                             b0=b0, xi=float(held["xi"]))
+        x = np.r_[x[:nb], float(held["xi"]), x[nb]]
+    else:
+        x, chi2_interp, tried = _own_sky_fit(grid, ob, img, starts, h=h, b0=b0)
     params = HapkeParams(w=x[:nb], h=h, b0=np.full(nb, b0), xi=float(x[nb]), theta_bar_deg=float(x[nb + 1]))
     if progress is not None:
         progress(0.7, f"class {name}: own-sky minimum theta_bar {x[nb + 1]:.2f} deg, xi {x[nb]:+.3f}")
@@ -622,6 +634,7 @@ def _fit_class_own_sky(img, lit, i, e, psi, q_lambert, *, name, settings, bin_de
            "rmse_reff": float(res.rmse), "chi2_reduced": float(res.chi2_reduced), "bins": int(counts.size),
            "within_bin_sd_reff": s.tolist(), "grid_s": t_grid, "grid_nodes": dict(SKY_GRID_NODES),
            "starts": tried, "chi2_interpolated_sky": chi2_interp,
+           "own_sky_joint": dict(zip([f"w[{b}]" for b in names] + ["xi", "theta_bar_deg"], (float(v) for v in x))),
            "record_fit": {"note": "core.fit.fitting on the data made with the minimum's own sky factor (q held): "
                                   "ClassFit.result, for the uncertainties and diagnostics",
                           "values": dict(zip(res.names, (float(v) for v in res.values)))}}
