@@ -1,8 +1,9 @@
 """bench_imagery: issue #28 on the real Landsat 5 TM scene (../shared/data/landsat5_tm_224063).
 
 1. Fit time of one class of 50,000 sunlit pixels x 6 bands (the forest stratum of the scene,
-   NDVI > 0.8; core.fit.imagefit.fit_class with its default settings: the self-consistent sky factor
-   (SkyGrid), 3 starts, w and theta_bar per band after the joint fit), the median and minimum of --repeats runs, wall and CPU
+   NDVI > 0.8; core.fit.imagefit.fit_class with its default settings: 2 sky passes (the self-consistent
+   sky factor, SkyGrid, with imagefit.SELF_CONSISTENT_SKY = True), 3 starts, w and theta_bar per band after
+   the joint fit), the median and minimum of --repeats runs, wall and CPU
    seconds (target: < 30 s on the 2-core machine), and one run with one shape for all bands; the sky
    grid's interpolation error against the direct sky table at 20 random parameter points;
    and once a synthetic class of 50,000 facets with slopes uniform in 0-35 deg and any aspect (more

@@ -362,11 +362,9 @@ def test_imginv_a_band_whose_roughness_is_not_identifiable_keeps_the_joint_shape
     idx = np.flatnonzero(flat)
     cf = F.fit_class(img, idx, name="flat", min_pixels=50, shape_per_band=True)
     rec = cf.per_band_record()
-    # the joint fit: the minimum of the own-sky objective (core.fit.imagefit fit_class, SELF_CONSISTENT_SKY)
-    joint = cf.passes[-1]["own_sky_joint"]
     for k, r in enumerate(rec):
         if r["used"] != "this band's fit":
             assert not r["theta_bar_identifiable"] and r["diagnostics"], r
-            assert r["theta_bar_deg"] == joint["theta_bar_deg"]
-            assert r["w"] == joint[f"w[{NAMES[k]}]"]
+            assert r["theta_bar_deg"] == cf.result.param("theta_bar_deg")
+            assert r["w"] == cf.result.param(f"w[{NAMES[k]}]")
     assert any(r["used"] != "this band's fit" for r in rec), rec

@@ -70,9 +70,9 @@ def test_imginv_one_command_gives_the_maps_on_the_dem_grid(run):
 
 BANDS = ["B1", "B2", "B3", "B4", "B5", "B7"]
 #: bands where the issue's targets are met (measured, docs/imagery.md section 5); the rest: the strict xfail below
-UNION_CORR_MET = ("B1", "B2", "B5")                # all NDVI > 0.5 pixels: |corr| <= |C-correction's| + 0.02
+UNION_CORR_MET = ("B1", "B2", "B3", "B5")          # all NDVI > 0.5 pixels: |corr| <= |C-correction's| + 0.02
 UNION_CV_MET = ("B1", "B2", "B3", "B5", "B7")      # all NDVI > 0.5 pixels: CV <= C-correction's
-FOREST_CORR_MET = ("B1", "B4", "B5", "B7")         # the forest class: |corr| <= |C-correction's| + 0.02
+FOREST_CORR_MET = ("B1", "B2", "B3", "B5", "B7")   # the forest class: |corr| <= |C-correction's| + 0.02
 
 
 def _pick(values, names):
@@ -83,13 +83,11 @@ def _pick(values, names):
 def test_imginv_vegetated_terrain_normalised_reflectance_against_the_c_correction(run):
     """The issue's test on the sunlit vegetated pixels (NDVI > 0.5, forest and pasture together; the
     C-correction fitted on those very pixels): within 0.05 of zero in every band; no further from
-    zero than the C-correction's + 0.02 in B1, B2 and B5 (the self-consistent sky factor: B5 +0.022
-    against +0.002; B3 +0.0248 against +0.0046, 0.0002 over, was met with the alternating passes), a
-    coefficient of variation no larger in every band but B4. The forest class (the pixels the
-    command labels forest, the C-correction fitted on them): within 0.05 of zero in every band,
-    within the C-correction's + 0.02 in B1, B4, B5, B7 (B2 +0.029, B3 +0.030 against -0.001,
-    +0.001: the forest's joint roughness is 0.1 deg on its own sky factor, docs/imagery.md
-    section 2)."""
+    zero than the C-correction's + 0.02 in B1-B3 and B5 (with the shape per band: B5 +0.018
+    against +0.002; one shape for all bands gave +0.027), a coefficient of variation no larger in
+    every band but B4. The forest class (the pixels the command labels forest, the C-correction
+    fitted on them): within 0.05 of zero in every band, within the C-correction's + 0.02 in every
+    band but B4."""
     _, s = run
     v = s["statistics_vegetated"]
     ours, c = v["tnr"], v["c_correction_fitted_on_these_pixels"]
@@ -114,14 +112,11 @@ def test_imginv_vegetated_terrain_normalised_reflectance_against_the_c_correctio
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md sections 5-6): on all NDVI > 0.5 pixels B3 "
-                                       "is +0.0248, B4 -0.0294 and B7 +0.0298 from zero (C-correction + 0.02: "
-                                       "0.0246 / 0.0245 / 0.0234), B4's coefficient of variation 0.0025 above the "
-                                       "C-correction's; in the forest class B2 is +0.029 and B3 +0.030 (C-correction "
-                                       "-0.001 / +0.001) and the CV of B2-B7 is 0.0002-0.0020 above (measured with "
-                                       "the self-consistent sky factor; with the alternating passes of before: B4 and "
-                                       "B7 on NDVI > 0.5, B4 and every CV in the forest). Why, as measured before the "
-                                       "self-consistent sky factor (not rerun) (bench_imagery.py --physics-checks): B7's miss is "
+@pytest.mark.xfail(strict=True, reason="not met yet (docs/imagery.md sections 5-6): on all NDVI > 0.5 pixels B4 "
+                                       "is -0.0250 and B7 +0.026 from zero (C-correction + 0.02: 0.0245 / 0.023), "
+                                       "B4's coefficient of variation 0.0018 above the C-correction's; in the forest "
+                                       "class B4 is -0.023 (C-correction +0.000) and every band's CV is "
+                                       "0.0003-0.0013 above. Why (bench_imagery.py --physics-checks): B7's miss is "
                                        "the pasture class's own short-wave-infrared trend (+0.068 within it; its "
                                        "reflectance rises with the slope at a given cos i beyond any facet or canopy "
                                        "geometry: C-correction c < 0), B4's half the forest's over-correction (the "

@@ -30,8 +30,16 @@ def _own_chi2(img, lit, params):
     return F.class_chi2(img, lit, params, F._sky_q(img, params, _mu(img, lit)))
 
 
+@pytest.fixture(scope="module", autouse=True)
+def self_consistent():
+    """The self-consistent fit (not fit_class's default yet: core.fit.imagefit.SELF_CONSISTENT_SKY)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(F, "SELF_CONSISTENT_SKY", True)
+        yield
+
+
 @pytest.fixture(scope="module", params=[0.0, 0.03], ids=["noise-free", "3%-scatter"])
-def fitted(request):
+def fitted(request, self_consistent):
     img = terrain_image(scatter=request.param)
     idx = np.flatnonzero(img.valid.reshape(-1))
     return request.param, img, F.sunlit(img, idx), F.fit_class(img, idx, name="synthetic", shape_per_band=False)

@@ -67,8 +67,11 @@ SKY_GRID_NODES = {"gamma": 20, "xi": 9, "theta_bar_deg": 10, "mu": 8}
 #: of a class's natural spread (~3 %)
 SKY_GRID_MAX_ERROR = 0.01
 #: True: fit_class minimises the chi-square on the data made with the parameters' own sky factor
-#: (interpolated from SkyGrid inside the objective); False: the alternating passes of before (SKY_PASSES)
-SELF_CONSISTENT_SKY = True
+#: (interpolated from SkyGrid inside the objective); False: the alternating passes (SKY_PASSES). Not the
+#: default yet: on the shared scene it lowers every class's own-sky chi2 (forest 6772.4 -> 5809.7) within
+#: the time target, but the imagery command's unexplained fraction at p = 0.001 goes from 1.1 % to 5.2 %
+#: (tests/core/test_imginv_scene.py requires < 5 %), not investigated by the deadline (docs/imagery.md section 2)
+SELF_CONSISTENT_SKY = False
 #: the fewest sunlit pixels a class may be fitted from (fewer are refused naming the class)
 MIN_CLASS_PIXELS = 200
 #: the fewest distinct geometry bins (the shape parameters need geometries, not only pixels)
