@@ -824,18 +824,15 @@ def _earlier_set(out_dir: Path, names) -> set:
     each of `names` that is a JSON file there (a regular file of at most 64 MiB) holding an object
     whose "files" (a {kind: name} object or a list) names itself -- the record every output set
     publishes last (render.json, summary.json) -- contributes the names it lists."""
+    from .textread import read_bytes_bounded
     ours = set()
     for n in names:
         p = out_dir / n
-        if not n.lower().endswith(".json") or not os.path.lexists(p):
+        if not n.lower().endswith(".json") or not os.path.lexists(p) or os.path.islink(p):
             continue
-        try:
-            st = os.lstat(p)
-            if not stat.S_ISREG(st.st_mode) or st.st_size > _SET_RECORD_MAX_BYTES:
-                continue
-            with open(p, "rb") as fh:
-                doc = json.loads(fh.read(_SET_RECORD_MAX_BYTES + 1))
-        except (OSError, ValueError):
+        try:                          # a regular file, bounded, a FIFO swapped in neither blocks nor passes
+            doc = json.loads(read_bytes_bounded(p, max_bytes=_SET_RECORD_MAX_BYTES, what="output record"))
+        except (SSMCInputError, ValueError):
             continue
         files = doc.get("files") if isinstance(doc, dict) else None
         listed = files.values() if isinstance(files, dict) else files if isinstance(files, list) else ()
