@@ -555,14 +555,20 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
                     band_results=band_results, sky_q_own=None if q_own is None else np.asarray(q_own))
 
 
+def _binned_reff(img, lit, i, e, psi, q, bin_deg):
+    """(ok mask, bin_geometries of the finite, non-negative ones) of the sunlit pixels `lit`'s observed
+    REFF made with the sky factor q (observed_reff); i, e, psi their angles (deg)."""
+    reff = observed_reff(img, lit, q)
+    ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
+    return ok, bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
+
+
 def _class_bins(img, lit, i, e, psi, q, name, bin_deg):
     """(ok mask, bins of bin_geometries, Measurements) of the class's observed REFF with the sky factor q;
     too few geometry bins: SSMCInputError naming the class."""
     from .measurements import from_arrays
     names = tuple(img.bands.names)
-    reff = observed_reff(img, lit, q)
-    ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
-    b = bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
+    ok, b = _binned_reff(img, lit, i, e, psi, q, bin_deg)
     nbins = b[5].size
     if nbins < MIN_CLASS_BINS:
         raise SSMCInputError(f"class {name!r}: its {lit.size} sunlit pixels span only {nbins} geometry bins "
@@ -684,9 +690,7 @@ def class_chi2(img, lit, params, q, bin_deg=BIN_DEG) -> float:
     from ..physics.geometry import geometry_from_angles
     from ..physics.hapke import evaluate
     i, e, psi = (_flat(a)[lit].astype(np.float64) for a in (img.incidence_deg, img.emission_deg, img.azimuth_deg))
-    reff = observed_reff(img, lit, q)
-    ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
-    mi, me, mp, mv, sig, _, _ = bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
+    mi, me, mp, mv, sig, _, _ = _binned_reff(img, lit, i, e, psi, q, bin_deg)[1]
     m = np.asarray(evaluate(params, geometry_from_angles(mi, me, mp), h_function=img.h_function,
                             quantity="reff").total).reshape(mv.shape)
     return float(np.sum(((m - mv) / sig) ** 2))
