@@ -509,17 +509,8 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
                                   per_band=per_band, progress=progress, t0=t0, n_idx=np.asarray(idx).size)
     for k in range(max(1, int(passes))):
         q_used = q
-        reff = observed_reff(img, lit, q)
-        ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
-        mi, me, mp, mv, sig, counts, s = bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
+        reff, ok, (mi, me, mp, mv, sig, counts, s), meas = _class_bins(img, lit, i, e, psi, q, name, bin_deg)
         nbins = counts.size
-        if nbins < MIN_CLASS_BINS:
-            raise SSMCInputError(f"class {name!r}: its {lit.size} sunlit pixels span only {nbins} geometry bins "
-                                 f"({bin_deg[0]:g} x {bin_deg[1]:g} x {bin_deg[2]:g} deg in i, e, psi): at least "
-                                 f"{MIN_CLASS_BINS} are needed for the shape parameters (a flat area has one "
-                                 "geometry)", entry=name, field="training areas")
-        meas = from_arrays(mi, me, mp, mv, bands=names, wavelength_um=[float("nan")] * len(names), sigma=sig,
-                           source=f"{img.source or 'image'} class {name}")
         res = fitting.fit(meas, settings)
         params = _params_of(res)
         rec = {"pass": k + 1, "sky_q": "lambertian class median" if k == 0 else "fitted parameters",
@@ -556,19 +547,19 @@ def fit_class(img, idx, *, name="class", settings=None, bin_deg=BIN_DEG, passes=
 
 
 def _binned_reff(img, lit, i, e, psi, q, bin_deg):
-    """(ok mask, bin_geometries of the finite, non-negative ones) of the sunlit pixels `lit`'s observed
-    REFF made with the sky factor q (observed_reff); i, e, psi their angles (deg)."""
+    """(observed REFF (n, nb), ok mask, bin_geometries of the finite, non-negative ones) of the sunlit
+    pixels `lit` with the sky factor q (observed_reff); i, e, psi their angles (deg)."""
     reff = observed_reff(img, lit, q)
     ok = np.all(np.isfinite(reff), axis=1) & np.all(reff >= 0.0, axis=1)
-    return ok, bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
+    return reff, ok, bin_geometries(i[ok], e[ok], psi[ok], reff[ok], bin_deg)
 
 
 def _class_bins(img, lit, i, e, psi, q, name, bin_deg):
-    """(ok mask, bins of bin_geometries, Measurements) of the class's observed REFF with the sky factor q;
+    """(observed REFF, ok mask, bins of bin_geometries, Measurements) of the class with the sky factor q;
     too few geometry bins: SSMCInputError naming the class."""
     from .measurements import from_arrays
     names = tuple(img.bands.names)
-    ok, b = _binned_reff(img, lit, i, e, psi, q, bin_deg)
+    reff, ok, b = _binned_reff(img, lit, i, e, psi, q, bin_deg)
     nbins = b[5].size
     if nbins < MIN_CLASS_BINS:
         raise SSMCInputError(f"class {name!r}: its {lit.size} sunlit pixels span only {nbins} geometry bins "
@@ -578,7 +569,7 @@ def _class_bins(img, lit, i, e, psi, q, name, bin_deg):
     mi, me, mp, mv, sig = b[:5]
     meas = from_arrays(mi, me, mp, mv, bands=names, wavelength_um=[float("nan")] * len(names), sigma=sig,
                        source=f"{img.source or 'image'} class {name}")
-    return ok, b, meas
+    return reff, ok, b, meas
 
 
 def _fit_class_own_sky(img, lit, i, e, psi, q_lambert, *, name, settings, bin_deg, per_band, progress, t0, n_idx):
@@ -604,7 +595,7 @@ def _fit_class_own_sky(img, lit, i, e, psi, q_lambert, *, name, settings, bin_de
     held = dict(settings.fixed)
     h, b0 = float(held["h"]), float(held["b0"])
     mu = np.cos(np.radians(e))
-    ok, b1, meas1 = _class_bins(img, lit, i, e, psi, q_lambert, name, bin_deg)
+    _, ok, b1, meas1 = _class_bins(img, lit, i, e, psi, q_lambert, name, bin_deg)
     res1 = fitting.fit(meas1, settings)
     p1 = _params_of(res1)
     log = [{"pass": 1, "sky_q": "lambertian class median", "rmse_reff": float(res1.rmse),
@@ -636,7 +627,7 @@ def _fit_class_own_sky(img, lit, i, e, psi, q_lambert, *, name, settings, bin_de
     if progress is not None:
         progress(0.7, f"class {name}: own-sky minimum theta_bar {x[nb + 1]:.2f} deg, xi {x[nb]:+.3f}")
     q_joint = _sky_q(img, params, mu)
-    _, bq, meas = _class_bins(img, lit, i, e, psi, q_joint, name, bin_deg)
+    _, _, bq, meas = _class_bins(img, lit, i, e, psi, q_joint, name, bin_deg)
     mi, me, mp, mv, sig, counts, s = bq
     res = fitting.fit(meas, settings)
     rec = {"pass": 2, "sky_q": "own sky factor of the parameters (interpolated, SkyGrid; minimised directly)",
@@ -690,7 +681,7 @@ def class_chi2(img, lit, params, q, bin_deg=BIN_DEG) -> float:
     from ..physics.geometry import geometry_from_angles
     from ..physics.hapke import evaluate
     i, e, psi = (_flat(a)[lit].astype(np.float64) for a in (img.incidence_deg, img.emission_deg, img.azimuth_deg))
-    mi, me, mp, mv, sig, _, _ = _binned_reff(img, lit, i, e, psi, q, bin_deg)[1]
+    mi, me, mp, mv, sig, _, _ = _binned_reff(img, lit, i, e, psi, q, bin_deg)[2]
     m = np.asarray(evaluate(params, geometry_from_angles(mi, me, mp), h_function=img.h_function,
                             quantity="reff").total).reshape(mv.shape)
     return float(np.sum(((m - mv) / sig) ** 2))
